@@ -86,7 +86,7 @@ NUMBER_TOKEN_ID, IMAGE_TOKEN_ID, VOCAB = 999, 998, 1000
 
 
 def default_pinpoints(tile: int) -> list[list[int]]:
-    from drivecode_hf.image_processing_drivecode import default_grid_pinpoints
+    from drivecode_hf.models.drivecode.image_processing_drivecode import default_grid_pinpoints
 
     return default_grid_pinpoints(tile)
 
@@ -95,7 +95,7 @@ def _build(preset: str, device: str):
     import torch
 
     from drivecode_hf import DriveCodeConfig, DriveCodeForCausalLM
-    from drivecode_hf.image_processing_drivecode import DriveCodeImageProcessor
+    from drivecode_hf.models.drivecode.image_processing_drivecode import DriveCodeImageProcessor
 
     vision, text = PRESETS[preset]
     config = DriveCodeConfig(
@@ -238,7 +238,10 @@ def main() -> None:
 
     frame_hw = (args.frame_height, args.frame_width)
     times, peaks = _time_all(preset, args.frames, frame_hw, repeats, args.device)
-    from drivecode_hf.image_processing_drivecode import anyres_num_image_tokens, anyres_num_tiles
+    from drivecode_hf.models.drivecode.image_processing_drivecode import (
+        anyres_num_image_tokens,
+        anyres_num_tiles,
+    )
 
     vision = PRESETS[preset][0]
     pins = default_pinpoints(vision["image_size"])

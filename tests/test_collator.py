@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from drivecode_hf.training.collator import DriveCodeDataCollator
+from drivecode_hf.models.drivecode.collator_drivecode import DriveCodeDataCollator
 
 FEATURES = [
     {"input_ids": [5, 99, 6], "attention_mask": [1, 1, 1], "number_values": [math.nan, 2.5, math.nan],

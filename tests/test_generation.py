@@ -14,7 +14,7 @@ from _helpers_model import NUMBER_TOKEN_ID, tiny_model
 from transformers import LogitsProcessor, LogitsProcessorList, StoppingCriteria, StoppingCriteriaList
 from transformers.generation import GenerateDecoderOnlyOutput
 
-from drivecode_hf.generation_drivecode import DriveCodeGenerateOutput, step_number_values
+from drivecode_hf.models.drivecode.generation_drivecode import DriveCodeGenerateOutput, step_number_values
 
 HEAD_MODES = ["drivecode", "xval", "variant"]
 NAN = float("nan")

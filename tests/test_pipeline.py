@@ -255,7 +255,7 @@ def test_fresh_process_helper_really_blocks_the_package():
         """
         import importlib.util, sys
         try:
-            import drivecode_hf.modeling_drivecode
+            import drivecode_hf.models.drivecode.modeling_drivecode
         except ModuleNotFoundError as e:
             print("blocked", e.name)
         """

@@ -16,7 +16,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from drivecode_hf import DriveCodeProcessor, NumberTextConfig
-from drivecode_hf.number_text import NUMBER_TOKEN
+from drivecode_hf.models.drivecode.number_text_drivecode import NUMBER_TOKEN
 
 PAPER_IN = "The video length is 8 seconds. There are 5 vehicles ahead within a distance of 10.5 meters"
 CONV = [
@@ -288,7 +288,7 @@ def test_save_and_auto_load(proc, tmp_path):
     )
     proc.save_pretrained(tmp_path)
     files = set(os.listdir(tmp_path))
-    assert {"processing_drivecode.py", "number_text.py", "processor_config.json"} <= files
+    assert {"processing_drivecode.py", "number_text_drivecode.py", "processor_config.json"} <= files
     loaded = AutoProcessor.from_pretrained(tmp_path)
     assert type(loaded) is DriveCodeProcessor
     assert loaded.number_mode == "variant" and loaded.number_config == proc.number_config
@@ -313,7 +313,7 @@ def test_remote_code_files_are_self_contained(proc, tmp_path):
     from transformers.dynamic_module_utils import get_class_from_dynamic_module
 
     proc.save_pretrained(tmp_path)
-    for name in ("processing_drivecode.py", "number_text.py"):
+    for name in ("processing_drivecode.py", "number_text_drivecode.py"):
         source = (tmp_path / name).read_text()
         assert "import drivecode_hf" not in source and "from drivecode_hf" not in source
     cls = get_class_from_dynamic_module("processing_drivecode.DriveCodeProcessor", str(tmp_path))

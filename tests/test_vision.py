@@ -18,7 +18,7 @@ from _helpers_model import NUMBER_TOKEN_ID, TINY_TEXT_CONFIGS
 from transformers import LogitsProcessor, LogitsProcessorList
 
 from drivecode_hf import DriveCodeConfig, DriveCodeForCausalLM
-from drivecode_hf.image_processing_drivecode import (
+from drivecode_hf.models.drivecode.image_processing_drivecode import (
     DriveCodeImageProcessor,
     anyres_num_image_tokens,
     expand_image_placeholders,
@@ -707,7 +707,7 @@ class _NoPIL:
             raise ModuleNotFoundError(name)
 sys.meta_path.insert(0, _NoPIL())
 import drivecode_hf
-from drivecode_hf.image_processing_drivecode import anyres_num_image_tokens, default_grid_pinpoints
+from drivecode_hf.models.drivecode.image_processing_drivecode import anyres_num_image_tokens, default_grid_pinpoints
 assert anyres_num_image_tokens((150, 600), default_grid_pinpoints(32), 32, 8) == 68
 try:
     drivecode_hf.DriveCodeImageProcessor(size=32)

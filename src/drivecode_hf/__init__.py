@@ -12,20 +12,20 @@ from transformers import (
     AutoModelForImageTextToText,
 )
 
-from .configuration_drivecode import NUMBER_MODES, DriveCodeConfig
-from .generation_drivecode import DriveCodeGenerateOutput, DriveCodeTextStreamer
-from .image_processing_drivecode import DriveCodeImageProcessor, image_processor_available
-from .modeling_drivecode import (
+from .models.drivecode.configuration_drivecode import NUMBER_MODES, DriveCodeConfig
+from .models.drivecode.generation_drivecode import DriveCodeGenerateOutput, DriveCodeTextStreamer
+from .models.drivecode.image_processing_drivecode import DriveCodeImageProcessor, image_processor_available
+from .models.drivecode.modeling_drivecode import (
     DriveCodeCausalLMOutputWithPast,
     DriveCodeForCausalLM,
     DriveCodeNumberHead,
     DriveCodeNumberProjector,
     DriveCodePreTrainedModel,
 )
-from .number_text import NumberSpan, NumberTextConfig, extract_numbers
-from .pipeline_drivecode import DriveCodePipeline, register_pipeline, save_drivecode_folder
-from .processing_drivecode import DriveCodeProcessor, register_processor
-from .vision_drivecode import DriveCodeMultiModalProjector, DriveCodeVisionModule
+from .models.drivecode.number_text_drivecode import NumberSpan, NumberTextConfig, extract_numbers
+from .models.drivecode.pipeline_drivecode import DriveCodePipeline, register_pipeline, save_drivecode_folder
+from .models.drivecode.processing_drivecode import DriveCodeProcessor, register_processor
+from .models.drivecode.vision_drivecode import DriveCodeMultiModalProjector, DriveCodeVisionModule
 from .wrapping import wrap_pretrained_lm
 from .wrapping_vision import wrap_pretrained_vision_lm
 

@@ -52,7 +52,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from transformers import AutoTokenizer
 
     from .data import load_llava_json
-    from .pipeline_drivecode import save_drivecode_folder
+    from .models.drivecode.pipeline_drivecode import save_drivecode_folder
     from .training.experiment import (
         ModelSize,
         TrainSettings,
@@ -108,8 +108,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     from .data import load_llava_json
     from .evaluation.answers import parse_answers
     from .evaluation.metrics import evaluate_predictions, text_metrics
-    from .modeling_drivecode import DriveCodeForCausalLM
-    from .processing_drivecode import DriveCodeProcessor
+    from .models.drivecode.modeling_drivecode import DriveCodeForCausalLM
+    from .models.drivecode.processing_drivecode import DriveCodeProcessor
     from .training.experiment import generate_answers
 
     model = DriveCodeForCausalLM.from_pretrained(args.checkpoint)

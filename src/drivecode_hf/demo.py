@@ -431,9 +431,9 @@ def run_demo(
 def _write_checkpoint(arm_dir: Path, checkpoint: Path, results: dict) -> None:
     """The reference arm's folder with everything `pipeline(model=..., trust_remote_code=True)` needs."""
     from .model_card import write_model_card
-    from .modeling_drivecode import DriveCodeForCausalLM
-    from .pipeline_drivecode import save_drivecode_folder
-    from .processing_drivecode import DriveCodeProcessor
+    from .models.drivecode.modeling_drivecode import DriveCodeForCausalLM
+    from .models.drivecode.pipeline_drivecode import save_drivecode_folder
+    from .models.drivecode.processing_drivecode import DriveCodeProcessor
 
     model = DriveCodeForCausalLM.from_pretrained(arm_dir)
     processor = DriveCodeProcessor.from_pretrained(arm_dir)

@@ -156,7 +156,7 @@ def _collate(features: Sequence[dict], pad_token_id: int, padding_side: str = "r
     """Text keys padded by `DriveCodeDataCollator`; images concatenated in sample order (tile axis zero-padded)."""
     import torch
 
-    from .training.collator import DriveCodeDataCollator
+    from .models.drivecode.collator_drivecode import DriveCodeDataCollator
 
     text_keys = ("input_ids", "attention_mask", "number_values", "number_pair_ids", "labels")
     batch = DriveCodeDataCollator(pad_token_id=pad_token_id, padding_side=padding_side)(
@@ -212,13 +212,13 @@ def run_vision_demo(
     """
     import torch
 
-    from .configuration_drivecode import DriveCodeConfig
     from .data import generate_dataset
     from .evaluation.answers import parse_answers
     from .evaluation.metrics import evaluate_predictions
-    from .image_processing_drivecode import DriveCodeImageProcessor
-    from .modeling_drivecode import DriveCodeForCausalLM
-    from .processing_drivecode import DriveCodeProcessor
+    from .models.drivecode.configuration_drivecode import DriveCodeConfig
+    from .models.drivecode.image_processing_drivecode import DriveCodeImageProcessor
+    from .models.drivecode.modeling_drivecode import DriveCodeForCausalLM
+    from .models.drivecode.processing_drivecode import DriveCodeProcessor
     from .training.experiment import conversation_texts
     from .training.tokenizer import train_driving_tokenizer
 

@@ -10,8 +10,8 @@ import os
 import torch
 from transformers import AutoModelForCausalLM, AutoTokenizer, PreTrainedModel, PreTrainedTokenizerBase
 
-from .configuration_drivecode import DriveCodeConfig
-from .modeling_drivecode import DriveCodeForCausalLM
+from .models.drivecode.configuration_drivecode import DriveCodeConfig
+from .models.drivecode.modeling_drivecode import DriveCodeForCausalLM
 
 NUMBER_TOKEN = "<number_token>"
 

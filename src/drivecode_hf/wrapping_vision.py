@@ -14,10 +14,10 @@ import os
 from transformers import AutoConfig, AutoModel, PreTrainedModel, PreTrainedTokenizerBase
 from transformers.utils import logging
 
-from .image_processing_drivecode import IMAGE_TOKEN, DriveCodeImageProcessor, add_image_token
-from .modeling_drivecode import DriveCodeForCausalLM
-from .processing_drivecode import DriveCodeProcessor
-from .vision_drivecode import DriveCodeVisionModule
+from .models.drivecode.image_processing_drivecode import IMAGE_TOKEN, DriveCodeImageProcessor, add_image_token
+from .models.drivecode.modeling_drivecode import DriveCodeForCausalLM
+from .models.drivecode.processing_drivecode import DriveCodeProcessor
+from .models.drivecode.vision_drivecode import DriveCodeVisionModule
 from .wrapping import wrap_pretrained_lm
 
 

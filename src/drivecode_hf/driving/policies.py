@@ -273,8 +273,8 @@ def load_model_policy(
     max_new_tokens: int = 200,
 ) -> ModelPolicy:
     """A `ModelPolicy` from a folder holding a saved model and processor (`save_pretrained` of both)."""
-    from ..modeling_drivecode import DriveCodeForCausalLM
-    from ..processing_drivecode import DriveCodeProcessor
+    from ..models.drivecode.modeling_drivecode import DriveCodeForCausalLM
+    from ..models.drivecode.processing_drivecode import DriveCodeProcessor
 
     path = Path(checkpoint)
     if not (path / "config.json").is_file():

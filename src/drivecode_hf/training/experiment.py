@@ -19,10 +19,10 @@ from tqdm.auto import tqdm
 from transformers import LlamaConfig, PreTrainedTokenizerBase, Trainer, TrainingArguments
 from transformers.trainer_callback import PrinterCallback
 
-from ..configuration_drivecode import NUMBER_MODES, DriveCodeConfig
-from ..modeling_drivecode import DriveCodeForCausalLM
-from ..processing_drivecode import DriveCodeProcessor
-from .collator import DriveCodeDataCollator
+from ..models.drivecode.collator_drivecode import DriveCodeDataCollator
+from ..models.drivecode.configuration_drivecode import NUMBER_MODES, DriveCodeConfig
+from ..models.drivecode.modeling_drivecode import DriveCodeForCausalLM
+from ..models.drivecode.processing_drivecode import DriveCodeProcessor
 from .tokenizer import train_driving_tokenizer
 
 # Arms that read numbers through the projector / xVal scaling see normalised values; the paper's Table A1

@@ -3,7 +3,7 @@
 Owns `train_driving_tokenizer`: trains a byte-level BPE with `tokenizers` in well under a second on a few
 thousand sentences, splits digits one per token (as Qwen2 / SmolLM2 do, so the `text` arm sees digits),
 sets `<|bos|>` / `<|eos|>` / `<|pad|>`, adds `<number_token>` as a special token and installs a small
-ChatML-like chat template. It does not own the number rules (`number_text.py`).
+ChatML-like chat template. It does not own the number rules (`number_text_drivecode.py`).
 """
 
 from __future__ import annotations

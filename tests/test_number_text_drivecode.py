@@ -1,4 +1,4 @@
-"""Tests of `number_text`: which numbers become quantities, how they are parsed, united, paired and written."""
+"""Tests of `number_text_drivecode`: which numbers become quantities, how they are parsed, united, paired and written."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from drivecode_hf.number_text import (
+from drivecode_hf.models.drivecode.number_text_drivecode import (
     NUMBER_TOKEN,
     NumberScanner,
     NumberTextConfig,

@@ -4,7 +4,7 @@ Owns `DriveCodeProcessor`: it finds the quantities in the text with `number_text
 paper's preprocessing), replaces them by `<number_token>` according to the arm (`number_mode`), tokenises,
 pads and truncates while keeping each value under its token, builds assistant-only training labels for
 multi-turn conversations, and writes numbers back into decoded text. It does not own the number rules
-themselves (`number_text.py`), the model, or image preprocessing (the image-processor slot is for the
+themselves (`number_text_drivecode.py`), the model, or image preprocessing (the image-processor slot is for the
 vision processor).
 
 This file travels with saved processors (remote code): it imports only its flat siblings, transformers and
@@ -28,7 +28,7 @@ from .image_processing_drivecode import (
     check_image_token_counts,
     prepare_image_inputs,
 )
-from .number_text import NUMBER_TOKEN, NumberScanner, NumberSpan, NumberTextConfig
+from .number_text_drivecode import NUMBER_TOKEN, NumberScanner, NumberSpan, NumberTextConfig
 
 try:
     import torch
