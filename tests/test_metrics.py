@@ -162,3 +162,21 @@ def test_text_metrics_identical_vs_different():
     )
     assert other["bleu4"] < 0.01 and other["cider"] < 0.1
     assert tokenize("It's 3.5 m/s, OK?") == "it's 3.5 m s ok"
+
+
+def test_each_field_is_scored_on_its_own_and_failures_are_counted_per_field():
+    from drivecode_hf.evaluation.answers import parse_answer
+    from drivecode_hf.evaluation.metrics import evaluate_predictions
+
+    full = {"speed": 10.0, "steer": 1.0, "accel": 0.5, "waypoints": [[1.0, 0.0]] * 6}
+    drivegpt4 = {"speed": 12.0, "steer": -2.0}  # a dataset whose answers carry only speed and steering
+    answers = [
+        parse_answer("Speed: 11.0 m/s. Steering: 1.0 degrees. Acceleration: 0.5 m/s^2."),  # waypoints lost
+        parse_answer("Speed: 12.5 m/s. Steering: -2.0 degrees."),
+    ]
+    assert answers[0].failed_fields == ["waypoints", "action", "justification"]
+    m = evaluate_predictions(answers, [full, drivegpt4], n_boot=50)
+    assert m["field_evaluated"] == {"speed": 2, "steer": 2, "accel": 1, "waypoints": 0}
+    assert m["field_failures"] == {"speed": 0, "steer": 0, "accel": 0, "waypoints": 1}
+    assert m["speed_mae"] == pytest.approx(0.75)  # both samples scored on speed
+    assert m["parse_failures"] == 2  # neither answer is complete

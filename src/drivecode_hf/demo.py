@@ -139,17 +139,19 @@ def _run_arm(arm: str, workdir: str, settings: DemoSettings) -> dict:
 # ----------------------------------------------------------------------------------------------------------
 # Reporting
 def per_sample_errors(parsed: Sequence, targets: Sequence[dict]) -> dict[str, np.ndarray]:
-    """Absolute speed / steering error and mean waypoint L2 per sample; NaN where the answer did not parse."""
+    """Absolute speed / steering error and mean waypoint L2 per sample; NaN where that field did not parse."""
     n = len(targets)
     errors = {name: np.full(n, np.nan) for name in PAIRED_METRICS}
     for i, (answer, target) in enumerate(zip(parsed, targets)):
-        if not answer.ok:
-            continue
-        errors["speed"][i] = abs(answer.speed - target["speed"])
-        errors["steer"][i] = abs(answer.steer - target["steer"])
-        pred = np.asarray(answer.waypoints, dtype=float)
-        gt = np.asarray(target["waypoints"], dtype=float)
-        errors["waypoint"][i] = float(np.linalg.norm(pred - gt, axis=-1).mean())
+        # Each field on its own: an answer that lost its waypoints still has a speed error.
+        if answer.speed is not None:
+            errors["speed"][i] = abs(answer.speed - target["speed"])
+        if answer.steer is not None:
+            errors["steer"][i] = abs(answer.steer - target["steer"])
+        if answer.waypoints is not None:
+            pred = np.asarray(answer.waypoints, dtype=float)
+            gt = np.asarray(target["waypoints"], dtype=float)
+            errors["waypoint"][i] = float(np.linalg.norm(pred - gt, axis=-1).mean())
     return errors
 
 
@@ -303,7 +305,7 @@ def plot_trajectories(
         for arm, answers in parsed.items():
             answer = answers[index]
             color, marker = styles.get(arm, ("tab:gray", "x"))
-            if answer.ok:
+            if answer.waypoints is not None:
                 pred = np.asarray(answer.waypoints)
                 ax.plot(pred[:, 1], pred[:, 0], color=color, marker=marker, lw=1.2, alpha=0.85, label=arm)
         # At least a lane's width either side, so centimetre wiggles of a straight drive do not fill the panel.

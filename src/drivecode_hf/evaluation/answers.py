@@ -111,6 +111,7 @@ class ParsedAnswer:
         justification (`str`, *optional*): the justification sentence.
         ok (`bool`): every field parsed (and `N_WAYPOINTS` waypoints found).
         error (`str`, *optional*): what failed, field by field (`None` when `ok`).
+        failed_fields (`list[str]`): the fields that did not parse; every other field is usable on its own.
         text (`str`): the text that was parsed.
     """
 
@@ -122,6 +123,7 @@ class ParsedAnswer:
     justification: str | None = None
     ok: bool = False
     error: str | None = None
+    failed_fields: list[str] = field(default_factory=list)
     text: str = field(default="", repr=False)
 
     def to_targets(self) -> dict:
@@ -192,6 +194,7 @@ def parse_answer(text: str, n_waypoints: int = N_WAYPOINTS) -> ParsedAnswer:
 
     out.ok = not errors
     out.error = "; ".join(errors) if errors else None
+    out.failed_fields = [e.split(":", 1)[0] for e in errors]
     return out
 
 

@@ -283,15 +283,21 @@ def _target(t: Any, key: str) -> Any:
     raise TypeError(f"a target must be a dict or ParsedAnswer, got {type(t).__name__}")
 
 
+SCORED_FIELDS = ("speed", "steer", "accel", "waypoints")
+"""The numeric answer fields `evaluate_predictions` scores, each on its own."""
+
+
 def evaluate_predictions(
     parsed: Sequence[ParsedAnswer],
     targets: Sequence[Mapping[str, Any] | ParsedAnswer],
     n_boot: int = 1000,
     seed: int = 0,
 ) -> dict[str, Any]:
-    """All numeric metrics of one arm, with failed parses counted, listed and excluded.
+    """All numeric metrics of one arm, each field scored on its own, with failed parses counted per field.
 
-    Per sample `n` (only samples that parsed, `ok`): speed error `e_n = v_hat - v`, steering error (degrees),
+    A field is scored on every sample whose target has it and whose answer parsed it (an answer with only speed
+    and steering, DriveGPT4-style, is scored on those two); `field_failures[field]` counts the samples whose
+    target has the field but whose answer did not give it. Per sample `n`: speed error `e_n = v_hat - v`, steering error (degrees),
     acceleration error, point error = mean over waypoints of `||p_hat - p||_2`, heading error = mean over waypoints
     of |wrap(theta_hat - theta)| with theta the heading of each waypoint seen from the ego.
 
@@ -302,7 +308,8 @@ def evaluate_predictions(
         seed (`int`, *optional*, defaults to 0).
 
     Returns:
-        `dict` with flat keys `n`, `n_evaluated`, `parse_failures`, `failed_indices`, `failure_reasons`,
+        `dict` with flat keys `n`, `n_evaluated` (every field parsed), `parse_failures` (some field failed),
+        `field_failures` / `field_evaluated` (per field), `failed_indices`, `failure_reasons`,
         `speed_rmse`, `speed_mae`, `speed_acc_{0.1,0.5,1,5}` (percent), the same for `steer_*` and `accel_*`,
         `waypoint_l2`, `heading_error`, `speed_norm_l2`, `steer_norm_l2`, `waypoint_norm_l2`, `heading_norm_l2`,
         `*_ci` ([low, high] bootstrap CIs of the MAE-type entries) and `buckets` ({"magnitude": {quantity: [...]},
@@ -313,19 +320,29 @@ def evaluate_predictions(
     failed: list[int] = []
     reasons: dict[int, str] = {}
     rows: list[tuple[ParsedAnswer, Any]] = []
+    field_failures = dict.fromkeys(SCORED_FIELDS, 0)
+    field_evaluated = dict.fromkeys(SCORED_FIELDS, 0)
     for i, (p, t) in enumerate(zip(parsed, targets)):
         if not isinstance(p, ParsedAnswer):
             raise TypeError(f"prediction {i} is a {type(p).__name__}, not a ParsedAnswer (use parse_answer)")
+        for key in SCORED_FIELDS:
+            if _target(t, key) is None:
+                continue  # the dataset has no such field for this sample: nothing to score or to fail
+            if getattr(p, key) is None:
+                field_failures[key] += 1
+            else:
+                field_evaluated[key] += 1
         if not p.ok:
             failed.append(i)
             reasons[i] = p.error or "unparsed"
-            continue
         rows.append((p, t))
 
     out: dict[str, Any] = {
         "n": len(parsed),
-        "n_evaluated": len(rows),
+        "n_evaluated": len(parsed) - len(failed),
         "parse_failures": len(failed),
+        "field_failures": field_failures,
+        "field_evaluated": field_evaluated,
         "failed_indices": failed,
         "failure_reasons": reasons,
     }
@@ -348,7 +365,7 @@ def evaluate_predictions(
     l2s, heads = [], []
     for p, t in rows:
         gt_wp = _target(t, "waypoints")
-        if gt_wp is None:
+        if gt_wp is None or p.waypoints is None:
             continue
         a, b = _arr(p.waypoints), _arr(gt_wp)
         if a.shape != b.shape:
