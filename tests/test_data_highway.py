@@ -8,7 +8,8 @@ import pytest
 pytest.importorskip("highway_env", reason='highway-env is not installed (pip install "drivecode_hf[sim]")')
 
 from drivecode_hf.data import highway as H  # noqa: E402
-from drivecode_hf.data.loaders import load_dataset, validate_rows  # noqa: E402
+from drivecode_hf.data.dataset_io import load_driving_dataset  # noqa: E402
+from drivecode_hf.data.loaders import validate_rows  # noqa: E402
 from drivecode_hf.evaluation.answers import format_answer, parse_answer  # noqa: E402
 
 
@@ -64,7 +65,7 @@ def test_split_by_episode_and_files(tiny):
     meta = json.loads((out / "meta.json").read_text())
     assert meta["counts"]["train"] + meta["counts"]["test"] == len(samples)
     assert not set(meta["counts"]["train_episodes"]) & set(meta["counts"]["test_episodes"])
-    ds = load_dataset(out, split="test")
+    ds = load_driving_dataset(out, split="test")
     assert len(ds) == meta["counts"]["test"] and set(ds["split"]) == {"test"}
 
 

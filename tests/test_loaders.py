@@ -4,8 +4,8 @@ import json
 
 import pytest
 
+from drivecode_hf.data.dataset_io import load_driving_dataset
 from drivecode_hf.data.loaders import (
-    load_dataset,
     load_drivegpt4_bddx,
     load_llava_json,
     load_omnidrive_path_data,
@@ -48,12 +48,12 @@ def test_llava_json_and_dataset_from_a_folder(tmp_path):
     _write(tmp_path / "test.json", [_row(2, split="test")])
     (tmp_path / "meta.json").write_text("{}")
     assert len(load_llava_json(tmp_path / "train.json")) == 2
-    train = load_dataset(tmp_path, split="train")
+    train = load_driving_dataset(tmp_path, split="train")
     assert len(train) == 2 and train[1]["images"] == ["images/a.png"] and train[0]["images"] == []
     assert train[0]["targets"]["waypoints"][5] == [60.0, pytest.approx(0.6)]
-    both = load_dataset(tmp_path)  # meta.json is not a data file
-    assert sorted(both["split"]) == ["test", "train", "train"]
-    only_test = load_dataset(tmp_path / "train.json", split="test")
+    both = load_driving_dataset(tmp_path)  # a DatasetDict; meta.json is not a data file
+    assert sorted(both) == ["test", "train"] and both["test"]["split"] == ["test"]
+    only_test = load_driving_dataset(tmp_path / "train.json", split="test")
     assert len(only_test) == 0
 
 
@@ -63,7 +63,7 @@ def test_llava_image_key_is_folded_into_images(tmp_path):
         "image": "x.jpg",
         "conversations": [{"from": "human", "value": "<image>\nHi"}, {"from": "gpt", "value": "Hello"}],
     }
-    ds = load_dataset(_write(tmp_path / "data.json", [row]))
+    ds = load_driving_dataset(_write(tmp_path / "data.json", [row]))
     assert ds[0]["images"] == ["x.jpg"] and ds[0]["id"] == "7" and "image" not in ds.column_names
 
 
@@ -94,7 +94,7 @@ def test_malformed_rows_name_file_and_row(tmp_path, bad, message):
         load_llava_json(path)
     assert "broken.json: row 2" in str(info.value)
     with pytest.raises(ValueError, match="row 2"):
-        load_dataset(path)
+        load_driving_dataset(path)
 
 
 def test_bad_targets_and_bad_json(tmp_path):
@@ -198,6 +198,6 @@ def test_data_package_imports_without_the_sim_extra(monkeypatch):
     from drivecode_hf.data import highway
 
     monkeypatch.setitem(sys.modules, "highway_env", None)  # makes `import highway_env` raise ImportError
-    assert callable(data.load_dataset) and callable(data.generate_dataset)
+    assert callable(data.load_driving_dataset) and callable(data.generate_dataset)
     with pytest.raises(ImportError, match=r'pip install "drivecode_hf\[sim\]"'):
         highway.make_env("highway", seed=0)

@@ -21,7 +21,6 @@ Frames and units (see docs/data.md):
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from collections import deque
@@ -475,6 +474,7 @@ def generate_dataset(
     test_fraction: float = 0.2,
     render: bool = False,
     progress: bool = True,
+    overwrite: bool = False,
 ) -> list[dict]:
     """Drive the rule-based ego and write one LLaVA-style sample per policy step.
 
@@ -496,8 +496,10 @@ def generate_dataset(
     All target numbers are rounded to `ANSWER_DECIMALS`, exactly as written in the answer text.
 
     Args:
-        out_dir (`str` or `Path`, *optional*): when given, writes `train.json`, `test.json` (lists of samples) and
-            `meta.json` (settings and counts) there, and rendered frames under `images/`.
+        out_dir (`str` or `Path`, *optional*): when given, writes `train.json`, `test.json` (lists of samples),
+            `meta.json` (settings, counts, file digests), a dataset card `README.md` and rendered frames under
+            `images/` there (see `dataset_io`: checked before the simulation, written to a hidden sibling folder
+            and renamed into place when complete, so an interrupted run leaves `out_dir` as it was).
         n_episodes (`int`): episodes over all scenarios.
         steps_per_episode (`int`): policy steps kept per episode at most (the episode runs 6 more for the future).
         scenarios (`Sequence[str]`, *optional*, defaults to `("highway", "merge")`): keys of `SCENARIOS`.
@@ -506,6 +508,8 @@ def generate_dataset(
         render (`bool`, *optional*, defaults to `False`): save one PNG per sample (needs `out_dir`; pillow or
             pygame writes it) and start prompts with `<image>`.
         progress (`bool`, *optional*, defaults to `True`): show a tqdm bar over episodes.
+        overwrite (`bool`, *optional*, defaults to `False`): replace an `out_dir` that holds files other than a
+            previous dataset (without it such a folder raises `FileExistsError` before any simulation).
 
     Returns:
         `list[dict]`: every sample, train and test, in episode order.
@@ -519,9 +523,12 @@ def generate_dataset(
     unknown = [s for s in scenarios if s not in SCENARIOS]
     if unknown or not scenarios:
         raise ValueError(f"unknown scenarios {unknown or list(scenarios)}; known: {sorted(SCENARIOS)}")
-    out = Path(out_dir) if out_dir is not None else None
-    if render and out is None:
+    if render and out_dir is None:
         raise ValueError("render=True needs an out_dir to write the frames to")
+    from .dataset_io import abandon_dataset_write, finish_dataset_write, start_dataset_write
+
+    # `out` is the hidden staging folder (frames are written into it during the simulation).
+    out = start_dataset_write(out_dir, overwrite=overwrite) if out_dir is not None else None
     import numpy as np
 
     episode_scenario = [scenarios[e % len(scenarios)] for e in range(n_episodes)]
@@ -560,17 +567,16 @@ def generate_dataset(
                     env, scenario, seed, e, env_seed, steps_per_episode, split_of[e], render, out
                 )
             )
+    except BaseException:
+        abandon_dataset_write(out)
+        raise
     finally:
         for env in envs.values():
             env.close()
 
     if out is not None:
-        out.mkdir(parents=True, exist_ok=True)
         train = [s for s in samples if s["split"] == "train"]
         test = [s for s in samples if s["split"] == "test"]
-        for name, rows in (("train", train), ("test", test)):
-            with open(out / f"{name}.json", "w", encoding="utf-8") as fh:
-                json.dump(rows, fh, indent=1, ensure_ascii=False)
         meta = {
             "generator": "drivecode_hf.data.highway.generate_dataset",
             "settings": {
@@ -599,8 +605,11 @@ def generate_dataset(
             "frames": "ego frame: x forward, y right (m); steering degrees, positive right; speed m/s; "
             "accel m/s^2; speed target = ego speed 0.5 s later; steer/accel = next applied command",
         }
-        with open(out / "meta.json", "w", encoding="utf-8") as fh:
-            json.dump(meta, fh, indent=1)
+        try:
+            finish_dataset_write(out, out_dir, samples, meta)
+        except BaseException:
+            abandon_dataset_write(out)
+            raise
     return samples
 
 

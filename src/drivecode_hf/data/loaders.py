@@ -31,7 +31,6 @@ from typing import Any
 __all__ = [
     "NUMBER_LIST_KEYS",
     "NUMBER_TOKEN",
-    "load_dataset",
     "load_drivegpt4_bddx",
     "load_llava_json",
     "load_omnidrive_path_data",
@@ -177,45 +176,6 @@ def _normalise_row(row: dict, split: str | None) -> dict:
     if isinstance(targets, dict):
         out["targets"] = {k: targets.get(k) for k in _TARGET_KEYS}
     return out
-
-
-def load_dataset(path_or_dir: str | Path, split: str | None = None):
-    """Load LLaVA conversation JSON as a `datasets.Dataset` (validated; errors name the file and row).
-
-    Args:
-        path_or_dir (`str` or `Path`): a `.json`/`.jsonl` file, or a folder written by `generate_dataset`
-            (holding `train.json`, `test.json`, ...).
-        split (`str`, *optional*): with a folder, load `<split>.json` (or `.jsonl`); with a file, keep rows whose
-            `split` field equals it. `None` loads the file, or every split file of the folder concatenated.
-
-    Returns:
-        `datasets.Dataset` with columns `id`, `conversations`, `images` (list, possibly empty), `split`, and
-        `targets`, `scenario`, `episode`, `step` when the rows have them. `image` is folded into `images`.
-    """
-    import datasets
-
-    path = Path(path_or_dir)
-    rows: list[dict] = []
-    if path.is_dir():
-        if split is not None:
-            files = [p for p in (path / f"{split}.json", path / f"{split}.jsonl") if p.is_file()]
-            if not files:
-                raise FileNotFoundError(f"{path}: no {split}.json or {split}.jsonl")
-        else:
-            files = sorted(p for p in path.iterdir() if p.suffix in (".json", ".jsonl") and p.stem != "meta")
-            if not files:
-                raise FileNotFoundError(f"{path}: no .json/.jsonl data files")
-        for f in files:
-            rows.extend(_normalise_row(r, f.stem) for r in load_llava_json(f))
-    else:
-        file_rows = load_llava_json(path)
-        rows = [_normalise_row(r, None) for r in file_rows]
-        if split is not None:
-            rows = [r for r in rows if r.get("split") == split]
-    keys: dict[str, None] = {}
-    for r in rows:
-        keys.update(dict.fromkeys(r))
-    return datasets.Dataset.from_list([{k: r.get(k) for k in keys} for r in rows])
 
 
 # ------------------------------------------------------------------------------------------------------------

@@ -1,0 +1,299 @@
+"""Writing and reading a driving dataset folder: crash-safe, never over a user's files, a `datasets` DatasetDict.
+
+Owns the on-disk form of `generate_dataset(out_dir)` / `drivecode data --output DIR` and its reader
+`load_driving_dataset`. It does not make samples (`highway.py`) and does not parse other layouts (`loaders.py`).
+
+A folder holds `train.json`, `test.json` (LLaVA rows, the sample schema of docs/data.md), `images/` (with
+`render=True`), `README.md` (a Hub dataset card whose `configs` map the splits, so `datasets.load_dataset(DIR)`
+gives a `DatasetDict`) and `meta.json` (generator settings, counts, and the size and SHA-256 of every split file).
+
+Why a partial write never loads: everything is written into a hidden sibling folder (`.NAME.partial-*`, same
+parent, so the same filesystem) which is renamed onto `DIR` only once complete; a crash leaves `DIR` as it was.
+`load_driving_dataset` also checks `meta.json`'s sizes and digests, so split files from two runs never load
+as one dataset.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from .loaders import _normalise_row, load_llava_json
+
+__all__ = [
+    "DATASET_ENTRIES",
+    "GENERATOR",
+    "abandon_dataset_write",
+    "check_output_dir",
+    "finish_dataset_write",
+    "is_driving_dataset",
+    "load_driving_dataset",
+    "start_dataset_write",
+]
+
+GENERATOR = "drivecode_hf.data.highway.generate_dataset"
+SPLITS = ("train", "test")
+# Everything a dataset folder holds; any other entry is someone else's and is never replaced silently.
+DATASET_ENTRIES = frozenset({"train.json", "test.json", "meta.json", "README.md", "images"})
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _read_meta(folder: Path) -> dict | None:
+    try:
+        meta = json.loads((folder / "meta.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    return meta if isinstance(meta, dict) else None
+
+
+def is_driving_dataset(folder: str | Path) -> bool:
+    """True when `folder` holds only what `generate_dataset` writes, with its `meta.json`."""
+    folder = Path(folder)
+    meta = _read_meta(folder)
+    if meta is None or meta.get("generator") != GENERATOR:
+        return False
+    return all(entry.name in DATASET_ENTRIES for entry in folder.iterdir())
+
+
+def check_output_dir(
+    path: str | Path, *, overwrite: bool, owned: Any = None, what: str = "output", flag: str = "--overwrite"
+) -> Path:
+    """Refuse an output folder holding files this command did not write, and prove the place writable.
+
+    Called before any long work. `owned(folder) -> bool` says whether an existing non-empty folder is a
+    previous output of the same command (which may be replaced); anything else needs `overwrite`.
+
+    Raises:
+        `FileExistsError`: `path` is a file, or a non-empty folder not `owned` (without `overwrite`).
+        `PermissionError`: the folder (or its nearest existing parent) cannot be written.
+    """
+    path = Path(path).expanduser()
+    if path.exists() and not path.is_dir():
+        raise FileExistsError(f"{what} {path} is a file, not a folder")
+    if path.is_dir() and not overwrite:
+        entries = sorted(p.name for p in path.iterdir())
+        if entries and not (owned is not None and owned(path)):
+            shown = ", ".join(entries[:5]) + (", ..." if len(entries) > 5 else "")
+            raise FileExistsError(
+                f"{what} {path} already holds files this command did not write ({shown}); "
+                f"choose an empty or new folder, or pass {flag} to replace them"
+            )
+    if overwrite and path.is_dir():
+        resolved = path.resolve()
+        for guarded in (Path.cwd().resolve(), Path.home().resolve()):
+            if resolved == guarded or resolved in guarded.parents:
+                raise FileExistsError(
+                    f"{what} {path} contains the {'current' if guarded == Path.cwd().resolve() else 'home'} folder; refusing {flag} there"
+                )
+    probe_dir = path if path.is_dir() else next(p for p in (path, *path.parents) if p.exists())
+    try:
+        with tempfile.TemporaryFile(dir=probe_dir):
+            pass
+    except OSError as err:
+        raise PermissionError(f"{what} {path}: cannot write in {probe_dir} ({err.strerror or err})") from None
+    return path
+
+
+def start_dataset_write(out_dir: str | Path, *, overwrite: bool = False) -> Path:
+    """Check `out_dir` (see `check_output_dir`) and create the hidden staging folder the writer fills.
+
+    Replacing a previous dataset folder needs no `overwrite`; a folder holding anything else does.
+    """
+    out = check_output_dir(out_dir, overwrite=overwrite, owned=is_driving_dataset, what="data folder")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    return Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+
+
+def abandon_dataset_write(staging: str | Path | None) -> None:
+    """Remove a staging folder after a failed or interrupted generation."""
+    if staging is not None:
+        shutil.rmtree(staging, ignore_errors=True)
+
+
+def _dataset_card(meta: dict) -> str:
+    from huggingface_hub import DatasetCard, DatasetCardData
+
+    counts = meta.get("counts", {})
+    splits = [s for s in SPLITS if counts.get(s, 0) > 0]
+    n_total = sum(counts.get(s, 0) for s in SPLITS)
+    size = "n<1K" if n_total < 1_000 else "1K<n<10K" if n_total < 10_000 else "10K<n<100K"
+    settings = meta.get("settings", {})
+    data = DatasetCardData(
+        license="apache-2.0",
+        language="en",
+        task_categories=["text-generation"],
+        tags=["driving", "highway-env", "drivecode", "synthetic", "numbers"],
+        pretty_name="DriveCode highway-env rule-based driving",
+        size_categories=size,
+        configs=[
+            {"config_name": "default", "data_files": [{"split": s, "path": f"{s}.json"} for s in splits]}
+        ],
+    )
+    lines = [
+        "# DriveCode highway-env rule-based driving",
+        "",
+        "LLaVA-style conversations written by `drivecode_hf.data.generate_dataset` (`drivecode data`): a rule-based",
+        "(IDM/MOBIL) ego drives in the highway-env simulator; each 0.5 s policy step gives one sample whose prompt",
+        "states the ego's situation and whose answer holds the next speed, steering, acceleration, 6 waypoints",
+        "and the action with its justification. Whole episodes go to `train` or `test`. Simulated data: simple",
+        "vehicle dynamics, no real sensors.",
+        "",
+        f"Samples: {counts.get('train', 0)} train, {counts.get('test', 0)} test.",
+        "",
+        "## Generator settings",
+        "",
+        "| setting | value |",
+        "|---|---|",
+        *(f"| {k} | `{json.dumps(v)}` |" for k, v in settings.items() if k != "scenario_configs"),
+        "",
+        "Per-scenario highway-env configurations and the full settings are in `meta.json`.",
+        "",
+        "## Load",
+        "",
+        "```python",
+        "from drivecode_hf.data import load_driving_dataset",
+        "",
+        'ds = load_driving_dataset("PATH")  # DatasetDict; checks meta.json; frames as an Image feature',
+        "# or, without drivecode_hf (frames stay paths relative to the folder):",
+        "import datasets",
+        'ds = datasets.load_dataset("PATH")',
+        "```",
+        "",
+        f"Schema and units: docs/data.md of drivecode_hf. Frames: {meta.get('frames', '')}",
+        "",
+    ]
+    return str(DatasetCard(f"---\n{data.to_yaml()}\n---\n\n" + "\n".join(lines)))
+
+
+def finish_dataset_write(
+    staging: str | Path, out_dir: str | Path, samples: Sequence[dict], meta: dict
+) -> None:
+    """Write the split files, the dataset card and `meta.json` into `staging`, then rename it onto `out_dir`.
+
+    `meta` is completed with `files` (bytes and SHA-256 of each split file) and written last. An existing
+    `out_dir` (already checked by `start_dataset_write`) is moved aside, replaced, then deleted.
+    """
+    staging, out = Path(staging), Path(out_dir).expanduser()
+    files = {}
+    for split in SPLITS:
+        path = staging / f"{split}.json"
+        with open(path, "w", encoding="utf-8") as fh:
+            json.dump([s for s in samples if s["split"] == split], fh, indent=1, ensure_ascii=False)
+        files[path.name] = {"bytes": path.stat().st_size, "sha256": _sha256(path)}
+    meta = {**meta, "generator": meta.get("generator", GENERATOR), "files": files}
+    (staging / "README.md").write_text(_dataset_card(meta), encoding="utf-8")
+    with open(staging / "meta.json", "w", encoding="utf-8") as fh:
+        json.dump(meta, fh, indent=1)
+    os.chmod(staging, 0o777 & ~_umask())  # mkdtemp makes it 0700; a dataset folder is an ordinary folder
+    if out.exists():
+        old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
+        os.replace(out, old / out.name)
+        os.replace(staging, out)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.replace(staging, out)
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def _check_complete(folder: Path, meta: dict) -> None:
+    for name, expected in (meta.get("files") or {}).items():
+        path = folder / name
+        if not path.is_file():
+            raise ValueError(f"{folder}: incomplete dataset, {name} is missing (meta.json lists it)")
+        size = path.stat().st_size
+        if size != expected.get("bytes") or _sha256(path) != expected.get("sha256"):
+            raise ValueError(
+                f"{folder}: {name} does not match meta.json ({size} bytes, digest differs): the folder mixes "
+                "files of different runs or was modified; regenerate it with `drivecode data`"
+            )
+
+
+def _to_dataset(rows: list[dict], folder: Path | None):
+    import datasets
+
+    keys: dict[str, None] = {}
+    for r in rows:
+        keys.update(dict.fromkeys(r))
+    ds = datasets.Dataset.from_list([{k: r.get(k) for k in keys} for r in rows])
+    paths = [p for r in rows for p in r.get("images") or []]
+    if folder is None or not paths:
+        return ds
+
+    # Frames are stored relative to the data folder; the Image feature needs paths that resolve anywhere.
+    # Rows whose frames are not on disk (a label file without its images) keep their path strings.
+    def resolve(p: str) -> str:
+        return p if os.path.isabs(p) else str(folder / p)
+
+    if not all(os.path.isfile(resolve(p)) for p in paths):
+        return ds
+    ds = ds.map(lambda row: {"images": [resolve(p) for p in row["images"]]})
+    return ds.cast_column("images", datasets.Sequence(datasets.Image()))
+
+
+def load_driving_dataset(path: str | Path, split: str | None = None):
+    """Load driving conversations as `datasets` objects (validated; errors name the file and row).
+
+    Args:
+        path (`str` or `Path`): a folder written by `generate_dataset` / `drivecode data` (its `meta.json` must
+            match the split files: a partial or mixed folder raises), any folder of `<split>.json` /
+            `<split>.jsonl` LLaVA files, or one such file.
+        split (`str`, *optional*): the split to load. With a folder, `None` loads every split.
+
+    Returns:
+        A `datasets.DatasetDict` (folder, `split=None`) or a `datasets.Dataset` (a split, or a file: with a file
+        and `split`, the rows whose `split` field equals it). Columns: `id`, `conversations`, `images` (a
+        sequence of `Image` when any row has frames, else of path strings), `split`, and `targets`,
+        `scenario`, `episode`, `step` when the rows have them.
+    """
+    import datasets
+
+    path = Path(path).expanduser()
+    if not path.exists():
+        raise FileNotFoundError(f"no such data file or folder: {path}")
+    if path.is_file():
+        rows = [_normalise_row(r, None) for r in load_llava_json(path)]
+        if split is not None:
+            rows = [r for r in rows if r.get("split") == split]
+        return _to_dataset(rows, path.parent)
+    meta = _read_meta(path)
+    if meta is not None and meta.get("generator") == GENERATOR:
+        if "files" not in meta:
+            raise ValueError(
+                f"{path}: meta.json lists no split files (written by an older drivecode_hf, or incomplete); "
+                "regenerate the folder with `drivecode data`"
+            )
+        _check_complete(path, meta)
+    found = {
+        p.stem: p for p in sorted(path.iterdir()) if p.suffix in (".json", ".jsonl") and p.stem != "meta"
+    }
+    if split is not None:
+        if split not in found:
+            raise FileNotFoundError(
+                f"{path}: no {split}.json or {split}.jsonl (splits here: {sorted(found)})"
+            )
+        found = {split: found[split]}
+    if not found:
+        raise FileNotFoundError(f"{path}: no .json/.jsonl data files")
+    loaded = {
+        name: _to_dataset([_normalise_row(r, name) for r in load_llava_json(f)], path)
+        for name, f in found.items()
+    }
+    return loaded[split] if split is not None else datasets.DatasetDict(loaded)
