@@ -140,8 +140,9 @@ def test_fed_back_value_is_the_head_prediction(base):
     finally:
         for hook in hooks:
             hook.remove()
-    # Call 0 is the prefill (the prompt's two numbers); decode call i feeds the token generated at step i-1.
-    torch.testing.assert_close(projector_in[0], vals[~vals.isnan()], atol=0, rtol=0)
+    # Call 0 is the prefill (the prompt's two numbers, 0 at the other positions, never NaN); decode call i feeds
+    # the token generated at step i-1.
+    assert torch.equal(projector_in[0][0], torch.where(vals.isnan(), 0.0, vals))
     generated = out.sequences[0, ids.shape[0] :]
     word = model.get_input_embeddings().weight
     number_calls = [call for call in range(1, 5) if generated[call - 1] == NUMBER_TOKEN_ID]
@@ -405,6 +406,32 @@ def test_bad_number_values_shape_raises():
     (ids, vals), *_ = prompts()
     with pytest.raises(ValueError, match="shaped like input_ids"):
         model.generate(input_ids=ids[None], number_values=vals[None, :-1], max_new_tokens=2)
+
+
+def test_number_values_with_inputs_embeds_only_raises_clearly():
+    model = tiny_model("llama")
+    (ids, vals), *_ = prompts()
+    embeds = model.embed_inputs(ids[None], vals[None])
+    with pytest.raises(ValueError, match=r"with inputs_embeds \(1, 7, 32\) and no input_ids.*embed_inputs"):
+        model.generate(inputs_embeds=embeds, number_values=vals[None], max_new_tokens=2)
+    # Embedded by the caller, without values, it generates (and feeds back) as usual.
+    out = model.generate(
+        inputs_embeds=embeds,
+        max_new_tokens=4,
+        do_sample=False,
+        return_dict_in_generate=True,
+        logits_processor=LogitsProcessorList([ForceTokenAt({1}, 0)]),
+    )
+    assert out.sequences[0, 1] == NUMBER_TOKEN_ID and torch.isfinite(out.number_values[0, 1])
+
+
+def test_number_tokens_without_number_values_raises_clearly():
+    model = tiny_model("llama")
+    (ids, _), *_ = prompts()
+    with pytest.raises(
+        ValueError, match=r"row 0, position 1 \(2 in total\), but no number_values were passed"
+    ):
+        model.generate(input_ids=ids[None], max_new_tokens=2)
 
 
 def test_step_number_values_fills_positions_a_foreign_loop_did_not_extend():

@@ -19,6 +19,7 @@ This file travels with every saved checkpoint (remote code): it imports only tor
 
 from __future__ import annotations
 
+import contextvars
 import math
 import os
 from dataclasses import dataclass
@@ -34,6 +35,7 @@ __all__ = [
     "DriveCodeGenerateOutput",
     "DriveCodeGenerationMixin",
     "DriveCodeTextStreamer",
+    "number_values_need_checks",
     "step_number_values",
 ]
 
@@ -73,6 +75,20 @@ def step_number_values(number_values: torch.Tensor, total_length: int, step_leng
     return step
 
 
+# True while the DriveCode loop runs its decode steps: the values it feeds are the number head's (finite by
+# construction, NaN elsewhere) and the prompt's were checked at entry and prefill, so the forward skips its
+# per-step checks (each a host sync). A context variable, so that other threads' calls are still checked.
+_DECODE_VALUES_TRUSTED: contextvars.ContextVar[bool] = contextvars.ContextVar(
+    "drivecode_decode_values_trusted", default=False
+)
+
+
+def number_values_need_checks() -> bool:
+    """Whether the forward validates `number_values`: not while compiling or exporting (a data-dependent branch
+    would break the graph), nor inside the DriveCode loop's decode steps (validated once at entry)."""
+    return not torch.compiler.is_compiling() and not _DECODE_VALUES_TRUSTED.get()
+
+
 def _number_loop_error(config, what: str) -> ValueError:
     return ValueError(
         f"DriveCodeForCausalLM.generate: {what} cannot feed the number head's values back through the number path "
@@ -106,9 +122,10 @@ class DriveCodeGenerationMixin(GenerationMixin):
     # ----------------------------------------------------------------------------------------------------------
     # transformers 5.27.1 internals: `generate` dispatches greedy/sampling to `_sample`, beam search to
     # `_beam_search`, assisted decoding to `_assisted_decoding` and the Hub-moved methods through
-    # `load_custom_generate`; the loop below calls `_prefill`, `_update_model_kwargs_for_generation`,
-    # `_has_unfinished_sequences` and reads `generation_config._pad_token_tensor` as the stock `_sample` does.
-    # These are the only places this module depends on transformers' private names.
+    # `load_custom_generate`; the loop below calls `_valid_auto_compile_criteria`, `_prefill`,
+    # `_update_model_kwargs_for_generation`, `_has_unfinished_sequences` (and the public `get_compiled_call`) and
+    # reads `generation_config._pad_token_tensor` as the stock `_sample` does. These are the only places this
+    # module depends on transformers' private names.
     def _beam_search(self, *args: Any, **kwargs: Any):
         if self._has_number_loop():
             raise _number_loop_error(self.config, "beam search (num_beams > 1)")
@@ -176,7 +193,13 @@ class DriveCodeGenerationMixin(GenerationMixin):
         streamer: BaseStreamer | None,
         **model_kwargs,
     ) -> DriveCodeGenerateOutput | torch.LongTensor:
-        """Greedy search / sampling as in the stock `_sample`, with the number head's values recorded and fed back."""
+        """Greedy search / sampling as in the stock `_sample`, with the number head's values recorded and fed back.
+
+        The decode step is the model's forward on `(batch, 1)` ids and values, which is graph-safe: with a
+        compileable cache it runs through the stock auto-compile path (`compile_config`, `get_compiled_call`).
+        The inputs are validated once, here and by the eager prefill; the steps after it feed only the head's
+        values, so they skip the forward's checks (host syncs).
+        """
         config = self.config
         if generation_config.get_generation_mode() not in (
             GenerationMode.GREEDY_SEARCH,
@@ -193,7 +216,6 @@ class DriveCodeGenerationMixin(GenerationMixin):
                 f"DriveCodeForCausalLM.generate: number_mode={config.number_mode!r} needs config.number_token_id."
             )
         uses_head = config.uses_number_head
-        embeds_values = config.number_embedding != "token"
 
         # Set by `generate` (5.27.1); the stock `_sample` reads it the same way.
         pad_token_id = generation_config._pad_token_tensor
@@ -213,18 +235,11 @@ class DriveCodeGenerationMixin(GenerationMixin):
         device = input_ids.device
         if pad_token_id is not None:
             pad_token_id = pad_token_id.to(device)
-        number_values = model_kwargs.get("number_values")
-        if number_values is None:
-            number_values = torch.full(input_ids.shape, float("nan"), dtype=torch.float32, device=device)
-        elif number_values.shape != input_ids.shape:
-            raise ValueError(
-                f"DriveCodeForCausalLM.generate: number_values must be shaped like input_ids, got number_values "
-                f"{tuple(number_values.shape)} and input_ids {tuple(input_ids.shape)}."
-            )
-        else:
-            number_values = number_values.to(device=device, dtype=torch.float32)
-        model_kwargs["number_values"] = number_values
-        # One column reused for every step of a mode without a number head, and for finished rows.
+        model_kwargs["number_values"] = self._generation_number_values(
+            input_ids, model_kwargs.get("number_values"), model_kwargs.get("inputs_embeds")
+        )
+        number_values = model_kwargs["number_values"]
+        # One column reused for every step of a mode without a number head.
         nan_column = torch.full((batch_size,), float("nan"), dtype=torch.float32, device=device)
 
         # `generate` has already put the prompt ids; a number-aware streamer got their values beforehand.
@@ -234,77 +249,84 @@ class DriveCodeGenerationMixin(GenerationMixin):
         this_peer_finished = False
         use_cache = model_kwargs.get("use_cache", True)
 
+        # Stock auto-compile (criteria, warnings, `compile_config`): a compileable cache on an accelerator, or
+        # `CompileConfig._compile_all_devices` elsewhere. The prefill stays eager, as in the stock loop.
+        is_compiled = self._valid_auto_compile_criteria(model_kwargs, generation_config)
+        model_forward = (
+            self.get_compiled_call(generation_config.compile_config) if is_compiled else self.__call__
+        )
+
         # transformers 5.27.1: `_prefill` slices the prompt when restarting from a cache; `prepare_inputs_for_
-        # generation` slices `number_values` to the same positions.
+        # generation` slices `number_values` to the same positions. The prefill checks the prompt's values.
         outputs = self._prefill(
             input_ids, generation_config, model_kwargs, is_first_iteration=not generation_config.is_assistant
         )
         prefill_consumed = False
-        while self._has_unfinished_sequences(this_peer_finished, synced_gpus, device=device):
-            if prefill_consumed:
-                model_inputs = self.prepare_inputs_for_generation(
-                    input_ids, next_sequence_length=1 if use_cache else None, **model_kwargs
+        trusted = _DECODE_VALUES_TRUSTED.set(True)
+        try:
+            while self._has_unfinished_sequences(this_peer_finished, synced_gpus, device=device):
+                if prefill_consumed:
+                    model_inputs = self.prepare_inputs_for_generation(
+                        input_ids, next_sequence_length=1 if use_cache else None, **model_kwargs
+                    )
+                    outputs = model_forward(**model_inputs, return_dict=True)
+                prefill_consumed = True
+                model_kwargs = self._update_model_kwargs_for_generation(
+                    outputs, model_kwargs, is_encoder_decoder=False
                 )
-                if embeds_values and use_cache:
-                    # The step's embedding, swapped here without the host syncs of the forward's validation
-                    # (boolean indexing, `.any()`): the value is the head's, finite by construction.
-                    step_ids = model_inputs.pop("input_ids")  # (batch, 1)
-                    model_inputs.pop("number_values", None)
-                    model_inputs["inputs_embeds"] = self._embed_decode_step(step_ids, number_values[:, -1:])
-                outputs = self(**model_inputs, return_dict=True)
-            prefill_consumed = True
-            model_kwargs = self._update_model_kwargs_for_generation(
-                outputs, model_kwargs, is_encoder_decoder=False
-            )
-            if synced_gpus and this_peer_finished:
-                continue
+                if synced_gpus and this_peer_finished:
+                    continue
 
-            next_token_logits = outputs.logits[:, -1].to(copy=True, dtype=torch.float32, device=device)
-            next_token_scores = logits_processor(input_ids, next_token_logits)
-            if not uses_head:
-                # variant2: answers carry numbers as text and no head could give `<number_token>` a value (a NaN
-                # would reach the projector). After the processors, so that none can bring it back.
-                next_token_scores[:, number_token_id] = -math.inf
-            if return_dict_in_generate:
-                if output_scores:
-                    scores += (next_token_scores,)
-                if output_logits:
-                    raw_logits += (next_token_logits,)
-                if output_attentions:
-                    attentions += (outputs.attentions,)
-                if output_hidden_states:
-                    hidden_states += (outputs.hidden_states,)
+                next_token_logits = outputs.logits[:, -1].to(copy=True, dtype=torch.float32, device=device)
+                next_token_scores = logits_processor(input_ids, next_token_logits)
+                if not uses_head:
+                    # variant2: answers carry numbers as text and no head could give `<number_token>` a value (a
+                    # NaN would reach the projector). After the processors, so that none can bring it back.
+                    next_token_scores[:, number_token_id] = -math.inf
+                if return_dict_in_generate:
+                    if output_scores:
+                        scores += (next_token_scores,)
+                    if output_logits:
+                        raw_logits += (next_token_logits,)
+                    if output_attentions:
+                        attentions += (outputs.attentions,)
+                    if output_hidden_states:
+                        hidden_states += (outputs.hidden_states,)
 
-            if do_sample:
-                probs = nn.functional.softmax(next_token_scores, dim=-1)
-                next_tokens = torch.multinomial(probs, num_samples=1).squeeze(1)  # (batch,)
-            else:
-                next_tokens = torch.argmax(next_token_scores, dim=-1)  # (batch,)
-            if has_eos_stopping_criteria:
-                next_tokens = next_tokens * unfinished_sequences + pad_token_id * (1 - unfinished_sequences)
-
-            if uses_head:
-                # The head's value at the last position is the number the token just chosen carries.
-                predicted = outputs.number_predictions[:, -1].to(
-                    device=device, dtype=torch.float32
-                )  # (batch,)
-                next_values = torch.where(next_tokens == number_token_id, predicted, nan_column)  # (batch,)
-            else:
-                next_values = nan_column
-
-            input_ids = torch.cat([input_ids, next_tokens[:, None]], dim=-1)
-            number_values = torch.cat([number_values, next_values[:, None]], dim=-1)
-            model_kwargs["number_values"] = number_values
-
-            unfinished_sequences = unfinished_sequences & ~stopping_criteria(input_ids, scores)
-            if streamer is not None:
-                if streams_numbers:
-                    streamer.put(next_tokens.cpu(), number_values=next_values.cpu())
+                if do_sample:
+                    probs = nn.functional.softmax(next_token_scores, dim=-1)
+                    next_tokens = torch.multinomial(probs, num_samples=1).squeeze(1)  # (batch,)
                 else:
-                    streamer.put(next_tokens.cpu())
-            this_peer_finished = bool(unfinished_sequences.max() == 0)
-            # Drop the reference so the prefill's large logits are freed before the next step.
-            del outputs
+                    next_tokens = torch.argmax(next_token_scores, dim=-1)  # (batch,)
+                if has_eos_stopping_criteria:
+                    next_tokens = next_tokens * unfinished_sequences + pad_token_id * (
+                        1 - unfinished_sequences
+                    )
+
+                if uses_head:
+                    # The head's value at the last position is the number the token just chosen carries.
+                    predicted = outputs.number_predictions[:, -1].to(device=device, dtype=torch.float32)
+                    next_values = torch.where(
+                        next_tokens == number_token_id, predicted, nan_column
+                    )  # (batch,)
+                else:
+                    next_values = nan_column
+
+                input_ids = torch.cat([input_ids, next_tokens[:, None]], dim=-1)
+                number_values = torch.cat([number_values, next_values[:, None]], dim=-1)
+                model_kwargs["number_values"] = number_values
+
+                unfinished_sequences = unfinished_sequences & ~stopping_criteria(input_ids, scores)
+                if streamer is not None:
+                    if streams_numbers:
+                        streamer.put(next_tokens.cpu(), number_values=next_values.cpu())
+                    else:
+                        streamer.put(next_tokens.cpu())
+                this_peer_finished = bool(unfinished_sequences.max() == 0)
+                # Drop the reference so the prefill's large logits are freed before the next step.
+                del outputs
+        finally:
+            _DECODE_VALUES_TRUSTED.reset(trusted)
 
         if streamer is not None:
             streamer.end()
@@ -321,23 +343,42 @@ class DriveCodeGenerationMixin(GenerationMixin):
             cache=model_kwargs.get("cache"),
         )
 
-    def _embed_decode_step(self, step_ids: torch.LongTensor, step_values: torch.Tensor) -> torch.FloatTensor:
-        """`embed_inputs` for one decode step, without host syncs: `(batch, 1)` ids and values -> `(batch, 1, d)`.
+    def _generation_number_values(
+        self,
+        input_ids: torch.LongTensor,
+        number_values: torch.Tensor | None,
+        inputs_embeds: torch.Tensor | None,
+    ) -> torch.Tensor:
+        """The prompt's `number_values` checked against what `generate` was given, as fp32 on the ids' device.
 
-        Same result as `embed_inputs` (paper eq. 3, or xVal's scaling): the projector runs on every row, with 0
-        where the token is not `<number_token>`, and `torch.where` keeps the word embedding there.
+        `generate`'s own wording for the two mistakes the forward cannot name: values with `inputs_embeds` only
+        (no ids to place them on), and number tokens without values.
         """
-        inputs_embeds = self.get_input_embeddings()(step_ids)  # (batch, 1, d)
-        is_number = step_ids == self.config.number_token_id  # (batch, 1)
-        values = torch.where(
-            is_number, step_values, torch.zeros_like(step_values)
-        ).float()  # (batch, 1), no NaN
-        if self.config.number_embedding == "projector":
-            with torch.autocast(device_type=inputs_embeds.device.type, enabled=False):
-                number_embeds = self.number_projector(values)  # (batch, 1, d), fp32
-            return torch.where(is_number.unsqueeze(-1), number_embeds.to(inputs_embeds.dtype), inputs_embeds)
-        scaled = inputs_embeds * values.to(inputs_embeds.dtype).unsqueeze(-1)  # xVal, (batch, 1, d)
-        return torch.where(is_number.unsqueeze(-1), scaled, inputs_embeds)
+        config = self.config
+        if number_values is not None and inputs_embeds is not None and input_ids.shape[1] == 0:
+            raise ValueError(
+                f"DriveCodeForCausalLM.generate: number_values {tuple(number_values.shape)} was passed with "
+                f"inputs_embeds {tuple(inputs_embeds.shape)} and no input_ids, so the <number_token> positions are "
+                "unknown. Pass input_ids with number_values (the model embeds the numbers), or embed them yourself "
+                "with `model.embed_inputs(input_ids, number_values)` and pass only inputs_embeds."
+            )
+        if number_values is None:
+            is_number = input_ids == config.number_token_id  # (batch, seq)
+            if config.number_embedding != "token" and inputs_embeds is None and is_number.any():
+                row, pos = (int(i) for i in is_number.nonzero()[0])
+                raise ValueError(
+                    f"DriveCodeForCausalLM.generate: input_ids hold <number_token> (id {config.number_token_id}) at "
+                    f"row {row}, position {pos} ({int(is_number.sum())} in total), but no number_values were passed; "
+                    f"number_mode={config.number_mode!r} embeds each number's value. Pass number_values shaped like "
+                    "input_ids (the processor returns it), NaN at the other positions."
+                )
+            return torch.full(input_ids.shape, float("nan"), dtype=torch.float32, device=input_ids.device)
+        if number_values.shape != input_ids.shape:
+            raise ValueError(
+                f"DriveCodeForCausalLM.generate: number_values must be shaped like input_ids, got number_values "
+                f"{tuple(number_values.shape)} and input_ids {tuple(input_ids.shape)}."
+            )
+        return number_values.to(device=input_ids.device, dtype=torch.float32)
 
 
 class DriveCodeTextStreamer(BaseStreamer):

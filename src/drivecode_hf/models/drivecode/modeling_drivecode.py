@@ -14,6 +14,7 @@ sibling `configuration_drivecode`.
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 
 import torch
@@ -26,7 +27,7 @@ from transformers.utils import ModelOutput, logging
 from transformers.utils.deprecation import deprecate_kwarg
 
 from .configuration_drivecode import DriveCodeConfig
-from .generation_drivecode import DriveCodeGenerationMixin, step_number_values
+from .generation_drivecode import DriveCodeGenerationMixin, number_values_need_checks, step_number_values
 from .vision_drivecode import DriveCodeVisionModule, scatter_image_features
 
 logger = logging.get_logger(__name__)
@@ -36,6 +37,14 @@ IGNORE_INDEX = -100
 
 def _text_hidden_size(config: DriveCodeConfig) -> int:
     return config.text_config.hidden_size
+
+
+def _fp32_number_path(device_type: str) -> contextlib.AbstractContextManager:
+    """Autocast off around the number path (kept in fp32), entered only when autocast is on: an idle
+    `torch.autocast` context costs about as much as one of the path's small ops at every decode step."""
+    if torch.is_autocast_enabled(device_type):
+        return torch.autocast(device_type=device_type, enabled=False)
+    return contextlib.nullcontext()
 
 
 def _select_hidden_states(hidden_states: tuple, requested: bool | list[int] | None) -> tuple | None:
@@ -128,7 +137,9 @@ class DriveCodePreTrainedModel(PreTrainedModel):
     _supports_sdpa = True
     _supports_flex_attn = True
     _supports_attention_backend = True
-    _can_compile_fullgraph = False
+    # The forward is graph-safe (no data-dependent branch once `number_values_need_checks()` is off); each
+    # instance narrows this to what its wrapped LM (and vision tower) can do, see `__init__`.
+    _can_compile_fullgraph = True
     # The number path is tiny and numerically sensitive: keep it in fp32 whatever dtype the LM is loaded in.
     _keep_in_fp32_modules_strict = ["number_projector", "number_head"]
 
@@ -161,6 +172,9 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
         if self.vision is not None:
             tower_no_split = getattr(self.vision.vision_tower, "_no_split_modules", None) or []
             self._no_split_modules = list(self._no_split_modules or []) + list(tower_no_split)
+        self._can_compile_fullgraph = self.language_model._can_compile_fullgraph and (
+            self.vision is None or getattr(self.vision.vision_tower, "_can_compile_fullgraph", False)
+        )
         self.post_init()
 
     # ----------------------------------------------------------------------------------------------------------
@@ -242,28 +256,31 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
     ) -> torch.FloatTensor:
         """Input embeddings with the number path applied (paper eq. 3): `(batch, seq) -> (batch, seq, d)`.
 
-        With `pixel_values`, the image features replace the `<image>` embeddings first (paper eq. 4).
+        With `pixel_values`, the image features replace the `<image>` embeddings first (paper eq. 4). The values
+        are checked here in eager mode (see `number_values_need_checks`); the embedding itself is graph-safe and
+        sync-free: the projector runs at every position on a NaN-free copy of the values and `torch.where`
+        keeps the word embedding where the token is not `<number_token>`.
         """
         inputs_embeds = self.get_input_embeddings()(input_ids)
         if pixel_values is not None:
             inputs_embeds = self.embed_images(input_ids, inputs_embeds, pixel_values, image_sizes)
-        embedding = self.config.number_embedding
         number_mask = self.get_number_mask(input_ids)
-        if embedding == "token" or number_mask is None:
+        if self.config.number_embedding == "token" or number_mask is None:
             return inputs_embeds
-        self._check_number_values(input_ids, number_values, number_mask)
+        if number_values_need_checks():
+            self._check_number_values(input_ids, number_values, number_mask)
         if number_values is None:
             return inputs_embeds
-        # Only the values at number positions are read, so NaN elsewhere never reaches the projector.
-        values = number_values[number_mask].float()  # (n_numbers,)
+        # NaN (non-number positions) never reaches the projector nor, through `where`, a gradient.
+        values = torch.where(number_mask, number_values, 0.0).float()  # (batch, seq)
         mask_3d = number_mask.unsqueeze(-1)  # (batch, seq, 1)
-        if embedding == "projector":
-            with torch.autocast(device_type=inputs_embeds.device.type, enabled=False):
-                number_embeds = self.number_projector(values)  # (n_numbers, d), fp32
-            return inputs_embeds.masked_scatter(mask_3d, number_embeds.to(inputs_embeds.dtype))
+        if self.config.number_embedding == "projector":
+            with _fp32_number_path(inputs_embeds.device.type):
+                number_embeds = self.number_projector(values)  # (batch, seq, d), fp32
+            return torch.where(mask_3d, number_embeds.to(inputs_embeds.dtype), inputs_embeds)
         # xVal: the number token's own embedding scaled by its value.
-        scaled = inputs_embeds[number_mask] * values.to(inputs_embeds.dtype).unsqueeze(-1)  # (n_numbers, d)
-        return inputs_embeds.masked_scatter(mask_3d, scaled)
+        scaled = inputs_embeds * values.to(inputs_embeds.dtype).unsqueeze(-1)  # (batch, seq, d)
+        return torch.where(mask_3d, scaled, inputs_embeds)
 
     def embed_images(
         self,
@@ -451,7 +468,7 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
 
         number_predictions = None
         if self.config.uses_number_head:
-            with torch.autocast(device_type=last_hidden.device.type, enabled=False):
+            with _fp32_number_path(last_hidden.device.type):
                 number_predictions = self.number_head(last_hidden[:, slice_indices].float())  # (batch, kept)
 
         loss = lm_loss = number_loss = None
@@ -518,9 +535,11 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
         model_inputs.pop("number_pair_ids", None)  # a training-only input
         step_ids = model_inputs.get("input_ids")
         if number_values is not None and step_ids is not None and self.config.number_embedding != "token":
+            # A copy with the step's own strides (as the stock preparation does for the ids): a view into the
+            # growing tensor changes stride every step, which would recompile a compiled decode step.
             model_inputs["number_values"] = step_number_values(
                 number_values, input_ids.shape[1], step_ids.shape[1]
-            )
+            ).clone(memory_format=torch.contiguous_format)
         return model_inputs
 
 

@@ -1,0 +1,172 @@
+"""Compiled and exported number-aware decoding: the stock compile path of `generate`, `fullgraph`, `torch.export`.
+
+The default-suite tests compile with `backend="aot_eager"` (Dynamo + AOT tracing, the part that breaks on a
+data-dependent branch or a host sync; no C++ build), on a tiny Llama; the inductor run is `slow`. Numbers are
+forced with `ForceTokenAt`, so the compiled decode step really embeds fed-back values.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from _helpers_model import NUMBER_TOKEN_ID, number_batch, tiny_model
+from test_generation import generate, prompts
+from torch import nn
+from transformers import CompileConfig, StaticCache
+from transformers.configuration_utils import get_head_shapes
+
+NEW = 6
+FORCED = (1, 3, 4)
+
+
+def compile_config(backend: str) -> CompileConfig:
+    config = CompileConfig(fullgraph=True, dynamic=False, backend=backend, mode="default")
+    config._compile_all_devices = True  # the stock switch that lets `generate` compile on CPU
+    return config
+
+
+def assert_same_generation(out, ref):
+    assert (ref.sequences[:, -NEW:] == NUMBER_TOKEN_ID).sum() >= len(FORCED)
+    assert torch.equal(out.sequences, ref.sequences)
+    torch.testing.assert_close(out.number_values, ref.number_values, atol=1e-5, rtol=0, equal_nan=True)
+
+
+@pytest.fixture
+def dynamo_counters():
+    from torch._dynamo.utils import counters
+
+    torch._dynamo.reset()
+    counters.clear()
+    yield counters
+    torch._dynamo.reset()
+
+
+def test_can_compile_fullgraph_is_the_wrapped_lm_flag():
+    model = tiny_model("llama")
+    assert type(model)._can_compile_fullgraph
+    assert model._can_compile_fullgraph is model.language_model._can_compile_fullgraph is True
+
+
+@pytest.mark.parametrize("mode", ["drivecode", "xval"])
+def test_generate_compiles_the_decode_step_like_stock(mode, dynamo_counters):
+    model = tiny_model("llama", mode)
+    (ids, vals), *_ = prompts()
+    ids, vals = ids[None], vals[None]
+    eager = generate(model, ids, vals, steps=FORCED, new=NEW, eos_token_id=None)
+    static = generate(
+        model, ids, vals, steps=FORCED, new=NEW, eos_token_id=None, cache_implementation="static"
+    )
+    assert not hasattr(model, "_compiled_call")
+    compiled = generate(
+        model,
+        ids,
+        vals,
+        steps=FORCED,
+        new=NEW,
+        eos_token_id=None,
+        cache_implementation="static",
+        compile_config=compile_config("aot_eager"),
+    )
+    assert hasattr(model, "_compiled_call")  # `get_compiled_call` was taken
+    # One graph for every decode step (no recompilation as the sequence grows), no graph break.
+    assert dynamo_counters["stats"]["unique_graphs"] == 1, dict(dynamo_counters["stats"])
+    assert not dynamo_counters["graph_break"], dict(dynamo_counters["graph_break"])
+    assert_same_generation(static, eager)
+    assert_same_generation(compiled, eager)
+
+
+def test_dynamic_cache_is_not_compiled_as_in_stock(dynamo_counters):
+    model = tiny_model("llama")
+    (ids, vals), *_ = prompts()
+    generate(model, ids[None], vals[None], new=3, compile_config=compile_config("aot_eager"))
+    assert not hasattr(model, "_compiled_call")
+    assert not dynamo_counters["stats"]
+
+
+def test_forward_compiles_fullgraph_with_numbers(dynamo_counters):
+    model = tiny_model("llama")
+    input_ids, number_values = number_batch()
+    compiled = torch.compile(model, fullgraph=True, backend="aot_eager")
+    with torch.no_grad():
+        ref = model(input_ids=input_ids, number_values=number_values, use_cache=False)
+        out = compiled(input_ids=input_ids, number_values=number_values, use_cache=False)
+    torch.testing.assert_close(out.logits, ref.logits)
+    torch.testing.assert_close(out.number_predictions, ref.number_predictions)
+
+
+def test_eager_forward_outside_the_loop_still_checks_values():
+    model = tiny_model("llama")
+    input_ids, number_values = number_batch()
+    number_values[0, 3] = float("nan")
+    with pytest.raises(ValueError, match=r"number_values\[0, 3\] = nan"):
+        model(input_ids=input_ids, number_values=number_values)
+
+
+def test_export_forward_for_a_fixed_shape():
+    model = tiny_model("llama")
+    input_ids, number_values = number_batch()
+    kwargs = dict(input_ids=input_ids, number_values=number_values, use_cache=False)
+    with torch.no_grad():
+        program = torch.export.export(model, (), kwargs)
+        ref = model(**kwargs)
+        out = program.module()(**kwargs)
+    torch.testing.assert_close(out.logits, ref.logits)
+    torch.testing.assert_close(out.number_predictions, ref.number_predictions)
+
+
+class DecodeStep(nn.Module):
+    """One cached decode step, `(ids, values, position) -> (logits, number predictions)`, with the static cache
+    held as buffers: transformers' `TorchExportableModuleWithStaticCache` recipe plus `number_values`."""
+
+    def __init__(self, model, batch_size: int, max_cache_len: int):
+        super().__init__()
+        self.model = model
+        config = model.config.get_text_config()
+        self.cache = StaticCache(config=config, max_cache_len=max_cache_len)
+        num_heads, head_dim = get_head_shapes(config)
+        self.cache.early_initialization(batch_size, num_heads, head_dim, model.dtype, model.device)
+        for i, layer in enumerate(self.cache.layers):
+            self.register_buffer(f"key_cache_{i}", layer.keys, persistent=False)
+            self.register_buffer(f"value_cache_{i}", layer.values, persistent=False)
+            self.register_buffer(f"cumulative_length_{i}", layer.cumulative_length, persistent=False)
+
+    def forward(self, input_ids, number_values, position):
+        for layer in self.cache.layers:
+            layer.cumulative_length.copy_(position[0])
+        out = self.model(input_ids=input_ids, number_values=number_values, cache=self.cache, use_cache=True)
+        return out.logits[:, -1], out.number_predictions[:, -1]
+
+
+def test_export_decode_step_reproduces_the_full_forward():
+    model = tiny_model("llama")
+    input_ids, number_values = number_batch(batch=1, seq=10, positions=((2, 5, 6),))
+    step = DecodeStep(model, batch_size=1, max_cache_len=16)
+    example = (input_ids[:, :1], number_values[:, :1], torch.tensor([0]))
+    with torch.no_grad():
+        program = torch.export.export(step, example).module()
+        ref = model(input_ids=input_ids, number_values=number_values, use_cache=False)
+        for pos in range(input_ids.shape[1]):  # token by token through the exported cache
+            logits, predicted = program(
+                input_ids[:, pos : pos + 1], number_values[:, pos : pos + 1], torch.tensor([pos])
+            )
+            torch.testing.assert_close(logits, ref.logits[:, pos], atol=1e-5, rtol=1e-5)
+            torch.testing.assert_close(predicted, ref.number_predictions[:, pos], atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.slow
+def test_generate_compiled_with_inductor_equals_eager():
+    model = tiny_model("llama")
+    (ids, vals), *_ = prompts()
+    ids, vals = ids[None], vals[None]
+    eager = generate(model, ids, vals, steps=FORCED, new=NEW, eos_token_id=None)
+    compiled = generate(
+        model,
+        ids,
+        vals,
+        steps=FORCED,
+        new=NEW,
+        eos_token_id=None,
+        cache_implementation="static",
+        compile_config=compile_config("inductor"),
+    )
+    assert_same_generation(compiled, eager)
