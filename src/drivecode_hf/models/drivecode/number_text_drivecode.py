@@ -18,6 +18,7 @@ from __future__ import annotations
 import bisect
 import math
 import re
+import struct
 from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
@@ -134,6 +135,10 @@ DEFAULT_PRECISION = {
     "scalar": 2,
 }
 NORMALIZATIONS = ("raw", "zscore", "minmax", "symlog")
+# The model's number path is float32 (`number_values`, projector, head): its largest finite value.
+FLOAT32_MAX = 3.4028234663852886e38
+_FLOAT32 = struct.Struct("<f")
+_SYMLOG_MAX = math.log1p(FLOAT32_MAX)  # the largest model-space value symlog decodes to a float32
 
 
 @dataclass
@@ -255,7 +260,8 @@ class NumberSpan:
 # Parsing and formatting
 # ---------------------------------------------------------------------------------------------------------
 
-_NUM_CORE = r"[+-]?(?:\d+\.\d+|\d+|\.\d+)(?:[eE][+-]?\d+)?"
+# Written so that no two parts can match the same characters (no backtracking blow-up on long digit runs).
+_NUM_CORE = r"[+-]?(?:\d+(?:\.\d+)?|\.\d+)(?:[eE][+-]?\d+)?"
 _NUM_FULL_RE = re.compile(rf"\s*{_NUM_CORE}\s*")
 
 
@@ -264,6 +270,28 @@ def parse_number(text: str) -> float:
     if not _NUM_FULL_RE.fullmatch(text):
         raise ValueError(f"parse_number: {text!r} is not a number (sign, digits, decimals, exponent).")
     return float(text)
+
+
+def float32_holds(value: float, decimals: int) -> bool:
+    """Whether float32 (the model's number path) holds `value` to `decimals` decimals.
+
+    False for values beyond float32's range (they would become inf) and for digits float32 cannot keep:
+    `16777217` (above 2^24, an id or a timestamp) comes back as `16777216`, `1234567.89` as `1234567.88`.
+    """
+    if not math.isfinite(value) or abs(value) > FLOAT32_MAX:
+        return False
+    try:
+        rounded = _FLOAT32.unpack(_FLOAT32.pack(value))[0]
+    except OverflowError:  # rounds up past FLOAT32_MAX
+        return False
+    return f"{rounded:.{decimals}f}" == f"{value:.{decimals}f}"
+
+
+def written_decimals(num: str) -> int:
+    """Decimals a number is written with: `"12.50"` -> 2, `"3"` -> 0, `"1.5e-3"` -> 4, `"1e30"` -> 0."""
+    mantissa, _, exponent = num.lower().partition("e")
+    decimals = len(mantissa.partition(".")[2])
+    return max(0, decimals - int(exponent)) if exponent else decimals
 
 
 def format_number(value: float, decimals: int = 2, strip_trailing_zeros: bool = True) -> str:
@@ -284,8 +312,11 @@ def format_number(value: float, decimals: int = 2, strip_trailing_zeros: bool = 
 
 _ITEM_RE = re.compile(rf"(?P<ph>{re.escape(NUMBER_TOKEN)})|(?<![\w.])(?P<num>{_NUM_CORE})")
 _ITEM_IN_PAIR = rf"(?:{re.escape(NUMBER_TOKEN)}|(?<![\w.]){_NUM_CORE})"
+# One whitespace run per gap (`[ \t]*(?:m\b[ \t]*)?`, not `[ \t]*(?:m\b)?[ \t]*`): two adjacent runs can split a
+# long run of blanks in quadratically many ways before the match fails ("(1" followed by 100 kB of spaces).
+_PAIR_GAP = r"[ \t]*(?:m\b[ \t]*)?"
 _PAIR_RE = re.compile(
-    rf"[(\[][ \t]*(?P<x>{_ITEM_IN_PAIR})[ \t]*(?:m\b)?[ \t]*,[ \t]*(?P<y>{_ITEM_IN_PAIR})[ \t]*(?:m\b)?[ \t]*[)\]]"
+    rf"[(\[][ \t]*(?P<x>{_ITEM_IN_PAIR}){_PAIR_GAP},[ \t]*(?P<y>{_ITEM_IN_PAIR}){_PAIR_GAP}[)\]]"
 )
 _DATE_RE = re.compile(
     r"(?<![\w.])(?:\d{4}-\d{1,2}-\d{1,2}|\d{1,2}/\d{1,2}/\d{2,4}|\d{1,2}:\d{2}(?::\d{2})?)(?![\w.])"
@@ -311,6 +342,7 @@ class NumberScanner:
         alternation = "|".join(re.escape(u) for u in sorted(self.units, key=len, reverse=True))
         # A unit follows the number directly or after one space and is not the start of a longer word.
         self._unit_re = re.compile(rf"[ \t]?(?P<unit>{alternation})(?![A-Za-z0-9_])")
+        self._max_precision = max([config.default_precision, *config.precision.values()])
         self._count_nouns = {w.lower() for w in config.count_nouns}
         self._count_stop = {w.lower() for w in config.count_stopwords}
         self._id_prefixes = {w.lower() for w in config.identifier_prefixes}
@@ -319,6 +351,7 @@ class NumberScanner:
             for w in words:
                 keyword_to_kind[w.lower()] = kind
         self._keyword_to_kind = keyword_to_kind
+        self._min_keyword_len = min(map(len, keyword_to_kind), default=0)
         self._keyword_re = (
             re.compile(
                 r"\b("
@@ -359,14 +392,18 @@ class NumberScanner:
                 and (text[s - 2].isalpha() or text[s - 2] == "_")
             ):
                 return "identifier"  # GPT-4, CAM-3
-        if cfg.keep_identifiers:
-            m = _PREV_WORD_RE.search(text, max(0, s - 24), s)
-            if m and m.group(1).lower() in self._id_prefixes:
-                return "identifier"
+        if cfg.keep_identifiers and s > 0:
+            before = text[s - 1]
+            # (cheap guards first: dense number lists skip both regex searches)
+            if before.isalpha() or before in " \t#:":
+                m = _PREV_WORD_RE.search(text, max(0, s - 24), s)
+                if m and m.group(1).lower() in self._id_prefixes:
+                    return "identifier"
             # The total after an index: "lane 2 of 4", "camera 3 of 6".
-            m = _INDEX_OF_RE.search(text, max(0, s - 40), s)
-            if m and num.isdigit() and m.group(1).lower() in self._id_prefixes:
-                return "identifier"
+            if before.isspace() and num.isdigit():
+                m = _INDEX_OF_RE.search(text, max(0, s - 40), s)
+                if m and m.group(1).lower() in self._id_prefixes:
+                    return "identifier"
         plain_int = num.isdigit()
         if (
             cfg.keep_list_markers
@@ -374,8 +411,11 @@ class NumberScanner:
             and nxt[:1] in (".", ")")
             and (len(nxt) < 2 or nxt[1] in " \t\n")
         ):
-            line_start = text.rfind("\n", 0, s) + 1
-            if not text[line_start:s].strip():
+            # Only blanks back to the start of the line (a backward walk over them, not a rescan of the line).
+            k = s
+            while k > 0 and text[k - 1] != "\n" and text[k - 1].isspace():
+                k -= 1
+            if k == 0 or text[k - 1] == "\n":
                 return "list_marker"
         if cfg.keep_counts and plain_int:
             m = _NEXT_WORDS_RE.match(text, e)
@@ -387,8 +427,8 @@ class NumberScanner:
         return ""
 
     def _keyword_kind(self, text: str, lo: int, hi: int) -> str:
-        if self._keyword_re is None:
-            return ""
+        if self._keyword_re is None or hi - lo < self._min_keyword_len:
+            return ""  # (no room for a keyword: skips a regex call per number in dense number lists)
         kind = ""
         for m in self._keyword_re.finditer(text, lo, hi):
             kind = self._keyword_to_kind[m.group(1).lower()]
@@ -413,6 +453,7 @@ class NumberScanner:
         boundaries: list[int] | None = None  # computed on first need (a unit-less quantity)
 
         spans: list[NumberSpan] = []
+        next_protected = 0
         skip_until = 0
         prev_end = 0
         units = self.units
@@ -425,10 +466,19 @@ class NumberScanner:
                 span = NumberSpan(s, e, NUMBER_TOKEN, math.nan, True, "placeholder")
             else:
                 reason = ""
-                if protected and any(a <= s < b for a, b in protected):
+                # Numbers come in order, so one forward pointer finds the date around each (linear overall).
+                while next_protected < len(protected) and protected[next_protected][1] <= s:
+                    next_protected += 1
+                if next_protected < len(protected) and protected[next_protected][0] <= s:
                     reason = "date"
-                    skip_until = next(b for a, b in protected if a <= s < b)
+                    skip_until = protected[next_protected][1]
                 value = float(num)
+                if (
+                    not reason
+                    and not (len(num) <= 7 and num.isdigit())  # (fast path: such integers are exact)
+                    and not float32_holds(value, min(written_decimals(num), self._max_precision))
+                ):
+                    reason = "inexact"  # ids, timestamps, 1e39: the float32 number path would change them
                 span = NumberSpan(s, e, num, value, False, reason)
             um = self._unit_re.match(text, e)
             if um is not None:
@@ -513,6 +563,12 @@ class NumberScanner:
         if method == "raw":
             return value
         if method == "symlog":
+            if not abs(value) <= _SYMLOG_MAX:
+                raise ValueError(
+                    f"NumberScanner.denormalize: model-space value {value!r} ({kind!r}) is beyond symlog's float32 "
+                    f"range (|value| <= {_SYMLOG_MAX:.2f}, i.e. {FLOAT32_MAX:.4g}); the number head's output is out "
+                    f"of range."
+                )
             return math.copysign(math.expm1(abs(value)), value)
         stats = self.config.normalization_stats.get(kind)
         if stats is None:
@@ -613,6 +669,13 @@ class NumberScanner:
         stats = {}
         for kind, vals in acc.items():
             n = len(vals)
+            # Finite float32 values keep every sum below finite (no `mean=inf`, no OverflowError in `var`).
+            bad = next((v for v in vals if not abs(v) <= FLOAT32_MAX), None)
+            if bad is not None:
+                raise ValueError(
+                    f"fit_normalization: a {kind!r} value {bad!r} is not a finite float32 (|value| <= "
+                    f"{FLOAT32_MAX:.4g}); the number path cannot hold it."
+                )
             mean = sum(vals) / n
             var = sum((v - mean) ** 2 for v in vals) / n
             stats[kind] = {

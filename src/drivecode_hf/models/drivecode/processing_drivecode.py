@@ -28,7 +28,14 @@ from .image_processing_drivecode import (
     check_image_token_counts,
     prepare_image_inputs,
 )
-from .number_text_drivecode import NUMBER_TOKEN, NumberScanner, NumberSpan, NumberTextConfig
+from .number_text_drivecode import (
+    FLOAT32_MAX,
+    NUMBER_TOKEN,
+    NumberScanner,
+    NumberSpan,
+    NumberTextConfig,
+    float32_holds,
+)
 
 try:
     import torch
@@ -301,9 +308,14 @@ class DriveCodeProcessor(ProcessorMixin):
         pieces.append(text[last:])
         return "".join(pieces), [], []
 
-    @staticmethod
-    def _check_values(values: Any, n_placeholders: int, sample: int) -> list[float]:
-        values = [float(v) for v in _as_list(values)]
+    def _check_values(self, values: Any, n_placeholders: int, sample: int) -> list[float]:
+        try:
+            values = [float(v) for v in _as_list(values)]
+        except (TypeError, ValueError) as err:
+            raise ValueError(
+                f"DriveCodeProcessor: sample {sample}: number_values[{sample}] must be a list of numbers, got "
+                f"{values!r:.80} ({err})."
+            ) from None
         if len(values) != n_placeholders:
             raise ValueError(
                 f"DriveCodeProcessor: sample {sample}: the text has {n_placeholders} {NUMBER_TOKEN} but "
@@ -314,7 +326,55 @@ class DriveCodeProcessor(ProcessorMixin):
                 raise ValueError(
                     f"DriveCodeProcessor: sample {sample}: number_values[{sample}][{j}] = {v} is not finite."
                 )
+            # Explicit values cannot stay text: refuse what the float32 number path would change.
+            if not float32_holds(v, self._scanner._max_precision):
+                raise ValueError(
+                    f"DriveCodeProcessor: sample {sample}: number_values[{sample}][{j}] = {v!r} cannot be held "
+                    f"by the float32 number path ({'beyond its range' if abs(v) > FLOAT32_MAX else 'digits lost'}"
+                    f"); write it as text (identifiers, timestamps) or in a larger unit."
+                )
         return values
+
+    def _special_token_strings(self) -> tuple[str, ...]:
+        """The tokenizer's special-token strings that user text may not hold (cached per vocabulary size).
+
+        `<number_token>` is not listed (a raw text holding it is refused by `_convert_segment`; with
+        `number_values` it is the placeholder), nor `<image>` when an image processor places images.
+        """
+        tokenizer = self.tokenizer
+        cached = self.__dict__.get("_special_strings_cache")
+        if cached is not None and cached[0] == len(tokenizer):
+            return cached[1]
+        strings = set(getattr(tokenizer, "all_special_tokens", None) or [])
+        for added in (getattr(tokenizer, "added_tokens_decoder", None) or {}).values():
+            if getattr(added, "special", False):
+                strings.add(str(added))
+        strings.discard(NUMBER_TOKEN)
+        if self._has_image_processor:
+            strings.discard(self.image_token)
+        result = tuple(sorted(s for s in strings if s))
+        self._special_strings_cache = (len(tokenizer), result)
+        return result
+
+    def _check_user_text(self, text: str, sample: int, turn: int | None = None) -> None:
+        """Refuses user text that is not valid Unicode or spells a special token (it would become the token)."""
+        where = f"sample {sample}" + (f", turn {turn}" if turn is not None else "")
+        if not text.isascii():
+            try:
+                text.encode("utf-8")
+            except UnicodeEncodeError as err:
+                raise ValueError(
+                    f"DriveCodeProcessor: {where}: the text holds {text[err.start]!r} at position {err.start}, "
+                    f"a lone surrogate (not valid Unicode); decode the source with errors='replace'."
+                ) from None
+        for token in self._special_token_strings():
+            position = text.find(token)
+            if position >= 0:
+                raise ValueError(
+                    f"DriveCodeProcessor: {where}: the text spells the special token {token!r} at position "
+                    f"{position}; user text cannot hold special tokens (the tokenizer would read the real token). "
+                    f"Remove it, or pass allow_special_tokens=True for text that is already rendered."
+                )
 
     def _render_conversation(
         self, messages: list[dict], add_generation_prompt: bool, sample: int
@@ -358,14 +418,20 @@ class DriveCodeProcessor(ProcessorMixin):
         mode: str,
         add_generation_prompt: bool,
         sample: int,
+        check_text: bool = True,
     ) -> tuple[str, list[float], list[int], list[tuple[int, int]] | None]:
         prompt_ph, answer_ph = _PLACEHOLDER_RULES[mode]
         if isinstance(sample_input, str):
+            if check_text:
+                self._check_user_text(sample_input, sample)
             if explicit is not None:
                 explicit = self._check_values(explicit, sample_input.count(NUMBER_TOKEN), sample)
             text, values, pairs = self._convert_segment(sample_input, prompt_ph, explicit, sample)
             return text, values, pairs, None
         messages = self._normalize_conversation(sample_input, sample)
+        if check_text:
+            for turn, message in enumerate(messages):
+                self._check_user_text(message["content"], sample, turn)
         if explicit is not None:
             explicit = self._check_values(
                 explicit, sum(m["content"].count(NUMBER_TOKEN) for m in messages), sample
@@ -403,6 +469,7 @@ class DriveCodeProcessor(ProcessorMixin):
         truncation_side: str | None = None,
         add_special_tokens: bool | None = None,
         return_tensors: str | None = None,
+        allow_special_tokens: bool = False,
         **kwargs,
     ) -> BatchFeature:
         r"""
@@ -437,6 +504,10 @@ class DriveCodeProcessor(ProcessorMixin):
                 As for tokenizers (`padding_side` / `truncation_side` default to the tokenizer's;
                 `add_special_tokens` defaults to `True` for plain text and `False` for conversations, whose
                 template writes its own special tokens).
+            allow_special_tokens (`bool`, *optional*, defaults to `False`):
+                By default a text or message that spells a special token (`</s>`, `<|im_end|>`, ...) is refused,
+                since the tokenizer would read it as the real token (user text forging structure). `True` lets
+                already-rendered text through unchanged.
 
         Returns:
             [`BatchFeature`]: `input_ids`, `attention_mask`, `number_values`, `number_pair_ids` (and `labels`,
@@ -454,10 +525,29 @@ class DriveCodeProcessor(ProcessorMixin):
         # Normalise to a batch of samples (each a str or a conversation).
         if isinstance(text, str):
             batch, single = [text], True
-        elif len(text) and isinstance(text[0], dict):
+        elif not isinstance(text, (list, tuple)):
+            raise TypeError(
+                f"DriveCodeProcessor: text must be a string, a conversation or a list of them, got "
+                f"{type(text).__name__} {text!r:.60}."
+            )
+        elif not text:
+            raise ValueError(
+                "DriveCodeProcessor: text is an empty list; give at least one text or conversation."
+            )
+        elif isinstance(text[0], dict):
             batch, single = [text], True
         else:
             batch, single = list(text), False
+        for i, sample_input in enumerate(batch):
+            if not isinstance(sample_input, str) and not (
+                isinstance(sample_input, (list, tuple))
+                and sample_input
+                and all(isinstance(message, dict) for message in sample_input)
+            ):
+                raise TypeError(
+                    f"DriveCodeProcessor: text[{i}] must be a string or a conversation (a non-empty list of "
+                    f"message dicts), got {type(sample_input).__name__} {sample_input!r:.60}."
+                )
         is_conv = [not isinstance(s, str) for s in batch]
         # Images: each `<image>` becomes as many tokens as its image has AnyRes features (count-checked below).
         image_inputs, image_tokens = {}, None
@@ -490,7 +580,14 @@ class DriveCodeProcessor(ProcessorMixin):
                 mode,
                 add_generation_prompt,
                 i,
+                check_text=not allow_special_tokens,
             )
+            for j, value in enumerate(v):
+                if not abs(value) <= FLOAT32_MAX:  # e.g. z-score with a tiny std
+                    raise ValueError(
+                        f"DriveCodeProcessor: sample {i}: number {j} is {value!r} in model space, beyond float32 "
+                        f"(|value| <= {FLOAT32_MAX:.4g}); check the normalisation statistics."
+                    )
             texts.append(t)
             values.append(v)
             pairs.append(p)
@@ -678,18 +775,34 @@ class DriveCodeProcessor(ProcessorMixin):
         return vals
 
     def _decode_placeholder_text(self, ids: list[int], skip_special_tokens: bool, **kwargs) -> str:
+        return self._decode_with_placeholders(ids, skip_special_tokens, **kwargs)[0]
+
+    def _decode_with_placeholders(
+        self, ids: list[int], skip_special_tokens: bool, **kwargs
+    ) -> tuple[str, list[NumberSpan]]:
+        """Decoded text and the spans of its real `<number_token>`s (kind, unit and pair from context).
+
+        Ordinary tokens can spell `<number_token>` too; only the number-token ids get values, so a value
+        never lands on such a look-alike.
+        """
         nid = self.number_token_id
         kwargs.setdefault("clean_up_tokenization_spaces", False)
-        pieces, run = [], []
+        pieces, run, starts, length = [], [], set(), 0
         for t in ids:
             if t == nid:
-                pieces.append(self.tokenizer.decode(run, skip_special_tokens=skip_special_tokens, **kwargs))
+                piece = self.tokenizer.decode(run, skip_special_tokens=skip_special_tokens, **kwargs)
+                pieces.append(piece)
+                length += len(piece)
+                starts.add(length)
                 pieces.append(NUMBER_TOKEN)
+                length += len(NUMBER_TOKEN)
                 run = []
             else:
                 run.append(t)
         pieces.append(self.tokenizer.decode(run, skip_special_tokens=skip_special_tokens, **kwargs))
-        return "".join(pieces)
+        text = "".join(pieces)
+        spans = [sp for sp in self._scanner.placeholder_spans(text) if sp.start in starts] if starts else []
+        return text, spans
 
     def decode(
         self, token_ids: Any, number_values: Any = None, skip_special_tokens: bool = False, **kwargs
@@ -705,10 +818,12 @@ class DriveCodeProcessor(ProcessorMixin):
         order. A `<number_token>` whose value is NaN (or without values) stays `<number_token>`.
         """
         ids = [int(t) for t in _as_list(token_ids)]
-        text = self._decode_placeholder_text(ids, skip_special_tokens, **kwargs)
         if number_values is None:
+            return self._decode_placeholder_text(ids, skip_special_tokens, **kwargs)
+        text, spans = self._decode_with_placeholders(ids, skip_special_tokens, **kwargs)
+        if not spans:
             return text
-        return self._scanner.fill(text, self._split_values(ids, number_values))
+        return self._scanner.fill(text, self._split_values(ids, number_values), spans)
 
     def batch_decode(
         self, sequences: Any, number_values: Any = None, skip_special_tokens: bool = False, **kwargs
@@ -735,8 +850,7 @@ class DriveCodeProcessor(ProcessorMixin):
             vals = _as_list(number_values)
             return [self.postprocess_numbers(r, v, to_canonical) for r, v in zip(rows, vals)]
         ids = [int(t) for t in rows]
-        text = self._decode_placeholder_text(ids, skip_special_tokens=False)
-        spans = self._scanner.placeholder_spans(text)
+        _, spans = self._decode_with_placeholders(ids, skip_special_tokens=False)
         out = []
         for v, sp in zip(self._split_values(ids, number_values), spans):
             canonical = self._scanner.denormalize(v, sp.kind)
