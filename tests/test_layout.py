@@ -55,12 +55,15 @@ def test_remote_folder_lists_the_remote_code_set():
     assert {p.name for p in REMOTE_FILES} == {
         "collator_drivecode.py",
         "configuration_drivecode.py",
+        "configuration_vlm_drivecode.py",
         "generation_drivecode.py",
         "image_processing_drivecode.py",
         "modeling_drivecode.py",
+        "modeling_vlm_drivecode.py",
         "number_text_drivecode.py",
         "pipeline_drivecode.py",
         "processing_drivecode.py",
+        "processing_vlm_drivecode.py",
         "vision_drivecode.py",
     }
 

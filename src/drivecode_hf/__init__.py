@@ -13,6 +13,7 @@ from transformers import (
 )
 
 from .models.drivecode.configuration_drivecode import NUMBER_MODES, DriveCodeConfig
+from .models.drivecode.configuration_vlm_drivecode import DriveCodeVLMConfig
 from .models.drivecode.generation_drivecode import DriveCodeGenerateOutput, DriveCodeTextStreamer
 from .models.drivecode.image_processing_drivecode import DriveCodeImageProcessor, image_processor_available
 from .models.drivecode.modeling_drivecode import (
@@ -22,12 +23,15 @@ from .models.drivecode.modeling_drivecode import (
     DriveCodeNumberProjector,
     DriveCodePreTrainedModel,
 )
+from .models.drivecode.modeling_vlm_drivecode import DriveCodeVLMForConditionalGeneration
 from .models.drivecode.number_text_drivecode import NumberSpan, NumberTextConfig, extract_numbers
 from .models.drivecode.pipeline_drivecode import DriveCodePipeline, register_pipeline, save_drivecode_folder
 from .models.drivecode.processing_drivecode import DriveCodeProcessor, register_processor
+from .models.drivecode.processing_vlm_drivecode import DriveCodeVLMProcessor, register_vlm_processor
 from .models.drivecode.vision_drivecode import DriveCodeMultiModalProjector, DriveCodeVisionModule
 from .wrapping import wrap_pretrained_lm
 from .wrapping_vision import wrap_pretrained_vision_lm
+from .wrapping_vlm import wrap_pretrained_vlm
 
 __version__ = "0.1.0"
 
@@ -46,6 +50,19 @@ def _register() -> None:
     DriveCodeForCausalLM.register_for_auto_class("AutoModelForCausalLM")
     register_processor()
     register_pipeline()
+    _register_vlm()
+
+
+def _register_vlm() -> None:
+    from transformers import AutoProcessor
+
+    AutoConfig.register(DriveCodeVLMConfig.model_type, DriveCodeVLMConfig, exist_ok=True)
+    for auto_class in (AutoModel, AutoModelForCausalLM, AutoModelForImageTextToText):
+        auto_class.register(DriveCodeVLMConfig, DriveCodeVLMForConditionalGeneration, exist_ok=True)
+    AutoProcessor.register(DriveCodeVLMConfig, DriveCodeVLMProcessor, exist_ok=True)
+    DriveCodeVLMConfig.register_for_auto_class("AutoConfig")
+    DriveCodeVLMForConditionalGeneration.register_for_auto_class("AutoModelForCausalLM")
+    register_vlm_processor()
 
 
 _register()
@@ -64,6 +81,9 @@ __all__ = [
     "DriveCodePreTrainedModel",
     "DriveCodeProcessor",
     "DriveCodeTextStreamer",
+    "DriveCodeVLMConfig",
+    "DriveCodeVLMForConditionalGeneration",
+    "DriveCodeVLMProcessor",
     "DriveCodeVisionModule",
     "NumberSpan",
     "NumberTextConfig",
@@ -71,4 +91,5 @@ __all__ = [
     "save_drivecode_folder",
     "wrap_pretrained_lm",
     "wrap_pretrained_vision_lm",
+    "wrap_pretrained_vlm",
 ]

@@ -1,0 +1,429 @@
+"""DriveCode processor for a pretrained VLM: the VLM's own processor (image preprocessing, image-token expansion,
+chat template) with DriveCode's numbers on top.
+
+Owns `DriveCodeVLMProcessor`. Each sample is a plain prompt, a conversation in the VLM's message format
+(`{"role": ..., "content": [{"type": "image"}, {"type": "text", "text": ...}]}`) or a LLaVA-style one
+(`{"from": "human"|"gpt", "value": "<image>\\n..."}`, also `{"role", "content": str}`). Numbers in the text parts
+become `<number_token>` (the arm's rules, `DriveCodeProcessor`'s scanner), the conversation is rendered with the
+VLM's chat template, and the VLM's processor expands the images; `number_values` / `number_pair_ids` are then
+placed at the `<number_token>` positions and assistant-only `labels` are mapped onto the expanded sequence.
+It does not own number rules or decoding (the wrapped `DriveCodeProcessor`), nor image preprocessing (the VLM's).
+
+This file travels with saved processors (remote code): it imports only transformers, torch and its siblings.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import transformers
+from transformers import BatchFeature
+from transformers.processing_utils import ProcessorMixin
+
+from .processing_drivecode import (
+    _PLACEHOLDER_RULES,
+    _ROLE_ALIASES,
+    IGNORE_INDEX,
+    NUMBER_MODES,
+    DriveCodeProcessor,
+)
+
+try:
+    import torch
+except ImportError:  # pragma: no cover - torch is a hard dependency of the model, not of this file
+    torch = None
+
+# The LLaVA conversation format's image placeholder (DriveGPT4 / LLaVA data): split out into image parts.
+LLAVA_IMAGE_PLACEHOLDER = "<image>"
+# Keys of a VLM processor's `to_dict()` that are not its own init settings.
+_NOT_SETTINGS = {
+    "chat_template",
+    "processor_class",
+    "auto_map",
+    "image_processor",
+    "tokenizer",
+    "video_processor",
+}
+
+
+def vlm_processor_settings(processor: ProcessorMixin) -> dict:
+    """The init settings of a VLM processor (patch size, image token, ...), without its sub-processors."""
+    return {k: v for k, v in processor.to_dict().items() if k not in _NOT_SETTINGS and not k.startswith("_")}
+
+
+class DriveCodeVLMProcessor(ProcessorMixin):
+    r"""
+    The VLM's processor plus DriveCode numbers: returns the VLM's image inputs, `input_ids`, `attention_mask`,
+    `number_values` (NaN where the token is not `<number_token>`), `number_pair_ids` and, for conversations,
+    assistant-only `labels`.
+
+    Args:
+        image_processor (`ImageProcessingMixin`):
+            The VLM's image processor.
+        tokenizer (`PreTrainedTokenizerBase`):
+            The VLM's tokenizer; `<number_token>` is added when missing (resize the model's embeddings).
+        vlm_processor_class (`str`):
+            Name of the VLM's processor class in `transformers` (e.g. `"LlavaNextProcessor"`).
+        vlm_processor_kwargs (`dict`, *optional*):
+            Its settings (`patch_size`, `vision_feature_select_strategy`, `num_additional_image_tokens`, ...).
+        number_config (`dict`, *optional*):
+            Number rules, as for [`DriveCodeProcessor`].
+        number_mode (`str`, *optional*, defaults to `"drivecode"`):
+            The arm, as for [`DriveCodeProcessor`].
+        chat_template (`str`, *optional*):
+            The VLM's chat template (typed content parts).
+    """
+
+    def __init__(
+        self,
+        image_processor=None,
+        tokenizer=None,
+        vlm_processor_class: str | None = None,
+        vlm_processor_kwargs: dict | None = None,
+        number_config: dict | None = None,
+        number_mode: str = "drivecode",
+        chat_template: str | None = None,
+        **kwargs,
+    ):
+        if vlm_processor_class is None or not hasattr(transformers, vlm_processor_class):
+            raise ValueError(
+                f"DriveCodeVLMProcessor: vlm_processor_class={vlm_processor_class!r} is not a transformers processor "
+                f"class (e.g. 'LlavaNextProcessor')."
+            )
+        super().__init__(image_processor, tokenizer, chat_template=chat_template, **kwargs)
+        self.vlm_processor_class = vlm_processor_class
+        self.vlm_processor_kwargs = dict(vlm_processor_kwargs or {})
+        # Number rules, `<number_token>` and decoding are the text processor's, on the same tokenizer.
+        self._numbers = DriveCodeProcessor(
+            tokenizer=tokenizer, number_config=number_config, number_mode=number_mode
+        )
+        self.number_config = self._numbers.number_config
+        self.number_mode = number_mode
+        self.number_token = self._numbers.number_token
+        self.number_token_id = self._numbers.number_token_id
+        self.vlm_processor = getattr(transformers, vlm_processor_class)(
+            image_processor=image_processor,
+            tokenizer=tokenizer,
+            chat_template=chat_template,
+            **self.vlm_processor_kwargs,
+        )
+        self.image_token_id = self.vlm_processor.image_token_id
+
+    def to_dict(self) -> dict[str, Any]:
+        # The wrapped processors hold the tokenizer: keep them out of the deep copy `to_dict` makes.
+        hidden = {k: self.__dict__.pop(k) for k in ("vlm_processor", "_numbers") if k in self.__dict__}
+        try:
+            return super().to_dict()
+        finally:
+            self.__dict__.update(hidden)
+
+    @property
+    def model_input_names(self) -> list[str]:
+        names = ["input_ids", "attention_mask", "number_values", "number_pair_ids"]
+        return names + [n for n in self.image_processor.model_input_names if n not in names]
+
+    # -- numbers: the text processor's ------------------------------------------------------------------------
+    def extract_numbers(self, text: str):
+        return self._numbers.extract_numbers(text)
+
+    def decode(
+        self, token_ids: Any, number_values: Any = None, skip_special_tokens: bool = False, **kwargs
+    ) -> str:
+        """[`DriveCodeProcessor.decode`]: text with each `<number_token>` written back as its number."""
+        return self._numbers.decode(
+            token_ids, number_values, skip_special_tokens=skip_special_tokens, **kwargs
+        )
+
+    def batch_decode(
+        self, sequences: Any, number_values: Any = None, skip_special_tokens: bool = False, **kwargs
+    ) -> list[str]:
+        return self._numbers.batch_decode(
+            sequences, number_values, skip_special_tokens=skip_special_tokens, **kwargs
+        )
+
+    def postprocess_numbers(self, token_ids: Any, number_values: Any, to_canonical: bool = False):
+        return self._numbers.postprocess_numbers(token_ids, number_values, to_canonical)
+
+    # -- inputs -----------------------------------------------------------------------------------------------
+    @staticmethod
+    def _split_llava_text(text: str) -> list[dict]:
+        parts = []
+        for k, piece in enumerate(text.split(LLAVA_IMAGE_PLACEHOLDER)):
+            if k:
+                parts.append({"type": "image"})
+            piece = piece.lstrip("\n") if k else piece  # LLaVA writes "<image>\n"; the template adds its own
+            if piece:
+                parts.append({"type": "text", "text": piece})
+        return parts
+
+    def _to_messages(self, conversation: Sequence[dict], sample: int) -> list[dict]:
+        """Any accepted conversation -> the VLM's message format (typed content parts), roles normalised."""
+        messages = []
+        for turn, message in enumerate(conversation):
+            if "from" in message:
+                role, content = message["from"], message.get("value")
+            else:
+                role, content = message.get("role"), message.get("content")
+            if role not in _ROLE_ALIASES:
+                raise ValueError(
+                    f"DriveCodeVLMProcessor: sample {sample}, turn {turn}: unknown role {role!r}; expected one of "
+                    f"{sorted(_ROLE_ALIASES)}."
+                )
+            if isinstance(content, str):
+                parts = self._split_llava_text(content)
+            elif isinstance(content, (list, tuple)):
+                parts = [dict(part) for part in content]
+                for part in parts:
+                    if part.get("type") not in ("image", "text"):
+                        raise ValueError(
+                            f"DriveCodeVLMProcessor: sample {sample}, turn {turn}: content part type "
+                            f"{part.get('type')!r} is not supported; expected 'image' or 'text'."
+                        )
+            else:
+                raise TypeError(
+                    f"DriveCodeVLMProcessor: sample {sample}, turn {turn}: content must be a string or a list of "
+                    f"parts, got {type(content).__name__}."
+                )
+            role = _ROLE_ALIASES[role]
+            if role == "assistant" and any(p["type"] == "image" for p in parts):
+                raise ValueError(
+                    f"DriveCodeVLMProcessor: sample {sample}, turn {turn}: an assistant turn holds an image."
+                )
+            messages.append({"role": role, "content": parts})
+        return messages
+
+    def _render(self, messages: list[dict], add_generation_prompt: bool) -> str:
+        return self.vlm_processor.apply_chat_template(
+            messages,
+            tokenize=False,
+            add_generation_prompt=add_generation_prompt,
+            chat_template=self.chat_template,
+        )
+
+    def _prepare_conversation(
+        self,
+        conversation: Sequence[dict],
+        explicit: list[float] | None,
+        mode: str,
+        add_generation_prompt: bool,
+        i: int,
+    ) -> tuple[str, list[float], list[int], list[tuple[int, int]], list]:
+        """-> (rendered text, values, pair ids, assistant character spans, inline images)."""
+        prompt_ph, answer_ph = _PLACEHOLDER_RULES[mode]
+        messages = self._to_messages(conversation, i)
+        texts = [p for m in messages for p in m["content"] if p["type"] == "text"]
+        if explicit is not None:
+            explicit = self._numbers._check_values(
+                explicit, sum(p["text"].count(self.number_token) for p in texts), i
+            )
+        values, pairs, used, pair_offset, images = [], [], 0, 0, []
+        for message in messages:
+            to_ph = answer_ph if message["role"] == "assistant" else prompt_ph
+            for part in message["content"]:
+                if part["type"] == "image":
+                    if part.get("image") is not None:
+                        images.append(part.pop("image"))
+                    continue
+                n = part["text"].count(self.number_token)
+                chunk = None if explicit is None else explicit[used : used + n]
+                used += n
+                part["text"], vals, prs = self._numbers._convert_segment(part["text"], to_ph, chunk, i)
+                values += vals
+                pairs += [p + pair_offset if p >= 0 else -1 for p in prs]
+                valid = [p for p in prs if p >= 0]
+                if valid:
+                    pair_offset += max(valid) + 1
+        full = self._render(messages, add_generation_prompt)
+        spans = []
+        for k, message in enumerate(messages):
+            if message["role"] != "assistant":
+                continue
+            upto = self._render(messages[: k + 1], False)
+            prefix = self._render(messages[:k], True) if k else ""
+            if not (upto.startswith(prefix) and full.startswith(upto)):
+                raise ValueError(
+                    f"DriveCodeVLMProcessor: sample {i}, turn {k}: the chat template is not prefix-stable, so the "
+                    f"assistant turn cannot be located for the labels."
+                )
+            spans.append((len(prefix), len(upto)))
+        return full, values, pairs, spans, images
+
+    def _label_row(
+        self, text: str, spans: list[tuple[int, int]], ids: list[int], add_special_tokens: bool
+    ) -> list[int]:
+        """Assistant-only labels for `ids` (the VLM processor's expanded row, no padding).
+
+        `text` is tokenised without the image expansion (offsets give the assistant tokens); its pieces between
+        image tokens appear unchanged, in order, in `ids`, with the expansion between them.
+        """
+        encoded = self.tokenizer(text, add_special_tokens=add_special_tokens, return_offsets_mapping=True)
+        plain, offsets = encoded["input_ids"], encoded["offset_mapping"]
+        is_label = [b > a and any(lo <= a < hi for lo, hi in spans) for a, b in offsets]
+        segments, start = [], 0
+        for j, token in enumerate(plain + [self.image_token_id]):
+            if token == self.image_token_id:
+                if j > start:
+                    segments.append((start, j))
+                start = j + 1
+        labels = [IGNORE_INDEX] * len(ids)
+        position = 0
+        for k, (a, b) in enumerate(segments):
+            piece, width = plain[a:b], b - a
+            if k == len(segments) - 1 and b == len(plain):
+                found = len(ids) - width if ids[len(ids) - width :] == piece else -1
+            else:
+                found = next(
+                    (j for j in range(position, len(ids) - width + 1) if ids[j : j + width] == piece), -1
+                )
+            if found < position:
+                raise ValueError(
+                    "DriveCodeVLMProcessor: cannot align the tokens of the rendered conversation with the VLM "
+                    "processor's output (its image expansion changed the text tokens)."
+                )
+            for offset in range(width):
+                if is_label[a + offset]:
+                    labels[found + offset] = ids[found + offset]
+            position = found + width
+        return labels
+
+    def __call__(
+        self,
+        text: str | list[str] | Sequence[dict] | list[Sequence[dict]] | None = None,
+        images: Any = None,
+        number_values: Sequence[Sequence[float]] | None = None,
+        number_mode: str | None = None,
+        return_labels: bool | None = None,
+        add_generation_prompt: bool = False,
+        padding: bool | str = True,
+        padding_side: str | None = None,
+        add_special_tokens: bool | None = None,
+        return_tensors: str | None = "pt",
+        **kwargs,
+    ) -> BatchFeature:
+        r"""
+        Builds model inputs from prompts or conversations, with images.
+
+        Args:
+            text: a prompt (`str`, the VLM's image token written in it), a conversation, or a list of either.
+            images (*optional*): the images in placeholder order over the batch (a flat list), one list per
+                sample, or `None` when the conversations carry them inline (`{"type": "image", "image": img}`).
+            number_values (`list[list[float]]`, *optional*): explicit values for text that already holds
+                `<number_token>` (one list per sample).
+            number_mode (`str`, *optional*): overrides the processor's arm for this call.
+            return_labels (`bool`, *optional*): assistant-only `labels`; defaults to `True` for conversations
+                without `add_generation_prompt`.
+            add_generation_prompt (`bool`, *optional*, defaults to `False`): append the assistant header.
+            padding (`bool` or `str`, *optional*, defaults to `True`), padding_side (`str`, *optional*): as for
+                tokenizers (use `padding_side="left"` for batched generation).
+            add_special_tokens (`bool`, *optional*): defaults to `True` for prompts and `False` for conversations
+                (the template writes its own).
+            return_tensors (`str`, *optional*, defaults to `"pt"`): only `"pt"` is supported.
+        """
+        if kwargs:
+            raise TypeError(f"DriveCodeVLMProcessor.__call__ got unexpected arguments {sorted(kwargs)}.")
+        if return_tensors != "pt":
+            raise ValueError(
+                f"DriveCodeVLMProcessor: return_tensors={return_tensors!r}; only 'pt' is supported."
+            )
+        mode = number_mode or self.number_mode
+        if mode not in NUMBER_MODES:
+            raise ValueError(
+                f"DriveCodeVLMProcessor: unknown number_mode={mode!r}; expected one of {NUMBER_MODES}."
+            )
+        if text is None:
+            raise ValueError("DriveCodeVLMProcessor: text is required.")
+        if isinstance(text, str) or (len(text) and isinstance(text[0], dict)):
+            batch = [text]
+            if number_values is not None and (
+                not number_values or not isinstance(number_values[0], (list, tuple))
+            ):
+                number_values = [number_values]
+        else:
+            batch = list(text)
+        if number_values is not None and len(number_values) != len(batch):
+            raise ValueError(
+                f"DriveCodeVLMProcessor: {len(batch)} samples but number_values has {len(number_values)} lists."
+            )
+        is_conv = [not isinstance(s, str) for s in batch]
+        if return_labels is None:
+            return_labels = all(is_conv) and not add_generation_prompt
+        elif return_labels and not all(is_conv):
+            raise ValueError(
+                "DriveCodeVLMProcessor: return_labels=True needs conversations (assistant turns)."
+            )
+        if add_special_tokens is None:
+            add_special_tokens = not any(is_conv)
+
+        rendered, values, pairs, spans, inline = [], [], [], [], []
+        prompt_ph = _PLACEHOLDER_RULES[mode][0]
+        for i, sample in enumerate(batch):
+            explicit = None if number_values is None else list(number_values[i])
+            if isinstance(sample, str):
+                if explicit is not None:
+                    explicit = self._numbers._check_values(explicit, sample.count(self.number_token), i)
+                t, v, p = self._numbers._convert_segment(sample, prompt_ph, explicit, i)
+                s, imgs = [], []
+            else:
+                t, v, p, s, imgs = self._prepare_conversation(
+                    sample, explicit, mode, add_generation_prompt, i
+                )
+            rendered.append(t)
+            values.append(v)
+            pairs.append(p)
+            spans.append(s)
+            inline += imgs
+        if inline:
+            if images is not None:
+                raise ValueError(
+                    "DriveCodeVLMProcessor: images were given both inline in the messages and as images=."
+                )
+            images = inline
+        if (
+            images is not None
+            and isinstance(images, (list, tuple))
+            and images
+            and isinstance(images[0], (list, tuple))
+        ):
+            images = [
+                image for frames in images for image in frames
+            ]  # per-sample lists, in placeholder order
+
+        call_kwargs = {"padding": padding, "add_special_tokens": add_special_tokens, "return_tensors": "pt"}
+        if padding_side is not None:
+            call_kwargs["padding_side"] = padding_side
+        encoded = self.vlm_processor(text=rendered, images=images, **call_kwargs)
+        input_ids, attention_mask = encoded["input_ids"], encoded["attention_mask"]
+
+        number_values_out = torch.full(input_ids.shape, math.nan, dtype=torch.float32)
+        pair_ids_out = torch.full(input_ids.shape, -1, dtype=torch.long)
+        labels_out = torch.full(input_ids.shape, IGNORE_INDEX, dtype=torch.long) if return_labels else None
+        for i in range(len(batch)):
+            positions = (input_ids[i] == self.number_token_id).nonzero().flatten()
+            if len(positions) != len(values[i]):
+                raise ValueError(
+                    f"DriveCodeVLMProcessor: sample {i}: {len(positions)} {self.number_token} tokens after the VLM "
+                    f"processor but {len(values[i])} values (does the text contain a literal {self.number_token}?)."
+                )
+            if len(positions):
+                number_values_out[i, positions] = torch.tensor(values[i], dtype=torch.float32)
+                pair_ids_out[i, positions] = torch.tensor(pairs[i] or [-1] * len(values[i]), dtype=torch.long)
+            if labels_out is not None:
+                kept = attention_mask[i].bool()  # the row without its padding (either side)
+                row = self._label_row(rendered[i], spans[i], input_ids[i][kept].tolist(), add_special_tokens)
+                labels_out[i, kept] = torch.tensor(row, dtype=torch.long)
+
+        data = {k: v for k, v in encoded.items() if k != "token_type_ids"}
+        data.update(number_values=number_values_out, number_pair_ids=pair_ids_out)
+        if labels_out is not None:
+            data["labels"] = labels_out
+        return BatchFeature(data=data)
+
+
+def register_vlm_processor() -> None:
+    """Marks `DriveCodeVLMProcessor` for remote code (its folder's `processor_config.json` gets an `auto_map`)."""
+    DriveCodeVLMProcessor.register_for_auto_class("AutoProcessor")
+
+
+__all__ = ["DriveCodeVLMProcessor", "register_vlm_processor", "vlm_processor_settings"]

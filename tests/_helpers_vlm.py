@@ -1,0 +1,104 @@
+"""Tiny random pretrained-VLM stand-ins (built as transformers' own tests build them; nothing is downloaded).
+
+`tiny_llava_next()` gives a `LlavaNextForConditionalGeneration` (CLIP tower, 16 px tiles of 4 px patches, AnyRes
+pinpoints up to 32 px, a 2-layer hidden-32 Llama) and its `LlavaNextProcessor` (the PIL image processor, the
+session's driving tokenizer plus `<image>`, a vicuna-like chat template over typed content parts), saved once per
+session in a folder like a llava-hf checkpoint.
+"""
+
+from __future__ import annotations
+
+import copy
+import functools
+import tempfile
+
+import numpy as np
+import torch
+from _helpers_processor import driving_tokenizer
+
+# A llava-hf style template: typed parts, images first in a user turn, as the LLaVA-NeXT checkpoints ship.
+VLM_CHAT_TEMPLATE = (
+    "{% for message in messages %}"
+    "{% if message['role'] == 'system' %}{{ message['content'][0]['text'] + '\\n' }}{% endif %}"
+    "{% if message['role'] == 'user' %}{{ 'USER: ' }}{% endif %}"
+    "{% if message['role'] == 'assistant' %}{{ 'ASSISTANT: ' }}{% endif %}"
+    "{% for content in message['content'] | selectattr('type', 'equalto', 'image') %}{{ '<image>\\n' }}{% endfor %}"
+    "{% for content in message['content'] | selectattr('type', 'equalto', 'text') %}{{ content['text'] }}{% endfor %}"
+    "{% if message['role'] == 'assistant' %}{{ eos_token }}{% endif %}{{ '\\n' }}"
+    "{% endfor %}{% if add_generation_prompt %}{{ 'ASSISTANT: ' }}{% endif %}"
+)
+PINPOINTS = [[16, 32], [32, 16], [32, 32]]
+
+
+def tiny_llava_next(seed: int = 0, hidden: int = 32, layers: int = 2):
+    """`(vlm, processor)`: a random tiny LLaVA-NeXT and its processor (fresh tokenizer copy each call)."""
+    from transformers import LlavaNextConfig, LlavaNextForConditionalGeneration, LlavaNextProcessor
+    from transformers.models.llava_next.image_processing_pil_llava_next import LlavaNextImageProcessorPil
+
+    tokenizer = copy.deepcopy(driving_tokenizer())
+    tokenizer.add_special_tokens({"extra_special_tokens": ["<image>"]}, replace_extra_special_tokens=False)
+    config = LlavaNextConfig(
+        text_config={
+            "model_type": "llama",
+            "vocab_size": len(tokenizer),
+            "hidden_size": hidden,
+            "intermediate_size": 2 * hidden,
+            "num_hidden_layers": layers,
+            "num_attention_heads": 4,
+            "num_key_value_heads": 2,
+            "max_position_embeddings": 512,
+            "pad_token_id": tokenizer.pad_token_id,
+        },
+        vision_config={
+            "model_type": "clip_vision_model",
+            "image_size": 16,
+            "patch_size": 4,
+            "hidden_size": 32,
+            "intermediate_size": 64,
+            "num_hidden_layers": 2,
+            "num_attention_heads": 4,
+            "projection_dim": 32,
+        },
+        image_token_id=tokenizer.convert_tokens_to_ids("<image>"),
+        image_grid_pinpoints=PINPOINTS,
+        vision_feature_layer=-2,
+        vision_feature_select_strategy="default",
+    )
+    torch.manual_seed(seed)
+    vlm = LlavaNextForConditionalGeneration(config).eval()
+    image_processor = LlavaNextImageProcessorPil(
+        size={"shortest_edge": 16}, crop_size={"height": 16, "width": 16}, image_grid_pinpoints=PINPOINTS
+    )
+    processor = LlavaNextProcessor(
+        image_processor=image_processor,
+        tokenizer=tokenizer,
+        patch_size=4,
+        vision_feature_select_strategy="default",
+        num_additional_image_tokens=1,  # CLIP's CLS token, dropped by the "default" strategy
+        chat_template=VLM_CHAT_TEMPLATE,
+    )
+    return vlm, processor
+
+
+@functools.cache
+def tiny_llava_next_folder() -> str:
+    """A folder holding `tiny_llava_next()` saved like a llava-hf checkpoint (once per session)."""
+    folder = tempfile.mkdtemp(prefix="tiny_llava_next_")
+    vlm, processor = tiny_llava_next()
+    vlm.save_pretrained(folder)
+    processor.save_pretrained(folder)
+    return folder
+
+
+def random_image(height: int = 20, width: int = 30, seed: int = 0) -> np.ndarray:
+    return np.random.RandomState(seed).randint(0, 256, (height, width, 3), dtype=np.uint8)
+
+
+def driving_conversation(speed: str = "12.5", answer: str = "13.1", with_image: bool = True) -> list[dict]:
+    """A VLM-format driving conversation: image + numbers in the prompt, numbers in the answer."""
+    user = [{"type": "image"}] if with_image else []
+    user.append({"type": "text", "text": f"The ego car drives at {speed} m/s. Predict the speed in 2 s."})
+    return [
+        {"role": "user", "content": user},
+        {"role": "assistant", "content": [{"type": "text", "text": f"The speed will be {answer} m/s."}]},
+    ]

@@ -1,0 +1,290 @@
+"""DriveCode on a pretrained LLaVA-NeXT (`wrap_pretrained_vlm`): the VLM's own image path and weights kept, numbers
+added. Tiny random LLaVA-NeXT (see `_helpers_vlm.py`); nothing is downloaded."""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+
+import pytest
+import torch
+from _helpers_subprocess import run_without_drivecode
+from _helpers_vlm import driving_conversation, random_image, tiny_llava_next, tiny_llava_next_folder
+from transformers import LlamaConfig, LlamaForCausalLM, LogitsProcessor, LogitsProcessorList, pipeline
+
+from drivecode_hf import (
+    DriveCodeVLMConfig,
+    DriveCodeVLMForConditionalGeneration,
+    DriveCodeVLMProcessor,
+    save_drivecode_folder,
+    wrap_pretrained_vlm,
+)
+
+
+@pytest.fixture(scope="module")
+def wrapped():
+    vlm, processor = tiny_llava_next()
+    stock = copy.deepcopy(vlm)
+    model, drivecode_processor = wrap_pretrained_vlm(vlm, processor)
+    return stock, processor, model.eval(), drivecode_processor
+
+
+def _images():
+    return [random_image(20, 30, 0), random_image(32, 16, 1)]
+
+
+def _prompts():
+    first = driving_conversation("12.5")[:1]
+    second = driving_conversation()[:1]
+    second[0]["content"][1]["text"] = "Speed 3 m/s, gap 20.5 m, lead at 7 m/s. Answer:"
+    return [first, second]
+
+
+# -- wrapping ---------------------------------------------------------------------------------------------------
+
+
+def test_wrap_keeps_every_vlm_weight_bit_identical(wrapped):
+    stock, _, model, processor = wrapped
+    before, after = stock.state_dict(), model.language_model.state_dict()
+    assert set(before) == set(after)
+    old_vocab = stock.get_input_embeddings().num_embeddings
+    # (The test tokenizer already holds `<number_token>`; a llava-hf one gets it as a new last row.)
+    assert (
+        processor.number_token_id
+        == model.config.number_token_id
+        < model.get_input_embeddings().num_embeddings
+    )
+    for name, tensor in before.items():
+        if after[name].shape != tensor.shape:  # the embedding and LM-head rows of <number_token> are new
+            assert name in {"model.language_model.embed_tokens.weight", "lm_head.weight"}, name
+            assert after[name].shape[0] == old_vocab + 1
+            assert torch.equal(after[name][:old_vocab], tensor), name
+        else:
+            assert torch.equal(after[name], tensor), name
+    assert any(n.startswith("model.vision_tower.") for n in before) and "model.image_newline" in before
+    assert isinstance(model.config, DriveCodeVLMConfig) and model.config.vlm_config.model_type == "llava_next"
+    assert model.config.text_config is model.config.vlm_config.get_text_config()
+
+
+def test_wrap_from_folder_loads_the_processor_too():
+    model, processor = wrap_pretrained_vlm(tiny_llava_next_folder(), number_mode="xval")
+    assert isinstance(model, DriveCodeVLMForConditionalGeneration) and model.config.number_mode == "xval"
+    assert processor.vlm_processor_class == "LlavaNextProcessor" and processor.number_mode == "xval"
+    assert processor.chat_template is not None
+
+
+def test_unsupported_families_are_clear_errors():
+    llama = LlamaForCausalLM(
+        LlamaConfig(
+            vocab_size=64, hidden_size=16, intermediate_size=32, num_hidden_layers=1, num_attention_heads=2
+        )
+    )
+    _, processor = tiny_llava_next()
+    with pytest.raises(ValueError, match=r"model_type='llama'.*wrap_pretrained_lm"):
+        wrap_pretrained_vlm(llama, processor)
+    with pytest.raises(ValueError, match=r"'qwen2_vl' is not supported \(multimodal RoPE"):
+        DriveCodeVLMConfig(vlm_config={"model_type": "qwen2_vl"})
+    with pytest.raises(ValueError, match="vlm_config is required"):
+        DriveCodeVLMConfig()
+    with pytest.raises(ValueError, match="pass `processor`"):
+        wrap_pretrained_vlm(llama)
+
+
+# -- processor --------------------------------------------------------------------------------------------------
+
+
+def test_processor_vlm_format_and_llava_format_agree_and_label_the_answer_only(wrapped):
+    _, stock_processor, _, processor = wrapped
+    vlm_format = driving_conversation()
+    llava_format = [
+        {"from": "human", "value": "<image>\nThe ego car drives at 12.5 m/s. Predict the speed in 2 s."},
+        {"from": "gpt", "value": "The speed will be 13.1 m/s."},
+    ]
+    a = processor(text=[vlm_format], images=[random_image()])
+    b = processor(text=[llava_format], images=[random_image()])
+    for key in ("input_ids", "attention_mask", "labels", "number_pair_ids", "pixel_values", "image_sizes"):
+        assert torch.equal(a[key], b[key]), key
+    assert torch.equal(a["number_values"].isnan(), b["number_values"].isnan())
+    values = a["number_values"][0]
+    assert values[~values.isnan()].tolist() == pytest.approx([12.5, 2.0, 13.1])
+    assert (a["input_ids"][0][~values.isnan()] == processor.number_token_id).all()
+    labels = a["labels"][0]
+    answer = processor.tokenizer.decode(labels[labels != -100])
+    assert answer.startswith("The speed will be <number_token> m/s.") and "USER" not in answer
+    # The image inputs are the VLM processor's own, and its image tokens are where it puts them.
+    rendered = stock_processor.apply_chat_template(vlm_format, tokenize=False)
+    stock = stock_processor(
+        text=[rendered], images=[random_image()], return_tensors="pt", add_special_tokens=False
+    )
+    assert torch.equal(a["pixel_values"], stock["pixel_values"])
+    image_id = processor.image_token_id
+    # (the stock row is longer: its numbers are digits)
+    assert torch.equal(
+        (a["input_ids"][0] == image_id).nonzero(), (stock["input_ids"][0] == image_id).nonzero()
+    )
+
+
+def test_processor_left_pads_numbers_with_their_tokens(wrapped):
+    *_, processor = wrapped
+    batch = processor(text=_prompts(), images=_images(), add_generation_prompt=True, padding_side="left")
+    assert "labels" not in batch
+    assert (batch["attention_mask"][:, -1] == 1).all() and (batch["attention_mask"][:, 0] == 0).any()
+    is_number = batch["input_ids"] == processor.number_token_id
+    assert torch.equal(is_number, ~batch["number_values"].isnan())
+    assert batch["number_values"][1][is_number[1]].tolist() == pytest.approx([3.0, 20.5, 7.0])
+
+
+def test_processor_errors_name_the_problem(wrapped):
+    *_, processor = wrapped
+    with pytest.raises(ValueError, match="unknown role 'robot'"):
+        processor(text=[[{"role": "robot", "content": "hi"}]])
+    with pytest.raises(ValueError, match="content part type 'video'"):
+        processor(text=[[{"role": "user", "content": [{"type": "video"}]}]])
+    with pytest.raises(ValueError, match="only 'pt'"):
+        processor(text="speed 3 m/s", return_tensors="np")
+    with pytest.raises(TypeError, match="truncation"):
+        processor(text="speed 3 m/s", truncation=True)
+
+
+# -- model ------------------------------------------------------------------------------------------------------
+
+
+def test_text_and_image_path_equals_the_stock_vlm_without_numbers(wrapped):
+    stock, stock_processor, model, _ = wrapped
+    rendered = stock_processor.apply_chat_template(
+        [{"role": "user", "content": [{"type": "image"}, {"type": "text", "text": "Describe the road."}]}],
+        tokenize=False,
+        add_generation_prompt=True,
+    )
+    inputs = stock_processor(
+        text=[rendered], images=[random_image()], return_tensors="pt", add_special_tokens=False
+    )
+    with torch.no_grad():
+        expected = stock(**inputs).logits
+        got = model(**inputs).logits
+    torch.testing.assert_close(got[..., : expected.shape[-1]], expected, rtol=0, atol=1e-6)
+
+
+def test_forward_with_image_and_numbers_gives_a_finite_joint_loss_and_gradients(wrapped):
+    *_, model, processor = wrapped
+    batch = processor(text=[driving_conversation(), driving_conversation("4", "5.5")], images=_images())
+    model.train()
+    try:
+        out = model(**batch)
+        assert torch.isfinite(out.loss) and out.number_loss > 0 and out.lm_loss > 0
+        out.loss.backward()
+        vlm = model.language_model
+        for module in (
+            model.number_projector,
+            model.number_head,
+            vlm.model.vision_tower,
+            vlm.model.multi_modal_projector,
+        ):
+            assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in module.parameters())
+        assert vlm.model.image_newline.grad is not None
+    finally:
+        model.zero_grad(set_to_none=True)
+        model.eval()
+
+
+class ForceNumberAt(LogitsProcessor):
+    """Forces `<number_token>` at the given decode steps, so that the head's value is fed back."""
+
+    def __init__(self, steps, prompt_length: int, number_token_id: int):
+        self.steps, self.prompt_length, self.number_token_id = set(steps), prompt_length, number_token_id
+
+    def __call__(self, input_ids, scores):
+        if input_ids.shape[1] - self.prompt_length in self.steps:
+            scores = torch.full_like(scores, -math.inf)
+            scores[:, self.number_token_id] = 0.0
+        return scores
+
+
+def _generate(model, processor, prompts, images, **kwargs):
+    batch = processor(text=prompts, images=images, add_generation_prompt=True, padding_side="left")
+    force = ForceNumberAt((1, 3), batch["input_ids"].shape[1], processor.number_token_id)
+    out = model.generate(
+        **batch,
+        max_new_tokens=5,
+        do_sample=False,
+        return_dict_in_generate=True,
+        logits_processor=LogitsProcessorList([force]),
+        pad_token_id=processor.tokenizer.pad_token_id,
+        **kwargs,
+    )
+    length = batch["input_ids"].shape[1]
+    return out.sequences[:, length:], out.number_values[:, length:]
+
+
+def test_generate_with_images_returns_the_numbers_and_batches_equal_one_by_one(wrapped):
+    *_, model, processor = wrapped
+    ids, values = _generate(model, processor, _prompts(), _images())
+    is_number = ids == processor.number_token_id
+    assert is_number[:, [1, 3]].all() and torch.isfinite(values[is_number]).all()
+    assert values[~is_number].isnan().all()
+    for row, (prompt, image) in enumerate(zip(_prompts(), _images())):
+        one_ids, one_values = _generate(model, processor, [prompt], [image])
+        assert torch.equal(one_ids[0], ids[row])
+        torch.testing.assert_close(one_values[0], values[row], rtol=1e-5, atol=1e-5, equal_nan=True)
+    no_cache_ids, no_cache_values = _generate(model, processor, _prompts(), _images(), use_cache=False)
+    assert torch.equal(no_cache_ids, ids)
+    torch.testing.assert_close(no_cache_values, values, rtol=1e-5, atol=1e-5, equal_nan=True)
+
+
+def test_pipeline_takes_images(wrapped):
+    *_, model, processor = wrapped
+    pipe = pipeline("drivecode", model=model, processor=processor)
+    out = pipe({"text": _prompts()[0], "images": [random_image()]}, max_new_tokens=4, do_sample=False)
+    assert isinstance(out["generated_text"], str) and isinstance(out["numbers"], list)
+
+
+# -- saving -----------------------------------------------------------------------------------------------------
+
+
+def test_save_fresh_process_remote_code_load_gives_equal_logits(wrapped, tmp_path):
+    *_, model, processor = wrapped
+    save_drivecode_folder(model, processor, tmp_path)
+    config = json.loads((tmp_path / "config.json").read_text())
+    assert config["model_type"] == "drivecode_vlm" and config["vlm_config"]["model_type"] == "llava_next"
+    assert config["auto_map"]["AutoModelForImageTextToText"].startswith("modeling_vlm_drivecode.")
+    batch = processor(text=[driving_conversation()], images=[random_image()])
+    torch.save(dict(batch), tmp_path / "probe.pt")
+    with torch.no_grad():
+        expected = model(**batch)
+    code = f"""
+        import torch, transformers
+        folder = {str(tmp_path)!r}
+        probe = torch.load(folder + "/probe.pt")  # our own tensors, written by the test
+        model = transformers.AutoModelForImageTextToText.from_pretrained(folder, trust_remote_code=True).eval()
+        assert type(model).__module__.startswith("transformers_modules"), type(model).__module__
+        processor = transformers.AutoProcessor.from_pretrained(folder, trust_remote_code=True)
+        print("loaded", type(model).__name__, type(processor).__name__)
+        text_only = processor(text=["The ego car drives at 12.5 m/s."])
+        print("numbers", text_only["number_values"][~text_only["number_values"].isnan()].tolist())
+        with torch.no_grad():
+            out = model(**probe)
+        torch.save({{"logits": out.logits, "number_predictions": out.number_predictions, "loss": out.loss}},
+                   folder + "/out.pt")
+    """
+    proc = run_without_drivecode(code)
+    assert "loaded DriveCodeVLMForConditionalGeneration DriveCodeVLMProcessor" in proc.stdout
+    assert "numbers [12.5]" in proc.stdout
+    got = torch.load(tmp_path / "out.pt")
+    assert torch.equal(got["logits"], expected.logits)
+    assert torch.equal(got["number_predictions"], expected.number_predictions)
+    assert torch.equal(got["loss"], expected.loss)
+
+
+def test_in_package_reload_rebuilds_the_same_model_and_processor(wrapped, tmp_path):
+    *_, model, processor = wrapped
+    model.save_pretrained(tmp_path)
+    processor.save_pretrained(tmp_path)
+    again = DriveCodeVLMForConditionalGeneration.from_pretrained(tmp_path).eval()
+    processor_again = DriveCodeVLMProcessor.from_pretrained(tmp_path)
+    batch = processor_again(text=[driving_conversation()], images=[random_image()])
+    reference = processor(text=[driving_conversation()], images=[random_image()])
+    for key in reference:
+        assert torch.equal(batch[key].nan_to_num(-7), reference[key].nan_to_num(-7)), key
+    with torch.no_grad():
+        assert torch.equal(again(**batch).logits, model(**batch).logits)
