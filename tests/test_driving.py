@@ -251,3 +251,168 @@ def test_resolve_checkpoints_model_folder_and_demo_layout(tmp_path):
     assert resolve_checkpoints(demo) == {"drivecode": dc, "text": demo / "work" / "arms" / "text"}
     with pytest.raises(FileNotFoundError, match="neither a model folder"):
         resolve_checkpoints(tmp_path / "nothing")
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Lock-step batched episodes and the early stop
+
+
+def _state_answer(prompt: str) -> str:
+    # An answer that depends on the exact prompt (so a mixed-up episode would drive differently).
+    import zlib
+
+    h = zlib.crc32(prompt.encode())
+    speed, lateral = 22.0 + (h % 600) / 100.0, ((h >> 10) % 41 - 20) / 40.0
+    wps = [(11.0 * k, lateral * k) for k in range(1, 7)]
+    return format_answer({"speed": speed, "steer": 0.1, "accel": 0.0, "waypoints": wps,
+                          "action": "The car keeps its lane.", "justification": "The road ahead is clear."})  # fmt: skip
+
+
+def _comparable(episodes):
+    # Everything but the wall-clock latency and the batch sizes it was measured over.
+    return [
+        {k: v for k, v in e.to_dict().items() if k not in ("latencies_ms", "batch_sizes")} for e in episodes
+    ]
+
+
+def test_lock_step_episodes_equal_sequential_ones_for_answer_policy():
+    from drivecode_hf.driving.closed_loop import run_comparison
+
+    settings = EpisodeSettings(n_steps=8, route_speed=20.0)
+    kw = dict(
+        scenarios=("highway", "merge"),
+        n_episodes=2,
+        seed=7,
+        settings=settings,
+        n_bootstrap=20,
+        progress=False,
+    )
+    policies = lambda: [AnswerPolicy(_state_answer, name="a"), ConstantSpeedPolicy()]  # noqa: E731
+    seq_results, seq = run_comparison(policies(), batch_episodes=False, **kw)
+    bat_results, bat = run_comparison(policies(), batch_episodes=True, **kw)
+    assert _comparable(bat) == _comparable(seq)
+    assert [(e.policy, e.scenario, e.seed) for e in bat][:4] == [
+        ("a", "highway", 7), ("a", "highway", 8), ("constant", "highway", 7), ("constant", "highway", 8)
+    ]  # fmt: skip
+    answered = [e for e in bat if e.policy == "a"]
+    # All 4 episodes (2 scenarios x 2 seeds) start in one batch; those that end (off-road here) drop out.
+    assert [e.batch_sizes[0] for e in answered] == [4, 4, 4, 4]
+    assert len({e.steps for e in answered}) > 1 and min(min(e.batch_sizes) for e in answered) < 4
+    assert all(set(e.batch_sizes) == {1} for e in seq if e.policy == "a")
+    for key in ("driving_score", "route_completion", "collision", "mean_speed", "jerk"):
+        assert bat_results["policies"]["a"][key] == seq_results["policies"]["a"][key]
+    assert bat_results["settings"]["batch_episodes"] and not seq_results["settings"]["batch_episodes"]
+    s = bat_results["policies"]["a"]
+    assert s["latency_ms_per_answer_median"] <= s["latency_ms_median"]
+
+
+def test_lock_step_keeps_one_controller_state_per_episode():
+    # The PID integral of one episode must not leak into another run in the same batch.
+    from drivecode_hf.driving.closed_loop import run_episodes_lock_step
+
+    settings = EpisodeSettings(n_steps=3, route_speed=40.0)
+    policy = AnswerPolicy(_state_answer, name="a")
+    together = run_episodes_lock_step(policy, [("highway", 1), ("merge", 2), ("highway", 3)], settings)
+    alone = [run_episode(AnswerPolicy(_state_answer, name="a"), s, k, settings) for s, k in
+             [("highway", 1), ("merge", 2), ("highway", 3)]]  # fmt: skip
+    assert _comparable(together) == _comparable(alone)
+    with pytest.raises(TypeError, match="act_batch"):
+        run_episodes_lock_step(ExpertPolicy(), [("highway", 1)], settings)
+
+
+def test_lock_step_episodes_equal_sequential_ones_for_a_tiny_model(tiny_checkpoint):
+    from drivecode_hf.driving.closed_loop import run_comparison
+    from drivecode_hf.driving.policies import load_model_policy
+
+    settings = EpisodeSettings(n_steps=3)
+    kw = dict(
+        scenarios=("highway", "dense"),
+        n_episodes=2,
+        seed=3,
+        settings=settings,
+        n_bootstrap=20,
+        progress=False,
+    )
+    runs = {}
+    for batched in (False, True):
+        policy = load_model_policy(tiny_checkpoint, "tiny", max_new_tokens=12)
+        _, episodes = run_comparison([policy], batch_episodes=batched, **kw)
+        runs[batched] = (episodes, sorted(policy.decode_steps))
+    (seq, seq_steps), (bat, bat_steps) = runs[False], runs[True]
+    assert _comparable(bat) == _comparable(seq) and bat_steps == seq_steps
+    assert all(e.example_answers for e in bat)  # the generated texts themselves are compared above
+    assert bat[0].batch_sizes[0] == 4 and seq[0].batch_sizes[0] == 1
+
+
+def test_control_fields_complete_never_changes_what_the_controller_reads():
+    from drivecode_hf.driving.policies import control_fields_complete
+    from drivecode_hf.evaluation.answers import parse_answer
+
+    full = _state_answer("any prompt")
+    reference = parse_answer(full)
+    cuts = [k for k in range(len(full) + 1) if control_fields_complete(full[:k])]
+    assert cuts and cuts[0] < full.index("Justification")  # stops before the sentences ...
+    first = full[: cuts[0]]
+    assert first.rstrip().endswith("Action:")  # ... right where the waypoints field closes
+    for k in cuts:
+        got = parse_answer(full[:k])
+        assert (got.speed, got.steer, got.waypoints) == (
+            reference.speed,
+            reference.steer,
+            reference.waypoints,
+        )
+    # A field still being written, or missing, never stops the answer.
+    assert not control_fields_complete(full[: full.index("Action")])
+    no_steer = full.replace("Steering: 0.10 degrees. ", "")
+    assert not any(control_fields_complete(no_steer[:k]) for k in range(len(no_steer) + 1))
+    assert not control_fields_complete("Speed: 2")
+    assert control_fields_complete("Speed: 20.5 m/s. Steering: 0 deg. Waypoints: (1, 2). Justification:")
+
+
+def test_early_stop_criterion_on_tokens_keeps_speed_steer_and_waypoints(tiny_checkpoint):
+    import torch
+
+    from drivecode_hf.driving.policies import ControlFieldsComplete
+    from drivecode_hf.evaluation.answers import parse_answer
+    from drivecode_hf.models.drivecode.processing_drivecode import DriveCodeProcessor
+
+    processor = DriveCodeProcessor.from_pretrained(tiny_checkpoint)
+    human = {"from": "human", "value": "Speed: 24.00 m/s. What should the ego do?"}
+    answer = _state_answer("x")
+    prompt = processor(text=[[human]], add_generation_prompt=True, return_tensors="pt")
+    full = processor(text=[[human, {"from": "gpt", "value": answer}]], return_tensors="pt")
+    n = prompt["input_ids"].shape[1]
+    assert torch.equal(full["input_ids"][0, :n], prompt["input_ids"][0])
+    ids, values = full["input_ids"], full["number_values"]
+    criterion = ControlFieldsComplete(processor, n, batch_size=1)
+    stop = next(k for k in range(1, ids.shape[1] - n + 1) if bool(criterion(ids[:, : n + k], None)[0]))
+    assert criterion.stopped_at == [stop] and stop < ids.shape[1] - n
+    whole = parse_answer(processor.decode(ids[0, n:], number_values=values[0, n:], skip_special_tokens=True))
+    cut = processor.decode(
+        ids[0, n : n + stop], number_values=values[0, n : n + stop], skip_special_tokens=True
+    )
+    got = parse_answer(cut)
+    assert whole.ok and whole.waypoints and "Justification" not in cut
+    assert (got.speed, got.steer, got.waypoints) == (whole.speed, whole.steer, whole.waypoints)
+    assert DrivingController().usable(got) == (True, None)
+
+
+def test_drive_arms_helper_and_episode_plot(tiny_checkpoint, tmp_path):
+    from drivecode_hf.driving.closed_loop import drive_arms, plot_episodes
+
+    settings = EpisodeSettings(n_steps=2)
+    results, episodes = drive_arms({"tiny": tiny_checkpoint}, ("highway", "dense"), 1, seed=4, settings=settings,
+                                   progress=False, max_new_tokens=6, n_bootstrap=20)  # fmt: skip
+    assert list(results["policies"]) == ["tiny", "expert", "constant"]
+    assert 1 <= results["policies"]["tiny"]["mean_decode_steps"] <= 6
+    assert results["checkpoints"] == {"tiny": str(tiny_checkpoint)} and results["settings"]["stop_early"]
+    assert {(e.policy, e.scenario) for e in episodes} == {
+        (p, s) for p in results["policies"] for s in ("highway", "dense")
+    }
+    png = plot_episodes(tmp_path / "ep.png", episodes, policies=["constant", "tiny"])
+    assert png is not None and png.stat().st_size > 0
+    assert plot_episodes(tmp_path / "none.png", episodes, policies=["nobody"]) is None
+    with pytest.raises(ValueError, match="clash"):
+        drive_arms({"expert": tiny_checkpoint}, ("highway",), 1, settings=settings, progress=False)
+    with pytest.raises(ValueError, match="unknown anchor"):
+        drive_arms({}, ("highway",), 1, settings=settings, anchors=["oracle"], progress=False)

@@ -78,6 +78,16 @@ def add_drive_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser
     p.add_argument("--route-speed", type=float, default=15.0, help="route length = this x episode time (m/s)")
     p.add_argument("--steer-source", default="waypoints", choices=["waypoints", "steer", "blend"])
     p.add_argument("--max-new-tokens", type=int, default=200)
+    p.add_argument(
+        "--full-answers",
+        action="store_true",
+        help="generate every answer to its end (default: stop once speed, steering and waypoints are complete)",
+    )
+    p.add_argument(
+        "--sequential",
+        action="store_true",
+        help="drive one episode after the other (default: a model arm's episodes in lock step, batched)",
+    )
     p.add_argument("--threads", type=int, default=1, help="torch threads")
     p.add_argument("--bootstrap", type=int, default=1000, help="bootstrap resamples for the CIs")
     p.add_argument("--no-plots", action="store_true")
@@ -90,9 +100,8 @@ def run_drive(args: argparse.Namespace) -> int:
     """The `drive` command: build the policies, run every episode, write and print the results."""
     import torch
 
-    from .closed_loop import IN_DISTRIBUTION, EpisodeSettings, results_markdown, run_comparison, write_results
+    from .closed_loop import IN_DISTRIBUTION, EpisodeSettings, drive_arms, results_markdown, write_results
     from .controller import ControllerConfig
-    from .policies import ConstantSpeedPolicy, ExpertPlanPolicy, ExpertPolicy, load_model_policy
 
     torch.set_num_threads(args.threads)
     arms: dict[str, Path] = {}
@@ -113,40 +122,29 @@ def run_drive(args: argparse.Namespace) -> int:
         )
         return 2
     controller = ControllerConfig(steer_source=args.steer_source)
-    policies = []
-    for name in wanted:
-        if name == "expert":
-            policies.append(ExpertPolicy())
-        elif name == "expert-plan":
-            policies.append(ExpertPlanPolicy(controller))
-        elif name == "constant":
-            policies.append(ConstantSpeedPolicy(controller))
-        else:
-            print(f"loading arm {name!r} from {arms[name]}", flush=True)
-            policies.append(
-                load_model_policy(arms[name], name, controller, max_new_tokens=args.max_new_tokens)
-            )
+    chosen = {name: arms[name] for name in wanted if name in arms}
+    for name, folder in chosen.items():
+        print(f"arm {name!r}: {folder}", flush=True)
     settings = EpisodeSettings(n_steps=args.steps, route_speed=args.route_speed)
     print(
-        f"driving {', '.join(p.name for p in policies)} on {', '.join(args.scenarios)}: {args.episodes} episodes "
+        f"driving {', '.join(wanted)} on {', '.join(args.scenarios)}: {args.episodes} episodes "
         f"x <= {args.steps} steps each (seeds {args.seed}..{args.seed + args.episodes - 1})",
         flush=True,
     )
-    results, episodes = run_comparison(
-        policies,
+    results, episodes = drive_arms(
+        chosen,
         args.scenarios,
         args.episodes,
         seed=args.seed,
         settings=settings,
+        anchors=[name for name in wanted if name in BASELINES],
         in_distribution=tuple(args.in_distribution or IN_DISTRIBUTION),
+        controller=controller,
+        max_new_tokens=args.max_new_tokens,
+        stop_early=not args.full_answers,
+        batch_episodes=not args.sequential,
         n_bootstrap=args.bootstrap,
     )
-    for policy in policies:
-        steps = getattr(policy, "decode_steps", None)
-        if steps:  # generated tokens per answer: the load-independent part of the latency
-            results["policies"][policy.name]["mean_decode_steps"] = sum(steps) / len(steps)
-    results["controller"] = controller.to_dict()
-    results["checkpoints"] = {name: str(path) for name, path in arms.items()}
     results["arguments"] = {k: v for k, v in vars(args).items() if k != "func"}
     files = write_results(args.output, results, episodes, plots=not args.no_plots)
     print(results_markdown(results))

@@ -26,7 +26,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -38,6 +38,7 @@ from ..evaluation.metrics import bootstrap_ci
 from .policies import Policy
 
 __all__ = [
+    "ANCHORS",
     "COMFORT_LIMITS",
     "INFRACTION_PENALTIES",
     "IN_DISTRIBUTION",
@@ -45,8 +46,10 @@ __all__ = [
     "EpisodeResult",
     "EpisodeSettings",
     "comfort_metrics",
+    "drive_arms",
     "episodes_from_results",
     "install_commanded_ego",
+    "make_anchor",
     "make_episode_env",
     "plot_episodes",
     "plot_latency",
@@ -54,6 +57,7 @@ __all__ = [
     "route_length",
     "run_comparison",
     "run_episode",
+    "run_episodes_lock_step",
     "summarize",
     "write_results",
 ]
@@ -141,6 +145,7 @@ class EpisodeResult:
     trajectory: list[list[float]] = field(default_factory=list)
     fallback_reasons: list[str] = field(default_factory=list)
     example_answers: list[str] = field(default_factory=list)
+    batch_sizes: list[int] = field(default_factory=list)
 
     @property
     def fallback_rate(self) -> float:
@@ -243,6 +248,122 @@ def _off_road(vehicle: Any) -> bool:
 # --------------------------------------------------------------------------------------------------------------
 
 
+class _Episode:
+    """The state of one running episode: its env, tracker and everything measured so far.
+
+    `run_episode` (one episode) and `_run_lock_step` (several episodes of one policy side by side) share it, so
+    both measure the same thing: the policy decides, `apply` steps the env and checks the end conditions.
+    """
+
+    def __init__(
+        self, policy: Policy, scenario: str, seed: int, settings: EpisodeSettings, keep_answers: int
+    ) -> None:
+        from ..data.highway import DrivingStateTracker
+
+        self.policy, self.scenario, self.seed = policy, scenario, seed
+        self.settings, self.keep_answers = settings, keep_answers
+        self.env = make_episode_env(scenario, seed, rule_based=policy.rule_based)
+        try:
+            u = self.env.unwrapped
+            self.dt = 1.0 / u.config["policy_frequency"]
+            self.ego = ego = u.vehicle
+            self.tracker = DrivingStateTracker()
+            self.tracker.reset(self.env)
+            self.start_x = float(ego.position[0])
+            self.length = route_length(u, settings)
+        except BaseException:
+            self.env.close()
+            raise
+        self.speeds, self.headings = [float(ego.speed)], [float(ego.heading)]
+        self.trajectory = [[round(float(ego.position[0]), 2), round(float(ego.position[1]), 2)]]
+        self.latencies: list[float] = []
+        self.batch_sizes: list[int] = []
+        self.reasons: list[str] = []
+        self.answers: list[str] = []
+        self.collisions = self.off_road = self.fallbacks = 0
+        self.slow_steps, self.stalled = 0, False
+        self.end_reason = "timeout"
+        self.steps = 0
+        self.done = False
+
+    def apply(self, decision: Any) -> bool:
+        """Hold `decision`'s command for one policy step, record it, and return whether the episode ended."""
+        ego = self.ego
+        if decision.command is not None:
+            ego.action = decision.command.to_highway_action()
+            if decision.command.fallback:
+                self.fallbacks += 1
+                if len(self.reasons) < 5:
+                    self.reasons.append(decision.command.reason or "")
+        if decision.latency_ms is not None:
+            self.latencies.append(decision.latency_ms)
+            self.batch_sizes.append(int(getattr(decision, "batch_size", 1)))
+        if decision.text is not None and len(self.answers) < self.keep_answers:
+            self.answers.append(decision.text)
+        self.env.step(None)
+        self.tracker.update(self.env)
+        self.steps += 1
+        self.speeds.append(float(ego.speed))
+        self.headings.append(float(ego.heading))
+        self.trajectory.append([round(float(ego.position[0]), 2), round(float(ego.position[1]), 2)])
+        if ego.crashed:
+            self.collisions += 1
+            self.end_reason = "collision"
+        elif _off_road(ego):
+            self.off_road += 1
+            self.end_reason = "off_road"
+        elif float(ego.position[0]) - self.start_x >= self.length:
+            self.end_reason = "route_completed"
+        else:
+            self.slow_steps = self.slow_steps + 1 if abs(float(ego.speed)) < STALL_SPEED else 0
+            if self.slow_steps * self.dt >= STALL_SECONDS:
+                self.stalled, self.end_reason = True, "stalled"
+        self.done = self.end_reason != "timeout" or self.steps >= self.settings.n_steps
+        return self.done
+
+    def result(self) -> EpisodeResult:
+        ego = self.ego
+        progress = float(ego.position[0]) - self.start_x
+        completion = float(min(1.0, max(0.0, progress / self.length)))
+        if self.end_reason == "route_completed":
+            completion = 1.0
+        p = INFRACTION_PENALTIES
+        penalty = (
+            p["collision"] ** self.collisions
+            * p["off_road"] ** self.off_road
+            * p["fallback"] ** self.fallbacks
+        )
+        jerk, comfort = comfort_metrics(self.speeds, self.headings, self.dt)
+        speeds = self.speeds
+        return EpisodeResult(
+            policy=self.policy.name,
+            scenario=self.scenario,
+            seed=self.seed,
+            steps=self.steps,
+            end_reason=self.end_reason,
+            route_length=self.length,
+            progress=progress,
+            route_completion=completion,
+            collisions=self.collisions,
+            off_road=self.off_road,
+            fallbacks=self.fallbacks,
+            stalled=self.stalled,
+            infraction_penalty=float(penalty),
+            driving_score=float(completion * penalty),
+            success=bool(
+                completion >= 1.0 and self.collisions == 0 and self.off_road == 0 and self.fallbacks == 0
+            ),
+            mean_speed=float(np.mean(speeds[1:])) if len(speeds) > 1 else float(speeds[0]),
+            jerk=jerk,
+            comfort=comfort,
+            latencies_ms=[round(v, 3) for v in self.latencies],
+            trajectory=self.trajectory,
+            fallback_reasons=self.reasons,
+            example_answers=self.answers,
+            batch_sizes=self.batch_sizes,
+        )
+
+
 def run_episode(
     policy: Policy,
     scenario: str,
@@ -259,94 +380,74 @@ def run_episode(
         settings (`EpisodeSettings`, *optional*): episode length and route.
         keep_answers (`int`, *optional*, defaults to 2): generated answers kept as examples.
     """
-    from ..data.highway import DrivingStateTracker
-
-    settings = settings or EpisodeSettings()
-    env = make_episode_env(scenario, seed, rule_based=policy.rule_based)
+    episode = _Episode(policy, scenario, seed, settings or EpisodeSettings(), keep_answers)
     try:
-        u = env.unwrapped
-        dt = 1.0 / u.config["policy_frequency"]
-        ego = u.vehicle
-        tracker = DrivingStateTracker()
-        tracker.reset(env)
-        policy.reset(env)
-        start_x = float(ego.position[0])
-        length = route_length(u, settings)
-        speeds, headings = [float(ego.speed)], [float(ego.heading)]
-        trajectory = [[round(float(ego.position[0]), 2), round(float(ego.position[1]), 2)]]
-        latencies: list[float] = []
-        reasons: list[str] = []
-        answers: list[str] = []
-        collisions = off_road = fallbacks = 0
-        slow_steps, stalled = 0, False
-        end_reason = "timeout"
-        steps = 0
-        for _ in range(settings.n_steps):
-            decision = policy.act(env, tracker)
-            if decision.command is not None:
-                ego.action = decision.command.to_highway_action()
-                if decision.command.fallback:
-                    fallbacks += 1
-                    if len(reasons) < 5:
-                        reasons.append(decision.command.reason or "")
-            if decision.latency_ms is not None:
-                latencies.append(decision.latency_ms)
-            if decision.text is not None and len(answers) < keep_answers:
-                answers.append(decision.text)
-            env.step(None)
-            tracker.update(env)
-            steps += 1
-            speeds.append(float(ego.speed))
-            headings.append(float(ego.heading))
-            trajectory.append([round(float(ego.position[0]), 2), round(float(ego.position[1]), 2)])
-            if ego.crashed:
-                collisions += 1
-                end_reason = "collision"
-                break
-            if _off_road(ego):
-                off_road += 1
-                end_reason = "off_road"
-                break
-            if float(ego.position[0]) - start_x >= length:
-                end_reason = "route_completed"
-                break
-            slow_steps = slow_steps + 1 if abs(float(ego.speed)) < STALL_SPEED else 0
-            if slow_steps * dt >= STALL_SECONDS:
-                stalled, end_reason = True, "stalled"
-                break
+        policy.reset(episode.env)
+        while not episode.apply(policy.act(episode.env, episode.tracker)):
+            pass
     finally:
-        env.close()
-    progress = float(ego.position[0]) - start_x
-    completion = float(min(1.0, max(0.0, progress / length)))
-    if end_reason == "route_completed":
-        completion = 1.0
-    p = INFRACTION_PENALTIES
-    penalty = p["collision"] ** collisions * p["off_road"] ** off_road * p["fallback"] ** fallbacks
-    jerk, comfort = comfort_metrics(speeds, headings, dt)
-    return EpisodeResult(
-        policy=policy.name,
-        scenario=scenario,
-        seed=seed,
-        steps=steps,
-        end_reason=end_reason,
-        route_length=length,
-        progress=progress,
-        route_completion=completion,
-        collisions=collisions,
-        off_road=off_road,
-        fallbacks=fallbacks,
-        stalled=stalled,
-        infraction_penalty=float(penalty),
-        driving_score=float(completion * penalty),
-        success=bool(completion >= 1.0 and collisions == 0 and off_road == 0 and fallbacks == 0),
-        mean_speed=float(np.mean(speeds[1:])) if len(speeds) > 1 else float(speeds[0]),
-        jerk=jerk,
-        comfort=comfort,
-        latencies_ms=[round(v, 3) for v in latencies],
-        trajectory=trajectory,
-        fallback_reasons=reasons,
-        example_answers=answers,
-    )
+        episode.env.close()
+    return episode.result()
+
+
+def run_episodes_lock_step(
+    policy: Policy,
+    jobs: Sequence[tuple[str, int]],
+    settings: EpisodeSettings | None = None,
+    keep_answers: int = 2,
+    on_done: Any = None,
+) -> list[EpisodeResult]:
+    """Drive several episodes of one policy side by side, one env each: one `act_batch` call per policy step.
+
+    At every step the live episodes' prompts go to `policy.act_batch(envs, trackers)` together (a model policy
+    answers them in one batched `generate`); an episode that ends drops out of the batch. Each episode is the
+    same as `run_episode(policy, scenario, seed, settings)` would drive it (the policy keeps one controller state
+    per env), so the results only differ in latency.
+
+    Args:
+        policy (`Policy`): a policy with `act_batch` and `reset_batch` (`AnswerPolicy`, `ModelPolicy`).
+        jobs (`Sequence[tuple[str, int]]`): `(scenario, seed)` of every episode.
+        settings (`EpisodeSettings`, *optional*): episode length and route.
+        keep_answers (`int`, *optional*, defaults to 2): generated answers kept per episode.
+        on_done (`Callable[[EpisodeResult], None]`, *optional*): called as each episode ends (progress).
+
+    Returns:
+        The `EpisodeResult`s in the order of `jobs`.
+    """
+    if not (hasattr(policy, "act_batch") and hasattr(policy, "reset_batch")):
+        raise TypeError(
+            f"run_episodes_lock_step: policy {policy.name!r} ({type(policy).__name__}) has no act_batch/reset_batch"
+        )
+    settings = settings or EpisodeSettings()
+    episodes: list[_Episode] = []
+    results: dict[int, EpisodeResult] = {}
+    try:
+        for scenario, seed in jobs:
+            episodes.append(_Episode(policy, scenario, seed, settings, keep_answers))
+        policy.reset_batch([ep.env for ep in episodes])
+        live = list(range(len(episodes)))
+        while live:
+            decisions = policy.act_batch([episodes[i].env for i in live], [episodes[i].tracker for i in live])
+            if len(decisions) != len(live):
+                raise RuntimeError(
+                    f"run_episodes_lock_step: {policy.name!r}.act_batch returned {len(decisions)} steps for "
+                    f"{len(live)} episodes"
+                )
+            still = []
+            for i, decision in zip(live, decisions):
+                if episodes[i].apply(decision):
+                    episodes[i].env.close()
+                    results[i] = episodes[i].result()
+                    if on_done is not None:
+                        on_done(results[i])
+                else:
+                    still.append(i)
+            live = still
+    finally:
+        for ep in episodes:
+            if not ep.done:
+                ep.env.close()
+    return [results[i] for i in range(len(episodes))]
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -386,6 +487,12 @@ def summarize(episodes: Sequence[EpisodeResult], n_bootstrap: int = 1000, seed: 
     out["latency_ms_median"] = float(np.median(lat)) if lat.size else None
     out["latency_ms_p90"] = float(np.percentile(lat, 90)) if lat.size else None
     out["latency_ms_mean"] = float(lat.mean()) if lat.size else None
+    # A batched step's wall time served `batch_size` answers: the compute per answer is the share.
+    per_answer = np.asarray(
+        [v / b for e in episodes for v, b in zip(e.latencies_ms, e.batch_sizes or [1] * len(e.latencies_ms))],
+        dtype=float,
+    )
+    out["latency_ms_per_answer_median"] = float(np.median(per_answer)) if per_answer.size else None
     out["end_reasons"] = {
         r: sum(1 for e in episodes if e.end_reason == r) for r in sorted({e.end_reason for e in episodes})
     }
@@ -401,8 +508,15 @@ def run_comparison(
     in_distribution: Sequence[str] = IN_DISTRIBUTION,
     n_bootstrap: int = 1000,
     progress: bool = True,
+    batch_episodes: bool = True,
 ) -> tuple[dict, list[EpisodeResult]]:
     """Every policy on every scenario, episode `e` with env seed `seed + e` (identical for all policies).
+
+    With `batch_episodes` (the default), a policy that has `act_batch` (every model arm) drives all its episodes
+    of all scenarios side by side (`run_episodes_lock_step`: one batched `generate` per policy step); the
+    others run one episode after the other. The episodes and every metric are those of the sequential run
+    (`batch_episodes=False`); only latency differs: a batched step's `latency_ms` is the wall time of the
+    whole batch, and `latency_ms_per_answer_median` divides it by the batch size.
 
     Returns:
         `(results, episodes)`: `results["policies"][name]` is the summary over all episodes, with
@@ -417,20 +531,31 @@ def run_comparison(
     names = [p.name for p in policies]
     if len(set(names)) != len(names):
         raise ValueError(f"run_comparison: policy names must be unique, got {names}")
-    episodes: list[EpisodeResult] = []
     total = len(policies) * len(scenarios) * n_episodes
     bar = tqdm(total=total, desc="closed-loop episodes", unit="ep", disable=not progress)
+
+    def done(result: EpisodeResult) -> None:
+        bar.update(1)
+        bar.set_postfix_str(
+            f"{result.policy}/{result.scenario}: DS {result.driving_score:.2f} ({result.end_reason})"
+        )
+
     start = time.perf_counter()
-    for scenario in scenarios:
-        for policy in policies:
-            for e in range(n_episodes):
-                episodes.append(run_episode(policy, scenario, seed + e, settings))
-                bar.update(1)
-                last = episodes[-1]
-                bar.set_postfix_str(
-                    f"{policy.name}/{scenario}: DS {last.driving_score:.2f} ({last.end_reason})"
-                )
+    by_key: dict[tuple[str, str, int], EpisodeResult] = {}
+    jobs = [(scenario, seed + e) for scenario in scenarios for e in range(n_episodes)]
+    for policy in policies:
+        if batch_episodes and hasattr(policy, "act_batch") and hasattr(policy, "reset_batch"):
+            mine = run_episodes_lock_step(policy, jobs, settings, on_done=done)
+        else:
+            mine = []
+            for scenario, episode_seed in jobs:
+                mine.append(run_episode(policy, scenario, episode_seed, settings))
+                done(mine[-1])
+        for (scenario, episode_seed), result in zip(jobs, mine):
+            by_key[(scenario, policy.name, episode_seed)] = result
     bar.close()
+    # Same order as always: scenario, then policy, then episode.
+    episodes = [by_key[(s, p.name, seed + e)] for s in scenarios for p in policies for e in range(n_episodes)]
     results: dict[str, Any] = {"policies": {}}
     for name in names:
         mine = [e for e in episodes if e.policy == name]
@@ -453,8 +578,101 @@ def run_comparison(
         "infraction_penalties": INFRACTION_PENALTIES,
         "comfort_limits": COMFORT_LIMITS,
         "n_bootstrap": n_bootstrap,
+        "batch_episodes": bool(batch_episodes),
         "seconds": time.perf_counter() - start,
     }
+    return results, episodes
+
+
+ANCHORS = ("expert", "expert-plan", "constant")
+"""The reference policies `drive_arms` can add next to the model arms (see `make_anchor`)."""
+
+
+def make_anchor(name: str, controller: Any = None) -> Policy:
+    """The anchor policy `name` (one of `ANCHORS`) with the model arms' controller settings."""
+    from .policies import ConstantSpeedPolicy, ExpertPlanPolicy, ExpertPolicy
+
+    if name == "expert":
+        return ExpertPolicy()
+    if name == "expert-plan":
+        return ExpertPlanPolicy(controller)
+    if name == "constant":
+        return ConstantSpeedPolicy(controller)
+    raise ValueError(f"make_anchor: unknown anchor {name!r}; expected one of {list(ANCHORS)}")
+
+
+def drive_arms(
+    arm_dirs: Mapping[str, str | Path],
+    scenarios: Sequence[str] = IN_DISTRIBUTION + OUT_OF_DISTRIBUTION,
+    n_episodes: int = 3,
+    seed: int = 10_000,
+    settings: EpisodeSettings | None = None,
+    anchors: bool | Sequence[str] = True,
+    progress: bool = True,
+    *,
+    in_distribution: Sequence[str] = IN_DISTRIBUTION,
+    controller: Any = None,
+    max_new_tokens: int = 200,
+    stop_early: bool = True,
+    batch_episodes: bool = True,
+    n_bootstrap: int = 1000,
+) -> tuple[dict, list[EpisodeResult]]:
+    """Drive saved model arms and the anchors on the same episodes: the closed loop in one call.
+
+    Loads every folder of `arm_dirs` with `load_model_policy` (each arm's episodes in lock step, answers stopped
+    once the controller's fields are complete), adds the anchors and runs `run_comparison`.
+
+    Args:
+        arm_dirs (`Mapping[str, Path]`): arm name -> folder with a saved model and processor.
+        scenarios (`Sequence[str]`, *optional*): defaults to in-distribution + out-of-distribution.
+        n_episodes (`int`, *optional*, defaults to 3): episodes per scenario and policy (seeds `seed + e`).
+        seed (`int`, *optional*, defaults to 10000): env seed of episode 0.
+        settings (`EpisodeSettings`, *optional*): episode length and route.
+        anchors (`bool` or `Sequence[str]`, *optional*, defaults to `True`): `True` adds `expert` and `constant`
+            (the cheap anchors), `False` none, or a list of names from `ANCHORS` (e.g. with `"expert-plan"`).
+        progress (`bool`, *optional*, defaults to `True`): a progress bar over episodes.
+        in_distribution (`Sequence[str]`, *optional*): scenarios counted as in distribution.
+        controller (`ControllerConfig`, *optional*): controller of the arms and the controlled anchors.
+        max_new_tokens (`int`, *optional*, defaults to 200): generation budget per answer.
+        stop_early (`bool`, *optional*, defaults to `True`): see `ModelPolicy`.
+        batch_episodes (`bool`, *optional*, defaults to `True`): see `run_comparison`.
+        n_bootstrap (`int`, *optional*, defaults to 1000): bootstrap resamples of the CIs.
+
+    Returns:
+        `(results, episodes)` as `run_comparison`, with `results["policies"][arm]["mean_decode_steps"]`
+        (generated tokens per answer), `results["controller"]` and `results["checkpoints"]`.
+    """
+    from .controller import ControllerConfig
+    from .policies import load_model_policy
+
+    controller = controller or ControllerConfig()
+    names = ("expert", "constant") if anchors is True else () if anchors is False else tuple(anchors)
+    clash = sorted(set(names) & set(arm_dirs))
+    if clash:
+        raise ValueError(f"drive_arms: arm names {clash} clash with the anchors {list(names)}")
+    policies: list[Policy] = [
+        load_model_policy(folder, name, controller, max_new_tokens=max_new_tokens, stop_early=stop_early)
+        for name, folder in arm_dirs.items()
+    ]
+    policies += [make_anchor(name, controller) for name in names]
+    results, episodes = run_comparison(
+        policies,
+        scenarios,
+        n_episodes,
+        seed=seed,
+        settings=settings,
+        in_distribution=in_distribution,
+        n_bootstrap=n_bootstrap,
+        progress=progress,
+        batch_episodes=batch_episodes,
+    )
+    for policy in policies:
+        steps = getattr(policy, "decode_steps", None)
+        if steps:  # generated tokens per answer: the load-independent part of the latency
+            results["policies"][policy.name]["mean_decode_steps"] = sum(steps) / len(steps)
+    results["settings"].update(max_new_tokens=max_new_tokens, stop_early=bool(stop_early))
+    results["controller"] = controller.to_dict()
+    results["checkpoints"] = {name: str(folder) for name, folder in arm_dirs.items()}
     return results, episodes
 
 
@@ -525,13 +743,25 @@ def _lane_polylines(u: Any) -> list[np.ndarray]:
 
 
 def plot_episodes(
-    path: str | Path, episodes: Sequence[EpisodeResult], seed: int | None = None
+    path: str | Path,
+    episodes: Sequence[EpisodeResult],
+    seed: int | None = None,
+    policies: Sequence[str] | None = None,
 ) -> Path | None:
     """The ego trajectory of every policy over the road, one panel per scenario (episode `seed`).
 
     World y points to the driver's right, so the y axis is inverted (lane 1, the leftmost, is at the top).
-    Returns `None` when matplotlib is missing.
+    Returns `None` when matplotlib is missing or nothing is left to draw.
+
+    Args:
+        path (`str` or `Path`): the PNG to write.
+        episodes (`Sequence[EpisodeResult]`): e.g. `run_comparison`'s or `drive_arms`' episodes.
+        seed (`int`, *optional*): the episode drawn (default: the first episode's seed).
+        policies (`Sequence[str]`, *optional*): only these policies, in this order (default: all).
     """
+    if policies is not None:
+        rank = {name: k for k, name in enumerate(policies)}
+        episodes = sorted((e for e in episodes if e.policy in rank), key=lambda e: rank[e.policy])
     try:
         import matplotlib
 

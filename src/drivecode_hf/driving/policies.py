@@ -5,7 +5,14 @@
   (`add_generation_prompt=True`, left padding), greedy number-aware generation, decoding with the generated
   numbers written back, `parse_answer`, then `DrivingController` (speed PID + pure pursuit). A failed parse, a
   non-finite number or a generation error gives the controller's safe fallback (counted by the runner).
+  With `stop_early=True` (the default) generation stops once the fields the controller reads (speed,
+  steering, waypoints) are closed (`ControlFieldsComplete`): the action and justification sentences are never
+  generated, and speed / steering / waypoints parse to exactly what the full answer gives.
 * `AnswerPolicy`: the same path with the answer text supplied by a callable (tests, replaying answers).
+
+`AnswerPolicy` / `ModelPolicy` also have `act_batch(envs, trackers)`: one step of several episodes at once (one
+left-padded `generate` for all their prompts), each episode with its own controller state; the runner uses it
+to drive a policy's episodes in lock step (`closed_loop.run_comparison(batch_episodes=True)`).
 * `ExpertPolicy`: the IDM/MOBIL ego that wrote the training data (upper anchor); the env drives it.
 * `ExpertPlanPolicy`: the expert's own 3 s plan (rolled out on a copy of the scene) through the same
   controller: what a perfect model would achieve with this controller (diagnostic).
@@ -19,23 +26,28 @@ through `Command.to_highway_action()`. Owns no metric and no episode loop (`clos
 from __future__ import annotations
 
 import math
+import re
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+from transformers import StoppingCriteria
 
 from ..evaluation.answers import ParsedAnswer, parse_answer
 from .controller import Command, ControllerConfig, DrivingController, lane_keeping_point
 
 __all__ = [
     "AnswerPolicy",
+    "ControlFieldsComplete",
     "ConstantSpeedPolicy",
     "ExpertPlanPolicy",
     "ExpertPolicy",
     "ModelPolicy",
     "Policy",
     "PolicyStep",
+    "control_fields_complete",
     "load_model_policy",
 ]
 
@@ -46,15 +58,19 @@ class PolicyStep:
 
     Args:
         command (`Command`, *optional*): the continuous command (`None` for the rule-based expert).
-        latency_ms (`float`, *optional*): prompt -> parsed answer time (model policies only).
+        latency_ms (`float`, *optional*): prompt -> parsed answer time (model policies only). In a batched step
+            this is the wall time of the whole batch: how long this episode waited for its answer.
         text (`str`, *optional*): the generated answer.
         parsed (`ParsedAnswer`, *optional*): what `parse_answer` read.
+        batch_size (`int`, *optional*, defaults to 1): how many episodes' answers that wall time produced
+            (`latency_ms / batch_size` is the compute per answer).
     """
 
     command: Command | None = None
     latency_ms: float | None = None
     text: str | None = None
     parsed: ParsedAnswer | None = None
+    batch_size: int = 1
 
     @property
     def fallback(self) -> bool:
@@ -163,6 +179,63 @@ class ExpertPlanPolicy(Policy):
         return PolicyStep(command=c.command(self.plan(env), float(ego.speed), point))
 
 
+_CONTROL_END_RE = re.compile(r"waypoints\s*:.*?(?:action\s*:|justification\s*:)", re.IGNORECASE | re.DOTALL)
+_NUMBER = r"[-+]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][-+]?\d+)?"
+_CLOSED_SCALARS = (
+    re.compile(rf"speed\s*:\s*{_NUMBER}(?=[^\d.eE+-])", re.IGNORECASE),
+    re.compile(rf"steering(?:\s+angle)?\s*:\s*{_NUMBER}(?=[^\d.eE+-])", re.IGNORECASE),
+)
+
+
+def control_fields_complete(text: str) -> bool:
+    """Whether `text` already holds everything `DrivingController` reads, so that no continuation can change it.
+
+    True once the waypoints field is closed by the next field's keyword (`Action:` or `Justification:`, where
+    `parse_answer` ends the waypoints) and a speed and a steering number, each followed by a character that
+    cannot extend it, appear before that keyword. `parse_answer` reads every field from its first occurrence, so
+    speed, steering and waypoints of any continuation of `text` parse exactly as they do from `text`. An answer
+    that skips one of these fields is never stopped early: it runs to its end as before.
+    """
+    match = _CONTROL_END_RE.search(text)
+    if match is None:
+        return False
+    head = text[: match.end()]
+    return all(regex.search(head) is not None for regex in _CLOSED_SCALARS)
+
+
+class ControlFieldsComplete(StoppingCriteria):
+    """A `transformers` stopping criterion: a row is done once `control_fields_complete` holds for its answer.
+
+    Each step, the generated part of every still-running row is decoded with each `<number_token>` written as
+    `0` (the values are not needed to see where a field ends) and checked. `stopped_at[row]` is the number of
+    generated tokens when the row was stopped (`None`: not stopped by this criterion).
+
+    Args:
+        processor (`DriveCodeProcessor`): the arm's processor (decodes the placeholder text).
+        prompt_length (`int`): length of the (padded) prompt in `input_ids`.
+        batch_size (`int`): rows in the batch.
+    """
+
+    def __init__(self, processor: Any, prompt_length: int, batch_size: int) -> None:
+        self.processor = processor
+        self.prompt_length = int(prompt_length)
+        self.stopped_at: list[int | None] = [None] * int(batch_size)
+
+    def __call__(self, input_ids: Any, scores: Any = None, **kwargs: Any) -> Any:
+        import torch
+
+        generated = input_ids[:, self.prompt_length :]
+        done = []
+        for row in range(generated.shape[0]):
+            if self.stopped_at[row] is None:
+                text = self.processor.decode(generated[row], skip_special_tokens=True)
+                text = text.replace(self.processor.number_token, "0")
+                if control_fields_complete(text):
+                    self.stopped_at[row] = int(generated.shape[1])
+            done.append(self.stopped_at[row] is not None)
+        return torch.tensor(done, dtype=torch.bool, device=input_ids.device)
+
+
 class AnswerPolicy(Policy):
     """Prompt -> answer text (from `answer_fn`) -> `parse_answer` -> controller, with the safe fallback.
 
@@ -171,6 +244,9 @@ class AnswerPolicy(Policy):
             `RuntimeError`: that step falls back).
         name (`str`, *optional*, defaults to `"answers"`): the policy's name in the results.
         controller (`ControllerConfig`, *optional*): gains and limits.
+
+    Every episode (env) has its own `DrivingController` (PID state), created by `reset` / `reset_batch`, so
+    episodes can be driven in lock step with `act_batch`.
     """
 
     def __init__(
@@ -182,31 +258,73 @@ class AnswerPolicy(Policy):
         self.answer_fn = answer_fn
         self.name = name
         self.controller = DrivingController(controller)
+        self._controllers: dict[int, DrivingController] = {}
 
     def reset(self, env: Any) -> None:
+        self.reset_batch([env])
+
+    def reset_batch(self, envs: Sequence[Any]) -> None:
+        """Fresh controller state for each of `envs` (the episodes about to be driven together)."""
         self.controller.reset()
+        self._controllers = {id(env): DrivingController(self.controller.config) for env in envs}
+
+    def _controller_for(self, env: Any) -> DrivingController:
+        if id(env) not in self._controllers:
+            self._controllers[id(env)] = DrivingController(self.controller.config)
+        return self._controllers[id(env)]
 
     def generate_text(self, prompt: str) -> str:
         return self.answer_fn(prompt)
 
+    def generate_texts(self, prompts: Sequence[str]) -> list[str | BaseException]:
+        """One answer per prompt, or the `ValueError` / `RuntimeError` that prompt's generation raised."""
+        out: list[str | BaseException] = []
+        for prompt in prompts:
+            try:
+                out.append(self.generate_text(prompt))
+            except (ValueError, RuntimeError) as err:  # a broken generation must not end the run
+                out.append(err)
+        return out
+
     def act(self, env: Any, tracker: Any) -> PolicyStep:
-        ego = env.unwrapped.vehicle
-        speed = float(ego.speed)
-        lane_point = lane_keeping_point(ego, self.controller.lookahead(speed))
+        return self.act_batch([env], [tracker])[0]
+
+    def act_batch(self, envs: Sequence[Any], trackers: Sequence[Any]) -> list[PolicyStep]:
+        """One policy step of several episodes: all prompts answered together, each episode's own controller.
+
+        Every step's `latency_ms` is the wall time of the whole batch (prompts -> parsed answers) and its
+        `batch_size` the number of episodes it served.
+        """
+        if len(envs) != len(trackers):
+            raise ValueError(
+                f"{type(self).__name__}.act_batch: {len(envs)} envs but {len(trackers)} trackers"
+            )
+        if not envs:
+            return []
         start = time.perf_counter()
-        try:
-            text = self.generate_text(tracker.prompt())
-        except (ValueError, RuntimeError) as err:  # a broken generation must not end the run
-            latency = 1000.0 * (time.perf_counter() - start)
-            reason = f"generation failed: {type(err).__name__}: {err}"[:300]
-            command = self.controller.fallback(speed, lane_point, reason)
-            return PolicyStep(command=command, latency_ms=latency, text=None, parsed=None)
-        parsed = parse_answer(text)
+        results = self.generate_texts([tracker.prompt() for tracker in trackers])
+        parsed = [None if isinstance(r, BaseException) else parse_answer(r) for r in results]
         latency = 1000.0 * (time.perf_counter() - start)
-        command = self.controller.command(parsed, speed, lane_point)
-        if command.fallback and parsed.error:
-            command.reason = f"{command.reason} ({parsed.error})"[:300]
-        return PolicyStep(command=command, latency_ms=latency, text=text, parsed=parsed)
+        steps = []
+        for env, result, answer in zip(envs, results, parsed):
+            controller = self._controller_for(env)
+            ego = env.unwrapped.vehicle
+            speed = float(ego.speed)
+            lane_point = lane_keeping_point(ego, controller.lookahead(speed))
+            if isinstance(result, BaseException):
+                reason = f"generation failed: {type(result).__name__}: {result}"[:300]
+                command = controller.fallback(speed, lane_point, reason)
+                steps.append(PolicyStep(command=command, latency_ms=latency, batch_size=len(envs)))
+                continue
+            command = controller.command(answer, speed, lane_point)
+            if command.fallback and answer.error:
+                command.reason = f"{command.reason} ({answer.error})"[:300]
+            steps.append(
+                PolicyStep(
+                    command=command, latency_ms=latency, text=result, parsed=answer, batch_size=len(envs)
+                )
+            )
+        return steps
 
 
 class ModelPolicy(AnswerPolicy):
@@ -218,6 +336,9 @@ class ModelPolicy(AnswerPolicy):
         name (`str`, *optional*): defaults to the model's `number_mode`.
         controller (`ControllerConfig`, *optional*): gains and limits.
         max_new_tokens (`int`, *optional*, defaults to 200): generation budget per step.
+        stop_early (`bool`, *optional*, defaults to `True`): stop each answer once speed, steering and waypoints
+            are complete (`ControlFieldsComplete`); the controller's numbers are unchanged, the action and
+            justification sentences are not generated. `False` generates the full answer.
     """
 
     def __init__(
@@ -227,25 +348,55 @@ class ModelPolicy(AnswerPolicy):
         name: str | None = None,
         controller: ControllerConfig | None = None,
         max_new_tokens: int = 200,
+        stop_early: bool = True,
     ) -> None:
         super().__init__(self.generate_text, name or str(model.config.number_mode), controller)
         self.model = model.eval()
         self.processor = processor
         self.max_new_tokens = max_new_tokens
+        self.stop_early = stop_early
         self.decode_steps: list[int] = []
 
     def generate_text(self, prompt: str) -> str:
+        result = self._generate([prompt])[0]
+        if isinstance(result, BaseException):
+            raise result
+        return result
+
+    def generate_texts(self, prompts: Sequence[str]) -> list[str | BaseException]:
+        """All prompts in one left-padded greedy `generate` (the path of `generate_answers`).
+
+        If the batch raises `ValueError` / `RuntimeError`, every prompt is retried alone, so only the prompts
+        that fail by themselves fall back (as in a sequential run).
+        """
+        try:
+            return self._generate(prompts)
+        except (ValueError, RuntimeError):
+            if len(prompts) == 1:
+                raise
+        out: list[str | BaseException] = []
+        for prompt in prompts:
+            try:
+                out.append(self.generate_text(prompt))
+            except (ValueError, RuntimeError) as err:
+                out.append(err)
+        return out
+
+    def _generate(self, prompts: Sequence[str]) -> list[str]:
         import torch
+        from transformers import StoppingCriteriaList
 
         processor, model = self.processor, self.model
         eos = processor.tokenizer.eos_token_id
         inputs = processor(
-            text=[[{"from": "human", "value": prompt}]],
+            text=[[{"from": "human", "value": prompt}] for prompt in prompts],
             add_generation_prompt=True,
             padding=True,
             padding_side="left",
             return_tensors="pt",
         )
+        prompt_len = inputs["input_ids"].shape[1]
+        stop = ControlFieldsComplete(processor, prompt_len, len(prompts)) if self.stop_early else None
         with torch.inference_mode():
             out = model.generate(
                 input_ids=inputs["input_ids"],
@@ -254,16 +405,22 @@ class ModelPolicy(AnswerPolicy):
                 max_new_tokens=self.max_new_tokens,
                 do_sample=False,
                 return_dict_in_generate=True,
+                stopping_criteria=StoppingCriteriaList([stop]) if stop is not None else None,
             )
-        prompt_len = inputs["input_ids"].shape[1]
-        ids = out.sequences[0, prompt_len:]
         values = getattr(out, "number_values", None)
-        finished = (ids == eos).nonzero()
-        length = int(finished[0]) + 1 if len(finished) else int(ids.shape[0])
-        self.decode_steps.append(length)
-        values = values[0, prompt_len : prompt_len + length] if values is not None else None
-        text = processor.decode(ids[:length], number_values=values, skip_special_tokens=True).strip()
-        return text
+        texts = []
+        for row in range(len(prompts)):
+            ids = out.sequences[row, prompt_len:]
+            finished = (ids == eos).nonzero()
+            length = int(finished[0]) + 1 if len(finished) else int(ids.shape[0])
+            if stop is not None and stop.stopped_at[row] is not None:
+                length = min(length, stop.stopped_at[row])
+            self.decode_steps.append(length)
+            row_values = values[row, prompt_len : prompt_len + length] if values is not None else None
+            texts.append(
+                processor.decode(ids[:length], number_values=row_values, skip_special_tokens=True).strip()
+            )
+        return texts
 
 
 def load_model_policy(
@@ -271,6 +428,7 @@ def load_model_policy(
     name: str | None = None,
     controller: ControllerConfig | None = None,
     max_new_tokens: int = 200,
+    stop_early: bool = True,
 ) -> ModelPolicy:
     """A `ModelPolicy` from a folder holding a saved model and processor (`save_pretrained` of both)."""
     from ..models.drivecode.modeling_drivecode import DriveCodeForCausalLM
@@ -281,4 +439,11 @@ def load_model_policy(
         raise FileNotFoundError(f"load_model_policy: {path} holds no config.json (not a saved model folder)")
     model = DriveCodeForCausalLM.from_pretrained(path)
     processor = DriveCodeProcessor.from_pretrained(path)
-    return ModelPolicy(model, processor, name=name, controller=controller, max_new_tokens=max_new_tokens)
+    return ModelPolicy(
+        model,
+        processor,
+        name=name,
+        controller=controller,
+        max_new_tokens=max_new_tokens,
+        stop_early=stop_early,
+    )
