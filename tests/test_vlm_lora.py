@@ -1,0 +1,104 @@
+"""LoRA through PEFT (`drivecode_hf.lora`) on a wrapped LLaVA-NeXT and on a text-only DriveCode model: what is
+trained, a short CPU fine-tune whose loss goes down, adapters saved with the processor, reload and merge."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from _helpers_model import number_batch, tiny_model
+from _helpers_vlm import driving_conversation, random_image, tiny_llava_next
+
+from drivecode_hf import DriveCodeVLMForConditionalGeneration, DriveCodeVLMProcessor, wrap_pretrained_vlm
+from drivecode_hf.lora import apply_lora, load_lora, lora_config, save_lora
+
+pytest.importorskip("peft")  # the `lora` extra (part of `test`)
+
+
+def _batch(processor):
+    return processor(
+        text=[driving_conversation(), driving_conversation("4", "5.5")],
+        images=[random_image(20, 30, 0), random_image(32, 16, 1)],
+    )
+
+
+def _fine_tune(model, batch, steps: int = 12, lr: float = 1e-2) -> list[float]:
+    optimizer = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=lr)
+    model.train()
+    losses = []
+    for _ in range(steps):
+        loss = model(**batch).loss
+        loss.backward()
+        optimizer.step()
+        optimizer.zero_grad()
+        losses.append(loss.item())
+    model.eval()
+    return losses
+
+
+def test_lora_on_llava_next_trains_adapters_number_path_and_new_tokens_only(capsys):
+    model, processor = wrap_pretrained_vlm(*tiny_llava_next())
+    peft_model = apply_lora(model, r=4)
+    assert "trainable params" in capsys.readouterr().out
+    trainable = [name for name, p in peft_model.named_parameters() if p.requires_grad]
+    assert trainable and all(
+        "lora_" in n or "modules_to_save" in n or "trainable_tokens_delta" in n for n in trainable
+    )
+    assert not any("vision_tower" in n or "multi_modal_projector" in n for n in trainable)
+    assert any("number_projector.modules_to_save" in n for n in trainable)
+    assert any("number_head.modules_to_save" in n for n in trainable)
+    assert any("embed_tokens.token_adapter" in n for n in trainable)
+    assert any("lm_head.token_adapter" in n for n in trainable)  # the tiny Llama's head is untied
+
+
+def test_lora_fine_tune_save_reload_merge_equal(tmp_path):
+    torch.manual_seed(0)
+    model, processor = wrap_pretrained_vlm(*tiny_llava_next())
+    model.save_pretrained(tmp_path / "base")
+    peft_model = apply_lora(model, r=4, verbose=False)
+    batch = _batch(processor)
+    losses = _fine_tune(peft_model, batch)
+    assert losses[-1] < 0.9 * losses[0], losses
+    with torch.no_grad():
+        expected = peft_model(**batch)
+    save_lora(peft_model, processor, tmp_path / "adapter")
+    assert (tmp_path / "adapter" / "adapter_model.safetensors").is_file()
+    processor_again = DriveCodeVLMProcessor.from_pretrained(tmp_path / "adapter")
+    assert torch.equal(
+        processor_again(**_text_and_images())["input_ids"], processor(**_text_and_images())["input_ids"]
+    )
+
+    base = DriveCodeVLMForConditionalGeneration.from_pretrained(tmp_path / "base")
+    reloaded = load_lora(base, tmp_path / "adapter").eval()
+    with torch.no_grad():
+        got = reloaded(**batch)
+    assert torch.equal(got.logits, expected.logits)
+    assert torch.equal(got.number_predictions, expected.number_predictions)
+    merged = reloaded.merge_and_unload()
+    assert type(merged) is DriveCodeVLMForConditionalGeneration
+    with torch.no_grad():
+        merged_out = merged(**batch)
+    torch.testing.assert_close(merged_out.logits, expected.logits, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(
+        merged_out.number_predictions, expected.number_predictions, rtol=1e-5, atol=1e-5
+    )
+
+
+def _text_and_images():
+    return {"text": [driving_conversation()], "images": [random_image()]}
+
+
+@pytest.mark.parametrize("base", ["llama", "gpt2"])
+def test_lora_on_a_text_only_drivecode_model(base):
+    model = tiny_model(base)
+    config = lora_config(model, r=2)
+    assert config.modules_to_save == ["number_projector", "number_head"]
+    # GPT-2's head is tied: its token rows stay frozen (PEFT cannot see the tie through the wrapper).
+    assert (config.trainable_token_indices is None) == (base == "gpt2")
+    peft_model = apply_lora(model, r=2, verbose=False)
+    ids, values = number_batch()
+    losses = _fine_tune(peft_model, {"input_ids": ids, "number_values": values, "labels": ids}, steps=8)
+    assert losses[-1] < losses[0]
+    with torch.no_grad():
+        expected = peft_model(input_ids=ids, number_values=values).logits
+        merged = peft_model.merge_and_unload()(input_ids=ids, number_values=values).logits
+    torch.testing.assert_close(merged, expected, rtol=1e-5, atol=1e-5)
