@@ -27,7 +27,7 @@ def test_schema_and_answers(tiny):
     validate_rows(samples)
     assert len(samples) == 40
     s = samples[0]
-    assert set(s) == {"id", "scenario", "episode", "step", "split", "conversations", "targets"}
+    assert set(s) == {"id", "scenario", "episode", "step", "split", "origin", "conversations", "targets"}
     assert [t["from"] for t in s["conversations"]] == ["human", "gpt"]
     assert set(s["targets"]) == {"speed", "steer", "accel", "waypoints", "action", "justification"}
     for s in samples:
@@ -53,7 +53,7 @@ def test_plausible_values(tiny):
         # Mostly forward: within 30 degrees of the ego heading (lane changes turn the ego by up to ~12 degrees).
         assert all(abs(y) < 0.6 * x for x, y in t["waypoints"]), t["waypoints"]
     prompt = samples[0]["conversations"][0]["value"]
-    assert prompt.startswith("Lane ") and "Speed history:" in prompt and "vehicles nearby:" in prompt
+    assert prompt.startswith("Leader: ") and "Speed history:" in prompt and "vehicles nearby:" in prompt
 
 
 def test_split_by_episode_and_files(tiny):
@@ -104,7 +104,7 @@ def test_make_env_variants():
     assert type(u.action_type).__name__ == "ContinuousAction"
     tracker = H.DrivingStateTracker()
     tracker.reset(env)
-    assert tracker.prompt().startswith("Lane ")  # works with the controllable (non-IDM) ego too
+    assert tracker.prompt().startswith("Leader: ")  # works with the controllable (non-IDM) ego too
     action = H.controls_to_action(env, accel=0.0, steer_deg=0.0)
     assert action.shape == (2,) and abs(action).max() < 1e-6
     env.step(action)
@@ -156,3 +156,44 @@ def test_render_writes_frames(tmp_path):
         pixels = pygame.surfarray.array3d(pygame.image.load(str(tmp_path / rel)))
         assert pixels.shape == (600, 150, 3)
         assert (pixels == (50, 200, 0)).all(axis=-1).any()  # the green ego is drawn (not a black frame)
+
+
+def test_interventions_place_leaders_push_the_ego_and_never_cut_a_future():
+    from drivecode_hf.data.highway import Interventions, situation_counts
+
+    iv = Interventions(lead_fraction=1.0, perturb_fraction=1.0, segment_steps=8)
+    kwargs = dict(
+        n_episodes=1, steps_per_episode=24, scenarios=("highway",), progress=False, interventions=iv
+    )
+    samples = H.generate_dataset(None, **kwargs)
+    assert samples == H.generate_dataset(None, **kwargs)  # seeded: same arguments, same samples
+    # Every 8 steps the scene moves: only steps 0-1 of each 8-step segment keep an unbroken 6-step future.
+    assert {s["step"] % 8 for s in samples} <= {0, 1} and samples
+    assert situation_counts(samples)["origin"] == {"lead+recovery": len(samples)}
+    first = samples[0]["conversations"][0]["value"]
+    assert first.startswith("Leader: gap ") and " relative speed " in first
+    with pytest.raises(ValueError, match="segment_steps"):
+        Interventions(segment_steps=6)
+    with pytest.raises(ValueError, match="lead_fraction"):
+        Interventions(lead_fraction=1.5)
+
+
+def test_probe_scenes_vary_one_number_and_carry_the_experts_answer():
+    from drivecode_hf.data.highway import sensitivity_probe_scenes
+
+    rows = sensitivity_probe_scenes(
+        1, scenarios=("highway",), gaps=(8.0, 40.0), rel_speeds=(0.0,), offsets=(0.5,)
+    )
+    gap_rows = [r for r in rows if r["family"] == "gap"]
+    assert [r["x"] for r in gap_rows] == [8.0, 40.0]
+    assert gap_rows[0]["prompt"].startswith("Leader: gap 8.0 m") and gap_rows[1]["prompt"].startswith(
+        "Leader: gap 40.0 m"
+    )
+    # Only the gap differs between the two prompts' leader items.
+    assert (
+        gap_rows[0]["prompt"].split("Lane", 1)[1].split("vehicles nearby")[0]
+        == gap_rows[1]["prompt"].split("Lane", 1)[1].split("vehicles nearby")[0]
+    )
+    # The expert slows more for the near leader.
+    assert gap_rows[0]["targets"]["speed"] < gap_rows[1]["targets"]["speed"]
+    assert all(len(r["targets"]["waypoints"]) == 6 for r in rows)

@@ -1,9 +1,17 @@
 """`drivecode demo`: the paper's comparison end to end on highway-env data, on a CPU.
 
-Generates rule-based driving data, trains the `drivecode`, `text` and `xval` arms (same data, same model,
-same initialisation, same optimiser and steps; only the number encoding differs), evaluates them on the
-held-out episodes, and writes `results.json`, `results.md`, `trajectories.png` and `checkpoint/` (the
-drivecode arm, ready for `pipeline(model=..., trust_remote_code=True)` and `push_to_hub`).
+Generates rule-based driving data (with placed leaders and pushed egos, DART-style, so that the numbers in the
+prompt decide the answer and the data shows recoveries), trains the `drivecode`, `text` and `xval` arms (same
+data, same model, same initialisation, same optimiser and steps; only the number encoding differs) once per
+training seed, and for every arm and seed: evaluates it on the held-out episodes, probes how its answer moves
+with the leader's gap, closing speed and the ego's offset next to the expert's own response, and drives it in
+closed loop (with the expert and a constant-speed lane keeper as anchors). Writes `results.json`, `results.md`,
+`trajectories.png`, `episodes.png` and `checkpoint/` (the drivecode arm of the first seed, ready for
+`pipeline(model=..., trust_remote_code=True)` and `push_to_hub`).
+
+With several training seeds every headline number is the mean over seeds, with a 95 % t-interval over seeds
+(`*_seed_ci`) and a bootstrap interval over the pooled samples or episodes (`*_ci`); paired differences
+(drivecode minus each other arm) are given both ways too.
 
 Arms are trained in parallel worker processes (`jobs`, one torch thread each: the stable setting on
 these 2-core machines). Owns orchestration and reporting only: data, models, metrics live elsewhere.
@@ -23,19 +31,45 @@ from pathlib import Path
 
 import numpy as np
 
+from .data.highway import Interventions
 from .training.experiment import ModelSize, TrainSettings
 
 ARMS_DEFAULT = ("drivecode", "text", "xval")
 PAIRED_METRICS = ("speed", "steer", "waypoint")
+HEADLINE_METRICS = (
+    "speed_rmse",
+    "steer_rmse",
+    "waypoint_l2",
+    "speed_mae",
+    "heading_error",
+    "accel_rmse",
+    "parse_failures",
+)
+CLOSED_LOOP_METRICS = (
+    "driving_score",
+    "route_completion",
+    "collision",
+    "off_road",
+    "success",
+    "fallback_rate",
+)
+# 0.975 quantiles of Student's t (df 1..10) for the intervals over training seeds.
+_T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228)
 
 
 @dataclass
 class DemoSettings:
     """Everything the demo does, in one place (saved into `results.json`)."""
 
-    n_episodes: int = 40
+    n_episodes: int = 48
     steps_per_episode: int = 60
     scenarios: tuple[str, ...] = ("highway", "merge")
+    # Half the 6 s segments get a placed leader (gap U(6, 60) m, relative speed U(-6, 3) m/s), half a pushed ego
+    # (offset N(0, 0.7 m), heading N(0, 2 deg)), independently: see `Interventions` and docs/data.md.
+    interventions: Interventions = field(
+        default_factory=lambda: Interventions(lead_fraction=0.5, perturb_fraction=0.5)
+    )
+    train_seeds: int = 1
     seed: int = 0
     test_fraction: float = 0.2
     vocab_size: int = 768
@@ -47,20 +81,29 @@ class DemoSettings:
     max_new_tokens: int = 200
     jobs: int = 3  # one process per arm, one torch thread each (the OS shares the cores)
     n_bootstrap: int = 1000
+    probe_scenes: int = 16
+    closed_loop_episodes: int = 3  # per scenario and training seed
+    closed_loop_steps: int = 40
+    closed_loop_scenarios: tuple[str, ...] = ("highway", "merge", "dense", "merge3")
+    closed_loop_seed: int = 10_000
 
     @classmethod
     def tiny(cls) -> DemoSettings:
         """A smoke run (< 2 min on 2 cores): a handful of episodes, a 2-layer model, a few dozen steps."""
         return cls(
-            n_episodes=4,
-            steps_per_episode=16,
+            n_episodes=6,
+            steps_per_episode=24,
             vocab_size=400,
-            size=ModelSize(hidden_size=32, num_hidden_layers=2, num_attention_heads=2, intermediate_size=64),
-            train=TrainSettings(max_steps=30, batch_size=8, learning_rate=3e-3, logging_steps=10),
+            size=ModelSize(hidden_size=64, num_hidden_layers=2, num_attention_heads=2, intermediate_size=128),
+            train=TrainSettings(max_steps=120, batch_size=8, learning_rate=4e-3, logging_steps=20),
             max_eval_samples=16,
             eval_batch_size=16,
             max_new_tokens=200,
             n_bootstrap=200,
+            probe_scenes=2,
+            closed_loop_episodes=1,
+            closed_loop_steps=8,
+            closed_loop_scenarios=("highway", "dense"),
         )
 
     def to_dict(self) -> dict:
@@ -71,7 +114,12 @@ class DemoSettings:
 
 # ----------------------------------------------------------------------------------------------------------
 # Worker: one arm, in its own process.
-def _run_arm(arm: str, workdir: str, settings: DemoSettings) -> dict:
+def arm_dir_name(arm: str, train_seed: int) -> str:
+    """Folder (under `work/arms/`) of one trained arm: `drivecode`, then `drivecode-seed1`, `drivecode-seed2`..."""
+    return arm if train_seed == 0 else f"{arm}-seed{train_seed}"
+
+
+def _run_arm(arm: str, workdir: str, settings: DemoSettings, train_seed: int = 0) -> dict:
     import torch
 
     torch.set_num_threads(1)
@@ -89,40 +137,59 @@ def _run_arm(arm: str, workdir: str, settings: DemoSettings) -> dict:
     )
 
     work = Path(workdir)
+    name = arm_dir_name(arm, train_seed)
     train = load_llava_json(work / "data" / "train.json")
     test = load_llava_json(work / "data" / "test.json")[: settings.max_eval_samples]
     tokenizer = PreTrainedTokenizerFast.from_pretrained(work / "tokenizer")
     processor = build_processor(tokenizer, arm, train)
     features = encode_samples(processor, train)
-    model = build_model(processor, arm, settings.size, seed=settings.seed)
+    # Seed k: a different initialisation and data order, the same for every arm.
+    model = build_model(processor, arm, settings.size, seed=settings.seed + train_seed)
+    train_settings = replace(settings.train, seed=settings.train.seed + train_seed)
 
     class _Status(TrainerCallback):
         def on_log(self, args, state, control, logs=None, **kwargs):
             if logs and "loss" in logs:
                 print(
-                    f"  [{arm:9s}] step {state.global_step:4d}/{state.max_steps}  loss {float(logs['loss']):.3f}",
+                    f"  [{name:15s}] step {state.global_step:4d}/{state.max_steps}  loss {float(logs['loss']):.3f}",
                     flush=True,
                 )
 
     start = time.perf_counter()
     log = train_arm(
-        model, processor, features, settings.train, work / "runs" / arm, progress=False, callbacks=[_Status()]
-    )
-    train_seconds = time.perf_counter() - start
-    arm_dir = work / "arms" / arm
-    model.save_pretrained(arm_dir)
-    processor.save_pretrained(arm_dir)
-    result = generate_answers(
         model,
         processor,
-        test,
-        batch_size=settings.eval_batch_size,
-        max_new_tokens=settings.max_new_tokens,
+        features,
+        train_settings,
+        work / "runs" / name,
         progress=False,
+        callbacks=[_Status()],
     )
+    train_seconds = time.perf_counter() - start
+    arm_dir = work / "arms" / name
+    model.save_pretrained(arm_dir)
+    processor.save_pretrained(arm_dir)
+    gen = {
+        "batch_size": settings.eval_batch_size,
+        "max_new_tokens": settings.max_new_tokens,
+        "progress": False,
+    }
+    result = generate_answers(model, processor, test, **gen)
+    probe_rows = json.loads((work / "probe.json").read_text())
+    probe_samples = [{"conversations": [{"from": "human", "value": r["prompt"]}]} for r in probe_rows]
+    probe = generate_answers(model, processor, probe_samples, **gen) if probe_rows else None
+    closed_loop = None
+    if settings.closed_loop_episodes > 0:
+        from .driving.policies import ModelPolicy
+
+        policy = ModelPolicy(model, processor, name=arm, max_new_tokens=settings.max_new_tokens)
+        closed_loop = [e.to_dict() for e in _drive([policy], settings)[1]]
     out = {
         "arm": arm,
+        "train_seed": train_seed,
         "texts": result.texts,
+        "probe_texts": probe.texts if probe is not None else [],
+        "closed_loop_episodes": closed_loop,
         "decode_steps": result.decode_steps,
         "generation_seconds": result.seconds,
         "train_seconds": train_seconds,
@@ -131,9 +198,24 @@ def _run_arm(arm: str, workdir: str, settings: DemoSettings) -> dict:
         "parameters": count_parameters(model),
         "mean_tokens_per_sample": float(np.mean([len(f["input_ids"]) for f in features])),
     }
-    (work / "arms" / f"{arm}.json").write_text(json.dumps(out))
-    print(f"  [{arm:9s}] done: train {train_seconds:.0f} s, eval {result.seconds:.1f} s", flush=True)
+    (work / "arms" / f"{name}.json").write_text(json.dumps(json_safe(out)))
+    print(f"  [{name:15s}] done: train {train_seconds:.0f} s, eval {result.seconds:.1f} s", flush=True)
     return out
+
+
+def _drive(policies: Sequence, settings: DemoSettings, progress: bool = False) -> tuple[dict, list]:
+    """Every policy on the demo's closed-loop scenarios and seeds (the same seeds for every arm and seed)."""
+    from .driving.closed_loop import EpisodeSettings, run_comparison
+
+    return run_comparison(
+        policies,
+        settings.closed_loop_scenarios,
+        settings.closed_loop_episodes,
+        seed=settings.closed_loop_seed,
+        settings=EpisodeSettings(n_steps=settings.closed_loop_steps),
+        n_bootstrap=settings.n_bootstrap,
+        progress=progress,
+    )
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -209,7 +291,8 @@ def _fmt(value, digits: int = 3) -> str:
 
 
 def _ci(metrics: dict, key: str, digits: int = 3) -> str:
-    ci = metrics.get(f"{key}_ci")
+    # Over training seeds when there are several (the interval that carries the seed-to-seed spread).
+    ci = metrics.get(f"{key}_seed_ci") or metrics.get(f"{key}_ci")
     value = _fmt(metrics.get(key), digits)
     if not ci or ci[0] is None:
         return value
@@ -229,7 +312,12 @@ def results_markdown(results: dict) -> str:
         f"({data['n_eval']} evaluated), split by episode; scenarios {', '.join(data['scenarios'])}.",
         f"Model: Llama from scratch, {results['parameters']:,} parameters, same initialisation and "
         f"{results['settings']['train']['max_steps']} AdamW steps (batch {results['settings']['train']['batch_size']}) per arm.",
-        "Brackets: bootstrap 95 % CI over test samples.",
+        (
+            f"Brackets: 95 % t-interval over {results['settings']['train_seeds']} training seeds (values are means "
+            "over seeds; results.json also has bootstrap CIs over the pooled samples)."
+            if results["settings"].get("train_seeds", 1) > 1
+            else "Brackets: bootstrap 95 % CI over test samples (one training seed: `--train-seeds N` for more)."
+        ),
         "",
         "## Control signals (paper Table I)",
         "",
@@ -268,6 +356,27 @@ def results_markdown(results: dict) -> str:
                 f"| {name} | {metric} {r['statistic']} | {_fmt(r['diff'])} | [{_fmt(low)}, {_fmt(high)}] | "
                 f"{'yes' if high < 0 or low > 0 else 'no'} | {r['n']} |"
             )
+    if results.get("paired_seeds"):
+        lines += ["", "## Paired over training seeds (drivecode minus other arm, per seed; t-interval)", ""]
+        lines += ["| comparison | metric | per-seed differences | mean | 95 % CI |", "|---|---|---|---|---|"]
+        for name, comparison in results["paired_seeds"].items():
+            for metric, r in comparison.items():
+                diffs = ", ".join(_fmt(d) for d in r["diffs"])
+                lines.append(
+                    f"| {name} | {metric} | {diffs} | {_fmt(r['mean'])} | [{_fmt(r['ci'][0])}, {_fmt(r['ci'][1])}] |"
+                )
+    lines += _probe_markdown(results.get("probe"))
+    lines += _closed_loop_markdown(results.get("closed_loop"))
+    situations = results["data"].get("situations")
+    if situations:
+        lines += ["", "## Training data mix", ""]
+        lines.append(
+            "Origin: "
+            + ", ".join(f"{k} {v}" for k, v in situations["origin"].items())
+            + ". Labelled action: "
+            + ", ".join(f"{k} {v}" for k, v in situations["action"].items())
+            + "."
+        )
     lines += ["", "## Efficiency and text", ""]
     lines += [
         "| arm | decode steps / answer | ms / answer | train s | BLEU-4 | CIDEr |",
@@ -280,6 +389,79 @@ def results_markdown(results: dict) -> str:
         )
     lines += ["", "See `results.json` for every metric, bucket and interval.", ""]
     return "\n".join(lines)
+
+
+def _probe_markdown(probe: dict | None) -> list[str]:
+    if not probe:
+        return []
+    lines = [
+        "",
+        "## Number sensitivity (how the answer moves when one number of the prompt moves)",
+        "",
+        "Per probe scene, the slope of the answer against the varied number; mean over scenes. The expert is the "
+        "rule-based driver on the very same scenes. Ratio 1.0 = reacts as strongly as the expert.",
+        "",
+        "| arm | probe | response | expert | ratio to expert | scenes |",
+        "|---|---|---|---|---|---|",
+    ]
+    for arm, families in probe.items():
+        for family, r in families.items():
+            ci = r.get("ratio_seed_ci")
+            ratio = _fmt(r["ratio"], 2)
+            if ci and ci[0] is not None and math.isfinite(ci[0]):
+                ratio += f" [{_fmt(ci[0], 2)}, {_fmt(ci[1], 2)}]"
+            lines.append(
+                f"| {arm} | {family} ({r['unit']}) | {_fmt(r['model'])} | {_fmt(r['expert'])} | {ratio} | "
+                f"{r['n_scenes']} |"
+            )
+    return lines
+
+
+def _closed_loop_markdown(closed: dict | None) -> list[str]:
+    if not closed:
+        return []
+    lines = [
+        "",
+        "## Closed loop (highway-env; same episode seeds for every policy and training seed)",
+        "",
+        "Brackets: bootstrap 95 % CI over episodes (all training seeds pooled); seed CI: t-interval over seeds.",
+        "",
+        "| policy | split | episodes | driving score | seed CI | route completion | collision | success |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for name, summary in closed.items():
+        if name == "paired":
+            continue
+        for split in ("in_distribution", "out_of_distribution"):
+            s = summary.get(split)
+            if not s:
+                continue
+            seed_ci = s.get("driving_score_seed_ci")
+            seed_txt = (
+                f"[{_fmt(seed_ci[0], 2)}, {_fmt(seed_ci[1], 2)}]"
+                if seed_ci and seed_ci[0] is not None and math.isfinite(seed_ci[0])
+                else "–"
+            )
+            lines.append(
+                f"| {name} | {split.replace('_', ' ')} | {s['n_episodes']} | {_ci(s, 'driving_score', 2)} | "
+                f"{seed_txt} | {_fmt(s['route_completion'], 2)} | {_fmt(s['collision'], 2)} | "
+                f"{_fmt(s['success'], 2)} |"
+            )
+    paired = closed.get("paired") or {}
+    if paired:
+        lines += [
+            "",
+            "| comparison | split | driving-score difference | 95 % CI | pairs |",
+            "|---|---|---|---|---|",
+        ]
+        for name, comparison in paired.items():
+            for split, r in comparison.items():
+                ci = r["ci"]
+                lines.append(
+                    f"| {name} | {split.replace('_', ' ')} | {_fmt(r['diff'], 3)} | "
+                    f"[{_fmt(ci[0], 3)}, {_fmt(ci[1], 3)}] | {r['n']} |"
+                )
+    return lines
 
 
 def plot_trajectories(
@@ -329,23 +511,137 @@ def print_tables(results: dict) -> None:
 
 
 # ----------------------------------------------------------------------------------------------------------
+def seed_interval(values: Sequence[float]) -> list[float]:
+    """95 % t-interval of the mean over training seeds (`[nan, nan]` with fewer than two finite values)."""
+    v = np.asarray([x for x in values if x is not None and math.isfinite(x)], dtype=float)
+    if v.size < 2:
+        return [math.nan, math.nan]
+    half = _T975[min(v.size - 1, len(_T975)) - 1] * float(v.std(ddof=1)) / math.sqrt(v.size)
+    return [float(v.mean() - half), float(v.mean() + half)]
+
+
+def _mean(values: Sequence) -> float:
+    v = [float(x) for x in values if x is not None and math.isfinite(float(x))]
+    return float(np.mean(v)) if v else math.nan
+
+
+def aggregate_seeds(
+    per_seed: Sequence[dict], pooled: dict[str, np.ndarray], n_bootstrap: int, seed: int
+) -> dict:
+    """One arm's metrics over training seeds: the mean of every number, `*_seeds` and `*_seed_ci` (t-interval over
+    seeds) for the headline metrics, and `*_ci` recomputed on the samples pooled over seeds. One seed: unchanged."""
+    from .evaluation.metrics import bootstrap_ci
+
+    if len(per_seed) == 1:
+        return dict(per_seed[0])
+    out: dict = {"n_seeds": len(per_seed)}
+    for key, first in per_seed[0].items():
+        if isinstance(first, (int, float, np.floating)) and not isinstance(first, bool):
+            out[key] = _mean([m.get(key) for m in per_seed])
+    for key in (*HEADLINE_METRICS, "mean_decode_steps", "ms_per_answer"):
+        out[f"{key}_seeds"] = [m.get(key) for m in per_seed]
+        out[f"{key}_seed_ci"] = seed_interval(out[f"{key}_seeds"])
+    for name in ("speed", "steer"):
+        finite = pooled[name][np.isfinite(pooled[name])]
+        out[f"{name}_rmse_ci"] = list(bootstrap_ci(finite, stat=_rmse, n=n_bootstrap, seed=seed))
+    wp = pooled["waypoint"][np.isfinite(pooled["waypoint"])]
+    out["waypoint_l2_ci"] = list(bootstrap_ci(wp, n=n_bootstrap, seed=seed))
+    out["n"] = per_seed[0].get("n")
+    out["field_failures"] = {
+        k: int(sum(m["field_failures"][k] for m in per_seed)) for k in per_seed[0].get("field_failures", {})
+    }
+    return out
+
+
+def aggregate_probe(per_seed: Sequence[dict]) -> dict:
+    """Probe responses over seeds: the model's mean response and ratio to the expert, with t-intervals."""
+    out = {}
+    for family, first in per_seed[0].items():
+        models = [p[family]["model"] for p in per_seed]
+        ratios = [p[family]["ratio"] for p in per_seed]
+        out[family] = {
+            "model": _mean(models),
+            "model_ci": first["model_ci"] if len(per_seed) == 1 else seed_interval(models),
+            "ratio": _mean(ratios),
+            "ratio_seeds": ratios,
+            "ratio_seed_ci": seed_interval(ratios),
+            "expert": first["expert"],
+            "expert_ci": first["expert_ci"],
+            "n_scenes": first["n_scenes"],
+            "unit": first["unit"],
+        }
+    return out
+
+
+def summarize_closed_loop(episodes: Sequence, seeds_of: dict[str, list[int]], settings: DemoSettings) -> dict:
+    """Per policy: episode means with bootstrap CIs over all its episodes (all seeds pooled), in and out of
+    distribution, plus the per-seed driving scores with a t-interval over seeds; and paired drivecode-minus-other
+    driving-score differences over matching (seed, scenario, episode) triples."""
+    from .driving.closed_loop import IN_DISTRIBUTION, summarize
+    from .evaluation.metrics import bootstrap_ci
+
+    out: dict = {}
+    for name in dict.fromkeys(e.policy for e in episodes):
+        mine = [e for e in episodes if e.policy == name]
+        summary = summarize(mine, n_bootstrap=settings.n_bootstrap, seed=0)
+        for split, keep in (("in_distribution", True), ("out_of_distribution", False)):
+            part = [e for e in mine if (e.scenario in IN_DISTRIBUTION) == keep]
+            summary[split] = summarize(part, settings.n_bootstrap, 0) if part else None
+            if part and name in seeds_of:
+                per_seed = [
+                    _mean([e.driving_score for e in part if e.train_seed == k]) for k in seeds_of[name]
+                ]
+                summary[split]["driving_score_seeds"] = per_seed
+                summary[split]["driving_score_seed_ci"] = seed_interval(per_seed)
+        out[name] = summary
+    paired = {}
+    reference = "drivecode"
+    ref = {(e.train_seed, e.scenario, e.seed): e.driving_score for e in episodes if e.policy == reference}
+    for other in out:
+        if other == reference or other not in seeds_of:
+            continue
+        comparison = {}
+        for split, keep in (("in_distribution", True), ("out_of_distribution", False)):
+            diffs = [
+                ref[key] - e.driving_score
+                for e in episodes
+                if e.policy == other
+                and (e.scenario in IN_DISTRIBUTION) == keep
+                and (key := (e.train_seed, e.scenario, e.seed)) in ref
+            ]
+            comparison[split] = {
+                "diff": _mean(diffs),
+                "ci": list(bootstrap_ci(diffs, n=settings.n_bootstrap, seed=0)),
+                "n": len(diffs),
+            }
+        paired[f"{reference}_vs_{other}"] = comparison
+    out["paired"] = paired
+    return out
+
+
 def run_demo(
     output_dir: str | os.PathLike, settings: DemoSettings | None = None, progress: bool = True
 ) -> dict:
     """Runs the whole comparison and writes the artefacts into `output_dir`; returns the results dict."""
     from .data import generate_dataset
+    from .data.highway import sensitivity_probe_scenes, situation_counts
     from .evaluation.answers import parse_answers
     from .evaluation.metrics import bootstrap_ci, evaluate_predictions, text_metrics
+    from .evaluation.probe import probe_responses
     from .training.experiment import build_tokenizer
 
     settings = settings or DemoSettings()
+    if settings.train_seeds < 1:
+        raise ValueError(f"demo: train_seeds must be >= 1, got {settings.train_seeds}")
     out = Path(output_dir)
     work = out / "work"
-    (work / "data").mkdir(parents=True, exist_ok=True)
+    (work / "arms").mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
 
     print(
-        f"[1/4] generating data: {settings.n_episodes} episodes x {settings.steps_per_episode} steps",
+        f"[1/5] generating data: {settings.n_episodes} episodes x {settings.steps_per_episode} steps "
+        f"(placed leaders {settings.interventions.lead_fraction:.0%}, pushed egos "
+        f"{settings.interventions.perturb_fraction:.0%} of 6 s segments) and {settings.probe_scenes} probe scenes",
         flush=True,
     )
     samples = generate_dataset(
@@ -356,67 +652,134 @@ def run_demo(
         seed=settings.seed,
         test_fraction=settings.test_fraction,
         progress=progress,
+        overwrite=True,
+        interventions=settings.interventions,
     )
     train = [s for s in samples if s["split"] == "train"]
     test = [s for s in samples if s["split"] == "test"][: settings.max_eval_samples]
     if not train or not test:
         raise RuntimeError(f"demo: got {len(train)} train and {len(test)} test samples; use more episodes.")
+    probe_rows = sensitivity_probe_scenes(settings.probe_scenes) if settings.probe_scenes > 0 else []
+    (work / "probe.json").write_text(json.dumps(probe_rows))
     tokenizer = build_tokenizer(train, settings.vocab_size)
     tokenizer.save_pretrained(work / "tokenizer")
     data_seconds = time.perf_counter() - t0
 
-    print(f"[2/4] training arms {', '.join(settings.arms)} ({settings.jobs} parallel jobs)", flush=True)
-    arm_outputs: dict[str, dict] = {}
+    seeds = list(range(settings.train_seeds))
+    tasks = [(arm, k) for k in seeds for arm in settings.arms]
+    print(
+        f"[2/5] training, evaluating, probing and driving {len(tasks)} arm runs ({', '.join(settings.arms)} x "
+        f"{len(seeds)} training seed(s); {settings.jobs} parallel jobs)",
+        flush=True,
+    )
+    runs: dict[tuple[str, int], dict] = {}
     if settings.jobs > 1:
         with ProcessPoolExecutor(max_workers=settings.jobs, mp_context=get_context("spawn")) as pool:
-            futures = {pool.submit(_run_arm, arm, str(work), settings): arm for arm in settings.arms}
+            futures = {pool.submit(_run_arm, arm, str(work), settings, k): (arm, k) for arm, k in tasks}
             for future in as_completed(futures):
-                arm_outputs[futures[future]] = future.result()
+                runs[futures[future]] = future.result()
     else:
-        for arm in settings.arms:
-            arm_outputs[arm] = _run_arm(arm, str(work), settings)
+        for arm, k in tasks:
+            runs[(arm, k)] = _run_arm(arm, str(work), settings, k)
 
-    print("[3/4] evaluating", flush=True)
+    print("[3/5] evaluating", flush=True)
     targets = [s["targets"] for s in test]
-    parsed, errors, metrics = {}, {}, {}
+    parsed, errors, per_seed, probes = {}, {}, {}, {}
     for arm in settings.arms:
-        res = arm_outputs[arm]
-        parsed[arm] = parse_answers(res["texts"])
-        m = evaluate_predictions(parsed[arm], targets)
-        m.update(
-            text_metrics([p.justification or "" for p in parsed[arm]], [t["justification"] for t in targets])
-        )
-        m["mean_decode_steps"] = float(np.mean(res["decode_steps"]))
-        m["ms_per_answer"] = 1000.0 * res["generation_seconds"] / len(test)
-        m["train_seconds"] = res["train_seconds"]
-        m["final_train_loss"] = res["final_train_loss"]
-        m["mean_tokens_per_sample"] = res["mean_tokens_per_sample"]
-        errors[arm] = per_sample_errors(parsed[arm], targets)
-        for name in ("speed", "steer"):  # the paper reports RMSE: give it a CI too
-            finite = errors[arm][name][np.isfinite(errors[arm][name])]
-            m[f"{name}_rmse_ci"] = list(
-                bootstrap_ci(finite, stat=_rmse, n=settings.n_bootstrap, seed=settings.seed)
+        per_seed[arm], errors[arm], probes[arm] = [], [], []
+        for k in seeds:
+            res = runs[(arm, k)]
+            answers = parse_answers(res["texts"])
+            if k == 0:
+                parsed[arm] = answers
+            m = evaluate_predictions(answers, targets, n_boot=settings.n_bootstrap, seed=settings.seed)
+            m.update(
+                text_metrics([p.justification or "" for p in answers], [t["justification"] for t in targets])
             )
-        metrics[arm] = m
+            m["mean_decode_steps"] = float(np.mean(res["decode_steps"]))
+            m["ms_per_answer"] = 1000.0 * res["generation_seconds"] / len(test)
+            m["train_seconds"] = res["train_seconds"]
+            m["final_train_loss"] = res["final_train_loss"]
+            m["mean_tokens_per_sample"] = res["mean_tokens_per_sample"]
+            err = per_sample_errors(answers, targets)
+            for name in ("speed", "steer"):  # the paper reports RMSE: give it a CI too
+                finite = err[name][np.isfinite(err[name])]
+                m[f"{name}_rmse_ci"] = list(
+                    bootstrap_ci(finite, stat=_rmse, n=settings.n_bootstrap, seed=settings.seed)
+                )
+            per_seed[arm].append(m)
+            errors[arm].append(err)
+            if probe_rows:
+                probes[arm].append(
+                    probe_responses(probe_rows, parse_answers(res["probe_texts"]), settings.n_bootstrap)
+                )
+    pooled = {arm: {n: np.concatenate([e[n] for e in errors[arm]]) for n in PAIRED_METRICS} for arm in errors}
+    metrics = {
+        arm: aggregate_seeds(per_seed[arm], pooled[arm], settings.n_bootstrap, settings.seed)
+        for arm in settings.arms
+    }
     reference = "drivecode" if "drivecode" in settings.arms else settings.arms[0]
+    paired_seeds = {}
+    for arm in settings.arms:
+        if arm == reference:
+            continue
+        paired_seeds[f"{reference}_vs_{arm}"] = {
+            key: {
+                "diffs": (d := [a.get(key) - b.get(key) for a, b in zip(per_seed[reference], per_seed[arm])]),
+                "mean": _mean(d),
+                "ci": seed_interval(d),
+            }
+            for key in ("speed_rmse", "steer_rmse", "waypoint_l2")
+        }
     results = {
         "arms": metrics,
-        "paired": paired_comparisons(errors, reference, settings.n_bootstrap, settings.seed),
+        "per_seed": per_seed if len(seeds) > 1 else None,
+        "paired": paired_comparisons(pooled, reference, settings.n_bootstrap, settings.seed),
+        "paired_seeds": paired_seeds if len(seeds) > 1 else None,
+        "probe": {arm: aggregate_probe(probes[arm]) for arm in settings.arms} if probe_rows else None,
         "settings": settings.to_dict(),
         "data": {
             "n_train": len(train),
             "n_test": sum(1 for s in samples if s["split"] == "test"),
             "n_eval": len(test),
             "scenarios": list(settings.scenarios),
+            "situations": situation_counts(train),
+            "n_probe_prompts": len(probe_rows),
         },
-        "parameters": arm_outputs[reference]["parameters"],
+        "parameters": runs[(reference, 0)]["parameters"],
         "timing": {"data_seconds": data_seconds, "total_seconds": None},
-        "examples": {arm: arm_outputs[arm]["texts"][:3] for arm in settings.arms},
+        "examples": {arm: runs[(arm, 0)]["texts"][:3] for arm in settings.arms},
         "reference_answers": [s["conversations"][1]["value"] for s in test[:3]],
+        "closed_loop": None,
     }
 
-    print("[4/4] writing results and checkpoint", flush=True)
+    episodes = []
+    if settings.closed_loop_episodes > 0:
+        print("[4/5] closed loop: anchors (expert, constant-speed lane keeper)", flush=True)
+        from .driving.closed_loop import episodes_from_results
+        from .driving.policies import ConstantSpeedPolicy, ExpertPolicy
+
+        for (_arm, k), res in runs.items():
+            for e in episodes_from_results({"episodes": res["closed_loop_episodes"]}):
+                e.train_seed = k
+                episodes.append(e)
+        for e in _drive([ExpertPolicy(), ConstantSpeedPolicy()], settings)[1]:
+            e.train_seed = 0
+            episodes.append(e)
+        results["closed_loop"] = summarize_closed_loop(
+            episodes, {arm: seeds for arm in settings.arms}, settings
+        )
+
+    print("[5/5] writing results and checkpoint", flush=True)
     plot_trajectories(out / "trajectories.png", targets, parsed)
+    if episodes:
+        from .driving.closed_loop import plot_episodes
+
+        plot_episodes(
+            out / "episodes.png",
+            [e for e in episodes if e.train_seed == 0],
+            policies=[*settings.arms, "expert", "constant"],
+        )
     _write_checkpoint(work / "arms" / reference, out / "checkpoint", results)
     results["timing"]["total_seconds"] = time.perf_counter() - t0
     (out / "results.json").write_text(json.dumps(json_safe(results), indent=2, allow_nan=False))

@@ -25,8 +25,11 @@ import math
 import os
 from collections import deque
 from collections.abc import Sequence
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from ..evaluation.answers import ANSWER_DECIMALS, N_WAYPOINTS, format_answer
 
@@ -37,11 +40,17 @@ __all__ = [
     "SIMULATION_FREQUENCY",
     "WAYPOINT_INTERVAL_S",
     "DrivingStateTracker",
+    "Interventions",
     "controls_to_action",
     "describe_behaviour",
     "generate_dataset",
     "install_rule_based_ego",
     "make_env",
+    "PROBE_FAMILIES",
+    "place_leader",
+    "sensitivity_probe_scenes",
+    "push_ego",
+    "situation_counts",
 ]
 
 SIM_EXTRA_HINT = 'highway-env is not installed: pip install "drivecode_hf[sim]"'
@@ -294,6 +303,10 @@ class DrivingStateTracker:
         max_vehicles (`int`, *optional*, defaults to 3): nearest vehicles described.
         perception_distance (`float`, *optional*, defaults to 80.0): metres; farther vehicles are not described.
         image (`bool`, *optional*, defaults to `False`): start the prompt with the LLaVA `<image>` placeholder.
+        leader (`bool`, *optional*, defaults to `True`): start the prompt with the vehicle ahead in the ego's lane
+            ("Leader: gap 25.3 m, relative speed -2.0 m/s." or "Leader: none."), whatever its distance: it is
+            the car the IDM expert brakes for, so the number that decides the answer has a fixed place and is
+            never cut by `perception_distance` or `max_vehicles`. `False` writes the prompts of earlier versions.
     """
 
     def __init__(
@@ -302,11 +315,13 @@ class DrivingStateTracker:
         max_vehicles: int = 3,
         perception_distance: float = _PERCEPTION_DISTANCE,
         image: bool = False,
+        leader: bool = True,
     ) -> None:
         self.history = history
         self.max_vehicles = max_vehicles
         self.perception_distance = perception_distance
         self.image = image
+        self.leader = leader
         self._speeds: deque[float] = deque(maxlen=history + 1)
         self._env = None
         self.dt = WAYPOINT_INTERVAL_S
@@ -360,7 +375,15 @@ class DrivingStateTracker:
                 }
             )
         neighbours.sort(key=lambda n: (n["distance"], n["x"], n["y"]))
+        front, _ = u.road.neighbour_vehicles(ego, lane_index)
+        leader = None
+        if front is not None:
+            leader = {
+                "gap": float(ego.lane_distance_to(front)),
+                "rel_speed": float(front.speed * math.cos(front.heading - ego.heading) - ego.speed),
+            }
         return {
+            "leader": leader,
             "speeds": speeds[-self.history :],
             "accel": (speeds[-1] - speeds[-2]) / self.dt,
             "heading": math.degrees(_wrap_angle(ego.heading - lane.heading_at(s))),
@@ -373,7 +396,7 @@ class DrivingStateTracker:
         }
 
     def prompt(self) -> str:
-        """The prompt for the current state, e.g. ``"Lane 2 of 3, limit 30 m/s, offset 0.0 m, heading 0.0
+        """The prompt for the current state, e.g. ``"Leader: gap 58.4 m, relative speed 0.1 m/s. Lane 2 of 3, limit 30 m/s, offset 0.0 m, heading 0.0
         degrees. Speed history: 20.92, 20.93, 20.94, 20.96 m/s. Acceleration: 0.03 m/s^2. 3 vehicles nearby:
         same lane (58.4, 0.0) m, 0.1 m/s; left lane (24.8, -4.0) m, -0.7 m/s; ... <QUESTION>"``.
 
@@ -392,8 +415,16 @@ class DrivingStateTracker:
             noun = "vehicle" if n == 1 else "vehicles"
             traffic = f"{n} {noun} nearby: " + "; ".join(parts) + "."
         limit = "" if st["speed_limit"] is None else f", limit {st['speed_limit']:g} m/s"
+        lead = ""
+        if self.leader:
+            ld = st["leader"]
+            lead = (
+                "Leader: none. "
+                if ld is None
+                else f"Leader: gap {_fmt(ld['gap'], 1)} m, relative speed {_fmt(ld['rel_speed'], 1)} m/s. "
+            )
         text = (
-            f"Lane {st['lane']} of {st['lanes']}{limit}, offset {_fmt(st['offset'], 1)} m, "
+            f"{lead}Lane {st['lane']} of {st['lanes']}{limit}, offset {_fmt(st['offset'], 1)} m, "
             f"heading {_fmt(st['heading'], 1)} degrees. "
             f"Speed history: {', '.join(_fmt(v) for v in st['speeds'])} m/s. "
             f"Acceleration: {_fmt(st['accel'])} m/s^2. "
@@ -464,6 +495,92 @@ def farthest_lane_end_x(u) -> float:
     return max(ends) if ends else math.inf
 
 
+@dataclass
+class Interventions:
+    """Situations the plain expert rarely meets, made on purpose while it drives (DART-style: the expert labels
+    every state it is put in, so the data shows how to recover and how to react, not only how to cruise).
+
+    Every `segment_steps` policy steps the generator draws, independently, whether to
+
+    * put a car ahead in the ego's lane (`lead_fraction`): at a gap ~ U(`gap_range`) m with a relative speed
+      ~ U(`rel_speed_range`) m/s (it keeps that speed), removing the cars between; the answer then depends on
+      the gap and closing speed the prompt states, not on the speed history;
+    * push the ego off its lane centre (`perturb_fraction`): lateral offset ~ N(0, `offset_std`) m and heading
+      ~ N(0, `heading_std_deg`) degrees, then the clean expert steers back.
+
+    States whose 3 s future crosses the next intervention are dropped (their waypoints would jump). Each sample
+    records its `origin` ("expert", "lead", "recovery" or "lead+recovery").
+
+    Args:
+        lead_fraction (`float`, *optional*, defaults to 0.0): probability per segment of a placed leader.
+        perturb_fraction (`float`, *optional*, defaults to 0.0): probability per segment of a pushed ego.
+        segment_steps (`int`, *optional*, defaults to 12): policy steps between two draws (6 s).
+        gap_range (`tuple[float, float]`, *optional*, defaults to `(6.0, 60.0)`): metres, centre to centre.
+        rel_speed_range (`tuple[float, float]`, *optional*, defaults to `(-6.0, 3.0)`): leader minus ego, m/s.
+        offset_std (`float`, *optional*, defaults to 0.7): metres.
+        heading_std_deg (`float`, *optional*, defaults to 2.0): degrees.
+    """
+
+    lead_fraction: float = 0.0
+    perturb_fraction: float = 0.0
+    segment_steps: int = 12
+    gap_range: tuple[float, float] = (6.0, 60.0)
+    rel_speed_range: tuple[float, float] = (-6.0, 3.0)
+    offset_std: float = 0.7
+    heading_std_deg: float = 2.0
+
+    def __post_init__(self) -> None:
+        for name in ("lead_fraction", "perturb_fraction"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"Interventions: {name} must be in [0, 1], got {getattr(self, name)}")
+        if self.segment_steps <= N_WAYPOINTS:
+            raise ValueError(
+                f"Interventions: segment_steps ({self.segment_steps}) must exceed the {N_WAYPOINTS}-step future, "
+                "or no state between two interventions keeps its waypoints"
+            )
+
+    @property
+    def active(self) -> bool:
+        return self.lead_fraction > 0 or self.perturb_fraction > 0
+
+
+def place_leader(env: Any, gap: float, rel_speed: float, clear_ahead: float | None = None) -> Any | None:
+    """Put a rule-based car `gap` m ahead of the ego in its lane, driving `rel_speed` m/s faster than the ego and
+    keeping that speed; cars in the ego's lane from the ego to `clear_ahead` m ahead (default: 15 m past the new
+    car) are removed. Returns the new car, or `None` when the lane ends before it."""
+    from highway_env import utils
+
+    u = env.unwrapped
+    ego = u.vehicle
+    lane = u.road.network.get_lane(ego.lane_index)
+    s, _ = lane.local_coordinates(ego.position)
+    if s + gap > lane.length - 5.0:
+        return None
+    for other in list(u.road.vehicles):
+        if other is not ego and other.lane_index == ego.lane_index:
+            s_other = lane.local_coordinates(other.position)[0]
+            if s < s_other < s + (gap + 15.0 if clear_ahead is None else clear_ahead):
+                u.road.vehicles.remove(other)
+    speed = max(0.0, float(ego.speed) + rel_speed)
+    car = utils.class_from_path(u.config["other_vehicles_type"]).make_on_lane(
+        u.road, ego.lane_index, s + gap, speed=speed
+    )
+    car.target_speed = speed
+    u.road.vehicles.append(car)
+    return car
+
+
+def push_ego(env: Any, offset: float, heading_deg: float) -> None:
+    """Move the ego `offset` m sideways (positive = right) and turn it `heading_deg` degrees off its lane."""
+    u = env.unwrapped
+    ego = u.vehicle
+    lane = u.road.network.get_lane(ego.lane_index)
+    s, lateral = lane.local_coordinates(ego.position)
+    half = lane.width_at(s) / 2.0
+    ego.position = lane.position(s, float(np.clip(lateral + offset, -half, half)))
+    ego.heading = float(lane.heading_at(s) + math.radians(heading_deg))
+
+
 def generate_dataset(
     out_dir: str | Path | None,
     *,
@@ -475,6 +592,7 @@ def generate_dataset(
     render: bool = False,
     progress: bool = True,
     overwrite: bool = False,
+    interventions: Interventions | None = None,
 ) -> list[dict]:
     """Drive the rule-based ego and write one LLaVA-style sample per policy step.
 
@@ -510,6 +628,8 @@ def generate_dataset(
         progress (`bool`, *optional*, defaults to `True`): show a tqdm bar over episodes.
         overwrite (`bool`, *optional*, defaults to `False`): replace an `out_dir` that holds files other than a
             previous dataset (without it such a folder raises `FileExistsError` before any simulation).
+        interventions (`Interventions`, *optional*): placed leaders and pushed egos (none by default); seeded
+            from `seed` and the episode, so the same arguments still give identical samples.
 
     Returns:
         `list[dict]`: every sample, train and test, in episode order.
@@ -564,7 +684,16 @@ def generate_dataset(
             _skip_observations(env)
             samples.extend(
                 _episode_samples(
-                    env, scenario, seed, e, env_seed, steps_per_episode, split_of[e], render, out
+                    env,
+                    scenario,
+                    seed,
+                    e,
+                    env_seed,
+                    steps_per_episode,
+                    split_of[e],
+                    render,
+                    out,
+                    interventions,
                 )
             )
     except BaseException:
@@ -592,6 +721,7 @@ def generate_dataset(
                 "n_waypoints": N_WAYPOINTS,
                 "decimals": ANSWER_DECIMALS,
                 "scenario_configs": {s: SCENARIOS[s] for s in dict.fromkeys(scenarios)},
+                "interventions": asdict(interventions) if interventions is not None else None,
             },
             "counts": {
                 "train": len(train),
@@ -601,6 +731,7 @@ def generate_dataset(
                 "per_scenario": {
                     s: sum(1 for r in samples if r["scenario"] == s) for s in dict.fromkeys(scenarios)
                 },
+                "situations": situation_counts(train),
             },
             "frames": "ego frame: x forward, y right (m); steering degrees, positive right; speed m/s; "
             "accel m/s^2; speed target = ego speed 0.5 s later; steer/accel = next applied command",
@@ -611,6 +742,107 @@ def generate_dataset(
             abandon_dataset_write(out)
             raise
     return samples
+
+
+PROBE_FAMILIES = ("gap", "closing", "offset")
+"""What a sensitivity probe varies: the leader's gap, its closing speed, the ego's lateral offset."""
+
+
+def sensitivity_probe_scenes(
+    n_scenes: int = 16,
+    *,
+    scenarios: Sequence[str] = ("highway", "merge"),
+    seed: int = 20_000,
+    warmup_steps: int = 6,
+    gaps: Sequence[float] = (8.0, 16.0, 24.0, 40.0),
+    rel_speeds: Sequence[float] = (-4.0, -2.0, 0.0, 2.0),
+    base_gap: float = 25.0,
+    offsets: Sequence[float] = (-0.6, -0.3, 0.3, 0.6),
+) -> list[dict]:
+    """Prompts that differ in one number only, each with the expert's own answer on that very scene.
+
+    For each scene (env seed `seed + k`, scenario round-robin, after `warmup_steps` of expert driving) the scene
+    is copied once per variant: `gap` places a leader at each of `gaps` (relative speed 0), `closing` one at
+    `base_gap` with each of `rel_speeds`, `offset` pushes the ego by each of `offsets` (metres, positive right).
+    The ego lane is cleared to the farthest gap in every `gap`/`closing` variant, so only the varied number
+    changes in the prompt. The expert then drives each copy for 3 s: its next speed and waypoints are the
+    reference response. Seeds are fixed up front and disjoint from the data's (`seed` >= 20,000).
+
+    Returns:
+        `list[dict]`: one row per variant with `scene`, `family`, `x` (the varied value), `prompt` and the
+        expert's `targets` (`speed`, `waypoints`).
+    """
+    import copy
+
+    rows: list[dict] = []
+    clear = max(max(gaps), base_gap) + 15.0
+    envs: dict[str, Any] = {}
+    try:
+        for k in range(n_scenes):
+            scenario = scenarios[k % len(scenarios)]
+            if scenario not in envs:
+                envs[scenario] = make_env(scenario, seed=seed + k)
+            env = envs[scenario]
+            env.reset(seed=seed + k)
+            _skip_observations(env)
+            tracker = DrivingStateTracker()
+            tracker.reset(env)
+            for _ in range(warmup_steps):
+                env.step(None)
+                tracker.update(env)
+            base = env.unwrapped
+            if base.vehicle.crashed:
+                continue
+            variants = (
+                [("gap", g, lambda e, g=g: place_leader(e, g, 0.0, clear)) for g in gaps]
+                + [("closing", r, lambda e, r=r: place_leader(e, base_gap, r, clear)) for r in rel_speeds]
+                + [("offset", o, lambda e, o=o: push_ego(e, o, 0.0)) for o in offsets]
+            )
+            for family, x, change in variants:
+                twin = copy.deepcopy(base)
+                if change(twin) is None and family != "offset":
+                    continue  # the lane ends before the leader would stand
+                t = copy.copy(tracker)
+                t._speeds = copy.copy(tracker._speeds)
+                t._env = twin
+                prompt = t.prompt()
+                ego = twin.vehicle
+                origin, heading = ego.position.copy(), float(ego.heading)
+                speeds, points = [], []
+                for _ in range(N_WAYPOINTS):
+                    twin.step(None)
+                    speeds.append(float(ego.speed))
+                    points.append([_round(c) for c in _to_ego_frame(ego.position, origin, heading)])
+                    if ego.crashed:
+                        break
+                if len(points) < N_WAYPOINTS:
+                    continue
+                rows.append(
+                    {
+                        "scene": k,
+                        "scenario": scenario,
+                        "family": family,
+                        "x": float(x),
+                        "prompt": prompt,
+                        "targets": {"speed": _round(speeds[0]), "waypoints": points},
+                    }
+                )
+    finally:
+        for env in envs.values():
+            env.close()
+    return rows
+
+
+def situation_counts(samples: Sequence[dict]) -> dict[str, dict[str, int]]:
+    """How many samples of each `origin` (expert, placed leader, recovery) and of each labelled action."""
+    origins: dict[str, int] = {}
+    actions: dict[str, int] = {}
+    for sample in samples:
+        origin = sample.get("origin", "expert")
+        origins[origin] = origins.get(origin, 0) + 1
+        action = sample["targets"]["action"].removeprefix("The car ").rstrip(".")
+        actions[action] = actions.get(action, 0) + 1
+    return {"origin": dict(sorted(origins.items())), "action": dict(sorted(actions.items()))}
 
 
 def _save_png(frame: Any, path: Path) -> None:
@@ -651,16 +883,35 @@ def _episode_samples(
     split: str,
     render: bool,
     out: Path | None,
+    interventions: Interventions | None = None,
 ) -> list[dict]:
     u = env.unwrapped
     tracker = DrivingStateTracker(image=render)
     tracker.reset(env)
     end_x = _road_end_x(u) - _ROAD_END_MARGIN
+    rng = np.random.default_rng([seed, episode, 7])
+    cuts: list[int] = []  # steps at which an intervention moved the scene
+    origin = "expert"
 
     states: list[dict] = []
-    for _ in range(steps + N_WAYPOINTS):
+    for t in range(steps + N_WAYPOINTS):
         ego = u.vehicle
+        if interventions is not None and interventions.active and t % interventions.segment_steps == 0:
+            iv = interventions
+            lead = rng.random() < iv.lead_fraction
+            push = rng.random() < iv.perturb_fraction
+            gap, rel = rng.uniform(*iv.gap_range), rng.uniform(*iv.rel_speed_range)
+            offset, turn = rng.normal(0.0, iv.offset_std), rng.normal(0.0, iv.heading_std_deg)
+            lead = lead and place_leader(env, gap, rel) is not None
+            if push:
+                push_ego(env, offset, turn)
+            origin = {(False, False): "expert", (True, False): "lead", (False, True): "recovery"}.get(
+                (lead, push), "lead+recovery"
+            )
+            if lead or push:
+                cuts.append(t)
         state = {
+            "origin": origin,
             "prompt": tracker.prompt(),
             "position": (float(ego.position[0]), float(ego.position[1])),
             "heading": float(ego.heading),
@@ -691,6 +942,8 @@ def _episode_samples(
 
     samples = []
     for i in range(min(steps, len(poses) - N_WAYPOINTS)):
+        if any(i < c <= i + N_WAYPOINTS for c in cuts):
+            continue  # the scene was moved within this state's 3 s future
         st = states[i]
         origin, heading = st["position"], st["heading"]
         waypoints = [
@@ -713,6 +966,7 @@ def _episode_samples(
             "episode": episode,
             "step": i,
             "split": split,
+            "origin": st["origin"],
             "conversations": [
                 {"from": "human", "value": st["prompt"]},
                 {"from": "gpt", "value": format_answer(targets)},

@@ -139,6 +139,7 @@ NORMALIZATIONS = ("raw", "zscore", "minmax", "symlog")
 FLOAT32_MAX = 3.4028234663852886e38
 _FLOAT32 = struct.Struct("<f")
 _SYMLOG_MAX = math.log1p(FLOAT32_MAX)  # the largest model-space value symlog decodes to a float32
+NORMALIZATION_GROUPS = ("kind", "axis", "context")
 
 
 @dataclass
@@ -170,8 +171,19 @@ class NumberTextConfig:
             `"raw"` (paper default), `"zscore"` / `"minmax"` (per kind, fitted with `fit_normalization`) or
             `"symlog"` (sign(x)·log1p(|x|), no statistics).
         normalization_stats (`dict[str, dict[str, float]]`):
-            Per-kind `mean`, `std`, `min`, `max` (canonical units when `convert_units`). Kinds without statistics
-            pass through unchanged.
+            `mean`, `std`, `min`, `max`, `count` per statistics group (canonical units when `convert_units`):
+            per kind, and per finer group when `normalization_groups` asks for it. A value whose group has no
+            statistics uses its kind's; kinds without statistics pass through unchanged.
+        normalization_groups (`str`):
+            Which numbers share statistics (`"kind"`, `"axis"` or `"context"`, the default). `"kind"`: one per kind.
+            `"axis"`: also per pair axis, so the x and y of `(x, y)` pairs (longitudinal vs lateral, scales
+            that differ tenfold in driving) get their own. `"context"`: also per label, the last words before
+            the `:` that opens the number's sentence ("Speed history: ...", "3 vehicles nearby: ..."), so the ego's
+            speeds and other cars' relative speeds are not one distribution. Groups seen fewer than
+            `min_group_count` times in `fit_normalization` fall back to their kind. Folders saved before this
+            field hold per-kind statistics only and so behave as before.
+        min_group_count (`int`):
+            The fewest values a finer statistics group needs (fewer: its kind's statistics are used).
         extra_units (`dict[str, list]`):
             More units, `{"unit": [kind, factor_to_canonical]}`.
         keep_counts, keep_identifiers, keep_list_markers, keep_dates, keep_versions (`bool`):
@@ -192,6 +204,8 @@ class NumberTextConfig:
     convert_units: bool = False
     normalization: str = "raw"
     normalization_stats: dict[str, dict[str, float]] = field(default_factory=dict)
+    normalization_groups: str = "context"
+    min_group_count: int = 20
     extra_units: dict[str, list] = field(default_factory=dict)
     keep_counts: bool = True
     keep_identifiers: bool = True
@@ -201,6 +215,11 @@ class NumberTextConfig:
     detect_pairs: bool = True
 
     def __post_init__(self) -> None:
+        if self.normalization_groups not in NORMALIZATION_GROUPS:
+            raise ValueError(
+                f"NumberTextConfig: unknown normalization_groups={self.normalization_groups!r}; expected one of "
+                f"{NORMALIZATION_GROUPS}."
+            )
         if self.normalization not in NORMALIZATIONS:
             raise ValueError(
                 f"NumberTextConfig: unknown normalization={self.normalization!r}; expected one of {NORMALIZATIONS}."
@@ -241,6 +260,8 @@ class NumberSpan:
         unit_end (`int`): end of the unit text (`end` when no unit).
         pair_index (`int`): index of the (x, y) pair within the text, -1 when not in a pair.
         pair_role (`int`): 0 for x, 1 for y, -1 when not in a pair.
+        label (`str`): the lower-cased last words before the `:` that opens the number's sentence ("speed
+            history", "waypoints"), `""` when none; it names the statistics group (see `normalization_groups`).
     """
 
     start: int
@@ -254,6 +275,7 @@ class NumberSpan:
     unit_end: int = -1
     pair_index: int = -1
     pair_role: int = -1
+    label: str = ""
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -325,6 +347,11 @@ _PREV_WORD_RE = re.compile(r"([A-Za-z]+)[ \t]*[#:]?[ \t]*$")
 _INDEX_OF_RE = re.compile(r"([A-Za-z_]+)\s+\d+\s+of\s+$")
 _NEXT_WORDS_RE = re.compile(r"[ \t]+([A-Za-z][A-Za-z-]*)(?:[ \t]+([A-Za-z][A-Za-z-]*))?")
 _BOUNDARY_RE = re.compile(r"[.;!?,\n](?!\d)")
+# Sentence ends (a number's label never reaches across one) and the words of a label.
+_SENTENCE_END_RE = re.compile(r"[.!?](?=\s|$)|\n")
+_LABEL_WORDS_RE = re.compile(r"[A-Za-z]+")
+_LABEL_MAX_WORDS = 3
+_LABEL_MAX_CHARS = 48
 
 
 class NumberScanner:
@@ -531,7 +558,27 @@ class NumberScanner:
                 else:
                     for sp in group:
                         sp.pair_index = sp.pair_role = -1
+        if ":" in text:
+            _set_labels(text, spans)
         return spans
+
+    def stat_key(self, span: NumberSpan) -> str:
+        """The statistics group of a quantity: its kind, then `.x`/`.y` for a pair axis, then `@label`."""
+        groups = self.config.normalization_groups
+        key = span.kind
+        if groups == "kind":
+            return key
+        if span.pair_role >= 0:
+            key += ".x" if span.pair_role == 0 else ".y"
+        if groups == "context" and span.label:
+            key += "@" + span.label
+        return key
+
+    def _stats(self, key: str) -> dict[str, float] | None:
+        # Most specific first: "coordinate.y@waypoints" -> "coordinate.y" -> "coordinate".
+        stats = self.config.normalization_stats
+        axis_key = key.split("@", 1)[0]
+        return stats.get(key) or stats.get(axis_key) or stats.get(axis_key.split(".", 1)[0])
 
     # -- conversions -------------------------------------------------------------------------------------
 
@@ -546,12 +593,13 @@ class NumberScanner:
         return value / self.units[unit][1]
 
     def normalize(self, value: float, kind: str) -> float:
+        """Written (canonical) value -> model space; `kind` is a kind or a `stat_key` group."""
         method = self.config.normalization
         if method == "raw":
             return value
         if method == "symlog":
             return math.copysign(math.log1p(abs(value)), value)
-        stats = self.config.normalization_stats.get(kind)
+        stats = self._stats(kind)
         if stats is None:
             return value
         if method == "zscore":
@@ -559,6 +607,7 @@ class NumberScanner:
         return (value - stats["min"]) / ((stats["max"] - stats["min"]) or 1.0)
 
     def denormalize(self, value: float, kind: str) -> float:
+        """Model space -> written (canonical) value; `kind` is a kind or a `stat_key` group."""
         method = self.config.normalization
         if method == "raw":
             return value
@@ -570,7 +619,7 @@ class NumberScanner:
                     f"of range."
                 )
             return math.copysign(math.expm1(abs(value)), value)
-        stats = self.config.normalization_stats.get(kind)
+        stats = self._stats(kind)
         if stats is None:
             return value
         if method == "zscore":
@@ -579,11 +628,11 @@ class NumberScanner:
 
     def encode_value(self, value: float, span: NumberSpan) -> float:
         """Written value -> model space (canonical unit if configured, then normalised by kind)."""
-        return self.normalize(self.to_canonical(value, span.unit), span.kind)
+        return self.normalize(self.to_canonical(value, span.unit), self.stat_key(span))
 
     def decode_value(self, model_value: float, span: NumberSpan) -> float:
         """Model space -> value in the unit written after the placeholder."""
-        return self.from_canonical(self.denormalize(model_value, span.kind), span.unit)
+        return self.from_canonical(self.denormalize(model_value, self.stat_key(span)), span.unit)
 
     def precision(self, kind: str) -> int:
         return self.config.precision.get(kind, self.config.default_precision)
@@ -657,17 +706,26 @@ class NumberScanner:
         come from each `<number_token>`'s context). Stores the statistics in `config.normalization_stats`.
         """
         acc: dict[str, list[float]] = {}
+
+        def add(sp: NumberSpan, value: float) -> None:
+            acc.setdefault(sp.kind, []).append(value)
+            key = self.stat_key(sp)
+            if key != sp.kind:
+                acc.setdefault(key, []).append(value)
+
         for item in texts:
             if isinstance(item, str):
                 for sp in self.scan(item):
                     if sp.reason == "quantity":
-                        acc.setdefault(sp.kind, []).append(self.to_canonical(sp.value, sp.unit))
+                        add(sp, self.to_canonical(sp.value, sp.unit))
             else:
                 text, values = item
                 for sp, v in zip(self.placeholder_spans(text), values):
-                    acc.setdefault(sp.kind, []).append(self.to_canonical(float(v), sp.unit))
+                    add(sp, self.to_canonical(float(v), sp.unit))
         stats = {}
-        for kind, vals in acc.items():
+        for kind, vals in sorted(acc.items()):
+            if kind not in KINDS and len(vals) < self.config.min_group_count:
+                continue  # too few for its own statistics: its kind's are used
             n = len(vals)
             # Finite float32 values keep every sum below finite (no `mean=inf`, no OverflowError in `var`).
             bad = next((v for v in vals if not abs(v) <= FLOAT32_MAX), None)
@@ -689,6 +747,25 @@ class NumberScanner:
         return stats
 
 
+def _set_labels(text: str, spans: list[NumberSpan]) -> None:
+    """Sets `label` on the quantity spans: the last words before the nearest `:` in the same sentence."""
+    colons = [m.start() for m in re.finditer(":", text)]
+    ends = [m.start() for m in _SENTENCE_END_RE.finditer(text)]
+    for sp in spans:
+        if not sp.is_quantity:
+            continue
+        c = bisect.bisect_left(colons, sp.start) - 1
+        if c < 0:
+            continue
+        colon = colons[c]
+        e = bisect.bisect_left(ends, sp.start) - 1
+        if e >= 0 and ends[e] > colon:
+            continue  # the colon belongs to an earlier sentence
+        lo = max(ends[e] + 1 if e >= 0 else 0, colon - _LABEL_MAX_CHARS)
+        words = _LABEL_WORDS_RE.findall(text, lo, colon)[-_LABEL_MAX_WORDS:]
+        sp.label = " ".join(words).lower()
+
+
 def extract_numbers(text: str, config: NumberTextConfig | dict | None = None) -> list[NumberSpan]:
     """Every standalone number in `text` with its classification (see [`NumberScanner.scan`])."""
     return NumberScanner(config).scan(text)
@@ -705,6 +782,7 @@ __all__ = [
     "CANONICAL_UNITS",
     "KINDS",
     "NORMALIZATIONS",
+    "NORMALIZATION_GROUPS",
     "NUMBER_TOKEN",
     "UNITS",
     "NumberScanner",

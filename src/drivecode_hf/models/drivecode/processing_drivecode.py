@@ -853,7 +853,7 @@ class DriveCodeProcessor(ProcessorMixin):
         _, spans = self._decode_with_placeholders(ids, skip_special_tokens=False)
         out = []
         for v, sp in zip(self._split_values(ids, number_values), spans):
-            canonical = self._scanner.denormalize(v, sp.kind)
+            canonical = self._scanner.denormalize(v, self._scanner.stat_key(sp))
             out.append(canonical if to_canonical else self._scanner.from_canonical(canonical, sp.unit))
         return out
 

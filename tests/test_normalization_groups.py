@@ -1,0 +1,89 @@
+"""Per-quantity normalisation: pair axes and sentence labels get their own statistics, older folders keep theirs."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+from _helpers_processor import driving_tokenizer
+
+from drivecode_hf import DriveCodeProcessor
+from drivecode_hf.models.drivecode.number_text_drivecode import NumberScanner, NumberTextConfig
+
+PROMPT = (
+    "Speed history: {v0}, {v1} m/s. 2 vehicles nearby: same lane ({gx}, 0.0) m, {rv} m/s; "
+    "left lane (12.0, -4.0) m, -0.5 m/s."
+)
+ANSWER = "Speed: {v1} m/s. Waypoints: ({x1}, {y1}), ({x2}, {y2})."
+
+
+def _texts(n: int = 40) -> list[str]:
+    out = []
+    for i in range(n):
+        v = 20.0 + (i % 7) * 0.5
+        y = 0.02 * ((i % 5) - 2)
+        out.append(PROMPT.format(v0=v, v1=v + 0.1, gx=30.0 + i, rv=-3.0 + (i % 4)))
+        out.append(ANSWER.format(v1=v + 0.1, x1=10.0 + i * 0.1, y1=y, x2=20.0 + i * 0.2, y2=2 * y))
+    return out
+
+
+def test_axes_and_labels_get_their_own_statistics():
+    scanner = NumberScanner(NumberTextConfig(normalization="zscore"))
+    stats = scanner.fit_normalization(_texts())
+    assert {
+        "coordinate.x@waypoints",
+        "coordinate.y@waypoints",
+        "speed@speed history",
+        "speed@vehicles nearby",
+    } <= set(stats)
+    # The lateral waypoint scale is centimetres, the longitudinal one metres: one shared std would hide the first.
+    assert stats["coordinate.y@waypoints"]["std"] < 0.1 < 1.0 < stats["coordinate.x@waypoints"]["std"]
+    assert stats["coordinate"]["std"] > 5.0  # the per-kind fallback pools everything
+    # A lateral 5 cm error is many standard deviations now, not 0.002.
+    (y_span,) = [sp for sp in scanner.scan("Waypoints: (10.0, 0.05).") if sp.pair_role == 1]
+    assert scanner.encode_value(0.05, y_span) == pytest.approx(
+        (0.05 - stats["coordinate.y@waypoints"]["mean"]) / stats["coordinate.y@waypoints"]["std"]
+    )
+
+
+def test_round_trip_through_model_space_per_group():
+    scanner = NumberScanner(NumberTextConfig(normalization="zscore"))
+    scanner.fit_normalization(_texts())
+    text = ANSWER.format(v1=21.3, x1=10.5, y1=-0.03, x2=21.2, y2=-0.06)
+    placeholder, values, _ = scanner.replace(text)
+    assert scanner.fill(placeholder, values) == text
+
+
+def test_kind_grouping_and_small_groups_fall_back_to_the_kind():
+    per_kind = NumberScanner(NumberTextConfig(normalization="zscore", normalization_groups="kind"))
+    stats = per_kind.fit_normalization(_texts())
+    assert all("@" not in k and "." not in k for k in stats)
+    sparse = NumberScanner(NumberTextConfig(normalization="zscore", min_group_count=10_000))
+    stats = sparse.fit_normalization(_texts())
+    assert set(stats) <= {"speed", "coordinate", "scalar", "distance", "angle", "acceleration"}
+    (span,) = [sp for sp in sparse.scan("Waypoints: (1.0, 0.05).") if sp.pair_role == 1]
+    assert sparse.encode_value(0.05, span) == pytest.approx(
+        (0.05 - stats["coordinate"]["mean"]) / stats["coordinate"]["std"]
+    )
+
+
+def test_a_folder_saved_with_per_kind_statistics_loads_and_behaves_as_before(tmp_path):
+    tok = driving_tokenizer()
+    old_stats = {"coordinate": {"mean": 10.0, "std": 20.0, "min": -5.0, "max": 60.0, "count": 100}}
+    processor = DriveCodeProcessor(
+        tokenizer=tok, number_config={"normalization": "zscore", "normalization_stats": old_stats}
+    )
+    processor.save_pretrained(tmp_path)
+    # What an older version wrote: no normalization_groups / min_group_count keys.
+    import json
+
+    cfg_path = tmp_path / "processor_config.json"
+    cfg = json.loads(cfg_path.read_text())
+    for key in ("normalization_groups", "min_group_count"):
+        cfg["number_config"].pop(key, None)
+    cfg_path.write_text(json.dumps(cfg))
+    loaded = DriveCodeProcessor.from_pretrained(tmp_path)
+    enc = loaded(text=["Waypoints: (30.0, 0.5)."], return_tensors="pt")
+    values = enc["number_values"][~enc["number_values"].isnan()].tolist()
+    assert values == pytest.approx([(30.0 - 10.0) / 20.0, (0.5 - 10.0) / 20.0])
+    assert not any(math.isnan(v) for v in values)

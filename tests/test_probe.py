@@ -1,0 +1,48 @@
+"""The number-sensitivity probe: slopes per scene, model against expert on the same scenes."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from drivecode_hf.evaluation.answers import ParsedAnswer
+from drivecode_hf.evaluation.probe import probe_responses
+
+
+def _rows():
+    rows = []
+    for scene in range(3):
+        for gap in (8.0, 16.0, 40.0):
+            rows.append({"scene": scene, "family": "gap", "x": gap, "targets": {"speed": 10.0 + 0.08 * gap}})
+        for offset in (-0.5, 0.5):
+            wp = [[5.0 * k, -offset] for k in range(1, 7)]
+            rows.append(
+                {"scene": scene, "family": "offset", "x": offset, "targets": {"speed": 10.0, "waypoints": wp}}
+            )
+    return rows
+
+
+def test_a_model_that_copies_the_expert_responds_fully_and_a_deaf_one_not_at_all():
+    rows = _rows()
+    copying = [
+        ParsedAnswer(speed=r["targets"]["speed"], waypoints=r["targets"].get("waypoints")) for r in rows
+    ]
+    deaf = [ParsedAnswer(speed=12.0, waypoints=[(5.0 * k, 0.0) for k in range(1, 7)]) for _ in rows]
+    full = probe_responses(rows, copying, n_bootstrap=50)
+    assert full["gap"]["expert"] == pytest.approx(0.8)  # m/s per 10 m
+    assert full["gap"]["ratio"] == pytest.approx(1.0) and full["offset"]["ratio"] == pytest.approx(1.0)
+    assert full["offset"]["expert"] == pytest.approx(-1.0) and full["gap"]["n_scenes"] == 3
+    none = probe_responses(rows, deaf, n_bootstrap=50)
+    assert none["gap"]["model"] == pytest.approx(0.0, abs=1e-9) and none["gap"]["ratio"] == pytest.approx(
+        0.0, abs=1e-9
+    )
+    assert math.isnan(none["closing"]["ratio"])  # no closing rows: not measured, not zero
+
+
+def test_unparsed_answers_drop_their_points_and_a_count_mismatch_is_an_error():
+    rows = _rows()
+    answers = [ParsedAnswer(speed=None) for _ in rows]
+    assert probe_responses(rows, answers, n_bootstrap=20)["gap"]["n_scenes"] == 0
+    with pytest.raises(ValueError, match="probe rows"):
+        probe_responses(rows, answers[:-1])
