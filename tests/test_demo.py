@@ -47,12 +47,19 @@ def test_tiny_demo_checkpoint_is_hub_ready(demo_dir: Path):
     names = {p.name for p in ckpt.iterdir()}
     assert {"config.json", "model.safetensors", "README.md", "modeling_drivecode.py", "processing_drivecode.py",
             "pipeline_drivecode.py"} <= names  # fmt: skip
-    card = (ckpt / "README.md").read_text()
-    assert card.startswith("---\nlibrary_name: transformers")
-    assert "base_model:" in card and "never" in card.lower()
+    from huggingface_hub import ModelCard
+    from huggingface_hub.utils import validate_repo_id
+
+    card = ModelCard.load(ckpt / "README.md")  # huggingface_hub parses the metadata and the model-index
+    assert card.data.library_name == "transformers" and card.data.pipeline_tag == "text-generation"
+    for repo_id in [card.data.base_model, *(card.data.datasets or [])]:
+        if repo_id is not None:  # a model trained from scratch declares no base_model
+            validate_repo_id(repo_id)
+    assert "null" not in card.content.split("\n---", 1)[0] and "never" in card.text.lower()
     speed = json.loads((demo_dir / "results.json").read_text())["arms"]["drivecode"]["speed_rmse"]
-    # The card carries the measured number (null when a 30-step tiny model's answers do not parse).
-    assert f"value: {'null' if speed is None else f'{speed:.4f}'}" in card
+    # The card carries the measured number, or leaves it out of model-index when no answer parsed.
+    reported = {r.metric_name: r.metric_value for r in card.data.eval_results or []}
+    assert reported.get("speed RMSE (m/s)") == (None if speed is None else round(speed, 4))
     assert "custom_pipelines" in json.loads((ckpt / "config.json").read_text())
 
 

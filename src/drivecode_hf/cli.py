@@ -3,6 +3,11 @@
 Every sub-command prints what it does and shows progress bars on long work. `drivecode train` runs under
 `torchrun` / `accelerate launch` unchanged (the HF `Trainer` picks the distributed set-up from the
 environment).
+
+This module imports only the standard library at module level (the `drivecode` launcher, `drivecode_hf_cli`,
+builds this parser before importing the package); each command imports what it needs. User mistakes (a missing
+path, a folder that holds someone else's files, a bad value, a malformed data file) end in one line on stderr
+and exit code 2, like argparse's own errors; `DRIVECODE_TRACEBACK=1` shows the traceback instead.
 """
 
 from __future__ import annotations
@@ -14,6 +19,14 @@ import os
 import sys
 from pathlib import Path
 
+TRAIN_RECORD = (
+    "drivecode_train.json"  # written by `drivecode train` into its output: marks the folder as its own
+)
+
+
+class CLIError(Exception):
+    """A user mistake: printed as one line, exit code 2."""
+
 
 def _offline_defaults() -> None:
     # Nothing here ever needs the Hub; without these a failed lookup costs ~48 s.
@@ -22,21 +35,81 @@ def _offline_defaults() -> None:
     os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 
 
-def _cmd_data(args: argparse.Namespace) -> int:
-    from .data import generate_dataset
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
 
-    samples = generate_dataset(
-        args.output,
-        n_episodes=args.episodes,
-        steps_per_episode=args.steps,
-        scenarios=tuple(args.scenarios),
-        seed=args.seed,
-        test_fraction=args.test_fraction,
-        render=args.render,
-    )
-    n_test = sum(1 for s in samples if s["split"] == "test")
-    print(f"wrote {len(samples) - n_test} train / {n_test} test samples to {args.output}")
-    return 0
+    parts = []
+    for name in ("drivecode_hf", "transformers", "torch"):
+        try:
+            parts.append(version(name))
+        except PackageNotFoundError:
+            parts.append("not installed")
+    return f"drivecode_hf {parts[0]} (transformers {parts[1]}, torch {parts[2]})"
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Argument types: checked while parsing, so mistakes fail at once (argparse prints usage and exits 2).
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def _non_negative_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
+    return value
+
+
+def _fraction(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not 0.0 <= value < 1.0:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1), got {value}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not value > 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
+    return value
+
+
+def _data_folder(text: str) -> str:
+    path = Path(text).expanduser()
+    if not path.exists():
+        raise argparse.ArgumentTypeError(
+            f"no such folder: {text} (make one with `drivecode data --output DIR`)"
+        )
+    if not path.is_dir():
+        raise argparse.ArgumentTypeError(f"{text} is a file; expected a folder written by `drivecode data`")
+    return str(path)
+
+
+def _model_folder(text: str) -> str:
+    path = Path(text).expanduser()
+    if not path.is_dir():
+        raise argparse.ArgumentTypeError(f"no such model folder: {text}")
+    if not (path / "config.json").is_file():
+        raise argparse.ArgumentTypeError(
+            f"{text} is not a model folder (no config.json); `drivecode train --output` and "
+            "`drivecode demo` (its checkpoint/ folder) write one"
+        )
+    return str(path)
 
 
 def _param_digest(model) -> str:
@@ -47,11 +120,74 @@ def _param_digest(model) -> str:
     return digest.hexdigest()
 
 
+# ----------------------------------------------------------------------------------------------------------
+# Commands
+def _cmd_data(args: argparse.Namespace) -> int:
+    from .data import generate_dataset
+
+    # generate_dataset checks the output folder (foreign files, writability) before the simulation starts.
+    samples = generate_dataset(
+        args.output,
+        n_episodes=args.episodes,
+        steps_per_episode=args.steps,
+        scenarios=tuple(args.scenarios),
+        seed=args.seed,
+        test_fraction=args.test_fraction,
+        render=args.render,
+        overwrite=args.overwrite,
+    )
+    n_test = sum(1 for s in samples if s["split"] == "test")
+    print(f"wrote {len(samples) - n_test} train / {n_test} test samples to {args.output}")
+    return 0
+
+
+def _is_train_output(folder: Path) -> bool:
+    return (folder / TRAIN_RECORD).is_file()
+
+
+def _check_train_output(args: argparse.Namespace) -> Path:
+    from .data.dataset_io import check_output_dir
+
+    out = Path(args.output).expanduser()
+    if args.resume:
+        if not _is_train_output(out):
+            raise CLIError(
+                f"--resume: {out} is not the output of an earlier `drivecode train` (no {TRAIN_RECORD})"
+            )
+        from transformers.trainer_utils import get_last_checkpoint
+
+        trainer_dir = out / "trainer"
+        if not trainer_dir.is_dir() or get_last_checkpoint(str(trainer_dir)) is None:
+            raise CLIError(
+                f"--resume: no checkpoint under {trainer_dir} (checkpoints are saved every --save-steps steps)"
+            )
+    check_output_dir(out, overwrite=args.overwrite or args.resume, owned=_is_train_output, what="--output")
+    return out
+
+
+def _train_record(out: Path, args: argparse.Namespace, status: str, **extra) -> None:
+    record = {
+        "command": "drivecode train",
+        "status": status,
+        "args": {k: v for k, v in vars(args).items() if k != "func"},
+        **extra,
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    (out / TRAIN_RECORD).write_text(json.dumps(record, indent=1, default=str))
+
+
+def _text_only(dataset):
+    # The text arms never read frames; dropping the Image column avoids decoding them.
+    return dataset.remove_columns([c for c in ("images",) if c in dataset.column_names])
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
+    out = _check_train_output(args)  # before anything long
     import torch
     from transformers import AutoTokenizer
 
-    from .data import load_llava_json
+    from .data import load_driving_dataset
+    from .model_card import build_model_card, hub_base_model, results_table
     from .models.drivecode.pipeline_drivecode import save_drivecode_folder
     from .training.experiment import (
         ModelSize,
@@ -59,12 +195,19 @@ def _cmd_train(args: argparse.Namespace) -> int:
         build_model,
         build_processor,
         build_tokenizer,
-        encode_samples,
+        count_parameters,
         train_arm,
     )
+    from .training.trainer import encode_dataset
 
     torch.set_num_threads(args.threads)
-    train = load_llava_json(Path(args.data) / "train.json")
+    data = load_driving_dataset(args.data)
+    if "train" not in data or len(data["train"]) == 0:
+        raise CLIError(
+            f"--data {args.data}: no training samples (a train split is needed; found {sorted(data)})"
+        )
+    train_ds = _text_only(data["train"])
+    train = [{"conversations": conv} for conv in train_ds["conversations"]]
     if args.base == "smollm2":
         from .training.smollm2 import load_smollm2
         from .wrapping import wrap_pretrained_lm
@@ -72,6 +215,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
         language_model, tokenizer = load_smollm2()
         processor = build_processor(tokenizer, args.arm, train)
         model, _ = wrap_pretrained_lm(language_model, processor.tokenizer, number_mode=args.arm)
+    elif args.base != "scratch":  # a folder or Hub id: any causal LM or a supported VLM (pretrained_base.py)
+        from .pretrained_base import load_training_base
+
+        model, processor = load_training_base(args.base, args.arm, train)
     else:
         tokenizer = (
             AutoTokenizer.from_pretrained(args.tokenizer)
@@ -82,7 +229,23 @@ def _cmd_train(args: argparse.Namespace) -> int:
         size = ModelSize(hidden_size=args.hidden_size, num_hidden_layers=args.layers, num_attention_heads=args.heads,
                          intermediate_size=args.intermediate_size)  # fmt: skip
         model = build_model(processor, args.arm, size, seed=args.seed)
-    features = encode_samples(processor, train)
+    if args.lora:
+        from .pretrained_base import lora_for_training
+
+        model = lora_for_training(model, args.lora)
+    features = encode_dataset(processor, train_ds)
+    test = data.get("test")
+    eval_steps = (
+        args.eval_steps if args.eval_steps is not None else args.max_steps
+    )  # default: once, at the end
+    eval_features = generation_samples = None
+    if eval_steps and test is not None and len(test) > 0:
+        held_out = _text_only(test).select(range(min(args.eval_samples, len(test))))
+        eval_features = encode_dataset(processor, held_out)
+        generation_samples = held_out.to_list()
+    elif eval_steps:
+        print(f"no test split in {args.data}: training without evaluation")
+        eval_steps = 0
     extra = {}
     if args.deepspeed:
         extra["deepspeed"] = args.deepspeed
@@ -90,31 +253,75 @@ def _cmd_train(args: argparse.Namespace) -> int:
         extra["activation_checkpointing"] = True
     settings = TrainSettings(max_steps=args.max_steps, batch_size=args.batch_size, learning_rate=args.lr,
                              warmup_ratio=args.warmup_ratio, seed=args.seed, bf16=args.bf16,
-                             logging_steps=max(1, args.max_steps // 10), extra_args=extra)  # fmt: skip
+                             logging_steps=max(1, args.max_steps // 10), report_to=args.report_to,
+                             save_steps=args.save_steps, save_total_limit=args.save_total_limit,
+                             eval_steps=eval_steps, extra_args=extra)  # fmt: skip
     rank, world = int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1"))
-    initial_digest = _param_digest(model) if args.write_param_digest else None
-    train_arm(model, processor, features, settings, Path(args.output) / "trainer", progress=True)
-    if args.write_param_digest:  # used by the DDP test: replicas must end bit-identical
-        Path(args.output).mkdir(parents=True, exist_ok=True)
-        text = f"world_size={world} initial={initial_digest} final={_param_digest(model)}"
-        (Path(args.output) / f"param_digest_rank{rank}.txt").write_text(text)
     if rank == 0:
-        save_drivecode_folder(model, processor, args.output)
-        print(f"saved the {args.arm} arm to {args.output}")
+        if not args.resume and (out / "trainer").is_dir() and _is_train_output(out):
+            import shutil
+
+            shutil.rmtree(out / "trainer")  # checkpoints of the earlier run this one replaces
+        _train_record(out, args, "running")
+    initial_digest = _param_digest(model) if args.write_param_digest else None
+    log = train_arm(model, processor, features, settings, out / "trainer", progress=True,
+                    eval_features=eval_features, generation_samples=generation_samples,
+                    resume_from_checkpoint=True if args.resume else None)  # fmt: skip
+    if args.write_param_digest:  # used by the DDP test: replicas must end bit-identical
+        text = f"world_size={world} initial={initial_digest} final={_param_digest(model)}"
+        (out / f"param_digest_rank{rank}.txt").write_text(text)
+    if rank == 0:
+        if args.lora:  # adapters + processor in out/lora_adapter/, the merged model in out/
+            from .pretrained_base import finish_lora
+
+            model = finish_lora(model, processor, out)
+        save_drivecode_folder(model, processor, out)
+        evals = [e for e in log if "eval_loss" in e]
+        final = {k.removeprefix("eval_"): v for k, v in (evals[-1] if evals else {}).items()}
+        section = (
+            f"Measured during training at step {evals[-1]['step']} on {len(generation_samples)} held-out samples "
+            f"(greedy answers; n/a: no answer parsed):\n\n" + results_table({args.arm: final})
+            if evals
+            else "Not evaluated during training: run `drivecode eval --checkpoint THIS_FOLDER --data DATA`."
+        )
+        training = (
+            f"`drivecode train --arm {args.arm} --base {args.base}`: AdamW, lr {args.lr}, cosine schedule, warmup "
+            f"{args.warmup_ratio:.0%}, {args.max_steps} steps of batch {args.batch_size} per device on {world} "
+            f"process(es), seed {args.seed}."
+        )
+        scenarios = sorted(set(train_ds["scenario"])) if "scenario" in train_ds.column_names else ["unknown"]
+        card = build_model_card(number_mode=args.arm, metrics=final, results_section=section, training=training,
+                                parameters=count_parameters(model), n_train=len(train_ds), scenarios=scenarios,
+                                base_model=hub_base_model(args.base), dataset_id=args.dataset_id)  # fmt: skip
+        card.save(out / "README.md")
+        _train_record(out, args, "complete", final_eval=final, log_history=log)
+        print(f"saved the {args.arm} arm to {out} (model card: {out / 'README.md'})")
     return 0
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
-    from .data import load_llava_json
+    if args.output:
+        parent = Path(args.output).expanduser().parent
+        if not parent.is_dir():
+            raise CLIError(f"--output {args.output}: folder {parent} does not exist")
+        if not os.access(parent, os.W_OK):
+            raise CLIError(f"--output {args.output}: cannot write in {parent}")
+    from .data import load_driving_dataset
     from .evaluation.answers import parse_answers
     from .evaluation.metrics import evaluate_predictions, text_metrics
-    from .models.drivecode.modeling_drivecode import DriveCodeForCausalLM
-    from .models.drivecode.processing_drivecode import DriveCodeProcessor
     from .training.experiment import generate_answers
 
-    model = DriveCodeForCausalLM.from_pretrained(args.checkpoint)
-    processor = DriveCodeProcessor.from_pretrained(args.checkpoint)
-    samples = load_llava_json(Path(args.data) / f"{args.split}.json")[: args.max_samples]
+    split = _text_only(load_driving_dataset(args.data, split=args.split))
+    if len(split) == 0:
+        raise CLIError(f"--split {args.split} of {args.data} holds no samples: nothing to evaluate")
+    if "targets" not in split.column_names:
+        raise CLIError(
+            f"--split {args.split} of {args.data}: rows have no 'targets' to score answers against"
+        )
+    samples = split.select(range(min(len(split), args.max_samples or len(split)))).to_list()
+    from .pretrained_base import load_checkpoint
+
+    model, processor = load_checkpoint(args.checkpoint, args.device, args.dtype)
     result = generate_answers(
         model, processor, samples, batch_size=args.batch_size, max_new_tokens=args.max_new_tokens
     )
@@ -130,7 +337,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     metrics = json_safe(metrics)
     text = json.dumps(metrics, indent=2, allow_nan=False)
     if args.output:
-        Path(args.output).write_text(text)
+        Path(args.output).expanduser().write_text(text)
     keys = (
         "speed_rmse",
         "steer_rmse",
@@ -165,53 +372,126 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+# ----------------------------------------------------------------------------------------------------------
+class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows each option's default, except where there is none to show (required options, flags, None)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        if action.required or action.default in (None, False, argparse.SUPPRESS):
+            return action.help
+        return super()._get_help_string(action)
+
+
+class _Parser(argparse.ArgumentParser):
+    """Every parser of the command shows defaults in `--help`."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        kwargs.setdefault("formatter_class", _HelpFormatter)
+        super().__init__(*args, **kwargs)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="drivecode", description=__doc__.splitlines()[0])
-    sub = parser.add_subparsers(dest="command", required=True)
+    parser = _Parser(prog="drivecode", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=_version())
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND", parser_class=_Parser)
 
     p = sub.add_parser("data", help="generate rule-based driving data with highway-env")
-    p.add_argument("--output", required=True, help="folder for train.json, test.json, meta.json")
-    p.add_argument("--episodes", type=int, default=40)
-    p.add_argument("--steps", type=int, default=60, help="policy steps per episode (0.5 s each)")
-    p.add_argument("--scenarios", nargs="+", default=["highway", "merge"])
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--test-fraction", type=float, default=0.2)
+    p.add_argument(
+        "--output",
+        required=True,
+        help="new or empty folder (or an earlier `drivecode data` output) for train.json, test.json, README.md, "
+        "meta.json",
+    )
+    p.add_argument("--overwrite", action="store_true", help="replace --output even if it holds other files")
+    p.add_argument("--episodes", type=_positive_int, default=40, help="episodes over all scenarios")
+    p.add_argument("--steps", type=_positive_int, default=60, help="policy steps per episode (0.5 s each)")
+    p.add_argument(
+        "--scenarios", nargs="+", default=["highway", "merge"], help="keys of drivecode_hf.data.SCENARIOS"
+    )
+    p.add_argument("--seed", type=int, default=0, help="base seed (env seed = seed * 1000003 + episode)")
+    p.add_argument(
+        "--test-fraction", type=_fraction, default=0.2, help="fraction of episodes in the test split"
+    )
     p.add_argument("--render", action="store_true", help="also save camera-like frames (for the vision arm)")
     p.set_defaults(func=_cmd_data)
 
     p = sub.add_parser("train", help="train one arm with the HF Trainer (works under torchrun / accelerate)")
-    p.add_argument("--data", required=True, help="a folder written by `drivecode data`")
-    p.add_argument("--output", required=True)
-    p.add_argument("--arm", default="drivecode", choices=["drivecode", "text", "xval", "variant", "variant2"])
-    p.add_argument("--base", default="scratch", choices=["scratch", "smollm2"])
+    p.add_argument("--data", required=True, type=_data_folder, help="a folder written by `drivecode data`")
+    p.add_argument(
+        "--output", required=True, help="new or empty folder (or an earlier `drivecode train` output)"
+    )
+    p.add_argument(
+        "--overwrite", action="store_true", help="write into --output even if it holds other files"
+    )
+    p.add_argument(
+        "--resume", action="store_true", help="continue the run in --output from its last checkpoint"
+    )
+    p.add_argument("--arm", default="drivecode", choices=["drivecode", "text", "xval", "variant", "variant2"],
+                   help="number mode")  # fmt: skip
+    p.add_argument(
+        "--base",
+        default="scratch",
+        help="scratch, smollm2, or a folder / Hub id of any causal LM or a supported VLM (LLaVA-NeXT)",
+    )
+    p.add_argument(
+        "--lora",
+        type=_positive_int,
+        default=None,
+        metavar="R",
+        help="train LoRA adapters of rank R (PEFT; number path and new tokens fully trained)",
+    )
     p.add_argument("--tokenizer", default=None, help="tokenizer folder (default: train one on the data)")
-    p.add_argument("--vocab-size", type=int, default=768)
-    p.add_argument("--hidden-size", type=int, default=128)
-    p.add_argument("--layers", type=int, default=4)
-    p.add_argument("--heads", type=int, default=4)
-    p.add_argument("--intermediate-size", type=int, default=384)
-    p.add_argument("--max-steps", type=int, default=500)
-    p.add_argument("--batch-size", type=int, default=16)
-    p.add_argument("--lr", type=float, default=2e-3)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--warmup-ratio", type=float, default=0.03)
+    p.add_argument(
+        "--vocab-size", type=_positive_int, default=768, help="vocabulary of the trained tokenizer"
+    )
+    p.add_argument("--hidden-size", type=_positive_int, default=128, help="from-scratch Llama: hidden size")
+    p.add_argument("--layers", type=_positive_int, default=4, help="from-scratch Llama: layers")
+    p.add_argument("--heads", type=_positive_int, default=4, help="from-scratch Llama: attention heads")
+    p.add_argument(
+        "--intermediate-size", type=_positive_int, default=384, help="from-scratch Llama: MLP size"
+    )
+    p.add_argument("--max-steps", type=_positive_int, default=500, help="optimiser steps")
+    p.add_argument("--batch-size", type=_positive_int, default=16, help="per-device batch size")
+    p.add_argument("--lr", type=_positive_float, default=2e-3, help="peak learning rate (AdamW, cosine)")
+    p.add_argument("--seed", type=int, default=0, help="initialisation and data-order seed")
+    p.add_argument("--warmup-ratio", type=_fraction, default=0.03, help="warmup as a fraction of --max-steps")
+    p.add_argument("--save-steps", type=_non_negative_int, default=500,
+                   help="save a resumable checkpoint under OUTPUT/trainer every N steps (0: never)")  # fmt: skip
+    p.add_argument("--save-total-limit", type=_positive_int, default=2, help="checkpoints kept")
+    p.add_argument("--eval-steps", type=_non_negative_int, default=None,
+                   help="evaluate on the test split every N steps: eval loss and the paper's metrics on generated "
+                   "answers (default: once, at the end; 0: never)")  # fmt: skip
+    p.add_argument(
+        "--eval-samples", type=_positive_int, default=32, help="test samples used at each evaluation"
+    )
+    p.add_argument("--report-to", nargs="+", default=["none"],
+                   help="Trainer loggers: tensorboard, wandb, mlflow, trackio, all, none (each must be installed)")  # fmt: skip
+    p.add_argument("--dataset-id", default=None,
+                   help="Hub id of the training data (after pushing it), declared in the model card")  # fmt: skip
     p.add_argument("--bf16", action="store_true", help="bf16 mixed precision (the number path stays fp32)")
     p.add_argument("--activation-checkpointing", action="store_true", help="gradient checkpointing in the LM")
     p.add_argument(
         "--deepspeed", default=None, help="a DeepSpeed config, e.g. examples/configs/deepspeed_zero2.json"
     )
-    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--threads", type=_positive_int, default=1, help="torch CPU threads")
     p.add_argument("--write-param-digest", action="store_true", help=argparse.SUPPRESS)
     p.set_defaults(func=_cmd_train)
 
     p = sub.add_parser("eval", help="evaluate a checkpoint folder on a data split")
-    p.add_argument("--checkpoint", required=True)
-    p.add_argument("--data", required=True)
-    p.add_argument("--split", default="test")
-    p.add_argument("--max-samples", type=int, default=None)
-    p.add_argument("--batch-size", type=int, default=64)
-    p.add_argument("--max-new-tokens", type=int, default=200)
+    p.add_argument("--checkpoint", required=True, type=_model_folder, help="a saved model folder")
+    p.add_argument("--data", required=True, type=_data_folder, help="a folder written by `drivecode data`")
+    p.add_argument("--split", default="test", help="split to evaluate")
+    p.add_argument("--max-samples", type=_positive_int, default=None, help="first N samples (default: all)")
+    p.add_argument("--batch-size", type=_positive_int, default=64, help="prompts generated together")
+    p.add_argument("--max-new-tokens", type=_positive_int, default=200, help="answer length limit")
     p.add_argument("--output", default=None, help="write all metrics to this JSON file")
+    p.add_argument("--device", default=None, help="torch device to evaluate on (default: cpu)")
+    p.add_argument(
+        "--dtype",
+        default="auto",
+        choices=["auto", "float32", "bfloat16", "float16"],
+        help="weights dtype (the number path stays fp32)",
+    )
     p.set_defaults(func=_cmd_eval)
 
     p = sub.add_parser(
@@ -223,13 +503,16 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="instead: train a small vision arm (tiny SigLIP from scratch) on rendered highway-env clips",
     )
-    p.add_argument("--output", default="demo_output")
+    p.add_argument("--output", default="demo_output", help="output folder")
     p.add_argument(
-        "--jobs", type=int, default=None, help="arms trained in parallel processes (default: one per arm)"
+        "--jobs",
+        type=_positive_int,
+        default=None,
+        help="arms trained in parallel processes (default: one per arm)",
     )
-    p.add_argument("--steps", type=int, default=None, help="training steps per arm")
-    p.add_argument("--episodes", type=int, default=None)
-    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--steps", type=_positive_int, default=None, help="training steps per arm")
+    p.add_argument("--episodes", type=_positive_int, default=None, help="episodes of generated data")
+    p.add_argument("--seed", type=int, default=None, help="seed of data and initialisation")
     p.set_defaults(func=_cmd_demo)
 
     from .driving.cli import add_drive_parser  # highway-env is imported only when `drive` runs
@@ -240,8 +523,21 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     _offline_defaults()
-    args = build_parser().parse_args(argv)
-    return args.func(args)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except (CLIError, OSError, ValueError) as err:
+        # Missing or unwritable paths, folders holding other files, bad values, malformed data files: the
+        # messages name the value and the place; a traceback would only hide them.
+        if os.environ.get("DRIVECODE_TRACEBACK") == "1":
+            raise
+        message = " ".join(str(err).split()) or type(err).__name__
+        print(f"drivecode {args.command}: error: {message}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"drivecode {args.command}: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

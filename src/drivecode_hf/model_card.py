@@ -1,42 +1,174 @@
-"""Fill the model-card template (`model_cards/drivecode_template.md`) with a run's measured results."""
+"""Model cards for saved checkpoints, built with `huggingface_hub`'s `ModelCard`, `ModelCardData` and `EvalResult`.
+
+The metadata (library, pipeline tag, license, `base_model`, `datasets`, `model-index` results) comes from
+`ModelCardData`, so the YAML is what the Hub expects: `base_model` and `datasets` hold Hub repo ids or are
+left out (a model trained from scratch has no `base_model`), and a metric that could not be measured (no answer
+parsed) is left out of `model-index` rather than written as `null`. The prose is `model_cards/drivecode_template.md`
+filled with `string.Template`. `drivecode demo` and `drivecode train` both write `README.md` through here.
+"""
 
 from __future__ import annotations
 
+import json
 import math
+from collections.abc import Mapping, Sequence
 from importlib import resources
 from pathlib import Path
 from string import Template
+from typing import Any
 
 TRANSFORMERS_FLOOR = "5.27.1"
+SMOLLM2_REPO_ID = "HuggingFaceTB/SmolLM2-135M-Instruct"
+# (metric key, model-index metric type, human name); the paper's control-signal and trajectory metrics.
+CARD_METRICS = (
+    ("speed_rmse", "rmse", "speed RMSE (m/s)"),
+    ("steer_rmse", "rmse", "steering RMSE (deg)"),
+    ("waypoint_l2", "l2", "mean waypoint L2 (m)"),
+)
+_TAGS = ["drivecode", "autonomous-driving", "number-encoding", "custom_code", "highway-env"]
 
 
-def _num(value, digits: int = 4) -> str:
-    if value is None or (isinstance(value, float) and not math.isfinite(value)):
-        return "null"
-    return f"{value:.{digits}f}"
+def _finite(value: Any) -> float | None:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return None
+    return float(value) if math.isfinite(value) else None
 
 
-def _with_ci(metrics: dict, key: str) -> str:
+def _num(value: Any, digits: int = 3) -> str:
+    value = _finite(value)
+    return "n/a" if value is None else f"{value:.{digits}f}"
+
+
+def _with_ci(metrics: Mapping, key: str) -> str:
     low, high = metrics.get(f"{key}_ci") or (None, None)
-    return f"{_num(metrics.get(key), 3)} [{_num(low, 3)}, {_num(high, 3)}]"
+    if _finite(low) is None:
+        return _num(metrics.get(key))
+    return f"{_num(metrics.get(key))} [{_num(low)}, {_num(high)}]"
 
 
-def _results_table(results: dict) -> str:
+def results_table(arms: Mapping[str, Mapping]) -> str:
+    """A markdown table of each arm's speed / steering RMSE, waypoint L2 (with CIs when present), parse failures."""
     rows = [
         "| arm | speed RMSE (m/s) | steer RMSE (deg) | waypoint L2 (m) | parse failures |",
         "|---|---|---|---|---|",
     ]
-    for arm, m in results["arms"].items():
-        cells = " | ".join(_with_ci(m, key) for key in ("speed_rmse", "steer_rmse", "waypoint_l2"))
-        rows.append(f"| {arm} | {cells} | {m.get('parse_failures')} |")
+    for arm, m in arms.items():
+        cells = " | ".join(_with_ci(m, key) for key, _, _ in CARD_METRICS)
+        rows.append(f"| {arm} | {cells} | {m.get('parse_failures', 'n/a')} |")
     return "\n".join(rows)
 
 
-def render_model_card(
-    results: dict, number_mode: str = "drivecode", base_model: str = "none (Llama trained from scratch)"
-) -> str:
-    """The template filled with `results` (the dict `drivecode demo` writes to results.json)."""
+def hub_base_model(base: str | None) -> str | None:
+    """The Hub repo id to declare as `base_model`, or None (trained from scratch, or a local folder with no id).
+
+    Accepts what `drivecode train --base` takes: `scratch`, `smollm2`, a Hub id, or a local model folder (whose
+    `config.json` `_name_or_path` is used when it is a valid repo id).
+    """
+    from huggingface_hub.utils import HFValidationError, validate_repo_id
+
+    if base in (None, "", "scratch"):
+        return None
+    if base == "smollm2":
+        return SMOLLM2_REPO_ID
+    candidate: Any = base
+    config = Path(base).expanduser() / "config.json"
+    if Path(base).expanduser().exists():
+        try:
+            candidate = json.loads(config.read_text()).get("_name_or_path")
+        except (OSError, ValueError):
+            return None
+    if not isinstance(candidate, str) or not candidate or Path(candidate).expanduser().exists():
+        return None
+    try:
+        validate_repo_id(candidate)
+    except HFValidationError:
+        return None
+    return candidate
+
+
+def build_model_card(
+    *,
+    number_mode: str,
+    metrics: Mapping[str, Any] | None,
+    results_section: str,
+    training: str,
+    parameters: int,
+    n_train: int,
+    scenarios: Sequence[str],
+    base_model: str | None = None,
+    dataset_id: str | None = None,
+    model_name: str | None = None,
+):
+    """A `huggingface_hub.ModelCard` for one arm's checkpoint.
+
+    Args:
+        number_mode (`str`): the arm (`DriveCodeConfig.number_mode`).
+        metrics (`Mapping`, *optional*): the arm's held-out metrics (`speed_rmse`, `steer_rmse`, `waypoint_l2`,
+            ...); finite ones go into `model-index`.
+        results_section (`str`): the markdown under "Results on the held-out episodes".
+        training (`str`): how it was trained, one paragraph.
+        parameters (`int`), n_train (`int`), scenarios (`Sequence[str]`): shown in the card.
+        base_model (`str`, *optional*): a Hub repo id (see `hub_base_model`); None for a from-scratch model.
+        dataset_id (`str`, *optional*): the Hub id of the training data (e.g. after `push_to_hub`), declared in
+            `datasets` and as the `model-index` dataset; without it the dataset is described, not linked.
+        model_name (`str`, *optional*, defaults to `drivecode-highway-<number_mode>`).
+    """
+    from huggingface_hub import EvalResult, ModelCard, ModelCardData
+    from huggingface_hub.utils import validate_repo_id
+
+    for repo_id in (base_model, dataset_id):
+        if repo_id is not None:
+            validate_repo_id(repo_id)  # raises HFValidationError naming the bad id
+    model_name = model_name or f"drivecode-highway-{number_mode}"
+    eval_results = []
+    for key, metric_type, name in CARD_METRICS:
+        value = _finite((metrics or {}).get(key))
+        if value is None:
+            continue
+        eval_results.append(
+            EvalResult(
+                task_type="text-generation",
+                task_name="Driving control and trajectory prediction",
+                dataset_type=dataset_id or "highway-env",
+                dataset_name=dataset_id
+                or "highway-env rule-based driving (drivecode data), held-out episodes",
+                dataset_split="test",
+                metric_type=metric_type,
+                metric_name=name,
+                metric_value=round(value, 4),
+            )
+        )
+    data = ModelCardData(
+        library_name="transformers",
+        pipeline_tag="text-generation",
+        license="apache-2.0",
+        language="en",
+        base_model=base_model,
+        datasets=[dataset_id] if dataset_id else None,
+        tags=list(_TAGS),
+        metrics=sorted({metric_type for _, metric_type, _ in CARD_METRICS}),
+        model_name=model_name,
+        eval_results=eval_results or None,
+    )
     template = Template(resources.files("drivecode_hf").joinpath("templates/model_card.md").read_text())
+    body = template.substitute(
+        model_name=model_name,
+        number_mode=number_mode,
+        parameters=f"{parameters:,}",
+        base_description=f"[{base_model}](https://huggingface.co/{base_model})"
+        if base_model
+        else "none (trained from scratch)",
+        n_train=n_train,
+        scenarios=", ".join(scenarios),
+        transformers_floor=TRANSFORMERS_FLOOR,
+        results_section=results_section,
+        training=training,
+    )
+    return ModelCard(f"---\n{data.to_yaml()}\n---\n\n{body}")
+
+
+def render_model_card(results: dict, number_mode: str = "drivecode", base_model: str | None = None) -> str:
+    """The card of `drivecode demo`'s checkpoint, from the dict it writes to results.json."""
     m = results["arms"].get(number_mode, {})
     train = results["settings"]["train"]
     size = results["settings"]["size"]
@@ -46,29 +178,38 @@ def render_model_card(
         f"warmup {train['warmup_ratio']:.0%}, {train['max_steps']} steps of batch {train['batch_size']}, seed "
         f"{train['seed']}. Every arm of the comparison used the same data, initialisation and optimiser."
     )
-    return template.substitute(
-        base_model=base_model,
-        dataset="highway-env-rule-based-driving",
-        model_name=f"drivecode-highway-{number_mode}",
-        speed_rmse=_num(m.get("speed_rmse")),
-        steer_rmse=_num(m.get("steer_rmse")),
-        waypoint_l2=_num(m.get("waypoint_l2")),
-        number_mode=number_mode,
-        parameters=f"{results.get('parameters', 0):,}",
-        n_train=results["data"]["n_train"],
-        n_eval=results["data"]["n_eval"],
-        scenarios=", ".join(results["data"]["scenarios"]),
-        transformers_floor=TRANSFORMERS_FLOOR,
-        results_table=_results_table(results),
-        training=training,
+    section = (
+        f"Measured by `drivecode demo` (bootstrap 95 % CIs in brackets; {results['data']['n_eval']} test samples; "
+        "n/a: no answer parsed):\n\n" + results_table(results["arms"])
     )
+    card = build_model_card(
+        number_mode=number_mode,
+        metrics=m,
+        results_section=section,
+        training=training,
+        parameters=int(results.get("parameters", 0)),
+        n_train=results["data"]["n_train"],
+        scenarios=results["data"]["scenarios"],
+        base_model=base_model,
+    )
+    return str(card)
 
 
-def write_model_card(folder: str | Path, results: dict, number_mode: str = "drivecode") -> Path:
-    """Writes `README.md` (the Hub model card) into a saved checkpoint folder."""
+def write_model_card(
+    folder: str | Path, results: dict, number_mode: str = "drivecode", base_model: str | None = None
+) -> Path:
+    """Writes `README.md` (the Hub model card) of `drivecode demo` into a saved checkpoint folder."""
     path = Path(folder) / "README.md"
-    path.write_text(render_model_card(results, number_mode=number_mode))
+    path.write_text(render_model_card(results, number_mode=number_mode, base_model=base_model))
     return path
 
 
-__all__ = ["TRANSFORMERS_FLOOR", "render_model_card", "write_model_card"]
+__all__ = [
+    "CARD_METRICS",
+    "TRANSFORMERS_FLOOR",
+    "build_model_card",
+    "hub_base_model",
+    "render_model_card",
+    "results_table",
+    "write_model_card",
+]

@@ -13,10 +13,11 @@ import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 import torch
 from tqdm.auto import tqdm
-from transformers import LlamaConfig, PreTrainedTokenizerBase, Trainer, TrainingArguments
+from transformers import LlamaConfig, PreTrainedTokenizerBase, TrainingArguments
 from transformers.trainer_callback import PrinterCallback
 
 from ..models.drivecode.collator_drivecode import DriveCodeDataCollator
@@ -24,6 +25,7 @@ from ..models.drivecode.configuration_drivecode import NUMBER_MODES, DriveCodeCo
 from ..models.drivecode.modeling_drivecode import DriveCodeForCausalLM
 from ..models.drivecode.processing_drivecode import DriveCodeProcessor
 from .tokenizer import train_driving_tokenizer
+from .trainer import DriveCodeTrainer
 
 # Arms that read numbers through the projector / xVal scaling see normalised values; the paper's Table A1
 # and DESIGN.md §8 show that raw 0-40 m/s values hurt a small projector. The `text` arm writes digits.
@@ -64,7 +66,11 @@ class ModelSize:
 
 @dataclass
 class TrainSettings:
-    """Optimisation settings shared by every arm (the paper: AdamW, cosine schedule, warmup 3%)."""
+    """Optimisation settings shared by every arm (the paper: AdamW, cosine schedule, warmup 3%).
+
+    `save_steps` / `eval_steps` of 0 turn checkpointing / evaluation off; `extra_args` are any other
+    `TrainingArguments` fields and win over the ones set here (e.g. `{"report_to": ["tensorboard"]}`).
+    """
 
     max_steps: int = 900
     batch_size: int = 32
@@ -74,21 +80,31 @@ class TrainSettings:
     seed: int = 0
     logging_steps: int = 50
     bf16: bool = False
+    report_to: str | list[str] = "none"
+    save_steps: int = 0
+    save_total_limit: int | None = 2
+    eval_steps: int = 0
+    eval_batch_size: int = 32
     extra_args: dict = field(default_factory=dict)
 
     def training_arguments(self, output_dir: str | Path, progress: bool = True) -> TrainingArguments:
-        return TrainingArguments(
+        kwargs = dict(
             output_dir=str(output_dir),
             max_steps=self.max_steps,
             per_device_train_batch_size=self.batch_size,
+            per_device_eval_batch_size=self.eval_batch_size,
             learning_rate=self.learning_rate,
             weight_decay=self.weight_decay,
             lr_scheduler_type="cosine",
             warmup_steps=self.warmup_ratio,  # a float < 1 is a ratio of max_steps in transformers 5.x
             optim="adamw_torch",
             logging_steps=self.logging_steps,
-            save_strategy="no",
-            report_to="none",
+            save_strategy="steps" if self.save_steps > 0 else "no",
+            save_steps=max(self.save_steps, 1),
+            save_total_limit=self.save_total_limit,
+            eval_strategy="steps" if self.eval_steps > 0 else "no",
+            eval_steps=max(self.eval_steps, 1),
+            report_to=self.report_to,
             seed=self.seed,
             data_seed=self.seed,
             bf16=self.bf16,
@@ -98,8 +114,9 @@ class TrainSettings:
             # On a CPU-only machine accelerate only sets up multi-process (gloo) DDP under torchrun with use_cpu.
             use_cpu=not torch.cuda.is_available(),
             disable_tqdm=not progress,
-            **self.extra_args,
         )
+        kwargs.update(self.extra_args)
+        return TrainingArguments(**kwargs)
 
 
 def conversation_texts(samples: Sequence[dict]) -> list[str]:
@@ -173,28 +190,46 @@ class _FeatureDataset(torch.utils.data.Dataset):
         return self.features[index]
 
 
+def _as_dataset(features: list[dict] | Any) -> Any:
+    return _FeatureDataset(features) if isinstance(features, list) else features
+
+
 def train_arm(
     model: DriveCodeForCausalLM,
     processor: DriveCodeProcessor,
-    features: list[dict],
+    features: list[dict] | Any,
     settings: TrainSettings,
     output_dir: str | Path,
     progress: bool = True,
     callbacks: list | None = None,
+    eval_features: list[dict] | Any | None = None,
+    generation_samples: Sequence[dict] | None = None,
+    resume_from_checkpoint: str | bool | None = None,
 ) -> list[dict]:
-    """Trains `model` in place with the HF `Trainer`; returns the log history."""
+    """Trains `model` in place with `DriveCodeTrainer`; returns the log history.
+
+    `features` / `eval_features`: lists of feature dicts (`encode_samples`) or `datasets.Dataset`s
+    (`training.trainer.encode_dataset`). With `settings.eval_steps > 0`, `eval_features` give `eval_loss` and
+    `generation_samples` the paper's metrics on generated answers at each evaluation. `resume_from_checkpoint`
+    (a checkpoint folder, or True for the last one under `output_dir`) continues an interrupted run.
+    """
+    if settings.eval_steps > 0 and eval_features is None:
+        raise ValueError(f"train_arm: eval_steps={settings.eval_steps} needs eval_features (held-out data)")
     collator = DriveCodeDataCollator(pad_token_id=processor.tokenizer.pad_token_id, padding_side="right")
-    trainer = Trainer(
+    trainer = DriveCodeTrainer(
         model=model,
         args=settings.training_arguments(output_dir, progress=progress),
-        train_dataset=_FeatureDataset(features),
+        train_dataset=_as_dataset(features),
+        eval_dataset=_as_dataset(eval_features) if settings.eval_steps > 0 else None,
         data_collator=collator,
         processing_class=processor.tokenizer,
         callbacks=callbacks,
+        processor=processor,
+        generation_samples=generation_samples if settings.eval_steps > 0 else None,
     )
     if not progress:  # without a progress bar, Trainer prints raw log dicts; the callbacks report instead
         trainer.remove_callback(PrinterCallback)
-    trainer.train()
+    trainer.train(resume_from_checkpoint=resume_from_checkpoint)
     model.eval()
     return trainer.state.log_history
 

@@ -1,0 +1,185 @@
+"""The `drivecode` command behaves like one: fast help, --version, defaults shown, one-line errors with exit 2,
+output folders checked before any work, and `train` integrated with the Trainer (checkpoints, resume, eval,
+loss parts, a model card)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from drivecode_hf.cli import main
+from drivecode_hf.data.dataset_io import finish_dataset_write, start_dataset_write
+
+TINY = ["--hidden-size", "32", "--layers", "1", "--heads", "2", "--intermediate-size", "64", "--vocab-size", "300",
+        "--batch-size", "4"]  # fmt: skip
+
+
+def _sample(i: int, split: str) -> dict:
+    speed = 20.0 + i / 4
+    return {
+        "id": f"highway-s0-e{i:05d}-t0000", "scenario": "highway", "episode": i, "step": 0, "split": split,
+        "conversations": [
+            {"from": "human", "value": f"Speed history: {speed:.2f}, {speed + 0.1:.2f} m/s. Predict the speed."},
+            {"from": "gpt", "value": f"Speed: {speed + 0.2:.2f} m/s. Steering: 0.00 degrees."},
+        ],
+        "targets": {"speed": speed + 0.2, "steer": 0.0, "accel": 0.4, "waypoints": [[1.0, 0.0]] * 6,
+                    "action": "The car speeds up.", "justification": "The road ahead is clear."},
+    }  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("cli") / "data"
+    samples = [_sample(i, "train") for i in range(12)] + [_sample(i, "test") for i in range(12, 16)]
+    meta = {
+        "generator": "drivecode_hf.data.highway.generate_dataset",
+        "settings": {},
+        "counts": {"train": 12, "test": 4},
+    }
+    finish_dataset_write(start_dataset_write(out), out, samples, meta)
+    return out
+
+
+def _error_line(capsys) -> str:
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    return err.strip().splitlines()[-1]
+
+
+def test_help_imports_neither_torch_nor_transformers():
+    code = (
+        "import sys, drivecode_hf_cli\n"
+        "try:\n    drivecode_hf_cli.main(['train', '--help'])\nexcept SystemExit as e:\n    code = e.code\n"
+        "print(code, sorted(m for m in ('torch', 'transformers', 'drivecode_hf', 'datasets') if m in sys.modules))"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert proc.stdout.strip().splitlines()[-1] == "0 []", proc.stdout[-2000:] + proc.stderr[-2000:]
+    assert "--max-steps" in proc.stdout and "(default: 500)" in proc.stdout  # defaults are shown
+
+
+def test_version(capsys):
+    from importlib.metadata import version
+
+    with pytest.raises(SystemExit) as info:
+        main(["--version"])
+    assert info.value.code == 0
+    assert (
+        capsys.readouterr().out.strip().startswith(f"drivecode_hf {version('drivecode_hf')} (transformers ")
+    )
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["eval", "--checkpoint", "/nonexistent", "--data", "."], "no such model folder: /nonexistent"),
+        (["eval", "--checkpoint", ".", "--data", "."], "is not a model folder (no config.json)"),
+        (["train", "--data", "/nonexistent", "--output", "x"], "no such folder: /nonexistent"),
+        (["data", "--output", "x", "--episodes", "0"], "--episodes: must be >= 1, got 0"),
+        (["data", "--output", "x", "--test-fraction", "1.5"], "must be in [0, 1), got 1.5"),
+        (["train", "--data", ".", "--output", "x", "--lr", "nan"], "must be a finite number > 0"),
+    ],
+)
+def test_bad_arguments_and_paths_exit_2_with_one_line(argv, message, capsys):
+    with pytest.raises(SystemExit) as info:
+        main(argv)
+    assert info.value.code == 2
+    assert message in _error_line(capsys)
+
+
+def test_data_refuses_a_foreign_folder_before_simulating(tmp_path, capsys):
+    (tmp_path / "train.json").write_text("my own notes")
+    assert main(["data", "--output", str(tmp_path), "--episodes", "1", "--steps", "1"]) == 2
+    line = _error_line(capsys)
+    assert line.startswith("drivecode data: error:") and "train.json" in line and "--overwrite" in line
+    assert (tmp_path / "train.json").read_text() == "my own notes"
+
+
+def test_eval_on_an_empty_split_fails_clearly(data_dir, tmp_path, capsys):
+    (tmp_path / "model").mkdir()
+    (tmp_path / "model" / "config.json").write_text("{}")
+    folder = tmp_path / "data"
+    folder.mkdir()
+    (folder / "test.json").write_text("[]")
+    assert main(["eval", "--checkpoint", str(tmp_path / "model"), "--data", str(folder)]) == 2
+    line = _error_line(capsys)
+    assert "--split test of" in line and "holds no samples" in line
+    assert (
+        main(["eval", "--checkpoint", str(tmp_path / "model"), "--data", str(data_dir), "--split", "val"])
+        == 2
+    )
+    assert "no val.json" in _error_line(capsys)
+
+
+@pytest.fixture(scope="module")
+def trained(data_dir, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("run") / "run"
+    argv = ["train", "--data", str(data_dir), "--output", str(out), "--max-steps", "4", "--save-steps", "2",
+            "--eval-steps", "2", "--eval-samples", "2", *TINY]  # fmt: skip
+    assert main(argv) == 0
+    return out
+
+
+def test_train_logs_loss_parts_and_evaluates_with_the_papers_metrics(trained):
+    record = json.loads((trained / "drivecode_train.json").read_text())
+    assert record["status"] == "complete"
+    log = record["log_history"]
+    train_logs = [e for e in log if "loss" in e]
+    assert train_logs and all({"lm_loss", "number_loss"} <= set(e) for e in train_logs)
+    weight = json.loads((trained / "config.json").read_text()).get("number_loss_weight", 1.0)
+    for e in train_logs:  # the parts add up to the loss the Trainer logged (same steps averaged)
+        assert e["lm_loss"] + weight * e["number_loss"] == pytest.approx(e["loss"], rel=1e-3)
+    evals = [e for e in log if "eval_loss" in e]
+    assert [e["step"] for e in evals] == [2, 4]
+    for e in evals:
+        assert {"eval_lm_loss", "eval_number_loss", "eval_parse_failures", "eval_n"} <= set(e)
+        assert e["eval_n"] == 2
+
+
+def test_train_writes_a_valid_model_card(trained):
+    from huggingface_hub import ModelCard
+
+    card = ModelCard.load(trained / "README.md")
+    assert card.data.library_name == "transformers" and card.data.base_model is None  # trained from scratch
+    assert "drivecode" in card.data.tags and "Measured during training at step 4" in card.text
+    assert "null" not in str(card.data.to_dict())
+
+
+def test_resume_continues_to_the_same_weights(trained, data_dir, capsys):
+    from safetensors.torch import load_file
+
+    full = load_file(trained / "model.safetensors")
+    import shutil
+
+    shutil.rmtree(trained / "trainer" / "checkpoint-4")  # as if killed after the step-2 checkpoint
+    argv = ["train", "--data", str(data_dir), "--output", str(trained), "--max-steps", "4", "--save-steps", "2",
+            "--eval-steps", "2", "--eval-samples", "2", "--resume", *TINY]  # fmt: skip
+    assert main(argv) == 0
+    resumed = load_file(trained / "model.safetensors")
+    assert all((full[k] == resumed[k]).all() for k in full)
+    log = json.loads((trained / "drivecode_train.json").read_text())["log_history"]
+    # The history comes back from the checkpoint: had steps 1-2 been trained again they would appear twice.
+    assert [e["step"] for e in log if "loss" in e] == [1, 2, 3, 4]
+
+
+def test_train_refuses_foreign_output_and_resume_without_checkpoints(data_dir, tmp_path, capsys):
+    (tmp_path / "config.json").write_text('{"mine": true}')
+    assert main(["train", "--data", str(data_dir), "--output", str(tmp_path), *TINY]) == 2
+    assert "config.json" in _error_line(capsys)
+    assert (tmp_path / "config.json").read_text() == '{"mine": true}'
+    assert main(["train", "--data", str(data_dir), "--output", str(tmp_path / "new"), "--resume"]) == 2
+    assert "not the output of an earlier `drivecode train`" in _error_line(capsys)
+
+
+def test_report_to_and_extra_args_do_not_collide():
+    from drivecode_hf.training.experiment import TrainSettings
+
+    args = TrainSettings(report_to=["none"], extra_args={"report_to": "none", "save_total_limit": 1})
+    ta = args.training_arguments("/tmp/unused")
+    assert ta.report_to == [] or ta.report_to == ["none"] or ta.report_to == "none"
+    assert ta.save_total_limit == 1 and ta.save_strategy == "no" and ta.eval_strategy == "no"
+    ta = TrainSettings(save_steps=5, eval_steps=3).training_arguments("/tmp/unused")
+    assert (ta.save_strategy, ta.save_steps, ta.eval_strategy, ta.eval_steps) == ("steps", 5, "steps", 3)

@@ -1,0 +1,204 @@
+"""Dataset folders: a DatasetDict with a card, never written over foreign files, never loaded half-written."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import pytest
+
+from drivecode_hf.data.dataset_io import (
+    abandon_dataset_write,
+    check_output_dir,
+    finish_dataset_write,
+    is_driving_dataset,
+    load_driving_dataset,
+    start_dataset_write,
+)
+
+
+def _sample(i: int, split: str, images: list[str] | None = None) -> dict:
+    sample = {
+        "id": f"highway-s0-e{i:05d}-t0000",
+        "scenario": "highway",
+        "episode": i,
+        "step": 0,
+        "split": split,
+        "conversations": [
+            {"from": "human", "value": f"Speed history: 2{i}.0 m/s. Predict the speed."},
+            {"from": "gpt", "value": f"Speed: 2{i}.5 m/s."},
+        ],
+        "targets": {
+            "speed": 20.5 + i,
+            "steer": 0.0,
+            "accel": 0.1,
+            "waypoints": [[1.0, 0.0]] * 6,
+            "action": "keeps its lane",
+            "justification": "the road is clear",
+        },  # fmt: skip
+    }
+    if images is not None:
+        sample["images"] = images
+    return sample
+
+
+META = {"generator": "drivecode_hf.data.highway.generate_dataset", "settings": {"seed": 0, "n_episodes": 3},
+        "counts": {"train": 2, "test": 1}}  # fmt: skip
+SAMPLES = [_sample(0, "train"), _sample(1, "train"), _sample(2, "test")]
+
+
+def _write(out: Path, samples=SAMPLES, overwrite: bool = False) -> Path:
+    staging = start_dataset_write(out, overwrite=overwrite)
+    finish_dataset_write(staging, out, samples, META)
+    return out
+
+
+def test_folder_is_a_datasetdict_for_us_and_for_datasets_load_dataset(tmp_path):
+    import datasets
+
+    out = _write(tmp_path / "data")
+    assert sorted(p.name for p in out.iterdir()) == ["README.md", "meta.json", "test.json", "train.json"]
+    ours = load_driving_dataset(out)
+    assert isinstance(ours, datasets.DatasetDict) and {k: len(v) for k, v in ours.items()} == {
+        "train": 2,
+        "test": 1,
+    }
+    assert ours["test"][0]["targets"]["speed"] == 22.5
+    theirs = datasets.load_dataset(str(out))  # the card's `configs` map the splits
+    assert {k: len(v) for k, v in theirs.items()} == {"train": 2, "test": 1}
+    assert theirs["train"]["id"] == ours["train"]["id"]
+    meta = json.loads((out / "meta.json").read_text())
+    assert set(meta["files"]) == {"train.json", "test.json"} and meta["settings"] == META["settings"]
+
+
+def test_dataset_card_loads_with_huggingface_hub(tmp_path):
+    from huggingface_hub import DatasetCard
+
+    card = DatasetCard.load(_write(tmp_path / "data") / "README.md")
+    assert card.data.configs[0]["data_files"] == [
+        {"split": "train", "path": "train.json"},
+        {"split": "test", "path": "test.json"},
+    ]
+    assert "n_episodes" in card.text and card.data.license == "apache-2.0"
+
+
+def test_rendered_frames_load_as_an_image_feature(tmp_path):
+    import datasets
+    from PIL import Image
+
+    out = tmp_path / "data"
+    staging = start_dataset_write(out)
+    (staging / "images").mkdir()
+    Image.new("RGB", (8, 4), (255, 0, 0)).save(staging / "images" / "a.png")
+    finish_dataset_write(
+        staging, out, [_sample(0, "train", ["images/a.png"]), _sample(1, "test", ["images/a.png"])], META
+    )
+    ds = load_driving_dataset(out, split="train")
+    assert isinstance(ds.features["images"].feature, datasets.Image)
+    assert ds[0]["images"][0].size == (8, 4)
+
+
+def test_a_mixed_or_truncated_folder_refuses_to_load(tmp_path):
+    out = _write(tmp_path / "data")
+    other = _write(tmp_path / "other", samples=[_sample(5, "train"), _sample(6, "test")])
+    (out / "test.json").write_bytes((other / "test.json").read_bytes())  # a test split from another run
+    with pytest.raises(ValueError, match="test.json does not match meta.json"):
+        load_driving_dataset(out)
+    (out / "test.json").unlink()
+    with pytest.raises(ValueError, match="incomplete dataset, test.json is missing"):
+        load_driving_dataset(out)
+
+
+def test_an_interrupted_write_leaves_the_previous_dataset_whole(tmp_path, monkeypatch):
+    out = _write(tmp_path / "data")
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    import drivecode_hf.data.dataset_io as io
+
+    def fail(*args, **kwargs):  # the disk fills up while the dataset card is written
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(io, "_dataset_card", fail)
+    staging = start_dataset_write(out)
+    with pytest.raises(OSError, match="No space left"):
+        try:
+            finish_dataset_write(staging, out, [_sample(7, "train"), _sample(8, "test")], META)
+        except BaseException:
+            abandon_dataset_write(staging)
+            raise
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["data"]  # no staging folder left behind
+    assert len(load_driving_dataset(out)["train"]) == 2
+
+
+def test_generate_dataset_killed_midway_leaves_nothing_loadable(tmp_path, monkeypatch):
+    pytest.importorskip("highway_env")
+    from drivecode_hf.data import highway
+
+    calls = {"n": 0}
+    real = highway._episode_samples
+
+    def interrupted(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt  # Ctrl-C during the second episode
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(highway, "_episode_samples", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        highway.generate_dataset(tmp_path / "data", n_episodes=2, steps_per_episode=3, progress=False)
+    assert list(tmp_path.iterdir()) == []  # neither the folder nor a staging folder
+
+
+def test_foreign_files_are_refused_before_any_work_unless_overwrite(tmp_path):
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "train.json").write_text("my own file")
+    with pytest.raises(FileExistsError, match=r"did not write \(train.json\).*--overwrite"):
+        start_dataset_write(out)
+    assert (out / "train.json").read_text() == "my own file"
+    _write(out, overwrite=True)
+    assert is_driving_dataset(out) and len(load_driving_dataset(out)["test"]) == 1
+    _write(out)  # an earlier dataset may be replaced without --overwrite
+    (out / "notes.txt").write_text("mine")
+    with pytest.raises(FileExistsError, match="notes.txt"):
+        start_dataset_write(out)
+
+
+def test_generate_dataset_checks_the_output_before_simulating(tmp_path, monkeypatch):
+    from drivecode_hf.data import highway
+
+    monkeypatch.setattr(
+        highway, "make_env", lambda *a, **k: pytest.fail("simulated before checking the output")
+    )
+    (tmp_path / "notes.txt").write_text("mine")
+    with pytest.raises(FileExistsError):
+        highway.generate_dataset(tmp_path, n_episodes=1, steps_per_episode=1, progress=False)
+    target = tmp_path / "a_file"
+    target.write_text("x")
+    with pytest.raises(FileExistsError, match="is a file"):
+        highway.generate_dataset(target, n_episodes=1, steps_per_episode=1, progress=False)
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root can write anywhere")
+def test_unwritable_place_is_refused(tmp_path):
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    locked.chmod(0o500)
+    try:
+        with pytest.raises(PermissionError, match="cannot write"):
+            check_output_dir(locked / "data", overwrite=False)
+    finally:
+        locked.chmod(0o700)
+
+
+def test_unwritable_place_is_refused_even_as_root(tmp_path):
+    with pytest.raises(PermissionError, match="cannot write"):
+        check_output_dir("/proc/drivecode-data", overwrite=False)
+
+
+def test_overwrite_refuses_the_home_and_current_folder(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "x").write_text("x")
+    with pytest.raises(FileExistsError, match="current folder"):
+        check_output_dir(tmp_path, overwrite=True)
