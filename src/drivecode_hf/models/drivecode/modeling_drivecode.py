@@ -33,6 +33,10 @@ from .vision_drivecode import DriveCodeVisionModule, scatter_image_features
 logger = logging.get_logger(__name__)
 
 IGNORE_INDEX = -100
+# Largest |value| the number path takes (model space). Far above any driving quantity (the processor keeps
+# written numbers to float32's exact range, 2^24); it keeps the pair loss's squares, the projector's output and
+# the LM's norms finite in float32 (a 2e19 waypoint made the loss inf and an optimiser step still ran).
+MAX_NUMBER_VALUE = 1e12
 
 
 def _text_hidden_size(config: DriveCodeConfig) -> int:
@@ -215,6 +219,63 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
         return super().save_pretrained(save_directory, *args, **kwargs)
 
     # ----------------------------------------------------------------------------------------------------------
+    # Number-path guards (load and cast time; separate from the forward and the generation loop).
+    @classmethod
+    def from_pretrained(cls, *args, **kwargs):
+        """Stock `from_pretrained`, then [`check_number_path_finite`]: NaN/inf number weights are refused."""
+        loaded = super().from_pretrained(*args, **kwargs)
+        model = loaded[0] if isinstance(loaded, tuple) else loaded
+        model.check_number_path_finite()
+        return loaded
+
+    def check_number_path_finite(self) -> None:
+        """Raises `ValueError` naming each number projector / head tensor that holds NaN or inf.
+
+        Such a checkpoint would embed every input number as NaN and decode every generated number to nothing.
+        """
+        bad = []
+        for prefix in ("number_projector", "number_head"):
+            for name, tensor in getattr(self, prefix).state_dict().items():
+                if tensor.is_floating_point() and tensor.numel() and not bool(torch.isfinite(tensor).all()):
+                    count = int((~torch.isfinite(tensor)).sum())
+                    bad.append(f"{prefix}.{name} ({count} of {tensor.numel()} values NaN/inf)")
+        if bad:
+            raise ValueError(
+                f"DriveCodeForCausalLM: the number path's weights are not finite: {', '.join(bad)}; the checkpoint "
+                f"is corrupt (or was trained to divergence) and cannot read or write numbers."
+            )
+
+    def _apply(self, fn, *args, **kwargs):
+        # `.half()`, `.bfloat16()` and `.to(dtype)` cast every parameter; the number path must stay fp32 (as
+        # `from_pretrained(dtype=...)` keeps it, `_keep_in_fp32_modules_strict`): in bf16, 20.97 and 21.0 are the
+        # same value, and fp16 losses overflow. Device moves pass through unchanged.
+        result = super()._apply(fn, *args, **kwargs)
+        for module in (self.number_projector, self.number_head):
+            if any(p.is_floating_point() and p.dtype != torch.float32 for p in module.parameters()):
+                module.float()
+        return result
+
+    def _check_input_shape(self, tensor: torch.Tensor, cache: Cache | None) -> None:
+        """Clear errors for an empty input and for more positions than a learned position table holds."""
+        if tensor.dim() < 2 or tensor.shape[1] == 0:
+            raise ValueError(
+                f"DriveCodeForCausalLM: the input has shape {tuple(tensor.shape)}; it needs at least one token per row "
+                f"(an empty prompt cannot be continued: start it with the BOS token)."
+            )
+        text_config = self.config.text_config
+        limit = getattr(text_config, "max_position_embeddings", None)
+        rotary = any(getattr(text_config, key, None) is not None for key in ("rope_parameters", "rope_theta"))
+        if limit is None or rotary:  # rotary positions have no table to run out of
+            return
+        past = cache.get_seq_length() if cache is not None else 0
+        if past + tensor.shape[1] > limit:
+            raise ValueError(
+                f"DriveCodeForCausalLM: {past + tensor.shape[1]} positions ({past} cached + {tensor.shape[1]} new) "
+                f"but the wrapped {text_config.model_type} has {limit} (max_position_embeddings); truncate the prompt "
+                f"(processor(..., truncation=True, max_length={limit})) or lower max_new_tokens."
+            )
+
+    # ----------------------------------------------------------------------------------------------------------
     def get_number_mask(self, input_ids: torch.LongTensor) -> torch.BoolTensor | None:
         """`(batch, seq)` mask of the `<number_token>` positions, or `None` when no number token id is set."""
         if self.config.number_token_id is None:
@@ -239,12 +300,13 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
                 f"DriveCodeForCausalLM: number_values must be shaped like input_ids, got number_values "
                 f"{tuple(number_values.shape)} and input_ids {tuple(input_ids.shape)}."
             )
-        bad = number_mask & ~torch.isfinite(number_values)
+        bad = number_mask & ~(number_values.abs() <= MAX_NUMBER_VALUE)  # also NaN and inf
         if bad.any():
             row, pos = (int(i) for i in bad.nonzero()[0])
             raise ValueError(
                 f"DriveCodeForCausalLM: number_values[{row}, {pos}] = {number_values[row, pos].item()} at a "
-                f"<number_token> position; every number must be finite ({int(bad.sum())} non-finite in total)."
+                f"<number_token> position; every number must be finite with |value| <= {MAX_NUMBER_VALUE:g} "
+                f"({int(bad.sum())} out of range in total)."
             )
 
     def embed_inputs(
@@ -356,11 +418,13 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
                 "DriveCodeForCausalLM: labels contain <number_token> targets but number_values is None."
             )
         targets = number_values[:, 1:][target_mask].float()  # (n_targets,)
-        if not torch.isfinite(targets).all():
-            bad = target_mask & ~torch.isfinite(number_values[:, 1:])
+        # Also NaN and inf; bounded targets keep the loss finite, so no optimiser step runs on an inf loss.
+        if not (targets.abs() <= MAX_NUMBER_VALUE).all():
+            bad = target_mask & ~(number_values[:, 1:].abs() <= MAX_NUMBER_VALUE)
             row, pos = (int(i) for i in bad.nonzero()[0])
             raise ValueError(
-                f"DriveCodeForCausalLM: number_values[{row}, {pos + 1}] is not finite at a <number_token> target."
+                f"DriveCodeForCausalLM: number_values[{row}, {pos + 1}] = {number_values[row, pos + 1].item()} at a "
+                f"<number_token> target; targets must be finite with |value| <= {MAX_NUMBER_VALUE:g}."
             )
         errors = number_predictions[:, :-1][target_mask] - targets  # (n_targets,)
         if number_pair_ids is None:
@@ -423,6 +487,8 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
         """
         if (input_ids is None) == (inputs_embeds is None):
             raise ValueError("DriveCodeForCausalLM: pass exactly one of input_ids or inputs_embeds.")
+        if number_values_need_checks():
+            self._check_input_shape(input_ids if input_ids is not None else inputs_embeds, cache)
         if kwargs.get("shift_labels") is not None:
             raise ValueError(
                 "DriveCodeForCausalLM: `shift_labels` (pre-shifted targets for sequence/context parallelism) is not "

@@ -10,8 +10,12 @@ This file travels with every saved pipeline folder (remote code): it imports onl
 
 from __future__ import annotations
 
+import fnmatch
+import json
 import math
 import os
+import shutil
+import tempfile
 from typing import Any
 
 import torch
@@ -21,7 +25,13 @@ from transformers.dynamic_module_utils import custom_object_save
 from transformers.pipelines import PIPELINE_REGISTRY
 from transformers.pipelines.pt_utils import PipelineDataset, PipelineIterator
 
-__all__ = ["DriveCodePipeline", "register_pipeline", "save_drivecode_folder"]
+__all__ = [
+    "DriveCodePipeline",
+    "check_drivecode_folder",
+    "check_drivecode_parts",
+    "register_pipeline",
+    "save_drivecode_folder",
+]
 
 TASK = "drivecode"
 
@@ -56,6 +66,18 @@ class DriveCodePipeline(Pipeline):
     _load_video_processor = False
     _pipeline_calls_generate = True
     _default_generation_config = GenerationConfig(max_new_tokens=256)
+
+    def __init__(self, *args: Any, **kwargs: Any):
+        super().__init__(*args, **kwargs)
+        if self.processor is not None:
+            check_drivecode_parts(self.model, self.processor)  # where a model and a processor meet
+
+    def __call__(self, inputs: Any = None, **kwargs: Any):
+        if isinstance(inputs, (list, tuple)) and not inputs:
+            raise ValueError(
+                "DriveCodePipeline: the input is an empty list; give a string, a chat, or a non-empty list of them."
+            )
+        return super().__call__(inputs, **kwargs)
 
     def _sanitize_parameters(
         self,
@@ -200,30 +222,179 @@ def register_pipeline() -> None:
     PIPELINE_REGISTRY.register_pipeline(TASK, pipeline_class=DriveCodePipeline, pt_model=AutoModelForCausalLM)
 
 
+# Names that the model and processor `save_pretrained` write: parts of the checkpoint, never carried from the
+# folder a save replaces (a stale shard or tokenizer file beside new ones would load as a mix).
+_CHECKPOINT_PART_PATTERNS = (
+    "config.json",
+    "generation_config.json",
+    "model*.safetensors",
+    "model.safetensors.index.json",
+    "pytorch_model*.bin",
+    "pytorch_model.bin.index.json",
+    "tokenizer*.json",
+    "tokenizer.model",
+    "special_tokens_map.json",
+    "added_tokens.json",
+    "vocab.json",
+    "vocab.txt",
+    "merges.txt",
+    "processor_config.json",
+    "preprocessor_config.json",
+    "image_processor_config.json",
+    "chat_template.json",
+    "chat_template.jinja",
+    "*.py",
+)
+
+
+def _is_checkpoint_part(name: str) -> bool:
+    return any(fnmatch.fnmatchcase(name, pattern) for pattern in _CHECKPOINT_PART_PATTERNS)
+
+
+def check_drivecode_parts(model, processor) -> None:
+    """Raises `ValueError` when a model and a processor do not belong together (they meet in a pipeline or a save).
+
+    Checks that `processor.number_token_id` is `model.config.number_token_id` (otherwise every input number is
+    ignored and every generated one lost), that the model's vocabulary holds every token id of the processor's
+    tokenizer, that the `<image>` ids agree when both have one, and that the number path's weights are finite.
+    """
+    config = model.config
+    if processor.number_token_id != config.number_token_id:
+        raise ValueError(
+            f"DriveCode: processor.number_token_id={processor.number_token_id} but "
+            f"model.config.number_token_id={config.number_token_id}; they must be the same token (was the processor "
+            f"saved from another tokenizer, or the model's embeddings not resized?)."
+        )
+    image_token_id = getattr(processor, "image_token_id", None)
+    if image_token_id is not None and getattr(config, "image_token_id", None) not in (None, image_token_id):
+        raise ValueError(
+            f"DriveCode: processor.image_token_id={image_token_id} but model.config.image_token_id="
+            f"{config.image_token_id}; they must be the same token."
+        )
+    embeddings = model.get_input_embeddings()
+    vocab = getattr(embeddings, "num_embeddings", None)
+    tokenizer = getattr(processor, "tokenizer", None)
+    if vocab is not None and tokenizer is not None and len(tokenizer) > vocab:
+        raise ValueError(
+            f"DriveCode: the processor's tokenizer has {len(tokenizer)} tokens but the model embeds only {vocab}; "
+            f"resize the model's embeddings (model.resize_token_embeddings(len(processor.tokenizer)))."
+        )
+    check = getattr(model, "check_number_path_finite", None)
+    if check is not None:
+        check()
+
+
+def check_drivecode_folder(folder: str | os.PathLike) -> list[str]:
+    """What a folder lacks to load with `pipeline(model=folder, trust_remote_code=True)`; `[]` when complete.
+
+    Looks for `config.json` with `auto_map` and `custom_pipelines`, the weights (safetensors), the tokenizer
+    (`tokenizer.json`), `processor_config.json` with its `auto_map`, and the remote-code files they name.
+    """
+    folder = os.fspath(folder)
+    missing: list[str] = []
+
+    def read_json(name: str) -> dict | None:
+        path = os.path.join(folder, name)
+        if not os.path.isfile(path):
+            missing.append(f"{name} (file missing)")
+            return None
+        try:
+            with open(path, encoding="utf-8") as handle:
+                return json.load(handle)
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+            missing.append(f"{name} (unreadable: {err})")
+            return None
+
+    if not os.path.isdir(folder):
+        return [f"{folder} (no such folder)"]
+    config = read_json("config.json")
+    code_files = set()
+    if config is not None:
+        for key in ("auto_map", "custom_pipelines"):
+            if not config.get(key):
+                missing.append(f"config.json['{key}'] (save with save_drivecode_folder)")
+        code_files |= {
+            ref.split(".")[0] for ref in (config.get("auto_map") or {}).values() if isinstance(ref, str)
+        }
+        for entry in (config.get("custom_pipelines") or {}).values():
+            if isinstance(entry, dict) and isinstance(entry.get("impl"), str):
+                code_files.add(entry["impl"].split(".")[0])
+    names = set(os.listdir(folder))
+    if not any(fnmatch.fnmatchcase(name, "model*.safetensors") for name in names):
+        missing.append("model.safetensors (weights missing)")
+    if "tokenizer.json" not in names:
+        missing.append("tokenizer.json (file missing)")
+    processor_config = read_json("processor_config.json")
+    if processor_config is not None:
+        if not processor_config.get("auto_map"):
+            missing.append("processor_config.json['auto_map'] (save with save_drivecode_folder)")
+        code_files |= {
+            ref.split(".")[0]
+            for ref in (processor_config.get("auto_map") or {}).values()
+            if isinstance(ref, str)
+        }
+    missing += [
+        f"{module}.py (remote code missing)" for module in sorted(code_files) if f"{module}.py" not in names
+    ]
+    return missing
+
+
 def save_drivecode_folder(model, processor, save_directory: str | os.PathLike, **kwargs: Any) -> None:
     r"""
-    Writes everything `pipeline(model=save_directory, trust_remote_code=True)` needs into one folder.
+    Writes everything `pipeline(model=save_directory, trust_remote_code=True)` needs into one folder, atomically.
 
     The folder holds the model (weights, config with `auto_map` and `custom_pipelines`, the modeling,
     configuration and generation code), the processor (tokenizer, `processor_config.json` with its `auto_map`,
     the processing code) and this pipeline's code. It then loads where `drivecode_hf` is not installed.
 
+    The checkpoint is written to a temporary folder beside `save_directory`, checked for completeness
+    ([`check_drivecode_folder`]), and renamed into place; a save that fails or is killed midway leaves a
+    previous checkpoint there whole (at worst, killed between the two renames, the folder is missing and the
+    previous checkpoint sits beside it as `.<name>.old-*`). Entries of the replaced folder that are not parts of
+    a checkpoint (a README, logs, `checkpoint-*` folders) are moved into the new one.
+
     Args:
         model (`DriveCodeForCausalLM`):
             The model to save.
         processor (`DriveCodeProcessor`):
-            Its processor (the tokenizer's `<number_token>` id must be `model.config.number_token_id`).
+            Its processor (checked with [`check_drivecode_parts`]: same `<number_token>` id, a vocabulary that
+            holds the tokenizer, a finite number path).
         save_directory (`str` or `os.PathLike`):
-            Created if missing.
+            Created if missing; its parent must exist or be creatable.
         kwargs:
-            Passed to `model.save_pretrained` (e.g. `safe_serialization`).
+            Passed to `model.save_pretrained` (e.g. `max_shard_size`).
     """
-    if processor.number_token_id != model.config.number_token_id:
-        raise ValueError(
-            f"save_drivecode_folder: processor.number_token_id={processor.number_token_id} but "
-            f"model.config.number_token_id={model.config.number_token_id}; they must be the same token."
-        )
-    os.makedirs(save_directory, exist_ok=True)
+    check_drivecode_parts(model, processor)
+    target = os.path.abspath(os.fspath(save_directory))
+    if os.path.exists(target) and not os.path.isdir(target):
+        raise ValueError(f"save_drivecode_folder: {target} exists and is not a folder.")
+    parent, name = os.path.split(target)
+    os.makedirs(parent, exist_ok=True)
+    staging = tempfile.mkdtemp(prefix=f".{name}.tmp-", dir=parent)
+    try:
+        _write_drivecode_folder(model, processor, staging, **kwargs)
+        missing = check_drivecode_folder(staging)
+        if missing:
+            raise RuntimeError(f"save_drivecode_folder: the written checkpoint lacks {missing}.")
+        _fsync_tree(staging)
+        if not os.path.isdir(target):
+            os.replace(staging, target)
+        else:
+            backup = tempfile.mkdtemp(prefix=f".{name}.old-", dir=parent)
+            os.rmdir(backup)  # only the unique name is wanted
+            os.replace(target, backup)
+            os.replace(staging, target)
+            for entry in sorted(os.listdir(backup)):
+                if not _is_checkpoint_part(entry) and not os.path.exists(os.path.join(target, entry)):
+                    os.replace(os.path.join(backup, entry), os.path.join(target, entry))
+            shutil.rmtree(backup)
+        _fsync_dir(parent)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+
+
+def _write_drivecode_folder(model, processor, folder: str, **kwargs: Any) -> None:
     # `Pipeline.save_pretrained` would write this entry but not the processor; write both ourselves.
     previous = getattr(model.config, "custom_pipelines", None)
     model.config.custom_pipelines = {
@@ -234,7 +405,7 @@ def save_drivecode_folder(model, processor, save_directory: str | os.PathLike, *
         }
     }
     try:
-        model.save_pretrained(save_directory, **kwargs)
+        model.save_pretrained(folder, **kwargs)
     finally:
         if previous is None:
             del model.config.custom_pipelines
@@ -242,5 +413,24 @@ def save_drivecode_folder(model, processor, save_directory: str | os.PathLike, *
             model.config.custom_pipelines = previous
     if getattr(type(processor), "_auto_class", None) is None:
         type(processor).register_for_auto_class("AutoProcessor")
-    processor.save_pretrained(save_directory)
-    custom_object_save(DriveCodePipeline, save_directory)
+    processor.save_pretrained(folder)
+    custom_object_save(DriveCodePipeline, folder)
+
+
+def _fsync_tree(folder: str) -> None:
+    """Flush every file of `folder` to disk before the rename publishes it (a power cut cannot publish holes)."""
+    for root, _, files in os.walk(folder):
+        for file in files:
+            with open(os.path.join(root, file), "rb") as handle:
+                os.fsync(handle.fileno())
+        _fsync_dir(root)
+
+
+def _fsync_dir(folder: str) -> None:
+    if os.name != "posix":
+        return  # directories cannot be opened for fsync elsewhere
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)

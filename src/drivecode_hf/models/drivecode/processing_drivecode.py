@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextvars
 import math
+import os
 from collections.abc import Iterable, Sequence
 from typing import Any
 
@@ -190,6 +191,28 @@ class DriveCodeProcessor(ProcessorMixin):
                 f"(got {encoded}); add it as a special token."
             )
         return token_id
+
+    @classmethod
+    def from_pretrained(cls, pretrained_model_name_or_path, *args, **kwargs):
+        """Stock `from_pretrained`; a local folder that lacks a processor file gets an error that names it."""
+        try:
+            return super().from_pretrained(pretrained_model_name_or_path, *args, **kwargs)
+        except (OSError, ValueError, TypeError) as err:
+            folder = (
+                os.fspath(pretrained_model_name_or_path)
+                if isinstance(pretrained_model_name_or_path, (str, os.PathLike))
+                else ""
+            )
+            if not folder or not os.path.isdir(folder):
+                raise
+            names = ("tokenizer.json", "tokenizer_config.json", "processor_config.json")
+            missing = [name for name in names if not os.path.isfile(os.path.join(folder, name))]
+            if not missing:
+                raise
+            raise ValueError(
+                f"DriveCodeProcessor.from_pretrained: {folder} lacks {', '.join(missing)}; save the processor with "
+                f"processor.save_pretrained or save_drivecode_folder (transformers said: {str(err)[:200]})"
+            ) from err
 
     @classmethod
     def _resolve_subprocessors(cls, pretrained_model_name_or_path, processor_dict, **kwargs):

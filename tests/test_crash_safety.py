@@ -1,0 +1,165 @@
+"""`save_drivecode_folder` is atomic: a save that fails or is killed midway leaves the previous checkpoint whole.
+
+The save writes into a temporary folder beside the target and renames it into place. Each test saves a
+checkpoint A, then tries to save a different model B over it and makes that save fail at a different point
+(the weights writer raising, the processor writer raising, the process killed by the file-size limit while
+writing the weights). Afterwards the folder must load as A exactly (config, weights, tokenizer), never as a
+mix of A and B.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import pytest
+import torch
+from _helpers_model import TINY_TEXT_CONFIGS
+from _helpers_processor import driving_tokenizer
+
+from drivecode_hf import DriveCodeConfig, DriveCodeForCausalLM, DriveCodeProcessor, save_drivecode_folder
+from drivecode_hf.models.drivecode.pipeline_drivecode import check_drivecode_folder
+
+
+def _model(processor, seed: int, mode: str = "drivecode") -> DriveCodeForCausalLM:
+    tok = processor.tokenizer
+    text_config = dict(
+        TINY_TEXT_CONFIGS["llama"],
+        vocab_size=len(tok),
+        pad_token_id=tok.pad_token_id,
+        bos_token_id=tok.bos_token_id,
+        eos_token_id=tok.eos_token_id,
+    )
+    torch.manual_seed(seed)
+    config = DriveCodeConfig(
+        text_config=text_config, number_token_id=processor.number_token_id, number_mode=mode
+    )
+    return DriveCodeForCausalLM(config).eval()
+
+
+@pytest.fixture(scope="module")
+def processor():
+    return DriveCodeProcessor(tokenizer=driving_tokenizer())
+
+
+@pytest.fixture
+def checkpoint_a(tmp_path, processor):
+    """A folder holding checkpoint A (seed 0, number_mode drivecode), and A's state dict."""
+    model = _model(processor, seed=0)
+    folder = tmp_path / "ckpt"
+    save_drivecode_folder(model, processor, folder)
+    return folder, {k: v.clone() for k, v in model.state_dict().items()}
+
+
+def _assert_loads_as(folder, state, mode: str = "drivecode") -> None:
+    assert check_drivecode_folder(folder) == []
+    config = json.loads((folder / "config.json").read_text())
+    assert config["number_mode"] == mode
+    loaded = DriveCodeForCausalLM.from_pretrained(folder)
+    assert loaded.config.number_mode == mode
+    for name, tensor in loaded.state_dict().items():
+        torch.testing.assert_close(tensor, state[name], rtol=0, atol=0, msg=name)
+    DriveCodeProcessor.from_pretrained(folder)
+
+
+def _no_leftovers(folder) -> None:
+    assert sorted(p.name for p in folder.parent.iterdir()) == [folder.name]
+
+
+def test_failing_weights_writer_leaves_previous_checkpoint(checkpoint_a, processor, monkeypatch):
+    folder, state_a = checkpoint_a
+    model_b = _model(processor, seed=1, mode="xval")  # config differs too: a mix would be visible
+
+    import transformers.modeling_utils
+
+    # transformers 5.27.1 writes each weights shard with `modeling_utils.safe_save_file` (safetensors').
+    real_save_file = transformers.modeling_utils.safe_save_file
+
+    def half_then_fail(tensors, filename, *args, **kwargs):
+        real_save_file(tensors, filename, *args, **kwargs)
+        with open(filename, "r+b") as handle:  # a torn write: the file is cut, then the disk is "full"
+            handle.truncate(os.path.getsize(filename) // 2)
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(transformers.modeling_utils, "safe_save_file", half_then_fail)
+    with pytest.raises(OSError, match="No space left"):
+        save_drivecode_folder(model_b, processor, folder)
+    monkeypatch.undo()
+    _assert_loads_as(folder, state_a)
+    _no_leftovers(folder)
+
+
+def test_failing_processor_writer_leaves_previous_checkpoint(checkpoint_a, processor, monkeypatch):
+    """The model's part is fully written when the processor's fails: the old save left B's config beside A."""
+    folder, state_a = checkpoint_a
+    model_b = _model(processor, seed=1, mode="xval")
+
+    def fail(self, *args, **kwargs):
+        raise OSError(27, "File too large")
+
+    monkeypatch.setattr(DriveCodeProcessor, "save_pretrained", fail)
+    with pytest.raises(OSError, match="File too large"):
+        save_drivecode_folder(model_b, processor, folder)
+    monkeypatch.undo()
+    _assert_loads_as(folder, state_a)
+    _no_leftovers(folder)
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="RLIMIT_FSIZE is POSIX")
+def test_save_killed_by_file_size_limit_leaves_previous_checkpoint(checkpoint_a):
+    """A real kill: a child process saves B with RLIMIT_FSIZE below the weights' size and dies of SIGXFSZ."""
+    folder, state_a = checkpoint_a
+    weights = (folder / "model.safetensors").stat().st_size
+    code = textwrap.dedent(
+        f"""
+        import resource, sys
+        sys.path.insert(0, {os.path.dirname(__file__)!r})
+        import torch
+        from drivecode_hf import DriveCodeForCausalLM, DriveCodeProcessor, save_drivecode_folder
+        folder = {str(folder)!r}
+        processor = DriveCodeProcessor.from_pretrained(folder)
+        model = DriveCodeForCausalLM.from_pretrained(folder)
+        model.config.number_mode = "xval"
+        with torch.no_grad():
+            for p in model.parameters():
+                p.add_(1.0)
+        limit = {weights // 2}
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+        save_drivecode_folder(model, processor, folder)
+        print("SAVED")
+        """
+    )
+    env = dict(os.environ, HF_HUB_OFFLINE="1", OMP_NUM_THREADS="1")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
+    assert "SAVED" not in proc.stdout, proc.stdout + proc.stderr
+    # Killed by the signal (SIGXFSZ) or, where it is ignored, failed with EFBIG: either way midway.
+    assert proc.returncode != 0, proc.stderr
+    _assert_loads_as(folder, state_a)
+    # A killed process cannot clean up: its staging folder may stay beside, never in place of, the checkpoint.
+    assert all(p.name.startswith(".ckpt.tmp-") for p in folder.parent.iterdir() if p.name != "ckpt")
+
+
+def test_successful_save_replaces_checkpoint_and_keeps_foreign_files(checkpoint_a, processor):
+    folder, _ = checkpoint_a
+    (folder / "README.md").write_text("my notes")
+    (folder / "checkpoint-10").mkdir()
+    (folder / "checkpoint-10" / "trainer_state.json").write_text("{}")
+    (folder / "model-00001-of-00002.safetensors").write_bytes(b"stale shard")  # a part of an older save
+    model_b = _model(processor, seed=1, mode="xval")
+    save_drivecode_folder(model_b, processor, folder)
+    _assert_loads_as(folder, {k: v.clone() for k, v in model_b.state_dict().items()}, mode="xval")
+    assert (folder / "README.md").read_text() == "my notes"
+    assert (folder / "checkpoint-10" / "trainer_state.json").is_file()
+    assert not (folder / "model-00001-of-00002.safetensors").exists()
+    _no_leftovers(folder)
+
+
+def test_save_refuses_a_file_in_place_of_the_folder(tmp_path, processor):
+    target = tmp_path / "ckpt"
+    target.write_text("not a folder")
+    with pytest.raises(ValueError, match="not a folder"):
+        save_drivecode_folder(_model(processor, seed=0), processor, target)
+    assert target.read_text() == "not a folder"
