@@ -146,6 +146,12 @@ class DriveCodeVLMProcessor(ProcessorMixin):
     def postprocess_numbers(self, token_ids: Any, number_values: Any, to_canonical: bool = False):
         return self._numbers.postprocess_numbers(token_ids, number_values, to_canonical)
 
+    def fit_normalization(self, data, number_values=None) -> dict:
+        """[`DriveCodeProcessor.fit_normalization`] on string-content conversations; saved in `number_config`."""
+        stats = self._numbers.fit_normalization(data, number_values)
+        self.number_config = self._numbers.number_config
+        return stats
+
     # -- inputs -----------------------------------------------------------------------------------------------
     @staticmethod
     def _split_llava_text(text: str) -> list[dict]:
@@ -319,13 +325,17 @@ class DriveCodeVLMProcessor(ProcessorMixin):
                 tokenizers (use `padding_side="left"` for batched generation).
             add_special_tokens (`bool`, *optional*): defaults to `True` for prompts and `False` for conversations
                 (the template writes its own).
-            return_tensors (`str`, *optional*, defaults to `"pt"`): only `"pt"` is supported.
+            return_tensors (`str`, *optional*, defaults to `"pt"`): `"pt"`, or `None` for unpadded lists per
+                sample (text-only samples: the `datasets.map` / collator path of training).
         """
         if kwargs:
             raise TypeError(f"DriveCodeVLMProcessor.__call__ got unexpected arguments {sorted(kwargs)}.")
+        if return_tensors is None:
+            return self._as_lists(text, images, number_values, number_mode, return_labels, add_generation_prompt,
+                                  add_special_tokens)  # fmt: skip
         if return_tensors != "pt":
             raise ValueError(
-                f"DriveCodeVLMProcessor: return_tensors={return_tensors!r}; only 'pt' is supported."
+                f"DriveCodeVLMProcessor: return_tensors={return_tensors!r}; only 'pt' or None is supported."
             )
         mode = number_mode or self.number_mode
         if mode not in NUMBER_MODES:
@@ -414,11 +424,25 @@ class DriveCodeVLMProcessor(ProcessorMixin):
                 row = self._label_row(rendered[i], spans[i], input_ids[i][kept].tolist(), add_special_tokens)
                 labels_out[i, kept] = torch.tensor(row, dtype=torch.long)
 
-        data = {k: v for k, v in encoded.items() if k != "token_type_ids"}
+        data = {k: v for k, v in encoded.items() if k not in ("token_type_ids", "offset_mapping")}
         data.update(number_values=number_values_out, number_pair_ids=pair_ids_out)
         if labels_out is not None:
             data["labels"] = labels_out
         return BatchFeature(data=data)
+
+    def _as_lists(self, text, images, number_values, number_mode, return_labels, add_generation_prompt,
+                  add_special_tokens) -> BatchFeature:  # fmt: skip
+        if images is not None:
+            raise ValueError(
+                "DriveCodeVLMProcessor: return_tensors=None is for text-only samples; pass images with 'pt'."
+            )
+        encoded = self(text=text, number_values=number_values, number_mode=number_mode, return_labels=return_labels,
+                       add_generation_prompt=add_generation_prompt, add_special_tokens=add_special_tokens,
+                       padding=True, return_tensors="pt")  # fmt: skip
+        kept = encoded["attention_mask"].bool()  # (batch, seq): each row without its padding
+        data = {key: [row[mask].tolist() for row, mask in zip(value, kept)] for key, value in encoded.items()}
+        single = isinstance(text, str) or (len(text) and isinstance(text[0], dict))
+        return BatchFeature(data={key: rows[0] for key, rows in data.items()} if single else data)
 
 
 def register_vlm_processor() -> None:

@@ -1,0 +1,140 @@
+"""Pretrained bases for the command line: `drivecode train --base FOLDER_OR_HUB_ID [--lora R]`, and loading any
+saved DriveCode folder (text or VLM) on a chosen device and dtype for `eval` / `drive`.
+
+Not part of the remote-code set. `cli.py` parses the options and calls these; the logic lives here.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+from transformers import AutoConfig
+
+from .models.drivecode.configuration_vlm_drivecode import SUPPORTED_VLM_FAMILIES, UNSUPPORTED_VLM_FAMILIES
+
+DTYPES = {"float32": torch.float32, "fp32": torch.float32, "bfloat16": torch.bfloat16, "bf16": torch.bfloat16,
+          "float16": torch.float16, "fp16": torch.float16}  # fmt: skip
+
+
+def parse_dtype(name: str | None) -> torch.dtype | None:
+    """`--dtype` text -> `torch.dtype` (`None` or `"auto"`: the checkpoint's / default dtype)."""
+    if name in (None, "auto"):
+        return None
+    if name not in DTYPES:
+        raise ValueError(f"--dtype {name!r}: expected one of auto, {', '.join(DTYPES)}")
+    return DTYPES[name]
+
+
+def base_kind(base: str | os.PathLike) -> str:
+    """`"vlm"` or `"lm"` for a folder / Hub id, from its config (a clear error for VLM families that cannot work)."""
+    try:
+        config = AutoConfig.from_pretrained(base)
+    except (OSError, ValueError) as error:
+        raise ValueError(f"--base {base}: not a model folder or reachable Hub id ({error})") from error
+    model_type = getattr(config, "model_type", None)
+    if model_type in SUPPORTED_VLM_FAMILIES:
+        return "vlm"
+    if model_type in UNSUPPORTED_VLM_FAMILIES:
+        raise ValueError(
+            f"--base {base}: model_type={model_type!r} is not supported ({UNSUPPORTED_VLM_FAMILIES[model_type]}); "
+            f"supported image-text-to-text families: {sorted(SUPPORTED_VLM_FAMILIES)}"
+        )
+    if getattr(config, "is_encoder_decoder", False):
+        raise ValueError(
+            f"--base {base}: {model_type!r} is an encoder-decoder; DriveCode wraps decoder-only LMs"
+        )
+    return "lm"
+
+
+def load_training_base(
+    base: str | os.PathLike,
+    arm: str,
+    train_samples: Sequence[dict],
+    dtype: torch.dtype | None = None,
+) -> tuple[Any, Any]:
+    """`(model, processor)` for `drivecode train --base FOLDER_OR_HUB_ID`: a causal LM or a supported VLM, wrapped.
+
+    The processor's number normalisation is fitted on `train_samples` (`conversations`) as for the other bases.
+    """
+    from .training.experiment import DEFAULT_NORMALIZATION, build_processor
+
+    kind = base_kind(base)
+    if kind == "lm":
+        from transformers import AutoModelForCausalLM, AutoTokenizer
+
+        from .wrapping import wrap_pretrained_lm
+
+        tokenizer = AutoTokenizer.from_pretrained(base)
+        processor = build_processor(tokenizer, arm, train_samples)
+        language_model = AutoModelForCausalLM.from_pretrained(base, dtype=dtype)
+        model, _ = wrap_pretrained_lm(language_model, processor.tokenizer, number_mode=arm)
+        return model, processor
+
+    from transformers import AutoModelForImageTextToText
+
+    from .wrapping_vlm import wrap_pretrained_vlm
+
+    vlm = AutoModelForImageTextToText.from_pretrained(base, dtype=dtype)
+    normalization = DEFAULT_NORMALIZATION[arm]
+    model, processor = wrap_pretrained_vlm(
+        vlm, base, number_mode=arm, number_config={"normalization": normalization}
+    )
+    if normalization in ("zscore", "minmax"):
+        processor.fit_normalization([sample["conversations"] for sample in train_samples])
+    return model, processor
+
+
+def load_checkpoint(
+    folder: str | os.PathLike, device: str | None = None, dtype: torch.dtype | str | None = None
+) -> tuple[Any, Any]:
+    """`(model, processor)` of a saved DriveCode folder (text or VLM), on `device` in `dtype` (eval mode).
+
+    The number path stays fp32 whatever `dtype` (`_keep_in_fp32_modules_strict`).
+    """
+    from .models.drivecode.configuration_vlm_drivecode import DriveCodeVLMConfig
+    from .models.drivecode.modeling_drivecode import DriveCodeForCausalLM
+    from .models.drivecode.modeling_vlm_drivecode import DriveCodeVLMForConditionalGeneration
+    from .models.drivecode.processing_drivecode import DriveCodeProcessor
+    from .models.drivecode.processing_vlm_drivecode import DriveCodeVLMProcessor
+
+    if isinstance(dtype, str):
+        dtype = parse_dtype(dtype)
+    path = Path(folder)
+    config = AutoConfig.from_pretrained(path)
+    if isinstance(config, DriveCodeVLMConfig):
+        model_class, processor_class = DriveCodeVLMForConditionalGeneration, DriveCodeVLMProcessor
+    else:
+        model_class, processor_class = DriveCodeForCausalLM, DriveCodeProcessor
+    model = model_class.from_pretrained(path, dtype=dtype)
+    if device is not None:
+        model = model.to(device)
+    return model.eval(), processor_class.from_pretrained(path)
+
+
+def lora_for_training(model: Any, r: int) -> Any:
+    """The PEFT model `drivecode train --lora R` trains (trainable-parameter share printed)."""
+    from .lora import apply_lora
+
+    return apply_lora(model, r=r)
+
+
+def finish_lora(peft_model: Any, processor: Any, output_dir: str | os.PathLike) -> Any:
+    """Saves the adapters with the processor in `output_dir/lora_adapter/` and returns the merged model."""
+    from .lora import save_lora
+
+    save_lora(peft_model, processor, Path(output_dir) / "lora_adapter")
+    return peft_model.merge_and_unload()
+
+
+__all__ = [
+    "base_kind",
+    "finish_lora",
+    "load_checkpoint",
+    "load_training_base",
+    "lora_for_training",
+    "parse_dtype",
+]
