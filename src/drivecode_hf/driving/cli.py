@@ -89,6 +89,13 @@ def add_drive_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser
         help="drive one episode after the other (default: a model arm's episodes in lock step, batched)",
     )
     p.add_argument("--threads", type=int, default=1, help="torch threads")
+    p.add_argument("--device", default=None, help="torch device the arms' models run on (default: cpu)")
+    p.add_argument(
+        "--dtype",
+        default="auto",
+        choices=["auto", "float32", "bfloat16", "float16"],
+        help="the arms' weights dtype (the number path stays fp32)",
+    )
     p.add_argument("--bootstrap", type=int, default=1000, help="bootstrap resamples for the CIs")
     p.add_argument("--no-plots", action="store_true")
     p.add_argument("--output", default="drive_output", help="folder for results.json, results.md, *.png")
@@ -144,6 +151,8 @@ def run_drive(args: argparse.Namespace) -> int:
         stop_early=not args.full_answers,
         batch_episodes=not args.sequential,
         n_bootstrap=args.bootstrap,
+        device=args.device,
+        dtype=args.dtype,
     )
     results["arguments"] = {k: v for k, v in vars(args).items() if k != "func"}
     files = write_results(args.output, results, episodes, plots=not args.no_plots)

@@ -616,6 +616,8 @@ def drive_arms(
     stop_early: bool = True,
     batch_episodes: bool = True,
     n_bootstrap: int = 1000,
+    device: str | None = None,
+    dtype: Any = None,
 ) -> tuple[dict, list[EpisodeResult]]:
     """Drive saved model arms and the anchors on the same episodes: the closed loop in one call.
 
@@ -637,6 +639,8 @@ def drive_arms(
         stop_early (`bool`, *optional*, defaults to `True`): see `ModelPolicy`.
         batch_episodes (`bool`, *optional*, defaults to `True`): see `run_comparison`.
         n_bootstrap (`int`, *optional*, defaults to 1000): bootstrap resamples of the CIs.
+        device (`str`, *optional*), dtype (`str` or `torch.dtype`, *optional*): where and in which dtype the arms'
+            models run (see `load_model_policy`).
 
     Returns:
         `(results, episodes)` as `run_comparison`, with `results["policies"][arm]["mean_decode_steps"]`
@@ -651,7 +655,15 @@ def drive_arms(
     if clash:
         raise ValueError(f"drive_arms: arm names {clash} clash with the anchors {list(names)}")
     policies: list[Policy] = [
-        load_model_policy(folder, name, controller, max_new_tokens=max_new_tokens, stop_early=stop_early)
+        load_model_policy(
+            folder,
+            name,
+            controller,
+            max_new_tokens=max_new_tokens,
+            stop_early=stop_early,
+            device=device,
+            dtype=dtype,
+        )
         for name, folder in arm_dirs.items()
     ]
     policies += [make_anchor(name, controller) for name in names]

@@ -429,16 +429,17 @@ def load_model_policy(
     controller: ControllerConfig | None = None,
     max_new_tokens: int = 200,
     stop_early: bool = True,
+    device: str | None = None,
+    dtype: Any = None,
 ) -> ModelPolicy:
-    """A `ModelPolicy` from a folder holding a saved model and processor (`save_pretrained` of both)."""
-    from ..models.drivecode.modeling_drivecode import DriveCodeForCausalLM
-    from ..models.drivecode.processing_drivecode import DriveCodeProcessor
+    """A `ModelPolicy` from a folder holding a saved model and processor (`save_pretrained` of both); text or VLM
+    DriveCode folders, on `device` in `dtype` (`"bfloat16"`, a `torch.dtype`, or `None` for the saved one)."""
+    from ..pretrained_base import load_checkpoint
 
     path = Path(checkpoint)
     if not (path / "config.json").is_file():
         raise FileNotFoundError(f"load_model_policy: {path} holds no config.json (not a saved model folder)")
-    model = DriveCodeForCausalLM.from_pretrained(path)
-    processor = DriveCodeProcessor.from_pretrained(path)
+    model, processor = load_checkpoint(path, device, dtype)
     return ModelPolicy(
         model,
         processor,
