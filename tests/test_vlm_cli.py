@@ -1,0 +1,95 @@
+"""`drivecode train --base FOLDER --lora R` on a pretrained LLaVA-NeXT folder (and a plain causal-LM folder), then
+`drivecode eval --device --dtype` on the merged result."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from _helpers_processor import driving_tokenizer
+from _helpers_vlm import tiny_llava_next_folder
+from transformers import AutoConfig, LlamaConfig, LlamaForCausalLM
+
+from drivecode_hf.cli import main
+from drivecode_hf.data.dataset_io import finish_dataset_write, start_dataset_write
+from drivecode_hf.pretrained_base import base_kind, load_checkpoint, parse_dtype
+
+pytest.importorskip("peft")
+
+
+def _sample(i: int, split: str) -> dict:
+    speed = 20.0 + i / 4
+    return {
+        "id": f"highway-s0-e{i:05d}-t0000", "scenario": "highway", "episode": i, "step": 0, "split": split,
+        "conversations": [
+            {"from": "human", "value": f"Speed history: {speed:.2f}, {speed + 0.1:.2f} m/s. Predict the speed."},
+            {"from": "gpt", "value": f"Speed: {speed + 0.2:.2f} m/s. Steering: 0.00 degrees."},
+        ],
+        "targets": {"speed": speed + 0.2, "steer": 0.0, "accel": 0.4, "waypoints": [[1.0, 0.0]] * 6,
+                    "action": "The car speeds up.", "justification": "The road ahead is clear."},
+    }  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("vlm_cli") / "data"
+    samples = [_sample(i, "train") for i in range(8)] + [_sample(i, "test") for i in range(8, 10)]
+    meta = {
+        "generator": "drivecode_hf.data.highway.generate_dataset",
+        "settings": {},
+        "counts": {"train": 8, "test": 2},
+    }
+    finish_dataset_write(start_dataset_write(out), out, samples, meta)
+    return out
+
+
+def _train_and_eval(base: str, data_dir: Path, out: Path, capsys) -> dict:
+    argv = ["train", "--data", str(data_dir), "--output", str(out), "--base", base, "--lora", "2",
+            "--max-steps", "2", "--batch-size", "4", "--eval-steps", "0", "--save-steps", "0"]  # fmt: skip
+    assert main(argv) == 0
+    assert "trainable params" in capsys.readouterr().out
+    assert (out / "lora_adapter" / "adapter_model.safetensors").is_file()
+    assert (out / "lora_adapter" / "processor_config.json").is_file()
+    metrics_file = out / "metrics.json"
+    argv = ["eval", "--checkpoint", str(out), "--data", str(data_dir), "--max-samples", "2",
+            "--max-new-tokens", "6", "--device", "cpu", "--dtype", "float32", "--output", str(metrics_file)]  # fmt: skip
+    assert main(argv) == 0
+    return json.loads(metrics_file.read_text())
+
+
+def test_train_base_llava_next_folder_with_lora_then_eval(data_dir, tmp_path, capsys):
+    metrics = _train_and_eval(tiny_llava_next_folder(), data_dir, tmp_path / "run", capsys)
+    assert metrics["n"] == 2
+    config = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert config["model_type"] == "drivecode_vlm" and config["vlm_config"]["model_type"] == "llava_next"
+    model, processor = load_checkpoint(tmp_path / "run", "cpu", "bfloat16")
+    assert (
+        model.language_model.dtype == torch.bfloat16
+        and model.number_head.linear_1.weight.dtype == torch.float32
+    )
+    assert type(processor).__name__ == "DriveCodeVLMProcessor"
+
+
+def test_train_base_causal_lm_folder_with_lora_then_eval(data_dir, tmp_path, capsys):
+    tokenizer = driving_tokenizer()
+    config = LlamaConfig(vocab_size=len(tokenizer), hidden_size=32, intermediate_size=64, num_hidden_layers=1,
+                         num_attention_heads=2, pad_token_id=tokenizer.pad_token_id)  # fmt: skip
+    LlamaForCausalLM(config).save_pretrained(tmp_path / "llama")
+    tokenizer.save_pretrained(tmp_path / "llama")
+    metrics = _train_and_eval(str(tmp_path / "llama"), data_dir, tmp_path / "run", capsys)
+    assert metrics["n"] == 2
+    assert AutoConfig.from_pretrained(tmp_path / "run").model_type == "drivecode"
+
+
+def test_base_kind_and_dtype_errors(tmp_path):
+    assert base_kind(tiny_llava_next_folder()) == "vlm"
+    with pytest.raises(ValueError, match="not a model folder"):
+        base_kind(tmp_path / "missing")
+    AutoConfig.for_model("qwen2_vl").save_pretrained(tmp_path / "qwen")
+    with pytest.raises(ValueError, match=r"'qwen2_vl' is not supported \(multimodal RoPE"):
+        base_kind(tmp_path / "qwen")
+    assert parse_dtype("bf16") is torch.bfloat16 and parse_dtype("auto") is None
+    with pytest.raises(ValueError, match="--dtype 'int8'"):
+        parse_dtype("int8")
