@@ -416,3 +416,24 @@ def test_drive_arms_helper_and_episode_plot(tiny_checkpoint, tmp_path):
         drive_arms({"expert": tiny_checkpoint}, ("highway",), 1, settings=settings, progress=False)
     with pytest.raises(ValueError, match="unknown anchor"):
         drive_arms({}, ("highway",), 1, settings=settings, anchors=["oracle"], progress=False)
+
+
+def test_model_policy_generation_errors_fall_back_per_prompt(tiny_checkpoint):
+    from drivecode_hf.driving.policies import load_model_policy
+
+    policy = load_model_policy(tiny_checkpoint, "tiny", max_new_tokens=4)
+
+    def fake_generate(prompts):
+        if "bad" in prompts:
+            raise RuntimeError("boom")
+        return ["ok"] * len(prompts)
+
+    policy._generate = fake_generate
+    out = policy.generate_texts(["a", "bad", "c"])  # the batch fails: each prompt is retried alone
+    assert out[0] == out[2] == "ok" and isinstance(out[1], RuntimeError)
+    policy._generate = lambda prompts: (_ for _ in ()).throw(ValueError("broken numbers"))
+    episode = run_episode(policy, "highway", 3, EpisodeSettings(n_steps=2))
+    assert (
+        episode.fallbacks == 2
+        and "generation failed: ValueError: broken numbers" in episode.fallback_reasons[0]
+    )

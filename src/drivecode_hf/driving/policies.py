@@ -206,18 +206,19 @@ def control_fields_complete(text: str) -> bool:
 class ControlFieldsComplete(StoppingCriteria):
     """A `transformers` stopping criterion: a row is done once `control_fields_complete` holds for its answer.
 
-    Each step, the generated part of every still-running row is decoded with each `<number_token>` written as
-    `0` (the values are not needed to see where a field ends) and checked. `stopped_at[row]` is the number of
-    generated tokens when the row was stopped (`None`: not stopped by this criterion).
+    Each step, the generated part of every still-running row is decoded by the tokenizer with each
+    `<number_token>` written as `0` (the values are not needed to see where a field ends) and checked.
+    `stopped_at[row]` is the number of generated tokens when the row was stopped (`None`: not stopped by it).
 
     Args:
-        processor (`DriveCodeProcessor`): the arm's processor (decodes the placeholder text).
+        processor (`DriveCodeProcessor`): the arm's processor (its tokenizer decodes the placeholder text).
         prompt_length (`int`): length of the (padded) prompt in `input_ids`.
         batch_size (`int`): rows in the batch.
     """
 
     def __init__(self, processor: Any, prompt_length: int, batch_size: int) -> None:
-        self.processor = processor
+        self.tokenizer = processor.tokenizer
+        self.number_token = processor.number_token
         self.prompt_length = int(prompt_length)
         self.stopped_at: list[int | None] = [None] * int(batch_size)
 
@@ -228,8 +229,9 @@ class ControlFieldsComplete(StoppingCriteria):
         done = []
         for row in range(generated.shape[0]):
             if self.stopped_at[row] is None:
-                text = self.processor.decode(generated[row], skip_special_tokens=True)
-                text = text.replace(self.processor.number_token, "0")
+                # The tokenizer alone (no number formatting): ~15x cheaper than `processor.decode`.
+                text = self.tokenizer.decode(generated[row].tolist(), skip_special_tokens=False)
+                text = text.replace(self.number_token, "0")
                 if control_fields_complete(text):
                     self.stopped_at[row] = int(generated.shape[1])
             done.append(self.stopped_at[row] is not None)
@@ -358,10 +360,7 @@ class ModelPolicy(AnswerPolicy):
         self.decode_steps: list[int] = []
 
     def generate_text(self, prompt: str) -> str:
-        result = self._generate([prompt])[0]
-        if isinstance(result, BaseException):
-            raise result
-        return result
+        return self._generate([prompt])[0]
 
     def generate_texts(self, prompts: Sequence[str]) -> list[str | BaseException]:
         """All prompts in one left-padded greedy `generate` (the path of `generate_answers`).
@@ -371,13 +370,13 @@ class ModelPolicy(AnswerPolicy):
         """
         try:
             return self._generate(prompts)
-        except (ValueError, RuntimeError):
+        except (ValueError, RuntimeError) as err:  # a broken generation must not end the run
             if len(prompts) == 1:
-                raise
+                return [err]
         out: list[str | BaseException] = []
         for prompt in prompts:
             try:
-                out.append(self.generate_text(prompt))
+                out.append(self._generate([prompt])[0])
             except (ValueError, RuntimeError) as err:
                 out.append(err)
         return out
