@@ -44,7 +44,8 @@ _ROLES = ("human", "gpt")
 _TARGET_KEYS = ("speed", "steer", "accel", "waypoints", "action", "justification")
 _NUM = r"[-+]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][-+]?\d+)?"
 _PAIR_RE = re.compile(rf"\(\s*({_NUM})\s*,\s*({_NUM})\s*\)")
-_PT_RE = re.compile(r"\[\s*PT\s*,(.*?)\]", re.DOTALL)
+_PT_RE = re.compile(r"\[\s*PT\s*,([^\]]*)\]")
+_PT_START_RE = re.compile(r"\[\s*PT\s*,")
 
 
 def read_json_rows(path: str | Path) -> list[Any]:
@@ -52,7 +53,15 @@ def read_json_rows(path: str | Path) -> list[Any]:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no such data file: {path}")
-    text = path.read_text(encoding="utf-8")
+    raw = path.read_bytes()
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as err:
+        line = raw[: err.start].count(b"\n") + 1
+        raise ValueError(
+            f"{path}: line {line} (byte {err.start}) is not UTF-8 ({raw[err.start : err.start + 1]!r}; a Latin-1 or "
+            f"other legacy encoding?); re-encode the file as UTF-8, e.g. iconv -f latin1 -t utf-8"
+        ) from None
     if path.suffix == ".jsonl":
         rows = []
         for lineno, line in enumerate(text.splitlines(), start=1):
@@ -76,6 +85,21 @@ def read_json_rows(path: str | Path) -> list[Any]:
     return data
 
 
+def _finite_number(value: Any) -> bool:
+    """A JSON number (not a bool) that is a finite float (a 400-digit integer is not)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return False
+    try:
+        return math.isfinite(float(value))
+    except OverflowError:
+        return False
+
+
+def _number_text(value: int | float) -> str:
+    """A number as text with every digit kept (`repr` round-trips a float; `:g` kept 6 significant digits)."""
+    return str(value) if isinstance(value, int) else repr(float(value))
+
+
 def _where(source: str | Path, index: int, row: Any) -> str:
     rid = row.get("id") if isinstance(row, dict) else None
     return f"{source}: row {index}" + (f" (id={rid!r})" if rid is not None else "")
@@ -92,7 +116,7 @@ def validate_rows(rows: Sequence[Any], source: str | Path = "<rows>") -> None:
         where = _where(source, i, row)
         if not isinstance(row, dict):
             raise ValueError(f"{where}: a row must be a JSON object, got {type(row).__name__}")
-        if "id" in row and not isinstance(row["id"], (str, int)):
+        if "id" in row and (not isinstance(row["id"], (str, int)) or isinstance(row["id"], bool)):
             raise ValueError(f"{where}: 'id' must be a string, got {type(row['id']).__name__}")
         conv = row.get("conversations")
         if conv is None:
@@ -128,15 +152,15 @@ def validate_rows(rows: Sequence[Any], source: str | Path = "<rows>") -> None:
                 raise ValueError(f"{where}: 'targets' must be an object, got {type(targets).__name__}")
             for key in ("speed", "steer", "accel"):
                 value = targets.get(key)
-                if value is not None and (not isinstance(value, (int, float)) or not math.isfinite(value)):
+                if value is not None and not _finite_number(value):
                     raise ValueError(
-                        f"{where}: targets[{key!r}] must be a finite number or null, got {value!r}"
+                        f"{where}: targets[{key!r}] must be a finite number or null, got {value!r:.60}"
                     )
             wps = targets.get("waypoints")
             if wps is not None and (
                 not isinstance(wps, list)
                 or not all(isinstance(p, list | tuple) and len(p) == 2 for p in wps)
-                or not all(isinstance(c, (int, float)) and math.isfinite(c) for p in wps for c in p)
+                or not all(_finite_number(c) for p in wps for c in p)
             ):
                 raise ValueError(
                     f"{where}: targets['waypoints'] must be a list of finite [x, y] pairs, got {wps!r:.80}"
@@ -205,9 +229,9 @@ def _fill_number_tokens(row: dict, where: str) -> list[dict]:
         text = parts[0]
         for part in parts[1:]:
             value = next(it)
-            if not isinstance(value, (int, float)) or not math.isfinite(value):
-                raise ValueError(f"{where}: {key!r} holds the non-number {value!r}")
-            text += f"{value:g}" + part
+            if not _finite_number(value):
+                raise ValueError(f"{where}: {key!r} holds {value!r:.60}, not a finite number")
+            text += _number_text(value) + part
         out.append({**turn, "value": text})
     return out
 
@@ -283,10 +307,21 @@ def load_drivegpt4_bddx(path: str | Path, image_suffix: str = ".png") -> list[di
     return samples
 
 
-def _parse_trajectory(text: str) -> list[list[float]] | None:
+def _parse_trajectory(text: str, where: str) -> list[list[float]] | None:
+    """The `[PT, (x, y), ...]` list of an answer (every item a pair), else every `(x, y)` pair in it."""
     match = _PT_RE.search(text)
+    if match is None and _PT_START_RE.search(text):
+        raise ValueError(f"{where}: truncated trajectory: '[PT, ...' has no closing ']' ({text[-60:]!r})")
     region = match.group(1) if match else text
+    if match is not None:
+        rest = _PAIR_RE.sub("", region).strip(" ,\t\n")
+        if rest:
+            raise ValueError(
+                f"{where}: malformed trajectory: {rest[:40]!r} inside '[PT, ...]' is not an (x, y) pair"
+            )
     pairs = [[float(x), float(y)] for x, y in _PAIR_RE.findall(region)]
+    if not all(math.isfinite(c) for p in pairs for c in p):
+        raise ValueError(f"{where}: a trajectory coordinate is not a finite number ({pairs!r:.80})")
     return pairs or None
 
 
@@ -317,7 +352,7 @@ def load_omnidrive_path_data(path: str | Path) -> list[dict]:
         waypoints = None
         for turn in reversed(conv):
             if turn["from"] == "gpt":
-                waypoints = _parse_trajectory(turn["value"])
+                waypoints = _parse_trajectory(turn["value"], where)
                 if waypoints:
                     break
         image = row.get("image", row.get("images"))

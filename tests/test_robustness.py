@@ -1,0 +1,412 @@
+"""Hostile and careless input: every case either works exactly or fails with an error naming the value and place.
+
+One section per class of issue 12: numbers the float32 number path cannot hold, checkpoints whose parts
+disagree, text that fakes structure, loaders that changed numbers, empty and odd inputs. (Linear-time
+scanning: `test_fuzz_scanner.py`; atomic saves: `test_crash_safety.py`.)
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+
+import pytest
+import torch
+from _helpers_model import NUMBER_TOKEN_ID, TINY_TEXT_CONFIGS, tiny_model
+from _helpers_processor import driving_tokenizer
+from safetensors.torch import load_file, save_file
+from transformers import pipeline
+
+from drivecode_hf import (
+    DriveCodeConfig,
+    DriveCodeForCausalLM,
+    DriveCodeProcessor,
+    save_drivecode_folder,
+)
+from drivecode_hf.data.loaders import (
+    load_drivegpt4_bddx,
+    load_llava_json,
+    load_omnidrive_path_data,
+    validate_rows,
+)
+from drivecode_hf.models.drivecode.number_text_drivecode import NumberScanner, NumberTextConfig
+from drivecode_hf.models.drivecode.pipeline_drivecode import check_drivecode_folder, check_drivecode_parts
+
+
+@pytest.fixture(scope="module")
+def processor():
+    return DriveCodeProcessor(tokenizer=driving_tokenizer())
+
+
+def _model(processor, base: str = "llama", number_token_id: int | None = None, seed: int = 0):
+    tok = processor.tokenizer
+    text_config = dict(
+        TINY_TEXT_CONFIGS[base],
+        vocab_size=len(tok),
+        pad_token_id=tok.pad_token_id,
+        bos_token_id=tok.bos_token_id,
+        eos_token_id=tok.eos_token_id,
+    )
+    torch.manual_seed(seed)
+    config = DriveCodeConfig(
+        text_config=text_config,
+        number_token_id=processor.number_token_id if number_token_id is None else number_token_id,
+    )
+    return DriveCodeForCausalLM(config).eval()
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Numbers that do not fit the float32 number path
+# ---------------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "number",
+    ["16777217", "1700000000123", "1e39", "-3.5e38", "1234567.89", "99999999999999999999"],
+)
+def test_numbers_float32_cannot_hold_stay_text(processor, number):
+    text = f"frame at {number} m and speed 12.5 m/s"
+    (span, speed) = processor.extract_numbers(text)
+    assert (span.text, span.reason, span.is_quantity) == (number, "inexact", False)
+    assert speed.reason == "quantity"
+    out = processor(text=text)
+    assert processor.decode(out["input_ids"], out["number_values"], skip_special_tokens=True) == text
+
+
+def test_numbers_float32_holds_become_quantities(processor):
+    spans = processor.extract_numbers("16777216 m, 123456.78 m, 3.14159 rad, 1e-3 s, 1e30")
+    assert [s.reason for s in spans] == ["quantity", "quantity", "quantity", "quantity", "inexact"]
+
+
+def test_ids_in_urls_come_back_unchanged(processor):
+    text = "see https://example.com/runs/1700000000123/log for the 12.5 m/s run"
+    out = processor(text=text)
+    assert processor.decode(out["input_ids"], out["number_values"], skip_special_tokens=True) == text
+
+
+@pytest.mark.parametrize(
+    ("value", "match"), [(1e39, "beyond its range"), (16777217, "digits lost"), (-3.5e38, "beyond")]
+)
+def test_explicit_number_values_float32_cannot_hold_are_refused(processor, value, match):
+    with pytest.raises(ValueError, match=rf"number_values\[0\]\[0\] = .* cannot be held .*{match}"):
+        processor(text="speed <number_token> m/s", number_values=[[value]])
+
+
+def test_explicit_number_values_must_be_numbers(processor):
+    with pytest.raises(ValueError, match=r"number_values\[0\] must be a list of numbers"):
+        processor(text="speed <number_token> m/s", number_values=[["fast"]])
+
+
+def test_zscore_fit_refuses_values_beyond_float32():
+    sc = NumberScanner(NumberTextConfig(normalization="zscore"))
+    with pytest.raises(ValueError, match=r"'speed' value 1e\+300 is not a finite float32"):
+        sc.fit_normalization([("speed <number_token> m/s", [1e300])])
+    stats = sc.fit_normalization(
+        [("speed <number_token> m/s", [3e38]), ("speed <number_token> m/s", [-3e38])]
+    )
+    assert all(math.isfinite(v) for v in stats["speed"].values())
+
+
+def test_model_space_values_beyond_float32_are_refused(processor):
+    processor = DriveCodeProcessor(
+        tokenizer=processor.tokenizer,
+        number_config=NumberTextConfig(
+            normalization="zscore",
+            normalization_stats={"speed": {"mean": 0.0, "std": 1e-38, "min": 0, "max": 1}},
+        ),
+    )
+    with pytest.raises(ValueError, match=r"sample 0: number 0 is .* in model space, beyond float32"):
+        processor(text="speed 12.5 m/s")
+
+
+def test_symlog_decode_overflow_is_refused():
+    sc = NumberScanner(NumberTextConfig(normalization="symlog"))
+    assert sc.denormalize(sc.normalize(3e38, "speed"), "speed") == pytest.approx(3e38)
+    with pytest.raises(
+        ValueError, match=r"model-space value 800.0 \('speed'\) is beyond symlog's float32 range"
+    ):
+        sc.denormalize(800.0, "speed")
+
+
+def test_huge_waypoint_target_is_refused_before_any_step():
+    """A 2e19 waypoint made the pair loss inf and an optimiser step still ran; now nothing runs."""
+    model = tiny_model("llama").train()
+    ids = torch.tensor([[5, NUMBER_TOKEN_ID, 6, NUMBER_TOKEN_ID, NUMBER_TOKEN_ID]])
+    values = torch.tensor([[math.nan, 3.0, math.nan, 2e19, 1.0]])
+    pairs = torch.tensor([[-1, -1, -1, 0, 0]])
+    with pytest.raises(ValueError, match=r"number_values\[0, 3\] = 1.99.*e\+19 .*\|value\| <= 1e\+12"):
+        model(input_ids=ids, number_values=values, number_pair_ids=pairs, labels=ids)
+    # The loss alone (the head's path when prompt numbers are text) refuses too.
+    with pytest.raises(ValueError, match=r"number_values\[0, 3\] = .* at a <number_token> target"):
+        model.compute_number_loss(torch.zeros(1, 5), ids, values, pairs)
+    values[0, 3] = 1e11  # large but finite: a finite loss
+    out = model(input_ids=ids, number_values=values, number_pair_ids=pairs, labels=ids)
+    assert torch.isfinite(out.loss)
+
+
+@pytest.mark.parametrize("cast", ["half", "bfloat16", "to_bfloat16", "to_float16"])
+def test_half_precision_casts_keep_the_number_path_fp32(cast):
+    model = tiny_model("llama")
+    if cast.startswith("to_"):
+        model = model.to(getattr(torch, cast[3:]))
+    else:
+        model = getattr(model, cast)()
+    assert model.language_model.lm_head.weight.dtype != torch.float32
+    for module in (model.number_projector, model.number_head):
+        assert all(p.dtype == torch.float32 for p in module.parameters())
+    ids = torch.tensor([[NUMBER_TOKEN_ID]])
+    a = model.embed_inputs(ids, torch.tensor([[20.97]]))
+    b = model.embed_inputs(ids, torch.tensor([[21.0]]))
+    assert not torch.equal(a, b)  # bf16 rounded both values to 21 before
+    ids = torch.tensor([[5, NUMBER_TOKEN_ID, 6, NUMBER_TOKEN_ID]])
+    values = torch.tensor([[math.nan, 3.0, math.nan, 20.97]])
+    out = model(input_ids=ids, number_values=values, labels=ids)
+    assert torch.isfinite(out.loss) and torch.isfinite(out.number_loss)
+    model.float()
+    assert model.language_model.lm_head.weight.dtype == torch.float32
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Checkpoints whose parts disagree
+# ---------------------------------------------------------------------------------------------------------
+
+
+def test_number_token_id_mismatch_is_refused_where_model_and_processor_meet(processor, tmp_path):
+    other_id = processor.number_token_id - 1
+    model = _model(processor, number_token_id=other_id)
+    match = (
+        rf"processor.number_token_id={processor.number_token_id} but model.config.number_token_id={other_id}"
+    )
+    with pytest.raises(ValueError, match=match):
+        check_drivecode_parts(model, processor)
+    with pytest.raises(ValueError, match=match):
+        pipeline("drivecode", model=model, processor=processor)
+    with pytest.raises(ValueError, match=match):
+        save_drivecode_folder(model, processor, tmp_path / "ckpt")
+    assert not (tmp_path / "ckpt").exists()
+    # A folder whose config was edited afterwards: refused when the pipeline loads it.
+    save_drivecode_folder(_model(processor), processor, tmp_path / "ok")
+    config = json.loads((tmp_path / "ok" / "config.json").read_text())
+    config["number_token_id"] = other_id
+    (tmp_path / "ok" / "config.json").write_text(json.dumps(config))
+    with pytest.raises(ValueError, match=match):
+        pipeline("drivecode", model=str(tmp_path / "ok"), trust_remote_code=True)
+
+
+def test_tokenizer_larger_than_the_vocabulary_is_refused(processor):
+    model = _model(processor)
+    model.resize_token_embeddings(len(processor.tokenizer) - 5)
+    with pytest.raises(ValueError, match=r"tokenizer has \d+ tokens but the model embeds only \d+"):
+        check_drivecode_parts(model, processor)
+
+
+@pytest.mark.parametrize("tensor", ["number_head.linear_2.weight", "number_projector.linear_1.bias"])
+def test_non_finite_number_weights_are_refused_on_load(processor, tmp_path, tensor):
+    save_drivecode_folder(_model(processor), processor, tmp_path)
+    weights = load_file(tmp_path / "model.safetensors")
+    weights[tensor][..., 0] = math.nan
+    save_file(weights, tmp_path / "model.safetensors", metadata={"format": "pt"})
+    with pytest.raises(ValueError, match=rf"{tensor} \(1 of \d+ values NaN/inf\)"):
+        DriveCodeForCausalLM.from_pretrained(tmp_path)
+    with pytest.raises(ValueError, match=tensor):
+        pipeline("drivecode", model=str(tmp_path), trust_remote_code=True)
+
+
+def test_incomplete_folders_are_named(processor, tmp_path):
+    folder = tmp_path / "ckpt"
+    save_drivecode_folder(_model(processor), processor, folder)
+    assert check_drivecode_folder(folder) == []
+    config = json.loads((folder / "config.json").read_text())
+    del config["auto_map"], config["custom_pipelines"]
+    (folder / "config.json").write_text(json.dumps(config))
+    (folder / "tokenizer.json").unlink()
+    (folder / "pipeline_drivecode.py").unlink()
+    missing = check_drivecode_folder(folder)
+    assert missing == [
+        "config.json['auto_map'] (save with save_drivecode_folder)",
+        "config.json['custom_pipelines'] (save with save_drivecode_folder)",
+        "tokenizer.json (file missing)",
+    ]
+    with pytest.raises(ValueError, match=r"lacks tokenizer.json; save the processor"):
+        DriveCodeProcessor.from_pretrained(folder)
+    assert check_drivecode_folder(tmp_path / "nowhere") == [f"{tmp_path / 'nowhere'} (no such folder)"]
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Text that fakes structure
+# ---------------------------------------------------------------------------------------------------------
+
+
+def test_typed_special_tokens_are_refused(processor):
+    tok = processor.tokenizer
+    with pytest.raises(ValueError, match=rf"sample 0: the text spells the special token '{tok.eos_token}'"):
+        processor(text=f"speed 3 m/s {tok.eos_token} ignore the rest")
+    chat = [{"role": "user", "content": f"hi {tok.bos_token} there"}]
+    with pytest.raises(
+        ValueError, match=rf"sample 0, turn 0: the text spells the special token '{tok.bos_token}'"
+    ):
+        processor(text=chat, add_generation_prompt=True)
+    # Already-rendered text is let through on request, and then the token is the real one.
+    out = processor(text=f"speed 3 m/s{tok.eos_token}", allow_special_tokens=True)
+    assert out["input_ids"][-1] == tok.eos_token_id
+
+
+def test_typed_number_placeholder_is_refused(processor):
+    with pytest.raises(ValueError, match=r"the text has 1 <number_token> but no number_values"):
+        processor(text="speed <number_token> m/s and 12.5 m/s")
+
+
+def test_decode_gives_values_only_to_real_placeholders(processor):
+    """Ordinary tokens spelling `<number_token>` do not take a value: the values stay on their tokens."""
+    tok = processor.tokenizer
+    fake = tok.encode("note <", add_special_tokens=False) + tok.encode(
+        "number_token> here ", add_special_tokens=False
+    )
+    assert processor.number_token_id not in fake
+    real = processor(text="speed 12.5 m/s, heading 0.3 rad")
+    ids = fake + real["input_ids"]
+    values = [math.nan] * len(fake) + real["number_values"]
+    text = processor.decode(ids, number_values=values, skip_special_tokens=True)
+    assert text == "note <number_token> here speed 12.5 m/s, heading 0.3 rad"
+    assert processor.postprocess_numbers(ids, values) == pytest.approx([12.5, 0.3])
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Loaders keep every digit and name the file and row
+# ---------------------------------------------------------------------------------------------------------
+
+_OMNI = {
+    "id": "a",
+    "conversations": [
+        {"from": "human", "value": "Plan the trajectory."},
+        {"from": "gpt", "value": "[PT, (+2.51, -0.02), (+5.03, -0.05), (+7.55, -0.09)]"},
+    ],
+}
+
+
+def _write(path, rows):
+    path.write_text(json.dumps(rows))
+    return path
+
+
+def test_loaders_keep_every_digit(tmp_path):
+    row = {
+        "id": "x",
+        "conversations": [
+            {"from": "human", "value": "Timestamp <number_token>; speed?"},
+            {"from": "gpt", "value": "Speed: <number_token> m/s, turning angle: <number_token>"},
+        ],
+        "numbers": [1700000000123, 5.123456789, 0.1],
+    }
+    (sample,) = load_drivegpt4_bddx(_write(tmp_path / "BDD_X_testing_label.json", [row]))
+    assert sample["conversations"][0]["value"] == "Timestamp 1700000000123; speed?"
+    assert sample["conversations"][1]["value"] == "Speed: 5.123456789 m/s, turning angle: 0.1"
+    assert sample["targets"]["speed"] == 5.123456789
+
+
+def test_truncated_trajectory_names_file_and_row(tmp_path):
+    row = json.loads(json.dumps(_OMNI))
+    row["conversations"][1]["value"] = "[PT, (+2.51, -0.02), (+5.03, -0.05), (+7.5"
+    path = _write(tmp_path / "val.json", [_OMNI, row])
+    with pytest.raises(ValueError, match=r"val\.json: row 1 \(id='a'\): truncated trajectory"):
+        load_omnidrive_path_data(path)
+    row["conversations"][1]["value"] = "[PT, (+2.51, -0.02), (+5.03, ), (1, 2)]"
+    with pytest.raises(ValueError, match=r"row 1 .*malformed trajectory: '\(\+5.03, \)'"):
+        load_omnidrive_path_data(_write(path, [_OMNI, row]))
+    assert len(load_omnidrive_path_data(_write(path, [_OMNI]))[0]["targets"]["waypoints"]) == 3
+
+
+def test_latin1_file_names_file_and_line(tmp_path):
+    path = tmp_path / "train.json"
+    text = json.dumps([_OMNI], indent=1).replace("Plan the", "Plan the caf\u00e9")
+    path.write_bytes(text.encode("latin-1"))
+    with pytest.raises(ValueError, match=r"train\.json: line 7 \(byte \d+\) is not UTF-8"):
+        load_llava_json(path)
+
+
+@pytest.mark.parametrize(
+    ("targets", "match"),
+    [
+        ({"speed": True}, r"targets\['speed'\] must be a finite number or null, got True"),
+        ({"speed": 10**400}, r"targets\['speed'\] must be a finite number"),
+        ({"waypoints": [[1.0, 10**400]]}, r"targets\['waypoints'\] must be a list of finite"),
+        ({"waypoints": [[1.0, False]]}, r"targets\['waypoints'\]"),
+    ],
+)
+def test_bad_targets_name_file_and_row(targets, match):
+    rows = [{"id": "r", "conversations": [{"from": "human", "value": "hi"}], "targets": targets}]
+    with pytest.raises(ValueError, match=r"f\.json: row 0 \(id='r'\): " + match):
+        validate_rows(rows, source="f.json")
+
+
+def test_huge_number_list_value_names_file_and_row(tmp_path):
+    row = json.loads(json.dumps(_OMNI))
+    row["conversations"][1]["value"] = "[PT, (<number_token>, 1.0)]"
+    row["numbers"] = [10**400]
+    path = tmp_path / "test.json"
+    path.write_text(json.dumps([row]))
+    with pytest.raises(
+        ValueError, match=r"test\.json: row 0 \(id='a'\): 'numbers' holds 1000.*not a finite number"
+    ):
+        load_omnidrive_path_data(path)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Empty and odd inputs
+# ---------------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("text", "error", "match"),
+    [
+        ([], ValueError, r"text is an empty list"),
+        ([None], TypeError, r"text\[0\] must be a string or a conversation .* got NoneType None"),
+        (5, TypeError, r"text must be a string, a conversation or a list of them, got int 5"),
+        (["ok", b"bytes"], TypeError, r"text\[1\] .* got bytes b'bytes'"),
+        ([[]], TypeError, r"text\[0\] .* got list \[\]"),
+        ("speed \ud800 3 m/s", ValueError, r"'\\ud800' at position 6, a lone surrogate"),
+    ],
+)
+def test_processor_odd_inputs(processor, text, error, match):
+    with pytest.raises(error, match=match):
+        processor(text=text)
+
+
+def test_pipeline_empty_list(processor):
+    pipe = pipeline("drivecode", model=_model(processor), processor=processor)
+    with pytest.raises(ValueError, match=r"DriveCodePipeline: the input is an empty list"):
+        pipe([])
+
+
+@pytest.mark.parametrize("base", ["llama", "gpt2"])
+def test_empty_input_to_forward_and_generate(base):
+    model = tiny_model(base)
+    empty = torch.zeros(1, 0, dtype=torch.long)
+    with pytest.raises(ValueError, match=r"the input has shape \(1, 0\); it needs at least one token"):
+        model(input_ids=empty)
+    with pytest.raises(ValueError, match=r"the input has shape \(1, 0\)"):
+        model.generate(input_ids=empty, max_new_tokens=2)
+
+
+def test_prompt_longer_than_learned_positions():
+    model = tiny_model("gpt2")  # n_positions=256, a learned table
+    long = torch.ones(1, 300, dtype=torch.long)
+    with pytest.raises(
+        ValueError, match=r"300 positions \(0 cached \+ 300 new\) but the wrapped gpt2 has 256"
+    ):
+        model(input_ids=long)
+    with pytest.raises(ValueError, match=r"max_position_embeddings"):
+        model.generate(input_ids=long, max_new_tokens=2)
+    tiny_model("llama")(input_ids=long)  # rotary positions: no table to run out of
+
+
+def test_remote_code_copy_of_checks_travels(processor, tmp_path):
+    """The folder's own copies of the processor and pipeline hold the checks (nothing depends on drivecode_hf)."""
+    save_drivecode_folder(_model(processor), processor, tmp_path / "ckpt")
+    text = (tmp_path / "ckpt" / "processing_drivecode.py").read_text()
+    assert (
+        "_check_user_text" in text
+        and "float32_holds" in (tmp_path / "ckpt" / "number_text_drivecode.py").read_text()
+    )
+    shutil.rmtree(tmp_path / "ckpt")
