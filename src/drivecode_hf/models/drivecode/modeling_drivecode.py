@@ -15,6 +15,7 @@ sibling `configuration_drivecode`.
 from __future__ import annotations
 
 import contextlib
+import inspect
 from dataclasses import dataclass
 
 import torch
@@ -278,9 +279,10 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
     # ----------------------------------------------------------------------------------------------------------
     def get_number_mask(self, input_ids: torch.LongTensor) -> torch.BoolTensor | None:
         """`(batch, seq)` mask of the `<number_token>` positions, or `None` when no number token id is set."""
-        if self.config.number_token_id is None:
+        number_token_id = self.config.number_token_id
+        if number_token_id is None:
             return None
-        return input_ids == self.config.number_token_id
+        return input_ids == number_token_id
 
     def _check_number_values(
         self, input_ids: torch.LongTensor, number_values: torch.Tensor | None, number_mask: torch.BoolTensor
@@ -326,8 +328,9 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
         inputs_embeds = self.get_input_embeddings()(input_ids)
         if pixel_values is not None:
             inputs_embeds = self.embed_images(input_ids, inputs_embeds, pixel_values, image_sizes)
+        embedding = self.config.number_embedding
         number_mask = self.get_number_mask(input_ids)
-        if self.config.number_embedding == "token" or number_mask is None:
+        if embedding == "token" or number_mask is None:
             return inputs_embeds
         if number_values_need_checks():
             self._check_number_values(input_ids, number_values, number_mask)
@@ -336,7 +339,7 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
         # NaN (non-number positions) never reaches the projector nor, through `where`, a gradient.
         values = torch.where(number_mask, number_values, 0.0).float()  # (batch, seq)
         mask_3d = number_mask.unsqueeze(-1)  # (batch, seq, 1)
-        if self.config.number_embedding == "projector":
+        if embedding == "projector":
             with _fp32_number_path(inputs_embeds.device.type):
                 number_embeds = self.number_projector(values)  # (batch, seq, d), fp32
             return torch.where(mask_3d, number_embeds.to(inputs_embeds.dtype), inputs_embeds)
@@ -535,7 +538,7 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
         number_predictions = None
         if self.config.uses_number_head:
             with _fp32_number_path(last_hidden.device.type):
-                number_predictions = self.number_head(last_hidden[:, slice_indices].float())  # (batch, kept)
+                number_predictions = self.number_head(last_hidden[:, slice_indices])  # (batch, kept), fp32
 
         loss = lm_loss = number_loss = None
         if labels is not None:
@@ -607,6 +610,12 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
                 number_values, input_ids.shape[1], step_ids.shape[1]
             ).clone(memory_format=torch.contiguous_format)
         return model_inputs
+
+
+# transformers 5.27.1's `prepare_inputs_for_generation` calls `inspect.signature(self.forward)` at every decode
+# step of a remote-code model (to look for a legacy `cache_position`); a precomputed signature, identical to the
+# parsed one, makes that ~5x cheaper (~40 us a step on a small CPU, a visible share of a small model's step).
+DriveCodeForCausalLM.forward.__signature__ = inspect.signature(DriveCodeForCausalLM.forward)
 
 
 __all__ = [
