@@ -102,3 +102,50 @@ def driving_conversation(speed: str = "12.5", answer: str = "13.1", with_image: 
         {"role": "user", "content": user},
         {"role": "assistant", "content": [{"type": "text", "text": f"The speed will be {answer} m/s."}]},
     ]
+
+
+def tiny_idefics3(seed: int = 0, hidden: int = 32):
+    """`(vlm, processor)`: a random tiny Idefics3 (SmolVLM's architecture) and its processor.
+
+    A different image-token scheme from LLaVA-NeXT: a 32 px image is split into 16 px tiles plus a global view,
+    each a run of 16 `<image>` tokens (8x8 patch grid, pixel shuffle 2) framed by `<fake_token_around_image>` and
+    `<row_r_col_c>` / `<global-img>` text, with `pixel_attention_mask` beside `pixel_values`.
+    """
+    from transformers import Idefics3Config, Idefics3ForConditionalGeneration, Idefics3Processor
+    from transformers.models.idefics3.image_processing_pil_idefics3 import Idefics3ImageProcessorPil
+
+    tokenizer = copy.deepcopy(driving_tokenizer())
+    image_processor = Idefics3ImageProcessorPil(
+        size={"longest_edge": 32}, max_image_size={"longest_edge": 16}, do_image_splitting=True
+    )
+    processor = Idefics3Processor(
+        image_processor=image_processor,
+        tokenizer=tokenizer,
+        image_seq_len=16,
+        chat_template=VLM_CHAT_TEMPLATE,
+    )
+    config = Idefics3Config(
+        text_config={
+            "model_type": "llama",
+            "vocab_size": len(tokenizer),
+            "hidden_size": hidden,
+            "intermediate_size": 2 * hidden,
+            "num_hidden_layers": 2,
+            "num_attention_heads": 4,
+            "num_key_value_heads": 2,
+            "max_position_embeddings": 512,
+            "pad_token_id": tokenizer.pad_token_id,
+        },
+        vision_config={
+            "image_size": 16,
+            "patch_size": 2,
+            "hidden_size": 32,
+            "intermediate_size": 64,
+            "num_hidden_layers": 2,
+            "num_attention_heads": 4,
+        },
+        image_token_id=processor.image_token_id,
+        scale_factor=2,
+    )
+    torch.manual_seed(seed)
+    return Idefics3ForConditionalGeneration(config).eval(), processor

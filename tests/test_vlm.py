@@ -1,5 +1,9 @@
-"""DriveCode on a pretrained LLaVA-NeXT (`wrap_pretrained_vlm`): the VLM's own image path and weights kept, numbers
-added. Tiny random LLaVA-NeXT (see `_helpers_vlm.py`); nothing is downloaded."""
+"""DriveCode on a pretrained VLM (`wrap_pretrained_vlm`): the VLM's own image path and weights kept, numbers added.
+
+Two families with different image-token schemes, tiny and random (see `_helpers_vlm.py`; nothing is downloaded):
+LLaVA-NeXT (the paper's base: AnyRes tiles packed into one run of `<image>` tokens with row newlines) and Idefics3
+(SmolVLM's architecture: tiles framed by `<fake_token_around_image>` / `<row_r_col_c>` text, `pixel_attention_mask`).
+"""
 
 from __future__ import annotations
 
@@ -10,7 +14,13 @@ import math
 import pytest
 import torch
 from _helpers_subprocess import run_without_drivecode
-from _helpers_vlm import driving_conversation, random_image, tiny_llava_next, tiny_llava_next_folder
+from _helpers_vlm import (
+    driving_conversation,
+    random_image,
+    tiny_idefics3,
+    tiny_llava_next,
+    tiny_llava_next_folder,
+)
 from transformers import LlamaConfig, LlamaForCausalLM, LogitsProcessor, LogitsProcessorList, pipeline
 
 from drivecode_hf import (
@@ -21,10 +31,16 @@ from drivecode_hf import (
     wrap_pretrained_vlm,
 )
 
+# family -> (builder, the VLM's own vision modules under `model.`)
+FAMILIES = {
+    "llava_next": (tiny_llava_next, ("vision_tower", "multi_modal_projector")),
+    "idefics3": (tiny_idefics3, ("vision_model", "connector")),
+}
 
-@pytest.fixture(scope="module")
-def wrapped():
-    vlm, processor = tiny_llava_next()
+
+@pytest.fixture(scope="module", params=sorted(FAMILIES))
+def wrapped(request):
+    vlm, processor = FAMILIES[request.param][0]()
     stock = copy.deepcopy(vlm)
     model, drivecode_processor = wrap_pretrained_vlm(vlm, processor)
     return stock, processor, model.eval(), drivecode_processor
@@ -62,8 +78,10 @@ def test_wrap_keeps_every_vlm_weight_bit_identical(wrapped):
             assert torch.equal(after[name][:old_vocab], tensor), name
         else:
             assert torch.equal(after[name], tensor), name
-    assert any(n.startswith("model.vision_tower.") for n in before) and "model.image_newline" in before
-    assert isinstance(model.config, DriveCodeVLMConfig) and model.config.vlm_config.model_type == "llava_next"
+    family = model.config.vlm_config.model_type
+    for module in FAMILIES[family][1]:
+        assert any(n.startswith(f"model.{module}.") for n in before), module
+    assert isinstance(model.config, DriveCodeVLMConfig)
     assert model.config.text_config is model.config.vlm_config.get_text_config()
 
 
@@ -103,7 +121,8 @@ def test_processor_vlm_format_and_llava_format_agree_and_label_the_answer_only(w
     ]
     a = processor(text=[vlm_format], images=[random_image()])
     b = processor(text=[llava_format], images=[random_image()])
-    for key in ("input_ids", "attention_mask", "labels", "number_pair_ids", "pixel_values", "image_sizes"):
+    assert set(a) == set(b)
+    for key in set(a) - {"number_values"}:  # input_ids, labels, pixel_values, the family's other image inputs
         assert torch.equal(a[key], b[key]), key
     assert torch.equal(a["number_values"].isnan(), b["number_values"].isnan())
     values = a["number_values"][0]
@@ -115,7 +134,7 @@ def test_processor_vlm_format_and_llava_format_agree_and_label_the_answer_only(w
     # The image inputs are the VLM processor's own, and its image tokens are where it puts them.
     rendered = stock_processor.apply_chat_template(vlm_format, tokenize=False)
     stock = stock_processor(
-        text=[rendered], images=[random_image()], return_tensors="pt", add_special_tokens=False
+        text=[rendered], images=[[random_image()]], return_tensors="pt", add_special_tokens=False
     )
     assert torch.equal(a["pixel_values"], stock["pixel_values"])
     image_id = processor.image_token_id
@@ -158,7 +177,7 @@ def test_text_and_image_path_equals_the_stock_vlm_without_numbers(wrapped):
         add_generation_prompt=True,
     )
     inputs = stock_processor(
-        text=[rendered], images=[random_image()], return_tensors="pt", add_special_tokens=False
+        text=[rendered], images=[[random_image()]], return_tensors="pt", add_special_tokens=False
     )
     with torch.no_grad():
         expected = stock(**inputs).logits
@@ -175,14 +194,9 @@ def test_forward_with_image_and_numbers_gives_a_finite_joint_loss_and_gradients(
         assert torch.isfinite(out.loss) and out.number_loss > 0 and out.lm_loss > 0
         out.loss.backward()
         vlm = model.language_model
-        for module in (
-            model.number_projector,
-            model.number_head,
-            vlm.model.vision_tower,
-            vlm.model.multi_modal_projector,
-        ):
+        vision = [getattr(vlm.model, name) for name in FAMILIES[model.config.vlm_config.model_type][1]]
+        for module in (model.number_projector, model.number_head, *vision):
             assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in module.parameters())
-        assert vlm.model.image_newline.grad is not None
     finally:
         model.zero_grad(set_to_none=True)
         model.eval()
@@ -246,7 +260,8 @@ def test_save_fresh_process_remote_code_load_gives_equal_logits(wrapped, tmp_pat
     *_, model, processor = wrapped
     save_drivecode_folder(model, processor, tmp_path)
     config = json.loads((tmp_path / "config.json").read_text())
-    assert config["model_type"] == "drivecode_vlm" and config["vlm_config"]["model_type"] == "llava_next"
+    assert config["model_type"] == "drivecode_vlm"
+    assert config["vlm_config"]["model_type"] == model.config.vlm_config.model_type
     assert config["auto_map"]["AutoModelForImageTextToText"].startswith("modeling_vlm_drivecode.")
     batch = processor(text=[driving_conversation()], images=[random_image()])
     torch.save(dict(batch), tmp_path / "probe.pt")

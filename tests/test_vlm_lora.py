@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 import torch
 from _helpers_model import number_batch, tiny_model
-from _helpers_vlm import driving_conversation, random_image, tiny_llava_next
+from _helpers_vlm import driving_conversation, random_image, tiny_idefics3, tiny_llava_next
 
 from drivecode_hf import DriveCodeVLMForConditionalGeneration, DriveCodeVLMProcessor, wrap_pretrained_vlm
 from drivecode_hf.lora import apply_lora, load_lora, lora_config, save_lora
@@ -50,9 +50,10 @@ def test_lora_on_llava_next_trains_adapters_number_path_and_new_tokens_only(caps
     assert any("lm_head.token_adapter" in n for n in trainable)  # the tiny Llama's head is untied
 
 
-def test_lora_fine_tune_save_reload_merge_equal(tmp_path):
+@pytest.mark.parametrize("build", [tiny_llava_next, tiny_idefics3], ids=["llava_next", "idefics3"])
+def test_lora_fine_tune_save_reload_merge_equal(tmp_path, build):
     torch.manual_seed(0)
-    model, processor = wrap_pretrained_vlm(*tiny_llava_next())
+    model, processor = wrap_pretrained_vlm(*build())
     model.save_pretrained(tmp_path / "base")
     peft_model = apply_lora(model, r=4, verbose=False)
     batch = _batch(processor)

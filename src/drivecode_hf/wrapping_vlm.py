@@ -1,4 +1,4 @@
-"""Turn a pretrained image-text-to-text model (LLaVA-NeXT, LLaVA; a folder, Hub id or loaded model) into DriveCode.
+"""Turn a pretrained image-text-to-text model (LLaVA-NeXT, Idefics3; a folder, Hub id or loaded model) into DriveCode.
 
 Not part of the remote-code set: it is what a user runs once, before training. Unlike `wrap_pretrained_vision_lm`
 (a decoder plus a vision encoder, with a *fresh* projector), the VLM is kept whole: its vision tower, projector,

@@ -1,4 +1,4 @@
-"""DriveCode-on-a-pretrained-VLM configuration.
+"""DriveCode-on-a-pretrained-VLM configuration (LLaVA-NeXT, Idefics3).
 
 Owns `DriveCodeVLMConfig`: a [`DriveCodeConfig`] whose model is a whole pretrained image-text-to-text model
 (LLaVA-NeXT, ...) described by `vlm_config`, instead of a decoder LM plus DriveCode's own vision path. The VLM
@@ -20,8 +20,11 @@ from .configuration_drivecode import DriveCodeConfig
 # scatter at `config.image_token_id` (positions are 1-D, the VLM's text model embeds as any decoder).
 # model_type -> the image inputs that `get_image_features` reads besides `pixel_values`.
 SUPPORTED_VLM_FAMILIES: dict[str, tuple[str, ...]] = {
+    # AnyRes tiles packed into one run of `<image>` tokens, a learned newline closing every feature row.
     "llava_next": ("image_sizes",),
-    "llava": (),
+    # An image split into tiles, each a run of `<image>` tokens (after a pixel shuffle) framed by
+    # `<fake_token_around_image>` and `<row_r_col_c>` / `<global-img>` text tokens.
+    "idefics3": ("pixel_attention_mask",),
 }
 # Families that cannot work (yet), with what is missing: said in the error instead of failing deep inside.
 UNSUPPORTED_VLM_FAMILIES: dict[str, str] = {
@@ -29,6 +32,8 @@ UNSUPPORTED_VLM_FAMILIES: dict[str, str] = {
     "number-swapped inputs_embeds does not give the VLM",
     "qwen2_5_vl": "multimodal RoPE (see qwen2_vl)",
     "llava_next_video": "video inputs (pixel_values_videos) in the DriveCode processor",
+    "smolvlm": "its processor's video_processor, which DriveCodeVLMProcessor does not carry (Idefics3 works)",
+    "llava": "not tested yet (the same path as llava_next without image_sizes should serve)",
 }
 
 

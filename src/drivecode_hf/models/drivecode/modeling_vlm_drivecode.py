@@ -1,4 +1,4 @@
-"""DriveCode on a pretrained image-text-to-text model (LLaVA-NeXT, the paper's base; LLaVA).
+"""DriveCode on a pretrained image-text-to-text model (LLaVA-NeXT, the paper's base; Idefics3).
 
 Owns `DriveCodeVLMForConditionalGeneration`: `language_model` is the *whole* pretrained VLM (its vision tower,
 projector, image newline, image-token scheme and LM head, weights as they were), and DriveCode adds only the
@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import torch
 from transformers import AutoModelForImageTextToText
+from transformers.cache_utils import Cache
 
 from .configuration_vlm_drivecode import DriveCodeVLMConfig
 from .modeling_drivecode import (
@@ -63,6 +64,57 @@ class DriveCodeVLMForConditionalGeneration(DriveCodeForCausalLM):
             self.config.auto_map = auto_map
         return super().save_pretrained(save_directory, *args, **kwargs)
 
+    def forward(
+        self,
+        input_ids: torch.LongTensor | None = None,
+        attention_mask: torch.Tensor | None = None,
+        number_values: torch.FloatTensor | None = None,
+        number_pair_ids: torch.LongTensor | None = None,
+        labels: torch.LongTensor | None = None,
+        pixel_values: torch.FloatTensor | None = None,
+        image_sizes: torch.LongTensor | None = None,
+        pixel_attention_mask: torch.Tensor | None = None,
+        position_ids: torch.LongTensor | None = None,
+        cache: Cache | None = None,
+        inputs_embeds: torch.FloatTensor | None = None,
+        use_cache: bool | None = None,
+        output_attentions: bool | None = None,
+        output_hidden_states: bool | None = None,
+        return_dict: bool | None = None,
+        logits_to_keep: int | torch.Tensor = 0,
+        **kwargs,
+    ):
+        r"""
+        [`DriveCodeForCausalLM.forward`], plus the image inputs of the VLM families that need more than
+        `pixel_values` / `image_sizes`:
+
+        pixel_attention_mask (`torch.Tensor` of shape `(batch_size, num_images, height, width)`, *optional*):
+            Idefics3 / SmolVLM: which pixels of each (padded) image are real, as their processor returns it.
+        """
+        # Named here so that `generate` and `Trainer` pass it; read by `embed_images` within this call.
+        self._extra_image_inputs = {"pixel_attention_mask": pixel_attention_mask}
+        try:
+            return super().forward(
+                input_ids=input_ids,
+                attention_mask=attention_mask,
+                number_values=number_values,
+                number_pair_ids=number_pair_ids,
+                labels=labels,
+                pixel_values=pixel_values,
+                image_sizes=image_sizes,
+                position_ids=position_ids,
+                cache=cache,
+                inputs_embeds=inputs_embeds,
+                use_cache=use_cache,
+                output_attentions=output_attentions,
+                output_hidden_states=output_hidden_states,
+                return_dict=return_dict,
+                logits_to_keep=logits_to_keep,
+                **kwargs,
+            )
+        finally:
+            self._extra_image_inputs = {}
+
     def embed_images(
         self,
         input_ids: torch.LongTensor,
@@ -71,14 +123,15 @@ class DriveCodeVLMForConditionalGeneration(DriveCodeForCausalLM):
         image_sizes: torch.LongTensor | None,
     ) -> torch.FloatTensor:
         """The VLM's image features (its tower, projector, AnyRes packing) at its `<image>` positions."""
-        image_inputs = {"image_sizes": image_sizes}
-        missing = [name for name in self.config.image_input_names if image_inputs.get(name) is None]
-        if missing:
+        image_inputs = {"image_sizes": image_sizes, **getattr(self, "_extra_image_inputs", {})}
+        # LLaVA-NeXT cannot unpad its tiles without the sizes; Idefics3 treats a missing pixel mask as all real.
+        if "image_sizes" in self.config.image_input_names and image_sizes is None:
             raise ValueError(
-                f"DriveCodeVLMForConditionalGeneration: pixel_values need {missing} for "
+                f"DriveCodeVLMForConditionalGeneration: pixel_values need image_sizes for "
                 f"{self.config.vlm_config.model_type!r} (as its processor returns them)."
             )
-        kwargs = {name: image_inputs[name] for name in self.config.image_input_names}
+        names = self.config.image_input_names
+        kwargs = {name: image_inputs[name] for name in names if image_inputs.get(name) is not None}
         outputs = self.language_model.get_image_features(
             pixel_values=pixel_values, return_dict=True, **kwargs
         )

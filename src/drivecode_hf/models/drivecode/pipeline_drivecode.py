@@ -117,7 +117,8 @@ class DriveCodePipeline(Pipeline):
             raise TypeError(
                 f"DriveCodePipeline: an input must be a string or a list of chat messages, got {type(inputs).__name__}."
             )
-        keys = ("input_ids", "attention_mask", "number_values", "pixel_values", "image_sizes")
+        image_keys = ("pixel_values", "image_sizes", "pixel_attention_mask")  # the last: Idefics3 / SmolVLM
+        keys = ("input_ids", "attention_mask", "number_values", *image_keys)
         return {key: encoded[key] for key in keys if key in encoded}
 
     def _forward(self, model_inputs: dict[str, torch.Tensor], generate_kwargs: dict | None = None) -> dict:

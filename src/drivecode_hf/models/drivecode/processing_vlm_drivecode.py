@@ -390,15 +390,8 @@ class DriveCodeVLMProcessor(ProcessorMixin):
                     "DriveCodeVLMProcessor: images were given both inline in the messages and as images=."
                 )
             images = inline
-        if (
-            images is not None
-            and isinstance(images, (list, tuple))
-            and images
-            and isinstance(images[0], (list, tuple))
-        ):
-            images = [
-                image for frames in images for image in frames
-            ]  # per-sample lists, in placeholder order
+        if images is not None:
+            images = self._images_per_sample(rendered, images)
 
         call_kwargs = {"padding": padding, "add_special_tokens": add_special_tokens, "return_tensors": "pt"}
         if padding_side is not None:
@@ -429,6 +422,22 @@ class DriveCodeVLMProcessor(ProcessorMixin):
         if labels_out is not None:
             data["labels"] = labels_out
         return BatchFeature(data=data)
+
+    def _images_per_sample(self, rendered: list[str], images: Any) -> list[list]:
+        """Images (one, a flat list in placeholder order, or per-sample lists) -> one list per sample."""
+        if isinstance(images, (list, tuple)) and images and all(isinstance(x, (list, tuple)) for x in images):
+            flat = [image for frames in images for image in frames]
+        else:
+            flat = list(images) if isinstance(images, (list, tuple)) else [images]
+        token = self.vlm_processor.image_token
+        counts = [text.count(token) for text in rendered]
+        if sum(counts) != len(flat):
+            raise ValueError(
+                f"DriveCodeVLMProcessor: {len(flat)} images were given but the samples hold {sum(counts)} images "
+                f"(per sample {counts}); give one image per image part / {token}."
+            )
+        starts = [sum(counts[:i]) for i in range(len(counts))]
+        return [flat[start : start + n] for start, n in zip(starts, counts)]
 
     def _as_lists(self, text, images, number_values, number_mode, return_labels, add_generation_prompt,
                   add_special_tokens) -> BatchFeature:  # fmt: skip
