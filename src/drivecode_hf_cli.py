@@ -14,15 +14,16 @@ import importlib.util
 import sys
 import types
 
-_PACKAGES = ("drivecode_hf", "drivecode_hf.driving")  # the packages the parser's modules live in
+# The packages of the modules the parser and `precheck` use (their `__init__`s are not run here).
+_PACKAGES = ("drivecode_hf", "drivecode_hf.driving", "drivecode_hf.data")
 
 
-def _parse_only(argv: list[str]) -> None:
-    """Build the parser from the package's files without executing its `__init__`s and parse `argv`
-    (argparse exits here for `--help`, `--version` and bad arguments)."""
+def _parse_only(argv: list[str]) -> int | None:
+    """Build the parser from the package's files without executing its `__init__`s, parse `argv` (argparse
+    exits here for `--help`, `--version` and bad arguments) and run `precheck` (2 when it refuses)."""
     spec = importlib.util.find_spec("drivecode_hf")
     if spec is None or not spec.submodule_search_locations:
-        return
+        return None
     root = list(spec.submodule_search_locations)
     for name in _PACKAGES:
         stand_in = types.ModuleType(name)
@@ -32,9 +33,9 @@ def _parse_only(argv: list[str]) -> None:
         stand_in.__package__ = name
         sys.modules[name] = stand_in
     try:
-        from drivecode_hf.cli import build_parser
+        from drivecode_hf.cli import build_parser, precheck
 
-        build_parser().parse_args(argv)
+        return precheck(build_parser().parse_args(argv))
     finally:
         for name in [n for n in sys.modules if n == "drivecode_hf" or n.startswith("drivecode_hf.")]:
             del sys.modules[name]
@@ -43,7 +44,9 @@ def _parse_only(argv: list[str]) -> None:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if "drivecode_hf" not in sys.modules:
-        _parse_only(argv)
+        refused = _parse_only(argv)
+        if refused is not None:
+            return refused
     from drivecode_hf.cli import main as run
 
     return run(argv)

@@ -61,6 +61,18 @@ def test_help_imports_neither_torch_nor_transformers():
     assert "--max-steps" in proc.stdout and "(default: 500)" in proc.stdout  # defaults are shown
 
 
+def test_a_refused_output_folder_is_reported_before_torch_is_imported(tmp_path):
+    (tmp_path / "notes.txt").write_text("mine")
+    code = (
+        "import sys, drivecode_hf_cli\n"
+        f"rc = drivecode_hf_cli.main(['data', '--output', {str(tmp_path)!r}])\n"
+        "print(rc, sorted(m for m in ('torch', 'transformers', 'numpy') if m in sys.modules))"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert proc.stdout.strip().splitlines()[-1] == "2 []", proc.stdout[-2000:] + proc.stderr[-2000:]
+    assert "notes.txt" in proc.stderr and "Traceback" not in proc.stderr
+
+
 def test_version(capsys):
     from importlib.metadata import version
 

@@ -521,6 +521,31 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _user_error(args: argparse.Namespace, err: BaseException) -> int:
+    # Missing or unwritable paths, folders holding other files, bad values, malformed data files: the
+    # messages name the value and the place; a traceback would only hide them.
+    if os.environ.get("DRIVECODE_TRACEBACK") == "1":
+        raise err
+    message = " ".join(str(err).split()) or type(err).__name__
+    print(f"drivecode {args.command}: error: {message}", file=sys.stderr)
+    return 2
+
+
+def precheck(args: argparse.Namespace) -> int | None:
+    """The output-folder checks of `data` and `train`, which need only the standard library: the launcher runs
+    them before importing the package, so a refused folder is reported at once. Returns 2 on a refusal."""
+    try:
+        if args.command in ("data", "train") and not getattr(args, "resume", False):
+            from .data.dataset_io import check_output_dir, is_driving_dataset
+
+            owned = is_driving_dataset if args.command == "data" else _is_train_output
+            what = "data folder" if args.command == "data" else "--output"
+            check_output_dir(args.output, overwrite=args.overwrite, owned=owned, what=what)
+    except (CLIError, OSError, ValueError) as err:
+        return _user_error(args, err)
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
     _offline_defaults()
     parser = build_parser()
@@ -528,13 +553,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return args.func(args)
     except (CLIError, OSError, ValueError) as err:
-        # Missing or unwritable paths, folders holding other files, bad values, malformed data files: the
-        # messages name the value and the place; a traceback would only hide them.
-        if os.environ.get("DRIVECODE_TRACEBACK") == "1":
-            raise
-        message = " ".join(str(err).split()) or type(err).__name__
-        print(f"drivecode {args.command}: error: {message}", file=sys.stderr)
-        return 2
+        return _user_error(args, err)
     except KeyboardInterrupt:
         print(f"drivecode {args.command}: interrupted", file=sys.stderr)
         return 130
