@@ -237,7 +237,9 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
         bad = []
         for prefix in ("number_projector", "number_head"):
             for name, tensor in getattr(self, prefix).state_dict().items():
-                if tensor.is_floating_point() and tensor.numel() and not bool(torch.isfinite(tensor).all()):
+                if tensor.device.type == "meta" or not tensor.is_floating_point():
+                    continue  # (offloaded / not yet materialised: nothing to read)
+                if tensor.numel() and not bool(torch.isfinite(tensor).all()):
                     count = int((~torch.isfinite(tensor)).sum())
                     bad.append(f"{prefix}.{name} ({count} of {tensor.numel()} values NaN/inf)")
         if bad:
