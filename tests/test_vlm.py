@@ -103,8 +103,8 @@ def test_unsupported_families_are_clear_errors():
         wrap_pretrained_vlm(llama, processor)
     with pytest.raises(ValueError, match=r"'qwen2_vl' is not supported \(multimodal RoPE"):
         DriveCodeVLMConfig(vlm_config={"model_type": "qwen2_vl"})
-    with pytest.raises(ValueError, match="vlm_config is required"):
-        DriveCodeVLMConfig()
+    with pytest.raises(ValueError, match="config.vlm_config is None"):
+        DriveCodeVLMForConditionalGeneration(DriveCodeVLMConfig())
     with pytest.raises(ValueError, match="pass `processor`"):
         wrap_pretrained_vlm(llama)
 

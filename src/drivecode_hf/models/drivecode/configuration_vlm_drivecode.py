@@ -44,7 +44,7 @@ class DriveCodeVLMConfig(DriveCodeConfig):
     Args:
         vlm_config (`dict` or `PreTrainedConfig`):
             Config of the wrapped image-text-to-text model (a `dict` must carry `model_type`), one of
-            `SUPPORTED_VLM_FAMILIES`. Required: there is no default VLM.
+            `SUPPORTED_VLM_FAMILIES`. There is no default VLM: the model cannot be built without it.
         text_config (`dict` or `PreTrainedConfig`, *optional*):
             Ignored on input and always set to `vlm_config.get_text_config()` (the VLM's decoder), which the
             number path reads its `hidden_size` from.
@@ -63,10 +63,9 @@ class DriveCodeVLMConfig(DriveCodeConfig):
 
     def __post_init__(self, **kwargs):
         if self.vlm_config is None:
-            raise ValueError(
-                "DriveCodeVLMConfig: vlm_config is required (the config of the pretrained image-text-to-text model); "
-                "build the model with `drivecode_hf.wrap_pretrained_vlm`."
-            )
+            # A config instantiated for its defaults (save/diff machinery) has no VLM; the model refuses to build.
+            super().__post_init__(**kwargs)
+            return
         if isinstance(self.vlm_config, dict):
             data = dict(self.vlm_config)
             if "model_type" not in data:

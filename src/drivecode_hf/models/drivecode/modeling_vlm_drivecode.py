@@ -20,6 +20,7 @@ from __future__ import annotations
 import torch
 from transformers import AutoModelForImageTextToText
 from transformers.cache_utils import Cache
+from transformers.utils.deprecation import deprecate_kwarg
 
 from .configuration_vlm_drivecode import DriveCodeVLMConfig
 from .modeling_drivecode import (
@@ -46,6 +47,11 @@ class DriveCodeVLMForConditionalGeneration(DriveCodeForCausalLM):
     # "text" only (inherited): `generate` must not pre-encode images, `embed_inputs` embeds them at prefill.
 
     def __init__(self, config: DriveCodeVLMConfig):
+        if config.vlm_config is None:
+            raise ValueError(
+                "DriveCodeVLMForConditionalGeneration: config.vlm_config is None; build the model with "
+                "`drivecode_hf.wrap_pretrained_vlm` (or give the config of the image-text-to-text model)."
+            )
         # Not `super().__init__`: that would also allocate a second, text-only LM from `text_config`.
         DriveCodePreTrainedModel.__init__(self, config)
         self.language_model = AutoModelForImageTextToText.from_config(config.vlm_config)
@@ -64,6 +70,7 @@ class DriveCodeVLMForConditionalGeneration(DriveCodeForCausalLM):
             self.config.auto_map = auto_map
         return super().save_pretrained(save_directory, *args, **kwargs)
 
+    @deprecate_kwarg("past_key_values", "5.40.0", new_name="cache")  # as the parent's forward
     def forward(
         self,
         input_ids: torch.LongTensor | None = None,
