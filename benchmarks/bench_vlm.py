@@ -1,0 +1,204 @@
+"""Speed of DriveCode on a pretrained LLaVA-NeXT against the stock LLaVA-NeXT, side by side in one run.
+
+Both arms are the same random LLaVA-NeXT weights (CLIP tower, AnyRes projector, Llama decoder): the stock
+`LlavaNextForConditionalGeneration`, and `DriveCodeVLMForConditionalGeneration` holding an identical copy plus the
+number projector and head. Both get the same image (`pixel_values`, `image_sizes`) and the same prompt ids; the
+prompt holds a few `<number_token>`s, which DriveCode embeds with the projector (`number_values`) and the stock
+model reads as a plain token. Two measurements, the arms alternating (A B A B ...) over `--repeats` pairs after a
+warm-up so that drift of a shared machine hits both alike:
+
+  * per-token generate: greedy, EOS off; (time of `1 + N` new tokens - time of 1 new token) / N, i.e. the decode
+    steps only (prefill with the image excluded); DriveCode's loop also runs the number head every step and
+    feeds its value back through the projector (target <= 1.05x);
+  * a train step: `zero_grad`, forward with labels (the image's tokens ignored), backward, `AdamW.step()`;
+    DriveCode adds the projector, the head on every position and the L1 number loss (target <= 1.03x).
+
+Two configs in one run: `tiny` (decoder hidden 64, 2 layers) and `small` (decoder hidden 256, 4 layers, vocab
+8192, CLIP hidden 128 x 4 layers). Medians and the ratio of medians are printed.
+
+Run (from the repo root):
+    python benchmarks/bench_vlm.py --tiny-only --repeats 3     # smoke run, seconds
+    python benchmarks/bench_vlm.py                             # tiny + small, 1 thread, ~2 min on 2 cores
+Options: --repeats R (default 7), --new-tokens N (default 24), --threads T (default 1), --json PATH.
+
+Output of `python benchmarks/bench_vlm.py --repeats 5` on this project's shared 2-core CPU machine (1 thread,
+2026-12-15, load average ~8 from other jobs, so read the ratios as +-5%; 50 s wall):
+    config  measure                  stock ms  DriveCode ms   ratio  target
+    tiny    per-token generate           3.81          5.63  1.477x   1.05x
+    tiny    train step                  57.95         60.17  1.038x   1.03x
+    small   per-token generate          25.03         26.03  1.040x   1.05x
+    small   train step                1350.65       1356.21  1.004x   1.03x
+At the small size both targets hold. At the tiny size the number path's fixed cost per decode step (~1.8 ms: the
+projector on every row, the head on the last position, the value bookkeeping of the DriveCode loop in
+`generation_drivecode.py`) is large next to a 4 ms step of a 2-layer hidden-64 decoder; it does not grow with the
+model.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import os
+import statistics
+import time
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+import torch  # noqa: E402
+from transformers import LlavaNextConfig, LlavaNextForConditionalGeneration  # noqa: E402
+
+from drivecode_hf import DriveCodeVLMConfig, DriveCodeVLMForConditionalGeneration  # noqa: E402
+
+CONFIGS = {
+    "tiny": dict(hidden=64, layers=2, vocab=1024, vision_hidden=32, vision_layers=2, batch=2, text=48),
+    "small": dict(hidden=256, layers=4, vocab=8192, vision_hidden=128, vision_layers=4, batch=4, text=128),
+}
+IMAGE_TOKEN_ID, NUMBER_TOKEN_ID = 5, 6
+
+
+def build(spec: dict) -> tuple[LlavaNextForConditionalGeneration, DriveCodeVLMForConditionalGeneration]:
+    heads = max(2, spec["hidden"] // 32)
+    config = LlavaNextConfig(
+        text_config=dict(model_type="llama", vocab_size=spec["vocab"], hidden_size=spec["hidden"],
+                         intermediate_size=4 * spec["hidden"], num_hidden_layers=spec["layers"],
+                         num_attention_heads=heads, num_key_value_heads=heads, max_position_embeddings=1024,
+                         pad_token_id=0, eos_token_id=2, bos_token_id=1),
+        vision_config=dict(model_type="clip_vision_model", image_size=16, patch_size=4,
+                           hidden_size=spec["vision_hidden"], intermediate_size=2 * spec["vision_hidden"],
+                           num_hidden_layers=spec["vision_layers"], num_attention_heads=4, projection_dim=32),
+        image_token_id=IMAGE_TOKEN_ID, image_grid_pinpoints=[[16, 32], [32, 16], [32, 32]],
+        vision_feature_layer=-2, vision_feature_select_strategy="default",
+    )  # fmt: skip
+    torch.manual_seed(0)
+    stock = LlavaNextForConditionalGeneration(config).eval()
+    drivecode = DriveCodeVLMForConditionalGeneration(
+        DriveCodeVLMConfig(vlm_config=copy.deepcopy(config), number_token_id=NUMBER_TOKEN_ID)
+    ).eval()
+    drivecode.language_model.load_state_dict(stock.state_dict())
+    return stock, drivecode
+
+
+def image_tokens(stock, pixel_values, image_sizes) -> int:
+    with torch.no_grad():
+        features = stock.get_image_features(pixel_values=pixel_values, image_sizes=image_sizes).pooler_output
+    return int(features[0].shape[0])
+
+
+def make_inputs(stock, spec: dict) -> dict:
+    generator = torch.Generator().manual_seed(0)
+    batch = spec["batch"]
+    pixel_values = torch.randn(batch, 5, 3, 16, 16, generator=generator)
+    image_sizes = torch.tensor([[24, 30]] * batch)
+    n_image = image_tokens(stock, pixel_values[:1], image_sizes[:1])
+    text = torch.randint(10, spec["vocab"], (batch, spec["text"]), generator=generator)
+    input_ids = torch.cat([text[:, :4], torch.full((batch, n_image), IMAGE_TOKEN_ID), text[:, 4:]], dim=1)
+    number_values = torch.full(input_ids.shape, float("nan"))
+    positions = torch.arange(4 + n_image + 3, input_ids.shape[1], 10)  # ~10% of the text as numbers
+    input_ids[:, positions] = NUMBER_TOKEN_ID
+    number_values[:, positions] = torch.randn(batch, len(positions), generator=generator)
+    labels = input_ids.clone()
+    labels[labels == IMAGE_TOKEN_ID] = -100
+    return {
+        "input_ids": input_ids,
+        "attention_mask": torch.ones_like(input_ids),
+        "pixel_values": pixel_values,
+        "image_sizes": image_sizes,
+        "number_values": number_values,
+        "labels": labels,
+    }
+
+
+def timed(fn) -> float:
+    start = time.perf_counter()
+    fn()
+    return time.perf_counter() - start
+
+
+def generate_seconds(model, inputs: dict, new_tokens: int, numbers: bool) -> float:
+    keys = ["input_ids", "attention_mask", "pixel_values", "image_sizes"] + (
+        ["number_values"] if numbers else []
+    )
+    kwargs = {k: inputs[k] for k in keys}
+    common = dict(do_sample=False, eos_token_id=None, pad_token_id=0)
+    with torch.no_grad():
+        one = timed(lambda: model.generate(**kwargs, max_new_tokens=1, min_new_tokens=1, **common))
+        many = timed(
+            lambda: model.generate(
+                **kwargs, max_new_tokens=1 + new_tokens, min_new_tokens=1 + new_tokens, **common
+            )
+        )
+    return (many - one) / new_tokens
+
+
+def train_step_fn(model, inputs: dict, numbers: bool):
+    optimizer = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-4)
+    keys = ["input_ids", "attention_mask", "pixel_values", "image_sizes", "labels"] + (
+        ["number_values"] if numbers else []
+    )
+    kwargs = {k: inputs[k] for k in keys}
+
+    def step():
+        optimizer.zero_grad(set_to_none=True)
+        model(**kwargs).loss.backward()
+        optimizer.step()
+
+    return step
+
+
+def alternate(fn_a, fn_b, repeats: int, warmup: int = 1) -> tuple[list[float], list[float]]:
+    for _ in range(warmup):
+        fn_a(), fn_b()
+    a, b = [], []
+    for _ in range(repeats):
+        a.append(fn_a())
+        b.append(fn_b())
+    return a, b
+
+
+def run_config(name: str, args) -> dict:
+    spec = CONFIGS[name]
+    stock, drivecode = build(spec)
+    inputs = make_inputs(stock, spec)
+    gen_stock, gen_ours = alternate(
+        lambda: generate_seconds(stock, inputs, args.new_tokens, numbers=False),
+        lambda: generate_seconds(drivecode, inputs, args.new_tokens, numbers=True),
+        args.repeats,
+    )
+    stock.train(), drivecode.train()
+    step_stock, step_ours = train_step_fn(stock, inputs, False), train_step_fn(drivecode, inputs, True)
+    train_stock, train_ours = alternate(lambda: timed(step_stock), lambda: timed(step_ours), args.repeats)
+    rows = [("per-token generate", gen_stock, gen_ours, 1.05), ("train step", train_stock, train_ours, 1.03)]
+    out = {}
+    for what, ref, ours, target in rows:
+        ref_ms, ours_ms = statistics.median(ref) * 1e3, statistics.median(ours) * 1e3
+        ratio = ours_ms / ref_ms
+        out[what] = {"stock_ms": ref_ms, "drivecode_ms": ours_ms, "ratio": ratio, "target": target,
+                     "batch_x_seq": list(inputs["input_ids"].shape)}  # fmt: skip
+        print(f"{name:7} {what:22} {ref_ms:10.2f} {ours_ms:13.2f} {ratio:6.3f}x {target:6.2f}x", flush=True)
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--new-tokens", type=int, default=24)
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--tiny-only", action="store_true", help="only the tiny config (smoke run)")
+    parser.add_argument("--json", default=None)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    results = {}
+    print(
+        f"DriveCode on LLaVA-NeXT vs stock LLaVA-NeXT, {args.threads} thread(s), {args.repeats} pairs, medians"
+    )
+    print(f"{'config':7} {'measure':22} {'stock ms':>10} {'DriveCode ms':>13} {'ratio':>7} {'target':>7}")
+    for name in ["tiny"] if args.tiny_only else ["tiny", "small"]:
+        results[name] = run_config(name, args)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(results, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()
