@@ -103,3 +103,39 @@ def test_lora_on_a_text_only_drivecode_model(base):
         expected = peft_model(input_ids=ids, number_values=values).logits
         merged = peft_model.merge_and_unload()(input_ids=ids, number_values=values).logits
     torch.testing.assert_close(merged, expected, rtol=1e-5, atol=1e-5)
+
+
+def test_trainer_lora_fine_tune_on_llava_format_image_data(tmp_path):
+    """The docs' recipe: LLaVA-format rows with images, `DriveCodeVLMCollator`, HF `Trainer`, LoRA."""
+    from transformers import Trainer, TrainingArguments
+
+    from drivecode_hf.pretrained_base import DriveCodeVLMCollator
+
+    torch.manual_seed(0)
+    model, processor = wrap_pretrained_vlm(*tiny_llava_next())
+    rows = [
+        {
+            "conversations": [
+                {
+                    "from": "human",
+                    "value": f"<image>\nThe ego car drives at {10 + i} m/s. Predict the speed.",
+                },
+                {"from": "gpt", "value": f"The speed will be {11 + i} m/s."},
+            ],
+            "images": [random_image(20 + i, 30, i)],
+        }
+        for i in range(4)
+    ]
+    args = TrainingArguments(
+        output_dir=str(tmp_path / "trainer"), max_steps=8, per_device_train_batch_size=2, learning_rate=1e-2,
+        logging_steps=1, save_strategy="no", report_to=[], use_cpu=True, remove_unused_columns=False,
+    )  # fmt: skip
+    trainer = Trainer(
+        model=apply_lora(model, r=4, verbose=False),
+        args=args,
+        train_dataset=rows,
+        data_collator=DriveCodeVLMCollator(processor),
+    )
+    trainer.train()
+    losses = [entry["loss"] for entry in trainer.state.log_history if "loss" in entry]
+    assert len(losses) == 8 and losses[-1] < losses[0], losses

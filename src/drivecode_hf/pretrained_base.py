@@ -130,7 +130,29 @@ def finish_lora(peft_model: Any, processor: Any, output_dir: str | os.PathLike) 
     return peft_model.merge_and_unload()
 
 
+class DriveCodeVLMCollator:
+    r"""
+    `Trainer` collator for image + conversation rows (`drivecode data --render`, LLaVA-format data): each batch goes
+    through [`DriveCodeVLMProcessor`] at once (the VLM's image preprocessing, padding, numbers, assistant labels).
+
+    Rows are dicts with `conversations` (LLaVA `from`/`value` or `role`/`content` messages, `<image>` where the
+    image goes) and `images` (a list of PIL images or arrays, one per `<image>`). Use with
+    `TrainingArguments(remove_unused_columns=False)`, so that Trainer hands the raw columns to the collator.
+    """
+
+    def __init__(self, processor: Any):
+        self.processor = processor
+
+    def __call__(self, rows: Sequence[dict]) -> dict:
+        images = [list(row.get("images") or []) for row in rows]
+        encoded = self.processor(
+            text=[row["conversations"] for row in rows], images=images if any(images) else None, padding=True
+        )
+        return dict(encoded)
+
+
 __all__ = [
+    "DriveCodeVLMCollator",
     "base_kind",
     "finish_lora",
     "load_checkpoint",
