@@ -130,7 +130,11 @@ def _processor(cls):
 # ---------------------------------------------------------------------------------------------------------
 
 SIZE = 100_000
-BUDGET_S = 1.0  # per 100 kB, generous for a loaded CI machine; an ordinary driving text takes ~0.06 s
+# Per 100 kB. A quiet 2-core machine scans the densest linear case (a number every 2 characters, "3 3 3 ...")
+# in ~0.3 s and ordinary driving text in ~0.05 s; the quadratic scans took 4-19 s. On a loaded machine the
+# bound grows with the time the same machine takes for the dense case, measured just before.
+BUDGET_S = 1.0
+LOAD_FACTOR = 3
 ADVERSARIAL = {
     "dates": "2024-01-02 ",
     "clocks": "12:30 ",
@@ -160,31 +164,41 @@ def _adversarial(kind: str) -> str:
     return unit * (SIZE // len(unit))
 
 
-def _best_of(fn, repeats: int = 2) -> float:
+def _best_of(fn, repeats: int = 2, good_enough: float = 0.0) -> float:
     best = math.inf
     for _ in range(repeats):
         start = time.perf_counter()
         fn()
         best = min(best, time.perf_counter() - start)
+        if best < good_enough:
+            break  # (a second run only to rule out a hiccup of a loaded machine)
     return best
 
 
+@pytest.fixture(scope="module")
+def budget_s() -> float:
+    """`BUDGET_S`, or `LOAD_FACTOR` times this machine's time for the dense linear case when it is slower."""
+    sc, text = NumberScanner(), _adversarial("dense_numbers")
+    return max(BUDGET_S, LOAD_FACTOR * _best_of(lambda: sc.replace(text), repeats=3))
+
+
 @pytest.mark.parametrize("kind", sorted(ADVERSARIAL))
-def test_scanner_linear_time(kind):
+def test_scanner_linear_time(kind, budget_s):
     text = _adversarial(kind)
     sc = NumberScanner()
     if kind == "placeholders":
-        elapsed = _best_of(lambda: sc.placeholder_spans(text))
+        elapsed = _best_of(lambda: sc.placeholder_spans(text), good_enough=budget_s / 2)
     else:
-        elapsed = _best_of(lambda: sc.replace(text))
-    assert elapsed < BUDGET_S, f"{kind}: {len(text)} chars took {elapsed:.2f} s"
+        elapsed = _best_of(lambda: sc.replace(text), good_enough=budget_s / 2)
+    assert elapsed < budget_s, f"{kind}: {len(text)} chars took {elapsed:.2f} s (budget {budget_s:.2f} s)"
 
 
 @pytest.mark.parametrize("kind", ["dates", "clocks", "bracket_blanks", "list_markers_one_line", "keywords"])
-def test_processor_linear_time(kind):
+def test_processor_linear_time(kind, budget_s):
+    """Scanner plus tokeniser (the tokeniser alone takes about as long as the scan on these texts)."""
     from drivecode_hf import DriveCodeProcessor
 
     processor = _processor(DriveCodeProcessor)
     text = _adversarial(kind)
     elapsed = _best_of(lambda: processor(text=text), repeats=1)
-    assert elapsed < 2 * BUDGET_S, f"{kind}: processor on {len(text)} chars took {elapsed:.2f} s"
+    assert elapsed < 2 * budget_s, f"{kind}: processor on {len(text)} chars took {elapsed:.2f} s"
