@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 from _helpers_processor import driving_tokenizer
-from _helpers_vlm import tiny_llava_next_folder
+from _helpers_vlm import random_image, tiny_llava_next_folder
 from transformers import AutoConfig, LlamaConfig, LlamaForCausalLM
 
 from drivecode_hf.cli import main
@@ -45,9 +45,34 @@ def data_dir(tmp_path_factory) -> Path:
     return out
 
 
-def _train_and_eval(base: str, data_dir: Path, out: Path, capsys) -> dict:
+@pytest.fixture(scope="module")
+def image_data_dir(tmp_path_factory) -> Path:
+    """Like `drivecode data --render`: a frame per sample, prompts starting with `<image>`."""
+    from PIL import Image
+
+    out = tmp_path_factory.mktemp("vlm_cli_images") / "data"
+    staging = start_dataset_write(out)
+    (staging / "images").mkdir()
+    samples = []
+    for i in range(6):
+        sample = _sample(i, "train" if i < 4 else "test")
+        sample["conversations"][0]["value"] = "<image>\n" + sample["conversations"][0]["value"]
+        Image.fromarray(random_image(20, 30, i)).save(staging / "images" / f"{i}.png")
+        sample["images"] = [f"images/{i}.png"]
+        samples.append(sample)
+    meta = {
+        "generator": "drivecode_hf.data.highway.generate_dataset",
+        "settings": {},
+        "counts": {"train": 4, "test": 2},
+    }
+    finish_dataset_write(staging, out, samples, meta)
+    return out
+
+
+def _train_and_eval(base: str, data_dir: Path, out: Path, capsys, eval_steps: str = "0") -> dict:
     argv = ["train", "--data", str(data_dir), "--output", str(out), "--base", base, "--lora", "2",
-            "--max-steps", "2", "--batch-size", "4", "--eval-steps", "0", "--save-steps", "0"]  # fmt: skip
+            "--max-steps", "2", "--batch-size", "4", "--eval-steps", eval_steps, "--save-steps", "0",
+            "--eval-samples", "2"]  # fmt: skip
     assert main(argv) == 0
     assert "trainable params" in capsys.readouterr().out
     assert (out / "lora_adapter" / "adapter_model.safetensors").is_file()
@@ -70,6 +95,29 @@ def test_train_base_llava_next_folder_with_lora_then_eval(data_dir, tmp_path, ca
         and model.number_head.linear_1.weight.dtype == torch.float32
     )
     assert type(processor).__name__ == "DriveCodeVLMProcessor"
+
+
+def test_train_base_llava_next_on_rendered_frames_keeps_the_images(
+    image_data_dir, tmp_path, capsys, monkeypatch
+):
+    from drivecode_hf.models.drivecode.modeling_vlm_drivecode import DriveCodeVLMForConditionalGeneration
+
+    seen = []
+    original = DriveCodeVLMForConditionalGeneration.embed_images
+
+    def counting(self, input_ids, inputs_embeds, pixel_values, image_sizes):
+        seen.append(tuple(pixel_values.shape))
+        return original(self, input_ids, inputs_embeds, pixel_values, image_sizes)
+
+    monkeypatch.setattr(DriveCodeVLMForConditionalGeneration, "embed_images", counting)
+    metrics = _train_and_eval(
+        tiny_llava_next_folder(), image_data_dir, tmp_path / "run", capsys, eval_steps="2"
+    )
+    assert metrics["n"] == 2
+    # 2 train steps of the 4 framed samples (and one eval pass): every batch carried its frames into the VLM.
+    assert len(seen) >= 3 and all(shape[0] in (2, 4) for shape in seen), seen
+    log = json.loads((tmp_path / "run" / "drivecode_train.json").read_text())
+    assert any("eval_loss" in entry for entry in log["log_history"])
 
 
 def test_train_base_causal_lm_folder_with_lora_then_eval(data_dir, tmp_path, capsys):

@@ -233,7 +233,15 @@ def _cmd_train(args: argparse.Namespace) -> int:
         from .pretrained_base import lora_for_training
 
         model = lora_for_training(model, args.lora)
-    features = encode_dataset(processor, train_ds)
+    # A VLM base on rendered frames keeps the images (raw rows, batched by its processor); else text features.
+    from .pretrained_base import DriveCodeVLMCollator, image_training_data
+
+    collator = None
+    features = image_training_data(processor, data["train"])
+    if features is not None:
+        collator = DriveCodeVLMCollator(processor)
+    else:
+        features = encode_dataset(processor, train_ds)
     test = data.get("test")
     eval_steps = (
         args.eval_steps if args.eval_steps is not None else args.max_steps
@@ -241,8 +249,12 @@ def _cmd_train(args: argparse.Namespace) -> int:
     eval_features = generation_samples = None
     if eval_steps and test is not None and len(test) > 0:
         held_out = _text_only(test).select(range(min(args.eval_samples, len(test))))
-        eval_features = encode_dataset(processor, held_out)
-        generation_samples = held_out.to_list()
+        eval_features = (
+            encode_dataset(processor, held_out)
+            if collator is None
+            else image_training_data(processor, test.select(range(len(held_out))))
+        )
+        generation_samples = (held_out if collator is None else test.select(range(len(held_out)))).to_list()
     elif eval_steps:
         print(f"no test split in {args.data}: training without evaluation")
         eval_steps = 0
@@ -266,7 +278,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     initial_digest = _param_digest(model) if args.write_param_digest else None
     log = train_arm(model, processor, features, settings, out / "trainer", progress=True,
                     eval_features=eval_features, generation_samples=generation_samples,
-                    resume_from_checkpoint=True if args.resume else None)  # fmt: skip
+                    resume_from_checkpoint=True if args.resume else None, data_collator=collator)  # fmt: skip
     if args.write_param_digest:  # used by the DDP test: replicas must end bit-identical
         text = f"world_size={world} initial={initial_digest} final={_param_digest(model)}"
         (out / f"param_digest_rank{rank}.txt").write_text(text)
@@ -311,7 +323,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     from .evaluation.metrics import evaluate_predictions, text_metrics
     from .training.experiment import generate_answers
 
-    split = _text_only(load_driving_dataset(args.data, split=args.split))
+    raw_split = load_driving_dataset(args.data, split=args.split)
+    split = _text_only(raw_split)
     if len(split) == 0:
         raise CLIError(f"--split {args.split} of {args.data} holds no samples: nothing to evaluate")
     if "targets" not in split.column_names:
@@ -322,6 +335,9 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     from .pretrained_base import load_checkpoint
 
     model, processor = load_checkpoint(args.checkpoint, args.device, args.dtype)
+    # A wrapped pretrained VLM answers with the frames.
+    if hasattr(processor, "vlm_processor") and "images" in raw_split.column_names:
+        samples = raw_split.select(range(len(samples))).to_list()
     result = generate_answers(
         model, processor, samples, batch_size=args.batch_size, max_new_tokens=args.max_new_tokens
     )

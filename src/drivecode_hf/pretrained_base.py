@@ -151,8 +151,23 @@ class DriveCodeVLMCollator:
         return dict(encoded)
 
 
+def image_training_data(processor: Any, dataset: Any) -> Any | None:
+    """The raw `conversations` + `images` rows of `dataset` for a VLM processor on image data, else `None`.
+
+    `drivecode train --base <VLM>` on `drivecode data --render` output trains on the frames through
+    [`DriveCodeVLMCollator`]; text bases and image-less data keep the
+    encoded text features.
+    """
+    from .models.drivecode.processing_vlm_drivecode import DriveCodeVLMProcessor
+
+    if not isinstance(processor, DriveCodeVLMProcessor) or "images" not in dataset.column_names:
+        return None
+    return dataset.select_columns(["conversations", "images"])
+
+
 __all__ = [
     "DriveCodeVLMCollator",
+    "image_training_data",
     "base_kind",
     "finish_lora",
     "load_checkpoint",

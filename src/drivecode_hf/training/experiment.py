@@ -205,6 +205,7 @@ def train_arm(
     eval_features: list[dict] | Any | None = None,
     generation_samples: Sequence[dict] | None = None,
     resume_from_checkpoint: str | bool | None = None,
+    data_collator: Any = None,
 ) -> list[dict]:
     """Trains `model` in place with `DriveCodeTrainer`; returns the log history.
 
@@ -212,10 +213,13 @@ def train_arm(
     (`training.trainer.encode_dataset`). With `settings.eval_steps > 0`, `eval_features` give `eval_loss` and
     `generation_samples` the paper's metrics on generated answers at each evaluation. `resume_from_checkpoint`
     (a checkpoint folder, or True for the last one under `output_dir`) continues an interrupted run.
+    `data_collator` replaces the default `DriveCodeDataCollator` (e.g. `DriveCodeVLMCollator` on raw image rows).
     """
     if settings.eval_steps > 0 and eval_features is None:
         raise ValueError(f"train_arm: eval_steps={settings.eval_steps} needs eval_features (held-out data)")
-    collator = DriveCodeDataCollator(pad_token_id=processor.tokenizer.pad_token_id, padding_side="right")
+    collator = data_collator or DriveCodeDataCollator(
+        pad_token_id=processor.tokenizer.pad_token_id, padding_side="right"
+    )
     trainer = DriveCodeTrainer(
         model=model,
         args=settings.training_arguments(output_dir, progress=progress),
@@ -270,11 +274,18 @@ def generate_answers(
     start = time.perf_counter()
     batches = range(0, len(samples), batch_size)
     for begin in tqdm(batches, desc=desc, disable=not progress, unit="batch"):
-        prompts = [[sample["conversations"][0]] for sample in samples[begin : begin + batch_size]]
+        chunk = samples[begin : begin + batch_size]
+        prompts = [[sample["conversations"][0]] for sample in chunk]
+        # A wrapped pretrained VLM (DriveCodeVLMProcessor) answers with the samples' frames when they have them.
+        frames = [list(sample.get("images") or []) for sample in chunk]
+        with_images = hasattr(processor, "vlm_processor") and any(frames)
         inputs = processor(
-            text=prompts, add_generation_prompt=True, padding=True, padding_side="left", return_tensors="pt"
-        )
+            text=prompts, add_generation_prompt=True, padding=True, padding_side="left", return_tensors="pt",
+            **({"images": frames} if with_images else {}),
+        )  # fmt: skip
+        image_inputs = {k: v for k, v in inputs.items() if with_images and k.startswith(("pixel_", "image_"))}
         out = model.generate(
+            **image_inputs,
             input_ids=inputs["input_ids"],
             attention_mask=inputs["attention_mask"],
             number_values=inputs["number_values"],

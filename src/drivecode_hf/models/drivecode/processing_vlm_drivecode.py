@@ -14,6 +14,7 @@ This file travels with saved processors (remote code): it imports only transform
 
 from __future__ import annotations
 
+import io
 import math
 from collections.abc import Sequence
 from typing import Any
@@ -34,6 +35,10 @@ try:
     import torch
 except ImportError:  # pragma: no cover - torch is a hard dependency of the model, not of this file
     torch = None
+try:
+    from PIL import Image
+except ImportError:  # pragma: no cover - the `vision` extra
+    Image = None
 
 # The LLaVA conversation format's image placeholder (DriveGPT4 / LLaVA data): split out into image parts.
 LLAVA_IMAGE_PLACEHOLDER = "<image>"
@@ -51,6 +56,19 @@ _NOT_SETTINGS = {
 def vlm_processor_settings(processor: ProcessorMixin) -> dict:
     """The init settings of a VLM processor (patch size, image token, ...), without its sub-processors."""
     return {k: v for k, v in processor.to_dict().items() if k not in _NOT_SETTINGS and not k.startswith("_")}
+
+
+def _open_stored_image(image: Any) -> Any:
+    """A `datasets` Image cell that was not decoded (`{"bytes": ..., "path": ...}`, e.g. from `to_list()`) -> PIL."""
+    if not isinstance(image, dict) or Image is None:
+        return image
+    if image.get("bytes") is not None:
+        return Image.open(io.BytesIO(image["bytes"]))
+    if image.get("path") is not None:
+        return Image.open(image["path"])
+    raise ValueError(
+        f"DriveCodeVLMProcessor: an image dict needs 'bytes' or 'path', got keys {sorted(image)}."
+    )
 
 
 class DriveCodeVLMProcessor(ProcessorMixin):
@@ -437,6 +455,7 @@ class DriveCodeVLMProcessor(ProcessorMixin):
                 f"(per sample {counts}); give one image per image part / {token}."
             )
         starts = [sum(counts[:i]) for i in range(len(counts))]
+        flat = [_open_stored_image(image) for image in flat]
         return [flat[start : start + n] for start, n in zip(starts, counts)]
 
     def _as_lists(self, text, images, number_values, number_mode, return_labels, add_generation_prompt,
