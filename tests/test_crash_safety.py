@@ -163,3 +163,15 @@ def test_save_refuses_a_file_in_place_of_the_folder(tmp_path, processor):
     with pytest.raises(ValueError, match="not a folder"):
         save_drivecode_folder(_model(processor, seed=0), processor, target)
     assert target.read_text() == "not a folder"
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="symlinks need privileges on Windows")
+def test_save_through_a_symlink_replaces_the_folder_it_names(checkpoint_a, processor):
+    folder, _ = checkpoint_a
+    link = folder.parent / "latest"
+    link.symlink_to(folder, target_is_directory=True)
+    model_b = _model(processor, seed=1, mode="xval")
+    save_drivecode_folder(model_b, processor, link)
+    assert link.is_symlink() and link.resolve() == folder.resolve()
+    _assert_loads_as(folder, {k: v.clone() for k, v in model_b.state_dict().items()}, mode="xval")
+    assert sorted(p.name for p in folder.parent.iterdir()) == ["ckpt", "latest"]

@@ -323,7 +323,7 @@ def check_drivecode_folder(folder: str | os.PathLike) -> list[str]:
     names = set(os.listdir(folder))
     if not any(fnmatch.fnmatchcase(name, "model*.safetensors") for name in names):
         missing.append("model.safetensors (weights missing)")
-    if "tokenizer.json" not in names:
+    if not names & {"tokenizer.json", "tokenizer.model", "vocab.json"}:  # (the last two: slow tokenizers)
         missing.append("tokenizer.json (file missing)")
     processor_config = read_json("processor_config.json")
     if processor_config is not None:
@@ -366,7 +366,7 @@ def save_drivecode_folder(model, processor, save_directory: str | os.PathLike, *
             Passed to `model.save_pretrained` (e.g. `max_shard_size`).
     """
     check_drivecode_parts(model, processor)
-    target = os.path.abspath(os.fspath(save_directory))
+    target = os.path.realpath(os.fspath(save_directory))  # through a symlink: replace the folder it names
     if os.path.exists(target) and not os.path.isdir(target):
         raise ValueError(f"save_drivecode_folder: {target} exists and is not a folder.")
     parent, name = os.path.split(target)
