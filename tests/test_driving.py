@@ -437,3 +437,25 @@ def test_model_policy_generation_errors_fall_back_per_prompt(tiny_checkpoint):
         episode.fallbacks == 2
         and "generation failed: ValueError: broken numbers" in episode.fallback_reasons[0]
     )
+
+
+def test_combine_comparisons_equals_one_run():
+    from drivecode_hf.driving.closed_loop import combine_comparisons, run_comparison
+
+    kw = dict(scenarios=("highway", "merge"), n_episodes=1, seed=2, settings=EpisodeSettings(n_steps=3),
+              n_bootstrap=20, progress=False)  # fmt: skip
+    together = run_comparison([AnswerPolicy(_state_answer, name="a"), ConstantSpeedPolicy()], **kw)
+    parts = [
+        run_comparison([AnswerPolicy(_state_answer, name="a")], **kw),
+        run_comparison([ConstantSpeedPolicy()], **kw),
+    ]
+    results, episodes = combine_comparisons(parts)
+    assert _comparable(episodes) == _comparable(together[1])
+    assert list(results["policies"]) == ["a", "constant"]
+    assert results["policies"]["constant"] == together[0]["policies"]["constant"]
+    assert results["settings"]["seconds"] == pytest.approx(sum(results["settings"]["seconds_parts"]))
+    with pytest.raises(ValueError, match="repeats the policies"):
+        combine_comparisons([parts[0], parts[0]])
+    other = run_comparison([ExpertPolicy()], **{**kw, "seed": 3})
+    with pytest.raises(ValueError, match="seeds"):
+        combine_comparisons([parts[0], other])

@@ -45,6 +45,7 @@ __all__ = [
     "OUT_OF_DISTRIBUTION",
     "EpisodeResult",
     "EpisodeSettings",
+    "combine_comparisons",
     "comfort_metrics",
     "drive_arms",
     "episodes_from_results",
@@ -685,6 +686,62 @@ def drive_arms(
     results["settings"].update(max_new_tokens=max_new_tokens, stop_early=bool(stop_early))
     results["controller"] = controller.to_dict()
     results["checkpoints"] = {name: str(folder) for name, folder in arm_dirs.items()}
+    return results, episodes
+
+
+_SAME_EPISODES = (
+    "scenarios",
+    "in_distribution",
+    "out_of_distribution",
+    "n_episodes",
+    "seeds",
+    "n_steps",
+    "route_speed",
+)
+
+
+def combine_comparisons(
+    parts: Sequence[tuple[dict, Sequence[EpisodeResult]]],
+) -> tuple[dict, list[EpisodeResult]]:
+    """Join `run_comparison` / `drive_arms` outputs of different policies on the same episodes into one.
+
+    For running arms in parallel processes (e.g. `drive_arms({arm: folder}, anchors=False)` in each arm's worker
+    and `drive_arms({}, anchors=True)` once): the result is what one call with all policies returns, with
+    `settings["seconds"]` the sum of the parts' and `settings["seconds_parts"]` each part's.
+
+    Raises:
+        ValueError: when the parts drove different episodes (scenarios, seeds, settings), share a policy name,
+            or used different controllers.
+    """
+    if not parts:
+        raise ValueError("combine_comparisons: no parts given")
+    first = parts[0][0]
+    results: dict[str, Any] = {"policies": {}, "settings": dict(first["settings"])}
+    episodes: list[EpisodeResult] = []
+    for k, (part, eps) in enumerate(parts):
+        diff = [key for key in _SAME_EPISODES if part["settings"].get(key) != first["settings"].get(key)]
+        if diff:
+            raise ValueError(
+                f"combine_comparisons: part {k} drove other episodes than part 0 (differs in {diff})"
+            )
+        clash = sorted(set(part["policies"]) & set(results["policies"]))
+        if clash:
+            raise ValueError(f"combine_comparisons: part {k} repeats the policies {clash}")
+        if "controller" in part:
+            if results.setdefault("controller", part["controller"]) != part["controller"]:
+                raise ValueError(
+                    f"combine_comparisons: part {k} used another controller than an earlier part"
+                )
+        results["policies"].update(part["policies"])
+        results.setdefault("checkpoints", {}).update(part.get("checkpoints", {}))
+        episodes.extend(eps)
+    results["settings"]["seconds_parts"] = [
+        float(part["settings"].get("seconds", math.nan)) for part, _ in parts
+    ]
+    results["settings"]["seconds"] = float(sum(results["settings"]["seconds_parts"]))
+    rank = {name: k for k, name in enumerate(results["policies"])}
+    scen = {name: k for k, name in enumerate(first["settings"]["scenarios"])}
+    episodes.sort(key=lambda e: (scen[e.scenario], rank[e.policy], e.seed))
     return results, episodes
 
 
