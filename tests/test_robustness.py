@@ -108,6 +108,14 @@ def test_zscore_fit_refuses_values_beyond_float32():
     assert all(math.isfinite(v) for v in stats["speed"].values())
 
 
+@pytest.mark.parametrize("value", [math.inf, math.nan, 1e39, "3"])
+def test_saved_statistics_must_be_finite(value):
+    with pytest.raises(
+        ValueError, match=r"normalization_stats\['speed'\]\['mean'\] = .* is not a finite float32"
+    ):
+        NumberTextConfig(normalization="zscore", normalization_stats={"speed": {"mean": value, "std": 1.0}})
+
+
 def test_model_space_values_beyond_float32_are_refused(processor):
     processor = DriveCodeProcessor(
         tokenizer=processor.tokenizer,

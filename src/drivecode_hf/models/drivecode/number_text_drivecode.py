@@ -229,6 +229,20 @@ class NumberTextConfig:
                 raise ValueError(
                     f"NumberTextConfig: extra_units[{unit!r}] must be [kind, factor], got {spec!r}."
                 )
+        # Statistics read from a file: an `Infinity`/`NaN` (valid in Python's JSON) would silently turn every
+        # number of that kind into NaN or inf.
+        for group, stats in self.normalization_stats.items():
+            for key in ("mean", "std", "min", "max"):
+                value = stats.get(key, 0.0)
+                if (
+                    isinstance(value, bool)
+                    or not isinstance(value, (int, float))
+                    or not abs(value) <= FLOAT32_MAX
+                ):
+                    raise ValueError(
+                        f"NumberTextConfig: normalization_stats[{group!r}][{key!r}] = {value!r} is not a finite "
+                        f"float32 number."
+                    )
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
