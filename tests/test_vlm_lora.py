@@ -139,3 +139,20 @@ def test_trainer_lora_fine_tune_on_llava_format_image_data(tmp_path):
     trainer.train()
     losses = [entry["loss"] for entry in trainer.state.log_history if "loss" in entry]
     assert len(losses) == 8 and losses[-1] < losses[0], losses
+
+
+def test_lora_with_activation_checkpointing_reaches_adapters_and_number_path():
+    model, processor = wrap_pretrained_vlm(*tiny_llava_next())
+    model.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": True})
+    peft_model = apply_lora(model, r=2, verbose=False)
+    peft_model.train()
+    peft_model(**_batch(processor)).loss.backward()
+    without = [
+        name
+        for name, p in peft_model.named_parameters()
+        if p.requires_grad and not (p.grad is not None and p.grad.abs().sum() > 0)
+    ]
+    # LoRA A gets no gradient while B is still zero (PEFT's init), and the input row of `<number_token>` is never
+    # read in `drivecode` mode (the projector replaces it); everything else trains through the checkpoints.
+    assert all("lora_A" in name or "embed_tokens.token_adapter" in name for name in without), without
+    assert len(without) < sum(p.requires_grad for p in peft_model.parameters())
