@@ -793,8 +793,15 @@ def results_markdown(results: dict) -> str:
         f"\nScenarios: in-distribution {scen['in_distribution']}, out-of-distribution "
         f"{scen['out_of_distribution']}; seeds {scen['seeds'][0]}..{scen['seeds'][-1]} for every policy; "
         f"{scen['n_steps']} policy steps (0.5 s) at most, route speed {scen['route_speed']} m/s. "
-        "collision / success: fraction of episodes; fallback: fraction of steps.\n"
+        "collision / success: fraction of episodes; fallback: fraction of steps."
     )
+    if scen.get("batch_episodes"):
+        note += (
+            " Latency: wall time of a policy step of a model arm's episodes driven in lock step (one batched "
+            "generate for all live episodes), i.e. what each episode waited; `latency_ms_per_answer_median` in "
+            "results.json divides by the batch size."
+        )
+    note += "\n"
     return head + "\n".join(rows) + "\n" + note
 
 
