@@ -143,7 +143,7 @@ def test_trainer_lora_fine_tune_on_llava_format_image_data(tmp_path):
 
 def test_lora_with_activation_checkpointing_reaches_adapters_and_number_path():
     model, processor = wrap_pretrained_vlm(*tiny_llava_next())
-    model.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": True})
+    model.activation_checkpointing_enable(activation_checkpointing_kwargs={"use_reentrant": True})
     peft_model = apply_lora(model, r=2, verbose=False)
     peft_model.train()
     peft_model(**_batch(processor)).loss.backward()
