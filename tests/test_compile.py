@@ -41,10 +41,14 @@ def dynamo_counters():
     torch._dynamo.reset()
 
 
-def test_can_compile_fullgraph_is_the_wrapped_lm_flag():
+def test_can_compile_fullgraph_is_the_wrapped_lm_flag(monkeypatch):
+    from transformers import LlamaForCausalLM
+
     model = tiny_model("llama")
     assert type(model)._can_compile_fullgraph
     assert model._can_compile_fullgraph is model.language_model._can_compile_fullgraph is True
+    monkeypatch.setattr(LlamaForCausalLM, "_can_compile_fullgraph", False)  # an LM that cannot: nor can we
+    assert tiny_model("llama")._can_compile_fullgraph is False
 
 
 @pytest.mark.parametrize("mode", ["drivecode", "xval"])
@@ -170,3 +174,35 @@ def test_generate_compiled_with_inductor_equals_eager():
         compile_config=compile_config("inductor"),
     )
     assert_same_generation(compiled, eager)
+
+
+@pytest.mark.slow
+def test_bench_generate_settings_table_runs(tmp_path):
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_generate.py"
+    out = tmp_path / "settings.json"
+    args = [
+        sys.executable,
+        str(script),
+        "--settings",
+        "--models",
+        "tiny",
+        "--new-tokens",
+        "3",
+        "--repeats",
+        "1",
+    ]
+    result = subprocess.run([*args, "--json", str(out)], capture_output=True, text=True, timeout=900)
+    assert result.returncode == 0, result.stderr[-3000:]
+    rows = json.loads(out.read_text())["rows"]
+    assert [(row["batch"], row["setting"]) for row in rows] == [
+        (batch, setting)
+        for batch in (1, 16)
+        for setting in ("eager, dynamic cache", "static cache", "static + compiled")
+    ]
+    # Only the compiled setting goes through `get_compiled_call`, in both arms.
+    assert [row["compiled"] for row in rows] == [[row["setting"] == "static + compiled"] * 2 for row in rows]

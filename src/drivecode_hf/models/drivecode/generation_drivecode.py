@@ -14,6 +14,12 @@ mask preparation, `max_new_tokens`, EOS, streamers all stock); greedy search and
 `_sample`, which this mixin overrides. In `text` mode `_sample` is the stock loop, untouched. Beam search,
 assisted decoding and the decoding methods moved to the Hub cannot carry the numbers and raise.
 
+Fast decoding: the decode step is the model's forward on `(batch, 1)` ids and values, graph-safe and free of
+host syncs (the values are checked once, at entry and in the eager prefill), so the loop takes the stock
+auto-compile path: a compileable cache (`cache_implementation="static"`, ...) with `compile_config`, under the
+stock criteria and warnings, compiles it through `get_compiled_call` (CUDA graphs with the default config on a
+GPU). Not done here: the stock loop's deferred stop check (one host sync less per step on a GPU, compiled).
+
 This file travels with every saved checkpoint (remote code): it imports only torch and transformers.
 """
 

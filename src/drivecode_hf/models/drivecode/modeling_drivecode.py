@@ -143,10 +143,18 @@ class DriveCodePreTrainedModel(PreTrainedModel):
     _supports_flex_attn = True
     _supports_attention_backend = True
     # The forward is graph-safe (no data-dependent branch once `number_values_need_checks()` is off); each
-    # instance narrows this to what its wrapped LM (and vision tower) can do, see `__init__`.
+    # instance narrows this to what its wrapped model (and vision tower) can do, see `post_init`.
     _can_compile_fullgraph = True
     # The number path is tiny and numerically sensitive: keep it in fp32 whatever dtype the LM is loaded in.
     _keep_in_fp32_modules_strict = ["number_projector", "number_head"]
+
+    def post_init(self) -> None:
+        super().post_init()
+        vision = getattr(self, "vision", None)
+        self._can_compile_fullgraph = bool(
+            getattr(getattr(self, "language_model", None), "_can_compile_fullgraph", False)
+            and (vision is None or getattr(vision.vision_tower, "_can_compile_fullgraph", False))
+        )
 
     def _init_weights(self, module: nn.Module) -> None:
         super()._init_weights(module)
@@ -177,9 +185,6 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
         if self.vision is not None:
             tower_no_split = getattr(self.vision.vision_tower, "_no_split_modules", None) or []
             self._no_split_modules = list(self._no_split_modules or []) + list(tower_no_split)
-        self._can_compile_fullgraph = self.language_model._can_compile_fullgraph and (
-            self.vision is None or getattr(self.vision.vision_tower, "_can_compile_fullgraph", False)
-        )
         self.post_init()
 
     # ----------------------------------------------------------------------------------------------------------
