@@ -25,8 +25,8 @@ def compile_config(backend: str) -> CompileConfig:
     return config
 
 
-def assert_same_generation(out, ref):
-    assert (ref.sequences[:, -NEW:] == NUMBER_TOKEN_ID).sum() >= len(FORCED)
+def assert_same_generation(out, ref, number_token_id: int = NUMBER_TOKEN_ID):
+    assert (ref.sequences[:, -NEW:] == number_token_id).sum() >= len(FORCED)
     assert torch.equal(out.sequences, ref.sequences)
     torch.testing.assert_close(out.number_values, ref.number_values, atol=1e-5, rtol=0, equal_nan=True)
 
@@ -206,3 +206,37 @@ def test_bench_generate_settings_table_runs(tmp_path):
     ]
     # Only the compiled setting goes through `get_compiled_call`, in both arms.
     assert [row["compiled"] for row in rows] == [[row["setting"] == "static + compiled"] * 2 for row in rows]
+
+
+def test_vlm_wrapper_decode_step_compiles_too(dynamo_counters):
+    from _helpers_vlm import tiny_llava_next
+    from test_generation import ForceTokenAt
+    from transformers import LogitsProcessorList
+
+    from drivecode_hf import wrap_pretrained_vlm
+
+    model, _ = wrap_pretrained_vlm(*tiny_llava_next())
+    model.eval()
+    assert model._can_compile_fullgraph  # LLaVA-NeXT's flag, and the claim holds:
+    number_token_id = model.config.number_token_id
+    ids = torch.tensor([[1, 3, 4, 8, number_token_id, 10, 11, 12]])
+    vals = torch.where(ids == number_token_id, 1.25, float("nan"))
+
+    def run(**kwargs):
+        force = LogitsProcessorList([ForceTokenAt(FORCED, ids.shape[1], token_id=number_token_id)])
+        return model.generate(
+            input_ids=ids,
+            number_values=vals,
+            max_new_tokens=NEW,
+            do_sample=False,
+            return_dict_in_generate=True,
+            eos_token_id=None,
+            logits_processor=force,
+            **kwargs,
+        )
+
+    eager = run()
+    compiled = run(cache_implementation="static", compile_config=compile_config("aot_eager"))
+    assert hasattr(model, "_compiled_call")
+    assert dynamo_counters["stats"]["unique_graphs"] == 1 and not dynamo_counters["graph_break"]
+    assert_same_generation(compiled, eager, number_token_id)
