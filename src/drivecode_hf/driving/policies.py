@@ -225,15 +225,14 @@ class ControlFieldsComplete(StoppingCriteria):
     def __call__(self, input_ids: Any, scores: Any = None, **kwargs: Any) -> Any:
         import torch
 
-        generated = input_ids[:, self.prompt_length :]
+        generated = input_ids[:, self.prompt_length :].tolist()  # one device sync for the whole batch
         done = []
-        for row in range(generated.shape[0]):
+        for row, ids in enumerate(generated):
             if self.stopped_at[row] is None:
                 # The tokenizer alone (no number formatting): ~15x cheaper than `processor.decode`.
-                text = self.tokenizer.decode(generated[row].tolist(), skip_special_tokens=False)
-                text = text.replace(self.number_token, "0")
+                text = self.tokenizer.decode(ids, skip_special_tokens=False).replace(self.number_token, "0")
                 if control_fields_complete(text):
-                    self.stopped_at[row] = int(generated.shape[1])
+                    self.stopped_at[row] = len(ids)
             done.append(self.stopped_at[row] is not None)
         return torch.tensor(done, dtype=torch.bool, device=input_ids.device)
 
@@ -394,6 +393,9 @@ class ModelPolicy(AnswerPolicy):
             padding_side="left",
             return_tensors="pt",
         )
+        device = getattr(model, "device", None)
+        if device is not None:  # an arm loaded with `device=` (the processor writes CPU tensors)
+            inputs = {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in inputs.items()}
         prompt_len = inputs["input_ids"].shape[1]
         stop = ControlFieldsComplete(processor, prompt_len, len(prompts)) if self.stop_early else None
         with torch.inference_mode():
@@ -407,9 +409,11 @@ class ModelPolicy(AnswerPolicy):
                 stopping_criteria=StoppingCriteriaList([stop]) if stop is not None else None,
             )
         values = getattr(out, "number_values", None)
+        values = values.cpu() if values is not None else None
+        sequences = out.sequences.cpu()
         texts = []
         for row in range(len(prompts)):
-            ids = out.sequences[row, prompt_len:]
+            ids = sequences[row, prompt_len:]
             finished = (ids == eos).nonzero()
             length = int(finished[0]) + 1 if len(finished) else int(ids.shape[0])
             if stop is not None and stop.stopped_at[row] is not None:
