@@ -81,8 +81,8 @@ def test_numbers_float32_holds_become_quantities(processor):
 
 def test_ids_in_urls_come_back_unchanged(processor):
     text = "see https://example.com/runs/1700000000123/log for the 12.5 m/s run"
-    out = processor(text=text)
-    assert processor.decode(out["input_ids"], out["number_values"], skip_special_tokens=True) == text
+    out = processor(text=text, return_tensors="pt")  # float32, as the model sees it
+    assert processor.decode(out["input_ids"][0], out["number_values"][0], skip_special_tokens=True) == text
 
 
 @pytest.mark.parametrize(
