@@ -141,3 +141,37 @@ def test_base_kind_and_dtype_errors(tmp_path):
     assert parse_dtype("bf16") is torch.bfloat16 and parse_dtype("auto") is None
     with pytest.raises(ValueError, match="--dtype 'int8'"):
         parse_dtype("int8")
+
+
+@pytest.mark.slow
+def test_two_process_ddp_lora_on_llava_next_stays_in_sync(tmp_path):
+    """`torchrun` x 2 (gloo, CPU) of `drivecode train --base <LLaVA-NeXT> --lora 2`: replicas end bit-identical."""
+    import os
+    import socket
+    import subprocess
+    import sys
+
+    pytest.importorskip("highway_env")
+    from drivecode_hf.data import generate_dataset
+
+    generate_dataset(
+        tmp_path / "data", n_episodes=2, steps_per_episode=10, seed=3, test_fraction=0.5, progress=False
+    )
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    cmd = [
+        sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", f"--master_port={port}",
+        "--master_addr=127.0.0.1", "--no-python", sys.executable, "-m", "drivecode_hf.cli", "train",
+        "--data", str(tmp_path / "data"), "--output", str(tmp_path / "run"), "--max-steps", "3", "--batch-size", "2",
+        "--base", tiny_llava_next_folder(), "--lora", "2", "--eval-steps", "0", "--write-param-digest",
+    ]  # fmt: skip
+    env = dict(os.environ, OMP_NUM_THREADS="1", HF_HUB_OFFLINE="1", HF_DATASETS_OFFLINE="1")
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=400)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    reports = [
+        dict(kv.split("=") for kv in (tmp_path / "run" / f"param_digest_rank{r}.txt").read_text().split())
+        for r in (0, 1)
+    ]
+    assert reports[0]["initial"] == reports[1]["initial"]  # the number path seeded alike on both ranks
+    assert reports[0]["final"] == reports[1]["final"] != reports[0]["initial"]

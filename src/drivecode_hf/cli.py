@@ -218,7 +218,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     elif args.base != "scratch":  # a folder or Hub id: any causal LM or a supported VLM (pretrained_base.py)
         from .pretrained_base import load_training_base
 
-        model, processor = load_training_base(args.base, args.arm, train)
+        model, processor = load_training_base(args.base, args.arm, train, seed=args.seed)
     else:
         tokenizer = (
             AutoTokenizer.from_pretrained(args.tokenizer)

@@ -55,14 +55,17 @@ def load_training_base(
     arm: str,
     train_samples: Sequence[dict],
     dtype: torch.dtype | None = None,
+    seed: int = 0,
 ) -> tuple[Any, Any]:
     """`(model, processor)` for `drivecode train --base FOLDER_OR_HUB_ID`: a causal LM or a supported VLM, wrapped.
 
     The processor's number normalisation is fitted on `train_samples` (`conversations`) as for the other bases.
+    `seed` fixes the fresh number path's initialisation (the same on every DDP rank).
     """
     from .training.experiment import DEFAULT_NORMALIZATION, build_processor
 
     kind = base_kind(base)
+    torch.manual_seed(seed)
     if kind == "lm":
         from transformers import AutoModelForCausalLM, AutoTokenizer
 
