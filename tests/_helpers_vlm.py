@@ -30,13 +30,17 @@ VLM_CHAT_TEMPLATE = (
 PINPOINTS = [[16, 32], [32, 16], [32, 32]]
 
 
-def tiny_llava_next(seed: int = 0, hidden: int = 32, layers: int = 2):
-    """`(vlm, processor)`: a random tiny LLaVA-NeXT and its processor (fresh tokenizer copy each call)."""
+def tiny_llava_next(seed: int = 0, hidden: int = 32, layers: int = 2, tokenizer=None):
+    """`(vlm, processor)`: a random tiny LLaVA-NeXT and its processor (fresh tokenizer copy each call, or
+    `tokenizer`, which must hold `<image>`)."""
     from transformers import LlavaNextConfig, LlavaNextForConditionalGeneration, LlavaNextProcessor
     from transformers.models.llava_next.image_processing_pil_llava_next import LlavaNextImageProcessorPil
 
-    tokenizer = copy.deepcopy(driving_tokenizer())
-    tokenizer.add_special_tokens({"extra_special_tokens": ["<image>"]}, replace_extra_special_tokens=False)
+    if tokenizer is None:
+        tokenizer = copy.deepcopy(driving_tokenizer())
+        tokenizer.add_special_tokens(
+            {"extra_special_tokens": ["<image>"]}, replace_extra_special_tokens=False
+        )
     config = LlavaNextConfig(
         text_config={
             "model_type": "llama",
@@ -149,3 +153,19 @@ def tiny_idefics3(seed: int = 0, hidden: int = 32):
     )
     torch.manual_seed(seed)
     return Idefics3ForConditionalGeneration(config).eval(), processor
+
+
+def word_level_tokenizer():
+    """A tiny whitespace word-level tokenizer WITHOUT `<number_token>` (as a llava-hf checkpoint's tokenizer)."""
+    from tokenizers import Tokenizer, models, pre_tokenizers
+    from transformers import PreTrainedTokenizerFast
+
+    words = ["<unk>", "<pad>", "</s>", "<image>", "USER:", "ASSISTANT:", "\n", "The", "ego", "car", "drives", "at",
+             "m/s.", "Predict", "the", "speed", "in", "s.", "will", "be", "Describe", "road."]  # fmt: skip
+    backend = Tokenizer(models.WordLevel({w: i for i, w in enumerate(words)}, unk_token="<unk>"))
+    backend.pre_tokenizer = pre_tokenizers.WhitespaceSplit()
+    tokenizer = PreTrainedTokenizerFast(
+        tokenizer_object=backend, unk_token="<unk>", pad_token="<pad>", eos_token="</s>"
+    )
+    tokenizer.add_special_tokens({"extra_special_tokens": ["<image>"]}, replace_extra_special_tokens=False)
+    return tokenizer

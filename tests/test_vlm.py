@@ -20,6 +20,7 @@ from _helpers_vlm import (
     tiny_idefics3,
     tiny_llava_next,
     tiny_llava_next_folder,
+    word_level_tokenizer,
 )
 from transformers import LlamaConfig, LlamaForCausalLM, LogitsProcessor, LogitsProcessorList, pipeline
 
@@ -83,6 +84,23 @@ def test_wrap_keeps_every_vlm_weight_bit_identical(wrapped):
         assert any(n.startswith(f"model.{module}.") for n in before), module
     assert isinstance(model.config, DriveCodeVLMConfig)
     assert model.config.text_config is model.config.vlm_config.get_text_config()
+
+
+def test_wrap_adds_number_token_as_a_new_row_and_keeps_the_old_rows():
+    """A llava-hf tokenizer has no `<number_token>`: it becomes the last row of the embedding and the LM head."""
+    vlm, processor = tiny_llava_next(tokenizer=word_level_tokenizer())
+    stock = copy.deepcopy(vlm)
+    old_vocab = stock.get_input_embeddings().num_embeddings
+    model, drivecode_processor = wrap_pretrained_vlm(vlm, processor)
+    assert drivecode_processor.number_token_id == model.config.number_token_id == old_vocab
+    assert model.config.text_config.vocab_size == old_vocab + 1 == len(drivecode_processor.tokenizer)
+    before, after = stock.state_dict(), model.language_model.state_dict()
+    for name in ("model.language_model.embed_tokens.weight", "lm_head.weight"):
+        assert after[name].shape[0] == old_vocab + 1 and torch.equal(after[name][:old_vocab], before[name])
+    assert all(torch.equal(after[n], t) for n, t in before.items() if after[n].shape == t.shape)
+    batch = drivecode_processor(text=[driving_conversation()], images=[random_image()])
+    assert (batch["input_ids"] == old_vocab).sum() == 3  # 12.5, 2 and 13.1
+    assert torch.isfinite(model(**batch).loss)
 
 
 def test_wrap_from_folder_loads_the_processor_too():
