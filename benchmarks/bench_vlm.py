@@ -21,17 +21,17 @@ Run (from the repo root):
     python benchmarks/bench_vlm.py                             # tiny + small, 1 thread, ~2 min on 2 cores
 Options: --repeats R (default 7), --new-tokens N (default 24), --threads T (default 1), --json PATH.
 
-Output of `python benchmarks/bench_vlm.py --repeats 5` on this project's shared 2-core CPU machine (1 thread,
-2026-12-15, load average ~8 from other jobs, so read the ratios as +-5%; 50 s wall):
-    config  measure                  stock ms  DriveCode ms   ratio  target
-    tiny    per-token generate           3.81          5.63  1.477x   1.05x
-    tiny    train step                  57.95         60.17  1.038x   1.03x
-    small   per-token generate          25.03         26.03  1.040x   1.05x
-    small   train step                1350.65       1356.21  1.004x   1.03x
-At the small size both targets hold. At the tiny size the number path's fixed cost per decode step (~1.8 ms: the
-projector on every row, the head on the last position, the value bookkeeping of the DriveCode loop in
-`generation_drivecode.py`) is large next to a 4 ms step of a 2-layer hidden-64 decoder; it does not grow with the
-model.
+Two runs on this project's shared 2-core CPU machine (1 thread, 2026-12-15, other engineers' jobs running):
+    `--repeats 5`, load average ~8:           `--repeats 7`, load average ~4:
+    config  measure              ratio         config  measure              stock ms  DriveCode ms   ratio
+    tiny    per-token generate  1.477x         tiny    per-token generate       1.42          1.93  1.361x
+    tiny    train step          1.038x         tiny    train step              17.45         19.24  1.103x
+    small   per-token generate  1.040x         small   per-token generate       7.10          7.90  1.112x
+    small   train step          1.004x         small   train step             448.78        457.73  1.020x
+The train step meets its 1.03x target at the small size; per-token generate does not in the quieter run (1.11x):
+DriveCode's decode step adds a fixed ~0.5-0.8 ms on one CPU thread (the projector on the fed-back value, the head
+on the last position, the value bookkeeping of the loop in `generation_drivecode.py`, the same for text models),
+which is large next to a 1.4-7 ms step of these toy decoders and does not grow with the model.
 """
 
 from __future__ import annotations
