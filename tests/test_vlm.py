@@ -162,6 +162,24 @@ def test_processor_vlm_format_and_llava_format_agree_and_label_the_answer_only(w
     )
 
 
+def test_processor_multi_turn_multi_image_labels_every_answer(wrapped):
+    *_, model, processor = wrapped
+    conversation = [
+        {"role": "user", "content": [{"type": "image"}, {"type": "text", "text": "Speed 3 m/s. Next?"}]},
+        {"role": "assistant", "content": [{"type": "text", "text": "The speed will be 4 m/s."}]},
+        {"role": "user", "content": [{"type": "image"}, {"type": "text", "text": "And now at 5 m/s?"}]},
+        {"role": "assistant", "content": [{"type": "text", "text": "The speed will be 6.5 m/s."}]},
+    ]
+    batch = processor(text=[conversation, driving_conversation()], images=[_images(), [random_image()]])
+    labels = batch["labels"][0]
+    answer = "The speed will be <number_token> m/s." + processor.tokenizer.eos_token + "\n"
+    assert processor.tokenizer.decode(labels[labels != -100]) == answer * 2
+    values = batch["number_values"][0]
+    assert values[~values.isnan()].tolist() == pytest.approx([3.0, 4.0, 5.0, 6.5])
+    with torch.no_grad():
+        assert torch.isfinite(model(**batch).loss)
+
+
 def test_processor_left_pads_numbers_with_their_tokens(wrapped):
     *_, processor = wrapped
     batch = processor(text=_prompts(), images=_images(), add_generation_prompt=True, padding_side="left")
