@@ -17,8 +17,9 @@ assisted decoding and the decoding methods moved to the Hub cannot carry the num
 Fast decoding: the decode step is the model's forward on `(batch, 1)` ids and values, graph-safe and free of
 host syncs (the values are checked once, at entry and in the eager prefill), so the loop takes the stock
 auto-compile path: a compileable cache (`cache_implementation="static"`, ...) with `compile_config`, under the
-stock criteria and warnings, compiles it through `get_compiled_call` (CUDA graphs with the default config on a
-GPU). Not done here: the stock loop's deferred stop check (one host sync less per step on a GPU, compiled).
+stock criteria and warnings, compiles it through `get_compiled_call` (on a GPU the default `CompileConfig`
+also captures CUDA graphs; checked on CPU only). Not done here: the stock loop's deferred stop check (one host
+sync less per step, which the stock loop uses only on a GPU with a compiled step).
 
 This file travels with every saved checkpoint (remote code): it imports only torch and transformers.
 """
