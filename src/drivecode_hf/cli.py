@@ -348,6 +348,20 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         text_metrics([p.justification or "" for p in parsed], [t["justification"] for t in targets])
     )
     metrics.update(result.summary())
+    if args.probe:
+        from .data.highway import sensitivity_probe_scenes
+        from .evaluation.probe import probe_responses
+
+        rows = sensitivity_probe_scenes(args.probe)
+        answers = generate_answers(
+            model,
+            processor,
+            [{"conversations": [{"from": "human", "value": r["prompt"]}]} for r in rows],
+            batch_size=args.batch_size,
+            max_new_tokens=args.max_new_tokens,
+            desc="probe",
+        )
+        metrics["probe"] = probe_responses(rows, parse_answers(answers.texts))
     from .demo import json_safe
 
     metrics = json_safe(metrics)
@@ -363,7 +377,10 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         "n",
         "mean_decode_steps",
     )
-    print(json.dumps({k: metrics.get(k) for k in keys}, indent=2))
+    summary = {k: metrics.get(k) for k in keys}
+    if "probe" in metrics:
+        summary["probe_ratio_to_expert"] = {f: r["ratio"] for f, r in metrics["probe"].items()}
+    print(json.dumps(summary, indent=2))
     return 0
 
 
@@ -507,6 +524,15 @@ def build_parser() -> argparse.ArgumentParser:
         default="auto",
         choices=["auto", "float32", "bfloat16", "float16"],
         help="weights dtype (the number path stays fp32)",
+    )
+    p.add_argument(
+        "--probe",
+        type=int,
+        default=0,
+        metavar="SCENES",
+        help="also run the number-sensitivity probe on this many simulator scenes (needs the sim extra; "
+        "0 skips it): how the predicted speed moves with the leader's gap and closing speed, and the plan with "
+        "the ego's offset, next to the expert's response on the same scenes",
     )
     p.set_defaults(func=_cmd_eval)
 
