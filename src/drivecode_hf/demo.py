@@ -89,19 +89,20 @@ class DemoSettings:
 
     @classmethod
     def tiny(cls) -> DemoSettings:
-        """A smoke run (< 2 min on 2 cores): a handful of episodes, a 2-layer model, a few dozen steps."""
+        """A smoke run (< 2 min on 2 cores): a handful of episodes, a 2-layer model, 250 steps, a short drive."""
         return cls(
             n_episodes=6,
             steps_per_episode=24,
             vocab_size=400,
             size=ModelSize(hidden_size=64, num_hidden_layers=2, num_attention_heads=2, intermediate_size=128),
-            train=TrainSettings(max_steps=120, batch_size=8, learning_rate=4e-3, logging_steps=20),
+            # Enough steps that every arm's answers parse (the tables then hold numbers, not n/a).
+            train=TrainSettings(max_steps=250, batch_size=8, learning_rate=4e-3, logging_steps=50),
             max_eval_samples=16,
             eval_batch_size=16,
             max_new_tokens=200,
             n_bootstrap=200,
             probe_scenes=2,
-            closed_loop_episodes=1,
+            closed_loop_episodes=2,
             closed_loop_steps=8,
             closed_loop_scenarios=("highway", "dense"),
         )
