@@ -180,3 +180,17 @@ def test_each_field_is_scored_on_its_own_and_failures_are_counted_per_field():
     assert m["field_failures"] == {"speed": 0, "steer": 0, "accel": 0, "waypoints": 1}
     assert m["speed_mae"] == pytest.approx(0.75)  # both samples scored on speed
     assert m["parse_failures"] == 2  # neither answer is complete
+
+
+def test_text_metrics_say_which_tokenizer_scored_them(monkeypatch):
+    import shutil
+
+    from drivecode_hf.evaluation import metrics as M
+
+    monkeypatch.setattr(shutil, "which", lambda name: None)  # no Java: the regex approximation
+    out = M.text_metrics(["The road ahead is clear."], ["The road ahead is clear."])
+    assert out["text_tokenizer"] == "regex" and out["bleu4"] > 0.9
+    with pytest.raises(RuntimeError, match="java"):
+        M.text_metrics(["a"], ["a"], tokenizer="ptb")
+    with pytest.raises(ValueError, match="tokenizer"):
+        M.text_metrics(["a"], ["a"], tokenizer="spacy")

@@ -388,6 +388,12 @@ def results_markdown(results: dict) -> str:
             f"| {arm} | {_fmt(m.get('mean_decode_steps'), 1)} | {_fmt(m.get('ms_per_answer'), 1)} | "
             f"{_fmt(m.get('train_seconds'), 0)} | {_fmt(m.get('bleu4'), 2)} | {_fmt(m.get('cider'), 3)} |"
         )
+    tokenizers = sorted({str(m.get("text_tokenizer")) for m in arms.values() if m.get("text_tokenizer")})
+    if tokenizers:
+        lines += [
+            "",
+            f"BLEU-4 / CIDEr: pycocoevalcap, tokenised with {', '.join(tokenizers)} (PTB needs Java).",
+        ]
     lines += ["", "See `results.json` for every metric, bucket and interval.", ""]
     return "\n".join(lines)
 
@@ -548,6 +554,7 @@ def aggregate_seeds(
     wp = pooled["waypoint"][np.isfinite(pooled["waypoint"])]
     out["waypoint_l2_ci"] = list(bootstrap_ci(wp, n=n_bootstrap, seed=seed))
     out["n"] = per_seed[0].get("n")
+    out["text_tokenizer"] = per_seed[0].get("text_tokenizer")
     out["field_failures"] = {
         k: int(sum(m["field_failures"][k] for m in per_seed)) for k in per_seed[0].get("field_failures", {})
     }

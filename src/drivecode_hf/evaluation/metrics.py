@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 import re
+import shutil
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
@@ -395,28 +396,51 @@ def tokenize(text: str) -> str:
     return " ".join(_TOKEN_RE.findall(str(text).lower()))
 
 
-def text_metrics(preds: Sequence[str], refs: Sequence[str | Sequence[str]]) -> dict[str, float]:
+def text_metrics(
+    preds: Sequence[str], refs: Sequence[str | Sequence[str]], tokenizer: str = "auto"
+) -> dict[str, float | str]:
     """Corpus BLEU-4 and CIDEr (pycocoevalcap's `Bleu(4)` and `Cider`) of generated justifications.
 
     Args:
         preds (`Sequence[str]`): one generated sentence per sample.
         refs (`Sequence[str]` or `Sequence[Sequence[str]]`): one reference (or a list of references) per sample.
+        tokenizer (`str`, *optional*, defaults to `"auto"`): `"ptb"` is the COCO reference's PTB tokeniser
+            (pycocoevalcap runs it in Java), `"regex"` the pure-Python approximation `tokenize`; `"auto"` takes
+            PTB when a `java` executable is on the PATH. Scores from the two are close but not identical.
 
     Returns:
         `dict` with `bleu4` (0-1, pycocoevalcap's corpus BLEU-4; Table II reports x100), `cider` (CIDEr-D as in
-        pycocoevalcap; its IDF comes from the references, so it is 0 for a single sample).
+        pycocoevalcap; its IDF comes from the references, so it is 0 for a single sample) and `text_tokenizer`
+        (`"ptb"` or `"regex"`: which one produced them).
     """
     if len(preds) != len(refs):
         raise ValueError(f"text_metrics: {len(preds)} predictions but {len(refs)} references")
+    if tokenizer not in ("auto", "ptb", "regex"):
+        raise ValueError(f"text_metrics: tokenizer must be 'auto', 'ptb' or 'regex', got {tokenizer!r}")
+    use_ptb = tokenizer == "ptb" or (tokenizer == "auto" and shutil.which("java") is not None)
+    if use_ptb and shutil.which("java") is None:
+        raise RuntimeError(
+            "text_metrics: tokenizer='ptb' runs the COCO PTB tokeniser in Java; no `java` on PATH"
+        )
+    name = "ptb" if use_ptb else "regex"
     if not preds:
-        return {"bleu4": math.nan, "cider": math.nan}
+        return {"bleu4": math.nan, "cider": math.nan, "text_tokenizer": name}
     try:
         from pycocoevalcap.bleu.bleu import Bleu
         from pycocoevalcap.cider.cider import Cider
     except ImportError as err:  # pragma: no cover - exercised only without the extra
         raise ImportError('BLEU/CIDEr need pycocoevalcap: pip install "drivecode_hf[metrics]"') from err
-    res = {i: [tokenize(p) or "<empty>"] for i, p in enumerate(preds)}
-    gts = {i: [tokenize(r) for r in ([r] if isinstance(r, str) else list(r))] for i, r in enumerate(refs)}
+    ref_lists = {i: [r] if isinstance(r, str) else list(r) for i, r in enumerate(refs)}
+    if use_ptb:  # pragma: no cover - needs Java, which this project's machines do not have
+        from pycocoevalcap.tokenizer.ptbtokenizer import PTBTokenizer
+
+        ptb = PTBTokenizer()
+        res = ptb.tokenize({i: [{"caption": str(p)}] for i, p in enumerate(preds)})
+        res = {i: [t or "<empty>" for t in v] for i, v in res.items()}
+        gts = ptb.tokenize({i: [{"caption": str(r)} for r in v] for i, v in ref_lists.items()})
+    else:
+        res = {i: [tokenize(p) or "<empty>"] for i, p in enumerate(preds)}
+        gts = {i: [tokenize(r) for r in v] for i, v in ref_lists.items()}
     bleu, _ = Bleu(4).compute_score(gts, res, verbose=0)
     cider, _ = Cider().compute_score(gts, res)
-    return {"bleu4": float(bleu[3]), "cider": float(cider)}
+    return {"bleu4": float(bleu[3]), "cider": float(cider), "text_tokenizer": name}
