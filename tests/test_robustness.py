@@ -418,3 +418,15 @@ def test_remote_code_copy_of_checks_travels(processor, tmp_path):
         and "float32_holds" in (tmp_path / "ckpt" / "number_text_drivecode.py").read_text()
     )
     shutil.rmtree(tmp_path / "ckpt")
+
+
+@pytest.mark.parametrize("mode", ["drivecode", "text"])
+def test_generation_that_would_run_past_learned_positions_is_refused_up_front(mode):
+    model = tiny_model("gpt2", number_mode=mode)  # n_positions=256
+    prompt = torch.full((1, 250), 5, dtype=torch.long)
+    with pytest.raises(
+        ValueError,
+        match=r"reach 260 positions but the wrapped gpt2 has 256 \(max_position_embeddings\); lower max_new_tokens to at most 6",
+    ):
+        model.generate(input_ids=prompt, max_new_tokens=10, do_sample=False)
+    assert model.generate(input_ids=prompt, max_new_tokens=6, do_sample=False).shape[1] <= 256

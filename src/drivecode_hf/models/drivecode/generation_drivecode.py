@@ -169,6 +169,19 @@ class DriveCodeGenerationMixin(GenerationMixin):
         streamer: BaseStreamer | None = None,
         **model_kwargs,
     ) -> DriveCodeGenerateOutput | torch.LongTensor:
+        # Checked once here: the decode steps skip the forward's checks, and a learned position table (GPT-2)
+        # would otherwise fail with an IndexError at the step that runs past it.
+        limit = self.learned_position_limit()
+        if (
+            limit is not None
+            and generation_config.max_length is not None
+            and generation_config.max_length > limit
+        ):
+            raise ValueError(
+                f"DriveCodeForCausalLM.generate: the prompt ({input_ids.shape[1]} tokens) plus the new tokens reach "
+                f"{generation_config.max_length} positions but the wrapped {self.config.text_config.model_type} has "
+                f"{limit} (max_position_embeddings); lower max_new_tokens to at most {max(0, limit - input_ids.shape[1])} or truncate the prompt."
+            )
         if not self._has_number_loop():
             return super()._sample(
                 input_ids,

@@ -263,6 +263,13 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
                 module.float()
         return result
 
+    def learned_position_limit(self) -> int | None:
+        """Positions a learned position table holds (GPT-2's `n_positions`), `None` for rotary or unknown ones."""
+        text_config = self.config.text_config
+        limit = getattr(text_config, "max_position_embeddings", None)
+        rotary = any(getattr(text_config, key, None) is not None for key in ("rope_parameters", "rope_theta"))
+        return None if rotary else limit  # rotary positions have no table to run out of
+
     def _check_input_shape(self, tensor: torch.Tensor, cache: Cache | None) -> None:
         """Clear errors for an empty input and for more positions than a learned position table holds."""
         if tensor.dim() < 2 or tensor.shape[1] == 0:
@@ -270,11 +277,10 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
                 f"DriveCodeForCausalLM: the input has shape {tuple(tensor.shape)}; it needs at least one token per row "
                 f"(an empty prompt cannot be continued: start it with the BOS token)."
             )
-        text_config = self.config.text_config
-        limit = getattr(text_config, "max_position_embeddings", None)
-        rotary = any(getattr(text_config, key, None) is not None for key in ("rope_parameters", "rope_theta"))
-        if limit is None or rotary:  # rotary positions have no table to run out of
+        limit = self.learned_position_limit()
+        if limit is None:
             return
+        text_config = self.config.text_config
         past = cache.get_seq_length() if cache is not None else 0
         if past + tensor.shape[1] > limit:
             raise ValueError(
