@@ -18,7 +18,7 @@ import time
 
 import pytest
 from _helpers_processor import driving_tokenizer
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from drivecode_hf.models.drivecode.number_text_drivecode import (
@@ -81,6 +81,7 @@ def test_scan_invariants(name, text):
 @pytest.mark.parametrize("name", sorted(SCANNERS))
 @SETTINGS
 @given(text=TEXTS)
+@example(text="1E-2 %0")  # a unit right before a number: it once read as a unit only after replacement
 def test_replace_and_fill_agree(name, text):
     """Placeholders and values stay aligned, and filling the values back writes what the text arm writes."""
     sc = SCANNERS[name]

@@ -87,3 +87,19 @@ def test_a_folder_saved_with_per_kind_statistics_loads_and_behaves_as_before(tmp
     values = enc["number_values"][~enc["number_values"].isnan()].tolist()
     assert values == pytest.approx([(30.0 - 10.0) / 20.0, (0.5 - 10.0) / 20.0])
     assert not any(math.isnan(v) for v in values)
+
+
+def test_a_quantity_named_in_running_text_gets_its_own_statistics():
+    # "offset 0.3 m" has no "Label:" before it; it must not share the statistics of every other distance (a
+    # leader gap of tens of metres), or a 0.5 m offset becomes a hundredth of a standard deviation.
+    texts = [
+        f"Leader: gap {20 + i} m. Lane 1 of 3, offset {0.1 * (i % 7 - 3):.1f} m, heading {0.5 * (i % 5 - 2):.1f} degrees."
+        for i in range(40)
+    ]
+    scanner = NumberScanner(NumberTextConfig(normalization="zscore"))
+    stats = scanner.fit_normalization(texts)
+    assert stats["distance@offset"]["std"] < 0.5 < 5.0 < stats["distance@leader"]["std"]
+    assert "angle@heading" in stats
+    (offset,) = [sp for sp in scanner.scan("Lane 1 of 3, offset 0.5 m.") if sp.is_quantity]
+    assert scanner.stat_key(offset) == "distance@offset"
+    assert abs(scanner.encode_value(0.5, offset)) > 2.0  # many standard deviations, visible to the model

@@ -382,7 +382,11 @@ class NumberScanner:
             self.units[unit] = (kind, float(factor))
         alternation = "|".join(re.escape(u) for u in sorted(self.units, key=len, reverse=True))
         # A unit follows the number directly or after one space and is not the start of a longer word.
-        self._unit_re = re.compile(rf"[ \t]?(?P<unit>{alternation})(?![A-Za-z0-9_])")
+        # A unit ends where a word would: not before a letter, digit or underscore, nor before a placeholder
+        # (which stands for a digit run), so "5 %0" and "<number_token> %<number_token>" read alike.
+        self._unit_re = re.compile(
+            rf"[ \t]?(?P<unit>{alternation})(?![A-Za-z0-9_]|{re.escape(NUMBER_TOKEN)})"
+        )
         self._max_precision = max([config.default_precision, *config.precision.values()])
         self._count_nouns = {w.lower() for w in config.count_nouns}
         self._count_stop = {w.lower() for w in config.count_stopwords}
@@ -572,8 +576,7 @@ class NumberScanner:
                 else:
                     for sp in group:
                         sp.pair_index = sp.pair_role = -1
-        if ":" in text:
-            _set_labels(text, spans)
+        _set_labels(text, spans)
         return spans
 
     def stat_key(self, span: NumberSpan) -> str:
@@ -761,20 +764,37 @@ class NumberScanner:
         return stats
 
 
+def _word_before(text: str, pos: int) -> str:
+    """The ASCII word right before `pos` (blanks skipped), lower-cased; a backward walk, no regex rescans."""
+    end = pos
+    while end > 0 and text[end - 1] in " \t":
+        end -= 1
+    start = end
+    while (
+        start > 0
+        and end - start < _LABEL_MAX_CHARS
+        and text[start - 1].isascii()
+        and text[start - 1].isalpha()
+    ):
+        start -= 1
+    return text[start:end].lower()
+
+
 def _set_labels(text: str, spans: list[NumberSpan]) -> None:
-    """Sets `label` on the quantity spans: the last words before the nearest `:` in the same sentence."""
+    """Sets `label` on the quantity spans: the last words before the nearest `:` in the same sentence, else the
+    word right before the number ("offset 0.4 m" -> "offset"), so that a quantity named in running text does not
+    share the statistics of every other number of its kind (an offset of centimetres with gaps of tens of m)."""
     colons = [m.start() for m in re.finditer(":", text)]
     ends = [m.start() for m in _SENTENCE_END_RE.finditer(text)]
     for sp in spans:
         if not sp.is_quantity:
             continue
         c = bisect.bisect_left(colons, sp.start) - 1
-        if c < 0:
+        e = bisect.bisect_left(ends, sp.start) - 1
+        if c < 0 or (e >= 0 and ends[e] > colons[c]):  # no colon in this sentence: the word before the number
+            sp.label = _word_before(text, sp.start)
             continue
         colon = colons[c]
-        e = bisect.bisect_left(ends, sp.start) - 1
-        if e >= 0 and ends[e] > colon:
-            continue  # the colon belongs to an earlier sentence
         lo = max(ends[e] + 1 if e >= 0 else 0, colon - _LABEL_MAX_CHARS)
         words = _LABEL_WORDS_RE.findall(text, lo, colon)[-_LABEL_MAX_WORDS:]
         sp.label = " ".join(words).lower()
