@@ -126,7 +126,7 @@ def _run_arm(arm: str, workdir: str, settings: DemoSettings, train_seed: int = 0
     torch.set_num_threads(1)
     from transformers import PreTrainedTokenizerFast, TrainerCallback
 
-    from .data import load_llava_json
+    from .data import load_driving_dataset
     from .training.experiment import (
         build_model,
         build_processor,
@@ -139,8 +139,9 @@ def _run_arm(arm: str, workdir: str, settings: DemoSettings, train_seed: int = 0
 
     work = Path(workdir)
     name = arm_dir_name(arm, train_seed)
-    train = load_llava_json(work / "data" / "train.json")
-    test = load_llava_json(work / "data" / "test.json")[: settings.max_eval_samples]
+    data = load_driving_dataset(work / "data")  # a DatasetDict, checked against meta.json
+    train = data["train"].to_list()
+    test = data["test"].select(range(min(len(data["test"]), settings.max_eval_samples))).to_list()
     tokenizer = PreTrainedTokenizerFast.from_pretrained(work / "tokenizer")
     processor = build_processor(tokenizer, arm, train)
     features = encode_samples(processor, train)
