@@ -194,3 +194,14 @@ def test_text_metrics_say_which_tokenizer_scored_them(monkeypatch):
         M.text_metrics(["a"], ["a"], tokenizer="ptb")
     with pytest.raises(ValueError, match="tokenizer"):
         M.text_metrics(["a"], ["a"], tokenizer="spacy")
+
+
+def test_text_metrics_use_the_coco_ptb_tokenizer_when_java_is_there():
+    import shutil
+
+    from drivecode_hf.evaluation.metrics import text_metrics
+
+    if shutil.which("java") is None:
+        pytest.skip("no java on PATH: the PTB tokeniser cannot run")
+    out = text_metrics(["The road ahead is clear."], ["The road ahead is clear."], tokenizer="ptb")
+    assert out["text_tokenizer"] == "ptb" and out["bleu4"] > 0.9

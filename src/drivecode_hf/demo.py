@@ -301,6 +301,13 @@ def _ci(metrics: dict, key: str, digits: int = 3) -> str:
     return f"{value} [{_fmt(ci[0], digits)}, {_fmt(ci[1], digits)}]"
 
 
+def _count(value) -> str:
+    """A count, or a mean count over seeds (one decimal)."""
+    if isinstance(value, float) and not value.is_integer():
+        return _fmt(value, 1)
+    return "n/a" if value is None else str(int(value))
+
+
 def _accuracies(metrics: dict, prefix: str) -> str:
     return " | ".join(_fmt(metrics.get(f"{prefix}_acc_{d}"), 1) for d in ("0.1", "0.5", "1", "5"))
 
@@ -341,7 +348,7 @@ def results_markdown(results: dict) -> str:
     for arm, m in arms.items():
         lines.append(
             f"| {arm} | {_ci(m, 'waypoint_l2')} | {_ci(m, 'heading_error')} | {_fmt(m.get('accel_rmse'))} | "
-            f"{_fmt(m.get('speed_norm_l2'), 4)} | {_fmt(m.get('waypoint_norm_l2'), 4)} | {m.get('parse_failures')} / {m.get('n')} |"
+            f"{_fmt(m.get('speed_norm_l2'), 4)} | {_fmt(m.get('waypoint_norm_l2'), 4)} | {_count(m.get('parse_failures'))} / {m.get('n')} |"
         )
     lines += ["", "## Paired bootstrap (drivecode minus other arm; negative = drivecode better)", ""]
     lines += [

@@ -431,7 +431,7 @@ def text_metrics(
     except ImportError as err:  # pragma: no cover - exercised only without the extra
         raise ImportError('BLEU/CIDEr need pycocoevalcap: pip install "drivecode_hf[metrics]"') from err
     ref_lists = {i: [r] if isinstance(r, str) else list(r) for i, r in enumerate(refs)}
-    if use_ptb:  # pragma: no cover - needs Java, which this project's machines do not have
+    if use_ptb:  # the COCO reference tokenisation (Java)
         from pycocoevalcap.tokenizer.ptbtokenizer import PTBTokenizer
 
         ptb = PTBTokenizer()
