@@ -45,14 +45,6 @@ HEADLINE_METRICS = (
     "accel_rmse",
     "parse_failures",
 )
-CLOSED_LOOP_METRICS = (
-    "driving_score",
-    "route_completion",
-    "collision",
-    "off_road",
-    "success",
-    "fallback_rate",
-)
 # 0.975 quantiles of Student's t (df 1..10) for the intervals over training seeds.
 _T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228)
 
