@@ -286,7 +286,9 @@ def _fmt(value, digits: int = 3) -> str:
 
 def _ci(metrics: dict, key: str, digits: int = 3) -> str:
     # Over training seeds when there are several (the interval that carries the seed-to-seed spread).
-    ci = metrics.get(f"{key}_seed_ci") or metrics.get(f"{key}_ci")
+    seed_ci = metrics.get(f"{key}_seed_ci")
+    finite = seed_ci and seed_ci[0] is not None and math.isfinite(seed_ci[0])
+    ci = seed_ci if finite else metrics.get(f"{key}_ci")
     value = _fmt(metrics.get(key), digits)
     if not ci or ci[0] is None:
         return value
@@ -450,7 +452,8 @@ def _closed_loop_markdown(closed: dict | None) -> list[str]:
                 else "–"
             )
             lines.append(
-                f"| {name} | {split.replace('_', ' ')} | {s['n_episodes']} | {_ci(s, 'driving_score', 2)} | "
+                f"| {name} | {split.replace('_', ' ')} | {s['n_episodes']} | "
+                f"{_ci({k: v for k, v in s.items() if k != 'driving_score_seed_ci'}, 'driving_score', 2)} | "
                 f"{seed_txt} | {_fmt(s['route_completion'], 2)} | {_fmt(s['collision'], 2)} | "
                 f"{_fmt(s['success'], 2)} |"
             )
