@@ -350,13 +350,13 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     metrics.update(result.summary())
     if args.probe:
         from .data.highway import sensitivity_probe_scenes
-        from .evaluation.probe import probe_responses
+        from .evaluation.probe import probe_responses, probe_samples
 
         rows = sensitivity_probe_scenes(args.probe)
         answers = generate_answers(
             model,
             processor,
-            [{"conversations": [{"from": "human", "value": r["prompt"]}]} for r in rows],
+            probe_samples(rows),
             batch_size=args.batch_size,
             max_new_tokens=args.max_new_tokens,
             desc="probe",

@@ -119,6 +119,7 @@ def _run_arm(arm: str, workdir: str, settings: DemoSettings, train_seed: int = 0
     from transformers import PreTrainedTokenizerFast, TrainerCallback
 
     from .data import load_driving_dataset
+    from .evaluation.probe import probe_samples
     from .training.experiment import (
         build_model,
         build_processor,
@@ -170,8 +171,7 @@ def _run_arm(arm: str, workdir: str, settings: DemoSettings, train_seed: int = 0
     }
     result = generate_answers(model, processor, test, **gen)
     probe_rows = json.loads((work / "probe.json").read_text())
-    probe_samples = [{"conversations": [{"from": "human", "value": r["prompt"]}]} for r in probe_rows]
-    probe = generate_answers(model, processor, probe_samples, **gen) if probe_rows else None
+    probe = generate_answers(model, processor, probe_samples(probe_rows), **gen) if probe_rows else None
     closed_loop = None
     if settings.closed_loop_episodes > 0:
         from .driving.policies import ModelPolicy
@@ -235,6 +235,18 @@ def _rmse(errors: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.square(errors))))
 
 
+def rmse_cis(errors: dict[str, np.ndarray], n_bootstrap: int, seed: int) -> dict[str, list[float]]:
+    """`speed_rmse_ci` / `steer_rmse_ci`: bootstrap CIs of the RMSE over the samples whose field parsed."""
+    from .evaluation.metrics import bootstrap_ci
+
+    return {
+        f"{name}_rmse_ci": list(
+            bootstrap_ci(errors[name][np.isfinite(errors[name])], stat=_rmse, n=n_bootstrap, seed=seed)
+        )
+        for name in ("speed", "steer")
+    }
+
+
 def paired_comparisons(
     errors: dict[str, dict[str, np.ndarray]], reference: str, n_bootstrap: int, seed: int
 ) -> dict:
@@ -284,9 +296,9 @@ def _fmt(value, digits: int = 3) -> str:
     return f"{value:.{digits}f}"
 
 
-def _ci(metrics: dict, key: str, digits: int = 3) -> str:
+def _ci(metrics: dict, key: str, digits: int = 3, over_seeds: bool = True) -> str:
     # Over training seeds when there are several (the interval that carries the seed-to-seed spread).
-    seed_ci = metrics.get(f"{key}_seed_ci")
+    seed_ci = metrics.get(f"{key}_seed_ci") if over_seeds else None
     finite = seed_ci and seed_ci[0] is not None and math.isfinite(seed_ci[0])
     ci = seed_ci if finite else metrics.get(f"{key}_ci")
     value = _fmt(metrics.get(key), digits)
@@ -453,7 +465,7 @@ def _closed_loop_markdown(closed: dict | None) -> list[str]:
             )
             lines.append(
                 f"| {name} | {split.replace('_', ' ')} | {s['n_episodes']} | "
-                f"{_ci({k: v for k, v in s.items() if k != 'driving_score_seed_ci'}, 'driving_score', 2)} | "
+                f"{_ci(s, 'driving_score', 2, over_seeds=False)} | "
                 f"{seed_txt} | {_fmt(s['route_completion'], 2)} | {_fmt(s['collision'], 2)} | "
                 f"{_fmt(s['success'], 2)} |"
             )
@@ -551,9 +563,7 @@ def aggregate_seeds(
     for key in (*HEADLINE_METRICS, "mean_decode_steps", "ms_per_answer"):
         out[f"{key}_seeds"] = [m.get(key) for m in per_seed]
         out[f"{key}_seed_ci"] = seed_interval(out[f"{key}_seeds"])
-    for name in ("speed", "steer"):
-        finite = pooled[name][np.isfinite(pooled[name])]
-        out[f"{name}_rmse_ci"] = list(bootstrap_ci(finite, stat=_rmse, n=n_bootstrap, seed=seed))
+    out.update(rmse_cis(pooled, n_bootstrap, seed))
     wp = pooled["waypoint"][np.isfinite(pooled["waypoint"])]
     out["waypoint_l2_ci"] = list(bootstrap_ci(wp, n=n_bootstrap, seed=seed))
     out["n"] = per_seed[0].get("n")
@@ -637,7 +647,7 @@ def run_demo(
     from .data import generate_dataset
     from .data.highway import sensitivity_probe_scenes, situation_counts
     from .evaluation.answers import parse_answers
-    from .evaluation.metrics import bootstrap_ci, evaluate_predictions, text_metrics
+    from .evaluation.metrics import evaluate_predictions, text_metrics
     from .evaluation.probe import probe_responses
     from .training.experiment import build_tokenizer
 
@@ -713,11 +723,7 @@ def run_demo(
             m["final_train_loss"] = res["final_train_loss"]
             m["mean_tokens_per_sample"] = res["mean_tokens_per_sample"]
             err = per_sample_errors(answers, targets)
-            for name in ("speed", "steer"):  # the paper reports RMSE: give it a CI too
-                finite = err[name][np.isfinite(err[name])]
-                m[f"{name}_rmse_ci"] = list(
-                    bootstrap_ci(finite, stat=_rmse, n=settings.n_bootstrap, seed=settings.seed)
-                )
+            m.update(rmse_cis(err, settings.n_bootstrap, settings.seed))  # the paper reports RMSE: a CI too
             per_seed[arm].append(m)
             errors[arm].append(err)
             if probe_rows:

@@ -23,7 +23,7 @@ import numpy as np
 from .answers import ParsedAnswer
 from .metrics import bootstrap_ci
 
-__all__ = ["PROBE_UNITS", "probe_responses"]
+__all__ = ["PROBE_UNITS", "probe_responses", "probe_samples"]
 
 PROBE_UNITS = {
     "gap": ("speed", 10.0, "m/s per 10 m of gap"),
@@ -31,6 +31,11 @@ PROBE_UNITS = {
     "offset": ("lateral", 1.0, "m of 3 s lateral position per m of offset"),
 }
 """family -> (answer quantity, scale of the slope, unit text)."""
+
+
+def probe_samples(rows: Sequence[dict]) -> list[dict]:
+    """The probe prompts as samples for `training.experiment.generate_answers` (one human turn each)."""
+    return [{"conversations": [{"from": "human", "value": row["prompt"]}]} for row in rows]
 
 
 def _quantity(answer: Any, quantity: str) -> float | None:
