@@ -21,18 +21,17 @@ from pathlib import Path
 def function_lengths(root: Path) -> list[tuple[int, str]]:
     """Return `(lines, "path:line qualname")` for every function and method under `root`."""
     rows = []
+
+    def visit(node: ast.AST, path: Path, prefix: str) -> None:
+        for child in ast.iter_child_nodes(node):
+            if isinstance(child, ast.FunctionDef | ast.AsyncFunctionDef | ast.ClassDef):
+                name = f"{prefix}{child.name}"
+                if not isinstance(child, ast.ClassDef):
+                    rows.append((child.end_lineno - child.lineno + 1, f"{path}:{child.lineno} {name}"))
+                visit(child, path, name + ".")
+
     for path in sorted(root.rglob("*.py")):
-        tree = ast.parse(path.read_text(), filename=str(path))
-
-        def visit(node: ast.AST, prefix: str) -> None:
-            for child in ast.iter_child_nodes(node):
-                if isinstance(child, ast.FunctionDef | ast.AsyncFunctionDef | ast.ClassDef):
-                    name = f"{prefix}{child.name}"
-                    if not isinstance(child, ast.ClassDef):
-                        rows.append((child.end_lineno - child.lineno + 1, f"{path}:{child.lineno} {name}"))
-                    visit(child, name + ".")
-
-        visit(tree, "")
+        visit(ast.parse(path.read_text(), filename=str(path)), path, "")
     return sorted(rows, reverse=True)
 
 
@@ -55,7 +54,9 @@ def main() -> None:
     for lines, where in function_lengths(root)[: args.top]:
         print(f"{lines:5d}  {where}")
     stats = complexity_findings(root)
-    total = sum(int(line.split()[0]) for line in stats.splitlines() if line.split() and line.split()[0].isdigit())
+    total = sum(
+        int(line.split()[0]) for line in stats.splitlines() if line.split() and line.split()[0].isdigit()
+    )
     print(f"\n## complexity findings: {total}")
     print(stats)
 
