@@ -27,14 +27,10 @@ from ..models.drivecode.processing_drivecode import DriveCodeProcessor
 from .tokenizer import train_driving_tokenizer
 from .trainer import DriveCodeTrainer
 
-# Arms that read numbers through the projector / xVal scaling see normalised values; the paper's Table A1
-# and DESIGN.md §8 show that raw 0-40 m/s values hurt a small projector. The `text` arm writes digits.
+# Arms whose `<number_token>` carries a value (in or out) see normalised values; the paper's Table A1 and
+# DESIGN.md §8 show that raw 0-40 m/s values hurt a small projector. The `text` arm writes digits.
 DEFAULT_NORMALIZATION = {
-    "drivecode": "zscore",
-    "xval": "zscore",
-    "variant": "zscore",
-    "variant2": "zscore",
-    "text": "raw",
+    arm: "zscore" if mode.numbers_in or mode.numbers_out else "raw" for arm, mode in NUMBER_MODES.items()
 }
 
 

@@ -9,22 +9,40 @@ This file travels with every saved checkpoint (remote code): it imports only tra
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 from transformers import AutoConfig, PreTrainedConfig
 from transformers.configuration_utils import SubConfigSpec
 from transformers.utils import logging
 
 logger = logging.get_logger(__name__)
 
-# number_mode -> (how a `<number_token>` is embedded, whether the number head is trained and decoded)
-#   "projector": the number projector's embedding replaces the word embedding (paper eq. 3)
-#   "xval":      the word embedding of `<number_token>` scaled by the value (Golkar et al., 2023)
-#   "token":     the plain word embedding of `<number_token>` (the value does not enter the model)
-NUMBER_MODES: dict[str, tuple[str, bool]] = {
-    "drivecode": ("projector", True),  # projector in, number head out (the paper's method)
-    "text": ("token", False),  # numbers stay text tokens (DriveGPT4 baseline); number path unused
-    "xval": ("xval", True),  # xVal baseline: scaled `[NUM]` embedding in, number head out
-    "variant": ("token", True),  # ablation: numbers as text in the prompt, number head out
-    "variant2": ("projector", False),  # ablation: projector in, numbers as text in the answer
+
+class NumberMode(NamedTuple):
+    """One arm of the paper: how numbers enter and leave the model. The one table of modes is `NUMBER_MODES`."""
+
+    # How a `<number_token>` is embedded:
+    #   "projector": the number projector's embedding replaces the word embedding (paper eq. 3)
+    #   "xval":      the word embedding of `<number_token>` scaled by the value (Golkar et al., 2023)
+    #   "token":     the plain word embedding of `<number_token>` (the value does not enter the model)
+    embedding: str
+    # Whether numbers leave through the number head (trained and decoded) and the processor writes the
+    # assistant's numbers as `<number_token>`; otherwise the answer's numbers stay text.
+    numbers_out: bool
+
+    @property
+    def numbers_in(self) -> bool:
+        """Whether the processor writes the prompt's numbers as `<number_token>` (the value enters the model)."""
+        return self.embedding != "token"
+
+
+# number_mode -> NumberMode: read by the config, the model, generation, the processors, the CLI and the experiments.
+NUMBER_MODES: dict[str, NumberMode] = {
+    "drivecode": NumberMode("projector", True),  # projector in, number head out (the paper's method)
+    "text": NumberMode("token", False),  # numbers stay text tokens (DriveGPT4 baseline); number path unused
+    "xval": NumberMode("xval", True),  # xVal baseline: scaled `[NUM]` embedding in, number head out
+    "variant": NumberMode("token", True),  # ablation: numbers as text in the prompt, number head out
+    "variant2": NumberMode("projector", False),  # ablation: projector in, numbers as text in the answer
 }
 
 # A deliberately tiny default so that a config built without `text_config` can never allocate a
@@ -128,12 +146,18 @@ class DriveCodeConfig(PreTrainedConfig):
     @property
     def number_embedding(self) -> str:
         """How a `<number_token>` is embedded in this mode: `"projector"`, `"xval"` or `"token"`."""
-        return NUMBER_MODES[self.number_mode][0]
+        return NUMBER_MODES[self.number_mode].embedding
 
     @property
     def uses_number_head(self) -> bool:
         """Whether this mode trains the number head and decodes numbers with it."""
-        return NUMBER_MODES[self.number_mode][1]
+        return NUMBER_MODES[self.number_mode].numbers_out
+
+    @property
+    def uses_number_path(self) -> bool:
+        """Whether `<number_token>` carries a value in or out (every mode but `text`)."""
+        mode = NUMBER_MODES[self.number_mode]
+        return mode.numbers_in or mode.numbers_out
 
     def validate_number_path(self) -> None:
         if self.number_mode not in NUMBER_MODES:
@@ -151,7 +175,7 @@ class DriveCodeConfig(PreTrainedConfig):
                     f"DriveCodeConfig: number_token_id={self.number_token_id} is outside the vocabulary "
                     f"(text_config.vocab_size={vocab_size}); add `<number_token>` to the tokenizer and resize."
                 )
-        elif self.number_mode != "text":
+        elif self.uses_number_path:
             # A config that is only being instantiated for its defaults (save/diff machinery) has no id yet;
             # the model refuses to run a number path without one.
             logger.info(
@@ -211,4 +235,4 @@ class DriveCodeConfig(PreTrainedConfig):
                 )
 
 
-__all__ = ["DriveCodeConfig", "NUMBER_MODES"]
+__all__ = ["DriveCodeConfig", "NUMBER_MODES", "NumberMode"]

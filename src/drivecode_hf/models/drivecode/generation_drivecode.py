@@ -124,7 +124,7 @@ class DriveCodeGenerationMixin(GenerationMixin):
 
     def _has_number_loop(self) -> bool:
         # `text` embeds `<number_token>` as a word and has no number head: nothing to carry, stock behaviour.
-        return self.config.number_mode != "text"
+        return self.config.uses_number_path
 
     # ----------------------------------------------------------------------------------------------------------
     # transformers 5.27.1 internals: `generate` dispatches greedy/sampling to `_sample`, beam search to

@@ -23,6 +23,7 @@ from transformers import BatchFeature
 from transformers.processing_utils import ProcessorMixin
 from transformers.utils import logging
 
+from .configuration_drivecode import NUMBER_MODES
 from .image_processing_drivecode import (
     IMAGE_TOKEN,
     add_image_token,
@@ -45,15 +46,6 @@ except ImportError:  # pragma: no cover - torch is a hard dependency of the mode
 
 logger = logging.get_logger(__name__)
 
-NUMBER_MODES = ("drivecode", "text", "xval", "variant", "variant2")
-# number_mode -> (prompt numbers become <number_token>, assistant numbers become <number_token>)
-_PLACEHOLDER_RULES = {
-    "drivecode": (True, True),
-    "xval": (True, True),
-    "text": (False, False),
-    "variant": (False, True),
-    "variant2": (True, False),
-}
 _ROLE_ALIASES = {
     "human": "user",
     "user": "user",
@@ -88,6 +80,11 @@ class _SubProcessorNames:
             return ["tokenizer"] if _TEXT_ONLY_LOAD.get() else ["tokenizer", "image_processor"]
 
         return get_attributes
+
+
+def _check_number_mode(mode: str, owner: str) -> None:
+    if mode not in NUMBER_MODES:
+        raise ValueError(f"{owner}: unknown number_mode={mode!r}; expected one of {tuple(NUMBER_MODES)}.")
 
 
 def _as_list(x: Any) -> list:
@@ -146,10 +143,7 @@ class DriveCodeProcessor(ProcessorMixin):
     ):
         if tokenizer is None:
             raise ValueError("DriveCodeProcessor needs a tokenizer (tokenizer=None was given).")
-        if number_mode not in NUMBER_MODES:
-            raise ValueError(
-                f"DriveCodeProcessor: unknown number_mode={number_mode!r}; expected one of {NUMBER_MODES}."
-            )
+        _check_number_mode(number_mode, "DriveCodeProcessor")
         self._has_image_processor = image_processor is not None
         subs = {"tokenizer": tokenizer}
         if image_processor is not None:
@@ -443,7 +437,7 @@ class DriveCodeProcessor(ProcessorMixin):
         sample: int,
         check_text: bool = True,
     ) -> tuple[str, list[float], list[int], list[tuple[int, int]] | None]:
-        prompt_ph, answer_ph = _PLACEHOLDER_RULES[mode]
+        prompt_ph, answer_ph = NUMBER_MODES[mode].numbers_in, NUMBER_MODES[mode].numbers_out
         if isinstance(sample_input, str):
             if check_text:
                 self._check_user_text(sample_input, sample)
@@ -539,10 +533,7 @@ class DriveCodeProcessor(ProcessorMixin):
         if kwargs:
             raise TypeError(f"DriveCodeProcessor.__call__ got unexpected arguments {sorted(kwargs)}.")
         mode = number_mode or self.number_mode
-        if mode not in NUMBER_MODES:
-            raise ValueError(
-                f"DriveCodeProcessor: unknown number_mode={mode!r}; expected one of {NUMBER_MODES}."
-            )
+        _check_number_mode(mode, "DriveCodeProcessor")
         if text is None:
             raise ValueError("DriveCodeProcessor: text is required.")
         # Normalise to a batch of samples (each a str or a conversation).

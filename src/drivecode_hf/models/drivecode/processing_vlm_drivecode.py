@@ -23,12 +23,12 @@ import transformers
 from transformers import BatchFeature
 from transformers.processing_utils import ProcessorMixin
 
+from .configuration_drivecode import NUMBER_MODES
 from .processing_drivecode import (
-    _PLACEHOLDER_RULES,
     _ROLE_ALIASES,
     IGNORE_INDEX,
-    NUMBER_MODES,
     DriveCodeProcessor,
+    _check_number_mode,
 )
 
 try:
@@ -235,7 +235,7 @@ class DriveCodeVLMProcessor(ProcessorMixin):
         i: int,
     ) -> tuple[str, list[float], list[int], list[tuple[int, int]], list]:
         """-> (rendered text, values, pair ids, assistant character spans, inline images)."""
-        prompt_ph, answer_ph = _PLACEHOLDER_RULES[mode]
+        prompt_ph, answer_ph = NUMBER_MODES[mode].numbers_in, NUMBER_MODES[mode].numbers_out
         messages = self._to_messages(conversation, i)
         texts = [p for m in messages for p in m["content"] if p["type"] == "text"]
         if explicit is not None:
@@ -356,10 +356,7 @@ class DriveCodeVLMProcessor(ProcessorMixin):
                 f"DriveCodeVLMProcessor: return_tensors={return_tensors!r}; only 'pt' or None is supported."
             )
         mode = number_mode or self.number_mode
-        if mode not in NUMBER_MODES:
-            raise ValueError(
-                f"DriveCodeVLMProcessor: unknown number_mode={mode!r}; expected one of {NUMBER_MODES}."
-            )
+        _check_number_mode(mode, "DriveCodeVLMProcessor")
         if text is None:
             raise ValueError("DriveCodeVLMProcessor: text is required.")
         if isinstance(text, str) or (len(text) and isinstance(text[0], dict)):
@@ -385,7 +382,7 @@ class DriveCodeVLMProcessor(ProcessorMixin):
             add_special_tokens = not any(is_conv)
 
         rendered, values, pairs, spans, inline = [], [], [], [], []
-        prompt_ph = _PLACEHOLDER_RULES[mode][0]
+        prompt_ph = NUMBER_MODES[mode].numbers_in
         for i, sample in enumerate(batch):
             explicit = None if number_values is None else list(number_values[i])
             if isinstance(sample, str):
