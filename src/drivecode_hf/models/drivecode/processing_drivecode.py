@@ -53,10 +53,18 @@ _ROLE_ALIASES = {
     "assistant": "assistant",
     "system": "system",
 }
+IGNORE_INDEX = -100
+
+
+# ------------------------------------------------------------------------------------------------------------------
+# ProcessorMixin internals (checked on transformers 5.27.1), for an optional image processor: `ProcessorMixin`
+# infers the sub-processors from the `__init__` parameter names and requires every one (`image_processor=None`
+# raises TypeError), and `from_pretrained` loads every one that `get_attributes()` names. `_SubProcessorNames`
+# (the class's `get_attributes`) and `_TEXT_ONLY_LOAD` (set by the `_resolve_subprocessors` override while a
+# text-only folder loads) are the only places this module relies on them.
 _TEXT_ONLY_LOAD: contextvars.ContextVar[bool] = contextvars.ContextVar(
     "drivecode_text_only_load", default=False
 )
-IGNORE_INDEX = -100
 
 
 class _SubProcessorNames:
@@ -82,9 +90,29 @@ class _SubProcessorNames:
         return get_attributes
 
 
+# ------------------------------------------------------------------------------------------------------------------
+
+
 def _check_number_mode(mode: str, owner: str) -> None:
     if mode not in NUMBER_MODES:
         raise ValueError(f"{owner}: unknown number_mode={mode!r}; expected one of {tuple(NUMBER_MODES)}.")
+
+
+def _renumber_pairs(pairs: list[int]) -> list[int]:
+    """Pair ids renumbered 0, 1, ... in order; an id that lost its partner (truncation) becomes -1."""
+    counts: dict[int, int] = {}
+    for p in pairs:
+        if p >= 0:
+            counts[p] = counts.get(p, 0) + 1
+    mapping = {p: k for k, p in enumerate(sorted(p for p, c in counts.items() if c == 2))}
+    return [mapping.get(p, -1) for p in pairs]
+
+
+def _shift_pairs(pairs: list[int], offset: int) -> tuple[list[int], int]:
+    """One turn's pair ids (they restart at 0 in each turn) shifted by `offset`, so that they are unique within
+    the row -> (shifted ids, the offset for the next turn)."""
+    valid = [p for p in pairs if p >= 0]
+    return [p + offset if p >= 0 else -1 for p in pairs], offset + (max(valid) + 1 if valid else 0)
 
 
 def _as_list(x: Any) -> list:
@@ -210,7 +238,8 @@ class DriveCodeProcessor(ProcessorMixin):
 
     @classmethod
     def _resolve_subprocessors(cls, pretrained_model_name_or_path, processor_dict, **kwargs):
-        # A folder saved from a text-only processor has no image processor: do not try to load one.
+        # ProcessorMixin internals (see `_SubProcessorNames`): a folder saved from a text-only processor has no
+        # image processor, so `get_attributes()` must not name one while it loads.
         has_image = kwargs.get("image_processor") is not None or isinstance(
             processor_dict.get("image_processor"), dict
         )
@@ -461,11 +490,8 @@ class DriveCodeProcessor(ProcessorMixin):
             to_ph = answer_ph if message["role"] == "assistant" else prompt_ph
             text, vals, prs = self._convert_segment(message["content"], to_ph, chunk, sample)
             values += vals
-            # pair indices restart at 0 in each turn: offset them so they are unique within the row
-            pairs += [p + pair_offset if p >= 0 else -1 for p in prs]
-            valid = [p for p in prs if p >= 0]
-            if valid:
-                pair_offset += max(valid) + 1
+            prs, pair_offset = _shift_pairs(prs, pair_offset)
+            pairs += prs
             out_messages.append({"role": message["role"], "content": text})
         text, spans = self._render_conversation(out_messages, add_generation_prompt, sample)
         return text, values, pairs, spans
@@ -534,34 +560,7 @@ class DriveCodeProcessor(ProcessorMixin):
             raise TypeError(f"DriveCodeProcessor.__call__ got unexpected arguments {sorted(kwargs)}.")
         mode = number_mode or self.number_mode
         _check_number_mode(mode, "DriveCodeProcessor")
-        if text is None:
-            raise ValueError("DriveCodeProcessor: text is required.")
-        # Normalise to a batch of samples (each a str or a conversation).
-        if isinstance(text, str):
-            batch, single = [text], True
-        elif not isinstance(text, (list, tuple)):
-            raise TypeError(
-                f"DriveCodeProcessor: text must be a string, a conversation or a list of them, got "
-                f"{type(text).__name__} {text!r:.60}."
-            )
-        elif not text:
-            raise ValueError(
-                "DriveCodeProcessor: text is an empty list; give at least one text or conversation."
-            )
-        elif isinstance(text[0], dict):
-            batch, single = [text], True
-        else:
-            batch, single = list(text), False
-        for i, sample_input in enumerate(batch):
-            if not isinstance(sample_input, str) and not (
-                isinstance(sample_input, (list, tuple))
-                and sample_input
-                and all(isinstance(message, dict) for message in sample_input)
-            ):
-                raise TypeError(
-                    f"DriveCodeProcessor: text[{i}] must be a string or a conversation (a non-empty list of "
-                    f"message dicts), got {type(sample_input).__name__} {sample_input!r:.60}."
-                )
+        batch, single = self._as_batch(text)
         is_conv = [not isinstance(s, str) for s in batch]
         # Images: each `<image>` becomes as many tokens as its image has AnyRes features (count-checked below).
         image_inputs, image_tokens = {}, None
@@ -573,165 +572,28 @@ class DriveCodeProcessor(ProcessorMixin):
             batch, image_inputs, image_tokens = prepare_image_inputs(
                 self.image_processor, batch, images, self.image_token, return_tensors
             )
-        if number_values is not None:
-            number_values = _as_list(number_values)
-            if single and (not number_values or not isinstance(number_values[0], (list, tuple))):
-                number_values = [number_values]
-            if len(number_values) != len(batch):
-                raise ValueError(
-                    f"DriveCodeProcessor: {len(batch)} samples but number_values has {len(number_values)} lists."
-                )
+        number_values = self._values_per_sample(number_values, single, len(batch))
         if return_labels is None:
             return_labels = all(is_conv) and not add_generation_prompt
         elif return_labels and not all(is_conv):
             raise ValueError("DriveCodeProcessor: return_labels=True needs conversations (assistant turns).")
-
-        texts, values, pairs, spans = [], [], [], []
-        for i, sample_input in enumerate(batch):
-            t, v, p, s = self._prepare(
-                sample_input,
-                None if number_values is None else number_values[i],
-                mode,
-                add_generation_prompt,
-                i,
-                check_text=not allow_special_tokens,
-            )
-            for j, value in enumerate(v):
-                if not abs(value) <= FLOAT32_MAX:  # e.g. z-score with a tiny std
-                    raise ValueError(
-                        f"DriveCodeProcessor: sample {i}: number {j} is {value!r} in model space, beyond float32 "
-                        f"(|value| <= {FLOAT32_MAX:.4g}); check the normalisation statistics."
-                    )
-            texts.append(t)
-            values.append(v)
-            pairs.append(p)
-            spans.append(s)
-
+        texts, values, pairs, spans = self._prepare_batch(
+            batch, number_values, mode, add_generation_prompt, check_text=not allow_special_tokens
+        )
         if add_special_tokens is None:
             add_special_tokens = not any(is_conv)
-        encoded = self.tokenizer(
-            texts,
-            add_special_tokens=add_special_tokens,
-            return_attention_mask=False,
-            return_token_type_ids=False,
-            return_offsets_mapping=bool(return_labels),
-        )
-        all_ids = encoded["input_ids"]
-        nid = self.number_token_id
-        for i, ids in enumerate(all_ids):
-            n = ids.count(nid)
-            if n != len(values[i]):
-                raise ValueError(
-                    f"DriveCodeProcessor: sample {i}: {n} {NUMBER_TOKEN} tokens after tokenisation but "
-                    f"{len(values[i])} values (does the text contain a literal {NUMBER_TOKEN} or split it?)."
-                )
-        labels = None
-        if return_labels:
-            labels = []
-            for ids, offsets, sp in zip(all_ids, encoded["offset_mapping"], spans):
-                row = [IGNORE_INDEX] * len(ids)
-                for j, (a, b) in enumerate(offsets):
-                    if b > a and any(lo <= a < hi for lo, hi in sp):
-                        row[j] = ids[j]
-                labels.append(row)
-
-        # Truncation: values stay under their tokens, so cut the value list the same way as the ids.
+        all_ids, labels = self._tokenize(texts, values, add_special_tokens, spans if return_labels else None)
         truncation_side = truncation_side or getattr(self.tokenizer, "truncation_side", "right")
         if truncation and truncation != "do_not_truncate":
-            limit = (
-                max_length if max_length is not None else getattr(self.tokenizer, "model_max_length", None)
+            self._truncate(
+                all_ids, values, pairs, labels, self._truncation_limit(max_length), truncation_side
             )
-            if limit is None or limit > 10**8:
-                raise ValueError(
-                    "DriveCodeProcessor: truncation needs max_length (the tokenizer has no limit)."
-                )
-            for i, ids in enumerate(all_ids):
-                if len(ids) <= limit:
-                    continue
-                if truncation_side == "left":
-                    cut = len(ids) - limit
-                    dropped = ids[:cut].count(nid)
-                    all_ids[i] = ids[cut:]
-                    values[i], pairs[i] = values[i][dropped:], pairs[i][dropped:]
-                    if labels is not None:
-                        labels[i] = labels[i][cut:]
-                else:
-                    kept = ids[:limit].count(nid)
-                    all_ids[i] = ids[:limit]
-                    values[i], pairs[i] = values[i][:kept], pairs[i][:kept]
-                    if labels is not None:
-                        labels[i] = labels[i][:limit]
-                pairs[i] = self._renumber_pairs(pairs[i])
-
         if image_tokens is not None:
             check_image_token_counts(all_ids, self.image_token_id, image_tokens)
-        lengths = [len(ids) for ids in all_ids]
-        if padding is True or padding == "longest":
-            target = max(lengths) if lengths else 0
-        elif padding == "max_length":
-            if max_length is None:
-                raise ValueError("DriveCodeProcessor: padding='max_length' needs max_length.")
-            target = max(max_length, max(lengths, default=0))
-        elif padding in (False, None, "do_not_pad"):
-            target = None
-        else:
-            raise ValueError(f"DriveCodeProcessor: unknown padding={padding!r}.")
-        if target is not None and pad_to_multiple_of:
-            target = -(-target // pad_to_multiple_of) * pad_to_multiple_of
-        padding_side = padding_side or getattr(self.tokenizer, "padding_side", "right")
-        pad_id = self.tokenizer.pad_token_id
-        if target is not None and pad_id is None and any(n < target for n in lengths):
-            raise ValueError("DriveCodeProcessor: padding needs tokenizer.pad_token (it is None).")
-
-        nan = math.nan
-        out_ids, out_mask, out_vals, out_pairs, out_labels = [], [], [], [], []
-        for i, ids in enumerate(all_ids):
-            n = len(ids)
-            vals = [nan] * n
-            prs = [-1] * n
-            if values[i]:
-                pos = -1
-                for v, p in zip(values[i], pairs[i] or [-1] * len(values[i])):
-                    pos = ids.index(nid, pos + 1)
-                    vals[pos] = v
-                    prs[pos] = p
-            mask = [1] * n
-            lab = labels[i] if labels is not None else None
-            pad = (target - n) if target is not None else 0
-            if pad > 0:
-                if padding_side == "left":
-                    ids, mask, vals, prs = (
-                        [pad_id] * pad + ids,
-                        [0] * pad + mask,
-                        [nan] * pad + vals,
-                        [-1] * pad + prs,
-                    )
-                    lab = [IGNORE_INDEX] * pad + lab if lab is not None else None
-                else:
-                    ids, mask, vals, prs = (
-                        ids + [pad_id] * pad,
-                        mask + [0] * pad,
-                        vals + [nan] * pad,
-                        prs + [-1] * pad,
-                    )
-                    lab = lab + [IGNORE_INDEX] * pad if lab is not None else None
-            out_ids.append(ids)
-            out_mask.append(mask)
-            out_vals.append(vals)
-            out_pairs.append(prs)
-            if lab is not None:
-                out_labels.append(lab)
-
-        data = {
-            "input_ids": out_ids,
-            "attention_mask": out_mask,
-            "number_values": out_vals,
-            "number_pair_ids": out_pairs,
-        }
-        if labels is not None:
-            data["labels"] = out_labels
+        target = self._padding_target([len(ids) for ids in all_ids], padding, max_length, pad_to_multiple_of)
+        data = self._pad(all_ids, values, pairs, labels, target, padding_side)
         if return_tensors is not None:
-            if len(set(len(r) for r in out_ids)) > 1:
+            if len(set(len(r) for r in data["input_ids"])) > 1:
                 raise ValueError(
                     "DriveCodeProcessor: samples have different lengths; use padding=True to return tensors."
                 )
@@ -742,14 +604,199 @@ class DriveCodeProcessor(ProcessorMixin):
         result.update(image_inputs)
         return result
 
+    # The steps of `__call__`, in order. Rows are plain lists until `_to_tensors`; `values[i]` / `pairs[i]` hold
+    # one entry per `<number_token>` of row i, in order, until `_pad` places them under their tokens.
+
     @staticmethod
-    def _renumber_pairs(pairs: list[int]) -> list[int]:
-        counts: dict[int, int] = {}
-        for p in pairs:
-            if p >= 0:
-                counts[p] = counts.get(p, 0) + 1
-        mapping = {p: k for k, p in enumerate(sorted(p for p, c in counts.items() if c == 2))}
-        return [mapping.get(p, -1) for p in pairs]
+    def _as_batch(text: Any) -> tuple[list, bool]:
+        """`text` -> (a batch of samples, each a str or a conversation; whether one sample was given)."""
+        if text is None:
+            raise ValueError("DriveCodeProcessor: text is required.")
+        if isinstance(text, str):
+            return [text], True
+        if not isinstance(text, (list, tuple)):
+            raise TypeError(
+                f"DriveCodeProcessor: text must be a string, a conversation or a list of them, got "
+                f"{type(text).__name__} {text!r:.60}."
+            )
+        if not text:
+            raise ValueError(
+                "DriveCodeProcessor: text is an empty list; give at least one text or conversation."
+            )
+        batch, single = ([text], True) if isinstance(text[0], dict) else (list(text), False)
+        for i, sample_input in enumerate(batch):
+            if not isinstance(sample_input, str) and not (
+                isinstance(sample_input, (list, tuple))
+                and sample_input
+                and all(isinstance(message, dict) for message in sample_input)
+            ):
+                raise TypeError(
+                    f"DriveCodeProcessor: text[{i}] must be a string or a conversation (a non-empty list of "
+                    f"message dicts), got {type(sample_input).__name__} {sample_input!r:.60}."
+                )
+        return batch, single
+
+    @staticmethod
+    def _values_per_sample(number_values: Any, single: bool, n_samples: int) -> list | None:
+        """Explicit `number_values` -> one list per sample (a flat list is the single sample's)."""
+        if number_values is None:
+            return None
+        number_values = _as_list(number_values)
+        if single and (not number_values or not isinstance(number_values[0], (list, tuple))):
+            number_values = [number_values]
+        if len(number_values) != n_samples:
+            raise ValueError(
+                f"DriveCodeProcessor: {n_samples} samples but number_values has {len(number_values)} lists."
+            )
+        return number_values
+
+    def _prepare_batch(
+        self,
+        batch: list,
+        number_values: list | None,
+        mode: str,
+        add_generation_prompt: bool,
+        check_text: bool,
+    ) -> tuple[list[str], list[list[float]], list[list[int]], list]:
+        """[`_prepare`] on each sample -> (texts, values, pair ids, assistant spans), values checked for float32."""
+        texts, values, pairs, spans = [], [], [], []
+        for i, sample_input in enumerate(batch):
+            explicit = None if number_values is None else number_values[i]
+            t, v, p, s = self._prepare(sample_input, explicit, mode, add_generation_prompt, i, check_text)
+            for j, value in enumerate(v):
+                if not abs(value) <= FLOAT32_MAX:  # e.g. z-score with a tiny std
+                    raise ValueError(
+                        f"DriveCodeProcessor: sample {i}: number {j} is {value!r} in model space, beyond float32 "
+                        f"(|value| <= {FLOAT32_MAX:.4g}); check the normalisation statistics."
+                    )
+            texts.append(t)
+            values.append(v)
+            pairs.append(p)
+            spans.append(s)
+        return texts, values, pairs, spans
+
+    def _tokenize(
+        self, texts: list[str], values: list[list[float]], add_special_tokens: bool, spans: list | None
+    ) -> tuple[list[list[int]], list[list[int]] | None]:
+        """Token ids per text (one `<number_token>` id per value, checked) and, given the assistant character
+        spans, labels: the ids of the tokens that start inside an assistant turn, -100 elsewhere."""
+        encoded = self.tokenizer(
+            texts,
+            add_special_tokens=add_special_tokens,
+            return_attention_mask=False,
+            return_token_type_ids=False,
+            return_offsets_mapping=spans is not None,
+        )
+        all_ids = encoded["input_ids"]
+        for i, ids in enumerate(all_ids):
+            n = ids.count(self.number_token_id)
+            if n != len(values[i]):
+                raise ValueError(
+                    f"DriveCodeProcessor: sample {i}: {n} {NUMBER_TOKEN} tokens after tokenisation but "
+                    f"{len(values[i])} values (does the text contain a literal {NUMBER_TOKEN} or split it?)."
+                )
+        if spans is None:
+            return all_ids, None
+        labels = []
+        for ids, offsets, sp in zip(all_ids, encoded["offset_mapping"], spans):
+            row = [IGNORE_INDEX] * len(ids)
+            for j, (a, b) in enumerate(offsets):
+                if b > a and any(lo <= a < hi for lo, hi in sp):
+                    row[j] = ids[j]
+            labels.append(row)
+        return all_ids, labels
+
+    def _truncation_limit(self, max_length: int | None) -> int:
+        limit = max_length if max_length is not None else getattr(self.tokenizer, "model_max_length", None)
+        if limit is None or limit > 10**8:
+            raise ValueError("DriveCodeProcessor: truncation needs max_length (the tokenizer has no limit).")
+        return limit
+
+    def _truncate(
+        self,
+        all_ids: list[list[int]],
+        values: list[list[float]],
+        pairs: list[list[int]],
+        labels: list[list[int]] | None,
+        limit: int,
+        side: str,
+    ) -> None:
+        """Cuts each row longer than `limit` on `side`, in place; values (and pair ids) are cut with their tokens,
+        and a pair cut in half loses its pair id."""
+        nid = self.number_token_id
+        for i, ids in enumerate(all_ids):
+            if len(ids) <= limit:
+                continue
+            if side == "left":
+                cut = len(ids) - limit
+                dropped = ids[:cut].count(nid)
+                all_ids[i] = ids[cut:]
+                values[i], pairs[i] = values[i][dropped:], pairs[i][dropped:]
+                if labels is not None:
+                    labels[i] = labels[i][cut:]
+            else:
+                kept = ids[:limit].count(nid)
+                all_ids[i] = ids[:limit]
+                values[i], pairs[i] = values[i][:kept], pairs[i][:kept]
+                if labels is not None:
+                    labels[i] = labels[i][:limit]
+            pairs[i] = _renumber_pairs(pairs[i])
+
+    @staticmethod
+    def _padding_target(
+        lengths: list[int], padding: bool | str, max_length: int | None, pad_to_multiple_of: int | None
+    ) -> int | None:
+        """The padded row length, or None for no padding (tokenizer semantics)."""
+        if padding is True or padding == "longest":
+            target = max(lengths) if lengths else 0
+        elif padding == "max_length":
+            if max_length is None:
+                raise ValueError("DriveCodeProcessor: padding='max_length' needs max_length.")
+            target = max(max_length, max(lengths, default=0))
+        elif padding in (False, None, "do_not_pad"):
+            return None
+        else:
+            raise ValueError(f"DriveCodeProcessor: unknown padding={padding!r}.")
+        if pad_to_multiple_of:
+            target = -(-target // pad_to_multiple_of) * pad_to_multiple_of
+        return target
+
+    def _pad(
+        self,
+        all_ids: list[list[int]],
+        values: list[list[float]],
+        pairs: list[list[int]],
+        labels: list[list[int]] | None,
+        target: int | None,
+        padding_side: str | None,
+    ) -> dict[str, list[list]]:
+        """The model inputs as rows: each value and pair id under its `<number_token>` (NaN / -1 elsewhere), every
+        row padded to `target` on `padding_side` (pad id, mask 0, NaN, -1, -100)."""
+        side = padding_side or getattr(self.tokenizer, "padding_side", "right")
+        pad_id = self.tokenizer.pad_token_id
+        if target is not None and pad_id is None and any(len(ids) < target for ids in all_ids):
+            raise ValueError("DriveCodeProcessor: padding needs tokenizer.pad_token (it is None).")
+
+        def pad(row: list, fill: Any, n: int) -> list:
+            return [fill] * n + row if side == "left" else row + [fill] * n
+
+        data = {"input_ids": [], "attention_mask": [], "number_values": [], "number_pair_ids": []}
+        if labels is not None:
+            data["labels"] = []
+        for i, ids in enumerate(all_ids):
+            vals, prs = [math.nan] * len(ids), [-1] * len(ids)
+            pos = -1
+            for v, p in zip(values[i], pairs[i] or [-1] * len(values[i])):
+                pos = ids.index(self.number_token_id, pos + 1)
+                vals[pos], prs[pos] = v, p
+            n = target - len(ids) if target is not None else 0
+            data["input_ids"].append(pad(ids, pad_id, n))
+            data["attention_mask"].append(pad([1] * len(ids), 0, n))
+            data["number_values"].append(pad(vals, math.nan, n))
+            data["number_pair_ids"].append(pad(prs, -1, n))
+            if labels is not None:
+                data["labels"].append(pad(labels[i], IGNORE_INDEX, n))
+        return data
 
     @staticmethod
     def _to_tensors(data: dict[str, list], return_tensors: str) -> dict[str, Any]:

@@ -29,6 +29,7 @@ from .processing_drivecode import (
     IGNORE_INDEX,
     DriveCodeProcessor,
     _check_number_mode,
+    _shift_pairs,
 )
 
 try:
@@ -255,10 +256,8 @@ class DriveCodeVLMProcessor(ProcessorMixin):
                 used += n
                 part["text"], vals, prs = self._numbers._convert_segment(part["text"], to_ph, chunk, i)
                 values += vals
-                pairs += [p + pair_offset if p >= 0 else -1 for p in prs]
-                valid = [p for p in prs if p >= 0]
-                if valid:
-                    pair_offset += max(valid) + 1
+                prs, pair_offset = _shift_pairs(prs, pair_offset)
+                pairs += prs
         full = self._render(messages, add_generation_prompt)
         spans = []
         for k, message in enumerate(messages):
