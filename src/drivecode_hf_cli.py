@@ -14,8 +14,15 @@ import importlib.util
 import sys
 import types
 
-# The packages of the modules the parser and `precheck` use (their `__init__`s are not run here).
-_PACKAGES = ("drivecode_hf", "drivecode_hf.driving", "drivecode_hf.data")
+# The packages of the modules the parser and `precheck` use (their `__init__`s are not run here); the data
+# loaders read `NUMBER_TOKEN` from the remote-code `number_text_drivecode` (standard library only).
+_PACKAGES = (
+    "drivecode_hf",
+    "drivecode_hf.driving",
+    "drivecode_hf.data",
+    "drivecode_hf.models",
+    "drivecode_hf.models.drivecode",
+)
 
 
 def _parse_only(argv: list[str]) -> int | None:

@@ -12,8 +12,7 @@ from transformers import AutoModelForCausalLM, AutoTokenizer, PreTrainedModel, P
 
 from .models.drivecode.configuration_drivecode import DriveCodeConfig
 from .models.drivecode.modeling_drivecode import DriveCodeForCausalLM
-
-NUMBER_TOKEN = "<number_token>"
+from .models.drivecode.number_text_drivecode import NUMBER_TOKEN, add_special_token
 
 
 def add_number_token(tokenizer: PreTrainedTokenizerBase, number_token: str = NUMBER_TOKEN) -> int:
@@ -21,12 +20,7 @@ def add_number_token(tokenizer: PreTrainedTokenizerBase, number_token: str = NUM
 
     Returns its id. A tokenizer that already has it is left unchanged.
     """
-    if number_token not in tokenizer.get_vocab():
-        # The default `replace_extra_special_tokens=True` would drop the tokenizer's own extra tokens.
-        tokenizer.add_special_tokens(
-            {"extra_special_tokens": [number_token]}, replace_extra_special_tokens=False
-        )
-    return tokenizer.convert_tokens_to_ids(number_token)
+    return add_special_token(tokenizer, number_token)
 
 
 def wrap_pretrained_lm(

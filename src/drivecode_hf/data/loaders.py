@@ -28,6 +28,8 @@ from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
+from ..models.drivecode.number_text_drivecode import NUMBER_TOKEN
+
 __all__ = [
     "NUMBER_LIST_KEYS",
     "NUMBER_TOKEN",
@@ -38,7 +40,6 @@ __all__ = [
     "validate_rows",
 ]
 
-NUMBER_TOKEN = "<number_token>"
 NUMBER_LIST_KEYS = ("numbers", "number_list", "num_list", "nums", "values")
 _ROLES = ("human", "gpt")
 _TARGET_KEYS = ("speed", "steer", "accel", "waypoints", "action", "justification")

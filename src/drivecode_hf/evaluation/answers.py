@@ -17,6 +17,8 @@ import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
+from ..models.drivecode.number_text_drivecode import format_number as _format_number
+
 __all__ = [
     "ANSWER_DECIMALS",
     "N_WAYPOINTS",
@@ -54,11 +56,8 @@ def format_number(value: float, decimals: int = ANSWER_DECIMALS) -> str:
     value = float(value)
     if not math.isfinite(value):
         raise ValueError(f"cannot write the non-finite number {value!r} into an answer")
-    text = f"{value:.{decimals}f}"
-    # round(-0.001, 2) prints as "-0.00": a sign on zero would be a spurious token for a text model.
-    if float(text) == 0.0:
-        text = f"{0.0:.{decimals}f}"
-    return text
+    # The processor's rule with every decimal kept: never "-0.00" (a sign on zero would be a spurious token).
+    return _format_number(value, decimals, strip_trailing_zeros=False)
 
 
 def _sentence(text: str) -> str:

@@ -45,6 +45,13 @@ NUMBER_MODES: dict[str, NumberMode] = {
     "variant2": NumberMode("projector", False),  # ablation: projector in, numbers as text in the answer
 }
 
+
+def default_grid_pinpoints(tile_size: int) -> list[list[int]]:
+    """The paper's pinpoints for a tile size `s`: (s, 2s), (2s, s), (2s, 2s), (3s, s), (s, 3s) as `[height, width]`."""
+    s = int(tile_size)
+    return [[s, 2 * s], [2 * s, s], [2 * s, 2 * s], [3 * s, s], [s, 3 * s]]
+
+
 # A deliberately tiny default so that a config built without `text_config` can never allocate a
 # full-size LM (transformers' own default for a missing sub-config is a ~7B Llama).
 _TINY_TEXT_DEFAULTS = {
@@ -202,13 +209,7 @@ class DriveCodeConfig(PreTrainedConfig):
                 f"`patch_size` (the AnyRes tile and patch sizes), got image_size={tile!r}."
             )
         if self.image_grid_pinpoints is None:
-            self.image_grid_pinpoints = [
-                [tile, 2 * tile],
-                [2 * tile, tile],
-                [2 * tile, 2 * tile],
-                [3 * tile, tile],
-                [tile, 3 * tile],
-            ]
+            self.image_grid_pinpoints = default_grid_pinpoints(tile)
         pinpoints = [list(p) for p in self.image_grid_pinpoints]
         bad = [p for p in pinpoints if len(p) != 2 or p[0] % tile or p[1] % tile or min(p) <= 0]
         if bad:
@@ -235,4 +236,4 @@ class DriveCodeConfig(PreTrainedConfig):
                 )
 
 
-__all__ = ["DriveCodeConfig", "NUMBER_MODES", "NumberMode"]
+__all__ = ["DriveCodeConfig", "NUMBER_MODES", "NumberMode", "default_grid_pinpoints"]

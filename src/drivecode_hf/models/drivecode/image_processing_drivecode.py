@@ -24,10 +24,14 @@ travels with saved processors as this one flat file (remote code). It imports on
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 from transformers.image_processing_base import ImageProcessingMixin
 from transformers.image_processing_utils import select_best_resolution
+
+from .configuration_drivecode import default_grid_pinpoints
+from .number_text_drivecode import add_special_token
 
 try:  # the PIL backend needs pillow (the `vision` extra); the token arithmetic below does not
     from transformers.models.llava_next.image_processing_pil_llava_next import (
@@ -41,12 +45,6 @@ IMAGE_TOKEN = "<image>"
 # SigLIP's normalisation (mean = std = 0.5 per channel).
 SIGLIP_MEAN = (0.5, 0.5, 0.5)
 SIGLIP_STD = (0.5, 0.5, 0.5)
-
-
-def default_grid_pinpoints(tile_size: int) -> list[list[int]]:
-    """The paper's pinpoints for a tile size `s`: (s, 2s), (2s, s), (2s, 2s), (3s, s), (s, 3s) as `[height, width]`."""
-    s = int(tile_size)
-    return [[s, 2 * s], [2 * s, s], [2 * s, 2 * s], [3 * s, s], [s, 3 * s]]
 
 
 def anyres_grid_shape(
@@ -346,14 +344,9 @@ def prepare_image_inputs(image_processor, batch: list, images, image_token: str,
     return expanded, dict(image_inputs), tokens
 
 
-def add_image_token(tokenizer, image_token: str = IMAGE_TOKEN) -> int:
+def add_image_token(tokenizer: Any, image_token: str = IMAGE_TOKEN) -> int:
     """Add `image_token` as a special token (keeping the existing extra special tokens); returns its id."""
-    if image_token not in tokenizer.get_vocab():
-        # The default `replace_extra_special_tokens=True` would drop the tokenizer's own extra tokens.
-        tokenizer.add_special_tokens(
-            {"extra_special_tokens": [image_token]}, replace_extra_special_tokens=False
-        )
-    return tokenizer.convert_tokens_to_ids(image_token)
+    return add_special_token(tokenizer, image_token)
 
 
 def check_image_token_counts(all_ids: list[list[int]], image_token_id: int, expected: list[int]) -> None:

@@ -25,6 +25,18 @@ from typing import Any
 
 NUMBER_TOKEN = "<number_token>"
 
+
+def add_special_token(tokenizer: Any, token: str) -> int:
+    """Adds `token` to `tokenizer` as a special token when its vocabulary lacks it; returns the token's id.
+
+    The only place the package adds tokens: the default `replace_extra_special_tokens=True` of transformers 5.x
+    would drop the tokenizer's own extra special tokens. Resize the model's embeddings to `len(tokenizer)`.
+    """
+    if token not in tokenizer.get_vocab():
+        tokenizer.add_special_tokens({"extra_special_tokens": [token]}, replace_extra_special_tokens=False)
+    return tokenizer.convert_tokens_to_ids(token)
+
+
 # Kinds of quantity. "scalar" is a quantity of unknown physical meaning (no unit, no keyword).
 KINDS = (
     "speed",
@@ -823,6 +835,7 @@ __all__ = [
     "NumberSpan",
     "NumberTextConfig",
     "extract_numbers",
+    "add_special_token",
     "format_number",
     "parse_number",
     "replace_numbers",

@@ -36,6 +36,7 @@ from .number_text_drivecode import (
     NumberScanner,
     NumberSpan,
     NumberTextConfig,
+    add_special_token,
     float32_holds,
 )
 
@@ -192,16 +193,9 @@ class DriveCodeProcessor(ProcessorMixin):
 
     @staticmethod
     def _ensure_number_token(tokenizer) -> int:
-        token_id = tokenizer.convert_tokens_to_ids(NUMBER_TOKEN)
-        if (
-            token_id is None
-            or token_id == tokenizer.unk_token_id
-            or NUMBER_TOKEN not in tokenizer.get_vocab()
-        ):
-            tokenizer.add_special_tokens(
-                {"extra_special_tokens": [NUMBER_TOKEN]}, replace_extra_special_tokens=False
-            )
-            token_id = tokenizer.convert_tokens_to_ids(NUMBER_TOKEN)
+        missing = NUMBER_TOKEN not in tokenizer.get_vocab()
+        token_id = add_special_token(tokenizer, NUMBER_TOKEN)
+        if missing:
             logger.info(
                 f"DriveCodeProcessor: added {NUMBER_TOKEN} to the tokenizer (id {token_id}); resize the model's "
                 f"embeddings to {len(tokenizer)}."
