@@ -92,6 +92,7 @@ def test_version(capsys):
         (["train", "--data", "/nonexistent", "--output", "x"], "no such folder: /nonexistent"),
         (["data", "--output", "x", "--episodes", "0"], "--episodes: must be >= 1, got 0"),
         (["data", "--output", "x", "--test-fraction", "1.5"], "must be in [0, 1), got 1.5"),
+        (["data", "--output", "x", "--copy-fraction", "1.5"], "--copy-fraction: must be in [0, 1], got 1.5"),
         (["train", "--data", ".", "--output", "x", "--lr", "nan"], "must be a finite number > 0"),
     ],
 )
@@ -108,6 +109,18 @@ def test_data_refuses_a_foreign_folder_before_simulating(tmp_path, capsys):
     line = _error_line(capsys)
     assert line.startswith("drivecode data: error:") and "train.json" in line and "--overwrite" in line
     assert (tmp_path / "train.json").read_text() == "my own notes"
+
+
+def test_data_writes_interventions_into_the_dataset_and_its_meta(tmp_path):
+    pytest.importorskip("highway_env")
+    out = tmp_path / "iv"
+    argv = ["data", "--output", str(out), "--episodes", "2", "--steps", "8", "--scenarios", "highway"]
+    assert main([*argv, "--perturb-fraction", "1", "--copy-fraction", "0.5"]) == 0
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["settings"]["interventions"]["copy_fraction"] == 0.5
+    assert meta["settings"]["interventions"]["perturb_fraction"] == 1.0
+    origins = meta["counts"]["situations"]["origin"]
+    assert origins.get("pushed copy", 0) > 0 and origins.get("recovery", 0) > 0, origins
 
 
 def test_eval_on_an_empty_split_fails_clearly(data_dir, tmp_path, capsys):

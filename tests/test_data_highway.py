@@ -178,6 +178,39 @@ def test_interventions_place_leaders_push_the_ego_and_never_cut_a_future():
         Interventions(lead_fraction=1.5)
 
 
+def test_pushed_copies_add_recoveries_to_train_only_and_leave_the_episode_unchanged():
+    from drivecode_hf.data.highway import Interventions
+
+    kwargs = dict(
+        n_episodes=2, steps_per_episode=12, scenarios=("highway",), test_fraction=0.5, progress=False
+    )
+    plain = H.generate_dataset(None, **kwargs)
+    iv = Interventions(copy_fraction=1.0, offset_std=0.8, heading_std_deg=0.0)
+    samples = H.generate_dataset(None, interventions=iv, **kwargs)
+    assert samples == H.generate_dataset(None, interventions=iv, **kwargs)  # seeded
+    copies = [s for s in samples if s["origin"] == "pushed copy"]
+    # The episodes' own samples are exactly the plain ones: a copy never touches the episode.
+    assert [s for s in samples if s["origin"] != "pushed copy"] == plain
+    assert copies and {s["split"] for s in copies} == {"train"}
+    assert all(s["id"].endswith("-copy") for s in copies)
+    plain_by_id = {s["id"]: s for s in plain}
+    returns = []
+    for c in copies:
+        validate_rows([c])
+        twin = plain_by_id[c["id"].removesuffix("-copy")]  # the episode's own sample at that step
+        prompt = c["conversations"][0]["value"]
+        offset = float(prompt.split("offset ")[1].split(" m")[0])
+        keeps_lane = max(abs(y) for _, y in twin["targets"]["waypoints"]) < 0.5  # no lane change meanwhile
+        if keeps_lane and abs(offset) >= 0.3 and " heading 0.0 degrees" in prompt:
+            returns.append((offset, c["targets"]["waypoints"][-1][1]))
+    # Pushed sideways, the clean expert steers back to the centre line: 3 s later it is about -offset away.
+    assert len(returns) >= 2, returns
+    for offset, y3 in returns:
+        assert abs(y3 + offset) < 0.1 * abs(offset) + 0.1, returns
+    with pytest.raises(ValueError, match="copy_fraction"):
+        Interventions(copy_fraction=-0.1)
+
+
 def test_probe_scenes_vary_one_number_and_carry_the_experts_answer():
     from drivecode_hf.data.highway import sensitivity_probe_scenes
 

@@ -69,6 +69,16 @@ def _non_negative_int(text: str) -> int:
     return value
 
 
+def _probability(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1], got {value}")
+    return value
+
+
 def _fraction(text: str) -> float:
     try:
         value = float(text)
@@ -124,6 +134,7 @@ def _param_digest(model) -> str:
 # Commands
 def _cmd_data(args: argparse.Namespace) -> int:
     from .data import generate_dataset
+    from .data.highway import Interventions
 
     # generate_dataset checks the output folder (foreign files, writability) before the simulation starts.
     samples = generate_dataset(
@@ -135,6 +146,11 @@ def _cmd_data(args: argparse.Namespace) -> int:
         test_fraction=args.test_fraction,
         render=args.render,
         overwrite=args.overwrite,
+        interventions=Interventions(
+            lead_fraction=args.lead_fraction,
+            perturb_fraction=args.perturb_fraction,
+            copy_fraction=args.copy_fraction,
+        ),
     )
     n_test = sum(1 for s in samples if s["split"] == "test")
     print(f"wrote {len(samples) - n_test} train / {n_test} test samples to {args.output}")
@@ -446,6 +462,28 @@ def build_parser() -> argparse.ArgumentParser:
         "--test-fraction", type=_fraction, default=0.2, help="fraction of episodes in the test split"
     )
     p.add_argument("--render", action="store_true", help="also save camera-like frames (for the vision arm)")
+    g = p.add_argument_group(
+        "interventions (DART-style, labelled by the clean expert; `drivecode demo` uses what DemoSettings says)"
+    )
+    g.add_argument(
+        "--lead-fraction",
+        type=_probability,
+        default=0.0,
+        help="probability per 6 s segment of a car placed ahead in the ego's lane (gap U(6, 60) m)",
+    )
+    g.add_argument(
+        "--perturb-fraction",
+        type=_probability,
+        default=0.0,
+        help="probability per 6 s segment of pushing the ego off its lane centre (offset N(0, 0.7 m), "
+        "heading N(0, 2 deg))",
+    )
+    g.add_argument(
+        "--copy-fraction",
+        type=_probability,
+        default=0.0,
+        help="probability per train state of one more sample from a copy of the scene with the ego pushed",
+    )
     p.set_defaults(func=_cmd_data)
 
     p = sub.add_parser("train", help="train one arm with the HF Trainer (works under torchrun / accelerate)")

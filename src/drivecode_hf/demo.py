@@ -1,7 +1,7 @@
 """`drivecode demo`: the paper's comparison end to end on highway-env data, on a CPU.
 
-Generates rule-based driving data (with placed leaders and pushed egos, DART-style, so that the numbers in the
-prompt decide the answer and the data shows recoveries), trains the `drivecode`, `text` and `xval` arms (same
+Generates rule-based driving data (with placed leaders, pushed egos and pushed copies of the scene, DART-style,
+so that the numbers in the prompt decide the answer and the data shows recoveries), trains the `drivecode`, `text` and `xval` arms (same
 data, same model, same initialisation, same optimiser and steps; only the number encoding differs) once per
 training seed, and for every arm and seed: evaluates it on the held-out episodes, probes how its answer moves
 with the leader's gap, closing speed and the ego's offset next to the expert's own response, and drives it in
@@ -57,9 +57,10 @@ class DemoSettings:
     steps_per_episode: int = 60
     scenarios: tuple[str, ...] = ("highway", "merge")
     # Half the 6 s segments get a placed leader (gap U(6, 60) m, relative speed U(-6, 3) m/s), half a pushed ego
-    # (offset N(0, 0.7 m), heading N(0, 2 deg)), independently: see `Interventions` and docs/data.md.
+    # (offset N(0, 0.7 m), heading N(0, 2 deg)), independently; and half the train states one more sample from a
+    # pushed copy of the scene: see `Interventions` and docs/data.md.
     interventions: Interventions = field(
-        default_factory=lambda: Interventions(lead_fraction=0.5, perturb_fraction=0.5)
+        default_factory=lambda: Interventions(lead_fraction=0.5, perturb_fraction=0.5, copy_fraction=0.5)
     )
     train_seeds: int = 1
     seed: int = 0
@@ -662,7 +663,8 @@ def run_demo(
     print(
         f"[1/5] generating data: {settings.n_episodes} episodes x {settings.steps_per_episode} steps "
         f"(placed leaders {settings.interventions.lead_fraction:.0%}, pushed egos "
-        f"{settings.interventions.perturb_fraction:.0%} of 6 s segments) and {settings.probe_scenes} probe scenes",
+        f"{settings.interventions.perturb_fraction:.0%} of 6 s segments, pushed copies of "
+        f"{settings.interventions.copy_fraction:.0%} of train states) and {settings.probe_scenes} probe scenes",
         flush=True,
     )
     samples = generate_dataset(

@@ -511,6 +511,14 @@ class Interventions:
     States whose 3 s future crosses the next intervention are dropped (their waypoints would jump). Each sample
     records its `origin` ("expert", "lead", "recovery" or "lead+recovery").
 
+    Besides, for each state of a *train* episode, with probability `copy_fraction`, the scene is copied, the
+    copy's ego pushed the same way (offset and heading drawn as above) and the clean expert drives the copy for
+    3 s: one more sample (origin "pushed copy", id suffix `-copy`), labelled from the copy, while the episode
+    itself goes on untouched. A push in the episode shows the recovery for the one or two steps before the
+    expert is back on the centre line; copies put an off-centre state with its recovery beside every kind of
+    traffic state, which is what a policy that drifts needs to learn to read its offset and heading. Test
+    episodes get no copies, so open-loop metrics keep measuring the expert's own states.
+
     Args:
         lead_fraction (`float`, *optional*, defaults to 0.0): probability per segment of a placed leader.
         perturb_fraction (`float`, *optional*, defaults to 0.0): probability per segment of a pushed ego.
@@ -519,6 +527,7 @@ class Interventions:
         rel_speed_range (`tuple[float, float]`, *optional*, defaults to `(-6.0, 3.0)`): leader minus ego, m/s.
         offset_std (`float`, *optional*, defaults to 0.7): metres.
         heading_std_deg (`float`, *optional*, defaults to 2.0): degrees.
+        copy_fraction (`float`, *optional*, defaults to 0.0): probability per train state of a pushed copy.
     """
 
     lead_fraction: float = 0.0
@@ -528,9 +537,10 @@ class Interventions:
     rel_speed_range: tuple[float, float] = (-6.0, 3.0)
     offset_std: float = 0.7
     heading_std_deg: float = 2.0
+    copy_fraction: float = 0.0
 
     def __post_init__(self) -> None:
-        for name in ("lead_fraction", "perturb_fraction"):
+        for name in ("lead_fraction", "perturb_fraction", "copy_fraction"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"Interventions: {name} must be in [0, 1], got {getattr(self, name)}")
         if self.segment_steps <= N_WAYPOINTS:
@@ -541,7 +551,7 @@ class Interventions:
 
     @property
     def active(self) -> bool:
-        return self.lead_fraction > 0 or self.perturb_fraction > 0
+        return self.lead_fraction > 0 or self.perturb_fraction > 0 or self.copy_fraction > 0
 
 
 def place_leader(env: Any, gap: float, rel_speed: float, clear_ahead: float | None = None) -> Any | None:
@@ -873,6 +883,43 @@ def _skip_observations(env: Any) -> None:
     u.observation_type.observe = lambda: np.zeros(space.shape, dtype=space.dtype)
 
 
+def _tracker_on(tracker: DrivingStateTracker, env: Any) -> DrivingStateTracker:
+    """A copy of `tracker` (same speed history) that describes `env` (a copied scene)."""
+    import copy
+
+    twin = copy.copy(tracker)
+    twin._speeds = copy.copy(tracker._speeds)
+    twin._env = env.unwrapped
+    return twin
+
+
+def _pushed_copy_sample(
+    env: Any, tracker: DrivingStateTracker, offset: float, heading_deg: float, render: bool
+) -> dict | None:
+    """State and expert labels of a copy of the scene whose ego is pushed by `offset` m and `heading_deg`
+    degrees (see `Interventions.copy_fraction`); `None` when the copy crashes within its 3 s future."""
+    import copy
+
+    twin = copy.deepcopy(env.unwrapped)  # highway-env's __deepcopy__ leaves the viewer out
+    push_ego(twin, offset, heading_deg)
+    state = {"prompt": _tracker_on(tracker, twin).prompt(), "scene": _scene_snapshot(twin)}
+    state["frame"] = twin.render() if render else None
+    ego = twin.vehicle
+    origin, heading = ego.position.copy(), float(ego.heading)
+    ego.command_log.clear()
+    speeds, points = [], []
+    for _ in range(N_WAYPOINTS):
+        twin.step(None)
+        if ego.crashed:
+            return None
+        speeds.append(float(ego.speed))
+        points.append([_round(c) for c in _to_ego_frame(ego.position, origin, heading)])
+    accel, steer, _lane, target_lane = ego.command_log[0]
+    twin.close()
+    state.update(accel=accel, steer=steer, target_lane=target_lane, next_speed=speeds[0], waypoints=points)
+    return state
+
+
 def _episode_samples(
     env: Any,
     scenario: str,
@@ -890,6 +937,10 @@ def _episode_samples(
     tracker.reset(env)
     end_x = _road_end_x(u) - _ROAD_END_MARGIN
     rng = np.random.default_rng([seed, episode, 7])
+    # Its own stream: copies leave the episode unchanged.
+    copy_rng = np.random.default_rng([seed, episode, 11])
+    copy_fraction = interventions.copy_fraction if interventions is not None and split == "train" else 0.0
+    copies: dict[int, dict] = {}
     cuts: list[int] = []  # steps at which an intervention moved the scene
     origin = "expert"
 
@@ -917,6 +968,12 @@ def _episode_samples(
             "heading": float(ego.heading),
             "frame": env.render() if render else None,
         }
+        if copy_fraction > 0 and t < steps and copy_rng.random() < copy_fraction:
+            iv = interventions
+            offset, turn = copy_rng.normal(0.0, iv.offset_std), copy_rng.normal(0.0, iv.heading_std_deg)
+            pushed = _pushed_copy_sample(env, tracker, offset, turn, render)
+            if pushed is not None:
+                copies[t] = pushed
         ego.command_log.clear()
         # The label needs the pre-step scene but the post-step first-frame command: snapshot the scene now.
         pre = _scene_snapshot(env)
@@ -940,33 +997,26 @@ def _episode_samples(
         poses = poses[:-1]
         speeds = speeds[:-1]
 
-    samples = []
-    for i in range(min(steps, len(poses) - N_WAYPOINTS)):
-        if any(i < c <= i + N_WAYPOINTS for c in cuts):
-            continue  # the scene was moved within this state's 3 s future
-        st = states[i]
-        origin, heading = st["position"], st["heading"]
-        waypoints = [
-            [_round(c) for c in _to_ego_frame(poses[i + k][0], origin, heading)]
-            for k in range(1, N_WAYPOINTS + 1)
-        ]
+    def make_sample(
+        i: int, st: dict, next_speed: float, waypoints: list, origin: str, suffix: str = ""
+    ) -> dict:
         action, why = _label_from_snapshot(st["scene"], st["accel"], st["target_lane"])
         targets = {
-            "speed": _round(speeds[i + 1]),
+            "speed": _round(next_speed),
             "steer": _round(math.degrees(st["steer"])),
             "accel": _round(st["accel"]),
             "waypoints": waypoints,
             "action": action,
             "justification": why,
         }
-        sample_id = f"{scenario}-s{seed}-e{episode:05d}-t{i:04d}"
+        sample_id = f"{scenario}-s{seed}-e{episode:05d}-t{i:04d}{suffix}"
         sample = {
             "id": sample_id,
             "scenario": scenario,
             "episode": episode,
             "step": i,
             "split": split,
-            "origin": st["origin"],
+            "origin": origin,
             "conversations": [
                 {"from": "human", "value": st["prompt"]},
                 {"from": "gpt", "value": format_answer(targets)},
@@ -977,7 +1027,20 @@ def _episode_samples(
             rel = f"images/{sample_id}.png"
             _save_png(st["frame"], out / rel)
             sample["images"] = [rel]
-        samples.append(sample)
+        return sample
+
+    samples = []
+    for i in range(min(steps, len(poses) - N_WAYPOINTS)):
+        if not any(i < c <= i + N_WAYPOINTS for c in cuts):  # else the scene was moved within its 3 s future
+            st = states[i]
+            waypoints = [
+                [_round(c) for c in _to_ego_frame(poses[i + k][0], st["position"], st["heading"])]
+                for k in range(1, N_WAYPOINTS + 1)
+            ]
+            samples.append(make_sample(i, st, speeds[i + 1], waypoints, st["origin"]))
+        if i in copies:  # a pushed copy of state i (its own future, whatever the episode did next)
+            c = copies[i]
+            samples.append(make_sample(i, c, c["next_speed"], c["waypoints"], "pushed copy", "-copy"))
     return samples
 
 
