@@ -342,6 +342,17 @@ def written_decimals(num: str) -> int:
     return max(0, decimals - int(exponent)) if exponent else decimals
 
 
+def splice_spans(text: str, spans: Sequence[NumberSpan], replacements: Iterable[str]) -> str:
+    """`text` with each span (in order, not overlapping) replaced by the matching string; spans without a
+    replacement stay as they are."""
+    pieces, last = [], 0
+    for span, new in zip(spans, replacements):
+        pieces += [text[last : span.start], new]
+        last = span.end
+    pieces.append(text[last:])
+    return "".join(pieces)
+
+
 def format_number(value: float, decimals: int = 2, strip_trailing_zeros: bool = True) -> str:
     """Writes `value` with `decimals` decimals; `strip_trailing_zeros` gives "8" for 8.0 and "10.5" for 10.50."""
     if not math.isfinite(value):
@@ -682,20 +693,15 @@ class NumberScanner:
         spans = [sp for sp in self.scan(text) if sp.reason == "quantity"]
         if not spans:
             return text, [], spans
-        pieces = []
-        values = []
-        last = 0
-        for sp in spans:
-            pieces.append(text[last : sp.start])
-            if to_placeholder:
-                pieces.append(NUMBER_TOKEN)
-                values.append(self.encode_value(sp.value, sp))
-            else:
-                # Through model space and back, so the text arm sees exactly what decode would write.
-                pieces.append(self.format(self.decode_value(self.encode_value(sp.value, sp), sp), sp.kind))
-            last = sp.end
-        pieces.append(text[last:])
-        return "".join(pieces), values, spans
+        if to_placeholder:
+            values = [self.encode_value(sp.value, sp) for sp in spans]
+            return splice_spans(text, spans, [NUMBER_TOKEN] * len(spans)), values, spans
+        return splice_spans(text, spans, [self.format_as_decoded(sp.value, sp) for sp in spans]), [], spans
+
+    def format_as_decoded(self, value: float, span: NumberSpan) -> str:
+        """`value` (written unit) as decode would write it: through model space and back, so that the `text`
+        arm sees exactly the text that decoding a perfect prediction gives."""
+        return self.format(self.decode_value(self.encode_value(value, span), span), span.kind)
 
     def placeholder_spans(self, text: str) -> list[NumberSpan]:
         """The `<number_token>` spans of a placeholder text, with kind, unit and pair inferred from context."""
@@ -712,17 +718,11 @@ class NumberScanner:
             spans = self.placeholder_spans(text)
         if not spans:
             return text
-        pieces = []
-        last = 0
-        for sp, v in zip(spans, model_values):
-            pieces.append(text[last : sp.start])
-            v = float(v)
-            pieces.append(
-                self.format(self.decode_value(v, sp), sp.kind) if math.isfinite(v) else NUMBER_TOKEN
-            )
-            last = sp.end
-        pieces.append(text[last:])
-        return "".join(pieces)
+        written = [
+            self.format(self.decode_value(v, sp), sp.kind) if math.isfinite(v) else NUMBER_TOKEN
+            for sp, v in zip(spans, map(float, model_values))
+        ]
+        return splice_spans(text, spans, written)
 
     # -- normalisation fitting ---------------------------------------------------------------------------
 
@@ -837,6 +837,7 @@ __all__ = [
     "extract_numbers",
     "add_special_token",
     "format_number",
+    "splice_spans",
     "parse_number",
     "replace_numbers",
 ]

@@ -38,6 +38,7 @@ from .number_text_drivecode import (
     NumberTextConfig,
     add_special_token,
     float32_holds,
+    splice_spans,
 )
 
 try:
@@ -340,13 +341,11 @@ class DriveCodeProcessor(ProcessorMixin):
         if to_placeholder:
             values = [sc.encode_value(v, sp) for v, sp in zip(explicit, spans)]
             return text, values, [sp.pair_index for sp in spans]
-        pieces, last = [], 0
-        for v, sp in zip(explicit, spans):
-            pieces.append(text[last : sp.start])
-            pieces.append(sc.format(sc.decode_value(sc.encode_value(v, sp), sp), sp.kind))
-            last = sp.end
-        pieces.append(text[last:])
-        return "".join(pieces), [], []
+        return (
+            splice_spans(text, spans, [sc.format_as_decoded(v, sp) for v, sp in zip(explicit, spans)]),
+            [],
+            [],
+        )
 
     def _check_values(self, values: Any, n_placeholders: int, sample: int) -> list[float]:
         try:
