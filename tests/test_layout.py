@@ -80,3 +80,26 @@ def test_the_import_check_catches_a_package_import(tmp_path):
     )
     found = _import_violations(bad)
     assert len(found) == 2 and "drivecode_hf" in found[0] and "relative" in found[1]
+
+
+# The public API (DESIGN §2): these names stay importable from `drivecode_hf` and listed in its `__all__`.
+PUBLIC_NAMES = {
+    "NUMBER_MODES", "DriveCodeCausalLMOutputWithPast", "DriveCodeConfig", "DriveCodeForCausalLM",
+    "DriveCodeGenerateOutput", "DriveCodeImageProcessor", "DriveCodeMultiModalProjector", "DriveCodeNumberHead",
+    "DriveCodeNumberProjector", "DriveCodePipeline", "DriveCodePreTrainedModel", "DriveCodeProcessor",
+    "DriveCodeTextStreamer", "DriveCodeVLMConfig", "DriveCodeVLMForConditionalGeneration", "DriveCodeVLMProcessor",
+    "DriveCodeVisionModule", "NumberSpan", "NumberTextConfig", "extract_numbers", "save_drivecode_folder",
+    "wrap_pretrained_lm", "wrap_pretrained_vision_lm", "wrap_pretrained_vlm",
+}  # fmt: skip
+
+
+def test_the_public_names_stay_importable_from_the_package():
+    import drivecode_hf
+    from drivecode_hf.models import drivecode as remote
+
+    assert PUBLIC_NAMES <= set(drivecode_hf.__all__)
+    assert all(getattr(drivecode_hf, name) is not None for name in drivecode_hf.__all__)
+    # The remote-code set's names are listed once, in its `__init__`; the package adds only the wrappers.
+    assert set(drivecode_hf.__all__) - set(remote.__all__) == {
+        n for n in PUBLIC_NAMES if n.startswith("wrap_")
+    }

@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -27,8 +27,8 @@ from ..models.drivecode.processing_drivecode import DriveCodeProcessor
 from .tokenizer import train_driving_tokenizer
 from .trainer import DriveCodeTrainer
 
-# Arms whose `<number_token>` carries a value (in or out) see normalised values; the paper's Table A1 and
-# DESIGN.md §8 show that raw 0-40 m/s values hurt a small projector. The `text` arm writes digits.
+# Arms whose `<number_token>` carries a value (in or out) see normalised values: the paper's Table A1, and a small
+# CPU prototype where raw 0-48 m/s values made the farthest waypoint worse than text. The `text` arm writes digits.
 DEFAULT_NORMALIZATION = {
     arm: "zscore" if mode.numbers_in or mode.numbers_out else "raw" for arm, mode in NUMBER_MODES.items()
 }
@@ -309,10 +309,6 @@ def generate_answers(
 
 def count_parameters(model: torch.nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())
-
-
-def settings_dict(size: ModelSize, settings: TrainSettings) -> dict:
-    return {"model": asdict(size), "train": {k: v for k, v in asdict(settings).items() if k != "extra_args"}}
 
 
 def final_loss(log_history: list[dict]) -> float:
