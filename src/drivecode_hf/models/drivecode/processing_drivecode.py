@@ -95,6 +95,19 @@ class _SubProcessorNames:
 # ------------------------------------------------------------------------------------------------------------------
 
 
+def role_and_content(message: dict, owner: str, sample: int, turn: int) -> tuple[str, Any]:
+    """A LLaVA (`from` / `value`) or chat (`role` / `content`) message -> (`user` / `assistant` / `system`, content)."""
+    if "from" in message:
+        role, content = message["from"], message.get("value")
+    else:
+        role, content = message.get("role"), message.get("content")
+    if role not in _ROLE_ALIASES:
+        raise ValueError(
+            f"{owner}: sample {sample}, turn {turn}: unknown role {role!r}; expected one of {sorted(_ROLE_ALIASES)}."
+        )
+    return _ROLE_ALIASES[role], content
+
+
 def _check_number_mode(mode: str, owner: str) -> None:
     if mode not in NUMBER_MODES:
         raise ValueError(f"{owner}: unknown number_mode={mode!r}; expected one of {tuple(NUMBER_MODES)}.")
@@ -305,21 +318,13 @@ class DriveCodeProcessor(ProcessorMixin):
     def _normalize_conversation(conversation: Sequence[dict], sample: int) -> list[dict]:
         messages = []
         for turn, message in enumerate(conversation):
-            if "from" in message:
-                role, content = message["from"], message.get("value")
-            else:
-                role, content = message.get("role"), message.get("content")
-            if role not in _ROLE_ALIASES:
-                raise ValueError(
-                    f"DriveCodeProcessor: sample {sample}, turn {turn}: unknown role {role!r}; expected one of "
-                    f"{sorted(_ROLE_ALIASES)}."
-                )
+            role, content = role_and_content(message, "DriveCodeProcessor", sample, turn)
             if not isinstance(content, str):
                 raise TypeError(
                     f"DriveCodeProcessor: sample {sample}, turn {turn}: content must be a string, got "
                     f"{type(content).__name__}."
                 )
-            messages.append({"role": _ROLE_ALIASES[role], "content": content})
+            messages.append({"role": role, "content": content})
         return messages
 
     def _convert_segment(

@@ -25,11 +25,11 @@ from transformers.processing_utils import ProcessorMixin
 
 from .configuration_drivecode import NUMBER_MODES
 from .processing_drivecode import (
-    _ROLE_ALIASES,
     IGNORE_INDEX,
     DriveCodeProcessor,
     _check_number_mode,
     _shift_pairs,
+    role_and_content,
 )
 
 try:
@@ -187,15 +187,7 @@ class DriveCodeVLMProcessor(ProcessorMixin):
         """Any accepted conversation -> the VLM's message format (typed content parts), roles normalised."""
         messages = []
         for turn, message in enumerate(conversation):
-            if "from" in message:
-                role, content = message["from"], message.get("value")
-            else:
-                role, content = message.get("role"), message.get("content")
-            if role not in _ROLE_ALIASES:
-                raise ValueError(
-                    f"DriveCodeVLMProcessor: sample {sample}, turn {turn}: unknown role {role!r}; expected one of "
-                    f"{sorted(_ROLE_ALIASES)}."
-                )
+            role, content = role_and_content(message, "DriveCodeVLMProcessor", sample, turn)
             if isinstance(content, str):
                 parts = self._split_llava_text(content)
             elif isinstance(content, (list, tuple)):
@@ -211,7 +203,6 @@ class DriveCodeVLMProcessor(ProcessorMixin):
                     f"DriveCodeVLMProcessor: sample {sample}, turn {turn}: content must be a string or a list of "
                     f"parts, got {type(content).__name__}."
                 )
-            role = _ROLE_ALIASES[role]
             if role == "assistant" and any(p["type"] == "image" for p in parts):
                 raise ValueError(
                     f"DriveCodeVLMProcessor: sample {sample}, turn {turn}: an assistant turn holds an image."
