@@ -622,8 +622,9 @@ def test_hide_neighbours_drops_only_the_other_vehicles_numbers():
         hide_neighbours("no such sentence")
 
 
-def test_demo_collate_pads_tiles_and_keeps_frame_order(vision_processor):
-    from drivecode_hf.vision_demo import _collate
+def test_collator_pads_tiles_and_keeps_frame_order(vision_processor):
+    # The shared collator (Trainer, vision demo) batches clips: frames in sample order, tiles zero-padded.
+    from drivecode_hf.models.drivecode.collator_drivecode import DriveCodeDataCollator
 
     features = []
     for sizes in ([(150, 600), (150, 600)], [(64, 64)]):
@@ -632,7 +633,7 @@ def test_demo_collate_pads_tiles_and_keeps_frame_order(vision_processor):
         feature = {k: v[0] for k, v in out.items() if k not in ("pixel_values", "image_sizes")}
         feature["pixel_values"], feature["image_sizes"] = out["pixel_values"], out["image_sizes"]
         features.append(feature)
-    batch = _collate(features, pad_token_id=vision_processor.tokenizer.pad_token_id)
+    batch = DriveCodeDataCollator(pad_token_id=vision_processor.tokenizer.pad_token_id)(features)
     assert batch["pixel_values"].shape[:2] == (3, 5)  # 150x600 -> 1x3 tiles + global; 64x64 -> 2x2 + global
     assert batch["image_sizes"].tolist() == [[150, 600], [150, 600], [64, 64]]
     torch.testing.assert_close(batch["pixel_values"][2], features[1]["pixel_values"][0])

@@ -117,11 +117,12 @@ def _run_arm(arm: str, workdir: str, settings: DemoSettings, train_seed: int = 0
     import torch
 
     torch.set_num_threads(1)
-    from transformers import PreTrainedTokenizerFast, TrainerCallback
+    from transformers import PreTrainedTokenizerFast
 
     from .data import load_driving_dataset
     from .evaluation.probe import probe_samples
     from .training.experiment import (
+        LossPrinter,
         build_model,
         build_processor,
         count_parameters,
@@ -143,14 +144,6 @@ def _run_arm(arm: str, workdir: str, settings: DemoSettings, train_seed: int = 0
     model = build_model(processor, arm, settings.size, seed=settings.seed + train_seed)
     train_settings = replace(settings.train, seed=settings.train.seed + train_seed)
 
-    class _Status(TrainerCallback):
-        def on_log(self, args, state, control, logs=None, **kwargs):
-            if logs and "loss" in logs:
-                print(
-                    f"  [{name:15s}] step {state.global_step:4d}/{state.max_steps}  loss {float(logs['loss']):.3f}",
-                    flush=True,
-                )
-
     start = time.perf_counter()
     log = train_arm(
         model,
@@ -159,7 +152,7 @@ def _run_arm(arm: str, workdir: str, settings: DemoSettings, train_seed: int = 0
         train_settings,
         work / "runs" / name,
         progress=False,
-        callbacks=[_Status()],
+        callbacks=[LossPrinter(name)],
     )
     train_seconds = time.perf_counter() - start
     arm_dir = work / "arms" / name

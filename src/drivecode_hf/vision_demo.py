@@ -3,16 +3,18 @@
 Renders rule-based driving (`generate_dataset(..., render=True)`, `SDL_VIDEODRIVER=offscreen`), turns each
 sample into a clip of the last `clip_frames` frames of its episode (one `<image>` per frame), trains a
 from-scratch DriveCode model with a tiny random SigLIP tower (AnyRes tiles + global view, 2-layer projector,
-learned newline) and evaluates it on the held-out episodes: parsed-answer metrics from greedy generation with
-number feedback, and the test loss with the right frames against the same clips with frames from other
-samples (does the model read the pictures?). Writes `results.json` and `checkpoint/` (model + processor,
-loadable with `trust_remote_code=True`).
+learned newline) with the text arms' recipe (`train_arm`: the HF `Trainer` and `DriveCodeDataCollator`) and
+evaluates it on the held-out episodes: parsed-answer metrics from greedy generation with number feedback, and
+the test loss with the right frames against the same clips with frames from other samples (does the model read
+the pictures?). Writes `results.json` and `checkpoint/` (model + processor, loadable with
+`trust_remote_code=True`).
 
     from drivecode_hf.vision_demo import run_vision_demo
     run_vision_demo("vision_demo_output", tiny=True)    # smoke run, ~1 min on 2 cores
     run_vision_demo("vision_demo_output", tiny=False)   # 8 episodes, 231 train clips, 400 steps: ~9 min
 
-Measured (tiny=False, shared 2-core CPU): train loss 8.06 -> 0.69 in 460 s, 32/32 held-out answers parse,
+Measured (tiny=False, shared 2-core CPU, with the hand-written AdamW loop this demo had before `train_arm`):
+train loss 8.06 -> 0.69 in 460 s, 32/32 held-out answers parse,
 speed RMSE 0.58 m/s, steering RMSE 1.67 deg, waypoint L2 0.80 m, and the same test loss (0.2915) with each
 clip's own frames as with another clip's: the prompt already carries every kinematic number, so this arm
 learns to ignore the pictures; with `hide_neighbours=True` too (32x32 tiles leave a car ~5x2 pixels). It shows
@@ -24,14 +26,13 @@ Owns orchestration only: data, processor, model and metrics live elsewhere.
 from __future__ import annotations
 
 import json
-import math
 import os
-import random
 import re
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -152,29 +153,8 @@ def load_frames(paths: Sequence[str]) -> list[np.ndarray]:
     return [np.asarray(Image.open(p).convert("RGB")) for p in paths]
 
 
-def _collate(features: Sequence[dict], pad_token_id: int, padding_side: str = "right") -> dict:
-    """Text keys padded by `DriveCodeDataCollator`; images concatenated in sample order (tile axis zero-padded)."""
-    import torch
-
-    from .models.drivecode.collator_drivecode import DriveCodeDataCollator
-
-    text_keys = ("input_ids", "attention_mask", "number_values", "number_pair_ids", "labels")
-    batch = DriveCodeDataCollator(pad_token_id=pad_token_id, padding_side=padding_side)(
-        [{k: f[k] for k in text_keys if k in f} for f in features]
-    )
-    max_tiles = max(f["pixel_values"].shape[1] for f in features)
-    pixel_values = [
-        torch.nn.functional.pad(
-            f["pixel_values"], (0, 0, 0, 0, 0, 0, 0, max_tiles - f["pixel_values"].shape[1])
-        )
-        for f in features
-    ]
-    batch["pixel_values"] = torch.cat(pixel_values, dim=0)  # (sum of frames, max_tiles, C, H, W)
-    batch["image_sizes"] = torch.cat([f["image_sizes"] for f in features], dim=0)  # (sum of frames, 2)
-    return batch
-
-
 def _encode(processor, clip: dict, frames: list[np.ndarray] | None = None, prompt_only: bool = False) -> dict:
+    """One clip as a feature for `DriveCodeDataCollator`: 1-D text tensors, `pixel_values` `(frames, tiles, C, H, W)`."""
     frames = load_frames(clip["clip"]) if frames is None else frames
     if prompt_only:
         out = processor(
@@ -189,48 +169,12 @@ def _encode(processor, clip: dict, frames: list[np.ndarray] | None = None, promp
     return feature
 
 
-def run_vision_demo(
-    output_dir: str | os.PathLike,
-    tiny: bool = True,
-    settings: VisionDemoSettings | None = None,
-    progress: bool = False,
-    **overrides,
-) -> dict:
-    r"""
-    Trains and evaluates a small DriveCode vision arm on rendered highway-env clips.
-
-    Args:
-        output_dir (`str` or `os.PathLike`): where `results.json`, `checkpoint/` and `work/` (data) go.
-        tiny (`bool`, *optional*, defaults to `True`): the smoke-run settings ([`VisionDemoSettings.tiny`]).
-        settings (`VisionDemoSettings`, *optional*): overrides `tiny`.
-        progress (`bool`, *optional*, defaults to `False`): progress bars while generating data.
-        overrides: `VisionDemoSettings` fields to replace (`max_steps`, `n_episodes`, `seed`, ...; `None` ignored),
-            e.g. from the CLI's `--steps` / `--episodes` / `--seed`.
-
-    Returns:
-        `dict`: the results written to `results.json`.
-    """
-    import torch
-
+def _render_clips(
+    settings: VisionDemoSettings, data_dir: Path, progress: bool
+) -> tuple[list[dict], list[dict]]:
+    """Rendered rule-based driving as (train clips, at most `max_eval_samples` test clips)."""
     from .data import generate_dataset
-    from .evaluation.answers import parse_answers
-    from .evaluation.metrics import evaluate_predictions
-    from .models.drivecode.configuration_drivecode import DriveCodeConfig
-    from .models.drivecode.image_processing_drivecode import DriveCodeImageProcessor
-    from .models.drivecode.modeling_drivecode import DriveCodeForCausalLM
-    from .models.drivecode.processing_drivecode import DriveCodeProcessor
-    from .training.experiment import conversation_texts
-    from .training.tokenizer import train_driving_tokenizer
 
-    torch.set_num_threads(1)
-    settings = settings or (VisionDemoSettings.tiny() if tiny else VisionDemoSettings())
-    settings = replace(settings, **{k: v for k, v in overrides.items() if v is not None})
-    out = Path(output_dir)
-    data_dir = out / "work" / "data"
-    data_dir.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
-
-    print(f"[1/4] rendering {settings.n_episodes} episodes x {settings.steps_per_episode} steps", flush=True)
     samples = generate_dataset(
         data_dir,
         n_episodes=settings.n_episodes,
@@ -246,12 +190,16 @@ def run_vision_demo(
     test = [c for c in clips if c["split"] == "test"][: settings.max_eval_samples]
     if not train or not test:
         raise RuntimeError(f"vision demo: {len(train)} train and {len(test)} test clips; use more episodes.")
-    data_seconds = time.perf_counter() - t0
+    return train, test
 
-    print(
-        f"[2/4] building the vision arm ({len(train)} train clips of {settings.clip_frames} frames)",
-        flush=True,
-    )
+
+def _build_vision_arm(settings: VisionDemoSettings, train: Sequence[dict]) -> tuple[Any, Any]:
+    """The processor (z-score statistics of the train clips) and a from-scratch model with a SigLIP tower."""
+    from .models.drivecode.image_processing_drivecode import DriveCodeImageProcessor
+    from .models.drivecode.processing_drivecode import DriveCodeProcessor
+    from .training.experiment import build_model, conversation_texts
+    from .training.tokenizer import train_driving_tokenizer
+
     tokenizer = train_driving_tokenizer(
         conversation_texts(train), vocab_size=settings.vocab_size, extra_special_tokens=[IMAGE_TOKEN]
     )
@@ -261,81 +209,134 @@ def run_vision_demo(
         tokenizer=tokenizer, image_processor=image_processor, number_config={"normalization": "zscore"}
     )
     processor.fit_normalization([c["conversations"] for c in train])
-    config = DriveCodeConfig(
-        text_config=settings.size.text_config(tokenizer),
-        number_token_id=processor.number_token_id,
+    model = build_model(
+        processor,
+        "drivecode",
+        settings.size,
+        seed=settings.seed,
         vision_config=dict(model_type="siglip_vision_model", **vision),
         image_token_id=processor.image_token_id,
     )
-    torch.manual_seed(settings.seed)
-    model = DriveCodeForCausalLM(config)
-    model.generation_config.pad_token_id = tokenizer.pad_token_id
-    model.generation_config.eos_token_id = tokenizer.eos_token_id
-    model.generation_config.bos_token_id = tokenizer.bos_token_id
+    return processor, model
+
+
+def _train(
+    model, processor, features: list[dict], settings: VisionDemoSettings, run_dir: Path
+) -> list[float]:
+    """The text arms' recipe (`train_arm`: HF `Trainer`, AdamW, cosine, warmup, clipping); the loss of every step."""
+    from .training.experiment import LossPrinter, TrainSettings, train_arm
+
+    train_settings = TrainSettings(
+        max_steps=settings.max_steps,
+        batch_size=settings.batch_size,
+        learning_rate=settings.learning_rate,
+        seed=settings.seed,
+        logging_steps=1,  # every step's loss: `first_loss` is the untrained model's
+    )
+    every = max(1, settings.max_steps // 5)
+    log = train_arm(
+        model,
+        processor,
+        features,
+        train_settings,
+        run_dir,
+        progress=False,
+        callbacks=[LossPrinter(every=every)],
+    )
+    return [float(entry["loss"]) for entry in log if "loss" in entry]
+
+
+def _test_losses(model, processor, test: Sequence[dict], collate) -> tuple[float, float]:
+    """Mean test loss with each clip's own frames, and with every clip's frames taken from the next clip."""
+    right = [_encode(processor, c) for c in test]
+    wrong = [
+        _encode(processor, c, load_frames(test[(i + 1) % len(test)]["clip"])) for i, c in enumerate(test)
+    ]
+    return tuple(float(np.mean([float(model(**collate([f])).loss) for f in fs])) for fs in (right, wrong))
+
+
+def _answer(model, processor, test: Sequence[dict], collate, max_new_tokens: int) -> list[str]:
+    """Greedy answers with number feedback, one clip at a time, decoded with the numbers written back."""
+    texts = []
+    for clip in test:
+        inputs = collate([_encode(processor, clip, prompt_only=True)])
+        inputs.pop("labels", None)
+        inputs.pop("number_pair_ids", None)
+        generated = model.generate(
+            **inputs, max_new_tokens=max_new_tokens, do_sample=False, return_dict_in_generate=True
+        )
+        length = inputs["input_ids"].shape[1]
+        texts.append(
+            processor.decode(
+                generated.sequences[0, length:],
+                number_values=generated.number_values[0, length:],
+                skip_special_tokens=True,
+            ).strip()
+        )
+    return texts
+
+
+def run_vision_demo(
+    output_dir: str | os.PathLike,
+    tiny: bool = True,
+    settings: VisionDemoSettings | None = None,
+    progress: bool = False,
+    **overrides: Any,
+) -> dict:
+    r"""
+    Trains and evaluates a small DriveCode vision arm on rendered highway-env clips.
+
+    Args:
+        output_dir (`str` or `os.PathLike`): where `results.json`, `checkpoint/` and `work/` (data, trainer run) go.
+        tiny (`bool`, *optional*, defaults to `True`): the smoke-run settings ([`VisionDemoSettings.tiny`]).
+        settings (`VisionDemoSettings`, *optional*): overrides `tiny`.
+        progress (`bool`, *optional*, defaults to `False`): progress bars while generating data.
+        overrides: `VisionDemoSettings` fields to replace (`max_steps`, `n_episodes`, `seed`, ...; `None` ignored),
+            e.g. from the CLI's `--steps` / `--episodes` / `--seed`.
+
+    Returns:
+        `dict`: the results written to `results.json`.
+    """
+    import torch
+
+    from .evaluation.answers import parse_answers
+    from .evaluation.metrics import evaluate_predictions
+    from .models.drivecode.collator_drivecode import DriveCodeDataCollator
+
+    torch.set_num_threads(1)
+    settings = settings or (VisionDemoSettings.tiny() if tiny else VisionDemoSettings())
+    settings = replace(settings, **{k: v for k, v in overrides.items() if v is not None})
+    out = Path(output_dir)
+    data_dir = out / "work" / "data"
+    data_dir.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+
+    print(f"[1/4] rendering {settings.n_episodes} episodes x {settings.steps_per_episode} steps", flush=True)
+    train, test = _render_clips(settings, data_dir, progress)
+    data_seconds = time.perf_counter() - t0
+
+    print(
+        f"[2/4] building the vision arm ({len(train)} train clips of {settings.clip_frames} frames)",
+        flush=True,
+    )
+    processor, model = _build_vision_arm(settings, train)
+    collate = DriveCodeDataCollator(pad_token_id=processor.tokenizer.pad_token_id)
     features = [_encode(processor, c) for c in train]
 
     print(f"[3/4] training {settings.max_steps} steps, batch {settings.batch_size}", flush=True)
-    optimizer = torch.optim.AdamW(model.parameters(), lr=settings.learning_rate, weight_decay=0.01)
-    schedule = torch.optim.lr_scheduler.LambdaLR(
-        optimizer,
-        lambda step: 0.5 * (1 + math.cos(math.pi * min(step, settings.max_steps) / settings.max_steps)),
-    )
-    rng = random.Random(settings.seed)
-    order: list[int] = []
-    losses = []
-    model.train()
     start = time.perf_counter()
-    for step in range(settings.max_steps):
-        if len(order) < settings.batch_size:
-            order += rng.sample(range(len(features)), len(features))
-        batch = _collate([features[i] for i in order[: settings.batch_size]], tokenizer.pad_token_id)
-        del order[: settings.batch_size]
-        loss = model(**batch).loss
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-        optimizer.step()
-        schedule.step()
-        optimizer.zero_grad()
-        losses.append(loss.item())
-        if step % max(1, settings.max_steps // 5) == 0 or step == settings.max_steps - 1:
-            print(f"  step {step + 1:4d}/{settings.max_steps}  loss {losses[-1]:.3f}", flush=True)
+    losses = _train(model, processor, features, settings, out / "work" / "run")
     train_seconds = time.perf_counter() - start
-    model.eval()
 
     print(f"[4/4] evaluating on {len(test)} held-out clips", flush=True)
     with torch.no_grad():
-        # Test loss with the right frames, and with every clip's frames taken from another clip.
-        test_features = [_encode(processor, c) for c in test]
-        shuffled = [
-            _encode(processor, c, load_frames(test[(i + 1) % len(test)]["clip"])) for i, c in enumerate(test)
-        ]
-        right = float(
-            np.mean([float(model(**_collate([f], tokenizer.pad_token_id)).loss) for f in test_features])
-        )
-        wrong = float(np.mean([float(model(**_collate([f], tokenizer.pad_token_id)).loss) for f in shuffled]))
-        texts, gen_start = [], time.perf_counter()
-        for clip in test:
-            prompt = _encode(processor, clip, prompt_only=True)
-            inputs = _collate([prompt], tokenizer.pad_token_id)
-            inputs.pop("labels", None)
-            inputs.pop("number_pair_ids", None)
-            generated = model.generate(
-                **inputs,
-                max_new_tokens=settings.max_new_tokens,
-                do_sample=False,
-                return_dict_in_generate=True,
-            )
-            length = inputs["input_ids"].shape[1]
-            texts.append(
-                processor.decode(
-                    generated.sequences[0, length:],
-                    number_values=generated.number_values[0, length:],
-                    skip_special_tokens=True,
-                ).strip()
-            )
+        right, wrong = _test_losses(model, processor, test, collate)
+        gen_start = time.perf_counter()
+        texts = _answer(model, processor, test, collate, settings.max_new_tokens)
         generation_seconds = time.perf_counter() - gen_start
-    parsed = parse_answers(texts)
-    metrics = evaluate_predictions(parsed, [c["targets"] for c in test], n_boot=200, seed=settings.seed)
+    metrics = evaluate_predictions(
+        parse_answers(texts), [c["targets"] for c in test], n_boot=200, seed=settings.seed
+    )
 
     checkpoint = out / "checkpoint"
     model.save_pretrained(checkpoint)
@@ -343,7 +344,9 @@ def run_vision_demo(
     results = {
         "settings": {**asdict(settings), "size": asdict(settings.size)},
         "data": {"n_train_clips": len(train), "n_eval_clips": len(test), "clip_frames": settings.clip_frames},
-        "image_tokens_per_clip": int((test_features[0]["input_ids"] == processor.image_token_id).sum()),
+        "image_tokens_per_clip": int(
+            (_encode(processor, test[0])["input_ids"] == processor.image_token_id).sum()
+        ),
         "parameters": {
             "total": sum(p.numel() for p in model.parameters()),
             "vision": sum(p.numel() for p in model.vision.parameters()),

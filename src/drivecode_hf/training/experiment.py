@@ -17,7 +17,7 @@ from typing import Any
 
 import torch
 from tqdm.auto import tqdm
-from transformers import LlamaConfig, PreTrainedTokenizerBase, TrainingArguments
+from transformers import LlamaConfig, PreTrainedTokenizerBase, TrainerCallback, TrainingArguments
 from transformers.trainer_callback import PrinterCallback
 
 from ..models.drivecode.collator_drivecode import DriveCodeDataCollator
@@ -190,6 +190,28 @@ def _as_dataset(features: list[dict] | Any) -> Any:
     return _FeatureDataset(features) if isinstance(features, list) else features
 
 
+class LossPrinter(TrainerCallback):
+    """Prints the logged training loss, as `  [label] step N/M  loss L`, at every `every`-th step and the last one.
+
+    Args:
+        label (`str`, *optional*): the arm's name, written padded to 15 characters; none without it.
+        every (`int`, *optional*, defaults to `1`): print at steps 1, 1 + every, 1 + 2 * every, ... (of the logged ones).
+    """
+
+    def __init__(self, label: str | None = None, every: int = 1) -> None:
+        self.prefix = f"[{label:15s}] " if label is not None else ""
+        self.every = every
+
+    def on_log(
+        self, args: TrainingArguments, state: Any, control: Any, logs: dict | None = None, **kwargs: Any
+    ):
+        step = state.global_step
+        if logs and "loss" in logs and ((step - 1) % self.every == 0 or step == state.max_steps):
+            print(
+                f"  {self.prefix}step {step:4d}/{state.max_steps}  loss {float(logs['loss']):.3f}", flush=True
+            )
+
+
 def train_arm(
     model: DriveCodeForCausalLM,
     processor: DriveCodeProcessor,
@@ -319,6 +341,7 @@ def final_loss(log_history: list[dict]) -> float:
 __all__ = [
     "DEFAULT_NORMALIZATION",
     "GenerationResult",
+    "LossPrinter",
     "ModelSize",
     "TrainSettings",
     "build_model",
