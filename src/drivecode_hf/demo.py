@@ -32,21 +32,21 @@ from pathlib import Path
 import numpy as np
 
 from .data.highway import Interventions
+from .evaluation.comparison import (
+    PAIRED_METRICS,
+    aggregate_probe,
+    aggregate_seeds,
+    finite_mean,
+    paired_comparisons,
+    paired_over_seeds,
+    per_sample_errors,
+    rmse_cis,
+    seed_interval,
+)
+from .evaluation.report import fmt, metric_with_ci
 from .training.experiment import ModelSize, TrainSettings
 
 ARMS_DEFAULT = ("drivecode", "text", "xval")
-PAIRED_METRICS = ("speed", "steer", "waypoint")
-HEADLINE_METRICS = (
-    "speed_rmse",
-    "steer_rmse",
-    "waypoint_l2",
-    "speed_mae",
-    "heading_error",
-    "accel_rmse",
-    "parse_failures",
-)
-# 0.975 quantiles of Student's t (df 1..10) for the intervals over training seeds.
-_T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228)
 
 
 @dataclass
@@ -208,67 +208,6 @@ def _drive(policies: Sequence, settings: DemoSettings, progress: bool = False) -
 
 # ----------------------------------------------------------------------------------------------------------
 # Reporting
-def per_sample_errors(parsed: Sequence, targets: Sequence[dict]) -> dict[str, np.ndarray]:
-    """Absolute speed / steering error and mean waypoint L2 per sample; NaN where that field did not parse."""
-    n = len(targets)
-    errors = {name: np.full(n, np.nan) for name in PAIRED_METRICS}
-    for i, (answer, target) in enumerate(zip(parsed, targets)):
-        # Each field on its own: an answer that lost its waypoints still has a speed error.
-        if answer.speed is not None:
-            errors["speed"][i] = abs(answer.speed - target["speed"])
-        if answer.steer is not None:
-            errors["steer"][i] = abs(answer.steer - target["steer"])
-        if answer.waypoints is not None:
-            pred = np.asarray(answer.waypoints, dtype=float)
-            gt = np.asarray(target["waypoints"], dtype=float)
-            errors["waypoint"][i] = float(np.linalg.norm(pred - gt, axis=-1).mean())
-    return errors
-
-
-def _rmse(errors: np.ndarray) -> float:
-    return float(np.sqrt(np.mean(np.square(errors))))
-
-
-def rmse_cis(errors: dict[str, np.ndarray], n_bootstrap: int, seed: int) -> dict[str, list[float]]:
-    """`speed_rmse_ci` / `steer_rmse_ci`: bootstrap CIs of the RMSE over the samples whose field parsed."""
-    from .evaluation.metrics import bootstrap_ci
-
-    return {
-        f"{name}_rmse_ci": list(
-            bootstrap_ci(errors[name][np.isfinite(errors[name])], stat=_rmse, n=n_bootstrap, seed=seed)
-        )
-        for name in ("speed", "steer")
-    }
-
-
-def paired_comparisons(
-    errors: dict[str, dict[str, np.ndarray]], reference: str, n_bootstrap: int, seed: int
-) -> dict:
-    """Paired bootstrap of `reference` minus each other arm, on samples both arms parsed."""
-    from .evaluation.metrics import paired_bootstrap
-
-    out = {}
-    for arm in errors:
-        if arm == reference:
-            continue
-        out[f"{reference}_vs_{arm}"] = {}
-        for metric in PAIRED_METRICS:
-            a, b = errors[reference][metric], errors[arm][metric]
-            both = np.isfinite(a) & np.isfinite(b)
-            if both.sum() < 2:
-                out[f"{reference}_vs_{arm}"][metric] = {
-                    "n": int(both.sum()),
-                    "error": "too few samples parsed by both",
-                }
-                continue
-            stat = _rmse if metric in ("speed", "steer") else np.mean
-            res = paired_bootstrap(a[both], b[both], stat=stat, n=n_bootstrap, seed=seed)
-            res["n"] = int(both.sum())
-            res["statistic"] = "rmse" if metric in ("speed", "steer") else "mean"
-            out[f"{reference}_vs_{arm}"][metric] = res
-    return out
-
-
 def json_safe(value):
     """`value` with non-finite floats as `None`, so results.json stays standard JSON (bucket edges use inf)."""
     if isinstance(value, dict):
@@ -284,32 +223,15 @@ def json_safe(value):
     return value
 
 
-def _fmt(value, digits: int = 3) -> str:
-    if value is None or (isinstance(value, float) and not math.isfinite(value)):
-        return "n/a"
-    return f"{value:.{digits}f}"
-
-
-def _ci(metrics: dict, key: str, digits: int = 3, over_seeds: bool = True) -> str:
-    # Over training seeds when there are several (the interval that carries the seed-to-seed spread).
-    seed_ci = metrics.get(f"{key}_seed_ci") if over_seeds else None
-    finite = seed_ci and seed_ci[0] is not None and math.isfinite(seed_ci[0])
-    ci = seed_ci if finite else metrics.get(f"{key}_ci")
-    value = _fmt(metrics.get(key), digits)
-    if not ci or ci[0] is None:
-        return value
-    return f"{value} [{_fmt(ci[0], digits)}, {_fmt(ci[1], digits)}]"
-
-
 def _count(value) -> str:
     """A count, or a mean count over seeds (one decimal)."""
     if isinstance(value, float) and not value.is_integer():
-        return _fmt(value, 1)
+        return fmt(value, 1)
     return "n/a" if value is None else str(int(value))
 
 
 def _accuracies(metrics: dict, prefix: str) -> str:
-    return " | ".join(_fmt(metrics.get(f"{prefix}_acc_{d}"), 1) for d in ("0.1", "0.5", "1", "5"))
+    return " | ".join(fmt(metrics.get(f"{prefix}_acc_{d}"), 1) for d in ("0.1", "0.5", "1", "5"))
 
 
 def results_markdown(results: dict) -> str:
@@ -335,7 +257,7 @@ def results_markdown(results: dict) -> str:
     ]
     for arm, m in arms.items():
         lines.append(
-            f"| {arm} | {_ci(m, 'speed_rmse')} | {_accuracies(m, 'speed')} | {_ci(m, 'steer_rmse')} | "
+            f"| {arm} | {metric_with_ci(m, 'speed_rmse')} | {_accuracies(m, 'speed')} | {metric_with_ci(m, 'steer_rmse')} | "
             f"{_accuracies(m, 'steer')} |"
         )
     lines += [
@@ -347,8 +269,8 @@ def results_markdown(results: dict) -> str:
     ]
     for arm, m in arms.items():
         lines.append(
-            f"| {arm} | {_ci(m, 'waypoint_l2')} | {_ci(m, 'heading_error')} | {_fmt(m.get('accel_rmse'))} | "
-            f"{_fmt(m.get('speed_norm_l2'), 4)} | {_fmt(m.get('waypoint_norm_l2'), 4)} | {_count(m.get('parse_failures'))} / {m.get('n')} |"
+            f"| {arm} | {metric_with_ci(m, 'waypoint_l2')} | {metric_with_ci(m, 'heading_error')} | {fmt(m.get('accel_rmse'))} | "
+            f"{fmt(m.get('speed_norm_l2'), 4)} | {fmt(m.get('waypoint_norm_l2'), 4)} | {_count(m.get('parse_failures'))} / {m.get('n')} |"
         )
     lines += ["", "## Paired bootstrap (drivecode minus other arm; negative = drivecode better)", ""]
     lines += [
@@ -362,7 +284,7 @@ def results_markdown(results: dict) -> str:
                 continue
             low, high = r["ci"]
             lines.append(
-                f"| {name} | {metric} {r['statistic']} | {_fmt(r['diff'])} | [{_fmt(low)}, {_fmt(high)}] | "
+                f"| {name} | {metric} {r['statistic']} | {fmt(r['diff'])} | [{fmt(low)}, {fmt(high)}] | "
                 f"{'yes' if high < 0 or low > 0 else 'no'} | {r['n']} |"
             )
     if results.get("paired_seeds"):
@@ -370,9 +292,9 @@ def results_markdown(results: dict) -> str:
         lines += ["| comparison | metric | per-seed differences | mean | 95 % CI |", "|---|---|---|---|---|"]
         for name, comparison in results["paired_seeds"].items():
             for metric, r in comparison.items():
-                diffs = ", ".join(_fmt(d) for d in r["diffs"])
+                diffs = ", ".join(fmt(d) for d in r["diffs"])
                 lines.append(
-                    f"| {name} | {metric} | {diffs} | {_fmt(r['mean'])} | [{_fmt(r['ci'][0])}, {_fmt(r['ci'][1])}] |"
+                    f"| {name} | {metric} | {diffs} | {fmt(r['mean'])} | [{fmt(r['ci'][0])}, {fmt(r['ci'][1])}] |"
                 )
     lines += _probe_markdown(results.get("probe"))
     lines += _closed_loop_markdown(results.get("closed_loop"))
@@ -393,8 +315,8 @@ def results_markdown(results: dict) -> str:
     ]
     for arm, m in arms.items():
         lines.append(
-            f"| {arm} | {_fmt(m.get('mean_decode_steps'), 1)} | {_fmt(m.get('ms_per_answer'), 1)} | "
-            f"{_fmt(m.get('train_seconds'), 0)} | {_fmt(m.get('bleu4'), 2)} | {_fmt(m.get('cider'), 3)} |"
+            f"| {arm} | {fmt(m.get('mean_decode_steps'), 1)} | {fmt(m.get('ms_per_answer'), 1)} | "
+            f"{fmt(m.get('train_seconds'), 0)} | {fmt(m.get('bleu4'), 2)} | {fmt(m.get('cider'), 3)} |"
         )
     tokenizers = sorted({str(m.get("text_tokenizer")) for m in arms.values() if m.get("text_tokenizer")})
     if tokenizers:
@@ -422,11 +344,11 @@ def _probe_markdown(probe: dict | None) -> list[str]:
     for arm, families in probe.items():
         for family, r in families.items():
             ci = r.get("ratio_seed_ci")
-            ratio = _fmt(r["ratio"], 2)
+            ratio = fmt(r["ratio"], 2)
             if ci and ci[0] is not None and math.isfinite(ci[0]):
-                ratio += f" [{_fmt(ci[0], 2)}, {_fmt(ci[1], 2)}]"
+                ratio += f" [{fmt(ci[0], 2)}, {fmt(ci[1], 2)}]"
             lines.append(
-                f"| {arm} | {family} ({r['unit']}) | {_fmt(r['model'])} | {_fmt(r['expert'])} | {ratio} | "
+                f"| {arm} | {family} ({r['unit']}) | {fmt(r['model'])} | {fmt(r['expert'])} | {ratio} | "
                 f"{r['n_scenes']} |"
             )
     return lines
@@ -453,15 +375,15 @@ def _closed_loop_markdown(closed: dict | None) -> list[str]:
                 continue
             seed_ci = s.get("driving_score_seed_ci")
             seed_txt = (
-                f"[{_fmt(seed_ci[0], 2)}, {_fmt(seed_ci[1], 2)}]"
+                f"[{fmt(seed_ci[0], 2)}, {fmt(seed_ci[1], 2)}]"
                 if seed_ci and seed_ci[0] is not None and math.isfinite(seed_ci[0])
                 else "–"
             )
             lines.append(
                 f"| {name} | {split.replace('_', ' ')} | {s['n_episodes']} | "
-                f"{_ci(s, 'driving_score', 2, over_seeds=False)} | "
-                f"{seed_txt} | {_fmt(s['route_completion'], 2)} | {_fmt(s['collision'], 2)} | "
-                f"{_fmt(s['success'], 2)} |"
+                f"{metric_with_ci(s, 'driving_score', 2, over_seeds=False)} | "
+                f"{seed_txt} | {fmt(s['route_completion'], 2)} | {fmt(s['collision'], 2)} | "
+                f"{fmt(s['success'], 2)} |"
             )
     paired = closed.get("paired") or {}
     if paired:
@@ -474,8 +396,8 @@ def _closed_loop_markdown(closed: dict | None) -> list[str]:
             for split, r in comparison.items():
                 ci = r["ci"]
                 lines.append(
-                    f"| {name} | {split.replace('_', ' ')} | {_fmt(r['diff'], 3)} | "
-                    f"[{_fmt(ci[0], 3)}, {_fmt(ci[1], 3)}] | {r['n']} |"
+                    f"| {name} | {split.replace('_', ' ')} | {fmt(r['diff'], 3)} | "
+                    f"[{fmt(ci[0], 3)}, {fmt(ci[1], 3)}] | {r['n']} |"
                 )
     return lines
 
@@ -527,67 +449,6 @@ def print_tables(results: dict) -> None:
 
 
 # ----------------------------------------------------------------------------------------------------------
-def seed_interval(values: Sequence[float]) -> list[float]:
-    """95 % t-interval of the mean over training seeds (`[nan, nan]` with fewer than two finite values)."""
-    v = np.asarray([x for x in values if x is not None and math.isfinite(x)], dtype=float)
-    if v.size < 2:
-        return [math.nan, math.nan]
-    half = _T975[min(v.size - 1, len(_T975)) - 1] * float(v.std(ddof=1)) / math.sqrt(v.size)
-    return [float(v.mean() - half), float(v.mean() + half)]
-
-
-def _mean(values: Sequence) -> float:
-    v = [float(x) for x in values if x is not None and math.isfinite(float(x))]
-    return float(np.mean(v)) if v else math.nan
-
-
-def aggregate_seeds(
-    per_seed: Sequence[dict], pooled: dict[str, np.ndarray], n_bootstrap: int, seed: int
-) -> dict:
-    """One arm's metrics over training seeds: the mean of every number, `*_seeds` and `*_seed_ci` (t-interval over
-    seeds) for the headline metrics, and `*_ci` recomputed on the samples pooled over seeds. One seed: unchanged."""
-    from .evaluation.metrics import bootstrap_ci
-
-    if len(per_seed) == 1:
-        return dict(per_seed[0])
-    out: dict = {"n_seeds": len(per_seed)}
-    for key, first in per_seed[0].items():
-        if isinstance(first, (int, float, np.floating)) and not isinstance(first, bool):
-            out[key] = _mean([m.get(key) for m in per_seed])
-    for key in (*HEADLINE_METRICS, "mean_decode_steps", "ms_per_answer"):
-        out[f"{key}_seeds"] = [m.get(key) for m in per_seed]
-        out[f"{key}_seed_ci"] = seed_interval(out[f"{key}_seeds"])
-    out.update(rmse_cis(pooled, n_bootstrap, seed))
-    wp = pooled["waypoint"][np.isfinite(pooled["waypoint"])]
-    out["waypoint_l2_ci"] = list(bootstrap_ci(wp, n=n_bootstrap, seed=seed))
-    out["n"] = per_seed[0].get("n")
-    out["text_tokenizer"] = per_seed[0].get("text_tokenizer")
-    out["field_failures"] = {
-        k: int(sum(m["field_failures"][k] for m in per_seed)) for k in per_seed[0].get("field_failures", {})
-    }
-    return out
-
-
-def aggregate_probe(per_seed: Sequence[dict]) -> dict:
-    """Probe responses over seeds: the model's mean response and ratio to the expert, with t-intervals."""
-    out = {}
-    for family, first in per_seed[0].items():
-        models = [p[family]["model"] for p in per_seed]
-        ratios = [p[family]["ratio"] for p in per_seed]
-        out[family] = {
-            "model": _mean(models),
-            "model_ci": first["model_ci"] if len(per_seed) == 1 else seed_interval(models),
-            "ratio": _mean(ratios),
-            "ratio_seeds": ratios,
-            "ratio_seed_ci": seed_interval(ratios),
-            "expert": first["expert"],
-            "expert_ci": first["expert_ci"],
-            "n_scenes": first["n_scenes"],
-            "unit": first["unit"],
-        }
-    return out
-
-
 def summarize_closed_loop(episodes: Sequence, seeds_of: dict[str, list[int]], settings: DemoSettings) -> dict:
     """Per policy: episode means with bootstrap CIs over all its episodes (all seeds pooled), in and out of
     distribution, plus the per-seed driving scores with a t-interval over seeds; and paired drivecode-minus-other
@@ -604,7 +465,7 @@ def summarize_closed_loop(episodes: Sequence, seeds_of: dict[str, list[int]], se
             summary[split] = summarize(part, settings.n_bootstrap, 0) if part else None
             if part and name in seeds_of:
                 per_seed = [
-                    _mean([e.driving_score for e in part if e.train_seed == k]) for k in seeds_of[name]
+                    finite_mean([e.driving_score for e in part if e.train_seed == k]) for k in seeds_of[name]
                 ]
                 summary[split]["driving_score_seeds"] = per_seed
                 summary[split]["driving_score_seed_ci"] = seed_interval(per_seed)
@@ -625,7 +486,7 @@ def summarize_closed_loop(episodes: Sequence, seeds_of: dict[str, list[int]], se
                 and (key := (e.train_seed, e.scenario, e.seed)) in ref
             ]
             comparison[split] = {
-                "diff": _mean(diffs),
+                "diff": finite_mean(diffs),
                 "ci": list(bootstrap_ci(diffs, n=settings.n_bootstrap, seed=0)),
                 "n": len(diffs),
             }
@@ -731,18 +592,7 @@ def run_demo(
         for arm in settings.arms
     }
     reference = "drivecode" if "drivecode" in settings.arms else settings.arms[0]
-    paired_seeds = {}
-    for arm in settings.arms:
-        if arm == reference:
-            continue
-        paired_seeds[f"{reference}_vs_{arm}"] = {
-            key: {
-                "diffs": (d := [a.get(key) - b.get(key) for a, b in zip(per_seed[reference], per_seed[arm])]),
-                "mean": _mean(d),
-                "ci": seed_interval(d),
-            }
-            for key in ("speed_rmse", "steer_rmse", "waypoint_l2")
-        }
+    paired_seeds = paired_over_seeds(per_seed, reference)
     results = {
         "arms": metrics,
         "per_seed": per_seed if len(seeds) > 1 else None,

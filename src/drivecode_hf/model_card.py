@@ -10,12 +10,13 @@ filled with `string.Template`. `drivecode demo` and `drivecode train` both write
 from __future__ import annotations
 
 import json
-import math
 from collections.abc import Mapping, Sequence
 from importlib import resources
 from pathlib import Path
 from string import Template
 from typing import Any
+
+from .evaluation.report import finite_number, metric_with_ci
 
 TRANSFORMERS_FLOOR = "5.27.1"
 SMOLLM2_REPO_ID = "HuggingFaceTB/SmolLM2-135M-Instruct"
@@ -28,24 +29,6 @@ CARD_METRICS = (
 _TAGS = ["drivecode", "autonomous-driving", "number-encoding", "custom_code", "highway-env"]
 
 
-def _finite(value: Any) -> float | None:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        return None
-    return float(value) if math.isfinite(value) else None
-
-
-def _num(value: Any, digits: int = 3) -> str:
-    value = _finite(value)
-    return "n/a" if value is None else f"{value:.{digits}f}"
-
-
-def _with_ci(metrics: Mapping, key: str) -> str:
-    low, high = metrics.get(f"{key}_ci") or (None, None)
-    if _finite(low) is None:
-        return _num(metrics.get(key))
-    return f"{_num(metrics.get(key))} [{_num(low)}, {_num(high)}]"
-
-
 def results_table(arms: Mapping[str, Mapping]) -> str:
     """A markdown table of each arm's speed / steering RMSE, waypoint L2 (with CIs when present), parse failures."""
     rows = [
@@ -53,7 +36,9 @@ def results_table(arms: Mapping[str, Mapping]) -> str:
         "|---|---|---|---|---|",
     ]
     for arm, m in arms.items():
-        cells = " | ".join(_with_ci(m, key) for key, _, _ in CARD_METRICS)
+        cells = " | ".join(
+            metric_with_ci(m, key, over_seeds=False, numbers_only=True) for key, _, _ in CARD_METRICS
+        )
         rows.append(f"| {arm} | {cells} | {m.get('parse_failures', 'n/a')} |")
     return "\n".join(rows)
 
@@ -122,7 +107,7 @@ def build_model_card(
     model_name = model_name or f"drivecode-highway-{number_mode}"
     eval_results = []
     for key, metric_type, name in CARD_METRICS:
-        value = _finite((metrics or {}).get(key))
+        value = finite_number((metrics or {}).get(key))
         if value is None:
             continue
         eval_results.append(

@@ -35,6 +35,7 @@ import numpy as np
 
 from ..data.highway import farthest_lane_end_x
 from ..evaluation.metrics import bootstrap_ci
+from ..evaluation.report import fmt, with_ci
 from .policies import Policy
 
 __all__ = [
@@ -751,14 +752,12 @@ def combine_comparisons(
 
 
 def _fmt(v: Any, digits: int = 2) -> str:
-    if v is None or (isinstance(v, float) and not math.isfinite(v)):
-        return "–"
-    return f"{v:.{digits}f}"
+    return fmt(v, digits, missing="–")
 
 
 def _with_ci(summary: dict, key: str, digits: int = 2) -> str:
-    lo, hi = summary.get(f"{key}_ci", (None, None))
-    return f"{_fmt(summary[key], digits)} [{_fmt(lo, digits)}, {_fmt(hi, digits)}]"
+    # Brackets always, `[–, –]` without an interval: the table's columns stay aligned.
+    return with_ci(summary[key], summary.get(f"{key}_ci", (None, None)), digits, missing="–", always=True)
 
 
 def results_markdown(results: dict) -> str:

@@ -1,4 +1,5 @@
-"""Evaluation: the fixed answer format (`answers`) and the paper's metrics (`metrics`, pure numpy)."""
+"""Evaluation: the fixed answer format (`answers`), the paper's metrics (`metrics`, pure numpy), comparisons between
+arms and training seeds (`comparison`) and table cells (`report`)."""
 
 from .answers import ANSWER_DECIMALS, N_WAYPOINTS, ParsedAnswer, format_answer, parse_answer, parse_answers
 from .metrics import (
