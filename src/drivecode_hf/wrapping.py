@@ -6,6 +6,7 @@ Not part of the remote-code set: it is what a user runs once, before training.
 from __future__ import annotations
 
 import os
+from typing import Any
 
 import torch
 from transformers import AutoModelForCausalLM, AutoTokenizer, PreTrainedModel, PreTrainedTokenizerBase
@@ -21,6 +22,26 @@ def add_number_token(tokenizer: PreTrainedTokenizerBase, number_token: str = NUM
     Returns its id. A tokenizer that already has it is left unchanged.
     """
     return add_special_token(tokenizer, number_token)
+
+
+def build_around(
+    model_class: type[PreTrainedModel], config: Any, pretrained: PreTrainedModel
+) -> PreTrainedModel:
+    """`model_class(config)` around `pretrained` (its `language_model`), without allocating a second random copy:
+    built on the meta device, then only the number projector and head are allocated (on `pretrained`'s device) and
+    initialised. The generation config is `pretrained`'s. The caller ties the weights once its config is set."""
+    with torch.device("meta"):
+        model = model_class(config)
+    model.language_model = pretrained
+    parameter = next(pretrained.parameters())
+    for module in (model.number_projector, model.number_head):
+        module.to_empty(device=parameter.device)
+        for submodule in module.modules():
+            submodule._is_hf_initialized = False
+            model._init_weights(submodule)
+    if pretrained.generation_config is not None:
+        model.generation_config = pretrained.generation_config
+    return model
 
 
 def wrap_pretrained_lm(
@@ -74,19 +95,8 @@ def wrap_pretrained_lm(
         number_mode=number_mode,
         **config_kwargs,
     )
-    # Build the wrapper without allocating a second random LM, then put the pretrained one in place.
-    with torch.device("meta"):
-        model = DriveCodeForCausalLM(config)
-    model.language_model = language_model
-    parameter = next(language_model.parameters())
-    for module in (model.number_projector, model.number_head):
-        module.to_empty(device=parameter.device)
-        for submodule in module.modules():
-            submodule._is_hf_initialized = False
-            model._init_weights(submodule)
+    model = build_around(DriveCodeForCausalLM, config, language_model)
     model.config.text_config = language_model.config
-    if language_model.generation_config is not None:
-        model.generation_config = language_model.generation_config
     model.tie_weights()
     return model, tokenizer
 

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import os
 
-import torch
 from transformers import AutoModelForImageTextToText, AutoProcessor, PreTrainedModel
 from transformers.processing_utils import ProcessorMixin
 
@@ -21,6 +20,7 @@ from .models.drivecode.configuration_vlm_drivecode import (
 )
 from .models.drivecode.modeling_vlm_drivecode import DriveCodeVLMForConditionalGeneration
 from .models.drivecode.processing_vlm_drivecode import DriveCodeVLMProcessor, vlm_processor_settings
+from .wrapping import build_around
 
 
 def _check_family(vlm: PreTrainedModel) -> None:
@@ -121,21 +121,10 @@ def wrap_pretrained_vlm(
     config = DriveCodeVLMConfig(
         vlm_config=vlm.config, number_token_id=number_token_id, number_mode=number_mode, **config_kwargs
     )
-    # Build the wrapper without allocating a second random VLM, then put the pretrained one in place.
-    with torch.device("meta"):
-        model = DriveCodeVLMForConditionalGeneration(config)
-    model.language_model = vlm
-    parameter = next(vlm.parameters())
-    for module in (model.number_projector, model.number_head):
-        module.to_empty(device=parameter.device)
-        for submodule in module.modules():
-            submodule._is_hf_initialized = False
-            model._init_weights(submodule)
+    model = build_around(DriveCodeVLMForConditionalGeneration, config, vlm)
     model.config.vlm_config = vlm.config
     model.config.text_config = vlm.config.get_text_config()
     model._no_split_modules = vlm._no_split_modules
-    if vlm.generation_config is not None:
-        model.generation_config = vlm.generation_config
     model.tie_weights()
     return model, drivecode_processor
 

@@ -50,7 +50,10 @@ __all__ = [
     "place_leader",
     "sensitivity_probe_scenes",
     "push_ego",
+    "replace_ego",
+    "skip_observations",
     "situation_counts",
+    "to_ego_frame",
 ]
 
 SIM_EXTRA_HINT = 'highway-env is not installed: pip install "drivecode_hf[sim]"'
@@ -158,14 +161,18 @@ def install_rule_based_ego(env: Any) -> Any:
     Returns:
         the new ego vehicle.
     """
-    u = env.unwrapped
-    cls = _recording_idm_class()
-    old = u.vehicle
-    new = cls.create_from(old)
+    new = _recording_idm_class().create_from(env.unwrapped.vehicle)
     # Rendered frames colour IDM vehicles blue; keep the ego green as highway-env draws its MDP ego.
     new.color = (50, 200, 0)
-    idx = u.road.vehicles.index(old)
-    u.road.vehicles[idx] = new
+    return replace_ego(env, new)
+
+
+def replace_ego(env: Any, new: Any) -> Any:
+    """Put `new` where the env's ego is: its index in `road.vehicles`, `env.unwrapped.vehicle` and its place
+    among the controlled vehicles. Returns `new`."""
+    u = env.unwrapped
+    old = u.vehicle
+    u.road.vehicles[u.road.vehicles.index(old)] = new
     u.vehicle = new
     if getattr(u, "controlled_vehicles", None):
         u.controlled_vehicles = [new if v is old else v for v in u.controlled_vehicles]
@@ -270,7 +277,7 @@ def _wrap_angle(rad: float) -> float:
     return (rad + math.pi) % (2 * math.pi) - math.pi
 
 
-def _to_ego_frame(point, origin, heading: float) -> tuple[float, float]:
+def to_ego_frame(point: Any, origin: Any, heading: float) -> tuple[float, float]:
     """World point -> ego frame (x forward, y right; world y already points right)."""
     dx, dy = float(point[0] - origin[0]), float(point[1] - origin[1])
     c, s = math.cos(heading), math.sin(heading)
@@ -357,7 +364,7 @@ class DrivingStateTracker:
         for other in u.road.vehicles:
             if other is ego:
                 continue
-            x, y = _to_ego_frame(other.position, ego.position, ego.heading)
+            x, y = to_ego_frame(other.position, ego.position, ego.heading)
             dist = math.hypot(x, y)
             if dist > self.perception_distance:
                 continue
@@ -691,7 +698,7 @@ def generate_dataset(
                 envs[scenario] = make_env(scenario, seed=env_seed, render=render)
             env = envs[scenario]
             env.reset(seed=env_seed)
-            _skip_observations(env)
+            skip_observations(env)
             samples.extend(
                 _episode_samples(
                     env,
@@ -794,7 +801,7 @@ def sensitivity_probe_scenes(
                 envs[scenario] = make_env(scenario, seed=seed + k)
             env = envs[scenario]
             env.reset(seed=seed + k)
-            _skip_observations(env)
+            skip_observations(env)
             tracker = DrivingStateTracker()
             tracker.reset(env)
             for _ in range(warmup_steps):
@@ -822,7 +829,7 @@ def sensitivity_probe_scenes(
                 for _ in range(N_WAYPOINTS):
                     twin.step(None)
                     speeds.append(float(ego.speed))
-                    points.append([_round(c) for c in _to_ego_frame(ego.position, origin, heading)])
+                    points.append([_round(c) for c in to_ego_frame(ego.position, origin, heading)])
                     if ego.crashed:
                         break
                 if len(points) < N_WAYPOINTS:
@@ -872,7 +879,7 @@ def _save_png(frame: Any, path: Path) -> None:
     Image.fromarray(frame).save(path)
 
 
-def _skip_observations(env: Any) -> None:
+def skip_observations(env: Any) -> None:
     """Make `step` return a constant observation: the generator reads the simulator state directly, and the
     Kinematics observation (built through pandas) is a third of the step time. Redone after every reset,
     which rebuilds the observation type."""
@@ -913,7 +920,7 @@ def _pushed_copy_sample(
         if ego.crashed:
             return None
         speeds.append(float(ego.speed))
-        points.append([_round(c) for c in _to_ego_frame(ego.position, origin, heading)])
+        points.append([_round(c) for c in to_ego_frame(ego.position, origin, heading)])
     accel, steer, _lane, target_lane = ego.command_log[0]
     twin.close()
     state.update(accel=accel, steer=steer, target_lane=target_lane, next_speed=speeds[0], waypoints=points)
@@ -1034,7 +1041,7 @@ def _episode_samples(
         if not any(i < c <= i + N_WAYPOINTS for c in cuts):  # else the scene was moved within its 3 s future
             st = states[i]
             waypoints = [
-                [_round(c) for c in _to_ego_frame(poses[i + k][0], st["position"], st["heading"])]
+                [_round(c) for c in to_ego_frame(poses[i + k][0], st["position"], st["heading"])]
                 for k in range(1, N_WAYPOINTS + 1)
             ]
             samples.append(make_sample(i, st, speeds[i + 1], waypoints, st["origin"]))

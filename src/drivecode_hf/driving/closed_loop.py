@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from ..data.highway import farthest_lane_end_x
+from ..data.highway import farthest_lane_end_x, replace_ego, skip_observations
 from ..evaluation.metrics import bootstrap_ci
 from ..evaluation.report import fmt, with_ci
 from .policies import Policy
@@ -175,22 +175,9 @@ def install_commanded_ego(env: Any) -> Any:
     """
     from highway_env.vehicle.kinematics import Vehicle
 
-    u = env.unwrapped
-    old = u.vehicle
-    new = Vehicle.create_from(old)
+    new = Vehicle.create_from(env.unwrapped.vehicle)
     new.action = {"acceleration": 0.0, "steering": 0.0}
-    u.road.vehicles[u.road.vehicles.index(old)] = new
-    u.vehicle = new
-    if getattr(u, "controlled_vehicles", None):
-        u.controlled_vehicles = [new if v is old else v for v in u.controlled_vehicles]
-    return new
-
-
-def _skip_observations(env: Any) -> None:
-    # The loop reads the simulator state directly; the Kinematics observation (pandas) is a third of a step.
-    u = env.unwrapped
-    space = u.observation_space
-    u.observation_type.observe = lambda: np.zeros(space.shape, dtype=space.dtype)
+    return replace_ego(env, new)
 
 
 def make_episode_env(scenario: str, seed: int, rule_based: bool, render: bool = False) -> Any:
@@ -203,7 +190,7 @@ def make_episode_env(scenario: str, seed: int, rule_based: bool, render: bool = 
     env = make_env(scenario, seed, render=render, rule_based_ego=rule_based)
     if not rule_based:
         install_commanded_ego(env)
-    _skip_observations(env)
+    skip_observations(env)  # the loop reads the simulator state directly
     return env
 
 

@@ -26,6 +26,8 @@ from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
+from ..data.highway import to_ego_frame
+
 __all__ = [
     "Command",
     "ControllerConfig",
@@ -209,9 +211,7 @@ def lane_keeping_point(vehicle: Any, distance: float, lane: Any = None) -> tuple
         lane = vehicle.road.network.get_lane(vehicle.lane_index)
     s, _ = lane.local_coordinates(vehicle.position)
     px, py = lane.position(s + distance, 0.0)
-    dx, dy = float(px - vehicle.position[0]), float(py - vehicle.position[1])
-    c, sn = math.cos(vehicle.heading), math.sin(vehicle.heading)
-    return dx * c + dy * sn, -dx * sn + dy * c
+    return to_ego_frame((px, py), vehicle.position, vehicle.heading)
 
 
 class DrivingController:

@@ -25,7 +25,6 @@ through `Command.to_highway_action()`. Owns no metric and no episode loop (`clos
 
 from __future__ import annotations
 
-import math
 import re
 import time
 from collections.abc import Callable, Sequence
@@ -35,6 +34,7 @@ from typing import Any
 
 from transformers import StoppingCriteria
 
+from ..data.highway import to_ego_frame
 from ..evaluation.answers import ParsedAnswer, parse_answer
 from .controller import Command, ControllerConfig, DrivingController, lane_keeping_point
 
@@ -161,14 +161,12 @@ class ExpertPlanPolicy(Policy):
                          target_speed=self.target_speed)  # fmt: skip
         road.vehicles[road.vehicles.index(twin)] = idm
         frames = int(u.config["simulation_frequency"] // u.config["policy_frequency"])
-        c, sn = math.cos(ego.heading), math.sin(ego.heading)
         waypoints, speeds = [], []
         for _ in range(n_waypoints):
             for _ in range(frames):
                 road.act()
                 road.step(1.0 / u.config["simulation_frequency"])
-            dx, dy = float(idm.position[0] - ego.position[0]), float(idm.position[1] - ego.position[1])
-            waypoints.append((dx * c + dy * sn, -dx * sn + dy * c))
+            waypoints.append(to_ego_frame(idm.position, ego.position, ego.heading))
             speeds.append(float(idm.speed))
         return ParsedAnswer(speed=speeds[0], waypoints=waypoints, ok=True)
 
@@ -384,8 +382,9 @@ class ModelPolicy(AnswerPolicy):
         import torch
         from transformers import StoppingCriteriaList
 
+        from ..training.experiment import decode_generated
+
         processor, model = self.processor, self.model
-        eos = processor.tokenizer.eos_token_id
         inputs = processor(
             text=[[{"from": "human", "value": prompt}] for prompt in prompts],
             add_generation_prompt=True,
@@ -409,20 +408,14 @@ class ModelPolicy(AnswerPolicy):
                 stopping_criteria=StoppingCriteriaList([stop]) if stop is not None else None,
             )
         values = getattr(out, "number_values", None)
-        values = values.cpu() if values is not None else None
-        sequences = out.sequences.cpu()
-        texts = []
-        for row in range(len(prompts)):
-            ids = sequences[row, prompt_len:]
-            finished = (ids == eos).nonzero()
-            length = int(finished[0]) + 1 if len(finished) else int(ids.shape[0])
-            if stop is not None and stop.stopped_at[row] is not None:
-                length = min(length, stop.stopped_at[row])
-            self.decode_steps.append(length)
-            row_values = values[row, prompt_len : prompt_len + length] if values is not None else None
-            texts.append(
-                processor.decode(ids[:length], number_values=row_values, skip_special_tokens=True).strip()
-            )
+        texts, lengths = decode_generated(
+            processor,
+            out.sequences.cpu(),
+            values.cpu() if values is not None else None,
+            prompt_len,
+            stopped_at=stop.stopped_at if stop is not None else None,
+        )
+        self.decode_steps += lengths
         return texts
 
 

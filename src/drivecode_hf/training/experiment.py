@@ -275,6 +275,30 @@ class GenerationResult:
         }
 
 
+def decode_generated(
+    processor: DriveCodeProcessor,
+    sequences: torch.Tensor,
+    number_values: torch.Tensor | None,
+    prompt_len: int,
+    stopped_at: Sequence[int | None] | None = None,
+) -> tuple[list[str], list[int]]:
+    """The answers of a `generate` output: each row's new tokens up to and including its first eos (or up to
+    `stopped_at[row]` when a stopping criterion cut it earlier), decoded with the numbers written back; and
+    their lengths in decode steps. `sequences` / `number_values`: `(batch, prompt_len + new)`."""
+    eos = processor.tokenizer.eos_token_id
+    texts, lengths = [], []
+    for row in range(sequences.shape[0]):
+        ids = sequences[row, prompt_len:]
+        finished = (ids == eos).nonzero()
+        length = int(finished[0]) + 1 if len(finished) else int(ids.shape[0])
+        if stopped_at is not None and stopped_at[row] is not None:
+            length = min(length, stopped_at[row])
+        lengths.append(length)
+        values = number_values[row, prompt_len : prompt_len + length] if number_values is not None else None
+        texts.append(processor.decode(ids[:length], number_values=values, skip_special_tokens=True).strip())
+    return texts, lengths
+
+
 @torch.inference_mode()
 def generate_answers(
     model: DriveCodeForCausalLM,
@@ -287,7 +311,6 @@ def generate_answers(
 ) -> GenerationResult:
     """Greedy answers to each sample's first human turn, decoded with the numbers written back."""
     model.eval()
-    eos = processor.tokenizer.eos_token_id
     texts, steps = [], []
     start = time.perf_counter()
     batches = range(0, len(samples), batch_size)
@@ -311,20 +334,11 @@ def generate_answers(
             do_sample=False,
             return_dict_in_generate=True,
         )
-        prompt_len = inputs["input_ids"].shape[1]
-        new_ids = out.sequences[:, prompt_len:]
-        new_values = (
-            out.number_values[:, prompt_len:] if getattr(out, "number_values", None) is not None else None
+        chunk_texts, lengths = decode_generated(
+            processor, out.sequences, getattr(out, "number_values", None), inputs["input_ids"].shape[1]
         )
-        for row in range(new_ids.shape[0]):
-            ids = new_ids[row]
-            finished = (ids == eos).nonzero()
-            length = int(finished[0]) + 1 if len(finished) else ids.shape[0]
-            steps.append(length)
-            values = new_values[row, :length] if new_values is not None else None
-            texts.append(
-                processor.decode(ids[:length], number_values=values, skip_special_tokens=True).strip()
-            )
+        texts += chunk_texts
+        steps += lengths
     seconds = time.perf_counter() - start
     return GenerationResult(texts=texts, decode_steps=steps, seconds=seconds, n_samples=len(samples))
 
@@ -348,6 +362,7 @@ __all__ = [
     "build_processor",
     "build_tokenizer",
     "count_parameters",
+    "decode_generated",
     "encode_samples",
     "final_loss",
     "generate_answers",
