@@ -147,9 +147,12 @@ def test_fed_back_value_is_the_head_prediction(base):
     word = model.get_input_embeddings().weight
     number_calls = [call for call in range(1, 5) if generated[call - 1] == NUMBER_TOKEN_ID]
     assert number_calls == [1, 3, 4]
+    # The projector runs at the prefill and at the decode steps that feed a number, not at the word steps (their
+    # projector output would be thrown away); the word steps still get their own embedding, checked below.
+    assert len(projector_in) == 1 + len(number_calls)
     for call in range(1, 5):
-        fed_value = projector_in[call].reshape(-1)
         if call in number_calls:
+            fed_value = projector_in[1 + number_calls.index(call)].reshape(-1)
             head_value = head_out[call - 1].float().reshape(-1)
             assert torch.equal(fed_value, head_value), call  # bit-identical
             with torch.no_grad():

@@ -282,12 +282,22 @@ class DriveCodeGenerationMixin(GenerationMixin):
             input_ids, generation_config, model_kwargs, is_first_iteration=not generation_config.is_assistant
         )
         prefill_consumed = False
+        # An eager cached step whose one fed token is a plain word in every row gets no values: the projector's
+        # output would only be thrown away by `where`, and skipping it saves ~5 small ops a step. A compiled step
+        # keeps one signature (values always given), so it compiles once; without a cache the whole sequence is fed.
+        may_skip_values = not is_compiled and use_cache and config.number_embedding != "token"
+        step_has_number = True
         trusted = _DECODE_VALUES_TRUSTED.set(True)
         try:
             while self._has_unfinished_sequences(this_peer_finished, synced_gpus, device=device):
                 if prefill_consumed:
+                    step_kwargs = (
+                        {**model_kwargs, "number_values": None}
+                        if may_skip_values and not step_has_number
+                        else model_kwargs
+                    )
                     model_inputs = self.prepare_inputs_for_generation(
-                        input_ids, next_sequence_length=1 if use_cache else None, **model_kwargs
+                        input_ids, next_sequence_length=1 if use_cache else None, **step_kwargs
                     )
                     outputs = model_forward(**model_inputs, return_dict=True)
                 prefill_consumed = True
@@ -323,12 +333,11 @@ class DriveCodeGenerationMixin(GenerationMixin):
                         1 - unfinished_sequences
                     )
 
+                is_number = next_tokens == number_token_id  # (batch,)
                 if uses_head:
                     # The head's value at the last position is the number the token just chosen carries.
                     predicted = outputs.number_predictions[:, -1].to(device=device, dtype=torch.float32)
-                    next_values = torch.where(
-                        next_tokens == number_token_id, predicted, nan_column
-                    )  # (batch,)
+                    next_values = torch.where(is_number, predicted, nan_column)  # (batch,)
                 else:
                     next_values = nan_column
 
@@ -342,7 +351,13 @@ class DriveCodeGenerationMixin(GenerationMixin):
                         streamer.put(next_tokens.cpu(), number_values=next_values.cpu())
                     else:
                         streamer.put(next_tokens.cpu())
-                this_peer_finished = bool(unfinished_sequences.max() == 0)
+                if may_skip_values:  # one host sync for both flags, as the stock loop has one for the first
+                    finished, step_has_number = torch.stack(
+                        (unfinished_sequences.max() == 0, is_number.any())
+                    ).tolist()
+                    this_peer_finished = bool(finished)
+                else:
+                    this_peer_finished = bool(unfinished_sequences.max() == 0)
                 # Drop the reference so the prefill's large logits are freed before the next step.
                 del outputs
         finally:

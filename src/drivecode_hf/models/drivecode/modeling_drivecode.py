@@ -342,10 +342,13 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
         if pixel_values is not None:
             inputs_embeds = self.embed_images(input_ids, inputs_embeds, pixel_values, image_sizes)
         embedding = self.config.number_embedding
+        checks = number_values_need_checks()
+        if embedding == "token" or (number_values is None and not checks):
+            return inputs_embeds  # (a trusted decode step that feeds no number: nothing to embed or check)
         number_mask = self.get_number_mask(input_ids)
-        if embedding == "token" or number_mask is None:
+        if number_mask is None:
             return inputs_embeds
-        if number_values_need_checks():
+        if checks:
             self._check_number_values(input_ids, number_values, number_mask)
         if number_values is None:
             return inputs_embeds
