@@ -221,6 +221,19 @@ def test_text_and_image_path_equals_the_stock_vlm_without_numbers(wrapped):
     torch.testing.assert_close(got[..., : expected.shape[-1]], expected, rtol=0, atol=1e-6)
 
 
+def test_image_token_count_error_names_the_vlm_class(wrapped):
+    *_, model, processor = wrapped
+    batch = processor(text=[driving_conversation()], images=[random_image()])
+    image_id = processor.image_token_id
+    ids = batch["input_ids"].clone()
+    ids[0, (ids[0] == image_id).nonzero()[0]] = processor.tokenizer.pad_token_id  # one image token fewer
+    with (
+        torch.no_grad(),
+        pytest.raises(ValueError, match=r"^DriveCodeVLMForConditionalGeneration: input_ids hold"),
+    ):
+        model(**{**batch, "input_ids": ids, "labels": None})
+
+
 def test_forward_with_image_and_numbers_gives_a_finite_joint_loss_and_gradients(wrapped):
     *_, model, processor = wrapped
     batch = processor(text=[driving_conversation(), driving_conversation("4", "5.5")], images=_images())

@@ -146,7 +146,9 @@ class DriveCodeVLMForConditionalGeneration(DriveCodeForCausalLM):
         if isinstance(features, torch.Tensor):
             features = [features.reshape(-1, features.shape[-1])]  # (num_images * n_tokens, d)
         image_token_id = self.config.vlm_config.image_token_id
-        return scatter_image_features(input_ids, inputs_embeds, list(features), image_token_id)
+        return scatter_image_features(
+            input_ids, inputs_embeds, list(features), image_token_id, owner=type(self).__name__
+        )
 
 
 __all__ = ["DriveCodeVLMForConditionalGeneration"]

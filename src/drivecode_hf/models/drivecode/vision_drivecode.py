@@ -265,11 +265,12 @@ def scatter_image_features(
     inputs_embeds: torch.Tensor,
     image_features: list[torch.Tensor],
     image_token_id: int,
+    owner: str = "DriveCodeForCausalLM",
 ) -> torch.Tensor:
     """Put the images' features at the `<image>` positions, in order (paper eq. 4); count-checked.
 
     `inputs_embeds` `(batch, seq, d)`; `image_features` one `(n_tokens_i, d)` tensor per image, in the order the
-    images' placeholders appear row by row.
+    images' placeholders appear row by row. `owner`: the model class named in the error (the one called).
     """
     image_mask = input_ids == image_token_id  # (batch, seq)
     n_tokens = int(image_mask.sum())
@@ -277,7 +278,7 @@ def scatter_image_features(
     if n_tokens != n_features:
         per_row = image_mask.sum(-1).tolist()
         raise ValueError(
-            f"DriveCodeForCausalLM: input_ids hold {n_tokens} <image> tokens (id {image_token_id}; per row {per_row}) "
+            f"{owner}: input_ids hold {n_tokens} <image> tokens (id {image_token_id}; per row {per_row}) "
             f"but the {len(image_features)} images give {n_features} feature vectors "
             f"({[int(f.shape[0]) for f in image_features]} per image). Expand each <image> with the DriveCode "
             f"processor (one placeholder per image or frame), and do not truncate inside an image."
