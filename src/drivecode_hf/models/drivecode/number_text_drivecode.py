@@ -509,22 +509,13 @@ class NumberScanner:
 
         Digits inside words (`route_07`, `Town05`, `cam3`) are not standalone numbers and are not listed.
         """
-        cfg = self.config
-        protected: list[tuple[int, int]] = []
-        if cfg.keep_dates and ("-" in text or "/" in text or ":" in text):
-            protected = [m.span() for m in _DATE_RE.finditer(text)]
-        pairs: dict[int, tuple[int, int]] = {}
-        if cfg.detect_pairs and ("(" in text or "[" in text):
-            for i, m in enumerate(_PAIR_RE.finditer(text)):
-                pairs[m.start("x")] = (i, 0)
-                pairs[m.start("y")] = (i, 1)
+        protected = self._protected_spans(text)
+        pairs = self._pair_positions(text)
         boundaries: list[int] | None = None  # computed on first need (a unit-less quantity)
-
         spans: list[NumberSpan] = []
         next_protected = 0
         skip_until = 0
         prev_end = 0
-        units = self.units
         for m in _ITEM_RE.finditer(text):
             s, e = m.span()
             if s < skip_until:
@@ -533,74 +524,87 @@ class NumberScanner:
             if num is None:
                 span = NumberSpan(s, e, NUMBER_TOKEN, math.nan, True, "placeholder")
             else:
-                reason = ""
                 # Numbers come in order, so one forward pointer finds the date around each (linear overall).
                 while next_protected < len(protected) and protected[next_protected][1] <= s:
                     next_protected += 1
-                if next_protected < len(protected) and protected[next_protected][0] <= s:
-                    reason = "date"
+                in_date = next_protected < len(protected) and protected[next_protected][0] <= s
+                if in_date:
                     skip_until = protected[next_protected][1]
-                value = float(num)
-                if (
-                    not reason
-                    and not (len(num) <= 7 and num.isdigit())  # (fast path: such integers are exact)
-                    and not float32_holds(value, min(written_decimals(num), self._max_precision))
-                ):
-                    reason = "inexact"  # ids, timestamps, 1e39: the float32 number path would change them
-                span = NumberSpan(s, e, num, value, False, reason)
-            um = self._unit_re.match(text, e)
-            if um is not None:
-                span.unit = um.group("unit")
-                span.unit_end = um.end()
-                skip_until = max(skip_until, um.end())
-            else:
-                span.unit_end = e
-                if num is not None and e < len(text) and (text[e].isalnum() or text[e] == "_"):
-                    span.reason = span.reason or "identifier"  # 3D, 2nd, 7B
+                span = self._number_span(num, s, e, "date" if in_date else "")
+            skip_until = max(skip_until, self._attach_unit(text, span, num))
             pair = pairs.get(s)
             if num is not None and not span.reason:
-                if pair is not None:
-                    span.reason = "quantity"
-                elif span.unit:
-                    span.reason = "quantity"  # a unit makes it a physical quantity, whatever precedes it
-                else:
-                    span.reason = self._keep_reason(text, s, e, num) or "quantity"
+                # A pair member or a unit makes it a physical quantity, whatever precedes it.
+                quantity = pair is not None or span.unit
+                span.reason = "quantity" if quantity else self._keep_reason(text, s, e, num) or "quantity"
             if span.reason in ("quantity", "placeholder"):
                 span.is_quantity = True
                 if pair is not None:
                     span.kind = "coordinate"
                     span.pair_index, span.pair_role = pair
                 elif span.unit:
-                    span.kind = units[span.unit][0]
+                    span.kind = self.units[span.unit][0]
                 else:
-                    lo = prev_end
-                    if self._keyword_re is not None:
-                        if boundaries is None:
-                            boundaries = [b.start() for b in _BOUNDARY_RE.finditer(text)]
-                        k = bisect.bisect_left(boundaries, s) - 1
-                        if k >= 0 and boundaries[k] >= lo:
-                            lo = boundaries[k]
-                    span.kind = self._keyword_kind(text, lo, s) or "scalar"
+                    if boundaries is None and self._keyword_re is not None:
+                        boundaries = [b.start() for b in _BOUNDARY_RE.finditer(text)]
+                    span.kind = self._scalar_kind(text, prev_end, s, boundaries)
             spans.append(span)
             prev_end = span.unit_end
-        # Renumber pairs so that only complete quantity pairs count, 0, 1, 2, ... in order.
         if pairs:
-            members: dict[int, list[NumberSpan]] = {}
-            for sp in spans:
-                if sp.pair_index >= 0:
-                    members.setdefault(sp.pair_index, []).append(sp)
-            new_index = 0
-            for idx in sorted(members):
-                group = members[idx]
-                if len(group) == 2:
-                    for sp in group:
-                        sp.pair_index = new_index
-                    new_index += 1
-                else:
-                    for sp in group:
-                        sp.pair_index = sp.pair_role = -1
+            _renumber_pairs(spans)
         _set_labels(text, spans)
         return spans
+
+    def _protected_spans(self, text: str) -> list[tuple[int, int]]:
+        """The dates and clock times of `text` (kept as text), in order; none without a `-`, `/` or `:`."""
+        if self.config.keep_dates and ("-" in text or "/" in text or ":" in text):
+            return [m.span() for m in _DATE_RE.finditer(text)]
+        return []
+
+    def _pair_positions(self, text: str) -> dict[int, tuple[int, int]]:
+        """Start of each bracketed (x, y) member -> (pair index, 0 for x / 1 for y)."""
+        pairs: dict[int, tuple[int, int]] = {}
+        if self.config.detect_pairs and ("(" in text or "[" in text):
+            for i, m in enumerate(_PAIR_RE.finditer(text)):
+                pairs[m.start("x")] = (i, 0)
+                pairs[m.start("y")] = (i, 1)
+        return pairs
+
+    def _number_span(self, num: str, s: int, e: int, reason: str) -> NumberSpan:
+        """The span of the number `num` at text[s:e]; `"inexact"` when the float32 number path would change it."""
+        value = float(num)
+        if (
+            not reason
+            and not (len(num) <= 7 and num.isdigit())  # (fast path: such integers are exact)
+            and not float32_holds(value, min(written_decimals(num), self._max_precision))
+        ):
+            reason = "inexact"  # ids, timestamps, 1e39: the float32 number path would change them
+        return NumberSpan(s, e, num, value, False, reason)
+
+    def _attach_unit(self, text: str, span: NumberSpan, num: str | None) -> int:
+        """Sets `span.unit` / `unit_end` from the unit right after it; returns the unit's end (0 without one).
+
+        A number glued to a letter or `_` without a unit (3D, 2nd, 7B) is an identifier.
+        """
+        e = span.end
+        um = self._unit_re.match(text, e)
+        if um is not None:
+            span.unit = um.group("unit")
+            span.unit_end = um.end()
+            return um.end()
+        span.unit_end = e
+        if num is not None and e < len(text) and (text[e].isalnum() or text[e] == "_"):
+            span.reason = span.reason or "identifier"
+        return 0
+
+    def _scalar_kind(self, text: str, lo: int, s: int, boundaries: list[int] | None) -> str:
+        """The kind of a unit-less quantity at `s`: the last keyword since `lo` (the previous number's end) and
+        within its clause (`boundaries`), else `"scalar"`."""
+        if self._keyword_re is not None:
+            k = bisect.bisect_left(boundaries, s) - 1
+            if k >= 0 and boundaries[k] >= lo:
+                lo = boundaries[k]
+        return self._keyword_kind(text, lo, s) or "scalar"
 
     def stat_key(self, span: NumberSpan) -> str:
         """The statistics group of a quantity: its kind, then `.x`/`.y` for a pair axis, then `@label`."""
@@ -790,6 +794,24 @@ def _word_before(text: str, pos: int) -> str:
     ):
         start -= 1
     return text[start:end].lower()
+
+
+def _renumber_pairs(spans: list[NumberSpan]) -> None:
+    """Renumber pairs so that only complete quantity pairs count, 0, 1, 2, ... in order; lone members lose theirs."""
+    members: dict[int, list[NumberSpan]] = {}
+    for sp in spans:
+        if sp.pair_index >= 0:
+            members.setdefault(sp.pair_index, []).append(sp)
+    new_index = 0
+    for idx in sorted(members):
+        group = members[idx]
+        if len(group) == 2:
+            for sp in group:
+                sp.pair_index = new_index
+            new_index += 1
+        else:
+            for sp in group:
+                sp.pair_index = sp.pair_role = -1
 
 
 def _set_labels(text: str, spans: list[NumberSpan]) -> None:
