@@ -82,14 +82,14 @@ class DemoSettings:
 
     @classmethod
     def tiny(cls) -> DemoSettings:
-        """A smoke run (< 2 min on 2 cores): a handful of episodes, a 2-layer model, 250 steps, a short drive."""
+        """A smoke run (< 2 min on 2 cores): a handful of episodes, a 2-layer model, 320 steps, a short drive."""
         return cls(
             n_episodes=6,
             steps_per_episode=24,
             vocab_size=400,
             size=ModelSize(hidden_size=64, num_hidden_layers=2, num_attention_heads=2, intermediate_size=128),
             # Enough steps that every arm's answers parse (the tables then hold numbers, not n/a).
-            train=TrainSettings(max_steps=250, batch_size=8, learning_rate=4e-3, logging_steps=50),
+            train=TrainSettings(max_steps=320, batch_size=8, learning_rate=4e-3, logging_steps=50),
             max_eval_samples=16,
             eval_batch_size=16,
             max_new_tokens=200,
@@ -558,6 +558,8 @@ def run_demo(
     else:
         for arm, k in tasks:
             runs[(arm, k)] = _run_arm(arm, str(work), settings, k)
+    # Arm order, not finishing order: the tables do not depend on which worker finished first.
+    runs = {task: runs[task] for task in tasks}
 
     print("[3/5] evaluating", flush=True)
     targets = [s["targets"] for s in test]
