@@ -406,9 +406,10 @@ class NumberScanner:
         alternation = "|".join(re.escape(u) for u in sorted(self.units, key=len, reverse=True))
         # A unit follows the number directly or after one space and is not the start of a longer word.
         # A unit ends where a word would: not before a letter, digit or underscore, nor before a placeholder
-        # (which stands for a digit run), so "5 %0" and "<number_token> %<number_token>" read alike.
+        # (which stands for a digit run, its sign included), so "5 %0" and "5 %-3" read like
+        # "<number_token> %<number_token>".
         self._unit_re = re.compile(
-            rf"[ \t]?(?P<unit>{alternation})(?![A-Za-z0-9_]|{re.escape(NUMBER_TOKEN)})"
+            rf"[ \t]?(?P<unit>{alternation})(?![A-Za-z0-9_]|[+-]?\.?\d|{re.escape(NUMBER_TOKEN)})"
         )
         self._max_precision = max([config.default_precision, *config.precision.values()])
         self._count_nouns = {w.lower() for w in config.count_nouns}
