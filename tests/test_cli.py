@@ -208,3 +208,12 @@ def test_report_to_and_extra_args_do_not_collide():
     assert ta.save_total_limit == 1 and ta.save_strategy == "no" and ta.eval_strategy == "no"
     ta = TrainSettings(save_steps=5, eval_steps=3).training_arguments("/tmp/unused")
     assert (ta.save_strategy, ta.save_steps, ta.eval_strategy, ta.eval_steps) == ("steps", 5, "steps", 3)
+
+
+def test_drive_takes_model_folders_by_name_and_keeps_the_arm_spelling():
+    from drivecode_hf.cli import build_parser
+
+    args = build_parser().parse_args(["drive", "--model", "dc=runs/dc", "--arm", "text=runs/text"])
+    assert args.models == ["dc=runs/dc", "text=runs/text"]
+    # In `train`, --arm is the number mode, not a folder.
+    assert build_parser().parse_args(["train", "--data", ".", "--output", "o", "--arm", "xval"]).arm == "xval"

@@ -2,7 +2,8 @@
 
 `add_drive_parser(sub)` is called by `drivecode_hf.cli.build_parser`. `--checkpoint` takes a saved model folder
 (model + processor, e.g. `drivecode train --output`), or a `drivecode demo --output` folder (every arm under
-`work/arms/<arm>/`, the drivecode arm also as `checkpoint/`); `--arm NAME=DIR` adds more.
+`work/arms/<arm>/`, the drivecode arm also as `checkpoint/`); `--model NAME=DIR` adds more (`--arm NAME=DIR`, its
+earlier name, still works; in `drivecode train`, `--arm` is the number mode).
 """
 
 from __future__ import annotations
@@ -57,7 +58,13 @@ def add_drive_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser
         "--checkpoint", action="append", default=[], help="model folder or demo output (repeatable)"
     )
     p.add_argument(
-        "--arm", action="append", default=[], metavar="NAME=DIR", help="another model folder by name"
+        "--model",
+        "--arm",
+        dest="models",
+        action="append",
+        default=[],
+        metavar="NAME=DIR",
+        help="another model folder by name (repeatable; --arm is the earlier spelling)",
     )
     p.add_argument(
         "--policies",
@@ -114,10 +121,10 @@ def run_drive(args: argparse.Namespace) -> int:
     arms: dict[str, Path] = {}
     for ckpt in args.checkpoint:
         arms.update(resolve_checkpoints(ckpt))
-    for spec in args.arm:
+    for spec in args.models:
         name, sep, folder = spec.partition("=")
         if not sep or not name or not folder:
-            print(f"drivecode drive: --arm expects NAME=DIR, got {spec!r}", file=sys.stderr)
+            print(f"drivecode drive: --model expects NAME=DIR, got {spec!r}", file=sys.stderr)
             return 2
         arms[name] = Path(folder)
     wanted = args.policies or [*arms, *BASELINES]
