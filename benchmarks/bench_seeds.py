@@ -73,6 +73,9 @@ def main() -> None:
     parser.add_argument("--tiny", action="store_true")
     parser.add_argument("--output", default="bench_seeds_out")
     parser.add_argument(
+        "--resume", action="store_true", help="reuse the arm runs an interrupted run finished in --output"
+    )
+    parser.add_argument(
         "--from-results", default=None, help="only print the table of an existing results.json"
     )
     args = parser.parse_args()
@@ -82,7 +85,7 @@ def main() -> None:
         from drivecode_hf.demo import DemoSettings, run_demo
 
         settings = DemoSettings.tiny() if args.tiny else DemoSettings()
-        results = run_demo(args.output, replace(settings, train_seeds=args.seeds))
+        results = run_demo(args.output, replace(settings, train_seeds=args.seeds), resume=args.resume)
     print()
     print(f"## drivecode against the other arms over {results['settings']['train_seeds']} training seeds")
     print()

@@ -217,3 +217,15 @@ def test_drive_takes_model_folders_by_name_and_keeps_the_arm_spelling():
     assert args.models == ["dc=runs/dc", "text=runs/text"]
     # In `train`, --arm is the number mode, not a folder.
     assert build_parser().parse_args(["train", "--data", ".", "--output", "o", "--arm", "xval"]).arm == "xval"
+
+
+def test_demo_takes_training_seeds_closed_loop_episodes_and_resume(monkeypatch):
+    import drivecode_hf.demo as demo
+
+    seen = {}
+    monkeypatch.setattr(
+        demo, "run_demo", lambda out, settings, resume=False: seen.update(s=settings, r=resume)
+    )
+    argv = ["demo", "--tiny", "--train-seeds", "3", "--drive-episodes", "0", "--resume", "--output", "o"]
+    assert main(argv) == 0
+    assert (seen["s"].train_seeds, seen["s"].closed_loop_episodes, seen["r"]) == (3, 0, True)

@@ -6,6 +6,7 @@ import json
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -80,3 +81,44 @@ def test_tiny_demo_checkpoint_runs_in_a_pipeline_without_the_package(demo_dir: P
     result = json.loads(proc.stdout.split("RESULT", 1)[1])
     result = result[0] if isinstance(result, list) else result
     assert isinstance(result["generated_text"], str) and isinstance(result["numbers"], list)
+
+
+def test_resume_reuses_the_finished_arm_runs_and_gives_the_same_tables(demo_dir: Path):
+    before = json.loads((demo_dir / "results.json").read_text())
+    proc = subprocess.run(
+        [sys.executable, "-m", "drivecode_hf.cli", "demo", "--tiny", "--output", str(demo_dir), "--resume"],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-4000:]
+    assert (
+        "reusing 3 finished arm run(s)" in proc.stdout
+        and "training, evaluating, probing and driving 0 arm runs" in proc.stdout
+    )
+    after = json.loads((demo_dir / "results.json").read_text())
+    for arm in ("drivecode", "text", "xval"):
+        for key in ("speed_rmse", "steer_rmse", "waypoint_l2", "parse_failures"):
+            assert after["arms"][arm][key] == before["arms"][arm][key], (arm, key)
+    assert (
+        after["closed_loop"]["drivecode"]["driving_score"]
+        == before["closed_loop"]["drivecode"]["driving_score"]
+    )
+
+
+def test_resume_retrains_when_the_settings_differ():
+    from drivecode_hf.demo import DemoSettings, arm_run_fingerprint
+
+    files = {"train.json": {"sha256": "a"}}
+    base = arm_run_fingerprint(DemoSettings.tiny(), files, "drivecode", 0)
+    assert base == arm_run_fingerprint(DemoSettings.tiny(), files, "drivecode", 0)
+    assert base == arm_run_fingerprint(
+        replace(DemoSettings.tiny(), jobs=1, train_seeds=5), files, "drivecode", 0
+    )
+    tiny = DemoSettings.tiny()
+    longer = replace(tiny, train=replace(tiny.train, max_steps=tiny.train.max_steps + 1))
+    assert base != arm_run_fingerprint(longer, files, "drivecode", 0)
+    assert base != arm_run_fingerprint(tiny, {"train.json": {"sha256": "b"}}, "drivecode", 0)
+    assert (
+        base
+        != arm_run_fingerprint(tiny, files, "drivecode", 1)
+        != arm_run_fingerprint(tiny, files, "text", 1)
+    )

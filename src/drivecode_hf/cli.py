@@ -412,12 +412,19 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from .demo import DemoSettings, run_demo, with_overrides
 
     settings = DemoSettings.tiny() if args.tiny else DemoSettings()
-    settings = with_overrides(settings, jobs=args.jobs, seed=args.seed, n_episodes=args.episodes)
+    settings = with_overrides(
+        settings,
+        jobs=args.jobs,
+        seed=args.seed,
+        n_episodes=args.episodes,
+        train_seeds=args.train_seeds,
+        closed_loop_episodes=args.drive_episodes,
+    )
     if args.steps is not None:
         from dataclasses import replace
 
         settings = replace(settings, train=replace(settings.train, max_steps=args.steps))
-    run_demo(args.output, settings)
+    run_demo(args.output, settings, resume=args.resume)
     return 0
 
 
@@ -593,6 +600,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=_positive_int, default=None, help="training steps per arm")
     p.add_argument("--episodes", type=_positive_int, default=None, help="episodes of generated data")
     p.add_argument("--seed", type=int, default=None, help="seed of data and initialisation")
+    p.add_argument(
+        "--train-seeds",
+        type=_positive_int,
+        default=None,
+        help="train every arm N times (seeds 0..N-1): means, t-intervals over seeds, paired differences "
+        "(default 1)",
+    )
+    p.add_argument(
+        "--drive-episodes",
+        type=_non_negative_int,
+        default=None,
+        help="closed-loop episodes per scenario and training seed (0 skips the closed loop; default 3)",
+    )
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="reuse the arm runs a previous call with the same settings and data finished in --output "
+        "(OUTPUT/work/arms/*.json), train the rest",
+    )
     p.set_defaults(func=_cmd_demo)
 
     from .driving.cli import add_drive_parser  # highway-env is imported only when `drive` runs

@@ -113,7 +113,40 @@ def arm_dir_name(arm: str, train_seed: int) -> str:
     return arm if train_seed == 0 else f"{arm}-seed{train_seed}"
 
 
-def _run_arm(arm: str, workdir: str, settings: DemoSettings, train_seed: int = 0) -> dict:
+def arm_run_fingerprint(settings: DemoSettings, data_files: dict, arm: str, train_seed: int) -> str:
+    """What one arm run depends on (its settings, arm, seed and the data files' digests), as a SHA-256: a saved
+    run is reused by `--resume` only when this matches. Parallelism, the number of seeds and the bootstrap
+    size do not enter it."""
+    import hashlib
+
+    relevant = {
+        k: v for k, v in settings.to_dict().items() if k not in ("jobs", "train_seeds", "arms", "n_bootstrap")
+    }
+    blob = json.dumps(
+        {"settings": json_safe(relevant), "data": data_files, "arm": arm, "train_seed": train_seed},
+        sort_keys=True,
+    )
+    return hashlib.sha256(blob.encode()).hexdigest()
+
+
+def _saved_arm_run(work: Path, arm: str, train_seed: int, fingerprint: str) -> dict | None:
+    """The result of a finished earlier run of this arm and seed with the same fingerprint, else `None`."""
+    path = work / "arms" / f"{arm_dir_name(arm, train_seed)}.json"
+    try:
+        saved = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    if (
+        saved.get("fingerprint") != fingerprint
+        or not (work / "arms" / arm_dir_name(arm, train_seed)).is_dir()
+    ):
+        return None
+    return saved
+
+
+def _run_arm(
+    arm: str, workdir: str, settings: DemoSettings, train_seed: int = 0, fingerprint: str | None = None
+) -> dict:
     import torch
 
     torch.set_num_threads(1)
@@ -185,8 +218,12 @@ def _run_arm(arm: str, workdir: str, settings: DemoSettings, train_seed: int = 0
         "log_history": log,
         "parameters": count_parameters(model),
         "mean_tokens_per_sample": float(np.mean([len(f["input_ids"]) for f in features])),
+        "fingerprint": fingerprint,
     }
-    (work / "arms" / f"{name}.json").write_text(json.dumps(json_safe(out)))
+    # Written last and atomically: a run that dies earlier leaves no result that `--resume` would trust.
+    tmp = work / "arms" / f".{name}.json.tmp"
+    tmp.write_text(json.dumps(json_safe(out)))
+    os.replace(tmp, work / "arms" / f"{name}.json")
     print(f"  [{name:15s}] done: train {train_seconds:.0f} s, eval {result.seconds:.1f} s", flush=True)
     return out
 
@@ -496,9 +533,17 @@ def summarize_closed_loop(episodes: Sequence, seeds_of: dict[str, list[int]], se
 
 
 def run_demo(
-    output_dir: str | os.PathLike, settings: DemoSettings | None = None, progress: bool = True
+    output_dir: str | os.PathLike,
+    settings: DemoSettings | None = None,
+    progress: bool = True,
+    resume: bool = False,
 ) -> dict:
-    """Runs the whole comparison and writes the artefacts into `output_dir`; returns the results dict."""
+    """Runs the whole comparison and writes the artefacts into `output_dir`; returns the results dict.
+
+    With `resume=True`, an arm run that an earlier call finished in the same `output_dir` with the same settings
+    and data (`arm_run_fingerprint`) is reused instead of trained again: a crash after hours of training (in
+    the closed loop, the tables, a full disk) costs only the part that had not finished.
+    """
     from .data import generate_dataset
     from .data.highway import sensitivity_probe_scenes, situation_counts
     from .evaluation.answers import parse_answers
@@ -544,20 +589,34 @@ def run_demo(
 
     seeds = list(range(settings.train_seeds))
     tasks = [(arm, k) for k in seeds for arm in settings.arms]
+    data_files = json.loads((work / "data" / "meta.json").read_text())["files"]
+    fingerprints = {(arm, k): arm_run_fingerprint(settings, data_files, arm, k) for arm, k in tasks}
+    runs: dict[tuple[str, int], dict] = {}
+    if resume:
+        for task in tasks:
+            saved = _saved_arm_run(work, *task, fingerprints[task])
+            if saved is not None:
+                runs[task] = saved
+        if runs:
+            names = ", ".join(arm_dir_name(*task) for task in runs)
+            print(f"      reusing {len(runs)} finished arm run(s) from {work / 'arms'}: {names}", flush=True)
+    todo = [task for task in tasks if task not in runs]
     print(
-        f"[2/5] training, evaluating, probing and driving {len(tasks)} arm runs ({', '.join(settings.arms)} x "
+        f"[2/5] training, evaluating, probing and driving {len(todo)} arm runs ({', '.join(settings.arms)} x "
         f"{len(seeds)} training seed(s); {settings.jobs} parallel jobs)",
         flush=True,
     )
-    runs: dict[tuple[str, int], dict] = {}
-    if settings.jobs > 1:
+    if settings.jobs > 1 and todo:
         with ProcessPoolExecutor(max_workers=settings.jobs, mp_context=get_context("spawn")) as pool:
-            futures = {pool.submit(_run_arm, arm, str(work), settings, k): (arm, k) for arm, k in tasks}
+            futures = {
+                pool.submit(_run_arm, arm, str(work), settings, k, fingerprints[(arm, k)]): (arm, k)
+                for arm, k in todo
+            }
             for future in as_completed(futures):
                 runs[futures[future]] = future.result()
     else:
-        for arm, k in tasks:
-            runs[(arm, k)] = _run_arm(arm, str(work), settings, k)
+        for arm, k in todo:
+            runs[(arm, k)] = _run_arm(arm, str(work), settings, k, fingerprints[(arm, k)])
     # Arm order, not finishing order: the tables do not depend on which worker finished first.
     runs = {task: runs[task] for task in tasks}
 
