@@ -172,6 +172,32 @@ def fetch(version: str | None = None, force: bool = False) -> Path:
     return TREE_ROOT
 
 
+def import_test_module(name: str):
+    """transformers' own `tests.<name>` (e.g. `test_modeling_common`) for the installed version, fetched first
+    when missing; fails with the command to run when it cannot be fetched (never skips silently)."""
+    import importlib
+    import os
+
+    version = installed_transformers_version()
+    if not is_extracted(version):
+        try:
+            fetch(version)
+        except Exception as error:  # no index / no pip: say how to get the tree
+            raise RuntimeError(
+                f"The peer tests need transformers {version}'s test mixins in {TREE_ROOT}; fetching them failed "
+                f"({error}). Run `python tests/peer/fetch_transformers_tests.py` with access to the package index."
+            ) from error
+    if str(TREE_ROOT) not in sys.path:
+        sys.path.insert(0, str(TREE_ROOT))
+    loaded = sys.modules.get("tests")
+    if loaded is not None and os.path.dirname(getattr(loaded, "__file__", "") or "") != str(
+        TREE_ROOT / "tests"
+    ):
+        # Something else (e.g. a namespace package of our own tests/ dir) took the name `tests`.
+        del sys.modules["tests"]
+    return importlib.import_module(f"tests.{name}")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--version", help="transformers version (default: the installed one)")

@@ -16,7 +16,6 @@ mixin's `@slow` tests (flash attention, torch.compile) are deselected with the p
 from __future__ import annotations
 
 import copy
-import importlib
 import json
 import os
 import resource
@@ -37,24 +36,8 @@ import fetch_transformers_tests  # noqa: E402
 
 
 def _import_mixins():
-    tree = fetch_transformers_tests.TREE_ROOT
-    version = fetch_transformers_tests.installed_transformers_version()
-    if not fetch_transformers_tests.is_extracted(version):
-        try:
-            fetch_transformers_tests.fetch(version)
-        except Exception as error:  # no index / no pip: say how to get the tree, never skip silently
-            raise RuntimeError(
-                f"The peer tests need transformers {version}'s test mixins in {tree}; fetching them failed "
-                f"({error}). Run `python tests/peer/fetch_transformers_tests.py` with access to the package index."
-            ) from error
-    if str(tree) not in sys.path:
-        sys.path.insert(0, str(tree))
-    loaded = sys.modules.get("tests")
-    if loaded is not None and os.path.dirname(getattr(loaded, "__file__", "") or "") != str(tree / "tests"):
-        # Something else (e.g. a namespace package of our own tests/ dir) took the name `tests`.
-        del sys.modules["tests"]
-    modeling_common = importlib.import_module("tests.test_modeling_common")
-    configuration_common = importlib.import_module("tests.test_configuration_common")
+    modeling_common = fetch_transformers_tests.import_test_module("test_modeling_common")
+    configuration_common = fetch_transformers_tests.import_test_module("test_configuration_common")
     return modeling_common, configuration_common
 
 

@@ -13,7 +13,6 @@ conversations itself instead of through `apply_chat_template(tokenize=True)`, it
 
 from __future__ import annotations
 
-import importlib
 import os
 import sys
 import types
@@ -32,27 +31,12 @@ import fetch_transformers_tests  # noqa: E402
 
 
 def _import_processing_common():
-    tree = fetch_transformers_tests.TREE_ROOT
-    version = fetch_transformers_tests.installed_transformers_version()
-    if not fetch_transformers_tests.is_extracted(version):
-        try:
-            fetch_transformers_tests.fetch(version)
-        except Exception as error:  # no index / no pip: say how to get the tree, never skip silently
-            raise RuntimeError(
-                f"The peer tests need transformers {version}'s test mixins in {tree}; fetching them failed "
-                f"({error}). Run `python tests/peer/fetch_transformers_tests.py` with access to the package index."
-            ) from error
-    if str(tree) not in sys.path:
-        sys.path.insert(0, str(tree))
-    loaded = sys.modules.get("tests")
-    if loaded is not None and os.path.dirname(getattr(loaded, "__file__", "") or "") != str(tree / "tests"):
-        del sys.modules["tests"]
     # `test_processing_common` imports `utils/fetch_hub_objects_for_ci.py` of transformers' repository (not in the
     # sdist) to map fixture URLs to a local cache; the URLs are only read by the video / audio tests skipped here.
     stand_in = types.ModuleType("fetch_hub_objects_for_ci")
     stand_in.url_to_local_path = lambda url: url
     sys.modules.setdefault("fetch_hub_objects_for_ci", stand_in)
-    return importlib.import_module("tests.test_processing_common")
+    return fetch_transformers_tests.import_test_module("test_processing_common")
 
 
 ProcessorTesterMixin = _import_processing_common().ProcessorTesterMixin
