@@ -532,6 +532,42 @@ def summarize_closed_loop(episodes: Sequence, seeds_of: dict[str, list[int]], se
     return out
 
 
+def _arm_runs(work: Path, settings: DemoSettings, tasks: list[tuple[str, int]], resume: bool) -> dict:
+    """Every `(arm, training seed)` run, in `tasks` order: reused from `work/arms/` with `resume` when an earlier
+    call finished it with the same fingerprint, else trained, evaluated, probed and driven in worker processes."""
+    data_files = json.loads((work / "data" / "meta.json").read_text())["files"]
+    fingerprints = {(arm, k): arm_run_fingerprint(settings, data_files, arm, k) for arm, k in tasks}
+    runs: dict[tuple[str, int], dict] = {}
+    if resume:
+        for task in tasks:
+            saved = _saved_arm_run(work, *task, fingerprints[task])
+            if saved is not None:
+                runs[task] = saved
+        if runs:
+            names = ", ".join(arm_dir_name(*task) for task in runs)
+            print(f"      reusing {len(runs)} finished arm run(s) from {work / 'arms'}: {names}", flush=True)
+    todo = [task for task in tasks if task not in runs]
+    print(
+        f"[2/5] training, evaluating, probing and driving {len(todo)} arm runs ({', '.join(settings.arms)} x "
+        f"{settings.train_seeds} training seed(s); {settings.jobs} parallel jobs)",
+        flush=True,
+    )
+    if settings.jobs > 1 and todo:
+        with ProcessPoolExecutor(max_workers=settings.jobs, mp_context=get_context("spawn")) as pool:
+            futures = {
+                pool.submit(_run_arm, arm, str(work), settings, k, fingerprints[(arm, k)]): (arm, k)
+                for arm, k in todo
+            }
+            for future in as_completed(futures):
+                runs[futures[future]] = future.result()
+    else:
+        for arm, k in todo:
+            runs[(arm, k)] = _run_arm(arm, str(work), settings, k, fingerprints[(arm, k)])
+    # Arm order, not finishing order: the tables do not depend on which worker finished first.
+    runs = {task: runs[task] for task in tasks}
+    return runs
+
+
 def run_demo(
     output_dir: str | os.PathLike,
     settings: DemoSettings | None = None,
@@ -589,36 +625,7 @@ def run_demo(
 
     seeds = list(range(settings.train_seeds))
     tasks = [(arm, k) for k in seeds for arm in settings.arms]
-    data_files = json.loads((work / "data" / "meta.json").read_text())["files"]
-    fingerprints = {(arm, k): arm_run_fingerprint(settings, data_files, arm, k) for arm, k in tasks}
-    runs: dict[tuple[str, int], dict] = {}
-    if resume:
-        for task in tasks:
-            saved = _saved_arm_run(work, *task, fingerprints[task])
-            if saved is not None:
-                runs[task] = saved
-        if runs:
-            names = ", ".join(arm_dir_name(*task) for task in runs)
-            print(f"      reusing {len(runs)} finished arm run(s) from {work / 'arms'}: {names}", flush=True)
-    todo = [task for task in tasks if task not in runs]
-    print(
-        f"[2/5] training, evaluating, probing and driving {len(todo)} arm runs ({', '.join(settings.arms)} x "
-        f"{len(seeds)} training seed(s); {settings.jobs} parallel jobs)",
-        flush=True,
-    )
-    if settings.jobs > 1 and todo:
-        with ProcessPoolExecutor(max_workers=settings.jobs, mp_context=get_context("spawn")) as pool:
-            futures = {
-                pool.submit(_run_arm, arm, str(work), settings, k, fingerprints[(arm, k)]): (arm, k)
-                for arm, k in todo
-            }
-            for future in as_completed(futures):
-                runs[futures[future]] = future.result()
-    else:
-        for arm, k in todo:
-            runs[(arm, k)] = _run_arm(arm, str(work), settings, k, fingerprints[(arm, k)])
-    # Arm order, not finishing order: the tables do not depend on which worker finished first.
-    runs = {task: runs[task] for task in tasks}
+    runs = _arm_runs(work, settings, tasks, resume)
 
     print("[3/5] evaluating", flush=True)
     targets = [s["targets"] for s in test]
