@@ -60,6 +60,18 @@ small ops a step, timed piecewise on this CPU (best of 300-500): projector + `wh
 output object ~26 us, the feedback in the loop ~20 us, i.e. ~0.15 ms: ~7% of the tiny model's ~2.3 ms quiet
 eager step (Python-bound: that row cannot reach 1.05x in eager on this CPU) and <1% of SmolLM2's ~88 ms. The
 compiled rows fuse it into the step's graph.
+
+Since 93832e1 an eager cached step whose fed token is a word in every row skips the projector (34 -> 22 aten ops
+a step above the stock loop, counted on the tiny Llama). `--settings --models tiny --repeats 5`, quiet machine,
+the commit before and after, run back to back (ratios drivecode / base LM; before = two runs):
+    | batch | setting              | before        | after |
+    | 1     | eager, dynamic cache | 1.176 / 1.181 | 1.148 |
+    | 1     | static cache         | 1.190 / 1.184 | 1.096 |
+    | 1     | static + compiled    | 1.125 / 1.101 | 1.100 |
+    | 16    | eager, dynamic cache | 1.186 / 1.104 | 1.160 |
+    | 16    | static cache         | 1.124 / 1.072 | 1.068 |
+    | 16    | static + compiled    | 1.016 / 0.956 | 1.065 |
+The eager gain is inside this CPU's run-to-run spread (about +-0.05); no row is reliably <= 1.05x.
 """
 
 from __future__ import annotations
