@@ -54,14 +54,6 @@ def decoder_linear_names(model: nn.Module) -> list[str]:
     ]
 
 
-def _has_submodule(model: nn.Module, name: str) -> bool:
-    try:
-        model.get_submodule(name)
-    except AttributeError:
-        return False
-    return True
-
-
 def new_token_ids(model: nn.Module) -> list[int]:
     """The token ids DriveCode added to a pretrained vocabulary: `<number_token>` (and DriveCode's own `<image>`)."""
     config = model.config
@@ -111,9 +103,8 @@ def lora_config(
             trainable_tokens[_module_name(model, head)] = ids
     targets = target_modules if target_modules is not None else decoder_linear_names(model)
     # GPT-2's Conv1D stores its weight transposed: PEFT needs to be told (it warns and flips it otherwise).
-    conv1d = isinstance(targets, list) and any(
-        isinstance(model.get_submodule(name), Conv1D) for name in targets if _has_submodule(model, name)
-    )
+    modules = dict(model.named_modules())
+    conv1d = isinstance(targets, list) and any(isinstance(modules.get(name), Conv1D) for name in targets)
     return LoraConfig(
         r=r,
         lora_alpha=2 * r if lora_alpha is None else lora_alpha,
