@@ -10,38 +10,17 @@ import sys
 from pathlib import Path
 
 import pytest
+from _helpers_data import write_speed_dataset
 
 from drivecode_hf.cli import main
-from drivecode_hf.data.dataset_io import finish_dataset_write, start_dataset_write
 
 TINY = ["--hidden-size", "32", "--layers", "1", "--heads", "2", "--intermediate-size", "64", "--vocab-size", "300",
         "--batch-size", "4"]  # fmt: skip
 
 
-def _sample(i: int, split: str) -> dict:
-    speed = 20.0 + i / 4
-    return {
-        "id": f"highway-s0-e{i:05d}-t0000", "scenario": "highway", "episode": i, "step": 0, "split": split,
-        "conversations": [
-            {"from": "human", "value": f"Speed history: {speed:.2f}, {speed + 0.1:.2f} m/s. Predict the speed."},
-            {"from": "gpt", "value": f"Speed: {speed + 0.2:.2f} m/s. Steering: 0.00 degrees."},
-        ],
-        "targets": {"speed": speed + 0.2, "steer": 0.0, "accel": 0.4, "waypoints": [[1.0, 0.0]] * 6,
-                    "action": "The car speeds up.", "justification": "The road ahead is clear."},
-    }  # fmt: skip
-
-
 @pytest.fixture(scope="module")
 def data_dir(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("cli") / "data"
-    samples = [_sample(i, "train") for i in range(12)] + [_sample(i, "test") for i in range(12, 16)]
-    meta = {
-        "generator": "drivecode_hf.data.highway.generate_dataset",
-        "settings": {},
-        "counts": {"train": 12, "test": 4},
-    }
-    finish_dataset_write(start_dataset_write(out), out, samples, meta)
-    return out
+    return write_speed_dataset(tmp_path_factory.mktemp("cli") / "data", n_train=12, n_test=4)
 
 
 def _error_line(capsys) -> str:

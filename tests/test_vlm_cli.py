@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from _helpers_data import speed_sample, write_speed_dataset
 from _helpers_processor import driving_tokenizer
 from _helpers_vlm import random_image, tiny_llava_next_folder
 from transformers import AutoConfig, LlamaConfig, LlamaForCausalLM
@@ -19,30 +20,9 @@ from drivecode_hf.pretrained_base import base_kind, load_checkpoint, parse_dtype
 pytest.importorskip("peft")
 
 
-def _sample(i: int, split: str) -> dict:
-    speed = 20.0 + i / 4
-    return {
-        "id": f"highway-s0-e{i:05d}-t0000", "scenario": "highway", "episode": i, "step": 0, "split": split,
-        "conversations": [
-            {"from": "human", "value": f"Speed history: {speed:.2f}, {speed + 0.1:.2f} m/s. Predict the speed."},
-            {"from": "gpt", "value": f"Speed: {speed + 0.2:.2f} m/s. Steering: 0.00 degrees."},
-        ],
-        "targets": {"speed": speed + 0.2, "steer": 0.0, "accel": 0.4, "waypoints": [[1.0, 0.0]] * 6,
-                    "action": "The car speeds up.", "justification": "The road ahead is clear."},
-    }  # fmt: skip
-
-
 @pytest.fixture(scope="module")
 def data_dir(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("vlm_cli") / "data"
-    samples = [_sample(i, "train") for i in range(8)] + [_sample(i, "test") for i in range(8, 10)]
-    meta = {
-        "generator": "drivecode_hf.data.highway.generate_dataset",
-        "settings": {},
-        "counts": {"train": 8, "test": 2},
-    }
-    finish_dataset_write(start_dataset_write(out), out, samples, meta)
-    return out
+    return write_speed_dataset(tmp_path_factory.mktemp("vlm_cli") / "data", n_train=8, n_test=2)
 
 
 @pytest.fixture(scope="module")
@@ -55,7 +35,7 @@ def image_data_dir(tmp_path_factory) -> Path:
     (staging / "images").mkdir()
     samples = []
     for i in range(6):
-        sample = _sample(i, "train" if i < 4 else "test")
+        sample = speed_sample(i, "train" if i < 4 else "test")
         sample["conversations"][0]["value"] = "<image>\n" + sample["conversations"][0]["value"]
         Image.fromarray(random_image(20, 30, i)).save(staging / "images" / f"{i}.png")
         sample["images"] = [f"images/{i}.png"]

@@ -1,0 +1,34 @@
+"""A small dataset folder in the `drivecode data` format (speed-only answers), for CLI tests that train."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from drivecode_hf.data.dataset_io import finish_dataset_write, start_dataset_write
+
+
+def speed_sample(i: int, split: str) -> dict:
+    """Sample `i`: a two-speed history and a speed + steering answer that grows with `i`."""
+    speed = 20.0 + i / 4
+    return {
+        "id": f"highway-s0-e{i:05d}-t0000", "scenario": "highway", "episode": i, "step": 0, "split": split,
+        "conversations": [
+            {"from": "human", "value": f"Speed history: {speed:.2f}, {speed + 0.1:.2f} m/s. Predict the speed."},
+            {"from": "gpt", "value": f"Speed: {speed + 0.2:.2f} m/s. Steering: 0.00 degrees."},
+        ],
+        "targets": {"speed": speed + 0.2, "steer": 0.0, "accel": 0.4, "waypoints": [[1.0, 0.0]] * 6,
+                    "action": "The car speeds up.", "justification": "The road ahead is clear."},
+    }  # fmt: skip
+
+
+def write_speed_dataset(out: Path, n_train: int, n_test: int) -> Path:
+    """Writes `n_train` + `n_test` samples (test ids follow the train ones) as a dataset folder at `out`."""
+    samples = [speed_sample(i, "train") for i in range(n_train)]
+    samples += [speed_sample(i, "test") for i in range(n_train, n_train + n_test)]
+    meta = {
+        "generator": "drivecode_hf.data.highway.generate_dataset",
+        "settings": {},
+        "counts": {"train": n_train, "test": n_test},
+    }
+    finish_dataset_write(start_dataset_write(out), out, samples, meta)
+    return out
