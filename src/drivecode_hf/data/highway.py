@@ -819,19 +819,8 @@ def sensitivity_probe_scenes(
                 twin = copy.deepcopy(base)
                 if change(twin) is None and family != "offset":
                     continue  # the lane ends before the leader would stand
-                t = copy.copy(tracker)
-                t._speeds = copy.copy(tracker._speeds)
-                t._env = twin
-                prompt = t.prompt()
-                ego = twin.vehicle
-                origin, heading = ego.position.copy(), float(ego.heading)
-                speeds, points = [], []
-                for _ in range(N_WAYPOINTS):
-                    twin.step(None)
-                    speeds.append(float(ego.speed))
-                    points.append([_round(c) for c in to_ego_frame(ego.position, origin, heading)])
-                    if ego.crashed:
-                        break
+                prompt = _tracker_on(tracker, twin).prompt()
+                speeds, points, _crashed = _expert_future(twin)
                 if len(points) < N_WAYPOINTS:
                     continue
                 rows.append(
@@ -900,6 +889,21 @@ def _tracker_on(tracker: DrivingStateTracker, env: Any) -> DrivingStateTracker:
     return twin
 
 
+def _expert_future(twin: Any) -> tuple[list[float], list[list[float]], bool]:
+    """Lets the expert drive `twin` (a copied scene) for 3 s: its speeds and positions (ego frame of the start)
+    after each policy step, and whether it crashed (the lists then stop at the crash step)."""
+    ego = twin.vehicle
+    origin, heading = ego.position.copy(), float(ego.heading)
+    speeds, points = [], []
+    for _ in range(N_WAYPOINTS):
+        twin.step(None)
+        speeds.append(float(ego.speed))
+        points.append([_round(c) for c in to_ego_frame(ego.position, origin, heading)])
+        if ego.crashed:
+            break
+    return speeds, points, bool(ego.crashed)
+
+
 def _pushed_copy_sample(
     env: Any, tracker: DrivingStateTracker, offset: float, heading_deg: float, render: bool
 ) -> dict | None:
@@ -912,15 +916,10 @@ def _pushed_copy_sample(
     state = {"prompt": _tracker_on(tracker, twin).prompt(), "scene": _scene_snapshot(twin)}
     state["frame"] = twin.render() if render else None
     ego = twin.vehicle
-    origin, heading = ego.position.copy(), float(ego.heading)
     ego.command_log.clear()
-    speeds, points = [], []
-    for _ in range(N_WAYPOINTS):
-        twin.step(None)
-        if ego.crashed:
-            return None
-        speeds.append(float(ego.speed))
-        points.append([_round(c) for c in to_ego_frame(ego.position, origin, heading)])
+    speeds, points, crashed = _expert_future(twin)
+    if crashed:
+        return None
     accel, steer, _lane, target_lane = ego.command_log[0]
     twin.close()
     state.update(accel=accel, steer=steer, target_lane=target_lane, next_speed=speeds[0], waypoints=points)
