@@ -127,7 +127,10 @@ def test_fed_back_value_is_the_head_prediction(base):
     (ids, vals), *_ = prompts()
     head_out, projector_in, lm_embeds = [], [], []
     hooks = [
-        model.number_head.register_forward_hook(lambda m, args, out: head_out.append(out[:, -1].clone())),
+        # The prefill's head output is (batch, seq); a deferred decode step's is (batch,): keep the last position.
+        model.number_head.register_forward_hook(
+            lambda m, args, out: head_out.append(out.reshape(out.shape[0], -1)[:, -1].clone())
+        ),
         model.number_projector.register_forward_hook(
             lambda m, args, out: projector_in.append(args[0].clone())
         ),
@@ -150,10 +153,13 @@ def test_fed_back_value_is_the_head_prediction(base):
     # The projector runs at the prefill and at the decode steps that feed a number, not at the word steps (their
     # projector output would be thrown away); the word steps still get their own embedding, checked below.
     assert len(projector_in) == 1 + len(number_calls)
+    # The head runs at the prefill (whose token 0 is a number) and after the decode steps that chose a number
+    # (calls 2 and 3), not after the word steps: one value per generated number.
+    assert len(head_out) == len(number_calls)
     for call in range(1, 5):
         if call in number_calls:
             fed_value = projector_in[1 + number_calls.index(call)].reshape(-1)
-            head_value = head_out[call - 1].float().reshape(-1)
+            head_value = head_out[number_calls.index(call)].float().reshape(-1)
             assert torch.equal(fed_value, head_value), call  # bit-identical
             with torch.no_grad():
                 expected = model.number_projector(head_value)[0]
@@ -161,7 +167,7 @@ def test_fed_back_value_is_the_head_prediction(base):
         else:
             assert torch.equal(lm_embeds[call][0], word[generated[call - 1]]), call  # a word: its embedding
     values = out.number_values[0, ids.shape[0] :]
-    assert torch.equal(values[[0, 2, 3]], torch.cat([head_out[0], head_out[2], head_out[3]]).float())
+    assert torch.equal(values[[0, 2, 3]], torch.cat(head_out).float())
     assert values[[1, 4]].isnan().all()
 
 
@@ -262,6 +268,10 @@ def test_outputs_plain_tensor_and_dict_fields():
     assert out.scores[1].shape == (1, 100) and torch.isneginf(out.scores[1][0, :NUMBER_TOKEN_ID]).all()
     assert out.cache is not None
     torch.testing.assert_close(out.number_values[0, : ids.shape[0]], vals, equal_nan=True)
+    # Asking for hidden states keeps the number head in the forward (no deferral): the same numbers either way.
+    lean = generate(model, ids[None], vals[None], new=3, eos_token_id=None)
+    assert torch.equal(lean.sequences, out.sequences)
+    assert torch.equal(lean.number_values.nan_to_num(7.0), out.number_values.nan_to_num(7.0))
 
 
 def test_eos_and_stopping_criteria_pad_finished_rows():

@@ -54,6 +54,32 @@ def test_projector_replaces_word_embedding_at_number_positions():
     torch.testing.assert_close(embeds[~mask], word[~mask])
 
 
+def test_number_head_can_run_later_on_the_hidden_states():
+    """`output_number_predictions=False` skips the head; `predict_numbers` on the last hidden state gives the same
+    values (the eager decode loop runs the head only at number steps); with labels it refuses (no number loss)."""
+    model = tiny_model("llama")
+    input_ids, number_values = number_batch()
+    with torch.no_grad():
+        full = model(input_ids=input_ids, number_values=number_values)
+        lazy = model(
+            input_ids=input_ids,
+            number_values=number_values,
+            output_number_predictions=False,
+            output_hidden_states=True,
+        )
+        later = model.predict_numbers(lazy.hidden_states[-1])
+    assert lazy.number_predictions is None
+    assert torch.equal(later, full.number_predictions)
+    assert torch.equal(lazy.logits, full.logits)
+    with pytest.raises(ValueError, match="output_number_predictions=False"):
+        model(
+            input_ids=input_ids,
+            number_values=number_values,
+            labels=input_ids,
+            output_number_predictions=False,
+        )
+
+
 def test_loss_matches_hand_computation():
     """Text CE + L1 on scalars + non-squared L2 on pairs, the number at t regressed from the state at t-1."""
     model = tiny_model("llama", number_loss_weight=0.7, waypoint_loss_weight=1.3)

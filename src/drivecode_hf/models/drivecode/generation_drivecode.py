@@ -18,8 +18,11 @@ Fast decoding: the decode step is the model's forward on `(batch, 1)` ids and va
 host syncs (the values are checked once, at entry and in the eager prefill), so the loop takes the stock
 auto-compile path: a compileable cache (`cache_implementation="static"`, ...) with `compile_config`, under the
 stock criteria and warnings, compiles it through `get_compiled_call` (on a GPU the default `CompileConfig`
-also captures CUDA graphs; checked on CPU only). Not done here: the stock loop's deferred stop check (one host
-sync less per step, which the stock loop uses only on a GPU with a compiled step).
+also captures CUDA graphs; checked on CPU only). An eager cached step does only what the number path needs: the
+projector runs when the fed token is a number, and the number head only after a row chose `<number_token>`
+(the forward skips it, `output_number_predictions=False`, and the loop reads the last hidden state). Not done
+here: the stock loop's deferred stop check (one host sync less per step, which the stock loop uses only on a GPU
+with a compiled step).
 
 This file travels with every saved checkpoint (remote code): it imports only torch and transformers.
 """
@@ -286,6 +289,13 @@ class DriveCodeGenerationMixin(GenerationMixin):
         # output would only be thrown away by `where`, and skipping it saves ~5 small ops a step. A compiled step
         # keeps one signature (values always given), so it compiles once; without a cache the whole sequence is fed.
         may_skip_values = not is_compiled and use_cache and config.number_embedding != "token"
+        # The same steps defer the number head: the forward skips it and returns the last hidden state, and the
+        # head runs on it only when a row's chosen token is `<number_token>` (after the step's one host sync).
+        # (Not when the caller asked for hidden states: a list of layers must come back as asked.)
+        defer_head = may_skip_values and uses_head and not model_kwargs.get("output_hidden_states")
+        step_kwargs_extra = (
+            {"output_number_predictions": False, "output_hidden_states": True} if defer_head else {}
+        )
         step_has_number = True
         trusted = _DECODE_VALUES_TRUSTED.set(True)
         try:
@@ -299,7 +309,7 @@ class DriveCodeGenerationMixin(GenerationMixin):
                     model_inputs = self.prepare_inputs_for_generation(
                         input_ids, next_sequence_length=1 if use_cache else None, **step_kwargs
                     )
-                    outputs = model_forward(**model_inputs, return_dict=True)
+                    outputs = model_forward(**{**model_inputs, **step_kwargs_extra}, return_dict=True)
                 prefill_consumed = True
                 model_kwargs = self._update_model_kwargs_for_generation(
                     outputs, model_kwargs, is_encoder_decoder=False
@@ -322,6 +332,8 @@ class DriveCodeGenerationMixin(GenerationMixin):
                         attentions += (outputs.attentions,)
                     if output_hidden_states:
                         hidden_states += (outputs.hidden_states,)
+                # The prefill ran the head; the deferred decode steps did not.
+                head_deferred = outputs.number_predictions is None and uses_head
 
                 if do_sample:
                     probs = nn.functional.softmax(next_token_scores, dim=-1)
@@ -334,23 +346,9 @@ class DriveCodeGenerationMixin(GenerationMixin):
                     )
 
                 is_number = next_tokens == number_token_id  # (batch,)
-                if uses_head:
-                    # The head's value at the last position is the number the token just chosen carries.
-                    predicted = outputs.number_predictions[:, -1].to(device=device, dtype=torch.float32)
-                    next_values = torch.where(is_number, predicted, nan_column)  # (batch,)
-                else:
-                    next_values = nan_column
-
                 input_ids = torch.cat([input_ids, next_tokens[:, None]], dim=-1)
-                number_values = torch.cat([number_values, next_values[:, None]], dim=-1)
-                model_kwargs["number_values"] = number_values
-
+                # Stopping criteria see the ids and scores only, so they may run before the values are known.
                 unfinished_sequences = unfinished_sequences & ~stopping_criteria(input_ids, scores)
-                if streamer is not None:
-                    if streams_numbers:
-                        streamer.put(next_tokens.cpu(), number_values=next_values.cpu())
-                    else:
-                        streamer.put(next_tokens.cpu())
                 if may_skip_values:  # one host sync for both flags, as the stock loop has one for the first
                     finished, step_has_number = torch.stack(
                         (unfinished_sequences.max() == 0, is_number.any())
@@ -358,6 +356,25 @@ class DriveCodeGenerationMixin(GenerationMixin):
                     this_peer_finished = bool(finished)
                 else:
                     this_peer_finished = bool(unfinished_sequences.max() == 0)
+
+                # The head's value at the last position is the number the token just chosen carries.
+                if not uses_head or (head_deferred and not step_has_number):
+                    next_values = nan_column
+                else:
+                    if head_deferred:
+                        predicted = self.predict_numbers(outputs.hidden_states[-1][:, -1])  # (batch,)
+                    else:
+                        predicted = outputs.number_predictions[:, -1]
+                    predicted = predicted.to(device=device, dtype=torch.float32)
+                    next_values = torch.where(is_number, predicted, nan_column)  # (batch,)
+                number_values = torch.cat([number_values, next_values[:, None]], dim=-1)
+                model_kwargs["number_values"] = number_values
+
+                if streamer is not None:
+                    if streams_numbers:
+                        streamer.put(next_tokens.cpu(), number_values=next_values.cpu())
+                    else:
+                        streamer.put(next_tokens.cpu())
                 # Drop the reference so the prefill's large logits are freed before the next step.
                 del outputs
         finally:

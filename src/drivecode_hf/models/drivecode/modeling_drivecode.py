@@ -484,6 +484,7 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
         output_hidden_states: bool | None = None,
         return_dict: bool | None = None,
         logits_to_keep: int | torch.Tensor = 0,
+        output_number_predictions: bool = True,
         **kwargs,
     ) -> DriveCodeCausalLMOutputWithPast | tuple:
         r"""
@@ -503,6 +504,10 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
             Original `(height, width)` of each image.
         logits_to_keep (`int` or `torch.Tensor`, *optional*, defaults to 0):
             As in transformers' causal LMs; also limits `number_predictions` to the same positions.
+        output_number_predictions (`bool`, *optional*, defaults to `True`):
+            Whether to run the number head. With `False`, `number_predictions` is `None` and the number loss is not
+            computed; `predict_numbers(outputs.hidden_states[-1])` gives the same values later. The eager decode
+            loop uses it to run the head only at steps that emit `<number_token>`.
         """
         if (input_ids is None) == (inputs_embeds is None):
             raise ValueError("DriveCodeForCausalLM: pass exactly one of input_ids or inputs_embeds.")
@@ -513,6 +518,11 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
                 "DriveCodeForCausalLM: `shift_labels` (pre-shifted targets for sequence/context parallelism) is not "
                 "supported: the number loss needs the value of the token after each position, which a sharded "
                 "sequence does not hold. Pass `labels` (unshifted) and `number_values`."
+            )
+        if labels is not None and not output_number_predictions and self.config.uses_number_head:
+            raise ValueError(
+                "DriveCodeForCausalLM: labels with output_number_predictions=False would train without the number "
+                "loss; keep output_number_predictions=True when passing labels."
             )
         return_dict = return_dict if return_dict is not None else self.config.return_dict
         output_hidden_states = (
@@ -552,9 +562,8 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
         slice_indices = slice(-logits_to_keep, None) if isinstance(logits_to_keep, int) else logits_to_keep
 
         number_predictions = None
-        if self.config.uses_number_head:
-            with _fp32_number_path(last_hidden.device.type):
-                number_predictions = self.number_head(last_hidden[:, slice_indices])  # (batch, kept), fp32
+        if self.config.uses_number_head and output_number_predictions:
+            number_predictions = self.predict_numbers(last_hidden[:, slice_indices])  # (batch, kept), fp32
 
         loss = lm_loss = number_loss = None
         if labels is not None:
@@ -589,6 +598,12 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
             attentions=outputs.attentions,
         )
         return output if return_dict else output.to_tuple()
+
+    def predict_numbers(self, hidden_states: torch.Tensor) -> torch.Tensor:
+        """The number head's value at each position of `hidden_states` `(..., d)` (the LM's last layer, after its
+        final norm, as `forward` reads it): `(...,)`, fp32, autocast off."""
+        with _fp32_number_path(hidden_states.device.type):
+            return self.number_head(hidden_states)
 
     # ----------------------------------------------------------------------------------------------------------
     # Generation
