@@ -11,6 +11,7 @@ import copy
 import json
 import math
 
+import numpy as np
 import pytest
 import torch
 from _helpers_subprocess import run_without_drivecode
@@ -300,6 +301,15 @@ def test_pipeline_takes_images(wrapped):
     pipe = pipeline("drivecode", model=model, processor=processor)
     out = pipe({"text": _prompts()[0], "images": [random_image()]}, max_new_tokens=4, do_sample=False)
     assert isinstance(out["generated_text"], str) and isinstance(out["numbers"], list)
+    # A batch (left-padded ids, every image input of the family collated: Idefics3's pixel_attention_mask too)
+    # gives what each input gives alone.
+    inputs = [{"text": prompt, "images": [image]} for prompt, image in zip(_prompts(), _images())]
+    kwargs = {"max_new_tokens": 4, "do_sample": False}
+    batched = pipe(inputs, batch_size=len(inputs), **kwargs)
+    alone = [pipe(item, **kwargs) for item in inputs]
+    assert [o["generated_text"] for o in batched] == [o["generated_text"] for o in alone]
+    for b, a in zip(batched, alone):
+        np.testing.assert_allclose(b["numbers"], a["numbers"], rtol=1e-4, atol=1e-4)
 
 
 # -- saving -----------------------------------------------------------------------------------------------------

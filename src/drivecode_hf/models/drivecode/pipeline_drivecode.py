@@ -179,19 +179,13 @@ class DriveCodePipeline(Pipeline):
             attention_mask[row, width - length :] = item["attention_mask"][0]
             number_values[row, width - length :] = item["number_values"][0]
         batch = {"input_ids": input_ids, "attention_mask": attention_mask, "number_values": number_values}
-        with_images = [item for item in items if "pixel_values" in item]
-        if with_images:
-            # All images of the batch in sample order; the tile axis zero-padded to the longest.
-            tiles = max(item["pixel_values"].shape[1] for item in with_images)
-            batch["pixel_values"] = torch.cat(
-                [
-                    torch.nn.functional.pad(
-                        item["pixel_values"], (0, 0, 0, 0, 0, 0, 0, tiles - item["pixel_values"].shape[1])
-                    )
-                    for item in with_images
-                ]
-            )
-            batch["image_sizes"] = torch.cat([item["image_sizes"] for item in with_images])
+        # Every image input of the batch in sample order, each padded with zeros to the largest along every axis
+        # but the first: LLaVA-NeXT's tile axis of `pixel_values` (num_images, tiles, C, H, W), Idefics3's image
+        # axis of `pixel_values` / `pixel_attention_mask` (1, num_images, ...), whose all-zero images it drops.
+        for key in ("pixel_values", "image_sizes", "pixel_attention_mask"):
+            tensors = [item[key] for item in items if key in item]
+            if tensors:
+                batch[key] = _pad_and_concatenate(tensors)
         return batch
 
     def get_iterator(
@@ -212,6 +206,18 @@ class DriveCodePipeline(Pipeline):
             dataloader, self.forward, forward_params, loader_batch_size=batch_size
         )
         return PipelineIterator(model_iterator, self.postprocess, postprocess_params)
+
+
+def _pad_and_concatenate(tensors: list[torch.Tensor]) -> torch.Tensor:
+    """`torch.cat` along dim 0 after zero-padding every other axis to the largest size among `tensors`."""
+    sizes = [max(t.shape[d] for t in tensors) for d in range(1, tensors[0].dim())]
+    padded = []
+    for t in tensors:
+        pad: list[int] = []
+        for d in reversed(range(1, t.dim())):
+            pad += [0, sizes[d - 1] - t.shape[d]]
+        padded.append(torch.nn.functional.pad(t, pad) if any(pad) else t)
+    return torch.cat(padded)
 
 
 def _first_item(items: list) -> Any:
