@@ -48,12 +48,15 @@ def ratio_table(results: dict) -> str:
                 f"{', '.join(_fmt(r) for r in ratios)} |"
             )
     probe = results.get("probe") or {}
-    for arm, families in probe.items():
-        r = families["gap"]
-        lines.append(
-            f"| gap response / expert's | {arm} | | | {_fmt(r['ratio'], 2)} | "
-            f"{', '.join(_fmt(x, 2) for x in r.get('ratio_seeds', []))} |"
-        )
+    for family in ("gap", "offset_left", "offset_right"):
+        for arm, families in probe.items():
+            if family not in families:
+                continue
+            r = families[family]
+            lines.append(
+                f"| {family} response / expert's | {arm} | | | {_fmt(r['ratio'], 2)} | "
+                f"{', '.join(_fmt(x, 2) for x in r.get('ratio_seeds', []))} |"
+            )
     closed = results.get("closed_loop") or {}
     lines += ["", "| closed loop | split | driving score difference (drivecode - other) | 95 % CI | pairs |"]
     lines += ["|---|---|---|---|---|"]

@@ -46,3 +46,22 @@ def test_unparsed_answers_drop_their_points_and_a_count_mismatch_is_an_error():
     assert probe_responses(rows, answers, n_bootstrap=20)["gap"]["n_scenes"] == 0
     with pytest.raises(ValueError, match="probe rows"):
         probe_responses(rows, answers[:-1])
+
+
+def test_one_sided_offset_probes_see_a_model_that_returns_from_one_side_only():
+    """Pushed right it steers back like the expert, pushed left it does not: the two-sided slope is half the
+    expert's, `offset_right` is the expert's and `offset_left` is zero."""
+    rows = []
+    for scene in range(3):
+        for offset in (-0.6, -0.3, 0.3, 0.6):
+            wp = [[5.0 * k, -offset] for k in range(1, 7)]
+            rows.append({"scene": scene, "family": "offset", "x": offset, "targets": {"waypoints": wp}})
+    one_sided = [
+        ParsedAnswer(speed=10.0, waypoints=[(5.0 * k, -max(r["x"], 0.0)) for k in range(1, 7)]) for r in rows
+    ]
+    out = probe_responses(rows, one_sided, n_bootstrap=20)
+    assert out["offset_right"]["ratio"] == pytest.approx(1.0) and out["offset_left"][
+        "ratio"
+    ] == pytest.approx(0.0)
+    assert out["offset_left"]["expert"] == pytest.approx(-1.0) and out["offset_left"]["n_scenes"] == 3
+    assert 0.3 < out["offset"]["ratio"] < 0.7

@@ -7,7 +7,9 @@ reports its mean over scenes (with a bootstrap CI) for a model and for the exper
 
 * `gap`: next speed per 10 m of leader gap (m/s per 10 m). An IDM driver slows for a near leader.
 * `closing`: next speed per m/s of the leader's relative speed (a leader pulling away lets one speed up).
-* `offset`: lateral position at 3 s per m of ego offset (about -1 for a driver that returns to its lane).
+* `offset`: lateral position at 3 s per m of ego offset (about -1 for a driver that returns to its lane);
+  `offset_left` / `offset_right`: the same from the pushes to one side only (a model may return from one side
+  and not from the other, which the two-sided slope averages away).
 
 This module owns the arithmetic only (no simulator, no model).
 """
@@ -29,8 +31,13 @@ PROBE_UNITS = {
     "gap": ("speed", 10.0, "m/s per 10 m of gap"),
     "closing": ("speed", 1.0, "m/s per m/s of closing speed"),
     "offset": ("lateral", 1.0, "m of 3 s lateral position per m of offset"),
+    "offset_left": ("lateral", 1.0, "the same, pushes to the left only"),
+    "offset_right": ("lateral", 1.0, "the same, pushes to the right only"),
 }
 """family -> (answer quantity, scale of the slope, unit text)."""
+
+_ONE_SIDE = {"offset_left": ("offset", -1.0), "offset_right": ("offset", 1.0)}
+"""Families measured on one side of another's rows: family -> (rows' family, sign of their `x`)."""
 
 
 def probe_samples(rows: Sequence[dict]) -> list[dict]:
@@ -50,9 +57,10 @@ def _quantity(answer: Any, quantity: str) -> float | None:
 
 def _slopes(rows: Sequence[dict], answers: Sequence[Any], family: str) -> dict[int, float]:
     quantity, scale, _ = PROBE_UNITS[family]
+    rows_family, side = _ONE_SIDE.get(family, (family, None))
     per_scene: dict[int, list[tuple[float, float]]] = {}
     for row, answer in zip(rows, answers):
-        if row["family"] != family:
+        if row["family"] != rows_family or (side is not None and row["x"] * side <= 0):
             continue
         value = _quantity(answer, quantity)
         if value is not None and math.isfinite(value):
