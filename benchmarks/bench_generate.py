@@ -72,6 +72,19 @@ the commit before and after, run back to back (ratios drivecode / base LM; befor
     | 16    | static cache         | 1.124 / 1.072 | 1.068 |
     | 16    | static + compiled    | 1.016 / 0.956 | 1.065 |
 The eager gain is inside this CPU's run-to-run spread (about +-0.05); no row is reliably <= 1.05x.
+
+Since a7ef406 the same eager steps also defer the number head to the steps that chose `<number_token>` (the
+forward runs with `output_number_predictions=False`; the loop runs the head on the last hidden state after the
+step's one host sync). Same command, quiet machine, a9db50c (before) and a7ef406 (after, two runs), back to back:
+    | batch | setting              | before | after         |
+    | 1     | eager, dynamic cache | 1.197  | 1.122 / 1.111 |
+    | 1     | static cache         | 1.168  | 1.041 / 1.085 |
+    | 1     | static + compiled    | 1.161  | 1.134 / 1.095 |
+    | 16    | eager, dynamic cache | 1.166  | 1.060 / 1.051 |
+    | 16    | static cache         | 1.112  | 1.051 / 1.097 |
+    | 16    | static + compiled    | 1.047  | 1.031 / 1.114 |
+The compiled rows run the same code before and after (the head stays in the compiled graph): their spread, 1.03
+to 1.16, is this CPU's noise. The eager rows moved by about 0.05-0.1; batch 1 eager stays above 1.05x.
 """
 
 from __future__ import annotations
