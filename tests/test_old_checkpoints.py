@@ -92,8 +92,11 @@ def test_old_folder_loads_with_todays_classes_and_equal_outputs(old_folder: Path
     model = DriveCodeForCausalLM.from_pretrained(old_folder).eval()
     with torch.no_grad():
         out = model(input_ids=exp["ids"], number_values=exp["values"])
-    assert torch.equal(out.logits, exp["logits"])
-    assert torch.equal(out.number_predictions, exp["numbers"])
+    # Equal up to float rounding, not bit for bit: today's projector runs on every position (a graph-safe
+    # `where`), the old one on the gathered numbers only, and on some CPUs (seen on an AMD EPYC) the two GEMM
+    # shapes round the last bit differently (7e-8 here).
+    torch.testing.assert_close(out.logits, exp["logits"], rtol=0, atol=1e-6)
+    torch.testing.assert_close(out.number_predictions, exp["numbers"], rtol=0, atol=1e-6)
 
 
 def test_old_folder_loads_by_its_own_remote_code_without_the_package(old_folder: Path):
