@@ -16,7 +16,20 @@ import tempfile
 import textwrap
 from pathlib import Path
 
+import torch
+
 BLOCKED = "drivecode_hf"
+
+CROSS_PROCESS_TOLERANCE = {"rtol": 1e-6, "atol": 1e-6}
+"""Outputs computed in two processes by the same code and weights: equal up to float rounding. Bit equality does
+not hold across processes on every CPU: on this project's AMD EPYC machines one logit in a few hundred differs
+in the last bit (1.9e-9) between the test process and a fresh one (seen with the same code at a9db50c)."""
+
+
+def assert_same_outputs(got: torch.Tensor, expected: torch.Tensor, name: str = "") -> None:
+    """`got` (from another process) equals `expected` up to float rounding (`CROSS_PROCESS_TOLERANCE`)."""
+    torch.testing.assert_close(got, expected, **CROSS_PROCESS_TOLERANCE, msg=name or None)
+
 
 _SITECUSTOMIZE = f'''
 import sys

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from _helpers_subprocess import run_without_drivecode
+from _helpers_subprocess import CROSS_PROCESS_TOLERANCE, run_without_drivecode
 
 REPO = Path(__file__).resolve().parents[1]
 PRE_MOVE = "ff02d0a~1"
@@ -108,8 +108,9 @@ def test_old_folder_loads_by_its_own_remote_code_without_the_package(old_folder:
     model = AutoModelForCausalLM.from_pretrained({str(old_folder)!r}, trust_remote_code=True).eval()
     with torch.no_grad():
         out = model(input_ids=exp["ids"], number_values=exp["values"])
-    print(type(model).__module__, torch.equal(out.logits, exp["logits"]),
-          torch.equal(out.number_predictions, exp["numbers"]))
+    tol = dict(rtol={CROSS_PROCESS_TOLERANCE["rtol"]}, atol={CROSS_PROCESS_TOLERANCE["atol"]})
+    print(type(model).__module__, torch.allclose(out.logits, exp["logits"], **tol),
+          torch.allclose(out.number_predictions, exp["numbers"], **tol))
     """
     stdout = run_without_drivecode(code).stdout.split()
     assert stdout[-2:] == ["True", "True"], stdout

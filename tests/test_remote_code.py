@@ -7,7 +7,7 @@ import json
 import pytest
 import torch
 from _helpers_model import number_batch, tiny_model
-from _helpers_subprocess import run_without_drivecode
+from _helpers_subprocess import assert_same_outputs, run_without_drivecode
 from safetensors.torch import load_file
 
 REMOTE_FILES = {"configuration_drivecode.py", "modeling_drivecode.py"}
@@ -60,8 +60,8 @@ def test_fresh_process_remote_code_load_gives_identical_outputs(saved):
     assert "loaded AutoModelForCausalLM DriveCodeForCausalLM" in proc.stdout
     assert "loaded AutoModel DriveCodeForCausalLM" in proc.stdout
     for got in torch.load(folder / "out.pt").values():
-        assert torch.equal(got["logits"], expected.logits)
-        assert torch.equal(got["number_predictions"], expected.number_predictions)
+        assert_same_outputs(got["logits"], expected.logits, "logits")
+        assert_same_outputs(got["number_predictions"], expected.number_predictions, "number_predictions")
 
 
 def test_tied_head_round_trip(tmp_path):

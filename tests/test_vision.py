@@ -310,7 +310,7 @@ def test_save_fresh_process_remote_code_load_equal_outputs(tmp_path, vision_proc
     text and gets identical inputs, logits, number predictions and generated tokens."""
     import json
 
-    from _helpers_subprocess import run_without_drivecode
+    from _helpers_subprocess import assert_same_outputs, run_without_drivecode
 
     model = _vision_model_for(vision_processor)
     frames = np.stack(random_images([(150, 600), (150, 600)]))
@@ -347,8 +347,8 @@ def test_save_fresh_process_remote_code_load_equal_outputs(tmp_path, vision_proc
     got = torch.load(folder / "out.pt")
     for key, value in inputs.items():
         torch.testing.assert_close(got["inputs"][key], value, rtol=0, atol=0, equal_nan=True, msg=key)
-    torch.testing.assert_close(got["logits"], expected.logits, rtol=0, atol=0)
-    torch.testing.assert_close(got["number_predictions"], expected.number_predictions, rtol=0, atol=0)
+    assert_same_outputs(got["logits"], expected.logits, "logits")
+    assert_same_outputs(got["number_predictions"], expected.number_predictions, "number_predictions")
     assert torch.equal(got["sequences"], sequences)
 
 

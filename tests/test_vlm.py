@@ -14,7 +14,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from _helpers_subprocess import run_without_drivecode
+from _helpers_subprocess import assert_same_outputs, run_without_drivecode
 from _helpers_vlm import (
     driving_conversation,
     random_image,
@@ -345,9 +345,8 @@ def test_save_fresh_process_remote_code_load_gives_equal_logits(wrapped, tmp_pat
     assert "loaded DriveCodeVLMForConditionalGeneration DriveCodeVLMProcessor" in proc.stdout
     assert "numbers [12.5]" in proc.stdout
     got = torch.load(tmp_path / "out.pt")
-    assert torch.equal(got["logits"], expected.logits)
-    assert torch.equal(got["number_predictions"], expected.number_predictions)
-    assert torch.equal(got["loss"], expected.loss)
+    for key in ("logits", "number_predictions", "loss"):
+        assert_same_outputs(got[key], expected[key], key)
 
 
 def test_in_package_reload_rebuilds_the_same_model_and_processor(wrapped, tmp_path):
