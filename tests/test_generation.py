@@ -285,8 +285,13 @@ def test_eos_and_stopping_criteria_pad_finished_rows():
             )
 
     input_ids_len = input_ids.shape[1]
+    # Rows 1 and 2 get a word at the other steps, so that no random weights make them end early with EOS.
     processors = LogitsProcessorList(
-        [ForceTokenAt((0, 2), input_ids_len), ForceTokenAt((1,), input_ids_len, token_id=2, rows=[0])]
+        [
+            ForceTokenAt((0, 2), input_ids_len),
+            ForceTokenAt((1,), input_ids_len, token_id=2, rows=[0]),
+            ForceTokenAt((1, 3, 4), input_ids_len, token_id=7, rows=[1, 2]),
+        ]
     )
     out = model.generate(
         input_ids=input_ids,
