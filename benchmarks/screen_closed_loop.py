@@ -1,0 +1,81 @@
+"""Screen a change to the main job on closed-loop seeds that the evaluation never uses.
+
+The main job and `bench_seeds.py` drive episodes whose env seeds start at 10000 (`DemoSettings.closed_loop_seed`).
+Deciding a setting by looking at those episodes would tune on the evaluation. This script runs the same job with
+the closed loop on seeds 30000+ (and, by default, only the `drivecode` arm), then prints every episode that did not
+finish cleanly with where the ego left its lane:
+
+    python benchmarks/screen_closed_loop.py --output /tmp/screen --seeds 3              # ~12 min on 2 CPU cores
+    python benchmarks/screen_closed_loop.py --output /tmp/screen --arms drivecode text  # two arms
+
+Settings are the main job's (`DemoSettings()`), with the overrides given on the command line. The open-loop
+metrics it prints come from the same held-out test split as the main job: read them, do not tune on them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from dataclasses import replace
+from pathlib import Path
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("HF_DATASETS_OFFLINE", "1")
+os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
+os.environ.setdefault("MPLBACKEND", "Agg")
+
+SCREEN_SEED = 30_000
+
+
+def failures(results_dir: Path) -> list[str]:
+    """One line per arm episode that collided, left the road, stalled or fell back."""
+    lines = []
+    for path in sorted((results_dir / "work" / "arms").glob("*.json")):
+        run = json.loads(path.read_text())
+        for e in run.get("closed_loop_episodes") or []:
+            if e["success"]:
+                continue
+            ys = [p[1] for p in e["trajectory"]]
+            lines.append(
+                f"{path.stem:16s} {e['scenario']:8s} seed {e['seed']}: {e['end_reason']:15s} DS {e['driving_score']:.2f}"
+                f"  y start {ys[0]:6.2f} end {ys[-1]:6.2f} (min {min(ys):6.2f}, max {max(ys):6.2f}), "
+                f"{e['steps']} steps, fallbacks {e['fallbacks']}"
+            )
+    return lines
+
+
+def main() -> None:
+    from drivecode_hf.demo import DemoSettings, run_demo, with_overrides
+
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--output", default="screen_out")
+    parser.add_argument("--seeds", type=int, default=3, help="training seeds (default 3)")
+    parser.add_argument("--arms", nargs="+", default=["drivecode"])
+    parser.add_argument(
+        "--steps", type=int, default=None, help="training steps per arm (default: the main job's)"
+    )
+    parser.add_argument("--jobs", type=int, default=None)
+    parser.add_argument(
+        "--drive-episodes", type=int, default=None, help="per scenario and seed (0: no closed loop)"
+    )
+    parser.add_argument("--resume", action="store_true")
+    args = parser.parse_args()
+
+    overrides = {"train_seeds": args.seeds, "arms": tuple(args.arms), "closed_loop_seed": SCREEN_SEED}
+    if args.steps is not None:
+        overrides["train"] = replace(DemoSettings().train, max_steps=args.steps)
+    if args.jobs is not None:
+        overrides["jobs"] = args.jobs
+    if args.drive_episodes is not None:
+        overrides["closed_loop_episodes"] = args.drive_episodes
+    settings = with_overrides(DemoSettings(), **overrides)
+    run_demo(args.output, settings, resume=args.resume)
+    print("\nEpisodes that did not finish cleanly (screening seeds):")
+    print("\n".join(failures(Path(args.output))) or "  none")
+
+
+if __name__ == "__main__":
+    main()
