@@ -54,6 +54,29 @@ def test_projector_replaces_word_embedding_at_number_positions():
     torch.testing.assert_close(embeds[~mask], word[~mask])
 
 
+def test_projector_starts_as_random_features_at_word_embedding_scale(tmp_path):
+    """N(0, number_projector_init_std) first layer, a 1/sqrt(d)-scaled second: embeddings of a word's size whose
+    direction changes with the value (what a pre-norm LM reads). 0.0 gives the generic init; loading keeps the
+    saved weights."""
+    model = tiny_model("llama")
+    first = model.number_projector.linear_1
+    assert 0.7 < first.weight.std().item() < 1.3 and 0.7 < first.bias.std().item() < 1.3
+    embeds = model.number_projector(torch.linspace(-2.0, 2.0, 5)).detach()  # (5, d)
+    words = model.get_input_embeddings().weight
+    assert 0.3 < embeds.norm(dim=-1).mean() / words.norm(dim=-1).mean() < 3.0
+    unit = embeds / embeds.norm(dim=-1, keepdim=True)
+    assert (unit[0] @ unit[4]).item() < 0.5  # -2 and +2 point in clearly different directions, not opposite
+    generic = tiny_model("llama", number_projector_init_std=0.0).number_projector
+    assert generic.linear_1.weight.std().item() < 0.05
+    assert torch.equal(generic.linear_1.bias, torch.zeros_like(generic.linear_1.bias))
+    model.save_pretrained(tmp_path)
+    loaded = DriveCodeForCausalLM.from_pretrained(tmp_path).number_projector
+    for name, parameter in model.number_projector.named_parameters():
+        assert torch.equal(loaded.get_parameter(name), parameter), name
+    with pytest.raises(ValueError, match="number_projector_init_std"):
+        tiny_model("llama", number_projector_init_std=-1.0)
+
+
 def test_number_head_can_run_later_on_the_hidden_states():
     """`output_number_predictions=False` skips the head; `predict_numbers` on the last hidden state gives the same
     values (the eager decode loop runs the head only at number steps); with labels it refuses (no number loss)."""

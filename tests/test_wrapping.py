@@ -150,6 +150,8 @@ def test_number_path_is_initialised_and_live(base_dir):
         *model.number_head.named_parameters(),
     ]:
         assert parameter.device.type == "cpu" and torch.isfinite(parameter).all(), name
+    # The projector as random features (config.number_projector_init_std), here as on a fresh model.
+    assert 0.7 < model.number_projector.linear_1.bias.std().item() < 1.3
     input_ids, attention_mask, values = number_inputs(tokenizer)
     with torch.no_grad():
         out = model(input_ids=input_ids, attention_mask=attention_mask, number_values=values)

@@ -94,7 +94,15 @@ class DriveCodeConfig(PreTrainedConfig):
         number_head_layer_norm_eps (`float`, *optional*, defaults to 1e-5):
             Epsilon of the number head's LayerNorm.
         initializer_range (`float`, *optional*, defaults to 0.02):
-            Std of the normal init of the number path's linear layers.
+            Std of the normal init of the number path's linear layers (but the projector's first, see below).
+        number_projector_init_std (`float`, *optional*, defaults to 1.0):
+            Std of the normal init of the number projector's first layer, weights and biases: random features
+            whose GELU kinks spread over the normalised values (z-scores); the second layer then starts at std
+            `initializer_range / sqrt(d)`, so a number's embedding has a word embedding's scale. The value changes
+            the embedding's direction from the first step. With `0.0` both layers get the generic init
+            (`initializer_range`, zero biases), as before this field existed: a near-linear map whose output
+            mostly changes length with the value, which the LM's pre-norm normalises away (the arm then reads
+            little more than a number's sign). Only initialisation reads it; loaded weights are kept.
         image_token_id (`int`, *optional*):
             Id of `<image>` when a vision tower is configured.
         image_grid_pinpoints (`list[list[int]]`, *optional*):
@@ -132,6 +140,7 @@ class DriveCodeConfig(PreTrainedConfig):
     number_hidden_act: str = "gelu"
     number_head_layer_norm_eps: float = 1e-5
     initializer_range: float = 0.02
+    number_projector_init_std: float = 1.0
     image_token_id: int | None = None
     image_grid_pinpoints: list | None = None
     vision_feature_layer: int | list = -1
@@ -188,7 +197,7 @@ class DriveCodeConfig(PreTrainedConfig):
             logger.info(
                 "DriveCodeConfig: number_token_id is not set; the number path is inactive until it is."
             )
-        for name in ("number_loss_weight", "waypoint_loss_weight"):
+        for name in ("number_loss_weight", "waypoint_loss_weight", "number_projector_init_std"):
             value = getattr(self, name)
             if not isinstance(value, (int, float)) or value < 0 or value != value:
                 raise ValueError(f"DriveCodeConfig: {name} must be a finite number >= 0, got {value!r}.")

@@ -22,6 +22,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 from transformers import AutoModelForCausalLM, PreTrainedModel
+from transformers import initialization as init
 from transformers.activations import ACT2FN
 from transformers.cache_utils import Cache
 from transformers.utils import ModelOutput, logging
@@ -66,7 +67,11 @@ def _select_hidden_states(hidden_states: tuple, requested: bool | list[int] | No
 
 
 class DriveCodeNumberProjector(nn.Module):
-    """`g_phi`: R -> R^d, Linear(1, d) -> GELU -> Linear(d, d) (paper eq. 2)."""
+    """`g_phi`: R -> R^d, Linear(1, d) -> GELU -> Linear(d, d) (paper eq. 2).
+
+    Initialised as random features (`config.number_projector_init_std`): the value then changes the direction
+    of its embedding, not only its length, which the LM's pre-norm (RMSNorm / LayerNorm) would normalise away.
+    """
 
     def __init__(self, config: DriveCodeConfig):
         super().__init__()
@@ -158,6 +163,20 @@ class DriveCodePreTrainedModel(PreTrainedModel):
 
     def _init_weights(self, module: nn.Module) -> None:
         super()._init_weights(module)
+        # The projector as random features (`config.number_projector_init_std`): its first layer `Linear(1, d)`
+        # with N(0, std) weights and biases, its second scaled by 1 / sqrt(d) so that a number's embedding starts
+        # at a word embedding's scale. Matched here, on the linear layers themselves: transformers 5.27.1 does not
+        # call `_init_weights` on a container without parameters of its own (the projector) in remote code.
+        projector = getattr(self, "number_projector", None)
+        std = getattr(self.config, "number_projector_init_std", 0.0)
+        if projector is not None and std > 0:
+            if module is projector.linear_1:
+                init.normal_(module.weight, mean=0.0, std=std)
+                init.normal_(module.bias, mean=0.0, std=std)
+            elif module is projector.linear_2:
+                init.normal_(
+                    module.weight, mean=0.0, std=self.config.initializer_range / module.in_features**0.5
+                )
         if isinstance(module, DriveCodeVisionModule):
             module.reset_image_newline()  # a bare nn.Parameter, which the generic init does not reach
 
