@@ -524,9 +524,9 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
         logits_to_keep (`int` or `torch.Tensor`, *optional*, defaults to 0):
             As in transformers' causal LMs; also limits `number_predictions` to the same positions.
         output_number_predictions (`bool`, *optional*, defaults to `True`):
-            Whether to run the number head. With `False`, `number_predictions` is `None` and the number loss is not
-            computed; `predict_numbers(outputs.hidden_states[-1])` gives the same values later. The eager decode
-            loop uses it to run the head only at steps that emit `<number_token>`.
+            Whether to run the number head. With `False` (refused with `labels`), `number_predictions` is `None`;
+            `predict_numbers(outputs.hidden_states[-1])` gives the same values later. The eager decode loop uses
+            it to run the head only at steps that emit `<number_token>`.
         """
         if (input_ids is None) == (inputs_embeds is None):
             raise ValueError("DriveCodeForCausalLM: pass exactly one of input_ids or inputs_embeds.")
