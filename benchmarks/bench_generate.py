@@ -75,7 +75,8 @@ The eager gain is inside this CPU's run-to-run spread (about +-0.05); no row is 
 
 Since a7ef406 the same eager steps also defer the number head to the steps that chose `<number_token>` (the
 forward runs with `output_number_predictions=False`; the loop runs the head on the last hidden state after the
-step's one host sync). Same command, quiet machine, a9db50c (before) and a7ef406 (after, two runs), back to back:
+step's one host sync). Same command, quiet machine, a9db50c (before) and c84acd1 (after: a7ef406 plus a
+pipeline-only commit; two runs), back to back:
     | batch | setting              | before | after         |
     | 1     | eager, dynamic cache | 1.197  | 1.122 / 1.111 |
     | 1     | static cache         | 1.168  | 1.041 / 1.085 |

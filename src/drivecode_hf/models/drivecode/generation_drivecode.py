@@ -333,7 +333,7 @@ class DriveCodeGenerationMixin(GenerationMixin):
                     if output_hidden_states:
                         hidden_states += (outputs.hidden_states,)
                 # The prefill ran the head; the deferred decode steps did not.
-                head_deferred = outputs.number_predictions is None and uses_head
+                head_deferred = outputs.number_predictions is None
 
                 if do_sample:
                     probs = nn.functional.softmax(next_token_scores, dim=-1)

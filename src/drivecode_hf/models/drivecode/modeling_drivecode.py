@@ -168,7 +168,7 @@ class DriveCodePreTrainedModel(PreTrainedModel):
         # at a word embedding's scale. Matched here, on the linear layers themselves: transformers 5.27.1 does not
         # call `_init_weights` on a container without parameters of its own (the projector) in remote code.
         projector = getattr(self, "number_projector", None)
-        std = getattr(self.config, "number_projector_init_std", 0.0)
+        std = self.config.number_projector_init_std
         if projector is not None and std > 0:
             if module is projector.linear_1:
                 init.normal_(module.weight, mean=0.0, std=std)
