@@ -7,9 +7,12 @@ finish cleanly with where the ego left its lane:
 
     python benchmarks/screen_closed_loop.py --output /tmp/screen --seeds 3              # ~12 min on 2 CPU cores
     python benchmarks/screen_closed_loop.py --output /tmp/screen --arms drivecode text  # two arms
+    python benchmarks/screen_closed_loop.py --output /tmp/screen --arms drivecode text --data-seed 1 \
+        --drive-episodes 0                                                          # open loop, other data
 
 Settings are the main job's (`DemoSettings()`), with the overrides given on the command line. The open-loop
-metrics it prints come from the same held-out test split as the main job: read them, do not tune on them.
+metrics it prints come from the same held-out test split as the main job unless `--data-seed` moves the data
+to other episodes: read them, do not tune on them.
 """
 
 from __future__ import annotations
@@ -61,12 +64,21 @@ def main() -> None:
     parser.add_argument(
         "--drive-episodes", type=int, default=None, help="per scenario and seed (0: no closed loop)"
     )
+    parser.add_argument(
+        "--data-seed",
+        type=int,
+        default=None,
+        help="base seed of the data and the initialisation (default: the main job's, 0); another one screens "
+        "the open-loop metrics on episodes the evaluation never sees",
+    )
     parser.add_argument("--resume", action="store_true")
     args = parser.parse_args()
 
     overrides = {"train_seeds": args.seeds, "arms": tuple(args.arms), "closed_loop_seed": SCREEN_SEED}
     if args.steps is not None:
         overrides["train"] = replace(DemoSettings().train, max_steps=args.steps)
+    if args.data_seed is not None:
+        overrides["seed"] = args.data_seed
     if args.jobs is not None:
         overrides["jobs"] = args.jobs
     if args.drive_episodes is not None:
