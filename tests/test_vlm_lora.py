@@ -9,7 +9,7 @@ from _helpers_model import number_batch, tiny_model
 from _helpers_vlm import driving_conversation, random_image, tiny_idefics3, tiny_llava_next
 
 from drivecode_hf import DriveCodeVLMForConditionalGeneration, DriveCodeVLMProcessor, wrap_pretrained_vlm
-from drivecode_hf.lora import apply_lora, load_lora, lora_config, save_lora
+from drivecode_hf.lora import apply_lora, load_lora, lora_config, new_token_ids, save_lora
 
 pytest.importorskip("peft")  # the `lora` extra (part of `test`)
 
@@ -89,20 +89,41 @@ def _text_and_images():
 
 
 @pytest.mark.parametrize("base", ["llama", "gpt2"])
-def test_lora_on_a_text_only_drivecode_model(base):
+def test_lora_on_a_text_only_drivecode_model(tmp_path, base):
     model = tiny_model(base)
+    model.save_pretrained(tmp_path / "base")
+    tied = base == "gpt2"  # GPT-2's head is tied to its embeddings, the tiny Llama's is not
+    embedding = model.get_input_embeddings()
+    assert (model.get_output_embeddings().weight is embedding.weight) == tied
+    new_ids = new_token_ids(model)
+    before = embedding.weight[new_ids].detach().clone()
     config = lora_config(model, r=2)
     assert config.modules_to_save == ["number_projector", "number_head"]
-    # GPT-2's head is tied: its token rows stay frozen (PEFT cannot see the tie through the wrapper).
-    assert (config.trainable_token_indices is None) == (base == "gpt2")
+    # A tied head gets the embedding's rows through PEFT's tied adapter, so only the embedding is named.
+    assert len(config.trainable_token_indices) == (1 if tied else 2)
     peft_model = apply_lora(model, r=2, verbose=False)
+    # The tie was shown to PEFT for the build only: nothing of it stays on the model or its config.
+    assert "_tied_weights_keys" not in model.__dict__ and model.config.tie_word_embeddings is False
+    head_adapters = [n for n, _ in peft_model.named_modules() if n.endswith("lm_head.token_adapter")]
+    assert head_adapters, "the LM head has no token adapter: its new rows would not follow the embedding's"
     ids, values = number_batch()
     losses = _fine_tune(peft_model, {"input_ids": ids, "number_values": values, "labels": ids}, steps=8)
     assert losses[-1] < losses[0]
     with torch.no_grad():
         expected = peft_model(input_ids=ids, number_values=values).logits
-        merged = peft_model.merge_and_unload()(input_ids=ids, number_values=values).logits
-    torch.testing.assert_close(merged, expected, rtol=1e-5, atol=1e-5)
+    peft_model.save_pretrained(tmp_path / "adapter")
+    reloaded = load_lora(type(model).from_pretrained(tmp_path / "base"), tmp_path / "adapter").eval()
+    with torch.no_grad():
+        torch.testing.assert_close(
+            reloaded(input_ids=ids, number_values=values).logits, expected, rtol=1e-6, atol=1e-6
+        )
+    merged = peft_model.merge_and_unload()
+    with torch.no_grad():
+        merged_logits = merged(input_ids=ids, number_values=values).logits
+    torch.testing.assert_close(merged_logits, expected, rtol=1e-5, atol=1e-5)
+    # The new rows were trained, and a tied head still shares them.
+    assert not torch.equal(merged.get_input_embeddings().weight[new_ids], before)
+    assert (merged.get_output_embeddings().weight is merged.get_input_embeddings().weight) == tied
 
 
 def test_trainer_lora_fine_tune_on_llava_format_image_data(tmp_path):

@@ -8,26 +8,26 @@ model (`wrap_pretrained_lm`, `wrap_pretrained_vlm`, a loaded folder):
   * `number_projector` and `number_head` fully trained (`modules_to_save`): they are new, there is nothing
     pretrained for a low-rank update to adapt;
   * the embedding and LM-head rows of the tokens DriveCode added (`<number_token>`, and `<image>` when the
-    wrapper added it) trained through PEFT's `trainable_token_indices`. Not with a tied head (GPT-2, SmolLM2):
-    PEFT cannot see that tie through the wrapper, so those rows stay frozen (see `lora_config`).
+    wrapper added it) trained through PEFT's `trainable_token_indices`. With a tied head (GPT-2, SmolLM2) the
+    rows are trained once and shared by both, as PEFT does for a plain tied model: `apply_lora` and `load_lora`
+    show PEFT the tie the wrapper's child keeps (`peft_sees_tied_head`).
 
 `merge_and_unload()` gives back a plain DriveCode model that saves and loads like any other.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
+from collections.abc import Iterator
 
 from torch import nn
 from transformers.pytorch_utils import Conv1D
-from transformers.utils import logging
 
 try:
     from peft import LoraConfig, PeftModel, get_peft_model
 except ImportError:  # pragma: no cover - the `lora` extra
     LoraConfig = PeftModel = get_peft_model = None
-
-logger = logging.get_logger(__name__)
 
 NUMBER_PATH_MODULES = ["number_projector", "number_head"]
 
@@ -52,6 +52,46 @@ def decoder_linear_names(model: nn.Module) -> list[str]:
         for name, module in decoder.named_modules()
         if isinstance(module, (nn.Linear, Conv1D)) and name
     ]
+
+
+def _is_tied(model: nn.Module) -> bool:
+    embedding, head = model.get_input_embeddings(), model.get_output_embeddings()
+    return head is not None and head.weight is embedding.weight
+
+
+_NOT_SET = object()
+
+
+@contextlib.contextmanager
+def peft_sees_tied_head(model: nn.Module) -> Iterator[nn.Module]:
+    """Build PEFT layers on `model` inside this block when its LM head is tied to the input embeddings.
+
+    PEFT 0.22 finds a tied head through the top-level model's `_tied_weights_keys` and
+    `config.tie_word_embeddings`; a DriveCode model's decoder ties its own head, so neither says so at the top
+    level. Without this, PEFT would put trainable token rows on the embedding only, and the head would go on
+    reading the old rows until `merge_and_unload` wrote the new ones into the shared matrix (unmerged and merged
+    outputs would differ). Inside the block the tie is declared on this instance (the class and the saved config
+    are not changed), so PEFT gives the head a tied adapter that shares the embedding's rows. Does nothing for an
+    untied head. `apply_lora` and `load_lora` use it; wrap a bare `get_peft_model` / `PeftModel.from_pretrained`
+    in it yourself.
+    """
+    if not _is_tied(model):
+        yield model
+        return
+    embedding, head = model.get_input_embeddings(), model.get_output_embeddings()
+    keys, flag = model.__dict__.get("_tied_weights_keys", _NOT_SET), model.config.tie_word_embeddings
+    model._tied_weights_keys = {
+        f"{_module_name(model, head)}.weight": f"{_module_name(model, embedding)}.weight"
+    }
+    model.config.tie_word_embeddings = True
+    try:
+        yield model
+    finally:
+        model.config.tie_word_embeddings = flag
+        if keys is _NOT_SET:
+            del model._tied_weights_keys
+        else:
+            model._tied_weights_keys = keys
 
 
 def new_token_ids(model: nn.Module) -> list[int]:
@@ -81,25 +121,18 @@ def lora_config(
         lora_dropout (`float`, *optional*, defaults to 0.0): dropout on the LoRA path.
         target_modules (`list[str]` or `str`, *optional*): defaults to every linear layer of the decoder blocks.
         train_new_tokens (`bool`, *optional*, defaults to `True`): train the embedding and LM-head rows of
-            [`new_token_ids`] (untied heads only; a tied head logs a warning and keeps them frozen).
+            [`new_token_ids`]. With a tied head only the embedding is named: build the PEFT model inside
+            [`peft_sees_tied_head`] (as `apply_lora` does), which gives the head the same rows.
     """
     _require_peft()
     if not isinstance(r, int) or r <= 0:
         raise ValueError(f"lora_config: r must be a positive int, got {r!r}.")
     trainable_tokens = None
     embedding, head = model.get_input_embeddings(), model.get_output_embeddings()
-    tied = head is not None and head.weight is embedding.weight
-    if train_new_tokens and tied:
-        # PEFT 0.22 reads the tie from the top-level config and `_tied_weights_keys`, which the DriveCode wrapper
-        # does not carry (its child ties itself): the tied head would keep the old row while the merged model
-        # got the new one, so unmerged and merged outputs would differ. Keep the rows frozen instead.
-        logger.warning(
-            "lora_config: the LM head is tied to the input embeddings; the new token rows are not trained."
-        )
-    elif train_new_tokens:
+    if train_new_tokens:
         ids = new_token_ids(model)
         trainable_tokens = {_module_name(model, embedding): ids}
-        if head is not None:
+        if head is not None and not _is_tied(model):
             trainable_tokens[_module_name(model, head)] = ids
     targets = target_modules if target_modules is not None else decoder_linear_names(model)
     # GPT-2's Conv1D stores its weight transposed: PEFT needs to be told (it warns and flips it otherwise).
@@ -125,8 +158,11 @@ def trainable_share(model: nn.Module) -> tuple[int, int, float]:
 
 
 def apply_lora(model: nn.Module, r: int = 8, verbose: bool = True, **config_kwargs) -> PeftModel:
-    """`get_peft_model(model, lora_config(model, r, ...))`, printing the trainable-parameter share."""
-    peft_model = get_peft_model(model, lora_config(model, r, **config_kwargs))
+    """`get_peft_model(model, lora_config(model, r, ...))` (inside `peft_sees_tied_head`), printing the
+    trainable-parameter share."""
+    config = lora_config(model, r, **config_kwargs)
+    with peft_sees_tied_head(model):
+        peft_model = get_peft_model(model, config)
     if verbose:
         trainable, total, percent = trainable_share(peft_model)
         print(f"LoRA r={r}: trainable params {trainable:,} of {total:,} ({percent:.2f}%)")
@@ -144,7 +180,8 @@ def load_lora(
 ) -> PeftModel:
     """The base DriveCode model with the adapters of `adapter_directory` on it (`.merge_and_unload()` to merge)."""
     _require_peft()
-    return PeftModel.from_pretrained(base_model, adapter_directory, is_trainable=is_trainable)
+    with peft_sees_tied_head(base_model):
+        return PeftModel.from_pretrained(base_model, adapter_directory, is_trainable=is_trainable)
 
 
 __all__ = [
@@ -154,6 +191,7 @@ __all__ = [
     "load_lora",
     "lora_config",
     "new_token_ids",
+    "peft_sees_tied_head",
     "save_lora",
     "trainable_share",
 ]
