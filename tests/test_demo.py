@@ -36,7 +36,10 @@ def test_tiny_demo_writes_every_artefact(demo_dir: Path):
             assert key in metrics, (arm, key)
         assert metrics["n"] == results["data"]["n_eval"] > 0
     assert set(results["paired"]) == {"drivecode_vs_text", "drivecode_vs_xval"}
+    for arm, groups in results["by_origin"].items():  # every evaluated sample in exactly one group
+        assert sum(g["n"] for g in groups.values()) == results["data"]["n_eval"], arm
     assert (demo_dir / "results.md").read_text().startswith("# DriveCode demo results")
+    assert "## Errors by situation" in (demo_dir / "results.md").read_text()
     assert (demo_dir / "trajectories.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     stdout = (demo_dir / "_stdout").read_text()
     assert "Control signals" in stdout and "Paired bootstrap" in stdout  # the tables are printed

@@ -205,3 +205,28 @@ def test_text_metrics_use_the_coco_ptb_tokenizer_when_java_is_there():
         pytest.skip("no java on PATH: the PTB tokeniser cannot run")
     out = text_metrics(["The road ahead is clear."], ["The road ahead is clear."], tokenizer="ptb")
     assert out["text_tokenizer"] == "ptb" and out["bleu4"] > 0.9
+
+
+def test_errors_by_group_matches_hand_values():
+    from drivecode_hf.evaluation.comparison import errors_by_group
+
+    nan = math.nan
+    seed0 = {
+        "speed": np.array([1.0, 3.0, 2.0]),
+        "steer": np.array([3.0, 4.0, nan]),
+        "waypoint": np.array([1.0, 2.0, 4.0]),
+    }
+    seed1 = {
+        "speed": np.array([3.0, 1.0, 0.0]),
+        "steer": np.array([4.0, 0.0, nan]),
+        "waypoint": np.array([3.0, 2.0, 0.0]),
+    }
+    out = errors_by_group([seed0, seed1], ["a", "b", "a"])
+    assert list(out) == ["a", "b"] and out["a"]["n"] == 2 and out["b"]["n"] == 1
+    # speed RMSE in "a": seed 0 sqrt((1 + 4) / 2), seed 1 sqrt(9 / 2), then the mean of the two
+    assert out["a"]["speed_rmse"] == pytest.approx((math.sqrt(2.5) + math.sqrt(4.5)) / 2)
+    assert out["a"]["steer_rmse"] == pytest.approx(3.5)  # the unparsed (NaN) sample is left out
+    assert out["a"]["waypoint_l2"] == pytest.approx((2.5 + 1.5) / 2)  # a mean, not an RMSE
+    assert out["b"]["steer_rmse"] == pytest.approx(2.0)
+    with pytest.raises(ValueError, match="one entry per group label"):
+        errors_by_group([seed0], ["a", "b"])

@@ -36,6 +36,7 @@ from .evaluation.comparison import (
     PAIRED_METRICS,
     aggregate_probe,
     aggregate_seeds,
+    errors_by_group,
     finite_mean,
     paired_comparisons,
     paired_over_seeds,
@@ -333,6 +334,7 @@ def results_markdown(results: dict) -> str:
                 lines.append(
                     f"| {name} | {metric} | {diffs} | {fmt(r['mean'])} | [{fmt(r['ci'][0])}, {fmt(r['ci'][1])}] |"
                 )
+    lines += _by_origin_markdown(results.get("by_origin"))
     lines += _probe_markdown(results.get("probe"))
     lines += _closed_loop_markdown(results.get("closed_loop"))
     situations = results["data"].get("situations")
@@ -363,6 +365,29 @@ def results_markdown(results: dict) -> str:
         ]
     lines += ["", "See `results.json` for every metric, bucket and interval.", ""]
     return "\n".join(lines)
+
+
+def _by_origin_markdown(by_origin: dict | None) -> list[str]:
+    if not by_origin:
+        return []
+    lines = [
+        "",
+        "## Errors by situation (test samples grouped by origin)",
+        "",
+        "`expert`: the plain expert; `lead`: a leader placed ahead; `recovery`: the ego pushed off its lane centre; "
+        "`lead+recovery`: both (docs/data.md). Means over training seeds; a lane change's first steering command "
+        "(up to ~25 degrees) weighs heavily on the steering RMSE of the group it falls in.",
+        "",
+        "| arm | origin | n | speed RMSE | steer RMSE | waypoint L2 |",
+        "|---|---|---|---|---|---|",
+    ]
+    for arm, groups in by_origin.items():
+        for origin, m in groups.items():
+            lines.append(
+                f"| {arm} | {origin} | {m['n']} | {fmt(m['speed_rmse'])} | {fmt(m['steer_rmse'])} | "
+                f"{fmt(m['waypoint_l2'])} |"
+            )
+    return lines
 
 
 def _probe_markdown(probe: dict | None) -> list[str]:
@@ -667,6 +692,11 @@ def run_demo(
         "paired": paired_comparisons(pooled, reference, settings.n_bootstrap, settings.seed),
         "paired_seeds": paired_seeds if len(seeds) > 1 else None,
         "probe": {arm: aggregate_probe(probes[arm]) for arm in settings.arms} if probe_rows else None,
+        # Where each arm's errors come from: test samples grouped by how their segment was made.
+        "by_origin": {
+            arm: errors_by_group(errors[arm], [s.get("origin", "expert") for s in test])
+            for arm in settings.arms
+        },
         "settings": settings.to_dict(),
         "data": {
             "n_train": len(train),

@@ -48,6 +48,35 @@ def per_sample_errors(parsed: Sequence, targets: Sequence[dict]) -> dict[str, np
     return errors
 
 
+def errors_by_group(errors: Sequence[dict[str, np.ndarray]], groups: Sequence[str]) -> dict[str, dict]:
+    """One arm's speed / steering RMSE and mean waypoint L2 per group of test samples (e.g. their `origin`).
+
+    `errors` holds `per_sample_errors` of each training seed on the same samples, `groups` each sample's group.
+    Each value is the mean over seeds of the seed's statistic on the group's samples whose field parsed (NaN when
+    none did); `n` is the group's sample count. Groups sorted by name.
+    """
+    labels = np.asarray(groups)
+    if any(len(e[name]) != len(labels) for e in errors for name in PAIRED_METRICS):
+        raise ValueError(
+            f"errors_by_group: every error array must have one entry per group label ({len(labels)})"
+        )
+
+    def stat(values: np.ndarray, name: str) -> float:
+        values = values[np.isfinite(values)]
+        if not len(values):
+            return math.nan
+        return float(rmse(values)) if name != "waypoint" else float(values.mean())
+
+    out = {}
+    for group in sorted(set(groups)):
+        mask = labels == group
+        out[group] = {"n": int(mask.sum())}
+        for name, key in (("speed", "speed_rmse"), ("steer", "steer_rmse"), ("waypoint", "waypoint_l2")):
+            per_seed = [stat(e[name][mask], name) for e in errors]
+            out[group][key] = float(np.mean(per_seed)) if per_seed else math.nan
+    return out
+
+
 def rmse_cis(errors: dict[str, np.ndarray], n_bootstrap: int, seed: int) -> dict[str, list[float]]:
     """`speed_rmse_ci` / `steer_rmse_ci`: bootstrap CIs of the RMSE over the samples whose field parsed."""
     return {
@@ -170,6 +199,7 @@ __all__ = [
     "PAIRED_METRICS",
     "aggregate_probe",
     "aggregate_seeds",
+    "errors_by_group",
     "finite_mean",
     "paired_comparisons",
     "paired_over_seeds",
