@@ -71,12 +71,19 @@ def main() -> None:
         help="base seed of the data and the initialisation (default: the main job's, 0); another one screens "
         "the open-loop metrics on episodes the evaluation never sees",
     )
+    parser.add_argument(
+        "--extra-data",
+        default=None,
+        help="train rows of this data folder join the train split (`drivecode dagger`)",
+    )
     parser.add_argument("--resume", action="store_true")
     args = parser.parse_args()
 
     overrides = {"train_seeds": args.seeds, "arms": tuple(args.arms), "closed_loop_seed": SCREEN_SEED}
     if args.steps is not None:
         overrides["train"] = replace(DemoSettings().train, max_steps=args.steps)
+    if args.extra_data is not None:
+        overrides["extra_train_data"] = str(Path(args.extra_data).resolve())
     if args.data_seed is not None:
         overrides["seed"] = args.data_seed
     if args.jobs is not None:

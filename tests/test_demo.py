@@ -125,3 +125,28 @@ def test_resume_retrains_when_the_settings_differ():
         != arm_run_fingerprint(tiny, files, "drivecode", 1)
         != arm_run_fingerprint(tiny, files, "text", 1)
     )
+
+
+def test_extra_train_rows_join_the_generated_train_split(tmp_path):
+    # `--extra-data` (e.g. a `drivecode dagger` folder made from the same data) adds only the rows the generated
+    # data lacks, rewrites the demo's data folder consistently, and refuses a folder that adds nothing.
+    from drivecode_hf.data.dataset_io import finish_dataset_write, load_driving_dataset, start_dataset_write
+    from drivecode_hf.data.highway import generate_dataset
+    from drivecode_hf.demo import _add_train_rows
+
+    data = tmp_path / "data"
+    samples = generate_dataset(
+        data, n_episodes=2, steps_per_episode=3, scenarios=("highway",), progress=False
+    )
+    meta = json.loads((data / "meta.json").read_text())
+    new = [{**s, "id": s["id"] + "-dagger", "origin": "dagger", "split": "train"} for s in samples[:2]]
+    extra = tmp_path / "extra"
+    finish_dataset_write(start_dataset_write(extra), extra, samples + new, meta)
+    combined = _add_train_rows(data, samples, extra)
+    assert [s["id"] for s in combined] == [s["id"] for s in samples + new]
+    reloaded = load_driving_dataset(data)  # its meta.json matches the rewritten files
+    n_train = sum(s["split"] == "train" for s in samples)
+    assert len(reloaded["train"]) == n_train + 2 and reloaded["train"]["origin"].count("dagger") == 2
+    assert json.loads((data / "meta.json").read_text())["extra_train"]["rows"] == 2
+    with pytest.raises(ValueError, match="adds no train row"):
+        _add_train_rows(data, combined, extra)

@@ -234,6 +234,53 @@ def test_drive_command_end_to_end_with_a_tiny_model(tiny_checkpoint, tmp_path):
     assert sum(e.fallbacks for e in eps if e.policy == "drivecode") == dc["fallbacks_total"]
 
 
+def test_dagger_labels_equal_the_generators_where_the_expert_itself_stands():
+    # At step 0 the ego is where the data generator's expert starts (same env seed): the DAgger row's prompt and
+    # labels must be the generator's. Afterwards the policy (here the lane keeper) drives its own states.
+    from drivecode_hf.data.highway import generate_dataset
+    from drivecode_hf.driving.dagger import collect_dagger_samples
+
+    expert = generate_dataset(
+        None,
+        n_episodes=1,
+        steps_per_episode=3,
+        scenarios=("highway",),
+        seed=0,
+        test_fraction=0,
+        progress=False,
+    )
+    rows = collect_dagger_samples(
+        ConstantSpeedPolicy(), ("highway",), n_episodes=1, seed=0, n_steps=4, progress=False
+    )
+    assert len(rows) >= 2 and all(r["origin"] == "dagger" and r["split"] == "train" for r in rows)
+    assert rows[0]["id"] == expert[0]["id"] + "-dagger"
+    assert rows[0]["conversations"] == expert[0]["conversations"]
+    assert rows[0]["targets"] == expert[0]["targets"]
+    assert len({r["id"] for r in rows}) == len(rows)
+
+
+def test_dagger_command_writes_a_data_folder_with_the_source_rows(tiny_checkpoint, tmp_path):
+    from drivecode_hf.cli import main
+    from drivecode_hf.data.dataset_io import load_driving_dataset
+    from drivecode_hf.data.highway import generate_dataset
+
+    source = tmp_path / "data"
+    generate_dataset(source, n_episodes=2, steps_per_episode=3, scenarios=("highway",), progress=False)
+    out = tmp_path / "data_dagger"
+    argv = ["dagger", "--checkpoint", str(tiny_checkpoint), "--data", str(source), "--output", str(out),
+            "--episodes", "1", "--steps", "2"]  # fmt: skip
+    assert main(argv) == 0
+    before, after = load_driving_dataset(source), load_driving_dataset(out)  # both check their meta.json
+    added = [r for r in after["train"] if r["origin"] == "dagger"]
+    assert added and len(after["train"]) == len(before["train"]) + len(added)
+    assert after["test"]["id"] == before["test"]["id"]
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["dagger"]["rows"] == len(added) and meta["counts"]["train"] == len(after["train"])
+    assert "## DAgger round" in (out / "README.md").read_text()
+    # The source folder is never the output.
+    assert main([*argv[:5], "--output", str(source), *argv[7:]]) == 2
+
+
 def test_resolve_checkpoints_model_folder_and_demo_layout(tmp_path):
     from drivecode_hf.driving.cli import resolve_checkpoints
 

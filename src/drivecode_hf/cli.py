@@ -394,6 +394,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
+    if args.vision and args.extra_data:
+        raise CLIError("--extra-data adds rows to the text demo's data; the --vision demo does not take it")
     if args.vision:
         from .vision_demo import run_vision_demo
 
@@ -412,6 +414,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         n_episodes=args.episodes,
         train_seeds=args.train_seeds,
         closed_loop_episodes=args.drive_episodes,
+        extra_train_data=str(Path(args.extra_data).resolve()) if args.extra_data else None,
     )
     if args.steps is not None:
         from dataclasses import replace
@@ -607,6 +610,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="closed-loop episodes per scenario and training seed (0 skips the closed loop; default 3)",
     )
     p.add_argument(
+        "--extra-data",
+        type=_data_folder,
+        default=None,
+        help="a data folder whose train rows (those the generated data lacks) join the train split, "
+        "e.g. a `drivecode dagger` output",
+    )
+    p.add_argument(
         "--resume",
         action="store_true",
         help="reuse the arm runs a previous call with the same settings and data finished in --output "
@@ -614,9 +624,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(func=_cmd_demo)
 
-    from .driving.cli import add_drive_parser  # highway-env is imported only when `drive` runs
+    from .driving.cli import add_dagger_parser, add_drive_parser  # highway-env is imported when they run
 
     add_drive_parser(sub)
+    add_dagger_parser(sub)
     return parser
 
 

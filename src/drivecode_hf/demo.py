@@ -80,6 +80,8 @@ class DemoSettings:
     closed_loop_steps: int = 40
     closed_loop_scenarios: tuple[str, ...] = ("highway", "merge", "dense", "merge3")
     closed_loop_seed: int = 10_000
+    # A data folder whose train rows (those not already generated) join the train split, e.g. `drivecode dagger`.
+    extra_train_data: str | None = None
 
     @classmethod
     def tiny(cls) -> DemoSettings:
@@ -593,6 +595,33 @@ def _arm_runs(work: Path, settings: DemoSettings, tasks: list[tuple[str, int]], 
     return runs
 
 
+def _add_train_rows(data_dir: Path, samples: list[dict], extra: str | os.PathLike) -> list[dict]:
+    """`samples` plus the train rows of the data folder `extra` whose ids they lack, rewritten into `data_dir`.
+
+    A `drivecode dagger` folder made from the demo's own data thus adds exactly its DAgger rows. The folder is
+    checked as `load_driving_dataset` checks it (meta.json digests); its test rows are never used."""
+    from .data.dataset_io import finish_dataset_write, load_driving_dataset, start_dataset_write
+    from .data.highway import situation_counts
+    from .data.loaders import validate_rows
+
+    extra = Path(extra).expanduser()
+    load_driving_dataset(extra, split="train")  # refuses a folder whose files do not match its meta.json
+    rows = json.loads((extra / "train.json").read_text(encoding="utf-8"))
+    validate_rows(rows)
+    known = {s["id"] for s in samples}
+    added = [{**r, "split": "train"} for r in rows if r["id"] not in known]
+    if not added:
+        raise ValueError(f"demo: extra_train_data {extra} adds no train row the generated data lacks")
+    samples = samples + added
+    meta = json.loads((data_dir / "meta.json").read_text(encoding="utf-8"))
+    train = [s for s in samples if s["split"] == "train"]
+    meta["extra_train"] = {"source": str(extra), "rows": len(added)}
+    meta["counts"] = {**meta["counts"], "train": len(train), "situations": situation_counts(train)}
+    finish_dataset_write(start_dataset_write(data_dir, overwrite=True), data_dir, samples, meta)
+    print(f"      + {len(added)} train rows from {extra}", flush=True)
+    return samples
+
+
 def run_demo(
     output_dir: str | os.PathLike,
     settings: DemoSettings | None = None,
@@ -638,6 +667,8 @@ def run_demo(
         overwrite=True,
         interventions=settings.interventions,
     )
+    if settings.extra_train_data:
+        samples = _add_train_rows(work / "data", samples, settings.extra_train_data)
     train = [s for s in samples if s["split"] == "train"]
     test = [s for s in samples if s["split"] == "test"][: settings.max_eval_samples]
     if not train or not test:

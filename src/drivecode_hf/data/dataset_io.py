@@ -123,6 +123,19 @@ def abandon_dataset_write(staging: str | Path | None) -> None:
         shutil.rmtree(staging, ignore_errors=True)
 
 
+def _dagger_lines(dagger: dict | None) -> list[str]:
+    if not dagger:
+        return []
+    return [
+        "## DAgger round",
+        "",
+        f"{dagger['rows']} of the train samples (origin `dagger`) are states visited by the model `{dagger['checkpoint']}`",
+        f"in {dagger['episodes']} closed-loop episodes (env seeds {dagger['seed']}+), labelled by the expert",
+        f"(`drivecode dagger`); the other rows are those of `{dagger['source']}`.",
+        "",
+    ]
+
+
 def _dataset_card(meta: dict) -> str:
     from huggingface_hub import DatasetCard, DatasetCardData
 
@@ -153,6 +166,7 @@ def _dataset_card(meta: dict) -> str:
         "",
         f"Samples: {counts.get('train', 0)} train, {counts.get('test', 0)} test.",
         "",
+        *_dagger_lines(meta.get("dagger")),
         "## Generator settings",
         "",
         "| setting | value |",

@@ -926,6 +926,81 @@ def _pushed_copy_sample(
     return state
 
 
+def sample_row(
+    st: dict,
+    next_speed: float,
+    waypoints: list,
+    origin: str,
+    scenario: str,
+    seed: int,
+    episode: int,
+    step: int,
+    split: str,
+    render: bool = False,
+    out: Path | None = None,
+    suffix: str = "",
+) -> dict:
+    """One dataset row from a labelled state `st` (its `prompt`, `scene`, first-frame `accel` / `steer`,
+    `target_lane` and, with `render`, `frame`): targets rounded as the answer writes them, the LLaVA-style
+    conversation, id `{scenario}-s{seed}-e{episode:05d}-t{step:04d}{suffix}`."""
+    action, why = _label_from_snapshot(st["scene"], st["accel"], st["target_lane"])
+    targets = {
+        "speed": _round(next_speed),
+        "steer": _round(math.degrees(st["steer"])),
+        "accel": _round(st["accel"]),
+        "waypoints": waypoints,
+        "action": action,
+        "justification": why,
+    }
+    sample_id = f"{scenario}-s{seed}-e{episode:05d}-t{step:04d}{suffix}"
+    sample = {
+        "id": sample_id,
+        "scenario": scenario,
+        "episode": episode,
+        "step": step,
+        "split": split,
+        "origin": origin,
+        "conversations": [
+            {"from": "human", "value": st["prompt"]},
+            {"from": "gpt", "value": format_answer(targets)},
+        ],
+        "targets": targets,
+    }
+    if render and out is not None:
+        rel = f"images/{sample_id}.png"
+        _save_png(st["frame"], out / rel)
+        sample["images"] = [rel]
+    return sample
+
+
+def expert_labels_here(
+    env: Any, tracker: DrivingStateTracker, target_speed: float, route: Any = None
+) -> dict | None:
+    """The clean expert's labels for the env's current state, whoever drives its ego (a DAgger round).
+
+    A copy of the scene gets the rule-based expert as its ego (same pose and speed; `target_speed` and `route` as
+    the episode's own expert has them) and drives 3 s. Returns the labelled state `sample_row` takes, with
+    `next_speed` and `waypoints`, or `None` when the expert crashes within those 3 s. The env is not changed.
+    """
+    import copy
+
+    twin = copy.deepcopy(env.unwrapped)  # highway-env's __deepcopy__ leaves the viewer out
+    old = twin.vehicle
+    expert = _recording_idm_class()(
+        twin.road, old.position.copy(), heading=float(old.heading), speed=float(old.speed),
+        target_lane_index=old.lane_index, target_speed=target_speed, route=route,
+    )  # fmt: skip
+    replace_ego(twin, expert)
+    state = {"prompt": tracker.prompt(), "scene": _scene_snapshot(twin), "frame": None}
+    speeds, points, crashed = _expert_future(twin)
+    twin.close()
+    if crashed:
+        return None
+    accel, steer, _lane, target_lane = expert.command_log[0]
+    state.update(accel=accel, steer=steer, target_lane=target_lane, next_speed=speeds[0], waypoints=points)
+    return state
+
+
 def _episode_samples(
     env: Any,
     scenario: str,
@@ -1003,38 +1078,6 @@ def _episode_samples(
         poses = poses[:-1]
         speeds = speeds[:-1]
 
-    def make_sample(
-        i: int, st: dict, next_speed: float, waypoints: list, origin: str, suffix: str = ""
-    ) -> dict:
-        action, why = _label_from_snapshot(st["scene"], st["accel"], st["target_lane"])
-        targets = {
-            "speed": _round(next_speed),
-            "steer": _round(math.degrees(st["steer"])),
-            "accel": _round(st["accel"]),
-            "waypoints": waypoints,
-            "action": action,
-            "justification": why,
-        }
-        sample_id = f"{scenario}-s{seed}-e{episode:05d}-t{i:04d}{suffix}"
-        sample = {
-            "id": sample_id,
-            "scenario": scenario,
-            "episode": episode,
-            "step": i,
-            "split": split,
-            "origin": origin,
-            "conversations": [
-                {"from": "human", "value": st["prompt"]},
-                {"from": "gpt", "value": format_answer(targets)},
-            ],
-            "targets": targets,
-        }
-        if render and out is not None:
-            rel = f"images/{sample_id}.png"
-            _save_png(st["frame"], out / rel)
-            sample["images"] = [rel]
-        return sample
-
     samples = []
     for i in range(min(steps, len(poses) - N_WAYPOINTS)):
         if not any(i < c <= i + N_WAYPOINTS for c in cuts):  # else the scene was moved within its 3 s future
@@ -1043,10 +1086,29 @@ def _episode_samples(
                 [_round(c) for c in to_ego_frame(poses[i + k][0], st["position"], st["heading"])]
                 for k in range(1, N_WAYPOINTS + 1)
             ]
-            samples.append(make_sample(i, st, speeds[i + 1], waypoints, st["origin"]))
+            samples.append(
+                sample_row(
+                    st, speeds[i + 1], waypoints, st["origin"], scenario, seed, episode, i, split, render, out
+                )
+            )
         if i in copies:  # a pushed copy of state i (its own future, whatever the episode did next)
             c = copies[i]
-            samples.append(make_sample(i, c, c["next_speed"], c["waypoints"], "pushed copy", "-copy"))
+            samples.append(
+                sample_row(
+                    c,
+                    c["next_speed"],
+                    c["waypoints"],
+                    "pushed copy",
+                    scenario,
+                    seed,
+                    episode,
+                    i,
+                    split,
+                    render,
+                    out,
+                    "-copy",
+                )  # fmt: skip
+            )
     return samples
 
 

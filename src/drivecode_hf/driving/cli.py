@@ -166,3 +166,105 @@ def run_drive(args: argparse.Namespace) -> int:
     print(results_markdown(results))
     print("wrote " + ", ".join(f for f in files.values() if f), flush=True)
     return 0
+
+
+def add_dagger_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Add the `dagger` sub-command to `sub` (the `drivecode` sub-parsers)."""
+    p = sub.add_parser(
+        "dagger",
+        help="a DAgger round: a trained arm drives, the expert labels its states; writes a new data folder",
+        description="Roll out a trained arm in highway-env, label every state it visits with the rule-based "
+        "expert, and write the rows with a source data folder's as a new data folder (docs/data.md).",
+    )
+    p.add_argument(
+        "--checkpoint", required=True, help="model folder, or a `drivecode demo` output (its drivecode arm)"
+    )
+    p.add_argument("--data", required=True, help="source data folder (`drivecode data`): its rows are kept")
+    p.add_argument("--output", required=True, help="the new data folder")
+    p.add_argument("--episodes", type=int, default=12, help="episodes in all (default 12)")
+    p.add_argument("--steps", type=int, default=40, help="policy steps (0.5 s) per episode at most")
+    p.add_argument("--scenario", "--scenarios", dest="scenarios", nargs="+", default=None,
+                   help="default: the source data's scenarios")  # fmt: skip
+    p.add_argument("--seed", type=int, default=None, help="episode e uses env seed SEED + e (default 40000)")
+    p.add_argument("--overwrite", action="store_true", help="replace an --output folder holding other files")
+    p.add_argument("--threads", type=int, default=1, help="torch threads")
+    p.add_argument("--device", default=None, help="torch device of the model (default: cpu)")
+    p.set_defaults(func=run_dagger)
+    return p
+
+
+def run_dagger(args: argparse.Namespace) -> int:
+    """The `dagger` command (see `drivecode_hf.driving.dagger`)."""
+    import torch
+
+    from ..data.dataset_io import (
+        _read_meta,
+        abandon_dataset_write,
+        finish_dataset_write,
+        start_dataset_write,
+    )
+    from ..data.highway import situation_counts
+    from .dagger import DAGGER_SEED, collect_dagger_samples
+    from .policies import load_model_policy
+
+    if args.episodes < 1:
+        raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
+    source = Path(args.data).expanduser()
+    meta = _read_meta(source)
+    if meta is None or not (source / "train.json").is_file():
+        raise FileNotFoundError(
+            f"--data {source}: no meta.json and train.json (make one with `drivecode data`)"
+        )
+    if (meta.get("settings") or {}).get("render"):
+        raise ValueError(
+            f"--data {source} holds rendered frames; DAgger rows have none (use a text-only data folder)"
+        )
+    if Path(args.output).expanduser().resolve() == source.resolve():
+        raise ValueError(f"--output {args.output} is the --data folder; write the new data folder elsewhere")
+    arms = resolve_checkpoints(args.checkpoint)
+    folder = arms.get("drivecode") or next(iter(arms.values()))
+    scenarios = args.scenarios or (meta.get("settings") or {}).get("scenarios") or ["highway", "merge"]
+    seed = DAGGER_SEED if args.seed is None else args.seed
+    rows = {
+        split: json.loads((source / f"{split}.json").read_text(encoding="utf-8"))
+        for split in ("train", "test")
+    }
+    staging = start_dataset_write(
+        args.output, overwrite=args.overwrite
+    )  # checks the folder before the rollouts
+    try:
+        torch.set_num_threads(args.threads)
+        print(f"DAgger round: {folder} drives {args.episodes} episodes on {', '.join(scenarios)} "
+              f"(env seeds {seed}..{seed + args.episodes - 1})", flush=True)  # fmt: skip
+        policy = load_model_policy(folder, device=args.device)
+        new = collect_dagger_samples(policy, scenarios, args.episodes, seed=seed, n_steps=args.steps)
+        clash = {r["id"] for r in rows["train"] + rows["test"]} & {r["id"] for r in new}
+        if clash:
+            raise ValueError(f"--data {source} already holds DAgger rows of these episodes ({sorted(clash)[0]}, ...); "
+                             "pick another --seed")  # fmt: skip
+        train = rows["train"] + new
+        out_meta = {
+            **meta,
+            "dagger": {
+                "source": str(source),
+                "checkpoint": str(folder),
+                "episodes": args.episodes,
+                "steps": args.steps,
+                "scenarios": list(scenarios),
+                "seed": seed,
+                "rows": len(new),
+            },
+            "counts": {
+                **(meta.get("counts") or {}),
+                "train": len(train),
+                "test": len(rows["test"]),
+                "situations": situation_counts(train),
+            },
+        }
+        finish_dataset_write(staging, args.output, train + rows["test"], out_meta)
+    except BaseException:
+        abandon_dataset_write(staging)
+        raise
+    print(f"wrote {len(train)} train ({len(new)} from the DAgger round) / {len(rows['test'])} test samples "
+          f"to {args.output}")  # fmt: skip
+    return 0
