@@ -198,9 +198,9 @@ def run_dagger(args: argparse.Namespace) -> int:
     import torch
 
     from ..data.dataset_io import (
-        _read_meta,
         abandon_dataset_write,
         finish_dataset_write,
+        load_driving_dataset,
         start_dataset_write,
     )
     from ..data.highway import situation_counts
@@ -210,11 +210,8 @@ def run_dagger(args: argparse.Namespace) -> int:
     if args.episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
     source = Path(args.data).expanduser()
-    meta = _read_meta(source)
-    if meta is None or not (source / "train.json").is_file():
-        raise FileNotFoundError(
-            f"--data {source}: no meta.json and train.json (make one with `drivecode data`)"
-        )
+    load_driving_dataset(source)  # refuses a folder that is not a complete `drivecode data` output
+    meta = json.loads((source / "meta.json").read_text(encoding="utf-8"))
     if (meta.get("settings") or {}).get("render"):
         raise ValueError(
             f"--data {source} holds rendered frames; DAgger rows have none (use a text-only data folder)"
@@ -229,9 +226,8 @@ def run_dagger(args: argparse.Namespace) -> int:
         split: json.loads((source / f"{split}.json").read_text(encoding="utf-8"))
         for split in ("train", "test")
     }
-    staging = start_dataset_write(
-        args.output, overwrite=args.overwrite
-    )  # checks the folder before the rollouts
+    # Checks the output folder (foreign files, writability) before the rollouts.
+    staging = start_dataset_write(args.output, overwrite=args.overwrite)
     try:
         torch.set_num_threads(args.threads)
         print(f"DAgger round: {folder} drives {args.episodes} episodes on {', '.join(scenarios)} "
