@@ -86,6 +86,10 @@ pipeline-only commit; two runs), back to back:
     | 16    | static + compiled    | 1.047  | 1.031 / 1.114 |
 The compiled rows run the same code before and after (the head stays in the compiled graph): their spread, 1.03
 to 1.16, is this CPU's noise. The eager rows moved by about 0.05-0.1; batch 1 eager stays above 1.05x.
+
+Again at 2ff1165 (2026-12-19; nothing else running, but the base LM's eager step was 5.7 ms against ~2.3 ms on
+the earlier machine): eager 1.040 / 1.140 (batch 1 / 16), static 1.084 / 0.919, static + compiled 1.173 / 1.067.
+A ratio below 1 cannot be real here, so the spread is still about +-0.1 and no row is a reliable pass.
 """
 
 from __future__ import annotations

@@ -32,6 +32,16 @@ The train step meets its 1.03x target at the small size; per-token generate does
 DriveCode's decode step adds a fixed ~0.5-0.8 ms on one CPU thread (the projector on the fed-back value, the head
 on the last position, the value bookkeeping of the loop in `generation_drivecode.py`, the same for text models),
 which is large next to a 1.4-7 ms step of these toy decoders and does not grow with the model.
+
+Two runs at 2ff1165 (2026-12-19, after the eager decode steps skip the projector on word steps and defer the
+number head), nothing else running, 1 thread, back to back:
+    config  measure              --repeats 7   --repeats 11
+    tiny    per-token generate       1.171x        1.260x
+    tiny    train step               1.135x        1.089x
+    small   per-token generate       1.048x        0.969x
+    small   train step               1.063x        1.012x
+The small per-token rows are now at or below 1.05x, the tiny ones are not; the same code moves by about 0.1
+between the two runs, so neither small row is a reliable pass.
 """
 
 from __future__ import annotations
