@@ -52,8 +52,8 @@ def errors_by_group(errors: Sequence[dict[str, np.ndarray]], groups: Sequence[st
     """One arm's speed / steering RMSE and mean waypoint L2 per group of test samples (e.g. their `origin`).
 
     `errors` holds `per_sample_errors` of each training seed on the same samples, `groups` each sample's group.
-    Each value is the mean over seeds of the seed's statistic on the group's samples whose field parsed (NaN when
-    none did); `n` is the group's sample count. Groups sorted by name.
+    Each value is the mean over seeds of the seed's statistic on the group's samples whose field parsed (a seed
+    where none did is left out; NaN when no seed has one); `n` is the group's sample count. Groups sorted by name.
     """
     labels = np.asarray(groups)
     if any(len(e[name]) != len(labels) for e in errors for name in PAIRED_METRICS):
@@ -72,8 +72,7 @@ def errors_by_group(errors: Sequence[dict[str, np.ndarray]], groups: Sequence[st
         mask = labels == group
         out[group] = {"n": int(mask.sum())}
         for name, key in (("speed", "speed_rmse"), ("steer", "steer_rmse"), ("waypoint", "waypoint_l2")):
-            per_seed = [stat(e[name][mask], name) for e in errors]
-            out[group][key] = float(np.mean(per_seed)) if per_seed else math.nan
+            out[group][key] = finite_mean([stat(e[name][mask], name) for e in errors])
     return out
 
 
