@@ -906,6 +906,24 @@ def _expert_future(twin: Any) -> tuple[list[float], list[list[float]], bool]:
     return speeds, points, bool(ego.crashed)
 
 
+def _label_twin(twin: Any, prompt: str, render: bool = False) -> dict | None:
+    """The expert ego of `twin` (a copied scene, closed afterwards) drives it 3 s: the labelled state
+    `sample_row` takes (prompt, pre-step scene, first-frame commands, next speed, waypoints), or `None` when it
+    crashes within those 3 s."""
+    state = {"prompt": prompt, "scene": _scene_snapshot(twin), "frame": twin.render() if render else None}
+    ego = twin.vehicle
+    ego.command_log.clear()
+    try:
+        speeds, points, crashed = _expert_future(twin)
+    finally:
+        twin.close()
+    if crashed:
+        return None
+    accel, steer, _lane, target_lane = ego.command_log[0]
+    state.update(accel=accel, steer=steer, target_lane=target_lane, next_speed=speeds[0], waypoints=points)
+    return state
+
+
 def _pushed_copy_sample(
     env: Any, tracker: DrivingStateTracker, offset: float, heading_deg: float, render: bool
 ) -> dict | None:
@@ -915,17 +933,7 @@ def _pushed_copy_sample(
 
     twin = copy.deepcopy(env.unwrapped)  # highway-env's __deepcopy__ leaves the viewer out
     push_ego(twin, offset, heading_deg)
-    state = {"prompt": _tracker_on(tracker, twin).prompt(), "scene": _scene_snapshot(twin)}
-    state["frame"] = twin.render() if render else None
-    ego = twin.vehicle
-    ego.command_log.clear()
-    speeds, points, crashed = _expert_future(twin)
-    if crashed:
-        return None
-    accel, steer, _lane, target_lane = ego.command_log[0]
-    twin.close()
-    state.update(accel=accel, steer=steer, target_lane=target_lane, next_speed=speeds[0], waypoints=points)
-    return state
+    return _label_twin(twin, _tracker_on(tracker, twin).prompt(), render)
 
 
 def sample_row(
@@ -993,14 +1001,7 @@ def expert_labels_here(
         target_lane_index=old.lane_index, target_speed=target_speed, route=route,
     )  # fmt: skip
     replace_ego(twin, expert)
-    state = {"prompt": tracker.prompt(), "scene": _scene_snapshot(twin), "frame": None}
-    speeds, points, crashed = _expert_future(twin)
-    twin.close()
-    if crashed:
-        return None
-    accel, steer, _lane, target_lane = expert.command_log[0]
-    state.update(accel=accel, steer=steer, target_lane=target_lane, next_speed=speeds[0], waypoints=points)
-    return state
+    return _label_twin(twin, tracker.prompt())
 
 
 def _episode_samples(
