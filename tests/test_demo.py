@@ -150,3 +150,6 @@ def test_extra_train_rows_join_the_generated_train_split(tmp_path):
     assert json.loads((data / "meta.json").read_text())["extra_train"]["rows"] == 2
     with pytest.raises(ValueError, match="adds no train row"):
         _add_train_rows(data, combined, extra)
+    (extra / "train.json").write_text("[]")  # a folder whose files no longer match its meta.json is refused
+    with pytest.raises(ValueError, match="does not match meta.json"):
+        _add_train_rows(data, samples, extra)

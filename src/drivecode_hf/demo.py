@@ -600,14 +600,11 @@ def _add_train_rows(data_dir: Path, samples: list[dict], extra: str | os.PathLik
 
     A `drivecode dagger` folder made from the demo's own data thus adds exactly its DAgger rows. The folder is
     checked as `load_driving_dataset` checks it (meta.json digests); its test rows are never used."""
-    from .data.dataset_io import finish_dataset_write, load_driving_dataset, start_dataset_write
+    from .data.dataset_io import finish_dataset_write, read_dataset_rows, start_dataset_write
     from .data.highway import situation_counts
-    from .data.loaders import validate_rows
 
     extra = Path(extra).expanduser()
-    load_driving_dataset(extra, split="train")  # refuses a folder whose files do not match its meta.json
-    rows = json.loads((extra / "train.json").read_text(encoding="utf-8"))
-    validate_rows(rows)
+    rows = read_dataset_rows(extra, "train")
     known = {s["id"] for s in samples}
     added = [{**r, "split": "train"} for r in rows if r["id"] not in known]
     if not added:

@@ -34,6 +34,7 @@ __all__ = [
     "finish_dataset_write",
     "is_driving_dataset",
     "load_driving_dataset",
+    "read_dataset_rows",
     "start_dataset_write",
 ]
 
@@ -262,6 +263,31 @@ def _to_dataset(rows: list[dict], folder: Path | None):
     return ds.cast_column("images", datasets.Sequence(datasets.Image()))
 
 
+def _check_generated_folder(path: Path) -> None:
+    """A folder whose `meta.json` says `drivecode data` wrote it must hold exactly the files it lists."""
+    meta = _read_meta(path)
+    if meta is not None and meta.get("generator") == GENERATOR:
+        if "files" not in meta:
+            raise ValueError(
+                f"{path}: meta.json lists no split files (written by an older drivecode_hf, or incomplete); "
+                "regenerate the folder with `drivecode data`"
+            )
+        _check_complete(path, meta)
+
+
+def read_dataset_rows(folder: str | Path, split: str) -> list[dict]:
+    """The rows of `folder`'s `<split>.json` as stored, checked as `load_driving_dataset` checks the folder
+    (its `meta.json`, when `drivecode data` wrote it, must match the files; every row is validated)."""
+    folder = Path(folder).expanduser()
+    if not folder.is_dir():
+        raise FileNotFoundError(f"no such data folder: {folder}")
+    _check_generated_folder(folder)
+    path = folder / f"{split}.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"{folder}: no {split}.json")
+    return load_llava_json(path)
+
+
 def load_driving_dataset(path: str | Path, split: str | None = None):
     """Load driving conversations as `datasets` objects (validated; errors name the file and row).
 
@@ -287,14 +313,7 @@ def load_driving_dataset(path: str | Path, split: str | None = None):
         if split is not None:
             rows = [r for r in rows if r.get("split") == split]
         return _to_dataset(rows, path.parent)
-    meta = _read_meta(path)
-    if meta is not None and meta.get("generator") == GENERATOR:
-        if "files" not in meta:
-            raise ValueError(
-                f"{path}: meta.json lists no split files (written by an older drivecode_hf, or incomplete); "
-                "regenerate the folder with `drivecode data`"
-            )
-        _check_complete(path, meta)
+    _check_generated_folder(path)
     found = {
         p.stem: p for p in sorted(path.iterdir()) if p.suffix in (".json", ".jsonl") and p.stem != "meta"
     }

@@ -200,7 +200,7 @@ def run_dagger(args: argparse.Namespace) -> int:
     from ..data.dataset_io import (
         abandon_dataset_write,
         finish_dataset_write,
-        load_driving_dataset,
+        read_dataset_rows,
         start_dataset_write,
     )
     from ..data.highway import situation_counts
@@ -210,7 +210,7 @@ def run_dagger(args: argparse.Namespace) -> int:
     if args.episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
     source = Path(args.data).expanduser()
-    load_driving_dataset(source)  # refuses a folder that is not a complete `drivecode data` output
+    rows = {split: read_dataset_rows(source, split) for split in ("train", "test")}  # checked, validated
     meta = json.loads((source / "meta.json").read_text(encoding="utf-8"))
     if (meta.get("settings") or {}).get("render"):
         raise ValueError(
@@ -222,10 +222,6 @@ def run_dagger(args: argparse.Namespace) -> int:
     folder = arms.get("drivecode") or next(iter(arms.values()))
     scenarios = args.scenarios or (meta.get("settings") or {}).get("scenarios") or ["highway", "merge"]
     seed = DAGGER_SEED if args.seed is None else args.seed
-    rows = {
-        split: json.loads((source / f"{split}.json").read_text(encoding="utf-8"))
-        for split in ("train", "test")
-    }
     # Checks the output folder (foreign files, writability) before the rollouts.
     staging = start_dataset_write(args.output, overwrite=args.overwrite)
     try:
