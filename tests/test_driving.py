@@ -259,7 +259,7 @@ def test_dagger_labels_equal_the_generators_where_the_expert_itself_stands():
     assert len({r["id"] for r in rows}) == len(rows)
 
 
-def test_dagger_command_writes_a_data_folder_with_the_source_rows(tiny_checkpoint, tmp_path):
+def test_dagger_command_writes_a_data_folder_with_the_source_rows(tiny_checkpoint, tmp_path, capsys):
     from drivecode_hf.cli import main
     from drivecode_hf.data.dataset_io import load_driving_dataset
     from drivecode_hf.data.highway import generate_dataset
@@ -278,7 +278,9 @@ def test_dagger_command_writes_a_data_folder_with_the_source_rows(tiny_checkpoin
     assert meta["dagger"]["rows"] == len(added) and meta["counts"]["train"] == len(after["train"])
     assert "## DAgger round" in (out / "README.md").read_text()
     # The source folder is never the output.
+    capsys.readouterr()
     assert main([*argv[:5], "--output", str(source), *argv[7:]]) == 2
+    assert "is the --data folder" in capsys.readouterr().err
 
 
 def test_resolve_checkpoints_model_folder_and_demo_layout(tmp_path):

@@ -170,6 +170,8 @@ def run_drive(args: argparse.Namespace) -> int:
 
 def add_dagger_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add the `dagger` sub-command to `sub` (the `drivecode` sub-parsers)."""
+    from ..cli import _positive_int  # loaded already: `drivecode_hf.cli.build_parser` calls this
+
     p = sub.add_parser(
         "dagger",
         help="a DAgger round: a trained arm drives, the expert labels its states; writes a new data folder",
@@ -181,8 +183,8 @@ def add_dagger_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParse
     )
     p.add_argument("--data", required=True, help="source data folder (`drivecode data`): its rows are kept")
     p.add_argument("--output", required=True, help="the new data folder")
-    p.add_argument("--episodes", type=int, default=12, help="episodes in all (default 12)")
-    p.add_argument("--steps", type=int, default=40, help="policy steps (0.5 s) per episode at most")
+    p.add_argument("--episodes", type=_positive_int, default=12, help="episodes in all (default 12)")
+    p.add_argument("--steps", type=_positive_int, default=40, help="policy steps (0.5 s) per episode at most")
     p.add_argument("--scenario", "--scenarios", dest="scenarios", nargs="+", default=None,
                    help="default: the source data's scenarios")  # fmt: skip
     p.add_argument("--seed", type=int, default=None, help="episode e uses env seed SEED + e (default 40000)")
@@ -207,8 +209,6 @@ def run_dagger(args: argparse.Namespace) -> int:
     from .dagger import DAGGER_SEED, collect_dagger_samples
     from .policies import load_model_policy
 
-    if args.episodes < 1:
-        raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
     source = Path(args.data).expanduser()
     rows = {split: read_dataset_rows(source, split) for split in ("train", "test")}  # checked, validated
     meta = json.loads((source / "meta.json").read_text(encoding="utf-8"))

@@ -80,8 +80,7 @@ def collect_dagger_samples(
         episode = _Episode(policy, scenario, env_seed, settings, keep_answers=0)
         try:
             policy.reset(episode.env)
-            step = 0
-            while True:
+            while True:  # `episode.steps` counts the steps applied so far: it is this state's step
                 state = expert_labels_here(episode.env, episode.tracker, target_speed, route)
                 if state is not None:
                     rows.append(
@@ -93,14 +92,13 @@ def collect_dagger_samples(
                             scenario,
                             seed,
                             e,
-                            step,
+                            episode.steps,
                             "train",
                             suffix="-dagger",
-                        )  # fmt: skip
+                        )
                     )
                 if episode.apply(policy.act(episode.env, episode.tracker)):
                     break
-                step += 1
         finally:
             episode.env.close()
     return rows
