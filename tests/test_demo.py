@@ -139,7 +139,11 @@ def test_extra_train_rows_join_the_generated_train_split(tmp_path):
         data, n_episodes=2, steps_per_episode=3, scenarios=("highway",), progress=False
     )
     meta = json.loads((data / "meta.json").read_text())
-    new = [{**s, "id": s["id"] + "-dagger", "origin": "dagger", "split": "train"} for s in samples[:2]]
+    # DAgger rows carry their own env seeds (40000+), so their ids name no generated episode.
+    new = [
+        {**s, "id": s["id"].replace("-s0-", "-s40000-", 1) + "-dagger", "origin": "dagger", "split": "train"}
+        for s in samples[:2]
+    ]
     extra = tmp_path / "extra"
     finish_dataset_write(start_dataset_write(extra), extra, samples + new, meta)
     combined = _add_train_rows(data, samples, extra)
@@ -150,6 +154,13 @@ def test_extra_train_rows_join_the_generated_train_split(tmp_path):
     assert json.loads((data / "meta.json").read_text())["extra_train"]["rows"] == 2
     with pytest.raises(ValueError, match="adds no train row"):
         _add_train_rows(data, combined, extra)
+    # More states of an episode the demo tests on would leak the test split into training.
+    test_row = next(s for s in samples if s["split"] == "test")
+    leaky = tmp_path / "leaky"
+    leak = {**test_row, "id": test_row["id"].rsplit("-t", 1)[0] + "-t0099", "split": "train"}
+    finish_dataset_write(start_dataset_write(leaky), leaky, [*samples, leak], meta)
+    with pytest.raises(ValueError, match="episodes the demo tests on"):
+        _add_train_rows(data, combined, leaky)
     (extra / "train.json").write_text("[]")  # a folder whose files no longer match its meta.json is refused
     with pytest.raises(ValueError, match="does not match meta.json"):
         _add_train_rows(data, samples, extra)

@@ -22,6 +22,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import time
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -595,6 +596,12 @@ def _arm_runs(work: Path, settings: DemoSettings, tasks: list[tuple[str, int]], 
     return runs
 
 
+def _episode_key(sample_id: str) -> str | None:
+    """`{scenario}-s{seed}-e{episode}` of a generated sample id (`...-t{step}{suffix}`), else None."""
+    match = re.match(r"(.+-s-?\d+-e\d+)-t\d+", sample_id)
+    return match.group(1) if match else None
+
+
 def _add_train_rows(data_dir: Path, samples: list[dict], extra: str | os.PathLike) -> list[dict]:
     """`samples` plus the train rows of the data folder `extra` whose ids they lack, rewritten into `data_dir`.
 
@@ -609,6 +616,15 @@ def _add_train_rows(data_dir: Path, samples: list[dict], extra: str | os.PathLik
     added = [{**r, "split": "train"} for r in rows if r["id"] not in known]
     if not added:
         raise ValueError(f"demo: extra_train_data {extra} adds no train row the generated data lacks")
+    # A folder of other settings (e.g. longer episodes from the same env seeds) can hold more states of an
+    # episode the demo tests on: training on them would leak the test split.
+    test_episodes = {_episode_key(s["id"]) for s in samples if s["split"] == "test"}
+    leaked = [r["id"] for r in added if _episode_key(r["id"]) in test_episodes]
+    if leaked:
+        raise ValueError(
+            f"demo: extra_train_data {extra} holds {len(leaked)} rows of episodes the demo tests on (first: "
+            f"{leaked[0]}); make it from the demo's own data (`drivecode dagger --data OUTPUT/work/data`)"
+        )
     samples = samples + added
     meta = json.loads((data_dir / "meta.json").read_text(encoding="utf-8"))
     train = [s for s in samples if s["split"] == "train"]
