@@ -97,58 +97,6 @@ def test_tracker_prompt_matches_training_prompt():
     env.close()
 
 
-def test_prompt_says_when_the_expert_is_changing_lanes():
-    env = H.make_env("highway", seed=3)
-    u = env.unwrapped
-    ego = u.vehicle
-    tracker, old = H.DrivingStateTracker(), H.DrivingStateTracker(lane_change=False)
-    for t in (tracker, old):
-        t.reset(env)
-    lane = ego.lane_index
-    assert tracker.state()["changing_to"] is None and "changing to" not in tracker.prompt()
-    side = lane[2] + 1 if lane[2] == 0 else lane[2] - 1  # a lane beside the ego's, on the same road
-    ego.target_lane_index = (*lane[:2], side)
-    word = "left" if side < lane[2] else "right"
-    assert tracker.state()["changing_to"] == word
-    assert (
-        f"Lane {lane[2] + 1} of " in tracker.prompt()
-        and f", changing to the {word} lane, " in tracker.prompt()
-    )
-    assert "changing to" not in old.prompt()  # the prompts of earlier versions
-    # Once the ego is in its target lane the lane change is over: the prompt no longer mentions it.
-    for _ in range(12):
-        env.step(None)
-        tracker.update(env)
-        if ego.lane_index == ego.target_lane_index:
-            break
-    assert ego.lane_index[2] == side and "changing to" not in tracker.prompt()
-    env.close()
-
-
-def test_closed_loop_lane_change_is_the_plans_own():
-    env = H.make_env("highway", seed=3, rule_based_ego=False, continuous_actions=True, vehicles_count=5)
-    u = env.unwrapped
-    ego = u.vehicle
-    tracker = H.DrivingStateTracker()
-    tracker.reset(env)
-    lane = ego.lane_index
-    n_lanes = len(u.road.network.all_side_lanes(lane))
-    straight = [(5.0 * k, 0.0) for k in range(1, 7)]
-    tracker.set_plan(straight)
-    assert tracker.planned_lane == lane and "changing to" not in tracker.prompt()
-    # A plan ending 4 m to one side (a lane width) is a lane change to that side, when that lane exists.
-    for dy, word, exists in ((-4.0, "left", lane[2] > 0), (4.0, "right", lane[2] < n_lanes - 1)):
-        tracker.set_plan([(5.0 * k, dy * k / 6) for k in range(1, 7)])
-        assert (f"changing to the {word} lane" in tracker.prompt()) == exists, (word, lane, n_lanes)
-    # Half a metre off the centre is lane keeping, and the plan, not the vehicle's own target, decides.
-    ego.target_lane_index = (*lane[:2], 1 - min(lane[2], 1))
-    tracker.set_plan([(5.0 * k, 0.5) for k in range(1, 7)])
-    assert tracker.state()["changing_to"] is None
-    tracker.set_plan(None)
-    assert tracker.planned_lane == lane
-    env.close()
-
-
 def test_make_env_variants():
     env = H.make_env("highway", seed=0, rule_based_ego=False, continuous_actions=True, vehicles_count=5)
     u = env.unwrapped
@@ -261,26 +209,6 @@ def test_pushed_copies_add_recoveries_to_train_only_and_leave_the_episode_unchan
         assert abs(y3 + offset) < 0.1 * abs(offset) + 0.1, returns
     with pytest.raises(ValueError, match="copy_fraction"):
         Interventions(copy_fraction=-0.1)
-
-
-def test_lane_change_states_get_extra_pushed_copies_in_train_only():
-    kwargs = dict(n_episodes=2, steps_per_episode=16, scenarios=("merge",), seed=0, progress=False)
-    plain = H.generate_dataset(None, **kwargs, interventions=H.Interventions())
-    more = H.generate_dataset(None, **kwargs, interventions=H.Interventions(lane_change_copies=2))
-    extra = [s for s in more if s["origin"] == "lane-change copy"]
-    assert [s for s in more if s["origin"] != "lane-change copy"] == plain  # every other row as before
-    changing = [s for s in plain if "changing to the" in s["conversations"][0]["value"]]
-    # The test split has lane changes, but no copies of them.
-    assert any(s["split"] == "test" for s in changing)
-    train_changing = [s for s in changing if s["split"] == "train"]
-    assert train_changing and len(extra) == 2 * len(train_changing)
-    for k, s in enumerate(extra):
-        source = train_changing[k // 2]
-        assert s["id"] == f"{source['id']}-lc{k % 2 + 1}" and s["split"] == "train"
-        assert "changing to the" in s["conversations"][0]["value"]  # the copy keeps the expert's target lane
-        assert s["conversations"][0]["value"] != source["conversations"][0]["value"]  # but is pushed
-    with pytest.raises(ValueError, match="lane_change_copies"):
-        H.Interventions(lane_change_copies=-1)
 
 
 def test_probe_scenes_vary_one_number_and_carry_the_experts_answer():

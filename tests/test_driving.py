@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import re
 
 import pytest
 
@@ -171,30 +170,6 @@ def test_scripted_answers_drive_and_bad_answers_are_counted_as_fallbacks():
     assert calls[0] == tracker.prompt() and calls[0].endswith(QUESTION)
     assert calls[1] != calls[0]  # the state moved on
     env.close()
-
-
-def test_the_next_prompt_carries_the_lane_change_the_arm_planned():
-    prompts = []
-
-    def change_lanes(prompt: str) -> str:
-        prompts.append(prompt)
-        lane, n_lanes = (int(v) for v in re.search(r"Lane (\d+) of (\d+)", prompt).groups())
-        side = -1.0 if lane > 1 else 1.0  # to the left when there is a lane there
-        wps = [(12.5 * k, side * 4.0 * k / 6) for k in range(1, 7)]
-        return format_answer({"speed": 25.0, "steer": 0.0, "accel": 0.0, "waypoints": wps,
-                              "action": "The car changes lanes.", "justification": "Test."})  # fmt: skip
-
-    run_episode(
-        AnswerPolicy(change_lanes, name="changer"), "highway", 3, EpisodeSettings(n_steps=2, route_speed=40.0)
-    )
-    assert "changing to" not in prompts[0]
-    lane = int(re.search(r"Lane (\d+) of", prompts[0]).group(1))
-    assert f"changing to the {'left' if lane > 1 else 'right'} lane" in prompts[1]
-    # Straight plans never mark one.
-    prompts.clear()
-    run_episode(AnswerPolicy(lambda p: prompts.append(p) or _straight_answer(p), name="straight"), "highway", 3,
-                EpisodeSettings(n_steps=2, route_speed=40.0))  # fmt: skip
-    assert len(prompts) == 2 and not any("changing to" in p for p in prompts)
 
 
 def test_expert_and_constant_share_the_start():

@@ -143,7 +143,6 @@ def _cmd_data(args: argparse.Namespace) -> int:
             lead_fraction=args.lead_fraction,
             perturb_fraction=args.perturb_fraction,
             copy_fraction=args.copy_fraction,
-            lane_change_copies=args.lane_change_copies,
         ),
     )
     n_test = sum(1 for s in samples if s["split"] == "test")
@@ -487,14 +486,6 @@ def build_parser() -> argparse.ArgumentParser:
         type=_probability,
         default=0.0,
         help="probability per train state of one more sample from a copy of the scene with the ego pushed",
-    )
-    g.add_argument(
-        "--lane-change-copies",
-        type=int,
-        choices=range(17),
-        metavar="K",
-        default=0,
-        help="K more pushed copies of every train state in the middle of a lane change (0-16; default: 0)",
     )
     p.set_defaults(func=_cmd_data)
 

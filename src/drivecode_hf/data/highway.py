@@ -316,12 +316,6 @@ class DrivingStateTracker:
             ("Leader: gap 25.3 m, relative speed -2.0 m/s." or "Leader: none."), whatever its distance: it is
             the car the IDM expert brakes for, so the number that decides the answer has a fixed place and is
             never cut by `perception_distance` or `max_vehicles`. `False` writes the prompts of earlier versions.
-        lane_change (`bool`, *optional*, defaults to `True`): while the ego is changing lanes, say so after its
-            lane ("Lane 2 of 2, changing to the left lane, ..."). Mid-way through a lane change the ego's offset
-            and heading look like those of a car pushed off its lane centre, which the expert steers back; the
-            expert instead carries on. At data generation the lane change is the expert's own (its target lane
-            differs from its lane, on the same road); in closed loop it is the arm's: `set_plan` with the
-            waypoints it planned marks the lane its plan ends in. `False` writes the prompts of earlier versions.
     """
 
     def __init__(
@@ -331,13 +325,8 @@ class DrivingStateTracker:
         perception_distance: float = _PERCEPTION_DISTANCE,
         image: bool = False,
         leader: bool = True,
-        lane_change: bool = True,
     ) -> None:
         self.history = history
-        self.lane_change = lane_change
-        # Set by `set_plan` (closed loop): the lane the arm's last plan ends in; `None` reads the expert's own.
-        self.planned_lane: tuple | None = None
-        self.follows_plan = False
         self.max_vehicles = max_vehicles
         self.perception_distance = perception_distance
         self.image = image
@@ -353,43 +342,6 @@ class DrivingStateTracker:
         self._speeds.clear()
         for _ in range(self.history + 1):
             self._speeds.append(float(u.vehicle.speed))
-
-    def set_plan(self, waypoints: Sequence[Sequence[float]] | None) -> None:
-        """Closed loop: the ego's intended lane is the lane where `waypoints` (its plan, ego frame, x forward and
-        y right) end, when that lies more than half a lane to a side of the current lane centre; else its lane.
-
-        From the first call on, the prompt's lane change is the plan's, not the ego vehicle's target lane.
-        """
-        if self._env is None:
-            raise RuntimeError("DrivingStateTracker.set_plan() before reset(env)")
-        self.follows_plan = True
-        ego = self._env.vehicle
-        lane_index = ego.lane_index
-        self.planned_lane = lane_index
-        if not waypoints:
-            return
-        x, y = (float(v) for v in waypoints[-1])
-        c, s = math.cos(ego.heading), math.sin(ego.heading)
-        end = (float(ego.position[0]) + x * c - y * s, float(ego.position[1]) + x * s + y * c)
-        network = self._env.road.network
-        lane = network.get_lane(lane_index)
-        _, lateral = lane.local_coordinates(end)
-        if abs(lateral) <= lane.width_at(0) / 2:
-            return
-        side = lane_index[2] + (1 if lateral > 0 else -1)
-        if 0 <= side < len(network.all_side_lanes(lane_index)):
-            self.planned_lane = (*lane_index[:2], side)
-
-    def _changing_to(self) -> str | None:
-        """'left' / 'right' while a lane change is under way (see `lane_change`), else `None`."""
-        ego = self._env.vehicle
-        target = self.planned_lane if self.follows_plan else getattr(ego, "target_lane_index", None)
-        lane_index = ego.lane_index
-        if target is None or lane_index is None or tuple(target[:2]) != tuple(lane_index[:2]):
-            return None
-        if target[2] == lane_index[2]:
-            return None
-        return "left" if target[2] < lane_index[2] else "right"
 
     def update(self, env: Any) -> None:
         u = env.unwrapped
@@ -446,7 +398,6 @@ class DrivingStateTracker:
             "heading": math.degrees(_wrap_angle(ego.heading - lane.heading_at(s))),
             "offset": float(lateral),
             "lane": int(lane_index[2]) + 1,
-            "changing_to": self._changing_to(),
             "speed_limit": _speed_limit(ego),
             "lanes": len(network.all_side_lanes(lane_index)),
             "n_vehicles": len(neighbours),
@@ -458,8 +409,7 @@ class DrivingStateTracker:
         degrees. Speed history: 20.92, 20.93, 20.94, 20.96 m/s. Acceleration: 0.03 m/s^2. 3 vehicles nearby:
         same lane (58.4, 0.0) m, 0.1 m/s; left lane (24.8, -4.0) m, -0.7 m/s; ... <QUESTION>"``.
 
-        While a lane change is under way, ", changing to the left lane" (or right) follows "Lane 2 of 3" (see
-        `lane_change`). Speeds and acceleration have two decimals; offset, heading, vehicle positions (ego frame, x forward,
+        Speeds and acceleration have two decimals; offset, heading, vehicle positions (ego frame, x forward,
         y right) and relative speeds (along the ego heading) one. Up to `max_vehicles` nearest vehicles within
         `perception_distance`, nearest first; the count covers every vehicle in range."""
         st = self.state()
@@ -482,11 +432,8 @@ class DrivingStateTracker:
                 if ld is None
                 else f"Leader: gap {_fmt(ld['gap'], 1)} m, relative speed {_fmt(ld['rel_speed'], 1)} m/s. "
             )
-        change = ""
-        if self.lane_change and st["changing_to"] is not None:
-            change = f", changing to the {st['changing_to']} lane"
         text = (
-            f"{lead}Lane {st['lane']} of {st['lanes']}{change}{limit}, offset {_fmt(st['offset'], 1)} m, "
+            f"{lead}Lane {st['lane']} of {st['lanes']}{limit}, offset {_fmt(st['offset'], 1)} m, "
             f"heading {_fmt(st['heading'], 1)} degrees. "
             f"Speed history: {', '.join(_fmt(v) for v in st['speeds'])} m/s. "
             f"Acceleration: {_fmt(st['accel'])} m/s^2. "
@@ -581,12 +528,6 @@ class Interventions:
     traffic state, which is what a policy that drifts needs to learn to read its offset and heading. Test
     episodes get no copies, so open-loop metrics keep measuring the expert's own states.
 
-    Lane changes are rare (a few % of states) and their steering is the hardest to read from the prompt: it
-    depends on the offset from the *target* lane. Each train state in the middle of one (the prompt says
-    "changing to the ... lane") gets `lane_change_copies` more pushed copies (origin "lane-change copy", id
-    suffix `-lc1`, `-lc2`, ...), labelled the same way, from their own random stream (the other rows stay as
-    they are).
-
     Args:
         lead_fraction (`float`, *optional*, defaults to 0.0): probability per segment of a placed leader.
         perturb_fraction (`float`, *optional*, defaults to 0.0): probability per segment of a pushed ego.
@@ -596,7 +537,6 @@ class Interventions:
         offset_std (`float`, *optional*, defaults to 0.7): metres.
         heading_std_deg (`float`, *optional*, defaults to 2.0): degrees.
         copy_fraction (`float`, *optional*, defaults to 0.0): probability per train state of a pushed copy.
-        lane_change_copies (`int`, *optional*, defaults to 0): pushed copies per train state in a lane change.
     """
 
     lead_fraction: float = 0.0
@@ -607,16 +547,11 @@ class Interventions:
     offset_std: float = 0.7
     heading_std_deg: float = 2.0
     copy_fraction: float = 0.0
-    lane_change_copies: int = 0
 
     def __post_init__(self) -> None:
         for name in ("lead_fraction", "perturb_fraction", "copy_fraction"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"Interventions: {name} must be in [0, 1], got {getattr(self, name)}")
-        if not 0 <= self.lane_change_copies <= 16:
-            raise ValueError(
-                f"Interventions: lane_change_copies must be in 0..16, got {self.lane_change_copies}"
-            )
         if self.segment_steps <= N_WAYPOINTS:
             raise ValueError(
                 f"Interventions: segment_steps ({self.segment_steps}) must exceed the {N_WAYPOINTS}-step future, "
@@ -1066,11 +1001,7 @@ def expert_labels_here(
         target_lane_index=old.lane_index, target_speed=target_speed, route=route,
     )  # fmt: skip
     replace_ego(twin, expert)
-    # The prompt describes the labelling expert's own lane change (none: it starts in the ego's lane), not the lane
-    # change the arm planned, which is what the episode's tracker describes in closed loop.
-    view = _tracker_on(tracker, twin)
-    view.follows_plan, view.planned_lane = False, None
-    return _label_twin(twin, view.prompt())
+    return _label_twin(twin, tracker.prompt())
 
 
 def _episode_samples(
@@ -1093,12 +1024,7 @@ def _episode_samples(
     # Its own stream: copies leave the episode unchanged.
     copy_rng = np.random.default_rng([seed, episode, 11])
     copy_fraction = interventions.copy_fraction if interventions is not None and split == "train" else 0.0
-    lane_change_copies = (
-        interventions.lane_change_copies if interventions is not None and split == "train" else 0
-    )
-    lc_rng = np.random.default_rng([seed, episode, 13])
     copies: dict[int, dict] = {}
-    lc_copies: dict[int, list[dict]] = {}
     cuts: list[int] = []  # steps at which an intervention moved the scene
     origin = "expert"
 
@@ -1132,13 +1058,6 @@ def _episode_samples(
             pushed = _pushed_copy_sample(env, tracker, offset, turn, render)
             if pushed is not None:
                 copies[t] = pushed
-        if lane_change_copies and t < steps and tracker.state()["changing_to"] is not None:
-            iv = interventions
-            for _ in range(lane_change_copies):
-                offset, turn = lc_rng.normal(0.0, iv.offset_std), lc_rng.normal(0.0, iv.heading_std_deg)
-                pushed = _pushed_copy_sample(env, tracker, offset, turn, render)
-                if pushed is not None:
-                    lc_copies.setdefault(t, []).append(pushed)
         ego.command_log.clear()
         # The label needs the pre-step scene but the post-step first-frame command: snapshot the scene now.
         pre = _scene_snapshot(env)
@@ -1191,23 +1110,6 @@ def _episode_samples(
                     render,
                     out,
                     "-copy",
-                )  # fmt: skip
-            )
-        for k, c in enumerate(lc_copies.get(i, ()), start=1):
-            samples.append(
-                sample_row(
-                    c,
-                    c["next_speed"],
-                    c["waypoints"],
-                    "lane-change copy",
-                    scenario,
-                    seed,
-                    episode,
-                    i,
-                    split,
-                    render,
-                    out,
-                    f"-lc{k}",
                 )  # fmt: skip
             )
     return samples

@@ -289,10 +289,6 @@ class _Episode:
             self.batch_sizes.append(int(getattr(decision, "batch_size", 1)))
         if decision.text is not None and len(self.answers) < self.keep_answers:
             self.answers.append(decision.text)
-        if not self.policy.rule_based:
-            # The next prompt's lane change is the one this plan makes (see `DrivingStateTracker.set_plan`).
-            parsed = decision.parsed
-            self.tracker.set_plan(parsed.waypoints if parsed is not None and parsed.waypoints else None)
         self.env.step(None)
         self.tracker.update(self.env)
         self.steps += 1
