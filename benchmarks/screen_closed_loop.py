@@ -76,6 +76,14 @@ def main() -> None:
         default=None,
         help="train rows of this data folder join the train split (`drivecode dagger`)",
     )
+    parser.add_argument(
+        "--normalization-transforms",
+        nargs="+",
+        default=None,
+        metavar="GROUP=TRANSFORM",
+        help="e.g. angle@steering=asinh: the z-scored arms map that statistics group through the transform "
+        "(NumberTextConfig.normalization_transforms)",
+    )
     parser.add_argument("--resume", action="store_true")
     args = parser.parse_args()
 
@@ -90,6 +98,13 @@ def main() -> None:
         overrides["jobs"] = args.jobs
     if args.drive_episodes is not None:
         overrides["closed_loop_episodes"] = args.drive_episodes
+    if args.normalization_transforms:
+        pairs = [item.partition("=") for item in args.normalization_transforms]
+        if any(not group or not transform for group, _, transform in pairs):
+            parser.error(
+                f"--normalization-transforms: expected GROUP=TRANSFORM, got {args.normalization_transforms}"
+            )
+        overrides["normalization_transforms"] = {group: transform for group, _, transform in pairs}
     settings = with_overrides(DemoSettings(), **overrides)
     run_demo(args.output, settings, resume=args.resume)
     print("\nEpisodes that did not finish cleanly (screening seeds):")

@@ -83,6 +83,9 @@ class DemoSettings:
     closed_loop_seed: int = 10_000
     # A data folder whose train rows (those not already generated) join the train split, e.g. `drivecode dagger`.
     extra_train_data: str | None = None
+    # Per statistics group, a transform of the z-scored arms' numbers, e.g. {"angle@steering": "asinh"}
+    # (`NumberTextConfig.normalization_transforms`); empty: plain z-scores.
+    normalization_transforms: dict[str, str] = field(default_factory=dict)
 
     @classmethod
     def tiny(cls) -> DemoSettings:
@@ -126,6 +129,8 @@ def arm_run_fingerprint(settings: DemoSettings, data_files: dict, arm: str, trai
     relevant = {
         k: v for k, v in settings.to_dict().items() if k not in ("jobs", "train_seeds", "arms", "n_bootstrap")
     }
+    if not relevant["normalization_transforms"]:  # runs saved before the field existed keep their fingerprint
+        del relevant["normalization_transforms"]
     blob = json.dumps(
         {"settings": json_safe(relevant), "data": data_files, "arm": arm, "train_seed": train_seed},
         sort_keys=True,
@@ -175,7 +180,9 @@ def _run_arm(
     train = data["train"].to_list()
     test = data["test"].select(range(min(len(data["test"]), settings.max_eval_samples))).to_list()
     tokenizer = PreTrainedTokenizerFast.from_pretrained(work / "tokenizer")
-    processor = build_processor(tokenizer, arm, train)
+    processor = build_processor(
+        tokenizer, arm, train, normalization_transforms=settings.normalization_transforms
+    )
     features = encode_samples(processor, train)
     # Seed k: a different initialisation and data order, the same for every arm.
     model = build_model(processor, arm, settings.size, seed=settings.seed + train_seed)

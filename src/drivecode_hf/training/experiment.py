@@ -129,14 +129,19 @@ def build_processor(
     arm: str,
     train_samples: Sequence[dict],
     normalization: str | None = None,
+    normalization_transforms: dict[str, str] | None = None,
 ) -> DriveCodeProcessor:
-    """The arm's processor, with normalisation statistics fitted on the training split only."""
+    """The arm's processor, with normalisation statistics fitted on the training split only.
+
+    `normalization_transforms` (e.g. `{"angle@steering": "asinh"}`, see `NumberTextConfig`) apply to z-scored
+    arms; an arm whose numbers stay raw text ignores them."""
     if arm not in NUMBER_MODES:
         raise ValueError(f"build_processor: unknown arm {arm!r}; expected one of {sorted(NUMBER_MODES)}.")
     normalization = normalization or DEFAULT_NORMALIZATION[arm]
-    processor = DriveCodeProcessor(
-        tokenizer=tokenizer, number_mode=arm, number_config={"normalization": normalization}
-    )
+    number_config = {"normalization": normalization}
+    if normalization_transforms and normalization == "zscore":
+        number_config["normalization_transforms"] = dict(normalization_transforms)
+    processor = DriveCodeProcessor(tokenizer=tokenizer, number_mode=arm, number_config=number_config)
     if normalization in ("zscore", "minmax"):
         processor.fit_normalization([sample["conversations"] for sample in train_samples])
     return processor

@@ -18,6 +18,7 @@ from __future__ import annotations
 import bisect
 import math
 import re
+import statistics
 import struct
 from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass, field, fields
@@ -152,6 +153,7 @@ FLOAT32_MAX = 3.4028234663852886e38
 _FLOAT32 = struct.Struct("<f")
 _SYMLOG_MAX = math.log1p(FLOAT32_MAX)  # the largest model-space value symlog decodes to a float32
 NORMALIZATION_GROUPS = ("kind", "axis", "context")
+NORMALIZATION_TRANSFORMS = ("asinh",)
 
 
 @dataclass
@@ -194,6 +196,13 @@ class NumberTextConfig:
             speeds and other cars' relative speeds are not one distribution. Groups seen fewer than
             `min_group_count` times in `fit_normalization` fall back to their kind. Folders saved before this
             field hold per-kind statistics only and so behave as before.
+        normalization_transforms (`dict[str, str]`):
+            Per statistics group (a kind such as `"angle"`, an axis group such as `"coordinate.y"` or a label group
+            such as `"angle@steering"`; the most specific one given applies), `"asinh"` maps a value to
+            `asinh((value - median) / scale)` instead of its z-score, with the group's median and robust scale
+            (1.4826 x its median absolute deviation; its std when that is 0). For heavy-tailed quantities: steering
+            angles lie mostly within a degree or two and lane changes reach 25 degrees, so a z-score spends the
+            model-space range on the tail. Only with `normalization="zscore"`; empty (the default) changes nothing.
         min_group_count (`int`):
             The fewest values a finer statistics group needs (fewer: its kind's statistics are used).
         extra_units (`dict[str, list]`):
@@ -217,6 +226,7 @@ class NumberTextConfig:
     normalization: str = "raw"
     normalization_stats: dict[str, dict[str, float]] = field(default_factory=dict)
     normalization_groups: str = "context"
+    normalization_transforms: dict[str, str] = field(default_factory=dict)
     min_group_count: int = 20
     extra_units: dict[str, list] = field(default_factory=dict)
     keep_counts: bool = True
@@ -236,6 +246,17 @@ class NumberTextConfig:
             raise ValueError(
                 f"NumberTextConfig: unknown normalization={self.normalization!r}; expected one of {NORMALIZATIONS}."
             )
+        for group, transform in self.normalization_transforms.items():
+            if transform not in NORMALIZATION_TRANSFORMS:
+                raise ValueError(
+                    f"NumberTextConfig: normalization_transforms[{group!r}] = {transform!r}; expected one of "
+                    f"{NORMALIZATION_TRANSFORMS}."
+                )
+        if self.normalization_transforms and self.normalization != "zscore":
+            raise ValueError(
+                f"NumberTextConfig: normalization_transforms {self.normalization_transforms} need "
+                f"normalization='zscore', got {self.normalization!r}."
+            )
         for unit, spec in self.extra_units.items():
             if len(spec) != 2 or not isinstance(spec[0], str) or not isinstance(spec[1], (int, float)):
                 raise ValueError(
@@ -244,7 +265,7 @@ class NumberTextConfig:
         # Statistics read from a file: an `Infinity`/`NaN` (valid in Python's JSON) would silently turn every
         # number of that kind into NaN or inf.
         for group, stats in self.normalization_stats.items():
-            for key in ("mean", "std", "min", "max"):
+            for key in ("mean", "std", "min", "max", "median", "scale"):
                 value = stats.get(key, 0.0)
                 if (
                     isinstance(value, bool)
@@ -255,6 +276,10 @@ class NumberTextConfig:
                         f"NumberTextConfig: normalization_stats[{group!r}][{key!r}] = {value!r} is not a finite "
                         f"float32 number."
                     )
+            if "scale" in stats and not stats["scale"] > 0:
+                raise ValueError(
+                    f"NumberTextConfig: normalization_stats[{group!r}]['scale'] = {stats['scale']!r} must be > 0."
+                )
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -625,6 +650,22 @@ class NumberScanner:
         axis_key = key.split("@", 1)[0]
         return stats.get(key) or stats.get(axis_key) or stats.get(axis_key.split(".", 1)[0])
 
+    def _transform(self, key: str, stats: dict[str, float]) -> str | None:
+        """The `normalization_transforms` entry of the group `key` (most specific first, as `_stats`)."""
+        transforms = self.config.normalization_transforms
+        if not transforms:
+            return None
+        axis_key = key.split("@", 1)[0]
+        transform = (
+            transforms.get(key) or transforms.get(axis_key) or transforms.get(axis_key.split(".", 1)[0])
+        )
+        if transform is not None and "scale" not in stats:
+            raise ValueError(
+                f"NumberScanner: normalization_transforms asks {transform!r} for {key!r}, but its statistics have "
+                f"no median / scale (fitted before transforms existed); run fit_normalization again."
+            )
+        return transform
+
     # -- conversions -------------------------------------------------------------------------------------
 
     def to_canonical(self, value: float, unit: str) -> float:
@@ -648,6 +689,8 @@ class NumberScanner:
         if stats is None:
             return value
         if method == "zscore":
+            if self._transform(kind, stats) == "asinh":
+                return math.asinh((value - stats["median"]) / stats["scale"])
             return (value - stats["mean"]) / (stats["std"] or 1.0)
         return (value - stats["min"]) / ((stats["max"] - stats["min"]) or 1.0)
 
@@ -668,6 +711,14 @@ class NumberScanner:
         if stats is None:
             return value
         if method == "zscore":
+            if self._transform(kind, stats) == "asinh":
+                limit = math.asinh(FLOAT32_MAX / stats["scale"])
+                if not abs(value) <= limit:
+                    raise ValueError(
+                        f"NumberScanner.denormalize: model-space value {value!r} ({kind!r}, asinh) is beyond the "
+                        f"float32 range (|value| <= {limit:.2f}); the number head's output is out of range."
+                    )
+                return math.sinh(value) * stats["scale"] + stats["median"]
             return value * (stats["std"] or 1.0) + stats["mean"]
         return value * ((stats["max"] - stats["min"]) or 1.0) + stats["min"]
 
@@ -734,7 +785,8 @@ class NumberScanner:
     def fit_normalization(
         self, texts: Iterable[str | tuple[str, Sequence[float]]]
     ) -> dict[str, dict[str, float]]:
-        """Per-kind mean/std/min/max of the quantities in `texts` (canonical units when `convert_units`).
+        """Per-group mean/std/min/max/median/scale of the quantities in `texts` (canonical units when
+        `convert_units`); `scale` is the robust one that `normalization_transforms` use.
 
         An item is a raw text, or a `(placeholder_text, values)` pair for pre-placeholdered data (the kinds then
         come from each `<number_token>`'s context). Stores the statistics in `config.normalization_stats`.
@@ -769,13 +821,17 @@ class NumberScanner:
                     f"{FLOAT32_MAX:.4g}); the number path cannot hold it."
                 )
             mean = sum(vals) / n
-            var = sum((v - mean) ** 2 for v in vals) / n
+            std = math.sqrt(sum((v - mean) ** 2 for v in vals) / n) or 1.0
+            median = statistics.median(vals)
+            mad = statistics.median(abs(v - median) for v in vals)
             stats[kind] = {
                 "mean": mean,
-                "std": math.sqrt(var) or 1.0,
+                "std": std,
                 "min": min(vals),
                 "max": max(vals),
                 "count": n,
+                "median": median,
+                "scale": 1.4826 * mad or std,  # robust scale (normalization_transforms)
             }
         self.config.normalization_stats = stats
         return stats

@@ -1,0 +1,126 @@
+"""`NumberTextConfig.normalization_transforms`: an asinh of the robust z-score for heavy-tailed groups."""
+
+from __future__ import annotations
+
+import math
+import statistics
+
+import pytest
+from _helpers_processor import driving_tokenizer
+
+from drivecode_hf import DriveCodeProcessor
+from drivecode_hf.models.drivecode.number_text_drivecode import NumberScanner, NumberTextConfig
+from drivecode_hf.training.experiment import build_processor
+
+# Mostly small steering (about a median of 0.5), a few lane-change commands far in the tail.
+STEERS = [0.5 + 0.1 * ((i % 9) - 4) for i in range(60)] + [12.0, -15.0, 20.0, -25.0]
+
+
+def _texts() -> list[str]:
+    return [
+        f"Speed: 20.0 m/s. Steering: {s:.2f} degrees. Heading {0.5 * (i % 5 - 2):.1f} degrees."
+        for i, s in enumerate(STEERS)
+    ]
+
+
+def _fitted(transforms: dict[str, str]) -> NumberScanner:
+    scanner = NumberScanner(NumberTextConfig(normalization="zscore", normalization_transforms=transforms))
+    scanner.fit_normalization(_texts())
+    return scanner
+
+
+def _steer_span(scanner: NumberScanner, value: float = 0.3):
+    (span,) = [sp for sp in scanner.scan(f"Steering: {value} degrees.") if sp.is_quantity]
+    return span
+
+
+def test_fit_stores_a_robust_scale_and_asinh_spreads_the_bulk():
+    plain, asinh = _fitted({}), _fitted({"angle@steering": "asinh"})
+    stats = asinh.config.normalization_stats["angle@steering"]
+    values = [round(s, 2) for s in STEERS]
+    assert stats["median"] == pytest.approx(statistics.median(values))
+    mad = statistics.median(abs(v - stats["median"]) for v in values)
+    assert stats["scale"] == pytest.approx(1.4826 * mad)
+    assert stats["scale"] < stats["std"] / 4  # the tail inflates the std, not the robust scale
+    span = _steer_span(asinh)
+    assert asinh.stat_key(span) == "angle@steering"
+    assert asinh.encode_value(0.3, span) == pytest.approx(
+        math.asinh((0.3 - stats["median"]) / stats["scale"])
+    )
+    # A 0.3 degree command is several times further from 0 in model space than its plain z-score ...
+    assert abs(asinh.encode_value(0.3, span) - asinh.encode_value(0.0, span)) > 3 * abs(
+        plain.encode_value(0.3, span) - plain.encode_value(0.0, span)
+    )
+    # ... while a 25 degree one grows far less than the bulk does.
+    assert abs(asinh.encode_value(-25.0, span)) < 1.5 * abs(plain.encode_value(-25.0, span))
+
+
+def test_only_the_named_group_is_transformed():
+    plain, asinh = _fitted({}), _fitted({"angle@steering": "asinh"})
+    (heading,) = [sp for sp in asinh.scan("Heading 0.5 degrees.") if sp.is_quantity]
+    assert asinh.stat_key(heading) == "angle@heading"
+    assert asinh.encode_value(0.5, heading) == pytest.approx(plain.encode_value(0.5, heading))
+    # The kind names every group of that kind.
+    by_kind = _fitted({"angle": "asinh"})
+    assert by_kind.encode_value(0.5, heading) != pytest.approx(plain.encode_value(0.5, heading))
+
+
+@pytest.mark.parametrize("value", [0.0, 0.37, -3.5, 25.0, -40.0, 1234.5])
+def test_round_trip(value):
+    scanner = _fitted({"angle@steering": "asinh"})
+    span = _steer_span(scanner)
+    assert scanner.decode_value(scanner.encode_value(value, span), span) == pytest.approx(
+        value, rel=1e-9, abs=1e-9
+    )
+    text = f"Speed: 20.5 m/s. Steering: {value:g} degrees."
+    placeholder, values, _ = scanner.replace(text)
+    assert scanner.fill(placeholder, values) == text
+
+
+def test_an_out_of_range_model_value_names_itself():
+    scanner = _fitted({"angle@steering": "asinh"})
+    with pytest.raises(ValueError, match=r"1000\.0.*angle@steering.*float32"):
+        scanner.decode_value(1000.0, _steer_span(scanner))
+
+
+def test_bad_settings_are_refused():
+    with pytest.raises(ValueError, match=r"'angle@steering'.*'log'"):
+        NumberTextConfig(normalization="zscore", normalization_transforms={"angle@steering": "log"})
+    with pytest.raises(ValueError, match=r"need normalization='zscore', got 'minmax'"):
+        NumberTextConfig(normalization="minmax", normalization_transforms={"angle": "asinh"})
+    bad = {"angle": {"mean": 0.0, "std": 1.0, "min": -1.0, "max": 1.0, "median": 0.0, "scale": 0.0}}
+    with pytest.raises(ValueError, match=r"\['angle'\]\['scale'\] = 0.0 must be > 0"):
+        NumberTextConfig(normalization="zscore", normalization_stats=bad)
+
+
+def test_statistics_fitted_before_transforms_existed_are_refused_not_misread():
+    old = {"angle": {"mean": 0.0, "std": 6.0, "min": -25.0, "max": 20.0, "count": 64}}
+    scanner = NumberScanner(
+        NumberTextConfig(
+            normalization="zscore", normalization_stats=old, normalization_transforms={"angle": "asinh"}
+        )
+    )
+    with pytest.raises(ValueError, match=r"'angle@steering'.*no median / scale.*fit_normalization"):
+        scanner.encode_value(0.3, _steer_span(scanner))
+
+
+def test_the_processor_saves_and_reloads_the_transform(tmp_path):
+    samples = [
+        {"conversations": [{"from": "human", "value": "Go."}, {"from": "gpt", "value": t}]} for t in _texts()
+    ]
+    processor = build_processor(
+        driving_tokenizer(), "drivecode", samples, normalization_transforms={"angle@steering": "asinh"}
+    )
+    processor.save_pretrained(tmp_path)
+    loaded = DriveCodeProcessor.from_pretrained(tmp_path)
+    assert loaded.number_config["normalization_transforms"] == {"angle@steering": "asinh"}
+    text = ["Steering: 0.3 degrees."]
+    assert loaded(text=text)["number_values"] == processor(text=text)["number_values"]
+    stats = loaded.number_config["normalization_stats"]["angle@steering"]
+    (value,) = [v for v in loaded(text=text)["number_values"][0] if v == v]
+    assert value == pytest.approx(math.asinh((0.3 - stats["median"]) / stats["scale"]), rel=1e-6)
+    # The text arm writes numbers as text: it has no statistics and ignores the transform.
+    text_arm = build_processor(
+        driving_tokenizer(), "text", samples, normalization_transforms={"angle": "asinh"}
+    )
+    assert text_arm.number_config["normalization_transforms"] == {}
