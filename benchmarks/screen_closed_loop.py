@@ -82,7 +82,7 @@ def main() -> None:
         default=None,
         metavar="GROUP=TRANSFORM",
         help="e.g. angle@steering=asinh: the z-scored arms map that statistics group through the transform "
-        "(NumberTextConfig.normalization_transforms)",
+        "(NumberTextConfig.normalization_transforms); `none`: plain z-scores (default: the main job's)",
     )
     parser.add_argument("--resume", action="store_true")
     args = parser.parse_args()
@@ -98,7 +98,9 @@ def main() -> None:
         overrides["jobs"] = args.jobs
     if args.drive_episodes is not None:
         overrides["closed_loop_episodes"] = args.drive_episodes
-    if args.normalization_transforms:
+    if args.normalization_transforms == ["none"]:
+        overrides["normalization_transforms"] = {}
+    elif args.normalization_transforms:
         pairs = [item.partition("=") for item in args.normalization_transforms]
         if any(not group or not transform for group, _, transform in pairs):
             parser.error(

@@ -46,7 +46,7 @@ from .evaluation.comparison import (
     seed_interval,
 )
 from .evaluation.report import fmt, metric_with_ci
-from .training.experiment import ModelSize, TrainSettings
+from .training.experiment import DEFAULT_NORMALIZATION_TRANSFORMS, ModelSize, TrainSettings
 
 ARMS_DEFAULT = ("drivecode", "text", "xval")
 
@@ -83,9 +83,11 @@ class DemoSettings:
     closed_loop_seed: int = 10_000
     # A data folder whose train rows (those not already generated) join the train split, e.g. `drivecode dagger`.
     extra_train_data: str | None = None
-    # Per statistics group, a transform of the z-scored arms' numbers, e.g. {"angle@steering": "asinh"}
-    # (`NumberTextConfig.normalization_transforms`); empty: plain z-scores.
-    normalization_transforms: dict[str, str] = field(default_factory=dict)
+    # Per statistics group, a transform of the z-scored arms' numbers (`NumberTextConfig.normalization_transforms`;
+    # default: steering through asinh, see `DEFAULT_NORMALIZATION_TRANSFORMS`); empty: plain z-scores.
+    normalization_transforms: dict[str, str] = field(
+        default_factory=lambda: dict(DEFAULT_NORMALIZATION_TRANSFORMS)
+    )
 
     @classmethod
     def tiny(cls) -> DemoSettings:

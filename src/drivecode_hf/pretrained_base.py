@@ -62,7 +62,7 @@ def load_training_base(
     The processor's number normalisation is fitted on `train_samples` (`conversations`) as for the other bases.
     `seed` fixes the fresh number path's initialisation (the same on every DDP rank).
     """
-    from .training.experiment import DEFAULT_NORMALIZATION, build_processor
+    from .training.experiment import DEFAULT_NORMALIZATION, DEFAULT_NORMALIZATION_TRANSFORMS, build_processor
 
     kind = base_kind(base)
     torch.manual_seed(seed)
@@ -83,9 +83,10 @@ def load_training_base(
 
     vlm = AutoModelForImageTextToText.from_pretrained(base, dtype=dtype)
     normalization = DEFAULT_NORMALIZATION[arm]
-    model, processor = wrap_pretrained_vlm(
-        vlm, base, number_mode=arm, number_config={"normalization": normalization}
-    )
+    number_config = {"normalization": normalization}
+    if normalization == "zscore":
+        number_config["normalization_transforms"] = dict(DEFAULT_NORMALIZATION_TRANSFORMS)
+    model, processor = wrap_pretrained_vlm(vlm, base, number_mode=arm, number_config=number_config)
     if normalization in ("zscore", "minmax"):
         processor.fit_normalization([sample["conversations"] for sample in train_samples])
     return model, processor

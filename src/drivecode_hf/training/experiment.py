@@ -32,6 +32,12 @@ from .trainer import DriveCodeTrainer
 DEFAULT_NORMALIZATION = {
     arm: "zscore" if mode.numbers_in or mode.numbers_out else "raw" for arm, mode in NUMBER_MODES.items()
 }
+# The z-scored arms squash steering with an asinh of its robust z-score (`NumberTextConfig.normalization_transforms`):
+# most commands lie within a degree and lane changes reach 25, so a plain z-score (std ~6 degrees) left the
+# lane-keeping corrections near 0 in model space. On screening data (data seed 1, closed-loop seeds 30000+, two
+# training seeds) it raised the drivecode arm's driving score from 0.72 / 0.68 to 0.96 / 0.85 and its steering
+# A0.1 from 30 % to 69 %, while its steering RMSE, which a few lane-change commands dominate, rose from 3.32 to 3.68.
+DEFAULT_NORMALIZATION_TRANSFORMS = {"angle@steering": "asinh"}
 
 
 @dataclass
@@ -133,11 +139,13 @@ def build_processor(
 ) -> DriveCodeProcessor:
     """The arm's processor, with normalisation statistics fitted on the training split only.
 
-    `normalization_transforms` (e.g. `{"angle@steering": "asinh"}`, see `NumberTextConfig`) apply to z-scored
-    arms; an arm whose numbers stay raw text ignores them."""
+    `normalization_transforms` (see `NumberTextConfig`; `None`: `DEFAULT_NORMALIZATION_TRANSFORMS`, `{}`: plain
+    z-scores) apply to z-scored arms; an arm whose numbers stay raw text ignores them."""
     if arm not in NUMBER_MODES:
         raise ValueError(f"build_processor: unknown arm {arm!r}; expected one of {sorted(NUMBER_MODES)}.")
     normalization = normalization or DEFAULT_NORMALIZATION[arm]
+    if normalization_transforms is None:
+        normalization_transforms = DEFAULT_NORMALIZATION_TRANSFORMS
     number_config = {"normalization": normalization}
     if normalization_transforms and normalization == "zscore":
         number_config["normalization_transforms"] = dict(normalization_transforms)
@@ -359,6 +367,7 @@ def final_loss(log_history: list[dict]) -> float:
 
 __all__ = [
     "DEFAULT_NORMALIZATION",
+    "DEFAULT_NORMALIZATION_TRANSFORMS",
     "GenerationResult",
     "LossPrinter",
     "ModelSize",
