@@ -124,3 +124,21 @@ def test_the_processor_saves_and_reloads_the_transform(tmp_path):
         driving_tokenizer(), "text", samples, normalization_transforms={"angle": "asinh"}
     )
     assert text_arm.number_config["normalization_transforms"] == {}
+
+
+def test_the_main_jobs_default_puts_steering_through_asinh_and_an_empty_dict_turns_it_off():
+    from drivecode_hf.demo import DemoSettings
+    from drivecode_hf.training.experiment import DEFAULT_NORMALIZATION_TRANSFORMS
+
+    assert DEFAULT_NORMALIZATION_TRANSFORMS == {"angle@steering": "asinh"}
+    assert DemoSettings().normalization_transforms == DEFAULT_NORMALIZATION_TRANSFORMS
+    samples = [
+        {"conversations": [{"from": "human", "value": "Go."}, {"from": "gpt", "value": t}]} for t in _texts()
+    ]
+    default = build_processor(driving_tokenizer(), "drivecode", samples)
+    assert default.number_config["normalization_transforms"] == DEFAULT_NORMALIZATION_TRANSFORMS
+    plain = build_processor(driving_tokenizer(), "xval", samples, normalization_transforms={})
+    assert plain.number_config["normalization_transforms"] == {}
+    stats = plain.number_config["normalization_stats"]["angle@steering"]
+    (value,) = [v for v in plain(text=["Steering: 0.3 degrees."])["number_values"][0] if v == v]
+    assert value == pytest.approx((0.3 - stats["mean"]) / stats["std"], rel=1e-6)
