@@ -62,7 +62,7 @@ def load_training_base(
     The processor's number normalisation is fitted on `train_samples` (`conversations`) as for the other bases.
     `seed` fixes the fresh number path's initialisation (the same on every DDP rank).
     """
-    from .training.experiment import DEFAULT_NORMALIZATION, DEFAULT_NORMALIZATION_TRANSFORMS, build_processor
+    from .training.experiment import build_processor, default_number_config
 
     kind = base_kind(base)
     torch.manual_seed(seed)
@@ -82,12 +82,9 @@ def load_training_base(
     from .wrapping_vlm import wrap_pretrained_vlm
 
     vlm = AutoModelForImageTextToText.from_pretrained(base, dtype=dtype)
-    normalization = DEFAULT_NORMALIZATION[arm]
-    number_config = {"normalization": normalization}
-    if normalization == "zscore":
-        number_config["normalization_transforms"] = dict(DEFAULT_NORMALIZATION_TRANSFORMS)
+    number_config = default_number_config(arm)
     model, processor = wrap_pretrained_vlm(vlm, base, number_mode=arm, number_config=number_config)
-    if normalization in ("zscore", "minmax"):
+    if number_config["normalization"] in ("zscore", "minmax"):
         processor.fit_normalization([sample["conversations"] for sample in train_samples])
     return model, processor
 

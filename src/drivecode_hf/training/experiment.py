@@ -130,6 +130,20 @@ def build_tokenizer(samples: Sequence[dict], vocab_size: int = 1024) -> PreTrain
     return train_driving_tokenizer(conversation_texts(samples), vocab_size=vocab_size)
 
 
+def default_number_config(
+    arm: str, normalization: str | None = None, normalization_transforms: dict[str, str] | None = None
+) -> dict:
+    """The arm's `number_config`: its default normalisation and, for z-scored arms, the transforms (`None`:
+    `DEFAULT_NORMALIZATION_TRANSFORMS`, `{}`: plain z-scores)."""
+    normalization = normalization or DEFAULT_NORMALIZATION[arm]
+    if normalization_transforms is None:
+        normalization_transforms = DEFAULT_NORMALIZATION_TRANSFORMS
+    number_config = {"normalization": normalization}
+    if normalization_transforms and normalization == "zscore":
+        number_config["normalization_transforms"] = dict(normalization_transforms)
+    return number_config
+
+
 def build_processor(
     tokenizer: PreTrainedTokenizerBase,
     arm: str,
@@ -144,11 +158,7 @@ def build_processor(
     if arm not in NUMBER_MODES:
         raise ValueError(f"build_processor: unknown arm {arm!r}; expected one of {sorted(NUMBER_MODES)}.")
     normalization = normalization or DEFAULT_NORMALIZATION[arm]
-    if normalization_transforms is None:
-        normalization_transforms = DEFAULT_NORMALIZATION_TRANSFORMS
-    number_config = {"normalization": normalization}
-    if normalization_transforms and normalization == "zscore":
-        number_config["normalization_transforms"] = dict(normalization_transforms)
+    number_config = default_number_config(arm, normalization, normalization_transforms)
     processor = DriveCodeProcessor(tokenizer=tokenizer, number_mode=arm, number_config=number_config)
     if normalization in ("zscore", "minmax"):
         processor.fit_normalization([sample["conversations"] for sample in train_samples])
@@ -368,6 +378,7 @@ def final_loss(log_history: list[dict]) -> float:
 __all__ = [
     "DEFAULT_NORMALIZATION",
     "DEFAULT_NORMALIZATION_TRANSFORMS",
+    "default_number_config",
     "GenerationResult",
     "LossPrinter",
     "ModelSize",

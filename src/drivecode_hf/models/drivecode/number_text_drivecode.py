@@ -644,21 +644,18 @@ class NumberScanner:
             key += "@" + span.label
         return key
 
-    def _stats(self, key: str) -> dict[str, float] | None:
+    @staticmethod
+    def _most_specific(table: dict, key: str):
         # Most specific first: "coordinate.y@waypoints" -> "coordinate.y" -> "coordinate".
-        stats = self.config.normalization_stats
         axis_key = key.split("@", 1)[0]
-        return stats.get(key) or stats.get(axis_key) or stats.get(axis_key.split(".", 1)[0])
+        return table.get(key) or table.get(axis_key) or table.get(axis_key.split(".", 1)[0])
+
+    def _stats(self, key: str) -> dict[str, float] | None:
+        return self._most_specific(self.config.normalization_stats, key)
 
     def _transform(self, key: str, stats: dict[str, float]) -> str | None:
         """The `normalization_transforms` entry of the group `key` (most specific first, as `_stats`)."""
-        transforms = self.config.normalization_transforms
-        if not transforms:
-            return None
-        axis_key = key.split("@", 1)[0]
-        transform = (
-            transforms.get(key) or transforms.get(axis_key) or transforms.get(axis_key.split(".", 1)[0])
-        )
+        transform = self._most_specific(self.config.normalization_transforms, key)
         if transform is not None and "scale" not in stats:
             raise ValueError(
                 f"NumberScanner: normalization_transforms asks {transform!r} for {key!r}, but its statistics have "
