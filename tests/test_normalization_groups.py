@@ -103,3 +103,29 @@ def test_a_quantity_named_in_running_text_gets_its_own_statistics():
     (offset,) = [sp for sp in scanner.scan("Lane 1 of 3, offset 0.5 m.") if sp.is_quantity]
     assert scanner.stat_key(offset) == "distance@offset"
     assert abs(scanner.encode_value(0.5, offset)) > 2.0  # many standard deviations, visible to the model
+
+
+def test_a_generated_number_with_the_wrong_unit_keeps_its_labels_statistics():
+    # The number head regresses "Speed: <number_token>" before the unit is written; a wrong unit after it
+    # ("degrees") must not reread a speed as an angle (the drivecode arm once turned 19.7 m/s into "1.95 degrees").
+    scanner = NumberScanner(NumberTextConfig(normalization="zscore"))
+    stats = scanner.fit_normalization([*_texts(), *(f"Steering: {0.1 * i} degrees." for i in range(30))])
+    speed = stats["speed@speed"]
+    assert "angle@speed" not in stats and "angle" in stats
+    z = 0.4
+    expected = scanner.format(z * speed["std"] + speed["mean"], "speed")
+    assert scanner.fill("Speed: <number_token> degrees.", [z]) == f"Speed: {expected} degrees."
+    assert scanner.fill("Speed: <number_token> m/s.", [z]) == f"Speed: {expected} m/s."
+    # Encoding reads it the same way, so the text arm's round trip stays exact.
+    assert scanner.replace(f"Speed: {expected} degrees.")[1] == pytest.approx([z], abs=1e-3)
+    # A label fitted with several groups is ambiguous: the kind's statistics, as before.
+    assert {"speed@waypoints", "coordinate.x@waypoints"} - set(stats) == {"speed@waypoints"}
+    ang = stats["angle"]
+    got = scanner.fill("Waypoints: <number_token> degrees.", [z])
+    assert got == f"Waypoints: {scanner.format(z * ang['std'] + ang['mean'], 'angle')} degrees."
+    # Replacing the statistics drops the label table built from the old ones.
+    scanner.config.normalization_stats = {
+        "angle": {"mean": 0.0, "std": 1.0},
+        "speed": {"mean": 100.0, "std": 1.0},
+    }
+    assert scanner.fill("Speed: <number_token> degrees.", [z]) == "Speed: 0.4 degrees."

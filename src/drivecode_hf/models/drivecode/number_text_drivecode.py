@@ -194,8 +194,9 @@ class NumberTextConfig:
             that differ tenfold in driving) get their own. `"context"`: also per label, the last words before
             the `:` that opens the number's sentence ("Speed history: ...", "3 vehicles nearby: ..."), so the ego's
             speeds and other cars' relative speeds are not one distribution. Groups seen fewer than
-            `min_group_count` times in `fit_normalization` fall back to their kind. Folders saved before this
-            field hold per-kind statistics only and so behave as before.
+            `min_group_count` times in `fit_normalization` fall back to their kind. A `kind@label` group never
+            fitted whose label was fitted with one group only uses that group (see `NumberScanner.stats_group`).
+            Folders saved before this field hold per-kind statistics only and so behave as before.
         normalization_transforms (`dict[str, str]`):
             Per statistics group (a kind such as `"angle"`, an axis group such as `"coordinate.y"` or a label group
             such as `"angle@steering"`; the most specific one given applies), `"asinh"` maps a value to
@@ -437,6 +438,8 @@ class NumberScanner:
             rf"[ \t]?(?P<unit>{alternation})(?![A-Za-z0-9_]|[+-]?\.?\d|{re.escape(NUMBER_TOKEN)})"
         )
         self._max_precision = max([config.default_precision, *config.precision.values()])
+        self._label_groups: dict[str, str] | None = None  # label -> its one fitted group (`stats_group`)
+        self._label_groups_of: dict | None = None
         self._count_nouns = {w.lower() for w in config.count_nouns}
         self._count_stop = {w.lower() for w in config.count_stopwords}
         self._id_prefixes = {w.lower() for w in config.identifier_prefixes}
@@ -650,11 +653,35 @@ class NumberScanner:
         axis_key = key.split("@", 1)[0]
         return table.get(key) or table.get(axis_key) or table.get(axis_key.split(".", 1)[0])
 
+    def stats_group(self, key: str) -> str:
+        """The statistics group that the `stat_key` `key` uses.
+
+        `key` itself when fitted. A `kind@label` never fitted whose label was fitted with exactly one kind uses
+        that group: in a generated "Speed: <number_token> degrees" the number head produced the value after
+        "Speed:", before the unit was written, so the value is a speed in speed@speed's space, not an angle.
+        Otherwise its axis group, then its kind (as `_most_specific`).
+        """
+        stats = self.config.normalization_stats
+        if key in stats or "@" not in key:
+            return key
+        label = key.split("@", 1)[1]
+        if (
+            self._label_groups is None or self._label_groups_of is not stats
+        ):  # (rebuilt when stats are replaced)
+            by_label: dict[str, list[str]] = {}
+            for group in stats:
+                if "@" in group:
+                    by_label.setdefault(group.split("@", 1)[1], []).append(group)
+            self._label_groups = {lab: groups[0] for lab, groups in by_label.items() if len(groups) == 1}
+            self._label_groups_of = stats
+        return self._label_groups.get(label, key)
+
     def _stats(self, key: str) -> dict[str, float] | None:
-        return self._most_specific(self.config.normalization_stats, key)
+        return self._most_specific(self.config.normalization_stats, self.stats_group(key))
 
     def _transform(self, key: str, stats: dict[str, float]) -> str | None:
         """The `normalization_transforms` entry of the group `key` (most specific first, as `_stats`)."""
+        key = self.stats_group(key)
         transform = self._most_specific(self.config.normalization_transforms, key)
         if transform is not None and "scale" not in stats:
             raise ValueError(
