@@ -123,6 +123,13 @@ def test_a_generated_number_with_the_wrong_unit_keeps_its_labels_statistics():
     ang = stats["angle"]
     got = scanner.fill("Waypoints: <number_token> degrees.", [z])
     assert got == f"Waypoints: {scanner.format(z * ang['std'] + ang['mean'], 'angle')} degrees."
+    # A pair after a wrong label is still a coordinate: its kind's statistics, not the label's (acceleration).
+    stats = scanner.fit_normalization([*_texts(), *(f"Acceleration: {0.1 * i} m/s^2." for i in range(30))])
+    assert "coordinate.x@acceleration" not in stats and "acceleration@acceleration" in stats
+    coord = stats["coordinate"]
+    got = scanner.fill("Acceleration: (<number_token>, <number_token>).", [z, z])
+    want = scanner.format(z * coord["std"] + coord["mean"], "coordinate")
+    assert got == f"Acceleration: ({want}, {want})."
     # Replacing the statistics drops the label table built from the old ones.
     scanner.config.normalization_stats = {
         "angle": {"mean": 0.0, "std": 1.0},

@@ -195,7 +195,8 @@ class NumberTextConfig:
             the `:` that opens the number's sentence ("Speed history: ...", "3 vehicles nearby: ..."), so the ego's
             speeds and other cars' relative speeds are not one distribution. Groups seen fewer than
             `min_group_count` times in `fit_normalization` fall back to their kind. A `kind@label` group never
-            fitted whose label was fitted with one group only uses that group (see `NumberScanner.stats_group`).
+            fitted whose label was fitted with one group only uses that group, pair members excepted (see
+            `NumberScanner.stats_group`).
             Folders saved before this field hold per-kind statistics only and so behave as before.
         normalization_transforms (`dict[str, str]`):
             Per statistics group (a kind such as `"angle"`, an axis group such as `"coordinate.y"` or a label group
@@ -656,13 +657,15 @@ class NumberScanner:
     def stats_group(self, key: str) -> str:
         """The statistics group that the `stat_key` `key` uses.
 
-        `key` itself when fitted. A `kind@label` never fitted whose label was fitted with exactly one kind uses
-        that group: in a generated "Speed: <number_token> degrees" the number head produced the value after
-        "Speed:", before the unit was written, so the value is a speed in speed@speed's space, not an angle.
-        Otherwise its axis group, then its kind (as `_most_specific`).
+        `key` itself when fitted. A scalar `kind@label` never fitted whose label was fitted with exactly one
+        group uses that group: in a generated "Speed: <number_token> degrees" the number head produced the value
+        after "Speed:", before the unit was written, so the value is a speed in speed@speed's space, not an
+        angle. A pair member keeps its own fallback (the pair, not the label, says it is a coordinate: a
+        generated "Acceleration: (<number_token>, <number_token>)" is no acceleration). Otherwise its axis
+        group, then its kind (as `_most_specific`).
         """
         stats = self.config.normalization_stats
-        if key in stats or "@" not in key:
+        if key in stats or "@" not in key or "." in key.split("@", 1)[0]:
             return key
         label = key.split("@", 1)[1]
         if (
