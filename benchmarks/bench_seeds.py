@@ -4,7 +4,7 @@ Runs `drivecode demo` with `--train-seeds N` (default 3: every arm trained three
 same closed-loop episodes) and prints one table of ratios and differences, drivecode against each other arm,
 with 95 % t-intervals over the seeds:
 
-    python benchmarks/bench_seeds.py --output bench_seeds_out            # ~30 min on 2 CPU cores
+    python benchmarks/bench_seeds.py --output bench_seeds_out            # ~40 min on 2 idle CPU cores
     python benchmarks/bench_seeds.py --tiny --seeds 2 --output /tmp/b    # ~3 min smoke run
 
 Ratios < 1 mean drivecode has the smaller error; driving-score differences > 0 mean drivecode drives better.
