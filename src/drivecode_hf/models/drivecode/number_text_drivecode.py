@@ -196,8 +196,8 @@ class NumberTextConfig:
             speeds and other cars' relative speeds are not one distribution. Groups seen fewer than
             `min_group_count` times in `fit_normalization` fall back to their kind. A `kind@label` group never
             fitted whose label was fitted with one group only uses that group, pair members excepted (see
-            `NumberScanner.stats_group`).
-            Folders saved before this field hold per-kind statistics only and so behave as before.
+            `NumberScanner.stats_group`). Folders saved before this field hold per-kind statistics only and so
+            behave as before.
         normalization_transforms (`dict[str, str]`):
             Per statistics group (a kind such as `"angle"`, an axis group such as `"coordinate.y"` or a label group
             such as `"angle@steering"`; the most specific one given applies), `"asinh"` maps a value to
@@ -668,9 +668,8 @@ class NumberScanner:
         if key in stats or "@" not in key or "." in key.split("@", 1)[0]:
             return key
         label = key.split("@", 1)[1]
-        if (
-            self._label_groups is None or self._label_groups_of is not stats
-        ):  # (rebuilt when stats are replaced)
+        # Built on first need, and again when the statistics are replaced.
+        if self._label_groups is None or self._label_groups_of is not stats:
             by_label: dict[str, list[str]] = {}
             for group in stats:
                 if "@" in group:
