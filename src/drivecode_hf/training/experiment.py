@@ -157,10 +157,9 @@ def build_processor(
     z-scores) apply to z-scored arms; an arm whose numbers stay raw text ignores them."""
     if arm not in NUMBER_MODES:
         raise ValueError(f"build_processor: unknown arm {arm!r}; expected one of {sorted(NUMBER_MODES)}.")
-    normalization = normalization or DEFAULT_NORMALIZATION[arm]
     number_config = default_number_config(arm, normalization, normalization_transforms)
     processor = DriveCodeProcessor(tokenizer=tokenizer, number_mode=arm, number_config=number_config)
-    if normalization in ("zscore", "minmax"):
+    if number_config["normalization"] in ("zscore", "minmax"):
         processor.fit_normalization([sample["conversations"] for sample in train_samples])
     return processor
 

@@ -665,9 +665,11 @@ class NumberScanner:
         group, then its kind (as `_most_specific`).
         """
         stats = self.config.normalization_stats
-        if key in stats or "@" not in key or "." in key.split("@", 1)[0]:
+        if key in stats:
             return key
-        label = key.split("@", 1)[1]
+        kind_axis, _, label = key.partition("@")
+        if not label or "." in kind_axis:
+            return key
         # Built on first need, and again when the statistics are replaced.
         if self._label_groups is None or self._label_groups_of is not stats:
             by_label: dict[str, list[str]] = {}
@@ -678,19 +680,20 @@ class NumberScanner:
             self._label_groups_of = stats
         return self._label_groups.get(label, key)
 
-    def _stats(self, key: str) -> dict[str, float] | None:
-        return self._most_specific(self.config.normalization_stats, self.stats_group(key))
-
-    def _transform(self, key: str, stats: dict[str, float]) -> str | None:
-        """The `normalization_transforms` entry of the group `key` (most specific first, as `_stats`)."""
-        key = self.stats_group(key)
-        transform = self._most_specific(self.config.normalization_transforms, key)
+    def _lookup(self, key: str) -> tuple[dict[str, float] | None, str | None]:
+        """`(statistics, transform)` of the `stat_key` `key`: those of its `stats_group`, most specific first."""
+        group = self.stats_group(key)
+        stats = self._most_specific(self.config.normalization_stats, group)
+        transforms = self.config.normalization_transforms
+        if stats is None or not transforms:
+            return stats, None
+        transform = self._most_specific(transforms, group)
         if transform is not None and "scale" not in stats:
             raise ValueError(
-                f"NumberScanner: normalization_transforms asks {transform!r} for {key!r}, but its statistics have "
-                f"no median / scale (fitted before transforms existed); run fit_normalization again."
+                f"NumberScanner: normalization_transforms asks {transform!r} for {group!r}, but its statistics "
+                f"have no median / scale (fitted before transforms existed); run fit_normalization again."
             )
-        return transform
+        return stats, transform
 
     # -- conversions -------------------------------------------------------------------------------------
 
@@ -711,11 +714,11 @@ class NumberScanner:
             return value
         if method == "symlog":
             return math.copysign(math.log1p(abs(value)), value)
-        stats = self._stats(kind)
+        stats, transform = self._lookup(kind)
         if stats is None:
             return value
         if method == "zscore":
-            if self._transform(kind, stats) == "asinh":
+            if transform == "asinh":
                 return math.asinh((value - stats["median"]) / stats["scale"])
             return (value - stats["mean"]) / (stats["std"] or 1.0)
         return (value - stats["min"]) / ((stats["max"] - stats["min"]) or 1.0)
@@ -733,11 +736,11 @@ class NumberScanner:
                     f"of range."
                 )
             return math.copysign(math.expm1(abs(value)), value)
-        stats = self._stats(kind)
+        stats, transform = self._lookup(kind)
         if stats is None:
             return value
         if method == "zscore":
-            if self._transform(kind, stats) == "asinh":
+            if transform == "asinh":
                 limit = math.asinh(FLOAT32_MAX / stats["scale"])
                 if not abs(value) <= limit:
                     raise ValueError(
