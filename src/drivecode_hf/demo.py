@@ -485,6 +485,7 @@ def plot_trajectories(
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
+        from matplotlib.lines import Line2D
     except ImportError:  # plotting is optional
         return None
     # Samples at spread quantiles of lateral motion: a straight one, a drift, a lane change, an extreme one.
@@ -496,12 +497,17 @@ def plot_trajectories(
     for ax, index in zip(axes[0], chosen):
         gt = np.asarray(targets[index]["waypoints"])
         ax.plot(gt[:, 1], gt[:, 0], "k-", marker="*", ms=9, lw=2, label="ground truth")
+        missing = []
         for arm, answers in parsed.items():
             answer = answers[index]
             color, marker = styles.get(arm, ("tab:gray", "x"))
-            if answer.waypoints is not None:
-                pred = np.asarray(answer.waypoints)
-                ax.plot(pred[:, 1], pred[:, 0], color=color, marker=marker, lw=1.2, alpha=0.85, label=arm)
+            if answer.waypoints is None:
+                missing.append(arm)
+                continue
+            pred = np.asarray(answer.waypoints)
+            ax.plot(pred[:, 1], pred[:, 0], color=color, marker=marker, lw=1.2, alpha=0.85, label=arm)
+        if missing:  # an arm whose answer had no parsable waypoints is named, not silently left out
+            ax.text(0.02, 0.02, "no waypoints: " + ", ".join(missing), transform=ax.transAxes, fontsize=7)
         # At least a lane's width either side, so centimetre wiggles of a straight drive do not fill the panel.
         lateral = max([2.0] + [abs(y) * 1.1 for line in ax.get_lines() for y in line.get_xdata()])
         ax.set_xlim(-lateral, lateral)
@@ -509,7 +515,12 @@ def plot_trajectories(
         ax.set_xlabel("y, right of ego (m)")
         ax.grid(alpha=0.3)
     axes[0][0].set_ylabel("x, ahead of ego (m)")
-    axes[0][0].legend(fontsize=8, loc="upper left")
+    # One legend for every arm, whichever panel it appears in.
+    handles = [Line2D([], [], color="k", marker="*", ms=9, lw=2, label="ground truth")]
+    for arm in parsed:
+        color, marker = styles.get(arm, ("tab:gray", "x"))
+        handles.append(Line2D([], [], color=color, marker=marker, lw=1.2, label=arm))
+    axes[0][0].legend(handles=handles, fontsize=8, loc="upper left")
     fig.suptitle("Predicted 3 s trajectories (ego frame) on held-out episodes")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
