@@ -95,6 +95,7 @@ A ratio below 1 cannot be real here, so the spread is still about +-0.1 and no r
 from __future__ import annotations
 
 import argparse
+import copy
 import importlib.util
 import json
 import math
@@ -198,6 +199,18 @@ def load(tiny: bool):
     return model, tokenizer, "SmolLM2-135M-Instruct (GGUF, dequantised to fp32)"
 
 
+def median_with_ci(values: list[float], resamples: int = 2000) -> tuple[float, float, float]:
+    """The median of `values` and a 95% percentile-bootstrap interval for it (fixed seed: reproducible)."""
+    import numpy as np
+
+    data = np.asarray(values, dtype=float)
+    if len(data) < 2:
+        return float(np.median(data)), float("nan"), float("nan")
+    draws = np.random.default_rng(0).choice(data, size=(resamples, len(data)), replace=True)
+    low, high = np.percentile(np.median(draws, axis=1), [2.5, 97.5])
+    return float(np.median(data)), float(low), float(high)
+
+
 def settings_lm(name: str, cache_dir: str):
     """(language model, tokenizer, description) for (iv): a random hidden-256 Llama, or SmolLM2-135M."""
     if name == "small":
@@ -238,7 +251,6 @@ def settings_table(args) -> None:
         64  # one graph per (model, batch): more than the default 8 in one run
     )
     new_tokens = args.new_tokens or (16 if args.quick else 32)
-    repeats = args.repeats or (3 if args.quick else 5)
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
@@ -265,14 +277,22 @@ def settings_table(args) -> None:
         },
     )
     started = time.perf_counter()
+    repeat_counts: dict[str, int] = {}
     for model_key in args.models.split(","):
         lm, tokenizer, model_name = settings_lm(model_key, args.smollm2_cache)
         lm.to(device)
-        drivecode, tokenizer = wrap_pretrained_lm(lm, tokenizer, number_mode="drivecode")
+        # DriveCode wraps its own copy: a shared LM would share its compiled call (one code cache holding both
+        # arms' graphs, each call checking the other's guards) and the output-capture hooks DriveCode's forward
+        # installs, which slow every later call of the stock LM as well.
+        drivecode, tokenizer = wrap_pretrained_lm(copy.deepcopy(lm), tokenizer, number_mode="drivecode")
+        lm.resize_token_embeddings(len(tokenizer))  # the same vocabulary (and logits width) in both arms
         drivecode.eval().to(device)
         number_token_id = drivecode.config.number_token_id
         processor = DriveCodeProcessor(tokenizer=tokenizer)
         target = 1.03 if model_key == "small" else 1.05
+        # A tiny step is a few ms, so its noise needs many pairs; a SmolLM2 step is ~100 ms on this CPU.
+        default_repeats = (9 if args.quick else 25) if model_key == "tiny" else (3 if args.quick else 5)
+        model_repeats = repeat_counts[model_key] = args.repeats or default_repeats
         for batch in (1, 16):
             enc = processor(
                 text=[prompt(i) for i in range(batch)],
@@ -309,29 +329,34 @@ def settings_table(args) -> None:
                     )
 
                 arms = {"drivecode": run_drivecode, "base": run_base}
-                for fn in arms.values():  # warm-up (and compilation)
+                for fn in arms.values():  # warm-up (and compilation: 9 tokens feed a forced number)
                     fn(3)
-                    fn(3)
-                times = {name: {1: [], new_tokens: []} for name in arms}
-                for repeat in range(repeats):
+                    fn(9)
+                # Per repeat, each arm's decode time per token from its two runs back to back; the ratio of the
+                # two arms within one repeat (seconds apart) cancels the drift of a shared machine.
+                per_repeat = {name: [] for name in arms}
+                for repeat in range(model_repeats):
                     order = list(arms) if repeat % 2 == 0 else list(arms)[::-1]
                     for name in order:
+                        seconds = {}
                         for n in (1, new_tokens):
                             sync()
                             start = time.perf_counter()
                             arms[name](n)
                             sync()
-                            times[name][n].append(time.perf_counter() - start)
-                per_token = {
-                    name: (statistics.median(t[new_tokens]) - statistics.median(t[1]))
-                    / (new_tokens - 1)
-                    * 1e3
-                    for name, t in times.items()
-                }
-                ratio = per_token["drivecode"] / per_token["base"]
-                # Whether this setting's decode steps went through `get_compiled_call`; reset for the next one.
-                compiled = hasattr(drivecode, "_compiled_call"), hasattr(lm, "_compiled_call")
-                for model in (drivecode, lm):
+                            seconds[n] = time.perf_counter() - start
+                        per_repeat[name].append((seconds[new_tokens] - seconds[1]) / (new_tokens - 1) * 1e3)
+                per_token = {name: statistics.median(ms) for name, ms in per_repeat.items()}
+                pair_ratios = [a / b for a, b in zip(per_repeat["drivecode"], per_repeat["base"])]
+                ratio, low, high = median_with_ci(pair_ratios)
+                # Whether this setting's decode steps went through `get_compiled_call` (DriveCode's cached steps
+                # take the wrapped LM's); reset for the next one.
+                compiled = (
+                    hasattr(drivecode, "_compiled_call")
+                    or hasattr(drivecode.language_model, "_compiled_call"),
+                    hasattr(lm, "_compiled_call"),
+                )
+                for model in (drivecode, drivecode.language_model, lm):
                     model.__dict__.pop("_compiled_call", None)
                 rows.append(
                     (
@@ -341,6 +366,7 @@ def settings_table(args) -> None:
                         f"{per_token['drivecode']:.3g} ms",
                         f"{per_token['base']:.3g} ms",
                         f"{ratio:.3f}",
+                        f"[{low:.3f}, {high:.3f}]",
                         f"<= {target}",
                         "yes" if ratio <= target else "NO",
                     )
@@ -353,6 +379,8 @@ def settings_table(args) -> None:
                         "drivecode_ms": per_token["drivecode"],
                         "base_ms": per_token["base"],
                         "ratio": ratio,
+                        "ratio_ci95": [low, high],
+                        "pair_ratios": pair_ratios,
                         "compiled": compiled,
                     }
                 )
@@ -368,8 +396,10 @@ def settings_table(args) -> None:
     )
     print(
         f"\nbench_generate --settings: device {device} ({device_name}), {args.threads} thread(s); decode time per "
-        f"token over {new_tokens} new tokens (a <number_token> forced every 4th step in both arms), medians of "
-        f"{repeats} interleaved repeats; torch {torch.__version__}; {time.perf_counter() - started:.0f} s"
+        f"token over {new_tokens} new tokens (a <number_token> forced every 4th step in both arms); ms: medians "
+        f"over the interleaved repeats (tiny {repeat_counts.get('tiny', '-')}, SmolLM2 {repeat_counts.get('small', '-')}); "
+        "ratio: median of the per-repeat drivecode / base ratios, with a 95% bootstrap interval; "
+        f"torch {torch.__version__}; {time.perf_counter() - started:.0f} s"
     )
     header = (
         "model",
@@ -378,6 +408,7 @@ def settings_table(args) -> None:
         "drivecode",
         "base LM",
         "ratio",
+        "95% CI",
         "target",
         "met",
     )
@@ -435,8 +466,11 @@ def main() -> None:
 
     lm, tokenizer, model_name = load(args.tiny)
     lm.to(device)
+    # The stock arm is its own copy, never called through a wrapper (see `settings_table`).
+    stock_lm = copy.deepcopy(lm)
     drivecode, tokenizer = wrap_pretrained_lm(lm, tokenizer, number_mode="drivecode")
     text_arm, _ = wrap_pretrained_lm(lm, tokenizer, number_mode="text")  # same weights, numbers as digits
+    stock_lm.resize_token_embeddings(len(tokenizer))
     drivecode.eval().to(device)
     text_arm.eval().to(device)
     number_token_id = drivecode.config.number_token_id
@@ -485,7 +519,7 @@ def main() -> None:
 
         def run_stock(n, enc=enc, common=common):
             proc = LogitsProcessorList([ForceEvery(number_token_id)])
-            lm.generate(
+            stock_lm.generate(
                 input_ids=enc["input_ids"],
                 attention_mask=enc["attention_mask"],
                 max_new_tokens=n,

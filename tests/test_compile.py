@@ -60,7 +60,7 @@ def test_generate_compiles_the_decode_step_like_stock(mode, dynamo_counters):
     static = generate(
         model, ids, vals, steps=FORCED, new=NEW, eos_token_id=None, cache_implementation="static"
     )
-    assert not hasattr(model, "_compiled_call")
+    assert not hasattr(model, "_compiled_call") and not hasattr(model.language_model, "_compiled_call")
     compiled = generate(
         model,
         ids,
@@ -71,19 +71,39 @@ def test_generate_compiles_the_decode_step_like_stock(mode, dynamo_counters):
         cache_implementation="static",
         compile_config=compile_config("aot_eager"),
     )
-    assert hasattr(model, "_compiled_call")  # `get_compiled_call` was taken
-    # One graph for every decode step (no recompilation as the sequence grows), no graph break.
+    # `get_compiled_call` was taken, the wrapped LM's: a cached decode step runs the LM on `inputs_embeds`, with
+    # the number path outside its graph.
+    assert hasattr(model.language_model, "_compiled_call") and not hasattr(model, "_compiled_call")
+    # One graph for every decode step (word or number fed; no recompilation as the sequence grows), no graph break.
     assert dynamo_counters["stats"]["unique_graphs"] == 1, dict(dynamo_counters["stats"])
     assert not dynamo_counters["graph_break"], dict(dynamo_counters["graph_break"])
     assert_same_generation(static, eager)
     assert_same_generation(compiled, eager)
 
 
+def test_compiled_steps_that_return_hidden_states_compile_the_whole_forward(dynamo_counters):
+    # Asked for hidden states, the steps run the forward (the head in its graph), compiled as one graph.
+    model = tiny_model("llama")
+    (ids, vals), *_ = prompts()
+    ids, vals = ids[None], vals[None]
+    kwargs = dict(steps=FORCED, new=NEW, eos_token_id=None, output_hidden_states=True)
+    eager = generate(model, ids, vals, **kwargs)
+    compiled = generate(
+        model, ids, vals, **kwargs, cache_implementation="static", compile_config=compile_config("aot_eager")
+    )
+    assert hasattr(model, "_compiled_call") and not hasattr(model.language_model, "_compiled_call")
+    assert dynamo_counters["stats"]["unique_graphs"] == 1, dict(dynamo_counters["stats"])
+    assert_same_generation(compiled, eager)
+    assert len(compiled.hidden_states) == NEW
+    for got, ref in zip(compiled.hidden_states, eager.hidden_states):
+        torch.testing.assert_close(got[-1], ref[-1], atol=1e-5, rtol=1e-5)
+
+
 def test_dynamic_cache_is_not_compiled_as_in_stock(dynamo_counters):
     model = tiny_model("llama")
     (ids, vals), *_ = prompts()
     generate(model, ids[None], vals[None], new=3, compile_config=compile_config("aot_eager"))
-    assert not hasattr(model, "_compiled_call")
+    assert not hasattr(model, "_compiled_call") and not hasattr(model.language_model, "_compiled_call")
     assert not dynamo_counters["stats"]
 
 
@@ -237,6 +257,6 @@ def test_vlm_wrapper_decode_step_compiles_too(dynamo_counters):
 
     eager = run()
     compiled = run(cache_implementation="static", compile_config=compile_config("aot_eager"))
-    assert hasattr(model, "_compiled_call")
+    assert hasattr(model.language_model, "_compiled_call")  # the VLM's own compiled call
     assert dynamo_counters["stats"]["unique_graphs"] == 1 and not dynamo_counters["graph_break"]
     assert_same_generation(compiled, eager, number_token_id)

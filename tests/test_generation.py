@@ -121,6 +121,27 @@ def test_left_padded_batch_equals_one_by_one(base, mode):
         )
 
 
+# (b2) a cached decode step runs the wrapped LM, not the wrapper's forward: only the prefill calls it
+@pytest.mark.parametrize("mode", ["drivecode", "xval", "variant2"])
+def test_cached_decode_steps_skip_the_wrapper_forward(base, mode):
+    model = tiny_model(base, mode)
+    (ids, vals), *_ = prompts()
+    wrapper_calls, lm_calls = [], []
+    hooks = [
+        model.register_forward_pre_hook(lambda m, args: wrapper_calls.append(1)),
+        model.language_model.register_forward_pre_hook(lambda m, args: lm_calls.append(1)),
+    ]
+    try:
+        out = generate(model, ids[None], vals[None], new=6, eos_token_id=None)
+        uncached = generate(model, ids[None], vals[None], new=6, eos_token_id=None, use_cache=False)
+    finally:
+        for hook in hooks:
+            hook.remove()
+    assert out.sequences.shape[1] == ids.shape[0] + 6
+    assert len(wrapper_calls) == 1 + 6 and len(lm_calls) == 6 + 6  # cached: prefill only; uncached: every step
+    assert torch.equal(out.sequences, uncached.sequences)
+
+
 # (c) the value fed back is exactly the value the head predicted
 def test_fed_back_value_is_the_head_prediction(base):
     model = tiny_model(base)
@@ -134,8 +155,14 @@ def test_fed_back_value_is_the_head_prediction(base):
         model.number_projector.register_forward_hook(
             lambda m, args, out: projector_in.append(args[0].clone())
         ),
+        # A decode step that feeds a word gives the LM its id, one that feeds a number the projector's embedding.
         model.language_model.register_forward_pre_hook(
-            lambda m, args, kwargs: lm_embeds.append(kwargs["inputs_embeds"][:, -1].clone()), with_kwargs=True
+            lambda m, args, kwargs: lm_embeds.append(
+                kwargs["inputs_embeds"][:, -1].clone()
+                if kwargs.get("inputs_embeds") is not None
+                else model.get_input_embeddings()(kwargs["input_ids"][:, -1])
+            ),
+            with_kwargs=True,
         ),
     ]
     try:

@@ -14,15 +14,16 @@ mask preparation, `max_new_tokens`, EOS, streamers all stock); greedy search and
 `_sample`, which this mixin overrides. In `text` mode `_sample` is the stock loop, untouched. Beam search,
 assisted decoding and the decoding methods moved to the Hub cannot carry the numbers and raise.
 
-Fast decoding: the decode step is the model's forward on `(batch, 1)` ids and values, graph-safe and free of
-host syncs (the values are checked once, at entry and in the eager prefill), so the loop takes the stock
-auto-compile path: a compileable cache (`cache_implementation="static"`, ...) with `compile_config`, under the
-stock criteria and warnings, compiles it through `get_compiled_call` (on a GPU the default `CompileConfig`
-also captures CUDA graphs; checked on CPU only). An eager cached step does only what the number path needs: the
-projector runs when the fed token is a number, and the number head only after a row chose `<number_token>`
-(the forward skips it, `output_number_predictions=False`, and the loop reads the last hidden state). Not done
-here: the stock loop's deferred stop check (one host sync less per step, which the stock loop uses only on a GPU
-with a compiled step).
+Fast decoding: a cached decode step does only what its numbers need. Its one fed token is embedded by
+`embed_inputs` (the projector runs only when a row feeds a number), the wrapped LM runs on that embedding
+without the wrapper's forward, and the number head runs on the LM's last hidden state only after a row chose
+`<number_token>` (the step's one host sync tells). With a compileable cache (`cache_implementation="static"`,
+...) and `compile_config`, under the stock auto-compile criteria and warnings, the LM's step is the LM's own
+`get_compiled_call`, always on `inputs_embeds`, so it compiles once (on a GPU the default `CompileConfig` also
+captures CUDA graphs; checked on CPU only). Steps without a cache, or asked for hidden states with a head to
+run, run the whole forward instead, which is graph-safe and free of host syncs (the values are checked once, at
+entry and in the eager prefill): compiled, the number path is then in its graph. Not done here: the stock loop's
+deferred stop check (one host sync less per step, which the stock loop uses only on a GPU with a compiled step).
 
 This file travels with every saved checkpoint (remote code): it imports only torch and transformers.
 """
@@ -90,6 +91,19 @@ def step_number_values(number_values: torch.Tensor, total_length: int, step_leng
 # per-step checks (each a host sync). A context variable, so that other threads' calls are still checked.
 _DECODE_VALUES_TRUSTED: contextvars.ContextVar[bool] = contextvars.ContextVar(
     "drivecode_decode_values_trusted", default=False
+)
+
+
+# Decode-step inputs that only the wrapper's forward reads (images enter at prefill; the rest are training inputs).
+_WRAPPER_ONLY_INPUTS = frozenset(
+    (
+        "pixel_values",
+        "image_sizes",
+        "pixel_attention_mask",
+        "number_pair_ids",
+        "labels",
+        "output_number_predictions",
+    )
 )
 
 
@@ -218,10 +232,10 @@ class DriveCodeGenerationMixin(GenerationMixin):
     ) -> DriveCodeGenerateOutput | torch.LongTensor:
         """Greedy search / sampling as in the stock `_sample`, with the number head's values recorded and fed back.
 
-        The decode step is the model's forward on `(batch, 1)` ids and values, which is graph-safe: with a
-        compileable cache it runs through the stock auto-compile path (`compile_config`, `get_compiled_call`).
-        The inputs are validated once, here and by the eager prefill; the steps after it feed only the head's
-        values, so they skip the forward's checks (host syncs).
+        A cached decode step embeds its one token (`embed_inputs`) and runs the wrapped LM on it, or the LM's
+        compiled call with a compileable cache and `compile_config` (the stock auto-compile path); the other
+        steps run the forward, which is graph-safe. The inputs are validated once, here and by the eager prefill;
+        the steps after it feed only the head's values, so they skip the forward's checks (host syncs).
         """
         config = self.config
         if generation_config.get_generation_mode() not in (
@@ -275,9 +289,6 @@ class DriveCodeGenerationMixin(GenerationMixin):
         # Stock auto-compile (criteria, warnings, `compile_config`): a compileable cache on an accelerator, or
         # `CompileConfig._compile_all_devices` elsewhere. The prefill stays eager, as in the stock loop.
         is_compiled = self._valid_auto_compile_criteria(model_kwargs, generation_config)
-        model_forward = (
-            self.get_compiled_call(generation_config.compile_config) if is_compiled else self.__call__
-        )
 
         # transformers 5.27.1: `_prefill` slices the prompt when restarting from a cache; `prepare_inputs_for_
         # generation` slices `number_values` to the same positions. The prefill checks the prompt's values.
@@ -285,17 +296,33 @@ class DriveCodeGenerationMixin(GenerationMixin):
             input_ids, generation_config, model_kwargs, is_first_iteration=not generation_config.is_assistant
         )
         prefill_consumed = False
-        # An eager cached step whose one fed token is a plain word in every row gets no values: the projector's
-        # output would only be thrown away by `where`, and skipping it saves ~5 small ops a step. A compiled step
-        # keeps one signature (values always given), so it compiles once; without a cache the whole sequence is fed.
-        may_skip_values = not is_compiled and use_cache and config.number_embedding != "token"
-        # The same steps defer the number head: the forward skips it and returns the last hidden state, and the
-        # head runs on it only when a row's chosen token is `<number_token>` (after the step's one host sync).
-        # (Not when the caller asked for hidden states: a list of layers must come back as asked.)
+        # A cached decode step does only what its numbers need ("direct" steps). Its one fed token is embedded by
+        # `embed_inputs`, which runs the projector only when a row feeds a number (a word step gets no values), and
+        # the wrapped LM runs on that embedding, without the wrapper's forward (its checks, config reads and second
+        # output object: ~0.1 ms a step on a small CPU). The number head is deferred: it runs on the LM's last hidden
+        # state only when a row chose `<number_token>`, which the step's one host sync tells. With a compiled step
+        # it is the wrapped LM's own compiled call (`get_compiled_call`) that runs, always on `inputs_embeds`, so it
+        # compiles once. Not without a cache (the whole sequence is fed), nor when the caller asked for hidden
+        # states with a head to run (the forward returns them as asked); those steps run the forward, compiled
+        # when the loop is, with the number path in its graph.
+        may_skip_values = use_cache and config.number_embedding != "token"
         defer_head = may_skip_values and uses_head and not model_kwargs.get("output_hidden_states")
+        direct_steps = defer_head or (may_skip_values and not uses_head)
+        compile_config = generation_config.compile_config
+        if direct_steps:
+            lm_forward = (
+                self.language_model.get_compiled_call(compile_config)
+                if is_compiled
+                else self.language_model.__call__
+            )
+            model_forward = self.__call__  # a step with an input only the wrapper reads (never in practice)
+        else:
+            model_forward = self.get_compiled_call(compile_config) if is_compiled else self.__call__
         step_kwargs_extra = (
             {"output_number_predictions": False, "output_hidden_states": True} if defer_head else {}
         )
+        # A compiled forward keeps one signature (values always given), so that it compiles once.
+        skip_word_values = may_skip_values and (direct_steps or not is_compiled)
         step_has_number = True
         trusted = _DECODE_VALUES_TRUSTED.set(True)
         try:
@@ -303,13 +330,16 @@ class DriveCodeGenerationMixin(GenerationMixin):
                 if prefill_consumed:
                     step_kwargs = (
                         {**model_kwargs, "number_values": None}
-                        if may_skip_values and not step_has_number
+                        if skip_word_values and not step_has_number
                         else model_kwargs
                     )
                     model_inputs = self.prepare_inputs_for_generation(
                         input_ids, next_sequence_length=1 if use_cache else None, **step_kwargs
                     )
-                    outputs = model_forward(**{**model_inputs, **step_kwargs_extra}, return_dict=True)
+                    if direct_steps and _WRAPPER_ONLY_INPUTS.isdisjoint(model_inputs):
+                        outputs = self._direct_decode_step(model_inputs, defer_head, lm_forward)
+                    else:
+                        outputs = model_forward(**{**model_inputs, **step_kwargs_extra}, return_dict=True)
                 prefill_consumed = True
                 model_kwargs = self._update_model_kwargs_for_generation(
                     outputs, model_kwargs, is_encoder_decoder=False
@@ -332,8 +362,8 @@ class DriveCodeGenerationMixin(GenerationMixin):
                         attentions += (outputs.attentions,)
                     if output_hidden_states:
                         hidden_states += (outputs.hidden_states,)
-                # The prefill ran the head; the deferred decode steps did not.
-                head_deferred = outputs.number_predictions is None
+                # The prefill ran the head; the deferred decode steps did not (a direct step's LM output has none).
+                head_deferred = getattr(outputs, "number_predictions", None) is None
 
                 if do_sample:
                     probs = nn.functional.softmax(next_token_scores, dim=-1)
@@ -394,6 +424,16 @@ class DriveCodeGenerationMixin(GenerationMixin):
             hidden_states=hidden_states,
             cache=model_kwargs.get("cache"),
         )
+
+    def _direct_decode_step(self, model_inputs: dict, output_hidden_states: bool, lm_forward):
+        """A cached decode step on the wrapped LM itself (`lm_forward`: its call, or its compiled call): what
+        `forward` computes with `output_number_predictions=False`, returned as the LM's own output."""
+        model_inputs["inputs_embeds"] = self.embed_inputs(
+            model_inputs.pop("input_ids"), model_inputs.pop("number_values", None)
+        )
+        if output_hidden_states:
+            model_inputs["output_hidden_states"] = True
+        return lm_forward(**model_inputs, return_dict=True)
 
     def _generation_number_values(
         self,
