@@ -182,16 +182,30 @@ def run_config(name: str, args) -> dict:
     out = {}
     for what, ref, ours, target in rows:
         ref_ms, ours_ms = statistics.median(ref) * 1e3, statistics.median(ours) * 1e3
-        ratio = ours_ms / ref_ms
-        out[what] = {"stock_ms": ref_ms, "drivecode_ms": ours_ms, "ratio": ratio, "target": target,
-                     "batch_x_seq": list(inputs["input_ids"].shape)}  # fmt: skip
-        print(f"{name:7} {what:22} {ref_ms:10.2f} {ours_ms:13.2f} {ratio:6.3f}x {target:6.2f}x", flush=True)
+        # The ratio within each pair (measured seconds apart), then its median: drift of a shared machine cancels.
+        ratio, low, high = median_with_ci([b / a for a, b in zip(ref, ours)])
+        out[what] = {"stock_ms": ref_ms, "drivecode_ms": ours_ms, "ratio": ratio, "ratio_ci95": [low, high],
+                     "target": target, "batch_x_seq": list(inputs["input_ids"].shape)}  # fmt: skip
+        print(f"{name:7} {what:22} {ref_ms:10.2f} {ours_ms:13.2f} {ratio:6.3f}x [{low:.3f}, {high:.3f}] "
+              f"{target:6.2f}x", flush=True)  # fmt: skip
     return out
+
+
+def median_with_ci(values: list[float], resamples: int = 2000) -> tuple[float, float, float]:
+    """The median of `values` and a 95% percentile-bootstrap interval for it (fixed seed: reproducible)."""
+    import numpy as np
+
+    data = np.asarray(values, dtype=float)
+    if len(data) < 2:
+        return float(np.median(data)), float("nan"), float("nan")
+    draws = np.random.default_rng(0).choice(data, size=(resamples, len(data)), replace=True)
+    low, high = np.percentile(np.median(draws, axis=1), [2.5, 97.5])
+    return float(np.median(data)), float(low), float(high)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--repeats", type=int, default=15)
     parser.add_argument("--new-tokens", type=int, default=24)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--tiny-only", action="store_true", help="only the tiny config (smoke run)")
@@ -200,9 +214,12 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     results = {}
     print(
-        f"DriveCode on LLaVA-NeXT vs stock LLaVA-NeXT, {args.threads} thread(s), {args.repeats} pairs, medians"
+        f"DriveCode on LLaVA-NeXT vs stock LLaVA-NeXT, {args.threads} thread(s), {args.repeats} pairs; ms: medians; "
+        "ratio: median of the per-pair ratios, with a 95% bootstrap interval"
     )
-    print(f"{'config':7} {'measure':22} {'stock ms':>10} {'DriveCode ms':>13} {'ratio':>7} {'target':>7}")
+    print(
+        f"{'config':7} {'measure':22} {'stock ms':>10} {'DriveCode ms':>13} {'ratio':>7} {'95% CI':>16} {'target':>7}"
+    )
     for name in ["tiny"] if args.tiny_only else ["tiny", "small"]:
         results[name] = run_config(name, args)
     if args.json:

@@ -138,8 +138,24 @@ def test_cached_decode_steps_skip_the_wrapper_forward(base, mode):
         for hook in hooks:
             hook.remove()
     assert out.sequences.shape[1] == ids.shape[0] + 6
-    assert len(wrapper_calls) == 1 + 6 and len(lm_calls) == 6 + 6  # cached: prefill only; uncached: every step
+    assert (
+        len(wrapper_calls) == 1 + 6 and len(lm_calls) == 6 + 6
+    )  # cached: prefill only; uncached: every step
     assert torch.equal(out.sequences, uncached.sequences)
+
+
+def test_every_forward_carries_its_precomputed_signature():
+    # `prepare_inputs_for_generation` reads `inspect.signature(self.forward)` at every decode step; the
+    # precomputed one must be there on each class with its own forward, and equal the parsed one.
+    import inspect
+
+    from drivecode_hf import DriveCodeForCausalLM, DriveCodeVLMForConditionalGeneration
+
+    for cls in (DriveCodeForCausalLM, DriveCodeVLMForConditionalGeneration):
+        precomputed = vars(cls.forward).get("__signature__")
+        assert precomputed is not None, cls.__name__
+        assert precomputed == inspect.signature(inspect.unwrap(cls.forward)), cls.__name__
+        assert "pixel_values" in precomputed.parameters
 
 
 # (c) the value fed back is exactly the value the head predicted

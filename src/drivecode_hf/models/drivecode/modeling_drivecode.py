@@ -153,6 +153,16 @@ class DriveCodePreTrainedModel(PreTrainedModel):
     # The number path is tiny and numerically sensitive: keep it in fp32 whatever dtype the LM is loaded in.
     _keep_in_fp32_modules_strict = ["number_projector", "number_head"]
 
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        # transformers 5.27.1's `prepare_inputs_for_generation` calls `inspect.signature(self.forward)` at every
+        # decode step of a remote-code model (to look for a legacy `cache_position`); a precomputed signature,
+        # identical to the parsed one, makes that ~5x cheaper (~40 us a step on a small CPU, ~100 us for the VLM
+        # wrapper's longer forward: a visible share of a small model's step). Every subclass's own forward gets one.
+        forward = cls.__dict__.get("forward")
+        if forward is not None and "__signature__" not in vars(forward):
+            forward.__signature__ = inspect.signature(forward)
+
     def post_init(self) -> None:
         super().post_init()
         vision = getattr(self, "vision", None)
@@ -660,12 +670,6 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
                 number_values, input_ids.shape[1], step_ids.shape[1]
             ).clone(memory_format=torch.contiguous_format)
         return model_inputs
-
-
-# transformers 5.27.1's `prepare_inputs_for_generation` calls `inspect.signature(self.forward)` at every decode
-# step of a remote-code model (to look for a legacy `cache_position`); a precomputed signature, identical to the
-# parsed one, makes that ~5x cheaper (~40 us a step on a small CPU, a visible share of a small model's step).
-DriveCodeForCausalLM.forward.__signature__ = inspect.signature(DriveCodeForCausalLM.forward)
 
 
 __all__ = [
