@@ -315,6 +315,7 @@ class DriveCodeGenerationMixin(GenerationMixin):
                 if is_compiled
                 else self.language_model.__call__
             )
+            word_embeddings = self.get_input_embeddings()
             model_forward = self.__call__  # a step with an input only the wrapper reads (never in practice)
         else:
             model_forward = self.get_compiled_call(compile_config) if is_compiled else self.__call__
@@ -337,7 +338,9 @@ class DriveCodeGenerationMixin(GenerationMixin):
                         input_ids, next_sequence_length=1 if use_cache else None, **step_kwargs
                     )
                     if direct_steps and _WRAPPER_ONLY_INPUTS.isdisjoint(model_inputs):
-                        outputs = self._direct_decode_step(model_inputs, defer_head, lm_forward)
+                        outputs = self._direct_decode_step(
+                            model_inputs, defer_head, lm_forward, word_embeddings
+                        )
                     else:
                         outputs = model_forward(**{**model_inputs, **step_kwargs_extra}, return_dict=True)
                 prefill_consumed = True
@@ -425,11 +428,17 @@ class DriveCodeGenerationMixin(GenerationMixin):
             cache=model_kwargs.get("cache"),
         )
 
-    def _direct_decode_step(self, model_inputs: dict, output_hidden_states: bool, lm_forward):
+    def _direct_decode_step(
+        self, model_inputs: dict, output_hidden_states: bool, lm_forward, word_embeddings: nn.Module
+    ):
         """A cached decode step on the wrapped LM itself (`lm_forward`: its call, or its compiled call): what
-        `forward` computes with `output_number_predictions=False`, returned as the LM's own output."""
-        model_inputs["inputs_embeds"] = self.embed_inputs(
-            model_inputs.pop("input_ids"), model_inputs.pop("number_values", None)
+        `forward` computes with `output_number_predictions=False`, returned as the LM's own output. A step that
+        feeds no number (no values) needs only the word embedding, which `embed_inputs` would return."""
+        input_ids, number_values = model_inputs.pop("input_ids"), model_inputs.pop("number_values", None)
+        model_inputs["inputs_embeds"] = (
+            word_embeddings(input_ids)
+            if number_values is None
+            else self.embed_inputs(input_ids, number_values)
         )
         if output_hidden_states:
             model_inputs["output_hidden_states"] = True
