@@ -8,40 +8,34 @@ model reads as a plain token. Two measurements, the arms alternating (A B A B ..
 warm-up so that drift of a shared machine hits both alike:
 
   * per-token generate: greedy, EOS off; (time of `1 + N` new tokens - time of 1 new token) / N, i.e. the decode
-    steps only (prefill with the image excluded); DriveCode's loop also runs the number head every step and
-    feeds its value back through the projector (target <= 1.05x);
+    steps only (prefill with the image excluded). DriveCode's cached steps run the VLM itself on the step's
+    embedding, and its number head only after a row chose `<number_token>` (which the random weights rarely
+    do, so this is mostly the cost of a word step: the loop's bookkeeping) (target <= 1.05x);
   * a train step: `zero_grad`, forward with labels (the image's tokens ignored), backward, `AdamW.step()`;
     DriveCode adds the projector, the head on every position and the L1 number loss (target <= 1.03x).
 
 Two configs in one run: `tiny` (decoder hidden 64, 2 layers) and `small` (decoder hidden 256, 4 layers, vocab
-8192, CLIP hidden 128 x 4 layers). Medians and the ratio of medians are printed.
+8192, CLIP hidden 128 x 4 layers). The ms columns are medians; the ratio is the median of the per-pair ratios
+(each pair measured seconds apart, so the drift of a shared machine cancels) with a 95% percentile-bootstrap
+interval.
 
 Run (from the repo root):
     python benchmarks/bench_vlm.py --tiny-only --repeats 3     # smoke run, seconds
-    python benchmarks/bench_vlm.py                             # tiny + small, 1 thread, ~2 min on 2 cores
-Options: --repeats R (default 7), --new-tokens N (default 24), --threads T (default 1), --json PATH.
+    python benchmarks/bench_vlm.py                             # tiny + small, 1 thread, ~3 min on 2 cores
+Options: --repeats R (default 15), --new-tokens N (default 24), --threads T (default 1), --json PATH.
 
-Two runs on this project's shared 2-core CPU machine (1 thread, 2026-12-15, other engineers' jobs running):
-    `--repeats 5`, load average ~8:           `--repeats 7`, load average ~4:
-    config  measure              ratio         config  measure              stock ms  DriveCode ms   ratio
-    tiny    per-token generate  1.477x         tiny    per-token generate       1.42          1.93  1.361x
-    tiny    train step          1.038x         tiny    train step              17.45         19.24  1.103x
-    small   per-token generate  1.040x         small   per-token generate       7.10          7.90  1.112x
-    small   train step          1.004x         small   train step             448.78        457.73  1.020x
-The train step meets its 1.03x target at the small size; per-token generate does not in the quieter run (1.11x):
-DriveCode's decode step adds a fixed ~0.5-0.8 ms on one CPU thread (the projector on the fed-back value, the head
-on the last position, the value bookkeeping of the loop in `generation_drivecode.py`, the same for text models),
-which is large next to a 1.4-7 ms step of these toy decoders and does not grow with the model.
-
-Two runs at 2ff1165 (2026-12-19, after the eager decode steps skip the projector on word steps and defer the
-number head), nothing else running, 1 thread, back to back:
-    config  measure              --repeats 7   --repeats 11
-    tiny    per-token generate       1.171x        1.260x
-    tiny    train step               1.135x        1.089x
-    small   per-token generate       1.048x        0.969x
-    small   train step               1.063x        1.012x
-The small per-token rows are now at or below 1.05x, the tiny ones are not; the same code moves by about 0.1
-between the two runs, so neither small row is a reliable pass.
+Measured at 0ac5499 (2026-12-20) on this project's 2-core CPU machine, nothing else running, 1 thread, defaults:
+    config  measure                  stock ms  DriveCode ms   ratio           95% CI  target
+    tiny    per-token generate           1.95          2.12  1.092x [1.023, 1.121]   1.05x
+    tiny    train step                  24.54         27.14  1.138x [1.097, 1.176]   1.03x
+    small   per-token generate          11.51         12.58  1.052x [0.995, 1.342]   1.05x
+    small   train step                 587.44        592.88  1.021x [0.924, 1.058]   1.03x
+The small train step meets its target; per-token generate is at the target at the small size (its interval is
+wide) and above it at the tiny size, where the ~1.2-2 ms step makes the loop's fixed cost (~0.1-0.2 ms a step:
+the number-value bookkeeping, the step's host sync for two flags, DriveCode's input preparation) ~9%. The
+same script at b1c2378's parent (the VLM forward's signature parsed by `inspect` at every step) gave 1.156x for
+tiny per-token generate. Earlier runs (before the cached steps ran the VLM directly, and with the ratio of
+medians) gave 1.11x and 1.05-0.97x for small per-token generate, 1.02x and 1.01-1.06x for the small train step.
 """
 
 from __future__ import annotations
