@@ -144,6 +144,60 @@ def test_cached_decode_steps_skip_the_wrapper_forward(base, mode):
     assert torch.equal(out.sequences, uncached.sequences)
 
 
+def _aten_ops_per_decode_step(generate_fn, new: int) -> float:
+    """Aten ops a `generate_fn(n)` call issues per decode step (the prefill's ops cancel out)."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    class Count(TorchDispatchMode):
+        ops = 0
+
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            Count.ops += 1
+            return func(*args, **(kwargs or {}))
+
+    totals = []
+    for n in (1, new):
+        Count.ops = 0
+        with Count():
+            generate_fn(n)
+        totals.append(Count.ops)
+    return (totals[1] - totals[0]) / (new - 1)
+
+
+@pytest.mark.parametrize("every", [None, 4])
+def test_a_decode_step_issues_only_the_number_paths_ops_beyond_stock(every):
+    # What a cached decode step costs beyond the base LM's stock step, in aten ops (deterministic, unlike time):
+    # a word step adds the `<number_token>` check and the value bookkeeping (eq, any, stack for the one host
+    # sync, unsqueeze + cat for the values; the stock loop's own `.item()` is folded in); a number forced every
+    # 4th step adds the projector at the step that feeds it and the head at the step that chose it.
+    model = tiny_model("llama")
+    lm = model.language_model
+    (ids, vals), *_ = prompts()
+    ids, vals = ids[None], vals[None]
+    new = 17
+    numbers = set(range(every - 1, new, every)) if every else set()
+    words = set(range(new)) - numbers  # forced too: a random model emits `<number_token>` on its own
+
+    def processors():
+        return LogitsProcessorList(
+            [ForceTokenAt(numbers, ids.shape[1]), ForceTokenAt(words, ids.shape[1], token_id=5)]
+        )
+
+    def ours(n):
+        model.generate(input_ids=ids, number_values=vals, max_new_tokens=n, min_new_tokens=n,
+                       do_sample=False, logits_processor=processors(), eos_token_id=None)  # fmt: skip
+
+    def stock(n):
+        lm.generate(input_ids=ids, max_new_tokens=n, min_new_tokens=n, do_sample=False,
+                    logits_processor=processors(), eos_token_id=None)  # fmt: skip
+
+    with torch.no_grad():
+        extra = _aten_ops_per_decode_step(ours, new) - _aten_ops_per_decode_step(stock, new)
+    # Measured 4 (word steps) and 10.5 (a number every 4th step) on transformers 5.27.1 / torch 2.13; the
+    # projector at every step or the head at every step would add ~10 more to either.
+    assert extra <= (5 if every is None else 12), extra
+
+
 def test_every_forward_carries_its_precomputed_signature():
     # `prepare_inputs_for_generation` reads `inspect.signature(self.forward)` at every decode step; the
     # precomputed one must be there on each class with its own forward, and equal the parsed one.
