@@ -56,9 +56,11 @@ the same script on the code before (f88119a) and after, back to back:
     | 16    | static cache         | 1.076 [1.010, 1.196]   | 0.989 [0.945, 1.074]   | <= 1.05 |
     | 16    | static + compiled    | 0.909 [0.791, 1.024]   | 1.098 [1.056, 1.199]   | <= 1.05 |
 (the base LM's step: 4.1-4.7 ms after, 5.9 ms before at batch 1, the machine being slower then). Within this
-CPU's spread the two are the same except eager batch 1; batch 1 stays above 1.05x: the number path's eager ops
-(projector and head: ~45 us each measured alone, more in the loop) and the loop's own bookkeeping are a fixed
-~0.3 ms next to a ~4 ms step. `--settings --models small --quick` (SmolLM2-135M, 3 repeats, 16 new tokens,
+CPU's spread the two are the same except eager batch 1; batch 1 stays above 1.05x, a fixed ~0.3 ms next to a
+~4 ms step. Where it goes: a word step issues 4 aten ops beyond the stock step's ~350 and a number every 4th step
+10.5 on average (`tests/test_generation.py` counts them), at ~10 us an op here ~1-3%; transformers' output-capture
+hooks, which DriveCode's forward installs on every decoder layer by asking for the hidden states, cost the stock
+LM alone 2-4% at this size (measured with a copy that had them installed); the rest is the loop's Python. `--settings --models small --quick` (SmolLM2-135M, 3 repeats, 16 new tokens,
 445 s) right after:
     | batch | setting              | drivecode | base LM | ratio | 95% CI         | target  |
     | 1     | eager, dynamic cache | 75.1 ms   | 80.2 ms | 0.917 | [0.838, 1.025] | <= 1.03 |
