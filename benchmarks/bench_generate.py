@@ -89,10 +89,12 @@ import time
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 
+import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from transformers import LogitsProcessor, LogitsProcessorList  # noqa: E402
 
 from drivecode_hf import DriveCodeProcessor, wrap_pretrained_lm  # noqa: E402
+from drivecode_hf.evaluation.metrics import bootstrap_ci  # noqa: E402
 
 # The answer of (ii): 14 numbers. With the SmolLM2 tokenizer it is 50 tokens + EOS as drivecode, 92 + EOS as
 # text (digits); the ratio depends on how much text surrounds the numbers (a wordier "Speed: ... Steering:
@@ -181,16 +183,10 @@ def load(tiny: bool):
     return model, tokenizer, "SmolLM2-135M-Instruct (GGUF, dequantised to fp32)"
 
 
-def median_with_ci(values: list[float], resamples: int = 2000) -> tuple[float, float, float]:
+def median_with_ci(values: list[float]) -> tuple[float, float, float]:
     """The median of `values` and a 95% percentile-bootstrap interval for it (fixed seed: reproducible)."""
-    import numpy as np
-
-    data = np.asarray(values, dtype=float)
-    if len(data) < 2:
-        return float(np.median(data)), float("nan"), float("nan")
-    draws = np.random.default_rng(0).choice(data, size=(resamples, len(data)), replace=True)
-    low, high = np.percentile(np.median(draws, axis=1), [2.5, 97.5])
-    return float(np.median(data)), float(low), float(high)
+    low, high = bootstrap_ci(values, stat=np.median, n=2000) if len(values) > 1 else (math.nan, math.nan)
+    return float(np.median(values)), low, high
 
 
 def settings_lm(name: str, cache_dir: str):

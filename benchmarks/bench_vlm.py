@@ -43,16 +43,19 @@ from __future__ import annotations
 import argparse
 import copy
 import json
+import math
 import os
 import statistics
 import time
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
+import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from transformers import LlavaNextConfig, LlavaNextForConditionalGeneration  # noqa: E402
 
 from drivecode_hf import DriveCodeVLMConfig, DriveCodeVLMForConditionalGeneration  # noqa: E402
+from drivecode_hf.evaluation.metrics import bootstrap_ci  # noqa: E402
 
 CONFIGS = {
     "tiny": dict(hidden=64, layers=2, vocab=1024, vision_hidden=32, vision_layers=2, batch=2, text=48),
@@ -185,16 +188,10 @@ def run_config(name: str, args) -> dict:
     return out
 
 
-def median_with_ci(values: list[float], resamples: int = 2000) -> tuple[float, float, float]:
+def median_with_ci(values: list[float]) -> tuple[float, float, float]:
     """The median of `values` and a 95% percentile-bootstrap interval for it (fixed seed: reproducible)."""
-    import numpy as np
-
-    data = np.asarray(values, dtype=float)
-    if len(data) < 2:
-        return float(np.median(data)), float("nan"), float("nan")
-    draws = np.random.default_rng(0).choice(data, size=(resamples, len(data)), replace=True)
-    low, high = np.percentile(np.median(draws, axis=1), [2.5, 97.5])
-    return float(np.median(data)), float(low), float(high)
+    low, high = bootstrap_ci(values, stat=np.median, n=2000) if len(values) > 1 else (math.nan, math.nan)
+    return float(np.median(values)), low, high
 
 
 def main() -> None:
