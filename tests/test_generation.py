@@ -138,9 +138,8 @@ def test_cached_decode_steps_skip_the_wrapper_forward(base, mode):
         for hook in hooks:
             hook.remove()
     assert out.sequences.shape[1] == ids.shape[0] + 6
-    assert (
-        len(wrapper_calls) == 1 + 6 and len(lm_calls) == 6 + 6
-    )  # cached: prefill only; uncached: every step
+    # Cached: the wrapper's forward at the prefill only, the LM at every step; uncached: the forward at every step.
+    assert len(wrapper_calls) == 1 + 6 and len(lm_calls) == 6 + 6
     assert torch.equal(out.sequences, uncached.sequences)
 
 
