@@ -60,18 +60,18 @@ CPU's spread the two are the same except eager batch 1; batch 1 stays above 1.05
 ~4 ms step. Where it goes: a word step issues 4 aten ops beyond the stock step's ~350 and a number every 4th step
 10.5 on average (`tests/test_generation.py` counts them), at ~10 us an op here ~1-3%; transformers' output-capture
 hooks, which DriveCode's forward installs on every decoder layer by asking for the hidden states, cost the stock
-LM alone 2-4% at this size (measured with a copy that had them installed); the rest is the loop's Python. `--settings --models small --quick` (SmolLM2-135M, 3 repeats, 16 new tokens,
-445 s) right after:
+LM alone 2-4% at this size (measured with a copy that had them installed); the rest is the loop's Python.
+`--settings --models small --repeats 10` (SmolLM2-135M, 32 new tokens, 1086 s), later the same day:
     | batch | setting              | drivecode | base LM | ratio | 95% CI         | target  |
-    | 1     | eager, dynamic cache | 75.1 ms   | 80.2 ms | 0.917 | [0.838, 1.025] | <= 1.03 |
-    | 1     | static cache         | 80.2 ms   | 79.9 ms | 1.013 | [0.934, 1.014] | <= 1.03 |
-    | 1     | static + compiled    | 69.3 ms   | 70.8 ms | 1.015 | [0.980, 1.024] | <= 1.03 |
-    | 16    | eager, dynamic cache | 203 ms    | 167 ms  | 1.219 | [1.008, 1.320] | <= 1.03 |
-    | 16    | static cache         | 205 ms    | 162 ms  | 1.266 | [1.022, 1.370] | <= 1.03 |
-    | 16    | static + compiled    | 185 ms    | 162 ms  | 0.810 | [0.618, 1.261] | <= 1.03 |
-Three repeats do not resolve SmolLM2 at batch 16 here: one pair alone moves by +-15%. A separate check of its
-eager batch-16 setting (4 interleaved repeats, 12 new tokens) gave 0.926 [0.775, 1.035] with a number forced
-every 4th step and 0.990 [0.834, 1.134] without. No GPU was available; run `--settings --device cuda` there.
+    | 1     | eager, dynamic cache | 69.5 ms   | 67.8 ms | 1.035 | [1.007, 1.056] | <= 1.03 |
+    | 1     | static cache         | 68.9 ms   | 67.4 ms | 0.998 | [0.923, 1.056] | <= 1.03 |
+    | 1     | static + compiled    | 73.2 ms   | 72.7 ms | 1.002 | [0.966, 1.068] | <= 1.03 |
+    | 16    | eager, dynamic cache | 175 ms    | 170 ms  | 1.040 | [0.943, 1.189] | <= 1.03 |
+    | 16    | static cache         | 205 ms    | 203 ms  | 0.996 | [0.906, 1.121] | <= 1.03 |
+    | 16    | static + compiled    | 193 ms    | 199 ms  | 0.981 | [0.934, 1.054] | <= 1.03 |
+Every interval holds 1.03; the eager rows' medians are just above it. One pair alone moves by up to +-15% at
+batch 16 here: a `--quick` run (3 repeats) just before gave 1.219 / 1.266 / 0.810 for the batch-16 rows, with
+intervals 0.3-0.6 wide. No GPU was available; run `--settings --device cuda` there.
 """
 
 from __future__ import annotations
