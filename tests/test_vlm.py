@@ -283,7 +283,14 @@ def _generate(model, processor, prompts, images, **kwargs):
 
 def test_generate_with_images_returns_the_numbers_and_batches_equal_one_by_one(wrapped):
     *_, model, processor = wrapped
-    ids, values = _generate(model, processor, _prompts(), _images())
+    forward_calls = []
+    hook = model.register_forward_pre_hook(lambda m, args: forward_calls.append(1))
+    try:
+        ids, values = _generate(model, processor, _prompts(), _images())
+    finally:
+        hook.remove()
+    # The image enters at the prefill, DriveCode's forward; the cached decode steps run the VLM itself.
+    assert len(forward_calls) == 1
     is_number = ids == processor.number_token_id
     assert is_number[:, [1, 3]].all() and torch.isfinite(values[is_number]).all()
     assert values[~is_number].isnan().all()
