@@ -439,8 +439,8 @@ class NumberScanner:
             rf"[ \t]?(?P<unit>{alternation})(?![A-Za-z0-9_]|[+-]?\.?\d|{re.escape(NUMBER_TOKEN)})"
         )
         self._max_precision = max([config.default_precision, *config.precision.values()])
-        self._label_groups: dict[str, str] | None = None  # label -> its one fitted group (`stats_group`)
-        self._label_groups_of: dict | None = None
+        # (the statistics it was built from, label -> its one fitted group), for `stats_group`.
+        self._label_groups: tuple[dict, dict[str, str]] | None = None
         self._count_nouns = {w.lower() for w in config.count_nouns}
         self._count_stop = {w.lower() for w in config.count_stopwords}
         self._id_prefixes = {w.lower() for w in config.identifier_prefixes}
@@ -671,14 +671,14 @@ class NumberScanner:
         if not label or "." in kind_axis:
             return key
         # Built on first need, and again when the statistics are replaced.
-        if self._label_groups is None or self._label_groups_of is not stats:
+        if self._label_groups is None or self._label_groups[0] is not stats:
             by_label: dict[str, list[str]] = {}
             for group in stats:
                 if "@" in group:
                     by_label.setdefault(group.split("@", 1)[1], []).append(group)
-            self._label_groups = {lab: groups[0] for lab, groups in by_label.items() if len(groups) == 1}
-            self._label_groups_of = stats
-        return self._label_groups.get(label, key)
+            one_group = {lab: groups[0] for lab, groups in by_label.items() if len(groups) == 1}
+            self._label_groups = (stats, one_group)
+        return self._label_groups[1].get(label, key)
 
     def _lookup(self, key: str) -> tuple[dict[str, float] | None, str | None]:
         """`(statistics, transform)` of the `stat_key` `key`: those of its `stats_group`, most specific first."""
