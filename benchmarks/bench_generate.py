@@ -60,7 +60,8 @@ CPU's spread the two are the same except eager batch 1; batch 1 stays above 1.05
 ~4 ms step. Where it goes: a word step issues 4 aten ops beyond the stock step's ~350 and a number every 4th step
 10.5 on average (`tests/test_generation.py` counts them), at ~10 us an op here ~1-3%; transformers' output-capture
 hooks, which DriveCode's forward installs on every decoder layer by asking for the hidden states, cost the stock
-LM alone 2-4% at this size (measured with a copy that had them installed); the rest is the loop's Python.
+LM alone 0-4% (a copy with them installed against one without, four interleaved runs here and on the tiny
+LLaVA-NeXT: 1.027, 0.988, 1.037, 0.977); the rest is the loop's Python.
 `--settings --models small --repeats 10` (SmolLM2-135M, 32 new tokens, 1086 s), later the same day:
     | batch | setting              | drivecode | base LM | ratio | 95% CI         | target  |
     | 1     | eager, dynamic cache | 69.5 ms   | 67.8 ms | 1.035 | [1.007, 1.056] | <= 1.03 |

@@ -31,11 +31,10 @@ Measured at 0ac5499 (2026-12-20) on this project's 2-core CPU machine, nothing e
     small   per-token generate          11.51         12.58  1.052x [0.995, 1.342]   1.05x
     small   train step                 587.44        592.88  1.021x [0.924, 1.058]   1.03x
 The small train step meets its target; per-token generate is at the target at the small size (its interval is
-wide) and above it at the tiny size, where the ~1.2-2 ms step makes the loop's fixed cost (~0.1-0.2 ms a step:
-the number-value bookkeeping, the step's host sync for two flags, DriveCode's input preparation) ~9%. The
+wide) and above it at the tiny size, where DriveCode's step is ~0.17 ms longer than a ~2 ms stock step. The
 same script at b1c2378's parent (the VLM forward's signature parsed by `inspect` at every step) gave 1.156x for
-tiny per-token generate. Earlier runs (before the cached steps ran the VLM directly, and with the ratio of
-medians) gave 1.11x and 1.05-0.97x for small per-token generate, 1.02x and 1.01-1.06x for the small train step.
+tiny per-token generate. Four earlier runs (before the cached steps ran the VLM directly, and with the ratio of
+medians) gave 0.97-1.11x for small per-token generate and 1.00-1.06x for the small train step.
 """
 
 from __future__ import annotations
