@@ -22,7 +22,9 @@ interval.
 Run (from the repo root):
     python benchmarks/bench_vlm.py --tiny-only --repeats 3     # smoke run, seconds
     python benchmarks/bench_vlm.py                             # tiny + small, 1 thread, ~3 min on 2 cores
-Options: --repeats R (default 15), --new-tokens N (default 24), --threads T (default 1), --json PATH.
+    python benchmarks/bench_vlm.py --device cuda               # both arms on a GPU (timings synchronised)
+Options: --repeats R (default 15), --new-tokens N (default 24), --threads T (default 1), --device D (default
+cpu), --json PATH.
 
 Measured at 0ac5499 (2026-12-20) on this project's 2-core CPU machine, nothing else running, 1 thread, defaults:
     config  measure                  stock ms  DriveCode ms   ratio           95% CI  target
@@ -63,7 +65,9 @@ CONFIGS = {
 IMAGE_TOKEN_ID, NUMBER_TOKEN_ID = 5, 6
 
 
-def build(spec: dict) -> tuple[LlavaNextForConditionalGeneration, DriveCodeVLMForConditionalGeneration]:
+def build(
+    spec: dict, device: str = "cpu"
+) -> tuple[LlavaNextForConditionalGeneration, DriveCodeVLMForConditionalGeneration]:
     heads = max(2, spec["hidden"] // 32)
     config = LlavaNextConfig(
         text_config=dict(model_type="llama", vocab_size=spec["vocab"], hidden_size=spec["hidden"],
@@ -82,7 +86,7 @@ def build(spec: dict) -> tuple[LlavaNextForConditionalGeneration, DriveCodeVLMFo
         DriveCodeVLMConfig(vlm_config=copy.deepcopy(config), number_token_id=NUMBER_TOKEN_ID)
     ).eval()
     drivecode.language_model.load_state_dict(stock.state_dict())
-    return stock, drivecode
+    return stock.to(device), drivecode.to(device)
 
 
 def image_tokens(stock, pixel_values, image_sizes) -> int:
@@ -92,11 +96,13 @@ def image_tokens(stock, pixel_values, image_sizes) -> int:
 
 
 def make_inputs(stock, spec: dict) -> dict:
+    """The batch on the models' device (drawn on the CPU, so every device gets the same numbers)."""
     generator = torch.Generator().manual_seed(0)
     batch = spec["batch"]
     pixel_values = torch.randn(batch, 5, 3, 16, 16, generator=generator)
     image_sizes = torch.tensor([[24, 30]] * batch)
-    n_image = image_tokens(stock, pixel_values[:1], image_sizes[:1])
+    device = stock.device
+    n_image = image_tokens(stock, pixel_values[:1].to(device), image_sizes[:1].to(device))
     text = torch.randint(10, spec["vocab"], (batch, spec["text"]), generator=generator)
     input_ids = torch.cat([text[:, :4], torch.full((batch, n_image), IMAGE_TOKEN_ID), text[:, 4:]], dim=1)
     number_values = torch.full(input_ids.shape, float("nan"))
@@ -105,7 +111,7 @@ def make_inputs(stock, spec: dict) -> dict:
     number_values[:, positions] = torch.randn(batch, len(positions), generator=generator)
     labels = input_ids.clone()
     labels[labels == IMAGE_TOKEN_ID] = -100
-    return {
+    inputs = {
         "input_ids": input_ids,
         "attention_mask": torch.ones_like(input_ids),
         "pixel_values": pixel_values,
@@ -113,11 +119,20 @@ def make_inputs(stock, spec: dict) -> dict:
         "number_values": number_values,
         "labels": labels,
     }
+    return {key: value.to(device) for key, value in inputs.items()}
+
+
+def _synchronize() -> None:
+    """Wait for queued GPU work, so that a timing covers the kernels and not only their launch."""
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        torch.cuda.synchronize()
 
 
 def timed(fn) -> float:
+    _synchronize()
     start = time.perf_counter()
     fn()
+    _synchronize()
     return time.perf_counter() - start
 
 
@@ -164,7 +179,7 @@ def alternate(fn_a, fn_b, repeats: int, warmup: int = 1) -> tuple[list[float], l
 
 def run_config(name: str, args) -> dict:
     spec = CONFIGS[name]
-    stock, drivecode = build(spec)
+    stock, drivecode = build(spec, args.device)
     inputs = make_inputs(stock, spec)
     gen_stock, gen_ours = alternate(
         lambda: generate_seconds(stock, inputs, args.new_tokens, numbers=False),
@@ -181,7 +196,8 @@ def run_config(name: str, args) -> dict:
         # The ratio within each pair (measured seconds apart), then its median: drift of a shared machine cancels.
         ratio, low, high = median_with_ci([b / a for a, b in zip(ref, ours)])
         out[what] = {"stock_ms": ref_ms, "drivecode_ms": ours_ms, "ratio": ratio, "ratio_ci95": [low, high],
-                     "target": target, "batch_x_seq": list(inputs["input_ids"].shape)}  # fmt: skip
+                     "target": target, "batch_x_seq": list(inputs["input_ids"].shape),
+                     "device": args.device}  # fmt: skip
         print(f"{name:7} {what:22} {ref_ms:10.2f} {ours_ms:13.2f} {ratio:6.3f}x [{low:.3f}, {high:.3f}] "
               f"{target:6.2f}x", flush=True)  # fmt: skip
     return out
@@ -197,15 +213,17 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--repeats", type=int, default=15)
     parser.add_argument("--new-tokens", type=int, default=24)
-    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    parser.add_argument("--device", default="cpu", help="where both arms run: cpu, cuda, cuda:1, ...")
     parser.add_argument("--tiny-only", action="store_true", help="only the tiny config (smoke run)")
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    torch.device(args.device)  # a malformed device string fails here, before any model is built
     results = {}
     print(
-        f"DriveCode on LLaVA-NeXT vs stock LLaVA-NeXT, {args.threads} thread(s), {args.repeats} pairs; ms: medians; "
-        "ratio: median of the per-pair ratios, with a 95% bootstrap interval"
+        f"DriveCode on LLaVA-NeXT vs stock LLaVA-NeXT on {args.device}, {args.threads} CPU thread(s), "
+        f"{args.repeats} pairs; ms: medians; ratio: median of the per-pair ratios, with a 95% bootstrap interval"
     )
     print(
         f"{'config':7} {'measure':22} {'stock ms':>10} {'DriveCode ms':>13} {'ratio':>7} {'95% CI':>16} {'target':>7}"

@@ -368,3 +368,25 @@ def test_in_package_reload_rebuilds_the_same_model_and_processor(wrapped, tmp_pa
         assert torch.equal(batch[key].nan_to_num(-7), reference[key].nan_to_num(-7)), key
     with torch.no_grad():
         assert torch.equal(again(**batch).logits, model(**batch).logits)
+
+
+@pytest.mark.slow
+def test_bench_vlm_tiny_runs(tmp_path):
+    import json
+    import math
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_vlm.py"
+    out = tmp_path / "bench.json"
+    args = ["--tiny-only", "--repeats", "2", "--new-tokens", "2", "--device", "cpu", "--json", str(out)]
+    result = subprocess.run([sys.executable, str(script), *args], capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "on cpu" in result.stdout
+    rows = json.loads(out.read_text())["tiny"]
+    assert set(rows) == {"per-token generate", "train step"}
+    for row in rows.values():
+        assert row["device"] == "cpu"
+        assert row["stock_ms"] > 0 and row["drivecode_ms"] > 0
+        assert math.isfinite(row["ratio"]) and row["ratio"] > 0
