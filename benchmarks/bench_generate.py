@@ -32,15 +32,16 @@ Run (from the repo root):
     python benchmarks/bench_generate.py --settings --models tiny   # (iv), tiny model only (~2 min)
 Options: --new-tokens N, --repeats R, --threads T, --json PATH (also writes the numbers as JSON).
 
-Measured on this project's 2-core CPU machine, quiet, 1 thread, `--repeats 5 --new-tokens 32` (~5 min):
-    | (i) decode time per token, batch 1        | drivecode 88.2 ms    | stock 85.3 ms    | 1.033 | <= 1.03 | NO  |
-    | (i) decode time per token, batch 16       | drivecode 192 ms     | stock 196 ms     | 0.983 | <= 1.03 | yes |
-    | (ii) decode steps, driving answer         | drivecode 51 steps   | text 93 steps    | 0.548 | <= 0.55 | yes |
-    | (ii) wall time, driving answer            | drivecode 4.5e+03 ms | text 8.09e+03 ms | 0.557 | <= 0.6  | yes |
-    | (iii) drivecode throughput, batch 16 vs 1 | b16 59.7 tok/s       | b1 10.7 tok/s    | 5.574 |         |     |
-A run just before with `--repeats 3` gave 0.999x (batch 1) and 1.055x (batch 16) for row (i): on this CPU the
-per-token ratio is 1.0 within about +-0.05 run to run; more repeats or a GPU are needed to resolve 1.03. (These
-rows predate e58abbe, where the stock arm became its own copy of the LM; not re-measured.)
+Measured at 08e3c82 (2026-12-20, the stock arm its own copy of the LM) on this project's 2-core CPU machine,
+quiet, 1 thread, `--repeats 5 --new-tokens 32` (~6 min; the ratios are of the two arms' medians):
+    | (i) decode time per token, batch 1        | drivecode 75.6 ms     | stock 78.1 ms    | 0.968 | <= 1.03 | yes |
+    | (i) decode time per token, batch 16       | drivecode 179 ms      | stock 173 ms     | 1.039 | <= 1.03 | NO  |
+    | (ii) decode steps, driving answer         | drivecode 51 steps    | text 93 steps    | 0.548 | <= 0.55 | yes |
+    | (ii) wall time, driving answer            | drivecode 4.17e+03 ms | text 7.52e+03 ms | 0.555 | <= 0.6  | yes |
+    | (iii) drivecode throughput, batch 16 vs 1 | b16 59.6 tok/s        | b1 12.3 tok/s    | 4.842 |         |     |
+Earlier runs, before e58abbe (the stock arm then the LM DriveCode wrapped), gave 1.033x / 0.983x and 0.999x /
+1.055x for row (i): on this CPU the per-token ratio is 1.0 within about +-0.05 run to run; more repeats or a GPU
+are needed to resolve 1.03. The `--settings` table below gives intervals.
 
 (iv) at 0ac5499 (2026-12-20), this 2-core CPU, nothing else running, 1 thread. Since e58abbe a cached decode
 step runs the wrapped LM itself (its compiled call when compiled) on the step's embedding, the projector only
