@@ -31,7 +31,8 @@ Run (from the repo root):
     python benchmarks/bench_generate.py --settings --quick  # (iv), both models, 16 new tokens, 9 / 3 repeats
     python benchmarks/bench_generate.py --settings --models tiny   # (iv), tiny model only (~2 min)
     python benchmarks/bench_generate.py --settings --device cuda --models tiny,small-random   # (iv) on a GPU
-Options: --new-tokens N, --repeats R, --threads T, --json PATH (also writes the numbers as JSON).
+Options: --new-tokens N, --repeats R, --threads T, --json PATH (also writes the numbers as JSON); (iv) only:
+--number-every K (force `<number_token>` every K-th step, default 4; 0 bans it, so every step is a word step).
 
 Measured at 08e3c82 (2026-12-20, the stock arm its own copy of the LM) on this project's 2-core CPU machine,
 quiet, 1 thread, `--repeats 5 --new-tokens 32` (~6 min; the ratios are of the two arms' medians):
@@ -117,14 +118,18 @@ def prompt(i: int) -> str:
 
 
 class ForceEvery(LogitsProcessor):
-    """Forces `token_id` at every `every`-th decode step (one instance per `generate` call)."""
+    """Forces `token_id` at every `every`-th decode step (one instance per `generate` call); with `every=0` it
+    bans `token_id` instead, so that every step is a word step."""
 
     def __init__(self, token_id: int, every: int = 4):
         self.token_id, self.every, self.start = token_id, every, None
 
     def __call__(self, input_ids, scores):
         self.start = input_ids.shape[1] if self.start is None else self.start
-        if (input_ids.shape[1] - self.start) % self.every == self.every - 1:
+        if self.every == 0:
+            scores = scores.clone()
+            scores[:, self.token_id] = -math.inf
+        elif (input_ids.shape[1] - self.start) % self.every == self.every - 1:
             scores = torch.full_like(scores, -math.inf)
             scores[:, self.token_id] = 0.0
         return scores
@@ -284,6 +289,7 @@ def settings_table(args) -> None:
             "device": str(device),
             "threads": args.threads,
             "new_tokens": new_tokens,
+            "number_every": args.number_every,
             "rows": [],
         },
     )
@@ -321,7 +327,7 @@ def settings_table(args) -> None:
                     common["max_cache_len"] = max_cache_len  # one cache size for every call: no recompilation
 
                 def run_drivecode(n, enc=enc, common=common, model=drivecode, token=number_token_id):
-                    proc = LogitsProcessorList([ForceEvery(token)])
+                    proc = LogitsProcessorList([ForceEvery(token, args.number_every)])
                     model.generate(
                         **enc,
                         max_new_tokens=n,
@@ -331,7 +337,7 @@ def settings_table(args) -> None:
                     )
 
                 def run_base(n, enc=enc, common=common, model=lm, token=number_token_id):
-                    proc = LogitsProcessorList([ForceEvery(token)])
+                    proc = LogitsProcessorList([ForceEvery(token, args.number_every)])
                     model.generate(
                         input_ids=enc["input_ids"],
                         attention_mask=enc["attention_mask"],
@@ -407,9 +413,14 @@ def settings_table(args) -> None:
     device_name = (
         torch.cuda.get_device_name(device) if device.type == "cuda" else platform.processor() or "cpu"
     )
+    numbers = (
+        f"a <number_token> forced every {args.number_every}th step"
+        if args.number_every
+        else "<number_token> banned: word steps only"
+    )
     print(
         f"\nbench_generate --settings: device {device} ({device_name}), {args.threads} thread(s); decode time per "
-        f"token over {new_tokens} new tokens (a <number_token> forced every 4th step in both arms); ms: medians "
+        f"token over {new_tokens} new tokens ({numbers} in both arms); ms: medians "
         f"over the interleaved repeats ({', '.join(f'{k} {n}' for k, n in repeat_counts.items())}); "
         "ratio: median of the per-repeat drivecode / base ratios, with a 95% bootstrap interval; "
         f"torch {torch.__version__}; {time.perf_counter() - started:.0f} s"
@@ -465,11 +476,21 @@ def main() -> None:
         "--quick", action="store_true", help="(iv): 16 new tokens, 9 (tiny) / 3 (SmolLM2) repeats"
     )
     parser.add_argument(
+        "--number-every",
+        type=int,
+        default=4,
+        help="(iv): force <number_token> every K-th step in both arms (default 4); 0 bans it (word steps only)",
+    )
+    parser.add_argument(
         "--smollm2-cache",
         default=os.path.join(os.environ.get("TMPDIR", "/tmp"), "drivecode_smollm2_fp32"),
         help="(iv): folder keeping the de-quantised SmolLM2 (loads in seconds after the first run)",
     )
     args = parser.parse_args()
+    if args.number_every < 0:
+        parser.error(
+            f"--number-every must be 0 (no numbers) or a positive step count, got {args.number_every}"
+        )
     if args.settings:
         settings_table(args)
         return
