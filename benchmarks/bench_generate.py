@@ -65,7 +65,18 @@ CPU's spread the two are the same except eager batch 1; batch 1 stays above 1.05
 hooks, which DriveCode's forward installs on every decoder layer by asking for the hidden states, cost the stock
 LM alone 0-4% (a copy with them installed against one without, four interleaved runs here and on the tiny
 LLaVA-NeXT: 1.027, 0.988, 1.037, 0.977); the rest is the loop's Python.
-`--settings --models small --repeats 10` (SmolLM2-135M, 32 new tokens, 1086 s), later the same day:
+A rerun at d6f5c99 (same day, same machine, faster then: base step 3.3 ms), and right before it the same with
+`--number-every 0` (no number generated: word steps only), 25 repeats each:
+    | batch | setting              | numbers every 4th step | word steps only        | target  |
+    | 1     | eager, dynamic cache | 1.087 [1.075, 1.102]   | 1.008 [0.906, 1.039]   | <= 1.05 |
+    | 1     | static cache         | 1.088 [1.064, 1.104]   | 1.049 [1.034, 1.073]   | <= 1.05 |
+    | 1     | static + compiled    | 1.177 [1.119, 1.259]   | 1.073 [1.025, 1.107]   | <= 1.05 |
+    | 16    | eager, dynamic cache | 1.041 [1.014, 1.080]   | 1.030 [1.006, 1.043]   | <= 1.05 |
+    | 16    | static cache         | 1.024 [1.007, 1.051]   | 1.015 [0.993, 1.029]   | <= 1.05 |
+    | 16    | static + compiled    | 1.015 [0.965, 1.083]   | 0.932 [0.820, 1.040]   | <= 1.05 |
+The difference is the number path (the head after a `<number_token>` is chosen, the projector on the next step,
+~26 aten ops a number, eager around the compiled LM step). See docs/generation.md, "Fast decoding".
+`--settings --models small --repeats 10` (SmolLM2-135M, 32 new tokens, 1086 s), at 0ac5499:
     | batch | setting              | drivecode | base LM | ratio | 95% CI         | target  |
     | 1     | eager, dynamic cache | 69.5 ms   | 67.8 ms | 1.035 | [1.007, 1.056] | <= 1.03 |
     | 1     | static cache         | 68.9 ms   | 67.4 ms | 0.998 | [0.923, 1.056] | <= 1.03 |
