@@ -279,6 +279,8 @@ def settings_table(args) -> None:
     new_tokens = args.new_tokens or (16 if args.quick else 32)
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
+    if device.type == "cuda":
+        torch.cuda.set_device(device)  # so that `synchronize` waits for this device (`--device cuda:1`)
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
     if device.type == "cuda":
         compile_config = CompileConfig(fullgraph=True, dynamic=False)  # reduce-overhead: CUDA graphs
@@ -509,6 +511,8 @@ def main() -> None:
     repeats = args.repeats or (3 if args.tiny else 5)
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
+    if device.type == "cuda":
+        torch.cuda.set_device(device)  # so that `synchronize` waits for this device (`--device cuda:1`)
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
 
     lm, tokenizer, model_name = load(args.tiny)

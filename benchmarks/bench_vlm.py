@@ -123,7 +123,8 @@ def make_inputs(stock, spec: dict) -> dict:
 
 
 def _synchronize() -> None:
-    """Wait for queued GPU work, so that a timing covers the kernels and not only their launch."""
+    """Wait for the current GPU's queued work (`main` makes `--device` current), so that a timing covers the
+    kernels and not only their launch."""
     if torch.cuda.is_available() and torch.cuda.is_initialized():
         torch.cuda.synchronize()
 
@@ -219,7 +220,9 @@ def main() -> None:
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    torch.device(args.device)  # a malformed device string fails here, before any model is built
+    device = torch.device(args.device)  # a malformed device string fails here, before any model is built
+    if device.type == "cuda":
+        torch.cuda.set_device(device)  # so that `synchronize` waits for this device (`--device cuda:1`)
     results = {}
     print(
         f"DriveCode on LLaVA-NeXT vs stock LLaVA-NeXT on {args.device}, {args.threads} CPU thread(s), "
