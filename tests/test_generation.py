@@ -143,6 +143,37 @@ def test_cached_decode_steps_skip_the_wrapper_forward(base, mode):
     assert torch.equal(out.sequences, uncached.sequences)
 
 
+def test_the_wrapped_lm_keeps_only_the_hidden_states_asked_for(base):
+    # The head reads the LM's last hidden state; no other layer's is kept unless the caller asks for it (at a long
+    # prefill, each kept layer is a (batch, seq, d) tensor held until the forward returns).
+    model = tiny_model(base)
+    (ids, vals), *_ = prompts()
+    kept = []
+
+    def record(module, args, kwargs, output):
+        kept.append((kwargs.get("output_hidden_states"), [h is not None for h in output.hidden_states]))
+
+    hook = model.language_model.register_forward_hook(record, with_kwargs=True)
+    try:
+        with torch.no_grad():
+            plain = model(input_ids=ids[None], number_values=vals[None])
+            first = model(input_ids=ids[None], number_values=vals[None], output_hidden_states=[0])
+            every = model(input_ids=ids[None], number_values=vals[None], output_hidden_states=True)
+        generate(model, ids[None], vals[None], new=3, eos_token_id=None)
+    finally:
+        hook.remove()
+    layers = model.config.text_config.num_hidden_layers
+    only_last = [False] * layers + [True]
+    assert kept[0] == ([-1], only_last) and plain.hidden_states is None
+    assert kept[1] == ([-1, 0], [True] + [False] * (layers - 1) + [True])
+    assert [h is not None for h in first.hidden_states] == [True] + [False] * layers  # as asked: layer 0 only
+    assert kept[2] == (True, [True] * (layers + 1)) and len(every.hidden_states) == layers + 1
+    torch.testing.assert_close(first.logits, plain.logits)
+    torch.testing.assert_close(every.logits, plain.logits)
+    # generate: the prefill (the forward) and each cached decode step (the LM itself) keep the last layer only.
+    assert kept[3:] == [([-1], only_last)] * 3
+
+
 def _aten_ops_per_decode_step(generate_fn, new: int) -> float:
     """Aten ops a `generate_fn(n)` call issues per decode step (the prefill's ops cancel out)."""
     from torch.utils._python_dispatch import TorchDispatchMode

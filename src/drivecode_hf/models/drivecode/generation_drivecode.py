@@ -50,6 +50,10 @@ __all__ = [
     "step_number_values",
 ]
 
+# `output_hidden_states` as an index list (transformers' output capturing keeps only those layers): the number head
+# reads the wrapped LM's last hidden state, after its final norm.
+LAST_HIDDEN_STATE = [-1]
+
 
 @dataclass
 class DriveCodeGenerateOutput(GenerateDecoderOnlyOutput):
@@ -320,7 +324,9 @@ class DriveCodeGenerationMixin(GenerationMixin):
         else:
             model_forward = self.get_compiled_call(compile_config) if is_compiled else self.__call__
         step_kwargs_extra = (
-            {"output_number_predictions": False, "output_hidden_states": True} if defer_head else {}
+            {"output_number_predictions": False, "output_hidden_states": LAST_HIDDEN_STATE}
+            if defer_head
+            else {}
         )
         # A compiled forward keeps one signature (values always given), so that it compiles once.
         skip_word_values = may_skip_values and (direct_steps or not is_compiled)
@@ -441,7 +447,7 @@ class DriveCodeGenerationMixin(GenerationMixin):
             else self.embed_inputs(input_ids, number_values)
         )
         if output_hidden_states:
-            model_inputs["output_hidden_states"] = True
+            model_inputs["output_hidden_states"] = LAST_HIDDEN_STATE  # the head's input, and no other layer's
         return lm_forward(**model_inputs, return_dict=True)
 
     def _generation_number_values(

@@ -29,7 +29,12 @@ from transformers.utils import ModelOutput, logging
 from transformers.utils.deprecation import deprecate_kwarg
 
 from .configuration_drivecode import DriveCodeConfig
-from .generation_drivecode import DriveCodeGenerationMixin, number_values_need_checks, step_number_values
+from .generation_drivecode import (
+    LAST_HIDDEN_STATE,
+    DriveCodeGenerationMixin,
+    number_values_need_checks,
+    step_number_values,
+)
 from .vision_drivecode import DriveCodeVisionModule, scatter_image_features
 
 logger = logging.get_logger(__name__)
@@ -53,10 +58,23 @@ def _fp32_number_path(device_type: str) -> contextlib.AbstractContextManager:
     return contextlib.nullcontext()
 
 
+def _hidden_states_request(requested: bool | list[int] | None) -> bool | list[int]:
+    """What to ask the wrapped LM for: what the caller asked for, plus the last hidden state.
+
+    An index list selects layers in transformers' output capturing: the other layers' states are not kept, so a
+    forward that returns no hidden states holds no layer's activations beyond the last (at a long prefill, one
+    `(batch, seq, d)` tensor per layer). An LM with its own `output_hidden_states` handling reads a non-empty
+    list as True and returns all of them, from which `_select_hidden_states` keeps the requested ones.
+    """
+    if requested is True:
+        return True
+    return sorted(set(requested or ()) | set(LAST_HIDDEN_STATE))
+
+
 def _select_hidden_states(hidden_states: tuple, requested: bool | list[int] | None) -> tuple | None:
     """The hidden states the caller asked for: all (`True`), none, or only the listed layer indices (others None).
 
-    The wrapped LM is always asked for all of them, since the number head reads the last one.
+    The wrapped LM was asked for these and the last one (`_hidden_states_request`), which the number head reads.
     """
     if not requested:
         return None
@@ -581,7 +599,7 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
             position_ids=position_ids,
             cache=cache,
             use_cache=use_cache,
-            output_hidden_states=True,
+            output_hidden_states=_hidden_states_request(output_hidden_states),
             logits_to_keep=logits_to_keep,
             return_dict=True,
             **kwargs,
