@@ -528,7 +528,7 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
         inputs_embeds: torch.FloatTensor | None = None,
         use_cache: bool | None = None,
         output_attentions: bool | None = None,
-        output_hidden_states: bool | None = None,
+        output_hidden_states: bool | list[int] | None = None,
         return_dict: bool | None = None,
         logits_to_keep: int | torch.Tensor = 0,
         output_number_predictions: bool = True,
@@ -553,8 +553,9 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
             As in transformers' causal LMs; also limits `number_predictions` to the same positions.
         output_number_predictions (`bool`, *optional*, defaults to `True`):
             Whether to run the number head. With `False` (refused with `labels`), `number_predictions` is `None`;
-            `predict_numbers(outputs.hidden_states[-1])` gives the same values later. The eager decode loop uses
-            it to run the head only at steps that emit `<number_token>`.
+            `predict_numbers(outputs.hidden_states[-1])` gives the same values later (pass `output_hidden_states=[-1]`
+            to get the last layer only). The decode loop does this on a step that runs the forward, to run the head
+            only after a row chose `<number_token>`.
         """
         if (input_ids is None) == (inputs_embeds is None):
             raise ValueError("DriveCodeForCausalLM: pass exactly one of input_ids or inputs_embeds.")
