@@ -59,12 +59,12 @@ the same script on the code before (f88119a) and after, back to back:
     | 16    | static cache         | 1.076 [1.010, 1.196]   | 0.989 [0.945, 1.074]   | <= 1.05 |
     | 16    | static + compiled    | 0.909 [0.791, 1.024]   | 1.098 [1.056, 1.199]   | <= 1.05 |
 (the base LM's step: 4.1-4.7 ms after, 5.9 ms before at batch 1, the machine being slower then). Within this
-CPU's spread the two are the same except eager batch 1; batch 1 stays above 1.05x, a fixed ~0.3 ms next to a
-~4 ms step. Where it goes: a word step issues 4 aten ops beyond the stock step's ~350 and a number every 4th step
-10.5 on average (`tests/test_generation.py` counts them), at ~10 us an op here ~1-3%; transformers' output-capture
-hooks, which DriveCode's forward installs on every decoder layer by asking for the hidden states, cost the stock
-LM alone 0-4% (a copy with them installed against one without, four interleaved runs here and on the tiny
-LLaVA-NeXT: 1.027, 0.988, 1.037, 0.977); the rest is the loop's Python.
+CPU's spread the two are the same except eager batch 1; batch 1 stays above 1.05x, ~0.3 ms next to a ~4 ms
+step. A word step issues 4 aten ops beyond the stock step's ~350 and a number every 4th step 10.5 on average
+(`tests/test_generation.py` counts them); transformers' output-capture hooks, which DriveCode's forward installs
+on every decoder layer by asking for a hidden state, cost the stock LM alone 0-4% (a copy with them installed
+against one without, four interleaved runs here and on the tiny LLaVA-NeXT: 1.027, 0.988, 1.037, 0.977). Where the
+0.3 ms goes is the table after this one: mostly the number path itself, not the loop.
 A rerun at d6f5c99 (same day, same machine, faster then: base step 3.3 ms), and right before it the same with
 `--number-every 0` (no number generated: word steps only), 25 repeats each:
     | batch | setting              | numbers every 4th step | word steps only        | target  |
@@ -104,12 +104,11 @@ import time
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 
-import numpy as np  # noqa: E402
 import torch  # noqa: E402
+from _stats import median_with_ci  # noqa: E402  (benchmarks/_stats.py)
 from transformers import LogitsProcessor, LogitsProcessorList  # noqa: E402
 
 from drivecode_hf import DriveCodeProcessor, wrap_pretrained_lm  # noqa: E402
-from drivecode_hf.evaluation.metrics import bootstrap_ci  # noqa: E402
 
 # The answer of (ii): 14 numbers. With the SmolLM2 tokenizer it is 50 tokens + EOS as drivecode, 92 + EOS as
 # text (digits); the ratio depends on how much text surrounds the numbers (a wordier "Speed: ... Steering:
@@ -200,12 +199,6 @@ def load(tiny: bool):
     if tokenizer.pad_token_id is None:
         tokenizer.pad_token = tokenizer.eos_token
     return model, tokenizer, "SmolLM2-135M-Instruct (GGUF, dequantised to fp32)"
-
-
-def median_with_ci(values: list[float]) -> tuple[float, float, float]:
-    """The median of `values` and a 95% percentile-bootstrap interval for it (fixed seed: reproducible)."""
-    low, high = bootstrap_ci(values, stat=np.median, n=2000) if len(values) > 1 else (math.nan, math.nan)
-    return float(np.median(values)), low, high
 
 
 SETTINGS_MODELS = ("tiny", "small", "small-random")
@@ -427,7 +420,7 @@ def settings_table(args) -> None:
         torch.cuda.get_device_name(device) if device.type == "cuda" else platform.processor() or "cpu"
     )
     numbers = (
-        f"a <number_token> forced every {args.number_every}th step"
+        f"a <number_token> forced every {args.number_every} steps"
         if args.number_every
         else "<number_token> banned: word steps only"
     )

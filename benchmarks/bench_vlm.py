@@ -44,19 +44,17 @@ from __future__ import annotations
 import argparse
 import copy
 import json
-import math
 import os
 import statistics
 import time
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
-import numpy as np  # noqa: E402
 import torch  # noqa: E402
+from _stats import median_with_ci  # noqa: E402  (benchmarks/_stats.py)
 from transformers import LlavaNextConfig, LlavaNextForConditionalGeneration  # noqa: E402
 
 from drivecode_hf import DriveCodeVLMConfig, DriveCodeVLMForConditionalGeneration  # noqa: E402
-from drivecode_hf.evaluation.metrics import bootstrap_ci  # noqa: E402
 
 CONFIGS = {
     "tiny": dict(hidden=64, layers=2, vocab=1024, vision_hidden=32, vision_layers=2, batch=2, text=48),
@@ -202,12 +200,6 @@ def run_config(name: str, args) -> dict:
         print(f"{name:7} {what:22} {ref_ms:10.2f} {ours_ms:13.2f} {ratio:6.3f}x [{low:.3f}, {high:.3f}] "
               f"{target:6.2f}x", flush=True)  # fmt: skip
     return out
-
-
-def median_with_ci(values: list[float]) -> tuple[float, float, float]:
-    """The median of `values` and a 95% percentile-bootstrap interval for it (fixed seed: reproducible)."""
-    low, high = bootstrap_ci(values, stat=np.median, n=2000) if len(values) > 1 else (math.nan, math.nan)
-    return float(np.median(values)), low, high
 
 
 def main() -> None:

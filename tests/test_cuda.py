@@ -16,7 +16,7 @@ import os
 import pytest
 import torch
 from _helpers_model import NUMBER_TOKEN_ID, tiny_model
-from test_generation import ForceTokenAt, generate, left_pad, prompts
+from test_generation import ForceTokenAt, left_pad, prompts
 from transformers import CompileConfig, LogitsProcessor, LogitsProcessorList
 
 DEVICE = torch.device(os.environ.get("DRIVECODE_TEST_DEVICE", "cuda"))
@@ -45,20 +45,28 @@ class ForceTokens(LogitsProcessor):
         return forced
 
 
-def batch():
+def batch() -> dict:
     """Three left-padded prompts of different lengths, each holding numbers."""
     input_ids, attention_mask, number_values = left_pad(prompts())
-    return input_ids, attention_mask, number_values
+    return {"input_ids": input_ids, "attention_mask": attention_mask, "number_values": number_values}
 
 
-def follow(model, reference, input_ids, attention_mask, number_values, **kwargs):
-    """`model.generate` on its device, fed `reference`'s tokens; returns the output moved to the CPU."""
-    device = model.device
-    force = ForceTokens(reference.sequences, input_ids.shape[1])
-    out = model.generate(
-        input_ids=input_ids.to(device),
-        attention_mask=attention_mask.to(device),
-        number_values=number_values.to(device),
+def cpu_reference(model, inputs: dict, number_token_id: int = NUMBER_TOKEN_ID, **kwargs):
+    """`model.generate` as given (on the CPU), `<number_token>` forced at the `FORCED` steps."""
+    force = ForceTokenAt(FORCED, inputs["input_ids"].shape[1], token_id=number_token_id)
+    return _generate(model, inputs, force, **kwargs)
+
+
+def follow(model, reference, inputs: dict, **kwargs):
+    """`model.generate` on its device, fed `reference`'s tokens."""
+    out = _generate(model, inputs, ForceTokens(reference.sequences, inputs["input_ids"].shape[1]), **kwargs)
+    assert out.sequences.device == model.device and out.number_values.device == model.device
+    return out
+
+
+def _generate(model, inputs: dict, force: LogitsProcessor, **kwargs):
+    return model.generate(
+        **{key: value.to(model.device) for key, value in inputs.items()},
         max_new_tokens=NEW,
         do_sample=False,
         eos_token_id=None,
@@ -67,46 +75,30 @@ def follow(model, reference, input_ids, attention_mask, number_values, **kwargs)
         logits_processor=LogitsProcessorList([force]),
         **kwargs,
     )
-    assert out.sequences.device == device and out.number_values.device == device
-    return out
 
 
-def assert_follows(out, reference, atol: float = ATOL):
-    new_numbers = reference.sequences[:, -NEW:] == NUMBER_TOKEN_ID
+def assert_follows(out, reference, atol: float = ATOL, number_token_id: int = NUMBER_TOKEN_ID):
+    new_numbers = reference.sequences[:, -NEW:] == number_token_id
     assert new_numbers.sum() >= len(FORCED)  # the feedback path really ran
     assert torch.equal(out.sequences.cpu(), reference.sequences)
     values = out.number_values.float().cpu()
     assert torch.isfinite(values[:, -NEW:][new_numbers]).all()
     torch.testing.assert_close(values, reference.number_values, atol=atol, rtol=0, equal_nan=True)
-    for got, ref in zip(
-        out.logits, reference.logits
-    ):  # every step, so also the steps after a fed-back number
+    # Every step, so also the steps after a fed-back number.
+    for got, ref in zip(out.logits, reference.logits):
         torch.testing.assert_close(got.float().cpu(), ref, atol=atol, rtol=0)
-
-
-def cpu_reference(model, input_ids, attention_mask, number_values):
-    return generate(
-        model,
-        input_ids,
-        number_values,
-        steps=FORCED,
-        new=NEW,
-        attention_mask=attention_mask,
-        eos_token_id=None,
-        output_logits=True,
-    )
 
 
 @pytest.mark.parametrize("mode", ["drivecode", "xval"])
 @pytest.mark.parametrize("cache", ["dynamic", "static"])
 def test_eager_generate_on_the_device_equals_the_cpu(mode, cache):
     model = tiny_model("llama", mode)
-    input_ids, attention_mask, number_values = batch()
-    reference = cpu_reference(model, input_ids, attention_mask, number_values)
+    inputs = batch()
+    reference = cpu_reference(model, inputs)
     # `disable_compile`: on a GPU a static cache alone meets the stock auto-compile criteria.
     kwargs = {"cache_implementation": "static", "disable_compile": True} if cache == "static" else {}
     on_device = copy.deepcopy(model).to(DEVICE)
-    out = follow(on_device, reference, input_ids, attention_mask, number_values, **kwargs)
+    out = follow(on_device, reference, inputs, **kwargs)
     assert not hasattr(on_device.language_model, "_compiled_call")
     assert_follows(out, reference)
 
@@ -117,8 +109,8 @@ def test_compiled_decode_steps_on_the_device_equal_eager():
     from torch._dynamo.utils import counters
 
     model = tiny_model("llama").to(DEVICE)
-    input_ids, attention_mask, number_values = batch()
-    reference = cpu_reference(copy.deepcopy(model).cpu(), input_ids, attention_mask, number_values)
+    inputs = batch()
+    reference = cpu_reference(copy.deepcopy(model).cpu(), inputs)
     if DEVICE.type == "cuda":
         config = CompileConfig(fullgraph=True, dynamic=False)  # the stock default mode: reduce-overhead
     else:
@@ -128,8 +120,8 @@ def test_compiled_decode_steps_on_the_device_equal_eager():
     counters.clear()
     try:
         kwargs = dict(cache_implementation="static", compile_config=config)
-        out = follow(model, reference, input_ids, attention_mask, number_values, **kwargs)
-        again = follow(model, reference, input_ids, attention_mask, number_values, **kwargs)
+        out = follow(model, reference, inputs, **kwargs)
+        again = follow(model, reference, inputs, **kwargs)
         assert hasattr(model.language_model, "_compiled_call") and not hasattr(model, "_compiled_call")
         assert counters["stats"]["unique_graphs"] == 1, dict(counters["stats"])
         assert not counters["graph_break"], dict(counters["graph_break"])
@@ -143,15 +135,15 @@ def test_compiled_decode_steps_on_the_device_equal_eager():
 @pytest.mark.parametrize("how", ["bf16 weights", "autocast"])
 def test_half_precision_on_the_device_keeps_the_number_path_fp32(how):
     model = tiny_model("llama")
-    input_ids, attention_mask, number_values = batch()
-    reference = cpu_reference(model, input_ids, attention_mask, number_values)
+    inputs = batch()
+    reference = cpu_reference(model, inputs)
     on_device = copy.deepcopy(model).to(DEVICE)
     if how == "bf16 weights":
         on_device = on_device.to(torch.bfloat16)
         assert on_device.language_model.lm_head.weight.dtype == torch.bfloat16
     ids = torch.tensor([[5, NUMBER_TOKEN_ID]], device=DEVICE)
     with torch.autocast(DEVICE.type, dtype=torch.bfloat16, enabled=how == "autocast"):
-        out = follow(on_device, reference, input_ids, attention_mask, number_values)
+        out = follow(on_device, reference, inputs)
         # In bf16, 20.97 and 21.0 are the same number: the projector must see them in fp32.
         near = [
             on_device.embed_inputs(ids, torch.tensor([[torch.nan, v]], device=DEVICE)) for v in (20.97, 21.0)
@@ -175,30 +167,10 @@ def test_vlm_generate_with_an_image_on_the_device_equals_the_cpu():
     model.eval()
     conversations = [driving_conversation("12.5")[:1], driving_conversation("3")[:1]]
     images = [random_image(20, 30, 0), random_image(32, 16, 1)]
-    inputs = processor(text=conversations, images=images, add_generation_prompt=True, padding_side="left")
-    common = dict(
-        max_new_tokens=NEW,
-        do_sample=False,
-        eos_token_id=None,
-        pad_token_id=processor.tokenizer.pad_token_id,
-        return_dict_in_generate=True,
-        output_logits=True,
+    inputs = dict(
+        processor(text=conversations, images=images, add_generation_prompt=True, padding_side="left")
     )
-    length = inputs["input_ids"].shape[1]
-    force = ForceTokenAt(FORCED, length, token_id=processor.number_token_id)
-    reference = model.generate(**inputs, logits_processor=LogitsProcessorList([force]), **common)
-    on_device = copy.deepcopy(model).to(DEVICE)
-    follow_force = ForceTokens(reference.sequences, length)
-    out = on_device.generate(
-        **{key: value.to(DEVICE) for key, value in inputs.items()},
-        logits_processor=LogitsProcessorList([follow_force]),
-        **common,
-    )
-    is_number = reference.sequences[:, length:] == processor.number_token_id
-    assert is_number.sum() >= len(FORCED)
-    assert torch.equal(out.sequences.cpu(), reference.sequences)
-    torch.testing.assert_close(
-        out.number_values.cpu(), reference.number_values, atol=ATOL, rtol=0, equal_nan=True
-    )
-    for got, ref in zip(out.logits, reference.logits):
-        torch.testing.assert_close(got.cpu(), ref, atol=ATOL, rtol=0)
+    number_token_id, pad = processor.number_token_id, processor.tokenizer.pad_token_id
+    reference = cpu_reference(model, inputs, number_token_id, pad_token_id=pad)
+    out = follow(copy.deepcopy(model).to(DEVICE), reference, inputs, pad_token_id=pad)
+    assert_follows(out, reference, number_token_id=number_token_id)

@@ -255,14 +255,9 @@ def test_fed_back_value_is_the_head_prediction(base):
         model.number_projector.register_forward_hook(
             lambda m, args, out: projector_in.append(args[0].clone())
         ),
-        # A decode step that feeds a word gives the LM its id, one that feeds a number the projector's embedding.
+        # The LM always gets an embedding: a word step's is the word embedding, a number step's the projector's.
         model.language_model.register_forward_pre_hook(
-            lambda m, args, kwargs: lm_embeds.append(
-                kwargs["inputs_embeds"][:, -1].clone()
-                if kwargs.get("inputs_embeds") is not None
-                else model.get_input_embeddings()(kwargs["input_ids"][:, -1])
-            ),
-            with_kwargs=True,
+            lambda m, args, kwargs: lm_embeds.append(kwargs["inputs_embeds"][:, -1].clone()), with_kwargs=True
         ),
     ]
     try:
