@@ -151,7 +151,10 @@ def test_the_wrapped_lm_keeps_only_the_hidden_states_asked_for(base):
     kept = []
 
     def record(module, args, kwargs, output):
-        kept.append((kwargs.get("output_hidden_states"), [h is not None for h in output.hidden_states]))
+        states = output.hidden_states
+        kept.append(
+            (kwargs.get("output_hidden_states"), None if states is None else [h is not None for h in states])
+        )
 
     hook = model.language_model.register_forward_hook(record, with_kwargs=True)
     try:
@@ -159,7 +162,7 @@ def test_the_wrapped_lm_keeps_only_the_hidden_states_asked_for(base):
             plain = model(input_ids=ids[None], number_values=vals[None])
             first = model(input_ids=ids[None], number_values=vals[None], output_hidden_states=[0])
             every = model(input_ids=ids[None], number_values=vals[None], output_hidden_states=True)
-        generate(model, ids[None], vals[None], new=3, eos_token_id=None)
+        out = generate(model, ids[None], vals[None], steps=(3,), new=5, eos_token_id=None)
     finally:
         hook.remove()
     layers = model.config.text_config.num_hidden_layers
@@ -170,8 +173,44 @@ def test_the_wrapped_lm_keeps_only_the_hidden_states_asked_for(base):
     assert kept[2] == (True, [True] * (layers + 1)) and len(every.hidden_states) == layers + 1
     torch.testing.assert_close(first.logits, plain.logits)
     torch.testing.assert_close(every.logits, plain.logits)
-    # generate: the prefill (the forward) and each cached decode step (the LM itself) keep the last layer only.
-    assert kept[3:] == [([-1], only_last)] * 3
+    # generate: the prefill (the forward) keeps the last layer only, and so does the first cached decode step (the
+    # LM itself), which checks that a forward hook on the LM's decoder catches that very tensor; the later steps
+    # ask for no hidden state (their head input comes from that hook), and the hook is gone afterwards.
+    assert kept[3:] == [([-1], only_last)] * 2 + [(None, None)] * 3
+    decoder = model.language_model.get_decoder()
+    assert decoder is not model.language_model and not decoder._forward_hooks
+    # ... and the head's values come out as with the hidden states asked for at every step (the forced number at
+    # step 3, produced from the hook's tensor).
+    asked = generate(
+        model, ids[None], vals[None], steps=(3,), new=5, eos_token_id=None, output_hidden_states=True
+    )
+    assert torch.equal(out.sequences, asked.sequences)
+    assert not out.number_values[0, -2].isnan()
+    torch.testing.assert_close(out.number_values, asked.number_values, equal_nan=True)
+
+
+def test_decode_steps_ask_for_the_last_hidden_state_when_the_decoder_hook_cannot_give_it():
+    # An LM whose `get_decoder()` is not the module that produces its last hidden state (here: a module it never
+    # calls): the first direct step sees that the hook caught nothing, drops it, and every step asks the LM for
+    # `hidden_states[-1]` as before. Same values either way.
+    model = tiny_model("llama")
+    items = prompts()
+    input_ids, number_values, attention_mask = left_pad(items)
+    reference = generate(model, input_ids, number_values, attention_mask=attention_mask, eos_token_id=None)
+    stray = torch.nn.Identity()
+    model.language_model.get_decoder = lambda: stray
+    asked = []
+    hook = model.language_model.register_forward_hook(
+        lambda module, args, kwargs, output: asked.append(kwargs.get("output_hidden_states")),
+        with_kwargs=True,
+    )
+    try:
+        out = generate(model, input_ids, number_values, attention_mask=attention_mask, eos_token_id=None)
+    finally:
+        hook.remove()
+    assert asked == [[-1]] * 6 and not stray._forward_hooks
+    assert torch.equal(out.sequences, reference.sequences)
+    torch.testing.assert_close(out.number_values, reference.number_values, equal_nan=True)
 
 
 def _aten_ops_per_decode_step(generate_fn, new: int) -> float:

@@ -283,14 +283,20 @@ def _generate(model, processor, prompts, images, **kwargs):
 
 def test_generate_with_images_returns_the_numbers_and_batches_equal_one_by_one(wrapped):
     *_, model, processor = wrapped
-    forward_calls = []
+    forward_calls, asked = [], []
     hook = model.register_forward_pre_hook(lambda m, args: forward_calls.append(1))
+    lm_hook = model.language_model.register_forward_pre_hook(
+        lambda m, args, kwargs: asked.append(kwargs.get("output_hidden_states")), with_kwargs=True
+    )
     try:
         ids, values = _generate(model, processor, _prompts(), _images())
     finally:
         hook.remove()
-    # The image enters at the prefill, DriveCode's forward; the cached decode steps run the VLM itself.
+        lm_hook.remove()
+    # The image enters at the prefill, DriveCode's forward; the cached decode steps run the VLM itself. After the
+    # first of them, which checks the hook on the VLM's text decoder, they ask it for no hidden state.
     assert len(forward_calls) == 1
+    assert asked == [[-1], [-1], None, None, None]
     is_number = ids == processor.number_token_id
     assert is_number[:, [1, 3]].all() and torch.isfinite(values[is_number]).all()
     assert values[~is_number].isnan().all()

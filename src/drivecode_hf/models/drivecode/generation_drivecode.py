@@ -17,13 +17,15 @@ assisted decoding and the decoding methods moved to the Hub cannot carry the num
 Fast decoding: a cached decode step does only what its numbers need. Its one fed token is embedded by
 `embed_inputs` (the projector runs only when a row feeds a number), the wrapped LM runs on that embedding
 without the wrapper's forward, and the number head runs on the LM's last hidden state only after a row chose
-`<number_token>` (the step's one host sync tells). With a compileable cache (`cache_implementation="static"`,
-...) and `compile_config`, under the stock auto-compile criteria and warnings, the LM's step is the LM's own
-`get_compiled_call`, always on `inputs_embeds`, so it compiles once (on a GPU the default `CompileConfig` also
-captures CUDA graphs; checked on CPU only). Steps without a cache, or asked for hidden states with a head to
-run, run the whole forward instead, which is graph-safe and free of host syncs (the values are checked once, at
-entry and in the eager prefill): compiled, the number path is then in its graph. Not done here: the stock loop's
-deferred stop check (one host sync less per step, which the stock loop uses only on a GPU with a compiled step).
+`<number_token>` (the step's one host sync tells); an eager step reads that state through a forward hook on the
+LM's decoder rather than transformers' per-layer output capture. With a compileable cache
+(`cache_implementation="static"`, ...) and `compile_config`, under the stock auto-compile criteria and warnings,
+the LM's step is the LM's own `get_compiled_call`, always on `inputs_embeds`, so it compiles once (on a GPU the
+default `CompileConfig` also captures CUDA graphs; checked on CPU only). Steps without a cache, or asked for
+hidden states with a head to run, run the whole forward instead, which is graph-safe and free of host syncs (the
+values are checked once, at entry and in the eager prefill): compiled, the number path is then in its graph. Not
+done here: the stock loop's deferred stop check (one host sync less per step, which the stock loop uses only on a
+GPU with a compiled step).
 
 This file travels with every saved checkpoint (remote code): it imports only torch and transformers.
 """
@@ -96,6 +98,22 @@ def step_number_values(number_values: torch.Tensor, total_length: int, step_leng
 _DECODE_VALUES_TRUSTED: contextvars.ContextVar[bool] = contextvars.ContextVar(
     "drivecode_decode_values_trusted", default=False
 )
+
+
+# Where the loop running in this context wants the wrapped LM's last hidden state: `[tensor]` while an eager
+# DriveCode loop runs (see `_keep_last_hidden_state`), None elsewhere, so that concurrent loops on one model keep
+# their own.
+_LAST_HIDDEN_STATE_SINK: contextvars.ContextVar[list | None] = contextvars.ContextVar(
+    "drivecode_last_hidden_state", default=None
+)
+
+
+def _keep_last_hidden_state(module: nn.Module, args: tuple, output: Any) -> None:
+    """Forward hook on the wrapped LM's decoder: keeps its output's `last_hidden_state` for the loop running in
+    this context (a no-op in any other call)."""
+    sink = _LAST_HIDDEN_STATE_SINK.get()
+    if sink is not None:
+        sink[0] = getattr(output, "last_hidden_state", None)
 
 
 # Decode-step inputs that only the wrapper's forward reads (images enter at prefill; the rest are training inputs).
@@ -331,6 +349,18 @@ class DriveCodeGenerationMixin(GenerationMixin):
         # A compiled forward keeps one signature (values always given), so that it compiles once.
         skip_word_values = may_skip_values and (direct_steps or not is_compiled)
         step_has_number = True
+        # An eager direct step reads the head's input from a forward hook on the LM's decoder instead of asking for
+        # `output_hidden_states`, whose capture runs a hook on every layer (~1.5% of a tiny model's step in
+        # instructions). The first direct step asks for both and keeps the hook only if it caught the very tensor
+        # `hidden_states[-1]` is (transformers' output capture puts the decoder's `last_hidden_state` there);
+        # otherwise every step keeps asking. A compiled step keeps asking: in its graph that costs nothing.
+        sink, decoder_hook = [None], None
+        if defer_head and not is_compiled:
+            decoder = self.language_model.get_decoder()
+            if decoder is not self.language_model:
+                decoder_hook = decoder.register_forward_hook(_keep_last_hidden_state)
+        ask_hidden_states = defer_head
+        sink_token = _LAST_HIDDEN_STATE_SINK.set(sink)
         trusted = _DECODE_VALUES_TRUSTED.set(True)
         try:
             while self._has_unfinished_sequences(this_peer_finished, synced_gpus, device=device):
@@ -345,8 +375,13 @@ class DriveCodeGenerationMixin(GenerationMixin):
                     )
                     if direct_steps and _WRAPPER_ONLY_INPUTS.isdisjoint(model_inputs):
                         outputs = self._direct_decode_step(
-                            model_inputs, defer_head, lm_forward, word_embeddings
+                            model_inputs, ask_hidden_states, lm_forward, word_embeddings
                         )
+                        if decoder_hook is not None and ask_hidden_states:  # the first direct step
+                            ask_hidden_states = outputs.hidden_states[-1] is not sink[0]
+                            if ask_hidden_states:
+                                decoder_hook.remove()
+                                decoder_hook = None
                     else:
                         outputs = model_forward(**{**model_inputs, **step_kwargs_extra}, return_dict=True)
                 prefill_consumed = True
@@ -401,7 +436,9 @@ class DriveCodeGenerationMixin(GenerationMixin):
                     next_values = nan_column
                 else:
                     if head_deferred:
-                        predicted = self.predict_numbers(outputs.hidden_states[-1][:, -1])  # (batch,)
+                        states = getattr(outputs, "hidden_states", None)
+                        last_hidden = states[-1] if states else sink[0]  # (batch, seq, d)
+                        predicted = self.predict_numbers(last_hidden[:, -1])  # (batch,)
                     else:
                         predicted = outputs.number_predictions[:, -1]
                     predicted = predicted.to(device=device, dtype=torch.float32)
@@ -414,10 +451,14 @@ class DriveCodeGenerationMixin(GenerationMixin):
                         streamer.put(next_tokens.cpu(), number_values=next_values.cpu())
                     else:
                         streamer.put(next_tokens.cpu())
-                # Drop the reference so the prefill's large logits are freed before the next step.
+                # Drop the references so the prefill's large logits are freed before the next step.
                 del outputs
+                sink[0] = None
         finally:
             _DECODE_VALUES_TRUSTED.reset(trusted)
+            _LAST_HIDDEN_STATE_SINK.reset(sink_token)
+            if decoder_hook is not None:
+                decoder_hook.remove()
 
         if streamer is not None:
             streamer.end()
@@ -438,8 +479,9 @@ class DriveCodeGenerationMixin(GenerationMixin):
         self, model_inputs: dict, output_hidden_states: bool, lm_forward, word_embeddings: nn.Module
     ):
         """A cached decode step on the wrapped LM itself (`lm_forward`: its call, or its compiled call): what
-        `forward` computes with `output_number_predictions=False`, returned as the LM's own output. A step that
-        feeds no number (no values) needs only the word embedding, which `embed_inputs` would return."""
+        `forward` computes with `output_number_predictions=False`, returned as the LM's own output, with the last
+        hidden state when `output_hidden_states`. A step that feeds no number (no values) needs only the word
+        embedding, which `embed_inputs` would return."""
         input_ids, number_values = model_inputs.pop("input_ids"), model_inputs.pop("number_values", None)
         model_inputs["inputs_embeds"] = (
             word_embeddings(input_ids)
