@@ -638,3 +638,26 @@ def test_bench_generate_tiny_runs(tmp_path):
     assert "(ii) decode steps, driving answer" in result.stdout
     numbers = json.loads(out.read_text())
     assert numbers["answer"]["steps"]["drivecode"] < numbers["answer"]["steps"]["text"]
+
+
+@pytest.mark.slow
+def test_bench_decode_instructions_runs(tmp_path):
+    import json
+    import shutil
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    if shutil.which("valgrind") is None:
+        pytest.skip("needs valgrind")
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_decode_instructions.py"
+    out = tmp_path / "instructions.json"
+    args = [sys.executable, str(script), "--batches", "1", "--settings", "dynamic", "--new-tokens", "4",
+            "--json", str(out)]  # fmt: skip
+    result = subprocess.run(args, capture_output=True, text=True, timeout=1800)
+    assert result.returncode == 0, result.stderr[-3000:]
+    rows = {row["number_every"]: row for row in json.loads(out.read_text())["rows"]}
+    assert sorted(rows) == [0, 4] and "| 1     | eager, dynamic cache |" in result.stdout
+    # DriveCode's loop does the stock step's work plus its own: more instructions per token, more with numbers.
+    assert all(row["base_instructions_per_token"] > 1e6 for row in rows.values())
+    assert 1.0 < rows[0]["ratio"] < rows[4]["ratio"]

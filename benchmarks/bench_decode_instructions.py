@@ -1,0 +1,253 @@
+"""Instructions per decode token of DriveCode's `generate` against the base LM's stock `generate`, counted by
+valgrind's callgrind, side by side in one run.
+
+Why instructions: on a shared 2-core CPU the wall-clock ratios of `bench_generate.py --settings` move by a few
+percent between runs, which is the size of what the number loop adds to a tiny model's step. An instruction count
+repeats to within about 0.7% between runs (and a ratio within one run better), so it resolves what a change to the
+loop saves; it does not see cache misses or memory stalls, so it complements the timed table and does not
+replace it. The rows are those of
+`bench_generate.py --settings` that run eagerly: the tiny (hidden 256) Llama, the base LM's stock `generate`
+against DriveCode (`drivecode` mode, numbers fed back) under the same setting, eager with the dynamic cache and
+with the static cache, at batch 1 (where the loop's per-step work weighs most; `--batches 1,16` adds 16), a
+`<number_token>` forced every 4th step and word steps only.
+
+Per token is `(I(N + 1 new tokens) - I(1 new token)) / N`, so the prefill cancels out; each arm is warmed up first.
+The script re-executes itself under `valgrind --tool=callgrind` and reads the counters with `callgrind_control`
+between the calls (`valgrind` is the Debian/Ubuntu package of that name).
+
+Run (from the repo root):
+    python benchmarks/bench_decode_instructions.py               # batch 1, both settings, ~10 min on 2 CPU cores
+    python benchmarks/bench_decode_instructions.py --settings dynamic --new-tokens 8   # ~6 min
+Options: --batches 1,16 (batch 16 computes 16 rows per step under valgrind: about an hour more), --new-tokens N
+(default 32), --json PATH (also writes the counts as JSON). The callgrind start-up (importing torch, building the
+models) is about 5 of those minutes.
+
+Measured on this project's 2-core CPU (2026-12-20, torch 2.13, transformers 5.27.1), batch 1, the loop before
+(553f10e: every direct decode step asked the LM for `output_hidden_states=[-1]`) and after (the head's input
+taken by a forward hook on the LM's decoder, checked at the first step), in two runs side by side:
+    | setting              | numbers                 | before | after  |
+    | eager, dynamic cache | a number every 4th step | 1.0744 | 1.0607 |
+    | eager, dynamic cache | word steps only         | 1.0508 | 1.0377 |
+    | static cache         | a number every 4th step | 1.0660 | 1.0535 |
+    | static cache         | word steps only         | 1.0491 | 1.0360 |
+(the base LM's step: 8.97-8.99 M instructions with the dynamic cache, 9.87-9.90 M with the static one). Of the
+~0.34 M instructions a word step still adds, ~0.11 M is transformers 5.27.1's `cache_position` shim for
+remote-code models (`prepare_inputs_for_generation` calls `inspect.signature(self.forward)` at every step of a
+model whose class has `_auto_class` set; measured by making `is_remote_code` return False on one copy), which
+leaves DriveCode's own bookkeeping (the `<number_token>` flag folded into the stop check's host sync, the values
+column, the inactive output-capture hooks its forward installed) at ~2.5% of this model's step. A number every 4th
+step adds ~2.2% more: the projector and the head, ~0.8 M instructions per number.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import glob
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
+
+SETTINGS = {
+    "dynamic": ("eager, dynamic cache", {}),
+    "static": ("static cache", {"cache_implementation": "static", "disable_compile": True}),
+}
+NUMBERS = {4: "a number every 4th step", 0: "word steps only"}
+_CHILD = "--_callgrind-child"
+
+
+def child(args) -> None:
+    """Runs under callgrind: every arm's calls, with a counter dump (labelled `b{batch}-{setting}-every{k}-{arm}-{n}`)
+    after each."""
+    import torch
+    from bench_generate import ForceEvery, prompt, settings_lm  # benchmarks/bench_generate.py
+    from transformers import LogitsProcessorList
+
+    from drivecode_hf import DriveCodeProcessor, wrap_pretrained_lm
+
+    torch.set_num_threads(1)
+    lm, tokenizer, _ = settings_lm("tiny", "")
+    # DriveCode wraps its own copy of the LM, as in bench_generate (shared output-capture hooks would slow both).
+    drivecode, tokenizer = wrap_pretrained_lm(copy.deepcopy(lm), tokenizer, number_mode="drivecode")
+    lm.resize_token_embeddings(drivecode.get_input_embeddings().num_embeddings)
+    drivecode.eval()
+    processor = DriveCodeProcessor(tokenizer=tokenizer)
+    number_token_id = drivecode.config.number_token_id
+
+    def dump(label: str) -> None:
+        # callgrind_control exits 0 even when it finds no such task; it reads a hint with "/" or "|" as one.
+        result = subprocess.run(
+            ["callgrind_control", "-d", label, str(os.getpid())], capture_output=True, text=True
+        )
+        if result.returncode != 0 or "not detected" in result.stdout + result.stderr:
+            raise RuntimeError(f"callgrind_control could not dump {label!r}: {result.stdout}{result.stderr}")
+
+    dump("setup")
+    for batch in args.batches:
+        enc = processor(
+            text=[prompt(i) for i in range(batch)], return_tensors="pt", padding=True, padding_side="left"
+        )
+        enc = {k: enc[k] for k in ("input_ids", "attention_mask", "number_values")}
+        for setting in args.settings:
+            extra = dict(SETTINGS[setting][1])
+            if "cache_implementation" in extra:
+                extra["max_cache_len"] = enc["input_ids"].shape[1] + args.new_tokens + 8
+            for every in NUMBERS:
+
+                def run(model, n, enc=enc, extra=extra, every=every):
+                    inputs = (
+                        enc if model is drivecode else {k: enc[k] for k in ("input_ids", "attention_mask")}
+                    )
+                    processors = LogitsProcessorList([ForceEvery(number_token_id, every)])
+                    with torch.no_grad():
+                        model.generate(
+                            **inputs,
+                            max_new_tokens=n,
+                            min_new_tokens=n,
+                            do_sample=False,
+                            logits_processor=processors,
+                            pad_token_id=tokenizer.pad_token_id,
+                            **extra,
+                        )
+
+                row = f"b{batch}-{setting}-every{every}"
+                for arm, model in (("base", lm), ("drivecode", drivecode)):
+                    run(model, 9)  # warm-up: a forced number is produced and fed back
+                    dump(f"{row}-{arm}-warm")
+                    for n in (1, args.new_tokens + 1):
+                        run(model, n)
+                        dump(f"{row}-{arm}-{n}")
+
+
+def read_dumps(prefix: str) -> dict[str, int]:
+    """`{label: instructions}` from the callgrind dump files `prefix.1`, `prefix.2`, ..."""
+    counts = {}
+    for path in glob.glob(prefix + ".*"):
+        if not path.rsplit(".", 1)[1].isdigit():
+            continue
+        with open(path) as handle:
+            head = handle.read(8192)
+        label = re.search(r"^desc: Trigger: dump (\S+)", head, re.MULTILINE)
+        total = re.search(r"^summary: (\d+)", head, re.MULTILINE)
+        if label and total:
+            counts[label.group(1)] = int(total.group(1))
+    return counts
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--batches", default="1", help="comma-separated batch sizes (default 1)")
+    parser.add_argument(
+        "--settings", default="dynamic,static", help=f"comma-separated, from {', '.join(SETTINGS)}"
+    )
+    parser.add_argument("--new-tokens", type=int, default=32)
+    parser.add_argument("--json", default=None, help="also write the counts to this JSON file")
+    parser.add_argument(_CHILD, dest="child", action="store_true", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    args.batches = [int(b) for b in args.batches.split(",")]
+    args.settings = args.settings.split(",")
+    unknown = [s for s in args.settings if s not in SETTINGS]
+    if unknown:
+        parser.error(
+            f"--settings: unknown {', '.join(map(repr, unknown))}; choose from {', '.join(SETTINGS)}"
+        )
+    if args.new_tokens < 1:
+        parser.error(f"--new-tokens must be at least 1, got {args.new_tokens}")
+    if args.child:
+        child(args)
+        return
+    if shutil.which("valgrind") is None or shutil.which("callgrind_control") is None:
+        raise SystemExit("bench_decode_instructions: needs valgrind (`apt-get install valgrind`).")
+
+    started = time.perf_counter()
+    with tempfile.TemporaryDirectory() as out:
+        prefix = os.path.join(out, "callgrind.out")
+        command = [
+            "valgrind",
+            "--tool=callgrind",
+            f"--callgrind-out-file={prefix}",
+            sys.executable,
+            os.path.abspath(__file__),
+            _CHILD,
+            "--batches",
+            ",".join(map(str, args.batches)),
+            "--settings",
+            ",".join(args.settings),
+            "--new-tokens",
+            str(args.new_tokens),
+        ]
+        env = {**os.environ, "OMP_NUM_THREADS": "1"}
+        env["PYTHONPATH"] = os.pathsep.join(
+            p for p in (os.path.dirname(os.path.abspath(__file__)), env.get("PYTHONPATH")) if p
+        )
+        print("bench_decode_instructions: running under callgrind (~10 min at batch 1) ...", flush=True)
+        result = subprocess.run(command, env=env, capture_output=True, text=True)
+        if result.returncode != 0:
+            sys.stderr.write(result.stderr[-4000:])
+            raise SystemExit(
+                f"bench_decode_instructions: the callgrind run failed (exit {result.returncode})."
+            )
+        counts = read_dumps(prefix)
+
+    n = args.new_tokens
+    rows, results = [], []
+    for batch in args.batches:
+        for setting in args.settings:
+            for every, numbers in NUMBERS.items():
+                row = f"b{batch}-{setting}-every{every}"
+                per_token = {
+                    arm: (counts[f"{row}-{arm}-{n + 1}"] - counts[f"{row}-{arm}-1"]) / n
+                    for arm in ("base", "drivecode")
+                }
+                ratio = per_token["drivecode"] / per_token["base"]
+                rows.append(
+                    (
+                        str(batch),
+                        SETTINGS[setting][0],
+                        numbers,
+                        f"{per_token['drivecode'] / 1e6:.3f} M",
+                        f"{per_token['base'] / 1e6:.3f} M",
+                        f"{ratio:.4f}",
+                    )
+                )
+                results.append(
+                    {
+                        "batch": batch,
+                        "setting": SETTINGS[setting][0],
+                        "number_every": every,
+                        "drivecode_instructions_per_token": per_token["drivecode"],
+                        "base_instructions_per_token": per_token["base"],
+                        "ratio": ratio,
+                    }
+                )
+
+    import torch
+    import transformers
+
+    print(
+        f"\nbench_decode_instructions: tiny random Llama (hidden 256, 4 layers), 1 thread; instructions per decode "
+        f"token over {n} new tokens (callgrind), DriveCode `generate` (drivecode mode) vs the base LM's stock "
+        f"`generate`, same setting; torch {torch.__version__}, transformers {transformers.__version__}; "
+        f"{time.perf_counter() - started:.0f} s"
+    )
+    header = ("batch", "setting", "numbers", "drivecode", "base LM", "ratio")
+    widths = [max(len(r[i]) for r in (*rows, header)) for i in range(len(header))]
+    for line in (header, tuple("-" * w for w in widths), *rows):
+        print("| " + " | ".join(c.ljust(w) for c, w in zip(line, widths)) + " |")
+    if args.json:
+        with open(args.json, "w") as handle:
+            json.dump({"new_tokens": n, "rows": results}, handle, indent=2)
+
+
+if __name__ == "__main__":
+    main()
