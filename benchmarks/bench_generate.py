@@ -76,6 +76,18 @@ A rerun at d6f5c99 (same day, same machine, faster then: base step 3.3 ms), and 
     | 16    | static + compiled    | 1.015 [0.965, 1.083]   | 0.932 [0.820, 1.040]   | <= 1.05 |
 The difference is the number path (the head after a `<number_token>` is chosen, the projector on the next step,
 ~26 aten ops a number, eager around the compiled LM step). See docs/generation.md, "Fast decoding".
+At d36f0d3 (the eager steps take the head's input from a hook on the LM's decoder rather than asking the LM for
+its last hidden state), `--settings --models tiny` before and after, back to back (batch-1 base step 2.8-4.3 ms):
+    | batch | setting              | before (553f10e)       | after (d36f0d3)        | target  |
+    | 1     | eager, dynamic cache | 1.063 [1.014, 1.147]   | 1.057 [1.000, 1.114]   | <= 1.05 |
+    | 1     | static cache         | 1.064 [1.034, 1.168]   | 1.088 [1.059, 1.112]   | <= 1.05 |
+    | 1     | static + compiled    | 1.161 [1.036, 1.256]   | 1.091 [1.072, 1.121]   | <= 1.05 |
+    | 16    | eager, dynamic cache | 1.063 [1.028, 1.121]   | 1.056 [0.986, 1.119]   | <= 1.05 |
+    | 16    | static cache         | 1.068 [1.034, 1.114]   | 0.971 [0.954, 1.121]   | <= 1.05 |
+    | 16    | static + compiled    | 0.961 [0.827, 1.017]   | 1.065 [0.955, 1.193]   | <= 1.05 |
+Timed, the change is inside this CPU's spread; counted in instructions (`bench_decode_instructions.py`, batch 1)
+it takes 1.3 points off every eager row: 1.074 -> 1.061 with a number every 4th step, 1.051 -> 1.038 word steps
+only (dynamic cache).
 `--settings --models small --repeats 10` (SmolLM2-135M, 32 new tokens, 1086 s), at 0ac5499:
     | batch | setting              | drivecode | base LM | ratio | 95% CI         | target  |
     | 1     | eager, dynamic cache | 69.5 ms   | 67.8 ms | 1.035 | [1.007, 1.056] | <= 1.03 |
