@@ -125,6 +125,7 @@ def child(args) -> None:
                     for n in (1, args.new_tokens + 1):
                         run(model, n)
                         dump(f"{row}-{arm}-{n}")
+                print(f"  counted batch {batch}, {SETTINGS[setting][0]}, {NUMBERS[every]}", flush=True)
 
 
 def read_dumps(prefix: str) -> dict[str, int]:
@@ -191,7 +192,8 @@ def main() -> None:
             p for p in (os.path.dirname(os.path.abspath(__file__)), env.get("PYTHONPATH")) if p
         )
         print("bench_decode_instructions: running under callgrind (~10 min at batch 1) ...", flush=True)
-        result = subprocess.run(command, env=env, capture_output=True, text=True)
+        # The child's progress lines come through; valgrind's own messages are shown only if it fails.
+        result = subprocess.run(command, env=env, stderr=subprocess.PIPE, text=True)
         if result.returncode != 0:
             sys.stderr.write(result.stderr[-4000:])
             raise SystemExit(
