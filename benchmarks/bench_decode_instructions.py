@@ -16,8 +16,8 @@ The script re-executes itself under `valgrind --tool=callgrind` and reads the co
 between the calls (`valgrind` is the Debian/Ubuntu package of that name).
 
 Run (from the repo root):
-    python benchmarks/bench_decode_instructions.py               # batch 1, both settings, ~10 min on 2 CPU cores
-    python benchmarks/bench_decode_instructions.py --settings dynamic --new-tokens 8   # ~6 min
+    python benchmarks/bench_decode_instructions.py               # batch 1, both settings: 566 s on 2 CPU cores
+    python benchmarks/bench_decode_instructions.py --settings dynamic --new-tokens 8   # one setting, fewer tokens
 Options: --batches 1,16 (batch 16 computes 16 rows per step under valgrind: about an hour more), --new-tokens N
 (default 32), --json PATH (also writes the counts as JSON). The callgrind start-up (importing torch, building the
 models) is about 5 of those minutes.
@@ -30,7 +30,8 @@ taken by a forward hook on the LM's decoder, checked at the first step), in two 
     | eager, dynamic cache | word steps only         | 1.0508 | 1.0377 |
     | static cache         | a number every 4th step | 1.0660 | 1.0535 |
     | static cache         | word steps only         | 1.0491 | 1.0360 |
-(the base LM's step: 8.97-8.99 M instructions with the dynamic cache, 9.87-9.90 M with the static one). Of the
+(the base LM's step: 8.97-8.99 M instructions with the dynamic cache, 9.87-9.90 M with the static one). A rerun of
+the default alone at 1d31755 gave 1.0598 / 1.0376 / 1.0528 / 1.0360 for the "after" column, in 566 s. Of the
 ~0.34 M instructions a word step still adds, ~0.11 M is transformers 5.27.1's `cache_position` shim for
 remote-code models (`prepare_inputs_for_generation` calls `inspect.signature(self.forward)` at every step of a
 model whose class has `_auto_class` set; measured by making `is_remote_code` return False on one copy), which
