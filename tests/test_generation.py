@@ -6,6 +6,7 @@ number head then gives each forced token its value, which the loop must feed bac
 
 from __future__ import annotations
 
+import functools
 import math
 
 import pytest
@@ -211,6 +212,42 @@ def test_decode_steps_ask_for_the_last_hidden_state_when_the_decoder_hook_cannot
     assert asked == [[-1]] * 6 and not stray._forward_hooks
     assert torch.equal(out.sequences, reference.sequences)
     torch.testing.assert_close(out.number_values, reference.number_values, equal_nan=True)
+
+
+# Not gpt2: its stock `generate` fails on a left-padded batch without a cache in transformers 5.27.1 (position -1).
+@pytest.mark.parametrize("base", ["llama", "qwen2"])
+def test_cached_decode_steps_are_prepared_by_the_wrapped_lms_own_preparation(base):
+    # The prefill is DriveCode's (its values sliced to the prompt); every cached decode step after it is prepared
+    # as the wrapped LM's own `generate` prepares it, so that transformers' remote-code `cache_position` shim (an
+    # `inspect.signature(self.forward)` at every call on a class registered for the Auto classes) runs once, not
+    # per step. The values fed are the loop's own (a number at steps 1, 3, 4), as with the forward at every step.
+    model = tiny_model(base)
+    items = prompts()
+    input_ids, number_values, attention_mask = left_pad(items)
+    forward_every_step = generate(
+        model, input_ids, number_values, attention_mask=attention_mask, eos_token_id=None, use_cache=False
+    )
+    calls = {"drivecode": 0, "lm": 0, "is_remote_code": 0}
+
+    def counted(name, function):
+        @functools.wraps(function)
+        def wrapper(*args, **kwargs):
+            calls[name] += 1
+            return function(*args, **kwargs)
+
+        return wrapper
+
+    model.prepare_inputs_for_generation = counted("drivecode", model.prepare_inputs_for_generation)
+    lm = model.language_model
+    lm.prepare_inputs_for_generation = counted("lm", lm.prepare_inputs_for_generation)
+    model.is_remote_code = counted("is_remote_code", model.is_remote_code)
+    assert type(model).is_remote_code()  # registered for the Auto classes: the shim's condition holds
+    out = generate(model, input_ids, number_values, attention_mask=attention_mask, eos_token_id=None)
+    new = out.sequences.shape[1] - input_ids.shape[1]
+    assert calls["drivecode"] == 1 and calls["lm"] == new - 1, calls
+    assert calls["is_remote_code"] <= 2, calls  # `generate`'s own checks and the prefill, not every step
+    assert torch.equal(out.sequences, forward_every_step.sequences)
+    torch.testing.assert_close(out.number_values, forward_every_step.number_values, equal_nan=True)
 
 
 def _aten_ops_per_decode_step(generate_fn, new: int) -> float:

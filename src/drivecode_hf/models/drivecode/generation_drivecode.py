@@ -14,7 +14,8 @@ mask preparation, `max_new_tokens`, EOS, streamers all stock); greedy search and
 `_sample`, which this mixin overrides. In `text` mode `_sample` is the stock loop, untouched. Beam search,
 assisted decoding and the decoding methods moved to the Hub cannot carry the numbers and raise.
 
-Fast decoding: a cached decode step does only what its numbers need. Its one fed token is embedded by
+Fast decoding: a cached decode step does only what its numbers need. Its inputs are prepared by the wrapped
+LM's own `prepare_inputs_for_generation`, as its stock `generate` would; its one fed token is embedded by
 `embed_inputs` (the projector runs only when a row feeds a number), the wrapped LM runs on that embedding
 without the wrapper's forward, and the number head runs on the LM's last hidden state only after a row chose
 `<number_token>` (the step's one host sync tells); an eager step reads that state through a forward hook on the
@@ -318,6 +319,10 @@ class DriveCodeGenerationMixin(GenerationMixin):
             input_ids, generation_config, model_kwargs, is_first_iteration=not generation_config.is_assistant
         )
         prefill_consumed = False
+        # From here on the loop holds the values itself (full-length, extended every step) and gives each step its
+        # own; `number_pair_ids` (a training input the processor returns) served the prefill only.
+        del model_kwargs["number_values"]
+        model_kwargs.pop("number_pair_ids", None)
         # A cached decode step does only what its numbers need ("direct" steps). Its one fed token is embedded by
         # `embed_inputs`, which runs the projector only when a row feeds a number (a word step gets no values), and
         # the wrapped LM runs on that embedding, without the wrapper's forward (its checks, config reads and second
@@ -338,6 +343,7 @@ class DriveCodeGenerationMixin(GenerationMixin):
                 else self.language_model.__call__
             )
             word_embeddings = self.get_input_embeddings()
+            lm_prepare_inputs = self.language_model.prepare_inputs_for_generation
             model_forward = self.__call__  # a step with an input only the wrapper reads (never in practice)
         else:
             model_forward = self.get_compiled_call(compile_config) if is_compiled else self.__call__
@@ -365,17 +371,25 @@ class DriveCodeGenerationMixin(GenerationMixin):
         try:
             while self._has_unfinished_sequences(this_peer_finished, synced_gpus, device=device):
                 if prefill_consumed:
-                    step_kwargs = (
-                        {**model_kwargs, "number_values": None}
-                        if skip_word_values and not step_has_number
-                        else model_kwargs
+                    # A direct step's inputs are prepared as the wrapped model's own `generate` prepares them, by
+                    # its own `prepare_inputs_for_generation`: its masks, its image inputs dropped after the prefill,
+                    # and none of the remote-code `cache_position` shim transformers 5.27.1 runs for this wrapper
+                    # (`inspect.signature` at every call): ~2% of a tiny model's step in instructions. The values
+                    # the step feeds are the last column's.
+                    model_inputs = (
+                        lm_prepare_inputs(input_ids, next_sequence_length=1, **model_kwargs)
+                        if direct_steps
+                        else None
                     )
-                    model_inputs = self.prepare_inputs_for_generation(
-                        input_ids, next_sequence_length=1 if use_cache else None, **step_kwargs
-                    )
-                    if direct_steps and _WRAPPER_ONLY_INPUTS.isdisjoint(model_inputs):
+                    if model_inputs is not None and not any(
+                        model_inputs.get(name) is not None for name in _WRAPPER_ONLY_INPUTS
+                    ):
                         outputs = self._direct_decode_step(
-                            model_inputs, ask_hidden_states, lm_forward, word_embeddings
+                            model_inputs,
+                            number_values[:, -1:] if step_has_number else None,
+                            ask_hidden_states,
+                            lm_forward,
+                            word_embeddings,
                         )
                         if decoder_hook is not None and ask_hidden_states:  # the first direct step
                             ask_hidden_states = outputs.hidden_states[-1] is not sink[0]
@@ -383,6 +397,12 @@ class DriveCodeGenerationMixin(GenerationMixin):
                                 decoder_hook.remove()
                                 decoder_hook = None
                     else:
+                        model_inputs = self.prepare_inputs_for_generation(
+                            input_ids,
+                            next_sequence_length=1 if use_cache else None,
+                            number_values=None if skip_word_values and not step_has_number else number_values,
+                            **model_kwargs,
+                        )
                         outputs = model_forward(**{**model_inputs, **step_kwargs_extra}, return_dict=True)
                 prefill_consumed = True
                 model_kwargs = self._update_model_kwargs_for_generation(
@@ -444,7 +464,6 @@ class DriveCodeGenerationMixin(GenerationMixin):
                     predicted = predicted.to(device=device, dtype=torch.float32)
                     next_values = torch.where(is_number, predicted, nan_column)  # (batch,)
                 number_values = torch.cat([number_values, next_values[:, None]], dim=-1)
-                model_kwargs["number_values"] = number_values
 
                 if streamer is not None:
                     if streams_numbers:
@@ -476,13 +495,18 @@ class DriveCodeGenerationMixin(GenerationMixin):
         )
 
     def _direct_decode_step(
-        self, model_inputs: dict, output_hidden_states: bool, lm_forward, word_embeddings: nn.Module
+        self,
+        model_inputs: dict,
+        number_values: torch.Tensor | None,
+        output_hidden_states: bool,
+        lm_forward,
+        word_embeddings: nn.Module,
     ):
-        """A cached decode step on the wrapped LM itself (`lm_forward`: its call, or its compiled call): what
-        `forward` computes with `output_number_predictions=False`, returned as the LM's own output, with the last
-        hidden state when `output_hidden_states`. A step that feeds no number (no values) needs only the word
-        embedding, which `embed_inputs` would return."""
-        input_ids, number_values = model_inputs.pop("input_ids"), model_inputs.pop("number_values", None)
+        """A cached decode step on the wrapped LM itself (`lm_forward`: its call, or its compiled call), on the inputs
+        its own `prepare_inputs_for_generation` made: what `forward` computes with `output_number_predictions=False`,
+        returned as the LM's own output, with the last hidden state when `output_hidden_states`. A step that feeds
+        no number (`number_values` None) needs only the word embedding, which `embed_inputs` would return."""
+        input_ids = model_inputs.pop("input_ids")
         model_inputs["inputs_embeds"] = (
             word_embeddings(input_ids)
             if number_values is None

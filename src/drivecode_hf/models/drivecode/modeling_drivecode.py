@@ -174,9 +174,10 @@ class DriveCodePreTrainedModel(PreTrainedModel):
     def __init_subclass__(cls, **kwargs):
         super().__init_subclass__(**kwargs)
         # transformers 5.27.1's `prepare_inputs_for_generation` calls `inspect.signature(self.forward)` at every
-        # decode step of a remote-code model (to look for a legacy `cache_position`); a precomputed signature,
-        # identical to the parsed one, makes that ~5x cheaper (~40 us a step on a small CPU, ~100 us for the VLM
-        # wrapper's longer forward: a visible share of a small model's step). Every subclass's own forward gets one.
+        # call on a remote-code model (to look for a legacy `cache_position`); a precomputed signature, identical
+        # to the parsed one, makes that ~5x cheaper (~40 us on a small CPU, ~100 us for the VLM wrapper's longer
+        # forward). The DriveCode loop's cached decode steps are prepared by the wrapped LM itself, so this is
+        # paid at the prefill, and at steps that run this forward. Every subclass's own forward gets one.
         forward = cls.__dict__.get("forward")
         if forward is not None and "__signature__" not in vars(forward):
             forward.__signature__ = inspect.signature(forward)
