@@ -16,28 +16,32 @@ The script re-executes itself under `valgrind --tool=callgrind` and reads the co
 between the calls (`valgrind` is the Debian/Ubuntu package of that name).
 
 Run (from the repo root):
-    python benchmarks/bench_decode_instructions.py               # batch 1, both settings: 566 s on 2 CPU cores
+    python benchmarks/bench_decode_instructions.py               # batch 1, both settings: ~10 min on 2 CPU cores
     python benchmarks/bench_decode_instructions.py --settings dynamic --new-tokens 8   # one setting, fewer tokens
 Options: --batches 1,16 (batch 16 computes 16 rows per step under valgrind: about an hour more), --new-tokens N
 (default 32), --json PATH (also writes the counts as JSON). The callgrind start-up (importing torch, building the
 models) is about 5 of those minutes.
 
-Measured on this project's 2-core CPU (2026-12-20, torch 2.13, transformers 5.27.1), batch 1, the loop before
-(553f10e: every direct decode step asked the LM for `output_hidden_states=[-1]`) and after (the head's input
-taken by a forward hook on the LM's decoder, checked at the first step), in two runs side by side:
-    | setting              | numbers                 | before | after  |
-    | eager, dynamic cache | a number every 4th step | 1.0744 | 1.0607 |
-    | eager, dynamic cache | word steps only         | 1.0508 | 1.0377 |
-    | static cache         | a number every 4th step | 1.0660 | 1.0535 |
-    | static cache         | word steps only         | 1.0491 | 1.0360 |
-(the base LM's step: 8.97-8.99 M instructions with the dynamic cache, 9.87-9.90 M with the static one). A rerun of
-the default alone at 1d31755 gave 1.0598 / 1.0376 / 1.0528 / 1.0360 for the "after" column, in 566 s. Of the
-~0.34 M instructions a word step still adds, ~0.11 M is transformers 5.27.1's `cache_position` shim for
-remote-code models (`prepare_inputs_for_generation` calls `inspect.signature(self.forward)` at every step of a
-model whose class has `_auto_class` set; measured by making `is_remote_code` return False on one copy), which
-leaves DriveCode's own bookkeeping (the `<number_token>` flag folded into the stop check's host sync, the values
-column, the inactive output-capture hooks its forward installed) at ~2.5% of this model's step. A number every 4th
-step adds ~2.2% more: the projector and the head, ~0.8 M instructions per number.
+Measured on this project's 2-core CPU (2026-12-20, torch 2.13, transformers 5.27.1), batch 1, in three steps of
+the loop: 553f10e (every direct decode step asked the LM for `output_hidden_states=[-1]`), d36f0d3 (the head's
+input taken by a forward hook on the LM's decoder, checked at the first step) and 4d412ad (the direct steps
+prepared by the wrapped LM's own `prepare_inputs_for_generation`, so that transformers' remote-code
+`cache_position` shim, an `inspect.signature(self.forward)` at every call of a class registered for the Auto
+classes, runs at the prefill only):
+    | setting              | numbers                 | 553f10e | d36f0d3 | 4d412ad |
+    | eager, dynamic cache | a number every 4th step | 1.0744  | 1.0598  | 1.0434  |
+    | eager, dynamic cache | word steps only         | 1.0508  | 1.0376  | 1.0209  |
+    | static cache         | a number every 4th step | 1.0660  | 1.0528  | 1.0349  |
+    | static cache         | word steps only         | 1.0491  | 1.0360  | 1.0182  |
+(the base LM's step: 8.97-8.99 M instructions with the dynamic cache, 9.87-9.90 M with the static one). The
+d36f0d3 column (run at 1d31755, which changed only this script) and the 4d412ad one are each a run of the
+default, 566 s alone and 706 s with other work on the second core; the 553f10e column is from a `--batches 1,16`
+run side by side with one of d36f0d3, stopped during batch 16, its batch-1 dumps read with `read_dumps`. What a word step still adds (~0.19 M instructions, ~2.1% of this model's step) is DriveCode's bookkeeping:
+transformers' output-capture hooks, which DriveCode's forward installs on the LM's layers by asking for its last
+hidden state at the prefill (inactive in the decode steps, but each hooked module takes the slow call path: ~64
+of the ~96 Python calls a step adds), the `<number_token>` flag folded into the stop check's host sync, and the
+values column. A number every 4th step adds ~2.2% more: the projector and the head, ~0.8 M instructions per
+number.
 """
 
 from __future__ import annotations

@@ -88,6 +88,19 @@ its last hidden state), `--settings --models tiny` before and after, back to bac
 Timed, the change is inside this CPU's spread; counted in instructions (`bench_decode_instructions.py`, batch 1)
 it takes 1.3 points off every eager row: 1.074 -> 1.061 with a number every 4th step, 1.051 -> 1.038 word steps
 only (dynamic cache).
+At 4d412ad (the direct steps prepared by the wrapped LM's own `prepare_inputs_for_generation`, which skips
+transformers' per-call remote-code shim), before and after back to back, nothing else running (base step 2.9-5.4
+ms, 113-119 s a run):
+    | batch | setting              | before (75afdb8)       | after (4d412ad)        | target  |
+    | 1     | eager, dynamic cache | 1.064 [1.056, 1.072]   | 1.050 [1.033, 1.087]   | <= 1.05 |
+    | 1     | static cache         | 1.071 [1.055, 1.090]   | 1.067 [1.036, 1.097]   | <= 1.05 |
+    | 1     | static + compiled    | 1.121 [1.087, 1.165]   | 1.100 [1.080, 1.133]   | <= 1.05 |
+    | 16    | eager, dynamic cache | 1.021 [0.975, 1.053]   | 0.997 [0.945, 1.024]   | <= 1.05 |
+    | 16    | static cache         | 1.013 [1.005, 1.055]   | 1.013 [0.974, 1.076]   | <= 1.05 |
+    | 16    | static + compiled    | 1.031 [0.958, 1.058]   | 0.929 [0.854, 1.111]   | <= 1.05 |
+In instructions (batch 1) it takes 1.6-1.8 points off every eager row: 1.060 -> 1.043 with a number every 4th
+step, 1.038 -> 1.021 word steps only (dynamic cache); the compiled row, not counted there, stays the furthest
+from the target.
 `--settings --models small --repeats 10` (SmolLM2-135M, 32 new tokens, 1086 s), at 0ac5499:
     | batch | setting              | drivecode | base LM | ratio | 95% CI         | target  |
     | 1     | eager, dynamic cache | 69.5 ms   | 67.8 ms | 1.035 | [1.007, 1.056] | <= 1.03 |
