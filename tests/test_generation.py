@@ -250,6 +250,30 @@ def test_cached_decode_steps_are_prepared_by_the_wrapped_lms_own_preparation(bas
     torch.testing.assert_close(out.number_values, forward_every_step.number_values, equal_nan=True)
 
 
+def test_decode_steps_run_the_forward_when_the_lms_preparation_forwards_a_wrapper_input():
+    # `output_number_predictions` is read by DriveCode's forward only: the LM's own preparation forwards it, so the
+    # loop sees it at the first decode step and runs every step through the forward. Same tokens and values.
+    model = tiny_model("llama")
+    input_ids, number_values, attention_mask = left_pad(prompts())
+    reference = generate(model, input_ids, number_values, attention_mask=attention_mask, eos_token_id=None)
+    forward_calls = []
+    hook = model.register_forward_pre_hook(lambda module, args: forward_calls.append(1))
+    try:
+        out = generate(
+            model,
+            input_ids,
+            number_values,
+            attention_mask=attention_mask,
+            eos_token_id=None,
+            output_number_predictions=True,
+        )
+    finally:
+        hook.remove()
+    assert len(forward_calls) == out.sequences.shape[1] - input_ids.shape[1]  # the prefill and every step
+    assert torch.equal(out.sequences, reference.sequences)
+    torch.testing.assert_close(out.number_values, reference.number_values, equal_nan=True)
+
+
 def _aten_ops_per_decode_step(generate_fn, new: int) -> float:
     """Aten ops a `generate_fn(n)` call issues per decode step (the prefill's ops cancel out)."""
     from torch.utils._python_dispatch import TorchDispatchMode

@@ -365,7 +365,7 @@ class DriveCodeGenerationMixin(GenerationMixin):
             decoder = self.language_model.get_decoder()
             if decoder is not self.language_model:
                 decoder_hook = decoder.register_forward_hook(_keep_last_hidden_state)
-        ask_hidden_states = defer_head
+        ask_hidden_states, first_decode_step = defer_head, True
         sink_token = _LAST_HIDDEN_STATE_SINK.set(sink)
         trusted = _DECODE_VALUES_TRUSTED.set(True)
         try:
@@ -376,14 +376,14 @@ class DriveCodeGenerationMixin(GenerationMixin):
                     # and none of the remote-code `cache_position` shim transformers 5.27.1 runs for this wrapper
                     # (`inspect.signature` at every call): ~2% of a tiny model's step in instructions. The values
                     # the step feeds are the last column's.
-                    model_inputs = (
-                        lm_prepare_inputs(input_ids, next_sequence_length=1, **model_kwargs)
-                        if direct_steps
-                        else None
-                    )
-                    if model_inputs is not None and not any(
-                        model_inputs.get(name) is not None for name in _WRAPPER_ONLY_INPUTS
-                    ):
+                    if direct_steps:
+                        model_inputs = lm_prepare_inputs(input_ids, next_sequence_length=1, **model_kwargs)
+                        if first_decode_step:  # the same inputs come back at every later step
+                            direct_steps = not any(
+                                model_inputs.get(name) is not None for name in _WRAPPER_ONLY_INPUTS
+                            )
+                            first_decode_step = False
+                    if direct_steps:
                         outputs = self._direct_decode_step(
                             model_inputs,
                             number_values[:, -1:] if step_has_number else None,
