@@ -344,7 +344,8 @@ class DriveCodeGenerationMixin(GenerationMixin):
             )
             word_embeddings = self.get_input_embeddings()
             lm_prepare_inputs = self.language_model.prepare_inputs_for_generation
-            model_forward = self.__call__  # a step with an input only the wrapper reads (never in practice)
+            # For steps with an input only the wrapper reads (`output_number_predictions=True` given to generate).
+            model_forward = self.__call__
         else:
             model_forward = self.get_compiled_call(compile_config) if is_compiled else self.__call__
         step_kwargs_extra = (
