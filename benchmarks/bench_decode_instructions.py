@@ -38,12 +38,13 @@ d36f0d3 column (run at 1d31755, which changed only this script) and the 4d412ad 
 default, 566 s alone and 706 s with other work on the second core; the 553f10e column is from a `--batches 1,16`
 run side by side with one of d36f0d3, stopped during batch 16, its batch-1 dumps read with `read_dumps`. At
 5ecbf1f (the check for inputs only the wrapper reads made once per `generate`, not at every step) the default gave
-1.0425 / 1.0201 / 1.0346 / 1.0171, in 1750 s with the main job and another valgrind run sharing the cores. What a word step still adds (~0.19 M instructions, ~2.1% of this model's step) is DriveCode's bookkeeping:
-transformers' output-capture hooks, which DriveCode's forward installs on the LM's layers by asking for its last
-hidden state at the prefill (inactive in the decode steps, but each hooked module takes the slow call path: ~64
-of the ~96 Python calls a step adds), the `<number_token>` flag folded into the stop check's host sync, and the
-values column. A number every 4th step adds ~2.2% more: the projector and the head, ~0.8 M instructions per
-number.
+1.0425 / 1.0201 / 1.0346 / 1.0171, in 1750 s with the main job and another valgrind run sharing the cores.
+What a word step still adds (~0.18 M instructions, ~2.0% of this model's step) is DriveCode's bookkeeping:
+mostly transformers' output-capture hooks, which DriveCode's forward installs on the LM's layers by asking for its
+last hidden state at the prefill (inactive in the decode steps, but each hooked module takes the slow call path:
+~72 of the ~82 Python calls a step adds, counted by cProfile), then the `<number_token>` flag folded into the stop
+check's host sync and the values column. A number every 4th step adds ~2.2% more: the projector and the head,
+~0.8 M instructions per number.
 """
 
 from __future__ import annotations
