@@ -42,8 +42,9 @@ run side by side with one of d36f0d3, stopped during batch 16, its batch-1 dumps
 What a word step still adds (~0.18 M instructions, ~2.0% of this model's step) is DriveCode's bookkeeping:
 mostly transformers' output-capture hooks, which DriveCode's forward installs on the LM's layers by asking for its
 last hidden state at the prefill (inactive in the decode steps, but each hooked module takes the slow call path:
-~72 of the ~82 Python calls a step adds, counted by cProfile), then the `<number_token>` flag folded into the stop
-check's host sync and the values column. A number every 4th step adds ~2.2% more: the projector and the head,
+~72 of the ~82 Python calls a step adds, counted by cProfile; the stock LM with those hooks installed costs 1.013x
+the instructions per word step of a copy without, 0.12 M of the 0.18 M), then the `<number_token>` flag folded into
+the stop check's host sync and the values column. A number every 4th step adds ~2.2% more: the projector and the head,
 ~0.8 M instructions per number.
 """
 
