@@ -6,21 +6,25 @@ percent between runs, which is the size of what the number loop adds to a tiny m
 repeats to within about 0.7% between runs (and a ratio within one run better), so it resolves what a change to the
 loop saves; it does not see cache misses or memory stalls, so it complements the timed table and does not
 replace it. The rows are those of
-`bench_generate.py --settings` that run eagerly: the tiny (hidden 256) Llama, the base LM's stock `generate`
-against DriveCode (`drivecode` mode, numbers fed back) under the same setting, eager with the dynamic cache and
-with the static cache, at batch 1 (where the loop's per-step work weighs most; `--batches 1,16` adds 16), a
-`<number_token>` forced every 4th step and word steps only.
+`bench_generate.py --settings`: the tiny (hidden 256) Llama, the base LM's stock `generate` against DriveCode
+(`drivecode` mode, numbers fed back) under the same setting, eager with the dynamic cache, with the static cache,
+and static + compiled (`bench_generate`'s CPU `CompileConfig`: inductor, `fullgraph=True`, `dynamic=False`), at
+batch 1 (where the loop's per-step work weighs most; `--batches 1,16` adds 16), a `<number_token>` forced every
+4th step and word steps only.
 
 Per token is `(I(N + 1 new tokens) - I(1 new token)) / N`, so the prefill cancels out; each arm is warmed up first.
-The script re-executes itself under `valgrind --tool=callgrind` and reads the counters with `callgrind_control`
-between the calls (`valgrind` is the Debian/Ubuntu package of that name).
+The script re-executes itself under `valgrind --tool=callgrind` with the counting off; after a first warm-up of
+every arm (imports, building the models, compiling: ~10x faster uncounted) it turns counting on and reads the
+counters with `callgrind_control` between the calls (`valgrind` is the Debian/Ubuntu package of that name).
+Valgrind cannot run AVX-512 code, so the compiled rows' kernels are built for AVX2 (inductor's `cpp.simdlen=256`,
+`cpp.march="x86-64-v3"`; eager ATen already picks AVX2 under valgrind), in both arms alike.
 
 Run (from the repo root):
-    python benchmarks/bench_decode_instructions.py               # batch 1, both settings: ~10 min on 2 CPU cores
+    python benchmarks/bench_decode_instructions.py               # batch 1, all three settings: ~10 min on 2 CPU cores
     python benchmarks/bench_decode_instructions.py --settings dynamic --new-tokens 8   # one setting, fewer tokens
-Options: --batches 1,16 (batch 16 computes 16 rows per step under valgrind: about an hour more), --new-tokens N
-(default 32), --json PATH (also writes the counts as JSON). The callgrind start-up (importing torch, building the
-models) is about 5 of those minutes.
+Options: --settings (comma-separated, from dynamic, static, compiled), --batches 1,16 (batch 16 computes 16 rows
+per step under valgrind: about an hour more), --new-tokens N (default 32), --json PATH (also writes the counts as
+JSON).
 
 Measured on this project's 2-core CPU (2026-12-20, torch 2.13, transformers 5.27.1), batch 1, in three steps of
 the loop: 553f10e (every direct decode step asked the LM for `output_hidden_states=[-1]`), d36f0d3 (the head's
@@ -46,6 +50,18 @@ last hidden state at the prefill (inactive in the decode steps, but each hooked 
 the instructions per word step of a copy without, 0.12 M of the 0.18 M), then the `<number_token>` flag folded into
 the stop check's host sync and the values column. A number every 4th step adds ~2.2% more: the projector and the head,
 ~0.8 M instructions per number.
+
+With the compiled setting (added at this script's 2026-12-20 revision; before it callgrind could not run the
+AVX-512 kernels inductor builds here), at 98b4191, 617 s alone:
+    | setting              | numbers                 | drivecode | base LM | ratio  |
+    | eager, dynamic cache | a number every 4th step | 9.431 M   | 9.047 M | 1.0424 |
+    | eager, dynamic cache | word steps only         | 9.239 M   | 9.072 M | 1.0184 |
+    | static cache         | a number every 4th step | 10.324 M  | 9.943 M | 1.0383 |
+    | static cache         | word steps only         | 10.133 M  | 9.956 M | 1.0177 |
+    | static + compiled    | a number every 4th step | 5.955 M   | 5.590 M | 1.0653 |
+    | static + compiled    | word steps only         | 5.766 M   | 5.605 M | 1.0286 |
+The compiled LM step is ~5.6 M instructions, so the eager number path around it (~0.76 M a number) weighs more
+there than next to the eager step; the static rows moved by 0.4 points from the 5ecbf1f run, the same code.
 """
 
 from __future__ import annotations
@@ -68,6 +84,8 @@ os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 SETTINGS = {
     "dynamic": ("eager, dynamic cache", {}),
     "static": ("static cache", {"cache_implementation": "static", "disable_compile": True}),
+    # + `compile_config` (bench_generate's CPU one), set in the child where transformers is imported.
+    "compiled": ("static + compiled", {"cache_implementation": "static"}),
 }
 NUMBERS = {4: "a number every 4th step", 0: "word steps only"}
 _CHILD = "--_callgrind-child"
@@ -77,12 +95,19 @@ def child(args) -> None:
     """Runs under callgrind: every arm's calls, with a counter dump (labelled `b{batch}-{setting}-every{k}-{arm}-{n}`)
     after each."""
     import torch
+    import torch._inductor.config
     from bench_generate import ForceEvery, prompt, settings_lm  # benchmarks/bench_generate.py
-    from transformers import LogitsProcessorList
+    from transformers import CompileConfig, LogitsProcessorList
 
     from drivecode_hf import DriveCodeProcessor, wrap_pretrained_lm
 
     torch.set_num_threads(1)
+    # Valgrind runs AVX2 but not AVX-512 (it hides it from ATen's CPU check, but inductor reads /proc/cpuinfo
+    # and compiles with -march=native): the compiled kernels are built for AVX2, in both arms alike.
+    torch._inductor.config.cpp.simdlen = 256
+    torch._inductor.config.cpp.march = "x86-64-v3"
+    compile_config = CompileConfig(fullgraph=True, dynamic=False, mode="default")
+    compile_config._compile_all_devices = True  # the stock switch for compiling on CPU, as in bench_generate
     lm, tokenizer, _ = settings_lm("tiny", "")
     # DriveCode wraps its own copy of the LM, as in bench_generate (shared output-capture hooks would slow both).
     drivecode, tokenizer = wrap_pretrained_lm(copy.deepcopy(lm), tokenizer, number_mode="drivecode")
@@ -91,15 +116,21 @@ def child(args) -> None:
     processor = DriveCodeProcessor(tokenizer=tokenizer)
     number_token_id = drivecode.config.number_token_id
 
-    def dump(label: str) -> None:
+    def control(*command: str) -> None:
         # callgrind_control exits 0 even when it finds no such task; it reads a hint with "/" or "|" as one.
         result = subprocess.run(
-            ["callgrind_control", "-d", label, str(os.getpid())], capture_output=True, text=True
+            ["callgrind_control", *command, str(os.getpid())], capture_output=True, text=True
         )
         if result.returncode != 0 or "not detected" in result.stdout + result.stderr:
-            raise RuntimeError(f"callgrind_control could not dump {label!r}: {result.stdout}{result.stderr}")
+            raise RuntimeError(f"callgrind_control {' '.join(command)}: {result.stdout}{result.stderr}")
 
-    dump("setup")
+    def dump(label: str) -> None:
+        control("-d", label)
+
+    def instrument(state: str) -> None:
+        control("-i", state)
+
+    rows = []
     for batch in args.batches:
         enc = processor(
             text=[prompt(i) for i in range(batch)], return_tensors="pt", padding=True, padding_side="left"
@@ -109,6 +140,8 @@ def child(args) -> None:
             extra = dict(SETTINGS[setting][1])
             if "cache_implementation" in extra:
                 extra["max_cache_len"] = enc["input_ids"].shape[1] + args.new_tokens + 8
+            if setting == "compiled":
+                extra["compile_config"] = compile_config
             for every in NUMBERS:
 
                 def run(model, n, enc=enc, extra=extra, every=every):
@@ -127,14 +160,21 @@ def child(args) -> None:
                             **extra,
                         )
 
-                row = f"b{batch}-{setting}-every{every}"
-                for arm, model in (("base", lm), ("drivecode", drivecode)):
-                    run(model, 9)  # warm-up: a forced number is produced and fed back
-                    dump(f"{row}-{arm}-warm")
-                    for n in (1, args.new_tokens + 1):
-                        run(model, n)
-                        dump(f"{row}-{arm}-{n}")
-                print(f"  counted batch {batch}, {SETTINGS[setting][0]}, {NUMBERS[every]}", flush=True)
+                rows.append((f"b{batch}-{setting}-every{every}", run, (batch, setting, every)))
+    # Warm-up without counting (callgrind starts with its instrumentation off): imports, building the models and
+    # compiling run ~10x faster than counted. A forced number is produced and fed back in each warm-up run.
+    for _, run, _ in rows:
+        for model in (lm, drivecode):
+            run(model, 9)
+    instrument("on")
+    for row, run, (batch, setting, every) in rows:
+        for arm, model in (("base", lm), ("drivecode", drivecode)):
+            run(model, 9)  # warm-up, counted (dumped apart): the code paths the counted calls take
+            dump(f"{row}-{arm}-warm")
+            for n in (1, args.new_tokens + 1):
+                run(model, n)
+                dump(f"{row}-{arm}-{n}")
+        print(f"  counted batch {batch}, {SETTINGS[setting][0]}, {NUMBERS[every]}", flush=True)
 
 
 def read_dumps(prefix: str) -> dict[str, int]:
@@ -158,7 +198,7 @@ def main() -> None:
     )
     parser.add_argument("--batches", default="1", help="comma-separated batch sizes (default 1)")
     parser.add_argument(
-        "--settings", default="dynamic,static", help=f"comma-separated, from {', '.join(SETTINGS)}"
+        "--settings", default="dynamic,static,compiled", help=f"comma-separated, from {', '.join(SETTINGS)}"
     )
     parser.add_argument("--new-tokens", type=int, default=32)
     parser.add_argument("--json", default=None, help="also write the counts to this JSON file")
@@ -185,6 +225,7 @@ def main() -> None:
         command = [
             "valgrind",
             "--tool=callgrind",
+            "--instr-atstart=no",  # the child turns it on after its warm-up
             f"--callgrind-out-file={prefix}",
             sys.executable,
             os.path.abspath(__file__),
