@@ -440,15 +440,15 @@ class DriveCodeGenerationMixin(GenerationMixin):
                         1 - unfinished_sequences
                     )
 
-                is_number = next_tokens == number_token_id  # (batch,)
                 input_ids = torch.cat([input_ids, next_tokens[:, None]], dim=-1)
                 # Stopping criteria see the ids and scores only, so they may run before the values are known.
                 unfinished_sequences = unfinished_sequences & ~stopping_criteria(input_ids, scores)
-                if may_skip_values:  # one host sync for both flags, as the stock loop has one for the first
-                    finished, step_has_number = torch.stack(
-                        (unfinished_sequences.max() == 0, is_number.any())
-                    ).tolist()
-                    this_peer_finished = bool(finished)
+                if may_skip_values:
+                    # One host sync for both flags, as the stock loop has one (`max() == 0`, then `bool`) for the
+                    # first: the step's tokens and which rows go on, read in one copy (2 aten ops, as stock's 3).
+                    on_host = torch.cat((next_tokens, unfinished_sequences)).tolist()
+                    step_has_number = number_token_id in on_host[:batch_size]
+                    this_peer_finished = not any(on_host[batch_size:])
                 else:
                     this_peer_finished = bool(unfinished_sequences.max() == 0)
 
@@ -463,6 +463,7 @@ class DriveCodeGenerationMixin(GenerationMixin):
                     else:
                         predicted = outputs.number_predictions[:, -1]
                     predicted = predicted.to(device=device, dtype=torch.float32)
+                    is_number = next_tokens == number_token_id  # (batch,)
                     next_values = torch.where(is_number, predicted, nan_column)  # (batch,)
                 number_values = torch.cat([number_values, next_values[:, None]], dim=-1)
 
