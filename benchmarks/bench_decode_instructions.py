@@ -43,7 +43,7 @@ default, 566 s alone and 706 s with other work on the second core; the 553f10e c
 run side by side with one of d36f0d3, stopped during batch 16, its batch-1 dumps read with `read_dumps`. At
 5ecbf1f (the check for inputs only the wrapper reads made once per `generate`, not at every step) the default gave
 1.0425 / 1.0201 / 1.0346 / 1.0171, in 1750 s with the main job and another valgrind run sharing the cores.
-What a word step still adds (~0.18 M instructions, ~2.0% of this model's step) is DriveCode's bookkeeping:
+What a word step still added at 5ecbf1f (~0.18 M instructions, ~2.0% of this model's step) was DriveCode's bookkeeping:
 mostly transformers' output-capture hooks, which DriveCode's forward installs on the LM's layers by asking for its
 last hidden state at the prefill (inactive in the decode steps, but each hooked module takes the slow call path:
 ~72 of the ~82 Python calls a step adds, counted by cProfile; the stock LM with those hooks installed costs 1.013x
@@ -51,17 +51,20 @@ the instructions per word step of a copy without, 0.12 M of the 0.18 M), then th
 the stop check's host sync and the values column. A number every 4th step adds ~2.2% more: the projector and the head,
 ~0.8 M instructions per number.
 
-With the compiled setting (added at this script's 2026-12-20 revision; before it callgrind could not run the
-AVX-512 kernels inductor builds here), at 98b4191, 617 s alone:
-    | setting              | numbers                 | drivecode | base LM | ratio  |
-    | eager, dynamic cache | a number every 4th step | 9.431 M   | 9.047 M | 1.0424 |
-    | eager, dynamic cache | word steps only         | 9.239 M   | 9.072 M | 1.0184 |
-    | static cache         | a number every 4th step | 10.324 M  | 9.943 M | 1.0383 |
-    | static cache         | word steps only         | 10.133 M  | 9.956 M | 1.0177 |
-    | static + compiled    | a number every 4th step | 5.955 M   | 5.590 M | 1.0653 |
-    | static + compiled    | word steps only         | 5.766 M   | 5.605 M | 1.0286 |
-The compiled LM step is ~5.6 M instructions, so the eager number path around it (~0.76 M a number) weighs more
-there than next to the eager step; the static rows moved by 0.4 points from the 5ecbf1f run, the same code.
+With the compiled setting (added at 7af9bea; before it callgrind could not run the AVX-512 kernels inductor builds
+here), at 98b4191 and at 038cf1b (the step's tokens and stop flags read in one host copy instead of eq, max, eq,
+any and stack), one run each, 617 s and 613 s alone, minutes apart (DriveCode's count per token, then the ratio):
+    | setting              | numbers                 | 98b4191           | 038cf1b           |
+    | eager, dynamic cache | a number every 4th step | 9.431 M  1.0424   | 9.425 M  1.0384   |
+    | eager, dynamic cache | word steps only         | 9.239 M  1.0184   | 9.229 M  1.0150   |
+    | static cache         | a number every 4th step | 10.324 M 1.0383   | 10.308 M 1.0349   |
+    | static cache         | word steps only         | 10.133 M 1.0177   | 10.120 M 1.0144   |
+    | static + compiled    | a number every 4th step | 5.955 M  1.0653   | 5.906 M  1.0562   |
+    | static + compiled    | word steps only         | 5.766 M  1.0286   | 5.713 M  1.0186   |
+(the base LM's step: 9.05-9.09 M dynamic, 9.94-9.98 M static, 5.59-5.61 M compiled; a count moves by ~0.3% from
+one run to the next, so the ratios, both arms counted in the same run, are the figures to compare). The compiled
+LM step is ~5.6 M instructions, so the eager number path around it (~0.76 M a number) weighs more there than next
+to the eager step. The static rows of the 98b4191 run are 0.4 points above the 5ecbf1f run's, the same code.
 """
 
 from __future__ import annotations

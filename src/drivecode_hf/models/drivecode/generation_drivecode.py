@@ -445,7 +445,7 @@ class DriveCodeGenerationMixin(GenerationMixin):
                 unfinished_sequences = unfinished_sequences & ~stopping_criteria(input_ids, scores)
                 if may_skip_values:
                     # One host sync for both flags, as the stock loop has one (`max() == 0`, then `bool`) for the
-                    # first: the step's tokens and which rows go on, read in one copy (2 aten ops, as stock's 3).
+                    # first: the step's tokens and which rows go on, copied to the host together (one `cat`).
                     on_host = torch.cat((next_tokens, unfinished_sequences)).tolist()
                     step_has_number = number_token_id in on_host[:batch_size]
                     this_peer_finished = not any(on_host[batch_size:])
