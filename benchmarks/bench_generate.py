@@ -101,6 +101,21 @@ ms, 113-119 s a run):
 In instructions (batch 1) it takes 1.6-1.8 points off every eager row: 1.060 -> 1.043 with a number every 4th
 step, 1.038 -> 1.021 word steps only (dynamic cache); the compiled row, not counted there, stays the furthest
 from the target.
+At 038cf1b (the step's tokens and stop flags read in one host copy instead of eq, max, eq, any and stack), before
+and after back to back, on a day this CPU was noisier (a 256x256 matmul took 0.45-0.92 ms from one second to the
+next; batch-1 base step 2.5-4.8 ms):
+    | batch | setting              | before (98b4191)       | after (038cf1b)        | target  |
+    | 1     | eager, dynamic cache | 1.031 [0.999, 1.086]   | 1.045 [0.999, 1.080]   | <= 1.05 |
+    | 1     | static cache         | 1.071 [1.047, 1.099]   | 1.065 [1.043, 1.090]   | <= 1.05 |
+    | 1     | static + compiled    | 1.147 [1.019, 1.230]   | 1.110 [1.069, 1.129]   | <= 1.05 |
+    | 16    | eager, dynamic cache | 1.023 [0.990, 1.136]   | 1.038 [1.006, 1.096]   | <= 1.05 |
+    | 16    | static cache         | 1.031 [0.979, 1.068]   | 1.027 [0.994, 1.056]   | <= 1.05 |
+    | 16    | static + compiled    | 0.992 [0.884, 1.381]   | 1.016 [0.942, 1.057]   | <= 1.05 |
+Timed, the two are the same within this CPU's spread; `bench_decode_instructions.py` now counts all three
+settings and resolves it: 1.042 / 1.038 / 1.065 -> 1.038 / 1.035 / 1.056 with a number every 4th step (eager /
+static / compiled), 1.018 / 1.018 / 1.029 -> 1.015 / 1.014 / 1.019 word steps only. In instructions the compiled
+row is 1.056x; the timed 1.11x there also holds what callgrind does not see (memory stalls, the compiled
+kernels' AVX-512 here against AVX2 under valgrind).
 `--settings --models small --repeats 10` (SmolLM2-135M, 32 new tokens, 1086 s), at 0ac5499:
     | batch | setting              | drivecode | base LM | ratio | 95% CI         | target  |
     | 1     | eager, dynamic cache | 69.5 ms   | 67.8 ms | 1.035 | [1.007, 1.056] | <= 1.03 |
