@@ -297,9 +297,9 @@ def _aten_ops_per_decode_step(generate_fn, new: int) -> float:
 @pytest.mark.parametrize("every", [None, 4])
 def test_a_decode_step_issues_only_the_number_paths_ops_beyond_stock(every):
     # What a cached decode step costs beyond the base LM's stock step, in aten ops (deterministic, unlike time):
-    # a word step adds the values column (unsqueeze + cat) and reads its tokens and the stop flags in one copy
-    # (cat; `.tolist()` is not an op), where the stock loop's stop check is max, eq and `.item()`; a number
-    # forced every 4th step adds the projector at the step that feeds it and the head at the step that chose it.
+    # a word step reads its tokens and the stop flags in one copy (cat; `.tolist()` is not an op), where the stock
+    # loop's stop check is max, eq and `.item()`, and keeps its values column for the end (no op); a number forced
+    # every 4th step adds the projector at the step that feeds it and the head at the step that chose it.
     model = tiny_model("llama")
     lm = model.language_model
     (ids, vals), *_ = prompts()
@@ -323,9 +323,10 @@ def test_a_decode_step_issues_only_the_number_paths_ops_beyond_stock(every):
 
     with torch.no_grad():
         extra = _aten_ops_per_decode_step(ours, new) - _aten_ops_per_decode_step(stock, new)
-    # Measured 0 (word steps) and 6.5 (a number every 4th step) on transformers 5.27.1 / torch 2.13 (4 and 10.5
-    # when the flags took eq, any and stack); the projector or the head at every step would add ~10 more.
-    assert extra <= (1 if every is None else 8), extra
+    # Measured -2 (word steps: fewer than stock) and 4.5 (a number every 4th step) on transformers 5.27.1 / torch
+    # 2.13; 4 and 10.5 when the flags took eq, any and stack and every step extended the values (unsqueeze + cat).
+    # The projector or the head at every step would add ~10 more.
+    assert extra <= (-1 if every is None else 5), extra
 
 
 def test_every_forward_carries_its_precomputed_signature():

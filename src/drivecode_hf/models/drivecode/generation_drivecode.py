@@ -319,10 +319,13 @@ class DriveCodeGenerationMixin(GenerationMixin):
             input_ids, generation_config, model_kwargs, is_first_iteration=not generation_config.is_assistant
         )
         prefill_consumed = False
-        # From here on the loop holds the values itself (full-length, extended every step) and gives each step its
-        # own; `number_pair_ids` (a training input the processor returns) served the prefill only.
+        # From here on the loop holds the values itself and gives each step its own; `number_pair_ids` (a training
+        # input the processor returns) served the prefill only. The values each step chooses, one `(batch,)` column
+        # a step, are kept in `new_columns` and joined to `number_values` only where a step needs the whole row (one
+        # that runs the forward) and at the end: a cached step feeds the last column only (two ops less a step).
         del model_kwargs["number_values"]
         model_kwargs.pop("number_pair_ids", None)
+        new_columns: list[torch.Tensor] = []
         # A cached decode step does only what its numbers need ("direct" steps). Its one fed token is embedded by
         # `embed_inputs`, which runs the projector only when a row feeds a number (a word step gets no values), and
         # the wrapped LM runs on that embedding, without the wrapper's forward (its checks, config reads and second
@@ -387,7 +390,7 @@ class DriveCodeGenerationMixin(GenerationMixin):
                     if direct_steps:
                         outputs = self._direct_decode_step(
                             model_inputs,
-                            number_values[:, -1:] if step_has_number else None,
+                            new_columns[-1][:, None] if step_has_number else None,
                             ask_hidden_states,
                             lm_forward,
                             word_embeddings,
@@ -398,6 +401,9 @@ class DriveCodeGenerationMixin(GenerationMixin):
                                 decoder_hook.remove()
                                 decoder_hook = None
                     else:
+                        if new_columns:
+                            number_values = torch.cat([number_values, torch.stack(new_columns, dim=1)], dim=1)
+                            new_columns.clear()
                         model_inputs = self.prepare_inputs_for_generation(
                             input_ids,
                             next_sequence_length=1 if use_cache else None,
@@ -465,7 +471,7 @@ class DriveCodeGenerationMixin(GenerationMixin):
                     predicted = predicted.to(device=device, dtype=torch.float32)
                     is_number = next_tokens == number_token_id  # (batch,)
                     next_values = torch.where(is_number, predicted, nan_column)  # (batch,)
-                number_values = torch.cat([number_values, next_values[:, None]], dim=-1)
+                new_columns.append(next_values)
 
                 if streamer is not None:
                     if streams_numbers:
@@ -486,6 +492,8 @@ class DriveCodeGenerationMixin(GenerationMixin):
 
         if not return_dict_in_generate:
             return input_ids
+        if new_columns:
+            number_values = torch.cat([number_values, torch.stack(new_columns, dim=1)], dim=1)
         return DriveCodeGenerateOutput(
             sequences=input_ids,
             number_values=number_values,
