@@ -52,19 +52,22 @@ the stop check's host sync and the values column. A number every 4th step adds ~
 ~0.8 M instructions per number.
 
 With the compiled setting (added at 7af9bea; before it callgrind could not run the AVX-512 kernels inductor builds
-here), at 98b4191 and at 038cf1b (the step's tokens and stop flags read in one host copy instead of eq, max, eq,
-any and stack), one run each, 617 s and 613 s alone, minutes apart (DriveCode's count per token, then the ratio):
-    | setting              | numbers                 | 98b4191           | 038cf1b           |
-    | eager, dynamic cache | a number every 4th step | 9.431 M  1.0424   | 9.425 M  1.0384   |
-    | eager, dynamic cache | word steps only         | 9.239 M  1.0184   | 9.229 M  1.0150   |
-    | static cache         | a number every 4th step | 10.324 M 1.0383   | 10.308 M 1.0349   |
-    | static cache         | word steps only         | 10.133 M 1.0177   | 10.120 M 1.0144   |
-    | static + compiled    | a number every 4th step | 5.955 M  1.0653   | 5.906 M  1.0562   |
-    | static + compiled    | word steps only         | 5.766 M  1.0286   | 5.713 M  1.0186   |
-(the base LM's step: 9.05-9.09 M dynamic, 9.94-9.98 M static, 5.59-5.61 M compiled; a count moves by ~0.3% from
-one run to the next, so the ratios, both arms counted in the same run, are the figures to compare). The compiled
-LM step is ~5.6 M instructions, so the eager number path around it (~0.76 M a number) weighs more there than next
-to the eager step. The static rows of the 98b4191 run are 0.4 points above the 5ecbf1f run's, the same code.
+here), at 98b4191, at 038cf1b (the step's tokens and stop flags read in one host copy instead of eq, max, eq, any
+and stack) and at f0bbec2 (the chosen values kept as columns, joined where a step runs the forward and at the end,
+instead of a cat at every step), one run each, ~10 min alone (DriveCode's count per token, then the ratio):
+    | setting              | numbers                 | 98b4191          | 038cf1b          | f0bbec2          |
+    | eager, dynamic cache | a number every 4th step | 9.431 M  1.0424  | 9.425 M  1.0384  | 9.364 M  1.0366  |
+    | eager, dynamic cache | word steps only         | 9.239 M  1.0184  | 9.229 M  1.0150  | 9.199 M  1.0176  |
+    | static cache         | a number every 4th step | 10.324 M 1.0383  | 10.308 M 1.0349  | 10.237 M 1.0275  |
+    | static cache         | word steps only         | 10.133 M 1.0177  | 10.120 M 1.0144  | 10.043 M 1.0115  |
+    | static + compiled    | a number every 4th step | 5.955 M  1.0653  | 5.906 M  1.0562  | 5.869 M  1.0508  |
+    | static + compiled    | word steps only         | 5.766 M  1.0286  | 5.713 M  1.0186  | 5.671 M  1.0132  |
+(the base LM's step: 9.03-9.09 M dynamic, 9.93-9.98 M static, 5.59-5.61 M compiled; a count moves by up to ~0.5%
+from one run to the next, the base arm's too: its dynamic word-steps count fell by 52 k between the last two runs,
+which is why that ratio rose while DriveCode's count fell by 30 k; compare the ratios, both arms counted in the
+same run, or DriveCode's own counts). The compiled LM step is ~5.6 M instructions, so the eager number path around
+it (~0.76 M a number) weighs more there than next to the eager step. The static rows of the 98b4191 run are 0.4
+points above the 5ecbf1f run's, the same code.
 """
 
 from __future__ import annotations
