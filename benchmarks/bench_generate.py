@@ -128,7 +128,7 @@ Every interval holds 1.03; the eager rows' medians are just above it. One pair a
 batch 16 here: a `--quick` run (3 repeats) just before gave 1.219 / 1.266 / 0.810 for the batch-16 rows, with
 intervals 0.3-0.6 wide. No GPU was available; run `--settings --device cuda` there.
 `--settings --models small` (5 repeats, 626 s, quiet machine) at f0bbec2, after the two bookkeeping changes that
-took DriveCode's tiny-model count per token down by 0.5-1.4 points (`bench_decode_instructions.py`):
+took DriveCode's own tiny-model count per token down by 0.4-1.6% (`bench_decode_instructions.py`):
     | batch | setting              | drivecode | base LM | ratio | 95% CI         | target  |
     | 1     | eager, dynamic cache | 76.6 ms   | 79.8 ms | 1.005 | [0.896, 1.037] | <= 1.03 |
     | 1     | static cache         | 86.8 ms   | 86.3 ms | 1.033 | [0.910, 1.055] | <= 1.03 |
@@ -136,7 +136,7 @@ took DriveCode's tiny-model count per token down by 0.5-1.4 points (`bench_decod
     | 16    | eager, dynamic cache | 193 ms    | 192 ms  | 1.092 | [0.766, 1.130] | <= 1.03 |
     | 16    | static cache         | 170 ms    | 177 ms  | 1.004 | [0.920, 1.046] | <= 1.03 |
     | 16    | static + compiled    | 175 ms    | 188 ms  | 0.960 | [0.862, 1.229] | <= 1.03 |
-Again every interval holds 1.03; two medians are above it, with intervals 0.15-0.37 wide at 5 repeats.
+Again every interval holds 1.03; two medians are above it, with intervals 0.05-0.37 wide at 5 repeats.
 """
 
 from __future__ import annotations
