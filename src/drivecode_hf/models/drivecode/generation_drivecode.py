@@ -93,6 +93,11 @@ def step_number_values(number_values: torch.Tensor, total_length: int, step_leng
     return step
 
 
+def _with_columns(number_values: torch.Tensor, columns: list[torch.Tensor]) -> torch.Tensor:
+    """`number_values` `(batch, seq)` extended by `columns`, one `(batch,)` tensor per generated position."""
+    return torch.cat([number_values, torch.stack(columns, dim=1)], dim=1) if columns else number_values
+
+
 # True while the DriveCode loop runs its decode steps: the values it feeds are the number head's (finite by
 # construction, NaN elsewhere) and the prompt's were checked at entry and prefill, so the forward skips its
 # per-step checks (each a host sync). A context variable, so that other threads' calls are still checked.
@@ -401,9 +406,8 @@ class DriveCodeGenerationMixin(GenerationMixin):
                                 decoder_hook.remove()
                                 decoder_hook = None
                     else:
-                        if new_columns:
-                            number_values = torch.cat([number_values, torch.stack(new_columns, dim=1)], dim=1)
-                            new_columns.clear()
+                        number_values = _with_columns(number_values, new_columns)
+                        new_columns.clear()
                         model_inputs = self.prepare_inputs_for_generation(
                             input_ids,
                             next_sequence_length=1 if use_cache else None,
@@ -492,11 +496,9 @@ class DriveCodeGenerationMixin(GenerationMixin):
 
         if not return_dict_in_generate:
             return input_ids
-        if new_columns:
-            number_values = torch.cat([number_values, torch.stack(new_columns, dim=1)], dim=1)
         return DriveCodeGenerateOutput(
             sequences=input_ids,
-            number_values=number_values,
+            number_values=_with_columns(number_values, new_columns),
             scores=scores,
             logits=raw_logits,
             attentions=attentions,
