@@ -118,6 +118,29 @@ def test_forward_compiles_fullgraph_with_numbers(dynamo_counters):
     torch.testing.assert_close(out.number_predictions, ref.number_predictions)
 
 
+def test_train_forward_compiles_fullgraph_with_the_number_loss(dynamo_counters):
+    """The joint loss (L1 scalars, pairs) has no data-dependent branch or host read: a training forward with labels
+    and pair ids compiles whole, and its loss and gradients equal eager mode's."""
+    model = tiny_model("llama", waypoint_loss_weight=1.3).train()
+    input_ids, number_values = number_batch(positions=((2, 4, 6), (3, 5, 7)))
+    pair_ids = torch.full_like(input_ids, -1)
+    pair_ids[0, 4] = pair_ids[0, 6] = 0  # row 0: a scalar at 2 and a pair; row 1: a pair and a scalar
+    pair_ids[1, 3] = pair_ids[1, 5] = 0
+    batch = dict(input_ids=input_ids, number_values=number_values, number_pair_ids=pair_ids, labels=input_ids)
+    ref = model(**batch)
+    ref.loss.backward()
+    ref_grads = {name: p.grad.clone() for name, p in model.named_parameters() if p.grad is not None}
+    model.zero_grad(set_to_none=True)
+    out = torch.compile(model, fullgraph=True, backend="aot_eager")(**batch)
+    out.loss.backward()
+    assert ref.number_loss > 0 and not dynamo_counters["graph_break"]
+    torch.testing.assert_close(out.loss, ref.loss)
+    torch.testing.assert_close(out.number_loss, ref.number_loss)
+    for name, p in model.named_parameters():
+        if name in ref_grads:
+            torch.testing.assert_close(p.grad, ref_grads[name], msg=name)
+
+
 def test_eager_forward_outside_the_loop_still_checks_values():
     model = tiny_model("llama")
     input_ids, number_values = number_batch()

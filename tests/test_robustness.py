@@ -153,6 +153,21 @@ def test_huge_waypoint_target_is_refused_before_any_step():
     assert torch.isfinite(out.loss)
 
 
+def test_pair_id_beyond_the_row_is_refused():
+    """Pairs are summed in one slot per (row, pair index), so a pair id must be an index within its row."""
+    model = tiny_model("llama").train()
+    ids = torch.tensor([[5, NUMBER_TOKEN_ID, NUMBER_TOKEN_ID, 6, NUMBER_TOKEN_ID]])
+    values = torch.tensor([[math.nan, 3.0, 1.0, math.nan, 2.0]])
+    pairs = torch.tensor([[-1, 0, 0, -1, 7]])
+    with pytest.raises(ValueError, match=r"number_pair_ids\[0, 4\] = 7 at a <number_token> target.*below 4"):
+        model(input_ids=ids, number_values=values, number_pair_ids=pairs, labels=ids)
+    pairs[0, 4] = 1  # a lone pair member: its distance is |error|
+    out = model(input_ids=ids, number_values=values, number_pair_ids=pairs, labels=ids)
+    pred = out.number_predictions.detach()
+    expected = torch.hypot(pred[0, 0] - 3.0, pred[0, 1] - 1.0) / 2 + (pred[0, 3] - 2.0).abs() / 2
+    torch.testing.assert_close(out.number_loss.detach(), expected * model.config.waypoint_loss_weight)
+
+
 @pytest.mark.parametrize("cast", ["half", "bfloat16", "to_bfloat16", "to_float16"])
 def test_half_precision_casts_keep_the_number_path_fp32(cast):
     model = tiny_model("llama")

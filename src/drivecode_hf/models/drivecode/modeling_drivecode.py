@@ -472,47 +472,76 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
 
         The number carried by the target token at t is regressed from the hidden state at t-1, so predictions
         `[:, :-1]` are matched with the values of `labels[:, 1:] == <number_token>`.
+
+        Graph-safe and sync-free: each term is a masked sum over `(batch, seq-1)` divided by its count, and the
+        pairs are summed into one slot per (row, pair index), so the same code runs eagerly, under `torch.compile`
+        and on a GPU without waiting for the device. Only the value check (eager mode, as in `embed_inputs`)
+        reads one flag back. Every position stays in the graph (`where` gives it an exact zero gradient), so the
+        head's parameters always get a gradient, as DDP needs, and the loss is an exact 0 without number targets.
         """
-        # Keeps the head in the graph with an exact 0 when there is no number target (DDP needs every param used).
-        zero = number_predictions.sum() * 0.0
+        predictions = number_predictions[:, :-1]  # (batch, seq-1): the state at t-1 predicts the number at t
         if self.config.number_token_id is None:
-            return zero
+            return predictions.sum() * 0.0
         target_mask = labels[:, 1:] == self.config.number_token_id  # (batch, seq-1)
-        if not target_mask.any():
-            return zero
+        checks = number_values_need_checks()
         if number_values is None:
+            if checks and target_mask.any():
+                raise ValueError(
+                    "DriveCodeForCausalLM: labels contain <number_token> targets but number_values is None."
+                )
+            return predictions.sum() * 0.0
+        values = number_values[:, 1:]  # (batch, seq-1)
+        pair_ids = None if number_pair_ids is None else number_pair_ids[:, 1:].to(labels.device)
+        if checks:
+            self._check_number_targets(target_mask, values, pair_ids)
+        # NaN (non-number positions) never reaches the errors' values nor, through `where`, a gradient.
+        errors = predictions - torch.where(target_mask, values, 0.0).float()  # (batch, seq-1)
+        is_scalar = target_mask if pair_ids is None else target_mask & (pair_ids < 0)
+        zero = errors.new_zeros(())
+        # L1 over the scalars (eq. 7); 0 / 1 without any.
+        loss = torch.where(is_scalar, errors.abs(), zero).sum() / is_scalar.sum().clamp(min=1)
+        if pair_ids is None:
+            return loss
+        # Non-squared L2 over the (x, y) pairs (eq. 8): squared errors summed per pair, in slot row * width +
+        # pair index (a pair's index within its row is below the row's width: checked above), then sqrt.
+        is_pair = target_mask & (pair_ids >= 0)
+        batch, width = pair_ids.shape
+        rows = torch.arange(batch, device=pair_ids.device).unsqueeze(-1)  # (batch, 1)
+        slots = torch.where(is_pair, rows * width + pair_ids, 0).reshape(-1)  # (batch * width,)
+        squared = errors.new_zeros(batch * width).index_add(
+            0, slots, torch.where(is_pair, errors.square(), zero).reshape(-1)
+        )  # (batch * width,): one pair per used slot
+        members = torch.zeros(batch * width, dtype=torch.long, device=slots.device).index_add(
+            0, slots, is_pair.reshape(-1).long()
+        )
+        # sqrt with a zero gradient at an exact hit (and at an unused slot) instead of inf.
+        positive = squared > 0
+        distance = torch.where(positive, squared, torch.ones_like(squared)).sqrt() * positive
+        n_pairs = (members > 0).sum().clamp(min=1)
+        return loss + self.config.waypoint_loss_weight * (distance.sum() / n_pairs)
+
+    def _check_number_targets(
+        self, target_mask: torch.BoolTensor, values: torch.Tensor, pair_ids: torch.LongTensor | None
+    ) -> None:
+        """Eager-mode check of the number targets (`values`, `pair_ids` already shifted to `target_mask`'s
+        `(batch, seq-1)`): every target finite and bounded, every pair index below the row's width; one host read."""
+        bad_value = target_mask & ~(values.abs() <= MAX_NUMBER_VALUE)  # also NaN and inf
+        bad_pair = None if pair_ids is None else target_mask & (pair_ids >= pair_ids.shape[1])
+        bad = bad_value if bad_pair is None else bad_value | bad_pair
+        if not bad.any():
+            return
+        if bad_value.any():
+            row, pos = (int(i) for i in bad_value.nonzero()[0])
             raise ValueError(
-                "DriveCodeForCausalLM: labels contain <number_token> targets but number_values is None."
-            )
-        targets = number_values[:, 1:][target_mask].float()  # (n_targets,)
-        # Also NaN and inf; bounded targets keep the loss finite, so no optimiser step runs on an inf loss.
-        if not (targets.abs() <= MAX_NUMBER_VALUE).all():
-            bad = target_mask & ~(number_values[:, 1:].abs() <= MAX_NUMBER_VALUE)
-            row, pos = (int(i) for i in bad.nonzero()[0])
-            raise ValueError(
-                f"DriveCodeForCausalLM: number_values[{row}, {pos + 1}] = {number_values[row, pos + 1].item()} at a "
+                f"DriveCodeForCausalLM: number_values[{row}, {pos + 1}] = {values[row, pos].item()} at a "
                 f"<number_token> target; targets must be finite with |value| <= {MAX_NUMBER_VALUE:g}."
             )
-        errors = number_predictions[:, :-1][target_mask] - targets  # (n_targets,)
-        if number_pair_ids is None:
-            pair_ids = torch.full_like(targets, -1, dtype=torch.long)
-        else:
-            pair_ids = number_pair_ids[:, 1:][target_mask]  # (n_targets,)
-        is_scalar = pair_ids < 0
-        loss = zero
-        if is_scalar.any():
-            loss = loss + errors[is_scalar].abs().mean()
-        if (~is_scalar).any():
-            rows = target_mask.nonzero()[:, 0][~is_scalar]  # (n_pair_members,)
-            keys = rows * (int(pair_ids.max()) + 1) + pair_ids[~is_scalar]
-            _, group = torch.unique(keys, return_inverse=True)  # pair membership -> 0..n_pairs-1
-            squared = torch.zeros(int(group.max()) + 1, dtype=errors.dtype, device=errors.device)
-            squared = squared.index_add(0, group, errors[~is_scalar].square())  # (n_pairs,)
-            # sqrt with a zero gradient at an exact hit instead of inf.
-            positive = squared > 0
-            distance = torch.where(positive, squared, torch.ones_like(squared)).sqrt() * positive
-            loss = loss + self.config.waypoint_loss_weight * distance.mean()
-        return loss
+        row, pos = (int(i) for i in bad_pair.nonzero()[0])
+        raise ValueError(
+            f"DriveCodeForCausalLM: number_pair_ids[{row}, {pos + 1}] = {int(pair_ids[row, pos])} at a "
+            f"<number_token> target; a pair id is the pair's index within its row (0, 1, ...), below "
+            f"{pair_ids.shape[1]} for rows of {pair_ids.shape[1] + 1} tokens."
+        )
 
     @deprecate_kwarg("past_key_values", "5.40.0", new_name="cache")
     def forward(
