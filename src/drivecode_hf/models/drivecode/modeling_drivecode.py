@@ -482,7 +482,9 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
         predictions = number_predictions[:, :-1]  # (batch, seq-1): the state at t-1 predicts the number at t
         if self.config.number_token_id is None:
             return predictions.sum() * 0.0
-        target_mask = labels[:, 1:] == self.config.number_token_id  # (batch, seq-1)
+        # On the head's device (the LM's last, when it is split over devices); a no-op otherwise.
+        device = predictions.device
+        target_mask = labels[:, 1:].to(device) == self.config.number_token_id  # (batch, seq-1)
         checks = number_values_need_checks()
         if number_values is None:
             if checks and target_mask.any():
@@ -490,8 +492,8 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
                     "DriveCodeForCausalLM: labels contain <number_token> targets but number_values is None."
                 )
             return predictions.sum() * 0.0
-        values = number_values[:, 1:]  # (batch, seq-1)
-        pair_ids = None if number_pair_ids is None else number_pair_ids[:, 1:].to(labels.device)
+        values = number_values[:, 1:].to(device)  # (batch, seq-1)
+        pair_ids = None if number_pair_ids is None else number_pair_ids[:, 1:].to(device)
         if checks:
             self._check_number_targets(target_mask, values, pair_ids)
         # NaN (non-number positions) never reaches the errors' values nor, through `where`, a gradient.
