@@ -323,10 +323,11 @@ def test_a_decode_step_issues_only_the_number_paths_ops_beyond_stock(every):
 
     with torch.no_grad():
         extra = _aten_ops_per_decode_step(ours, new) - _aten_ops_per_decode_step(stock, new)
-    # Measured -2 (word steps: fewer than stock) and 4.5 (a number every 4th step) on transformers 5.27.1 / torch
-    # 2.13; 4 and 10.5 when the flags took eq, any and stack and every step extended the values (unsqueeze + cat).
-    # The projector or the head at every step would add ~10 more.
-    assert extra <= (-1 if every is None else 5), extra
+    # Measured -2 (word steps: fewer than stock) and 1.5 (a number every 4th step) on transformers 5.27.1 / torch
+    # 2.13; 4.5 when a step whose rows all feed a number still embedded the word and picked with `where`, 4 and 10.5
+    # when the flags took eq, any and stack and every step extended the values (unsqueeze + cat). The projector or
+    # the head at every step would add ~10 more.
+    assert extra <= (-1 if every is None else 2), extra
 
 
 def test_every_forward_carries_its_precomputed_signature():

@@ -364,6 +364,11 @@ class DriveCodeGenerationMixin(GenerationMixin):
         # A compiled forward keeps one signature (values always given), so that it compiles once.
         skip_word_values = may_skip_values and (direct_steps or not is_compiled)
         step_has_number = True
+        # Whether every row's last token is `<number_token>` (batch 1: the token is one): the next step then feeds
+        # the projector's output as the embedding, and the head's values are the step's column, without embedding
+        # the word and picking with `where` (with the projector on a 2-D column: 14 aten ops a number instead of 26;
+        # the same values, bit for bit).
+        step_only_numbers = False
         # An eager direct step reads the head's input from a forward hook on the LM's decoder instead of asking for
         # `output_hidden_states`, whose capture runs a hook on every layer (~1.5% of a tiny model's step in
         # instructions). The first direct step asks for both and keeps the hook only if it caught the very tensor
@@ -395,7 +400,8 @@ class DriveCodeGenerationMixin(GenerationMixin):
                     if direct_steps:
                         outputs = self._direct_decode_step(
                             model_inputs,
-                            new_columns[-1][:, None] if step_has_number else None,
+                            new_columns[-1] if step_has_number else None,
+                            step_only_numbers,
                             ask_hidden_states,
                             lm_forward,
                             word_embeddings,
@@ -457,7 +463,9 @@ class DriveCodeGenerationMixin(GenerationMixin):
                     # One host sync for both flags, as the stock loop has one (`max() == 0`, then `bool`) for the
                     # first: the step's tokens and which rows go on, copied to the host together (one `cat`).
                     on_host = torch.cat((next_tokens, unfinished_sequences)).tolist()
-                    step_has_number = number_token_id in on_host[:batch_size]
+                    step_tokens = on_host[:batch_size]
+                    step_has_number = number_token_id in step_tokens
+                    step_only_numbers = step_has_number and step_tokens.count(number_token_id) == batch_size
                     this_peer_finished = not any(on_host[batch_size:])
                 else:
                     this_peer_finished = bool(unfinished_sequences.max() == 0)
@@ -473,8 +481,11 @@ class DriveCodeGenerationMixin(GenerationMixin):
                     else:
                         predicted = outputs.number_predictions[:, -1]
                     predicted = predicted.to(device=device, dtype=torch.float32)
-                    is_number = next_tokens == number_token_id  # (batch,)
-                    next_values = torch.where(is_number, predicted, nan_column)  # (batch,)
+                    if step_only_numbers:
+                        next_values = predicted  # (batch,)
+                    else:
+                        is_number = next_tokens == number_token_id  # (batch,)
+                        next_values = torch.where(is_number, predicted, nan_column)  # (batch,)
                 new_columns.append(next_values)
 
                 if streamer is not None:
@@ -509,21 +520,32 @@ class DriveCodeGenerationMixin(GenerationMixin):
     def _direct_decode_step(
         self,
         model_inputs: dict,
-        number_values: torch.Tensor | None,
+        number_column: torch.Tensor | None,
+        only_numbers: bool,
         output_hidden_states: bool,
         lm_forward,
         word_embeddings: nn.Module,
     ):
         """A cached decode step on the wrapped LM itself (`lm_forward`: its call, or its compiled call), on the inputs
         its own `prepare_inputs_for_generation` made: what `forward` computes with `output_number_predictions=False`,
-        returned as the LM's own output, with the last hidden state when `output_hidden_states`. A step that feeds
-        no number (`number_values` None) needs only the word embedding, which `embed_inputs` would return."""
+        returned as the LM's own output, with the last hidden state when `output_hidden_states`. `number_column`
+        `(batch,)`: the values the step feeds (NaN in word rows). A step that feeds no number (`None`) needs only the
+        word embedding, and one whose every row feeds a number (`only_numbers`) only the projector's, run on the
+        column itself (2-D, so the linears need no reshapes): what `embed_inputs` would return, bit for bit."""
         input_ids = model_inputs.pop("input_ids")
-        model_inputs["inputs_embeds"] = (
-            word_embeddings(input_ids)
-            if number_values is None
-            else self.embed_inputs(input_ids, number_values)
-        )
+        if number_column is None:
+            inputs_embeds = word_embeddings(input_ids)  # (batch, 1, d)
+        elif (
+            only_numbers
+            and self.config.number_embedding == "projector"
+            and hasattr(word_embeddings, "weight")
+        ):
+            # In the word embeddings' dtype (an `nn.Embedding`'s output is its weight's).
+            number_embeds = self.project_numbers(number_column, word_embeddings.weight.dtype)  # (batch, d)
+            inputs_embeds = number_embeds.unsqueeze(1)  # (batch, 1, d)
+        else:
+            inputs_embeds = self.embed_inputs(input_ids, number_column[:, None])
+        model_inputs["inputs_embeds"] = inputs_embeds
         if output_hidden_states:
             model_inputs["output_hidden_states"] = LAST_HIDDEN_STATE  # the head's input, and no other layer's
         return lm_forward(**model_inputs, return_dict=True)

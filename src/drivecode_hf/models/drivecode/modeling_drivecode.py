@@ -404,12 +404,17 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
         values = torch.where(number_mask, number_values, 0.0).float()  # (batch, seq)
         mask_3d = number_mask.unsqueeze(-1)  # (batch, seq, 1)
         if embedding == "projector":
-            with _fp32_number_path(inputs_embeds.device.type):
-                number_embeds = self.number_projector(values)  # (batch, seq, d), fp32
-            return torch.where(mask_3d, number_embeds.to(inputs_embeds.dtype), inputs_embeds)
+            number_embeds = self.project_numbers(values, inputs_embeds.dtype)  # (batch, seq, d)
+            return torch.where(mask_3d, number_embeds, inputs_embeds)
         # xVal: the number token's own embedding scaled by its value.
         scaled = inputs_embeds * values.to(inputs_embeds.dtype).unsqueeze(-1)  # (batch, seq, d)
         return torch.where(mask_3d, scaled, inputs_embeds)
+
+    def project_numbers(self, values: torch.Tensor, dtype: torch.dtype) -> torch.FloatTensor:
+        """The number projector's embedding of `values` `(...,) -> (..., d)`, computed in fp32 (autocast off) and
+        returned in `dtype` (the word embeddings'): what `embed_inputs` puts at a `<number_token>` position."""
+        with _fp32_number_path(values.device.type):
+            return self.number_projector(values).to(dtype)
 
     def embed_images(
         self,
