@@ -68,6 +68,20 @@ which is why that ratio rose while DriveCode's count fell by 30 k; compare the r
 same run, or DriveCode's own counts). The compiled LM step is ~5.6 M instructions, so the eager number path around
 it (~0.76 M a number) weighs more there than next to the eager step. The static rows of the 98b4191 run are 0.4
 points above the 5ecbf1f run's, the same code.
+
+At 226ccd1 (a step whose every row feeds a number, i.e. every number step at batch 1, embedded by the projector
+alone on the 2-D value column, and the head's values kept without the `where` that picks numbers out of words: 14
+aten ops a number instead of 26) and at its parent 55efcf3, the two runs at the same time (with the main job on
+the cores, ~23 min each):
+    | setting              | numbers                 | 55efcf3          | 226ccd1          |
+    | eager, dynamic cache | a number every 4th step | 9.372 M  1.0350  | 9.321 M  1.0283  |
+    | eager, dynamic cache | word steps only         | 9.176 M  1.0123  | 9.178 M  1.0122  |
+    | static cache         | a number every 4th step | 10.262 M 1.0330  | 10.208 M 1.0261  |
+    | static cache         | word steps only         | 10.068 M 1.0123  | 10.069 M 1.0109  |
+    | static + compiled    | a number every 4th step | 5.876 M  1.0530  | 5.824 M  1.0431  |
+    | static + compiled    | word steps only         | 5.681 M  1.0142  | 5.690 M  1.0150  |
+A number now costs ~0.53-0.57 M instructions (four times the gap between the two rows of a setting), ~0.78 M
+before; the word rows moved within a run's spread.
 """
 
 from __future__ import annotations
