@@ -81,7 +81,8 @@ the cores, ~23 min each):
     | static + compiled    | a number every 4th step | 5.876 M  1.0530  | 5.824 M  1.0431  |
     | static + compiled    | word steps only         | 5.681 M  1.0142  | 5.690 M  1.0150  |
 A number now costs ~0.53-0.57 M instructions (four times the gap between the two rows of a setting), ~0.78 M
-before; the word rows moved within a run's spread.
+before; the word rows moved within a run's spread. A second run of 226ccd1 right after, alone (976 s), gave
+1.0288 / 1.0135, 1.0277 / 1.0128 and 1.0431 / 1.0144 (DriveCode 9.319 / 9.187, 10.202 / 10.069, 5.819 / 5.672 M).
 """
 
 from __future__ import annotations
