@@ -137,6 +137,18 @@ took DriveCode's own tiny-model count per token down by 0.4-1.6% (`bench_decode_
     | 16    | static cache         | 170 ms    | 177 ms  | 1.004 | [0.920, 1.046] | <= 1.03 |
     | 16    | static + compiled    | 175 ms    | 188 ms  | 0.960 | [0.862, 1.229] | <= 1.03 |
 Again every interval holds 1.03; two medians are above it, with intervals 0.05-0.37 wide at 5 repeats.
+At 226ccd1 (a decode step whose every row feeds a number embeds with the projector alone: 14 aten ops a number
+instead of 26) against 39313b1, `--settings --models tiny` (25 repeats, 32 new tokens), back to back:
+    | batch | setting              | before (39313b1)       | after (226ccd1)        | target  |
+    | 1     | eager, dynamic cache | 1.054 [1.045, 1.065]   | 1.020 [1.005, 1.048]   | <= 1.05 |
+    | 1     | static cache         | 1.034 [0.997, 1.043]   | 1.050 [1.012, 1.086]   | <= 1.05 |
+    | 1     | static + compiled    | 1.088 [1.065, 1.104]   | 1.109 [1.058, 1.130]   | <= 1.05 |
+    | 16    | eager, dynamic cache | 1.047 [1.004, 1.118]   | 1.038 [1.009, 1.054]   | <= 1.05 |
+    | 16    | static cache         | 1.047 [1.027, 1.073]   | 1.027 [1.006, 1.041]   | <= 1.05 |
+    | 16    | static + compiled    | 1.014 [0.916, 1.099]   | 1.132 [1.047, 1.343]   | <= 1.05 |
+The base LM's own compiled batch-1 step moved from 2.2 to 3.6 ms between the two runs, so the timed rows cannot
+tell the two commits apart; counted in instructions (`bench_decode_instructions.py`, a number every 4th step) the
+change takes 1.035 / 1.033 / 1.053 to 1.028 / 1.026 / 1.043. The compiled batch-1 row stays above its target.
 """
 
 from __future__ import annotations

@@ -52,6 +52,18 @@ same builds), DriveCode's step went from 1.032x to 1.006x of the stock VLM's at 
 ops against the stock 1323 (forward +60: projector, head, L1 loss and the value checks; backward +70; AdamW +100,
 its CPU default running ~10 ops per parameter tensor and DriveCode adding 10 tensors to 65), 1.17x the ops for
 1.10x the time; at the small config, where the same extra ops sit next to larger kernels, the step is 1.01-1.02x.
+
+At 226ccd1 (the number loss without host reads and the decode fast path for number steps) against 39313b1, back
+to back, nothing else running, defaults (15 pairs):
+    config  measure               before (39313b1)          after (226ccd1)           target
+    tiny    per-token generate    1.012x [1.004, 1.014]     0.995x [0.864, 1.022]     1.05x
+    tiny    train step            1.107x [1.079, 1.137]     1.127x [1.041, 1.167]     1.03x
+    small   per-token generate    0.997x [0.964, 1.000]     1.007x [0.979, 1.017]     1.05x
+    small   train step            1.012x [0.985, 1.032]     1.011x [0.985, 1.051]     1.03x
+Per-token generate now meets its target at both sizes, and the small train step too. The tiny train step stays
+above it: DriveCode's step issues 1542 aten ops against the stock 1323 (forward +54, backward +65, AdamW +100), and
+at hidden 64 those ops, not the FLOPs, set the time; the gap is the price of a projector and a head on every
+position and of 10 more parameter tensors for AdamW, and it closes as the model grows (1.01x at the small config).
 """
 
 from __future__ import annotations
