@@ -149,6 +149,12 @@ instead of 26) against 39313b1, `--settings --models tiny` (25 repeats, 32 new t
 The base LM's own compiled batch-1 step moved from 2.2 to 3.6 ms between the two runs, so the timed rows cannot
 tell the two commits apart; counted in instructions (`bench_decode_instructions.py`, a number every 4th step) the
 change takes 1.035 / 1.033 / 1.053 to 1.028 / 1.026 / 1.043. The compiled batch-1 row stays above its target.
+Two ways to take the compiled row's eager number path (projector and head: ~75 + ~85 us a number step, measured
+alone, against a ~2.1-2.8 ms step) into compiled code were tried at ff29cdd and not taken, each timed against the
+current loop and the base LM in one process (compiled batch 1, a number every 4th step, 25 repeats, outputs equal):
+one compiled graph for the whole step (embedding with the projector, the LM, the head at every step) was 1.033x
+the current loop's time (1.135x the base LM's against 1.104x); the projector and the head each compiled on their
+own, the LM's compiled call unchanged, 0.994x (1.089x against 1.095x), within this CPU's spread.
 """
 
 from __future__ import annotations
