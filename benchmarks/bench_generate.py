@@ -147,8 +147,9 @@ instead of 26) against 39313b1, `--settings --models tiny` (25 repeats, 32 new t
     | 16    | static cache         | 1.047 [1.027, 1.073]   | 1.027 [1.006, 1.041]   | <= 1.05 |
     | 16    | static + compiled    | 1.014 [0.916, 1.099]   | 1.132 [1.047, 1.343]   | <= 1.05 |
 The base LM's own compiled batch-1 step took 2.2 ms in one of the two runs and 3.6 ms in the other, so the timed
-rows cannot tell the two commits apart; counted in instructions (`bench_decode_instructions.py`, a number every 4th step) the
-change takes 1.035 / 1.033 / 1.053 to 1.028 / 1.026 / 1.043. The compiled batch-1 row stays above its target.
+rows cannot tell the two commits apart; counted in instructions (`bench_decode_instructions.py`, a number every
+4th step) the change takes 1.035 / 1.033 / 1.053 to 1.028 / 1.026 / 1.043. The compiled batch-1 row stays above
+its target.
 Two ways to take the compiled row's eager number path (projector and head: ~75 + ~85 us a number step, measured
 alone, against a ~2.1-2.8 ms step) into compiled code were tried at ff29cdd and not taken, each timed against the
 current loop and the base LM in one process (compiled batch 1, a number every 4th step, 25 repeats, outputs equal):
