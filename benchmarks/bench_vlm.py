@@ -47,11 +47,12 @@ before (75afdb8) and after, back to back, nothing else running:
     small   per-token generate    0.987x [0.959, 1.004]     1.059x [1.046, 1.079]     1.05x
     small   train step            1.020x [0.986, 1.034]     1.011x [0.991, 1.035]     1.03x
 The small per-token row moves by several % from run to run here (0.97-1.11x in the four earlier runs above), and
-the change only removes per-step work; counted in instructions per decode token (callgrind, 32 new tokens, the
-same builds), DriveCode's step went from 1.032x to 1.006x of the stock VLM's at the tiny config. The tiny train step is op-bound: DriveCode's step issues 1553 aten
-ops against the stock 1323 (forward +60: projector, head, L1 loss and the value checks; backward +70; AdamW +100,
-its CPU default running ~10 ops per parameter tensor and DriveCode adding 10 tensors to 65), 1.17x the ops for
-1.10x the time; at the small config, where the same extra ops sit next to larger kernels, the step is 1.01-1.02x.
+the change only removes per-step work; counted in instructions per decode token (callgrind, 32 new tokens, the same
+builds), DriveCode's step went from 1.032x to 1.006x of the stock VLM's at the tiny config. The tiny train step is
+op-bound: DriveCode's step issues 1553 aten ops against the stock 1323 (forward +60: projector, head, L1 loss and
+the value checks; backward +70; AdamW +100, its CPU default running ~10 ops per parameter tensor and DriveCode
+adding 10 tensors to 65), 1.17x the ops for 1.10x the time; at the small config, where the same extra ops sit next
+to larger kernels, the step is 1.01-1.02x.
 
 At 226ccd1 (the number loss without host reads and the decode fast path for number steps) against 39313b1, back
 to back, nothing else running, defaults (15 pairs):
