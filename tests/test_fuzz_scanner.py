@@ -83,6 +83,7 @@ def test_scan_invariants(name, text):
 @given(text=TEXTS)
 @example(text="1E-2 %0")  # a unit right before a number: it once read as a unit only after replacement
 @example(text="+0.25 %-3")  # the same before a signed number: the text arm and fill wrote 0.2 vs 0.25
+@example(text="1 km/h+0.25")  # "km/h" was refused before "+0.25", not before "+<number_token>"
 def test_replace_and_fill_agree(name, text):
     """Placeholders and values stay aligned, and filling the values back writes what the text arm writes."""
     sc = SCANNERS[name]

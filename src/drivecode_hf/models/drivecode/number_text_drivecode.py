@@ -432,11 +432,12 @@ class NumberScanner:
             self.units[unit] = (kind, float(factor))
         alternation = "|".join(re.escape(u) for u in sorted(self.units, key=len, reverse=True))
         # A unit follows the number directly or after one space and is not the start of a longer word.
-        # A unit ends where a word would: not before a letter, digit or underscore, nor before a placeholder
-        # (which stands for a digit run, its sign included), so "5 %0" and "5 %-3" read like
-        # "<number_token> %<number_token>".
+        # A unit ends where a word would: not before a letter, digit or underscore, nor before a number, signed
+        # or not, written or a placeholder (which stands for a digit run): so "5 %0" and "5 %-3" read like
+        # "<number_token> %<number_token>", and "1 km/h+0.25" like "<number_token> km/h+<number_token>" (in both,
+        # "km/h" is refused and the shorter "km" is the unit).
         self._unit_re = re.compile(
-            rf"[ \t]?(?P<unit>{alternation})(?![A-Za-z0-9_]|[+-]?\.?\d|{re.escape(NUMBER_TOKEN)})"
+            rf"[ \t]?(?P<unit>{alternation})(?![A-Za-z0-9_]|[+-]?\.?(?:\d|{re.escape(NUMBER_TOKEN)}))"
         )
         self._max_precision = max([config.default_precision, *config.precision.values()])
         # (the statistics it was built from, label -> its one fitted group), for `stats_group`.
