@@ -11,8 +11,16 @@ os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 import pytest  # noqa: E402
 import torch  # noqa: E402
 from _helpers_model import TINY_TEXT_CONFIGS  # noqa: E402
+from hypothesis import settings  # noqa: E402
 
 torch.set_num_threads(1)
+
+# Property tests (tests/test_fuzz_scanner.py, tests/test_processor.py) draw the same examples at every run, so that
+# the suite passes or fails the same way on every clean checkout; `HYPOTHESIS_PROFILE=explore` draws new ones (and
+# keeps failures in `.hypothesis/` to replay), to hunt for bugs. A failure found so is pinned with `@example`.
+settings.register_profile("repeatable", derandomize=True)
+settings.register_profile("explore", derandomize=False)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "repeatable"))
 
 
 @pytest.fixture(params=sorted(TINY_TEXT_CONFIGS))
