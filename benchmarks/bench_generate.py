@@ -32,7 +32,10 @@ Run (from the repo root):
     python benchmarks/bench_generate.py --settings --models tiny   # (iv), tiny model only (~2 min)
     python benchmarks/bench_generate.py --settings --device cuda --models tiny,small-random   # (iv) on a GPU
 Options: --new-tokens N, --repeats R, --threads T, --json PATH (also writes the numbers as JSON); (iv) only:
---number-every K (force `<number_token>` every K-th step, default 4; 0 bans it, so every step is a word step).
+--number-every K (force `<number_token>` every K-th step, default 4; 0 bans it, so every step is a word step),
+--step-split (two more columns: the ratio over the word steps alone and over the steps that carry a number, from
+a clock read at every step of the N-token runs; a step carries a number when DriveCode chose `<number_token>` in
+it: it runs the number head for that token's value and feeds it back through the projector).
 
 Measured at 08e3c82 (2026-12-20, the stock arm its own copy of the LM) on this project's 2-core CPU machine,
 quiet, 1 thread, `--repeats 5 --new-tokens 32` (~6 min; the ratios are of the two arms' medians):
@@ -165,6 +168,19 @@ own, the LM's compiled call unchanged, 0.994x (1.089x against 1.095x), within th
     | 16    | static cache         | 154 ms    | 157 ms  | 0.980 | [0.962, 1.031] | <= 1.03 |
     | 16    | static + compiled    | 167 ms    | 164 ms  | 1.020 | [0.937, 1.086] | <= 1.03 |
 Every median meets 1.03 and every interval holds it.
+`--settings --models tiny --step-split` (25 repeats, 120 s; a noisier hour than the runs above) at the commit that
+added the split, splitting each row into DriveCode's word steps and the steps that carry a number:
+    | batch | setting              | ratio | 95% CI         | word steps           | number steps         |
+    | 1     | eager, dynamic cache | 1.032 | [1.016, 1.076] | 1.008 [1.001, 1.040] | 1.115 [1.077, 1.154] |
+    | 1     | static cache         | 1.058 | [1.028, 1.072] | 1.029 [1.002, 1.050] | 1.136 [1.097, 1.147] |
+    | 1     | static + compiled    | 1.068 | [1.051, 1.149] | 1.017 [0.994, 1.112] | 1.218 [1.166, 1.291] |
+    | 16    | eager, dynamic cache | 1.021 | [0.987, 1.051] | 0.989 [0.959, 1.005] | 1.063 [1.011, 1.086] |
+    | 16    | static cache         | 1.062 | [1.000, 1.139] | 1.033 [0.995, 1.059] | 1.098 [1.067, 1.130] |
+    | 16    | static + compiled    | 1.001 | [0.902, 1.063] | 0.981 [0.859, 1.028] | 1.054 [0.946, 1.090] |
+A word step costs what the base LM's step costs; the rows' excess is in the steps that carry a number, which run
+the head and the projector eagerly (~0.4 ms of a 2-4 ms step at batch 1). Timed ad hoc by wrapping them inside
+`generate` (compiled setting), the projector took ~160-180 us and the head ~240-280 us a number step, against ~75
+and ~85 us each in a hot loop of their own: between two LM steps, their small ops run several times slower.
 """
 
 from __future__ import annotations
@@ -235,6 +251,44 @@ class ForceSequence(LogitsProcessor):
         forced = torch.full_like(scores, -math.inf)
         forced[:, self.token_ids[step]] = 0.0
         return forced
+
+
+class StepClock(LogitsProcessor):
+    """Reads the clock at every step (after the other processors); the scores pass unchanged. One instance per
+    `generate` call: `step_seconds()` gives each decode step's duration, from one reading to the next."""
+
+    def __init__(self):
+        self.stamps: list[float] = []
+
+    def __call__(self, input_ids, scores):
+        self.stamps.append(time.perf_counter())
+        return scores
+
+    def step_seconds(self) -> list[float]:
+        return [b - a for a, b in zip(self.stamps, self.stamps[1:])]
+
+
+def number_steps(new_tokens: torch.Tensor, token_id: int) -> list[bool]:
+    """For each entry `j` of `StepClock.step_seconds()`, whether that step carries a number: entry `j` ends the
+    iteration that chose token `j` (where the head gives a chosen `<number_token>` its value) and runs the next
+    forward (which feeds it through the projector). `new_tokens` `(batch, N)`: the generated tokens; a step
+    carries a number when any row chose `<number_token>`."""
+    return (new_tokens[:, :-1] == token_id).any(dim=0).tolist()
+
+
+def split_ratio(
+    drivecode: list[list[float]], base: list[list[float]], carries: list[list[bool]], numbers: bool
+):
+    """Median over repeats of the drivecode / base ratio of the summed durations of the steps that carry a number
+    (`numbers=True`) or of the others, with a 95% interval; None when a repeat has no such step. `carries`: per
+    repeat, `number_steps` of DriveCode's run (the steps are compared by position with the base arm's)."""
+    ratios = []
+    for dc_steps, base_steps, flags in zip(drivecode, base, carries):
+        picked = [j for j, flag in enumerate(flags) if flag == numbers]
+        if not picked:
+            return None
+        ratios.append(sum(dc_steps[j] for j in picked) / sum(base_steps[j] for j in picked))
+    return median_with_ci(ratios)
 
 
 def load(tiny: bool):
@@ -340,6 +394,11 @@ def settings_lm(name: str, cache_dir: str):
     )
 
 
+def _ratio_cell(ratio: tuple[float, float, float] | None) -> str:
+    """A `--step-split` cell: the median ratio and its 95% interval, or "-" when there is no such step."""
+    return "-" if ratio is None else f"{ratio[0]:.3f} [{ratio[1]:.3f}, {ratio[2]:.3f}]"
+
+
 def settings_table(args) -> None:
     """(iv): DriveCode vs the base LM, same setting, ratios side by side (see the module docstring)."""
     from transformers import CompileConfig
@@ -411,17 +470,24 @@ def settings_table(args) -> None:
                     common["max_cache_len"] = max_cache_len  # one cache size for every call: no recompilation
 
                 def run_drivecode(n, enc=enc, common=common, model=drivecode, token=number_token_id):
-                    proc = LogitsProcessorList([ForceEvery(token, args.number_every)])
-                    model.generate(
+                    clock = StepClock()
+                    proc = LogitsProcessorList(
+                        [ForceEvery(token, args.number_every), *([clock] if args.step_split else [])]
+                    )
+                    out = model.generate(
                         **enc,
                         max_new_tokens=n,
                         min_new_tokens=n,
                         logits_processor=proc,
                         **common,
                     )
+                    return clock.step_seconds(), number_steps(out[:, -n:], token) if args.step_split else None
 
                 def run_base(n, enc=enc, common=common, model=lm, token=number_token_id):
-                    proc = LogitsProcessorList([ForceEvery(token, args.number_every)])
+                    clock = StepClock()
+                    proc = LogitsProcessorList(
+                        [ForceEvery(token, args.number_every), *([clock] if args.step_split else [])]
+                    )
                     model.generate(
                         input_ids=enc["input_ids"],
                         attention_mask=enc["attention_mask"],
@@ -430,6 +496,7 @@ def settings_table(args) -> None:
                         logits_processor=proc,
                         **common,
                     )
+                    return clock.step_seconds(), None
 
                 arms = {"drivecode": run_drivecode, "base": run_base}
                 for fn in arms.values():  # warm-up (and compilation: 9 tokens feed a forced number)
@@ -438,6 +505,8 @@ def settings_table(args) -> None:
                 # Per repeat, each arm's decode time per token from its two runs back to back; the ratio of the
                 # two arms within one repeat (seconds apart) cancels the drift of a shared machine.
                 per_repeat = {name: [] for name in arms}
+                # --step-split: each N-token run's step durations, and which steps carried a number (DriveCode's)
+                steps, carries = {name: [] for name in arms}, []
                 for repeat in range(model_repeats):
                     order = list(arms) if repeat % 2 == 0 else list(arms)[::-1]
                     for name in order:
@@ -445,13 +514,21 @@ def settings_table(args) -> None:
                         for n in (1, new_tokens):
                             sync()
                             start = time.perf_counter()
-                            arms[name](n)
+                            step_seconds, flags = arms[name](n)
                             sync()
                             seconds[n] = time.perf_counter() - start
+                        steps[name].append(step_seconds)
+                        if name == "drivecode":
+                            carries.append(flags)
                         per_repeat[name].append((seconds[new_tokens] - seconds[1]) / (new_tokens - 1) * 1e3)
                 per_token = {name: statistics.median(ms) for name, ms in per_repeat.items()}
                 pair_ratios = [a / b for a, b in zip(per_repeat["drivecode"], per_repeat["base"])]
                 ratio, low, high = median_with_ci(pair_ratios)
+                split = [  # (word steps, steps that carry a number)
+                    split_ratio(steps["drivecode"], steps["base"], carries, numbers)
+                    for numbers in (False, True)
+                    if args.step_split
+                ]
                 # Whether this setting's decode steps went through `get_compiled_call` (DriveCode's cached steps
                 # take the wrapped LM's); reset for the next one.
                 compiled = (
@@ -472,6 +549,7 @@ def settings_table(args) -> None:
                         f"[{low:.3f}, {high:.3f}]",
                         f"<= {target}",
                         "yes" if ratio <= target else "NO",
+                        *([_ratio_cell(r) for r in split] if args.step_split else []),
                     )
                 )
                 results["rows"].append(
@@ -485,6 +563,14 @@ def settings_table(args) -> None:
                         "ratio_ci95": [low, high],
                         "pair_ratios": pair_ratios,
                         "compiled": compiled,
+                        **(
+                            {
+                                "word_steps_ratio": split[0] and list(split[0]),
+                                "number_steps_ratio": split[1] and list(split[1]),
+                            }
+                            if args.step_split
+                            else {}
+                        ),
                     }
                 )
                 print(
@@ -519,6 +605,7 @@ def settings_table(args) -> None:
         "95% CI",
         "target",
         "met",
+        *(("word steps", "number steps") if args.step_split else ()),
     )
     widths = [max(len(str(r[i])) for r in (*rows, header)) for i in range(len(header))]
     for line in (header, tuple("-" * w for w in widths), *rows):
@@ -564,6 +651,11 @@ def main() -> None:
         type=int,
         default=4,
         help="(iv): force <number_token> every K-th step in both arms (default 4); 0 bans it (word steps only)",
+    )
+    parser.add_argument(
+        "--step-split",
+        action="store_true",
+        help="(iv): also the ratio over word steps alone and over the steps that carry a number",
     )
     parser.add_argument(
         "--smollm2-cache",

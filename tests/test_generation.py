@@ -724,3 +724,47 @@ def test_bench_decode_instructions_runs(tmp_path):
     # DriveCode's loop does the stock step's work plus its own: more instructions per token, more with numbers.
     assert all(row["base_instructions_per_token"] > 1e6 for row in rows.values())
     assert 1.0 < rows[0]["ratio"] < rows[4]["ratio"]
+
+
+def test_bench_step_split_times_the_steps_that_carry_a_number(monkeypatch):
+    # `bench_generate.py --settings --step-split`: the durations it calls number steps are those in which the head
+    # gives a chosen `<number_token>` its value and the projector feeds it back, and only those.
+    from pathlib import Path
+
+    from transformers import LogitsProcessorList
+
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from bench_generate import ForceEvery, StepClock, number_steps, split_ratio
+
+    model = tiny_model("llama")
+    new = 12
+    clock = StepClock()
+    calls: dict[str, list[int]] = {"head": [], "projector": []}
+    for name, module in (("head", model.number_head), ("projector", model.number_projector)):
+        module.register_forward_hook(lambda *_, name=name: calls[name].append(len(clock.stamps) - 1))
+    ids = torch.tensor([[5, 6, 7, 8]])
+    out = model.generate(
+        input_ids=ids,
+        number_values=torch.full(ids.shape, float("nan")),
+        max_new_tokens=new,
+        min_new_tokens=new,
+        do_sample=False,
+        logits_processor=LogitsProcessorList([ForceEvery(NUMBER_TOKEN_ID, 4), clock]),
+    )
+    durations, flags = clock.step_seconds(), number_steps(out[:, -new:], NUMBER_TOKEN_ID)
+    assert len(durations) == len(flags) == new - 1
+    carried = [j for j, flag in enumerate(flags) if flag]
+    assert {3, 7} <= set(carried) and len(carried) < len(flags)  # the forced numbers, and word steps too
+    # The prefill runs both once, before the first reading (-1); afterwards they run only within the durations
+    # counted as number steps: the projector in each, the head in each but the first (the prefill's head gave
+    # token 0 its value) and once more after the last reading when the last token is a number.
+    assert calls["projector"] == [-1, *carried]
+    last = [new - 1] if out[0, -1] == NUMBER_TOKEN_ID else []
+    assert calls["head"] == [-1, *[j for j in carried if j > 0], *last]
+
+    base = [[1.0] * 8] * 3
+    drivecode = [[1.0, 1.0, 1.0, 2.0, 1.0, 1.0, 1.0, 3.0]] * 3
+    every_4th = [[j % 4 == 3 for j in range(8)]] * 3
+    assert split_ratio(drivecode, base, every_4th, numbers=True)[0] == 2.5
+    assert split_ratio(drivecode, base, every_4th, numbers=False)[0] == 1.0
+    assert split_ratio(drivecode, base, [[False] * 8] * 3, numbers=True) is None  # --number-every 0
