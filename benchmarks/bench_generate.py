@@ -35,7 +35,8 @@ Options: --new-tokens N, --repeats R, --threads T, --json PATH (also writes the 
 --number-every K (force `<number_token>` every K-th step, default 4; 0 bans it, so every step is a word step),
 --step-split (two more columns: the ratio over the word steps alone and over the steps that carry a number, from
 a clock read at every step of the N-token runs; a step carries a number when DriveCode chose `<number_token>` in
-it: it runs the number head for that token's value and feeds it back through the projector).
+it: it runs the number head for that token's value and feeds it back through the projector; on a GPU the clock
+reads the host, so a step's kernels count in the step whose host sync waits for them).
 
 Measured at 08e3c82 (2026-12-20, the stock arm its own copy of the LM) on this project's 2-core CPU machine,
 quiet, 1 thread, `--repeats 5 --new-tokens 32` (~6 min; the ratios are of the two arms' medians):

@@ -50,7 +50,8 @@ for stage in "${stages[@]}"; do
         tests) "$PYTHON" -m pytest -q -rs -p no:cacheprovider tests/test_cuda.py 2>&1 | tee "$OUT_DIR/tests.txt" ;;
         generate)
             "$PYTHON" benchmarks/bench_generate.py --settings --device "$DRIVECODE_TEST_DEVICE" \
-                --models tiny,small-random "${quick[@]}" --json "$OUT_DIR/bench_generate_settings.json" 2>&1 \
+                --models tiny,small-random --step-split "${quick[@]}" \
+                --json "$OUT_DIR/bench_generate_settings.json" 2>&1 \
                 | tee "$OUT_DIR/bench_generate_settings.txt" ;;
         vlm)
             "$PYTHON" benchmarks/bench_vlm.py --device "$DRIVECODE_TEST_DEVICE" --repeats "$vlm_repeats" \
