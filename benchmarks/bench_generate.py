@@ -169,7 +169,7 @@ own, the LM's compiled call unchanged, 0.994x (1.089x against 1.095x), within th
     | 16    | static cache         | 154 ms    | 157 ms  | 0.980 | [0.962, 1.031] | <= 1.03 |
     | 16    | static + compiled    | 167 ms    | 164 ms  | 1.020 | [0.937, 1.086] | <= 1.03 |
 Every median meets 1.03 and every interval holds it.
-`--settings --models tiny --step-split` (25 repeats, 120 s; a noisier hour than the runs above) at the commit that
+`--settings --models tiny --step-split` (25 repeats, 120 s; a noisier hour than the runs above) at a01f585, which
 added the split, splitting each row into DriveCode's word steps and the steps that carry a number:
     | batch | setting              | ratio | 95% CI         | word steps           | number steps         |
     | 1     | eager, dynamic cache | 1.032 | [1.016, 1.076] | 1.008 [1.001, 1.040] | 1.115 [1.077, 1.154] |
