@@ -351,6 +351,9 @@ class DriveCodeGenerationMixin(GenerationMixin):
                 else self.language_model.__call__
             )
             word_embeddings = self.get_input_embeddings()
+            # Whether a step whose every row feeds a number may embed with the projector alone (in the word
+            # embeddings' dtype, which an `nn.Embedding`'s weight gives); xVal scales the word's embedding instead.
+            projector_alone = config.number_embedding == "projector" and hasattr(word_embeddings, "weight")
             lm_prepare_inputs = self.language_model.prepare_inputs_for_generation
             # For steps with an input only the wrapper reads (`output_number_predictions=True` given to generate).
             model_forward = self.__call__
@@ -401,7 +404,7 @@ class DriveCodeGenerationMixin(GenerationMixin):
                         outputs = self._direct_decode_step(
                             model_inputs,
                             new_columns[-1] if step_has_number else None,
-                            step_only_numbers,
+                            step_only_numbers and projector_alone,
                             ask_hidden_states,
                             lm_forward,
                             word_embeddings,
@@ -521,7 +524,7 @@ class DriveCodeGenerationMixin(GenerationMixin):
         self,
         model_inputs: dict,
         number_column: torch.Tensor | None,
-        only_numbers: bool,
+        projector_alone: bool,
         output_hidden_states: bool,
         lm_forward,
         word_embeddings: nn.Module,
@@ -530,17 +533,13 @@ class DriveCodeGenerationMixin(GenerationMixin):
         its own `prepare_inputs_for_generation` made: what `forward` computes with `output_number_predictions=False`,
         returned as the LM's own output, with the last hidden state when `output_hidden_states`. `number_column`
         `(batch,)`: the values the step feeds (NaN in word rows). A step that feeds no number (`None`) needs only the
-        word embedding, and one whose every row feeds a number (`only_numbers`) only the projector's, run on the
-        column itself (2-D, so the linears need no reshapes): what `embed_inputs` would return, bit for bit."""
+        word embedding, and one whose every row feeds a number in projector mode (`projector_alone`) only the
+        projector's, run on the column itself (2-D, so the linears need no reshapes): what `embed_inputs` would
+        return, bit for bit."""
         input_ids = model_inputs.pop("input_ids")
         if number_column is None:
             inputs_embeds = word_embeddings(input_ids)  # (batch, 1, d)
-        elif (
-            only_numbers
-            and self.config.number_embedding == "projector"
-            and hasattr(word_embeddings, "weight")
-        ):
-            # In the word embeddings' dtype (an `nn.Embedding`'s output is its weight's).
+        elif projector_alone:
             number_embeds = self.project_numbers(number_column, word_embeddings.weight.dtype)  # (batch, d)
             inputs_embeds = number_embeds.unsqueeze(1)  # (batch, 1, d)
         else:
