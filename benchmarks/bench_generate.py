@@ -155,7 +155,8 @@ rows cannot tell the two commits apart; counted in instructions (`bench_decode_i
 4th step) the change takes 1.035 / 1.033 / 1.053 to 1.028 / 1.026 / 1.043. The compiled batch-1 row stays above
 its target.
 Two ways to take the compiled row's eager number path (projector and head: ~75 + ~85 us a number step, measured
-alone, against a ~2.1-2.8 ms step) into compiled code were tried at ff29cdd and not taken, each timed against the
+alone, against a ~2.1-2.8 ms step) into compiled code, both counted in instructions at 98b4191 (docs/generation.md,
+"Fast decoding"), were timed again at ff29cdd and not taken, each timed against the
 current loop and the base LM in one process (compiled batch 1, a number every 4th step, 25 repeats, outputs equal):
 one compiled graph for the whole step (embedding with the projector, the LM, the head at every step) was 1.033x
 the current loop's time (1.135x the base LM's against 1.104x); the projector and the head each compiled on their
