@@ -23,8 +23,11 @@ Run (from the repo root):
     python benchmarks/bench_vlm.py --tiny-only --repeats 3     # smoke run, seconds
     python benchmarks/bench_vlm.py                             # tiny + small, 1 thread, ~3 min on 2 cores
     python benchmarks/bench_vlm.py --device cuda               # both arms on a GPU (timings synchronised)
+    python benchmarks/bench_vlm.py --tiny-only --op-diff       # and where the train step's extra time goes
 Options: --repeats R (default 15), --new-tokens N (default 24), --threads T (default 1), --device D (default
-cpu), --json PATH.
+cpu), --json PATH, --op-diff (after each config's rows, the train steps profiled with `torch.profiler`, the arms
+alternating: the ops and input shapes that DriveCode's step spends more self CPU time in; in the JSON as
+"train step op diff").
 
 Measured at 0ac5499 (2026-12-20) on this project's 2-core CPU machine, nothing else running, 1 thread, defaults:
     config  measure                  stock ms  DriveCode ms   ratio           95% CI  target
@@ -65,6 +68,17 @@ Per-token generate now meets its target at both sizes, and the small train step 
 above it: DriveCode's step issues 1542 aten ops against the stock 1323 (forward +54, backward +65, AdamW +100), and
 at hidden 64 those ops, not the FLOPs, set the time; the gap is the price of a projector and a head on every
 position and of 10 more parameter tensors for AdamW, and it closes as the model grows (1.01x at the small config).
+
+Where that time goes, by `--op-diff` (on top of dbc5d32, `src/` unchanged; tiny config; the rows above then gave
+1.016x per-token generate and 1.101x [1.084, 1.121] for the train step): the ops that only DriveCode's step runs
+take ~1.4 ms a step under the profiler (8 rounds of 3 steps an arm), and the largest of them are the two exact (erf) GELUs, the
+projector's on every position `(2, 118, 64)` and the head's `(2, 118, 32)`, with their backward: ~0.40 ms together
+(the projector's GELU alone takes ~38 us in a hot loop on this CPU, ~8x a ReLU of the same size). Then come the
+projector's and the head's linears and the `where`s that keep the word embedding and mask the loss. AdamW's
+for-loop work on the 10 more parameter tensors adds ~0.3 ms (the step's own Python and ~58 0-d scalar copies);
+AdamW with `foreach=True` or `fused=True` in both arms, timed side by side (ad hoc, 15 pairs), left the ratio at
+1.104x and 1.096x (for-loop 1.100x), as it shortens both steps. The paper's number path on every position, not
+per-step overhead of the wrapper, is what the tiny step pays for.
 """
 
 from __future__ import annotations
@@ -204,6 +218,48 @@ def alternate(fn_a, fn_b, repeats: int, warmup: int = 1) -> tuple[list[float], l
     return a, b
 
 
+def op_diff(stock, drivecode, inputs: dict, rounds: int = 6, steps: int = 3, top: int = 15) -> list[dict]:
+    """Where DriveCode's train step spends its extra time: self CPU time per step by aten op and input shapes
+    (`torch.profiler`), DriveCode minus stock, the arms alternating for `rounds` rounds of `steps` steps each.
+    The profiler's own overhead inflates every op alike; the ranking, not the absolute time, is the finding. Prints
+    the `top` rows; returns all, the largest extra time first."""
+    from torch.profiler import profile
+
+    step_fns = {
+        "stock": train_step_fn(stock, inputs, False),
+        "drivecode": train_step_fn(drivecode, inputs, True),
+    }
+    totals = {arm: {} for arm in step_fns}  # arm -> (op, shapes) -> [calls, self us]
+    for _ in range(rounds):
+        for arm, step in step_fns.items():
+            step()  # warm (a first call of each round allocates)
+            with profile(record_shapes=True) as prof:
+                for _ in range(steps):
+                    step()
+                    _synchronize()
+            for event in prof.key_averages(group_by_input_shape=True):
+                slot = totals[arm].setdefault((event.key, str(event.input_shapes)), [0, 0.0])
+                slot[0] += event.count
+                slot[1] += event.self_cpu_time_total
+    per_step = rounds * steps
+    rows = []
+    for key in totals["stock"].keys() | totals["drivecode"].keys():
+        stock_calls, stock_us = totals["stock"].get(key, (0, 0.0))
+        ours_calls, ours_us = totals["drivecode"].get(key, (0, 0.0))
+        rows.append({"op": key[0], "input_shapes": key[1], "extra_calls": (ours_calls - stock_calls) / per_step,
+                     "stock_us": stock_us / per_step, "drivecode_us": ours_us / per_step,
+                     "extra_us": (ours_us - stock_us) / per_step})  # fmt: skip
+    rows.sort(key=lambda row: -row["extra_us"])
+    extra = sum(row["extra_us"] for row in rows)
+    print(f"\nDriveCode's extra self CPU time per train step, by op and input shapes ({per_step} steps an arm, "
+          f"under the profiler): {extra:.0f} us in all; the top {top}:")  # fmt: skip
+    print(f"{'extra us':>9} {'calls':>6} {'stock us':>9} {'DriveCode us':>13}  op  input shapes")
+    for row in rows[:top]:
+        print(f"{row['extra_us']:9.1f} {row['extra_calls']:+6.1f} {row['stock_us']:9.1f} {row['drivecode_us']:13.1f}  "
+              f"{row['op']}  {row['input_shapes']}")  # fmt: skip
+    return rows
+
+
 def run_config(name: str, args) -> dict:
     spec = CONFIGS[name]
     stock, drivecode = build(spec, args.device)
@@ -227,6 +283,8 @@ def run_config(name: str, args) -> dict:
                      "device": args.device}  # fmt: skip
         print(f"{name:7} {what:22} {ref_ms:10.2f} {ours_ms:13.2f} {ratio:6.3f}x [{low:.3f}, {high:.3f}] "
               f"{target:6.2f}x", flush=True)  # fmt: skip
+    if args.op_diff:
+        out["train step op diff"] = op_diff(stock, drivecode, inputs)[:15]
     return out
 
 
@@ -238,6 +296,11 @@ def main() -> None:
     parser.add_argument("--device", default="cpu", help="where both arms run: cpu, cuda, cuda:1, ...")
     parser.add_argument("--tiny-only", action="store_true", help="only the tiny config (smoke run)")
     parser.add_argument("--json", default=None)
+    parser.add_argument(
+        "--op-diff",
+        action="store_true",
+        help="after each config's rows, profile the train steps and print the ops that DriveCode's step adds time to",
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)  # a malformed device string fails here, before any model is built

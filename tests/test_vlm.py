@@ -376,6 +376,44 @@ def test_in_package_reload_rebuilds_the_same_model_and_processor(wrapped, tmp_pa
         assert torch.equal(again(**batch).logits, model(**batch).logits)
 
 
+def test_bench_vlm_op_diff_names_the_number_paths_ops(monkeypatch):
+    # `bench_vlm.py --op-diff`: the rows it prints say what DriveCode's train step runs beyond the stock VLM's, call
+    # for call: the projector's and the head's layers on every position, and nothing more of the LM's own work.
+    from pathlib import Path
+
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from bench_vlm import CONFIGS, build, make_inputs, op_diff
+
+    spec = CONFIGS["tiny"]
+    stock, drivecode = build(spec)
+    inputs = make_inputs(stock, spec)
+    stock.train(), drivecode.train()
+    rows = op_diff(stock, drivecode, inputs, rounds=1, steps=1, top=3)
+    batch, seq = inputs["input_ids"].shape
+    hidden = spec["hidden"]
+    by_key = {(row["op"], row["input_shapes"]): row for row in rows}
+    ours_only = {
+        ("aten::addmm", str([[hidden], [batch * seq, 1], [1, hidden], [], []])): 1,  # projector linear_1
+        ("aten::gelu", str([[batch, seq, hidden], []])): 1,  # projector
+        ("aten::gelu", str([[batch, seq, hidden // 2], []])): 1,  # head
+        (
+            "aten::native_layer_norm",
+            str([[batch, seq, hidden // 2], [], [hidden // 2], [hidden // 2], []]),
+        ): 1,
+        ("aten::gelu_backward", str([[batch, seq, hidden], [batch, seq, hidden], []])): 1,
+    }
+    for key, calls in ours_only.items():
+        assert key in by_key, (key, sorted(by_key)[:20])
+        assert by_key[key]["extra_calls"] == calls and by_key[key]["stock_us"] == 0, by_key[key]
+        assert by_key[key]["extra_us"] == by_key[key]["drivecode_us"] > 0
+    # The LM head's weight gradient and the attention run as often in both arms.
+    shared = [key for key in by_key if key[0] == "aten::_scaled_dot_product_flash_attention_for_cpu"]
+    shared.append(("aten::mm", str([[spec["vocab"], batch * seq], [batch * seq, hidden]])))
+    for key in shared:
+        assert by_key[key]["extra_calls"] == 0, by_key[key]
+    assert [row["extra_us"] for row in rows] == sorted((row["extra_us"] for row in rows), reverse=True)
+
+
 @pytest.mark.slow
 def test_bench_vlm_tiny_runs(tmp_path):
     import json
