@@ -69,16 +69,17 @@ above it: DriveCode's step issues 1542 aten ops against the stock 1323 (forward 
 at hidden 64 those ops, not the FLOPs, set the time; the gap is the price of a projector and a head on every
 position and of 10 more parameter tensors for AdamW, and it closes as the model grows (1.01x at the small config).
 
-Where that time goes, by `--op-diff` (on top of dbc5d32, `src/` unchanged; tiny config; the rows above then gave
-1.016x per-token generate and 1.101x [1.084, 1.121] for the train step): the ops that only DriveCode's step runs
-take ~1.4 ms a step under the profiler (8 rounds of 3 steps an arm), and the largest of them are the two exact (erf) GELUs, the
-projector's on every position `(2, 118, 64)` and the head's `(2, 118, 32)`, with their backward: ~0.40 ms together
-(the projector's GELU alone takes ~38 us in a hot loop on this CPU, ~8x a ReLU of the same size). Then come the
-projector's and the head's linears and the `where`s that keep the word embedding and mask the loss. AdamW's
-for-loop work on the 10 more parameter tensors adds ~0.3 ms (the step's own Python and ~58 0-d scalar copies);
-AdamW with `foreach=True` or `fused=True` in both arms, timed side by side (ad hoc, 15 pairs), left the ratio at
-1.104x and 1.096x (for-loop 1.100x), as it shortens both steps. The paper's number path on every position, not
-per-step overhead of the wrapper, is what the tiny step pays for.
+Where that time goes, by `--op-diff` (on top of dbc5d32, `src/` unchanged; tiny config; the rows above gave 1.016x
+and 1.004x per-token generate, 1.101x [1.084, 1.121] and 1.095x [1.076, 1.144] for the train step, in the two
+runs): the ops that only DriveCode's step runs take 1.2-1.4 ms a step under the profiler (two runs, 8 rounds of 3
+steps an arm each), and the largest of them are the two exact (erf) GELUs, the projector's on every position
+`(2, 118, 64)` and the head's `(2, 118, 32)`, with their backward: 0.3-0.4 ms together (the projector's GELU alone
+takes ~38 us in a hot loop on this CPU, ~8x a ReLU of the same size). Then come the projector's and the head's
+linears and the `where`s that keep the word embedding and mask the loss. AdamW's for-loop work on the 10 more
+parameter tensors adds ~0.3 ms (the step's own Python and ~58 0-d scalar copies); AdamW with `foreach=True` or
+`fused=True` in both arms, timed side by side (ad hoc, 15 pairs), left the ratio at 1.104x and 1.096x (for-loop
+1.100x), as it shortens both steps. The paper's number path on every position, not per-step overhead of the
+wrapper, is what the tiny step pays for.
 """
 
 from __future__ import annotations
@@ -218,7 +219,7 @@ def alternate(fn_a, fn_b, repeats: int, warmup: int = 1) -> tuple[list[float], l
     return a, b
 
 
-def op_diff(stock, drivecode, inputs: dict, rounds: int = 6, steps: int = 3, top: int = 15) -> list[dict]:
+def op_diff(stock, drivecode, inputs: dict, rounds: int = 8, steps: int = 3, top: int = 15) -> list[dict]:
     """Where DriveCode's train step spends its extra time: self CPU time per step by aten op and input shapes
     (`torch.profiler`), DriveCode minus stock, the arms alternating for `rounds` rounds of `steps` steps each.
     The profiler's own overhead inflates every op alike; the ranking, not the absolute time, is the finding. Prints
@@ -251,8 +252,12 @@ def op_diff(stock, drivecode, inputs: dict, rounds: int = 6, steps: int = 3, top
                      "extra_us": (ours_us - stock_us) / per_step})  # fmt: skip
     rows.sort(key=lambda row: -row["extra_us"])
     extra = sum(row["extra_us"] for row in rows)
+    only_ours = sum(
+        row["drivecode_us"] for row in rows if row["stock_us"] == 0
+    )  # ops the stock step never runs
     print(f"\nDriveCode's extra self CPU time per train step, by op and input shapes ({per_step} steps an arm, "
-          f"under the profiler): {extra:.0f} us in all; the top {top}:")  # fmt: skip
+          f"under the profiler): {extra:.0f} us in all, {only_ours:.0f} us in ops the stock step never runs; "
+          f"the top {top}:")  # fmt: skip
     print(f"{'extra us':>9} {'calls':>6} {'stock us':>9} {'DriveCode us':>13}  op  input shapes")
     for row in rows[:top]:
         print(f"{row['extra_us']:9.1f} {row['extra_calls']:+6.1f} {row['stock_us']:9.1f} {row['drivecode_us']:13.1f}  "
