@@ -270,6 +270,13 @@ class StepClock(LogitsProcessor):
         return [b - a for a, b in zip(self.stamps, self.stamps[1:])]
 
 
+def step_processors(token_id: int, every: int, step_split: bool) -> tuple[StepClock, LogitsProcessorList]:
+    """Both arms' logits processors: `<number_token>` forced every `every`-th step and, with `--step-split`, a
+    clock read at every step (the clock is returned either way; without it in the list it reads nothing)."""
+    clock = StepClock()
+    return clock, LogitsProcessorList([ForceEvery(token_id, every), *([clock] if step_split else [])])
+
+
 def number_steps(new_tokens: torch.Tensor, token_id: int) -> list[bool]:
     """For each entry `j` of `StepClock.step_seconds()`, whether that step carries a number: entry `j` ends the
     iteration that chose token `j` (where the head gives a chosen `<number_token>` its value) and runs the next
@@ -472,10 +479,7 @@ def settings_table(args) -> None:
                     common["max_cache_len"] = max_cache_len  # one cache size for every call: no recompilation
 
                 def run_drivecode(n, enc=enc, common=common, model=drivecode, token=number_token_id):
-                    clock = StepClock()
-                    proc = LogitsProcessorList(
-                        [ForceEvery(token, args.number_every), *([clock] if args.step_split else [])]
-                    )
+                    clock, proc = step_processors(token, args.number_every, args.step_split)
                     out = model.generate(
                         **enc,
                         max_new_tokens=n,
@@ -486,10 +490,7 @@ def settings_table(args) -> None:
                     return clock.step_seconds(), number_steps(out[:, -n:], token) if args.step_split else None
 
                 def run_base(n, enc=enc, common=common, model=lm, token=number_token_id):
-                    clock = StepClock()
-                    proc = LogitsProcessorList(
-                        [ForceEvery(token, args.number_every), *([clock] if args.step_split else [])]
-                    )
+                    clock, proc = step_processors(token, args.number_every, args.step_split)
                     model.generate(
                         input_ids=enc["input_ids"],
                         attention_mask=enc["attention_mask"],

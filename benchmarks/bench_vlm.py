@@ -104,6 +104,7 @@ CONFIGS = {
     "small": dict(hidden=256, layers=4, vocab=8192, vision_hidden=128, vision_layers=4, batch=4, text=128),
 }
 IMAGE_TOKEN_ID, NUMBER_TOKEN_ID = 5, 6
+OP_DIFF_ROWS = 15  # the `--op-diff` rows printed and kept in the JSON
 
 
 def build(
@@ -219,7 +220,9 @@ def alternate(fn_a, fn_b, repeats: int, warmup: int = 1) -> tuple[list[float], l
     return a, b
 
 
-def op_diff(stock, drivecode, inputs: dict, rounds: int = 8, steps: int = 3, top: int = 15) -> list[dict]:
+def op_diff(
+    stock, drivecode, inputs: dict, rounds: int = 8, steps: int = 3, top: int = OP_DIFF_ROWS
+) -> list[dict]:
     """Where DriveCode's train step spends its extra time: self CPU time per step by aten op and input shapes
     (`torch.profiler`), DriveCode minus stock, the arms alternating for `rounds` rounds of `steps` steps each.
     The profiler's own overhead inflates every op alike; the ranking, not the absolute time, is the finding. Prints
@@ -289,7 +292,7 @@ def run_config(name: str, args) -> dict:
         print(f"{name:7} {what:22} {ref_ms:10.2f} {ours_ms:13.2f} {ratio:6.3f}x [{low:.3f}, {high:.3f}] "
               f"{target:6.2f}x", flush=True)  # fmt: skip
     if args.op_diff:
-        out["train step op diff"] = op_diff(stock, drivecode, inputs)[:15]
+        out["train step op diff"] = op_diff(stock, drivecode, inputs)[:OP_DIFF_ROWS]
     return out
 
 
