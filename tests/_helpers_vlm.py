@@ -8,8 +8,10 @@ session in a folder like a llava-hf checkpoint.
 
 from __future__ import annotations
 
+import atexit
 import copy
 import functools
+import shutil
 import tempfile
 
 import numpy as np
@@ -86,8 +88,9 @@ def tiny_llava_next(seed: int = 0, hidden: int = 32, layers: int = 2, tokenizer=
 
 @functools.cache
 def tiny_llava_next_folder() -> str:
-    """A folder holding `tiny_llava_next()` saved like a llava-hf checkpoint (once per session)."""
+    """A folder holding `tiny_llava_next()` saved like a llava-hf checkpoint (once per session, removed at exit)."""
     folder = tempfile.mkdtemp(prefix="tiny_llava_next_")
+    atexit.register(shutil.rmtree, folder, ignore_errors=True)
     vlm, processor = tiny_llava_next()
     vlm.save_pretrained(folder)
     processor.save_pretrained(folder)
