@@ -130,7 +130,11 @@ def test_the_main_jobs_default_puts_steering_through_asinh_and_an_empty_dict_tur
     from drivecode_hf.demo import DemoSettings
     from drivecode_hf.training.experiment import DEFAULT_NORMALIZATION_TRANSFORMS
 
-    assert DEFAULT_NORMALIZATION_TRANSFORMS == {"angle@steering": "asinh"}
+    assert DEFAULT_NORMALIZATION_TRANSFORMS == {
+        "angle@steering": "asinh",
+        "angle@heading": "asinh",
+        "coordinate.y@waypoints": "asinh",
+    }
     assert DemoSettings().normalization_transforms == DEFAULT_NORMALIZATION_TRANSFORMS
     samples = [
         {"conversations": [{"from": "human", "value": "Go."}, {"from": "gpt", "value": t}]} for t in _texts()
@@ -142,3 +146,44 @@ def test_the_main_jobs_default_puts_steering_through_asinh_and_an_empty_dict_tur
     stats = plain.number_config["normalization_stats"]["angle@steering"]
     (value,) = [v for v in plain(text=["Steering: 0.3 degrees."])["number_values"][0] if v == v]
     assert value == pytest.approx((0.3 - stats["mean"]) / stats["std"], rel=1e-6)
+
+
+def _driving_sample(i: int) -> dict:
+    """A main-job-shaped prompt and answer whose lateral numbers are mostly small, with a lane change's tail."""
+    offset, heading = 0.1 * (i % 7 - 3), 0.4 * (i % 5 - 2) + (15.0 if i % 16 == 0 else 0.0)
+    y = 0.2 * (i % 3 - 1) + (8.0 if i % 16 == 0 else 0.0)
+    prompt = (
+        f"Lane 2 of 3, limit 30 m/s, offset {offset:.1f} m, heading {heading:.1f} degrees. "
+        "Speed history: 20.00, 20.10 m/s. Predict speed, steering and waypoints."
+    )
+    answer = f"Speed: 20.2 m/s. Steering: {STEERS[i]:.2f} degrees. Waypoints: ({10 + i % 4}.0, {y:.2f}), (20.0, {y:.2f})."
+    return {"conversations": [{"from": "human", "value": prompt}, {"from": "gpt", "value": answer}]}
+
+
+@pytest.mark.parametrize("arm", ["drivecode", "xval"])
+def test_the_main_jobs_default_squashes_steering_heading_and_waypoint_y_and_z_scores_the_rest(arm):
+    processor = build_processor(driving_tokenizer(), arm, [_driving_sample(i) for i in range(len(STEERS))])
+    stats = processor.number_config["normalization_stats"]
+    batch = processor(
+        text=["offset 0.3 m, heading 1.5 degrees. Steering: 0.7 degrees. Waypoints: (12.0, 0.45)."]
+    )
+    values = [v for v in batch["number_values"][0] if v == v]
+    assert len(values) == 5, values
+
+    def asinh(value, group):
+        return math.asinh((value - stats[group]["median"]) / stats[group]["scale"])
+
+    def zscore(value, group):
+        return (value - stats[group]["mean"]) / stats[group]["std"]
+
+    expected = [
+        zscore(0.3, "distance@offset"),
+        asinh(1.5, "angle@heading"),
+        asinh(0.7, "angle@steering"),
+        zscore(12.0, "coordinate.x@waypoints"),
+        asinh(0.45, "coordinate.y@waypoints"),
+    ]
+    assert values == pytest.approx(expected, rel=1e-5)
+    # The squashed groups are heavy-tailed: a plain z-score would have put these values elsewhere.
+    assert abs(values[1] - zscore(1.5, "angle@heading")) > 0.1
+    assert abs(values[4] - zscore(0.45, "coordinate.y@waypoints")) > 0.1

@@ -84,7 +84,8 @@ class DemoSettings:
     # A data folder whose train rows (those not already generated) join the train split, e.g. `drivecode dagger`.
     extra_train_data: str | None = None
     # Per statistics group, a transform of the z-scored arms' numbers (`NumberTextConfig.normalization_transforms`;
-    # default: steering through asinh, see `DEFAULT_NORMALIZATION_TRANSFORMS`); empty: plain z-scores.
+    # default: steering, heading and waypoint y through asinh, see `DEFAULT_NORMALIZATION_TRANSFORMS`); empty:
+    # plain z-scores.
     normalization_transforms: dict[str, str] = field(
         default_factory=lambda: dict(DEFAULT_NORMALIZATION_TRANSFORMS)
     )

@@ -32,12 +32,22 @@ from .trainer import DriveCodeTrainer
 DEFAULT_NORMALIZATION = {
     arm: "zscore" if mode.numbers_in or mode.numbers_out else "raw" for arm, mode in NUMBER_MODES.items()
 }
-# The z-scored arms squash steering with an asinh of its robust z-score (`NumberTextConfig.normalization_transforms`):
-# most commands lie within a degree and lane changes reach 25, so a plain z-score (std ~6 degrees) left the
-# lane-keeping corrections near 0 in model space. On screening data (data seed 1, closed-loop seeds 30000+, two
-# training seeds) it raised the drivecode arm's driving score from 0.72 / 0.68 to 0.96 / 0.85 and its steering
-# A0.1 from 30 % to 69 %, while its steering RMSE, which a few lane-change commands dominate, rose from 3.32 to 3.68.
-DEFAULT_NORMALIZATION_TRANSFORMS = {"angle@steering": "asinh"}
+# The z-scored arms squash the lateral quantities with an asinh of their robust z-score
+# (`NumberTextConfig.normalization_transforms`): steering, the ego's heading and the waypoints' y. Each lies mostly
+# within a degree or half a metre while lane changes reach 25 degrees and 15 m, so a plain z-score (std several
+# times the robust scale) leaves the lane-keeping corrections near 0 in model space.
+# * Steering first: on screening data (data seed 1, closed-loop seeds 30000+, two training seeds) it raised the
+#   drivecode arm's driving score from 0.72 / 0.68 to 0.96 / 0.85 and its steering A0.1 from 30 % to 69 %, while its
+#   steering RMSE, which a few lane-change commands dominate, rose from 3.32 to 3.68.
+# * Then heading and waypoint y: on an AVX2-only machine, where the main job's drivecode arm drifted out of its lane
+#   (a counterfactual prompt showed its waypoints ignoring the heading), they took the arm's screening driving score
+#   (data seed 0, closed-loop seeds 30000+, three training seeds) from 0.85 / 0.62 to 1.00 / 0.97, and the episodes
+#   that did not finish cleanly from 14 of 36 to 2 (README, "What the demo measures").
+DEFAULT_NORMALIZATION_TRANSFORMS = {
+    "angle@steering": "asinh",
+    "angle@heading": "asinh",
+    "coordinate.y@waypoints": "asinh",
+}
 
 
 @dataclass
