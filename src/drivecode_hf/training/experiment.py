@@ -42,7 +42,8 @@ DEFAULT_NORMALIZATION = {
 # * Then heading and waypoint y: on an AVX2-only machine, where the main job's drivecode arm drifted out of its lane
 #   (a counterfactual prompt showed its waypoints ignoring the heading), they took the arm's screening driving score
 #   (data seed 0, closed-loop seeds 30000+, three training seeds) from 0.85 / 0.62 to 1.00 / 0.97, and the episodes
-#   that did not finish cleanly from 14 of 36 to 2 (README, "What the demo measures").
+#   that did not finish cleanly from 14 of 36 to 2; on other data (data seed 1) from 0.96 / 0.62 to 1.00 / 0.71,
+#   while that data's open-loop speed and waypoint errors rose (README, "What the demo measures").
 DEFAULT_NORMALIZATION_TRANSFORMS = {
     "angle@steering": "asinh",
     "angle@heading": "asinh",
