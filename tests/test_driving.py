@@ -234,6 +234,35 @@ def test_drive_command_end_to_end_with_a_tiny_model(tiny_checkpoint, tmp_path):
     assert sum(e.fallbacks for e in eps if e.policy == "drivecode") == dc["fallbacks_total"]
 
 
+def test_trace_episode_script_records_every_step_the_episode_ran(
+    tiny_checkpoint, tmp_path, monkeypatch, capsys
+):
+    from pathlib import Path
+
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from trace_episode import main as trace_main
+
+    trace = tmp_path / "trace.jsonl"
+    argv = ["--checkpoint", str(tiny_checkpoint), "--scenario", "highway", "--seed", "30000", "--steps", "3",
+            "--max-new-tokens", "6", "--prompts", "--jsonl", str(trace)]  # fmt: skip
+    assert trace_main(argv) == 0
+    rows = [json.loads(line) for line in trace.read_text().splitlines()]
+    out = capsys.readouterr().out
+    # The same episode through the public loop: the trace holds one row per step it ran, from its start pose.
+    from drivecode_hf.driving import EpisodeSettings, load_model_policy, run_episode
+
+    episode = run_episode(
+        load_model_policy(tiny_checkpoint, max_new_tokens=6), "highway", 30000, EpisodeSettings(n_steps=3)
+    )
+    assert [r["step"] for r in rows] == list(range(episode.steps))
+    assert [[r["x"], r["y"]] for r in rows] == episode.trajectory[:-1]
+    for r in rows:
+        assert "Predict speed" in r["prompt"] and f"Lane {r['lane']}," in r["prompt"]
+        assert isinstance(r["answer"], str) and r["fallback"]  # untrained: 6 tokens parse to nothing usable
+        assert r["prompt"] in out and r["answer"] in out
+    assert f"highway seed 30000: {episode.end_reason} after {episode.steps} steps" in out
+
+
 def test_dagger_labels_equal_the_generators_where_the_expert_itself_stands():
     # At step 0 the ego is where the data generator's expert starts (same env seed): the DAgger row's prompt and
     # labels must be the generator's. Afterwards the policy (here the lane keeper) drives its own states.
