@@ -48,7 +48,7 @@ def ratio_table(results: dict) -> str:
                 f"{', '.join(_fmt(r) for r in ratios)} |"
             )
     probe = results.get("probe") or {}
-    for family in ("gap", "offset_left", "offset_right"):
+    for family in ("gap", "offset_left", "offset_right", "heading"):
         for arm, families in probe.items():
             if family not in families:
                 continue

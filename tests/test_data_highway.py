@@ -215,7 +215,7 @@ def test_probe_scenes_vary_one_number_and_carry_the_experts_answer():
     from drivecode_hf.data.highway import sensitivity_probe_scenes
 
     rows = sensitivity_probe_scenes(
-        1, scenarios=("highway",), gaps=(8.0, 40.0), rel_speeds=(0.0,), offsets=(0.5,)
+        1, scenarios=("highway",), gaps=(8.0, 40.0), rel_speeds=(0.0,), offsets=(0.5,), headings=(-2.0, 2.0)
     )
     gap_rows = [r for r in rows if r["family"] == "gap"]
     assert [r["x"] for r in gap_rows] == [8.0, 40.0]
@@ -230,3 +230,10 @@ def test_probe_scenes_vary_one_number_and_carry_the_experts_answer():
     # The expert slows more for the near leader.
     assert gap_rows[0]["targets"]["speed"] < gap_rows[1]["targets"]["speed"]
     assert all(len(r["targets"]["waypoints"]) == 6 for r in rows)
+    # Turned off its lane on the centre line, the prompt says so and the expert's path bends back to the lane.
+    heading_rows = {r["x"]: r for r in rows if r["family"] == "heading"}
+    assert set(heading_rows) == {-2.0, 2.0}
+    for heading, row in heading_rows.items():
+        assert f"offset 0.0 m, heading {heading:.1f} degrees" in row["prompt"]
+        y3 = row["targets"]["waypoints"][-1][1]
+        assert y3 * heading < 0 and abs(y3) > 0.5, (heading, y3)

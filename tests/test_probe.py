@@ -65,3 +65,24 @@ def test_one_sided_offset_probes_see_a_model_that_returns_from_one_side_only():
     ] == pytest.approx(0.0)
     assert out["offset_left"]["expert"] == pytest.approx(-1.0) and out["offset_left"]["n_scenes"] == 3
     assert 0.3 < out["offset"]["ratio"] < 0.7
+
+
+def test_the_heading_probe_tells_a_model_that_drives_where_it_points_from_one_that_returns():
+    """Turned off its lane, the expert's 3 s point lies on the lane's centre line (about -1 m per degree in the
+    ego frame); a model whose waypoints run straight ahead whatever the heading has response 0."""
+    rows = []
+    for scene in range(3):
+        for heading in (-3.0, -1.5, 1.5, 3.0):
+            wp = [[10.0 * k, -10.0 * k * math.sin(math.radians(heading))] for k in range(1, 7)]
+            rows.append({"scene": scene, "family": "heading", "x": heading, "targets": {"waypoints": wp}})
+    returning = [ParsedAnswer(speed=10.0, waypoints=r["targets"]["waypoints"]) for r in rows]
+    straight = [ParsedAnswer(speed=10.0, waypoints=[(10.0 * k, 0.0) for k in range(1, 7)]) for _ in rows]
+    full, deaf = (
+        probe_responses(rows, returning, n_bootstrap=20),
+        probe_responses(rows, straight, n_bootstrap=20),
+    )
+    assert full["heading"]["expert"] == pytest.approx(-60.0 * math.pi / 180.0, rel=1e-3)  # m per degree
+    assert full["heading"]["ratio"] == pytest.approx(1.0) and full["heading"]["n_scenes"] == 3
+    assert deaf["heading"]["ratio"] == pytest.approx(0.0, abs=1e-9)
+    assert full["heading"]["unit"] == "m of 3 s lateral position per degree of heading"
+    assert math.isnan(full["offset"]["ratio"])  # heading rows are no offset rows

@@ -763,8 +763,8 @@ def generate_dataset(
     return samples
 
 
-PROBE_FAMILIES = ("gap", "closing", "offset")
-"""What a sensitivity probe varies: the leader's gap, its closing speed, the ego's lateral offset."""
+PROBE_FAMILIES = ("gap", "closing", "offset", "heading")
+"""What a sensitivity probe varies: the leader's gap, its closing speed, the ego's lateral offset and heading."""
 
 
 def sensitivity_probe_scenes(
@@ -777,12 +777,14 @@ def sensitivity_probe_scenes(
     rel_speeds: Sequence[float] = (-4.0, -2.0, 0.0, 2.0),
     base_gap: float = 25.0,
     offsets: Sequence[float] = (-0.6, -0.3, 0.3, 0.6),
+    headings: Sequence[float] = (-3.0, -1.5, 1.5, 3.0),
 ) -> list[dict]:
     """Prompts that differ in one number only, each with the expert's own answer on that very scene.
 
     For each scene (env seed `seed + k`, scenario round-robin, after `warmup_steps` of expert driving) the scene
     is copied once per variant: `gap` places a leader at each of `gaps` (relative speed 0), `closing` one at
-    `base_gap` with each of `rel_speeds`, `offset` pushes the ego by each of `offsets` (metres, positive right).
+    `base_gap` with each of `rel_speeds`, `offset` pushes the ego by each of `offsets` (metres, positive right),
+    `heading` turns it off its lane by each of `headings` (degrees, positive right) on its centre line.
     The ego lane is cleared to the farthest gap in every `gap`/`closing` variant, so only the varied number
     changes in the prompt. The expert then drives each copy for 3 s: its next speed and waypoints are the
     reference response. Seeds are fixed up front and disjoint from the data's (`seed` >= 20,000).
@@ -816,10 +818,11 @@ def sensitivity_probe_scenes(
                 [("gap", g, lambda e, g=g: place_leader(e, g, 0.0, clear)) for g in gaps]
                 + [("closing", r, lambda e, r=r: place_leader(e, base_gap, r, clear)) for r in rel_speeds]
                 + [("offset", o, lambda e, o=o: push_ego(e, o, 0.0)) for o in offsets]
+                + [("heading", h, lambda e, h=h: push_ego(e, 0.0, h)) for h in headings]
             )
             for family, x, change in variants:
                 twin = copy.deepcopy(base)
-                if change(twin) is None and family != "offset":
+                if change(twin) is None and family in ("gap", "closing"):
                     continue  # the lane ends before the leader would stand
                 prompt = _tracker_on(tracker, twin).prompt()
                 speeds, points, _crashed = _expert_future(twin)

@@ -1,7 +1,7 @@
 """Number-sensitivity probe: does an answer move when one number of the prompt moves, as the expert's does?
 
 The prompts come from `drivecode_hf.data.highway.sensitivity_probe_scenes`: copies of one scene that differ in
-the leader's gap, its closing speed or the ego's lateral offset, each with the expert's own answer on that
+the leader's gap, its closing speed, the ego's lateral offset or its heading, each with the expert's own answer on that
 copy. Per scene the response is the least-squares slope of the answer against the varied number; the probe
 reports its mean over scenes (with a bootstrap CI) for a model and for the expert on the same scenes:
 
@@ -10,6 +10,9 @@ reports its mean over scenes (with a bootstrap CI) for a model and for the exper
 * `offset`: lateral position at 3 s per m of ego offset (about -1 for a driver that returns to its lane);
   `offset_left` / `offset_right`: the same from the pushes to one side only (a model may return from one side
   and not from the other, which the two-sided slope averages away).
+* `heading`: lateral position at 3 s per degree of ego heading off its lane (about -1 m per degree: turned right,
+  the expert steers back, and its path lies to the left of where the car points). A model whose waypoints
+  ignore the heading keeps driving where it points and drifts out of its lane.
 
 This module owns the arithmetic only (no simulator, no model).
 """
@@ -33,6 +36,7 @@ PROBE_UNITS = {
     "offset": ("lateral", 1.0, "m of 3 s lateral position per m of offset"),
     "offset_left": ("lateral", 1.0, "the same, pushes to the left only"),
     "offset_right": ("lateral", 1.0, "the same, pushes to the right only"),
+    "heading": ("lateral", 1.0, "m of 3 s lateral position per degree of heading"),
 }
 """family -> (answer quantity, scale of the slope, unit text)."""
 
