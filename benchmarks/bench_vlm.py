@@ -255,9 +255,8 @@ def op_diff(
                      "extra_us": (ours_us - stock_us) / per_step})  # fmt: skip
     rows.sort(key=lambda row: -row["extra_us"])
     extra = sum(row["extra_us"] for row in rows)
-    only_ours = sum(
-        row["drivecode_us"] for row in rows if row["stock_us"] == 0
-    )  # ops the stock step never runs
+    # Time in the ops the stock step never runs (the number path's own).
+    only_ours = sum(row["drivecode_us"] for row in rows if row["stock_us"] == 0)
     print(f"\nDriveCode's extra self CPU time per train step, by op and input shapes ({per_step} steps an arm, "
           f"under the profiler): {extra:.0f} us in all, {only_ours:.0f} us in ops the stock step never runs; "
           f"the top {top}:")  # fmt: skip

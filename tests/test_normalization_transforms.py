@@ -126,7 +126,7 @@ def test_the_processor_saves_and_reloads_the_transform(tmp_path):
     assert text_arm.number_config["normalization_transforms"] == {}
 
 
-def test_the_main_jobs_default_puts_steering_through_asinh_and_an_empty_dict_turns_it_off():
+def test_the_main_jobs_default_puts_the_lateral_groups_through_asinh_and_an_empty_dict_turns_it_off():
     from drivecode_hf.demo import DemoSettings
     from drivecode_hf.training.experiment import DEFAULT_NORMALIZATION_TRANSFORMS
 
