@@ -868,7 +868,7 @@ def plot_episodes(
         ax.set_xlim(x_lo, x_hi)
         ax.invert_yaxis()
         ax.set_title(
-            f"{scenario}, seed {seed}: ego trajectories (grey squares: other cars at the start; x: crash)",
+            f"{scenario}, seed {seed}: ego trajectories (grey squares: other cars at the start; x: crash or off road)",
             fontsize=9,
         )
         ax.set_xlabel("world x (m)")
