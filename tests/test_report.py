@@ -43,3 +43,35 @@ def test_callers_render_through_the_shared_cells():
     table = results_table({"drivecode": {"speed_rmse": 0.5, "speed_rmse_ci": [0.4, 0.6], "speed_rmse_seed_ci": [0, 1],
                                          "steer_rmse": math.nan, "parse_failures": 2}})  # fmt: skip
     assert table.splitlines()[-1] == "| drivecode | 0.500 [0.400, 0.600] | n/a | n/a | 2 |"
+
+
+def test_the_model_cards_default_example_is_a_prompt_of_the_highway_data(monkeypatch):
+    # A card built without one of the model's own prompts shows `EXAMPLE_PROMPT`: it must be what the data's
+    # tracker writes for such a state, so that the example stays in the format the models are trained on.
+    import ast
+
+    from drivecode_hf.data.highway import DrivingStateTracker
+    from drivecode_hf.model_card import EXAMPLE_PROMPT, build_model_card
+
+    state = {
+        "leader": {"gap": 30.0, "rel_speed": -2.0},
+        "lane": 2,
+        "lanes": 3,
+        "speed_limit": 30.0,
+        "offset": 0.0,
+        "heading": 0.0,
+        "speeds": [24.1, 24.0, 23.9, 23.8],
+        "accel": -0.2,
+        "n_vehicles": 1,
+        "vehicles": [{"relation": "same lane", "x": 30.0, "y": 0.0, "rel_speed": -2.0}],
+    }
+    tracker = DrivingStateTracker()
+    monkeypatch.setattr(tracker, "state", lambda: state)
+    assert tracker.prompt() == EXAMPLE_PROMPT
+    card = build_model_card(number_mode="drivecode", metrics=None, results_section="-", training="-",
+                            parameters=1, n_train=1, scenarios=["highway"])  # fmt: skip
+    snippet = card.text.split("```python\n", 1)[1].split("```", 1)[0]
+    (call,) = [
+        n for n in ast.walk(ast.parse(snippet)) if getattr(getattr(n, "func", None), "id", "") == "driver"
+    ]
+    assert ast.literal_eval(call.args[0]) == EXAMPLE_PROMPT  # split over lines as adjacent literals

@@ -313,11 +313,22 @@ def _cmd_train(args: argparse.Namespace) -> int:
         scenarios = sorted(set(train_ds["scenario"])) if "scenario" in train_ds.column_names else ["unknown"]
         card = build_model_card(number_mode=args.arm, metrics=final, results_section=section, training=training,
                                 parameters=count_parameters(model), n_train=len(train_ds), scenarios=scenarios,
-                                base_model=hub_base_model(args.base), dataset_id=args.dataset_id)  # fmt: skip
+                                base_model=hub_base_model(args.base), dataset_id=args.dataset_id,
+                                example_prompt=_example_prompt(test if test is not None else train_ds))  # fmt: skip
         card.save(out / "README.md")
         _train_record(out, args, "complete", final_eval=final, log_history=log)
         print(f"saved the {args.arm} arm to {out} (model card: {out / 'README.md'})")
     return 0
+
+
+def _example_prompt(dataset) -> str | None:
+    """The first human turn of `dataset` (LLaVA-format rows), for the model card's pipeline example; None when
+    there is none or it holds an image (the card's example is text only)."""
+    if dataset is None or len(dataset) == 0 or "conversations" not in dataset.column_names:
+        return None
+    turn = next((t for t in dataset[0]["conversations"] if t.get("from") == "human"), None)
+    value = turn.get("value") if turn else None
+    return value if isinstance(value, str) and value and "<image>" not in value else None
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:

@@ -775,6 +775,7 @@ def run_demo(
         "timing": {"data_seconds": data_seconds, "total_seconds": None},
         "examples": {arm: runs[(arm, 0)]["texts"][:3] for arm in settings.arms},
         "reference_answers": [s["conversations"][1]["value"] for s in test[:3]],
+        "example_prompt": test[0]["conversations"][0]["value"],  # the model card's "Use" example
         "closed_loop": None,
     }
 

@@ -71,6 +71,28 @@ def hub_base_model(base: str | None) -> str | None:
     return candidate
 
 
+# A prompt of the highway data (`drivecode_hf.data.highway`), for a card built without one of the model's own.
+EXAMPLE_PROMPT = (
+    "Leader: gap 30.0 m, relative speed -2.0 m/s. Lane 2 of 3, limit 30 m/s, offset 0.0 m, heading 0.0 degrees. "
+    "Speed history: 24.10, 24.00, 23.90, 23.80 m/s. Acceleration: -0.20 m/s^2. 1 vehicle nearby: same lane "
+    "(30.0, 0.0) m, -2.0 m/s. Predict speed, steering, acceleration, waypoints, action and justification."
+)
+
+
+def _python_string(text: str, indent: int, width: int = 88) -> str:
+    """`text` as adjacent Python string literals, one per line of at most ~`width` characters, indented."""
+    pieces, line = [], ""
+    for word in text.split(" "):
+        candidate = f"{line} {word}" if line else word
+        if line and len(json.dumps(candidate + " ", ensure_ascii=False)) + indent > width:
+            pieces.append(line + " ")
+            line = word
+        else:
+            line = candidate
+    pieces.append(line)
+    return "\n".join(" " * indent + json.dumps(piece, ensure_ascii=False) for piece in pieces)
+
+
 def build_model_card(
     *,
     number_mode: str,
@@ -83,6 +105,7 @@ def build_model_card(
     base_model: str | None = None,
     dataset_id: str | None = None,
     model_name: str | None = None,
+    example_prompt: str | None = None,
 ):
     """A `huggingface_hub.ModelCard` for one arm's checkpoint.
 
@@ -97,6 +120,8 @@ def build_model_card(
         dataset_id (`str`, *optional*): the Hub id of the training data (e.g. after `push_to_hub`), declared in
             `datasets` and as the `model-index` dataset; without it the dataset is described, not linked.
         model_name (`str`, *optional*, defaults to `drivecode-highway-<number_mode>`).
+        example_prompt (`str`, *optional*, defaults to `EXAMPLE_PROMPT`): the prompt of the card's pipeline
+            example; give one of the model's own held-out prompts, so that the example asks what it was trained on.
     """
     from huggingface_hub import EvalResult, ModelCard, ModelCardData
     from huggingface_hub.utils import validate_repo_id
@@ -148,6 +173,7 @@ def build_model_card(
         transformers_floor=TRANSFORMERS_FLOOR,
         results_section=results_section,
         training=training,
+        example_prompt=_python_string(example_prompt or EXAMPLE_PROMPT, indent=4),
     )
     return ModelCard(f"---\n{data.to_yaml()}\n---\n\n{body}")
 
@@ -176,6 +202,7 @@ def render_model_card(results: dict, number_mode: str = "drivecode", base_model:
         n_train=results["data"]["n_train"],
         scenarios=results["data"]["scenarios"],
         base_model=base_model,
+        example_prompt=results.get("example_prompt"),
     )
     return str(card)
 
@@ -191,6 +218,7 @@ def write_model_card(
 
 __all__ = [
     "CARD_METRICS",
+    "EXAMPLE_PROMPT",
     "TRANSFORMERS_FLOOR",
     "build_model_card",
     "hub_base_model",
