@@ -43,6 +43,11 @@ def test_tiny_demo_writes_every_artefact(demo_dir: Path):
     assert (demo_dir / "trajectories.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     stdout = (demo_dir / "_stdout").read_text()
     assert "Control signals" in stdout and "Paired bootstrap" in stdout  # the tables are printed
+    # The last line names every artefact written, the closed-loop plot too.
+    assert (demo_dir / "episodes.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    wrote = stdout.strip().splitlines()[-1]
+    for name in ("results.json", "results.md", "trajectories.png", "episodes.png", "checkpoint"):
+        assert str(demo_dir / name) in wrote, (name, wrote)
     # A guard against a blow-up, not a benchmark: 50-90 s on an idle 2-core machine, 161 s seen in one CI run on a
     # slow one (the whole suite took 1.6x its usual time there).
     assert float((demo_dir / "_elapsed").read_text()) < 240

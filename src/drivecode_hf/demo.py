@@ -811,9 +811,15 @@ def run_demo(
     (out / "results.json").write_text(json.dumps(json_safe(results), indent=2, allow_nan=False))
     (out / "results.md").write_text(results_markdown(results))
     print_tables(results)
+    written = [
+        "results.json",
+        "results.md",
+        "trajectories.png",
+        *(["episodes.png"] if episodes else []),
+        "checkpoint",
+    ]
     print(
-        f"Wrote {out / 'results.json'}, {out / 'results.md'}, {out / 'trajectories.png'}, {out / 'checkpoint'} "
-        f"in {results['timing']['total_seconds']:.0f} s",
+        f"Wrote {', '.join(str(out / name) for name in written)} in {results['timing']['total_seconds']:.0f} s",
         flush=True,
     )
     return results
