@@ -1,0 +1,39 @@
+"""The Python in the README and docs/ is valid Python: a reader copies it as it is written."""
+
+from __future__ import annotations
+
+import ast
+import re
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PAGES = sorted([ROOT / "README.md", *(ROOT / "docs").glob("*.md")])
+BLOCK = re.compile(r"^```python\n(.*?)^```", re.S | re.M)
+
+
+def python_blocks(text: str) -> list[str]:
+    return BLOCK.findall(text)
+
+
+def test_the_pages_hold_python_to_check():
+    assert len(PAGES) >= 5 and sum(len(python_blocks(page.read_text())) for page in PAGES) >= 15
+
+
+@pytest.mark.parametrize("page", PAGES, ids=lambda page: page.name)
+def test_every_python_block_parses(page: Path):
+    for number, block in enumerate(python_blocks(page.read_text()), start=1):
+        try:
+            ast.parse(block)
+        except SyntaxError as error:
+            line = block.splitlines()[error.lineno - 1] if error.lineno else ""
+            pytest.fail(
+                f"{page.name}: python block {number}, line {error.lineno}: {error.msg}: {line.strip()!r}"
+            )
+
+
+def test_the_check_catches_an_elision_inside_a_call():
+    (block,) = python_blocks("```python\nconfig = dict(a=1, ...)\n```\n")
+    with pytest.raises(SyntaxError):
+        ast.parse(block)
