@@ -86,7 +86,8 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as folder:
         save_drivecode_folder(model, processor, folder)
         driver = pipeline(model=folder, trust_remote_code=True)
-        print("pipeline:    ", driver(PROMPT, max_new_tokens=16))
+        # Chat messages get the chat template the model was trained with (a plain string is sent as it is).
+        print("pipeline:    ", driver([{"role": "user", "content": PROMPT}], max_new_tokens=16))
 
 
 if __name__ == "__main__":

@@ -37,3 +37,20 @@ def test_the_check_catches_an_elision_inside_a_call():
     (block,) = python_blocks("```python\nconfig = dict(a=1, ...)\n```\n")
     with pytest.raises(SyntaxError):
         ast.parse(block)
+
+
+def test_the_quickstart_script_runs_and_its_pipeline_answers_as_generate_does():
+    # examples/quickstart.py is the README's quickstart as a script; --tiny trains a random Llama (~15 s).
+    import subprocess
+    import sys
+
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "examples" / "quickstart.py"), "--tiny"],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    lines = dict(line.split(":", 1) for line in proc.stdout.splitlines() if ":" in line)
+    generated = lines["generated"].strip()
+    pipeline_out = ast.literal_eval(lines["pipeline"].strip())
+    assert generated.startswith("Speed:") and pipeline_out["generated_text"] == generated
+    assert len(pipeline_out["numbers"]) == 1
