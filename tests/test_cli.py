@@ -144,8 +144,7 @@ def test_train_logs_loss_parts_and_evaluates_with_the_papers_metrics(trained):
 
 
 def test_train_writes_a_valid_model_card(trained, data_dir):
-    import ast
-
+    from _helpers_card import card_example_prompt
     from huggingface_hub import ModelCard
 
     from drivecode_hf.data import load_driving_dataset
@@ -155,12 +154,8 @@ def test_train_writes_a_valid_model_card(trained, data_dir):
     assert "drivecode" in card.data.tags and "Measured during training at step 4" in card.text
     assert "null" not in str(card.data.to_dict())
     # The pipeline example asks the first held-out prompt of the training data, as valid Python.
-    snippet = card.text.split("```python\n", 1)[1].split("```", 1)[0]
-    (call,) = [
-        n for n in ast.walk(ast.parse(snippet)) if getattr(getattr(n, "func", None), "id", "") == "driver"
-    ]
     first_test_prompt = load_driving_dataset(data_dir)["test"][0]["conversations"][0]["value"]
-    assert ast.literal_eval(call.args[0]) == first_test_prompt
+    assert card_example_prompt(card.text) == first_test_prompt
 
 
 def test_resume_continues_to_the_same_weights(trained, data_dir, capsys):

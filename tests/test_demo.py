@@ -94,24 +94,20 @@ def test_tiny_demo_checkpoint_runs_in_a_pipeline_without_the_package(demo_dir: P
 
 
 def test_the_model_cards_example_asks_a_held_out_prompt_and_runs_as_written(demo_dir: Path):
-    import ast
-
+    from _helpers_card import card_example_prompt, card_snippet
     from _helpers_subprocess import run_without_drivecode
     from huggingface_hub import ModelCard
 
     card = ModelCard.load(demo_dir / "checkpoint" / "README.md")
-    snippet = card.text.split("```python\n", 1)[1].split("```", 1)[0]
-    call = next(
-        node
-        for node in ast.walk(ast.parse(snippet))
-        if isinstance(node, ast.Call) and getattr(node.func, "id", None) == "driver"
-    )
     # The prompt of the example is the first held-out sample's, in the data's own format.
     held_out = json.loads((demo_dir / "work" / "data" / "test.json").read_text())[0]
-    assert ast.literal_eval(call.args[0]) == held_out["conversations"][0]["value"]
+    assert card_example_prompt(card.text) == held_out["conversations"][0]["value"]
     # The snippet as written, with the folder for the Hub id, in a process without drivecode_hf.
-    proc = run_without_drivecode(snippet.replace("PATH_OR_REPO", str(demo_dir / "checkpoint")))
-    assert proc.stdout.strip(), proc.stderr[-2000:]
+    proc = run_without_drivecode(
+        card_snippet(card.text).replace("PATH_OR_REPO", str(demo_dir / "checkpoint"))
+    )
+    # Asked as a chat, the answer is in the trained format (a bare string, without the template, was not).
+    assert proc.stdout.startswith("Speed:"), proc.stdout[:500]
 
 
 def test_resume_reuses_the_finished_arm_runs_and_gives_the_same_tables(demo_dir: Path):

@@ -48,7 +48,7 @@ def test_callers_render_through_the_shared_cells():
 def test_the_model_cards_default_example_is_a_prompt_of_the_highway_data(monkeypatch):
     # A card built without one of the model's own prompts shows `EXAMPLE_PROMPT`: it must be what the data's
     # tracker writes for such a state, so that the example stays in the format the models are trained on.
-    import ast
+    from _helpers_card import card_example_prompt
 
     from drivecode_hf.data.highway import DrivingStateTracker
     from drivecode_hf.model_card import EXAMPLE_PROMPT, build_model_card
@@ -70,8 +70,4 @@ def test_the_model_cards_default_example_is_a_prompt_of_the_highway_data(monkeyp
     assert tracker.prompt() == EXAMPLE_PROMPT
     card = build_model_card(number_mode="drivecode", metrics=None, results_section="-", training="-",
                             parameters=1, n_train=1, scenarios=["highway"])  # fmt: skip
-    snippet = card.text.split("```python\n", 1)[1].split("```", 1)[0]
-    (call,) = [
-        n for n in ast.walk(ast.parse(snippet)) if getattr(getattr(n, "func", None), "id", "") == "driver"
-    ]
-    assert ast.literal_eval(call.args[0]) == EXAMPLE_PROMPT  # split over lines as adjacent literals
+    assert card_example_prompt(card.text) == EXAMPLE_PROMPT  # split over lines as adjacent literals
