@@ -1,4 +1,4 @@
-"""The Python in the README and docs/ is valid Python: a reader copies it as it is written."""
+"""The README and docs/ show what works: their Python parses, their `drivecode` commands parse, the quickstart runs."""
 
 from __future__ import annotations
 
@@ -54,3 +54,61 @@ def test_the_quickstart_script_runs_and_its_pipeline_answers_as_generate_does():
     pipeline_out = ast.literal_eval(lines["pipeline"].strip())
     assert generated.startswith("Speed:") and pipeline_out["generated_text"] == generated
     assert len(pipeline_out["numbers"]) == 1
+
+
+FOLDER_OPTIONS = ("--data", "--extra-data", "--checkpoint", "--model")
+
+
+def shell_blocks(text: str) -> list[str]:
+    """The ```bash (or unlabelled) blocks of a page, continuation lines joined."""
+    blocks, current, language = [], None, ""
+    for line in text.splitlines():
+        if line.startswith("```"):
+            if current is None:
+                current, language = [], line[3:].strip()
+            else:
+                if language in ("bash", "sh", ""):
+                    blocks.append(re.sub(r"\\\n\s*", " ", "\n".join(current)))
+                current = None
+        elif current is not None:
+            current.append(line)
+    return blocks
+
+
+def documented_commands() -> list[tuple[str, str]]:
+    """`(page, command)` for each `drivecode ...` line of the pages' shell blocks, without its comment; the lines
+    that show optional flags in brackets or elide with `...` are left out."""
+    found = []
+    for page in PAGES:
+        for block in shell_blocks(page.read_text()):
+            for line in block.splitlines():
+                match = re.search(r"(?:^|&&\s*)(drivecode\s+[a-z][^#&]*)", line.strip())
+                if match and "[" not in match.group(1) and "..." not in match.group(1):
+                    found.append((page.name, match.group(1).strip()))
+    return found
+
+
+def test_the_pages_show_drivecode_commands():
+    pages = {page for page, _ in documented_commands()}
+    assert len(documented_commands()) >= 15 and {"README.md", "pretrained_vlm.md"} <= pages
+
+
+@pytest.mark.parametrize(("page", "command"), documented_commands(), ids=lambda v: v[:60])
+def test_every_documented_drivecode_command_parses(page: str, command: str, tmp_path, monkeypatch):
+    # The command's flags and values are what `drivecode` accepts (parsed, not run); the folders it reads are
+    # made first, as the page's earlier commands would have.
+    import shlex
+
+    from drivecode_hf.cli import build_parser
+
+    monkeypatch.chdir(tmp_path)
+    argv = shlex.split(command)[1:]
+    for option, value in zip(argv, argv[1:]):
+        if option in FOLDER_OPTIONS:
+            folder = tmp_path / value.split("=", 1)[-1]
+            folder.mkdir(parents=True, exist_ok=True)
+            (folder / "config.json").write_text("{}")
+    try:
+        build_parser().parse_args(argv)
+    except SystemExit as error:
+        pytest.fail(f"{page}: `{command}` does not parse (exit {error.code})")
