@@ -112,3 +112,44 @@ def test_every_documented_drivecode_command_parses(page: str, command: str, tmp_
         build_parser().parse_args(argv)
     except SystemExit as error:
         pytest.fail(f"{page}: `{command}` does not parse (exit {error.code})")
+
+
+# The DeepSpeed keys whose "auto" the HF Trainer fills (transformers 5.27.1, integrations/deepspeed.py,
+# `HfTrainerDeepSpeedConfig.trainer_config_process` / `trainer_config_finalize`); DeepSpeed rejects any other "auto".
+TRAINER_FILLED_AUTO = {
+    "train_micro_batch_size_per_gpu", "gradient_accumulation_steps", "train_batch_size", "gradient_clipping",
+    "optimizer.params.lr", "optimizer.params.betas", "optimizer.params.eps", "optimizer.params.weight_decay",
+    "scheduler.params.warmup_min_lr", "scheduler.params.warmup_max_lr", "scheduler.params.total_num_steps",
+    "scheduler.params.warmup_num_steps", "fp16.enabled", "bf16.enabled", "zero_optimization.reduce_bucket_size",
+    "zero_optimization.stage3_prefetch_bucket_size", "zero_optimization.stage3_param_persistence_threshold",
+}  # fmt: skip
+
+
+def _auto_keys(config: dict, prefix: str = "") -> set[str]:
+    keys = set()
+    for key, value in config.items():
+        if isinstance(value, dict):
+            keys |= _auto_keys(value, f"{prefix}{key}.")
+        elif value == "auto":
+            keys.add(prefix + key)
+    return keys
+
+
+def test_the_launch_configs_the_docs_name_exist_and_leave_the_trainer_only_values_it_fills():
+    import json
+
+    import yaml
+
+    named = set()
+    for page in PAGES:
+        named |= set(re.findall(r"examples/configs/[\w.-]+", page.read_text()))
+    assert {"examples/configs/deepspeed_zero2.json", "examples/configs/accelerate_ddp_bf16.yaml"} <= named
+    assert all((ROOT / path).is_file() for path in named), sorted(
+        p for p in named if not (ROOT / p).is_file()
+    )
+    zero2 = json.loads((ROOT / "examples/configs/deepspeed_zero2.json").read_text())
+    assert zero2["zero_optimization"]["stage"] == 2
+    assert _auto_keys(zero2) <= TRAINER_FILLED_AUTO, _auto_keys(zero2) - TRAINER_FILLED_AUTO
+    assert _auto_keys({"a": {"b": "auto"}, "c": 1}) == {"a.b"}  # the walk finds nested "auto"s
+    launch = yaml.safe_load((ROOT / "examples/configs/accelerate_ddp_bf16.yaml").read_text())
+    assert launch["distributed_type"] == "MULTI_GPU" and launch["mixed_precision"] == "bf16"
