@@ -107,7 +107,7 @@ def test_the_model_cards_example_asks_a_held_out_prompt_and_runs_as_written(demo
         card_snippet(card.text).replace("PATH_OR_REPO", str(demo_dir / "checkpoint"))
     )
     # Asked as a chat, the answer is in the trained format (a bare string, without the template, was not).
-    assert proc.stdout.startswith("Speed:"), proc.stdout[:500]
+    assert proc.stdout.lstrip().startswith("Speed:"), proc.stdout[:500]
 
 
 def test_resume_reuses_the_finished_arm_runs_and_gives_the_same_tables(demo_dir: Path):
