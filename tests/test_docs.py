@@ -53,7 +53,9 @@ def test_the_quickstart_script_runs_and_its_pipeline_answers_as_generate_does():
     generated = lines["generated"].strip()
     pipeline_out = ast.literal_eval(lines["pipeline"].strip())
     assert generated.startswith("Speed:") and pipeline_out["generated_text"] == generated
-    assert len(pipeline_out["numbers"]) == 1
+    # Trained on "Speed: 22.2 m/s.", the number head says it back (22.15 on this project's machines).
+    (speed,) = pipeline_out["numbers"]
+    assert abs(speed - 22.2) < 1.0, generated
 
 
 FOLDER_OPTIONS = ("--data", "--extra-data", "--checkpoint", "--model")
