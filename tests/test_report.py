@@ -46,28 +46,23 @@ def test_callers_render_through_the_shared_cells():
 
 
 def test_the_model_cards_default_example_is_a_prompt_of_the_highway_data(monkeypatch):
-    # A card built without one of the model's own prompts shows `EXAMPLE_PROMPT`: it must be what the data's
-    # tracker writes for such a state, so that the example stays in the format the models are trained on.
+    # A card built without one of the model's own prompts shows `EXAMPLE_PROMPT`, written by the data's own
+    # `state_prompt`, which the tracker's prompts are too: the example stays in the format the models train on.
     from _helpers_card import card_example_prompt
 
     from drivecode_hf.data.highway import DrivingStateTracker
     from drivecode_hf.model_card import EXAMPLE_PROMPT, build_model_card
 
-    state = {
-        "leader": {"gap": 30.0, "rel_speed": -2.0},
-        "lane": 2,
-        "lanes": 3,
-        "speed_limit": 30.0,
-        "offset": 0.0,
-        "heading": 0.0,
-        "speeds": [24.1, 24.0, 23.9, 23.8],
-        "accel": -0.2,
-        "n_vehicles": 1,
-        "vehicles": [{"relation": "same lane", "x": 30.0, "y": 0.0, "rel_speed": -2.0}],
-    }
+    assert EXAMPLE_PROMPT.startswith("Leader: gap 30.0 m, relative speed -2.0 m/s. Lane 2 of 3, limit 30 m/s")
+    state = {"leader": None, "lane": 1, "lanes": 2, "speed_limit": None, "offset": -0.3, "heading": 1.0,
+             "speeds": [20.0], "accel": 0.0, "n_vehicles": 0, "vehicles": []}  # fmt: skip
     tracker = DrivingStateTracker()
     monkeypatch.setattr(tracker, "state", lambda: state)
-    assert tracker.prompt() == EXAMPLE_PROMPT
+    assert tracker.prompt() == (
+        "Leader: none. Lane 1 of 2, offset -0.3 m, heading 1.0 degrees. Speed history: 20.00 m/s. "
+        "Acceleration: 0.00 m/s^2. No vehicles nearby. Predict speed, steering, acceleration, waypoints, action and "
+        "justification."
+    )
     card = build_model_card(number_mode="drivecode", metrics=None, results_section="-", training="-",
                             parameters=1, n_train=1, scenarios=["highway"])  # fmt: skip
     assert card_example_prompt(card.text) == EXAMPLE_PROMPT  # split over lines as adjacent literals

@@ -16,6 +16,7 @@ from pathlib import Path
 from string import Template
 from typing import Any
 
+from .data.highway import state_prompt
 from .evaluation.report import finite_number, metric_with_ci
 
 TRANSFORMERS_FLOOR = "5.27.1"
@@ -71,11 +72,20 @@ def hub_base_model(base: str | None) -> str | None:
     return candidate
 
 
-# A prompt of the highway data (`drivecode_hf.data.highway`), for a card built without one of the model's own.
-EXAMPLE_PROMPT = (
-    "Leader: gap 30.0 m, relative speed -2.0 m/s. Lane 2 of 3, limit 30 m/s, offset 0.0 m, heading 0.0 degrees. "
-    "Speed history: 24.10, 24.00, 23.90, 23.80 m/s. Acceleration: -0.20 m/s^2. 1 vehicle nearby: same lane "
-    "(30.0, 0.0) m, -2.0 m/s. Predict speed, steering, acceleration, waypoints, action and justification."
+# A prompt of the highway data, written by its own `state_prompt`, for a card built without one of the model's.
+EXAMPLE_PROMPT = state_prompt(
+    {
+        "leader": {"gap": 30.0, "rel_speed": -2.0},
+        "lane": 2,
+        "lanes": 3,
+        "speed_limit": 30.0,
+        "offset": 0.0,
+        "heading": 0.0,
+        "speeds": [24.1, 24.0, 23.9, 23.8],
+        "accel": -0.2,
+        "n_vehicles": 1,
+        "vehicles": [{"relation": "same lane", "x": 30.0, "y": 0.0, "rel_speed": -2.0}],
+    }
 )
 
 

@@ -54,6 +54,7 @@ __all__ = [
     "replace_ego",
     "sample_row",
     "skip_observations",
+    "state_prompt",
     "situation_counts",
     "to_ego_frame",
 ]
@@ -412,34 +413,39 @@ class DrivingStateTracker:
         Speeds and acceleration have two decimals; offset, heading, vehicle positions (ego frame, x forward,
         y right) and relative speeds (along the ego heading) one. Up to `max_vehicles` nearest vehicles within
         `perception_distance`, nearest first; the count covers every vehicle in range."""
-        st = self.state()
-        n = st["n_vehicles"]
-        if n == 0:
-            traffic = "No vehicles nearby."
-        else:
-            parts = [
-                f"{v['relation']} ({_fmt(v['x'], 1)}, {_fmt(v['y'], 1)}) m, {_fmt(v['rel_speed'], 1)} m/s"
-                for v in st["vehicles"]
-            ]
-            noun = "vehicle" if n == 1 else "vehicles"
-            traffic = f"{n} {noun} nearby: " + "; ".join(parts) + "."
-        limit = "" if st["speed_limit"] is None else f", limit {st['speed_limit']:g} m/s"
-        lead = ""
-        if self.leader:
-            ld = st["leader"]
-            lead = (
-                "Leader: none. "
-                if ld is None
-                else f"Leader: gap {_fmt(ld['gap'], 1)} m, relative speed {_fmt(ld['rel_speed'], 1)} m/s. "
-            )
-        text = (
-            f"{lead}Lane {st['lane']} of {st['lanes']}{limit}, offset {_fmt(st['offset'], 1)} m, "
-            f"heading {_fmt(st['heading'], 1)} degrees. "
-            f"Speed history: {', '.join(_fmt(v) for v in st['speeds'])} m/s. "
-            f"Acceleration: {_fmt(st['accel'])} m/s^2. "
-            f"{traffic} {QUESTION}"
+        return state_prompt(self.state(), leader=self.leader, image=self.image)
+
+
+def state_prompt(state: dict[str, Any], leader: bool = True, image: bool = False) -> str:
+    """The prompt `DrivingStateTracker.prompt` writes for `state` (a `DrivingStateTracker.state()` dict):
+    with the leader sentence when `leader`, after an `<image>` line when `image`."""
+    n = state["n_vehicles"]
+    if n == 0:
+        traffic = "No vehicles nearby."
+    else:
+        parts = [
+            f"{v['relation']} ({_fmt(v['x'], 1)}, {_fmt(v['y'], 1)}) m, {_fmt(v['rel_speed'], 1)} m/s"
+            for v in state["vehicles"]
+        ]
+        noun = "vehicle" if n == 1 else "vehicles"
+        traffic = f"{n} {noun} nearby: " + "; ".join(parts) + "."
+    limit = "" if state["speed_limit"] is None else f", limit {state['speed_limit']:g} m/s"
+    lead = ""
+    if leader:
+        ld = state["leader"]
+        lead = (
+            "Leader: none. "
+            if ld is None
+            else f"Leader: gap {_fmt(ld['gap'], 1)} m, relative speed {_fmt(ld['rel_speed'], 1)} m/s. "
         )
-        return f"<image>\n{text}" if self.image else text
+    text = (
+        f"{lead}Lane {state['lane']} of {state['lanes']}{limit}, offset {_fmt(state['offset'], 1)} m, "
+        f"heading {_fmt(state['heading'], 1)} degrees. "
+        f"Speed history: {', '.join(_fmt(v) for v in state['speeds'])} m/s. "
+        f"Acceleration: {_fmt(state['accel'])} m/s^2. "
+        f"{traffic} {QUESTION}"
+    )
+    return f"<image>\n{text}" if image else text
 
 
 # --------------------------------------------------------------------------------------------------------------
