@@ -40,7 +40,7 @@ DEFAULT_NORMALIZATION = {
 #   drivecode arm's driving score from 0.72 / 0.68 to 0.96 / 0.85 and its steering A0.1 from 30 % to 69 %, while its
 #   steering RMSE, which a few lane-change commands dominate, rose from 3.32 to 3.68.
 # * Then heading and waypoint y: on an AVX2-only machine, where the main job's drivecode arm drifted out of its lane
-#   (a counterfactual prompt showed its waypoints ignoring the heading), they took the arm's screening driving score
+#   (a counterfactual prompt showed its waypoints barely moving with the heading), they took the arm's screening driving score
 #   (data seed 0, closed-loop seeds 30000+, three training seeds) from 0.85 / 0.62 to 1.00 / 0.97, and the episodes
 #   that did not finish cleanly from 14 of 36 to 2; on other data (data seed 1) from 0.96 / 0.62 to 1.00 / 0.71,
 #   while that data's open-loop speed and waypoint errors rose (README, "What the demo measures").
