@@ -10,11 +10,26 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PAGES = sorted([ROOT / "README.md", *(ROOT / "docs").glob("*.md")])
-BLOCK = re.compile(r"^```python\n(.*?)^```", re.S | re.M)
+
+
+def fenced_blocks(text: str, languages: tuple[str, ...]) -> list[str]:
+    """The bodies of a page's fenced code blocks whose language is one of `languages` ("" for unlabelled)."""
+    blocks, current, language = [], None, ""
+    for line in text.splitlines():
+        if line.startswith("```"):
+            if current is None:
+                current, language = [], line[3:].strip()
+            else:
+                if language in languages:
+                    blocks.append("\n".join(current) + "\n")
+                current = None
+        elif current is not None:
+            current.append(line)
+    return blocks
 
 
 def python_blocks(text: str) -> list[str]:
-    return BLOCK.findall(text)
+    return fenced_blocks(text, ("python",))
 
 
 def test_the_pages_hold_python_to_check():
@@ -63,18 +78,7 @@ FOLDER_OPTIONS = ("--data", "--extra-data", "--checkpoint", "--model")
 
 def shell_blocks(text: str) -> list[str]:
     """The ```bash (or unlabelled) blocks of a page, continuation lines joined."""
-    blocks, current, language = [], None, ""
-    for line in text.splitlines():
-        if line.startswith("```"):
-            if current is None:
-                current, language = [], line[3:].strip()
-            else:
-                if language in ("bash", "sh", ""):
-                    blocks.append(re.sub(r"\\\n\s*", " ", "\n".join(current)))
-                current = None
-        elif current is not None:
-            current.append(line)
-    return blocks
+    return [re.sub(r"\\\n\s*", " ", block) for block in fenced_blocks(text, ("bash", "sh", ""))]
 
 
 def documented_commands() -> list[tuple[str, str]]:
@@ -91,8 +95,8 @@ def documented_commands() -> list[tuple[str, str]]:
 
 
 def test_the_pages_show_drivecode_commands():
-    pages = {page for page, _ in documented_commands()}
-    assert len(documented_commands()) >= 15 and {"README.md", "pretrained_vlm.md"} <= pages
+    commands = documented_commands()
+    assert len(commands) >= 15 and {"README.md", "pretrained_vlm.md"} <= {page for page, _ in commands}
 
 
 @pytest.mark.parametrize(("page", "command"), documented_commands(), ids=lambda v: v[:60])
