@@ -412,6 +412,23 @@ def test_empty_input_to_forward_and_generate(base):
         model.generate(input_ids=empty, max_new_tokens=2)
 
 
+@pytest.mark.parametrize("kind", ["list", "numpy"])
+def test_number_values_that_are_not_a_tensor_are_named(kind):
+    model = tiny_model()
+    input_ids = torch.tensor([[5, NUMBER_TOKEN_ID, 6]])
+    values = torch.tensor([[math.nan, 2.5, math.nan]])
+    values = values.tolist() if kind == "list" else values.numpy()
+    name = type(values).__name__
+    with pytest.raises(
+        TypeError, match=rf"DriveCodeForCausalLM: number_values must be a torch.Tensor .* got {name}"
+    ):
+        model(input_ids=input_ids, number_values=values)
+    with pytest.raises(
+        TypeError, match=rf"DriveCodeForCausalLM.generate: number_values must be a torch.Tensor .* got {name}"
+    ):
+        model.generate(input_ids=input_ids, number_values=values, max_new_tokens=2)
+
+
 def test_prompt_longer_than_learned_positions():
     model = tiny_model("gpt2")  # n_positions=256, a learned table
     long = torch.ones(1, 300, dtype=torch.long)

@@ -561,6 +561,11 @@ class DriveCodeGenerationMixin(GenerationMixin):
         (no ids to place them on), and number tokens without values.
         """
         config = self.config
+        if number_values is not None and not isinstance(number_values, torch.Tensor):
+            raise TypeError(
+                "DriveCodeForCausalLM.generate: number_values must be a torch.Tensor shaped like input_ids (the "
+                f"processor returns one with return_tensors='pt'), got {type(number_values).__name__}."
+            )
         if number_values is not None and inputs_embeds is not None and input_ids.shape[1] == 0:
             raise ValueError(
                 f"DriveCodeForCausalLM.generate: number_values {tuple(number_values.shape)} was passed with "

@@ -358,6 +358,11 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
                     f"{self.config.number_mode!r} needs the value of every number token (use DriveCodeProcessor)."
                 )
             return
+        if not isinstance(number_values, torch.Tensor):
+            raise TypeError(
+                "DriveCodeForCausalLM: number_values must be a torch.Tensor shaped like input_ids (the processor "
+                f"returns one with return_tensors='pt'), got {type(number_values).__name__}."
+            )
         if number_values.shape != input_ids.shape:
             raise ValueError(
                 f"DriveCodeForCausalLM: number_values must be shaped like input_ids, got number_values "
