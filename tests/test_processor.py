@@ -55,6 +55,20 @@ def test_paper_example(proc):
     assert "5 vehicles" in proc.decode(b["input_ids"][0])  # the count stays text
 
 
+@pytest.mark.parametrize(
+    ("text", "values", "decoded"),  # docs/processor.md, "Known limits"
+    [
+        ("a gap of 1,000 m", [1.0, 0.0], "a gap of 1,0 m"),
+        ("steering −3.2 degrees", [3.2], "steering −3.2 degrees"),
+    ],
+)
+def test_documented_limits_read_and_decode_as_documented(proc, text, values, decoded):
+    b = proc(text, return_tensors="pt")
+    is_num = b["input_ids"] == proc.number_token_id
+    assert b["number_values"][is_num].tolist() == pytest.approx(values)
+    assert proc.decode(b["input_ids"][0], b["number_values"][0], skip_special_tokens=True) == decoded
+
+
 @pytest.mark.parametrize("side", ["left", "right"])
 def test_padding_keeps_values_under_their_tokens(proc, side):
     texts = [PAPER_IN, "Waypoints (1.5, -2) and (3, 4) at speed 4 km/h", "No numbers here."]
