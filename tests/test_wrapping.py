@@ -204,6 +204,35 @@ def test_tying_survives_a_train_step(base_dir):
         assert not torch.equal(head, embedding)
 
 
+def test_a_vocabulary_padded_past_the_tokenizer_gives_the_number_token_a_mean_row(base_dir):
+    """Qwen2 and many llava-hf checkpoints have more rows than tokens: `<number_token>` takes the first spare row,
+    which no token trained, so it is set to the mean of the tokenizer's rows, as resizing would start a new one."""
+    tokenizer = AutoTokenizer.from_pretrained(base_dir)
+    plain = AutoModelForCausalLM.from_pretrained(base_dir)
+    size = len(tokenizer)
+    plain.resize_token_embeddings(size + 6, mean_resizing=False)  # spare rows, left as they came
+    before_in = plain.get_input_embeddings().weight.detach().clone()
+    before_out = plain.get_output_embeddings().weight.detach().clone()
+    model, tokenizer = wrap_pretrained_lm(plain, tokenizer)
+    number_id = model.config.number_token_id
+    assert number_id == size and model.get_input_embeddings().num_embeddings == size + 6  # no resize
+    for now, before in (
+        (model.get_input_embeddings().weight, before_in),
+        (model.get_output_embeddings().weight, before_out),
+    ):
+        torch.testing.assert_close(now[number_id], before[:size].mean(0))
+        assert not torch.equal(now[number_id], before[number_id])
+        assert torch.equal(now[:number_id], before[:number_id]) and torch.equal(
+            now[number_id + 1 :], before[number_id + 1 :]
+        )
+    # Wrapping again with the same tokenizer finds the token and leaves its (now trained) row alone.
+    row = model.get_input_embeddings().weight[number_id].detach().clone()
+    with torch.no_grad():
+        model.get_input_embeddings().weight[number_id] += 1.0
+    again, _ = wrap_pretrained_lm(model.language_model, tokenizer)
+    assert torch.equal(again.get_input_embeddings().weight[number_id], row + 1.0)
+
+
 def test_pad_to_multiple_of(base_dir):
     model, tokenizer = wrap_pretrained_lm(base_dir, pad_to_multiple_of=16)
     rows = model.get_input_embeddings().num_embeddings

@@ -24,6 +24,34 @@ def add_number_token(tokenizer: PreTrainedTokenizerBase, number_token: str = NUM
     return add_special_token(tokenizer, number_token)
 
 
+def init_new_token_row(
+    model: PreTrainedModel,
+    tokenizer: PreTrainedTokenizerBase,
+    token_id: int,
+    tokenizer_size: int,
+    pad_to_multiple_of: int | None = None,
+) -> None:
+    """Give a token added to `tokenizer` (`<number_token>`, `<image>`; the tokenizer held `tokenizer_size` tokens
+    before) an input-embedding and an LM-head row that start like the existing ones.
+
+    An id beyond the embeddings resizes them to the tokenizer (transformers' mean resizing: new rows at the mean of
+    the old ones; the old rows copied unchanged). A checkpoint whose vocabulary is padded past its tokenizer
+    (Qwen2, many llava-hf models) already has a row at that id, one no token ever trained: it is set to the mean
+    of the tokenizer's rows (the LM head's row and bias too), as resizing would have started it.
+    """
+    embeddings = model.get_input_embeddings()
+    if token_id >= embeddings.num_embeddings:
+        model.resize_token_embeddings(len(tokenizer), pad_to_multiple_of=pad_to_multiple_of)
+        return
+    if token_id < tokenizer_size:
+        return  # the tokenizer had the token already: its row is trained
+    with torch.no_grad():
+        for layer in {embeddings, model.get_output_embeddings()} - {None}:
+            for tensor in (layer.weight, getattr(layer, "bias", None)):
+                if tensor is not None:
+                    tensor[token_id] = tensor[:tokenizer_size].float().mean(0).to(tensor.dtype)
+
+
 def build_around(
     model_class: type[PreTrainedModel], config: Any, pretrained: PreTrainedModel
 ) -> PreTrainedModel:
@@ -84,10 +112,9 @@ def wrap_pretrained_lm(
             f"wrap_pretrained_lm: {type(language_model).__name__} is an encoder-decoder; DriveCode wraps decoder-only LMs."
         )
 
+    tokenizer_size = len(tokenizer)
     number_token_id = add_number_token(tokenizer)
-    if number_token_id >= language_model.get_input_embeddings().num_embeddings:
-        # Mean-resizing initialises the new row like the existing ones; the tied head follows automatically.
-        language_model.resize_token_embeddings(len(tokenizer), pad_to_multiple_of=pad_to_multiple_of)
+    init_new_token_row(language_model, tokenizer, number_token_id, tokenizer_size, pad_to_multiple_of)
 
     config = DriveCodeConfig(
         text_config=language_model.config,
@@ -101,4 +128,4 @@ def wrap_pretrained_lm(
     return model, tokenizer
 
 
-__all__ = ["NUMBER_TOKEN", "add_number_token", "wrap_pretrained_lm"]
+__all__ = ["NUMBER_TOKEN", "add_number_token", "init_new_token_row", "wrap_pretrained_lm"]

@@ -18,7 +18,7 @@ from .models.drivecode.image_processing_drivecode import IMAGE_TOKEN, DriveCodeI
 from .models.drivecode.modeling_drivecode import DriveCodeForCausalLM
 from .models.drivecode.processing_drivecode import DriveCodeProcessor
 from .models.drivecode.vision_drivecode import DriveCodeVisionModule
-from .wrapping import wrap_pretrained_lm
+from .wrapping import init_new_token_row, wrap_pretrained_lm
 
 
 def load_vision_tower(vision_model: str | os.PathLike | PreTrainedModel) -> PreTrainedModel:
@@ -104,10 +104,10 @@ def wrap_pretrained_vision_lm(
     tower = load_vision_tower(vision_model)
     vision_config = tower.config
 
+    tokenizer_size = len(tokenizer)
     image_token_id = add_image_token(tokenizer)
-    if image_token_id >= model.language_model.get_input_embeddings().num_embeddings:
-        model.language_model.resize_token_embeddings(len(tokenizer))
-        model.config.text_config = model.language_model.config
+    init_new_token_row(model.language_model, tokenizer, image_token_id, tokenizer_size)
+    model.config.text_config = model.language_model.config
 
     config = model.config
     config.vision_config = vision_config

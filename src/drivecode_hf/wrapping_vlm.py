@@ -20,7 +20,7 @@ from .models.drivecode.configuration_vlm_drivecode import (
 )
 from .models.drivecode.modeling_vlm_drivecode import DriveCodeVLMForConditionalGeneration
 from .models.drivecode.processing_vlm_drivecode import DriveCodeVLMProcessor, vlm_processor_settings
-from .wrapping import build_around
+from .wrapping import build_around, init_new_token_row
 
 
 def _check_family(vlm: PreTrainedModel) -> None:
@@ -99,6 +99,7 @@ def wrap_pretrained_vlm(
             f"does not carry (only image_processor and tokenizer)."
         )
 
+    tokenizer_size = len(processor.tokenizer)
     drivecode_processor = DriveCodeVLMProcessor(
         image_processor=processor.image_processor,
         tokenizer=processor.tokenizer,
@@ -114,9 +115,7 @@ def wrap_pretrained_vlm(
             f"model's config.image_token_id={vlm.config.image_token_id}; pass the model's own processor."
         )
     number_token_id = drivecode_processor.number_token_id
-    if number_token_id >= vlm.get_input_embeddings().num_embeddings:
-        # Mean-resizing: the new rows start like the existing ones, which are copied unchanged.
-        vlm.resize_token_embeddings(len(processor.tokenizer), pad_to_multiple_of=pad_to_multiple_of)
+    init_new_token_row(vlm, processor.tokenizer, number_token_id, tokenizer_size, pad_to_multiple_of)
 
     config = DriveCodeVLMConfig(
         vlm_config=vlm.config, number_token_id=number_token_id, number_mode=number_mode, **config_kwargs

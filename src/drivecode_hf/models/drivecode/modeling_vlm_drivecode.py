@@ -122,6 +122,64 @@ class DriveCodeVLMForConditionalGeneration(DriveCodeForCausalLM):
         finally:
             self._extra_image_inputs = {}
 
+    def _expand_inputs_for_generation(
+        self,
+        expand_size: int = 1,
+        is_encoder_decoder: bool = False,
+        input_ids: torch.LongTensor | None = None,
+        **model_kwargs,
+    ):
+        # transformers 5.27.1 repeats every generate input along dim 0; its image pre-encoding, which keeps each
+        # row's images together, is off here. LLaVA-NeXT's `pixel_values` / `image_sizes` hold one entry per image
+        # (Idefics3's one per row): when a row holds several images, each copy of the row must get all of them.
+        names = ("pixel_values", "image_sizes")
+        if expand_size > 1 and input_ids is not None and all(model_kwargs.get(k) is not None for k in names):
+            index = self._image_index_per_row(
+                input_ids, model_kwargs["pixel_values"], model_kwargs["image_sizes"]
+            )
+            if index is not None:
+                images = {k: model_kwargs.pop(k) for k in names}
+                input_ids, model_kwargs = super()._expand_inputs_for_generation(
+                    expand_size=expand_size,
+                    is_encoder_decoder=is_encoder_decoder,
+                    input_ids=input_ids,
+                    **model_kwargs,
+                )
+                order = [image for row in index for _ in range(expand_size) for image in row]
+                order = torch.tensor(order, dtype=torch.long, device=images["pixel_values"].device)
+                model_kwargs.update({k: v[order.to(v.device)] for k, v in images.items()})
+                return input_ids, model_kwargs
+        return super()._expand_inputs_for_generation(
+            expand_size=expand_size,
+            is_encoder_decoder=is_encoder_decoder,
+            input_ids=input_ids,
+            **model_kwargs,
+        )
+
+    def _image_index_per_row(
+        self, input_ids: torch.LongTensor, pixel_values: torch.FloatTensor, image_sizes: torch.LongTensor
+    ) -> list[list[int]] | None:
+        """The images of each row, in order; `None` when every row holds at most one (dim 0 is then per row)."""
+        tokens = (input_ids == self.config.vlm_config.image_token_id).sum(-1).tolist()  # per row
+        if sum(n > 0 for n in tokens) == pixel_values.shape[0]:
+            return None
+        # How many tokens each image fills depends on its size (AnyRes): ask the VLM, as its own generate does.
+        features = self.language_model.get_image_features(
+            pixel_values=pixel_values, image_sizes=image_sizes, return_dict=True
+        ).pooler_output
+        lengths, index, image = [len(f) for f in features], [], 0
+        for row, n in enumerate(tokens):
+            index.append([])
+            while n > 0 and image < len(lengths):
+                index[-1].append(image)
+                n, image = n - lengths[image], image + 1
+            if n != 0:
+                raise ValueError(
+                    f"{type(self).__name__}.generate: row {row} holds {tokens[row]} image tokens, which the images "
+                    f"given ({len(lengths)}, {lengths} tokens each, in order) do not fill."
+                )
+        return index
+
     def embed_images(
         self,
         input_ids: torch.LongTensor,

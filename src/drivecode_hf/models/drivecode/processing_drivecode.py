@@ -400,22 +400,33 @@ class DriveCodeProcessor(ProcessorMixin):
         self._special_strings_cache = (len(tokenizer), result)
         return result
 
-    def _check_user_text(self, text: str, sample: int, turn: int | None = None) -> None:
-        """Refuses user text that is not valid Unicode or spells a special token (it would become the token)."""
+    def _check_user_text(
+        self,
+        text: str,
+        sample: int,
+        turn: int | None = None,
+        owner: str = "DriveCodeProcessor",
+        allowed: tuple[str, ...] = (),
+    ) -> None:
+        """Refuses user text that is not valid Unicode or spells a special token (it would become the token).
+
+        `allowed`: special tokens the caller places itself (a VLM's image token in a prompt)."""
         where = f"sample {sample}" + (f", turn {turn}" if turn is not None else "")
+        if not isinstance(text, str):
+            raise TypeError(f"{owner}: {where}: the text must be a string, got {type(text).__name__}.")
         if not text.isascii():
             try:
                 text.encode("utf-8")
             except UnicodeEncodeError as err:
                 raise ValueError(
-                    f"DriveCodeProcessor: {where}: the text holds {text[err.start]!r} at position {err.start}, "
+                    f"{owner}: {where}: the text holds {text[err.start]!r} at position {err.start}, "
                     f"a lone surrogate (not valid Unicode); decode the source with errors='replace'."
                 ) from None
         for token in self._special_token_strings():
-            position = text.find(token)
+            position = -1 if token in allowed else text.find(token)
             if position >= 0:
                 raise ValueError(
-                    f"DriveCodeProcessor: {where}: the text spells the special token {token!r} at position "
+                    f"{owner}: {where}: the text spells the special token {token!r} at position "
                     f"{position}; user text cannot hold special tokens (the tokenizer would read the real token). "
                     f"Remove it, or pass allow_special_tokens=True for text that is already rendered."
                 )
@@ -606,21 +617,19 @@ class DriveCodeProcessor(ProcessorMixin):
     # one entry per `<number_token>` of row i, in order, until `_pad` places them under their tokens.
 
     @staticmethod
-    def _as_batch(text: Any) -> tuple[list, bool]:
+    def _as_batch(text: Any, owner: str = "DriveCodeProcessor") -> tuple[list, bool]:
         """`text` -> (a batch of samples, each a str or a conversation; whether one sample was given)."""
         if text is None:
-            raise ValueError("DriveCodeProcessor: text is required.")
+            raise ValueError(f"{owner}: text is required.")
         if isinstance(text, str):
             return [text], True
         if not isinstance(text, (list, tuple)):
             raise TypeError(
-                f"DriveCodeProcessor: text must be a string, a conversation or a list of them, got "
+                f"{owner}: text must be a string, a conversation or a list of them, got "
                 f"{type(text).__name__} {text!r:.60}."
             )
         if not text:
-            raise ValueError(
-                "DriveCodeProcessor: text is an empty list; give at least one text or conversation."
-            )
+            raise ValueError(f"{owner}: text is an empty list; give at least one text or conversation.")
         batch, single = ([text], True) if isinstance(text[0], dict) else (list(text), False)
         for i, sample_input in enumerate(batch):
             if not isinstance(sample_input, str) and not (
@@ -629,7 +638,7 @@ class DriveCodeProcessor(ProcessorMixin):
                 and all(isinstance(message, dict) for message in sample_input)
             ):
                 raise TypeError(
-                    f"DriveCodeProcessor: text[{i}] must be a string or a conversation (a non-empty list of "
+                    f"{owner}: text[{i}] must be a string or a conversation (a non-empty list of "
                     f"message dicts), got {type(sample_input).__name__} {sample_input!r:.60}."
                 )
         return batch, single

@@ -183,20 +183,29 @@ class DriveCodeVLMProcessor(ProcessorMixin):
                 parts.append({"type": "text", "text": piece})
         return parts
 
-    def _to_messages(self, conversation: Sequence[dict], sample: int) -> list[dict]:
-        """Any accepted conversation -> the VLM's message format (typed content parts), roles normalised."""
+    def _to_messages(self, conversation: Sequence[dict], sample: int, check_text: bool) -> list[dict]:
+        """Any accepted conversation -> the VLM's message format (typed content parts), roles normalised.
+
+        With `check_text`, every text part is refused if it spells a special token (the image token included:
+        images are parts, or `<image>` in LLaVA-style string content) or is not valid Unicode."""
         messages = []
         for turn, message in enumerate(conversation):
             role, content = role_and_content(message, "DriveCodeVLMProcessor", sample, turn)
             if isinstance(content, str):
                 parts = self._split_llava_text(content)
             elif isinstance(content, (list, tuple)):
-                parts = [dict(part) for part in content]
-                for part in parts:
-                    if part.get("type") not in ("image", "text"):
+                parts = [dict(part) if isinstance(part, dict) else part for part in content]
+                for k, part in enumerate(parts):
+                    if not isinstance(part, dict) or part.get("type") not in ("image", "text"):
+                        got = part.get("type") if isinstance(part, dict) else part
                         raise ValueError(
-                            f"DriveCodeVLMProcessor: sample {sample}, turn {turn}: content part type "
-                            f"{part.get('type')!r} is not supported; expected 'image' or 'text'."
+                            f"DriveCodeVLMProcessor: sample {sample}, turn {turn}: content part type {got!r:.60} "
+                            f"(part {k}) is not supported; expected a dict with type 'image' or 'text'."
+                        )
+                    if part["type"] == "text" and not isinstance(part.get("text"), str):
+                        raise TypeError(
+                            f"DriveCodeVLMProcessor: sample {sample}, turn {turn}: content part {k} is a text part "
+                            f"without a string 'text' (got {type(part.get('text')).__name__})."
                         )
             else:
                 raise TypeError(
@@ -207,6 +216,12 @@ class DriveCodeVLMProcessor(ProcessorMixin):
                 raise ValueError(
                     f"DriveCodeVLMProcessor: sample {sample}, turn {turn}: an assistant turn holds an image."
                 )
+            if check_text:
+                for part in parts:
+                    if part["type"] == "text":
+                        self._numbers._check_user_text(
+                            part["text"], sample, turn, owner="DriveCodeVLMProcessor"
+                        )
             messages.append({"role": role, "content": parts})
         return messages
 
@@ -225,10 +240,11 @@ class DriveCodeVLMProcessor(ProcessorMixin):
         mode: str,
         add_generation_prompt: bool,
         i: int,
+        check_text: bool,
     ) -> tuple[str, list[float], list[int], list[tuple[int, int]], list]:
         """-> (rendered text, values, pair ids, assistant character spans, inline images)."""
         prompt_ph, answer_ph = NUMBER_MODES[mode].numbers_in, NUMBER_MODES[mode].numbers_out
-        messages = self._to_messages(conversation, i)
+        messages = self._to_messages(conversation, i, check_text)
         texts = [p for m in messages for p in m["content"] if p["type"] == "text"]
         if explicit is not None:
             explicit = self._numbers._check_values(
@@ -314,6 +330,7 @@ class DriveCodeVLMProcessor(ProcessorMixin):
         padding_side: str | None = None,
         add_special_tokens: bool | None = None,
         return_tensors: str | None = "pt",
+        allow_special_tokens: bool = False,
         **kwargs,
     ) -> BatchFeature:
         r"""
@@ -335,28 +352,28 @@ class DriveCodeVLMProcessor(ProcessorMixin):
                 (the template writes its own).
             return_tensors (`str`, *optional*, defaults to `"pt"`): `"pt"`, or `None` for unpadded lists per
                 sample (text-only samples: the `datasets.map` / collator path of training).
+            allow_special_tokens (`bool`, *optional*, defaults to `False`): by default a prompt or text part that
+                spells a special token (`</s>`, `<|im_end|>`, ...; a prompt may hold the VLM's image token) is
+                refused, as by `DriveCodeProcessor`; `True` lets already-rendered text through unchanged.
         """
         if kwargs:
             raise TypeError(f"DriveCodeVLMProcessor.__call__ got unexpected arguments {sorted(kwargs)}.")
         if return_tensors is None:
             return self._as_lists(text, images, number_values, number_mode, return_labels, add_generation_prompt,
-                                  add_special_tokens)  # fmt: skip
+                                  add_special_tokens, allow_special_tokens)  # fmt: skip
         if return_tensors != "pt":
             raise ValueError(
                 f"DriveCodeVLMProcessor: return_tensors={return_tensors!r}; only 'pt' or None is supported."
             )
         mode = number_mode or self.number_mode
         _check_number_mode(mode, "DriveCodeVLMProcessor")
-        if text is None:
-            raise ValueError("DriveCodeVLMProcessor: text is required.")
-        if isinstance(text, str) or (len(text) and isinstance(text[0], dict)):
-            batch = [text]
-            if number_values is not None and (
-                not number_values or not isinstance(number_values[0], (list, tuple))
-            ):
-                number_values = [number_values]
-        else:
-            batch = list(text)
+        batch, single = DriveCodeProcessor._as_batch(text, "DriveCodeVLMProcessor")
+        if (
+            single
+            and number_values is not None
+            and (not number_values or not isinstance(number_values[0], (list, tuple)))
+        ):
+            number_values = [number_values]
         if number_values is not None and len(number_values) != len(batch):
             raise ValueError(
                 f"DriveCodeVLMProcessor: {len(batch)} samples but number_values has {len(number_values)} lists."
@@ -376,13 +393,18 @@ class DriveCodeVLMProcessor(ProcessorMixin):
         for i, sample in enumerate(batch):
             explicit = None if number_values is None else list(number_values[i])
             if isinstance(sample, str):
+                if not allow_special_tokens:
+                    image_token = (self.vlm_processor.image_token,)  # placed by the VLM's processor
+                    self._numbers._check_user_text(
+                        sample, i, owner="DriveCodeVLMProcessor", allowed=image_token
+                    )
                 if explicit is not None:
                     explicit = self._numbers._check_values(explicit, sample.count(self.number_token), i)
                 t, v, p = self._numbers._convert_segment(sample, prompt_ph, explicit, i)
                 s, imgs = [], []
             else:
                 t, v, p, s, imgs = self._prepare_conversation(
-                    sample, explicit, mode, add_generation_prompt, i
+                    sample, explicit, mode, add_generation_prompt, i, check_text=not allow_special_tokens
                 )
             rendered.append(t)
             values.append(v)
@@ -397,6 +419,7 @@ class DriveCodeVLMProcessor(ProcessorMixin):
             images = inline
         if images is not None:
             images = self._images_per_sample(rendered, images)
+            images = images if any(images) else None  # `[]` / `[[], []]` for image-less samples: no images
 
         call_kwargs = {"padding": padding, "add_special_tokens": add_special_tokens, "return_tensors": "pt"}
         if padding_side is not None:
@@ -430,12 +453,23 @@ class DriveCodeVLMProcessor(ProcessorMixin):
 
     def _images_per_sample(self, rendered: list[str], images: Any) -> list[list]:
         """Images (one, a flat list in placeholder order, or per-sample lists) -> one list per sample."""
+        token = self.vlm_processor.image_token
+        counts = [text.count(token) for text in rendered]
         if isinstance(images, (list, tuple)) and images and all(isinstance(x, (list, tuple)) for x in images):
+            if len(images) != len(rendered):
+                raise ValueError(
+                    f"DriveCodeVLMProcessor: images has {len(images)} per-sample lists but there are "
+                    f"{len(rendered)} samples; give one list of images per sample (empty for a sample without)."
+                )
+            for i, (frames, n) in enumerate(zip(images, counts)):
+                if len(frames) != n:
+                    raise ValueError(
+                        f"DriveCodeVLMProcessor: sample {i} has {len(frames)} images but its text holds {n} image places "
+                        f"(image parts / {token}); give one image per image part / {token}."
+                    )
             flat = [image for frames in images for image in frames]
         else:
             flat = list(images) if isinstance(images, (list, tuple)) else [images]
-        token = self.vlm_processor.image_token
-        counts = [text.count(token) for text in rendered]
         if sum(counts) != len(flat):
             raise ValueError(
                 f"DriveCodeVLMProcessor: {len(flat)} images were given but the samples hold {sum(counts)} images "
@@ -446,17 +480,17 @@ class DriveCodeVLMProcessor(ProcessorMixin):
         return [flat[start : start + n] for start, n in zip(starts, counts)]
 
     def _as_lists(self, text, images, number_values, number_mode, return_labels, add_generation_prompt,
-                  add_special_tokens) -> BatchFeature:  # fmt: skip
+                  add_special_tokens, allow_special_tokens) -> BatchFeature:  # fmt: skip
         if images is not None:
             raise ValueError(
                 "DriveCodeVLMProcessor: return_tensors=None is for text-only samples; pass images with 'pt'."
             )
         encoded = self(text=text, number_values=number_values, number_mode=number_mode, return_labels=return_labels,
                        add_generation_prompt=add_generation_prompt, add_special_tokens=add_special_tokens,
-                       padding=True, return_tensors="pt")  # fmt: skip
+                       allow_special_tokens=allow_special_tokens, padding=True, return_tensors="pt")  # fmt: skip
         kept = encoded["attention_mask"].bool()  # (batch, seq): each row without its padding
         data = {key: [row[mask].tolist() for row, mask in zip(value, kept)] for key, value in encoded.items()}
-        single = isinstance(text, str) or (len(text) and isinstance(text[0], dict))
+        _, single = DriveCodeProcessor._as_batch(text, "DriveCodeVLMProcessor")
         return BatchFeature(data={key: rows[0] for key, rows in data.items()} if single else data)
 
 
