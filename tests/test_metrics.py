@@ -34,6 +34,14 @@ def test_rmse_mae_accuracy_by_hand():
     assert math.isnan(rmse([])) and math.isnan(accuracy_within([], 1.0))
 
 
+def test_accuracy_counts_an_error_of_exactly_delta_written_with_decimals():
+    # 23.51 - 23.41 is 0.10000000000000142 in floats: an answer 0.1 off is within A_0.1, as the paper counts it.
+    pred, gt = np.array([23.51, 7.3, 1.05, 12.0]), np.array([23.41, 7.2, 0.55, 17.0])
+    assert accuracy_within(pred - gt, 0.1) == 50.0
+    assert accuracy_within(pred - gt, 0.5) == 75.0 and accuracy_within(pred - gt, 5.0) == 100.0
+    assert accuracy_within([0.1000001], 0.1) == 0.0
+
+
 def test_heading_is_the_papers_formula_and_wraps():
     # theta = -deg(atan2(-y, x)): straight ahead 0, right (y > 0 in our frame) +90, left -90.
     np.testing.assert_allclose(heading_deg([[1, 0], [0, 1], [0, -1], [1, 1]]), [0, 90, -90, 45])
@@ -78,15 +86,15 @@ def test_paired_bootstrap_sign():
         paired_bootstrap(a, b[:-1])
 
 
-def test_bucket_by_magnitude_edges_and_means():
+def test_bucket_by_magnitude_edges_and_rmses():
     # |gt| = 1..100: linear quantiles 34.0, 67.0, 95.05 -> [0, 34) 33, [34, 67) 33, [67, 95.05) 29, rest 5.
     gt = np.arange(1, 101, dtype=float)
     err = np.where(gt > 95.05, 10.0, 1.0)
     buckets = bucket_by_magnitude(gt, err, n_boot=100)
     assert [b["n"] for b in buckets] == [33, 33, 29, 5]
     assert buckets[1]["range"] == [34.0, 67.0]
-    assert buckets[-1]["range"][1] == math.inf and buckets[-1]["mean"] == 10.0
-    assert buckets[0]["mean"] == 1.0 and buckets[0]["ci"] == [1.0, 1.0]
+    assert buckets[-1]["range"][1] == math.inf and buckets[-1]["rmse"] == 10.0
+    assert buckets[0]["rmse"] == buckets[0]["mae"] == 1.0 and buckets[0]["ci"] == [1.0, 1.0]
     # Many exact zeros (BDD-X turning angles): equal edges merge, no empty bucket.
     zeros = bucket_by_magnitude(np.r_[np.zeros(70), np.arange(1, 31.0)], np.ones(100), n_boot=10)
     assert sum(b["n"] for b in zeros) == 100 and all(b["n"] > 0 for b in zeros)
@@ -98,9 +106,24 @@ def test_bucket_by_sign():
     gt = [-1.0, -0.05, 0.0, 0.05, 0.06, 2.0]
     err = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0]
     neg, zero, pos = bucket_by_sign(gt, err, n_boot=50)
-    assert (neg["name"], neg["n"], neg["mean"]) == ("negative", 1, 1.0)
-    assert (zero["n"], zero["mean"]) == (3, 3.0)  # [-0.05, 0.05] is closed
-    assert (pos["n"], pos["mean"]) == (2, 5.5)
+    assert (neg["name"], neg["n"], neg["rmse"]) == ("negative", 1, 1.0)
+    assert zero["n"] == 3 and zero["mae"] == 3.0  # [-0.05, 0.05] is closed
+    assert zero["rmse"] == pytest.approx(math.sqrt((4 + 9 + 16) / 3))
+    assert pos["n"] == 2 and pos["rmse"] == pytest.approx(math.sqrt((25 + 36) / 2)) and pos["mae"] == 5.5
+    assert zero["ci"][0] <= zero["rmse"] <= zero["ci"][1]
+
+
+@pytest.mark.parametrize("split", [bucket_by_magnitude, bucket_by_sign])
+def test_buckets_recombine_to_the_overall_rmse_as_the_papers_tables_a3_a4_do(split):
+    """The paper's Table A3 / A4 buckets recombine to Table I's RMSE, sqrt(sum n_b rmse_b^2 / N): a per-bucket RMSE
+    does too, whichever way the samples are split; a per-bucket mean absolute error does not."""
+    rng = np.random.default_rng(0)
+    gt, err = rng.normal(0, 5, 300), rng.standard_t(3, 300)
+    buckets = split(gt, np.abs(err), n_boot=20)
+    n = sum(b["n"] for b in buckets)
+    assert n == 300
+    recombined = math.sqrt(sum(b["n"] * b["rmse"] ** 2 for b in buckets if b["n"]) / n)
+    assert recombined == pytest.approx(rmse(err))
 
 
 def _targets(speed, steer, accel, wps):
@@ -230,3 +253,36 @@ def test_errors_by_group_matches_hand_values():
     assert out["b"]["steer_rmse"] == pytest.approx(2.0)
     with pytest.raises(ValueError, match="one entry per group label"):
         errors_by_group([seed0], ["a", "b"])
+
+
+def test_several_seeds_resample_test_samples_not_sample_seed_pairs():
+    """S seeds answer the same N test samples: a bootstrap over test samples keeps each sample's S errors together.
+    Three identical seeds then carry no more information than one (the same interval); treating the 3 N errors as
+    independent, as pooling them did, narrows the interval by about sqrt(3)."""
+    from drivecode_hf.evaluation.comparison import paired_comparisons, rmse_cis, seeds_bootstrap_ci
+
+    rng = np.random.default_rng(1)
+    a, b = np.abs(rng.normal(1.0, 1.0, 200)), np.abs(rng.normal(1.3, 1.0, 200))
+    a[5] = b[9] = math.nan  # unparsed answers are left out, pairwise
+    one = {"speed": a, "steer": a, "waypoint": a}
+    three = {k: np.stack([v] * 3) for k, v in one.items()}
+    for stat in (np.mean, rmse):
+        single, stacked = (
+            seeds_bootstrap_ci(a, stat=stat, n_bootstrap=300),
+            seeds_bootstrap_ci(np.stack([a] * 3), stat=stat, n_bootstrap=300),
+        )
+        assert stacked == pytest.approx(single, rel=1e-9)
+        flat = bootstrap_ci(np.concatenate([a] * 3)[np.isfinite(np.concatenate([a] * 3))], stat=stat, n=300)
+        assert (flat[1] - flat[0]) < 0.75 * (single[1] - single[0])  # what pooling as independent rows gave
+    for key, interval in rmse_cis(one, 300, 0).items():
+        assert rmse_cis(three, 300, 0)[key] == pytest.approx(interval, rel=1e-9)
+    pairs = {"drivecode": one, "text": {"speed": b, "steer": b, "waypoint": b}}
+    pairs3 = {arm: {k: np.stack([v] * 3) for k, v in errors.items()} for arm, errors in pairs.items()}
+    single, stacked = (
+        paired_comparisons(pairs, "drivecode", 300, 0),
+        paired_comparisons(pairs3, "drivecode", 300, 0),
+    )
+    for metric in ("speed", "waypoint"):
+        s1, s3 = single["drivecode_vs_text"][metric], stacked["drivecode_vs_text"][metric]
+        assert s3["diff"] == pytest.approx(s1["diff"]) and s3["ci"] == pytest.approx(s1["ci"], rel=1e-9)
+        assert (s1["n"], s3["n"]) == (198, 3 * 198)

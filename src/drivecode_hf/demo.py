@@ -10,8 +10,8 @@ closed loop (with the expert and a constant-speed lane keeper as anchors). Write
 `pipeline(model=..., trust_remote_code=True)` and `push_to_hub`).
 
 With several training seeds every headline number is the mean over seeds, with a 95 % t-interval over seeds
-(`*_seed_ci`) and a bootstrap interval over the pooled samples or episodes (`*_ci`); paired differences
-(drivecode minus each other arm) are given both ways too.
+(`*_seed_ci`) and a bootstrap interval over test samples, each resampled with all its seeds' errors, or over
+the pooled episodes (`*_ci`); paired differences (drivecode minus each other arm) are given both ways too.
 
 Arms are trained in parallel worker processes (`jobs`, one torch thread each: the stable setting on
 these 2-core machines). Owns orchestration and reporting only: data, models, metrics live elsewhere.
@@ -296,7 +296,7 @@ def results_markdown(results: dict) -> str:
         f"{results['settings']['train']['max_steps']} AdamW steps (batch {results['settings']['train']['batch_size']}) per arm.",
         (
             f"Brackets: 95 % t-interval over {results['settings']['train_seeds']} training seeds (values are means "
-            "over seeds; results.json also has bootstrap CIs over the pooled samples)."
+            "over seeds; results.json also has bootstrap CIs over test samples, each with all its seeds)."
             if results["settings"].get("train_seeds", 1) > 1
             else "Brackets: bootstrap 95 % CI over test samples (one training seed: `--train-seeds N` for more)."
         ),
@@ -313,7 +313,7 @@ def results_markdown(results: dict) -> str:
         )
     lines += [
         "",
-        "## Trajectory (paper Tables III, A1)",
+        "## Trajectory (paper Table II L2; ‖e‖₂/N as in Tables III, A6 and A1's DriveGPT4-V2 rows)",
         "",
         "| arm | waypoint L2 (m) | heading error (deg) | accel RMSE | speed ‖e‖₂/N | waypoint ‖e‖₂/N | parse failures |",
         "|---|---|---|---|---|---|---|",
@@ -323,7 +323,12 @@ def results_markdown(results: dict) -> str:
             f"| {arm} | {metric_with_ci(m, 'waypoint_l2')} | {metric_with_ci(m, 'heading_error')} | {fmt(m.get('accel_rmse'))} | "
             f"{fmt(m.get('speed_norm_l2'), 4)} | {fmt(m.get('waypoint_norm_l2'), 4)} | {_count(m.get('parse_failures'))} / {m.get('n')} |"
         )
-    lines += ["", "## Paired bootstrap (drivecode minus other arm; negative = drivecode better)", ""]
+    lines += [
+        "",
+        "## Paired bootstrap (drivecode minus other arm; negative = drivecode better; over test samples, each with "
+        "all its seeds; n: samples x seeds)",
+        "",
+    ]
     lines += [
         "| comparison | metric | difference | 95 % CI | CI excludes 0 | n |",
         "|---|---|---|---|---|---|",
@@ -744,7 +749,8 @@ def run_demo(
                 probes[arm].append(
                     probe_responses(probe_rows, parse_answers(res["probe_texts"]), settings.n_bootstrap)
                 )
-    pooled = {arm: {n: np.concatenate([e[n] for e in errors[arm]]) for n in PAIRED_METRICS} for arm in errors}
+    # (seeds, samples) per metric: the bootstraps resample test samples, each with all its seeds' errors.
+    pooled = {arm: {n: np.stack([e[n] for e in errors[arm]]) for n in PAIRED_METRICS} for arm in errors}
     metrics = {
         arm: aggregate_seeds(per_seed[arm], pooled[arm], settings.n_bootstrap, settings.seed)
         for arm in settings.arms

@@ -9,7 +9,7 @@ a t-interval. Pure numpy on top of `metrics`; it does not train, generate or for
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -76,12 +76,68 @@ def errors_by_group(errors: Sequence[dict[str, np.ndarray]], groups: Sequence[st
     return out
 
 
-def rmse_cis(errors: dict[str, np.ndarray], n_bootstrap: int, seed: int) -> dict[str, list[float]]:
-    """`speed_rmse_ci` / `steer_rmse_ci`: bootstrap CIs of the RMSE over the samples whose field parsed."""
-    return {
-        f"{name}_rmse_ci": list(
-            bootstrap_ci(errors[name][np.isfinite(errors[name])], stat=rmse, n=n_bootstrap, seed=seed)
+def seeds_bootstrap_ci(
+    errors: np.ndarray, stat: Callable[[np.ndarray], float] = np.mean, n_bootstrap: int = 1000, seed: int = 0
+) -> list[float]:
+    """95 % percentile-bootstrap CI of `stat` over the finite entries of `errors`.
+
+    `errors` is `(N,)` (one training seed) or `(S, N)`: S seeds' errors on the same N test samples. The test
+    samples are resampled, each with all its seeds' errors: they are one draw of the test set, not S draws. One
+    seed gives `bootstrap_ci` over the finite values.
+    """
+    v = np.atleast_2d(np.asarray(errors, dtype=float))
+    if v.shape[0] == 1:
+        return list(bootstrap_ci(v[0][np.isfinite(v[0])], stat=stat, n=n_bootstrap, seed=seed))
+    keep = np.isfinite(v)
+    columns = keep.any(axis=0)
+    v, keep = v[:, columns], keep[:, columns]
+    if not v.size:
+        return [math.nan, math.nan]
+    idx = np.random.default_rng(seed).integers(0, v.shape[1], size=(n_bootstrap, v.shape[1]))
+    stats = np.array([stat(v[:, row][keep[:, row]]) for row in idx])
+    return [float(q) for q in np.quantile(stats, [0.025, 0.975])]
+
+
+def seeds_paired_bootstrap(
+    err_a: np.ndarray,
+    err_b: np.ndarray,
+    stat: Callable[[np.ndarray], float] = np.mean,
+    n_bootstrap: int = 1000,
+    seed: int = 0,
+) -> dict:
+    """`paired_bootstrap` of `stat(err_a) - stat(err_b)` on the entries both arms have (finite in both).
+
+    `(N,)` or `(S, N)` arrays as in `seeds_bootstrap_ci`: with several seeds the test samples are resampled, each
+    with all its seeds' errors in both arms. `n` counts the paired entries (samples x seeds).
+    """
+    a, b = np.atleast_2d(np.asarray(err_a, dtype=float)), np.atleast_2d(np.asarray(err_b, dtype=float))
+    if a.shape != b.shape:
+        raise ValueError(
+            f"seeds_paired_bootstrap needs the same samples and seeds in both arms, got {a.shape} and {b.shape}"
         )
+    both = np.isfinite(a) & np.isfinite(b)
+    if a.shape[0] == 1:
+        return paired_bootstrap(a[0][both[0]], b[0][both[0]], stat=stat, n=n_bootstrap, seed=seed)
+    columns = both.any(axis=0)
+    a, b, both = a[:, columns], b[:, columns], both[:, columns]
+    idx = np.random.default_rng(seed).integers(0, a.shape[1], size=(n_bootstrap, a.shape[1]))
+    diffs = np.array([stat(a[:, row][both[:, row]]) - stat(b[:, row][both[:, row]]) for row in idx])
+    low, high = np.quantile(diffs, [0.025, 0.975])
+    ge, le = float(np.mean(diffs >= 0)), float(np.mean(diffs <= 0))
+    return {
+        "diff": float(stat(a[both]) - stat(b[both])),
+        "ci": [float(low), float(high)],
+        "p_a_not_better": ge,
+        "p_two_sided": min(1.0, 2 * min(ge, le)),
+        "n": int(both.sum()),
+    }
+
+
+def rmse_cis(errors: dict[str, np.ndarray], n_bootstrap: int, seed: int) -> dict[str, list[float]]:
+    """`speed_rmse_ci` / `steer_rmse_ci`: bootstrap CIs of the RMSE over the samples whose field parsed (errors
+    `(N,)` or `(S, N)`, see `seeds_bootstrap_ci`)."""
+    return {
+        f"{name}_rmse_ci": seeds_bootstrap_ci(errors[name], stat=rmse, n_bootstrap=n_bootstrap, seed=seed)
         for name in ("speed", "steer")
     }
 
@@ -89,7 +145,11 @@ def rmse_cis(errors: dict[str, np.ndarray], n_bootstrap: int, seed: int) -> dict
 def paired_comparisons(
     errors: dict[str, dict[str, np.ndarray]], reference: str, n_bootstrap: int, seed: int
 ) -> dict:
-    """Paired bootstrap of `reference` minus each other arm, on samples both arms parsed."""
+    """Paired bootstrap of `reference` minus each other arm, on samples both arms parsed.
+
+    Each arm's errors are `(N,)` per metric, or `(S, N)` for S training seeds on the same N test samples: then the
+    test samples are resampled with all their seeds (`seeds_paired_bootstrap`), and `n` counts samples x seeds.
+    """
     out = {}
     for arm in errors:
         if arm == reference:
@@ -105,7 +165,7 @@ def paired_comparisons(
                 }
                 continue
             stat = rmse if metric in ("speed", "steer") else np.mean
-            res = paired_bootstrap(a[both], b[both], stat=stat, n=n_bootstrap, seed=seed)
+            res = seeds_paired_bootstrap(a, b, stat=stat, n_bootstrap=n_bootstrap, seed=seed)
             res["n"] = int(both.sum())
             res["statistic"] = "rmse" if metric in ("speed", "steer") else "mean"
             out[f"{reference}_vs_{arm}"][metric] = res
@@ -131,7 +191,8 @@ def aggregate_seeds(
     per_seed: Sequence[dict], pooled: dict[str, np.ndarray], n_bootstrap: int, seed: int
 ) -> dict:
     """One arm's metrics over training seeds: the mean of every number, `*_seeds` and `*_seed_ci` (t-interval over
-    seeds) for the headline metrics, and `*_ci` recomputed on the samples pooled over seeds. One seed: unchanged."""
+    seeds) for the headline metrics, and `*_ci` recomputed on all seeds' errors (`pooled`: `(S, N)` per metric),
+    resampling test samples with all their seeds (`seeds_bootstrap_ci`). One seed: unchanged."""
     if len(per_seed) == 1:
         return dict(per_seed[0])
     out: dict = {"n_seeds": len(per_seed)}
@@ -142,8 +203,7 @@ def aggregate_seeds(
         out[f"{key}_seeds"] = [m.get(key) for m in per_seed]
         out[f"{key}_seed_ci"] = seed_interval(out[f"{key}_seeds"])
     out.update(rmse_cis(pooled, n_bootstrap, seed))
-    wp = pooled["waypoint"][np.isfinite(pooled["waypoint"])]
-    out["waypoint_l2_ci"] = list(bootstrap_ci(wp, n=n_bootstrap, seed=seed))
+    out["waypoint_l2_ci"] = seeds_bootstrap_ci(pooled["waypoint"], n_bootstrap=n_bootstrap, seed=seed)
     out["n"] = per_seed[0].get("n")
     out["text_tokenizer"] = per_seed[0].get("text_tokenizer")
     out["field_failures"] = {
@@ -205,4 +265,6 @@ __all__ = [
     "per_sample_errors",
     "rmse_cis",
     "seed_interval",
+    "seeds_bootstrap_ci",
+    "seeds_paired_bootstrap",
 ]

@@ -2,15 +2,18 @@
 
 Numeric metrics: RMSE, MAE, `A_delta` (share of samples with |error| <= delta, Table I), mean point L2 over
 waypoints, heading from the 2D direction with wrap-around, and the paper's normalised L2 norm ||e||_2 / N
-(Tables III, A1, A5, A6). Robustness tables: buckets by ground-truth magnitude quantiles (Table A3) and by sign
-(Table A4), each with a bootstrap 95 % CI; a paired bootstrap between two arms. Text metrics: BLEU-4 and CIDEr
-(Table II) via pycocoevalcap's pure-Python scorers with our own tokeniser (its PTB tokeniser needs Java).
+(Tables III, A6 and A1's DriveGPT4-V2 rows). Robustness tables: buckets by ground-truth magnitude quantiles
+(Table A3) and by sign (Table A4), each with its RMSE and a bootstrap 95 % CI; a paired bootstrap between two
+arms. Text metrics: BLEU-4 and CIDEr (Table II) via pycocoevalcap's pure-Python scorers with our own tokeniser
+(its PTB tokeniser needs Java).
 
 Paper table -> `evaluate_predictions` key: Table I speed / turning angle RMSE and A_delta -> `speed_rmse`,
 `speed_acc_{0.1,0.5,1,5}`, `steer_rmse`, `steer_acc_*`; Table II L2 -> `waypoint_l2` (mean point L2);
-Tables III / A1 / A5 / A6 "Theta / Point / Speed Error" -> `heading_norm_l2`, `waypoint_norm_l2`,
-`speed_norm_l2` (||e||_2 / N); Table A3 / A4 -> `buckets["magnitude"]` / `buckets["sign"]` (mean absolute error
-per bucket, 95 % CI, N); the mean absolute errors are `speed_mae`, `steer_mae`, `heading_error`.
+Tables III / A6 and the DriveGPT4-V2 rows of A1 "Theta / Point / Speed Error" -> `heading_norm_l2`,
+`waypoint_norm_l2`, `speed_norm_l2` (||e||_2 / N); Table A5 and the DriveGPT4 rows of A1 "Theta / Speed Error"
+are Table I's RMSE (7.71 / 1.08 for DriveCode in all three) -> `steer_rmse`, `speed_rmse`; Table A3 / A4 ->
+`buckets["magnitude"]` / `buckets["sign"]` (RMSE per bucket, as the paper's buckets recombine to Table I's RMSE,
+with its 95 % CI, N, and the MAE); the mean absolute errors are `speed_mae`, `steer_mae`, `heading_error`.
 
 This module does not parse text (see `drivecode_hf.evaluation.answers`) and never drops a failed parse silently:
 `evaluate_predictions` counts and lists them.
@@ -72,10 +75,17 @@ def mae(errors: Any) -> float:
     return float(np.mean(np.abs(e))) if e.size else math.nan
 
 
+ACCURACY_ATOL = 1e-9
+"""Slack on `|error| <= delta`: answers and targets are written with a few decimals, and the float difference of
+two such values misses an exact delta by ~1e-14 (23.51 - 23.41 = 0.10000000000000142), which would count an
+error of exactly delta as outside it about half the time."""
+
+
 def accuracy_within(errors: Any, delta: float) -> float:
-    """`A_delta` of Table I: percentage (0-100) of samples with |error| <= delta. NaN for an empty input."""
+    """`A_delta` of Table I: percentage (0-100) of samples with |error| <= delta (up to `ACCURACY_ATOL`). NaN for
+    an empty input."""
     e = _arr(errors).ravel()
-    return float(100.0 * np.mean(np.abs(e) <= delta)) if e.size else math.nan
+    return float(100.0 * np.mean(np.abs(e) <= delta + ACCURACY_ATOL)) if e.size else math.nan
 
 
 def heading_deg(points: Any) -> np.ndarray:
@@ -202,12 +212,16 @@ def paired_bootstrap(
 def _bucket_summary(
     errors: np.ndarray, mask: np.ndarray, lo: float, hi: float, n_boot: int, seed: int
 ) -> dict:
+    """One bucket's RMSE (what Tables A3 / A4 report: their buckets recombine to Table I's RMSE), its percentile
+    bootstrap CI (that of the mean square, square-rooted: the same interval, sqrt being monotone), and the MAE."""
     sel = errors[mask]
+    low, high = bootstrap_ci(sel**2, n=n_boot, seed=seed)
     return {
         "range": [lo, hi],
         "n": int(sel.size),
-        "mean": float(sel.mean()) if sel.size else math.nan,
-        "ci": list(bootstrap_ci(sel, n=n_boot, seed=seed)),
+        "rmse": rmse(sel),
+        "ci": [math.sqrt(low), math.sqrt(high)] if sel.size else [math.nan, math.nan],
+        "mae": mae(sel),
     }
 
 
@@ -231,7 +245,8 @@ def bucket_by_magnitude(
         seed (`int`, *optional*, defaults to 0).
 
     Returns:
-        `list[dict]`: per bucket `range` ([lo, hi]), `n`, `mean` (mean absolute error) and `ci` ([low, high]).
+        `list[dict]`: per bucket `range` ([lo, hi]), `n`, `rmse`, `ci` (its 95 % interval, [low, high]) and
+        `mae`.
     """
     mag, err = np.abs(_arr(gt).ravel()), np.abs(_arr(abs_errors).ravel())
     if mag.shape != err.shape:
@@ -259,8 +274,8 @@ def bucket_by_sign(
     """Group samples by the sign of the ground truth: `(-inf, -eps)`, `[-eps, eps]`, `(eps, inf)` (Table A4).
 
     Returns:
-        `list[dict]` of three buckets (empty ones have `n = 0` and NaN mean / CI), each with `name`
-        ("negative", "near_zero", "positive"), `range`, `n`, `mean`, `ci`.
+        `list[dict]` of three buckets (empty ones have `n = 0` and NaN RMSE / CI / MAE), each with `name`
+        ("negative", "near_zero", "positive"), `range`, `n`, `rmse`, `ci` (of the RMSE), `mae`.
     """
     g, err = _arr(gt).ravel(), np.abs(_arr(abs_errors).ravel())
     if g.shape != err.shape:

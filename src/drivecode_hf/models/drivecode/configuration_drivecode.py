@@ -83,6 +83,8 @@ class DriveCodeConfig(PreTrainedConfig):
             How numbers enter and leave the model, one of the paper's arms: `"drivecode"` (projector in,
             number head out), `"text"` (numbers stay text tokens), `"xval"` (scaled number-token embedding in,
             number head out), `"variant"` (text in, number head out), `"variant2"` (projector in, text out).
+            Every arm with a number head uses DriveCode's head and loss, xVal too (its own paper trains an MSE
+            loss on a Linear-GELU-Linear head), so that the arms differ only in how numbers are written and read.
         number_loss_weight (`float`, *optional*, defaults to 1.0):
             `loss = lm_loss + number_loss_weight * number_loss`.
         waypoint_loss_weight (`float`, *optional*, defaults to 1.0):
