@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 
 import pytest
 
@@ -305,6 +306,11 @@ def test_dagger_command_writes_a_data_folder_with_the_source_rows(tiny_checkpoin
     assert after["test"]["id"] == before["test"]["id"]
     meta = json.loads((out / "meta.json").read_text())
     assert meta["dagger"]["rows"] == len(added) and meta["counts"]["train"] == len(after["train"])
+    # Every count of meta.json is of the rows in the folder's own files, not the source's.
+    written = [r for split in ("train", "test") for r in json.loads((out / f"{split}.json").read_text())]
+    scenarios = [r["scenario"] for r in written]
+    assert meta["counts"]["per_scenario"] == {s: scenarios.count(s) for s in dict.fromkeys(scenarios)}
+    assert sum(meta["counts"]["per_scenario"].values()) == meta["counts"]["train"] + meta["counts"]["test"]
     assert "## DAgger round" in (out / "README.md").read_text()
     # The source folder is never the output.
     capsys.readouterr()
@@ -537,3 +543,154 @@ def test_combine_comparisons_equals_one_run():
     other = run_comparison([ExpertPolicy()], **{**kw, "seed": 3})
     with pytest.raises(ValueError, match="seeds"):
         combine_comparisons([parts[0], other])
+
+
+# --------------------------------------------------------------------------------------------------------------
+# The `drive` / `dagger` command lines
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["drive", "--threads", "0"], "argument --threads: must be >= 1, got 0"),
+        (["drive", "--bootstrap", "0"], "argument --bootstrap: must be >= 1, got 0"),
+        (["drive", "--episodes", "-1"], "argument --episodes: must be >= 1, got -1"),
+        (["drive", "--steps", "0"], "argument --steps: must be >= 1, got 0"),
+        (["drive", "--max-new-tokens", "0"], "argument --max-new-tokens: must be >= 1, got 0"),
+        (["drive", "--route-speed", "0"], "argument --route-speed: must be a finite number > 0, got 0"),
+        (
+            ["dagger", "--checkpoint", "c", "--data", "d", "--output", "o", "--threads", "0"],
+            "argument --threads: must be >= 1, got 0",
+        ),  # fmt: skip
+    ],
+)
+def test_drive_and_dagger_refuse_bad_option_values(argv, message, capsys):
+    from drivecode_hf.cli import build_parser
+
+    with pytest.raises(SystemExit) as exit_info:
+        build_parser().parse_args(argv)
+    assert exit_info.value.code == 2
+    assert f"drivecode {argv[0]}: error: {message}" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "device, message",
+    [
+        ("nonsense", "--device 'nonsense': not a torch device"),
+        ("cuda", "--device 'cuda': CUDA is not available"),
+        ("cuda:3", "--device 'cuda:3': no such GPU, this machine has 1"),
+    ],
+)
+def test_a_device_this_machine_lacks_is_refused_when_the_command_starts(
+    device, message, tmp_path, monkeypatch, capsys
+):
+    import torch
+
+    from drivecode_hf.cli import main
+    from drivecode_hf.driving.cli import check_device
+
+    # The same answers on a CPU-only build and on a GPU machine: no CUDA for `cuda`, one GPU for `cuda:3`.
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: device == "cuda:3")
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
+    with pytest.raises(ValueError, match=re.escape(message)):
+        check_device(device)
+    check_device("cpu")
+    check_device(None)
+    # It parses (documented `--device cuda` commands are valid anywhere) and fails at the start, in one line.
+    assert main(["drive", "--device", device, "--output", str(tmp_path / "out")]) == 2
+    assert f"drivecode drive: error: {message}" in capsys.readouterr().err
+
+
+def test_drive_device_accepts_an_available_device():
+    from drivecode_hf.cli import build_parser
+
+    assert build_parser().parse_args(["drive", "--device", "cpu"]).device == "cpu"
+    assert build_parser().parse_args(["drive"]).device is None
+
+
+def test_drive_help_shows_every_default(capsys):
+    from drivecode_hf.cli import main
+
+    with pytest.raises(SystemExit) as exit_info:
+        main(["drive", "--help"])
+    assert exit_info.value.code == 0
+    text = " ".join(capsys.readouterr().out.split())
+    for shown in (
+        "(default: ['highway', 'merge', 'dense', 'merge3'])",
+        "their average (default: waypoints)",
+        "(tokens) (default: 200)",
+    ):
+        assert shown in text
+
+
+def test_collect_arms_keeps_every_checkpoint_and_refuses_clashing_names(tmp_path):
+    from drivecode_hf.driving.cli import collect_arms
+
+    def arm(folder, mode):
+        folder.mkdir(parents=True)
+        (folder / "config.json").write_text(json.dumps({"number_mode": mode} if mode else {}))
+        return folder
+
+    a, b = arm(tmp_path / "a", "drivecode"), arm(tmp_path / "b", "drivecode")
+    t = arm(tmp_path / "t", "text")
+    no_mode = arm(tmp_path / "expert", None)  # no number_mode: named by its folder, a baseline's name
+    arms = collect_arms([str(a), str(t), str(b), str(a), str(no_mode)], [])
+    assert arms == {"drivecode": a, "text": t, "drivecode-b": b, "expert-expert": no_mode}  # a: driven once
+    assert collect_arms([str(a), str(b)], ["other=x"])["other"].name == "x"
+    with pytest.raises(
+        ValueError, match="--model drivecode=x: the name 'drivecode' is taken by --checkpoint"
+    ):
+        collect_arms([str(a)], ["drivecode=x"])
+    with pytest.raises(ValueError, match="--model expert=x: 'expert' is a baseline's name"):
+        collect_arms([], ["expert=x"])
+    with pytest.raises(ValueError, match="--model expects NAME=DIR, got 'x'"):
+        collect_arms([], ["x"])
+
+
+def test_drive_command_drives_two_checkpoints_of_one_number_mode(tiny_checkpoint, tmp_path, capsys):
+    import shutil
+
+    from drivecode_hf.cli import main
+
+    other = tmp_path / "other"
+    shutil.copytree(tiny_checkpoint, other)
+    out = tmp_path / "drive"
+    argv = ["drive", "--checkpoint", str(tiny_checkpoint), "--checkpoint", str(other), "--policies", "drivecode",
+            "drivecode-other", "--episodes", "1", "--steps", "1", "--scenario", "highway", "--max-new-tokens", "2",
+            "--bootstrap", "5", "--no-plots", "--output", str(out)]  # fmt: skip
+    assert main(argv) == 0
+    results = json.loads((out / "results.json").read_text())
+    assert list(results["policies"]) == ["drivecode", "drivecode-other"]
+    assert results["checkpoints"] == {"drivecode": str(tiny_checkpoint), "drivecode-other": str(other)}
+    assert "its drivecode arm is named 'drivecode-other'" in capsys.readouterr().err
+
+
+def test_drive_output_must_be_new_empty_or_its_own(tmp_path, capsys):
+    from drivecode_hf.cli import main
+    from drivecode_hf.data.dataset_io import GENERATOR
+
+    data = tmp_path / "data"
+    data.mkdir()
+    (data / "meta.json").write_text(json.dumps({"generator": GENERATOR}))
+    (data / "train.json").write_text("[]")
+    model = tmp_path / "model"
+    model.mkdir()
+    (model / "config.json").write_text("{}")
+    notes = tmp_path / "notes"
+    notes.mkdir()
+    (notes / "notes.txt").write_text("mine")
+    argv = ["drive", "--policies", "constant", "--episodes", "1", "--steps", "1", "--scenario", "highway",
+            "--bootstrap", "5", "--output"]  # fmt: skip
+    for folder, why in ((data, "is a data folder"), (model, "is a model folder"), (notes, "(notes.txt)")):
+        before = sorted(p.name for p in folder.iterdir())
+        capsys.readouterr()
+        assert main([*argv, str(folder)]) == 2
+        err = capsys.readouterr().err
+        assert f"drivecode drive: error: --output {folder} " in err and why in err
+        assert sorted(p.name for p in folder.iterdir()) == before  # nothing written
+    # A new folder, then the same folder again (its own output): replaced, and no stale plot is left behind.
+    out = tmp_path / "drive"
+    assert main([*argv, str(out)]) == 0
+    assert (out / "episode.png").is_file()
+    assert main([*argv, str(out), "--no-plots"]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["results.json", "results.md"]

@@ -3,7 +3,8 @@
 `add_drive_parser(sub)` is called by `drivecode_hf.cli.build_parser`. `--checkpoint` takes a saved model folder
 (model + processor, e.g. `drivecode train --output`), or a `drivecode demo --output` folder (every arm under
 `work/arms/<arm>/`, the drivecode arm also as `checkpoint/`); `--model NAME=DIR` adds more (`--arm NAME=DIR`, its
-earlier name, still works; in `drivecode train`, `--arm` is the number mode).
+earlier name, still works; in `drivecode train`, `--arm` is the number mode). A checkpoint's arm is named by its
+number mode; when two share one, the later is named `<mode>-<its --checkpoint folder name>` (`collect_arms`).
 """
 
 from __future__ import annotations
@@ -15,6 +16,120 @@ from pathlib import Path
 
 DEFAULT_SCENARIOS = ("highway", "merge", "dense", "merge3")
 BASELINES = ("expert", "expert-plan", "constant")
+DRIVE_OUTPUTS = frozenset({"results.json", "results.md", "episode.png", "latency.png"})
+"""Everything `drivecode drive` writes into `--output`; a folder holding anything else is refused."""
+PLOTS = ("episode.png", "latency.png")
+
+
+def check_device(text: str | None, option: str = "--device") -> None:
+    """Refuses a `--device` this torch build cannot use, when a command starts (not while parsing, so that a
+    documented `--device cuda` command parses on any machine): a malformed string (`nonsense`), a CUDA device
+    on a build or machine without CUDA (or an index past the last GPU), an unavailable MPS / XPU device."""
+    if text is None:
+        return
+    import torch
+
+    try:
+        device = torch.device(text)
+    except (RuntimeError, ValueError, TypeError):
+        raise ValueError(f"{option} {text!r}: not a torch device (e.g. cpu, cuda, cuda:1, mps)") from None
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError(
+                f"{option} {text!r}: CUDA is not available (torch {torch.__version__}, CUDA build: "
+                f"{torch.version.cuda or 'none'}); use --device cpu"
+            )
+        count = torch.cuda.device_count()
+        if device.index is not None and device.index >= count:
+            raise ValueError(
+                f"{option} {text!r}: no such GPU, this machine has {count} (cuda:0..cuda:{count - 1})"
+            )
+    elif device.type != "cpu":
+        backend = getattr(torch.backends, device.type, None) or getattr(torch, device.type, None)
+        is_available = getattr(backend, "is_available", None)
+        if callable(is_available) and not is_available():
+            raise ValueError(f"{option} {text!r}: {device.type} is not available here; use --device cpu")
+
+
+def collect_arms(checkpoints: list[str], models: list[str]) -> dict[str, Path]:
+    """Arm name -> model folder for `drive`'s `--checkpoint` and `--model NAME=DIR` options, nothing dropped.
+
+    A `--checkpoint` arm is named by its number mode (see `resolve_checkpoints`). When that name is taken (two
+    checkpoints of the same number mode, or a baseline's name), the arm is named `<mode>-<checkpoint folder
+    name>` (then `-2`, `-3`, ... if that is taken as well). The same model folder given twice is driven once. A
+    `--model` NAME must be new: a clash with another arm or a baseline is refused.
+
+    Raises:
+        `ValueError`: a malformed or clashing `--model NAME=DIR`.
+        `FileNotFoundError`: a `--checkpoint` that holds no model folder.
+    """
+    arms: dict[str, Path] = {}
+    origin: dict[str, str] = {}  # arm name -> the option that gave it, for the error messages
+    for ckpt in checkpoints:
+        for mode, folder in resolve_checkpoints(ckpt).items():
+            if any(folder.resolve() == known.resolve() for known in arms.values()):
+                continue
+            name = mode
+            if name in arms or name in BASELINES:
+                base = f"{mode}-{Path(ckpt).expanduser().resolve().name}"
+                name, k = base, 2
+                while name in arms or name in BASELINES:
+                    name, k = f"{base}-{k}", k + 1
+                print(
+                    f"drivecode drive: --checkpoint {ckpt}: the name {mode!r} is taken "
+                    f"(by {origin.get(mode, 'a baseline')}); its {mode} arm is named {name!r} "
+                    "(--model NAME=DIR chooses a name)",
+                    file=sys.stderr,
+                )
+            arms[name], origin[name] = folder, f"--checkpoint {ckpt}"
+    for spec in models:
+        name, sep, folder = spec.partition("=")
+        if not sep or not name or not folder:
+            raise ValueError(f"--model expects NAME=DIR, got {spec!r}")
+        if name in BASELINES:
+            raise ValueError(
+                f"--model {spec}: {name!r} is a baseline's name ({', '.join(BASELINES)}); choose another NAME"
+            )
+        if name in arms:
+            raise ValueError(
+                f"--model {spec}: the name {name!r} is taken by {origin[name]}; choose another NAME"
+            )
+        arms[name], origin[name] = Path(folder), f"--model {spec}"
+    return arms
+
+
+def is_drive_output(folder: str | Path) -> bool:
+    """True when `folder` holds only what `drivecode drive` writes (`DRIVE_OUTPUTS`), with its results.json."""
+    folder = Path(folder)
+    return (folder / "results.json").is_file() and all(e.name in DRIVE_OUTPUTS for e in folder.iterdir())
+
+
+def check_drive_output(path: str | Path) -> Path:
+    """Refuse an `--output` that is a file, a data folder, a model folder or a folder holding anything but an
+    earlier `drivecode drive` output (`DRIVE_OUTPUTS`), and prove the place writable (`check_output_dir`).
+
+    `drive` has no `--overwrite`: results go to an empty or new folder, or replace an earlier drive output.
+    """
+    from ..data.dataset_io import check_output_dir, is_driving_dataset
+
+    path = Path(path).expanduser()
+    if path.is_dir():
+        entries = sorted(e.name for e in path.iterdir())
+        if is_driving_dataset(path):
+            kind = "is a data folder (`drivecode data`)"
+        elif (path / "config.json").is_file():
+            kind = "is a model folder (config.json)"
+        elif entries and not is_drive_output(path):
+            foreign = [e for e in entries if e not in DRIVE_OUTPUTS] or entries  # or: no results.json
+            shown = ", ".join(foreign[:5]) + (", ..." if len(foreign) > 5 else "")
+            kind = f"already holds files `drivecode drive` did not write ({shown})"
+        else:
+            kind = None
+        if kind:
+            raise FileExistsError(
+                f"--output {path} {kind}; choose an empty or new folder for results.json, results.md and the plots"
+            )
+    return check_output_dir(path, overwrite=False, owned=is_drive_output, what="--output")
 
 
 def resolve_checkpoints(path: str | Path) -> dict[str, Path]:
@@ -49,6 +164,9 @@ def _number_mode(folder: Path) -> str:
 
 def add_drive_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add the `drive` sub-command to `sub` (the `drivecode` sub-parsers)."""
+    # `drivecode_hf.cli` is loaded already: its `build_parser` calls this.
+    from ..cli import _positive_float, _positive_int
+
     p = sub.add_parser(
         "drive",
         help="closed-loop driving in highway-env: trained arms vs the expert and a lane keeper",
@@ -72,9 +190,16 @@ def add_drive_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser
         default=None,
         help="policies to run (default: every arm found, plus expert, expert-plan and constant)",
     )
-    p.add_argument("--episodes", type=int, default=5, help="episodes per scenario and policy")
-    p.add_argument("--steps", type=int, default=40, help="policy steps (0.5 s) per episode at most")
-    p.add_argument("--scenario", "--scenarios", dest="scenarios", nargs="+", default=list(DEFAULT_SCENARIOS))
+    p.add_argument("--episodes", type=_positive_int, default=5, help="episodes per scenario and policy")
+    p.add_argument("--steps", type=_positive_int, default=40, help="policy steps (0.5 s) per episode at most")
+    p.add_argument(
+        "--scenario",
+        "--scenarios",
+        dest="scenarios",
+        nargs="+",
+        default=list(DEFAULT_SCENARIOS),
+        help="scenarios to drive (keys of drivecode_hf.data.highway.SCENARIOS)",
+    )
     p.add_argument(
         "--in-distribution",
         nargs="+",
@@ -82,9 +207,18 @@ def add_drive_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser
         help="scenarios seen in training (default: highway merge)",
     )
     p.add_argument("--seed", type=int, default=10_000, help="episode e uses env seed SEED + e")
-    p.add_argument("--route-speed", type=float, default=15.0, help="route length = this x episode time (m/s)")
-    p.add_argument("--steer-source", default="waypoints", choices=["waypoints", "steer", "blend"])
-    p.add_argument("--max-new-tokens", type=int, default=200)
+    p.add_argument(
+        "--route-speed", type=_positive_float, default=15.0, help="route length = this x episode time (m/s)"
+    )
+    p.add_argument(
+        "--steer-source",
+        default="waypoints",
+        choices=["waypoints", "steer", "blend"],
+        help="lateral control from the waypoints (pure pursuit), the answer's steering number, or their average",
+    )
+    p.add_argument(
+        "--max-new-tokens", type=_positive_int, default=200, help="generation budget per answer (tokens)"
+    )
     p.add_argument(
         "--full-answers",
         action="store_true",
@@ -95,38 +229,41 @@ def add_drive_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser
         action="store_true",
         help="drive one episode after the other (default: a model arm's episodes in lock step, batched)",
     )
-    p.add_argument("--threads", type=int, default=1, help="torch threads")
-    p.add_argument("--device", default=None, help="torch device the arms' models run on (default: cpu)")
+    p.add_argument("--threads", type=_positive_int, default=1, help="torch threads")
+    p.add_argument(
+        "--device",
+        type=str,
+        default=None,
+        help="torch device the arms' models run on (default: cpu)",
+    )
     p.add_argument(
         "--dtype",
         default="auto",
         choices=["auto", "float32", "bfloat16", "float16"],
         help="the arms' weights dtype (the number path stays fp32)",
     )
-    p.add_argument("--bootstrap", type=int, default=1000, help="bootstrap resamples for the CIs")
-    p.add_argument("--no-plots", action="store_true")
-    p.add_argument("--output", default="drive_output", help="folder for results.json, results.md, *.png")
+    p.add_argument("--bootstrap", type=_positive_int, default=1000, help="bootstrap resamples for the CIs")
+    p.add_argument("--no-plots", action="store_true", help="write no episode.png / latency.png")
+    p.add_argument(
+        "--output",
+        default="drive_output",
+        help="new or empty folder (or an earlier `drivecode drive` output) for results.json, results.md, *.png",
+    )
     p.set_defaults(func=run_drive)
     return p
 
 
 def run_drive(args: argparse.Namespace) -> int:
     """The `drive` command: build the policies, run every episode, write and print the results."""
+    check_drive_output(args.output)  # before anything long
+    check_device(args.device)
     import torch
 
     from .closed_loop import IN_DISTRIBUTION, EpisodeSettings, drive_arms, results_markdown, write_results
     from .controller import ControllerConfig
 
     torch.set_num_threads(args.threads)
-    arms: dict[str, Path] = {}
-    for ckpt in args.checkpoint:
-        arms.update(resolve_checkpoints(ckpt))
-    for spec in args.models:
-        name, sep, folder = spec.partition("=")
-        if not sep or not name or not folder:
-            print(f"drivecode drive: --model expects NAME=DIR, got {spec!r}", file=sys.stderr)
-            return 2
-        arms[name] = Path(folder)
+    arms = collect_arms(args.checkpoint, args.models)
     wanted = args.policies or [*arms, *BASELINES]
     unknown = [n for n in wanted if n not in arms and n not in BASELINES]
     if unknown:
@@ -163,6 +300,10 @@ def run_drive(args: argparse.Namespace) -> int:
     )
     results["arguments"] = {k: v for k, v in vars(args).items() if k != "func"}
     files = write_results(args.output, results, episodes, plots=not args.no_plots)
+    written = {Path(f).name for f in files.values() if f}
+    for stale in PLOTS:  # an earlier run's plot, not redrawn now, would contradict the new results
+        if stale not in written:
+            (Path(args.output).expanduser() / stale).unlink(missing_ok=True)
     print(results_markdown(results))
     print("wrote " + ", ".join(f for f in files.values() if f), flush=True)
     return 0
@@ -189,7 +330,7 @@ def add_dagger_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParse
                    help="default: the source data's scenarios")  # fmt: skip
     p.add_argument("--seed", type=int, default=None, help="episode e uses env seed SEED + e (default 40000)")
     p.add_argument("--overwrite", action="store_true", help="replace an --output folder holding other files")
-    p.add_argument("--threads", type=int, default=1, help="torch threads")
+    p.add_argument("--threads", type=_positive_int, default=1, help="torch threads")
     p.add_argument("--device", default=None, help="torch device of the model (default: cpu)")
     p.set_defaults(func=run_dagger)
     return p
@@ -197,6 +338,7 @@ def add_dagger_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParse
 
 def run_dagger(args: argparse.Namespace) -> int:
     """The `dagger` command (see `drivecode_hf.driving.dagger`)."""
+    check_device(args.device)
     import torch
 
     from ..data.dataset_io import (
@@ -235,6 +377,11 @@ def run_dagger(args: argparse.Namespace) -> int:
             raise ValueError(f"--data {source} already holds DAgger rows of these episodes ({sorted(clash)[0]}, ...); "
                              "pick another --seed")  # fmt: skip
         train = rows["train"] + new
+        written = train + rows["test"]
+        scenario_keys = [
+            *((meta.get("counts") or {}).get("per_scenario") or {}),
+            *(r["scenario"] for r in written),
+        ]
         out_meta = {
             **meta,
             "dagger": {
@@ -250,10 +397,13 @@ def run_dagger(args: argparse.Namespace) -> int:
                 **(meta.get("counts") or {}),
                 "train": len(train),
                 "test": len(rows["test"]),
+                "per_scenario": {
+                    s: sum(1 for r in written if r["scenario"] == s) for s in dict.fromkeys(scenario_keys)
+                },
                 "situations": situation_counts(train),
             },
         }
-        finish_dataset_write(staging, args.output, train + rows["test"], out_meta)
+        finish_dataset_write(staging, args.output, written, out_meta)
     except BaseException:
         abandon_dataset_write(staging)
         raise
