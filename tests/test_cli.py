@@ -115,7 +115,9 @@ def test_eval_on_an_empty_split_fails_clearly(data_dir, tmp_path, capsys):
         main(["eval", "--checkpoint", str(tmp_path / "model"), "--data", str(data_dir), "--split", "val"])
         == 2
     )
-    assert "no val.json" in _error_line(capsys)
+    assert "no split 'val' in this `drivecode data` folder (meta.json lists ['test.json', 'train.json'])" in (
+        _error_line(capsys)
+    )
 
 
 @pytest.fixture(scope="module")

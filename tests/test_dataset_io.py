@@ -202,3 +202,37 @@ def test_overwrite_refuses_the_home_and_current_folder(tmp_path, monkeypatch):
     (tmp_path / "x").write_text("x")
     with pytest.raises(FileExistsError, match="current folder"):
         check_output_dir(tmp_path, overwrite=True)
+
+
+def test_two_files_for_one_split_are_refused(tmp_path):
+    (tmp_path / "train.json").write_text(json.dumps([_sample(0, "train")]))
+    (tmp_path / "train.jsonl").write_text(json.dumps(_sample(1, "train")) + "\n")
+    with pytest.raises(ValueError, match=r"two files for split 'train', train\.json and train\.jsonl"):
+        load_driving_dataset(tmp_path)
+
+
+def test_a_generated_folder_reads_only_the_splits_meta_json_lists(tmp_path):
+    out = _write(tmp_path / "data")
+    (out / "results.json").write_text(json.dumps({"accuracy": 0.9}))  # someone's notes beside the splits
+    ds = load_driving_dataset(out)
+    assert sorted(ds) == ["test", "train"] and len(ds["train"]) == 2
+    with pytest.raises(
+        FileNotFoundError, match=r"no split 'results' .*results\.json is not one of its split"
+    ):
+        load_driving_dataset(out, split="results")
+    plain = tmp_path / "plain"  # a user's folder without meta.json: every <split>.json is a split
+    plain.mkdir()
+    (plain / "val.json").write_text((out / "test.json").read_text())
+    assert list(load_driving_dataset(plain)) == ["val"]
+
+
+def test_a_damaged_meta_json_is_an_error_not_a_plain_folder(tmp_path):
+    out = _write(tmp_path / "data")
+    meta = out / "meta.json"
+    meta.write_text(meta.read_text()[:40])  # truncated
+    (out / "train.json").write_text(json.dumps([_sample(9, "train")]))  # edited: the digest check must run
+    with pytest.raises(ValueError, match=r"data/meta\.json: cannot be read as JSON"):
+        load_driving_dataset(out)
+    assert not is_driving_dataset(out)  # not provably ours: `drivecode data` refuses to replace it
+    with pytest.raises(FileExistsError):
+        start_dataset_write(out)

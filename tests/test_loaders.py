@@ -1,6 +1,7 @@
 """Loaders on hand-written rows: LLaVA JSON, DriveGPT4 BDD-X labels, OmniDrive path_data; malformed rows."""
 
 import json
+import re
 
 import pytest
 
@@ -201,3 +202,108 @@ def test_data_package_imports_without_the_sim_extra(monkeypatch):
     assert callable(data.load_driving_dataset) and callable(data.generate_dataset)
     with pytest.raises(ImportError, match=r'pip install "drivecode_hf\[sim\]"'):
         highway.make_env("highway", seed=0)
+
+
+def test_jsonl_strings_may_hold_unicode_line_separators(tmp_path):
+    # json.dumps(ensure_ascii=False) writes U+2028 / U+0085 raw; only "\n" ends a JSON Lines record.
+    path = tmp_path / "rows.jsonl"
+    rows = [_row(0), _row(1)]
+    rows[0]["conversations"][0]["value"] = "left\u2028lane\x85ahead\x0cend"
+    path.write_bytes("\r\n".join(json.dumps(r, ensure_ascii=False) for r in rows).encode() + b"\r\n\n{bad\n")
+    with pytest.raises(ValueError, match=r"rows\.jsonl: line 4 is not valid JSON"):
+        load_llava_json(path)
+    path.write_bytes(path.read_bytes().removesuffix(b"{bad\n"))
+    loaded = load_llava_json(path)
+    assert [r["id"] for r in loaded] == ["s0", "s1"]
+    assert loaded[0]["conversations"][0]["value"] == "left\u2028lane\x85ahead\x0cend"
+
+
+def test_jsonl_errors_name_the_line_not_the_row_index(tmp_path):
+    path = tmp_path / "rows.jsonl"
+    bad = {"id": "x", "conversations": [{"from": "gpt", "value": "hi"}]}
+    path.write_text("\n".join([json.dumps(_row(0)), "", "", json.dumps(bad)]) + "\n")
+    with pytest.raises(ValueError, match=r"rows\.jsonl: line 4 \(id='x'\): turn 0 .*must alternate"):
+        load_llava_json(path)
+    with pytest.raises(ValueError, match=r"rows\.jsonl: line 4 \(id='x'\)"):
+        load_driving_dataset(path)
+    omni = tmp_path / "val.jsonl"
+    omni.write_text("\n" + json.dumps(OMNI_ROW).replace("(+2.51, -0.02)", "(<number_token>, -0.02)") + "\n")
+    with pytest.raises(ValueError, match=r"val\.jsonl: line 2 \(id='a3f9e1'\): 1 <number_token>"):
+        load_omnidrive_path_data(omni)
+
+
+@pytest.mark.parametrize(
+    "load, row, message",
+    [
+        (load_driving_dataset, {"image": 5}, r"'image' must be a path string or a list of them, got 5"),
+        (load_llava_json, {"image": [1, 2]}, r"'image' must be a path string .*got \[1, 2\]"),
+        (load_omnidrive_path_data, {"image": 5}, r"'image' must be a path string .*got 5"),
+        (
+            load_omnidrive_path_data,
+            {"image": {"CAM_FRONT": "front.jpg"}},
+            r"'image' must be a path string .*got \{'CAM_FRONT': 'front.jpg'\}",
+        ),
+        (load_drivegpt4_bddx, {"image": 7}, r"'image' must be a path string .*got 7"),
+        (
+            load_drivegpt4_bddx,
+            {"image": "c.png", "idx_list": [0, None]},
+            r"'idx_list' must be a list of integer frame indices, got \[0, None\]",
+        ),
+        (load_drivegpt4_bddx, {"image": "c.png", "idx_list": [0, 4.0]}, r"'idx_list' .*got \[0, 4.0\]"),
+    ],
+)
+def test_image_fields_of_the_wrong_type_name_file_row_and_value(tmp_path, load, row, message):
+    path = _write(tmp_path / "data.json", [_row(0), {**_row(1), **row}])
+    with pytest.raises(ValueError, match=r"data\.json: row 1 \(id='s1'\): " + message):
+        load(path)
+
+
+@pytest.mark.parametrize("key, value", [("action", 5), ("justification", ["too", "close"])])
+def test_action_and_justification_must_be_strings(tmp_path, key, value):
+    bad = _row(1)
+    bad["targets"] = {**TARGETS, key: value}
+    path = _write(tmp_path / "mixed.json", [_row(0), bad])
+    got = re.escape(repr(value))
+    with pytest.raises(
+        ValueError, match=rf"mixed\.json: row 1 \(id='s1'\): targets\['{key}'\] must .*got {got}"
+    ):
+        load_driving_dataset(path)
+
+
+def test_image_and_images_are_both_kept(tmp_path):
+    rows = [
+        {**_row(0), "image": "a.png", "images": ["b.png"]},
+        {**_row(1), "image": "b.png", "images": ["b.png", "c.png"]},  # already there: not repeated
+    ]
+    ds = load_driving_dataset(_write(tmp_path / "both.json", rows))
+    assert ds["images"] == [["a.png", "b.png"], ["b.png", "c.png"]] and "image" not in ds.column_names
+    omni = {**OMNI_ROW, "images": ["extra/x.jpg"]}
+    (s,) = load_omnidrive_path_data(_write(tmp_path / "val.json", [omni]))
+    assert s["images"] == [*OMNI_ROW["image"], "extra/x.jpg"]
+
+
+def test_unknown_target_keys_are_refused_not_dropped(tmp_path):
+    row = _row(1)
+    row["targets"] = {**TARGETS, "yaw_rate": 0.3}
+    path = _write(tmp_path / "extra.json", [_row(0), row])
+    with pytest.raises(
+        ValueError,
+        match=r"extra\.json: row 1 \(id='s1'\): unknown target key 'yaw_rate' \(the targets are \['speed', ",
+    ):
+        load_driving_dataset(path)
+    assert load_llava_json(path)[1]["targets"]["yaw_rate"] == 0.3  # rows as stored: nothing dropped there
+
+
+def test_drivegpt4_controls_come_from_the_turn_that_states_them(tmp_path):
+    row = json.loads(json.dumps(BDDX_ROW))
+    row["conversations"][3]["value"] = "Because the speed limit drops to 25 mph"
+    row["conversations"][5]["value"] = "The speed limit is 30. Speed: 5.31, Turning angle: -2.5"
+    (s,) = load_drivegpt4_bddx(_write(tmp_path / "BDD_X_testing_label.json", [row]))
+    assert (s["targets"]["speed"], s["targets"]["steer"]) == (5.31, -2.5)
+    assert s["targets"]["justification"] == "Because the speed limit drops to 25 mph"
+    row["conversations"][5]["value"] = (
+        "It drives at a speed of 4.2 m/s with a course of 1.5"  # free text only
+    )
+    row["conversations"][3]["value"] = "Because the road is clear"
+    (s,) = load_drivegpt4_bddx(_write(tmp_path / "BDD_X_testing_label.json", [row]))
+    assert (s["targets"]["speed"], s["targets"]["steer"]) == (4.2, 1.5)

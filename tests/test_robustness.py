@@ -462,3 +462,18 @@ def test_generation_that_would_run_past_learned_positions_is_refused_up_front(mo
     ):
         model.generate(input_ids=prompt, max_new_tokens=10, do_sample=False)
     assert model.generate(input_ids=prompt, max_new_tokens=6, do_sample=False).shape[1] <= 256
+
+
+@pytest.mark.parametrize("name", ["rows.json", "rows.jsonl"])
+def test_numbers_over_pythons_digit_limit_name_file_and_line(tmp_path, name):
+    row = json.dumps({"id": "a", "conversations": [{"from": "human", "value": "hi"}], "targets": {}})
+    big = row.replace('"targets": {}', '"targets": {"speed": ' + "9" * 5000 + "}")
+    text = f"[\n{row},\n{big}\n]" if name == "rows.json" else f"{row}\n{big}\n"
+    path = tmp_path / name
+    path.write_text(text)
+    line = 3 if name == "rows.json" else 2
+    with pytest.raises(
+        ValueError,
+        match=rf"{name.replace('.', '[.]')}: line {line}: the number 999999999999\.\.\. has 5000 digits",
+    ):
+        load_llava_json(path)

@@ -10,7 +10,7 @@ gives a `DatasetDict`) and `meta.json` (generator settings, counts, and the size
 Why a partial write never loads: everything is written into a hidden sibling folder (`.NAME.partial-*`, same
 parent, so the same filesystem) which is renamed onto `DIR` only once complete; a crash leaves `DIR` as it was.
 `load_driving_dataset` also checks `meta.json`'s sizes and digests, so split files from two runs never load
-as one dataset.
+as one dataset, and reads only the split files `meta.json` lists; a `meta.json` that cannot be read is an error.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from .loaders import _normalise_row, load_llava_json
+from .loaders import _load_normalised, load_llava_json
 
 __all__ = [
     "DATASET_ENTRIES",
@@ -53,17 +53,32 @@ def _sha256(path: Path) -> str:
 
 
 def _read_meta(folder: Path) -> dict | None:
-    try:
-        meta = json.loads((folder / "meta.json").read_text(encoding="utf-8"))
-    except (OSError, ValueError):
+    """`folder`'s `meta.json` object; `None` without one (or when it is not an object: a user's own file).
+
+    Raises:
+        `ValueError`: `meta.json` exists but cannot be read or parsed (a truncated or damaged file must not
+            pass for "not generated", which would skip the checks of the split files).
+    """
+    path = folder / "meta.json"
+    if not path.exists():
         return None
+    try:
+        meta = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as err:
+        raise ValueError(
+            f"{path}: cannot be read as JSON ({err}); if `drivecode data` wrote this folder it is damaged, "
+            "regenerate it; if the file is your own, fix or remove it"
+        ) from err
     return meta if isinstance(meta, dict) else None
 
 
 def is_driving_dataset(folder: str | Path) -> bool:
-    """True when `folder` holds only what `generate_dataset` writes, with its `meta.json`."""
+    """True when `folder` holds only what `generate_dataset` writes, with its `meta.json` (readable)."""
     folder = Path(folder)
-    meta = _read_meta(folder)
+    try:
+        meta = _read_meta(folder)
+    except ValueError:  # a damaged meta.json: not provably ours, so never replaced without --overwrite
+        return False
     if meta is None or meta.get("generator") != GENERATOR:
         return False
     return all(entry.name in DATASET_ENTRIES for entry in folder.iterdir())
@@ -263,16 +278,37 @@ def _to_dataset(rows: list[dict], folder: Path | None):
     return ds.cast_column("images", datasets.Sequence(datasets.Image()))
 
 
-def _check_generated_folder(path: Path) -> None:
-    """A folder whose `meta.json` says `drivecode data` wrote it must hold exactly the files it lists."""
+def _check_generated_folder(path: Path) -> list[str] | None:
+    """A folder whose `meta.json` says `drivecode data` wrote it must hold the files it lists, unchanged.
+
+    Returns the split file names `meta.json` lists, or `None` for a folder `drivecode data` did not write.
+    """
     meta = _read_meta(path)
-    if meta is not None and meta.get("generator") == GENERATOR:
-        if "files" not in meta:
+    if meta is None or meta.get("generator") != GENERATOR:
+        return None
+    if not isinstance(meta.get("files"), dict):
+        raise ValueError(
+            f"{path}: meta.json lists no split files (written by an older drivecode_hf, or incomplete); "
+            "regenerate the folder with `drivecode data`"
+        )
+    _check_complete(path, meta)
+    return sorted(meta["files"])
+
+
+def _split_files(path: Path, listed: list[str] | None) -> dict[str, Path]:
+    """`{split: file}` of a folder: the files `meta.json` lists (generated), else every `<split>.json(l)`."""
+    if listed is not None:
+        return {Path(name).stem: path / name for name in listed}
+    found: dict[str, Path] = {}
+    for p in sorted(path.iterdir()):
+        if p.suffix not in (".json", ".jsonl") or p.stem == "meta":
+            continue
+        if p.stem in found:
             raise ValueError(
-                f"{path}: meta.json lists no split files (written by an older drivecode_hf, or incomplete); "
-                "regenerate the folder with `drivecode data`"
+                f"{path}: two files for split {p.stem!r}, {found[p.stem].name} and {p.name}; keep one of them"
             )
-        _check_complete(path, meta)
+        found[p.stem] = p
+    return found
 
 
 def read_dataset_rows(folder: str | Path, split: str) -> list[dict]:
@@ -281,10 +317,12 @@ def read_dataset_rows(folder: str | Path, split: str) -> list[dict]:
     folder = Path(folder).expanduser()
     if not folder.is_dir():
         raise FileNotFoundError(f"no such data folder: {folder}")
-    _check_generated_folder(folder)
+    listed = _check_generated_folder(folder)
     path = folder / f"{split}.json"
-    if not path.is_file():
-        raise FileNotFoundError(f"{folder}: no {split}.json")
+    if not path.is_file() or (listed is not None and path.name not in listed):
+        raise FileNotFoundError(
+            f"{folder}: no {split}.json" + (f" (meta.json lists {listed})" if listed else "")
+        )
     return load_llava_json(path)
 
 
@@ -293,8 +331,9 @@ def load_driving_dataset(path: str | Path, split: str | None = None):
 
     Args:
         path (`str` or `Path`): a folder written by `generate_dataset` / `drivecode data` (its `meta.json` must
-            match the split files: a partial or mixed folder raises), any folder of `<split>.json` /
-            `<split>.jsonl` LLaVA files, or one such file.
+            be readable and match the split files: a partial or mixed folder raises; only the split files it
+            lists are read), any folder of `<split>.json` / `<split>.jsonl` LLaVA files (one file per split),
+            or one such file.
         split (`str`, *optional*): the split to load. With a folder, `None` loads every split.
 
     Returns:
@@ -309,24 +348,23 @@ def load_driving_dataset(path: str | Path, split: str | None = None):
     if not path.exists():
         raise FileNotFoundError(f"no such data file or folder: {path}")
     if path.is_file():
-        rows = [_normalise_row(r, None) for r in load_llava_json(path)]
+        rows = _load_normalised(path, None)
         if split is not None:
             rows = [r for r in rows if r.get("split") == split]
         return _to_dataset(rows, path.parent)
-    _check_generated_folder(path)
-    found = {
-        p.stem: p for p in sorted(path.iterdir()) if p.suffix in (".json", ".jsonl") and p.stem != "meta"
-    }
+    listed = _check_generated_folder(path)
+    found = _split_files(path, listed)
     if split is not None:
         if split not in found:
+            stray = [f"{split}{x}" for x in (".json", ".jsonl") if (path / f"{split}{x}").exists()]
             raise FileNotFoundError(
                 f"{path}: no {split}.json or {split}.jsonl (splits here: {sorted(found)})"
+                if listed is None
+                else f"{path}: no split {split!r} in this `drivecode data` folder (meta.json lists {listed}"
+                + (f"; {stray[0]} is not one of its split files)" if stray else ")")
             )
         found = {split: found[split]}
     if not found:
         raise FileNotFoundError(f"{path}: no .json/.jsonl data files")
-    loaded = {
-        name: _to_dataset([_normalise_row(r, name) for r in load_llava_json(f)], path)
-        for name, f in found.items()
-    }
+    loaded = {name: _to_dataset(_load_normalised(f, name), path) for name, f in found.items()}
     return loaded[split] if split is not None else datasets.DatasetDict(loaded)

@@ -2,8 +2,8 @@
 
 Every loader returns rows in the sample schema of docs/data.md (`id`, `conversations`, `targets`, optional
 `images`, `scenario`, `episode`, `step`, `split`) and validates each row once, here at the boundary: a malformed
-row raises `ValueError` naming the file and the row index. This module does not generate data
-(`drivecode_hf.data.highway`) and does not tokenise (`DriveCodeProcessor`).
+row raises `ValueError` naming the file and the row index (the line number in JSON Lines). This module does not
+generate data (`drivecode_hf.data.highway`) and does not tokenise (`DriveCodeProcessor`).
 
 Assumed public layouts (docs/data.md gives the details and why):
 
@@ -24,6 +24,7 @@ from __future__ import annotations
 import json
 import math
 import re
+import sys
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
@@ -47,11 +48,32 @@ _NUM = r"[-+]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][-+]?\d+)?"
 _PAIR_RE = re.compile(rf"\(\s*({_NUM})\s*,\s*({_NUM})\s*\)")
 _PT_RE = re.compile(r"\[\s*PT\s*,([^\]]*)\]")
 _PT_START_RE = re.compile(r"\[\s*PT\s*,")
+# "Speed: 5.31, Turning angle: -2.5": a speed stated as a labelled value, not a speed named in free text.
+_SPEED_LABEL_RE = re.compile(rf"\bspeed\s*:\s*({_NUM})", re.IGNORECASE)
+_ANGLE = r"(?:turning\s+angle|course|steering(?:\s+angle)?|angle)"
 
 
 def read_json_rows(path: str | Path) -> list[Any]:
     """Read a JSON list (`.json`) or JSON Lines (`.jsonl`) file; errors name the file and line."""
-    path = Path(path)
+    return _read_rows(Path(path))[0]
+
+
+def _unreadable_number(text: str, err: ValueError) -> tuple[int | None, str]:
+    """The line and a short form of the integer `json` could not read (Python's int/str digit limit)."""
+    limit = getattr(sys, "get_int_max_str_digits", lambda: 0)()
+    match = re.search(rf"\d{{{limit + 1},}}", text) if limit else None
+    if match is None:
+        return None, str(err)
+    digits = match.group()
+    line = text.count("\n", 0, match.start()) + 1
+    return line, (
+        f"the number {digits[:12]}... has {len(digits)} digits, more than Python reads as an integer ({limit}; "
+        "sys.set_int_max_str_digits() raises the limit)"
+    )
+
+
+def _read_rows(path: Path) -> tuple[list[Any], list[int] | None]:
+    """The rows of a JSON list / JSON Lines file and, for JSON Lines, the line number of each row."""
     if not path.is_file():
         raise FileNotFoundError(f"no such data file: {path}")
     raw = path.read_bytes()
@@ -64,26 +86,34 @@ def read_json_rows(path: str | Path) -> list[Any]:
             f"other legacy encoding?); re-encode the file as UTF-8, e.g. iconv -f latin1 -t utf-8"
         ) from None
     if path.suffix == ".jsonl":
-        rows = []
-        for lineno, line in enumerate(text.splitlines(), start=1):
+        rows, lines = [], []
+        # Only "\n" ends a record: str.splitlines() also splits at U+2028, U+0085, ... that JSON strings may hold.
+        for lineno, line in enumerate(text.split("\n"), start=1):
+            line = line.removesuffix("\r")
             if not line.strip():
                 continue
             try:
                 rows.append(json.loads(line))
             except json.JSONDecodeError as err:
                 raise ValueError(f"{path}: line {lineno} is not valid JSON: {err.msg}") from err
-        return rows
+            except ValueError as err:
+                raise ValueError(f"{path}: line {lineno}: {_unreadable_number(line, err)[1]}") from err
+            lines.append(lineno)
+        return rows, lines
     try:
         data = json.loads(text)
     except json.JSONDecodeError as err:
         raise ValueError(
             f"{path}: not valid JSON (line {err.lineno}, column {err.colno}): {err.msg}"
         ) from err
+    except ValueError as err:
+        line, what = _unreadable_number(text, err)
+        raise ValueError(f"{path}: " + (f"line {line}: " if line else "") + what) from err
     if isinstance(data, dict) and isinstance(data.get("data"), list):
         data = data["data"]
     if not isinstance(data, list):
         raise ValueError(f"{path}: expected a JSON list of rows, got {type(data).__name__}")
-    return data
+    return data, None
 
 
 def _finite_number(value: Any) -> bool:
@@ -101,20 +131,26 @@ def _number_text(value: int | float) -> str:
     return str(value) if isinstance(value, int) else repr(float(value))
 
 
-def _where(source: str | Path, index: int, row: Any) -> str:
+def _where(source: str | Path, index: int, row: Any, lines: Sequence[int] | None = None) -> str:
+    """`<file>: row <index>`, or `<file>: line <n>` for a JSON Lines row, with the row's id when it has one."""
     rid = row.get("id") if isinstance(row, dict) else None
-    return f"{source}: row {index}" + (f" (id={rid!r})" if rid is not None else "")
+    place = f"line {lines[index]}" if lines is not None else f"row {index}"
+    return f"{source}: {place}" + (f" (id={rid!r})" if rid is not None else "")
 
 
-def validate_rows(rows: Sequence[Any], source: str | Path = "<rows>") -> None:
+def validate_rows(
+    rows: Sequence[Any], source: str | Path = "<rows>", *, lines: Sequence[int] | None = None
+) -> None:
     """Check LLaVA conversation rows; raise `ValueError` naming `source` and the row index on the first bad row.
 
     A row must be a dict with a non-empty `conversations` list of `{"from": "human"|"gpt", "value": str}`
-    turns, alternating and starting with `human`; `id`, when present, a string or an int; `images`, when
-    present, a list of strings; `targets`, when present, a dict whose numbers are finite.
+    turns, alternating and starting with `human`; `id`, when present, a string or an int; `image`, when
+    present, a path string or a list of them; `images`, when present, a list of strings; `targets`, when
+    present, a dict whose numbers are finite and whose `action` / `justification` are strings (or null).
+    `lines` (the line number of each row, for JSON Lines) makes the errors name the line instead of the index.
     """
     for i, row in enumerate(rows):
-        where = _where(source, i, row)
+        where = _where(source, i, row, lines)
         if not isinstance(row, dict):
             raise ValueError(f"{where}: a row must be a JSON object, got {type(row).__name__}")
         if "id" in row and (not isinstance(row["id"], (str, int)) or isinstance(row["id"], bool)):
@@ -142,10 +178,11 @@ def validate_rows(rows: Sequence[Any], source: str | Path = "<rows>") -> None:
                 raise ValueError(
                     f"{where}: turn {t} 'value' must be a string, got {type(turn.get('value')).__name__}"
                 )
+        image = row.get("image")
+        if image is not None and not isinstance(image, str) and not _path_list(image):
+            raise ValueError(f"{where}: 'image' must be a path string or a list of them, got {image!r:.80}")
         images = row.get("images")
-        if images is not None and (
-            not isinstance(images, list) or not all(isinstance(p, str) for p in images)
-        ):
+        if images is not None and not _path_list(images):
             raise ValueError(f"{where}: 'images' must be a list of path strings, got {images!r:.80}")
         targets = row.get("targets")
         if targets is not None:
@@ -166,13 +203,28 @@ def validate_rows(rows: Sequence[Any], source: str | Path = "<rows>") -> None:
                 raise ValueError(
                     f"{where}: targets['waypoints'] must be a list of finite [x, y] pairs, got {wps!r:.80}"
                 )
+            for key in ("action", "justification"):
+                value = targets.get(key)
+                if value is not None and not isinstance(value, str):
+                    raise ValueError(f"{where}: targets[{key!r}] must be a string or null, got {value!r:.60}")
+
+
+def _path_list(value: Any) -> bool:
+    return isinstance(value, list) and all(isinstance(p, str) for p in value)
 
 
 def load_llava_json(path: str | Path) -> list[dict]:
     """Read and validate a LLaVA conversation file (JSON list or JSON Lines). Rows are returned as stored."""
-    rows = read_json_rows(path)
-    validate_rows(rows, source=path)
+    rows, lines = _read_rows(Path(path))
+    validate_rows(rows, source=path, lines=lines)
     return rows
+
+
+def _load_normalised(path: Path, split: str | None) -> list[dict]:
+    """`load_llava_json` rows with the uniform keys of `_normalise_row` (errors name the file and row or line)."""
+    rows, lines = _read_rows(path)
+    validate_rows(rows, source=path, lines=lines)
+    return [_normalise_row(row, split, _where(path, i, row, lines)) for i, row in enumerate(rows)]
 
 
 def _split_from_name(path: Path) -> str:
@@ -184,21 +236,31 @@ def _split_from_name(path: Path) -> str:
     return "train"
 
 
-def _normalise_row(row: dict, split: str | None) -> dict:
-    """Uniform keys for a `datasets.Dataset` (Arrow needs one type per column)."""
+def _row_images(row: dict) -> list[str]:
+    """`image` (a path or a list of paths) folded into `images`: its paths first, unless `images` holds them."""
+    image = row.get("image")
+    images = list(row.get("images") or [])
+    head = [image] if isinstance(image, str) else list(image or [])
+    return [p for p in head if p not in images] + images
+
+
+def _normalise_row(row: dict, split: str | None, where: str = "<row>") -> dict:
+    """Uniform keys for a `datasets.Dataset` (Arrow needs one type per column); `row` is already validated."""
     out = dict(row)
     if "id" in out:
         out["id"] = str(out["id"])
-    if "image" in out and "images" not in out:
-        image = out.pop("image")
-        out["images"] = [image] if isinstance(image, str) else list(image or [])
-    else:
-        out.pop("image", None)
-    out.setdefault("images", [])
+    out["images"] = _row_images(out)
+    out.pop("image", None)
     if split is not None:
         out.setdefault("split", split)
     targets = out.get("targets")
     if isinstance(targets, dict):
+        unknown = [k for k in targets if k not in _TARGET_KEYS]
+        if unknown:
+            raise ValueError(
+                f"{where}: unknown target key {unknown[0]!r} (the targets are {list(_TARGET_KEYS)}); "
+                "it would be dropped here, so move it out of 'targets' or remove it"
+            )
         out["targets"] = {k: targets.get(k) for k in _TARGET_KEYS}
     return out
 
@@ -247,38 +309,54 @@ def _iter_pairs(conv: list[dict]) -> Iterable[tuple[str, str]]:
         yield conv[k]["value"], conv[k + 1]["value"]
 
 
+def _bddx_controls(answers: list[str]) -> tuple[float | None, float | None]:
+    """Speed and steer from the answer stating `Speed: <n>, Turning angle: <n>`, else the first naming a speed."""
+    for answer in answers:
+        match = _SPEED_LABEL_RE.search(answer)
+        if match:
+            return float(match.group(1)), _first_number_after(_ANGLE, answer)
+    for answer in answers:  # free text ("the speed is 5.3 m/s ..."): only when no answer states the values
+        if re.search(r"speed", answer, re.IGNORECASE):
+            return _first_number_after(r"speed", answer), _first_number_after(_ANGLE, answer)
+    return None, None
+
+
 def load_drivegpt4_bddx(path: str | Path, image_suffix: str = ".png") -> list[dict]:
     """Load a DriveGPT4 BDD-X label file into the sample schema (one sample per clip, all turns kept).
 
     Targets come from the answers: `action` from the turn whose question asks for the action ("What is the
     action ..."), `justification` from the "Why ..." turn, `speed` (m/s) and `steer` (BDD-X course / turning
-    angle, degrees) from the answer that states "speed" and "turning angle"/"course"/"angle". `accel` and
-    `waypoints` stay `None` (BDD-X has no waypoints). Frames: `image` `"<clip>.png"` + `idx_list` give
-    `images = ["<clip>_<idx>.png", ...]`; without `idx_list`, `image` itself.
+    angle, degrees) from the answer that states them (`"Speed: 5.31, Turning angle: -2.5"`: the first answer
+    with `speed:` and a number; only without one, the first answer naming "speed" at all), the numbers after
+    "speed" and after "turning angle"/"course"/"angle". `accel` and `waypoints` stay `None` (BDD-X has no
+    waypoints). Frames: `image` `"<clip>.png"` + `idx_list` (integers) give `images = ["<clip>_<idx>.png",
+    ...]`; without `idx_list`, `image` itself; a row's `images` are kept after them.
 
     Args:
         path (`str` or `Path`): e.g. `BDD_X_testing_label.json`.
         image_suffix (`str`, *optional*, defaults to `".png"`): suffix of the per-frame file names.
     """
     path = Path(path)
-    rows = read_json_rows(path)
-    validate_rows(rows, source=path)
+    rows, lines = _read_rows(path)
+    validate_rows(rows, source=path, lines=lines)
     split = _split_from_name(path)
     samples = []
     for i, row in enumerate(rows):
-        where = _where(path, i, row)
+        where = _where(path, i, row, lines)
         conv = _fill_number_tokens(row, where)
         image = row.get("image")
-        if isinstance(image, list):
-            images = [str(p) for p in image]
-        elif isinstance(image, str):
+        idx_list = row.get("idx_list")
+        if idx_list is not None and (
+            not isinstance(idx_list, list)
+            or not all(isinstance(x, int) and not isinstance(x, bool) for x in idx_list)
+        ):
+            raise ValueError(
+                f"{where}: 'idx_list' must be a list of integer frame indices, got {idx_list!r:.80}"
+            )
+        if isinstance(image, str) and idx_list:
             base = image.rsplit(".", 1)[0] if "." in image else image
-            idx_list = row.get("idx_list")
-            if idx_list is not None and not isinstance(idx_list, list):
-                raise ValueError(f"{where}: 'idx_list' must be a list of frame indices, got {idx_list!r:.80}")
-            images = [f"{base}_{idx}{image_suffix}" for idx in idx_list] if idx_list else [image]
-        else:
-            images = []
+            image = [f"{base}_{idx}{image_suffix}" for idx in idx_list]
+        images = _row_images({**row, "image": image})
         targets: dict[str, Any] = dict.fromkeys(_TARGET_KEYS)
         for question, answer in _iter_pairs(conv):
             q = question.lower()
@@ -286,11 +364,7 @@ def load_drivegpt4_bddx(path: str | Path, image_suffix: str = ".png") -> list[di
                 targets["justification"] = answer.strip()
             elif targets["action"] is None and "action" in q:
                 targets["action"] = answer.strip()
-            if targets["speed"] is None and re.search(r"speed", answer, re.IGNORECASE):
-                targets["speed"] = _first_number_after(r"speed", answer)
-                targets["steer"] = _first_number_after(
-                    r"(?:turning\s+angle|course|steering(?:\s+angle)?|angle)", answer
-                )
+        targets["speed"], targets["steer"] = _bddx_controls([answer for _, answer in _iter_pairs(conv)])
         samples.append(
             {
                 "id": str(row.get("id", i)),
@@ -304,7 +378,7 @@ def load_drivegpt4_bddx(path: str | Path, image_suffix: str = ".png") -> list[di
                 **({"time_length": row["time_length"]} if "time_length" in row else {}),
             }
         )
-    validate_rows(samples, source=path)
+    validate_rows(samples, source=path, lines=lines)
     return samples
 
 
@@ -331,7 +405,7 @@ def load_omnidrive_path_data(path: str | Path) -> list[dict]:
 
     `waypoints` come from the last answer holding a trajectory: the OmniDrive `[PT, (x, y), ...]` list when
     present, else every `(x, y)` pair of that answer. Other targets are `None`. Images: `image` (a path or the
-    list of camera paths) becomes `images`.
+    list of camera paths) is folded into `images`.
 
     Args:
         path (`str` or `Path`): a `train.json`/`val.json`/`test.json` file, or a folder holding them (all
@@ -343,12 +417,12 @@ def load_omnidrive_path_data(path: str | Path) -> list[dict]:
         if not files:
             raise FileNotFoundError(f"{path}: no .json/.jsonl path_data files")
         return [s for f in files for s in load_omnidrive_path_data(f)]
-    rows = read_json_rows(path)
-    validate_rows(rows, source=path)
+    rows, lines = _read_rows(path)
+    validate_rows(rows, source=path, lines=lines)
     split = _split_from_name(path)
     samples = []
     for i, row in enumerate(rows):
-        where = _where(path, i, row)
+        where = _where(path, i, row, lines)
         conv = _fill_number_tokens(row, where)
         waypoints = None
         for turn in reversed(conv):
@@ -356,8 +430,7 @@ def load_omnidrive_path_data(path: str | Path) -> list[dict]:
                 waypoints = _parse_trajectory(turn["value"], where)
                 if waypoints:
                     break
-        image = row.get("image", row.get("images"))
-        images = [image] if isinstance(image, str) else [str(p) for p in (image or [])]
+        images = _row_images(row)
         targets: dict[str, Any] = dict.fromkeys(_TARGET_KEYS)
         targets["waypoints"] = waypoints
         rid = row.get("id", row.get("sample_token", row.get("token", i)))
@@ -373,5 +446,5 @@ def load_omnidrive_path_data(path: str | Path) -> list[dict]:
                 "images": images,
             }
         )
-    validate_rows(samples, source=path)
+    validate_rows(samples, source=path, lines=lines)
     return samples
