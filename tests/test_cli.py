@@ -5,6 +5,7 @@ loss parts, a model card)."""
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -82,6 +83,43 @@ def test_bad_arguments_and_paths_exit_2_with_one_line(argv, message, capsys):
     assert message in _error_line(capsys)
 
 
+def test_eval_probe_must_not_be_negative(trained, data_dir, capsys):
+    with pytest.raises(SystemExit) as info:
+        main(["eval", "--checkpoint", str(trained), "--data", str(data_dir), "--probe", "-3"])
+    assert info.value.code == 2 and "--probe: must be >= 0, got -3" in _error_line(capsys)
+
+
+def test_eval_refuses_a_device_this_machine_lacks_in_one_line(trained, data_dir, monkeypatch, capsys):
+    import torch
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert main(["eval", "--checkpoint", str(trained), "--data", str(data_dir), "--device", "cuda"]) == 2
+    assert "drivecode eval: error: --device 'cuda': CUDA is not available" in _error_line(capsys)
+
+
+def test_train_refuses_a_logger_that_is_not_installed(data_dir, tmp_path, monkeypatch, capsys):
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(
+        importlib.util, "find_spec", lambda name, *a: None if name == "wandb" else real(name, *a)
+    )
+    argv = ["train", "--data", str(data_dir), "--output", str(tmp_path / "run"), "--report-to", "wandb"]
+    assert main(argv) == 2
+    assert "--report-to wandb: wandb is not installed (pip install wandb)" in _error_line(capsys)
+    assert not (tmp_path / "run").exists()  # refused before anything was written
+
+
+def test_help_shows_defaults_of_zero(capsys):
+    with pytest.raises(SystemExit):
+        main(["data", "--help"])
+    out = capsys.readouterr().out
+    entries = re.split(r"\n  (?=-)", out[out.index("options:") :])  # one per option, its help text included
+    for option in ("--seed", "--lead-fraction", "--perturb-fraction", "--copy-fraction"):
+        (entry,) = [e for e in entries if e.startswith(f"{option} ")]
+        assert re.search(r"\(default: 0(\.0)?\)", entry), entry
+
+
 def test_data_refuses_a_foreign_folder_before_simulating(tmp_path, capsys):
     (tmp_path / "train.json").write_text("my own notes")
     assert main(["data", "--output", str(tmp_path), "--episodes", "1", "--steps", "1"]) == 2
@@ -143,6 +181,81 @@ def test_train_logs_loss_parts_and_evaluates_with_the_papers_metrics(trained):
     for e in evals:
         assert {"eval_lm_loss", "eval_number_loss", "eval_parse_failures", "eval_n"} <= set(e)
         assert e["eval_n"] == 2
+
+
+def test_resume_skips_a_checkpoint_cut_short_and_refuses_another_run(trained, data_dir, tmp_path, capsys):
+    import shutil
+
+    from safetensors.torch import load_file
+
+    full = load_file(trained / "model.safetensors")
+    run = tmp_path / "run"
+    shutil.copytree(trained, run)
+    # Interrupted while saving step 4: the Trainer writes trainer_state.json last.
+    (run / "trainer" / "checkpoint-4" / "trainer_state.json").unlink()
+    argv = ["train", "--data", str(data_dir), "--output", str(run), "--max-steps", "4", "--save-steps", "2",
+            "--eval-steps", "2", "--eval-samples", "2", "--resume", *TINY]  # fmt: skip
+    assert main([*argv, "--arm", "text"]) == 2
+    assert "--resume: --arm text differs from the run in" in _error_line(capsys)
+    assert main([*argv, "--hidden-size", "64"]) == 2
+    assert "--hidden-size 64 differs from the run in" in _error_line(capsys)
+    other = tmp_path / "other"
+    shutil.copytree(data_dir, other)
+    rows = json.loads((other / "train.json").read_text())
+    (other / "train.json").write_text(json.dumps(rows[:-1]))
+    assert main([*argv[:2], str(other), *argv[3:]]) == 2
+    assert "is not the data the run in" in _error_line(capsys)
+    assert main(argv) == 0
+    assert (
+        "checkpoint-4 was cut short (no readable trainer_state.json); skipping it" in capsys.readouterr().out
+    )
+    resumed = load_file(run / "model.safetensors")
+    assert all((full[k] == resumed[k]).all() for k in full)  # resumed from checkpoint-2, as far as before
+
+
+def test_eval_refuses_a_run_that_did_not_finish(trained, data_dir, tmp_path, capsys):
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(trained, run)
+    record = json.loads((run / "drivecode_train.json").read_text())
+    (run / "drivecode_train.json").write_text(json.dumps({**record, "status": "running"}))
+    assert main(["eval", "--checkpoint", str(run), "--data", str(data_dir), "--max-samples", "1"]) == 2
+    assert "its `drivecode train` run has status 'running'" in _error_line(capsys)
+
+
+def test_eval_refuses_folders_that_are_not_drivecode_models(data_dir, tmp_path, capsys):
+    from transformers import LlamaConfig, LlamaForCausalLM
+
+    plain = tmp_path / "llama"
+    LlamaForCausalLM(LlamaConfig(hidden_size=16, intermediate_size=32, num_hidden_layers=1, num_attention_heads=2,
+                                 num_key_value_heads=2, vocab_size=64)).save_pretrained(plain)  # fmt: skip
+    assert main(["eval", "--checkpoint", str(plain), "--data", str(data_dir)]) == 2
+    assert "is not a DriveCode model folder: its config.json has model_type 'llama'" in _error_line(capsys)
+
+
+def test_eval_scores_data_whose_targets_have_no_justification(trained, data_dir, tmp_path):
+    # Loaders write null for targets a format lacks (OmniDrive paths have no justification).
+    rows = json.loads((data_dir / "test.json").read_text())
+    folder = tmp_path / "paths"
+    folder.mkdir()
+    rows = [{**r, "targets": {**r["targets"], "justification": None}} for r in rows]
+    (folder / "test.json").write_text(json.dumps(rows))
+    out = tmp_path / "metrics.json"
+    argv = [
+        "eval",
+        "--checkpoint",
+        str(trained),
+        "--data",
+        str(folder),
+        "--max-new-tokens",
+        "8",
+        "--output",
+        str(out),
+    ]
+    assert main(argv) == 0
+    metrics = json.loads(out.read_text())
+    assert metrics["text_metrics_n"] == 0 and "bleu4" not in metrics and metrics["n"] == len(rows)
 
 
 def test_train_writes_a_valid_model_card(trained, data_dir):

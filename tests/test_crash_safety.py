@@ -157,6 +157,22 @@ def test_successful_save_replaces_checkpoint_and_keeps_foreign_files(checkpoint_
     _no_leftovers(folder)
 
 
+def test_a_saved_folder_has_an_ordinary_mode_and_a_replaced_one_keeps_its_own(tmp_path, processor):
+    import os
+    import stat
+
+    mask = os.umask(0o022)
+    try:
+        folder = tmp_path / "fresh"
+        save_drivecode_folder(_model(processor, seed=0), processor, folder)
+        assert stat.S_IMODE(folder.stat().st_mode) == 0o755  # not mkdtemp's 0700
+        folder.chmod(0o750)
+        save_drivecode_folder(_model(processor, seed=1), processor, folder)
+        assert stat.S_IMODE(folder.stat().st_mode) == 0o750
+    finally:
+        os.umask(mask)
+
+
 def test_save_refuses_a_file_in_place_of_the_folder(tmp_path, processor):
     target = tmp_path / "ckpt"
     target.write_text("not a folder")

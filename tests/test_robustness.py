@@ -254,6 +254,13 @@ def test_incomplete_folders_are_named(processor, tmp_path):
     with pytest.raises(ValueError, match=r"lacks tokenizer.json; save the processor"):
         DriveCodeProcessor.from_pretrained(folder)
     assert check_drivecode_folder(tmp_path / "nowhere") == [f"{tmp_path / 'nowhere'} (no such folder)"]
+    # Without processor_config.json transformers would build a default processor (no number statistics).
+    other = tmp_path / "no_processor_config"
+    save_drivecode_folder(_model(processor), processor, other)
+    (other / "processor_config.json").unlink()
+    assert check_drivecode_folder(other) == ["processor_config.json (file missing)"]
+    with pytest.raises(ValueError, match=r"lacks processor_config.json \(the number mode and normalisation"):
+        DriveCodeProcessor.from_pretrained(other)
 
 
 # ---------------------------------------------------------------------------------------------------------

@@ -154,24 +154,77 @@ def _is_train_output(folder: Path) -> bool:
     return (folder / TRAIN_RECORD).is_file()
 
 
-def _check_train_output(args: argparse.Namespace) -> Path:
+# What a resumed run must share with the run it continues (they build the model, tokenizer and processor).
+RESUME_MUST_MATCH = ("arm", "base", "lora", "tokenizer", "vocab_size", "hidden_size", "layers", "heads",
+                     "intermediate_size")  # fmt: skip
+
+
+def _data_digest(folder: str | os.PathLike) -> dict[str, str]:
+    """sha256 of each split file of a data folder: a resumed run must read the data it started on."""
+    return {
+        path.name: hashlib.sha256(path.read_bytes()).hexdigest()
+        for path in sorted(Path(folder).expanduser().iterdir())
+        if path.suffix in (".json", ".jsonl") and path.name != "meta.json"
+    }
+
+
+def _last_complete_checkpoint(trainer_dir: Path) -> tuple[Path | None, list[Path]]:
+    """The newest `checkpoint-N` whose trainer_state.json (the Trainer writes it last) reads, and the newer ones
+    cut short (an interrupt while saving), newest first."""
+    numbered = [p for p in trainer_dir.glob("checkpoint-*") if p.is_dir() and p.name[11:].isdigit()]
+    cut_short = []
+    for path in sorted(numbered, key=lambda p: int(p.name[11:]), reverse=True):
+        try:
+            json.loads((path / "trainer_state.json").read_text())
+            return path, cut_short
+        except (OSError, ValueError):
+            cut_short.append(path)
+    return None, cut_short
+
+
+def _check_resume(out: Path, args: argparse.Namespace) -> Path:
+    """The checkpoint `--resume` continues from, after checking that this run is the one that was interrupted."""
+    if not _is_train_output(out):
+        raise CLIError(
+            f"--resume: {out} is not the output of an earlier `drivecode train` (no {TRAIN_RECORD})"
+        )
+    try:
+        record = json.loads((out / TRAIN_RECORD).read_text())
+    except (OSError, ValueError) as err:
+        raise CLIError(f"--resume: cannot read {out / TRAIN_RECORD} ({err})") from None
+    before = record.get("args", {})
+    for key in RESUME_MUST_MATCH:
+        if key in before and before[key] != getattr(args, key):
+            raise CLIError(
+                f"--resume: --{key.replace('_', '-')} {getattr(args, key)} differs from the run in {out} "
+                f"({before[key]}, {TRAIN_RECORD}); resume with its arguments, or start over without --resume"
+            )
+    if "data_sha256" in record and record["data_sha256"] != _data_digest(args.data):
+        raise CLIError(
+            f"--resume: --data {args.data} is not the data the run in {out} started on (its split files differ "
+            f"from those recorded in {TRAIN_RECORD}); resume with that data, or start over without --resume"
+        )
+    trainer_dir = out / "trainer"
+    checkpoint, cut_short = _last_complete_checkpoint(trainer_dir) if trainer_dir.is_dir() else (None, [])
+    if checkpoint is None:
+        shortened = f"; {', '.join(p.name for p in cut_short)} cut short (no readable trainer_state.json)"
+        raise CLIError(
+            f"--resume: no complete checkpoint under {trainer_dir} (checkpoints are saved every --save-steps "
+            f"steps{shortened if cut_short else ''})"
+        )
+    for path in cut_short:
+        print(f"--resume: {path.name} was cut short (no readable trainer_state.json); skipping it")
+    return checkpoint
+
+
+def _check_train_output(args: argparse.Namespace) -> tuple[Path, Path | None]:
+    """`(output folder, the checkpoint to resume from or None)`, checked before anything long."""
     from .data.dataset_io import check_output_dir
 
     out = Path(args.output).expanduser()
-    if args.resume:
-        if not _is_train_output(out):
-            raise CLIError(
-                f"--resume: {out} is not the output of an earlier `drivecode train` (no {TRAIN_RECORD})"
-            )
-        from transformers.trainer_utils import get_last_checkpoint
-
-        trainer_dir = out / "trainer"
-        if not trainer_dir.is_dir() or get_last_checkpoint(str(trainer_dir)) is None:
-            raise CLIError(
-                f"--resume: no checkpoint under {trainer_dir} (checkpoints are saved every --save-steps steps)"
-            )
+    checkpoint = _check_resume(out, args) if args.resume else None
     check_output_dir(out, overwrite=args.overwrite or args.resume, owned=_is_train_output, what="--output")
-    return out
+    return out, checkpoint
 
 
 def _train_record(out: Path, args: argparse.Namespace, status: str, **extra) -> None:
@@ -190,8 +243,24 @@ def _text_only(dataset):
     return dataset.remove_columns([c for c in ("images",) if c in dataset.column_names])
 
 
+# Where `--report-to` sends the logs -> the modules one of which must be installed.
+_LOGGER_MODULES = {"tensorboard": ("tensorboard", "tensorboardX"), "wandb": ("wandb",), "mlflow": ("mlflow",),
+                   "trackio": ("trackio",), "comet_ml": ("comet_ml",), "clearml": ("clearml",)}  # fmt: skip
+
+
+def _check_report_to(report_to: list[str]) -> None:
+    from importlib.util import find_spec
+
+    for name in report_to:
+        if name in _LOGGER_MODULES and not any(find_spec(module) for module in _LOGGER_MODULES[name]):
+            raise CLIError(
+                f"--report-to {name}: {name} is not installed (pip install {_LOGGER_MODULES[name][0]})"
+            )
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
-    out = _check_train_output(args)  # before anything long
+    _check_report_to(args.report_to)
+    out, checkpoint = _check_train_output(args)  # before anything long
     import torch
     from transformers import AutoTokenizer
 
@@ -283,11 +352,12 @@ def _cmd_train(args: argparse.Namespace) -> int:
             import shutil
 
             shutil.rmtree(out / "trainer")  # checkpoints of the earlier run this one replaces
-        _train_record(out, args, "running")
+        _train_record(out, args, "running", data_sha256=_data_digest(args.data))
     initial_digest = _param_digest(model) if args.write_param_digest else None
     log = train_arm(model, processor, features, settings, out / "trainer", progress=True,
                     eval_features=eval_features, generation_samples=generation_samples,
-                    resume_from_checkpoint=True if args.resume else None, data_collator=collator)  # fmt: skip
+                    resume_from_checkpoint=str(checkpoint) if checkpoint else None,
+                    data_collator=collator)  # fmt: skip
     if args.write_param_digest:  # used by the DDP test: replicas must end bit-identical
         text = f"world_size={world} initial={initial_digest} final={_param_digest(model)}"
         (out / f"param_digest_rank{rank}.txt").write_text(text)
@@ -316,7 +386,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
                                 base_model=hub_base_model(args.base), dataset_id=args.dataset_id,
                                 example_prompt=_example_prompt(test if test is not None else train_ds))  # fmt: skip
         card.save(out / "README.md")
-        _train_record(out, args, "complete", final_eval=final, log_history=log)
+        _train_record(
+            out, args, "complete", data_sha256=_data_digest(args.data), final_eval=final, log_history=log
+        )
         print(f"saved the {args.arm} arm to {out} (model card: {out / 'README.md'})")
     return 0
 
@@ -332,6 +404,9 @@ def _example_prompt(dataset) -> str | None:
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
+    from .driving.cli import check_device
+
+    check_device(args.device)
     if args.output:
         parent = Path(args.output).expanduser().parent
         if not parent.is_dir():
@@ -364,9 +439,13 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     parsed = parse_answers(result.texts)
     targets = [s["targets"] for s in samples]
     metrics = evaluate_predictions(parsed, targets)
-    metrics.update(
-        text_metrics([p.justification or "" for p in parsed], [t["justification"] for t in targets])
-    )
+    # Text metrics on the samples whose target has a justification (loaders write null where a format has none).
+    scored = [
+        (p.justification or "", t["justification"]) for p, t in zip(parsed, targets) if t.get("justification")
+    ]
+    if scored:
+        metrics.update(text_metrics([answer for answer, _ in scored], [target for _, target in scored]))
+    metrics["text_metrics_n"] = len(scored)
     metrics.update(result.summary())
     if args.probe:
         from .data.highway import sensitivity_probe_scenes
@@ -440,7 +519,8 @@ class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
     """Shows each option's default, except where there is none to show (required options, flags, None)."""
 
     def _get_help_string(self, action: argparse.Action) -> str | None:
-        if action.required or action.default in (None, False, argparse.SUPPRESS):
+        # `is`, not `in`: a default of 0 or 0.0 equals False and must still be shown.
+        if action.required or any(action.default is v for v in (None, False, argparse.SUPPRESS)):
             return action.help
         return super()._get_help_string(action)
 
@@ -509,7 +589,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--overwrite", action="store_true", help="write into --output even if it holds other files"
     )
     p.add_argument(
-        "--resume", action="store_true", help="continue the run in --output from its last checkpoint"
+        "--resume",
+        action="store_true",
+        help="continue the run in --output from its last complete checkpoint (same model arguments and data)",
     )
     p.add_argument("--arm", default="drivecode", choices=["drivecode", "text", "xval", "variant", "variant2"],
                    help="number mode")  # fmt: skip
@@ -579,7 +661,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--probe",
-        type=int,
+        type=_non_negative_int,
         default=0,
         metavar="SCENES",
         help="also run the number-sensitivity probe on this many simulator scenes (needs the sim extra; "

@@ -6,6 +6,7 @@ Not part of the remote-code set. `cli.py` parses the options and calls these; th
 
 from __future__ import annotations
 
+import json
 import os
 from collections.abc import Sequence
 from pathlib import Path
@@ -89,6 +90,26 @@ def load_training_base(
     return model, processor
 
 
+def _check_finished_training(path: Path) -> None:
+    """Refuses a `drivecode train` output whose run has not finished: its model files, if any, are an earlier
+    run's (a fresh run replaces them only at its end) or none at all."""
+    from .cli import TRAIN_RECORD
+
+    record = path / TRAIN_RECORD
+    if not record.is_file():
+        return  # not a `drivecode train` output (a demo checkpoint, a saved folder)
+    try:
+        status = json.loads(record.read_text()).get("status")
+    except (OSError, ValueError, AttributeError) as err:
+        raise ValueError(f"{record}: cannot read the training record ({err})") from None
+    if status != "complete":
+        raise ValueError(
+            f"{path}: its `drivecode train` run has status {status!r} ({TRAIN_RECORD}): still running, or "
+            f"interrupted (finish it with `drivecode train ... --output {path} --resume`); the model files there are "
+            f"not that run's."
+        )
+
+
 def load_checkpoint(
     folder: str | os.PathLike, device: str | None = None, dtype: torch.dtype | str | None = None
 ) -> tuple[Any, Any]:
@@ -96,6 +117,7 @@ def load_checkpoint(
 
     The number path stays fp32 whatever `dtype` (`_keep_in_fp32_modules_strict`).
     """
+    from .models.drivecode.configuration_drivecode import DriveCodeConfig
     from .models.drivecode.configuration_vlm_drivecode import DriveCodeVLMConfig
     from .models.drivecode.modeling_drivecode import DriveCodeForCausalLM
     from .models.drivecode.modeling_vlm_drivecode import DriveCodeVLMForConditionalGeneration
@@ -105,12 +127,26 @@ def load_checkpoint(
     if isinstance(dtype, str):
         dtype = parse_dtype(dtype)
     path = Path(folder)
+    _check_finished_training(path)
     config = AutoConfig.from_pretrained(path)
+    if not isinstance(config, DriveCodeConfig):
+        raise ValueError(
+            f"{path} is not a DriveCode model folder: its config.json has model_type {config.model_type!r} "
+            f"(expected {DriveCodeConfig.model_type!r} or {DriveCodeVLMConfig.model_type!r}); wrap a plain LM or VLM "
+            f"first (`wrap_pretrained_lm`, `wrap_pretrained_vlm`, or `drivecode train --base {path}`)."
+        )
     if isinstance(config, DriveCodeVLMConfig):
         model_class, processor_class = DriveCodeVLMForConditionalGeneration, DriveCodeVLMProcessor
     else:
         model_class, processor_class = DriveCodeForCausalLM, DriveCodeProcessor
-    model = model_class.from_pretrained(path, dtype=dtype)
+    from safetensors import SafetensorError
+
+    try:
+        model = model_class.from_pretrained(path, dtype=dtype)
+    except SafetensorError as err:
+        raise ValueError(
+            f"{path}: the weights cannot be read ({err}); the file is truncated or corrupt"
+        ) from None
     if device is not None:
         model = model.to(device)
     return model.eval(), processor_class.from_pretrained(path)

@@ -15,6 +15,7 @@ import json
 import math
 import os
 import shutil
+import stat
 import tempfile
 from typing import Any
 
@@ -379,6 +380,10 @@ def save_drivecode_folder(model, processor, save_directory: str | os.PathLike, *
     os.makedirs(parent, exist_ok=True)
     staging = tempfile.mkdtemp(prefix=f".{name}.tmp-", dir=parent)
     try:
+        # mkdtemp makes it 0700: keep the replaced folder's mode, else an ordinary folder's (the umask's).
+        mask = os.umask(0)
+        os.umask(mask)
+        os.chmod(staging, stat.S_IMODE(os.stat(target).st_mode) if os.path.isdir(target) else 0o777 & ~mask)
         _write_drivecode_folder(model, processor, staging, **kwargs)
         missing = check_drivecode_folder(staging)
         if missing:

@@ -224,7 +224,19 @@ class DriveCodeProcessor(ProcessorMixin):
 
     @classmethod
     def from_pretrained(cls, pretrained_model_name_or_path, *args, **kwargs):
-        """Stock `from_pretrained`; a local folder that lacks a processor file gets an error that names it."""
+        """Stock `from_pretrained`; a local folder that lacks a processor file gets an error that names it.
+
+        Without `processor_config.json` transformers would build a default processor from the tokenizer alone
+        (`drivecode` mode, no normalisation statistics): numbers would then be embedded and decoded wrongly.
+        """
+        folder = pretrained_model_name_or_path
+        if isinstance(folder, (str, os.PathLike)) and os.path.isdir(folder):
+            if not os.path.isfile(os.path.join(folder, "processor_config.json")):
+                raise ValueError(
+                    f"{cls.__name__}.from_pretrained: {os.fspath(folder)} lacks processor_config.json (the number "
+                    f"mode and normalisation statistics); save the processor with processor.save_pretrained or "
+                    f"save_drivecode_folder"
+                )
         try:
             return super().from_pretrained(pretrained_model_name_or_path, *args, **kwargs)
         except (OSError, ValueError, TypeError) as err:
