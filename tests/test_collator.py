@@ -50,3 +50,14 @@ def test_attention_mask_is_built_when_absent():
     features = [{"input_ids": [1, 2]}, {"input_ids": [3]}]
     batch = DriveCodeDataCollator(pad_token_id=0, padding_side="left")(features)
     assert batch["attention_mask"].tolist() == [[1, 1], [0, 1]]
+
+
+def test_a_missing_pad_token_and_keys_only_later_features_have_are_named():
+    with pytest.raises(
+        ValueError, match=r"pad_token_id must be an int \(the tokenizer's pad_token_id\), got None"
+    ):
+        DriveCodeDataCollator(pad_token_id=None)
+    # The batch's keys come from feature 0: labels that only feature 1 has would be dropped without a word.
+    features = [{"input_ids": [1, 2]}, {"input_ids": [3], "labels": [3]}]
+    with pytest.raises(ValueError, match=r"feature 0 lacks 'labels' \(feature 1 has it\)"):
+        DriveCodeDataCollator(pad_token_id=0)(features)

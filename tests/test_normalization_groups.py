@@ -136,3 +136,17 @@ def test_a_generated_number_with_the_wrong_unit_keeps_its_labels_statistics():
         "speed": {"mean": 100.0, "std": 1.0},
     }
     assert scanner.fill("Speed: <number_token> degrees.", [z]) == "Speed: 0.4 degrees."
+
+
+def test_a_group_whose_values_are_all_equal_gets_scale_one_not_a_rounding_error():
+    """Ten 0.1s have a float mean of 0.09999999999999999 and a std of 1.4e-17: a z-score by that std sent 0.2 to
+    7e15, beyond what the model accepts. A spread at float rounding level is no spread."""
+    scanner = NumberScanner(NumberTextConfig(normalization="zscore"))
+    stats = scanner.fit_normalization(
+        [f"Time step: 0.1 s. Speed history: {20 + i}.0 m/s." for i in range(10)]
+    )
+    group = stats["time"]
+    assert group["std"] == 1.0 and group["scale"] == 1.0
+    (span,) = [sp for sp in scanner.scan("Time step: 0.2 s.") if sp.kind == "time"]
+    assert scanner.encode_value(0.2, span) == pytest.approx(0.2 - group["mean"])
+    assert stats["speed"]["std"] == pytest.approx(math.sqrt(8.25))  # a real spread is kept

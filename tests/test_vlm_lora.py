@@ -48,6 +48,13 @@ def test_lora_on_llava_next_trains_adapters_number_path_and_new_tokens_only(caps
     assert any("number_head.modules_to_save" in n for n in trainable)
     assert any("embed_tokens.token_adapter" in n for n in trainable)
     assert any("lm_head.token_adapter" in n for n in trainable)  # the tiny Llama's head is untied
+    # PEFT keeps a frozen original beside each trained copy of the number path: counted once in the share.
+    from drivecode_hf.lora import trainable_share
+
+    trained, total, _ = trainable_share(peft_model)
+    kept = [p for n, p in peft_model.named_parameters() if "original_module" not in n]
+    assert total == sum(p.numel() for p in kept) < sum(p.numel() for p in peft_model.parameters())
+    assert trained == sum(p.numel() for p in kept if p.requires_grad)
 
 
 @pytest.mark.parametrize("build", [tiny_llava_next, tiny_idefics3], ids=["llava_next", "idefics3"])
@@ -127,10 +134,12 @@ def test_lora_on_a_text_only_drivecode_model(tmp_path, base):
 
 
 def test_trainer_lora_fine_tune_on_llava_format_image_data(tmp_path):
-    """The docs' recipe: LLaVA-format rows with images, `DriveCodeVLMCollator`, HF `Trainer`, LoRA."""
-    from transformers import Trainer, TrainingArguments
+    """The docs' recipe: LLaVA-format rows with images, `DriveCodeVLMCollator`, `DriveCodeTrainer` with gradient
+    accumulation, LoRA."""
+    from transformers import TrainingArguments
 
     from drivecode_hf.pretrained_base import DriveCodeVLMCollator
+    from drivecode_hf.training.trainer import DriveCodeTrainer
 
     torch.manual_seed(0)
     model, processor = wrap_pretrained_vlm(*tiny_llava_next())
@@ -148,18 +157,23 @@ def test_trainer_lora_fine_tune_on_llava_format_image_data(tmp_path):
         for i in range(4)
     ]
     args = TrainingArguments(
-        output_dir=str(tmp_path / "trainer"), max_steps=8, per_device_train_batch_size=2, learning_rate=1e-2,
-        logging_steps=1, save_strategy="no", report_to=[], use_cpu=True, remove_unused_columns=False,
+        output_dir=str(tmp_path / "trainer"), max_steps=8, per_device_train_batch_size=1, learning_rate=1e-2,
+        gradient_accumulation_steps=2, logging_steps=1, save_strategy="no", report_to=[], use_cpu=True,
+        remove_unused_columns=False,
     )  # fmt: skip
-    trainer = Trainer(
+    trainer = DriveCodeTrainer(
         model=apply_lora(model, r=4, verbose=False),
         args=args,
         train_dataset=rows,
         data_collator=DriveCodeVLMCollator(processor),
     )
     trainer.train()
-    losses = [entry["loss"] for entry in trainer.state.log_history if "loss" in entry]
+    logs = [entry for entry in trainer.state.log_history if "loss" in entry]
+    losses = [entry["loss"] for entry in logs]
     assert len(losses) == 8 and losses[-1] < losses[0], losses
+    weight = model.config.number_loss_weight
+    for entry in logs:  # the window's parts add up to the window's loss
+        assert entry["lm_loss"] + weight * entry["number_loss"] == pytest.approx(entry["loss"], rel=1e-3)
 
 
 def test_lora_with_activation_checkpointing_reaches_adapters_and_number_path():

@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import math
 import os
 import sys
 from pathlib import Path
@@ -235,7 +236,18 @@ def _train_record(out: Path, args: argparse.Namespace, status: str, **extra) -> 
         **extra,
     }
     out.mkdir(parents=True, exist_ok=True)
-    (out / TRAIN_RECORD).write_text(json.dumps(record, indent=1, default=str))
+    (out / TRAIN_RECORD).write_text(json.dumps(_finite_or_none(record), indent=1, default=str))
+
+
+def _finite_or_none(value):
+    """`value` with NaN / inf floats as None (standard JSON; a metric no answer parsed for is NaN in the logs)."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {key: _finite_or_none(item) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite_or_none(item) for item in value]
+    return value
 
 
 def _text_only(dataset):
@@ -368,7 +380,11 @@ def _cmd_train(args: argparse.Namespace) -> int:
             model = finish_lora(model, processor, out)
         save_drivecode_folder(model, processor, out)
         evals = [e for e in log if "eval_loss" in e]
-        final = {k.removeprefix("eval_"): v for k, v in (evals[-1] if evals else {}).items()}
+        final = {  # the last evaluation's finite metrics (NaN: no answer parsed for that field)
+            k.removeprefix("eval_"): v
+            for k, v in (evals[-1] if evals else {}).items()
+            if not (isinstance(v, float) and not math.isfinite(v))
+        }
         section = (
             f"Measured during training at step {evals[-1]['step']} on {len(generation_samples)} held-out samples "
             f"(greedy answers; n/a: no answer parsed):\n\n" + results_table({args.arm: final})

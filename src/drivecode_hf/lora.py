@@ -151,9 +151,11 @@ def lora_config(
 
 
 def trainable_share(model: nn.Module) -> tuple[int, int, float]:
-    """`(trainable, total, percent)` parameter counts; PEFT's copies of `modules_to_save` count once."""
-    trainable = sum(p.numel() for p in model.parameters() if p.requires_grad)
-    total = sum(p.numel() for p in model.parameters())
+    """`(trainable, total, percent)` parameter counts; PEFT's copies of `modules_to_save` count once (the frozen
+    `original_module` beside each trained copy is left out)."""
+    named = [(name, p) for name, p in model.named_parameters() if ".original_module." not in f".{name}"]
+    trainable = sum(p.numel() for _, p in named if p.requires_grad)
+    total = sum(p.numel() for _, p in named)
     return trainable, total, 100.0 * trainable / total
 
 

@@ -5,15 +5,21 @@ calling the parent) and `encode_dataset` (a `datasets.Dataset` of conversations 
 `Dataset.map`). Building models, processors and settings lives in `experiment.py`; metric definitions in
 `drivecode_hf.evaluation`.
 
-* `lm_loss` and `number_loss` (the model output's parts of `loss`) are averaged over the steps since the last
-  log and logged beside `loss` (train) and as `eval_lm_loss` / `eval_number_loss` (evaluation). Under
-  multi-process training each process logs its own average (rank 0's reaches the loggers), like `loss` itself
-  before transformers reduces it.
+* Gradient accumulation trains as one big batch: each micro-batch's loss is divided by the counts of the whole
+  accumulation window, over every process (LM target tokens, scalar number targets, (x, y) pairs; the model's
+  `loss_denominators`), so that batch B x accumulation G gives the loss and update of batch B * G, as
+  transformers' `num_items_in_batch` does for a plain LM's tokens (which the number loss's means would not see).
+* `lm_loss` and `number_loss` (the model output's parts of `loss`) are averaged over the optimiser steps since the
+  last log and logged beside `loss` (train), and as `eval_lm_loss` / `eval_number_loss` (evaluation: per-sample
+  means, as `eval_loss`, so that `eval_lm_loss + number_loss_weight * eval_number_loss == eval_loss`). Under
+  multi-process training each process logs its own average (rank 0's reaches the loggers).
+* Label smoothing (`label_smoothing_factor`) is refused: the Trainer would replace the joint loss with a
+  smoothed cross-entropy on unshifted labels.
 * At each evaluation (`eval_strategy="steps"`), besides `eval_loss`, greedy answers to `generation_samples`
   are generated and scored with `evaluate_predictions`: `eval_speed_rmse`, `eval_steer_rmse`, `eval_waypoint_l2`,
   `eval_parse_failures`, ... go into the same log entry (so `report_to` loggers, `metric_for_best_model` and
-  `trainer_state.json` see them). The paper's metrics are on generated answers, which `compute_metrics` (teacher
-  forced logits) cannot give.
+  `trainer_state.json` see them; a metric no answer parsed for is NaN, which never counts as a best). The
+  paper's metrics are on generated answers, which `compute_metrics` (teacher forced logits) cannot give.
 """
 
 from __future__ import annotations
@@ -23,8 +29,10 @@ from collections import defaultdict
 from collections.abc import Sequence
 from typing import Any
 
+import torch
 from transformers import Trainer
 
+from ..models.drivecode.modeling_drivecode import count_loss_items
 from ..models.drivecode.processing_drivecode import DriveCodeProcessor
 
 FEATURE_KEYS = ("input_ids", "attention_mask", "number_values", "number_pair_ids", "labels")
@@ -49,7 +57,9 @@ def _scalar_metrics(metrics: dict, prefix: str) -> dict[str, float]:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             continue  # CIs, buckets
         if isinstance(value, float) and not math.isfinite(value):
-            continue  # nothing parsed for that field: parse failures say so
+            value = (
+                math.nan
+            )  # nothing parsed for that field (parse failures say so); kept for metric_for_best_model
         out[f"{prefix}_{key}"] = value
     return out
 
@@ -65,6 +75,9 @@ class DriveCodeTrainer(Trainer):
         *args, **kwargs: as for `Trainer`.
     """
 
+    # `compute_loss` divides by the whole accumulation window's counts (`loss_denominators`): no further scaling.
+    loss_is_scaled_for_ga = True
+
     def __init__(
         self,
         *args: Any,
@@ -74,6 +87,11 @@ class DriveCodeTrainer(Trainer):
         **kwargs: Any,
     ) -> None:
         super().__init__(*args, **kwargs)
+        if self.args.label_smoothing_factor:
+            raise ValueError(
+                f"DriveCodeTrainer: label_smoothing_factor={self.args.label_smoothing_factor} would replace the joint "
+                "loss (cross-entropy + number loss) with a smoothed cross-entropy on unshifted labels; set it to 0."
+            )
         self.generation_samples = list(generation_samples or [])
         if self.generation_samples and processor is None:
             raise ValueError(
@@ -81,35 +99,73 @@ class DriveCodeTrainer(Trainer):
             )
         self.processor = processor
         self.generation_kwargs = {"batch_size": 32, "max_new_tokens": 200, **(generation_kwargs or {})}
-        self._loss_parts: dict[str, dict[str, list[float]]] = {
-            "train": defaultdict(list),
-            "eval": defaultdict(list),
-        }
+        # train: each part's sum over micro-batches, and the windows (optimiser steps) since the last log;
+        # eval: (value, batch size) per batch.
+        self._train_parts: dict[str, float] = defaultdict(float)
+        self._train_windows = 0
+        self._eval_parts: dict[str, list[tuple[float, int]]] = defaultdict(list)
+        self._window_denominators: dict[str, torch.Tensor] | None = None
+
+    def get_batch_samples(self, epoch_iterator, num_batches, device):
+        """The parent's window of micro-batches, and its loss counts (over every process) for `compute_loss`."""
+        batch_samples, num_items_in_batch = super().get_batch_samples(epoch_iterator, num_batches, device)
+        number_token_id = getattr(self.accelerator.unwrap_model(self.model).config, "number_token_id", None)
+        totals = None
+        for batch in batch_samples:
+            if "labels" not in batch:
+                totals = None
+                break
+            counts = count_loss_items(batch["labels"], batch.get("number_pair_ids"), number_token_id)
+            counts = torch.stack([counts[k] for k in ("tokens", "scalars", "pairs")]).to(device)
+            totals = counts if totals is None else totals + counts
+        if totals is not None and self.args.world_size > 1:
+            totals = self.accelerator.gather(totals.unsqueeze(0)).sum(0)
+        self._window_denominators = (
+            None if totals is None else dict(zip(("tokens", "scalars", "pairs"), totals.unbind()))
+        )
+        self._train_windows += 1
+        return batch_samples, num_items_in_batch
 
     def compute_loss(self, model, inputs, return_outputs=False, num_items_in_batch=None):
+        training = model.training and self._window_denominators is not None
+        if training:
+            inputs = {**inputs, "loss_denominators": self._window_denominators}
         loss, outputs = super().compute_loss(
             model, inputs, return_outputs=True, num_items_in_batch=num_items_in_batch
         )
-        parts = self._loss_parts["train" if model.training else "eval"]
+        if model.training and self._window_denominators is None:
+            loss = loss / self.current_gradient_accumulation_steps  # no labels to count: the parent's scaling
+        if training and self.args.world_size > 1:
+            loss = loss * self.args.world_size  # DDP averages the processes' gradients; the counts are global
         for key in LOSS_PARTS:
             value = outputs.get(key) if hasattr(outputs, "get") else None
-            if value is not None:
-                parts[key].append(float(value.detach().float().mean()))
+            if value is None:
+                continue
+            value = float(value.detach().float().mean())
+            if model.training:
+                self._train_parts[key] += value  # a window's micro-batch parts add up to the window's
+            else:
+                self._eval_parts[key].append((value, int(inputs["input_ids"].shape[0])))
         return (loss, outputs) if return_outputs else loss
 
     def log(self, logs: dict[str, float], start_time: float | None = None) -> None:
-        for mode, loss_key, prefix in (("train", "loss", ""), ("eval", "eval_loss", "eval_")):
-            if loss_key in logs:
-                for key, values in self._loss_parts[mode].items():
-                    if values:
-                        logs[f"{prefix}{key}"] = sum(values) / len(values)
-                self._loss_parts[mode].clear()
+        if "loss" in logs and self._train_windows:
+            for key, total in self._train_parts.items():
+                logs[key] = total / self._train_windows
+            self._train_parts.clear()
+            self._train_windows = 0
         super().log(logs, start_time)
 
     def evaluation_loop(self, dataloader, description, prediction_loss_only=None, ignore_keys=None, metric_key_prefix="eval"):  # fmt: skip
+        self._eval_parts.clear()  # only this loop's batches (a `predict` before must not leak in)
         output = super().evaluation_loop(
             dataloader, description, prediction_loss_only, ignore_keys, metric_key_prefix
         )
+        for key, parts in self._eval_parts.items():  # per-sample means, as `eval_loss`
+            output.metrics[f"{metric_key_prefix}_{key}"] = sum(v * n for v, n in parts) / sum(
+                n for _, n in parts
+            )
+        self._eval_parts.clear()
         if self.generation_samples and description == "Evaluation":
             output.metrics.update(self.generation_metrics(metric_key_prefix))
         return output

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import operator
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -38,6 +39,13 @@ class DriveCodeDataCollator:
     pad_to_multiple_of: int | None = None
 
     def __post_init__(self):
+        try:
+            operator.index(self.pad_token_id)
+        except TypeError:
+            raise ValueError(
+                f"DriveCodeDataCollator: pad_token_id must be an int (the tokenizer's pad_token_id), got "
+                f"{self.pad_token_id!r}; give the tokenizer a pad token first."
+            ) from None
         if self.padding_side not in ("left", "right"):
             raise ValueError(
                 f"DriveCodeDataCollator: padding_side must be 'left' or 'right', got {self.padding_side!r}."
@@ -47,6 +55,12 @@ class DriveCodeDataCollator:
         if not features:
             raise ValueError("DriveCodeDataCollator: got an empty list of features.")
         keys = [key for key in features[0] if key == "input_ids" or key in PAD_VALUES]
+        for index, feature in enumerate(features):
+            extra = [key for key in feature if key in PAD_VALUES and key not in keys]
+            if extra:  # the batch's keys come from feature 0: a key only later features have would be dropped
+                raise ValueError(
+                    f"DriveCodeDataCollator: feature 0 lacks {extra[0]!r} (feature {index} has it)."
+                )
         lengths = [len(feature["input_ids"]) for feature in features]
         for index, feature in enumerate(features):
             for key in keys:

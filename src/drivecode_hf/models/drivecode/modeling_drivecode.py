@@ -122,6 +122,31 @@ class DriveCodeNumberHead(nn.Module):
         return self.linear_2(self.act(self.norm(hidden))).squeeze(-1)
 
 
+def count_loss_items(
+    labels: torch.LongTensor, number_pair_ids: torch.LongTensor | None, number_token_id: int | None
+) -> dict[str, torch.Tensor]:
+    """The counts the joint loss's means divide by in a batch: LM target `tokens` (after the shift), `scalars`
+    (number targets outside pairs) and `pairs` (distinct (row, pair id) targets). Sums over batches give a
+    window's `loss_denominators`."""
+    targets = labels[:, 1:]  # (batch, seq-1): what position t-1 predicts
+    is_number = (
+        targets == number_token_id if number_token_id is not None else torch.zeros_like(targets).bool()
+    )
+    counts = {"tokens": (targets != IGNORE_INDEX).sum()}
+    if number_pair_ids is None:
+        counts.update(scalars=is_number.sum(), pairs=targets.new_zeros(()))
+        return counts
+    pair_ids = number_pair_ids[:, 1:].to(targets.device)
+    in_pair = is_number & (pair_ids >= 0)
+    width = pair_ids.shape[1] + 1
+    rows = torch.arange(pair_ids.shape[0], device=pair_ids.device).unsqueeze(-1)
+    counts["scalars"] = (is_number & (pair_ids < 0)).sum()
+    counts["pairs"] = torch.tensor(
+        torch.unique((rows * width + pair_ids)[in_pair]).numel(), device=targets.device
+    )
+    return counts
+
+
 @dataclass
 class DriveCodeCausalLMOutputWithPast(ModelOutput):
     r"""
@@ -219,7 +244,8 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
     number from every hidden state.
     """
 
-    # Our loss is already a per-token / per-number mean; Trainer must not pass `num_items_in_batch` and rescale.
+    # Our loss is a per-token / per-number mean, normalised over a whole accumulation window by `DriveCodeTrainer`
+    # (`loss_denominators`); the stock Trainer must not pass `num_items_in_batch`, a count of label tokens only.
     accepts_loss_kwargs = False
 
     def __init__(self, config: DriveCodeConfig):
@@ -477,8 +503,9 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
         labels: torch.LongTensor,
         number_values: torch.Tensor | None,
         number_pair_ids: torch.LongTensor | None = None,
+        loss_denominators: dict[str, torch.Tensor] | None = None,
     ) -> torch.Tensor:
-        """Unweighted number loss (paper eqs. 6-8).
+        """Unweighted number loss (paper eqs. 6-8); `loss_denominators` as in `forward`.
 
         The number carried by the target token at t is regressed from the hidden state at t-1, so predictions
         `[:, :-1]` are matched with the values of `labels[:, 1:] == <number_token>`.
@@ -511,7 +538,9 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
         is_scalar = target_mask if pair_ids is None else target_mask & (pair_ids < 0)
         zero = errors.new_zeros(())
         # L1 over the scalars (eq. 7); 0 / 1 without any.
-        loss = torch.where(is_scalar, errors.abs(), zero).sum() / is_scalar.sum().clamp(min=1)
+        denominators = loss_denominators or {}
+        n_scalars = denominators.get("scalars", is_scalar.sum())
+        loss = torch.where(is_scalar, errors.abs(), zero).sum() / n_scalars.clamp(min=1)
         if pair_ids is None:
             return loss
         # Non-squared L2 over the (x, y) pairs (eq. 8): squared errors summed per pair, in slot row * width +
@@ -529,8 +558,8 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
         # sqrt with a zero gradient at an exact hit (and at an unused slot) instead of inf.
         positive = squared > 0
         distance = torch.where(positive, squared, torch.ones_like(squared)).sqrt() * positive
-        n_pairs = (members > 0).sum().clamp(min=1)
-        return loss + self.config.waypoint_loss_weight * (distance.sum() / n_pairs)
+        n_pairs = denominators.get("pairs", (members > 0).sum())
+        return loss + self.config.waypoint_loss_weight * (distance.sum() / n_pairs.clamp(min=1))
 
     def _check_number_targets(
         self, target_mask: torch.BoolTensor, values: torch.Tensor, pair_ids: torch.LongTensor | None
@@ -574,6 +603,7 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
         return_dict: bool | None = None,
         logits_to_keep: int | torch.Tensor = 0,
         output_number_predictions: bool = True,
+        loss_denominators: dict[str, torch.Tensor] | None = None,
         **kwargs,
     ) -> DriveCodeCausalLMOutputWithPast | tuple:
         r"""
@@ -598,6 +628,11 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
             `predict_numbers(outputs.hidden_states[-1])` gives the same values later (pass `output_hidden_states=[-1]`
             to get the last layer only). The decode loop does this on a step that runs the forward, to run the head
             only after a row chose `<number_token>`.
+        loss_denominators (`dict[str, torch.Tensor]`, *optional*):
+            What the loss's three means divide by, `{"tokens", "scalars", "pairs"}` (see `count_loss_items`);
+            by default this batch's counts. `DriveCodeTrainer` passes the counts of the whole gradient-accumulation
+            window (over every process), so that the micro-batches' losses add up to the window's: batch B x
+            accumulation G then trains as batch B * G does.
         """
         if (input_ids is None) == (inputs_embeds is None):
             raise ValueError("DriveCodeForCausalLM: pass exactly one of input_ids or inputs_embeds.")
@@ -667,10 +702,11 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
                 ignore_index=IGNORE_INDEX,
                 reduction="sum",
             )
-            lm_loss = token_losses / (shift_labels != IGNORE_INDEX).sum().clamp(min=1)
+            n_tokens = (loss_denominators or {}).get("tokens", (shift_labels != IGNORE_INDEX).sum())
+            lm_loss = token_losses / n_tokens.clamp(min=1)
             if number_predictions is not None:
                 number_loss = self.compute_number_loss(
-                    number_predictions, labels, number_values, number_pair_ids
+                    number_predictions, labels, number_values, number_pair_ids, loss_denominators
                 )
                 loss = lm_loss + self.config.number_loss_weight * number_loss
             else:

@@ -851,9 +851,14 @@ class NumberScanner:
                     f"{FLOAT32_MAX:.4g}); the number path cannot hold it."
                 )
             mean = sum(vals) / n
-            std = math.sqrt(sum((v - mean) ** 2 for v in vals) / n) or 1.0
+            # A spread at float rounding level is no spread: ten 0.1s have a float mean of 0.09999999999999999
+            # and a std of 1.4e-17, which would send 0.2 to 7e15. Such a group gets scale 1 (values - mean).
+            rounding = 1e-9 * max(abs(v) for v in vals)
+            std = math.sqrt(sum((v - mean) ** 2 for v in vals) / n)
+            std = std if std > rounding else 1.0
             median = statistics.median(vals)
             mad = statistics.median(abs(v - median) for v in vals)
+            mad = mad if mad > rounding else 0.0
             stats[kind] = {
                 "mean": mean,
                 "std": std,

@@ -1,0 +1,139 @@
+"""`DriveCodeTrainer` against the HF `Trainer`'s own contracts: gradient accumulation equals one big batch, the
+logged loss parts add up to the loss, label smoothing is refused, and unparsed answers keep their metric keys."""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import pytest
+import torch
+from transformers import TrainingArguments
+from transformers.trainer_callback import PrinterCallback
+
+from drivecode_hf.models.drivecode.collator_drivecode import DriveCodeDataCollator
+from drivecode_hf.models.drivecode.modeling_drivecode import count_loss_items
+from drivecode_hf.training.experiment import (
+    ModelSize,
+    build_model,
+    build_processor,
+    build_tokenizer,
+    encode_samples,
+)
+from drivecode_hf.training.trainer import DriveCodeTrainer
+
+SIZE = ModelSize(hidden_size=32, num_hidden_layers=2, num_attention_heads=2, intermediate_size=64)
+
+
+def _sample(i: int, numbers: bool = True, waypoints: int = 3) -> dict:
+    speed = 20.0 + i
+    if numbers:
+        prompt = (
+            f"Speed history: {speed:.2f}, {speed + 0.1:.2f} m/s. Leader: gap {10 + 3 * i:.1f} m. Predict."
+        )
+        answer = f"Speed: {speed + 0.2:.2f} m/s. Steering: {0.3 * i - 0.5:.2f} degrees."
+        if waypoints:
+            points = ", ".join(f"({(k + 1) * 2.5 + i:.2f}, {0.1 * k - 0.2:.2f})" for k in range(waypoints))
+            answer += f" Waypoints: {points}."
+    else:
+        prompt, answer = "Describe the scene. Predict.", "The car keeps its lane." + " It stays calm." * 3
+    return {
+        "conversations": [{"from": "human", "value": prompt}, {"from": "gpt", "value": answer}],
+        "targets": {"speed": speed + 0.2, "steer": 0.3 * i - 0.5, "accel": 0.0, "waypoints": [[1.0, 0.0]] * 6,
+                    "action": "keep", "justification": "clear road"},
+    }  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def setup():
+    # Micro-batches as unlike as can be: lengths, numbers or none, pairs or none.
+    train = [_sample(0), _sample(1, numbers=False), _sample(2, waypoints=6), _sample(3, waypoints=0)]
+    tokenizer = build_tokenizer([_sample(i) for i in range(16)] + train, vocab_size=300)
+    processor = build_processor(tokenizer, "drivecode", [_sample(i) for i in range(16)])
+    model = build_model(processor, "drivecode", SIZE, seed=0).train()
+    return processor, model, encode_samples(processor, train)
+
+
+def _args(tmp_path, **kwargs) -> TrainingArguments:
+    defaults = dict(output_dir=str(tmp_path), max_steps=1, learning_rate=1.0, optim="sgd", lr_scheduler_type="constant",
+                    max_grad_norm=0.0, weight_decay=0.0, report_to="none", use_cpu=True, remove_unused_columns=False,
+                    logging_steps=1, disable_tqdm=True, save_strategy="no", seed=0)  # fmt: skip
+    return TrainingArguments(**{**defaults, **kwargs})
+
+
+def _one_step(setup, tmp_path, batch: int, accumulation: int):
+    processor, model, features = setup
+    model = copy.deepcopy(model)
+    args = _args(tmp_path, per_device_train_batch_size=batch, gradient_accumulation_steps=accumulation)
+    collator = DriveCodeDataCollator(pad_token_id=processor.tokenizer.pad_token_id)
+    trainer = DriveCodeTrainer(model=model, args=args, train_dataset=features, data_collator=collator)
+    trainer.remove_callback(PrinterCallback)
+    trainer.train()
+    return model, trainer.state.log_history[0]
+
+
+def test_gradient_accumulation_trains_as_one_big_batch(setup, tmp_path):
+    """Batch 4 x accumulation 1 and batch 1 x accumulation 4 give the same loss and the same update, as
+    transformers' `num_items_in_batch` gives a plain LM: the number loss's means are taken over the window too."""
+    _, start, features = setup
+    big_model, big_log = _one_step(setup, tmp_path / "big", batch=4, accumulation=1)
+    small_model, small_log = _one_step(setup, tmp_path / "small", batch=1, accumulation=4)
+    for key in ("loss", "lm_loss", "number_loss"):
+        assert small_log[key] == pytest.approx(big_log[key], rel=1e-5), key
+    big = torch.cat([(b - a).flatten() for a, b in zip(start.parameters(), big_model.parameters())])
+    small = torch.cat([(b - a).flatten() for a, b in zip(start.parameters(), small_model.parameters())])
+    assert big.norm() > 0 and (small - big).norm() / big.norm() < 1e-4
+    # The window counts are those of the whole batch: one big batch's means are the model's own.
+    collator = DriveCodeDataCollator(pad_token_id=setup[0].tokenizer.pad_token_id)
+    batch = collator(features)
+    with torch.no_grad():
+        out = copy.deepcopy(start).eval()(**batch)
+        counts = count_loss_items(batch["labels"], batch["number_pair_ids"], start.config.number_token_id)
+        again = copy.deepcopy(start).eval()(**batch, loss_denominators=counts)
+    assert counts["pairs"] == 3 + 6 and int(counts["scalars"]) > 0
+    torch.testing.assert_close(again.loss, out.loss)
+
+
+def test_eval_loss_parts_are_per_sample_means_that_add_up_and_do_not_leak(setup, tmp_path):
+    processor, model, features = setup
+    args = _args(tmp_path, per_device_eval_batch_size=3)  # 4 samples: batches of 3 and 1
+    collator = DriveCodeDataCollator(pad_token_id=processor.tokenizer.pad_token_id)
+    trainer = DriveCodeTrainer(model=copy.deepcopy(model), args=args, data_collator=collator)
+    trainer.predict(features[:1])  # a `predict` before must not reach the next evaluation's parts
+    metrics = trainer.evaluate(features)
+    weight = model.config.number_loss_weight
+    assert metrics["eval_lm_loss"] + weight * metrics["eval_number_loss"] == pytest.approx(
+        metrics["eval_loss"]
+    )
+    only_text = trainer.evaluate(features[1:2])  # the sample without numbers
+    assert only_text["eval_number_loss"] == 0.0
+
+
+def test_label_smoothing_is_refused(setup, tmp_path):
+    processor, model, features = setup
+    with pytest.raises(ValueError, match=r"label_smoothing_factor=0.1 would replace the joint loss"):
+        DriveCodeTrainer(
+            model=model, args=_args(tmp_path, label_smoothing_factor=0.1), train_dataset=features
+        )
+
+
+def test_metrics_of_answers_that_did_not_parse_are_nan_not_missing(setup, tmp_path):
+    """`metric_for_best_model="speed_rmse"` must find its key before the model writes parseable answers."""
+    processor, model, features = setup
+    args = _args(tmp_path, per_device_eval_batch_size=4)
+    trainer = DriveCodeTrainer(
+        model=copy.deepcopy(model).eval(),
+        args=args,
+        data_collator=DriveCodeDataCollator(pad_token_id=processor.tokenizer.pad_token_id),
+        processor=processor,
+        generation_samples=[_sample(0)],
+        generation_kwargs={"max_new_tokens": 2},  # too short for an answer to parse
+    )
+    metrics = trainer.evaluate(features)
+    assert math.isnan(metrics["eval_speed_rmse"]) and metrics["eval_parse_failures"] == 1
+
+
+def test_a_batch_whose_labels_are_all_ignored_counts_nothing():
+    labels = torch.full((2, 5), -100)
+    counts = count_loss_items(labels, None, 99)
+    assert {k: int(v) for k, v in counts.items()} == {"tokens": 0, "scalars": 0, "pairs": 0}
