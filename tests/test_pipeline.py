@@ -188,6 +188,73 @@ def test_streamer_writes_numbers_as_they_come(processor):
     assert "".join(chunks).startswith("The ego vehicle drives at 12.5 m/s")
 
 
+@pytest.mark.parametrize("convert_units", [False, True])
+def test_streamed_text_equals_the_decode_when_what_follows_a_number_sets_its_text(convert_units):
+    """A number's text depends on what follows it in its sentence: its unit (precision, conversion) and the pair
+    it closes. The stream must not print it before that, nor print text that the final decode changes."""
+    from drivecode_hf import NumberTextConfig
+
+    processor = DriveCodeProcessor(
+        tokenizer=driving_tokenizer(), number_config=NumberTextConfig(convert_units=convert_units)
+    )
+    model = make_model(processor)
+    answer_text = "Speed 30 km/h, ratio 40 % and done. Waypoints: (3.5, -0.2), (7.0, 0.1). Next."
+    answer = processor(text=[answer_text])["input_ids"][0]
+    answer = [i for i in answer if i != processor.tokenizer.bos_token_id]
+
+    class WriteAnswer(LogitsProcessor):
+        start = None
+
+        def __call__(self, input_ids, scores):
+            self.start = input_ids.shape[1] if self.start is None else self.start
+            forced_scores = torch.full_like(scores, -math.inf)
+            forced_scores[:, answer[min(input_ids.shape[1] - self.start, len(answer) - 1)]] = 0.0
+            return forced_scores
+
+    chunks = []
+
+    class Collect(DriveCodeTextStreamer):
+        def on_finalized_text(self, text, stream_end=False):
+            chunks.append(text)
+
+    inputs = processor(text=PROMPT, return_tensors="pt")
+    out = model.generate(
+        **{k: inputs[k] for k in ("input_ids", "attention_mask", "number_values")},
+        max_new_tokens=len(answer),
+        logits_processor=LogitsProcessorList([WriteAnswer()]),
+        streamer=Collect(processor, skip_prompt=True, skip_special_tokens=True),
+        return_dict_in_generate=True,
+    )
+    start = inputs["input_ids"].shape[1]
+    expected = processor.decode(
+        out.sequences[0, start:], number_values=out.number_values[0, start:], skip_special_tokens=True
+    )
+    assert "".join(chunks) == expected and expected.startswith("Speed ")
+    assert sum(bool(c) for c in chunks) >= 3  # still streamed, sentence by sentence at least
+
+
+def test_a_loaded_checkpoint_saved_again_with_save_pretrained_still_runs_its_pipeline(
+    processor, tmp_path, monkeypatch
+):
+    """config.json keeps `custom_pipelines` through a load: `save_pretrained` must write the code it names, or
+    drop the entry where that code is not at hand, so that the folder never names a file it lacks."""
+    from drivecode_hf.models.drivecode import modeling_drivecode
+
+    first, again = tmp_path / "first", tmp_path / "again"
+    save_drivecode_folder(make_model(processor), processor, first)
+    loaded = DriveCodeForCausalLM.from_pretrained(first)
+    loaded.save_pretrained(again)
+    DriveCodeProcessor.from_pretrained(first).save_pretrained(again)
+    assert (again / "pipeline_drivecode.py").read_text() == (first / "pipeline_drivecode.py").read_text()
+    want = pipeline(model=str(first), trust_remote_code=True)(PROMPT, max_new_tokens=4)
+    assert pipeline(model=str(again), trust_remote_code=True)(PROMPT, max_new_tokens=4) == want
+    # Remote code without the package may not have the pipeline file beside it: then no entry, not a dead one.
+    monkeypatch.setattr(modeling_drivecode, "_CODE_DIR", str(tmp_path / "elsewhere"))
+    loaded.save_pretrained(tmp_path / "bare")
+    assert "custom_pipelines" not in json.loads((tmp_path / "bare" / "config.json").read_text())
+    assert not (tmp_path / "bare" / "pipeline_drivecode.py").exists()
+
+
 def test_saved_folder_generates_the_same_in_a_fresh_process(processor, tmp_path):
     """(f) model + processor + pipeline code in one folder; a Python without drivecode_hf reproduces them."""
     model = make_model(processor)

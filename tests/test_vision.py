@@ -51,8 +51,8 @@ def tiny_vision_model(base: str = "llama", seed: int = 0, **kwargs) -> DriveCode
     return DriveCodeForCausalLM(config).eval()
 
 
-def image_processor() -> DriveCodeImageProcessor:
-    return DriveCodeImageProcessor(size=32, patch_size=8)
+def image_processor(**kwargs) -> DriveCodeImageProcessor:
+    return DriveCodeImageProcessor(size=32, patch_size=8, **kwargs)
 
 
 def random_images(sizes, seed: int = 0) -> list[np.ndarray]:
@@ -446,6 +446,30 @@ def test_config_rejects_bad_vision_fields():
         DriveCodeConfig(**base, image_token_id=500)
     with pytest.raises(ValueError, match="both 99"):
         DriveCodeConfig(**base, image_token_id=NUMBER_TOKEN_ID)
+    # Checked here, not as an IndexError in the first forward with images.
+    depth = TINY_SIGLIP["num_hidden_layers"]
+    for layer in (depth + 1, -(depth + 2), [], [-1, "2"]):
+        with pytest.raises(ValueError, match=r"vision_feature_layer=.* must be an int or a non-empty list"):
+            DriveCodeConfig(**base, vision_feature_layer=layer)
+    DriveCodeConfig(**base, vision_feature_layer=[-(depth + 1), depth])  # the embeddings and the last layer
+    with pytest.raises(ValueError, match="image_grid_pinpoints is empty"):
+        DriveCodeConfig(**base, image_grid_pinpoints=[])
+    with pytest.raises(ValueError, match="image_grid_pinpoints is empty"):
+        image_processor(image_grid_pinpoints=[])
+
+
+def test_image_processor_takes_2d_grayscale_frames_and_names_what_is_not_an_image():
+    gray = np.random.RandomState(0).randint(0, 256, (20, 30), dtype=np.uint8)
+    as_2d = image_processor()([gray], return_tensors="pt")
+    as_3d = image_processor()([gray[..., None]], return_tensors="pt")
+    torch.testing.assert_close(as_2d["pixel_values"], as_3d["pixel_values"])
+    torch.testing.assert_close(image_processor()([torch.from_numpy(gray)], return_tensors="pt")["pixel_values"],
+                               as_3d["pixel_values"])  # fmt: skip
+    for bad in ("frame.png", None):
+        with pytest.raises(
+            TypeError, match=rf"image 0 is a {type(bad).__name__} .*expected a PIL image or an"
+        ):
+            image_processor()([bad], return_tensors="pt")
 
 
 # -- wrapping pretrained folders ------------------------------------------------------------------------------
@@ -637,6 +661,11 @@ def test_collator_pads_tiles_and_keeps_frame_order(vision_processor):
     assert batch["pixel_values"].shape[:2] == (3, 5)  # 150x600 -> 1x3 tiles + global; 64x64 -> 2x2 + global
     assert batch["image_sizes"].tolist() == [[150, 600], [150, 600], [64, 64]]
     torch.testing.assert_close(batch["pixel_values"][2], features[1]["pixel_values"][0])
+    # The same features as lists (the processor without return_tensors, a `datasets.map` column) batch alike.
+    as_lists = [{k: v.tolist() for k, v in feature.items()} for feature in features]
+    from_lists = DriveCodeDataCollator(pad_token_id=vision_processor.tokenizer.pad_token_id)(as_lists)
+    for key, value in batch.items():
+        torch.testing.assert_close(from_lists[key], value, equal_nan=True)
 
 
 @pytest.mark.slow
@@ -673,14 +702,8 @@ def _vision_model_for(proc) -> DriveCodeForCausalLM:
 
 
 def test_pipeline_accepts_images_and_batches_clips_like_one_by_one(vision_processor):
-    import inspect
-
     from transformers import pipeline
 
-    from drivecode_hf import DriveCodePipeline
-
-    if '"images"' not in inspect.getsource(DriveCodePipeline.preprocess):
-        pytest.skip("pipeline_drivecode.py does not take images yet (vision pipeline patch not applied)")
     model = _vision_model_for(vision_processor)
     pipe = pipeline("drivecode", model=model, processor=vision_processor)
     frames = random_images([(150, 600), (150, 600), (40, 80)])
@@ -693,6 +716,11 @@ def test_pipeline_accepts_images_and_batches_clips_like_one_by_one(vision_proces
     assert [r["generated_text"] for r in batched] == [r["generated_text"] for r in singles]
     with pytest.raises(ValueError, match="1 images were given but the text holds 2 <image>"):
         pipe({"text": "<image><image>\nSpeed 3 m/s.", "images": frames[:1]}, max_new_tokens=2)
+    # Images go with their input: a call keyword or an 'image' key would be dropped or reach `generate`.
+    with pytest.raises(ValueError, match=r"images go with their input, not as `images=`"):
+        pipe("<image>\nSpeed 3 m/s.", images=frames[:1], max_new_tokens=2)
+    with pytest.raises(ValueError, match=r"takes 'text' and 'images', got \['image'\] as well"):
+        pipe({"text": "Speed 3 m/s.", "image": frames[0]}, max_new_tokens=2)
 
 
 def test_package_imports_without_pillow():

@@ -7,6 +7,7 @@ import operator
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 # key -> padding value; `input_ids` is padded with the tokenizer's pad id.
@@ -92,15 +93,16 @@ class DriveCodeDataCollator:
         if with_images:
             # Images (frames) of the whole batch in sample order, `(sum of frames, max_tiles, C, H, W)`; each
             # feature's `pixel_values` is `(frames, tiles, C, H, W)`, zero-padded here along the tile axis.
-            tiles = max(feature["pixel_values"].shape[1] for feature in with_images)
+            # Tensors, or nested lists (the processor without return_tensors, a `datasets.map` column).
+            pixels = [
+                f["pixel_values"]
+                if torch.is_tensor(f["pixel_values"])
+                else torch.from_numpy(np.asarray(f["pixel_values"], dtype=np.float32))
+                for f in with_images
+            ]
+            tiles = max(p.shape[1] for p in pixels)
             batch["pixel_values"] = torch.cat(
-                [
-                    torch.nn.functional.pad(
-                        torch.as_tensor(f["pixel_values"]),
-                        (0, 0, 0, 0, 0, 0, 0, tiles - f["pixel_values"].shape[1]),
-                    )
-                    for f in with_images
-                ]
+                [torch.nn.functional.pad(p, (0, 0, 0, 0, 0, 0, 0, tiles - p.shape[1])) for p in pixels]
             )
             batch["image_sizes"] = torch.cat([torch.as_tensor(f["image_sizes"]) for f in with_images])
         if "attention_mask" not in batch:

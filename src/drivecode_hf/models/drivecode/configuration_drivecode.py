@@ -222,6 +222,10 @@ class DriveCodeConfig(PreTrainedConfig):
         if self.image_grid_pinpoints is None:
             self.image_grid_pinpoints = default_grid_pinpoints(tile)
         pinpoints = [list(p) for p in self.image_grid_pinpoints]
+        if not pinpoints:
+            raise ValueError(
+                "DriveCodeConfig: image_grid_pinpoints is empty; give at least one [height, width]."
+            )
         bad = [p for p in pinpoints if len(p) != 2 or p[0] % tile or p[1] % tile or min(p) <= 0]
         if bad:
             raise ValueError(
@@ -229,6 +233,23 @@ class DriveCodeConfig(PreTrainedConfig):
                 f"size vision_config.image_size={tile}."
             )
         self.image_grid_pinpoints = pinpoints
+        layers = (
+            self.vision_feature_layer
+            if isinstance(self.vision_feature_layer, list)
+            else [self.vision_feature_layer]
+        )
+        depth = getattr(self.vision_config, "num_hidden_layers", None)
+        # hidden_states holds the embeddings and one state per layer: indices -(depth + 1) .. depth.
+        bad = [
+            k
+            for k in layers
+            if not isinstance(k, int) or (depth is not None and not -(depth + 1) <= k <= depth)
+        ]
+        if not layers or bad:
+            raise ValueError(
+                f"DriveCodeConfig: vision_feature_layer={self.vision_feature_layer!r} must be an int or a non-empty list "
+                f"of ints indexing the tower's hidden states ({depth} layers: -{(depth or 0) + 1}..{depth})."
+            )
         if self.vision_feature_select_strategy not in ("default", "full"):
             raise ValueError(
                 f"DriveCodeConfig: vision_feature_select_strategy={self.vision_feature_select_strategy!r}; expected "

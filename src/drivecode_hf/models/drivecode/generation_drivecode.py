@@ -592,12 +592,19 @@ class DriveCodeGenerationMixin(GenerationMixin):
         return number_values.to(device=input_ids.device, dtype=torch.float32)
 
 
+def _sentence_start(text: str) -> int:
+    """Where the last sentence of `text` starts: after its last ". " (or newline), else 0."""
+    return max(text.rfind(". ") + 2 if ". " in text else 0, text.rfind("\n") + 1)
+
+
 class DriveCodeTextStreamer(BaseStreamer):
     r"""
     Prints the generated text as it is produced, with each `<number_token>` written as its value.
 
     Like [`~generation.TextStreamer`], but decodes through the DriveCode processor, so that numbers appear as
-    text the moment the number head produces them. Batch size 1.
+    text. A number's text is set by the rest of its sentence (its unit, the pair it closes), so a sentence that
+    holds one is printed when it ends (". " or a newline); the stream always adds up to the final decode. Batch
+    size 1.
 
     Args:
         processor (`DriveCodeProcessor`):
@@ -666,8 +673,17 @@ class DriveCodeTextStreamer(BaseStreamer):
             self.token_cache, self.value_cache = [], []
             self.print_len = 0
         else:
-            # Hold back everything after the last space: the next token may still change that word.
-            printable_text = text[self.print_len : text.rfind(" ") + 1]
+            # Hold back everything after the last space: the next token may still change that word. A number's
+            # text is set by what follows it in its sentence too (its unit, the pair it closes, its precision):
+            # while the last sentence holds one, hold back to that sentence's start.
+            end = text.rfind(" ") + 1
+            placeholders = self._decode(self.token_cache, [math.nan] * len(self.token_cache))
+            if (
+                getattr(self.processor, "number_token", "<number_token>")
+                in placeholders[_sentence_start(placeholders) :]
+            ):
+                end = _sentence_start(text)
+            printable_text = text[self.print_len : max(end, self.print_len)]
             self.print_len += len(printable_text)
         self.on_finalized_text(printable_text)
 

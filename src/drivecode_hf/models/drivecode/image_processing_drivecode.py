@@ -166,6 +166,10 @@ else:
             super().__init__(**kwargs)
             if self.image_grid_pinpoints is None:
                 self.image_grid_pinpoints = default_grid_pinpoints(self.tile_size)
+            if not self.image_grid_pinpoints:
+                raise ValueError(
+                    "DriveCodeImageProcessor: image_grid_pinpoints is empty; give at least one [h, w]."
+                )
             bad = [p for p in self.image_grid_pinpoints if p[0] % self.tile_size or p[1] % self.tile_size]
             if bad:
                 raise ValueError(
@@ -195,6 +199,8 @@ else:
                 raise ValueError("DriveCodeImageProcessor: no images were given (an empty list).")
             for index, image in enumerate(flat):
                 _check_image(image, index)
+            # A 2-D (H, W) frame is grayscale: give it its channel axis, which transformers' image utilities need.
+            flat = [image[..., None] if len(getattr(image, "shape", ())) == 2 else image for image in flat]
             return super().preprocess(list(flat), *args, **kwargs)
 
 
@@ -214,6 +220,11 @@ def _check_image(image, index: int) -> None:
         raise ValueError(
             f"DriveCodeImageProcessor: image {index} is a nested list; pass a flat list of images (frames of a "
             f"clip are separate images, one `<image>` each)."
+        )
+    if not hasattr(image, "shape"):
+        raise TypeError(
+            f"DriveCodeImageProcessor: image {index} is a {type(image).__name__} ({image!r:.60}); expected a PIL "
+            f"image or an (H, W), (H, W, C) or (C, H, W) array or tensor (open files first, e.g. PIL.Image.open)."
         )
     if len(shape) == 2:
         channels_ok = True

@@ -16,6 +16,9 @@ from __future__ import annotations
 
 import contextlib
 import inspect
+import json
+import os
+import shutil
 from dataclasses import dataclass
 
 import torch
@@ -38,6 +41,7 @@ from .generation_drivecode import (
 from .vision_drivecode import DriveCodeVisionModule, scatter_image_features
 
 logger = logging.get_logger(__name__)
+_CODE_DIR = os.path.dirname(os.path.abspath(__file__))  # the package's (or a remote-code cache's) code files
 
 IGNORE_INDEX = -100
 # Largest |value| the number path takes (model space). Far above any driving quantity (the processor keeps
@@ -296,7 +300,36 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
             if self.config.vision_config is not None:
                 auto_map.setdefault("AutoModelForImageTextToText", auto_map["AutoModel"])
             self.config.auto_map = auto_map
-        return super().save_pretrained(save_directory, *args, **kwargs)
+        result = super().save_pretrained(save_directory, *args, **kwargs)
+        self._save_pipeline_code(os.fspath(save_directory))
+        return result
+
+    def _save_pipeline_code(self, save_directory: str) -> None:
+        """A loaded checkpoint keeps config.json's `custom_pipelines`: write the pipeline code it names beside the
+        weights (it sits next to this file in the package), or, where it is not here (remote code without the
+        package), drop the entry, so that a folder never names a file it lacks (`save_drivecode_folder` writes
+        both)."""
+        here, missing = _CODE_DIR, []
+        for entry in (getattr(self.config, "custom_pipelines", None) or {}).values():
+            module = str(entry.get("impl", "")).split(".")[0] if isinstance(entry, dict) else ""
+            source, target = (os.path.join(folder, f"{module}.py") for folder in (here, save_directory))
+            if not module or os.path.exists(target):
+                continue
+            if os.path.isfile(source):
+                shutil.copyfile(source, target)
+            else:
+                missing.append(f"{module}.py")
+        if missing:
+            path = os.path.join(save_directory, "config.json")
+            with open(path, encoding="utf-8") as handle:
+                config = json.load(handle)
+            config.pop("custom_pipelines", None)
+            with open(path, "w", encoding="utf-8") as handle:
+                json.dump(config, handle, indent=2, sort_keys=True)
+            logger.warning(
+                f"{type(self).__name__}.save_pretrained: {', '.join(missing)} is not available here, so the folder "
+                "does not declare the `drivecode` pipeline; save with `save_drivecode_folder` for it."
+            )
 
     # ----------------------------------------------------------------------------------------------------------
     # Number-path guards (load and cast time; separate from the forward and the generation loop).

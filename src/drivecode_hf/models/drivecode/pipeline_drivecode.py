@@ -78,6 +78,12 @@ class DriveCodePipeline(Pipeline):
             raise ValueError(
                 "DriveCodePipeline: the input is an empty list; give a string, a chat, or a non-empty list of them."
             )
+        for key in ("images", "image"):
+            if key in kwargs:  # it would reach `generate` as an unknown kwarg, or be taken for every input
+                raise ValueError(
+                    f"DriveCodePipeline: images go with their input, not as `{key}=`: "
+                    '`pipe({"text": text_or_chat, "images": [image, ...]})` (one `<image>` or image part each).'
+                )
         return super().__call__(inputs, **kwargs)
 
     def _sanitize_parameters(
@@ -103,6 +109,12 @@ class DriveCodePipeline(Pipeline):
         # `{"text": str or messages, "images": [image or frame, ...]}`: one `<image>` per image in the text.
         images = None
         if isinstance(inputs, dict) and "text" in inputs and "role" not in inputs:
+            unknown = sorted(set(inputs) - {"text", "images"})
+            if unknown:
+                raise ValueError(
+                    f"DriveCodePipeline: an input dict takes 'text' and 'images', got {unknown} as well"
+                    + (" (write 'images', a list)" if "image" in unknown else "")
+                )
             images = inputs.get("images")
             inputs = inputs["text"]
         messages = getattr(inputs, "messages", None)  # a `Chat` from `Pipeline.__call__`
