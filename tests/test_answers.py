@@ -58,7 +58,7 @@ def test_number_spellings():
 @pytest.mark.parametrize(
     "mutate, message",
     [
-        (lambda t: t.replace("Speed: 23.41", "Speed: fast"), "speed: missing"),
+        (lambda t: t.replace("Speed: 23.41", "Speed: fast"), "speed: no number ('fast m/s.')"),
         (lambda t: t.replace("Steering: -0.52 degrees. ", ""), "steer: missing"),
         (lambda t: t.replace(", (28.41, 0.18)", ""), "waypoints: expected 6 (x, y) pairs, found 5"),
         (lambda t: t.split(" Justification:")[0], "justification: missing"),
@@ -85,3 +85,59 @@ def test_format_rejects_bad_targets():
         format_answer({**TARGETS, "speed": float("nan")})
     with pytest.raises(ValueError, match="pairs"):
         format_answer({**TARGETS, "waypoints": [[1.0, 2.0, 3.0]]})
+
+
+@pytest.mark.parametrize(
+    "mutate, field",
+    [
+        (lambda t: t.split(" degrees.")[0][: -len("2")], "steer"),  # cut mid-number: "Steering: -0.5"
+        (lambda t: "Speed: 2", "speed"),  # a number the end of the text cut off
+        (lambda t: t.replace("23.41", "23.41.3"), "speed"),  # garbled, not its valid prefix
+        (lambda t: t.replace("23.41", "1,234"), "speed"),
+        (
+            lambda t: t.replace("(9.43, 0.02)", "(9.43 0.02)"),
+            "waypoints",
+        ),  # a pair that is not one would shift
+        (lambda t: t.replace("(9.43, 0.02)", "(nan, 0.02)"), "waypoints"),  # the later points up by one
+        (lambda t: t.replace("(9.43, 0.02)", "(9.43, 0.02, 1)"), "waypoints"),
+    ],
+)
+def test_a_number_or_pair_that_cannot_be_read_fails_its_field_instead_of_reading_wrong(mutate, field):
+    parsed = parse_answer(mutate(format_answer(TARGETS)))
+    assert field in parsed.failed_fields and getattr(parsed, field) is None, parsed
+
+
+def test_units_convert_and_labels_are_words():
+    parsed = parse_answer(
+        format_answer(TARGETS).replace("23.41 m/s", "72 km/h").replace("-0.52 degrees", "0.02 rad")
+    )
+    assert (
+        parsed.ok
+        and parsed.speed == pytest.approx(20.0)
+        and parsed.steer == pytest.approx(math.degrees(0.02))
+    )
+    assert parse_answer("Speed: 45 mph.").speed == pytest.approx(20.1168)
+    assert (
+        parse_answer("Speed: 5 degrees.").speed == 5.0
+    )  # a wrong unit keeps the label (docs/processor.md §5)
+    # "Airspeed:" is not "Speed:", and "reaction:" inside a sentence is not the Action field.
+    text = "Airspeed: 3 m/s. " + format_answer(TARGETS).replace("clear.", "clear, no reaction: needed.")
+    parsed = parse_answer(text)
+    assert parsed.speed == 23.41 and parsed.action == "The car keeps its lane."
+    assert parse_answer(
+        format_answer(TARGETS).replace("Action:", "Action:" + " " * 20000)
+    ).ok  # linear, not quadratic
+
+
+def test_format_answer_refuses_what_parse_answer_could_not_read_back():
+    with pytest.raises(ValueError, match="5 waypoints; an answer carries 6"):
+        format_answer({**TARGETS, "waypoints": TARGETS["waypoints"][:5]})
+    for bad in ("", "Brake; justification: see below"):
+        with pytest.raises(ValueError, match=r"targets\['action'\] = .* is empty or holds a field label"):
+            format_answer({**TARGETS, "action": bad})
+    with pytest.raises(ValueError, match="decimals must be an int >= 0"):
+        format_answer(TARGETS, decimals=-1)
+    with pytest.raises(TypeError, match="parse_answers takes a list of texts"):
+        from drivecode_hf.evaluation.answers import parse_answers
+
+        parse_answers("Speed: 3 m/s.")

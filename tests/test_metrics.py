@@ -202,7 +202,7 @@ def test_each_field_is_scored_on_its_own_and_failures_are_counted_per_field():
     assert m["field_evaluated"] == {"speed": 2, "steer": 2, "accel": 1, "waypoints": 0}
     assert m["field_failures"] == {"speed": 0, "steer": 0, "accel": 0, "waypoints": 1}
     assert m["speed_mae"] == pytest.approx(0.75)  # both samples scored on speed
-    assert m["parse_failures"] == 2  # neither answer is complete
+    assert m["parse_failures"] == 1  # the first lost its waypoints; the second has every field its target has
 
 
 def test_text_metrics_say_which_tokenizer_scored_them(monkeypatch):
@@ -286,3 +286,12 @@ def test_several_seeds_resample_test_samples_not_sample_seed_pairs():
         s1, s3 = single["drivecode_vs_text"][metric], stacked["drivecode_vs_text"][metric]
         assert s3["diff"] == pytest.approx(s1["diff"]) and s3["ci"] == pytest.approx(s1["ci"], rel=1e-9)
         assert (s1["n"], s3["n"]) == (198, 3 * 198)
+
+
+def test_a_sample_fails_only_for_fields_its_target_has():
+    # DriveGPT4-style targets hold speed and steering only: an answer with exactly those has not failed.
+    parsed = [parse_answer("Speed: 5.00 m/s. Steering: 1.00 degrees.")]
+    out = evaluate_predictions(parsed, [{"speed": 5.0, "steer": 1.0}], n_boot=10)
+    assert (out["parse_failures"], out["n_evaluated"]) == (0, 1)
+    out = evaluate_predictions(parsed, [{"speed": 5.0, "steer": 1.0, "accel": 0.5}], n_boot=10)
+    assert (out["parse_failures"], out["field_failures"]["accel"]) == (1, 1)

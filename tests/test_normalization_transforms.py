@@ -187,3 +187,22 @@ def test_the_main_jobs_default_squashes_steering_heading_and_waypoint_y_and_z_sc
     # The squashed groups are heavy-tailed: a plain z-score would have put these values elsewhere.
     assert abs(values[1] - zscore(1.5, "angle@heading")) > 0.1
     assert abs(values[4] - zscore(0.45, "coordinate.y@waypoints")) > 0.1
+
+
+def test_an_out_of_range_head_value_leaves_its_number_unread_instead_of_failing_the_decode():
+    """One runaway head output in an asinh group must not abort a whole evaluation: its number stays
+    `<number_token>` (the field fails to parse), and a NaN is no number, as in the other groups."""
+    config = NumberTextConfig(normalization="zscore", normalization_transforms={"angle@steering": "asinh"})
+    processor = DriveCodeProcessor(tokenizer=driving_tokenizer(), number_config=config)
+    processor.fit_normalization(
+        [f"Speed: {20 + i % 7} m/s. Steering: {0.1 * (i % 5) - 0.2:.2f} degrees." for i in range(50)]
+    )
+    encoded = processor("Speed: 20 m/s. Steering: 0.10 degrees.", return_tensors="pt")
+    ids, values = encoded["input_ids"][0], encoded["number_values"][0].clone()
+    steer = [i for i, t in enumerate(ids.tolist()) if t == processor.number_token_id][1]
+    values[steer] = 100.0  # sinh(100) x scale is beyond float32
+    assert processor.decode(ids, number_values=values, skip_special_tokens=False).endswith(
+        "Steering: <number_token> degrees."
+    )
+    values[steer] = float("nan")
+    assert math.isnan(processor.postprocess_numbers(ids.tolist(), values.tolist())[1])

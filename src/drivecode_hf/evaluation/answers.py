@@ -35,15 +35,39 @@ ANSWER_DECIMALS = 2
 N_WAYPOINTS = 6
 """Number of (x, y) waypoints an answer carries (0.5 s apart, 3 s horizon)."""
 
-# A plain decimal number, optionally signed, optionally in exponent form ("3", "3.0", "-.5", "3e0").
+# A plain decimal number, optionally signed, optionally in exponent form ("3", "3.0", "-.5", "3e0"), that ends
+# there: not cut off by the end of the text (a truncated answer) nor running on into ".5" or ",234" (garbled).
 _NUM = r"[-+]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][-+]?\d+)?"
-_SPEED_RE = re.compile(rf"speed\s*:\s*({_NUM})\s*(?:m\s*/\s*s)?", re.IGNORECASE)
-_STEER_RE = re.compile(rf"steering(?:\s+angle)?\s*:\s*({_NUM})\s*(?:deg(?:rees?)?)?", re.IGNORECASE)
-_ACCEL_RE = re.compile(rf"acceleration\s*:\s*({_NUM})\s*(?:m\s*/\s*s\s*(?:\^\s*2|²|2))?", re.IGNORECASE)
-_WAYPOINTS_RE = re.compile(r"waypoints\s*:(.*?)(?=action\s*:|justification\s*:|$)", re.IGNORECASE | re.DOTALL)
+_END = r"(?=[^\d])(?!\.\d)(?!,\d)"
+# Each field's label, as a word (not the end of "Airspeed"); a field's text runs to the next label.
+_LABELS = {
+    "speed": r"speed",
+    "steer": r"steering(?:\s+angle)?",
+    "accel": r"acceleration",
+    "waypoints": r"waypoints",
+    "action": r"action",
+    "justification": r"justification",
+}
+_LABEL_RE = {name: re.compile(rf"\b{label}\s*:", re.IGNORECASE) for name, label in _LABELS.items()}
+_ANY_LABEL_RE = re.compile(rf"\b(?:{'|'.join(_LABELS.values())})\s*:", re.IGNORECASE)
+_SCALAR_RE = re.compile(
+    rf"\s*({_NUM}){_END}\s*([a-z°/^²]+(?:\s*/\s*[a-z]+)?(?:\s*(?:\^\s*2|²))?)?", re.IGNORECASE
+)
+# The units a scalar may be written in -> the factor to the answer's unit (m/s, degrees, m/s^2). A unit not
+# listed (none, or "degrees" after Speed) is read in the answer's unit, as the processor reads a wrong unit.
+_UNITS = {
+    "speed": {"m/s": 1.0, "km/h": 1 / 3.6, "kph": 1 / 3.6, "kmh": 1 / 3.6, "mph": 0.44704},
+    "steer": {
+        "deg": 1.0,
+        "degree": 1.0,
+        "degrees": 1.0,
+        "°": 1.0,
+        "rad": 180 / math.pi,
+        "radians": 180 / math.pi,
+    },
+    "accel": {},
+}
 _PAIR_RE = re.compile(rf"\(\s*({_NUM})\s*,\s*({_NUM})\s*\)")
-_ACTION_RE = re.compile(r"action\s*:\s*(.*?)\s*(?=justification\s*:|$)", re.IGNORECASE | re.DOTALL)
-_JUSTIFICATION_RE = re.compile(r"justification\s*:\s*(.*?)\s*$", re.IGNORECASE | re.DOTALL)
 
 
 def format_number(value: float, decimals: int = ANSWER_DECIMALS) -> str:
@@ -77,7 +101,13 @@ def format_answer(targets: Mapping[str, object], decimals: int = ANSWER_DECIMALS
 
     Returns:
         `str`: e.g. ``"Speed: 23.41 m/s. Steering: -0.52 degrees. ... Justification: The road ahead is clear."``
+
+    Raises:
+        `ValueError`: a target `parse_answer` could not read back (not `N_WAYPOINTS` waypoints, an empty sentence,
+            a sentence that holds a field label), or `decimals` below 0.
     """
+    if not isinstance(decimals, int) or decimals < 0:
+        raise ValueError(f"format_answer: decimals must be an int >= 0, got {decimals!r}")
     missing = [
         k for k in ("speed", "steer", "accel", "waypoints", "action", "justification") if k not in targets
     ]
@@ -86,6 +116,15 @@ def format_answer(targets: Mapping[str, object], decimals: int = ANSWER_DECIMALS
     waypoints = targets["waypoints"]
     if not isinstance(waypoints, Sequence) or any(len(p) != 2 for p in waypoints):
         raise ValueError(f"format_answer: waypoints must be a sequence of (x, y) pairs, got {waypoints!r}")
+    if len(waypoints) != N_WAYPOINTS:
+        raise ValueError(f"format_answer: {len(waypoints)} waypoints; an answer carries {N_WAYPOINTS}")
+    for key in ("action", "justification"):
+        sentence = " ".join(str(targets[key]).split())
+        if not sentence or _ANY_LABEL_RE.search(sentence):
+            raise ValueError(
+                f"format_answer: targets[{key!r}] = {targets[key]!r:.60} is empty or holds a field label "
+                f"(e.g. 'Speed:'), which parse_answer would read as a field"
+            )
     pts = ", ".join(f"({format_number(x, decimals)}, {format_number(y, decimals)})" for x, y in waypoints)
     return (
         f"Speed: {format_number(targets['speed'], decimals)} m/s. "
@@ -142,6 +181,16 @@ def _finite(text: str) -> float | None:
     return value if math.isfinite(value) else None
 
 
+def _field_text(text: str, name: str) -> str | None:
+    """The text of field `name`: from after its first label to the next field's label (or the end); None when the
+    label is not there. Plain scans, linear in the text (no backtracking over long whitespace runs)."""
+    label = _LABEL_RE[name].search(text)
+    if label is None:
+        return None
+    after = _ANY_LABEL_RE.search(text, label.end())
+    return text[label.end() : after.start() if after else len(text)]
+
+
 def parse_answer(text: str, n_waypoints: int = N_WAYPOINTS) -> ParsedAnswer:
     """Read an answer written in the `format_answer` format, tolerant to spacing, case and missing units.
 
@@ -158,38 +207,43 @@ def parse_answer(text: str, n_waypoints: int = N_WAYPOINTS) -> ParsedAnswer:
         )
     errors: list[str] = []
     out = ParsedAnswer(text=text)
-    for name, regex in (("speed", _SPEED_RE), ("steer", _STEER_RE), ("accel", _ACCEL_RE)):
-        match = regex.search(text)
+    for name in ("speed", "steer", "accel"):
+        field_text = _field_text(text, name)
+        match = None if field_text is None else _SCALAR_RE.match(field_text)
         if match is None:
-            errors.append(f"{name}: missing")
+            errors.append(
+                f"{name}: missing"
+                if field_text is None
+                else f"{name}: no number ({field_text.strip()[:30]!r})"
+            )
             continue
         value = _finite(match.group(1))
         if value is None:
             errors.append(f"{name}: not a finite number ({match.group(1)!r})")
-        setattr(out, name, value)
+        unit = re.sub(r"\s+", "", (match.group(2) or "").lower())  # "km / h" -> "km/h"
+        setattr(out, name, None if value is None else value * _UNITS[name].get(unit, 1.0))
 
-    match = _WAYPOINTS_RE.search(text)
-    if match is None:
+    field_text = _field_text(text, "waypoints")
+    if field_text is None:
         errors.append("waypoints: missing")
     else:
-        pairs = [(float(x), float(y)) for x, y in _PAIR_RE.findall(match.group(1))]
-        if len(pairs) != n_waypoints:
+        pairs = [(float(x), float(y)) for x, y in _PAIR_RE.findall(field_text)]
+        rest = _PAIR_RE.sub("", field_text).strip(" \t\n,.;")
+        if rest:  # a pair that is not one, e.g. "(15.0 0.2)" or "(nan, 0.2)": the points after it would shift
+            errors.append(f"waypoints: unreadable text between the pairs ({rest[:30]!r})")
+        elif len(pairs) != n_waypoints:
             errors.append(f"waypoints: expected {n_waypoints} (x, y) pairs, found {len(pairs)}")
         elif not all(math.isfinite(v) for p in pairs for v in p):
             errors.append("waypoints: a coordinate is not finite")
         else:
             out.waypoints = pairs
 
-    match = _ACTION_RE.search(text)
-    if match is None or not match.group(1).strip():
-        errors.append("action: missing")
-    else:
-        out.action = match.group(1).strip()
-    match = _JUSTIFICATION_RE.search(text)
-    if match is None or not match.group(1).strip():
-        errors.append("justification: missing")
-    else:
-        out.justification = match.group(1).strip()
+    for name in ("action", "justification"):
+        field_text = _field_text(text, name)
+        if field_text is None or not field_text.strip():
+            errors.append(f"{name}: missing")
+        else:
+            setattr(out, name, " ".join(field_text.split()))
 
     out.ok = not errors
     out.error = "; ".join(errors) if errors else None
@@ -199,4 +253,6 @@ def parse_answer(text: str, n_waypoints: int = N_WAYPOINTS) -> ParsedAnswer:
 
 def parse_answers(texts: Sequence[str], n_waypoints: int = N_WAYPOINTS) -> list[ParsedAnswer]:
     """`parse_answer` over a list of texts."""
+    if isinstance(texts, str):
+        raise TypeError("parse_answers takes a list of texts; use parse_answer for one text")
     return [parse_answer(t, n_waypoints=n_waypoints) for t in texts]

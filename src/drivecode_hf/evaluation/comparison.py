@@ -44,6 +44,10 @@ def per_sample_errors(parsed: Sequence, targets: Sequence[dict]) -> dict[str, np
         if answer.waypoints is not None:
             pred = np.asarray(answer.waypoints, dtype=float)
             gt = np.asarray(target["waypoints"], dtype=float)
+            if pred.shape != gt.shape:  # never broadcast one point against six
+                raise ValueError(
+                    f"sample {i}: waypoint shapes differ, prediction {pred.shape}, target {gt.shape}"
+                )
             errors["waypoint"][i] = float(np.linalg.norm(pred - gt, axis=-1).mean())
     return errors
 

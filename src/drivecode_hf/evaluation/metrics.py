@@ -324,7 +324,7 @@ def evaluate_predictions(
         seed (`int`, *optional*, defaults to 0).
 
     Returns:
-        `dict` with flat keys `n`, `n_evaluated` (every field parsed), `parse_failures` (some field failed),
+        `dict` with flat keys `n`, `n_evaluated` (every field its target has parsed), `parse_failures` (some failed),
         `field_failures` / `field_evaluated` (per field), `failed_indices`, `failure_reasons`,
         `speed_rmse`, `speed_mae`, `speed_acc_{0.1,0.5,1,5}` (percent), the same for `steer_*` and `accel_*`,
         `waypoint_l2`, `heading_error`, `speed_norm_l2`, `steer_norm_l2`, `waypoint_norm_l2`, `heading_norm_l2`,
@@ -348,7 +348,9 @@ def evaluate_predictions(
                 field_failures[key] += 1
             else:
                 field_evaluated[key] += 1
-        if not p.ok:
+        # A sample fails when a field its target has did not parse (DriveGPT4-style targets: speed and steer).
+        wanted = [key for key in (*SCORED_FIELDS, "action", "justification") if _target(t, key) is not None]
+        if any(key in p.failed_fields for key in wanted) or (not p.ok and not p.failed_fields):
             failed.append(i)
             reasons[i] = p.error or "unparsed"
         rows.append((p, t))

@@ -743,6 +743,8 @@ class NumberScanner:
         if method == "zscore":
             if transform == "asinh":
                 limit = math.asinh(FLOAT32_MAX / stats["scale"])
+                if math.isnan(value):
+                    return value  # no number, as for the other methods
                 if not abs(value) <= limit:
                     raise ValueError(
                         f"NumberScanner.denormalize: model-space value {value!r} ({kind!r}, asinh) is beyond the "
@@ -804,11 +806,19 @@ class NumberScanner:
             spans = self.placeholder_spans(text)
         if not spans:
             return text
-        written = [
-            self.format(self.decode_value(v, sp), sp.kind) if math.isfinite(v) else NUMBER_TOKEN
-            for sp, v in zip(spans, map(float, model_values))
-        ]
+        written = [self._write(v, sp) for sp, v in zip(spans, map(float, model_values))]
         return splice_spans(text, spans, written)
+
+    def _write(self, model_value: float, span: NumberSpan) -> str:
+        """One value's text; `<number_token>` for NaN and for a value beyond what its unit can hold (an out-of-range
+        head output), so that the answer shows it unread instead of the whole decode failing."""
+        if not math.isfinite(model_value):
+            return NUMBER_TOKEN
+        try:
+            value = self.decode_value(model_value, span)
+        except ValueError:
+            return NUMBER_TOKEN
+        return self.format(value, span.kind) if math.isfinite(value) else NUMBER_TOKEN
 
     # -- normalisation fitting ---------------------------------------------------------------------------
 
