@@ -57,9 +57,8 @@ def _scalar_metrics(metrics: dict, prefix: str) -> dict[str, float]:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             continue  # CIs, buckets
         if isinstance(value, float) and not math.isfinite(value):
-            value = (
-                math.nan
-            )  # nothing parsed for that field (parse failures say so); kept for metric_for_best_model
+            # Nothing parsed for that field (parse failures say so): NaN keeps the key for metric_for_best_model.
+            value = math.nan
         out[f"{prefix}_{key}"] = value
     return out
 
