@@ -43,6 +43,30 @@ class ForceTokenAt(LogitsProcessor):
         return scores
 
 
+class ForceAnswer(LogitsProcessor):
+    """Forces the tokens of `answer` one per decode step (the last one after), whatever the weights."""
+
+    def __init__(self, answer):
+        self.answer, self.start = list(answer), None
+
+    def __call__(self, input_ids, scores):
+        self.start = input_ids.shape[1] if self.start is None else self.start
+        forced_scores = torch.full_like(scores, -math.inf)
+        forced_scores[:, self.answer[min(input_ids.shape[1] - self.start, len(self.answer) - 1)]] = 0.0
+        return forced_scores
+
+
+class CollectStreamer(DriveCodeTextStreamer):
+    """Keeps the streamed chunks in `chunks` instead of printing them."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.chunks = []
+
+    def on_finalized_text(self, text, stream_end=False):
+        self.chunks.append(text)
+
+
 @pytest.fixture(scope="module")
 def processor():
     return DriveCodeProcessor(tokenizer=driving_tokenizer())
@@ -132,22 +156,13 @@ def test_text_mode_pipeline_reads_numbers_from_text(processor):
     )
     digits = [processor.tokenizer.convert_tokens_to_ids(d) for d in "42"]
 
-    class WriteDigits(LogitsProcessor):  # the answer " 42 m/s" as text tokens, whatever the weights
-        def __init__(self):
-            self.answer, self.start = processor.tokenizer.encode(" 42 m/s", add_special_tokens=False), None
-
-        def __call__(self, input_ids, scores):
-            self.start = input_ids.shape[1] if self.start is None else self.start
-            step = input_ids.shape[1] - self.start
-            forced_scores = torch.full_like(scores, -math.inf)
-            forced_scores[:, self.answer[min(step, len(self.answer) - 1)]] = 0.0
-            return forced_scores
-
     assert all(d is not None for d in digits)
     out = pipe(
         PROMPT,
         max_new_tokens=len(processor.tokenizer.encode(" 42 m/s", add_special_tokens=False)),
-        logits_processor=LogitsProcessorList([WriteDigits()]),
+        logits_processor=LogitsProcessorList(
+            [ForceAnswer(processor.tokenizer.encode(" 42 m/s", add_special_tokens=False))]
+        ),
     )
     assert out["generated_text"].strip() == "42 m/s"
     assert out["numbers"] == [42.0]
@@ -202,35 +217,21 @@ def test_streamed_text_equals_the_decode_when_what_follows_a_number_sets_its_tex
     answer = processor(text=[answer_text])["input_ids"][0]
     answer = [i for i in answer if i != processor.tokenizer.bos_token_id]
 
-    class WriteAnswer(LogitsProcessor):
-        start = None
-
-        def __call__(self, input_ids, scores):
-            self.start = input_ids.shape[1] if self.start is None else self.start
-            forced_scores = torch.full_like(scores, -math.inf)
-            forced_scores[:, answer[min(input_ids.shape[1] - self.start, len(answer) - 1)]] = 0.0
-            return forced_scores
-
-    chunks = []
-
-    class Collect(DriveCodeTextStreamer):
-        def on_finalized_text(self, text, stream_end=False):
-            chunks.append(text)
-
+    streamer = CollectStreamer(processor, skip_prompt=True, skip_special_tokens=True)
     inputs = processor(text=PROMPT, return_tensors="pt")
     out = model.generate(
         **{k: inputs[k] for k in ("input_ids", "attention_mask", "number_values")},
         max_new_tokens=len(answer),
-        logits_processor=LogitsProcessorList([WriteAnswer()]),
-        streamer=Collect(processor, skip_prompt=True, skip_special_tokens=True),
+        logits_processor=LogitsProcessorList([ForceAnswer(answer)]),
+        streamer=streamer,
         return_dict_in_generate=True,
     )
     start = inputs["input_ids"].shape[1]
     expected = processor.decode(
         out.sequences[0, start:], number_values=out.number_values[0, start:], skip_special_tokens=True
     )
-    assert "".join(chunks) == expected and expected.startswith("Speed ")
-    assert sum(bool(c) for c in chunks) >= 3  # still streamed, sentence by sentence at least
+    assert "".join(streamer.chunks) == expected and expected.startswith("Speed ")
+    assert sum(bool(c) for c in streamer.chunks) >= 3  # still streamed, sentence by sentence at least
 
 
 def test_a_loaded_checkpoint_saved_again_with_save_pretrained_still_runs_its_pipeline(

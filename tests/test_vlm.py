@@ -369,11 +369,10 @@ def _generate(model, processor, prompts, images, **kwargs):
     out = model.generate(
         **batch,
         max_new_tokens=5,
-        do_sample=False,
         return_dict_in_generate=True,
         logits_processor=LogitsProcessorList([force]),
         pad_token_id=processor.tokenizer.pad_token_id,
-        **kwargs,
+        **{"do_sample": False, **kwargs},
     )
     length = batch["input_ids"].shape[1]
     return out.sequences[:, length:], out.number_values[:, length:]
@@ -423,21 +422,10 @@ def test_num_return_sequences_gives_every_copy_all_of_its_rows_images(wrapped):
     ]
     prompts, images = [two_frames, _prompts()[1]], [[a, b], [b]]
 
-    def generate(prompts, images, copies):
-        batch = processor(text=prompts, images=images, add_generation_prompt=True, padding_side="left")
-        force = ForceNumberAt((1, 3), batch["input_ids"].shape[1], processor.number_token_id)
-        out = model.generate(
-            **batch,
-            max_new_tokens=5,
-            do_sample=True,
-            top_k=1,  # sampling, as num_return_sequences asks, that always takes the best token
-            num_return_sequences=copies,
-            return_dict_in_generate=True,
-            logits_processor=LogitsProcessorList([force]),
-            pad_token_id=processor.tokenizer.pad_token_id,
+    def generate(prompts, images, copies):  # sampling, as num_return_sequences asks, of the best token only
+        return _generate(
+            model, processor, prompts, images, do_sample=True, top_k=1, num_return_sequences=copies
         )
-        length = batch["input_ids"].shape[1]
-        return out.sequences[:, length:], out.number_values[:, length:]
 
     ids, values = generate(prompts, images, copies=2)
     for row in range(2):
