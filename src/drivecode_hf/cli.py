@@ -183,7 +183,7 @@ def _last_complete_checkpoint(trainer_dir: Path) -> tuple[Path | None, list[Path
     return None, cut_short
 
 
-def _check_resume(out: Path, args: argparse.Namespace) -> Path:
+def _check_resume(out: Path, args: argparse.Namespace, data_sha256: dict[str, str]) -> Path:
     """The checkpoint `--resume` continues from, after checking that this run is the one that was interrupted."""
     if not _is_train_output(out):
         raise CLIError(
@@ -200,7 +200,7 @@ def _check_resume(out: Path, args: argparse.Namespace) -> Path:
                 f"--resume: --{key.replace('_', '-')} {getattr(args, key)} differs from the run in {out} "
                 f"({before[key]}, {TRAIN_RECORD}); resume with its arguments, or start over without --resume"
             )
-    if "data_sha256" in record and record["data_sha256"] != _data_digest(args.data):
+    if "data_sha256" in record and record["data_sha256"] != data_sha256:
         raise CLIError(
             f"--resume: --data {args.data} is not the data the run in {out} started on (its split files differ "
             f"from those recorded in {TRAIN_RECORD}); resume with that data, or start over without --resume"
@@ -218,12 +218,12 @@ def _check_resume(out: Path, args: argparse.Namespace) -> Path:
     return checkpoint
 
 
-def _check_train_output(args: argparse.Namespace) -> tuple[Path, Path | None]:
+def _check_train_output(args: argparse.Namespace, data_sha256: dict[str, str]) -> tuple[Path, Path | None]:
     """`(output folder, the checkpoint to resume from or None)`, checked before anything long."""
     from .data.dataset_io import check_output_dir
 
     out = Path(args.output).expanduser()
-    checkpoint = _check_resume(out, args) if args.resume else None
+    checkpoint = _check_resume(out, args, data_sha256) if args.resume else None
     check_output_dir(out, overwrite=args.overwrite or args.resume, owned=_is_train_output, what="--output")
     return out, checkpoint
 
@@ -236,18 +236,9 @@ def _train_record(out: Path, args: argparse.Namespace, status: str, **extra) -> 
         **extra,
     }
     out.mkdir(parents=True, exist_ok=True)
-    (out / TRAIN_RECORD).write_text(json.dumps(_finite_or_none(record), indent=1, default=str))
+    from .demo import json_safe  # NaN / inf (a metric no answer parsed for) as null: standard JSON
 
-
-def _finite_or_none(value):
-    """`value` with NaN / inf floats as None (standard JSON; a metric no answer parsed for is NaN in the logs)."""
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {key: _finite_or_none(item) for key, item in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_finite_or_none(item) for item in value]
-    return value
+    (out / TRAIN_RECORD).write_text(json.dumps(json_safe(record), indent=1, default=str))
 
 
 def _text_only(dataset):
@@ -272,7 +263,8 @@ def _check_report_to(report_to: list[str]) -> None:
 
 def _cmd_train(args: argparse.Namespace) -> int:
     _check_report_to(args.report_to)
-    out, checkpoint = _check_train_output(args)  # before anything long
+    data_sha256 = _data_digest(args.data)  # read once: checked on --resume, kept in the record
+    out, checkpoint = _check_train_output(args, data_sha256)  # before anything long
     import torch
     from transformers import AutoTokenizer
 
@@ -364,7 +356,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
             import shutil
 
             shutil.rmtree(out / "trainer")  # checkpoints of the earlier run this one replaces
-        _train_record(out, args, "running", data_sha256=_data_digest(args.data))
+        _train_record(out, args, "running", data_sha256=data_sha256)
     initial_digest = _param_digest(model) if args.write_param_digest else None
     log = train_arm(model, processor, features, settings, out / "trainer", progress=True,
                     eval_features=eval_features, generation_samples=generation_samples,
@@ -402,9 +394,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
                                 base_model=hub_base_model(args.base), dataset_id=args.dataset_id,
                                 example_prompt=_example_prompt(test if test is not None else train_ds))  # fmt: skip
         card.save(out / "README.md")
-        _train_record(
-            out, args, "complete", data_sha256=_data_digest(args.data), final_eval=final, log_history=log
-        )
+        _train_record(out, args, "complete", data_sha256=data_sha256, final_eval=final, log_history=log)
         print(f"saved the {args.arm} arm to {out} (model card: {out / 'README.md'})")
     return 0
 
