@@ -307,3 +307,39 @@ def test_drivegpt4_controls_come_from_the_turn_that_states_them(tmp_path):
     row["conversations"][3]["value"] = "Because the road is clear"
     (s,) = load_drivegpt4_bddx(_write(tmp_path / "BDD_X_testing_label.json", [row]))
     assert (s["targets"]["speed"], s["targets"]["steer"]) == (4.2, 1.5)
+
+
+@pytest.mark.parametrize(
+    "field, values, message",
+    [
+        (
+            "scenario",
+            ["highway", 7],
+            r"line 2 \(id='s1'\): field 'scenario' is a number, but it is a string in line 1",
+        ),
+        (
+            "extra",
+            [{"a": 1}, [1]],
+            r"line 2 \(id='s1'\): field 'extra' is a list, but it is an object in line 1",
+        ),
+        (
+            "extra",
+            [{"a": 1}, {"a": "x"}],
+            r"line 2 \(id='s1'\): field 'extra.a' is a string, but it is a number",
+        ),
+        ("flag", [True, 1], r"line 2 \(id='s1'\): field 'flag' is a number, but it is a boolean in line 1"),
+    ],
+)
+def test_a_field_of_two_kinds_names_its_file_and_rows(tmp_path, field, values, message):
+    # Arrow refuses such a column with a message that names neither ("Expected bytes, got a 'int' object").
+    path = tmp_path / "train.jsonl"
+    path.write_text("\n".join(json.dumps({**_row(i), field: v}) for i, v in enumerate(values)) + "\n")
+    with pytest.raises(ValueError, match=r"train\.jsonl: " + message):
+        load_driving_dataset(path)
+    with pytest.raises(ValueError, match=message):
+        load_driving_dataset(tmp_path, split="train")
+    # Ints and floats, and missing values, share a column.
+    path.write_text(
+        "\n".join(json.dumps({**_row(i), "weight": v}) for i, v in enumerate([1, 2.5, None])) + "\n"
+    )
+    assert load_driving_dataset(path)["weight"] == [1.0, 2.5, None]

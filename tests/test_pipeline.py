@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 
 import pytest
 import torch
@@ -254,6 +255,38 @@ def test_a_loaded_checkpoint_saved_again_with_save_pretrained_still_runs_its_pip
     loaded.save_pretrained(tmp_path / "bare")
     assert "custom_pipelines" not in json.loads((tmp_path / "bare" / "config.json").read_text())
     assert not (tmp_path / "bare" / "pipeline_drivecode.py").exists()
+
+
+def test_save_pretrained_with_push_to_hub_uploads_the_pipeline_code(processor, tmp_path, monkeypatch):
+    """`save_pretrained(push_to_hub=True)` uploads from inside the stock save: the pipeline code config.json names
+    must be among the files it uploads (the Hub calls are replaced; transformers 5.27.1 internals)."""
+    import types
+
+    from transformers import modeling_utils
+    from transformers.utils.hub import PushToHubMixin
+
+    save_drivecode_folder(make_model(processor), processor, tmp_path / "first")
+    loaded = DriveCodeForCausalLM.from_pretrained(tmp_path / "first")
+    uploaded = []
+
+    def upload(self, working_dir, repo_id, files_timestamps, **kwargs):
+        uploaded.extend(
+            name
+            for name in os.listdir(working_dir)
+            if name not in files_timestamps
+            or os.path.getmtime(os.path.join(working_dir, name)) > files_timestamps[name]
+        )
+
+    api = types.SimpleNamespace(create_repo=lambda repo_id, **kwargs: types.SimpleNamespace(repo_id=repo_id))
+    monkeypatch.setattr(modeling_utils, "hf_api", lambda: api)
+    monkeypatch.setattr(
+        modeling_utils,
+        "create_and_tag_model_card",
+        lambda *a, **k: types.SimpleNamespace(save=lambda path: None),
+    )
+    monkeypatch.setattr(PushToHubMixin, "_upload_modified_files", upload)
+    loaded.save_pretrained(tmp_path / "pushed", push_to_hub=True, repo_id="someone/drivecode-tiny")
+    assert {"config.json", "model.safetensors", "pipeline_drivecode.py"} <= set(uploaded), uploaded
 
 
 def test_saved_folder_generates_the_same_in_a_fresh_process(processor, tmp_path):

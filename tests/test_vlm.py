@@ -500,6 +500,11 @@ def test_in_package_reload_rebuilds_the_same_model_and_processor(wrapped, tmp_pa
         assert torch.equal(batch[key].nan_to_num(-7), reference[key].nan_to_num(-7)), key
     with torch.no_grad():
         assert torch.equal(again(**batch).logits, model(**batch).logits)
+    # Without processor_config.json (which holds the image processor too) the error names that file, not
+    # transformers' preprocessor_config.json.
+    (tmp_path / "processor_config.json").unlink()
+    with pytest.raises(ValueError, match=r"lacks processor_config.json \(the number mode"):
+        DriveCodeVLMProcessor.from_pretrained(tmp_path)
 
 
 def test_bench_vlm_op_diff_names_the_number_paths_ops(monkeypatch):

@@ -224,7 +224,54 @@ def _load_normalised(path: Path, split: str | None) -> list[dict]:
     """`load_llava_json` rows with the uniform keys of `_normalise_row` (errors name the file and row or line)."""
     rows, lines = _read_rows(path)
     validate_rows(rows, source=path, lines=lines)
-    return [_normalise_row(row, split, _where(path, i, row, lines)) for i, row in enumerate(rows)]
+    out = [_normalise_row(row, split, _where(path, i, row, lines)) for i, row in enumerate(rows)]
+    _check_column_kinds(out, path, lines)
+    return out
+
+
+def _kind(value: Any) -> str | None:
+    """What Arrow stores `value` as: one kind per column (ints and floats mix; `None` is a missing value)."""
+    if value is None:
+        return None
+    if isinstance(value, bool):
+        return "a boolean"
+    if isinstance(value, (int, float)):
+        return "a number"
+    if isinstance(value, str):
+        return "a string"
+    if isinstance(value, dict):
+        return "an object"
+    if isinstance(value, (list, tuple)):
+        return "a list"
+    return type(value).__name__
+
+
+def _check_column_kinds(rows: list[dict], source: Path, lines: Sequence[int] | None) -> None:
+    """A field (at any depth) that holds values of two kinds is named with the row, before Arrow refuses it
+    with a message that names neither (`Expected bytes, got a 'int' object`)."""
+    first: dict[str, tuple[str, int]] = {}
+
+    def walk(value: Any, name: str, index: int) -> None:
+        kind = _kind(value)
+        if kind is None:
+            return
+        seen = first.setdefault(name, (kind, index))
+        if seen[0] != kind:
+            raise ValueError(
+                f"{_where(source, index, rows[index], lines)}: field {name!r} is {kind}, but it is {seen[0]} in "
+                f"{_where(source, seen[1], rows[seen[1]], lines)[len(f'{source}: ') :]}; a column holds one kind "
+                "of value"
+            )
+        if kind == "an object":
+            for key, item in value.items():
+                walk(item, f"{name}.{key}", index)
+        elif kind == "a list":
+            for item in value:
+                walk(item, f"{name}[]", index)
+
+    for index, row in enumerate(rows):
+        for key, value in row.items():
+            walk(value, key, index)
 
 
 def _split_from_name(path: Path) -> str:

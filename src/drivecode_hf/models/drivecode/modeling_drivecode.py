@@ -304,6 +304,12 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
         self._save_pipeline_code(os.fspath(save_directory))
         return result
 
+    def _upload_modified_files(self, working_dir, *args, **kwargs):
+        # `save_pretrained(push_to_hub=True)` uploads from inside the stock save (transformers 5.27.1,
+        # `PushToHubMixin._upload_modified_files`): write the pipeline code first, so that it goes up too.
+        self._save_pipeline_code(os.fspath(working_dir))
+        return super()._upload_modified_files(working_dir, *args, **kwargs)
+
     def _save_pipeline_code(self, save_directory: str) -> None:
         """A loaded checkpoint keeps config.json's `custom_pipelines`: write the pipeline code it names beside the
         weights (it sits next to this file in the package), or, where it is not here (remote code without the
@@ -323,7 +329,8 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
             path = os.path.join(save_directory, "config.json")
             with open(path, encoding="utf-8") as handle:
                 config = json.load(handle)
-            config.pop("custom_pipelines", None)
+            if config.pop("custom_pipelines", None) is None:
+                return  # dropped already (a push wrote the code before the save returned)
             with open(path, "w", encoding="utf-8") as handle:
                 json.dump(config, handle, indent=2, sort_keys=True)
             logger.warning(

@@ -130,6 +130,21 @@ def _shift_pairs(pairs: list[int], offset: int) -> tuple[list[int], int]:
     return [p + offset if p >= 0 else -1 for p in pairs], offset + (max(valid) + 1 if valid else 0)
 
 
+def require_processor_config(folder: Any, owner: str) -> None:
+    """Refuses a local folder without `processor_config.json`, naming it.
+
+    That file holds the number mode and normalisation statistics (and, for a VLM, its image processor's
+    settings); without it transformers would build a default processor, or name another file in its error.
+    """
+    if isinstance(folder, (str, os.PathLike)) and os.path.isdir(folder):
+        if not os.path.isfile(os.path.join(folder, "processor_config.json")):
+            raise ValueError(
+                f"{owner}.from_pretrained: {os.fspath(folder)} lacks processor_config.json (the number mode and "
+                f"normalisation statistics); save the processor with processor.save_pretrained or "
+                f"save_drivecode_folder"
+            )
+
+
 def _as_list(x: Any) -> list:
     if torch is not None and isinstance(x, torch.Tensor):
         return x.tolist()
@@ -229,14 +244,7 @@ class DriveCodeProcessor(ProcessorMixin):
         Without `processor_config.json` transformers would build a default processor from the tokenizer alone
         (`drivecode` mode, no normalisation statistics): numbers would then be embedded and decoded wrongly.
         """
-        folder = pretrained_model_name_or_path
-        if isinstance(folder, (str, os.PathLike)) and os.path.isdir(folder):
-            if not os.path.isfile(os.path.join(folder, "processor_config.json")):
-                raise ValueError(
-                    f"{cls.__name__}.from_pretrained: {os.fspath(folder)} lacks processor_config.json (the number "
-                    f"mode and normalisation statistics); save the processor with processor.save_pretrained or "
-                    f"save_drivecode_folder"
-                )
+        require_processor_config(pretrained_model_name_or_path, cls.__name__)
         try:
             return super().from_pretrained(pretrained_model_name_or_path, *args, **kwargs)
         except (OSError, ValueError, TypeError) as err:

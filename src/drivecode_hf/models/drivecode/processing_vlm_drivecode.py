@@ -29,6 +29,7 @@ from .processing_drivecode import (
     DriveCodeProcessor,
     _check_number_mode,
     _shift_pairs,
+    require_processor_config,
     role_and_content,
 )
 
@@ -129,6 +130,12 @@ class DriveCodeVLMProcessor(ProcessorMixin):
             **self.vlm_processor_kwargs,
         )
         self.image_token_id = self.vlm_processor.image_token_id
+
+    @classmethod
+    def from_pretrained(cls, pretrained_model_name_or_path, *args, **kwargs):
+        """Stock `from_pretrained`; a local folder without `processor_config.json` gets an error that names it."""
+        require_processor_config(pretrained_model_name_or_path, cls.__name__)
+        return super().from_pretrained(pretrained_model_name_or_path, *args, **kwargs)
 
     def to_dict(self) -> dict[str, Any]:
         # The wrapped processors hold the tokenizer: keep them out of the deep copy `to_dict` makes.
