@@ -16,6 +16,7 @@ from drivecode_hf.driving.closed_loop import (  # noqa: E402
     EpisodeSettings,
     comfort_metrics,
     run_episode,
+    seed_grid,
     summarize,
 )
 from drivecode_hf.driving.controller import (  # noqa: E402
@@ -116,6 +117,43 @@ def test_summarize_means_rates_and_cis():
     lo, hi = s["driving_score_ci"]
     assert lo <= s["driving_score"] <= hi and lo < hi
     assert s["latency_ms_median"] == 20.0
+
+
+def test_closed_loop_cis_resample_an_episode_with_all_its_training_seeds():
+    # Every training seed drives the same (scenario, seed) episodes: they are one draw of episodes, so two seeds
+    # that scored alike must not give a CI ~1/sqrt(2) as wide as one seed's (as 12 independent episodes would).
+    from drivecode_hf.demo import DemoSettings, summarize_closed_loop
+
+    scores = [0.1, 0.9, 0.4, 0.7, 0.2, 1.0]
+
+    def drive(policy, train_seeds, shift=0.0):
+        out = []
+        for k in train_seeds:
+            for i, v in enumerate(scores):
+                episode = _episode(policy=policy, seed=i, driving_score=v + shift)
+                episode.train_seed = k
+                out.append(episode)
+        return out
+
+    one, two = summarize(drive("p", [0]), n_bootstrap=500), summarize(drive("p", [0, 1]), n_bootstrap=500)
+    assert two["driving_score"] == pytest.approx(one["driving_score"])
+    assert two["driving_score_ci"] == pytest.approx(one["driving_score_ci"])
+    assert two["driving_score_ci"][1] - two["driving_score_ci"][0] > 0.3
+    grid = seed_grid(drive("p", [0, 1])[:-1] + drive("p", [0])[:1], [float(i) for i in range(12)])
+    assert grid.shape == (2, 7) and math.isnan(grid[1, 5]) and grid[0, 6] == 11.0  # missing; driven twice
+    # The main job's paired drivecode-minus-text differences: resampled the same way.
+    settings = DemoSettings(n_bootstrap=500)
+    rng = [0.3, -0.2, 0.5, 0.0, 0.1, 0.4]
+    for seeds in ([0], [0, 1]):
+        episodes = drive("text", seeds)
+        for e in drive("drivecode", seeds):
+            e.driving_score += rng[e.seed]
+            episodes.append(e)
+        paired = summarize_closed_loop(episodes, {"drivecode": seeds, "text": seeds}, settings)["paired"]
+        ci = paired["drivecode_vs_text"]["in_distribution"]["ci"]
+        if seeds == [0]:
+            expected = ci
+    assert ci == pytest.approx(expected) and ci[1] - ci[0] > 0.2
 
 
 def test_comfort_metrics():

@@ -441,7 +441,8 @@ def _closed_loop_markdown(closed: dict | None) -> list[str]:
         "",
         "## Closed loop (highway-env; same episode seeds for every policy and training seed)",
         "",
-        "Brackets: bootstrap 95 % CI over episodes (all training seeds pooled); seed CI: t-interval over seeds.",
+        "Brackets: bootstrap 95 % CI over episodes (all training seeds pooled, an episode resampled with all its "
+        "seeds); seed CI: t-interval over seeds.",
         "",
         "| policy | split | episodes | driving score | seed CI | route completion | collision | success |",
         "|---|---|---|---|---|---|---|---|",
@@ -541,11 +542,12 @@ def print_tables(results: dict) -> None:
 
 # ----------------------------------------------------------------------------------------------------------
 def summarize_closed_loop(episodes: Sequence, seeds_of: dict[str, list[int]], settings: DemoSettings) -> dict:
-    """Per policy: episode means with bootstrap CIs over all its episodes (all seeds pooled), in and out of
-    distribution, plus the per-seed driving scores with a t-interval over seeds; and paired drivecode-minus-other
-    driving-score differences over matching (seed, scenario, episode) triples."""
-    from .driving.closed_loop import IN_DISTRIBUTION, summarize
-    from .evaluation.metrics import bootstrap_ci
+    """Per policy: episode means with bootstrap CIs over all its episodes (all seeds pooled; an episode is
+    resampled with all its training seeds), in and out of distribution, plus the per-seed driving scores with a
+    t-interval over seeds; and paired drivecode-minus-other driving-score differences over matching (training
+    seed, scenario, episode) triples, resampled the same way."""
+    from .driving.closed_loop import IN_DISTRIBUTION, seed_grid, summarize
+    from .evaluation.comparison import seeds_bootstrap_ci
 
     out: dict = {}
     for name in dict.fromkeys(e.policy for e in episodes):
@@ -569,16 +571,19 @@ def summarize_closed_loop(episodes: Sequence, seeds_of: dict[str, list[int]], se
             continue
         comparison = {}
         for split, keep in (("in_distribution", True), ("out_of_distribution", False)):
-            diffs = [
-                ref[key] - e.driving_score
+            pairs = [
+                (e, ref[key] - e.driving_score)
                 for e in episodes
                 if e.policy == other
                 and (e.scenario in IN_DISTRIBUTION) == keep
                 and (key := (e.train_seed, e.scenario, e.seed)) in ref
             ]
+            diffs = [d for _, d in pairs]
             comparison[split] = {
                 "diff": finite_mean(diffs),
-                "ci": list(bootstrap_ci(diffs, n=settings.n_bootstrap, seed=0)),
+                "ci": seeds_bootstrap_ci(
+                    seed_grid([e for e, _ in pairs], diffs), n_bootstrap=settings.n_bootstrap, seed=0
+                ),
                 "n": len(diffs),
             }
         paired[f"{reference}_vs_{other}"] = comparison

@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from ..data.highway import farthest_lane_end_x, replace_ego, skip_observations
-from ..evaluation.metrics import bootstrap_ci
+from ..evaluation.comparison import seeds_bootstrap_ci
 from ..evaluation.report import fmt, with_ci
 from .policies import Policy
 
@@ -60,6 +60,7 @@ __all__ = [
     "run_comparison",
     "run_episode",
     "run_episodes_lock_step",
+    "seed_grid",
     "summarize",
     "write_results",
 ]
@@ -444,7 +445,34 @@ def run_episodes_lock_step(
 # --------------------------------------------------------------------------------------------------------------
 
 
-def _episode_values(episodes: Sequence[EpisodeResult], key: str) -> np.ndarray:
+def seed_grid(episodes: Sequence[EpisodeResult], values: Sequence[float]) -> np.ndarray:
+    """`values` (one per episode) as a `(training seeds, episodes)` array for `seeds_bootstrap_ci`.
+
+    An episode is its `(scenario, seed)`: every training seed of an arm drives the same ones (the `train_seed`
+    attribute the main job sets; 0 when absent), so a column holds each seed's result on it, NaN where a seed did
+    not drive it. Resampling columns keeps them together: one draw of the episodes, not one per training seed.
+    """
+    rows: dict[Any, int] = {}
+    columns: dict[tuple, int] = {}
+    repeats: dict[tuple, int] = {}
+    cells = []
+    for e in episodes:
+        train_seed = getattr(e, "train_seed", 0)
+        key = (train_seed, e.scenario, e.seed)
+        repeats[key] = repeats.get(key, -1) + 1  # the same episode driven twice by one seed: two columns
+        cells.append(
+            (
+                rows.setdefault(train_seed, len(rows)),
+                columns.setdefault((*key[1:], repeats[key]), len(columns)),
+            )
+        )
+    grid = np.full((len(rows), len(columns)), np.nan)
+    for (row, column), value in zip(cells, values):
+        grid[row, column] = value
+    return grid
+
+
+def _episode_values(episodes: Sequence[EpisodeResult], key: str, finite: bool = True) -> np.ndarray:
     if key == "collision":
         vals = [float(e.collisions > 0) for e in episodes]
     elif key == "off_road":
@@ -456,20 +484,21 @@ def _episode_values(episodes: Sequence[EpisodeResult], key: str) -> np.ndarray:
     else:
         vals = [float(getattr(e, key)) for e in episodes]
     v = np.asarray(vals, dtype=float)
-    return v[np.isfinite(v)]
+    return v[np.isfinite(v)] if finite else v
 
 
 def summarize(episodes: Sequence[EpisodeResult], n_bootstrap: int = 1000, seed: int = 0) -> dict:
     """Means over episodes with 95% percentile-bootstrap CIs (`<metric>_ci`), plus pooled per-step latency.
 
     `collision`, `off_road`, `success` are the fractions of episodes with that event; `fallback_rate` is the mean
-    per-episode fraction of steps that fell back.
+    per-episode fraction of steps that fell back. Episodes of several training seeds (their `train_seed`) are
+    resampled by `(scenario, seed)`, each with all its training seeds' results (`seed_grid`).
     """
     out: dict[str, Any] = {"n_episodes": len(episodes), "n_steps": int(sum(e.steps for e in episodes))}
     for key in SUMMARY_METRICS:
-        v = _episode_values(episodes, key)
-        out[key] = float(v.mean()) if v.size else math.nan
-        out[f"{key}_ci"] = list(bootstrap_ci(v, n=n_bootstrap, seed=seed))
+        v = _episode_values(episodes, key, finite=False)
+        out[key] = float(v[np.isfinite(v)].mean()) if np.isfinite(v).any() else math.nan
+        out[f"{key}_ci"] = seeds_bootstrap_ci(seed_grid(episodes, v), n_bootstrap=n_bootstrap, seed=seed)
     out["collisions_total"] = int(sum(e.collisions for e in episodes))
     out["fallbacks_total"] = int(sum(e.fallbacks for e in episodes))
     lat = np.asarray([v for e in episodes for v in e.latencies_ms], dtype=float)
