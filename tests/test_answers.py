@@ -100,6 +100,8 @@ def test_format_rejects_bad_targets():
         ),  # a pair that is not one would shift
         (lambda t: t.replace("(9.43, 0.02)", "(nan, 0.02)"), "waypoints"),  # the later points up by one
         (lambda t: t.replace("(9.43, 0.02)", "(9.43, 0.02, 1)"), "waypoints"),
+        (lambda t: t.replace("23.41", "2x5"), "speed"),  # a unit glued between two numbers, not 2
+        (lambda t: t.replace("23.41 m/s", "23.41 m/s5"), "speed"),
     ],
 )
 def test_a_number_or_pair_that_cannot_be_read_fails_its_field_instead_of_reading_wrong(mutate, field):
@@ -117,6 +119,8 @@ def test_units_convert_and_labels_are_words():
         and parsed.steer == pytest.approx(math.degrees(0.02))
     )
     assert parse_answer("Speed: 45 mph.").speed == pytest.approx(20.1168)
+    for squared in ("m/s^2", "m/s ^ 2", "m/s²", "m/s2"):  # every spelling of the square reads as the unit
+        assert parse_answer(f"Acceleration: -0.3 {squared}.").accel == -0.3, squared
     assert (
         parse_answer("Speed: 5 degrees.").speed == 5.0
     )  # a wrong unit keeps the label (docs/processor.md §5)

@@ -51,7 +51,7 @@ _LABELS = {
 _LABEL_RE = {name: re.compile(rf"\b{label}\s*:", re.IGNORECASE) for name, label in _LABELS.items()}
 _ANY_LABEL_RE = re.compile(rf"\b(?:{'|'.join(_LABELS.values())})\s*:", re.IGNORECASE)
 _SCALAR_RE = re.compile(
-    rf"\s*({_NUM}){_END}\s*([a-z°/^²]+(?:\s*/\s*[a-z]+)?(?:\s*(?:\^\s*2|²))?)?", re.IGNORECASE
+    rf"\s*({_NUM}){_END}\s*([a-z°/^²]+(?:\s*/\s*[a-z]+)?(?:\s*(?:\^\s*2|²)|(?<=[s^])2)?)?", re.IGNORECASE
 )
 # The units a scalar may be written in -> the factor to the answer's unit (m/s, degrees, m/s^2). A unit not
 # listed (none, or "degrees" after Speed) is read in the answer's unit, as the processor reads a wrong unit.
@@ -216,6 +216,9 @@ def parse_answer(text: str, n_waypoints: int = N_WAYPOINTS) -> ParsedAnswer:
                 if field_text is None
                 else f"{name}: no number ({field_text.strip()[:30]!r})"
             )
+            continue
+        if field_text[match.end() : match.end() + 1].isdigit():  # "2x5": a unit glued between two numbers
+            errors.append(f"{name}: unreadable number ({field_text.strip()[:30]!r})")
             continue
         value = _finite(match.group(1))
         if value is None:
