@@ -148,12 +148,19 @@ def test_successful_save_replaces_checkpoint_and_keeps_foreign_files(checkpoint_
     (folder / "checkpoint-10").mkdir()
     (folder / "checkpoint-10" / "trainer_state.json").write_text("{}")
     (folder / "model-00001-of-00002.safetensors").write_bytes(b"stale shard")  # a part of an older save
+    # A LoRA adapter saved there first (`save_lora`): from_pretrained would apply it to the new weights again.
+    (folder / "adapter_config.json").write_text("{}")
+    (folder / "adapter_model.safetensors").write_bytes(b"stale adapter")
+    (folder / "additional_chat_templates").mkdir()
+    (folder / "additional_chat_templates" / "tool_use.jinja").write_text("{{ messages }}")
     model_b = _model(processor, seed=1, mode="xval")
     save_drivecode_folder(model_b, processor, folder)
     _assert_loads_as(folder, {k: v.clone() for k, v in model_b.state_dict().items()}, mode="xval")
     assert (folder / "README.md").read_text() == "my notes"
     assert (folder / "checkpoint-10" / "trainer_state.json").is_file()
     assert not (folder / "model-00001-of-00002.safetensors").exists()
+    assert not any((folder / n).exists() for n in ("adapter_config.json", "adapter_model.safetensors"))
+    assert not (folder / "additional_chat_templates").exists()
     _no_leftovers(folder)
 
 

@@ -263,7 +263,12 @@ _CHECKPOINT_PART_PATTERNS = (
     "image_processor_config.json",
     "chat_template.json",
     "chat_template.jinja",
+    "additional_chat_templates",
     "*.py",
+    # A PEFT adapter beside full weights: transformers' `from_pretrained` would apply it to them again.
+    "adapter_config.json",
+    "adapter_model*.safetensors",
+    "adapter_model*.bin",
 )
 
 
@@ -371,7 +376,8 @@ def save_drivecode_folder(model, processor, save_directory: str | os.PathLike, *
     ([`check_drivecode_folder`]), and renamed into place; a save that fails or is killed midway leaves a
     previous checkpoint there whole (at worst, killed between the two renames, the folder is missing and the
     previous checkpoint sits beside it as `.<name>.old-*`). Entries of the replaced folder that are not parts of
-    a checkpoint (a README, logs, `checkpoint-*` folders) are moved into the new one.
+    a checkpoint (a README, logs, `checkpoint-*` folders) are moved into the new one; a PEFT adapter saved there
+    (`adapter_config.json`, `adapter_model.safetensors`) is a part, since loading would apply it to the new weights.
 
     Args:
         model (`DriveCodeForCausalLM`):
