@@ -12,7 +12,8 @@ import pytest
 
 REMOTE_DIR = Path(__file__).resolve().parents[1] / "src" / "drivecode_hf" / "models" / "drivecode"
 REMOTE_FILES = sorted(p for p in REMOTE_DIR.glob("*.py") if p.name != "__init__.py")
-ALLOWED_TOP = {"numpy", "torch", "transformers"}
+# huggingface_hub: a dependency of transformers (its own configs import `strict` from it).
+ALLOWED_TOP = {"huggingface_hub", "numpy", "torch", "transformers"}
 OPTIONAL_IN_TRY = {"PIL"}
 
 

@@ -288,6 +288,28 @@ def test_config_round_trip_and_validation():
         DriveCodeConfig(text_config=TINY_TEXT_CONFIGS["llama"], number_loss_weight=-1.0)
 
 
+def test_config_checks_hold_for_overrides_assignments_and_saves(tmp_path):
+    # As transformers' own (`@strict`) configs: a value set after `__init__` is checked too, so that a folder
+    # never saves with a config that cannot load, and a load-time override never reaches the forward unchecked.
+    from huggingface_hub.errors import (
+        StrictDataclassClassValidationError,
+        StrictDataclassFieldValidationError,
+    )
+
+    config = DriveCodeConfig(text_config=TINY_TEXT_CONFIGS["llama"], number_token_id=99, number_loss_weight=1)
+    config.save_pretrained(tmp_path)
+    with pytest.raises(ValueError, match="number_mode='xVal'"):
+        DriveCodeConfig.from_pretrained(tmp_path, number_mode="xVal")
+    with pytest.raises(ValueError, match="number_token_id=500 is outside the vocabulary"):
+        DriveCodeConfig.from_pretrained(tmp_path, number_token_id=500)
+    assert DriveCodeConfig.from_pretrained(tmp_path, number_mode="xval").number_mode == "xval"
+    with pytest.raises(StrictDataclassFieldValidationError, match="number_token_id"):
+        config.number_token_id = "99"
+    config.number_mode = "xVal"
+    with pytest.raises(StrictDataclassClassValidationError, match="number_mode='xVal'"):
+        config.save_pretrained(tmp_path / "bad")
+
+
 def test_missing_text_config_is_tiny_not_full_size():
     config = DriveCodeConfig()
     assert config.text_config.model_type == "llama"

@@ -7,10 +7,9 @@ number path's hyper-parameters. It knows nothing about text or tokenizers.
 This file travels with every saved checkpoint (remote code): it imports only transformers.
 """
 
-from __future__ import annotations
-
 from typing import NamedTuple
 
+from huggingface_hub.dataclasses import strict
 from transformers import AutoConfig, PreTrainedConfig
 from transformers.configuration_utils import SubConfigSpec
 from transformers.utils import logging
@@ -65,6 +64,7 @@ _TINY_TEXT_DEFAULTS = {
 }
 
 
+@strict
 class DriveCodeConfig(PreTrainedConfig):
     r"""
     Configuration of a [`DriveCodeForCausalLM`]: any decoder-only causal LM plus the DriveCode number path.
@@ -137,15 +137,15 @@ class DriveCodeConfig(PreTrainedConfig):
     vision_config: dict | PreTrainedConfig | None = None
     number_token_id: int | None = None
     number_mode: str = "drivecode"
-    number_loss_weight: float = 1.0
-    waypoint_loss_weight: float = 1.0
+    number_loss_weight: float | int = 1.0
+    waypoint_loss_weight: float | int = 1.0
     number_hidden_act: str = "gelu"
-    number_head_layer_norm_eps: float = 1e-5
-    initializer_range: float = 0.02
-    number_projector_init_std: float = 1.0
+    number_head_layer_norm_eps: float | int = 1e-5
+    initializer_range: float | int = 0.02
+    number_projector_init_std: float | int = 1.0
     image_token_id: int | None = None
-    image_grid_pinpoints: list | None = None
-    vision_feature_layer: int | list = -1
+    image_grid_pinpoints: list | tuple | None = None
+    vision_feature_layer: int | list | tuple = -1
     vision_feature_select_strategy: str = "full"
     projector_hidden_act: str = "gelu"
     multimodal_projector_bias: bool = True
@@ -160,6 +160,16 @@ class DriveCodeConfig(PreTrainedConfig):
         super().__post_init__(**kwargs)
         self.validate_number_path()
         self.validate_vision_path()
+
+    @classmethod
+    def from_dict(cls, config_dict: dict, **kwargs) -> "DriveCodeConfig | tuple[DriveCodeConfig, dict]":
+        """Stock `from_dict`; the number and vision paths are checked again after its keyword overrides, which it
+        sets one by one after `__init__` (`from_pretrained(folder, number_mode="xVal")` would pass unchecked)."""
+        loaded = super().from_dict(config_dict, **kwargs)
+        config = loaded[0] if isinstance(loaded, tuple) else loaded
+        config.validate_number_path()
+        config.validate_vision_path()
+        return loaded
 
     @property
     def number_embedding(self) -> str:
