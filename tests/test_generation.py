@@ -634,6 +634,21 @@ def test_unsupported_decoding_raises_clearly(kwargs, match):
         model.generate(input_ids=ids[None], number_values=vals[None], max_new_tokens=3, **kwargs)
 
 
+def test_token_identity_penalties_warn_in_number_modes_only(caplog):
+    # Every number is the one <number_token> id: n-gram blocking and repetition penalties see them all as one.
+    from drivecode_hf.models.drivecode import generation_drivecode
+
+    generation_drivecode.logger.warning_once.cache_clear()
+    (ids, vals), *_ = prompts()
+    for mode, warns in (("text", False), ("drivecode", True)):
+        caplog.clear()
+        tiny_model("llama", number_mode=mode).generate(
+            input_ids=ids[None], number_values=vals[None], max_new_tokens=2, no_repeat_ngram_size=2
+        )
+        assert ("treats every number as the same token" in caplog.text) is warns, mode
+    assert "no_repeat_ngram_size=2" in caplog.text
+
+
 def test_assistant_model_raises():
     model, assistant = tiny_model("llama"), tiny_model("llama", seed=1)
     (ids, vals), *_ = prompts()

@@ -169,6 +169,18 @@ def test_text_mode_pipeline_reads_numbers_from_text(processor):
     assert out["numbers"] == [42.0]
 
 
+def test_stop_strings_and_stop_sequence_stop_the_answer(processor):
+    # `generate` needs the tokenizer to match stop strings: the pipeline passes its own, and takes the stock
+    # text-generation pipeline's `stop_sequence` too.
+    pipe = pipeline("drivecode", model=make_model(processor), processor=processor)
+    answer = processor.tokenizer.encode(" Keep lane. Speed up.", add_special_tokens=False)
+    force = dict(max_new_tokens=len(answer), logits_processor=LogitsProcessorList([ForceAnswer(answer)]))
+    assert pipe(PROMPT, **force)["generated_text"].strip() == "Keep lane. Speed up."
+    for stop in (dict(stop_strings=["lane"]), dict(stop_sequence="lane")):
+        force["logits_processor"] = LogitsProcessorList([ForceAnswer(answer)])
+        assert pipe(PROMPT, **force, **stop)["generated_text"].strip() == "Keep lane", stop
+
+
 def test_streamer_writes_numbers_as_they_come(processor):
     model = make_model(processor)
     chunks = []

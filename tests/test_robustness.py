@@ -465,10 +465,13 @@ def test_generation_that_would_run_past_learned_positions_is_refused_up_front(mo
     prompt = torch.full((1, 250), 5, dtype=torch.long)
     with pytest.raises(
         ValueError,
-        match=r"reach 260 positions but the wrapped gpt2 has 256 \(max_position_embeddings\); lower max_new_tokens to at most 6",
+        match=r"feed 259 positions but the wrapped gpt2 has 256 \(max_position_embeddings\); lower max_new_tokens to at most 7",
     ):
         model.generate(input_ids=prompt, max_new_tokens=10, do_sample=False)
-    assert model.generate(input_ids=prompt, max_new_tokens=6, do_sample=False).shape[1] <= 256
+    # The last new token is never fed back: 257 tokens use 256 positions, as the stock loop's do.
+    kwargs = dict(max_new_tokens=7, do_sample=False, eos_token_id=None)
+    assert model.generate(input_ids=prompt, **kwargs).shape[1] == 257
+    assert model.language_model.generate(input_ids=prompt, **kwargs).shape[1] == 257
 
 
 @pytest.mark.parametrize("name", ["rows.json", "rows.jsonl"])

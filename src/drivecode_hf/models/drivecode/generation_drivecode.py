@@ -44,6 +44,9 @@ from torch import nn
 from transformers import GenerationMixin
 from transformers.generation import GenerateDecoderOnlyOutput, GenerationMode
 from transformers.generation.streamers import BaseStreamer
+from transformers.utils import logging
+
+logger = logging.get_logger(__name__)
 
 __all__ = [
     "DriveCodeGenerateOutput",
@@ -52,6 +55,25 @@ __all__ = [
     "number_values_need_checks",
     "step_number_values",
 ]
+
+
+def _warn_token_identity_penalties(generation_config) -> None:
+    """Stock repetition penalties key on token ids, and every number is the one `<number_token>` id."""
+    active = [
+        f"{name}={value}"
+        for name, value, neutral in (
+            ("no_repeat_ngram_size", generation_config.no_repeat_ngram_size, (None, 0)),
+            ("repetition_penalty", generation_config.repetition_penalty, (None, 1.0)),
+        )
+        if value not in neutral
+    ]
+    if active:
+        logger.warning_once(
+            f"DriveCodeForCausalLM.generate: {', '.join(active)} treats every number as the same token "
+            "(`<number_token>`), whatever its value: a second waypoint pair or a number the prompt already holds "
+            "can be blocked or penalised. See docs/generation.md."
+        )
+
 
 # `output_hidden_states` as an index list (transformers' output capturing keeps only those layers): the number head
 # reads the wrapped LM's last hidden state, after its final norm.
@@ -215,18 +237,22 @@ class DriveCodeGenerationMixin(GenerationMixin):
         **model_kwargs,
     ) -> DriveCodeGenerateOutput | torch.LongTensor:
         # Checked once here: the decode steps skip the forward's checks, and a learned position table (GPT-2)
-        # would otherwise fail with an IndexError at the step that runs past it.
+        # would otherwise fail with an IndexError at the step that runs past it. The last new token is never fed
+        # back, so `max_length - 1` positions are used, as in the stock loop.
         limit = self.learned_position_limit()
         if (
             limit is not None
             and generation_config.max_length is not None
-            and generation_config.max_length > limit
+            and generation_config.max_length - 1 > limit
         ):
             raise ValueError(
-                f"DriveCodeForCausalLM.generate: the prompt ({input_ids.shape[1]} tokens) plus the new tokens reach "
-                f"{generation_config.max_length} positions but the wrapped {self.config.text_config.model_type} has "
-                f"{limit} (max_position_embeddings); lower max_new_tokens to at most {max(0, limit - input_ids.shape[1])} or truncate the prompt."
+                f"DriveCodeForCausalLM.generate: the prompt ({input_ids.shape[1]} tokens) plus the new tokens "
+                f"(max_length {generation_config.max_length}) feed {generation_config.max_length - 1} positions but "
+                f"the wrapped {self.config.text_config.model_type} has {limit} (max_position_embeddings); lower "
+                f"max_new_tokens to at most {max(0, limit + 1 - input_ids.shape[1])} or truncate the prompt."
             )
+        if self._has_number_loop():
+            _warn_token_identity_penalties(generation_config)
         if not self._has_number_loop():
             return super()._sample(
                 input_ids,

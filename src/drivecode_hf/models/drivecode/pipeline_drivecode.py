@@ -90,9 +90,14 @@ class DriveCodePipeline(Pipeline):
         self,
         add_generation_prompt: bool | None = None,
         skip_special_tokens: bool | None = None,
+        stop_sequence: str | list[str] | None = None,
         **generate_kwargs: Any,
     ):
         preprocess_params, forward_params, postprocess_params = {}, {}, {}
+        if stop_sequence is not None:  # as the stock text-generation pipeline: `generate`'s `stop_strings`
+            generate_kwargs["stop_strings"] = (
+                [stop_sequence] if isinstance(stop_sequence, str) else stop_sequence
+            )
         if add_generation_prompt is not None:
             preprocess_params["add_generation_prompt"] = add_generation_prompt
         if skip_special_tokens is not None:
@@ -138,8 +143,18 @@ class DriveCodePipeline(Pipeline):
         generate_kwargs = self._prepare_generate_kwargs(
             dict(generate_kwargs or {}), return_dict_in_generate=True, output_scores=False
         )
-        if "pad_token_id" not in generate_kwargs and self.tokenizer is not None:
-            generate_kwargs["pad_token_id"] = self.tokenizer.pad_token_id
+        tokenizer = (
+            self.tokenizer if self.tokenizer is not None else getattr(self.processor, "tokenizer", None)
+        )
+        if "pad_token_id" not in generate_kwargs and tokenizer is not None:
+            generate_kwargs["pad_token_id"] = tokenizer.pad_token_id
+        stop_strings = generate_kwargs.get(
+            "stop_strings", getattr(self.model.generation_config, "stop_strings", None)
+        )
+        if stop_strings and "tokenizer" not in generate_kwargs and tokenizer is not None:
+            generate_kwargs["tokenizer"] = (
+                tokenizer  # `generate` matches stop strings on the tokenizer's pieces
+            )
         input_ids = model_inputs["input_ids"]
         out = self.model.generate(**model_inputs, **generate_kwargs)
         prompt_length = input_ids.shape[1]
