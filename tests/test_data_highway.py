@@ -81,6 +81,13 @@ def test_same_seed_same_json_other_seed_differs(tiny, tmp_path):
     assert [s["targets"] for s in other] != [s["targets"] for s in first]
 
 
+@pytest.mark.parametrize("seed", [-1, 1.5, True])
+def test_a_bad_seed_is_refused_before_anything_is_written(tmp_path, seed):
+    with pytest.raises(ValueError, match=rf"seed must be an integer >= 0, got {seed!r}"):
+        H.generate_dataset(tmp_path / "data", n_episodes=1, steps_per_episode=2, seed=seed, progress=False)
+    assert list(tmp_path.iterdir()) == []  # no staging folder left behind
+
+
 def test_tracker_prompt_matches_training_prompt():
     samples = H.generate_dataset(
         None, n_episodes=1, steps_per_episode=3, scenarios=("merge",), seed=5, progress=False

@@ -154,6 +154,25 @@ def test_closed_loop_cis_resample_an_episode_with_all_its_training_seeds():
         if seeds == [0]:
             expected = ci
     assert ci == pytest.approx(expected) and ci[1] - ci[0] > 0.2
+    # In distribution means the scenarios the arms were trained on, whatever they are.
+    dense = drive("text", [0])
+    for e in dense:
+        e.scenario = "dense"
+    closed = summarize_closed_loop(dense, {"text": [0]}, DemoSettings(n_bootstrap=50, scenarios=("dense",)))
+    assert (
+        closed["text"]["in_distribution"]["n_episodes"] == 6 and closed["text"]["out_of_distribution"] is None
+    )
+
+
+def test_results_json_stores_nan_as_null_and_reads_it_back_as_nan():
+    from drivecode_hf.driving.closed_loop import episodes_from_results
+    from drivecode_hf.evaluation.report import json_safe
+
+    short = _episode(steps=1, jerk=math.nan, comfort=math.nan)  # too short for a jerk
+    text = json.dumps(json_safe({"episodes": [short.to_dict(), _episode().to_dict()]}), allow_nan=False)
+    (again, other) = episodes_from_results(json.loads(text))
+    assert math.isnan(again.jerk) and math.isnan(again.comfort) and again.steps == 1 and other.jerk == 0.0
+    assert summarize([again, other], n_bootstrap=20)["jerk"] == 0.0
 
 
 def test_comfort_metrics():
@@ -252,7 +271,7 @@ def test_drive_command_end_to_end_with_a_tiny_model(tiny_checkpoint, tmp_path):
             "--episodes", "1", "--steps", "2", "--scenario", "highway", "dense", "--max-new-tokens", "6",
             "--bootstrap", "20", "--output", str(out)]  # fmt: skip
     assert main(argv) == 0
-    results = json.loads((out / "results.json").read_text())
+    results = json.loads((out / "results.json").read_text(), parse_constant=pytest.fail)  # standard JSON
     dc = results["policies"]["drivecode"]
     assert set(results["policies"]) == {"drivecode", "constant"}
     for key in ("driving_score", "route_completion", "success", "collision", "mean_speed", "jerk", "comfort"):
@@ -596,6 +615,11 @@ def test_combine_comparisons_equals_one_run():
         (["drive", "--steps", "0"], "argument --steps: must be >= 1, got 0"),
         (["drive", "--max-new-tokens", "0"], "argument --max-new-tokens: must be >= 1, got 0"),
         (["drive", "--route-speed", "0"], "argument --route-speed: must be a finite number > 0, got 0"),
+        (["drive", "--seed", "-3"], "argument --seed: must be >= 0, got -3"),
+        (
+            ["dagger", "--checkpoint", "c", "--data", "d", "--output", "o", "--seed", "-1"],
+            "argument --seed: must be >= 0, got -1",
+        ),  # fmt: skip
         (
             ["dagger", "--checkpoint", "c", "--data", "d", "--output", "o", "--threads", "0"],
             "argument --threads: must be >= 1, got 0",
@@ -637,6 +661,22 @@ def test_a_device_this_machine_lacks_is_refused_when_the_command_starts(
     # It parses (documented `--device cuda` commands are valid anywhere) and fails at the start, in one line.
     assert main(["drive", "--device", device, "--output", str(tmp_path / "out")]) == 2
     assert f"drivecode drive: error: {message}" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--scenario", "highway", "highway"], "--scenario: ['highway'] given more than once"),
+        (["--scenario", "higway"], "--scenario: unknown scenarios ['higway']; known: ["),
+        (["--in-distribution", "higway"], "--in-distribution: unknown scenarios ['higway']"),
+    ],
+)
+def test_drive_refuses_unknown_or_repeated_scenarios_before_loading_anything(argv, message, tmp_path, capsys):
+    from drivecode_hf.cli import main
+
+    assert main(["drive", *argv, "--output", str(tmp_path / "out")]) == 2
+    assert f"drivecode drive: error: {message}" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
 
 
 def test_drive_device_accepts_an_available_device():

@@ -557,7 +557,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--scenarios", nargs="+", default=["highway", "merge"], help="keys of drivecode_hf.data.SCENARIOS"
     )
-    p.add_argument("--seed", type=int, default=0, help="base seed (env seed = seed * 1000003 + episode)")
+    p.add_argument(
+        "--seed", type=_non_negative_int, default=0, help="base seed (env seed = seed * 1000003 + episode)"
+    )
     p.add_argument(
         "--test-fraction", type=_fraction, default=0.2, help="fraction of episodes in the test split"
     )
@@ -626,7 +628,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-steps", type=_positive_int, default=500, help="optimiser steps")
     p.add_argument("--batch-size", type=_positive_int, default=16, help="per-device batch size")
     p.add_argument("--lr", type=_positive_float, default=2e-3, help="peak learning rate (AdamW, cosine)")
-    p.add_argument("--seed", type=int, default=0, help="initialisation and data-order seed")
+    p.add_argument("--seed", type=_non_negative_int, default=0, help="initialisation and data-order seed")
     p.add_argument("--warmup-ratio", type=_fraction, default=0.03, help="warmup as a fraction of --max-steps")
     p.add_argument("--save-steps", type=_non_negative_int, default=500,
                    help="save a resumable checkpoint under OUTPUT/trainer every N steps (0: never)")  # fmt: skip
@@ -694,7 +696,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--steps", type=_positive_int, default=None, help="training steps per arm")
     p.add_argument("--episodes", type=_positive_int, default=None, help="episodes of generated data")
-    p.add_argument("--seed", type=int, default=None, help="seed of data and initialisation")
+    p.add_argument("--seed", type=_non_negative_int, default=None, help="seed of data and initialisation")
     p.add_argument(
         "--train-seeds",
         type=_positive_int,

@@ -45,7 +45,7 @@ from .evaluation.comparison import (
     rmse_cis,
     seed_interval,
 )
-from .evaluation.report import fmt, metric_with_ci
+from .evaluation.report import fmt, json_safe, metric_with_ci
 from .training.experiment import DEFAULT_NORMALIZATION_TRANSFORMS, ModelSize, TrainSettings
 
 ARMS_DEFAULT = ("drivecode", "text", "xval")
@@ -252,6 +252,7 @@ def _drive(policies: Sequence, settings: DemoSettings, progress: bool = False) -
         settings.closed_loop_episodes,
         seed=settings.closed_loop_seed,
         settings=EpisodeSettings(n_steps=settings.closed_loop_steps),
+        in_distribution=settings.scenarios,  # the scenarios the arms were trained on
         n_bootstrap=settings.n_bootstrap,
         progress=progress,
     )
@@ -259,21 +260,6 @@ def _drive(policies: Sequence, settings: DemoSettings, progress: bool = False) -
 
 # ----------------------------------------------------------------------------------------------------------
 # Reporting
-def json_safe(value):
-    """`value` with non-finite floats as `None`, so results.json stays standard JSON (bucket edges use inf)."""
-    if isinstance(value, dict):
-        return {key: json_safe(item) for key, item in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [json_safe(item) for item in value]
-    if isinstance(value, (float, np.floating)):
-        return float(value) if math.isfinite(value) else None
-    if isinstance(value, np.integer):
-        return int(value)
-    if isinstance(value, np.ndarray):
-        return json_safe(value.tolist())
-    return value
-
-
 def _count(value) -> str:
     """A count, or a mean count over seeds (one decimal)."""
     if isinstance(value, float) and not value.is_integer():
@@ -543,10 +529,10 @@ def print_tables(results: dict) -> None:
 # ----------------------------------------------------------------------------------------------------------
 def summarize_closed_loop(episodes: Sequence, seeds_of: dict[str, list[int]], settings: DemoSettings) -> dict:
     """Per policy: episode means with bootstrap CIs over all its episodes (all seeds pooled; an episode is
-    resampled with all its training seeds), in and out of distribution, plus the per-seed driving scores with a
+    resampled with all its training seeds), in and out of distribution (in: the training `scenarios`), plus the per-seed driving scores with a
     t-interval over seeds; and paired drivecode-minus-other driving-score differences over matching (training
     seed, scenario, episode) triples, resampled the same way."""
-    from .driving.closed_loop import IN_DISTRIBUTION, seed_grid, summarize
+    from .driving.closed_loop import seed_grid, summarize
     from .evaluation.comparison import seeds_bootstrap_ci
 
     out: dict = {}
@@ -554,7 +540,7 @@ def summarize_closed_loop(episodes: Sequence, seeds_of: dict[str, list[int]], se
         mine = [e for e in episodes if e.policy == name]
         summary = summarize(mine, n_bootstrap=settings.n_bootstrap, seed=0)
         for split, keep in (("in_distribution", True), ("out_of_distribution", False)):
-            part = [e for e in mine if (e.scenario in IN_DISTRIBUTION) == keep]
+            part = [e for e in mine if (e.scenario in settings.scenarios) == keep]
             summary[split] = summarize(part, settings.n_bootstrap, 0) if part else None
             if part and name in seeds_of:
                 per_seed = [
@@ -575,7 +561,7 @@ def summarize_closed_loop(episodes: Sequence, seeds_of: dict[str, list[int]], se
                 (e, ref[key] - e.driving_score)
                 for e in episodes
                 if e.policy == other
-                and (e.scenario in IN_DISTRIBUTION) == keep
+                and (e.scenario in settings.scenarios) == keep
                 and (key := (e.train_seed, e.scenario, e.seed)) in ref
             ]
             diffs = [d for _, d in pairs]

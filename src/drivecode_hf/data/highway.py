@@ -670,11 +670,11 @@ def generate_dataset(
         raise ValueError(f"unknown scenarios {unknown or list(scenarios)}; known: {sorted(SCENARIOS)}")
     if render and out_dir is None:
         raise ValueError("render=True needs an out_dir to write the frames to")
-    from .dataset_io import abandon_dataset_write, finish_dataset_write, start_dataset_write
-
-    # `out` is the hidden staging folder (frames are written into it during the simulation).
-    out = start_dataset_write(out_dir, overwrite=overwrite) if out_dir is not None else None
     import numpy as np
+
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
+    from .dataset_io import abandon_dataset_write, finish_dataset_write, start_dataset_write
 
     episode_scenario = [scenarios[e % len(scenarios)] for e in range(n_episodes)]
     split_of: dict[int, str] = {}
@@ -691,14 +691,16 @@ def generate_dataset(
 
     envs: dict[str, Any] = {}
     samples: list[dict] = []
-    iterator = range(n_episodes)
-    if progress:
-        from tqdm.auto import tqdm
-
-        iterator = tqdm(iterator, desc="highway-env episodes", unit="ep")
-    if out is not None and render:
-        (out / "images").mkdir(parents=True, exist_ok=True)
+    # `out` is the hidden staging folder (frames are written into it during the simulation).
+    out = start_dataset_write(out_dir, overwrite=overwrite) if out_dir is not None else None
     try:
+        iterator = range(n_episodes)
+        if progress:
+            from tqdm.auto import tqdm
+
+            iterator = tqdm(iterator, desc="highway-env episodes", unit="ep")
+        if out is not None and render:
+            (out / "images").mkdir(parents=True, exist_ok=True)
         for e in iterator:
             scenario = episode_scenario[e]
             env_seed = seed * 1_000_003 + e

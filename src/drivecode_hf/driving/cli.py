@@ -165,7 +165,7 @@ def _number_mode(folder: Path) -> str:
 def add_drive_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add the `drive` sub-command to `sub` (the `drivecode` sub-parsers)."""
     # `drivecode_hf.cli` is loaded already: its `build_parser` calls this.
-    from ..cli import _positive_float, _positive_int
+    from ..cli import _non_negative_int, _positive_float, _positive_int
 
     p = sub.add_parser(
         "drive",
@@ -206,7 +206,7 @@ def add_drive_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser
         default=None,
         help="scenarios seen in training (default: highway merge)",
     )
-    p.add_argument("--seed", type=int, default=10_000, help="episode e uses env seed SEED + e")
+    p.add_argument("--seed", type=_non_negative_int, default=10_000, help="episode e uses env seed SEED + e")
     p.add_argument(
         "--route-speed", type=_positive_float, default=15.0, help="route length = this x episode time (m/s)"
     )
@@ -253,10 +253,26 @@ def add_drive_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser
     return p
 
 
+def check_scenario_names(scenarios: list[str], in_distribution: list[str] | None) -> None:
+    """Refuses an unknown or repeated `--scenario` / `--in-distribution` name (ValueError), before any model loads:
+    a repeated scenario would drive its episodes twice and count them as independent; a misspelt
+    `--in-distribution` name would silently make every scenario out of distribution."""
+    from ..data.highway import SCENARIOS
+
+    for option, names in (("--scenario", scenarios), ("--in-distribution", in_distribution or [])):
+        unknown = [name for name in names if name not in SCENARIOS]
+        if unknown:
+            raise ValueError(f"{option}: unknown scenarios {unknown}; known: {sorted(SCENARIOS)}")
+        repeated = sorted({name for name in names if names.count(name) > 1})
+        if repeated:
+            raise ValueError(f"{option}: {repeated} given more than once")
+
+
 def run_drive(args: argparse.Namespace) -> int:
     """The `drive` command: build the policies, run every episode, write and print the results."""
     check_drive_output(args.output)  # before anything long
     check_device(args.device)
+    check_scenario_names(args.scenarios, args.in_distribution)
     import torch
 
     from .closed_loop import IN_DISTRIBUTION, EpisodeSettings, drive_arms, results_markdown, write_results
@@ -311,7 +327,10 @@ def run_drive(args: argparse.Namespace) -> int:
 
 def add_dagger_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add the `dagger` sub-command to `sub` (the `drivecode` sub-parsers)."""
-    from ..cli import _positive_int  # loaded already: `drivecode_hf.cli.build_parser` calls this
+    from ..cli import (
+        _non_negative_int,
+        _positive_int,
+    )  # loaded already: `drivecode_hf.cli.build_parser` calls this
 
     p = sub.add_parser(
         "dagger",
@@ -328,7 +347,12 @@ def add_dagger_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParse
     p.add_argument("--steps", type=_positive_int, default=40, help="policy steps (0.5 s) per episode at most")
     p.add_argument("--scenario", "--scenarios", dest="scenarios", nargs="+", default=None,
                    help="default: the source data's scenarios")  # fmt: skip
-    p.add_argument("--seed", type=int, default=None, help="episode e uses env seed SEED + e (default 40000)")
+    p.add_argument(
+        "--seed",
+        type=_non_negative_int,
+        default=None,
+        help="episode e uses env seed SEED + e (default 40000)",
+    )
     p.add_argument("--overwrite", action="store_true", help="replace an --output folder holding other files")
     p.add_argument("--threads", type=_positive_int, default=1, help="torch threads")
     p.add_argument("--device", default=None, help="torch device of the model (default: cpu)")

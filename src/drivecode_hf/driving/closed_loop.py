@@ -35,7 +35,7 @@ import numpy as np
 
 from ..data.highway import farthest_lane_end_x, replace_ego, skip_observations
 from ..evaluation.comparison import seeds_bootstrap_ci
-from ..evaluation.report import fmt, with_ci
+from ..evaluation.report import fmt, json_safe, with_ci
 from .policies import Policy
 
 __all__ = [
@@ -808,7 +808,8 @@ def results_markdown(results: dict) -> str:
         f"\nScenarios: in-distribution {scen['in_distribution']}, out-of-distribution "
         f"{scen['out_of_distribution']}; seeds {scen['seeds'][0]}..{scen['seeds'][-1]} for every policy; "
         f"{scen['n_steps']} policy steps (0.5 s) at most, route speed {scen['route_speed']} m/s. "
-        "collision / success: fraction of episodes; fallback: fraction of steps."
+        "collision / success: fraction of episodes; fallback: fraction of an episode's steps, averaged over "
+        "episodes."
     )
     if scen.get("batch_episodes"):
         note += (
@@ -943,7 +944,13 @@ def plot_latency(path: str | Path, episodes: Sequence[EpisodeResult]) -> Path | 
 def episodes_from_results(results: dict) -> list[EpisodeResult]:
     """The `EpisodeResult`s stored in a `results.json` payload (e.g. to redraw the pictures)."""
     names = {f.name for f in fields(EpisodeResult)}
-    return [EpisodeResult(**{k: v for k, v in row.items() if k in names}) for row in results["episodes"]]
+    floats = {f.name for f in fields(EpisodeResult) if f.type in ("float", float)}  # NaN is stored as null
+    return [
+        EpisodeResult(
+            **{k: math.nan if v is None and k in floats else v for k, v in row.items() if k in names}
+        )
+        for row in results["episodes"]
+    ]
 
 
 def write_results(
@@ -960,6 +967,8 @@ def write_results(
         lat = plot_latency(out / "latency.png", episodes)
         files.update(episode_plot=str(ep) if ep else None, latency_plot=str(lat) if lat else None)
     payload["files"] = files
-    (out / "results.json").write_text(json.dumps(payload, indent=1, default=float))
+    (out / "results.json").write_text(
+        json.dumps(json_safe(payload), indent=1, default=float, allow_nan=False)
+    )
     (out / "results.md").write_text(results_markdown(results))
     return files

@@ -1,4 +1,4 @@
-"""Table cells: a number to fixed decimals, a number with its 95 % interval in brackets.
+"""Table cells: a number to fixed decimals, a number with its 95 % interval in brackets; `json_safe` for results.
 
 Owns the formatting shared by the demo's `results.md`, the closed-loop table and the model card. Each caller
 keeps its own look through parameters: the mark for a missing value (`missing`), whether non-numbers count as
@@ -11,6 +11,23 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from typing import Any
+
+import numpy as np
+
+
+def json_safe(value: Any) -> Any:
+    """`value` with non-finite floats as `None`, so results.json stays standard JSON (bucket edges use inf)."""
+    if isinstance(value, dict):
+        return {key: json_safe(item) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(item) for item in value]
+    if isinstance(value, (float, np.floating)):
+        return float(value) if math.isfinite(value) else None
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, np.ndarray):
+        return json_safe(value.tolist())
+    return value
 
 
 def finite_number(value: Any) -> float | None:
@@ -62,4 +79,4 @@ def metric_with_ci(
     return with_ci(metrics.get(key), ci, digits, missing, numbers_only)
 
 
-__all__ = ["finite_number", "fmt", "metric_with_ci", "with_ci"]
+__all__ = ["finite_number", "fmt", "json_safe", "metric_with_ci", "with_ci"]
