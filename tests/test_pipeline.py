@@ -262,8 +262,14 @@ def test_a_loaded_checkpoint_saved_again_with_save_pretrained_still_runs_its_pip
     assert (again / "pipeline_drivecode.py").read_text() == (first / "pipeline_drivecode.py").read_text()
     want = pipeline(model=str(first), trust_remote_code=True)(PROMPT, max_new_tokens=4)
     assert pipeline(model=str(again), trust_remote_code=True)(PROMPT, max_new_tokens=4) == want
-    # Remote code without the package may not have the pipeline file beside it: then no entry, not a dead one.
+    # Remote code without the package has no pipeline file beside it: it comes from the folder loaded from...
     monkeypatch.setattr(modeling_drivecode, "_CODE_DIR", str(tmp_path / "elsewhere"))
+    loaded.save_pretrained(tmp_path / "resaved")
+    assert (tmp_path / "resaved" / "pipeline_drivecode.py").read_text() == (
+        first / "pipeline_drivecode.py"
+    ).read_text()
+    # ... and where that folder lacks it too, the folder gets no entry, not a dead one.
+    (first / "pipeline_drivecode.py").unlink()
     loaded.save_pretrained(tmp_path / "bare")
     assert "custom_pipelines" not in json.loads((tmp_path / "bare" / "config.json").read_text())
     assert not (tmp_path / "bare" / "pipeline_drivecode.py").exists()

@@ -66,3 +66,26 @@ def test_the_model_cards_default_example_is_a_prompt_of_the_highway_data(monkeyp
     card = build_model_card(number_mode="drivecode", metrics=None, results_section="-", training="-",
                             parameters=1, n_train=1, scenarios=["highway"])  # fmt: skip
     assert card_example_prompt(card.text) == EXAMPLE_PROMPT  # split over lines as adjacent literals
+
+
+def test_the_card_declares_the_base_models_license_and_hub_id_where_they_can_be_read(tmp_path):
+    from huggingface_hub import ModelCard
+
+    from drivecode_hf.model_card import base_license, build_model_card, hub_base_model
+
+    assert base_license("scratch") == base_license("smollm2") == "apache-2.0"
+    assert base_license("meta-llama/Llama-2-7b-hf") is None  # a Hub id: its card is not here to read
+    local = tmp_path / "llama"
+    local.mkdir()
+    assert base_license(str(local)) is None
+    (local / "README.md").write_text("---\nlicense: llama2\n---\n# Llama 2\n")
+    assert base_license(str(local)) == "llama2"
+    # A Hub cache snapshot folder names its repo.
+    snapshot = tmp_path / "hub" / "models--Qwen--Qwen2-0.5B" / "snapshots" / "abc123"
+    snapshot.mkdir(parents=True)
+    (snapshot / "config.json").write_text("{}")
+    assert hub_base_model(str(snapshot)) == "Qwen/Qwen2-0.5B"
+    kwargs = dict(number_mode="drivecode", metrics=None, results_section="", training="", parameters=1,
+                  n_train=1, scenarios=["highway"], base_model="meta-llama/Llama-2-7b-hf")  # fmt: skip
+    assert ModelCard(str(build_model_card(**kwargs, license=None))).data.license is None
+    assert ModelCard(str(build_model_card(**kwargs, license="llama2"))).data.license == "llama2"

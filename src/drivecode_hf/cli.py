@@ -269,7 +269,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from transformers import AutoTokenizer
 
     from .data import load_driving_dataset
-    from .model_card import build_model_card, hub_base_model, results_table
+    from .model_card import base_license, build_model_card, hub_base_model, results_table
     from .models.drivecode.pipeline_drivecode import save_drivecode_folder
     from .training.experiment import (
         ModelSize,
@@ -392,8 +392,12 @@ def _cmd_train(args: argparse.Namespace) -> int:
         card = build_model_card(number_mode=args.arm, metrics=final, results_section=section, training=training,
                                 parameters=count_parameters(model), n_train=len(train_ds), scenarios=scenarios,
                                 base_model=hub_base_model(args.base), dataset_id=args.dataset_id,
+                                license=(license_ := base_license(args.base)),
                                 example_prompt=_example_prompt(test if test is not None else train_ds))  # fmt: skip
         card.save(out / "README.md")
+        if license_ is None:
+            print(f"note: the model card declares no license: the weights carry {args.base}'s; add its `license` "
+                  f"to {out / 'README.md'} before pushing to the Hub")  # fmt: skip
         _train_record(out, args, "complete", data_sha256=data_sha256, final_eval=final, log_history=log)
         print(f"saved the {args.arm} arm to {out} (model card: {out / 'README.md'})")
     return 0

@@ -58,7 +58,10 @@ def hub_base_model(base: str | None) -> str | None:
         return SMOLLM2_REPO_ID
     candidate: Any = base
     config = Path(base).expanduser() / "config.json"
-    if Path(base).expanduser().exists():
+    snapshot = _hub_cache_repo_id(Path(base).expanduser())
+    if snapshot is not None:
+        candidate = snapshot
+    elif Path(base).expanduser().exists():
         try:
             candidate = json.loads(config.read_text()).get("_name_or_path")
         except (OSError, ValueError):
@@ -70,6 +73,35 @@ def hub_base_model(base: str | None) -> str | None:
     except HFValidationError:
         return None
     return candidate
+
+
+def _hub_cache_repo_id(folder: Path) -> str | None:
+    """`owner/name` of a Hub cache snapshot folder (`.../models--owner--name/snapshots/<revision>`), else None."""
+    parts = folder.resolve().parts if folder.exists() else folder.parts
+    if len(parts) >= 3 and parts[-2] == "snapshots" and parts[-3].startswith("models--"):
+        return parts[-3].removeprefix("models--").replace("--", "/")
+    return None
+
+
+def base_license(base: str | None) -> str | None:
+    """The license to declare for a model trained from `base` (as `drivecode train --base` takes it).
+
+    `apache-2.0` for a from-scratch model (this project's) and SmolLM2 (its own); a local folder's (or Hub cache
+    snapshot's) README.md front matter `license` when it has one; else None, and the card declares none: the
+    weights carry the base model's license, which cannot be read here (no Hub), so the user must state it.
+    """
+    if base in (None, "", "scratch", "smollm2"):
+        return "apache-2.0"
+    readme = Path(base).expanduser() / "README.md"
+    if not readme.is_file():
+        return None
+    try:
+        from huggingface_hub import ModelCard
+
+        license_ = ModelCard.load(readme).data.to_dict().get("license")
+    except Exception:  # an unreadable card is no license, not a failed training run
+        return None
+    return license_ if isinstance(license_, str) and license_ else None
 
 
 # A prompt of the highway data, written by its own `state_prompt`, for a card built without one of the model's.
@@ -116,6 +148,7 @@ def build_model_card(
     dataset_id: str | None = None,
     model_name: str | None = None,
     example_prompt: str | None = None,
+    license: str | None = "apache-2.0",
 ):
     """A `huggingface_hub.ModelCard` for one arm's checkpoint.
 
@@ -132,6 +165,8 @@ def build_model_card(
         model_name (`str`, *optional*, defaults to `drivecode-highway-<number_mode>`).
         example_prompt (`str`, *optional*, defaults to `EXAMPLE_PROMPT`): the prompt of the card's pipeline
             example; give one of the model's own held-out prompts, so that the example asks what it was trained on.
+        license (`str`, *optional*, defaults to `"apache-2.0"`): the card's `license`; a fine-tune carries its
+            base model's (see `base_license`); None declares none.
     """
     from huggingface_hub import EvalResult, ModelCard, ModelCardData
     from huggingface_hub.utils import validate_repo_id
@@ -161,7 +196,7 @@ def build_model_card(
     data = ModelCardData(
         library_name="transformers",
         pipeline_tag="text-generation",
-        license="apache-2.0",
+        license=license,
         language="en",
         base_model=base_model,
         datasets=[dataset_id] if dataset_id else None,
@@ -230,6 +265,7 @@ __all__ = [
     "CARD_METRICS",
     "EXAMPLE_PROMPT",
     "TRANSFORMERS_FLOOR",
+    "base_license",
     "build_model_card",
     "hub_base_model",
     "render_model_card",

@@ -315,13 +315,19 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
         weights (it sits next to this file in the package), or, where it is not here (remote code without the
         package), drop the entry, so that a folder never names a file it lacks (`save_drivecode_folder` writes
         both)."""
-        here, missing = _CODE_DIR, []
+        # The code beside this file, else the folder the model was loaded from (remote code's module cache holds
+        # only the model's own imports, not the pipeline's).
+        loaded_from = str(getattr(self.config, "_name_or_path", "") or "")
+        here = [_CODE_DIR, *([loaded_from] if os.path.isdir(loaded_from) else [])]
+        missing = []
         for entry in (getattr(self.config, "custom_pipelines", None) or {}).values():
             module = str(entry.get("impl", "")).split(".")[0] if isinstance(entry, dict) else ""
-            source, target = (os.path.join(folder, f"{module}.py") for folder in (here, save_directory))
+            target = os.path.join(save_directory, f"{module}.py")
             if not module or os.path.exists(target):
                 continue
-            if os.path.isfile(source):
+            sources = [os.path.join(folder, f"{module}.py") for folder in here]
+            source = next((path for path in sources if os.path.isfile(path)), None)
+            if source is not None:
                 shutil.copyfile(source, target)
             else:
                 missing.append(f"{module}.py")
