@@ -80,14 +80,45 @@ def errors_by_group(errors: Sequence[dict[str, np.ndarray]], groups: Sequence[st
     return out
 
 
+def _seed_stats(
+    values: np.ndarray, keep: np.ndarray, idx: np.ndarray, stat: Callable[[np.ndarray], float]
+) -> np.ndarray:
+    """`stat` of each seed (row of `values`) on its kept entries of each resample (row of column indices `idx`):
+    `(resamples, seeds)`, NaN where a seed keeps no entry of that resample. `np.mean` and `rmse` vectorised."""
+    out = np.full((len(idx), len(values)), np.nan)
+    for s, (row, k) in enumerate(zip(values, keep)):
+        picked, kept = row[idx], k[idx]
+        if stat is np.mean or stat is rmse:
+            power = 1 if stat is np.mean else 2
+            count = kept.sum(axis=1)
+            total = np.where(kept, picked, 0.0) ** power
+            with np.errstate(invalid="ignore", divide="ignore"):
+                mean = total.sum(axis=1) / count
+            out[:, s] = np.where(count > 0, mean if power == 1 else np.sqrt(mean), np.nan)
+        else:
+            out[:, s] = [stat(p[m]) if m.any() else math.nan for p, m in zip(picked, kept)]
+    return out
+
+
+def _mean_over_seeds(stats: np.ndarray) -> np.ndarray:
+    """The mean over seeds (last axis) of the finite per-seed values, as `finite_mean` gives the headline; NaN
+    where no seed has one."""
+    finite = np.isfinite(stats)
+    count = finite.sum(axis=-1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(count > 0, np.where(finite, stats, 0.0).sum(axis=-1) / count, np.nan)
+
+
 def seeds_bootstrap_ci(
     errors: np.ndarray, stat: Callable[[np.ndarray], float] = np.mean, n_bootstrap: int = 1000, seed: int = 0
 ) -> list[float]:
-    """95 % percentile-bootstrap CI of `stat` over the finite entries of `errors`.
+    """95 % percentile-bootstrap CI of the mean over training seeds of each seed's `stat` on its finite entries.
 
     `errors` is `(N,)` (one training seed) or `(S, N)`: S seeds' errors on the same N test samples. The test
-    samples are resampled, each with all its seeds' errors: they are one draw of the test set, not S draws. One
-    seed gives `bootstrap_ci` over the finite values.
+    samples are resampled, each with all its seeds' errors: they are one draw of the test set, not S draws. In
+    each resample every seed's `stat` is computed on its own finite entries and the S values averaged, the
+    statistic `aggregate_seeds` reports (the mean of the per-seed RMSEs), not `stat` of all seeds' errors pooled.
+    One seed gives `bootstrap_ci` over the finite values.
     """
     v = np.atleast_2d(np.asarray(errors, dtype=float))
     if v.shape[0] == 1:
@@ -98,7 +129,7 @@ def seeds_bootstrap_ci(
     if not v.size:
         return [math.nan, math.nan]
     idx = np.random.default_rng(seed).integers(0, v.shape[1], size=(n_bootstrap, v.shape[1]))
-    stats = np.array([stat(v[:, row][keep[:, row]]) for row in idx])
+    stats = _mean_over_seeds(_seed_stats(v, keep, idx, stat))
     return [float(q) for q in np.quantile(stats, [0.025, 0.975])]
 
 
@@ -112,7 +143,9 @@ def seeds_paired_bootstrap(
     """`paired_bootstrap` of `stat(err_a) - stat(err_b)` on the entries both arms have (finite in both).
 
     `(N,)` or `(S, N)` arrays as in `seeds_bootstrap_ci`: with several seeds the test samples are resampled, each
-    with all its seeds' errors in both arms. `n` counts the paired entries (samples x seeds).
+    with all its seeds' errors in both arms, and the difference is the mean over seeds of each seed's
+    `stat(a) - stat(b)` on its paired entries (with every entry paired, the difference of the two arms' headline
+    means over seeds). `n` counts the paired entries (samples x seeds).
     """
     a, b = np.atleast_2d(np.asarray(err_a, dtype=float)), np.atleast_2d(np.asarray(err_b, dtype=float))
     if a.shape != b.shape:
@@ -125,11 +158,14 @@ def seeds_paired_bootstrap(
     columns = both.any(axis=0)
     a, b, both = a[:, columns], b[:, columns], both[:, columns]
     idx = np.random.default_rng(seed).integers(0, a.shape[1], size=(n_bootstrap, a.shape[1]))
-    diffs = np.array([stat(a[:, row][both[:, row]]) - stat(b[:, row][both[:, row]]) for row in idx])
+    # Row 0: the observed sample (every column once); then the resamples.
+    idx = np.concatenate([np.arange(a.shape[1])[None, :], idx])
+    per_seed = _mean_over_seeds(_seed_stats(a, both, idx, stat) - _seed_stats(b, both, idx, stat))
+    observed, diffs = per_seed[0], per_seed[1:]
     low, high = np.quantile(diffs, [0.025, 0.975])
     ge, le = float(np.mean(diffs >= 0)), float(np.mean(diffs <= 0))
     return {
-        "diff": float(stat(a[both]) - stat(b[both])),
+        "diff": float(observed),
         "ci": [float(low), float(high)],
         "p_a_not_better": ge,
         "p_two_sided": min(1.0, 2 * min(ge, le)),
@@ -195,8 +231,9 @@ def aggregate_seeds(
     per_seed: Sequence[dict], pooled: dict[str, np.ndarray], n_bootstrap: int, seed: int
 ) -> dict:
     """One arm's metrics over training seeds: the mean of every number, `*_seeds` and `*_seed_ci` (t-interval over
-    seeds) for the headline metrics, and `*_ci` recomputed on all seeds' errors (`pooled`: `(S, N)` per metric),
-    resampling test samples with all their seeds (`seeds_bootstrap_ci`). One seed: unchanged."""
+    seeds) for the headline metrics, and `*_ci` recomputed from all seeds' errors (`pooled`: `(S, N)` per metric),
+    resampling test samples with all their seeds (`seeds_bootstrap_ci`: the CI of the same mean of per-seed values
+    as the headline). One seed: unchanged."""
     if len(per_seed) == 1:
         return dict(per_seed[0])
     out: dict = {"n_seeds": len(per_seed)}

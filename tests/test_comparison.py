@@ -1,0 +1,119 @@
+"""The statistics over training seeds (`evaluation.comparison`): each interval is of the number it stands beside."""
+
+import math
+
+import numpy as np
+import pytest
+
+from drivecode_hf.evaluation.comparison import (
+    aggregate_seeds,
+    finite_mean,
+    paired_comparisons,
+    paired_over_seeds,
+    seeds_bootstrap_ci,
+    seeds_paired_bootstrap,
+)
+from drivecode_hf.evaluation.metrics import bootstrap_ci, paired_bootstrap, rmse
+
+
+def _reference_ci(errors, stat, n_bootstrap, seed):
+    """Resample test samples (columns with a finite entry), each with all its seeds; per resample, the mean over
+    seeds of each seed's `stat` on its finite entries. Written plainly, to check the vectorised one."""
+    v = np.asarray(errors, dtype=float)
+    v = v[:, np.isfinite(v).any(axis=0)]
+    idx = np.random.default_rng(seed).integers(0, v.shape[1], size=(n_bootstrap, v.shape[1]))
+    stats = [finite_mean([stat(r[np.isfinite(r)]) for r in v[:, row] if np.isfinite(r).any()]) for row in idx]
+    return list(np.quantile(stats, [0.025, 0.975]))
+
+
+def _two_seeds(rng, n=300, scales=(0.2, 3.0)):
+    return np.abs(np.stack([rng.normal(0, s, n) for s in scales]))
+
+
+def _per_seed(errors):
+    return [
+        {"speed_rmse": rmse(e), "steer_rmse": 1.0, "waypoint_l2": 1.0, "field_failures": {}, "n": e.size}
+        for e in errors
+    ]
+
+
+def test_seed_ci_is_of_the_headline_mean_of_per_seed_values():
+    """Two seeds, one good and one bad: the headline speed RMSE is the mean of the two seeds' RMSEs (1.6), the RMSE
+    of the pooled errors is 2.1. The CI must be of the first (it had been of the pooled RMSE, [1.99, 2.30], and
+    missed its own headline)."""
+    rng = np.random.default_rng(1)
+    speed = _two_seeds(rng)
+    pooled = {"speed": speed, "steer": np.ones_like(speed), "waypoint": np.ones_like(speed)}
+    agg = aggregate_seeds(_per_seed(speed), pooled, 1000, 0)
+    assert agg["speed_rmse"] == pytest.approx((rmse(speed[0]) + rmse(speed[1])) / 2)
+    low, high = agg["speed_rmse_ci"]
+    assert low < agg["speed_rmse"] < high
+    assert high < rmse(speed.ravel())  # nowhere near the pooled RMSE
+    assert agg["speed_rmse_ci"] == pytest.approx(_reference_ci(speed, rmse, 1000, 0), rel=1e-9)
+
+
+@pytest.mark.parametrize("stat", [np.mean, rmse, np.median])
+def test_seed_ci_with_unequal_counts_per_seed_averages_seeds_not_entries(stat):
+    """Seeds that parse different numbers of samples: seed 0 has 10 finite waypoint errors of 1, seed 1 has 100 of
+    5. The headline (mean of seed means) is 3; the pooled mean of the 110 entries, 4.6, had been what the CI
+    described. `np.median` checks the unvectorised path."""
+    w = np.array([[1.0] * 10 + [math.nan] * 90, [5.0] * 100])
+    assert seeds_bootstrap_ci(w, stat=stat, n_bootstrap=200) == pytest.approx([3.0, 3.0])
+    rng = np.random.default_rng(2)
+    v = np.abs(rng.normal(1.0, 1.0, (3, 60)))
+    v[0, :20] = v[1, 50:] = v[2, 7] = math.nan
+    assert seeds_bootstrap_ci(v, stat=stat, n_bootstrap=300, seed=4) == pytest.approx(
+        _reference_ci(v, stat, 300, 4), rel=1e-9
+    )
+
+
+def test_seeds_paired_difference_is_the_difference_of_the_headlines():
+    """The paired table's drivecode-minus-text difference is the mean over seeds of each seed's RMSE difference,
+    which is the difference of the two arms' headline RMSEs and `paired_over_seeds`' mean (the pooled RMSEs'
+    difference, +1.18 against a +0.66 headline difference, had been reported)."""
+    rng = np.random.default_rng(1)
+    a, b = _two_seeds(rng), _two_seeds(rng, scales=(1.0, 1.0))
+    arms = {
+        "drivecode": {"speed": a, "steer": np.ones_like(a), "waypoint": a},
+        "text": {"speed": b, "steer": np.ones_like(b), "waypoint": b},
+    }
+    heads = {arm: aggregate_seeds(_per_seed(e["speed"]), e, 200, 0)["speed_rmse"] for arm, e in arms.items()}
+    res = paired_comparisons(arms, "drivecode", 1000, 0)["drivecode_vs_text"]
+    over = paired_over_seeds(
+        {arm: _per_seed(e["speed"]) for arm, e in arms.items()}, "drivecode", keys=("speed_rmse",)
+    )
+    assert res["speed"]["diff"] == pytest.approx(heads["drivecode"] - heads["text"], rel=1e-12)
+    assert res["speed"]["diff"] == pytest.approx(over["drivecode_vs_text"]["speed_rmse"]["mean"], rel=1e-12)
+    assert res["speed"]["ci"][0] < res["speed"]["diff"] < res["speed"]["ci"][1]
+    means = [np.mean(x) - np.mean(y) for x, y in zip(a, b)]
+    assert res["waypoint"]["diff"] == pytest.approx(np.mean(means), rel=1e-12)
+    # Against the same resampling written plainly, for a statistic the vectorised path does not cover too.
+    a[0, :5] = b[1, 3] = math.nan
+    for stat in (rmse, np.median):
+        out = seeds_paired_bootstrap(a, b, stat=stat, n_bootstrap=300, seed=3)
+        both = np.isfinite(a) & np.isfinite(b)
+        cols = both.any(axis=0)  # sample 3 is paired in no seed: left out of the resampling
+        x_a, x_b, both = a[:, cols], b[:, cols], both[:, cols]
+        idx = np.random.default_rng(3).integers(0, x_a.shape[1], size=(300, x_a.shape[1]))
+        diffs = [
+            np.mean([stat(x[row][k[row]]) - stat(y[row][k[row]]) for x, y, k in zip(x_a, x_b, both)])
+            for row in idx
+        ]
+        observed = np.mean([stat(x[k]) - stat(y[k]) for x, y, k in zip(x_a, x_b, both)])
+        assert out["diff"] == pytest.approx(observed, rel=1e-12)
+        assert out["ci"] == pytest.approx(list(np.quantile(diffs, [0.025, 0.975])), rel=1e-9)
+        assert out["n"] == int(both.sum())
+
+
+def test_one_seed_gives_exactly_the_plain_bootstraps():
+    rng = np.random.default_rng(5)
+    a, b = np.abs(rng.normal(1.0, 1.0, 80)), np.abs(rng.normal(1.2, 1.0, 80))
+    a[3] = b[10] = math.nan
+    fa, both = np.isfinite(a), np.isfinite(a) & np.isfinite(b)
+    for stat in (np.mean, rmse, np.median):
+        plain = list(bootstrap_ci(a[fa], stat=stat, n=300, seed=2))
+        assert seeds_bootstrap_ci(a, stat=stat, n_bootstrap=300, seed=2) == plain
+        assert seeds_bootstrap_ci(a[None, :], stat=stat, n_bootstrap=300, seed=2) == plain
+        paired = paired_bootstrap(a[both], b[both], stat=stat, n=300, seed=2)
+        assert seeds_paired_bootstrap(a, b, stat=stat, n_bootstrap=300, seed=2) == paired
+        assert seeds_paired_bootstrap(a[None, :], b[None, :], stat=stat, n_bootstrap=300, seed=2) == paired
