@@ -117,3 +117,21 @@ def test_one_seed_gives_exactly_the_plain_bootstraps():
         paired = paired_bootstrap(a[both], b[both], stat=stat, n=300, seed=2)
         assert seeds_paired_bootstrap(a, b, stat=stat, n_bootstrap=300, seed=2) == paired
         assert seeds_paired_bootstrap(a[None, :], b[None, :], stat=stat, n_bootstrap=300, seed=2) == paired
+
+
+def test_seeds_paired_bootstrap_without_a_pair_is_nan_in_both_shapes():
+    """No sample both arms answered: the `(S, N)` path had said p_two_sided 0.0 (the `(N,)` path NaN)."""
+    a, b = np.array([[1.0, math.nan], [1.0, math.nan]]), np.array([[math.nan, 1.0], [math.nan, 1.0]])
+    for x, y in ((a, b), (a[0], b[0]), (a[:1], b[:1])):
+        res = seeds_paired_bootstrap(x, y, n_bootstrap=50)
+        assert res["n"] == 0
+        assert all(
+            math.isnan(v) for v in (res["diff"], *res["ci"], res["p_a_not_better"], res["p_two_sided"])
+        )
+    # A pair in one seed only: that seed's difference, with a finite p.
+    a[1, 1], b[1, 1] = 3.0, 1.0
+    b[1, 0] = 2.0
+    res = seeds_paired_bootstrap(a, b, n_bootstrap=50)
+    assert (res["n"], res["diff"]) == (2, 0.5) and 0 < res[
+        "p_two_sided"
+    ] < 1  # -1 when both draws are sample 0

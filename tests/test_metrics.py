@@ -86,6 +86,20 @@ def test_paired_bootstrap_sign():
         paired_bootstrap(a, b[:-1])
 
 
+def test_paired_bootstrap_keeps_only_pairs_finite_in_both_arms():
+    """A NaN (an unanswered sample) in one arm had made the difference and CI NaN but p_two_sided 0.0, a
+    'significant' difference of nothing."""
+    res = paired_bootstrap([1.0, math.nan, 2.0], [0.5, 0.5, 0.5], n=200)
+    assert res == paired_bootstrap([1.0, 2.0], [0.5, 0.5], n=200)
+    assert res["n"] == 2 and res["diff"] == pytest.approx(1.0) and res["p_two_sided"] == 0.0
+    for a, b in (([math.nan, 1.0], [1.0, math.nan]), ([], []), ([math.inf], [1.0])):
+        res = paired_bootstrap(a, b, n=50)
+        assert res["n"] == 0
+        assert all(
+            math.isnan(x) for x in (res["diff"], *res["ci"], res["p_a_not_better"], res["p_two_sided"])
+        )
+
+
 def test_bucket_by_magnitude_edges_and_rmses():
     # |gt| = 1..100: linear quantiles 34.0, 67.0, 95.05 -> [0, 34) 33, [34, 67) 33, [67, 95.05) 29, rest 5.
     gt = np.arange(1, 101, dtype=float)

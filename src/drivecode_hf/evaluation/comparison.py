@@ -145,7 +145,7 @@ def seeds_paired_bootstrap(
     `(N,)` or `(S, N)` arrays as in `seeds_bootstrap_ci`: with several seeds the test samples are resampled, each
     with all its seeds' errors in both arms, and the difference is the mean over seeds of each seed's
     `stat(a) - stat(b)` on its paired entries (with every entry paired, the difference of the two arms' headline
-    means over seeds). `n` counts the paired entries (samples x seeds).
+    means over seeds). `n` counts the paired entries (samples x seeds); none gives NaN throughout, `n = 0`.
     """
     a, b = np.atleast_2d(np.asarray(err_a, dtype=float)), np.atleast_2d(np.asarray(err_b, dtype=float))
     if a.shape != b.shape:
@@ -153,7 +153,7 @@ def seeds_paired_bootstrap(
             f"seeds_paired_bootstrap needs the same samples and seeds in both arms, got {a.shape} and {b.shape}"
         )
     both = np.isfinite(a) & np.isfinite(b)
-    if a.shape[0] == 1:
+    if a.shape[0] == 1 or not both.any():  # no paired entry: NaN throughout, as `paired_bootstrap` gives
         return paired_bootstrap(a[0][both[0]], b[0][both[0]], stat=stat, n=n_bootstrap, seed=seed)
     columns = both.any(axis=0)
     a, b, both = a[:, columns], b[:, columns], both[:, columns]

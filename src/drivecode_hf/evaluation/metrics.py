@@ -176,14 +176,18 @@ def paired_bootstrap(
 ) -> dict[str, Any]:
     """Paired bootstrap of `stat(err_a) - stat(err_b)` over the same samples (e.g. two arms' absolute errors).
 
+    Only the pairs finite in both arms count (a NaN is a sample that arm did not answer).
+
     Returns:
         `dict` with `diff` (observed difference; negative means arm A has the smaller error), `ci` ([low, high]),
         `p_a_not_better` (share of resamples with difference >= 0), `p_two_sided`
-        (`min(1, 2 * min(share >= 0, share <= 0))`) and `n`.
+        (`min(1, 2 * min(share >= 0, share <= 0))`) and `n` (the pairs); all NaN and `n = 0` without a pair.
     """
     a, b = _arr(err_a).ravel(), _arr(err_b).ravel()
     if a.shape != b.shape:
         raise ValueError(f"paired_bootstrap needs the same samples in both arms, got {a.size} and {b.size}")
+    both = np.isfinite(a) & np.isfinite(b)
+    a, b = a[both], b[both]
     if a.size == 0:
         return {
             "diff": math.nan,
