@@ -135,3 +135,19 @@ def test_seeds_paired_bootstrap_without_a_pair_is_nan_in_both_shapes():
     assert (res["n"], res["diff"]) == (2, 0.5) and 0 < res[
         "p_two_sided"
     ] < 1  # -1 when both draws are sample 0
+
+
+def test_seed_interval_uses_the_t_quantile_of_its_degrees_of_freedom():
+    """The t-interval over seeds had used df 10's quantile (2.228) for every larger sample."""
+    from drivecode_hf.evaluation.comparison import _t975, seed_interval
+
+    known = {1: 12.706, 2: 4.303, 3: 3.182, 5: 2.571, 10: 2.228, 20: 2.086, 29: 2.045, 30: 2.042, 120: 1.980}
+    for df, t in known.items():
+        assert _t975(df) == pytest.approx(t, abs=5e-4)
+    assert _t975(1000) == pytest.approx(1.9623, abs=1e-4) and _t975(1001) == pytest.approx(1.9623, abs=1e-4)
+    assert _t975(10**9) == pytest.approx(1.959964, abs=1e-6)
+    for n in (2, 3, 11, 30):
+        v = np.r_[np.zeros(n // 2), np.ones(n - n // 2)]
+        low, high = seed_interval(list(v))
+        assert (high - v.mean()) / (v.std(ddof=1) / math.sqrt(n)) == pytest.approx(known[n - 1], abs=5e-4)
+    assert all(math.isnan(x) for x in seed_interval([1.0, None, math.nan]))  # one finite value: no interval

@@ -8,6 +8,7 @@ a t-interval. Pure numpy on top of `metrics`; it does not train, generate or for
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable, Sequence
 
@@ -27,8 +28,46 @@ HEADLINE_METRICS = (
     "accel_rmse",
     "parse_failures",
 )
-# 0.975 quantiles of Student's t (df 1..10) for the intervals over training seeds.
-_T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228)
+
+
+def _t_central(t: float, df: int) -> float:
+    """`P(|T| <= t)` for Student's t with integer `df` (Abramowitz & Stegun 26.7.3 / 26.7.4, exact)."""
+    theta = math.atan(t / math.sqrt(df))
+    c2, term = math.cos(theta) ** 2, 1.0
+    if df % 2:  # odd: (2 / pi) (theta + sin cos (1 + 2/3 c^2 + 2*4/(3*5) c^4 + ... up to c^(df-3)))
+        total = 1.0 if df > 1 else 0.0
+        for k in range(2, df - 1, 2):
+            term *= c2 * k / (k + 1)
+            total += term
+        return 2 / math.pi * (theta + math.sin(theta) * math.cos(theta) * total)
+    total = 1.0  # even: sin (1 + 1/2 c^2 + 1*3/(2*4) c^4 + ... up to c^(df-2))
+    for k in range(1, df - 2, 2):
+        term *= c2 * k / (k + 1)
+        total += term
+    return math.sin(theta) * total
+
+
+@functools.cache
+def _t975(df: int) -> float:
+    """The 0.975 quantile of Student's t with `df` degrees of freedom, for the 95 % intervals over training seeds:
+    12.706 for df 1, 2.228 for 10, 2.045 for 29, -> 1.960. Bisection of the exact CDF up to df 1000, beyond it
+    the Cornish-Fisher series in 1 / df (off by < 1e-12 there)."""
+    if df < 1:
+        raise ValueError(f"_t975 needs df >= 1, got {df}")
+    if df > 1000:
+        z = 1.959963984540054
+        return (
+            z
+            + (z**3 + z) / (4 * df)
+            + (5 * z**5 + 16 * z**3 + 3 * z) / (96 * df**2)
+            + (3 * z**7 + 19 * z**5 + 17 * z**3 - 15 * z) / (384 * df**3)
+            + (79 * z**9 + 776 * z**7 + 1482 * z**5 - 1920 * z**3 - 945 * z) / (92160 * df**4)
+        )
+    low, high = 1.959, 12.71  # the normal's quantile and df 1's bound every df's
+    for _ in range(60):
+        mid = (low + high) / 2
+        low, high = (mid, high) if _t_central(mid, df) < 0.95 else (low, mid)
+    return (low + high) / 2
 
 
 def per_sample_errors(parsed: Sequence, targets: Sequence[dict]) -> dict[str, np.ndarray]:
@@ -217,7 +256,7 @@ def seed_interval(values: Sequence[float]) -> list[float]:
     v = np.asarray([x for x in values if x is not None and math.isfinite(x)], dtype=float)
     if v.size < 2:
         return [math.nan, math.nan]
-    half = _T975[min(v.size - 1, len(_T975)) - 1] * float(v.std(ddof=1)) / math.sqrt(v.size)
+    half = _t975(v.size - 1) * float(v.std(ddof=1)) / math.sqrt(v.size)
     return [float(v.mean() - half), float(v.mean() + half)]
 
 
