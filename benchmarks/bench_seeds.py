@@ -1,14 +1,15 @@
 """The main job over several training seeds: is drivecode better than text and xVal, beyond seed-to-seed noise?
 
 Runs `drivecode demo` with `--train-seeds N` (default 3: every arm trained three times, seeds 0-2, same data and
-same closed-loop episodes) and prints one table of ratios and differences, drivecode against each other arm,
-with 95 % t-intervals over the seeds:
+same closed-loop episodes) and prints one table of ratios and differences, drivecode against each other arm:
+each ratio with the per-seed ratios and a 95 % t-interval over the seeds of their mean, the closed loop's
+driving-score differences with their bootstrap CIs over episodes (each resampled with all its training seeds):
 
     python benchmarks/bench_seeds.py --output bench_seeds_out            # ~40 min on 2 idle CPU cores
     python benchmarks/bench_seeds.py --tiny --seeds 2 --output /tmp/b    # ~3 min smoke run
 
 Ratios < 1 mean drivecode has the smaller error; driving-score differences > 0 mean drivecode drives better.
-Everything else (per-seed tables, probe, closed loop, CIs over pooled samples and episodes) is in
+Everything else (per-seed tables, probe, closed loop, bootstrap CIs over test samples and episodes) is in
 `OUTPUT/results.md` and `OUTPUT/results.json`.
 """
 
@@ -25,45 +26,61 @@ os.environ.setdefault("HF_DATASETS_OFFLINE", "1")
 os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
 os.environ.setdefault("MPLBACKEND", "Agg")
 
+from drivecode_hf.evaluation.comparison import finite_mean, seed_interval  # noqa: E402
+from drivecode_hf.evaluation.report import finite_number, fmt  # noqa: E402
+
 
 def _fmt(v, digits=3) -> str:
-    return "n/a" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.{digits}f}"
+    return fmt(v, digits, numbers_only=True)  # None (a null in results.json), NaN, inf: "n/a"
+
+
+def _ratio(a, b) -> float:
+    """`a / b`; NaN where either is missing (None, NaN) or `b` is 0 (a 0.0 numerator is a ratio of 0)."""
+    a, b = finite_number(a), finite_number(b)
+    return a / b if a is not None and b else math.nan
+
+
+def _interval(values, digits=3) -> str:
+    """The mean of the finite `values` and its 95 % t-interval over seeds, `mean [low, high]`."""
+    low, high = seed_interval([finite_number(v) for v in values])
+    mean = finite_mean([finite_number(v) for v in values])
+    return f"{_fmt(mean, digits)} [{_fmt(low, digits)}, {_fmt(high, digits)}]"
 
 
 def ratio_table(results: dict) -> str:
     arms, per_seed = results["arms"], results.get("per_seed") or {a: [m] for a, m in results["arms"].items()}
     lines = [
-        "| metric | drivecode | other | other arm | ratio (drivecode / other) | per-seed ratios |",
-        "|---|---|---|---|---|---|",
+        "| metric | drivecode | other | other arm | ratio (drivecode / other) | per-seed ratios "
+        "| mean of per-seed ratios [95 % t-interval over seeds] |",
+        "|---|---|---|---|---|---|---|",
     ]
     for other in (a for a in arms if a != "drivecode"):
         for key in ("speed_rmse", "waypoint_l2", "steer_rmse"):
-            ratios = [
-                d[key] / o[key] if d.get(key) and o.get(key) else math.nan
-                for d, o in zip(per_seed["drivecode"], per_seed[other])
-            ]
+            ratios = [_ratio(d.get(key), o.get(key)) for d, o in zip(per_seed["drivecode"], per_seed[other])]
             lines.append(
                 f"| {key} | {_fmt(arms['drivecode'].get(key))} | {_fmt(arms[other].get(key))} | {other} | "
-                f"{_fmt(arms['drivecode'].get(key) / arms[other].get(key) if arms[other].get(key) else math.nan)} | "
-                f"{', '.join(_fmt(r) for r in ratios)} |"
+                f"{_fmt(_ratio(arms['drivecode'].get(key), arms[other].get(key)))} | "
+                f"{', '.join(_fmt(r) for r in ratios)} | {_interval(ratios)} |"
             )
     probe = results.get("probe") or {}
     for family in ("gap", "offset_left", "offset_right", "heading"):
         for arm, families in probe.items():
-            if family not in families:
+            if family not in (families or {}):
                 continue
             r = families[family]
+            ratios = r.get("ratio_seeds") or []
             lines.append(
-                f"| {family} response / expert's | {arm} | | | {_fmt(r['ratio'], 2)} | "
-                f"{', '.join(_fmt(x, 2) for x in r.get('ratio_seeds', []))} |"
+                f"| {family} response / expert's | {arm} | | | {_fmt(r.get('ratio'), 2)} | "
+                f"{', '.join(_fmt(x, 2) for x in ratios)} | {_interval(ratios, 2)} |"
             )
     closed = results.get("closed_loop") or {}
     lines += ["", "| closed loop | split | driving score difference (drivecode - other) | 95 % CI | pairs |"]
     lines += ["|---|---|---|---|---|"]
     for name, comparison in (closed.get("paired") or {}).items():
         for split, r in comparison.items():
+            low, high = r.get("ci") or (None, None)
             lines.append(
-                f"| {name} | {split} | {_fmt(r['diff'])} | [{_fmt(r['ci'][0])}, {_fmt(r['ci'][1])}] | {r['n']} |"
+                f"| {name} | {split} | {_fmt(r.get('diff'))} | [{_fmt(low)}, {_fmt(high)}] | {r.get('n')} |"
             )
     return "\n".join(lines)
 

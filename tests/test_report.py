@@ -89,3 +89,70 @@ def test_the_card_declares_the_base_models_license_and_hub_id_where_they_can_be_
                   n_train=1, scenarios=["highway"], base_model="meta-llama/Llama-2-7b-hf")  # fmt: skip
     assert ModelCard(str(build_model_card(**kwargs, license=None))).data.license is None
     assert ModelCard(str(build_model_card(**kwargs, license="llama2"))).data.license == "llama2"
+
+
+def _bench_seeds(monkeypatch):
+    from pathlib import Path
+
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    import bench_seeds
+
+    return bench_seeds
+
+
+def test_bench_seeds_ratio_table_prints_a_t_interval_of_the_per_seed_ratios(monkeypatch):
+    """The docstring promised t-intervals over seeds that the ratio rows did not print; a per-seed error of 0.0
+    read as missing (a truthiness test) instead of a ratio of 0."""
+    from drivecode_hf.evaluation.comparison import seed_interval
+
+    bench = _bench_seeds(monkeypatch)
+
+    def metrics(speed):
+        return {"speed_rmse": speed, "waypoint_l2": 1.0, "steer_rmse": 2.0}
+
+    per_seed = {"drivecode": [metrics(0.0), metrics(1.0), metrics(0.5)], "text": [metrics(1.0)] * 3}
+    results = {"arms": {"drivecode": metrics(0.5), "text": metrics(1.0)}, "per_seed": per_seed}
+    rows = bench.ratio_table(results).splitlines()
+    assert "t-interval over seeds" in rows[0] and rows[1].count("|") == rows[0].count("|")
+    low, high = seed_interval([0.0, 1.0, 0.5])
+    assert (
+        rows[2]
+        == f"| speed_rmse | 0.500 | 1.000 | text | 0.500 | 0.000, 1.000, 0.500 | 0.500 [{low:.3f}, {high:.3f}] |"
+    )
+    assert rows[3].endswith("| 1.000 | 1.000, 1.000, 1.000 | 1.000 [1.000, 1.000] |")
+    # A 0.0 denominator has no ratio; one seed has no interval.
+    per_seed["text"] = [metrics(0.0), metrics(1.0), metrics(1.0)]
+    assert "| n/a, 1.000, 0.500 | 0.750 [" in bench.ratio_table(results).splitlines()[2]
+    one = bench.ratio_table({"arms": results["arms"], "per_seed": None}).splitlines()[2]
+    assert one.endswith("| 0.500 | 0.500 | 0.500 [n/a, n/a] |")
+
+
+def test_bench_seeds_from_results_reads_null_metrics_as_missing(monkeypatch, tmp_path, capsys):
+    """results.json stores a NaN metric as null: --from-results had crashed with a TypeError (None / float)."""
+    import json
+    import sys
+
+    bench = _bench_seeds(monkeypatch)
+    arm = {"speed_rmse": None, "waypoint_l2": 1.0, "steer_rmse": 1.0}
+    results = {
+        "settings": {"train_seeds": 2},
+        "arms": {"drivecode": arm, "text": {**arm, "speed_rmse": 1.0}},
+        "per_seed": {
+            "drivecode": [arm, {**arm, "speed_rmse": 0.5}],
+            "text": [{**arm, "speed_rmse": 1.0}] * 2,
+        },
+        "probe": {
+            "drivecode": {"gap": {"ratio": None, "ratio_seeds": [None, 0.8], "ratio_seed_ci": [None, None]}}
+        },
+        "closed_loop": {
+            "paired": {"drivecode_vs_text": {"in_distribution": {"diff": None, "ci": [None, None], "n": 0}}}
+        },
+    }
+    path = tmp_path / "results.json"
+    path.write_text(json.dumps(results))
+    monkeypatch.setattr(sys, "argv", ["bench_seeds.py", "--from-results", str(path)])
+    bench.main()
+    out = capsys.readouterr().out
+    assert "| speed_rmse | n/a | 1.000 | text | n/a | n/a, 0.500 | 0.500 [n/a, n/a] |" in out
+    assert "| gap response / expert's | drivecode | | | n/a | n/a, 0.80 | 0.80 [n/a, n/a] |" in out
+    assert "| drivecode_vs_text | in_distribution | n/a | [n/a, n/a] | 0 |" in out
