@@ -151,3 +151,23 @@ def test_seed_interval_uses_the_t_quantile_of_its_degrees_of_freedom():
         low, high = seed_interval(list(v))
         assert (high - v.mean()) / (v.std(ddof=1) / math.sqrt(n)) == pytest.approx(known[n - 1], abs=5e-4)
     assert all(math.isnan(x) for x in seed_interval([1.0, None, math.nan]))  # one finite value: no interval
+
+
+def test_seeds_statistic_is_the_point_of_seeds_bootstrap_ci():
+    """What a caller reports beside `seeds_bootstrap_ci`: the mean of per-seed values, not the pooled mean (they
+    differ when seeds have different numbers of finite entries, e.g. a closed-loop metric NaN in some episodes)."""
+    from drivecode_hf.evaluation.comparison import seeds_statistic
+
+    w = np.array([[1.0] * 2 + [math.nan] * 8, [0.0] * 10])
+    assert seeds_statistic(w) == 0.5 and np.nanmean(w) == pytest.approx(1 / 6)
+    assert seeds_statistic(np.stack([w[1], [math.nan] * 10])) == 0.0  # a seed without a value is left out
+    assert math.isnan(seeds_statistic(np.full((2, 3), math.nan))) and math.isnan(seeds_statistic([]))
+    v = np.abs(np.random.default_rng(0).normal(1.0, 1.0, (3, 40)))
+    v[1, :9] = math.nan
+    for stat in (np.mean, rmse, np.median):
+        assert seeds_statistic(v, stat) == pytest.approx(
+            np.mean([stat(r[np.isfinite(r)]) for r in v]), rel=1e-12
+        )
+        assert seeds_statistic(v[1], stat) == stat(v[1][np.isfinite(v[1])])  # one seed: exactly `stat`
+        low, high = seeds_bootstrap_ci(v, stat=stat, n_bootstrap=300)
+        assert low < seeds_statistic(v, stat) < high

@@ -148,6 +148,18 @@ def _mean_over_seeds(stats: np.ndarray) -> np.ndarray:
         return np.where(count > 0, np.where(finite, stats, 0.0).sum(axis=-1) / count, np.nan)
 
 
+def seeds_statistic(errors: np.ndarray, stat: Callable[[np.ndarray], float] = np.mean) -> float:
+    """The point estimate whose interval `seeds_bootstrap_ci` gives: the mean over training seeds of each seed's
+    `stat` on its finite entries (a seed with none left out; NaN when no seed has one). `(N,)` or `(S, N)` as
+    there; one seed gives `stat` of its finite values. With as many finite entries in every seed and `np.mean`, the
+    mean of all finite entries."""
+    v = np.atleast_2d(np.asarray(errors, dtype=float))
+    keep = np.isfinite(v)
+    if v.shape[0] == 1:
+        return float(stat(v[0][keep[0]])) if keep.any() else math.nan
+    return float(_mean_over_seeds(_seed_stats(v, keep, np.arange(v.shape[1])[None, :], stat))[0])
+
+
 def seeds_bootstrap_ci(
     errors: np.ndarray, stat: Callable[[np.ndarray], float] = np.mean, n_bootstrap: int = 1000, seed: int = 0
 ) -> list[float]:
@@ -347,4 +359,5 @@ __all__ = [
     "seed_interval",
     "seeds_bootstrap_ci",
     "seeds_paired_bootstrap",
+    "seeds_statistic",
 ]
