@@ -533,7 +533,7 @@ def summarize_closed_loop(episodes: Sequence, seeds_of: dict[str, list[int]], se
     t-interval over seeds; and paired drivecode-minus-other driving-score differences over matching (training
     seed, scenario, episode) triples, resampled the same way."""
     from .driving.closed_loop import seed_grid, summarize
-    from .evaluation.comparison import seeds_bootstrap_ci
+    from .evaluation.comparison import seeds_bootstrap_ci, seeds_statistic
 
     out: dict = {}
     for name in dict.fromkeys(e.policy for e in episodes):
@@ -564,13 +564,11 @@ def summarize_closed_loop(episodes: Sequence, seeds_of: dict[str, list[int]], se
                 and (e.scenario in settings.scenarios) == keep
                 and (key := (e.train_seed, e.scenario, e.seed)) in ref
             ]
-            diffs = [d for _, d in pairs]
+            grid = seed_grid([e for e, _ in pairs], [d for _, d in pairs])
             comparison[split] = {
-                "diff": finite_mean(diffs),
-                "ci": seeds_bootstrap_ci(
-                    seed_grid([e for e, _ in pairs], diffs), n_bootstrap=settings.n_bootstrap, seed=0
-                ),
-                "n": len(diffs),
+                "diff": seeds_statistic(grid),
+                "ci": seeds_bootstrap_ci(grid, n_bootstrap=settings.n_bootstrap, seed=0),
+                "n": len(pairs),
             }
         paired[f"{reference}_vs_{other}"] = comparison
     out["paired"] = paired

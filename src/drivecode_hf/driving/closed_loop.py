@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from ..data.highway import farthest_lane_end_x, replace_ego, skip_observations
-from ..evaluation.comparison import seeds_bootstrap_ci
+from ..evaluation.comparison import seeds_bootstrap_ci, seeds_statistic
 from ..evaluation.report import fmt, json_safe, with_ci
 from .policies import Policy
 
@@ -491,14 +491,15 @@ def summarize(episodes: Sequence[EpisodeResult], n_bootstrap: int = 1000, seed: 
     """Means over episodes with 95% percentile-bootstrap CIs (`<metric>_ci`), plus pooled per-step latency.
 
     `collision`, `off_road`, `success` are the fractions of episodes with that event; `fallback_rate` is the mean
-    per-episode fraction of steps that fell back. Episodes of several training seeds (their `train_seed`) are
-    resampled by `(scenario, seed)`, each with all its training seeds' results (`seed_grid`).
+    per-episode fraction of steps that fell back. Episodes of several training seeds (their `train_seed`): each
+    mean is the mean of the seeds' means, and the CIs resample `(scenario, seed)`, each with all its training
+    seeds' results (`seed_grid`).
     """
     out: dict[str, Any] = {"n_episodes": len(episodes), "n_steps": int(sum(e.steps for e in episodes))}
     for key in SUMMARY_METRICS:
-        v = _episode_values(episodes, key, finite=False)
-        out[key] = float(v[np.isfinite(v)].mean()) if np.isfinite(v).any() else math.nan
-        out[f"{key}_ci"] = seeds_bootstrap_ci(seed_grid(episodes, v), n_bootstrap=n_bootstrap, seed=seed)
+        grid = seed_grid(episodes, _episode_values(episodes, key, finite=False))
+        out[key] = seeds_statistic(grid)  # the mean of the training seeds' means (one seed: the mean)
+        out[f"{key}_ci"] = seeds_bootstrap_ci(grid, n_bootstrap=n_bootstrap, seed=seed)
     out["collisions_total"] = int(sum(e.collisions for e in episodes))
     out["fallbacks_total"] = int(sum(e.fallbacks for e in episodes))
     lat = np.asarray([v for e in episodes for v in e.latencies_ms], dtype=float)
