@@ -185,6 +185,16 @@ def test_extra_train_rows_join_the_generated_train_split(tmp_path):
     finish_dataset_write(start_dataset_write(leaky), leaky, [*samples, leak], meta)
     with pytest.raises(ValueError, match="episodes the demo tests on"):
         _add_train_rows(data, combined, leaky)
+    # DAgger rows labelled on an episode the closed loop drives (env seed 10000 + 1) would be its evaluation.
+    driven = {("highway", 10_000 + e) for e in range(3)}
+    assert len(_add_train_rows(data, samples, extra, driven)) == len(samples) + 2  # 40000+: not driven
+    on_eval = tmp_path / "on_eval"
+    rows = [{**r, "id": r["id"].replace("-s40000-", "-s10000-")} for r in new]
+    finish_dataset_write(start_dataset_write(on_eval), on_eval, samples + rows, meta)
+    with pytest.raises(
+        ValueError, match=r"2 DAgger rows of episodes the closed loop drives \(first: highway-s10000-"
+    ):
+        _add_train_rows(data, samples, on_eval, driven)
     (extra / "train.json").write_text("[]")  # a folder whose files no longer match its meta.json is refused
     with pytest.raises(ValueError, match="does not match meta.json"):
         _add_train_rows(data, samples, extra)

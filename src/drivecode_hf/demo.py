@@ -617,11 +617,14 @@ def _episode_key(sample_id: str) -> str | None:
     return match.group(1) if match else None
 
 
-def _add_train_rows(data_dir: Path, samples: list[dict], extra: str | os.PathLike) -> list[dict]:
+def _add_train_rows(
+    data_dir: Path, samples: list[dict], extra: str | os.PathLike, driven: set[tuple[str, int]] = frozenset()
+) -> list[dict]:
     """`samples` plus the train rows of the data folder `extra` whose ids they lack, rewritten into `data_dir`.
 
     A `drivecode dagger` folder made from the demo's own data thus adds exactly its DAgger rows. The folder is
-    checked as `load_driving_dataset` checks it (meta.json digests); its test rows are never used."""
+    checked as `load_driving_dataset` checks it (meta.json digests); its test rows are never used, nor may a row
+    come from a test episode or from a DAgger episode the closed loop drives (`driven`: `(scenario, env seed)`)."""
     from .data.dataset_io import finish_dataset_write, read_dataset_rows, start_dataset_write
     from .data.highway import situation_counts
 
@@ -639,6 +642,19 @@ def _add_train_rows(data_dir: Path, samples: list[dict], extra: str | os.PathLik
         raise ValueError(
             f"demo: extra_train_data {extra} holds {len(leaked)} rows of episodes the demo tests on (first: "
             f"{leaked[0]}); make it from the demo's own data (`drivecode dagger --data OUTPUT/work/data`)"
+        )
+    # DAgger rows (`{scenario}-s{seed}-e{episode}-t{step}-dagger`) come from env seed `seed + episode`, as the
+    # closed loop's episodes do: one labelled on a seed the closed loop drives would be its own evaluation.
+    dagger = [
+        (r["id"], (m.group(1), int(m.group(2)) + int(m.group(3))))
+        for r in added
+        if (m := re.match(r"(.+)-s(-?\d+)-e(\d+)-t\d+-dagger$", r["id"]))
+    ]
+    on_driven = [rid for rid, key in dagger if key in driven]
+    if on_driven:
+        raise ValueError(
+            f"demo: extra_train_data {extra} holds {len(on_driven)} DAgger rows of episodes the closed loop drives "
+            f"(first: {on_driven[0]}); collect them on other seeds (`drivecode dagger` defaults to 40000)"
         )
     samples = samples + added
     meta = json.loads((data_dir / "meta.json").read_text(encoding="utf-8"))
@@ -696,7 +712,12 @@ def run_demo(
         interventions=settings.interventions,
     )
     if settings.extra_train_data:
-        samples = _add_train_rows(work / "data", samples, settings.extra_train_data)
+        driven = {
+            (scenario, settings.closed_loop_seed + e)
+            for scenario in settings.closed_loop_scenarios
+            for e in range(settings.closed_loop_episodes)
+        }
+        samples = _add_train_rows(work / "data", samples, settings.extra_train_data, driven)
     train = [s for s in samples if s["split"] == "train"]
     test = [s for s in samples if s["split"] == "test"][: settings.max_eval_samples]
     if not train or not test:
