@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import random
 
 import pytest
 from _helpers_processor import driving_tokenizer
@@ -150,3 +151,40 @@ def test_a_group_whose_values_are_all_equal_gets_scale_one_not_a_rounding_error(
     (span,) = [sp for sp in scanner.scan("Time step: 0.2 s.") if sp.kind == "time"]
     assert scanner.encode_value(0.2, span) == pytest.approx(0.2 - group["mean"])
     assert stats["speed"]["std"] == pytest.approx(math.sqrt(8.25))  # a real spread is kept
+
+
+@pytest.mark.parametrize(
+    "text",
+    [
+        "Speed: 5.31, Turning angle: -2.5",
+        "Turn rate 1e3: 3",  # an exponent's e is no word
+        "Ego speed 12.5 13.5 14.5 15.5 16.5 17.5 18.5 19.5 20.5 21.5: 3",  # the digits do not shorten the window
+        "1:7",
+    ],
+)
+def test_a_label_is_the_same_before_and_after_replacement(text):
+    """The words of `<number_token>` (and the digits of a written number) are not part of a label: a number
+    before the colon of the same sentence gave the placeholder the label "token turning angle" instead of
+    "speed turning angle", so decoding de-normalised it with other statistics."""
+    scanner = NumberScanner(NumberTextConfig(normalization="zscore"))
+    placeholder, _, spans = scanner.replace(text)
+    assert [(sp.label, scanner.stat_key(sp)) for sp in scanner.placeholder_spans(placeholder)] == [
+        (sp.label, scanner.stat_key(sp)) for sp in spans
+    ]
+
+
+def test_a_number_before_a_colon_decodes_with_the_statistics_it_was_encoded_with():
+    rng = random.Random(0)
+    train = []
+    for _ in range(100):
+        train.append(f"Speed: {rng.uniform(0, 20):.2f}, Turning angle: {rng.gauss(0, 2):.2f}")
+        train.append(f"Heading: {rng.gauss(90, 30):.2f} degrees")
+    processor = DriveCodeProcessor(
+        tokenizer=driving_tokenizer(), number_config=NumberTextConfig(normalization="zscore")
+    )
+    processor.fit_normalization(train)
+    assert "angle@speed turning angle" in processor.number_config["normalization_stats"]
+    text = "Speed: 5.31, Turning angle: -2.5"
+    enc = processor(text, return_tensors="pt")
+    decoded = processor.decode(enc["input_ids"][0], enc["number_values"][0], skip_special_tokens=True)
+    assert decoded == text  # the angle had decoded as -21.3 (the kind's statistics, not its label's)

@@ -919,21 +919,49 @@ def _renumber_pairs(spans: list[NumberSpan]) -> None:
 def _set_labels(text: str, spans: list[NumberSpan]) -> None:
     """Sets `label` on the quantity spans: the last words before the nearest `:` in the same sentence, else the
     word right before the number ("offset 0.4 m" -> "offset"), so that a quantity named in running text does not
-    share the statistics of every other number of its kind (an offset of centimetres with gaps of tens of m)."""
+    share the statistics of every other number of its kind (an offset of centimetres with gaps of tens of m).
+
+    The label window reads each quantity between the sentence start and the colon as one blank, whether it is
+    written (`5.31`, `1e3`) or a placeholder: "Speed: 5.31, Turning angle: -2.5" and "Speed: <number_token>,
+    Turning angle: <number_token>" give the second number the same label ("speed turning angle"), so decoding
+    de-normalises it with the statistics it was encoded with (the placeholder's letters, or an exponent's `e`,
+    would otherwise enter the label, and the written digits would shift the window's character limit)."""
     colons = [m.start() for m in re.finditer(":", text)]
     ends = [m.start() for m in _SENTENCE_END_RE.finditer(text)]
-    for sp in spans:
-        if not sp.is_quantity:
-            continue
+    quantities = [sp for sp in spans if sp.is_quantity]
+    starts = [sp.start for sp in quantities]
+    by_colon: dict[int, str] = {}  # (numbers after one colon share its label)
+    for sp in quantities:
         c = bisect.bisect_left(colons, sp.start) - 1
         e = bisect.bisect_left(ends, sp.start) - 1
         if c < 0 or (e >= 0 and ends[e] > colons[c]):  # no colon in this sentence: the word before the number
             sp.label = _word_before(text, sp.start)
             continue
         colon = colons[c]
-        lo = max(ends[e] + 1 if e >= 0 else 0, colon - _LABEL_MAX_CHARS)
-        words = _LABEL_WORDS_RE.findall(text, lo, colon)[-_LABEL_MAX_WORDS:]
-        sp.label = " ".join(words).lower()
+        if colon not in by_colon:
+            lo = ends[e] + 1 if e >= 0 else 0
+            by_colon[colon] = _label_before(
+                text, lo, colon, quantities, bisect.bisect_left(starts, colon) - 1
+            )
+        sp.label = by_colon[colon]
+
+
+def _label_before(text: str, lo: int, colon: int, quantities: list[NumberSpan], k: int) -> str:
+    """The last `_LABEL_MAX_WORDS` words of the `_LABEL_MAX_CHARS` characters before `colon` (not before `lo`),
+    each quantity among them (`quantities[k]` the last one before the colon) read as one blank."""
+    pieces, pos, budget = [], colon, _LABEL_MAX_CHARS
+    while pos > lo and budget > 0:
+        start = max(lo, pos - budget, quantities[k].end if k >= 0 else lo)
+        pieces.append(text[start:pos])
+        budget -= pos - start
+        pos = start
+        if k >= 0 and pos == quantities[k].end and pos > lo and budget > 0:
+            pieces.append(" ")
+            budget -= 1
+            pos = quantities[k].start
+            k -= 1
+    words = _LABEL_WORDS_RE.findall("".join(reversed(pieces)))[-_LABEL_MAX_WORDS:]
+    return " ".join(words).lower()
 
 
 def extract_numbers(text: str, config: NumberTextConfig | dict | None = None) -> list[NumberSpan]:
