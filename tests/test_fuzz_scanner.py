@@ -3,7 +3,8 @@
 Two halves. Hypothesis feeds the scanner and the processor texts built from the pieces that drive its rules
 (digits, signs, dots, dates, clocks, brackets, units, keywords, blanks, look-alike placeholders) and checks
 what must hold for any text: spans in order and in bounds, every extracted value kept exactly by the float32
-number path, placeholders and values aligned, the text arm equal to what decode writes, and nothing but a
+number path, placeholders and values aligned, the text arm equal to what decode writes, each placeholder read
+(kind, unit, pair, label, statistics group) as the number it replaced was read at encoding, and nothing but a
 `ValueError` / `TypeError` naming the input from the processor. The timing half runs one long (100 kB)
 adversarial text of each kind that used to be quadratic (repeated dates and clocks, a bracket before a long
 run of blanks, ...) and bounds each to well under a second.
@@ -96,6 +97,31 @@ def test_replace_and_fill_agree(name, text):
     assert len(sc.placeholder_spans(new_text)) >= len(values) == len(spans)
     if new_text.count(NUMBER_TOKEN) == len(values):
         assert sc.fill(new_text, values) == sc.replace(text, to_placeholder=False)[0]
+
+
+@pytest.mark.parametrize("name", sorted(SCANNERS))
+@SETTINGS
+@given(text=TEXTS)
+@example(text="Speed: 5.31, Turning angle: -2.5")  # the placeholder's words had entered the angle's label
+@example(text="1:7")
+@example(text="Speed;9")  # punctuation before "<" of a placeholder had been a clause boundary: scalar
+@example(text="Speed:\n12.5\nGap:\n40")
+def test_placeholders_read_like_the_numbers_they_replace(name, text):
+    """Decoding infers each `<number_token>`'s kind, unit, pair, label and statistics group from its context: the
+    placeholder text must give each what the raw text gave its number at encoding, or decode de-normalises the
+    value with other statistics (or writes it in another unit)."""
+    sc = SCANNERS[name]
+    text = text.replace(NUMBER_TOKEN, "")
+    if NUMBER_TOKEN in text:  # removing one can join pieces into another
+        return
+    new_text, _, spans = sc.replace(text)
+    decoded = sc.placeholder_spans(new_text)
+    assert len(decoded) == len(spans)
+
+    def read(sp):
+        return sp.kind, sp.unit, sp.pair_index, sp.pair_role, sp.label, sc.stat_key(sp)
+
+    assert [read(sp) for sp in decoded] == [read(sp) for sp in spans]
 
 
 @SETTINGS

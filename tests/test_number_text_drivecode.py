@@ -225,3 +225,24 @@ def test_placeholder_kinds_match_extraction_kinds():
     assert [(s.kind, s.unit, s.pair_index) for s in sc.placeholder_spans(text)] == [
         (s.kind, s.unit, s.pair_index) for s in spans
     ]
+
+
+@pytest.mark.parametrize(
+    "text, kinds",
+    [
+        ("speed,12.3", ["speed"]),
+        ("gap;5", ["distance"]),
+        ("heading\n5", ["angle"]),
+        ("heading\n-5", ["angle"]),
+        ("Speed:\n12.5\nGap:\n40", ["speed", "distance"]),
+        ("speed. 5", ["scalar"]),  # a boundary that no number follows directly still ends the clause
+        ("speed,,5", ["scalar"]),
+    ],
+)
+def test_punctuation_right_before_a_number_is_no_clause_boundary_in_either_form(text, kinds):
+    """Punctuation followed by a digit was no boundary in raw text but one before the `<` of `<number_token>`, so
+    a keyword's kind held at encoding and was lost at decoding (the value de-normalised as a scalar)."""
+    sc = NumberScanner()
+    placeholder, _, spans = sc.replace(text)
+    assert [sp.kind for sp in spans] == kinds
+    assert [sp.kind for sp in sc.placeholder_spans(placeholder)] == kinds

@@ -410,7 +410,13 @@ _DATE_RE = re.compile(
 _PREV_WORD_RE = re.compile(r"([A-Za-z]+)[ \t]*[#:]?[ \t]*$")
 _INDEX_OF_RE = re.compile(r"([A-Za-z_]+)\s+\d+\s+of\s+$")
 _NEXT_WORDS_RE = re.compile(r"[ \t]+([A-Za-z][A-Za-z-]*)(?:[ \t]+([A-Za-z][A-Za-z-]*))?")
-_BOUNDARY_RE = re.compile(r"[.;!?,\n](?!\d)")
+# Clause boundaries for a unit-less number's keyword: punctuation, unless a number starts right after it
+# ("speed,12.3", "Speed:\n-2.5": the keyword is the number's), written (signed or not) or a placeholder, so that
+# raw text and its placeholder text agree. A `.` is never followed by a number's start (a number is not preceded by
+# a dot: in ".-3" the number is "3"), only by a digit.
+_BOUNDARY_RE = re.compile(
+    rf"[;!?,\n](?![+-]?\.?\d|{re.escape(NUMBER_TOKEN)})|\.(?!\d|{re.escape(NUMBER_TOKEN)})"
+)
 # Sentence ends (a number's label never reaches across one) and the words of a label.
 _SENTENCE_END_RE = re.compile(r"[.!?](?=\s|$)|\n")
 _LABEL_WORDS_RE = re.compile(r"[A-Za-z]+")
