@@ -460,3 +460,68 @@ def test_explicit_conversation_values_match_extraction(tok):
         ValueError, match="sample 0: the text has 8 <number_token> but number_values\\[0\\] has 7"
     ):
         proc([placeholdered], number_values=[values[:-1]])
+
+
+def _sentencepiece_style_tokenizer():
+    """A tokenizer built like Llama-2's / Mistral's `tokenizer.json` (Metaspace pre-tokenizer; Replace, ByteFallback,
+    Fuse and a one-space left `Strip` decoder), trained offline on the driving corpus."""
+    from _helpers_processor import driving_corpus
+    from tokenizers import Tokenizer, decoders, models, pre_tokenizers, trainers
+    from transformers import PreTrainedTokenizerFast
+
+    backend = Tokenizer(models.BPE(unk_token="<unk>", byte_fallback=True))
+    backend.pre_tokenizer = pre_tokenizers.Sequence(
+        [
+            pre_tokenizers.Metaspace(replacement="▁", prepend_scheme="first", split=False),
+            pre_tokenizers.Digits(individual_digits=True),
+        ]
+    )
+    backend.decoder = decoders.Sequence(
+        [
+            decoders.Replace("▁", " "),
+            decoders.ByteFallback(),
+            decoders.Fuse(),
+            decoders.Strip(content=" ", left=1, right=0),
+        ]
+    )
+    backend.train_from_iterator(
+        driving_corpus(500), trainers.BpeTrainer(vocab_size=800, special_tokens=["<unk>", "<s>", "</s>"])
+    )
+    return PreTrainedTokenizerFast(
+        tokenizer_object=backend, bos_token="<s>", eos_token="</s>", unk_token="<unk>", pad_token="</s>"
+    )
+
+
+@pytest.mark.parametrize(
+    "text",
+    [
+        "The speed is 5 m/s and the gap 12.5 m ahead",
+        "5 m ahead",
+        "Predict the waypoints. Answer: [(1.5, -0.25), (3, 0.5)] and target speed 6 mph.",
+    ],
+)
+def test_decode_keeps_the_space_after_a_number_with_sentencepiece_style_tokenizers(text):
+    """Decoding each run between number tokens on its own let such decoders strip the space after every number
+    ("5 m/s" came back as "5m/s"); the tokenizer alone decodes the same ids with the space."""
+    tokenizer = _sentencepiece_style_tokenizer()
+    processor = DriveCodeProcessor(tokenizer=tokenizer)
+    enc = processor(text)
+    assert tokenizer.decode(tokenizer(text)["input_ids"], skip_special_tokens=True) == text
+    assert processor.decode(enc["input_ids"], enc["number_values"], skip_special_tokens=True) == text
+    assert processor.postprocess_numbers(enc["input_ids"], enc["number_values"]) == [
+        sp.value for sp in processor.encode_numbers(text)[2]
+    ]
+
+
+def test_decode_with_byte_level_bpe_is_the_tokenizers_text_around_each_number(proc, tok):
+    """The project's byte-level BPE decodes each token's bytes as they are: the same text as the tokenizer's own
+    decode of the placeholder text, special tokens skipped or kept."""
+    text = f"{tok.bos_token}Speed: 5 m/s,  gap 12.5 m.\nSteering: -0.1 degrees{tok.eos_token}"
+    enc = proc(text, allow_special_tokens=True, add_special_tokens=False)
+    for skip in (True, False):
+        placeholder = tok.decode(enc["input_ids"], skip_special_tokens=False)
+        if skip:
+            placeholder = placeholder.replace(tok.bos_token, "").replace(tok.eos_token, "")
+        assert proc.decode(enc["input_ids"], skip_special_tokens=skip) == placeholder
+        written = text.replace(tok.bos_token, "").replace(tok.eos_token, "") if skip else text
+        assert proc.decode(enc["input_ids"], enc["number_values"], skip_special_tokens=skip) == written

@@ -878,7 +878,7 @@ class DriveCodeProcessor(ProcessorMixin):
         pieces, run, starts, length = [], [], set(), 0
         for t in ids:
             if t == nid:
-                piece = self.tokenizer.decode(run, skip_special_tokens=skip_special_tokens, **kwargs)
+                piece = self._decode_run(run, bool(starts), skip_special_tokens, kwargs)
                 pieces.append(piece)
                 length += len(piece)
                 starts.add(length)
@@ -887,10 +887,46 @@ class DriveCodeProcessor(ProcessorMixin):
                 run = []
             else:
                 run.append(t)
-        pieces.append(self.tokenizer.decode(run, skip_special_tokens=skip_special_tokens, **kwargs))
+        pieces.append(self._decode_run(run, bool(starts), skip_special_tokens, kwargs))
         text = "".join(pieces)
         spans = [sp for sp in self._scanner.placeholder_spans(text) if sp.start in starts] if starts else []
         return text, spans
+
+    def _decode_run(self, run: list[int], after_number: bool, skip_special_tokens: bool, kwargs: dict) -> str:
+        """The text of the tokens `run` between two `<number_token>`s (or before the first, after the last).
+
+        A run that follows a number is decoded behind a sentinel token whose text is then cut off: SentencePiece-style
+        decoders (Llama-2, Mistral: Metaspace, or a `Strip` of one leading space) drop the leading space of each
+        decode call, which is the space after the number ("5 m/s" had decoded as "5m/s"). Byte-level BPE decodes
+        each token's bytes as they are, so the sentinel changes nothing there.
+        """
+        decode = self.tokenizer.decode
+        if not run or not after_number:
+            return decode(run, skip_special_tokens=skip_special_tokens, **kwargs)
+        sentinel = self._decode_sentinel()
+        if sentinel is not None:
+            prefix = decode([sentinel], skip_special_tokens=skip_special_tokens, **kwargs)
+            full = decode([sentinel, *run], skip_special_tokens=skip_special_tokens, **kwargs)
+            if prefix and full.startswith(prefix):
+                return full[len(prefix) :]
+        return decode(run, skip_special_tokens=skip_special_tokens, **kwargs)
+
+    def _decode_sentinel(self) -> int | None:
+        """An ordinary (not special) token that decodes to a short ASCII word on its own, or None (cached per
+        vocabulary size)."""
+        tokenizer = self.tokenizer
+        cached = self.__dict__.get("_decode_sentinel_cache")
+        if cached is not None and cached[0] == len(tokenizer):
+            return cached[1]
+        special = set(getattr(tokenizer, "all_special_ids", None) or [])
+        sentinel = None
+        for word in ("a", "x", "the", "A"):
+            ids = tokenizer.encode(word, add_special_tokens=False)
+            if len(ids) == 1 and ids[0] not in special and tokenizer.decode(ids).strip() == word:
+                sentinel = ids[0]
+                break
+        self._decode_sentinel_cache = (len(tokenizer), sentinel)
+        return sentinel
 
     def decode(
         self, token_ids: Any, number_values: Any = None, skip_special_tokens: bool = False, **kwargs
