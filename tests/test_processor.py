@@ -525,3 +525,49 @@ def test_decode_with_byte_level_bpe_is_the_tokenizers_text_around_each_number(pr
         assert proc.decode(enc["input_ids"], skip_special_tokens=skip) == placeholder
         written = text.replace(tok.bos_token, "").replace(tok.eos_token, "") if skip else text
         assert proc.decode(enc["input_ids"], enc["number_values"], skip_special_tokens=skip) == written
+
+
+def test_apply_chat_template_uses_the_template_of_call_and_routes_tokenize_through_call(proc, tok):
+    """`ProcessorMixin.apply_chat_template` ignored the tokenizer's template (which `processor(conversation)` uses)
+    and with `tokenize=True` passed `videos=` / `audio=` to `__call__` (a TypeError). TRL calls it."""
+    conv = [{"role": "user", "content": "Speed 5 m/s?"}, {"role": "assistant", "content": "Go 6 m/s."}]
+    rendered = proc.apply_chat_template(conv)
+    assert rendered == tok.apply_chat_template(conv, tokenize=False)
+    assert "Speed 5 m/s?" in rendered  # numbers as written
+    llava = [{"from": "human", "value": "Speed 5 m/s?"}, {"from": "gpt", "value": "Go 6 m/s."}]
+    assert proc.apply_chat_template([llava, conv[:1]], add_generation_prompt=True) == [
+        tok.apply_chat_template(conv, tokenize=False, add_generation_prompt=True),
+        tok.apply_chat_template(conv[:1], tokenize=False, add_generation_prompt=True),
+    ]
+    out = proc.apply_chat_template(conv, tokenize=True, return_dict=True)
+    expected = proc(conv)
+    assert set(out) == set(expected) and all(out[k] == expected[k] for k in expected)
+    assert proc.apply_chat_template(conv, tokenize=True) == expected["input_ids"]
+    prompt = proc.apply_chat_template(
+        [conv[:1], conv],
+        tokenize=True,
+        return_dict=True,
+        return_tensors="pt",
+        padding=True,
+        add_generation_prompt=True,
+    )
+    want = proc([conv[:1], conv], return_tensors="pt", padding=True, add_generation_prompt=True)
+    assert torch.equal(prompt["input_ids"], want["input_ids"]) and "labels" not in prompt
+    # An explicit template renders both ways.
+    other = "{% for m in messages %}{{ m['role'] + ': ' + m['content'] + eos_token }}{% endfor %}"
+    assert (
+        proc.apply_chat_template(conv, chat_template=other)
+        == f"user: Speed 5 m/s?{tok.eos_token}assistant: Go 6 m/s.{tok.eos_token}"
+    )
+    ids = proc.apply_chat_template(conv, chat_template=other, tokenize=True)
+    assert proc.decode(ids, number_values=[5.0, 6.0]) == proc.apply_chat_template(conv, chat_template=other)
+    with pytest.raises(ValueError, match="tools=.* is not supported"):
+        proc.apply_chat_template(conv, tools=[{"name": "brake"}])
+    with pytest.raises(TypeError, match="not a string"):
+        proc.apply_chat_template("Speed 5 m/s")
+    with pytest.raises(TypeError, match="not a string"):
+        proc.apply_chat_template([conv, "Speed 5 m/s"])
+    # Typed content parts (which only __call__ refuses) render as ProcessorMixin renders them.
+    typed = [{"role": "user", "content": [{"type": "text", "text": "Speed 5 m/s?"}]}]
+    parts = "{% for m in messages %}{{ m['role'] + ': ' + m['content'][0]['text'] }}{% endfor %}"
+    assert proc.apply_chat_template(typed, chat_template=parts) == "user: Speed 5 m/s?"

@@ -6,9 +6,9 @@ set-up is the processor with `DriveCodeImageProcessor` (needs pillow): at class 
 both sub-processors, and the mixin builds its components from that list.
 
 Known gaps, each skipped below with its reason (`_SKIPS`): `DriveCodeProcessor.__call__` takes explicit keyword
-arguments rather than transformers' unified `text_kwargs` / `images_kwargs` dictionaries, it renders
-conversations itself instead of through `apply_chat_template(tokenize=True)`, its saved config carries an
-`auto_map`, and it has no video or audio path.
+arguments rather than transformers' unified `text_kwargs` / `images_kwargs` dictionaries, its
+`apply_chat_template(tokenize=True)` tokenizes string-content conversations through `__call__` (no typed image
+parts, no assistant-token mask), its saved config carries an `auto_map`, and it has no video or audio path.
 """
 
 from __future__ import annotations
@@ -55,9 +55,9 @@ _SKIPS = {
     "test_overlapping_text_image_kwargs_handling": _UNIFIED_KWARGS,
     "test_subprocessor_defaults_preserved_by_kwargs": _UNIFIED_KWARGS,
     "test_flat_kwarg_applied_when_modality_dict_lacks_it": _UNIFIED_KWARGS,
-    "test_apply_chat_template_": "ProcessorMixin.apply_chat_template(tokenize=True) passes the unified call "
-    "kwargs (videos=, audio=, return_offsets_mapping=, ...) to __call__; DriveCodeProcessor renders "
-    "conversations itself (`processor(conversation)`)",
+    "test_apply_chat_template_": "DriveCodeProcessor.apply_chat_template(tokenize=True) sends the conversations "
+    "through __call__, which takes string contents (not typed image / text parts) and gives assistant `labels` "
+    "instead of return_assistant_tokens_mask",
     "test_processor_from_and_save_pretrained": "save_pretrained adds an `auto_map` (the processor is registered "
     "for remote code), which the mixin's to_dict round-trip comparison does not expect",
 }

@@ -451,15 +451,21 @@ class DriveCodeProcessor(ProcessorMixin):
                     f"Remove it, or pass allow_special_tokens=True for text that is already rendered."
                 )
 
-    def _render_conversation(
-        self, messages: list[dict], add_generation_prompt: bool, sample: int
-    ) -> tuple[str, list[tuple[int, int]]]:
-        template = self.chat_template or getattr(self.tokenizer, "chat_template", None)
+    def _chat_template(self, chat_template: str | None = None) -> str:
+        """The template conversations are rendered with: `chat_template`, else the processor's, else the
+        tokenizer's."""
+        template = chat_template or self.chat_template or getattr(self.tokenizer, "chat_template", None)
         if template is None:
             raise ValueError(
                 "DriveCodeProcessor: conversations need a chat template (set tokenizer.chat_template or pass "
                 "chat_template= to the processor)."
             )
+        return template
+
+    def _render_conversation(
+        self, messages: list[dict], add_generation_prompt: bool, sample: int, chat_template: str | None = None
+    ) -> tuple[str, list[tuple[int, int]]]:
+        template = self._chat_template(chat_template)
 
         def render(msgs: list[dict], gen: bool) -> str:
             return self.tokenizer.apply_chat_template(
@@ -494,6 +500,7 @@ class DriveCodeProcessor(ProcessorMixin):
         add_generation_prompt: bool,
         sample: int,
         check_text: bool = True,
+        chat_template: str | None = None,
     ) -> tuple[str, list[float], list[int], list[tuple[int, int]] | None]:
         prompt_ph, answer_ph = NUMBER_MODES[mode].numbers_in, NUMBER_MODES[mode].numbers_out
         if isinstance(sample_input, str):
@@ -522,7 +529,7 @@ class DriveCodeProcessor(ProcessorMixin):
             prs, pair_offset = _shift_pairs(prs, pair_offset)
             pairs += prs
             out_messages.append({"role": message["role"], "content": text})
-        text, spans = self._render_conversation(out_messages, add_generation_prompt, sample)
+        text, spans = self._render_conversation(out_messages, add_generation_prompt, sample, chat_template)
         return text, values, pairs, spans
 
     def __call__(
@@ -542,6 +549,7 @@ class DriveCodeProcessor(ProcessorMixin):
         add_special_tokens: bool | None = None,
         return_tensors: str | None = None,
         allow_special_tokens: bool = False,
+        chat_template: str | None = None,
         **kwargs,
     ) -> BatchFeature:
         r"""
@@ -580,6 +588,8 @@ class DriveCodeProcessor(ProcessorMixin):
                 By default a text or message that spells a special token (`</s>`, `<|im_end|>`, ...) is refused,
                 since the tokenizer would read it as the real token (user text forging structure). `True` lets
                 already-rendered text through unchanged.
+            chat_template (`str`, *optional*):
+                Renders the conversations with this Jinja template instead of the processor's (or tokenizer's).
 
         Returns:
             [`BatchFeature`]: `input_ids`, `attention_mask`, `number_values`, `number_pair_ids` (and `labels`,
@@ -607,7 +617,7 @@ class DriveCodeProcessor(ProcessorMixin):
         elif return_labels and not all(is_conv):
             raise ValueError("DriveCodeProcessor: return_labels=True needs conversations (assistant turns).")
         texts, values, pairs, spans = self._prepare_batch(
-            batch, number_values, mode, add_generation_prompt, check_text=not allow_special_tokens
+            batch, number_values, mode, add_generation_prompt, not allow_special_tokens, chat_template
         )
         if add_special_tokens is None:
             add_special_tokens = not any(is_conv)
@@ -632,6 +642,98 @@ class DriveCodeProcessor(ProcessorMixin):
         result = BatchFeature(data=data)
         result.update(image_inputs)
         return result
+
+    def apply_chat_template(
+        self,
+        conversation: Sequence[dict] | Sequence[Sequence[dict]],
+        chat_template: str | None = None,
+        tools: list[dict] | None = None,
+        documents: list[dict] | None = None,
+        add_generation_prompt: bool = False,
+        continue_final_message: bool = False,
+        return_assistant_tokens_mask: bool = False,
+        tokenize: bool = False,
+        return_tensors: str | None = "auto",
+        return_dict: bool = False,
+        processor_kwargs: dict | None = None,
+        **kwargs,
+    ) -> str | list[str] | Any:
+        r"""
+        Renders a conversation (or a list of them) with the chat template that `__call__` uses: `chat_template`,
+        else the processor's, else the tokenizer's (`ProcessorMixin`'s version knew only the processor's and passed
+        video and audio arguments to `__call__`).
+
+        Messages are LLaVA turns (`from` / `value`) or `role` / `content` messages with string contents, as for
+        `__call__`. With `tokenize=False` (the default) the rendered text is returned, numbers as written (one
+        string per conversation for a list). With `tokenize=True` the conversations themselves go through `__call__`
+        (numbers become `<number_token>` and values, labels cover the assistant turns): the `BatchFeature` with
+        `return_dict=True`, else its `input_ids`. `processor_kwargs` and the other keyword arguments (`padding`,
+        `number_values`, `number_mode`, ...) go to `__call__` then; with `tokenize=False` the keyword arguments are
+        template variables. `tools`, `documents`, `continue_final_message` and `return_assistant_tokens_mask` are
+        not supported (a `ValueError` names the one given).
+        """
+        unsupported = {
+            "tools": tools,
+            "documents": documents,
+            "continue_final_message": continue_final_message,
+            "return_assistant_tokens_mask": return_assistant_tokens_mask,
+        }
+        for name, value in unsupported.items():
+            if value:
+                raise ValueError(
+                    f"DriveCodeProcessor.apply_chat_template: {name}={value!r:.60} is not supported (the processor "
+                    f"renders plain conversations; assistant labels come with processor(conversation))."
+                )
+        template = self._chat_template(chat_template)
+        if isinstance(conversation, str) or (
+            isinstance(conversation, (list, tuple))
+            and any(isinstance(sample, str) for sample in conversation)
+        ):
+            raise TypeError(
+                "DriveCodeProcessor.apply_chat_template: give a conversation (a list of message dicts) or a list "
+                "of them, not a string; processor(text=...) takes plain text."
+            )
+        if not tokenize:
+            if processor_kwargs:
+                raise ValueError(
+                    f"DriveCodeProcessor.apply_chat_template: processor_kwargs {sorted(processor_kwargs)} need "
+                    f"tokenize=True."
+                )
+            try:
+                batch, single = self._as_batch(conversation, "DriveCodeProcessor.apply_chat_template")
+                normalized = [self._normalize_conversation(sample, i) for i, sample in enumerate(batch)]
+            except (TypeError, ValueError):
+                # Typed content parts or message objects, which only `__call__` refuses: render them as
+                # `ProcessorMixin` does, with the same template.
+                return super().apply_chat_template(
+                    conversation,
+                    chat_template=template,
+                    add_generation_prompt=add_generation_prompt,
+                    tokenize=False,
+                    **kwargs,
+                )
+            rendered = [
+                self.tokenizer.apply_chat_template(
+                    sample,
+                    tokenize=False,
+                    add_generation_prompt=add_generation_prompt,
+                    chat_template=template,
+                    **kwargs,
+                )
+                for sample in normalized
+            ]
+            return rendered[0] if single else rendered
+        batch, single = self._as_batch(conversation, "DriveCodeProcessor.apply_chat_template")
+        call_kwargs = {**(processor_kwargs or {}), **kwargs}
+        if return_tensors != "auto":
+            call_kwargs["return_tensors"] = return_tensors
+        out = self(
+            text=batch[0] if single else batch,
+            add_generation_prompt=add_generation_prompt,
+            chat_template=template,
+            **call_kwargs,
+        )
+        return out if return_dict else out["input_ids"]
 
     # The steps of `__call__`, in order. Rows are plain lists until `_to_tensors`; `values[i]` / `pairs[i]` hold
     # one entry per `<number_token>` of row i, in order, until `_pad` places them under their tokens.
@@ -684,12 +786,15 @@ class DriveCodeProcessor(ProcessorMixin):
         mode: str,
         add_generation_prompt: bool,
         check_text: bool,
+        chat_template: str | None = None,
     ) -> tuple[list[str], list[list[float]], list[list[int]], list]:
         """[`_prepare`] on each sample -> (texts, values, pair ids, assistant spans), values checked for float32."""
         texts, values, pairs, spans = [], [], [], []
         for i, sample_input in enumerate(batch):
             explicit = None if number_values is None else number_values[i]
-            t, v, p, s = self._prepare(sample_input, explicit, mode, add_generation_prompt, i, check_text)
+            t, v, p, s = self._prepare(
+                sample_input, explicit, mode, add_generation_prompt, i, check_text, chat_template
+            )
             for j, value in enumerate(v):
                 if not abs(value) <= FLOAT32_MAX:  # e.g. z-score with a tiny std
                     raise ValueError(
