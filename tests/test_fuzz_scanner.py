@@ -106,6 +106,9 @@ def test_replace_and_fill_agree(name, text):
 @example(text="1:7")
 @example(text="Speed;9")  # punctuation before "<" of a placeholder had been a clause boundary: scalar
 @example(text="Speed:\n12.5\nGap:\n40")
+@example(text=" 7 m--3 deg Gap+")  # "m" had been a unit before "--3" but not before "-<number_token>"
+@example(text="-3°--412.5")
+@example(text="gap 1e3m++.51")
 def test_placeholders_read_like_the_numbers_they_replace(name, text):
     """Decoding infers each `<number_token>`'s kind, unit, pair, label and statistics group from its context: the
     placeholder text must give each what the raw text gave its number at encoding, or decode de-normalises the

@@ -246,3 +246,27 @@ def test_punctuation_right_before_a_number_is_no_clause_boundary_in_either_form(
     placeholder, _, spans = sc.replace(text)
     assert [sp.kind for sp in spans] == kinds
     assert [sp.kind for sp in sc.placeholder_spans(placeholder)] == kinds
+
+
+@pytest.mark.parametrize(
+    "text, read",
+    [
+        ("gap 10m-15m", [(10.0, "distance", "m"), (15.0, "distance", "m")]),
+        ("offset 0.5m-0.2m", [(0.5, "distance", "m"), (0.2, "distance", "m")]),
+        ("speed 30 km/h-50 km/h", [(30.0, "speed", "km/h"), (50.0, "speed", "km/h")]),
+        ("throttle 50%-60%", [(50.0, "ratio", "%"), (60.0, "ratio", "%")]),
+        ("heading 5°-10°", [(5.0, "angle", "°"), (10.0, "angle", "°")]),
+        ("speed 10-15 m/s", [(10.0, "speed", ""), (15.0, "speed", "m/s")]),  # as before
+        ("gap 5 m, offset -0.5 m", [(5.0, "distance", "m"), (-0.5, "distance", "m")]),  # a sign after a blank
+        # As before: a "+" after "km/h" refuses it, and the shorter "km" is the unit.
+        ("1 km/h+0.25", [(1.0, "distance", "km"), (0.25, "scalar", "")]),
+    ],
+)
+def test_a_hyphen_between_two_numbers_with_units_is_a_range(text, read):
+    """docs/processor.md §1: a hyphen after a digit is a range, not a sign; after a unit too. The first unit had
+    been refused before "-15" ("10m" stayed text as an identifier, "30 km/h" read as 30 km) and "-60%" read as -60."""
+    sc = NumberScanner()
+    spans = [sp for sp in sc.scan(text) if sp.is_quantity]
+    assert [(sp.value, sp.kind, sp.unit) for sp in spans] == read
+    placeholder, _, _ = sc.replace(text)
+    assert [(sp.kind, sp.unit) for sp in sc.placeholder_spans(placeholder)] == [(k, u) for _, k, u in read]

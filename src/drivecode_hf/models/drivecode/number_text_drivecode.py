@@ -336,7 +336,8 @@ class NumberSpan:
 # ---------------------------------------------------------------------------------------------------------
 
 # Written so that no two parts can match the same characters (no backtracking blow-up on long digit runs).
-_NUM_CORE = r"[+-]?(?:\d+(?:\.\d+)?|\.\d+)(?:[eE][+-]?\d+)?"
+_UNSIGNED_NUM = r"(?:\d+(?:\.\d+)?|\.\d+)(?:[eE][+-]?\d+)?"
+_NUM_CORE = rf"[+-]?{_UNSIGNED_NUM}"
 _NUM_FULL_RE = re.compile(rf"\s*{_NUM_CORE}\s*")
 
 
@@ -396,7 +397,17 @@ def format_number(value: float, decimals: int = 2, strip_trailing_zeros: bool = 
 # Scanner
 # ---------------------------------------------------------------------------------------------------------
 
-_ITEM_RE = re.compile(rf"(?P<ph>{re.escape(NUMBER_TOKEN)})|(?<![\w.])(?P<num>{_NUM_CORE})")
+
+def _item_re(unit_ends: str) -> re.Pattern:
+    """A number or a placeholder. A number is not preceded by a letter, digit, `_` or `.`; its sign, by none of
+    `unit_ends` either (the last characters of units that are not word characters, `%` and `°`): a hyphen after a
+    unit is a range, as after a letter ("10m-15m", "50%-60%": 15 and 60, not -15 and -60)."""
+    no_unit = f"(?<![{re.escape(unit_ends)}])" if unit_ends else ""
+    return re.compile(
+        rf"(?P<ph>{re.escape(NUMBER_TOKEN)})|(?<![\w.])(?P<num>(?:{no_unit}[+-])?{_UNSIGNED_NUM})"
+    )
+
+
 _ITEM_IN_PAIR = rf"(?:{re.escape(NUMBER_TOKEN)}|(?<![\w.]){_NUM_CORE})"
 # One whitespace run per gap (`[ \t]*(?:m\b[ \t]*)?`, not `[ \t]*(?:m\b)?[ \t]*`): two adjacent runs can split a
 # long run of blanks in quadratically many ways before the match fails ("(1" followed by 100 kB of spaces).
@@ -438,13 +449,19 @@ class NumberScanner:
             self.units[unit] = (kind, float(factor))
         alternation = "|".join(re.escape(u) for u in sorted(self.units, key=len, reverse=True))
         # A unit follows the number directly or after one space and is not the start of a longer word.
-        # A unit ends where a word would: not before a letter, digit or underscore, nor before a number, signed
-        # or not, written or a placeholder (which stands for a digit run): so "5 %0" and "5 %-3" read like
-        # "<number_token> %<number_token>", and "1 km/h+0.25" like "<number_token> km/h+<number_token>" (in both,
-        # "km/h" is refused and the shorter "km" is the unit).
+        # A unit ends where a word would: not before a letter, digit or underscore, nor before a number, written
+        # or a placeholder (which stands for a digit run), nor before a `+` (then any signs) and a number: so
+        # "5 %0" reads like "<number_token> %<number_token>", and "1 km/h+0.25" like "<number_token>
+        # km/h+<number_token>" (in both, "km/h" is refused and the shorter "km" is the unit). A `-` and a number
+        # after a unit is a range ("10m-15m", "30 km/h-50 km/h", "50%-60%"): the unit is the first number's and
+        # the hyphen no sign (`_item_re`). Only the first sign after the unit decides, so that the raw text and
+        # its placeholder text (where a number's own sign is gone) read alike.
+        placeholder = re.escape(NUMBER_TOKEN)
         self._unit_re = re.compile(
-            rf"[ \t]?(?P<unit>{alternation})(?![A-Za-z0-9_]|[+-]?\.?(?:\d|{re.escape(NUMBER_TOKEN)}))"
+            rf"[ \t]?(?P<unit>{alternation})"
+            rf"(?![A-Za-z0-9_]|\.?(?:\d|{placeholder})|\+[+-]*\.?(?:\d|{placeholder}))"
         )
+        self._item_re = _item_re("".join(sorted({u[-1] for u in self.units if not re.match(r"\w", u[-1])})))
         self._max_precision = max([config.default_precision, *config.precision.values()])
         # (the statistics it was built from, label -> its one fitted group), for `stats_group`.
         self._label_groups: tuple[dict, dict[str, str]] | None = None
@@ -553,7 +570,7 @@ class NumberScanner:
         next_protected = 0
         skip_until = 0
         prev_end = 0
-        for m in _ITEM_RE.finditer(text):
+        for m in self._item_re.finditer(text):
             s, e = m.span()
             if s < skip_until:
                 continue  # inside a unit we already consumed ("^2" of m/s^2) or a protected date
