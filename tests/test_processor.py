@@ -571,3 +571,27 @@ def test_apply_chat_template_uses_the_template_of_call_and_routes_tokenize_throu
     typed = [{"role": "user", "content": [{"type": "text", "text": "Speed 5 m/s?"}]}]
     parts = "{% for m in messages %}{{ m['role'] + ': ' + m['content'][0]['text'] }}{% endfor %}"
     assert proc.apply_chat_template(typed, chat_template=parts) == "user: Speed 5 m/s?"
+
+
+def test_the_first_answer_token_is_labelled_when_the_generation_prompt_ends_with_a_space(tok):
+    """Byte-level BPE glues the prompt's last space to the first answer word (" the"), whose offset starts in the
+    prompt: labelling only tokens that *start* inside the assistant turn had left that word untrained."""
+    template = (
+        "{% for m in messages %}{% if m['role'] == 'user' %}{{ 'User: ' + m['content'] + '\\n' }}"
+        "{% else %}{{ 'Assistant: ' + m['content'] + eos_token + '\\n' }}{% endif %}{% endfor %}"
+        "{% if add_generation_prompt %}{{ 'Assistant: ' }}{% endif %}"
+    )
+    proc = DriveCodeProcessor(tokenizer=tok, chat_template=template)
+    conv = [
+        {"role": "user", "content": "Speed 5 m/s?"},
+        {"role": "assistant", "content": "the car brakes to 4 m/s."},
+        {"role": "user", "content": "And now?"},
+        {"role": "assistant", "content": "the car keeps 4 m/s."},
+    ]
+    enc = proc(conv)
+    ids, labels = enc["input_ids"], enc["labels"]
+    kept = [i for i, label in enumerate(labels) if label != -100]
+    assert all(labels[i] == ids[i] for i in kept)
+    answer = proc.decode([ids[i] for i in kept], number_values=[enc["number_values"][i] for i in kept])
+    # Each answer's tokens, the prompt's space that the first one carries included; nothing else of the prompt.
+    assert answer == f" the car brakes to 4 m/s.{tok.eos_token}\n the car keeps 4 m/s.{tok.eos_token}\n"

@@ -811,7 +811,9 @@ class DriveCodeProcessor(ProcessorMixin):
         self, texts: list[str], values: list[list[float]], add_special_tokens: bool, spans: list | None
     ) -> tuple[list[list[int]], list[list[int]] | None]:
         """Token ids per text (one `<number_token>` id per value, checked) and, given the assistant character
-        spans, labels: the ids of the tokens that start inside an assistant turn, -100 elsewhere."""
+        spans, labels: the ids of the tokens that overlap an assistant turn, -100 elsewhere. (Overlap, not start:
+        after a generation prompt that ends with a space, "Assistant: " + "Go", the first answer token " Go" starts
+        at the prompt's space, and the model has to generate it.)"""
         encoded = self.tokenizer(
             texts,
             add_special_tokens=add_special_tokens,
@@ -833,7 +835,7 @@ class DriveCodeProcessor(ProcessorMixin):
         for ids, offsets, sp in zip(all_ids, encoded["offset_mapping"], spans):
             row = [IGNORE_INDEX] * len(ids)
             for j, (a, b) in enumerate(offsets):
-                if b > a and any(lo <= a < hi for lo, hi in sp):
+                if b > a and any(a < hi and b > lo for lo, hi in sp):
                     row[j] = ids[j]
             labels.append(row)
         return all_ids, labels
