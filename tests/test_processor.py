@@ -595,3 +595,32 @@ def test_the_first_answer_token_is_labelled_when_the_generation_prompt_ends_with
     answer = proc.decode([ids[i] for i in kept], number_values=[enc["number_values"][i] for i in kept])
     # Each answer's tokens, the prompt's space that the first one carries included; nothing else of the prompt.
     assert answer == f" the car brakes to 4 m/s.{tok.eos_token}\n the car keeps 4 m/s.{tok.eos_token}\n"
+
+
+def test_batch_decode_and_postprocess_numbers_refuse_a_values_batch_of_another_size(proc):
+    """zip had silently dropped the rows without values (2 sequences in, 1 string out)."""
+    b = proc(["speed 5 m/s", "gap 3 m"], padding=True, return_tensors="pt")
+    with pytest.raises(ValueError, match="batch_decode: 2 sequences but number_values has 1 rows"):
+        proc.batch_decode(b["input_ids"], number_values=b["number_values"][:1])
+    with pytest.raises(ValueError, match="postprocess_numbers: 2 sequences but number_values has 1 rows"):
+        proc.postprocess_numbers(b["input_ids"], b["number_values"][:1])
+    assert proc.postprocess_numbers(b["input_ids"], b["number_values"]) == [[5.0], [3.0]]
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"padding": True, "padding_side": "lefft"}, "padding_side must be 'left' or 'right', got 'lefft'"),
+        (
+            {"truncation": True, "max_length": 3, "truncation_side": "lefft"},
+            "truncation_side must be 'left' or 'right', got 'lefft'",
+        ),
+        ({"truncation": True, "max_length": -2}, "max_length must be a positive int or None, got -2"),
+        ({"truncation": True, "max_length": 0}, "max_length must be a positive int or None, got 0"),
+        ({"padding": "max_length", "max_length": 8.5}, "max_length must be a positive int or None, got 8.5"),
+    ],
+)
+def test_sides_and_max_length_are_checked(proc, kwargs, match):
+    """A typo had been read as 'right', and max_length=-2 had cut the rows as a Python slice does."""
+    with pytest.raises(ValueError, match=match):
+        proc(["speed 5 m/s", "a"], **kwargs)

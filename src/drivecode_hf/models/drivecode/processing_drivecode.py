@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextvars
 import math
+import numbers
 import os
 from collections.abc import Iterable, Sequence
 from typing import Any
@@ -128,6 +129,20 @@ def _shift_pairs(pairs: list[int], offset: int) -> tuple[list[int], int]:
     the row -> (shifted ids, the offset for the next turn)."""
     valid = [p for p in pairs if p >= 0]
     return [p + offset if p >= 0 else -1 for p in pairs], offset + (max(valid) + 1 if valid else 0)
+
+
+def _check_row_counts(n_rows: int, n_values: int, method: str) -> None:
+    """Refuses `number_values` with another number of rows than the sequences (zip would drop the extra rows)."""
+    if n_rows != n_values:
+        raise ValueError(
+            f"DriveCodeProcessor.{method}: {n_rows} sequences but number_values has {n_values} rows; give one row "
+            f"of values per sequence."
+        )
+
+
+def _check_side(value: Any, name: str) -> None:
+    if value is not None and value not in ("left", "right"):
+        raise ValueError(f"DriveCodeProcessor: {name} must be 'left' or 'right', got {value!r}.")
 
 
 def require_processor_config(folder: Any, owner: str) -> None:
@@ -597,6 +612,14 @@ class DriveCodeProcessor(ProcessorMixin):
         """
         if kwargs:
             raise TypeError(f"DriveCodeProcessor.__call__ got unexpected arguments {sorted(kwargs)}.")
+        _check_side(padding_side, "padding_side")
+        _check_side(truncation_side, "truncation_side")
+        if max_length is not None and (
+            isinstance(max_length, bool) or not isinstance(max_length, numbers.Integral) or max_length < 1
+        ):
+            raise ValueError(
+                f"DriveCodeProcessor: max_length must be a positive int or None, got {max_length!r}."
+            )
         mode = number_mode or self.number_mode
         _check_number_mode(mode, "DriveCodeProcessor")
         batch, single = self._as_batch(text)
@@ -1062,6 +1085,7 @@ class DriveCodeProcessor(ProcessorMixin):
         """[`~DriveCodeProcessor.decode`] for each row (`number_values` aligned row by row, or `None`)."""
         rows = _as_list(sequences)
         vals = _as_list(number_values) if number_values is not None else [None] * len(rows)
+        _check_row_counts(len(rows), len(vals), "batch_decode")
         return [
             self.decode(r, v, skip_special_tokens=skip_special_tokens, **kwargs) for r, v in zip(rows, vals)
         ]
@@ -1079,6 +1103,7 @@ class DriveCodeProcessor(ProcessorMixin):
         rows = _as_list(token_ids)
         if rows and isinstance(rows[0], list):
             vals = _as_list(number_values)
+            _check_row_counts(len(rows), len(vals), "postprocess_numbers")
             return [self.postprocess_numbers(r, v, to_canonical) for r, v in zip(rows, vals)]
         ids = [int(t) for t in rows]
         _, spans = self._decode_with_placeholders(ids, skip_special_tokens=False)
