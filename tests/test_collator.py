@@ -61,3 +61,18 @@ def test_a_missing_pad_token_and_keys_only_later_features_have_are_named():
     features = [{"input_ids": [1, 2]}, {"input_ids": [3], "labels": [3]}]
     with pytest.raises(ValueError, match=r"feature 0 lacks 'labels' \(feature 1 has it\)"):
         DriveCodeDataCollator(pad_token_id=0)(features)
+
+
+@pytest.mark.parametrize("batched", ["tensor", "list"])
+def test_a_batched_feature_is_named_with_its_shape(batched):
+    """Features from processor(text, return_tensors="pt") are (1, n): the length check read len() == 1 and passed,
+    and torch then failed with an opaque RuntimeError about expanded sizes."""
+    row = {"input_ids": [5, 6, 7], "attention_mask": [1, 1, 1], "number_values": [math.nan, 1.0, math.nan]}
+    if batched == "tensor":
+        bad = {key: torch.tensor([value]) for key, value in row.items()}
+    else:
+        bad = {key: [value] for key, value in row.items()}
+    collator = DriveCodeDataCollator(pad_token_id=0)
+    with pytest.raises(ValueError, match=r"feature 1 has input_ids of shape \(1, 3\).*un-batched row"):
+        collator([row, bad])
+    assert collator([row, {key: value[0] for key, value in bad.items()}])["input_ids"].shape == (2, 3)

@@ -20,6 +20,20 @@ PAD_VALUES: dict[str, float | int] = {
 FLOAT_KEYS = {"number_values"}
 
 
+def _shape(value) -> tuple[int, ...]:
+    """The shape of a tensor, array or (nested) list: `(n,)` for a row."""
+    shape = getattr(value, "shape", None)
+    if shape is not None:
+        return tuple(int(n) for n in shape)
+    shape = []
+    while isinstance(value, (list, tuple)):
+        shape.append(len(value))
+        if not value:
+            break
+        value = value[0]
+    return tuple(shape)
+
+
 @dataclass
 class DriveCodeDataCollator:
     r"""
@@ -62,13 +76,22 @@ class DriveCodeDataCollator:
                 raise ValueError(
                     f"DriveCodeDataCollator: feature 0 lacks {extra[0]!r} (feature {index} has it)."
                 )
-        lengths = [len(feature["input_ids"]) for feature in features]
         for index, feature in enumerate(features):
             for key in keys:
                 if key not in feature:
                     raise ValueError(
                         f"DriveCodeDataCollator: feature {index} lacks {key!r} (feature 0 has it)."
                     )
+                shape = _shape(feature[key])
+                if len(shape) != 1:
+                    raise ValueError(
+                        f"DriveCodeDataCollator: feature {index} has {key} of shape {shape}; each feature must be "
+                        f"one un-batched row (a 1-D list or tensor): build it with processor(text) without "
+                        f"return_tensors, or take row 0 of a batch of one."
+                    )
+        lengths = [len(feature["input_ids"]) for feature in features]
+        for index, feature in enumerate(features):
+            for key in keys:
                 if len(feature[key]) != lengths[index]:
                     raise ValueError(
                         f"DriveCodeDataCollator: feature {index} has {key} of length {len(feature[key])} but "
