@@ -624,3 +624,17 @@ def test_sides_and_max_length_are_checked(proc, kwargs, match):
     """A typo had been read as 'right', and max_length=-2 had cut the rows as a Python slice does."""
     with pytest.raises(ValueError, match=match):
         proc(["speed 5 m/s", "a"], **kwargs)
+
+
+def test_fit_normalization_refuses_placeholder_text_without_values(tok):
+    """It had fitted nothing for such text and silently replaced the statistics with {} (z-scores then passed
+    every value through unnormalised), where __call__ refuses that text."""
+    proc = DriveCodeProcessor(tokenizer=tok, number_config={"normalization": "zscore"})
+    stats = proc.fit_normalization([f"speed {i} m/s" for i in range(30)])
+    with pytest.raises(ValueError, match="item 1 has 1 <number_token> but no number_values"):
+        proc.fit_normalization(["speed 3 m/s", f"speed {NUMBER_TOKEN} m/s"])
+    with pytest.raises(ValueError, match="item 0 has 2 <number_token> but no number_values"):
+        proc.fit_normalization([[{"from": "human", "value": f"gap {NUMBER_TOKEN} m"}, CONV[1]] * 2])
+    with pytest.raises(ValueError, match="text 0 holds <number_token> but no values"):
+        proc.scanner.fit_normalization([f"speed {NUMBER_TOKEN} m/s"])
+    assert proc.number_config["normalization_stats"] == stats  # unchanged

@@ -852,7 +852,8 @@ class NumberScanner:
         `convert_units`); `scale` is the robust one that `normalization_transforms` use.
 
         An item is a raw text, or a `(placeholder_text, values)` pair for pre-placeholdered data (the kinds then
-        come from each `<number_token>`'s context). Stores the statistics in `config.normalization_stats`.
+        come from each `<number_token>`'s context); a raw text holding `<number_token>` is refused (it has nothing to
+        fit). Stores the statistics in `config.normalization_stats`.
         """
         acc: dict[str, list[float]] = {}
 
@@ -862,8 +863,13 @@ class NumberScanner:
             if key != sp.kind:
                 acc.setdefault(key, []).append(value)
 
-        for item in texts:
+        for i, item in enumerate(texts):
             if isinstance(item, str):
+                if NUMBER_TOKEN in item:
+                    raise ValueError(
+                        f"fit_normalization: text {i} holds {NUMBER_TOKEN} but no values; give pre-placeholdered "
+                        f"data as (text, values) pairs."
+                    )
                 for sp in self.scan(item):
                     if sp.reason == "quantity":
                         add(sp, self.to_canonical(sp.value, sp.unit))

@@ -321,7 +321,8 @@ class DriveCodeProcessor(ProcessorMixin):
     ) -> dict[str, dict[str, float]]:
         """Fits the per-kind statistics on training texts or conversations and stores them in `number_config`.
 
-        With `number_values` (one list per item), the items are pre-placeholdered and those values are used.
+        With `number_values` (one list per item), the items are pre-placeholdered and those values are used;
+        without, an item holding `<number_token>` is refused (as by `__call__`), and the statistics stay as they were.
         Only `normalization="zscore"` / `"minmax"` read the statistics; they are saved with the processor.
         """
 
@@ -334,6 +335,12 @@ class DriveCodeProcessor(ProcessorMixin):
                     else [m["content"] for m in self._normalize_conversation(item, i)]
                 )
                 if values is None:
+                    n = sum(c.count(NUMBER_TOKEN) for c in contents)
+                    if n:  # nothing to fit for them: the statistics would be replaced by those of the rest
+                        raise ValueError(
+                            f"DriveCodeProcessor.fit_normalization: item {i} has {n} {NUMBER_TOKEN} but no "
+                            f"number_values were given; pass number_values=[[...], ...] for pre-placeholdered data."
+                        )
                     yield from contents
                     continue
                 self._check_values(values, sum(c.count(NUMBER_TOKEN) for c in contents), i)
