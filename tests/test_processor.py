@@ -60,6 +60,8 @@ def test_paper_example(proc):
     [
         ("a gap of 1,000 m", [1.0, 0.0], "a gap of 1,0 m"),
         ("steering −3.2 degrees", [3.2], "steering −3.2 degrees"),
+        ("The speed is 3.", [3.0], "The speed is 3."),  # a trailing dot is a full stop
+        ("speed 90. km/h", [90.0], "speed 90. km/h"),  # ... so the unit after it is not the number's
     ],
 )
 def test_documented_limits_read_and_decode_as_documented(proc, text, values, decoded):
