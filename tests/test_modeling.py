@@ -284,8 +284,9 @@ def test_config_round_trip_and_validation():
         DriveCodeConfig(text_config=TINY_TEXT_CONFIGS["llama"], number_mode="digits")
     with pytest.raises(ValueError, match="number_token_id=100 is outside the vocabulary.*vocab_size=100"):
         DriveCodeConfig(text_config=TINY_TEXT_CONFIGS["llama"], number_token_id=100)
-    with pytest.raises(ValueError, match="number_loss_weight"):
-        DriveCodeConfig(text_config=TINY_TEXT_CONFIGS["llama"], number_loss_weight=-1.0)
+    for bad in (-1.0, math.inf, math.nan):
+        with pytest.raises(ValueError, match="number_loss_weight must be a finite number >= 0"):
+            DriveCodeConfig(text_config=TINY_TEXT_CONFIGS["llama"], number_loss_weight=bad)
 
 
 def test_config_checks_hold_for_overrides_assignments_and_saves(tmp_path):
@@ -308,6 +309,8 @@ def test_config_checks_hold_for_overrides_assignments_and_saves(tmp_path):
     config.number_mode = "xVal"
     with pytest.raises(StrictDataclassClassValidationError, match="number_mode='xVal'"):
         config.save_pretrained(tmp_path / "bad")
+    with pytest.raises(ValueError, match="number_mode='xVal'"):  # nor does a model build on it
+        DriveCodeForCausalLM(config)
 
 
 def test_missing_text_config_is_tiny_not_full_size():

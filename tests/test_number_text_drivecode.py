@@ -260,6 +260,10 @@ def test_punctuation_right_before_a_number_is_no_clause_boundary_in_either_form(
         ("gap 5 m, offset -0.5 m", [(5.0, "distance", "m"), (-0.5, "distance", "m")]),  # a sign after a blank
         # As before: a "+" after "km/h" refuses it, and the shorter "km" is the unit.
         ("1 km/h+0.25", [(1.0, "distance", "km"), (0.25, "scalar", "")]),
+        # Only after a number's unit: a bare "%" or "°" before a signed number keeps its sign.
+        ("Humidity %-3", [(-3.0, "scalar", "")]),
+        ("heading change °-12.5", [(-12.5, "angle", "")]),
+        ("Steering: -2.5°-3°", [(-2.5, "angle", "°"), (3.0, "angle", "°")]),
     ],
 )
 def test_a_hyphen_between_two_numbers_with_units_is_a_range(text, read):

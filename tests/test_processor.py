@@ -573,6 +573,15 @@ def test_apply_chat_template_uses_the_template_of_call_and_routes_tokenize_throu
     typed = [{"role": "user", "content": [{"type": "text", "text": "Speed 5 m/s?"}]}]
     parts = "{% for m in messages %}{{ m['role'] + ': ' + m['content'][0]['text'] }}{% endfor %}"
     assert proc.apply_chat_template(typed, chat_template=parts) == "user: Speed 5 m/s?"
+    # The stock signature's other keywords: accepted (nothing to sanitise: __call__ refuses control tokens) or named.
+    assert (
+        proc.apply_chat_template(conv, tokenize=True, sanitize_control_tokens=True) == expected["input_ids"]
+    )
+    with pytest.raises(ValueError, match="load_audio_from_video=True is not supported"):
+        proc.apply_chat_template(conv, load_audio_from_video=True)
+    for empty in ([], [[]]):  # errors that say what is wrong, not an IndexError or a rendered "<bos>"
+        with pytest.raises((TypeError, ValueError), match="empty list|non-empty list"):
+            proc.apply_chat_template(empty)
 
 
 def test_the_first_answer_token_is_labelled_when_the_generation_prompt_ends_with_a_space(tok):

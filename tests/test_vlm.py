@@ -187,6 +187,20 @@ def test_processor_vlm_format_and_llava_format_agree_and_label_the_answer_only(w
     )
 
 
+def test_processor_labels_the_first_answer_word_glued_to_the_prompts_space(wrapped):
+    # "ASSISTANT: " ends with a space that byte-level BPE glues to the answer's first word (" speed"): a token that
+    # overlaps the assistant turn is labelled, as in DriveCodeProcessor.
+    *_, processor = wrapped
+    conversation = driving_conversation()
+    conversation[1]["content"][0]["text"] = "speed will be 13.1 m/s."
+    batch = processor(text=[conversation], images=[[random_image()]], return_labels=True)
+    ids, labels = batch["input_ids"][0].tolist(), batch["labels"][0].tolist()
+    first = next(i for i, label in enumerate(labels) if label != -100)
+    assert processor.tokenizer.decode([ids[first]]).strip() == "speed", processor.tokenizer.decode(
+        ids[first - 2 :]
+    )
+
+
 def test_processor_multi_turn_multi_image_labels_every_answer(wrapped):
     *_, model, processor = wrapped
     conversation = [

@@ -4,9 +4,11 @@ Owns `DriveCodeConfig`: which decoder LM (and, optionally, which vision tower) i
 is `<number_token>`, how numbers enter and leave the model (`number_mode`, the paper's arms) and the
 number path's hyper-parameters. It knows nothing about text or tokenizers.
 
-This file travels with every saved checkpoint (remote code): it imports only transformers.
+This file travels with every saved checkpoint (remote code): it imports only transformers and huggingface_hub (a
+dependency of transformers, whose own configs take `strict` from it).
 """
 
+import math
 from typing import NamedTuple
 
 from huggingface_hub.dataclasses import strict
@@ -211,7 +213,7 @@ class DriveCodeConfig(PreTrainedConfig):
             )
         for name in ("number_loss_weight", "waypoint_loss_weight", "number_projector_init_std"):
             value = getattr(self, name)
-            if not isinstance(value, (int, float)) or value < 0 or value != value:
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value < math.inf:
                 raise ValueError(f"DriveCodeConfig: {name} must be a finite number >= 0, got {value!r}.")
         if self.text_config is not None and getattr(self.text_config, "is_encoder_decoder", False):
             raise ValueError(

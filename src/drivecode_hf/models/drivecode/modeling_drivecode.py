@@ -211,6 +211,14 @@ class DriveCodePreTrainedModel(PreTrainedModel):
         if forward is not None and "__signature__" not in vars(forward):
             forward.__signature__ = inspect.signature(forward)
 
+    def __init__(self, config: DriveCodeConfig, *args, **kwargs):
+        # A config edited after its construction (`config.number_mode = "xVal"`, `config.update(...)`) is checked
+        # again here, not at the first forward (a KeyError there).
+        if isinstance(config, DriveCodeConfig):
+            config.validate_number_path()
+            config.validate_vision_path()
+        super().__init__(config, *args, **kwargs)
+
     def post_init(self) -> None:
         super().post_init()
         vision = getattr(self, "vision", None)

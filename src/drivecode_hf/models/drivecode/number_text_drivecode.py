@@ -398,14 +398,9 @@ def format_number(value: float, decimals: int = 2, strip_trailing_zeros: bool = 
 # ---------------------------------------------------------------------------------------------------------
 
 
-def _item_re(unit_ends: str) -> re.Pattern:
-    """A number or a placeholder. A number is not preceded by a letter, digit, `_` or `.`; its sign, by none of
-    `unit_ends` either (the last characters of units that are not word characters, `%` and `°`): a hyphen after a
-    unit is a range, as after a letter ("10m-15m", "50%-60%": 15 and 60, not -15 and -60)."""
-    no_unit = f"(?<![{re.escape(unit_ends)}])" if unit_ends else ""
-    return re.compile(
-        rf"(?P<ph>{re.escape(NUMBER_TOKEN)})|(?<![\w.])(?P<num>(?:{no_unit}[+-])?{_UNSIGNED_NUM})"
-    )
+# A number (not preceded by a letter, digit, `_` or `.`) or a placeholder. A hyphen right after a number's unit is
+# a range, not a sign (`scan`): "10m-15m", "50%-60%" are 10 and 15, 50 and 60.
+_ITEM_RE = re.compile(rf"(?P<ph>{re.escape(NUMBER_TOKEN)})|(?<![\w.])(?P<num>{_NUM_CORE})")
 
 
 _ITEM_IN_PAIR = rf"(?:{re.escape(NUMBER_TOKEN)}|(?<![\w.]){_NUM_CORE})"
@@ -454,14 +449,13 @@ class NumberScanner:
         # "5 %0" reads like "<number_token> %<number_token>", and "1 km/h+0.25" like "<number_token>
         # km/h+<number_token>" (in both, "km/h" is refused and the shorter "km" is the unit). A `-` and a number
         # after a unit is a range ("10m-15m", "30 km/h-50 km/h", "50%-60%"): the unit is the first number's and
-        # the hyphen no sign (`_item_re`). Only the first sign after the unit decides, so that the raw text and
+        # the hyphen no sign (`scan`). Only the first sign after the unit decides, so that the raw text and
         # its placeholder text (where a number's own sign is gone) read alike.
         placeholder = re.escape(NUMBER_TOKEN)
         self._unit_re = re.compile(
             rf"[ \t]?(?P<unit>{alternation})"
             rf"(?![A-Za-z0-9_]|\.?(?:\d|{placeholder})|\+[+-]*\.?(?:\d|{placeholder}))"
         )
-        self._item_re = _item_re("".join(sorted({u[-1] for u in self.units if not re.match(r"\w", u[-1])})))
         self._max_precision = max([config.default_precision, *config.precision.values()])
         # (the statistics it was built from, label -> its one fitted group), for `stats_group`.
         self._label_groups: tuple[dict, dict[str, str]] | None = None
@@ -570,11 +564,13 @@ class NumberScanner:
         next_protected = 0
         skip_until = 0
         prev_end = 0
-        for m in self._item_re.finditer(text):
+        for m in _ITEM_RE.finditer(text):
             s, e = m.span()
             if s < skip_until:
                 continue  # inside a unit we already consumed ("^2" of m/s^2) or a protected date
             num = m.group("num")
+            if num is not None and num[0] == "-" and spans and spans[-1].unit and spans[-1].unit_end == s:
+                s, num = s + 1, num[1:]  # a range: "50%-60%", "30 km/h-50 km/h" (the hyphen is text)
             if num is None:
                 span = NumberSpan(s, e, NUMBER_TOKEN, math.nan, True, "placeholder")
             else:

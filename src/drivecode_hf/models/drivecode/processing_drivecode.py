@@ -160,6 +160,20 @@ def require_processor_config(folder: Any, owner: str) -> None:
             )
 
 
+def _typed_messages(conversation: Any) -> bool:
+    """Whether a conversation (or a batch of them) holds message objects or typed content parts (lists of
+    `{"type": ...}`), which `ProcessorMixin.apply_chat_template` renders and `__call__` does not take."""
+    samples = conversation if conversation and isinstance(conversation[0], (list, tuple)) else [conversation]
+    for sample in samples:
+        for message in sample if isinstance(sample, (list, tuple)) else []:
+            content = (
+                message.get("content") if isinstance(message, dict) else getattr(message, "content", None)
+            )
+            if not isinstance(message, dict) or isinstance(content, (list, tuple)):
+                return True
+    return False
+
+
 def _as_list(x: Any) -> list:
     if torch is not None and isinstance(x, torch.Tensor):
         return x.tolist()
@@ -685,7 +699,9 @@ class DriveCodeProcessor(ProcessorMixin):
         tokenize: bool = False,
         return_tensors: str | None = "auto",
         return_dict: bool = False,
+        load_audio_from_video: bool = False,
         processor_kwargs: dict | None = None,
+        sanitize_control_tokens: bool | None = None,
         **kwargs,
     ) -> str | list[str] | Any:
         r"""
@@ -700,13 +716,17 @@ class DriveCodeProcessor(ProcessorMixin):
         `return_dict=True`, else its `input_ids`. `processor_kwargs` and the other keyword arguments (`padding`,
         `number_values`, `number_mode`, ...) go to `__call__` then; with `tokenize=False` the keyword arguments are
         template variables. `tools`, `documents`, `continue_final_message` and `return_assistant_tokens_mask` are
-        not supported (a `ValueError` names the one given).
+        not supported (a `ValueError` names the one given), nor is `load_audio_from_video` (no audio path).
+        `sanitize_control_tokens` is accepted and has nothing to do: `__call__` refuses message text that spells a
+        special token (unless `allow_special_tokens=True`), whatever its value.
         """
+        del sanitize_control_tokens  # see above
         unsupported = {
             "tools": tools,
             "documents": documents,
             "continue_final_message": continue_final_message,
             "return_assistant_tokens_mask": return_assistant_tokens_mask,
+            "load_audio_from_video": load_audio_from_video,
         }
         for name, value in unsupported.items():
             if value:
@@ -729,10 +749,7 @@ class DriveCodeProcessor(ProcessorMixin):
                     f"DriveCodeProcessor.apply_chat_template: processor_kwargs {sorted(processor_kwargs)} need "
                     f"tokenize=True."
                 )
-            try:
-                batch, single = self._as_batch(conversation, "DriveCodeProcessor.apply_chat_template")
-                normalized = [self._normalize_conversation(sample, i) for i, sample in enumerate(batch)]
-            except (TypeError, ValueError):
+            if _typed_messages(conversation):
                 # Typed content parts or message objects, which only `__call__` refuses: render them as
                 # `ProcessorMixin` does, with the same template.
                 return super().apply_chat_template(
@@ -742,6 +759,8 @@ class DriveCodeProcessor(ProcessorMixin):
                     tokenize=False,
                     **kwargs,
                 )
+            batch, single = self._as_batch(conversation, "DriveCodeProcessor.apply_chat_template")
+            normalized = [self._normalize_conversation(sample, i) for i, sample in enumerate(batch)]
             rendered = [
                 self.tokenizer.apply_chat_template(
                     sample,

@@ -297,7 +297,9 @@ class DriveCodeVLMProcessor(ProcessorMixin):
         """
         encoded = self.tokenizer(text, add_special_tokens=add_special_tokens, return_offsets_mapping=True)
         plain, offsets = encoded["input_ids"], encoded["offset_mapping"]
-        is_label = [b > a and any(lo <= a < hi for lo, hi in spans) for a, b in offsets]
+        # A token overlapping an assistant turn is its (a generation prompt ending with a space glues it to the
+        # first answer word), as in `DriveCodeProcessor`.
+        is_label = [b > a and any(a < hi and b > lo for lo, hi in spans) for a, b in offsets]
         segments, start = [], 0
         for j, token in enumerate(plain + [self.image_token_id]):
             if token == self.image_token_id:
