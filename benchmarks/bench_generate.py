@@ -719,7 +719,7 @@ def main() -> None:
     }
 
     # (i) decode time per token, and (iii) throughput --------------------------------------------------------
-    per_token, throughput = {}, {}
+    per_token, throughput, pair_ratios = {}, {}, {}
     for batch in (1, 16):
         enc = inputs_for(processor, batch)
         common = {"do_sample": False, "pad_token_id": tokenizer.pad_token_id}
@@ -754,13 +754,19 @@ def main() -> None:
             for name in order:
                 for n in (1, new_tokens):
                     times[name][n].append(timed(lambda fn=arms[name], n=n: fn(n)))
+        # Per repeat (its two arms measured seconds apart): each arm's decode time per token, then their ratio.
+        per_repeat = {
+            name: [
+                (full - one) / (new_tokens - 1) for full, one in zip(times[name][new_tokens], times[name][1])
+            ]
+            for name in arms
+        }
         for name in arms:
-            t_full, t_one = (
-                statistics.median(times[name][new_tokens]),
-                statistics.median(times[name][1]),
-            )
-            per_token[(name, batch)] = (t_full - t_one) / (new_tokens - 1)
-            throughput[(name, batch)] = batch * new_tokens / t_full
+            per_token[(name, batch)] = statistics.median(per_repeat[name])
+            throughput[(name, batch)] = batch * new_tokens / statistics.median(times[name][new_tokens])
+        pair_ratios[batch] = median_with_ci(
+            [ours / ref for ours, ref in zip(per_repeat["drivecode"], per_repeat["stock"])]
+        )
 
     # (ii) one driving answer: drivecode arm against the text arm ---------------------------------------------
     answer_ids = {
@@ -797,15 +803,16 @@ def main() -> None:
     # Table -----------------------------------------------------------------------------------------------
     rows = []
 
-    def row(what, ours, ref, unit, target=None, ours_name="drivecode", ref_name="stock"):
-        ratio = ours / ref
+    def row(what, ours, ref, unit, target=None, ours_name="drivecode", ref_name="stock", paired=None):
+        # `paired`: (median, low, high) of per-repeat ratios, printed instead of the ratio of the two medians.
+        ratio = ours / ref if paired is None else paired[0]
         ok = "" if target is None else ("yes" if ratio <= target else "NO")
         rows.append(
             (
                 what,
                 f"{ours_name} {ours:.3g} {unit}",
                 f"{ref_name} {ref:.3g} {unit}",
-                f"{ratio:.3f}",
+                f"{ratio:.3f}" if paired is None else f"{ratio:.3f} [{paired[1]:.3f}, {paired[2]:.3f}]",
                 "" if target is None else f"<= {target}",
                 ok,
             )
@@ -818,12 +825,14 @@ def main() -> None:
             per_token[("drivecode", batch)] * 1e3,
             per_token[("stock", batch)] * 1e3,
         )
+        ratio, low, high = pair_ratios[batch]
         results["decode_ms_per_token"][f"batch{batch}"] = {
             "drivecode": ours,
             "stock": ref,
-            "ratio": ours / ref,
+            "ratio": ratio,  # the median of the per-repeat ratios
+            "ratio_ci95": [low, high],
         }
-        row(f"(i) decode time per token, batch {batch}", ours, ref, "ms", 1.03)
+        row(f"(i) decode time per token, batch {batch}", ours, ref, "ms", 1.03, paired=pair_ratios[batch])
     steps_ratio = row(
         "(ii) decode steps, driving answer",
         answer_steps["drivecode"],

@@ -4,13 +4,15 @@ Both arms are the same random LLaVA-NeXT weights (CLIP tower, AnyRes projector, 
 `LlavaNextForConditionalGeneration`, and `DriveCodeVLMForConditionalGeneration` holding an identical copy plus the
 number projector and head. Both get the same image (`pixel_values`, `image_sizes`) and the same prompt ids; the
 prompt holds a few `<number_token>`s, which DriveCode embeds with the projector (`number_values`) and the stock
-model reads as a plain token. Two measurements, the arms alternating (A B A B ...) over `--repeats` pairs after a
-warm-up so that drift of a shared machine hits both alike:
+model reads as a plain token. Two measurements, the arms alternating over `--repeats` pairs after a warm-up (the
+order swapped every other pair: A B, B A, ...) so that drift of a shared machine, and going first, hit both alike:
 
   * per-token generate: greedy, EOS off; (time of `1 + N` new tokens - time of 1 new token) / N, i.e. the decode
-    steps only (prefill with the image excluded). DriveCode's cached steps run the VLM itself on the step's
-    embedding, and its number head only after a row chose `<number_token>` (which the random weights rarely
-    do, so this is mostly the cost of a word step: the loop's bookkeeping) (target <= 1.05x);
+    steps only (prefill with the image excluded). `<number_token>` is forced at every 4th step in both arms
+    (`--number-every`, as in `bench_generate.py`; 0 bans it, every step a word step): DriveCode's number head
+    reads the step that chose it and its projector feeds the value back at the next, where the stock model reads
+    a plain token. Before 2026-12-24 nothing was forced, and the random weights never chose `<number_token>`:
+    the figures below from before then are word steps only (target <= 1.05x);
   * a train step: `zero_grad`, forward with labels (the image's tokens ignored), backward, `AdamW.step()`;
     DriveCode adds the projector, the head on every position and the L1 number loss (target <= 1.03x).
 
@@ -28,6 +30,16 @@ Options: --repeats R (default 15), --new-tokens N (default 24), --threads T (def
 cpu), --json PATH, --op-diff (after each config's rows, the train steps profiled with `torch.profiler`, the arms
 alternating: the ops and input shapes that DriveCode's step spends more self CPU time in; in the JSON as
 "train step op diff").
+
+At d574ecd (2026-12-24), `<number_token>` forced every 4th step in both arms (the default since then), nothing
+else running, 1 thread, 15 pairs; then `--number-every 0` (word steps only) right after:
+    config  measure               a number every 4th step   word steps only           target
+    tiny    per-token generate    1.121x [1.063, 1.183]     1.016x [0.999, 1.020]     1.05x
+    tiny    train step            1.091x [1.012, 1.196]     1.089x [1.061, 1.108]     1.03x
+    small   per-token generate    1.062x [1.001, 1.080]     1.037x [1.000, 1.057]     1.05x
+    small   train step            1.021x [0.985, 1.042]     1.022x [1.018, 1.047]     1.03x
+With numbers fed back, per-token generate is above its target at both sizes; every figure below, from before the
+forcing, times word steps only (the random weights never chose `<number_token>`).
 
 Measured at 0ac5499 (2026-12-20) on this project's 2-core CPU machine, nothing else running, 1 thread, defaults:
     config  measure                  stock ms  DriveCode ms   ratio           95% CI  target
@@ -95,7 +107,8 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 import torch  # noqa: E402
 from _stats import median_with_ci  # noqa: E402  (benchmarks/_stats.py)
-from transformers import LlavaNextConfig, LlavaNextForConditionalGeneration  # noqa: E402
+from bench_generate import ForceEvery  # noqa: E402  (the same forced schedule as the text benchmark)
+from transformers import LlavaNextConfig, LlavaNextForConditionalGeneration, LogitsProcessorList  # noqa: E402
 
 from drivecode_hf import DriveCodeVLMConfig, DriveCodeVLMForConditionalGeneration  # noqa: E402
 
@@ -179,19 +192,20 @@ def timed(fn) -> float:
     return time.perf_counter() - start
 
 
-def generate_seconds(model, inputs: dict, new_tokens: int, numbers: bool) -> float:
+def generate_seconds(model, inputs: dict, new_tokens: int, numbers: bool, number_every: int = 4) -> float:
     keys = ["input_ids", "attention_mask", "pixel_values", "image_sizes"] + (
         ["number_values"] if numbers else []
     )
     kwargs = {k: inputs[k] for k in keys}
     common = dict(do_sample=False, eos_token_id=None, pad_token_id=0)
+
+    def run(n: int):  # a fresh schedule per call: its steps count from this call's first new token
+        force = LogitsProcessorList([ForceEvery(NUMBER_TOKEN_ID, number_every)])
+        return model.generate(**kwargs, max_new_tokens=n, min_new_tokens=n, logits_processor=force, **common)
+
     with torch.no_grad():
-        one = timed(lambda: model.generate(**kwargs, max_new_tokens=1, min_new_tokens=1, **common))
-        many = timed(
-            lambda: model.generate(
-                **kwargs, max_new_tokens=1 + new_tokens, min_new_tokens=1 + new_tokens, **common
-            )
-        )
+        one = timed(lambda: run(1))
+        many = timed(lambda: run(1 + new_tokens))
     return (many - one) / new_tokens
 
 
@@ -211,12 +225,17 @@ def train_step_fn(model, inputs: dict, numbers: bool):
 
 
 def alternate(fn_a, fn_b, repeats: int, warmup: int = 1) -> tuple[list[float], list[float]]:
+    """`repeats` pairs of timings, the order swapped every other pair (A B, B A, ...)."""
     for _ in range(warmup):
         fn_a(), fn_b()
     a, b = [], []
-    for _ in range(repeats):
-        a.append(fn_a())
-        b.append(fn_b())
+    for pair in range(repeats):
+        if pair % 2:
+            b.append(fn_b())
+            a.append(fn_a())
+        else:
+            a.append(fn_a())
+            b.append(fn_b())
     return a, b
 
 
@@ -272,8 +291,12 @@ def run_config(name: str, args) -> dict:
     stock, drivecode = build(spec, args.device)
     inputs = make_inputs(stock, spec)
     gen_stock, gen_ours = alternate(
-        lambda: generate_seconds(stock, inputs, args.new_tokens, numbers=False),
-        lambda: generate_seconds(drivecode, inputs, args.new_tokens, numbers=True),
+        lambda: generate_seconds(
+            stock, inputs, args.new_tokens, numbers=False, number_every=args.number_every
+        ),
+        lambda: generate_seconds(
+            drivecode, inputs, args.new_tokens, numbers=True, number_every=args.number_every
+        ),
         args.repeats,
     )
     stock.train(), drivecode.train()
@@ -299,6 +322,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--repeats", type=int, default=15)
     parser.add_argument("--new-tokens", type=int, default=24)
+    parser.add_argument(
+        "--number-every", type=int, default=4, help="force <number_token> every N-th new token (0: ban it)"
+    )
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     parser.add_argument("--device", default="cpu", help="where both arms run: cpu, cuda, cuda:1, ...")
     parser.add_argument("--tiny-only", action="store_true", help="only the tiny config (smoke run)")
