@@ -38,6 +38,15 @@ a clock read at every step of the N-token runs; a step carries a number when Dri
 it: it runs the number head for that token's value and feeds it back through the projector; on a GPU the clock
 reads the host, so a step's kernels count in the step whose host sync waits for them).
 
+At 49b2fe5 (2026-12-24; row (i) now the median of the per-repeat ratios, with its interval: at 5 repeats the
+pairs' range), quiet, 1 thread, defaults (64 new tokens, 5 repeats, ~5 min):
+    | (i) decode time per token, batch 1        | drivecode 38.6 ms     | stock 38.2 ms    | 1.033 [0.989, 1.045] | <= 1.03 | NO  |
+    | (i) decode time per token, batch 16       | drivecode 92.9 ms     | stock 96 ms      | 0.970 [0.949, 1.112] | <= 1.03 | yes |
+    | (ii) decode steps, driving answer         | drivecode 51 steps    | text 93 steps    | 0.548                | <= 0.55 | yes |
+    | (ii) wall time, driving answer            | drivecode 1.95e+03 ms | text 3.48e+03 ms | 0.562                | <= 0.6  | yes |
+    | (iii) drivecode throughput, batch 16 vs 1 | b16 135 tok/s         | b1 24.7 tok/s    | 5.457                |         |     |
+Both (i) intervals hold 1.03: inconclusive rows ("met" reads the median only).
+
 Measured at 08e3c82 (2026-12-20, the stock arm its own copy of the LM) on this project's 2-core CPU machine,
 quiet, 1 thread, `--repeats 5 --new-tokens 32` (~6 min; the ratios are of the two arms' medians):
     | (i) decode time per token, batch 1        | drivecode 75.6 ms     | stock 78.1 ms    | 0.968 | <= 1.03 | yes |
@@ -169,7 +178,8 @@ own, the LM's compiled call unchanged, 0.994x (1.089x against 1.095x), within th
     | 16    | eager, dynamic cache | 150 ms    | 155 ms  | 0.979 | [0.900, 1.035] | <= 1.03 |
     | 16    | static cache         | 154 ms    | 157 ms  | 0.980 | [0.962, 1.031] | <= 1.03 |
     | 16    | static + compiled    | 167 ms    | 164 ms  | 1.020 | [0.937, 1.086] | <= 1.03 |
-Every median meets 1.03 and every interval holds it.
+Every median meets 1.03 and every interval holds it (inconclusive rows, not passes: a row meets its target beyond
+this CPU's noise only when its interval's upper end is under it).
 `--settings --models tiny --step-split` (25 repeats, 120 s; a noisier hour than the runs above) at a01f585, which
 added the split, splitting each row into DriveCode's word steps and the steps that carry a number:
     | batch | setting              | ratio | 95% CI         | word steps           | number steps         |

@@ -5,8 +5,9 @@ bare `LlamaForCausalLM`), the same batch (8 x 256 tokens, ~10% of them `<number_
 (AdamW) and a full step each: `zero_grad`, forward with labels, backward, `optimizer.step()`. DriveCode's step also
 embeds the values with the projector, runs the number head on every position and adds the L1 number loss; the
 bare LM sees the same token ids with its own loss. The arms alternate (A B A B ...) over `--repeats` pairs after
-a warm-up, so drift of a shared machine hits both alike; the table gives medians, the ratio of medians (target
-<= 1.03x), the ratio of minimums and the median of the pairwise ratios.
+a warm-up, so drift of a shared machine hits both alike; the table gives medians, and the ratio: the median of
+the per-pair ratios with a 95% bootstrap interval (target <= 1.03x; since 2026-12-24; before, the ratio of
+medians was the headline), then the ratio of medians and of minimums.
 
 Run (from the repo root):
     python benchmarks/bench_train_step.py --tiny       # smoke run: tiny model and batch, a few seconds
@@ -16,7 +17,14 @@ Options: --repeats R, --warmup W, --threads T (default 1), --vocab V (default 81
 --only {drivecode,bare} (run one arm's steps only, for timing whole processes from outside, e.g. with
 `/usr/bin/time -v`, one arm against the other).
 
-Typical output (this project's 2-core CPU machine, quiet, 1 thread, `--repeats 20`; 2026-12-13):
+At 49b2fe5 (2026-12-24), quiet, 1 thread, defaults (30 pairs):
+    bare LlamaForCausalLM          961.3     933.0
+    DriveCode                      977.7     945.4
+    ratio (median of the 30 per-pair ratios) 1.014x [1.007, 1.019]   (target <= 1.03x)
+      also: ratio of medians 1.017x, ratio of minimums 1.013x
+
+Typical output before the paired headline (this project's 2-core CPU machine, quiet, 1 thread, `--repeats 20`;
+2026-12-13):
     train step: Llama 4 layers, hidden 256, vocab 8192, batch 8 x 256, 10% numbers, AdamW, 1 thread(s), 20 pairs
     arm                        median ms    min ms
     bare LlamaForCausalLM         1420.4    1183.1
@@ -38,6 +46,7 @@ import time
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 import torch  # noqa: E402
+from _stats import median_with_ci  # noqa: E402  (benchmarks/_stats.py)
 from transformers import LlamaConfig, LlamaForCausalLM  # noqa: E402
 
 from drivecode_hf import DriveCodeConfig, DriveCodeForCausalLM  # noqa: E402
@@ -215,6 +224,9 @@ def main(argv: list[str] | None = None) -> dict:
         "ratio_of_minimums": min(a) / min(b),
         "median_pairwise_ratio": statistics.median(x / y for x, y in zip(a, b)),
     }
+    # The headline: the median of the per-pair ratios (each pair seconds apart) with its 95% bootstrap interval.
+    ratio, low, high = median_with_ci([x / y for x, y in zip(a, b)])
+    result["ratio"], result["ratio_ci95"] = ratio, [low, high]
     c = result["config"]
     print(
         f"train step: Llama {c['layers']} layers, hidden {c['hidden']}, vocab {c['vocab']}, batch {c['batch']} x "
@@ -224,8 +236,9 @@ def main(argv: list[str] | None = None) -> dict:
     for name in ("bare LlamaForCausalLM", "DriveCode"):
         print(f"{name:<24}{result['median_ms'][name]:>12.1f}{result['min_ms'][name]:>10.1f}")
     print(
-        f"ratio of medians {result['ratio_of_medians']:.3f}x   ratio of minimums {result['ratio_of_minimums']:.3f}x"
-        f"   median pairwise ratio {result['median_pairwise_ratio']:.3f}x   (target <= 1.03x)"
+        f"ratio (median of the {len(a)} per-pair ratios) {ratio:.3f}x [{low:.3f}, {high:.3f}]   (target <= 1.03x)"
+        f"\n  also: ratio of medians {result['ratio_of_medians']:.3f}x, ratio of minimums "
+        f"{result['ratio_of_minimums']:.3f}x"
     )
     if args.profile:
         rows = profile_drivecode(drivecode, batch, max(3, args.repeats // 3))
