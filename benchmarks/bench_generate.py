@@ -12,8 +12,10 @@ against the base LM's stock `generate` under the SAME setting, for a tiny (hidde
 model at batch 1 and 16: eager with the dynamic cache, static cache, static cache + compiled decode step (the
 stock `compile_config` path; `CompileConfig(fullgraph=True, dynamic=False)`, inductor `mode="default"` on CPU
 where it needs the stock `_compile_all_devices` switch, `reduce-overhead` (CUDA graphs) on a GPU). Targets:
-<= 1.05x, <= 1.03x at SmolLM2 size. DriveCode wraps its own copy of the LM: a shared one would share its
-compiled call and the output-capture hooks DriveCode's forward installs with the base arm. Each setting's
+<= 1.05x, <= 1.03x at SmolLM2 size. DriveCode wraps its own copy of the LM: a shared one would share the
+output-capture hooks DriveCode's forward installs with the base arm. (torch's compiler still keeps both copies'
+compiled entries on the forward's one code object, so each call also checks the other arm's guards, the newest
+entry first; timed, that is ~0.1%, within this CPU's noise.) Each setting's
 repeats alternate the arms (ABBA); a repeat gives each arm's decode time per token from its two runs, and the
 ratio shown is the median over repeats of the within-repeat ratio (seconds apart, so a shared machine's drift
 cancels), with a 95% percentile-bootstrap interval; 25 repeats on the tiny model, 5 on SmolLM2 (9 / 3 with

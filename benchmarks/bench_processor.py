@@ -83,8 +83,11 @@ def main() -> None:
             proc(b, padding=True, return_tensors="pt")
 
     best = {"tokenizer": float("inf"), "processor": float("inf")}
-    for _ in range(args.repeats):
-        for name, fn in (("tokenizer", run_tokenizer), ("processor", run_processor)):
+    arms = (("tokenizer", run_tokenizer), ("processor", run_processor))
+    for _, fn in arms:  # warm-up: a first, cold pass would count against whichever arm ran first
+        fn()
+    for repeat in range(args.repeats):
+        for name, fn in arms if repeat % 2 == 0 else arms[::-1]:
             t0 = time.perf_counter()
             fn()
             best[name] = min(best[name], time.perf_counter() - t0)
