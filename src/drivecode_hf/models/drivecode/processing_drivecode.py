@@ -715,10 +715,12 @@ class DriveCodeProcessor(ProcessorMixin):
         (numbers become `<number_token>` and values, labels cover the assistant turns): the `BatchFeature` with
         `return_dict=True`, else its `input_ids`. `processor_kwargs` and the other keyword arguments (`padding`,
         `number_values`, `number_mode`, ...) go to `__call__` then; with `tokenize=False` the keyword arguments are
-        template variables. `tools`, `documents`, `continue_final_message` and `return_assistant_tokens_mask` are
-        not supported (a `ValueError` names the one given), nor is `load_audio_from_video` (no audio path).
-        `sanitize_control_tokens` is accepted and has nothing to do: `__call__` refuses message text that spells a
-        special token (unless `allow_special_tokens=True`), whatever its value.
+        template variables; messages with typed content parts or message objects, which `__call__` does not take,
+        are rendered there as `ProcessorMixin` renders them. `tools`, `documents`, `continue_final_message` and
+        `return_assistant_tokens_mask` are not supported (a `ValueError` names the one given), nor is
+        `load_audio_from_video` (no audio path). `sanitize_control_tokens` is accepted and has nothing to do:
+        `__call__` refuses message text that spells a special token (unless `allow_special_tokens=True`), whatever
+        its value.
         """
         del sanitize_control_tokens  # see above
         unsupported = {
