@@ -127,11 +127,10 @@ def profile_drivecode(drivecode: DriveCodeForCausalLM, batch: dict, repeats: int
         predictions = drivecode.number_head(hidden)
         drivecode.compute_number_loss(predictions, labels, values).backward()
 
-    def drivecode_ce():  # the loss as DriveCode computes it: a shifted copy of the logits
-        shift_logits = logits[:, :-1].float()
-        shift_labels = labels[:, 1:]
+    def drivecode_ce():  # the loss as DriveCode computes it: the labels shifted (padded), the logits a view
+        shift_labels = torch.nn.functional.pad(labels, (0, 1), value=-100)[:, 1:]
         torch.nn.functional.cross_entropy(
-            shift_logits.reshape(-1, vocab), shift_labels.reshape(-1), ignore_index=-100, reduction="sum"
+            logits.float().reshape(-1, vocab), shift_labels.reshape(-1), ignore_index=-100, reduction="sum"
         ).div((shift_labels != -100).sum()).backward()
 
     def stock_ce():  # transformers' ForCausalLMLoss: pads the labels instead of slicing the logits
@@ -150,7 +149,7 @@ def profile_drivecode(drivecode: DriveCodeForCausalLM, batch: dict, repeats: int
         ("embed_inputs (projector + masked_scatter)", embed_numbers),
         ("number head, all positions", number_head),
         ("number head + number loss", number_loss),
-        ("CE, DriveCode's (shifted logits copy)", drivecode_ce),
+        ("CE, DriveCode's (shifted labels)", drivecode_ce),
         ("CE, transformers' ForCausalLMLoss", stock_ce),
         ("LM forward, no grad, output_hidden_states=False", lm_plain),
         ("LM forward, no grad, output_hidden_states=True", lm_hidden_states),

@@ -81,6 +81,8 @@ TRICKY = [
         [],
         [("2023", "date"), ("12", "date"), ("0.9", "version")],
     ),
+    # a sign before a clock time is no part of a number: "-12:30" had read as -12 and the date ":30"
+    ("stops at -12:30, speed 5 m/s", ["5"], [("-12", "date")]),
     # signs and scientific notation
     ("steering -0.12, yaw rate +1.5e-2 rad/s, x=-3", ["-0.12", "+1.5e-2", "-3"], []),
     ("offset 2e3 m and .5 s", ["2e3", ".5"], []),

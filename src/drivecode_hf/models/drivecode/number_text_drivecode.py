@@ -577,7 +577,9 @@ class NumberScanner:
                 # Numbers come in order, so one forward pointer finds the date around each (linear overall).
                 while next_protected < len(protected) and protected[next_protected][1] <= s:
                     next_protected += 1
-                in_date = next_protected < len(protected) and protected[next_protected][0] <= s
+                # From the first digit: a sign before a date is not part of it ("at -12:30" is a time).
+                digits = s + (num[0] in "+-")
+                in_date = next_protected < len(protected) and protected[next_protected][0] <= digits
                 if in_date:
                     skip_until = protected[next_protected][1]
                 span = self._number_span(num, s, e, "date" if in_date else "")
