@@ -882,12 +882,14 @@ def plot_episodes(
             if v is not u.vehicle and x_lo <= v.position[0] <= x_hi:
                 ax.plot(v.position[0], v.position[1], "s", color="0.55", ms=3, zorder=2)
         env.close()
-        for e in chosen:
+        for k, e in enumerate(chosen):
             t = np.asarray(e.trajectory)
+            # Policies often drive the same line: each later one thinner and dashed, so none hides another.
             (line,) = ax.plot(
                 t[:, 0],
                 t[:, 1],
-                lw=1.6,
+                lw=1.0 + 0.6 * (len(chosen) - 1 - k),
+                ls=("-", "--", "-.", ":")[k % 4],
                 zorder=3,
                 label=f"{e.policy} (DS {e.driving_score:.2f}, {e.end_reason})",
             )
