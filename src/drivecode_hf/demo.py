@@ -309,10 +309,13 @@ def results_markdown(results: dict) -> str:
             f"| {arm} | {metric_with_ci(m, 'waypoint_l2')} | {metric_with_ci(m, 'heading_error')} | {fmt(m.get('accel_rmse'))} | "
             f"{fmt(m.get('speed_norm_l2'), 4)} | {fmt(m.get('waypoint_norm_l2'), 4)} | {_count(m.get('parse_failures'))} / {m.get('n')} |"
         )
+    several = results["settings"].get("train_seeds", 1) > 1
+    over = (
+        "over test samples, each with all its seeds; n: samples x seeds" if several else "over test samples"
+    )
     lines += [
         "",
-        "## Paired bootstrap (drivecode minus other arm; negative = drivecode better; over test samples, each with "
-        "all its seeds; n: samples x seeds)",
+        f"## Paired bootstrap (drivecode minus other arm; negative = drivecode better; {over})",
         "",
     ]
     lines += [
@@ -338,9 +341,9 @@ def results_markdown(results: dict) -> str:
                 lines.append(
                     f"| {name} | {metric} | {diffs} | {fmt(r['mean'])} | [{fmt(r['ci'][0])}, {fmt(r['ci'][1])}] |"
                 )
-    lines += _by_origin_markdown(results.get("by_origin"))
+    lines += _by_origin_markdown(results.get("by_origin"), several)
     lines += _probe_markdown(results.get("probe"))
-    lines += _closed_loop_markdown(results.get("closed_loop"))
+    lines += _closed_loop_markdown(results.get("closed_loop"), several)
     situations = results["data"].get("situations")
     if situations:
         lines += ["", "## Training data mix", ""]
@@ -371,7 +374,7 @@ def results_markdown(results: dict) -> str:
     return "\n".join(lines)
 
 
-def _by_origin_markdown(by_origin: dict | None) -> list[str]:
+def _by_origin_markdown(by_origin: dict | None, several_seeds: bool = True) -> list[str]:
     if not by_origin:
         return []
     lines = [
@@ -379,8 +382,10 @@ def _by_origin_markdown(by_origin: dict | None) -> list[str]:
         "## Errors by situation (test samples grouped by origin)",
         "",
         "`expert`: the plain expert; `lead`: a leader placed ahead; `recovery`: the ego pushed off its lane centre; "
-        "`lead+recovery`: both (docs/data.md). Means over training seeds; a lane change's first steering command "
-        "(up to ~25 degrees) weighs heavily on the steering RMSE of the group it falls in.",
+        "`lead+recovery`: both (docs/data.md). "
+        + ("Means over training seeds. " if several_seeds else "")
+        + "A lane change's first steering command (up to ~25 degrees) weighs heavily on the steering RMSE of the "
+        "group it falls in.",
         "",
         "| arm | origin | n | speed RMSE | steer RMSE | waypoint L2 |",
         "|---|---|---|---|---|---|",
@@ -420,15 +425,19 @@ def _probe_markdown(probe: dict | None) -> list[str]:
     return lines
 
 
-def _closed_loop_markdown(closed: dict | None) -> list[str]:
+def _closed_loop_markdown(closed: dict | None, several_seeds: bool = True) -> list[str]:
     if not closed:
         return []
     lines = [
         "",
         "## Closed loop (highway-env; same episode seeds for every policy and training seed)",
         "",
-        "Brackets: bootstrap 95 % CI over episodes (all training seeds pooled, an episode resampled with all its "
-        "seeds); seed CI: t-interval over seeds.",
+        "Brackets: bootstrap 95 % CI over episodes"
+        + (
+            " (all training seeds pooled, an episode resampled with all its seeds); seed CI: t-interval over seeds."
+            if several_seeds
+            else " (one training seed: no seed CI)."
+        ),
         "",
         "| policy | split | episodes | driving score | seed CI | route completion | collision | success |",
         "|---|---|---|---|---|---|---|---|",
