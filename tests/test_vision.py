@@ -452,6 +452,10 @@ def test_config_rejects_bad_vision_fields():
         with pytest.raises(ValueError, match=r"vision_feature_layer=.* must be an int or a non-empty list"):
             DriveCodeConfig(**base, vision_feature_layer=layer)
     DriveCodeConfig(**base, vision_feature_layer=[-(depth + 1), depth])  # the embeddings and the last layer
+    assert DriveCodeConfig(**base, vision_feature_layer=(-2, -1)).vision_feature_layer == [
+        -2,
+        -1,
+    ]  # as pinpoints
     with pytest.raises(ValueError, match="image_grid_pinpoints is empty"):
         DriveCodeConfig(**base, image_grid_pinpoints=[])
     with pytest.raises(ValueError, match="image_grid_pinpoints is empty"):
