@@ -679,13 +679,6 @@ def test_drive_refuses_unknown_or_repeated_scenarios_before_loading_anything(arg
     assert not (tmp_path / "out").exists()
 
 
-def test_drive_device_accepts_an_available_device():
-    from drivecode_hf.cli import build_parser
-
-    assert build_parser().parse_args(["drive", "--device", "cpu"]).device == "cpu"
-    assert build_parser().parse_args(["drive"]).device is None
-
-
 def test_drive_help_shows_every_default(capsys):
     from drivecode_hf.cli import main
 

@@ -162,8 +162,10 @@ RESUME_MUST_MATCH = ("arm", "base", "lora", "tokenizer", "vocab_size", "hidden_s
 
 def _data_digest(folder: str | os.PathLike) -> dict[str, str]:
     """sha256 of each split file of a data folder: a resumed run must read the data it started on."""
+    from .data.dataset_io import _sha256
+
     return {
-        path.name: hashlib.sha256(path.read_bytes()).hexdigest()
+        path.name: _sha256(path)
         for path in sorted(Path(folder).expanduser().iterdir())
         if path.suffix in (".json", ".jsonl") and path.name != "meta.json"
     }
@@ -236,8 +238,9 @@ def _train_record(out: Path, args: argparse.Namespace, status: str, **extra) -> 
         **extra,
     }
     out.mkdir(parents=True, exist_ok=True)
-    from .demo import json_safe  # NaN / inf (a metric no answer parsed for) as null: standard JSON
+    from .evaluation.report import json_safe
 
+    # NaN / inf (a metric no answer parsed for) as null: standard JSON.
     (out / TRAIN_RECORD).write_text(json.dumps(json_safe(record), indent=1, default=str))
 
 
@@ -471,7 +474,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
             desc="probe",
         )
         metrics["probe"] = probe_responses(rows, parse_answers(answers.texts))
-    from .demo import json_safe
+    from .evaluation.report import json_safe
 
     metrics = json_safe(metrics)
     text = json.dumps(metrics, indent=2, allow_nan=False)

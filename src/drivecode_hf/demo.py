@@ -620,9 +620,13 @@ def _arm_runs(work: Path, settings: DemoSettings, tasks: list[tuple[str, int]], 
     return runs
 
 
+# A generated sample id: `{scenario}-s{seed}-e{episode}-t{step}{suffix}` (suffix `-dagger` for DAgger rows).
+_SAMPLE_ID_RE = re.compile(r"((.+)-s(-?\d+)-e(\d+))-t\d+")
+
+
 def _episode_key(sample_id: str) -> str | None:
-    """`{scenario}-s{seed}-e{episode}` of a generated sample id (`...-t{step}{suffix}`), else None."""
-    match = re.match(r"(.+-s-?\d+-e\d+)-t\d+", sample_id)
+    """`{scenario}-s{seed}-e{episode}` of a generated sample id, else None."""
+    match = _SAMPLE_ID_RE.match(sample_id)
     return match.group(1) if match else None
 
 
@@ -655,9 +659,9 @@ def _add_train_rows(
     # DAgger rows (`{scenario}-s{seed}-e{episode}-t{step}-dagger`) come from env seed `seed + episode`, as the
     # closed loop's episodes do: one labelled on a seed the closed loop drives would be its own evaluation.
     dagger = [
-        (r["id"], (m.group(1), int(m.group(2)) + int(m.group(3))))
+        (r["id"], (m.group(2), int(m.group(3)) + int(m.group(4))))
         for r in added
-        if (m := re.match(r"(.+)-s(-?\d+)-e(\d+)-t\d+-dagger$", r["id"]))
+        if r["id"].endswith("-dagger") and (m := _SAMPLE_ID_RE.match(r["id"]))
     ]
     on_driven = [rid for rid, key in dagger if key in driven]
     if on_driven:

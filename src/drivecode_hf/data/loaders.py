@@ -291,7 +291,7 @@ def _row_images(row: dict) -> list[str]:
     return [p for p in head if p not in images] + images
 
 
-def _normalise_row(row: dict, split: str | None, where: str = "<row>") -> dict:
+def _normalise_row(row: dict, split: str | None, where: str) -> dict:
     """Uniform keys for a `datasets.Dataset` (Arrow needs one type per column); `row` is already validated."""
     out = dict(row)
     if "id" in out:

@@ -18,10 +18,9 @@ DEFAULT_SCENARIOS = ("highway", "merge", "dense", "merge3")
 BASELINES = ("expert", "expert-plan", "constant")
 DRIVE_OUTPUTS = frozenset({"results.json", "results.md", "episode.png", "latency.png"})
 """Everything `drivecode drive` writes into `--output`; a folder holding anything else is refused."""
-PLOTS = ("episode.png", "latency.png")
 
 
-def check_device(text: str | None, option: str = "--device") -> None:
+def check_device(text: str | None) -> None:
     """Refuses a `--device` this torch build cannot use, when a command starts (not while parsing, so that a
     documented `--device cuda` command parses on any machine): a malformed string (`nonsense`), a CUDA device
     on a build or machine without CUDA (or an index past the last GPU), an unavailable MPS / XPU device."""
@@ -32,23 +31,23 @@ def check_device(text: str | None, option: str = "--device") -> None:
     try:
         device = torch.device(text)
     except (RuntimeError, ValueError, TypeError):
-        raise ValueError(f"{option} {text!r}: not a torch device (e.g. cpu, cuda, cuda:1, mps)") from None
+        raise ValueError(f"--device {text!r}: not a torch device (e.g. cpu, cuda, cuda:1, mps)") from None
     if device.type == "cuda":
         if not torch.cuda.is_available():
             raise ValueError(
-                f"{option} {text!r}: CUDA is not available (torch {torch.__version__}, CUDA build: "
+                f"--device {text!r}: CUDA is not available (torch {torch.__version__}, CUDA build: "
                 f"{torch.version.cuda or 'none'}); use --device cpu"
             )
         count = torch.cuda.device_count()
         if device.index is not None and device.index >= count:
             raise ValueError(
-                f"{option} {text!r}: no such GPU, this machine has {count} (cuda:0..cuda:{count - 1})"
+                f"--device {text!r}: no such GPU, this machine has {count} (cuda:0..cuda:{count - 1})"
             )
     elif device.type != "cpu":
         backend = getattr(torch.backends, device.type, None) or getattr(torch, device.type, None)
         is_available = getattr(backend, "is_available", None)
         if callable(is_available) and not is_available():
-            raise ValueError(f"{option} {text!r}: {device.type} is not available here; use --device cpu")
+            raise ValueError(f"--device {text!r}: {device.type} is not available here; use --device cpu")
 
 
 def collect_arms(checkpoints: list[str], models: list[str]) -> dict[str, Path]:
@@ -56,8 +55,8 @@ def collect_arms(checkpoints: list[str], models: list[str]) -> dict[str, Path]:
 
     A `--checkpoint` arm is named by its number mode (see `resolve_checkpoints`). When that name is taken (two
     checkpoints of the same number mode, or a baseline's name), the arm is named `<mode>-<checkpoint folder
-    name>` (then `-2`, `-3`, ... if that is taken as well). The same model folder given twice is driven once. A
-    `--model` NAME must be new: a clash with another arm or a baseline is refused.
+    name>` (then `-2`, `-3`, ... if that is taken as well). The same folder given twice as `--checkpoint` is driven
+    once. A `--model` NAME must be new: a clash with another arm or a baseline is refused.
 
     Raises:
         `ValueError`: a malformed or clashing `--model NAME=DIR`.
@@ -315,11 +314,7 @@ def run_drive(args: argparse.Namespace) -> int:
         dtype=args.dtype,
     )
     results["arguments"] = {k: v for k, v in vars(args).items() if k != "func"}
-    files = write_results(args.output, results, episodes, plots=not args.no_plots)
-    written = {Path(f).name for f in files.values() if f}
-    for stale in PLOTS:  # an earlier run's plot, not redrawn now, would contradict the new results
-        if stale not in written:
-            (Path(args.output).expanduser() / stale).unlink(missing_ok=True)
+    files = write_results(Path(args.output).expanduser(), results, episodes, plots=not args.no_plots)
     print(results_markdown(results))
     print("wrote " + ", ".join(f for f in files.values() if f), flush=True)
     return 0

@@ -472,7 +472,7 @@ def seed_grid(episodes: Sequence[EpisodeResult], values: Sequence[float]) -> np.
     return grid
 
 
-def _episode_values(episodes: Sequence[EpisodeResult], key: str, finite: bool = True) -> np.ndarray:
+def _episode_values(episodes: Sequence[EpisodeResult], key: str) -> np.ndarray:
     if key == "collision":
         vals = [float(e.collisions > 0) for e in episodes]
     elif key == "off_road":
@@ -483,8 +483,7 @@ def _episode_values(episodes: Sequence[EpisodeResult], key: str, finite: bool = 
         vals = [e.fallback_rate for e in episodes]
     else:
         vals = [float(getattr(e, key)) for e in episodes]
-    v = np.asarray(vals, dtype=float)
-    return v[np.isfinite(v)] if finite else v
+    return np.asarray(vals, dtype=float)
 
 
 def summarize(episodes: Sequence[EpisodeResult], n_bootstrap: int = 1000, seed: int = 0) -> dict:
@@ -497,7 +496,7 @@ def summarize(episodes: Sequence[EpisodeResult], n_bootstrap: int = 1000, seed: 
     """
     out: dict[str, Any] = {"n_episodes": len(episodes), "n_steps": int(sum(e.steps for e in episodes))}
     for key in SUMMARY_METRICS:
-        grid = seed_grid(episodes, _episode_values(episodes, key, finite=False))
+        grid = seed_grid(episodes, _episode_values(episodes, key))
         out[key] = seeds_statistic(grid)  # the mean of the training seeds' means (one seed: the mean)
         out[f"{key}_ci"] = seeds_bootstrap_ci(grid, n_bootstrap=n_bootstrap, seed=seed)
     out["collisions_total"] = int(sum(e.collisions for e in episodes))
@@ -959,7 +958,8 @@ def episodes_from_results(results: dict) -> list[EpisodeResult]:
 def write_results(
     out_dir: str | Path, results: dict, episodes: Sequence[EpisodeResult], plots: bool = True
 ) -> dict:
-    """Write `results.json` (summaries + every episode), `results.md`, `episode.png`, `latency.png`."""
+    """Write `results.json` (summaries + every episode), `results.md`, `episode.png`, `latency.png`; an earlier
+    run's plot that this one does not draw is removed, so that no plot contradicts the new results."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     payload = dict(results)
@@ -974,4 +974,8 @@ def write_results(
         json.dumps(json_safe(payload), indent=1, default=float, allow_nan=False)
     )
     (out / "results.md").write_text(results_markdown(results))
+    written = {Path(f).name for f in files.values() if f}
+    for stale in ("episode.png", "latency.png"):
+        if stale not in written:
+            (out / stale).unlink(missing_ok=True)
     return files

@@ -205,7 +205,7 @@ def seeds_paired_bootstrap(
         )
     both = np.isfinite(a) & np.isfinite(b)
     if a.shape[0] == 1 or not both.any():  # no paired entry: NaN throughout, as `paired_bootstrap` gives
-        return paired_bootstrap(a[0][both[0]], b[0][both[0]], stat=stat, n=n_bootstrap, seed=seed)
+        return paired_bootstrap(a[0], b[0], stat=stat, n=n_bootstrap, seed=seed)  # (it keeps finite pairs)
     columns = both.any(axis=0)
     a, b, both = a[:, columns], b[:, columns], both[:, columns]
     idx = np.random.default_rng(seed).integers(0, a.shape[1], size=(n_bootstrap, a.shape[1]))
@@ -257,7 +257,6 @@ def paired_comparisons(
                 continue
             stat = rmse if metric in ("speed", "steer") else np.mean
             res = seeds_paired_bootstrap(a, b, stat=stat, n_bootstrap=n_bootstrap, seed=seed)
-            res["n"] = int(both.sum())
             res["statistic"] = "rmse" if metric in ("speed", "steer") else "mean"
             out[f"{reference}_vs_{arm}"][metric] = res
     return out

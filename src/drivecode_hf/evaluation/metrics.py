@@ -224,7 +224,7 @@ def _bucket_summary(
         "range": [lo, hi],
         "n": int(sel.size),
         "rmse": rmse(sel),
-        "ci": [math.sqrt(low), math.sqrt(high)] if sel.size else [math.nan, math.nan],
+        "ci": [math.sqrt(low), math.sqrt(high)],  # (NaN for an empty bucket)
         "mae": mae(sel),
     }
 

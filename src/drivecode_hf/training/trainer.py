@@ -164,7 +164,6 @@ class DriveCodeTrainer(Trainer):
             output.metrics[f"{metric_key_prefix}_{key}"] = sum(v * n for v, n in parts) / sum(
                 n for _, n in parts
             )
-        self._eval_parts.clear()
         if self.generation_samples and description == "Evaluation":
             output.metrics.update(self.generation_metrics(metric_key_prefix))
         return output

@@ -251,8 +251,6 @@ class DriveCodeGenerationMixin(GenerationMixin):
                 f"the wrapped {self.config.text_config.model_type} has {limit} (max_position_embeddings); lower "
                 f"max_new_tokens to at most {max(0, limit + 1 - input_ids.shape[1])} or truncate the prompt."
             )
-        if self._has_number_loop():
-            _warn_token_identity_penalties(generation_config)
         if not self._has_number_loop():
             return super()._sample(
                 input_ids,
@@ -263,6 +261,7 @@ class DriveCodeGenerationMixin(GenerationMixin):
                 streamer=streamer,
                 **model_kwargs,
             )
+        _warn_token_identity_penalties(generation_config)
         return self._sample_with_numbers(
             input_ids,
             logits_processor,
@@ -703,7 +702,13 @@ class DriveCodeTextStreamer(BaseStreamer):
             # text is set by what follows it in its sentence too (its unit, the pair it closes, its precision):
             # while the last sentence holds one, hold back to that sentence's start.
             end = text.rfind(" ") + 1
-            placeholders = self._decode(self.token_cache, [math.nan] * len(self.token_cache))
+            # (without a `<number_token>` among the tokens, the placeholder text is `text` itself)
+            number_id = getattr(self.processor, "number_token_id", None)
+            placeholders = (
+                self._decode(self.token_cache, [math.nan] * len(self.token_cache))
+                if number_id in self.token_cache
+                else text
+            )
             if (
                 getattr(self.processor, "number_token", "<number_token>")
                 in placeholders[_sentence_start(placeholders) :]

@@ -14,6 +14,7 @@ torch.
 from __future__ import annotations
 
 import contextvars
+import functools
 import math
 import numbers
 import os
@@ -284,7 +285,7 @@ class DriveCodeProcessor(ProcessorMixin):
             )
             if not folder or not os.path.isdir(folder):
                 raise
-            names = ("tokenizer.json", "tokenizer_config.json", "processor_config.json")
+            names = ("tokenizer.json", "tokenizer_config.json")  # (processor_config.json: checked above)
             missing = [name for name in names if not os.path.isfile(os.path.join(folder, name))]
             if not missing:
                 raise
@@ -348,8 +349,8 @@ class DriveCodeProcessor(ProcessorMixin):
                     if isinstance(item, str)
                     else [m["content"] for m in self._normalize_conversation(item, i)]
                 )
+                n = sum(c.count(NUMBER_TOKEN) for c in contents)
                 if values is None:
-                    n = sum(c.count(NUMBER_TOKEN) for c in contents)
                     if n:  # nothing to fit for them: the statistics would be replaced by those of the rest
                         raise ValueError(
                             f"DriveCodeProcessor.fit_normalization: item {i} has {n} {NUMBER_TOKEN} but no "
@@ -357,7 +358,7 @@ class DriveCodeProcessor(ProcessorMixin):
                         )
                     yield from contents
                     continue
-                self._check_values(values, sum(c.count(NUMBER_TOKEN) for c in contents), i)
+                self._check_values(values, n, i)
                 used = 0
                 for content in contents:
                     n = content.count(NUMBER_TOKEN)
@@ -1033,10 +1034,14 @@ class DriveCodeProcessor(ProcessorMixin):
         """
         nid = self.number_token_id
         kwargs.setdefault("clean_up_tokenization_spaces", False)
+        decode = functools.partial(self.tokenizer.decode, skip_special_tokens=skip_special_tokens, **kwargs)
+        # A run after a number is decoded behind a sentinel token, whose text `prefix` is cut off (`_decode_run`).
+        sentinel = self._decode_sentinel() if nid in ids else None
+        prefix = decode([sentinel]) if sentinel is not None else ""
         pieces, run, starts, length = [], [], set(), 0
         for t in ids:
             if t == nid:
-                piece = self._decode_run(run, bool(starts), skip_special_tokens, kwargs)
+                piece = self._decode_run(decode, run, sentinel if starts else None, prefix)
                 pieces.append(piece)
                 length += len(piece)
                 starts.add(length)
@@ -1045,29 +1050,26 @@ class DriveCodeProcessor(ProcessorMixin):
                 run = []
             else:
                 run.append(t)
-        pieces.append(self._decode_run(run, bool(starts), skip_special_tokens, kwargs))
+        pieces.append(self._decode_run(decode, run, sentinel if starts else None, prefix))
         text = "".join(pieces)
         spans = [sp for sp in self._scanner.placeholder_spans(text) if sp.start in starts] if starts else []
         return text, spans
 
-    def _decode_run(self, run: list[int], after_number: bool, skip_special_tokens: bool, kwargs: dict) -> str:
+    @staticmethod
+    def _decode_run(decode, run: list[int], sentinel: int | None, prefix: str) -> str:
         """The text of the tokens `run` between two `<number_token>`s (or before the first, after the last).
 
-        A run that follows a number is decoded behind a sentinel token whose text is then cut off: SentencePiece-style
-        decoders (Llama-2, Mistral: Metaspace, or a `Strip` of one leading space) drop the leading space of each
-        decode call, which is the space after the number ("5 m/s" had decoded as "5m/s"). Byte-level BPE decodes
-        each token's bytes as they are, so the sentinel changes nothing there.
+        A run that follows a number (`sentinel` given; `prefix` its text) is decoded behind the sentinel token,
+        whose text is then cut off: SentencePiece-style decoders (Llama-2, Mistral: Metaspace, or a `Strip` of one
+        leading space) drop the leading space of each decode call, which is the space after the number ("5 m/s" had
+        decoded as "5m/s"). Byte-level BPE decodes each token's bytes as they are, so the sentinel changes nothing
+        there.
         """
-        decode = self.tokenizer.decode
-        if not run or not after_number:
-            return decode(run, skip_special_tokens=skip_special_tokens, **kwargs)
-        sentinel = self._decode_sentinel()
-        if sentinel is not None:
-            prefix = decode([sentinel], skip_special_tokens=skip_special_tokens, **kwargs)
-            full = decode([sentinel, *run], skip_special_tokens=skip_special_tokens, **kwargs)
-            if prefix and full.startswith(prefix):
+        if run and sentinel is not None and prefix:
+            full = decode([sentinel, *run])
+            if full.startswith(prefix):
                 return full[len(prefix) :]
-        return decode(run, skip_special_tokens=skip_special_tokens, **kwargs)
+        return decode(run)
 
     def _decode_sentinel(self) -> int | None:
         """An ordinary (not special) token that decodes to a short ASCII word on its own, or None (cached per
