@@ -14,7 +14,7 @@ def median_with_ci(values: list[float]) -> tuple[float, float, float]:
     bounds for a single value, which says nothing about its spread.
 
     With 5 values or fewer the interval is their range (min, max), whose coverage of the true median is below 95%
-    (about 94% at 5, 75% at 3); the bootstrap holds ~95% from about 9 values. An interval that holds a target is
+    (about 94% at 5, 75% at 3); the bootstrap holds roughly 90-95% from about 9 values. An interval that holds a target is
     inconclusive, not a pass."""
     low, high = bootstrap_ci(values, stat=np.median, n=2000) if len(values) > 1 else (math.nan, math.nan)
     return float(np.median(values)), low, high

@@ -6,7 +6,8 @@
 
 Both arms see the same raw prompts and the same tokenizer and return padded `pt` tensors; the processor
 additionally finds, classifies and replaces the numbers and builds `number_values` / `number_pair_ids`.
-Each arm runs `--repeats` times, interleaved; the best time counts. Target: ratio >= 0.5.
+After one untimed warm-up pass of each arm, each arm runs `--repeats` times, the order swapped every other
+repeat; the best time counts. Target: ratio >= 0.5.
 """
 
 from __future__ import annotations

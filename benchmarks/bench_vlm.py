@@ -27,18 +27,19 @@ Run (from the repo root):
     python benchmarks/bench_vlm.py --device cuda               # both arms on a GPU (timings synchronised)
     python benchmarks/bench_vlm.py --tiny-only --op-diff       # and where the train step's extra time goes
 Options: --repeats R (default 15), --new-tokens N (default 24), --threads T (default 1), --device D (default
-cpu), --json PATH, --op-diff (after each config's rows, the train steps profiled with `torch.profiler`, the arms
+cpu), --number-every K (default 4; 0 bans `<number_token>`), --json PATH, --op-diff (after each config's rows, the train steps profiled with `torch.profiler`, the arms
 alternating: the ops and input shapes that DriveCode's step spends more self CPU time in; in the JSON as
 "train step op diff").
 
-At d574ecd (2026-12-24), `<number_token>` forced every 4th step in both arms (the default since then), nothing
+At 49b2fe5 (2026-12-24), `<number_token>` forced every 4th step in both arms (the default since this commit), nothing
 else running, 1 thread, 15 pairs; then `--number-every 0` (word steps only) right after:
     config  measure               a number every 4th step   word steps only           target
     tiny    per-token generate    1.121x [1.063, 1.183]     1.016x [0.999, 1.020]     1.05x
     tiny    train step            1.091x [1.012, 1.196]     1.089x [1.061, 1.108]     1.03x
     small   per-token generate    1.062x [1.001, 1.080]     1.037x [1.000, 1.057]     1.05x
     small   train step            1.021x [0.985, 1.042]     1.022x [1.018, 1.047]     1.03x
-With numbers fed back, per-token generate is above its target at both sizes; every figure below, from before the
+With numbers fed back, per-token generate is above its target at the tiny size; at the small size its median is
+above it and its interval holds it (inconclusive). Every figure below, from before the
 forcing, times word steps only (the random weights never chose `<number_token>`).
 
 Measured at 0ac5499 (2026-12-20) on this project's 2-core CPU machine, nothing else running, 1 thread, defaults:
