@@ -210,6 +210,19 @@ A word step costs what the base LM's step costs; the rows' excess is in the step
 the head and the projector eagerly (~0.4 ms of a 2-4 ms step at batch 1). Timed ad hoc by wrapping them inside
 `generate` (compiled setting), the projector took ~160-180 us and the head ~240-280 us a number step, against ~75
 and ~85 us each in a hot loop of their own: between two LM steps, their small ops run several times slower.
+The same wrapping at 7312b02, where the two run as functions of their weights (610ac3c), four processes:
+head 33-41 us and projector 22-28 us a number step (compiled setting; the LM's compiled step ~0.5 ms).
+`--settings --models tiny` at 7312b02 (2026-12-24, `src/` as at 610ac3c for batch 1), seven runs on one day,
+compiled batch-1 row: 1.076 (with `--step-split`), 1.040, 1.055, 1.067, 1.074, 1.082, 1.091 (1.067 and 1.082
+from a copy that turned Python's garbage collector off around each timed call, which did not narrow the
+intervals). Its target is not met. This VM has two speeds, and which one a process gets lasts for the whole process: the base
+LM's compiled batch-1 step is 0.74-0.77 ms in one and 1.22-1.37 ms in the other, on either core (`taskset`).
+`--number-every 0` (word steps only) gave 1.011 [1.006, 1.015] for that row. DriveCode's compiled loop alone,
+with a number every 4th step against none, was 1.025x and 1.059x in two slow processes, 0.98x and 1.024x in two
+fast ones. The excess is the eager number path, and the slow processes pay more for it. A
+variant whose compiled step also ran the head on every step's last state (one graph: the LM and the head, the
+projector still eager) was 1.015x and 1.033x the current loop's time, in two processes: in-graph kernels every
+step cost more than the eager head once a number (as at ff29cdd, above).
 """
 
 from __future__ import annotations

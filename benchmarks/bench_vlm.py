@@ -106,6 +106,11 @@ parameter tensors adds ~0.3 ms (the step's own Python and ~58 0-d scalar copies)
 `fused=True` in both arms, timed side by side (ad hoc, 15 pairs), left the ratio at 1.104x and 1.096x (for-loop
 1.100x), as it shortens both steps. The paper's number path on every position, not per-step overhead of the
 wrapper, is what the tiny step pays for.
+
+At 7312b02 (2026-12-24), `--tiny-only --op-diff`, nothing else running: per-token generate 1.035x [1.026, 1.042],
+train step 1.104x [1.093, 1.128] (stock 11.4 ms). The profiler put DriveCode's extra at 1409 us a step, 742 us of it
+in ops the stock step never runs: the four GELU calls (forward and backward) 212 us, AdamW's `step` 140 us more.
+The 1.03x target allows ~0.34 ms on this step.
 """
 
 from __future__ import annotations
