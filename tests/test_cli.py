@@ -293,6 +293,34 @@ def test_resume_continues_to_the_same_weights(trained, data_dir, capsys):
     assert [e["step"] for e in log if "loss" in e] == [1, 2, 3, 4]
 
 
+def test_resume_takes_the_runs_own_arguments_and_refuses_others(trained, data_dir, tmp_path, capsys):
+    # `drivecode train --data D --output O --resume`, as documented: the options that set the run come from its
+    # record. Before, the defaults took over (--max-steps 500, --eval-samples 32) and the run went on silently.
+    import shutil
+
+    from safetensors.torch import load_file
+
+    full = load_file(trained / "model.safetensors")
+    run = tmp_path / "run"
+    shutil.copytree(trained, run)
+    shutil.rmtree(run / "trainer" / "checkpoint-4")  # as if killed after the step-2 checkpoint
+    argv = ["train", "--data", str(data_dir), "--output", str(run), "--resume"]
+    assert main([*argv, "--max-steps", "6"]) == 2
+    assert "--resume: --max-steps 6 differs from the run in" in _error_line(capsys)
+    assert main([*argv, "--bf16"]) == 2
+    assert "--resume: --bf16 True differs from the run in" in _error_line(capsys)
+    assert main([*argv, "--max-steps", "4", "--threads", "1"]) == 0  # given and equal; --threads may differ
+    out = capsys.readouterr().out
+    assert "--resume: as the run in" in out and "--eval-samples 2" in out and "--hidden-size 32" in out
+    assert "--max-steps" not in out.split("--resume: as the run in")[1].splitlines()[0]  # given, not taken
+    resumed = load_file(run / "model.safetensors")
+    assert all((full[k] == resumed[k]).all() for k in full)
+    record = json.loads((run / "drivecode_train.json").read_text())
+    assert record["args"]["max_steps"] == 4 and record["args"]["eval_samples"] == 2
+    evals = [e for e in record["log_history"] if "eval_loss" in e]
+    assert [e["step"] for e in evals] == [2, 4] and all(e["eval_n"] == 2 for e in evals)
+
+
 def test_train_refuses_foreign_output_and_resume_without_checkpoints(data_dir, tmp_path, capsys):
     (tmp_path / "config.json").write_text('{"mine": true}')
     assert main(["train", "--data", str(data_dir), "--output", str(tmp_path), *TINY]) == 2

@@ -155,9 +155,44 @@ def _is_train_output(folder: Path) -> bool:
     return (folder / TRAIN_RECORD).is_file()
 
 
-# What a resumed run must share with the run it continues (they build the model, tokenizer and processor).
+# What a resumed run shares with the run it continues: the options that build the model, tokenizer and processor,
+# and those that set the training run (its schedule, checkpoints and evaluations). Not given with --resume, each is
+# the recorded run's; given, it must be the recorded value.
 RESUME_MUST_MATCH = ("arm", "base", "lora", "tokenizer", "vocab_size", "hidden_size", "layers", "heads",
-                     "intermediate_size")  # fmt: skip
+                     "intermediate_size", "max_steps", "batch_size", "lr", "seed", "warmup_ratio", "save_steps",
+                     "eval_steps", "eval_samples", "bf16", "activation_checkpointing", "deepspeed")  # fmt: skip
+
+
+# The default of every option in `_given_options`' parse: not a string, which argparse would convert by the type.
+_NOT_GIVEN = object()
+
+
+def _option(key: str) -> str:
+    return f"--{key.replace('_', '-')}"
+
+
+def _given_options(argv: list[str] | None, args: argparse.Namespace) -> set[str]:
+    """The options of `args`' command that `argv` gives (parsed again, each default a marker)."""
+    dests = [key for key in vars(args) if key not in ("command", "func")]
+    again = build_parser(suppress_defaults={args.command: dests}).parse_args(argv)
+    return {key for key, value in vars(again).items() if key in dests and value is not _NOT_GIVEN}
+
+
+def _resume_defaults(args: argparse.Namespace, given: set[str]) -> None:
+    """`train --resume`: each `RESUME_MUST_MATCH` option not given takes the value of the run it continues (as
+    recorded in its `drivecode_train.json`), so that the run goes on as it started. `_check_resume` refuses a
+    given one that differs, and an output that holds no readable record."""
+    try:
+        before = json.loads((Path(args.output).expanduser() / TRAIN_RECORD).read_text()).get("args", {})
+    except (OSError, ValueError, AttributeError):
+        return
+    taken = []
+    for key in RESUME_MUST_MATCH:
+        if key not in given and key in before and before[key] != getattr(args, key):
+            setattr(args, key, before[key])
+            taken.append(f"{_option(key)} {before[key]}")
+    if taken:
+        print(f"--resume: as the run in {args.output} started: {', '.join(taken)}")
 
 
 def _data_digest(folder: str | os.PathLike) -> dict[str, str]:
@@ -199,8 +234,9 @@ def _check_resume(out: Path, args: argparse.Namespace, data_sha256: dict[str, st
     for key in RESUME_MUST_MATCH:
         if key in before and before[key] != getattr(args, key):
             raise CLIError(
-                f"--resume: --{key.replace('_', '-')} {getattr(args, key)} differs from the run in {out} "
-                f"({before[key]}, {TRAIN_RECORD}); resume with its arguments, or start over without --resume"
+                f"--resume: {_option(key)} {getattr(args, key)} differs from the run in {out} "
+                f"({before[key]}, {TRAIN_RECORD}); resume with its arguments (or leave {_option(key)} out), or "
+                "start over without --resume"
             )
     if "data_sha256" in record and record["data_sha256"] != data_sha256:
         raise CLIError(
@@ -546,8 +582,14 @@ class _Parser(argparse.ArgumentParser):
         super().__init__(*args, **kwargs)
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(suppress_defaults: dict[str, list[str]] | None = None) -> argparse.ArgumentParser:
+    """The `drivecode` parser. `suppress_defaults` (`{command: [dest, ...]}`): those options of those commands get
+    a marker for a default instead, so that a parse shows which were given (`_given_options`)."""
     parser = _Parser(prog="drivecode", description=__doc__.splitlines()[0])
+
+    def suppressed(command: str) -> dict[str, object]:
+        return dict.fromkeys((suppress_defaults or {}).get(command, ()), _NOT_GIVEN)
+
     parser.add_argument("--version", action="version", version=_version())
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND", parser_class=_Parser)
 
@@ -593,7 +635,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=0.0,
         help="probability per train state of one more sample from a copy of the scene with the ego pushed",
     )
-    p.set_defaults(func=_cmd_data)
+    p.set_defaults(func=_cmd_data, **suppressed("data"))
 
     p = sub.add_parser("train", help="train one arm with the HF Trainer (works under torchrun / accelerate)")
     p.add_argument("--data", required=True, type=_data_folder, help="a folder written by `drivecode data`")
@@ -606,7 +648,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--resume",
         action="store_true",
-        help="continue the run in --output from its last complete checkpoint (same model arguments and data)",
+        help="continue the run in --output from its last complete checkpoint, with its data and the arguments it "
+        "started with (those given again must match)",
     )
     p.add_argument("--arm", default="drivecode", choices=["drivecode", "text", "xval", "variant", "variant2"],
                    help="number mode")  # fmt: skip
@@ -657,7 +700,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--threads", type=_positive_int, default=1, help="torch CPU threads")
     p.add_argument("--write-param-digest", action="store_true", help=argparse.SUPPRESS)
-    p.set_defaults(func=_cmd_train)
+    p.set_defaults(func=_cmd_train, **suppressed("train"))
 
     p = sub.add_parser("eval", help="evaluate a checkpoint folder on a data split")
     p.add_argument("--checkpoint", required=True, type=_model_folder, help="a saved model folder")
@@ -683,7 +726,7 @@ def build_parser() -> argparse.ArgumentParser:
         "0 skips it): how the predicted speed moves with the leader's gap and closing speed, and the plan with "
         "the ego's offset, next to the expert's response on the same scenes",
     )
-    p.set_defaults(func=_cmd_eval)
+    p.set_defaults(func=_cmd_eval, **suppressed("eval"))
 
     p = sub.add_parser(
         "demo", help="the paper's comparison end to end: data, 3 arms, tables, plot, checkpoint"
@@ -730,7 +773,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="reuse the arm runs a previous call with the same settings and data finished in --output "
         "(OUTPUT/work/arms/*.json), train the rest",
     )
-    p.set_defaults(func=_cmd_demo)
+    p.set_defaults(func=_cmd_demo, **suppressed("demo"))
 
     from .driving.cli import add_dagger_parser, add_drive_parser  # highway-env is imported when they run
 
@@ -769,6 +812,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        if args.command == "train" and args.resume:
+            _resume_defaults(args, _given_options(argv, args))
         return args.func(args)
     except (CLIError, OSError, ValueError) as err:
         return _user_error(args, err)
