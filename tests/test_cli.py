@@ -330,6 +330,55 @@ def test_train_refuses_foreign_output_and_resume_without_checkpoints(data_dir, t
     assert "not the output of an earlier `drivecode train`" in _error_line(capsys)
 
 
+def test_a_missing_extra_is_one_line_and_eval_checks_before_answering(
+    trained, data_dir, tmp_path, monkeypatch, capsys
+):
+    # Before, the simulator's ImportError was a traceback with exit 1, and `eval` found pycocoevalcap missing
+    # only after it had generated every answer, writing nothing.
+    import importlib.util
+
+    import drivecode_hf.data.highway as highway
+    import drivecode_hf.pretrained_base as pretrained_base
+
+    def no_sim():
+        raise ImportError(highway.SIM_EXTRA_HINT)
+
+    monkeypatch.setattr(highway, "_import_sim", no_sim)
+    assert main(["data", "--output", str(tmp_path / "d"), "--episodes", "1", "--steps", "2"]) == 2
+    assert _error_line(capsys).endswith('highway-env is not installed: pip install "drivecode_hf[sim]"')
+
+    real_find_spec = importlib.util.find_spec
+    missing = set()
+    monkeypatch.setattr(
+        importlib.util, "find_spec", lambda name, *a: None if name in missing else real_find_spec(name, *a)
+    )
+    monkeypatch.setattr(
+        pretrained_base, "load_checkpoint", lambda *a: pytest.fail("loaded before the extras check")
+    )
+    argv = [
+        "eval",
+        "--checkpoint",
+        str(trained),
+        "--data",
+        str(data_dir),
+        "--output",
+        str(tmp_path / "m.json"),
+    ]
+    missing.add("pycocoevalcap")
+    assert main(argv) == 2
+    assert (
+        'justifications are scored with BLEU / CIDEr, which need pycocoevalcap: pip install "drivecode_hf[metrics]"'
+        in (_error_line(capsys))
+    )
+    missing.clear()
+    missing.add("highway_env")
+    assert main([*argv, "--probe", "2"]) == 2
+    assert _error_line(capsys).endswith(
+        '--probe 2 drives highway-env scenes: pip install "drivecode_hf[sim]"'
+    )
+    assert not (tmp_path / "m.json").exists()
+
+
 def test_report_to_and_extra_args_do_not_collide():
     from drivecode_hf.training.experiment import TrainSettings
 

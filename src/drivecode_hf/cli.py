@@ -1,4 +1,4 @@
-"""The `drivecode` command: `data`, `train`, `eval`, `demo` (and `drive` for closed-loop driving).
+"""The `drivecode` command: `data`, `train`, `eval`, `demo` (and `drive`, `dagger` for closed-loop driving).
 
 Every sub-command prints what it does and shows progress bars on long work. `drivecode train` runs under
 `torchrun` / `accelerate launch` unchanged (the HF `Trainer` picks the distributed set-up from the
@@ -6,8 +6,9 @@ environment).
 
 This module imports only the standard library at module level (the `drivecode` launcher, `drivecode_hf_cli`,
 builds this parser before importing the package); each command imports what it needs. User mistakes (a missing
-path, a folder that holds someone else's files, a bad value, a malformed data file) end in one line on stderr
-and exit code 2, like argparse's own errors; `DRIVECODE_TRACEBACK=1` shows the traceback instead.
+path, a folder that holds someone else's files, a bad value, a malformed data file, an optional extra that is not
+installed) end in one line on stderr and exit code 2, like argparse's own errors; `DRIVECODE_TRACEBACK=1` shows
+the traceback instead.
 """
 
 from __future__ import annotations
@@ -452,6 +453,19 @@ def _example_prompt(dataset) -> str | None:
     return value if isinstance(value, str) and value and "<image>" not in value else None
 
 
+def _check_eval_extras(args: argparse.Namespace, samples: list[dict]) -> None:
+    """The optional packages `eval` will need for these samples and options, checked before any answer is made."""
+    from importlib.util import find_spec
+
+    if any((s["targets"] or {}).get("justification") for s in samples) and find_spec("pycocoevalcap") is None:
+        raise CLIError(
+            f"--data {args.data}: the {args.split} split's justifications are scored with BLEU / CIDEr, which need "
+            'pycocoevalcap: pip install "drivecode_hf[metrics]"'
+        )
+    if args.probe and find_spec("highway_env") is None:
+        raise CLIError(f'--probe {args.probe} drives highway-env scenes: pip install "drivecode_hf[sim]"')
+
+
 def _cmd_eval(args: argparse.Namespace) -> int:
     from .driving.cli import check_device
 
@@ -476,6 +490,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
             f"--split {args.split} of {args.data}: rows have no 'targets' to score answers against"
         )
     samples = split.select(range(min(len(split), args.max_samples or len(split)))).to_list()
+    _check_eval_extras(args, samples)  # before the model loads and answers
     from .pretrained_base import load_checkpoint
 
     model, processor = load_checkpoint(args.checkpoint, args.device, args.dtype)
@@ -783,8 +798,8 @@ def build_parser(suppress_defaults: dict[str, list[str]] | None = None) -> argpa
 
 
 def _user_error(args: argparse.Namespace, err: BaseException) -> int:
-    # Missing or unwritable paths, folders holding other files, bad values, malformed data files: the
-    # messages name the value and the place; a traceback would only hide them.
+    # Missing or unwritable paths, folders holding other files, bad values, malformed data files, a missing
+    # optional extra: the messages name the value and the place (or the extra); a traceback would only hide them.
     if os.environ.get("DRIVECODE_TRACEBACK") == "1":
         raise err
     message = " ".join(str(err).split()) or type(err).__name__
@@ -815,7 +830,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "train" and args.resume:
             _resume_defaults(args, _given_options(argv, args))
         return args.func(args)
-    except (CLIError, OSError, ValueError) as err:
+    except (CLIError, ImportError, OSError, ValueError) as err:  # ImportError: a missing optional extra
         return _user_error(args, err)
     except KeyboardInterrupt:
         print(f"drivecode {args.command}: interrupted", file=sys.stderr)
