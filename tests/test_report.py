@@ -71,7 +71,7 @@ def test_the_model_cards_default_example_is_a_prompt_of_the_highway_data(monkeyp
 def test_the_card_declares_the_base_models_license_and_hub_id_where_they_can_be_read(tmp_path):
     from huggingface_hub import ModelCard
 
-    from drivecode_hf.model_card import base_license, build_model_card, hub_base_model
+    from drivecode_hf.model_card import base_license, build_model_card, hub_base_model, local_base_description
 
     assert base_license("scratch") == base_license("smollm2") == "apache-2.0"
     assert base_license("meta-llama/Llama-2-7b-hf") is None  # a Hub id: its card is not here to read
@@ -85,6 +85,14 @@ def test_the_card_declares_the_base_models_license_and_hub_id_where_they_can_be_
     snapshot.mkdir(parents=True)
     (snapshot / "config.json").write_text("{}")
     assert hub_base_model(str(snapshot)) == "Qwen/Qwen2-0.5B"
+    # A local folder without a Hub id is named by its architecture and its own name, never its path.
+    assert (
+        local_base_description("scratch") is None and local_base_description(str(local)) is None
+    )  # no config
+    (local / "config.json").write_text('{"architectures": ["LlamaForCausalLM"], "model_type": "llama"}')
+    described = local_base_description(str(local / "."))
+    assert described == "a local `LlamaForCausalLM` checkpoint (folder `llama`; no Hub id in its config)"
+    assert str(tmp_path) not in described
     kwargs = dict(number_mode="drivecode", metrics=None, results_section="", training="", parameters=1,
                   n_train=1, scenarios=["highway"], base_model="meta-llama/Llama-2-7b-hf")  # fmt: skip
     assert ModelCard(str(build_model_card(**kwargs, license=None))).data.license is None

@@ -11,6 +11,7 @@ import torch
 from _helpers_data import speed_sample, write_speed_dataset
 from _helpers_processor import driving_tokenizer
 from _helpers_vlm import random_image, tiny_llava_next_folder
+from huggingface_hub import ModelCard
 from transformers import AutoConfig, LlamaConfig, LlamaForCausalLM
 
 from drivecode_hf.cli import main
@@ -75,6 +76,13 @@ def test_train_base_llava_next_folder_with_lora_then_eval(data_dir, tmp_path, ca
         and model.number_head.linear_1.weight.dtype == torch.float32
     )
     assert type(processor).__name__ == "DriveCodeVLMProcessor"
+    # The card names the local base (before: "base: none (trained from scratch)", "a decoder LM", text-generation).
+    card = ModelCard.load(tmp_path / "run" / "README.md")
+    assert card.data.pipeline_tag == "image-text-to-text" and card.data.base_model is None
+    folder = Path(tiny_llava_next_folder()).name
+    assert f"base: a local `LlavaNextForConditionalGeneration` checkpoint (folder `{folder}`;" in card.text
+    assert "a vision-language model (its vision tower, projector and LM)" in card.text
+    assert "trained from scratch" not in card.text
 
 
 def test_train_base_llava_next_on_rendered_frames_keeps_the_images(
@@ -109,6 +117,12 @@ def test_train_base_causal_lm_folder_with_lora_then_eval(data_dir, tmp_path, cap
     metrics = _train_and_eval(str(tmp_path / "llama"), data_dir, tmp_path / "run", capsys)
     assert metrics["n"] == 2
     assert AutoConfig.from_pretrained(tmp_path / "run").model_type == "drivecode"
+    card = ModelCard.load(tmp_path / "run" / "README.md")
+    assert card.data.pipeline_tag == "text-generation"
+    assert (
+        "base: a local `LlamaForCausalLM` checkpoint (folder `llama`;" in card.text
+        and "a decoder LM" in card.text
+    )
 
 
 def test_base_kind_and_dtype_errors(tmp_path):

@@ -309,7 +309,13 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from transformers import AutoTokenizer
 
     from .data import load_driving_dataset
-    from .model_card import base_license, build_model_card, hub_base_model, results_table
+    from .model_card import (
+        base_license,
+        build_model_card,
+        hub_base_model,
+        local_base_description,
+        results_table,
+    )
     from .models.drivecode.pipeline_drivecode import save_drivecode_folder
     from .training.experiment import (
         ModelSize,
@@ -431,7 +437,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
         scenarios = sorted(set(train_ds["scenario"])) if "scenario" in train_ds.column_names else ["unknown"]
         card = build_model_card(number_mode=args.arm, metrics=final, results_section=section, training=training,
                                 parameters=count_parameters(model), n_train=len(train_ds), scenarios=scenarios,
-                                base_model=hub_base_model(args.base), dataset_id=args.dataset_id,
+                                base_model=(hub_id := hub_base_model(args.base)), dataset_id=args.dataset_id,
+                                base_description=None if hub_id else local_base_description(args.base),
+                                vision=hasattr(processor, "vlm_processor"),
                                 license=(license_ := base_license(args.base)),
                                 example_prompt=_example_prompt(test if test is not None else train_ds))  # fmt: skip
         card.save(out / "README.md")

@@ -83,6 +83,23 @@ def _hub_cache_repo_id(folder: Path) -> str | None:
     return None
 
 
+def local_base_description(base: str | None) -> str | None:
+    """How the card names a `--base` that is a local folder without a Hub id (`hub_base_model` gives None): its
+    architecture (config.json) and the folder's own name (not its path, which is the user's machine's), or None
+    for a from-scratch model, SmolLM2, a Hub id or a folder with no config."""
+    if base in (None, "", "scratch", "smollm2"):
+        return None
+    folder = Path(base).expanduser()
+    try:
+        config = json.loads((folder / "config.json").read_text())
+    except (OSError, ValueError):
+        return None
+    architectures = config.get("architectures") if isinstance(config, dict) else None
+    kind = architectures[0] if isinstance(architectures, list) and architectures else config.get("model_type")
+    what = f"`{kind}` checkpoint" if isinstance(kind, str) and kind else "checkpoint"
+    return f"a local {what} (folder `{folder.resolve().name}`; no Hub id in its config)"
+
+
 def base_license(base: str | None) -> str | None:
     """The license to declare for a model trained from `base` (as `drivecode train --base` takes it).
 
@@ -149,6 +166,8 @@ def build_model_card(
     model_name: str | None = None,
     example_prompt: str | None = None,
     license: str | None = "apache-2.0",
+    base_description: str | None = None,
+    vision: bool = False,
 ):
     """A `huggingface_hub.ModelCard` for one arm's checkpoint.
 
@@ -167,6 +186,10 @@ def build_model_card(
             example; give one of the model's own held-out prompts, so that the example asks what it was trained on.
         license (`str`, *optional*, defaults to `"apache-2.0"`): the card's `license`; a fine-tune carries its
             base model's (see `base_license`); None declares none.
+        base_description (`str`, *optional*): the base when it has no Hub id (`local_base_description`); without
+            it and `base_model`, the card says the model was trained from scratch.
+        vision (`bool`, *optional*, defaults to `False`): a vision-language model (a wrapped VLM): the card's
+            `pipeline_tag` is `image-text-to-text` and its text says so.
     """
     from huggingface_hub import EvalResult, ModelCard, ModelCardData
     from huggingface_hub.utils import validate_repo_id
@@ -195,7 +218,7 @@ def build_model_card(
         )
     data = ModelCardData(
         library_name="transformers",
-        pipeline_tag="text-generation",
+        pipeline_tag="image-text-to-text" if vision else "text-generation",
         license=license,
         language="en",
         base_model=base_model,
@@ -212,7 +235,10 @@ def build_model_card(
         parameters=f"{parameters:,}",
         base_description=f"[{base_model}](https://huggingface.co/{base_model})"
         if base_model
-        else "none (trained from scratch)",
+        else base_description or "none (trained from scratch)",
+        model_kind="a vision-language model (its vision tower, projector and LM)"
+        if vision
+        else "a decoder LM",
         n_train=n_train,
         scenarios=", ".join(scenarios),
         transformers_floor=TRANSFORMERS_FLOOR,
