@@ -169,6 +169,18 @@ def test_text_mode_pipeline_reads_numbers_from_text(processor):
     assert out["numbers"] == [42.0]
 
 
+def test_number_head_modes_give_only_the_heads_values(processor):
+    # An answer that writes a quantity as digits instead of `<number_token>`: the text keeps it, `numbers` (the
+    # head's values) has none. Before, such an answer's `numbers` were read from its text, and an answer with one
+    # number token and one written number gave the head's value only.
+    pipe = pipeline("drivecode", model=make_model(processor), processor=processor)
+    answer = processor.tokenizer.encode(" 42 m/s", add_special_tokens=False)
+    out = pipe(
+        PROMPT, max_new_tokens=len(answer), logits_processor=LogitsProcessorList([ForceAnswer(answer)])
+    )
+    assert out["generated_text"].strip() == "42 m/s" and out["numbers"] == []
+
+
 def test_stop_strings_and_stop_sequence_stop_the_answer(processor):
     # `generate` needs the tokenizer to match stop strings: the pipeline passes its own, and takes the stock
     # text-generation pipeline's `stop_sequence` too.

@@ -45,7 +45,8 @@ class DriveCodePipeline(Pipeline):
     Numbers are written plainly (`"speed 12.5 m/s"`); the processor turns each quantity into `<number_token>`
     with its value. Output per input: `{"generated_text": str, "numbers": [float, ...]}` (a list of such dicts
     with `num_return_sequences > 1`). `numbers` are the answer's quantities in their written units: the number
-    head's values in the number-head modes, the numbers read back from the text in `text` / `variant2`.
+    head's values in the number-head modes (none for an answer without `<number_token>`, even one that writes digits),
+    the numbers read back from the text in `text` / `variant2`.
 
     Every generation parameter (`max_new_tokens`, `do_sample`, `temperature`, `eos_token_id`, ...) passes through
     to `model.generate`, at construction or per call. Batches (`batch_size=`) are left-padded here, whatever
@@ -180,7 +181,9 @@ class DriveCodePipeline(Pipeline):
 
     def _numbers(self, ids: list[int], values: list[float], text: str) -> list[float]:
         number_token_id = self.processor.number_token_id
-        if self.model.config.uses_number_head and number_token_id in ids:
+        if (
+            self.model.config.uses_number_head
+        ):  # the head's values only, never digits the answer wrote as text
             kept = [(t, v) for t, v in zip(ids, values) if t != number_token_id or math.isfinite(v)]
             return [
                 float(v)
