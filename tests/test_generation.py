@@ -627,7 +627,9 @@ def test_streamer_receives_tokens_and_values():
         (dict(num_beams=2), "beam search"),
         (dict(num_beams=2, do_sample=True), "beam search"),
         (dict(prompt_lookup_num_tokens=2), "assisted decoding"),
-        (dict(penalty_alpha=0.6, top_k=4), "contrastive"),
+        # Refused by DriveCode before transformers asks for trust_remote_code (which only led to this refusal).
+        (dict(penalty_alpha=0.6, top_k=4), "contrastive search .* cannot feed the number head's values back"),
+        (dict(dola_layers="high"), "dola generation .* cannot feed the number head's values back"),
         (dict(prefill_chunk_size=2), "prefill_chunk_size"),
     ],
 )

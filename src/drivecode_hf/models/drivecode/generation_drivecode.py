@@ -163,6 +163,16 @@ def number_values_need_checks() -> bool:
     return not torch.compiler.is_compiling() and not _DECODE_VALUES_TRUSTED.get()
 
 
+# The generation modes this loop runs or refuses itself (`_sample`, `_beam_search`, `_assisted_decoding`).
+_LOOP_MODES = (
+    GenerationMode.GREEDY_SEARCH,
+    GenerationMode.SAMPLE,
+    GenerationMode.BEAM_SEARCH,
+    GenerationMode.BEAM_SAMPLE,
+    GenerationMode.ASSISTED_GENERATION,
+)
+
+
 def _number_loop_error(config, what: str) -> ValueError:
     return ValueError(
         f"DriveCodeForCausalLM.generate: {what} cannot feed the number head's values back through the number path "
@@ -196,7 +206,7 @@ class DriveCodeGenerationMixin(GenerationMixin):
     # ----------------------------------------------------------------------------------------------------------
     # transformers 5.27.1 internals: `generate` dispatches greedy/sampling to `_sample`, beam search to
     # `_beam_search`, assisted decoding to `_assisted_decoding` and the Hub-moved methods through
-    # `load_custom_generate`; the loop below calls `_valid_auto_compile_criteria`, `_prefill`,
+    # `_get_deprecated_gen_repo` and `load_custom_generate`; the loop below calls `_valid_auto_compile_criteria`, `_prefill`,
     # `_update_model_kwargs_for_generation`, `_has_unfinished_sequences` (and the public `get_compiled_call`) and
     # reads `generation_config._pad_token_tensor` as the stock `_sample` does. These are the only places this
     # module depends on transformers' private names.
@@ -211,6 +221,15 @@ class DriveCodeGenerationMixin(GenerationMixin):
                 self.config, "assisted decoding (assistant_model / prompt_lookup_num_tokens)"
             )
         return super()._assisted_decoding(*args, **kwargs)
+
+    def _get_deprecated_gen_repo(self, generation_mode, trust_remote_code, custom_generate=None):
+        # The decoding methods moved to the Hub (contrastive search, DoLa, group / constrained beam search): refused
+        # here, before the stock check asks for `trust_remote_code=True`, which would only lead to this refusal.
+        if self._has_number_loop() and custom_generate is None and generation_mode not in _LOOP_MODES:
+            raise _number_loop_error(
+                self.config, f"{generation_mode.value.replace('_', ' ')} (a decoding method on the Hub)"
+            )
+        return super()._get_deprecated_gen_repo(generation_mode, trust_remote_code, custom_generate)
 
     def load_custom_generate(self, pretrained_model_name_or_path=None, trust_remote_code=None, **kwargs):
         # `from_pretrained(..., trust_remote_code=True)` also calls this on the checkpoint folder, to look for a
