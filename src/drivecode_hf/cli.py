@@ -767,9 +767,15 @@ def build_parser(suppress_defaults: dict[str, list[str]] | None = None) -> argpa
         default=None,
         help="arms trained in parallel processes (default: one per arm)",
     )
-    p.add_argument("--steps", type=_positive_int, default=None, help="training steps per arm")
-    p.add_argument("--episodes", type=_positive_int, default=None, help="episodes of generated data")
-    p.add_argument("--seed", type=_non_negative_int, default=None, help="seed of data and initialisation")
+    # Their defaults are the job's (the main job, --tiny, --vision); results.json's "settings" has the values used.
+    job_default = " (default: the job's own, as results.json's settings record)"
+    p.add_argument("--steps", type=_positive_int, default=None, help="training steps per arm" + job_default)
+    p.add_argument(
+        "--episodes", type=_positive_int, default=None, help="episodes of generated data" + job_default
+    )
+    p.add_argument(
+        "--seed", type=_non_negative_int, default=None, help="seed of data and initialisation" + job_default
+    )
     p.add_argument(
         "--train-seeds",
         type=_positive_int,

@@ -338,7 +338,7 @@ def add_dagger_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParse
     )
     p.add_argument("--data", required=True, help="source data folder (`drivecode data`): its rows are kept")
     p.add_argument("--output", required=True, help="the new data folder")
-    p.add_argument("--episodes", type=_positive_int, default=12, help="episodes in all (default 12)")
+    p.add_argument("--episodes", type=_positive_int, default=12, help="episodes in all")
     p.add_argument("--steps", type=_positive_int, default=40, help="policy steps (0.5 s) per episode at most")
     p.add_argument("--scenario", "--scenarios", dest="scenarios", nargs="+", default=None,
                    help="default: the source data's scenarios")  # fmt: skip
