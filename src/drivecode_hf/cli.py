@@ -192,7 +192,7 @@ def _resume_defaults(args: argparse.Namespace, given: set[str]) -> None:
         if key not in given and key in before and before[key] != getattr(args, key):
             setattr(args, key, before[key])
             taken.append(f"{_option(key)} {before[key]}")
-    if taken:
+    if taken and os.environ.get("RANK", "0") == "0":  # once under torchrun
         print(f"--resume: as the run in {args.output} started: {', '.join(taken)}")
 
 
