@@ -181,9 +181,8 @@ class DriveCodePipeline(Pipeline):
 
     def _numbers(self, ids: list[int], values: list[float], text: str) -> list[float]:
         number_token_id = self.processor.number_token_id
-        if (
-            self.model.config.uses_number_head
-        ):  # the head's values only, never digits the answer wrote as text
+        # The head's values only, never digits the answer wrote as text.
+        if self.model.config.uses_number_head:
             kept = [(t, v) for t, v in zip(ids, values) if t != number_token_id or math.isfinite(v)]
             return [
                 float(v)
