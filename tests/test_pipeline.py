@@ -319,6 +319,43 @@ def test_save_pretrained_with_push_to_hub_uploads_the_pipeline_code(processor, t
     assert {"config.json", "model.safetensors", "pipeline_drivecode.py"} <= set(uploaded), uploaded
 
 
+def test_save_drivecode_folder_push_to_hub_uploads_the_whole_folder(processor, tmp_path, monkeypatch):
+    """`save_drivecode_folder(..., push_to_hub=True)` uploads the finished folder, processor included, under the
+    folder's name by default. Before, the flag went to `model.save_pretrained`, which uploaded the temporary
+    folder's model files under its `.NAME.tmp-*` name, before the processor was written."""
+    import types
+
+    import huggingface_hub
+
+    calls = []
+
+    class FakeApi:
+        def __init__(self, token=None):
+            calls.append(("token", token))
+
+        def create_repo(self, repo_id, private=None, exist_ok=False):
+            calls.append(("create_repo", repo_id, private, exist_ok))
+            return types.SimpleNamespace(repo_id=f"someone/{repo_id}" if "/" not in repo_id else repo_id)
+
+        def upload_folder(self, repo_id, folder_path, ignore_patterns, **kwargs):
+            calls.append(("upload", repo_id, folder_path, sorted(os.listdir(folder_path)), ignore_patterns))
+
+    monkeypatch.setattr(huggingface_hub, "HfApi", FakeApi)
+    folder = tmp_path / "drivecode-tiny"
+    save_drivecode_folder(make_model(processor), processor, folder, push_to_hub=True, private=True)
+    assert calls[1] == ("create_repo", "drivecode-tiny", True, True)
+    _, repo_id, uploaded_from, files, ignored = calls[2]
+    assert repo_id == "someone/drivecode-tiny" and uploaded_from == os.path.realpath(folder)
+    assert {"config.json", "model.safetensors", "processor_config.json", "tokenizer.json",
+            "pipeline_drivecode.py"} <= set(files), files  # fmt: skip
+    assert "trainer/*" in ignored
+    calls.clear()
+    save_drivecode_folder(
+        make_model(processor), processor, folder, push_to_hub=True, repo_id="org/x", token="t"
+    )
+    assert calls[0] == ("token", "t") and calls[1][1] == "org/x" and calls[2][1] == "org/x"
+
+
 def test_saved_folder_generates_the_same_in_a_fresh_process(processor, tmp_path):
     """(f) model + processor + pipeline code in one folder; a Python without drivecode_hf reproduces them."""
     model = make_model(processor)

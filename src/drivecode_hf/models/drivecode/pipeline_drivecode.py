@@ -404,8 +404,12 @@ def save_drivecode_folder(model, processor, save_directory: str | os.PathLike, *
         save_directory (`str` or `os.PathLike`):
             Created if missing; its parent must exist or be creatable.
         kwargs:
-            Passed to `model.save_pretrained` (e.g. `max_shard_size`).
+            Passed to `model.save_pretrained` (e.g. `max_shard_size`), except the Hub ones: with `push_to_hub=True`
+            the folder, once written whole, is uploaded (`huggingface_hub.HfApi.upload_folder`) to `repo_id`
+            (default: the folder's name), with `private`, `token`, `commit_message`, `create_pr` and `revision`
+            as in `push_to_hub`; its `trainer/` and `checkpoint-*` entries stay local.
     """
+    hub = {key: kwargs.pop(key) for key in _HUB_KWARGS if key in kwargs}
     check_drivecode_parts(model, processor)
     target = os.path.realpath(os.fspath(save_directory))  # through a symlink: replace the folder it names
     if os.path.exists(target) and not os.path.isdir(target):
@@ -438,6 +442,30 @@ def save_drivecode_folder(model, processor, save_directory: str | os.PathLike, *
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
+    if hub.pop("push_to_hub", False):
+        _upload_folder(target, name, **hub)
+
+
+# `save_pretrained`'s Hub arguments: passed to it, it would upload its own part of the folder from the temporary one
+# (under that folder's name), before the processor is written.
+_HUB_KWARGS = ("push_to_hub", "repo_id", "private", "token", "commit_message", "create_pr", "revision")
+
+
+def _upload_folder(folder: str, name: str, repo_id: str | None = None, private: bool | None = None,
+                   token: str | bool | None = None, commit_message: str | None = None, create_pr: bool = False,
+                   revision: str | None = None) -> None:  # fmt: skip
+    from huggingface_hub import HfApi
+
+    api = HfApi(token=token)
+    repo_id = api.create_repo(repo_id or name, private=private, exist_ok=True).repo_id
+    api.upload_folder(
+        repo_id=repo_id,
+        folder_path=folder,
+        commit_message=commit_message or "Upload DriveCode model, processor and pipeline",
+        create_pr=create_pr,
+        revision=revision,
+        ignore_patterns=["trainer/*", "checkpoint-*"],
+    )
 
 
 def _write_drivecode_folder(model, processor, folder: str, **kwargs: Any) -> None:
