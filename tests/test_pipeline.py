@@ -438,6 +438,27 @@ def test_save_folder_rejects_mismatched_number_token(processor, tmp_path):
         save_drivecode_folder(model, processor, tmp_path / "bad")
 
 
+def test_parts_of_another_number_mode_are_refused_and_load_checkpoint_checks_the_parts(processor, tmp_path):
+    # A text-arm model with a drivecode processor reads no value at all (every number a token it embeds as a word);
+    # before, nothing compared the modes. drivecode and xval processors write numbers alike.
+    from drivecode_hf.models.drivecode.pipeline_drivecode import check_drivecode_parts
+    from drivecode_hf.pretrained_base import load_checkpoint
+
+    with pytest.raises(ValueError, match="processor.number_mode='drivecode' writes every quantity as <number_token>, "
+                                         "but the model is number_mode='text'"):  # fmt: skip
+        check_drivecode_parts(make_model(processor, mode="text"), processor)
+    check_drivecode_parts(make_model(processor, mode="xval"), processor)
+    folder = tmp_path / "saved"
+    save_drivecode_folder(make_model(processor), processor, folder)
+    load_checkpoint(folder)
+    # The folder's processor edited to another mode: `load_checkpoint` (eval, drive) refused it only now.
+    config_path = folder / "processor_config.json"
+    config = json.loads(config_path.read_text())
+    config_path.write_text(json.dumps({**config, "number_mode": "text"}))
+    with pytest.raises(ValueError, match=f"{folder}: DriveCode: processor.number_mode='text'"):
+        load_checkpoint(folder)
+
+
 def test_stop_strings_stop_the_number_loop(processor):
     model = make_model(processor)
     inputs = processor(text=PROMPT, return_tensors="pt")

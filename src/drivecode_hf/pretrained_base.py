@@ -149,7 +149,14 @@ def load_checkpoint(
         ) from None
     if device is not None:
         model = model.to(device)
-    return model.eval(), processor_class.from_pretrained(path)
+    processor = processor_class.from_pretrained(path)
+    from .models.drivecode.pipeline_drivecode import check_drivecode_parts
+
+    try:  # a processor saved from another tokenizer or mode would lose every number silently
+        check_drivecode_parts(model, processor)
+    except ValueError as err:
+        raise ValueError(f"{path}: {err}") from None
+    return model.eval(), processor
 
 
 def lora_for_training(model: Any, r: int) -> Any:

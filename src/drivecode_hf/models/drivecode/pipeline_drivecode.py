@@ -292,14 +292,37 @@ def _is_checkpoint_part(name: str) -> bool:
     return any(fnmatch.fnmatchcase(name, pattern) for pattern in _CHECKPOINT_PART_PATTERNS)
 
 
+# How each number mode writes the numbers of its inputs (`drivecode` and `xval` alike: both embed every quantity's
+# value at its token; the difference is in the model).
+_WRITES_NUMBERS = {
+    "drivecode": "every quantity as <number_token>",
+    "xval": "every quantity as <number_token>",
+    "text": "every number as text",
+    "variant": "prompt numbers as text and answer numbers as <number_token>",
+    "variant2": "prompt numbers as <number_token> and answer numbers as text",
+}
+
+
 def check_drivecode_parts(model, processor) -> None:
     """Raises `ValueError` when a model and a processor do not belong together (they meet in a pipeline or a save).
 
-    Checks that `processor.number_token_id` is `model.config.number_token_id` (otherwise every input number is
+    Checks that the processor writes numbers as the model's `number_mode` reads them, that
+    `processor.number_token_id` is `model.config.number_token_id` (otherwise every input number is
     ignored and every generated one lost), that the model's vocabulary holds every token id of the processor's
     tokenizer, that the `<image>` ids agree when both have one, and that the number path's weights are finite.
     """
     config = model.config
+    mode, model_mode = getattr(processor, "number_mode", None), getattr(config, "number_mode", None)
+    if (
+        mode in _WRITES_NUMBERS
+        and model_mode in _WRITES_NUMBERS
+        and _WRITES_NUMBERS[mode] != _WRITES_NUMBERS[model_mode]
+    ):
+        raise ValueError(
+            f"DriveCode: processor.number_mode={mode!r} writes {_WRITES_NUMBERS[mode]}, but the model is "
+            f"number_mode={model_mode!r}, which reads {_WRITES_NUMBERS[model_mode]}; its numbers would be lost "
+            f"(build the processor with number_mode={model_mode!r})."
+        )
     if processor.number_token_id != config.number_token_id:
         raise ValueError(
             f"DriveCode: processor.number_token_id={processor.number_token_id} but "
