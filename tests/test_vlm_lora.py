@@ -8,7 +8,12 @@ import torch
 from _helpers_model import number_batch, tiny_model
 from _helpers_vlm import driving_conversation, random_image, tiny_idefics3, tiny_llava_next
 
-from drivecode_hf import DriveCodeVLMForConditionalGeneration, DriveCodeVLMProcessor, wrap_pretrained_vlm
+from drivecode_hf import (
+    DriveCodeVLMForConditionalGeneration,
+    DriveCodeVLMProcessor,
+    save_drivecode_folder,
+    wrap_pretrained_vlm,
+)
 from drivecode_hf.lora import apply_lora, load_lora, lora_config, new_token_ids, save_lora
 
 pytest.importorskip("peft")  # the `lora` extra (part of `test`)
@@ -124,6 +129,11 @@ def test_lora_on_a_text_only_drivecode_model(tmp_path, base):
         torch.testing.assert_close(
             reloaded(input_ids=ids, number_values=values).logits, expected, rtol=1e-6, atol=1e-6
         )
+    # A PEFT wrapper is refused at once, naming the two ways out (before: "the written checkpoint lacks
+    # config.json ..." after writing its adapters).
+    with pytest.raises(ValueError, match=r"got a PEFT model .*merge_and_unload\(\)` for a full folder"):
+        save_drivecode_folder(peft_model, None, tmp_path / "refused")
+    assert not (tmp_path / "refused").exists()
     merged = peft_model.merge_and_unload()
     with torch.no_grad():
         merged_logits = merged(input_ids=ids, number_values=values).logits

@@ -433,6 +433,13 @@ def save_drivecode_folder(model, processor, save_directory: str | os.PathLike, *
             as in `push_to_hub`; its `trainer/` and `checkpoint-*` entries stay local.
     """
     hub = {key: kwargs.pop(key) for key in _HUB_KWARGS if key in kwargs}
+    if hasattr(model, "peft_config") and hasattr(
+        model, "merge_and_unload"
+    ):  # a PEFT wrapper saves adapters only
+        raise ValueError(
+            f"save_drivecode_folder: got a PEFT model ({type(model).__name__}), whose save holds its adapters only; "
+            "save `model.merge_and_unload()` for a full folder, or the adapters with `drivecode_hf.lora.save_lora`."
+        )
     check_drivecode_parts(model, processor)
     target = os.path.realpath(os.fspath(save_directory))  # through a symlink: replace the folder it names
     if os.path.exists(target) and not os.path.isdir(target):
