@@ -236,6 +236,24 @@ def test_non_finite_number_weights_are_refused_on_load(processor, tmp_path, tens
         pipeline("drivecode", model=str(tmp_path), trust_remote_code=True)
 
 
+def test_missing_number_weights_are_named_on_load_and_refused_by_load_checkpoint(processor, tmp_path, caplog):
+    # Before, a checkpoint without the number head's weights loaded them randomly initialised everywhere, with
+    # only transformers' generic load report (number predictions off by 0.1-0.2 in the audit that found it).
+    from drivecode_hf.pretrained_base import load_checkpoint
+
+    save_drivecode_folder(_model(processor), processor, tmp_path)
+    weights = load_file(tmp_path / "model.safetensors")
+    dropped = sorted(k for k in weights if k.startswith("number_head."))
+    save_file({k: v for k, v in weights.items() if k not in dropped}, tmp_path / "model.safetensors",
+              metadata={"format": "pt"})  # fmt: skip
+    with caplog.at_level("WARNING"):
+        model, info = DriveCodeForCausalLM.from_pretrained(tmp_path, output_loading_info=True)
+    assert f"the checkpoint has no {', '.join(dropped)}: the number path is newly initialised" in caplog.text
+    assert set(dropped) <= set(info["missing_keys"]) and isinstance(model, DriveCodeForCausalLM)
+    with pytest.raises(ValueError, match=rf"{tmp_path}: the checkpoint has no number_head\.linear_1\.bias"):
+        load_checkpoint(tmp_path)
+
+
 def test_incomplete_folders_are_named(processor, tmp_path):
     folder = tmp_path / "ckpt"
     save_drivecode_folder(_model(processor), processor, folder)

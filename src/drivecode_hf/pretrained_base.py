@@ -141,12 +141,20 @@ def load_checkpoint(
         model_class, processor_class = DriveCodeForCausalLM, DriveCodeProcessor
     from safetensors import SafetensorError
 
+    from .models.drivecode.modeling_drivecode import missing_number_path
+
     try:
-        model = model_class.from_pretrained(path, dtype=dtype)
+        model, info = model_class.from_pretrained(path, dtype=dtype, output_loading_info=True)
     except SafetensorError as err:
         raise ValueError(
             f"{path}: the weights cannot be read ({err}); the file is truncated or corrupt"
         ) from None
+    missing = missing_number_path(info.get("missing_keys", ()))
+    if missing:
+        raise ValueError(
+            f"{path}: the checkpoint has no {', '.join(missing)}; it would run with a random number path (was it "
+            "saved by something other than `save_pretrained` / `save_drivecode_folder`, or edited?)"
+        )
     if device is not None:
         model = model.to(device)
     processor = processor_class.from_pretrained(path)

@@ -208,6 +208,11 @@ def _runs_as_built(module: nn.Module) -> bool:
     return True
 
 
+def missing_number_path(missing_keys) -> list[str]:
+    """The number projector's and head's weights among a load's `missing_keys`."""
+    return sorted(key for key in missing_keys if key.split(".")[0] in ("number_projector", "number_head"))
+
+
 def count_loss_items(
     labels: torch.LongTensor, number_pair_ids: torch.LongTensor | None, number_token_id: int | None
 ) -> dict[str, torch.Tensor]:
@@ -450,11 +455,20 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
     # Number-path guards (load and cast time; separate from the forward and the generation loop).
     @classmethod
     def from_pretrained(cls, *args, **kwargs):
-        """Stock `from_pretrained`, then [`check_number_path_finite`]: NaN/inf number weights are refused."""
-        loaded = super().from_pretrained(*args, **kwargs)
-        model = loaded[0] if isinstance(loaded, tuple) else loaded
+        """Stock `from_pretrained`, then [`check_number_path_finite`]: NaN/inf number weights are refused. A
+        checkpoint without the number projector's or head's weights loads with them newly initialised, as
+        transformers does, with a warning that names them (`load_checkpoint`, behind `drivecode eval` and
+        `drive`, refuses such a checkpoint)."""
+        wants_info = kwargs.pop("output_loading_info", False)
+        model, info = super().from_pretrained(*args, output_loading_info=True, **kwargs)
         model.check_number_path_finite()
-        return loaded
+        missing = missing_number_path(info.get("missing_keys", ()))
+        if missing:
+            logger.warning(
+                f"{cls.__name__}.from_pretrained: the checkpoint has no {', '.join(missing)}: the number path is "
+                "newly initialised, so the model cannot read or write numbers until it is trained."
+            )
+        return (model, info) if wants_info else model
 
     def check_number_path_finite(self) -> None:
         """Raises `ValueError` naming each number projector / head tensor that holds NaN or inf.
