@@ -597,3 +597,22 @@ def test_the_vlm_processor_number_config_is_the_one_its_numbers_follow():
             isinstance(processor.number_config, dict)
             and processor.number_config is processor._numbers.number_config
         )
+
+
+def test_vlm_processor_fits_normalization_on_its_own_message_format():
+    # Before, typed-part messages were refused ("content must be a string, got list"), though the processor takes
+    # them everywhere else. The fit reads each text part; images hold no numbers.
+    conversations = [driving_conversation(f"{10 + i}.5", f"{11 + i}.1") for i in range(4)]
+    llava_style = [
+        [{"from": "human", "value": "<image>\n" + c[0]["content"][1]["text"]},
+         {"from": "gpt", "value": c[1]["content"][0]["text"]}]
+        for c in conversations
+    ]  # fmt: skip
+    plain = [[{"role": c[0]["role"], "content": c[0]["content"][1]["text"]},
+              {"role": c[1]["role"], "content": c[1]["content"][0]["text"]}] for c in conversations]  # fmt: skip
+    fits = []
+    for data in (conversations, llava_style, plain):
+        _, processor = wrap_pretrained_vlm(*tiny_llava_next(), number_config={"normalization": "zscore"})
+        fits.append(processor.fit_normalization(data))
+        assert processor.number_config["normalization_stats"] == fits[-1]
+    assert fits[0] == fits[1] == fits[2] and fits[0]

@@ -180,8 +180,23 @@ class DriveCodeVLMProcessor(ProcessorMixin):
         return self._numbers.postprocess_numbers(token_ids, number_values, to_canonical)
 
     def fit_normalization(self, data, number_values=None) -> dict:
-        """[`DriveCodeProcessor.fit_normalization`] on string-content conversations; saved in `number_config`."""
-        return self._numbers.fit_normalization(data, number_values)  # (it updates the shared number_config)
+        """[`DriveCodeProcessor.fit_normalization`] on texts or conversations in any accepted format (typed parts or
+        LLaVA-style strings; each text part is read as its own turn, images hold no numbers); saved in
+        `number_config`."""
+        texts_only = [
+            item
+            if isinstance(item, str)
+            else [
+                {"role": message["role"], "content": part["text"]}
+                for message in self._to_messages(item, i, check_text=False)
+                for part in message["content"]
+                if part["type"] == "text"
+            ]
+            for i, item in enumerate(data)
+        ]
+        return self._numbers.fit_normalization(
+            texts_only, number_values
+        )  # (it updates the shared number_config)
 
     # -- inputs -----------------------------------------------------------------------------------------------
     @staticmethod
