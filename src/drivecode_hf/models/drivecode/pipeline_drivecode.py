@@ -280,7 +280,7 @@ _CHECKPOINT_PART_PATTERNS = (
     "chat_template.json",
     "chat_template.jinja",
     "additional_chat_templates",
-    "*.py",
+    "*_drivecode.py",  # this package's remote code (a user's own scripts beside a checkpoint are kept)
     # A PEFT adapter beside full weights: transformers' `from_pretrained` would apply it to them again.
     "adapter_config.json",
     "adapter_model*.safetensors",
