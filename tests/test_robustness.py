@@ -271,6 +271,12 @@ def test_incomplete_folders_are_named(processor, tmp_path):
     ]
     with pytest.raises(ValueError, match=r"lacks tokenizer.json; save the processor"):
         DriveCodeProcessor.from_pretrained(folder)
+    # Without tokenizer_config.json the tokenizer loaded without pad / bos / eos, and failed later, unclearly.
+    no_config = tmp_path / "no_tokenizer_config"
+    save_drivecode_folder(_model(processor), processor, no_config)
+    (no_config / "tokenizer_config.json").unlink()
+    with pytest.raises(ValueError, match=r"lacks tokenizer_config.json; save the processor"):
+        DriveCodeProcessor.from_pretrained(no_config)
     assert check_drivecode_folder(tmp_path / "nowhere") == [f"{tmp_path / 'nowhere'} (no such folder)"]
     # Without processor_config.json transformers would build a default processor (no number statistics).
     other = tmp_path / "no_processor_config"

@@ -277,14 +277,24 @@ class DriveCodeProcessor(ProcessorMixin):
         (`drivecode` mode, no normalisation statistics): numbers would then be embedded and decoded wrongly.
         """
         require_processor_config(pretrained_model_name_or_path, cls.__name__)
+        folder = (
+            os.fspath(pretrained_model_name_or_path)
+            if isinstance(pretrained_model_name_or_path, (str, os.PathLike))
+            else ""
+        )
+        if (
+            folder
+            and os.path.isdir(folder)
+            and not os.path.isfile(os.path.join(folder, "tokenizer_config.json"))
+        ):
+            # The tokenizer would load without its special tokens (pad, bos, eos: None) and fail later, unclearly.
+            raise ValueError(
+                f"{cls.__name__}.from_pretrained: {folder} lacks tokenizer_config.json; save the processor with "
+                "processor.save_pretrained or save_drivecode_folder"
+            )
         try:
             return super().from_pretrained(pretrained_model_name_or_path, *args, **kwargs)
         except (OSError, ValueError, TypeError) as err:
-            folder = (
-                os.fspath(pretrained_model_name_or_path)
-                if isinstance(pretrained_model_name_or_path, (str, os.PathLike))
-                else ""
-            )
             if not folder or not os.path.isdir(folder):
                 raise
             names = ("tokenizer.json", "tokenizer_config.json")  # (processor_config.json: checked above)
