@@ -409,3 +409,39 @@ def test_demo_takes_training_seeds_closed_loop_episodes_and_resume(monkeypatch):
     argv = ["demo", "--tiny", "--train-seeds", "3", "--drive-episodes", "0", "--resume", "--output", "o"]
     assert main(argv) == 0
     assert (seen["s"].train_seeds, seen["s"].closed_loop_episodes, seen["r"]) == (3, 0, True)
+
+
+def test_demo_refuses_a_folder_of_other_files(monkeypatch, tmp_path, capsys):
+    # Before, `drivecode demo --output DIR` (and `--vision`) wrote over a user's results.md / results.json there.
+    import drivecode_hf.demo as demo
+    import drivecode_hf.vision_demo as vision_demo
+
+    ran = []
+    monkeypatch.setattr(demo, "run_demo", lambda out, settings, resume=False: ran.append(out))
+    monkeypatch.setattr(vision_demo, "run_vision_demo", lambda out, **kwargs: ran.append(out))
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "results.md").write_text("my own results")
+    for extra in ([], ["--vision"]):
+        assert main(["demo", "--tiny", *extra, "--output", str(mine)]) == 2
+        assert "already holds files this command did not write (results.md)" in _error_line(capsys)
+    assert (mine / "results.md").read_text() == "my own results" and not ran
+    assert main(["demo", "--tiny", "--output", str(mine), "--overwrite"]) == 0
+    earlier = tmp_path / "earlier"  # an earlier demo's output is its own to replace
+    earlier.mkdir()
+    (earlier / "results.json").write_text("{}")
+    assert main(["demo", "--tiny", "--vision", "--output", str(earlier)]) == 0
+    assert ran == [str(mine), str(earlier)]
+
+
+def test_eval_output_is_never_written_into_the_data_or_checkpoint_folder(trained, data_dir, capsys):
+    # Before, `--output DATA/train.json` overwrote the split and corrupted the data folder (meta.json digest).
+    before = (data_dir / "train.json").read_bytes(), (trained / "config.json").read_bytes()
+    argv = ["eval", "--checkpoint", str(trained), "--data", str(data_dir), "--output"]
+    for target in (data_dir / "m.json", data_dir / "train.json"):
+        assert main([*argv, str(target)]) == 2
+        assert "is inside the --data folder" in _error_line(capsys)
+    assert main([*argv, str(trained / "config.json")]) == 2
+    assert "would replace a file of the --checkpoint folder" in _error_line(capsys)
+    assert ((data_dir / "train.json").read_bytes(), (trained / "config.json").read_bytes()) == before
+    assert not (data_dir / "m.json").exists()

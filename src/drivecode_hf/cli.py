@@ -482,6 +482,16 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         parent = Path(args.output).expanduser().parent
         if not parent.is_dir():
             raise CLIError(f"--output {args.output}: folder {parent} does not exist")
+        written = Path(args.output).expanduser().resolve()
+        if Path(args.data).expanduser().resolve() in written.parents:  # (a split there would be corrupted)
+            raise CLIError(
+                f"--output {args.output} is inside the --data folder {args.data}; write the metrics elsewhere"
+            )
+        if Path(args.checkpoint).expanduser().resolve() in written.parents and written.exists():
+            raise CLIError(
+                f"--output {args.output} would replace a file of the --checkpoint folder {args.checkpoint}; choose a "
+                "new name (e.g. metrics.json there) or another folder"
+            )
         if not os.access(parent, os.W_OK):
             raise CLIError(f"--output {args.output}: cannot write in {parent}")
     from .data import load_driving_dataset
@@ -555,15 +565,27 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _demo_output(args: argparse.Namespace) -> str:
+    return "vision_demo_output" if args.vision and args.output == "demo_output" else args.output
+
+
+def _is_demo_output(folder: Path) -> bool:
+    """An earlier `drivecode demo` (or `--vision`) output: its results, or the work folder a crashed one left."""
+    return (folder / "results.json").is_file() or (folder / "work").is_dir()
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     if args.vision and args.extra_data:
         raise CLIError("--extra-data adds rows to the text demo's data; the --vision demo does not take it")
+    if not args.resume:  # (the launcher's `precheck` did it already; `python -m drivecode_hf.cli` did not)
+        from .data.dataset_io import check_output_dir
+
+        check_output_dir(_demo_output(args), overwrite=args.overwrite, owned=_is_demo_output, what="--output")
     if args.vision:
         from .vision_demo import run_vision_demo
 
-        output = args.output if args.output != "demo_output" else "vision_demo_output"
         run_vision_demo(
-            output, tiny=args.tiny, max_steps=args.steps, n_episodes=args.episodes, seed=args.seed
+            _demo_output(args), tiny=args.tiny, max_steps=args.steps, n_episodes=args.episodes, seed=args.seed
         )
         return 0
     from .demo import DemoSettings, run_demo, with_overrides
@@ -760,7 +782,14 @@ def build_parser(suppress_defaults: dict[str, list[str]] | None = None) -> argpa
         action="store_true",
         help="instead: train a small vision arm (tiny SigLIP from scratch) on rendered highway-env clips",
     )
-    p.add_argument("--output", default="demo_output", help="output folder")
+    p.add_argument(
+        "--output",
+        default="demo_output",
+        help="new or empty folder, or an earlier demo's output (default for --vision: vision_demo_output)",
+    )
+    p.add_argument(
+        "--overwrite", action="store_true", help="write into --output even if it holds other files"
+    )
     p.add_argument(
         "--jobs",
         type=_positive_int,
@@ -825,12 +854,15 @@ def precheck(args: argparse.Namespace) -> int | None:
     """The output-folder checks of `data` and `train`, which need only the standard library: the launcher runs
     them before importing the package, so a refused folder is reported at once. Returns 2 on a refusal."""
     try:
-        if args.command in ("data", "train") and not getattr(args, "resume", False):
+        if args.command in ("data", "train", "demo") and not getattr(args, "resume", False):
             from .data.dataset_io import check_output_dir, is_driving_dataset
 
-            owned = is_driving_dataset if args.command == "data" else _is_train_output
+            owned = {"data": is_driving_dataset, "train": _is_train_output, "demo": _is_demo_output}[
+                args.command
+            ]
             what = "data folder" if args.command == "data" else "--output"
-            check_output_dir(args.output, overwrite=args.overwrite, owned=owned, what=what)
+            output = _demo_output(args) if args.command == "demo" else args.output
+            check_output_dir(output, overwrite=args.overwrite, owned=owned, what=what)
     except (CLIError, OSError, ValueError) as err:
         return _user_error(args, err)
     return None
