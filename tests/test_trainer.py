@@ -149,3 +149,22 @@ def test_count_loss_items_counts_distinct_pairs_per_row():
     assert (int(counts["tokens"]), int(counts["scalars"]), int(counts["pairs"])) == (9, 1, 3)
     pair_ids[1, 1:3] = 9  # >= the shifted width (5)
     assert int(count_loss_items(labels, pair_ids, n)["pairs"]) == 2
+
+
+def test_encode_dataset_names_the_refused_row_by_its_index_in_the_dataset():
+    # Before, a bad row 260 was "sample 4" (its place in the second 256-row batch), with no id.
+    import datasets
+    from _helpers_processor import driving_tokenizer
+
+    from drivecode_hf import DriveCodeProcessor
+    from drivecode_hf.training.trainer import encode_dataset
+
+    rows = [{"id": f"r{i}", "conversations": [{"from": "human", "value": "Speed 3 m/s"},
+                                              {"from": "gpt", "value": "Speed: 4 m/s."}]} for i in range(300)]  # fmt: skip
+    processor = DriveCodeProcessor(tokenizer=driving_tokenizer())
+    assert len(encode_dataset(processor, datasets.Dataset.from_list(rows))) == 300
+    rows[260]["conversations"][0]["value"] = f"Speed {processor.tokenizer.eos_token} 3 m/s"
+    with pytest.raises(
+        ValueError, match=r"encode_dataset: row 260 \(id 'r260'\) of the dataset: DriveCodeProcessor: turn 0"
+    ):
+        encode_dataset(processor, datasets.Dataset.from_list(rows))

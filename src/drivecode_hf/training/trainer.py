@@ -40,14 +40,33 @@ LOSS_PARTS = ("lm_loss", "number_loss")
 
 
 def encode_dataset(processor: DriveCodeProcessor, dataset: Any, batch_size: int = 256) -> Any:
-    """Training features of a `datasets.Dataset` with a `conversations` column (other columns dropped)."""
+    """Training features of a `datasets.Dataset` with a `conversations` column (other columns dropped).
 
-    def encode(batch: dict) -> dict:
-        encoded = processor(text=batch["conversations"], return_labels=True)
+    A row the processor refuses is named by its index in `dataset` (and its `id`), not by its place in the batch.
+    """
+
+    def encode(batch: dict, indices: list[int]) -> dict:
+        try:
+            encoded = processor(text=batch["conversations"], return_labels=True)
+        except (TypeError, ValueError):
+            for k, conversation in enumerate(batch["conversations"]):  # which row: encode them one by one
+                try:
+                    processor(text=[conversation], return_labels=True)
+                except (TypeError, ValueError) as err:
+                    ident = batch["id"][k] if "id" in batch else None
+                    where = f"row {indices[k]}" + ("" if ident is None else f" (id {ident!r})")
+                    message = str(err).replace("sample 0, ", "", 1)  # (its place in this one-row batch)
+                    raise type(err)(f"encode_dataset: {where} of the dataset: {message}") from err
+            raise
         return {key: encoded[key] for key in FEATURE_KEYS}
 
     return dataset.map(
-        encode, batched=True, batch_size=batch_size, remove_columns=dataset.column_names, desc="encode"
+        encode,
+        batched=True,
+        with_indices=True,
+        batch_size=batch_size,
+        remove_columns=dataset.column_names,
+        desc="encode",
     )
 
 
