@@ -236,3 +236,25 @@ def test_a_damaged_meta_json_is_an_error_not_a_plain_folder(tmp_path):
     assert not is_driving_dataset(out)  # not provably ours: `drivecode data` refuses to replace it
     with pytest.raises(FileExistsError):
         start_dataset_write(out)
+
+
+def test_drivecode_data_killed_by_sigterm_cleans_up_its_staging_folder(tmp_path):
+    # SIGTERM (`kill`, a job scheduler) had ended the process without the cleanup Ctrl-C runs: the hidden
+    # `.NAME.partial-*` folder stayed beside the output for good.
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    pytest.importorskip("highway_env")
+    out = tmp_path / "highway"
+    command = [sys.executable, "-m", "drivecode_hf.cli", "data", "--output", str(out), "--episodes", "400"]
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while not any(p.name.startswith(".highway.partial-") for p in tmp_path.iterdir()):
+        assert process.poll() is None and time.monotonic() < deadline, process.communicate()
+        time.sleep(0.1)
+    process.send_signal(signal.SIGTERM)
+    _, err = process.communicate(timeout=60)
+    assert process.returncode == 143 and "drivecode data: terminated (SIGTERM)" in err, err
+    assert list(tmp_path.iterdir()) == []  # neither the output nor its staging folder

@@ -18,7 +18,9 @@ import hashlib
 import json
 import math
 import os
+import signal
 import sys
+import threading
 from pathlib import Path
 
 TRAIN_RECORD = (
@@ -868,10 +870,21 @@ def precheck(args: argparse.Namespace) -> int | None:
     return None
 
 
+class _Terminated(BaseException):
+    """SIGTERM (a `kill`, a scheduler, torchrun's agent) raised in the command, so that its cleanup runs as on
+    Ctrl-C: `data` removes its hidden staging folder, `save_drivecode_folder` its temporary one."""
+
+
+def _on_sigterm(signum, frame):
+    raise _Terminated
+
+
 def main(argv: list[str] | None = None) -> int:
     _offline_defaults()
     parser = build_parser()
     args = parser.parse_args(argv)
+    in_main_thread = threading.current_thread() is threading.main_thread()  # (signals can be set only there)
+    previous = signal.signal(signal.SIGTERM, _on_sigterm) if in_main_thread else None
     try:
         if args.command == "train" and args.resume:
             _resume_defaults(args, _given_options(argv, args))
@@ -881,6 +894,12 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"drivecode {args.command}: interrupted", file=sys.stderr)
         return 130
+    except _Terminated:
+        print(f"drivecode {args.command}: terminated (SIGTERM)", file=sys.stderr)
+        return 128 + signal.SIGTERM
+    finally:
+        if in_main_thread:  # (None: the handler was not Python's; the default's)
+            signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
 
 
 if __name__ == "__main__":
