@@ -276,3 +276,30 @@ def test_a_hyphen_between_two_numbers_with_units_is_a_range(text, read):
     assert [(sp.value, sp.kind, sp.unit) for sp in spans] == read
     placeholder, _, _ = sc.replace(text)
     assert [(sp.kind, sp.unit) for sp in sc.placeholder_spans(placeholder)] == [(k, u) for _, k, u in read]
+
+
+@pytest.mark.parametrize(
+    "kwargs, error, match",
+    [
+        # Before, each was taken: a word list read letter by letter, "no" as true, and a bad precision failing only
+        # when a number was written (or when the processor was built, with an unrelated TypeError).
+        (dict(count_nouns="drone"), TypeError, "count_nouns must be a list of strings, got 'drone'"),
+        (dict(keep_counts="no"), TypeError, "keep_counts must be True or False, got 'no'"),
+        (
+            dict(precision={"speed": -1}),
+            ValueError,
+            r"precision\['speed'\] must be a whole number of decimals >= 0",
+        ),
+        (dict(precision={"speed": "two"}), ValueError, r"precision\['speed'\] must be .* got 'two'"),
+        (dict(default_precision=True), ValueError, "default_precision must be a whole number"),
+        (
+            dict(kind_keywords={"speed": "fast"}),
+            TypeError,
+            r"kind_keywords\['speed'\] must be a list of strings",
+        ),
+        (dict(extra_units={"knots": ["warp", 0.5]}), ValueError, r"extra_units\['knots'\] has kind 'warp'"),
+    ],
+)
+def test_config_refuses_values_of_the_wrong_type(kwargs, error, match):
+    with pytest.raises(error, match=match):
+        NumberTextConfig(**kwargs)

@@ -239,6 +239,7 @@ class NumberTextConfig:
     detect_pairs: bool = True
 
     def __post_init__(self) -> None:
+        self._check_types()
         if self.normalization_groups not in NORMALIZATION_GROUPS:
             raise ValueError(
                 f"NumberTextConfig: unknown normalization_groups={self.normalization_groups!r}; expected one of "
@@ -264,6 +265,10 @@ class NumberTextConfig:
                 raise ValueError(
                     f"NumberTextConfig: extra_units[{unit!r}] must be [kind, factor], got {spec!r}."
                 )
+            if spec[0] not in KINDS:
+                raise ValueError(
+                    f"NumberTextConfig: extra_units[{unit!r}] has kind {spec[0]!r}; expected one of {KINDS}."
+                )
         # Statistics read from a file: an `Infinity`/`NaN` (valid in Python's JSON) would silently turn every
         # number of that kind into NaN or inf.
         for group, stats in self.normalization_stats.items():
@@ -282,6 +287,36 @@ class NumberTextConfig:
                 raise ValueError(
                     f"NumberTextConfig: normalization_stats[{group!r}]['scale'] = {stats['scale']!r} must be > 0."
                 )
+
+    def _check_types(self) -> None:
+        """Each field's type: a string where a word list is expected would be read letter by letter, `"no"` for a
+        switch would be true, and a negative or non-integer precision would fail only when a number is written."""
+        for name in ("strip_trailing_zeros", "convert_units", "keep_counts", "keep_identifiers", "keep_list_markers",
+                     "keep_dates", "keep_versions", "detect_pairs"):  # fmt: skip
+            if not isinstance(getattr(self, name), bool):
+                raise TypeError(
+                    f"NumberTextConfig: {name} must be True or False, got {getattr(self, name)!r}."
+                )
+        for name in ("count_nouns", "count_stopwords", "identifier_prefixes"):
+            words = getattr(self, name)
+            if isinstance(words, str) or not all(isinstance(w, str) for w in words):
+                raise TypeError(f"NumberTextConfig: {name} must be a list of strings, got {words!r:.80}.")
+        for kind, words in self.kind_keywords.items():
+            if isinstance(words, str) or not all(isinstance(w, str) for w in words):
+                raise TypeError(
+                    f"NumberTextConfig: kind_keywords[{kind!r}] must be a list of strings, got {words!r:.80}."
+                )
+        decimals = {"default_precision": self.default_precision}
+        decimals.update({f"precision[{kind!r}]": value for kind, value in self.precision.items()})
+        for name, value in decimals.items():
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise ValueError(
+                    f"NumberTextConfig: {name} must be a whole number of decimals >= 0, got {value!r}."
+                )
+        if isinstance(self.min_group_count, bool) or not isinstance(self.min_group_count, int):
+            raise TypeError(
+                f"NumberTextConfig: min_group_count must be a whole number, got {self.min_group_count!r}."
+            )
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
