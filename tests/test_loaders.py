@@ -85,6 +85,11 @@ def test_jsonl(tmp_path):
         ({"id": "x", "conversations": [{"from": "user", "value": "hi"}]}, "role 'user'"),
         ({"id": "x", "conversations": [{"from": "gpt", "value": "hi"}]}, "must alternate"),
         ({"id": "x", "conversations": [{"from": "human", "value": 3}]}, "'value' must be a string"),
+        # A "\ud800" escape: before, load_driving_dataset failed in pyarrow with a UnicodeEncodeError, no row named.
+        (
+            {"id": "x", "conversations": [{"from": "human", "value": "bad \ud800 x"}]},
+            "a lone UTF-16 surrogate",
+        ),
         ({"id": "x", "conversations": [{"from": "human", "value": "a"}], "images": "a.png"}, "'images'"),
         ("just a string", "must be a JSON object"),
     ],

@@ -183,6 +183,13 @@ def validate_rows(
                 raise ValueError(
                     f"{where}: turn {t} 'value' must be a string, got {type(turn.get('value')).__name__}"
                 )
+            try:  # JSON's "\ud800" escapes decode to lone surrogates, which no UTF-8 file or Arrow column holds
+                turn["value"].encode("utf-8")
+            except UnicodeEncodeError as err:
+                raise ValueError(
+                    f"{where}: turn {t} 'value' holds {turn['value'][err.start]!r} at character {err.start}, a lone "
+                    "UTF-16 surrogate (an invalid escape in the file), not text"
+                ) from None
         image = row.get("image")
         if image is not None and not isinstance(image, str) and not _path_list(image):
             raise ValueError(f"{where}: 'image' must be a path string or a list of them, got {image!r:.80}")
