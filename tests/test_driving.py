@@ -292,6 +292,19 @@ def test_drive_command_end_to_end_with_a_tiny_model(tiny_checkpoint, tmp_path):
     assert sum(e.fallbacks for e in eps if e.policy == "drivecode") == dc["fallbacks_total"]
 
 
+def test_drive_names_unknown_policies_in_one_error_line(tiny_checkpoint, tmp_path, capsys):
+    from drivecode_hf.cli import main
+
+    argv = ["drive", "--checkpoint", str(tiny_checkpoint), "--policies", "drivecode", "bogus", "--output",
+            str(tmp_path / "drive")]  # fmt: skip
+    assert main(argv) == 2
+    line = capsys.readouterr().err.strip().splitlines()[-1]  # before: without the `error:` every mistake has
+    assert line.startswith(
+        "drivecode drive: error: --policies: unknown policies ['bogus']; arms found: ['drivecode']"
+    )
+    assert not (tmp_path / "drive").exists()
+
+
 def test_trace_episode_script_records_every_step_the_episode_ran(
     tiny_checkpoint, tmp_path, monkeypatch, capsys
 ):

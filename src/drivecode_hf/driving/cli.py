@@ -281,12 +281,10 @@ def run_drive(args: argparse.Namespace) -> int:
     arms = collect_arms(args.checkpoint, args.models)
     wanted = args.policies or [*arms, *BASELINES]
     unknown = [n for n in wanted if n not in arms and n not in BASELINES]
-    if unknown:
-        print(
-            f"drivecode drive: unknown policies {unknown}; arms found: {sorted(arms)}, baselines: {list(BASELINES)}",
-            file=sys.stderr,
+    if unknown:  # (a ValueError: one line `drivecode drive: error: ...`, exit 2, as every user mistake)
+        raise ValueError(
+            f"--policies: unknown policies {unknown}; arms found: {sorted(arms)}, baselines: {list(BASELINES)}"
         )
-        return 2
     controller = ControllerConfig(steer_source=args.steer_source)
     chosen = {name: arms[name] for name in wanted if name in arms}
     for name, folder in chosen.items():
