@@ -294,8 +294,8 @@ def test_resume_continues_to_the_same_weights(trained, data_dir, capsys):
 
 
 def test_resume_takes_the_runs_own_arguments_and_refuses_others(trained, data_dir, tmp_path, capsys):
-    # `drivecode train --data D --output O --resume`, as documented: the options that set the run come from its
-    # record. Before, the defaults took over (--max-steps 500, --eval-samples 32) and the run went on silently.
+    # `drivecode train --data D --output O --resume`, as documented: the options not given again come from the
+    # run's record. Before, the defaults took over (--max-steps 500, --eval-samples 32) and the run went on silently.
     import shutil
 
     from safetensors.torch import load_file
@@ -305,20 +305,25 @@ def test_resume_takes_the_runs_own_arguments_and_refuses_others(trained, data_di
     shutil.copytree(trained, run)
     shutil.rmtree(run / "trainer" / "checkpoint-4")  # as if killed after the step-2 checkpoint
     argv = ["train", "--data", str(data_dir), "--output", str(run), "--resume"]
-    assert main([*argv, "--max-steps", "6"]) == 2
-    assert "--resume: --max-steps 6 differs from the run in" in _error_line(capsys)
-    assert main([*argv, "--bf16"]) == 2
-    assert "--resume: --bf16 True differs from the run in" in _error_line(capsys)
-    assert main([*argv, "--max-steps", "4", "--threads", "1"]) == 0  # given and equal; --threads may differ
+    assert main([*argv, "--layers", "2"]) == 2  # what builds the model must match
+    assert "--resume: --layers 2 differs from the run in" in _error_line(capsys)
+    assert main([*argv, "--threads", "1"]) == 0
     out = capsys.readouterr().out
-    assert "--resume: as the run in" in out and "--eval-samples 2" in out and "--hidden-size 32" in out
-    assert "--max-steps" not in out.split("--resume: as the run in")[1].splitlines()[0]  # given, not taken
+    taken = out.split("--resume: as the run in")[1].splitlines()[0]
+    assert "--max-steps 4" in taken and "--eval-samples 2" in taken and "--hidden-size 32" in taken
     resumed = load_file(run / "model.safetensors")
     assert all((full[k] == resumed[k]).all() for k in full)
     record = json.loads((run / "drivecode_train.json").read_text())
     assert record["args"]["max_steps"] == 4 and record["args"]["eval_samples"] == 2
     evals = [e for e in record["log_history"] if "eval_loss" in e]
     assert [e["step"] for e in evals] == [2, 4] and all(e["eval_n"] == 2 for e in evals)
+    # Given again, an option that sets the run may change it: here the run is extended by two steps.
+    assert main([*argv, "--max-steps", "6"]) == 0
+    record = json.loads((run / "drivecode_train.json").read_text())
+    assert (
+        record["args"]["max_steps"] == 6
+        and [e["step"] for e in record["log_history"] if "loss" in e][-1] == 6
+    )
 
 
 def test_train_refuses_foreign_output_and_resume_without_checkpoints(data_dir, tmp_path, capsys):
@@ -379,6 +384,18 @@ def test_a_missing_extra_is_one_line_and_eval_checks_before_answering(
     assert not (tmp_path / "m.json").exists()
 
 
+def test_an_import_error_without_an_install_hint_keeps_its_traceback(monkeypatch):
+    # A broken install or version skew is no user mistake: only missing-package hints become one-line errors.
+    import drivecode_hf.cli as cli
+
+    def broken(args):
+        raise ImportError("cannot import name 'Thing' from 'transformers'")
+
+    monkeypatch.setattr(cli, "_cmd_data", broken)
+    with pytest.raises(ImportError, match="cannot import name 'Thing'"):
+        main(["data", "--output", "somewhere"])
+
+
 def test_report_to_and_extra_args_do_not_collide():
     from drivecode_hf.training.experiment import TrainSettings
 
@@ -413,11 +430,20 @@ def test_demo_takes_training_seeds_closed_loop_episodes_and_resume(monkeypatch):
 
 def test_demo_refuses_a_folder_of_other_files(monkeypatch, tmp_path, capsys):
     # Before, `drivecode demo --output DIR` (and `--vision`) wrote over a user's results.md / results.json there.
+    import signal
+
     import drivecode_hf.demo as demo
     import drivecode_hf.vision_demo as vision_demo
+    from drivecode_hf.cli import _on_sigterm
 
     ran = []
-    monkeypatch.setattr(demo, "run_demo", lambda out, settings, resume=False: ran.append(out))
+
+    def fake_demo(out, settings, resume=False):
+        # SIGTERM is left alone here: the arms train in spawned processes it does not reach.
+        assert signal.getsignal(signal.SIGTERM) is not _on_sigterm
+        ran.append(out)
+
+    monkeypatch.setattr(demo, "run_demo", fake_demo)
     monkeypatch.setattr(vision_demo, "run_vision_demo", lambda out, **kwargs: ran.append(out))
     mine = tmp_path / "mine"
     mine.mkdir()
@@ -427,6 +453,9 @@ def test_demo_refuses_a_folder_of_other_files(monkeypatch, tmp_path, capsys):
         assert "already holds files this command did not write (results.md)" in _error_line(capsys)
     assert (mine / "results.md").read_text() == "my own results" and not ran
     assert main(["demo", "--tiny", "--output", str(mine), "--overwrite"]) == 0
+    (tmp_path / "project" / "work").mkdir(parents=True)  # a user's own work/ is no demo output
+    assert main(["demo", "--tiny", "--output", str(tmp_path / "project")]) == 2
+    assert "already holds files this command did not write (work)" in _error_line(capsys)
     earlier = tmp_path / "earlier"  # an earlier demo's output is its own to replace
     earlier.mkdir()
     (earlier / "results.json").write_text("{}")
@@ -443,5 +472,9 @@ def test_eval_output_is_never_written_into_the_data_or_checkpoint_folder(trained
         assert "is inside the --data folder" in _error_line(capsys)
     assert main([*argv, str(trained / "config.json")]) == 2
     assert "would replace a file of the --checkpoint folder" in _error_line(capsys)
+    assert main([*argv, str(trained / "metrics.json"), "--max-samples", "1", "--max-new-tokens", "2"]) == 0
+    assert (
+        main([*argv, str(trained / "metrics.json"), "--max-samples", "1", "--max-new-tokens", "2"]) == 0
+    )  # again
     assert ((data_dir / "train.json").read_bytes(), (trained / "config.json").read_bytes()) == before
     assert not (data_dir / "m.json").exists()

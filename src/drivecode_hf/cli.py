@@ -158,12 +158,12 @@ def _is_train_output(folder: Path) -> bool:
     return (folder / TRAIN_RECORD).is_file()
 
 
-# What a resumed run shares with the run it continues: the options that build the model, tokenizer and processor,
-# and those that set the training run (its schedule, checkpoints and evaluations). Not given with --resume, each is
-# the recorded run's; given, it must be the recorded value.
+# What a resumed run must share with the run it continues (they build the model, tokenizer and processor).
 RESUME_MUST_MATCH = ("arm", "base", "lora", "tokenizer", "vocab_size", "hidden_size", "layers", "heads",
-                     "intermediate_size", "max_steps", "batch_size", "lr", "seed", "warmup_ratio", "save_steps",
-                     "eval_steps", "eval_samples", "bf16", "activation_checkpointing", "deepspeed")  # fmt: skip
+                     "intermediate_size")  # fmt: skip
+# The options a resumed run takes from the run it continues unless they are given again (given, they may differ:
+# e.g. --max-steps to extend a run). `--data` is checked by digest; the rest are this call's own.
+RESUME_NOT_TAKEN = ("data", "output", "overwrite", "resume", "write_param_digest")
 
 
 # The default of every option in `_given_options`' parse: not a string, which argparse would convert by the type.
@@ -182,15 +182,17 @@ def _given_options(argv: list[str] | None, args: argparse.Namespace) -> set[str]
 
 
 def _resume_defaults(args: argparse.Namespace, given: set[str]) -> None:
-    """`train --resume`: each `RESUME_MUST_MATCH` option not given takes the value of the run it continues (as
-    recorded in its `drivecode_train.json`), so that the run goes on as it started. `_check_resume` refuses a
-    given one that differs, and an output that holds no readable record."""
+    """`train --resume`: each option not given (but those of `RESUME_NOT_TAKEN`) takes the value of the run it
+    continues, as recorded in its `drivecode_train.json`, so that the run goes on as it started. `_check_resume`
+    refuses a given `RESUME_MUST_MATCH` one that differs, and an output that holds no readable record."""
     try:
         before = json.loads((Path(args.output).expanduser() / TRAIN_RECORD).read_text()).get("args", {})
     except (OSError, ValueError, AttributeError):
         return
     taken = []
-    for key in RESUME_MUST_MATCH:
+    for key in vars(args):
+        if key in RESUME_NOT_TAKEN or key in ("command", "func"):
+            continue
         if key not in given and key in before and before[key] != getattr(args, key):
             setattr(args, key, before[key])
             taken.append(f"{_option(key)} {before[key]}")
@@ -489,10 +491,15 @@ def _cmd_eval(args: argparse.Namespace) -> int:
             raise CLIError(
                 f"--output {args.output} is inside the --data folder {args.data}; write the metrics elsewhere"
             )
-        if Path(args.checkpoint).expanduser().resolve() in written.parents and written.exists():
+        from .models.drivecode.pipeline_drivecode import _is_checkpoint_part
+
+        in_checkpoint = Path(args.checkpoint).expanduser().resolve() == written.parent
+        if in_checkpoint and (
+            _is_checkpoint_part(written.name) or written.name in ("README.md", TRAIN_RECORD)
+        ):
             raise CLIError(
-                f"--output {args.output} would replace a file of the --checkpoint folder {args.checkpoint}; choose a "
-                "new name (e.g. metrics.json there) or another folder"
+                f"--output {args.output} would replace a file of the --checkpoint folder {args.checkpoint}; choose "
+                "another name (e.g. metrics.json there) or another folder"
             )
         if not os.access(parent, os.W_OK):
             raise CLIError(f"--output {args.output}: cannot write in {parent}")
@@ -572,8 +579,8 @@ def _demo_output(args: argparse.Namespace) -> str:
 
 
 def _is_demo_output(folder: Path) -> bool:
-    """An earlier `drivecode demo` (or `--vision`) output: its results, or the work folder a crashed one left."""
-    return (folder / "results.json").is_file() or (folder / "work").is_dir()
+    """An earlier `drivecode demo` (or `--vision`) output: its results, or the arm runs a crashed one left."""
+    return (folder / "results.json").is_file() or (folder / "work" / "arms").is_dir()
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
@@ -696,7 +703,7 @@ def build_parser(suppress_defaults: dict[str, list[str]] | None = None) -> argpa
         "--resume",
         action="store_true",
         help="continue the run in --output from its last complete checkpoint, with its data and the arguments it "
-        "started with (those given again must match)",
+        "started with unless given again (those that build the model must match)",
     )
     p.add_argument("--arm", default="drivecode", choices=["drivecode", "text", "xval", "variant", "variant2"],
                    help="number mode")  # fmt: skip
@@ -871,8 +878,8 @@ def precheck(args: argparse.Namespace) -> int | None:
 
 
 class _Terminated(BaseException):
-    """SIGTERM (a `kill`, a scheduler, torchrun's agent) raised in the command, so that its cleanup runs as on
-    Ctrl-C: `data` removes its hidden staging folder, `save_drivecode_folder` its temporary one."""
+    """SIGTERM (a `kill`, a scheduler) raised in `data` / `dagger`, so that their cleanup runs as on Ctrl-C: the
+    hidden staging folder is removed."""
 
 
 def _on_sigterm(signum, frame):
@@ -883,13 +890,19 @@ def main(argv: list[str] | None = None) -> int:
     _offline_defaults()
     parser = build_parser()
     args = parser.parse_args(argv)
-    in_main_thread = threading.current_thread() is threading.main_thread()  # (signals can be set only there)
-    previous = signal.signal(signal.SIGTERM, _on_sigterm) if in_main_thread else None
+    # For the commands that write a data folder through a hidden staging folder. Not `demo`: its arms train in
+    # spawned processes, which the signal does not reach, and leaving the pool would wait for them all.
+    handles = args.command in ("data", "dagger") and threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _on_sigterm) if handles else None
     try:
         if args.command == "train" and args.resume:
             _resume_defaults(args, _given_options(argv, args))
         return args.func(args)
-    except (CLIError, ImportError, OSError, ValueError) as err:  # ImportError: a missing optional extra
+    except (CLIError, OSError, ValueError) as err:
+        return _user_error(args, err)
+    except ImportError as err:
+        if "pip install" not in str(err):  # not a missing optional package (its hint says what to install)
+            raise
         return _user_error(args, err)
     except KeyboardInterrupt:
         print(f"drivecode {args.command}: interrupted", file=sys.stderr)
@@ -898,7 +911,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"drivecode {args.command}: terminated (SIGTERM)", file=sys.stderr)
         return 128 + signal.SIGTERM
     finally:
-        if in_main_thread:  # (None: the handler was not Python's; the default's)
+        if handles:  # (None: the handler was not Python's; the default's)
             signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
 
 
