@@ -277,6 +277,10 @@ def test_incomplete_folders_are_named(processor, tmp_path):
     (no_config / "tokenizer_config.json").unlink()
     with pytest.raises(ValueError, match=r"lacks tokenizer_config.json; save the processor"):
         DriveCodeProcessor.from_pretrained(no_config)
+    given = DriveCodeProcessor.from_pretrained(
+        no_config, tokenizer=processor.tokenizer
+    )  # the tokenizer passed in
+    assert given.number_token_id == processor.number_token_id
     assert check_drivecode_folder(tmp_path / "nowhere") == [f"{tmp_path / 'nowhere'} (no such folder)"]
     # Without processor_config.json transformers would build a default processor (no number statistics).
     other = tmp_path / "no_processor_config"

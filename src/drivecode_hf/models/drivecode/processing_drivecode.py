@@ -282,15 +282,17 @@ class DriveCodeProcessor(ProcessorMixin):
             if isinstance(pretrained_model_name_or_path, (str, os.PathLike))
             else ""
         )
+        tokenizer_folder = os.path.join(folder, kwargs.get("subfolder") or "")
         if (
             folder
-            and os.path.isdir(folder)
-            and not os.path.isfile(os.path.join(folder, "tokenizer_config.json"))
+            and "tokenizer" not in kwargs  # (a tokenizer given: the folder need not hold one)
+            and os.path.isdir(tokenizer_folder)
+            and not os.path.isfile(os.path.join(tokenizer_folder, "tokenizer_config.json"))
         ):
             # The tokenizer would load without its special tokens (pad, bos, eos: None) and fail later, unclearly.
             raise ValueError(
-                f"{cls.__name__}.from_pretrained: {folder} lacks tokenizer_config.json; save the processor with "
-                "processor.save_pretrained or save_drivecode_folder"
+                f"{cls.__name__}.from_pretrained: {tokenizer_folder} lacks tokenizer_config.json; save the processor "
+                "with processor.save_pretrained or save_drivecode_folder"
             )
         try:
             return super().from_pretrained(pretrained_model_name_or_path, *args, **kwargs)
