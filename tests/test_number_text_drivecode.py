@@ -283,8 +283,9 @@ def test_a_hyphen_between_two_numbers_with_units_is_a_range(text, read):
     [
         # Before, each was taken: a word list read letter by letter, "no" as true, and a bad precision failing only
         # when a number was written (or when the processor was built, with an unrelated TypeError).
-        (dict(count_nouns="drone"), TypeError, "count_nouns must be a list of strings, got 'drone'"),
-        (dict(keep_counts="no"), TypeError, "keep_counts must be True or False, got 'no'"),
+        (dict(count_nouns="drone"), ValueError, "count_nouns must be a list of strings, got 'drone'"),
+        (dict(count_nouns=None), ValueError, "count_nouns must be a list of strings, got None"),
+        (dict(keep_counts="no"), ValueError, "keep_counts must be True or False, got 'no'"),
         (
             dict(precision={"speed": -1}),
             ValueError,
@@ -294,9 +295,10 @@ def test_a_hyphen_between_two_numbers_with_units_is_a_range(text, read):
         (dict(default_precision=True), ValueError, "default_precision must be a whole number"),
         (
             dict(kind_keywords={"speed": "fast"}),
-            TypeError,
+            ValueError,
             r"kind_keywords\['speed'\] must be a list of strings",
         ),
+        (dict(kind_keywords=None), ValueError, "kind_keywords must be a dict, got None"),
         (dict(extra_units={"knots": ["warp", 0.5]}), ValueError, r"extra_units\['knots'\] has kind 'warp'"),
     ],
 )

@@ -294,18 +294,22 @@ class NumberTextConfig:
         for name in ("strip_trailing_zeros", "convert_units", "keep_counts", "keep_identifiers", "keep_list_markers",
                      "keep_dates", "keep_versions", "detect_pairs"):  # fmt: skip
             if not isinstance(getattr(self, name), bool):
-                raise TypeError(
+                raise ValueError(
                     f"NumberTextConfig: {name} must be True or False, got {getattr(self, name)!r}."
                 )
-        for name in ("count_nouns", "count_stopwords", "identifier_prefixes"):
-            words = getattr(self, name)
-            if isinstance(words, str) or not all(isinstance(w, str) for w in words):
-                raise TypeError(f"NumberTextConfig: {name} must be a list of strings, got {words!r:.80}.")
-        for kind, words in self.kind_keywords.items():
-            if isinstance(words, str) or not all(isinstance(w, str) for w in words):
-                raise TypeError(
-                    f"NumberTextConfig: kind_keywords[{kind!r}] must be a list of strings, got {words!r:.80}."
-                )
+        word_lists = {
+            name: getattr(self, name) for name in ("count_nouns", "count_stopwords", "identifier_prefixes")
+        }
+        if not isinstance(self.kind_keywords, dict):
+            raise ValueError(
+                f"NumberTextConfig: kind_keywords must be a dict, got {self.kind_keywords!r:.80}."
+            )
+        word_lists.update({f"kind_keywords[{kind!r}]": words for kind, words in self.kind_keywords.items()})
+        for name, words in word_lists.items():
+            if not isinstance(words, (list, tuple)) or not all(isinstance(w, str) for w in words):
+                raise ValueError(f"NumberTextConfig: {name} must be a list of strings, got {words!r:.80}.")
+        if not isinstance(self.precision, dict):
+            raise ValueError(f"NumberTextConfig: precision must be a dict, got {self.precision!r:.80}.")
         decimals = {"default_precision": self.default_precision}
         decimals.update({f"precision[{kind!r}]": value for kind, value in self.precision.items()})
         for name, value in decimals.items():
@@ -314,7 +318,7 @@ class NumberTextConfig:
                     f"NumberTextConfig: {name} must be a whole number of decimals >= 0, got {value!r}."
                 )
         if isinstance(self.min_group_count, bool) or not isinstance(self.min_group_count, int):
-            raise TypeError(
+            raise ValueError(
                 f"NumberTextConfig: min_group_count must be a whole number, got {self.min_group_count!r}."
             )
 
