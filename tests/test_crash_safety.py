@@ -146,7 +146,7 @@ def test_successful_save_replaces_checkpoint_and_keeps_foreign_files(checkpoint_
     folder, _ = checkpoint_a
     (folder / "README.md").write_text("my notes")
     (folder / "analysis.py").write_text("print('mine')")  # before, every *.py counted as a checkpoint part
-    (folder / "vision_drivecode.py").write_text("# stale remote code of an older save")
+    (folder / "lidar_drivecode.py").write_text("# remote code of an older save that this one does not write")
     (folder / "checkpoint-10").mkdir()
     (folder / "checkpoint-10" / "trainer_state.json").write_text("{}")
     (folder / "model-00001-of-00002.safetensors").write_bytes(b"stale shard")  # a part of an older save
@@ -160,8 +160,7 @@ def test_successful_save_replaces_checkpoint_and_keeps_foreign_files(checkpoint_
     _assert_loads_as(folder, {k: v.clone() for k, v in model_b.state_dict().items()}, mode="xval")
     assert (folder / "README.md").read_text() == "my notes"
     assert (folder / "analysis.py").read_text() == "print('mine')"
-    stale = folder / "vision_drivecode.py"  # written anew, or dropped: never the older save's
-    assert not stale.exists() or stale.read_text() != "# stale remote code of an older save"
+    assert not (folder / "lidar_drivecode.py").exists()  # a part of the older checkpoint: dropped
     assert (folder / "checkpoint-10" / "trainer_state.json").is_file()
     assert not (folder / "model-00001-of-00002.safetensors").exists()
     assert not any((folder / n).exists() for n in ("adapter_config.json", "adapter_model.safetensors"))

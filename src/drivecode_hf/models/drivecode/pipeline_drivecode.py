@@ -472,8 +472,8 @@ def save_drivecode_folder(model, processor, save_directory: str | os.PathLike, *
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
-    if hub.pop("push_to_hub", False):
-        _upload_folder(target, name, **hub)
+    if hub.pop("push_to_hub", False):  # (the repo named as the folder was given, not its symlink's target)
+        _upload_folder(target, os.path.basename(os.path.normpath(os.fspath(save_directory))), **hub)
 
 
 # `save_pretrained`'s Hub arguments: passed to it, it would upload its own part of the folder from the temporary one
