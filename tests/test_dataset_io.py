@@ -99,6 +99,33 @@ def test_rendered_frames_load_as_an_image_feature(tmp_path):
     assert ds[0]["images"][0].size == (8, 4)
 
 
+def test_an_empty_or_non_image_frame_is_named_at_load_and_missing_frames_warn(tmp_path):
+    # Before, such a frame failed only when its row was read, with PIL's "cannot identify image file" and no row;
+    # and one missing frame silently left every row's frames as path strings.
+    from PIL import Image
+
+    out = tmp_path / "data"
+    staging = start_dataset_write(out)
+    (staging / "images").mkdir()
+    Image.new("RGB", (8, 4)).save(staging / "images" / "a.png")
+    (staging / "images" / "b.png").write_bytes(b"")
+    (staging / "images" / "c.png").write_text("not an image")
+    rows = [_sample(0, "train", ["images/a.png"]), _sample(1, "train", ["images/b.png"]),
+            _sample(2, "test", ["images/a.png"])]  # fmt: skip
+    finish_dataset_write(staging, out, rows, META)
+    with pytest.raises(ValueError, match=r"row 1 \(id=.*\): frame images/b.png is empty"):
+        load_driving_dataset(out)
+    (out / "images" / "b.png").write_bytes((out / "images" / "c.png").read_bytes())
+    with pytest.raises(
+        ValueError, match="frame images/b.png is not a PNG, JPEG, GIF, BMP, TIFF or WebP image"
+    ):
+        load_driving_dataset(out)
+    (out / "images" / "b.png").unlink()
+    with pytest.warns(UserWarning, match="1 of 2 frames are not on disk .* every row keeps its frame paths"):
+        ds = load_driving_dataset(out, split="train")
+    assert ds[0]["images"] == ["images/a.png"]
+
+
 def test_a_mixed_or_truncated_folder_refuses_to_load(tmp_path):
     out = _write(tmp_path / "data")
     other = _write(tmp_path / "other", samples=[_sample(5, "train"), _sample(6, "test")])

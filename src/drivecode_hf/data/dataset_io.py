@@ -20,6 +20,7 @@ import json
 import os
 import shutil
 import tempfile
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -256,6 +257,18 @@ def _check_complete(folder: Path, meta: dict) -> None:
             )
 
 
+# The first bytes of the image files a frame may be (WebP: "RIFF", 4 bytes, "WEBP", checked apart).
+_IMAGE_SIGNATURES = (
+    b"\x89PNG\r\n\x1a\n",
+    b"\xff\xd8\xff",
+    b"GIF87a",
+    b"GIF89a",
+    b"BM",
+    b"II*\x00",
+    b"MM\x00*",
+)
+
+
 def _to_dataset(rows: list[dict], folder: Path | None):
     import datasets
 
@@ -272,8 +285,25 @@ def _to_dataset(rows: list[dict], folder: Path | None):
     def resolve(p: str) -> str:
         return p if os.path.isabs(p) else str(folder / p)
 
-    if not all(os.path.isfile(resolve(p)) for p in paths):
+    present = sum(os.path.isfile(resolve(p)) for p in paths)
+    if present < len(paths):
+        if present:  # some frames there and some not: a folder copied in part, most likely
+            missing = next(p for p in paths if not os.path.isfile(resolve(p)))
+            warnings.warn(
+                f"{folder}: {len(paths) - present} of {len(paths)} frames are not on disk (the first: {missing}); "
+                "every row keeps its frame paths as strings, and no frame is loaded",
+                stacklevel=3,
+            )
         return ds
+    for i, row in enumerate(rows):  # an empty or non-image file would fail only when its row is read
+        for p in row.get("images") or []:
+            with open(resolve(p), "rb") as handle:
+                head = handle.read(12)
+            if not head.startswith(_IMAGE_SIGNATURES) and not (head[:4] == b"RIFF" and head[8:12] == b"WEBP"):
+                raise ValueError(
+                    f"{folder}: row {i} (id={row.get('id')!r}): frame {p} is "
+                    f"{'empty' if not head else 'not a PNG, JPEG, GIF, BMP, TIFF or WebP image'}"
+                )
     ds = ds.map(lambda row: {"images": [resolve(p) for p in row["images"]]})
     return ds.cast_column("images", datasets.Sequence(datasets.Image()))
 
