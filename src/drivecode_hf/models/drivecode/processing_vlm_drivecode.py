@@ -194,9 +194,8 @@ class DriveCodeVLMProcessor(ProcessorMixin):
             ]
             for i, item in enumerate(data)
         ]
-        return self._numbers.fit_normalization(
-            texts_only, number_values
-        )  # (it updates the shared number_config)
+        # (it updates the shared number_config)
+        return self._numbers.fit_normalization(texts_only, number_values)
 
     # -- inputs -----------------------------------------------------------------------------------------------
     @staticmethod
