@@ -450,8 +450,7 @@ class DriveCodeGenerationMixin(GenerationMixin):
                         outputs = self._direct_decode_step(
                             model_inputs,
                             new_columns[-1] if step_has_number else None,
-                            step_only_numbers,
-                            projector_mode,
+                            step_only_numbers and projector_mode,
                             ask_hidden_states,
                             lm_forward,
                             word_embeddings,
@@ -572,8 +571,7 @@ class DriveCodeGenerationMixin(GenerationMixin):
         self,
         model_inputs: dict,
         number_column: torch.Tensor | None,
-        only_numbers: bool,
-        projector_mode: bool,
+        projector_alone: bool,
         output_hidden_states: bool,
         lm_forward,
         word_embeddings: nn.Module,
@@ -583,15 +581,15 @@ class DriveCodeGenerationMixin(GenerationMixin):
         its own `prepare_inputs_for_generation` made: what `forward` computes with `output_number_predictions=False`,
         returned as the LM's own output, with the last hidden state when `output_hidden_states`. `number_column`
         `(batch,)`: the values the step feeds (NaN in word rows). A step that feeds no number (`None`) needs only the
-        word embedding, and one whose every row feeds a number (`only_numbers`) in projector mode (`projector_mode`:
-        the projector's output in the word embeddings' dtype) only the projector's, run on the column itself (2-D, so
-        the linears need no reshapes); any other step embeds the words and places the numbers as `embed_inputs` does
+        word embedding, and one whose every row feeds a number in projector mode (`projector_alone`: the projector's
+        output in the word embeddings' dtype) only the projector's, run on the column itself (2-D, so the linears
+        need no reshapes); any other step embeds the words and places the numbers as `embed_inputs` does
         (`_place_numbers`). The projector is `project_numbers` (see `_decode_number_path`): what `embed_inputs` would
         return, up to the last bit."""
         input_ids = model_inputs.pop("input_ids")
         if number_column is None:
             inputs_embeds = word_embeddings(input_ids)  # (batch, 1, d)
-        elif projector_mode and only_numbers:
+        elif projector_alone:
             number_embeds = project_numbers(number_column, word_embeddings.weight.dtype)  # (batch, d)
             inputs_embeds = number_embeds.unsqueeze(1)  # (batch, 1, d)
         else:

@@ -100,9 +100,14 @@ def gelu_native(x: torch.Tensor) -> torch.Tensor:
     last bit. Anywhere else (an accelerator, a compiled graph, an odd number of elements, or fewer than 4) it is
     `F.gelu(x)`. The decode loop uses it (`as_function`); training keeps `F.gelu`.
     """
-    if x.device.type != "cpu" or not x.is_contiguous() or x.numel() % 2 or x.numel() < 4:
-        return F.gelu(x)  # (a non-contiguous tensor gets ATen's kernel already)
-    if torch.compiler.is_compiling():
+    # (A non-contiguous tensor gets ATen's kernel already.)
+    if (
+        x.device.type != "cpu"
+        or not x.is_contiguous()
+        or x.numel() % 2
+        or x.numel() < 4
+        or torch.compiler.is_compiling()
+    ):
         return F.gelu(x)
     return F.gelu(x.view(2, -1).mT).mT.reshape(x.shape)
 
