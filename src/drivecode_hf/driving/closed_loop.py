@@ -533,10 +533,10 @@ def drive_episodes(
 
     settings = settings or EpisodeSettings()
     if n_episodes < 1:
-        raise ValueError(f"run_comparison: n_episodes must be >= 1, got {n_episodes}")
+        raise ValueError(f"drive_episodes: n_episodes must be >= 1, got {n_episodes}")
     names = [p.name for p in policies]
     if len(set(names)) != len(names):
-        raise ValueError(f"run_comparison: policy names must be unique, got {names}")
+        raise ValueError(f"drive_episodes: policy names must be unique, got {names}")
     total = len(policies) * len(scenarios) * n_episodes
     bar = tqdm(total=total, desc="closed-loop episodes", unit="ep", disable=not progress)
 
