@@ -83,6 +83,9 @@ def test_train_base_llava_next_folder_with_lora_then_eval(data_dir, tmp_path, ca
     assert f"base: a local `LlavaNextForConditionalGeneration` checkpoint (folder `{folder}`;" in card.text
     assert "a vision-language model (its vision tower, projector and LM)" in card.text
     assert "trained from scratch" not in card.text
+    assert (
+        f"--base {folder}`" in card.text and str(Path(tiny_llava_next_folder()).parent) not in card.text
+    )  # no path
 
 
 def test_train_base_llava_next_on_rendered_frames_keeps_the_images(

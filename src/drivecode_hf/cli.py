@@ -434,7 +434,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
             else "Not evaluated during training: run `drivecode eval --checkpoint THIS_FOLDER --data DATA`."
         )
         training = (
-            f"`drivecode train --arm {args.arm} --base {args.base}`: AdamW, lr {args.lr}, cosine schedule, warmup "
+            f"`drivecode train --arm {args.arm} --base {_shown_base(args.base)}`: AdamW, lr {args.lr}, cosine schedule, warmup "
             f"{args.warmup_ratio:.0%}, {args.max_steps} steps of batch {args.batch_size} per device on {world} "
             f"process(es), seed {args.seed}."
         )
@@ -453,6 +453,12 @@ def _cmd_train(args: argparse.Namespace) -> int:
         _train_record(out, args, "complete", data_sha256=data_sha256, final_eval=final, log_history=log)
         print(f"saved the {args.arm} arm to {out} (model card: {out / 'README.md'})")
     return 0
+
+
+def _shown_base(base: str) -> str:
+    """`--base` as the model card shows it: a local folder by its name (its path is the user's machine's)."""
+    path = Path(base).expanduser()
+    return path.resolve().name if base not in ("scratch", "smollm2") and path.exists() else base
 
 
 def _example_prompt(dataset) -> str | None:
