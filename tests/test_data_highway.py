@@ -88,6 +88,31 @@ def test_a_bad_seed_is_refused_before_anything_is_written(tmp_path, seed):
     assert list(tmp_path.iterdir()) == []  # no staging folder left behind
 
 
+@pytest.mark.parametrize(
+    ("scenarios", "message"),
+    [
+        ("highway", r"scenarios must be a sequence of names, got the string 'highway'; write \['highway'\]"),
+        ((), r"unknown scenarios \[\]"),
+        (["highway", "higway"], r"unknown scenarios \['higway'\]"),
+    ],
+)
+def test_bad_scenarios_are_named_by_every_entry_point(tmp_path, scenarios, message):
+    from drivecode_hf.driving.closed_loop import drive_episodes
+    from drivecode_hf.driving.dagger import collect_dagger_samples
+
+    calls = {
+        "generate_dataset": lambda: H.generate_dataset(
+            tmp_path / "data", n_episodes=1, steps_per_episode=2, scenarios=scenarios, progress=False
+        ),
+        "drive_episodes": lambda: drive_episodes([], scenarios, 1, progress=False),
+        "collect_dagger_samples": lambda: collect_dagger_samples(None, scenarios, 1, progress=False),
+    }
+    for where, call in calls.items():
+        with pytest.raises(ValueError, match=f"^{where}: {message}"):
+            call()
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_tracker_prompt_matches_training_prompt():
     samples = H.generate_dataset(
         None, n_episodes=1, steps_per_episode=3, scenarios=("merge",), seed=5, progress=False

@@ -205,6 +205,23 @@ def _rule_based_wrapper_class():
     return _WRAPPER_CLS
 
 
+def check_scenarios(scenarios: Sequence[str], where: str) -> tuple[str, ...]:
+    """`scenarios` as a tuple of `SCENARIOS` keys, or a `ValueError` that names `where` and the bad value: a
+    bare string (which would be read letter by letter), an empty sequence or unknown names."""
+    if isinstance(scenarios, (str, bytes)):
+        raise ValueError(
+            f"{where}: scenarios must be a sequence of names, got the string {scenarios!r}; "
+            f"write [{scenarios!r}] for one scenario"
+        )
+    scenarios = tuple(scenarios)
+    unknown = [s for s in scenarios if s not in SCENARIOS]
+    if unknown or not scenarios:
+        raise ValueError(
+            f"{where}: unknown scenarios {unknown or list(scenarios)}; known: {sorted(SCENARIOS)}"
+        )
+    return scenarios
+
+
 def make_env(
     scenario: str,
     seed: int,
@@ -665,9 +682,7 @@ def generate_dataset(
         )
     if not 0.0 <= test_fraction < 1.0:
         raise ValueError(f"test_fraction must be in [0, 1), got {test_fraction}")
-    unknown = [s for s in scenarios if s not in SCENARIOS]
-    if unknown or not scenarios:
-        raise ValueError(f"unknown scenarios {unknown or list(scenarios)}; known: {sorted(SCENARIOS)}")
+    scenarios = check_scenarios(scenarios, "generate_dataset")
     if render and out_dir is None:
         raise ValueError("render=True needs an out_dir to write the frames to")
     import numpy as np

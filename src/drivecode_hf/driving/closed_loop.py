@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from ..data.highway import farthest_lane_end_x, replace_ego, skip_observations
+from ..data.highway import check_scenarios, farthest_lane_end_x, replace_ego, skip_observations
 from ..evaluation.comparison import seeds_bootstrap_ci, seeds_statistic
 from ..evaluation.report import fmt, json_safe, with_ci
 from .policies import Policy
@@ -532,6 +532,7 @@ def drive_episodes(
     from tqdm.auto import tqdm
 
     settings = settings or EpisodeSettings()
+    scenarios = check_scenarios(scenarios, "drive_episodes")
     if n_episodes < 1:
         raise ValueError(f"drive_episodes: n_episodes must be >= 1, got {n_episodes}")
     names = [p.name for p in policies]
@@ -685,6 +686,7 @@ def drive_arms(
     from .policies import load_model_policy
 
     controller = controller or ControllerConfig()
+    scenarios = check_scenarios(scenarios, "drive_arms")
     names = ("expert", "constant") if anchors is True else () if anchors is False else tuple(anchors)
     clash = sorted(set(names) & set(arm_dirs))
     if clash:

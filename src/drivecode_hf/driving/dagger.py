@@ -22,6 +22,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
+from ..data.highway import check_scenarios
 from .closed_loop import EpisodeSettings, _Episode
 
 DAGGER_SEED = 40_000
@@ -69,8 +70,7 @@ def collect_dagger_samples(
 
     if n_episodes < 1:
         raise ValueError(f"collect_dagger_samples: n_episodes must be >= 1, got {n_episodes}")
-    if not scenarios:
-        raise ValueError("collect_dagger_samples: no scenarios given")
+    scenarios = check_scenarios(scenarios, "collect_dagger_samples")
     settings = EpisodeSettings(n_steps=n_steps)
     rows: list[dict] = []
     for e in tqdm(range(n_episodes), desc="DAgger episodes", unit="ep", disable=not progress):
