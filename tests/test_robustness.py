@@ -11,6 +11,7 @@ import json
 import math
 import shutil
 
+import numpy as np
 import pytest
 import torch
 from _helpers_model import NUMBER_TOKEN_ID, TINY_TEXT_CONFIGS, tiny_model
@@ -93,9 +94,15 @@ def test_explicit_number_values_float32_cannot_hold_are_refused(processor, value
         processor(text="speed <number_token> m/s", number_values=[[value]])
 
 
-def test_explicit_number_values_must_be_numbers(processor):
-    with pytest.raises(ValueError, match=r"number_values\[0\] must be a list of numbers"):
-        processor(text="speed <number_token> m/s", number_values=[["fast"]])
+@pytest.mark.parametrize("value", ["fast", "3", True, np.bool_(False)])
+def test_explicit_number_values_must_be_numbers(processor, value):
+    # "3" and True would pass float(); such a row is text or flags, not measured values.
+    with pytest.raises(ValueError, match=r"number_values\[0\] must be a list of numbers, got \[.*"):
+        processor(text="speed <number_token> m/s", number_values=[[value]])
+    with pytest.raises(ValueError, match=r"sample 1: number_values\[1\] must be a list of numbers"):
+        processor.fit_normalization(["speed <number_token> m/s"] * 2, number_values=[[3.0], [value]])
+    processor(text="speed <number_token> m/s", number_values=[[np.float32(3.5)]])
+    processor(text="speed <number_token> m/s", number_values=[[3]])
 
 
 def test_zscore_fit_refuses_values_beyond_float32():

@@ -184,6 +184,17 @@ def _as_list(x: Any) -> list:
     return list(x)
 
 
+def _as_floats(x: Any) -> list[float]:
+    """A row of explicit number values as floats. A string or a bool is refused (a `TypeError` naming it):
+    `float("3")` and `float(True)` would pass, but such a row is text or flags, not measured values."""
+    values = _as_list(x)
+    for v in values:
+        # (numpy's bool is `numpy.bool` in 2.x, `numpy.bool_` before; neither subclasses `bool`)
+        if isinstance(v, (str, bytes)) or type(v).__name__ in ("bool", "bool_"):
+            raise TypeError(f"{v!r} is a {type(v).__name__}, not a number")
+    return [float(v) for v in values]
+
+
 class DriveCodeProcessor(ProcessorMixin):
     r"""
     Turns driving text into DriveCode model inputs: each physical quantity becomes one `<number_token>` whose
@@ -386,7 +397,7 @@ class DriveCodeProcessor(ProcessorMixin):
 
         def items():
             for i, item in enumerate(data):
-                values = None if number_values is None else [float(v) for v in _as_list(number_values[i])]
+                values = None if number_values is None else number_values[i]
                 contents = (
                     [item]
                     if isinstance(item, str)
@@ -401,7 +412,7 @@ class DriveCodeProcessor(ProcessorMixin):
                         )
                     yield from contents
                     continue
-                self._check_values(values, n, i)
+                values = self._check_values(values, n, i)
                 used = 0
                 for content in contents:
                     n = content.count(NUMBER_TOKEN)
@@ -454,7 +465,7 @@ class DriveCodeProcessor(ProcessorMixin):
 
     def _check_values(self, values: Any, n_placeholders: int, sample: int) -> list[float]:
         try:
-            values = [float(v) for v in _as_list(values)]
+            values = _as_floats(values)
         except (TypeError, ValueError) as err:
             raise ValueError(
                 f"DriveCodeProcessor: sample {sample}: number_values[{sample}] must be a list of numbers, got "
