@@ -2,6 +2,7 @@
 
 import json
 import math
+import warnings
 
 import pytest
 
@@ -111,6 +112,19 @@ def test_bad_scenarios_are_named_by_every_entry_point(tmp_path, scenarios, messa
         with pytest.raises(ValueError, match=f"^{where}: {message}"):
             call()
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_test_split_left_empty_by_too_few_episodes_is_warned_about():
+    with pytest.warns(UserWarning, match=r"test split will be empty: 2 episode\(s\) over 2 scenario\(s\)"):
+        rows = H.generate_dataset(None, n_episodes=2, steps_per_episode=2, progress=False)
+    assert {r["split"] for r in rows} == {"train"}
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        H.generate_dataset(None, n_episodes=2, steps_per_episode=2, test_fraction=0.0, progress=False)
+        rows = H.generate_dataset(
+            None, n_episodes=2, steps_per_episode=2, scenarios=["merge"], progress=False
+        )
+    assert {r["split"] for r in rows} == {"train", "test"}
 
 
 def test_tracker_prompt_matches_training_prompt():

@@ -703,6 +703,15 @@ def generate_dataset(
         test_eps = set(rng.permutation(eps)[:n_test].tolist()) if eps else set()
         for e in eps:
             split_of[e] = "test" if e in test_eps else "train"
+    if test_fraction > 0 and "test" not in split_of.values():
+        import warnings
+
+        warnings.warn(
+            f"generate_dataset: the test split will be empty: {n_episodes} episode(s) over {len(scenarios)} "
+            f"scenario(s) give each scenario at most one, which goes to train (test_fraction={test_fraction}); "
+            "give at least two episodes per scenario for a test split",
+            stacklevel=2,
+        )
 
     envs: dict[str, Any] = {}
     samples: list[dict] = []
