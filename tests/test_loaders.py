@@ -54,8 +54,13 @@ def test_llava_json_and_dataset_from_a_folder(tmp_path):
     assert train[0]["targets"]["waypoints"][5] == [60.0, pytest.approx(0.6)]
     both = load_driving_dataset(tmp_path)  # a DatasetDict; meta.json is not a data file
     assert sorted(both) == ["test", "train"] and both["test"]["split"] == ["test"]
-    only_test = load_driving_dataset(tmp_path / "train.json", split="test")
-    assert len(only_test) == 0
+    # A file's split is a filter on its rows' `split` field; one no row has is an error, as in `load_dataset`.
+    with pytest.raises(
+        ValueError, match=r"train.json: no row has split 'test' \(the rows' 'split' fields: \['train'\]\)"
+    ):
+        load_driving_dataset(tmp_path / "train.json", split="test")
+    assert len(load_driving_dataset(tmp_path / "test.json", split="test")) == 1
+    assert len(load_driving_dataset(_write(tmp_path / "empty.json", []), split="test")) == 0
 
 
 def test_llava_image_key_is_folded_into_images(tmp_path):
