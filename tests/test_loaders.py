@@ -93,7 +93,28 @@ def test_jsonl(tmp_path):
         # A "\ud800" escape: before, load_driving_dataset failed in pyarrow with a UnicodeEncodeError, no row named.
         (
             {"id": "x", "conversations": [{"from": "human", "value": "bad \ud800 x"}]},
-            "a lone UTF-16 surrogate",
+            r"'conversations'\[0\]\['value'\] holds '\\ud800' at character 4, a lone UTF-16 surrogate",
+        ),
+        # Every other field too: before, only turn text was checked.
+        (
+            {"id": "x\udc00", "conversations": [{"from": "human", "value": "a"}]},
+            r"'id' holds '\\udc00' at character 1, a lone UTF-16 surrogate",
+        ),
+        (
+            {
+                "id": "x",
+                "conversations": [{"from": "human", "value": "a"}],
+                "images": ["ok.png", "\ud801.png"],
+            },
+            r"'images'\[1\] holds",
+        ),
+        (
+            {
+                "id": "x",
+                "conversations": [{"from": "human", "value": "a"}],
+                "targets": {"justification": "\ud800"},
+            },
+            r"'targets'\['justification'\] holds",
         ),
         ({"id": "x", "conversations": [{"from": "human", "value": "a"}], "images": "a.png"}, "'images'"),
         ("just a string", "must be a JSON object"),

@@ -183,13 +183,7 @@ def validate_rows(
                 raise ValueError(
                     f"{where}: turn {t} 'value' must be a string, got {type(turn.get('value')).__name__}"
                 )
-            try:  # JSON's "\ud800" escapes decode to lone surrogates, which no UTF-8 file or Arrow column holds
-                turn["value"].encode("utf-8")
-            except UnicodeEncodeError as err:
-                raise ValueError(
-                    f"{where}: turn {t} 'value' holds {turn['value'][err.start]!r} at character {err.start}, a lone "
-                    "UTF-16 surrogate (an invalid escape in the file), not text"
-                ) from None
+        _check_no_lone_surrogates(row, where)
         image = row.get("image")
         if image is not None and not isinstance(image, str) and not _path_list(image):
             raise ValueError(f"{where}: 'image' must be a path string or a list of them, got {image!r:.80}")
@@ -219,6 +213,37 @@ def validate_rows(
                 value = targets.get(key)
                 if value is not None and not isinstance(value, str):
                     raise ValueError(f"{where}: targets[{key!r}] must be a string or null, got {value!r:.60}")
+
+
+def _check_no_lone_surrogates(row: dict, where: str) -> None:
+    """JSON's "\\ud800" escapes decode to lone UTF-16 surrogates, which no UTF-8 file or Arrow column holds
+    (pyarrow would fail with a `UnicodeEncodeError` naming no row): the first such string is named by its field."""
+    try:  # one pass over the whole row; the walk below runs only for a row that fails it
+        json.dumps(row, ensure_ascii=False).encode("utf-8")
+        return
+    except (UnicodeEncodeError, TypeError, ValueError):
+        pass
+
+    def walk(value: Any, name: str) -> None:
+        if isinstance(value, dict):
+            for key, item in value.items():
+                walk(key, f"{name} key")
+                walk(item, f"{name}[{key!r}]")
+        elif isinstance(value, list | tuple):
+            for k, item in enumerate(value):
+                walk(item, f"{name}[{k}]")
+        elif isinstance(value, str):
+            try:
+                value.encode("utf-8")
+            except UnicodeEncodeError as err:
+                raise ValueError(
+                    f"{where}: {name} holds {value[err.start]!r} at character {err.start}, a lone UTF-16 "
+                    "surrogate (an invalid escape in the file), not text"
+                ) from None
+
+    for key, value in row.items():
+        walk(key, "a key")
+        walk(value, repr(key))
 
 
 def _path_list(value: Any) -> bool:
