@@ -120,6 +120,19 @@ def test_an_empty_or_non_image_frame_is_named_at_load_and_missing_frames_warn(tm
         ValueError, match="frame images/b.png is not a PNG, JPEG, GIF, BMP, TIFF or WebP image"
     ):
         load_driving_dataset(out)
+    # Cut short (an interrupted copy) with a valid header: before, it failed only when its row was read.
+    (out / "meta.json").unlink()  # a plain LLaVA folder from here on: its train.json is rewritten below
+    for name, image_format in (("b.png", "PNG"), ("b.jpg", "JPEG"), ("b.gif", "GIF"), ("b.webp", "WEBP")):
+        Image.new("RGB", (32, 16), (200, 10, 10)).save(out / "images" / name, format=image_format)
+        rows[1]["images"] = [f"images/{name}"]
+        (out / "train.json").write_text(json.dumps(rows[:2]))
+        assert len(load_driving_dataset(out, split="train")) == 2, name
+        whole = (out / "images" / name).read_bytes()
+        (out / "images" / name).write_bytes(whole[: len(whole) * 2 // 3])
+        with pytest.raises(ValueError, match=rf"row 1 \(id=.*\): frame images/{name} is cut short: "):
+            load_driving_dataset(out, split="train")
+    rows[1]["images"] = ["images/b.png"]
+    (out / "train.json").write_text(json.dumps(rows[:2]))
     (out / "images" / "b.png").unlink()
     with pytest.warns(UserWarning, match="1 of 2 frames are not on disk .* every row keeps its frame paths"):
         ds = load_driving_dataset(out, split="train")

@@ -269,6 +269,34 @@ _IMAGE_SIGNATURES = (
 )
 
 
+# The bytes a complete file of each format ends with (PNG's IEND chunk, JPEG's EOI, GIF's trailer), looked for
+# in its last `_TAIL` bytes so that a little padding after them passes. BMP and TIFF have no such end.
+_IMAGE_ENDS = {b"\x89PNG": b"IEND\xaeB`\x82", b"\xff\xd8\xff": b"\xff\xd9", b"GIF8": b"\x3b"}
+_TAIL = 64
+
+
+def _frame_problem(path: str) -> str | None:
+    """What is wrong with an image file, judged by its first and last bytes (no decoding): `None` when nothing
+    is; else "empty", "not a ... image", or cut short (a partial copy: its format's end is missing)."""
+    with open(path, "rb") as handle:
+        head = handle.read(12)
+        size = handle.seek(0, os.SEEK_END)
+        handle.seek(max(0, size - _TAIL))
+        tail = handle.read()
+    if not head:
+        return "empty"
+    webp = head[:4] == b"RIFF" and head[8:12] == b"WEBP"
+    if not head.startswith(_IMAGE_SIGNATURES) and not webp:
+        return "not a PNG, JPEG, GIF, BMP, TIFF or WebP image"
+    if webp:
+        declared = int.from_bytes(head[4:8], "little") + 8
+        return f"cut short: {size} bytes, its header says {declared}" if size < declared else None
+    end = next((e for h, e in _IMAGE_ENDS.items() if head.startswith(h)), None)
+    if end is not None and end not in tail:
+        return f"cut short: {size} bytes, and its format's end marker {end!r} is not among its last {_TAIL}"
+    return None
+
+
 def _to_dataset(rows: list[dict], folder: Path | None):
     import datasets
 
@@ -295,15 +323,11 @@ def _to_dataset(rows: list[dict], folder: Path | None):
                 stacklevel=3,
             )
         return ds
-    for i, row in enumerate(rows):  # an empty or non-image file would fail only when its row is read
+    for i, row in enumerate(rows):  # an empty, cut or non-image file would fail only when its row is read
         for p in row.get("images") or []:
-            with open(resolve(p), "rb") as handle:
-                head = handle.read(12)
-            if not head.startswith(_IMAGE_SIGNATURES) and not (head[:4] == b"RIFF" and head[8:12] == b"WEBP"):
-                raise ValueError(
-                    f"{folder}: row {i} (id={row.get('id')!r}): frame {p} is "
-                    f"{'empty' if not head else 'not a PNG, JPEG, GIF, BMP, TIFF or WebP image'}"
-                )
+            problem = _frame_problem(resolve(p))
+            if problem:
+                raise ValueError(f"{folder}: row {i} (id={row.get('id')!r}): frame {p} is {problem}")
     ds = ds.map(lambda row: {"images": [resolve(p) for p in row["images"]]})
     return ds.cast_column("images", datasets.Sequence(datasets.Image()))
 
