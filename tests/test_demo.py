@@ -198,3 +198,15 @@ def test_extra_train_rows_join_the_generated_train_split(tmp_path):
     (extra / "train.json").write_text("[]")  # a folder whose files no longer match its meta.json is refused
     with pytest.raises(ValueError, match="does not match meta.json"):
         _add_train_rows(data, samples, extra)
+
+
+@pytest.mark.slow
+def test_a_rerun_without_the_closed_loop_removes_the_earlier_runs_episode_plot(tmp_path):
+    # Before, `--drive-episodes 0` into an earlier output folder left that run's episodes.png beside new tables.
+    from drivecode_hf.demo import DemoSettings, run_demo
+
+    tiny = replace(DemoSettings.tiny(), arms=("drivecode",), closed_loop_episodes=1, closed_loop_steps=4)
+    run_demo(tmp_path, tiny, progress=False)
+    assert (tmp_path / "episodes.png").is_file()
+    run_demo(tmp_path, replace(tiny, closed_loop_episodes=0), progress=False)
+    assert not (tmp_path / "episodes.png").exists() and (tmp_path / "trajectories.png").is_file()

@@ -834,6 +834,8 @@ def run_demo(
             [e for e in episodes if e.train_seed == 0],
             policies=[*settings.arms, "expert", "constant"],
         )
+    else:  # an earlier run's plot in this folder would pass for this run's
+        (out / "episodes.png").unlink(missing_ok=True)
     _write_checkpoint(work / "arms" / reference, out / "checkpoint", results)
     results["timing"]["total_seconds"] = time.perf_counter() - t0
     (out / "results.json").write_text(json.dumps(json_safe(results), indent=2, allow_nan=False))
