@@ -466,6 +466,29 @@ def test_pipeline_takes_images(wrapped):
         np.testing.assert_allclose(b["numbers"], a["numbers"], rtol=1e-4, atol=1e-4)
 
 
+def test_the_stock_image_text_to_text_pipeline_runs(wrapped):
+    # Before, `ProcessorMixin.apply_chat_template` (behind this pipeline) passed `videos=None, audio=None`, which the
+    # processor refused as unexpected arguments.
+    *_, model, processor = wrapped
+    pipe = pipeline("image-text-to-text", model=model, processor=processor)
+    chat = [
+        {
+            "role": "user",
+            "content": [
+                {"type": "image", "image": random_image()},
+                {"type": "text", "text": "Speed 3 m/s. Next?"},
+            ],
+        }
+    ]
+    (out,) = pipe(text=chat, max_new_tokens=3, do_sample=False)
+    assert out["generated_text"][-1]["role"] == "assistant"
+    assert isinstance(out["generated_text"][-1]["content"], str)
+    with pytest.raises(ValueError, match="got videos; DriveCode's VLM path reads images only"):
+        processor(text=_prompts()[0], images=[random_image()], videos=[[random_image()]])
+    with pytest.raises(TypeError, match=r"unexpected arguments \['do_smaple'\]"):  # a typo is still named
+        processor(text=_prompts()[0], images=[random_image()], do_smaple=True)
+
+
 # -- saving -----------------------------------------------------------------------------------------------------
 
 

@@ -73,6 +73,17 @@ def _open_stored_image(image: Any) -> Any:
     )
 
 
+def _generation_option_names() -> frozenset[str]:
+    """`GenerationConfig`'s fields (built once)."""
+    global _GENERATION_OPTIONS
+    if _GENERATION_OPTIONS is None:
+        _GENERATION_OPTIONS = frozenset(transformers.GenerationConfig().to_dict())
+    return _GENERATION_OPTIONS
+
+
+_GENERATION_OPTIONS: frozenset[str] | None = None
+
+
 class DriveCodeVLMProcessor(ProcessorMixin):
     r"""
     The VLM's processor plus DriveCode numbers: returns the VLM's image inputs, `input_ids`, `attention_mask`,
@@ -359,6 +370,8 @@ class DriveCodeVLMProcessor(ProcessorMixin):
         add_special_tokens: bool | None = None,
         return_tensors: str | None = "pt",
         allow_special_tokens: bool = False,
+        videos: Any = None,
+        audio: Any = None,
         **kwargs,
     ) -> BatchFeature:
         r"""
@@ -383,7 +396,23 @@ class DriveCodeVLMProcessor(ProcessorMixin):
             allow_special_tokens (`bool`, *optional*, defaults to `False`): by default a prompt or text part that
                 spells a special token (`</s>`, `<|im_end|>`, ...; a prompt may hold the VLM's image token) is
                 refused, as by `DriveCodeProcessor`; `True` lets already-rendered text through unchanged.
+            videos, audio: only `None` (`ProcessorMixin.apply_chat_template`, behind the stock
+                `image-text-to-text` pipeline, passes both); the wrapped VLM reads images only.
         """
+        if videos is not None or audio is not None:
+            raise ValueError(
+                f"DriveCodeVLMProcessor: got {'videos' if videos is not None else 'audio'}; DriveCode's VLM path "
+                "reads images only (give video frames as images)."
+            )
+        # The stock `image-text-to-text` pipeline hands its generation options (`do_sample`, ...) to the processor
+        # too, as every processor gets them there; as a stock processor does, they are ignored, with a warning.
+        generation_options = sorted(k for k in kwargs if k in _generation_option_names())
+        if generation_options:
+            transformers.utils.logging.get_logger(__name__).warning_once(
+                f"DriveCodeVLMProcessor.__call__: ignoring the generation options {generation_options} (they are "
+                "`generate`'s)."
+            )
+            kwargs = {k: v for k, v in kwargs.items() if k not in generation_options}
         if kwargs:
             raise TypeError(f"DriveCodeVLMProcessor.__call__ got unexpected arguments {sorted(kwargs)}.")
         if return_tensors is None:
