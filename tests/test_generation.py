@@ -655,6 +655,36 @@ def test_token_identity_penalties_warn_in_number_modes_only(caplog):
     assert "no_repeat_ngram_size=2" in caplog.text
 
 
+def test_ids_only_output_that_drops_generated_numbers_warns(caplog):
+    # The stock text-generation pipeline asks for the ids only: before, the head's values were dropped silently.
+    from drivecode_hf.models.drivecode import generation_drivecode
+
+    class BanNumbers(LogitsProcessor):
+        def __call__(self, input_ids, scores):
+            return scores.index_fill(1, torch.tensor([NUMBER_TOKEN_ID]), -math.inf)
+
+    (ids, vals), *_ = prompts()
+    number_at_1, no_number = ForceTokenAt([1], ids.shape[0]), BanNumbers()
+    cases = (
+        ("drivecode", number_at_1, {}, True),
+        ("drivecode", no_number, {}, False),  # no number generated: nothing is lost
+        ("drivecode", number_at_1, {"return_dict_in_generate": True}, False),
+        ("variant2", no_number, {}, False),  # a mode without a head
+    )
+    for mode, processor, kwargs, warns in cases:
+        generation_drivecode.logger.warning_once.cache_clear()
+        caplog.clear()
+        tiny_model("llama", number_mode=mode).generate(
+            input_ids=ids[None],
+            number_values=vals[None],
+            max_new_tokens=3,
+            eos_token_id=None,
+            logits_processor=LogitsProcessorList([processor]),
+            **kwargs,
+        )
+        assert ("whose values (the number head's) are dropped" in caplog.text) is warns, (mode, kwargs)
+
+
 def test_assistant_model_raises():
     model, assistant = tiny_model("llama"), tiny_model("llama", seed=1)
     (ids, vals), *_ = prompts()

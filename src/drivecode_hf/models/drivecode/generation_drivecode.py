@@ -340,7 +340,7 @@ class DriveCodeGenerationMixin(GenerationMixin):
         has_eos_stopping_criteria = any(hasattr(criteria, "eos_token_id") for criteria in stopping_criteria)
         do_sample = generation_config.do_sample
 
-        batch_size, _ = input_ids.shape
+        batch_size, prompt_length = input_ids.shape
         device = input_ids.device
         if pad_token_id is not None:
             pad_token_id = pad_token_id.to(device)
@@ -556,6 +556,13 @@ class DriveCodeGenerationMixin(GenerationMixin):
             streamer.end()
 
         if not return_dict_in_generate:
+            if uses_head and bool((input_ids[:, prompt_length:] == number_token_id).any()):
+                # The stock `text-generation` pipeline, for one, asks for the ids only.
+                logger.warning_once(
+                    f"{type(self).__name__}.generate generated <number_token>, whose values (the number head's) "
+                    "are dropped when it returns only the ids; pass return_dict_in_generate=True (its "
+                    "`number_values` go to `processor.decode(ids, number_values)`) or use the `drivecode` pipeline."
+                )
             return input_ids
         return DriveCodeGenerateOutput(
             sequences=input_ids,
