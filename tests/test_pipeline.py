@@ -105,6 +105,21 @@ def test_pipeline_string_and_chat(processor):
         )
 
 
+def test_a_chat_ending_with_an_assistant_message_is_continued(processor):
+    # As in the stock text-generation pipeline. Before, the prefill was closed and a new assistant turn begun.
+    pipe = pipeline("drivecode", model=make_model(processor), processor=processor)
+    chat = [
+        {"role": "user", "content": "Ego speed 21.3 m/s. Predict."},
+        {"role": "assistant", "content": "Speed:"},
+    ]
+    decode = processor.tokenizer.decode
+    assert decode(pipe.preprocess(chat)["input_ids"][0]).endswith("<|assistant|>\nSpeed:")
+    closed = decode(pipe.preprocess(chat, continue_final_message=False)["input_ids"][0])
+    assert closed.endswith("Speed:<|eos|>\n<|assistant|>\n")
+    out = pipe(chat, max_new_tokens=4, logits_processor=forced(processor))
+    assert isinstance(out["generated_text"], str)
+
+
 def test_pipeline_output_is_generate_plus_decode(processor):
     """The pipeline = processor -> generate -> processor.decode / postprocess_numbers, nothing lost."""
     model = make_model(processor, base="gpt2")

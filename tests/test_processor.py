@@ -174,6 +174,31 @@ def test_generation_prompt_has_no_labels(proc, tok):
     assert proc.decode(b["input_ids"][0]).endswith("<|assistant|>\n")
 
 
+def test_continue_final_message_leaves_the_prefill_open(proc, tok):
+    prefill = [
+        {"role": "user", "content": "Ego speed 21.3 m/s. Predict."},
+        {"role": "assistant", "content": "Speed: 3.5 m"},
+    ]
+    b = proc([prefill], continue_final_message=True, return_tensors="pt")
+    assert "labels" not in b and values_at_tokens(b, 0, proc.number_token_id) == [pytest.approx(21.3), 3.5]
+    # The stock rendering of a prefill, numbers as <number_token>.
+    stock = tok.apply_chat_template(prefill, tokenize=False, continue_final_message=True)
+    assert tok.decode(b["input_ids"][0]) == stock.replace("21.3", "<number_token>").replace(
+        "3.5", "<number_token>"
+    )
+    assert proc.decode(b["input_ids"][0], b["number_values"][0]) == stock
+    with pytest.raises(ValueError, match="continue_final_message=True leaves the final message open"):
+        proc([prefill], continue_final_message=True, add_generation_prompt=True)
+    with pytest.raises(ValueError, match="sample 0: .* but the conversation ends with a 'user' message"):
+        proc([prefill[:1]], continue_final_message=True)
+    with pytest.raises(ValueError, match="needs conversations, not plain text"):
+        proc("Speed: 3 m", continue_final_message=True)
+    # apply_chat_template: the stock text when not tokenizing, __call__'s inputs when tokenizing.
+    assert proc.apply_chat_template(prefill, continue_final_message=True) == stock
+    ids = proc.apply_chat_template(prefill, continue_final_message=True, tokenize=True, return_tensors="pt")
+    assert torch.equal(ids, b["input_ids"])
+
+
 def test_conversation_pair_ids_unique_across_turns(proc):
     conv = [{"from": "human", "value": "at (1, 2)"}, {"from": "gpt", "value": "go to (3, 4)"}]
     b = proc([conv], return_tensors="pt")

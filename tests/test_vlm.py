@@ -188,6 +188,25 @@ def test_processor_vlm_format_and_llava_format_agree_and_label_the_answer_only(w
     )
 
 
+def test_processor_continues_a_final_assistant_message(wrapped):
+    _, stock_processor, _, processor = wrapped
+    chat = [
+        *driving_conversation()[:1],
+        {"role": "assistant", "content": [{"type": "text", "text": "Speed: 3.5"}]},
+    ]
+    a = processor(text=[chat], images=[random_image()], continue_final_message=True)
+    assert "labels" not in a
+    values = a["number_values"][0]
+    assert values[~values.isnan()].tolist() == pytest.approx([12.5, 2.0, 3.5])
+    ids = a["input_ids"][0][a["attention_mask"][0].bool()]
+    # The stock rendering of the prefill, which ends with its text.
+    stock = stock_processor.apply_chat_template(chat, tokenize=False, continue_final_message=True)
+    assert stock.endswith("Speed: 3.5")
+    assert processor.tokenizer.decode(ids[-8:]).endswith("Speed: <number_token>")
+    with pytest.raises(ValueError, match="ends with a 'user' message"):
+        processor(text=[chat[:1]], images=[random_image()], continue_final_message=True)
+
+
 def test_processor_labels_the_first_answer_word_glued_to_the_prompts_space(wrapped):
     # "ASSISTANT: " ends with a space that byte-level BPE glues to the answer's first word (" speed"): a token that
     # overlaps the assistant turn is labelled, as in DriveCodeProcessor.

@@ -90,11 +90,14 @@ class DriveCodePipeline(Pipeline):
     def _sanitize_parameters(
         self,
         add_generation_prompt: bool | None = None,
+        continue_final_message: bool | None = None,
         skip_special_tokens: bool | None = None,
         stop_sequence: str | list[str] | None = None,
         **generate_kwargs: Any,
     ):
         preprocess_params, forward_params, postprocess_params = {}, {}, {}
+        if continue_final_message is not None:
+            preprocess_params["continue_final_message"] = continue_final_message
         if stop_sequence is not None:  # as the stock text-generation pipeline: `generate`'s `stop_strings`
             generate_kwargs["stop_strings"] = (
                 [stop_sequence] if isinstance(stop_sequence, str) else stop_sequence
@@ -107,7 +110,9 @@ class DriveCodePipeline(Pipeline):
         return preprocess_params, forward_params, postprocess_params
 
     # ----------------------------------------------------------------------------------------------------------
-    def preprocess(self, inputs: Any, add_generation_prompt: bool = True) -> dict[str, torch.Tensor]:
+    def preprocess(
+        self, inputs: Any, add_generation_prompt: bool = True, continue_final_message: bool | None = None
+    ) -> dict[str, torch.Tensor]:
         if self.processor is None:
             raise ValueError(
                 "DriveCodePipeline needs a DriveCodeProcessor: pass processor=... to pipeline()."
@@ -127,8 +132,17 @@ class DriveCodePipeline(Pipeline):
         if messages is None and isinstance(inputs, (list, tuple)) and inputs and isinstance(inputs[0], dict):
             messages = list(inputs)  # a conversation inside a batch that mixes strings and chats
         if messages is not None:
+            if continue_final_message is None:
+                # As the stock text-generation pipeline: a chat that ends with an assistant message is a prefill
+                # to continue, not a turn to close and answer.
+                last = messages[-1] if messages and isinstance(messages[-1], dict) else {}
+                continue_final_message = (last.get("role") or last.get("from")) in ("assistant", "gpt")
             encoded = self.processor(
-                text=messages, images=images, add_generation_prompt=add_generation_prompt, return_tensors="pt"
+                text=messages,
+                images=images,
+                add_generation_prompt=add_generation_prompt and not continue_final_message,
+                continue_final_message=continue_final_message,
+                return_tensors="pt",
             )
         elif isinstance(inputs, str):
             encoded = self.processor(text=inputs, images=images, return_tensors="pt")

@@ -184,6 +184,29 @@ def _as_list(x: Any) -> list:
     return list(x)
 
 
+def check_continue_final_message(
+    continue_final: bool, add_generation_prompt: bool, all_chats: bool, owner: str
+) -> None:
+    """`continue_final_message` takes conversations and excludes `add_generation_prompt` (as in transformers)."""
+    if continue_final and add_generation_prompt:
+        raise ValueError(
+            f"{owner}: continue_final_message=True leaves the final message open, add_generation_prompt=True "
+            "starts a new one; give one of them."
+        )
+    if continue_final and not all_chats:
+        raise ValueError(f"{owner}: continue_final_message=True needs conversations, not plain text.")
+
+
+def check_final_message(messages: Sequence[dict], sample: int, owner: str) -> None:
+    """The message `continue_final_message` continues must be the assistant's."""
+    role = messages[-1]["role"] if messages else None
+    if role != "assistant":
+        raise ValueError(
+            f"{owner}: sample {sample}: continue_final_message=True continues a final assistant message, but the "
+            f"conversation ends with a {role!r} message."
+        )
+
+
 def _as_floats(x: Any) -> list[float]:
     """A row of explicit number values as floats. A string or a bool is refused (a `TypeError` naming it):
     `float("3")` and `float(True)` would pass, but such a row is text or flags, not measured values."""
@@ -555,7 +578,12 @@ class DriveCodeProcessor(ProcessorMixin):
         return template
 
     def _render_conversation(
-        self, messages: list[dict], add_generation_prompt: bool, sample: int, chat_template: str | None = None
+        self,
+        messages: list[dict],
+        add_generation_prompt: bool,
+        sample: int,
+        chat_template: str | None = None,
+        continue_final_message: bool = False,
     ) -> tuple[str, list[tuple[int, int]]]:
         template = self._chat_template(chat_template)
 
@@ -564,6 +592,14 @@ class DriveCodeProcessor(ProcessorMixin):
                 msgs, tokenize=False, add_generation_prompt=gen, chat_template=template
             )
 
+        if continue_final_message:
+            # The final assistant message left open (a prefill): the chat before it with the generation prompt,
+            # then the message's text, as the stock `continue_final_message` renders a prefix-stable template.
+            check_final_message(messages, sample, "DriveCodeProcessor")
+            head, final = messages[:-1], messages[-1]
+            spans = self._render_conversation(head, True, sample, chat_template)[1] if head else []
+            prefix = render(head, True) if head else ""
+            return prefix + final["content"], [*spans, (len(prefix), len(prefix) + len(final["content"]))]
         full = render(messages, add_generation_prompt)
         spans = []
         for i, message in enumerate(messages):
@@ -593,6 +629,7 @@ class DriveCodeProcessor(ProcessorMixin):
         sample: int,
         check_text: bool = True,
         chat_template: str | None = None,
+        continue_final_message: bool = False,
     ) -> tuple[str, list[float], list[int], list[tuple[int, int]] | None]:
         prompt_ph, answer_ph = NUMBER_MODES[mode].numbers_in, NUMBER_MODES[mode].numbers_out
         if isinstance(sample_input, str):
@@ -621,7 +658,9 @@ class DriveCodeProcessor(ProcessorMixin):
             prs, pair_offset = _shift_pairs(prs, pair_offset)
             pairs += prs
             out_messages.append({"role": message["role"], "content": text})
-        text, spans = self._render_conversation(out_messages, add_generation_prompt, sample, chat_template)
+        text, spans = self._render_conversation(
+            out_messages, add_generation_prompt, sample, chat_template, continue_final_message
+        )
         return text, values, pairs, spans
 
     def __call__(
@@ -632,6 +671,7 @@ class DriveCodeProcessor(ProcessorMixin):
         number_mode: str | None = None,
         return_labels: bool | None = None,
         add_generation_prompt: bool = False,
+        continue_final_message: bool = False,
         padding: bool | str = False,
         truncation: bool | str | None = None,
         max_length: int | None = None,
@@ -667,6 +707,10 @@ class DriveCodeProcessor(ProcessorMixin):
                 without `add_generation_prompt`, and is not available for plain text.
             add_generation_prompt (`bool`, *optional*, defaults to `False`):
                 Append the assistant header (inference on a conversation that ends with a user turn).
+            continue_final_message (`bool`, *optional*, defaults to `False`):
+                Leave the final message, an assistant one, open for the model to continue (a prefill such as
+                `"Speed:"`): rendered as the chat before it with the assistant header, then the message's text.
+                Conversations only; not with `add_generation_prompt`. No labels by default.
             padding (`bool` or `str`, *optional*, defaults to `False`):
                 `True` / `"longest"`, `"max_length"` or `False` / `"do_not_pad"`.
             truncation (`bool`, *optional*):
@@ -712,12 +756,21 @@ class DriveCodeProcessor(ProcessorMixin):
                 self.image_processor, batch, images, self.image_token, return_tensors
             )
         number_values = self._values_per_sample(number_values, single, len(batch))
+        check_continue_final_message(
+            continue_final_message, add_generation_prompt, all(is_conv), "DriveCodeProcessor"
+        )
         if return_labels is None:
-            return_labels = all(is_conv) and not add_generation_prompt
+            return_labels = all(is_conv) and not add_generation_prompt and not continue_final_message
         elif return_labels and not all(is_conv):
             raise ValueError("DriveCodeProcessor: return_labels=True needs conversations (assistant turns).")
         texts, values, pairs, spans = self._prepare_batch(
-            batch, number_values, mode, add_generation_prompt, not allow_special_tokens, chat_template
+            batch,
+            number_values,
+            mode,
+            add_generation_prompt,
+            not allow_special_tokens,
+            chat_template,
+            continue_final_message,
         )
         if add_special_tokens is None:
             add_special_tokens = not any(is_conv)
@@ -772,7 +825,8 @@ class DriveCodeProcessor(ProcessorMixin):
         `return_dict=True`, else its `input_ids`. `processor_kwargs` and the other keyword arguments (`padding`,
         `number_values`, `number_mode`, ...) go to `__call__` then; with `tokenize=False` the keyword arguments are
         template variables; messages with typed content parts or message objects, which `__call__` does not take,
-        are rendered there as `ProcessorMixin` renders them. `tools`, `documents`, `continue_final_message` and
+        are rendered there as `ProcessorMixin` renders them. `continue_final_message` leaves a final assistant
+        message open (see `__call__`). `tools`, `documents` and
         `return_assistant_tokens_mask` are not supported (a `ValueError` names the one given), nor is
         `load_audio_from_video` (no audio path). `sanitize_control_tokens` is accepted and has nothing to do:
         `__call__` refuses message text that spells a special token (unless `allow_special_tokens=True`), whatever
@@ -782,7 +836,6 @@ class DriveCodeProcessor(ProcessorMixin):
         unsupported = {
             "tools": tools,
             "documents": documents,
-            "continue_final_message": continue_final_message,
             "return_assistant_tokens_mask": return_assistant_tokens_mask,
             "load_audio_from_video": load_audio_from_video,
         }
@@ -814,6 +867,7 @@ class DriveCodeProcessor(ProcessorMixin):
                     conversation,
                     chat_template=template,
                     add_generation_prompt=add_generation_prompt,
+                    continue_final_message=continue_final_message,
                     tokenize=False,
                     **kwargs,
                 )
@@ -824,6 +878,7 @@ class DriveCodeProcessor(ProcessorMixin):
                     sample,
                     tokenize=False,
                     add_generation_prompt=add_generation_prompt,
+                    continue_final_message=continue_final_message,
                     chat_template=template,
                     **kwargs,
                 )
@@ -837,6 +892,7 @@ class DriveCodeProcessor(ProcessorMixin):
         out = self(
             text=batch[0] if single else batch,
             add_generation_prompt=add_generation_prompt,
+            continue_final_message=continue_final_message,
             chat_template=template,
             **call_kwargs,
         )
@@ -894,13 +950,21 @@ class DriveCodeProcessor(ProcessorMixin):
         add_generation_prompt: bool,
         check_text: bool,
         chat_template: str | None = None,
+        continue_final_message: bool = False,
     ) -> tuple[list[str], list[list[float]], list[list[int]], list]:
         """[`_prepare`] on each sample -> (texts, values, pair ids, assistant spans), values checked for float32."""
         texts, values, pairs, spans = [], [], [], []
         for i, sample_input in enumerate(batch):
             explicit = None if number_values is None else number_values[i]
             t, v, p, s = self._prepare(
-                sample_input, explicit, mode, add_generation_prompt, i, check_text, chat_template
+                sample_input,
+                explicit,
+                mode,
+                add_generation_prompt,
+                i,
+                check_text,
+                chat_template,
+                continue_final_message,
             )
             for j, value in enumerate(v):
                 if not abs(value) <= FLOAT32_MAX:  # e.g. z-score with a tiny std

@@ -29,6 +29,8 @@ from .processing_drivecode import (
     DriveCodeProcessor,
     _check_number_mode,
     _shift_pairs,
+    check_continue_final_message,
+    check_final_message,
     require_processor_config,
     role_and_content,
 )
@@ -278,6 +280,7 @@ class DriveCodeVLMProcessor(ProcessorMixin):
         add_generation_prompt: bool,
         i: int,
         check_text: bool,
+        continue_final_message: bool = False,
     ) -> tuple[str, list[float], list[int], list[tuple[int, int]], list]:
         """-> (rendered text, values, pair ids, assistant character spans, inline images)."""
         prompt_ph, answer_ph = NUMBER_MODES[mode].numbers_in, NUMBER_MODES[mode].numbers_out
@@ -302,7 +305,15 @@ class DriveCodeVLMProcessor(ProcessorMixin):
                 values += vals
                 prs, pair_offset = _shift_pairs(prs, pair_offset)
                 pairs += prs
-        full = self._render(messages, add_generation_prompt)
+        final_text = None
+        if continue_final_message:
+            # The final assistant message left open (a prefill): the chat before it with the generation prompt,
+            # then the message's text (see `DriveCodeProcessor.__call__`).
+            check_final_message(messages, i, "DriveCodeVLMProcessor")
+            final_text = "".join(p["text"] for p in messages[-1]["content"] if p["type"] == "text")
+            messages = messages[:-1]
+            add_generation_prompt = True
+        full = self._render(messages, add_generation_prompt) if messages else ""
         spans = []
         for k, message in enumerate(messages):
             if message["role"] != "assistant":
@@ -315,6 +326,9 @@ class DriveCodeVLMProcessor(ProcessorMixin):
                     f"assistant turn cannot be located for the labels."
                 )
             spans.append((len(prefix), len(upto)))
+        if final_text is not None:
+            spans.append((len(full), len(full) + len(final_text)))
+            full += final_text
         return full, values, pairs, spans, images
 
     def _label_row(
@@ -365,6 +379,7 @@ class DriveCodeVLMProcessor(ProcessorMixin):
         number_mode: str | None = None,
         return_labels: bool | None = None,
         add_generation_prompt: bool = False,
+        continue_final_message: bool = False,
         padding: bool | str = True,
         padding_side: str | None = None,
         add_special_tokens: bool | None = None,
@@ -387,6 +402,8 @@ class DriveCodeVLMProcessor(ProcessorMixin):
             return_labels (`bool`, *optional*): assistant-only `labels`; defaults to `True` for conversations
                 without `add_generation_prompt`.
             add_generation_prompt (`bool`, *optional*, defaults to `False`): append the assistant header.
+            continue_final_message (`bool`, *optional*, defaults to `False`): leave the final assistant message
+                open for the model to continue (a prefill), as `DriveCodeProcessor.__call__` does.
             padding (`bool` or `str`, *optional*, defaults to `True`), padding_side (`str`, *optional*): as for
                 tokenizers (use `padding_side="left"` for batched generation).
             add_special_tokens (`bool`, *optional*): defaults to `True` for prompts and `False` for conversations
@@ -417,7 +434,7 @@ class DriveCodeVLMProcessor(ProcessorMixin):
             raise TypeError(f"DriveCodeVLMProcessor.__call__ got unexpected arguments {sorted(kwargs)}.")
         if return_tensors is None:
             return self._as_lists(text, images, number_values, number_mode, return_labels, add_generation_prompt,
-                                  add_special_tokens, allow_special_tokens)  # fmt: skip
+                                  add_special_tokens, allow_special_tokens, continue_final_message)  # fmt: skip
         if return_tensors != "pt":
             raise ValueError(
                 f"DriveCodeVLMProcessor: return_tensors={return_tensors!r}; only 'pt' or None is supported."
@@ -436,8 +453,11 @@ class DriveCodeVLMProcessor(ProcessorMixin):
                 f"DriveCodeVLMProcessor: {len(batch)} samples but number_values has {len(number_values)} lists."
             )
         is_conv = [not isinstance(s, str) for s in batch]
+        check_continue_final_message(
+            continue_final_message, add_generation_prompt, all(is_conv), "DriveCodeVLMProcessor"
+        )
         if return_labels is None:
-            return_labels = all(is_conv) and not add_generation_prompt
+            return_labels = all(is_conv) and not add_generation_prompt and not continue_final_message
         elif return_labels and not all(is_conv):
             raise ValueError(
                 "DriveCodeVLMProcessor: return_labels=True needs conversations (assistant turns)."
@@ -461,7 +481,13 @@ class DriveCodeVLMProcessor(ProcessorMixin):
                 s, imgs = [], []
             else:
                 t, v, p, s, imgs = self._prepare_conversation(
-                    sample, explicit, mode, add_generation_prompt, i, check_text=not allow_special_tokens
+                    sample,
+                    explicit,
+                    mode,
+                    add_generation_prompt,
+                    i,
+                    check_text=not allow_special_tokens,
+                    continue_final_message=continue_final_message,
                 )
             rendered.append(t)
             values.append(v)
@@ -537,14 +563,15 @@ class DriveCodeVLMProcessor(ProcessorMixin):
         return [flat[start : start + n] for start, n in zip(starts, counts)]
 
     def _as_lists(self, text, images, number_values, number_mode, return_labels, add_generation_prompt,
-                  add_special_tokens, allow_special_tokens) -> BatchFeature:  # fmt: skip
+                  add_special_tokens, allow_special_tokens, continue_final_message) -> BatchFeature:  # fmt: skip
         if images is not None:
             raise ValueError(
                 "DriveCodeVLMProcessor: return_tensors=None is for text-only samples; pass images with 'pt'."
             )
         encoded = self(text=text, number_values=number_values, number_mode=number_mode, return_labels=return_labels,
                        add_generation_prompt=add_generation_prompt, add_special_tokens=add_special_tokens,
-                       allow_special_tokens=allow_special_tokens, padding=True, return_tensors="pt")  # fmt: skip
+                       allow_special_tokens=allow_special_tokens, continue_final_message=continue_final_message,
+                       padding=True, return_tensors="pt")  # fmt: skip
         kept = encoded["attention_mask"].bool()  # (batch, seq): each row without its padding
         data = {key: [row[mask].tolist() for row, mask in zip(value, kept)] for key, value in encoded.items()}
         _, single = DriveCodeProcessor._as_batch(text, "DriveCodeVLMProcessor")
