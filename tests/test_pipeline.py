@@ -163,6 +163,13 @@ def test_pipeline_generate_kwargs_pass_through(processor):
     assert isinstance(many, list) and len(many) == 3
     short = pipe(PROMPT, max_new_tokens=1, logits_processor=forced(processor, (0,)))
     assert len(short["numbers"]) == 1
+    # The stock text-generation pipeline's own options are named as such (they reached `generate`, which called
+    # them unused model kwargs).
+    for option in ("return_full_text", "clean_up_tokenization_spaces"):
+        with pytest.raises(
+            ValueError, match=rf"DriveCodePipeline: {option}: text-generation pipeline option"
+        ):
+            pipe(PROMPT, max_new_tokens=1, **{option: True})
 
 
 def test_text_mode_pipeline_reads_numbers_from_text(processor):

@@ -35,6 +35,11 @@ __all__ = [
 ]
 
 TASK = "drivecode"
+# The stock text-generation pipeline's own options (transformers 5.27.1) that this one does not take.
+_TEXT_GENERATION_ONLY = frozenset(
+    {"return_full_text", "return_text", "return_tensors", "prefix", "clean_up_tokenization_spaces",
+     "truncation", "handle_long_generation", "tokenizer_encode_kwargs"}
+)  # fmt: skip
 
 
 class DriveCodePipeline(Pipeline):
@@ -95,6 +100,12 @@ class DriveCodePipeline(Pipeline):
         stop_sequence: str | list[str] | None = None,
         **generate_kwargs: Any,
     ):
+        stock_only = sorted(set(generate_kwargs) & _TEXT_GENERATION_ONLY)
+        if stock_only:  # they would reach `generate` and be named there as unused model kwargs
+            raise ValueError(
+                f"DriveCodePipeline: {', '.join(stock_only)}: text-generation pipeline option(s) this pipeline does "
+                "not take; it returns the answer alone ('generated_text', without the prompt) and its numbers."
+            )
         preprocess_params, forward_params, postprocess_params = {}, {}, {}
         if continue_final_message is not None:
             preprocess_params["continue_final_message"] = continue_final_message
