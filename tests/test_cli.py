@@ -261,6 +261,47 @@ def test_eval_scores_data_whose_targets_have_no_justification(trained, data_dir,
     assert metrics["text_metrics_n"] == 0 and "bleu4" not in metrics and metrics["n"] == len(rows)
 
 
+def test_test_rows_the_evaluation_cannot_score_are_refused_before_training_or_answering(
+    trained, data_dir, tmp_path, capsys
+):
+    # Before, a test row with 5 waypoints failed the evaluation at the end of training (before the final save:
+    # the run was lost) and `eval` after generating every answer; `"targets": null` failed both with a TypeError.
+    rows = json.loads((data_dir / "test.json").read_text())
+    folder = tmp_path / "data"
+    folder.mkdir()
+    (folder / "train.json").write_text((data_dir / "train.json").read_text())
+    bad = [dict(r) for r in rows]
+    bad[1] = {**bad[1], "targets": {**bad[1]["targets"], "waypoints": bad[1]["targets"]["waypoints"][:5]}}
+    (folder / "test.json").write_text(json.dumps(bad))
+    out = tmp_path / "run"
+    argv = [
+        "train",
+        "--data",
+        str(folder),
+        "--output",
+        str(out),
+        "--max-steps",
+        "2",
+        "--eval-samples",
+        "2",
+        *TINY,
+    ]
+    assert main(argv) == 2
+    line = _error_line(capsys)
+    assert "(test split, evaluated during training): sample 1 (id=" in line and "holds 5 points" in line
+    assert not (out / "trainer").exists() or not any((out / "trainer").iterdir())
+    assert main(["eval", "--checkpoint", str(trained), "--data", str(folder), "--max-samples", "2"]) == 2
+    assert "(split test): sample 1" in _error_line(capsys)
+    # Rows without targets are scored on no field.
+    bad[1] = {**rows[1], "targets": None}
+    (folder / "test.json").write_text(json.dumps(bad))
+    metrics = tmp_path / "metrics.json"
+    argv = ["eval", "--checkpoint", str(trained), "--data", str(folder), "--max-samples", "2",
+            "--max-new-tokens", "8", "--output", str(metrics)]  # fmt: skip
+    assert main(argv) == 0
+    assert json.loads(metrics.read_text())["n"] == 2
+
+
 def test_train_writes_a_valid_model_card(trained, data_dir):
     from _helpers_card import card_example_prompt
     from huggingface_hub import ModelCard

@@ -387,6 +387,12 @@ def _cmd_train(args: argparse.Namespace) -> int:
             else image_training_data(processor, test.select(range(len(held_out))))
         )
         generation_samples = (held_out if collator is None else test.select(range(len(held_out)))).to_list()
+        # Before training: a sample the evaluation at the end could not score would fail it after all the steps.
+        from .evaluation.metrics import check_scoring_targets
+
+        check_scoring_targets(
+            generation_samples, f"--data {args.data} (test split, evaluated during training)"
+        )
     elif eval_steps:
         print(f"no test split in {args.data}: training without evaluation")
         eval_steps = 0
@@ -511,7 +517,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
             raise CLIError(f"--output {args.output}: cannot write in {parent}")
     from .data import load_driving_dataset
     from .evaluation.answers import parse_answers
-    from .evaluation.metrics import evaluate_predictions, text_metrics
+    from .evaluation.metrics import check_scoring_targets, evaluate_predictions, text_metrics
     from .training.experiment import generate_answers
 
     raw_split = load_driving_dataset(args.data, split=args.split)
@@ -523,6 +529,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
             f"--split {args.split} of {args.data}: rows have no 'targets' to score answers against"
         )
     samples = split.select(range(min(len(split), args.max_samples or len(split)))).to_list()
+    check_scoring_targets(samples, f"--data {args.data} (split {args.split})")
     _check_eval_extras(args, samples)  # before the model loads and answers
     from .pretrained_base import load_checkpoint
 
@@ -534,7 +541,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         model, processor, samples, batch_size=args.batch_size, max_new_tokens=args.max_new_tokens
     )
     parsed = parse_answers(result.texts)
-    targets = [s["targets"] for s in samples]
+    targets = [s["targets"] or {} for s in samples]  # (a row without targets is scored on no field)
     metrics = evaluate_predictions(parsed, targets)
     # Text metrics on the samples whose target has a justification (loaders write null where a format has none).
     scored = [

@@ -310,7 +310,24 @@ def _target(t: Any, key: str) -> Any:
         return getattr(t, key)
     if isinstance(t, Mapping):
         return t.get(key)
+    if t is None:  # a sample without targets (`"targets": null`): no field to score, as `{}`
+        return None
     raise TypeError(f"a target must be a dict or ParsedAnswer, got {type(t).__name__}")
+
+
+def check_scoring_targets(samples: Sequence[Mapping[str, Any]], source: str) -> None:
+    """Refuse, before any answer is generated, samples whose `targets` `evaluate_predictions` could not score:
+    waypoints that are not `N_WAYPOINTS` `(x, y)` pairs (the answers' count), named by `source`, index and id.
+    (Loaders accept any count; rows without targets, or `"targets": null`, are scored on no field.)"""
+    from .answers import N_WAYPOINTS
+
+    for i, sample in enumerate(samples):
+        waypoints = (sample.get("targets") or {}).get("waypoints")
+        if waypoints is not None and (len(waypoints) != N_WAYPOINTS or any(len(p) != 2 for p in waypoints)):
+            raise ValueError(
+                f"{source}: sample {i} (id={sample.get('id')!r}): targets['waypoints'] holds {len(waypoints)} "
+                f"points; answers give {N_WAYPOINTS} (x, y) pairs, so it cannot be scored"
+            )
 
 
 SCORED_FIELDS = ("speed", "steer", "accel", "waypoints")
@@ -401,7 +418,10 @@ def evaluate_predictions(
             continue
         a, b = _arr(p.waypoints), _arr(gt_wp)
         if a.shape != b.shape:
-            raise ValueError(f"waypoint shapes differ: prediction {a.shape}, target {b.shape}")
+            raise ValueError(
+                f"waypoint shapes differ: prediction {a.shape}, target {b.shape} (check_scoring_targets names such "
+                "samples before any answer is generated)"
+            )
         l2s.append(float(point_l2(a, b).mean()))
         heads.append(float(np.abs(heading_error(a, b)).mean()))
     out["waypoint_l2"] = float(np.mean(l2s)) if l2s else math.nan

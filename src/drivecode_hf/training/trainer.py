@@ -202,7 +202,7 @@ class DriveCodeTrainer(Trainer):
         )
         model.train(was_training)
         metrics = evaluate_predictions(
-            parse_answers(result.texts), [s["targets"] for s in self.generation_samples]
+            parse_answers(result.texts), [s.get("targets") for s in self.generation_samples]
         )
         metrics["mean_decode_steps"] = result.summary()["mean_decode_steps"]
         return _scalar_metrics(metrics, prefix)
