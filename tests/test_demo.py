@@ -198,6 +198,15 @@ def test_extra_train_rows_join_the_generated_train_split(tmp_path):
     (extra / "train.json").write_text("[]")  # a folder whose files no longer match its meta.json is refused
     with pytest.raises(ValueError, match="does not match meta.json"):
         _add_train_rows(data, samples, extra)
+    # A hand-made LLaVA folder: int ids (valid there) are read as strings; a row without an id is named. Before,
+    # both failed inside the episode check with a TypeError / KeyError.
+    plain = tmp_path / "plain"
+    plain.mkdir()
+    (plain / "train.json").write_text(json.dumps([{**new[0], "id": 12345}]))
+    assert _add_train_rows(data, samples, plain)[-1]["id"] == "12345"
+    (plain / "train.json").write_text(json.dumps([{k: v for k, v in new[0].items() if k != "id"}]))
+    with pytest.raises(ValueError, match=r"plain/train.json: row 0 has no 'id'"):
+        _add_train_rows(data, samples, plain)
 
 
 @pytest.mark.slow

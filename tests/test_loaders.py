@@ -129,6 +129,20 @@ def test_malformed_rows_name_file_and_row(tmp_path, bad, message):
         load_driving_dataset(path)
 
 
+def test_a_key_given_twice_is_refused_with_its_row_or_line(tmp_path):
+    # Before, json kept the last of the two values silently (a value pasted in front of the old one was lost).
+    text = json.dumps([_row(0), _row(1), _row(2)])
+    first = text.index('"speed"', text.index('"s1"'))
+    path = tmp_path / "twice.json"
+    path.write_text(text[:first] + '"speed": 99.0, ' + text[first:])
+    with pytest.raises(ValueError, match=r"twice\.json: row 1: an object gives the key 'speed' twice"):
+        load_driving_dataset(path)
+    lines = [json.dumps(_row(i)) for i in range(2)] + ['{"id": "a", "id": "b", "conversations": []}']
+    (tmp_path / "twice.jsonl").write_text("\n".join(lines))
+    with pytest.raises(ValueError, match=r"twice\.jsonl: line 3: an object gives the key 'id' twice"):
+        load_llava_json(tmp_path / "twice.jsonl")
+
+
 def test_bad_targets_and_bad_json(tmp_path):
     row = _row(0)
     row["targets"] = {**TARGETS, "speed": "fast"}

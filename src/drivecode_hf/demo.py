@@ -642,6 +642,10 @@ def _add_train_rows(
 
     extra = Path(extra).expanduser()
     rows = read_dataset_rows(extra, "train")
+    no_id = next((i for i, r in enumerate(rows) if r.get("id") is None), None)
+    if no_id is not None:  # the test-episode check below reads each row's episode from its id
+        raise ValueError(f"demo: extra_train_data {extra}/train.json: row {no_id} has no 'id'")
+    rows = [{**r, "id": str(r["id"])} for r in rows]  # ids may be ints in LLaVA files
     known = {s["id"] for s in samples}
     added = [{**r, "split": "train"} for r in rows if r["id"] not in known]
     if not added:

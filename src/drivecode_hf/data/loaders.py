@@ -25,7 +25,7 @@ import json
 import math
 import re
 import sys
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -72,6 +72,29 @@ def _unreadable_number(text: str, err: ValueError) -> tuple[int | None, str]:
     )
 
 
+class _RepeatedKey(ValueError):
+    pass
+
+
+def _no_repeated_keys() -> Callable[[list[tuple[str, Any]]], dict]:
+    """A `json` object hook that refuses an object naming a key twice (a hand edit that pasted a value in front
+    of the old one; `json` alone keeps the last value silently). Objects are decoded innermost first, in order,
+    so the rows (objects with `conversations`) finished before the failing object give its row index."""
+    rows_done = 0
+
+    def hook(pairs: list[tuple[str, Any]]) -> dict:
+        nonlocal rows_done
+        out = dict(pairs)
+        if len(out) != len(pairs):
+            seen: set[str] = set()
+            key = next(k for k, _ in pairs if k in seen or seen.add(k))
+            raise _RepeatedKey(f"row {rows_done}: an object gives the key {key!r} twice")
+        rows_done += "conversations" in out
+        return out
+
+    return hook
+
+
 def _read_rows(path: Path) -> tuple[list[Any], list[int] | None]:
     """The rows of a JSON list / JSON Lines file and, for JSON Lines, the line number of each row."""
     if not path.is_file():
@@ -93,19 +116,23 @@ def _read_rows(path: Path) -> tuple[list[Any], list[int] | None]:
             if not line.strip():
                 continue
             try:
-                rows.append(json.loads(line))
+                rows.append(json.loads(line, object_pairs_hook=_no_repeated_keys()))
             except json.JSONDecodeError as err:
                 raise ValueError(f"{path}: line {lineno} is not valid JSON: {err.msg}") from err
+            except _RepeatedKey as err:
+                raise ValueError(f"{path}: line {lineno}: {str(err).split(': ', 1)[1]}") from None
             except ValueError as err:
                 raise ValueError(f"{path}: line {lineno}: {_unreadable_number(line, err)[1]}") from err
             lines.append(lineno)
         return rows, lines
     try:
-        data = json.loads(text)
+        data = json.loads(text, object_pairs_hook=_no_repeated_keys())
     except json.JSONDecodeError as err:
         raise ValueError(
             f"{path}: not valid JSON (line {err.lineno}, column {err.colno}): {err.msg}"
         ) from err
+    except _RepeatedKey as err:
+        raise ValueError(f"{path}: {err}") from None
     except ValueError as err:
         line, what = _unreadable_number(text, err)
         raise ValueError(f"{path}: " + (f"line {line}: " if line else "") + what) from err
