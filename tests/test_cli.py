@@ -367,6 +367,24 @@ def test_resume_takes_the_runs_own_arguments_and_refuses_others(trained, data_di
     )
 
 
+@pytest.mark.parametrize(
+    ("options", "message"),
+    [
+        (["--hidden-size", "32", "--heads", "3"], "--hidden-size 32 must be a multiple of --heads 3"),
+        (["--hidden-size", "30", "--heads", "2"], "= 15 per head, which must be even"),
+        (
+            ["--tokenizer", "/nonexistent/tok"],
+            "--tokenizer /nonexistent/tok: not a tokenizer folder or a reachable",
+        ),
+    ],
+)
+def test_train_names_a_bad_model_size_or_tokenizer_option(data_dir, tmp_path, options, message, capsys):
+    # Before: a config validation traceback after the tokenizer was trained; a Hub repo-id error for --tokenizer.
+    argv = ["train", "--data", str(data_dir), "--output", str(tmp_path / "run"), *TINY, *options]
+    assert main(argv) == 2
+    assert message in _error_line(capsys)
+
+
 def test_train_refuses_foreign_output_and_resume_without_checkpoints(data_dir, tmp_path, capsys):
     (tmp_path / "config.json").write_text('{"mine": true}')
     assert main(["train", "--data", str(data_dir), "--output", str(tmp_path), *TINY]) == 2

@@ -305,7 +305,22 @@ def _check_report_to(report_to: list[str]) -> None:
             )
 
 
+def _check_model_size(args: argparse.Namespace) -> None:
+    """A from-scratch Llama's shape options, checked before any work (the config would refuse them later, with a
+    traceback that names no option)."""
+    if args.base != "scratch":
+        return
+    if args.hidden_size % args.heads:
+        raise CLIError(f"--hidden-size {args.hidden_size} must be a multiple of --heads {args.heads}")
+    if (args.hidden_size // args.heads) % 2:
+        raise CLIError(
+            f"--hidden-size {args.hidden_size} / --heads {args.heads} = {args.hidden_size // args.heads} per head, "
+            "which must be even (rotary position embeddings)"
+        )
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
+    _check_model_size(args)
     _check_report_to(args.report_to)
     data_sha256 = _data_digest(args.data)  # read once: checked on --resume, kept in the record
     out, checkpoint = _check_train_output(args, data_sha256)  # before anything long
@@ -352,11 +367,15 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
         model, processor = load_training_base(args.base, args.arm, train, seed=args.seed)
     else:
-        tokenizer = (
-            AutoTokenizer.from_pretrained(args.tokenizer)
-            if args.tokenizer
-            else build_tokenizer(train, args.vocab_size)
-        )
+        if args.tokenizer:
+            try:
+                tokenizer = AutoTokenizer.from_pretrained(args.tokenizer)
+            except (OSError, ValueError) as err:  # (huggingface_hub's id errors are ValueErrors)
+                raise CLIError(
+                    f"--tokenizer {args.tokenizer}: not a tokenizer folder or a reachable Hub id ({err})"
+                ) from None
+        else:
+            tokenizer = build_tokenizer(train, args.vocab_size)
         processor = build_processor(tokenizer, args.arm, train)
         size = ModelSize(hidden_size=args.hidden_size, num_hidden_layers=args.layers, num_attention_heads=args.heads,
                          intermediate_size=args.intermediate_size)  # fmt: skip
