@@ -445,6 +445,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
             from .pretrained_base import finish_lora
 
             model = finish_lora(model, processor, out)
+        elif (out / "lora_adapter").is_dir():  # an earlier --lora run's adapters would pass for this run's
+            import shutil
+
+            shutil.rmtree(out / "lora_adapter")
         save_drivecode_folder(model, processor, out)
         evals = [e for e in log if "eval_loss" in e]
         final = {  # the last evaluation's finite metrics (NaN: no answer parsed for that field)
