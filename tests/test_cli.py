@@ -537,3 +537,14 @@ def test_eval_output_is_never_written_into_the_data_or_checkpoint_folder(trained
     )  # again
     assert ((data_dir / "train.json").read_bytes(), (trained / "config.json").read_bytes()) == before
     assert not (data_dir / "m.json").exists()
+    # Any other existing file (another dataset's split, another checkpoint's config): refused unless --overwrite.
+    # Before, it was replaced silently.
+    other = trained.parent / "other.json"
+    other.write_text('{"mine": true}')
+    assert main([*argv, str(other), "--max-samples", "1", "--max-new-tokens", "2"]) == 2
+    assert "exists and is not an earlier `drivecode eval` metrics file" in _error_line(capsys)
+    assert other.read_text() == '{"mine": true}'
+    assert main([*argv, str(other), "--max-samples", "1", "--max-new-tokens", "2", "--overwrite"]) == 0
+    assert "parse_failures" in json.loads(other.read_text())
+    assert main([*argv, str(trained.parent), "--max-samples", "1"]) == 2
+    assert "is a folder; give a file name" in _error_line(capsys)

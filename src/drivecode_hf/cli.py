@@ -513,6 +513,16 @@ def _check_eval_extras(args: argparse.Namespace, samples: list[dict]) -> None:
         raise CLIError(f'--probe {args.probe} drives highway-env scenes: pip install "drivecode_hf[sim]"')
 
 
+def _is_eval_metrics(path: Path) -> bool:
+    """Whether `path` holds what `drivecode eval --output` writes (a JSON object with its counts), which a new
+    evaluation may replace."""
+    try:
+        metrics = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return False
+    return isinstance(metrics, dict) and {"n", "n_evaluated", "parse_failures"} <= set(metrics)
+
+
 def _cmd_eval(args: argparse.Namespace) -> int:
     from .driving.cli import check_device
 
@@ -535,6 +545,13 @@ def _cmd_eval(args: argparse.Namespace) -> int:
             raise CLIError(
                 f"--output {args.output} would replace a file of the --checkpoint folder {args.checkpoint}; choose "
                 "another name (e.g. metrics.json there) or another folder"
+            )
+        if written.is_dir():
+            raise CLIError(f"--output {args.output} is a folder; give a file name (e.g. metrics.json)")
+        if written.exists() and not args.overwrite and not _is_eval_metrics(written):
+            raise CLIError(
+                f"--output {args.output} exists and is not an earlier `drivecode eval` metrics file; choose "
+                "another name, or pass --overwrite to replace it"
             )
         if not os.access(parent, os.W_OK):
             raise CLIError(f"--output {args.output}: cannot write in {parent}")
@@ -800,6 +817,11 @@ def build_parser(suppress_defaults: dict[str, list[str]] | None = None) -> argpa
     p.add_argument("--batch-size", type=_positive_int, default=64, help="prompts generated together")
     p.add_argument("--max-new-tokens", type=_positive_int, default=200, help="answer length limit")
     p.add_argument("--output", default=None, help="write all metrics to this JSON file")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="let --output replace an existing file that is not an earlier `drivecode eval` metrics file",
+    )
     p.add_argument("--device", default=None, help="torch device to evaluate on (default: cpu)")
     p.add_argument(
         "--dtype",
