@@ -328,3 +328,18 @@ def test_a_paired_bootstrap_of_one_sample_gives_no_interval_nor_p_value():
         np.array([[2.0, 1.0], [3.0, 1.0]]), np.array([[0.5, 1.0], [1.0, 2.0]]), n_bootstrap=50
     )
     assert two["ci"][0] < two["ci"][1] and not math.isnan(two["p_two_sided"])
+
+
+def test_rms_errors_do_not_overflow_and_one_value_has_no_interval():
+    # Before, an error of 1e200 squared to inf (RMSE reported as null, i.e. "no answer parsed"), and one sample
+    # gave a zero-width "95 %" interval [x, x].
+    from drivecode_hf.evaluation.metrics import bootstrap_ci, normalised_l2, rmse
+
+    assert rmse([1e200, 0.0]) == pytest.approx(1e200 / math.sqrt(2))
+    assert normalised_l2([3e200, 4e200]) == pytest.approx(2.5e200)
+    assert rmse([3.0, 4.0]) == pytest.approx(math.sqrt(12.5)) and rmse([0.0, 0.0]) == 0.0
+    assert math.isnan(rmse([])) and math.isinf(rmse([math.inf, 1.0]))
+    low, high = bootstrap_ci([2.07])
+    assert math.isnan(low) and math.isnan(high)
+    low, high = bootstrap_ci([1.0, 3.0])
+    assert low < high

@@ -63,10 +63,20 @@ def _arr(values: Any) -> np.ndarray:
     return np.asarray(values, dtype=np.float64)
 
 
+def _scale(e: np.ndarray) -> float:
+    """The largest |e|, by which a root-sum-of-squares is scaled so that squaring a large error (a number
+    ~1e154, a runaway answer) cannot overflow to inf; 1 when that is 0 or not finite."""
+    m = float(np.max(np.abs(e))) if e.size else 0.0
+    return m if 0.0 < m < math.inf else 1.0
+
+
 def rmse(errors: Any) -> float:
-    """Root mean square of `errors` (pred - gt). NaN for an empty input."""
+    """Root mean square of `errors` (pred - gt), without overflow. NaN for an empty input."""
     e = _arr(errors).ravel()
-    return float(np.sqrt(np.mean(e**2))) if e.size else math.nan
+    if not e.size:
+        return math.nan
+    m = _scale(e)
+    return float(m * np.sqrt(np.mean((e / m) ** 2)))
 
 
 def mae(errors: Any) -> float:
@@ -134,7 +144,10 @@ def normalised_l2(errors: Any) -> float:
     why Table III's values are tiny. Compare it only between runs with the same N. NaN for an empty input.
     """
     e = _arr(errors).ravel()
-    return float(np.linalg.norm(e) / e.size) if e.size else math.nan
+    if not e.size:
+        return math.nan
+    m = _scale(e)
+    return float(m * np.linalg.norm(e / m) / e.size)
 
 
 def bootstrap_ci(
@@ -154,10 +167,11 @@ def bootstrap_ci(
         alpha (`float`, *optional*, defaults to 0.05): 1 - confidence level.
 
     Returns:
-        `(low, high)`; `(nan, nan)` for an empty input.
+        `(low, high)`; `(nan, nan)` for fewer than two values (one value resamples to itself: a zero-width
+        interval would pass for certainty).
     """
     v = _arr(values).ravel()
-    if v.size == 0:
+    if v.size < 2:
         return (math.nan, math.nan)
     rng = np.random.default_rng(seed)
     idx = rng.integers(0, v.size, size=(n, v.size))
