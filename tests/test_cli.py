@@ -385,6 +385,30 @@ def test_train_names_a_bad_model_size_or_tokenizer_option(data_dir, tmp_path, op
     assert message in _error_line(capsys)
 
 
+def test_a_finished_run_is_replaced_only_with_overwrite_and_a_running_one_never(data_dir, tmp_path, capsys):
+    # Before, a second `train` into a finished run's folder deleted its checkpoints and record at the start (a
+    # crash then left neither run usable), and one into a folder another `train` was writing deleted that run's
+    # checkpoints while it wrote them.
+    import fcntl
+
+    out = tmp_path / "run"
+    argv = ["train", "--data", str(data_dir), "--output", str(out), "--max-steps", "1", "--save-steps", "0",
+            "--eval-steps", "0", *TINY]  # fmt: skip
+    assert main(argv) == 0
+    record = (out / "drivecode_train.json").read_text()
+    assert main(argv) == 2
+    assert "holds a finished `drivecode train` run (drivecode arm, 1 steps); pass --overwrite" in _error_line(
+        capsys
+    )
+    assert (out / "drivecode_train.json").read_text() == record
+    with open(out / "drivecode_train.json") as handle:  # another process writing the run
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        assert main([*argv, "--overwrite"]) == 2
+        assert "another `drivecode train` is writing there now" in _error_line(capsys)
+    assert (out / "drivecode_train.json").read_text() == record
+    assert main([*argv, "--overwrite"]) == 0
+
+
 def test_train_refuses_foreign_output_and_resume_without_checkpoints(data_dir, tmp_path, capsys):
     (tmp_path / "config.json").write_text('{"mine": true}')
     assert main(["train", "--data", str(data_dir), "--output", str(tmp_path), *TINY]) == 2

@@ -129,7 +129,7 @@ def test_train_base_causal_lm_folder_with_lora_then_eval(data_dir, tmp_path, cap
     # Trained again into the same folder without --lora: the earlier run's adapters go (they stayed, beside the
     # new model, and an upload would have published them).
     argv = ["train", "--data", str(data_dir), "--output", str(tmp_path / "run"), "--base", str(tmp_path / "llama"),
-            "--max-steps", "1", "--batch-size", "4", "--eval-steps", "0", "--save-steps", "0"]  # fmt: skip
+            "--max-steps", "1", "--batch-size", "4", "--eval-steps", "0", "--save-steps", "0", "--overwrite"]  # fmt: skip
     assert main(argv) == 0
     assert (
         not (tmp_path / "run" / "lora_adapter").exists()

@@ -268,7 +268,44 @@ def _check_train_output(args: argparse.Namespace, data_sha256: dict[str, str]) -
     out = Path(args.output).expanduser()
     checkpoint = _check_resume(out, args, data_sha256) if args.resume else None
     check_output_dir(out, overwrite=args.overwrite or args.resume, owned=_is_train_output, what="--output")
+    if not (args.resume or args.overwrite) and _is_train_output(out):
+        # A finished run is a trained model: replacing it takes a word (an interrupted one may be retrained).
+        try:
+            record = json.loads((out / TRAIN_RECORD).read_text())
+        except (OSError, ValueError):
+            record = {}
+        if isinstance(record, dict) and record.get("status") == "complete":
+            done = record.get("args") if isinstance(record.get("args"), dict) else {}
+            raise CLIError(
+                f"--output {args.output} holds a finished `drivecode train` run ({done.get('arm')} arm, "
+                f"{done.get('max_steps')} steps); pass --overwrite to replace it, or --resume (with a larger "
+                "--max-steps) to go on from it"
+            )
     return out, checkpoint
+
+
+# The open record file whose lock says this process is writing the run (held until the process ends).
+_TRAIN_LOCK: list = []
+
+
+def _hold_train_lock(out: Path) -> None:
+    """Lock the run's record (`fcntl.flock`; not on Windows) for this process, or refuse: another `drivecode
+    train` is writing into the same folder (it would delete this run's checkpoints, and the last writer win)."""
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - Windows
+        return
+    out.mkdir(parents=True, exist_ok=True)
+    handle = open(out / TRAIN_RECORD, "a")  # (the record is rewritten in place: the lock stays with it)
+    try:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        handle.close()
+        raise CLIError(
+            f"--output {out}: another `drivecode train` is writing there now ({TRAIN_RECORD} is locked); wait for "
+            "it to end or choose another folder"
+        ) from None
+    _TRAIN_LOCK.append(handle)
 
 
 def _train_record(out: Path, args: argparse.Namespace, status: str, **extra) -> None:
@@ -427,6 +464,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
                              eval_steps=eval_steps, extra_args=extra)  # fmt: skip
     rank, world = int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1"))
     if rank == 0:
+        _hold_train_lock(out)  # before anything of an earlier run is removed
         if not args.resume and (out / "trainer").is_dir() and _is_train_output(out):
             import shutil
 
@@ -750,7 +788,9 @@ def build_parser(suppress_defaults: dict[str, list[str]] | None = None) -> argpa
         "--output", required=True, help="new or empty folder (or an earlier `drivecode train` output)"
     )
     p.add_argument(
-        "--overwrite", action="store_true", help="write into --output even if it holds other files"
+        "--overwrite",
+        action="store_true",
+        help="write into --output even if it holds other files or a finished run (which it replaces)",
     )
     p.add_argument(
         "--resume",
@@ -969,6 +1009,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"drivecode {args.command}: terminated (SIGTERM)", file=sys.stderr)
         return 128 + signal.SIGTERM
     finally:
+        while _TRAIN_LOCK:  # a train run's lock ends with the command (the process may run another)
+            _TRAIN_LOCK.pop().close()
         if handles:  # (None: the handler was not Python's; the default's)
             signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
 
