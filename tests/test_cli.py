@@ -572,3 +572,25 @@ def test_eval_output_is_never_written_into_the_data_or_checkpoint_folder(trained
     assert "parse_failures" in json.loads(other.read_text())
     assert main([*argv, str(trained.parent), "--max-samples", "1"]) == 2
     assert "is a folder; give a file name" in _error_line(capsys)
+
+
+def test_text_only_rows_lose_their_frames_and_image_placeholders(tmp_path):
+    # Before, a text arm trained (and was evaluated) on rendered data with a literal "<image>\n" at the head of
+    # every prompt, which the closed loop, rendering no frame for it, never writes.
+    from PIL import Image
+
+    from drivecode_hf.cli import _text_only
+    from drivecode_hf.data import load_driving_dataset
+
+    (tmp_path / "images").mkdir()
+    rows = []
+    for i in range(2):
+        Image.new("RGB", (8, 4)).save(tmp_path / "images" / f"{i}.png")
+        turns = [{"from": "human", "value": "<image>\nSpeed 3 m/s. Next?"}, {"from": "gpt", "value": "Go."}]
+        rows.append({"id": str(i), "conversations": turns, "images": [f"images/{i}.png"]})
+    (tmp_path / "train.json").write_text(json.dumps(rows))
+    text = _text_only(load_driving_dataset(tmp_path, split="train"))
+    assert "images" not in text.column_names
+    assert [c[0]["value"] for c in text["conversations"]] == ["Speed 3 m/s. Next?"] * 2
+    plain = load_driving_dataset(tmp_path / "train.json").remove_columns(["images"])
+    assert _text_only(plain) is plain  # nothing to drop

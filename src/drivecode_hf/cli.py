@@ -323,8 +323,23 @@ def _train_record(out: Path, args: argparse.Namespace, status: str, **extra) -> 
 
 
 def _text_only(dataset):
-    # The text arms never read frames; dropping the Image column avoids decoding them.
-    return dataset.remove_columns([c for c in ("images",) if c in dataset.column_names])
+    """The rows without their frames, for a model that reads text only: the Image column dropped (not decoded)
+    and, on rendered data, the `<image>` placeholders taken out of the turns, so that the prompts are the ones
+    the closed loop writes (it renders no frame for such a model); they would be read as text."""
+    if "images" not in dataset.column_names:
+        return dataset
+    dataset = dataset.remove_columns(["images"])
+
+    def drop_placeholders(row: dict) -> dict:
+        turns = [
+            {**t, "value": t["value"].replace("<image>\n", "").replace("<image>", "")}
+            for t in row["conversations"]
+        ]
+        return {"conversations": turns}
+
+    if any("<image>" in t["value"] for conv in dataset["conversations"] for t in conv):
+        dataset = dataset.map(drop_placeholders, desc="dropping <image> from the text-only prompts")
+    return dataset
 
 
 # Where `--report-to` sends the logs -> the modules one of which must be installed.
