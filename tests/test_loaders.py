@@ -2,6 +2,7 @@
 
 import json
 import re
+import warnings
 
 import pytest
 
@@ -388,3 +389,15 @@ def test_a_field_of_two_kinds_names_its_file_and_rows(tmp_path, field, values, m
         "\n".join(json.dumps({**_row(i), "weight": v}) for i, v in enumerate([1, 2.5, None])) + "\n"
     )
     assert load_driving_dataset(path)["weight"] == [1.0, 2.5, None]
+
+
+def test_a_folder_whose_splits_share_ids_is_warned_about(tmp_path):
+    # Before, train copied into test trained and evaluated on the same rows without a word.
+    _write(tmp_path / "train.json", [_row(0), _row(1)])
+    _write(tmp_path / "test.json", [_row(1, split="test"), _row(2, split="test")])
+    with pytest.warns(UserWarning, match=r"1 row id\(s\) are in both 'test' and 'train' \(the first: 's1'\)"):
+        load_driving_dataset(tmp_path)
+    _write(tmp_path / "test.json", [_row(2, split="test")])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        load_driving_dataset(tmp_path)

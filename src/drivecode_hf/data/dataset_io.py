@@ -427,4 +427,24 @@ def load_driving_dataset(path: str | Path, split: str | None = None):
     if not found:
         raise FileNotFoundError(f"{path}: no .json/.jsonl data files")
     loaded = {name: _to_dataset(_load_normalised(f, name), path) for name, f in found.items()}
+    if split is None:
+        _warn_shared_ids(path, loaded)
     return loaded[split] if split is not None else datasets.DatasetDict(loaded)
+
+
+def _warn_shared_ids(path: Path, splits: dict) -> None:
+    """Warn when two splits of a folder share row ids (a hand-assembled folder: train copied into test, say): an
+    evaluation there would score rows the model trained on."""
+    first_split: dict[str, str] = {}
+    for name, ds in splits.items():
+        shared: dict[str, list[str]] = {}
+        for i in ds["id"] if "id" in ds.column_names else []:
+            owner = i if i is None else first_split.setdefault(i, name)
+            if owner is not None and owner != name:
+                shared.setdefault(owner, []).append(i)
+        for other, common in shared.items():
+            warnings.warn(
+                f"{path}: {len(common)} row id(s) are in both {other!r} and {name!r} (the first: {common[0]!r}); "
+                "an evaluation on one would score rows trained on in the other",
+                stacklevel=3,
+            )
