@@ -207,7 +207,7 @@ def _rule_based_wrapper_class():
 
 def check_scenarios(scenarios: Sequence[str], where: str) -> tuple[str, ...]:
     """`scenarios` as a tuple of `SCENARIOS` keys, or a `ValueError` that names `where` and the bad value: a
-    bare string (which would be read letter by letter), an empty sequence or unknown names."""
+    bare string (which would be read letter by letter), an empty sequence, unknown or repeated names."""
     if isinstance(scenarios, (str, bytes)):
         raise ValueError(
             f"{where}: scenarios must be a sequence of names, got the string {scenarios!r}; "
@@ -219,6 +219,9 @@ def check_scenarios(scenarios: Sequence[str], where: str) -> tuple[str, ...]:
         raise ValueError(
             f"{where}: unknown scenarios {unknown or list(scenarios)}; known: {sorted(SCENARIOS)}"
         )
+    repeated = sorted({s for s in scenarios if scenarios.count(s) > 1})
+    if repeated:  # (it would change the round-robin and the splits, not add a scenario)
+        raise ValueError(f"{where}: scenarios {repeated} given more than once in {list(scenarios)}")
     return scenarios
 
 
