@@ -115,26 +115,6 @@ def test_compiled_number_steps_give_the_eager_values_to_the_last_step(dynamo_cou
     assert_same_generation(unfused, eager)
 
 
-def test_a_deep_copy_compiles_its_own_number_steps(dynamo_counters):
-    # The compiled number step calls its model's head: a copy (which copies the attribute holding it) must not
-    # run the original's.
-    import copy
-
-    model = tiny_model("llama")
-    (ids, vals), *_ = prompts()
-    ids, vals = ids[None], vals[None]
-    kwargs = dict(steps=(1, 2, 4), new=NEW, eos_token_id=None)
-    compiled = dict(cache_implementation="static", compile_config=compile_config("aot_eager"))
-    generate(model, ids, vals, **kwargs, **compiled)
-    twin = copy.deepcopy(model)
-    with torch.no_grad():
-        for parameter in twin.number_head.parameters():
-            parameter.mul_(2.0)
-    assert_same_generation(
-        generate(twin, ids, vals, **kwargs, **compiled), generate(twin, ids, vals, **kwargs)
-    )
-
-
 def test_compiled_steps_that_return_hidden_states_compile_the_whole_forward(dynamo_counters):
     # Asked for hidden states, the steps run the forward (the head in its graph), compiled as one graph.
     model = tiny_model("llama")

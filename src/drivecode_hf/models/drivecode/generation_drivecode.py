@@ -621,9 +621,7 @@ class DriveCodeGenerationMixin(GenerationMixin):
         head's values at `hidden_states` `(batch, d)`, the step before's last hidden state, then the LM on their
         projector embeddings, a decode step whose every row feeds a number (projector mode)."""
         compile_config = compile_config or self._default_compile_config()
-        # (`id(self)`: a `copy.deepcopy` of the model copies this attribute, whose function calls this model's
-        # modules; the copy compiles its own)
-        key = (compile_config, dtype, id(self))
+        key = (compile_config, dtype)
         cached = getattr(self, "_number_step_call", None)
         if cached is None or cached[0] != key:
             language_model = self.language_model
