@@ -72,47 +72,13 @@ def test_generate_compiles_the_decode_step_like_stock(mode, dynamo_counters):
         compile_config=compile_config("aot_eager"),
     )
     # `get_compiled_call` was taken, the wrapped LM's: a cached decode step runs the LM on `inputs_embeds`, with
-    # the number path outside its graph; in drivecode mode a step that feeds a number is a second graph, the head,
-    # the projector and the LM (`_compiled_number_step`).
+    # the number path outside its graph.
     assert hasattr(model.language_model, "_compiled_call") and not hasattr(model, "_compiled_call")
-    assert hasattr(model, "_number_step_call") is (mode == "drivecode")
-    # One graph for every word step (no recompilation as the sequence grows), one for every number step in
-    # drivecode mode, no graph break.
-    graphs = 2 if mode == "drivecode" else 1
-    assert dynamo_counters["stats"]["unique_graphs"] == graphs, dict(dynamo_counters["stats"])
+    # One graph for every decode step (word or number fed; no recompilation as the sequence grows), no graph break.
+    assert dynamo_counters["stats"]["unique_graphs"] == 1, dict(dynamo_counters["stats"])
     assert not dynamo_counters["graph_break"], dict(dynamo_counters["graph_break"])
     assert_same_generation(static, eager)
     assert_same_generation(compiled, eager)
-
-
-def test_compiled_number_steps_give_the_eager_values_to_the_last_step(dynamo_counters):
-    # A compiled number-fed step runs the head of the step before (`_compiled_number_step`): a number chosen at
-    # the last step, which no step follows, and numbers in a row still get their values, as in the eager loop.
-    model = tiny_model("llama")
-    (ids, vals), *_ = prompts()
-    ids, vals = ids[None], vals[None]
-    kwargs = dict(steps=(0, 1, 2, NEW - 1), new=NEW, eos_token_id=None)
-    eager = generate(model, ids, vals, **kwargs)
-    compiled = generate(
-        model, ids, vals, **kwargs, cache_implementation="static", compile_config=compile_config("aot_eager")
-    )
-    assert hasattr(model, "_number_step_call")
-    assert_same_generation(compiled, eager)
-    assert not compiled.number_values[0, -NEW:][[0, 1, 2, -1]].isnan().any()
-    # With the fused steps off, the same (the eager number path around the LM's compiled call).
-    type(model)._fuse_number_steps = False
-    try:
-        unfused = generate(
-            model,
-            ids,
-            vals,
-            **kwargs,
-            cache_implementation="static",
-            compile_config=compile_config("aot_eager"),
-        )
-    finally:
-        del type(model)._fuse_number_steps
-    assert_same_generation(unfused, eager)
 
 
 def test_compiled_steps_that_return_hidden_states_compile_the_whole_forward(dynamo_counters):
@@ -315,7 +281,5 @@ def test_vlm_wrapper_decode_step_compiles_too(dynamo_counters):
     eager = run()
     compiled = run(cache_implementation="static", compile_config=compile_config("aot_eager"))
     assert hasattr(model.language_model, "_compiled_call")  # the VLM's own compiled call
-    # and the number steps' (head, projector, VLM): two graphs
-    assert hasattr(model, "_number_step_call")
-    assert dynamo_counters["stats"]["unique_graphs"] == 2 and not dynamo_counters["graph_break"]
+    assert dynamo_counters["stats"]["unique_graphs"] == 1 and not dynamo_counters["graph_break"]
     assert_same_generation(compiled, eager, number_token_id)

@@ -410,26 +410,6 @@ class DriveCodeGenerationMixin(GenerationMixin):
             if defer_head
             else {}
         )
-        # Compiled, a step that feeds every row a number (projector mode) is one compiled call of its own: the head
-        # on the step before's last hidden state, the projector and the LM (`_compiled_number_step`), instead of the
-        # head and the projector eagerly around the LM's compiled call (~25 us less a number on a small CPU). The
-        # head's values are then known one step late, so not with a streamer (it gets each step's values as they
-        # come) nor with `synced_gpus`; `pending_hidden` holds the head's input until that step, or the end.
-        fuse_number_steps = (
-            self._fuse_number_steps
-            and direct_steps
-            and is_compiled
-            and defer_head
-            and projector_mode
-            and streamer is None
-            and not synced_gpus
-        )
-        number_step = (
-            self._compiled_number_step(compile_config, word_embeddings.weight.dtype)
-            if fuse_number_steps
-            else None
-        )
-        pending_hidden = None
         # A compiled forward keeps one signature (values always given), so that it compiles once.
         skip_word_values = may_skip_values and (direct_steps or not is_compiled)
         step_has_number = True
@@ -465,15 +445,8 @@ class DriveCodeGenerationMixin(GenerationMixin):
                             direct_steps = not any(
                                 model_inputs.get(name) is not None for name in _WRAPPER_ONLY_INPUTS
                             )
-                            fuse_number_steps = fuse_number_steps and direct_steps
                             first_decode_step = False
-                    if direct_steps and pending_hidden is not None:
-                        model_inputs.pop("input_ids")
-                        new_columns[-1], outputs = number_step(
-                            pending_hidden, **model_inputs, output_hidden_states=LAST_HIDDEN_STATE
-                        )
-                        pending_hidden = None
-                    elif direct_steps:
+                    if direct_steps:
                         outputs = self._direct_decode_step(
                             model_inputs,
                             new_columns[-1] if step_has_number else None,
@@ -554,15 +527,7 @@ class DriveCodeGenerationMixin(GenerationMixin):
                     if head_deferred:
                         states = getattr(outputs, "hidden_states", None)
                         last_hidden = states[-1] if states else sink[0]  # (batch, seq, d)
-                        if fuse_number_steps and step_only_numbers:
-                            # The next step's compiled call runs the head (a copy: on a GPU the LM's CUDA graph
-                            # owns its outputs' memory); its values replace this placeholder column.
-                            pending_hidden = last_hidden[:, -1]
-                            if device.type != "cpu":
-                                pending_hidden = pending_hidden.clone()
-                            predicted = nan_column
-                        else:
-                            predicted = predict_numbers(last_hidden[:, -1])  # (batch,)
+                        predicted = predict_numbers(last_hidden[:, -1])  # (batch,)
                     else:
                         predicted = outputs.number_predictions[:, -1]
                     predicted = predicted.to(device=device, dtype=torch.float32)
@@ -586,8 +551,6 @@ class DriveCodeGenerationMixin(GenerationMixin):
             _LAST_HIDDEN_STATE_SINK.reset(sink_token)
             if decoder_hook is not None:
                 decoder_hook.remove()
-        if pending_hidden is not None:  # the last step chose <number_token>: no step after it ran the head
-            new_columns[-1] = predict_numbers(pending_hidden).to(device=device, dtype=torch.float32)
 
         if streamer is not None:
             streamer.end()
@@ -610,29 +573,6 @@ class DriveCodeGenerationMixin(GenerationMixin):
             hidden_states=hidden_states,
             cache=model_kwargs.get("cache"),
         )
-
-    # Whether a compiled loop runs a number-fed step as one compiled call (`_compiled_number_step`); `False` runs
-    # the head and the projector eagerly around the LM's compiled call, as every step did before (benchmarks).
-    _fuse_number_steps: bool = True
-
-    def _compiled_number_step(self, compile_config, dtype: torch.dtype):
-        """`number_step(hidden_states, **lm_inputs) -> (values, lm_output)` compiled as one graph (as the stock
-        `get_compiled_call` compiles the LM, and kept for the next `generate` with the same `compile_config`): the
-        head's values at `hidden_states` `(batch, d)`, the step before's last hidden state, then the LM on their
-        projector embeddings, a decode step whose every row feeds a number (projector mode)."""
-        compile_config = compile_config or self._default_compile_config()
-        key = (compile_config, dtype)
-        cached = getattr(self, "_number_step_call", None)
-        if cached is None or cached[0] != key:
-            language_model = self.language_model
-
-            def number_step(hidden_states: torch.Tensor, **lm_inputs: Any):
-                values = self.predict_numbers(hidden_states)  # (batch,) fp32
-                embeds = self.project_numbers(values, dtype).unsqueeze(1)  # (batch, 1, d)
-                return values, language_model(inputs_embeds=embeds, **lm_inputs, return_dict=True)
-
-            cached = self._number_step_call = (key, torch.compile(number_step, **compile_config.to_dict()))
-        return cached[1]
 
     def _direct_decode_step(
         self,
