@@ -708,3 +708,28 @@ def test_an_edited_number_config_is_what_encodes_decodes_and_saves(tok, tmp_path
     proc.number_config["normalization"] = "log10"  # checked when next used, named
     with pytest.raises(ValueError, match=r"unknown normalization='log10'"):
         proc.encode_numbers(text)
+
+
+def test_decode_labels_ignore_special_tokens():
+    """The tokenizer's `<|bos|>` (or left padding) before "Speed:" is no part of the number's label: with
+    `skip_special_tokens=False` (decode's default, and `postprocess_numbers`) the label had been "bos speed", a
+    group never fitted, so the value was de-normalised with the speed kind's statistics (29.3 -> 94.84)."""
+    from drivecode_hf.training.tokenizer import train_driving_tokenizer
+
+    train = [f"Speed: {v} m/s" for v in range(40)] + [
+        f"The lead car moves at {v} m/s" for v in range(80, 120)
+    ]
+    tok = train_driving_tokenizer(train, vocab_size=300)
+    p = DriveCodeProcessor(tokenizer=tok, number_config=NumberTextConfig(normalization="zscore"))
+    p.fit_normalization(train)
+    b = p("Speed: 29.3 m/s")
+    assert p.decode(b["input_ids"], number_values=b["number_values"]) == "<|bos|>Speed: 29.3 m/s"
+    assert p.postprocess_numbers(b["input_ids"], b["number_values"]) == pytest.approx([29.3])
+    batch = p(["Speed: 29.3 m/s", "Speed: 12.5 m/s, and more words here"], padding=True, padding_side="left")
+    decoded = p.batch_decode(batch["input_ids"], number_values=batch["number_values"])
+    assert decoded[0].endswith("<|bos|>Speed: 29.3 m/s") and decoded[0].startswith("<|pad|>")
+    assert decoded[1] == "<|bos|>Speed: 12.5 m/s, and more words here"
+    assert p.postprocess_numbers(batch["input_ids"], batch["number_values"]) == [
+        pytest.approx([29.3]),
+        pytest.approx([12.5]),
+    ]

@@ -1171,8 +1171,23 @@ class DriveCodeProcessor(ProcessorMixin):
                 run.append(t)
         pieces.append(self._decode_run(decode, run, sentinel if starts else None, prefix))
         text = "".join(pieces)
-        spans = [sp for sp in self.scanner.placeholder_spans(text) if sp.start in starts] if starts else []
+        if not starts:
+            return text, []
+        # The kinds and labels are read with each special token's text as a line break of the same length: at
+        # encoding each message was scanned on its own and without the tokenizer's tokens, so "<|bos|>Speed:" or
+        # "<s>Speed:" (or left padding) must label the number "speed", not "bos speed" (a group never fitted,
+        # which de-normalised it with its kind's statistics instead of speed@speed's).
+        scan_text = text if skip_special_tokens else self._mask_special_tokens(text)
+        spans = [sp for sp in self.scanner.placeholder_spans(scan_text) if sp.start in starts]
         return text, spans
+
+    def _mask_special_tokens(self, text: str) -> str:
+        """`text` with each special-token string (but `<number_token>`) written as a newline and blanks of the
+        same length, so that span positions stay those of `text`."""
+        for token in sorted(self._special_token_strings(), key=len, reverse=True):
+            if token in text:
+                text = text.replace(token, "\n" + " " * (len(token) - 1))
+        return text
 
     @staticmethod
     def _decode_run(decode, run: list[int], sentinel: int | None, prefix: str) -> str:
