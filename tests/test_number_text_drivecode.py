@@ -260,8 +260,10 @@ def test_punctuation_right_before_a_number_is_no_clause_boundary_in_either_form(
         ("heading 5°-10°", [(5.0, "angle", "°"), (10.0, "angle", "°")]),
         ("speed 10-15 m/s", [(10.0, "speed", ""), (15.0, "speed", "m/s")]),  # as before
         ("gap 5 m, offset -0.5 m", [(5.0, "distance", "m"), (-0.5, "distance", "m")]),  # a sign after a blank
-        # As before: a "+" after "km/h" refuses it, and the shorter "km" is the unit.
-        ("1 km/h+0.25", [(1.0, "distance", "km"), (0.25, "scalar", "")]),
+        # A "+" after a letter cannot be a sign: "km/h" stays the unit (it had been refused, and "km" read as one).
+        ("1 km/h+0.25", [(1.0, "speed", "km/h"), (0.25, "scalar", "")]),
+        # A "+" that is the next number's sign still refuses a unit ending in a symbol (raw and placeholder agree).
+        ("5 %+3", [(5.0, "scalar", ""), (3.0, "scalar", "")]),
         # Only after a number's unit: a bare "%" or "°" before a signed number keeps its sign.
         ("Humidity %-3", [(-3.0, "scalar", "")]),
         ("heading change °-12.5", [(-12.5, "angle", "")]),
@@ -305,3 +307,38 @@ def test_a_hyphen_between_two_numbers_with_units_is_a_range(text, read):
 def test_config_refuses_values_of_the_wrong_type(kwargs, error, match):
     with pytest.raises(error, match=match):
         NumberTextConfig(**kwargs)
+
+
+@pytest.mark.parametrize(
+    "text, kind, unit, canonical",
+    [
+        ("5 km/hr", "speed", "km/hr", 5 / 3.6),
+        ("5 km per hour", "speed", "km per hour", 5 / 3.6),
+        ("5 kmph", "speed", "kmph", 5 / 3.6),
+        ("5 km/s", "speed", "km/s", 5000.0),
+        ("5 m/sec", "speed", "m/sec", 5.0),
+        ("5 meters/second", "speed", "meters/second", 5.0),
+        ("5 cm/s", "speed", "cm/s", 0.05),
+        ("5 ft/s", "speed", "ft/s", 5 * 0.3048),
+        ("5 ms-1", "speed", "ms-1", 5.0),
+        ("5 rad/sec", "angular_speed", "rad/sec", 5 * 180 / math.pi),
+        ("5 deg/sec", "angular_speed", "deg/sec", 5.0),
+        ("5 °/s", "angular_speed", "°/s", 5.0),
+        ("5 m/s/s", "acceleration", "m/s/s", 5.0),
+        ("5 ms-2", "acceleration", "ms-2", 5.0),
+        ("5 m/sec^2", "acceleration", "m/sec^2", 5.0),
+        # A compound unit not in the table is no unit (it was its first part: "km" -> 5000 m).
+        ("5 km/l", "scalar", "", 5.0),
+        ("5 ms-10 ms", "time", "ms", 0.005),  # a range of milliseconds, not "ms-1"
+    ],
+)
+def test_compound_units_are_not_read_by_their_prefix(text, kind, unit, canonical):
+    """docs/processor.md §2: a unit "is not the start of a longer word". "5 km/hr", "5 km/s" and "5 km per hour"
+    had read as 5 km (5000 m with convert_units), "5 m/sec", "5 cm/s", "5 ft/s" as distances, "5 rad/sec" as an
+    angle, "5 m/s/s" as a speed and "5 ms-1" as 0.005 s."""
+    sc = NumberScanner(NumberTextConfig(convert_units=True))
+    sp = sc.scan(text)[0]
+    assert (sp.is_quantity, sp.kind, sp.unit) == (True, kind, unit)
+    assert sc.to_canonical(sp.value, sp.unit) == pytest.approx(canonical)
+    placeholder, values, _ = sc.replace(text)
+    assert [s.kind for s in sc.placeholder_spans(placeholder)][:1] == [kind]

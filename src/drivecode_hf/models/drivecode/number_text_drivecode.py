@@ -66,23 +66,43 @@ CANONICAL_UNITS = {
 UNITS: dict[str, tuple[str, float]] = {
     # speed
     "m/s": ("speed", 1.0),
+    "m/sec": ("speed", 1.0),
+    "ms-1": ("speed", 1.0),
+    "ms^-1": ("speed", 1.0),
+    "meters/second": ("speed", 1.0),
+    "metres/second": ("speed", 1.0),
     "mps": ("speed", 1.0),
     "meters per second": ("speed", 1.0),
     "metres per second": ("speed", 1.0),
     "km/h": ("speed", 1 / 3.6),
+    "km/hr": ("speed", 1 / 3.6),
     "kmh": ("speed", 1 / 3.6),
+    "kmph": ("speed", 1 / 3.6),
     "kph": ("speed", 1 / 3.6),
+    "km per hour": ("speed", 1 / 3.6),
     "kilometers per hour": ("speed", 1 / 3.6),
+    "km/s": ("speed", 1000.0),
+    "cm/s": ("speed", 0.01),
+    "ft/s": ("speed", 0.3048),
+    "ft/sec": ("speed", 0.3048),
     "mph": ("speed", 0.44704),
     "miles per hour": ("speed", 0.44704),
     # acceleration
     "m/s^2": ("acceleration", 1.0),
     "m/s²": ("acceleration", 1.0),
     "m/s2": ("acceleration", 1.0),
+    "m/s/s": ("acceleration", 1.0),
+    "m/sec^2": ("acceleration", 1.0),
+    "m/sec²": ("acceleration", 1.0),
+    "ms-2": ("acceleration", 1.0),
+    "ms^-2": ("acceleration", 1.0),
     "meters per second squared": ("acceleration", 1.0),
     # angular speed
     "rad/s": ("angular_speed", 180 / math.pi),
+    "rad/sec": ("angular_speed", 180 / math.pi),
     "deg/s": ("angular_speed", 1.0),
+    "deg/sec": ("angular_speed", 1.0),
+    "°/s": ("angular_speed", 1.0),
     # angle
     "deg": ("angle", 1.0),
     "degree": ("angle", 1.0),
@@ -482,18 +502,21 @@ class NumberScanner:
         for unit, (kind, factor) in config.extra_units.items():
             self.units[unit] = (kind, float(factor))
         alternation = "|".join(re.escape(u) for u in sorted(self.units, key=len, reverse=True))
-        # A unit follows the number directly or after one space and is not the start of a longer word.
+        # A unit follows the number directly or after one space and is not the start of a longer word, nor of a
+        # longer unit: not before `/` and a letter ("5 km/hr" is no "km", "5 m/sec" no "m", "5 rad/sec" no "rad";
+        # a compound not in the table has no unit).
         # A unit ends where a word would: not before a letter, digit or underscore, nor before a number, written
-        # or a placeholder (which stands for a digit run), nor before a `+` (then any signs) and a number: so
-        # "5 %0" reads like "<number_token> %<number_token>", and "1 km/h+0.25" like "<number_token>
-        # km/h+<number_token>" (in both, "km/h" is refused and the shorter "km" is the unit). A `-` and a number
+        # or a placeholder (which stands for a digit run), nor before a `+` (then any signs) and a number when
+        # that `+` could be the number's sign (the unit ends in no letter, digit or `.`, as `_ITEM_RE` reads it):
+        # so "5 %0" and "5 %+3" read like "<number_token> %<number_token>" (no unit), while "1 km/h+0.25" reads
+        # like "<number_token> km/h+<number_token>" (after "h" the `+` is text; the unit is "km/h"). A `-` and a number
         # after a unit is a range ("10m-15m", "30 km/h-50 km/h", "50%-60%"): the unit is the first number's and
         # the hyphen no sign (`scan`). Only the first sign after the unit decides, so that the raw text and
         # its placeholder text (where a number's own sign is gone) read alike.
         placeholder = re.escape(NUMBER_TOKEN)
         self._unit_re = re.compile(
             rf"[ \t]?(?P<unit>{alternation})"
-            rf"(?![A-Za-z0-9_]|\.?(?:\d|{placeholder})|\+[+-]*\.?(?:\d|{placeholder}))"
+            rf"(?![A-Za-z0-9_]|/[A-Za-z]|\.?(?:\d|{placeholder})|(?<![\w.])\+[+-]*\.?(?:\d|{placeholder}))"
         )
         self._max_precision = max([config.default_precision, *config.precision.values()])
         # (the statistics it was built from, label -> its one fitted group), for `stats_group`.
