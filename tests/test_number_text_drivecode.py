@@ -342,3 +342,51 @@ def test_compound_units_are_not_read_by_their_prefix(text, kind, unit, canonical
     assert sc.to_canonical(sp.value, sp.unit) == pytest.approx(canonical)
     placeholder, values, _ = sc.replace(text)
     assert [s.kind for s in sc.placeholder_spans(placeholder)][:1] == [kind]
+
+
+@pytest.mark.parametrize(
+    "text, kind, unit, canonical",
+    [
+        ("Duration: 2 hours", "time", "hours", 7200.0),
+        ("wait 1.5 h", "time", "h", 5400.0),
+        ("3 hrs", "time", "hrs", 10800.0),
+        ("1 hr", "time", "hr", 3600.0),
+        ("1 hour", "time", "hour", 3600.0),
+        ("2 mins", "time", "mins", 120.0),
+        ("1 minute", "time", "minute", 60.0),
+        ("2 min", "time", "min", 120.0),
+        ("Speed: 50 kmph", "speed", "kmph", 50 / 3.6),
+        ("50 KM/H", "speed", "KM/H", 50 / 3.6),
+        ("50 Km/h", "speed", "Km/h", 50 / 3.6),
+        ("50 KPH", "speed", "KPH", 50 / 3.6),
+        ("50 MPH", "speed", "MPH", 50 * 0.44704),
+        ("5 meter per second", "speed", "meter per second", 5.0),
+        ("2 kilometres", "distance", "kilometres", 2000.0),
+        ("2 kilometers", "distance", "kilometers", 2000.0),
+        ("1 kilometer", "distance", "kilometer", 1000.0),
+        ("2 kms", "distance", "kms", 2000.0),
+        ("5 mm", "distance", "mm", 0.005),
+        ("2 miles", "distance", "miles", 2 * 1609.344),
+        ("2 mi", "distance", "mi", 2 * 1609.344),
+        ("1 foot", "distance", "foot", 0.3048),
+    ],
+)
+def test_common_units(text, kind, unit, canonical):
+    """Hours, minutes, kmph, upper-case km/h and mph, kilometres, mm and miles had been no units: "Duration: 2
+    hours" read as 2 s (the keyword's kind, no unit to convert) and "Speed: 50 kmph" was fed as 50 m/s."""
+    sc = NumberScanner(NumberTextConfig(convert_units=True))
+    (sp,) = [s for s in sc.scan(text) if s.is_quantity]
+    assert (sp.kind, sp.unit) == (kind, unit)
+    assert sc.to_canonical(sp.value, sp.unit) == pytest.approx(canonical)
+
+
+def test_min_mi_and_m_stay_apart():
+    sc = NumberScanner()
+    assert [sp.unit for sp in sc.scan("2 min, 2 mi, 2 m, 2 mm, 2 ms, 2 M")] == [
+        "min",
+        "mi",
+        "m",
+        "mm",
+        "ms",
+        "",
+    ]
