@@ -258,7 +258,8 @@ def test_punctuation_right_before_a_number_is_no_clause_boundary_in_either_form(
         ("speed 30 km/h-50 km/h", [(30.0, "speed", "km/h"), (50.0, "speed", "km/h")]),
         ("throttle 50%-60%", [(50.0, "ratio", "%"), (60.0, "ratio", "%")]),
         ("heading 5°-10°", [(5.0, "angle", "°"), (10.0, "angle", "°")]),
-        ("speed 10-15 m/s", [(10.0, "speed", ""), (15.0, "speed", "m/s")]),  # as before
+        # The first endpoint takes the shared unit (it had kept none).
+        ("speed 10-15 m/s", [(10.0, "speed", "m/s"), (15.0, "speed", "m/s")]),
         ("gap 5 m, offset -0.5 m", [(5.0, "distance", "m"), (-0.5, "distance", "m")]),  # a sign after a blank
         # A "+" after a letter cannot be a sign: "km/h" stays the unit (it had been refused, and "km" read as one).
         ("1 km/h+0.25", [(1.0, "speed", "km/h"), (0.25, "scalar", "")]),
@@ -390,3 +391,36 @@ def test_min_mi_and_m_stay_apart():
         "ms",
         "",
     ]
+
+
+@pytest.mark.parametrize(
+    "text, kind, unit, canonical",
+    [
+        ("Speed 30-50 km/h", "speed", "km/h", [30 / 3.6, 50 / 3.6]),
+        ("Gap 1-2 km", "distance", "km", [1000.0, 2000.0]),
+        ("Keep 1-2 km", "distance", "km", [1000.0, 2000.0]),
+        ("Steering 0.1-0.2 rad", "angle", "rad", [0.1 * 180 / math.pi, 0.2 * 180 / math.pi]),
+        ("Gap 3 to 5 km", "distance", "km", [3000.0, 5000.0]),
+        ("Speed 30\u00b15 km/h", "speed", "km/h", [30 / 3.6, 5 / 3.6]),
+        ("Speed 30\u201350 km/h", "speed", "km/h", [30 / 3.6, 50 / 3.6]),
+        ("Speed 30 - 50 km/h", "speed", "km/h", [30 / 3.6, 50 / 3.6]),
+        ("from -5 to -3 km/h", "speed", "km/h", [-5 / 3.6, -3 / 3.6]),
+        ("10-20-30 km", "distance", "km", [10000.0, 20000.0, 30000.0]),
+    ],
+)
+def test_a_range_shares_its_unit(text, kind, unit, canonical):
+    """docs/processor.md §1: "10-15 m/s" gives 10 and 15 m/s. The first endpoint had kept no unit: with
+    convert_units "Speed 30-50 km/h" read [30.0, 13.89], "Gap 1-2 km" [1.0, 2000.0]; without, "Keep 1-2 km" made
+    1 a scalar. Raw and placeholder text agree."""
+    sc = NumberScanner(NumberTextConfig(convert_units=True))
+    spans = [sp for sp in sc.scan(text) if sp.is_quantity]
+    assert [(sp.kind, sp.unit) for sp in spans] == [(kind, unit)] * len(canonical)
+    assert [sc.to_canonical(sp.value, sp.unit) for sp in spans] == pytest.approx(canonical)
+    placeholder, values, _ = sc.replace(text)
+    assert [(sp.kind, sp.unit) for sp in sc.placeholder_spans(placeholder)] == [(kind, unit)] * len(canonical)
+    assert sc.fill(placeholder, values) == sc.replace(text, to_placeholder=False)[0]
+
+
+@pytest.mark.parametrize("text", ["lane 2-3 m", "5-6 cars, 3 m", "(1, 2)-3 m", "speed 5, 3 m/s", "5 -3 m"])
+def test_no_range_unit_without_a_connector_or_a_quantity(text):
+    assert NumberScanner().scan(text)[0].unit == ""

@@ -511,6 +511,9 @@ _NEXT_WORDS_RE = re.compile(r"[ \t]+([A-Za-z][A-Za-z-]*)(?:[ \t]+([A-Za-z][A-Za-
 _BOUNDARY_RE = re.compile(
     rf"[;!?,\n](?![+-]?\.?\d|{re.escape(NUMBER_TOKEN)})|\.(?!\d|{re.escape(NUMBER_TOKEN)})"
 )
+# What joins the two endpoints of a range ("30-50 km/h", "30 – 50 km/h", "30±5 km/h", "3 to 5 m"): the first
+# endpoint takes the second's unit (`NumberScanner._share_range_units`).
+_RANGE_GAP_RE = re.compile(r"[ \t]*(?:-|\u2013|\u2014|\u00b1|\+/-)[ \t]*|[ \t]+to[ \t]+")
 # Sentence ends (a number's label never reaches across one) and the words of a label.
 _SENTENCE_END_RE = re.compile(r"[.!?](?=\s|$)|\n")
 _LABEL_WORDS_RE = re.compile(r"[A-Za-z]+")
@@ -693,10 +696,29 @@ class NumberScanner:
                     span.kind = self._scalar_kind(text, prev_end, s, boundaries)
             spans.append(span)
             prev_end = span.unit_end
+        self._share_range_units(text, spans)
         if pairs:
             _renumber_pairs(spans)
         _set_labels(text, spans)
         return spans
+
+    def _share_range_units(self, text: str, spans: list[NumberSpan]) -> None:
+        """A unit-less quantity joined by a range connector (`-`, en/em dash, `±`, `+/-`, ` to `) to a quantity with
+        a unit takes that unit and its kind: "30-50 km/h", "1 to 2 km", "30±5 km/h" are two speeds / distances in
+        km/h / km (the first endpoint had kept no unit, so `convert_units` left it unconverted). Right to left, so
+        that "10-20-30 m" gives all three the unit."""
+        for k in range(len(spans) - 2, -1, -1):
+            a, b = spans[k], spans[k + 1]
+            if (
+                a.is_quantity
+                and not a.unit
+                and a.kind != "coordinate"
+                and b.is_quantity
+                and b.unit
+                and b.kind != "coordinate"
+                and _RANGE_GAP_RE.fullmatch(text, a.end, b.start)
+            ):
+                a.unit, a.kind = b.unit, b.kind
 
     def _protected_spans(self, text: str) -> list[tuple[int, int]]:
         """The dates and clock times of `text` (kept as text), in order; none without a `-`, `/` or `:`."""
