@@ -424,3 +424,29 @@ def test_a_range_shares_its_unit(text, kind, unit, canonical):
 @pytest.mark.parametrize("text", ["lane 2-3 m", "5-6 cars, 3 m", "(1, 2)-3 m", "speed 5, 3 m/s", "5 -3 m"])
 def test_no_range_unit_without_a_connector_or_a_quantity(text):
     assert NumberScanner().scan(text)[0].unit == ""
+
+
+@pytest.mark.parametrize(
+    "text",
+    [
+        "On 2023-05-12.",
+        "At 12:30.",
+        "Logged at 10:30:00.123 today",
+        "At 10:30:00.123.",
+        "On 12/05/2023.",
+        "at 2023-05-12T10:30:00Z now",
+        "at 2023-05-12T10:30:00.5+02:00.",
+    ],
+)
+def test_a_date_before_a_full_stop_stays_text(text):
+    """A date or clock time followed by a full stop was not protected: "On 2023-05-12." gave the quantities
+    2023, 5 and 12 and decoded as "On 2023-5-12.", "At 12:30." gave 12 and 30, "10:30:00.123" became
+    "10:30:0.12"; an ISO `T...Z` timestamp was split into numbers too."""
+    sc = NumberScanner()
+    assert not [sp for sp in sc.scan(text) if sp.is_quantity]
+    assert sc.replace(text, to_placeholder=False)[0] == text
+
+
+def test_a_decimal_after_a_clock_time_is_still_read():
+    # (not a date: a decimal part follows "12:30"; as before)
+    assert [sp.reason for sp in NumberScanner().scan("ratio 12:30.5")] == ["quantity", "quantity"]

@@ -498,8 +498,12 @@ _PAIR_GAP = r"[ \t]*(?:m\b[ \t]*)?"
 _PAIR_RE = re.compile(
     rf"[(\[][ \t]*(?P<x>{_ITEM_IN_PAIR}){_PAIR_GAP},[ \t]*(?P<y>{_ITEM_IN_PAIR}){_PAIR_GAP}[)\]]"
 )
+# A date ends before a full stop ("On 2023-05-12.") but not before a decimal part; a clock time may have fractional
+# seconds ("10:30:00.123"), an ISO date a `T` time and a `Z` or offset ("2023-05-12T10:30:00Z").
+_CLOCK = r"\d{1,2}:\d{2}(?::\d{2}(?:\.\d+)?)?"
 _DATE_RE = re.compile(
-    r"(?<![\w.])(?:\d{4}-\d{1,2}-\d{1,2}|\d{1,2}/\d{1,2}/\d{2,4}|\d{1,2}:\d{2}(?::\d{2})?)(?![\w.])"
+    rf"(?<![\w.])(?:\d{{4}}-\d{{1,2}}-\d{{1,2}}(?:T{_CLOCK}(?:Z|[+-]\d{{2}}:?\d{{2}})?)?|\d{{1,2}}/\d{{1,2}}/\d{{2,4}}"
+    rf"|{_CLOCK})(?!\w|\.\d)"
 )
 _PREV_WORD_RE = re.compile(r"([A-Za-z]+)[ \t]*[#:]?[ \t]*$")
 _INDEX_OF_RE = re.compile(r"([A-Za-z_]+)\s+\d+\s+of\s+$")
