@@ -522,3 +522,19 @@ def test_numbers_over_pythons_digit_limit_name_file_and_line(tmp_path, name):
         match=rf"{name.replace('.', '[.]')}: line {line}: the number 999999999999\.\.\. has 5000 digits",
     ):
         load_llava_json(path)
+
+
+def test_a_rounding_tie_is_not_inexact(processor):
+    """float32 holds 0.005 and 12.355 to the 3 decimals they are written with; the check had compared them at 2
+    decimals, where float32's 0.0049999999 and float64's 0.005000000000000000104 round apart ("0.00" against
+    "0.01"), so about 5% of 3-decimal values ending in 5 were marked inexact and stayed text."""
+    assert [s.reason for s in processor.extract_numbers("speed 12.355 m/s, steering angle 0.005")] == [
+        "quantity",
+        "quantity",
+    ]
+    values = [f"{k / 1000:.3f}" for k in range(5, 100000, 10)]
+    inexact = [v for v in values if processor.extract_numbers(f"gap {v} m")[0].reason != "quantity"]
+    assert inexact == []
+    # The same for explicit values, checked at the largest precision (2 decimals).
+    out = processor(text="steering <number_token> deg", number_values=[[0.005]])
+    assert out["number_values"][out["input_ids"].index(processor.number_token_id)] == pytest.approx(0.005)

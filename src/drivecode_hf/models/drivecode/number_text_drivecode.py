@@ -441,6 +441,9 @@ def float32_holds(value: float, decimals: int) -> bool:
 
     False for values beyond float32's range (they would become inf) and for digits float32 cannot keep:
     `16777217` (above 2^24, an id or a timestamp) comes back as `16777216`, `1234567.89` as `1234567.88`.
+    "Holds" means the float32 value lies within half a unit of the last decimal (it rounds back to the same
+    digits): a rounding tie does not count against it (float32 `0.005` is `0.0049999999`, which a string
+    comparison at 2 decimals wrote as "0.00" against float64's "0.01", so 0.005 and 12.355 had been inexact).
     """
     if not math.isfinite(value) or abs(value) > FLOAT32_MAX:
         return False
@@ -448,7 +451,7 @@ def float32_holds(value: float, decimals: int) -> bool:
         rounded = _FLOAT32.unpack(_FLOAT32.pack(value))[0]
     except OverflowError:  # rounds up past FLOAT32_MAX
         return False
-    return f"{rounded:.{decimals}f}" == f"{value:.{decimals}f}"
+    return abs(rounded - value) <= 0.5 * 10.0 ** -min(decimals, 400)
 
 
 def written_decimals(num: str) -> int:
