@@ -450,3 +450,24 @@ def test_a_date_before_a_full_stop_stays_text(text):
 def test_a_decimal_after_a_clock_time_is_still_read():
     # (not a date: a decimal part follows "12:30"; as before)
     assert [sp.reason for sp in NumberScanner().scan("ratio 12:30.5")] == ["quantity", "quantity"]
+
+
+@pytest.mark.parametrize(
+    "text, values",
+    [
+        ("Speed in current lane: 12.3", [12.3]),
+        ("Time step: 0.5", [0.5]),
+        ("Turn: -12.5", [-12.5]),
+        ("Curvature at waypoint: 0.02", [0.02]),
+        ("Future waypoint: 12.4, 3.1", [12.4, 3.1]),
+    ],
+)
+def test_a_label_ending_in_an_identifier_prefix_names_a_quantity(text, values):
+    """An identifier-prefix word before a colon had made every number after it an identifier (the documented
+    examples, `lane 2` and `Town 05`, are integers without a colon)."""
+    assert [sp.value for sp in NumberScanner().scan(text) if sp.is_quantity] == values
+
+
+@pytest.mark.parametrize("text", ["Lane: 2", "Frame: 120", "lane 2", "Town 05", "section 4.1", "lane #3"])
+def test_identifiers_after_a_prefix_word_stay_text(text):
+    assert [sp.reason for sp in NumberScanner().scan(text)] == ["identifier"]

@@ -508,7 +508,7 @@ _DATE_RE = re.compile(
     rf"(?<![\w.])(?:\d{{4}}-\d{{1,2}}-\d{{1,2}}(?:T{_CLOCK}(?:Z|[+-]\d{{2}}:?\d{{2}})?)?|\d{{1,2}}/\d{{1,2}}/\d{{2,4}}"
     rf"|{_CLOCK})(?!\w|\.\d)"
 )
-_PREV_WORD_RE = re.compile(r"([A-Za-z]+)[ \t]*[#:]?[ \t]*$")
+_PREV_WORD_RE = re.compile(r"([A-Za-z]+)[ \t]*([#:]?)[ \t]*$")
 _INDEX_OF_RE = re.compile(r"([A-Za-z_]+)\s+\d+\s+of\s+$")
 _NEXT_WORDS_RE = re.compile(r"[ \t]+([A-Za-z][A-Za-z-]*)(?:[ \t]+([A-Za-z][A-Za-z-]*))?")
 # Clause boundaries for a unit-less number's keyword: punctuation, unless a number starts right after it
@@ -614,7 +614,9 @@ class NumberScanner:
             # (cheap guards first: dense number lists skip both regex searches)
             if before.isalpha() or before in " \t#:":
                 m = _PREV_WORD_RE.search(text, max(0, s - 24), s)
-                if m and m.group(1).lower() in self._id_prefixes:
+                # Across a colon only an unsigned integer ("Lane: 2", "Frame: 120"): "Speed in current lane: 12.3",
+                # "Time step: 0.5", "Turn: -12.5" end a label with the prefix word and name a quantity.
+                if m and m.group(1).lower() in self._id_prefixes and (m.group(2) != ":" or num.isdigit()):
                     return "identifier"
             # The total after an index: "lane 2 of 4", "camera 3 of 6".
             if before.isspace() and num.isdigit():
