@@ -471,3 +471,60 @@ def test_a_label_ending_in_an_identifier_prefix_names_a_quantity(text, values):
 @pytest.mark.parametrize("text", ["Lane: 2", "Frame: 120", "lane 2", "Town 05", "section 4.1", "lane #3"])
 def test_identifiers_after_a_prefix_word_stay_text(text):
     assert [sp.reason for sp in NumberScanner().scan(text)] == ["identifier"]
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        # Before, each was accepted and ignored (or, for the last ones, failed later with another error).
+        (
+            dict(normalization_transforms={"Angle": "asinh"}),
+            r"normalization_transforms key 'Angle' is no statistics",
+        ),
+        (dict(normalization_transforms={"angel": "asinh"}), r"key 'angel' is no statistics group"),
+        (dict(normalization_transforms={"angle ": "asinh"}), r"key 'angle ' is no statistics group"),
+        (
+            dict(normalization_transforms={"angle.steering": "asinh"}),
+            r"key 'angle.steering' is no statistics",
+        ),
+        (dict(normalization_transforms={"angle.y": "asinh"}), r"key 'angle.y' is no statistics group"),
+        (
+            dict(normalization_transforms={"angle@Steering": "asinh"}),
+            r"key 'angle@Steering' is no statistics",
+        ),
+        (dict(normalization_transforms=["angle"]), r"normalization_transforms must be a dict"),
+        (dict(precision={"distanse": 4}), r"precision has unknown kind 'distanse'"),
+        (dict(kind_keywords={"temperature": ["temp"]}), r"kind_keywords has unknown kind 'temperature'"),
+        (
+            dict(normalization_stats={"speed": {"mean": 1.0}}),
+            r"normalization_stats\['speed'\] lacks \['std'\]",
+        ),
+        (dict(normalization_stats={"speed": 1.0}), r"normalization_stats\['speed'\] must be a dict"),
+    ],
+)
+def test_config_refuses_keys_no_number_can_have(kwargs, match):
+    kwargs.setdefault("normalization", "zscore")
+    with pytest.raises(ValueError, match=match):
+        NumberTextConfig(**kwargs)
+
+
+def test_config_takes_every_statistics_group_grammar():
+    NumberTextConfig(
+        normalization="zscore",
+        normalization_transforms={
+            "angle": "asinh",
+            "coordinate.y": "asinh",
+            "coordinate.y@waypoints": "asinh",
+            "angle@steering": "asinh",
+            "speed@speed history": "asinh",
+        },
+    )
+    NumberTextConfig(normalization="minmax", normalization_stats={"speed": {"min": 0.0, "max": 1.0}})
+
+
+def test_fit_warns_about_a_transform_key_that_names_no_group():
+    sc = NumberScanner(
+        NumberTextConfig(normalization="zscore", normalization_transforms={"angle@steerng": "asinh"})
+    )
+    with pytest.warns(UserWarning, match=r"'angle@steerng' names no fitted statistics group"):
+        sc.fit_normalization([f"Steering: {i / 10} degrees." for i in range(30)])

@@ -20,6 +20,7 @@ import math
 import re
 import statistics
 import struct
+import warnings
 from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
@@ -205,6 +206,22 @@ NORMALIZATION_GROUPS = ("kind", "axis", "context")
 NORMALIZATION_TRANSFORMS = ("asinh",)
 
 
+# A statistics group: a kind, `.x` / `.y` for a pair axis (coordinates only), then `@` and a label (lower-case ASCII
+# words, one blank apart), as `NumberScanner.stat_key` writes it.
+_GROUP_KEY_RE = re.compile(r"(?P<kind>[a-z_]+)(?P<axis>\.[xy])?(?:@[a-z]+(?: [a-z]+)*)?")
+
+
+def _check_group_key(group: Any, field_name: str) -> None:
+    """Refuses a statistics-group key that no number can have (it would be ignored silently), naming it."""
+    m = _GROUP_KEY_RE.fullmatch(group) if isinstance(group, str) else None
+    if m is None or m.group("kind") not in KINDS or (m.group("axis") and m.group("kind") != "coordinate"):
+        raise ValueError(
+            f"NumberTextConfig: {field_name} key {group!r} is no statistics group: expected a kind of {KINDS}, "
+            f"then optionally '.x' / '.y' (coordinate only), then optionally '@' and a lower-case label of words "
+            f"one blank apart ('angle@steering', 'coordinate.y@waypoints')."
+        )
+
+
 @dataclass
 class NumberTextConfig:
     r"""
@@ -298,7 +315,13 @@ class NumberTextConfig:
             raise ValueError(
                 f"NumberTextConfig: unknown normalization={self.normalization!r}; expected one of {NORMALIZATIONS}."
             )
+        if not isinstance(self.normalization_transforms, dict):
+            raise ValueError(
+                f"NumberTextConfig: normalization_transforms must be a dict (statistics group -> transform), got "
+                f"{self.normalization_transforms!r:.80}."
+            )
         for group, transform in self.normalization_transforms.items():
+            _check_group_key(group, "normalization_transforms")
             if transform not in NORMALIZATION_TRANSFORMS:
                 raise ValueError(
                     f"NumberTextConfig: normalization_transforms[{group!r}] = {transform!r}; expected one of "
@@ -320,7 +343,23 @@ class NumberTextConfig:
                 )
         # Statistics read from a file: an `Infinity`/`NaN` (valid in Python's JSON) would silently turn every
         # number of that kind into NaN or inf.
+        if not isinstance(self.normalization_stats, dict):
+            raise ValueError(
+                f"NumberTextConfig: normalization_stats must be a dict, got {self.normalization_stats!r:.80}."
+            )
+        needed = {"zscore": ("mean", "std"), "minmax": ("min", "max")}.get(self.normalization, ())
         for group, stats in self.normalization_stats.items():
+            if not isinstance(stats, dict):
+                raise ValueError(
+                    f"NumberTextConfig: normalization_stats[{group!r}] must be a dict of statistics, got "
+                    f"{stats!r:.80}."
+                )
+            missing = [key for key in needed if key not in stats]
+            if missing:
+                raise ValueError(
+                    f"NumberTextConfig: normalization_stats[{group!r}] lacks {missing} (normalization="
+                    f"{self.normalization!r} needs {list(needed)}); run fit_normalization or give them."
+                )
             for key in ("mean", "std", "min", "max", "median", "scale"):
                 value = stats.get(key, 0.0)
                 if (
@@ -359,6 +398,12 @@ class NumberTextConfig:
                 raise ValueError(f"NumberTextConfig: {name} must be a list of strings, got {words!r:.80}.")
         if not isinstance(self.precision, dict):
             raise ValueError(f"NumberTextConfig: precision must be a dict, got {self.precision!r:.80}.")
+        for name in ("precision", "kind_keywords"):
+            unknown = [kind for kind in getattr(self, name) if kind not in KINDS]
+            if unknown:
+                raise ValueError(
+                    f"NumberTextConfig: {name} has unknown kind {unknown[0]!r}; expected one of {KINDS}."
+                )
         decimals = {"default_precision": self.default_precision}
         decimals.update({f"precision[{kind!r}]": value for kind, value in self.precision.items()})
         for name, value in decimals.items():
@@ -1028,6 +1073,18 @@ class NumberScanner:
                 "scale": 1.4826 * mad or std,  # robust scale (normalization_transforms)
             }
         self.config.normalization_stats = stats
+        # A transform key whose kind was fitted but that names no fitted group is most likely misspelt
+        # ("angle@steerng"): say so, as no value of the training data goes through it. (A key of a kind the data
+        # lacks, such as the main job's "coordinate.y@waypoints" on data without waypoints, is no sign of a typo.)
+        for key in self.config.normalization_transforms:
+            if key.split("@", 1)[0].split(".", 1)[0] in stats and not any(
+                key in (g, g.split("@", 1)[0], g.split("@", 1)[0].split(".", 1)[0]) for g in stats
+            ):
+                warnings.warn(
+                    f"fit_normalization: normalization_transforms key {key!r} names no fitted statistics group "
+                    f"(fitted: {sorted(stats)}); is it misspelt?",
+                    stacklevel=2,
+                )
         return stats
 
 
