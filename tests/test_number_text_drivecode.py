@@ -528,3 +528,23 @@ def test_fit_warns_about_a_transform_key_that_names_no_group():
     )
     with pytest.warns(UserWarning, match=r"'angle@steerng' names no fitted statistics group"):
         sc.fit_normalization([f"Steering: {i / 10} degrees." for i in range(30)])
+
+
+def test_unicode_minus_is_a_sign():
+    """U+2212 (typeset minus) had been no sign: "−2.5 deg" read as 2.5, and "at (−1.2, 3.4)" as a scalar 1.2 and
+    no pair."""
+    sc = NumberScanner()
+    spans = [
+        sp for sp in sc.scan("Steering \u22122.5 deg, at (\u22121.2, 3.4), speed \u22120.5") if sp.is_quantity
+    ]
+    assert [(sp.value, sp.kind, sp.pair_index) for sp in spans] == [
+        (-2.5, "angle", -1),
+        (-1.2, "coordinate", 0),
+        (3.4, "coordinate", 0),
+        (-0.5, "speed", -1),
+    ]
+    assert parse_number("\u22123") == -3.0
+    placeholder, values, _ = sc.replace("at (\u22121.2, 3.4)")
+    assert values == [-1.2, 3.4] and sc.fill(placeholder, values) == "at (-1.2, 3.4)"
+    # A range with a typeset minus as its dash, as with a hyphen.
+    assert [(sp.value, sp.unit) for sp in sc.scan("gap 10m\u221215m")] == [(10.0, "m"), (15.0, "m")]

@@ -59,7 +59,8 @@ def test_paper_example(proc):
     ("text", "values", "decoded"),  # docs/processor.md, "Known limits"
     [
         ("a gap of 1,000 m", [1.0, 0.0], "a gap of 1,0 m"),
-        ("steering −3.2 degrees", [3.2], "steering −3.2 degrees"),
+        # U+2212 is a sign (it had been text, and the number path saw +3.2); decode writes "-".
+        ("steering −3.2 degrees", [-3.2], "steering -3.2 degrees"),
         ("The speed is 3.", [3.0], "The speed is 3."),  # a trailing dot is a full stop
         ("speed 90. km/h", [90.0], "speed 90. km/h"),  # ... so the unit after it is not the number's
     ],

@@ -470,7 +470,9 @@ class NumberSpan:
 
 # Written so that no two parts can match the same characters (no backtracking blow-up on long digit runs).
 _UNSIGNED_NUM = r"(?:\d+(?:\.\d+)?|\.\d+)(?:[eE][+-]?\d+)?"
-_NUM_CORE = rf"[+-]?{_UNSIGNED_NUM}"
+# A sign is `+`, `-` or the Unicode minus U+2212 ("−1.2", typeset text), read as `-`.
+_MINUS = "\u2212"
+_NUM_CORE = rf"[+\-{_MINUS}]?{_UNSIGNED_NUM}"
 _NUM_FULL_RE = re.compile(rf"\s*{_NUM_CORE}\s*")
 
 
@@ -478,7 +480,7 @@ def parse_number(text: str) -> float:
     """Parses `"3"`, `"3.0"`, `"+3.00"`, `"3e0"`, `".5"`, `"-1.2E-3"` to a float (all variants of a value agree)."""
     if not _NUM_FULL_RE.fullmatch(text):
         raise ValueError(f"parse_number: {text!r} is not a number (sign, digits, decimals, exponent).")
-    return float(text)
+    return float(text.replace(_MINUS, "-"))
 
 
 def float32_holds(value: float, decimals: int) -> bool:
@@ -561,11 +563,11 @@ _NEXT_WORDS_RE = re.compile(r"[ \t]+([A-Za-z][A-Za-z-]*)(?:[ \t]+([A-Za-z][A-Za-
 # raw text and its placeholder text agree. A `.` is never followed by a number's start (a number is not preceded by
 # a dot: in ".-3" the number is "3"), only by a digit.
 _BOUNDARY_RE = re.compile(
-    rf"[;!?,\n](?![+-]?\.?\d|{re.escape(NUMBER_TOKEN)})|\.(?!\d|{re.escape(NUMBER_TOKEN)})"
+    rf"[;!?,\n](?![+\-{_MINUS}]?\.?\d|{re.escape(NUMBER_TOKEN)})|\.(?!\d|{re.escape(NUMBER_TOKEN)})"
 )
 # What joins the two endpoints of a range ("30-50 km/h", "30 – 50 km/h", "30±5 km/h", "3 to 5 m"): the first
 # endpoint takes the second's unit (`NumberScanner._share_range_units`).
-_RANGE_GAP_RE = re.compile(r"[ \t]*(?:-|\u2013|\u2014|\u00b1|\+/-)[ \t]*|[ \t]+to[ \t]+")
+_RANGE_GAP_RE = re.compile(r"[ \t]*(?:-|\u2212|\u2013|\u2014|\u00b1|\+/-)[ \t]*|[ \t]+to[ \t]+")
 # Sentence ends (a number's label never reaches across one) and the words of a label.
 _SENTENCE_END_RE = re.compile(r"[.!?](?=\s|$)|\n")
 _LABEL_WORDS_RE = re.compile(r"[A-Za-z]+")
@@ -600,7 +602,7 @@ class NumberScanner:
         placeholder = re.escape(NUMBER_TOKEN)
         self._unit_re = re.compile(
             rf"[ \t]?(?P<unit>{alternation})"
-            rf"(?![A-Za-z0-9_]|/[A-Za-z]|\.?(?:\d|{placeholder})|(?<![\w.])\+[+-]*\.?(?:\d|{placeholder}))"
+            rf"(?![A-Za-z0-9_]|/[A-Za-z]|\.?(?:\d|{placeholder})|(?<![\w.])\+[+\-{_MINUS}]*\.?(?:\d|{placeholder}))"
         )
         self._max_precision = max([config.default_precision, *config.precision.values()])
         # (the statistics it was built from, label -> its one fitted group), for `stats_group`.
@@ -717,7 +719,13 @@ class NumberScanner:
             if s < skip_until:
                 continue  # inside a unit we already consumed ("^2" of m/s^2) or a protected date
             num = m.group("num")
-            if num is not None and num[0] == "-" and spans and spans[-1].unit and spans[-1].unit_end == s:
+            if (
+                num is not None
+                and num[0] in "-" + _MINUS
+                and spans
+                and spans[-1].unit
+                and spans[-1].unit_end == s
+            ):
                 s, num = s + 1, num[1:]  # a range: "50%-60%", "30 km/h-50 km/h" (the hyphen is text)
             if num is None:
                 span = NumberSpan(s, e, NUMBER_TOKEN, math.nan, True, "placeholder")
@@ -726,7 +734,7 @@ class NumberScanner:
                 while next_protected < len(protected) and protected[next_protected][1] <= s:
                     next_protected += 1
                 # From the first digit: a sign before a date is not part of it ("at -12:30" is a time).
-                digits = s + (num[0] in "+-")
+                digits = s + (num[0] in "+-" + _MINUS)
                 in_date = next_protected < len(protected) and protected[next_protected][0] <= digits
                 if in_date:
                     skip_until = protected[next_protected][1]
@@ -791,7 +799,7 @@ class NumberScanner:
 
     def _number_span(self, num: str, s: int, e: int, reason: str) -> NumberSpan:
         """The span of the number `num` at text[s:e]; `"inexact"` when the float32 number path would change it."""
-        value = float(num)
+        value = float(num.replace(_MINUS, "-"))
         if (
             not reason
             and not (len(num) <= 7 and num.isdigit())  # (fast path: such integers are exact)
