@@ -548,3 +548,27 @@ def test_unicode_minus_is_a_sign():
     assert values == [-1.2, 3.4] and sc.fill(placeholder, values) == "at (-1.2, 3.4)"
     # A range with a typeset minus as its dash, as with a hyphen.
     assert [(sp.value, sp.unit) for sp in sc.scan("gap 10m\u221215m")] == [(10.0, "m"), (15.0, "m")]
+
+
+@pytest.mark.parametrize(
+    "text",
+    [
+        "angular velocity: 0.2",
+        "heading angular velocity (w): -0.01",
+        "yaw rate: 0.2",
+        "Angular speed 0.3",
+        "turn rate 1.5",
+    ],
+)
+def test_angular_speed_keywords(text):
+    """ "angular velocity" had read as a speed (its "velocity") and "yaw rate" as an angle (its "yaw")."""
+    sc = NumberScanner()
+    (sp,) = [s for s in sc.scan(text) if s.is_quantity]
+    assert sp.kind == "angular_speed"
+    placeholder, _, _ = sc.replace(text)
+    assert [s.kind for s in sc.placeholder_spans(placeholder)] == ["angular_speed"]
+
+
+def test_velocity_and_yaw_keep_their_kinds():
+    kinds = [sp.kind for sp in NumberScanner().scan("velocity 3.2, yaw 0.1, yaw angle 0.2")]
+    assert kinds == ["speed", "angle", "angle"]

@@ -183,6 +183,15 @@ DEFAULT_KIND_KEYWORDS = {
     "speed": ("speed", "velocity"),
     "acceleration": ("acceleration", "accel", "deceleration"),
     "angle": ("angle", "heading", "steering", "steer", "yaw", "orientation", "theta", "curvature"),
+    # (longer than "velocity" / "yaw", so they win where they overlap: the keyword regex tries the longest first)
+    "angular_speed": (
+        "angular velocity",
+        "angular speed",
+        "angular rate",
+        "yaw rate",
+        "turn rate",
+        "turning rate",
+    ),
     "distance": ("distance", "gap", "offset", "range", "headway"),
     "time": ("duration", "time", "ttc"),
 }
