@@ -14,6 +14,7 @@ from drivecode_hf.models.drivecode.number_text_drivecode import (
     format_number,
     parse_number,
     replace_numbers,
+    written_decimals,
 )
 
 PAPER_IN = "The video length is 8 seconds. There are 5 vehicles ahead within a distance of 10.5 meters"
@@ -572,3 +573,33 @@ def test_angular_speed_keywords(text):
 def test_velocity_and_yaw_keep_their_kinds():
     kinds = [sp.kind for sp in NumberScanner().scan("velocity 3.2, yaw 0.1, yaw angle 0.2")]
     assert kinds == ["speed", "angle", "angle"]
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        # Before: a factor 0 gave 0.0 in encode_numbers and ZeroDivisionError in the processor, a negative one
+        # flipped signs, True was a factor of 1, NaN / inf poisoned values later, and min_group_count=-5 was taken.
+        (dict(extra_units={"kn": ["speed", 0]}), r"extra_units\['kn'\] has factor 0; .* finite number > 0"),
+        (dict(extra_units={"kn": ["speed", -0.5]}), r"extra_units\['kn'\] has factor -0.5"),
+        (dict(extra_units={"kn": ["speed", True]}), r"extra_units\['kn'\] must be \[kind, factor\]"),
+        (dict(extra_units={"kn": ["speed", float("nan")]}), r"extra_units\['kn'\] has factor nan"),
+        (dict(extra_units={"kn": ["speed", float("inf")]}), r"extra_units\['kn'\] has factor inf"),
+        (dict(extra_units={"kn": "speed"}), r"extra_units\['kn'\] must be \[kind, factor\]"),
+        (dict(extra_units={"": ["speed", 1.0]}), r"extra_units has the unit ''"),
+        (dict(extra_units=["kn"]), r"extra_units must be a dict"),
+        (dict(min_group_count=-5), r"min_group_count must be a whole number >= 0, got -5"),
+    ],
+)
+def test_config_refuses_meaningless_units_and_counts(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        NumberTextConfig(**kwargs)
+
+
+def test_a_number_with_a_huge_exponent_is_read():
+    # It raised Python's "Exceeds the limit (4300 digits) for integer string conversion" from written_decimals.
+    big, tiny = "1e" + "9" * 10000, "1e-" + "9" * 10000
+    assert written_decimals(big) == 0 and written_decimals(tiny) == 10**12
+    assert written_decimals("1e-" + "0" * 5000 + "3") == 3
+    spans = NumberScanner().scan(f"x {big} and {tiny}")
+    assert [sp.reason for sp in spans] == ["inexact", "quantity"]

@@ -341,14 +341,35 @@ class NumberTextConfig:
                 f"NumberTextConfig: normalization_transforms {self.normalization_transforms} need "
                 f"normalization='zscore', got {self.normalization!r}."
             )
+        if not isinstance(self.extra_units, dict):
+            raise ValueError(
+                f"NumberTextConfig: extra_units must be a dict (unit -> [kind, factor]), got {self.extra_units!r:.80}."
+            )
         for unit, spec in self.extra_units.items():
-            if len(spec) != 2 or not isinstance(spec[0], str) or not isinstance(spec[1], (int, float)):
+            if not isinstance(unit, str) or not unit.strip():
+                raise ValueError(
+                    f"NumberTextConfig: extra_units has the unit {unit!r}; a unit is a non-blank string."
+                )
+            if (
+                not isinstance(spec, (list, tuple))
+                or len(spec) != 2
+                or not isinstance(spec[0], str)
+                or isinstance(spec[1], bool)
+                or not isinstance(spec[1], (int, float))
+            ):
                 raise ValueError(
                     f"NumberTextConfig: extra_units[{unit!r}] must be [kind, factor], got {spec!r}."
                 )
             if spec[0] not in KINDS:
                 raise ValueError(
                     f"NumberTextConfig: extra_units[{unit!r}] has kind {spec[0]!r}; expected one of {KINDS}."
+                )
+            # canonical = value * factor: 0 would send every value to 0 (and decoding divide by it), a negative
+            # factor flip signs, NaN / inf poison every value of the unit.
+            if not (math.isfinite(spec[1]) and spec[1] > 0):
+                raise ValueError(
+                    f"NumberTextConfig: extra_units[{unit!r}] has factor {spec[1]!r}; the factor to the canonical "
+                    f"unit must be a finite number > 0."
                 )
         # Statistics read from a file: an `Infinity`/`NaN` (valid in Python's JSON) would silently turn every
         # number of that kind into NaN or inf.
@@ -420,9 +441,13 @@ class NumberTextConfig:
                 raise ValueError(
                     f"NumberTextConfig: {name} must be a whole number of decimals >= 0, got {value!r}."
                 )
-        if isinstance(self.min_group_count, bool) or not isinstance(self.min_group_count, int):
+        if (
+            isinstance(self.min_group_count, bool)
+            or not isinstance(self.min_group_count, int)
+            or self.min_group_count < 0
+        ):
             raise ValueError(
-                f"NumberTextConfig: min_group_count must be a whole number, got {self.min_group_count!r}."
+                f"NumberTextConfig: min_group_count must be a whole number >= 0, got {self.min_group_count!r}."
             )
 
     def to_dict(self) -> dict[str, Any]:
@@ -514,7 +539,14 @@ def written_decimals(num: str) -> int:
     """Decimals a number is written with: `"12.50"` -> 2, `"3"` -> 0, `"1.5e-3"` -> 4, `"1e30"` -> 0."""
     mantissa, _, exponent = num.lower().partition("e")
     decimals = len(mantissa.partition(".")[2])
-    return max(0, decimals - int(exponent)) if exponent else decimals
+    if not exponent:
+        return decimals
+    # An exponent of thousands of digits (a value of 0 or inf anyway) would exceed Python's int-string limit.
+    digits = exponent.lstrip("+-").lstrip("0")
+    if len(digits) > 12:
+        return 10**12 if exponent.startswith("-") else 0
+    power = int(digits or "0")
+    return max(0, decimals + power if exponent.startswith("-") else decimals - power)
 
 
 def splice_spans(text: str, spans: Sequence[NumberSpan], replacements: Iterable[str]) -> str:
