@@ -603,3 +603,30 @@ def test_a_number_with_a_huge_exponent_is_read():
     assert written_decimals("1e-" + "0" * 5000 + "3") == 3
     spans = NumberScanner().scan(f"x {big} and {tiny}")
     assert [sp.reason for sp in spans] == ["inexact", "quantity"]
+
+
+@pytest.mark.parametrize(
+    "text, quantities",
+    [
+        ("Gap 1,050 m.", []),
+        ("a 1,000.5 m gap", []),
+        ("-12,500 m and 3 m", ["3"]),
+        ("[100,200]", ["100", "200"]),
+        ("(1,200)", ["1", "200"]),
+        ("at (1,200) and 3,000 m", ["1", "200"]),
+        ("Speed history: 25.00, 25.00", ["25.00", "25.00"]),
+        ("waypoints:(4.71,0.00),(18.90,100)", ["4.71", "0.00", "18.90", "100"]),
+    ],
+)
+def test_thousands_separators_stay_text(text, quantities):
+    """ "Gap 1,050 m." had read as the numbers 1 and 50 and decoded as "1,50" (another number), "1,000.5" as
+    "1,0.5". Such a number now stays text outside brackets; pairs and lists in brackets are read as before."""
+    sc = NumberScanner()
+    assert [sp.text for sp in sc.scan(text) if sp.is_quantity] == quantities
+    assert sc.replace(text, to_placeholder=False)[0] == text.replace("0.00", "0").replace(
+        "18.90", "18.9"
+    ).replace("25.00", "25")
+    assert [sp.text for sp in NumberScanner(NumberTextConfig(keep_thousands=False)).scan("Gap 1,050 m.")] == [
+        "1",
+        "050",
+    ]

@@ -58,7 +58,8 @@ def test_paper_example(proc):
 @pytest.mark.parametrize(
     ("text", "values", "decoded"),  # docs/processor.md, "Known limits"
     [
-        ("a gap of 1,000 m", [1.0, 0.0], "a gap of 1,0 m"),
+        # Thousands separators: the number stays text (it had been 1 and 0, decoded "1,0").
+        ("a gap of 1,000 m", [], "a gap of 1,000 m"),
         # U+2212 is a sign (it had been text, and the number path saw +3.2); decode writes "-".
         ("steering −3.2 degrees", [-3.2], "steering -3.2 degrees"),
         ("The speed is 3.", [3.0], "The speed is 3."),  # a trailing dot is a full stop

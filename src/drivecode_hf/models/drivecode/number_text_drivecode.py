@@ -284,8 +284,9 @@ class NumberTextConfig:
             The fewest values a finer statistics group needs (fewer: its kind's statistics are used).
         extra_units (`dict[str, list]`):
             More units, `{"unit": [kind, factor_to_canonical]}`.
-        keep_counts, keep_identifiers, keep_list_markers, keep_dates, keep_versions (`bool`):
-            Turn the text-keeping rules off one by one.
+        keep_counts, keep_identifiers, keep_list_markers, keep_dates, keep_versions, keep_thousands (`bool`):
+            Turn the text-keeping rules off one by one (`keep_thousands`: a number with thousands separators,
+            "1,050", outside brackets, stays text; off, it reads as the numbers 1 and 50, as before).
         detect_pairs (`bool`):
             Mark `(x, y)` and `[x, y]` as coordinate pairs.
     """
@@ -311,6 +312,7 @@ class NumberTextConfig:
     keep_list_markers: bool = True
     keep_dates: bool = True
     keep_versions: bool = True
+    keep_thousands: bool = True
     detect_pairs: bool = True
 
     def __post_init__(self) -> None:
@@ -410,7 +412,7 @@ class NumberTextConfig:
         """Each field's type: a string where a word list is expected would be read letter by letter, `"no"` for a
         switch would be true, and a negative or non-integer precision would fail only when a number is written."""
         for name in ("strip_trailing_zeros", "convert_units", "keep_counts", "keep_identifiers", "keep_list_markers",
-                     "keep_dates", "keep_versions", "detect_pairs"):  # fmt: skip
+                     "keep_dates", "keep_versions", "keep_thousands", "detect_pairs"):  # fmt: skip
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(
                     f"NumberTextConfig: {name} must be True or False, got {getattr(self, name)!r}."
@@ -474,7 +476,7 @@ class NumberSpan:
         value (`float`): parsed value in the written unit (NaN for a placeholder).
         is_quantity (`bool`): whether it becomes `<number_token>`.
         reason (`str`): `"quantity"`, `"placeholder"`, or why it stays text: `"count"`, `"identifier"`,
-            `"list_marker"`, `"date"`, `"version"`.
+            `"list_marker"`, `"date"`, `"version"`, `"thousands"`.
         kind (`str`): one of `KINDS` (quantities only, else `""`).
         unit (`str`): the unit as written after the number, `""` if none.
         unit_end (`int`): end of the unit text (`end` when no unit).
@@ -596,6 +598,8 @@ _DATE_RE = re.compile(
     rf"(?<![\w.])(?:\d{{4}}-\d{{1,2}}-\d{{1,2}}(?:T{_CLOCK}(?:Z|[+-]\d{{2}}:?\d{{2}})?)?|\d{{1,2}}/\d{{1,2}}/\d{{2,4}}"
     rf"|{_CLOCK})(?!\w|\.\d)"
 )
+# A number with thousands separators ("1,050", "12,500.5"), which the scanner would read as 1 and 50.
+_THOUSANDS_RE = re.compile(r"(?<![\w.,])\d{1,3}(?:,\d{3})+(?:\.\d+)?(?![\w,]|\.\d)")
 _PREV_WORD_RE = re.compile(r"([A-Za-z]+)[ \t]*([#:]?)[ \t]*$")
 _INDEX_OF_RE = re.compile(r"([A-Za-z_]+)\s+\d+\s+of\s+$")
 _NEXT_WORDS_RE = re.compile(r"[ \t]+([A-Za-z][A-Za-z-]*)(?:[ \t]+([A-Za-z][A-Za-z-]*))?")
@@ -779,7 +783,7 @@ class NumberScanner:
                 in_date = next_protected < len(protected) and protected[next_protected][0] <= digits
                 if in_date:
                     skip_until = protected[next_protected][1]
-                span = self._number_span(num, s, e, "date" if in_date else "")
+                span = self._number_span(num, s, e, protected[next_protected][2] if in_date else "")
             skip_until = max(skip_until, self._attach_unit(text, span, num))
             pair = pairs.get(s)
             if num is not None and not span.reason:
@@ -823,11 +827,32 @@ class NumberScanner:
             ):
                 a.unit, a.kind = b.unit, b.kind
 
-    def _protected_spans(self, text: str) -> list[tuple[int, int]]:
-        """The dates and clock times of `text` (kept as text), in order; none without a `-`, `/` or `:`."""
+    def _protected_spans(self, text: str) -> list[tuple[int, int, str]]:
+        """The dates and clock times of `text` and its numbers with thousands separators (kept as text), as
+        `(start, end, reason)` in order; no dates without a `-`, `/` or `:`, no thousands without a `,`."""
+        spans = []
         if self.config.keep_dates and ("-" in text or "/" in text or ":" in text):
-            return [m.span() for m in _DATE_RE.finditer(text)]
-        return []
+            spans = [(*m.span(), "date") for m in _DATE_RE.finditer(text)]
+        if self.config.keep_thousands and "," in text:
+            thousands = [m.span() for m in _THOUSANDS_RE.finditer(text)]
+            if thousands:
+                # Not inside brackets: "(1,200)" and "[100,200]" are pairs and lists of numbers.
+                opens = [m.start() for m in re.finditer(r"[(\[]", text)]
+                closes = [m.start() for m in re.finditer(r"[)\]]", text)]
+                extra = []
+                for a, b in thousands:
+                    k = bisect.bisect_left(opens, a) - 1  # the last bracket opened before it
+                    j = bisect.bisect_left(closes, a) - 1  # the last one closed before it
+                    if k >= 0 and (j < 0 or closes[j] < opens[k]):
+                        continue  # inside brackets
+                    extra.append((a, b, "thousands"))
+                if extra:
+                    merged = sorted(spans + extra)
+                    spans = [merged[0]]
+                    for sp in merged[1:]:
+                        if sp[0] >= spans[-1][1]:  # (a date wins where the two overlap)
+                            spans.append(sp)
+        return spans
 
     def _pair_positions(self, text: str) -> dict[int, tuple[int, int]]:
         """Start of each bracketed (x, y) member -> (pair index, 0 for x / 1 for y)."""
