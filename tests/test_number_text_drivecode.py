@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 
 import pytest
 
@@ -523,14 +524,6 @@ def test_config_takes_every_statistics_group_grammar():
     NumberTextConfig(normalization="minmax", normalization_stats={"speed": {"min": 0.0, "max": 1.0}})
 
 
-def test_fit_warns_about_a_transform_key_that_names_no_group():
-    sc = NumberScanner(
-        NumberTextConfig(normalization="zscore", normalization_transforms={"angle@steerng": "asinh"})
-    )
-    with pytest.warns(UserWarning, match=r"'angle@steerng' names no fitted statistics group"):
-        sc.fit_normalization([f"Steering: {i / 10} degrees." for i in range(30)])
-
-
 def test_unicode_minus_is_a_sign():
     """U+2212 (typeset minus) had been no sign: "−2.5 deg" read as 2.5, and "at (−1.2, 3.4)" as a scalar 1.2 and
     no pair."""
@@ -630,3 +623,17 @@ def test_thousands_separators_stay_text(text, quantities):
         "1",
         "050",
     ]
+
+
+def test_fit_does_not_warn_about_transform_keys_the_data_lacks():
+    # The main job's default keys on data without headings: no misspelling to report.
+    sc = NumberScanner(
+        NumberTextConfig(
+            normalization="zscore",
+            normalization_transforms={"angle@heading": "asinh", "angle@steering": "asinh"},
+        )
+    )
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        stats = sc.fit_normalization([f"Steering: {i / 10} degrees." for i in range(30)])
+    assert "angle@steering" in stats

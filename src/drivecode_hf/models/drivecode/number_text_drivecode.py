@@ -20,7 +20,6 @@ import math
 import re
 import statistics
 import struct
-import warnings
 from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
@@ -1147,18 +1146,6 @@ class NumberScanner:
                 "scale": 1.4826 * mad or std,  # robust scale (normalization_transforms)
             }
         self.config.normalization_stats = stats
-        # A transform key whose kind was fitted but that names no fitted group is most likely misspelt
-        # ("angle@steerng"): say so, as no value of the training data goes through it. (A key of a kind the data
-        # lacks, such as the main job's "coordinate.y@waypoints" on data without waypoints, is no sign of a typo.)
-        for key in self.config.normalization_transforms:
-            if key.split("@", 1)[0].split(".", 1)[0] in stats and not any(
-                key in (g, g.split("@", 1)[0], g.split("@", 1)[0].split(".", 1)[0]) for g in stats
-            ):
-                warnings.warn(
-                    f"fit_normalization: normalization_transforms key {key!r} names no fitted statistics group "
-                    f"(fitted: {sorted(stats)}); is it misspelt?",
-                    stacklevel=2,
-                )
         return stats
 
 
