@@ -116,6 +116,10 @@ def test_a_chat_ending_with_an_assistant_message_is_continued(processor):
     assert decode(pipe.preprocess(chat)["input_ids"][0]).endswith("<|assistant|>\nSpeed:")
     closed = decode(pipe.preprocess(chat, continue_final_message=False)["input_ids"][0])
     assert closed.endswith("Speed:<|eos|>\n<|assistant|>\n")
+    # An explicit add_generation_prompt=True closes it too; with continue_final_message=True it is an error.
+    assert decode(pipe.preprocess(chat, add_generation_prompt=True)["input_ids"][0]) == closed
+    with pytest.raises(ValueError, match="give one of them"):
+        pipe.preprocess(chat, add_generation_prompt=True, continue_final_message=True)
     out = pipe(chat, max_new_tokens=4, logits_processor=forced(processor))
     assert isinstance(out["generated_text"], str)
 

@@ -191,8 +191,27 @@ def test_continue_final_message_leaves_the_prefill_open(proc, tok):
     assert proc.decode(b["input_ids"][0], b["number_values"][0]) == stock
     with pytest.raises(ValueError, match="continue_final_message=True leaves the final message open"):
         proc([prefill], continue_final_message=True, add_generation_prompt=True)
-    with pytest.raises(ValueError, match="sample 0: .* but the conversation ends with a 'user' message"):
-        proc([prefill[:1]], continue_final_message=True)
+    # A chat of the assistant's message alone keeps the template's head (BOS, header), as in transformers.
+    alone = prefill[1:]
+    got = proc([alone], continue_final_message=True, return_tensors="pt")
+    want = tok.apply_chat_template(alone, tokenize=False, continue_final_message=True)
+    assert want.startswith("<|bos|><|assistant|>")
+    assert proc.decode(got["input_ids"][0], got["number_values"][0]) == want
+    # A template whose history header differs from its generation prompt is rendered as transformers does.
+    think = (
+        "{% for m in messages %}{% if m['role'] == 'assistant' %}<|assistant|>\n<think></think>\n"
+        "{% else %}<|user|>\n{% endif %}{{ m['content'] | trim }}<|eos|>\n{% endfor %}"
+        "{% if add_generation_prompt %}<|assistant|>\n{% endif %}"
+    )
+    padded = [prefill[0], {"role": "assistant", "content": "Speed: 3.5 m "}]
+    got = proc([padded], continue_final_message=True, chat_template=think, return_tensors="pt")
+    want = tok.apply_chat_template(padded, tokenize=False, continue_final_message=True, chat_template=think)
+    assert want.endswith("<think></think>\nSpeed: 3.5 m")
+    assert proc.decode(got["input_ids"][0], got["number_values"][0]) == want
+    with pytest.raises(
+        ValueError, match="continue_final_message must be True or False, got 'reasoning_content'"
+    ):
+        proc([prefill], continue_final_message="reasoning_content")
     with pytest.raises(ValueError, match="needs conversations, not plain text"):
         proc("Speed: 3 m", continue_final_message=True)
     # apply_chat_template: the stock text when not tokenizing, __call__'s inputs when tokenizing.

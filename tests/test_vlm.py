@@ -203,8 +203,13 @@ def test_processor_continues_a_final_assistant_message(wrapped):
     stock = stock_processor.apply_chat_template(chat, tokenize=False, continue_final_message=True)
     assert stock.endswith("Speed: 3.5")
     assert processor.tokenizer.decode(ids[-8:]).endswith("Speed: <number_token>")
-    with pytest.raises(ValueError, match="ends with a 'user' message"):
-        processor(text=[chat[:1]], images=[random_image()], continue_final_message=True)
+    # The assistant's message alone: the template's head stays, as in transformers.
+    alone = [chat[1]]
+    b = processor(text=[alone], continue_final_message=True)
+    stock = stock_processor.apply_chat_template(alone, tokenize=False, continue_final_message=True)
+    assert stock.endswith("Speed: 3.5") and len(stock) > len("Speed: 3.5")
+    decoded = processor.tokenizer.decode(b["input_ids"][0][b["attention_mask"][0].bool()])
+    assert decoded.replace("<number_token>", "3.5").endswith(stock[-30:].lstrip())
 
 
 def test_processor_labels_the_first_answer_word_glued_to_the_prompts_space(wrapped):

@@ -122,7 +122,10 @@ class DriveCodePipeline(Pipeline):
 
     # ----------------------------------------------------------------------------------------------------------
     def preprocess(
-        self, inputs: Any, add_generation_prompt: bool = True, continue_final_message: bool | None = None
+        self,
+        inputs: Any,
+        add_generation_prompt: bool | None = None,
+        continue_final_message: bool | None = None,
     ) -> dict[str, torch.Tensor]:
         if self.processor is None:
             raise ValueError(
@@ -145,13 +148,16 @@ class DriveCodePipeline(Pipeline):
         if messages is not None:
             if continue_final_message is None:
                 # As the stock text-generation pipeline: a chat that ends with an assistant message is a prefill
-                # to continue, not a turn to close and answer.
+                # to continue, not a turn to close and answer (unless add_generation_prompt was given).
                 last = messages[-1] if messages and isinstance(messages[-1], dict) else {}
-                continue_final_message = (last.get("role") or last.get("from")) in ("assistant", "gpt")
+                ends_with_answer = (last.get("role") or last.get("from")) in ("assistant", "gpt")
+                continue_final_message = add_generation_prompt is None and ends_with_answer
+            if add_generation_prompt is None:
+                add_generation_prompt = not continue_final_message
             encoded = self.processor(
                 text=messages,
                 images=images,
-                add_generation_prompt=add_generation_prompt and not continue_final_message,
+                add_generation_prompt=add_generation_prompt,
                 continue_final_message=continue_final_message,
                 return_tensors="pt",
             )

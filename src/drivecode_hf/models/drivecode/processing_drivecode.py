@@ -185,9 +185,15 @@ def _as_list(x: Any) -> list:
 
 
 def check_continue_final_message(
-    continue_final: bool, add_generation_prompt: bool, all_chats: bool, owner: str
+    continue_final: Any, add_generation_prompt: bool, all_chats: bool, owner: str
 ) -> None:
     """`continue_final_message` takes conversations and excludes `add_generation_prompt` (as in transformers)."""
+    if not isinstance(
+        continue_final, bool
+    ):  # (transformers also takes a message field's name; not supported)
+        raise ValueError(
+            f"{owner}: continue_final_message must be True or False, got {continue_final!r:.60}."
+        )
     if continue_final and add_generation_prompt:
         raise ValueError(
             f"{owner}: continue_final_message=True leaves the final message open, add_generation_prompt=True "
@@ -197,14 +203,15 @@ def check_continue_final_message(
         raise ValueError(f"{owner}: continue_final_message=True needs conversations, not plain text.")
 
 
-def check_final_message(messages: Sequence[dict], sample: int, owner: str) -> None:
-    """The message `continue_final_message` continues must be the assistant's."""
-    role = messages[-1]["role"] if messages else None
-    if role != "assistant":
+def final_message_span(full: str, content: str, sample: int, owner: str) -> tuple[int, int]:
+    """Where the final message's text sits in a chat rendered with `continue_final_message=True`, which the
+    template's rendering ends with (transformers cuts the rendering right after it, its text stripped)."""
+    start = full.rfind(content.strip()) if content.strip() else len(full)
+    if start < 0:
         raise ValueError(
-            f"{owner}: sample {sample}: continue_final_message=True continues a final assistant message, but the "
-            f"conversation ends with a {role!r} message."
+            f"{owner}: sample {sample}: cannot locate the final message in the rendered chat template."
         )
+    return start, len(full)
 
 
 def _as_floats(x: Any) -> list[float]:
@@ -593,13 +600,15 @@ class DriveCodeProcessor(ProcessorMixin):
             )
 
         if continue_final_message:
-            # The final assistant message left open (a prefill): the chat before it with the generation prompt,
-            # then the message's text, as the stock `continue_final_message` renders a prefix-stable template.
-            check_final_message(messages, sample, "DriveCodeProcessor")
+            # The final message left open (a prefill), rendered by the template as transformers renders it.
+            full = self.tokenizer.apply_chat_template(
+                messages, tokenize=False, continue_final_message=True, chat_template=template
+            )
             head, final = messages[:-1], messages[-1]
             spans = self._render_conversation(head, True, sample, chat_template)[1] if head else []
-            prefix = render(head, True) if head else ""
-            return prefix + final["content"], [*spans, (len(prefix), len(prefix) + len(final["content"]))]
+            if final["role"] == "assistant":
+                spans.append(final_message_span(full, final["content"], sample, "DriveCodeProcessor"))
+            return full, spans
         full = render(messages, add_generation_prompt)
         spans = []
         for i, message in enumerate(messages):
@@ -708,9 +717,9 @@ class DriveCodeProcessor(ProcessorMixin):
             add_generation_prompt (`bool`, *optional*, defaults to `False`):
                 Append the assistant header (inference on a conversation that ends with a user turn).
             continue_final_message (`bool`, *optional*, defaults to `False`):
-                Leave the final message, an assistant one, open for the model to continue (a prefill such as
-                `"Speed:"`): rendered as the chat before it with the assistant header, then the message's text.
-                Conversations only; not with `add_generation_prompt`. No labels by default.
+                Leave the final message (an assistant one, usually) open for the model to continue (a prefill such
+                as `"Speed:"`), rendered as the tokenizer's `apply_chat_template(..., continue_final_message=True)`
+                renders it. Conversations only; not with `add_generation_prompt`. No labels by default.
             padding (`bool` or `str`, *optional*, defaults to `False`):
                 `True` / `"longest"`, `"max_length"` or `False` / `"do_not_pad"`.
             truncation (`bool`, *optional*):

@@ -30,7 +30,7 @@ from .processing_drivecode import (
     _check_number_mode,
     _shift_pairs,
     check_continue_final_message,
-    check_final_message,
+    final_message_span,
     require_processor_config,
     role_and_content,
 )
@@ -305,17 +305,18 @@ class DriveCodeVLMProcessor(ProcessorMixin):
                 values += vals
                 prs, pair_offset = _shift_pairs(prs, pair_offset)
                 pairs += prs
-        final_text = None
         if continue_final_message:
-            # The final assistant message left open (a prefill): the chat before it with the generation prompt,
-            # then the message's text (see `DriveCodeProcessor.__call__`).
-            check_final_message(messages, i, "DriveCodeVLMProcessor")
-            final_text = "".join(p["text"] for p in messages[-1]["content"] if p["type"] == "text")
-            messages = messages[:-1]
-            add_generation_prompt = True
-        full = self._render(messages, add_generation_prompt) if messages else ""
+            # The final message left open (a prefill), rendered by the VLM's processor as transformers renders it;
+            # the assistant turns before it located as below.
+            full = self.vlm_processor.apply_chat_template(
+                messages, tokenize=False, continue_final_message=True, chat_template=self.chat_template
+            )
+            head, final = messages[:-1], messages[-1]
+        else:
+            full = self._render(messages, add_generation_prompt)
+            head, final = messages, None
         spans = []
-        for k, message in enumerate(messages):
+        for k, message in enumerate(head):
             if message["role"] != "assistant":
                 continue
             upto = self._render(messages[: k + 1], False)
@@ -326,9 +327,11 @@ class DriveCodeVLMProcessor(ProcessorMixin):
                     f"assistant turn cannot be located for the labels."
                 )
             spans.append((len(prefix), len(upto)))
-        if final_text is not None:
-            spans.append((len(full), len(full) + len(final_text)))
-            full += final_text
+        if final is not None and final["role"] == "assistant":
+            texts = [p["text"] for p in final["content"] if p["type"] == "text"]
+            end = final_message_span(full, texts[-1] if texts else "", i, "DriveCodeVLMProcessor")[1]
+            start = final_message_span(full, texts[0], i, "DriveCodeVLMProcessor")[0] if texts else end
+            spans.append((start, end))
         return full, values, pairs, spans, images
 
     def _label_row(
