@@ -594,3 +594,6 @@ def test_text_only_rows_lose_their_frames_and_image_placeholders(tmp_path):
     assert [c[0]["value"] for c in text["conversations"]] == ["Speed 3 m/s. Next?"] * 2
     plain = load_driving_dataset(tmp_path / "train.json").remove_columns(["images"])
     assert _text_only(plain) is plain  # nothing to drop
+    # eval drops them only once the model is known to read text only (a vision checkpoint keeps them)
+    kept = _text_only(load_driving_dataset(tmp_path, split="train"), drop_placeholders=False)
+    assert kept["conversations"][0][0]["value"].startswith("<image>\n")

@@ -322,23 +322,23 @@ def _train_record(out: Path, args: argparse.Namespace, status: str, **extra) -> 
     (out / TRAIN_RECORD).write_text(json.dumps(json_safe(record), indent=1, default=str))
 
 
-def _text_only(dataset):
+def _without_image_placeholders(conversations: list[dict]) -> list[dict]:
+    return [{**t, "value": t["value"].replace("<image>\n", "").replace("<image>", "")} for t in conversations]
+
+
+def _text_only(dataset, drop_placeholders: bool = True):
     """The rows without their frames, for a model that reads text only: the Image column dropped (not decoded)
-    and, on rendered data, the `<image>` placeholders taken out of the turns, so that the prompts are the ones
-    the closed loop writes (it renders no frame for such a model); they would be read as text."""
+    and, on rendered data (`drop_placeholders`), the `<image>` placeholders taken out of the turns, so that the
+    prompts are the ones the closed loop writes (it renders no frame for such a model); they would be read as
+    text."""
     if "images" not in dataset.column_names:
         return dataset
     dataset = dataset.remove_columns(["images"])
-
-    def drop_placeholders(row: dict) -> dict:
-        turns = [
-            {**t, "value": t["value"].replace("<image>\n", "").replace("<image>", "")}
-            for t in row["conversations"]
-        ]
-        return {"conversations": turns}
-
-    if any("<image>" in t["value"] for conv in dataset["conversations"] for t in conv):
-        dataset = dataset.map(drop_placeholders, desc="dropping <image> from the text-only prompts")
+    if drop_placeholders and any("<image>" in t["value"] for conv in dataset["conversations"] for t in conv):
+        dataset = dataset.map(
+            lambda row: {"conversations": _without_image_placeholders(row["conversations"])},
+            desc="dropping <image> from the text-only prompts",
+        )
     return dataset
 
 
@@ -451,7 +451,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     )  # default: once, at the end
     eval_features = generation_samples = None
     if eval_steps and test is not None and len(test) > 0:
-        held_out = _text_only(test).select(range(min(args.eval_samples, len(test))))
+        held_out = _text_only(test.select(range(min(args.eval_samples, len(test)))))
         eval_features = (
             encode_dataset(processor, held_out)
             if collator is None
@@ -614,7 +614,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     from .training.experiment import generate_answers
 
     raw_split = load_driving_dataset(args.data, split=args.split)
-    split = _text_only(raw_split)
+    split = _text_only(raw_split, drop_placeholders=False)  # (whether to drop them depends on the model)
     if len(split) == 0:
         raise CLIError(f"--split {args.split} of {args.data} holds no samples: nothing to evaluate")
     if "targets" not in split.column_names:
@@ -627,9 +627,12 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     from .pretrained_base import load_checkpoint
 
     model, processor = load_checkpoint(args.checkpoint, args.device, args.dtype)
-    # A wrapped pretrained VLM answers with the frames.
+    # A wrapped pretrained VLM answers with the frames; a text-only model on rendered rows reads the prompts
+    # without their `<image>` placeholders, as it was trained (a model with its own vision path keeps them).
     if hasattr(processor, "vlm_processor") and "images" in raw_split.column_names:
         samples = raw_split.select(range(len(samples))).to_list()
+    elif getattr(processor, "image_processor", None) is None:
+        samples = [{**s, "conversations": _without_image_placeholders(s["conversations"])} for s in samples]
     result = generate_answers(
         model, processor, samples, batch_size=args.batch_size, max_new_tokens=args.max_new_tokens
     )
