@@ -395,9 +395,15 @@ def test_a_folder_whose_splits_share_ids_is_warned_about(tmp_path):
     # Before, train copied into test trained and evaluated on the same rows without a word.
     _write(tmp_path / "train.json", [_row(0), _row(1)])
     _write(tmp_path / "test.json", [_row(1, split="test"), _row(2, split="test")])
-    with pytest.warns(UserWarning, match=r"1 row id\(s\) are in both 'test' and 'train' \(the first: 's1'\)"):
+    with pytest.warns(
+        UserWarning, match=r"1 row\(s\) of 'test' are in 'train' too, same id and turns \(the first: 's1'\)"
+    ):
         load_driving_dataset(tmp_path)
-    _write(tmp_path / "test.json", [_row(2, split="test")])
+    # Other rows under the same ids (per-file counters) are not the same rows: no warning.
+    other = [_row(1, split="test"), _row(2, split="test")]
+    other[0]["conversations"] = [{**other[0]["conversations"][0], "value": "Ego speed 9.00 m/s. What next?"},
+                                 other[0]["conversations"][1]]  # fmt: skip
+    _write(tmp_path / "test.json", other)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         load_driving_dataset(tmp_path)

@@ -433,18 +433,24 @@ def load_driving_dataset(path: str | Path, split: str | None = None):
 
 
 def _warn_shared_ids(path: Path, splits: dict) -> None:
-    """Warn when two splits of a folder share row ids (a hand-assembled folder: train copied into test, say): an
-    evaluation there would score rows the model trained on."""
-    first_split: dict[str, str] = {}
+    """Warn when two splits of a folder hold the same row (the same id and the same turns: train copied into
+    test, say): an evaluation there would score rows the model trained on. Ids alone may repeat across files
+    (per-file counters), so the turns are compared too."""
+    first: dict[str, tuple[str, str]] = {}  # id -> (split, turns as JSON)
     for name, ds in splits.items():
+        if "id" not in ds.column_names:
+            continue
         shared: dict[str, list[str]] = {}
-        for i in ds["id"] if "id" in ds.column_names else []:
-            owner = i if i is None else first_split.setdefault(i, name)
-            if owner is not None and owner != name:
+        for i, turns in zip(ds["id"], ds["conversations"]):
+            if i is None:
+                continue
+            text = json.dumps(turns, sort_keys=True)
+            owner, owner_text = first.setdefault(i, (name, text))
+            if owner != name and owner_text == text:
                 shared.setdefault(owner, []).append(i)
         for other, common in shared.items():
             warnings.warn(
-                f"{path}: {len(common)} row id(s) are in both {other!r} and {name!r} (the first: {common[0]!r}); "
-                "an evaluation on one would score rows trained on in the other",
+                f"{path}: {len(common)} row(s) of {other!r} are in {name!r} too, same id and turns (the first: "
+                f"{common[0]!r}); an evaluation on one would score rows trained on in the other",
                 stacklevel=3,
             )
