@@ -131,6 +131,9 @@ def test_an_empty_or_non_image_frame_is_named_at_load_and_missing_frames_warn(tm
         (out / "images" / name).write_bytes(whole[: len(whole) * 2 // 3])
         with pytest.raises(ValueError, match=rf"row 1 \(id=.*\): frame images/{name} is cut short: "):
             load_driving_dataset(out, split="train")
+        # Padding or data appended after the end marker (sector padding, a motion-photo JPEG) is no cut.
+        (out / "images" / name).write_bytes(whole + b"\0" * 128)
+        assert len(load_driving_dataset(out, split="train")) == 2, name
     rows[1]["images"] = ["images/b.png"]
     (out / "train.json").write_text(json.dumps(rows[:2]))
     (out / "images" / "b.png").unlink()

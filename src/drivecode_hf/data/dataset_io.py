@@ -270,9 +270,10 @@ _IMAGE_SIGNATURES = (
 
 
 # The bytes a complete file of each format ends with (PNG's IEND chunk, JPEG's EOI, GIF's trailer), looked for
-# in its last `_TAIL` bytes so that a little padding after them passes. BMP and TIFF have no such end.
+# in its last `_TAIL` bytes so that padding or appended data after them passes; a file without them there is
+# decoded once to be sure (PIL reads some such files whole). BMP and TIFF have no such end.
 _IMAGE_ENDS = {b"\x89PNG": b"IEND\xaeB`\x82", b"\xff\xd8\xff": b"\xff\xd9", b"GIF8": b"\x3b"}
-_TAIL = 64
+_TAIL = 65536
 
 
 def _frame_problem(path: str) -> str | None:
@@ -292,9 +293,21 @@ def _frame_problem(path: str) -> str | None:
         declared = int.from_bytes(head[4:8], "little") + 8
         return f"cut short: {size} bytes, its header says {declared}" if size < declared else None
     end = next((e for h, e in _IMAGE_ENDS.items() if head.startswith(h)), None)
-    if end is not None and end not in tail:
-        return f"cut short: {size} bytes, and its format's end marker {end!r} is not among its last {_TAIL}"
+    if end is not None and end not in tail and not _decodes(path):
+        return f"cut short: {size} bytes, its format's end marker {end!r} missing, and it does not decode"
     return None
+
+
+def _decodes(path: str) -> bool:
+    """Whether PIL decodes the image file whole (only for a file that looks cut short)."""
+    try:
+        from PIL import Image
+
+        with Image.open(path) as image:
+            image.load()
+    except Exception:  # (PIL raises OSError, SyntaxError, ValueError... for a damaged file)
+        return False
+    return True
 
 
 def _to_dataset(rows: list[dict], folder: Path | None):
