@@ -397,9 +397,13 @@ def test_a_finished_run_is_replaced_only_with_overwrite_and_a_running_one_never(
     assert main(argv) == 0
     record = (out / "drivecode_train.json").read_text()
     assert main(argv) == 2
-    assert "holds a finished `drivecode train` run (drivecode arm, 1 steps); pass --overwrite" in _error_line(
-        capsys
-    )
+    line = _error_line(capsys)
+    assert "holds a finished `drivecode train` run (drivecode arm, 1 steps); pass --overwrite" in line
+    assert "--resume" not in line  # (saved without checkpoints: there is nothing to go on from)
+    from drivecode_hf.cli import build_parser, precheck
+
+    assert precheck(build_parser().parse_args(argv)) == 2  # the launcher refuses it before importing torch
+    assert "holds a finished" in _error_line(capsys)
     assert (out / "drivecode_train.json").read_text() == record
     with open(out / "drivecode_train.json") as handle:  # another process writing the run
         fcntl.flock(handle, fcntl.LOCK_EX)

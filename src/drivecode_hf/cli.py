@@ -268,20 +268,28 @@ def _check_train_output(args: argparse.Namespace, data_sha256: dict[str, str]) -
     out = Path(args.output).expanduser()
     checkpoint = _check_resume(out, args, data_sha256) if args.resume else None
     check_output_dir(out, overwrite=args.overwrite or args.resume, owned=_is_train_output, what="--output")
-    if not (args.resume or args.overwrite) and _is_train_output(out):
-        # A finished run is a trained model: replacing it takes a word (an interrupted one may be retrained).
-        try:
-            record = json.loads((out / TRAIN_RECORD).read_text())
-        except (OSError, ValueError):
-            record = {}
-        if isinstance(record, dict) and record.get("status") == "complete":
-            done = record.get("args") if isinstance(record.get("args"), dict) else {}
-            raise CLIError(
-                f"--output {args.output} holds a finished `drivecode train` run ({done.get('arm')} arm, "
-                f"{done.get('max_steps')} steps); pass --overwrite to replace it, or --resume (with a larger "
-                "--max-steps) to go on from it"
-            )
+    _check_finished_run(args)
     return out, checkpoint
+
+
+def _check_finished_run(args: argparse.Namespace) -> None:
+    """A finished run is a trained model: replacing it takes `--overwrite` (an interrupted one may be trained
+    again; its checkpoints are replaced)."""
+    out = Path(args.output).expanduser()
+    if args.resume or args.overwrite or not _is_train_output(out):
+        return
+    try:
+        record = json.loads((out / TRAIN_RECORD).read_text())
+    except (OSError, ValueError):
+        record = {}
+    if isinstance(record, dict) and record.get("status") == "complete":
+        done = record.get("args") if isinstance(record.get("args"), dict) else {}
+        go_on = any((out / "trainer").glob("checkpoint-*"))
+        raise CLIError(
+            f"--output {args.output} holds a finished `drivecode train` run ({done.get('arm')} arm, "
+            f"{done.get('max_steps')} steps); pass --overwrite to replace it"
+            + (", or --resume (with a larger --max-steps) to go on from it" if go_on else "")
+        )
 
 
 # The open record file whose lock says this process is writing the run (held until the process ends).
@@ -299,12 +307,15 @@ def _hold_train_lock(out: Path) -> None:
     handle = open(out / TRAIN_RECORD, "a")  # (the record is rewritten in place: the lock stays with it)
     try:
         fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
+    except BlockingIOError:
         handle.close()
         raise CLIError(
             f"--output {out}: another `drivecode train` is writing there now ({TRAIN_RECORD} is locked); wait for "
             "it to end or choose another folder"
         ) from None
+    except OSError as err:  # a file system without locks (some NFS, FUSE): go on unguarded, and say so
+        print(f"drivecode train: warning: cannot lock {out / TRAIN_RECORD} ({err}); nothing stops another run "
+              "from writing into the same folder", file=sys.stderr)  # fmt: skip
     _TRAIN_LOCK.append(handle)
 
 
@@ -570,6 +581,8 @@ def _is_eval_metrics(path: Path) -> bool:
     """Whether `path` holds what `drivecode eval --output` writes (a JSON object with its counts), which a new
     evaluation may replace."""
     try:
+        if path.stat().st_size > 1 << 20:  # (a metrics file is a few KiB; a data split may be GiBs)
+            return False
         metrics = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, ValueError):
         return False
@@ -601,7 +614,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
             )
         if written.is_dir():
             raise CLIError(f"--output {args.output} is a folder; give a file name (e.g. metrics.json)")
-        if written.exists() and not args.overwrite and not _is_eval_metrics(written):
+        if written.is_file() and not args.overwrite and not _is_eval_metrics(written):
             raise CLIError(
                 f"--output {args.output} exists and is not an earlier `drivecode eval` metrics file; choose "
                 "another name, or pass --overwrite to replace it"
@@ -988,6 +1001,8 @@ def precheck(args: argparse.Namespace) -> int | None:
             what = "data folder" if args.command == "data" else "--output"
             output = _demo_output(args) if args.command == "demo" else args.output
             check_output_dir(output, overwrite=args.overwrite, owned=owned, what=what)
+            if args.command == "train":
+                _check_finished_run(args)
     except (CLIError, OSError, ValueError) as err:
         return _user_error(args, err)
     return None
