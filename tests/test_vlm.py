@@ -509,8 +509,12 @@ def test_the_stock_image_text_to_text_pipeline_runs(wrapped):
     assert isinstance(out["generated_text"][-1]["content"], str)
     with pytest.raises(ValueError, match="got videos; DriveCode's VLM path reads images only"):
         processor(text=_prompts()[0], images=[random_image()], videos=[[random_image()]])
-    with pytest.raises(TypeError, match=r"unexpected arguments \['do_smaple'\]"):  # a typo is still named
-        processor(text=_prompts()[0], images=[random_image()], do_smaple=True)
+    for typo_or_own in (
+        "do_smaple",
+        "max_length",
+    ):  # a typo, or an option a processor could mean: still named
+        with pytest.raises(TypeError, match=rf"unexpected arguments \['{typo_or_own}'\]"):
+            processor(text=_prompts()[0], images=[random_image()], **{typo_or_own: 4})
 
 
 # -- saving -----------------------------------------------------------------------------------------------------

@@ -76,10 +76,15 @@ def _open_stored_image(image: Any) -> Any:
 
 
 def _generation_option_names() -> frozenset[str]:
-    """`GenerationConfig`'s fields (built once)."""
+    """`GenerationConfig`'s fields (built once), less those a processor call could mean for itself (`max_length`,
+    the special-token ids), which stay errors here."""
     global _GENERATION_OPTIONS
     if _GENERATION_OPTIONS is None:
-        _GENERATION_OPTIONS = frozenset(transformers.GenerationConfig().to_dict())
+        _GENERATION_OPTIONS = frozenset(
+            k
+            for k in transformers.GenerationConfig().to_dict()
+            if k != "max_length" and not k.endswith("token_id")
+        )
     return _GENERATION_OPTIONS
 
 
