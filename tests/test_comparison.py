@@ -171,3 +171,13 @@ def test_seeds_statistic_is_the_point_of_seeds_bootstrap_ci():
         assert seeds_statistic(v[1], stat) == stat(v[1][np.isfinite(v[1])])  # one seed: exactly `stat`
         low, high = seeds_bootstrap_ci(v, stat=stat, n_bootstrap=300)
         assert low < seeds_statistic(v, stat) < high
+
+
+def test_one_test_sample_gives_no_interval_over_seeds_either():
+    # As bootstrap_ci: one sample resamples to itself, and the "95 %" interval [2.5, 2.5] passed for certainty.
+    from drivecode_hf.evaluation.comparison import seeds_bootstrap_ci
+
+    assert all(math.isnan(x) for x in seeds_bootstrap_ci(np.array([[2.0], [3.0]])))
+    assert all(math.isnan(x) for x in seeds_bootstrap_ci(np.array([[2.0, np.nan], [3.0, np.nan]])))
+    low, high = seeds_bootstrap_ci(np.array([[2.0, 4.0], [3.0, 5.0]]))
+    assert low < high

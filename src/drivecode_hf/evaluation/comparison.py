@@ -177,7 +177,7 @@ def seeds_bootstrap_ci(
     keep = np.isfinite(v)
     columns = keep.any(axis=0)
     v, keep = v[:, columns], keep[:, columns]
-    if not v.size:
+    if v.shape[1] < 2:  # no test sample, or one, which resamples to itself (as `bootstrap_ci`)
         return [math.nan, math.nan]
     idx = np.random.default_rng(seed).integers(0, v.shape[1], size=(n_bootstrap, v.shape[1]))
     stats = _mean_over_seeds(_seed_stats(v, keep, idx, stat))
