@@ -93,7 +93,7 @@ def test_a_bad_seed_is_refused_before_anything_is_written(tmp_path, seed):
     ("scenarios", "message"),
     [
         ("highway", r"scenarios must be a sequence of names, got the string 'highway'; write \['highway'\]"),
-        ((), r"unknown scenarios \[\]"),
+        ((), r"no scenarios given"),
         (["highway", "higway"], r"unknown scenarios \['higway'\]"),
         (["highway", "merge", "highway"], r"scenarios \['highway'\] given more than once"),
     ],

@@ -62,6 +62,11 @@ def test_llava_json_and_dataset_from_a_folder(tmp_path):
         load_driving_dataset(tmp_path / "train.json", split="test")
     assert len(load_driving_dataset(tmp_path / "test.json", split="test")) == 1
     assert len(load_driving_dataset(_write(tmp_path / "empty.json", []), split="test")) == 0
+    no_field = _write(tmp_path / "plain.json", [{k: v for k, v in _row(0).items() if k != "split"}])
+    with pytest.raises(
+        ValueError, match=r"plain.json: no row has split 'train' \(the rows have no 'split' field\)"
+    ):
+        load_driving_dataset(no_field, split="train")
 
 
 def test_llava_image_key_is_folded_into_images(tmp_path):

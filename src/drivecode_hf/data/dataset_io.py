@@ -417,12 +417,18 @@ def load_driving_dataset(path: str | Path, split: str | None = None):
     if path.is_file():
         rows = _load_normalised(path, None)
         if split is not None:
-            present = sorted({str(r.get("split")) for r in rows})
+            present = sorted({str(r["split"]) for r in rows if r.get("split") is not None})
+            n_rows = len(rows)
             rows = [r for r in rows if r.get("split") == split]
-            if present and not rows:  # (an empty file is empty in every split)
+            if n_rows and not rows:  # (an empty file is empty in every split)
                 raise ValueError(
-                    f"{path}: no row has split {split!r} (the rows' 'split' fields: {present}); "
-                    "give one of them, or no split to load every row"
+                    f"{path}: no row has split {split!r} "
+                    + (
+                        f"(the rows' 'split' fields: {present}); give one of them, or no split to load every row"
+                        if present
+                        else "(the rows have no 'split' field); load the file without split=, or its folder, "
+                        "where a file's name is its split"
+                    )
                 )
         return _to_dataset(rows, path.parent)
     listed = _check_generated_folder(path)

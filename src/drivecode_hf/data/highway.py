@@ -214,11 +214,11 @@ def check_scenarios(scenarios: Sequence[str], where: str) -> tuple[str, ...]:
             f"write [{scenarios!r}] for one scenario"
         )
     scenarios = tuple(scenarios)
+    if not scenarios:
+        raise ValueError(f"{where}: no scenarios given; known: {sorted(SCENARIOS)}")
     unknown = [s for s in scenarios if s not in SCENARIOS]
-    if unknown or not scenarios:
-        raise ValueError(
-            f"{where}: unknown scenarios {unknown or list(scenarios)}; known: {sorted(SCENARIOS)}"
-        )
+    if unknown:
+        raise ValueError(f"{where}: unknown scenarios {unknown}; known: {sorted(SCENARIOS)}")
     repeated = sorted({s for s in scenarios if scenarios.count(s) > 1})
     if repeated:  # (it would change the round-robin and the splits, not add a scenario)
         raise ValueError(f"{where}: scenarios {repeated} given more than once in {list(scenarios)}")
