@@ -370,6 +370,7 @@ def test_dagger_command_writes_a_data_folder_with_the_source_rows(tiny_checkpoin
     argv = ["dagger", "--checkpoint", str(tiny_checkpoint), "--data", str(source), "--output", str(out),
             "--episodes", "1", "--steps", "2"]  # fmt: skip
     assert main(argv) == 0
+    assert "warning" not in capsys.readouterr().err  # the default seeds (40000..) are not drive's
     before, after = load_driving_dataset(source), load_driving_dataset(out)  # both check their meta.json
     added = [r for r in after["train"] if r["origin"] == "dagger"]
     assert added and len(after["train"]) == len(before["train"]) + len(added)
@@ -386,6 +387,11 @@ def test_dagger_command_writes_a_data_folder_with_the_source_rows(tiny_checkpoin
     capsys.readouterr()
     assert main([*argv[:5], "--output", str(source), *argv[7:]]) == 2
     assert "is the --data folder" in capsys.readouterr().err
+    # Seeds drive evaluates on by default get a warning (a model trained on them is driven on its training states).
+    assert main([*argv[:5], "--output", str(tmp_path / "on_drive_seeds"), *argv[7:], "--seed", "10003"]) == 0
+    assert "env seeds 10003..10003 include `drivecode drive`'s default evaluation seeds (10000..10004)" in (
+        capsys.readouterr().err
+    )
 
 
 def test_resolve_checkpoints_model_folder_and_demo_layout(tmp_path):

@@ -17,6 +17,8 @@ from pathlib import Path
 DEFAULT_SCENARIOS = ("highway", "merge", "dense", "merge3")
 BASELINES = ("expert", "expert-plan", "constant")
 DRIVE_OUTPUTS = frozenset({"results.json", "results.md", "episode.png", "latency.png"})
+# `drivecode drive`'s defaults: its episodes use env seeds DRIVE_SEED .. DRIVE_SEED + DRIVE_EPISODES - 1.
+DRIVE_SEED, DRIVE_EPISODES = 10_000, 5
 """Everything `drivecode drive` writes into `--output`; a folder holding anything else is refused."""
 
 
@@ -189,7 +191,9 @@ def add_drive_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser
         default=None,
         help="policies to run (default: every arm found, plus expert, expert-plan and constant)",
     )
-    p.add_argument("--episodes", type=_positive_int, default=5, help="episodes per scenario and policy")
+    p.add_argument(
+        "--episodes", type=_positive_int, default=DRIVE_EPISODES, help="episodes per scenario and policy"
+    )
     p.add_argument("--steps", type=_positive_int, default=40, help="policy steps (0.5 s) per episode at most")
     p.add_argument(
         "--scenario",
@@ -205,7 +209,9 @@ def add_drive_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser
         default=None,
         help="scenarios seen in training (default: highway merge)",
     )
-    p.add_argument("--seed", type=_non_negative_int, default=10_000, help="episode e uses env seed SEED + e")
+    p.add_argument(
+        "--seed", type=_non_negative_int, default=DRIVE_SEED, help="episode e uses env seed SEED + e"
+    )
     p.add_argument(
         "--route-speed", type=_positive_float, default=15.0, help="route length = this x episode time (m/s)"
     )
@@ -381,6 +387,12 @@ def run_dagger(args: argparse.Namespace) -> int:
     folder = arms.get("drivecode") or next(iter(arms.values()))
     scenarios = args.scenarios or (meta.get("settings") or {}).get("scenarios") or ["highway", "merge"]
     seed = DAGGER_SEED if args.seed is None else args.seed
+    drive_seeds = range(DRIVE_SEED, DRIVE_SEED + DRIVE_EPISODES)
+    if seed < drive_seeds.stop and drive_seeds.start < seed + args.episodes:
+        print(f"drivecode dagger: warning: env seeds {seed}..{seed + args.episodes - 1} include `drivecode drive`'s "
+              f"default evaluation seeds ({drive_seeds.start}..{drive_seeds.stop - 1}): a model trained on these "
+              f"rows would be driven on states it was trained on; the default --seed is {DAGGER_SEED}",
+              file=sys.stderr)  # fmt: skip
     # Checks the output folder (foreign files, writability) before the rollouts.
     staging = start_dataset_write(args.output, overwrite=args.overwrite)
     try:
