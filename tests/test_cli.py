@@ -376,6 +376,7 @@ def test_resume_takes_the_runs_own_arguments_and_refuses_others(trained, data_di
             ["--tokenizer", "/nonexistent/tok"],
             "--tokenizer /nonexistent/tok: not a tokenizer folder or a reachable",
         ),
+        (["--vocab-size", "1"], "vocab_size 1 is below 263, the 256 byte symbols and 7 special tokens"),
     ],
 )
 def test_train_names_a_bad_model_size_or_tokenizer_option(data_dir, tmp_path, options, message, capsys):
