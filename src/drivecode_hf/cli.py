@@ -472,9 +472,12 @@ def _cmd_train(args: argparse.Namespace) -> int:
         # Before training: a sample the evaluation at the end could not score would fail it after all the steps.
         from .evaluation.metrics import check_scoring_targets
 
-        check_scoring_targets(
-            generation_samples, f"--data {args.data} (test split, evaluated during training)"
-        )
+        try:
+            check_scoring_targets(
+                generation_samples, f"--data {args.data} (test split, evaluated during training)"
+            )
+        except ValueError as err:
+            raise CLIError(f"{err} (--eval-steps 0 trains without evaluating)") from None
     elif eval_steps:
         print(f"no test split in {args.data}: training without evaluation")
         eval_steps = 0
