@@ -546,9 +546,21 @@ def test_demo_refuses_a_folder_of_other_files(monkeypatch, tmp_path, capsys):
     assert "already holds files this command did not write (work)" in _error_line(capsys)
     earlier = tmp_path / "earlier"  # an earlier demo's output is its own to replace
     earlier.mkdir()
-    (earlier / "results.json").write_text("{}")
+    (earlier / "results.json").write_text('{"settings": {}, "arms": {}}')
     assert main(["demo", "--tiny", "--vision", "--output", str(earlier)]) == 0
     assert ran == [str(mine), str(earlier)]
+    # Any other results.json (a `drivecode drive` output, a user's) is no demo output; nor may --resume write
+    # into a folder of other files. Before, both were replaced.
+    drive_output = tmp_path / "drive"
+    drive_output.mkdir()
+    (drive_output / "results.json").write_text('{"policies": {}}')
+    for extra in ([], ["--resume"]):
+        assert main(["demo", "--tiny", *extra, "--output", str(drive_output)]) == 2
+        assert "already holds files this command did not write (results.json)" in _error_line(capsys)
+    assert ran == [str(mine), str(earlier)]
+    # The vision demo trains one arm once: the text demo's options are named, not ignored.
+    assert main(["demo", "--tiny", "--vision", "--train-seeds", "3", "--output", str(tmp_path / "v")]) == 2
+    assert "--train-seeds: options of the text demo" in _error_line(capsys)
 
 
 def test_eval_output_is_never_written_into_the_data_or_checkpoint_folder(trained, data_dir, capsys):

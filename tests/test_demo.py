@@ -219,3 +219,22 @@ def test_a_rerun_without_the_closed_loop_removes_the_earlier_runs_episode_plot(t
     assert (tmp_path / "episodes.png").is_file()
     run_demo(tmp_path, replace(tiny, closed_loop_episodes=0), progress=False)
     assert not (tmp_path / "episodes.png").exists() and (tmp_path / "trajectories.png").is_file()
+
+
+def test_an_arm_run_removes_its_earlier_result_before_writing_weights(tmp_path, monkeypatch):
+    # Before, a run interrupted after saving its weights (during its evaluation or closed loop) left the earlier
+    # run's result beside them, which `--resume` reused: checkpoint/ then held a model results.json did not describe.
+    import drivecode_hf.data as data
+    from drivecode_hf.demo import DemoSettings, _run_arm
+
+    (tmp_path / "arms").mkdir()
+    earlier = tmp_path / "arms" / "drivecode.json"
+    earlier.write_text('{"fingerprint": "old"}')
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(data, "load_driving_dataset", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        _run_arm("drivecode", str(tmp_path), DemoSettings.tiny())
+    assert not earlier.exists()

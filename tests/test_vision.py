@@ -8,6 +8,7 @@ identical outputs, and bad inputs raise errors that name what was given and what
 
 from __future__ import annotations
 
+import json
 import math
 from types import SimpleNamespace
 
@@ -678,6 +679,11 @@ def test_vision_demo_tiny_runs_end_to_end(tmp_path):
 
     results = run_vision_demo(tmp_path, tiny=True)
     assert results["train"]["final_loss"] < results["train"]["first_loss"]
+
+    def not_json(constant):  # NaN / Infinity: Python writes them, standard JSON has none
+        raise AssertionError(f"results.json holds {constant}")
+
+    json.loads((tmp_path / "results.json").read_text(), parse_constant=not_json)
     assert results["image_tokens_per_clip"] == 2 * image_processor().num_image_tokens(150, 600)
     assert (tmp_path / "checkpoint" / "vision_drivecode.py").exists()
 

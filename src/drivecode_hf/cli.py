@@ -704,17 +704,38 @@ def _demo_output(args: argparse.Namespace) -> str:
 
 
 def _is_demo_output(folder: Path) -> bool:
-    """An earlier `drivecode demo` (or `--vision`) output: its results, or the arm runs a crashed one left."""
-    return (folder / "results.json").is_file() or (folder / "work" / "arms").is_dir()
+    """An earlier `drivecode demo` (or `--vision`) output: its results (a `results.json` with the demo's
+    `settings`, not any file of that name: `drivecode drive` writes one too), or the work a crashed one left."""
+    if (folder / "work" / "arms").is_dir() or (folder / "work" / "data" / "meta.json").is_file():
+        return True
+    try:
+        results = json.loads((folder / "results.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return False
+    # ("arms": the text demo's; "test_loss": the vision demo's)
+    return (
+        isinstance(results, dict)
+        and isinstance(results.get("settings"), dict)
+        and ("arms" in results or "test_loss" in results)
+    )
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
     if args.vision and args.extra_data:
         raise CLIError("--extra-data adds rows to the text demo's data; the --vision demo does not take it")
-    if not args.resume:  # (the launcher's `precheck` did it already; `python -m drivecode_hf.cli` did not)
-        from .data.dataset_io import check_output_dir
+    if args.vision:
+        # (the vision demo trains one arm once, with its own closed loop: these options are the text demo's)
+        given = [f"--{n.replace('_', '-')}" for n in ("train_seeds", "jobs", "drive_episodes", "resume")
+                 if getattr(args, n) not in (None, False)]  # fmt: skip
+        if given:
+            raise CLIError(
+                f"{', '.join(given)}: options of the text demo; the --vision demo does not take them"
+            )
+    # With --resume too: the folder must be an earlier demo output (or new), never one of other files.
+    # (The launcher's `precheck` did it already; `python -m drivecode_hf.cli` did not.)
+    from .data.dataset_io import check_output_dir
 
-        check_output_dir(_demo_output(args), overwrite=args.overwrite, owned=_is_demo_output, what="--output")
+    check_output_dir(_demo_output(args), overwrite=args.overwrite, owned=_is_demo_output, what="--output")
     if args.vision:
         from .vision_demo import run_vision_demo
 
@@ -995,7 +1016,9 @@ def precheck(args: argparse.Namespace) -> int | None:
     """The output-folder checks of `data` and `train`, which need only the standard library: the launcher runs
     them before importing the package, so a refused folder is reported at once. Returns 2 on a refusal."""
     try:
-        if args.command in ("data", "train", "demo") and not getattr(args, "resume", False):
+        if args.command == "demo" or (
+            args.command in ("data", "train") and not getattr(args, "resume", False)
+        ):
             from .data.dataset_io import check_output_dir, is_driving_dataset
 
             owned = {"data": is_driving_dataset, "train": _is_train_output, "demo": _is_demo_output}[

@@ -179,6 +179,9 @@ def _run_arm(
 
     work = Path(workdir)
     name = arm_dir_name(arm, train_seed)
+    # An earlier run's result goes before this run writes its weights over that run's: an interruption in
+    # between must not leave it beside weights it does not describe (which `--resume` would reuse).
+    (work / "arms" / f"{name}.json").unlink(missing_ok=True)
     data = load_driving_dataset(work / "data")  # a DatasetDict, checked against meta.json
     train = data["train"].to_list()
     test = data["test"].select(range(min(len(data["test"]), settings.max_eval_samples))).to_list()

@@ -359,7 +359,10 @@ def run_vision_demo(
         "reference_answers": [c["conversations"][1]["value"] for c in test[:2]],
         "timing": {"data_seconds": data_seconds, "total_seconds": time.perf_counter() - t0},
     }
-    (out / "results.json").write_text(json.dumps(results, indent=2, default=float))
+    from .evaluation.report import json_safe
+
+    # NaN (a field no answer parsed) as null: standard JSON, as the text demo writes it.
+    (out / "results.json").write_text(json.dumps(json_safe(results), indent=2, default=float))
     print(
         f"vision arm: train loss {losses[0]:.3f} -> {losses[-1]:.3f}; test loss {right:.3f} with its frames, "
         f"{wrong:.3f} with other clips' frames; parsed {metrics.get('n_evaluated')}/{metrics.get('n')}, "
