@@ -387,6 +387,15 @@ def test_dagger_command_writes_a_data_folder_with_the_source_rows(tiny_checkpoin
     capsys.readouterr()
     assert main([*argv[:5], "--output", str(source), *argv[7:]]) == 2
     assert "is the --data folder" in capsys.readouterr().err
+    # A plain data folder (a copy of the source, say) is not the command's to replace; an earlier round is.
+    # Before, any `drivecode data` folder was replaced without --overwrite.
+    import shutil
+
+    shutil.copytree(source, tmp_path / "copy")
+    assert main([*argv[:5], "--output", str(tmp_path / "copy"), *argv[7:]]) == 2
+    assert "already holds files this command did not write" in capsys.readouterr().err
+    assert main([*argv[:5], "--output", str(out), *argv[7:], "--seed", "40100"]) == 0  # its own earlier round
+    capsys.readouterr()
     # Seeds drive evaluates on by default get a warning (a model trained on them is driven on its training states).
     assert main([*argv[:5], "--output", str(tmp_path / "on_drive_seeds"), *argv[7:], "--seed", "10003"]) == 0
     assert "env seeds 10003..10003 include `drivecode drive`'s default evaluation seeds (10000..10004)" in (

@@ -73,6 +73,11 @@ def _read_meta(folder: Path) -> dict | None:
     return meta if isinstance(meta, dict) else None
 
 
+def is_dagger_dataset(folder: str | Path) -> bool:
+    """True for a `drivecode dagger` output (a dataset folder whose `meta.json` records a DAgger round)."""
+    return is_driving_dataset(folder) and "dagger" in (_read_meta(Path(folder)) or {})
+
+
 def is_driving_dataset(folder: str | Path) -> bool:
     """True when `folder` holds only what `generate_dataset` writes, with its `meta.json` (readable)."""
     folder = Path(folder)
@@ -124,12 +129,15 @@ def check_output_dir(
     return path
 
 
-def start_dataset_write(out_dir: str | Path, *, overwrite: bool = False) -> Path:
+def start_dataset_write(
+    out_dir: str | Path, *, overwrite: bool = False, owned: Any = is_driving_dataset
+) -> Path:
     """Check `out_dir` (see `check_output_dir`) and create the hidden staging folder the writer fills.
 
-    Replacing a previous dataset folder needs no `overwrite`; a folder holding anything else does.
+    Replacing a previous dataset folder (`owned`, by default any `drivecode data` folder) needs no `overwrite`; a
+    folder holding anything else does.
     """
-    out = check_output_dir(out_dir, overwrite=overwrite, owned=is_driving_dataset, what="data folder")
+    out = check_output_dir(out_dir, overwrite=overwrite, owned=owned, what="data folder")
     out.parent.mkdir(parents=True, exist_ok=True)
     return Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
 

@@ -367,6 +367,7 @@ def run_dagger(args: argparse.Namespace) -> int:
     from ..data.dataset_io import (
         abandon_dataset_write,
         finish_dataset_write,
+        is_dagger_dataset,
         read_dataset_rows,
         start_dataset_write,
     )
@@ -394,7 +395,9 @@ def run_dagger(args: argparse.Namespace) -> int:
               f"rows would be driven on states it was trained on; the default --seed is {DAGGER_SEED}",
               file=sys.stderr)  # fmt: skip
     # Checks the output folder (foreign files, writability) before the rollouts.
-    staging = start_dataset_write(args.output, overwrite=args.overwrite)
+    # Only an earlier DAgger round is its own to replace: a plain data folder (another run's, a copy of the
+    # source) takes --overwrite.
+    staging = start_dataset_write(args.output, overwrite=args.overwrite, owned=is_dagger_dataset)
     try:
         torch.set_num_threads(args.threads)
         print(f"DAgger round: {folder} drives {args.episodes} episodes on {', '.join(scenarios)} "
