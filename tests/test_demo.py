@@ -238,3 +238,28 @@ def test_an_arm_run_removes_its_earlier_result_before_writing_weights(tmp_path, 
     with pytest.raises(KeyboardInterrupt):
         _run_arm("drivecode", str(tmp_path), DemoSettings.tiny())
     assert not earlier.exists()
+
+
+def test_extra_dagger_rows_of_a_test_episode_are_refused_whatever_their_id(tmp_path):
+    # A DAgger row names its episode by seed + episode (as the closed loop does), a generated row by
+    # seed * 1_000_003 + episode: DAgger episode 1 of seed 1 is generated episode 2 of seed 0, the test episode
+    # here, though the ids differ. Before, such rows were added (the check compared id strings).
+    from drivecode_hf.data.dataset_io import finish_dataset_write, start_dataset_write
+    from drivecode_hf.data.highway import generate_dataset
+    from drivecode_hf.demo import _add_train_rows
+
+    data = tmp_path / "data"
+    samples = generate_dataset(
+        data, n_episodes=3, steps_per_episode=3, scenarios=("highway",), progress=False
+    )
+    assert {s["id"].rsplit("-t", 1)[0] for s in samples if s["split"] == "test"} == {"highway-s0-e00002"}
+    meta = json.loads((data / "meta.json").read_text())
+    scene = tmp_path / "scene"
+    row = {**samples[0], "id": "highway-s1-e00001-t0001-dagger", "origin": "dagger", "split": "train"}
+    finish_dataset_write(start_dataset_write(scene), scene, [*samples, row], meta)
+    with pytest.raises(ValueError, match="1 rows of episodes the demo tests on"):
+        _add_train_rows(data, samples, scene)
+    other = tmp_path / "other"  # env seed 1 + 2 = 3: no test episode
+    row = {**row, "id": "highway-s1-e00002-t0001-dagger"}
+    finish_dataset_write(start_dataset_write(other), other, [*samples, row], meta)
+    assert len(_add_train_rows(data, samples, other)) == len(samples) + 1

@@ -626,10 +626,16 @@ def _arm_runs(work: Path, settings: DemoSettings, tasks: list[tuple[str, int]], 
 _SAMPLE_ID_RE = re.compile(r"((.+)-s(-?\d+)-e(\d+))-t\d+")
 
 
-def _episode_key(sample_id: str) -> str | None:
-    """`{scenario}-s{seed}-e{episode}` of a generated sample id, else None."""
+def _env_episode(sample_id: str) -> tuple[str, int] | None:
+    """`(scenario, env seed)` of the episode a sample id names: `seed * 1_000_003 + episode` for a generated row
+    (`generate_dataset`), `seed + episode` for a DAgger row (`...-dagger`, as the closed loop seeds its
+    episodes); None for another id."""
     match = _SAMPLE_ID_RE.match(sample_id)
-    return match.group(1) if match else None
+    if match is None:
+        return None
+    seed, episode = int(match.group(3)), int(match.group(4))
+    env_seed = seed + episode if sample_id.endswith("-dagger") else seed * 1_000_003 + episode
+    return match.group(2), env_seed
 
 
 def _add_train_rows(
@@ -655,8 +661,10 @@ def _add_train_rows(
         raise ValueError(f"demo: extra_train_data {extra} adds no train row the generated data lacks")
     # A folder of other settings (e.g. longer episodes from the same env seeds) can hold more states of an
     # episode the demo tests on: training on them would leak the test split.
-    test_episodes = {_episode_key(s["id"]) for s in samples if s["split"] == "test"}
-    leaked = [r["id"] for r in added if _episode_key(r["id"]) in test_episodes]
+    # Compared by the simulator episode (scenario, env seed), as ids of DAgger rows and generated rows of other
+    # seeds spell the same episode differently (DAgger episode 0 on seed 4 is generated episode 4 of seed 0).
+    test_episodes = {_env_episode(s["id"]) for s in samples if s["split"] == "test"} - {None}
+    leaked = [r["id"] for r in added if _env_episode(r["id"]) in test_episodes]
     if leaked:
         raise ValueError(
             f"demo: extra_train_data {extra} holds {len(leaked)} rows of episodes the demo tests on (first: "
@@ -664,12 +672,8 @@ def _add_train_rows(
         )
     # DAgger rows (`{scenario}-s{seed}-e{episode}-t{step}-dagger`) come from env seed `seed + episode`, as the
     # closed loop's episodes do: one labelled on a seed the closed loop drives would be its own evaluation.
-    dagger = [
-        (r["id"], (m.group(2), int(m.group(3)) + int(m.group(4))))
-        for r in added
-        if r["id"].endswith("-dagger") and (m := _SAMPLE_ID_RE.match(r["id"]))
-    ]
-    on_driven = [rid for rid, key in dagger if key in driven]
+    dagger = [(r["id"], _env_episode(r["id"])) for r in added if r["id"].endswith("-dagger")]
+    on_driven = [rid for rid, key in dagger if key is not None and key in driven]
     if on_driven:
         raise ValueError(
             f"demo: extra_train_data {extra} holds {len(on_driven)} DAgger rows of episodes the closed loop drives "
