@@ -418,6 +418,13 @@ def test_resolve_checkpoints_model_folder_and_demo_layout(tmp_path):
     dc = arm(demo / "work" / "arms" / "drivecode", "drivecode")
     arm(demo / "checkpoint", "drivecode")
     assert resolve_checkpoints(demo) == {"drivecode": dc, "text": demo / "work" / "arms" / "text"}
+    # A further training seed's arm is driven too, by its folder's name (it was dropped for its number mode's).
+    seed1 = arm(demo / "work" / "arms" / "drivecode-seed1", "drivecode")
+    assert resolve_checkpoints(demo) == {
+        "drivecode": dc,
+        "drivecode-seed1": seed1,
+        "text": demo / "work" / "arms" / "text",
+    }
     with pytest.raises(FileNotFoundError, match="neither a model folder"):
         resolve_checkpoints(tmp_path / "nothing")
 

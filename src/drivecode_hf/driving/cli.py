@@ -137,7 +137,8 @@ def resolve_checkpoints(path: str | Path) -> dict[str, Path]:
     """Arm name -> model folder, for a model folder or a `drivecode demo` output folder.
 
     A model folder is named by its config's `number_mode`. In a demo folder, `work/arms/<arm>/` (or `arms/<arm>/`)
-    gives every arm and `checkpoint/` stands in for its own arm when those lack it.
+    gives every arm, each further training seed's by its folder's name (`drivecode-seed1`, ...), and
+    `checkpoint/` stands in for its own arm when those lack it.
     """
     path = Path(path)
     if (path / "config.json").is_file():
@@ -147,7 +148,8 @@ def resolve_checkpoints(path: str | Path) -> dict[str, Path]:
         if arms_dir.is_dir():
             for sub in sorted(arms_dir.iterdir()):
                 if (sub / "config.json").is_file():
-                    found.setdefault(_number_mode(sub), sub)
+                    mode = _number_mode(sub)
+                    found.setdefault(sub.name if sub.name.startswith(f"{mode}-") else mode, sub)
     if (path / "checkpoint" / "config.json").is_file():
         found.setdefault(_number_mode(path / "checkpoint"), path / "checkpoint")
     if not found:
