@@ -383,8 +383,15 @@ def test_dagger_command_writes_a_data_folder_with_the_source_rows(tiny_checkpoin
     assert meta["counts"]["per_scenario"] == {s: scenarios.count(s) for s in dict.fromkeys(scenarios)}
     assert sum(meta["counts"]["per_scenario"].values()) == meta["counts"]["train"] + meta["counts"]["test"]
     assert "## DAgger round" in (out / "README.md").read_text()
-    # The source folder is never the output.
+    # A misspelt scenario is named before the model loads (it was named after, by the episode loop).
     capsys.readouterr()
+    assert main([*argv, "--scenario", "hiway"]) == 2
+    assert (
+        capsys.readouterr()
+        .err.strip()
+        .endswith("--scenario: unknown scenarios ['hiway']; known: ['dense', 'highway', 'merge', 'merge3']")
+    )
+    # The source folder is never the output.
     assert main([*argv[:5], "--output", str(source), *argv[7:]]) == 2
     assert "is the --data folder" in capsys.readouterr().err
     # A plain data folder (a copy of the source, say) is not the command's to replace; an earlier round is.
@@ -704,6 +711,7 @@ def test_a_device_this_machine_lacks_is_refused_when_the_command_starts(
         (["--scenario", "highway", "highway"], "--scenario: ['highway'] given more than once"),
         (["--scenario", "higway"], "--scenario: unknown scenarios ['higway']; known: ["),
         (["--in-distribution", "higway"], "--in-distribution: unknown scenarios ['higway']"),
+        (["--policies", "expert", "expert"], "--policies: ['expert'] given more than once"),
     ],
 )
 def test_drive_refuses_unknown_or_repeated_scenarios_before_loading_anything(argv, message, tmp_path, capsys):

@@ -286,6 +286,9 @@ def run_drive(args: argparse.Namespace) -> int:
     from .controller import ControllerConfig
 
     torch.set_num_threads(args.threads)
+    repeated = sorted({n for n in args.policies or [] if args.policies.count(n) > 1})
+    if repeated:
+        raise ValueError(f"--policies: {repeated} given more than once")
     arms = collect_arms(args.checkpoint, args.models)
     wanted = args.policies or [*arms, *BASELINES]
     unknown = [n for n in wanted if n not in arms and n not in BASELINES]
@@ -386,6 +389,8 @@ def run_dagger(args: argparse.Namespace) -> int:
         )
     if Path(args.output).expanduser().resolve() == source.resolve():
         raise ValueError(f"--output {args.output} is the --data folder; write the new data folder elsewhere")
+    if args.scenarios:
+        check_scenario_names(args.scenarios, None)  # before the model loads
     arms = resolve_checkpoints(args.checkpoint)
     folder = arms.get("drivecode") or next(iter(arms.values()))
     scenarios = args.scenarios or (meta.get("settings") or {}).get("scenarios") or ["highway", "merge"]
