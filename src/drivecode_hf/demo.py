@@ -434,15 +434,17 @@ def _closed_loop_markdown(closed: dict | None, several_seeds: bool = True) -> li
         "",
         "## Closed loop (highway-env; same episode seeds for every policy and training seed)",
         "",
-        "Brackets: bootstrap 95 % CI over episodes"
+        "fallback: the fraction of an episode's steps whose answer the controller could not use (it then follows"
+        " the lane centre and brakes gently; docs/driving.md), averaged over episodes. Brackets: bootstrap 95 % CI"
+        " over episodes"
         + (
             " (all training seeds pooled, an episode resampled with all its seeds); seed CI: t-interval over seeds."
             if several_seeds
             else " (one training seed: no seed CI)."
         ),
         "",
-        "| policy | split | episodes | driving score | seed CI | route completion | collision | success |",
-        "|---|---|---|---|---|---|---|---|",
+        "| policy | split | episodes | driving score | seed CI | route completion | collision | success | fallback |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for name, summary in closed.items():
         if name == "paired":
@@ -461,7 +463,7 @@ def _closed_loop_markdown(closed: dict | None, several_seeds: bool = True) -> li
                 f"| {name} | {split.replace('_', ' ')} | {s['n_episodes']} | "
                 f"{metric_with_ci(s, 'driving_score', 2, over_seeds=False)} | "
                 f"{seed_txt} | {fmt(s['route_completion'], 2)} | {fmt(s['collision'], 2)} | "
-                f"{fmt(s['success'], 2)} |"
+                f"{fmt(s['success'], 2)} | {fmt(s.get('fallback_rate'), 2)} |"
             )
     paired = closed.get("paired") or {}
     if paired:
