@@ -509,7 +509,9 @@ def test_demo_takes_training_seeds_closed_loop_episodes_and_resume(monkeypatch):
 
     seen = {}
     monkeypatch.setattr(
-        demo, "run_demo", lambda out, settings, resume=False: seen.update(s=settings, r=resume)
+        demo,
+        "run_demo",
+        lambda out, settings, resume=False, overwrite=False: seen.update(s=settings, r=resume),
     )
     argv = ["demo", "--tiny", "--train-seeds", "3", "--drive-episodes", "0", "--resume", "--output", "o"]
     assert main(argv) == 0
@@ -526,7 +528,7 @@ def test_demo_refuses_a_folder_of_other_files(monkeypatch, tmp_path, capsys):
 
     ran = []
 
-    def fake_demo(out, settings, resume=False):
+    def fake_demo(out, settings, resume=False, overwrite=False):
         # SIGTERM is left alone here: the arms train in spawned processes it does not reach.
         assert signal.getsignal(signal.SIGTERM) is not _on_sigterm
         ran.append(out)

@@ -263,3 +263,13 @@ def test_extra_dagger_rows_of_a_test_episode_are_refused_whatever_their_id(tmp_p
     row = {**row, "id": "highway-s1-e00002-t0001-dagger"}
     finish_dataset_write(start_dataset_write(other), other, [*samples, row], meta)
     assert len(_add_train_rows(data, samples, other)) == len(samples) + 1
+
+
+def test_run_demo_checks_its_output_folder_itself(tmp_path):
+    # The benchmarks call run_demo without the CLI's check: before, they wrote over a drive output's results.
+    from drivecode_hf.demo import DemoSettings, run_demo
+
+    (tmp_path / "results.json").write_text('{"policies": {}}')
+    with pytest.raises(FileExistsError, match="already holds files this command did not write"):
+        run_demo(tmp_path, DemoSettings.tiny(), progress=False)
+    assert (tmp_path / "results.json").read_text() == '{"policies": {}}'

@@ -759,7 +759,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         from dataclasses import replace
 
         settings = replace(settings, train=replace(settings.train, max_steps=args.steps))
-    run_demo(args.output, settings, resume=args.resume)
+    run_demo(args.output, settings, resume=args.resume, overwrite=args.overwrite)
     return 0
 
 

@@ -696,13 +696,20 @@ def run_demo(
     settings: DemoSettings | None = None,
     progress: bool = True,
     resume: bool = False,
+    overwrite: bool = False,
 ) -> dict:
     """Runs the whole comparison and writes the artefacts into `output_dir`; returns the results dict.
 
+    `output_dir` must be new, empty or an earlier demo output (`overwrite=True`: any folder), checked first.
     With `resume=True`, an arm run that an earlier call finished in the same `output_dir` with the same settings
     and data (`arm_run_fingerprint`) is reused instead of trained again: a crash after hours of training (in
     the closed loop, the tables, a full disk) costs only the part that had not finished.
     """
+    from .cli import _is_demo_output
+    from .data.dataset_io import check_output_dir
+
+    # (the CLI checked already; the benchmarks that call this did not)
+    check_output_dir(output_dir, overwrite=overwrite, owned=_is_demo_output, what="output_dir")
     from .data import generate_dataset
     from .data.highway import sensitivity_probe_scenes, situation_counts
     from .evaluation.answers import parse_answers
