@@ -706,7 +706,7 @@ def _demo_output(args: argparse.Namespace) -> str:
 def _is_demo_output(folder: Path) -> bool:
     """An earlier `drivecode demo` (or `--vision`) output: its results (a `results.json` with the demo's
     `settings`, not any file of that name: `drivecode drive` writes one too), or the work a crashed one left."""
-    if (folder / "work" / "arms").is_dir() or (folder / "work" / "data" / "meta.json").is_file():
+    if (folder / "work" / "arms").is_dir():
         return True
     try:
         results = json.loads((folder / "results.json").read_text(encoding="utf-8"))
