@@ -563,6 +563,8 @@ def test_demo_refuses_a_folder_of_other_files(monkeypatch, tmp_path, capsys):
     # The vision demo trains one arm once: the text demo's options are named, not ignored.
     assert main(["demo", "--tiny", "--vision", "--train-seeds", "3", "--output", str(tmp_path / "v")]) == 2
     assert "--train-seeds: options of the text demo" in _error_line(capsys)
+    assert main(["demo", "--tiny", "--vision", "--drive-episodes", "0", "--output", str(tmp_path / "v")]) == 2
+    assert "--drive-episodes: options of the text demo" in _error_line(capsys)
 
 
 def test_eval_output_is_never_written_into_the_data_or_checkpoint_folder(trained, data_dir, capsys):

@@ -134,6 +134,33 @@ def test_an_empty_or_non_image_frame_is_named_at_load_and_missing_frames_warn(tm
         # Padding or data appended after the end marker (sector padding, a motion-photo JPEG) is no cut.
         (out / "images" / name).write_bytes(whole + b"\0" * 128)
         assert len(load_driving_dataset(out, split="train")) == 2, name
+    # A larger frame cut in half (a GIF's ";" trailer byte occurs inside its data; a JPEG's EXIF thumbnail has its
+    # own end marker): refused too, by the decode.
+    import numpy as np
+
+    noise = Image.fromarray(np.random.default_rng(0).integers(0, 256, (96, 128, 3), dtype=np.uint8))
+    thumb = noise.resize((32, 24))
+    exif = Image.Exif()
+    for name, save in (("big.gif", dict(format="GIF")), ("big.jpg", dict(format="JPEG", exif=exif))):
+        noise.save(out / "images" / name, **save)
+        if name.endswith(".jpg"):  # a JPEG that holds a thumbnail JPEG (its own FFD9) early on
+            data = (out / "images" / name).read_bytes()
+            small = __import__("io").BytesIO()
+            thumb.save(small, format="JPEG")
+            (out / "images" / name).write_bytes(
+                data[:2]
+                + b"\xff\xfe"
+                + (len(small.getvalue()) + 2).to_bytes(2, "big")
+                + small.getvalue()
+                + data[2:]
+            )
+        rows[1]["images"] = [f"images/{name}"]
+        (out / "train.json").write_text(json.dumps(rows[:2]))
+        assert len(load_driving_dataset(out, split="train")) == 2, name
+        whole = (out / "images" / name).read_bytes()
+        (out / "images" / name).write_bytes(whole[: len(whole) // 2])
+        with pytest.raises(ValueError, match=rf"frame images/{name} is cut short: "):
+            load_driving_dataset(out, split="train")
     rows[1]["images"] = ["images/b.png"]
     (out / "train.json").write_text(json.dumps(rows[:2]))
     (out / "images" / "b.png").unlink()

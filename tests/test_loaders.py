@@ -404,6 +404,12 @@ def test_a_folder_whose_splits_share_ids_is_warned_about(tmp_path):
         UserWarning, match=r"1 row\(s\) of 'test' are in 'train' too, same id and turns \(the first: 's1'\)"
     ):
         load_driving_dataset(tmp_path)
+    # An id that repeats within a split, one of whose rows is copied into another split, is found too.
+    _write(tmp_path / "test.json", [_row(5, split="test"), {**_row(1, split="test"), "id": "s5"}])
+    _write(tmp_path / "train.json", [{**_row(1), "id": "s5"}])
+    with pytest.warns(UserWarning, match=r"1 row\(s\) of 'test' are in 'train' too"):
+        load_driving_dataset(tmp_path)
+    _write(tmp_path / "train.json", [_row(0), _row(1)])
     # Other rows under the same ids (per-file counters) are not the same rows: no warning.
     other = [_row(1, split="test"), _row(2, split="test")]
     other[0]["conversations"] = [{**other[0]["conversations"][0], "value": "Ego speed 9.00 m/s. What next?"},

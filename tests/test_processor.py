@@ -754,3 +754,14 @@ def test_decode_labels_ignore_special_tokens():
         pytest.approx([29.3]),
         pytest.approx([12.5]),
     ]
+
+
+def test_tokenizer_vocabulary_floor_counts_each_special_token_once():
+    from drivecode_hf.training.tokenizer import train_driving_tokenizer
+
+    texts = ["Speed 5 m/s, gap 3 m."] * 4
+    # "<number_token>" again as an extra token is the built-in one: 256 bytes + 7 specials = 263 holds.
+    tok = train_driving_tokenizer(texts, vocab_size=263, extra_special_tokens=["<number_token>"])
+    assert len(tok) <= 263
+    with pytest.raises(ValueError, match="vocab_size 262 is below 263"):
+        train_driving_tokenizer(texts, vocab_size=262)

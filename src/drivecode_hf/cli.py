@@ -726,7 +726,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     if args.vision:
         # (the vision demo trains one arm once, with its own closed loop: these options are the text demo's)
         given = [f"--{n.replace('_', '-')}" for n in ("train_seeds", "jobs", "drive_episodes", "resume")
-                 if getattr(args, n) not in (None, False)]  # fmt: skip
+                 if getattr(args, n) is not None and getattr(args, n) is not False]  # fmt: skip
         if given:
             raise CLIError(
                 f"{', '.join(given)}: options of the text demo; the --vision demo does not take them"

@@ -709,7 +709,9 @@ def run_demo(
     from .data.dataset_io import check_output_dir
 
     # (the CLI checked already; the benchmarks that call this did not)
-    check_output_dir(output_dir, overwrite=overwrite, owned=_is_demo_output, what="output_dir")
+    check_output_dir(
+        output_dir, overwrite=overwrite, owned=_is_demo_output, what="output_dir", flag="overwrite=True"
+    )
     from .data import generate_dataset
     from .data.highway import sensitivity_probe_scenes, situation_counts
     from .evaluation.answers import parse_answers

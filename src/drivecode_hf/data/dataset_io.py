@@ -278,10 +278,11 @@ _IMAGE_SIGNATURES = (
 
 
 # The bytes a complete file of each format ends with (PNG's IEND chunk, JPEG's EOI, GIF's trailer), looked for
-# in its last `_TAIL` bytes so that padding or appended data after them passes; a file without them there is
-# decoded once to be sure (PIL reads some such files whole). BMP and TIFF have no such end.
+# in its last `_TAIL` bytes; a file without them there (padding or data appended after them, or a cut) is
+# decoded once, and refused only when that fails. BMP and TIFF have no such end.
 _IMAGE_ENDS = {b"\x89PNG": b"IEND\xaeB`\x82", b"\xff\xd8\xff": b"\xff\xd9", b"GIF8": b"\x3b"}
-_TAIL = 65536
+# (short: GIF's one-byte trailer, or a JPEG thumbnail's own end marker, sits somewhere in any long stretch)
+_TAIL = 64
 
 
 def _frame_problem(path: str) -> str | None:
@@ -463,18 +464,17 @@ def _warn_shared_ids(path: Path, splits: dict) -> None:
     """Warn when two splits of a folder hold the same row (the same id and the same turns: train copied into
     test, say): an evaluation there would score rows the model trained on. Ids alone may repeat across files
     (per-file counters), so the turns are compared too."""
-    first: dict[str, tuple[str, str]] = {}  # id -> (split, turns as JSON)
+    seen: dict[str, set[tuple[str, str]]] = {}  # split -> its (id, turns as JSON)
     for name, ds in splits.items():
         if "id" not in ds.column_names:
             continue
-        shared: dict[str, list[str]] = {}
-        for i, turns in zip(ds["id"], ds["conversations"]):
-            if i is None:
-                continue
-            text = json.dumps(turns, sort_keys=True)
-            owner, owner_text = first.setdefault(i, (name, text))
-            if owner != name and owner_text == text:
-                shared.setdefault(owner, []).append(i)
+        rows = {
+            (i, json.dumps(t, sort_keys=True)) for i, t in zip(ds["id"], ds["conversations"]) if i is not None
+        }
+        shared = {
+            other: sorted(i for i, _ in rows & earlier) for other, earlier in seen.items() if rows & earlier
+        }
+        seen[name] = rows
         for other, common in shared.items():
             warnings.warn(
                 f"{path}: {len(common)} row(s) of {other!r} are in {name!r} too, same id and turns (the first: "

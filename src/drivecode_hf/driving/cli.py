@@ -17,9 +17,9 @@ from pathlib import Path
 DEFAULT_SCENARIOS = ("highway", "merge", "dense", "merge3")
 BASELINES = ("expert", "expert-plan", "constant")
 DRIVE_OUTPUTS = frozenset({"results.json", "results.md", "episode.png", "latency.png"})
+"""Everything `drivecode drive` writes into `--output`; a folder holding anything else is refused."""
 # `drivecode drive`'s defaults: its episodes use env seeds DRIVE_SEED .. DRIVE_SEED + DRIVE_EPISODES - 1.
 DRIVE_SEED, DRIVE_EPISODES = 10_000, 5
-"""Everything `drivecode drive` writes into `--output`; a folder holding anything else is refused."""
 
 
 def check_device(text: str | None) -> None:

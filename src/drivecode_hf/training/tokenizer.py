@@ -54,11 +54,12 @@ def train_driving_tokenizer(
         prepends `<|bos|>` when `add_special_tokens=True`.
     """
     specials = [PAD, BOS, EOS, *ROLE_TOKENS, NUMBER_TOKEN, *extra_special_tokens]
-    floor = 256 + len(specials)  # the byte alphabet and the special tokens come before any merge
+    n_special = len(dict.fromkeys(specials))  # (an extra token may repeat a built-in one)
+    floor = 256 + n_special  # the byte alphabet and the special tokens come before any merge
     if vocab_size < floor:
         raise ValueError(
             f"train_driving_tokenizer: vocab_size {vocab_size} is below {floor}, the 256 byte symbols and "
-            f"{len(specials)} special tokens every vocabulary holds (the tokenizer would have {floor} anyway)"
+            f"{n_special} special tokens every vocabulary holds (the tokenizer would have {floor} anyway)"
         )
     tok = Tokenizer(models.BPE())
     # Digits first (one token each), then GPT-2's byte-level split.
