@@ -273,3 +273,25 @@ def test_run_demo_checks_its_output_folder_itself(tmp_path):
     with pytest.raises(FileExistsError, match="already holds files this command did not write"):
         run_demo(tmp_path, DemoSettings.tiny(), progress=False)
     assert (tmp_path / "results.json").read_text() == '{"policies": {}}'
+
+
+def test_the_closed_loop_table_shows_the_fallback_rate():
+    # Before, an arm with no collision and no success had its cause (answers the controller could not use) only in
+    # results.json.
+    from drivecode_hf.demo import _closed_loop_markdown
+
+    split = {
+        "n_episodes": 4,
+        "driving_score": 0.72,
+        "route_completion": 1.0,
+        "collision": 0.0,
+        "success": 0.0,
+    }
+    table = "\n".join(
+        _closed_loop_markdown({"drivecode": {"in_distribution": {**split, "fallback_rate": 0.58}}})
+    )
+    assert "| success | fallback |" in table and table.rstrip().endswith("| 0.00 | 0.58 |")
+    older = "\n".join(
+        _closed_loop_markdown({"drivecode": {"in_distribution": split}})
+    )  # results.json without it
+    assert older.rstrip().endswith("| 0.00 | n/a |")
