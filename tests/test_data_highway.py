@@ -95,7 +95,7 @@ def test_a_bad_seed_is_refused_before_anything_is_written(tmp_path, seed):
         ("highway", r"scenarios must be a sequence of names, got the string 'highway'; write \['highway'\]"),
         ((), r"no scenarios given"),
         (["highway", "higway"], r"unknown scenarios \['higway'\]"),
-        (["highway", "merge", "highway"], r"scenarios \['highway'\] given more than once"),
+        (["highway", "merge", "highway"], r"\['highway'\] given more than once"),
     ],
 )
 def test_bad_scenarios_are_named_by_every_entry_point(tmp_path, scenarios, message):

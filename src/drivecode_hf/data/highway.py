@@ -220,8 +220,10 @@ def check_scenarios(scenarios: Sequence[str], where: str) -> tuple[str, ...]:
     if unknown:
         raise ValueError(f"{where}: unknown scenarios {unknown}; known: {sorted(SCENARIOS)}")
     repeated = sorted({s for s in scenarios if scenarios.count(s) > 1})
-    if repeated:  # (it would change the round-robin and the splits, not add a scenario)
-        raise ValueError(f"{where}: scenarios {repeated} given more than once in {list(scenarios)}")
+    if (
+        repeated
+    ):  # (it would change the round-robin and the splits, or drive episodes twice, not add a scenario)
+        raise ValueError(f"{where}: {repeated} given more than once")
     return scenarios
 
 

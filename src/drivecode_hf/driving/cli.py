@@ -264,15 +264,11 @@ def check_scenario_names(scenarios: list[str], in_distribution: list[str] | None
     """Refuses an unknown or repeated `--scenario` / `--in-distribution` name (ValueError), before any model loads:
     a repeated scenario would drive its episodes twice and count them as independent; a misspelt
     `--in-distribution` name would silently make every scenario out of distribution."""
-    from ..data.highway import SCENARIOS
+    from ..data.highway import check_scenarios
 
-    for option, names in (("--scenario", scenarios), ("--in-distribution", in_distribution or [])):
-        unknown = [name for name in names if name not in SCENARIOS]
-        if unknown:
-            raise ValueError(f"{option}: unknown scenarios {unknown}; known: {sorted(SCENARIOS)}")
-        repeated = sorted({name for name in names if names.count(name) > 1})
-        if repeated:
-            raise ValueError(f"{option}: {repeated} given more than once")
+    for option, names in (("--scenario", scenarios), ("--in-distribution", in_distribution)):
+        if names:  # (no --in-distribution: the default split)
+            check_scenarios(names, option)
 
 
 def run_drive(args: argparse.Namespace) -> int:
