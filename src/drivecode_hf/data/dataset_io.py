@@ -464,13 +464,19 @@ def _warn_shared_ids(path: Path, splits: dict) -> None:
     """Warn when two splits of a folder hold the same row (the same id and the same turns: train copied into
     test, say): an evaluation there would score rows the model trained on. Ids alone may repeat across files
     (per-file counters), so the turns are compared too."""
-    seen: dict[str, set[tuple[str, str]]] = {}  # split -> its (id, turns as JSON)
+    ids = {name: ds["id"] for name, ds in splits.items() if "id" in ds.column_names}
+    seen: dict[
+        str, set[tuple[str, str]]
+    ] = {}  # split -> its (id, turns as JSON), of the ids another split has
     for name, ds in splits.items():
-        if "id" not in ds.column_names:
+        if name not in ids:
             continue
-        rows = {
-            (i, json.dumps(t, sort_keys=True)) for i, t in zip(ds["id"], ds["conversations"]) if i is not None
-        }
+        # Only the rows whose id another split holds have their turns compared (JSON of every row would cost
+        # every load of a large folder).
+        elsewhere = {i for other, its in ids.items() if other != name for i in its}
+        mine = [k for k, i in enumerate(ids[name]) if i is not None and i in elsewhere]
+        turns = ds.select(mine)["conversations"] if mine else []
+        rows = {(ids[name][k], json.dumps(t, sort_keys=True)) for k, t in zip(mine, turns)}
         shared = {
             other: sorted(i for i, _ in rows & earlier) for other, earlier in seen.items() if rows & earlier
         }
