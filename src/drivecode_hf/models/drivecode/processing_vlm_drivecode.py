@@ -14,6 +14,7 @@ This file travels with saved processors (remote code): it imports only transform
 
 from __future__ import annotations
 
+import functools
 import io
 import math
 from collections.abc import Sequence
@@ -75,20 +76,12 @@ def _open_stored_image(image: Any) -> Any:
     )
 
 
+@functools.cache
 def _generation_option_names() -> frozenset[str]:
-    """`GenerationConfig`'s fields (built once), less those a processor call could mean for itself (`max_length`,
-    the special-token ids), which stay errors here."""
-    global _GENERATION_OPTIONS
-    if _GENERATION_OPTIONS is None:
-        _GENERATION_OPTIONS = frozenset(
-            k
-            for k in transformers.GenerationConfig().to_dict()
-            if k != "max_length" and not k.endswith("token_id")
-        )
-    return _GENERATION_OPTIONS
-
-
-_GENERATION_OPTIONS: frozenset[str] | None = None
+    """`GenerationConfig`'s fields, less those a processor call could mean for itself (`max_length`, the
+    special-token ids), which stay errors here."""
+    options = transformers.GenerationConfig().to_dict()
+    return frozenset(k for k in options if k != "max_length" and not k.endswith("token_id"))
 
 
 class DriveCodeVLMProcessor(ProcessorMixin):
