@@ -640,6 +640,33 @@ def test_unsupported_decoding_raises_clearly(kwargs, match):
         model.generate(input_ids=ids[None], number_values=vals[None], max_new_tokens=3, **kwargs)
 
 
+def test_a_custom_generate_folder_is_refused_before_its_code_runs_and_a_folder_without_one_is_an_oserror(
+    tmp_path,
+):
+    # `from_pretrained(..., trust_remote_code=True)` probes every checkpoint (a folder or a Hub repo id) for a
+    # `custom_generate/` and goes on only on OSError: a Hub id without one was refused with ValueError before.
+    model = tiny_model("llama")
+    (ids, vals), *_ = prompts()
+    marker = tmp_path / "ran"
+    (tmp_path / "custom_generate").mkdir()
+    (tmp_path / "custom_generate" / "generate.py").write_text(
+        f"open({str(marker)!r}, 'w').close()\n\ndef generate(model, **kwargs):\n    return None\n"
+    )
+    with pytest.raises(ValueError, match="custom_generate.* cannot feed the number head's values back"):
+        model.generate(
+            input_ids=ids[None],
+            number_values=vals[None],
+            max_new_tokens=2,
+            custom_generate=str(tmp_path),
+            trust_remote_code=True,
+        )
+    assert not marker.exists()
+    empty = tmp_path / "no_custom_generate"
+    empty.mkdir()
+    with pytest.raises(OSError, match="does not contain a `custom_generate`"):
+        model.load_custom_generate(str(empty), trust_remote_code=True)
+
+
 def test_token_identity_penalties_warn_in_number_modes_only(caplog):
     # Every number is the one <number_token> id: n-gram blocking and repetition penalties see them all as one.
     from drivecode_hf.models.drivecode import generation_drivecode

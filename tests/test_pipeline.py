@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
 
 import pytest
 import torch
@@ -382,11 +383,20 @@ def test_save_drivecode_folder_push_to_hub_uploads_the_whole_folder(processor, t
     assert calls[0] == ("token", "t") and calls[1][1] == "org/x" and calls[2][1] == "org/x"
 
 
-def test_saved_folder_generates_the_same_in_a_fresh_process(processor, tmp_path):
-    """(f) model + processor + pipeline code in one folder; a Python without drivecode_hf reproduces them."""
+@pytest.mark.parametrize("source", ["folder", "hub"])
+def test_saved_folder_generates_the_same_in_a_fresh_process(processor, tmp_path, source):
+    """(f) model + processor + pipeline code in one folder; a Python without drivecode_hf reproduces them, from the
+    folder's path or, as pushed to the Hub, by its repo id (the folder as a snapshot in an offline Hub cache)."""
     model = make_model(processor)
     folder = tmp_path / "drivecode_tiny"
     save_drivecode_folder(model, processor, folder)
+    name, env = str(folder), None
+    if source == "hub":
+        commit, repo = "0" * 40, tmp_path / "hub" / "models--me--drivecode-tiny"
+        shutil.copytree(folder, repo / "snapshots" / commit)
+        (repo / "refs").mkdir()
+        (repo / "refs" / "main").write_text(commit)
+        name, env = "me/drivecode-tiny", {"HF_HUB_CACHE": str(tmp_path / "hub")}
     pipe = pipeline("drivecode", model=model, processor=processor)
     want_pipe = pipe(
         [PROMPT, CHAT], batch_size=2, max_new_tokens=6, logits_processor=forced(processor), eos_token_id=None
@@ -416,7 +426,7 @@ def test_saved_folder_generates_the_same_in_a_fresh_process(processor, tmp_path)
                 scores[:, self.token_id] = 0.0
             return scores
 
-    folder = {str(folder)!r}
+    folder = {name!r}
     pipe = pipeline(model=folder, trust_remote_code=True)
     assert type(pipe).__module__.startswith("transformers_modules"), type(pipe).__module__
     assert type(pipe.model).__module__.startswith("transformers_modules"), type(pipe.model).__module__
@@ -433,7 +443,7 @@ def test_saved_folder_generates_the_same_in_a_fresh_process(processor, tmp_path)
                                      values=[[None if math.isnan(v) else v for v in row]
                                              for row in out.number_values.tolist()])))
     """
-    result = run_without_drivecode(code)
+    result = run_without_drivecode(code, env=env)
     got = json.loads(result.stdout.split("RESULT", 1)[1])
     assert got["sequences"] == want.sequences.tolist()
     got_values = torch.tensor([[math.nan if v is None else v for v in row] for row in got["values"]])

@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import contextvars
 import math
-import os
 from dataclasses import dataclass
 from typing import Any
 
@@ -44,7 +43,7 @@ from torch import nn
 from transformers import GenerationMixin
 from transformers.generation import GenerateDecoderOnlyOutput, GenerationMode
 from transformers.generation.streamers import BaseStreamer
-from transformers.utils import logging
+from transformers.utils import has_file, logging
 
 logger = logging.get_logger(__name__)
 
@@ -232,15 +231,18 @@ class DriveCodeGenerationMixin(GenerationMixin):
         return super()._get_deprecated_gen_repo(generation_mode, trust_remote_code, custom_generate)
 
     def load_custom_generate(self, pretrained_model_name_or_path=None, trust_remote_code=None, **kwargs):
-        # `from_pretrained(..., trust_remote_code=True)` also calls this on the checkpoint folder, to look for a
-        # `custom_generate/` there: that lookup must keep raising OSError when there is none.
-        is_local = pretrained_model_name_or_path is not None and os.path.isdir(pretrained_model_name_or_path)
-        if is_local or not self._has_number_loop():
-            function = super().load_custom_generate(
-                pretrained_model_name_or_path, trust_remote_code, **kwargs
+        # `from_pretrained(..., trust_remote_code=True)` also calls this on the checkpoint (a folder or a Hub repo) to
+        # look for a `custom_generate/`, and goes on only on OSError: where there is none, raise it as the stock
+        # method does. Where there is one, the number loop refuses it before any of its code is fetched or run.
+        if not self._has_number_loop():
+            return super().load_custom_generate(pretrained_model_name_or_path, trust_remote_code, **kwargs)
+        if pretrained_model_name_or_path is None or not has_file(
+            pretrained_model_name_or_path, "custom_generate/generate.py", **kwargs
+        ):
+            raise OSError(
+                f"`{pretrained_model_name_or_path}` does not contain a `custom_generate` subdirectory with a "
+                "`generate.py` file, can't load the custom generate function."
             )
-            if not self._has_number_loop():
-                return function
         raise _number_loop_error(
             self.config, f"the decoding method of {pretrained_model_name_or_path!r} (custom_generate)"
         )
