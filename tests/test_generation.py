@@ -640,6 +640,50 @@ def test_unsupported_decoding_raises_clearly(kwargs, match):
         model.generate(input_ids=ids[None], number_values=vals[None], max_new_tokens=3, **kwargs)
 
 
+def test_classifier_free_guidance_is_refused_in_number_modes_only():
+    # Its processor runs the model again on ids only: the unconditional branch's numbers would have no values.
+    (ids, vals), *_ = prompts()
+    with pytest.raises(ValueError, match=r"classifier-free guidance \(guidance_scale=1.5\) cannot feed"):
+        tiny_model("llama").generate(
+            input_ids=ids[None], number_values=vals[None], max_new_tokens=3, guidance_scale=1.5
+        )
+    tiny_model("llama", number_mode="text").generate(
+        input_ids=ids[None], max_new_tokens=3, guidance_scale=1.5
+    )
+
+
+def test_a_logits_processor_that_calls_the_model_changes_neither_the_numbers_nor_its_own_checks():
+    # The eager cached step takes the head's input from a hook on the decoder, and skips the forward's value checks:
+    # a processor's own model call ran that hook again (the head read the processor's state) and went unchecked.
+    model = tiny_model("llama")
+    (ids, vals), *_ = prompts()
+    word = int(ids[ids != NUMBER_TOKEN_ID][0])
+
+    class CallsTheModel(LogitsProcessor):
+        def __init__(self, ids_to_run, values=None):
+            self.ids_to_run, self.values = ids_to_run, values
+
+        def __call__(self, input_ids, scores):
+            model(input_ids=self.ids_to_run, number_values=self.values)
+            return scores
+
+    def run(*processors):
+        return model.generate(
+            input_ids=ids[None],
+            number_values=vals[None],
+            max_new_tokens=6,
+            return_dict_in_generate=True,
+            logits_processor=LogitsProcessorList([ForceTokenAt((1, 3, 4), ids.shape[0]), *processors]),
+        )
+
+    want = run()
+    got = run(CallsTheModel(torch.tensor([[word, word]])))
+    assert torch.equal(got.sequences, want.sequences)
+    torch.testing.assert_close(got.number_values, want.number_values, equal_nan=True, rtol=0, atol=0)
+    with pytest.raises(ValueError, match="but number_values is None"):
+        run(CallsTheModel(torch.tensor([[word, NUMBER_TOKEN_ID]])))
+
+
 def test_a_custom_generate_folder_is_refused_before_its_code_runs_and_a_folder_without_one_is_an_oserror(
     tmp_path,
 ):

@@ -119,9 +119,10 @@ def _with_columns(number_values: torch.Tensor, columns: list[torch.Tensor]) -> t
     return torch.cat([number_values, torch.stack(columns, dim=1)], dim=1) if columns else number_values
 
 
-# True while the DriveCode loop runs its decode steps: the values it feeds are the number head's (finite by
+# True while the DriveCode loop runs a decode step's forward: the values it feeds are the number head's (finite by
 # construction, NaN elsewhere) and the prompt's were checked at entry and prefill, so the forward skips its
-# per-step checks (each a host sync). A context variable, so that other threads' calls are still checked.
+# per-step checks (each a host sync). Not around the logits processors and stopping criteria, whose own model calls
+# are checked; a context variable, so that other threads' calls are checked too.
 _DECODE_VALUES_TRUSTED: contextvars.ContextVar[bool] = contextvars.ContextVar(
     "drivecode_decode_values_trusted", default=False
 )
@@ -321,6 +322,11 @@ class DriveCodeGenerationMixin(GenerationMixin):
             )
         if generation_config.prefill_chunk_size is not None:
             raise _number_loop_error(config, f"prefill_chunk_size={generation_config.prefill_chunk_size}")
+        if generation_config.guidance_scale is not None and generation_config.guidance_scale != 1:
+            # The stock processor runs the model a second time, on ids only: its `<number_token>`s have no values.
+            raise _number_loop_error(
+                config, f"classifier-free guidance (guidance_scale={generation_config.guidance_scale})"
+            )
         number_token_id = config.number_token_id
         if number_token_id is None:
             raise ValueError(
@@ -432,7 +438,7 @@ class DriveCodeGenerationMixin(GenerationMixin):
                 decoder_hook = decoder.register_forward_hook(_keep_last_hidden_state)
         ask_hidden_states, first_decode_step = defer_head, True
         sink_token = _LAST_HIDDEN_STATE_SINK.set(sink)
-        trusted = _DECODE_VALUES_TRUSTED.set(True)
+        step_hidden = None
         try:
             while self._has_unfinished_sequences(this_peer_finished, synced_gpus, device=device):
                 if prefill_consumed:
@@ -463,6 +469,9 @@ class DriveCodeGenerationMixin(GenerationMixin):
                             if ask_hidden_states:
                                 decoder_hook.remove()
                                 decoder_hook = None
+                        # Taken now: a logits processor or stopping criterion that calls the model (classifier-free
+                        # guidance does) would run the hook again before the head reads it.
+                        step_hidden = sink[0]
                     else:
                         number_values = _with_columns(number_values, new_columns)
                         new_columns.clear()
@@ -472,7 +481,13 @@ class DriveCodeGenerationMixin(GenerationMixin):
                             number_values=None if skip_word_values and not step_has_number else number_values,
                             **model_kwargs,
                         )
-                        outputs = model_forward(**{**model_inputs, **step_kwargs_extra}, return_dict=True)
+                        # Only the step's own forward skips the value checks: a logits processor or stopping
+                        # criterion that calls the model gets them.
+                        trusted = _DECODE_VALUES_TRUSTED.set(True)
+                        try:
+                            outputs = model_forward(**{**model_inputs, **step_kwargs_extra}, return_dict=True)
+                        finally:
+                            _DECODE_VALUES_TRUSTED.reset(trusted)
                 prefill_consumed = True
                 model_kwargs = self._update_model_kwargs_for_generation(
                     outputs, model_kwargs, is_encoder_decoder=False
@@ -528,7 +543,7 @@ class DriveCodeGenerationMixin(GenerationMixin):
                 else:
                     if head_deferred:
                         states = getattr(outputs, "hidden_states", None)
-                        last_hidden = states[-1] if states else sink[0]  # (batch, seq, d)
+                        last_hidden = states[-1] if states else step_hidden  # (batch, seq, d)
                         predicted = predict_numbers(last_hidden[:, -1])  # (batch,)
                     else:
                         predicted = outputs.number_predictions[:, -1]
@@ -547,9 +562,8 @@ class DriveCodeGenerationMixin(GenerationMixin):
                         streamer.put(next_tokens.cpu())
                 # Drop the references so the prefill's large logits are freed before the next step.
                 del outputs
-                sink[0] = None
+                sink[0] = step_hidden = None
         finally:
-            _DECODE_VALUES_TRUSTED.reset(trusted)
             _LAST_HIDDEN_STATE_SINK.reset(sink_token)
             if decoder_hook is not None:
                 decoder_hook.remove()
