@@ -159,6 +159,18 @@ def test_unit_conversion_to_canonical_and_back():
     assert sc.fill(text, values) == "speed 36 km/h, 10 mph, 5 m/s, steer 0.5 rad, 2 km"
 
 
+def test_fill_keeps_adjacent_numbers_apart():
+    """Two generated numbers with nothing between them had been written as one text ("-0.05" and "0.01" as
+    "-0.050.01", which reads back as other numbers); a blank keeps them apart, and only between two numbers."""
+    sc = NumberScanner()
+    text = f"offsets {NUMBER_TOKEN}{NUMBER_TOKEN}{NUMBER_TOKEN} m"
+    filled = sc.fill(text, [-0.05, 0.01, 2.5])
+    assert filled == "offsets -0.05 0.01 2.5 m"
+    assert sc.replace(filled)[1] == pytest.approx([-0.05, 0.01, 2.5])
+    assert sc.fill(text, [-0.05, math.nan, 2.5]) == f"offsets -0.05{NUMBER_TOKEN}2.5 m"
+    assert sc.fill(f"a {NUMBER_TOKEN} {NUMBER_TOKEN}", [1.0, 2.0]) == "a 1 2"
+
+
 def test_no_conversion_by_default():
     assert replace_numbers("speed 36 km/h")[1] == [36.0]
 

@@ -286,6 +286,19 @@ def test_decode_kind_inferred_from_generated_context(tok):
         proc.decode(ids, number_values=[1.0, 2.0])
 
 
+def test_decode_keeps_adjacent_generated_numbers_apart(proc, tok):
+    """A generated `<number_token><number_token>` decoded as "-0.050.01", which re-encodes to other values."""
+    ids = tok.encode(f"Lateral offsets: {NUMBER_TOKEN}{NUMBER_TOKEN} m", add_special_tokens=False)
+    assert ids.count(proc.number_token_id) == 2
+    aligned = [-0.05 if t == proc.number_token_id else math.nan for t in ids]
+    aligned[len(ids) - 1 - ids[::-1].index(proc.number_token_id)] = 0.01
+    text = proc.decode(ids, number_values=aligned)
+    assert text == "Lateral offsets: -0.05 0.01 m"
+    assert proc.batch_decode([ids], number_values=[aligned]) == [text]
+    b = proc(text, return_tensors="pt")
+    assert values_at_tokens(b, 0, proc.number_token_id) == pytest.approx([-0.05, 0.01])
+
+
 def test_number_metadata_outside_model_inputs(proc):
     spans = proc.extract_numbers("speed 5 km/h with 2 cars")
     assert [(s.text, s.is_quantity, s.kind, s.unit, s.reason) for s in spans] == [

@@ -1061,13 +1061,22 @@ class NumberScanner:
     def fill(self, text: str, model_values: Sequence[float], spans: list[NumberSpan] | None = None) -> str:
         """Writes `model_values` (model space) into the `<number_token>`s of `text`, at per-kind precision.
 
-        Extra placeholders without a value stay `<number_token>`; extra values are ignored.
+        Extra placeholders without a value stay `<number_token>`; extra values are ignored. Two numbers written
+        side by side (`<number_token><number_token>`, nothing generated between them) get a blank between them:
+        "-0.05" and "0.01" would otherwise read back as the one text "-0.050.01".
         """
         if spans is None:
             spans = self.placeholder_spans(text)
         if not spans:
             return text
         written = [self._write(v, sp) for sp, v in zip(spans, map(float, model_values))]
+        for k in range(1, len(written)):
+            if (
+                spans[k].start == spans[k - 1].end
+                and written[k] != NUMBER_TOKEN
+                and written[k - 1] != NUMBER_TOKEN
+            ):
+                written[k] = " " + written[k]
         return splice_spans(text, spans, written)
 
     def _write(self, model_value: float, span: NumberSpan) -> str:
