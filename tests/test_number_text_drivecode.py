@@ -384,6 +384,8 @@ def test_compound_units_are_not_read_by_their_prefix(text, kind, unit, canonical
         ("2 miles", "distance", "miles", 2 * 1609.344),
         ("2 mi", "distance", "mi", 2 * 1609.344),
         ("1 foot", "distance", "foot", 0.3048),
+        ("Speed: 12 m/min", "speed", "m/min", 0.2),
+        ("Speed: 90 km/hour", "speed", "km/hour", 25.0),
     ],
 )
 def test_common_units(text, kind, unit, canonical):
@@ -393,6 +395,38 @@ def test_common_units(text, kind, unit, canonical):
     (sp,) = [s for s in sc.scan(text) if s.is_quantity]
     assert (sp.kind, sp.unit) == (kind, unit)
     assert sc.to_canonical(sp.value, sp.unit) == pytest.approx(canonical)
+
+
+@pytest.mark.parametrize(
+    "text, kind, canonical",
+    [
+        ("90 KM/h", "speed", 25.0),
+        ("90 km/H", "speed", 25.0),
+        ("50 Kph", "speed", 50 / 3.6),
+        ("5 M/S", "speed", 5.0),
+        ("5 Mps", "speed", 5.0),
+        ("2 M/S^2", "acceleration", 2.0),
+        ("10 DEG/S", "angular_speed", 10.0),
+    ],
+)
+def test_rate_units_are_read_in_any_case(text, kind, canonical):
+    """Only some upper-case spellings of the speed units were listed ("KM/H", "Km/h" but not "KM/h", "Kph"); a
+    rate's unit (speed, acceleration, angular speed) is now read in any case, and decode writes it back as written."""
+    sc = NumberScanner(NumberTextConfig(convert_units=True))
+    (sp,) = sc.scan(text)
+    assert (sp.kind, sp.unit) == (kind, text.split(" ", 1)[1])
+    assert sc.to_canonical(sp.value, sp.unit) == pytest.approx(canonical)
+    placeholder, values, _ = sc.replace(text)
+    assert values == pytest.approx([canonical]) and sc.fill(placeholder, values) == text
+
+
+def test_other_units_and_unlisted_compounds_have_no_unit():
+    """Upper-case spellings of the other units are words or prefixes too often ("M" mega, "MIN" a minimum), and a
+    compound not in the table is no unit (not its first part): "1.5 deg/s2" is not 1.5 deg/s."""
+    sc = NumberScanner()
+    for text in ("5 Km", "5 MIN", "3 M", "10 S", "1.5 deg/s2", "80 s/lap", "5 km/l"):
+        (sp,) = sc.scan(text)
+        assert (sp.is_quantity, sp.unit, sp.kind) == (True, "", "scalar"), text
 
 
 def test_min_mi_and_m_stay_apart():

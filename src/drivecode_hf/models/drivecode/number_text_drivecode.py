@@ -51,6 +51,10 @@ KINDS = (
     "scalar",
 )
 
+# The kinds whose units are read in any case (`NumberScanner`): compounds ("km/h", "m/s^2", "deg/s") and
+# abbreviations ("mph", "kph") that no upper-case word or prefix spells.
+_RATE_KINDS = ("speed", "acceleration", "angular_speed")
+
 # Canonical unit of each kind (what `convert_units=True` converts to).
 CANONICAL_UNITS = {
     "speed": "m/s",
@@ -77,13 +81,15 @@ UNITS: dict[str, tuple[str, float]] = {
     "meter per second": ("speed", 1.0),
     "metre per second": ("speed", 1.0),
     "km/h": ("speed", 1 / 3.6),
-    # (upper-case spellings of the speed units only: "M" alone can be mega, "S" a name)
+    # (the rates, speed, acceleration and angular speed, are read in any case, "KM/h", "Mph", "M/S"; the other
+    # units only as listed: "M" alone can be mega, "S" a name, "MIN" a minimum)
     "KM/H": ("speed", 1 / 3.6),
     "Km/h": ("speed", 1 / 3.6),
     "KMH": ("speed", 1 / 3.6),
     "KMPH": ("speed", 1 / 3.6),
     "KPH": ("speed", 1 / 3.6),
     "km/hr": ("speed", 1 / 3.6),
+    "km/hour": ("speed", 1 / 3.6),
     "kmh": ("speed", 1 / 3.6),
     "kmph": ("speed", 1 / 3.6),
     "kph": ("speed", 1 / 3.6),
@@ -91,6 +97,7 @@ UNITS: dict[str, tuple[str, float]] = {
     "kilometers per hour": ("speed", 1 / 3.6),
     "kilometres per hour": ("speed", 1 / 3.6),
     "km/s": ("speed", 1000.0),
+    "m/min": ("speed", 1 / 60),
     "cm/s": ("speed", 0.01),
     "ft/s": ("speed", 0.3048),
     "ft/sec": ("speed", 0.3048),
@@ -631,7 +638,15 @@ class NumberScanner:
         self.units: dict[str, tuple[str, float]] = dict(UNITS)
         for unit, (kind, factor) in config.extra_units.items():
             self.units[unit] = (kind, float(factor))
-        alternation = "|".join(re.escape(u) for u in sorted(self.units, key=len, reverse=True))
+        # A rate's unit is read in any case ("KM/h", "Mph", "DEG/S"): lower-cased spelling -> the table's spelling.
+        self._rates = {}
+        for unit, (kind, _) in self.units.items():
+            if kind in _RATE_KINDS:
+                self._rates.setdefault(unit.lower(), unit)
+        alternation = "|".join(
+            f"(?i:{re.escape(u)})" if u in self._rates else re.escape(u)
+            for u in sorted({*self._rates, *self.units}, key=len, reverse=True)
+        )
         # A unit follows the number directly or after one space and is not the start of a longer word, nor of a
         # longer unit: not before `/` and a letter ("5 km/hr" is no "km", "5 m/sec" no "m", "5 rad/sec" no "rad";
         # a compound not in the table has no unit).
@@ -795,7 +810,7 @@ class NumberScanner:
                     span.kind = "coordinate"
                     span.pair_index, span.pair_role = pair
                 elif span.unit:
-                    span.kind = self.units[span.unit][0]
+                    span.kind = self.unit_spec(span.unit)[0]
                 else:
                     if boundaries is None and self._keyword_re is not None:
                         boundaries = [b.start() for b in _BOUNDARY_RE.finditer(text)]
@@ -959,15 +974,20 @@ class NumberScanner:
 
     # -- conversions -------------------------------------------------------------------------------------
 
+    def unit_spec(self, unit: str) -> tuple[str, float]:
+        """`(kind, factor to canonical)` of a unit as a span holds it (as written: "KM/h" is the table's "km/h")."""
+        spec = self.units.get(unit)
+        return spec if spec is not None else self.units[self._rates[unit.lower()]]
+
     def to_canonical(self, value: float, unit: str) -> float:
         if not self.config.convert_units or not unit:
             return value
-        return value * self.units[unit][1]
+        return value * self.unit_spec(unit)[1]
 
     def from_canonical(self, value: float, unit: str) -> float:
         if not self.config.convert_units or not unit:
             return value
-        return value / self.units[unit][1]
+        return value / self.unit_spec(unit)[1]
 
     def normalize(self, value: float, kind: str) -> float:
         """Written (canonical) value -> model space; `kind` is a kind or a `stat_key` group."""
