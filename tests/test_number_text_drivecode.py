@@ -506,6 +506,7 @@ def test_a_decimal_after_a_clock_time_is_still_read():
         ("Speed in current lane: 12.3", [12.3]),
         ("Time step: 0.5", [0.5]),
         ("Turn: -12.5", [-12.5]),
+        ("Turn: 3.0", [3.0]),
         ("Curvature at waypoint: 0.02", [0.02]),
         ("Future waypoint: 12.4, 3.1", [12.4, 3.1]),
     ],
@@ -516,7 +517,10 @@ def test_a_label_ending_in_an_identifier_prefix_names_a_quantity(text, values):
     assert [sp.value for sp in NumberScanner().scan(text) if sp.is_quantity] == values
 
 
-@pytest.mark.parametrize("text", ["Lane: 2", "Frame: 120", "lane 2", "Town 05", "section 4.1", "lane #3"])
+@pytest.mark.parametrize(
+    "text",
+    ["Lane: 2", "Frame: 120", "lane 2", "Town 05", "section 4.1", "lane #3", "Turn: 3", "Time step: 5"],
+)
 def test_identifiers_after_a_prefix_word_stay_text(text):
     assert [sp.reason for sp in NumberScanner().scan(text)] == ["identifier"]
 
@@ -655,6 +659,10 @@ def test_a_number_with_a_huge_exponent_is_read():
         ("at (1,200) and 3,000 m", ["1", "200"]),
         ("Speed history: 25.00, 25.00", ["25.00", "25.00"]),
         ("waypoints:(4.71,0.00),(18.90,100)", ["4.71", "0.00", "18.90", "100"]),
+        # (docs/processor.md: digit groups of three after commas without blanks are one number, even before a unit)
+        ("10,200,300 m/s", []),
+        ("10, 200, 300 m/s", ["10", "200", "300"]),
+        ("[10,200,300] m/s", ["10", "200", "300"]),
     ],
 )
 def test_thousands_separators_stay_text(text, quantities):
