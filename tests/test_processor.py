@@ -372,6 +372,38 @@ def test_save_and_auto_load(proc, tmp_path):
     assert torch.equal(b1["input_ids"], b2["input_ids"]) and torch.equal(b1["labels"], b2["labels"])
 
 
+def test_the_scanner_version_is_saved_and_another_one_is_warned_about_at_load(proc, tmp_path, caplog):
+    """A folder saved before a scanner change had been read with the new rules silently."""
+    import json
+
+    from drivecode_hf.models.drivecode.number_text_drivecode import NUMBER_SCANNER_VERSION
+
+    proc.save_pretrained(tmp_path)
+    path = tmp_path / "processor_config.json"
+    saved = json.loads(path.read_text())
+    assert saved["number_scanner_version"] == NUMBER_SCANNER_VERSION
+    for version, warned in [
+        (NUMBER_SCANNER_VERSION, False),
+        (NUMBER_SCANNER_VERSION - 1, True),
+        (None, False),
+    ]:
+        if version is None:
+            # (a folder saved before the field existed)
+            saved.pop("number_scanner_version")
+        else:
+            saved["number_scanner_version"] = version
+        path.write_text(json.dumps(saved))
+        caplog.clear()
+        with caplog.at_level("WARNING"):
+            loaded = DriveCodeProcessor.from_pretrained(tmp_path)
+        assert (f"saved with number scanner version {version}, this code's is" in caplog.text) == warned
+        assert loaded.number_scanner_version == NUMBER_SCANNER_VERSION
+    saved["number_scanner_version"] = "2"
+    path.write_text(json.dumps(saved))
+    with pytest.raises(ValueError, match="number_scanner_version must be a whole number, got '2'"):
+        DriveCodeProcessor.from_pretrained(tmp_path)
+
+
 def test_with_image_processor_slot(tok, tmp_path):
     pytest.importorskip("PIL")
     from transformers import SiglipImageProcessorPil

@@ -25,6 +25,10 @@ from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
 NUMBER_TOKEN = "<number_token>"
+# Bumped whenever the scanner reads some text differently (saved as `number_scanner_version` in processor_config.json,
+# compared at load): 1, the rules up to 2026-12-24 (saved without the field); 2, rate units in any case, m/min and
+# km/hour.
+NUMBER_SCANNER_VERSION = 2
 
 
 def add_special_token(tokenizer: Any, token: str) -> int:
@@ -1277,6 +1281,7 @@ __all__ = [
     "KINDS",
     "NORMALIZATIONS",
     "NORMALIZATION_GROUPS",
+    "NUMBER_SCANNER_VERSION",
     "NUMBER_TOKEN",
     "UNITS",
     "NumberScanner",

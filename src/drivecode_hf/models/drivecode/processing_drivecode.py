@@ -35,6 +35,7 @@ from .image_processing_drivecode import (
 )
 from .number_text_drivecode import (
     FLOAT32_MAX,
+    NUMBER_SCANNER_VERSION,
     NUMBER_TOKEN,
     NumberScanner,
     NumberSpan,
@@ -114,6 +115,20 @@ def role_and_content(message: dict, owner: str, sample: int, turn: int) -> tuple
 def _check_number_mode(mode: str, owner: str) -> None:
     if mode not in NUMBER_MODES:
         raise ValueError(f"{owner}: unknown number_mode={mode!r}; expected one of {tuple(NUMBER_MODES)}.")
+
+
+def _check_scanner_version(saved: Any) -> None:
+    """Warns when a processor was saved by another version of the number scanner (`None`: saved before the field)."""
+    if saved is None or saved == NUMBER_SCANNER_VERSION:
+        return
+    if isinstance(saved, bool) or not isinstance(saved, int):
+        raise ValueError(f"DriveCodeProcessor: number_scanner_version must be a whole number, got {saved!r}.")
+    logger.warning(
+        f"DriveCodeProcessor: processor_config.json was saved with number scanner version {saved}, this code's is "
+        f"{NUMBER_SCANNER_VERSION}: some text may be read differently from how the model was trained (docs/processor.md, "
+        f"'Saving, loading'). Load the folder's own code (trust_remote_code=True where drivecode_hf is not "
+        f"installed) or check the encodings of your data."
+    )
 
 
 def _renumber_pairs(pairs: list[int]) -> list[int]:
@@ -251,6 +266,10 @@ class DriveCodeProcessor(ProcessorMixin):
             text, assistant numbers tokens), `"variant2"` (the reverse). Plain-text input counts as prompt.
         chat_template (`str`, *optional*):
             Jinja chat template for conversations; defaults to the tokenizer's.
+        number_scanner_version (`int`, *optional*):
+            The `NUMBER_SCANNER_VERSION` of the code that saved `processor_config.json`, given by `from_pretrained`: a
+            version other than this code's is warned about (the text may be read differently from how the model
+            was trained). A folder saved without it loads without a warning. The processor always saves its own.
 
     Model inputs (`__call__`): `input_ids`, `attention_mask`, `number_values` (float32, model space, NaN
     where the token is not `<number_token>`), `number_pair_ids` (int64, pair index within the row for both
@@ -269,11 +288,13 @@ class DriveCodeProcessor(ProcessorMixin):
         number_config: dict | NumberTextConfig | None = None,
         number_mode: str = "drivecode",
         chat_template: str | None = None,
+        number_scanner_version: int | None = None,
         **kwargs,
     ):
         if tokenizer is None:
             raise ValueError("DriveCodeProcessor needs a tokenizer (tokenizer=None was given).")
         _check_number_mode(number_mode, "DriveCodeProcessor")
+        _check_scanner_version(number_scanner_version)
         self._has_image_processor = image_processor is not None
         subs = {"tokenizer": tokenizer}
         if image_processor is not None:
@@ -285,6 +306,7 @@ class DriveCodeProcessor(ProcessorMixin):
         )
         self._build_scanner()
         self.number_mode = number_mode
+        self.number_scanner_version = NUMBER_SCANNER_VERSION
         self.number_token = NUMBER_TOKEN
         self.number_token_id = self._ensure_number_token(tokenizer)
         # With an image processor, `<image>` is a special token too (resize the model's embeddings).
