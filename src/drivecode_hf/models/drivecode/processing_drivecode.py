@@ -125,9 +125,9 @@ def _check_scanner_version(saved: Any) -> None:
         raise ValueError(f"DriveCodeProcessor: number_scanner_version must be a whole number, got {saved!r}.")
     logger.warning(
         f"DriveCodeProcessor: processor_config.json was saved with number scanner version {saved}, this code's is "
-        f"{NUMBER_SCANNER_VERSION}: some text may be read differently from how the model was trained (docs/processor.md, "
-        f"'Saving, loading'). Load the folder's own code (trust_remote_code=True where drivecode_hf is not "
-        f"installed) or check the encodings of your data."
+        f"{NUMBER_SCANNER_VERSION}: some text may be read differently from how the model was trained "
+        f"(docs/processor.md, 'Saving, loading'). Load the folder's own code (trust_remote_code=True where "
+        f"drivecode_hf is not installed) or check the encodings of your data."
     )
 
 
