@@ -569,6 +569,27 @@ def test_sampling_cache_equals_no_cache_and_return_sequences():
     assert outs[0].number_values[:, ids.shape[0] + 2].isfinite().all()
 
 
+@pytest.mark.parametrize("warper", [dict(top_k=1), dict(top_p=0.9), dict(min_p=0.1)])
+def test_variant2_samples_a_word_where_the_model_prefers_number_token(warper):
+    # The warpers kept `<number_token>` alone, the ban after them left no token: NaN probabilities.
+    model = tiny_model("llama", "variant2")
+    (ids, vals), *_ = prompts()
+    number = torch.tensor([NUMBER_TOKEN_ID])
+    model.get_output_embeddings().register_forward_hook(
+        lambda m, a, logits: logits.index_fill(-1, number, 100.0)
+    )
+    torch.manual_seed(0)
+    out = model.generate(
+        input_ids=ids[None],
+        number_values=vals[None],
+        max_new_tokens=3,
+        do_sample=True,
+        eos_token_id=None,
+        **warper,
+    )
+    assert out.shape[1] == ids.shape[0] + 3 and not (out[0, ids.shape[0] :] == NUMBER_TOKEN_ID).any()
+
+
 def test_variant2_never_emits_number_token():
     """variant2 has no number head: `<number_token>` is input-only, so the loop never picks it."""
     model = tiny_model("llama", "variant2")

@@ -496,10 +496,17 @@ class DriveCodeGenerationMixin(GenerationMixin):
                     continue
 
                 next_token_logits = outputs.logits[:, -1].to(copy=True, dtype=torch.float32, device=device)
-                next_token_scores = logits_processor(input_ids, next_token_logits)
-                if not uses_head:
+                if uses_head:
+                    next_token_scores = logits_processor(input_ids, next_token_logits)
+                else:
                     # variant2: answers carry numbers as text and no head could give `<number_token>` a value (a
-                    # NaN would reach the projector). After the processors, so that none can bring it back.
+                    # NaN would reach the projector). Banned before the processors, so that the sampling warpers
+                    # (top-k, top-p, min-p) renormalise without it (when it held the mass, they kept it alone and
+                    # the ban after them left no token), and after them, so that none can bring it back. The raw
+                    # logits (`output_logits`) stay the model's.
+                    banned = next_token_logits.clone()
+                    banned[:, number_token_id] = -math.inf
+                    next_token_scores = logits_processor(input_ids, banned)
                     next_token_scores[:, number_token_id] = -math.inf
                 if return_dict_in_generate:
                     if output_scores:
