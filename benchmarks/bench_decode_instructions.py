@@ -112,6 +112,8 @@ import sys
 import tempfile
 import time
 
+from _args import positive_int, positive_int_list  # (benchmarks/_args.py)
+
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 
@@ -226,27 +228,26 @@ def read_dumps(prefix: str) -> dict[str, int]:
     return counts
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--batches", default="1", help="comma-separated batch sizes (default 1)")
+    parser.add_argument(
+        "--batches", type=positive_int_list, default=[1], help="comma-separated batch sizes (default 1)"
+    )
     parser.add_argument(
         "--settings", default="dynamic,static,compiled", help=f"comma-separated, from {', '.join(SETTINGS)}"
     )
-    parser.add_argument("--new-tokens", type=int, default=32)
+    parser.add_argument("--new-tokens", type=positive_int, default=32)
     parser.add_argument("--json", default=None, help="also write the counts to this JSON file")
     parser.add_argument(_CHILD, dest="child", action="store_true", help=argparse.SUPPRESS)
-    args = parser.parse_args()
-    args.batches = [int(b) for b in args.batches.split(",")]
+    args = parser.parse_args(argv)
     args.settings = args.settings.split(",")
     unknown = [s for s in args.settings if s not in SETTINGS]
     if unknown:
         parser.error(
             f"--settings: unknown {', '.join(map(repr, unknown))}; choose from {', '.join(SETTINGS)}"
         )
-    if args.new_tokens < 1:
-        parser.error(f"--new-tokens must be at least 1, got {args.new_tokens}")
     if args.child:
         child(args)
         return

@@ -241,6 +241,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 
 import torch  # noqa: E402
+from _args import check_device, non_negative_int, positive_int  # noqa: E402  (benchmarks/_args.py)
 from _stats import median_with_ci  # noqa: E402  (benchmarks/_stats.py)
 from transformers import LogitsProcessor, LogitsProcessorList  # noqa: E402
 
@@ -658,23 +659,23 @@ def settings_table(args) -> None:
             json.dump(results, handle, indent=2)
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--tiny", action="store_true", help="tiny random model and tokenizer (fast)")
     parser.add_argument("--device", default="cpu")
     parser.add_argument(
         "--new-tokens",
-        type=int,
+        type=positive_int,
         default=None,
         help="tokens per run in (i) (64; 24 with --tiny)",
     )
     parser.add_argument(
         "--repeats",
-        type=int,
+        type=positive_int,
         default=None,
         help="interleaved repeats ((i)-(iii): 5, 3 with --tiny; (iv): 25 tiny, 5 SmolLM2)",
     )
-    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    parser.add_argument("--threads", type=positive_int, default=1, help="torch CPU threads")
     parser.add_argument("--json", default=None, help="also write the results to this JSON file")
     parser.add_argument(
         "--settings",
@@ -691,7 +692,7 @@ def main() -> None:
     )
     parser.add_argument(
         "--number-every",
-        type=int,
+        type=non_negative_int,
         default=4,
         help="(iv): force <number_token> every K-th step in both arms (default 4); 0 bans it (word steps only)",
     )
@@ -705,10 +706,12 @@ def main() -> None:
         default=os.path.join(os.environ.get("TMPDIR", "/tmp"), "drivecode_smollm2_fp32"),
         help="(iv): folder keeping the de-quantised SmolLM2 (loads in seconds after the first run)",
     )
-    args = parser.parse_args()
-    if args.number_every < 0:
+    args = parser.parse_args(argv)
+    check_device(parser, args.device)
+    unknown = [name for name in args.models.split(",") if name not in SETTINGS_MODELS]
+    if unknown:
         parser.error(
-            f"--number-every must be 0 (no numbers) or a positive step count, got {args.number_every}"
+            f"--models: unknown {', '.join(map(repr, unknown))}; choose from {', '.join(SETTINGS_MODELS)}"
         )
     if args.settings:
         settings_table(args)

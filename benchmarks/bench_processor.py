@@ -21,6 +21,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 
 import torch  # noqa: E402
+from _args import positive_int  # noqa: E402  (benchmarks/_args.py)
 
 from drivecode_hf import DriveCodeProcessor  # noqa: E402
 from drivecode_hf.training.tokenizer import train_driving_tokenizer  # noqa: E402
@@ -54,16 +55,16 @@ def smollm2():
     return tok
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--n", type=int, default=10_000, help="number of prompts")
-    parser.add_argument("--batch-size", type=int, default=64)
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--n", type=positive_int, default=10_000, help="number of prompts")
+    parser.add_argument("--batch-size", type=positive_int, default=64)
+    parser.add_argument("--repeats", type=positive_int, default=3)
     parser.add_argument("--tiny", action="store_true", help="500 prompts, 1 repeat (smoke test)")
     parser.add_argument("--smollm2", action="store_true", help="use the real SmolLM2 tokenizer")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     if args.tiny:
         args.n, args.repeats = min(args.n, 500), 1
     torch.set_num_threads(1)

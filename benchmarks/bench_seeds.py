@@ -20,11 +20,14 @@ import json
 import math
 import os
 from dataclasses import replace
+from pathlib import Path
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("HF_DATASETS_OFFLINE", "1")
 os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
 os.environ.setdefault("MPLBACKEND", "Agg")
+
+from _args import positive_int  # noqa: E402  (benchmarks/_args.py)
 
 from drivecode_hf.evaluation.comparison import finite_mean, seed_interval  # noqa: E402
 from drivecode_hf.evaluation.report import finite_number, fmt  # noqa: E402
@@ -86,11 +89,11 @@ def ratio_table(results: dict) -> str:
     return "\n".join(lines)
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--seeds", type=positive_int, default=3, help="training seeds per arm (default 3)")
     parser.add_argument("--tiny", action="store_true")
     parser.add_argument("--output", default="bench_seeds_out")
     parser.add_argument(
@@ -99,9 +102,16 @@ def main() -> None:
     parser.add_argument(
         "--from-results", default=None, help="only print the table of an existing results.json"
     )
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     if args.from_results:
-        results = json.loads(open(args.from_results).read())
+        try:
+            results = json.loads(Path(args.from_results).read_text())
+        except (OSError, ValueError) as err:
+            parser.error(f"--from-results {args.from_results}: {err}")
+        if not isinstance(results, dict) or "arms" not in results:
+            parser.error(
+                f'--from-results {args.from_results}: not a `drivecode demo` results.json (no "arms")'
+            )
     else:
         from drivecode_hf.demo import DemoSettings, run_demo
 

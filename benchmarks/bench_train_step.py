@@ -46,10 +46,19 @@ import time
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 import torch  # noqa: E402
+from _args import non_negative_int, positive_int, probability  # noqa: E402  (benchmarks/_args.py)
 from _stats import median_with_ci  # noqa: E402  (benchmarks/_stats.py)
 from transformers import LlamaConfig, LlamaForCausalLM  # noqa: E402
 
 from drivecode_hf import DriveCodeConfig, DriveCodeForCausalLM  # noqa: E402
+
+DEFAULTS = dict(repeats=(5, 30), warmup=(1, 3), vocab=(128, 8192), hidden=(64, 256), layers=(2, 4))
+DEFAULTS.update(batch=(2, 8), seq=(32, 256))
+"""Option -> (its `--tiny` default, its default)."""
+
+
+def heads_for(hidden: int) -> int:
+    return max(1, hidden // 32)
 
 
 def build_models(args) -> tuple[DriveCodeForCausalLM, LlamaForCausalLM]:
@@ -59,8 +68,8 @@ def build_models(args) -> tuple[DriveCodeForCausalLM, LlamaForCausalLM]:
         hidden_size=args.hidden,
         intermediate_size=args.hidden * 4,
         num_hidden_layers=args.layers,
-        num_attention_heads=max(1, args.hidden // 32),
-        num_key_value_heads=max(1, args.hidden // 32),
+        num_attention_heads=heads_for(args.hidden),
+        num_key_value_heads=heads_for(args.hidden),
         max_position_embeddings=max(256, args.seq),
         tie_word_embeddings=False,
     )
@@ -165,16 +174,28 @@ def profile_drivecode(drivecode: DriveCodeForCausalLM, batch: dict, repeats: int
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--tiny", action="store_true", help="tiny model and batch: a quick smoke run")
-    parser.add_argument("--repeats", type=int, default=None, help="A/B pairs timed (default 30, --tiny 5)")
-    parser.add_argument("--warmup", type=int, default=None, help="untimed pairs first (default 3, --tiny 1)")
-    parser.add_argument("--threads", type=int, default=1, help="torch.set_num_threads (default 1)")
-    parser.add_argument("--vocab", type=int, default=None, help="vocabulary size (default 8192, --tiny 128)")
-    parser.add_argument("--hidden", type=int, default=None, help="hidden size (default 256, --tiny 64)")
-    parser.add_argument("--layers", type=int, default=None, help="decoder layers (default 4, --tiny 2)")
-    parser.add_argument("--batch", type=int, default=None, help="batch size (default 8, --tiny 2)")
-    parser.add_argument("--seq", type=int, default=None, help="tokens per row (default 256, --tiny 32)")
     parser.add_argument(
-        "--number-fraction", type=float, default=0.1, help="share of <number_token> positions"
+        "--repeats", type=positive_int, default=None, help="A/B pairs timed (default 30, --tiny 5)"
+    )
+    parser.add_argument(
+        "--warmup", type=non_negative_int, default=None, help="untimed pairs first (default 3, --tiny 1)"
+    )
+    parser.add_argument("--threads", type=positive_int, default=1, help="torch.set_num_threads (default 1)")
+    parser.add_argument(
+        "--vocab", type=positive_int, default=None, help="vocabulary size (default 8192, --tiny 128)"
+    )
+    parser.add_argument(
+        "--hidden", type=positive_int, default=None, help="hidden size (default 256, --tiny 64)"
+    )
+    parser.add_argument(
+        "--layers", type=positive_int, default=None, help="decoder layers (default 4, --tiny 2)"
+    )
+    parser.add_argument("--batch", type=positive_int, default=None, help="batch size (default 8, --tiny 2)")
+    parser.add_argument(
+        "--seq", type=positive_int, default=None, help="tokens per row (default 256, --tiny 32)"
+    )
+    parser.add_argument(
+        "--number-fraction", type=probability, default=0.1, help="share of <number_token> positions"
     )
     parser.add_argument("--profile", action="store_true", help="also time DriveCode's pieces in isolation")
     parser.add_argument("--json", help="also write the numbers to this JSON file")
@@ -184,11 +205,18 @@ def main(argv: list[str] | None = None) -> dict:
         help="build both arms but run only this one, --repeats steps, untimed (for an external whole-process timer)",
     )
     args = parser.parse_args(argv)
-    defaults = dict(repeats=(5, 30), warmup=(1, 3), vocab=(128, 8192), hidden=(64, 256), layers=(2, 4))
-    defaults.update(batch=(2, 8), seq=(32, 256))
-    for name, (tiny, full) in defaults.items():
+    for name, (tiny, full) in DEFAULTS.items():
         if getattr(args, name) is None:
             setattr(args, name, tiny if args.tiny else full)
+    if args.vocab < 5:
+        # (the ids are drawn from 3 up to the number token, the last id, exclusive)
+        parser.error(f"--vocab must be >= 5, got {args.vocab}")
+    heads = heads_for(args.hidden)
+    if args.hidden % heads or (args.hidden // heads) % 2:
+        parser.error(
+            f"--hidden {args.hidden}: must split into {heads} attention head(s) (one per 32) of an even size; "
+            "try a multiple of 32, or an even number below 64"
+        )
     torch.set_num_threads(args.threads)
 
     drivecode, bare = build_models(args)
@@ -215,7 +243,7 @@ def main(argv: list[str] | None = None) -> dict:
 
     a, b = times["DriveCode"], times["bare LlamaForCausalLM"]
     result = {
-        "config": {k: getattr(args, k) for k in (*defaults, "threads", "number_fraction")},
+        "config": {k: getattr(args, k) for k in (*DEFAULTS, "threads", "number_fraction")},
         "machine": f"{platform.processor() or platform.machine()}, torch {torch.__version__}",
         "median_ms": {name: 1000 * statistics.median(t) for name, t in times.items()},
         "min_ms": {name: 1000 * min(t) for name, t in times.items()},

@@ -23,6 +23,8 @@ import os
 import statistics
 import time
 
+from _args import check_device, non_negative_int, positive_int  # (benchmarks/_args.py)
+
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 
@@ -214,25 +216,32 @@ def _peak_memory_mib(model, inputs: dict, device: str) -> float:
         return tracker.peak / 2**20
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--tiny", action="store_true", help="tiny configs, 1 repeat (smoke run)")
     parser.add_argument("--preset", choices=sorted(PRESETS), default=None)
     parser.add_argument("--device", default="cpu")
-    parser.add_argument("--repeats", type=int, default=None)
-    parser.add_argument("--frame-height", type=int, default=150, help="highway-env renders 150x600 frames")
-    parser.add_argument("--frame-width", type=int, default=600)
+    parser.add_argument("--repeats", type=positive_int, default=None)
+    parser.add_argument(
+        "--frame-height", type=positive_int, default=150, help="highway-env renders 150x600 frames"
+    )
+    parser.add_argument("--frame-width", type=positive_int, default=600)
     parser.add_argument(
         "--frames",
-        type=int,
+        type=non_negative_int,
         nargs="+",
         default=list(FRAME_COUNTS),
         help="0 = the text-only prompt (no vision)",
     )
     parser.add_argument("--json", default=None, help="also write the rows to this file")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
+    check_device(parser, args.device)
+    repeated = sorted({f for f in args.frames if args.frames.count(f) > 1})
+    if repeated:
+        # (one row per frame count: a repeated one would be timed twice into the same row)
+        parser.error(f"--frames: {', '.join(map(str, repeated))} given more than once")
     preset = args.preset or ("tiny" if args.tiny else "small")
     repeats = args.repeats or (1 if args.tiny else 5)
 

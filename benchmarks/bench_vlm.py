@@ -125,6 +125,7 @@ import time
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 import torch  # noqa: E402
+from _args import check_device, non_negative_int, positive_int  # noqa: E402  (benchmarks/_args.py)
 from _stats import median_with_ci  # noqa: E402  (benchmarks/_stats.py)
 from bench_generate import ForceEvery  # noqa: E402  (the same forced schedule as the text benchmark)
 from transformers import LlavaNextConfig, LlavaNextForConditionalGeneration, LogitsProcessorList  # noqa: E402
@@ -337,14 +338,17 @@ def run_config(name: str, args) -> dict:
     return out
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--repeats", type=int, default=15)
-    parser.add_argument("--new-tokens", type=int, default=24)
+    parser.add_argument("--repeats", type=positive_int, default=15)
+    parser.add_argument("--new-tokens", type=positive_int, default=24)
     parser.add_argument(
-        "--number-every", type=int, default=4, help="force <number_token> every N-th new token (0: ban it)"
+        "--number-every",
+        type=non_negative_int,
+        default=4,
+        help="force <number_token> every N-th new token (0: ban it)",
     )
-    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    parser.add_argument("--threads", type=positive_int, default=1, help="torch CPU threads")
     parser.add_argument("--device", default="cpu", help="where both arms run: cpu, cuda, cuda:1, ...")
     parser.add_argument("--tiny-only", action="store_true", help="only the tiny config (smoke run)")
     parser.add_argument("--json", default=None)
@@ -353,9 +357,10 @@ def main() -> None:
         action="store_true",
         help="after each config's rows, profile the train steps and print the ops that DriveCode's step adds time to",
     )
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
+    check_device(parser, args.device)
     torch.set_num_threads(args.threads)
-    device = torch.device(args.device)  # a malformed device string fails here, before any model is built
+    device = torch.device(args.device)
     if device.type == "cuda":
         torch.cuda.set_device(device)  # so that `synchronize` waits for this device (`--device cuda:1`)
     results = {}

@@ -23,6 +23,8 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("HF_DATASETS_OFFLINE", "1")
 os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
 
+from _args import check_scenario, non_negative_int, positive_int  # noqa: E402  (benchmarks/_args.py)
+
 from drivecode_hf.driving import EpisodeSettings, Policy, load_model_policy, run_episode  # noqa: E402
 from drivecode_hf.driving.policies import PolicyStep  # noqa: E402
 
@@ -84,12 +86,22 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--scenario", default="highway", help="highway, merge, dense or merge3 (default highway)"
     )
-    parser.add_argument("--seed", type=int, default=30_000, help="env seed (default 30000, a screening seed)")
-    parser.add_argument("--steps", type=int, default=EpisodeSettings().n_steps, help="policy steps at most")
-    parser.add_argument("--max-new-tokens", type=int, default=200)
+    parser.add_argument(
+        "--seed", type=non_negative_int, default=30_000, help="env seed (default 30000, a screening seed)"
+    )
+    parser.add_argument(
+        "--steps", type=positive_int, default=EpisodeSettings().n_steps, help="policy steps at most"
+    )
+    parser.add_argument("--max-new-tokens", type=positive_int, default=200)
     parser.add_argument("--prompts", action="store_true", help="print every step's prompt too")
     parser.add_argument("--jsonl", default=None, help="also write one JSON object per step to this file")
     args = parser.parse_args(argv)
+    check_scenario(parser, args.scenario)
+    if not (Path(args.checkpoint) / "config.json").is_file():
+        parser.error(f"--checkpoint {args.checkpoint}: no config.json there (not a saved model folder)")
+    if args.jsonl and not Path(args.jsonl).resolve().parent.is_dir():
+        # (checked now: the file is written after the whole episode)
+        parser.error(f"--jsonl {args.jsonl}: its folder does not exist")
 
     policy = TracingPolicy(load_model_policy(args.checkpoint, max_new_tokens=args.max_new_tokens))
     result = run_episode(policy, args.scenario, args.seed, EpisodeSettings(n_steps=args.steps))
