@@ -10,7 +10,8 @@ the per-pair ratios with a 95% bootstrap interval (target <= 1.03x; since 2026-1
 medians was the headline), then the ratio of medians and of minimums.
 
 Run (from the repo root):
-    python benchmarks/bench_train_step.py --tiny       # smoke run: tiny model and batch, a few seconds
+    python benchmarks/bench_train_step.py --tiny       # smoke run: tiny model and batch, a few seconds (the
+                                                       # target is for the default config: n/a here)
     python benchmarks/bench_train_step.py              # 4 layers, hidden 256, batch 8 x 256, 1 thread, ~2-4 min
 Options: --repeats R, --warmup W, --threads T (default 1), --vocab V (default 8192), --batch B, --seq S,
 --number-fraction F, --profile (also prints where DriveCode's extra time goes), --json PATH,
@@ -52,9 +53,20 @@ from transformers import LlamaConfig, LlamaForCausalLM  # noqa: E402
 
 from drivecode_hf import DriveCodeConfig, DriveCodeForCausalLM  # noqa: E402
 
+TARGET = 1.03
+"""The ratio's target, set for the default config (`DEFAULTS`' full sizes, 10% numbers, 1 thread) only: a smaller
+model or batch (`--tiny`) spends a larger share of its step in the number path's fixed per-op costs."""
 DEFAULTS = dict(repeats=(5, 30), warmup=(1, 3), vocab=(128, 8192), hidden=(64, 256), layers=(2, 4))
 DEFAULTS.update(batch=(2, 8), seq=(32, 256))
 """Option -> (its `--tiny` default, its default)."""
+SIZES = ("vocab", "hidden", "layers", "batch", "seq")
+"""The options that make the config the target is set for (with --number-fraction and --threads)."""
+
+
+def target_applies(args) -> bool:
+    """Whether `args` is the config that `TARGET` is set for (any --repeats / --warmup)."""
+    full = all(getattr(args, name) == DEFAULTS[name][1] for name in SIZES)
+    return full and args.number_fraction == 0.1 and args.threads == 1
 
 
 def heads_for(hidden: int) -> int:
@@ -254,6 +266,8 @@ def main(argv: list[str] | None = None) -> dict:
     # The headline: the median of the per-pair ratios (each pair seconds apart) with its 95% bootstrap interval.
     ratio, low, high = median_with_ci([x / y for x, y in zip(a, b)])
     result["ratio"], result["ratio_ci95"] = ratio, [low, high]
+    # None: the target is not set for this config (a smoke run's ratio says nothing about it)
+    result["target"] = TARGET if target_applies(args) else None
     c = result["config"]
     print(
         f"train step: Llama {c['layers']} layers, hidden {c['hidden']}, vocab {c['vocab']}, batch {c['batch']} x "
@@ -262,8 +276,13 @@ def main(argv: list[str] | None = None) -> dict:
     print(f"{'arm':<24}{'median ms':>12}{'min ms':>10}")
     for name in ("bare LlamaForCausalLM", "DriveCode"):
         print(f"{name:<24}{result['median_ms'][name]:>12.1f}{result['min_ms'][name]:>10.1f}")
+    verdict = (
+        f"(target <= {TARGET:.2f}x)"
+        if result["target"]
+        else f"(target: n/a, the {TARGET:.2f}x target is set for the default config only)"
+    )
     print(
-        f"ratio (median of the {len(a)} per-pair ratios) {ratio:.3f}x [{low:.3f}, {high:.3f}]   (target <= 1.03x)"
+        f"ratio (median of the {len(a)} per-pair ratios) {ratio:.3f}x [{low:.3f}, {high:.3f}]   {verdict}"
         f"\n  also: ratio of medians {result['ratio_of_medians']:.3f}x, ratio of minimums "
         f"{result['ratio_of_minimums']:.3f}x"
     )

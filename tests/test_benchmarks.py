@@ -56,3 +56,21 @@ def test_bad_option_values_are_argparse_errors(bench, capsys, script, argv, expe
     assert "error:" in err and "Traceback" not in err, err
     for text in expected:
         assert text in err, (text, err)
+
+
+def test_train_step_smoke_run_shows_no_target_verdict(bench, capsys):
+    # The 1.03x target is set for the default config; a smoke run's ratio (~1.4x at --tiny) is not measured
+    # against it, in the table nor in the JSON.
+    bench_train_step = bench("bench_train_step")
+    argv = ["--tiny", "--repeats", "1", "--warmup", "0", "--hidden", "32", "--seq", "8", "--vocab", "16"]
+    result = bench_train_step.main(argv)
+    out = capsys.readouterr().out
+    assert result["target"] is None
+    ratio_line = next(line for line in out.splitlines() if line.startswith("ratio"))
+    assert "target: n/a" in ratio_line and "target <=" not in ratio_line
+    defaults = bench_train_step.argparse.Namespace(
+        **{name: full for name, (_, full) in bench_train_step.DEFAULTS.items()},
+        number_fraction=0.1,
+        threads=1,
+    )
+    assert bench_train_step.target_applies(defaults)
