@@ -24,7 +24,9 @@ cancels), with a 95% percentile-bootstrap interval; 25 repeats on the tiny model
 Both arms run interleaved (ABBA order), `--repeats` times, and the table shows medians. Decode time per token is
 `(t(N new tokens) - t(1 new token)) / (N - 1)`, so the prefill is not in it. A logits processor forces
 `<number_token>` every 4th step in (i) (the same processor in both arms) so the feedback path really runs; in
-(ii) it forces the reference answer token by token in both arms, then EOS.
+(ii) it forces the reference answer token by token in both arms, then EOS. Every arm asks for
+`return_dict_in_generate=True` (as a user of DriveCode's values does; with ids only DriveCode drops them and warns):
+before, (i) and (iv) asked for the ids; the dict is built once per call, which the per-token difference cancels.
 
 Run (from the repo root):
     python benchmarks/bench_generate.py --tiny            # tiny random Llama + driving BPE, ~1 min on 2 CPU cores
@@ -515,7 +517,13 @@ def settings_table(args) -> None:
             enc = {k: enc[k].to(device) for k in ("input_ids", "attention_mask", "number_values")}
             max_cache_len = enc["input_ids"].shape[1] + new_tokens + 8
             for setting, extra in settings.items():
-                common = dict(do_sample=False, pad_token_id=tokenizer.pad_token_id, **extra)
+                # `return_dict_in_generate` in both arms: see (i)'s `common`.
+                common = dict(
+                    do_sample=False,
+                    pad_token_id=tokenizer.pad_token_id,
+                    return_dict_in_generate=True,
+                    **extra,
+                )
                 if "cache_implementation" in extra:
                     common["max_cache_len"] = max_cache_len  # one cache size for every call: no recompilation
 
@@ -528,7 +536,8 @@ def settings_table(args) -> None:
                         logits_processor=proc,
                         **common,
                     )
-                    return clock.step_seconds(), number_steps(out[:, -n:], token) if args.step_split else None
+                    ids = out.sequences[:, -n:]
+                    return clock.step_seconds(), number_steps(ids, token) if args.step_split else None
 
                 def run_base(n, enc=enc, common=common, model=lm, token=number_token_id):
                     clock, proc = step_processors(token, args.number_every, args.step_split)
@@ -765,7 +774,9 @@ def main(argv: list[str] | None = None) -> None:
     per_token, throughput, pair_ratios = {}, {}, {}
     for batch in (1, 16):
         enc = inputs_for(processor, batch)
-        common = {"do_sample": False, "pad_token_id": tokenizer.pad_token_id}
+        # `return_dict_in_generate` in both arms: DriveCode's output then keeps the values of the numbers it
+        # generated (as a user asks for them; with ids only it drops them and warns), the stock one wraps its ids alike.
+        common = {"do_sample": False, "pad_token_id": tokenizer.pad_token_id, "return_dict_in_generate": True}
 
         def run_drivecode(n, enc=enc, common=common):
             proc = LogitsProcessorList([ForceEvery(number_token_id)])

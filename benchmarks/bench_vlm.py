@@ -7,7 +7,8 @@ prompt holds a few `<number_token>`s, which DriveCode embeds with the projector 
 model reads as a plain token. Two measurements, the arms alternating over `--repeats` pairs after a warm-up (the
 order swapped every other pair: A B, B A, ...) so that drift of a shared machine, and going first, hit both alike:
 
-  * per-token generate: greedy, EOS off; (time of `1 + N` new tokens - time of 1 new token) / N, i.e. the decode
+  * per-token generate: greedy, EOS off, `return_dict_in_generate=True` in both arms (ids only before; the dict is
+    built once per call); (time of `1 + N` new tokens - time of 1 new token) / N, i.e. the decode
     steps only (prefill with the image excluded). `<number_token>` is forced at every 4th step in both arms
     (`--number-every`, as in `bench_generate.py`; 0 bans it, every step a word step): DriveCode's number head
     reads the step that chose it and its projector feeds the value back at the next, where the stock model reads
@@ -217,7 +218,9 @@ def generate_seconds(model, inputs: dict, new_tokens: int, numbers: bool, number
         ["number_values"] if numbers else []
     )
     kwargs = {k: inputs[k] for k in keys}
-    common = dict(do_sample=False, eos_token_id=None, pad_token_id=0)
+    # `return_dict_in_generate` in both arms: DriveCode's output then keeps the values of the numbers it generated
+    # (as a user asks for them; with ids only it drops them and warns), the stock one wraps its ids alike.
+    common = dict(do_sample=False, eos_token_id=None, pad_token_id=0, return_dict_in_generate=True)
 
     def run(n: int):  # a fresh schedule per call: its steps count from this call's first new token
         force = LogitsProcessorList([ForceEvery(NUMBER_TOKEN_ID, number_every)])

@@ -74,3 +74,21 @@ def test_train_step_smoke_run_shows_no_target_verdict(bench, capsys):
         threads=1,
     )
     assert bench_train_step.target_applies(defaults)
+
+
+def test_bench_vlm_generate_keeps_the_generated_values(bench, monkeypatch):
+    # Both arms ask for the dict output: DriveCode's generate then keeps the values of the numbers it generated
+    # (forced every 4th step), where with the ids only it dropped them and warned in the middle of the table.
+    from drivecode_hf.models.drivecode import generation_drivecode
+
+    warnings = []
+    monkeypatch.setattr(
+        generation_drivecode.logger, "warning_once", lambda message, *a, **k: warnings.append(message)
+    )
+    bench_vlm = bench("bench_vlm")
+    spec = bench_vlm.CONFIGS["tiny"]
+    stock, drivecode = bench_vlm.build(spec)
+    inputs = bench_vlm.make_inputs(stock, spec)
+    for model, numbers in ((stock, False), (drivecode, True)):
+        assert bench_vlm.generate_seconds(model, inputs, 4, numbers=numbers, number_every=2) > 0
+    assert not [message for message in warnings if "<number_token>" in message], warnings
