@@ -241,6 +241,11 @@ def test_non_finite_number_weights_are_refused_on_load(processor, tmp_path, tens
         DriveCodeForCausalLM.from_pretrained(tmp_path)
     with pytest.raises(ValueError, match=tensor):
         pipeline("drivecode", model=str(tmp_path), trust_remote_code=True)
+    # Behind `drivecode eval` and `drive` (several checkpoints): the message names the folder too.
+    from drivecode_hf.pretrained_base import load_checkpoint
+
+    with pytest.raises(ValueError, match=rf"^{tmp_path}: .*{tensor} \(1 of \d+ values NaN/inf\)"):
+        load_checkpoint(tmp_path)
 
 
 def test_missing_number_weights_are_named_on_load_and_refused_by_load_checkpoint(processor, tmp_path, caplog):

@@ -149,6 +149,12 @@ def load_checkpoint(
         raise ValueError(
             f"{path}: the weights cannot be read ({err}); the file is truncated or corrupt"
         ) from None
+    except ValueError as err:
+        # The model's own load check (NaN/inf number weights, named) does not know the folder; `drive` loads
+        # several checkpoints, and the message must say which one is refused.
+        if str(path) in str(err):
+            raise
+        raise ValueError(f"{path}: {err}") from None
     missing = missing_number_path(info.get("missing_keys", ()))
     if missing:
         raise ValueError(
