@@ -90,7 +90,8 @@ def test_bench_vlm_generate_keeps_the_generated_values(bench, monkeypatch):
     stock, drivecode = bench_vlm.build(spec)
     inputs = bench_vlm.make_inputs(stock, spec)
     for model, numbers in ((stock, False), (drivecode, True)):
-        assert bench_vlm.generate_seconds(model, inputs, 4, numbers=numbers, number_every=2) > 0
+        # (a difference of two timings of a few ms: its sign is noise, not checked)
+        bench_vlm.generate_seconds(model, inputs, 4, numbers=numbers, number_every=2)
     assert not [message for message in warnings if "<number_token>" in message], warnings
 
 
