@@ -514,6 +514,32 @@ def test_generation_that_would_run_past_learned_positions_is_refused_up_front(mo
     assert model.language_model.generate(input_ids=prompt, **kwargs).shape[1] == 257
 
 
+@pytest.mark.parametrize("mode", ["drivecode", "text"])
+def test_a_restart_from_a_cache_given_only_the_new_tokens_counts_the_cached_positions(mode):
+    # The stock restart form: only the uncached tokens as input_ids, the attention mask over the whole sequence.
+    # The check counted the given tokens only and the number loop's steps ran into the position table (IndexError).
+    model = tiny_model("gpt2", number_mode=mode, text_overrides=dict(n_positions=24))
+    prompt = torch.full((1, 7), 5, dtype=torch.long)
+    first = model.generate(
+        input_ids=prompt, max_new_tokens=12, return_dict_in_generate=True, eos_token_id=None, do_sample=False
+    )
+    cached = first.cache.get_seq_length()  # 18: the last new token was never fed
+    restart = dict(
+        input_ids=first.sequences[:, cached:],
+        attention_mask=torch.ones_like(first.sequences),
+        cache=first.cache,
+        eos_token_id=None,
+        do_sample=False,
+    )
+    with pytest.raises(
+        ValueError,
+        match=r"the prompt \(18 cached \+ 1 given tokens\) plus the new tokens \(10\) feed 28 positions but the "
+        r"wrapped gpt2 has 24 \(max_position_embeddings\); lower max_new_tokens to at most 6",
+    ):
+        model.generate(**restart, max_new_tokens=10)
+    assert model.generate(**restart, max_new_tokens=6).shape[1] == 1 + 6
+
+
 @pytest.mark.parametrize("name", ["rows.json", "rows.jsonl"])
 def test_numbers_over_pythons_digit_limit_name_file_and_line(tmp_path, name):
     row = json.dumps({"id": "a", "conversations": [{"from": "human", "value": "hi"}], "targets": {}})

@@ -262,17 +262,26 @@ class DriveCodeGenerationMixin(GenerationMixin):
         # would otherwise fail with an IndexError at the step that runs past it. The last new token is never fed
         # back, so `max_length - 1` positions are used, as in the stock loop.
         limit = self.learned_position_limit()
-        if (
-            limit is not None
-            and generation_config.max_length is not None
-            and generation_config.max_length - 1 > limit
-        ):
-            raise ValueError(
-                f"DriveCodeForCausalLM.generate: the prompt ({input_ids.shape[1]} tokens) plus the new tokens "
-                f"(max_length {generation_config.max_length}) feed {generation_config.max_length - 1} positions but "
-                f"the wrapped {self.config.text_config.model_type} has {limit} (max_position_embeddings); lower "
-                f"max_new_tokens to at most {max(0, limit + 1 - input_ids.shape[1])} or truncate the prompt."
+        if limit is not None and generation_config.max_length is not None:
+            # A restart from a cache may pass only the new tokens (the attention mask then covers the whole
+            # sequence): the cached positions count too, as the stock `_prefill` tells the two forms apart.
+            cache, mask = model_kwargs.get("cache"), model_kwargs.get("attention_mask")
+            mask_length = (
+                mask.shape[1] if mask is not None else getattr(generation_config, "_mask_length", -1)
             )
+            cached = cache.get_seq_length() if cache is not None else 0
+            if model_kwargs.get("inputs_embeds") is not None or mask_length == input_ids.shape[1]:
+                cached = 0  # the whole sequence was given
+            prompt = cached + input_ids.shape[1]
+            fed = cached + generation_config.max_length - 1
+            if fed > limit:
+                given = f"{cached} cached + {input_ids.shape[1]} given" if cached else f"{input_ids.shape[1]}"
+                raise ValueError(
+                    f"DriveCodeForCausalLM.generate: the prompt ({given} tokens) plus the new tokens "
+                    f"({generation_config.max_length - input_ids.shape[1]}) feed {fed} positions but the wrapped "
+                    f"{self.config.text_config.model_type} has {limit} (max_position_embeddings); lower "
+                    f"max_new_tokens to at most {max(0, limit + 1 - prompt)} or truncate the prompt."
+                )
         if not self._has_number_loop():
             return super()._sample(
                 input_ids,
