@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import math
 import os
 import shutil
@@ -12,7 +13,7 @@ import torch
 from _helpers_model import TINY_TEXT_CONFIGS
 from _helpers_processor import driving_tokenizer
 from _helpers_subprocess import run_without_drivecode
-from transformers import LogitsProcessor, LogitsProcessorList, pipeline
+from transformers import GenerationConfig, LogitsProcessor, LogitsProcessorList, pipeline
 
 from drivecode_hf import (
     DriveCodeConfig,
@@ -218,6 +219,32 @@ def test_stop_strings_and_stop_sequence_stop_the_answer(processor):
     for stop in (dict(stop_strings=["lane"]), dict(stop_sequence="lane")):
         force["logits_processor"] = LogitsProcessorList([ForceAnswer(answer)])
         assert pipe(PROMPT, **force, **stop)["generated_text"].strip() == "Keep lane", stop
+
+
+def test_stop_strings_in_a_generation_config_stop_the_answer_without_a_deprecation_warning(processor):
+    # The tokenizer was passed only for `stop_strings` given as an option or in the model's generation config, and
+    # `pad_token_id` went beside a given `generation_config` (generate deprecates that), not into its copy.
+    model = make_model(processor)
+    answer = processor.tokenizer.encode(" Keep lane. Speed up.", add_special_tokens=False)
+    config = GenerationConfig(max_new_tokens=len(answer), stop_strings=["lane"])
+    per_call = pipeline("drivecode", model=model, processor=processor)
+    at_init = pipeline("drivecode", model=model, processor=processor, generation_config=config)
+    # transformers logs the deprecation (its library logger does not propagate to pytest's capture).
+    records = []
+    handler = logging.Handler()
+    handler.emit = records.append
+    transformers_logger = logging.getLogger("transformers")
+    transformers_logger.addHandler(handler)
+    try:
+        for pipe, kwargs in ((per_call, {"generation_config": config}), (at_init, {})):
+            out = pipe(PROMPT, logits_processor=LogitsProcessorList([ForceAnswer(answer)]), **kwargs)
+            assert out["generated_text"].strip() == "Keep lane"
+        no_stop = per_call(PROMPT, generation_config=GenerationConfig(max_new_tokens=2))
+        assert len(processor.tokenizer.encode(no_stop["generated_text"], add_special_tokens=False)) <= 2
+    finally:
+        transformers_logger.removeHandler(handler)
+    messages = [record.getMessage() for record in records]
+    assert not [m for m in messages if "Passing `generation_config` together with" in m], messages
 
 
 def test_streamer_writes_numbers_as_they_come(processor):

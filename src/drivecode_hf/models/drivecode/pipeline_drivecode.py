@@ -172,19 +172,25 @@ class DriveCodePipeline(Pipeline):
         return {key: encoded[key] for key in keys if key in encoded}
 
     def _forward(self, model_inputs: dict[str, torch.Tensor], generate_kwargs: dict | None = None) -> dict:
-        generate_kwargs = self._prepare_generate_kwargs(
-            dict(generate_kwargs or {}), return_dict_in_generate=True, output_scores=False
-        )
+        generate_kwargs = dict(generate_kwargs or {})
         tokenizer = (
             self.tokenizer if self.tokenizer is not None else getattr(self.processor, "tokenizer", None)
         )
-        if "pad_token_id" not in generate_kwargs and tokenizer is not None:
-            generate_kwargs["pad_token_id"] = tokenizer.pad_token_id
-        stop_strings = generate_kwargs.get(
-            "stop_strings", getattr(self.model.generation_config, "stop_strings", None)
+        # What this call's `generate` will use: the call's parameters (or its `generation_config`, which replaces
+        # those given at construction), then the model's generation config (transformers 5.27.1's pipeline helpers).
+        in_effect = (
+            generate_kwargs
+            if "generation_config" in generate_kwargs
+            else {**self._generate_kwargs, **generate_kwargs}
         )
-        if stop_strings and "tokenizer" not in generate_kwargs and tokenizer is not None:
-            # `generate` matches stop strings on the tokenizer's pieces.
+        set_params = self._get_set_generation_params(in_effect)
+        overrides = {"return_dict_in_generate": True, "output_scores": False}
+        if set_params.get("pad_token_id") is None and tokenizer is not None:
+            overrides["pad_token_id"] = tokenizer.pad_token_id
+        # The overrides go into a copy of a given `generation_config`, not beside it (which generate deprecates).
+        generate_kwargs = self._prepare_generate_kwargs(generate_kwargs, **overrides)
+        if set_params.get("stop_strings") and "tokenizer" not in generate_kwargs and tokenizer is not None:
+            # `generate` matches stop strings on the tokenizer's pieces (a `generate` argument, not a parameter).
             generate_kwargs["tokenizer"] = tokenizer
         input_ids = model_inputs["input_ids"]
         out = self.model.generate(**model_inputs, **generate_kwargs)
