@@ -295,3 +295,36 @@ def test_the_closed_loop_table_shows_the_fallback_rate():
         _closed_loop_markdown({"drivecode": {"in_distribution": split}})
     )  # results.json without it
     assert older.rstrip().endswith("| 0.00 | n/a |")
+
+
+def test_the_episode_plot_of_several_seeds_says_it_draws_seed_0(tmp_path, monkeypatch):
+    # Before, with --train-seeds N the figure drew the arms of training seed 0 only and said nothing of it.
+    import matplotlib.figure
+
+    from drivecode_hf.demo import DemoSettings, _closed_loop_markdown, plot_closed_loop
+    from drivecode_hf.driving.closed_loop import EpisodeSettings, drive_episodes
+    from drivecode_hf.driving.policies import ConstantSpeedPolicy
+
+    titles = []
+    save = matplotlib.figure.Figure.savefig
+
+    def record(fig, *args, **kwargs):
+        titles.append(fig.get_suptitle())
+        return save(fig, *args, **kwargs)
+
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", record)
+    policy = ConstantSpeedPolicy()
+    policy.name = "drivecode"
+    episodes = drive_episodes([policy], ["highway"], 1, settings=EpisodeSettings(n_steps=2), progress=False)
+    for e in episodes:
+        e.train_seed = 0
+    tiny = replace(DemoSettings.tiny(), arms=("drivecode",))
+    assert plot_closed_loop(tmp_path / "one.png", episodes, tiny).is_file()
+    assert plot_closed_loop(tmp_path / "two.png", episodes, replace(tiny, train_seeds=2)).is_file()
+    assert titles[0] == "" and "training seed 0 (of 2)" in titles[1]
+    closed = {"drivecode": {"in_distribution": {"n_episodes": 2, "driving_score": 0.5, "route_completion": 1.0,
+                                                "collision": 0.0, "success": 0.0}}}  # fmt: skip
+    assert "episodes.png draws the arms of training seed 0 only" in "\n".join(
+        _closed_loop_markdown(closed, True)
+    )
+    assert "episodes.png" not in "\n".join(_closed_loop_markdown(closed, False))

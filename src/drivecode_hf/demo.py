@@ -439,6 +439,7 @@ def _closed_loop_markdown(closed: dict | None, several_seeds: bool = True) -> li
         " over episodes"
         + (
             " (all training seeds pooled, an episode resampled with all its seeds); seed CI: t-interval over seeds."
+            " episodes.png draws the arms of training seed 0 only."
             if several_seeds
             else " (one training seed: no seed CI)."
         ),
@@ -532,6 +533,25 @@ def plot_trajectories(
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def plot_closed_loop(path: Path, episodes: Sequence, settings: DemoSettings) -> Path | None:
+    """`episodes.png`: the first closed-loop episode of each scenario, every arm of training seed 0 and the anchors
+    (one seed keeps the lines apart; with several, the figure says which seed it draws)."""
+    from .driving.closed_loop import plot_episodes
+
+    note = None
+    if settings.train_seeds > 1:
+        note = (
+            f"arms of training seed 0 (of {settings.train_seeds}); results.md averages the closed loop over "
+            "every seed"
+        )
+    return plot_episodes(
+        path,
+        [e for e in episodes if e.train_seed == 0],
+        policies=[*settings.arms, "expert", "constant"],
+        note=note,
+    )
 
 
 def print_tables(results: dict) -> None:
@@ -849,13 +869,7 @@ def run_demo(
     print("[5/5] writing results and checkpoint", flush=True)
     plot_trajectories(out / "trajectories.png", targets, parsed)
     if episodes:
-        from .driving.closed_loop import plot_episodes
-
-        plot_episodes(
-            out / "episodes.png",
-            [e for e in episodes if e.train_seed == 0],
-            policies=[*settings.arms, "expert", "constant"],
-        )
+        plot_closed_loop(out / "episodes.png", episodes, settings)
     else:  # an earlier run's plot in this folder would pass for this run's
         (out / "episodes.png").unlink(missing_ok=True)
     _write_checkpoint(work / "arms" / reference, out / "checkpoint", results)

@@ -858,6 +858,7 @@ def plot_episodes(
     episodes: Sequence[EpisodeResult],
     seed: int | None = None,
     policies: Sequence[str] | None = None,
+    note: str | None = None,
 ) -> Path | None:
     """The ego trajectory of every policy over the road, one panel per scenario (episode `seed`).
 
@@ -869,6 +870,7 @@ def plot_episodes(
         episodes (`Sequence[EpisodeResult]`): e.g. `run_comparison`'s or `drive_arms`' episodes.
         seed (`int`, *optional*): the episode drawn (default: the first episode's seed).
         policies (`Sequence[str]`, *optional*): only these policies, in this order (default: all).
+        note (`str`, *optional*): a line above the panels, e.g. which of several training seeds is drawn.
     """
     if policies is not None:
         rank = {name: k for k, name in enumerate(policies)}
@@ -925,6 +927,8 @@ def plot_episodes(
         ax.set_xlabel("world x (m)")
         ax.set_ylabel("y (m, right)")
         ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
+    if note:
+        fig.suptitle(note, fontsize=10)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
