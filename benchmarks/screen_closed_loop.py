@@ -32,9 +32,15 @@ SCREEN_SEED = 30_000
 
 
 def failures(results_dir: Path) -> list[str]:
-    """One line per arm episode that collided, left the road, stalled or fell back."""
+    """One line per arm episode of this run (its results.json's arms and training seeds: `work/arms/` keeps an
+    earlier call's further seeds) that collided, left the road, stalled or fell back."""
+    from drivecode_hf.demo import current_arm_runs
+
+    arms = results_dir / "work" / "arms"
+    names = current_arm_runs(results_dir)
+    paths = sorted(arms.glob("*.json")) if names is None else [arms / f"{name}.json" for name in names]
     lines = []
-    for path in sorted((results_dir / "work" / "arms").glob("*.json")):
+    for path in paths:
         run = json.loads(path.read_text())
         for e in run.get("closed_loop_episodes") or []:
             if e["success"]:

@@ -328,3 +328,26 @@ def test_the_episode_plot_of_several_seeds_says_it_draws_seed_0(tmp_path, monkey
         _closed_loop_markdown(closed, True)
     )
     assert "episodes.png" not in "\n".join(_closed_loop_markdown(closed, False))
+
+
+def test_the_screens_failures_read_only_this_runs_seeds(tmp_path):
+    # Before, `failures()` read every work/arms/*.json: an earlier call's further seeds passed for this run's.
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(
+        "screen_closed_loop", Path(__file__).parents[1] / "benchmarks" / "screen_closed_loop.py"
+    )
+    screen = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(screen)
+    episode = {"success": False, "trajectory": [[0.0, 0.0], [1.0, 2.0]], "scenario": "highway", "seed": 30000,
+               "end_reason": "collision", "driving_score": 0.25, "steps": 2, "fallbacks": 0}  # fmt: skip
+    arms = tmp_path / "work" / "arms"
+    arms.mkdir(parents=True)
+    for name in ("drivecode", "drivecode-seed1", "drivecode-seed2"):
+        (arms / f"{name}.json").write_text(json.dumps({"closed_loop_episodes": [episode]}))
+    assert len(screen.failures(tmp_path)) == 3  # no results.json (a run that did not finish): every run
+    (tmp_path / "results.json").write_text(
+        json.dumps({"settings": {"arms": ["drivecode"], "train_seeds": 2}})
+    )
+    lines = screen.failures(tmp_path)
+    assert [line.split()[0] for line in lines] == ["drivecode", "drivecode-seed1"]

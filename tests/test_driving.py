@@ -436,6 +436,32 @@ def test_resolve_checkpoints_model_folder_and_demo_layout(tmp_path):
         resolve_checkpoints(tmp_path / "nothing")
 
 
+def test_resolve_checkpoints_leaves_out_the_arm_runs_of_an_earlier_call(tmp_path, capsys):
+    # Before, a demo rerun with fewer training seeds (or arms) into the same folder left the earlier call's
+    # `drivecode-seed2/` in work/arms/, and `drivecode drive --checkpoint` drove it as one of this run's arms.
+    from drivecode_hf.driving.cli import resolve_checkpoints
+
+    demo = tmp_path / "demo"
+    for name, mode in (("drivecode", "drivecode"), ("drivecode-seed1", "drivecode"), ("drivecode-seed2", "drivecode"),
+                       ("text", "text"), ("xval", "xval")):  # fmt: skip
+        (demo / "work" / "arms" / name).mkdir(parents=True)
+        (demo / "work" / "arms" / name / "config.json").write_text(json.dumps({"number_mode": mode}))
+    (demo / "work" / "arms" / "drivecode-seed2.json").write_text("{}")
+    assert set(resolve_checkpoints(demo)) == {
+        "drivecode",
+        "drivecode-seed1",
+        "drivecode-seed2",
+        "text",
+        "xval",
+    }
+    settings = {"arms": ["drivecode", "text"], "train_seeds": 2}
+    (demo / "results.json").write_text(json.dumps({"arms": {}, "settings": settings}))
+    capsys.readouterr()
+    assert set(resolve_checkpoints(demo)) == {"drivecode", "drivecode-seed1", "text"}
+    err = capsys.readouterr().err
+    assert "left out drivecode-seed2" in err and "left out xval" in err and "seed2.json" not in err
+
+
 # --------------------------------------------------------------------------------------------------------------
 # Lock-step batched episodes and the early stop
 

@@ -123,6 +123,20 @@ def arm_dir_name(arm: str, train_seed: int) -> str:
     return arm if train_seed == 0 else f"{arm}-seed{train_seed}"
 
 
+def current_arm_runs(output_dir: str | os.PathLike) -> list[str] | None:
+    """The `work/arms/` names of the arm runs of the demo whose `results.json` lies in `output_dir` (its arms x
+    training seeds), or None without a readable demo `results.json`.
+
+    `work/arms/` keeps the runs of an earlier call with more training seeds or other arms (a later `--resume` may
+    reuse them), so a reader of a finished output takes only these: the others are not this run's."""
+    try:
+        settings = json.loads((Path(output_dir) / "results.json").read_text(encoding="utf-8"))["settings"]
+        arms, seeds = list(settings["arms"]), int(settings["train_seeds"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return [arm_dir_name(arm, k) for k in range(seeds) for arm in arms]
+
+
 def arm_run_fingerprint(settings: DemoSettings, data_files: dict, arm: str, train_seed: int) -> str:
     """What one arm run depends on (its settings, arm, seed and the data files' digests), as a SHA-256: a saved
     run is reused by `--resume` only when this matches. Parallelism, the number of seeds and the bootstrap
@@ -904,7 +918,14 @@ def _write_checkpoint(arm_dir: Path, checkpoint: Path, results: dict) -> None:
     write_model_card(checkpoint, results)
 
 
-__all__ = ["DemoSettings", "paired_comparisons", "per_sample_errors", "results_markdown", "run_demo"]
+__all__ = [
+    "DemoSettings",
+    "current_arm_runs",
+    "paired_comparisons",
+    "per_sample_errors",
+    "results_markdown",
+    "run_demo",
+]
 
 
 def with_overrides(settings: DemoSettings, **overrides) -> DemoSettings:

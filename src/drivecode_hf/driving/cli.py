@@ -138,15 +138,26 @@ def resolve_checkpoints(path: str | Path) -> dict[str, Path]:
 
     A model folder is named by its config's `number_mode`. In a demo folder, `work/arms/<arm>/` (or `arms/<arm>/`)
     gives every arm, each further training seed's by its folder's name (`drivecode-seed1`, ...), and
-    `checkpoint/` stands in for its own arm when those lack it.
+    `checkpoint/` stands in for its own arm when those lack it. A finished demo's `results.json` names its arms
+    and seeds: the folders an earlier call with more seeds or other arms left in `work/arms/` are not driven.
     """
+    from ..demo import current_arm_runs
+
     path = Path(path)
     if (path / "config.json").is_file():
         return {_number_mode(path): path}
     found: dict[str, Path] = {}
+    current = current_arm_runs(path)
     for arms_dir in (path / "work" / "arms", path / "arms"):
         if arms_dir.is_dir():
             for sub in sorted(arms_dir.iterdir()):
+                if current is not None and sub.name not in current and (sub / "config.json").is_file():
+                    print(
+                        f"--checkpoint {path}: left out {sub.name}, an arm run of an earlier call (not among the "
+                        "arms and training seeds of its results.json; --model NAME=DIR drives it)",
+                        file=sys.stderr,
+                    )
+                    continue
                 if (sub / "config.json").is_file():
                     mode = _number_mode(sub)
                     found.setdefault(sub.name if sub.name.startswith(f"{mode}-") else mode, sub)
