@@ -131,6 +131,62 @@ def test_resume_reuses_the_finished_arm_runs_and_gives_the_same_tables(demo_dir:
     )
 
 
+def test_resume_with_other_closed_loop_settings_drives_the_trained_arms_again(demo_dir: Path, tmp_path):
+    # Before, the closed-loop settings were part of the one fingerprint: `--resume --drive-episodes 1` retrained
+    # every arm. Now the trained weights, answers and probe are reused and only the closed loop runs again.
+    import shutil
+
+    from drivecode_hf.demo import DemoSettings, arm_run_fingerprint
+
+    out = tmp_path / "demo"
+    shutil.copytree(demo_dir, out)
+    before = json.loads((out / "results.json").read_text())
+    weights = (out / "work" / "arms" / "text" / "model.safetensors").read_bytes()
+    proc = subprocess.run(
+        [sys.executable, "-m", "drivecode_hf.cli", "demo", "--tiny", "--output", str(out), "--resume",
+         "--drive-episodes", "1"],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-4000:]
+    assert "reusing the weights, answers and probe of 3 arm run(s)" in proc.stdout
+    assert "training, evaluating, probing and driving 0 arm runs" in proc.stdout
+    assert (out / "work" / "arms" / "text" / "model.safetensors").read_bytes() == weights
+    after = json.loads((out / "results.json").read_text())
+    for arm in ("drivecode", "text", "xval"):
+        for key in ("speed_rmse", "steer_rmse", "waypoint_l2", "parse_failures"):
+            assert after["arms"][arm][key] == before["arms"][arm][key], (arm, key)
+    scenarios = len(DemoSettings.tiny().closed_loop_scenarios)
+    assert before["closed_loop"]["drivecode"]["n_episodes"] == 2 * scenarios
+    assert (
+        after["closed_loop"]["drivecode"]["n_episodes"]
+        == scenarios
+        == after["closed_loop"]["expert"]["n_episodes"]
+    )
+    # The result now carries the new settings' fingerprint: the next `--resume` with them reuses it whole.
+    files = json.loads((out / "work" / "data" / "meta.json").read_text())["files"]
+    one = replace(DemoSettings.tiny(), closed_loop_episodes=1)
+    saved = json.loads((out / "work" / "arms" / "xval.json").read_text())
+    assert saved["fingerprint"] == arm_run_fingerprint(one, files, "xval", 0)
+    assert len(saved["closed_loop_episodes"]) == scenarios
+
+
+def test_the_training_fingerprint_leaves_out_only_the_closed_loop_settings():
+    from drivecode_hf.demo import CLOSED_LOOP_SETTINGS, DemoSettings, arm_run_fingerprint
+
+    files, tiny = {"train.json": {"sha256": "a"}}, DemoSettings.tiny()
+    train = arm_run_fingerprint(tiny, files, "drivecode", 0, closed_loop=False)
+    assert train != arm_run_fingerprint(tiny, files, "drivecode", 0)
+    for other in (replace(tiny, closed_loop_episodes=5), replace(tiny, closed_loop_steps=3),
+                  replace(tiny, closed_loop_scenarios=("merge",)), replace(tiny, closed_loop_seed=1)):  # fmt: skip
+        assert arm_run_fingerprint(other, files, "drivecode", 0, closed_loop=False) == train
+        assert arm_run_fingerprint(other, files, "drivecode", 0) != arm_run_fingerprint(
+            tiny, files, "drivecode", 0
+        )
+    assert len(CLOSED_LOOP_SETTINGS) == 4
+    for other in (replace(tiny, max_new_tokens=50), replace(tiny, probe_scenes=1), replace(tiny, seed=1)):
+        assert arm_run_fingerprint(other, files, "drivecode", 0, closed_loop=False) != train
+
+
 def test_resume_retrains_when_the_settings_differ():
     from drivecode_hf.demo import DemoSettings, arm_run_fingerprint
 

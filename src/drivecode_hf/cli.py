@@ -991,7 +991,8 @@ def build_parser(suppress_defaults: dict[str, list[str]] | None = None) -> argpa
         "--resume",
         action="store_true",
         help="reuse the arm runs a previous call with the same settings and data finished in --output "
-        "(OUTPUT/work/arms/*.json), train the rest",
+        "(OUTPUT/work/arms/*.json), train the rest; a run that differs only in the closed-loop settings "
+        "(--drive-episodes) keeps its weights and is driven again",
     )
     p.set_defaults(func=_cmd_demo, **suppressed("demo"))
 

@@ -137,15 +137,26 @@ def current_arm_runs(output_dir: str | os.PathLike) -> list[str] | None:
     return [arm_dir_name(arm, k) for k in range(seeds) for arm in arms]
 
 
-def arm_run_fingerprint(settings: DemoSettings, data_files: dict, arm: str, train_seed: int) -> str:
+# The settings only an arm run's closed loop reads: a change re-drives the trained arm, it does not retrain it.
+CLOSED_LOOP_SETTINGS = (
+    "closed_loop_episodes",
+    "closed_loop_steps",
+    "closed_loop_scenarios",
+    "closed_loop_seed",
+)
+
+
+def arm_run_fingerprint(
+    settings: DemoSettings, data_files: dict, arm: str, train_seed: int, closed_loop: bool = True
+) -> str:
     """What one arm run depends on (its settings, arm, seed and the data files' digests), as a SHA-256: a saved
     run is reused by `--resume` only when this matches. Parallelism, the number of seeds and the bootstrap
-    size do not enter it."""
+    size do not enter it. `closed_loop=False`: what its weights, answers and probe depend on (without the
+    `CLOSED_LOOP_SETTINGS`): a saved run that matches only this one is driven again, not trained again."""
     import hashlib
 
-    relevant = {
-        k: v for k, v in settings.to_dict().items() if k not in ("jobs", "train_seeds", "arms", "n_bootstrap")
-    }
+    left_out = ("jobs", "train_seeds", "arms", "n_bootstrap", *(() if closed_loop else CLOSED_LOOP_SETTINGS))
+    relevant = {k: v for k, v in settings.to_dict().items() if k not in left_out}
     if not relevant["normalization_transforms"]:  # runs saved before the field existed keep their fingerprint
         del relevant["normalization_transforms"]
     blob = json.dumps(
@@ -155,23 +166,73 @@ def arm_run_fingerprint(settings: DemoSettings, data_files: dict, arm: str, trai
     return hashlib.sha256(blob.encode()).hexdigest()
 
 
-def _saved_arm_run(work: Path, arm: str, train_seed: int, fingerprint: str) -> dict | None:
-    """The result of a finished earlier run of this arm and seed with the same fingerprint, else `None`."""
+def _saved_arm_run(
+    work: Path, arm: str, train_seed: int, fingerprint: str, train_fingerprint: str | None = None
+) -> dict | None:
+    """The result of a finished earlier run of this arm and seed with the same fingerprint (or, given, the same
+    `train_fingerprint`: trained alike, driven otherwise), else `None`."""
     path = work / "arms" / f"{arm_dir_name(arm, train_seed)}.json"
     try:
         saved = json.loads(path.read_text())
     except (OSError, ValueError):
         return None
-    if (
-        saved.get("fingerprint") != fingerprint
-        or not (work / "arms" / arm_dir_name(arm, train_seed)).is_dir()
-    ):
+    same = saved.get("fingerprint") == fingerprint or (
+        train_fingerprint is not None and saved.get("train_fingerprint") == train_fingerprint
+    )
+    if not same or not (work / "arms" / arm_dir_name(arm, train_seed)).is_dir():
         return None
     return saved
 
 
+def _write_arm_result(work: Path, name: str, out: dict) -> None:
+    # Atomically: a run that dies earlier leaves no result that `--resume` would trust.
+    tmp = work / "arms" / f".{name}.json.tmp"
+    tmp.write_text(json.dumps(json_safe(out)))
+    os.replace(tmp, work / "arms" / f"{name}.json")
+
+
+def _drive_arm(model, processor, arm: str, settings: DemoSettings) -> list[dict] | None:
+    """One trained arm's closed-loop episodes (as dicts), None when the settings drive none."""
+    if settings.closed_loop_episodes <= 0:
+        return None
+    from .driving.policies import ModelPolicy
+
+    policy = ModelPolicy(model, processor, name=arm, max_new_tokens=settings.max_new_tokens)
+    return [e.to_dict() for e in _drive([policy], settings)]
+
+
+def _redrive_arm(
+    arm: str, workdir: str, settings: DemoSettings, train_seed: int, fingerprint: str, train_fingerprint: str
+) -> dict:
+    """A saved arm run trained with these settings but driven with other closed-loop settings: its saved weights
+    drive the closed loop again; its answers, probe and training record are kept."""
+    import torch
+
+    torch.set_num_threads(1)
+    from .models.drivecode.modeling_drivecode import DriveCodeForCausalLM
+    from .models.drivecode.processing_drivecode import DriveCodeProcessor
+
+    work = Path(workdir)
+    name = arm_dir_name(arm, train_seed)
+    out = json.loads((work / "arms" / f"{name}.json").read_text())
+    model = DriveCodeForCausalLM.from_pretrained(work / "arms" / name).eval()
+    processor = DriveCodeProcessor.from_pretrained(work / "arms" / name)
+    start = time.perf_counter()
+    out["closed_loop_episodes"] = _drive_arm(model, processor, arm, settings)
+    out["fingerprint"], out["train_fingerprint"] = fingerprint, train_fingerprint
+    # (an interruption before this leaves the earlier result, which still describes these weights)
+    _write_arm_result(work, name, out)
+    print(f"  [{name:15s}] driven again: {time.perf_counter() - start:.0f} s", flush=True)
+    return out
+
+
 def _run_arm(
-    arm: str, workdir: str, settings: DemoSettings, train_seed: int = 0, fingerprint: str | None = None
+    arm: str,
+    workdir: str,
+    settings: DemoSettings,
+    train_seed: int = 0,
+    fingerprint: str | None = None,
+    train_fingerprint: str | None = None,
 ) -> dict:
     import torch
 
@@ -230,12 +291,7 @@ def _run_arm(
     result = generate_answers(model, processor, test, **gen)
     probe_rows = json.loads((work / "probe.json").read_text())
     probe = generate_answers(model, processor, probe_samples(probe_rows), **gen) if probe_rows else None
-    closed_loop = None
-    if settings.closed_loop_episodes > 0:
-        from .driving.policies import ModelPolicy
-
-        policy = ModelPolicy(model, processor, name=arm, max_new_tokens=settings.max_new_tokens)
-        closed_loop = [e.to_dict() for e in _drive([policy], settings)]
+    closed_loop = _drive_arm(model, processor, arm, settings)
     out = {
         "arm": arm,
         "train_seed": train_seed,
@@ -250,11 +306,9 @@ def _run_arm(
         "parameters": count_parameters(model),
         "mean_tokens_per_sample": float(np.mean([len(f["input_ids"]) for f in features])),
         "fingerprint": fingerprint,
+        "train_fingerprint": train_fingerprint,
     }
-    # Written last and atomically: a run that dies earlier leaves no result that `--resume` would trust.
-    tmp = work / "arms" / f".{name}.json.tmp"
-    tmp.write_text(json.dumps(json_safe(out)))
-    os.replace(tmp, work / "arms" / f"{name}.json")
+    _write_arm_result(work, name, out)  # last
     print(f"  [{name:15s}] done: train {train_seconds:.0f} s, eval {result.seconds:.1f} s", flush=True)
     return out
 
@@ -627,32 +681,50 @@ def _arm_runs(work: Path, settings: DemoSettings, tasks: list[tuple[str, int]], 
     call finished it with the same fingerprint, else trained, evaluated, probed and driven in worker processes."""
     data_files = json.loads((work / "data" / "meta.json").read_text())["files"]
     fingerprints = {(arm, k): arm_run_fingerprint(settings, data_files, arm, k) for arm, k in tasks}
+    train_fingerprints = {
+        (arm, k): arm_run_fingerprint(settings, data_files, arm, k, closed_loop=False) for arm, k in tasks
+    }
     runs: dict[tuple[str, int], dict] = {}
+    redrive: list[tuple[str, int]] = []
     if resume:
         for task in tasks:
-            saved = _saved_arm_run(work, *task, fingerprints[task])
-            if saved is not None:
+            saved = _saved_arm_run(work, *task, fingerprints[task], train_fingerprints[task])
+            if saved is None:
+                continue
+            if saved.get("fingerprint") == fingerprints[task]:
                 runs[task] = saved
+            else:  # trained with these settings, driven with other closed-loop settings
+                redrive.append(task)
         if runs:
             names = ", ".join(arm_dir_name(*task) for task in runs)
             print(f"      reusing {len(runs)} finished arm run(s) from {work / 'arms'}: {names}", flush=True)
-    todo = [task for task in tasks if task not in runs]
+        if redrive:
+            names = ", ".join(arm_dir_name(*task) for task in redrive)
+            print(
+                f"      reusing the weights, answers and probe of {len(redrive)} arm run(s) whose closed-loop "
+                f"settings differ, to drive again: {names}",
+                flush=True,
+            )
+    todo = [task for task in tasks if task not in runs and task not in redrive]
     print(
         f"[2/5] training, evaluating, probing and driving {len(todo)} arm runs ({', '.join(settings.arms)} x "
-        f"{settings.train_seeds} training seed(s); {settings.jobs} parallel jobs)",
+        f"{settings.train_seeds} training seed(s); {settings.jobs} parallel jobs)"
+        + (f"; driving {len(redrive)} trained arm run(s) again" if redrive else ""),
         flush=True,
     )
-    if settings.jobs > 1 and todo:
+    calls = [(_run_arm if task in todo else _redrive_arm, task) for task in tasks if task not in runs]
+
+    def args(task: tuple[str, int]) -> tuple:
+        return task[0], str(work), settings, task[1], fingerprints[task], train_fingerprints[task]
+
+    if settings.jobs > 1 and calls:
         with ProcessPoolExecutor(max_workers=settings.jobs, mp_context=get_context("spawn")) as pool:
-            futures = {
-                pool.submit(_run_arm, arm, str(work), settings, k, fingerprints[(arm, k)]): (arm, k)
-                for arm, k in todo
-            }
+            futures = {pool.submit(fn, *args(task)): task for fn, task in calls}
             for future in as_completed(futures):
                 runs[futures[future]] = future.result()
     else:
-        for arm, k in todo:
-            runs[(arm, k)] = _run_arm(arm, str(work), settings, k, fingerprints[(arm, k)])
+        for fn, task in calls:
+            runs[task] = fn(*args(task))
     # Arm order, not finishing order: the tables do not depend on which worker finished first.
     runs = {task: runs[task] for task in tasks}
     return runs
