@@ -181,3 +181,19 @@ def test_one_test_sample_gives_no_interval_over_seeds_either():
     assert all(math.isnan(x) for x in seeds_bootstrap_ci(np.array([[2.0, np.nan], [3.0, np.nan]])))
     low, high = seeds_bootstrap_ci(np.array([[2.0, 4.0], [3.0, 5.0]]))
     assert low < high
+
+
+def test_a_seed_interval_of_a_bounded_metric_stays_in_its_range():
+    """Two seeds' driving scores 0.1 and 0.9 gave [-4.6, 5.6] (t = 12.7): values no driving score takes. Cut at
+    the range it covers the true mean whenever the uncut one does; the mean is unchanged."""
+    from drivecode_hf.evaluation.comparison import NON_NEGATIVE, aggregate_seeds, seed_interval
+
+    low, high = seed_interval([0.1, 0.9])
+    assert low < -4 and high > 5
+    assert seed_interval([0.1, 0.9], (0.0, 1.0)) == [0.0, 1.0]
+    assert seed_interval([0.4, 0.5, 0.6], (0.0, 1.0)) == seed_interval([0.4, 0.5, 0.6])  # inside: untouched
+    assert seed_interval([0.1, 0.9], NON_NEGATIVE) == [0.0, high]
+    per_seed = [{"speed_rmse": 0.1, "n": 4}, {"speed_rmse": 0.9, "n": 4}]
+    pooled = {name: np.ones((2, 4)) for name in ("speed", "steer", "waypoint")}
+    out = aggregate_seeds(per_seed, pooled, n_bootstrap=20, seed=0)
+    assert out["speed_rmse"] == pytest.approx(0.5) and out["speed_rmse_seed_ci"] == [0.0, pytest.approx(high)]

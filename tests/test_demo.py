@@ -407,3 +407,26 @@ def test_the_screens_failures_read_only_this_runs_seeds(tmp_path):
     )
     lines = screen.failures(tmp_path)
     assert [line.split()[0] for line in lines] == ["drivecode", "drivecode-seed1"]
+
+
+def test_the_closed_loops_seed_interval_stays_in_the_driving_scores_range():
+    # Before, `demo --tiny --train-seeds 2` gave the driving score a seed CI of [-0.95, 2.66].
+    from dataclasses import MISSING, fields
+
+    from drivecode_hf.demo import DemoSettings, _closed_loop_markdown, summarize_closed_loop
+    from drivecode_hf.driving.closed_loop import EpisodeResult
+
+    def episode(train_seed, score):
+        blank = {
+            f.name: 0 for f in fields(EpisodeResult) if f.default is MISSING and f.default_factory is MISSING
+        }
+        e = EpisodeResult(**{**blank, "policy": "drivecode", "scenario": "highway", "seed": 10_000,
+                             "end_reason": "done", "driving_score": score, "steps": 4})  # fmt: skip
+        e.train_seed = train_seed
+        return e
+
+    settings = replace(DemoSettings.tiny(), arms=("drivecode",), train_seeds=2, n_bootstrap=20)
+    closed = summarize_closed_loop([episode(0, 0.1), episode(1, 0.9)], {"drivecode": [0, 1]}, settings)
+    split = closed["drivecode"]["in_distribution"]
+    assert split["driving_score"] == pytest.approx(0.5) and split["driving_score_seed_ci"] == [0.0, 1.0]
+    assert "| [0.00, 1.00] |" in "\n".join(_closed_loop_markdown(closed))

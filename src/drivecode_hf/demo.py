@@ -352,7 +352,9 @@ def results_markdown(results: dict) -> str:
         f"{results['settings']['train']['max_steps']} AdamW steps (batch {results['settings']['train']['batch_size']}) per arm.",
         (
             f"Brackets: 95 % t-interval over {results['settings']['train_seeds']} training seeds (values are means "
-            "over seeds; results.json also has bootstrap CIs over test samples, each with all its seeds)."
+            "over seeds; results.json also has bootstrap CIs over test samples, each with all its seeds). A "
+            "t-interval over few seeds can pass a bound of its metric: it is cut there (errors at 0, the driving "
+            "score at 0 and 1), which keeps its 95 %."
             if results["settings"].get("train_seeds", 1) > 1
             else "Brackets: bootstrap 95 % CI over test samples (one training seed: `--train-seeds N` for more)."
         ),
@@ -506,7 +508,8 @@ def _closed_loop_markdown(closed: dict | None, several_seeds: bool = True) -> li
         " the lane centre and brakes gently; docs/driving.md), averaged over episodes. Brackets: bootstrap 95 % CI"
         " over episodes"
         + (
-            " (all training seeds pooled, an episode resampled with all its seeds); seed CI: t-interval over seeds."
+            " (all training seeds pooled, an episode resampled with all its seeds); seed CI: t-interval over seeds,"
+            " cut at 0 and 1 (the range of the score)."
             " episodes.png draws the arms of training seed 0 only."
             if several_seeds
             else " (one training seed: no seed CI)."
@@ -648,7 +651,7 @@ def summarize_closed_loop(episodes: Sequence, seeds_of: dict[str, list[int]], se
                     finite_mean([e.driving_score for e in part if e.train_seed == k]) for k in seeds_of[name]
                 ]
                 summary[split]["driving_score_seeds"] = per_seed
-                summary[split]["driving_score_seed_ci"] = seed_interval(per_seed)
+                summary[split]["driving_score_seed_ci"] = seed_interval(per_seed, (0.0, 1.0))
         out[name] = summary
     paired = {}
     reference = "drivecode"

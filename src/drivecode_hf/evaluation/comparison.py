@@ -269,13 +269,24 @@ def paired_comparisons(
     return out
 
 
-def seed_interval(values: Sequence[float]) -> list[float]:
-    """95 % t-interval of the mean over training seeds (`[nan, nan]` with fewer than two finite values)."""
+# The range of a non-negative metric (an error, a count, a time), for `seed_interval`'s `bounds`.
+NON_NEGATIVE = (0.0, math.inf)
+
+
+def seed_interval(values: Sequence[float], bounds: tuple[float, float] | None = None) -> list[float]:
+    """95 % t-interval of the mean over training seeds (`[nan, nan]` with fewer than two finite values).
+
+    With `bounds` (the metric's range, e.g. `NON_NEGATIVE` or `(0, 1)`), the interval is cut at the range: a
+    t-interval over few seeds (t = 12.7 for two) can reach values the metric cannot take, and as the true mean lies
+    in the range, the cut interval covers it whenever the uncut one does (the same 95 %). The mean is unchanged."""
     v = np.asarray([x for x in values if x is not None and math.isfinite(x)], dtype=float)
     if v.size < 2:
         return [math.nan, math.nan]
     half = _t975(v.size - 1) * float(v.std(ddof=1)) / math.sqrt(v.size)
-    return [float(v.mean() - half), float(v.mean() + half)]
+    low, high = float(v.mean() - half), float(v.mean() + half)
+    if bounds is not None:
+        low, high = max(low, bounds[0]), min(high, bounds[1])
+    return [low, high]
 
 
 def finite_mean(values: Sequence) -> float:
@@ -288,7 +299,7 @@ def aggregate_seeds(
     per_seed: Sequence[dict], pooled: dict[str, np.ndarray], n_bootstrap: int, seed: int
 ) -> dict:
     """One arm's metrics over training seeds: the mean of every number, `*_seeds` and `*_seed_ci` (t-interval over
-    seeds) for the headline metrics, and `*_ci` recomputed from all seeds' errors (`pooled`: `(S, N)` per metric),
+    seeds, cut at 0: see `seed_interval`) for the headline metrics, and `*_ci` recomputed from all seeds' errors (`pooled`: `(S, N)` per metric),
     resampling test samples with all their seeds (`seeds_bootstrap_ci`: the CI of the same mean of per-seed values
     as the headline). One seed: unchanged."""
     if len(per_seed) == 1:
@@ -297,9 +308,9 @@ def aggregate_seeds(
     for key, first in per_seed[0].items():
         if isinstance(first, (int, float, np.floating)) and not isinstance(first, bool):
             out[key] = finite_mean([m.get(key) for m in per_seed])
-    for key in (*HEADLINE_METRICS, "mean_decode_steps", "ms_per_answer"):
+    for key in (*HEADLINE_METRICS, "mean_decode_steps", "ms_per_answer"):  # errors, counts, times: all >= 0
         out[f"{key}_seeds"] = [m.get(key) for m in per_seed]
-        out[f"{key}_seed_ci"] = seed_interval(out[f"{key}_seeds"])
+        out[f"{key}_seed_ci"] = seed_interval(out[f"{key}_seeds"], NON_NEGATIVE)
     out.update(rmse_cis(pooled, n_bootstrap, seed))
     out["waypoint_l2_ci"] = seeds_bootstrap_ci(pooled["waypoint"], n_bootstrap=n_bootstrap, seed=seed)
     out["n"] = per_seed[0].get("n")
@@ -353,6 +364,7 @@ def aggregate_probe(per_seed: Sequence[dict]) -> dict:
 
 __all__ = [
     "HEADLINE_METRICS",
+    "NON_NEGATIVE",
     "PAIRED_METRICS",
     "aggregate_probe",
     "aggregate_seeds",
