@@ -812,7 +812,8 @@ def run_demo(
     `output_dir` must be new, empty or an earlier demo output (`overwrite=True`: any folder), checked first.
     With `resume=True`, an arm run that an earlier call finished in the same `output_dir` with the same settings
     and data (`arm_run_fingerprint`) is reused instead of trained again: a crash after hours of training (in
-    the closed loop, the tables, a full disk) costs only the part that had not finished.
+    the closed loop, the tables, a full disk) costs only the part that had not finished. One that differs only in
+    the `CLOSED_LOOP_SETTINGS` keeps its weights, answers and probe, and its saved weights drive the closed loop.
     """
     from .cli import _is_demo_output
     from .data.dataset_io import check_output_dir
