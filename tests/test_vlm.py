@@ -34,6 +34,7 @@ from drivecode_hf import (
     save_drivecode_folder,
     wrap_pretrained_vlm,
 )
+from drivecode_hf.models.drivecode.number_text_drivecode import NUMBER_SCANNER_VERSION
 
 # family -> (builder, the VLM's own vision modules under `model.`)
 FAMILIES = {
@@ -554,7 +555,7 @@ def test_save_fresh_process_remote_code_load_gives_equal_logits(wrapped, tmp_pat
         assert_same_outputs(got[key], expected[key], key)
 
 
-def test_in_package_reload_rebuilds_the_same_model_and_processor(wrapped, tmp_path):
+def test_in_package_reload_rebuilds_the_same_model_and_processor(wrapped, tmp_path, caplog):
     *_, model, processor = wrapped
     model.save_pretrained(tmp_path)
     processor.save_pretrained(tmp_path)
@@ -566,6 +567,17 @@ def test_in_package_reload_rebuilds_the_same_model_and_processor(wrapped, tmp_pa
         assert torch.equal(batch[key].nan_to_num(-7), reference[key].nan_to_num(-7)), key
     with torch.no_grad():
         assert torch.equal(again(**batch).logits, model(**batch).logits)
+    # The number scanner's version is saved and compared at load, as the text processor's.
+    config_path = tmp_path / "processor_config.json"
+    saved = json.loads(config_path.read_text())
+    assert saved["number_scanner_version"] == NUMBER_SCANNER_VERSION
+    config_path.write_text(json.dumps({**saved, "number_scanner_version": NUMBER_SCANNER_VERSION - 1}))
+    with caplog.at_level("WARNING"):
+        assert (
+            DriveCodeVLMProcessor.from_pretrained(tmp_path).number_scanner_version == NUMBER_SCANNER_VERSION
+        )
+    assert f"saved with number scanner version {NUMBER_SCANNER_VERSION - 1}, this code's is" in caplog.text
+    config_path.write_text(json.dumps(saved))
     # Without processor_config.json (which holds the image processor too) the error names that file, not
     # transformers' preprocessor_config.json.
     (tmp_path / "processor_config.json").unlink()

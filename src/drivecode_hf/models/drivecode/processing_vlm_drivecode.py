@@ -105,6 +105,8 @@ class DriveCodeVLMProcessor(ProcessorMixin):
             The arm, as for [`DriveCodeProcessor`].
         chat_template (`str`, *optional*):
             The VLM's chat template (typed content parts).
+        number_scanner_version (`int`, *optional*):
+            As for [`DriveCodeProcessor`]: the scanner version of the code that saved `processor_config.json`.
     """
 
     def __init__(
@@ -116,6 +118,7 @@ class DriveCodeVLMProcessor(ProcessorMixin):
         number_config: dict | None = None,
         number_mode: str = "drivecode",
         chat_template: str | None = None,
+        number_scanner_version: int | None = None,
         **kwargs,
     ):
         if vlm_processor_class is None or not hasattr(transformers, vlm_processor_class):
@@ -128,8 +131,12 @@ class DriveCodeVLMProcessor(ProcessorMixin):
         self.vlm_processor_kwargs = dict(vlm_processor_kwargs or {})
         # Number rules, `<number_token>` and decoding are the text processor's, on the same tokenizer.
         self._numbers = DriveCodeProcessor(
-            tokenizer=tokenizer, number_config=number_config, number_mode=number_mode
+            tokenizer=tokenizer,
+            number_config=number_config,
+            number_mode=number_mode,
+            number_scanner_version=number_scanner_version,
         )
+        self.number_scanner_version = self._numbers.number_scanner_version
         self.number_config = self._numbers.number_config
         self.number_mode = number_mode
         self.number_token = self._numbers.number_token
