@@ -46,3 +46,13 @@ def test_two_process_ddp_replicas_stay_in_sync(tmp_path: Path):
     from drivecode_hf.cli import _param_digest
 
     assert _param_digest(DriveCodeForCausalLM.from_pretrained(out)) == reports[0]["final"]
+    # The logged parts add up to the logged loss (number_loss_weight 1): each process's part is its share of the
+    # global mean, and they were logged unsummed, at ~1/world_size of the loss.
+    import json
+
+    from drivecode_hf.cli import TRAIN_RECORD
+
+    logged = [e for e in json.loads((out / TRAIN_RECORD).read_text())["log_history"] if "lm_loss" in e]
+    assert logged
+    for entry in logged:
+        assert entry["lm_loss"] + entry["number_loss"] == pytest.approx(entry["loss"], rel=1e-3), entry

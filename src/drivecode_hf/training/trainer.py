@@ -168,10 +168,22 @@ class DriveCodeTrainer(Trainer):
                 self._eval_parts[key].append((value, int(inputs["input_ids"].shape[0])))
         return (loss, outputs) if return_outputs else loss
 
+    def _sum_over_processes(self, values: torch.Tensor) -> torch.Tensor:
+        """`values` summed over every process (each holds its share of the global means); itself on one process.
+        A collective: `log` and `evaluation_loop` run on every process together, as the parent's gathers do."""
+        if self.args.world_size <= 1:
+            return values
+        return self.accelerator.gather(values.unsqueeze(0)).sum(0)
+
     def log(self, logs: dict[str, float], start_time: float | None = None) -> None:
         if "loss" in logs and self._train_windows:
-            for key, parts in self._train_parts.items():
-                logs[key] = sum(float(value) for value in parts) / self._train_windows
+            # Each micro-batch's part is divided by the window's counts over every process (as its loss is): the
+            # processes' shares add up to the window's part, as their losses (x world size) average to `loss`.
+            keys = [key for key in LOSS_PARTS if self._train_parts.get(key)]
+            if keys:
+                sums = torch.stack([torch.stack(self._train_parts[key]).sum() for key in keys])
+                for key, total in zip(keys, self._sum_over_processes(sums).tolist()):
+                    logs[key] = total / self._train_windows
             self._train_parts.clear()
             self._train_windows = 0
         super().log(logs, start_time)
@@ -181,10 +193,23 @@ class DriveCodeTrainer(Trainer):
         output = super().evaluation_loop(
             dataloader, description, prediction_loss_only, ignore_keys, metric_key_prefix
         )
-        for key, parts in self._eval_parts.items():  # per-sample means, as `eval_loss`
-            output.metrics[f"{metric_key_prefix}_{key}"] = sum(float(v) * n for v, n in parts) / sum(
-                n for _, n in parts
+        # Per-sample means over every process's batches, as `eval_loss` (the distributed sampler's repeated
+        # samples, which the parent drops from its gathered losses, are counted here).
+        keys = [key for key in LOSS_PARTS if self._eval_parts.get(key)]
+        if keys:
+            sums = torch.tensor(
+                [
+                    [
+                        sum(float(v) * n for v, n in self._eval_parts[key]),
+                        sum(n for _, n in self._eval_parts[key]),
+                    ]
+                    for key in keys
+                ],
+                dtype=torch.float64,
+                device=self.args.device,
             )
+            for key, (total, count) in zip(keys, self._sum_over_processes(sums).tolist()):
+                output.metrics[f"{metric_key_prefix}_{key}"] = total / count
         if self.generation_samples and description == "Evaluation":
             output.metrics.update(self.generation_metrics(metric_key_prefix))
         return output
