@@ -109,6 +109,21 @@ def test_eval_loss_parts_are_per_sample_means_that_add_up_and_do_not_leak(setup,
     assert only_text["eval_number_loss"] == 0.0
 
 
+@pytest.mark.parametrize("given", ["processor", "processing_class"])
+def test_without_a_data_collator_the_trainer_pads_with_the_drivecode_collator(setup, tmp_path, given):
+    # The stock default collators cannot pad number_values / number_pair_ids / labels: the first batch failed with
+    # "expected sequence of length 79 at dim 1 (got 90)" or "Unable to create tensor".
+    processor, model, features = setup
+    source = {"processor": processor} if given == "processor" else {"processing_class": processor.tokenizer}
+    args = _args(tmp_path, per_device_train_batch_size=4)
+    trainer = DriveCodeTrainer(model=copy.deepcopy(model), args=args, train_dataset=features, **source)
+    trainer.remove_callback(PrinterCallback)
+    trainer.train()
+    want, _ = _one_step(setup, tmp_path / "with_collator", batch=4, accumulation=1)
+    for (name, got), expected in zip(trainer.model.named_parameters(), want.parameters()):
+        torch.testing.assert_close(got, expected, msg=name)
+
+
 def test_label_smoothing_is_refused(setup, tmp_path):
     processor, model, features = setup
     with pytest.raises(ValueError, match=r"label_smoothing_factor=0.1 would replace the joint loss"):

@@ -32,6 +32,7 @@ from typing import Any
 import torch
 from transformers import Trainer
 
+from ..models.drivecode.collator_drivecode import DriveCodeDataCollator
 from ..models.drivecode.modeling_drivecode import count_loss_items
 from ..models.drivecode.processing_drivecode import DriveCodeProcessor
 
@@ -82,6 +83,23 @@ def _scalar_metrics(metrics: dict, prefix: str) -> dict[str, float]:
     return out
 
 
+def _default_collator(processor: Any, processing_class: Any, model: Any) -> DriveCodeDataCollator | None:
+    """`DriveCodeDataCollator` with the pad id of the processor's (or `processing_class`'s, or the model's) tokenizer."""
+    for source in (processor, processing_class):
+        tokenizer = getattr(source, "tokenizer", source)
+        pad_token_id = getattr(tokenizer, "pad_token_id", None)
+        if pad_token_id is not None:
+            return DriveCodeDataCollator(pad_token_id=pad_token_id)
+    config = getattr(model, "config", None)
+    text_config = getattr(config, "text_config", None) or getattr(
+        getattr(config, "vlm_config", None), "text_config", None
+    )
+    pad_token_id = getattr(text_config, "pad_token_id", None)
+    if pad_token_id is not None:
+        return DriveCodeDataCollator(pad_token_id=pad_token_id)
+    return None  # (no pad id to pad with: the stock default, for data that needs no padding)
+
+
 class DriveCodeTrainer(Trainer):
     """`Trainer` that logs `lm_loss` / `number_loss` and scores generated answers at each evaluation.
 
@@ -90,7 +108,8 @@ class DriveCodeTrainer(Trainer):
         generation_samples (`Sequence[dict]`, *optional*): held-out samples (`conversations`, `targets`) answered
             and scored at every evaluation.
         generation_kwargs (`dict`, *optional*): passed to `generate_answers` (`batch_size`, `max_new_tokens`).
-        *args, **kwargs: as for `Trainer`.
+        *args, **kwargs: as for `Trainer`. Without a `data_collator`, a `DriveCodeDataCollator` (right padding) with
+            the pad id of `processor`'s tokenizer, `processing_class` or the model's text config.
     """
 
     # `compute_loss` divides by the whole accumulation window's counts (`loss_denominators`): no further scaling.
@@ -104,6 +123,10 @@ class DriveCodeTrainer(Trainer):
         generation_kwargs: dict | None = None,
         **kwargs: Any,
     ) -> None:
+        if kwargs.get("data_collator") is None and len(args) < 3:
+            # The stock default collators cannot pad `number_values`, `number_pair_ids` and `labels`.
+            model = kwargs.get("model", args[0] if args else None)
+            kwargs["data_collator"] = _default_collator(processor, kwargs.get("processing_class"), model)
         super().__init__(*args, **kwargs)
         if self.args.label_smoothing_factor:
             raise ValueError(
