@@ -302,3 +302,24 @@ def test_smollm2_wrap_train_save_reload(smollm2, tmp_path):
     torch.testing.assert_close(out.number_predictions, expected.number_predictions, rtol=0, atol=0)
     assert loaded.get_output_embeddings().weight is loaded.get_input_embeddings().weight
     assert AutoTokenizer.from_pretrained(tmp_path).convert_tokens_to_ids(NUMBER_TOKEN) == number_id
+
+
+def test_a_falcon_h1_base_with_an_embedding_multiplier_is_refused():
+    # Falcon-H1 scales only the embeddings it looks up from input_ids; DriveCode feeds inputs_embeds, so the wrapped
+    # model silently computed another function (its loss was the stock model's with the multiplier at 1).
+    from transformers import FalconH1Config
+
+    from drivecode_hf import DriveCodeConfig, DriveCodeForCausalLM
+
+    text = dict(vocab_size=64, hidden_size=32, intermediate_size=64, num_hidden_layers=1, num_attention_heads=2,
+                num_key_value_heads=1, head_dim=16, mamba_d_ssm=32, mamba_n_heads=2, mamba_d_head=16,
+                mamba_n_groups=1, mamba_d_state=8, mamba_chunk_size=8, mamba_d_conv=4)  # fmt: skip
+    config = DriveCodeConfig(
+        text_config=FalconH1Config(**text, embedding_multiplier=4.0).to_dict(), number_token_id=63
+    )
+    with pytest.raises(ValueError, match="Falcon-H1 base with embedding_multiplier=4.0 is not supported"):
+        DriveCodeForCausalLM(config)
+    unscaled = DriveCodeConfig(
+        text_config=FalconH1Config(**text, embedding_multiplier=1.0).to_dict(), number_token_id=63
+    )
+    DriveCodeForCausalLM(unscaled)

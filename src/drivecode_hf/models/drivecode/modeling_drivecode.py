@@ -366,7 +366,17 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
 
     def __init__(self, config: DriveCodeConfig):
         super().__init__(config)
-        self.language_model = AutoModelForCausalLM.from_config(config.text_config)
+        text_config = config.text_config
+        multiplier = getattr(text_config, "embedding_multiplier", 1.0)
+        if getattr(text_config, "model_type", None) == "falcon_h1" and multiplier != 1.0:
+            # transformers 5.27.1's FalconH1Model scales only the embeddings it looks up itself (from input_ids),
+            # and the number path gives the LM inputs_embeds: the wrapped model would compute another function.
+            raise ValueError(
+                f"DriveCodeForCausalLM: a Falcon-H1 base with embedding_multiplier={multiplier} is not supported: "
+                "Falcon-H1 applies it only to the embeddings of input_ids, and DriveCode feeds the LM inputs_embeds "
+                "(numbers in place), so the multiplier would be lost. Use another base."
+            )
+        self.language_model = AutoModelForCausalLM.from_config(text_config)
         self.number_projector = DriveCodeNumberProjector(config)
         self.number_head = DriveCodeNumberHead(config)
         self._no_split_modules = self.language_model._no_split_modules
