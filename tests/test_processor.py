@@ -250,6 +250,24 @@ def test_text_arm_writes_at_decode_precision(tok):
     assert proc.decode(explicit["input_ids"][0], skip_special_tokens=True) == "speed 3.14 m/s"
 
 
+def test_text_arm_separates_adjacent_placeholders_as_decode_does(proc):
+    """`<number_token><number_token>` with -0.05 and 0.01: decode writes "-0.05 0.01" (`NumberScanner.fill`); the
+    text arm, and the prompt side of `variant`, had spliced them glued ("-0.050.01", read back as one number)."""
+    text, values = f"Offsets {NUMBER_TOKEN}{NUMBER_TOKEN} m", [[-0.05, 0.01]]
+    b = proc(text, number_values=values)
+    assert proc.decode(b["input_ids"], b["number_values"], skip_special_tokens=True) == "Offsets -0.05 0.01 m"
+    t = proc(text, number_values=values, number_mode="text")
+    written = proc.tokenizer.decode(t["input_ids"], skip_special_tokens=True)
+    assert written == "Offsets -0.05 0.01 m"
+    assert [s.value for s in proc.extract_numbers(written)] == [-0.05, 0.01]
+    conv = [{"role": "user", "content": text}, {"role": "assistant", "content": f"Go {NUMBER_TOKEN} m"}]
+    v = proc([conv], number_values=[[-0.05, 0.01, 2.0]], number_mode="variant")
+    assert "Offsets -0.05 0.01 m" in proc.tokenizer.decode(v["input_ids"][0], skip_special_tokens=True)
+    # Placeholders with text between them are written as before.
+    t = proc(f"x {NUMBER_TOKEN}, {NUMBER_TOKEN} m", number_values=[[1.5, 2.0]], number_mode="text")
+    assert proc.tokenizer.decode(t["input_ids"], skip_special_tokens=True) == "x 1.5, 2 m"
+
+
 def test_normalisation_and_units_round_trip(tok):
     cfg = NumberTextConfig(convert_units=True, normalization="zscore")
     proc = DriveCodeProcessor(tokenizer=tok, number_config=cfg)

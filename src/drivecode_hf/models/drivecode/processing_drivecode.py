@@ -509,11 +509,13 @@ class DriveCodeProcessor(ProcessorMixin):
         if to_placeholder:
             values = [sc.encode_value(v, sp) for v, sp in zip(explicit, spans)]
             return text, values, [sp.pair_index for sp in spans]
-        return (
-            splice_spans(text, spans, [sc.format_as_decoded(v, sp) for v, sp in zip(explicit, spans)]),
-            [],
-            [],
-        )
+        written = [sc.format_as_decoded(v, sp) for v, sp in zip(explicit, spans)]
+        # Adjacent placeholders get a blank between their numbers, as `NumberScanner.fill` (decode) writes them:
+        # "-0.05" and "0.01" glued would read back as the one text "-0.050.01".
+        for k in range(1, len(written)):
+            if spans[k].start == spans[k - 1].end:
+                written[k] = " " + written[k]
+        return splice_spans(text, spans, written), [], []
 
     def _check_values(self, values: Any, n_placeholders: int, sample: int) -> list[float]:
         try:
