@@ -220,6 +220,21 @@ def test_continue_final_message_leaves_the_prefill_open(proc, tok):
     assert torch.equal(ids, b["input_ids"])
 
 
+def test_mixed_batch_takes_each_samples_special_tokens(proc):
+    """A batch mixing a plain text and a conversation encodes each as it is encoded alone: the plain text keeps the
+    `<|bos|>` the tokenizer adds (`add_special_tokens` had been decided once, False, for the whole batch)."""
+    text, conv = "Speed 5 m/s.", CONV[:2]
+    batch = proc([text, conv, text])
+    for row, sample in zip(range(3), [text, conv, text]):
+        alone = proc(sample, return_labels=False)
+        for key in ("input_ids", "number_values", "number_pair_ids"):
+            assert batch[key][row] == pytest.approx(alone[key], nan_ok=True), (row, key)
+    assert batch["input_ids"][0][0] == proc.tokenizer.bos_token_id
+    # An explicit add_special_tokens is still one setting for the whole batch.
+    off = proc([text, conv], add_special_tokens=False)
+    assert off["input_ids"][0] == proc(text, add_special_tokens=False)["input_ids"]
+
+
 def test_conversation_pair_ids_unique_across_turns(proc):
     conv = [{"from": "human", "value": "at (1, 2)"}, {"from": "gpt", "value": "go to (3, 4)"}]
     b = proc([conv], return_tensors="pt")

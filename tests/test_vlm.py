@@ -267,6 +267,20 @@ def test_processor_errors_name_the_problem(wrapped):
         processor(text="speed 3 m/s", truncation=True)
 
 
+def test_processor_refuses_a_batch_mixing_prompts_and_conversations_by_default(wrapped):
+    """The default add_special_tokens is True for a prompt and False for a conversation, but the VLM's processor
+    encodes the batch in one call: a mixed batch is refused, naming the samples (the prompt had silently lost its
+    special tokens); an explicit add_special_tokens still encodes it."""
+    *_, processor = wrapped
+    conv = driving_conversation(with_image=False)[:1]
+    with pytest.raises(
+        ValueError, match=r"mixes prompts \(samples \[0, 2\]\) and conversations \(samples \[1\]\)"
+    ):
+        processor(text=["speed 3 m/s", conv, "gap 2 m"])
+    mixed = processor(text=["speed 3 m/s", conv], add_special_tokens=False)
+    assert mixed["input_ids"].shape[0] == 2
+
+
 def test_processor_checks_each_samples_images_and_reads_empty_lists_as_none(wrapped):
     *_, processor = wrapped
     one = driving_conversation()[:1]

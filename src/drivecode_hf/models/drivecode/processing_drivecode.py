@@ -751,8 +751,8 @@ class DriveCodeProcessor(ProcessorMixin):
                 Values stay under their tokens; a pair cut in half loses its pair id.
             max_length, pad_to_multiple_of, padding_side, truncation_side, add_special_tokens, return_tensors:
                 As for tokenizers (`padding_side` / `truncation_side` default to the tokenizer's;
-                `add_special_tokens` defaults to `True` for plain text and `False` for conversations, whose
-                template writes its own special tokens).
+                `add_special_tokens` defaults, per sample, to `True` for plain text and `False` for conversations,
+                whose template writes its own special tokens).
             allow_special_tokens (`bool`, *optional*, defaults to `False`):
                 By default a text or message that spells a special token (`</s>`, `<|im_end|>`, ...) is refused,
                 since the tokenizer would read it as the real token (user text forging structure). `True` lets
@@ -806,7 +806,9 @@ class DriveCodeProcessor(ProcessorMixin):
             continue_final_message,
         )
         if add_special_tokens is None:
-            add_special_tokens = not any(is_conv)
+            # Per sample: a plain text gets the tokenizer's special tokens, a conversation not (its template
+            # writes them), also in a batch mixing both.
+            add_special_tokens = [not conv for conv in is_conv]
         all_ids, labels = self._tokenize(texts, values, add_special_tokens, spans if return_labels else None)
         truncation_side = truncation_side or getattr(self.tokenizer, "truncation_side", "right")
         if truncation and truncation != "do_not_truncate":
@@ -1012,19 +1014,36 @@ class DriveCodeProcessor(ProcessorMixin):
         return texts, values, pairs, spans
 
     def _tokenize(
-        self, texts: list[str], values: list[list[float]], add_special_tokens: bool, spans: list | None
+        self,
+        texts: list[str],
+        values: list[list[float]],
+        add_special_tokens: bool | list[bool],
+        spans: list | None,
     ) -> tuple[list[list[int]], list[list[int]] | None]:
         """Token ids per text (one `<number_token>` id per value, checked) and, given the assistant character
         spans, labels: the ids of the tokens that overlap an assistant turn, -100 elsewhere. (Overlap, not start:
         after a generation prompt that ends with a space, "Assistant: " + "Go", the first answer token " Go" starts
-        at the prompt's space, and the model has to generate it.)"""
-        encoded = self.tokenizer(
-            texts,
-            add_special_tokens=add_special_tokens,
-            return_attention_mask=False,
-            return_token_type_ids=False,
-            return_offsets_mapping=spans is not None,
+        at the prompt's space, and the model has to generate it.)
+
+        `add_special_tokens`: one flag for all texts, or one per text (the texts of each flag are tokenised
+        together)."""
+        flags = (
+            add_special_tokens if isinstance(add_special_tokens, list) else [add_special_tokens] * len(texts)
         )
+        encoded = {"input_ids": [None] * len(texts), "offset_mapping": [None] * len(texts)}
+        for flag in sorted(set(flags)):
+            rows = [i for i, f in enumerate(flags) if f == flag]
+            part = self.tokenizer(
+                [texts[i] for i in rows],
+                add_special_tokens=flag,
+                return_attention_mask=False,
+                return_token_type_ids=False,
+                return_offsets_mapping=spans is not None,
+            )
+            for k, i in enumerate(rows):
+                encoded["input_ids"][i] = part["input_ids"][k]
+                if spans is not None:
+                    encoded["offset_mapping"][i] = part["offset_mapping"][k]
         all_ids = encoded["input_ids"]
         for i, ids in enumerate(all_ids):
             n = ids.count(self.number_token_id)

@@ -415,7 +415,7 @@ class DriveCodeVLMProcessor(ProcessorMixin):
             padding (`bool` or `str`, *optional*, defaults to `True`), padding_side (`str`, *optional*): as for
                 tokenizers (use `padding_side="left"` for batched generation).
             add_special_tokens (`bool`, *optional*): defaults to `True` for prompts and `False` for conversations
-                (the template writes its own).
+                (the template writes its own); a batch mixing both needs it passed explicitly.
             return_tensors (`str`, *optional*, defaults to `"pt"`): `"pt"`, or `None` for unpadded lists per
                 sample (text-only samples: the `datasets.map` / collator path of training).
             allow_special_tokens (`bool`, *optional*, defaults to `False`): by default a prompt or text part that
@@ -471,6 +471,16 @@ class DriveCodeVLMProcessor(ProcessorMixin):
                 "DriveCodeVLMProcessor: return_labels=True needs conversations (assistant turns)."
             )
         if add_special_tokens is None:
+            # The default is per sample (True for prompts, False for conversations), but the VLM's processor
+            # encodes the batch in one call: a batch mixing both is refused rather than a prompt losing its BOS.
+            if any(is_conv) and not all(is_conv):
+                prompts = [i for i, conv in enumerate(is_conv) if not conv]
+                conversations = [i for i, conv in enumerate(is_conv) if conv]
+                raise ValueError(
+                    f"DriveCodeVLMProcessor: the batch mixes prompts (samples {prompts}) and conversations "
+                    f"(samples {conversations}), which take different special tokens (add_special_tokens True "
+                    f"and False); encode them in separate calls, or pass add_special_tokens explicitly."
+                )
             add_special_tokens = not any(is_conv)
 
         rendered, values, pairs, spans, inline = [], [], [], [], []
