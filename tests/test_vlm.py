@@ -35,6 +35,7 @@ from drivecode_hf import (
     wrap_pretrained_vlm,
 )
 from drivecode_hf.models.drivecode.number_text_drivecode import NUMBER_SCANNER_VERSION
+from drivecode_hf.models.drivecode.processing_vlm_drivecode import vlm_processor_settings
 
 # family -> (builder, the VLM's own vision modules under `model.`)
 FAMILIES = {
@@ -503,6 +504,58 @@ def test_pipeline_takes_images(wrapped):
     assert [o["generated_text"] for o in batched] == [o["generated_text"] for o in alone]
     for b, a in zip(batched, alone):
         np.testing.assert_allclose(b["numbers"], a["numbers"], rtol=1e-4, atol=1e-4)
+
+
+def test_apply_chat_template_tokenize_gives_the_values_of_processor_conversation(tmp_path):
+    """`ProcessorMixin.apply_chat_template(tokenize=True)` (behind the stock image-text-to-text pipeline) rendered
+    the chat and scanned the whole prompt: "USER: Speed: 150 m/s" labelled the number `user speed`, never fitted,
+    so zscore gave it the pooled speed statistics (0.840 instead of processor(conversation)'s -0.412)."""
+    from PIL import Image
+
+    _, stock = tiny_llava_next()
+    processor = DriveCodeVLMProcessor(
+        image_processor=stock.image_processor,
+        tokenizer=stock.tokenizer,
+        vlm_processor_class=type(stock).__name__,
+        vlm_processor_kwargs=vlm_processor_settings(stock),
+        chat_template=stock.chat_template,
+        number_config=NumberTextConfig(normalization="zscore"),
+    )
+    rng = np.random.RandomState(0)
+    train = [
+        [
+            {
+                "role": "user",
+                "content": [{"type": "text", "text": f"Speed: {rng.uniform(100, 200):.1f} m/s. Go?"}],
+            },
+            {
+                "role": "assistant",
+                "content": [{"type": "text", "text": f"Target: {rng.uniform(0, 5):.1f} m/s"}],
+            },
+        ]
+        for _ in range(50)
+    ]
+    processor.fit_normalization(train)
+    image = random_image()
+    path = tmp_path / "frame.png"
+    Image.fromarray(image).save(path)
+    for image_part in ({"type": "image", "image": image}, {"type": "image", "path": str(path)}):
+        conv = [{"role": "user", "content": [image_part, {"type": "text", "text": "Speed: 150 m/s. Go?"}]}]
+        expected = processor([{**conv[0], "content": [{"type": "image", "image": image}, conv[0]["content"][1]]}],
+                             add_generation_prompt=True)  # fmt: skip
+        got = processor.apply_chat_template(conv, add_generation_prompt=True, tokenize=True, return_dict=True)
+        assert got.keys() == expected.keys()
+        for key in expected:
+            torch.testing.assert_close(got[key], expected[key], rtol=0, atol=0, equal_nan=True)
+        ids = processor.apply_chat_template(conv, add_generation_prompt=True, tokenize=True)
+        torch.testing.assert_close(ids, expected["input_ids"], rtol=0, atol=0)
+    # Rendering alone is still ProcessorMixin's.
+    conv = train[0][:1]
+    assert processor.apply_chat_template(conv, add_generation_prompt=True) == stock.apply_chat_template(
+        conv, add_generation_prompt=True
+    )
+    with pytest.raises(ValueError, match="tools=.* is not supported with tokenize=True"):
+        processor.apply_chat_template(conv, tokenize=True, tools=[{"name": "x"}])
 
 
 def test_the_stock_image_text_to_text_pipeline_runs(wrapped):

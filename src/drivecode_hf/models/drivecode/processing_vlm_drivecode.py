@@ -552,6 +552,114 @@ class DriveCodeVLMProcessor(ProcessorMixin):
             data["labels"] = labels_out
         return BatchFeature(data=data)
 
+    def apply_chat_template(
+        self,
+        conversation: Sequence[dict] | Sequence[Sequence[dict]],
+        chat_template: str | None = None,
+        tools: list[dict] | None = None,
+        documents: list[dict] | None = None,
+        add_generation_prompt: bool = False,
+        continue_final_message: bool = False,
+        return_assistant_tokens_mask: bool = False,
+        tokenize: bool = False,
+        return_tensors: str | None = "auto",
+        return_dict: bool = False,
+        load_audio_from_video: bool = False,
+        processor_kwargs: dict | None = None,
+        sanitize_control_tokens: bool | None = None,
+        **kwargs,
+    ) -> str | list[str] | Any:
+        r"""
+        `ProcessorMixin.apply_chat_template`, except with `tokenize=True`: the conversations themselves then go
+        through `__call__`, as in `DriveCodeProcessor.apply_chat_template`.
+
+        `ProcessorMixin`'s version renders the chat and calls `processor(text=rendered)`, so the whole rendered
+        prompt was scanned at once (the role header text joined a number's label, "USER: Speed:"): a number got
+        another model-space value than `processor(conversation)` gives it, the value it was trained with. With
+        `tokenize=True` the message images (`{"type": "image", "image": ...}`, or `url` / `path` / `base64`,
+        loaded as `ProcessorMixin` loads them) are the call's images; `processor_kwargs` and the other keyword
+        arguments (`padding`, `number_values`, ...) go to `__call__`; the result is the `BatchFeature` with
+        `return_dict=True`, else its `input_ids`. `tools`, `documents`, `return_assistant_tokens_mask`,
+        `load_audio_from_video` and a `chat_template` other than the processor's are not supported then (a
+        `ValueError` names the one given). `tokenize=False` renders the text as `ProcessorMixin` does.
+        """
+        if not tokenize:
+            return super().apply_chat_template(
+                conversation,
+                chat_template=chat_template,
+                tools=tools,
+                documents=documents,
+                add_generation_prompt=add_generation_prompt,
+                continue_final_message=continue_final_message,
+                return_assistant_tokens_mask=return_assistant_tokens_mask,
+                tokenize=False,
+                return_tensors=return_tensors,
+                return_dict=return_dict,
+                load_audio_from_video=load_audio_from_video,
+                processor_kwargs=processor_kwargs,
+                sanitize_control_tokens=sanitize_control_tokens,
+                **kwargs,
+            )
+        # `sanitize_control_tokens` has nothing to do: `__call__` refuses text that spells a special token.
+        del sanitize_control_tokens
+        unsupported = {
+            "tools": tools,
+            "documents": documents,
+            "return_assistant_tokens_mask": return_assistant_tokens_mask,
+            "load_audio_from_video": load_audio_from_video,
+            "chat_template": chat_template if chat_template not in (None, self.chat_template) else None,
+        }
+        for name, value in unsupported.items():
+            if value:
+                raise ValueError(
+                    f"DriveCodeVLMProcessor.apply_chat_template: {name}={value!r:.60} is not supported with "
+                    f"tokenize=True (the conversation goes through processor(conversation), with the processor's "
+                    f"chat template)."
+                )
+        if isinstance(conversation, str) or (
+            isinstance(conversation, (list, tuple))
+            and any(isinstance(sample, str) for sample in conversation)
+        ):
+            raise TypeError(
+                "DriveCodeVLMProcessor.apply_chat_template: give a conversation (a list of message dicts) or a "
+                "list of them, not a string; processor(text=...) takes prompts."
+            )
+        batch, single = DriveCodeProcessor._as_batch(
+            conversation, "DriveCodeVLMProcessor.apply_chat_template"
+        )
+        batch = [self._load_image_parts(sample) for sample in batch]
+        call_kwargs = {**(processor_kwargs or {}), **kwargs}
+        if return_tensors != "auto":
+            call_kwargs["return_tensors"] = return_tensors
+        out = self(
+            text=batch[0] if single else batch,
+            add_generation_prompt=add_generation_prompt,
+            continue_final_message=continue_final_message,
+            **call_kwargs,
+        )
+        return out if return_dict else out["input_ids"]
+
+    @staticmethod
+    def _load_image_parts(conversation: Sequence[dict]) -> list:
+        """A copy of `conversation` whose image parts given by `url` / `path` / `base64` hold the loaded image
+        (as `ProcessorMixin.apply_chat_template` loads them), for `__call__`, which reads `image`."""
+        from transformers.image_utils import load_image
+
+        messages = []
+        for message in conversation:
+            content = message.get("content") if isinstance(message, dict) else None
+            if isinstance(content, (list, tuple)):
+                parts = []
+                for part in content:
+                    if isinstance(part, dict) and part.get("type") == "image" and part.get("image") is None:
+                        source = next((part[k] for k in ("url", "path", "base64") if part.get(k)), None)
+                        if source is not None:
+                            part = {"type": "image", "image": load_image(source)}
+                    parts.append(part)
+                message = {**message, "content": parts}
+            messages.append(message)
+        return messages
+
     def _images_per_sample(self, rendered: list[str], images: Any) -> list[list]:
         """Images (one, a flat list in placeholder order, or per-sample lists) -> one list per sample."""
         token = self.vlm_processor.image_token
