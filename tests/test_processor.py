@@ -131,15 +131,61 @@ def test_truncation_keeps_alignment_and_drops_half_pairs(proc, side):
     full = proc(text)
     ids = full["input_ids"]
     positions = [i for i, t in enumerate(ids) if t == proc.number_token_id]
-    # cut right between the two members of the pair
-    cut = positions[1] + 1 if side == "right" else len(ids) - positions[2]
+    # cut right between the two members of the pair (on the left, the kept <|bos|> takes one place)
+    cut = positions[1] + 1 if side == "right" else len(ids) - positions[2] + 1
     b = proc(text, truncation=True, max_length=cut, truncation_side=side, return_tensors="pt")
     assert b["input_ids"].shape[1] == cut
     kept = values_at_tokens(b, 0, proc.number_token_id)
     assert kept == ([1.25, 2.5] if side == "right" else [3.5, 4.75])
     assert (b["number_pair_ids"] == -1).all()  # the pair lost a member
-    expected_ids = ids[:cut] if side == "right" else ids[-cut:]
+    expected_ids = ids[:cut] if side == "right" else ids[:1] + ids[-(cut - 1) :]
     assert b["input_ids"][0].tolist() == expected_ids
+
+
+@pytest.mark.parametrize("side", ["left", "right"])
+def test_truncation_keeps_the_tokenizers_special_tokens_as_the_tokenizer_does(proc, side):
+    """The row was cut after the tokenizer had added `<|bos|>`, so left truncation cut it off; the tokenizer's own
+    truncation keeps it. A text without quantities gives the tokenizer's ids; values stay under their tokens."""
+    tok = proc.tokenizer
+    text = "The car in lane 3 keeps its lane on route_07 in Town05 with 6 cameras."
+    old_side = tok.truncation_side
+    try:
+        for limit in (2, 5, 10):
+            tok.truncation_side = side
+            expected = tok(text, truncation=True, max_length=limit)["input_ids"]
+            tok.truncation_side = old_side
+            got = proc(text, truncation=True, max_length=limit, truncation_side=side)["input_ids"]
+            assert got == expected, limit
+            assert got[0] == tok.bos_token_id
+    finally:
+        tok.truncation_side = old_side
+    numbers = "speed 1.25 m/s then (2.5, 3.5) and gap 4.75 m"
+    b = proc(numbers, truncation=True, max_length=6, truncation_side=side)
+    assert b["input_ids"][0] == tok.bos_token_id and len(b["input_ids"]) == 6
+    assert proc.decode(b["input_ids"], b["number_values"]).startswith("<|bos|>")
+    kept = [v for t, v in zip(b["input_ids"], b["number_values"]) if t == proc.number_token_id]
+    assert kept == ([4.75] if side == "left" else [1.25])
+    # A conversation (no special tokens added by the tokenizer) is cut as before.
+    conv = proc([CONV], truncation=True, max_length=8, truncation_side=side)
+    full = proc([CONV])
+    assert conv["input_ids"][0] == (full["input_ids"][0][-8:] if side == "left" else full["input_ids"][0][:8])
+    assert conv["labels"][0] == (full["labels"][0][-8:] if side == "left" else full["labels"][0][:8])
+    # A tokenizer that also appends `<|eos|>` keeps both, on either side.
+    import copy
+
+    from tokenizers.processors import TemplateProcessing
+
+    both = copy.deepcopy(tok)
+    both._tokenizer.post_processor = TemplateProcessing(
+        single=f"{both.bos_token} $A {both.eos_token}",
+        special_tokens=[(both.bos_token, both.bos_token_id), (both.eos_token, both.eos_token_id)],
+    )
+    both.truncation_side = side
+    expected = both(text, truncation=True, max_length=7)["input_ids"]
+    both.truncation_side = "right"
+    got = DriveCodeProcessor(tokenizer=both)(text, truncation=True, max_length=7, truncation_side=side)
+    assert got["input_ids"] == expected
+    assert expected[0] == both.bos_token_id and expected[-1] == both.eos_token_id
 
 
 def test_conversation_labels_mask_all_but_assistant(proc, tok):

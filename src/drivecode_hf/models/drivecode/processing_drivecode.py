@@ -748,7 +748,8 @@ class DriveCodeProcessor(ProcessorMixin):
                 `True` / `"longest"`, `"max_length"` or `False` / `"do_not_pad"`.
             truncation (`bool`, *optional*):
                 Truncate to `max_length` (or the tokenizer's `model_max_length`) on `truncation_side`.
-                Values stay under their tokens; a pair cut in half loses its pair id.
+                Values stay under their tokens; a pair cut in half loses its pair id. The special tokens the
+                tokenizer added (`<|bos|>`, ...) are kept, as its own truncation keeps them.
             max_length, pad_to_multiple_of, padding_side, truncation_side, add_special_tokens, return_tensors:
                 As for tokenizers (`padding_side` / `truncation_side` default to the tokenizer's;
                 `add_special_tokens` defaults, per sample, to `True` for plain text and `False` for conversations,
@@ -813,7 +814,13 @@ class DriveCodeProcessor(ProcessorMixin):
         truncation_side = truncation_side or getattr(self.tokenizer, "truncation_side", "right")
         if truncation and truncation != "do_not_truncate":
             self._truncate(
-                all_ids, values, pairs, labels, self._truncation_limit(max_length), truncation_side
+                all_ids,
+                values,
+                pairs,
+                labels,
+                self._truncation_limit(max_length),
+                truncation_side,
+                add_special_tokens,
             )
         if image_tokens is not None:
             check_image_token_counts(all_ids, self.image_token_id, image_tokens)
@@ -1069,6 +1076,17 @@ class DriveCodeProcessor(ProcessorMixin):
             raise ValueError("DriveCodeProcessor: truncation needs max_length (the tokenizer has no limit).")
         return limit
 
+    def _added_special_tokens(self) -> tuple[list[int], list[int]]:
+        """The ids the tokenizer adds before and after a text (`add_special_tokens=True`), found on a probe text:
+        `([bos], [])` for a BOS-only tokenizer. `([], [])` when the probe's plain ids are not inside its ids with
+        special tokens (nothing is then kept by `_truncate`)."""
+        plain = self.tokenizer.encode("a", add_special_tokens=False)
+        full = self.tokenizer.encode("a", add_special_tokens=True)
+        for start in range(len(full) - len(plain) + 1):
+            if full[start : start + len(plain)] == plain:
+                return full[:start], full[start + len(plain) :]
+        return [], []
+
     def _truncate(
         self,
         all_ids: list[list[int]],
@@ -1077,27 +1095,42 @@ class DriveCodeProcessor(ProcessorMixin):
         labels: list[list[int]] | None,
         limit: int,
         side: str,
+        add_special_tokens: bool | list[bool] = False,
     ) -> None:
         """Cuts each row longer than `limit` on `side`, in place; values (and pair ids) are cut with their tokens,
-        and a pair cut in half loses its pair id."""
+        and a pair cut in half loses its pair id.
+
+        The special tokens the tokenizer added to a row (`add_special_tokens`, one flag or one per row) are kept,
+        as the tokenizer's own truncation keeps them: a left-truncated row still starts with `<|bos|>`."""
         nid = self.number_token_id
+        flags = (
+            add_special_tokens
+            if isinstance(add_special_tokens, list)
+            else [add_special_tokens] * len(all_ids)
+        )
+        added = self._added_special_tokens() if any(flags) else ([], [])
         for i, ids in enumerate(all_ids):
             if len(ids) <= limit:
                 continue
-            if side == "left":
-                cut = len(ids) - limit
-                dropped = ids[:cut].count(nid)
-                all_ids[i] = ids[cut:]
-                values[i], pairs[i] = values[i][dropped:], pairs[i][dropped:]
-                if labels is not None:
-                    labels[i] = labels[i][cut:]
-            else:
-                kept = ids[:limit].count(nid)
-                all_ids[i] = ids[:limit]
-                values[i], pairs[i] = values[i][:kept], pairs[i][:kept]
-                if labels is not None:
-                    labels[i] = labels[i][:limit]
-            pairs[i] = _renumber_pairs(pairs[i])
+            lead, trail = 0, 0
+            head, tail = added
+            if (
+                flags[i]
+                and len(head) + len(tail) < limit
+                and ids[: len(head)] == head
+                and ids[len(ids) - len(tail) :] == tail
+            ):
+                lead, trail = len(head), len(tail)
+            # The tokens ids[a:b] are cut: the start of the text (left) or its end (right), specials kept.
+            excess = len(ids) - limit
+            a = lead if side == "left" else len(ids) - trail - excess
+            b = a + excess
+            before, cut = ids[:a].count(nid), ids[a:b].count(nid)
+            all_ids[i] = ids[:a] + ids[b:]
+            values[i] = values[i][:before] + values[i][before + cut :]
+            pairs[i] = _renumber_pairs(pairs[i][:before] + pairs[i][before + cut :])
+            if labels is not None:
+                labels[i] = labels[i][:a] + labels[i][b:]
 
     @staticmethod
     def _padding_target(
