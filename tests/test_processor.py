@@ -606,6 +606,8 @@ def test_benchmark_tiny_runs(monkeypatch, capsys):
     from pathlib import Path
 
     script = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_processor.py"
+    # (its sibling modules, `_args`: `python benchmarks/bench_processor.py` puts the folder first on sys.path)
+    monkeypatch.syspath_prepend(str(script.parent))
     monkeypatch.setattr(sys, "argv", [str(script), "--tiny", "--n", "128"])
     runpy.run_path(str(script), run_name="__main__")
     out = capsys.readouterr().out
