@@ -126,6 +126,48 @@ def test_a_chat_ending_with_an_assistant_message_is_continued(processor):
     assert isinstance(out["generated_text"], str)
 
 
+@pytest.mark.parametrize("batch_size", [1, 2])
+def test_a_continued_prefill_gives_the_answers_number_the_statistics_of_its_label(batch_size):
+    # Trained as "Speed: 150 m/s" (group speed@speed); continuing the prefill "Speed:", the answer's ids alone,
+    # "<number_token> m/s", had lost the label and were de-normalised with the pooled speed statistics (60.84).
+    import copy
+    import random
+
+    from drivecode_hf import NumberTextConfig
+
+    proc = DriveCodeProcessor(
+        tokenizer=copy.deepcopy(driving_tokenizer()), number_config=NumberTextConfig(normalization="zscore")
+    )
+    rng = random.Random(0)
+    train = [
+        [
+            {"role": "user", "content": f"Lead car at {rng.uniform(0, 5):.1f} m/s. Predict."},
+            {"role": "assistant", "content": f"Speed: {rng.uniform(100, 200):.1f} m/s"},
+        ]
+        for _ in range(50)
+    ]
+    proc.fit_normalization(train)
+    encoded = proc(train[0][:1] + [{"role": "assistant", "content": "Speed: 150 m/s"}])
+    trained = [v for v in encoded["number_values"] if not math.isnan(v)][-1]  # 150 m/s in model space
+    model = make_model(proc)
+    model.number_head.register_forward_hook(lambda module, args, out: torch.full_like(out, trained))
+    answer = [proc.number_token_id, *proc.tokenizer.encode(" m/s", add_special_tokens=False)]
+    chat = [train[0][0], {"role": "assistant", "content": "Speed:"}]
+    pipe = pipeline("drivecode", model=model, processor=proc)
+    outs = pipe(
+        [chat, chat],
+        batch_size=batch_size,
+        max_new_tokens=len(answer),
+        logits_processor=LogitsProcessorList([ForceAnswer(answer)]),
+        eos_token_id=None,
+    )
+    for out in outs:
+        assert out["numbers"] == pytest.approx([150.0], abs=0.01)
+        assert out["generated_text"].strip().startswith("150")
+    # A prompt that is not continued has no such context.
+    assert pipe.preprocess(train[0][:1])["prefill"] == [""]
+
+
 def test_pipeline_output_is_generate_plus_decode(processor):
     """The pipeline = processor -> generate -> processor.decode / postprocess_numbers, nothing lost."""
     model = make_model(processor, base="gpt2")

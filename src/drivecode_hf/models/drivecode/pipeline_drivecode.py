@@ -169,9 +169,17 @@ class DriveCodePipeline(Pipeline):
             )
         image_keys = ("pixel_values", "image_sizes", "pixel_attention_mask")  # the last: Idefics3 / SmolVLM
         keys = ("input_ids", "attention_mask", "number_values", *image_keys)
-        return {key: encoded[key] for key in keys if key in encoded}
+        out = {key: encoded[key] for key in keys if key in encoded}
+        # The continued message's text, as `decode`'s context: the answer's first numbers take their kind and
+        # label from it ("Speed: " + "<number_token> m/s"), as they were trained; a list, one per row, to batch.
+        out["prefill"] = [
+            _message_text(messages[-1]) if messages is not None and continue_final_message else ""
+        ]
+        return out
 
     def _forward(self, model_inputs: dict[str, torch.Tensor], generate_kwargs: dict | None = None) -> dict:
+        model_inputs = dict(model_inputs)
+        prefill = model_inputs.pop("prefill", None)
         generate_kwargs = dict(generate_kwargs or {})
         tokenizer = (
             self.tokenizer if self.tokenizer is not None else getattr(self.processor, "tokenizer", None)
@@ -206,24 +214,32 @@ class DriveCodePipeline(Pipeline):
         return {
             "generated_ids": sequences.reshape(batch, -1, sequences.shape[-1]),
             "generated_values": values.reshape(batch, -1, values.shape[-1]),
+            "prefill": prefill if prefill is not None else [""] * batch,
         }
 
     def postprocess(self, model_outputs: dict, skip_special_tokens: bool = True) -> dict | list[dict]:
         results = []
+        # One row's: a list when unbatched, its item when the pipeline unbatched a batch.
+        prefill = model_outputs.get("prefill") or ""
+        prefill = prefill[0] if isinstance(prefill, list) else prefill
         for ids, values in zip(model_outputs["generated_ids"][0], model_outputs["generated_values"][0]):
             ids, values = ids.tolist(), values.tolist()
-            text = self.processor.decode(ids, number_values=values, skip_special_tokens=skip_special_tokens)
-            results.append({"generated_text": text, "numbers": self._numbers(ids, values, text)})
+            text = self.processor.decode(
+                ids, number_values=values, skip_special_tokens=skip_special_tokens, context=prefill
+            )
+            results.append({"generated_text": text, "numbers": self._numbers(ids, values, text, prefill)})
         return results[0] if len(results) == 1 else results
 
-    def _numbers(self, ids: list[int], values: list[float], text: str) -> list[float]:
+    def _numbers(self, ids: list[int], values: list[float], text: str, prefill: str = "") -> list[float]:
         number_token_id = self.processor.number_token_id
         # The head's values only, never digits the answer wrote as text.
         if self.model.config.uses_number_head:
             kept = [(t, v) for t, v in zip(ids, values) if t != number_token_id or math.isfinite(v)]
             return [
                 float(v)
-                for v in self.processor.postprocess_numbers([t for t, _ in kept], [v for _, v in kept])
+                for v in self.processor.postprocess_numbers(
+                    [t for t, _ in kept], [v for _, v in kept], context=prefill
+                )
             ]
         # Numbers written as text (text / variant2 arms): read them back the way the processor reads prompts.
         return [float(span.value) for span in self.processor.extract_numbers(text) if span.is_quantity]
@@ -252,6 +268,7 @@ class DriveCodePipeline(Pipeline):
             tensors = [item[key] for item in items if key in item]
             if tensors:
                 batch[key] = _pad_and_concatenate(tensors)
+        batch["prefill"] = [text for item in items for text in item.get("prefill", [""])]
         return batch
 
     def get_iterator(
@@ -284,6 +301,18 @@ def _pad_and_concatenate(tensors: list[torch.Tensor]) -> torch.Tensor:
             pad += [0, sizes[d - 1] - t.shape[d]]
         padded.append(torch.nn.functional.pad(t, pad) if any(pad) else t)
     return torch.cat(padded)
+
+
+def _message_text(message: Any) -> str:
+    """A chat message's text (`content` or LLaVA's `value`; the text parts of typed content)."""
+    if not isinstance(message, dict):
+        return ""
+    content = message.get("content", message.get("value", ""))
+    if isinstance(content, str):
+        return content
+    if isinstance(content, list):
+        return "".join(p.get("text", "") for p in content if isinstance(p, dict) and p.get("type") == "text")
+    return ""
 
 
 def _first_item(items: list) -> Any:

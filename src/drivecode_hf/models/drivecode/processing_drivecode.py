@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextvars
 import copy
+import dataclasses
 import functools
 import math
 import numbers
@@ -1229,12 +1230,13 @@ class DriveCodeProcessor(ProcessorMixin):
         return self._decode_with_placeholders(ids, skip_special_tokens, **kwargs)[0]
 
     def _decode_with_placeholders(
-        self, ids: list[int], skip_special_tokens: bool, **kwargs
+        self, ids: list[int], skip_special_tokens: bool, context: str = "", **kwargs
     ) -> tuple[str, list[NumberSpan]]:
         """Decoded text and the spans of its real `<number_token>`s (kind, unit and pair from context).
 
         Ordinary tokens can spell `<number_token>` too; only the number-token ids get values, so a value
-        never lands on such a look-alike.
+        never lands on such a look-alike. `context`: text read before the decoded one for the kinds and labels
+        only (see `decode`).
         """
         nid = self.number_token_id
         kwargs.setdefault("clean_up_tokenization_spaces", False)
@@ -1263,8 +1265,17 @@ class DriveCodeProcessor(ProcessorMixin):
         # "<s>Speed:" (or left padding) must label the number "speed", not "bos speed" (a group never fitted,
         # which de-normalised it with its kind's statistics instead of speed@speed's).
         scan_text = text if skip_special_tokens else self._mask_special_tokens(text)
-        spans = [sp for sp in self.scanner.placeholder_spans(scan_text) if sp.start in starts]
-        return text, spans
+        if not context:
+            return text, [sp for sp in self.scanner.placeholder_spans(scan_text) if sp.start in starts]
+        # Scanned after the context, the spans moved back to the decoded text's positions.
+        n = len(context)
+        spans = self.scanner.placeholder_spans(self._mask_special_tokens(context) + scan_text)
+        moved = [
+            dataclasses.replace(sp, start=sp.start - n, end=sp.end - n, unit_end=max(sp.unit_end - n, -1))
+            for sp in spans
+            if sp.start - n in starts
+        ]
+        return text, moved
 
     def _mask_special_tokens(self, text: str) -> str:
         """`text` with each special-token string (but `<number_token>`) written as a newline and blanks of the
@@ -1308,7 +1319,12 @@ class DriveCodeProcessor(ProcessorMixin):
         return sentinel
 
     def decode(
-        self, token_ids: Any, number_values: Any = None, skip_special_tokens: bool = False, **kwargs
+        self,
+        token_ids: Any,
+        number_values: Any = None,
+        skip_special_tokens: bool = False,
+        context: str = "",
+        **kwargs,
     ) -> str:
         r"""
         Decodes one sequence and writes each `<number_token>` back as a number.
@@ -1319,11 +1335,15 @@ class DriveCodeProcessor(ProcessorMixin):
         `convert_units`, and written at the kind's precision. `number_values` is either aligned with
         `token_ids` (NaN elsewhere, as the processor and `generate` return it) or the compact list of values in
         order. A `<number_token>` whose value is NaN (or without values) stays `<number_token>`.
+
+        `context` is the text that came before `token_ids` in the same message, read for the numbers' kinds and
+        labels only, not returned: an assistant prefill that generation continued (`continue_final_message`), so
+        that `Speed: ` + generated `<number_token> m/s` is de-normalised as the speed it was trained as.
         """
         ids = [int(t) for t in _as_list(token_ids)]
         if number_values is None:
             return self._decode_placeholder_text(ids, skip_special_tokens, **kwargs)
-        text, spans = self._decode_with_placeholders(ids, skip_special_tokens, **kwargs)
+        text, spans = self._decode_with_placeholders(ids, skip_special_tokens, context=context, **kwargs)
         if not spans:
             return text
         return self.scanner.fill(text, self._split_values(ids, number_values), spans)
@@ -1340,14 +1360,14 @@ class DriveCodeProcessor(ProcessorMixin):
         ]
 
     def postprocess_numbers(
-        self, token_ids: Any, number_values: Any, to_canonical: bool = False
+        self, token_ids: Any, number_values: Any, to_canonical: bool = False, context: str = ""
     ) -> list[float] | list[list[float]]:
         r"""
         The de-normalised values of the `<number_token>`s, in order, without rounding or parsing text.
 
         Kinds and units are inferred from the decoded context as in [`~DriveCodeProcessor.decode`]. Values are
         in the unit written after each token, or in the kind's canonical unit with `to_canonical=True` (only
-        differs when `convert_units`). A 2-D input gives one list per row.
+        differs when `convert_units`). A 2-D input gives one list per row; `context` as in `decode` (1-D input).
         """
         rows = _as_list(token_ids)
         if rows and isinstance(rows[0], list):
@@ -1355,7 +1375,7 @@ class DriveCodeProcessor(ProcessorMixin):
             _check_row_counts(len(rows), len(vals), "postprocess_numbers")
             return [self.postprocess_numbers(r, v, to_canonical) for r, v in zip(rows, vals)]
         ids = [int(t) for t in rows]
-        _, spans = self._decode_with_placeholders(ids, skip_special_tokens=False)
+        _, spans = self._decode_with_placeholders(ids, skip_special_tokens=False, context=context)
         out, scanner = [], self.scanner
         for v, sp in zip(self._split_values(ids, number_values), spans):
             canonical = scanner.denormalize(v, scanner.stat_key(sp))

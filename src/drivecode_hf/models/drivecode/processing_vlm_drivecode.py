@@ -194,8 +194,10 @@ class DriveCodeVLMProcessor(ProcessorMixin):
             value = self._numbers.number_config  # (a NumberTextConfig is held as its dict)
         super().__setattr__(name, value)
 
-    def postprocess_numbers(self, token_ids: Any, number_values: Any, to_canonical: bool = False):
-        return self._numbers.postprocess_numbers(token_ids, number_values, to_canonical)
+    def postprocess_numbers(
+        self, token_ids: Any, number_values: Any, to_canonical: bool = False, context: str = ""
+    ):
+        return self._numbers.postprocess_numbers(token_ids, number_values, to_canonical, context=context)
 
     def fit_normalization(self, data, number_values=None) -> dict:
         """[`DriveCodeProcessor.fit_normalization`] on texts or conversations in any accepted format (typed parts or
