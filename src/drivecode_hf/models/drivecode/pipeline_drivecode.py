@@ -222,15 +222,19 @@ class DriveCodePipeline(Pipeline):
         # One row's: a list when unbatched, its item when the pipeline unbatched a batch.
         prefill = model_outputs.get("prefill") or ""
         prefill = prefill[0] if isinstance(prefill, list) else prefill
+        # (only when there is one: a processor saved before `context` existed decodes the rest as before)
+        context = {"context": prefill} if prefill else {}
         for ids, values in zip(model_outputs["generated_ids"][0], model_outputs["generated_values"][0]):
             ids, values = ids.tolist(), values.tolist()
             text = self.processor.decode(
-                ids, number_values=values, skip_special_tokens=skip_special_tokens, context=prefill
+                ids, number_values=values, skip_special_tokens=skip_special_tokens, **context
             )
-            results.append({"generated_text": text, "numbers": self._numbers(ids, values, text, prefill)})
+            results.append({"generated_text": text, "numbers": self._numbers(ids, values, text, context)})
         return results[0] if len(results) == 1 else results
 
-    def _numbers(self, ids: list[int], values: list[float], text: str, prefill: str = "") -> list[float]:
+    def _numbers(
+        self, ids: list[int], values: list[float], text: str, context: dict | None = None
+    ) -> list[float]:
         number_token_id = self.processor.number_token_id
         # The head's values only, never digits the answer wrote as text.
         if self.model.config.uses_number_head:
@@ -238,7 +242,7 @@ class DriveCodePipeline(Pipeline):
             return [
                 float(v)
                 for v in self.processor.postprocess_numbers(
-                    [t for t, _ in kept], [v for _, v in kept], context=prefill
+                    [t for t, _ in kept], [v for _, v in kept], **(context or {})
                 )
             ]
         # Numbers written as text (text / variant2 arms): read them back the way the processor reads prompts.
