@@ -746,3 +746,13 @@ def test_vlm_processor_fits_normalization_on_its_own_message_format():
         fits.append(processor.fit_normalization(data))
         assert processor.number_config["normalization_stats"] == fits[-1]
     assert fits[0] == fits[1] == fits[2] and fits[0]
+
+
+def test_the_forwards_errors_name_the_vlm_class(wrapped):
+    # They are DriveCodeForCausalLM's checks, inherited: the messages named that class for the VLM too.
+    *_, model, processor = wrapped
+    ids = torch.tensor([[1, processor.number_token_id, 2]])
+    with pytest.raises(
+        ValueError, match=r"^DriveCodeVLMForConditionalGeneration: input_ids hold <number_token>"
+    ):
+        model(input_ids=ids)

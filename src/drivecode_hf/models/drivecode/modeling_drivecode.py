@@ -372,7 +372,7 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
             # transformers 5.27.1's FalconH1Model scales only the embeddings it looks up itself (from input_ids),
             # and the number path gives the LM inputs_embeds: the wrapped model would compute another function.
             raise ValueError(
-                f"DriveCodeForCausalLM: a Falcon-H1 base with embedding_multiplier={multiplier} is not supported: "
+                f"{type(self).__name__}: a Falcon-H1 base with embedding_multiplier={multiplier} is not supported: "
                 "Falcon-H1 applies it only to the embeddings of input_ids, and DriveCode feeds the LM inputs_embeds "
                 "(numbers in place), so the multiplier would be lost. Use another base."
             )
@@ -500,7 +500,7 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
                     bad.append(f"{prefix}.{name} ({count} of {tensor.numel()} values NaN/inf)")
         if bad:
             raise ValueError(
-                f"DriveCodeForCausalLM: the number path's weights are not finite: {', '.join(bad)}; the checkpoint "
+                f"{type(self).__name__}: the number path's weights are not finite: {', '.join(bad)}; the checkpoint "
                 f"is corrupt (or was trained to divergence) and cannot read or write numbers."
             )
 
@@ -525,7 +525,7 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
         """Clear errors for an empty input and for more positions than a learned position table holds."""
         if tensor.dim() < 2 or tensor.shape[1] == 0:
             raise ValueError(
-                f"DriveCodeForCausalLM: the input has shape {tuple(tensor.shape)}; it needs at least one token per row "
+                f"{type(self).__name__}: the input has shape {tuple(tensor.shape)}; it needs at least one token per row "
                 f"(an empty prompt cannot be continued: start it with the BOS token)."
             )
         limit = self.learned_position_limit()
@@ -535,7 +535,7 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
         past = cache.get_seq_length() if cache is not None else 0
         if past + tensor.shape[1] > limit:
             raise ValueError(
-                f"DriveCodeForCausalLM: {past + tensor.shape[1]} positions ({past} cached + {tensor.shape[1]} new) "
+                f"{type(self).__name__}: {past + tensor.shape[1]} positions ({past} cached + {tensor.shape[1]} new) "
                 f"but the wrapped {text_config.model_type} has {limit} (max_position_embeddings); truncate the prompt "
                 f"(processor(..., truncation=True, max_length={limit})) or lower max_new_tokens."
             )
@@ -556,26 +556,26 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
             if number_mask.any():
                 row, pos = (int(i) for i in number_mask.nonzero()[0])
                 raise ValueError(
-                    f"DriveCodeForCausalLM: input_ids hold <number_token> (id {self.config.number_token_id}) at "
+                    f"{type(self).__name__}: input_ids hold <number_token> (id {self.config.number_token_id}) at "
                     f"row {row}, position {pos}, but number_values is None; number_mode="
                     f"{self.config.number_mode!r} needs the value of every number token (use DriveCodeProcessor)."
                 )
             return
         if not isinstance(number_values, torch.Tensor):
             raise TypeError(
-                "DriveCodeForCausalLM: number_values must be a torch.Tensor shaped like input_ids (the processor "
+                f"{type(self).__name__}: number_values must be a torch.Tensor shaped like input_ids (the processor "
                 f"returns one with return_tensors='pt'), got {type(number_values).__name__}."
             )
         if number_values.shape != input_ids.shape:
             raise ValueError(
-                f"DriveCodeForCausalLM: number_values must be shaped like input_ids, got number_values "
+                f"{type(self).__name__}: number_values must be shaped like input_ids, got number_values "
                 f"{tuple(number_values.shape)} and input_ids {tuple(input_ids.shape)}."
             )
         bad = number_mask & ~(number_values.abs() <= MAX_NUMBER_VALUE)  # also NaN and inf
         if bad.any():
             row, pos = (int(i) for i in bad.nonzero()[0])
             raise ValueError(
-                f"DriveCodeForCausalLM: number_values[{row}, {pos}] = {number_values[row, pos].item()} at a "
+                f"{type(self).__name__}: number_values[{row}, {pos}] = {number_values[row, pos].item()} at a "
                 f"<number_token> position; every number must be finite with |value| <= {MAX_NUMBER_VALUE:g} "
                 f"({int(bad.sum())} out of range in total)."
             )
@@ -646,12 +646,12 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
         """Scatter the AnyRes features of every image at the `<image>` positions (count-checked)."""
         if self.vision is None:
             raise ValueError(
-                "DriveCodeForCausalLM: pixel_values were given but this model has no vision tower "
+                f"{type(self).__name__}: pixel_values were given but this model has no vision tower "
                 "(config.vision_config is None)."
             )
         if self.config.image_token_id is None:
             raise ValueError(
-                "DriveCodeForCausalLM: pixel_values need config.image_token_id (id of `<image>`)."
+                f"{type(self).__name__}: pixel_values need config.image_token_id (id of `<image>`)."
             )
         image_features = self.vision(pixel_values, image_sizes)  # per image (n_tokens_i, d)
         return scatter_image_features(input_ids, inputs_embeds, image_features, self.config.image_token_id)
@@ -715,7 +715,7 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
         if number_values is None:
             if checks and target_mask.any():
                 raise ValueError(
-                    "DriveCodeForCausalLM: labels contain <number_token> targets but number_values is None."
+                    f"{type(self).__name__}: labels contain <number_token> targets but number_values is None."
                 )
             return predictions.sum() * 0.0
         values = number_values[:, 1:].to(device)  # (batch, seq-1)
@@ -758,12 +758,12 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
         if bad_value.any():
             row, pos = (int(i) for i in bad_value.nonzero()[0])
             raise ValueError(
-                f"DriveCodeForCausalLM: number_values[{row}, {pos + 1}] = {values[row, pos].item()} at a "
+                f"{type(self).__name__}: number_values[{row}, {pos + 1}] = {values[row, pos].item()} at a "
                 f"<number_token> target; targets must be finite with |value| <= {MAX_NUMBER_VALUE:g}."
             )
         row, pos = (int(i) for i in bad_pair.nonzero()[0])
         raise ValueError(
-            f"DriveCodeForCausalLM: number_pair_ids[{row}, {pos + 1}] = {int(pair_ids[row, pos])} at a "
+            f"{type(self).__name__}: number_pair_ids[{row}, {pos + 1}] = {int(pair_ids[row, pos])} at a "
             f"<number_token> target; a pair id is the pair's index within its row (0, 1, ...), below "
             f"{pair_ids.shape[1]} for rows of {pair_ids.shape[1] + 1} tokens."
         )
@@ -819,18 +819,18 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
             accumulation G then trains as batch B * G does.
         """
         if (input_ids is None) == (inputs_embeds is None):
-            raise ValueError("DriveCodeForCausalLM: pass exactly one of input_ids or inputs_embeds.")
+            raise ValueError(f"{type(self).__name__}: pass exactly one of input_ids or inputs_embeds.")
         if number_values_need_checks():
             self._check_input_shape(input_ids if input_ids is not None else inputs_embeds, cache)
         if kwargs.get("shift_labels") is not None:
             raise ValueError(
-                "DriveCodeForCausalLM: `shift_labels` (pre-shifted targets for sequence/context parallelism) is not "
+                f"{type(self).__name__}: `shift_labels` (pre-shifted targets for sequence/context parallelism) is not "
                 "supported: the number loss needs the value of the token after each position, which a sharded "
                 "sequence does not hold. Pass `labels` (unshifted) and `number_values`."
             )
         if labels is not None and not output_number_predictions and self.config.uses_number_head:
             raise ValueError(
-                "DriveCodeForCausalLM: labels with output_number_predictions=False would train without the number "
+                f"{type(self).__name__}: labels with output_number_predictions=False would train without the number "
                 "loss; keep output_number_predictions=True when passing labels."
             )
         return_dict = return_dict if return_dict is not None else self.config.return_dict
@@ -844,12 +844,12 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
             inputs_embeds = self.embed_inputs(input_ids, number_values, pixel_values, image_sizes)
         elif pixel_values is not None:
             raise ValueError(
-                "DriveCodeForCausalLM: pixel_values with inputs_embeds cannot be placed; pass input_ids so the <image> "
+                f"{type(self).__name__}: pixel_values with inputs_embeds cannot be placed; pass input_ids so the <image> "
                 "positions are known, or embed the images yourself with `embed_inputs`."
             )
         elif number_values is not None and self.config.number_embedding != "token":
             raise ValueError(
-                "DriveCodeForCausalLM: number_values with inputs_embeds cannot be placed; pass input_ids so the "
+                f"{type(self).__name__}: number_values with inputs_embeds cannot be placed; pass input_ids so the "
                 "<number_token> positions are known, or embed the numbers yourself with `embed_inputs`."
             )
 
