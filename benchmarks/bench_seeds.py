@@ -100,6 +100,9 @@ def main(argv: list[str] | None = None) -> None:
         "--resume", action="store_true", help="reuse the arm runs an interrupted run finished in --output"
     )
     parser.add_argument(
+        "--overwrite", action="store_true", help="replace --output even if it holds other files than a demo's"
+    )
+    parser.add_argument(
         "--from-results", default=None, help="only print the table of an existing results.json"
     )
     args = parser.parse_args(argv)
@@ -113,10 +116,27 @@ def main(argv: list[str] | None = None) -> None:
                 f'--from-results {args.from_results}: not a `drivecode demo` results.json (no "arms")'
             )
     else:
+        from drivecode_hf.cli import _is_demo_output
+        from drivecode_hf.data.dataset_io import check_output_dir
         from drivecode_hf.demo import DemoSettings, run_demo
 
+        try:  # (run_demo checks it too, naming its own parameter)
+            check_output_dir(
+                args.output,
+                overwrite=args.overwrite,
+                owned=_is_demo_output,
+                what="--output",
+                flag="--overwrite",
+            )
+        except FileExistsError as err:
+            parser.error(str(err))
         settings = DemoSettings.tiny() if args.tiny else DemoSettings()
-        results = run_demo(args.output, replace(settings, train_seeds=args.seeds), resume=args.resume)
+        results = run_demo(
+            args.output,
+            replace(settings, train_seeds=args.seeds),
+            resume=args.resume,
+            overwrite=args.overwrite,
+        )
     print()
     print(f"## drivecode against the other arms over {results['settings']['train_seeds']} training seeds")
     print()
