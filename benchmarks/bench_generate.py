@@ -225,6 +225,12 @@ fast ones. The excess is the eager number path, and the slow processes pay more 
 variant whose compiled step also ran the head on every step's last state (one graph: the LM and the head, the
 projector still eager) was 1.015x and 1.033x the current loop's time, in two processes: in-graph kernels every
 step cost more than the eager head once a number (as at ff29cdd, above).
+At 183b902 (2026-12-24, a later session: the loop's value checks skipped only around a step's own forward, the
+head's input taken right after the step), three runs of `--settings --models tiny` in a row, nothing else
+running, the last two alternating ea2563c's `src/` (before) and 183b902's (after): batch 1 eager / static /
+compiled 1.057 / 1.055 / 1.102 (after), 1.038 / 1.030 / 1.056 [1.002, 1.078] (before), 1.029 / 1.037 / 1.049
+[1.037, 1.070] (after); batch 16 1.008-1.122 (before) and 1.008-1.038 (after). Within this VM's spread; the
+compiled batch-1 row is still not met beyond noise (base compiled step 2.4-3.1 ms in these processes).
 """
 
 from __future__ import annotations
