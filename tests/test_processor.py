@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import os
 import random
+import re
 import subprocess
 import sys
 import textwrap
@@ -891,3 +892,34 @@ def test_tokenizer_vocabulary_floor_counts_each_special_token_once():
     assert len(tok) <= 263
     with pytest.raises(ValueError, match="vocab_size 262 is below 263"):
         train_driving_tokenizer(texts, vocab_size=262)
+
+
+def test_a_template_that_renders_the_last_assistant_turn_otherwise_labels_every_turn(tok):
+    # Qwen3-style: an empty <think> block only on an assistant turn after the last user message. Each turn was
+    # located by rendering the chat up to it, which must be a prefix of the whole chat: multi-turn chats failed.
+    template = (
+        "{%- set ns = namespace(last_query=0) -%}"
+        "{%- for m in messages -%}{%- if m['role'] == 'user' -%}{%- set ns.last_query = loop.index0 -%}"
+        "{%- endif -%}{%- endfor -%}"
+        "{%- for m in messages -%}{%- if m['role'] == 'assistant' -%}{{ '<|assistant|>\n' }}"
+        "{%- if loop.index0 > ns.last_query and loop.last -%}{{ '<think>\n\n</think>\n\n' }}{%- endif -%}"
+        "{{ m['content'] + eos_token + '\n' }}"
+        "{%- else -%}{{ '<|' + m['role'] + '|>\n' + m['content'] + eos_token + '\n' }}{%- endif -%}{%- endfor -%}"
+        "{%- if add_generation_prompt -%}{{ '<|assistant|>\n' }}{%- endif -%}"
+    )
+    proc = DriveCodeProcessor(tokenizer=tok, chat_template=template)
+    conv = [
+        {"role": "user", "content": "Speed 5 m/s. Next?"},
+        {"role": "assistant", "content": "Go 6 m/s."},
+        {"role": "user", "content": "And then?"},
+        {"role": "assistant", "content": "Stop at 0 m/s."},
+    ]
+    enc = proc(conv)
+    placeholdered = [{**m, "content": re.sub(r"\d+(?= m/s)", "<number_token>", m["content"])} for m in conv]
+    rendered = tok.apply_chat_template(placeholdered, chat_template=template, tokenize=False)
+    assert tok.decode(enc["input_ids"]) == rendered
+    labelled = tok.decode([t for t in enc["labels"] if t != -100])
+    assert (
+        labelled
+        == "Go <number_token> m/s.<|eos|>\n<think>\n\n</think>\n\nStop at <number_token> m/s.<|eos|>\n"
+    )

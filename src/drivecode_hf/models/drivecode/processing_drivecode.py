@@ -642,16 +642,26 @@ class DriveCodeProcessor(ProcessorMixin):
             upto = render(messages[: i + 1], False)
             prefix = render(messages[:i], True) if i else ""
             if i and upto.startswith(prefix) and full.startswith(upto):
-                start = len(prefix)
-            else:
-                # Templates that are not prefix-stable (e.g. a default system prompt): find the content instead.
-                start = upto.rfind(message["content"])
-                if start < 0 or not full.startswith(upto):
-                    raise ValueError(
-                        f"DriveCodeProcessor: sample {sample}, turn {i}: cannot locate the assistant turn in the "
-                        f"rendered chat template."
-                    )
-            spans.append((start, len(upto)))
+                spans.append((len(prefix), len(upto)))
+                continue
+            # Templates that are not prefix-stable (e.g. a default system prompt): find the content instead.
+            content = message["content"]
+            at = upto.rfind(content)
+            if at >= 0 and full.startswith(upto):
+                spans.append((at, len(upto)))
+                continue
+            # A template that renders the last assistant turn otherwise (Qwen3's `<think>` block after the last
+            # user message): the turn is its content and what closes it (`upto`'s end after the content), found
+            # in the whole chat after the turn before.
+            closing = upto[at + len(content) :] if at >= 0 else None
+            start = full.find(content, spans[-1][1] if spans else 0) if closing is not None else -1
+            end = start + len(content) + len(closing or "")
+            if start < 0 or full[start + len(content) : end] != closing:
+                raise ValueError(
+                    f"DriveCodeProcessor: sample {sample}, turn {i}: cannot locate the assistant turn in the "
+                    f"rendered chat template."
+                )
+            spans.append((start, end))
         return full, spans
 
     def _prepare(
