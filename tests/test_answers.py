@@ -119,6 +119,17 @@ def test_units_convert_and_labels_are_words():
         and parsed.steer == pytest.approx(math.degrees(0.02))
     )
     assert parse_answer("Speed: 45 mph.").speed == pytest.approx(20.1168)
+    # The processor's spellings too: these were read in the answer's unit (36 km/hr as 36 m/s), scored as a wrong
+    # answer with no parse failure.
+    for written, want in [
+        ("Speed: 36 km/hr.", 10.0),
+        ("Speed: 36 KMPH.", 10.0),
+        ("Speed: 22.37 miles per hour.", 22.37 * 0.44704),
+        ("Speed: 10 ft/s.", 3.048),
+        ("Steering: 0.1 radian.", math.degrees(0.1)),
+    ]:
+        parsed = parse_answer(written)
+        assert (parsed.speed if written.startswith("Speed") else parsed.steer) == pytest.approx(want), written
     for squared in ("m/s^2", "m/s ^ 2", "m/s²", "m/s2"):  # every spelling of the square reads as the unit
         assert parse_answer(f"Acceleration: -0.3 {squared}.").accel == -0.3, squared
     assert (

@@ -17,6 +17,7 @@ import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
+from ..models.drivecode.number_text_drivecode import UNITS
 from ..models.drivecode.number_text_drivecode import format_number as _format_number
 
 __all__ = [
@@ -50,23 +51,31 @@ _LABELS = {
 }
 _LABEL_RE = {name: re.compile(rf"\b{label}\s*:", re.IGNORECASE) for name, label in _LABELS.items()}
 _ANY_LABEL_RE = re.compile(rf"\b(?:{'|'.join(_LABELS.values())})\s*:", re.IGNORECASE)
-_SCALAR_RE = re.compile(
-    rf"\s*({_NUM}){_END}\s*([a-z°/^²]+(?:\s*/\s*[a-z]+)?(?:\s*(?:\^\s*2|²)|(?<=[s^])2)?)?", re.IGNORECASE
-)
-# The units a scalar may be written in -> the factor to the answer's unit (m/s, degrees, m/s^2). A unit not
-# listed (none, or "degrees" after Speed) is read in the answer's unit, as the processor reads a wrong unit.
+# The units a scalar may be written in -> the factor to the answer's unit (m/s, degrees, m/s^2): the processor's
+# own table (`UNITS`) for the field's kind, so that both read an answer alike; compared lower-cased and without
+# blanks ("KM / h" is "km/h"). A unit not listed (none, or "degrees" after Speed) is read in the answer's unit,
+# as the processor reads a wrong unit.
+_FIELD_KINDS = {"speed": "speed", "steer": "angle", "accel": "acceleration"}
 _UNITS = {
-    "speed": {"m/s": 1.0, "km/h": 1 / 3.6, "kph": 1 / 3.6, "kmh": 1 / 3.6, "mph": 0.44704},
-    "steer": {
-        "deg": 1.0,
-        "degree": 1.0,
-        "degrees": 1.0,
-        "°": 1.0,
-        "rad": 180 / math.pi,
-        "radians": 180 / math.pi,
-    },
-    "accel": {},
+    name: {
+        re.sub(r"\s+", "", unit.lower()): factor
+        for unit, (kind, factor) in UNITS.items()
+        if kind == field_kind
+    }
+    for name, field_kind in _FIELD_KINDS.items()
 }
+# Its units of several words ("miles per hour"), tried before a one-word unit.
+_WORDED_UNITS = "|".join(
+    sorted(
+        (re.escape(u) for u, (k, _) in UNITS.items() if " " in u and k in _FIELD_KINDS.values()),
+        key=len,
+        reverse=True,
+    )
+)
+_SCALAR_RE = re.compile(
+    rf"\s*({_NUM}){_END}\s*((?:{_WORDED_UNITS})\b|[a-z°/^²]+(?:\s*/\s*[a-z]+)?(?:\s*(?:\^\s*2|²)|(?<=[s^])2)?)?",
+    re.IGNORECASE,
+)
 _PAIR_RE = re.compile(rf"\(\s*({_NUM})\s*,\s*({_NUM})\s*\)")
 
 
