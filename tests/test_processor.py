@@ -923,3 +923,16 @@ def test_a_template_that_renders_the_last_assistant_turn_otherwise_labels_every_
         labelled
         == "Go <number_token> m/s.<|eos|>\n<think>\n\n</think>\n\nStop at <number_token> m/s.<|eos|>\n"
     )
+    # A user message holding the answer's text is not the answer (the search starts at the turn's header), and an
+    # empty earlier answer, which cannot be told apart, is refused as before.
+    echo = [
+        {"role": "user", "content": "Answer with one word: Stop."},
+        {"role": "assistant", "content": "Stop."},
+        {"role": "user", "content": "And then?"},
+        {"role": "assistant", "content": "Go."},
+    ]
+    enc = proc(echo)
+    first = next(k for k, label in enumerate(enc["labels"]) if label != -100)
+    assert tok.decode(enc["input_ids"][:first]).endswith("<|assistant|>\n")
+    with pytest.raises(ValueError, match="turn 1: cannot locate the assistant turn"):
+        proc([echo[0], {"role": "assistant", "content": ""}, *echo[2:]])

@@ -652,9 +652,11 @@ class DriveCodeProcessor(ProcessorMixin):
                 continue
             # A template that renders the last assistant turn otherwise (Qwen3's `<think>` block after the last
             # user message): the turn is its content and what closes it (`upto`'s end after the content), found
-            # in the whole chat after the turn before.
-            closing = upto[at + len(content) :] if at >= 0 else None
-            start = full.find(content, spans[-1][1] if spans else 0) if closing is not None else -1
+            # in the whole chat from where the chat up to this turn stops matching it (past the turns before: a
+            # user message with the same text is not the answer); an empty answer cannot be told apart.
+            closing = upto[at + len(content) :] if at >= 0 and content else None
+            begin = max(len(os.path.commonprefix([prefix, full])), spans[-1][1] if spans else 0)
+            start = full.find(content, begin) if closing is not None else -1
             end = start + len(content) + len(closing or "")
             if start < 0 or full[start + len(content) : end] != closing:
                 raise ValueError(
