@@ -196,7 +196,7 @@ class DriveCodeTrainer(Trainer):
         A collective: `log` and `evaluation_loop` run on every process together, as the parent's gathers do."""
         if self.args.world_size <= 1:
             return values
-        return self.accelerator.gather(values.unsqueeze(0)).sum(0)
+        return self.accelerator.gather(values.to(self.args.device).unsqueeze(0)).sum(0)
 
     def log(self, logs: dict[str, float], start_time: float | None = None) -> None:
         if "loss" in logs and self._train_windows:
@@ -228,8 +228,7 @@ class DriveCodeTrainer(Trainer):
                     ]
                     for key in keys
                 ],
-                dtype=torch.float64,
-                device=self.args.device,
+                dtype=torch.float64,  # (on the CPU: an Apple GPU has no float64; moved only to be gathered)
             )
             for key, (total, count) in zip(keys, self._sum_over_processes(sums).tolist()):
                 output.metrics[f"{metric_key_prefix}_{key}"] = total / count

@@ -512,8 +512,8 @@ class DriveCodeGenerationMixin(GenerationMixin):
                     # NaN would reach the projector). Banned before the processors, so that the sampling warpers
                     # (top-k, top-p, min-p) renormalise without it (when it held the mass, they kept it alone and
                     # the ban after them left no token), and after them, so that none can bring it back. The raw
-                    # logits (`output_logits`) stay the model's.
-                    banned = next_token_logits.clone()
+                    # logits (`output_logits`) stay the model's (a copy only where they are kept).
+                    banned = next_token_logits.clone() if output_logits else next_token_logits
                     banned[:, number_token_id] = -math.inf
                     next_token_scores = logits_processor(input_ids, banned)
                     next_token_scores[:, number_token_id] = -math.inf
