@@ -107,7 +107,7 @@ def _build(preset: str, device: str):
         image_token_id=IMAGE_TOKEN_ID,
     )
     torch.manual_seed(0)
-    dtype = torch.bfloat16 if device == "cuda" else torch.float32
+    dtype = torch.bfloat16 if _is_cuda(device) else torch.float32
     model = DriveCodeForCausalLM(config).to(device=device, dtype=dtype).eval()
     processor = DriveCodeImageProcessor(size=vision["image_size"], patch_size=vision["patch_size"])
     return model, processor, dtype
@@ -142,15 +142,16 @@ def _time_all(preset: str, frame_counts, frame_hw, repeats: int, device: str):
     model, processor, dtype = _build(preset, device)
     inputs = {f: _inputs(model, processor, dtype, f, frame_hw, device) for f in frame_counts}
     times: dict[int, list[float]] = {f: [] for f in frame_counts}
+    cuda = _is_cuda(device)
     with torch.inference_mode():
         for round_ in range(repeats + 1):
             for f in frame_counts:
-                if device == "cuda":
-                    torch.cuda.synchronize()
+                if cuda:
+                    torch.cuda.synchronize(device)
                 start = time.perf_counter()
                 out = model(**inputs[f])
-                if device == "cuda":
-                    torch.cuda.synchronize()
+                if cuda:
+                    torch.cuda.synchronize(device)
                 if round_:  # round 0 is the warm-up
                     times[f].append(time.perf_counter() - start)
                 del out
@@ -199,18 +200,25 @@ class _PeakTensorMemory:
         self._mode.__exit__(*exc)
 
 
+def _is_cuda(device: str) -> bool:
+    """`cuda`, `cuda:1`, ...: the timings synchronise with that device, bf16 and the allocator's peak apply."""
+    import torch
+
+    return torch.device(device).type == "cuda"
+
+
 def _peak_memory_mib(model, inputs: dict, device: str) -> float:
     """Peak activation memory of one prefill: CUDA allocator peak on GPU, live tensor bytes on CPU."""
     import torch
 
     with torch.inference_mode():
-        if device == "cuda":
-            torch.cuda.synchronize()
-            torch.cuda.reset_peak_memory_stats()
-            base = torch.cuda.memory_allocated()
+        if _is_cuda(device):
+            torch.cuda.synchronize(device)
+            torch.cuda.reset_peak_memory_stats(device)
+            base = torch.cuda.memory_allocated(device)
             del model(**inputs).logits
-            torch.cuda.synchronize()
-            return (torch.cuda.max_memory_allocated() - base) / 2**20
+            torch.cuda.synchronize(device)
+            return (torch.cuda.max_memory_allocated(device) - base) / 2**20
         with _PeakTensorMemory() as tracker:
             del model(**inputs).logits
         return tracker.peak / 2**20
@@ -270,7 +278,7 @@ def main(argv: list[str] | None = None) -> None:
         )
 
     base = next((row for row in rows if row["frames"] == 1), rows[0])
-    memory = "peak CUDA alloc MiB" if args.device == "cuda" else "peak activations MiB"
+    memory = "peak CUDA alloc MiB" if _is_cuda(args.device) else "peak activations MiB"
     print(
         f"\nvision prefill, preset={preset}, device={args.device}, frame {args.frame_height}x{args.frame_width}, "
         f"median of {repeats}"

@@ -124,3 +124,11 @@ def test_bench_seeds_into_a_folder_of_other_files_is_an_argparse_error(bench, ca
     err = capsys.readouterr().err
     assert "Traceback" not in err and f"--output {tmp_path}" in err and "pass --overwrite" in err, err
     assert (tmp_path / "notes.txt").read_text() == "mine"
+
+
+def test_bench_vision_treats_every_cuda_device_as_cuda(bench):
+    # It compared `device == "cuda"`: on "cuda:1" the timings were not synchronised and ran in fp32.
+    bench_vision = bench("bench_vision")
+    assert (
+        bench_vision._is_cuda("cuda") and bench_vision._is_cuda("cuda:1") and not bench_vision._is_cuda("cpu")
+    )
