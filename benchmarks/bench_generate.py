@@ -349,6 +349,16 @@ def split_ratio(
     return median_with_ci(ratios)
 
 
+# Fewer interleaved pairs than this give no interval worth a verdict (a smoke run): "n/a" instead of yes / NO.
+MIN_REPEATS_FOR_VERDICT = 3
+
+
+def _verdict(ratio: float, target: float, repeats: int) -> str:
+    if repeats < MIN_REPEATS_FOR_VERDICT:
+        return f"n/a ({repeats} repeat{'s' if repeats != 1 else ''})"
+    return "yes" if ratio <= target else "NO"
+
+
 def load(tiny: bool):
     """(language model, tokenizer) with `<number_token>` added: SmolLM2-135M, or a tiny random Llama."""
     if tiny:
@@ -607,7 +617,7 @@ def settings_table(args) -> None:
                         f"{ratio:.3f}",
                         f"[{low:.3f}, {high:.3f}]",
                         f"<= {target}",
-                        "yes" if ratio <= target else "NO",
+                        _verdict(ratio, target, model_repeats),
                         *([_ratio_cell(r) for r in split] if args.step_split else []),
                     )
                 )
@@ -863,10 +873,13 @@ def main(argv: list[str] | None = None) -> None:
     # Table -----------------------------------------------------------------------------------------------
     rows = []
 
-    def row(what, ours, ref, unit, target=None, ours_name="drivecode", ref_name="stock", paired=None):
+    def row(
+        what, ours, ref, unit, target=None, ours_name="drivecode", ref_name="stock", paired=None, timed=True
+    ):
         # `paired`: (median, low, high) of per-repeat ratios, printed instead of the ratio of the two medians.
+        # `timed=False`: a count (decode steps), the same at every repeat, judged whatever the repeats.
         ratio = ours / ref if paired is None else paired[0]
-        ok = "" if target is None else ("yes" if ratio <= target else "NO")
+        ok = "" if target is None else _verdict(ratio, target, repeats if timed else MIN_REPEATS_FOR_VERDICT)
         rows.append(
             (
                 what,
@@ -900,6 +913,7 @@ def main(argv: list[str] | None = None) -> None:
         "steps",
         0.55,
         ref_name="text",
+        timed=False,
     )
     time_ratio = row(
         "(ii) wall time, driving answer",

@@ -132,3 +132,10 @@ def test_bench_vision_treats_every_cuda_device_as_cuda(bench):
     assert (
         bench_vision._is_cuda("cuda") and bench_vision._is_cuda("cuda:1") and not bench_vision._is_cuda("cpu")
     )
+
+
+def test_bench_generate_gives_no_verdict_on_a_smoke_run(bench):
+    # One or two interleaved pairs have no interval worth a yes / NO against the target.
+    verdict = bench("bench_generate")._verdict
+    assert verdict(1.2, 1.05, 1) == "n/a (1 repeat)" and verdict(1.0, 1.05, 2) == "n/a (2 repeats)"
+    assert verdict(1.2, 1.05, 3) == "NO" and verdict(1.0, 1.05, 25) == "yes"
