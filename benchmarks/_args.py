@@ -2,43 +2,27 @@
 and exit code 2, naming the option and the bad value, instead of a traceback from deep inside a run (often after
 the models are built).
 
-The types (`positive_int`, ...) run while parsing, so argparse names the option; `check_device` and
-`check_scenario` run right after parsing (they import torch or the package) and report through `parser.error`.
+The types (`positive_int`, ...) are the `drivecode` CLI's own and run while parsing, so argparse names the option;
+`check_device` and `check_scenario` run right after parsing and report through `parser.error`.
 """
 
 from __future__ import annotations
 
 import argparse
 
+# The package's own option types (`drivecode`'s CLI), under the names the benchmarks use.
+from drivecode_hf.cli import _non_negative_int as non_negative_int
+from drivecode_hf.cli import _positive_int as positive_int
+from drivecode_hf.cli import _probability as probability
 
-def _number(text: str, kind: type) -> int | float:
-    try:
-        return kind(text)
-    except ValueError:
-        what = "a whole number" if kind is int else "a number"
-        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
-
-
-def positive_int(text: str) -> int:
-    value = _number(text, int)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
-
-
-def non_negative_int(text: str) -> int:
-    value = _number(text, int)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
-    return value
-
-
-def probability(text: str) -> float:
-    value = _number(text, float)
-    # (NaN fails both comparisons, so it is refused too)
-    if not 0.0 <= value <= 1.0:
-        raise argparse.ArgumentTypeError(f"must be in [0, 1], got {text}")
-    return value
+__all__ = [
+    "check_device",
+    "check_scenario",
+    "non_negative_int",
+    "positive_int",
+    "positive_int_list",
+    "probability",
+]
 
 
 def positive_int_list(text: str) -> list[int]:

@@ -112,10 +112,10 @@ import sys
 import tempfile
 import time
 
-from _args import positive_int, positive_int_list  # (benchmarks/_args.py)
-
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
+
+from _args import positive_int, positive_int_list  # noqa: E402  (benchmarks/_args.py, after the environment)
 
 SETTINGS = {
     "dynamic": ("eager, dynamic cache", {}),

@@ -23,10 +23,10 @@ import os
 import statistics
 import time
 
-from _args import check_device, non_negative_int, positive_int  # (benchmarks/_args.py)
-
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
+
+from _args import check_device, non_negative_int, positive_int  # noqa: E402  (benchmarks/_args.py, after the environment)
 
 PRESETS = {
     # (vision config, text config)
