@@ -132,6 +132,21 @@ def _check_scanner_version(saved: Any) -> None:
     )
 
 
+def refuse_chat_template_inputs(owner: str, conversation: Any, why: str, takes: str, **options: Any) -> None:
+    """The checks both processors' `apply_chat_template` make first: each option given (`options`, truthy) is not
+    supported (`why` says why), and a string is not a conversation (`processor(text=...)` takes `takes`)."""
+    for name, value in options.items():
+        if value:
+            raise ValueError(f"{owner}.apply_chat_template: {name}={value!r:.60} is not supported {why}.")
+    if isinstance(conversation, str) or (
+        isinstance(conversation, (list, tuple)) and any(isinstance(sample, str) for sample in conversation)
+    ):
+        raise TypeError(
+            f"{owner}.apply_chat_template: give a conversation (a list of message dicts) or a list of them, not a "
+            f"string; processor(text=...) takes {takes}."
+        )
+
+
 def _renumber_pairs(pairs: list[int]) -> list[int]:
     """Pair ids renumbered 0, 1, ... in order; an id that lost its partner (truncation) becomes -1."""
     counts: dict[int, int] = {}
@@ -888,27 +903,17 @@ class DriveCodeProcessor(ProcessorMixin):
         its value.
         """
         del sanitize_control_tokens  # see above
-        unsupported = {
-            "tools": tools,
-            "documents": documents,
-            "return_assistant_tokens_mask": return_assistant_tokens_mask,
-            "load_audio_from_video": load_audio_from_video,
-        }
-        for name, value in unsupported.items():
-            if value:
-                raise ValueError(
-                    f"DriveCodeProcessor.apply_chat_template: {name}={value!r:.60} is not supported (the processor "
-                    f"renders plain conversations; assistant labels come with processor(conversation))."
-                )
+        refuse_chat_template_inputs(
+            "DriveCodeProcessor",
+            conversation,
+            "(the processor renders plain conversations; assistant labels come with processor(conversation))",
+            "plain text",
+            tools=tools,
+            documents=documents,
+            return_assistant_tokens_mask=return_assistant_tokens_mask,
+            load_audio_from_video=load_audio_from_video,
+        )
         template = self._chat_template(chat_template)
-        if isinstance(conversation, str) or (
-            isinstance(conversation, (list, tuple))
-            and any(isinstance(sample, str) for sample in conversation)
-        ):
-            raise TypeError(
-                "DriveCodeProcessor.apply_chat_template: give a conversation (a list of message dicts) or a list "
-                "of them, not a string; processor(text=...) takes plain text."
-            )
         if not tokenize:
             if processor_kwargs:
                 raise ValueError(

@@ -32,6 +32,7 @@ from .processing_drivecode import (
     _shift_pairs,
     check_continue_final_message,
     final_message_span,
+    refuse_chat_template_inputs,
     require_processor_config,
     role_and_content,
 )
@@ -604,28 +605,18 @@ class DriveCodeVLMProcessor(ProcessorMixin):
             )
         # `sanitize_control_tokens` has nothing to do: `__call__` refuses text that spells a special token.
         del sanitize_control_tokens
-        unsupported = {
-            "tools": tools,
-            "documents": documents,
-            "return_assistant_tokens_mask": return_assistant_tokens_mask,
-            "load_audio_from_video": load_audio_from_video,
-            "chat_template": chat_template if chat_template not in (None, self.chat_template) else None,
-        }
-        for name, value in unsupported.items():
-            if value:
-                raise ValueError(
-                    f"DriveCodeVLMProcessor.apply_chat_template: {name}={value!r:.60} is not supported with "
-                    f"tokenize=True (the conversation goes through processor(conversation), with the processor's "
-                    f"chat template)."
-                )
-        if isinstance(conversation, str) or (
-            isinstance(conversation, (list, tuple))
-            and any(isinstance(sample, str) for sample in conversation)
-        ):
-            raise TypeError(
-                "DriveCodeVLMProcessor.apply_chat_template: give a conversation (a list of message dicts) or a "
-                "list of them, not a string; processor(text=...) takes prompts."
-            )
+        refuse_chat_template_inputs(
+            "DriveCodeVLMProcessor",
+            conversation,
+            "with tokenize=True (the conversation goes through processor(conversation), with the processor's chat "
+            "template)",
+            "prompts",
+            tools=tools,
+            documents=documents,
+            return_assistant_tokens_mask=return_assistant_tokens_mask,
+            load_audio_from_video=load_audio_from_video,
+            chat_template=chat_template if chat_template not in (None, self.chat_template) else None,
+        )
         batch, single = DriveCodeProcessor._as_batch(
             conversation, "DriveCodeVLMProcessor.apply_chat_template"
         )
