@@ -572,6 +572,17 @@ def splice_spans(text: str, spans: Sequence[NumberSpan], replacements: Iterable[
     return "".join(pieces)
 
 
+def splice_numbers(text: str, spans: Sequence[NumberSpan], written: Sequence[str]) -> str:
+    """`splice_spans` for numbers written into `<number_token>`s: two numbers side by side (placeholders with
+    nothing between them) get a blank between them, "-0.05" and "0.01" would otherwise read back as the one text
+    "-0.050.01"; a placeholder left as `<number_token>` needs none."""
+    written = list(written)
+    for k in range(1, len(written)):
+        if spans[k].start == spans[k - 1].end and NUMBER_TOKEN not in (written[k], written[k - 1]):
+            written[k] = " " + written[k]
+    return splice_spans(text, spans, written)
+
+
 def format_number(value: float, decimals: int = 2, strip_trailing_zeros: bool = True) -> str:
     """Writes `value` with `decimals` decimals; `strip_trailing_zeros` gives "8" for 8.0 and "10.5" for 10.50."""
     if not math.isfinite(value):
@@ -1093,15 +1104,9 @@ class NumberScanner:
             spans = self.placeholder_spans(text)
         if not spans:
             return text
-        written = [self._write(v, sp) for sp, v in zip(spans, map(float, model_values))]
-        for k in range(1, len(written)):
-            if (
-                spans[k].start == spans[k - 1].end
-                and written[k] != NUMBER_TOKEN
-                and written[k - 1] != NUMBER_TOKEN
-            ):
-                written[k] = " " + written[k]
-        return splice_spans(text, spans, written)
+        return splice_numbers(
+            text, spans, [self._write(v, sp) for sp, v in zip(spans, map(float, model_values))]
+        )
 
     def _write(self, model_value: float, span: NumberSpan) -> str:
         """One value's text; `<number_token>` for NaN and for a value beyond what its unit can hold (an out-of-range
@@ -1290,6 +1295,7 @@ __all__ = [
     "extract_numbers",
     "add_special_token",
     "format_number",
+    "splice_numbers",
     "splice_spans",
     "parse_number",
     "replace_numbers",

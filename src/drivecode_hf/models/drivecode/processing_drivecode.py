@@ -43,7 +43,7 @@ from .number_text_drivecode import (
     NumberTextConfig,
     add_special_token,
     float32_holds,
-    splice_spans,
+    splice_numbers,
 )
 
 try:
@@ -525,13 +525,9 @@ class DriveCodeProcessor(ProcessorMixin):
         if to_placeholder:
             values = [sc.encode_value(v, sp) for v, sp in zip(explicit, spans)]
             return text, values, [sp.pair_index for sp in spans]
+        # Adjacent placeholders get a blank between their numbers, as decode (`NumberScanner.fill`) writes them.
         written = [sc.format_as_decoded(v, sp) for v, sp in zip(explicit, spans)]
-        # Adjacent placeholders get a blank between their numbers, as `NumberScanner.fill` (decode) writes them:
-        # "-0.05" and "0.01" glued would read back as the one text "-0.050.01".
-        for k in range(1, len(written)):
-            if spans[k].start == spans[k - 1].end:
-                written[k] = " " + written[k]
-        return splice_spans(text, spans, written), [], []
+        return splice_numbers(text, spans, written), [], []
 
     def _check_values(self, values: Any, n_placeholders: int, sample: int) -> list[float]:
         try:
