@@ -32,3 +32,20 @@ def write_speed_dataset(out: Path, n_train: int, n_test: int) -> Path:
     }
     finish_dataset_write(start_dataset_write(out), out, samples, meta)
     return out
+
+
+# One DriveGPT4 BDD-X label-file entry (docs/data.md's layout): action, why, then speed and turning angle.
+BDDX_ROW = {
+    "id": "1_3",
+    "image": "0a1b2c3d.png",
+    "idx_list": [0, 4, 8],
+    "time_length": 8.0,
+    "conversations": [
+        {"from": "human", "value": "<video>\nWhat is the action of ego car?"},
+        {"from": "gpt", "value": "The car slows down"},
+        {"from": "human", "value": "Why does the ego car doing this?"},
+        {"from": "gpt", "value": "Because the traffic light turns red"},
+        {"from": "human", "value": "Predict the speed and turning angle of the ego car"},
+        {"from": "gpt", "value": "Speed: 5.31, Turning angle: -2.5"},
+    ],
+}

@@ -261,6 +261,31 @@ def test_eval_scores_data_whose_targets_have_no_justification(trained, data_dir,
     assert metrics["text_metrics_n"] == 0 and "bleu4" not in metrics and metrics["n"] == len(rows)
 
 
+def test_eval_answers_each_question_of_bddx_rows_that_asks_for_a_target(trained, tmp_path):
+    from _helpers_data import BDDX_ROW
+
+    from drivecode_hf.data.loaders import load_drivegpt4_bddx
+
+    label_file = tmp_path / "BDD_X_testing_label.json"
+    label_file.write_text(json.dumps([{**BDDX_ROW, "id": f"{i}_3"} for i in range(3)]))
+    folder = tmp_path / "bddx"
+    folder.mkdir()
+    (folder / "test.json").write_text(json.dumps(load_drivegpt4_bddx(label_file)))
+    out = tmp_path / "metrics.json"
+    argv = ["eval", "--checkpoint", str(trained), "--data", str(folder), "--max-new-tokens", "8",
+            "--output", str(out)]  # fmt: skip
+    assert main(argv) == 0
+    metrics = json.loads(out.read_text())
+    # Three questions a row (action, why, speed and turning angle), each field read from its own answer.
+    assert metrics["n"] == 3 and metrics["mean_decode_steps"] > 0
+    for name in ("speed", "steer"):
+        assert metrics["field_failures"][name] + metrics["field_evaluated"][name] == 3
+    assert metrics["field_failures"]["accel"] == metrics["field_failures"]["waypoints"] == 0
+    assert metrics["text_metrics_n"] == 3
+    for reason in metrics["failure_reasons"].values():  # (a 4-step tiny model answers nothing readable)
+        assert "(answer to turn" in reason and "accel" not in reason and "waypoints" not in reason
+
+
 def test_test_rows_the_evaluation_cannot_score_are_refused_before_training_or_answering(
     trained, data_dir, tmp_path, capsys
 ):

@@ -627,7 +627,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     from .data import load_driving_dataset
     from .evaluation.answers import parse_answers
     from .evaluation.metrics import check_scoring_targets, evaluate_predictions, text_metrics
-    from .training.experiment import generate_answers
+    from .training.experiment import answer_samples, generate_answers
 
     raw_split = load_driving_dataset(args.data, split=args.split)
     split = _text_only(raw_split, drop_placeholders=False)  # (whether to drop them depends on the model)
@@ -649,10 +649,11 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         samples = raw_split.select(range(len(samples))).to_list()
     elif getattr(processor, "image_processor", None) is None:
         samples = [{**s, "conversations": _without_image_placeholders(s["conversations"])} for s in samples]
-    result = generate_answers(
+    # Each field from the answer to the question that asks for it (one question per generated row; a BDD-X row's
+    # action, why and speed / turning-angle questions in turn, each after the turns before it).
+    parsed, result = answer_samples(
         model, processor, samples, batch_size=args.batch_size, max_new_tokens=args.max_new_tokens
     )
-    parsed = parse_answers(result.texts)
     targets = [s["targets"] or {} for s in samples]  # (a row without targets is scored on no field)
     metrics = evaluate_predictions(parsed, targets)
     # Text metrics on the samples whose target has a justification (loaders write null where a format has none).

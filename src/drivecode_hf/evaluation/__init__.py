@@ -1,7 +1,17 @@
 """Evaluation: the fixed answer format (`answers`), the paper's metrics (`metrics`, pure numpy), comparisons between
 arms and training seeds (`comparison`) and table cells (`report`)."""
 
-from .answers import ANSWER_DECIMALS, N_WAYPOINTS, ParsedAnswer, format_answer, parse_answer, parse_answers
+from .answers import (
+    ANSWER_DECIMALS,
+    N_WAYPOINTS,
+    ParsedAnswer,
+    ScoredTurn,
+    combine_turn_answers,
+    format_answer,
+    parse_answer,
+    parse_answers,
+    scored_turns,
+)
 from .metrics import (
     accuracy_within,
     bootstrap_ci,
@@ -23,10 +33,12 @@ __all__ = [
     "ANSWER_DECIMALS",
     "N_WAYPOINTS",
     "ParsedAnswer",
+    "ScoredTurn",
     "accuracy_within",
     "bootstrap_ci",
     "bucket_by_magnitude",
     "bucket_by_sign",
+    "combine_turn_answers",
     "evaluate_predictions",
     "format_answer",
     "heading_deg",
@@ -38,6 +50,7 @@ __all__ = [
     "parse_answers",
     "point_l2",
     "rmse",
+    "scored_turns",
     "text_metrics",
     "tokenize",
 ]

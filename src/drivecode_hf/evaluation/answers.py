@@ -7,7 +7,9 @@ The data generator writes every target answer with `format_answer`, and evaluati
     (14.16, 0.05), (18.90, 0.09), (23.65, 0.13), (28.41, 0.18). Action: The car keeps its lane.
     Justification: The road ahead is clear.
 
-This module owns the text format only: no metric, no tokenizer, no numpy.
+`parse_answer` also reads the loaded datasets' own answers (DriveGPT4 BDD-X `Speed: 5.31, Turning angle: -2.5`,
+OmniDrive `[PT, (x1, y1), ...]`), and `scored_turns` / `combine_turn_answers` say which question of a multi-turn
+row each field is read from. This module owns the text format only: no metric, no tokenizer, no numpy.
 """
 
 from __future__ import annotations
@@ -24,10 +26,13 @@ __all__ = [
     "ANSWER_DECIMALS",
     "N_WAYPOINTS",
     "ParsedAnswer",
+    "ScoredTurn",
+    "combine_turn_answers",
     "format_answer",
     "format_number",
     "parse_answer",
     "parse_answers",
+    "scored_turns",
 ]
 
 ANSWER_DECIMALS = 2
@@ -43,13 +48,13 @@ _END = r"(?=[^\d])(?!\.\d)(?!,\d)"
 # Each field's label, as a word (not the end of "Airspeed"); a field's text runs to the next label.
 _LABELS = {
     "speed": r"speed",
-    "steer": r"steering(?:\s+angle)?",
+    "steer": r"steering(?:\s+angle)?|turning\s+angle",  # (BDD-X / DriveGPT4 answers: "Turning angle: -2.5")
     "accel": r"acceleration",
     "waypoints": r"waypoints",
     "action": r"action",
     "justification": r"justification",
 }
-_LABEL_RE = {name: re.compile(rf"\b{label}\s*:", re.IGNORECASE) for name, label in _LABELS.items()}
+_LABEL_RE = {name: re.compile(rf"\b(?:{label})\s*:", re.IGNORECASE) for name, label in _LABELS.items()}
 _ANY_LABEL_RE = re.compile(rf"\b(?:{'|'.join(_LABELS.values())})\s*:", re.IGNORECASE)
 # The units a scalar may be written in -> the factor to the answer's unit (m/s, degrees, m/s^2): the processor's
 # own table (`UNITS`) for the field's kind, so that both read an answer alike; compared lower-cased and without
@@ -72,11 +77,14 @@ _WORDED_UNITS = "|".join(
         reverse=True,
     )
 )
-_SCALAR_RE = re.compile(
-    rf"\s*({_NUM}){_END}\s*((?:{_WORDED_UNITS})\b|[a-z°/^²]+(?:\s*/\s*[a-z]+)?(?:\s*(?:\^\s*2|²)|(?<=[s^])2)?)?",
-    re.IGNORECASE,
-)
+_UNIT = rf"((?:{_WORDED_UNITS})\b|[a-z°/^²]+(?:\s*/\s*[a-z]+)?(?:\s*(?:\^\s*2|²)|(?<=[s^])2)?)?"
+_SCALAR_RE = re.compile(rf"\s*({_NUM}){_END}\s*{_UNIT}", re.IGNORECASE)
+# The same where the text is known to be whole (a reference answer, or one that ended with end-of-sequence): a
+# number may end the text ("Speed: 5.31, Turning angle: -2.5").
+_SCALAR_WHOLE_RE = re.compile(rf"\s*({_NUM})(?:{_END}|\Z)\s*{_UNIT}", re.IGNORECASE)
 _PAIR_RE = re.compile(rf"\(\s*({_NUM})\s*,\s*({_NUM})\s*\)")
+# OmniDrive's trajectory, "[PT, (x1, y1), ..., (x6, y6)]", read as the waypoints where no "Waypoints:" label is.
+_PT_RE = re.compile(r"\[\s*PT\s*,([^\]]*)\]")
 
 
 def format_number(value: float, decimals: int = ANSWER_DECIMALS) -> str:
@@ -200,7 +208,7 @@ def _field_text(text: str, name: str) -> str | None:
     return text[label.end() : after.start() if after else len(text)]
 
 
-def parse_answer(text: str, n_waypoints: int = N_WAYPOINTS) -> ParsedAnswer:
+def parse_answer(text: str, n_waypoints: int = N_WAYPOINTS, complete: bool = False) -> ParsedAnswer:
     """Read an answer written in the `format_answer` format, tolerant to spacing, case and missing units.
 
     Never raises on bad text: a field that cannot be read stays `None`, `ok` is `False` and `error` names every
@@ -209,58 +217,71 @@ def parse_answer(text: str, n_waypoints: int = N_WAYPOINTS) -> ParsedAnswer:
     Args:
         text (`str`): generated or reference answer text.
         n_waypoints (`int`, *optional*, defaults to `N_WAYPOINTS`): required number of waypoints.
+        complete (`bool`, *optional*, defaults to `False`): `text` is known to be the whole answer (a reference
+            answer, or a generated one that ended with end-of-sequence), so a number that ends it is read
+            (``"Turning angle: -2.5"``). Otherwise such a number may have been cut off by the token budget and
+            its field fails.
     """
     if not isinstance(text, str):
         return ParsedAnswer(
             ok=False, error=f"answer is not a string but {type(text).__name__}", text=repr(text)
         )
-    errors: list[str] = []
+    out, errors = _parse_fields(text, n_waypoints, complete)
+    out.ok = not errors
+    out.error = "; ".join(errors.values()) if errors else None
+    out.failed_fields = list(errors)
+    return out
+
+
+def _parse_fields(text: str, n_waypoints: int, complete: bool) -> tuple[ParsedAnswer, dict[str, str]]:
+    """The fields of `text` and, field by field, why one failed (in field order)."""
+    errors: dict[str, str] = {}
     out = ParsedAnswer(text=text)
+    scalar = _SCALAR_WHOLE_RE if complete else _SCALAR_RE
     for name in ("speed", "steer", "accel"):
         field_text = _field_text(text, name)
-        match = None if field_text is None else _SCALAR_RE.match(field_text)
+        match = None if field_text is None else scalar.match(field_text)
         if match is None:
-            errors.append(
+            errors[name] = (
                 f"{name}: missing"
                 if field_text is None
                 else f"{name}: no number ({field_text.strip()[:30]!r})"
             )
             continue
         if field_text[match.end() : match.end() + 1].isdigit():  # "2x5": a unit glued between two numbers
-            errors.append(f"{name}: unreadable number ({field_text.strip()[:30]!r})")
+            errors[name] = f"{name}: unreadable number ({field_text.strip()[:30]!r})"
             continue
         value = _finite(match.group(1))
         if value is None:
-            errors.append(f"{name}: not a finite number ({match.group(1)!r})")
+            errors[name] = f"{name}: not a finite number ({match.group(1)!r})"
         unit = re.sub(r"\s+", "", (match.group(2) or "").lower())  # "km / h" -> "km/h"
         setattr(out, name, None if value is None else value * _UNITS[name].get(unit, 1.0))
 
     field_text = _field_text(text, "waypoints")
+    if field_text is None and (trajectory := _PT_RE.search(text)) is not None:
+        field_text = trajectory.group(1)
     if field_text is None:
-        errors.append("waypoints: missing")
+        errors["waypoints"] = "waypoints: missing"
     else:
         pairs = [(float(x), float(y)) for x, y in _PAIR_RE.findall(field_text)]
         rest = _PAIR_RE.sub("", field_text).strip(" \t\n,.;")
         if rest:  # a pair that is not one, e.g. "(15.0 0.2)" or "(nan, 0.2)": the points after it would shift
-            errors.append(f"waypoints: unreadable text between the pairs ({rest[:30]!r})")
+            errors["waypoints"] = f"waypoints: unreadable text between the pairs ({rest[:30]!r})"
         elif len(pairs) != n_waypoints:
-            errors.append(f"waypoints: expected {n_waypoints} (x, y) pairs, found {len(pairs)}")
+            errors["waypoints"] = f"waypoints: expected {n_waypoints} (x, y) pairs, found {len(pairs)}"
         elif not all(math.isfinite(v) for p in pairs for v in p):
-            errors.append("waypoints: a coordinate is not finite")
+            errors["waypoints"] = "waypoints: a coordinate is not finite"
         else:
             out.waypoints = pairs
 
     for name in ("action", "justification"):
         field_text = _field_text(text, name)
         if field_text is None or not field_text.strip():
-            errors.append(f"{name}: missing")
+            errors[name] = f"{name}: missing"
         else:
             setattr(out, name, " ".join(field_text.split()))
 
-    out.ok = not errors
-    out.error = "; ".join(errors) if errors else None
-    out.failed_fields = [e.split(":", 1)[0] for e in errors]
-    return out
+    return out, errors
 
 
 def parse_answers(texts: Sequence[str], n_waypoints: int = N_WAYPOINTS) -> list[ParsedAnswer]:
@@ -268,3 +289,136 @@ def parse_answers(texts: Sequence[str], n_waypoints: int = N_WAYPOINTS) -> list[
     if isinstance(texts, str):
         raise TypeError("parse_answers takes a list of texts; use parse_answer for one text")
     return [parse_answer(t, n_waypoints=n_waypoints) for t in texts]
+
+
+_TEXT_FIELDS = ("action", "justification")
+_TARGET_FIELDS = ("speed", "steer", "accel", "waypoints", *_TEXT_FIELDS)
+
+
+@dataclass(frozen=True)
+class ScoredTurn:
+    """One question of a sample that evaluation answers, and the target fields read from its answer.
+
+    Args:
+        turn (`int`): index in the sample's `conversations` of the human turn answered (the turns before it are
+            the prompt's history, their reference answers included).
+        fields (`tuple[str, ...]`): the target fields read from the generated answer.
+        whole (`tuple[str, ...]`): of them, the free-text fields that are the whole answer (a BDD-X action or
+            justification turn has no "Action:" label).
+    """
+
+    turn: int
+    fields: tuple[str, ...]
+    whole: tuple[str, ...] = ()
+
+
+def _same(value: object, target: object) -> bool:
+    if isinstance(value, str):
+        return " ".join(value.split()) == " ".join(str(target).split())
+    if isinstance(value, list):  # waypoints
+        return len(value) == len(target) and all(
+            len(t) == 2 and all(math.isclose(a, b, rel_tol=1e-6, abs_tol=1e-9) for a, b in zip(p, t))
+            for p, t in zip(value, target)
+        )
+    return math.isclose(float(value), float(target), rel_tol=1e-6, abs_tol=1e-9)
+
+
+def scored_turns(
+    conversations: Sequence[Mapping[str, str]],
+    targets: Mapping[str, object] | None,
+    n_waypoints: int = N_WAYPOINTS,
+) -> list[ScoredTurn]:
+    """Which questions of a sample evaluation answers, so that each target field is read from the answer to the
+    question that asks for it.
+
+    A generated row (highway-env) asks one question whose answer gives every field: one `ScoredTurn(0, ...)`.
+    A multi-turn row (DriveGPT4 BDD-X: action, then why, then speed and turning angle; OmniDrive: the
+    trajectory answer) gives each field in its own answer. A field is read from the answer to the question whose
+    *reference* answer gives it: parsed (`parse_answer`: "Speed: 5.31, Turning angle: -2.5", "[PT, (x, y),
+    ...]") with the target's value, else the first that parses it; a free-text field also from a reference
+    answer that *is* the target text (then the whole generated answer is that field). A field no reference
+    answer gives is read from the first question's answer, as for a generated row.
+
+    Args:
+        conversations (`Sequence[dict]`): the sample's LLaVA turns (`{"from": "human"|"gpt", "value": str}`).
+        targets (`Mapping`, *optional*): the sample's targets (`None` values: fields it does not have).
+        n_waypoints (`int`, *optional*, defaults to `N_WAYPOINTS`).
+
+    Returns:
+        `list[ScoredTurn]`, in conversation order, at least one.
+    """
+    targets = targets or {}
+    wanted = [name for name in _TARGET_FIELDS if targets.get(name) is not None]
+    answered = [
+        (k, conversations[k + 1]["value"])
+        for k in range(len(conversations) - 1)
+        if conversations[k].get("from") == "human" and conversations[k + 1].get("from") == "gpt"
+    ]
+    references = [_parse_fields(answer, n_waypoints, complete=True)[0] for _, answer in answered]
+    first_question = next((k for k, t in enumerate(conversations) if t.get("from") == "human"), 0)
+    fields: dict[int, list[str]] = {}
+    whole: dict[int, list[str]] = {}
+    for name in wanted:
+        found = []  # (turn, whole answer?, whether the reference gives the target's value)
+        for (k, answer), reference in zip(answered, references):
+            value = getattr(reference, name)
+            if value is not None:
+                found.append((k, False, _same(value, targets[name])))
+            elif name in _TEXT_FIELDS and _same(answer, targets[name]):
+                found.append((k, True, True))
+        turn, is_whole, _ = next(
+            (f for f in found if f[2]), found[0] if found else (first_question, False, False)
+        )
+        fields.setdefault(turn, []).append(name)
+        if is_whole:
+            whole.setdefault(turn, []).append(name)
+    if not fields:
+        return [ScoredTurn(first_question, ())]
+    return [ScoredTurn(k, tuple(fields[k]), tuple(whole.get(k, ()))) for k in sorted(fields)]
+
+
+def combine_turn_answers(
+    texts: Sequence[str],
+    plan: Sequence[ScoredTurn],
+    n_waypoints: int = N_WAYPOINTS,
+    complete: Sequence[bool] | None = None,
+) -> ParsedAnswer:
+    """One `ParsedAnswer` for a sample from the generated answers to its `scored_turns` (`texts[i]` answers
+    `plan[i]`; `complete[i]`: it ended with end-of-sequence, see `parse_answer`): each field from the answer to
+    its question. With one question whose answer is labelled (a generated row), exactly `parse_answer(texts[0],
+    complete=complete[0])`.
+
+    A field that a question should have given and did not is failed, its error naming the turn
+    (``"speed: missing (answer to turn 4)"``); fields no question gives stay `None` and are not failed (the
+    sample's target does not have them).
+    """
+    complete = [False] * len(texts) if complete is None else list(complete)
+    if not len(texts) == len(plan) == len(complete):
+        raise ValueError(
+            f"combine_turn_answers: {len(texts)} answers and {len(complete)} complete flags for {len(plan)} questions"
+        )
+    if len(plan) == 1 and not plan[0].whole:
+        return parse_answer(texts[0], n_waypoints=n_waypoints, complete=complete[0])
+    out = ParsedAnswer(text="\n".join(str(t) for t in texts))
+    errors: dict[str, str] = {}
+    for text, turn, whole_text in zip(texts, plan, complete):
+        if not isinstance(text, str):
+            for name in turn.fields:
+                errors[name] = (
+                    f"{name}: answer is not a string but {type(text).__name__} (answer to turn {turn.turn})"
+                )
+            continue
+        parsed, failed = _parse_fields(text, n_waypoints, whole_text)
+        for name in turn.fields:
+            if name in turn.whole:
+                value = " ".join(text.split()) or None
+                error = None if value else f"{name}: missing"
+            else:
+                value, error = getattr(parsed, name), failed.get(name)
+            setattr(out, name, value)
+            if error is not None:
+                errors[name] = f"{error} (answer to turn {turn.turn})"
+    out.ok = not errors
+    out.error = "; ".join(errors.values()) if errors else None
+    out.failed_fields = list(errors)
+    return out

@@ -20,6 +20,7 @@ from tqdm.auto import tqdm
 from transformers import LlamaConfig, PreTrainedTokenizerBase, TrainerCallback, TrainingArguments
 from transformers.trainer_callback import PrinterCallback
 
+from ..evaluation.answers import ParsedAnswer, combine_turn_answers, scored_turns
 from ..models.drivecode.collator_drivecode import DriveCodeDataCollator
 from ..models.drivecode.configuration_drivecode import NUMBER_MODES, DriveCodeConfig
 from ..models.drivecode.modeling_drivecode import DriveCodeForCausalLM
@@ -295,6 +296,7 @@ class GenerationResult:
     decode_steps: list[int]
     seconds: float
     n_samples: int
+    finished: list[bool] = field(default_factory=list)  # answer ended with end-of-sequence (not cut off)
 
     @property
     def ms_per_answer(self) -> float:
@@ -332,6 +334,15 @@ def decode_generated(
     return texts, lengths
 
 
+def _up_to_last_question(conversations: Sequence[dict]) -> list[dict]:
+    last = max((k for k, turn in enumerate(conversations) if turn.get("from") == "human"), default=None)
+    if last is None:
+        raise ValueError(
+            f"a sample to answer has no human turn (its turns: {[t.get('from') for t in conversations]})"
+        )
+    return list(conversations[: last + 1])
+
+
 @torch.inference_mode()
 def generate_answers(
     model: DriveCodeForCausalLM,
@@ -342,14 +353,15 @@ def generate_answers(
     progress: bool = True,
     desc: str = "generate",
 ) -> GenerationResult:
-    """Greedy answers to each sample's first human turn, decoded with the numbers written back."""
+    """Greedy answers to each sample's last human turn, the turns before it as the prompt's history (a
+    generated row, one question and its answer: its question alone), decoded with the numbers written back."""
     model.eval()
-    texts, steps = [], []
+    texts, steps, finished = [], [], []
     start = time.perf_counter()
     batches = range(0, len(samples), batch_size)
     for begin in tqdm(batches, desc=desc, disable=not progress, unit="batch"):
         chunk = samples[begin : begin + batch_size]
-        prompts = [[sample["conversations"][0]] for sample in chunk]
+        prompts = [_up_to_last_question(sample["conversations"]) for sample in chunk]
         # A wrapped pretrained VLM (DriveCodeVLMProcessor) answers with the samples' frames when they have them.
         frames = [list(sample.get("images") or []) for sample in chunk]
         with_images = hasattr(processor, "vlm_processor") and any(frames)
@@ -372,8 +384,41 @@ def generate_answers(
         )
         texts += chunk_texts
         steps += lengths
+        prompt_len = inputs["input_ids"].shape[1]
+        finished += (out.sequences[:, prompt_len:] == processor.tokenizer.eos_token_id).any(dim=1).tolist()
     seconds = time.perf_counter() - start
-    return GenerationResult(texts=texts, decode_steps=steps, seconds=seconds, n_samples=len(samples))
+    return GenerationResult(
+        texts=texts, decode_steps=steps, seconds=seconds, n_samples=len(samples), finished=finished
+    )
+
+
+def answer_samples(
+    model: DriveCodeForCausalLM,
+    processor: DriveCodeProcessor,
+    samples: Sequence[dict],
+    **generate_kwargs,
+) -> tuple[list[ParsedAnswer], GenerationResult]:
+    """Answer and parse `samples` the way evaluation scores them: each question `scored_turns` names for a
+    sample (one for a generated row; a DriveGPT4 BDD-X row's action, why and speed/turning-angle questions, each
+    with the turns before it as history) answered by `generate_answers`, and each sample's answers combined into
+    one `ParsedAnswer` (`combine_turn_answers`). `generate_kwargs` go to `generate_answers`.
+
+    Returns:
+        The parsed answers (one per sample, in order) and the `GenerationResult` of every question answered.
+    """
+    plans = [scored_turns(s["conversations"], s.get("targets")) for s in samples]
+    questions = [
+        {**sample, "conversations": list(sample["conversations"][: turn.turn + 1])}
+        for sample, plan in zip(samples, plans)
+        for turn in plan
+    ]
+    result = generate_answers(model, processor, questions, **generate_kwargs)
+    answers = iter(zip(result.texts, result.finished))
+    parsed = []
+    for plan in plans:
+        texts, finished = zip(*(next(answers) for _ in plan))
+        parsed.append(combine_turn_answers(texts, plan, complete=finished))
+    return parsed, result
 
 
 def count_parameters(model: torch.nn.Module) -> int:
@@ -395,6 +440,7 @@ __all__ = [
     "TrainSettings",
     "build_model",
     "build_processor",
+    "answer_samples",
     "build_tokenizer",
     "count_parameters",
     "decode_generated",

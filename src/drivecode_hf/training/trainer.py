@@ -238,19 +238,16 @@ class DriveCodeTrainer(Trainer):
 
     def generation_metrics(self, prefix: str = "eval") -> dict[str, float]:
         """Greedy answers to `generation_samples`, scored like `drivecode eval` (finite scalar metrics)."""
-        from ..evaluation.answers import parse_answers
         from ..evaluation.metrics import evaluate_predictions
-        from .experiment import generate_answers
+        from .experiment import answer_samples
 
         model = self.accelerator.unwrap_model(self.model)
         was_training = model.training
-        result = generate_answers(
+        parsed, result = answer_samples(
             model, self.processor, self.generation_samples, progress=False, **self.generation_kwargs
         )
         model.train(was_training)
-        metrics = evaluate_predictions(
-            parse_answers(result.texts), [s.get("targets") for s in self.generation_samples]
-        )
+        metrics = evaluate_predictions(parsed, [s.get("targets") for s in self.generation_samples])
         metrics["mean_decode_steps"] = result.summary()["mean_decode_steps"]
         return _scalar_metrics(metrics, prefix)
 

@@ -1,0 +1,156 @@
+"""Evaluation answers each question of a multi-turn row that asks for a target (DriveGPT4 BDD-X, OmniDrive) and
+reads each field from the answer to its own question; a generated row is parsed exactly as before."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from _helpers_data import BDDX_ROW
+
+from drivecode_hf.data.loaders import load_drivegpt4_bddx, load_omnidrive_path_data
+from drivecode_hf.evaluation.answers import (
+    ScoredTurn,
+    combine_turn_answers,
+    format_answer,
+    parse_answer,
+    scored_turns,
+)
+from drivecode_hf.evaluation.metrics import evaluate_predictions
+
+PT = "[PT, (1.00, 0.00), (2.00, 0.10), (3.00, 0.20), (4.00, 0.30), (5.00, 0.40), (6.00, 0.50)]"
+OMNI_ROW = {
+    "id": "x",
+    "image": ["cam.jpg"],
+    "conversations": [
+        {"from": "human", "value": "<image>\nDescribe the scene."},
+        {"from": "gpt", "value": "A junction with a truck ahead."},
+        {"from": "human", "value": "Plan the ego trajectory for the next 3 seconds."},
+        {"from": "gpt", "value": PT},
+    ],
+}
+
+
+@pytest.fixture
+def bddx(tmp_path) -> dict:
+    path = tmp_path / "BDD_X_testing_label.json"
+    path.write_text(json.dumps([BDDX_ROW]))
+    return load_drivegpt4_bddx(path)[0]
+
+
+@pytest.fixture
+def omnidrive(tmp_path) -> dict:
+    path = tmp_path / "test.json"
+    path.write_text(json.dumps([OMNI_ROW]))
+    return load_omnidrive_path_data(path)[0]
+
+
+def _reference_answers(sample: dict, plan: list[ScoredTurn]) -> list[str]:
+    return [sample["conversations"][turn.turn + 1]["value"] for turn in plan]
+
+
+def test_the_datasets_own_answer_formats_parse():
+    parsed = parse_answer("Speed: 5.31, Turning angle: -2.5.")
+    assert (parsed.speed, parsed.steer) == (5.31, -2.5)
+    assert parse_answer(f"The plan: {PT}").waypoints == [(i + 1.0, i / 10) for i in range(6)]
+    # A "Waypoints:" label wins over a [PT, ...] list elsewhere in the text.
+    labelled = parse_answer(f"Before: {PT}. Waypoints: (1, 1), (2, 2), (3, 3), (4, 4), (5, 5), (6, 6).")
+    assert labelled.waypoints == [(float(i), float(i)) for i in range(1, 7)]
+
+
+def test_a_number_ending_the_text_is_read_only_from_a_whole_answer():
+    assert parse_answer("Speed: 5.31, Turning angle: -2.5").steer is None  # may have been cut off ("-2.57")
+    whole = parse_answer("Speed: 5.31, Turning angle: -2.5", complete=True)
+    assert whole.steer == -2.5 and whole.speed == 5.31
+    assert "steer" not in whole.failed_fields
+    assert parse_answer("Speed: 23 km/h", complete=True).speed == pytest.approx(23 / 3.6)
+
+
+def test_bddx_fields_come_from_the_questions_that_ask_for_them(bddx):
+    plan = scored_turns(bddx["conversations"], bddx["targets"])
+    assert plan == [
+        ScoredTurn(0, ("action",), ("action",)),
+        ScoredTurn(2, ("justification",), ("justification",)),
+        ScoredTurn(4, ("speed", "steer")),
+    ]
+    perfect = combine_turn_answers(_reference_answers(bddx, plan), plan, complete=[True] * 3)
+    assert perfect.ok, perfect.error
+    metrics = evaluate_predictions([perfect], [bddx["targets"]], n_boot=10)
+    assert metrics["parse_failures"] == 0
+    assert metrics["speed_rmse"] == 0.0 and metrics["steer_rmse"] == 0.0
+    assert metrics["field_evaluated"] == {"speed": 1, "steer": 1, "accel": 0, "waypoints": 0}
+    assert (perfect.action, perfect.justification) == (
+        "The car slows down",
+        "Because the traffic light turns red",
+    )
+
+
+def test_a_failed_field_names_the_turn_whose_answer_lacked_it(bddx):
+    plan = scored_turns(bddx["conversations"], bddx["targets"])
+    parsed = combine_turn_answers(["The car stops", "  ", "Speed: 3.0 m/s."], plan, complete=[True] * 3)
+    assert parsed.failed_fields == ["justification", "steer"]
+    assert parsed.error == "justification: missing (answer to turn 2); steer: missing (answer to turn 4)"
+    assert (parsed.action, parsed.speed) == ("The car stops", 3.0)
+    with pytest.raises(ValueError, match="2 answers and 2 complete flags for 3 questions"):
+        combine_turn_answers(["a", "b"], plan, complete=[True, True])
+
+
+def test_omnidrive_waypoints_come_from_the_trajectory_question(omnidrive):
+    plan = scored_turns(omnidrive["conversations"], omnidrive["targets"])
+    assert plan == [ScoredTurn(2, ("waypoints",))]
+    parsed = combine_turn_answers(_reference_answers(omnidrive, plan), plan)
+    metrics = evaluate_predictions([parsed], [omnidrive["targets"]], n_boot=10)
+    assert metrics["parse_failures"] == 0 and metrics["waypoint_l2"] == 0.0
+
+
+def test_the_answer_giving_the_targets_value_wins_over_an_earlier_one(omnidrive):
+    # Two trajectory answers: the loader's target is the last one; scoring reads the answer to that question.
+    conversations = [
+        *omnidrive["conversations"][:2],
+        {"from": "human", "value": "Plan for 3 seconds at low speed."},
+        {"from": "gpt", "value": PT.replace("(6.00, 0.50)", "(9.00, 0.50)")},
+        *omnidrive["conversations"][2:],
+    ]
+    assert scored_turns(conversations, omnidrive["targets"]) == [ScoredTurn(4, ("waypoints",))]
+
+
+def test_a_generated_row_is_one_question_parsed_as_before():
+    targets = {
+        "speed": 23.41,
+        "steer": -0.52,
+        "accel": 0.31,
+        "waypoints": [[4.71, 0.0], [9.43, 0.02], [14.16, -0.05], [18.9, 0.09], [23.65, 0.13], [28.41, 0.18]],
+        "action": "The car keeps its lane.",
+        "justification": "The road ahead is clear.",
+    }
+    conversations = [{"from": "human", "value": "Speed 23.41 m/s. What next?"},
+                     {"from": "gpt", "value": format_answer(targets)}]  # fmt: skip
+    plan = scored_turns(conversations, targets)
+    assert plan == [ScoredTurn(0, ("speed", "steer", "accel", "waypoints", "action", "justification"))]
+    for text in (format_answer(targets), "Speed: 3 m/s. Steering: 1.", "garbage"):
+        assert combine_turn_answers([text], plan) == parse_answer(text)
+    # Rows without answers or targets (probe prompts) are one question too.
+    assert scored_turns(conversations[:1], None) == [ScoredTurn(0, ())]
+
+
+def test_answer_samples_prompts_each_question_with_the_turns_before_it(bddx, omnidrive, monkeypatch):
+    from drivecode_hf.training import experiment
+
+    asked = []
+
+    def oracle(model, processor, samples, **kwargs):  # answers each question with its reference answer
+        asked.extend(s["conversations"] for s in samples)
+        by_id = {s["id"]: s for s in (bddx, omnidrive)}
+        texts = [by_id[s["id"]]["conversations"][len(s["conversations"])]["value"] for s in samples]
+        return experiment.GenerationResult(
+            texts, [1] * len(texts), 0.0, len(texts), finished=[True] * len(texts)
+        )
+
+    monkeypatch.setattr(experiment, "generate_answers", oracle)
+    parsed, result = experiment.answer_samples(None, None, [bddx, omnidrive], batch_size=2)
+    assert [len(c) for c in asked] == [1, 3, 5, 3]  # BDD-X: action, why, speed; OmniDrive: the trajectory
+    assert all(c[-1]["from"] == "human" for c in asked) and asked[2] == bddx["conversations"][:5]
+    assert result.n_samples == 4
+    metrics = evaluate_predictions(parsed, [bddx["targets"], omnidrive["targets"]], n_boot=10)
+    assert metrics["parse_failures"] == 0, metrics["failure_reasons"]
+    assert metrics["speed_rmse"] == metrics["steer_rmse"] == metrics["waypoint_l2"] == 0.0
