@@ -189,6 +189,26 @@ def test_drivegpt4_bddx(tmp_path):
     assert (t["speed"], t["steer"]) == (5.31, -2.5)
     assert t["accel"] is None and t["waypoints"] is None
     assert len(s["conversations"]) == 6
+    # The clip's <video> is one <image> per frame, as a VLM reads the frames (a text model drops them).
+    assert s["conversations"][0]["value"] == "<image>\n<image>\n<image>\nWhat is the action of ego car?"
+    assert s["conversations"][1:] == BDDX_ROW["conversations"][1:]
+
+
+@pytest.mark.parametrize(
+    "first_turn, expected",
+    [
+        ("<video>\nWhat now?", "<image>\nWhat now?"),  # one frame
+        ("<image>\nWhat now?", "<image>\nWhat now?"),  # already one per frame
+        ("What now?", "What now?"),  # no placeholder: left as written
+        ("<image><image>\nWhat now?", "<image><image>\nWhat now?"),  # several: left for the processor to name
+    ],
+)
+def test_a_single_placeholder_becomes_one_image_per_frame_and_others_are_kept(tmp_path, first_turn, expected):
+    row = json.loads(json.dumps(BDDX_ROW))
+    del row["idx_list"]
+    row["conversations"][0]["value"] = first_turn
+    (s,) = load_drivegpt4_bddx(_write(tmp_path / "BDD_X_testing_label.json", [row]))
+    assert s["images"] == ["0a1b2c3d.png"] and s["conversations"][0]["value"] == expected
 
 
 def test_drivegpt4_number_variant_fills_placeholders(tmp_path):
@@ -225,6 +245,7 @@ def test_omnidrive_path_data_file_and_folder(tmp_path):
     _write(folder / "train.json", [OMNI_ROW, {**OMNI_ROW, "id": "b"}])
     (s,) = load_omnidrive_path_data(folder / "val.json")
     assert s["split"] == "val" and len(s["images"]) == 2
+    assert s["conversations"][0]["value"].startswith("<image>\n<image>\nPlease provide")  # one per camera
     assert s["targets"]["waypoints"][0] == [2.51, -0.02] and len(s["targets"]["waypoints"]) == 6
     assert s["targets"]["speed"] is None
     assert [x["split"] for x in load_omnidrive_path_data(folder)] == ["train", "train", "val"]

@@ -154,3 +154,28 @@ def test_answer_samples_prompts_each_question_with_the_turns_before_it(bddx, omn
     metrics = evaluate_predictions(parsed, [bddx["targets"], omnidrive["targets"]], n_boot=10)
     assert metrics["parse_failures"] == 0, metrics["failure_reasons"]
     assert metrics["speed_rmse"] == metrics["steer_rmse"] == metrics["waypoint_l2"] == 0.0
+
+
+def test_a_bddx_clip_trains_and_is_answered_by_a_wrapped_llava_next(tmp_path):
+    # The loaded clip's frames are images of a pretrained VLM: one image place each, a finite joint loss, and
+    # each question answered with the frames and the turns before it.
+    import torch
+    from _helpers_vlm import random_image, tiny_llava_next_folder
+    from PIL import Image
+
+    from drivecode_hf import wrap_pretrained_vlm
+    from drivecode_hf.training.experiment import answer_samples
+
+    path = tmp_path / "BDD_X_testing_label.json"
+    path.write_text(json.dumps([BDDX_ROW]))
+    (sample,) = load_drivegpt4_bddx(path)
+    frames = [Image.fromarray(random_image(seed=k)) for k in range(len(sample["images"]))]
+    model, processor = wrap_pretrained_vlm(tiny_llava_next_folder())
+    batch = processor(text=[sample["conversations"]], images=[frames], return_tensors="pt")
+    assert batch["image_sizes"].shape[0] == 3
+    assert (batch["labels"] != -100).any() and torch.isfinite(model(**batch).loss)
+    parsed, result = answer_samples(
+        model, processor, [{**sample, "images": frames}], max_new_tokens=4, progress=False
+    )
+    assert result.n_samples == 3 and len(parsed) == 1
+    assert all(f in ("speed", "steer", "action", "justification") for f in parsed[0].failed_fields)

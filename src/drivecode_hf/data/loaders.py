@@ -410,6 +410,20 @@ def _fill_number_tokens(row: dict, where: str) -> list[dict]:
     return out
 
 
+def _one_placeholder_per_frame(conv: list[dict], n_frames: int) -> list[dict]:
+    """The turns with a row's single `<video>` / `<image>` placeholder written as one `<image>` per frame, as a
+    VLM reads a clip or a camera rig (one image each; LLaVA's own convention); a row whose placeholders already
+    match its frames, or that has several placeholders or no frames, is unchanged (a VLM's processor names a
+    mismatch when it encodes the row)."""
+    counts = [t["value"].count("<video>") + t["value"].count("<image>") for t in conv]
+    if n_frames == 0 or sum(counts) != 1 or (n_frames == 1 and "<image>" in conv[counts.index(1)]["value"]):
+        return conv
+    frames = "<image>\n" * n_frames
+    turn = counts.index(1)
+    value = re.sub(r"<(?:video|image)>\n?", lambda _: frames, conv[turn]["value"])
+    return [*conv[:turn], {**conv[turn], "value": value}, *conv[turn + 1 :]]
+
+
 def _first_number_after(pattern: str, text: str) -> float | None:
     match = re.search(pattern + rf"[^0-9+\-.]{{0,40}}?({_NUM})", text, re.IGNORECASE)
     return float(match.group(1)) if match else None
@@ -468,6 +482,7 @@ def load_drivegpt4_bddx(path: str | Path, image_suffix: str = ".png") -> list[di
             base = image.rsplit(".", 1)[0] if "." in image else image
             image = [f"{base}_{idx}{image_suffix}" for idx in idx_list]
         images = _row_images({**row, "image": image})
+        conv = _one_placeholder_per_frame(conv, len(images))
         targets: dict[str, Any] = dict.fromkeys(_TARGET_KEYS)
         for question, answer in _iter_pairs(conv):
             q = question.lower()
@@ -542,6 +557,7 @@ def load_omnidrive_path_data(path: str | Path) -> list[dict]:
                 if waypoints:
                     break
         images = _row_images(row)
+        conv = _one_placeholder_per_frame(conv, len(images))
         targets: dict[str, Any] = dict.fromkeys(_TARGET_KEYS)
         targets["waypoints"] = waypoints
         rid = row.get("id", row.get("sample_token", row.get("token", i)))
