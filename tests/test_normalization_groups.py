@@ -188,3 +188,62 @@ def test_a_number_before_a_colon_decodes_with_the_statistics_it_was_encoded_with
     enc = processor(text, return_tensors="pt")
     decoded = processor.decode(enc["input_ids"][0], enc["number_values"][0], skip_special_tokens=True)
     assert decoded == text  # the angle had decoded as -21.3 (the kind's statistics, not its label's)
+
+
+VICUNA = (
+    "{{ bos_token }}{% for m in messages %}{% if m['role'] == 'user' %}{{ 'USER: ' + m['content'] + ' ' }}"
+    "{% else %}{{ 'ASSISTANT: ' + m['content'] + eos_token }}{% endif %}{% endfor %}"
+    "{% if add_generation_prompt %}{{ 'ASSISTANT:' }}{% endif %}"
+)
+LLAMA2 = (
+    "{{ bos_token }}{% for m in messages %}{% if m['role'] == 'user' %}{{ '[INST] ' + m['content'] + ' [/INST]' }}"
+    "{% else %}{{ ' ' + m['content'] + ' ' + eos_token }}{% endif %}{% endfor %}"
+)
+
+
+@pytest.mark.parametrize(
+    "template, user, answer, groups",
+    [
+        (VICUNA, "The ego drives at {} m/s.", "Keep {} m/s.", {"speed@at", "speed@keep"}),
+        (LLAMA2, "Speed: {} m/s.", "Target: {} m/s.", {"speed@speed", "speed@target"}),
+    ],
+    ids=["vicuna", "llama2"],
+)
+def test_a_whole_chat_with_text_role_headers_decodes_to_its_numbers(template, user, answer, groups):
+    # Each message is scanned alone at encoding; decoding the rendered chat must not read the template's
+    # "USER:" / "[INST]" as the numbers' labels (they were de-normalised with another group: 150 -> 41.59).
+    import copy
+
+    tokenizer = copy.deepcopy(driving_tokenizer())
+    tokenizer.chat_template = template
+    processor = DriveCodeProcessor(tokenizer=tokenizer, number_config={"normalization": "zscore"})
+    train = [[{"role": "user", "content": user.format(v)},
+              {"role": "assistant", "content": answer.format(f"{v / 10:.1f}")}] for v in range(100, 400, 3)]  # fmt: skip
+    train += [[{"role": "user", "content": user.format(f"{v / 10:.1f}")},
+               {"role": "assistant", "content": answer.format(v)}] for v in range(5, 40, 3)]  # fmt: skip
+    assert groups <= set(processor.fit_normalization(train))
+    chat = [
+        {"role": "user", "content": user.format(150)},
+        {"role": "assistant", "content": answer.format(15)},
+    ]
+    batch = processor(text=[chat])
+    for skip in (False, True):
+        text = processor.decode(batch["input_ids"][0], batch["number_values"][0], skip_special_tokens=skip)
+        assert user.format(150) in text and answer.format(15) in text, text
+    assert processor.postprocess_numbers(batch["input_ids"][0], batch["number_values"][0]) == pytest.approx(
+        [150.0, 15.0], abs=1e-3
+    )
+
+
+def test_headers_on_their_own_line_are_not_masked():
+    # ChatML-style: "<|im_start|>user\n" shares no line with a number; nothing of the text is masked then.
+    import copy
+
+    tokenizer = copy.deepcopy(driving_tokenizer())
+    tokenizer.chat_template = (
+        "{% for m in messages %}{{ '<|' + m['role'] + '|>\\n' + m['content'] + eos_token + '\\n' }}{% endfor %}"
+        "{% if add_generation_prompt %}{{ '<|assistant|>\\n' }}{% endif %}"
+    )
+    assert DriveCodeProcessor(tokenizer=tokenizer)._template_headers() == ()
+    tokenizer.chat_template = VICUNA
+    assert DriveCodeProcessor(tokenizer=tokenizer)._template_headers() == ("ASSISTANT:", "USER:")

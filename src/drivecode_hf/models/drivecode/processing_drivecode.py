@@ -20,6 +20,7 @@ import functools
 import math
 import numbers
 import os
+import re
 from collections.abc import Iterable, Sequence
 from typing import Any
 
@@ -1277,18 +1278,68 @@ class DriveCodeProcessor(ProcessorMixin):
         # encoding each message was scanned on its own and without the tokenizer's tokens, so "<|bos|>Speed:" or
         # "<s>Speed:" (or left padding) must label the number "speed", not "bos speed" (a group never fitted,
         # which de-normalised it with its kind's statistics instead of speed@speed's).
-        scan_text = text if skip_special_tokens else self._mask_special_tokens(text)
+        scan_text = self._mask_template_headers(
+            text if skip_special_tokens else self._mask_special_tokens(text)
+        )
         if not context:
             return text, [sp for sp in self.scanner.placeholder_spans(scan_text) if sp.start in starts]
         # Scanned after the context, the spans moved back to the decoded text's positions.
         n = len(context)
-        spans = self.scanner.placeholder_spans(self._mask_special_tokens(context) + scan_text)
+        spans = self.scanner.placeholder_spans(
+            self._mask_template_headers(self._mask_special_tokens(context)) + scan_text
+        )
         moved = [
             dataclasses.replace(sp, start=sp.start - n, end=sp.end - n, unit_end=max(sp.unit_end - n, -1))
             for sp in spans
             if sp.start - n in starts
         ]
         return text, moved
+
+    def _template_headers(self) -> tuple[str, ...]:
+        """The plain text the chat template writes on a message's own line (role headers such as `USER:`,
+        `ASSISTANT:`, `[INST]`), found by rendering a probe chat; cached per template. Empty without a template,
+        for one that cannot render the probe, and for headers on a line of their own (`<|im_start|>user` + a line
+        break): those never share a line with a number."""
+        template = self.chat_template or getattr(self.tokenizer, "chat_template", None)
+        cached = self.__dict__.get("_template_headers_cache")
+        if cached is not None and cached[0] == template:
+            return cached[1]
+        headers: set[str] = set()
+        markers = ("\ue000", "\ue001", "\ue002")  # (private-use characters: in no template)
+        probe = [{"role": r, "content": m} for r, m in zip(("user", "assistant", "user"), markers)]
+        try:
+            full = (
+                self.tokenizer.apply_chat_template(
+                    probe, tokenize=False, add_generation_prompt=True, chat_template=template
+                )
+                if template
+                else ""
+            )
+        except Exception:  # (a template that insists on a system turn, say: decoding is as before)
+            full = ""
+        if all(m in full for m in markers):
+            specials = "|".join(
+                re.escape(t) for t in sorted(self._special_token_strings(), key=len, reverse=True)
+            )
+            pieces = re.split("[\ue000-\ue002]", full)
+            for k, piece in enumerate(pieces):
+                lines = re.split(f"{specials}|\n" if specials else "\n", piece)
+                # The piece's end shares a line with the next message, its start with the message before.
+                for line in {lines[-1] if k < len(pieces) - 1 else "", lines[0] if k else ""}:
+                    if re.search("[A-Za-z]", line):
+                        headers.add(line.strip())
+        result = tuple(sorted(headers, key=len, reverse=True))
+        self._template_headers_cache = (template, result)
+        return result
+
+    def _mask_template_headers(self, text: str) -> str:
+        """`text` with the chat template's same-line headers (`_template_headers`) written as a line break and
+        blanks of the same length: a number's kind and label are read from its own message, as at encoding
+        ("USER: The ego drives at <number_token> m/s" is labelled `at`, as the user message alone, not `user`)."""
+        for header in self._template_headers():
+            if header in text:
+                text = text.replace(header, "\n" + " " * (len(header) - 1))
+        return text
 
     def _mask_special_tokens(self, text: str) -> str:
         """`text` with each special-token string (but `<number_token>`) written as a newline and blanks of the
