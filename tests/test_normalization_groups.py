@@ -247,3 +247,25 @@ def test_headers_on_their_own_line_are_not_masked():
     assert DriveCodeProcessor(tokenizer=tokenizer)._template_headers() == ()
     tokenizer.chat_template = VICUNA
     assert DriveCodeProcessor(tokenizer=tokenizer)._template_headers() == ("ASSISTANT:", "USER:")
+
+
+def test_a_whole_vlm_chat_with_text_role_headers_decodes_to_its_numbers():
+    # The llava-hf style template takes typed text parts: its headers are found with a typed probe.
+    from _helpers_vlm import tiny_llava_next_folder
+
+    from drivecode_hf import wrap_pretrained_vlm
+
+    def chat(a, b):
+        return [
+            {"role": "user", "content": [{"type": "text", "text": f"The ego drives at {a} m/s."}]},
+            {"role": "assistant", "content": [{"type": "text", "text": f"Keep {b} m/s."}]},
+        ]
+
+    _, processor = wrap_pretrained_vlm(tiny_llava_next_folder(), number_config={"normalization": "zscore"})
+    train = [chat(v, f"{v / 10:.1f}") for v in range(100, 400, 3)] + [
+        chat(f"{v / 10:.1f}", v) for v in range(5, 40, 3)
+    ]
+    assert {"speed@at", "speed@keep"} <= set(processor.fit_normalization(train))
+    batch = processor(text=[chat(150, 15)])
+    text = processor.decode(batch["input_ids"][0], batch["number_values"][0])
+    assert "drives at 150 m/s." in text and "Keep 15 m/s." in text, text

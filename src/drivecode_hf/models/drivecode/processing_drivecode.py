@@ -1306,17 +1306,20 @@ class DriveCodeProcessor(ProcessorMixin):
             return cached[1]
         headers: set[str] = set()
         markers = ("\ue000", "\ue001", "\ue002")  # (private-use characters: in no template)
-        probe = [{"role": r, "content": m} for r, m in zip(("user", "assistant", "user"), markers)]
-        try:
-            full = (
-                self.tokenizer.apply_chat_template(
+        full = ""
+        for typed in (False, True) if template else ():  # string contents, else text parts (a VLM's template)
+            probe = [
+                {"role": role, "content": [{"type": "text", "text": marker}] if typed else marker}
+                for role, marker in zip(("user", "assistant", "user"), markers)
+            ]
+            try:
+                full = self.tokenizer.apply_chat_template(
                     probe, tokenize=False, add_generation_prompt=True, chat_template=template
                 )
-                if template
-                else ""
-            )
-        except Exception:  # (a template that insists on a system turn, say: decoding is as before)
-            full = ""
+            except Exception:  # (a template that insists on a system turn, say: decoding is as before)
+                full = ""
+            if all(m in full for m in markers):
+                break
         if all(m in full for m in markers):
             specials = "|".join(
                 re.escape(t) for t in sorted(self._special_token_strings(), key=len, reverse=True)
