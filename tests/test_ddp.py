@@ -1,16 +1,17 @@
-"""Two CPU processes (gloo) train through `drivecode train` under torchrun; the replicas must stay in sync."""
+"""Two CPU processes (gloo) under torchrun: `drivecode train`'s replicas must stay in sync, and the evaluation's
+loss parts must add up to `eval_loss` however the distributed sampler pads the last batch."""
 
 from __future__ import annotations
 
+import json
 import os
 import socket
 import subprocess
 import sys
+import textwrap
 from pathlib import Path
 
 import pytest
-
-pytest.importorskip("highway_env", reason="the sim extra (highway-env) generates the training data")
 
 
 def _free_port() -> int:
@@ -19,19 +20,24 @@ def _free_port() -> int:
         return sock.getsockname()[1]
 
 
+def _torchrun(*args: str) -> list[str]:
+    return [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", f"--master_port={_free_port()}",
+            "--master_addr=127.0.0.1", "--no-python", sys.executable, *args]  # fmt: skip
+
+
 def test_two_process_ddp_replicas_stay_in_sync(tmp_path: Path):
+    pytest.importorskip("highway_env", reason="the sim extra (highway-env) generates the training data")
     from drivecode_hf.data import generate_dataset
 
     data = tmp_path / "data"
     generate_dataset(data, n_episodes=2, steps_per_episode=10, seed=3, test_fraction=0.5, progress=False)
     out = tmp_path / "run"
     env = dict(os.environ, OMP_NUM_THREADS="1", HF_HUB_OFFLINE="1", HF_DATASETS_OFFLINE="1")
-    cmd = [
-        sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", f"--master_port={_free_port()}", "--master_addr=127.0.0.1", "--no-python",
-        sys.executable, "-m", "drivecode_hf.cli", "train", "--data", str(data), "--output", str(out),
+    cmd = _torchrun(
+        "-m", "drivecode_hf.cli", "train", "--data", str(data), "--output", str(out),
         "--max-steps", "3", "--batch-size", "2", "--hidden-size", "32", "--layers", "1", "--heads", "2",
         "--intermediate-size", "64", "--vocab-size", "300", "--write-param-digest",
-    ]  # fmt: skip
+    )  # fmt: skip
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=240)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     reports = [
@@ -48,11 +54,112 @@ def test_two_process_ddp_replicas_stay_in_sync(tmp_path: Path):
     assert _param_digest(DriveCodeForCausalLM.from_pretrained(out)) == reports[0]["final"]
     # The logged parts add up to the logged loss (number_loss_weight 1): each process's part is its share of the
     # global mean, and they were logged unsummed, at ~1/world_size of the loss.
-    import json
-
     from drivecode_hf.cli import TRAIN_RECORD
 
     logged = [e for e in json.loads((out / TRAIN_RECORD).read_text())["log_history"] if "lm_loss" in e]
     assert logged
     for entry in logged:
         assert entry["lm_loss"] + entry["number_loss"] == pytest.approx(entry["loss"], rel=1e-3), entry
+
+
+_EVAL_WORKER = """
+import json, sys
+import torch
+from transformers import TrainingArguments
+from drivecode_hf import DriveCodeForCausalLM
+from drivecode_hf.models.drivecode.collator_drivecode import DriveCodeDataCollator
+from drivecode_hf.training.trainer import DriveCodeTrainer
+
+folder, pad_token_id = sys.argv[1], int(sys.argv[2])
+torch.set_num_threads(1)
+features = json.loads(open(f"{folder}/features.json").read())
+args = TrainingArguments(output_dir=f"{folder}/out", per_device_eval_batch_size=2, report_to="none", use_cpu=True,
+                         remove_unused_columns=False, disable_tqdm=True, save_strategy="no")
+trainer = DriveCodeTrainer(model=DriveCodeForCausalLM.from_pretrained(f"{folder}/model"), args=args,
+                           data_collator=DriveCodeDataCollator(pad_token_id=pad_token_id))
+assert trainer.args.world_size == 2
+metrics = {n: trainer.evaluate(features[:n]) for n in (5, 6)}
+with open(f"{folder}/metrics_rank{trainer.args.process_index}.json", "w") as f:
+    json.dump(metrics, f)
+"""
+
+
+def test_two_process_eval_loss_parts_add_up_with_a_padded_last_batch(tmp_path: Path):
+    """2 processes x batch 2 on 5 and 6 samples: the distributed sampler pads the last batch with repeated samples,
+    whose copies the parent drops from `eval_loss` (`gather_for_metrics`); the parts must drop the same ones.
+
+    6 samples: rank 1's whole last batch is repeats, so the 2-process evaluation averages the single process's
+    batches and must give its numbers. 5 samples: rank 0's last batch is [4, 0] (sample 0 repeated inside it) and
+    counts once, rank 1's [1, 2] not at all: the parent's `eval_loss` is then not the single process's either, and
+    the parts are checked against that weighting, computed here batch by batch.
+    """
+    import torch
+    from _helpers_subprocess import CROSS_PROCESS_TOLERANCE
+    from transformers import TrainingArguments
+
+    from drivecode_hf import DriveCodeForCausalLM
+    from drivecode_hf.models.drivecode.collator_drivecode import DriveCodeDataCollator
+    from drivecode_hf.training.experiment import (
+        ModelSize,
+        build_model,
+        build_processor,
+        build_tokenizer,
+        encode_samples,
+    )
+    from drivecode_hf.training.trainer import DriveCodeTrainer
+
+    def sample(i: int) -> dict:  # unlike lengths; sample 3 has no number targets
+        answer = f"Speed: {20.2 + i:.2f} m/s." + f" Steering: {0.3 * i - 0.5:.2f} degrees." * (i % 3)
+        if i == 3:
+            answer = "The car keeps its lane. It stays calm."
+        question = f"Speed history: {20.0 + i:.2f}, {20.1 + i:.2f} m/s. Predict."
+        return {"conversations": [{"from": "human", "value": question}, {"from": "gpt", "value": answer}]}
+
+    samples = [sample(i) for i in range(6)]
+    processor = build_processor(build_tokenizer(samples, vocab_size=300), "drivecode", samples)
+    size = ModelSize(hidden_size=32, num_hidden_layers=1, num_attention_heads=2, intermediate_size=64)
+    build_model(processor, "drivecode", size, seed=0).save_pretrained(tmp_path / "model")
+    features = encode_samples(processor, samples)
+    (tmp_path / "features.json").write_text(json.dumps(features))
+    worker = tmp_path / "worker.py"
+    worker.write_text(textwrap.dedent(_EVAL_WORKER))
+    pad_token_id = processor.tokenizer.pad_token_id
+    env = dict(os.environ, OMP_NUM_THREADS="1", HF_HUB_OFFLINE="1", HF_DATASETS_OFFLINE="1")
+    proc = subprocess.run(
+        _torchrun(str(worker), str(tmp_path), str(pad_token_id)),
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    keys = ("eval_loss", "eval_lm_loss", "eval_number_loss")
+    ranks = [json.loads((tmp_path / f"metrics_rank{r}.json").read_text()) for r in (0, 1)]
+    for n in ("5", "6"):  # every process holds the same gathered means
+        assert [ranks[0][n][k] for k in keys] == [ranks[1][n][k] for k in keys], n
+
+    model = DriveCodeForCausalLM.from_pretrained(tmp_path / "model").eval()
+    weight = model.config.number_loss_weight
+    collator = DriveCodeDataCollator(pad_token_id=pad_token_id)
+    for n, metrics in ranks[0].items():
+        assert metrics["eval_lm_loss"] + weight * metrics["eval_number_loss"] == pytest.approx(
+            metrics["eval_loss"], rel=1e-6, abs=1e-7
+        ), n
+    args = TrainingArguments(output_dir=str(tmp_path / "single"), per_device_eval_batch_size=2, report_to="none",
+                             use_cpu=True, remove_unused_columns=False, disable_tqdm=True, save_strategy="no")  # fmt: skip
+    single = DriveCodeTrainer(model=model, args=args, data_collator=collator).evaluate(features[:6])
+    got = torch.tensor([ranks[0]["6"][k] for k in keys], dtype=torch.float64)
+    torch.testing.assert_close(
+        got, torch.tensor([single[k] for k in keys], dtype=torch.float64), **CROSS_PROCESS_TOLERANCE
+    )
+
+    def batch_means(rows: list[int]) -> torch.Tensor:
+        with torch.no_grad():
+            out = model(**collator([features[i] for i in rows]))
+        return torch.stack([out.loss, out.lm_loss, out.number_loss]).double()
+
+    # The 2-process batches of 5 samples that the parent keeps, and how many copies of each (eval_batch_size, and
+    # one for the padded [4, 0]: the remainder 5 % (2 * 2)).
+    expected = (2 * batch_means([0, 1]) + 2 * batch_means([2, 3]) + batch_means([4, 0])) / 5
+    got = torch.tensor([ranks[0]["5"][k] for k in keys], dtype=torch.float64)
+    torch.testing.assert_close(got, expected, **CROSS_PROCESS_TOLERANCE)

@@ -10,9 +10,14 @@ calling the parent) and `encode_dataset` (a `datasets.Dataset` of conversations 
   `loss_denominators`), so that batch B x accumulation G gives the loss and update of batch B * G, as
   transformers' `num_items_in_batch` does for a plain LM's tokens (which the number loss's means would not see).
 * `lm_loss` and `number_loss` (the model output's parts of `loss`) are averaged over the optimiser steps since the
-  last log and logged beside `loss` (train), and as `eval_lm_loss` / `eval_number_loss` (evaluation: per-sample
-  means, as `eval_loss`, so that `eval_lm_loss + number_loss_weight * eval_number_loss == eval_loss`). Under
-  multi-process training each process logs its own average (rank 0's reaches the loggers).
+  last log and logged beside `loss` (train, summed over processes), and as `eval_lm_loss` / `eval_number_loss`
+  (evaluation: averaged exactly as the parent averages `eval_loss`, so that
+  `eval_lm_loss + number_loss_weight * eval_number_loss == eval_loss`, on any number of processes). The parent's
+  `eval_loss` is a mean of batch-mean losses, each batch weighted by `eval_batch_size`, with the copies that stand
+  for a distributed sampler's repeated samples in the last batch dropped (`gather_for_metrics`); the parts are
+  gathered the same way (`_gather_eval_parts`). (A process's padded last batch still has its repeats inside its
+  batch mean, in `eval_loss` as in the parts: when the remainder of the eval set over `world_size * batch` is not a
+  multiple of the batch, `eval_loss` and the parts differ slightly from a single process's.)
 * Label smoothing (`label_smoothing_factor`) is refused: the Trainer would replace the joint loss with a
   smoothed cross-entropy on unshifted labels.
 * At each evaluation (`eval_strategy="steps"`), besides `eval_loss`, greedy answers to `generation_samples`
@@ -141,10 +146,10 @@ class DriveCodeTrainer(Trainer):
         self.processor = processor
         self.generation_kwargs = {"batch_size": 32, "max_new_tokens": 200, **(generation_kwargs or {})}
         # train: each part's value per micro-batch, and the windows (optimiser steps) since the last log; eval:
-        # (value, batch size) per batch.
+        # each batch's gathered rows (`_gather_eval_parts`), only inside `evaluation_loop` (None outside it).
         self._train_parts: dict[str, list[torch.Tensor]] = defaultdict(list)
         self._train_windows = 0
-        self._eval_parts: dict[str, list[tuple[torch.Tensor, int]]] = defaultdict(list)
+        self._eval_rows: list[torch.Tensor] | None = None
         self._window_denominators: dict[str, torch.Tensor] | None = None
 
     def get_batch_samples(self, epoch_iterator, num_batches, device):
@@ -178,6 +183,7 @@ class DriveCodeTrainer(Trainer):
             loss = loss / self.current_gradient_accumulation_steps  # no labels to count: the parent's scaling
         if training and self.args.world_size > 1:
             loss = loss * self.args.world_size  # DDP averages the processes' gradients; the counts are global
+        eval_parts = {}
         for key in LOSS_PARTS:
             value = outputs.get(key) if hasattr(outputs, "get") else None
             if value is None:
@@ -188,12 +194,34 @@ class DriveCodeTrainer(Trainer):
             if model.training:
                 self._train_parts[key].append(value)  # a window's micro-batch parts add up to the window's
             else:
-                self._eval_parts[key].append((value, int(inputs["input_ids"].shape[0])))
+                eval_parts[key] = value
+        if eval_parts and self._eval_rows is not None and loss is not None:
+            self._eval_rows.append(self._gather_eval_parts(loss, eval_parts))
         return (loss, outputs) if return_outputs else loss
+
+    def _gather_eval_parts(self, loss: torch.Tensor, parts: dict[str, torch.Tensor]) -> torch.Tensor:
+        """This batch's `(loss, *LOSS_PARTS)` (NaN for a part the model did not return), repeated and gathered over
+        every process exactly as the parent's `evaluation_loop` gathers the batch's loss for `eval_loss`.
+
+        A collective, called (from `compute_loss`, inside `evaluation_loop` only) on every process at each batch,
+        just before the parent's own gather of the same batch, so that `gather_for_metrics` sees the same
+        end-of-dataloader state and drops the same copies. Mirrors transformers' `Trainer.evaluation_loop` as of
+        transformers 5.27.1: `self.gather_function(losses.repeat(batch_size))` with `losses` the batch's mean loss
+        and `batch_size = args.eval_batch_size` (each batch counts `eval_batch_size` times, whatever its size; at the
+        last batch, when `len(dataset) % (world_size * batch)` is not 0, `gather_for_metrics` keeps only that many
+        copies, rank 0's first), then the mean of the kept copies with non-finite losses dropped
+        (`logging_nan_inf_filter`, in `evaluation_loop` below). Should the parent change how it weights or gathers
+        its losses, change it here.
+        """
+        row = torch.stack(
+            [loss.detach().float().mean()]
+            + [parts.get(key, torch.tensor(math.nan, device=loss.device)) for key in LOSS_PARTS]
+        )
+        return self.accelerator.gather_for_metrics(row.unsqueeze(0).repeat(self.args.eval_batch_size, 1))
 
     def _sum_over_processes(self, values: torch.Tensor) -> torch.Tensor:
         """`values` summed over every process (each holds its share of the global means); itself on one process.
-        A collective: `log` and `evaluation_loop` run on every process together, as the parent's gathers do."""
+        A collective: `log` runs on every process together, as the parent's gathers do."""
         if self.args.world_size <= 1:
             return values
         return self.accelerator.gather(values.to(self.args.device).unsqueeze(0)).sum(0)
@@ -212,26 +240,23 @@ class DriveCodeTrainer(Trainer):
         super().log(logs, start_time)
 
     def evaluation_loop(self, dataloader, description, prediction_loss_only=None, ignore_keys=None, metric_key_prefix="eval"):  # fmt: skip
-        self._eval_parts.clear()  # only this loop's batches (a `predict` before must not leak in)
-        output = super().evaluation_loop(
-            dataloader, description, prediction_loss_only, ignore_keys, metric_key_prefix
-        )
-        # Per-sample means over every process's batches, as `eval_loss` (the distributed sampler's repeated
-        # samples, which the parent drops from its gathered losses, are counted here).
-        keys = [key for key in LOSS_PARTS if self._eval_parts.get(key)]
-        if keys:
-            sums = torch.tensor(
-                [
-                    [
-                        sum(float(v) * n for v, n in self._eval_parts[key]),
-                        sum(n for _, n in self._eval_parts[key]),
-                    ]
-                    for key in keys
-                ],
-                dtype=torch.float64,  # (on the CPU: an Apple GPU has no float64; moved only to be gathered)
+        self._eval_rows = []  # only this loop's batches (a `predict` before must not leak in)
+        try:
+            output = super().evaluation_loop(
+                dataloader, description, prediction_loss_only, ignore_keys, metric_key_prefix
             )
-            for key, (total, count) in zip(keys, self._sum_over_processes(sums).tolist()):
-                output.metrics[f"{metric_key_prefix}_{key}"] = total / count
+            rows = self._eval_rows
+        finally:
+            self._eval_rows = None
+        if rows:
+            # The mean of the kept copies, as `eval_loss` (see `_gather_eval_parts`); every process holds them all.
+            rows = torch.cat(rows).cpu().double()  # (on the CPU: an Apple GPU has no float64)
+            finite = rows[:, 0].isfinite()
+            if self.args.logging_nan_inf_filter and finite.any():
+                rows = rows[finite]
+            for key, value in zip(LOSS_PARTS, rows[:, 1:].nanmean(0).tolist()):
+                if not math.isnan(value):  # (NaN: a part no batch returned)
+                    output.metrics[f"{metric_key_prefix}_{key}"] = value
         if self.generation_samples and description == "Evaluation":
             output.metrics.update(self.generation_metrics(metric_key_prefix))
         return output
