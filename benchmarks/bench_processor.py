@@ -6,8 +6,10 @@
 
 Both arms see the same raw prompts and the same tokenizer and return padded `pt` tensors; the processor
 additionally finds, classifies and replaces the numbers and builds `number_values` / `number_pair_ids`.
-After one untimed warm-up pass of each arm, each arm runs `--repeats` times, the order swapped every other
-repeat; the best time counts. Target: ratio >= 0.5.
+After one untimed warm-up pass of each arm, the two arms run as `--repeats` pairs, the order swapped every other
+pair. The headline is the median of the per-pair throughput ratios (processor / tokenizer) with its 95%
+bootstrap interval (`_stats.median_with_ci`). Target: ratio >= 0.5, met when the interval's low end is, missed when
+its high end is below, inconclusive otherwise; n/a under 3 pairs (`--tiny`: a smoke run).
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from __future__ import annotations
 import argparse
 import os
 import random
+import statistics
 import time
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -22,6 +25,7 @@ os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 
 import torch  # noqa: E402
 from _args import positive_int  # noqa: E402  (benchmarks/_args.py)
+from _stats import median_with_ci  # noqa: E402
 
 from drivecode_hf import DriveCodeProcessor  # noqa: E402
 from drivecode_hf.training.smollm2 import SMOLLM2_GGUF_FILE, smollm2_dir  # noqa: E402
@@ -59,8 +63,8 @@ def main(argv: list[str] | None = None) -> None:
     )
     parser.add_argument("--n", type=positive_int, default=10_000, help="number of prompts")
     parser.add_argument("--batch-size", type=positive_int, default=64)
-    parser.add_argument("--repeats", type=positive_int, default=3)
-    parser.add_argument("--tiny", action="store_true", help="500 prompts, 1 repeat (smoke test)")
+    parser.add_argument("--repeats", type=positive_int, default=9, help="timed pairs (tokenizer, processor)")
+    parser.add_argument("--tiny", action="store_true", help="500 prompts, 1 pair (smoke test)")
     parser.add_argument("--smollm2", action="store_true", help="use the real SmolLM2 tokenizer")
     args = parser.parse_args(argv)
     if args.smollm2:
@@ -89,7 +93,7 @@ def main(argv: list[str] | None = None) -> None:
         for b in batches:
             proc(b, padding=True, return_tensors="pt")
 
-    best = {"tokenizer": float("inf"), "processor": float("inf")}
+    times: dict[str, list[float]] = {"tokenizer": [], "processor": []}
     arms = (("tokenizer", run_tokenizer), ("processor", run_processor))
     for _, fn in arms:  # warm-up: a first, cold pass would count against whichever arm ran first
         fn()
@@ -97,25 +101,37 @@ def main(argv: list[str] | None = None) -> None:
         for name, fn in arms if repeat % 2 == 0 else arms[::-1]:
             t0 = time.perf_counter()
             fn()
-            best[name] = min(best[name], time.perf_counter() - t0)
+            times[name].append(time.perf_counter() - t0)
+    median = {name: statistics.median(t) for name, t in times.items()}
 
     n_numbers = sum(
         (proc(b, padding=True, return_tensors="pt")["input_ids"] == proc.number_token_id).sum().item()
         for b in batches[:4]
     )
-    base = args.n / best["tokenizer"]
+    base = args.n / median["tokenizer"]
     print(
         f"prompts: {args.n}, batch size {args.batch_size}, tokenizer: {'SmolLM2' if args.smollm2 else 'driving BPE'}, "
         f"~{n_numbers / min(len(data), 4 * args.batch_size):.1f} quantities per prompt"
     )
-    print(f"{'arm':<12}{'seconds':>10}{'prompts/s':>12}{'ratio':>8}")
+    print(f"{'arm':<12}{'median s':>10}{'prompts/s':>12}{'ratio':>8}")
     for name in ("tokenizer", "processor"):
-        rate = args.n / best[name]
-        print(f"{name:<12}{best[name]:>10.3f}{rate:>12.0f}{rate / base:>8.2f}")
-    ratio = best["tokenizer"] / best["processor"]
+        rate = args.n / median[name]
+        print(f"{name:<12}{median[name]:>10.3f}{rate:>12.0f}{rate / base:>8.2f}")
+    ratio, low, high = median_with_ci([t / p for t, p in zip(times["tokenizer"], times["processor"])])
     print(
-        f"processor / tokenizer throughput: {ratio:.2f} (target >= 0.5: {'met' if ratio >= 0.5 else 'NOT met'})"
+        f"processor / tokenizer throughput (median of {args.repeats} per-pair ratios): {ratio:.2f} "
+        f"[{low:.2f}, {high:.2f}]   target >= {TARGET}: {verdict(low, high, args.repeats)}"
     )
+
+
+TARGET = 0.5
+
+
+def verdict(low: float, high: float, pairs: int) -> str:
+    """met / NOT met when the whole interval is on one side of the target, else inconclusive; n/a under 3 pairs."""
+    if pairs < 3:
+        return f"n/a ({pairs} pair{'s' if pairs > 1 else ''}: a smoke run)"
+    return "met" if low >= TARGET else "NOT met" if high < TARGET else "inconclusive (the interval holds it)"
 
 
 if __name__ == "__main__":

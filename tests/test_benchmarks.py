@@ -139,3 +139,23 @@ def test_bench_generate_gives_no_verdict_on_a_smoke_run(bench):
     verdict = bench("bench_generate")._verdict
     assert verdict(1.2, 1.05, 1) == "n/a (1 repeat)" and verdict(1.0, 1.05, 2) == "n/a (2 repeats)"
     assert verdict(1.2, 1.05, 3) == "NO" and verdict(1.0, 1.05, 25) == "yes"
+
+
+@pytest.mark.parametrize(
+    "low, high, pairs, expected",
+    [
+        (0.56, 0.71, 9, "met"),
+        (0.34, 0.49, 9, "NOT met"),
+        (0.34, 0.57, 9, "inconclusive"),
+        (0.9, 0.9, 1, "n/a (1 pair"),
+        (0.9, 1.0, 2, "n/a (2 pairs"),
+    ],
+)
+def test_bench_processor_verdict_reads_the_interval_not_one_best_time(bench, low, high, pairs, expected):
+    assert bench("bench_processor").verdict(low, high, pairs).startswith(expected)
+
+
+def test_bench_processor_tiny_prints_the_ratio_with_its_interval_and_no_verdict(bench, capsys):
+    bench("bench_processor").main(["--tiny", "--n", "40"])
+    line = capsys.readouterr().out.strip().splitlines()[-1]
+    assert "median of 1 per-pair ratios" in line and line.endswith("n/a (1 pair: a smoke run)")

@@ -612,7 +612,7 @@ def test_benchmark_tiny_runs(monkeypatch, capsys):
     monkeypatch.setattr(sys, "argv", [str(script), "--tiny", "--n", "128"])
     runpy.run_path(str(script), run_name="__main__")
     out = capsys.readouterr().out
-    assert "prompts: 128" in out and "processor / tokenizer throughput:" in out
+    assert "prompts: 128" in out and "processor / tokenizer throughput (median of 1 per-pair ratios)" in out
 
 
 def test_explicit_conversation_values_match_extraction(tok):
