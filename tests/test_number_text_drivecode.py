@@ -171,6 +171,37 @@ def test_fill_keeps_adjacent_numbers_apart():
     assert sc.fill(f"a {NUMBER_TOKEN} {NUMBER_TOKEN}", [1.0, 2.0]) == "a 1 2"
 
 
+def test_fill_keeps_a_number_apart_from_the_word_before():
+    """A number generated right after a word had been written glued to it ("speed" and 5 as "speed5", which the
+    scanner reads as an identifier, not a number); a blank keeps it apart, only after [A-Za-z0-9_]."""
+    sc = NumberScanner()
+    cases = {
+        f"speed{NUMBER_TOKEN} m/s": ([5.0], "speed 5 m/s"),
+        f"speed{NUMBER_TOKEN} m/s.": (
+            [-5.0],
+            "speed -5 m/s.",
+        ),  # (glued, "speed-5" reads as an identifier too)
+        f"lane_2{NUMBER_TOKEN}": ([1.5], "lane_2 1.5"),
+        f"gap{NUMBER_TOKEN}{NUMBER_TOKEN} m": ([1.0, 2.0], "gap 1 2 m"),
+        # No blank after a bracket, a colon, a sign or range hyphen, or a blank; none after the number.
+        f"at ({NUMBER_TOKEN},{NUMBER_TOKEN})": ([1.0, -2.0], "at (1,-2)"),
+        f"Speed:{NUMBER_TOKEN}m/s": ([3.0], "Speed:3m/s"),
+        f"gap 10-{NUMBER_TOKEN} m, steer -{NUMBER_TOKEN} deg": ([15.0, 2.0], "gap 10-15 m, steer -2 deg"),
+        f"{NUMBER_TOKEN}x faster": ([2.0], "2x faster"),
+    }
+    for text, (values, expected) in cases.items():
+        assert sc.fill(text, values) == expected, text
+    # A placeholder left unwritten (NaN) needs no blank, and none comes before one.
+    assert sc.fill(f"speed{NUMBER_TOKEN} m/s", [math.nan]) == f"speed{NUMBER_TOKEN} m/s"
+    # The written text reads back as the same quantity of the same kind and label.
+    filled = sc.fill(f"Leader: gap{NUMBER_TOKEN} m, speed{NUMBER_TOKEN}", [12.5, -1.5])
+    assert filled == "Leader: gap 12.5 m, speed -1.5"
+    spans = [sp for sp in sc.scan(filled) if sp.is_quantity]
+    placeholder = sc.placeholder_spans(f"Leader: gap{NUMBER_TOKEN} m, speed{NUMBER_TOKEN}")
+    assert [sp.value for sp in spans] == [12.5, -1.5]
+    assert [(sp.kind, sp.label) for sp in spans] == [(sp.kind, sp.label) for sp in placeholder]
+
+
 def test_no_conversion_by_default():
     assert replace_numbers("speed 36 km/h")[1] == [36.0]
 

@@ -379,6 +379,20 @@ def test_decode_keeps_adjacent_generated_numbers_apart(proc, tok):
     assert values_at_tokens(b, 0, proc.number_token_id) == pytest.approx([-0.05, 0.01])
 
 
+def test_decode_keeps_a_generated_number_apart_from_the_word_before(proc, tok):
+    """A model that generates "speed" then `<number_token>` (5) had decoded "speed5", which re-encodes as text (an
+    identifier); decode and the text arm now write "speed 5", which re-encodes as the same value."""
+    text = f"Predicted speed{NUMBER_TOKEN} m/s"
+    ids = tok.encode(text, add_special_tokens=False)
+    aligned = [5.25 if t == proc.number_token_id else math.nan for t in ids]
+    decoded = proc.decode(ids, number_values=aligned)
+    assert decoded == "Predicted speed 5.25 m/s"
+    b = proc(decoded, return_tensors="pt")
+    assert values_at_tokens(b, 0, proc.number_token_id) == pytest.approx([5.25])
+    t = proc(text, number_values=[[5.25]], number_mode="text")
+    assert proc.tokenizer.decode(t["input_ids"], skip_special_tokens=True) == decoded
+
+
 def test_number_metadata_outside_model_inputs(proc):
     spans = proc.extract_numbers("speed 5 km/h with 2 cars")
     assert [(s.text, s.is_quantity, s.kind, s.unit, s.reason) for s in spans] == [

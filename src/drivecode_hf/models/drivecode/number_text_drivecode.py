@@ -573,14 +573,35 @@ def splice_spans(text: str, spans: Sequence[NumberSpan], replacements: Iterable[
 
 
 def splice_numbers(text: str, spans: Sequence[NumberSpan], written: Sequence[str]) -> str:
-    """`splice_spans` for numbers written into `<number_token>`s: two numbers side by side (placeholders with
-    nothing between them) get a blank between them, "-0.05" and "0.01" would otherwise read back as the one text
-    "-0.050.01"; a placeholder left as `<number_token>` needs none."""
+    """`splice_spans` for numbers written into `<number_token>`s, so that the text reads back as the same numbers.
+
+    A written number gets a blank before it where it would otherwise run on from what precedes it:
+
+    * another written number (placeholders with nothing between them): "-0.05" and "0.01" would read back as the
+      one text "-0.050.01";
+    * a word character, `[A-Za-z0-9_]` ("speed<number_token>" with 5): the scanner does not read the number of
+      "speed5" (digits glued to a word are an identifier, "Turn3", "cam2").
+
+    Nothing else gets one: after a blank, "(", ":" or "-" (a sign or a range: "-5", "10-15") the number reads back
+    as written, and what follows a number ("2x", "5m/s") is never touched. A placeholder left as `<number_token>`
+    needs no blank, nor does the number right after one.
+    """
     written = list(written)
-    for k in range(1, len(written)):
-        if spans[k].start == spans[k - 1].end and NUMBER_TOKEN not in (written[k], written[k - 1]):
-            written[k] = " " + written[k]
+    for k, new in enumerate(written):
+        if new == NUMBER_TOKEN:
+            continue
+        start = spans[k].start
+        if k > 0 and start == spans[k - 1].end:
+            glued = written[k - 1] != NUMBER_TOKEN
+        else:
+            glued = start > 0 and text[start - 1] in _WORD_CHARS
+        if glued:
+            written[k] = " " + new
     return splice_spans(text, spans, written)
+
+
+# What a number written right after it would run on from (`splice_numbers`): ASCII word characters.
+_WORD_CHARS = frozenset("ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789_")
 
 
 def format_number(value: float, decimals: int = 2, strip_trailing_zeros: bool = True) -> str:
@@ -1096,9 +1117,11 @@ class NumberScanner:
     def fill(self, text: str, model_values: Sequence[float], spans: list[NumberSpan] | None = None) -> str:
         """Writes `model_values` (model space) into the `<number_token>`s of `text`, at per-kind precision.
 
-        Extra placeholders without a value stay `<number_token>`; extra values are ignored. Two numbers written
-        side by side (`<number_token><number_token>`, nothing generated between them) get a blank between them:
-        "-0.05" and "0.01" would otherwise read back as the one text "-0.050.01".
+        Extra placeholders without a value stay `<number_token>`; extra values are ignored. A number that would run
+        on from what precedes it gets a blank before it (`splice_numbers`): two numbers written side by side
+        (`<number_token><number_token>`, nothing generated between them; "-0.05" and "0.01" would read back as the
+        one text "-0.050.01"), and a number right after a word character ("speed<number_token>" is "speed 5", since
+        the scanner does not read the number of "speed5").
         """
         if spans is None:
             spans = self.placeholder_spans(text)
