@@ -144,6 +144,24 @@ def test_units_convert_and_labels_are_words():
     ).ok  # linear, not quadratic
 
 
+def test_km_per_hours_reads_as_the_processor_reads_it():
+    """ "36 km/hours" and "36 km/hrs" had been read in the answer's unit (36 m/s, a wrong answer and no parse failure):
+    the processor's table now has them, and `parse_answer` reads that table; the worded speeds too."""
+    for written, want in [
+        ("Speed: 36 km/hours.", 10.0),
+        ("Speed: 36 km/hrs.", 10.0),
+        ("Speed: 36 KM / Hrs.", 10.0),
+        ("Speed: 36 kilometers per hour.", 10.0),
+        ("Speed: 36 kilometres per hour.", 10.0),
+        ("Speed: 3 meters per second.", 3.0),
+        ("Speed: 3 metres per second.", 3.0),
+    ]:
+        assert parse_answer(written).speed == pytest.approx(want), written
+    text = format_answer(TARGETS).replace("23.41 m/s", "90 km/hours")
+    parsed = parse_answer(text)
+    assert parsed.ok and parsed.speed == pytest.approx(25.0)
+
+
 def test_format_answer_refuses_what_parse_answer_could_not_read_back():
     with pytest.raises(ValueError, match="5 waypoints; an answer carries 6"):
         format_answer({**TARGETS, "waypoints": TARGETS["waypoints"][:5]})

@@ -9,6 +9,7 @@ import pytest
 
 from drivecode_hf.models.drivecode.number_text_drivecode import (
     NUMBER_TOKEN,
+    UNITS,
     NumberScanner,
     NumberTextConfig,
     extract_numbers,
@@ -426,6 +427,33 @@ def test_common_units(text, kind, unit, canonical):
     (sp,) = [s for s in sc.scan(text) if s.is_quantity]
     assert (sp.kind, sp.unit) == (kind, unit)
     assert sc.to_canonical(sp.value, sp.unit) == pytest.approx(canonical)
+
+
+def test_km_per_hours_and_worded_speeds_are_units():
+    """ "km/hours" and "km/hrs" had been no unit (a unit-less scalar: 90 fed as 90, not 25 m/s with convert_units, and
+    no speed kind); the worded speeds are in the table too, every case of a rate's unit reads, and the placeholder text
+    keeps the kind."""
+    sc = NumberScanner(NumberTextConfig(convert_units=True))
+    for text, unit, canonical in [
+        ("Cruising at 90 km/hours.", "km/hours", 25.0),
+        ("Cruising at 90 km/hrs.", "km/hrs", 25.0),
+        ("Cruising at 90 KM/HRS.", "KM/HRS", 25.0),
+        ("Cruising at 90 Km/Hours.", "Km/Hours", 25.0),
+        ("Cruising at 90 kilometers per hour.", "kilometers per hour", 25.0),
+        ("Cruising at 90 kilometres per hour.", "kilometres per hour", 25.0),
+        ("Cruising at 4 meters per second.", "meters per second", 4.0),
+        ("Cruising at 4 metres per second.", "metres per second", 4.0),
+    ]:
+        (sp,) = sc.scan(text)
+        assert (sp.is_quantity, sp.kind, sp.unit) == (True, "speed", unit), text
+        assert sc.to_canonical(sp.value, sp.unit) == pytest.approx(canonical), text
+        placeholder, values, _ = sc.replace(text)
+        assert values == pytest.approx([canonical]), text
+        assert [p.kind for p in sc.placeholder_spans(placeholder)] == ["speed"], text
+        assert sc.fill(placeholder, values) == text
+    assert UNITS["km/hours"] == UNITS["km/hrs"] == UNITS["km/h"]
+    # "hrs" alone stays a time.
+    assert [(s.kind, s.unit) for s in sc.scan("2 hrs")] == [("time", "hrs")]
 
 
 @pytest.mark.parametrize(

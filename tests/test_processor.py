@@ -348,6 +348,19 @@ def test_normalisation_and_units_round_trip(tok):
     ] == pytest.approx([10.0, 7.25], rel=1e-5)
 
 
+def test_km_per_hours_is_normalised_as_a_speed(tok):
+    """ "90 km/hours" had no unit: fed as a unit-less scalar (90, not normalised with the speed statistics nor converted
+    to m/s); it is a speed now, converted, normalised and written back in km/hours."""
+    cfg = NumberTextConfig(
+        convert_units=True, normalization="zscore", normalization_stats={"speed": {"mean": 20.0, "std": 5.0}}
+    )
+    proc = DriveCodeProcessor(tokenizer=tok, number_config=cfg)
+    for text in ("cruising at 90 km/hours", "cruising at 90 km/hrs"):
+        b = proc(text, return_tensors="pt")
+        assert values_at_tokens(b, 0, proc.number_token_id) == pytest.approx([1.0]), text  # (25 m/s - 20) / 5
+        assert proc.decode(b["input_ids"][0], b["number_values"][0], skip_special_tokens=True) == text
+
+
 def test_decode_kind_inferred_from_generated_context(tok):
     """A generated <number_token> is de-normalised with the kind its context implies."""
     cfg = NumberTextConfig(

@@ -27,8 +27,9 @@ from typing import Any
 NUMBER_TOKEN = "<number_token>"
 # Bumped whenever the scanner reads some text differently (saved as `number_scanner_version` in processor_config.json,
 # compared at load): 1, the rules up to 2026-12-24 (saved without the field); 2, rate units in any case, m/min and
-# km/hour.
-NUMBER_SCANNER_VERSION = 2
+# km/hour; 3, km/hours and km/hrs (with it, a change in writing, not reading: `splice_numbers` puts a blank between a
+# word character and a number written after it, so the text arm writes "speed<number_token>" as "speed 5").
+NUMBER_SCANNER_VERSION = 3
 
 
 def add_special_token(tokenizer: Any, token: str) -> int:
@@ -94,6 +95,8 @@ UNITS: dict[str, tuple[str, float]] = {
     "KPH": ("speed", 1 / 3.6),
     "km/hr": ("speed", 1 / 3.6),
     "km/hour": ("speed", 1 / 3.6),
+    "km/hours": ("speed", 1 / 3.6),
+    "km/hrs": ("speed", 1 / 3.6),
     "kmh": ("speed", 1 / 3.6),
     "kmph": ("speed", 1 / 3.6),
     "kph": ("speed", 1 / 3.6),
