@@ -264,13 +264,11 @@ def test_eval_scores_data_whose_targets_have_no_justification(trained, data_dir,
 def test_eval_answers_each_question_of_bddx_rows_that_asks_for_a_target(trained, tmp_path):
     from _helpers_data import BDDX_ROW
 
-    from drivecode_hf.data.loaders import load_drivegpt4_bddx
-
-    label_file = tmp_path / "BDD_X_testing_label.json"
-    label_file.write_text(json.dumps([{**BDDX_ROW, "id": f"{i}_3"} for i in range(3)]))
-    folder = tmp_path / "bddx"
+    folder = tmp_path / "bddx"  # the released label file as it is: loaded by its name
     folder.mkdir()
-    (folder / "test.json").write_text(json.dumps(load_drivegpt4_bddx(label_file)))
+    (folder / "BDD_X_testing_label.json").write_text(
+        json.dumps([{**BDDX_ROW, "id": f"{i}_3"} for i in range(3)])
+    )
     out = tmp_path / "metrics.json"
     argv = ["eval", "--checkpoint", str(trained), "--data", str(folder), "--max-new-tokens", "8",
             "--output", str(out)]  # fmt: skip

@@ -439,3 +439,15 @@ def test_a_folder_whose_splits_share_ids_is_warned_about(tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         load_driving_dataset(tmp_path)
+
+
+def test_filled_numbers_do_not_run_on_from_the_word_or_number_before(tmp_path):
+    # The released number variants may put a placeholder right after a word or another placeholder; the text
+    # must read back as the same numbers ("speed5" is an identifier, "-0.050.01" one garbled number).
+    row = json.loads(json.dumps(BDDX_ROW))
+    row["conversations"][5]["value"] = (
+        "Speed:<number_token> m/s, Turning angle: <number_token>, gap<number_token><number_token> m"
+    )
+    row["numbers"] = [5.31, -2.5, -0.05, 0.01]
+    (s,) = load_drivegpt4_bddx(_write(tmp_path / "BDD_X_training_label.json", [row]))
+    assert s["conversations"][5]["value"] == "Speed:5.31 m/s, Turning angle: -2.5, gap -0.05 0.01 m"

@@ -179,3 +179,33 @@ def test_a_bddx_clip_trains_and_is_answered_by_a_wrapped_llava_next(tmp_path):
     )
     assert result.n_samples == 3 and len(parsed) == 1
     assert all(f in ("speed", "steer", "action", "justification") for f in parsed[0].failed_fields)
+
+
+def test_a_folder_of_bddx_label_files_trains_and_evaluates_by_its_names(tmp_path):
+    # `--data` a folder holding the released file names: each file through its loader, the split from its name.
+    from drivecode_hf.data import load_driving_dataset
+
+    folder = tmp_path / "bddx"
+    folder.mkdir()
+    (folder / "BDD_X_training_label.json").write_text(
+        json.dumps([{**BDDX_ROW, "id": f"{i}_1"} for i in range(3)])
+    )
+    (folder / "BDD_X_testing_label.json").write_text(json.dumps([BDDX_ROW]))
+    data = load_driving_dataset(folder)
+    assert sorted(data) == ["test", "train"] and len(data["train"]) == 3
+    (row,) = data["test"].to_list()
+    assert (row["targets"]["speed"], row["targets"]["steer"]) == (5.31, -2.5) and row["scenario"] == "bddx"
+    assert row["conversations"][0]["value"].startswith("<image>\n<image>\n<image>\n")
+    (folder / "BDD_X_training_text_label.json").write_text(json.dumps([BDDX_ROW]))
+    with pytest.raises(ValueError, match="two files for split 'train'"):
+        load_driving_dataset(folder)
+
+
+def test_an_omnidrive_path_data_folder_loads_its_trajectories(tmp_path):
+    from drivecode_hf.data import load_driving_dataset
+
+    folder = tmp_path / "omnidrive_json" / "path_data" / "text"
+    folder.mkdir(parents=True)
+    (folder / "test.json").write_text(json.dumps([OMNI_ROW]))
+    (row,) = load_driving_dataset(folder, split="test").to_list()
+    assert row["targets"]["waypoints"][5] == [6.0, 0.5] and row["scenario"] == "omnidrive"

@@ -96,6 +96,12 @@ def _positive_float(text: str) -> float:
     return value
 
 
+DATA_HELP = (
+    "a folder written by `drivecode data`, or of LLaVA `<split>.json` files, DriveGPT4 BDD-X label files "
+    "(`BDD_X_training_label.json`, `BDD_X_testing_label.json`) or OmniDrive `path_data` files (docs/data.md)"
+)
+
+
 def _data_folder(text: str) -> str:
     path = Path(text).expanduser()
     if not path.exists():
@@ -103,7 +109,10 @@ def _data_folder(text: str) -> str:
             f"no such folder: {text} (make one with `drivecode data --output DIR`)"
         )
     if not path.is_dir():
-        raise argparse.ArgumentTypeError(f"{text} is a file; expected a folder written by `drivecode data`")
+        raise argparse.ArgumentTypeError(
+            f"{text} is a file; expected a folder of split files (written by `drivecode data`, or holding LLaVA "
+            "`<split>.json`, DriveGPT4 BDD-X or OmniDrive files)"
+        )
     return str(path)
 
 
@@ -839,7 +848,7 @@ def build_parser(suppress_defaults: dict[str, list[str]] | None = None) -> argpa
     p.set_defaults(func=_cmd_data, **suppressed("data"))
 
     p = sub.add_parser("train", help="train one arm with the HF Trainer (works under torchrun / accelerate)")
-    p.add_argument("--data", required=True, type=_data_folder, help="a folder written by `drivecode data`")
+    p.add_argument("--data", required=True, type=_data_folder, help=DATA_HELP)
     p.add_argument(
         "--output", required=True, help="new or empty folder (or an earlier `drivecode train` output)"
     )
@@ -907,7 +916,7 @@ def build_parser(suppress_defaults: dict[str, list[str]] | None = None) -> argpa
 
     p = sub.add_parser("eval", help="evaluate a checkpoint folder on a data split")
     p.add_argument("--checkpoint", required=True, type=_model_folder, help="a saved model folder")
-    p.add_argument("--data", required=True, type=_data_folder, help="a folder written by `drivecode data`")
+    p.add_argument("--data", required=True, type=_data_folder, help=DATA_HELP)
     p.add_argument("--split", default="test", help="split to evaluate")
     p.add_argument("--max-samples", type=_positive_int, default=None, help="first N samples (default: all)")
     p.add_argument("--batch-size", type=_positive_int, default=64, help="prompts generated together")

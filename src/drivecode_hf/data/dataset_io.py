@@ -25,7 +25,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from .loaders import _load_normalised, load_llava_json
+from .loaders import _load_normalised, load_llava_json, split_of
 
 __all__ = [
     "DATASET_ENTRIES",
@@ -379,11 +379,12 @@ def _split_files(path: Path, listed: list[str] | None) -> dict[str, Path]:
     for p in sorted(path.iterdir()):
         if p.suffix not in (".json", ".jsonl") or p.stem == "meta":
             continue
-        if p.stem in found:
+        split = split_of(p)  # (a DriveGPT4 BDD-X label file's split is in its name)
+        if split in found:
             raise ValueError(
-                f"{path}: two files for split {p.stem!r}, {found[p.stem].name} and {p.name}; keep one of them"
+                f"{path}: two files for split {split!r}, {found[split].name} and {p.name}; keep one of them"
             )
-        found[p.stem] = p
+        found[split] = p
     return found
 
 

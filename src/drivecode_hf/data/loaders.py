@@ -37,7 +37,9 @@ __all__ = [
     "load_drivegpt4_bddx",
     "load_llava_json",
     "load_omnidrive_path_data",
+    "public_format",
     "read_json_rows",
+    "split_of",
     "validate_rows",
 ]
 
@@ -284,8 +286,38 @@ def load_llava_json(path: str | Path) -> list[dict]:
     return rows
 
 
+_BDDX_FILE_RE = re.compile(r"^BDD_X_.*label$", re.IGNORECASE)
+
+
+def public_format(path: str | Path) -> str | None:
+    """The public layout a data file is in, by its name and place: `"bddx"` for a DriveGPT4 BDD-X label file
+    (`BDD_X_testing_label.json`, `BDD_X_training_text_label.json`, ...), `"omnidrive"` for a file in an OmniDrive
+    `path_data` folder (`.../path_data/number/test.json`), else `None` (LLaVA conversations, or a folder written
+    by `drivecode data`)."""
+    path = Path(path)
+    if _BDDX_FILE_RE.match(path.stem):
+        return "bddx"
+    if "path_data" in path.parent.parts:
+        return "omnidrive"
+    return None
+
+
+def split_of(path: str | Path) -> str:
+    """The split a data file holds: a BDD-X label file's from its name (`BDD_X_testing_label` -> `test`), else
+    the file's stem (`test.json` -> `test`)."""
+    path = Path(path)
+    return _split_from_name(path) if public_format(path) == "bddx" else path.stem
+
+
 def _load_normalised(path: Path, split: str | None) -> list[dict]:
-    """`load_llava_json` rows with the uniform keys of `_normalise_row` (errors name the file and row or line)."""
+    """The rows of a data file with the uniform keys of `_normalise_row` (errors name the file and row or line):
+    a DriveGPT4 BDD-X or OmniDrive file (`public_format`) through its loader, else `load_llava_json`'s rows."""
+    layout = public_format(path)
+    if layout is not None:
+        rows = (load_drivegpt4_bddx if layout == "bddx" else load_omnidrive_path_data)(path)
+        out = [_normalise_row(row, split, _where(path, i, row)) for i, row in enumerate(rows)]
+        _check_column_kinds(out, path, None)
+        return out
     rows, lines = _read_rows(path)
     validate_rows(rows, source=path, lines=lines)
     out = [_normalise_row(row, split, _where(path, i, row, lines)) for i, row in enumerate(rows)]
@@ -405,7 +437,11 @@ def _fill_number_tokens(row: dict, where: str) -> list[dict]:
             value = next(it)
             if not _finite_number(value):
                 raise ValueError(f"{where}: {key!r} holds {value!r:.60}, not a finite number")
-            text += _number_text(value) + part
+            # A blank where the number would run on from a word or the number before it ("speed<number_token>",
+            # "<number_token><number_token>"): the processor would not read "speed5" or "-0.050.01" back (the
+            # rule of `splice_numbers`).
+            glued = text[-1:].isascii() and (text[-1:].isalnum() or text[-1:] == "_")
+            text += (" " if glued else "") + _number_text(value) + part
         out.append({**turn, "value": text})
     return out
 
