@@ -27,6 +27,7 @@ from _helpers_vlm import (
 from transformers import LlamaConfig, LlamaForCausalLM, LogitsProcessor, LogitsProcessorList, pipeline
 
 from drivecode_hf import (
+    DriveCodeProcessor,
     DriveCodeVLMConfig,
     DriveCodeVLMForConditionalGeneration,
     DriveCodeVLMProcessor,
@@ -244,6 +245,107 @@ def test_processor_multi_turn_multi_image_labels_every_answer(wrapped):
     assert values[~values.isnan()].tolist() == pytest.approx([3.0, 4.0, 5.0, 6.5])
     with torch.no_grad():
         assert torch.isfinite(model(**batch).loss)
+
+
+# Qwen3-style: an empty <think> block only on an assistant turn after the last user message, so the chat rendered up
+# to an earlier answer is not a prefix of the whole chat. CONTENT: typed parts (the VLM's) or a string (the text
+# processor's), images written as `<image>\n`.
+_THINK_TEMPLATE = (
+    "{%- set ns = namespace(last_query=0) -%}"
+    "{%- for m in messages -%}{%- if m['role'] == 'user' -%}{%- set ns.last_query = loop.index0 -%}"
+    "{%- endif -%}{%- endfor -%}"
+    "{%- for m in messages -%}{{ '<|' + m['role'] + '|>\n' }}"
+    "{%- if m['role'] == 'assistant' and loop.index0 > ns.last_query and loop.last -%}"
+    "{{ '<think>\n\n</think>\n\n' }}{%- endif -%}"
+    "CONTENT{{ eos_token + '\n' }}{%- endfor -%}"
+    "{%- if add_generation_prompt -%}{{ '<|assistant|>\n' }}{%- endif -%}"
+)
+
+
+def _one_image_token_per_image(row: dict, expansions: list[list[int]], image_id: int) -> dict:
+    """A processor row (`input_ids`, `number_values`, `labels`) with each image's expansion (in order) written as
+    one image token, as a text processor reads a prompt's `<image>`."""
+    ids = row["input_ids"]
+    out, start = {key: [] for key in row}, 0
+    for expansion in expansions:
+        at = next(j for j in range(start, len(ids)) if ids[j : j + len(expansion)] == expansion)
+        for key in row:
+            out[key] += row[key][start:at]
+        out["input_ids"].append(image_id)
+        out["number_values"].append(math.nan)
+        out["labels"].append(-100)
+        start = at + len(expansion)
+    return {key: out[key] + row[key][start:] for key in row}
+
+
+def test_processor_labels_every_answer_with_a_template_that_renders_the_last_answer_otherwise(wrapped):
+    """A template that is not prefix-stable (Qwen3's <think> block) was refused; each earlier answer is now found by
+    its content as `DriveCodeProcessor` finds it: the row, its values and its labels are the text processor's, each
+    image expanded by the VLM's processor, and the labels cover the answers (with what closes them) only."""
+    _, stock_processor, _, processor = wrapped
+    parts = (
+        "{%- for c in m['content'] -%}{%- if c['type'] == 'image' -%}{{ '<image>\n' }}{%- else -%}{{ c['text'] }}"
+        "{%- endif -%}{%- endfor -%}"
+    )
+    think = DriveCodeVLMProcessor(
+        image_processor=processor.image_processor,
+        tokenizer=processor.tokenizer,
+        vlm_processor_class=processor.vlm_processor_class,
+        vlm_processor_kwargs=processor.vlm_processor_kwargs,
+        number_config=processor.number_config,
+        chat_template=_THINK_TEMPLATE.replace("CONTENT", parts),
+    )
+    texts = ["Speed 3 m/s. Next?", "Go 4 m/s.", "And at 5 m/s?", "Stop at 6.5 m/s."]
+    conversation = [
+        {
+            "role": role,
+            "content": ([{"type": "image"}] if role == "user" else []) + [{"type": "text", "text": t}],
+        }
+        for role, t in zip(["user", "assistant"] * 2, texts)
+    ]
+    images = _images()
+    batch = think(text=[conversation], images=[images])
+    values = batch["number_values"][0]
+    assert values[~values.isnan()].tolist() == pytest.approx([3.0, 4.0, 5.0, 6.5])
+    labels = batch["labels"][0]
+    eos = processor.tokenizer.eos_token
+    assert processor.tokenizer.decode(labels[labels != -100]) == (
+        f"Go <number_token> m/s.{eos}\n<think>\n\n</think>\n\nStop at <number_token> m/s.{eos}\n"
+    )
+    # The same as DriveCodeProcessor with the template over string content, `<image>` written in the prompts.
+    text_processor = DriveCodeProcessor(
+        tokenizer=processor.tokenizer,
+        number_config=processor.number_config,
+        chat_template=_THINK_TEMPLATE.replace("CONTENT", "{{ m['content'] }}"),
+    )
+    text_conversation = [
+        {"role": m["role"], "content": ("<image>\n" if m["role"] == "user" else "") + t}
+        for m, t in zip(conversation, texts)
+    ]
+    expected = text_processor(text_conversation, allow_special_tokens=True)
+    row = {key: batch[key][0].tolist() for key in ("input_ids", "number_values", "labels")}
+    expansions = [
+        stock_processor(text=["<image>"], images=[[image]], add_special_tokens=False)["input_ids"][0]
+        for image in images
+    ]
+    row = _one_image_token_per_image(row, expansions, processor.image_token_id)
+    assert row["input_ids"] == expected["input_ids"]
+    assert row["labels"] == expected["labels"]
+    assert row["number_values"] == pytest.approx(expected["number_values"], nan_ok=True)
+    # The VLM's own image inputs; an empty earlier answer cannot be told apart and is refused, as by the text processor.
+    stock = stock_processor(
+        text=[think.apply_chat_template(conversation)], images=[images], return_tensors="pt"
+    )
+    assert torch.equal(batch["pixel_values"], stock["pixel_values"])
+    empty = [
+        *conversation[:1],
+        {"role": "assistant", "content": [{"type": "text", "text": ""}]},
+        *conversation[2:],
+    ]
+    with pytest.raises(
+        ValueError, match="DriveCodeVLMProcessor: sample 0, turn 1: cannot locate the assistant turn"
+    ):
+        think(text=[empty], images=[images])
 
 
 def test_processor_left_pads_numbers_with_their_tokens(wrapped):

@@ -19,9 +19,10 @@ import dataclasses
 import functools
 import math
 import numbers
+import operator
 import os
 import re
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from typing import Any
 
 from transformers import BatchFeature
@@ -244,6 +245,53 @@ def final_message_span(full: str, content: str, sample: int, owner: str) -> tupl
             f"{owner}: sample {sample}: cannot locate the final message in the rendered chat template."
         )
     return start, len(full)
+
+
+def assistant_turn_spans(
+    messages: list[dict],
+    full: str,
+    render: Callable[[list[dict], bool], str],
+    sample: int,
+    owner: str,
+    text_of: Callable[[dict], str] = operator.itemgetter("content"),
+) -> list[tuple[int, int]]:
+    """The character spans of the assistant turns of `messages` in `full`, the chat rendered whole (with a
+    generation prompt or a prefill, or not). `render(messages, add_generation_prompt)` renders part of the chat,
+    `text_of(message)` is a turn's text as the template writes it.
+
+    A turn runs from the end of the chat before it with a generation prompt to the end of the chat up to it, where
+    the template is prefix-stable; otherwise it is found by its text (and what closes it), in order. A turn that
+    cannot be located is a `ValueError` naming it. Shared by `DriveCodeProcessor` and `DriveCodeVLMProcessor`."""
+    spans = []
+    for i, message in enumerate(messages):
+        if message["role"] != "assistant":
+            continue
+        upto = render(messages[: i + 1], False)
+        prefix = render(messages[:i], True) if i else ""
+        if i and upto.startswith(prefix) and full.startswith(upto):
+            spans.append((len(prefix), len(upto)))
+            continue
+        # Templates that are not prefix-stable (e.g. a default system prompt): find the content instead.
+        content = text_of(message)
+        at = upto.rfind(content)
+        if at >= 0 and full.startswith(upto):
+            spans.append((at, len(upto)))
+            continue
+        # A template that renders the last assistant turn otherwise (Qwen3's `<think>` block after the last
+        # user message): the turn is its content and what closes it (`upto`'s end after the content), found
+        # in the whole chat from where the chat up to this turn stops matching it (past the turns before: a
+        # user message with the same text is not the answer); an empty answer cannot be told apart.
+        closing = upto[at + len(content) :] if at >= 0 and content else None
+        begin = max(len(os.path.commonprefix([prefix, full])), spans[-1][1] if spans else 0)
+        start = full.find(content, begin) if closing is not None else -1
+        end = start + len(content) + len(closing or "")
+        if start < 0 or full[start + len(content) : end] != closing:
+            raise ValueError(
+                f"{owner}: sample {sample}, turn {i}: cannot locate the assistant turn in the rendered chat "
+                f"template."
+            )
+        spans.append((start, end))
+    return spans
 
 
 def _as_floats(x: Any) -> list[float]:
@@ -647,36 +695,7 @@ class DriveCodeProcessor(ProcessorMixin):
                 spans.append(final_message_span(full, final["content"], sample, "DriveCodeProcessor"))
             return full, spans
         full = render(messages, add_generation_prompt)
-        spans = []
-        for i, message in enumerate(messages):
-            if message["role"] != "assistant":
-                continue
-            upto = render(messages[: i + 1], False)
-            prefix = render(messages[:i], True) if i else ""
-            if i and upto.startswith(prefix) and full.startswith(upto):
-                spans.append((len(prefix), len(upto)))
-                continue
-            # Templates that are not prefix-stable (e.g. a default system prompt): find the content instead.
-            content = message["content"]
-            at = upto.rfind(content)
-            if at >= 0 and full.startswith(upto):
-                spans.append((at, len(upto)))
-                continue
-            # A template that renders the last assistant turn otherwise (Qwen3's `<think>` block after the last
-            # user message): the turn is its content and what closes it (`upto`'s end after the content), found
-            # in the whole chat from where the chat up to this turn stops matching it (past the turns before: a
-            # user message with the same text is not the answer); an empty answer cannot be told apart.
-            closing = upto[at + len(content) :] if at >= 0 and content else None
-            begin = max(len(os.path.commonprefix([prefix, full])), spans[-1][1] if spans else 0)
-            start = full.find(content, begin) if closing is not None else -1
-            end = start + len(content) + len(closing or "")
-            if start < 0 or full[start + len(content) : end] != closing:
-                raise ValueError(
-                    f"DriveCodeProcessor: sample {sample}, turn {i}: cannot locate the assistant turn in the "
-                    f"rendered chat template."
-                )
-            spans.append((start, end))
-        return full, spans
+        return full, assistant_turn_spans(messages, full, render, sample, "DriveCodeProcessor")
 
     def _prepare(
         self,

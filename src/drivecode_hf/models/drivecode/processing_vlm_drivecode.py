@@ -30,6 +30,7 @@ from .processing_drivecode import (
     DriveCodeProcessor,
     _check_number_mode,
     _shift_pairs,
+    assistant_turn_spans,
     check_continue_final_message,
     final_message_span,
     refuse_chat_template_inputs,
@@ -75,6 +76,10 @@ def _open_stored_image(image: Any) -> Any:
     raise ValueError(
         f"DriveCodeVLMProcessor: an image dict needs 'bytes' or 'path', got keys {sorted(image)}."
     )
+
+
+def _text_of_message(message: dict) -> str:
+    return "".join(part["text"] for part in message["content"] if part["type"] == "text")
 
 
 @functools.cache
@@ -323,18 +328,10 @@ class DriveCodeVLMProcessor(ProcessorMixin):
         else:
             full = self._render(messages, add_generation_prompt)
             head, final = messages, None
-        spans = []
-        for k, message in enumerate(head):
-            if message["role"] != "assistant":
-                continue
-            upto = self._render(messages[: k + 1], False)
-            prefix = self._render(messages[:k], True) if k else ""
-            if not (upto.startswith(prefix) and full.startswith(upto)):
-                raise ValueError(
-                    f"DriveCodeVLMProcessor: sample {i}, turn {k}: the chat template is not prefix-stable, so the "
-                    f"assistant turn cannot be located for the labels."
-                )
-            spans.append((len(prefix), len(upto)))
+        # The text processor's rules (an assistant turn holds text parts only, written one after the other).
+        spans = assistant_turn_spans(
+            head, full, self._render, i, "DriveCodeVLMProcessor", text_of=_text_of_message
+        )
         if final is not None and final["role"] == "assistant":
             texts = [p["text"] for p in final["content"] if p["type"] == "text"]
             end = final_message_span(full, texts[-1] if texts else "", i, "DriveCodeVLMProcessor")[1]
