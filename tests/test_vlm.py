@@ -370,18 +370,53 @@ def test_processor_errors_name_the_problem(wrapped):
         processor(text="speed 3 m/s", truncation=True)
 
 
-def test_processor_refuses_a_batch_mixing_prompts_and_conversations_by_default(wrapped):
-    """The default add_special_tokens is True for a prompt and False for a conversation, but the VLM's processor
-    encodes the batch in one call: a mixed batch is refused, naming the samples (the prompt had silently lost its
-    special tokens); an explicit add_special_tokens still encodes it."""
+def test_processor_encodes_each_sample_of_a_batch_mixing_prompts_and_conversations_as_alone(
+    wrapped, monkeypatch
+):
+    """The default add_special_tokens is per sample, True for a prompt and False for a conversation, as in
+    `DriveCodeProcessor`; the VLM's processor takes one for the batch, so such a batch was refused. Each row (its
+    padding aside) is now the row of its sample alone, images included, on either padding side, and the image
+    inputs are the VLM processor's for the batch."""
     *_, processor = wrapped
-    conv = driving_conversation(with_image=False)[:1]
+    bos = processor.tokenizer.bos_token_id
+    prompt = f"{processor.vlm_processor.image_token}\nThe ego car drives at 3 m/s. Predict the speed in 2 s."
+    samples = [prompt, driving_conversation(), "gap 2 m, lead at 7.5 m/s"]
+    images = [[random_image(20, 30, 0)], [random_image(32, 16, 1)], []]
+    for side in ("right", "left"):
+        batch = processor(text=samples, images=images, padding_side=side)
+        assert "labels" not in batch
+        kept = batch["attention_mask"].bool()
+        assert kept[:, -1 if side == "left" else 0].all()
+        for i, (sample, frames) in enumerate(zip(samples, images)):
+            alone = processor(text=[sample], images=[frames] if frames else None, return_labels=False)
+            for key in ("input_ids", "number_values", "number_pair_ids"):
+                torch.testing.assert_close(
+                    batch[key][i][kept[i]], alone[key][0], rtol=0, atol=0, equal_nan=True, msg=f"{i} {key}"
+                )
+        assert [batch["input_ids"][i][kept[i]][0] == bos for i in range(3)] == [True, False, True]
+        # (the image inputs of one call for the whole batch: LLaVA-NeXT pads its tiles to the batch's most)
+        whole = processor(text=samples, images=images, padding_side=side, add_special_tokens=False)
+        for key in set(whole) - {"input_ids", "attention_mask", "number_values", "number_pair_ids"}:
+            assert torch.equal(batch[key], whole[key]), key
+    # Text-only samples as lists (the collator's path) too; an explicit add_special_tokens is one for the batch.
+    text_only = [driving_conversation(with_image=False), samples[2]]
+    for flag in (None, False):
+        lists = processor(text=text_only, add_special_tokens=flag, return_tensors=None)
+        alone = processor(text=samples[2], add_special_tokens=flag, return_tensors=None)
+        assert lists["input_ids"][1] == alone["input_ids"]
+        assert (lists["input_ids"][1][0] == bos) == (flag is None)
+    # Without padding the rows must come out of one length (a prompt that is a conversation's rendering here).
+    user_turn = driving_conversation(with_image=False)[:1]
+    same_length = [processor.apply_chat_template(user_turn), user_turn]
+    assert processor(text=same_length, add_special_tokens=False, padding=False)["input_ids"].shape[0] == 2
+    with pytest.raises(ValueError, match=r"padding=False, but the rows have \[\d+, \d+\] tokens"):
+        processor(text=same_length, padding=False)
+    # A tokenizer whose special tokens are not a fixed head and tail around a text: refused, naming the samples.
+    monkeypatch.setattr(processor._numbers, "_added_special_tokens", lambda: ([], []))
     with pytest.raises(
         ValueError, match=r"mixes prompts \(samples \[0, 2\]\) and conversations \(samples \[1\]\)"
     ):
-        processor(text=["speed 3 m/s", conv, "gap 2 m"])
-    mixed = processor(text=["speed 3 m/s", conv], add_special_tokens=False)
-    assert mixed["input_ids"].shape[0] == 2
+        processor(text=samples, images=images)
 
 
 def test_processor_checks_each_samples_images_and_reads_empty_lists_as_none(wrapped):

@@ -379,6 +379,69 @@ class DriveCodeVLMProcessor(ProcessorMixin):
             position = found + width
         return labels
 
+    def _prompt_special_tokens(self, is_conv: list[bool]) -> tuple[list[int], list[int]]:
+        """The ids the tokenizer adds before and after a text, for the prompts of a batch that also holds
+        conversations; such a batch is refused, naming the samples, where they are not a fixed head and tail around
+        the text (the probe of `DriveCodeProcessor._added_special_tokens` does not find them)."""
+        head, tail = self._numbers._added_special_tokens()
+        probe = self.tokenizer.encode("a", add_special_tokens=False)
+        if head + probe + tail != self.tokenizer.encode("a", add_special_tokens=True):
+            prompts = [i for i, conv in enumerate(is_conv) if not conv]
+            conversations = [i for i, conv in enumerate(is_conv) if conv]
+            raise ValueError(
+                f"DriveCodeVLMProcessor: the batch mixes prompts (samples {prompts}) and conversations (samples "
+                f"{conversations}), which take different special tokens (add_special_tokens True and False), and "
+                f"this tokenizer's special tokens are not a fixed head and tail around a text that could be added to "
+                f"the prompts; encode them in separate calls, or pass add_special_tokens explicitly."
+            )
+        return head, tail
+
+    def _add_special_tokens(
+        self,
+        encoded: BatchFeature,
+        flags: list[bool],
+        added: tuple[list[int], list[int]],
+        padding: bool | str,
+        padding_side: str | None,
+    ) -> None:
+        """Puts the tokenizer's special tokens (`added`: head, tail) around each row of `encoded` (the VLM
+        processor's batch, encoded without) whose flag is set, in place, and pads the rows again: each row is then
+        the VLM processor's row for its sample alone. The inputs shaped as `input_ids` (its mask, a family's token
+        types) are per token: the special tokens get mask 1 and type 0."""
+        ids = encoded["input_ids"]
+        kept = encoded["attention_mask"].bool()  # (batch, seq): each row without its padding
+        keys = [k for k, v in encoded.items() if isinstance(v, torch.Tensor) and v.shape == ids.shape]
+
+        def around(key: str, row: torch.Tensor) -> torch.Tensor:
+            dtype = encoded[key].dtype
+            if key == "input_ids":
+                head, tail = (torch.tensor(tokens, dtype=dtype) for tokens in added)
+            else:
+                head, tail = (torch.full((len(t),), int(key == "attention_mask"), dtype=dtype) for t in added)
+            return torch.cat([head, row, tail])
+
+        rows = [{k: encoded[k][i][kept[i]] for k in keys} for i in range(len(flags))]
+        rows = [{k: around(k, v) for k, v in row.items()} if flag else row for row, flag in zip(rows, flags)]
+        lengths = [len(row["input_ids"]) for row in rows]
+        width = max(ids.shape[1], *lengths)
+        if padding in (False, None, "do_not_pad") and min(lengths) < width:
+            raise ValueError(
+                f"DriveCodeVLMProcessor: padding={padding!r}, but the rows have {sorted(set(lengths))} tokens once "
+                f"the prompts (samples {[i for i, flag in enumerate(flags) if flag]}) have their special tokens; "
+                f"pass padding=True."
+            )
+        side = padding_side or getattr(self.tokenizer, "padding_side", "right")
+        for key in keys:
+            fill = self.tokenizer.pad_token_id if key == "input_ids" else 0
+            padded = torch.full((len(rows), width), fill, dtype=encoded[key].dtype)
+            for i, row in enumerate(rows):
+                n = len(row[key])
+                if side == "left":
+                    padded[i, width - n :] = row[key]
+                else:
+                    padded[i, :n] = row[key]
+            encoded[key] = padded
+
     def __call__(
         self,
         text: str | list[str] | Sequence[dict] | list[Sequence[dict]] | None = None,
@@ -414,8 +477,8 @@ class DriveCodeVLMProcessor(ProcessorMixin):
                 open for the model to continue (a prefill), as `DriveCodeProcessor.__call__` does.
             padding (`bool` or `str`, *optional*, defaults to `True`), padding_side (`str`, *optional*): as for
                 tokenizers (use `padding_side="left"` for batched generation).
-            add_special_tokens (`bool`, *optional*): defaults to `True` for prompts and `False` for conversations
-                (the template writes its own); a batch mixing both needs it passed explicitly.
+            add_special_tokens (`bool`, *optional*): defaults, per sample, to `True` for prompts and `False` for
+                conversations (the template writes its own), also in a batch mixing both.
             return_tensors (`str`, *optional*, defaults to `"pt"`): `"pt"`, or `None` for unpadded lists per
                 sample (text-only samples: the `datasets.map` / collator path of training).
             allow_special_tokens (`bool`, *optional*, defaults to `False`): by default a prompt or text part that
@@ -470,18 +533,15 @@ class DriveCodeVLMProcessor(ProcessorMixin):
             raise ValueError(
                 "DriveCodeVLMProcessor: return_labels=True needs conversations (assistant turns)."
             )
-        if add_special_tokens is None:
-            # The default is per sample (True for prompts, False for conversations), but the VLM's processor
-            # encodes the batch in one call: a batch mixing both is refused rather than a prompt losing its BOS.
-            if any(is_conv) and not all(is_conv):
-                prompts = [i for i, conv in enumerate(is_conv) if not conv]
-                conversations = [i for i, conv in enumerate(is_conv) if conv]
-                raise ValueError(
-                    f"DriveCodeVLMProcessor: the batch mixes prompts (samples {prompts}) and conversations "
-                    f"(samples {conversations}), which take different special tokens (add_special_tokens True "
-                    f"and False); encode them in separate calls, or pass add_special_tokens explicitly."
-                )
-            add_special_tokens = not any(is_conv)
+        # Per sample by default, as in `DriveCodeProcessor`: True for a prompt, False for a conversation (its
+        # template writes them), also in a batch mixing both.
+        flags = (
+            [not conv for conv in is_conv]
+            if add_special_tokens is None
+            else [add_special_tokens] * len(batch)
+        )
+        mixed = len(set(flags)) > 1
+        added = self._prompt_special_tokens(is_conv) if mixed else None
 
         rendered, values, pairs, spans, inline = [], [], [], [], []
         prompt_ph = NUMBER_MODES[mode].numbers_in
@@ -522,10 +582,18 @@ class DriveCodeVLMProcessor(ProcessorMixin):
             images = self._images_per_sample(rendered, images)
             images = images if any(images) else None  # `[]` / `[[], []]` for image-less samples: no images
 
-        call_kwargs = {"padding": padding, "add_special_tokens": add_special_tokens, "return_tensors": "pt"}
+        call_kwargs = {
+            "padding": padding,
+            "add_special_tokens": False if mixed else flags[0],
+            "return_tensors": "pt",
+        }
         if padding_side is not None:
             call_kwargs["padding_side"] = padding_side
         encoded = self.vlm_processor(text=rendered, images=images, **call_kwargs)
+        if mixed:
+            # The VLM's processor takes one add_special_tokens for the batch: it encoded the batch without, and the
+            # prompts get the tokenizer's here (the image inputs and the expanded image tokens are its own).
+            self._add_special_tokens(encoded, flags, added, padding, padding_side)
         input_ids, attention_mask = encoded["input_ids"], encoded["attention_mask"]
 
         number_values_out = torch.full(input_ids.shape, math.nan, dtype=torch.float32)
@@ -543,7 +611,7 @@ class DriveCodeVLMProcessor(ProcessorMixin):
                 pair_ids_out[i, positions] = torch.tensor(pairs[i] or [-1] * len(values[i]), dtype=torch.long)
             if labels_out is not None:
                 kept = attention_mask[i].bool()  # the row without its padding (either side)
-                row = self._label_row(rendered[i], spans[i], input_ids[i][kept].tolist(), add_special_tokens)
+                row = self._label_row(rendered[i], spans[i], input_ids[i][kept].tolist(), flags[i])
                 labels_out[i, kept] = torch.tensor(row, dtype=torch.long)
 
         data = {k: v for k, v in encoded.items() if k not in ("token_type_ids", "offset_mapping")}
