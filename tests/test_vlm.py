@@ -348,6 +348,23 @@ def test_processor_labels_every_answer_with_a_template_that_renders_the_last_ans
         think(text=[empty], images=[images])
 
 
+def test_processor_labels_an_opening_answer_from_its_text_as_the_text_processor_does(wrapped):
+    """A chat that opens with an assistant turn: the turn is found by its text (`assistant_turn_spans`, shared with
+    `DriveCodeProcessor`), so what the template writes before it, its header here, is not labelled (the VLM
+    processor labelled the chat from its first character)."""
+    *_, processor = wrapped
+    texts = ["Hello, speed 3 m/s.", "Next?", "Go 4 m/s."]
+    chat = [
+        {"role": role, "content": [{"type": "text", "text": text}]}
+        for role, text in zip(["assistant", "user", "assistant"], texts)
+    ]
+    labels = processor(text=[chat])["labels"][0]
+    eos = processor.tokenizer.eos_token
+    assert processor.tokenizer.decode(labels[labels != -100]) == (
+        f"Hello, speed <number_token> m/s.{eos}\nGo <number_token> m/s.{eos}\n"
+    )
+
+
 def test_processor_left_pads_numbers_with_their_tokens(wrapped):
     *_, processor = wrapped
     batch = processor(text=_prompts(), images=_images(), add_generation_prompt=True, padding_side="left")
