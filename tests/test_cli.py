@@ -284,6 +284,26 @@ def test_eval_answers_each_question_of_bddx_rows_that_asks_for_a_target(trained,
         assert "(answer to turn" in reason and "accel" not in reason and "waypoints" not in reason
 
 
+def test_eval_scores_omnidrive_scene_answers_as_text_unless_told_not_to(trained, tmp_path):
+    folder = tmp_path / "omnidrive_json" / "path_data" / "text"
+    folder.mkdir(parents=True)
+    pt = "[PT, (1.00, 0.00), (2.00, 0.10), (3.00, 0.20), (4.00, 0.30), (5.00, 0.40), (6.00, 0.50)]"
+    rows = [{"id": f"s{i}", "conversations": [
+        {"from": "human", "value": "Describe the scene."}, {"from": "gpt", "value": "A junction with a truck ahead."},
+        {"from": "human", "value": "Plan the ego trajectory."}, {"from": "gpt", "value": pt}]} for i in range(2)]  # fmt: skip
+    (folder / "test.json").write_text(json.dumps(rows))
+    out = tmp_path / "metrics.json"
+    argv = ["eval", "--checkpoint", str(trained), "--data", str(folder), "--max-new-tokens", "4",
+            "--output", str(out)]  # fmt: skip
+    assert main(argv) == 0
+    metrics = json.loads(out.read_text())
+    assert metrics["answer_text_n"] == 2 and "answer_bleu4" in metrics and "answer_cider" in metrics
+    assert metrics["field_failures"]["waypoints"] + metrics["field_evaluated"]["waypoints"] == 2
+    assert main([*argv, "--no-text-answers"]) == 0
+    metrics = json.loads(out.read_text())
+    assert metrics["answer_text_n"] == 0 and "answer_bleu4" not in metrics
+
+
 def test_test_rows_the_evaluation_cannot_score_are_refused_before_training_or_answering(
     trained, data_dir, tmp_path, capsys
 ):

@@ -147,7 +147,9 @@ def test_answer_samples_prompts_each_question_with_the_turns_before_it(bddx, omn
         )
 
     monkeypatch.setattr(experiment, "generate_answers", oracle)
-    parsed, result = experiment.answer_samples(None, None, [bddx, omnidrive], batch_size=2)
+    answers = experiment.answer_samples(None, None, [bddx, omnidrive], batch_size=2)
+    parsed, result = answers.parsed, answers.result
+    assert answers.text_answers == []  # (text_answers=False: only the questions that give targets)
     assert [len(c) for c in asked] == [1, 3, 5, 3]  # BDD-X: action, why, speed; OmniDrive: the trajectory
     assert all(c[-1]["from"] == "human" for c in asked) and asked[2] == bddx["conversations"][:5]
     assert result.n_samples == 4
@@ -174,9 +176,10 @@ def test_a_bddx_clip_trains_and_is_answered_by_a_wrapped_llava_next(tmp_path):
     batch = processor(text=[sample["conversations"]], images=[frames], return_tensors="pt")
     assert batch["image_sizes"].shape[0] == 3
     assert (batch["labels"] != -100).any() and torch.isfinite(model(**batch).loss)
-    parsed, result = answer_samples(
+    answers = answer_samples(
         model, processor, [{**sample, "images": frames}], max_new_tokens=4, progress=False
     )
+    parsed, result = answers.parsed, answers.result
     assert result.n_samples == 3 and len(parsed) == 1
     assert all(f in ("speed", "steer", "action", "justification") for f in parsed[0].failed_fields)
 
@@ -209,3 +212,25 @@ def test_an_omnidrive_path_data_folder_loads_its_trajectories(tmp_path):
     (folder / "test.json").write_text(json.dumps([OMNI_ROW]))
     (row,) = load_driving_dataset(folder, split="test").to_list()
     assert row["targets"]["waypoints"][5] == [6.0, 0.5] and row["scenario"] == "omnidrive"
+
+
+def test_text_answers_adds_the_questions_that_give_no_target(omnidrive, bddx, monkeypatch):
+    from drivecode_hf.training import experiment
+
+    plan = scored_turns(omnidrive["conversations"], omnidrive["targets"], text_answers=True)
+    assert plan == [ScoredTurn(0, (), (), "A junction with a truck ahead."), ScoredTurn(2, ("waypoints",))]
+    assert scored_turns(bddx["conversations"], bddx["targets"], text_answers=True) == scored_turns(
+        bddx["conversations"], bddx["targets"]
+    )  # (every BDD-X question gives a target)
+
+    def echo(model, processor, samples, **kwargs):  # answers each question with its reference answer
+        texts = [omnidrive["conversations"][len(s["conversations"])]["value"] for s in samples]
+        return experiment.GenerationResult(
+            texts, [1] * len(texts), 0.0, len(texts), finished=[True] * len(texts)
+        )
+
+    monkeypatch.setattr(experiment, "generate_answers", echo)
+    answers = experiment.answer_samples(None, None, [omnidrive], text_answers=True)
+    assert answers.result.n_samples == 2
+    assert answers.text_answers == [("A junction with a truck ahead.", "A junction with a truck ahead.")]
+    assert answers.parsed[0].waypoints == [(i + 1.0, i / 10) for i in range(6)]

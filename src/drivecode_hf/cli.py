@@ -580,11 +580,25 @@ def _check_eval_extras(args: argparse.Namespace, samples: list[dict]) -> None:
     """The optional packages `eval` will need for these samples and options, checked before any answer is made."""
     from importlib.util import find_spec
 
-    if any((s["targets"] or {}).get("justification") for s in samples) and find_spec("pycocoevalcap") is None:
-        raise CLIError(
-            f"--data {args.data}: the {args.split} split's justifications are scored with BLEU / CIDEr, which need "
-            'pycocoevalcap: pip install "drivecode_hf[metrics]"'
-        )
+    from .evaluation.answers import scored_turns
+
+    text_turns = args.text_answers and any(
+        turn.reference is not None
+        for s in samples
+        for turn in scored_turns(s["conversations"], s["targets"], text_answers=True)
+    )
+    if find_spec("pycocoevalcap") is None:
+        if any((s["targets"] or {}).get("justification") for s in samples):
+            raise CLIError(
+                f"--data {args.data}: the {args.split} split's justifications are scored with BLEU / CIDEr, which "
+                'need pycocoevalcap: pip install "drivecode_hf[metrics]"'
+            )
+        if text_turns:
+            raise CLIError(
+                f"--data {args.data}: the {args.split} split has questions that give no target, whose answers are "
+                'scored as text with BLEU / CIDEr, which need pycocoevalcap: pip install "drivecode_hf[metrics]" '
+                "(or pass --no-text-answers)"
+            )
     if args.probe and find_spec("highway_env") is None:
         raise CLIError(f'--probe {args.probe} drives highway-env scenes: pip install "drivecode_hf[sim]"')
 
@@ -660,9 +674,13 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         samples = [{**s, "conversations": _without_image_placeholders(s["conversations"])} for s in samples]
     # Each field from the answer to the question that asks for it (one question per generated row; a BDD-X row's
     # action, why and speed / turning-angle questions in turn, each after the turns before it).
-    parsed, result = answer_samples(
-        model, processor, samples, batch_size=args.batch_size, max_new_tokens=args.max_new_tokens
-    )
+    # With --text-answers (default), every other question with a reference answer too (OmniDrive's scene questions:
+    # Table II's text answering), scored as text.
+    answers = answer_samples(
+        model, processor, samples, text_answers=args.text_answers, batch_size=args.batch_size,
+        max_new_tokens=args.max_new_tokens,
+    )  # fmt: skip
+    parsed, result = answers.parsed, answers.result
     targets = [s["targets"] or {} for s in samples]  # (a row without targets is scored on no field)
     metrics = evaluate_predictions(parsed, targets)
     # Text metrics on the samples whose target has a justification (loaders write null where a format has none).
@@ -672,6 +690,10 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     if scored:
         metrics.update(text_metrics([answer for answer, _ in scored], [target for _, target in scored]))
     metrics["text_metrics_n"] = len(scored)
+    if answers.text_answers:
+        scores = text_metrics([g for g, _ in answers.text_answers], [r for _, r in answers.text_answers])
+        metrics.update(answer_bleu4=scores["bleu4"], answer_cider=scores["cider"])
+    metrics["answer_text_n"] = len(answers.text_answers)
     metrics.update(result.summary())
     if args.probe:
         from .data.highway import sensitivity_probe_scenes
@@ -919,6 +941,13 @@ def build_parser(suppress_defaults: dict[str, list[str]] | None = None) -> argpa
     p.add_argument("--data", required=True, type=_data_folder, help=DATA_HELP)
     p.add_argument("--split", default="test", help="split to evaluate")
     p.add_argument("--max-samples", type=_positive_int, default=None, help="first N samples (default: all)")
+    p.add_argument(
+        "--text-answers",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="also answer the questions that give no target (an OmniDrive scene question), scored against their "
+        "reference answers with BLEU-4 / CIDEr (answer_bleu4, answer_cider; the paper's Table II text answering)",
+    )
     p.add_argument("--batch-size", type=_positive_int, default=64, help="prompts generated together")
     p.add_argument("--max-new-tokens", type=_positive_int, default=200, help="answer length limit")
     p.add_argument("--output", default=None, help="write all metrics to this JSON file")

@@ -305,11 +305,15 @@ class ScoredTurn:
         fields (`tuple[str, ...]`): the target fields read from the generated answer.
         whole (`tuple[str, ...]`): of them, the free-text fields that are the whole answer (a BDD-X action or
             justification turn has no "Action:" label).
+        reference (`str`, *optional*): for a question that gives no field (`scored_turns(..., text_answers=True)`:
+            an OmniDrive scene question), its reference answer, which the generated answer is scored against as
+            text (BLEU-4, CIDEr: Table II's "text answering").
     """
 
     turn: int
     fields: tuple[str, ...]
     whole: tuple[str, ...] = ()
+    reference: str | None = None
 
 
 def _same(value: object, target: object) -> bool:
@@ -327,6 +331,7 @@ def scored_turns(
     conversations: Sequence[Mapping[str, str]],
     targets: Mapping[str, object] | None,
     n_waypoints: int = N_WAYPOINTS,
+    text_answers: bool = False,
 ) -> list[ScoredTurn]:
     """Which questions of a sample evaluation answers, so that each target field is read from the answer to the
     question that asks for it.
@@ -343,6 +348,8 @@ def scored_turns(
         conversations (`Sequence[dict]`): the sample's LLaVA turns (`{"from": "human"|"gpt", "value": str}`).
         targets (`Mapping`, *optional*): the sample's targets (`None` values: fields it does not have).
         n_waypoints (`int`, *optional*, defaults to `N_WAYPOINTS`).
+        text_answers (`bool`, *optional*, defaults to `False`): also every other question with a non-empty
+            reference answer, as a `ScoredTurn` with no field and its `reference` (scored as text).
 
     Returns:
         `list[ScoredTurn]`, in conversation order, at least one.
@@ -372,9 +379,17 @@ def scored_turns(
         fields.setdefault(turn, []).append(name)
         if is_whole:
             whole.setdefault(turn, []).append(name)
-    if not fields:
-        return [ScoredTurn(first_question, ())]
-    return [ScoredTurn(k, tuple(fields[k]), tuple(whole.get(k, ()))) for k in sorted(fields)]
+    plan = (
+        [ScoredTurn(k, tuple(fields[k]), tuple(whole.get(k, ()))) for k in sorted(fields)]
+        if fields
+        else [ScoredTurn(first_question, ())]
+    )
+    if text_answers:
+        asked = {turn.turn for turn in plan if turn.fields}
+        plan = [turn for turn in plan if turn.fields]
+        plan += [ScoredTurn(k, (), (), answer) for k, answer in answered if k not in asked and answer.strip()]
+        plan = sorted(plan, key=lambda turn: turn.turn) or [ScoredTurn(first_question, ())]
+    return plan
 
 
 def combine_turn_answers(

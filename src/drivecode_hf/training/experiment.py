@@ -392,21 +392,31 @@ def generate_answers(
     )
 
 
+@dataclass
+class SampleAnswers:
+    """What `answer_samples` returns: one `ParsedAnswer` per sample, the `GenerationResult` of every question
+    answered, and `(generated, reference)` for each question scored as text only (`text_answers=True`)."""
+
+    parsed: list[ParsedAnswer]
+    result: GenerationResult
+    text_answers: list[tuple[str, str]] = field(default_factory=list)
+
+
 def answer_samples(
     model: DriveCodeForCausalLM,
     processor: DriveCodeProcessor,
     samples: Sequence[dict],
+    text_answers: bool = False,
     **generate_kwargs,
-) -> tuple[list[ParsedAnswer], GenerationResult]:
+) -> SampleAnswers:
     """Answer and parse `samples` the way evaluation scores them: each question `scored_turns` names for a
     sample (one for a generated row; a DriveGPT4 BDD-X row's action, why and speed/turning-angle questions, each
     with the turns before it as history) answered by `generate_answers`, and each sample's answers combined into
-    one `ParsedAnswer` (`combine_turn_answers`). `generate_kwargs` go to `generate_answers`.
-
-    Returns:
-        The parsed answers (one per sample, in order) and the `GenerationResult` of every question answered.
+    one `ParsedAnswer` (`combine_turn_answers`). With `text_answers`, also every other question with a reference
+    answer (an OmniDrive scene question), kept as `(generated, reference)` for the text metrics. `generate_kwargs`
+    go to `generate_answers`.
     """
-    plans = [scored_turns(s["conversations"], s.get("targets")) for s in samples]
+    plans = [scored_turns(s["conversations"], s.get("targets"), text_answers=text_answers) for s in samples]
     questions = [
         {**sample, "conversations": list(sample["conversations"][: turn.turn + 1])}
         for sample, plan in zip(samples, plans)
@@ -414,11 +424,21 @@ def answer_samples(
     ]
     result = generate_answers(model, processor, questions, **generate_kwargs)
     answers = iter(zip(result.texts, result.finished))
-    parsed = []
+    parsed, scored_as_text = [], []
     for plan in plans:
-        texts, finished = zip(*(next(answers) for _ in plan))
-        parsed.append(combine_turn_answers(texts, plan, complete=finished))
-    return parsed, result
+        texts, numeric, complete = [], [], []
+        for turn in plan:
+            text, finished = next(answers)
+            if turn.reference is not None:
+                scored_as_text.append((text, turn.reference))
+            else:
+                texts.append(text)
+                numeric.append(turn)
+                complete.append(finished)
+        parsed.append(
+            combine_turn_answers(texts, numeric, complete=complete) if numeric else ParsedAnswer(ok=True)
+        )
+    return SampleAnswers(parsed, result, scored_as_text)
 
 
 def count_parameters(model: torch.nn.Module) -> int:
@@ -440,6 +460,7 @@ __all__ = [
     "TrainSettings",
     "build_model",
     "build_processor",
+    "SampleAnswers",
     "answer_samples",
     "build_tokenizer",
     "count_parameters",

@@ -268,12 +268,12 @@ class DriveCodeTrainer(Trainer):
 
         model = self.accelerator.unwrap_model(self.model)
         was_training = model.training
-        parsed, result = answer_samples(
+        answers = answer_samples(
             model, self.processor, self.generation_samples, progress=False, **self.generation_kwargs
         )
         model.train(was_training)
-        metrics = evaluate_predictions(parsed, [s.get("targets") for s in self.generation_samples])
-        metrics["mean_decode_steps"] = result.summary()["mean_decode_steps"]
+        metrics = evaluate_predictions(answers.parsed, [s.get("targets") for s in self.generation_samples])
+        metrics["mean_decode_steps"] = answers.result.summary()["mean_decode_steps"]
         return _scalar_metrics(metrics, prefix)
 
 
