@@ -284,7 +284,7 @@ def test_eval_answers_each_question_of_bddx_rows_that_asks_for_a_target(trained,
         assert "(answer to turn" in reason and "accel" not in reason and "waypoints" not in reason
 
 
-def test_eval_scores_omnidrive_scene_answers_as_text_unless_told_not_to(trained, tmp_path):
+def test_eval_scores_omnidrive_scene_answers_as_text_unless_told_not_to(trained, tmp_path, capsys):
     folder = tmp_path / "omnidrive_json" / "path_data" / "text"
     folder.mkdir(parents=True)
     pt = "[PT, (1.00, 0.00), (2.00, 0.10), (3.00, 0.20), (4.00, 0.30), (5.00, 0.40), (6.00, 0.50)]"
@@ -298,6 +298,7 @@ def test_eval_scores_omnidrive_scene_answers_as_text_unless_told_not_to(trained,
     assert main(argv) == 0
     metrics = json.loads(out.read_text())
     assert metrics["answer_text_n"] == 2 and "answer_bleu4" in metrics and "answer_cider" in metrics
+    assert '"answer_cider"' in capsys.readouterr().out  # (the printed summary shows them)
     assert metrics["field_failures"]["waypoints"] + metrics["field_evaluated"]["waypoints"] == 2
     assert main([*argv, "--no-text-answers"]) == 0
     metrics = json.loads(out.read_text())

@@ -725,6 +725,10 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         "mean_decode_steps",
     )
     summary = {k: metrics.get(k) for k in keys}
+    # The text metrics where there were texts to score (justifications; questions scored as text).
+    summary.update(
+        {k: metrics[k] for k in ("bleu4", "cider", "answer_bleu4", "answer_cider") if k in metrics}
+    )
     if "probe" in metrics:
         summary["probe_ratio_to_expert"] = {f: r["ratio"] for f, r in metrics["probe"].items()}
     print(json.dumps(summary, indent=2))
