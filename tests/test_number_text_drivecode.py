@@ -488,6 +488,74 @@ def test_other_units_and_unlisted_compounds_have_no_unit():
         assert (sp.is_quantity, sp.unit, sp.kind) == (True, "", "scalar"), text
 
 
+@pytest.mark.parametrize(
+    "text",
+    [
+        "1.5 deg/s^2",
+        "1.5 deg/s²",
+        "1.5 rad/s^2",
+        "1.5 °/s²",
+        "1.5 degrees/s^2",
+        "1.5 DEG/S^2",
+        "1.5 deg/s ^ 2",
+        "5 s^2",
+        "5 s^-1",
+        "5 m²",
+        "5 m^2",
+        "5 km²",
+        "5 m/s^3",
+        "5 m/s³",
+        "1 s⁻¹",
+    ],
+)
+def test_a_unit_raised_to_a_power_not_in_the_table_is_no_unit(text):
+    """A unit followed by an exponent that is not itself a table unit is not that unit: "1.5 deg/s^2" and
+    "1.5 deg/s²" (an angular acceleration; no such kind) had read as 1.5 deg/s, an angular speed, "5 s^2" as a
+    time, "5 m²" as a distance, "5 m/s^3" as a speed; with `^` the exponent's digits had been a second number
+    ("<number_token> deg/s^<number_token>"). The number is now a unit-less one (a scalar here, no keyword), as
+    after any word not in the table, and the exponent stays text, in raw and in placeholder text."""
+    sc = NumberScanner(NumberTextConfig(convert_units=True))
+    (sp,) = sc.scan(text)
+    assert (sp.is_quantity, sp.kind, sp.unit, sp.unit_end) == (True, "scalar", "", sp.end)
+    assert sp.value == float(text.split()[0])
+    placeholder, values, _ = sc.replace(text)
+    assert placeholder == NUMBER_TOKEN + text[sp.end :] and values == [sp.value]
+    assert [(p.kind, p.unit) for p in sc.placeholder_spans(placeholder)] == [("scalar", "")]
+    assert sc.fill(placeholder, values) == text
+
+
+def test_exponent_digits_are_no_numbers_and_squared_table_units_still_read():
+    """The digits of an exponent (right after `^`, after one blank and / or a sign) are not numbers: "x^2 = 4" had
+    read 2 and 4, "10^+3 m" a 3 m (the base, 10, is a number); a superscript never was a digit. The table's squared
+    units keep their kind, and a keyword gives a unit-less number its kind, as to any ("Yaw: 1.5 deg/s^2" is an
+    angle by "yaw", no angular speed)."""
+    sc = NumberScanner()
+    powers = "x^2 = 4, y ^ 3, z^-1, w ^ -2.5, 2^10 steps, 10^+3 m, v²"
+    assert [sp.text for sp in sc.scan(powers)] == ["4", "2", "10"]
+    text = "Acceleration: 0.3 m/s^2, -0.2 m/s², 0.1 m/s2, 2 M/S^2, 1 ms^-2, 1 m/sec^2. Yaw: 1.5 deg/s^2, 2 deg/s."
+    assert [(sp.text, sp.kind, sp.unit) for sp in sc.scan(text)] == [
+        ("0.3", "acceleration", "m/s^2"),
+        ("-0.2", "acceleration", "m/s²"),
+        ("0.1", "acceleration", "m/s2"),
+        ("2", "acceleration", "M/S^2"),
+        ("1", "acceleration", "ms^-2"),
+        ("1", "acceleration", "m/sec^2"),
+        ("1.5", "angle", ""),
+        ("2", "angular_speed", "deg/s"),
+    ]
+    placeholder, values, _ = sc.replace(text)
+    assert placeholder.count(NUMBER_TOKEN) == 8 and "deg/s^2" in placeholder
+    assert [sp.kind for sp in sc.placeholder_spans(placeholder)] == [sp.kind for sp in sc.scan(text)]
+    assert sc.fill(placeholder, values) == text
+    # Glued to the number, a unit raised to a power is text like any unknown unit word ("5kW"): an identifier.
+    assert [(sp.text, sp.reason) for sp in sc.scan("5m² 5m^2 5kW 5m/s^2")] == [
+        ("5", "identifier"),
+        ("5", "identifier"),
+        ("5", "identifier"),
+        ("5", "quantity"),
+    ]
+
+
 def test_min_mi_and_m_stay_apart():
     sc = NumberScanner()
     assert [sp.unit for sp in sc.scan("2 min, 2 mi, 2 m, 2 mm, 2 ms, 2 M")] == [

@@ -27,8 +27,10 @@ from typing import Any
 NUMBER_TOKEN = "<number_token>"
 # Bumped whenever the scanner reads some text differently (saved as `number_scanner_version` in processor_config.json,
 # compared at load): 1, the rules up to 2026-12-24 (saved without the field); 2, rate units in any case, m/min and
-# km/hour; 3, km/hours and km/hrs (with it, a change in writing, not reading: `splice_numbers` puts a blank between a
-# word character and a number written after it, so the text arm writes "speed<number_token>" as "speed 5").
+# km/hour; 3, km/hours and km/hrs, a unit raised to a power not in the table is no unit ("1.5 deg/s^2" had been
+# 1.5 deg/s, "5 m²" 5 m) and the digits of a power are no number (the "2" of "s^2"); with it, a change in writing,
+# not reading: `splice_numbers` puts a blank between a word character and a number written after it, so the text
+# arm writes "speed<number_token>" as "speed 5".
 NUMBER_SCANNER_VERSION = 3
 
 
@@ -625,9 +627,15 @@ def format_number(value: float, decimals: int = 2, strip_trailing_zeros: bool = 
 
 
 # A number (not preceded by a letter, digit, `_` or `.`) or a placeholder. A hyphen right after a number's unit is
-# a range, not a sign (`scan`): "10m-15m", "50%-60%" are 10 and 15, 50 and 60.
-_ITEM_RE = re.compile(rf"(?P<ph>{re.escape(NUMBER_TOKEN)})|(?<![\w.])(?P<num>{_NUM_CORE})")
+# a range, not a sign (`scan`): "10m-15m", "50%-60%" are 10 and 15, 50 and 60. An exponent is no number: not right
+# after `^`, nor after `^` and one blank and / or a sign ("s^2", "x ^ 2", "m^-1", "s ^ -2"; a superscript, "m²", is
+# no digit `\d` reads). (Fixed-width look-behinds: no backtracking.)
+_EXPONENT_BEFORE = rf"(?<!\^)(?<!\^[ \t+\-{_MINUS}])(?<!\^[ \t][+\-{_MINUS}])"
+_ITEM_RE = re.compile(rf"(?P<ph>{re.escape(NUMBER_TOKEN)})|(?<![\w.]){_EXPONENT_BEFORE}(?P<num>{_NUM_CORE})")
 
+
+# The superscript digits and signs of an exponent written as such ("m²", "s⁻¹").
+_SUPERSCRIPTS = "⁰¹²³⁴⁵⁶⁷⁸⁹⁺⁻"
 
 _ITEM_IN_PAIR = rf"(?:{re.escape(NUMBER_TOKEN)}|(?<![\w.]){_NUM_CORE})"
 # One whitespace run per gap (`[ \t]*(?:m\b[ \t]*)?`, not `[ \t]*(?:m\b)?[ \t]*`): two adjacent runs can split a
@@ -688,7 +696,9 @@ class NumberScanner:
         )
         # A unit follows the number directly or after one space and is not the start of a longer word, nor of a
         # longer unit: not before `/` and a letter ("5 km/hr" is no "km", "5 m/sec" no "m", "5 rad/sec" no "rad";
-        # a compound not in the table has no unit).
+        # a compound not in the table has no unit), nor before an exponent, `^` (after one blank or none) or a
+        # superscript ("5 s^2" is no "s", "1.5 deg/s^2" and "1.5 deg/s²" no "deg/s", "5 m²" no "m": a unit raised
+        # to a power is another unit, and without it in the table the number has none; "m/s^2" and "m/s²" are).
         # A unit ends where a word would: not before a letter, digit or underscore, nor before a number, written
         # or a placeholder (which stands for a digit run), nor before a `+` (then any signs) and a number when
         # that `+` could be the number's sign (the unit ends in no letter, digit or `.`, as `_ITEM_RE` reads it):
@@ -700,7 +710,8 @@ class NumberScanner:
         placeholder = re.escape(NUMBER_TOKEN)
         self._unit_re = re.compile(
             rf"[ \t]?(?P<unit>{alternation})"
-            rf"(?![A-Za-z0-9_]|/[A-Za-z]|\.?(?:\d|{placeholder})|(?<![\w.])\+[+\-{_MINUS}]*\.?(?:\d|{placeholder}))"
+            rf"(?![A-Za-z0-9_]|/[A-Za-z]|[ \t]?\^|[{_SUPERSCRIPTS}]|\.?(?:\d|{placeholder})"
+            rf"|(?<![\w.])\+[+\-{_MINUS}]*\.?(?:\d|{placeholder}))"
         )
         self._max_precision = max([config.default_precision, *config.precision.values()])
         # (the statistics it was built from, label -> its one fitted group), for `stats_group`.
