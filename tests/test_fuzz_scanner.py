@@ -35,7 +35,7 @@ PIECES = [
     "12.5", "-3", "+0.25", ".5", "1e3", "1E-2", "16777217", "1700000000123", "1e39", "3.14159",
     ".", "-", "+", "/", ":", ",", ";", "(", ")", "[", "]", "#", "_", "^",
     " ", "  ", "\t", "\n", "e", "E",
-    "m", " m", "m/s", " km/h", " mph", " deg", "°", " s", " %", "m/s^2", " rad",
+    "m", " m", "m/s", " km/h", " mph", " deg", "°", " s", " %", "m/s^2", " rad", " deg/s", "²", "^-", " s^2",
     "speed ", "heading ", "gap ", "lane ", "camera ", "GPT-", "Town", "cars", " vehicles", " of ",
     "2024-01-02", "12:30", "1/2/2024", "1.2.3", "1. ", "2) ",
     NUMBER_TOKEN, "<number_", "token>", "Waypoints: ", "speed history: ",
@@ -182,6 +182,7 @@ ADVERSARIAL = {
     "placeholders": NUMBER_TOKEN + " ",
     "keywords": "speed heading gap ",
     "blanks_then_number": None,
+    "exponents": "5 m^2 x ^ -3 1 deg/s² ",
 }
 
 
