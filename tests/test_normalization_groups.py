@@ -269,3 +269,32 @@ def test_a_whole_vlm_chat_with_text_role_headers_decodes_to_its_numbers():
     batch = processor(text=[chat(150, 15)])
     text = processor.decode(batch["input_ids"][0], batch["number_values"][0])
     assert "drives at 150 m/s." in text and "Keep 15 m/s." in text, text
+
+
+def test_a_short_header_is_not_masked_inside_a_word():
+    # A Q/A template's "A:" must not cut the "ETA:" label of a number (150 had decoded as 41.59).
+    import copy
+
+    tokenizer = copy.deepcopy(driving_tokenizer())
+    tokenizer.chat_template = (
+        "{{ bos_token }}{% for m in messages %}{% if m['role'] == 'user' %}{{ 'Q: ' + m['content'] + '\\n' }}"
+        "{% else %}{{ 'A: ' + m['content'] + eos_token + '\\n' }}{% endif %}{% endfor %}"
+        "{% if add_generation_prompt %}{{ 'A:' }}{% endif %}"
+    )
+    processor = DriveCodeProcessor(tokenizer=tokenizer, number_config={"normalization": "zscore"})
+    assert processor._template_headers() == ("A:", "Q:")
+
+    def chat(a, b):
+        return [
+            {"role": "user", "content": f"The ETA: {a} s."},
+            {"role": "assistant", "content": f"Wait {b} s."},
+        ]
+
+    train = [chat(v, f"{v / 10:.1f}") for v in range(100, 400, 3)] + [
+        chat(f"{v / 10:.1f}", v) for v in range(5, 40, 3)
+    ]
+    assert "time@the eta" in processor.fit_normalization(train)
+    batch = processor(text=[chat(150, 15)])
+    assert processor.postprocess_numbers(batch["input_ids"][0], batch["number_values"][0]) == pytest.approx(
+        [150.0, 15.0]
+    )

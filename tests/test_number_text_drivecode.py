@@ -174,7 +174,7 @@ def test_fill_keeps_adjacent_numbers_apart():
 
 def test_fill_keeps_a_number_apart_from_the_word_before():
     """A number generated right after a word had been written glued to it ("speed" and 5 as "speed5", which the
-    scanner reads as an identifier, not a number); a blank keeps it apart, only after [A-Za-z0-9_]."""
+    scanner reads as an identifier, not a number); a blank keeps it apart, only after a word character or a dot."""
     sc = NumberScanner()
     cases = {
         f"speed{NUMBER_TOKEN} m/s": ([5.0], "speed 5 m/s"),
@@ -184,6 +184,10 @@ def test_fill_keeps_a_number_apart_from_the_word_before():
         ),  # (glued, "speed-5" reads as an identifier too)
         f"lane_2{NUMBER_TOKEN}": ([1.5], "lane_2 1.5"),
         f"gap{NUMBER_TOKEN}{NUMBER_TOKEN} m": ([1.0, 2.0], "gap 1 2 m"),
+        # Any script's word characters and a dot: the scanner reads no number after them either.
+        f"速度{NUMBER_TOKEN} m/s": ([5.3], "速度 5.3 m/s"),
+        f"vitesse_é{NUMBER_TOKEN} m/s": ([5.3], "vitesse_é 5.3 m/s"),
+        f"at.{NUMBER_TOKEN} m/s": ([5.3], "at. 5.3 m/s"),
         # No blank after a bracket, a colon, a sign or range hyphen, or a blank; none after the number.
         f"at ({NUMBER_TOKEN},{NUMBER_TOKEN})": ([1.0, -2.0], "at (1,-2)"),
         f"Speed:{NUMBER_TOKEN}m/s": ([3.0], "Speed:3m/s"),
@@ -192,6 +196,8 @@ def test_fill_keeps_a_number_apart_from_the_word_before():
     }
     for text, (values, expected) in cases.items():
         assert sc.fill(text, values) == expected, text
+    for written in ("速度 5.3 m/s", "vitesse_é 5.3 m/s", "at. 5.3 m/s"):  # (and they read back)
+        assert [sp.text for sp in sc.scan(written) if sp.is_quantity] == ["5.3"], written
     # A placeholder left unwritten (NaN) needs no blank, and none comes before one.
     assert sc.fill(f"speed{NUMBER_TOKEN} m/s", [math.nan]) == f"speed{NUMBER_TOKEN} m/s"
     # The written text reads back as the same quantity of the same kind and label.

@@ -234,3 +234,24 @@ def test_text_answers_adds_the_questions_that_give_no_target(omnidrive, bddx, mo
     assert answers.result.n_samples == 2
     assert answers.text_answers == [("A junction with a truck ahead.", "A junction with a truck ahead.")]
     assert answers.parsed[0].waypoints == [(i + 1.0, i / 10) for i in range(6)]
+
+
+@pytest.mark.parametrize(
+    "parts, meta, expected",
+    [
+        (("path_data", "text", "test.json"), False, "omnidrive"),
+        (("path_data", "val.json"), False, "omnidrive"),
+        (("runs", "path_data", "data", "test.json"), True, None),  # a `drivecode data` folder put there
+        (("path_data", "a", "b", "test.json"), False, None),  # deeper: not an OmniDrive layout
+        (("data", "BDD_X_testing_label.json"), False, "bddx"),
+        (("data", "test.json"), False, None),
+    ],
+)
+def test_public_formats_are_told_by_name_and_place_only(tmp_path, parts, meta, expected):
+    from drivecode_hf.data.loaders import public_format
+
+    path = tmp_path.joinpath(*parts)
+    path.parent.mkdir(parents=True)
+    if meta:
+        (path.parent / "meta.json").write_text("{}")
+    assert public_format(path) == expected

@@ -292,12 +292,13 @@ _BDDX_FILE_RE = re.compile(r"^BDD_X_.*label$", re.IGNORECASE)
 def public_format(path: str | Path) -> str | None:
     """The public layout a data file is in, by its name and place: `"bddx"` for a DriveGPT4 BDD-X label file
     (`BDD_X_testing_label.json`, `BDD_X_training_text_label.json`, ...), `"omnidrive"` for a file in an OmniDrive
-    `path_data` folder (`.../path_data/number/test.json`), else `None` (LLaVA conversations, or a folder written
-    by `drivecode data`)."""
+    `path_data` folder or one of its variant folders (`.../path_data/number/test.json`; a folder there with a
+    `meta.json` is a `drivecode data` folder), else `None` (LLaVA conversations)."""
     path = Path(path)
     if _BDDX_FILE_RE.match(path.stem):
         return "bddx"
-    if "path_data" in path.parent.parts:
+    in_path_data = path.parent.name == "path_data" or path.parent.parent.name == "path_data"
+    if in_path_data and not (path.parent / "meta.json").exists():  # (not a `drivecode data` folder put there)
         return "omnidrive"
     return None
 
@@ -440,7 +441,7 @@ def _fill_number_tokens(row: dict, where: str) -> list[dict]:
             # A blank where the number would run on from a word or the number before it ("speed<number_token>",
             # "<number_token><number_token>"): the processor would not read "speed5" or "-0.050.01" back (the
             # rule of `splice_numbers`).
-            glued = text[-1:].isascii() and (text[-1:].isalnum() or text[-1:] == "_")
+            glued = re.match(r"[\w.]", text[-1:]) is not None
             text += (" " if glued else "") + _number_text(value) + part
         out.append({**turn, "value": text})
     return out

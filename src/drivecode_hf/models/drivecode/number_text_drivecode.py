@@ -584,8 +584,8 @@ def splice_numbers(text: str, spans: Sequence[NumberSpan], written: Sequence[str
 
     * another written number (placeholders with nothing between them): "-0.05" and "0.01" would read back as the
       one text "-0.050.01";
-    * a word character, `[A-Za-z0-9_]` ("speed<number_token>" with 5): the scanner does not read the number of
-      "speed5" (digits glued to a word are an identifier, "Turn3", "cam2").
+    * a word character or a dot ("speed<number_token>" with 5, "速度<number_token>", "at.<number_token>"): the
+      scanner reads no number right after one ("speed5", "Turn3", "cam2" are identifiers).
 
     Nothing else gets one: after a blank, "(", ":" or "-" (a sign or a range: "-5", "10-15") the number reads back
     as written, and what follows a number ("2x", "5m/s") is never touched. A placeholder left as `<number_token>`
@@ -599,14 +599,15 @@ def splice_numbers(text: str, spans: Sequence[NumberSpan], written: Sequence[str
         if k > 0 and start == spans[k - 1].end:
             glued = written[k - 1] != NUMBER_TOKEN
         else:
-            glued = start > 0 and text[start - 1] in _WORD_CHARS
+            glued = start > 0 and _RUNS_ON_RE.match(text[start - 1]) is not None
         if glued:
             written[k] = " " + new
     return splice_spans(text, spans, written)
 
 
-# What a number written right after it would run on from (`splice_numbers`): ASCII word characters.
-_WORD_CHARS = frozenset("ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789_")
+# What a number written right after it would run on from (`splice_numbers`): the characters the scanner reads no
+# number after (`(?<![\w.])` in `_ITEM_RE`), any word character ("速度5") or a dot ("at.5").
+_RUNS_ON_RE = re.compile(r"[\w.]")
 
 
 def format_number(value: float, decimals: int = 2, strip_trailing_zeros: bool = True) -> str:

@@ -1350,18 +1350,24 @@ class DriveCodeProcessor(ProcessorMixin):
                 for line in {lines[-1] if k < len(pieces) - 1 else "", lines[0] if k else ""}:
                     if re.search("[A-Za-z]", line):
                         headers.add(line.strip())
-        result = tuple(sorted(headers, key=len, reverse=True))
+        result = tuple(sorted(headers, key=lambda h: (-len(h), h)))  # (longest first: one inside another)
         self._template_headers_cache = (template, result)
         return result
 
     def _mask_template_headers(self, text: str) -> str:
         """`text` with the chat template's same-line headers (`_template_headers`) written as a line break and
         blanks of the same length: a number's kind and label are read from its own message, as at encoding
-        ("USER: The ego drives at <number_token> m/s" is labelled `at`, as the user message alone, not `user`)."""
-        for header in self._template_headers():
-            if header in text:
-                text = text.replace(header, "\n" + " " * (len(header) - 1))
-        return text
+        ("USER: The ego drives at <number_token> m/s" is labelled `at`, as the user message alone, not `user`).
+        A header is masked only where it does not go on from a word ("A:" of a Q/A template, not in "ETA:")."""
+        headers = self._template_headers()
+        if not headers:
+            return text
+        pattern = self.__dict__.get("_template_headers_re")
+        if pattern is None or pattern[0] != headers:
+            alternatives = "|".join(re.escape(h) for h in headers)  # (longest first, as listed)
+            pattern = (headers, re.compile(rf"(?<!\w)(?:{alternatives})"))
+            self._template_headers_re = pattern
+        return pattern[1].sub(lambda m: "\n" + " " * (len(m.group()) - 1), text)
 
     def _mask_special_tokens(self, text: str) -> str:
         """`text` with each special-token string (but `<number_token>`) written as a newline and blanks of the
