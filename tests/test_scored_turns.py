@@ -255,3 +255,64 @@ def test_public_formats_are_told_by_name_and_place_only(tmp_path, parts, meta, e
     if meta:
         (path.parent / "meta.json").write_text("{}")
     assert public_format(path) == expected
+
+
+def _oracle(monkeypatch, answers: dict[int, str]):
+    """`generate_answers` replaced: the question at turn k answered `answers[k]`, ended with end-of-sequence."""
+    from drivecode_hf.training import experiment
+
+    def answer(model, processor, samples, **kwargs):
+        texts = [answers[len(s["conversations"]) - 1] for s in samples]
+        return experiment.GenerationResult(
+            texts, [1] * len(texts), 0.0, len(texts), finished=[True] * len(texts)
+        )
+
+    monkeypatch.setattr(experiment, "generate_answers", answer)
+    return experiment.answer_samples
+
+
+def test_a_generated_rows_answer_ending_in_a_number_is_read_as_before(monkeypatch):
+    # Its reference ends with a sentence: an answer that stops right after a number stays possibly cut off, even
+    # when it ended with end-of-sequence (as the demo's parse_answers reads it).
+    targets = {"speed": 20.45, "steer": 0.0, "accel": 0.4, "waypoints": [[1.0, 0.0]] * 6, "action": "a.",
+               "justification": "j."}  # fmt: skip
+    sample = {"id": "g", "targets": targets, "conversations": [
+        {"from": "human", "value": "q"}, {"from": "gpt", "value": format_answer(targets)}]}  # fmt: skip
+    answer_samples = _oracle(monkeypatch, {0: "Speed: 20.45 m/s. Steering: 3"})
+    (parsed,) = answer_samples(None, None, [sample]).parsed
+    assert parsed == parse_answer("Speed: 20.45 m/s. Steering: 3") and parsed.steer is None
+
+
+def test_free_text_references_are_read_as_the_loaders_read_them(tmp_path, monkeypatch):
+    # A BDD-X answer stating speed and angle in words, an OmniDrive trajectory without [PT, ...]: a model that
+    # answers as the reference scores zero error, and the answers are read the same way.
+    row = json.loads(json.dumps(BDDX_ROW))
+    row["conversations"][5]["value"] = "The speed is 5.31 and the turning angle is -2.5"
+    path = tmp_path / "BDD_X_testing_label.json"
+    path.write_text(json.dumps([row]))
+    (bddx,) = load_drivegpt4_bddx(path)
+    plan = scored_turns(bddx["conversations"], bddx["targets"])
+    assert plan[-1] == ScoredTurn(4, ("speed", "steer"), loose=("speed", "steer"))
+    omni_row = json.loads(json.dumps(OMNI_ROW))
+    omni_row["conversations"][3]["value"] = "Go (1, 0), (2, 0.1), (3, 0.2), (4, 0.3), (5, 0.4), (6, 0.5)."
+    path = tmp_path / "test.json"
+    path.write_text(json.dumps([omni_row]))
+    (omni,) = load_omnidrive_path_data(path)
+    assert scored_turns(omni["conversations"], omni["targets"]) == [
+        ScoredTurn(2, ("waypoints",), loose=("waypoints",))
+    ]
+    answer_samples = _oracle(
+        monkeypatch, {k - 1: v["value"] for k, v in enumerate(bddx["conversations"]) if k % 2}
+    )
+    parsed = answer_samples(None, None, [bddx]).parsed
+    metrics = evaluate_predictions(parsed, [bddx["targets"]], n_boot=10)
+    assert metrics["parse_failures"] == 0 and metrics["speed_rmse"] == metrics["steer_rmse"] == 0.0
+    answer_samples = _oracle(
+        monkeypatch, {k - 1: v["value"] for k, v in enumerate(omni["conversations"]) if k % 2}
+    )
+    metrics = evaluate_predictions(answer_samples(None, None, [omni]).parsed, [omni["targets"]], n_boot=10)
+    assert metrics["parse_failures"] == 0 and metrics["waypoint_l2"] == 0.0
+    # A free-text answer that does not state the field fails it, naming the turn.
+    answer_samples = _oracle(monkeypatch, {0: "Slows.", 2: "Red light.", 4: "It will stop soon."})
+    (parsed,) = answer_samples(None, None, [bddx]).parsed
+    assert parsed.error.startswith("speed: not stated ('It will stop soon.') (answer to turn 4)")

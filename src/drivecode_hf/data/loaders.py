@@ -52,7 +52,6 @@ _PT_RE = re.compile(r"\[\s*PT\s*,([^\]]*)\]")
 _PT_START_RE = re.compile(r"\[\s*PT\s*,")
 # "Speed: 5.31, Turning angle: -2.5": a speed stated as a labelled value, not a speed named in free text.
 _SPEED_LABEL_RE = re.compile(rf"\bspeed\s*:\s*({_NUM})", re.IGNORECASE)
-_ANGLE = r"(?:turning\s+angle|course|steering(?:\s+angle)?|angle)"
 
 
 def read_json_rows(path: str | Path) -> list[Any]:
@@ -461,11 +460,6 @@ def _one_placeholder_per_frame(conv: list[dict], n_frames: int) -> list[dict]:
     return [*conv[:turn], {**conv[turn], "value": value}, *conv[turn + 1 :]]
 
 
-def _first_number_after(pattern: str, text: str) -> float | None:
-    match = re.search(pattern + rf"[^0-9+\-.]{{0,40}}?({_NUM})", text, re.IGNORECASE)
-    return float(match.group(1)) if match else None
-
-
 def _iter_pairs(conv: list[dict]) -> Iterable[tuple[str, str]]:
     for k in range(0, len(conv) - 1, 2):
         yield conv[k]["value"], conv[k + 1]["value"]
@@ -473,13 +467,16 @@ def _iter_pairs(conv: list[dict]) -> Iterable[tuple[str, str]]:
 
 def _bddx_controls(answers: list[str]) -> tuple[float | None, float | None]:
     """Speed and steer from the answer stating `Speed: <n>, Turning angle: <n>`, else the first naming a speed."""
+    # (the reading evaluation uses for such answers, `loose_field`; imported here: `drivecode data` reads no numpy)
+    from ..evaluation.answers import ANGLE_WORDS, number_after
+
     for answer in answers:
         match = _SPEED_LABEL_RE.search(answer)
         if match:
-            return float(match.group(1)), _first_number_after(_ANGLE, answer)
+            return float(match.group(1)), number_after(ANGLE_WORDS, answer)
     for answer in answers:  # free text ("the speed is 5.3 m/s ..."): only when no answer states the values
         if re.search(r"speed", answer, re.IGNORECASE):
-            return _first_number_after(r"speed", answer), _first_number_after(_ANGLE, answer)
+            return number_after(r"speed", answer), number_after(ANGLE_WORDS, answer)
     return None, None
 
 

@@ -30,6 +30,8 @@ __all__ = [
     "combine_turn_answers",
     "format_answer",
     "format_number",
+    "loose_field",
+    "number_after",
     "parse_answer",
     "parse_answers",
     "scored_turns",
@@ -291,6 +293,32 @@ def parse_answers(texts: Sequence[str], n_waypoints: int = N_WAYPOINTS) -> list[
     return [parse_answer(t, n_waypoints=n_waypoints) for t in texts]
 
 
+# The loaders' free-text reading (`data.loaders`): "the speed is 5.31 and the turning angle is -2.5" gives the first
+# number within 40 characters after "speed" / an angle word; a trajectory without "[PT, ...]" is every (x, y) pair.
+ANGLE_WORDS = r"(?:turning\s+angle|course|steering(?:\s+angle)?|angle)"
+_LOOSE_WORDS = {"speed": r"speed", "steer": ANGLE_WORDS}
+
+
+def number_after(pattern: str, text: str, complete: bool = True) -> float | None:
+    """The first number within 40 characters after `pattern` (a regex, any case) in `text`, or None; with
+    `complete=False` not a number that ends the text (it may have been cut off)."""
+    match = re.search(pattern + rf"[^0-9+\-.]{{0,40}}?({_NUM})", text, re.IGNORECASE)
+    if match is None or (not complete and match.end(1) == len(text.rstrip())):
+        return None
+    return _finite(match.group(1))
+
+
+def loose_field(text: str, name: str, n_waypoints: int = N_WAYPOINTS, complete: bool = True) -> object:
+    """Field `name` (`speed`, `steer` or `waypoints`) of a free-text answer, read as the loaders read a reference
+    answer without labels: the number after "speed" / an angle word, or every `(x, y)` pair (exactly
+    `n_waypoints`, all finite); None when it is not there. (`parse_answer` reads the labelled format.)"""
+    if name == "waypoints":
+        pairs = [(float(x), float(y)) for x, y in _PAIR_RE.findall(text)]
+        ok = len(pairs) == n_waypoints and all(math.isfinite(v) for pair in pairs for v in pair)
+        return pairs if ok else None
+    return number_after(_LOOSE_WORDS[name], text, complete) if name in _LOOSE_WORDS else None
+
+
 _TEXT_FIELDS = ("action", "justification")
 _TARGET_FIELDS = ("speed", "steer", "accel", "waypoints", *_TEXT_FIELDS)
 
@@ -305,6 +333,8 @@ class ScoredTurn:
         fields (`tuple[str, ...]`): the target fields read from the generated answer.
         whole (`tuple[str, ...]`): of them, the free-text fields that are the whole answer (a BDD-X action or
             justification turn has no "Action:" label).
+        loose (`tuple[str, ...]`): of them, the numeric fields read as free text (`loose_field`: a reference
+            answer that states them without labels, "the speed is 5.31").
         reference (`str`, *optional*): for a question that gives no field (`scored_turns(..., text_answers=True)`:
             an OmniDrive scene question), its reference answer, which the generated answer is scored against as
             text (BLEU-4, CIDEr: Table II's "text answering").
@@ -314,6 +344,7 @@ class ScoredTurn:
     fields: tuple[str, ...]
     whole: tuple[str, ...] = ()
     reference: str | None = None
+    loose: tuple[str, ...] = ()
 
 
 def _same(value: object, target: object) -> bool:
@@ -340,9 +371,11 @@ def scored_turns(
     A multi-turn row (DriveGPT4 BDD-X: action, then why, then speed and turning angle; OmniDrive: the
     trajectory answer) gives each field in its own answer. A field is read from the answer to the question whose
     *reference* answer gives it: parsed (`parse_answer`: "Speed: 5.31, Turning angle: -2.5", "[PT, (x, y),
-    ...]") with the target's value, else the first that parses it; a free-text field also from a reference
-    answer that *is* the target text (then the whole generated answer is that field). A field no reference
-    answer gives is read from the first question's answer, as for a generated row.
+    ...]") with the target's value; else one that states it in free text as the loaders read it (`loose_field`:
+    "the speed is 5.31", a trajectory's bare pairs) with the target's value; else the first that parses it. A
+    free-text field is also read from a reference answer that *is* the target text (then the whole generated
+    answer is that field). A field no reference answer gives is read from the first question's answer, as for a
+    generated row.
 
     Args:
         conversations (`Sequence[dict]`): the sample's LLaVA turns (`{"from": "human"|"gpt", "value": str}`).
@@ -365,22 +398,35 @@ def scored_turns(
     first_question = next((k for k, t in enumerate(conversations) if t.get("from") == "human"), 0)
     fields: dict[int, list[str]] = {}
     whole: dict[int, list[str]] = {}
+    loose: dict[int, list[str]] = {}
     for name in wanted:
-        found = []  # (turn, whole answer?, whether the reference gives the target's value)
+        found = []  # (turn, how its answer gives the field, whether the reference gives the target's value)
         for (k, answer), reference in zip(answered, references):
             value = getattr(reference, name)
             if value is not None:
-                found.append((k, False, _same(value, targets[name])))
+                found.append((k, "parsed", _same(value, targets[name])))
             elif name in _TEXT_FIELDS and _same(answer, targets[name]):
-                found.append((k, True, True))
-        turn, is_whole, _ = next(
-            (f for f in found if f[2]), found[0] if found else (first_question, False, False)
+                found.append((k, "whole", True))
+        if not any(same for *_, same in found) and name in ("speed", "steer", "waypoints"):
+            found = [
+                (k, "loose", True)
+                for k, answer in answered
+                if (value := loose_field(answer, name, n_waypoints)) is not None
+                and _same(value, targets[name])
+            ] + found
+        turn, how, _ = next(
+            (f for f in found if f[2]), found[0] if found else (first_question, "parsed", False)
         )
         fields.setdefault(turn, []).append(name)
-        if is_whole:
+        if how == "whole":
             whole.setdefault(turn, []).append(name)
+        elif how == "loose":
+            loose.setdefault(turn, []).append(name)
     plan = (
-        [ScoredTurn(k, tuple(fields[k]), tuple(whole.get(k, ()))) for k in sorted(fields)]
+        [
+            ScoredTurn(k, tuple(fields[k]), tuple(whole.get(k, ())), loose=tuple(loose.get(k, ())))
+            for k in sorted(fields)
+        ]
         if fields
         else [ScoredTurn(first_question, ())]
     )
@@ -412,7 +458,7 @@ def combine_turn_answers(
         raise ValueError(
             f"combine_turn_answers: {len(texts)} answers and {len(complete)} complete flags for {len(plan)} questions"
         )
-    if len(plan) == 1 and not plan[0].whole:
+    if len(plan) == 1 and not plan[0].whole and not plan[0].loose:
         return parse_answer(texts[0], n_waypoints=n_waypoints, complete=complete[0])
     out = ParsedAnswer(text="\n".join(str(t) for t in texts))
     errors: dict[str, str] = {}
@@ -428,6 +474,9 @@ def combine_turn_answers(
             if name in turn.whole:
                 value = " ".join(text.split()) or None
                 error = None if value else f"{name}: missing"
+            elif name in turn.loose:
+                value = loose_field(text, name, n_waypoints, whole_text)
+                error = None if value is not None else f"{name}: not stated ({' '.join(text.split())[:30]!r})"
             else:
                 value, error = getattr(parsed, name), failed.get(name)
             setattr(out, name, value)

@@ -402,6 +402,10 @@ class SampleAnswers:
     text_answers: list[tuple[str, str]] = field(default_factory=list)
 
 
+def _ends_with_digit(conversations: Sequence[dict], k: int) -> bool:
+    return k < len(conversations) and str(conversations[k].get("value", "")).rstrip()[-1:].isdigit()
+
+
 def answer_samples(
     model: DriveCodeForCausalLM,
     processor: DriveCodeProcessor,
@@ -425,7 +429,7 @@ def answer_samples(
     result = generate_answers(model, processor, questions, **generate_kwargs)
     answers = iter(zip(result.texts, result.finished))
     parsed, scored_as_text = [], []
-    for plan in plans:
+    for sample, plan in zip(samples, plans):
         texts, numeric, complete = [], [], []
         for turn in plan:
             text, finished = next(answers)
@@ -434,7 +438,10 @@ def answer_samples(
             else:
                 texts.append(text)
                 numeric.append(turn)
-                complete.append(finished)
+                # An answer that ended with end-of-sequence is read to its end (a number may close it) where the
+                # reference answer ends with a number ("..., Turning angle: -2.5"); a generated row's answer ends
+                # with a sentence, so one ending in a number is read as before (as possibly cut off).
+                complete.append(finished and _ends_with_digit(sample["conversations"], turn.turn + 1))
         parsed.append(
             combine_turn_answers(texts, numeric, complete=complete) if numeric else ParsedAnswer(ok=True)
         )
