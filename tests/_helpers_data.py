@@ -49,3 +49,14 @@ BDDX_ROW = {
         {"from": "gpt", "value": "Speed: 5.31, Turning angle: -2.5"},
     ],
 }
+
+
+# The targets of one generated sample, as `format_answer` writes them (tests/test_answers.py's round trip).
+ANSWER_TARGETS = {
+    "speed": 23.41,
+    "steer": -0.52,
+    "accel": 0.31,
+    "waypoints": [[4.71, 0.0], [9.43, 0.02], [14.16, -0.05], [18.9, 0.09], [23.65, 0.13], [28.41, 0.18]],
+    "action": "The car keeps its lane.",
+    "justification": "The road ahead is clear.",
+}

@@ -3,17 +3,11 @@
 import math
 
 import pytest
+from _helpers_data import ANSWER_TARGETS
 
 from drivecode_hf.evaluation.answers import ParsedAnswer, format_answer, format_number, parse_answer
 
-TARGETS = {
-    "speed": 23.41,
-    "steer": -0.52,
-    "accel": 0.31,
-    "waypoints": [[4.71, 0.0], [9.43, 0.02], [14.16, -0.05], [18.9, 0.09], [23.65, 0.13], [28.41, 0.18]],
-    "action": "The car keeps its lane.",
-    "justification": "The road ahead is clear.",
-}
+TARGETS = ANSWER_TARGETS
 
 
 def test_format_is_the_documented_line():

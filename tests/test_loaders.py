@@ -5,6 +5,7 @@ import re
 import warnings
 
 import pytest
+from _helpers_data import BDDX_ROW  # (a DriveGPT4 BDD-X label entry, docs/data.md's layout)
 
 from drivecode_hf.data.dataset_io import load_driving_dataset
 from drivecode_hf.data.loaders import (
@@ -159,23 +160,6 @@ def test_bad_targets_and_bad_json(tmp_path):
         load_llava_json(tmp_path / "trunc.json")
     with pytest.raises(FileNotFoundError, match="nope.json"):
         load_llava_json(tmp_path / "nope.json")
-
-
-# DriveGPT4 BDD-X label entry, hand-written after the public layout (see docs/data.md).
-BDDX_ROW = {
-    "id": "1_3",
-    "image": "0a1b2c3d.png",
-    "idx_list": [0, 4, 8],
-    "time_length": 8.0,
-    "conversations": [
-        {"from": "human", "value": "<video>\nWhat is the action of ego car?"},
-        {"from": "gpt", "value": "The car slows down"},
-        {"from": "human", "value": "Why does the ego car doing this?"},
-        {"from": "gpt", "value": "Because the traffic light turns red"},
-        {"from": "human", "value": "Predict the speed and turning angle of the ego car in the next frame."},
-        {"from": "gpt", "value": "Speed: 5.31, Turning angle: -2.5"},
-    ],
-}
 
 
 def test_drivegpt4_bddx(tmp_path):

@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 
 import pytest
-from _helpers_data import BDDX_ROW
+from _helpers_data import ANSWER_TARGETS, BDDX_ROW
 
 from drivecode_hf.data.loaders import load_drivegpt4_bddx, load_omnidrive_path_data
 from drivecode_hf.evaluation.answers import (
@@ -115,14 +115,7 @@ def test_the_answer_giving_the_targets_value_wins_over_an_earlier_one(omnidrive)
 
 
 def test_a_generated_row_is_one_question_parsed_as_before():
-    targets = {
-        "speed": 23.41,
-        "steer": -0.52,
-        "accel": 0.31,
-        "waypoints": [[4.71, 0.0], [9.43, 0.02], [14.16, -0.05], [18.9, 0.09], [23.65, 0.13], [28.41, 0.18]],
-        "action": "The car keeps its lane.",
-        "justification": "The road ahead is clear.",
-    }
+    targets = ANSWER_TARGETS
     conversations = [{"from": "human", "value": "Speed 23.41 m/s. What next?"},
                      {"from": "gpt", "value": format_answer(targets)}]  # fmt: skip
     plan = scored_turns(conversations, targets)
