@@ -309,3 +309,31 @@ def test_free_text_references_are_read_as_the_loaders_read_them(tmp_path, monkey
     answer_samples = _oracle(monkeypatch, {0: "Slows.", 2: "Red light.", 4: "It will stop soon."})
     (parsed,) = answer_samples(None, None, [bddx]).parsed
     assert parsed.error.startswith("speed: not stated ('It will stop soon.') (answer to turn 4)")
+
+
+@pytest.mark.parametrize(
+    "control", ["Speed: 5.31 m/s, Turning angle: -2.5 degrees", "Speed: 5.31, Turning angle: -2.5."]
+)
+def test_a_bddx_answer_that_stops_after_its_last_number_is_read(tmp_path, monkeypatch, control):
+    # The reference ends with a unit or a period; a model that ended its answer right after the number has
+    # given it (end-of-sequence), so it is read, unlike a generated row's answer.
+    row = json.loads(json.dumps(BDDX_ROW))
+    row["conversations"][5]["value"] = control
+    path = tmp_path / "BDD_X_testing_label.json"
+    path.write_text(json.dumps([row]))
+    (bddx,) = load_drivegpt4_bddx(path)
+    answer_samples = _oracle(
+        monkeypatch, {0: "Slows.", 2: "Red light.", 4: "Speed: 5.31, Turning angle: -2.5"}
+    )
+    (parsed,) = answer_samples(None, None, [bddx]).parsed
+    assert (parsed.speed, parsed.steer) == (5.31, -2.5) and parsed.ok, parsed.error
+
+
+def test_an_action_naming_a_speed_does_not_hide_the_control_answer(tmp_path):
+    row = json.loads(json.dumps(BDDX_ROW))
+    row["conversations"][1]["value"] = "The car drives forward at a constant speed"
+    row["conversations"][5]["value"] = "The speed is 5.31 m/s and the turning angle is -2.5 degrees"
+    path = tmp_path / "BDD_X_testing_label.json"
+    path.write_text(json.dumps([row]))
+    (bddx,) = load_drivegpt4_bddx(path)
+    assert (bddx["targets"]["speed"], bddx["targets"]["steer"]) == (5.31, -2.5)

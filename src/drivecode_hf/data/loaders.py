@@ -466,7 +466,8 @@ def _iter_pairs(conv: list[dict]) -> Iterable[tuple[str, str]]:
 
 
 def _bddx_controls(answers: list[str]) -> tuple[float | None, float | None]:
-    """Speed and steer from the answer stating `Speed: <n>, Turning angle: <n>`, else the first naming a speed."""
+    """Speed and steer from the answer stating `Speed: <n>, Turning angle: <n>`, else the first with a number
+    after "speed"."""
     # (the reading evaluation uses for such answers, `loose_field`; imported here: `drivecode data` reads no numpy)
     from ..evaluation.answers import ANGLE_WORDS, number_after
 
@@ -475,8 +476,9 @@ def _bddx_controls(answers: list[str]) -> tuple[float | None, float | None]:
         if match:
             return float(match.group(1)), number_after(ANGLE_WORDS, answer)
     for answer in answers:  # free text ("the speed is 5.3 m/s ..."): only when no answer states the values
-        if re.search(r"speed", answer, re.IGNORECASE):
-            return number_after(r"speed", answer), number_after(ANGLE_WORDS, answer)
+        speed = number_after(r"speed", answer)
+        if speed is not None:  # (not an action "at a constant speed" before the answer that gives it)
+            return speed, number_after(ANGLE_WORDS, answer)
     return None, None
 
 
@@ -486,8 +488,8 @@ def load_drivegpt4_bddx(path: str | Path, image_suffix: str = ".png") -> list[di
     Targets come from the answers: `action` from the turn whose question asks for the action ("What is the
     action ..."), `justification` from the "Why ..." turn, `speed` (m/s) and `steer` (BDD-X course / turning
     angle, degrees) from the answer that states them (`"Speed: 5.31, Turning angle: -2.5"`: the first answer
-    with `speed:` and a number; only without one, the first answer naming "speed" at all), the numbers after
-    "speed" and after "turning angle"/"course"/"angle". `accel` and `waypoints` stay `None` (BDD-X has no
+    with `speed:` and a number; only without one, the first answer with a number after "speed"), the numbers
+    after "speed" and after "turning angle"/"course"/"angle". `accel` and `waypoints` stay `None` (BDD-X has no
     waypoints). Frames: `image` `"<clip>.png"` + `idx_list` (integers) give `images = ["<clip>_<idx>.png",
     ...]`; without `idx_list`, `image` itself; a row's `images` are kept after them.
 

@@ -20,7 +20,7 @@ from tqdm.auto import tqdm
 from transformers import LlamaConfig, PreTrainedTokenizerBase, TrainerCallback, TrainingArguments
 from transformers.trainer_callback import PrinterCallback
 
-from ..evaluation.answers import ParsedAnswer, combine_turn_answers, scored_turns
+from ..evaluation.answers import ParsedAnswer, combine_turn_answers, parse_answer, scored_turns
 from ..models.drivecode.collator_drivecode import DriveCodeDataCollator
 from ..models.drivecode.configuration_drivecode import NUMBER_MODES, DriveCodeConfig
 from ..models.drivecode.modeling_drivecode import DriveCodeForCausalLM
@@ -402,8 +402,9 @@ class SampleAnswers:
     text_answers: list[tuple[str, str]] = field(default_factory=list)
 
 
-def _ends_with_digit(conversations: Sequence[dict], k: int) -> bool:
-    return k < len(conversations) and str(conversations[k].get("value", "")).rstrip()[-1:].isdigit()
+def _in_answer_layout(conversations: Sequence[dict], k: int) -> bool:
+    """Whether turn `k` is a reference answer in `format_answer`'s layout (every field labelled: a generated row)."""
+    return k < len(conversations) and parse_answer(str(conversations[k].get("value", "")), complete=True).ok
 
 
 def answer_samples(
@@ -438,10 +439,10 @@ def answer_samples(
             else:
                 texts.append(text)
                 numeric.append(turn)
-                # An answer that ended with end-of-sequence is read to its end (a number may close it) where the
-                # reference answer ends with a number ("..., Turning angle: -2.5"); a generated row's answer ends
-                # with a sentence, so one ending in a number is read as before (as possibly cut off).
-                complete.append(finished and _ends_with_digit(sample["conversations"], turn.turn + 1))
+                # An answer that ended with end-of-sequence is read to its end (a number may close it: "...,
+                # Turning angle: -2.5"), except for a generated row's (its reference in `format_answer`'s layout
+                # ends with a sentence, so one ending in a number is read as before: as possibly cut off).
+                complete.append(finished and not _in_answer_layout(sample["conversations"], turn.turn + 1))
         parsed.append(
             combine_turn_answers(texts, numeric, complete=complete) if numeric else ParsedAnswer(ok=True)
         )
