@@ -231,6 +231,10 @@ running, the last two alternating ea2563c's `src/` (before) and 183b902's (after
 compiled 1.057 / 1.055 / 1.102 (after), 1.038 / 1.030 / 1.056 [1.002, 1.078] (before), 1.029 / 1.037 / 1.049
 [1.037, 1.070] (after); batch 16 1.008-1.122 (before) and 1.008-1.038 (after). Within this VM's spread; the
 compiled batch-1 row is still not met beyond noise (base compiled step 2.4-3.1 ms in these processes).
+At f7c24a4 (2026-12-24, next session; the generation loop unchanged since 183b902), two runs, nothing else
+running: a fast process (base compiled step 1.11 ms) gave batch 1 1.022 / 1.043 / 1.116 [1.060, 1.170], batch 16
+1.039 / 1.009 / 0.908; a slow one (2.70 ms) 1.014 / 1.039 / 1.044 [0.996, 1.092], batch 16 1.029 / 0.995 / 0.900.
+The compiled batch-1 row: over the target in the fast process, its interval holding it in the slow one.
 """
 
 from __future__ import annotations
