@@ -337,3 +337,15 @@ def test_an_action_naming_a_speed_does_not_hide_the_control_answer(tmp_path):
     path.write_text(json.dumps([row]))
     (bddx,) = load_drivegpt4_bddx(path)
     assert (bddx["targets"]["speed"], bddx["targets"]["steer"]) == (5.31, -2.5)
+
+
+def test_an_answer_ended_by_any_stop_token_counts_as_finished():
+    # A chat model stops at its generation config's `<|im_end|>`, which is not the tokenizer's eos.
+    from types import SimpleNamespace
+
+    from drivecode_hf.training.experiment import _stop_ids
+
+    processor = SimpleNamespace(tokenizer=SimpleNamespace(eos_token_id=2))
+    model = SimpleNamespace(generation_config=SimpleNamespace(eos_token_id=[7, 2]))
+    assert _stop_ids(model, processor) == [2, 7]
+    assert _stop_ids(SimpleNamespace(generation_config=SimpleNamespace(eos_token_id=None)), processor) == [2]

@@ -334,6 +334,14 @@ def decode_generated(
     return texts, lengths
 
 
+def _stop_ids(model: torch.nn.Module, processor: DriveCodeProcessor) -> list[int]:
+    """The tokenizer's end-of-sequence id and any the model's generation config stops at (a chat model's
+    `<|im_end|>`)."""
+    stops = getattr(getattr(model, "generation_config", None), "eos_token_id", None)
+    stops = stops if isinstance(stops, list | tuple) else [stops]
+    return sorted({processor.tokenizer.eos_token_id, *stops} - {None})
+
+
 def _up_to_last_question(conversations: Sequence[dict]) -> list[dict]:
     last = max((k for k, turn in enumerate(conversations) if turn.get("from") == "human"), default=None)
     if last is None:
@@ -356,6 +364,7 @@ def generate_answers(
     """Greedy answers to each sample's last human turn, the turns before it as the prompt's history (a
     generated row, one question and its answer: its question alone), decoded with the numbers written back."""
     model.eval()
+    eos_ids = _stop_ids(model, processor)
     texts, steps, finished = [], [], []
     start = time.perf_counter()
     batches = range(0, len(samples), batch_size)
@@ -384,8 +393,12 @@ def generate_answers(
         )
         texts += chunk_texts
         steps += lengths
-        prompt_len = inputs["input_ids"].shape[1]
-        finished += (out.sequences[:, prompt_len:] == processor.tokenizer.eos_token_id).any(dim=1).tolist()
+        # Ended with end-of-sequence: the tokenizer's or any the generation config stops at (a chat model's
+        # `<|im_end|>`), not cut off by `max_new_tokens`.
+        new_tokens = out.sequences[:, inputs["input_ids"].shape[1] :]
+        finished += (
+            torch.isin(new_tokens, torch.tensor(eos_ids, device=new_tokens.device)).any(dim=1).tolist()
+        )
     seconds = time.perf_counter() - start
     return GenerationResult(
         texts=texts, decode_steps=steps, seconds=seconds, n_samples=len(samples), finished=finished
