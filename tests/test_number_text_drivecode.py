@@ -553,13 +553,125 @@ def test_exponent_digits_are_no_numbers_and_squared_table_units_still_read():
     assert placeholder.count(NUMBER_TOKEN) == 8 and "deg/s^2" in placeholder
     assert [sp.kind for sp in sc.placeholder_spans(placeholder)] == [sp.kind for sp in sc.scan(text)]
     assert sc.fill(placeholder, values) == text
-    # Glued to the number, a unit raised to a power is text like any unknown unit word ("5kW"): an identifier.
-    assert [(sp.text, sp.reason) for sp in sc.scan("5m² 5m^2 5kW 5m/s^2")] == [
-        ("5", "identifier"),
-        ("5", "identifier"),
-        ("5", "identifier"),
-        ("5", "quantity"),
+    # Glued to the number, a unit raised to a power leaves a unit-less quantity, as with a blank between
+    # (`test_a_number_glued_to_a_unit_raised_to_a_power_is_a_unit_less_quantity`); an unknown word is an identifier.
+    assert [(sp.text, sp.reason, sp.unit) for sp in sc.scan("5m² 5m^2 5kW 5m/s^2")] == [
+        ("5", "quantity", ""),
+        ("5", "quantity", ""),
+        ("5", "identifier", ""),
+        ("5", "quantity", "m/s^2"),
     ]
+
+
+def _reads(sc, text):
+    return [(sp.text, sp.reason, sp.unit, sp.kind) for sp in sc.scan(text)]
+
+
+def _round_trips(sc, text):
+    """Placeholder text reads as the raw text does (kinds, units) and fills back to it."""
+    placeholder, values, _ = sc.replace(text)
+    raw = [(sp.kind, sp.unit) for sp in sc.scan(text) if sp.is_quantity]
+    assert [(sp.kind, sp.unit) for sp in sc.placeholder_spans(placeholder)] == raw, text
+    assert sc.fill(placeholder, values) == text
+
+
+@pytest.mark.parametrize(
+    ("text", "unit", "kind"),
+    [
+        ("Accel: 2 m/s^2 ^ rising", "m/s^2", "acceleration"),
+        ("decel 3 m/s^2^", "m/s^2", "acceleration"),
+        ("a 2.5 ms^-2 ^", "ms^-2", "acceleration"),
+        ("a 2 m/s² ^ 2", "m/s²", "acceleration"),
+        ("a 2 m/s2²", "m/s2", "acceleration"),
+        ("gap 12 m ^ closing", "m", "distance"),
+        ("gap 12 m^ ahead", "m", "distance"),
+        ("limit 30 km/h¹", "km/h", "speed"),
+        ("limit 30 km/h¹⁰", "km/h", "speed"),
+        ("share 5 %^2", "%", "ratio"),
+    ],
+)
+def test_a_caret_or_superscript_that_is_no_power_leaves_the_unit(text, unit, kind):
+    """Only an exponent refuses a unit: a caret, one blank or none on each side (not both), a sign, then a digit,
+    or a superscript power. A caret before a word, or at the end ("2 m/s^2 ^ rising", "3 m/s^2^", a pandoc
+    superscript), had removed the unit, and so had any `^` after a unit that already ends in its power ("ms^-2",
+    "m/s²"); a footnote mark ("30 km/h¹", a first power is never written) had turned the speed into a scalar, fed
+    unconverted with `convert_units`. A caret after `%` or `°` is no exponent's (`_ITEM_RE`: its digits are a
+    number)."""
+    sc = NumberScanner()
+    sp = sc.scan(text)[0]
+    assert (sp.is_quantity, sp.unit, sp.kind) == (True, unit, kind)
+    _round_trips(sc, text)
+    if text.startswith("limit"):
+        (conv,) = NumberScanner(NumberTextConfig(convert_units=True)).replace(text)[1]
+        assert conv == pytest.approx(30 / 3.6)
+
+
+@pytest.mark.parametrize(
+    ("text", "reads"),
+    [
+        ("speed ^ 5 km/h", [("5", "km/h", "speed")]),
+        ("speed ^ -5 km/h", [("-5", "km/h", "speed")]),
+        ("^5 m ahead", [("5", "m", "distance")]),
+        ("gain: ^5 m", [("5", "m", "distance")]),
+        ("gain ^ 5 m", [("5", "m", "distance")]),
+        ("12 m ^ 5 km/h", [("12", "m", "distance"), ("5", "km/h", "speed")]),
+        (
+            "x^2 + x ^2 + x^ 2 + x ^ 2 + (a+b)^2 + [a]^-2 + {a} ^ 3 + 10^-3 + 1.5 deg/s ^ 2",
+            [("10", "", "scalar"), ("1.5", "", "scalar")],
+        ),
+    ],
+)
+def test_a_caret_is_an_exponent_only_after_a_word_or_a_closing_bracket(text, reads):
+    """A caret is an exponent's after a word character or `)` `]` `}` (one blank between or none), and its number
+    is text; after anything else ("^5 m ahead", "gain: ^5 m") it is an arrow or a mark, and so is a caret with a
+    blank on both sides when its number has a unit ("speed ^ 5 km/h": an exponent has no unit). Those numbers had
+    been lost."""
+    sc = NumberScanner()
+    assert [(sp.text, sp.unit, sp.kind) for sp in sc.scan(text) if sp.is_quantity] == reads
+    _round_trips(sc, text)
+
+
+def test_a_number_written_after_an_exponent_caret_gets_no_blank():
+    """`splice_numbers` writes a number after a caret as it is: a blank after the caret would not make it read back
+    ("x^ 5" is an exponent too), and one before it as well would rewrite the text around the number (which
+    `splice_numbers` never touches) and turn a power into a separate number. The scanner makes no placeholder of an
+    exponent, so only a generated or pre-placeholdered one is there: its value is written, and it reads back as text.
+    A caret with blanks on both sides before a number with a unit is no exponent's, and reads back."""
+    sc = NumberScanner()
+    for text, filled, back in [
+        ("x^<number_token>", "x^5", []),
+        ("m^-<number_token>", "m^-5", []),
+        ("x ^ <number_token>", "x ^ 5", []),
+        ("(a+b)^<number_token>", "(a+b)^5", []),
+        ("gain ^ <number_token> m", "gain ^ 5 m", ["5"]),
+        ("^<number_token> m ahead", "^5 m ahead", ["5"]),
+    ]:
+        assert len(sc.placeholder_spans(text)) == 1
+        assert sc.fill(text, [5.0]) == filled
+        assert [sp.text for sp in sc.scan(filled) if sp.is_quantity] == back, text
+
+
+@pytest.mark.parametrize(
+    ("glued", "spaced"),
+    [
+        ("jerk 0.5m/s^3", "jerk 0.5 m/s^3"),
+        ("yaw acc 0.3rad/s²", "yaw acc 0.3 rad/s²"),
+        ("area 20m²", "area 20 m²"),
+        ("area 20m^2", "area 20 m^2"),
+        ("rate 1s⁻¹", "rate 1 s⁻¹"),
+        ("5s ^ 2", "5 s ^ 2"),
+    ],
+)
+def test_a_number_glued_to_a_unit_raised_to_a_power_is_a_unit_less_quantity(glued, spaced):
+    """ "0.5m/s^3", "20m²" read as "0.5 m/s^3", "20 m²": a unit-less quantity, its kind by keyword or scalar (they
+    had been identifiers, text, where the spaced forms were quantities)."""
+    sc = NumberScanner()
+    ((_, reason, unit, kind),) = _reads(sc, glued)
+    assert (reason, unit, kind) == _reads(sc, spaced)[0][1:] and reason == "quantity" and unit == ""
+    _round_trips(sc, glued)
+    # An unknown word stays an identifier, and a unit that is a power of the table reads.
+    assert _reads(sc, "5kW^2")[0][1] == "identifier"
+    assert _reads(sc, "5m/s^2")[0][2] == "m/s^2"
 
 
 def test_min_mi_and_m_stay_apart():

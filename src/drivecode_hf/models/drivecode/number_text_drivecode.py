@@ -28,7 +28,9 @@ NUMBER_TOKEN = "<number_token>"
 # Bumped whenever the scanner reads some text differently (saved as `number_scanner_version` in processor_config.json,
 # compared at load): 1, the rules up to 2026-12-24 (saved without the field); 2, rate units in any case, m/min and
 # km/hour; 3, km/hours and km/hrs, a unit raised to a power not in the table is no unit ("1.5 deg/s^2" had been
-# 1.5 deg/s, "5 m²" 5 m) and the digits of a power are no number (the "2" of "s^2"); with it, a change in writing,
+# 1.5 deg/s, "5 m²" 5 m; only before an exponent: "2 m/s^2 ^ rising" and a footnote "30 km/h¹" keep theirs, and
+# "0.5m/s^3" is a unit-less quantity, no identifier), the digits of a power are no number (the "2" of "s^2"; after a
+# caret that follows a word or a closing bracket, and not "speed ^ 5 km/h", an arrow); with it, a change in writing,
 # not reading: `splice_numbers` puts a blank between a word character and a number written after it, so the text
 # arm writes "speed<number_token>" as "speed 5".
 NUMBER_SCANNER_VERSION = 3
@@ -628,15 +630,34 @@ def format_number(value: float, decimals: int = 2, strip_trailing_zeros: bool = 
 
 
 # A number (not preceded by a letter, digit, `_` or `.`) or a placeholder. A hyphen right after a number's unit is
-# a range, not a sign (`scan`): "10m-15m", "50%-60%" are 10 and 15, 50 and 60. An exponent is no number: not right
-# after `^`, nor after `^` and one blank and / or a sign ("s^2", "x ^ 2", "m^-1", "s ^ -2"; a superscript, "m²", is
-# no digit `\d` reads). (Fixed-width look-behinds: no backtracking.)
-_EXPONENT_BEFORE = rf"(?<!\^)(?<!\^[ \t+\-{_MINUS}])(?<!\^[ \t][+\-{_MINUS}])"
+# a range, not a sign (`scan`): "10m-15m", "50%-60%" are 10 and 15, 50 and 60. An exponent is no number. A `^` is an
+# exponent's caret after a word character or a closing bracket (`_CARET_BASE`), with one blank between or none; the
+# exponent follows it after one blank or none and an optional sign ("s^2", "x^-1", "(a+b)^2", "x ^2", "x^ -2"; a
+# superscript, "m²", is no digit `\d` reads). A caret after anything else is no exponent's ("speed: ^5 km/h", "^5 m
+# ahead"), nor one with a blank on both sides before a number with a unit ("speed ^ 5 km/h", an arrow): that case,
+# "x ^ 2" (an exponent) against "speed ^ 5 km/h", needs the unit, so `scan` decides it (`_spaced_power_at`), not
+# these fixed-width look-behinds (no backtracking).
+_CARET_BASE = r"[\w)\]}]"
+_SIGN = rf"[+\-{_MINUS}]"
+_EXPONENT_BEFORE = (
+    rf"(?<!{_CARET_BASE}\^)(?<!{_CARET_BASE}[ \t]\^)(?<!{_CARET_BASE}\^{_SIGN})(?<!{_CARET_BASE}[ \t]\^{_SIGN})"
+    rf"(?<!{_CARET_BASE}\^[ \t])(?<!{_CARET_BASE}\^[ \t]{_SIGN})"
+)
 _ITEM_RE = re.compile(rf"(?P<ph>{re.escape(NUMBER_TOKEN)})|(?<![\w.]){_EXPONENT_BEFORE}(?P<num>{_NUM_CORE})")
 
 
 # The superscript digits and signs of an exponent written as such ("m²", "s⁻¹").
 _SUPERSCRIPTS = "⁰¹²³⁴⁵⁶⁷⁸⁹⁺⁻"
+# A power in superscripts: a sign and a digit ("s⁻¹", "s⁻²"), or a digit other than `¹` ("m²", "m/s³"). A lone `¹`
+# (or a run from it, "¹⁰") after a unit is a footnote mark ("30 km/h¹"): a first power is never written.
+_SUPERSCRIPT_POWER = "[⁺⁻][⁰¹²³⁴⁵⁶⁷⁸⁹]|[⁰²³⁴⁵⁶⁷⁸⁹]"
+# A unit that ends in its power, a digit or a superscript ("m/s^2", "m/s²", "m/s2", "ms^-1"), is never
+# refused as raised to another (`_NOT_ENDS_IN_POWER` at a unit's end): "2 m/s^2 ^ 3", "decel 3 m/s^2^" keep "m/s^2".
+_POWER_DIGITS = "0123456789" + _SUPERSCRIPTS
+_NOT_ENDS_IN_POWER = rf"(?<![{_POWER_DIGITS}])"
+# A caret with a blank on both sides and an exponent, written or a placeholder (`NumberScanner._spaced_power_at`).
+_SPACED_CARET_RE = re.compile(rf"[ \t]\^[ \t](?:{re.escape(NUMBER_TOKEN)}|{_NUM_CORE})")
+_CARET_BASE_RE = re.compile(_CARET_BASE)
 
 _ITEM_IN_PAIR = rf"(?:{re.escape(NUMBER_TOKEN)}|(?<![\w.]){_NUM_CORE})"
 # One whitespace run per gap (`[ \t]*(?:m\b[ \t]*)?`, not `[ \t]*(?:m\b)?[ \t]*`): two adjacent runs can split a
@@ -697,9 +718,13 @@ class NumberScanner:
         )
         # A unit follows the number directly or after one space and is not the start of a longer word, nor of a
         # longer unit: not before `/` and a letter ("5 km/hr" is no "km", "5 m/sec" no "m", "5 rad/sec" no "rad";
-        # a compound not in the table has no unit), nor before an exponent, `^` (after one blank or none) or a
-        # superscript ("5 s^2" is no "s", "1.5 deg/s^2" and "1.5 deg/s²" no "deg/s", "5 m²" no "m": a unit raised
-        # to a power is another unit, and without it in the table the number has none; "m/s^2" and "m/s²" are).
+        # a compound not in the table has no unit), nor before an exponent: a caret and a power as `_ITEM_RE` reads
+        # it (a caret after a unit ending in a word character, a blank on one side of it at most, a sign and a digit
+        # or a placeholder; a caret with a blank on both sides is `_attach_unit`'s) or a superscript power, "²" or
+        # "⁻¹" (not "¹", a footnote mark: "30 km/h¹" is km/h): "5 s^2" is no "s", "1.5 deg/s^2" and "1.5 deg/s²" no
+        # "deg/s", "5 m²" no "m" (a unit raised to a power is another unit, and without it in the table the number
+        # has none). A caret that is no exponent's ("2 m ^ closing") leaves the unit, and a unit that ends in its
+        # power (`_NOT_ENDS_IN_POWER`: "m/s^2", "m/s²", "ms^-2") is never refused.
         # A unit ends where a word would: not before a letter, digit or underscore, nor before a number, written
         # or a placeholder (which stands for a digit run), nor before a `+` (then any signs) and a number when
         # that `+` could be the number's sign (the unit ends in no letter, digit or `.`, as `_ITEM_RE` reads it):
@@ -709,11 +734,19 @@ class NumberScanner:
         # the hyphen no sign (`scan`). Only the first sign after the unit decides, so that the raw text and
         # its placeholder text (where a number's own sign is gone) read alike.
         placeholder = re.escape(NUMBER_TOKEN)
+        power = (
+            rf"{_NOT_ENDS_IN_POWER}(?:(?<=\w)(?:[ \t]?\^|\^[ \t]){_SIGN}?(?:\d|{placeholder})"
+            rf"|{_SUPERSCRIPT_POWER})"
+        )
         self._unit_re = re.compile(
             rf"[ \t]?(?P<unit>{alternation})"
-            rf"(?![A-Za-z0-9_]|/[A-Za-z]|[ \t]?\^|[{_SUPERSCRIPTS}]|\.?(?:\d|{placeholder})"
+            rf"(?![A-Za-z0-9_]|/[A-Za-z]|{power}|\.?(?:\d|{placeholder})"
             rf"|(?<![\w.])\+[+\-{_MINUS}]*\.?(?:\d|{placeholder}))"
         )
+        # A unit written right after a number and raised to a power not in the table ("0.5m/s^3", "20m²", "5s ^ 2",
+        # checked by `_spaced_power_at`): the number is a unit-less quantity, as with a blank between ("0.5 m/s^3"),
+        # not an identifier as before an unknown word ("5kW").
+        self._glued_power_re = re.compile(rf"(?:{alternation})(?:(?P<power>(?={power}))|(?=[ \t]\^[ \t]))")
         self._max_precision = max([config.default_precision, *config.precision.values()])
         # (the statistics it was built from, label -> its one fitted group), for `stats_group`.
         self._label_groups: tuple[dict, dict[str, str]] | None = None
@@ -829,6 +862,8 @@ class NumberScanner:
             if s < skip_until:
                 continue  # inside a unit we already consumed ("^2" of m/s^2) or a protected date
             num = m.group("num")
+            if num is not None and s >= 4 and self._spaced_power_at(text, s - 3):
+                continue  # an exponent after a caret with a blank on both sides ("x ^ 2"; `_ITEM_RE`)
             if (
                 num is not None
                 and num[0] in "-" + _MINUS
@@ -942,18 +977,34 @@ class NumberScanner:
     def _attach_unit(self, text: str, span: NumberSpan, num: str | None) -> int:
         """Sets `span.unit` / `unit_end` from the unit right after it; returns the unit's end (0 without one).
 
-        A number glued to a letter or `_` without a unit (3D, 2nd, 7B) is an identifier.
+        A number glued to a letter or `_` without a unit (3D, 2nd, 7B) is an identifier, unless that is a unit raised
+        to a power ("20m²", "0.5m/s^3": a unit-less quantity, as "20 m²").
         """
         e = span.end
         um = self._unit_re.match(text, e)
-        if um is not None:
+        if um is not None and not self._unit_spaced_power_at(text, um.end()):
             span.unit = um.group("unit")
             span.unit_end = um.end()
             return um.end()
         span.unit_end = e
         if num is not None and e < len(text) and (text[e].isalnum() or text[e] == "_"):
-            span.reason = span.reason or "identifier"
+            gm = self._glued_power_re.match(text, e)
+            if gm is None or (gm.group("power") is None and not self._unit_spaced_power_at(text, gm.end())):
+                span.reason = span.reason or "identifier"
         return 0
+
+    def _unit_spaced_power_at(self, text: str, p: int) -> bool:
+        """`_spaced_power_at` after a unit ending at `p` that does not end in its power ("2 m/s^2 ^ 3" keeps m/s^2)."""
+        return text[p - 1] not in _POWER_DIGITS and self._spaced_power_at(text, p)
+
+    def _spaced_power_at(self, text: str, p: int) -> bool:
+        """Whether `p` starts a power written with a blank on both sides of its caret: the caret after a word
+        character or a closing bracket, then a number or a placeholder without a unit ("x ^ 2", "deg/s ^ 2",
+        "deg/s ^ <number_token>"). With a unit, "speed ^ 5 km/h", the caret is an arrow and the number a quantity."""
+        m = _SPACED_CARET_RE.match(text, p)
+        if m is None or p == 0 or not _CARET_BASE_RE.match(text, p - 1):
+            return False
+        return self._unit_re.match(text, m.end()) is None
 
     def _scalar_kind(self, text: str, lo: int, s: int, boundaries: list[int] | None) -> str:
         """The kind of a unit-less quantity at `s`: the last keyword since `lo` (the previous number's end) and
