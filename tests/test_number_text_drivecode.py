@@ -674,6 +674,30 @@ def test_a_number_glued_to_a_unit_raised_to_a_power_is_a_unit_less_quantity(glue
     assert _reads(sc, "5m/s^2")[0][2] == "m/s^2"
 
 
+@pytest.mark.parametrize(
+    ("text", "unit", "kind"),
+    [
+        ("v = 5 ms⁻¹", "ms⁻¹", "speed"),
+        ("v = 5 m s⁻¹", "m s⁻¹", "speed"),
+        ("v = 5 m s^-1", "m s^-1", "speed"),
+        ("v = 5 m·s⁻¹", "m·s⁻¹", "speed"),
+        ("v = 5 MS⁻¹", "MS⁻¹", "speed"),
+        ("a = -2 ms⁻²", "ms⁻²", "acceleration"),
+        ("a = -2 m s⁻²", "m s⁻²", "acceleration"),
+        ("a = -2 m s^-2", "m s^-2", "acceleration"),
+        ("a = -2 m·s⁻²", "m·s⁻²", "acceleration"),
+    ],
+)
+def test_typeset_si_speed_and_acceleration_units(text, unit, kind):
+    """The typeset SI spellings read as speeds and accelerations (factor 1): "5 ms⁻¹" had read as 5 milliseconds,
+    "5 m s⁻¹" and "5 m s^-1" as 5 m (with a second number, -1)."""
+    sc = NumberScanner(NumberTextConfig(convert_units=True))
+    (sp,) = sc.scan(text)
+    assert (sp.unit, sp.kind) == (unit, kind)
+    assert sc.replace(text)[1] == [sp.value]
+    _round_trips(NumberScanner(), text)
+
+
 def test_min_mi_and_m_stay_apart():
     sc = NumberScanner()
     assert [sp.unit for sp in sc.scan("2 min, 2 mi, 2 m, 2 mm, 2 ms, 2 M")] == [

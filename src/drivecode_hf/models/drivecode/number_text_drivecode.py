@@ -30,7 +30,8 @@ NUMBER_TOKEN = "<number_token>"
 # km/hour; 3, km/hours and km/hrs, a unit raised to a power not in the table is no unit ("1.5 deg/s^2" had been
 # 1.5 deg/s, "5 m²" 5 m; only before an exponent: "2 m/s^2 ^ rising" and a footnote "30 km/h¹" keep theirs, and
 # "0.5m/s^3" is a unit-less quantity, no identifier), the digits of a power are no number (the "2" of "s^2"; after a
-# caret that follows a word or a closing bracket, and not "speed ^ 5 km/h", an arrow); with it, a change in writing,
+# caret that follows a word or a closing bracket, and not "speed ^ 5 km/h", an arrow), and ms⁻¹, m s⁻¹, m s^-1,
+# m·s⁻¹ and their accelerations are units ("5 ms⁻¹" had been 5 milliseconds); with it, a change in writing,
 # not reading: `splice_numbers` puts a blank between a word character and a number written after it, so the text
 # arm writes "speed<number_token>" as "speed 5".
 NUMBER_SCANNER_VERSION = 3
@@ -82,6 +83,10 @@ UNITS: dict[str, tuple[str, float]] = {
     "m/sec": ("speed", 1.0),
     "ms-1": ("speed", 1.0),
     "ms^-1": ("speed", 1.0),
+    "ms⁻¹": ("speed", 1.0),
+    "m s⁻¹": ("speed", 1.0),
+    "m s^-1": ("speed", 1.0),
+    "m·s⁻¹": ("speed", 1.0),
     "meters/second": ("speed", 1.0),
     "metres/second": ("speed", 1.0),
     "mps": ("speed", 1.0),
@@ -126,6 +131,10 @@ UNITS: dict[str, tuple[str, float]] = {
     "m/sec²": ("acceleration", 1.0),
     "ms-2": ("acceleration", 1.0),
     "ms^-2": ("acceleration", 1.0),
+    "ms⁻²": ("acceleration", 1.0),
+    "m s⁻²": ("acceleration", 1.0),
+    "m s^-2": ("acceleration", 1.0),
+    "m·s⁻²": ("acceleration", 1.0),
     "meters per second squared": ("acceleration", 1.0),
     "metres per second squared": ("acceleration", 1.0),
     # angular speed
@@ -651,7 +660,7 @@ _SUPERSCRIPTS = "⁰¹²³⁴⁵⁶⁷⁸⁹⁺⁻"
 # A power in superscripts: a sign and a digit ("s⁻¹", "s⁻²"), or a digit other than `¹` ("m²", "m/s³"). A lone `¹`
 # (or a run from it, "¹⁰") after a unit is a footnote mark ("30 km/h¹"): a first power is never written.
 _SUPERSCRIPT_POWER = "[⁺⁻][⁰¹²³⁴⁵⁶⁷⁸⁹]|[⁰²³⁴⁵⁶⁷⁸⁹]"
-# A unit that ends in its power, a digit or a superscript ("m/s^2", "m/s²", "m/s2", "ms^-1"), is never
+# A unit that ends in its power, a digit or a superscript ("m/s^2", "m/s²", "m/s2", "ms^-1", "m s⁻¹"), is never
 # refused as raised to another (`_NOT_ENDS_IN_POWER` at a unit's end): "2 m/s^2 ^ 3", "decel 3 m/s^2^" keep "m/s^2".
 _POWER_DIGITS = "0123456789" + _SUPERSCRIPTS
 _NOT_ENDS_IN_POWER = rf"(?<![{_POWER_DIGITS}])"
