@@ -81,6 +81,8 @@ assert trainer.args.world_size == 2
 metrics = {n: trainer.evaluate(features[:n]) for n in (5, 6)}
 with open(f"{folder}/metrics_rank{trainer.args.process_index}.json", "w") as f:
     json.dump(metrics, f)
+torch.distributed.barrier()  # (leaving with gloo's threads running may abort: "terminate called ...")
+torch.distributed.destroy_process_group()
 """
 
 

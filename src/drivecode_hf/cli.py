@@ -557,7 +557,19 @@ def _cmd_train(args: argparse.Namespace) -> int:
                   f"to {out / 'README.md'} before pushing to the Hub")  # fmt: skip
         _train_record(out, args, "complete", data_sha256=data_sha256, final_eval=final, log_history=log)
         print(f"saved the {args.arm} arm to {out} (model card: {out / 'README.md'})")
+    _leave_process_group()
     return 0
+
+
+def _leave_process_group() -> None:
+    """Under torchrun: every process waits for rank 0's save, then leaves the process group. (A process that exits
+    with gloo's threads still running may abort, "terminate called without an active exception", and torchrun
+    then reports the finished run as failed.)"""
+    import torch.distributed as dist
+
+    if dist.is_available() and dist.is_initialized():
+        dist.barrier()
+        dist.destroy_process_group()
 
 
 def _shown_base(base: str) -> str:
