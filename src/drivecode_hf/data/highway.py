@@ -720,6 +720,9 @@ def generate_dataset(
 
     envs: dict[str, Any] = {}
     samples: list[dict] = []
+    # The simulator imported before anything is written: its import is slow (pygame, gymnasium), and a SIGTERM or
+    # Ctrl-C in the middle of it could leave a half-imported module behind (read back as "not installed").
+    _import_sim()
     # `out` is the hidden staging folder (frames are written into it during the simulation).
     out = start_dataset_write(out_dir, overwrite=overwrite) if out_dir is not None else None
     try:
