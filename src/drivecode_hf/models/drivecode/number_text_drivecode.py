@@ -652,7 +652,10 @@ _EXPONENT_BEFORE = (
     rf"(?<!{_CARET_BASE}\^)(?<!{_CARET_BASE}[ \t]\^)(?<!{_CARET_BASE}\^{_SIGN})(?<!{_CARET_BASE}[ \t]\^{_SIGN})"
     rf"(?<!{_CARET_BASE}\^[ \t])(?<!{_CARET_BASE}\^[ \t]{_SIGN})"
 )
-_ITEM_RE = re.compile(rf"(?P<ph>{re.escape(NUMBER_TOKEN)})|(?<![\w.]){_EXPONENT_BEFORE}(?P<num>{_NUM_CORE})")
+# (The lookahead, which every number's first character passes, lets the look-behinds run only where one can start.)
+_ITEM_RE = re.compile(
+    rf"(?P<ph>{re.escape(NUMBER_TOKEN)})|(?=[+\-{_MINUS}.\d])(?<![\w.]){_EXPONENT_BEFORE}(?P<num>{_NUM_CORE})"
+)
 
 
 # The superscript digits and signs of an exponent written as such ("m²", "s⁻¹").
@@ -871,7 +874,7 @@ class NumberScanner:
             if s < skip_until:
                 continue  # inside a unit we already consumed ("^2" of m/s^2) or a protected date
             num = m.group("num")
-            if num is not None and s >= 4 and self._spaced_power_at(text, s - 3):
+            if num is not None and s >= 4 and text[s - 2] == "^" and self._spaced_power_at(text, s - 3):
                 continue  # an exponent after a caret with a blank on both sides ("x ^ 2"; `_ITEM_RE`)
             if (
                 num is not None
@@ -991,7 +994,9 @@ class NumberScanner:
         """
         e = span.end
         um = self._unit_re.match(text, e)
-        if um is not None and not self._unit_spaced_power_at(text, um.end()):
+        if um is not None and not (
+            text[um.end() + 1 : um.end() + 2] == "^" and self._unit_spaced_power_at(text, um.end())
+        ):
             span.unit = um.group("unit")
             span.unit_end = um.end()
             return um.end()
