@@ -29,7 +29,7 @@ from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
-from ..models.drivecode.number_text_drivecode import NUMBER_TOKEN
+from ..models.drivecode.number_text_drivecode import NUMBER_TOKEN, runs_on
 
 __all__ = [
     "NUMBER_LIST_KEYS",
@@ -438,10 +438,8 @@ def _fill_number_tokens(row: dict, where: str) -> list[dict]:
             if not _finite_number(value):
                 raise ValueError(f"{where}: {key!r} holds {value!r:.60}, not a finite number")
             # A blank where the number would run on from a word or the number before it ("speed<number_token>",
-            # "<number_token><number_token>"): the processor would not read "speed5" or "-0.050.01" back (the
-            # rule of `splice_numbers`).
-            glued = re.match(r"[\w.]", text[-1:]) is not None
-            text += (" " if glued else "") + _number_text(value) + part
+            # "<number_token><number_token>"): the processor would not read "speed5" or "-0.050.01" back.
+            text += (" " if runs_on(text) else "") + _number_text(value) + part
         out.append({**turn, "value": text})
     return out
 

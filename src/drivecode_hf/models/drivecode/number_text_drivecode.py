@@ -610,14 +610,19 @@ def splice_numbers(text: str, spans: Sequence[NumberSpan], written: Sequence[str
         if k > 0 and start == spans[k - 1].end:
             glued = written[k - 1] != NUMBER_TOKEN
         else:
-            glued = start > 0 and _RUNS_ON_RE.match(text[start - 1]) is not None
+            glued = runs_on(text[:start])
         if glued:
             written[k] = " " + new
     return splice_spans(text, spans, written)
 
 
-# What a number written right after it would run on from (`splice_numbers`): the characters the scanner reads no
-# number after (`(?<![\w.])` in `_ITEM_RE`), any word character ("速度5") or a dot ("at.5").
+def runs_on(before: str) -> bool:
+    r"""Whether a number written right after `before` would run on from it, so that it needs a blank: `before`
+    ends with a character the scanner reads no number after (`(?<![\w.])` in `_ITEM_RE`), a word character
+    ("speed5", "速度5", "-0.050.01") or a dot ("at.5"). The rule of `splice_numbers` (and of the data loaders)."""
+    return _RUNS_ON_RE.match(before[-1:]) is not None
+
+
 _RUNS_ON_RE = re.compile(r"[\w.]")
 
 
@@ -1398,6 +1403,7 @@ __all__ = [
     "extract_numbers",
     "add_special_token",
     "format_number",
+    "runs_on",
     "splice_numbers",
     "splice_spans",
     "parse_number",
