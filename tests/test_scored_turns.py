@@ -49,6 +49,32 @@ def _reference_answers(sample: dict, plan: list[ScoredTurn]) -> list[str]:
     return [sample["conversations"][turn.turn + 1]["value"] for turn in plan]
 
 
+def _oracle(monkeypatch, answer, asked: list | None = None):
+    """`generate_answers` replaced: each question (a sample cut after its human turn) answered `answer(question)`
+    (a dict: `answer[k]` for the question at turn k), ended with end-of-sequence; `asked` collects the prompts.
+    Returns `answer_samples`."""
+    from drivecode_hf.training import experiment
+
+    pick = (lambda q: answer[len(q["conversations"]) - 1]) if isinstance(answer, dict) else answer
+
+    def generate(model, processor, samples, **kwargs):
+        if asked is not None:
+            asked.extend(s["conversations"] for s in samples)
+        texts = [pick(s) for s in samples]
+        return experiment.GenerationResult(
+            texts, [1] * len(texts), 0.0, len(texts), finished=[True] * len(texts)
+        )
+
+    monkeypatch.setattr(experiment, "generate_answers", generate)
+    return experiment.answer_samples
+
+
+def _reference_of(*samples: dict):
+    """An `answer` for `_oracle`: each question answered with its sample's reference answer."""
+    by_id = {s["id"]: s for s in samples}
+    return lambda q: by_id[q["id"]]["conversations"][len(q["conversations"])]["value"]
+
+
 def test_the_datasets_own_answer_formats_parse():
     parsed = parse_answer("Speed: 5.31, Turning angle: -2.5.")
     assert (parsed.speed, parsed.steer) == (5.31, -2.5)
@@ -127,20 +153,9 @@ def test_a_generated_row_is_one_question_parsed_as_before():
 
 
 def test_answer_samples_prompts_each_question_with_the_turns_before_it(bddx, omnidrive, monkeypatch):
-    from drivecode_hf.training import experiment
-
     asked = []
-
-    def oracle(model, processor, samples, **kwargs):  # answers each question with its reference answer
-        asked.extend(s["conversations"] for s in samples)
-        by_id = {s["id"]: s for s in (bddx, omnidrive)}
-        texts = [by_id[s["id"]]["conversations"][len(s["conversations"])]["value"] for s in samples]
-        return experiment.GenerationResult(
-            texts, [1] * len(texts), 0.0, len(texts), finished=[True] * len(texts)
-        )
-
-    monkeypatch.setattr(experiment, "generate_answers", oracle)
-    answers = experiment.answer_samples(None, None, [bddx, omnidrive], batch_size=2)
+    answer_samples = _oracle(monkeypatch, _reference_of(bddx, omnidrive), asked)
+    answers = answer_samples(None, None, [bddx, omnidrive], batch_size=2)
     parsed, result = answers.parsed, answers.result
     assert answers.text_answers == []  # (text_answers=False: only the questions that give targets)
     assert [len(c) for c in asked] == [1, 3, 5, 3]  # BDD-X: action, why, speed; OmniDrive: the trajectory
@@ -208,22 +223,14 @@ def test_an_omnidrive_path_data_folder_loads_its_trajectories(tmp_path):
 
 
 def test_text_answers_adds_the_questions_that_give_no_target(omnidrive, bddx, monkeypatch):
-    from drivecode_hf.training import experiment
-
     plan = scored_turns(omnidrive["conversations"], omnidrive["targets"], text_answers=True)
     assert plan == [ScoredTurn(0, (), (), "A junction with a truck ahead."), ScoredTurn(2, ("waypoints",))]
     assert scored_turns(bddx["conversations"], bddx["targets"], text_answers=True) == scored_turns(
         bddx["conversations"], bddx["targets"]
     )  # (every BDD-X question gives a target)
 
-    def echo(model, processor, samples, **kwargs):  # answers each question with its reference answer
-        texts = [omnidrive["conversations"][len(s["conversations"])]["value"] for s in samples]
-        return experiment.GenerationResult(
-            texts, [1] * len(texts), 0.0, len(texts), finished=[True] * len(texts)
-        )
-
-    monkeypatch.setattr(experiment, "generate_answers", echo)
-    answers = experiment.answer_samples(None, None, [omnidrive], text_answers=True)
+    answer_samples = _oracle(monkeypatch, _reference_of(omnidrive))
+    answers = answer_samples(None, None, [omnidrive], text_answers=True)
     assert answers.result.n_samples == 2
     assert answers.text_answers == [("A junction with a truck ahead.", "A junction with a truck ahead.")]
     assert answers.parsed[0].waypoints == [(i + 1.0, i / 10) for i in range(6)]
@@ -248,20 +255,6 @@ def test_public_formats_are_told_by_name_and_place_only(tmp_path, parts, meta, e
     if meta:
         (path.parent / "meta.json").write_text("{}")
     assert public_format(path) == expected
-
-
-def _oracle(monkeypatch, answers: dict[int, str]):
-    """`generate_answers` replaced: the question at turn k answered `answers[k]`, ended with end-of-sequence."""
-    from drivecode_hf.training import experiment
-
-    def answer(model, processor, samples, **kwargs):
-        texts = [answers[len(s["conversations"]) - 1] for s in samples]
-        return experiment.GenerationResult(
-            texts, [1] * len(texts), 0.0, len(texts), finished=[True] * len(texts)
-        )
-
-    monkeypatch.setattr(experiment, "generate_answers", answer)
-    return experiment.answer_samples
 
 
 def test_a_generated_rows_answer_ending_in_a_number_is_read_as_before(monkeypatch):
@@ -294,15 +287,11 @@ def test_free_text_references_are_read_as_the_loaders_read_them(tmp_path, monkey
     assert scored_turns(omni["conversations"], omni["targets"]) == [
         ScoredTurn(2, ("waypoints",), loose=("waypoints",))
     ]
-    answer_samples = _oracle(
-        monkeypatch, {k - 1: v["value"] for k, v in enumerate(bddx["conversations"]) if k % 2}
-    )
+    answer_samples = _oracle(monkeypatch, _reference_of(bddx))
     parsed = answer_samples(None, None, [bddx]).parsed
     metrics = evaluate_predictions(parsed, [bddx["targets"]], n_boot=10)
     assert metrics["parse_failures"] == 0 and metrics["speed_rmse"] == metrics["steer_rmse"] == 0.0
-    answer_samples = _oracle(
-        monkeypatch, {k - 1: v["value"] for k, v in enumerate(omni["conversations"]) if k % 2}
-    )
+    answer_samples = _oracle(monkeypatch, _reference_of(omni))
     metrics = evaluate_predictions(answer_samples(None, None, [omni]).parsed, [omni["targets"]], n_boot=10)
     assert metrics["parse_failures"] == 0 and metrics["waypoint_l2"] == 0.0
     # A free-text answer that does not state the field fails it, naming the turn.
