@@ -284,7 +284,9 @@ def test_eval_answers_each_question_of_bddx_rows_that_asks_for_a_target(trained,
         assert "(answer to turn" in reason and "accel" not in reason and "waypoints" not in reason
 
 
-def test_eval_scores_omnidrive_scene_answers_as_text_unless_told_not_to(trained, tmp_path, capsys):
+def test_eval_scores_omnidrive_scene_answers_as_text_unless_told_not_to(
+    trained, tmp_path, capsys, monkeypatch
+):
     folder = tmp_path / "omnidrive_json" / "path_data" / "text"
     folder.mkdir(parents=True)
     pt = "[PT, (1.00, 0.00), (2.00, 0.10), (3.00, 0.20), (4.00, 0.30), (5.00, 0.40), (6.00, 0.50)]"
@@ -303,6 +305,19 @@ def test_eval_scores_omnidrive_scene_answers_as_text_unless_told_not_to(trained,
     assert main([*argv, "--no-text-answers"]) == 0
     metrics = json.loads(out.read_text())
     assert metrics["answer_text_n"] == 0 and "answer_bleu4" not in metrics
+    # Without pycocoevalcap the questions scored as text are refused before any answer, unless skipped.
+    import importlib.util
+
+    real_find_spec = importlib.util.find_spec
+    monkeypatch.setattr(
+        importlib.util,
+        "find_spec",
+        lambda name, *a: None if name == "pycocoevalcap" else real_find_spec(name, *a),
+    )
+    assert main(argv) == 2
+    line = _error_line(capsys)
+    assert "give no target" in line and "--no-text-answers" in line
+    assert main([*argv, "--no-text-answers"]) == 0
 
 
 def test_test_rows_the_evaluation_cannot_score_are_refused_before_training_or_answering(

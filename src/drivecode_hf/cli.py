@@ -592,20 +592,17 @@ def _check_eval_extras(args: argparse.Namespace, samples: list[dict]) -> None:
     """The optional packages `eval` will need for these samples and options, checked before any answer is made."""
     from importlib.util import find_spec
 
-    from .evaluation.answers import scored_turns
-
-    text_turns = args.text_answers and any(
-        turn.reference is not None
-        for s in samples
-        for turn in scored_turns(s["conversations"], s["targets"], text_answers=True)
-    )
     if find_spec("pycocoevalcap") is None:
+        from .evaluation.answers import scored_turns
+
         if any((s["targets"] or {}).get("justification") for s in samples):
             raise CLIError(
                 f"--data {args.data}: the {args.split} split's justifications are scored with BLEU / CIDEr, which "
                 'need pycocoevalcap: pip install "drivecode_hf[metrics]"'
             )
-        if text_turns:
+        # (the questions scored as text, found here only without the package: `answer_samples` finds them again)
+        plans = (scored_turns(s["conversations"], s["targets"], text_answers=True) for s in samples)
+        if args.text_answers and any(turn.reference is not None for plan in plans for turn in plan):
             raise CLIError(
                 f"--data {args.data}: the {args.split} split has questions that give no target, whose answers are "
                 'scored as text with BLEU / CIDEr, which need pycocoevalcap: pip install "drivecode_hf[metrics]" '
