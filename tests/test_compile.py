@@ -7,6 +7,8 @@ forced with `ForceTokenAt`, so the compiled decode step really embeds fed-back v
 
 from __future__ import annotations
 
+import copy
+
 import pytest
 import torch
 from _helpers_model import NUMBER_TOKEN_ID, number_batch, tiny_model
@@ -283,3 +285,29 @@ def test_vlm_wrapper_decode_step_compiles_too(dynamo_counters):
     assert hasattr(model.language_model, "_compiled_call")  # the VLM's own compiled call
     assert dynamo_counters["stats"]["unique_graphs"] == 1 and not dynamo_counters["graph_break"]
     assert_same_generation(compiled, eager, number_token_id)
+
+
+@pytest.mark.parametrize("mode", ["drivecode", "text"])
+def test_a_deep_copy_compiles_its_own_decode_step(mode, dynamo_counters):
+    """transformers caches a model's compiled call, and `copy.deepcopy` shares it: a copy of a model that had
+    compiled must not run the original's compiled step (its weights) but compile its own."""
+    model = tiny_model("llama", mode)
+    (ids, vals), *_ = prompts()
+    ids, vals = ids[None], vals[None]
+    kwargs = dict(steps=FORCED, new=NEW, eos_token_id=None, cache_implementation="static", output_logits=True)
+    compiled = dict(kwargs, compile_config=compile_config("aot_eager"))
+    original = generate(model, ids, vals, **compiled)
+    twin = copy.deepcopy(model)
+    with torch.no_grad():
+        for parameter in twin.language_model.parameters():
+            parameter.mul_(1.5)
+    twin_eager = generate(twin, ids, vals, **kwargs)
+    assert not torch.allclose(twin_eager.logits[-1], original.logits[-1])  # the copy computes something else
+    twin_compiled = generate(twin, ids, vals, **compiled)
+    torch.testing.assert_close(torch.stack(twin_compiled.logits), torch.stack(twin_eager.logits))
+    assert torch.equal(twin_compiled.sequences, twin_eager.sequences)
+    if mode == "drivecode":
+        assert_same_generation(twin_compiled, twin_eager)
+    # The original keeps its own compiled step.
+    again = generate(model, ids, vals, **compiled)
+    torch.testing.assert_close(torch.stack(again.logits), torch.stack(original.logits))

@@ -51,6 +51,7 @@ __all__ = [
     "DriveCodeGenerateOutput",
     "DriveCodeGenerationMixin",
     "DriveCodeTextStreamer",
+    "drop_foreign_compiled_call",
     "number_values_need_checks",
     "step_number_values",
 ]
@@ -157,6 +158,23 @@ _WRAPPER_ONLY_INPUTS = frozenset(
 )
 
 
+def drop_foreign_compiled_call(module: nn.Module) -> None:
+    """Drop `module`'s cached compiled call when it was compiled for another module, so that `get_compiled_call`
+    compiles one for `module` itself.
+
+    transformers 5.27.1 caches `torch.compile(module.__call__)` as `module._compiled_call`, and `copy.deepcopy` of a
+    model shares that function (functions are copied by reference): the copy's compiled steps would run the
+    original's weights, silently. The compiled function wraps the bound `__call__` it was made of (`__wrapped__`,
+    checked against torch 2.13), whose `__self__` names its module.
+    """
+    compiled = module.__dict__.get("_compiled_call")
+    if (
+        compiled is not None
+        and getattr(getattr(compiled, "__wrapped__", None), "__self__", module) is not module
+    ):
+        del module._compiled_call
+
+
 def number_values_need_checks() -> bool:
     """Whether the forward validates `number_values`: not while compiling or exporting (a data-dependent branch
     would break the graph), nor inside the DriveCode loop's decode steps (validated once at entry)."""
@@ -208,7 +226,7 @@ class DriveCodeGenerationMixin(GenerationMixin):
     # `_beam_search`, assisted decoding to `_assisted_decoding` and the Hub-moved methods through
     # `_get_deprecated_gen_repo` and `load_custom_generate`; the loop below calls `_valid_auto_compile_criteria`,
     # `_prefill`, `_update_model_kwargs_for_generation`, `_has_unfinished_sequences` (and the public
-    # `get_compiled_call`) and reads `generation_config._pad_token_tensor` as the stock `_sample` does. These are
+    # `get_compiled_call`, whose cache `_compiled_call` `drop_foreign_compiled_call` reads) and reads `generation_config._pad_token_tensor` as the stock `_sample` does. These are
     # the only places this module depends on transformers' private names.
     def _beam_search(self, *args: Any, **kwargs: Any):
         if self._has_number_loop():
@@ -408,11 +426,11 @@ class DriveCodeGenerationMixin(GenerationMixin):
         # The deferred head's and a number step's projector calls (functional when the layers run as built).
         predict_numbers, project_numbers = self._decode_number_path(device.type)
         if direct_steps:
-            lm_forward = (
-                self.language_model.get_compiled_call(compile_config)
-                if is_compiled
-                else self.language_model.__call__
-            )
+            if is_compiled:
+                drop_foreign_compiled_call(self.language_model)  # (a deep copy's LM compiles its own)
+                lm_forward = self.language_model.get_compiled_call(compile_config)
+            else:
+                lm_forward = self.language_model.__call__
             word_embeddings = self.get_input_embeddings()
             # Whether a step whose every row feeds a number may embed with the projector alone (in the word
             # embeddings' dtype, which an `nn.Embedding`'s weight gives); xVal scales the word's embedding instead.

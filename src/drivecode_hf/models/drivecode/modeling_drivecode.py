@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 from torch.nn import functional as F
-from transformers import AutoModelForCausalLM, PreTrainedModel
+from transformers import AutoModelForCausalLM, CompileConfig, PreTrainedModel
 from transformers import initialization as init
 from transformers.activations import ACT2FN, GELUActivation
 from transformers.cache_utils import Cache
@@ -36,6 +36,7 @@ from .configuration_drivecode import DriveCodeConfig
 from .generation_drivecode import (
     LAST_HIDDEN_STATE,
     DriveCodeGenerationMixin,
+    drop_foreign_compiled_call,
     number_values_need_checks,
     step_number_values,
 )
@@ -403,6 +404,13 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
 
     def get_decoder(self) -> nn.Module:
         return self.language_model.get_decoder()
+
+    def get_compiled_call(self, compile_config: CompileConfig | None) -> Callable:
+        """Stock [`~PreTrainedModel.get_compiled_call`], compiled for this very model: a `copy.deepcopy` of a model that
+        had compiled would otherwise run the original's compiled call, and so its weights
+        (`drop_foreign_compiled_call`)."""
+        drop_foreign_compiled_call(self)
+        return super().get_compiled_call(compile_config)
 
     def initialize_weights(self) -> None:
         # transformers hands the outer model's `is_custom_code()` down to built-in sub-models (LM, vision tower),
