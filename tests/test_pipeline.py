@@ -168,6 +168,83 @@ def test_a_continued_prefill_gives_the_answers_number_the_statistics_of_its_labe
     assert pipe.preprocess(train[0][:1])["prefill"] == [""]
 
 
+def test_the_streamer_reads_a_number_after_its_keyword_as_the_decode_does():
+    """A number's statistics come from its kind and label, which the stream must read where the final decode does:
+    in an assistant prefill that generation continued (not among the streamed tokens), and on the line before a
+    line break ("Speed:\n" + number). Both had streamed the number de-normalised with another group's statistics."""
+    import copy
+    import random
+
+    from drivecode_hf import NumberTextConfig
+
+    def zscore_processor(train):
+        proc = DriveCodeProcessor(
+            tokenizer=copy.deepcopy(driving_tokenizer()),
+            number_config=NumberTextConfig(normalization="zscore"),
+        )
+        proc.fit_normalization(train)
+        return proc
+
+    def hold_head_at(value):  # every number the head gives is `value` (model space)
+        return lambda module, args, out: torch.full_like(out, value)
+
+    # 1. The pipeline continues the prefill "Speed:" (group speed@speed) and tells the streamer.
+    rng = random.Random(0)
+    train = [
+        [
+            {"role": "user", "content": f"Lead car at {rng.uniform(0, 5):.1f} m/s. Predict."},
+            {"role": "assistant", "content": f"Speed: {rng.uniform(100, 200):.1f} m/s"},
+        ]
+        for _ in range(50)
+    ]
+    proc = zscore_processor(train)
+    encoded = proc(train[0][:1] + [{"role": "assistant", "content": "Speed: 150 m/s"}])
+    model = make_model(proc)
+    model.number_head.register_forward_hook(hold_head_at([v for v in encoded["number_values"] if v == v][-1]))
+    answer = [proc.number_token_id, *proc.tokenizer.encode(" m/s", add_special_tokens=False)]
+    streamer = CollectStreamer(proc, skip_prompt=True, skip_special_tokens=True)
+    out = pipeline("drivecode", model=model, processor=proc)(
+        [train[0][0], {"role": "assistant", "content": "Speed:"}],
+        max_new_tokens=len(answer),
+        logits_processor=LogitsProcessorList([ForceAnswer(answer)]),
+        eos_token_id=None,
+        streamer=streamer,
+    )
+    assert out["numbers"] == pytest.approx([150.0], abs=0.01)
+    assert "".join(streamer.chunks) == out["generated_text"]
+    assert streamer._context == ""  # (the prefill served that stream only)
+
+    # 2. The keyword is generated and the number comes after a line break: a speed, not a unit-less scalar.
+    proc = zscore_processor([f"Speed:\n{10 + i * 0.5}. Count {i * 7}." for i in range(40)])
+    trained = [v for v in proc("Speed:\n12.5")["number_values"] if v == v][0]
+    model = make_model(proc)
+    model.number_head.register_forward_hook(hold_head_at(trained))
+    tokens = proc.tokenizer.encode
+    answer = [
+        *tokens("Speed:\n", add_special_tokens=False),
+        proc.number_token_id,
+        *tokens(" then stop.", add_special_tokens=False),
+    ]
+    streamer = CollectStreamer(proc, skip_prompt=True, skip_special_tokens=True)
+    prompt = proc(text="Predict the speed.", return_tensors="pt")
+    generated = model.generate(
+        **{k: prompt[k] for k in ("input_ids", "attention_mask", "number_values")},
+        max_new_tokens=len(answer),
+        logits_processor=LogitsProcessorList([ForceAnswer(answer)]),
+        eos_token_id=None,
+        streamer=streamer,
+        return_dict_in_generate=True,
+    )
+    start = prompt["input_ids"].shape[1]
+    expected = proc.decode(
+        generated.sequences[0, start:],
+        number_values=generated.number_values[0, start:],
+        skip_special_tokens=True,
+    )
+    assert expected.strip() == "Speed:\n12.5 then stop."
+    assert "".join(streamer.chunks) == expected
+
+
 def test_pipeline_output_is_generate_plus_decode(processor):
     """The pipeline = processor -> generate -> processor.decode / postprocess_numbers, nothing lost."""
     model = make_model(processor, base="gpt2")

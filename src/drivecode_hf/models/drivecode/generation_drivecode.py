@@ -723,6 +723,10 @@ class DriveCodeTextStreamer(BaseStreamer):
             Anything with `decode(token_ids, number_values=..., **decode_kwargs) -> str`.
         skip_prompt (`bool`, *optional*, defaults to `False`):
             Whether to leave the prompt out of the stream.
+        context (`str`, *optional*, defaults to `""`):
+            As in `processor.decode`: the text before the generated tokens in the same message (an assistant
+            prefill that `generate` continues), read for the first numbers' kinds and labels and not printed. The
+            `drivecode` pipeline sets it from the continued message (`set_context`).
         decode_kwargs (`dict`, *optional*):
             Passed to `processor.decode` (e.g. `skip_special_tokens=True`).
 
@@ -737,10 +741,13 @@ class DriveCodeTextStreamer(BaseStreamer):
     """
 
     accepts_number_values = True
+    # How much of the text already printed the next numbers are decoded after (`_keep_context`).
+    context_chars = 2000
 
-    def __init__(self, processor, skip_prompt: bool = False, **decode_kwargs: Any):
+    def __init__(self, processor, skip_prompt: bool = False, context: str = "", **decode_kwargs: Any):
         self.processor = processor
         self.skip_prompt = skip_prompt
+        self.context = context
         self.decode_kwargs = decode_kwargs
         self._prompt_number_values: torch.Tensor | None = None
         self._reset()
@@ -750,13 +757,31 @@ class DriveCodeTextStreamer(BaseStreamer):
         self.value_cache: list[float] = []
         self.print_len = 0
         self.next_tokens_are_prompt = True
+        self._context = self.context
 
     def set_prompt_number_values(self, number_values: torch.Tensor | None) -> None:
         """Called by `generate` before the prompt is put: the prompt's `number_values` (or `None`)."""
         self._prompt_number_values = number_values
 
+    def set_context(self, context: str) -> None:
+        """`context` for the coming stream only (the constructor's comes back at its end)."""
+        self._context = context
+
     def _decode(self, token_ids: list[int], values: list[float]) -> str:
-        return self.processor.decode(token_ids, number_values=values, **self.decode_kwargs)
+        # `context` only when there is one (a processor without the argument streams as before).
+        context = {"context": self._context} if self._context else {}
+        return self.processor.decode(token_ids, number_values=values, **context, **self.decode_kwargs)
+
+    def _keep_context(self, text: str) -> None:
+        """Adds flushed `text` (numbers as placeholders, as the final decode scans them) to what the next numbers
+        are read after, so that a keyword before a line break still labels the number after it ("Speed:\n12.5"),
+        as in the decode of the whole text; the last `context_chars` characters, from a line start when one is
+        among them."""
+        context = self._context + text
+        if len(context) > self.context_chars:
+            context = context[-self.context_chars :]
+            context = context[context.find("\n") + 1 :]
+        self._context = context
 
     def put(self, value: torch.Tensor, number_values: torch.Tensor | None = None) -> None:
         """Receives token ids (and their values, NaN at non-number tokens), prints what is final."""
@@ -780,8 +805,18 @@ class DriveCodeTextStreamer(BaseStreamer):
         self.token_cache.extend(value.tolist())
         self.value_cache.extend(number_values.float().tolist())
         text = self._decode(self.token_cache, self.value_cache)
+        # (without a `<number_token>` among the tokens, the placeholder text is `text` itself)
+        number_id = getattr(self.processor, "number_token_id", None)
+        placeholders = (
+            self.processor.decode(
+                self.token_cache, number_values=[math.nan] * len(self.token_cache), **self.decode_kwargs
+            )
+            if number_id in self.token_cache
+            else text
+        )
         if text.endswith("\n"):
             printable_text = text[self.print_len :]
+            self._keep_context(placeholders)
             self.token_cache, self.value_cache = [], []
             self.print_len = 0
         else:
@@ -789,13 +824,6 @@ class DriveCodeTextStreamer(BaseStreamer):
             # text is set by what follows it in its sentence too (its unit, the pair it closes, its precision):
             # while the last sentence holds one, hold back to that sentence's start.
             end = text.rfind(" ") + 1
-            # (without a `<number_token>` among the tokens, the placeholder text is `text` itself)
-            number_id = getattr(self.processor, "number_token_id", None)
-            placeholders = (
-                self._decode(self.token_cache, [math.nan] * len(self.token_cache))
-                if number_id in self.token_cache
-                else text
-            )
             if (
                 getattr(self.processor, "number_token", "<number_token>")
                 in placeholders[_sentence_start(placeholders) :]

@@ -200,6 +200,11 @@ class DriveCodePipeline(Pipeline):
         if set_params.get("stop_strings") and "tokenizer" not in generate_kwargs and tokenizer is not None:
             # `generate` matches stop strings on the tokenizer's pieces (a `generate` argument, not a parameter).
             generate_kwargs["tokenizer"] = tokenizer
+        streamer = generate_kwargs.get("streamer")
+        if prefill and prefill[0] and hasattr(streamer, "set_context"):
+            streamer.set_context(
+                prefill[0]
+            )  # (a `DriveCodeTextStreamer`: the answer's numbers as `postprocess` reads them)
         input_ids = model_inputs["input_ids"]
         out = self.model.generate(**model_inputs, **generate_kwargs)
         prompt_length = input_ids.shape[1]
