@@ -29,6 +29,7 @@ from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
+from ..answer_text import NUM, PAIR_RE, PT_RE
 from ..models.drivecode.number_text_drivecode import NUMBER_TOKEN, runs_on
 
 __all__ = [
@@ -46,12 +47,9 @@ __all__ = [
 NUMBER_LIST_KEYS = ("numbers", "number_list", "num_list", "nums", "values")
 _ROLES = ("human", "gpt")
 _TARGET_KEYS = ("speed", "steer", "accel", "waypoints", "action", "justification")
-_NUM = r"[-+]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][-+]?\d+)?"
-_PAIR_RE = re.compile(rf"\(\s*({_NUM})\s*,\s*({_NUM})\s*\)")
-_PT_RE = re.compile(r"\[\s*PT\s*,([^\]]*)\]")
 _PT_START_RE = re.compile(r"\[\s*PT\s*,")
 # "Speed: 5.31, Turning angle: -2.5": a speed stated as a labelled value, not a speed named in free text.
-_SPEED_LABEL_RE = re.compile(rf"\bspeed\s*:\s*({_NUM})", re.IGNORECASE)
+_SPEED_LABEL_RE = re.compile(rf"\bspeed\s*:\s*({NUM})", re.IGNORECASE)
 
 
 def read_json_rows(path: str | Path) -> list[Any]:
@@ -544,17 +542,17 @@ def load_drivegpt4_bddx(path: str | Path, image_suffix: str = ".png") -> list[di
 
 def _parse_trajectory(text: str, where: str) -> list[list[float]] | None:
     """The `[PT, (x, y), ...]` list of an answer (every item a pair), else every `(x, y)` pair in it."""
-    match = _PT_RE.search(text)
+    match = PT_RE.search(text)
     if match is None and _PT_START_RE.search(text):
         raise ValueError(f"{where}: truncated trajectory: '[PT, ...' has no closing ']' ({text[-60:]!r})")
     region = match.group(1) if match else text
     if match is not None:
-        rest = _PAIR_RE.sub("", region).strip(" ,\t\n")
+        rest = PAIR_RE.sub("", region).strip(" ,\t\n")
         if rest:
             raise ValueError(
                 f"{where}: malformed trajectory: {rest[:40]!r} inside '[PT, ...]' is not an (x, y) pair"
             )
-    pairs = [[float(x), float(y)] for x, y in _PAIR_RE.findall(region)]
+    pairs = [[float(x), float(y)] for x, y in PAIR_RE.findall(region)]
     if not all(math.isfinite(c) for p in pairs for c in p):
         raise ValueError(f"{where}: a trajectory coordinate is not a finite number ({pairs!r:.80})")
     return pairs or None

@@ -34,6 +34,7 @@ from typing import Any
 
 from transformers import StoppingCriteria
 
+from ..answer_text import NUM
 from ..data.highway import to_ego_frame
 from ..evaluation.answers import ParsedAnswer, parse_answer
 from .controller import Command, ControllerConfig, DrivingController, lane_keeping_point
@@ -178,10 +179,9 @@ class ExpertPlanPolicy(Policy):
 
 
 _CONTROL_END_RE = re.compile(r"waypoints\s*:.*?(?:action\s*:|justification\s*:)", re.IGNORECASE | re.DOTALL)
-_NUMBER = r"[-+]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][-+]?\d+)?"
 _CLOSED_SCALARS = (
-    re.compile(rf"speed\s*:\s*{_NUMBER}(?=[^\d.eE+-])", re.IGNORECASE),
-    re.compile(rf"steering(?:\s+angle)?\s*:\s*{_NUMBER}(?=[^\d.eE+-])", re.IGNORECASE),
+    re.compile(rf"speed\s*:\s*{NUM}(?=[^\d.eE+-])", re.IGNORECASE),
+    re.compile(rf"steering(?:\s+angle)?\s*:\s*{NUM}(?=[^\d.eE+-])", re.IGNORECASE),
 )
 
 

@@ -19,6 +19,7 @@ import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
+from ..answer_text import NUM, PAIR_RE, PT_RE
 from ..models.drivecode.number_text_drivecode import UNITS
 from ..models.drivecode.number_text_drivecode import format_number as _format_number
 
@@ -43,9 +44,8 @@ ANSWER_DECIMALS = 2
 N_WAYPOINTS = 6
 """Number of (x, y) waypoints an answer carries (0.5 s apart, 3 s horizon)."""
 
-# A plain decimal number, optionally signed, optionally in exponent form ("3", "3.0", "-.5", "3e0"), that ends
-# there: not cut off by the end of the text (a truncated answer) nor running on into ".5" or ",234" (garbled).
-_NUM = r"[-+]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][-+]?\d+)?"
+# A number (`NUM`) that ends there: not cut off by the end of the text (a truncated answer) nor running on into
+# ".5" or ",234" (garbled).
 _END = r"(?=[^\d])(?!\.\d)(?!,\d)"
 # Each field's label, as a word (not the end of "Airspeed"); a field's text runs to the next label.
 _LABELS = {
@@ -80,13 +80,10 @@ _WORDED_UNITS = "|".join(
     )
 )
 _UNIT = rf"((?:{_WORDED_UNITS})\b|[a-z°/^²]+(?:\s*/\s*[a-z]+)?(?:\s*(?:\^\s*2|²)|(?<=[s^])2)?)?"
-_SCALAR_RE = re.compile(rf"\s*({_NUM}){_END}\s*{_UNIT}", re.IGNORECASE)
+_SCALAR_RE = re.compile(rf"\s*({NUM}){_END}\s*{_UNIT}", re.IGNORECASE)
 # The same where the text is known to be whole (a reference answer, or one that ended with end-of-sequence): a
 # number may end the text ("Speed: 5.31, Turning angle: -2.5").
-_SCALAR_WHOLE_RE = re.compile(rf"\s*({_NUM})(?:{_END}|\Z)\s*{_UNIT}", re.IGNORECASE)
-_PAIR_RE = re.compile(rf"\(\s*({_NUM})\s*,\s*({_NUM})\s*\)")
-# OmniDrive's trajectory, "[PT, (x1, y1), ..., (x6, y6)]", read as the waypoints where no "Waypoints:" label is.
-_PT_RE = re.compile(r"\[\s*PT\s*,([^\]]*)\]")
+_SCALAR_WHOLE_RE = re.compile(rf"\s*({NUM})(?:{_END}|\Z)\s*{_UNIT}", re.IGNORECASE)
 
 
 def format_number(value: float, decimals: int = ANSWER_DECIMALS) -> str:
@@ -260,13 +257,13 @@ def _parse_fields(text: str, n_waypoints: int, complete: bool) -> tuple[ParsedAn
         setattr(out, name, None if value is None else value * _UNITS[name].get(unit, 1.0))
 
     field_text = _field_text(text, "waypoints")
-    if field_text is None and (trajectory := _PT_RE.search(text)) is not None:
+    if field_text is None and (trajectory := PT_RE.search(text)) is not None:
         field_text = trajectory.group(1)
     if field_text is None:
         errors["waypoints"] = "waypoints: missing"
     else:
-        pairs = [(float(x), float(y)) for x, y in _PAIR_RE.findall(field_text)]
-        rest = _PAIR_RE.sub("", field_text).strip(" \t\n,.;")
+        pairs = [(float(x), float(y)) for x, y in PAIR_RE.findall(field_text)]
+        rest = PAIR_RE.sub("", field_text).strip(" \t\n,.;")
         if rest:  # a pair that is not one, e.g. "(15.0 0.2)" or "(nan, 0.2)": the points after it would shift
             errors["waypoints"] = f"waypoints: unreadable text between the pairs ({rest[:30]!r})"
         elif len(pairs) != n_waypoints:
@@ -302,7 +299,7 @@ _LOOSE_WORDS = {"speed": r"speed", "steer": ANGLE_WORDS}
 def number_after(pattern: str, text: str, complete: bool = True) -> float | None:
     """The first number within 40 characters after `pattern` (a regex, any case) in `text`, or None; with
     `complete=False` not a number that ends the text (it may have been cut off)."""
-    match = re.search(pattern + rf"[^0-9+\-.]{{0,40}}?({_NUM})", text, re.IGNORECASE)
+    match = re.search(pattern + rf"[^0-9+\-.]{{0,40}}?({NUM})", text, re.IGNORECASE)
     if match is None or (not complete and match.end(1) == len(text.rstrip())):
         return None
     return _finite(match.group(1))
@@ -313,7 +310,7 @@ def loose_field(text: str, name: str, n_waypoints: int = N_WAYPOINTS, complete: 
     answer without labels: the number after "speed" / an angle word, or every `(x, y)` pair (exactly
     `n_waypoints`, all finite); None when it is not there. (`parse_answer` reads the labelled format.)"""
     if name == "waypoints":
-        pairs = [(float(x), float(y)) for x, y in _PAIR_RE.findall(text)]
+        pairs = [(float(x), float(y)) for x, y in PAIR_RE.findall(text)]
         ok = len(pairs) == n_waypoints and all(math.isfinite(v) for pair in pairs for v in pair)
         return pairs if ok else None
     return number_after(_LOOSE_WORDS[name], text, complete) if name in _LOOSE_WORDS else None
