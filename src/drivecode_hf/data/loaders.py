@@ -29,7 +29,7 @@ from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
-from ..answer_text import NUM, PAIR_RE, PT_RE
+from ..answer_text import ANGLE_WORDS, NUM, PAIR_RE, PT_RE, number_after
 from ..models.drivecode.number_text_drivecode import NUMBER_TOKEN, runs_on
 
 __all__ = [
@@ -464,9 +464,7 @@ def _iter_pairs(conv: list[dict]) -> Iterable[tuple[str, str]]:
 def _bddx_controls(answers: list[str]) -> tuple[float | None, float | None]:
     """Speed and steer from the answer stating `Speed: <n>, Turning angle: <n>`, else the first with a number
     after "speed"."""
-    # (the reading evaluation uses for such answers, `loose_field`; imported here: `drivecode data` reads no numpy)
-    from ..evaluation.answers import ANGLE_WORDS, number_after
-
+    # (`number_after` is also how evaluation's `loose_field` reads a value stated in free text)
     for answer in answers:
         match = _SPEED_LABEL_RE.search(answer)
         if match:

@@ -19,7 +19,7 @@ import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
-from ..answer_text import NUM, PAIR_RE, PT_RE
+from ..answer_text import ANGLE_WORDS, NUM, PAIR_RE, PT_RE, number_after
 from ..models.drivecode.number_text_drivecode import UNITS
 from ..models.drivecode.number_text_drivecode import format_number as _format_number
 
@@ -290,19 +290,10 @@ def parse_answers(texts: Sequence[str], n_waypoints: int = N_WAYPOINTS) -> list[
     return [parse_answer(t, n_waypoints=n_waypoints) for t in texts]
 
 
-# The loaders' free-text reading (`data.loaders`): "the speed is 5.31 and the turning angle is -2.5" gives the first
-# number within 40 characters after "speed" / an angle word; a trajectory without "[PT, ...]" is every (x, y) pair.
-ANGLE_WORDS = r"(?:turning\s+angle|course|steering(?:\s+angle)?|angle)"
+# The loaders' free-text reading (`data.loaders`, `number_after`): "the speed is 5.31 and the turning angle is -2.5"
+# gives the first number within 40 characters after "speed" / an angle word; a trajectory without "[PT, ...]" is
+# every (x, y) pair.
 _LOOSE_WORDS = {"speed": r"speed", "steer": ANGLE_WORDS}
-
-
-def number_after(pattern: str, text: str, complete: bool = True) -> float | None:
-    """The first number within 40 characters after `pattern` (a regex, any case) in `text`, or None; with
-    `complete=False` not a number that ends the text (it may have been cut off)."""
-    match = re.search(pattern + rf"[^0-9+\-.]{{0,40}}?({NUM})", text, re.IGNORECASE)
-    if match is None or (not complete and match.end(1) == len(text.rstrip())):
-        return None
-    return _finite(match.group(1))
 
 
 def loose_field(text: str, name: str, n_waypoints: int = N_WAYPOINTS, complete: bool = True) -> object:
