@@ -145,7 +145,8 @@ def test_a_generated_row_is_one_question_parsed_as_before():
     conversations = [{"from": "human", "value": "Speed 23.41 m/s. What next?"},
                      {"from": "gpt", "value": format_answer(targets)}]  # fmt: skip
     plan = scored_turns(conversations, targets)
-    assert plan == [ScoredTurn(0, ("speed", "steer", "accel", "waypoints", "action", "justification"))]
+    fields = ("speed", "steer", "accel", "waypoints", "action", "justification")
+    assert plan == [ScoredTurn(0, fields, labelled=True)]  # (its reference is in format_answer's layout)
     for text in (format_answer(targets), "Speed: 3 m/s. Steering: 1.", "garbage"):
         assert combine_turn_answers([text], plan) == parse_answer(text)
     # Rows without answers or targets (probe prompts) are one question too.

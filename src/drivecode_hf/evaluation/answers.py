@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 import re
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from ..answer_text import ANGLE_WORDS, NUM, PAIR_RE, PT_RE, number_after
 from ..models.drivecode.number_text_drivecode import UNITS
@@ -326,6 +326,10 @@ class ScoredTurn:
         reference (`str`, *optional*): for a question that gives no field (`scored_turns(..., text_answers=True)`:
             an OmniDrive scene question), its reference answer, which the generated answer is scored against as
             text (BLEU-4, CIDEr: Table II's "text answering").
+        labelled (`bool`, *optional*, defaults to `False`): the turn after the question (its reference answer) is in
+            `format_answer`'s layout, every field parsed (a generated row). Such a reference ends with a sentence,
+            so `answer_samples` reads a generated answer that ends in a number as possibly cut off even when it
+            ended with end-of-sequence.
     """
 
     turn: int
@@ -333,6 +337,7 @@ class ScoredTurn:
     whole: tuple[str, ...] = ()
     reference: str | None = None
     loose: tuple[str, ...] = ()
+    labelled: bool = False
 
 
 def _same(value: object, target: object) -> bool:
@@ -382,14 +387,15 @@ def scored_turns(
         for k in range(len(conversations) - 1)
         if conversations[k].get("from") == "human" and conversations[k + 1].get("from") == "gpt"
     ]
-    references = [_parse_fields(answer, n_waypoints, complete=True)[0] for _, answer in answered]
+    references = [_parse_fields(answer, n_waypoints, complete=True) for _, answer in answered]
+    labelled = {k: not errors for (k, _), (_, errors) in zip(answered, references)}
     first_question = next((k for k, t in enumerate(conversations) if t.get("from") == "human"), 0)
     fields: dict[int, list[str]] = {}
     whole: dict[int, list[str]] = {}
     loose: dict[int, list[str]] = {}
     for name in wanted:
         found = []  # (turn, how its answer gives the field, whether the reference gives the target's value)
-        for (k, answer), reference in zip(answered, references):
+        for (k, answer), (reference, _) in zip(answered, references):
             value = getattr(reference, name)
             if value is not None:
                 found.append((k, "parsed", _same(value, targets[name])))
@@ -423,7 +429,14 @@ def scored_turns(
         plan = [turn for turn in plan if turn.fields]
         plan += [ScoredTurn(k, (), (), answer) for k, answer in answered if k not in asked and answer.strip()]
         plan = sorted(plan, key=lambda turn: turn.turn) or [ScoredTurn(first_question, ())]
-    return plan
+    for k in {turn.turn for turn in plan} - labelled.keys():  # (a first question that no answer follows)
+        labelled[k] = (
+            k + 1 < len(conversations)
+            and parse_answer(
+                str(conversations[k + 1].get("value", "")), n_waypoints=n_waypoints, complete=True
+            ).ok
+        )
+    return [replace(turn, labelled=labelled[turn.turn]) for turn in plan]
 
 
 def combine_turn_answers(

@@ -20,7 +20,7 @@ from tqdm.auto import tqdm
 from transformers import LlamaConfig, PreTrainedTokenizerBase, TrainerCallback, TrainingArguments
 from transformers.trainer_callback import PrinterCallback
 
-from ..evaluation.answers import ParsedAnswer, combine_turn_answers, parse_answer, scored_turns
+from ..evaluation.answers import ParsedAnswer, combine_turn_answers, scored_turns
 from ..models.drivecode.collator_drivecode import DriveCodeDataCollator
 from ..models.drivecode.configuration_drivecode import NUMBER_MODES, DriveCodeConfig
 from ..models.drivecode.modeling_drivecode import DriveCodeForCausalLM
@@ -415,11 +415,6 @@ class SampleAnswers:
     text_answers: list[tuple[str, str]] = field(default_factory=list)
 
 
-def _in_answer_layout(conversations: Sequence[dict], k: int) -> bool:
-    """Whether turn `k` is a reference answer in `format_answer`'s layout (every field labelled: a generated row)."""
-    return k < len(conversations) and parse_answer(str(conversations[k].get("value", "")), complete=True).ok
-
-
 def answer_samples(
     model: DriveCodeForCausalLM,
     processor: DriveCodeProcessor,
@@ -443,7 +438,7 @@ def answer_samples(
     result = generate_answers(model, processor, questions, **generate_kwargs)
     answers = iter(zip(result.texts, result.finished))
     parsed, scored_as_text = [], []
-    for sample, plan in zip(samples, plans):
+    for plan in plans:
         texts, numeric, complete = [], [], []
         for turn in plan:
             text, finished = next(answers)
@@ -455,7 +450,7 @@ def answer_samples(
                 # An answer that ended with end-of-sequence is read to its end (a number may close it: "...,
                 # Turning angle: -2.5"), except for a generated row's (its reference in `format_answer`'s layout
                 # ends with a sentence, so one ending in a number is read as before: as possibly cut off).
-                complete.append(finished and not _in_answer_layout(sample["conversations"], turn.turn + 1))
+                complete.append(finished and not turn.labelled)
         parsed.append(
             combine_turn_answers(texts, numeric, complete=complete) if numeric else ParsedAnswer(ok=True)
         )
