@@ -10,7 +10,8 @@ arms. Text metrics: BLEU-4 and CIDEr (Table II) via pycocoevalcap's pure-Python 
 Paper table -> `evaluate_predictions` key: Table I speed / turning angle RMSE and A_delta -> `speed_rmse`,
 `speed_acc_{0.1,0.5,1,5}`, `steer_rmse`, `steer_acc_*`; Table II L2 -> `waypoint_l2` (mean point L2);
 Tables III / A6 and the DriveGPT4-V2 rows of A1 "Theta / Point / Speed Error" -> `heading_norm_l2`,
-`waypoint_norm_l2`, `speed_norm_l2` (||e||_2 / N); Table A5 and the DriveGPT4 rows of A1 "Theta / Speed Error"
+`waypoint_norm_l2`, `speed_norm_l2` (||e||_2 / N; the paper's e_n is one error per sample: for a trajectory of
+several points, that sample's mean point L2 / mean heading error); Table A5 and the DriveGPT4 rows of A1 "Theta / Speed Error"
 are Table I's RMSE (7.71 / 1.08 for DriveCode in all three) -> `steer_rmse`, `speed_rmse`; Table A3 / A4 ->
 `buckets["magnitude"]` / `buckets["sign"]` (RMSE per bucket, as the paper's buckets recombine to Table I's RMSE,
 with its 95 % CI, N, and the MAE); the mean absolute errors are `speed_mae`, `steer_mae`, `heading_error`.

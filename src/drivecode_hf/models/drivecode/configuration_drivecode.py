@@ -23,7 +23,7 @@ class NumberMode(NamedTuple):
     """One arm of the paper: how numbers enter and leave the model. The one table of modes is `NUMBER_MODES`."""
 
     # How a `<number_token>` is embedded:
-    #   "projector": the number projector's embedding replaces the word embedding (paper eq. 3)
+    #   "projector": the number projector's embedding replaces the word embedding (paper eqs. 3-4)
     #   "xval":      the word embedding of `<number_token>` scaled by the value (Golkar et al., 2023)
     #   "token":     the plain word embedding of `<number_token>` (the value does not enter the model)
     embedding: str
@@ -88,7 +88,9 @@ class DriveCodeConfig(PreTrainedConfig):
             Every arm with a number head uses DriveCode's head and loss, xVal too (its own paper trains an MSE
             loss on a Linear-GELU-Linear head), so that the arms differ only in how numbers are written and read.
         number_loss_weight (`float`, *optional*, defaults to 1.0):
-            `loss = lm_loss + number_loss_weight * number_loss`.
+            `loss = lm_loss + number_loss_weight * number_loss`. `lm_loss` is the mean cross-entropy over the
+            target tokens (the paper's eq. 5 writes a sum; the mean, as in LLaVA's and transformers' losses,
+            keeps the balance with the number loss's means independent of the answer's length).
         waypoint_loss_weight (`float`, *optional*, defaults to 1.0):
             `number_loss = scalar_l1 + waypoint_loss_weight * waypoint_l2`, where `waypoint_l2` is the mean
             non-squared L2 distance over (x, y) pairs (paper eq. 8) and `scalar_l1` the mean L1 over the

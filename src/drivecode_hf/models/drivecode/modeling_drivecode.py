@@ -114,7 +114,7 @@ def gelu_native(x: torch.Tensor) -> torch.Tensor:
 
 
 class DriveCodeNumberProjector(nn.Module):
-    """`g_phi`: R -> R^d, Linear(1, d) -> GELU -> Linear(d, d) (paper eq. 2).
+    """`g_phi`: R -> R^d, Linear(1, d) -> GELU -> Linear(d, d) (paper eq. 3).
 
     Initialised as random features (`config.number_projector_init_std`): the value then changes the direction
     of its embedding, not only its length, which the LM's pre-norm (RMSNorm / LayerNorm) would normalise away.
@@ -595,7 +595,7 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
         pixel_values: torch.FloatTensor | None = None,
         image_sizes: torch.LongTensor | None = None,
     ) -> torch.FloatTensor:
-        """Input embeddings with the number path applied (paper eq. 3): `(batch, seq) -> (batch, seq, d)`.
+        """Input embeddings with the number path applied (paper eq. 4): `(batch, seq) -> (batch, seq, d)`.
 
         With `pixel_values`, the image features replace the `<image>` embeddings first (paper eq. 4). The values
         are checked here in eager mode (see `number_values_need_checks`); the embedding itself is graph-safe and
