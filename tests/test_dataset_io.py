@@ -14,6 +14,7 @@ from drivecode_hf.data.dataset_io import (
     finish_dataset_write,
     is_driving_dataset,
     load_driving_dataset,
+    read_dataset_rows,
     start_dataset_write,
 )
 
@@ -294,6 +295,19 @@ def test_a_generated_folder_reads_only_the_splits_meta_json_lists(tmp_path):
     plain.mkdir()
     (plain / "val.json").write_text((out / "test.json").read_text())
     assert list(load_driving_dataset(plain)) == ["val"]
+
+
+def test_a_generated_folder_with_a_literal_number_token_is_refused_by_every_reader(tmp_path):
+    # `drivecode dagger` and `drivecode demo --extra-data` read a folder's rows as `load_driving_dataset` does.
+    bad = json.loads(json.dumps(SAMPLES))
+    bad[1]["conversations"][0]["value"] = "Speed history: <number_token> m/s. Predict the speed."
+    out = _write(tmp_path / "data", bad)
+    message = r"train\.json: row 1 \(id='highway-s0-e00001-t0000'\): turn 0 holds a literal <number_token>"
+    with pytest.raises(ValueError, match=message):
+        load_driving_dataset(out)
+    with pytest.raises(ValueError, match=message):
+        read_dataset_rows(out, "train")
+    assert len(read_dataset_rows(out, "test")) == 1
 
 
 def test_a_damaged_meta_json_is_an_error_not_a_plain_folder(tmp_path):

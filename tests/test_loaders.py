@@ -248,6 +248,54 @@ def test_omnidrive_number_variant_and_errors(tmp_path):
         load_omnidrive_path_data(_write(tmp_path / "test.json", [OMNI_ROW, row]))
 
 
+def test_a_literal_number_token_in_a_llava_file_is_refused_naming_file_line_and_turn(tmp_path):
+    # Before, it loaded: the processor then stopped training with "item 2 has 1 <number_token> but no
+    # number_values were given; pass number_values=[[...], ...]" (no file, no line; a Python-API hint for a CLI
+    # user), and the text arm named "row 2 of the dataset".
+    rows = [_row(0), _row(1), _row(2)]
+    rows[2]["conversations"][1]["value"] = rows[2]["conversations"][1]["value"].replace(
+        "Speed: ", "Speed: <number_token> ", 1
+    )
+    (tmp_path / "train.jsonl").write_text(
+        "\n".join([json.dumps(rows[0]), json.dumps(rows[1]), "", json.dumps(rows[2])])
+    )
+    message = (
+        r"train\.jsonl: line 4 \(id='s2'\): turn 1 holds a literal <number_token> \('Speed: <number_token> 20\.50"
+        r".*write the number there as text.*BDD_X_\*_label\.json, or a file in an OmniDrive path_data/number/"
+    )
+    with pytest.raises(ValueError, match=message):
+        load_driving_dataset(tmp_path)
+    with pytest.raises(ValueError, match=message):
+        load_driving_dataset(tmp_path / "train.jsonl", split="train")
+    # With a number list too (a number-variant file outside a number/ folder): the list is named.
+    _write(
+        tmp_path / "test.json",
+        [
+            {
+                **OMNI_ROW,
+                "conversations": [
+                    OMNI_ROW["conversations"][0],
+                    {"from": "gpt", "value": "[PT, (<number_token>, 1.0)]"},
+                ],
+                "nums": [2.5],
+            }
+        ],
+    )
+    (tmp_path / "train.jsonl").unlink()
+    with pytest.raises(
+        ValueError, match=r"test\.json: row 0 \(id='a3f9e1'\): turn 1 .*number list \('nums'\)"
+    ):
+        load_driving_dataset(tmp_path)
+    # The same file as a number variant loads, its values written back.
+    number = tmp_path / "path_data" / "number"
+    number.mkdir(parents=True)
+    (tmp_path / "test.json").rename(number / "test.json")
+    (s,) = load_driving_dataset(number)["test"]
+    assert (
+        s["targets"]["waypoints"] == [[2.5, 1.0]] and "<number_token>" not in s["conversations"][1]["value"]
+    )
+
+
 def test_data_package_imports_without_the_sim_extra(monkeypatch):
     import sys
 

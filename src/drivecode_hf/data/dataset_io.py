@@ -25,7 +25,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from .loaders import _load_normalised, load_llava_json, split_of
+from .loaders import _load_normalised, _refuse_number_tokens, load_llava_json, split_of
 
 __all__ = [
     "DATASET_ENTRIES",
@@ -400,7 +400,9 @@ def read_dataset_rows(folder: str | Path, split: str) -> list[dict]:
         raise FileNotFoundError(
             f"{folder}: no {split}.json" + (f" (meta.json lists {listed})" if listed else "")
         )
-    return load_llava_json(path)
+    rows = load_llava_json(path)
+    _refuse_number_tokens(rows, path)
+    return rows
 
 
 def load_driving_dataset(path: str | Path, split: str | None = None):

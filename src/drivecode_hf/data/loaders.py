@@ -272,6 +272,29 @@ def _check_no_lone_surrogates(row: dict, where: str) -> None:
         walk(value, repr(key))
 
 
+def _refuse_number_tokens(
+    rows: Sequence[dict], source: str | Path, lines: Sequence[int] | None = None
+) -> None:
+    """A literal `<number_token>` in a LLaVA row (validated) is refused, naming the turn: the processor makes each
+    number a placeholder itself and would find no value for it (only the public number variants, where
+    `_fill_number_tokens` writes the row's number list back, give one)."""
+    for i, row in enumerate(rows):
+        for t, turn in enumerate(row["conversations"]):
+            at = turn["value"].find(NUMBER_TOKEN)
+            if at < 0:
+                continue
+            key = next((k for k in NUMBER_LIST_KEYS if k in row), None)
+            lists = repr(key) if key else "/".join(NUMBER_LIST_KEYS)
+            raise ValueError(
+                f"{_where(source, i, row, lines)}: turn {t} holds a literal {NUMBER_TOKEN} "
+                f"({turn['value'][max(0, at - 30) : at + len(NUMBER_TOKEN) + 10]!r}), to which a LLaVA file gives no "
+                "value: write the number there as text (the processor makes each number a placeholder itself). "
+                f"Rows whose placeholders take their values from a number list ({lists}) load as a number-variant "
+                "file: a DriveGPT4 label file BDD_X_*_label.json, or a file in an OmniDrive path_data/number/ "
+                'folder (docs/data.md, "Number variants")'
+            )
+
+
 def _path_list(value: Any) -> bool:
     return isinstance(value, list) and all(isinstance(p, str) for p in value)
 
@@ -318,6 +341,7 @@ def _load_normalised(path: Path, split: str | None) -> list[dict]:
         return out
     rows, lines = _read_rows(path)
     validate_rows(rows, source=path, lines=lines)
+    _refuse_number_tokens(rows, path, lines)
     out = [_normalise_row(row, split, _where(path, i, row, lines)) for i, row in enumerate(rows)]
     _check_column_kinds(out, path, lines)
     return out
