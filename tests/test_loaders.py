@@ -336,6 +336,37 @@ def test_jsonl_errors_name_the_line_not_the_row_index(tmp_path):
         load_omnidrive_path_data(omni)
 
 
+def test_public_jsonl_files_name_the_line_in_load_driving_dataset_errors(tmp_path):
+    # Before, a BDD-X label file in JSON Lines gave 0-based row indices here ("row 1 (id='b') ... in row 0"),
+    # where the same rows as a LLaVA test.jsonl gave "line 4 ... line 2", as docs/data.md says.
+    rows = [{**BDDX_ROW, "id": "a"}, {**BDDX_ROW, "id": "b", "time_length": "8 s"}]
+    path = tmp_path / "BDD_X_testing_label.jsonl"
+    path.write_text("\n" + json.dumps(rows[0]) + "\n\n" + json.dumps(rows[1]) + "\n")
+    message = (
+        r"BDD_X_testing_label\.jsonl: line 4 \(id='b'\): field 'time_length' is a string, but it is a number in "
+        r"line 2 \(id='a'\)"
+    )
+    with pytest.raises(ValueError, match=message):
+        load_driving_dataset(tmp_path)
+    with pytest.raises(ValueError, match=message):
+        load_driving_dataset(path)
+    path.unlink()  # a JSON list: its row indices, as before
+    with pytest.raises(ValueError, match=r"label\.json: row 1 \(id='b'\): .* number in row 0 \(id='a'\)"):
+        load_driving_dataset(_write(tmp_path / "BDD_X_testing_label.json", rows))
+    # OmniDrive's too (its loader keeps a turn's other keys: here one of two kinds).
+    omni = tmp_path / "path_data" / "val.jsonl"
+    omni.parent.mkdir()
+    turns = [[{**t, "weight": w} for t in OMNI_ROW["conversations"]] for w in (1.0, "high")]
+    omni.write_text(
+        "\n\n" + "\n".join(json.dumps({**OMNI_ROW, "id": k, "conversations": c}) for k, c in zip("ab", turns))
+    )
+    with pytest.raises(
+        ValueError,
+        match=r"val\.jsonl: line 4 \(id='b'\): field 'conversations\[\]\.weight' is a string, .* in line 3 \(id='a'\)",
+    ):
+        load_driving_dataset(omni.parent)
+
+
 @pytest.mark.parametrize(
     "load, row, message",
     [

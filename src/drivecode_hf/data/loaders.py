@@ -335,9 +335,9 @@ def _load_normalised(path: Path, split: str | None) -> list[dict]:
     a DriveGPT4 BDD-X or OmniDrive file (`public_format`) through its loader, else `load_llava_json`'s rows."""
     layout = public_format(path)
     if layout is not None:
-        rows = (load_drivegpt4_bddx if layout == "bddx" else load_omnidrive_path_data)(path)
-        out = [_normalise_row(row, split, _where(path, i, row)) for i, row in enumerate(rows)]
-        _check_column_kinds(out, path, None)
+        rows, lines = (_bddx_samples if layout == "bddx" else _omnidrive_samples)(path)
+        out = [_normalise_row(row, split, _where(path, i, row, lines)) for i, row in enumerate(rows)]
+        _check_column_kinds(out, path, lines)
         return out
     rows, lines = _read_rows(path)
     validate_rows(rows, source=path, lines=lines)
@@ -515,7 +515,11 @@ def load_drivegpt4_bddx(path: str | Path, image_suffix: str = ".png") -> list[di
         path (`str` or `Path`): e.g. `BDD_X_testing_label.json`.
         image_suffix (`str`, *optional*, defaults to `".png"`): suffix of the per-frame file names.
     """
-    path = Path(path)
+    return _bddx_samples(Path(path), image_suffix)[0]
+
+
+def _bddx_samples(path: Path, image_suffix: str = ".png") -> tuple[list[dict], list[int] | None]:
+    """`load_drivegpt4_bddx`'s samples and, for JSON Lines, each one's line (for the errors raised after it)."""
     rows, lines = _read_rows(path)
     validate_rows(rows, source=path, lines=lines)
     split = _split_from_name(path)
@@ -559,7 +563,7 @@ def load_drivegpt4_bddx(path: str | Path, image_suffix: str = ".png") -> list[di
             }
         )
     validate_rows(samples, source=path, lines=lines)
-    return samples
+    return samples, lines
 
 
 def _parse_trajectory(text: str, where: str) -> list[list[float]] | None:
@@ -597,6 +601,11 @@ def load_omnidrive_path_data(path: str | Path) -> list[dict]:
         if not files:
             raise FileNotFoundError(f"{path}: no .json/.jsonl path_data files")
         return [s for f in files for s in load_omnidrive_path_data(f)]
+    return _omnidrive_samples(path)[0]
+
+
+def _omnidrive_samples(path: Path) -> tuple[list[dict], list[int] | None]:
+    """`load_omnidrive_path_data`'s samples of one file and, for JSON Lines, each one's line."""
     rows, lines = _read_rows(path)
     validate_rows(rows, source=path, lines=lines)
     split = _split_from_name(path)
@@ -628,4 +637,4 @@ def load_omnidrive_path_data(path: str | Path) -> list[dict]:
             }
         )
     validate_rows(samples, source=path, lines=lines)
-    return samples
+    return samples, lines
