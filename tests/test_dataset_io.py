@@ -170,6 +170,22 @@ def test_an_empty_or_non_image_frame_is_named_at_load_and_missing_frames_warn(tm
     assert ds[0]["images"] == ["images/a.png"]
 
 
+def test_a_bad_frame_names_its_file_and_line(tmp_path):
+    # Before: "<folder>: row 1 (id=...)" for a JSON Lines file, and, with split= on a file, the row's index among
+    # that split's rows ("row 0").
+    from PIL import Image
+
+    (tmp_path / "images").mkdir()
+    Image.new("RGB", (8, 4)).save(tmp_path / "images" / "a.png")
+    (tmp_path / "images" / "b.png").write_bytes(b"")
+    rows = [_sample(0, "test", ["images/a.png"]), _sample(1, "train", ["images/b.png"])]
+    (tmp_path / "train.jsonl").write_text("\n" + json.dumps(rows[0]) + "\n\n" + json.dumps(rows[1]) + "\n")
+    message = r"train\.jsonl: line 4 \(id='highway-s0-e00001-t0000'\): frame images/b\.png is empty"
+    for args in ((tmp_path,), (tmp_path / "train.jsonl",), (tmp_path / "train.jsonl", "train")):
+        with pytest.raises(ValueError, match=message):
+            load_driving_dataset(*args)
+
+
 def test_a_mixed_or_truncated_folder_refuses_to_load(tmp_path):
     out = _write(tmp_path / "data")
     other = _write(tmp_path / "other", samples=[_sample(5, "train"), _sample(6, "test")])

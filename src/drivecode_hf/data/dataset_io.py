@@ -319,7 +319,9 @@ def _decodes(path: str) -> bool:
     return True
 
 
-def _to_dataset(rows: list[dict], folder: Path | None):
+def _to_dataset(rows: list[dict], places: Sequence[str], folder: Path | None):
+    """`rows` as a `datasets.Dataset`, frames (relative to `folder`) as an `Image` feature; `places` name the
+    rows (`<file>: line <n> (id=...)`) in the errors."""
     import datasets
 
     keys: dict[str, None] = {}
@@ -349,7 +351,7 @@ def _to_dataset(rows: list[dict], folder: Path | None):
         for p in row.get("images") or []:
             problem = _frame_problem(resolve(p))
             if problem:
-                raise ValueError(f"{folder}: row {i} (id={row.get('id')!r}): frame {p} is {problem}")
+                raise ValueError(f"{places[i]}: frame {p} is {problem}")
     ds = ds.map(lambda row: {"images": [resolve(p) for p in row["images"]]})
     return ds.cast_column("images", datasets.Sequence(datasets.Image()))
 
@@ -427,10 +429,11 @@ def load_driving_dataset(path: str | Path, split: str | None = None):
     if not path.exists():
         raise FileNotFoundError(f"no such data file or folder: {path}")
     if path.is_file():
-        rows = _load_normalised(path, None)
+        rows, places = _load_normalised(path, None)
         if split is not None:
             present = sorted({str(r["split"]) for r in rows if r.get("split") is not None})
             n_rows = len(rows)
+            places = [w for r, w in zip(rows, places) if r.get("split") == split]
             rows = [r for r in rows if r.get("split") == split]
             if n_rows and not rows:  # (an empty file is empty in every split)
                 raise ValueError(
@@ -442,7 +445,7 @@ def load_driving_dataset(path: str | Path, split: str | None = None):
                         "where a file's name is its split"
                     )
                 )
-        return _to_dataset(rows, path.parent)
+        return _to_dataset(rows, places, path.parent)
     listed = _check_generated_folder(path)
     found = _split_files(path, listed)
     if split is not None:
@@ -457,7 +460,7 @@ def load_driving_dataset(path: str | Path, split: str | None = None):
         found = {split: found[split]}
     if not found:
         raise FileNotFoundError(f"{path}: no .json/.jsonl data files")
-    loaded = {name: _to_dataset(_load_normalised(f, name), path) for name, f in found.items()}
+    loaded = {name: _to_dataset(*_load_normalised(f, name), folder=path) for name, f in found.items()}
     if split is None:
         _warn_shared_ids(path, loaded)
     return loaded[split] if split is not None else datasets.DatasetDict(loaded)

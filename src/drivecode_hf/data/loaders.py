@@ -330,21 +330,21 @@ def split_of(path: str | Path) -> str:
     return _split_from_name(path) if public_format(path) == "bddx" else path.stem
 
 
-def _load_normalised(path: Path, split: str | None) -> list[dict]:
-    """The rows of a data file with the uniform keys of `_normalise_row` (errors name the file and row or line):
-    a DriveGPT4 BDD-X or OmniDrive file (`public_format`) through its loader, else `load_llava_json`'s rows."""
+def _load_normalised(path: Path, split: str | None) -> tuple[list[dict], list[str]]:
+    """The rows of a data file with the uniform keys of `_normalise_row` (errors name the file and row or line),
+    and each row's place (`<file>: line <n> (id=...)`, for the errors raised on the rows later): a DriveGPT4
+    BDD-X or OmniDrive file (`public_format`) through its loader, else `load_llava_json`'s rows."""
     layout = public_format(path)
     if layout is not None:
         rows, lines = (_bddx_samples if layout == "bddx" else _omnidrive_samples)(path)
-        out = [_normalise_row(row, split, _where(path, i, row, lines)) for i, row in enumerate(rows)]
-        _check_column_kinds(out, path, lines)
-        return out
-    rows, lines = _read_rows(path)
-    validate_rows(rows, source=path, lines=lines)
-    _refuse_number_tokens(rows, path, lines)
-    out = [_normalise_row(row, split, _where(path, i, row, lines)) for i, row in enumerate(rows)]
+    else:
+        rows, lines = _read_rows(path)
+        validate_rows(rows, source=path, lines=lines)
+        _refuse_number_tokens(rows, path, lines)
+    places = [_where(path, i, row, lines) for i, row in enumerate(rows)]
+    out = [_normalise_row(row, split, where) for row, where in zip(rows, places)]
     _check_column_kinds(out, path, lines)
-    return out
+    return out, places
 
 
 def _kind(value: Any) -> str | None:
