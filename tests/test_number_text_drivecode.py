@@ -532,12 +532,13 @@ def test_a_unit_raised_to_a_power_not_in_the_table_is_no_unit(text):
 
 def test_exponent_digits_are_no_numbers_and_squared_table_units_still_read():
     """The digits of an exponent (right after `^`, after one blank and / or a sign) are not numbers: "x^2 = 4" had
-    read 2 and 4, "10^+3 m" a 3 m (the base, 10, is a number); a superscript never was a digit. The table's squared
+    read 2 and 4, "2^+3 m" a 3 m (the base, 2, is a number; a power of ten, "10^+3 m", is one number,
+    `test_a_power_of_ten_is_one_number`); a superscript never was a digit. The table's squared
     units keep their kind, and a keyword gives a unit-less number its kind, as to any ("Yaw: 1.5 deg/s^2" is an
     angle by "yaw", no angular speed)."""
     sc = NumberScanner()
-    powers = "x^2 = 4, y ^ 3, z^-1, w ^ -2.5, 2^10 steps, 10^+3 m, v²"
-    assert [sp.text for sp in sc.scan(powers)] == ["4", "2", "10"]
+    powers = "x^2 = 4, y ^ 3, z^-1, w ^ -2.5, 2^10 steps, 2^+3 m, v²"
+    assert [sp.text for sp in sc.scan(powers)] == ["4", "2", "2"]
     text = "Acceleration: 0.3 m/s^2, -0.2 m/s², 0.1 m/s2, 2 M/S^2, 1 ms^-2, 1 m/sec^2. Yaw: 1.5 deg/s^2, 2 deg/s."
     assert [(sp.text, sp.kind, sp.unit) for sp in sc.scan(text)] == [
         ("0.3", "acceleration", "m/s^2"),
@@ -616,8 +617,8 @@ def test_a_caret_or_superscript_that_is_no_power_leaves_the_unit(text, unit, kin
         ("gain ^ 5 m", [("5", "m", "distance")]),
         ("12 m ^ 5 km/h", [("12", "m", "distance"), ("5", "km/h", "speed")]),
         (
-            "x^2 + x ^2 + x^ 2 + x ^ 2 + (a+b)^2 + [a]^-2 + {a} ^ 3 + 10^-3 + 1.5 deg/s ^ 2",
-            [("10", "", "scalar"), ("1.5", "", "scalar")],
+            "x^2 + x ^2 + x^ 2 + x ^ 2 + (a+b)^2 + [a]^-2 + {a} ^ 3 + 2^-3 + 1.5 deg/s ^ 2",
+            [("2", "", "scalar"), ("1.5", "", "scalar")],
         ),
     ],
 )
@@ -629,6 +630,57 @@ def test_a_caret_is_an_exponent_only_after_a_word_or_a_closing_bracket(text, rea
     sc = NumberScanner()
     assert [(sp.text, sp.unit, sp.kind) for sp in sc.scan(text) if sp.is_quantity] == reads
     _round_trips(sc, text)
+
+
+@pytest.mark.parametrize(
+    ("text", "written", "e_notation"),
+    [
+        ("gap 10^-3 m", "10^-3", "1e-3"),
+        ("gap 10^3 m", "10^3", "1e3"),
+        ("gap 10^+3 m", "10^+3", "1e+3"),
+        ("gap 10^{-3} m", "10^{-3}", "1e-3"),
+        ("gap 10^−3 m", "10^−3", "1e-3"),
+        ("gap -10^2 m", "-10^2", "-1e2"),
+        ("gap 2×10^-3 m", "2×10^-3", "2e-3"),
+        ("gap 1.5 x 10^-2 km", "1.5 x 10^-2", "1.5e-2"),
+        ("gap 3*10^2 m", "3*10^2", "3e2"),
+        ("gap 2.5·10^{3}m", "2.5·10^{3}", "2.5e3"),
+        ("speed 1.2 × 10^1 km/h", "1.2 × 10^1", "1.2e1"),
+        ("N = 10^5", "10^5", "1e5"),
+    ],
+)
+def test_a_power_of_ten_is_one_number(text, written, e_notation):
+    """A power of ten written with a caret (glued), alone or after a mantissa and a times sign, is one number, read as
+    its e-notation is ("10^-3 m" as "1e-3 m", 0.001 m): it had been the number 10 without a unit, its exponent text
+    (and "2×10^-3 m" the numbers 2 and 10)."""
+    sc = NumberScanner(NumberTextConfig(convert_units=True))
+    (sp,) = sc.scan(text)
+    (ref,) = sc.scan(text.replace(written, e_notation))
+    assert (sp.text, sp.end) == (written, sp.start + len(written))
+    assert (sp.value, sp.reason, sp.kind, sp.unit) == (ref.value, "quantity", ref.kind, ref.unit)
+    assert ref.unit or text.startswith("N")
+    placeholder, values, _ = sc.replace(text)
+    assert placeholder == text.replace(written, NUMBER_TOKEN)
+    assert values == sc.replace(text.replace(written, e_notation))[1]
+    assert [(p.kind, p.unit) for p in sc.placeholder_spans(placeholder)] == [(sp.kind, sp.unit)]
+
+
+@pytest.mark.parametrize(
+    ("text", "reads"),
+    [
+        ("2^10 steps", [("2", "")]),
+        ("110^2 m", [("110", "")]),
+        ("10^3.5 m", [("10", "")]),
+        ("10^2^3 m", [("10", "")]),
+        ("1e3×10^2 m", [("1e3", ""), ("10^2", "m")]),
+        ("lane 10^2", []),
+    ],
+)
+def test_what_is_no_power_of_ten(text, reads):
+    """Another base, a decimal exponent, a tower or a mantissa with an exponent of its own is no power of ten: the
+    base (or the mantissa) is a number and the exponent text, as before; an identifier prefix keeps it text."""
+    sc = NumberScanner()
+    assert [(sp.text, sp.unit) for sp in sc.scan(text) if sp.is_quantity] == reads
 
 
 def test_a_number_written_after_an_exponent_caret_gets_no_blank():

@@ -492,6 +492,7 @@ def test_the_scanner_version_is_saved_and_another_one_is_warned_about_at_load(pr
     for version, warned in [
         (NUMBER_SCANNER_VERSION, False),
         (NUMBER_SCANNER_VERSION - 1, True),
+        (NUMBER_SCANNER_VERSION - 2, True),
         (None, False),
     ]:
         if version is None:

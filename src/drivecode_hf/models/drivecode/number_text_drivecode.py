@@ -33,8 +33,9 @@ NUMBER_TOKEN = "<number_token>"
 # caret that follows a word or a closing bracket, and not "speed ^ 5 km/h", an arrow), and ms⁻¹, m s⁻¹, m s^-1,
 # m·s⁻¹ and their accelerations are units ("5 ms⁻¹" had been 5 milliseconds); with it, a change in writing,
 # not reading: `splice_numbers` puts a blank between a word character and a number written after it, so the text
-# arm writes "speed<number_token>" as "speed 5".
-NUMBER_SCANNER_VERSION = 3
+# arm writes "speed<number_token>" as "speed 5"; 4, a power of ten written with a caret is one number ("10^-3 m" is
+# 0.001 m, "2×10^-3 m" 0.002 m; they had been 10 without a unit, and 2 and 10).
+NUMBER_SCANNER_VERSION = 4
 
 
 def add_special_token(tokenizer: Any, token: str) -> int:
@@ -675,6 +676,14 @@ _NOT_ENDS_IN_POWER = rf"(?<![{_POWER_DIGITS}])"
 # A caret with a blank on both sides and an exponent, written or a placeholder (`NumberScanner._spaced_power_at`).
 _SPACED_CARET_RE = re.compile(rf"[ \t]\^[ \t](?:{re.escape(NUMBER_TOKEN)}|{_NUM_CORE})")
 _CARET_BASE_RE = re.compile(_CARET_BASE)
+# A power of ten written with a caret, glued, right after a number: `10` itself ("10^-3", "10^{-3}") or a mantissa
+# and a times sign, one blank or none on each side ("2.5×10^3", "2.5 x 10^-3", "3*10^2", "1.5·10^{-2}"), for
+# `NumberScanner._power_of_ten`. An exponent with a decimal part or raised again ("10^3.5", "10^2^3", "10^2³") is
+# none.
+_POWER_OF_TEN_RE = re.compile(
+    rf"(?:[ \t]?[×x*·⋅][ \t]?(?P<ten>10))?\^(?:\{{(?P<braced>{_SIGN}?\d+)\}}|(?P<exp>{_SIGN}?\d+))"
+    rf"(?![\d^{_SUPERSCRIPTS}]|\.\d)"
+)
 
 _ITEM_IN_PAIR = rf"(?:{re.escape(NUMBER_TOKEN)}|(?<![\w.]){_NUM_CORE})"
 # One whitespace run per gap (`[ \t]*(?:m\b[ \t]*)?`, not `[ \t]*(?:m\b)?[ \t]*`): two adjacent runs can split a
@@ -874,6 +883,7 @@ class NumberScanner:
         next_protected = 0
         skip_until = 0
         prev_end = 0
+        tens = "10^" in text  # (without it, no power of ten)
         for m in _ITEM_RE.finditer(text):
             s, e = m.span()
             if s < skip_until:
@@ -900,7 +910,20 @@ class NumberScanner:
                 in_date = next_protected < len(protected) and protected[next_protected][0] <= digits
                 if in_date:
                     skip_until = protected[next_protected][1]
-                span = self._number_span(num, s, e, protected[next_protected][2] if in_date else "")
+                power = self._power_of_ten(text, num, e) if tens and not in_date else None
+                if (
+                    power is not None
+                    and next_protected < len(protected)
+                    and protected[next_protected][0] < power[1]
+                ):
+                    power = None  # (its exponent would end in a date: "10^1/2/2024")
+                if power is None:
+                    span = self._number_span(num, s, e, protected[next_protected][2] if in_date else "")
+                else:
+                    e_notation, e = power
+                    skip_until = max(skip_until, e)  # (the "10" and the exponent after a mantissa)
+                    span = self._number_span(e_notation, s, e, "")
+                    span.text = num = text[s:e]
             skip_until = max(skip_until, self._attach_unit(text, span, num))
             pair = pairs.get(s)
             if num is not None and not span.reason:
@@ -990,6 +1013,24 @@ class NumberScanner:
         ):
             reason = "inexact"  # ids, timestamps, 1e39: the float32 number path would change them
         return NumberSpan(s, e, num, value, False, reason)
+
+    @staticmethod
+    def _power_of_ten(text: str, num: str, e: int) -> tuple[str, int] | None:
+        """The number `num` that ends at `e` as the start of a power of ten (`_POWER_OF_TEN_RE`: `num` is `10`, or the
+        mantissa, without an exponent of its own, before a times sign and `10`): `(the number in e-notation, its
+        end)`, "10^-3" -> "1e-3", "-2.5×10^{3}" -> "-2.5e3", so that it reads as "1e-3" and "-2.5e3" do."""
+        m = _POWER_OF_TEN_RE.match(text, e)
+        if m is None:
+            return None
+        if m.group("ten") is None:
+            if num.lstrip("+-" + _MINUS) != "10":
+                return None  # "2^10" is a power of 2, "110^2" no power of ten
+            mantissa = num[:-2] + "1"  # (its sign kept)
+        elif "e" in num or "E" in num:
+            return None
+        else:
+            mantissa = num
+        return f"{mantissa}e{(m.group('braced') or m.group('exp')).replace(_MINUS, '-')}", m.end()
 
     def _attach_unit(self, text: str, span: NumberSpan, num: str | None) -> int:
         """Sets `span.unit` / `unit_end` from the unit right after it; returns the unit's end (0 without one).
