@@ -612,6 +612,17 @@ def test_a_caret_or_superscript_that_is_no_power_leaves_the_unit(text, unit, kin
     [
         ("speed ^ 5 km/h", [("5", "km/h", "speed")]),
         ("speed ^ -5 km/h", [("-5", "km/h", "speed")]),
+        ("speed ^5 km/h", [("5", "km/h", "speed")]),
+        ("speed^ 5 km/h", [("5", "km/h", "speed")]),
+        ("gap^12 m", [("12", "m", "distance")]),
+        ("gap^-2.5m", [("-2.5", "m", "distance")]),
+        ("gap ^-2 m", [("-2", "m", "distance")]),
+        ("(a+b)^2 m", [("2", "m", "distance")]),
+        ("12 m^5 km/h", [("12", "m", "distance"), ("5", "km/h", "speed")]),
+        ("12 m ^5 km/h", [("12", "m", "distance"), ("5", "km/h", "speed")]),
+        ("2 m/s^2 s", [("2", "m/s^2", "acceleration")]),
+        ("gain 2^3 m, 110^2 m", [("2", "", "scalar"), ("110", "", "scalar")]),
+        ("2 ^ 3 m", [("2", "", "scalar"), ("3", "m", "distance")]),
         ("^5 m ahead", [("5", "m", "distance")]),
         ("gain: ^5 m", [("5", "m", "distance")]),
         ("gain ^ 5 m", [("5", "m", "distance")]),
@@ -624,9 +635,10 @@ def test_a_caret_or_superscript_that_is_no_power_leaves_the_unit(text, unit, kin
 )
 def test_a_caret_is_an_exponent_only_after_a_word_or_a_closing_bracket(text, reads):
     """A caret is an exponent's after a word character or `)` `]` `}` (one blank between or none), and its number
-    is text; after anything else ("^5 m ahead", "gain: ^5 m") it is an arrow or a mark, and so is a caret with a
-    blank on both sides when its number has a unit ("speed ^ 5 km/h": an exponent has no unit). Those numbers had
-    been lost."""
+    is text; after anything else ("^5 m ahead", "gain: ^5 m") it is an arrow or a mark, and so is a caret before a
+    number with a unit ("speed ^5 km/h", "gap^12 m", "speed ^ 5 km/h": an exponent has no unit), unless it is glued
+    to a number or one blank away ("2^3 m", a power of 2; "2 ^ 3 m" is a mark). Those numbers had been lost, "^5" and
+    "^12" until now, and a unit before such a caret ("12 m^5 km/h") had been refused as raised to a power."""
     sc = NumberScanner()
     assert [(sp.text, sp.unit, sp.kind) for sp in sc.scan(text) if sp.is_quantity] == reads
     _round_trips(sc, text)
@@ -696,6 +708,8 @@ def test_a_number_written_after_an_exponent_caret_gets_no_blank():
         ("x ^ <number_token>", "x ^ 5", []),
         ("(a+b)^<number_token>", "(a+b)^5", []),
         ("gain ^ <number_token> m", "gain ^ 5 m", ["5"]),
+        ("gain^<number_token> m", "gain^5 m", ["5"]),
+        ("gain ^-<number_token> km/h", "gain ^-5 km/h", ["-5"]),
         ("^<number_token> m ahead", "^5 m ahead", ["5"]),
     ]:
         assert len(sc.placeholder_spans(text)) == 1

@@ -34,7 +34,9 @@ NUMBER_TOKEN = "<number_token>"
 # m·s⁻¹ and their accelerations are units ("5 ms⁻¹" had been 5 milliseconds); with it, a change in writing,
 # not reading: `splice_numbers` puts a blank between a word character and a number written after it, so the text
 # arm writes "speed<number_token>" as "speed 5"; 4, a power of ten written with a caret is one number ("10^-3 m" is
-# 0.001 m, "2×10^-3 m" 0.002 m; they had been 10 without a unit, and 2 and 10).
+# 0.001 m, "2×10^-3 m" 0.002 m; they had been 10 without a unit, and 2 and 10), and a caret glued to a word or
+# bracket, or one blank away, before a number with a unit is a mark, no exponent's ("speed ^5 km/h", "gap^12 m" had
+# been no numbers, "12 m^5 km/h" a unit-less 12).
 NUMBER_SCANNER_VERSION = 4
 
 
@@ -648,21 +650,32 @@ def format_number(value: float, decimals: int = 2, strip_trailing_zeros: bool = 
 # a range, not a sign (`scan`): "10m-15m", "50%-60%" are 10 and 15, 50 and 60. An exponent is no number. A `^` is an
 # exponent's caret after a word character or a closing bracket (`_CARET_BASE`), with one blank between or none; the
 # exponent follows it after one blank or none and an optional sign ("s^2", "x^-1", "(a+b)^2", "x ^2", "x^ -2"; a
-# superscript, "m²", is no digit `\d` reads). A caret after anything else is no exponent's ("speed: ^5 km/h", "^5 m
-# ahead"), nor one with a blank on both sides before a number with a unit ("speed ^ 5 km/h", an arrow): that case,
-# "x ^ 2" (an exponent) against "speed ^ 5 km/h", needs the unit, so `scan` decides it (`_spaced_power_at`), not
-# these fixed-width look-behinds (no backtracking).
+# superscript, "m²", is no digit `\d` reads), unless a unit follows it: then the caret is an arrow or a mark and the
+# number a quantity ("speed ^5 km/h", "gap^12 m", "speed ^ 5 km/h"; an exponent has no unit). A caret after anything
+# else is no exponent's ("speed: ^5 km/h", "^5 m ahead"). The unit is `scan`'s to check (`_caret_marks`,
+# `_spaced_power_at`), not these fixed-width look-behinds (no backtracking), which every caret needs: a text without
+# one is read with `_ITEM_RE`, which has none.
 _CARET_BASE = r"[\w)\]}]"
 _SIGN = rf"[+\-{_MINUS}]"
-_EXPONENT_BEFORE = (
-    rf"(?<!{_CARET_BASE}\^)(?<!{_CARET_BASE}[ \t]\^)(?<!{_CARET_BASE}\^{_SIGN})(?<!{_CARET_BASE}[ \t]\^{_SIGN})"
-    rf"(?<!{_CARET_BASE}\^[ \t])(?<!{_CARET_BASE}\^[ \t]{_SIGN})"
-)
+# What lies between a caret's base and an exponent's number: the caret, one blank or none on each side (not both:
+# `_spaced_power_at`'s), and a sign or none.
+_EXPONENT_LEADS = [
+    f"{_CARET_BASE}{caret}{sign}" for caret in (r"\^", r"[ \t]\^", r"\^[ \t]") for sign in ("", _SIGN)
+]
+_EXPONENT_BEFORE = "".join(f"(?<!{lead})" for lead in _EXPONENT_LEADS)
 # (The lookahead, which every number's first character passes, lets the look-behinds run only where one can start.)
-_ITEM_RE = re.compile(
-    rf"(?P<ph>{re.escape(NUMBER_TOKEN)})|(?=[+\-{_MINUS}.\d])(?<![\w.]){_EXPONENT_BEFORE}(?P<num>{_NUM_CORE})"
+_ITEM = rf"(?P<ph>{re.escape(NUMBER_TOKEN)})|(?=[+\-{_MINUS}.\d])(?<![\w.])"
+_ITEM_RE = re.compile(rf"{_ITEM}(?P<num>{_NUM_CORE})")
+_ITEM_CARET_RE = re.compile(rf"{_ITEM}{_EXPONENT_BEFORE}(?P<num>{_NUM_CORE})")
+# Where `_EXPONENT_BEFORE` refuses a number (`NumberScanner._items_after_marks`).
+_EXPONENT_AT_RE = re.compile("|".join(f"(?<={lead})" for lead in _EXPONENT_LEADS))
+# A caret that an exponent could follow, one blank or none on each side (not both, `_spaced_power_at`'s), and the
+# number or placeholder after it, for `NumberScanner._caret_marks`; not after a digit: a caret after a number is its
+# power's ("2^10", "110^2 m"; "10^3" is one number, `_POWER_OF_TEN_RE`).
+_MARK_BASE = r"(?:[^\W\d]|[)\]}])"
+_CARET_NUMBER_RE = re.compile(
+    rf"\^(?:(?<={_MARK_BASE}\^)[ \t]?|(?<={_MARK_BASE}[ \t]\^))(?P<num>{_SIGN}?{re.escape(NUMBER_TOKEN)}|{_NUM_CORE})"
 )
-
 
 # The superscript digits and signs of an exponent written as such ("m²", "s⁻¹").
 _SUPERSCRIPTS = "⁰¹²³⁴⁵⁶⁷⁸⁹⁺⁻"
@@ -749,8 +762,8 @@ class NumberScanner:
         # or a placeholder; a caret with a blank on both sides is `_attach_unit`'s) or a superscript power, "²" or
         # "⁻¹" (not "¹", a footnote mark: "30 km/h¹" is km/h): "5 s^2" is no "s", "1.5 deg/s^2" and "1.5 deg/s²" no
         # "deg/s", "5 m²" no "m" (a unit raised to a power is another unit, and without it in the table the number
-        # has none). A caret that is no exponent's ("2 m ^ closing") leaves the unit, and a unit that ends in its
-        # power (`_NOT_ENDS_IN_POWER`: "m/s^2", "m/s²", "ms^-2") is never refused.
+        # has none). A caret that is no exponent's ("2 m ^ closing", "12 m^5 km/h": `_unit_before_mark_re`) leaves the
+        # unit, and a unit that ends in its power (`_NOT_ENDS_IN_POWER`: "m/s^2", "m/s²", "ms^-2") is never refused.
         # A unit ends where a word would: not before a letter, digit or underscore, nor before a number, written
         # or a placeholder (which stands for a digit run), nor before a `+` (then any signs) and a number when
         # that `+` could be the number's sign (the unit ends in no letter, digit or `.`, as `_ITEM_RE` reads it):
@@ -773,6 +786,11 @@ class NumberScanner:
         # checked by `_spaced_power_at`): the number is a unit-less quantity, as with a blank between ("0.5 m/s^3"),
         # not an identifier as before an unknown word ("5kW").
         self._glued_power_re = re.compile(rf"(?:{alternation})(?:(?P<power>(?={power}))|(?=[ \t]\^[ \t]))")
+        # A unit that `_unit_re` refuses before a caret and a number, for when that caret is a mark (`_caret_marks`):
+        # "12 m^5 km/h" is 12 m and 5 km/h, as "12 m ^ 5 km/h" is.
+        self._unit_before_mark_re = re.compile(
+            rf"[ \t]?(?P<unit>{alternation}){_NOT_ENDS_IN_POWER}(?<=\w)(?=[ \t]?\^)"
+        )
         self._max_precision = max([config.default_precision, *config.precision.values()])
         # (the statistics it was built from, label -> its one fitted group), for `stats_group`.
         self._label_groups: tuple[dict, dict[str, str]] | None = None
@@ -884,7 +902,14 @@ class NumberScanner:
         skip_until = 0
         prev_end = 0
         tens = "10^" in text  # (without it, no power of ten)
-        for m in _ITEM_RE.finditer(text):
+        marks = self._caret_marks(text) if "^" in text else None
+        if marks is None:
+            items = _ITEM_RE.finditer(text)  # (no caret, no exponent)
+        elif not marks:
+            items = _ITEM_CARET_RE.finditer(text)
+        else:
+            items = _items_after_marks(text, set(marks.values()))
+        for m in items:
             s, e = m.span()
             if s < skip_until:
                 continue  # inside a unit we already consumed ("^2" of m/s^2) or a protected date
@@ -924,7 +949,7 @@ class NumberScanner:
                     skip_until = max(skip_until, e)  # (the "10" and the exponent after a mantissa)
                     span = self._number_span(e_notation, s, e, "")
                     span.text = num = text[s:e]
-            skip_until = max(skip_until, self._attach_unit(text, span, num))
+            skip_until = max(skip_until, self._attach_unit(text, span, num, marks))
             pair = pairs.get(s)
             if num is not None and not span.reason:
                 # A pair member or a unit makes it a physical quantity, whatever precedes it.
@@ -1032,14 +1057,19 @@ class NumberScanner:
             mantissa = num
         return f"{mantissa}e{(m.group('braced') or m.group('exp')).replace(_MINUS, '-')}", m.end()
 
-    def _attach_unit(self, text: str, span: NumberSpan, num: str | None) -> int:
+    def _attach_unit(self, text: str, span: NumberSpan, num: str | None, marks: dict[int, int] | None) -> int:
         """Sets `span.unit` / `unit_end` from the unit right after it; returns the unit's end (0 without one).
 
         A number glued to a letter or `_` without a unit (3D, 2nd, 7B) is an identifier, unless that is a unit raised
-        to a power ("20m²", "0.5m/s^3": a unit-less quantity, as "20 m²").
+        to a power ("20m²", "0.5m/s^3": a unit-less quantity, as "20 m²"). A unit before a caret that is a mark
+        (`marks`, see `_caret_marks`), not an exponent's, is the number's ("12 m^5 km/h").
         """
         e = span.end
         um = self._unit_re.match(text, e)
+        if um is None and marks:
+            um = self._unit_before_mark_re.match(text, e)
+            if um is not None and um.end() + (text[um.end()] != "^") not in marks:
+                um = None
         if um is not None and not (
             text[um.end() + 1 : um.end() + 2] == "^" and self._unit_spaced_power_at(text, um.end())
         ):
@@ -1052,6 +1082,21 @@ class NumberScanner:
             if gm is None or (gm.group("power") is None and not self._unit_spaced_power_at(text, gm.end())):
                 span.reason = span.reason or "identifier"
         return 0
+
+    def _caret_marks(self, text: str) -> dict[int, int]:
+        """The carets of `text` that an exponent could follow (one blank or none on each side, after a word character
+        or a closing bracket, see `_EXPONENT_BEFORE`) but that a number or placeholder with a unit follows: such a
+        caret is an arrow or a mark and its number a quantity ("speed ^5 km/h", "gap^12 m", "12 m^<number_token> km/h";
+        an exponent has no unit, as in "x^2" and "m/s^2"). Each caret's position -> its number's start."""
+        marks = {}
+        for m in _CARET_NUMBER_RE.finditer(text):
+            um = self._unit_re.match(text, m.end())
+            # (as `_attach_unit` reads it: "x^-3 mph ^ 2" has no unit, its "mph" raised to a power)
+            if um is not None and not (
+                text[um.end() + 1 : um.end() + 2] == "^" and self._unit_spaced_power_at(text, um.end())
+            ):
+                marks[m.start()] = m.start("num")
+        return marks
 
     def _unit_spaced_power_at(self, text: str, p: int) -> bool:
         """`_spaced_power_at` after a unit ending at `p` that does not end in its power ("2 m/s^2 ^ 3" keeps m/s^2)."""
@@ -1334,6 +1379,19 @@ class NumberScanner:
             }
         self.config.normalization_stats = stats
         return stats
+
+
+def _items_after_marks(text: str, marked: set[int]):
+    """`_ITEM_CARET_RE.finditer(text)`, but for the numbers starting at `marked` (after a caret that is a mark, see
+    `NumberScanner._caret_marks`), which `_EXPONENT_BEFORE` would refuse: as its look-behinds do, a refused number
+    is looked for again from the next character on ("x^-2": "-2", then "2")."""
+    pos = 0
+    while (m := _ITEM_RE.search(text, pos)) is not None:
+        if m.group("num") is not None and m.start() not in marked and _EXPONENT_AT_RE.match(text, m.start()):
+            pos = m.start() + 1
+            continue
+        yield m
+        pos = m.end()
 
 
 def _word_before(text: str, pos: int) -> str:
