@@ -752,16 +752,28 @@ def test_a_number_glued_to_a_unit_raised_to_a_power_is_a_unit_less_quantity(glue
         ("a = -2 m s⁻²", "m s⁻²", "acceleration"),
         ("a = -2 m s^-2", "m s^-2", "acceleration"),
         ("a = -2 m·s⁻²", "m·s⁻²", "acceleration"),
+        ("v = 9.8 ms^−1", "ms^−1", "speed"),
+        ("v = 9.8 MS^−1", "MS^−1", "speed"),
+        ("v = 9.8 m s^−1", "m s^−1", "speed"),
+        ("a = 2 ms^−2", "ms^−2", "acceleration"),
+        ("a = 2 m s^−2", "m s^−2", "acceleration"),
     ],
 )
 def test_typeset_si_speed_and_acceleration_units(text, unit, kind):
     """The typeset SI spellings read as speeds and accelerations (factor 1): "5 ms⁻¹" had read as 5 milliseconds,
-    "5 m s⁻¹" and "5 m s^-1" as 5 m (with a second number, -1)."""
+    "5 m s⁻¹" and "5 m s^-1" as 5 m (with a second number, -1). A typeset minus (U+2212) in a caret exponent is the
+    `-` of the table's spelling: "9.8 ms^−1" had been a unit-less 9.8, "2 m s^−2" 2 m."""
     sc = NumberScanner(NumberTextConfig(convert_units=True))
     (sp,) = sc.scan(text)
     assert (sp.unit, sp.kind) == (unit, kind)
     assert sc.replace(text)[1] == [sp.value]
     _round_trips(NumberScanner(), text)
+
+
+def test_a_typeset_minus_in_an_extra_unit_is_its_minus():
+    sc = NumberScanner(NumberTextConfig(convert_units=True, extra_units={"Hz^-1": ["time", 2.0]}))
+    (sp,) = sc.scan("period 5 Hz^−1")
+    assert (sp.unit, sp.kind, sc.replace("period 5 Hz^−1")[1]) == ("Hz^−1", "time", [10.0])
 
 
 def test_min_mi_and_m_stay_apart():

@@ -36,7 +36,8 @@ NUMBER_TOKEN = "<number_token>"
 # arm writes "speed<number_token>" as "speed 5"; 4, a power of ten written with a caret is one number ("10^-3 m" is
 # 0.001 m, "2×10^-3 m" 0.002 m; they had been 10 without a unit, and 2 and 10), and a caret glued to a word or
 # bracket, or one blank away, before a number with a unit is a mark, no exponent's ("speed ^5 km/h", "gap^12 m" had
-# been no numbers, "12 m^5 km/h" a unit-less 12).
+# been no numbers, "12 m^5 km/h" a unit-less 12), and a typeset minus in a unit's caret exponent is its "-" ("9.8
+# ms^−1" had been a unit-less 9.8, "2 m s^−2" 2 m).
 NUMBER_SCANNER_VERSION = 4
 
 
@@ -752,7 +753,7 @@ class NumberScanner:
             if kind in _RATE_KINDS:
                 self._rates.setdefault(unit.lower(), unit)
         alternation = "|".join(
-            f"(?i:{re.escape(u)})" if u in self._rates else re.escape(u)
+            f"(?i:{_unit_pattern(u)})" if u in self._rates else _unit_pattern(u)
             for u in sorted({*self._rates, *self.units}, key=len, reverse=True)
         )
         # A unit follows the number directly or after one space and is not the start of a longer word, nor of a
@@ -1182,9 +1183,16 @@ class NumberScanner:
     # -- conversions -------------------------------------------------------------------------------------
 
     def unit_spec(self, unit: str) -> tuple[str, float]:
-        """`(kind, factor to canonical)` of a unit as a span holds it (as written: "KM/h" is the table's "km/h")."""
+        """`(kind, factor to canonical)` of a unit as a span holds it (as written: "KM/h" is the table's "km/h", "ms^−1"
+        its "ms^-1", `_unit_pattern`)."""
         spec = self.units.get(unit)
-        return spec if spec is not None else self.units[self._rates[unit.lower()]]
+        if spec is not None:
+            return spec
+        table = self._rates.get(unit.lower())
+        if table is None:
+            plain = _table_spelling(unit)
+            table = plain if plain in self.units else self._rates[plain.lower()]
+        return self.units[table]
 
     def to_canonical(self, value: float, unit: str) -> float:
         if not self.config.convert_units or not unit:
@@ -1379,6 +1387,17 @@ class NumberScanner:
             }
         self.config.normalization_stats = stats
         return stats
+
+
+def _unit_pattern(unit: str) -> str:
+    """`unit` as the unit regex reads it: a minus in its caret exponent may be the typeset one, U+2212 ("ms^−1",
+    "m s^−2" are "ms^-1", "m s^-2"), as a number's may (`_SIGN`)."""
+    return re.escape(unit).replace(r"\^\-", rf"\^[\-{_MINUS}]")
+
+
+def _table_spelling(unit: str) -> str:
+    """The spelling in the unit table of a unit read by `_unit_pattern`: "ms^−1" -> "ms^-1"."""
+    return unit.replace("^" + _MINUS, "^-")
 
 
 def _items_after_marks(text: str, marked: set[int]):
