@@ -770,6 +770,46 @@ def test_typeset_si_speed_and_acceleration_units(text, unit, kind):
     _round_trips(NumberScanner(), text)
 
 
+@pytest.mark.parametrize(
+    ("text", "unit", "kind"),
+    [
+        ("a = 2 m/s^{2}", "m/s^{2}", "acceleration"),
+        ("a = 2 M/S^{2}", "M/S^{2}", "acceleration"),
+        ("a = 5 m/sec^{2}", "m/sec^{2}", "acceleration"),
+        ("a = 9.8 m s^{-2}", "m s^{-2}", "acceleration"),
+        ("a = 9.8 ms^{−2}", "ms^{−2}", "acceleration"),
+        ("v = 9.8 ms^{-1}", "ms^{-1}", "speed"),
+        ("v = 5 m s^{−1}", "m s^{−1}", "speed"),
+    ],
+)
+def test_a_unit_exponent_in_braces_is_its_caret_exponent(text, unit, kind):
+    """LaTeX writes a unit's exponent in braces: "2 m/s^{2}" had read as 2 m/s and a second number, 2, and "9.8 m
+    s^{-2}" as 9.8 m and -2."""
+    sc = NumberScanner(NumberTextConfig(convert_units=True))
+    (sp,) = sc.scan(text)
+    assert (sp.unit, sp.kind) == (unit, kind)
+    assert sc.replace(text)[1] == [sp.value]
+    _round_trips(NumberScanner(), text)
+
+
+@pytest.mark.parametrize(
+    ("text", "reads"),
+    [
+        ("x^{2} + y ^{3} + (a+b)^{2} + z^{-1} + w^{−2.5} = 4", [("4", "", "quantity")]),
+        ("jerk 5 s^{2}", [("5", "", "quantity")]),
+        ("yaw 1.5 deg/s^{2}", [("1.5", "", "quantity")]),
+        ("area 5m^{2}", [("5", "", "quantity")]),
+        ("5 m^{-1}", [("5", "", "quantity")]),
+    ],
+)
+def test_an_exponent_in_braces_is_a_power(text, reads):
+    """An exponent in braces ("x^{2}", LaTeX) is a power as "x^2" is: its digits had been a number, and a unit before
+    it had stayed the number's ("1.5 deg/s^{2}" an angular speed in deg/s, "5m^{2}" an identifier)."""
+    sc = NumberScanner()
+    assert [(sp.text, sp.unit, sp.reason) for sp in sc.scan(text)] == reads
+    _round_trips(sc, text)
+
+
 def test_a_typeset_minus_in_an_extra_unit_is_its_minus():
     sc = NumberScanner(NumberTextConfig(convert_units=True, extra_units={"Hz^-1": ["time", 2.0]}))
     (sp,) = sc.scan("period 5 Hz^−1")

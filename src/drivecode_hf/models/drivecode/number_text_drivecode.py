@@ -37,7 +37,8 @@ NUMBER_TOKEN = "<number_token>"
 # 0.001 m, "2×10^-3 m" 0.002 m; they had been 10 without a unit, and 2 and 10), and a caret glued to a word or
 # bracket, or one blank away, before a number with a unit is a mark, no exponent's ("speed ^5 km/h", "gap^12 m" had
 # been no numbers, "12 m^5 km/h" a unit-less 12), and a typeset minus in a unit's caret exponent is its "-" ("9.8
-# ms^−1" had been a unit-less 9.8, "2 m s^−2" 2 m).
+# ms^−1" had been a unit-less 9.8, "2 m s^−2" 2 m), and an exponent in braces is one ("x^{2}" had held a number,
+# "2 m/s^{2}" had been 2 m/s and 2).
 NUMBER_SCANNER_VERSION = 4
 
 
@@ -659,17 +660,22 @@ def format_number(value: float, decimals: int = 2, strip_trailing_zeros: bool = 
 _CARET_BASE = r"[\w)\]}]"
 _SIGN = rf"[+\-{_MINUS}]"
 # What lies between a caret's base and an exponent's number: the caret, one blank or none on each side (not both:
-# `_spaced_power_at`'s), and a sign or none.
+# `_spaced_power_at`'s), and a sign or none; or the caret, after one blank or none, and a brace (LaTeX: "x^{2}",
+# "s^{-2}", "x ^{2}"), the exponent's whatever follows it (`_BRACE_LEADS`, only where a text holds "^{").
 _EXPONENT_LEADS = [
     f"{_CARET_BASE}{caret}{sign}" for caret in (r"\^", r"[ \t]\^", r"\^[ \t]") for sign in ("", _SIGN)
 ]
+_BRACE_LEADS = [f"{_CARET_BASE}{caret}{sign}" for caret in (r"\^\{", r"[ \t]\^\{") for sign in ("", _SIGN)]
 _EXPONENT_BEFORE = "".join(f"(?<!{lead})" for lead in _EXPONENT_LEADS)
 # (The lookahead, which every number's first character passes, lets the look-behinds run only where one can start.)
 _ITEM = rf"(?P<ph>{re.escape(NUMBER_TOKEN)})|(?=[+\-{_MINUS}.\d])(?<![\w.])"
 _ITEM_RE = re.compile(rf"{_ITEM}(?P<num>{_NUM_CORE})")
 _ITEM_CARET_RE = re.compile(rf"{_ITEM}{_EXPONENT_BEFORE}(?P<num>{_NUM_CORE})")
-# Where `_EXPONENT_BEFORE` refuses a number (`NumberScanner._items_after_marks`).
-_EXPONENT_AT_RE = re.compile("|".join(f"(?<={lead})" for lead in _EXPONENT_LEADS))
+_ITEM_BRACE_RE = re.compile(
+    rf"{_ITEM}{_EXPONENT_BEFORE}{''.join(f'(?<!{lead})' for lead in _BRACE_LEADS)}(?P<num>{_NUM_CORE})"
+)
+# Where `_ITEM_BRACE_RE`'s look-behinds refuse a number (`NumberScanner._items_after_marks`).
+_EXPONENT_AT_RE = re.compile("|".join(f"(?<={lead})" for lead in _EXPONENT_LEADS + _BRACE_LEADS))
 # A caret that an exponent could follow, one blank or none on each side (not both, `_spaced_power_at`'s), and the
 # number or placeholder after it, for `NumberScanner._caret_marks`; not after a digit: a caret after a number is its
 # power's ("2^10", "110^2 m"; "10^3" is one number, `_POWER_OF_TEN_RE`).
@@ -683,9 +689,10 @@ _SUPERSCRIPTS = "⁰¹²³⁴⁵⁶⁷⁸⁹⁺⁻"
 # A power in superscripts: a sign and a digit ("s⁻¹", "s⁻²"), or a digit other than `¹` ("m²", "m/s³"). A lone `¹`
 # (or a run from it, "¹⁰") after a unit is a footnote mark ("30 km/h¹"): a first power is never written.
 _SUPERSCRIPT_POWER = "[⁺⁻][⁰¹²³⁴⁵⁶⁷⁸⁹]|[⁰²³⁴⁵⁶⁷⁸⁹]"
-# A unit that ends in its power, a digit or a superscript ("m/s^2", "m/s²", "m/s2", "ms^-1", "m s⁻¹"), is never
-# refused as raised to another (`_NOT_ENDS_IN_POWER` at a unit's end): "2 m/s^2 ^ 3", "decel 3 m/s^2^" keep "m/s^2".
-_POWER_DIGITS = "0123456789" + _SUPERSCRIPTS
+# A unit that ends in its power, a digit, a superscript or a brace ("m/s^2", "m/s²", "m/s2", "ms^-1", "m s⁻¹",
+# "m/s^{2}"), is never refused as raised to another (`_NOT_ENDS_IN_POWER` at a unit's end): "2 m/s^2 ^ 3", "decel 3
+# m/s^2^" keep "m/s^2".
+_POWER_DIGITS = "0123456789" + _SUPERSCRIPTS + "}"
 _NOT_ENDS_IN_POWER = rf"(?<![{_POWER_DIGITS}])"
 # A caret with a blank on both sides and an exponent, written or a placeholder (`NumberScanner._spaced_power_at`).
 _SPACED_CARET_RE = re.compile(rf"[ \t]\^[ \t](?:{re.escape(NUMBER_TOKEN)}|{_NUM_CORE})")
@@ -775,7 +782,7 @@ class NumberScanner:
         # its placeholder text (where a number's own sign is gone) read alike.
         placeholder = re.escape(NUMBER_TOKEN)
         power = (
-            rf"{_NOT_ENDS_IN_POWER}(?:(?<=\w)(?:[ \t]?\^|\^[ \t]){_SIGN}?(?:\d|{placeholder})"
+            rf"{_NOT_ENDS_IN_POWER}(?:(?<=\w)(?:[ \t]?\^\{{?|\^[ \t]){_SIGN}?(?:\d|{placeholder})"
             rf"|{_SUPERSCRIPT_POWER})"
         )
         self._unit_re = re.compile(
@@ -907,7 +914,7 @@ class NumberScanner:
         if marks is None:
             items = _ITEM_RE.finditer(text)  # (no caret, no exponent)
         elif not marks:
-            items = _ITEM_CARET_RE.finditer(text)
+            items = (_ITEM_BRACE_RE if "^{" in text else _ITEM_CARET_RE).finditer(text)
         else:
             items = _items_after_marks(text, set(marks.values()))
         for m in items:
@@ -1390,18 +1397,26 @@ class NumberScanner:
 
 
 def _unit_pattern(unit: str) -> str:
-    """`unit` as the unit regex reads it: a minus in its caret exponent may be the typeset one, U+2212 ("ms^−1",
-    "m s^−2" are "ms^-1", "m s^-2"), as a number's may (`_SIGN`)."""
-    return re.escape(unit).replace(r"\^\-", rf"\^[\-{_MINUS}]")
+    """`unit` as the unit regex reads it: its caret exponent may be written in braces (LaTeX: "m/s^{2}", "m s^{-2}"
+    are "m/s^2", "m s^-2"), and a minus in it may be the typeset one, U+2212 ("ms^−1" is "ms^-1"), as a number's may
+    (`_SIGN`)."""
+
+    def exponent(m: re.Match) -> str:
+        power = (rf"[\-{_MINUS}]" if m.group(1) else "") + m.group(2)
+        return rf"\^(?:{power}|\{{{power}\}})"
+
+    return re.sub(r"\\\^(\\-)?(\d+)", exponent, re.escape(unit))
 
 
 def _table_spelling(unit: str) -> str:
-    """The spelling in the unit table of a unit read by `_unit_pattern`: "ms^−1" -> "ms^-1"."""
+    """The spelling in the unit table of a unit read by `_unit_pattern`: "ms^−1" -> "ms^-1", "m/s^{2}" -> "m/s^2"."""
+    if "{" in unit:
+        unit = re.sub(r"\^\{([^{}]*)\}", r"^\1", unit)
     return unit.replace("^" + _MINUS, "^-")
 
 
 def _items_after_marks(text: str, marked: set[int]):
-    """`_ITEM_CARET_RE.finditer(text)`, but for the numbers starting at `marked` (after a caret that is a mark, see
+    """`_ITEM_BRACE_RE.finditer(text)`, but for the numbers starting at `marked` (after a caret that is a mark, see
     `NumberScanner._caret_marks`), which `_EXPONENT_BEFORE` would refuse: as its look-behinds do, a refused number
     is looked for again from the next character on ("x^-2": "-2", then "2")."""
     pos = 0
