@@ -810,6 +810,29 @@ def test_an_exponent_in_braces_is_a_power(text, reads):
     _round_trips(sc, text)
 
 
+@pytest.mark.parametrize(
+    ("text", "unit", "factor"),
+    [
+        ("yaw rate 0.1 rad s⁻¹", "rad s⁻¹", 180 / math.pi),
+        ("yaw rate 0.1 rad s^-1", "rad s^-1", 180 / math.pi),
+        ("yaw rate 0.1 rad s^−1", "rad s^−1", 180 / math.pi),
+        ("yaw rate 0.1 rad s^{-1}", "rad s^{-1}", 180 / math.pi),
+        ("yaw rate 0.1 rad·s⁻¹", "rad·s⁻¹", 180 / math.pi),
+        ("yaw rate 0.1 deg s⁻¹", "deg s⁻¹", 1.0),
+        ("yaw rate 0.1 deg s^-1", "deg s^-1", 1.0),
+        ("yaw rate 0.1 deg·s⁻¹", "deg·s⁻¹", 1.0),
+    ],
+)
+def test_typeset_si_angular_speed_units(text, unit, factor):
+    """rad/s and deg/s in typeset SI: "0.1 rad s⁻¹" had read as an angle of 0.1 rad (and "0.1 rad s^-1" as that and a
+    second number, -1), converted to degrees, not degrees per second."""
+    sc = NumberScanner(NumberTextConfig(convert_units=True))
+    (sp,) = sc.scan(text)
+    assert (sp.unit, sp.kind) == (unit, "angular_speed")
+    assert sc.replace(text)[1] == [0.1 * factor]
+    _round_trips(NumberScanner(), text)
+
+
 def test_a_typeset_minus_in_an_extra_unit_is_its_minus():
     sc = NumberScanner(NumberTextConfig(convert_units=True, extra_units={"Hz^-1": ["time", 2.0]}))
     (sp,) = sc.scan("period 5 Hz^−1")

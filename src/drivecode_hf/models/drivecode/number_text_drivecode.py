@@ -38,7 +38,8 @@ NUMBER_TOKEN = "<number_token>"
 # bracket, or one blank away, before a number with a unit is a mark, no exponent's ("speed ^5 km/h", "gap^12 m" had
 # been no numbers, "12 m^5 km/h" a unit-less 12), and a typeset minus in a unit's caret exponent is its "-" ("9.8
 # ms^−1" had been a unit-less 9.8, "2 m s^−2" 2 m), and an exponent in braces is one ("x^{2}" had held a number,
-# "2 m/s^{2}" had been 2 m/s and 2).
+# "2 m/s^{2}" had been 2 m/s and 2), and rad s⁻¹, rad s^-1, rad·s⁻¹ and their deg spellings are angular speeds
+# ("0.1 rad s⁻¹" had been an angle of 0.1 rad).
 NUMBER_SCANNER_VERSION = 4
 
 
@@ -145,8 +146,14 @@ UNITS: dict[str, tuple[str, float]] = {
     # angular speed
     "rad/s": ("angular_speed", 180 / math.pi),
     "rad/sec": ("angular_speed", 180 / math.pi),
+    "rad s⁻¹": ("angular_speed", 180 / math.pi),
+    "rad s^-1": ("angular_speed", 180 / math.pi),
+    "rad·s⁻¹": ("angular_speed", 180 / math.pi),
     "deg/s": ("angular_speed", 1.0),
     "deg/sec": ("angular_speed", 1.0),
+    "deg s⁻¹": ("angular_speed", 1.0),
+    "deg s^-1": ("angular_speed", 1.0),
+    "deg·s⁻¹": ("angular_speed", 1.0),
     "°/s": ("angular_speed", 1.0),
     # angle
     "deg": ("angle", 1.0),
