@@ -673,14 +673,20 @@ _EXPONENT_LEADS = [
     f"{_CARET_BASE}{caret}{sign}" for caret in (r"\^", r"[ \t]\^", r"\^[ \t]") for sign in ("", _SIGN)
 ]
 _BRACE_LEADS = [f"{_CARET_BASE}{caret}{sign}" for caret in (r"\^\{", r"[ \t]\^\{") for sign in ("", _SIGN)]
-_EXPONENT_BEFORE = "".join(f"(?<!{lead})" for lead in _EXPONENT_LEADS)
+
+
+def _exponent_before(leads: list[str]) -> str:
+    """Look-behinds that refuse a number after any of `leads`. Each lead holds its caret within the three characters
+    before the number, so where none is (most numbers, also in a text with a caret) three one-character checks pass
+    it."""
+    return rf"(?:(?<!\^)(?<!\^(?s:.))(?<!\^(?s:..))|{''.join(f'(?<!{lead})' for lead in leads)})"
+
+
 # (The lookahead, which every number's first character passes, lets the look-behinds run only where one can start.)
 _ITEM = rf"(?P<ph>{re.escape(NUMBER_TOKEN)})|(?=[+\-{_MINUS}.\d])(?<![\w.])"
 _ITEM_RE = re.compile(rf"{_ITEM}(?P<num>{_NUM_CORE})")
-_ITEM_CARET_RE = re.compile(rf"{_ITEM}{_EXPONENT_BEFORE}(?P<num>{_NUM_CORE})")
-_ITEM_BRACE_RE = re.compile(
-    rf"{_ITEM}{_EXPONENT_BEFORE}{''.join(f'(?<!{lead})' for lead in _BRACE_LEADS)}(?P<num>{_NUM_CORE})"
-)
+_ITEM_CARET_RE = re.compile(rf"{_ITEM}{_exponent_before(_EXPONENT_LEADS)}(?P<num>{_NUM_CORE})")
+_ITEM_BRACE_RE = re.compile(rf"{_ITEM}{_exponent_before(_EXPONENT_LEADS + _BRACE_LEADS)}(?P<num>{_NUM_CORE})")
 # Where `_ITEM_BRACE_RE`'s look-behinds refuse a number (`NumberScanner._items_after_marks`).
 _EXPONENT_AT_RE = re.compile("|".join(f"(?<={lead})" for lead in _EXPONENT_LEADS + _BRACE_LEADS))
 # A caret that an exponent could follow, one blank or none on each side (not both, `_spaced_power_at`'s), and the
@@ -806,6 +812,12 @@ class NumberScanner:
         self._unit_before_mark_re = re.compile(
             rf"[ \t]?(?P<unit>{alternation}){_NOT_ENDS_IN_POWER}(?<=\w)(?=[ \t]?\^)"
         )
+        # `_CARET_NUMBER_RE` before a unit's first character, for `_caret_marks` (so that the regex, not a loop over
+        # its matches, passes over the carets of "m/s^2." and "x^2 = 4").
+        firsts = {c for unit in self.units for c in (unit[0], unit[0].lower(), unit[0].upper())}
+        self._caret_number_re = re.compile(
+            rf"{_CARET_NUMBER_RE.pattern}(?=[ \t]?[{re.escape(''.join(sorted(firsts)))}])"
+        )
         self._max_precision = max([config.default_precision, *config.precision.values()])
         # (the statistics it was built from, label -> its one fitted group), for `stats_group`.
         self._label_groups: tuple[dict, dict[str, str]] | None = None
@@ -916,8 +928,9 @@ class NumberScanner:
         next_protected = 0
         skip_until = 0
         prev_end = 0
-        tens = "10^" in text  # (without it, no power of ten)
-        marks = self._caret_marks(text) if "^" in text else None
+        caret = "^" in text  # (without one, no exponent, no power of ten, no mark)
+        tens = caret and "10^" in text
+        marks = self._caret_marks(text) if caret else None
         if marks is None:
             items = _ITEM_RE.finditer(text)  # (no caret, no exponent)
         elif not marks:
@@ -950,13 +963,11 @@ class NumberScanner:
                 in_date = next_protected < len(protected) and protected[next_protected][0] <= digits
                 if in_date:
                     skip_until = protected[next_protected][1]
-                power = self._power_of_ten(text, num, e) if tens and not in_date else None
-                if (
-                    power is not None
-                    and next_protected < len(protected)
-                    and protected[next_protected][0] < power[1]
-                ):
-                    power = None  # (its exponent would end in a date: "10^1/2/2024")
+                power = None
+                if tens and not in_date:
+                    # (an exponent that would end in a date, "10^1/2/2024", is none)
+                    limit = protected[next_protected][0] if next_protected < len(protected) else len(text)
+                    power = self._power_of_ten(text, num, e, limit)
                 if power is None:
                     span = self._number_span(num, s, e, protected[next_protected][2] if in_date else "")
                 else:
@@ -1055,12 +1066,13 @@ class NumberScanner:
         return NumberSpan(s, e, num, value, False, reason)
 
     @staticmethod
-    def _power_of_ten(text: str, num: str, e: int) -> tuple[str, int] | None:
+    def _power_of_ten(text: str, num: str, e: int, limit: int) -> tuple[str, int] | None:
         """The number `num` that ends at `e` as the start of a power of ten (`_POWER_OF_TEN_RE`: `num` is `10`, or the
-        mantissa, without an exponent of its own, before a times sign and `10`): `(the number in e-notation, its
-        end)`, "10^-3" -> "1e-3", "-2.5×10^{3}" -> "-2.5e3", so that it reads as "1e-3" and "-2.5e3" do."""
+        mantissa, without an exponent of its own, before a times sign and `10`) that ends by `limit`: `(the number in
+        e-notation, its end)`, "10^-3" -> "1e-3", "-2.5×10^{3}" -> "-2.5e3", so that it reads as "1e-3" and "-2.5e3"
+        do."""
         m = _POWER_OF_TEN_RE.match(text, e)
-        if m is None:
+        if m is None or m.end() > limit:
             return None
         if m.group("ten") is None:
             if num.lstrip("+-" + _MINUS) != "10":
@@ -1099,12 +1111,14 @@ class NumberScanner:
         return 0
 
     def _caret_marks(self, text: str) -> dict[int, int]:
-        """The carets of `text` that an exponent could follow (one blank or none on each side, after a word character
-        or a closing bracket, see `_EXPONENT_BEFORE`) but that a number or placeholder with a unit follows: such a
-        caret is an arrow or a mark and its number a quantity ("speed ^5 km/h", "gap^12 m", "12 m^<number_token> km/h";
-        an exponent has no unit, as in "x^2" and "m/s^2"). Each caret's position -> its number's start."""
-        marks = {}
-        for m in _CARET_NUMBER_RE.finditer(text):
+        """The carets of `text` that an exponent could follow (one blank or none on each side, after a letter or a
+        closing bracket, see `_EXPONENT_LEADS` and `_MARK_BASE`) but that a number or placeholder with a unit follows:
+        such a caret is an arrow or a mark and its number a quantity ("speed ^5 km/h", "gap^12 m", "12 m^<number_token>
+        km/h"; an exponent has no unit, as in "x^2" and "m/s^2"). Each caret's position -> its number's start."""
+        marks: dict[int, int] = {}
+        if self._caret_number_re.search(text) is None:
+            return marks  # (the common case: "m/s^2.", "x^2 = 4")
+        for m in self._caret_number_re.finditer(text):
             um = self._unit_re.match(text, m.end())
             # (as `_attach_unit` reads it: "x^-3 mph ^ 2" has no unit, its "mph" raised to a power)
             if um is not None and not (
@@ -1424,7 +1438,7 @@ def _table_spelling(unit: str) -> str:
 
 def _items_after_marks(text: str, marked: set[int]):
     """`_ITEM_BRACE_RE.finditer(text)`, but for the numbers starting at `marked` (after a caret that is a mark, see
-    `NumberScanner._caret_marks`), which `_EXPONENT_BEFORE` would refuse: as its look-behinds do, a refused number
+    `NumberScanner._caret_marks`), which its look-behinds (`_EXPONENT_AT_RE`) would refuse: as they do, a refused number
     is looked for again from the next character on ("x^-2": "-2", then "2")."""
     pos = 0
     while (m := _ITEM_RE.search(text, pos)) is not None:
