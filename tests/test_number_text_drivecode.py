@@ -833,6 +833,25 @@ def test_typeset_si_angular_speed_units(text, unit, factor):
     _round_trips(NumberScanner(), text)
 
 
+@pytest.mark.parametrize(
+    ("text", "reads"),
+    [
+        ("limit 30 km/h² (see note 2)", [("30", "", "quantity"), ("2", "", "quantity")]),
+        ("gap 10⁻³ m", [("10", "", "quantity")]),
+        ("gap 10³ m", [("10", "", "identifier")]),
+        ("x^{ 2}", [("2", "", "quantity")]),
+        ("at (10^3, 2)", [("10^3", "", "quantity"), ("2", "", "quantity")]),
+    ],
+)
+def test_the_documented_limits_of_powers(text, reads):
+    """docs/processor.md, Known limits: a superscript other than `¹` is a power also where it marks a footnote, a power
+    of ten in superscripts is no number of its own, a blank inside an exponent's braces makes it none, and a power of
+    ten is no pair member."""
+    spans = NumberScanner().scan(text)
+    assert [(sp.text, sp.unit, sp.reason) for sp in spans] == reads
+    assert all(sp.pair_index == -1 for sp in spans)
+
+
 def test_a_typeset_minus_in_an_extra_unit_is_its_minus():
     sc = NumberScanner(NumberTextConfig(convert_units=True, extra_units={"Hz^-1": ["time", 2.0]}))
     (sp,) = sc.scan("period 5 Hz^−1")
