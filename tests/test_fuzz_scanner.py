@@ -183,6 +183,8 @@ ADVERSARIAL = {
     "keywords": "speed heading gap ",
     "blanks_then_number": None,
     "exponents": "5 m^2 x ^ -3 1 deg/s² ",
+    "caret_marks": "gap^5 m x^-2 km/h 12 m^3 s ",
+    "powers_of_ten": "10^3 m 2×10^-3 s x^{2} ",
 }
 
 
