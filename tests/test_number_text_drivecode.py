@@ -898,9 +898,50 @@ def test_a_range_shares_its_unit(text, kind, unit, canonical):
     assert sc.fill(placeholder, values) == sc.replace(text, to_placeholder=False)[0]
 
 
-@pytest.mark.parametrize("text", ["lane 2-3 m", "5-6 cars, 3 m", "(1, 2)-3 m", "speed 5, 3 m/s", "5 -3 m"])
+@pytest.mark.parametrize("text", ["lane 2-3 m", "5-6 cars, 3 m", "(1, 2)-3 m", "speed 5; 3 m/s", "5 -3 m"])
 def test_no_range_unit_without_a_connector_or_a_quantity(text):
     assert NumberScanner().scan(text)[0].unit == ""
+
+
+@pytest.mark.parametrize(
+    "text, kind, unit, canonical",
+    [
+        ("Speed history: 72, 75, 78 km/h.", "speed", "km/h", [20.0, 75 / 3.6, 78 / 3.6]),
+        ("Ego speed history: 21.3, 21.6, 21.9 m/s.", "speed", "m/s", [21.3, 21.6, 21.9]),
+        ("Gaps: 10, 20, 30 ft", "distance", "ft", [3.048, 6.096, 9.144]),
+        ("Speeds 72 and 78 km/h", "speed", "km/h", [20.0, 78 / 3.6]),
+        ("speed 5, 3 m/s", "speed", "m/s", [5.0, 3.0]),
+        ("Gap 1, 2, or 3 km", "distance", "km", [1000.0, 2000.0, 3000.0]),
+        ("Gap 1 or 2 km", "distance", "km", [1000.0, 2000.0]),
+    ],
+)
+def test_a_list_shares_its_unit(text, kind, unit, canonical):
+    """A list of unit-less quantities ended by one with a unit ("72, 75, 78 km/h", "72 and 78 km/h") takes that unit
+    and its kind, as a range does. Before, only the last had it: with convert_units "Speed history: 72, 75, 78 km/h"
+    read [72.0, 75.0, 21.67] (two in km/h beside one in m/s), and without, the middle numbers were scalars beside
+    speeds (another normalisation group). Raw and placeholder text agree."""
+    sc = NumberScanner(NumberTextConfig(convert_units=True))
+    spans = [sp for sp in sc.scan(text) if sp.is_quantity]
+    assert [(sp.kind, sp.unit) for sp in spans] == [(kind, unit)] * len(canonical)
+    assert [sc.to_canonical(sp.value, sp.unit) for sp in spans] == pytest.approx(canonical)
+    placeholder, values, _ = sc.replace(text)
+    assert [(sp.kind, sp.unit) for sp in sc.placeholder_spans(placeholder)] == [(kind, unit)] * len(canonical)
+    assert sc.fill(placeholder, values) == sc.replace(text, to_placeholder=False)[0]
+
+
+@pytest.mark.parametrize(
+    "text, first",
+    [
+        ("Speed 20, 30 m to the leader", ("speed", "")),  # a speed by its keyword is not a distance
+        ("Heading 3, gap 30 m", ("angle", "")),  # a word between: two quantities, not a list
+        ("5 cars, 3 m", ("", "")),  # a count is no quantity
+        ("(1, 2), 3 m", ("coordinate", "")),  # nor does a pair join a list
+        ("Speed 20 m/s, 30 m", ("speed", "m/s")),  # a number with its own unit keeps it
+    ],
+)
+def test_no_list_unit_across_kinds_words_or_pairs(text, first):
+    first_span = NumberScanner().scan(text)[0]
+    assert (first_span.kind, first_span.unit) == first
 
 
 @pytest.mark.parametrize(

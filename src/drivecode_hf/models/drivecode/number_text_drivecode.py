@@ -39,7 +39,8 @@ NUMBER_TOKEN = "<number_token>"
 # been no numbers, "12 m^5 km/h" a unit-less 12), and a typeset minus in a unit's caret exponent is its "-" ("9.8
 # ms^−1" had been a unit-less 9.8, "2 m s^−2" 2 m), and an exponent in braces is one ("x^{2}" had held a number,
 # "2 m/s^{2}" had been 2 m/s and 2), and rad s⁻¹, rad s^-1, rad·s⁻¹ and their deg spellings are angular speeds
-# ("0.1 rad s⁻¹" had been an angle of 0.1 rad).
+# ("0.1 rad s⁻¹" had been an angle of 0.1 rad), and the unit-less items of a list take the unit of its last one
+# ("Speed history: 72, 75, 78 km/h": the middle ones had been scalars, the first a speed without a unit).
 NUMBER_SCANNER_VERSION = 4
 
 
@@ -748,6 +749,9 @@ _BOUNDARY_RE = re.compile(
 # What joins the two endpoints of a range ("30-50 km/h", "30 – 50 km/h", "30±5 km/h", "3 to 5 m"): the first
 # endpoint takes the second's unit (`NumberScanner._share_range_units`).
 _RANGE_GAP_RE = re.compile(r"[ \t]*(?:-|\u2212|\u2013|\u2014|\u00b1|\+/-)[ \t]*|[ \t]+to[ \t]+")
+# What joins the items of a list ("72, 75, 78 km/h", "72 and 78 km/h", "1, 2, or 3 km"): the unit-less items take the
+# last item's unit when they are of its kind or of none (`NumberScanner._share_range_units`).
+_LIST_GAP_RE = re.compile(r"[ \t]*,[ \t]*(?:(?:and|or)[ \t]+)?|[ \t]+(?:and|or)[ \t]+")
 # Sentence ends (a number's label never reaches across one) and the words of a label.
 _SENTENCE_END_RE = re.compile(r"[.!?](?=\s|$)|\n")
 _LABEL_WORDS_RE = re.compile(r"[A-Za-z]+")
@@ -1003,8 +1007,11 @@ class NumberScanner:
     def _share_range_units(self, text: str, spans: list[NumberSpan]) -> None:
         """A unit-less quantity joined by a range connector (`-`, en/em dash, `±`, `+/-`, ` to `) to a quantity with
         a unit takes that unit and its kind: "30-50 km/h", "1 to 2 km", "30±5 km/h" are two speeds / distances in
-        km/h / km (the first endpoint had kept no unit, so `convert_units` left it unconverted). Right to left, so
-        that "10-20-30 m" gives all three the unit."""
+        km/h / km (the first endpoint had kept no unit, so `convert_units` left it unconverted). So does an item of
+        a list (", ", " and ", " or ", ", and ") ended by a quantity with a unit, when it has that unit's kind (by a
+        keyword) or none: "Speed history: 72, 75, 78 km/h" is three speeds in km/h (the middle ones had been
+        scalars, and with `convert_units` the first two stayed in km/h beside the last in m/s), while in "Speed
+        20, 30 m ahead" the speed keeps its kind. Right to left, so that "10-20-30 m" gives all three the unit."""
         for k in range(len(spans) - 2, -1, -1):
             a, b = spans[k], spans[k + 1]
             if (
@@ -1014,7 +1021,10 @@ class NumberScanner:
                 and b.is_quantity
                 and b.unit
                 and b.kind != "coordinate"
-                and _RANGE_GAP_RE.fullmatch(text, a.end, b.start)
+                and (
+                    _RANGE_GAP_RE.fullmatch(text, a.end, b.start)
+                    or (a.kind in ("scalar", b.kind) and _LIST_GAP_RE.fullmatch(text, a.end, b.start))
+                )
             ):
                 a.unit, a.kind = b.unit, b.kind
 
