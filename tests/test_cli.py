@@ -451,6 +451,8 @@ def test_a_finished_run_is_replaced_only_with_overwrite_and_a_running_one_never(
     # checkpoints while it wrote them.
     import fcntl
 
+    from drivecode_hf.cli import TRAIN_LOCK
+
     out = tmp_path / "run"
     argv = ["train", "--data", str(data_dir), "--output", str(out), "--max-steps", "1", "--save-steps", "0",
             "--eval-steps", "0", *TINY]  # fmt: skip
@@ -465,12 +467,63 @@ def test_a_finished_run_is_replaced_only_with_overwrite_and_a_running_one_never(
     assert precheck(build_parser().parse_args(argv)) == 2  # the launcher refuses it before importing torch
     assert "holds a finished" in _error_line(capsys)
     assert (out / "drivecode_train.json").read_text() == record
-    with open(out / "drivecode_train.json") as handle:  # another process writing the run
+    with open(out / TRAIN_LOCK) as handle:  # another process writing the run
         fcntl.flock(handle, fcntl.LOCK_EX)
         assert main([*argv, "--overwrite"]) == 2
         assert "another `drivecode train` is writing there now" in _error_line(capsys)
     assert (out / "drivecode_train.json").read_text() == record
     assert main([*argv, "--overwrite"]) == 0
+
+
+def test_a_run_that_finishes_while_another_starts_is_refused_not_replaced(trained, data_dir, tmp_path, monkeypatch,
+                                                                          capsys):  # fmt: skip
+    # Before, a second `train` read the record ("running": no --overwrite needed) well before it took the lock,
+    # after its data loading and encoding; had the first run finished meanwhile, the second deleted its
+    # checkpoints and replaced its model. Here the first run finishes just before the second takes the lock.
+    import shutil
+
+    import drivecode_hf.cli as cli
+
+    run = tmp_path / "run"
+    shutil.copytree(trained, run)
+    finished = (run / "drivecode_train.json").read_text()
+    (run / "drivecode_train.json").write_text(json.dumps({**json.loads(finished), "status": "running"}))
+    weights = (run / "model.safetensors").read_bytes()
+    checkpoints = sorted(p.name for p in (run / "trainer").glob("checkpoint-*"))
+    real = cli._hold_train_lock
+
+    def first_run_ends_then_lock(out):
+        (run / "drivecode_train.json").write_text(finished)
+        real(out)
+
+    monkeypatch.setattr(cli, "_hold_train_lock", first_run_ends_then_lock)
+    argv = ["train", "--data", str(data_dir), "--output", str(run), "--max-steps", "1", "--save-steps", "0",
+            "--eval-steps", "0", *TINY]  # fmt: skip
+    assert main(argv) == 2
+    assert "holds a finished `drivecode train` run (drivecode arm, 4 steps); pass --overwrite" in _error_line(
+        capsys
+    )
+    assert (run / "drivecode_train.json").read_text() == finished
+    assert (run / "model.safetensors").read_bytes() == weights
+    assert sorted(p.name for p in (run / "trainer").glob("checkpoint-*")) == checkpoints
+
+
+def test_a_refused_train_leaves_no_folder_behind(data_dir, tmp_path, capsys):
+    # The lock is taken before the record is read and the data loaded; a refusal, or data found unusable after it,
+    # must not leave the folder it made for it.
+    assert main(["train", "--data", str(data_dir), "--output", str(tmp_path / "new"), "--resume"]) == 2
+    assert "not the output of an earlier `drivecode train`" in _error_line(capsys)
+    assert not (tmp_path / "new").exists()
+    no_train = write_speed_dataset(tmp_path / "no_train", n_train=0, n_test=2)
+    assert main(["train", "--data", str(no_train), "--output", str(tmp_path / "new"), *TINY]) == 2
+    assert "no training samples" in _error_line(capsys)
+    assert not (tmp_path / "new").exists()
+    # A folder that holds only such a lock (its run was killed before it wrote anything) is a train output.
+    (tmp_path / "killed" / "trainer").mkdir(parents=True)
+    (tmp_path / "killed" / "trainer" / ".drivecode_train.lock").touch()
+    argv = ["train", "--data", str(data_dir), "--output", str(tmp_path / "killed"), "--max-steps", "1",
+            "--save-steps", "0", "--eval-steps", "0", *TINY]  # fmt: skip
+    assert main(argv) == 0
 
 
 def test_train_refuses_foreign_output_and_resume_without_checkpoints(data_dir, tmp_path, capsys):

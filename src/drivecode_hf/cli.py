@@ -26,6 +26,9 @@ from pathlib import Path
 TRAIN_RECORD = (
     "drivecode_train.json"  # written by `drivecode train` into its output: marks the folder as its own
 )
+# Locked by the `drivecode train` writing the folder (`_hold_train_lock`). Under trainer/, which uploads leave out;
+# not the record, which is replaced whole when rewritten (a lock stays with the file, not the name).
+TRAIN_LOCK = "trainer/.drivecode_train.lock"
 
 
 class CLIError(Exception):
@@ -167,6 +170,14 @@ def _is_train_output(folder: Path) -> bool:
     return (folder / TRAIN_RECORD).is_file()
 
 
+def _owned_by_train(folder: Path) -> bool:
+    """A `drivecode train` output, or a folder holding only the lock of a `train` that ended before its first
+    record (killed while it loaded the data): both may be trained into without `--overwrite`."""
+    lock = folder / TRAIN_LOCK
+    only_lock = [p.name for p in folder.iterdir()] == [lock.parent.name] and lock.parent.is_dir()
+    return _is_train_output(folder) or (only_lock and [p.name for p in lock.parent.iterdir()] == [lock.name])
+
+
 # What a resumed run must share with the run it continues (they build the model, tokenizer and processor).
 RESUME_MUST_MATCH = ("arm", "base", "lora", "tokenizer", "vocab_size", "hidden_size", "layers", "heads",
                      "intermediate_size")  # fmt: skip
@@ -270,15 +281,21 @@ def _check_resume(out: Path, args: argparse.Namespace, data_sha256: dict[str, st
     return checkpoint
 
 
-def _check_train_output(args: argparse.Namespace, data_sha256: dict[str, str]) -> tuple[Path, Path | None]:
-    """`(output folder, the checkpoint to resume from or None)`, checked before anything long."""
+def _check_train_output(args: argparse.Namespace) -> Path:
+    """The output folder, checked for other files before anything long (its record is read under the lock)."""
     from .data.dataset_io import check_output_dir
 
     out = Path(args.output).expanduser()
+    check_output_dir(out, overwrite=args.overwrite or args.resume, owned=_owned_by_train, what="--output")
+    return out
+
+
+def _check_train_record(out: Path, args: argparse.Namespace, data_sha256: dict[str, str]) -> Path | None:
+    """The checkpoint to resume from (None: a new run), once the record of the run in `out` allows this one.
+    Called with the lock held: a run that finished since this one started is then refused, not replaced."""
     checkpoint = _check_resume(out, args, data_sha256) if args.resume else None
-    check_output_dir(out, overwrite=args.overwrite or args.resume, owned=_is_train_output, what="--output")
     _check_finished_run(args)
-    return out, checkpoint
+    return checkpoint
 
 
 def _check_finished_run(args: argparse.Namespace) -> None:
@@ -301,31 +318,48 @@ def _check_finished_run(args: argparse.Namespace) -> None:
         )
 
 
-# The open record file whose lock says this process is writing the run (held until the process ends).
+# (The open lock file, the output folder when the lock created it, else None), held until the command ends.
 _TRAIN_LOCK: list = []
 
 
 def _hold_train_lock(out: Path) -> None:
-    """Lock the run's record (`fcntl.flock`; not on Windows) for this process, or refuse: another `drivecode
-    train` is writing into the same folder (it would delete this run's checkpoints, and the last writer win)."""
+    """Lock `out`'s `TRAIN_LOCK` (`fcntl.flock`; not on Windows) for this process, or refuse: another `drivecode
+    train` is writing into the same folder (it would delete this run's checkpoints, and the last writer win).
+    Taken before the run's record is read, so that what the checks read stays true until this run ends."""
     try:
         import fcntl
     except ImportError:  # pragma: no cover - Windows
         return
-    out.mkdir(parents=True, exist_ok=True)
-    handle = open(out / TRAIN_RECORD, "a")  # (the record is rewritten in place: the lock stays with it)
+    created = not out.exists()
+    (out / TRAIN_LOCK).parent.mkdir(parents=True, exist_ok=True)
+    handle = open(out / TRAIN_LOCK, "a")  # (never written: its lock is what counts)
     try:
         fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
         handle.close()
         raise CLIError(
-            f"--output {out}: another `drivecode train` is writing there now ({TRAIN_RECORD} is locked); wait for "
+            f"--output {out}: another `drivecode train` is writing there now ({TRAIN_LOCK} is locked); wait for "
             "it to end or choose another folder"
         ) from None
     except OSError as err:  # a file system without locks (some NFS, FUSE): go on unguarded, and say so
-        print(f"drivecode train: warning: cannot lock {out / TRAIN_RECORD} ({err}); nothing stops another run "
+        print(f"drivecode train: warning: cannot lock {out / TRAIN_LOCK} ({err}); nothing stops another run "
               "from writing into the same folder", file=sys.stderr)  # fmt: skip
-    _TRAIN_LOCK.append(handle)
+    _TRAIN_LOCK.append((handle, out if created else None))
+
+
+def _release_train_lock() -> None:
+    """End the lock; a folder the lock created for a run that wrote nothing (refused, or failed while it loaded
+    the data) is removed with it."""
+    while _TRAIN_LOCK:
+        handle, created = _TRAIN_LOCK.pop()
+        if created is not None and not _is_train_output(created):
+            try:
+                (created / TRAIN_LOCK).unlink()
+                (created / TRAIN_LOCK).parent.rmdir()  # (rmdir: only when nothing else was written there)
+                created.rmdir()
+            except OSError:
+                pass
+        handle.close()
 
 
 def _train_record(out: Path, args: argparse.Namespace, status: str, **extra) -> None:
@@ -395,7 +429,11 @@ def _cmd_train(args: argparse.Namespace) -> int:
     _check_model_size(args)
     _check_report_to(args.report_to)
     data_sha256 = _data_digest(args.data)  # read once: checked on --resume, kept in the record
-    out, checkpoint = _check_train_output(args, data_sha256)  # before anything long
+    out = _check_train_output(args)  # before anything long
+    rank, world = int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1"))
+    if rank == 0:
+        _hold_train_lock(out)  # before the record is read: no other run can finish or start there meanwhile
+    checkpoint = _check_train_record(out, args, data_sha256)
     import torch
     from transformers import AutoTokenizer
 
@@ -500,13 +538,17 @@ def _cmd_train(args: argparse.Namespace) -> int:
                              logging_steps=max(1, args.max_steps // 10), report_to=args.report_to,
                              save_steps=args.save_steps, save_total_limit=args.save_total_limit,
                              eval_steps=eval_steps, extra_args=extra)  # fmt: skip
-    rank, world = int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1"))
     if rank == 0:
-        _hold_train_lock(out)  # before anything of an earlier run is removed
         if not args.resume and (out / "trainer").is_dir() and _is_train_output(out):
             import shutil
 
-            shutil.rmtree(out / "trainer")  # checkpoints of the earlier run this one replaces
+            for path in (out / "trainer").iterdir():  # checkpoints of the earlier run this one replaces
+                if path == out / TRAIN_LOCK:
+                    continue
+                if path.is_dir() and not path.is_symlink():
+                    shutil.rmtree(path)
+                else:
+                    path.unlink()
         _train_record(out, args, "running", data_sha256=data_sha256)
     initial_digest = _param_digest(model) if args.write_param_digest else None
     log = train_arm(model, processor, features, settings, out / "trainer", progress=True,
@@ -1074,7 +1116,7 @@ def precheck(args: argparse.Namespace) -> int | None:
         ):
             from .data.dataset_io import check_output_dir, is_driving_dataset
 
-            owned = {"data": is_driving_dataset, "train": _is_train_output, "demo": _is_demo_output}[
+            owned = {"data": is_driving_dataset, "train": _owned_by_train, "demo": _is_demo_output}[
                 args.command
             ]
             what = "data folder" if args.command == "data" else "--output"
@@ -1121,8 +1163,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"drivecode {args.command}: terminated (SIGTERM)", file=sys.stderr)
         return 128 + signal.SIGTERM
     finally:
-        while _TRAIN_LOCK:  # a train run's lock ends with the command (the process may run another)
-            _TRAIN_LOCK.pop().close()
+        _release_train_lock()  # a train run's lock ends with the command (the process may run another)
         if handles:  # (None: the handler was not Python's; the default's)
             signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
 
