@@ -26,3 +26,25 @@ settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "repeatable"))
 @pytest.fixture(params=sorted(TINY_TEXT_CONFIGS))
 def base(request) -> str:
     return request.param
+
+
+@pytest.fixture
+def file_size_limit():
+    """`with file_size_limit(n):` a write past byte `n` of any file fails with EFBIG, as on a full disk (POSIX:
+    RLIMIT_FSIZE, with SIGXFSZ ignored so that the write fails instead of killing the process)."""
+    resource = pytest.importorskip("resource")
+    import contextlib
+    import signal
+
+    @contextlib.contextmanager
+    def limit(n: int):
+        soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+        previous = signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (n, hard))
+        try:
+            yield
+        finally:
+            resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
+            signal.signal(signal.SIGXFSZ, previous)
+
+    return limit

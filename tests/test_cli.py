@@ -216,6 +216,39 @@ def test_resume_skips_a_checkpoint_cut_short_and_refuses_another_run(trained, da
     assert all((full[k] == resumed[k]).all() for k in full)  # resumed from checkpoint-2, as far as before
 
 
+def test_eval_output_is_replaced_whole_or_not_at_all(trained, data_dir, tmp_path, file_size_limit, capsys):
+    # Before, `--output` was rewritten in place: a write that failed part way (a full disk) left half a JSON where
+    # the earlier metrics were, and the error ("File too large") named no file.
+    metrics = tmp_path / "metrics.json"
+    argv = ["eval", "--checkpoint", str(trained), "--data", str(data_dir), "--max-samples", "1",
+            "--max-new-tokens", "4", "--output", str(metrics)]  # fmt: skip
+    assert main(argv) == 0
+    earlier = metrics.read_bytes()
+    with file_size_limit(len(earlier) // 2):
+        assert main(argv) == 2
+    assert metrics.read_bytes() == earlier
+    line = _error_line(capsys)
+    assert f"cannot write {metrics}" in line and "File too large" in line
+    assert [p.name for p in tmp_path.iterdir()] == ["metrics.json"]  # no temporary file left beside it
+
+
+def test_a_run_record_is_replaced_whole_or_not_at_all(trained, data_dir, tmp_path, file_size_limit):
+    # Before, a failed rewrite of drivecode_train.json (its log history grows with the run) left it cut short: a
+    # finished run that no longer read as one.
+    import shutil
+
+    from drivecode_hf.cli import _train_record, build_parser
+
+    run = tmp_path / "run"
+    shutil.copytree(trained, run)
+    earlier = (run / "drivecode_train.json").read_bytes()
+    args = build_parser().parse_args(["train", "--data", str(data_dir), "--output", str(run)])
+    with file_size_limit(len(earlier) // 2), pytest.raises(OSError) as failed:
+        _train_record(run, args, "complete", log_history=json.loads(earlier)["log_history"])
+    assert (run / "drivecode_train.json").read_bytes() == earlier
+    assert f"cannot write {run / 'drivecode_train.json'}" in str(failed.value)
+
+
 def test_eval_refuses_a_run_that_did_not_finish(trained, data_dir, tmp_path, capsys):
     import shutil
 

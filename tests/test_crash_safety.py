@@ -202,3 +202,23 @@ def test_save_through_a_symlink_replaces_the_folder_it_names(checkpoint_a, proce
     assert link.is_symlink() and link.resolve() == folder.resolve()
     _assert_loads_as(folder, {k: v.clone() for k, v in model_b.state_dict().items()}, mode="xval")
     assert sorted(p.name for p in folder.parent.iterdir()) == ["ckpt", "latest"]
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="symlinks and modes are POSIX")
+def test_a_file_written_whole_keeps_its_mode_and_is_written_through_a_symlink(tmp_path):
+    # The metrics, run records, model cards and results are written by `write_text_atomic`: a new file in place of
+    # the old one, which must still look like the old one did (its mode; the file a symlink names, not the link).
+    from drivecode_hf.atomic_file import write_text_atomic
+
+    target = tmp_path / "metrics.json"
+    target.write_text("old")
+    target.chmod(0o640)
+    (tmp_path / "link.json").symlink_to(target)
+    write_text_atomic(tmp_path / "link.json", "new")
+    assert (tmp_path / "link.json").is_symlink() and target.read_text() == "new"
+    assert target.stat().st_mode & 0o777 == 0o640
+    umask = os.umask(0)
+    os.umask(umask)
+    write_text_atomic(tmp_path / "fresh.json", "x")
+    assert (tmp_path / "fresh.json").stat().st_mode & 0o777 == 0o666 & ~umask
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["fresh.json", "link.json", "metrics.json"]

@@ -175,6 +175,23 @@ def test_results_json_stores_nan_as_null_and_reads_it_back_as_nan():
     assert summarize([again, other], n_bootstrap=20)["jerk"] == 0.0
 
 
+def test_drive_results_are_replaced_whole_or_not_at_all(tmp_path, file_size_limit):
+    # Before, results.json was rewritten in place: a write that failed part way left half of it, naming no file.
+    from drivecode_hf.driving.closed_loop import write_results
+
+    settings = {"in_distribution": ["highway"], "out_of_distribution": [], "seeds": [0], "n_steps": 10,
+                "route_speed": 20.0}  # fmt: skip
+    episodes = [_episode(seed=s) for s in range(20)]
+    results = {"policies": {"p": summarize(episodes, n_bootstrap=5)}, "settings": settings}
+    write_results(tmp_path, results, episodes, plots=False)
+    earlier = (tmp_path / "results.json").read_bytes()
+    with file_size_limit(len(earlier) // 2), pytest.raises(OSError) as failed:
+        write_results(tmp_path, results, episodes * 2, plots=False)
+    assert (tmp_path / "results.json").read_bytes() == earlier
+    assert f"cannot write {tmp_path / 'results.json'}" in str(failed.value)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["results.json", "results.md"]
+
+
 def test_comfort_metrics():
     dt = 0.5
     jerk, comfort = comfort_metrics([20.0] * 6, [0.0] * 6, dt)

@@ -370,10 +370,12 @@ def _train_record(out: Path, args: argparse.Namespace, status: str, **extra) -> 
         **extra,
     }
     out.mkdir(parents=True, exist_ok=True)
+    from .atomic_file import write_text_atomic
     from .evaluation.report import json_safe
 
-    # NaN / inf (a metric no answer parsed for) as null: standard JSON.
-    (out / TRAIN_RECORD).write_text(json.dumps(json_safe(record), indent=1, default=str))
+    # NaN / inf (a metric no answer parsed for) as null: standard JSON. Whole or not at all: a damaged record
+    # would leave a finished run unrecognised.
+    write_text_atomic(out / TRAIN_RECORD, json.dumps(json_safe(record), indent=1, default=str))
 
 
 def _without_image_placeholders(conversations: list[dict]) -> list[dict]:
@@ -437,6 +439,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     import torch
     from transformers import AutoTokenizer
 
+    from .atomic_file import write_text_atomic
     from .data import load_driving_dataset
     from .model_card import (
         base_license,
@@ -593,7 +596,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
                                 vision=hasattr(processor, "vlm_processor"),
                                 license=(license_ := base_license(args.base)),
                                 example_prompt=_example_prompt(test if test is not None else train_ds))  # fmt: skip
-        card.save(out / "README.md")
+        write_text_atomic(out / "README.md", str(card))  # (what `card.save` writes, whole or not at all)
         if license_ is None:
             print(f"note: the model card declares no license: the weights carry {args.base}'s; add its `license` "
                   f"to {out / 'README.md'} before pushing to the Hub")  # fmt: skip
@@ -765,7 +768,9 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     metrics = json_safe(metrics)
     text = json.dumps(metrics, indent=2, allow_nan=False)
     if args.output:
-        Path(args.output).expanduser().write_text(text)
+        from .atomic_file import write_text_atomic
+
+        write_text_atomic(Path(args.output).expanduser(), text)  # (a failed write keeps the earlier metrics)
     keys = (
         "speed_rmse",
         "steer_rmse",

@@ -32,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .atomic_file import write_text_atomic
 from .data.highway import Interventions
 from .evaluation.comparison import (
     PAIRED_METRICS,
@@ -186,9 +187,7 @@ def _saved_arm_run(
 
 def _write_arm_result(work: Path, name: str, out: dict) -> None:
     # Atomically: a run that dies earlier leaves no result that `--resume` would trust.
-    tmp = work / "arms" / f".{name}.json.tmp"
-    tmp.write_text(json.dumps(json_safe(out)))
-    os.replace(tmp, work / "arms" / f"{name}.json")
+    write_text_atomic(work / "arms" / f"{name}.json", json.dumps(json_safe(out)))
 
 
 def _drive_arm(model, processor, arm: str, settings: DemoSettings) -> list[dict] | None:
@@ -867,7 +866,7 @@ def run_demo(
     if not train or not test:
         raise RuntimeError(f"demo: got {len(train)} train and {len(test)} test samples; use more episodes.")
     probe_rows = sensitivity_probe_scenes(settings.probe_scenes) if settings.probe_scenes > 0 else []
-    (work / "probe.json").write_text(json.dumps(probe_rows))
+    write_text_atomic(work / "probe.json", json.dumps(probe_rows))
     tokenizer = build_tokenizer(train, settings.vocab_size)
     tokenizer.save_pretrained(work / "tokenizer")
     data_seconds = time.perf_counter() - t0
@@ -964,8 +963,8 @@ def run_demo(
         (out / "episodes.png").unlink(missing_ok=True)
     _write_checkpoint(work / "arms" / reference, out / "checkpoint", results)
     results["timing"]["total_seconds"] = time.perf_counter() - t0
-    (out / "results.json").write_text(json.dumps(json_safe(results), indent=2, allow_nan=False))
-    (out / "results.md").write_text(results_markdown(results))
+    write_text_atomic(out / "results.json", json.dumps(json_safe(results), indent=2, allow_nan=False))
+    write_text_atomic(out / "results.md", results_markdown(results))
     print_tables(results)
     written = [
         "results.json",

@@ -16,6 +16,7 @@ from pathlib import Path
 from string import Template
 from typing import Any
 
+from .atomic_file import write_text_atomic
 from .data.highway import state_prompt
 from .evaluation.report import finite_number, metric_with_ci
 
@@ -283,7 +284,7 @@ def write_model_card(
 ) -> Path:
     """Writes `README.md` (the Hub model card) of `drivecode demo` into a saved checkpoint folder."""
     path = Path(folder) / "README.md"
-    path.write_text(render_model_card(results, number_mode=number_mode, base_model=base_model))
+    write_text_atomic(path, render_model_card(results, number_mode=number_mode, base_model=base_model))
     return path
 
 

@@ -36,6 +36,7 @@ from typing import Any
 
 import numpy as np
 
+from .atomic_file import write_text_atomic
 from .training.experiment import ModelSize
 
 IMAGE_TOKEN = "<image>"
@@ -362,7 +363,7 @@ def run_vision_demo(
     from .evaluation.report import json_safe
 
     # NaN (a field no answer parsed) as null: standard JSON, as the text demo writes it.
-    (out / "results.json").write_text(json.dumps(json_safe(results), indent=2, default=float))
+    write_text_atomic(out / "results.json", json.dumps(json_safe(results), indent=2, default=float))
     print(
         f"vision arm: train loss {losses[0]:.3f} -> {losses[-1]:.3f}; test loss {right:.3f} with its frames, "
         f"{wrong:.3f} with other clips' frames; parsed {metrics.get('n_evaluated')}/{metrics.get('n')}, "

@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from ..atomic_file import write_text_atomic
 from ..data.highway import check_scenarios, farthest_lane_end_x, replace_ego, skip_observations
 from ..evaluation.comparison import seeds_bootstrap_ci, seeds_statistic
 from ..evaluation.report import fmt, json_safe, with_ci
@@ -993,10 +994,10 @@ def write_results(
         lat = plot_latency(out / "latency.png", episodes)
         files.update(episode_plot=str(ep) if ep else None, latency_plot=str(lat) if lat else None)
     payload["files"] = files
-    (out / "results.json").write_text(
-        json.dumps(json_safe(payload), indent=1, default=float, allow_nan=False)
+    write_text_atomic(
+        out / "results.json", json.dumps(json_safe(payload), indent=1, default=float, allow_nan=False)
     )
-    (out / "results.md").write_text(results_markdown(results))
+    write_text_atomic(out / "results.md", results_markdown(results))
     written = {Path(f).name for f in files.values() if f}
     for stale in ("episode.png", "latency.png"):
         if stale not in written:
