@@ -541,6 +541,48 @@ def test_a_run_that_finishes_while_another_starts_is_refused_not_replaced(traine
     assert sorted(p.name for p in (run / "trainer").glob("checkpoint-*")) == checkpoints
 
 
+@pytest.mark.parametrize(
+    ("damage", "message"),
+    [
+        (lambda text: text[: len(text) // 2], "drivecode_train.json cannot be read ("),  # a write cut short
+        (lambda text: "", "drivecode_train.json cannot be read ("),
+        (lambda text: "[]", "drivecode_train.json is not the record `drivecode train` writes"),
+    ],
+    ids=["cut-short", "empty", "not-an-object"],
+)
+def test_a_run_whose_record_cannot_be_read_is_replaced_only_with_overwrite(trained, data_dir, tmp_path, damage,
+                                                                           message, capsys):  # fmt: skip
+    # Before, an unreadable record counted as an interrupted run: a plain rerun deleted the checkpoints and the model
+    # of what may have been a finished run.
+    import shutil
+
+    from drivecode_hf.cli import build_parser, precheck
+
+    run = tmp_path / "run"
+    shutil.copytree(trained, run)
+    (run / "drivecode_train.json").write_text(damage((run / "drivecode_train.json").read_text()))
+    weights = (run / "model.safetensors").read_bytes()
+    checkpoints = sorted(p.name for p in (run / "trainer").glob("checkpoint-*"))
+    argv = ["train", "--data", str(data_dir), "--output", str(run), "--max-steps", "1", "--save-steps", "0",
+            "--eval-steps", "0", *TINY]  # fmt: skip
+    refusals = [
+        (lambda: main(argv), "pass --overwrite to replace the run"),
+        (
+            lambda: precheck(build_parser().parse_args(argv)),
+            "pass --overwrite to replace the run",
+        ),  # (the launcher's)
+        (lambda: main([*argv, "--resume"]), "--resume needs the arguments"),
+    ]
+    for refused, what_to_do in refusals:
+        assert refused() == 2
+        line = _error_line(capsys)
+        assert str(run / "drivecode_train.json") in line and message in line and what_to_do in line
+    assert (run / "model.safetensors").read_bytes() == weights
+    assert sorted(p.name for p in (run / "trainer").glob("checkpoint-*")) == checkpoints
+    assert main([*argv, "--overwrite"]) == 0
+    assert json.loads((run / "drivecode_train.json").read_text())["status"] == "complete"
+
+
 def test_a_refused_train_leaves_no_folder_behind(data_dir, tmp_path, capsys):
     # The lock is taken before the record is read and the data loaded; a refusal, or data found unusable after it,
     # must not leave the folder it made for it.

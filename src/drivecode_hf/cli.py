@@ -251,10 +251,7 @@ def _check_resume(out: Path, args: argparse.Namespace, data_sha256: dict[str, st
         raise CLIError(
             f"--resume: {out} is not the output of an earlier `drivecode train` (no {TRAIN_RECORD})"
         )
-    try:
-        record = json.loads((out / TRAIN_RECORD).read_text())
-    except (OSError, ValueError) as err:
-        raise CLIError(f"--resume: cannot read {out / TRAIN_RECORD} ({err})") from None
+    record = _read_train_record(out, "--resume needs the arguments and data digest it records")
     before = record.get("args", {})
     for key in RESUME_MUST_MATCH:
         if key in before and before[key] != getattr(args, key):
@@ -298,17 +295,28 @@ def _check_train_record(out: Path, args: argparse.Namespace, data_sha256: dict[s
     return checkpoint
 
 
+def _read_train_record(out: Path, why: str) -> dict:
+    """`out`'s record, or a `CLIError` naming it and what is wrong (`why`: what to do about it)."""
+    path = out / TRAIN_RECORD
+    try:
+        record = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as err:
+        raise CLIError(f"{path} cannot be read ({err}); {why}") from None
+    if not isinstance(record, dict) or record.get("command") != "drivecode train":
+        raise CLIError(f"{path} is not the record `drivecode train` writes (a JSON object naming it); {why}")
+    return record
+
+
 def _check_finished_run(args: argparse.Namespace) -> None:
     """A finished run is a trained model: replacing it takes `--overwrite` (an interrupted one may be trained
-    again; its checkpoints are replaced)."""
+    again; its checkpoints are replaced). So does a run whose record cannot be read: it may be a finished one."""
     out = Path(args.output).expanduser()
     if args.resume or args.overwrite or not _is_train_output(out):
         return
-    try:
-        record = json.loads((out / TRAIN_RECORD).read_text())
-    except (OSError, ValueError):
-        record = {}
-    if isinstance(record, dict) and record.get("status") == "complete":
+    record = _read_train_record(
+        out, "the run there may be a finished one: restore the record, or pass --overwrite to replace the run"
+    )
+    if record.get("status") == "complete":
         done = record.get("args") if isinstance(record.get("args"), dict) else {}
         go_on = any((out / "trainer").glob("checkpoint-*"))
         raise CLIError(
