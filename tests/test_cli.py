@@ -210,10 +210,54 @@ def test_resume_skips_a_checkpoint_cut_short_and_refuses_another_run(trained, da
     assert "is not the data the run in" in _error_line(capsys)
     assert main(argv) == 0
     assert (
-        "checkpoint-4 was cut short (no readable trainer_state.json); skipping it" in capsys.readouterr().out
+        "checkpoint-4 was cut short (no readable trainer_state.json): deleted it, going on from checkpoint-2"
+        in capsys.readouterr().out
     )
     resumed = load_file(run / "model.safetensors")
     assert all((full[k] == resumed[k]).all() for k in full)  # resumed from checkpoint-2, as far as before
+
+
+def test_resume_deletes_a_checkpoint_cut_short_that_the_rotation_would_keep(trained, data_dir, tmp_path,
+                                                                            monkeypatch, capsys):  # fmt: skip
+    # A run extended to 8 steps was killed while saving step 8; it goes on from checkpoint-4, keeping one
+    # checkpoint, and is killed again right after its next save (step 6). Before, the cut-short checkpoint-8 was
+    # left there: the Trainer's rotation (by step number) kept it as the most recent and deleted the complete
+    # checkpoint-4 and checkpoint-6, so that nothing was left to resume from.
+    import shutil
+
+    import transformers.trainer
+    from transformers import TrainerCallback
+
+    import drivecode_hf.training.experiment as experiment
+    from drivecode_hf.cli import _last_complete_checkpoint
+
+    run = tmp_path / "run"
+    shutil.copytree(trained, run)
+    shutil.copytree(run / "trainer" / "checkpoint-4", run / "trainer" / "checkpoint-8")
+    (run / "trainer" / "checkpoint-8" / "trainer_state.json").unlink()
+
+    class KilledAfterSave(TrainerCallback):
+        def on_save(self, args, state, control, **kwargs):
+            raise KeyboardInterrupt
+
+    real = experiment.train_arm
+    monkeypatch.setattr(
+        experiment, "train_arm", lambda *a, **kw: real(*a, **kw, callbacks=[KilledAfterSave()])
+    )
+    # The rotation orders by mtime, but by step number where the mtimes lie within a second (fast saves, a file
+    # system with coarse or fake mtimes): here always by step number, so that the outcome does not hang on the clock.
+    rotate = transformers.trainer.rotate_checkpoints
+    monkeypatch.setattr(
+        transformers.trainer, "rotate_checkpoints", lambda *a, **kw: rotate(*a, **{**kw, "use_mtime": False})
+    )
+    argv = ["train", "--data", str(data_dir), "--output", str(run), "--resume", "--max-steps", "8",
+            "--save-total-limit", "1"]  # fmt: skip
+    assert main(argv) == 130
+    assert _last_complete_checkpoint(run / "trainer") == (run / "trainer" / "checkpoint-6", [])
+    assert (
+        "checkpoint-8 was cut short (no readable trainer_state.json): deleted it, going on from checkpoint-4"
+        in capsys.readouterr().out
+    )
 
 
 def test_eval_output_is_replaced_whole_or_not_at_all(trained, data_dir, tmp_path, file_size_limit, capsys):

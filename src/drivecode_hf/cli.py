@@ -245,8 +245,11 @@ def _last_complete_checkpoint(trainer_dir: Path) -> tuple[Path | None, list[Path
     return None, cut_short
 
 
-def _check_resume(out: Path, args: argparse.Namespace, data_sha256: dict[str, str]) -> Path:
-    """The checkpoint `--resume` continues from, after checking that this run is the one that was interrupted."""
+def _check_resume(
+    out: Path, args: argparse.Namespace, data_sha256: dict[str, str]
+) -> tuple[Path, list[Path]]:
+    """The checkpoint `--resume` continues from and the newer ones cut short, after checking that this run is the
+    one that was interrupted."""
     if not _is_train_output(out):
         raise CLIError(
             f"--resume: {out} is not the output of an earlier `drivecode train` (no {TRAIN_RECORD})"
@@ -273,9 +276,7 @@ def _check_resume(out: Path, args: argparse.Namespace, data_sha256: dict[str, st
             f"--resume: no complete checkpoint under {trainer_dir} (checkpoints are saved every --save-steps "
             f"steps{shortened if cut_short else ''})"
         )
-    for path in cut_short:
-        print(f"--resume: {path.name} was cut short (no readable trainer_state.json); skipping it")
-    return checkpoint
+    return checkpoint, cut_short
 
 
 def _check_train_output(args: argparse.Namespace) -> Path:
@@ -287,12 +288,29 @@ def _check_train_output(args: argparse.Namespace) -> Path:
     return out
 
 
-def _check_train_record(out: Path, args: argparse.Namespace, data_sha256: dict[str, str]) -> Path | None:
-    """The checkpoint to resume from (None: a new run), once the record of the run in `out` allows this one.
-    Called with the lock held: a run that finished since this one started is then refused, not replaced."""
-    checkpoint = _check_resume(out, args, data_sha256) if args.resume else None
+def _check_train_record(
+    out: Path, args: argparse.Namespace, data_sha256: dict[str, str]
+) -> tuple[Path | None, list[Path]]:
+    """The checkpoint to resume from (None: a new run) and the newer ones cut short, once the record of the run in
+    `out` allows this one. Called with the lock held: a run that finished since this one started is then refused,
+    not replaced."""
+    resumed = _check_resume(out, args, data_sha256) if args.resume else (None, [])
     _check_finished_run(args)
-    return checkpoint
+    return resumed
+
+
+def _remove_cut_short(cut_short: list[Path], checkpoint: Path) -> None:
+    """Delete the checkpoints newer than `checkpoint` that were cut short while saving. Left there, the Trainer's
+    rotation (`--save-total-limit`, by step number) would keep them as the most recent and delete the complete ones,
+    each new one right after its save: killed again, the run would have nothing to resume from. Not renamed out of
+    the way: with no trainer_state.json (written last) nothing in them can be trusted, the resumed run saves those
+    steps again, and a renamed copy would be outside the rotation, piling up with every interruption."""
+    import shutil
+
+    for path in cut_short:
+        shutil.rmtree(path)
+        print(f"--resume: {path.name} was cut short (no readable trainer_state.json): deleted it, going on from "
+              f"{checkpoint.name}")  # fmt: skip
 
 
 def _read_train_record(out: Path, why: str) -> dict:
@@ -443,7 +461,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     rank, world = int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1"))
     if rank == 0:
         _hold_train_lock(out)  # before the record is read: no other run can finish or start there meanwhile
-    checkpoint = _check_train_record(out, args, data_sha256)
+    checkpoint, cut_short = _check_train_record(out, args, data_sha256)
     import torch
     from transformers import AutoTokenizer
 
@@ -560,6 +578,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
                     shutil.rmtree(path)
                 else:
                     path.unlink()
+        if cut_short:
+            _remove_cut_short(cut_short, checkpoint)
         _train_record(out, args, "running", data_sha256=data_sha256)
     initial_digest = _param_digest(model) if args.write_param_digest else None
     log = train_arm(model, processor, features, settings, out / "trainer", progress=True,
