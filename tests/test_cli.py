@@ -217,6 +217,25 @@ def test_resume_skips_a_checkpoint_cut_short_and_refuses_another_run(trained, da
     assert all((full[k] == resumed[k]).all() for k in full)  # resumed from checkpoint-2, as far as before
 
 
+def test_resume_refuses_a_max_steps_below_the_checkpoints_step(trained, data_dir, tmp_path, capsys):
+    # Before, `--resume --max-steps 2` from checkpoint-4 trained nothing and saved the 4-step model with a record
+    # and a model card that said 2 steps.
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(trained, run)
+    record = (run / "drivecode_train.json").read_text()
+    argv = ["train", "--data", str(data_dir), "--output", str(run), "--resume", "--max-steps", "2"]
+    assert main(argv) == 2
+    line = _error_line(capsys)
+    assert (
+        "--max-steps 2 is below the step" in line
+        and "checkpoint-4" in line
+        and "(global_step 4 in its" in line
+    )
+    assert (run / "drivecode_train.json").read_text() == record
+
+
 def test_resume_deletes_a_checkpoint_cut_short_that_the_rotation_would_keep(trained, data_dir, tmp_path,
                                                                             monkeypatch, capsys):  # fmt: skip
     # A run extended to 8 steps was killed while saving step 8; it goes on from checkpoint-4, keeping one

@@ -276,6 +276,13 @@ def _check_resume(
             f"--resume: no complete checkpoint under {trainer_dir} (checkpoints are saved every --save-steps "
             f"steps{shortened if cut_short else ''})"
         )
+    # (The Trainer would train no step and save the model as it is; the record and card would claim --max-steps.)
+    reached = json.loads((checkpoint / "trainer_state.json").read_text()).get("global_step", 0)
+    if args.max_steps < reached:
+        raise CLIError(
+            f"--resume: --max-steps {args.max_steps} is below the step {checkpoint} has reached (global_step "
+            f"{reached} in its trainer_state.json); give --max-steps {reached} or more, or start over without --resume"
+        )
     return checkpoint, cut_short
 
 
