@@ -217,6 +217,30 @@ def test_resume_skips_a_checkpoint_cut_short_and_refuses_another_run(trained, da
     assert all((full[k] == resumed[k]).all() for k in full)  # resumed from checkpoint-2, as far as before
 
 
+def test_resume_from_inside_the_run_folder(trained, data_dir, tmp_path, monkeypatch, capsys):
+    # `cd runs/x && drivecode train --data D --output . --resume`. Before, it was refused as "--overwrite" into the
+    # current folder, though --overwrite was not given; and a run into `.` failed once its save had replaced the
+    # folder (the record and card were then written into the deleted one).
+    import shutil
+
+    from safetensors.torch import load_file
+
+    full = load_file(trained / "model.safetensors")
+    run = tmp_path / "run"
+    shutil.copytree(trained, run)
+    shutil.rmtree(run / "trainer" / "checkpoint-4")  # as if killed after the step-2 checkpoint
+    monkeypatch.chdir(run)
+    assert main(["train", "--data", str(data_dir), "--output", ".", "--resume"]) == 0
+    assert f"note: {run} was replaced by a new folder" in capsys.readouterr().out
+    monkeypatch.chdir(run)  # (the new folder)
+    resumed = load_file(run / "model.safetensors")
+    assert all((full[k] == resumed[k]).all() for k in full)
+    assert json.loads((run / "drivecode_train.json").read_text())["status"] == "complete"
+    # A real --overwrite there stays refused: it would replace the current folder, whatever it holds.
+    assert main(["train", "--data", str(data_dir), "--output", ".", "--overwrite", *TINY]) == 2
+    assert "contains the current folder; refusing --overwrite there" in _error_line(capsys)
+
+
 def test_resume_refuses_a_max_steps_below_the_checkpoints_step(trained, data_dir, tmp_path, capsys):
     # Before, `--resume --max-steps 2` from checkpoint-4 trained nothing and saved the 4-step model with a record
     # and a model card that said 2 steps.

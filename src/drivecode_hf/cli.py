@@ -250,10 +250,6 @@ def _check_resume(
 ) -> tuple[Path, list[Path]]:
     """The checkpoint `--resume` continues from and the newer ones cut short, after checking that this run is the
     one that was interrupted."""
-    if not _is_train_output(out):
-        raise CLIError(
-            f"--resume: {out} is not the output of an earlier `drivecode train` (no {TRAIN_RECORD})"
-        )
     record = _read_train_record(out, "--resume needs the arguments and data digest it records")
     before = record.get("args", {})
     for key in RESUME_MUST_MATCH:
@@ -287,12 +283,19 @@ def _check_resume(
 
 
 def _check_train_output(args: argparse.Namespace) -> Path:
-    """The output folder, checked for other files before anything long (its record is read under the lock)."""
+    """The output folder, checked for other files before anything long (its record is read under the lock), as an
+    absolute path: the save replaces the folder, and `.` would then name the replaced one."""
     from .data.dataset_io import check_output_dir
 
     out = Path(args.output).expanduser()
-    check_output_dir(out, overwrite=args.overwrite or args.resume, owned=_owned_by_train, what="--output")
-    return out
+    if args.resume and not _is_train_output(out):
+        raise CLIError(
+            f"--resume: {args.output} is not the output of an earlier `drivecode train` (no {TRAIN_RECORD})"
+        )
+    # Not `overwrite=args.resume`: that would also apply the guard against `--overwrite` replacing the current or
+    # home folder with the user's files in it; a resumed run's folder is its own (it holds the record).
+    check_output_dir(out, overwrite=args.overwrite, owned=_owned_by_train, what="--output")
+    return out.absolute()
 
 
 def _check_train_record(
@@ -605,6 +608,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
             import shutil
 
             shutil.rmtree(out / "lora_adapter")
+        in_it = out.resolve() == Path.cwd()
         save_drivecode_folder(model, processor, out)
         evals = [e for e in log if "eval_loss" in e]
         final = {  # the last evaluation's finite metrics (NaN: no answer parsed for that field)
@@ -637,6 +641,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
                   f"to {out / 'README.md'} before pushing to the Hub")  # fmt: skip
         _train_record(out, args, "complete", data_sha256=data_sha256, final_eval=final, log_history=log)
         print(f"saved the {args.arm} arm to {out} (model card: {out / 'README.md'})")
+        if in_it:  # (the process's own current folder is the deleted one now)
+            print(
+                f"note: {out} was replaced by a new folder: a shell in it sees the old, deleted one; cd to it again"
+            )
     _leave_process_group()
     return 0
 
