@@ -38,9 +38,8 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
                     os.chmod(tmp, target.stat().st_mode & 0o7777)
                 handle.write(text)
                 handle.flush()
-                os.fsync(
-                    handle.fileno()
-                )  # on disk before the rename publishes it (a power cut leaves no hole)
+                # On disk before the rename publishes it (a power cut leaves no hole).
+                os.fsync(handle.fileno())
             os.replace(tmp, target)
         except BaseException:
             tmp.unlink(missing_ok=True)
@@ -48,9 +47,8 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
     except OSError as err:
         message = f"cannot write {path} ({err.strerror or err}); the file there, if any, is as it was"
         raise (OSError(err.errno, message) if err.errno else OSError(message)) from err
-    if (
-        os.name == "posix"
-    ):  # the rename itself on disk; a file system that cannot sync a folder keeps it anyway
+    # The rename itself on disk; a file system that cannot sync a folder keeps it anyway.
+    if os.name == "posix":
         try:
             fd = os.open(target.parent, os.O_RDONLY)
             try:
