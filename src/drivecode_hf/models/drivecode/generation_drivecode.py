@@ -226,8 +226,9 @@ class DriveCodeGenerationMixin(GenerationMixin):
     # `_beam_search`, assisted decoding to `_assisted_decoding` and the Hub-moved methods through
     # `_get_deprecated_gen_repo` and `load_custom_generate`; the loop below calls `_valid_auto_compile_criteria`,
     # `_prefill`, `_update_model_kwargs_for_generation`, `_has_unfinished_sequences` (and the public
-    # `get_compiled_call`, whose cache `_compiled_call` `drop_foreign_compiled_call` reads) and reads `generation_config._pad_token_tensor` as the stock `_sample` does. These are
-    # the only places this module depends on transformers' private names.
+    # `get_compiled_call`, whose cache `_compiled_call` `drop_foreign_compiled_call` reads) and reads
+    # `generation_config._pad_token_tensor` as the stock `_sample` does. These are the only places this module
+    # depends on transformers' private names.
     def _beam_search(self, *args: Any, **kwargs: Any):
         if self._has_number_loop():
             raise _number_loop_error(self.config, "beam search (num_beams > 1)")

@@ -202,9 +202,8 @@ class DriveCodePipeline(Pipeline):
             generate_kwargs["tokenizer"] = tokenizer
         streamer = generate_kwargs.get("streamer")
         if prefill and prefill[0] and hasattr(streamer, "set_context"):
-            streamer.set_context(
-                prefill[0]
-            )  # (a `DriveCodeTextStreamer`: the answer's numbers as `postprocess` reads them)
+            # A `DriveCodeTextStreamer`: it reads the answer's first numbers after the prefill, as `postprocess` does.
+            streamer.set_context(prefill[0])
         input_ids = model_inputs["input_ids"]
         out = self.model.generate(**model_inputs, **generate_kwargs)
         prompt_length = input_ids.shape[1]
