@@ -202,12 +202,10 @@ def test_resume_skips_a_checkpoint_cut_short_and_refuses_another_run(trained, da
     assert "--resume: --arm text differs from the run in" in _error_line(capsys)
     assert main([*argv, "--hidden-size", "64"]) == 2
     assert "--hidden-size 64 differs from the run in" in _error_line(capsys)
-    other = tmp_path / "other"
-    shutil.copytree(data_dir, other)
-    rows = json.loads((other / "train.json").read_text())
-    (other / "train.json").write_text(json.dumps(rows[:-1]))
+    other = write_speed_dataset(tmp_path / "other", n_train=11, n_test=4)  # one train row fewer
     assert main([*argv[:2], str(other), *argv[3:]]) == 2
-    assert "is not the data the run in" in _error_line(capsys)
+    line = _error_line(capsys)
+    assert "is not the data the run in" in line and "train.json differs" in line
     assert main(argv) == 0
     assert (
         "checkpoint-4 was cut short (no readable trainer_state.json): deleted it, going on from checkpoint-2"
@@ -215,6 +213,39 @@ def test_resume_skips_a_checkpoint_cut_short_and_refuses_another_run(trained, da
     )
     resumed = load_file(run / "model.safetensors")
     assert all((full[k] == resumed[k]).all() for k in full)  # resumed from checkpoint-2, as far as before
+
+
+def test_resume_reads_only_the_split_files_of_the_data_folder(trained, data_dir, tmp_path, capsys):
+    # Before, every top-level JSON file of --data was hashed into the record: a user's notes.json put beside the
+    # split files afterwards (which training never reads) refused the resume as "its split files differ".
+    import shutil
+
+    run, data = tmp_path / "run", tmp_path / "data"
+    shutil.copytree(trained, run)
+    shutil.copytree(data_dir, data)
+    shutil.rmtree(run / "trainer" / "checkpoint-4")  # as if killed after the step-2 checkpoint
+    (data / "notes.json").write_text('{"mine": true}')
+    argv = ["train", "--data", str(data), "--output", str(run), "--resume"]
+    assert main(argv) == 0
+    assert json.loads((run / "drivecode_train.json").read_text())["status"] == "complete"
+
+
+def test_resume_names_the_split_file_that_differs(tmp_path):
+    # A folder of LLaVA split files (no meta.json): each `<split>.json` is the data; the error names the one.
+    from drivecode_hf.cli import _data_differences, _data_digest
+
+    folder = tmp_path / "llava"
+    folder.mkdir()
+    for split in ("train", "test"):
+        (folder / f"{split}.json").write_text("[]")
+    before = _data_digest(folder)
+    assert sorted(before) == ["test.json", "train.json"]
+    (folder / "test.json").unlink()
+    (folder / "val.json").write_text("[]")
+    assert _data_differences(str(folder), before, _data_digest(folder)) == [
+        "test.json is gone",
+        "val.json is new",
+    ]
 
 
 def test_resume_from_inside_the_run_folder(trained, data_dir, tmp_path, monkeypatch, capsys):

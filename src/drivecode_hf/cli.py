@@ -221,14 +221,30 @@ def _resume_defaults(args: argparse.Namespace, given: set[str]) -> None:
 
 
 def _data_digest(folder: str | os.PathLike) -> dict[str, str]:
-    """sha256 of each split file of a data folder: a resumed run must read the data it started on."""
-    from .data.dataset_io import _sha256
+    """sha256 of each split file of a data folder, by name (`split_file_digests`: the files training reads, not
+    any other file there): a resumed run must read the data it started on."""
+    from .data.dataset_io import split_file_digests
 
-    return {
-        path.name: _sha256(path)
-        for path in sorted(Path(folder).expanduser().iterdir())
-        if path.suffix in (".json", ".jsonl") and path.name != "meta.json"
-    }
+    return split_file_digests(folder)[0]
+
+
+def _data_differences(folder: str, before: dict[str, str], now: dict[str, str]) -> list[str]:
+    """What differs between the split files `before` (a run record's) and `now`, file by file."""
+    from .data.dataset_io import split_file_digests
+
+    generated = split_file_digests(folder)[1] if set(before) - set(now) else False
+    differences = []
+    for name in sorted(set(before) | set(now)):
+        if name not in now:
+            # (Records of older versions hashed every top-level JSON file, a user's own beside the split files: in a
+            # `drivecode data` folder, whose meta.json lists its split files, those are not the data.)
+            if not generated:
+                differences.append(f"{name} is gone")
+        elif name not in before:
+            differences.append(f"{name} is new")
+        elif before[name] != now[name]:
+            differences.append(f"{name} differs")
+    return differences
 
 
 def _last_complete_checkpoint(trainer_dir: Path) -> tuple[Path | None, list[Path]]:
@@ -259,10 +275,14 @@ def _check_resume(
                 f"({before[key]}, {TRAIN_RECORD}); resume with its arguments (or leave {_option(key)} out), or "
                 "start over without --resume"
             )
-    if "data_sha256" in record and record["data_sha256"] != data_sha256:
+    differences = (
+        _data_differences(args.data, record["data_sha256"], data_sha256) if "data_sha256" in record else []
+    )
+    if differences:
         raise CLIError(
-            f"--resume: --data {args.data} is not the data the run in {out} started on (its split files differ "
-            f"from those recorded in {TRAIN_RECORD}); resume with that data, or start over without --resume"
+            f"--resume: --data {args.data} is not the data the run in {out} started on ({', '.join(differences)}, "
+            f"against the split files' digests in {TRAIN_RECORD}); resume with that data, or start over without "
+            "--resume"
         )
     trainer_dir = out / "trainer"
     checkpoint, cut_short = _last_complete_checkpoint(trainer_dir) if trainer_dir.is_dir() else (None, [])

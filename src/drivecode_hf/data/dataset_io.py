@@ -36,6 +36,7 @@ __all__ = [
     "is_driving_dataset",
     "load_driving_dataset",
     "read_dataset_rows",
+    "split_file_digests",
     "start_dataset_write",
 ]
 
@@ -388,6 +389,23 @@ def _split_files(path: Path, listed: list[str] | None) -> dict[str, Path]:
             )
         found[split] = p
     return found
+
+
+def split_file_digests(folder: str | Path) -> tuple[dict[str, str], bool]:
+    """The SHA-256 of each file `load_driving_dataset(folder)` reads rows from, by file name, and whether
+    `drivecode data` wrote the folder: then the files its `meta.json` lists, checked against it (the digests are
+    its own), else every `<split>.json(l)`. Nothing else in the folder is the data (a user's `notes.json` beside a
+    generated folder's splits, its `README.md`); frames are not hashed (the rows name them).
+
+    Raises:
+        `ValueError`: a generated folder whose files do not match its `meta.json` (named), or a damaged `meta.json`.
+    """
+    folder = Path(folder).expanduser()
+    listed = _check_generated_folder(folder)
+    if listed is not None:
+        files = _read_meta(folder)["files"]
+        return {name: files[name]["sha256"] for name in listed}, True
+    return {p.name: _sha256(p) for p in _split_files(folder, None).values()}, False
 
 
 def read_dataset_rows(folder: str | Path, split: str) -> list[dict]:
