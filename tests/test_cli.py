@@ -577,6 +577,32 @@ def test_resume_takes_the_runs_own_arguments_and_refuses_others(trained, data_di
     )
 
 
+def test_resume_takes_its_arguments_from_the_record_read_under_the_lock(trained, data_dir, tmp_path, monkeypatch,
+                                                                        capsys):  # fmt: skip
+    # Before, `--resume` took the options not given from the record as read before the train lock: a run that
+    # replaced the record meanwhile (here: its --eval-samples 1) was checked under the lock, but the values the
+    # resumed run took and recorded were the replaced record's.
+    import shutil
+
+    import drivecode_hf.cli as cli
+
+    run = tmp_path / "run"
+    shutil.copytree(trained, run)
+    shutil.rmtree(run / "trainer" / "checkpoint-4")  # as if killed after the step-2 checkpoint
+    record = json.loads((run / "drivecode_train.json").read_text())
+    real = cli._hold_train_lock
+
+    def record_replaced_then_lock(out):
+        replaced = {**record, "status": "running", "args": {**record["args"], "eval_samples": 1}}
+        (run / "drivecode_train.json").write_text(json.dumps(replaced))
+        real(out)
+
+    monkeypatch.setattr(cli, "_hold_train_lock", record_replaced_then_lock)
+    assert main(["train", "--data", str(data_dir), "--output", str(run), "--resume"]) == 0
+    assert "--eval-samples 1" in capsys.readouterr().out
+    assert json.loads((run / "drivecode_train.json").read_text())["args"]["eval_samples"] == 1
+
+
 @pytest.mark.parametrize(
     ("options", "message"),
     [

@@ -204,7 +204,12 @@ def _given_options(argv: list[str] | None, args: argparse.Namespace) -> set[str]
 def _resume_defaults(args: argparse.Namespace, given: set[str]) -> None:
     """`train --resume`: each option not given (but those of `RESUME_NOT_TAKEN`) takes the value of the run it
     continues, as recorded in its `drivecode_train.json`, so that the run goes on as it started. `_check_resume`
-    refuses a given `RESUME_MUST_MATCH` one that differs, and an output that holds no readable record."""
+    refuses a given `RESUME_MUST_MATCH` one that differs, and an output that holds no readable record.
+
+    Read with the train lock held (`_cmd_train`), as `_check_resume` reads it: another run cannot replace the
+    record in between, so the values taken are those of the record the checks pass. (Under torchrun only rank 0
+    locks; another rank reads either that record or the one rank 0 rewrites from it, with the values taken: both
+    give the same values.)"""
     try:
         before = json.loads((Path(args.output).expanduser() / TRAIN_RECORD).read_text()).get("args", {})
     except (OSError, ValueError, AttributeError):
@@ -483,14 +488,18 @@ def _check_model_size(args: argparse.Namespace) -> None:
         )
 
 
-def _cmd_train(args: argparse.Namespace) -> int:
-    _check_model_size(args)
-    _check_report_to(args.report_to)
-    data_sha256 = _data_digest(args.data)  # read once: checked on --resume, kept in the record
+def _cmd_train(args: argparse.Namespace, given: set[str] | None = None) -> int:
+    """`drivecode train`. `given` (`_given_options`): with `--resume`, the options the command line gave; the
+    others are taken from the run's record (None: none are)."""
     out = _check_train_output(args)  # before anything long
     rank, world = int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1"))
     if rank == 0:
         _hold_train_lock(out)  # before the record is read: no other run can finish or start there meanwhile
+    if args.resume and given is not None:
+        _resume_defaults(args, given)
+    _check_model_size(args)
+    _check_report_to(args.report_to)
+    data_sha256 = _data_digest(args.data)  # read once: checked on --resume, kept in the record
     checkpoint, cut_short = _check_train_record(out, args, data_sha256)
     import torch
     from transformers import AutoTokenizer
@@ -1215,8 +1224,8 @@ def main(argv: list[str] | None = None) -> int:
     handles = args.command in ("data", "dagger") and threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _on_sigterm) if handles else None
     try:
-        if args.command == "train" and args.resume:
-            _resume_defaults(args, _given_options(argv, args))
+        if args.command == "train":  # (with --resume, what was not given comes from the run's record)
+            return _cmd_train(args, given=_given_options(argv, args) if args.resume else None)
         return args.func(args)
     except (CLIError, OSError, ValueError) as err:
         return _user_error(args, err)
