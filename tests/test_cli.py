@@ -272,6 +272,27 @@ def test_resume_from_inside_the_run_folder(trained, data_dir, tmp_path, monkeypa
     assert "contains the current folder; refusing --overwrite there" in _error_line(capsys)
 
 
+def test_resume_saves_and_evaluates_at_the_intervals_given_again(trained, data_dir, tmp_path):
+    # Before, the Trainer restored save_steps and eval_steps from the checkpoint's trainer_state.json: the run record
+    # said --save-steps 1 --eval-steps 1, and the run went on saving and evaluating every 2 steps.
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(trained, run)
+    shutil.rmtree(
+        run / "trainer" / "checkpoint-4"
+    )  # as if killed after the step-2 checkpoint (saved every 2)
+    argv = ["train", "--data", str(data_dir), "--output", str(run), "--resume", "--max-steps", "5", "--save-steps",
+            "1", "--eval-steps", "1", "--save-total-limit", "3"]  # fmt: skip
+    assert main(argv) == 0
+    record = json.loads((run / "drivecode_train.json").read_text())
+    assert record["args"]["save_steps"] == 1
+    assert sorted(p.name for p in (run / "trainer").glob("checkpoint-*")) == [
+        f"checkpoint-{n}" for n in (3, 4, 5)
+    ]
+    assert [e["step"] for e in record["log_history"] if "eval_loss" in e] == [2, 3, 4, 5]
+
+
 def test_resume_refuses_a_max_steps_below_the_checkpoints_step(trained, data_dir, tmp_path, capsys):
     # Before, `--resume --max-steps 2` from checkpoint-4 trained nothing and saved the 4-step model with a record
     # and a model card that said 2 steps.

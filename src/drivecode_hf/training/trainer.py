@@ -18,6 +18,8 @@ calling the parent) and `encode_dataset` (a `datasets.Dataset` of conversations 
   gathered the same way (`_gather_eval_parts`). (A process's padded last batch still has its repeats inside its
   batch mean, in `eval_loss` as in the parts: when the remainder of the eval set over `world_size * batch` is not a
   multiple of the batch, `eval_loss` and the parts differ slightly from a single process's.)
+* A resumed run logs, evaluates and saves at the intervals of its own `TrainingArguments`
+  (`StepsFromArguments`), not at those the checkpoint's `trainer_state.json` holds, which the Trainer restores.
 * Label smoothing (`label_smoothing_factor`) is refused: the Trainer would replace the joint loss with a
   smoothed cross-entropy on unshifted labels.
 * At each evaluation (`eval_strategy="steps"`), besides `eval_loss`, greedy answers to `generation_samples`
@@ -35,7 +37,7 @@ from collections.abc import Sequence
 from typing import Any
 
 import torch
-from transformers import Trainer
+from transformers import Trainer, TrainerCallback
 
 from ..models.drivecode.collator_drivecode import DriveCodeDataCollator
 from ..models.drivecode.modeling_drivecode import count_loss_items
@@ -105,6 +107,18 @@ def _default_collator(processor: Any, processing_class: Any, model: Any) -> Driv
     return None  # (no pad id to pad with: the stock default, for data that needs no padding)
 
 
+class StepsFromArguments(TrainerCallback):
+    """Sets the state's `logging_steps`, `eval_steps` and `save_steps` from the run's `TrainingArguments` when
+    training begins. On a resumed run the Trainer replaces the state it filled from the arguments with the
+    checkpoint's `trainer_state.json` (transformers 5.27: `_init_training_state` loads it after
+    `TrainerState.compute_steps`, and only warns that the values differ), and `DefaultFlowCallback` reads the
+    intervals from the state: without this, `drivecode train --resume --save-steps N` would record N and save at
+    the interval the run started with."""
+
+    def on_train_begin(self, args, state, control, **kwargs):
+        state.compute_steps(args, state.max_steps)
+
+
 class DriveCodeTrainer(Trainer):
     """`Trainer` that logs `lm_loss` / `number_loss` and scores generated answers at each evaluation.
 
@@ -133,6 +147,7 @@ class DriveCodeTrainer(Trainer):
             model = kwargs.get("model", args[0] if args else None)
             kwargs["data_collator"] = _default_collator(processor, kwargs.get("processing_class"), model)
         super().__init__(*args, **kwargs)
+        self.add_callback(StepsFromArguments())
         if self.args.label_smoothing_factor:
             raise ValueError(
                 f"DriveCodeTrainer: label_smoothing_factor={self.args.label_smoothing_factor} would replace the joint "
@@ -277,4 +292,4 @@ class DriveCodeTrainer(Trainer):
         return _scalar_metrics(metrics, prefix)
 
 
-__all__ = ["FEATURE_KEYS", "LOSS_PARTS", "DriveCodeTrainer", "encode_dataset"]
+__all__ = ["FEATURE_KEYS", "LOSS_PARTS", "DriveCodeTrainer", "StepsFromArguments", "encode_dataset"]
