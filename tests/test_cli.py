@@ -399,6 +399,37 @@ def test_eval_refuses_a_run_that_did_not_finish(trained, data_dir, tmp_path, cap
     assert "its `drivecode train` run has status 'running'" in _error_line(capsys)
 
 
+def test_a_folder_without_its_chat_template_is_named(trained, data_dir, tmp_path, capsys):
+    # Before: "DriveCodeProcessor: conversations need a chat template (set tokenizer.chat_template ...)", after the
+    # model had loaded (eval) or the data had been read (train), naming neither the folder nor the file it lacks.
+    import shutil
+
+    from transformers import AutoTokenizer
+
+    checkpoint = tmp_path / "checkpoint"
+    shutil.copytree(trained, checkpoint, ignore=shutil.ignore_patterns("trainer"))
+    (checkpoint / "chat_template.jinja").unlink()
+    assert main(["eval", "--checkpoint", str(checkpoint), "--data", str(data_dir), "--max-samples", "1"]) == 2
+    line = _error_line(capsys)
+    assert f"--checkpoint {checkpoint}: no chat template" in line and "has no chat_template.jinja" in line
+    tokenizer = tmp_path / "tokenizer"
+    AutoTokenizer.from_pretrained(trained).save_pretrained(tokenizer)
+    (tokenizer / "chat_template.jinja").unlink()
+    argv = [
+        "train",
+        "--data",
+        str(data_dir),
+        "--output",
+        str(tmp_path / "run"),
+        "--tokenizer",
+        str(tokenizer),
+        *TINY,
+    ]
+    assert main(argv) == 2
+    line = _error_line(capsys)
+    assert f"--tokenizer {tokenizer}: no chat template" in line and "has no chat_template.jinja" in line
+
+
 def test_eval_refuses_folders_that_are_not_drivecode_models(data_dir, tmp_path, capsys):
     from transformers import LlamaConfig, LlamaForCausalLM
 

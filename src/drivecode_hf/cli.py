@@ -488,6 +488,20 @@ def _check_model_size(args: argparse.Namespace) -> None:
         )
 
 
+def _check_chat_template(processor, option: str, source: str) -> None:
+    """Refuse a processor without a chat template (its own, or its tokenizer's), naming the folder or Hub id it was
+    loaded from: every conversation is rendered with it, and the processor's error names neither."""
+    tokenizer = getattr(processor, "tokenizer", None)
+    if getattr(processor, "chat_template", None) or getattr(tokenizer, "chat_template", None):
+        return
+    where = f"the folder {source} has" if Path(source).expanduser().is_dir() else f"{source} has"
+    raise CLIError(
+        f"{option} {source}: no chat template, which renders every conversation: {where} no chat_template.jinja "
+        "(nor a chat_template in its tokenizer_config.json or processor_config.json); put the template of the "
+        "model or tokenizer it came from there as chat_template.jinja"
+    )
+
+
 def _cmd_train(args: argparse.Namespace, given: set[str] | None = None) -> int:
     """`drivecode train`. `given` (`_given_options`): with `--resume`, the options the command line gave; the
     others are taken from the run's record (None: none are)."""
@@ -558,6 +572,10 @@ def _cmd_train(args: argparse.Namespace, given: set[str] | None = None) -> int:
         size = ModelSize(hidden_size=args.hidden_size, num_hidden_layers=args.layers, num_attention_heads=args.heads,
                          intermediate_size=args.intermediate_size)  # fmt: skip
         model = build_model(processor, args.arm, size, seed=args.seed)
+    if args.base != "scratch" or args.tokenizer:  # (a tokenizer trained here has the package's template)
+        _check_chat_template(
+            processor, *(("--base", args.base) if args.base != "scratch" else ("--tokenizer", args.tokenizer))
+        )
     if args.lora:
         from .pretrained_base import lora_for_training
 
@@ -792,6 +810,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     from .pretrained_base import load_checkpoint
 
     model, processor = load_checkpoint(args.checkpoint, args.device, args.dtype)
+    _check_chat_template(processor, "--checkpoint", args.checkpoint)
     # A wrapped pretrained VLM answers with the frames; a text-only model on rendered rows reads the prompts
     # without their `<image>` placeholders, as it was trained (a model with its own vision path keeps them).
     if hasattr(processor, "vlm_processor") and "images" in raw_split.column_names:
