@@ -655,6 +655,47 @@ def test_resume_takes_its_arguments_from_the_record_read_under_the_lock(trained,
     assert json.loads((run / "drivecode_train.json").read_text())["args"]["eval_samples"] == 1
 
 
+def test_resume_compares_a_tokenizer_folder_by_its_files_not_its_path(trained, data_dir, tmp_path, capsys):
+    # Before, --tokenizer (and --base) folders were compared by path: the same folder moved was refused, and another
+    # tokenizer saved at the same path went on silently.
+    import shutil
+
+    from transformers import AutoTokenizer
+
+    tokenizer = tmp_path / "tokenizer"
+    AutoTokenizer.from_pretrained(trained).save_pretrained(tokenizer)
+    (tokenizer / "README.md").write_text("notes")  # (not what builds the tokenizer: may change)
+    run = tmp_path / "run"
+    argv = ["train", "--data", str(data_dir), "--output", str(run), "--max-steps", "2", "--save-steps", "1",
+            "--eval-steps", "0", "--tokenizer", str(tokenizer), *TINY]  # fmt: skip
+    assert main(argv) == 0
+    shutil.rmtree(run / "trainer" / "checkpoint-2")  # as if killed after the step-1 checkpoint
+    moved = tmp_path / "moved"
+    tokenizer.rename(moved)
+    resume = ["train", "--data", str(data_dir), "--output", str(run), "--resume"]
+    assert main(resume) == 2  # the recorded path is gone
+    line = _error_line(capsys)
+    assert (
+        f"--tokenizer {tokenizer} is not a folder; the run in" in line and "where that folder is now" in line
+    )
+    config = (moved / "tokenizer_config.json").read_text()
+    (moved / "tokenizer_config.json").write_text(json.dumps({**json.loads(config), "model_max_length": 7}))
+    (moved / "README.md").write_text("other notes")
+    assert main([*resume, "--tokenizer", str(moved)]) == 2
+    line = _error_line(capsys)
+    assert (
+        f"--tokenizer {moved} is not the folder the run in" in line
+        and "(tokenizer_config.json differs," in line
+    )
+    (moved / "tokenizer_config.json").write_text(config)
+    assert main([*resume, "--tokenizer", str(moved)]) == 0
+    record = json.loads((run / "drivecode_train.json").read_text())
+    assert (
+        record["args"]["tokenizer"] == str(moved)
+        and "tokenizer_config.json" in record["folder_sha256"]["tokenizer"]
+    )
+
+
 @pytest.mark.parametrize(
     ("options", "message"),
     [

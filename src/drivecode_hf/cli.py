@@ -179,7 +179,7 @@ def _owned_by_train(folder: Path) -> bool:
 
 
 # What a resumed run must share with the run it continues (they build the model, tokenizer and processor).
-RESUME_MUST_MATCH = ("arm", "base", "lora", "tokenizer", "vocab_size", "hidden_size", "layers", "heads",
+RESUME_MUST_MATCH = ("arm", "lora", "base", "tokenizer", "vocab_size", "hidden_size", "layers", "heads",
                      "intermediate_size")  # fmt: skip
 # The options a resumed run takes from the run it continues unless they are given again (given, they may differ:
 # e.g. --max-steps to extend a run). `--data` is checked by digest; the rest are this call's own.
@@ -237,19 +237,60 @@ def _data_differences(folder: str, before: dict[str, str], now: dict[str, str]) 
     """What differs between the split files `before` (a run record's) and `now`, file by file."""
     from .data.dataset_io import split_file_digests
 
+    # (Records of older versions hashed every top-level JSON file, a user's own beside the split files: in a
+    # `drivecode data` folder, whose meta.json lists its split files, those are not the data.)
     generated = split_file_digests(folder)[1] if set(before) - set(now) else False
+    return _file_differences(before, now, gone_ok=generated)
+
+
+def _file_differences(before: dict[str, str], now: dict[str, str], gone_ok: bool = False) -> list[str]:
+    """`name differs` / `name is new` / `name is gone` (unless `gone_ok`) for each file of two `{name: digest}`."""
     differences = []
     for name in sorted(set(before) | set(now)):
         if name not in now:
-            # (Records of older versions hashed every top-level JSON file, a user's own beside the split files: in a
-            # `drivecode data` folder, whose meta.json lists its split files, those are not the data.)
-            if not generated:
+            if not gone_ok:
                 differences.append(f"{name} is gone")
         elif name not in before:
             differences.append(f"{name} is new")
         elif before[name] != now[name]:
             differences.append(f"{name} differs")
     return differences
+
+
+# The options that may name a model folder, compared on --resume by its files' digests (`_folder_digest`), not by
+# path: the same folder moved is the same, another model at the same path is not.
+FOLDER_OPTIONS = ("base", "tokenizer")
+# A model's weight files (and shards), hashed only with --lora (`_folder_digest`).
+_WEIGHT_SUFFIXES = (".safetensors", ".bin", ".pt", ".pth", ".ckpt", ".gguf", ".h5", ".msgpack", ".onnx")
+
+
+def _folder_digest(folder: Path, weights: bool) -> dict[str, str]:
+    """What a resumed run must find again in a `--base` / `--tokenizer` folder: the sha256 of each file directly in
+    it, by name (config, tokenizer, chat template, processor and remote-code files), but no hidden file, no `*.md`
+    (a model card says nothing the run builds) and no weight file unless `weights`. A resumed full training loads
+    every weight from its checkpoint, so only what builds the model and its tokenizer must match (and gigabytes of
+    weights are not hashed at every start); with `--lora` the checkpoint holds the adapters only, and the base's
+    weights under them are hashed too."""
+    from .data.dataset_io import _sha256
+
+    return {
+        path.name: _sha256(path)
+        for path in sorted(folder.iterdir())
+        if path.is_file()
+        and not path.name.startswith(".")
+        and path.suffix != ".md"
+        and (weights or not path.name.endswith(_WEIGHT_SUFFIXES))
+    }
+
+
+def _folder_digests(args: argparse.Namespace) -> dict[str, dict[str, str]]:
+    """`_folder_digest` of each of `FOLDER_OPTIONS` that names a local folder, by option."""
+    return {
+        key: _folder_digest(Path(value).expanduser(), weights=bool(args.lora))
+        for key in FOLDER_OPTIONS
+        if (value := getattr(args, key)) not in (None, "scratch", "smollm2")
+        and Path(value).expanduser().is_dir()
+    }
 
 
 def _last_complete_checkpoint(trainer_dir: Path) -> tuple[Path | None, list[Path]]:
@@ -266,22 +307,37 @@ def _last_complete_checkpoint(trainer_dir: Path) -> tuple[Path | None, list[Path
     return None, cut_short
 
 
-def _check_resume(
-    out: Path, args: argparse.Namespace, data_sha256: dict[str, str]
-) -> tuple[Path, list[Path]]:
+def _check_resume(out: Path, args: argparse.Namespace, digests: dict) -> tuple[Path, list[Path]]:
     """The checkpoint `--resume` continues from and the newer ones cut short, after checking that this run is the
-    one that was interrupted."""
+    one that was interrupted (`digests`: this run's `data_sha256` and `folder_sha256`)."""
     record = _read_train_record(out, "--resume needs the arguments and data digest it records")
     before = record.get("args", {})
+    folders = record.get("folder_sha256") or {}
     for key in RESUME_MUST_MATCH:
-        if key in before and before[key] != getattr(args, key):
+        if key in folders:  # a folder: by its files, wherever it is now
+            value = getattr(args, key)
+            if key not in digests["folder_sha256"]:
+                raise CLIError(
+                    f"--resume: {_option(key)} {value} is not a folder; the run in {out} started on the folder "
+                    f"{before.get(key)} ({TRAIN_RECORD}); give {_option(key)} with where that folder is now"
+                )
+            differences = _file_differences(folders[key], digests["folder_sha256"][key])
+            if differences:
+                raise CLIError(
+                    f"--resume: {_option(key)} {value} is not the folder the run in {out} started on "
+                    f"({', '.join(differences)}, against the digests in {TRAIN_RECORD}); resume with that folder, "
+                    "or start over without --resume"
+                )
+        elif key in before and before[key] != getattr(args, key):
             raise CLIError(
                 f"--resume: {_option(key)} {getattr(args, key)} differs from the run in {out} "
                 f"({before[key]}, {TRAIN_RECORD}); resume with its arguments (or leave {_option(key)} out), or "
                 "start over without --resume"
             )
     differences = (
-        _data_differences(args.data, record["data_sha256"], data_sha256) if "data_sha256" in record else []
+        _data_differences(args.data, record["data_sha256"], digests["data_sha256"])
+        if "data_sha256" in record
+        else []
     )
     if differences:
         raise CLIError(
@@ -323,13 +379,11 @@ def _check_train_output(args: argparse.Namespace) -> Path:
     return out.absolute()
 
 
-def _check_train_record(
-    out: Path, args: argparse.Namespace, data_sha256: dict[str, str]
-) -> tuple[Path | None, list[Path]]:
+def _check_train_record(out: Path, args: argparse.Namespace, digests: dict) -> tuple[Path | None, list[Path]]:
     """The checkpoint to resume from (None: a new run) and the newer ones cut short, once the record of the run in
     `out` allows this one. Called with the lock held: a run that finished since this one started is then refused,
     not replaced."""
-    resumed = _check_resume(out, args, data_sha256) if args.resume else (None, [])
+    resumed = _check_resume(out, args, digests) if args.resume else (None, [])
     _check_finished_run(args)
     return resumed
 
@@ -513,8 +567,9 @@ def _cmd_train(args: argparse.Namespace, given: set[str] | None = None) -> int:
         _resume_defaults(args, given)
     _check_model_size(args)
     _check_report_to(args.report_to)
-    data_sha256 = _data_digest(args.data)  # read once: checked on --resume, kept in the record
-    checkpoint, cut_short = _check_train_record(out, args, data_sha256)
+    # Read once: checked on --resume, kept in the record.
+    digests = {"data_sha256": _data_digest(args.data), "folder_sha256": _folder_digests(args)}
+    checkpoint, cut_short = _check_train_record(out, args, digests)
     import torch
     from transformers import AutoTokenizer
 
@@ -637,7 +692,7 @@ def _cmd_train(args: argparse.Namespace, given: set[str] | None = None) -> int:
                     path.unlink()
         if cut_short:
             _remove_cut_short(cut_short, checkpoint)
-        _train_record(out, args, "running", data_sha256=data_sha256)
+        _train_record(out, args, "running", **digests)
     initial_digest = _param_digest(model) if args.write_param_digest else None
     log = train_arm(model, processor, features, settings, out / "trainer", progress=True,
                     eval_features=eval_features, generation_samples=generation_samples,
@@ -686,7 +741,7 @@ def _cmd_train(args: argparse.Namespace, given: set[str] | None = None) -> int:
         if license_ is None:
             print(f"note: the model card declares no license: the weights carry {args.base}'s; add its `license` "
                   f"to {out / 'README.md'} before pushing to the Hub")  # fmt: skip
-        _train_record(out, args, "complete", data_sha256=data_sha256, final_eval=final, log_history=log)
+        _train_record(out, args, "complete", **digests, final_eval=final, log_history=log)
         print(f"saved the {args.arm} arm to {out} (model card: {out / 'README.md'})")
         if in_it:  # (the process's own current folder is the deleted one now)
             print(
