@@ -7,8 +7,10 @@ A folder holds `train.json`, `test.json` (LLaVA rows, the sample schema of docs/
 `render=True`), `README.md` (a Hub dataset card whose `configs` map the splits, so `datasets.load_dataset(DIR)`
 gives a `DatasetDict`) and `meta.json` (generator settings, counts, and the size and SHA-256 of every split file).
 
-Why a partial write never loads: everything is written into a hidden sibling folder (`.NAME.partial-*`, same
-parent, so the same filesystem) which is renamed onto `DIR` only once complete; a crash leaves `DIR` as it was.
+Why a partial write never loads: everything is written into a hidden sibling folder (`.NAME.partial-PID@HOST.*`,
+same parent, so the same filesystem) which is renamed onto `DIR` only once complete; a crash leaves `DIR` as it was.
+A write killed outright (`kill -9`) leaves that folder; the next write into `DIR` removes it once its writer is
+provably gone (`atomic_file.remove_stale`), but keeps one that holds a finished dataset, and says so.
 `load_driving_dataset` also checks `meta.json`'s sizes and digests, so split files from two runs never load
 as one dataset, and reads only the split files `meta.json` lists; a `meta.json` that cannot be read is an error.
 """
@@ -25,6 +27,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from ..atomic_file import hold_lock, remove_stale, writer_tag
 from .loaders import _load_normalised, _refuse_number_tokens, load_llava_json, split_of
 
 __all__ = [
@@ -140,12 +143,48 @@ def start_dataset_write(
     """
     out = check_output_dir(out_dir, overwrite=overwrite, owned=owned, what="data folder")
     out.parent.mkdir(parents=True, exist_ok=True)
-    return Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+    _remove_stale_writes(out)
+    staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-{writer_tag()}.", dir=out.parent))
+    lock = hold_lock(staging)  # (held until the write ends: `remove_stale` leaves a locked folder alone)
+    if lock is not None:
+        _STAGING_LOCKS[str(staging)] = lock
+    return staging
+
+
+# The staging folders this process writes -> the descriptor holding each one's lock.
+_STAGING_LOCKS: dict[str, int] = {}
+
+
+def _release(staging: str | Path) -> None:
+    lock = _STAGING_LOCKS.pop(str(staging), None)
+    if lock is not None:
+        os.close(lock)
+
+
+def _remove_stale_writes(out: Path) -> None:
+    """Remove what writes into `out` killed outright left beside it (`remove_stale`): staging folders, and the
+    earlier dataset moved aside to be deleted, but neither where it holds a finished dataset that is nowhere else."""
+
+    def finished(staging: Path) -> str | None:  # (meta.json is written last)
+        if (staging / "meta.json").is_file():
+            return f"it holds a finished dataset, never moved to {out}: move it there yourself, or delete it"
+        return None
+
+    def replaced(old: Path) -> str | None:
+        if not out.exists():  # killed between the two renames: the only copy of the dataset `out` held
+            return (
+                f"it holds the dataset {out} held before, in {old / out.name}: move that back, or delete it"
+            )
+        return None
+
+    remove_stale(out.parent, f".{out.name}.partial-", keep=finished)
+    remove_stale(out.parent, f".{out.name}.old-", keep=replaced)
 
 
 def abandon_dataset_write(staging: str | Path | None) -> None:
     """Remove a staging folder after a failed or interrupted generation."""
     if staging is not None:
+        _release(staging)
         shutil.rmtree(staging, ignore_errors=True)
 
 
@@ -239,12 +278,13 @@ def finish_dataset_write(
         json.dump(meta, fh, indent=1)
     os.chmod(staging, 0o777 & ~_umask())  # mkdtemp makes it 0700; a dataset folder is an ordinary folder
     if out.exists():
-        old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
+        old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-{writer_tag()}.", dir=out.parent))
         os.replace(out, old / out.name)
         os.replace(staging, out)
         shutil.rmtree(old, ignore_errors=True)
     else:
         os.replace(staging, out)
+    _release(staging)
 
 
 def _umask() -> int:
