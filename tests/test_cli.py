@@ -293,6 +293,33 @@ def test_resume_saves_and_evaluates_at_the_intervals_given_again(trained, data_d
     assert [e["step"] for e in record["log_history"] if "eval_loss" in e] == [2, 3, 4, 5]
 
 
+def test_a_run_a_killed_save_left_aside_is_named_not_orphaned(trained, data_dir, tmp_path, capsys):
+    # The final save moves the run folder aside (`.NAME.old-*`), renames the new one in, then moves the run's
+    # record and checkpoints over. Killed in between, the run lay hidden: `--resume` said "not the output of an
+    # earlier `drivecode train`", and a new run started from scratch beside it.
+    import shutil
+
+    run = tmp_path / "run"
+    aside = tmp_path / ".run.old-abcd1234"
+    shutil.copytree(trained, aside)
+    argv = ["train", "--data", str(data_dir), "--output", str(run)]
+    assert main([*argv, "--resume"]) == 2
+    line = _error_line(capsys)
+    assert (
+        f"a save killed midway left the run that was there in {aside} (it holds drivecode_train.json and"
+        in line
+    )
+    run.mkdir()  # killed while moving the entries: the new model files are there, the record is not yet
+    shutil.copy(trained / "config.json", run)
+    assert main([*argv, "--max-steps", "1", *TINY]) == 2
+    assert "a save killed midway left the run" in _error_line(capsys)
+    from drivecode_hf.cli import build_parser, precheck
+
+    assert precheck(build_parser().parse_args(argv)) == 2  # (the launcher's check, before torch is imported)
+    assert "a save killed midway left the run" in _error_line(capsys)
+    assert (aside / "drivecode_train.json").is_file()
+
+
 def test_resume_refuses_a_max_steps_below_the_checkpoints_step(trained, data_dir, tmp_path, capsys):
     # Before, `--resume --max-steps 2` from checkpoint-4 trained nothing and saved the 4-step model with a record
     # and a model card that said 2 steps.

@@ -369,6 +369,7 @@ def _check_train_output(args: argparse.Namespace) -> Path:
     from .data.dataset_io import check_output_dir
 
     out = Path(args.output).expanduser()
+    _check_left_aside(args)
     if args.resume and not _is_train_output(out):
         raise CLIError(
             f"--resume: {args.output} is not the output of an earlier `drivecode train` (no {TRAIN_RECORD})"
@@ -377,6 +378,30 @@ def _check_train_output(args: argparse.Namespace) -> Path:
     # home folder with the user's files in it; a resumed run's folder is its own (it holds the record).
     check_output_dir(out, overwrite=args.overwrite, owned=_owned_by_train, what="--output")
     return out.absolute()
+
+
+def _check_left_aside(args: argparse.Namespace) -> None:
+    """Refuse an `--output` without its run's record while a killed save left that run beside it (`_runs_left_aside`):
+    a new run would start from scratch, and `--resume` find nothing to resume."""
+    out = Path(args.output).expanduser()
+    aside = [] if args.overwrite or _is_train_output(out) else _runs_left_aside(out)
+    if aside:
+        raise CLIError(
+            f"--output {args.output}: a save killed midway left the run that was there in {aside[0]} (it holds "
+            f"{' and '.join(n for n in (TRAIN_RECORD, 'trainer/') if (aside[0] / n.rstrip('/')).exists())}); move "
+            f"that back into {out} and run again, or pass --overwrite to start over (it is left as it is)"
+        )
+
+
+def _runs_left_aside(out: Path) -> list[Path]:
+    """The copies of `out` that `save_drivecode_folder` moved aside (`.NAME.old-*`) and a kill left there, holding a
+    run's record or checkpoints: killed between its renames (`out` missing), or while it moved the run's entries
+    into the new folder (`out` without its record)."""
+    return sorted(
+        path
+        for path in out.parent.glob(f".{out.name}.old-*")
+        if path.is_dir() and ((path / TRAIN_RECORD).is_file() or (path / "trainer").is_dir())
+    )
 
 
 def _check_train_record(out: Path, args: argparse.Namespace, digests: dict) -> tuple[Path | None, list[Path]]:
@@ -1266,6 +1291,9 @@ def precheck(args: argparse.Namespace) -> int | None:
             args.command in ("data", "train") and not getattr(args, "resume", False)
         ):
             from .data.dataset_io import check_output_dir, is_driving_dataset
+
+            if args.command == "train":
+                _check_left_aside(args)
 
             owned = {"data": is_driving_dataset, "train": _owned_by_train, "demo": _is_demo_output}[
                 args.command
