@@ -267,6 +267,10 @@ def test_a_literal_number_token_in_a_llava_file_is_refused_naming_file_line_and_
         load_driving_dataset(tmp_path)
     with pytest.raises(ValueError, match=message):
         load_driving_dataset(tmp_path / "train.jsonl", split="train")
+    with pytest.raises(
+        ValueError, match=message
+    ):  # the public LLaVA reader too (it returned the row as stored)
+        load_llava_json(tmp_path / "train.jsonl")
     # With a number list too (a number-variant file outside a number/ folder): the list is named.
     _write(
         tmp_path / "test.json",

@@ -300,9 +300,14 @@ def _path_list(value: Any) -> bool:
 
 
 def load_llava_json(path: str | Path) -> list[dict]:
-    """Read and validate a LLaVA conversation file (JSON list or JSON Lines). Rows are returned as stored."""
+    """Read and validate a LLaVA conversation file (JSON list or JSON Lines). Rows are returned as stored.
+
+    A turn holding a literal `<number_token>` is refused, naming the file, line (or row) and turn: a LLaVA file
+    gives no value for it (the number-variant files, whose rows carry a number list, load through
+    `load_drivegpt4_bddx` / `load_omnidrive_path_data`)."""
     rows, lines = _read_rows(Path(path))
     validate_rows(rows, source=path, lines=lines)
+    _refuse_number_tokens(rows, path, lines)
     return rows
 
 
