@@ -343,3 +343,23 @@ def test_rms_errors_do_not_overflow_and_one_value_has_no_interval():
     assert math.isnan(low) and math.isnan(high)
     low, high = bootstrap_ci([1.0, 3.0])
     assert low < high
+
+
+def test_a_non_finite_predicted_value_is_a_failed_field_and_a_non_finite_target_is_refused():
+    # A ParsedAnswer built by hand (another model's output) may hold NaN or inf: it had made the speed RMSE NaN
+    # (or inf) and counted as an answered sample, its A_delta a miss.
+    from drivecode_hf.evaluation.answers import ParsedAnswer
+
+    wps = [(float(k), 0.0) for k in range(1, 7)]
+    target = {"speed": 10.0, "steer": 1.0, "waypoints": [list(p) for p in wps]}
+    good = ParsedAnswer(speed=11.0, steer=1.0, waypoints=wps, ok=True)
+    nan = ParsedAnswer(speed=math.nan, steer=1.0, waypoints=[(math.inf, 0.0), *wps[1:]], ok=True)
+    out = evaluate_predictions([good, nan], [target, target], n_boot=10)
+    assert out["speed_rmse"] == 1.0 and out["speed_acc_1"] == 100.0 and out["waypoint_l2"] == 0.0
+    assert out["field_failures"] == {"speed": 1, "steer": 0, "accel": 0, "waypoints": 1}
+    assert out["field_evaluated"] == {"speed": 1, "steer": 2, "accel": 0, "waypoints": 1}
+    assert (out["parse_failures"], out["failed_indices"]) == (1, [1])
+    assert "speed: not a finite number (nan)" in out["failure_reasons"][1]
+    assert "waypoints: not a finite number" in out["failure_reasons"][1]
+    with pytest.raises(ValueError, match=r"target 1 has steer = nan, not finite"):
+        evaluate_predictions([good, good], [target, {**target, "steer": math.nan}], n_boot=10)

@@ -26,6 +26,7 @@ import math
 import re
 import shutil
 from collections.abc import Callable, Mapping, Sequence
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -349,6 +350,29 @@ SCORED_FIELDS = ("speed", "steer", "accel", "waypoints")
 """The numeric answer fields `evaluate_predictions` scores, each on its own."""
 
 
+def _non_finite(value: Any) -> bool:
+    """A scored field's value (a number or `(x, y)` pairs) holding NaN or inf."""
+    return not bool(np.all(np.isfinite(_arr(value))))
+
+
+def _finite_fields(p: ParsedAnswer) -> ParsedAnswer:
+    """`p` with each scored field holding NaN or inf failed (None, named in `failed_fields` and `error`), as
+    `parse_answer` fails a non-finite number: a `ParsedAnswer` built by hand, from another model's output, may
+    hold one, which would make the RMSE NaN and pass for an answered sample."""
+    bad = [key for key in SCORED_FIELDS if getattr(p, key) is not None and _non_finite(getattr(p, key))]
+    if not bad:
+        return p
+    errors = [p.error] if p.error else []
+    errors += [f"{key}: not a finite number ({getattr(p, key)!r:.40})" for key in bad]
+    return replace(
+        p,
+        **dict.fromkeys(bad),
+        ok=False,
+        error="; ".join(errors),
+        failed_fields=[*p.failed_fields, *(key for key in bad if key not in p.failed_fields)],
+    )
+
+
 def evaluate_predictions(
     parsed: Sequence[ParsedAnswer],
     targets: Sequence[Mapping[str, Any] | ParsedAnswer],
@@ -359,7 +383,8 @@ def evaluate_predictions(
 
     A field is scored on every sample whose target has it and whose answer parsed it (an answer with only speed
     and steering, DriveGPT4-style, is scored on those two); `field_failures[field]` counts the samples whose
-    target has the field but whose answer did not give it. Per sample `n`: speed error `e_n = v_hat - v`, steering error (degrees),
+    target has the field but whose answer did not give it (a value that is NaN or inf counts as not given). Per
+    sample `n`: speed error `e_n = v_hat - v`, steering error (degrees),
     acceleration error, point error = mean over waypoints of `||p_hat - p||_2`, heading error = mean over waypoints
     of |wrap(theta_hat - theta)| with theta the heading of each waypoint seen from the ego.
 
@@ -376,6 +401,9 @@ def evaluate_predictions(
         `waypoint_l2`, `heading_error`, `speed_norm_l2`, `steer_norm_l2`, `waypoint_norm_l2`, `heading_norm_l2`,
         `*_ci` ([low, high] bootstrap CIs of the MAE-type entries) and `buckets` ({"magnitude": {quantity: [...]},
         "sign": {quantity: [...]}} for speed, steer and accel).
+
+    Raises:
+        `ValueError`: a target field that is NaN or inf (a target without the field is `None`).
     """
     if len(parsed) != len(targets):
         raise ValueError(f"evaluate_predictions: {len(parsed)} predictions but {len(targets)} targets")
@@ -387,9 +415,15 @@ def evaluate_predictions(
     for i, (p, t) in enumerate(zip(parsed, targets)):
         if not isinstance(p, ParsedAnswer):
             raise TypeError(f"prediction {i} is a {type(p).__name__}, not a ParsedAnswer (use parse_answer)")
+        p = _finite_fields(p)
         for key in SCORED_FIELDS:
             if _target(t, key) is None:
                 continue  # the dataset has no such field for this sample: nothing to score or to fail
+            if _non_finite(_target(t, key)):
+                raise ValueError(
+                    f"evaluate_predictions: target {i} has {key} = {_target(t, key)!r:.60}, not finite; a target "
+                    "without the field is None"
+                )
             if getattr(p, key) is None:
                 field_failures[key] += 1
             else:
