@@ -96,6 +96,12 @@ def test_format_rejects_bad_targets():
         (lambda t: t.replace("(9.43, 0.02)", "(9.43, 0.02, 1)"), "waypoints"),
         (lambda t: t.replace("23.41", "2x5"), "speed"),  # a unit glued between two numbers, not 2
         (lambda t: t.replace("23.41 m/s", "23.41 m/s5"), "speed"),
+        # These had read a wrong number, not failed: 1, 1, 5 m/s (the km/h lost), 2.3, 5.
+        (lambda t: t.replace("23.41", "1_000"), "speed"),
+        (lambda t: t.replace("23.41", "1'000"), "speed"),
+        (lambda t: t.replace("23.41 m/s", "5-6 km/h"), "speed"),
+        (lambda t: t.replace("23.41", "2.3×10^1"), "speed"),
+        (lambda t: t.replace("23.41", "5 x 10"), "speed"),
     ],
 )
 def test_a_number_or_pair_that_cannot_be_read_fails_its_field_instead_of_reading_wrong(mutate, field):

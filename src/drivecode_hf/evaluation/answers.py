@@ -84,6 +84,10 @@ _SCALAR_RE = re.compile(rf"\s*({NUM}){_END}\s*{_UNIT}", re.IGNORECASE)
 # The same where the text is known to be whole (a reference answer, or one that ended with end-of-sequence): a
 # number may end the text ("Speed: 5.31, Turning angle: -2.5").
 _SCALAR_WHOLE_RE = re.compile(rf"\s*({NUM})(?:{_END}|\Z)\s*{_UNIT}", re.IGNORECASE)
+# What may not follow a scalar (and its unit): another number, glued on by a unit ("2x5", "23.41 m/s5"), by a
+# digit-group mark ("1_000", "1'000"), as a range ("5-6 km/h", "5 to" is words) or a power of ten ("2.3×10^1",
+# "2.3 * 10"): the scalar read alone would be a wrong number ("5-6 km/h" had read 5 m/s).
+_RUNS_ON_RE = re.compile(r"[_'’\-–]?\s*(?:[x×*·]\s*)?\d", re.IGNORECASE)
 
 
 def format_number(value: float, decimals: int = ANSWER_DECIMALS) -> str:
@@ -247,7 +251,7 @@ def _parse_fields(text: str, n_waypoints: int, complete: bool) -> tuple[ParsedAn
                 else f"{name}: no number ({field_text.strip()[:30]!r})"
             )
             continue
-        if field_text[match.end() : match.end() + 1].isdigit():  # "2x5": a unit glued between two numbers
+        if _RUNS_ON_RE.match(field_text, match.end()):  # "2x5", "1_000", "5-6 km/h", "2.3×10^1"
             errors[name] = f"{name}: unreadable number ({field_text.strip()[:30]!r})"
             continue
         value = _finite(match.group(1))
