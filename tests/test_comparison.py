@@ -197,3 +197,24 @@ def test_a_seed_interval_of_a_bounded_metric_stays_in_its_range():
     pooled = {name: np.ones((2, 4)) for name in ("speed", "steer", "waypoint")}
     out = aggregate_seeds(per_seed, pooled, n_bootstrap=20, seed=0)
     assert out["speed_rmse"] == pytest.approx(0.5) and out["speed_rmse_seed_ci"] == [0.0, pytest.approx(high)]
+
+
+def test_arms_with_other_seeds_or_samples_are_refused_not_paired_short():
+    # An arm with a training seed fewer had been zipped against the reference's first seeds (3 vs 2 seeds gave 2
+    # "paired" differences), and a metric missing in one seed raised a TypeError naming nothing.
+    ref = [{"speed_rmse": 1.0, "steer_rmse": 1.0, "waypoint_l2": 1.0}] * 3
+    short = [{"speed_rmse": 2.0, "steer_rmse": 2.0, "waypoint_l2": 2.0}] * 2
+    with pytest.raises(ValueError, match=r"3 training seeds of 'drivecode' but 2 of 'text'"):
+        paired_over_seeds({"drivecode": ref, "text": short}, "drivecode")
+    gap = [*short, {"speed_rmse": None, "steer_rmse": 2.0, "waypoint_l2": 2.0}]
+    res = paired_over_seeds({"drivecode": ref, "text": gap}, "drivecode")["drivecode_vs_text"]["speed_rmse"]
+    assert res["diffs"][:2] == [-1.0, -1.0] and math.isnan(res["diffs"][2]) and res["mean"] == -1.0
+    # Per-sample errors of arms on other test samples (or seeds): named, not broadcast.
+    ones = {m: np.ones((3, 10)) for m in ("speed", "steer", "waypoint")}
+    for other in ((2, 10), (1, 10), (10,), (3, 8)):
+        with pytest.raises(
+            ValueError, match=r"speed errors of 'drivecode' are shaped \(3, 10\) but those of 'text'"
+        ):
+            paired_comparisons(
+                {"drivecode": ones, "text": {m: np.ones(other) for m in ones}}, "drivecode", 20, 0
+            )

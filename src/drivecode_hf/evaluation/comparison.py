@@ -255,6 +255,12 @@ def paired_comparisons(
         out[f"{reference}_vs_{arm}"] = {}
         for metric in PAIRED_METRICS:
             a, b = errors[reference][metric], errors[arm][metric]
+            # (numpy would broadcast one seed's row against several, or say only "could not be broadcast")
+            if np.shape(a) != np.shape(b):
+                raise ValueError(
+                    f"paired_comparisons: {metric} errors of {reference!r} are shaped {np.shape(a)} but those of "
+                    f"{arm!r} {np.shape(b)}; a paired comparison needs the same test samples (and seeds) in both arms"
+                )
             both = np.isfinite(a) & np.isfinite(b)
             if both.sum() < 2:
                 out[f"{reference}_vs_{arm}"][metric] = {
@@ -326,14 +332,30 @@ def paired_over_seeds(
     reference: str,
     keys: Sequence[str] = ("speed_rmse", "steer_rmse", "waypoint_l2"),
 ) -> dict:
-    """Per other arm and metric: `reference` minus that arm seed by seed (`diffs`), their mean and t-interval."""
+    """Per other arm and metric: `reference` minus that arm seed by seed (`diffs`), their mean and t-interval.
+
+    `per_seed[arm][k]` is the arm's metrics of training seed `k`: every arm needs as many seeds, paired by position
+    (an arm with a seed fewer is an error, not a shorter pairing). A metric missing (`None`) in a seed gives NaN
+    there, left out of the mean and interval."""
+
+    def value(metrics: dict, key: str) -> float:
+        got = metrics.get(key)
+        return math.nan if got is None else float(got)
+
     out = {}
     for arm in per_seed:
         if arm == reference:
             continue
+        if len(per_seed[arm]) != len(per_seed[reference]):
+            raise ValueError(
+                f"paired_over_seeds: {len(per_seed[reference])} training seeds of {reference!r} but "
+                f"{len(per_seed[arm])} of {arm!r}; seeds pair by position, so every arm needs the same seeds"
+            )
         out[f"{reference}_vs_{arm}"] = {
             key: {
-                "diffs": (d := [a.get(key) - b.get(key) for a, b in zip(per_seed[reference], per_seed[arm])]),
+                "diffs": (
+                    d := [value(a, key) - value(b, key) for a, b in zip(per_seed[reference], per_seed[arm])]
+                ),
                 "mean": finite_mean(d),
                 "ci": seed_interval(d),
             }
