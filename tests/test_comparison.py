@@ -218,3 +218,15 @@ def test_arms_with_other_seeds_or_samples_are_refused_not_paired_short():
             paired_comparisons(
                 {"drivecode": ones, "text": {m: np.ones(other) for m in ones}}, "drivecode", 20, 0
             )
+
+
+def test_field_counts_over_seeds_are_per_seed_like_n_and_parse_failures():
+    # 2 speed failures in each of 3 seeds of 10 samples had been reported as field_failures 6 beside n 10.
+    per_seed = [
+        {"n": 10, "parse_failures": f, "field_failures": {"speed": f}, "field_evaluated": {"speed": 10 - f}}
+        for f in (2, 2, 5)
+    ]
+    pooled = {m: np.ones((3, 10)) for m in ("speed", "steer", "waypoint")}
+    out = aggregate_seeds(per_seed, pooled, 20, 0)
+    assert (out["n"], out["parse_failures"]) == (10, 3.0)
+    assert out["field_failures"] == {"speed": 3.0} and out["field_evaluated"] == {"speed": 7.0}

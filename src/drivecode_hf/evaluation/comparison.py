@@ -304,7 +304,8 @@ def finite_mean(values: Sequence) -> float:
 def aggregate_seeds(
     per_seed: Sequence[dict], pooled: dict[str, np.ndarray], n_bootstrap: int, seed: int
 ) -> dict:
-    """One arm's metrics over training seeds: the mean of every number, `*_seeds` and `*_seed_ci` (t-interval over
+    """One arm's metrics over training seeds: the mean of every number (the counts `parse_failures`,
+    `field_failures` and `field_evaluated` too: per seed, beside `n`), `*_seeds` and `*_seed_ci` (t-interval over
     seeds, cut at 0: see `seed_interval`) for the headline metrics, and `*_ci` recomputed from all seeds' errors (`pooled`: `(S, N)` per metric),
     resampling test samples with all their seeds (`seeds_bootstrap_ci`: the CI of the same mean of per-seed values
     as the headline). One seed: unchanged."""
@@ -321,9 +322,11 @@ def aggregate_seeds(
     out["waypoint_l2_ci"] = seeds_bootstrap_ci(pooled["waypoint"], n_bootstrap=n_bootstrap, seed=seed)
     out["n"] = per_seed[0].get("n")
     out["text_tokenizer"] = per_seed[0].get("text_tokenizer")
-    out["field_failures"] = {
-        k: int(sum(m["field_failures"][k] for m in per_seed)) for k in per_seed[0].get("field_failures", {})
-    }
+    # Per field, the mean count per seed, as `parse_failures` and beside `n` (the samples of one seed): a sum over
+    # seeds had read as "6 of the 10 samples" for 2 failures in each of 3 seeds.
+    for name in ("field_failures", "field_evaluated"):
+        if name in per_seed[0]:
+            out[name] = {k: finite_mean([m[name][k] for m in per_seed]) for k in per_seed[0][name]}
     return out
 
 
