@@ -230,3 +230,24 @@ def test_field_counts_over_seeds_are_per_seed_like_n_and_parse_failures():
     out = aggregate_seeds(per_seed, pooled, 20, 0)
     assert (out["n"], out["parse_failures"]) == (10, 3.0)
     assert out["field_failures"] == {"speed": 3.0} and out["field_evaluated"] == {"speed": 7.0}
+
+
+def test_per_sample_errors_skip_fields_a_target_does_not_have():
+    # An OmniDrive target has no speed, a BDD-X one no waypoints: these had raised TypeError / "shapes differ".
+    from drivecode_hf.evaluation.answers import ParsedAnswer
+    from drivecode_hf.evaluation.comparison import per_sample_errors
+
+    wps = [(float(k), 0.0) for k in range(1, 7)]
+    answer = ParsedAnswer(speed=5.0, steer=1.0, waypoints=wps, ok=True)
+    targets = [
+        {"speed": None, "steer": None, "waypoints": [[x, y + 1.0] for x, y in wps]},
+        {"speed": 4.0, "steer": 3.0, "waypoints": None},
+        {"speed": 6.0},
+        None,
+    ]
+    err = per_sample_errors([answer] * 4, targets)
+    np.testing.assert_array_equal(err["speed"], [np.nan, 1.0, 1.0, np.nan])
+    np.testing.assert_array_equal(err["steer"], [np.nan, 2.0, np.nan, np.nan])
+    np.testing.assert_array_equal(err["waypoint"], [1.0, np.nan, np.nan, np.nan])
+    with pytest.raises(ValueError, match="2 answers but 1 targets"):
+        per_sample_errors([answer, answer], targets[:1])

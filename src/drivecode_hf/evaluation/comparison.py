@@ -71,16 +71,21 @@ def _t975(df: int) -> float:
 
 
 def per_sample_errors(parsed: Sequence, targets: Sequence[dict]) -> dict[str, np.ndarray]:
-    """Absolute speed / steering error and mean waypoint L2 per sample; NaN where that field did not parse."""
+    """Absolute speed / steering error and mean waypoint L2 per sample; NaN where that field did not parse, or the
+    sample's target does not have it (`None` or absent: an OmniDrive row has no speed, a BDD-X row no waypoints),
+    as `evaluate_predictions` scores a field only where the target has it."""
+    if len(parsed) != len(targets):
+        raise ValueError(f"per_sample_errors: {len(parsed)} answers but {len(targets)} targets")
     n = len(targets)
     errors = {name: np.full(n, np.nan) for name in PAIRED_METRICS}
     for i, (answer, target) in enumerate(zip(parsed, targets)):
+        target = target or {}
         # Each field on its own: an answer that lost its waypoints still has a speed error.
-        if answer.speed is not None:
+        if answer.speed is not None and target.get("speed") is not None:
             errors["speed"][i] = abs(answer.speed - target["speed"])
-        if answer.steer is not None:
+        if answer.steer is not None and target.get("steer") is not None:
             errors["steer"][i] = abs(answer.steer - target["steer"])
-        if answer.waypoints is not None:
+        if answer.waypoints is not None and target.get("waypoints") is not None:
             pred = np.asarray(answer.waypoints, dtype=float)
             gt = np.asarray(target["waypoints"], dtype=float)
             if pred.shape != gt.shape:  # never broadcast one point against six
