@@ -363,3 +363,13 @@ def test_a_non_finite_predicted_value_is_a_failed_field_and_a_non_finite_target_
     assert "waypoints: not a finite number" in out["failure_reasons"][1]
     with pytest.raises(ValueError, match=r"target 1 has steer = nan, not finite"):
         evaluate_predictions([good, good], [target, {**target, "steer": math.nan}], n_boot=10)
+
+
+def test_buckets_refuse_a_non_finite_ground_truth_instead_of_dropping_samples():
+    # A NaN ground truth made every magnitude bucket empty ([] for 4 samples) and left the sample out of the sign
+    # buckets (n 0 + 0 + 3 of 4).
+    for bucket in (bucket_by_magnitude, bucket_by_sign):
+        with pytest.raises(
+            ValueError, match=rf"{bucket.__name__}: ground truth 3 is nan, not finite \(1 such\)"
+        ):
+            bucket([1.0, 2.0, 3.0, math.nan], [1.0] * 4, n_boot=10)

@@ -255,6 +255,16 @@ def _bucket_summary(
     }
 
 
+def _check_finite_gt(gt: np.ndarray, name: str) -> None:
+    """A NaN ground truth falls in no bucket (NaN quantiles had made every magnitude bucket empty, and the sign
+    buckets left the sample out): refused, naming the first."""
+    bad = np.flatnonzero(~np.isfinite(gt))
+    if bad.size:
+        raise ValueError(
+            f"{name}: ground truth {bad[0]} is {float(gt[bad[0]])!r}, not finite ({bad.size} such)"
+        )
+
+
 def bucket_by_magnitude(
     gt: Any,
     abs_errors: Any,
@@ -281,6 +291,7 @@ def bucket_by_magnitude(
     mag, err = np.abs(_arr(gt).ravel()), np.abs(_arr(abs_errors).ravel())
     if mag.shape != err.shape:
         raise ValueError(f"bucket_by_magnitude: {mag.size} ground truths but {err.size} errors")
+    _check_finite_gt(mag, "bucket_by_magnitude")
     if mag.size == 0:
         return []
     inner = [float(q) for q in np.quantile(mag, list(quantiles))]
@@ -310,6 +321,7 @@ def bucket_by_sign(
     g, err = _arr(gt).ravel(), np.abs(_arr(abs_errors).ravel())
     if g.shape != err.shape:
         raise ValueError(f"bucket_by_sign: {g.size} ground truths but {err.size} errors")
+    _check_finite_gt(g, "bucket_by_sign")
     specs = [
         ("negative", g < -eps, -math.inf, -eps),
         ("near_zero", (g >= -eps) & (g <= eps), -eps, eps),
