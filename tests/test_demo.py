@@ -430,3 +430,40 @@ def test_the_closed_loops_seed_interval_stays_in_the_driving_scores_range():
     split = closed["drivecode"]["in_distribution"]
     assert split["driving_score"] == pytest.approx(0.5) and split["driving_score_seed_ci"] == [0.0, 1.0]
     assert "| [0.00, 1.00] |" in "\n".join(_closed_loop_markdown(closed))
+
+
+def test_results_md_names_the_reference_arm_and_keeps_bleu_differences():
+    # Arms without drivecode subtract from the first arm: the headers had said "drivecode minus other arm". BLEU-4
+    # (0-1) with 2 decimals had shown the paper's Table II gap (26.69 vs 27.37, x100) as 0.27 and 0.27.
+    from drivecode_hf.demo import results_markdown
+
+    def arm(bleu):
+        return {
+            "n": 10,
+            "speed_rmse": 1.0,
+            "steer_rmse": 1.0,
+            "waypoint_l2": 1.0,
+            "bleu4": bleu,
+            "cider": 2.2,
+        }
+
+    results = {
+        "arms": {"text": arm(0.2669), "xval": arm(0.2737)},
+        "data": {"n_train": 10, "n_test": 10, "n_eval": 10, "scenarios": ["highway"]},
+        "parameters": 1000,
+        "settings": {"train": {"max_steps": 1, "batch_size": 1}, "train_seeds": 2},
+        "paired": {
+            "text_vs_xval": {"speed": {"diff": -0.1, "ci": [-0.2, -0.05], "n": 10, "statistic": "rmse"}}
+        },
+        "paired_seeds": {
+            "text_vs_xval": {"speed_rmse": {"diffs": [-0.1, -0.1], "mean": -0.1, "ci": [-0.2, 0.0]}}
+        },
+    }
+    md = results_markdown(results)
+    assert "## Paired bootstrap (text minus other arm; negative = text better;" in md
+    assert "## Paired over training seeds (text minus other arm," in md and "drivecode" not in md
+    assert "| BLEU-4 (x100) | CIDEr |" in md
+    assert (
+        "| text | n/a | n/a | n/a | 26.69 | 2.200 |" in md
+        and "| xval | n/a | n/a | n/a | 27.37 | 2.200 |" in md
+    )

@@ -336,6 +336,12 @@ def _count(value) -> str:
     return "n/a" if value is None else str(int(value))
 
 
+def _x100(value):
+    """A 0-1 score (BLEU-4) on the paper's 0-100 scale (Table II: 27.37), so that 2 decimals keep its differences
+    (0.2669 and 0.2737 were both "0.27"); None stays None."""
+    return None if value is None else 100.0 * value
+
+
 def _accuracies(metrics: dict, prefix: str) -> str:
     return " | ".join(fmt(metrics.get(f"{prefix}_acc_{d}"), 1) for d in ("0.1", "0.5", "1", "5"))
 
@@ -384,9 +390,11 @@ def results_markdown(results: dict) -> str:
     over = (
         "over test samples, each with all its seeds; n: samples x seeds" if several else "over test samples"
     )
+    # The arm the comparisons subtract from, as `run_demo` picks it (its keys read "<reference>_vs_<arm>").
+    ref = "drivecode" if "drivecode" in arms else next(iter(arms))
     lines += [
         "",
-        f"## Paired bootstrap (drivecode minus other arm; negative = drivecode better; {over})",
+        f"## Paired bootstrap ({ref} minus other arm; negative = {ref} better; {over})",
         "",
     ]
     lines += [
@@ -404,7 +412,7 @@ def results_markdown(results: dict) -> str:
                 f"{'yes' if high < 0 or low > 0 else 'no'} | {r['n']} |"
             )
     if results.get("paired_seeds"):
-        lines += ["", "## Paired over training seeds (drivecode minus other arm, per seed; t-interval)", ""]
+        lines += ["", f"## Paired over training seeds ({ref} minus other arm, per seed; t-interval)", ""]
         lines += ["| comparison | metric | per-seed differences | mean | 95 % CI |", "|---|---|---|---|---|"]
         for name, comparison in results["paired_seeds"].items():
             for metric, r in comparison.items():
@@ -427,13 +435,13 @@ def results_markdown(results: dict) -> str:
         )
     lines += ["", "## Efficiency and text", ""]
     lines += [
-        "| arm | decode steps / answer | ms / answer | train s | BLEU-4 | CIDEr |",
+        "| arm | decode steps / answer | ms / answer | train s | BLEU-4 (x100) | CIDEr |",
         "|---|---|---|---|---|---|",
     ]
     for arm, m in arms.items():
         lines.append(
             f"| {arm} | {fmt(m.get('mean_decode_steps'), 1)} | {fmt(m.get('ms_per_answer'), 1)} | "
-            f"{fmt(m.get('train_seconds'), 0)} | {fmt(m.get('bleu4'), 2)} | {fmt(m.get('cider'), 3)} |"
+            f"{fmt(m.get('train_seconds'), 0)} | {fmt(_x100(m.get('bleu4')), 2)} | {fmt(m.get('cider'), 3)} |"
         )
     tokenizers = sorted({str(m.get("text_tokenizer")) for m in arms.values() if m.get("text_tokenizer")})
     if tokenizers:
