@@ -467,3 +467,12 @@ def test_results_md_names_the_reference_arm_and_keeps_bleu_differences():
         "| text | n/a | n/a | n/a | 26.69 | 2.200 |" in md
         and "| xval | n/a | n/a | n/a | 27.37 | 2.200 |" in md
     )
+
+
+def test_the_trajectory_plot_draws_every_arm_in_its_own_style():
+    # variant and variant2 (and any arm beyond the three) had all been grey crosses in the plot and its legend.
+    from drivecode_hf.demo import _arm_styles
+
+    arms = ["drivecode", "text", "xval", "variant", "variant2", "a", "b", "c", "d", "e"]
+    styles = _arm_styles(arms)
+    assert list(styles) == arms and len(set(styles.values())) == len(arms)

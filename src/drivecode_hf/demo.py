@@ -561,6 +561,26 @@ def _closed_loop_markdown(closed: dict | None, several_seeds: bool = True) -> li
     return lines
 
 
+_ARM_STYLES = {
+    "drivecode": ("tab:red", "o"),
+    "text": ("tab:blue", "s"),
+    "xval": ("tab:green", "^"),
+    "variant": ("tab:orange", "D"),
+    "variant2": ("tab:purple", "v"),
+}
+_SPARE_STYLES = [("tab:brown", "P"), ("tab:pink", "X"), ("tab:olive", "<"), ("tab:cyan", ">")]
+
+
+def _arm_styles(arms) -> dict[str, tuple[str, str]]:
+    """A colour and marker per arm, no two alike (`variant` and `variant2` had both been grey crosses)."""
+    others = [arm for arm in arms if arm not in _ARM_STYLES]
+    spare = {
+        arm: _SPARE_STYLES[k] if k < len(_SPARE_STYLES) else ("tab:gray", f"${k}$")
+        for k, arm in enumerate(others)
+    }
+    return {arm: _ARM_STYLES.get(arm) or spare[arm] for arm in arms}
+
+
 def plot_trajectories(
     path: Path, targets: Sequence[dict], parsed: dict[str, Sequence], n: int = 4
 ) -> Path | None:
@@ -578,14 +598,14 @@ def plot_trajectories(
     quantiles = np.linspace(0.5, 0.99, n) if len(order) > n else np.linspace(0, 1, len(order))
     chosen = sorted({order[int(q * (len(order) - 1))] for q in quantiles})
     fig, axes = plt.subplots(1, len(chosen), figsize=(3.2 * len(chosen), 4.2), squeeze=False)
-    styles = {"drivecode": ("tab:red", "o"), "text": ("tab:blue", "s"), "xval": ("tab:green", "^")}
+    styles = _arm_styles(parsed)
     for ax, index in zip(axes[0], chosen):
         gt = np.asarray(targets[index]["waypoints"])
         ax.plot(gt[:, 1], gt[:, 0], "k-", marker="*", ms=9, lw=2, label="ground truth")
         missing = []
         for arm, answers in parsed.items():
             answer = answers[index]
-            color, marker = styles.get(arm, ("tab:gray", "x"))
+            color, marker = styles[arm]
             if answer.waypoints is None:
                 missing.append(arm)
                 continue
@@ -603,7 +623,7 @@ def plot_trajectories(
     # One legend for every arm, whichever panel it appears in.
     handles = [Line2D([], [], color="k", marker="*", ms=9, lw=2, label="ground truth")]
     for arm in parsed:
-        color, marker = styles.get(arm, ("tab:gray", "x"))
+        color, marker = styles[arm]
         handles.append(Line2D([], [], color=color, marker=marker, lw=1.2, label=arm))
     axes[0][0].legend(handles=handles, fontsize=8, loc="upper left")
     fig.suptitle("Predicted 3 s trajectories (ego frame) on held-out episodes")
