@@ -515,7 +515,8 @@ def text_metrics(
 
     Args:
         preds (`Sequence[str]`): one generated sentence per sample.
-        refs (`Sequence[str]` or `Sequence[Sequence[str]]`): one reference (or a list of references) per sample.
+        refs (`Sequence[str]` or `Sequence[Sequence[str]]`): one reference (or a list of references) per sample,
+            none blank (a sample without a reference is a `ValueError` naming it: leave such samples out).
         tokenizer (`str`, *optional*, defaults to `"auto"`): `"ptb"` is the COCO reference's PTB tokeniser
             (pycocoevalcap runs it in Java), `"regex"` the pure-Python approximation `tokenize`; `"auto"` takes
             PTB when a `java` executable is on the PATH. Scores from the two are close but not identical.
@@ -542,7 +543,15 @@ def text_metrics(
         from pycocoevalcap.cider.cider import Cider
     except ImportError as err:  # pragma: no cover - exercised only without the extra
         raise ImportError('BLEU/CIDEr need pycocoevalcap: pip install "drivecode_hf[metrics]"') from err
-    ref_lists = {i: [r] if isinstance(r, str) else list(r) for i, r in enumerate(refs)}
+    ref_lists = {i: [r] if isinstance(r, str) else list(r or []) for i, r in enumerate(refs)}
+    # A sample without a reference is refused: a blank one had been scored against nothing, lowering BLEU-4 and
+    # CIDEr; None and [] had raised a bare TypeError / AssertionError.
+    for i, rs in ref_lists.items():
+        if not rs or not all(isinstance(r, str) and r.strip() for r in rs):
+            raise ValueError(
+                f"text_metrics: reference {i} is {refs[i]!r:.60}; each sample needs a non-empty reference text "
+                "(or a list of them): leave out the samples without one"
+            )
     if use_ptb:  # the COCO reference tokenisation (Java)
         from pycocoevalcap.tokenizer.ptbtokenizer import PTBTokenizer
 
