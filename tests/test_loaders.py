@@ -518,3 +518,16 @@ def test_filled_numbers_do_not_run_on_from_the_word_or_number_before(tmp_path):
     row["numbers"] = [5.31, -2.5, -0.05, 0.01]
     (s,) = load_drivegpt4_bddx(_write(tmp_path / "BDD_X_training_label.json", [row]))
     assert s["conversations"][5]["value"] == "Speed:5.31 m/s, Turning angle: -2.5, gap -0.05 0.01 m"
+
+
+def test_a_utf8_byte_order_mark_is_read_past(tmp_path):
+    # Windows tools write UTF-8 with a BOM; the file had been refused as "not valid JSON: Unexpected UTF-8 BOM".
+    rows = [_row(0), _row(1)]
+    (tmp_path / "train.json").write_bytes(b"\xef\xbb\xbf" + json.dumps(rows).encode())
+    (tmp_path / "test.jsonl").write_bytes(b"\xef\xbb\xbf" + "\r\n".join(json.dumps(r) for r in rows).encode())
+    assert load_llava_json(tmp_path / "train.json") == rows == load_llava_json(tmp_path / "test.jsonl")
+    assert load_driving_dataset(tmp_path / "test.jsonl")["id"] == ["s0", "s1"]
+    # Only at the start: elsewhere U+FEFF is a character of the text, kept.
+    rows[1]["conversations"][0]["value"] = "\ufeffEgo speed 1.50 m/s."
+    (tmp_path / "train.json").write_bytes(b"\xef\xbb\xbf" + json.dumps(rows, ensure_ascii=False).encode())
+    assert load_llava_json(tmp_path / "train.json")[1]["conversations"][0]["value"].startswith("\ufeff")

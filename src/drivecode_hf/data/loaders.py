@@ -107,6 +107,9 @@ def _read_rows(path: Path) -> tuple[list[Any], list[int] | None]:
             f"{path}: line {line} (byte {err.start}) is not UTF-8 ({raw[err.start : err.start + 1]!r}; a Latin-1 or "
             f"other legacy encoding?); re-encode the file as UTF-8, e.g. iconv -f latin1 -t utf-8"
         ) from None
+    # A byte-order mark, as Windows editors and PowerShell write UTF-8, is no text of the first row (`json` refuses
+    # it: "Unexpected UTF-8 BOM").
+    text = text.removeprefix("\ufeff")
     if path.suffix == ".jsonl":
         rows, lines = [], []
         # Only "\n" ends a record: str.splitlines() also splits at U+2028, U+0085, ... that JSON strings may hold.
