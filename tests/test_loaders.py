@@ -531,3 +531,24 @@ def test_a_utf8_byte_order_mark_is_read_past(tmp_path):
     rows[1]["conversations"][0]["value"] = "\ufeffEgo speed 1.50 m/s."
     (tmp_path / "train.json").write_bytes(b"\xef\xbb\xbf" + json.dumps(rows, ensure_ascii=False).encode())
     assert load_llava_json(tmp_path / "train.json")[1]["conversations"][0]["value"].startswith("\ufeff")
+
+
+def test_a_later_answer_naming_a_point_does_not_replace_the_planned_trajectory(tmp_path):
+    # The last answer with any (x, y) pair had won: a scene answer after the [PT, ...] one made the target one point.
+    row = {
+        **OMNI_ROW,
+        "conversations": [
+            *OMNI_ROW["conversations"],
+            {"from": "human", "value": "Where is the closest car?"},
+            {"from": "gpt", "value": "A car at (12.30, -2.10) ahead on the left, moving slowly."},
+        ],
+    }
+    (s,) = load_omnidrive_path_data(_write(tmp_path / "test.json", [row]))
+    assert s["targets"]["waypoints"][0] == [2.51, -0.02] and len(s["targets"]["waypoints"]) == 6
+    # Without a [PT, ...] list anywhere, the last answer with pairs still gives them.
+    bare = {
+        **row,
+        "conversations": [row["conversations"][0], {"from": "gpt", "value": "(1.0, 0.5), (2.0, 1.0)"}],
+    }
+    (s,) = load_omnidrive_path_data(_write(tmp_path / "test.json", [bare]))
+    assert s["targets"]["waypoints"] == [[1.0, 0.5], [2.0, 1.0]]

@@ -595,8 +595,8 @@ def _parse_trajectory(text: str, where: str) -> list[list[float]] | None:
 def load_omnidrive_path_data(path: str | Path) -> list[dict]:
     """Load OmniDrive `path_data` (planning) files into the sample schema.
 
-    `waypoints` come from the last answer holding a trajectory: the OmniDrive `[PT, (x, y), ...]` list when
-    present, else every `(x, y)` pair of that answer. Other targets are `None`. Images: `image` (a path or the
+    `waypoints` come from the last answer holding an OmniDrive `[PT, (x, y), ...]` list; in a row without one,
+    every `(x, y)` pair of the last answer holding pairs. Other targets are `None`. Images: `image` (a path or the
     list of camera paths) is folded into `images`.
 
     Args:
@@ -621,12 +621,15 @@ def _omnidrive_samples(path: Path) -> tuple[list[dict], list[int] | None]:
     for i, row in enumerate(rows):
         where = _where(path, i, row, lines)
         conv = _fill_number_tokens(row, where)
+        # The last `[PT, ...]` answer; only in a row without one, the last answer with `(x, y)` pairs (a later
+        # scene answer, "a car at (12.30, -2.10)", had replaced the planned trajectory with that point).
+        answers = [turn["value"] for turn in conv if turn["from"] == "gpt"]
+        planned = [answer for answer in answers if _PT_START_RE.search(answer)]
         waypoints = None
-        for turn in reversed(conv):
-            if turn["from"] == "gpt":
-                waypoints = _parse_trajectory(turn["value"], where)
-                if waypoints:
-                    break
+        for answer in reversed(planned or answers):
+            waypoints = _parse_trajectory(answer, where)
+            if waypoints:
+                break
         images = _row_images(row)
         conv = _one_placeholder_per_frame(conv, len(images))
         targets: dict[str, Any] = dict.fromkeys(_TARGET_KEYS)
