@@ -16,7 +16,7 @@ def test_fmt_marks_missing_values_the_callers_way():
     assert fmt(math.nan, 2, missing="–") == "–"  # the closed-loop table
     assert fmt(3) == "3.000" and fmt(True) == "1.000"
     assert fmt(True, numbers_only=True) == fmt("x", numbers_only=True) == "n/a"  # the model card
-    assert finite_number(np.int64(3)) is None and finite_number(4) == 4.0
+    assert finite_number(np.int64(3)) == 3.0 and finite_number(4) == 4.0  # (numpy integers are numbers too)
 
 
 def test_metric_with_ci_prefers_the_seed_interval_and_keeps_each_tables_brackets():
@@ -164,3 +164,13 @@ def test_bench_seeds_from_results_reads_null_metrics_as_missing(monkeypatch, tmp
     assert "| speed_rmse | n/a | 1.000 | text | n/a | n/a, 0.500 | 0.500 [n/a, n/a] |" in out
     assert "| gap response / expert's | drivecode | | | n/a | n/a, 0.80 | 0.80 [n/a, n/a] |" in out
     assert "| drivecode_vs_text | in_distribution | n/a | [n/a, n/a] | 0 |" in out
+
+
+def test_numpy_scalars_are_numbers_and_their_nan_is_missing():
+    # A float32 / int64 metric had been "n/a" in the numbers-only cells (the model card) and a float32 NaN "nan".
+    assert finite_number(np.float32(2.0)) == 2.0 and finite_number(np.int64(2)) == 2.0
+    assert finite_number(np.bool_(True)) is None and finite_number(np.float32("nan")) is None
+    assert fmt(np.float32("nan")) == "n/a" and fmt(np.float32(1.5)) == "1.500"
+    m = {"a": np.float32(1.0), "a_ci": [np.float32(0.5), np.float32(1.5)]}
+    assert metric_with_ci(m, "a", numbers_only=True) == "1.000 [0.500, 1.500]"
+    assert with_ci(1.0, [np.float32("nan"), np.float32("nan")]) == "1.000 [n/a, n/a]"

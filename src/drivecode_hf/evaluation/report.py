@@ -31,8 +31,9 @@ def json_safe(value: Any) -> Any:
 
 
 def finite_number(value: Any) -> float | None:
-    """`value` as a float when it is a finite int or float (not a bool), else None."""
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
+    """`value` as a float when it is a finite int or float (not a bool; numpy's too: a `float32` metric had been
+    shown as missing), else None."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
         return None
     return float(value) if math.isfinite(value) else None
 
@@ -41,8 +42,8 @@ def fmt(value: Any, digits: int = 3, missing: str = "n/a", numbers_only: bool = 
     """`value` with `digits` decimals; `missing` for None, a non-finite float or (with `numbers_only`) a non-number."""
     if numbers_only:
         value = finite_number(value)
-    if value is None or (isinstance(value, float) and not math.isfinite(value)):
-        return missing
+    if value is None or (isinstance(value, (float, np.floating)) and not math.isfinite(value)):
+        return missing  # (numpy's float32 NaN too, which had been written "nan")
     return f"{value:.{digits}f}"
 
 
