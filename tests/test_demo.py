@@ -476,3 +476,23 @@ def test_the_trajectory_plot_draws_every_arm_in_its_own_style():
     arms = ["drivecode", "text", "xval", "variant", "variant2", "a", "b", "c", "d", "e"]
     styles = _arm_styles(arms)
     assert list(styles) == arms and len(set(styles.values())) == len(arms)
+
+
+def test_results_md_says_when_the_normalised_l2_is_over_other_sample_counts():
+    # ||e||_2 / N of an arm that parsed half the samples is sqrt(2) larger for the same errors; nothing had said so.
+    from drivecode_hf.demo import results_markdown
+
+    def arm(parsed):
+        return {"n": 100, "speed_norm_l2": 0.1, "field_evaluated": {"speed": parsed, "waypoints": parsed}}
+
+    results = {
+        "arms": {"drivecode": arm(100), "text": arm(50)},
+        "data": {"n_train": 10, "n_test": 100, "n_eval": 100, "scenarios": ["highway"]},
+        "parameters": 1000,
+        "settings": {"train": {"max_steps": 1, "batch_size": 1}, "train_seeds": 1},
+        "paired": {},
+    }
+    note = "‖e‖₂/N is over each arm's parsed samples (N for speed / waypoints: drivecode 100 / 100, text 50 / 50)"
+    assert note in results_markdown(results)
+    results["arms"]["text"] = arm(100)
+    assert "‖e‖₂/N is over" not in results_markdown(results)

@@ -386,6 +386,19 @@ def results_markdown(results: dict) -> str:
             f"| {arm} | {metric_with_ci(m, 'waypoint_l2')} | {metric_with_ci(m, 'heading_error')} | {fmt(m.get('accel_rmse'))} | "
             f"{fmt(m.get('speed_norm_l2'), 4)} | {fmt(m.get('waypoint_norm_l2'), 4)} | {_count(m.get('parse_failures'))} / {m.get('n')} |"
         )
+    # ||e||_2 / N is over each arm's parsed samples: the same errors give a larger value at a smaller N (1 / sqrt(N)),
+    # so an arm that parsed fewer samples would look worse on it for that reason alone.
+    parsed_n = {
+        arm: tuple((m.get("field_evaluated") or {}).get(k) for k in ("speed", "waypoints"))
+        for arm, m in arms.items()
+    }
+    if len(set(parsed_n.values())) > 1:
+        lines += [
+            "",
+            "‖e‖₂/N is over each arm's parsed samples (N for speed / waypoints: "
+            + ", ".join(f"{arm} {_count(s)} / {_count(w)}" for arm, (s, w) in parsed_n.items())
+            + "): for the same errors it is larger at a smaller N, so it compares arms only at equal N.",
+        ]
     several = results["settings"].get("train_seeds", 1) > 1
     over = (
         "over test samples, each with all its seeds; n: samples x seeds" if several else "over test samples"
