@@ -114,8 +114,8 @@ def test_lora_on_a_text_only_drivecode_model(tmp_path, base):
     # A tied head gets the embedding's rows through PEFT's tied adapter, so only the embedding is named.
     assert len(config.trainable_token_indices) == (1 if tied else 2)
     peft_model = apply_lora(model, r=2, verbose=False)
-    # The tie was shown to PEFT for the build only: nothing of it stays on the model or its config.
-    assert "_tied_weights_keys" not in model.__dict__ and model.config.tie_word_embeddings is False
+    # The tie was shown to PEFT for the build only: nothing of it stays on the model; the config says what the LM does.
+    assert "_tied_weights_keys" not in model.__dict__ and model.config.tie_word_embeddings is tied
     head_adapters = [n for n, _ in peft_model.named_modules() if n.endswith("lm_head.token_adapter")]
     assert head_adapters, "the LM head has no token adapter: its new rows would not follow the embedding's"
     ids, values = number_batch()
@@ -201,3 +201,37 @@ def test_lora_with_activation_checkpointing_reaches_adapters_and_number_path():
     # read in `drivecode` mode (the projector replaces it); everything else trains through the checkpoints.
     assert all("lora_A" in name or "embed_tokens.token_adapter" in name for name in without), without
     assert len(without) < sum(p.requires_grad for p in peft_model.parameters())
+
+
+@pytest.mark.parametrize("base", ["llama", "gpt2"])
+def test_plain_peft_loads_the_adapters_as_they_were_trained(tmp_path, base):
+    """Where `drivecode_hf` is absent (a remote-code model), adapters load with plain PEFT (`PeftModel.from_pretrained`,
+    no `peft_sees_tied_head`): the config declares the wrapped LM's tie, so a tied head (GPT-2) gets its tied token
+    adapter and the loaded model computes what was trained (before: logits off by ~3, the head read the old rows)."""
+    from peft import PeftModel, get_peft_model
+
+    from drivecode_hf import DriveCodeForCausalLM
+
+    model = tiny_model(base)
+    tied = base == "gpt2"
+    assert model.config.tie_word_embeddings is tied
+    model.save_pretrained(tmp_path / "base")
+    assert DriveCodeForCausalLM.from_pretrained(tmp_path / "base").config.tie_word_embeddings is tied
+    peft_model = apply_lora(model, r=2, verbose=False)
+    ids, values = number_batch()
+    _fine_tune(peft_model, {"input_ids": ids, "number_values": values, "labels": ids}, steps=6, lr=3e-2)
+    with torch.no_grad():
+        expected = peft_model(input_ids=ids, number_values=values)
+    peft_model.save_pretrained(tmp_path / "adapter")
+    plain = PeftModel.from_pretrained(
+        DriveCodeForCausalLM.from_pretrained(tmp_path / "base"), tmp_path / "adapter"
+    )
+    with torch.no_grad():
+        got = plain.eval()(input_ids=ids, number_values=values)
+    torch.testing.assert_close(got.logits, expected.logits, rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(got.number_predictions, expected.number_predictions, rtol=1e-6, atol=1e-6)
+    # A bare `get_peft_model` with the recipe gives a tied head its adapter too.
+    fresh = tiny_model(base)
+    bare = get_peft_model(fresh, lora_config(fresh, r=2))
+    head_adapters = [n for n, _ in bare.named_modules() if n.endswith("lm_head.token_adapter")]
+    assert head_adapters

@@ -67,13 +67,15 @@ def peft_sees_tied_head(model: nn.Module) -> Iterator[nn.Module]:
     """Build PEFT layers on `model` inside this block when its LM head is tied to the input embeddings.
 
     PEFT 0.22 finds a tied head through the top-level model's `_tied_weights_keys` and
-    `config.tie_word_embeddings`; a DriveCode model's decoder ties its own head, so neither says so at the top
-    level. Without this, PEFT would put trainable token rows on the embedding only, and the head would go on
-    reading the old rows until `merge_and_unload` wrote the new ones into the shared matrix (unmerged and merged
-    outputs would differ). Inside the block the tie is declared on this instance (the class and the saved config
-    are not changed), so PEFT gives the head a tied adapter that shares the embedding's rows. Does nothing for an
-    untied head. `apply_lora` and `load_lora` use it; wrap a bare `get_peft_model` / `PeftModel.from_pretrained`
-    in it yourself.
+    `config.tie_word_embeddings`; a DriveCode model's decoder ties its own head. A DriveCode config now carries
+    the wrapped model's flag (and the model class a `_tied_weights_keys` dict through which PEFT finds the
+    decoder's), so a bare `get_peft_model` / `PeftModel.from_pretrained` sees the tie; this block is for a model
+    whose top-level config does not say so (code from a folder saved before that, where `config.json` says
+    `tie_word_embeddings: false`). Without the tie, PEFT would put trainable token rows on the embedding only, and
+    the head would go on reading the old rows until `merge_and_unload` wrote the new ones into the shared matrix
+    (unmerged and merged outputs would differ). Inside the block the tie is declared on this instance (the class
+    and the saved config are not changed), so PEFT gives the head a tied adapter that shares the embedding's rows.
+    Does nothing for an untied head. `apply_lora` and `load_lora` use it.
     """
     if not _is_tied(model):
         yield model

@@ -125,6 +125,8 @@ class DriveCodeConfig(PreTrainedConfig):
             Activation of the 2-layer multimodal projector.
         multimodal_projector_bias (`bool`, *optional*, defaults to `True`):
             Whether the projector's linear layers have biases.
+        tie_word_embeddings (`bool`, *optional*):
+            Not an input: always the wrapped LM's (or VLM's) own `tie_word_embeddings`, which decides the tie.
     """
 
     model_type = "drivecode"
@@ -162,6 +164,11 @@ class DriveCodeConfig(PreTrainedConfig):
                 "Pass the config of the decoder you want to wrap."
             )
         super().__post_init__(**kwargs)
+        # The wrapped model ties its own head (by its config's flag and its class's `_tied_weights_keys`); the top
+        # level says the same, for tools that read only the top-level config: PEFT's trainable tokens
+        # (`trainable_token_indices`) otherwise give a tied head no adapter, and the head reads the old rows.
+        wrapped = getattr(self, "vlm_config", None) or self.text_config
+        self.tie_word_embeddings = bool(getattr(wrapped, "tie_word_embeddings", False))
         self.validate_number_path()
         self.validate_vision_path()
 

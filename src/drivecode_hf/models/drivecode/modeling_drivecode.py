@@ -304,6 +304,9 @@ class DriveCodePreTrainedModel(PreTrainedModel):
     _can_compile_fullgraph = True
     # The number path is tiny and numerically sensitive: keep it in fp32 whatever dtype the LM is loaded in.
     _keep_in_fp32_modules_strict = ["number_projector", "number_head"]
+    # No tie of its own: the wrapped model ties its head (its own `_tied_weights_keys`). A dict, not None, so that
+    # PEFT collects the wrapped model's mapping (with `config.tie_word_embeddings`, mirrored from it).
+    _tied_weights_keys: dict[str, str] = {}
 
     def __init_subclass__(cls, **kwargs):
         super().__init_subclass__(**kwargs)
