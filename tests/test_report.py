@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 
 from drivecode_hf.evaluation.report import finite_number, fmt, metric_with_ci, with_ci
 
@@ -97,6 +98,38 @@ def test_the_card_declares_the_base_models_license_and_hub_id_where_they_can_be_
                   n_train=1, scenarios=["highway"], base_model="meta-llama/Llama-2-7b-hf")  # fmt: skip
     assert ModelCard(str(build_model_card(**kwargs, license=None))).data.license is None
     assert ModelCard(str(build_model_card(**kwargs, license="llama2"))).data.license == "llama2"
+
+
+@pytest.mark.parametrize("scenarios", [["bddx"], ["omnidrive"], ["unknown"], ["bddx", "highway"]])
+def test_the_card_says_what_data_the_model_was_trained_on(scenarios):
+    """`drivecode train` on BDD-X / OmniDrive / LLaVA rows (scenario `bddx`, `omnidrive`, or none): before, the card
+    said "rule-based (IDM/MOBIL) driving in highway-env (bddx)", "trained on a simulator ... never seen real sensor
+    data", tagged `highway-env` and named the model-index dataset highway-env's."""
+    from huggingface_hub import ModelCard
+
+    from drivecode_hf.model_card import build_model_card
+
+    kwargs = dict(number_mode="drivecode", metrics={"speed_rmse": 1.5}, results_section="-", training="-",
+                  parameters=1, n_train=7)  # fmt: skip
+    card = ModelCard(str(build_model_card(**kwargs, scenarios=scenarios)))
+    simulated = "highway" in scenarios
+    assert "simulator" not in card.text and "never seen real sensor data" not in card.text
+    assert ("highway-env (highway)" in card.text) == simulated
+    assert "BDD-X" in card.text if "bddx" in scenarios else "BDD-X" not in card.text
+    assert "highway-env" not in card.data.tags
+    (result,) = card.data.eval_results
+    assert "highway" not in result.dataset_type or simulated
+    assert "highway-env rule-based" not in result.dataset_name
+    assert card.data.model_name == "drivecode-drivecode"
+    # highway-env data alone: the simulator's text, tag and dataset, as before.
+    card = ModelCard(str(build_model_card(**kwargs, scenarios=["highway", "merge"])))
+    assert (
+        "7 samples of rule-based (IDM/MOBIL) driving in highway-env (highway, merge), split by episode"
+        in card.text
+    )
+    assert "trained on a simulator" in card.text and "highway-env" in card.data.tags
+    assert card.data.eval_results[0].dataset_type == "highway-env"
+    assert card.data.model_name == "drivecode-highway-drivecode"
 
 
 def _bench_seeds(monkeypatch):

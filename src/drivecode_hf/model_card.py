@@ -4,7 +4,8 @@ The metadata (library, pipeline tag, license, `base_model`, `datasets`, `model-i
 `ModelCardData`, so the YAML is what the Hub expects: `base_model` and `datasets` hold Hub repo ids or are
 left out (a model trained from scratch has no `base_model`), and a metric that could not be measured (no answer
 parsed) is left out of `model-index` rather than written as `null`. The prose is `model_cards/drivecode_template.md`
-filled with `string.Template`. `drivecode demo` and `drivecode train` both write `README.md` through here.
+filled with `string.Template`; what it says of the training data follows the rows' `scenario` (highway-env
+simulation, or a loaded real-world set such as BDD-X). `drivecode demo` and `drivecode train` both write `README.md` through here.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from string import Template
 from typing import Any
 
 from .atomic_file import write_text_atomic
-from .data.highway import state_prompt
+from .data.highway import SCENARIOS, state_prompt
 from .evaluation.report import finite_number, metric_with_ci
 
 TRANSFORMERS_FLOOR = "5.27.1"
@@ -28,7 +29,34 @@ CARD_METRICS = (
     ("steer_rmse", "rmse", "steering RMSE (deg)"),
     ("waypoint_l2", "l2", "mean waypoint L2 (m)"),
 )
-_TAGS = ["drivecode", "autonomous-driving", "number-encoding", "custom_code", "highway-env"]
+_TAGS = ["drivecode", "autonomous-driving", "number-encoding", "custom_code"]
+# The `scenario` of the public sets' rows (`drivecode_hf.data.loaders`): real-world data, not the simulator's.
+_REAL_WORLD_DATA = {
+    "bddx": "DriveGPT4's BDD-X labels (real dash-cam video of human driving)",
+    "omnidrive": "OmniDrive path data (nuScenes, real sensor data)",
+}
+_SIMULATOR_LIMITS = (
+    "This model was trained on a simulator with simple vehicle dynamics and rule-based\n"
+    "traffic. It has never seen real sensor data, it is small, and its numbers can be wrong by large margins."
+)
+
+
+def training_data(scenarios: Sequence[str], n_train: int) -> tuple[str, str, bool]:
+    """`(sentence, limits, simulated)`: what the card says of the training data (its rows' `scenario` values), the
+    sentence of the "Intended use and limits" section about it, and whether every row is highway-env's."""
+    simulated = [s for s in scenarios if s in SCENARIOS]
+    others = [s for s in scenarios if s not in SCENARIOS]
+    sources = [f"rule-based (IDM/MOBIL) driving in highway-env ({', '.join(simulated)})"] if simulated else []
+    # ("unknown": `drivecode train` on rows without a `scenario` column.)
+    sources += [
+        _REAL_WORLD_DATA.get(s, "driving data of unknown origin" if s == "unknown" else f"`{s}` driving data")
+        for s in others
+    ]
+    if not others:
+        return f"Trained on {n_train} samples of {sources[0]}, split by episode.", _SIMULATOR_LIMITS, True
+    data = " and ".join(sources)
+    limits = f"This model was trained on {data} only, and its numbers can be wrong by large margins."
+    return f"Trained on {n_train} samples of {data}.", limits, False
 
 
 def results_table(arms: Mapping[str, Mapping]) -> str:
@@ -178,11 +206,13 @@ def build_model_card(
             ...); finite ones go into `model-index`.
         results_section (`str`): the markdown under "Results on the held-out episodes".
         training (`str`): how it was trained, one paragraph.
-        parameters (`int`), n_train (`int`), scenarios (`Sequence[str]`): shown in the card.
+        parameters (`int`), n_train (`int`), scenarios (`Sequence[str]`): shown in the card; the scenarios (the
+            rows' `scenario` values) also say what data it was (see `training_data`).
         base_model (`str`, *optional*): a Hub repo id (see `hub_base_model`); None for a from-scratch model.
         dataset_id (`str`, *optional*): the Hub id of the training data (e.g. after `push_to_hub`), declared in
             `datasets` and as the `model-index` dataset; without it the dataset is described, not linked.
-        model_name (`str`, *optional*, defaults to `drivecode-highway-<number_mode>`).
+        model_name (`str`, *optional*, defaults to `drivecode-highway-<number_mode>`, or `drivecode-<number_mode>`
+            for data that is not only highway-env's).
         example_prompt (`str`, *optional*, defaults to `EXAMPLE_PROMPT`): the prompt of the card's pipeline
             example; give one of the model's own held-out prompts, so that the example asks what it was trained on.
         license (`str`, *optional*, defaults to `"apache-2.0"`): the card's `license`; a fine-tune carries its
@@ -198,7 +228,10 @@ def build_model_card(
     for repo_id in (base_model, dataset_id):
         if repo_id is not None:
             validate_repo_id(repo_id)  # raises HFValidationError naming the bad id
-    model_name = model_name or f"drivecode-highway-{number_mode}"
+    data_sentence, data_limits, simulated = training_data(scenarios, n_train)
+    model_name = model_name or (
+        f"drivecode-highway-{number_mode}" if simulated else f"drivecode-{number_mode}"
+    )
     eval_results = []
     for key, metric_type, name in CARD_METRICS:
         value = finite_number((metrics or {}).get(key))
@@ -208,9 +241,13 @@ def build_model_card(
             EvalResult(
                 task_type="text-generation",
                 task_name="Driving control and trajectory prediction",
-                dataset_type=dataset_id or "highway-env",
+                dataset_type=dataset_id or ("highway-env" if simulated else "-".join(scenarios)),
                 dataset_name=dataset_id
-                or "highway-env rule-based driving (drivecode data), held-out episodes",
+                or (
+                    "highway-env rule-based driving (drivecode data), held-out episodes"
+                    if simulated
+                    else f"{', '.join(scenarios)} driving data, test split"
+                ),
                 dataset_split="test",
                 metric_type=metric_type,
                 metric_name=name,
@@ -224,7 +261,7 @@ def build_model_card(
         language="en",
         base_model=base_model,
         datasets=[dataset_id] if dataset_id else None,
-        tags=list(_TAGS),
+        tags=[*_TAGS, "highway-env"] if simulated else list(_TAGS),
         metrics=sorted({metric_type for _, metric_type, _ in CARD_METRICS}),
         model_name=model_name,
         eval_results=eval_results or None,
@@ -240,8 +277,8 @@ def build_model_card(
         model_kind="a vision-language model (its vision tower, projector and LM)"
         if vision
         else "a decoder LM",
-        n_train=n_train,
-        scenarios=", ".join(scenarios),
+        training_data=data_sentence,
+        data_limits=data_limits,
         transformers_floor=TRANSFORMERS_FLOOR,
         results_section=results_section,
         training=training,
@@ -297,5 +334,6 @@ __all__ = [
     "hub_base_model",
     "render_model_card",
     "results_table",
+    "training_data",
     "write_model_card",
 ]
