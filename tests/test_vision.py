@@ -517,6 +517,39 @@ def test_wrap_pretrained_lm_and_siglip_folders(tmp_path):
     assert out.logits.shape == (1, 54, model.get_input_embeddings().num_embeddings)
 
 
+def test_wrap_pretrained_vision_lm_takes_a_clip_towers_own_image_statistics(tmp_path):
+    """A CLIP tower normalises with CLIP's statistics, from its folder or the folder a loaded tower came from; one
+    with none is refused (before, a loaded CLIP silently got SigLIP's 0.5 / 0.5), and the tokenizer is untouched."""
+    import copy
+
+    from _helpers_processor import driving_tokenizer
+    from transformers import CLIPVisionConfig, CLIPVisionModel, LlamaConfig, LlamaForCausalLM
+    from transformers.models.clip.image_processing_pil_clip import CLIPImageProcessorPil
+
+    from drivecode_hf.wrapping_vision import wrap_pretrained_vision_lm
+
+    tokenizer = copy.deepcopy(driving_tokenizer())
+    lm_config = dict(TINY_TEXT_CONFIGS["llama"], vocab_size=len(tokenizer))
+    lm_config.pop("model_type")
+    LlamaForCausalLM(LlamaConfig(**lm_config)).save_pretrained(tmp_path / "lm")
+    tokenizer.save_pretrained(tmp_path / "lm")
+    clip = CLIPVisionModel(CLIPVisionConfig(image_size=16, patch_size=4, hidden_size=32, intermediate_size=64,
+                                            num_hidden_layers=2, num_attention_heads=4))  # fmt: skip
+    clip.save_pretrained(tmp_path / "clip")
+    clip_stats = CLIPImageProcessorPil()
+    clip_stats.save_pretrained(tmp_path / "clip")
+    for tower in (tmp_path / "clip", CLIPVisionModel.from_pretrained(tmp_path / "clip")):
+        _, processor = wrap_pretrained_vision_lm(
+            tmp_path / "lm", tower, vision_feature_select_strategy="default"
+        )
+        assert list(processor.image_processor.image_mean) == pytest.approx(clip_stats.image_mean)
+        assert list(processor.image_processor.image_std) == pytest.approx(clip_stats.image_std)
+    size = len(tokenizer)
+    with pytest.raises(ValueError, match=r"no preprocessor_config.json .* 'clip_vision_model' vision tower"):
+        wrap_pretrained_vision_lm(tmp_path / "lm", clip, tokenizer, vision_feature_select_strategy="default")
+    assert len(tokenizer) == size
+
+
 # -- processor: <image> expansion -----------------------------------------------------------------------------
 
 

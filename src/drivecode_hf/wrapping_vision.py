@@ -8,10 +8,10 @@ pretrained vision tower, a fresh 2-layer projector and newline, and a matching `
 
 from __future__ import annotations
 
-import json
 import os
 
 from transformers import AutoConfig, AutoModel, PreTrainedModel, PreTrainedTokenizerBase
+from transformers.image_processing_utils import ImageProcessingMixin
 from transformers.utils import logging
 
 from .models.drivecode.image_processing_drivecode import IMAGE_TOKEN, DriveCodeImageProcessor, add_image_token
@@ -53,16 +53,29 @@ def load_vision_tower(vision_model: str | os.PathLike | PreTrainedModel) -> PreT
     return AutoModel.from_pretrained(vision_model)
 
 
-def _image_statistics(vision_model) -> dict:
-    """`image_mean` / `image_std` / `resample` from the vision folder's `preprocessor_config.json`, if any."""
-    if not isinstance(vision_model, (str, os.PathLike)):
-        return {}
-    path = os.path.join(vision_model, "preprocessor_config.json")
-    if not os.path.isfile(path):
-        return {}
-    with open(path) as f:
-        data = json.load(f)
-    return {k: data[k] for k in ("image_mean", "image_std", "resample") if k in data}
+def _image_statistics(vision_model, tower: PreTrainedModel) -> dict:
+    """`image_mean` / `image_std` / `resample` from the vision encoder's `preprocessor_config.json`: in its folder (or
+    Hub repo), or in the one a loaded encoder came from (`name_or_path`).
+
+    Without one, `DriveCodeImageProcessor` normalises with SigLIP's statistics (mean = std = 0.5), right for a
+    SigLIP tower only: another tower (CLIP's mean is 0.48, 0.46, 0.41) would see every image shifted and scaled,
+    with no error, so it is refused.
+    """
+    source = vision_model if isinstance(vision_model, (str, os.PathLike)) else vision_model.name_or_path
+    try:
+        data, _ = ImageProcessingMixin.get_image_processor_dict(os.fspath(source)) if source else ({}, None)
+    except OSError:
+        data = {}
+    found = {k: data[k] for k in ("image_mean", "image_std", "resample") if k in data}
+    model_type = tower.config.model_type
+    if "image_mean" not in found and not model_type.startswith("siglip"):
+        raise ValueError(
+            f"wrap_pretrained_vision_lm: no preprocessor_config.json with image_mean / image_std for the "
+            f"{model_type!r} vision tower ({f'none in {source}' if source else 'a loaded model without name_or_path'});"
+            " the images would be normalised with SigLIP's mean = std = 0.5. Pass the encoder's folder (or Hub id) "
+            "holding its image processor's preprocessor_config.json (save the image processor there first)."
+        )
+    return found
 
 
 def wrap_pretrained_vision_lm(
@@ -84,7 +97,9 @@ def wrap_pretrained_vision_lm(
             Folder of a causal LM, or a loaded one.
         vision_model (`str`, `os.PathLike` or `PreTrainedModel`):
             Folder of a vision encoder (a SigLIP / CLIP dual encoder, whose vision half is used, or any model
-            `AutoModel` loads whose config has `image_size` and `patch_size`), or a loaded one.
+            `AutoModel` loads whose config has `image_size` and `patch_size`), or a loaded one. Its image
+            processor's `preprocessor_config.json` (in that folder, or the one a loaded model came from) gives the
+            images' `image_mean` / `image_std` / `resample`; only a SigLIP tower may go without (its 0.5 / 0.5).
         tokenizer (`str`, `os.PathLike` or `PreTrainedTokenizerBase`, *optional*):
             Defaults to the LM folder's. `<number_token>` and `<image>` are added (embeddings resized).
         number_mode (`str`, *optional*, defaults to `"drivecode"`):
@@ -100,8 +115,11 @@ def wrap_pretrained_vision_lm(
         `(model, processor)`: the model (LM's device and dtype; projector and newline freshly initialised) and a
         `DriveCodeProcessor` whose image processor matches the tower.
     """
-    model, tokenizer = wrap_pretrained_lm(language_model, tokenizer, number_mode=number_mode, **config_kwargs)
     tower = load_vision_tower(vision_model)
+    statistics = _image_statistics(
+        vision_model, tower
+    )  # (before the tokenizer is changed: it may refuse the tower)
+    model, tokenizer = wrap_pretrained_lm(language_model, tokenizer, number_mode=number_mode, **config_kwargs)
     vision_config = tower.config
 
     tokenizer_size = len(tokenizer)
@@ -132,7 +150,7 @@ def wrap_pretrained_vision_lm(
         size={"height": vision_config.image_size, "width": vision_config.image_size},
         patch_size=vision_config.patch_size,
         image_grid_pinpoints=config.image_grid_pinpoints,
-        **_image_statistics(vision_model),
+        **statistics,
     )
     processor = DriveCodeProcessor(
         tokenizer=tokenizer, image_processor=image_processor, number_mode=number_mode
