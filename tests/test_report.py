@@ -207,3 +207,30 @@ def test_numpy_scalars_are_numbers_and_their_nan_is_missing():
     m = {"a": np.float32(1.0), "a_ci": [np.float32(0.5), np.float32(1.5)]}
     assert metric_with_ci(m, "a", numbers_only=True) == "1.000 [0.500, 1.500]"
     assert with_ci(1.0, [np.float32("nan"), np.float32("nan")]) == "1.000 [n/a, n/a]"
+
+
+@pytest.mark.parametrize(
+    "arm, says, does_not_say",
+    [
+        ("drivecode", ["**number projector**", "**number head**", "fed back through the projector"], []),
+        (
+            "text",
+            ["stay text tokens", "writes its numbers as text"],
+            ["**number projector**", "**number head**"],
+        ),
+        ("xval", ["scaled by its value (xVal)", "**number head**"], ["**number projector**"]),
+        ("variant", ["stay text tokens", "**number head**"], ["**number projector**"]),
+        ("variant2", ["**number projector**", "writes its numbers as text"], ["**number head**"]),
+    ],
+)
+def test_the_card_describes_the_arms_own_number_path(arm, says, does_not_say):
+    """Before, every arm's card said its numbers were embedded by a number projector and regressed by a number head
+    (also the `text` baseline, which has neither)."""
+    from drivecode_hf.model_card import build_model_card
+
+    card = build_model_card(number_mode=arm, metrics=None, results_section="-", training="-", parameters=1,
+                            n_train=1, scenarios=["highway"])  # fmt: skip
+    for text in says:
+        assert text in card.text, text
+    for text in does_not_say:
+        assert text not in card.text, text

@@ -20,6 +20,7 @@ from typing import Any
 from .atomic_file import write_text_atomic
 from .data.highway import SCENARIOS, state_prompt
 from .evaluation.report import finite_number, metric_with_ci
+from .models.drivecode.configuration_drivecode import NUMBER_MODES
 
 TRANSFORMERS_FLOOR = "5.27.1"
 SMOLLM2_REPO_ID = "HuggingFaceTB/SmolLM2-135M-Instruct"
@@ -39,6 +40,36 @@ _SIMULATOR_LIMITS = (
     "This model was trained on a simulator with simple vehicle dynamics and rule-based\n"
     "traffic. It has never seen real sensor data, it is small, and its numbers can be wrong by large margins."
 )
+
+
+# How an arm's numbers enter the model (`NumberMode.embedding`), and what a generated number feeds back.
+_NUMBERS_IN = {
+    "projector": "every driving-relevant number of a prompt is one `<number_token>` whose value is embedded by a "
+    "**number projector**",
+    "xval": "every driving-relevant number of a prompt is one `<number_token>` whose embedding is scaled by its "
+    "value (xVal)",
+    "token": "the numbers of a prompt stay text tokens",
+}
+_FED_BACK = {
+    "projector": "it is fed back through the projector",
+    "xval": "it scales the next step's `<number_token>` embedding",
+    "token": "the next step reads the plain `<number_token>` embedding (the value is not fed back)",
+}
+
+
+def arm_description(number_mode: str) -> str:
+    """What the card says of the arm's number path (`NUMBER_MODES`): how numbers enter and leave the model."""
+    mode = NUMBER_MODES[number_mode]
+    numbers_in = _NUMBERS_IN[mode.embedding]
+    numbers_in = numbers_in[0].upper() + numbers_in[1:]
+    if not mode.numbers_out:
+        unused = " (DriveGPT4 style; no number projector or head)" if mode.embedding == "token" else ""
+        return f"{numbers_in}, and the answer writes its numbers as text{unused}."
+    return (
+        f"{numbers_in}, and a **number head** regresses numbers from the same hidden states as the LM head. When the "
+        f"LM head emits `<number_token>` during generation, the head's value is the number, and "
+        f"{_FED_BACK[mode.embedding]}."
+    )
 
 
 def training_data(scenarios: Sequence[str], n_train: int) -> tuple[str, str, bool]:
@@ -270,6 +301,7 @@ def build_model_card(
     body = template.substitute(
         model_name=model_name,
         number_mode=number_mode,
+        number_path=arm_description(number_mode),
         parameters=f"{parameters:,}",
         base_description=f"[{base_model}](https://huggingface.co/{base_model})"
         if base_model
@@ -329,6 +361,7 @@ __all__ = [
     "CARD_METRICS",
     "EXAMPLE_PROMPT",
     "TRANSFORMERS_FLOOR",
+    "arm_description",
     "base_license",
     "build_model_card",
     "hub_base_model",
