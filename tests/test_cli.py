@@ -30,6 +30,24 @@ def _error_line(capsys) -> str:
     return err.strip().splitlines()[-1]
 
 
+def _as_killed(run: Path, after: int) -> Path:
+    """`run` (a copy of a finished run) as a run killed right after its step-`after` checkpoint leaves its folder: the
+    checkpoints after it gone, the record `running` (no final evaluation or log yet), and no final save (the model,
+    card and code are written only once training ends): only the record and `trainer/` are left."""
+    import shutil
+
+    for path in run.iterdir():
+        if path.name not in ("drivecode_train.json", "trainer"):
+            shutil.rmtree(path) if path.is_dir() else path.unlink()
+    for path in (run / "trainer").glob("checkpoint-*"):
+        if int(path.name.removeprefix("checkpoint-")) > after:
+            shutil.rmtree(path)
+    record = json.loads((run / "drivecode_train.json").read_text())
+    record = {k: v for k, v in record.items() if k not in ("final_eval", "log_history")}
+    (run / "drivecode_train.json").write_text(json.dumps({**record, "status": "running"}))
+    return run
+
+
 def test_help_imports_neither_torch_nor_transformers():
     code = (
         "import sys, drivecode_hf_cli\n"
@@ -195,7 +213,7 @@ def test_resume_skips_a_checkpoint_cut_short_and_refuses_another_run(trained, da
     run = tmp_path / "run"
     shutil.copytree(trained, run)
     # Interrupted while saving step 4: the Trainer writes trainer_state.json last.
-    (run / "trainer" / "checkpoint-4" / "trainer_state.json").unlink()
+    (_as_killed(run, after=4) / "trainer" / "checkpoint-4" / "trainer_state.json").unlink()
     argv = ["train", "--data", str(data_dir), "--output", str(run), "--max-steps", "4", "--save-steps", "2",
             "--eval-steps", "2", "--eval-samples", "2", "--resume", *TINY]  # fmt: skip
     assert main([*argv, "--arm", "text"]) == 2
@@ -223,7 +241,7 @@ def test_resume_reads_only_the_split_files_of_the_data_folder(trained, data_dir,
     run, data = tmp_path / "run", tmp_path / "data"
     shutil.copytree(trained, run)
     shutil.copytree(data_dir, data)
-    shutil.rmtree(run / "trainer" / "checkpoint-4")  # as if killed after the step-2 checkpoint
+    _as_killed(run, after=2)
     (data / "notes.json").write_text('{"mine": true}')
     argv = ["train", "--data", str(data), "--output", str(run), "--resume"]
     assert main(argv) == 0
@@ -259,7 +277,7 @@ def test_resume_from_inside_the_run_folder(trained, data_dir, tmp_path, monkeypa
     full = load_file(trained / "model.safetensors")
     run = tmp_path / "run"
     shutil.copytree(trained, run)
-    shutil.rmtree(run / "trainer" / "checkpoint-4")  # as if killed after the step-2 checkpoint
+    _as_killed(run, after=2)
     monkeypatch.chdir(run)
     assert main(["train", "--data", str(data_dir), "--output", ".", "--resume"]) == 0
     assert f"note: {run} was replaced by a new folder" in capsys.readouterr().out
@@ -279,9 +297,7 @@ def test_resume_saves_and_evaluates_at_the_intervals_given_again(trained, data_d
 
     run = tmp_path / "run"
     shutil.copytree(trained, run)
-    shutil.rmtree(
-        run / "trainer" / "checkpoint-4"
-    )  # as if killed after the step-2 checkpoint (saved every 2)
+    _as_killed(run, after=2)  # (saved every 2)
     argv = ["train", "--data", str(data_dir), "--output", str(run), "--resume", "--max-steps", "5", "--save-steps",
             "1", "--eval-steps", "1", "--save-total-limit", "3"]  # fmt: skip
     assert main(argv) == 0
@@ -327,7 +343,7 @@ def test_resume_refuses_a_max_steps_below_the_checkpoints_step(trained, data_dir
 
     run = tmp_path / "run"
     shutil.copytree(trained, run)
-    record = (run / "drivecode_train.json").read_text()
+    record = (_as_killed(run, after=4) / "drivecode_train.json").read_text()  # killed in its final save
     argv = ["train", "--data", str(data_dir), "--output", str(run), "--resume", "--max-steps", "2"]
     assert main(argv) == 2
     line = _error_line(capsys)
@@ -337,6 +353,38 @@ def test_resume_refuses_a_max_steps_below_the_checkpoints_step(trained, data_dir
         and "(global_step 4 in its" in line
     )
     assert (run / "drivecode_train.json").read_text() == record
+
+
+def test_resume_refuses_a_finished_run_it_would_not_take_further(trained, data_dir, tmp_path, capsys):
+    # Before, `--resume` on a finished run went on from its last checkpoint: from checkpoint-4 it trained a step 5
+    # past --max-steps 4, from checkpoint-2 (checkpoint-4 deleted) it trained steps 3-4 again, and either way it
+    # replaced the finished model, card and record, the record and card with this call's --lr 0.5 (which the
+    # restored optimiser did not use), with no --overwrite.
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(trained, run)
+    files = {p: p.read_bytes() for p in sorted(run.rglob("*")) if p.is_file()}
+    argv = ["train", "--data", str(data_dir), "--output", str(run), "--resume"]
+    for extra in ([], ["--lr", "0.5"], ["--max-steps", "4"], ["--max-steps", "3"], ["--overwrite"]):
+        assert main([*argv, *extra]) == 2
+        line = _error_line(capsys)
+        assert {p: p.read_bytes() for p in sorted(run.rglob("*")) if p.is_file()} == files
+        steps = extra[1] if extra[:1] == ["--max-steps"] else "4"
+        assert (
+            f"--resume: the run in {run} is finished (4 steps; status complete in drivecode_train.json): "
+            f"--max-steps {steps} leaves nothing to resume; give --max-steps above 4 to go on from it, or pass "
+            "--overwrite without --resume to train it again from scratch" in line
+        )
+    shutil.rmtree(run / "trainer" / "checkpoint-4")  # (a finished run's last checkpoint deleted by hand)
+    files = {p: b for p, b in files.items() if "checkpoint-4" not in p.parts}
+    assert main(argv) == 2 and "is finished (4 steps;" in _error_line(capsys)
+    assert {p: p.read_bytes() for p in sorted(run.rglob("*")) if p.is_file()} == files
+    # With a larger --max-steps it goes on (from checkpoint-2, the last one left).
+    assert main([*argv, "--max-steps", "5"]) == 0
+    record = json.loads((run / "drivecode_train.json").read_text())
+    assert record["status"] == "complete" and record["args"]["max_steps"] == 5
+    assert [e["step"] for e in record["log_history"] if "loss" in e] == [1, 2, 3, 4, 5]
 
 
 def test_resume_deletes_a_checkpoint_cut_short_that_the_rotation_would_keep(trained, data_dir, tmp_path,
@@ -357,6 +405,11 @@ def test_resume_deletes_a_checkpoint_cut_short_that_the_rotation_would_keep(trai
     shutil.copytree(trained, run)
     shutil.copytree(run / "trainer" / "checkpoint-4", run / "trainer" / "checkpoint-8")
     (run / "trainer" / "checkpoint-8" / "trainer_state.json").unlink()
+    record = json.loads(
+        (run / "drivecode_train.json").read_text()
+    )  # (the 4-step model stays: the save is at the end)
+    extended = {**record, "status": "running", "args": {**record["args"], "max_steps": 8}}
+    (run / "drivecode_train.json").write_text(json.dumps(extended))
 
     class KilledAfterSave(TrainerCallback):
         def on_save(self, args, state, control, **kwargs):
@@ -606,19 +659,21 @@ def test_train_writes_a_valid_model_card(trained, data_dir):
     assert card_example_prompt(card.text) == first_test_prompt
 
 
-def test_resume_continues_to_the_same_weights(trained, data_dir, capsys):
+def test_resume_continues_to_the_same_weights(trained, data_dir, tmp_path, capsys):
+    import shutil
+
     from safetensors.torch import load_file
 
     full = load_file(trained / "model.safetensors")
-    import shutil
-
-    shutil.rmtree(trained / "trainer" / "checkpoint-4")  # as if killed after the step-2 checkpoint
-    argv = ["train", "--data", str(data_dir), "--output", str(trained), "--max-steps", "4", "--save-steps", "2",
+    run = tmp_path / "run"
+    shutil.copytree(trained, run)
+    _as_killed(run, after=2)
+    argv = ["train", "--data", str(data_dir), "--output", str(run), "--max-steps", "4", "--save-steps", "2",
             "--eval-steps", "2", "--eval-samples", "2", "--resume", *TINY]  # fmt: skip
     assert main(argv) == 0
-    resumed = load_file(trained / "model.safetensors")
+    resumed = load_file(run / "model.safetensors")
     assert all((full[k] == resumed[k]).all() for k in full)
-    log = json.loads((trained / "drivecode_train.json").read_text())["log_history"]
+    log = json.loads((run / "drivecode_train.json").read_text())["log_history"]
     # The history comes back from the checkpoint: had steps 1-2 been trained again they would appear twice.
     assert [e["step"] for e in log if "loss" in e] == [1, 2, 3, 4]
 
@@ -633,7 +688,7 @@ def test_resume_takes_the_runs_own_arguments_and_refuses_others(trained, data_di
     full = load_file(trained / "model.safetensors")
     run = tmp_path / "run"
     shutil.copytree(trained, run)
-    shutil.rmtree(run / "trainer" / "checkpoint-4")  # as if killed after the step-2 checkpoint
+    _as_killed(run, after=2)
     argv = ["train", "--data", str(data_dir), "--output", str(run), "--resume"]
     assert main([*argv, "--layers", "2"]) == 2  # what builds the model must match
     assert "--resume: --layers 2 differs from the run in" in _error_line(capsys)
@@ -667,7 +722,7 @@ def test_resume_takes_its_arguments_from_the_record_read_under_the_lock(trained,
 
     run = tmp_path / "run"
     shutil.copytree(trained, run)
-    shutil.rmtree(run / "trainer" / "checkpoint-4")  # as if killed after the step-2 checkpoint
+    _as_killed(run, after=2)
     record = json.loads((run / "drivecode_train.json").read_text())
     real = cli._hold_train_lock
 
@@ -685,7 +740,6 @@ def test_resume_takes_its_arguments_from_the_record_read_under_the_lock(trained,
 def test_resume_compares_a_tokenizer_folder_by_its_files_not_its_path(trained, data_dir, tmp_path, capsys):
     # Before, --tokenizer (and --base) folders were compared by path: the same folder moved was refused, and another
     # tokenizer saved at the same path went on silently.
-    import shutil
 
     from transformers import AutoTokenizer
 
@@ -696,7 +750,7 @@ def test_resume_compares_a_tokenizer_folder_by_its_files_not_its_path(trained, d
     argv = ["train", "--data", str(data_dir), "--output", str(run), "--max-steps", "2", "--save-steps", "1",
             "--eval-steps", "0", "--tokenizer", str(tokenizer), *TINY]  # fmt: skip
     assert main(argv) == 0
-    shutil.rmtree(run / "trainer" / "checkpoint-2")  # as if killed after the step-1 checkpoint
+    _as_killed(run, after=1)
     moved = tmp_path / "moved"
     tokenizer.rename(moved)
     resume = ["train", "--data", str(data_dir), "--output", str(run), "--resume"]

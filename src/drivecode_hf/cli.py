@@ -312,6 +312,7 @@ def _check_resume(out: Path, args: argparse.Namespace, digests: dict) -> tuple[P
     one that was interrupted (`digests`: this run's `data_sha256` and `folder_sha256`)."""
     record = _read_train_record(out, "--resume needs the arguments and data digest it records")
     before = record.get("args", {})
+    _check_nothing_left(out, args, record)
     folders = record.get("folder_sha256") or {}
     for key in RESUME_MUST_MATCH:
         if key in folders:  # a folder: by its files, wherever it is now
@@ -361,6 +362,33 @@ def _check_resume(out: Path, args: argparse.Namespace, digests: dict) -> tuple[P
             f"{reached} in its trainer_state.json); give --max-steps {reached} or more, or start over without --resume"
         )
     return checkpoint, cut_short
+
+
+def _finished_steps(record: dict) -> int | None:
+    """The steps a finished run's model was trained for (its record's --max-steps; else the last step it logged),
+    or None when the run did not finish."""
+    if record.get("status") != "complete":
+        return None
+    steps = (record.get("args") or {}).get("max_steps")
+    if isinstance(steps, int) and not isinstance(steps, bool):
+        return steps
+    logged = [e.get("step") for e in record.get("log_history") or [] if isinstance(e, dict)]
+    return max((s for s in logged if isinstance(s, int)), default=None)
+
+
+def _check_nothing_left(out: Path, args: argparse.Namespace, record: dict) -> None:
+    """Refuse `--resume` on a finished run that this one would not take further: it would train the last
+    checkpoint's steps again (or, from the checkpoint at the end, one step past --max-steps) and replace the finished
+    model, its card and record with the result, recorded with this call's options (which the Trainer's restored
+    optimiser may not even have used). A finished run goes on only with a larger --max-steps; trained again, it is
+    replaced only with --overwrite, without --resume (from scratch)."""
+    done = _finished_steps(record)
+    if done is not None and args.max_steps <= done:
+        raise CLIError(
+            f"--resume: the run in {out} is finished ({done} steps; status complete in {TRAIN_RECORD}): "
+            f"--max-steps {args.max_steps} leaves nothing to resume; give --max-steps above {done} to go on from "
+            "it, or pass --overwrite without --resume to train it again from scratch (replacing it)"
+        )
 
 
 def _check_train_output(args: argparse.Namespace) -> Path:
@@ -1114,7 +1142,8 @@ def build_parser(suppress_defaults: dict[str, list[str]] | None = None) -> argpa
         "--resume",
         action="store_true",
         help="continue the run in --output from its last complete checkpoint, with its data and the arguments it "
-        "started with unless given again (those that build the model must match)",
+        "started with unless given again (those that build the model must match); a finished run only with a "
+        "larger --max-steps",
     )
     p.add_argument("--arm", default="drivecode", choices=["drivecode", "text", "xval", "variant", "variant2"],
                    help="number mode")  # fmt: skip
