@@ -387,6 +387,38 @@ def test_resume_refuses_a_finished_run_it_would_not_take_further(trained, data_d
     assert [e["step"] for e in record["log_history"] if "loss" in e] == [1, 2, 3, 4, 5]
 
 
+def test_eval_metrics_in_a_run_folder_are_moved_aside_by_the_run_that_replaces_its_model(trained, data_dir,
+                                                                                          tmp_path, capsys):  # fmt: skip
+    # Before, `drivecode eval --output RUN/metrics.json` followed by `drivecode train --output RUN --resume
+    # --max-steps 5` (or a run with --overwrite) left metrics.json in the new folder, describing the old model.
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(trained, run)
+    evaluate = ["eval", "--checkpoint", str(run), "--data", str(data_dir), "--max-samples", "1", "--max-new-tokens",
+                "4", "--output", str(run / "metrics.json")]  # fmt: skip
+    assert main(evaluate) == 0
+    measured = (run / "metrics.json").read_bytes()
+    (run / "notes.json").write_text('{"mine": true}')  # (a user's file, not eval metrics: left as it is)
+    capsys.readouterr()
+    assert main(["train", "--data", str(data_dir), "--output", str(run), "--resume", "--max-steps", "5"]) == 0
+    assert (
+        f"note: {run / 'metrics.json'} (a `drivecode eval` output written before this run) describes the model this "
+        "run replaces, not the one it saves: moved it to metrics.old-model.json" in capsys.readouterr().out
+    )
+    assert not (run / "metrics.json").exists() and (run / "metrics.old-model.json").read_bytes() == measured
+    assert (run / "notes.json").read_text() == '{"mine": true}'
+    assert main(evaluate) == 0
+    argv = ["train", "--data", str(data_dir), "--output", str(run), "--overwrite", "--max-steps", "1",
+            "--save-steps", "0", "--eval-steps", "0", *TINY]  # fmt: skip
+    assert main(argv) == 0
+    assert sorted(p.name for p in run.glob("metrics*")) == [
+        "metrics.old-model-2.json",
+        "metrics.old-model.json",
+    ]
+    assert (run / "metrics.old-model.json").read_bytes() == measured
+
+
 def test_resume_deletes_a_checkpoint_cut_short_that_the_rotation_would_keep(trained, data_dir, tmp_path,
                                                                             monkeypatch, capsys):  # fmt: skip
     # A run extended to 8 steps was killed while saving step 8; it goes on from checkpoint-4, keeping one

@@ -755,6 +755,7 @@ def _cmd_train(args: argparse.Namespace, given: set[str] | None = None) -> int:
         text = f"world_size={world} initial={initial_digest} final={_param_digest(model)}"
         (out / f"param_digest_rank{rank}.txt").write_text(text)
     if rank == 0:
+        _move_eval_metrics_aside(out)
         if args.lora:  # adapters + processor in out/lora_adapter/, the merged model in out/
             from .pretrained_base import finish_lora
 
@@ -802,6 +803,31 @@ def _cmd_train(args: argparse.Namespace, given: set[str] | None = None) -> int:
             )
     _leave_process_group()
     return 0
+
+
+def _move_eval_metrics_aside(out: Path) -> None:
+    """Rename each `drivecode eval` metrics file in `out` (`drivecode eval --output RUN/metrics.json`) to
+    `NAME.old-model.json` (`-2`, ... if taken), with a note, before this run saves its model there: the save carries
+    the folder's files that are no part of a checkpoint over into the new folder, where those would pass for the new
+    model's metrics. Kept, not deleted (they are the user's); before the save, so that a save that fails leaves
+    them renamed beside the model they describe rather than beside one they do not. (Those an earlier run moved
+    aside already say so in their names.)"""
+    import re
+
+    for path in sorted(out.iterdir()):
+        if re.search(r"\.old-model(-\d+)?$", path.stem) or path.name == TRAIN_RECORD:
+            continue
+        if not path.is_file() or not _is_eval_metrics(path):
+            continue
+        stem, suffix = path.stem, path.suffix
+        aside = next(
+            candidate
+            for n in range(1, 10_000)
+            if not (candidate := out / f"{stem}.old-model{'' if n == 1 else f'-{n}'}{suffix}").exists()
+        )
+        path.rename(aside)
+        print(f"note: {path} (a `drivecode eval` output written before this run) describes the model this run "
+              f"replaces, not the one it saves: moved it to {aside.name}")  # fmt: skip
 
 
 def _leave_process_group() -> None:
