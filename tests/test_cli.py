@@ -724,6 +724,13 @@ def test_resume_takes_the_runs_own_arguments_and_refuses_others(trained, data_di
     argv = ["train", "--data", str(data_dir), "--output", str(run), "--resume"]
     assert main([*argv, "--layers", "2"]) == 2  # what builds the model must match
     assert "--resume: --layers 2 differs from the run in" in _error_line(capsys)
+    # Before, --lr was taken, recorded and put in the model card, but the optimiser restored from the checkpoint kept
+    # the run's learning rate (the weights came out the same as without it).
+    assert main([*argv, "--lr", "0.5"]) == 2
+    assert (
+        f"--resume: --lr 0.5 differs from the run in {run} (0.002, drivecode_train.json), and would not be used"
+        in _error_line(capsys)
+    )
     assert main([*argv, "--threads", "1"]) == 0
     out = capsys.readouterr().out
     taken = out.split("--resume: as the run in")[1].splitlines()[0]

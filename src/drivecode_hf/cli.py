@@ -335,6 +335,14 @@ def _check_resume(out: Path, args: argparse.Namespace, digests: dict) -> tuple[P
                 f"({before[key]}, {TRAIN_RECORD}); resume with its arguments (or leave {_option(key)} out), or "
                 "start over without --resume"
             )
+    if "lr" in before and before["lr"] != args.lr:
+        # (Trainer restores the optimiser's and the schedule's state, the learning rate in it: the run would go on at
+        # its own rate, and record and card the one given.)
+        raise CLIError(
+            f"--resume: --lr {args.lr} differs from the run in {out} ({before['lr']}, {TRAIN_RECORD}), and would not "
+            "be used: the optimiser and schedule restored from its checkpoint keep their learning rate; resume "
+            "without --lr, or start over without --resume"
+        )
     differences = (
         _data_differences(args.data, record["data_sha256"], digests["data_sha256"])
         if "data_sha256" in record
