@@ -595,6 +595,24 @@ def test_control_fields_complete_never_changes_what_the_controller_reads():
     assert control_fields_complete("Speed: 20.5 m/s. Steering: 0 deg. Waypoints: (1, 2). Justification:")
 
 
+def test_control_fields_complete_reads_field_names_as_words():
+    # "Airspeed:" / "Oversteering:" are no speed / steering for `parse_answer` (its labels are words), so an
+    # answer holding only those must not stop early: its real "Speed:" may still come and drive the controller.
+    from drivecode_hf.driving.policies import control_fields_complete
+    from drivecode_hf.evaluation.answers import parse_answer
+
+    wp = "Waypoints: (1, 2), (3, 4), (5, 6), (7, 8), (9, 10), (11, 12). Action:"
+    for head in (
+        f"Airspeed: 5 m/s. Steering: 0.1 degrees. {wp}",
+        f"Speed: 5 m/s. Oversteering: 0.1 degrees. {wp}",
+        "Speed: 5 m/s. Steering: 0.1 degrees. Midwaypoints: (1, 2). Action:",
+    ):
+        assert not control_fields_complete(head), head
+    head = f"Airspeed: 5 m/s. Steering: 0.1 degrees. {wp}"
+    assert parse_answer(head).speed is None and parse_answer(head + " Go. Speed: 20.5 m/s.").speed == 20.5
+    assert control_fields_complete(head.replace("Airspeed", "Speed"))
+
+
 def test_early_stop_criterion_on_tokens_keeps_speed_steer_and_waypoints(tiny_checkpoint):
     import torch
 

@@ -178,10 +178,13 @@ class ExpertPlanPolicy(Policy):
         return PolicyStep(command=c.command(self.plan(env), float(ego.speed), point))
 
 
-_CONTROL_END_RE = re.compile(r"waypoints\s*:.*?(?:action\s*:|justification\s*:)", re.IGNORECASE | re.DOTALL)
+# Each keyword as a word, as `parse_answer` reads its labels: "Airspeed:" is no speed, "Reaction:" no action.
+_CONTROL_END_RE = re.compile(
+    r"\bwaypoints\s*:.*?\b(?:action\s*:|justification\s*:)", re.IGNORECASE | re.DOTALL
+)
 _CLOSED_SCALARS = (
-    re.compile(rf"speed\s*:\s*{NUM}(?=[^\d.eE+-])", re.IGNORECASE),
-    re.compile(rf"steering(?:\s+angle)?\s*:\s*{NUM}(?=[^\d.eE+-])", re.IGNORECASE),
+    re.compile(rf"\bspeed\s*:\s*{NUM}(?=[^\d.eE+-])", re.IGNORECASE),
+    re.compile(rf"\bsteering(?:\s+angle)?\s*:\s*{NUM}(?=[^\d.eE+-])", re.IGNORECASE),
 )
 
 
