@@ -144,6 +144,46 @@ def test_tracker_prompt_matches_training_prompt():
     env.close()
 
 
+def test_lane_relation_across_road_nodes():
+    # highway-env cuts a merge road into the roads a -> b -> c -> d: a car in the ego's own lane just past a node
+    # is on the next road but in the same lane (the prompt called it "other road", while its Leader sentence,
+    # which follows connected lanes, named the very car).
+    env = H.make_env("merge", seed=0)
+    u = env.unwrapped
+    net = u.road.network
+
+    # In the prompt: the ego 5 m before node b (x = 230), a car 20 m ahead in its lane, on the next road.
+    ego, other = u.vehicle, next(v for v in u.road.vehicles if v is not u.vehicle)
+    for vehicle, x in ((ego, 225.0), (other, 245.0)):
+        vehicle.position = net.get_lane(("a", "b", 1)).position(x, 0.0)
+        vehicle.heading = 0.0
+        vehicle.on_state_update()
+    assert ego.lane_index == ("a", "b", 1) and other.lane_index == ("b", "c", 1)
+    tracker = H.DrivingStateTracker()
+    tracker.reset(env)
+    state = tracker.state()
+    listed = next(v for v in state["vehicles"] if abs(v["x"] - 20.0) < 1e-6)
+    assert listed["relation"] == "same lane" and abs(state["leader"]["gap"] - 20.0) < 1e-6
+    assert "same lane (20.0, 0.0) m" in tracker.prompt()
+
+    def rel(ego, other):
+        return H._lane_relation(net, ego, other)
+
+    assert rel(("a", "b", 1), ("a", "b", 0)) == "left lane"  # the same road, as before
+    assert rel(("a", "b", 1), ("b", "c", 1)) == "same lane"  # the road ahead
+    assert rel(("a", "b", 1), ("b", "c", 0)) == "left lane"
+    assert rel(("a", "b", 1), ("b", "c", 2)) == "right lane"  # the merge lane begins at b, right of lane 1
+    assert rel(("a", "b", 0), ("b", "c", 2)) == "far right lane"
+    assert rel(("b", "c", 1), ("a", "b", 1)) == "same lane"  # the road behind
+    assert rel(("c", "d", 1), ("b", "c", 2)) == "right lane"  # the merge lane, ended behind
+    assert rel(("b", "c", 1), ("k", "b", 0)) == "right lane"  # the ramp ends where the merge lane begins
+    assert rel(("a", "b", 1), ("k", "b", 0)) == "other road"  # the ramp beside the ego's road
+    assert rel(("a", "b", 1), ("j", "k", 0)) == "other road"
+    assert rel(("a", "b", 1), ("c", "d", 1)) == "other road"  # two nodes away
+    assert rel(("a", "b", 1), None) == "other road"
+    env.close()
+
+
 def test_make_env_variants():
     env = H.make_env("highway", seed=0, rule_based_ego=False, continuous_actions=True, vehicles_count=5)
     u = env.unwrapped

@@ -314,10 +314,42 @@ def _fmt(value: float, decimals: int = ANSWER_DECIMALS) -> str:
     return f"{0.0:.{decimals}f}" if float(text) == 0.0 else text
 
 
-def _lane_relation(ego_lane: tuple, other_lane: tuple) -> str:
-    if ego_lane[:2] != other_lane[:2]:
+def _lanes_across_node(network: Any, ego_lane: tuple, other_lane: tuple) -> int | None:
+    """Lanes from the ego's lane to `other_lane`, a lane of the road just ahead or just behind the ego's road.
+
+    highway-env cuts one highway into roads at nodes (merge roads: `a -> b -> c -> d`), so the car in front in the
+    ego's own lane may be on the next road. A lane of the road ahead (it starts at the node where the ego's road
+    ends) is placed by where it starts, one of the road behind by where it ends, measured on the ego's lane at that
+    node in lane widths (a lane that begins at the node, like the merge lane, is placed where it begins). `None`:
+    another road (not ahead or behind, not at the node, or between two lanes).
+    """
+    ego, other = network.get_lane(ego_lane), network.get_lane(other_lane)
+    if other_lane[0] == ego_lane[1]:  # the road ahead
+        s_node, point = float(ego.length), other.position(0.0, 0.0)
+    elif other_lane[1] == ego_lane[0]:  # the road behind
+        s_node, point = 0.0, other.position(float(other.length), 0.0)
+    else:
+        return None
+    s, lateral = ego.local_coordinates(point)
+    width = float(ego.width_at(s_node))
+    lanes = round(float(lateral) / width)
+    if abs(float(s) - s_node) > 1.0 or abs(float(lateral) - lanes * width) > 0.25 * width:
+        return None
+    return int(lanes)
+
+
+def _lane_relation(network: Any, ego_lane: tuple, other_lane: tuple | None) -> str:
+    """Where `other_lane` lies from the ego's lane: `same lane`, `left lane`, `right lane`, `far left lane`,
+    `far right lane`, or `other road` (no lane, or a road that is not the ego's, nor its continuation across a
+    node: `_lanes_across_node`)."""
+    if not other_lane:
         return "other road"
-    diff = other_lane[2] - ego_lane[2]
+    if ego_lane[:2] == other_lane[:2]:
+        diff = other_lane[2] - ego_lane[2]
+    else:
+        diff = _lanes_across_node(network, ego_lane, other_lane)
+        if diff is None:
+            return "other road"
     return {0: "same lane", -1: "left lane", 1: "right lane"}.get(
         diff, "far left lane" if diff < 0 else "far right lane"
     )
@@ -401,9 +433,7 @@ class DrivingStateTracker:
                     "y": y,
                     "rel_speed": rel_v,
                     "distance": dist,
-                    "relation": _lane_relation(lane_index, other.lane_index)
-                    if other.lane_index
-                    else "other road",
+                    "relation": _lane_relation(network, lane_index, other.lane_index),
                 }
             )
         neighbours.sort(key=lambda n: (n["distance"], n["x"], n["y"]))
