@@ -44,6 +44,9 @@ def test_callers_render_through_the_shared_cells():
     table = results_table({"drivecode": {"speed_rmse": 0.5, "speed_rmse_ci": [0.4, 0.6], "speed_rmse_seed_ci": [0, 1],
                                          "steer_rmse": math.nan, "parse_failures": 2}})  # fmt: skip
     assert table.splitlines()[-1] == "| drivecode | 0.500 [0.400, 0.600] | n/a | n/a | 2 |"
+    # A mean over seeds to one decimal, as results.md writes it (it had printed 2.3333333333333335).
+    table = results_table({"xval": {"parse_failures": 7 / 3}, "text": {"parse_failures": 2.0}, "token": {}})
+    assert [row.rsplit("|", 2)[1].strip() for row in table.splitlines()[2:]] == ["2.3", "2", "n/a"]
 
 
 def test_the_model_cards_default_example_is_a_prompt_of_the_highway_data(monkeypatch):
@@ -212,15 +215,28 @@ def test_numpy_scalars_are_numbers_and_their_nan_is_missing():
 @pytest.mark.parametrize(
     "arm, says, does_not_say",
     [
-        ("drivecode", ["**number projector**", "**number head**", "fed back through the projector"], []),
+        (
+            "drivecode",
+            [
+                "**number projector**",
+                "**number head**",
+                "fed back through the projector",
+                "regressed numbers",
+            ],
+            ["numbers included"],
+        ),
         (
             "text",
-            ["stay text tokens", "writes its numbers as text"],
-            ["**number projector**", "**number head**"],
+            ["stay text tokens", "writes its numbers as text", "Outputs are text, numbers included"],
+            ["**number projector**", "**number head**", "regressed numbers"],
         ),
         ("xval", ["scaled by its value (xVal)", "**number head**"], ["**number projector**"]),
         ("variant", ["stay text tokens", "**number head**"], ["**number projector**"]),
-        ("variant2", ["**number projector**", "writes its numbers as text"], ["**number head**"]),
+        (
+            "variant2",
+            ["**number projector**", "writes its numbers as text", "numbers included"],
+            ["**number head**", "regressed numbers"],
+        ),
     ],
 )
 def test_the_card_describes_the_arms_own_number_path(arm, says, does_not_say):

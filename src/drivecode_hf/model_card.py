@@ -100,8 +100,16 @@ def results_table(arms: Mapping[str, Mapping]) -> str:
         cells = " | ".join(
             metric_with_ci(m, key, over_seeds=False, numbers_only=True) for key, _, _ in CARD_METRICS
         )
-        rows.append(f"| {arm} | {cells} | {m.get('parse_failures', 'n/a')} |")
+        rows.append(f"| {arm} | {cells} | {_count(m.get('parse_failures'))} |")
     return "\n".join(rows)
+
+
+def _count(value: Any) -> str:
+    """A failure count: a whole number as it is, a mean over seeds to one decimal (as results.md writes it)."""
+    number = finite_number(value)
+    if number is None:
+        return "n/a"
+    return f"{number:.0f}" if number == round(number) else f"{number:.1f}"
 
 
 def hub_base_model(base: str | None) -> str | None:
@@ -302,6 +310,10 @@ def build_model_card(
         model_name=model_name,
         number_mode=number_mode,
         number_path=arm_description(number_mode),
+        # (the text arms' numbers are decoded text, not the head's regression)
+        outputs="Outputs are text plus regressed numbers"
+        if NUMBER_MODES[number_mode].numbers_out
+        else "Outputs are text, numbers included",
         parameters=f"{parameters:,}",
         base_description=f"[{base_model}](https://huggingface.co/{base_model})"
         if base_model
