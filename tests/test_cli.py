@@ -524,6 +524,13 @@ def test_a_folder_without_its_chat_template_is_named(trained, data_dir, tmp_path
     assert main(["eval", "--checkpoint", str(checkpoint), "--data", str(data_dir), "--max-samples", "1"]) == 2
     line = _error_line(capsys)
     assert f"--checkpoint {checkpoint}: no chat template" in line and "has no chat_template.jinja" in line
+    # `drive` too (it had driven with the processor's error at the first prompt).
+    argv = ["drive", "--checkpoint", str(checkpoint), "--output", str(tmp_path / "drive"), "--policies", "drivecode",
+            "--scenario", "highway", "--episodes", "1", "--steps", "1", "--no-plots"]  # fmt: skip
+    assert main(argv) == 2
+    line = _error_line(capsys)
+    assert f"{checkpoint}: no chat template" in line and "has no chat_template.jinja" in line
+    assert not (tmp_path / "drive").exists()
     tokenizer = tmp_path / "tokenizer"
     AutoTokenizer.from_pretrained(trained).save_pretrained(tokenizer)
     (tokenizer / "chat_template.jinja").unlink()

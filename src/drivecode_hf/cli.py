@@ -604,17 +604,12 @@ def _check_model_size(args: argparse.Namespace) -> None:
 
 
 def _check_chat_template(processor, option: str, source: str) -> None:
-    """Refuse a processor without a chat template (its own, or its tokenizer's), naming the folder or Hub id it was
-    loaded from: every conversation is rendered with it, and the processor's error names neither."""
-    tokenizer = getattr(processor, "tokenizer", None)
-    if getattr(processor, "chat_template", None) or getattr(tokenizer, "chat_template", None):
-        return
-    where = f"the folder {source} has" if Path(source).expanduser().is_dir() else f"{source} has"
-    raise CLIError(
-        f"{option} {source}: no chat template, which renders every conversation: {where} no chat_template.jinja "
-        "(nor a chat_template in its tokenizer_config.json or processor_config.json); put the template of the "
-        "model or tokenizer it came from there as chat_template.jinja"
-    )
+    """Refuse a processor without a chat template (`pretrained_base.missing_chat_template`), naming the option."""
+    from .pretrained_base import missing_chat_template
+
+    problem = missing_chat_template(processor, source)
+    if problem:
+        raise CLIError(f"{option} {problem}")
 
 
 def _cmd_train(args: argparse.Namespace, given: set[str] | None = None) -> int:

@@ -110,6 +110,21 @@ def _check_finished_training(path: Path) -> None:
         )
 
 
+def missing_chat_template(processor: Any, source: str | os.PathLike) -> str | None:
+    """What is missing when `processor` (loaded from the folder or Hub id `source`) has no chat template, its own or
+    its tokenizer's, which renders every conversation (the processor's own error names neither); None when it has
+    one."""
+    tokenizer = getattr(processor, "tokenizer", None)
+    if getattr(processor, "chat_template", None) or getattr(tokenizer, "chat_template", None):
+        return None
+    where = f"the folder {source} has" if Path(source).expanduser().is_dir() else f"{source} has"
+    return (
+        f"{source}: no chat template, which renders every conversation: {where} no chat_template.jinja "
+        "(nor a chat_template in its tokenizer_config.json or processor_config.json); put the template of the "
+        "model or tokenizer it came from there as chat_template.jinja"
+    )
+
+
 def load_checkpoint(
     folder: str | os.PathLike, device: str | None = None, dtype: torch.dtype | str | None = None
 ) -> tuple[Any, Any]:
@@ -231,5 +246,6 @@ __all__ = [
     "load_checkpoint",
     "load_training_base",
     "lora_for_training",
+    "missing_chat_template",
     "parse_dtype",
 ]

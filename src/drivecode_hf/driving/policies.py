@@ -433,12 +433,15 @@ def load_model_policy(
 ) -> ModelPolicy:
     """A `ModelPolicy` from a folder holding a saved model and processor (`save_pretrained` of both); text or VLM
     DriveCode folders, on `device` in `dtype` (`"bfloat16"`, a `torch.dtype`, or `None` for the saved one)."""
-    from ..pretrained_base import load_checkpoint
+    from ..pretrained_base import load_checkpoint, missing_chat_template
 
     path = Path(checkpoint)
     if not (path / "config.json").is_file():
         raise FileNotFoundError(f"load_model_policy: {path} holds no config.json (not a saved model folder)")
     model, processor = load_checkpoint(path, device, dtype)
+    problem = missing_chat_template(processor, path)  # (every prompt is rendered with it)
+    if problem:
+        raise ValueError(f"load_model_policy: {problem}")
     return ModelPolicy(
         model,
         processor,
