@@ -230,7 +230,11 @@ def test_scripted_answers_drive_and_bad_answers_are_counted_as_fallbacks():
             raise RuntimeError("generation broke")  # a generation error never ends the run
         return _straight_answer(prompt) if k != 4 else "garbage"
 
-    bad = run_episode(AnswerPolicy(flaky, name="flaky"), "highway", 3, settings)
+    with pytest.warns(
+        RuntimeWarning, match=r"flaky: generation failed \(RuntimeError: generation broke\)"
+    ) as seen:
+        bad = run_episode(AnswerPolicy(flaky, name="flaky"), "highway", 3, settings)
+    assert len([w for w in seen if issubclass(w.category, RuntimeWarning)]) == 1  # the first failure only
     assert bad.steps == 4 and bad.fallbacks == 3 and len(bad.fallback_reasons) == 3
     assert "generation failed" in bad.fallback_reasons[1]
     assert bad.infraction_penalty == pytest.approx(INFRACTION_PENALTIES["fallback"] ** 3)
@@ -676,7 +680,8 @@ def test_model_policy_generation_errors_fall_back_per_prompt(tiny_checkpoint):
     out = policy.generate_texts(["a", "bad", "c"])  # the batch fails: each prompt is retried alone
     assert out[0] == out[2] == "ok" and isinstance(out[1], RuntimeError)
     policy._generate = lambda prompts: (_ for _ in ()).throw(ValueError("broken numbers"))
-    episode = run_episode(policy, "highway", 3, EpisodeSettings(n_steps=2))
+    with pytest.warns(RuntimeWarning, match="tiny: generation failed"):  # (once: both steps fail)
+        episode = run_episode(policy, "highway", 3, EpisodeSettings(n_steps=2))
     assert (
         episode.fallbacks == 2
         and "generation failed: ValueError: broken numbers" in episode.fallback_reasons[0]

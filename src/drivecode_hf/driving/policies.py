@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import re
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -261,6 +262,7 @@ class AnswerPolicy(Policy):
         self.name = name
         self.controller = DrivingController(controller)
         self._controllers: dict[int, DrivingController] = {}
+        self._warned_failure = False  # (`act_batch` warns at the first failed generation only)
 
     def reset(self, env: Any) -> None:
         self.reset_batch([env])
@@ -307,6 +309,18 @@ class AnswerPolicy(Policy):
         results = self.generate_texts([tracker.prompt() for tracker in trackers])
         parsed = [None if isinstance(r, BaseException) else parse_answer(r) for r in results]
         latency = 1000.0 * (time.perf_counter() - start)
+        failed = next((r for r in results if isinstance(r, BaseException)), None)
+        if failed is not None and not self._warned_failure:
+            # A failure that every step meets (a model on the wrong device, a processor that cannot render the
+            # prompt) would otherwise show only as a fallback rate of 1.
+            self._warned_failure = True
+            warnings.warn(
+                f"{self.name}: generation failed ({type(failed).__name__}: {str(failed)[:200]}); the controller "
+                "falls back to lane keeping at that step (counted as a fallback; each episode's fallback_reasons "
+                "name the later ones)",
+                RuntimeWarning,
+                stacklevel=2,
+            )
         steps = []
         for env, result, answer in zip(envs, results, parsed):
             controller = self._controller_for(env)
