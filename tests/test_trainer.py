@@ -148,6 +148,20 @@ def test_metrics_of_answers_that_did_not_parse_are_nan_not_missing(setup, tmp_pa
     assert math.isnan(metrics["eval_speed_rmse"]) and metrics["eval_parse_failures"] == 1
 
 
+def test_generation_samples_that_cannot_be_scored_are_refused_at_init(setup, tmp_path):
+    # Before, a target with 3 waypoints (answers give 6) failed only at the first evaluation, hours into training.
+    processor, model, features = setup
+    bad = _sample(0)
+    bad["targets"]["waypoints"] = [[1.0, 0.0]] * 3
+    with pytest.raises(
+        ValueError, match=r"generation_samples: sample 1 \(id=None\): targets\['waypoints'\] holds 3"
+    ):
+        DriveCodeTrainer(
+            model=model, args=_args(tmp_path), train_dataset=features, processor=processor,
+            generation_samples=[_sample(1), bad],
+        )  # fmt: skip
+
+
 def test_a_batch_whose_labels_are_all_ignored_counts_nothing():
     labels = torch.full((2, 5), -100)
     counts = count_loss_items(labels, None, 99)

@@ -158,6 +158,10 @@ class DriveCodeTrainer(Trainer):
             raise ValueError(
                 "DriveCodeTrainer: generation_samples need the DriveCodeProcessor (processor=...)"
             )
+        if self.generation_samples:  # now, not at the first evaluation, hours into training
+            from ..evaluation.metrics import check_scoring_targets
+
+            check_scoring_targets(self.generation_samples, "DriveCodeTrainer: generation_samples")
         self.processor = processor
         self.generation_kwargs = {"batch_size": 32, "max_new_tokens": 200, **(generation_kwargs or {})}
         # train: each part's value per micro-batch, and the windows (optimiser steps) since the last log; eval:
