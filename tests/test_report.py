@@ -133,6 +133,10 @@ def test_the_card_says_what_data_the_model_was_trained_on(scenarios):
     assert "trained on a simulator" in card.text and "highway-env" in card.data.tags
     assert card.data.eval_results[0].dataset_type == "highway-env"
     assert card.data.model_name == "drivecode-highway-drivecode"
+    assert card.data.eval_results[0].task_type == card.data.pipeline_tag == "text-generation"
+    # A VLM's results are of its own task (they had said text-generation beside an image-text-to-text tag).
+    card = ModelCard(str(build_model_card(**kwargs, scenarios=["highway"], vision=True)))
+    assert card.data.eval_results[0].task_type == card.data.pipeline_tag == "image-text-to-text"
 
 
 def _bench_seeds(monkeypatch):

@@ -278,7 +278,7 @@ def build_model_card(
             continue
         eval_results.append(
             EvalResult(
-                task_type="text-generation",
+                task_type="image-text-to-text" if vision else "text-generation",  # (as the pipeline_tag)
                 task_name="Driving control and trajectory prediction",
                 dataset_type=dataset_id or ("highway-env" if simulated else "-".join(scenarios)),
                 dataset_name=dataset_id
