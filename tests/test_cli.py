@@ -738,6 +738,10 @@ def test_resume_takes_the_runs_own_arguments_and_refuses_others(trained, data_di
         f"--resume: --lr 0.5 differs from the run in {run} (0.002, drivecode_train.json), and would not be used"
         in _error_line(capsys)
     )
+    # --seed too: resumed with another seed, the weights were those of neither seed's run (seen: unlike the run's).
+    for option, value, recorded in (("--seed", "7", "0"), ("--batch-size", "3", "4")):
+        assert main([*argv, option, value]) == 2
+        assert f"--resume: {option} {value} differs from the run in {run} ({recorded}," in _error_line(capsys)
     assert main([*argv, "--threads", "1"]) == 0
     out = capsys.readouterr().out
     taken = out.split("--resume: as the run in")[1].splitlines()[0]

@@ -184,6 +184,16 @@ RESUME_MUST_MATCH = ("arm", "lora", "base", "tokenizer", "vocab_size", "hidden_s
 # The options a resumed run takes from the run it continues unless they are given again (given, they may differ:
 # e.g. --max-steps to extend a run). `--data` is checked by digest; the rest are this call's own.
 RESUME_NOT_TAKEN = ("data", "output", "overwrite", "resume", "write_param_digest")
+# The options a resumed run cannot change, though it builds the same model: the Trainer restores what they set from
+# the checkpoint, or the steps before it were trained with them, so the run would go on with the run's own, or be
+# neither run, while its record and model card named the option given.
+RESUME_KEPT_BY_CHECKPOINT = {
+    "lr": "would not be used: the optimiser and schedule restored from its checkpoint keep their learning rate",
+    "seed": "would make it neither run: the steps before its checkpoint drew their batches and random numbers with "
+    "the run's seed, the steps after it with the one given",
+    "batch_size": "would make it neither run: the Trainer skips the batches of the steps done, counted in the "
+    "batches of the size given",
+}
 
 
 # The default of every option in `_given_options`' parse: not a string, which argparse would convert by the type.
@@ -335,14 +345,12 @@ def _check_resume(out: Path, args: argparse.Namespace, digests: dict) -> tuple[P
                 f"({before[key]}, {TRAIN_RECORD}); resume with its arguments (or leave {_option(key)} out), or "
                 "start over without --resume"
             )
-    if "lr" in before and before["lr"] != args.lr:
-        # (Trainer restores the optimiser's and the schedule's state, the learning rate in it: the run would go on at
-        # its own rate, and record and card the one given.)
-        raise CLIError(
-            f"--resume: --lr {args.lr} differs from the run in {out} ({before['lr']}, {TRAIN_RECORD}), and would not "
-            "be used: the optimiser and schedule restored from its checkpoint keep their learning rate; resume "
-            "without --lr, or start over without --resume"
-        )
+    for key, why in RESUME_KEPT_BY_CHECKPOINT.items():
+        if key in before and before[key] != getattr(args, key):
+            raise CLIError(
+                f"--resume: {_option(key)} {getattr(args, key)} differs from the run in {out} ({before[key]}, "
+                f"{TRAIN_RECORD}), and {why}; resume without {_option(key)}, or start over without --resume"
+            )
     differences = (
         _data_differences(args.data, record["data_sha256"], digests["data_sha256"])
         if "data_sha256" in record
