@@ -116,9 +116,8 @@ def wrap_pretrained_vision_lm(
         `DriveCodeProcessor` whose image processor matches the tower.
     """
     tower = load_vision_tower(vision_model)
-    statistics = _image_statistics(
-        vision_model, tower
-    )  # (before the tokenizer is changed: it may refuse the tower)
+    # (before the tokenizer is changed: it may refuse the tower)
+    statistics = _image_statistics(vision_model, tower)
     model, tokenizer = wrap_pretrained_lm(language_model, tokenizer, number_mode=number_mode, **config_kwargs)
     vision_config = tower.config
 
