@@ -1,9 +1,10 @@
 """The patterns of answer text that the data loaders (`data.loaders`, reading a dataset's reference answers into
 targets) and evaluation (`evaluation.answers`, reading answers back) share, so that both read a number, an
-`(x, y)` pair, an OmniDrive trajectory and a value stated in free text ("the speed is 5.31") alike.
+`(x, y)` pair, an OmniDrive trajectory and a value stated in free text ("the speed is 5.31") alike, units included.
 
-Standard library only and nothing else of the package, so that `data.loaders` imports nothing of `evaluation`.
-The answer format itself (labels, units, `format_answer` / `parse_answer`) is `evaluation.answers`'s.
+The standard library and the processor's unit table (`UNITS`, so that an answer's "km/h" reads as the processor
+reads it) only: nothing of `evaluation`, so that `data.loaders` imports nothing of it. The answer format itself
+(labels, `format_answer` / `parse_answer`) is `evaluation.answers`'s.
 """
 
 from __future__ import annotations
@@ -11,7 +12,20 @@ from __future__ import annotations
 import math
 import re
 
-__all__ = ["ANGLE_WORDS", "NUM", "PAIR_RE", "PT_RE", "number_after"]
+from .models.drivecode.number_text_drivecode import UNITS
+
+__all__ = [
+    "ANGLE_WORDS",
+    "FIELD_UNITS",
+    "NUM",
+    "PAIR_RE",
+    "PT_RE",
+    "RUNS_ON_RE",
+    "SCALAR_RE",
+    "SCALAR_WHOLE_RE",
+    "number_after",
+    "unit_key",
+]
 
 # A plain decimal number, optionally signed, optionally in exponent form ("3", "3.0", "-.5", "3e0").
 NUM = r"[-+]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][-+]?\d+)?"
@@ -21,6 +35,42 @@ PAIR_RE = re.compile(rf"\(\s*({NUM})\s*,\s*({NUM})\s*\)")
 PT_RE = re.compile(r"\[\s*PT\s*,([^\]]*)\]")
 # The words a free-text answer names the steering angle with ("the turning angle is -2.5"; BDD-X's course).
 ANGLE_WORDS = r"(?:turning\s+angle|course|steering(?:\s+angle)?|angle)"
+
+# A number (`NUM`) that ends there: not cut off by the end of the text (a truncated answer) nor running on into
+# ".5" or ",234" (garbled).
+_END = r"(?=[^\d])(?!\.\d)(?!,\d)"
+# The units a scalar field may be written in -> the factor to the answer's unit (m/s, degrees, m/s^2): the
+# processor's own table (`UNITS`) for the field's kind, so that both read an answer alike; compared lower-cased and
+# without blanks ("KM / h" is "km/h").
+_FIELD_KINDS = {"speed": "speed", "steer": "angle", "accel": "acceleration"}
+_KEY = re.compile(r"\s+")
+FIELD_UNITS = {
+    name: {_KEY.sub("", unit.lower()): factor for unit, (kind, factor) in UNITS.items() if kind == field_kind}
+    for name, field_kind in _FIELD_KINDS.items()
+}
+# Its units of several words ("miles per hour"), tried before a one-word unit.
+_WORDED_UNITS = "|".join(
+    sorted(
+        (re.escape(u) for u, (k, _) in UNITS.items() if " " in u and k in _FIELD_KINDS.values()),
+        key=len,
+        reverse=True,
+    )
+)
+_UNIT = rf"((?:{_WORDED_UNITS})\b|[a-z°/^²]+(?:\s*/\s*[a-z]+)?(?:\s*(?:\^\s*2|²)|(?<=[s^])2)?)?"
+# A number and the word after it (its unit, if the table lists it).
+SCALAR_RE = re.compile(rf"\s*({NUM}){_END}\s*{_UNIT}", re.IGNORECASE)
+# The same where the text is known to be whole (a reference answer, or one that ended with end-of-sequence): a
+# number may end the text ("Speed: 5.31, Turning angle: -2.5").
+SCALAR_WHOLE_RE = re.compile(rf"\s*({NUM})(?:{_END}|\Z)\s*{_UNIT}", re.IGNORECASE)
+# What may not follow a scalar (and its unit): another number, glued on by a unit ("2x5", "23.41 m/s5"), by a
+# digit-group mark ("1_000", "1'000"), as a range ("5-6 km/h", "5 to" is words) or a power of ten ("2.3×10^1",
+# "2.3 * 10"): the scalar read alone would be a wrong number ("5-6 km/h" had read 5 m/s).
+RUNS_ON_RE = re.compile(r"[_'’\-–]?\s*(?:[x×*·]\s*)?\d", re.IGNORECASE)
+
+
+def unit_key(unit: str | None) -> str:
+    """A unit as the tables hold it: lower-cased, without blanks ("KM / h" -> "km/h")."""
+    return _KEY.sub("", (unit or "").lower())
 
 
 def number_after(pattern: str, text: str, complete: bool = True) -> float | None:

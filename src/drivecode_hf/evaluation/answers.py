@@ -19,8 +19,17 @@ import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 
-from ..answer_text import ANGLE_WORDS, NUM, PAIR_RE, PT_RE, number_after
-from ..models.drivecode.number_text_drivecode import UNITS
+from ..answer_text import (
+    ANGLE_WORDS,
+    FIELD_UNITS,
+    PAIR_RE,
+    PT_RE,
+    RUNS_ON_RE,
+    SCALAR_RE,
+    SCALAR_WHOLE_RE,
+    number_after,
+    unit_key,
+)
 from ..models.drivecode.number_text_drivecode import format_number as _format_number
 
 __all__ = [
@@ -44,9 +53,6 @@ ANSWER_DECIMALS = 2
 N_WAYPOINTS = 6
 """Number of (x, y) waypoints an answer carries (0.5 s apart, 3 s horizon)."""
 
-# A number (`NUM`) that ends there: not cut off by the end of the text (a truncated answer) nor running on into
-# ".5" or ",234" (garbled).
-_END = r"(?=[^\d])(?!\.\d)(?!,\d)"
 # Each field's label, as a word (not the end of "Airspeed"); a field's text runs to the next label.
 _LABELS = {
     "speed": r"speed",
@@ -58,36 +64,11 @@ _LABELS = {
 }
 _LABEL_RE = {name: re.compile(rf"\b(?:{label})\s*:", re.IGNORECASE) for name, label in _LABELS.items()}
 _ANY_LABEL_RE = re.compile(rf"\b(?:{'|'.join(_LABELS.values())})\s*:", re.IGNORECASE)
-# The units a scalar may be written in -> the factor to the answer's unit (m/s, degrees, m/s^2): the processor's
-# own table (`UNITS`) for the field's kind, so that both read an answer alike; compared lower-cased and without
-# blanks ("KM / h" is "km/h"). A unit not listed (none, or "degrees" after Speed) is read in the answer's unit,
+# A scalar field's number and unit (`SCALAR_RE`; `SCALAR_WHOLE_RE` where the text is known to be whole), and what
+# may not follow it (`RUNS_ON_RE`: "5-6 km/h" had read 5 m/s), are the loaders' too (`answer_text`). Its unit is
+# converted to the answer's (m/s, degrees, m/s^2) with the processor's own table (`FIELD_UNITS`, from `UNITS`), so
+# that both read an answer alike. A unit not listed (none, or "degrees" after Speed) is read in the answer's unit,
 # as the processor reads a wrong unit.
-_FIELD_KINDS = {"speed": "speed", "steer": "angle", "accel": "acceleration"}
-_UNITS = {
-    name: {
-        re.sub(r"\s+", "", unit.lower()): factor
-        for unit, (kind, factor) in UNITS.items()
-        if kind == field_kind
-    }
-    for name, field_kind in _FIELD_KINDS.items()
-}
-# Its units of several words ("miles per hour"), tried before a one-word unit.
-_WORDED_UNITS = "|".join(
-    sorted(
-        (re.escape(u) for u, (k, _) in UNITS.items() if " " in u and k in _FIELD_KINDS.values()),
-        key=len,
-        reverse=True,
-    )
-)
-_UNIT = rf"((?:{_WORDED_UNITS})\b|[a-z°/^²]+(?:\s*/\s*[a-z]+)?(?:\s*(?:\^\s*2|²)|(?<=[s^])2)?)?"
-_SCALAR_RE = re.compile(rf"\s*({NUM}){_END}\s*{_UNIT}", re.IGNORECASE)
-# The same where the text is known to be whole (a reference answer, or one that ended with end-of-sequence): a
-# number may end the text ("Speed: 5.31, Turning angle: -2.5").
-_SCALAR_WHOLE_RE = re.compile(rf"\s*({NUM})(?:{_END}|\Z)\s*{_UNIT}", re.IGNORECASE)
-# What may not follow a scalar (and its unit): another number, glued on by a unit ("2x5", "23.41 m/s5"), by a
-# digit-group mark ("1_000", "1'000"), as a range ("5-6 km/h", "5 to" is words) or a power of ten ("2.3×10^1",
-# "2.3 * 10"): the scalar read alone would be a wrong number ("5-6 km/h" had read 5 m/s).
-_RUNS_ON_RE = re.compile(r"[_'’\-–]?\s*(?:[x×*·]\s*)?\d", re.IGNORECASE)
 
 
 def format_number(value: float, decimals: int = ANSWER_DECIMALS) -> str:
@@ -240,7 +221,7 @@ def _parse_fields(text: str, n_waypoints: int, complete: bool) -> tuple[ParsedAn
     """The fields of `text` and, field by field, why one failed (in field order)."""
     errors: dict[str, str] = {}
     out = ParsedAnswer(text=text)
-    scalar = _SCALAR_WHOLE_RE if complete else _SCALAR_RE
+    scalar = SCALAR_WHOLE_RE if complete else SCALAR_RE
     for name in ("speed", "steer", "accel"):
         field_text = _field_text(text, name)
         match = None if field_text is None else scalar.match(field_text)
@@ -251,14 +232,14 @@ def _parse_fields(text: str, n_waypoints: int, complete: bool) -> tuple[ParsedAn
                 else f"{name}: no number ({field_text.strip()[:30]!r})"
             )
             continue
-        if _RUNS_ON_RE.match(field_text, match.end()):  # "2x5", "1_000", "5-6 km/h", "2.3×10^1"
+        if RUNS_ON_RE.match(field_text, match.end()):  # "2x5", "1_000", "5-6 km/h", "2.3×10^1"
             errors[name] = f"{name}: unreadable number ({field_text.strip()[:30]!r})"
             continue
         value = _finite(match.group(1))
         if value is None:
             errors[name] = f"{name}: not a finite number ({match.group(1)!r})"
-        unit = re.sub(r"\s+", "", (match.group(2) or "").lower())  # "km / h" -> "km/h"
-        setattr(out, name, None if value is None else value * _UNITS[name].get(unit, 1.0))
+        unit = unit_key(match.group(2))  # "km / h" -> "km/h"
+        setattr(out, name, None if value is None else value * FIELD_UNITS[name].get(unit, 1.0))
 
     field_text = _field_text(text, "waypoints")
     if field_text is None and (trajectory := PT_RE.search(text)) is not None:
