@@ -5,7 +5,13 @@ import math
 import pytest
 from _helpers_data import ANSWER_TARGETS
 
-from drivecode_hf.evaluation.answers import ParsedAnswer, format_answer, format_number, parse_answer
+from drivecode_hf.evaluation.answers import (
+    ParsedAnswer,
+    format_answer,
+    format_number,
+    loose_field,
+    parse_answer,
+)
 
 TARGETS = ANSWER_TARGETS
 
@@ -160,6 +166,23 @@ def test_km_per_hours_reads_as_the_processor_reads_it():
     text = format_answer(TARGETS).replace("23.41 m/s", "90 km/hours")
     parsed = parse_answer(text)
     assert parsed.ok and parsed.speed == pytest.approx(25.0)
+
+
+def test_free_text_reads_the_field_word_as_a_whole_word():
+    """`loose_field` (the loaders' free-text reading, `number_after`) read "speed" inside "speeding" and "angle"
+    inside "triangle": "The car is speeding up because the light turned green 2 seconds ago" gave speed 2."""
+    for text in [
+        "The car is speeding up because the light turned green 2 seconds ago",
+        "It speeds up to 9",
+        "The speedometer shows 12",
+        "The airspeed is 3",
+    ]:
+        assert loose_field(text, "speed") is None, text
+    for text in ["It passes a triangle 3", "The rectangle 3", "An angled 3", "Of course it turns 3 times"]:
+        assert loose_field(text, "steer") is None, text
+    assert loose_field("It is speeding up: its speed is 4.2 and its course is 1.5", "speed") == 4.2
+    assert loose_field("It is speeding up: its speed is 4.2 and its course is 1.5", "steer") == 1.5
+    assert loose_field("Speed: 5.31, Turning angle: -2.5", "steer") == -2.5
 
 
 def test_format_answer_refuses_what_parse_answer_could_not_read_back():

@@ -446,6 +446,10 @@ def test_drivegpt4_controls_come_from_the_turn_that_states_them(tmp_path):
     row["conversations"][3]["value"] = "Because the road is clear"
     (s,) = load_drivegpt4_bddx(_write(tmp_path / "BDD_X_testing_label.json", [row]))
     assert (s["targets"]["speed"], s["targets"]["steer"]) == (4.2, 1.5)
+    # "speed" is a whole word: this justification's "speeding ... 2 seconds" had given speed 2 (and no steer).
+    row["conversations"][3]["value"] = "The car is speeding up because the light turned green 2 seconds ago"
+    (s,) = load_drivegpt4_bddx(_write(tmp_path / "BDD_X_testing_label.json", [row]))
+    assert (s["targets"]["speed"], s["targets"]["steer"]) == (4.2, 1.5)
 
 
 @pytest.mark.parametrize(

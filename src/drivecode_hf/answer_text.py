@@ -17,6 +17,7 @@ from .models.drivecode.number_text_drivecode import UNITS
 __all__ = [
     "ANGLE_WORDS",
     "FIELD_UNITS",
+    "FREE_TEXT_WORDS",
     "NUM",
     "PAIR_RE",
     "PT_RE",
@@ -33,8 +34,11 @@ NUM = r"[-+]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][-+]?\d+)?"
 PAIR_RE = re.compile(rf"\(\s*({NUM})\s*,\s*({NUM})\s*\)")
 # OmniDrive's trajectory, "[PT, (x1, y1), ..., (x6, y6)]"; the group is the text between "PT," and "]".
 PT_RE = re.compile(r"\[\s*PT\s*,([^\]]*)\]")
-# The words a free-text answer names the steering angle with ("the turning angle is -2.5"; BDD-X's course).
-ANGLE_WORDS = r"(?:turning\s+angle|course|steering(?:\s+angle)?|angle)"
+# The words a free-text answer names the steering angle with ("the turning angle is -2.5"; BDD-X's course), not
+# the idiom "of course".
+ANGLE_WORDS = r"(?:turning\s+angle|(?<!\bof\s)course|steering(?:\s+angle)?|angle)"
+# Each field's words in free text, matched as whole words (not "speeding", "speedometer", "triangle").
+FREE_TEXT_WORDS = {"speed": r"speed", "steer": ANGLE_WORDS}
 
 # A number (`NUM`) that ends there: not cut off by the end of the text (a truncated answer) nor running on into
 # ".5" or ",234" (garbled).
@@ -73,11 +77,14 @@ def unit_key(unit: str | None) -> str:
     return _KEY.sub("", (unit or "").lower())
 
 
-def number_after(pattern: str, text: str, complete: bool = True) -> float | None:
-    """The first number within 40 characters after `pattern` (a regex, any case) in `text`, or None (also for a
+def number_after(name: str, text: str, complete: bool = True) -> float | None:
+    """Field `name` (`speed` or `steer`) stated in free text, or None: the first number within 40 characters (and
+    no other number) after the field's word (`FREE_TEXT_WORDS`, a whole word, any case), or None (also for a
     number that is not finite); with `complete=False` not a number that ends the text (it may have been cut off).
     How a reference answer without labels states a value ("the speed is 5.31")."""
-    match = re.search(pattern + rf"[^0-9+\-.]{{0,40}}?({NUM})", text, re.IGNORECASE)
+    if name not in FREE_TEXT_WORDS:
+        raise ValueError(f"number_after: name must be one of {list(FREE_TEXT_WORDS)}, got {name!r}")
+    match = re.search(rf"\b(?:{FREE_TEXT_WORDS[name]})\b[^0-9+\-.]{{0,40}}?({NUM})", text, re.IGNORECASE)
     if match is None or (not complete and match.end(1) == len(text.rstrip())):
         return None
     value = float(match.group(1))

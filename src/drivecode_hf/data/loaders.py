@@ -29,7 +29,7 @@ from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
-from ..answer_text import ANGLE_WORDS, NUM, PAIR_RE, PT_RE, number_after
+from ..answer_text import NUM, PAIR_RE, PT_RE, number_after
 from ..models.drivecode.number_text_drivecode import NUMBER_TOKEN, runs_on
 
 __all__ = [
@@ -495,16 +495,16 @@ def _iter_pairs(conv: list[dict]) -> Iterable[tuple[str, str]]:
 
 def _bddx_controls(answers: list[str]) -> tuple[float | None, float | None]:
     """Speed and steer from the answer stating `Speed: <n>, Turning angle: <n>`, else the first with a number
-    after "speed"."""
+    after the word "speed" (not "speeding")."""
     # (`number_after` is also how evaluation's `loose_field` reads a value stated in free text)
     for answer in answers:
         match = _SPEED_LABEL_RE.search(answer)
         if match:
-            return float(match.group(1)), number_after(ANGLE_WORDS, answer)
+            return float(match.group(1)), number_after("steer", answer)
     for answer in answers:  # free text ("the speed is 5.3 m/s ..."): only when no answer states the values
-        speed = number_after(r"speed", answer)
+        speed = number_after("speed", answer)
         if speed is not None:  # (not an action "at a constant speed" before the answer that gives it)
-            return speed, number_after(ANGLE_WORDS, answer)
+            return speed, number_after("steer", answer)
     return None, None
 
 
@@ -515,7 +515,8 @@ def load_drivegpt4_bddx(path: str | Path, image_suffix: str = ".png") -> list[di
     action ..."), `justification` from the "Why ..." turn, `speed` (m/s) and `steer` (BDD-X course / turning
     angle, degrees) from the answer that states them (`"Speed: 5.31, Turning angle: -2.5"`: the first answer
     with `speed:` and a number; only without one, the first answer with a number after "speed"), the numbers
-    after "speed" and after "turning angle"/"course"/"angle". `accel` and `waypoints` stay `None` (BDD-X has no
+    after the words (whole words: not "speeding", "triangle") "speed" and "turning angle"/"course"/"steering"/
+    "angle". `accel` and `waypoints` stay `None` (BDD-X has no
     waypoints). Frames: `image` `"<clip>.png"` + `idx_list` (integers) give `images = ["<clip>_<idx>.png",
     ...]`; without `idx_list`, `image` itself; a row's `images` are kept after them.
 

@@ -20,8 +20,8 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 
 from ..answer_text import (
-    ANGLE_WORDS,
     FIELD_UNITS,
+    FREE_TEXT_WORDS,
     PAIR_RE,
     PT_RE,
     RUNS_ON_RE,
@@ -276,20 +276,20 @@ def parse_answers(texts: Sequence[str], n_waypoints: int = N_WAYPOINTS) -> list[
 
 
 # The loaders' free-text reading (`data.loaders`, `number_after`): "the speed is 5.31 and the turning angle is -2.5"
-# gives the first number within 40 characters after "speed" / an angle word; a trajectory without "[PT, ...]" is
-# every (x, y) pair.
-_LOOSE_WORDS = {"speed": r"speed", "steer": ANGLE_WORDS}
+# gives the first number within 40 characters after the word "speed" / an angle word; a trajectory without
+# "[PT, ...]" is every (x, y) pair.
 
 
 def loose_field(text: str, name: str, n_waypoints: int = N_WAYPOINTS, complete: bool = True) -> object:
     """Field `name` (`speed`, `steer` or `waypoints`) of a free-text answer, read as the loaders read a reference
-    answer without labels: the number after "speed" / an angle word, or every `(x, y)` pair (exactly
-    `n_waypoints`, all finite); None when it is not there. (`parse_answer` reads the labelled format.)"""
+    answer without labels: the number after the word "speed" / an angle word (`number_after`; not "speeding"
+    or "triangle"), or every `(x, y)` pair (exactly `n_waypoints`, all finite); None when it is not there.
+    (`parse_answer` reads the labelled format.)"""
     if name == "waypoints":
         pairs = [(float(x), float(y)) for x, y in PAIR_RE.findall(text)]
         ok = len(pairs) == n_waypoints and all(math.isfinite(v) for pair in pairs for v in pair)
         return pairs if ok else None
-    return number_after(_LOOSE_WORDS[name], text, complete) if name in _LOOSE_WORDS else None
+    return number_after(name, text, complete) if name in FREE_TEXT_WORDS else None
 
 
 _TEXT_FIELDS = ("action", "justification")
