@@ -185,6 +185,48 @@ def test_free_text_reads_the_field_word_as_a_whole_word():
     assert loose_field("Speed: 5.31, Turning angle: -2.5", "steer") == -2.5
 
 
+def test_free_text_reads_units_and_refuses_what_parse_answer_refuses():
+    """`loose_field` / `number_after` read the number as written: "the speed is 20 km/h" gave 20 (targets are m/s),
+    "a turning angle of 0.1 rad" 0.1 (targets are degrees), and the start of a number running on into another
+    ("5-6 km/h" gave 5, "1_000" 1). They read units as `parse_answer` does, and a number they cannot read is None."""
+    for text, want in [
+        ("The speed is 20 km/h.", 20 / 3.6),
+        ("It drives at a speed of 30 mph", 30 * 0.44704),
+        ("Its speed is 36 kilometers per hour and rising", 10.0),
+        ("The speed is 5.31 and the turning angle is -2.5", 5.31),  # a word that is no unit: the field's
+        ("Speed: 5.31, Turning angle: -2.5", 5.31),
+    ]:
+        assert loose_field(text, "speed") == pytest.approx(want), text
+    for labelled in ("Speed: 20 km/h.", "Speed: 30 MPH.", "Steering: 0.1 rad."):  # as parse_answer reads them
+        parsed = parse_answer(labelled)
+        assert (
+            loose_field(labelled, "speed") == parsed.speed and loose_field(labelled, "steer") == parsed.steer
+        )
+    for text, want in [
+        ("A turning angle of 0.1 rad", math.degrees(0.1)),
+        ("The steering angle is 3 degrees", 3.0),
+        ("It turns at a course of -2.5°", -2.5),
+    ]:
+        assert loose_field(text, "steer") == pytest.approx(want), text
+    for text in [
+        "The speed is 5-6 km/h",
+        "The speed is 1_000",
+        "The speed is 1,234 m/s",
+        "The speed is 23.41.3",
+        "The speed is 2.3×10^1",
+        "The speed is 2x5",
+        "The speed is 1e999",
+        "The speed drops, the car ahead is 5 m away",  # another quantity near the word: not a speed of 5 m/s
+        "Its speed is 5 degrees",
+        "The speed is 9 m/s^2",
+    ]:
+        assert loose_field(text, "speed") is None, text
+    assert loose_field("The turning angle is 3 deg/s", "steer") is None
+    assert loose_field("The speed is 5.31", "speed", complete=False) is None  # may have been cut off
+    assert loose_field("The speed is 20 km", "speed", complete=False) is None  # "20 km/h" cut off
+    assert loose_field("The speed is 20 km/h.", "speed", complete=False) == pytest.approx(20 / 3.6)
+
+
 def test_format_answer_refuses_what_parse_answer_could_not_read_back():
     with pytest.raises(ValueError, match="5 waypoints; an answer carries 6"):
         format_answer({**TARGETS, "waypoints": TARGETS["waypoints"][:5]})

@@ -1,6 +1,7 @@
 """Loaders on hand-written rows: LLaVA JSON, DriveGPT4 BDD-X labels, OmniDrive path_data; malformed rows."""
 
 import json
+import math
 import re
 import warnings
 
@@ -450,6 +451,25 @@ def test_drivegpt4_controls_come_from_the_turn_that_states_them(tmp_path):
     row["conversations"][3]["value"] = "The car is speeding up because the light turned green 2 seconds ago"
     (s,) = load_drivegpt4_bddx(_write(tmp_path / "BDD_X_testing_label.json", [row]))
     assert (s["targets"]["speed"], s["targets"]["steer"]) == (4.2, 1.5)
+
+
+@pytest.mark.parametrize(
+    "answer, speed, steer",
+    [
+        # units are read as parse_answer reads them (these had given 20 m/s and 0.1 degrees, and 30 m/s)
+        ("Speed: 20 km/h, Turning angle: 0.1 rad", 20 / 3.6, math.degrees(0.1)),
+        ("It drives at a speed of 30 mph with a course of 2 degrees", 30 * 0.44704, 2.0),
+        # a number running on into another is no target (these had given 5 and 1)
+        ("Speed: 5-6 km/h, Turning angle: 2", None, 2.0),
+        ("The speed is 1_000 and the turning angle is 2", None, None),
+    ],
+)
+def test_drivegpt4_controls_are_read_in_their_units(tmp_path, answer, speed, steer):
+    row = json.loads(json.dumps(BDDX_ROW))
+    row["conversations"][5]["value"] = answer
+    (s,) = load_drivegpt4_bddx(_write(tmp_path / "BDD_X_testing_label.json", [row]))
+    assert s["targets"]["speed"] == (None if speed is None else pytest.approx(speed))
+    assert s["targets"]["steer"] == (None if steer is None else pytest.approx(steer))
 
 
 @pytest.mark.parametrize(

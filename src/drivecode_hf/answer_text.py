@@ -52,6 +52,8 @@ FIELD_UNITS = {
     name: {_KEY.sub("", unit.lower()): factor for unit, (kind, factor) in UNITS.items() if kind == field_kind}
     for name, field_kind in _FIELD_KINDS.items()
 }
+# Every unit of the table -> its kind (a free-text number in another kind's unit is another quantity).
+_UNIT_KINDS = {_KEY.sub("", unit.lower()): kind for unit, (kind, _) in UNITS.items()}
 # Its units of several words ("miles per hour"), tried before a one-word unit.
 _WORDED_UNITS = "|".join(
     sorted(
@@ -78,14 +80,26 @@ def unit_key(unit: str | None) -> str:
 
 
 def number_after(name: str, text: str, complete: bool = True) -> float | None:
-    """Field `name` (`speed` or `steer`) stated in free text, or None: the first number within 40 characters (and
-    no other number) after the field's word (`FREE_TEXT_WORDS`, a whole word, any case), or None (also for a
-    number that is not finite); with `complete=False` not a number that ends the text (it may have been cut off).
-    How a reference answer without labels states a value ("the speed is 5.31")."""
+    """Field `name` (`speed` or `steer`) stated in free text, in the field's unit (m/s, degrees), or None.
+
+    How a reference answer without labels states a value ("the speed is 5.31", "a turning angle of 0.1 rad"): the
+    first number within 40 characters (and no other number) after the field's word (`FREE_TEXT_WORDS`, a whole
+    word, any case). Its unit is read as `parse_answer` reads a labelled field's ("20 km/h" is 5.56 m/s, "0.1 rad"
+    5.73 degrees; a word that is no unit, "5.31 and", is the field's unit). None, a field that cannot be read
+    rather than a wrong number, when that number runs on into another ("5-6 km/h", "1_000", "1,234", "2.3×10^1"),
+    is not finite, or is in a unit of another kind ("speed ... 5 m", "2 seconds": in free text the number near the
+    word may be another quantity); with `complete=False` also when the number or the word after it ends the text
+    (it may have been cut off: "20 km" of "20 km/h").
+    """
     if name not in FREE_TEXT_WORDS:
         raise ValueError(f"number_after: name must be one of {list(FREE_TEXT_WORDS)}, got {name!r}")
-    match = re.search(rf"\b(?:{FREE_TEXT_WORDS[name]})\b[^0-9+\-.]{{0,40}}?({NUM})", text, re.IGNORECASE)
-    if match is None or (not complete and match.end(1) == len(text.rstrip())):
+    word = re.search(rf"\b(?:{FREE_TEXT_WORDS[name]})\b[^0-9+\-.]{{0,40}}?(?={NUM})", text, re.IGNORECASE)
+    match = None if word is None else SCALAR_WHOLE_RE.match(text, word.end())
+    if match is None or RUNS_ON_RE.match(text, match.end()):
         return None
+    if not complete and max(match.end(1), match.end(2)) >= len(text.rstrip()):
+        return None
+    unit = unit_key(match.group(2))
+    factor = FIELD_UNITS[name].get(unit, None if unit in _UNIT_KINDS else 1.0)
     value = float(match.group(1))
-    return value if math.isfinite(value) else None
+    return value * factor if factor is not None and math.isfinite(value) else None

@@ -495,12 +495,13 @@ def _iter_pairs(conv: list[dict]) -> Iterable[tuple[str, str]]:
 
 def _bddx_controls(answers: list[str]) -> tuple[float | None, float | None]:
     """Speed and steer from the answer stating `Speed: <n>, Turning angle: <n>`, else the first with a number
-    after the word "speed" (not "speeding")."""
+    after the word "speed" (not "speeding"); each in the field's unit (m/s, degrees), None where it cannot be
+    read."""
     # (`number_after` is also how evaluation's `loose_field` reads a value stated in free text)
     for answer in answers:
         match = _SPEED_LABEL_RE.search(answer)
-        if match:
-            return float(match.group(1)), number_after("steer", answer)
+        if match:  # (its number, read from the label on: "Speed: 20 km/h" is 5.56 m/s, "Speed: 5-6" None)
+            return number_after("speed", answer[match.start() :]), number_after("steer", answer)
     for answer in answers:  # free text ("the speed is 5.3 m/s ..."): only when no answer states the values
         speed = number_after("speed", answer)
         if speed is not None:  # (not an action "at a constant speed" before the answer that gives it)
@@ -516,7 +517,9 @@ def load_drivegpt4_bddx(path: str | Path, image_suffix: str = ".png") -> list[di
     angle, degrees) from the answer that states them (`"Speed: 5.31, Turning angle: -2.5"`: the first answer
     with `speed:` and a number; only without one, the first answer with a number after "speed"), the numbers
     after the words (whole words: not "speeding", "triangle") "speed" and "turning angle"/"course"/"steering"/
-    "angle". `accel` and `waypoints` stay `None` (BDD-X has no
+    "angle", in their units as `parse_answer` reads them (`"Speed: 20 km/h, Turning angle: 0.1 rad"` is 5.56 m/s
+    and 5.73 degrees); `None`, rather than a wrong target, for a number running on into another (`"5-6 km/h"`,
+    `"1_000"`) or in another kind's unit (`"speed ... 5 m"`). `accel` and `waypoints` stay `None` (BDD-X has no
     waypoints). Frames: `image` `"<clip>.png"` + `idx_list` (integers) give `images = ["<clip>_<idx>.png",
     ...]`; without `idx_list`, `image` itself; a row's `images` are kept after them.
 
