@@ -227,6 +227,22 @@ def test_free_text_reads_units_and_refuses_what_parse_answer_refuses():
     assert loose_field("The speed is 20 km/h.", "speed", complete=False) == pytest.approx(20 / 3.6)
 
 
+def test_free_text_reads_no_number_of_another_clause_or_a_limit():
+    """The first number within 40 characters after "speed" was read whatever lay between: "The speed limit of 25
+    mph, going 10 m/s" gave 11.18 m/s (the limit), "The speed is five, 3 cars ahead" 3. None is a failed field."""
+    for text in [
+        "The speed limit of 25 mph, going 10 m/s",
+        "The speed is within the speed limit of 25",
+        "It keeps its speed below the limit of 25 mph",
+        "Its speed, under the speed limit of 25, is 4.2",
+        "The speed is five, 3 cars ahead",
+        "The speed is low; 3 cars ahead",
+    ]:
+        assert loose_field(text, "speed") is None, text
+    assert loose_field("Under the speed limit of 25 mph, its speed is 10 m/s", "speed") == 10.0
+    assert loose_field("The steering is straight, 2 cars ahead", "steer") is None
+
+
 def test_format_answer_refuses_what_parse_answer_could_not_read_back():
     with pytest.raises(ValueError, match="5 waypoints; an answer carries 6"):
         format_answer({**TARGETS, "waypoints": TARGETS["waypoints"][:5]})

@@ -73,6 +73,11 @@ SCALAR_WHOLE_RE = re.compile(rf"\s*({NUM})(?:{_END}|\Z)\s*{_UNIT}", re.IGNORECAS
 # "2.3 * 10"): the scalar read alone would be a wrong number ("5-6 km/h" had read 5 m/s).
 RUNS_ON_RE = re.compile(r"[_'’\-–]?\s*(?:[x×*·]\s*)?\d", re.IGNORECASE)
 
+# The text between a free-text field's word and its number: at most 40 characters, no other number, within the
+# clause (no ".", ",", ";", "!", "?": "the speed is five, 3 cars ahead" is no speed of 3) and no limit ("the speed
+# limit of 25 mph", "its speed is below the limit of 25": another speed than the car's).
+_WINDOW = r"(?:(?!limit)[^0-9+\-.,;!?]){0,40}?"
+
 
 def unit_key(unit: str | None) -> str:
     """A unit as the tables hold it: lower-cased, without blanks ("KM / h" -> "km/h")."""
@@ -83,17 +88,18 @@ def number_after(name: str, text: str, complete: bool = True) -> float | None:
     """Field `name` (`speed` or `steer`) stated in free text, in the field's unit (m/s, degrees), or None.
 
     How a reference answer without labels states a value ("the speed is 5.31", "a turning angle of 0.1 rad"): the
-    first number within 40 characters (and no other number) after the field's word (`FREE_TEXT_WORDS`, a whole
-    word, any case). Its unit is read as `parse_answer` reads a labelled field's ("20 km/h" is 5.56 m/s, "0.1 rad"
-    5.73 degrees; a word that is no unit, "5.31 and", is the field's unit). None, a field that cannot be read
-    rather than a wrong number, when that number runs on into another ("5-6 km/h", "1_000", "1,234", "2.3×10^1"),
-    is not finite, or is in a unit of another kind ("speed ... 5 m", "2 seconds": in free text the number near the
-    word may be another quantity); with `complete=False` also when the number or the word after it ends the text
-    (it may have been cut off: "20 km" of "20 km/h").
+    first number after the field's word (`FREE_TEXT_WORDS`, a whole word, any case) within 40 characters of it in
+    the same clause, with no other number or a limit between ("the speed limit is 25" is no speed). Its unit is
+    read as `parse_answer` reads a labelled field's ("20 km/h" is 5.56 m/s, "0.1 rad" 5.73 degrees; a word that
+    is no unit, "5.31 and", is the field's unit). None, a field that cannot be read rather than a wrong number,
+    when that number runs on into another ("5-6 km/h", "1_000", "1,234", "2.3×10^1"), is not finite, or is in a
+    unit of another kind ("speed ... 5 m", "2 seconds": in free text the number near the word may be another
+    quantity); with `complete=False` also when the number or the word after it ends the text (it may have been
+    cut off: "20 km" of "20 km/h").
     """
     if name not in FREE_TEXT_WORDS:
         raise ValueError(f"number_after: name must be one of {list(FREE_TEXT_WORDS)}, got {name!r}")
-    word = re.search(rf"\b(?:{FREE_TEXT_WORDS[name]})\b[^0-9+\-.]{{0,40}}?(?={NUM})", text, re.IGNORECASE)
+    word = re.search(rf"\b(?:{FREE_TEXT_WORDS[name]})\b{_WINDOW}(?={NUM})", text, re.IGNORECASE)
     match = None if word is None else SCALAR_WHOLE_RE.match(text, word.end())
     if match is None or RUNS_ON_RE.match(text, match.end()):
         return None

@@ -512,16 +512,17 @@ def _bddx_controls(answers: list[str]) -> tuple[float | None, float | None]:
 def load_drivegpt4_bddx(path: str | Path, image_suffix: str = ".png") -> list[dict]:
     """Load a DriveGPT4 BDD-X label file into the sample schema (one sample per clip, all turns kept).
 
-    Targets come from the answers: `action` from the turn whose question asks for the action ("What is the
-    action ..."), `justification` from the "Why ..." turn, `speed` (m/s) and `steer` (BDD-X course / turning
-    angle, degrees) from the answer that states them (`"Speed: 5.31, Turning angle: -2.5"`: the first answer
-    with `speed:` and a number; only without one, the first answer with a number after "speed"), the numbers
-    after the words (whole words: not "speeding", "triangle") "speed" and "turning angle"/"course"/"steering"/
-    "angle", in their units as `parse_answer` reads them (`"Speed: 20 km/h, Turning angle: 0.1 rad"` is 5.56 m/s
-    and 5.73 degrees); `None`, rather than a wrong target, for a number running on into another (`"5-6 km/h"`,
-    `"1_000"`) or in another kind's unit (`"speed ... 5 m"`). `accel` and `waypoints` stay `None` (BDD-X has no
-    waypoints). Frames: `image` `"<clip>.png"` + `idx_list` (integers) give `images = ["<clip>_<idx>.png",
-    ...]`; without `idx_list`, `image` itself; a row's `images` are kept after them.
+    Targets come from the answers: `action` from the turn whose question asks for the action ("What is the action
+    ..."), `justification` from the "Why ..." turn, `speed` (m/s) and `steer` (BDD-X course / turning angle,
+    degrees) from the answer that states them (`"Speed: 5.31, Turning angle: -2.5"`: the first answer with
+    `speed:` and a number; only without one, the first answer with a number after "speed"), the numbers after the
+    words (whole words: not "speeding", "triangle") "speed" and "turning angle"/"course"/"steering"/"angle", in
+    their units as `parse_answer` reads them (`"Speed: 20 km/h, Turning angle: 0.1 rad"` is 5.56 m/s and 5.73
+    degrees); `None`, rather than a wrong target, for a number running on into another (`"5-6 km/h"`, `"1_000"`)
+    or in another kind's unit (`"speed ... 5 m"`); in free text only a number in the word's clause with no limit
+    between (not `"the speed limit of 25 mph"`). `accel` and `waypoints` stay `None` (BDD-X has no waypoints).
+    Frames: `image` `"<clip>.png"` + `idx_list` (integers) give `images = ["<clip>_<idx>.png", ...]`; without
+    `idx_list`, `image` itself; a row's `images` are kept after them.
 
     Args:
         path (`str` or `Path`): e.g. `BDD_X_testing_label.json`.
