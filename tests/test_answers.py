@@ -243,6 +243,27 @@ def test_free_text_reads_no_number_of_another_clause_or_a_limit():
     assert loose_field("The steering is straight, 2 cars ahead", "steer") is None
 
 
+def test_a_unit_cut_off_by_the_end_of_the_text_fails_its_field():
+    """An answer that may be cut off (no end-of-sequence) read "Speed: 72 km" (of "72 km/h") as 72 m/s and
+    "Steering: 0.1 ra" (of "0.1 rad") as 0.1 degrees: the unit still to come was read as the answer's."""
+    for text, name in [
+        ("Speed: 72 km", "speed"),
+        ("Speed: 72 ", "speed"),
+        ("Speed: 5 m", "speed"),  # "5 mph" as well as "5 m/s"
+        ("Speed: 20 m/s. Steering: 0.1 ra", "steer"),
+        ("Speed: 20 m/s. Steering: 1.0 deg. Acceleration: 0.3 m/s", "accel"),  # "m/s^2" cut off
+    ]:
+        parsed = parse_answer(text)
+        assert getattr(parsed, name) is None and name in parsed.failed_fields, text
+        assert "cut off" in parsed.error, parsed.error
+    assert parse_answer("Speed: 72 km", complete=True).speed == 72.0  # whole: a wrong unit keeps the label
+    assert parse_answer("Speed: 72 km/h").speed == pytest.approx(20.0)  # a unit of the field is whole
+    assert parse_answer("Speed: 72 km/h. Steering: 0.1 rad").steer == pytest.approx(math.degrees(0.1))
+    assert parse_answer("Speed: 72 km Steering: 1.0.").speed == 72.0  # not at the end: not cut off
+    assert loose_field("The speed is 20 km", "speed", complete=False) is None
+    assert loose_field("The speed is 20 km/h", "speed", complete=False) == pytest.approx(20 / 3.6)
+
+
 def test_format_answer_refuses_what_parse_answer_could_not_read_back():
     with pytest.raises(ValueError, match="5 waypoints; an answer carries 6"):
         format_answer({**TARGETS, "waypoints": TARGETS["waypoints"][:5]})

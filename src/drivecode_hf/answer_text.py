@@ -94,8 +94,8 @@ def number_after(name: str, text: str, complete: bool = True) -> float | None:
     is no unit, "5.31 and", is the field's unit). None, a field that cannot be read rather than a wrong number,
     when that number runs on into another ("5-6 km/h", "1_000", "1,234", "2.3×10^1"), is not finite, or is in a
     unit of another kind ("speed ... 5 m", "2 seconds": in free text the number near the word may be another
-    quantity); with `complete=False` also when the number or the word after it ends the text (it may have been
-    cut off: "20 km" of "20 km/h").
+    quantity); with `complete=False` also when the number, or a word after it that is no unit of the field, ends
+    the text (it may have been cut off: "20 km" of "20 km/h"), as `parse_answer` reads it.
     """
     if name not in FREE_TEXT_WORDS:
         raise ValueError(f"number_after: name must be one of {list(FREE_TEXT_WORDS)}, got {name!r}")
@@ -103,9 +103,12 @@ def number_after(name: str, text: str, complete: bool = True) -> float | None:
     match = None if word is None else SCALAR_WHOLE_RE.match(text, word.end())
     if match is None or RUNS_ON_RE.match(text, match.end()):
         return None
-    if not complete and max(match.end(1), match.end(2)) >= len(text.rstrip()):
-        return None
     unit = unit_key(match.group(2))
+    if not complete and (
+        match.end(1) >= len(text.rstrip())
+        or (unit not in FIELD_UNITS[name] and match.end(2) >= len(text.rstrip()))
+    ):
+        return None
     factor = FIELD_UNITS[name].get(unit, None if unit in _UNIT_KINDS else 1.0)
     value = float(match.group(1))
     return value * factor if factor is not None and math.isfinite(value) else None

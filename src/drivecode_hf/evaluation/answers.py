@@ -182,14 +182,20 @@ def _finite(text: str) -> float | None:
     return value if math.isfinite(value) else None
 
 
-def _field_text(text: str, name: str) -> str | None:
-    """The text of field `name`: from after its first label to the next field's label (or the end); None when the
-    label is not there. Plain scans, linear in the text (no backtracking over long whitespace runs)."""
+def _field_span(text: str, name: str) -> tuple[int, int] | None:
+    """Where the text of field `name` lies: from after its first label to the next field's label (or the end);
+    None when the label is not there. Plain scans, linear in the text (no backtracking over long whitespace runs)."""
     label = _LABEL_RE[name].search(text)
     if label is None:
         return None
     after = _ANY_LABEL_RE.search(text, label.end())
-    return text[label.end() : after.start() if after else len(text)]
+    return label.end(), after.start() if after else len(text)
+
+
+def _field_text(text: str, name: str) -> str | None:
+    """The text of field `name` (`_field_span`), or None."""
+    span = _field_span(text, name)
+    return None if span is None else text[span[0] : span[1]]
 
 
 def parse_answer(text: str, n_waypoints: int = N_WAYPOINTS, complete: bool = False) -> ParsedAnswer:
@@ -204,7 +210,8 @@ def parse_answer(text: str, n_waypoints: int = N_WAYPOINTS, complete: bool = Fal
         complete (`bool`, *optional*, defaults to `False`): `text` is known to be the whole answer (a reference
             answer, or a generated one that ended with end-of-sequence), so a number that ends it is read
             (``"Turning angle: -2.5"``). Otherwise such a number may have been cut off by the token budget and
-            its field fails.
+            its field fails, as does one followed by only blanks or by a word that ends the text and is no unit of
+            the field (its unit may have been cut off: ``"Speed: 72 km"`` of ``"72 km/h"``).
     """
     if not isinstance(text, str):
         return ParsedAnswer(
@@ -223,7 +230,8 @@ def _parse_fields(text: str, n_waypoints: int, complete: bool) -> tuple[ParsedAn
     out = ParsedAnswer(text=text)
     scalar = SCALAR_WHOLE_RE if complete else SCALAR_RE
     for name in ("speed", "steer", "accel"):
-        field_text = _field_text(text, name)
+        span = _field_span(text, name)
+        field_text = None if span is None else text[span[0] : span[1]]
         match = None if field_text is None else scalar.match(field_text)
         if match is None:
             errors[name] = (
@@ -239,6 +247,12 @@ def _parse_fields(text: str, n_waypoints: int, complete: bool) -> tuple[ParsedAn
         if value is None:
             errors[name] = f"{name}: not a finite number ({match.group(1)!r})"
         unit = unit_key(match.group(2))  # "km / h" -> "km/h"
+        end = span[0] + max(match.end(1), match.end(2))
+        if not complete and unit not in FIELD_UNITS[name] and end >= len(text.rstrip()):
+            # the number, or a word after it that is no unit of the field, ends a text that may be cut off: its
+            # unit may be to come ("72 km" of "72 km/h", "72 " of "72 km/h"), not 72 m/s
+            errors[name] = f"{name}: cut off after its number ({field_text.strip()[:30]!r})"
+            continue
         setattr(out, name, None if value is None else value * FIELD_UNITS[name].get(unit, 1.0))
 
     field_text = _field_text(text, "waypoints")
