@@ -54,7 +54,7 @@ FIELD_UNITS = {
 }
 # Every unit of the table -> its kind (a free-text number in another kind's unit is another quantity).
 _UNIT_KINDS = {_KEY.sub("", unit.lower()): kind for unit, (kind, _) in UNITS.items()}
-# Its units of several words ("miles per hour"), tried before a one-word unit.
+# The units of several words ("miles per hour"), tried before a one-word unit.
 _WORDED_UNITS = "|".join(
     sorted(
         (re.escape(u) for u, (k, _) in UNITS.items() if " " in u and k in _FIELD_KINDS.values()),
