@@ -142,6 +142,46 @@ def test_save_killed_by_file_size_limit_leaves_previous_checkpoint(checkpoint_a)
     assert all(p.name.startswith(".ckpt.tmp-") for p in folder.parent.iterdir() if p.name != "ckpt")
 
 
+@pytest.mark.skipif(os.name != "posix", reason="liveness by PID and flock: POSIX")
+def test_a_killed_saves_staging_folder_is_removed_by_the_next_save(checkpoint_a, processor, capsys):
+    # Before, `kill -9` during a save (an OOM kill) left `.ckpt.tmp-*`, a whole checkpoint, beside the folder for good.
+    folder, state_a = checkpoint_a
+    code = textwrap.dedent(
+        f"""
+        import sys, time
+        from drivecode_hf import DriveCodeForCausalLM, DriveCodeProcessor, save_drivecode_folder
+        from drivecode_hf.models.drivecode import pipeline_drivecode
+        folder = {str(folder)!r}
+        processor = DriveCodeProcessor.from_pretrained(folder)
+        model = DriveCodeForCausalLM.from_pretrained(folder)
+        def written(staging):  # every file written: block there, as a slow disk or a big model would
+            print("WRITTEN", flush=True)
+            time.sleep(600)
+        pipeline_drivecode.check_drivecode_folder = written
+        save_drivecode_folder(model, processor, folder)
+        """
+    )
+    env = dict(os.environ, HF_HUB_OFFLINE="1", OMP_NUM_THREADS="1")
+    child = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, env=env)
+    try:
+        assert child.stdout.readline().strip() == "WRITTEN"
+        (left,) = [p for p in folder.parent.iterdir() if p.name.startswith(".ckpt.tmp-")]
+        assert (left / "model.safetensors").is_file()
+        model_b = _model(processor, seed=1, mode="xval")
+        save_drivecode_folder(model_b, processor, folder)  # the writer still runs: its folder stays
+        assert left.is_dir()
+    finally:
+        child.kill()
+        child.wait()
+        child.stdout.close()
+    save_drivecode_folder(model_b, processor, folder)
+    _assert_loads_as(folder, {k: v.clone() for k, v in model_b.state_dict().items()}, mode="xval")
+    _no_leftovers(folder)
+    err = capsys.readouterr().err
+    assert f"note: {left}: left by process {child.pid} of this host, which no longer runs" in err
+    assert "removed it" in err
+
+
 def test_successful_save_replaces_checkpoint_and_keeps_foreign_files(checkpoint_a, processor):
     folder, _ = checkpoint_a
     (folder / "README.md").write_text("my notes")

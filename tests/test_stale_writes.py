@@ -116,3 +116,44 @@ def test_a_dataset_moved_aside_by_a_killed_replace_is_kept_while_it_is_the_only_
     assert "kept: it holds the dataset" in capsys.readouterr().err
     _dataset(out)  # now `data` holds a dataset: the one aside was being deleted
     assert not aside.exists()
+
+
+def test_a_saves_staging_folders_are_judged_as_atomic_file_judges_its_own(tmp_path, capsys):
+    # `save_drivecode_folder` (remote code: no `drivecode_hf`) names its staging folder and removes a killed save's
+    # with a copy of `remove_stale`'s rule: both must keep and remove the same folders.
+    import fcntl
+
+    from drivecode_hf.atomic_file import remove_stale
+    from drivecode_hf.models.drivecode.pipeline_drivecode import _remove_killed_saves, _writer_tag
+
+    assert _writer_tag() == writer_tag()
+    dead = _dead_pid()
+    names = {
+        f".ckpt.tmp-{_tag(dead)}.ab_c1234": "removed",  # (mkdtemp's random part may hold "_")
+        f".ckpt.tmp-{_tag(dead)}.locked12": "kept",  # a writer of another process space under this host name
+        f".ckpt.tmp-{dead}@another-host.abcd1234": "kept",
+        f".ckpt.tmp-{writer_tag()}.abcd1234": "kept",  # this process: a save going on
+        ".ckpt.tmp-abcd1234": "kept",  # an older version's: its writer is unknown
+        f".ckpt2.tmp-{_tag(dead)}.abcd1234": "kept",  # another folder's
+        f".ckpt.old-{_tag(dead)}.abcd1234": "kept",  # the replaced checkpoint moved aside: not a staging folder
+    }
+    left = {}
+    for how, clean in [("remote", lambda d: _remove_killed_saves(str(d), "ckpt")),
+                       ("atomic_file", lambda d: remove_stale(d, ".ckpt.tmp-"))]:  # fmt: skip
+        folder = tmp_path / how
+        for name in names:
+            (folder / name).mkdir(parents=True)
+            (folder / name / "model.safetensors").write_bytes(b"weights")
+        fd = os.open(folder / f".ckpt.tmp-{_tag(dead)}.locked12", os.O_RDONLY)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+            clean(folder)
+        finally:
+            os.close(fd)
+        left[how] = sorted(p.name for p in folder.iterdir())
+    assert left["remote"] == left["atomic_file"] == sorted(n for n, fate in names.items() if fate == "kept")
+    err = capsys.readouterr().err
+    assert (
+        f"note: {tmp_path / 'remote' / f'.ckpt.tmp-{_tag(dead)}.ab_c1234'}: left by process {dead} of this host"
+        in err
+    )

@@ -14,8 +14,11 @@ import fnmatch
 import json
 import math
 import os
+import re
 import shutil
+import socket
 import stat
+import sys
 import tempfile
 from typing import Any
 
@@ -488,7 +491,9 @@ def save_drivecode_folder(model, processor, save_directory: str | os.PathLike, *
     The checkpoint is written to a temporary folder beside `save_directory`, checked for completeness
     ([`check_drivecode_folder`]), and renamed into place; a save that fails or is killed midway leaves a
     previous checkpoint there whole (at worst, killed between the two renames, the folder is missing and the
-    previous checkpoint sits beside it as `.<name>.old-*`). Entries of the replaced folder that are not parts of
+    previous checkpoint sits beside it as `.<name>.old-*`). A save killed outright (`kill -9`, the OOM killer) leaves
+    its temporary folder `.<name>.tmp-<PID>@<HOST>.*`: the next save into the same place removes it, saying so on
+    stderr, once that process no longer runs. Entries of the replaced folder that are not parts of
     a checkpoint (a README, logs, `checkpoint-*` folders) are moved into the new one; a PEFT adapter saved there
     (`adapter_config.json`, `adapter_model.safetensors`) is a part, since loading would apply it to the new weights.
 
@@ -520,8 +525,12 @@ def save_drivecode_folder(model, processor, save_directory: str | os.PathLike, *
         raise ValueError(f"save_drivecode_folder: {target} exists and is not a folder.")
     parent, name = os.path.split(target)
     os.makedirs(parent, exist_ok=True)
-    staging = tempfile.mkdtemp(prefix=f".{name}.tmp-", dir=parent)
+    _remove_killed_saves(parent, name)
+    staging = tempfile.mkdtemp(prefix=f".{name}.tmp-{_writer_tag()}.", dir=parent)
+    lock = None
     try:
+        # Held while it is written: `_remove_killed_saves` leaves a locked folder alone.
+        lock = _lock(staging)
         # mkdtemp makes it 0700: keep the replaced folder's mode, else an ordinary folder's (the umask's).
         mask = os.umask(0)
         os.umask(mask)
@@ -546,8 +555,67 @@ def save_drivecode_folder(model, processor, save_directory: str | os.PathLike, *
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
+    finally:
+        if lock is not None:
+            os.close(lock)
     if hub.pop("push_to_hub", False):  # (the repo named as the folder was given, not its symlink's target)
         _upload_folder(target, os.path.basename(os.path.normpath(os.fspath(save_directory))), **hub)
+
+
+def _writer_tag() -> str:
+    """`PID@HOST` of this process (the host name sanitised) for the staging folder's name: the format of
+    `drivecode_hf.atomic_file.writer_tag`, whose `remove_stale` reads it as `_remove_killed_saves` does."""
+    return f"{os.getpid()}@{re.sub(r'[^A-Za-z0-9-]', '-', socket.gethostname())[:63] or 'localhost'}"
+
+
+def _lock(path: str) -> int | None:
+    """An open descriptor of `path` holding an exclusive `flock` (released when closed or when the process ends),
+    or None: another holds it, or there are no locks here (Windows, some network file systems)."""
+    try:
+        import fcntl
+    except ImportError:  # Windows
+        return None
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        os.close(fd)
+        return None
+    return fd
+
+
+def _remove_killed_saves(parent: str, name: str) -> None:
+    """Remove the staging folders that saves into `parent/name` killed outright (`kill -9`, the OOM killer) left:
+    those named by a process of this host that no longer runs, and locked by none (a lock guards a writer of another
+    process space under the same host name). Each removal is reported on stderr; anything else is left alone.
+    (`drivecode_hf.atomic_file.remove_stale`'s rule, written out here for a Python without `drivecode_hf`.)"""
+    if os.name != "posix":
+        return  # (no PIDs to ask, no flock)
+    pattern = re.compile(re.escape(f".{name}.tmp-") + r"(\d+)@([A-Za-z0-9-]+)\.\w{8}\Z")
+    host = _writer_tag().split("@", 1)[1]
+    for entry in sorted(os.listdir(parent)):
+        match = pattern.match(entry)
+        if match is None or match[2] != host or int(match[1]) == os.getpid():
+            continue
+        try:
+            os.kill(int(match[1]), 0)
+            continue  # it runs (perhaps another process that took the number since: never a guess)
+        except ProcessLookupError:
+            pass
+        except OSError:  # (PermissionError: another user's running process)
+            continue
+        path = os.path.join(parent, entry)
+        try:
+            lock = _lock(path)
+        except OSError:  # (gone meanwhile)
+            continue
+        if lock is None:
+            continue
+        os.close(lock)
+        shutil.rmtree(path, ignore_errors=True)  # (what is left of it: tried again by the next save)
+        if not os.path.lexists(path):
+            print(f"note: {path}: left by process {match[1]} of this host, which no longer runs (a save killed "
+                  "midway); removed it", file=sys.stderr)  # fmt: skip
 
 
 # `save_pretrained`'s Hub arguments: passed to it, it would upload its own part of the folder from the temporary one
