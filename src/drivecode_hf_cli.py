@@ -42,7 +42,7 @@ def _parse_only(argv: list[str]) -> int | None:
     try:
         from drivecode_hf.cli import build_parser, precheck
 
-        return precheck(build_parser().parse_args(argv))
+        return precheck(build_parser().parse_args(argv), argv)
     finally:
         for name in [n for n in sys.modules if n == "drivecode_hf" or n.startswith("drivecode_hf.")]:
             del sys.modules[name]

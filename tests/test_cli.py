@@ -71,6 +71,24 @@ def test_a_refused_output_folder_is_reported_before_torch_is_imported(tmp_path):
     assert "notes.txt" in proc.stderr and "Traceback" not in proc.stderr
 
 
+def test_resume_of_a_finished_run_is_refused_before_torch_is_imported(trained, data_dir, tmp_path):
+    # Before, the launcher's check skipped `--resume`: a finished run was refused only once the command had imported
+    # torch and taken the lock (under a launcher, in every process it started).
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(trained, run)
+    argv = ["train", "--data", str(data_dir), "--output", str(run), "--resume"]
+    code = (
+        "import sys, drivecode_hf_cli\n"
+        f"rc = drivecode_hf_cli.main({argv!r})\n"
+        "print(rc, sorted(m for m in ('torch', 'transformers', 'numpy') if m in sys.modules))"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert proc.stdout.strip().splitlines()[-1] == "2 []", proc.stdout[-2000:] + proc.stderr[-2000:]
+    assert f"the run in {run} is finished (4 steps;" in proc.stderr and "Traceback" not in proc.stderr
+
+
 def test_version(capsys):
     from importlib.metadata import version
 
@@ -366,21 +384,31 @@ def test_resume_refuses_a_finished_run_it_would_not_take_further(trained, data_d
     shutil.copytree(trained, run)
     files = {p: p.read_bytes() for p in sorted(run.rglob("*")) if p.is_file()}
     argv = ["train", "--data", str(data_dir), "--output", str(run), "--resume"]
+    from drivecode_hf.cli import build_parser, precheck
+
     for extra in ([], ["--lr", "0.5"], ["--max-steps", "4"], ["--max-steps", "3"], ["--overwrite"]):
+        steps = extra[1] if extra[:1] == ["--max-steps"] else "4"
+        refusal = (
+            f"--resume: the run in {run} is finished (4 steps; status complete in drivecode_train.json): "
+            f"--max-steps {steps} leaves nothing to resume; give --max-steps above 4 to go on from it, or pass "
+            "--overwrite without --resume to train it again from scratch"
+        )
         assert main([*argv, *extra]) == 2
         line = _error_line(capsys)
         assert {p: p.read_bytes() for p in sorted(run.rglob("*")) if p.is_file()} == files
-        steps = extra[1] if extra[:1] == ["--max-steps"] else "4"
-        assert (
-            f"--resume: the run in {run} is finished (4 steps; status complete in drivecode_train.json): "
-            f"--max-steps {steps} leaves nothing to resume; give --max-steps above 4 to go on from it, or pass "
-            "--overwrite without --resume to train it again from scratch" in line
-        )
+        assert refusal in line
+        # The launcher's check, before torch is imported (before, only the command refused it, under the lock).
+        assert precheck(build_parser().parse_args([*argv, *extra]), [*argv, *extra]) == 2
+        assert refusal in _error_line(capsys)
     shutil.rmtree(run / "trainer" / "checkpoint-4")  # (a finished run's last checkpoint deleted by hand)
     files = {p: b for p, b in files.items() if "checkpoint-4" not in p.parts}
     assert main(argv) == 2 and "is finished (4 steps;" in _error_line(capsys)
     assert {p: p.read_bytes() for p in sorted(run.rglob("*")) if p.is_file()} == files
     # With a larger --max-steps it goes on (from checkpoint-2, the last one left).
+    assert (
+        precheck(build_parser().parse_args([*argv, "--max-steps", "5"]), [*argv, "--max-steps", "5"]) is None
+    )
+    assert capsys.readouterr().out == ""  # (the command says which options it takes from the record, once)
     assert main([*argv, "--max-steps", "5"]) == 0
     record = json.loads((run / "drivecode_train.json").read_text())
     assert record["status"] == "complete" and record["args"]["max_steps"] == 5

@@ -1349,10 +1349,15 @@ def _user_error(args: argparse.Namespace, err: BaseException) -> int:
     return 2
 
 
-def precheck(args: argparse.Namespace) -> int | None:
+def precheck(args: argparse.Namespace, argv: list[str] | None = None) -> int | None:
     """The output-folder checks of `data` and `train`, which need only the standard library: the launcher runs
-    them before importing the package, so a refused folder is reported at once. Returns 2 on a refusal."""
+    them before importing the package, so a refused folder is reported at once. Returns 2 on a refusal.
+
+    `argv`: the command line `args` was parsed from; with it, `train --resume` is checked too (`_precheck_resume`).
+    """
     try:
+        if args.command == "train" and args.resume and argv is not None:
+            _precheck_resume(args, argv)
         if args.command == "demo" or (
             args.command in ("data", "train") and not getattr(args, "resume", False)
         ):
@@ -1372,6 +1377,21 @@ def precheck(args: argparse.Namespace) -> int | None:
     except (CLIError, OSError, ValueError) as err:
         return _user_error(args, err)
     return None
+
+
+def _precheck_resume(args: argparse.Namespace, argv: list[str]) -> None:
+    """`train --resume`'s output checks and its refusal of a finished run that it would not take further
+    (`_check_nothing_left`), with the options the command would take from the run's record. Read without the train
+    lock: `_cmd_train` checks the record again under it."""
+    import contextlib
+    import io
+
+    out = _check_train_output(args)
+    record = _read_train_record(out, "--resume needs the arguments and data digest it records")
+    resumed = argparse.Namespace(**vars(args))
+    with contextlib.redirect_stdout(io.StringIO()):  # (the command says which options it takes)
+        _resume_defaults(resumed, _given_options(argv, args))
+    _check_nothing_left(out, resumed, record)
 
 
 class _Terminated(BaseException):
