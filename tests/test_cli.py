@@ -12,6 +12,8 @@ from pathlib import Path
 
 import pytest
 from _helpers_data import write_speed_dataset
+from _helpers_runs import as_killed as _as_killed
+from _helpers_runs import comparable_record, folder_files, saved_files
 
 from drivecode_hf.cli import main
 
@@ -28,24 +30,6 @@ def _error_line(capsys) -> str:
     err = capsys.readouterr().err
     assert "Traceback" not in err
     return err.strip().splitlines()[-1]
-
-
-def _as_killed(run: Path, after: int) -> Path:
-    """`run` (a copy of a finished run) as a run killed right after its step-`after` checkpoint leaves its folder: the
-    checkpoints after it gone, the record `running` (no final evaluation or log yet), and no final save (the model,
-    card and code are written only once training ends): only the record and `trainer/` are left."""
-    import shutil
-
-    for path in run.iterdir():
-        if path.name not in ("drivecode_train.json", "trainer"):
-            shutil.rmtree(path) if path.is_dir() else path.unlink()
-    for path in (run / "trainer").glob("checkpoint-*"):
-        if int(path.name.removeprefix("checkpoint-")) > after:
-            shutil.rmtree(path)
-    record = json.loads((run / "drivecode_train.json").read_text())
-    record = {k: v for k, v in record.items() if k not in ("final_eval", "log_history")}
-    (run / "drivecode_train.json").write_text(json.dumps({**record, "status": "running"}))
-    return run
 
 
 def test_help_imports_neither_torch_nor_transformers():
@@ -371,6 +355,42 @@ def test_resume_refuses_a_max_steps_below_the_checkpoints_step(trained, data_dir
         and "(global_step 4 in its" in line
     )
     assert (run / "drivecode_train.json").read_text() == record
+
+
+def test_resume_of_a_run_killed_in_its_final_save_trains_no_step_past_max_steps(trained, data_dir, tmp_path,
+                                                                                 capsys):  # fmt: skip
+    # Killed after its checkpoint-4 (--max-steps 4) was complete, before the model, card and a complete record were
+    # saved. Before, `--resume` went on from checkpoint-4 in the middle of an epoch (3 steps an epoch), where the
+    # Trainer trains a step before it checks whether to stop: it trained a step 5 (and saved a checkpoint-5), and
+    # saved that model with a record and card that said 4 steps.
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(trained, run)
+    checkpoints = folder_files(_as_killed(run, after=4) / "trainer")
+    killed = folder_files(run)
+    (tmp_path / "zero3.json").write_text('{"zero_optimization": {"stage": 3}}')
+    argv = ["train", "--data", str(data_dir), "--output", str(run), "--resume"]
+    assert (
+        main([*argv, "--deepspeed", str(tmp_path / "zero3.json")]) == 2
+    )  # (its checkpoint may hold no model)
+    assert (
+        f"--resume: {run / 'trainer' / 'checkpoint-4'} has reached --max-steps 4, and with --deepspeed "
+        in _error_line(capsys)
+    )
+    assert folder_files(run) == killed
+    assert main(argv) == 0
+    assert folder_files(run / "trainer") == checkpoints  # no step trained, nothing saved there
+    # What the run would have left had it not been killed: the same model, processor, code and card, bit for bit,
+    # and the same record (its log history the checkpoint's, without the Trainer's closing timing entry).
+    assert saved_files(run) == saved_files(trained)
+    record = json.loads((run / "drivecode_train.json").read_text())
+    assert record["status"] == "complete" and record["args"]["max_steps"] == 4
+    assert max(e["step"] for e in record["log_history"]) == 4
+    assert comparable_record(run) == comparable_record(trained)
+    assert "--resume: checkpoint-4 has reached --max-steps 4: saving its model, with no step trained" in (
+        capsys.readouterr().out
+    )
 
 
 def test_resume_refuses_a_finished_run_it_would_not_take_further(trained, data_dir, tmp_path, capsys):

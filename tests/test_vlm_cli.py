@@ -181,3 +181,36 @@ def test_two_process_ddp_lora_on_llava_next_stays_in_sync(tmp_path):
     ]
     assert reports[0]["initial"] == reports[1]["initial"]  # the number path seeded alike on both ranks
     assert reports[0]["final"] == reports[1]["final"] != reports[0]["initial"]
+
+
+@pytest.mark.parametrize("base, lora", [("llama", "2"), ("llava_next", "2"), ("llava_next", None)])
+def test_resume_of_a_run_killed_in_its_final_save_saves_its_last_checkpoint(base, lora, data_dir, tmp_path):
+    # As tests/test_cli.py's full-model run, on a pretrained base, with --lora (the checkpoints hold the adapters)
+    # and without: 2 steps an epoch, the last checkpoint (step 3) inside one. Before, --resume trained a step 4.
+    import shutil
+
+    from _helpers_runs import as_killed, comparable_record, folder_files, saved_files
+
+    if base == "llama":
+        tokenizer = driving_tokenizer()
+        config = LlamaConfig(vocab_size=len(tokenizer), hidden_size=32, intermediate_size=64, num_hidden_layers=1,
+                             num_attention_heads=2, pad_token_id=tokenizer.pad_token_id)  # fmt: skip
+        LlamaForCausalLM(config).save_pretrained(tmp_path / "llama")
+        tokenizer.save_pretrained(tmp_path / "llama")
+        base = str(tmp_path / "llama")
+    else:
+        base = tiny_llava_next_folder()
+    unkilled, run = tmp_path / "unkilled", tmp_path / "run"
+    argv = ["train", "--data", str(data_dir), "--output", str(unkilled), "--base", base, "--max-steps", "3",
+            "--batch-size", "4", "--eval-steps", "3", "--eval-samples", "1", "--save-steps", "3",
+            *(["--lora", lora] if lora else [])]  # fmt: skip
+    assert main(argv) == 0
+    shutil.copytree(unkilled, run)
+    checkpoints = folder_files(as_killed(run, after=3) / "trainer")
+    assert main(["train", "--data", str(data_dir), "--output", str(run), "--resume"]) == 0
+    assert folder_files(run / "trainer") == checkpoints
+    assert saved_files(run) == saved_files(
+        unkilled
+    )  # the merged model (and adapters) bit for bit, card, code
+    assert (run / "lora_adapter").is_dir() == bool(lora)
+    assert comparable_record(run) == comparable_record(unkilled)

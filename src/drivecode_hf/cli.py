@@ -371,13 +371,26 @@ def _check_resume(out: Path, args: argparse.Namespace, digests: dict) -> tuple[P
             f"steps{shortened if cut_short else ''})"
         )
     # (The Trainer would train no step and save the model as it is; the record and card would claim --max-steps.)
-    reached = json.loads((checkpoint / "trainer_state.json").read_text()).get("global_step", 0)
+    reached = _checkpoint_step(checkpoint)
     if args.max_steps < reached:
         raise CLIError(
             f"--resume: --max-steps {args.max_steps} is below the step {checkpoint} has reached (global_step "
             f"{reached} in its trainer_state.json); give --max-steps {reached} or more, or start over without --resume"
         )
+    if args.max_steps == reached and args.deepspeed:
+        # Its model is loaded from the checkpoint, not trained (`load_finished_checkpoint`): a DeepSpeed checkpoint's
+        # model file may be 16-bit weights gathered from ZeRO-3, or missing, where the run would have saved its own.
+        raise CLIError(
+            f"--resume: {checkpoint} has reached --max-steps {reached}, and with --deepspeed {args.deepspeed} its "
+            "model is not saved from a checkpoint; give a larger --max-steps to go on from it, or recover its "
+            "weights with DeepSpeed's zero_to_fp32.py"
+        )
     return checkpoint, cut_short
+
+
+def _checkpoint_step(checkpoint: Path) -> int:
+    """The step a complete checkpoint has reached (`global_step` in its trainer_state.json)."""
+    return json.loads((checkpoint / "trainer_state.json").read_text()).get("global_step", 0)
 
 
 def _finished_steps(record: dict) -> int | None:
@@ -394,9 +407,9 @@ def _finished_steps(record: dict) -> int | None:
 
 def _check_nothing_left(out: Path, args: argparse.Namespace, record: dict) -> None:
     """Refuse `--resume` on a finished run that this one would not take further: it would train the last
-    checkpoint's steps again (or, from the checkpoint at the end, one step past --max-steps) and replace the finished
-    model, its card and record with the result, recorded with this call's options (which the Trainer's restored
-    optimiser may not even have used). A finished run goes on only with a larger --max-steps; trained again, it is
+    checkpoint's steps again (or, from the checkpoint at the end, save that checkpoint's model again) and replace the
+    finished model, its card and record with the result, recorded with this call's options (which the Trainer's
+    restored optimiser may not even have used). A finished run goes on only with a larger --max-steps; trained again, it is
     replaced only with --overwrite, without --resume (from scratch)."""
     done = _finished_steps(record)
     if done is not None and args.max_steps <= done:
@@ -758,6 +771,10 @@ def _cmd_train(args: argparse.Namespace, given: set[str] | None = None) -> int:
             _remove_cut_short(cut_short, checkpoint)
         _train_record(out, args, "running", **digests)
     initial_digest = _param_digest(model) if args.write_param_digest else None
+    if checkpoint is not None and _checkpoint_step(checkpoint) == args.max_steps and rank == 0:
+        # (Killed after its last checkpoint, in its final save: `train_arm` loads that checkpoint's model.)
+        print(f"--resume: {checkpoint.name} has reached --max-steps {args.max_steps}: saving its model, with no "
+              "step trained")  # fmt: skip
     log = train_arm(model, processor, features, settings, out / "trainer", progress=True,
                     eval_features=eval_features, generation_samples=generation_samples,
                     resume_from_checkpoint=str(checkpoint) if checkpoint else None,

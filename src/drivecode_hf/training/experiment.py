@@ -8,6 +8,7 @@ definitions (`drivecode_hf.evaluation`).
 
 from __future__ import annotations
 
+import json
 import math
 import time
 from collections.abc import Sequence
@@ -19,6 +20,7 @@ import torch
 from tqdm.auto import tqdm
 from transformers import LlamaConfig, PreTrainedTokenizerBase, TrainerCallback, TrainingArguments
 from transformers.trainer_callback import PrinterCallback
+from transformers.trainer_utils import get_last_checkpoint
 
 from ..evaluation.answers import ParsedAnswer, combine_turn_answers, scored_turns
 from ..models.drivecode.collator_drivecode import DriveCodeDataCollator
@@ -264,7 +266,9 @@ def train_arm(
     `features` / `eval_features`: lists of feature dicts (`encode_samples`) or `datasets.Dataset`s
     (`training.trainer.encode_dataset`). With `settings.eval_steps > 0`, `eval_features` give `eval_loss` and
     `generation_samples` the paper's metrics on generated answers at each evaluation. `resume_from_checkpoint`
-    (a checkpoint folder, or True for the last one under `output_dir`) continues an interrupted run.
+    (a checkpoint folder, or True for the last one under `output_dir`) continues an interrupted run; from a
+    checkpoint that has reached `settings.max_steps` it trains nothing and loads that checkpoint's model
+    (`load_finished_checkpoint`).
     `data_collator` replaces the default `DriveCodeDataCollator` (e.g. `DriveCodeVLMCollator` on raw image rows).
     """
     if settings.eval_steps > 0 and eval_features is None:
@@ -285,9 +289,61 @@ def train_arm(
     )
     if not progress:  # without a progress bar, Trainer prints raw log dicts; the callbacks report instead
         trainer.remove_callback(PrinterCallback)
+    checkpoint = (
+        get_last_checkpoint(str(output_dir)) if resume_from_checkpoint is True else resume_from_checkpoint
+    )
+    reached = _checkpoint_step(checkpoint) if checkpoint else 0
+    if reached > settings.max_steps:
+        raise ValueError(
+            f"train_arm: {checkpoint} has reached step {reached}, past max_steps={settings.max_steps}"
+        )
+    if (
+        reached == settings.max_steps
+    ):  # (built with the Trainer all the same: it sets the model up for training)
+        if trainer.is_deepspeed_enabled or trainer.is_fsdp_enabled:
+            raise ValueError(
+                f"train_arm: {checkpoint} has reached max_steps={reached}; under DeepSpeed or FSDP its model is not "
+                "loaded from the checkpoint without training (its weights may be sharded or 16-bit)"
+            )
+        return load_finished_checkpoint(model, checkpoint)
     trainer.train(resume_from_checkpoint=resume_from_checkpoint)
     model.eval()
     return trainer.state.log_history
+
+
+def _checkpoint_step(checkpoint: str | Path) -> int:
+    """The step a Trainer checkpoint has reached (`global_step` in its trainer_state.json)."""
+    return json.loads((Path(checkpoint) / "trainer_state.json").read_text()).get("global_step", 0)
+
+
+def load_finished_checkpoint(model: torch.nn.Module, checkpoint: str | Path) -> list[dict]:
+    """Loads into `model` the weights of a Trainer checkpoint that has reached its run's `max_steps`, with no step
+    trained, and returns the checkpoint's log history: `model` as `train_arm` would leave it at the end of that run
+    (in eval mode), but for the Trainer's closing timing entry (`train_runtime`, ...), which the run never logged.
+
+    For a run killed after its last checkpoint, before its final save: `train_arm(resume_from_checkpoint=...)` would
+    train a step past `max_steps` when the checkpoint falls inside an epoch (transformers 5.27.1 checks whether to
+    stop only after an optimiser step). Loads a PEFT model's adapters (and its `modules_to_save`) with PEFT's
+    `load_adapter`, as the Trainer's resume does, and any other model with `from_pretrained` of the checkpoint.
+    """
+    checkpoint = Path(checkpoint)
+    try:
+        from peft import PeftModel
+    except ImportError:  # (the `lora` extra; without it there is no PEFT model to load into)
+        PeftModel = None
+    if PeftModel is not None and isinstance(model, PeftModel):
+        result = model.load_adapter(str(checkpoint), adapter_name=model.active_adapter, is_trainable=True)
+        if result.unexpected_keys:
+            raise ValueError(f"{checkpoint}: adapter weights that {type(model.base_model.model).__name__} does not "
+                             f"have: {sorted(result.unexpected_keys)[:5]}")  # fmt: skip
+    else:
+        # Read back as `save_pretrained` wrote it: in a checkpoint's own key names (a LLaVA-NeXT's under
+        # `language_model.model.*`, not its modules' `model.language_model.*`), the tied head left out.
+        saved = type(model).from_pretrained(checkpoint)
+        model.load_state_dict(saved.state_dict())
+        del saved
+    model.eval()
+    return json.loads((checkpoint / "trainer_state.json").read_text())["log_history"]
 
 
 @dataclass
@@ -484,5 +540,6 @@ __all__ = [
     "encode_samples",
     "final_loss",
     "generate_answers",
+    "load_finished_checkpoint",
     "train_arm",
 ]
