@@ -214,3 +214,25 @@ def test_resume_of_a_run_killed_in_its_final_save_saves_its_last_checkpoint(base
     )  # the merged model (and adapters) bit for bit, card, code
     assert (run / "lora_adapter").is_dir() == bool(lora)
     assert comparable_record(run) == comparable_record(unkilled)
+
+
+def test_resume_of_a_llava_next_run_goes_on_from_its_checkpoints_weights(data_dir, tmp_path):
+    # Before, the Trainer loaded the checkpoint's file as it is into the model's modules (strict=False): a LLaVA-NeXT
+    # is saved under other key names (`language_model.model.*` for `model.language_model.*`), so none of its weights
+    # loaded (only a warning listed them as missing) and the resumed run went on from the base model's weights.
+    import shutil
+
+    from _helpers_runs import as_killed, comparable_record, saved_files
+
+    unkilled, run = tmp_path / "unkilled", tmp_path / "run"
+    argv = ["train", "--data", str(data_dir), "--output", str(unkilled), "--base", tiny_llava_next_folder(),
+            "--max-steps", "4", "--batch-size", "4", "--eval-steps", "0", "--save-steps", "2"]  # fmt: skip
+    assert main(argv) == 0
+    shutil.copytree(unkilled, run)
+    as_killed(run, after=2)
+    assert main(["train", "--data", str(data_dir), "--output", str(run), "--resume"]) == 0
+    ours, theirs = saved_files(run), saved_files(unkilled)
+    for files in (ours, theirs):  # (the TrainingArguments pickled in checkpoint-4 hold the output's path)
+        files.pop("trainer/checkpoint-4/training_args.bin")
+    assert ours == theirs  # the model bit for bit, checkpoint-4's optimiser state too
+    assert comparable_record(run) == comparable_record(unkilled)  # (the losses logged after step 2 too)

@@ -28,7 +28,7 @@ from ..models.drivecode.configuration_drivecode import NUMBER_MODES, DriveCodeCo
 from ..models.drivecode.modeling_drivecode import DriveCodeForCausalLM
 from ..models.drivecode.processing_drivecode import DriveCodeProcessor
 from .tokenizer import train_driving_tokenizer
-from .trainer import DriveCodeTrainer
+from .trainer import DriveCodeTrainer, is_peft_model, load_full_checkpoint
 
 # Arms whose `<number_token>` carries a value (in or out) see normalised values: the paper's Table A1, and a small
 # CPU prototype where raw 0-48 m/s values made the farthest waypoint worse than text. The `text` arm writes digits.
@@ -324,24 +324,16 @@ def load_finished_checkpoint(model: torch.nn.Module, checkpoint: str | Path) -> 
     For a run killed after its last checkpoint, before its final save: `train_arm(resume_from_checkpoint=...)` would
     train a step past `max_steps` when the checkpoint falls inside an epoch (transformers 5.27.1 checks whether to
     stop only after an optimiser step). Loads a PEFT model's adapters (and its `modules_to_save`) with PEFT's
-    `load_adapter`, as the Trainer's resume does, and any other model with `from_pretrained` of the checkpoint.
+    `load_adapter`, as the Trainer's resume does, and any other model with `load_full_checkpoint`.
     """
     checkpoint = Path(checkpoint)
-    try:
-        from peft import PeftModel
-    except ImportError:  # (the `lora` extra; without it there is no PEFT model to load into)
-        PeftModel = None
-    if PeftModel is not None and isinstance(model, PeftModel):
+    if is_peft_model(model):
         result = model.load_adapter(str(checkpoint), adapter_name=model.active_adapter, is_trainable=True)
         if result.unexpected_keys:
             raise ValueError(f"{checkpoint}: adapter weights that {type(model.base_model.model).__name__} does not "
                              f"have: {sorted(result.unexpected_keys)[:5]}")  # fmt: skip
     else:
-        # Read back as `save_pretrained` wrote it: in a checkpoint's own key names (a LLaVA-NeXT's under
-        # `language_model.model.*`, not its modules' `model.language_model.*`), the tied head left out.
-        saved = type(model).from_pretrained(checkpoint)
-        model.load_state_dict(saved.state_dict())
-        del saved
+        load_full_checkpoint(model, checkpoint)
     model.eval()
     return json.loads((checkpoint / "trainer_state.json").read_text())["log_history"]
 

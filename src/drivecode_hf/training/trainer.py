@@ -20,6 +20,9 @@ calling the parent) and `encode_dataset` (a `datasets.Dataset` of conversations 
   multiple of the batch, `eval_loss` and the parts differ slightly from a single process's.)
 * A resumed run logs, evaluates and saves at the intervals of its own `TrainingArguments`
   (`StepsFromArguments`), not at those the checkpoint's `trainer_state.json` holds, which the Trainer restores.
+* A resumed run reads its checkpoint's weights back with `from_pretrained` (`load_full_checkpoint`), as
+  `save_pretrained` wrote them: the Trainer's own loading matched the file's keys to the modules' as they are, and
+  loaded none of a LLaVA-NeXT VLM's (saved under other names). A PEFT model's adapters are the Trainer's to load.
 * Label smoothing (`label_smoothing_factor`) is refused: the Trainer would replace the joint loss with a
   smoothed cross-entropy on unshifted labels.
 * At each evaluation (`eval_strategy="steps"`), besides `eval_loss`, greedy answers to `generation_samples`
@@ -32,6 +35,7 @@ calling the parent) and `encode_dataset` (a `datasets.Dataset` of conversations 
 from __future__ import annotations
 
 import math
+import os
 from collections import defaultdict
 from collections.abc import Sequence
 from typing import Any
@@ -107,6 +111,23 @@ def _default_collator(processor: Any, processing_class: Any, model: Any) -> Driv
     return None  # (no pad id to pad with: the stock default, for data that needs no padding)
 
 
+def is_peft_model(model: Any) -> bool:
+    try:
+        from peft import PeftModel
+    except ImportError:  # (the `lora` extra; without it there is no PEFT model)
+        return False
+    return isinstance(model, PeftModel)
+
+
+def load_full_checkpoint(model: torch.nn.Module, checkpoint: str | os.PathLike) -> None:
+    """Loads the weights of a checkpoint folder (`save_pretrained` of `model`'s class: `model.safetensors` or its
+    shards) into `model`, in place, with `from_pretrained`: it reads the keys back as `save_pretrained` wrote them
+    (a LLaVA-NeXT's under `language_model.model.*`, not its modules' `model.language_model.*`; a tied head left
+    out), which a plain `load_state_dict` of the file would not match."""
+    saved = type(model).from_pretrained(checkpoint)
+    model.load_state_dict(saved.state_dict())
+
+
 class StepsFromArguments(TrainerCallback):
     """Sets the state's `logging_steps`, `eval_steps` and `save_steps` from the run's `TrainingArguments` when
     training begins. On a resumed run the Trainer replaces the state it filled from the arguments with the
@@ -170,6 +191,19 @@ class DriveCodeTrainer(Trainer):
         self._train_windows = 0
         self._eval_rows: list[torch.Tensor] | None = None
         self._window_denominators: dict[str, torch.Tensor] | None = None
+
+    def _load_from_checkpoint(self, resume_from_checkpoint: str, model: Any = None) -> None:
+        """A resumed run's weights, read back as `save_pretrained` wrote them (`load_full_checkpoint`).
+
+        Overrides a Trainer internal (checked on transformers 5.27.1: `train` calls it to load the checkpoint before
+        `accelerator.prepare`, unless under DeepSpeed or FSDP, which pass `model` or load otherwise). The parent loads
+        the file's keys as they are into the modules' `state_dict` with `strict=False`: a model saved under other key
+        names (a LLaVA-NeXT VLM's `language_model.model.*` for its modules' `model.language_model.*`) resumed with
+        none of its trained weights, only a warning listing them as missing. PEFT models (adapters) and the other
+        cases are left to the parent."""
+        if model is not None or self.is_fsdp_enabled or is_peft_model(self.model):
+            return super()._load_from_checkpoint(resume_from_checkpoint, model)
+        load_full_checkpoint(self.model, resume_from_checkpoint)
 
     def get_batch_samples(self, epoch_iterator, num_batches, device):
         """The parent's window of micro-batches, and its loss counts (over every process) for `compute_loss`."""
