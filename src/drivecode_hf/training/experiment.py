@@ -297,9 +297,9 @@ def train_arm(
         raise ValueError(
             f"train_arm: {checkpoint} has reached step {reached}, past max_steps={settings.max_steps}"
         )
-    if (
-        reached == settings.max_steps
-    ):  # (built with the Trainer all the same: it sets the model up for training)
+    # From the checkpoint at the end, no step: the Trainer would train one past it inside an epoch. (The Trainer is
+    # built all the same: it sets the model up as a run leaves it, e.g. `config.use_cache`.)
+    if reached == settings.max_steps:
         if trainer.is_deepspeed_enabled or trainer.is_fsdp_enabled:
             raise ValueError(
                 f"train_arm: {checkpoint} has reached max_steps={reached}; under DeepSpeed or FSDP its model is not "

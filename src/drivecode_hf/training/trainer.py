@@ -1,7 +1,7 @@
 """The HF `Trainer`, extended the way trl's trainers are: loss parts logged, the paper's metrics at each evaluation.
 
-Owns `DriveCodeTrainer` (a `Trainer` subclass; only `compute_loss`, `log` and `evaluation_loop` are extended, each
-calling the parent) and `encode_dataset` (a `datasets.Dataset` of conversations -> training features with
+Owns `DriveCodeTrainer` (a `Trainer` subclass; `get_batch_samples`, `compute_loss`, `log` and `evaluation_loop` are
+extended, each calling the parent, and `_load_from_checkpoint` replaced for full models) and `encode_dataset` (a `datasets.Dataset` of conversations -> training features with
 `Dataset.map`). Building models, processors and settings lives in `experiment.py`; metric definitions in
 `drivecode_hf.evaluation`.
 
