@@ -673,6 +673,49 @@ def test_classifier_free_guidance_is_refused_in_number_modes_only():
     )
 
 
+def test_token_healing_is_refused_in_number_modes_only():
+    # Healing decodes the prompt without its special tokens and tokenizes that text again: every <number_token>
+    # was dropped, so the prompt's numbers were lost (a shape error that did not name healing where number_values
+    # was passed, silently where it was not, or where a batch's padded width came out the same).
+    from _helpers_model import TINY_TEXT_CONFIGS
+    from _helpers_processor import driving_tokenizer
+
+    from drivecode_hf import DriveCodeConfig, DriveCodeForCausalLM, DriveCodeProcessor
+
+    processor = DriveCodeProcessor(tokenizer=driving_tokenizer())
+    tok = processor.tokenizer
+    text_config = dict(
+        TINY_TEXT_CONFIGS["llama"],
+        vocab_size=len(tok),
+        pad_token_id=tok.pad_token_id,
+        bos_token_id=tok.bos_token_id,
+        eos_token_id=tok.eos_token_id,
+    )
+    prompt = "The ego vehicle drives at 12.5 m/s with an acc"
+    models = {
+        mode: DriveCodeForCausalLM(
+            DriveCodeConfig(
+                text_config=text_config, number_token_id=processor.number_token_id, number_mode=mode
+            )
+        ).eval()
+        for mode in ("drivecode", "text")
+    }
+    inputs = processor(text=[prompt], return_tensors="pt")
+    with pytest.raises(ValueError, match=r"token_healing=True .*drops every <number_token>"):
+        models["drivecode"].generate(
+            input_ids=inputs["input_ids"],
+            number_values=inputs["number_values"],
+            max_new_tokens=2,
+            token_healing=True,
+            tokenizer=tok,
+        )
+    ids = tok([prompt], return_tensors="pt").input_ids  # text mode: the numbers are digits, healing is stock
+    assert (
+        models["text"].generate(input_ids=ids, max_new_tokens=2, token_healing=True, tokenizer=tok).shape[0]
+        == 1
+    )
+
+
 def test_a_logits_processor_that_calls_the_model_changes_neither_the_numbers_nor_its_own_checks():
     # The eager cached step takes the head's input from a hook on the decoder, and skips the forward's value checks:
     # a processor's own model call ran that hook again (the head read the processor's state) and went unchecked.

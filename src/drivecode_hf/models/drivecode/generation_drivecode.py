@@ -12,7 +12,7 @@ embedding in `xval` mode), with the KV cache kept.
 How it plugs into transformers: `generate` is the stock one (logits processors, stopping criteria, cache and
 mask preparation, `max_new_tokens`, EOS, streamers all stock); greedy search and sampling dispatch to
 `_sample`, which this mixin overrides. In `text` mode `_sample` is the stock loop, untouched. Beam search,
-assisted decoding and the decoding methods moved to the Hub cannot carry the numbers and raise.
+assisted decoding, token healing and the decoding methods moved to the Hub cannot carry the numbers and raise.
 
 Fast decoding: a cached decode step does only what its numbers need. Its inputs are prepared by the wrapped
 LM's own `prepare_inputs_for_generation`, as its stock `generate` would; its one fed token is embedded by
@@ -240,6 +240,17 @@ class DriveCodeGenerationMixin(GenerationMixin):
                 self.config, "assisted decoding (assistant_model / prompt_lookup_num_tokens)"
             )
         return super()._assisted_decoding(*args, **kwargs)
+
+    def heal_tokens(self, input_ids: torch.LongTensor, tokenizer=None) -> torch.LongTensor:
+        # Stock healing decodes the prompt with `skip_special_tokens=True` and tokenizes that text again: every
+        # `<number_token>` is dropped, and with it its value (then the ids no longer line up with `number_values`).
+        if self._has_number_loop():
+            raise ValueError(
+                "DriveCodeForCausalLM.generate: token_healing=True re-tokenizes the prompt from its decoded text, "
+                "which drops every <number_token> and so the prompt's numbers; it is not supported in "
+                f"number_mode={self.config.number_mode!r}. Leave token_healing off, or use number_mode='text'."
+            )
+        return super().heal_tokens(input_ids, tokenizer)
 
     def _get_deprecated_gen_repo(self, generation_mode, trust_remote_code, custom_generate=None):
         # The decoding methods moved to the Hub (contrastive search, DoLa, group / constrained beam search): refused
