@@ -515,6 +515,23 @@ def test_generation_that_would_run_past_learned_positions_is_refused_up_front(mo
 
 
 @pytest.mark.parametrize("mode", ["drivecode", "text"])
+def test_a_prompt_given_as_inputs_embeds_counts_its_positions_against_learned_positions(mode):
+    # With inputs_embeds only, `generate`'s max_length counts the new tokens alone: the check saw 9 positions of
+    # 259 and the decode step past the table failed with a bare IndexError.
+    model = tiny_model("gpt2", number_mode=mode)  # n_positions=256
+    with torch.no_grad():
+        embeds = model.get_input_embeddings()(torch.full((1, 250), 5, dtype=torch.long))
+    kwargs = dict(do_sample=False, eos_token_id=None)
+    with pytest.raises(
+        ValueError,
+        match=r"the prompt \(250 inputs_embeds positions\) plus the new tokens \(10\) feed 259 positions but the "
+        r"wrapped gpt2 has 256 \(max_position_embeddings\); lower max_new_tokens to at most 7",
+    ):
+        model.generate(inputs_embeds=embeds, max_new_tokens=10, **kwargs)
+    assert model.generate(inputs_embeds=embeds, max_new_tokens=7, **kwargs).shape[1] == 7
+
+
+@pytest.mark.parametrize("mode", ["drivecode", "text"])
 def test_a_restart_from_a_cache_given_only_the_new_tokens_counts_the_cached_positions(mode):
     # The stock restart form: only the uncached tokens as input_ids, the attention mask over the whole sequence.
     # The check counted the given tokens only and the number loop's steps ran into the position table (IndexError).

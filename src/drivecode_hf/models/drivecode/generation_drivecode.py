@@ -300,17 +300,27 @@ class DriveCodeGenerationMixin(GenerationMixin):
                 mask.shape[1] if mask is not None else getattr(generation_config, "_mask_length", -1)
             )
             cached = cache.get_seq_length() if cache is not None else 0
-            if model_kwargs.get("inputs_embeds") is not None or mask_length == input_ids.shape[1]:
+            # With `inputs_embeds` the prefill feeds every embedding, and `max_length` counts only the given ids
+            # (none when the embeddings come alone) besides the new tokens.
+            embeds = model_kwargs.get("inputs_embeds")
+            if embeds is not None or mask_length == input_ids.shape[1]:
                 cached = 0  # the whole sequence was given
-            prompt = cached + input_ids.shape[1]
-            fed = cached + generation_config.max_length - 1
+            new_tokens = generation_config.max_length - input_ids.shape[1]
+            prompt = cached + (embeds.shape[1] if embeds is not None else input_ids.shape[1])
+            fed = prompt + new_tokens - 1
             if fed > limit:
-                given = f"{cached} cached + {input_ids.shape[1]} given" if cached else f"{input_ids.shape[1]}"
+                if embeds is not None:
+                    given = f"{embeds.shape[1]} inputs_embeds positions"
+                else:
+                    given = (
+                        f"{cached} cached + {input_ids.shape[1]} given" if cached else f"{input_ids.shape[1]}"
+                    )
+                    given += " tokens"
                 raise ValueError(
-                    f"DriveCodeForCausalLM.generate: the prompt ({given} tokens) plus the new tokens "
-                    f"({generation_config.max_length - input_ids.shape[1]}) feed {fed} positions but the wrapped "
-                    f"{self.config.text_config.model_type} has {limit} (max_position_embeddings); lower "
-                    f"max_new_tokens to at most {max(0, limit + 1 - prompt)} or truncate the prompt."
+                    f"DriveCodeForCausalLM.generate: the prompt ({given}) plus the new tokens ({new_tokens}) feed "
+                    f"{fed} positions but the wrapped {self.config.text_config.model_type} has {limit} "
+                    f"(max_position_embeddings); lower max_new_tokens to at most {max(0, limit + 1 - prompt)} or "
+                    "truncate the prompt."
                 )
         if not self._has_number_loop():
             return super()._sample(
