@@ -265,6 +265,35 @@ def test_expert_and_constant_share_the_start():
     assert c.end_reason == a.end_reason == "timeout" and math.dist(c.trajectory[-1], a.trajectory[-1]) < 3.0
 
 
+def test_expert_plan_answers_the_steering_label_and_follows_the_steer_source():
+    # Before, the plan had no steering number: with `--steer-source steer` or `blend` the expert-plan anchor drove
+    # by its waypoints alone (trajectory identical to `waypoints`) while the arms drove by their steering number.
+    import math
+
+    from drivecode_hf.data.highway import expert_labels_here
+    from drivecode_hf.driving.closed_loop import _Episode
+
+    policy = ExpertPlanPolicy()
+    episode = _Episode(policy, "merge", 10_000, EpisodeSettings(n_steps=4), 0)
+    try:
+        policy.reset(episode.env)
+        episode.apply(policy.act(episode.env, episode.tracker))  # merge 10000 changes lanes from here on
+        plan = policy.plan(episode.env)
+        label = expert_labels_here(episode.env, episode.tracker, policy.target_speed)
+    finally:
+        episode.env.close()
+    assert abs(plan.steer) > 1.0 and plan.steer == pytest.approx(math.degrees(label["steer"]))  # the data's
+    settings = EpisodeSettings(n_steps=3)
+    drives = {
+        source: run_episode(
+            ExpertPlanPolicy(ControllerConfig(steer_source=source)), "merge", 10_000, settings
+        )
+        for source in ("waypoints", "steer")
+    }
+    assert drives["steer"].trajectory != drives["waypoints"].trajectory
+    assert drives["steer"].fallbacks == drives["steer"].collisions == drives["steer"].off_road == 0
+
+
 @pytest.fixture(scope="module")
 def tiny_checkpoint(tmp_path_factory):
     """An untrained 1-layer drivecode arm with a tokenizer fitted on a few simulator prompts."""

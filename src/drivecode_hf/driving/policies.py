@@ -25,6 +25,7 @@ through `Command.to_highway_action()`. Owns no metric and no episode loop (`clos
 
 from __future__ import annotations
 
+import math
 import re
 import time
 import warnings
@@ -132,8 +133,9 @@ class ExpertPlanPolicy(Policy):
 
     At every step the scene is copied, the ego is replaced in the copy by an IDM/MOBIL vehicle (target speed: the
     expert's, i.e. the initial speed rounded to highway-env's target speeds 20/25/30 m/s) that drives 6 policy
-    steps, and the answer a perfect model would write (speed one step ahead, 6 ego-frame waypoints) goes through
-    the same `DrivingController` as the model arms. Its gap to `expert` is the controller's share of the error.
+    steps, and the answer a perfect model would write (speed one step ahead, the first frame's steering command in
+    degrees, 6 ego-frame waypoints) goes through the same `DrivingController` as the model arms, with their
+    `steer_source`. Its gap to `expert` is the controller's share of the error.
 
     Args:
         controller (`ControllerConfig`, *optional*): the same gains as the model policies.
@@ -163,14 +165,16 @@ class ExpertPlanPolicy(Policy):
                          target_speed=self.target_speed)  # fmt: skip
         road.vehicles[road.vehicles.index(twin)] = idm
         frames = int(u.config["simulation_frequency"] // u.config["policy_frequency"])
-        waypoints, speeds = [], []
+        waypoints, speeds, steer = [], [], None
         for _ in range(n_waypoints):
             for _ in range(frames):
                 road.act()
+                if steer is None:  # the first frame's command: the data's `Steering` label (degrees)
+                    steer = math.degrees(float(idm.action["steering"]))
                 road.step(1.0 / u.config["simulation_frequency"])
             waypoints.append(to_ego_frame(idm.position, ego.position, ego.heading))
             speeds.append(float(idm.speed))
-        return ParsedAnswer(speed=speeds[0], waypoints=waypoints, ok=True)
+        return ParsedAnswer(speed=speeds[0], steer=steer, waypoints=waypoints, ok=True)
 
     def act(self, env: Any, tracker: Any) -> PolicyStep:
         ego = env.unwrapped.vehicle
