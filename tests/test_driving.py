@@ -192,6 +192,45 @@ def test_drive_results_are_replaced_whole_or_not_at_all(tmp_path, file_size_limi
     assert sorted(p.name for p in tmp_path.iterdir()) == ["results.json", "results.md"]
 
 
+def test_drive_plots_take_the_place_of_the_earlier_ones_only_with_the_new_results(tmp_path, monkeypatch):
+    # Before, the plots were drawn in place before results.json: an interruption while drawing left this run's
+    # episode.png beside the earlier run's results.json, and a plot that failed cost the results.
+    import drivecode_hf.driving.closed_loop as closed_loop
+
+    settings = {"in_distribution": ["highway"], "out_of_distribution": [], "seeds": [0], "n_steps": 10,
+                "route_speed": 20.0}  # fmt: skip
+
+    def run(score):
+        eps = [_episode(seed=s, driving_score=score, trajectory=[[200.0, 0.0], [210.0, 0.5]], latencies_ms=[5.0],
+                        batch_sizes=[1]) for s in range(2)]  # fmt: skip
+        return {"policies": {"p": summarize(eps, n_bootstrap=5)}, "settings": settings}, eps
+
+    closed_loop.write_results(tmp_path, *run(0.5))
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    assert sorted(before) == ["episode.png", "latency.png", "results.json", "results.md"]
+    real = closed_loop.plot_latency
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt  # Ctrl-C while the second plot is drawn
+
+    monkeypatch.setattr(closed_loop, "plot_latency", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        closed_loop.write_results(tmp_path, *run(0.9))
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before  # no new plot, no temporary file
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("no font")
+
+    monkeypatch.setattr(closed_loop, "plot_latency", broken)
+    with pytest.warns(RuntimeWarning, match=r"latency.png not drawn \(RuntimeError: no font\)"):
+        files = closed_loop.write_results(tmp_path, *run(0.9))
+    saved = json.loads((tmp_path / "results.json").read_text())
+    assert saved["policies"]["p"]["driving_score"] == 0.9 and files["latency_plot"] is None
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["episode.png", "results.json", "results.md"]
+    assert (tmp_path / "episode.png").read_bytes() != before["episode.png"]  # this run's
+    monkeypatch.setattr(closed_loop, "plot_latency", real)
+
+
 def test_comfort_metrics():
     dt = 0.5
     jerk, comfort = comfort_metrics([20.0] * 6, [0.0] * 6, dt)

@@ -25,7 +25,10 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import secrets
 import time
+import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -33,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from ..atomic_file import write_text_atomic
+from ..atomic_file import remove_stale, write_text_atomic, writer_tag
 from ..data.highway import check_scenarios, farthest_lane_end_x, replace_ego, skip_observations
 from ..evaluation.comparison import seeds_bootstrap_ci, seeds_statistic
 from ..evaluation.report import fmt, json_safe, with_ci
@@ -983,23 +986,49 @@ def write_results(
     out_dir: str | Path, results: dict, episodes: Sequence[EpisodeResult], plots: bool = True
 ) -> dict:
     """Write `results.json` (summaries + every episode), `results.md`, `episode.png`, `latency.png`; an earlier
-    run's plot that this one does not draw is removed, so that no plot contradicts the new results."""
+    run's plot that this one does not draw is removed, so that no plot contradicts the new results.
+
+    The plots are drawn into temporary files first and put in place only once `results.json` is written: an
+    interruption or a failure while drawing leaves the earlier run's files as they were, and a plot that cannot be
+    drawn (a `RuntimeWarning` names it) does not cost the results."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     payload = dict(results)
     payload["episodes"] = [e.to_dict() for e in episodes]
     files = {"results": str(out / "results.json"), "table": str(out / "results.md")}
-    if plots:
-        ep = plot_episodes(out / "episode.png", episodes)
-        lat = plot_latency(out / "latency.png", episodes)
-        files.update(episode_plot=str(ep) if ep else None, latency_plot=str(lat) if lat else None)
-    payload["files"] = files
-    write_text_atomic(
-        out / "results.json", json.dumps(json_safe(payload), indent=1, default=float, allow_nan=False)
-    )
-    write_text_atomic(out / "results.md", results_markdown(results))
-    written = {Path(f).name for f in files.values() if f}
+    drawn: dict[str, Path] = {}  # final name -> the temporary file it was drawn into
+    try:
+        if plots:
+            for key, name, draw in (
+                ("episode_plot", "episode.png", plot_episodes),
+                ("latency_plot", "latency.png", plot_latency),
+            ):
+                remove_stale(out, f".{name}.", ".tmp.png")  # what a killed run left
+                tmp = out / f".{name}.{writer_tag()}.{secrets.token_hex(4)}.tmp.png"
+                try:
+                    made = draw(tmp, episodes)
+                except Exception as err:  # (the results matter more than a picture of them)
+                    warnings.warn(
+                        f"write_results: {out / name} not drawn ({type(err).__name__}: {err}); the results are written",
+                        RuntimeWarning,
+                        stacklevel=2,
+                    )
+                    made = None
+                if made is not None:
+                    drawn[name] = tmp
+                files[key] = str(out / name) if made is not None else None
+        payload["files"] = files
+        write_text_atomic(
+            out / "results.json", json.dumps(json_safe(payload), indent=1, default=float, allow_nan=False)
+        )
+        for name, tmp in drawn.items():
+            os.replace(tmp, out / name)
+        drawn.clear()
+    finally:
+        for tmp in drawn.values():
+            tmp.unlink(missing_ok=True)
     for stale in ("episode.png", "latency.png"):
-        if stale not in written:
+        if stale not in {Path(f).name for f in files.values() if f}:
             (out / stale).unlink(missing_ok=True)
+    write_text_atomic(out / "results.md", results_markdown(results))
     return files
