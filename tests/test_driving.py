@@ -942,3 +942,27 @@ def test_drive_output_must_be_new_empty_or_its_own(tmp_path, capsys):
     assert (out / "episode.png").is_file()
     assert main([*argv, str(out), "--no-plots"]) == 0
     assert sorted(p.name for p in out.iterdir()) == ["results.json", "results.md"]
+
+
+def test_a_drive_killed_while_writing_does_not_block_the_next_one(tmp_path, capsys):
+    # Before, the temporary file of a write killed midway (kill -9, the OOM killer) stayed in --output, and every
+    # later `drive` into that folder was refused: "already holds files `drivecode drive` did not write".
+    from drivecode_hf.atomic_file import _host, writer_tag
+    from drivecode_hf.driving.cli import check_drive_output
+
+    (tmp_path / "results.json").write_text("{}")
+    (tmp_path / "results.md").write_text("")
+    dead = f"4000000@{_host()}"  # above Linux's largest pid: no such process runs
+    left = [f".results.json.{dead}.abcd1234.tmp", f".episode.png.{dead}.0123abcd.tmp.png"]
+    for name in left:
+        (tmp_path / name).write_text("half")
+    check_drive_output(tmp_path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["results.json", "results.md"]
+    err = capsys.readouterr().err
+    assert all(name in err for name in left)  # each removal said
+    # A writer that still runs (this process) keeps its file, and the folder is refused as before.
+    live = tmp_path / f".results.json.{writer_tag()}.abcd1234.tmp"
+    live.write_text("half")
+    with pytest.raises(FileExistsError, match=r"did not write \(\.results\.json\."):
+        check_drive_output(tmp_path)
+    assert live.is_file()

@@ -107,14 +107,20 @@ def is_drive_output(folder: str | Path) -> bool:
 
 def check_drive_output(path: str | Path) -> Path:
     """Refuse an `--output` that is a file, a data folder, a model folder or a folder holding anything but an
-    earlier `drivecode drive` output (`DRIVE_OUTPUTS`), and prove the place writable (`check_output_dir`).
+    earlier `drivecode drive` output (`DRIVE_OUTPUTS`), and prove the place writable (`check_output_dir`). The
+    temporary files of a drive killed while writing there are removed first (`atomic_file.remove_stale`).
 
     `drive` has no `--overwrite`: results go to an empty or new folder, or replace an earlier drive output.
     """
+    from ..atomic_file import remove_stale
     from ..data.dataset_io import check_output_dir, is_driving_dataset
 
     path = Path(path).expanduser()
     if path.is_dir():
+        # What a drive killed while writing left (`write_results`' temporary files, their writer gone): removed
+        # (said on stderr), not taken for foreign files. A live writer's are kept, and refused below.
+        for name in sorted(DRIVE_OUTPUTS):
+            remove_stale(path, f".{name}.", ".tmp.png" if name.endswith(".png") else ".tmp")
         entries = sorted(e.name for e in path.iterdir())
         if is_driving_dataset(path):
             kind = "is a data folder (`drivecode data`)"
