@@ -964,3 +964,35 @@ def test_a_template_that_renders_the_last_assistant_turn_otherwise_labels_every_
     assert tok.decode(enc["input_ids"][:first]).endswith("<|assistant|>\n")
     with pytest.raises(ValueError, match="turn 1: cannot locate the assistant turn"):
         proc([echo[0], {"role": "assistant", "content": ""}, *echo[2:]])
+
+
+@pytest.mark.parametrize("answer", ["eos", "s", "|>", "Go 5 m/s."])
+def test_an_answer_found_by_its_text_is_not_found_in_what_closes_it(tok, answer):
+    """A turn located by its text (a chat that opens with the assistant; a template that renders the last answer
+    otherwise) was searched from the end of the chat up to it, so an answer that spells part of its closing token
+    ("eos", "s" of `<|eos|>`) was found there: the answer went unlabelled (only `<|eos|>` and what follows), or the
+    turn could not be located."""
+    opening = [
+        {"role": "assistant", "content": answer},
+        {"role": "user", "content": "Next?"},
+        {"role": "assistant", "content": "Stop."},
+    ]
+    proc = DriveCodeProcessor(tokenizer=tok)
+    enc = proc(opening, number_mode="text")
+    labelled = tok.decode([t for t in enc["labels"] if t != -100])
+    assert labelled == f"{answer}<|eos|>\nStop.<|eos|>\n"
+    # Qwen3-style (as in the test above): the earlier answer is found by its text and what closes it.
+    think = (
+        "{%- set ns = namespace(last_query=0) -%}"
+        "{%- for m in messages -%}{%- if m['role'] == 'user' -%}{%- set ns.last_query = loop.index0 -%}"
+        "{%- endif -%}{%- endfor -%}"
+        "{%- for m in messages -%}{%- if m['role'] == 'assistant' -%}{{ '<|assistant|>\n' }}"
+        "{%- if loop.index0 > ns.last_query and loop.last -%}{{ '<think>\n\n</think>\n\n' }}{%- endif -%}"
+        "{{ m['content'] + eos_token + '\n' }}"
+        "{%- else -%}{{ '<|' + m['role'] + '|>\n' + m['content'] + eos_token + '\n' }}{%- endif -%}{%- endfor -%}"
+        "{%- if add_generation_prompt -%}{{ '<|assistant|>\n' }}{%- endif -%}"
+    )
+    chat = [{"role": "user", "content": "Speed 5 m/s. Next?"}, *opening[:1], *opening[1:]]
+    enc = DriveCodeProcessor(tokenizer=tok, chat_template=think)(chat, number_mode="text")
+    labelled = tok.decode([t for t in enc["labels"] if t != -100])
+    assert labelled == f"{answer}<|eos|>\n<think>\n\n</think>\n\nStop.<|eos|>\n"

@@ -365,6 +365,19 @@ def test_processor_labels_an_opening_answer_from_its_text_as_the_text_processor_
     )
 
 
+def test_processor_labels_an_opening_answer_that_spells_part_of_its_closing_token(wrapped):
+    """An answer found by its text was searched from the end of the chat up to it, so "eos" was found inside the
+    closing `<|eos|>`: the answer went unlabelled (`assistant_turn_spans`, shared with `DriveCodeProcessor`)."""
+    *_, processor = wrapped
+    eos = processor.tokenizer.eos_token
+    chat = [
+        {"role": role, "content": [{"type": "text", "text": text}]}
+        for role, text in zip(["assistant", "user", "assistant"], [eos.strip("<|>"), "Next?", "Go."])
+    ]
+    labels = processor(text=[chat])["labels"][0]
+    assert processor.tokenizer.decode(labels[labels != -100]) == f"{eos.strip('<|>')}{eos}\nGo.{eos}\n"
+
+
 def test_processor_left_pads_numbers_with_their_tokens(wrapped):
     *_, processor = wrapped
     batch = processor(text=_prompts(), images=_images(), add_generation_prompt=True, padding_side="left")

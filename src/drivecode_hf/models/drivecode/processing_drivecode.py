@@ -247,6 +247,28 @@ def final_message_span(full: str, content: str, sample: int, owner: str) -> tupl
     return start, len(full)
 
 
+_CONTENT_MARK = "\ue003"  # (a private-use character: in no template or message)
+
+
+def _content_start(
+    messages: list[dict], i: int, upto: str, content: str, render: Callable[[list[dict], bool], str]
+) -> int:
+    """Where the text of assistant turn `i` starts in `upto` (the chat rendered up to it): after what the template
+    writes before a turn with a marker for its text, when `upto` has the text there; else its last occurrence
+    (a template that rewrites the text). Searching from the end alone found a short answer inside what closes it
+    ("end" in `<|im_end|>`)."""
+    message = messages[i]
+    text = _CONTENT_MARK if isinstance(message["content"], str) else [{"type": "text", "text": _CONTENT_MARK}]
+    try:
+        probe = render([*messages[:i], {**message, "content": text}], False)
+    except Exception:  # (a template that refuses the marker: the search below, as before)
+        probe = ""
+    head = probe[: probe.find(_CONTENT_MARK)] if _CONTENT_MARK in probe else None
+    if head is not None and upto.startswith(head) and upto.startswith(content, len(head)):
+        return len(head)
+    return upto.rfind(content)
+
+
 def assistant_turn_spans(
     messages: list[dict],
     full: str,
@@ -273,7 +295,7 @@ def assistant_turn_spans(
             continue
         # Templates that are not prefix-stable (e.g. a default system prompt): find the content instead.
         content = text_of(message)
-        at = upto.rfind(content)
+        at = _content_start(messages, i, upto, content, render)
         if at >= 0 and full.startswith(upto):
             spans.append((at, len(upto)))
             continue
