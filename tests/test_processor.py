@@ -996,3 +996,38 @@ def test_an_answer_found_by_its_text_is_not_found_in_what_closes_it(tok, answer)
     enc = DriveCodeProcessor(tokenizer=tok, chat_template=think)(chat, number_mode="text")
     labelled = tok.decode([t for t in enc["labels"] if t != -100])
     assert labelled == f"{answer}<|eos|>\n<think>\n\n</think>\n\nStop.<|eos|>\n"
+
+
+def test_labels_do_not_depend_on_trimmed_offsets(tok):
+    """A tokenizer whose post-processor trims the offsets (`ByteLevel(trim_offsets=True)`, RoBERTa's) gives a
+    token of blanks no characters: the blank before each `<number_token>` of an answer went unlabelled, so the
+    model was never trained to write it. The labels are those of the same tokenizer without trimming."""
+    import copy
+
+    from tokenizers import processors
+
+    trimmed = copy.deepcopy(tok)
+    trimmed._tokenizer.post_processor = processors.Sequence(
+        [
+            processors.ByteLevel(trim_offsets=True),
+            processors.TemplateProcessing(
+                single=f"{tok.bos_token} $A", special_tokens=[(tok.bos_token, tok.bos_token_id)]
+            ),
+        ]
+    )
+    spaced = (  # a generation prompt that ends with a blank, before an answer that opens with a number
+        "{% for m in messages %}{% if m['role'] == 'user' %}{{ 'User: ' + m['content'] + '\\n' }}"
+        "{% else %}{{ 'Assistant: ' + m['content'] + eos_token + '\\n' }}{% endif %}{% endfor %}"
+        "{% if add_generation_prompt %}{{ 'Assistant: ' }}{% endif %}"
+    )
+    conv = [
+        {"role": "user", "content": "Speed 5 m/s?"},
+        {"role": "assistant", "content": "Go  to 6 m/s, then (1.5, 2)."},
+        {"role": "user", "content": "And?"},
+        {"role": "assistant", "content": "4 m/s. "},
+    ]
+    for template in (None, spaced):
+        want = DriveCodeProcessor(tokenizer=tok, chat_template=template)(conv)
+        got = DriveCodeProcessor(tokenizer=trimmed, chat_template=template)(conv)
+        assert got["input_ids"] == want["input_ids"]
+        assert got["labels"] == want["labels"], template

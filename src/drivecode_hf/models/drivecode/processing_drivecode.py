@@ -247,6 +247,20 @@ def final_message_span(full: str, content: str, sample: int, owner: str) -> tupl
     return start, len(full)
 
 
+def in_spans(offsets: Sequence[tuple[int, int]], spans: Sequence[tuple[int, int]]) -> list[bool]:
+    """Whether each token (its character `offsets`) overlaps one of the character `spans` (the assistant turns).
+
+    A token of blanks that the tokenizer's post-processor trimmed to no characters (`ByteLevel(trim_offsets=True)`,
+    RoBERTa's: `(b, b)` for the blank before a `<number_token>`) is the character before `b`; a special token the
+    tokenizer added (`(0, 0)`) overlaps none."""
+    out = []
+    for a, b in offsets:
+        if a == b:
+            a = b - 1
+        out.append(any(a < hi and b > lo for lo, hi in spans))
+    return out
+
+
 _CONTENT_MARK = "\ue003"  # (a private-use character: in no template or message)
 
 
@@ -1119,11 +1133,7 @@ class DriveCodeProcessor(ProcessorMixin):
             return all_ids, None
         labels = []
         for ids, offsets, sp in zip(all_ids, encoded["offset_mapping"], spans):
-            row = [IGNORE_INDEX] * len(ids)
-            for j, (a, b) in enumerate(offsets):
-                if b > a and any(a < hi and b > lo for lo, hi in sp):
-                    row[j] = ids[j]
-            labels.append(row)
+            labels.append([t if keep else IGNORE_INDEX for t, keep in zip(ids, in_spans(offsets, sp))])
         return all_ids, labels
 
     def _truncation_limit(self, max_length: int | None) -> int:

@@ -33,6 +33,7 @@ from .processing_drivecode import (
     assistant_turn_spans,
     check_continue_final_message,
     final_message_span,
+    in_spans,
     refuse_chat_template_inputs,
     require_processor_config,
     role_and_content,
@@ -351,7 +352,7 @@ class DriveCodeVLMProcessor(ProcessorMixin):
         plain, offsets = encoded["input_ids"], encoded["offset_mapping"]
         # A token overlapping an assistant turn is its (a generation prompt ending with a space glues it to the
         # first answer word), as in `DriveCodeProcessor`.
-        is_label = [b > a and any(a < hi and b > lo for lo, hi in spans) for a, b in offsets]
+        is_label = in_spans(offsets, spans)
         segments, start = [], 0
         for j, token in enumerate(plain + [self.image_token_id]):
             if token == self.image_token_id:
