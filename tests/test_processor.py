@@ -1031,3 +1031,16 @@ def test_labels_do_not_depend_on_trimmed_offsets(tok):
         got = DriveCodeProcessor(tokenizer=trimmed, chat_template=template)(conv)
         assert got["input_ids"] == want["input_ids"]
         assert got["labels"] == want["labels"], template
+
+
+def test_max_length_alone_truncates_as_the_tokenizer_does(proc, tok):
+    """`max_length` without `truncation` or `padding` truncates, as tokenizers do (transformers' rule): the rows had
+    come back at full length, longer than asked for."""
+    text = "The car in lane 3 keeps its lane on route_07 in Town05 with 6 cameras."
+    assert proc(text, max_length=6)["input_ids"] == tok(text, max_length=6)["input_ids"]
+    numbers = "speed 1.25 m/s then (2.5, 3.5) and gap 4.75 m"
+    assert proc(numbers, max_length=6) == proc(numbers, max_length=6, truncation=True)
+    assert len(proc([CONV], max_length=8)["labels"][0]) == 8
+    # With padding or truncation=False it does not, as for tokenizers.
+    assert len(proc(text, max_length=6, truncation=False)["input_ids"]) > 6
+    assert len(proc(text, max_length=6, padding="max_length")["input_ids"]) > 6

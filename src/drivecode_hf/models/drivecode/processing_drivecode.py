@@ -827,7 +827,8 @@ class DriveCodeProcessor(ProcessorMixin):
             padding (`bool` or `str`, *optional*, defaults to `False`):
                 `True` / `"longest"`, `"max_length"` or `False` / `"do_not_pad"`.
             truncation (`bool`, *optional*):
-                Truncate to `max_length` (or the tokenizer's `model_max_length`) on `truncation_side`.
+                Truncate to `max_length` (or the tokenizer's `model_max_length`) on `truncation_side`; a `max_length`
+                without `truncation` or `padding` truncates too, as for tokenizers.
                 Values stay under their tokens; a pair cut in half loses its pair id. The special tokens the
                 tokenizer added (`<|bos|>`, ...) are kept, as its own truncation keeps them.
             max_length, pad_to_multiple_of, padding_side, truncation_side, add_special_tokens, return_tensors:
@@ -892,6 +893,8 @@ class DriveCodeProcessor(ProcessorMixin):
             add_special_tokens = [not conv for conv in is_conv]
         all_ids, labels = self._tokenize(texts, values, add_special_tokens, spans if return_labels else None)
         truncation_side = truncation_side or getattr(self.tokenizer, "truncation_side", "right")
+        if truncation is None and max_length is not None and padding is False:
+            truncation = True  # (a max_length alone truncates, as for tokenizers)
         if truncation and truncation != "do_not_truncate":
             self._truncate(
                 all_ids,
