@@ -156,6 +156,19 @@ def test_unsupported_families_are_clear_errors():
         wrap_pretrained_vlm(llama)
 
 
+def test_wrap_refuses_unknown_config_fields_and_a_drivecode_model():
+    # Before, a misspelt field (`number_loss_wieght`) was kept as a stray config attribute and the default used;
+    # a DriveCode VLM given again was "not supported: no DriveCode image path for this family".
+    vlm, processor = tiny_llava_next(tokenizer=word_level_tokenizer())
+    size = len(processor.tokenizer)
+    with pytest.raises(ValueError, match=r"number_loss_wieght \(did you mean number_loss_weight\?\)"):
+        wrap_pretrained_vlm(vlm, processor, number_loss_wieght=0.5)
+    assert len(processor.tokenizer) == size
+    model, drivecode_processor = wrap_pretrained_vlm(vlm, processor)
+    with pytest.raises(ValueError, match="DriveCodeVLMForConditionalGeneration is already a DriveCode model"):
+        wrap_pretrained_vlm(model, drivecode_processor)
+
+
 # -- processor --------------------------------------------------------------------------------------------------
 
 

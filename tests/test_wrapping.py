@@ -323,3 +323,37 @@ def test_a_falcon_h1_base_with_an_embedding_multiplier_is_refused():
         text_config=FalconH1Config(**text, embedding_multiplier=1.0).to_dict(), number_token_id=63
     )
     DriveCodeForCausalLM(unscaled)
+
+
+def test_unknown_config_fields_and_modes_are_refused_before_the_tokenizer_or_model_changes(base_dir):
+    # Before, a misspelt field (`number_loss_wieght=0.25`) became a stray config attribute that nothing reads:
+    # the model trained with the default weight, silently; a misspelt mode was refused only after the
+    # tokenizer had gained `<number_token>` and the model had been resized.
+    tokenizer = AutoTokenizer.from_pretrained(base_dir)
+    plain = AutoModelForCausalLM.from_pretrained(base_dir)
+    size, rows = len(tokenizer), plain.get_input_embeddings().num_embeddings
+    with pytest.raises(ValueError, match=r"number_loss_wieght \(did you mean number_loss_weight\?\)"):
+        wrap_pretrained_lm(plain, tokenizer, number_loss_wieght=0.25)
+    with pytest.raises(ValueError, match=r"number_mode='drivcode'.*'drivecode'"):
+        wrap_pretrained_lm(plain, tokenizer, number_mode="drivcode")
+    with pytest.raises(ValueError, match=r"number_token_id \(set by wrap_pretrained_lm, from the tokenizer"):
+        wrap_pretrained_lm(plain, tokenizer, number_token_id=3)
+    # (a vision tower through here was built on the meta device, never allocated or loaded)
+    with pytest.raises(
+        ValueError,
+        match=r"vision_config \(set by wrap_pretrained_lm, for a vision tower use wrap_pretrained_vision",
+    ):
+        wrap_pretrained_lm(plain, tokenizer, vision_config={"model_type": "siglip_vision_model"})
+    assert len(tokenizer) == size and NUMBER_TOKEN not in tokenizer.get_vocab()
+    assert plain.get_input_embeddings().num_embeddings == rows
+
+
+def test_wrapping_a_drivecode_model_again_is_a_clear_error(base_dir):
+    # Before: AttributeError "'DriveCodeConfig' object has no attribute 'hidden_size'".
+    model, tokenizer = wrap_pretrained_lm(base_dir)
+    with pytest.raises(
+        ValueError, match=r"DriveCodeForCausalLM is already a DriveCode model.*language_model"
+    ):
+        wrap_pretrained_lm(model, tokenizer)
+    again, _ = wrap_pretrained_lm(model.language_model, tokenizer)  # the hint's way: the plain LM inside
+    assert again.config.number_token_id == model.config.number_token_id

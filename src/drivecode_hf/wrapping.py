@@ -5,13 +5,15 @@ Not part of the remote-code set: it is what a user runs once, before training.
 
 from __future__ import annotations
 
+import dataclasses
+import difflib
 import os
 from typing import Any
 
 import torch
 from transformers import AutoModelForCausalLM, AutoTokenizer, PreTrainedModel, PreTrainedTokenizerBase
 
-from .models.drivecode.configuration_drivecode import DriveCodeConfig
+from .models.drivecode.configuration_drivecode import NUMBER_MODES, DriveCodeConfig
 from .models.drivecode.modeling_drivecode import DriveCodeForCausalLM
 from .models.drivecode.number_text_drivecode import NUMBER_TOKEN, add_special_token
 
@@ -50,6 +52,60 @@ def init_new_token_row(
             for tensor in (layer.weight, getattr(layer, "bias", None)):
                 if tensor is not None:
                     tensor[token_id] = tensor[:tokenizer_size].float().mean(0).to(tensor.dtype)
+
+
+# The `DriveCodeConfig` fields `wrap_pretrained_lm` sets itself (refused in its `config_kwargs`), and where they come from.
+LM_WRAP_SETS = {
+    "text_config": "from the wrapped LM",
+    "number_token_id": "from the tokenizer",
+    "tie_word_embeddings": "from the wrapped LM",
+    # (`DriveCodeForCausalLM` would build a vision module that nothing allocates or loads: meta tensors)
+    "vision_config": "for a vision tower use wrap_pretrained_vision_lm",
+    "image_token_id": "for a vision tower use wrap_pretrained_vision_lm",
+}
+
+
+def check_wrap_arguments(
+    function: str,
+    model: Any,
+    number_mode: str,
+    config_kwargs: dict,
+    config_class: type = DriveCodeConfig,
+    set_here: dict[str, str] = LM_WRAP_SETS,
+) -> None:
+    """Refuses, before the tokenizer or the model is changed, a model that is DriveCode already, an unknown
+    `number_mode`, and `config_kwargs` that are not `config_class` fields or are in `set_here` (field -> where
+    the wrapper takes it from).
+
+    A config takes any keyword (transformers keeps an unknown one as an attribute), so a misspelt field
+    (`number_loss_wieght=0.5`) would be stored, never read, and the default used without a word.
+    """
+    config = getattr(model, "config", None)
+    if getattr(config, "model_type", None) in ("drivecode", "drivecode_vlm") or hasattr(
+        model, "number_projector"
+    ):
+        raise ValueError(
+            f"{function}: {type(model).__name__} is already a DriveCode model (number_mode="
+            f"{getattr(config, 'number_mode', None)!r}); train or save it as it is, or wrap the model it holds as "
+            "`language_model` for a fresh number path."
+        )
+    if number_mode not in NUMBER_MODES:
+        raise ValueError(
+            f"{function}: unknown number_mode={number_mode!r}; expected one of {sorted(NUMBER_MODES)}."
+        )
+    fields = {field.name for field in dataclasses.fields(config_class)} - set(set_here)
+    bad = []
+    for key in sorted(config_kwargs):
+        if key in set_here:
+            bad.append(f"{key} (set by {function}, {set_here[key]})")
+        elif key not in fields:
+            close = difflib.get_close_matches(key, fields, n=1)
+            bad.append(f"{key} (did you mean {close[0]}?)" if close else key)
+    if bad:
+        raise ValueError(
+            f"{function}: {', '.join(bad)}: not a {config_class.__name__} field that it takes; those are "
+            f"{', '.join(sorted(fields))}."
+        )
 
 
 def build_around(
@@ -94,7 +150,7 @@ def wrap_pretrained_lm(
         pad_to_multiple_of (`int`, *optional*):
             Passed to `resize_token_embeddings`.
         config_kwargs:
-            Further `DriveCodeConfig` fields (loss weights, ...).
+            Further `DriveCodeConfig` fields (loss weights, ...); another name is refused.
 
     Returns:
         `(model, tokenizer)`: the DriveCode model (same device and dtype as the LM) and the updated tokenizer.
@@ -107,6 +163,7 @@ def wrap_pretrained_lm(
         tokenizer = AutoTokenizer.from_pretrained(tokenizer)
     if isinstance(language_model, (str, os.PathLike)):
         language_model = AutoModelForCausalLM.from_pretrained(language_model)
+    check_wrap_arguments("wrap_pretrained_lm", language_model, number_mode, config_kwargs)
     if language_model.config.is_encoder_decoder:
         raise ValueError(
             f"wrap_pretrained_lm: {type(language_model).__name__} is an encoder-decoder; DriveCode wraps decoder-only LMs."
@@ -128,4 +185,10 @@ def wrap_pretrained_lm(
     return model, tokenizer
 
 
-__all__ = ["NUMBER_TOKEN", "add_number_token", "init_new_token_row", "wrap_pretrained_lm"]
+__all__ = [
+    "NUMBER_TOKEN",
+    "add_number_token",
+    "check_wrap_arguments",
+    "init_new_token_row",
+    "wrap_pretrained_lm",
+]

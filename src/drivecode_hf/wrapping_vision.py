@@ -18,7 +18,7 @@ from .models.drivecode.image_processing_drivecode import IMAGE_TOKEN, DriveCodeI
 from .models.drivecode.modeling_drivecode import DriveCodeForCausalLM
 from .models.drivecode.processing_drivecode import DriveCodeProcessor
 from .models.drivecode.vision_drivecode import DriveCodeVisionModule
-from .wrapping import init_new_token_row, wrap_pretrained_lm
+from .wrapping import check_wrap_arguments, init_new_token_row, wrap_pretrained_lm
 
 
 def load_vision_tower(vision_model: str | os.PathLike | PreTrainedModel) -> PreTrainedModel:
@@ -109,12 +109,13 @@ def wrap_pretrained_vision_lm(
         vision_feature_layer, vision_feature_select_strategy:
             See [`DriveCodeConfig`].
         config_kwargs:
-            Further `DriveCodeConfig` fields.
+            Further `DriveCodeConfig` fields; another name is refused.
 
     Returns:
         `(model, processor)`: the model (LM's device and dtype; projector and newline freshly initialised) and a
         `DriveCodeProcessor` whose image processor matches the tower.
     """
+    check_wrap_arguments("wrap_pretrained_vision_lm", language_model, number_mode, config_kwargs)
     tower = load_vision_tower(vision_model)
     # (before the tokenizer is changed: it may refuse the tower)
     statistics = _image_statistics(vision_model, tower)

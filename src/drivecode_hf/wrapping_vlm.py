@@ -20,7 +20,7 @@ from .models.drivecode.configuration_vlm_drivecode import (
 )
 from .models.drivecode.modeling_vlm_drivecode import DriveCodeVLMForConditionalGeneration
 from .models.drivecode.processing_vlm_drivecode import DriveCodeVLMProcessor, vlm_processor_settings
-from .wrapping import build_around, init_new_token_row
+from .wrapping import build_around, check_wrap_arguments, init_new_token_row
 
 
 def _check_family(vlm: PreTrainedModel) -> None:
@@ -72,7 +72,7 @@ def wrap_pretrained_vlm(
         pad_to_multiple_of (`int`, *optional*):
             Passed to `resize_token_embeddings`.
         config_kwargs:
-            Further `DriveCodeConfig` fields (loss weights, ...).
+            Further `DriveCodeConfig` fields (loss weights, ...); another name is refused.
 
     Returns:
         `(model, processor)`: the model (the VLM's device and dtype; number path fresh, in fp32) and a
@@ -91,6 +91,9 @@ def wrap_pretrained_vlm(
     vlm = model_or_folder
     if isinstance(vlm, (str, os.PathLike)):
         vlm = AutoModelForImageTextToText.from_pretrained(vlm)
+    set_here = {"text_config": "from the VLM", "vlm_config": "from the VLM", "number_token_id": "from the tokenizer",
+                "tie_word_embeddings": "from the VLM"}  # fmt: skip
+    check_wrap_arguments("wrap_pretrained_vlm", vlm, number_mode, config_kwargs, DriveCodeVLMConfig, set_here)
     _check_family(vlm)
     extra = sorted(set(processor.get_attributes()) - {"image_processor", "tokenizer"})
     if extra:
