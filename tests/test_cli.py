@@ -631,6 +631,19 @@ def test_eval_scores_data_whose_targets_have_no_justification(trained, data_dir,
     assert metrics["text_metrics_n"] == 0 and "bleu4" not in metrics and metrics["n"] == len(rows)
 
 
+def test_eval_says_which_device_and_dtype_it_ran_in(trained, data_dir, tmp_path, capsys):
+    # Before, neither the metrics file nor the printed summary said so: a bfloat16 run's metrics (and its
+    # ms_per_answer) read like a float32 run's.
+    out = tmp_path / "metrics.json"
+    argv = ["eval", "--checkpoint", str(trained), "--data", str(data_dir), "--max-samples", "1",
+            "--max-new-tokens", "4", "--dtype", "bfloat16", "--output", str(out)]  # fmt: skip
+    assert main(argv) == 0
+    expected = {"device": "cpu", "dtype": "bfloat16", "number_path_dtype": "float32"}
+    assert {k: json.loads(out.read_text())[k] for k in expected} == expected
+    printed = capsys.readouterr().out
+    assert '"device": "cpu"' in printed and '"dtype": "bfloat16"' in printed
+
+
 def test_eval_answers_each_question_of_bddx_rows_that_asks_for_a_target(trained, tmp_path):
     from _helpers_data import BDDX_ROW
 

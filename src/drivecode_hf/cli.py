@@ -1002,6 +1002,12 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         metrics.update(answer_bleu4=scores["bleu4"], answer_cider=scores["cider"])
     metrics["answer_text_n"] = len(answers.text_answers)
     metrics.update(result.summary())
+    # What it ran in (`--dtype auto` is the checkpoint's): accuracy and ms_per_answer depend on both.
+    metrics.update(
+        device=str(model.device),
+        dtype=str(model.get_input_embeddings().weight.dtype).removeprefix("torch."),
+        number_path_dtype=str(model.number_head.linear_1.weight.dtype).removeprefix("torch."),
+    )
     if args.probe:
         from .data.highway import sensitivity_probe_scenes
         from .evaluation.probe import probe_responses, probe_samples
@@ -1032,6 +1038,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         "parse_failures",
         "n",
         "mean_decode_steps",
+        "device",
+        "dtype",
     )
     summary = {k: metrics.get(k) for k in keys}
     # The text metrics where there were texts to score (justifications; questions scored as text).
