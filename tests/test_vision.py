@@ -517,6 +517,41 @@ def test_wrap_pretrained_lm_and_siglip_folders(tmp_path):
     assert out.logits.shape == (1, 54, model.get_input_embeddings().num_embeddings)
 
 
+def test_wrap_pretrained_vision_lm_puts_the_tower_in_the_lms_dtype(tmp_path):
+    # A bfloat16 LM (as most Hub LMs load) with a float32 SigLIP: before, the tower stayed float32 while the
+    # projector took the LM's bfloat16, and every forward with an image raised "expected m1 and m2 to have the same
+    # dtype"; the saved folder loaded in bfloat16 throughout (its config's dtype), another model than the wrapped one.
+    from _helpers_processor import driving_tokenizer
+    from transformers import LlamaConfig, LlamaForCausalLM, SiglipConfig, SiglipModel
+
+    from drivecode_hf.wrapping_vision import wrap_pretrained_vision_lm
+
+    tokenizer = driving_tokenizer()
+    torch.manual_seed(0)
+    lm_config = {k: v for k, v in TINY_TEXT_CONFIGS["llama"].items() if k != "model_type"}
+    lm_config["vocab_size"] = len(tokenizer)
+    LlamaForCausalLM(LlamaConfig(**lm_config)).to(torch.bfloat16).save_pretrained(tmp_path / "lm")
+    tokenizer.save_pretrained(tmp_path / "lm")
+    text = dict(
+        hidden_size=16, intermediate_size=32, num_hidden_layers=1, num_attention_heads=2, vocab_size=50
+    )
+    vision = {k: v for k, v in TINY_SIGLIP.items() if k != "model_type"}
+    SiglipModel(SiglipConfig(vision_config=vision, text_config=text)).save_pretrained(tmp_path / "siglip")
+
+    model, processor = wrap_pretrained_vision_lm(tmp_path / "lm", tmp_path / "siglip")
+    model.eval()
+    assert {p.dtype for p in model.vision.parameters()} == {torch.bfloat16}
+    assert model.number_head.linear_1.weight.dtype == torch.float32
+    pix = processor.image_processor(random_images([(40, 80)]), return_tensors="pt")
+    ids = torch.tensor([[20] + [model.config.image_token_id] * 52 + [21]])
+    with torch.no_grad():
+        expected = model(input_ids=ids, **pix).logits
+    model.save_pretrained(tmp_path / "drivecode")
+    loaded = DriveCodeForCausalLM.from_pretrained(tmp_path / "drivecode").eval()
+    with torch.no_grad():
+        torch.testing.assert_close(loaded(input_ids=ids, **pix).logits, expected, rtol=0, atol=0)
+
+
 def test_wrap_pretrained_vision_lm_takes_a_clip_towers_own_image_statistics(tmp_path):
     """A CLIP tower normalises with CLIP's statistics, from its folder or the folder a loaded tower came from; one
     with none is refused (before, a loaded CLIP silently got SigLIP's 0.5 / 0.5), and the tokenizer is untouched."""

@@ -112,8 +112,8 @@ def wrap_pretrained_vision_lm(
             Further `DriveCodeConfig` fields; another name is refused.
 
     Returns:
-        `(model, processor)`: the model (LM's device and dtype; projector and newline freshly initialised) and a
-        `DriveCodeProcessor` whose image processor matches the tower.
+        `(model, processor)`: the model (the LM's device and dtype, the vision tower's too; projector and newline
+        freshly initialised) and a `DriveCodeProcessor` whose image processor matches the tower.
     """
     check_wrap_arguments("wrap_pretrained_vision_lm", language_model, number_mode, config_kwargs)
     tower = load_vision_tower(vision_model)
@@ -141,7 +141,9 @@ def wrap_pretrained_vision_lm(
         model._init_weights(module)
     vision.multi_modal_projector.to(device=parameter.device, dtype=parameter.dtype)
     vision.image_newline.data = vision.image_newline.data.to(device=parameter.device, dtype=parameter.dtype)
-    vision.vision_tower.to(device=parameter.device)
+    # The LM's dtype too, as the saved folder loads it (its config's one `dtype`): a float32 SigLIP beside a bfloat16
+    # LM would otherwise feed float32 features to the bfloat16 projector (a dtype error at every image).
+    vision.vision_tower.to(device=parameter.device, dtype=parameter.dtype)
     model.vision = vision
     tower_no_split = getattr(tower, "_no_split_modules", None) or []
     model._no_split_modules = list(model._no_split_modules or []) + list(tower_no_split)
