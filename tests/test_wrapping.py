@@ -357,3 +357,25 @@ def test_wrapping_a_drivecode_model_again_is_a_clear_error(base_dir):
         wrap_pretrained_lm(model, tokenizer)
     again, _ = wrap_pretrained_lm(model.language_model, tokenizer)  # the hint's way: the plain LM inside
     assert again.config.number_token_id == model.config.number_token_id
+
+
+def test_train_base_gives_the_number_token_a_mean_row_in_a_padded_vocabulary(tmp_path):
+    # `drivecode train --base FOLDER` built the processor (which adds `<number_token>`) before wrapping, so the
+    # wrapper took the token for one the tokenizer had always had and left it the spare row no token ever trained
+    # (Qwen2's padded vocabulary), not the mean row that `wrap_pretrained_lm` gives it.
+    from drivecode_hf.pretrained_base import load_training_base
+
+    tokenizer = tiny_tokenizer()
+    plain = tiny_llama(len(tokenizer), tied=False)
+    plain.resize_token_embeddings(len(tokenizer) + 6, mean_resizing=False)  # spare rows, left as they came
+    plain.save_pretrained(tmp_path)
+    tokenizer.save_pretrained(tmp_path)
+    samples = [{"conversations": [{"from": "human", "value": "w1 w2"}, {"from": "gpt", "value": "w3"}]}]
+    model, processor = load_training_base(tmp_path, "drivecode", samples)
+    number_id = model.config.number_token_id
+    assert number_id == processor.number_token_id == len(tokenizer)
+    for now, before in (
+        (model.get_input_embeddings().weight, plain.get_input_embeddings().weight),
+        (model.get_output_embeddings().weight, plain.get_output_embeddings().weight),
+    ):
+        torch.testing.assert_close(now[number_id], before[: len(tokenizer)].mean(0))

@@ -684,8 +684,9 @@ def _cmd_train(args: argparse.Namespace, given: set[str] | None = None) -> int:
         from .wrapping import wrap_pretrained_lm
 
         language_model, tokenizer = load_smollm2()
+        # (wrapped before the processor adds `<number_token>`, which the wrapper initialises only when new)
+        model, tokenizer = wrap_pretrained_lm(language_model, tokenizer, number_mode=args.arm)
         processor = build_processor(tokenizer, args.arm, train)
-        model, _ = wrap_pretrained_lm(language_model, processor.tokenizer, number_mode=args.arm)
     elif args.base != "scratch":  # a folder or Hub id: any causal LM or a supported VLM (pretrained_base.py)
         from .pretrained_base import load_training_base
 

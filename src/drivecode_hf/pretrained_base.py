@@ -73,10 +73,11 @@ def load_training_base(
         from .wrapping import wrap_pretrained_lm
 
         tokenizer = AutoTokenizer.from_pretrained(base)
-        processor = build_processor(tokenizer, arm, train_samples)
         language_model = AutoModelForCausalLM.from_pretrained(base, dtype=dtype)
-        model, _ = wrap_pretrained_lm(language_model, processor.tokenizer, number_mode=arm)
-        return model, processor
+        # Wrapped before the processor adds `<number_token>`: the wrapper initialises only a token new to the
+        # tokenizer (a spare row of a padded vocabulary is set to the mean of the tokenizer's rows).
+        model, tokenizer = wrap_pretrained_lm(language_model, tokenizer, number_mode=arm)
+        return model, build_processor(tokenizer, arm, train_samples)
 
     from transformers import AutoModelForImageTextToText
 
