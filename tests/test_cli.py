@@ -1127,11 +1127,19 @@ def test_demo_takes_training_seeds_closed_loop_episodes_and_resume(monkeypatch):
     monkeypatch.setattr(
         demo,
         "run_demo",
-        lambda out, settings, resume=False, overwrite=False: seen.update(s=settings, r=resume),
+        lambda out, settings, resume=False, overwrite=False, reuse_other_code=False: seen.update(
+            s=settings, r=resume, o=reuse_other_code
+        ),
     )
     argv = ["demo", "--tiny", "--train-seeds", "3", "--drive-episodes", "0", "--resume", "--output", "o"]
     assert main(argv) == 0
-    assert (seen["s"].train_seeds, seen["s"].closed_loop_episodes, seen["r"]) == (3, 0, True)
+    assert (seen["s"].train_seeds, seen["s"].closed_loop_episodes, seen["r"], seen["o"]) == (
+        3,
+        0,
+        True,
+        False,
+    )
+    assert main([*argv, "--reuse-other-code"]) == 0 and seen["o"] is True
 
 
 def test_demo_refuses_a_folder_of_other_files(monkeypatch, tmp_path, capsys):
@@ -1144,7 +1152,7 @@ def test_demo_refuses_a_folder_of_other_files(monkeypatch, tmp_path, capsys):
 
     ran = []
 
-    def fake_demo(out, settings, resume=False, overwrite=False):
+    def fake_demo(out, settings, resume=False, overwrite=False, reuse_other_code=False):
         # SIGTERM is left alone here: the arms train in spawned processes it does not reach.
         assert signal.getsignal(signal.SIGTERM) is not _on_sigterm
         ran.append(out)

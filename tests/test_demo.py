@@ -207,6 +207,136 @@ def test_resume_retrains_when_the_settings_differ():
     )
 
 
+def _saved_run(work: Path, arm: str, **fields) -> dict:
+    """A finished arm run of `DemoSettings.tiny()` on fake data in `work` (its result and its folder), as `_run_arm`
+    leaves it, with `fields` (e.g. `code`) in its result."""
+    from drivecode_hf.demo import DemoSettings, arm_run_fingerprint
+
+    files = {"train.json": {"sha256": "a"}}
+    (work / "data").mkdir(parents=True, exist_ok=True)
+    (work / "data" / "meta.json").write_text(json.dumps({"files": files}))
+    (work / "arms" / arm).mkdir(parents=True)
+    tiny = DemoSettings.tiny()
+    saved = {
+        "arm": arm,
+        "texts": ["Speed: 1"],
+        "fingerprint": arm_run_fingerprint(tiny, files, arm, 0),
+        "train_fingerprint": arm_run_fingerprint(tiny, files, arm, 0, closed_loop=False),
+        **fields,
+    }
+    (work / "arms" / f"{arm}.json").write_text(json.dumps(saved))
+    return saved
+
+
+def test_resume_refuses_an_arm_run_made_by_other_code(tmp_path, capsys):
+    # Before, the fingerprint held the settings and data only: after an upgrade or a `git pull`, `--resume` reused
+    # the arms' results made by the old code beside anchors run by the new one, and the tables mixed them silently.
+    from drivecode_hf.code_version import code_fingerprint
+    from drivecode_hf.demo import DemoSettings, _arm_runs
+
+    tiny, now = DemoSettings.tiny(), code_fingerprint()
+    same = tmp_path / "same"
+    saved = _saved_run(same, "drivecode", code=now)
+    assert _arm_runs(same, tiny, [("drivecode", 0)], resume=True) == {("drivecode", 0): saved}
+
+    older = {**now, "source_sha256": "0" * 64, "transformers": "5.23.0"}
+    other = tmp_path / "other"
+    saved = _saved_run(other, "drivecode", code=older)
+    with pytest.raises(ValueError) as err:
+        _arm_runs(other, tiny, [("drivecode", 0)], resume=True)
+    message = str(err.value)
+    assert f"1 saved arm run(s) in {other / 'arms'} were made by other code" in message
+    assert "drivecode (drivecode_hf source 000000000000 -> " in message
+    assert f"transformers 5.23.0 -> {now['transformers']}" in message
+    assert "without --resume" in message and "--reuse-other-code" in message
+    assert (other / "arms" / "drivecode.json").is_file()  # refused before anything is replaced
+    # Opted in, it is reused, and stderr says so.
+    capsys.readouterr()
+    runs = _arm_runs(other, tiny, [("drivecode", 0)], resume=True, reuse_other_code=True)
+    assert runs == {("drivecode", 0): saved}
+    assert "reusing 1 arm run(s) made by other code" in capsys.readouterr().err
+
+    # A run saved before runs recorded their code is not taken for this code's either.
+    unknown = tmp_path / "unknown"
+    _saved_run(unknown, "text")
+    with pytest.raises(ValueError, match=r"text \(code not recorded"):
+        _arm_runs(unknown, replace(tiny, arms=("text",)), [("text", 0)], resume=True)
+    # Nor is one to be driven again (trained alike, other closed-loop settings): its weights are the other code's.
+    redrive = tmp_path / "redrive"
+    _saved_run(redrive, "xval", code=older)
+    with pytest.raises(ValueError, match="made by other code"):
+        _arm_runs(redrive, replace(tiny, arms=("xval",), closed_loop_steps=3), [("xval", 0)], resume=True)
+
+
+def test_the_code_digest_covers_every_source_file_in_a_stable_order(tmp_path):
+    from drivecode_hf.code_version import code_differences, code_fingerprint, source_digest
+
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "a.py").write_text("x = 1\n")
+    (tmp_path / "sub" / "b.py").write_text("y = 2\n")
+    (tmp_path / "notes.md").write_text("not code")
+    first = source_digest(tmp_path)
+    assert first == source_digest(tmp_path)
+    (tmp_path / "notes.md").write_text("still not code")
+    assert source_digest(tmp_path) == first
+    (tmp_path / "sub" / "b.py").write_text("y = 3\n")
+    assert source_digest(tmp_path) != first
+    now = code_fingerprint()
+    assert set(now) == {"drivecode_hf", "source_sha256", "torch", "transformers", "highway-env"}
+    assert code_differences(dict(now), now) == []
+    assert code_differences({**now, "torch": None}, now) == [f"torch not installed -> {now['torch']}"]
+    older = {k: v for k, v in now.items() if k != "highway-env"}
+    assert code_differences(older, now) == [f"highway-env not recorded -> {now['highway-env']}"]
+
+
+def test_reuse_other_code_needs_resume(tmp_path, capsys):
+    from drivecode_hf.cli import main
+
+    assert main(["demo", "--tiny", "--output", str(tmp_path / "out"), "--reuse-other-code"]) == 2
+    assert (
+        "--reuse-other-code reuses the arm runs of an earlier call: it needs --resume"
+        in capsys.readouterr().err
+    )
+    assert not (tmp_path / "out").exists()
+
+
+def _fake_arm_runs(work, settings, tasks, resume, reuse_other_code=False):
+    """`demo._arm_runs` without training: every arm answers the reference answers, drives no episode."""
+    from drivecode_hf.code_version import code_fingerprint
+
+    test = json.loads((work / "data" / "test.json").read_text())[: settings.max_eval_samples]
+    texts = [s["conversations"][1]["value"] for s in test]
+    run = {"texts": texts, "probe_texts": [], "closed_loop_episodes": [], "decode_steps": [1] * len(texts),
+           "generation_seconds": 1.0, "train_seconds": 1.0, "final_train_loss": 0.1, "parameters": 1000,
+           "mean_tokens_per_sample": 10.0, "code": code_fingerprint()}  # fmt: skip
+    return {task: dict(run) for task in tasks}
+
+
+def test_results_name_the_arm_runs_reused_from_other_code(tmp_path, monkeypatch):
+    import drivecode_hf.demo as demo
+
+    def older_runs(*args, **kwargs):
+        runs = _fake_arm_runs(*args, **kwargs)
+        runs[("drivecode", 0)]["code"] = {**runs[("drivecode", 0)]["code"], "transformers": "5.23.0"}
+        return runs
+
+    monkeypatch.setattr(demo, "_arm_runs", older_runs)
+    monkeypatch.setattr(demo, "_write_checkpoint", lambda *args: None)
+    tiny = replace(demo.DemoSettings.tiny(), arms=("drivecode",), probe_scenes=0, closed_loop_episodes=0,
+                   n_bootstrap=10)  # fmt: skip
+    with pytest.raises(ValueError, match="needs resume"):
+        demo.run_demo(tmp_path, tiny, progress=False, reuse_other_code=True)
+    results = demo.run_demo(tmp_path, tiny, progress=False, resume=True, reuse_other_code=True)
+    now = results["code"]["transformers"]
+    assert results["reused_other_code"] == {"drivecode": [f"transformers 5.23.0 -> {now}"]}
+    assert (
+        json.loads((tmp_path / "results.json").read_text())["reused_other_code"]
+        == results["reused_other_code"]
+    )
+    assert "**Mixed code:** arm runs made by other code" in (tmp_path / "results.md").read_text()
+    assert f"drivecode (transformers 5.23.0 -> {now})" in (tmp_path / "results.md").read_text()
+
+
 def test_extra_train_rows_join_the_generated_train_split(tmp_path):
     # `--extra-data` (e.g. a `drivecode dagger` folder made from the same data) adds only the rows the generated
     # data lacks, rewrites the demo's data folder consistently, and refuses a folder that adds nothing.

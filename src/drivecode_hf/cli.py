@@ -1079,12 +1079,15 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         raise CLIError("--extra-data adds rows to the text demo's data; the --vision demo does not take it")
     if args.vision:
         # (the vision demo trains one arm once, with its own closed loop: these options are the text demo's)
-        given = [f"--{n.replace('_', '-')}" for n in ("train_seeds", "jobs", "drive_episodes", "resume")
+        text_only = ("train_seeds", "jobs", "drive_episodes", "resume", "reuse_other_code")
+        given = [f"--{n.replace('_', '-')}" for n in text_only
                  if getattr(args, n) is not None and getattr(args, n) is not False]  # fmt: skip
         if given:
             raise CLIError(
                 f"{', '.join(given)}: options of the text demo; the --vision demo does not take them"
             )
+    if args.reuse_other_code and not args.resume and not args.vision:
+        raise CLIError("--reuse-other-code reuses the arm runs of an earlier call: it needs --resume")
     # With --resume too: the folder must be an earlier demo output (or new), never one of other files.
     # (The launcher's `precheck` did it already; `python -m drivecode_hf.cli` did not.)
     from .data.dataset_io import check_output_dir
@@ -1113,7 +1116,13 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         from dataclasses import replace
 
         settings = replace(settings, train=replace(settings.train, max_steps=args.steps))
-    run_demo(args.output, settings, resume=args.resume, overwrite=args.overwrite)
+    run_demo(
+        args.output,
+        settings,
+        resume=args.resume,
+        overwrite=args.overwrite,
+        reuse_other_code=args.reuse_other_code,
+    )
     return 0
 
 
@@ -1354,7 +1363,15 @@ def build_parser(suppress_defaults: dict[str, list[str]] | None = None) -> argpa
         action="store_true",
         help="reuse the arm runs a previous call with the same settings and data finished in --output "
         "(OUTPUT/work/arms/*.json), train the rest; a run that differs only in the closed-loop settings "
-        "(--drive-episodes) keeps its weights and is driven again",
+        "(--drive-episodes) keeps its weights and is driven again. Only runs made by the same code (this "
+        "package's version and source, torch, transformers, highway-env): one made by other code is refused, "
+        "naming what changed",
+    )
+    p.add_argument(
+        "--reuse-other-code",
+        action="store_true",
+        help="with --resume: reuse the saved arm runs made by other code all the same (results.json's "
+        "reused_other_code and results.md name them)",
     )
     p.set_defaults(func=_cmd_demo, **suppressed("demo"))
 

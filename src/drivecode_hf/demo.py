@@ -23,6 +23,7 @@ import json
 import math
 import os
 import re
+import sys
 import time
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -219,7 +220,9 @@ def _redrive_arm(
     start = time.perf_counter()
     out["closed_loop_episodes"] = _drive_arm(model, processor, arm, settings)
     out["fingerprint"], out["train_fingerprint"] = fingerprint, train_fingerprint
-    # (an interruption before this leaves the earlier result, which still describes these weights)
+    # (an interruption before this leaves the earlier result, which still describes these weights; "code" stays
+    # the code that trained it: driven again by other code (--reuse-other-code), the run is still not all this
+    # code's, and the next --resume says so again)
     _write_arm_result(work, name, out)
     print(f"  [{name:15s}] driven again: {time.perf_counter() - start:.0f} s", flush=True)
     return out
@@ -238,6 +241,7 @@ def _run_arm(
     torch.set_num_threads(1)
     from transformers import PreTrainedTokenizerFast
 
+    from .code_version import code_fingerprint
     from .data import load_driving_dataset
     from .evaluation.probe import probe_samples
     from .training.experiment import (
@@ -251,6 +255,7 @@ def _run_arm(
         train_arm,
     )
 
+    code = code_fingerprint()  # (at the start: files changed while it trains are not the code it runs)
     work = Path(workdir)
     name = arm_dir_name(arm, train_seed)
     # An earlier run's result goes before this run writes its weights over that run's: an interruption in
@@ -306,6 +311,7 @@ def _run_arm(
         "mean_tokens_per_sample": float(np.mean([len(f["input_ids"]) for f in features])),
         "fingerprint": fingerprint,
         "train_fingerprint": train_fingerprint,
+        "code": code,  # what made it: `--resume` reuses it only with the same code
     }
     _write_arm_result(work, name, out)  # last
     print(f"  [{name:15s}] done: train {train_seconds:.0f} s, eval {result.seconds:.1f} s", flush=True)
@@ -363,6 +369,14 @@ def results_markdown(results: dict) -> str:
             if results["settings"].get("train_seeds", 1) > 1
             else "Brackets: bootstrap 95 % CI over test samples (one training seed: `--train-seeds N` for more)."
         ),
+    ]
+    if results.get("reused_other_code"):
+        lines += [
+            "",
+            "**Mixed code:** arm runs made by other code than the rest of these results (the anchors, the "
+            f"evaluation), reused with `--reuse-other-code`: {_other_code_message(results['reused_other_code'])}.",
+        ]
+    lines += [
         "",
         "## Control signals (paper Table I)",
         "",
@@ -719,9 +733,32 @@ def summarize_closed_loop(episodes: Sequence, seeds_of: dict[str, list[int]], se
     return out
 
 
-def _arm_runs(work: Path, settings: DemoSettings, tasks: list[tuple[str, int]], resume: bool) -> dict:
+def _other_code_message(other: dict[str, list[str]]) -> str:
+    """`name (difference; ...), ...` of the saved arm runs `other` (name -> `code_differences`), runs that differ
+    alike grouped."""
+    groups: dict[tuple[str, ...], list[str]] = {}
+    for name, changed in other.items():
+        groups.setdefault(tuple(changed), []).append(name)
+    return "; ".join(f"{', '.join(names)} ({'; '.join(changed)})" for changed, names in groups.items())
+
+
+def _arm_runs(
+    work: Path,
+    settings: DemoSettings,
+    tasks: list[tuple[str, int]],
+    resume: bool,
+    reuse_other_code: bool = False,
+) -> dict:
     """Every `(arm, training seed)` run, in `tasks` order: reused from `work/arms/` with `resume` when an earlier
-    call finished it with the same fingerprint, else trained, evaluated, probed and driven in worker processes."""
+    call finished it with the same fingerprint, else trained, evaluated, probed and driven in worker processes.
+
+    A saved run made by other code (`code_version.code_fingerprint`: this package's version and source, torch,
+    transformers, highway-env), or by a version that did not record its code, is not reused: `ValueError` naming
+    the runs and what changed, before anything is trained; `reuse_other_code=True` reuses it all the same, said on
+    stderr (`run_demo` names such runs in results.json and results.md)."""
+    from .code_version import code_differences, code_fingerprint
+
+    code = code_fingerprint()
     data_files = json.loads((work / "data" / "meta.json").read_text())["files"]
     fingerprints = {(arm, k): arm_run_fingerprint(settings, data_files, arm, k) for arm, k in tasks}
     train_fingerprints = {
@@ -730,14 +767,33 @@ def _arm_runs(work: Path, settings: DemoSettings, tasks: list[tuple[str, int]], 
     runs: dict[tuple[str, int], dict] = {}
     redrive: list[tuple[str, int]] = []
     if resume:
+        other_code: dict[str, list[str]] = {}
         for task in tasks:
             saved = _saved_arm_run(work, *task, fingerprints[task], train_fingerprints[task])
             if saved is None:
                 continue
+            changed = code_differences(saved.get("code"), code)
+            if changed:
+                other_code[arm_dir_name(*task)] = changed
             if saved.get("fingerprint") == fingerprints[task]:
                 runs[task] = saved
             else:  # trained with these settings, driven with other closed-loop settings
                 redrive.append(task)
+        if other_code and not reuse_other_code:
+            raise ValueError(
+                f"demo --resume: {len(other_code)} saved arm run(s) in {work / 'arms'} were made by other code than "
+                f"this call's: {_other_code_message(other_code)}. Reusing them would put figures of different code "
+                "into one table. Run again without --resume to train them again (replacing them), or add "
+                "--reuse-other-code (run_demo(..., reuse_other_code=True)) to reuse them anyway; results.json and "
+                "results.md then name them"
+            )
+        if other_code:
+            print(
+                f"demo --resume: reusing {len(other_code)} arm run(s) made by other code than this call's "
+                f"(--reuse-other-code): {_other_code_message(other_code)}",
+                file=sys.stderr,
+                flush=True,
+            )
         if runs:
             names = ", ".join(arm_dir_name(*task) for task in runs)
             print(f"      reusing {len(runs)} finished arm run(s) from {work / 'arms'}: {names}", flush=True)
@@ -846,6 +902,7 @@ def run_demo(
     progress: bool = True,
     resume: bool = False,
     overwrite: bool = False,
+    reuse_other_code: bool = False,
 ) -> dict:
     """Runs the whole comparison and writes the artefacts into `output_dir`; returns the results dict.
 
@@ -854,6 +911,10 @@ def run_demo(
     and data (`arm_run_fingerprint`) is reused instead of trained again: a crash after hours of training (in
     the closed loop, the tables, a full disk) costs only the part that had not finished. One that differs only in
     the `CLOSED_LOOP_SETTINGS` keeps its weights, answers and probe, and its saved weights drive the closed loop.
+    A saved run made by other code (results.json's `code`: this package's version and source digest, torch,
+    transformers, highway-env) or that does not say (saved before runs recorded it) is refused with a `ValueError`
+    naming it and what changed, unless `reuse_other_code=True`: then it is reused, and results.json
+    (`reused_other_code`) and results.md name it.
     """
     from .cli import _is_demo_output
     from .data.dataset_io import check_output_dir
@@ -862,6 +923,7 @@ def run_demo(
     check_output_dir(
         output_dir, overwrite=overwrite, owned=_is_demo_output, what="output_dir", flag="overwrite=True"
     )
+    from .code_version import code_differences, code_fingerprint
     from .data import generate_dataset
     from .data.highway import sensitivity_probe_scenes, situation_counts
     from .evaluation.answers import parse_answers
@@ -872,6 +934,11 @@ def run_demo(
     settings = settings or DemoSettings()
     if settings.train_seeds < 1:
         raise ValueError(f"demo: train_seeds must be >= 1, got {settings.train_seeds}")
+    if reuse_other_code and not resume:
+        raise ValueError(
+            "demo: reuse_other_code (--reuse-other-code) reuses saved arm runs: it needs resume (--resume)"
+        )
+    code = code_fingerprint()  # (the code this call runs, read before it trains)
     out = Path(output_dir)
     work = out / "work"
     (work / "arms").mkdir(parents=True, exist_ok=True)
@@ -914,7 +981,12 @@ def run_demo(
 
     seeds = list(range(settings.train_seeds))
     tasks = [(arm, k) for k in seeds for arm in settings.arms]
-    runs = _arm_runs(work, settings, tasks, resume)
+    runs = _arm_runs(work, settings, tasks, resume, reuse_other_code)
+    other_code = {
+        arm_dir_name(*task): changed
+        for task, res in runs.items()
+        if (changed := code_differences(res.get("code"), code))
+    }
 
     print("[3/5] evaluating", flush=True)
     targets = [s["targets"] for s in test]
@@ -963,6 +1035,10 @@ def run_demo(
             for arm in settings.arms
         },
         "settings": settings.to_dict(),
+        "code": code,
+        # Arm runs made by other code, reused with `--reuse-other-code` (name -> what differs); None: every figure
+        # is this code's.
+        "reused_other_code": other_code or None,
         "data": {
             "n_train": len(train),
             "n_test": sum(1 for s in samples if s["split"] == "test"),
