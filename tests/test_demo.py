@@ -312,6 +312,54 @@ def _fake_arm_runs(work, settings, tasks, resume, reuse_other_code=False):
     return {task: dict(run) for task in tasks}
 
 
+def test_the_demo_puts_its_plots_in_place_only_after_results_json(tmp_path, monkeypatch):
+    # Before, trajectories.png and episodes.png were drawn in place before results.json was written: an interruption
+    # in between (or a failing write) left this run's plots beside the earlier run's results.
+    import drivecode_hf.demo as demo
+
+    monkeypatch.setattr(demo, "_arm_runs", _fake_arm_runs)
+    monkeypatch.setattr(demo, "_write_checkpoint", lambda *args: None)
+    tiny = replace(demo.DemoSettings.tiny(), arms=("drivecode",), probe_scenes=0, closed_loop_episodes=1,
+                   closed_loop_steps=2, closed_loop_scenarios=("highway",), n_bootstrap=10)  # fmt: skip
+    first = demo.run_demo(tmp_path, tiny, progress=False)
+    assert first["reused_other_code"] is None and first["code"]["source_sha256"]
+    # (marked: this data and these answers may draw the same bytes again)
+    plots = {name: f"the earlier run's {name}".encode() for name in ("trajectories.png", "episodes.png")}
+    for name, data in plots.items():
+        assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        (tmp_path / name).write_bytes(data)
+    results = (tmp_path / "results.json").read_text()
+
+    real = demo.write_text_atomic
+
+    def full_disk(path, text):
+        if Path(path).name == "results.json":
+            raise OSError(28, "No space left on device", str(path))
+        real(path, text)
+
+    monkeypatch.setattr(demo, "write_text_atomic", full_disk)
+    with pytest.raises(OSError, match="No space left"):
+        demo.run_demo(tmp_path, replace(tiny, closed_loop_steps=3), progress=False)
+    assert {
+        name: (tmp_path / name).read_bytes() for name in plots
+    } == plots  # the earlier run's, as its results
+    assert (tmp_path / "results.json").read_text() == results
+    assert not [p.name for p in tmp_path.iterdir() if p.name.endswith(".tmp.png")]  # no staged plot left
+
+    # A plot that fails to draw is a warning, not the loss of the results; the earlier run's plot goes.
+    monkeypatch.setattr(demo, "write_text_atomic", real)
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("no display")
+
+    monkeypatch.setattr(demo, "plot_closed_loop", broken)
+    with pytest.warns(RuntimeWarning, match=r"episodes.png not drawn \(RuntimeError: no display\)"):
+        demo.run_demo(tmp_path, replace(tiny, closed_loop_steps=3), progress=False)
+    assert json.loads((tmp_path / "results.json").read_text())["settings"]["closed_loop_steps"] == 3
+    assert not (tmp_path / "episodes.png").exists() and (tmp_path / "trajectories.png").is_file()
+    assert not [p.name for p in tmp_path.iterdir() if p.name.endswith(".tmp.png")]
+
+
 def test_results_name_the_arm_runs_reused_from_other_code(tmp_path, monkeypatch):
     import drivecode_hf.demo as demo
 

@@ -915,6 +915,10 @@ def run_demo(
     transformers, highway-env) or that does not say (saved before runs recorded it) is refused with a `ValueError`
     naming it and what changed, unless `reuse_other_code=True`: then it is reused, and results.json
     (`reused_other_code`) and results.md name it.
+
+    `results.json` is written before the plots are put in place (drawn into hidden temporary files first; one that
+    fails to draw is a `RuntimeWarning`, not the loss of the results), then `results.md`: an interruption leaves no
+    plot beside results that it does not show.
     """
     from .cli import _is_demo_output
     from .data.dataset_io import check_output_dir
@@ -1073,28 +1077,71 @@ def run_demo(
         )
 
     print("[5/5] writing results and checkpoint", flush=True)
-    plot_trajectories(out / "trajectories.png", targets, parsed)
+    plots = [("trajectories.png", lambda path: plot_trajectories(path, targets, parsed))]
     if episodes:
-        plot_closed_loop(out / "episodes.png", episodes, settings)
-    else:  # an earlier run's plot in this folder would pass for this run's
-        (out / "episodes.png").unlink(missing_ok=True)
-    _write_checkpoint(work / "arms" / reference, out / "checkpoint", results)
-    results["timing"]["total_seconds"] = time.perf_counter() - t0
-    write_text_atomic(out / "results.json", json.dumps(json_safe(results), indent=2, allow_nan=False))
-    write_text_atomic(out / "results.md", results_markdown(results))
+        plots.append(("episodes.png", lambda path: plot_closed_loop(path, episodes, settings)))
+    drawn = _write_results(
+        out,
+        results,
+        plots,
+        lambda: _write_checkpoint(work / "arms" / reference, out / "checkpoint", results),
+        t0,
+    )
     print_tables(results)
-    written = [
-        "results.json",
-        "results.md",
-        "trajectories.png",
-        *(["episodes.png"] if episodes else []),
-        "checkpoint",
-    ]
+    written = ["results.json", "results.md", *drawn, "checkpoint"]
     print(
         f"Wrote {', '.join(str(out / name) for name in written)} in {results['timing']['total_seconds']:.0f} s",
         flush=True,
     )
     return results
+
+
+# Every plot the demo may draw: one this call does not draw is removed, lest an earlier run's pass for this one's.
+DEMO_PLOTS = ("trajectories.png", "episodes.png")
+
+
+def _write_results(out: Path, results: dict, plots: list, write_checkpoint, t0: float) -> list[str]:
+    """The plots (`(name, draw(path) -> path or None)`) drawn into hidden temporary files, then the checkpoint,
+    `results.json`, the plots put in place, an earlier run's plot not drawn now removed, and `results.md` (as
+    `driving.closed_loop.write_results` does): an interruption leaves no plot beside results it does not show, and
+    a plot that fails to draw is a `RuntimeWarning`, the results are written. Returns the plots' names drawn."""
+    import secrets
+    import warnings
+
+    from .atomic_file import remove_stale, writer_tag
+
+    staged: dict[str, Path] = {}  # final name -> the temporary file it was drawn into
+    try:
+        for name, draw in plots:
+            remove_stale(out, f".{name}.", ".tmp.png")  # what a killed run left
+            tmp = out / f".{name}.{writer_tag()}.{secrets.token_hex(4)}.tmp.png"
+            try:
+                made = draw(tmp)
+            except Exception as err:  # (the results matter more than a picture of them)
+                warnings.warn(
+                    f"demo: {out / name} not drawn ({type(err).__name__}: {err}); the results are written",
+                    RuntimeWarning,
+                    stacklevel=2,
+                )
+                tmp.unlink(missing_ok=True)
+                made = None
+            if made is not None:
+                staged[name] = tmp
+        write_checkpoint()
+        results["timing"]["total_seconds"] = time.perf_counter() - t0
+        write_text_atomic(out / "results.json", json.dumps(json_safe(results), indent=2, allow_nan=False))
+        for name, tmp in staged.items():
+            os.replace(tmp, out / name)
+        drawn = list(staged)
+        staged.clear()
+    finally:
+        for tmp in staged.values():
+            tmp.unlink(missing_ok=True)
+    for name in DEMO_PLOTS:
+        if name not in drawn:  # an earlier run's plot in this folder would pass for this run's
+            (out / name).unlink(missing_ok=True)
+    write_text_atomic(out / "results.md", results_markdown(results))
+    return drawn
 
 
 def _write_checkpoint(arm_dir: Path, checkpoint: Path, results: dict) -> None:
