@@ -714,7 +714,7 @@ def _cmd_train(args: argparse.Namespace, given: set[str] | None = None) -> int:
 
         model = lora_for_training(model, args.lora)
     # A VLM base on rendered frames keeps the images (raw rows, batched by its processor); else text features.
-    from .pretrained_base import DriveCodeVLMCollator, image_training_data
+    from .pretrained_base import DriveCodeVLMCollator, image_training_data, training_prompt_frames
 
     collator = None
     features = image_training_data(processor, data["train"])
@@ -722,6 +722,8 @@ def _cmd_train(args: argparse.Namespace, given: set[str] | None = None) -> int:
         collator = DriveCodeVLMCollator(processor)
     else:
         features = encode_dataset(processor, train_ds)
+    # Recorded: `drivecode drive` gives a model trained on rendered frames the same frames (pretrained_base).
+    prompt_frames = training_prompt_frames(args.data, with_images=collator is not None)
     test = data.get("test")
     eval_steps = (
         args.eval_steps if args.eval_steps is not None else args.max_steps
@@ -770,7 +772,7 @@ def _cmd_train(args: argparse.Namespace, given: set[str] | None = None) -> int:
                     path.unlink()
         if cut_short:
             _remove_cut_short(cut_short, checkpoint)
-        _train_record(out, args, "running", **digests)
+        _train_record(out, args, "running", **digests, prompt_frames=prompt_frames)
     initial_digest = _param_digest(model) if args.write_param_digest else None
     if checkpoint is not None and _checkpoint_step(checkpoint) == args.max_steps and rank == 0:
         # (Killed after its last checkpoint, in its final save: `train_arm` loads that checkpoint's model.)
@@ -824,7 +826,8 @@ def _cmd_train(args: argparse.Namespace, given: set[str] | None = None) -> int:
         if license_ is None:
             print(f"note: the model card declares no license: the weights carry {args.base}'s; add its `license` "
                   f"to {out / 'README.md'} before pushing to the Hub")  # fmt: skip
-        _train_record(out, args, "complete", **digests, final_eval=final, log_history=log)
+        _train_record(out, args, "complete", **digests, prompt_frames=prompt_frames, final_eval=final,
+                      log_history=log)  # fmt: skip
         print(f"saved the {args.arm} arm to {out} (model card: {out / 'README.md'})")
         if in_it:  # (the process's own current folder is the deleted one now)
             print(

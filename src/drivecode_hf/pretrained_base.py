@@ -239,9 +239,66 @@ def image_training_data(processor: Any, dataset: Any) -> Any | None:
     return dataset.select_columns(["conversations", "images"])
 
 
+HIGHWAY_FRAMES = "highway_render"
+"""`prompt_frames` of a run trained on `drivecode data --render` frames: one highway-env frame per prompt, its
+`<image>` line first (`drivecode_hf.data.highway.generate_dataset(render=True)`), which the closed loop renders
+alike (`ModelPolicy(frames=True)`)."""
+
+
+def _highway_frames(data_dir: str | os.PathLike) -> str | None:
+    """`HIGHWAY_FRAMES` / `None` for a `drivecode data` folder with / without rendered frames, `"other"` for any
+    other data (LLaVA JSON, BDD-X, ...)."""
+    from .data.dataset_io import GENERATOR
+
+    try:
+        meta = json.loads((Path(data_dir) / "meta.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return "other"
+    if not isinstance(meta, dict) or meta.get("generator") != GENERATOR:
+        return "other"
+    return HIGHWAY_FRAMES if (meta.get("settings") or {}).get("render") else None
+
+
+def training_prompt_frames(data_dir: str | os.PathLike, with_images: bool) -> str | None:
+    """What the prompts of a `drivecode train` run held besides their text, for its record (`prompt_frames`):
+    `None` (text only: a text model, or image-less data), `HIGHWAY_FRAMES` (`drivecode data --render` frames) or
+    `"other"` (frames of other data, e.g. LLaVA JSON, that the closed loop cannot render)."""
+    return (_highway_frames(data_dir) or "other") if with_images else None
+
+
+def run_prompt_frames(folder: str | os.PathLike) -> tuple[str | None, str]:
+    """`(prompt_frames, how it is known)` of the saved model in `folder`: what its training prompts held besides
+    text (see `training_prompt_frames`), or `"unknown"` for a VLM folder whose training left no record of it.
+
+    Read from the folder's `drivecode train` record; a record written before it kept `prompt_frames` gives it from
+    its `--data` folder's `meta.json` when that is still there. A text model (not a VLM) never reads frames.
+    """
+    from .cli import TRAIN_RECORD
+    from .models.drivecode.configuration_vlm_drivecode import DriveCodeVLMConfig
+
+    path = Path(folder)
+    if not isinstance(AutoConfig.from_pretrained(path), DriveCodeVLMConfig):
+        return None, "a text model"
+    record_path = path / TRAIN_RECORD
+    try:
+        record = json.loads(record_path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return "unknown", f"no readable {TRAIN_RECORD} in {path}"
+    if "prompt_frames" in record:
+        return record["prompt_frames"], f"{record_path}: prompt_frames"
+    data = (record.get("args") or {}).get("data")
+    if data and (Path(data) / "meta.json").is_file():
+        frames = _highway_frames(data)  # (image-less highway data: text prompts; other data: either)
+        return frames if frames != "other" else "unknown", f"{record_path}: --data {data}"
+    return "unknown", f"{record_path} has no prompt_frames and its --data {data} is gone"
+
+
 __all__ = [
     "DriveCodeVLMCollator",
+    "HIGHWAY_FRAMES",
     "image_training_data",
+    "run_prompt_frames",
+    "training_prompt_frames",
     "base_kind",
     "finish_lora",
     "load_checkpoint",

@@ -155,6 +155,11 @@ def _recording_idm_class():
     return _RECORDING_CLS
 
 
+EGO_COLOR = (50, 200, 0)
+"""The ego's colour in rendered frames: highway-env draws IDM vehicles blue and a plain `Vehicle` yellow; every
+ego, the data's rule-based one and the closed loop's commanded one, is drawn green as its MDP ego."""
+
+
 def install_rule_based_ego(env: Any) -> Any:
     """Replace the ego (an `MDPVehicle` after `reset`) by a rule-based IDM/MOBIL vehicle in the same state.
 
@@ -165,8 +170,7 @@ def install_rule_based_ego(env: Any) -> Any:
         the new ego vehicle.
     """
     new = _recording_idm_class().create_from(env.unwrapped.vehicle)
-    # Rendered frames colour IDM vehicles blue; keep the ego green as highway-env draws its MDP ego.
-    new.color = (50, 200, 0)
+    new.color = EGO_COLOR
     return replace_ego(env, new)
 
 

@@ -255,6 +255,13 @@ def add_drive_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser
     )
     p.add_argument("--threads", type=_positive_int, default=1, help="torch threads")
     p.add_argument(
+        "--frames",
+        default="auto",
+        choices=["auto", "render", "none"],
+        help="a rendered frame with every prompt: auto = for a VLM arm trained on `drivecode data --render` "
+        "frames (its drivecode_train.json says so), render = for every arm (VLMs only), none = text prompts",
+    )
+    p.add_argument(
         "--device",
         type=str,
         default=None,
@@ -334,6 +341,7 @@ def run_drive(args: argparse.Namespace) -> int:
         n_bootstrap=args.bootstrap,
         device=args.device,
         dtype=args.dtype,
+        frames={"auto": None, "render": True, "none": False}[args.frames],
     )
     results["arguments"] = {k: v for k, v in vars(args).items() if k != "func"}
     files = write_results(Path(args.output).expanduser(), results, episodes, plots=not args.no_plots)
@@ -406,6 +414,13 @@ def run_dagger(args: argparse.Namespace) -> int:
         check_scenario_names(args.scenarios, None)  # before the model loads
     arms = resolve_checkpoints(args.checkpoint)
     folder = arms.get("drivecode") or next(iter(arms.values()))
+    from ..pretrained_base import HIGHWAY_FRAMES, run_prompt_frames
+
+    if run_prompt_frames(folder)[0] == HIGHWAY_FRAMES:
+        raise ValueError(
+            f"--checkpoint {folder} was trained on rendered frames (drivecode data --render); DAgger rows have "
+            "none, and driven without them it would visit states it never would with them"
+        )
     scenarios = args.scenarios or (meta.get("settings") or {}).get("scenarios") or ["highway", "merge"]
     seed = DAGGER_SEED if args.seed is None else args.seed
     drive_seeds = range(DRIVE_SEED, DRIVE_SEED + DRIVE_EPISODES)
@@ -422,7 +437,7 @@ def run_dagger(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
         print(f"DAgger round: {folder} drives {args.episodes} episodes on {', '.join(scenarios)} "
               f"(env seeds {seed}..{seed + args.episodes - 1})", flush=True)  # fmt: skip
-        policy = load_model_policy(folder, device=args.device)
+        policy = load_model_policy(folder, device=args.device, frames=False)  # (DAgger rows have no frames)
         new = collect_dagger_samples(policy, scenarios, args.episodes, seed=seed, n_steps=args.steps)
         clash = {r["id"] for r in rows["train"] + rows["test"]} & {r["id"] for r in new}
         if clash:

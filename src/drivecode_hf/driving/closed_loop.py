@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 
 from ..atomic_file import remove_stale, write_text_atomic, writer_tag
-from ..data.highway import check_scenarios, farthest_lane_end_x, replace_ego, skip_observations
+from ..data.highway import EGO_COLOR, check_scenarios, farthest_lane_end_x, replace_ego, skip_observations
 from ..evaluation.comparison import seeds_bootstrap_ci, seeds_statistic
 from ..evaluation.report import fmt, json_safe, with_ci
 from .policies import Policy
@@ -172,6 +172,24 @@ class EpisodeResult:
 # --------------------------------------------------------------------------------------------------------------
 
 
+_COMMANDED_CLS = None
+
+
+def _commanded_vehicle_class():
+    """highway-env's kinematic `Vehicle` under a name of its own, nothing else changed: its renderer draws tyres on
+    a vehicle whose type is exactly `Vehicle`, and the data's rule-based ego has none, so a rendered frame of the
+    closed loop would differ from the training frame of the same state by the ego's tyres."""
+    global _COMMANDED_CLS
+    if _COMMANDED_CLS is None:
+        from highway_env.vehicle.kinematics import Vehicle
+
+        class CommandedVehicle(Vehicle):
+            """A kinematic vehicle that holds the `action` dict the closed loop writes."""
+
+        _COMMANDED_CLS = CommandedVehicle
+    return _COMMANDED_CLS
+
+
 def install_commanded_ego(env: Any) -> Any:
     """Replace the ego by a plain kinematic `Vehicle` (same state) that holds whatever `action` dict it is given.
 
@@ -179,17 +197,17 @@ def install_commanded_ego(env: Any) -> Any:
     `env.step(None)`; the closed loop writes `vehicle.action = command.to_highway_action()` before each step.
     (highway-env's `ContinuousAction` is not usable here: merge-v1's reward breaks on array actions.)
     """
-    from highway_env.vehicle.kinematics import Vehicle
-
-    new = Vehicle.create_from(env.unwrapped.vehicle)
+    new = _commanded_vehicle_class().create_from(env.unwrapped.vehicle)
     new.action = {"acceleration": 0.0, "steering": 0.0}
+    new.color = EGO_COLOR  # (as the data's ego: frames of a rendered episode look like the training frames)
     return replace_ego(env, new)
 
 
 def make_episode_env(scenario: str, seed: int, rule_based: bool, render: bool = False) -> Any:
     """The env of one episode: rule-based ego for the expert, a commanded kinematic ego otherwise.
 
-    Both start from the bit-identical state of `make_env(scenario, seed)`.
+    Both start from the bit-identical state of `make_env(scenario, seed)`. `render`: `env.render()` gives the
+    frame `drivecode data --render` writes for the same state (same `make_env` camera and size, same ego colour).
     """
     from ..data.highway import make_env
 
@@ -257,12 +275,14 @@ class _Episode:
 
         self.policy, self.scenario, self.seed = policy, scenario, seed
         self.settings, self.keep_answers = settings, keep_answers
-        self.env = make_episode_env(scenario, seed, rule_based=policy.rule_based)
+        # A model trained on rendered frames gets one per prompt, after the prompt's `<image>` line (`frames`).
+        frames = bool(getattr(policy, "frames", False))
+        self.env = make_episode_env(scenario, seed, rule_based=policy.rule_based, render=frames)
         try:
             u = self.env.unwrapped
             self.dt = 1.0 / u.config["policy_frequency"]
             self.ego = ego = u.vehicle
-            self.tracker = DrivingStateTracker()
+            self.tracker = DrivingStateTracker(image=frames)
             self.tracker.reset(self.env)
             self.start_x = float(ego.position[0])
             self.length = route_length(u, settings)
@@ -658,6 +678,7 @@ def drive_arms(
     n_bootstrap: int = 1000,
     device: str | None = None,
     dtype: Any = None,
+    frames: bool | None = None,
 ) -> tuple[dict, list[EpisodeResult]]:
     """Drive saved model arms and the anchors on the same episodes: the closed loop in one call.
 
@@ -681,10 +702,13 @@ def drive_arms(
         n_bootstrap (`int`, *optional*, defaults to 1000): bootstrap resamples of the CIs.
         device (`str`, *optional*), dtype (`str` or `torch.dtype`, *optional*): where and in which dtype the arms'
             models run (see `load_model_policy`).
+        frames (`bool`, *optional*): a rendered frame with every prompt (`None`: for the arms trained on
+            `drivecode data --render` frames; see `load_model_policy`).
 
     Returns:
         `(results, episodes)` as `run_comparison`, with `results["policies"][arm]["mean_decode_steps"]`
-        (generated tokens per answer), `results["controller"]` and `results["checkpoints"]`.
+        (generated tokens per answer) and `["frames"]` (whether its prompts had frames), `results["controller"]`
+        and `results["checkpoints"]`.
     """
     from .controller import ControllerConfig
     from .policies import load_model_policy
@@ -704,6 +728,7 @@ def drive_arms(
             stop_early=stop_early,
             device=device,
             dtype=dtype,
+            frames=frames,
         )
         for name, folder in arm_dirs.items()
     ]
@@ -723,6 +748,8 @@ def drive_arms(
         steps = getattr(policy, "decode_steps", None)
         if steps:  # generated tokens per answer: the load-independent part of the latency
             results["policies"][policy.name]["mean_decode_steps"] = sum(steps) / len(steps)
+        if policy.name in arm_dirs:
+            results["policies"][policy.name]["frames"] = policy.frames
     results["settings"].update(max_new_tokens=max_new_tokens, stop_early=bool(stop_early))
     results["controller"] = controller.to_dict()
     results["checkpoints"] = {name: str(folder) for name, folder in arm_dirs.items()}

@@ -52,6 +52,7 @@ __all__ = [
     "PolicyStep",
     "control_fields_complete",
     "load_model_policy",
+    "prompt_frames",
 ]
 
 
@@ -81,10 +82,13 @@ class PolicyStep:
 
 
 class Policy:
-    """Base class. `rule_based=True` means the env's IDM ego drives (`act` returns an empty step)."""
+    """Base class. `rule_based=True` means the env's IDM ego drives (`act` returns an empty step). `frames=True`:
+    the policy reads a rendered frame with every prompt, as `drivecode data --render` wrote them (the episode env
+    renders, the prompt starts with `<image>`)."""
 
     name: str = "policy"
     rule_based: bool = False
+    frames: bool = False
 
     def reset(self, env: Any) -> None:
         """Called after the env is reset and the ego installed."""
@@ -251,6 +255,8 @@ class AnswerPolicy(Policy):
             `RuntimeError`: that step falls back).
         name (`str`, *optional*, defaults to `"answers"`): the policy's name in the results.
         controller (`ControllerConfig`, *optional*): gains and limits.
+        frames (`bool`, *optional*, defaults to `False`): give `generate_texts` the env's rendered frame beside
+            each prompt (a PIL image, as a training row's decoded PNG; see `Policy`).
 
     Every episode (env) has its own `DrivingController` (PID state), created by `reset` / `reset_batch`, so
     episodes can be driven in lock step with `act_batch`.
@@ -261,9 +267,11 @@ class AnswerPolicy(Policy):
         answer_fn: Callable[[str], str],
         name: str = "answers",
         controller: ControllerConfig | None = None,
+        frames: bool = False,
     ) -> None:
         self.answer_fn = answer_fn
         self.name = name
+        self.frames = bool(frames)
         self.controller = DrivingController(controller)
         self._controllers: dict[int, DrivingController] = {}
         self._warned_failure = False  # (`act_batch` warns at the first failed generation only)
@@ -284,8 +292,11 @@ class AnswerPolicy(Policy):
     def generate_text(self, prompt: str) -> str:
         return self.answer_fn(prompt)
 
-    def generate_texts(self, prompts: Sequence[str]) -> list[str | BaseException]:
-        """One answer per prompt, or the `ValueError` / `RuntimeError` that prompt's generation raised."""
+    def generate_texts(
+        self, prompts: Sequence[str], images: Sequence[list] | None = None
+    ) -> list[str | BaseException]:
+        """One answer per prompt, or the `ValueError` / `RuntimeError` that prompt's generation raised (`images`,
+        with `frames`: each prompt's frames, unused by `answer_fn`)."""
         out: list[str | BaseException] = []
         for prompt in prompts:
             try:
@@ -310,7 +321,10 @@ class AnswerPolicy(Policy):
         if not envs:
             return []
         start = time.perf_counter()
-        results = self.generate_texts([tracker.prompt() for tracker in trackers])
+        prompts = [tracker.prompt() for tracker in trackers]
+        results = (
+            self.generate_texts(prompts, prompt_frames(envs)) if self.frames else self.generate_texts(prompts)
+        )
         parsed = [None if isinstance(r, BaseException) else parse_answer(r) for r in results]
         latency = 1000.0 * (time.perf_counter() - start)
         failed = next((r for r in results if isinstance(r, BaseException)), None)
@@ -347,6 +361,14 @@ class AnswerPolicy(Policy):
         return steps
 
 
+def prompt_frames(envs: Sequence[Any]) -> list[list[Any]]:
+    """Each env's frame of its current state, as a training row of `drivecode data --render` holds it: one PIL
+    image of `env.render()` (the PNG the generator writes, decoded), for the prompt's one `<image>` line."""
+    from PIL import Image
+
+    return [[Image.fromarray(env.render())] for env in envs]
+
+
 class ModelPolicy(AnswerPolicy):
     """A trained `DriveCodeForCausalLM` arm driving through the controller.
 
@@ -359,6 +381,9 @@ class ModelPolicy(AnswerPolicy):
         stop_early (`bool`, *optional*, defaults to `True`): stop each answer once speed, steering and waypoints
             are complete (`ControlFieldsComplete`); the controller's numbers are unchanged, the action and
             justification sentences are not generated. `False` generates the full answer.
+        frames (`bool`, *optional*, defaults to `False`): a VLM trained on `drivecode data --render` frames: every
+            prompt gets its env's frame (`prompt_frames`), as the training rows had it (`load_model_policy` sets
+            it from the run's record).
     """
 
     def __init__(
@@ -369,8 +394,14 @@ class ModelPolicy(AnswerPolicy):
         controller: ControllerConfig | None = None,
         max_new_tokens: int = 200,
         stop_early: bool = True,
+        frames: bool = False,
     ) -> None:
-        super().__init__(self.generate_text, name or str(model.config.number_mode), controller)
+        if frames and not hasattr(processor, "vlm_processor"):
+            raise ValueError(
+                f"ModelPolicy(frames=True): the {type(processor).__name__} of this model reads no images (a VLM "
+                "checkpoint's DriveCodeVLMProcessor does)"
+            )
+        super().__init__(self.generate_text, name or str(model.config.number_mode), controller, frames)
         self.model = model.eval()
         self.processor = processor
         self.max_new_tokens = max_new_tokens
@@ -380,26 +411,31 @@ class ModelPolicy(AnswerPolicy):
     def generate_text(self, prompt: str) -> str:
         return self._generate([prompt])[0]
 
-    def generate_texts(self, prompts: Sequence[str]) -> list[str | BaseException]:
-        """All prompts in one left-padded greedy `generate` (the path of `generate_answers`).
+    def generate_texts(
+        self, prompts: Sequence[str], images: Sequence[list] | None = None
+    ) -> list[str | BaseException]:
+        """All prompts (with their `images`, if any) in one left-padded greedy `generate` (the path of
+        `generate_answers`).
 
         If the batch raises `ValueError` / `RuntimeError`, every prompt is retried alone, so only the prompts
         that fail by themselves fall back (as in a sequential run).
         """
         try:
-            return self._generate(prompts)
+            return self._generate(prompts) if images is None else self._generate(prompts, images)
         except (ValueError, RuntimeError) as err:  # a broken generation must not end the run
             if len(prompts) == 1:
                 return [err]
         out: list[str | BaseException] = []
-        for prompt in prompts:
+        for i, prompt in enumerate(prompts):
             try:
-                out.append(self._generate([prompt])[0])
+                out.append(
+                    (self._generate([prompt]) if images is None else self._generate([prompt], [images[i]]))[0]
+                )
             except (ValueError, RuntimeError) as err:
                 out.append(err)
         return out
 
-    def _generate(self, prompts: Sequence[str]) -> list[str]:
+    def _generate(self, prompts: Sequence[str], images: Sequence[list] | None = None) -> list[str]:
         import torch
         from transformers import StoppingCriteriaList
 
@@ -412,7 +448,10 @@ class ModelPolicy(AnswerPolicy):
             padding=True,
             padding_side="left",
             return_tensors="pt",
+            **({"images": list(images)} if images is not None else {}),
         )
+        # The VLM's image inputs, as `generate_answers` passes them (LLaVA-NeXT's `image_sizes`, Idefics3's mask).
+        image_inputs = [k for k in inputs if images is not None and k.startswith(("pixel_", "image_"))]
         device = getattr(model, "device", None)
         if device is not None:  # an arm loaded with `device=` (the processor writes CPU tensors)
             inputs = {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in inputs.items()}
@@ -420,6 +459,7 @@ class ModelPolicy(AnswerPolicy):
         stop = ControlFieldsComplete(processor, prompt_len, len(prompts)) if self.stop_early else None
         with torch.inference_mode():
             out = model.generate(
+                **{k: inputs[k] for k in image_inputs},
                 input_ids=inputs["input_ids"],
                 attention_mask=inputs["attention_mask"],
                 number_values=inputs.get("number_values"),
@@ -448,18 +488,43 @@ def load_model_policy(
     stop_early: bool = True,
     device: str | None = None,
     dtype: Any = None,
+    frames: bool | None = None,
 ) -> ModelPolicy:
     """A `ModelPolicy` from a folder holding a saved model and processor (`save_pretrained` of both); text or VLM
-    DriveCode folders, on `device` in `dtype` (`"bfloat16"`, a `torch.dtype`, or `None` for the saved one)."""
-    from ..pretrained_base import load_checkpoint, missing_chat_template
+    DriveCode folders, on `device` in `dtype` (`"bfloat16"`, a `torch.dtype`, or `None` for the saved one).
+
+    `frames` (`None`: from the folder, `pretrained_base.run_prompt_frames`): a VLM trained on `drivecode data
+    --render` frames is driven with a rendered frame per prompt, as it was trained. A VLM trained on other frames,
+    or one whose training left no record, is driven on the text prompts with a `RuntimeWarning` naming the folder
+    (`frames=True` gives it highway-env frames, `frames=False` silences it).
+    """
+    from ..pretrained_base import HIGHWAY_FRAMES, load_checkpoint, missing_chat_template, run_prompt_frames
 
     path = Path(checkpoint)
     if not (path / "config.json").is_file():
         raise FileNotFoundError(f"load_model_policy: {path} holds no config.json (not a saved model folder)")
+    if frames is None:
+        trained_on, source = run_prompt_frames(path)
+        frames = trained_on == HIGHWAY_FRAMES
+        if trained_on not in (None, HIGHWAY_FRAMES):
+            what = (
+                "was trained on frames that are not `drivecode data --render`'s"
+                if trained_on == "other"
+                else "may have been trained on frames: its training left no record of it"
+            )
+            warnings.warn(
+                f"load_model_policy: the VLM checkpoint {path} {what} ({source}); it is driven on the text "
+                "prompts only, a prompt it may never have seen in training (`drivecode drive --frames render` "
+                "gives it a rendered highway-env frame per prompt, `--frames none` drives it on text knowingly)",
+                RuntimeWarning,
+                stacklevel=2,
+            )
     model, processor = load_checkpoint(path, device, dtype)
     problem = missing_chat_template(processor, path)  # (every prompt is rendered with it)
     if problem:
         raise ValueError(f"load_model_policy: {problem}")
+    if frames and not hasattr(processor, "vlm_processor"):
+        raise ValueError(f"load_model_policy: frames=True, but {path} is a text model (it reads no images)")
     return ModelPolicy(
         model,
         processor,
@@ -467,4 +532,5 @@ def load_model_policy(
         controller=controller,
         max_new_tokens=max_new_tokens,
         stop_early=stop_early,
+        frames=frames,
     )
