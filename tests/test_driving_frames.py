@@ -111,6 +111,14 @@ def test_drive_feeds_a_vlm_trained_on_rendered_frames_its_frames(rendered, tmp_p
         and json.loads((tmp_path / "drive" / "results.json").read_text())["policies"]["drivecode"]["frames"]
         is False
     )
+    # DAgger rows have no frames: a checkpoint trained on them is refused, naming it.
+    text_data = tmp_path / "text_data"
+    generate_dataset(text_data, n_episodes=2, steps_per_episode=1, scenarios=("highway",), progress=False)
+    argv = ["dagger", "--checkpoint", str(run), "--data", str(text_data), "--output", str(tmp_path / "dagger"),
+            "--episodes", "1", "--steps", "1"]  # fmt: skip
+    capsys.readouterr()
+    assert main(argv) == 2
+    assert f"--checkpoint {run} was trained on rendered frames" in capsys.readouterr().err
 
 
 def test_a_vlm_without_a_training_record_warns_and_drives_on_text(tmp_path):
