@@ -913,6 +913,24 @@ def test_drive_command_drives_two_checkpoints_of_one_number_mode(tiny_checkpoint
     assert "its drivecode arm is named 'drivecode-other'" in capsys.readouterr().err
 
 
+def test_drive_records_the_device_and_dtype_each_arm_ran_in(tiny_checkpoint, tmp_path, capsys):
+    # Before, neither results.json nor results.md (nor the printed table) said so: a --dtype bfloat16 drive's
+    # scores and latencies read like a float32 one's.
+    from drivecode_hf.cli import main
+
+    out = tmp_path / "drive"
+    argv = ["drive", "--checkpoint", str(tiny_checkpoint), "--policies", "drivecode", "constant", "--episodes", "1",
+            "--steps", "1", "--scenario", "highway", "--max-new-tokens", "2", "--bootstrap", "5", "--no-plots",
+            "--dtype", "bfloat16", "--output", str(out)]  # fmt: skip
+    assert main(argv) == 0
+    policies = json.loads((out / "results.json").read_text())["policies"]
+    expected = {"device": "cpu", "dtype": "bfloat16", "number_path_dtype": "float32"}
+    assert {k: policies["drivecode"].get(k) for k in expected} == expected
+    assert "dtype" not in policies["constant"]  # (an anchor runs no model)
+    line = "Model arms ran drivecode on cpu in bfloat16 (number path float32)."
+    assert line in (out / "results.md").read_text() and line in capsys.readouterr().out
+
+
 def test_drive_output_must_be_new_empty_or_its_own(tmp_path, capsys):
     from drivecode_hf.cli import main
     from drivecode_hf.data.dataset_io import GENERATOR

@@ -973,7 +973,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     samples = split.select(range(min(len(split), args.max_samples or len(split)))).to_list()
     check_scoring_targets(samples, f"--data {args.data} (split {args.split})")
     _check_eval_extras(args, samples)  # before the model loads and answers
-    from .pretrained_base import load_checkpoint
+    from .pretrained_base import load_checkpoint, ran_in
 
     model, processor = load_checkpoint(args.checkpoint, args.device, args.dtype)
     _check_chat_template(processor, "--checkpoint", args.checkpoint)
@@ -1007,11 +1007,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     metrics["answer_text_n"] = len(answers.text_answers)
     metrics.update(result.summary())
     # What it ran in (`--dtype auto` is the checkpoint's): accuracy and ms_per_answer depend on both.
-    metrics.update(
-        device=str(model.device),
-        dtype=str(model.get_input_embeddings().weight.dtype).removeprefix("torch."),
-        number_path_dtype=str(model.number_head.linear_1.weight.dtype).removeprefix("torch."),
-    )
+    metrics.update(ran_in(model))
     if args.probe:
         from .data.highway import sensitivity_probe_scenes
         from .evaluation.probe import probe_responses, probe_samples

@@ -189,6 +189,17 @@ def load_checkpoint(
     return model.eval(), processor
 
 
+def ran_in(model: Any) -> dict[str, str]:
+    """Where and in which dtype a loaded DriveCode model runs, for a run's record (`eval`'s metrics, `drive`'s
+    results): `device`, `dtype` (the weights'; `--dtype auto` is the checkpoint's) and `number_path_dtype` (fp32
+    whatever `dtype`). Accuracy and latency depend on all three."""
+    return {
+        "device": str(model.device),
+        "dtype": str(model.get_input_embeddings().weight.dtype).removeprefix("torch."),
+        "number_path_dtype": str(model.number_head.linear_1.weight.dtype).removeprefix("torch."),
+    }
+
+
 def lora_for_training(model: Any, r: int) -> Any:
     """The PEFT model `drivecode train --lora R` trains (trainable-parameter share printed)."""
     from .lora import apply_lora
@@ -306,4 +317,5 @@ __all__ = [
     "lora_for_training",
     "missing_chat_template",
     "parse_dtype",
+    "ran_in",
 ]

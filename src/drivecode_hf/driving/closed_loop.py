@@ -707,11 +707,12 @@ def drive_arms(
 
     Returns:
         `(results, episodes)` as `run_comparison`, with `results["policies"][arm]["mean_decode_steps"]`
-        (generated tokens per answer) and `["frames"]` (whether its prompts had frames), `results["controller"]`
-        and `results["checkpoints"]`.
+        (generated tokens per answer), `["frames"]` (whether its prompts had frames) and `["device"]`, `["dtype"]`,
+        `["number_path_dtype"]` (what the arm ran in, `pretrained_base.ran_in`), `results["controller"]` and
+        `results["checkpoints"]`.
     """
     from .controller import ControllerConfig
-    from .policies import load_model_policy
+    from .policies import ModelPolicy, load_model_policy
 
     controller = controller or ControllerConfig()
     scenarios = check_scenarios(scenarios, "drive_arms")
@@ -744,12 +745,16 @@ def drive_arms(
         progress=progress,
         batch_episodes=batch_episodes,
     )
+    from ..pretrained_base import ran_in
+
     for policy in policies:
         steps = getattr(policy, "decode_steps", None)
         if steps:  # generated tokens per answer: the load-independent part of the latency
             results["policies"][policy.name]["mean_decode_steps"] = sum(steps) / len(steps)
         if policy.name in arm_dirs:
             results["policies"][policy.name]["frames"] = policy.frames
+        if isinstance(policy, ModelPolicy):  # (a bfloat16 arm's scores and latency are not a float32 one's)
+            results["policies"][policy.name].update(ran_in(policy.model))
     results["settings"].update(max_new_tokens=max_new_tokens, stop_early=bool(stop_early))
     results["controller"] = controller.to_dict()
     results["checkpoints"] = {name: str(folder) for name, folder in arm_dirs.items()}
@@ -861,6 +866,16 @@ def results_markdown(results: dict) -> str:
         "collision / success: fraction of episodes; fallback: fraction of an episode's steps, averaged over "
         "episodes."
     )
+    ran = {name: s for name, s in results["policies"].items() if s.get("dtype")}
+    if ran:  # (`drive_arms` records it for each model arm; `--dtype auto` is each checkpoint's own)
+        note += (
+            " Model arms ran "
+            + "; ".join(
+                f"{name} on {s['device']} in {s['dtype']} (number path {s['number_path_dtype']})"
+                for name, s in ran.items()
+            )
+            + "."
+        )
     if scen.get("batch_episodes"):
         note += (
             " Latency: wall time of a policy step of a model arm's episodes driven in lock step (one batched "
