@@ -379,3 +379,44 @@ def test_train_base_gives_the_number_token_a_mean_row_in_a_padded_vocabulary(tmp
         (model.get_output_embeddings().weight, plain.get_output_embeddings().weight),
     ):
         torch.testing.assert_close(now[number_id], before[: len(tokenizer)].mean(0))
+
+
+def test_a_processor_built_before_wrapping_still_gives_the_number_token_a_mean_row(tmp_path):
+    # `DriveCodeProcessor(tokenizer=...)` adds `<number_token>`; built before `wrap_pretrained_lm` on a base whose
+    # vocabulary is padded past its tokenizer (Qwen2), the wrapper had taken the token for a trained one and left it
+    # the spare row no token ever trained, silently.
+    from transformers import Qwen2Config, Qwen2ForCausalLM
+
+    from drivecode_hf import DriveCodeProcessor
+
+    tokenizer = tiny_tokenizer()
+    size = len(tokenizer)
+    torch.manual_seed(0)
+    config = Qwen2Config(vocab_size=size + 6, hidden_size=32, intermediate_size=64, num_hidden_layers=2,
+                         num_attention_heads=4, num_key_value_heads=2, max_position_embeddings=64,
+                         tie_word_embeddings=False)  # fmt: skip
+    Qwen2ForCausalLM(config).save_pretrained(tmp_path)
+    tokenizer.save_pretrained(tmp_path)
+    plain = AutoModelForCausalLM.from_pretrained(tmp_path)
+    before = [layer.weight.detach().clone() for layer in (plain.get_input_embeddings(), plain.lm_head)]
+    processor = DriveCodeProcessor(tokenizer=AutoTokenizer.from_pretrained(tmp_path))  # first: adds the token
+    model, tokenizer = wrap_pretrained_lm(plain, processor.tokenizer)
+    number_id = model.config.number_token_id
+    assert (
+        number_id == processor.number_token_id == size
+        and model.get_input_embeddings().num_embeddings == size + 6
+    )
+    for now, old in zip((model.get_input_embeddings().weight, model.get_output_embeddings().weight), before):
+        torch.testing.assert_close(now[number_id], old[:size].mean(0))
+        assert torch.equal(now[:number_id], old[:number_id]) and torch.equal(
+            now[number_id + 1 :], old[number_id + 1 :]
+        )
+    # A DriveCode folder's tokenizer was saved with the token: its (trained) row is kept by a fresh wrap of the LM.
+    with torch.no_grad():
+        model.get_input_embeddings().weight[number_id] += 1.0
+    row = model.get_input_embeddings().weight[number_id].detach().clone()
+    model.save_pretrained(tmp_path / "dc")
+    processor.save_pretrained(tmp_path / "dc")
+    loaded = DriveCodeForCausalLM.from_pretrained(tmp_path / "dc")
+    again, _ = wrap_pretrained_lm(loaded.language_model, AutoTokenizer.from_pretrained(tmp_path / "dc"))
+    assert torch.equal(again.get_input_embeddings().weight[number_id], row)

@@ -8,6 +8,7 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import os
+import weakref
 from typing import Any
 
 import torch
@@ -26,6 +27,22 @@ def add_number_token(tokenizer: PreTrainedTokenizerBase, number_token: str = NUM
     return add_special_token(tokenizer, number_token)
 
 
+# The models whose rows `init_new_token_row` set, by token id: wrapping such a model again in this process
+# (`wrap_pretrained_lm(model.language_model, tokenizer)`) meets the token added here, and its row is trained since.
+_ROWS_SET: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def added_after_loading(tokenizer: PreTrainedTokenizerBase, token_id: int) -> bool:
+    """Whether the token `token_id` of a tokenizer loaded from a folder was added to it since (by
+    `DriveCodeProcessor(tokenizer=...)`, `add_number_token`): neither the folder's vocabulary nor its added tokens
+    (`init_kwargs["added_tokens_decoder"]`) hold it. `False` for a tokenizer built in memory (no such record)."""
+    loaded = tokenizer.init_kwargs.get("added_tokens_decoder")
+    if loaded is None or token_id < tokenizer.vocab_size:
+        return False
+    token = tokenizer.convert_ids_to_tokens(token_id)
+    return all(getattr(added, "content", added) != token for added in loaded.values())
+
+
 def init_new_token_row(
     model: PreTrainedModel,
     tokenizer: PreTrainedTokenizerBase,
@@ -39,19 +56,30 @@ def init_new_token_row(
     An id beyond the embeddings resizes them to the tokenizer (transformers' mean resizing: new rows at the mean of
     the old ones; the old rows copied unchanged). A checkpoint whose vocabulary is padded past its tokenizer
     (Qwen2, many llava-hf models) already has a row at that id, one no token ever trained: it is set to the mean
-    of the tokenizer's rows (the LM head's row and bias too), as resizing would have started it.
+    of the tokenizer's other rows (the LM head's row and bias too), as resizing would have started it.
+
+    A token the tokenizer held already (`token_id < tokenizer_size`) keeps its row as trained, unless it was added
+    to a tokenizer loaded without it (`added_after_loading`: a `DriveCodeProcessor` built before the wrap) and no
+    earlier call set this model's row for it: then it is a new token too. A saved DriveCode folder's tokenizer
+    holds the token as loaded, so wrapping that model's `language_model` again keeps the trained row.
     """
     embeddings = model.get_input_embeddings()
     if token_id >= embeddings.num_embeddings:
         model.resize_token_embeddings(len(tokenizer), pad_to_multiple_of=pad_to_multiple_of)
+        _ROWS_SET.setdefault(model, set()).add(token_id)
         return
-    if token_id < tokenizer_size:
+    if token_id < tokenizer_size and (
+        token_id in _ROWS_SET.get(model, ()) or not added_after_loading(tokenizer, token_id)
+    ):
         return  # the tokenizer had the token already: its row is trained
+    others = torch.arange(tokenizer_size) != token_id  # (the tokenizer's rows but this token's)
     with torch.no_grad():
         for layer in {embeddings, model.get_output_embeddings()} - {None}:
             for tensor in (layer.weight, getattr(layer, "bias", None)):
                 if tensor is not None:
-                    tensor[token_id] = tensor[:tokenizer_size].float().mean(0).to(tensor.dtype)
+                    mean = tensor[:tokenizer_size][others.to(tensor.device)].float().mean(0)
+                    tensor[token_id] = mean.to(tensor.dtype)
+    _ROWS_SET.setdefault(model, set()).add(token_id)
 
 
 # The `DriveCodeConfig` fields `wrap_pretrained_lm` sets itself (refused in its `config_kwargs`), and where they come from.
@@ -188,6 +216,7 @@ def wrap_pretrained_lm(
 __all__ = [
     "NUMBER_TOKEN",
     "add_number_token",
+    "added_after_loading",
     "check_wrap_arguments",
     "init_new_token_row",
     "wrap_pretrained_lm",
