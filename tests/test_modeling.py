@@ -260,6 +260,23 @@ def test_bf16_autocast_keeps_number_path_fp32():
     assert model.number_head.linear_2.weight.grad.dtype == torch.float32
 
 
+def test_xval_scales_in_fp32_in_a_bf16_model():
+    # Before, the value was cast to the embeddings' bf16 before the multiply (8 bits: 20.97 became 21.0), so 20.97
+    # and 21.0 gave the same embedding; now the product is taken in fp32 and cast after, as the projector's path.
+    ids = torch.tensor([[5, NUMBER_TOKEN_ID, 6, NUMBER_TOKEN_ID]])
+    values = torch.tensor([[float("nan"), 20.97, float("nan"), 21.0]])
+    for dtype in (torch.float32, torch.bfloat16):
+        model = tiny_model("llama", number_mode="xval").to(dtype)
+        word = model.get_input_embeddings().weight[NUMBER_TOKEN_ID].detach()
+        embeds = model.embed_inputs(ids, values).detach()
+        for position, value in ((1, 20.97), (3, 21.0)):  # (fp32: the same product as before, bit for bit)
+            assert torch.equal(embeds[0, position], (word.float() * torch.tensor(value)).to(dtype))
+        assert torch.equal(
+            embeds[0, 0], model.get_input_embeddings().weight[5].detach()
+        )  # (a word: as it is)
+    assert not torch.equal(embeds[0, 1], embeds[0, 3])  # (bf16)
+
+
 def test_bf16_load_keeps_number_path_fp32(tmp_path):
     tiny_model("llama").save_pretrained(tmp_path)
     model = DriveCodeForCausalLM.from_pretrained(tmp_path, dtype=torch.bfloat16)

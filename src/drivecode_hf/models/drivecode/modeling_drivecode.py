@@ -637,8 +637,9 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
         if self.config.number_embedding == "projector":
             number_embeds = project_numbers(values, inputs_embeds.dtype)  # (batch, seq, d)
             return torch.where(mask_3d, number_embeds, inputs_embeds)
-        # xVal: the number token's own embedding scaled by its value.
-        scaled = inputs_embeds * values.to(inputs_embeds.dtype).unsqueeze(-1)  # (batch, seq, d)
+        # xVal: the number token's own embedding scaled by its value, multiplied in fp32 and cast after, as the
+        # projector's path: a value cast to bf16 first keeps 8 bits (20.97 and 21.0 gave the same embedding).
+        scaled = (inputs_embeds.float() * values.unsqueeze(-1)).to(inputs_embeds.dtype)  # (batch, seq, d)
         return torch.where(mask_3d, scaled, inputs_embeds)
 
     def project_numbers(self, values: torch.Tensor, dtype: torch.dtype) -> torch.FloatTensor:
