@@ -353,6 +353,22 @@ def split_ratio(
     return median_with_ci(ratios)
 
 
+WARMUP_TOKENS = 9
+"""The longer warm-up call's new tokens: `ForceEvery` (every 4th step) forces `<number_token>` at the 4th and 8th,
+so DriveCode's decode-time number path (the head on the step that chose it, the projector on the next) runs, at
+the timed calls' shapes, before the first timed call."""
+
+
+def warm_up(arms: dict) -> None:
+    """Untimed calls of each arm (`fn(n)`: a `generate` of `n` new tokens), 3 then `WARMUP_TOKENS` new tokens, so
+    that first-call costs (oneDNN primitives, compilation, the number path's first run) fall outside the timed
+    repeats in both arms alike. (i) warmed up with 2 tokens before, which never reached a forced number: the
+    first timed DriveCode call paid the number path's first run (~0.2 ms on this CPU) alone."""
+    for fn in arms.values():
+        fn(3)
+        fn(WARMUP_TOKENS)
+
+
 # Fewer interleaved pairs than this give no interval worth a verdict (a smoke run): "n/a" instead of yes / NO.
 MIN_REPEATS_FOR_VERDICT = 3
 
@@ -572,9 +588,7 @@ def settings_table(args) -> None:
                     return clock.step_seconds(), None
 
                 arms = {"drivecode": run_drivecode, "base": run_base}
-                for fn in arms.values():  # warm-up (and compilation: 9 tokens feed a forced number)
-                    fn(3)
-                    fn(9)
+                warm_up(arms)  # (and compilation)
                 # Per repeat, each arm's decode time per token from its two runs back to back; the ratio of the
                 # two arms within one repeat (seconds apart) cancels the drift of a shared machine.
                 per_repeat = {name: [] for name in arms}
@@ -820,8 +834,7 @@ def main(argv: list[str] | None = None) -> None:
             )
 
         arms = {"drivecode": run_drivecode, "stock": run_stock}
-        for fn in arms.values():  # warm-up
-            fn(2)
+        warm_up(arms)
         times = {name: {1: [], new_tokens: []} for name in arms}
         for repeat in range(repeats):
             order = list(arms) if repeat % 2 == 0 else list(arms)[::-1]  # ABBA: drift hits both arms alike

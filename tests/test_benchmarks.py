@@ -4,9 +4,11 @@ and the value, before any model is built; and what their tables claim."""
 from __future__ import annotations
 
 import importlib
+import math
 from pathlib import Path
 
 import pytest
+import torch
 
 BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
 
@@ -159,3 +161,20 @@ def test_bench_processor_tiny_prints_the_ratio_with_its_interval_and_no_verdict(
     bench("bench_processor").main(["--tiny", "--n", "40"])
     line = capsys.readouterr().out.strip().splitlines()[-1]
     assert "median of 1 per-pair ratios" in line and line.endswith("n/a (1 pair: a smoke run)")
+
+
+def test_bench_generate_warm_up_runs_the_number_path_in_every_arm(bench):
+    # (i) warmed up with `fn(2)`: ForceEvery's first forced <number_token> is the 4th new token, so DriveCode's
+    # decode-time head and projector first ran inside the first timed call.
+    bench_generate = bench("bench_generate")
+    calls = {"drivecode": [], "stock": []}
+    bench_generate.warm_up({name: calls[name].append for name in calls})
+    assert calls["drivecode"] == calls["stock"] != []
+    force = bench_generate.ForceEvery(
+        token_id=1
+    )  # every 4th step; the number is fed back at the step after it
+    forced = []
+    for step in range(max(calls["drivecode"])):
+        scores = force(torch.zeros(1, 10 + step, dtype=torch.long), torch.zeros(1, 4))
+        forced.append(bool(scores[0, 0] == -math.inf))
+    assert any(forced[:-1]), forced  # a number chosen, and one more step to feed it back
