@@ -144,6 +144,34 @@ def test_bench_generate_gives_no_verdict_on_a_smoke_run(bench):
 
 
 @pytest.mark.parametrize(
+    "ratio, interval, expected",
+    [
+        (1.02, (0.98, 1.06), "inconclusive"),  # the median alone read "yes"
+        (1.04, (1.01, 1.08), "inconclusive"),  # ... and "NO"
+        (1.02, (1.00, 1.03), "yes"),
+        (1.06, (1.031, 1.09), "NO"),
+        (0.548, None, "yes"),  # a count (decode steps): no interval, the value itself
+    ],
+)
+def test_bench_generate_verdict_reads_the_interval_not_the_median(bench, ratio, interval, expected):
+    assert bench("bench_generate")._verdict(ratio, 1.03, 5, interval) == expected
+
+
+def test_bench_generate_tiny_table_gives_each_timed_row_its_interval_and_verdict(bench, capsys):
+    bench("bench_generate").main(["--tiny", "--repeats", "3", "--new-tokens", "6"])
+    rows = [line.split("|")[1:-1] for line in capsys.readouterr().out.splitlines() if line.startswith("| (")]
+    cells = {row[0].strip(): [cell.strip() for cell in row[1:]] for row in rows}
+    for what in ("(i) decode time per token, batch 1", "(ii) wall time, driving answer"):
+        ratio, target, met = cells[what][2], cells[what][3], cells[what][4]
+        median, low, high = (
+            float(x) for x in ratio.replace("[", "").replace("]", "").replace(",", "").split()
+        )
+        assert low <= median <= high, ratio
+        limit = float(target.removeprefix("<= "))
+        assert met == ("yes" if high <= limit else "NO" if low > limit else "inconclusive"), cells[what]
+
+
+@pytest.mark.parametrize(
     "low, high, pairs, expected",
     [
         (0.56, 0.71, 9, "met"),
