@@ -378,13 +378,23 @@ def warm_up(arms: dict) -> None:
 MIN_REPEATS_FOR_VERDICT = 3
 
 
-def _verdict(ratio: float, target: float, repeats: int, interval: tuple[float, float] | None = None) -> str:
+def _verdict(
+    ratio: float,
+    target: float,
+    repeats: int,
+    interval: tuple[float, float] | None = None,
+    decode_times: dict[str, list[float]] | None = None,
+) -> str:
     """The "met" cell. With the ratio's 95% `interval` (a timed row): "yes" when the whole interval is at or under
     the target, "NO" when it is all above, else "inconclusive" (the noise allows either; before, the median alone
     gave yes / NO, so a row whose interval held the target read as met or not). Without one (a count, the same at
-    every repeat): the ratio against the target."""
+    every repeat): the ratio against the target. `decode_times` (each arm's per-repeat decode time per token,
+    `t(N) - t(1)` over the steps): a time at or under 0 (the noise of a few decode steps larger than their time)
+    makes the row's ratios meaningless, so no verdict (a smoke run had printed "yes" for 0.404 [-81.450, 0.594])."""
     if repeats < MIN_REPEATS_FOR_VERDICT:
         return f"n/a ({repeats} repeat{'s' if repeats != 1 else ''})"
+    if decode_times is not None and any(t <= 0 for times in decode_times.values() for t in times):
+        return "n/a (a decode time <= 0: more --new-tokens)"
     low, high = interval if interval is not None else (ratio, ratio)
     return "yes" if high <= target else "NO" if low > target else "inconclusive"
 
@@ -645,7 +655,7 @@ def settings_table(args) -> None:
                         f"{ratio:.3f}",
                         f"[{low:.3f}, {high:.3f}]",
                         f"<= {target}",
-                        _verdict(ratio, target, model_repeats, (low, high)),
+                        _verdict(ratio, target, model_repeats, (low, high), per_repeat),
                         *([_ratio_cell(r) for r in split] if args.step_split else []),
                     )
                 )
@@ -815,7 +825,7 @@ def main(argv: list[str] | None = None) -> None:
     }
 
     # (i) decode time per token, and (iii) throughput --------------------------------------------------------
-    per_token, throughput, pair_ratios = {}, {}, {}
+    per_token, throughput, pair_ratios, decode_times = {}, {}, {}, {}
     for batch in (1, 16):
         enc = inputs_for(processor, batch)
         # `return_dict_in_generate` in both arms: DriveCode's output then keeps the values of the numbers it
@@ -864,6 +874,7 @@ def main(argv: list[str] | None = None) -> None:
         pair_ratios[batch] = median_with_ci(
             [ours / ref for ours, ref in zip(per_repeat["drivecode"], per_repeat["stock"])]
         )
+        decode_times[batch] = per_repeat
 
     # (ii) one driving answer: drivecode arm against the text arm ---------------------------------------------
     answer_ids = {
@@ -905,7 +916,16 @@ def main(argv: list[str] | None = None) -> None:
     rows = []
 
     def row(
-        what, ours, ref, unit, target=None, ours_name="drivecode", ref_name="stock", paired=None, timed=True
+        what,
+        ours,
+        ref,
+        unit,
+        target=None,
+        ours_name="drivecode",
+        ref_name="stock",
+        paired=None,
+        timed=True,
+        decode_times=None,
     ):
         # `paired`: (median, low, high) of per-repeat ratios, printed instead of the ratio of the two medians.
         # `timed=False`: a count (decode steps), the same at every repeat, judged whatever the repeats.
@@ -914,7 +934,9 @@ def main(argv: list[str] | None = None) -> None:
         ok = (
             ""
             if target is None
-            else _verdict(ratio, target, repeats if timed else MIN_REPEATS_FOR_VERDICT, interval)
+            else _verdict(
+                ratio, target, repeats if timed else MIN_REPEATS_FOR_VERDICT, interval, decode_times
+            )
         )
         rows.append(
             (
@@ -941,7 +963,8 @@ def main(argv: list[str] | None = None) -> None:
             "ratio": ratio,  # the median of the per-repeat ratios
             "ratio_ci95": [low, high],
         }
-        row(f"(i) decode time per token, batch {batch}", ours, ref, "ms", 1.03, paired=pair_ratios[batch])
+        row(f"(i) decode time per token, batch {batch}", ours, ref, "ms", 1.03, paired=pair_ratios[batch],
+            decode_times=decode_times[batch])  # fmt: skip
     steps_ratio = row(
         "(ii) decode steps, driving answer",
         answer_steps["drivecode"],

@@ -157,6 +157,16 @@ def test_bench_generate_verdict_reads_the_interval_not_the_median(bench, ratio, 
     assert bench("bench_generate")._verdict(ratio, 1.03, 5, interval) == expected
 
 
+def test_bench_generate_gives_no_verdict_where_a_decode_time_is_not_positive(bench):
+    # t(N) - t(1) at or under 0 in one repeat (a few decode steps on a noisy machine): the ratios mean nothing; a
+    # smoke run had printed "yes" for 0.404 [-81.450, 0.594].
+    verdict = bench("bench_generate")._verdict
+    times = {"drivecode": [0.5, -0.01, 0.52], "base": [0.48, 0.47, 0.5]}
+    assert verdict(0.404, 1.05, 3, (-81.45, 0.594), times).startswith("n/a")
+    times["drivecode"][1] = 0.51
+    assert verdict(1.02, 1.05, 3, (1.0, 1.04), times) == "yes"
+
+
 def test_bench_generate_tiny_table_gives_each_timed_row_its_interval_and_verdict(bench, capsys):
     bench("bench_generate").main(["--tiny", "--repeats", "3", "--new-tokens", "6"])
     rows = [line.split("|")[1:-1] for line in capsys.readouterr().out.splitlines() if line.startswith("| (")]
