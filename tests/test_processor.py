@@ -1044,3 +1044,28 @@ def test_max_length_alone_truncates_as_the_tokenizer_does(proc, tok):
     # With padding or truncation=False it does not, as for tokenizers.
     assert len(proc(text, max_length=6, truncation=False)["input_ids"]) > 6
     assert len(proc(text, max_length=6, padding="max_length")["input_ids"]) > 6
+
+
+def test_processor_leaves_the_backend_tokenizers_padding_and_truncation_as_it_found_them(tmp_path):
+    """Each transformers tokenizer call sets padding / truncation on the backend `tokenizers.Tokenizer` and leaves
+    them there, and `save_pretrained` writes them into tokenizer.json (read as is by `tokenizers` users, and
+    reloaded as the tokenizer's `padding_side`). A base tokenizer's own state was lost at the first call."""
+    import copy
+    import json
+
+    tok = copy.deepcopy(driving_tokenizer())
+    backend = tok.backend_tokenizer
+    backend.enable_padding(direction="right", pad_id=tok.pad_token_id, pad_token=tok.pad_token, length=64)
+    backend.enable_truncation(max_length=64, direction="left")
+    state = (backend.padding, backend.truncation)
+    proc = DriveCodeProcessor(tokenizer=tok)
+    assert (backend.padding, backend.truncation) == state  # (the checks of __init__ encode probes)
+    conv = [{"role": "user", "content": "Speed 5 m/s?"}, {"role": "assistant", "content": "Go 6 m/s."}]
+    batch = proc([conv, conv[:1]], padding=True, padding_side="left", return_tensors="pt")
+    proc.apply_chat_template(conv, tokenize=True)
+    proc.decode(batch["input_ids"][0], batch["number_values"][0])
+    proc.postprocess_numbers(batch["input_ids"][0], batch["number_values"][0])
+    assert (backend.padding, backend.truncation) == state
+    proc.save_pretrained(tmp_path)
+    saved = json.loads((tmp_path / "tokenizer.json").read_text())
+    assert (saved["padding"]["direction"], saved["truncation"]["direction"]) == ("Right", "Left")

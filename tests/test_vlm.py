@@ -936,3 +936,31 @@ def test_the_forwards_errors_name_the_vlm_class(wrapped):
         ValueError, match=r"^DriveCodeVLMForConditionalGeneration: input_ids hold <number_token>"
     ):
         model(input_ids=ids)
+
+
+def test_processor_leaves_the_backend_tokenizers_padding_and_truncation_as_it_found_them(wrapped, tmp_path):
+    """A left-padded call (batched generation, `drivecode train`'s evaluation) left left padding on the backend
+    `tokenizers.Tokenizer`, and `save_pretrained` wrote it into tokenizer.json: `tokenizers.Tokenizer.from_file`
+    then left-padded every batch, a reloaded tokenizer had `padding_side="left"`, and a training run saved other
+    files with an evaluation than without."""
+    import tokenizers
+    from transformers import AutoTokenizer
+
+    *_, processor = wrapped
+    backend = processor.tokenizer.backend_tokenizer
+    assert (backend.padding, backend.truncation) == (None, None)
+    batch = processor(text=_prompts(), images=_images(), add_generation_prompt=True, padding_side="left")
+    assert (batch["attention_mask"][:, 0] == 0).any()  # left-padded, as before
+    assert (backend.padding, backend.truncation) == (None, None)
+    processor.apply_chat_template([driving_conversation()], images=[_images()[:1]], tokenize=True)
+    assert (backend.padding, backend.truncation) == (None, None)
+    processor.save_pretrained(tmp_path)
+    raw = tokenizers.Tokenizer.from_file(str(tmp_path / "tokenizer.json"))
+    assert [len(e.ids) for e in raw.encode_batch(["a", "a b c d"])] != [len(raw.encode("a b c d").ids)] * 2
+    assert AutoTokenizer.from_pretrained(tmp_path).padding_side == "right"
+    try:  # a state the tokenizer came with is kept through a call that sets its own
+        backend.enable_truncation(max_length=4096, direction="right")
+        processor(text=[driving_conversation()], images=[_images()[:1]])
+        assert backend.truncation["max_length"] == 4096 and backend.padding is None
+    finally:
+        backend.no_truncation()

@@ -50,6 +50,11 @@ def image_data_dir(tmp_path_factory) -> Path:
     return out
 
 
+def _backend_state(folder) -> tuple:
+    saved = json.loads((Path(folder) / "tokenizer.json").read_text())
+    return saved["padding"], saved["truncation"]
+
+
 def _train_and_eval(base: str, data_dir: Path, out: Path, capsys, eval_steps: str = "0") -> dict:
     argv = ["train", "--data", str(data_dir), "--output", str(out), "--base", base, "--lora", "2",
             "--max-steps", "2", "--batch-size", "4", "--eval-steps", eval_steps, "--save-steps", "0",
@@ -58,6 +63,10 @@ def _train_and_eval(base: str, data_dir: Path, out: Path, capsys, eval_steps: st
     assert "trainable params" in capsys.readouterr().out
     assert (out / "lora_adapter" / "adapter_model.safetensors").is_file()
     assert (out / "lora_adapter" / "processor_config.json").is_file()
+    # The tokenizer.json padding / truncation are the base's, with an evaluation or without (before: an evaluation's
+    # left padding for generation stayed on the backend tokenizer and was saved).
+    for folder in (out, out / "lora_adapter"):
+        assert _backend_state(folder) == _backend_state(base), folder
     metrics_file = out / "metrics.json"
     argv = ["eval", "--checkpoint", str(out), "--data", str(data_dir), "--max-samples", "2",
             "--max-new-tokens", "6", "--device", "cpu", "--dtype", "float32", "--output", str(metrics_file)]  # fmt: skip
@@ -109,6 +118,22 @@ def test_train_base_llava_next_on_rendered_frames_keeps_the_images(
     assert len(seen) >= 3 and all(shape[0] in (2, 4) for shape in seen), seen
     log = json.loads((tmp_path / "run" / "drivecode_train.json").read_text())
     assert any("eval_loss" in entry for entry in log["log_history"])
+
+
+def test_train_base_llava_next_saves_the_bases_tokenizer_json_padding_with_an_evaluation_or_without(
+    data_dir, tmp_path
+):
+    """The evaluation's left-padded generation call left left padding on the backend `tokenizers.Tokenizer`, and
+    the final save wrote it into tokenizer.json (`"padding": {"strategy": "BatchLongest", "direction": "Left"}`),
+    met by `tokenizers.Tokenizer.from_file` users and by a reload's `padding_side`; without an evaluation: null."""
+    for eval_steps in ("2", "0"):
+        out = tmp_path / f"eval-{eval_steps}"
+        argv = ["train", "--data", str(data_dir), "--output", str(out), "--base", tiny_llava_next_folder(),
+                "--lora", "2", "--max-steps", "2", "--batch-size", "4", "--eval-steps", eval_steps,
+                "--save-steps", "0", "--eval-samples", "2"]  # fmt: skip
+        assert main(argv) == 0
+        for folder in (out, out / "lora_adapter"):
+            assert _backend_state(folder) == _backend_state(tiny_llava_next_folder()), folder
 
 
 def test_train_base_causal_lm_folder_with_lora_then_eval(data_dir, tmp_path, capsys):

@@ -13,6 +13,7 @@ torch.
 
 from __future__ import annotations
 
+import contextlib
 import contextvars
 import copy
 import dataclasses
@@ -330,6 +331,44 @@ def assistant_turn_spans(
     return spans
 
 
+@contextlib.contextmanager
+def backend_state_kept(tokenizer: Any):
+    """Puts the padding and truncation of `tokenizer`'s backend (`tokenizers.Tokenizer`) back as they were.
+
+    Each transformers tokenizer call sets them on the backend for itself and leaves them there (`padding=True,
+    padding_side="left"`: left padding on), and `save_pretrained` writes them into `tokenizer.json`, where
+    `tokenizers.Tokenizer.from_file` (a Rust server) then pads every encoding and a reloaded tokenizer takes its
+    `padding_side` from them. transformers users see no difference: every call sets its own.
+    """
+    backend = getattr(tokenizer, "backend_tokenizer", None)  # a slow (Python) tokenizer has none
+    if backend is None:
+        yield
+        return
+    padding, truncation = backend.padding, backend.truncation
+    try:
+        yield
+    finally:
+        if padding is None:
+            backend.no_padding()
+        else:
+            backend.enable_padding(**padding)
+        if truncation is None:
+            backend.no_truncation()
+        else:
+            backend.enable_truncation(**truncation)
+
+
+def keeps_backend_state(method: Callable) -> Callable:
+    """A processor method that leaves its tokenizer's backend padding and truncation as it found them."""
+
+    @functools.wraps(method)
+    def wrapper(self, *args, **kwargs):
+        with backend_state_kept(self.tokenizer):
+            return method(self, *args, **kwargs)
+
+    return wrapper
+
+
 def _as_floats(x: Any) -> list[float]:
     """A row of explicit number values as floats. A string or a bool is refused (a `TypeError` naming it):
     `float("3")` and `float(True)` would pass, but such a row is text or flags, not measured values."""
@@ -409,10 +448,11 @@ class DriveCodeProcessor(ProcessorMixin):
         self.number_mode = number_mode
         self.number_scanner_version = NUMBER_SCANNER_VERSION
         self.number_token = NUMBER_TOKEN
-        self.number_token_id = self._ensure_number_token(tokenizer)
-        # With an image processor, `<image>` is a special token too (resize the model's embeddings).
-        self.image_token = IMAGE_TOKEN
-        self.image_token_id = add_image_token(tokenizer) if image_processor is not None else None
+        with backend_state_kept(tokenizer):  # (the checks encode probes)
+            self.number_token_id = self._ensure_number_token(tokenizer)
+            # With an image processor, `<image>` is a special token too (resize the model's embeddings).
+            self.image_token = IMAGE_TOKEN
+            self.image_token_id = add_image_token(tokenizer) if image_processor is not None else None
 
     # -- setup -------------------------------------------------------------------------------------------
 
@@ -776,6 +816,7 @@ class DriveCodeProcessor(ProcessorMixin):
         )
         return text, values, pairs, spans
 
+    @keeps_backend_state
     def __call__(
         self,
         text: str | list[str] | Sequence[dict] | list[Sequence[dict]] | None = None,
@@ -921,6 +962,7 @@ class DriveCodeProcessor(ProcessorMixin):
         result.update(image_inputs)
         return result
 
+    @keeps_backend_state
     def apply_chat_template(
         self,
         conversation: Sequence[dict] | Sequence[Sequence[dict]],
@@ -1445,6 +1487,7 @@ class DriveCodeProcessor(ProcessorMixin):
         self._decode_sentinel_cache = (len(tokenizer), sentinel)
         return sentinel
 
+    @keeps_backend_state
     def decode(
         self,
         token_ids: Any,
@@ -1486,6 +1529,7 @@ class DriveCodeProcessor(ProcessorMixin):
             self.decode(r, v, skip_special_tokens=skip_special_tokens, **kwargs) for r, v in zip(rows, vals)
         ]
 
+    @keeps_backend_state
     def postprocess_numbers(
         self, token_ids: Any, number_values: Any, to_canonical: bool = False, context: str = ""
     ) -> list[float] | list[list[float]]:

@@ -34,6 +34,7 @@ from .processing_drivecode import (
     check_continue_final_message,
     final_message_span,
     in_spans,
+    keeps_backend_state,
     refuse_chat_template_inputs,
     require_processor_config,
     role_and_content,
@@ -443,6 +444,7 @@ class DriveCodeVLMProcessor(ProcessorMixin):
                     padded[i, :n] = row[key]
             encoded[key] = padded
 
+    @keeps_backend_state
     def __call__(
         self,
         text: str | list[str] | Sequence[dict] | list[Sequence[dict]] | None = None,
@@ -621,6 +623,7 @@ class DriveCodeVLMProcessor(ProcessorMixin):
             data["labels"] = labels_out
         return BatchFeature(data=data)
 
+    @keeps_backend_state
     def apply_chat_template(
         self,
         conversation: Sequence[dict] | Sequence[Sequence[dict]],
