@@ -100,12 +100,19 @@ def main(argv: list[str] | None = None) -> None:
         "--resume", action="store_true", help="reuse the arm runs an interrupted run finished in --output"
     )
     parser.add_argument(
+        "--reuse-other-code",
+        action="store_true",
+        help="with --resume: reuse arm runs that other code made (as `drivecode demo --reuse-other-code`)",
+    )
+    parser.add_argument(
         "--overwrite", action="store_true", help="replace --output even if it holds other files than a demo's"
     )
     parser.add_argument(
         "--from-results", default=None, help="only print the table of an existing results.json"
     )
     args = parser.parse_args(argv)
+    if args.reuse_other_code and not args.resume:
+        parser.error("--reuse-other-code reuses saved arm runs: it needs --resume")
     if args.from_results:
         try:
             results = json.loads(Path(args.from_results).read_text())
@@ -136,6 +143,7 @@ def main(argv: list[str] | None = None) -> None:
             replace(settings, train_seeds=args.seeds),
             resume=args.resume,
             overwrite=args.overwrite,
+            reuse_other_code=args.reuse_other_code,
         )
     print()
     print(f"## drivecode against the other arms over {results['settings']['train_seeds']} training seeds")

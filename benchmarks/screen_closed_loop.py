@@ -91,7 +91,14 @@ def main() -> None:
         "(NumberTextConfig.normalization_transforms); `none`: plain z-scores (default: the main job's)",
     )
     parser.add_argument("--resume", action="store_true")
+    parser.add_argument(
+        "--reuse-other-code",
+        action="store_true",
+        help="with --resume: reuse arm runs that other code made (as `drivecode demo --reuse-other-code`)",
+    )
     args = parser.parse_args()
+    if args.reuse_other_code and not args.resume:
+        parser.error("--reuse-other-code reuses saved arm runs: it needs --resume")
 
     overrides = {"train_seeds": args.seeds, "arms": tuple(args.arms), "closed_loop_seed": SCREEN_SEED}
     if args.steps is not None:
@@ -114,7 +121,7 @@ def main() -> None:
             )
         overrides["normalization_transforms"] = {group: transform for group, _, transform in pairs}
     settings = with_overrides(DemoSettings(), **overrides)
-    run_demo(args.output, settings, resume=args.resume)
+    run_demo(args.output, settings, resume=args.resume, reuse_other_code=args.reuse_other_code)
     print("\nEpisodes that did not finish cleanly (screening seeds):")
     print("\n".join(failures(Path(args.output))) or "  none")
 
