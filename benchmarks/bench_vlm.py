@@ -334,8 +334,14 @@ def run_config(name: str, args) -> dict:
         out[what] = {"stock_ms": ref_ms, "drivecode_ms": ours_ms, "ratio": ratio, "ratio_ci95": [low, high],
                      "target": target, "batch_x_seq": list(inputs["input_ids"].shape),
                      "device": args.device}  # fmt: skip
+        # A per-token time t(1 + N) - t(1) at or under 0 in a repeat (a few decode steps within the noise): the
+        # row's ratios mean nothing, and it says so.
+        invalid = any(t <= 0 for t in ref + ours)
+        if invalid:
+            out[what]["invalid"] = "a decode time <= 0: more --new-tokens"
         print(f"{name:7} {what:22} {ref_ms:10.2f} {ours_ms:13.2f} {ratio:6.3f}x [{low:.3f}, {high:.3f}] "
-              f"{target:6.2f}x", flush=True)  # fmt: skip
+              f"{target:6.2f}x" + ("  (meaningless: a decode time <= 0; more --new-tokens)" if invalid else ""),
+              flush=True)  # fmt: skip
     if args.op_diff:
         out["train step op diff"] = op_diff(stock, drivecode, inputs)[:OP_DIFF_ROWS]
     return out

@@ -880,7 +880,9 @@ def test_bench_vlm_tiny_runs(tmp_path):
 
     script = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_vlm.py"
     out = tmp_path / "bench.json"
-    args = ["--tiny-only", "--repeats", "2", "--new-tokens", "2", "--device", "cpu", "--json", str(out)]
+    # 16 new tokens: the per-token time is t(17) - t(1), which 2 tokens left within a loaded machine's noise
+    # (a ratio of -168.9 once).
+    args = ["--tiny-only", "--repeats", "2", "--new-tokens", "16", "--device", "cpu", "--json", str(out)]
     result = subprocess.run([sys.executable, str(script), *args], capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stderr[-3000:]
     assert "on cpu" in result.stdout
@@ -890,6 +892,7 @@ def test_bench_vlm_tiny_runs(tmp_path):
         assert row["device"] == "cpu"
         assert row["stock_ms"] > 0 and row["drivecode_ms"] > 0
         assert math.isfinite(row["ratio"]) and row["ratio"] > 0
+        assert "invalid" not in row
 
 
 def test_the_vlm_processor_number_config_is_the_one_its_numbers_follow():
