@@ -922,19 +922,23 @@ def test_tokenizer_vocabulary_floor_counts_each_special_token_once():
         train_driving_tokenizer(texts, vocab_size=262)
 
 
+# Qwen3-style: an empty <think> block only on an assistant turn after the last user message.
+QWEN3_STYLE_TEMPLATE = (
+    "{%- set ns = namespace(last_query=0) -%}"
+    "{%- for m in messages -%}{%- if m['role'] == 'user' -%}{%- set ns.last_query = loop.index0 -%}"
+    "{%- endif -%}{%- endfor -%}"
+    "{%- for m in messages -%}{%- if m['role'] == 'assistant' -%}{{ '<|assistant|>\n' }}"
+    "{%- if loop.index0 > ns.last_query and loop.last -%}{{ '<think>\n\n</think>\n\n' }}{%- endif -%}"
+    "{{ m['content'] + eos_token + '\n' }}"
+    "{%- else -%}{{ '<|' + m['role'] + '|>\n' + m['content'] + eos_token + '\n' }}{%- endif -%}{%- endfor -%}"
+    "{%- if add_generation_prompt -%}{{ '<|assistant|>\n' }}{%- endif -%}"
+)
+
+
 def test_a_template_that_renders_the_last_assistant_turn_otherwise_labels_every_turn(tok):
     # Qwen3-style: an empty <think> block only on an assistant turn after the last user message. Each turn was
     # located by rendering the chat up to it, which must be a prefix of the whole chat: multi-turn chats failed.
-    template = (
-        "{%- set ns = namespace(last_query=0) -%}"
-        "{%- for m in messages -%}{%- if m['role'] == 'user' -%}{%- set ns.last_query = loop.index0 -%}"
-        "{%- endif -%}{%- endfor -%}"
-        "{%- for m in messages -%}{%- if m['role'] == 'assistant' -%}{{ '<|assistant|>\n' }}"
-        "{%- if loop.index0 > ns.last_query and loop.last -%}{{ '<think>\n\n</think>\n\n' }}{%- endif -%}"
-        "{{ m['content'] + eos_token + '\n' }}"
-        "{%- else -%}{{ '<|' + m['role'] + '|>\n' + m['content'] + eos_token + '\n' }}{%- endif -%}{%- endfor -%}"
-        "{%- if add_generation_prompt -%}{{ '<|assistant|>\n' }}{%- endif -%}"
-    )
+    template = QWEN3_STYLE_TEMPLATE
     proc = DriveCodeProcessor(tokenizer=tok, chat_template=template)
     conv = [
         {"role": "user", "content": "Speed 5 m/s. Next?"},
@@ -982,16 +986,7 @@ def test_an_answer_found_by_its_text_is_not_found_in_what_closes_it(tok, answer)
     labelled = tok.decode([t for t in enc["labels"] if t != -100])
     assert labelled == f"{answer}<|eos|>\nStop.<|eos|>\n"
     # Qwen3-style (as in the test above): the earlier answer is found by its text and what closes it.
-    think = (
-        "{%- set ns = namespace(last_query=0) -%}"
-        "{%- for m in messages -%}{%- if m['role'] == 'user' -%}{%- set ns.last_query = loop.index0 -%}"
-        "{%- endif -%}{%- endfor -%}"
-        "{%- for m in messages -%}{%- if m['role'] == 'assistant' -%}{{ '<|assistant|>\n' }}"
-        "{%- if loop.index0 > ns.last_query and loop.last -%}{{ '<think>\n\n</think>\n\n' }}{%- endif -%}"
-        "{{ m['content'] + eos_token + '\n' }}"
-        "{%- else -%}{{ '<|' + m['role'] + '|>\n' + m['content'] + eos_token + '\n' }}{%- endif -%}{%- endfor -%}"
-        "{%- if add_generation_prompt -%}{{ '<|assistant|>\n' }}{%- endif -%}"
-    )
+    think = QWEN3_STYLE_TEMPLATE
     chat = [{"role": "user", "content": "Speed 5 m/s. Next?"}, *opening[:1], *opening[1:]]
     enc = DriveCodeProcessor(tokenizer=tok, chat_template=think)(chat, number_mode="text")
     labelled = tok.decode([t for t in enc["labels"] if t != -100])
