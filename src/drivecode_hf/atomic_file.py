@@ -26,7 +26,7 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
-__all__ = ["hold_lock", "remove_stale", "write_text_atomic", "writer_tag"]
+__all__ = ["draw_staged", "hold_lock", "remove_stale", "write_text_atomic", "writer_tag"]
 
 
 def _host() -> str:
@@ -114,6 +114,36 @@ def remove_stale(
         print(f"note: {left}; removed it", file=sys.stderr)
         removed.append(path)
     return removed
+
+
+def draw_staged(
+    folder: str | os.PathLike, name: str, draw: Callable[[Path], object], who: str
+) -> Path | None:
+    """Draw the file `folder/name` into a temporary file beside it (`draw(path)`, which returns None when it draws
+    nothing), for the caller to put in place (`os.replace`) once the results it shows are written; a killed run's
+    temporary file is removed first (`remove_stale`). A `draw` that raises is a `RuntimeWarning` naming `who` and
+    the file, and its partial temporary file is removed: the results matter more than a picture of them.
+
+    Returns the temporary file, or None when nothing was drawn.
+    """
+    import warnings
+
+    folder = Path(folder)
+    remove_stale(folder, f".{name}.", ".tmp.png")
+    tmp = folder / f".{name}.{writer_tag()}.{secrets.token_hex(4)}.tmp.png"
+    try:
+        made = draw(tmp)
+    except Exception as err:
+        warnings.warn(
+            f"{who}: {folder / name} not drawn ({type(err).__name__}: {err}); the results are written",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+        made = None
+    if made is None:
+        tmp.unlink(missing_ok=True)
+        return None
+    return tmp
 
 
 def write_text_atomic(path: str | os.PathLike, text: str) -> Path:

@@ -1105,27 +1105,13 @@ def _write_results(out: Path, results: dict, plots: list, write_checkpoint, t0: 
     `results.json`, the plots put in place, an earlier run's plot not drawn now removed, and `results.md` (as
     `driving.closed_loop.write_results` does): an interruption leaves no plot beside results it does not show, and
     a plot that fails to draw is a `RuntimeWarning`, the results are written. Returns the plots' names drawn."""
-    import secrets
-    import warnings
-
-    from .atomic_file import remove_stale, writer_tag
+    from .atomic_file import draw_staged
 
     staged: dict[str, Path] = {}  # final name -> the temporary file it was drawn into
     try:
         for name, draw in plots:
-            remove_stale(out, f".{name}.", ".tmp.png")  # what a killed run left
-            tmp = out / f".{name}.{writer_tag()}.{secrets.token_hex(4)}.tmp.png"
-            try:
-                made = draw(tmp)
-            except Exception as err:  # (the results matter more than a picture of them)
-                warnings.warn(
-                    f"demo: {out / name} not drawn ({type(err).__name__}: {err}); the results are written",
-                    RuntimeWarning,
-                    stacklevel=2,
-                )
-                tmp.unlink(missing_ok=True)
-                made = None
-            if made is not None:
+            tmp = draw_staged(out, name, draw, "demo")
+            if tmp is not None:
                 staged[name] = tmp
         write_checkpoint()
         results["timing"]["total_seconds"] = time.perf_counter() - t0

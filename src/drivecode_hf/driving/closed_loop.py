@@ -26,9 +26,7 @@ from __future__ import annotations
 import json
 import math
 import os
-import secrets
 import time
-import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -36,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from ..atomic_file import remove_stale, write_text_atomic, writer_tag
+from ..atomic_file import draw_staged, write_text_atomic
 from ..data.highway import EGO_COLOR, check_scenarios, farthest_lane_end_x, replace_ego, skip_observations
 from ..evaluation.comparison import seeds_bootstrap_ci, seeds_statistic
 from ..evaluation.report import fmt, json_safe, with_ci
@@ -1045,20 +1043,10 @@ def write_results(
                 ("episode_plot", "episode.png", plot_episodes),
                 ("latency_plot", "latency.png", plot_latency),
             ):
-                remove_stale(out, f".{name}.", ".tmp.png")  # what a killed run left
-                tmp = out / f".{name}.{writer_tag()}.{secrets.token_hex(4)}.tmp.png"
-                try:
-                    made = draw(tmp, episodes)
-                except Exception as err:  # (the results matter more than a picture of them)
-                    warnings.warn(
-                        f"write_results: {out / name} not drawn ({type(err).__name__}: {err}); the results are written",
-                        RuntimeWarning,
-                        stacklevel=2,
-                    )
-                    made = None
-                if made is not None:
+                tmp = draw_staged(out, name, lambda path, draw=draw: draw(path, episodes), "write_results")
+                if tmp is not None:
                     drawn[name] = tmp
-                files[key] = str(out / name) if made is not None else None
+                files[key] = str(out / name) if tmp is not None else None
         payload["files"] = files
         write_text_atomic(
             out / "results.json", json.dumps(json_safe(payload), indent=1, default=float, allow_nan=False)
