@@ -581,7 +581,7 @@ def test_save_drivecode_folder_push_to_hub_uploads_the_whole_folder(processor, t
 
     import huggingface_hub
 
-    calls, cards = [], []
+    calls, cards, uploads = [], [], []
 
     class FakeApi:
         def __init__(self, token=None):
@@ -596,6 +596,7 @@ def test_save_drivecode_folder_push_to_hub_uploads_the_whole_folder(processor, t
 
         def upload_folder(self, repo_id, folder_path, ignore_patterns, **kwargs):
             calls.append(("upload", repo_id, folder_path, sorted(os.listdir(folder_path)), ignore_patterns))
+            uploads.append({key: kwargs[key] for key in ("create_pr", "revision")})
             readme = os.path.join(folder_path, "README.md")
             cards.append(open(readme, encoding="utf-8").read() if os.path.exists(readme) else None)
 
@@ -649,6 +650,15 @@ def test_save_drivecode_folder_push_to_hub_uploads_the_whole_folder(processor, t
         paths
     )
     assert not any(path.startswith("trainer") for path in paths), paths
+    # An open pull request's ref with `create_pr`: a commit onto that PR (`upload_folder` to the ref). Before, it
+    # went to `create_commit(create_pr=True, revision="refs/pr/3")`: a new PR opened from a PR ref, which is not a
+    # branch (refused by the Hub, after the whole save).
+    calls.clear()
+    save_drivecode_folder(
+        make_model(processor), processor, folder, push_to_hub=True, create_pr=True, revision="refs/pr/3"
+    )
+    assert [call[0] for call in calls] == ["token", "create_repo", "upload"]
+    assert uploads[-1] == {"create_pr": False, "revision": "refs/pr/3"}
 
 
 @pytest.mark.parametrize("source", ["folder", "hub"])

@@ -540,7 +540,8 @@ def save_drivecode_folder(model, processor, save_directory: str | os.PathLike, *
             Passed to `model.save_pretrained` (e.g. `max_shard_size`), except the Hub ones: with `push_to_hub=True`
             the folder, once written whole, is uploaded (`huggingface_hub.HfApi.upload_folder`) to `repo_id`
             (default: the folder's name), with `private`, `token`, `commit_message`, `create_pr` and `revision`
-            as in `push_to_hub`; its `trainer/` and `checkpoint-*` entries stay local. The folder's model card
+            as in `push_to_hub` (a `revision` `"refs/pr/N"` is that pull request: the folder is committed onto it,
+            `create_pr` or not); its `trainer/` and `checkpoint-*` entries stay local. The folder's model card
             (`README.md`, as `drivecode train` writes it) has its example load the repo: its `PATH_OR_REPO` becomes the
             repo id, in the folder too.
     """
@@ -668,6 +669,11 @@ def _upload_folder(folder: str, name: str, repo_id: str | None = None, private: 
 
     api = HfApi(token=token)
     repo_id = api.create_repo(repo_id or name, private=private, exist_ok=True).repo_id
+    if create_pr and revision is not None and revision.startswith("refs/pr/"):
+        # An open pull request's ref: commit onto that PR, as `upload_folder(revision="refs/pr/N")` does. With
+        # `create_pr` it went to `create_commit` as a new PR opened from a PR ref (not a branch: refused by the Hub,
+        # after the whole save).
+        create_pr = False
     if revision is not None and not create_pr and not revision.startswith("refs/pr"):
         # As `push_to_hub` does: `upload_folder` commits to an existing branch only (a new one was a 404).
         api.create_branch(repo_id=repo_id, branch=revision, exist_ok=True)
