@@ -622,13 +622,17 @@ def test_save_drivecode_folder_push_to_hub_uploads_the_whole_folder(processor, t
                                 parameters=1, n_train=1, scenarios=["highway"]))  # fmt: skip
     example = 'driver = pipeline(model="PATH_OR_REPO", trust_remote_code=True)\n'
     assert card.count(example) == 1
+    # The line above it says what to put there (a card uploaded by hand, `hf upload`, keeps the placeholder; it
+    # said nothing of it): the push names the repo and drops it.
+    note = '# PATH_OR_REPO: this model\'s folder, or the Hub repo id ("user/name") it was uploaded to.\n'
+    assert card.count(note + example) == 1
     (folder / "README.md").write_text(card)
     save_drivecode_folder(
         make_model(processor), processor, folder, push_to_hub=True, repo_id="org/x", token="t"
     )
     assert calls[0] == ("token", "t") and calls[1][1] == "org/x" and calls[2][1] == "org/x"
     named = example.replace("PATH_OR_REPO", "org/x")
-    assert cards[-1] == (folder / "README.md").read_text() == card.replace(example, named)
+    assert cards[-1] == (folder / "README.md").read_text() == card.replace(note + example, named)
     # A `revision` branch is created first, as `push_to_hub` does: `upload_folder` commits only to an existing
     # branch (a new one was a 404 from the Hub, after the whole save).
     calls.clear()

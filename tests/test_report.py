@@ -70,6 +70,12 @@ def test_the_model_cards_default_example_is_a_prompt_of_the_highway_data(monkeyp
     card = build_model_card(number_mode="drivecode", metrics=None, results_section="-", training="-",
                             parameters=1, n_train=1, scenarios=["highway"])  # fmt: skip
     assert card_example_prompt(card.text) == EXAMPLE_PROMPT  # split over lines as adjacent literals
+    # The example's model is a placeholder, and the card says what goes there (a card written for a local folder
+    # and uploaded by hand keeps it; it said nothing of it).
+    assert (
+        '# PATH_OR_REPO: this model\'s folder, or the Hub repo id ("user/name") it was uploaded to.\n'
+        'driver = pipeline(model="PATH_OR_REPO", trust_remote_code=True)\n'
+    ) in card.text
 
 
 def test_a_vlm_cards_example_passes_one_image_per_placeholder_of_its_prompt():

@@ -716,11 +716,15 @@ def _upload_folder(folder: str, name: str, repo_id: str | None = None, private: 
 
 # The model card's example (drivecode_hf's `model_cards/drivecode_template.md`) before it knows where the model is.
 _CARD_PLACEHOLDER = 'pipeline(model="PATH_OR_REPO"'
+# The line above it that tells a reader what to put there (dropped once the repo is named).
+_CARD_PLACEHOLDER_NOTE = (
+    '# PATH_OR_REPO: this model\'s folder, or the Hub repo id ("user/name") it was uploaded to.\n'
+)
 
 
 def _name_repo_in_card(readme: str, repo_id: str) -> None:
-    """The card's example loads the pushed repo: its `PATH_OR_REPO` becomes `repo_id` (in place, whole or not at
-    all); a card without it (or no card) is left as it is."""
+    """The card's example loads the pushed repo: its `PATH_OR_REPO` becomes `repo_id`, and the comment saying what to
+    put there goes (in place, whole or not at all); a card without it (or no card) is left as it is."""
     try:
         with open(readme, encoding="utf-8") as handle:
             text = handle.read()
@@ -728,7 +732,9 @@ def _name_repo_in_card(readme: str, repo_id: str) -> None:
         return
     if _CARD_PLACEHOLDER not in text:
         return
-    text = text.replace(_CARD_PLACEHOLDER, f"pipeline(model={json.dumps(repo_id)}")
+    text = text.replace(_CARD_PLACEHOLDER_NOTE, "").replace(
+        _CARD_PLACEHOLDER, f"pipeline(model={json.dumps(repo_id)}"
+    )
     fd, tmp = tempfile.mkstemp(prefix=".README.md.", dir=os.path.dirname(readme))
     try:
         with os.fdopen(fd, "w", encoding="utf-8") as handle:
