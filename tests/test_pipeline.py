@@ -663,6 +663,12 @@ def test_save_drivecode_folder_push_to_hub_uploads_the_whole_folder(processor, t
     )
     assert [call[0] for call in calls] == ["token", "create_repo", "upload"]
     assert uploads[-1] == {"create_pr": False, "revision": "refs/pr/3"}
+    # Saved into the current folder: the repo is still that folder's name (it was ".", refused by the Hub as a repo
+    # id after the whole save).
+    calls.clear()
+    monkeypatch.chdir(folder)
+    save_drivecode_folder(make_model(processor), processor, ".", push_to_hub=True)
+    assert calls[1] == ("create_repo", "drivecode-tiny", None, True)
 
 
 @pytest.mark.parametrize("source", ["folder", "hub"])

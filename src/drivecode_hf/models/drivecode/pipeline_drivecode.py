@@ -546,6 +546,8 @@ def save_drivecode_folder(model, processor, save_directory: str | os.PathLike, *
             repo id, in the folder too.
     """
     hub = {key: kwargs.pop(key) for key in _HUB_KWARGS if key in kwargs}
+    # The default repo: the folder's name as it was given (a symlink's, not its target's; "." the current folder's).
+    repo_name = os.path.basename(os.path.abspath(os.fspath(save_directory)))
     if hasattr(model, "peft_config") and hasattr(
         model, "merge_and_unload"
     ):  # a PEFT wrapper saves adapters only
@@ -597,8 +599,8 @@ def save_drivecode_folder(model, processor, save_directory: str | os.PathLike, *
     finally:
         if lock is not None:
             os.close(lock)
-    if hub.pop("push_to_hub", False):  # (the repo named as the folder was given, not its symlink's target)
-        _upload_folder(target, os.path.basename(os.path.normpath(os.fspath(save_directory))), **hub)
+    if hub.pop("push_to_hub", False):
+        _upload_folder(target, repo_name, **hub)
 
 
 def _writer_tag() -> str:
