@@ -580,8 +580,10 @@ def test_save_drivecode_folder_push_to_hub_uploads_the_whole_folder(processor, t
     import types
 
     import huggingface_hub
+    from huggingface_hub.errors import HfHubHTTPError
+    from huggingface_hub.utils import httpx
 
-    calls, cards, uploads = [], [], []
+    calls, cards, uploads, forbidden = [], [], [], False
 
     class FakeApi:
         def __init__(self, token=None):
@@ -593,6 +595,11 @@ def test_save_drivecode_folder_push_to_hub_uploads_the_whole_folder(processor, t
 
         def create_branch(self, repo_id, branch, exist_ok=False):
             calls.append(("create_branch", repo_id, branch, exist_ok))
+            if forbidden:  # (a repo one cannot write to)
+                request = httpx.Request(
+                    "POST", f"https://huggingface.co/api/models/{repo_id}/branch/{branch}"
+                )
+                raise HfHubHTTPError("403 Forbidden", response=httpx.Response(403, request=request))
 
         def upload_folder(self, repo_id, folder_path, ignore_patterns, **kwargs):
             calls.append(("upload", repo_id, folder_path, sorted(os.listdir(folder_path)), ignore_patterns))
@@ -640,20 +647,33 @@ def test_save_drivecode_folder_push_to_hub_uploads_the_whole_folder(processor, t
     assert calls[2] == ("create_branch", "someone/drivecode-tiny", "dev", True) and calls[3][0] == "upload"
     # A pull request against a branch, as `push_to_hub` opens it: huggingface_hub's `upload_folder` opens pull
     # requests against the default branch only and refused it (a ValueError), after the whole save; now one commit
-    # (`create_commit`, as `push_to_hub` makes it) of the folder's files, without its Trainer state, into a PR.
+    # (`create_commit`, as `push_to_hub` makes it) of the folder's files, without its Trainer state, into a PR,
+    # against the branch created first, as `push_to_hub` does (it was not: a new one was a 404 after the save).
     (folder / "trainer").mkdir()
     (folder / "trainer" / "state.json").write_text("{}")
     calls.clear()
     save_drivecode_folder(
         make_model(processor), processor, folder, push_to_hub=True, create_pr=True, revision="dev"
     )
-    assert [call[0] for call in calls] == ["token", "create_repo", "create_commit"]
-    _, repo_id, paths, create_pr, revision = calls[2]
+    assert [call[0] for call in calls] == ["token", "create_repo", "create_branch", "create_commit"]
+    assert calls[2] == ("create_branch", "someone/drivecode-tiny", "dev", True)
+    _, repo_id, paths, create_pr, revision = calls[3]
     assert (repo_id, create_pr, revision) == ("someone/drivecode-tiny", True, "dev")
     assert {"config.json", "model.safetensors", "processor_config.json", "pipeline_drivecode.py"} <= set(
         paths
     )
     assert not any(path.startswith("trainer") for path in paths), paths
+    # A pull request to a repo one cannot write to: the branch cannot be created there (403), the PR still opens;
+    # without `create_pr` the 403 is the error.
+    calls.clear()
+    forbidden = True
+    save_drivecode_folder(
+        make_model(processor), processor, folder, push_to_hub=True, create_pr=True, revision="dev"
+    )
+    assert [call[0] for call in calls] == ["token", "create_repo", "create_branch", "create_commit"]
+    with pytest.raises(HfHubHTTPError, match="403"):
+        save_drivecode_folder(make_model(processor), processor, folder, push_to_hub=True, revision="dev")
+    forbidden = False
     # An open pull request's ref with `create_pr`: a commit onto that PR (`upload_folder` to the ref). Before, it
     # went to `create_commit(create_pr=True, revision="refs/pr/3")`: a new PR opened from a PR ref, which is not a
     # branch (refused by the Hub, after the whole save).

@@ -676,9 +676,17 @@ def _upload_folder(folder: str, name: str, repo_id: str | None = None, private: 
         # `create_pr` it went to `create_commit` as a new PR opened from a PR ref (not a branch: refused by the Hub,
         # after the whole save).
         create_pr = False
-    if revision is not None and not create_pr and not revision.startswith("refs/pr"):
-        # As `push_to_hub` does: `upload_folder` commits to an existing branch only (a new one was a 404).
-        api.create_branch(repo_id=repo_id, branch=revision, exist_ok=True)
+    if revision is not None and not revision.startswith("refs/pr"):
+        # As `push_to_hub` does: the branch is created first, since a commit goes to an existing branch only, and a
+        # pull request opens against one only (without it, a 404 after the whole save). A pull request to a repo
+        # one cannot write to cannot create it (403): it must exist, as the commit then checks.
+        from huggingface_hub.errors import HfHubHTTPError
+
+        try:
+            api.create_branch(repo_id=repo_id, branch=revision, exist_ok=True)
+        except HfHubHTTPError as err:
+            if not (create_pr and getattr(err.response, "status_code", None) == 403):
+                raise
     _name_repo_in_card(os.path.join(folder, "README.md"), repo_id)
     commit_message = commit_message or "Upload DriveCode model, processor and pipeline"
     ignore = ["trainer/*", "checkpoint-*"]
