@@ -78,6 +78,22 @@ def test_the_model_cards_default_example_is_a_prompt_of_the_highway_data(monkeyp
     ) in card.text
 
 
+@pytest.mark.parametrize(
+    "prompt",
+    [" Leading space.", "Two  spaces", "Runs" + " of  three   spaces " * 12, "x" * 100 + "   tail  "],
+)
+def test_the_card_writes_its_example_prompt_as_it_is(prompt):
+    # Adjacent literals that join to the prompt exactly: a leading space, or a run of spaces where a line broke,
+    # was lost (the example asked another prompt than the model's).
+    from _helpers_card import card_example_prompt
+
+    from drivecode_hf.model_card import build_model_card
+
+    card = build_model_card(number_mode="drivecode", metrics=None, results_section="-", training="-",
+                            parameters=1, n_train=1, scenarios=["highway"], example_prompt=prompt)  # fmt: skip
+    assert card_example_prompt(card.text) == prompt
+
+
 def test_a_vlm_cards_example_passes_one_image_per_placeholder_of_its_prompt():
     # A VLM trained on frames: its card's example gave its pipeline the prompt alone (a chat of text), never a frame.
     import ast

@@ -11,6 +11,7 @@ simulation, or a loaded real-world set such as BDD-X). `drivecode demo` and `dri
 from __future__ import annotations
 
 import json
+import re
 from collections.abc import Mapping, Sequence
 from importlib import resources
 from pathlib import Path
@@ -234,15 +235,15 @@ def _example_call(images: int) -> dict[str, str]:
 
 
 def _python_string(text: str, indent: int, width: int = 88) -> str:
-    """`text` as adjacent Python string literals, one per line of at most ~`width` characters, indented."""
+    """`text` as adjacent Python string literals, one per line of at most ~`width` characters, indented; they join
+    to `text` exactly (split after a run of spaces only: a leading space, or a run of them at a break, was lost)."""
     pieces, line = [], ""
-    for word in text.split(" "):
-        candidate = f"{line} {word}" if line else word
-        if line and len(json.dumps(candidate + " ", ensure_ascii=False)) + indent > width:
-            pieces.append(line + " ")
-            line = word
+    for chunk in re.split(r"(?<= )(?=[^ ])", text):  # (each a word and the spaces after it)
+        if line and len(json.dumps((line + chunk).rstrip(" ") + " ", ensure_ascii=False)) + indent > width:
+            pieces.append(line)
+            line = chunk
         else:
-            line = candidate
+            line += chunk
     pieces.append(line)
     return "\n".join(" " * indent + json.dumps(piece, ensure_ascii=False) for piece in pieces)
 
