@@ -26,11 +26,16 @@ def _torchrun(*args: str) -> list[str]:
 
 
 def _tiny_run(
-    tmp_path: Path, worker_source: str, no_numbers: tuple[int, ...], import_tests: bool = False
+    tmp_path: Path,
+    worker_source: str,
+    no_numbers: tuple[int, ...],
+    import_tests: bool = False,
+    must_succeed: bool = True,
 ) -> tuple[list, int]:
     """Six samples of unlike lengths (those in `no_numbers` without number targets), a tiny drivecode model saved to
     `tmp_path / "model"` and their features in `features.json`; `worker_source` run there by 2 processes
-    (`import_tests`: with this folder on its path). Returns `(features, pad_token_id)`."""
+    (`import_tests`: with this folder on its path), which must exit with 0 (unless `must_succeed` is False).
+    Returns `(features, pad_token_id)`."""
     from drivecode_hf.training.experiment import (
         ModelSize,
         build_model,
@@ -65,7 +70,7 @@ def _tiny_run(
         text=True,
         timeout=240,
     )
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert proc.returncode == 0 or not must_succeed, proc.stdout[-3000:] + proc.stderr[-3000:]
     return features, pad_token_id
 
 
@@ -267,6 +272,99 @@ def test_two_process_gradients_equal_one_process_on_the_global_batch(tmp_path: P
                 torch.testing.assert_close(
                     torch.tensor(g), e.flatten(), **CROSS_PROCESS_TOLERANCE, msg=f"{run}: {k}"
                 )
+
+
+_DISPATCH_WORKER = """
+import json, sys
+import datasets
+import torch
+from transformers import TrainerCallback, TrainingArguments
+from drivecode_hf import DriveCodeForCausalLM
+from drivecode_hf.models.drivecode.collator_drivecode import DriveCodeDataCollator
+from drivecode_hf.training.trainer import DriveCodeTrainer
+
+folder, pad_token_id = sys.argv[1], int(sys.argv[2])
+torch.set_num_threads(1)
+features = json.loads(open(f"{folder}/features.json").read())
+width = max(len(f["input_ids"]) for f in features)
+grads = {}
+
+
+class Grads(TrainerCallback):
+    def on_pre_optimizer_step(self, args, state, control, model=None, **kwargs):
+        grads.setdefault(run, []).append([None if p.grad is None else p.grad.flatten().tolist()
+                                          for p in model.parameters()])
+
+
+def rows(shards):
+    for shard in shards:
+        yield from (features[i] for i in shard)
+
+
+# (name, shards, accumulation, max_steps, accelerator_config, pad_to_multiple_of). One shard: process 0 reads the
+# batches and dispatches them (accelerate's default for an IterableDataset); "unpadded" stops process 0, last.
+runs = [("dispatched", [[0, 3, 2, 5]], 2, 1, {}, width),
+        ("uneven", [[0, 1, 2], [3, 4]], 3, 2, {"accelerator_config": {"dispatch_batches": False}}, None),
+        ("unpadded", [[0, 3, 2, 5]], 2, 1, {}, None)]
+for run, shards, accumulation, steps, config, multiple in runs:
+    stream = datasets.IterableDataset.from_generator(rows, gen_kwargs={"shards": shards})
+    args = TrainingArguments(output_dir=f"{folder}/out", per_device_train_batch_size=1,
+                             gradient_accumulation_steps=accumulation, max_steps=steps, learning_rate=0.0,
+                             max_grad_norm=0.0, report_to="none", use_cpu=True, remove_unused_columns=False,
+                             disable_tqdm=True, save_strategy="no", **config)
+    collator = DriveCodeDataCollator(pad_token_id=pad_token_id, pad_to_multiple_of=multiple)
+    trainer = DriveCodeTrainer(model=DriveCodeForCausalLM.from_pretrained(f"{folder}/model"), args=args,
+                               data_collator=collator, train_dataset=stream, callbacks=[Grads()])
+    assert trainer.args.world_size == 2
+    if run == "unpadded":
+        if trainer.args.process_index == 0:
+            with open(f"{folder}/grads.json", "w") as f:
+                json.dump(grads, f)
+        try:
+            trainer.train()  # (process 1 waits for process 0's batches until torchrun stops it)
+        except ValueError as err:
+            with open(f"{folder}/error_rank{trainer.args.process_index}.txt", "w") as f:
+                f.write(str(err))
+            raise
+    trainer.train()
+    assert trainer.state.global_step == steps
+"""
+
+
+def test_two_process_streamed_data_dispatched_by_process_0(tmp_path: Path):
+    """A streamed dataset under DDP, read by process 0 and dispatched (accelerate's default for it): batches padded
+    to one width (`pad_to_multiple_of` at least the longest row) train to the gradient of one process on the whole
+    global batch (accumulation 2; rows 3 and 5 without number targets); batches of unlike widths, which process 0
+    cannot concatenate, stop it with an error naming the remedies (it raised accelerate's, which names
+    `dispatch_batches=False` and `split_batches=True`, neither the padding). And with each process reading its own
+    shard, a window of 3 micro-batches on one process and 2 on the other (the streams' last) trains as one batch of
+    the 5, at every epoch (accumulation 3, 2 steps)."""
+    import torch
+    from _helpers_subprocess import CROSS_PROCESS_TOLERANCE
+
+    from drivecode_hf import DriveCodeForCausalLM
+    from drivecode_hf.models.drivecode.collator_drivecode import DriveCodeDataCollator
+
+    # rows 3 and 5 have no number targets
+    features, pad_token_id = _tiny_run(tmp_path, _DISPATCH_WORKER, no_numbers=(3, 5), must_succeed=False)
+    error = (tmp_path / "error_rank0.txt").read_text()
+    assert "optimiser step 0" in error and "Sizes of tensors must match" in error, error
+    assert "pad_to_multiple_of=N" in error and "'dispatch_batches': False" in error, error
+    got = json.loads((tmp_path / "grads.json").read_text())
+    assert [len(got[run]) for run in ("dispatched", "uneven")] == [1, 2], {k: len(v) for k, v in got.items()}
+
+    collator = DriveCodeDataCollator(pad_token_id=pad_token_id)
+    for run, rows in (("dispatched", [0, 3, 2, 5]), ("uneven", [0, 1, 2, 3, 4])):
+        model = DriveCodeForCausalLM.from_pretrained(tmp_path / "model").train()
+        model(**collator([features[i] for i in rows])).loss.backward()  # the whole global batch at once
+        expected = [p.grad for p in model.parameters()]
+        for step, grads in enumerate(got[run]):
+            assert [g is None for g in grads] == [e is None for e in expected], (run, step)
+            for k, (g, e) in enumerate(zip(grads, expected)):
+                if e is not None:
+                    torch.testing.assert_close(
+                        torch.tensor(g), e.flatten(), **CROSS_PROCESS_TOLERANCE, msg=f"{run} {step}: {k}"
+                    )
 
 
 _STREAM_WORKER = """

@@ -11,7 +11,13 @@ Building models, processors and settings lives in `experiment.py`; metric defini
   transformers' `num_items_in_batch` does for a plain LM's tokens (which the number loss's means would not see).
 * Under DDP the window's counts are gathered at every window, with its number of micro-batches: processes whose
   streamed data runs out at different windows (unequal shards, one set per process) are refused there, together,
-  instead of training on out of step (`_gather_window_counts`).
+  instead of training on out of step (`_gather_window_counts`). A window whose processes hold different numbers
+  of micro-batches, all at least one (the last window of streams that run out together but for a remainder),
+  trains as one batch of all its micro-batches, as a single process's short last window does.
+* Streamed data (an `IterableDataset`) under DDP with accelerate's default `dispatch_batches=True`: process 0
+  reads `world_size` batches and concatenates them, which needs one padded width; batches of unlike widths stop
+  at once with an error naming the remedies (`DriveCodeDataCollator(pad_to_multiple_of=...)` at least the longest
+  row, which trains as the undispatched run does; `dispatch_batches=False` with equal shares; a `datasets.Dataset`).
 * `lm_loss` and `number_loss` (the model output's parts of `loss`) are averaged over the optimiser steps since the
   last log and logged beside `loss` (train, summed over processes), and as `eval_lm_loss` / `eval_number_loss`
   (evaluation: averaged exactly as the parent averages `eval_loss`, so that
@@ -56,6 +62,7 @@ from collections.abc import Sequence
 from typing import Any
 
 import torch
+from accelerate.data_loader import DataLoaderDispatcher
 from transformers import Trainer, TrainerCallback
 
 from ..models.drivecode.collator_drivecode import DriveCodeDataCollator
@@ -278,6 +285,7 @@ class DriveCodeTrainer(Trainer):
         self._train_windows = 0
         self._eval_rows: list[torch.Tensor] | None = None
         self._window_denominators: dict[str, torch.Tensor] | None = None
+        self._train_dispatched = False  # (set by `get_train_dataloader`)
         self._generate_in_loop = (
             True  # (False while `evaluate` runs a dict of eval sets: it generates once itself)
         )
@@ -312,9 +320,21 @@ class DriveCodeTrainer(Trainer):
         self._train_windows = 0
         return super().train(*args, **kwargs)
 
+    def get_train_dataloader(self):
+        dataloader = super().get_train_dataloader()
+        # (Whether process 0 reads the batches and dispatches them: `get_batch_samples` names its width error.)
+        self._train_dispatched = isinstance(dataloader, DataLoaderDispatcher) and self.args.world_size > 1
+        return dataloader
+
     def get_batch_samples(self, epoch_iterator, num_batches, device):
         """The parent's window of micro-batches, and its loss counts (over every process) for `compute_loss`."""
-        batch_samples, num_items_in_batch = super().get_batch_samples(epoch_iterator, num_batches, device)
+        try:
+            batch_samples, num_items_in_batch = super().get_batch_samples(epoch_iterator, num_batches, device)
+        except RuntimeError as err:
+            error = self._dispatch_width_error(err) if self._train_dispatched else None
+            if error is None:
+                raise
+            raise error from err
         number_token_id = getattr(self.accelerator.unwrap_model(self.model).config, "number_token_id", None)
         totals = None
         for batch in batch_samples:
@@ -333,6 +353,28 @@ class DriveCodeTrainer(Trainer):
         # an epoch gets asked for the rest of the epoch's windows (transformers 5.27.1), each empty.
         self._train_windows += bool(batch_samples)
         return batch_samples, num_items_in_batch
+
+    def _dispatch_width_error(self, err: RuntimeError) -> ValueError | None:
+        """The error naming the remedies when `err` is a dispatcher's failure to join batches of unlike widths, else
+        `None`. accelerate's `DataLoaderDispatcher` (its default for an `IterableDataset` under DDP,
+        `dispatch_batches` unset) concatenates `world_size` batches on process 0 (accelerate 1.16.0: a RuntimeError
+        naming `dispatch_batches`, on process 0 alone, from the first window on), and at the end of the data a short
+        last batch with rows of the first batch (torch's "Sizes of tensors must match", read in its code, not run)."""
+        cause = err.__cause__ if isinstance(err.__cause__, RuntimeError) else err
+        if "dispatch_batches" not in str(err) and "Sizes of tensors must match" not in str(cause):
+            return None
+        return ValueError(
+            f"DriveCodeTrainer: at optimiser step {self.state.global_step}, the training batches that process 0 "
+            f"reads for the {self.args.world_size} processes could not be joined ({str(cause).splitlines()[0]}). With "
+            "streamed data (an IterableDataset) under DDP, accelerate's default (dispatch_batches=True) has process "
+            "0 read one batch per process and concatenate them, which needs every batch padded to one width; the "
+            "collator pads each batch to its own longest row. Pad every batch to one width "
+            "(data_collator=DriveCodeDataCollator(pad_token_id=..., pad_to_multiple_of=N), N at least the longest "
+            "row: the padding is masked, the loss and gradients are the same), or let each process read its own "
+            "share (TrainingArguments(accelerator_config={'dispatch_batches': False}), every process given the same "
+            "number of rows: e.g. a datasets.IterableDataset of equal shards, as many as the processes or a "
+            "multiple), or train on a datasets.Dataset (it has a length: a distributed sampler, no dispatch)."
+        )
 
     def _gather_window_counts(
         self, batch_samples: list, totals: torch.Tensor | None, device: Any
