@@ -359,7 +359,7 @@ class DriveCodeTrainer(Trainer):
         `None`. accelerate's `DataLoaderDispatcher` (its default for an `IterableDataset` under DDP,
         `dispatch_batches` unset) concatenates `world_size` batches on process 0 (accelerate 1.16.0: a RuntimeError
         naming `dispatch_batches`, on process 0 alone, from the first window on), and at the end of the data a short
-        last batch with rows of the first batch (torch's "Sizes of tensors must match", read in its code, not run)."""
+        last batch with rows of the first batch (torch's "Sizes of tensors must match", on every process)."""
         cause = err.__cause__ if isinstance(err.__cause__, RuntimeError) else err
         if "dispatch_batches" not in str(err) and "Sizes of tensors must match" not in str(cause):
             return None
