@@ -447,3 +447,5 @@ def test_two_process_streams_of_unequal_lengths_are_refused_at_the_first_uneven_
         assert "optimiser step 1" in results["unequal"] and "[1, 0] micro-batches" in results["unequal"], (
             results
         )
+        # (the dispatch it suggests needs batches of one width: it names the padding that gives them)
+        assert "pad_to_multiple_of=N" in results["unequal"], results

@@ -402,8 +402,9 @@ class DriveCodeTrainer(Trainer):
                 "whose shards accelerate splits between the processes with accelerator_config "
                 "dispatch_batches=False); they would train on in different epochs, their collectives out of step "
                 "(wrong loss counts, a hang). Let process 0 read and dispatch the batches (dispatch_batches left "
-                "unset, the default for an IterableDataset), give every process the same number of rows, or use a "
-                "dataset with a length."
+                "unset, the default for an IterableDataset; it needs every batch padded to one width: "
+                "DriveCodeDataCollator(pad_token_id=..., pad_to_multiple_of=N), N at least the longest row), give "
+                "every process the same number of rows, or use a dataset with a length."
             )
         return rows[:, 2:].sum(0) if bool(rows[:, 1].all()) else None
 
