@@ -380,6 +380,37 @@ def test_decode_kind_inferred_from_generated_context(tok):
         proc.decode(ids, number_values=[1.0, 2.0])
 
 
+def test_skip_special_tokens_does_not_change_a_decoded_numbers_reading(tok):
+    """A special token the model wrote between a keyword and a number: `decode(skip_special_tokens=True)` had read
+    the kind without it ("Speed: <number_token> m/s", labelled speed: 20) where `postprocess_numbers` and the
+    default decode read it as a line break (no label: 10), so the pipeline's text and numbers disagreed."""
+    cfg = NumberTextConfig(
+        normalization="zscore",
+        normalization_stats={"speed": {"mean": 0.0, "std": 10.0}, "speed@speed": {"mean": 0.0, "std": 20.0}},
+    )
+    proc = DriveCodeProcessor(tokenizer=tok, number_config=cfg)
+    eos = tok.eos_token
+    for text, skipped, kept in [
+        (f"Speed:{eos} {NUMBER_TOKEN} m/s", "Speed: 10 m/s", f"Speed:{eos} 10 m/s"),
+        (f"{NUMBER_TOKEN}{eos} m/s", "1 m/s", f"1{eos} m/s"),
+        (
+            f"{tok.bos_token}Speed: {NUMBER_TOKEN} m/s{eos}",
+            "Speed: 20 m/s",
+            f"{tok.bos_token}Speed: 20 m/s{eos}",
+        ),
+    ]:
+        ids = tok.encode(text, add_special_tokens=False)
+        values = [1.0 if t == proc.number_token_id else math.nan for t in ids]
+        assert proc.decode(ids, values, skip_special_tokens=True) == skipped
+        assert proc.decode(ids, values) == kept
+        assert proc.postprocess_numbers(ids, values) == [float(re.search(r"-?[\d.]+", skipped).group())]
+    # With a prefill read as context, the same.
+    ids = tok.encode(f"{eos} {NUMBER_TOKEN} m/s", add_special_tokens=False)
+    values = [1.0 if t == proc.number_token_id else math.nan for t in ids]
+    assert proc.decode(ids, values, skip_special_tokens=True, context="Speed:") == " 10 m/s"
+    assert proc.postprocess_numbers(ids, values, context="Speed:") == [10.0]
+
+
 def test_decode_keeps_adjacent_generated_numbers_apart(proc, tok):
     """A generated `<number_token><number_token>` decoded as "-0.050.01", which re-encodes to other values."""
     ids = tok.encode(f"Lateral offsets: {NUMBER_TOKEN}{NUMBER_TOKEN} m", add_special_tokens=False)

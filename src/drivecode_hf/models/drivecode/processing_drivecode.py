@@ -1394,8 +1394,41 @@ class DriveCodeProcessor(ProcessorMixin):
 
         Ordinary tokens can spell `<number_token>` too; only the number-token ids get values, so a value
         never lands on such a look-alike. `context`: text read before the decoded one for the kinds and labels
-        only (see `decode`).
+        only (see `decode`). The kinds are read from the text with its special tokens, whatever
+        `skip_special_tokens`: a special token the model wrote between a keyword and a number ("Speed:<|eos|>
+        <number_token> m/s") separates them as in `postprocess_numbers`, so that the text and the values agree.
         """
+        text, starts = self._join_runs(ids, skip_special_tokens, **kwargs)
+        if not starts:
+            return text, []
+        # The kinds and labels are read with each special token's text as a line break of the same length: at
+        # encoding each message was scanned on its own and without the tokenizer's tokens, so "<|bos|>Speed:" or
+        # "<s>Speed:" (or left padding) must label the number "speed", not "bos speed" (a group never fitted,
+        # which de-normalised it with its kind's statistics instead of speed@speed's).
+        kept, kept_starts = (
+            (text, starts) if not skip_special_tokens else self._join_runs(ids, False, **kwargs)
+        )
+        scan_text = self._mask_template_headers(self._mask_special_tokens(kept))
+        n = len(context)
+        if context:  # scanned after the context, the spans moved back to the decoded text's positions
+            scan_text = self._mask_template_headers(self._mask_special_tokens(context)) + scan_text
+        spans = [sp for sp in self.scanner.placeholder_spans(scan_text) if sp.start - n in kept_starts]
+        if skip_special_tokens:  # each number's reading, at its place in the text without special tokens
+            at = sorted(starts)
+            return text, [
+                dataclasses.replace(
+                    sp, start=s, end=s + sp.end - sp.start, unit_end=s + sp.unit_end - sp.start
+                )
+                for sp, s in zip(spans, at)
+            ]
+        moved = [
+            dataclasses.replace(sp, start=sp.start - n, end=sp.end - n, unit_end=max(sp.unit_end - n, -1))
+            for sp in spans
+        ]
+        return text, moved
+
+    def _join_runs(self, ids: list[int], skip_special_tokens: bool, **kwargs) -> tuple[str, set[int]]:
+        """The text of `ids` with each number-token id written `<number_token>`, and where those start."""
         nid = self.number_token_id
         kwargs.setdefault("clean_up_tokenization_spaces", False)
         decode = functools.partial(self.tokenizer.decode, skip_special_tokens=skip_special_tokens, **kwargs)
@@ -1415,29 +1448,7 @@ class DriveCodeProcessor(ProcessorMixin):
             else:
                 run.append(t)
         pieces.append(self._decode_run(decode, run, sentinel if starts else None, prefix))
-        text = "".join(pieces)
-        if not starts:
-            return text, []
-        # The kinds and labels are read with each special token's text as a line break of the same length: at
-        # encoding each message was scanned on its own and without the tokenizer's tokens, so "<|bos|>Speed:" or
-        # "<s>Speed:" (or left padding) must label the number "speed", not "bos speed" (a group never fitted,
-        # which de-normalised it with its kind's statistics instead of speed@speed's).
-        scan_text = self._mask_template_headers(
-            text if skip_special_tokens else self._mask_special_tokens(text)
-        )
-        if not context:
-            return text, [sp for sp in self.scanner.placeholder_spans(scan_text) if sp.start in starts]
-        # Scanned after the context, the spans moved back to the decoded text's positions.
-        n = len(context)
-        spans = self.scanner.placeholder_spans(
-            self._mask_template_headers(self._mask_special_tokens(context)) + scan_text
-        )
-        moved = [
-            dataclasses.replace(sp, start=sp.start - n, end=sp.end - n, unit_end=max(sp.unit_end - n, -1))
-            for sp in spans
-            if sp.start - n in starts
-        ]
-        return text, moved
+        return "".join(pieces), starts
 
     def _template_headers(self) -> tuple[str, ...]:
         """The plain text the chat template writes on a message's own line (role headers such as `USER:`,
