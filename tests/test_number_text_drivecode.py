@@ -840,16 +840,53 @@ def test_typeset_si_angular_speed_units(text, unit, factor):
         ("gap 10⁻³ m", [("10", "", "quantity")]),
         ("gap 10³ m", [("10", "", "identifier")]),
         ("x^{ 2}", [("2", "", "quantity")]),
-        ("at (10^3, 2)", [("10^3", "", "quantity"), ("2", "", "quantity")]),
     ],
 )
 def test_the_documented_limits_of_powers(text, reads):
     """docs/processor.md, Known limits: a superscript other than `¹` is a power also where it marks a footnote, a power
-    of ten in superscripts is no number of its own, a blank inside an exponent's braces makes it none, and a power of
-    ten is no pair member."""
+    of ten in superscripts is no number of its own, a blank inside an exponent's braces makes it none."""
     spans = NumberScanner().scan(text)
     assert [(sp.text, sp.unit, sp.reason) for sp in spans] == reads
     assert all(sp.pair_index == -1 for sp in spans)
+
+
+@pytest.mark.parametrize(
+    ("text", "members"),
+    [
+        ("at (10^3, 2)", ["10^3", "2"]),
+        ("at (2x10^3, -10^-1)", ["2x10^3", "-10^-1"]),
+        ("at [1.5 × 10^{2}, 3]", ["1.5 × 10^{2}", "3"]),
+        ("at (10^3,10^-2)", ["10^3", "10^-2"]),
+        ("at (-10^{-2} m, 3 m)", ["-10^{-2}", "3"]),
+    ],
+)
+def test_a_power_of_ten_is_a_pair_member(text, members):
+    """A power of ten in brackets had been no pair member (scanner version 5): "(10^3, 2)" was two scalars while its
+    placeholder text "(<number_token>, <number_token>)" is a pair, so its values, normalised as scalars at
+    encoding, were de-normalised as coordinates at decoding ("(10^3, 2)" came back "(1, 0)" with scalar std 1000).
+    Now a pair, as "(1e3, 2)" is."""
+    cfg = NumberTextConfig(
+        normalization="zscore",
+        normalization_stats={"scalar": {"mean": 0.0, "std": 1000.0}, "coordinate": {"mean": 0.0, "std": 1.0}},
+    )
+    sc = NumberScanner(cfg)
+    spans = sc.scan(text)
+    assert [sp.text for sp in spans] == members
+    assert [(sp.kind, sp.pair_index, sp.pair_role) for sp in spans] == [
+        ("coordinate", 0, 0),
+        ("coordinate", 0, 1),
+    ]
+    placeholder, values, _ = sc.replace(text)
+    assert [(sp.kind, sp.pair_index) for sp in sc.placeholder_spans(placeholder)] == [("coordinate", 0)] * 2
+    assert [
+        sc.read_value(v, sp) for v, sp in zip(values, sc.placeholder_spans(placeholder))
+    ] == pytest.approx([sp.value for sp in spans])
+
+
+@pytest.mark.parametrize("text", ["at (2^3, 5)", "at (110^2, 3)", "at (10^3.5, 2)", "at (10^2^3, 1)"])
+def test_a_power_that_is_no_power_of_ten_makes_no_pair(text):
+    """What `_power_of_ten` does not read as one number leaves the brackets no pair, as before."""
+    assert all(sp.pair_index == -1 for sp in NumberScanner().scan(text))
 
 
 def test_a_typeset_minus_in_an_extra_unit_is_its_minus():

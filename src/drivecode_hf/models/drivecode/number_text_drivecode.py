@@ -47,8 +47,9 @@ NUMBER_TOKEN = "<number_token>"
 # a no-break or thin space is a blank ("30\u00a0km/h" had been a unit-less 30, "5\u00a0vehicles" a quantity), thousands
 # glued to a unit stay text ("1,200m" had been 1 m and 200 m);
 # with it, a change in writing: the `text` arm writes a quantity from its float32 model-space value, as decode gets it
-# ("0.005 m" is "0 m", float64 had given "0.01 m").
-NUMBER_SCANNER_VERSION = 5
+# ("0.005 m" is "0 m", float64 had given "0.01 m"); 6, a power of ten is a pair member ("(10^3, 2)" had been two
+# scalars, its placeholder text a pair).
+NUMBER_SCANNER_VERSION = 6
 
 
 def add_special_token(tokenizer: Any, token: str) -> int:
@@ -738,7 +739,14 @@ _POWER_OF_TEN_RE = re.compile(
     rf"(?![\d^{_SUPERSCRIPTS}]|\.\d)"
 )
 
-_ITEM_IN_PAIR = rf"(?:{re.escape(NUMBER_TOKEN)}|(?<![\w.]){_NUM_CORE})"
+# A pair member: a placeholder or a number, also a power of ten as `NumberScanner._power_of_ten` reads one (`10` or a
+# mantissa without an exponent of its own, a times sign and `10`, then the caret's exponent: "(10^3, 2)",
+# "(2×10^-3, 1)"), so that the raw text is a pair as its placeholder text is.
+_EXPONENT_OF_TEN = rf"\^(?:\{{{_SIGN}?\d+\}}|{_SIGN}?\d+)(?![\d^{_SUPERSCRIPTS}]|\.\d)"
+_ITEM_IN_PAIR = (
+    rf"(?:{re.escape(NUMBER_TOKEN)}|(?<![\w.])(?:{_SIGN}?10{_EXPONENT_OF_TEN}"
+    rf"|{_SIGN}?(?:\d+(?:\.\d+)?|\.\d+)[ \t]?[×x*·⋅][ \t]?10{_EXPONENT_OF_TEN}|{_NUM_CORE}))"
+)
 # One whitespace run per gap (`[ \t]*(?:m\b[ \t]*)?`, not `[ \t]*(?:m\b)?[ \t]*`): two adjacent runs can split a
 # long run of blanks in quadratically many ways before the match fails ("(1" followed by 100 kB of spaces).
 _PAIR_GAP = r"[ \t]*(?:m\b[ \t]*)?"
