@@ -1274,3 +1274,38 @@ def test_a_no_break_or_thin_space_is_a_blank(blank):
     assert blank in placeholder and placeholder.replace(blank, " ") == sc.replace(with_space)[0]
     assert values == pytest.approx([30 / 3.6, 12.5, 5.0])
     assert sc.fill(placeholder, values) == text
+
+
+@pytest.mark.parametrize(
+    ("text", "unit", "kind", "canonical"),
+    [
+        ("Speed 5 m / s.", "m / s", "speed", 5.0),
+        ("Speed 5 m/ s.", "m/ s", "speed", 5.0),
+        ("Speed 5 m /s.", "m /s", "speed", 5.0),
+        ("Speed 36 km / h ahead", "km / h", "speed", 10.0),
+        ("Speed 36 KM / H", "KM / H", "speed", 10.0),
+        ("Accel 2 m / s^2", "m / s^2", "acceleration", 2.0),
+        ("yaw rate 3 deg / s", "deg / s", "angular_speed", 3.0),
+    ],
+)
+def test_a_compound_unit_with_a_spaced_slash_is_that_unit(text, unit, kind, canonical):
+    """A blank on either side of a compound unit's slash (scanner version 6): "Speed 5 m / s" had been 5 m, a
+    distance (fed as one, de-normalised as one), "36 km / h" 36 km (36,000 m with `convert_units`)."""
+    sc = NumberScanner(NumberTextConfig(convert_units=True))
+    (sp,) = sc.scan(text)
+    assert (sp.unit, sp.kind) == (unit, kind)
+    assert sc.replace(text)[1] == [pytest.approx(canonical)]
+    _round_trips(NumberScanner(), text)
+
+
+@pytest.mark.parametrize(
+    ("text", "reads"),
+    [
+        ("gap 20 m / speed 5 m/s", [("m", "distance"), ("m/s", "speed")]),
+        ("gap 20 m / 5 s", [("m", "distance"), ("s", "time")]),
+        ("gap 5 m /  s", [("m", "distance")]),
+    ],
+)
+def test_a_slash_before_no_unit_leaves_the_unit_before_it(text, reads):
+    """Only a unit of the table is read across a spaced slash: a slash before a word, a number or two blanks is text."""
+    assert [(sp.unit, sp.kind) for sp in NumberScanner().scan(text)] == reads

@@ -48,7 +48,8 @@ NUMBER_TOKEN = "<number_token>"
 # glued to a unit stay text ("1,200m" had been 1 m and 200 m);
 # with it, a change in writing: the `text` arm writes a quantity from its float32 model-space value, as decode gets it
 # ("0.005 m" is "0 m", float64 had given "0.01 m"); 6, a power of ten is a pair member ("(10^3, 2)" had been two
-# scalars, its placeholder text a pair).
+# scalars, its placeholder text a pair), and a compound unit's slash may have blanks around it ("5 m / s" had been
+# 5 m, a distance; "36 km / h" 36 km).
 NUMBER_SCANNER_VERSION = 6
 
 
@@ -1490,18 +1491,21 @@ class NumberScanner:
 
 def _unit_pattern(unit: str) -> str:
     """`unit` as the unit regex reads it: its caret exponent may be written in braces (LaTeX: "m/s^{2}", "m s^{-2}"
-    are "m/s^2", "m s^-2"), and a minus in it may be the typeset one, U+2212 ("ms^−1" is "ms^-1"), as a number's may
-    (`_SIGN`)."""
+    are "m/s^2", "m s^-2"), a minus in it may be the typeset one, U+2212 ("ms^−1" is "ms^-1"), as a number's may
+    (`_SIGN`), and its slash may have a blank on either side or both ("m / s", "km /h" are "m/s", "km/h")."""
 
     def exponent(m: re.Match) -> str:
         power = (rf"[\-{_MINUS}]" if m.group(1) else "") + m.group(2)
         return rf"\^(?:{power}|\{{{power}\}})"
 
-    return re.sub(r"\\\^(\\-)?(\d+)", exponent, re.escape(unit))
+    return re.sub(r"\\\^(\\-)?(\d+)", exponent, re.escape(unit)).replace("/", r"[ \t]?/[ \t]?")
 
 
 def _table_spelling(unit: str) -> str:
-    """The spelling in the unit table of a unit read by `_unit_pattern`: "ms^−1" -> "ms^-1", "m/s^{2}" -> "m/s^2"."""
+    """The spelling in the unit table of a unit read by `_unit_pattern`: "ms^−1" -> "ms^-1", "m/s^{2}" -> "m/s^2",
+    "m / s" -> "m/s"."""
+    if "/" in unit:
+        unit = re.sub(r"[ \t]?/[ \t]?", "/", unit)
     if "{" in unit:
         unit = re.sub(r"\^\{([^{}]*)\}", r"^\1", unit)
     return unit.replace("^" + _MINUS, "^-")
