@@ -1309,3 +1309,21 @@ def test_a_compound_unit_with_a_spaced_slash_is_that_unit(text, unit, kind, cano
 def test_a_slash_before_no_unit_leaves_the_unit_before_it(text, reads):
     """Only a unit of the table is read across a spaced slash: a slash before a word, a number or two blanks is text."""
     assert [(sp.unit, sp.kind) for sp in NumberScanner().scan(text)] == reads
+
+
+@pytest.mark.parametrize(
+    ("text", "blank"),
+    [("Drive on the 4-lane road.", "Drive on the 4 lane road."), ("a 3-car queue", "a 3 car queue")],
+)
+def test_a_count_joined_to_its_noun_by_a_hyphen_is_a_count(text, blank):
+    """A compound adjective's hyphen (scanner version 6): "a 4-lane road" had been the scalar quantity 4, while "a 4
+    lane road" and "4 lanes" stay text (an object count, the paper's rule)."""
+    for t in (text, blank):
+        (sp,) = NumberScanner().scan(t)
+        assert (sp.reason, sp.is_quantity) == ("count", False), t
+    # A hyphen before a number or no noun is as before: a range, a quantity.
+    assert [sp.reason for sp in NumberScanner().scan("2-3 cars, a 50-meter gap")] == [
+        "quantity",
+        "count",
+        "quantity",
+    ]

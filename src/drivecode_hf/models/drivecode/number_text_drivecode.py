@@ -49,7 +49,8 @@ NUMBER_TOKEN = "<number_token>"
 # with it, a change in writing: the `text` arm writes a quantity from its float32 model-space value, as decode gets it
 # ("0.005 m" is "0 m", float64 had given "0.01 m"); 6, a power of ten is a pair member ("(10^3, 2)" had been two
 # scalars, its placeholder text a pair), and a compound unit's slash may have blanks around it ("5 m / s" had been
-# 5 m, a distance; "36 km / h" 36 km).
+# 5 m, a distance; "36 km / h" 36 km), and an integer joined to a count noun by a hyphen is a count ("a 4-lane road"
+# had been a scalar 4, "a 4 lane road" a count).
 NUMBER_SCANNER_VERSION = 6
 
 
@@ -768,7 +769,8 @@ _DATE_RE = re.compile(
 _THOUSANDS_RE = re.compile(r"(?<![\w.,])\d{1,3}(?:,\d{3})+(?:\.\d+)?(?![\d_,]|\.\d)")
 _PREV_WORD_RE = re.compile(r"([A-Za-z]+)[ \t]*([#:]?)[ \t]*$")
 _INDEX_OF_RE = re.compile(r"([A-Za-z_]+)\s+\d+\s+of\s+$")
-_NEXT_WORDS_RE = re.compile(r"[ \t]+([A-Za-z][A-Za-z-]*)(?:[ \t]+([A-Za-z][A-Za-z-]*))?")
+# The words after a count: after blanks, or a hyphen as a compound adjective writes it ("a 4-lane road", "a 3-car queue").
+_NEXT_WORDS_RE = re.compile(r"(?:[ \t]+|-(?=[A-Za-z]))([A-Za-z][A-Za-z-]*)(?:[ \t]+([A-Za-z][A-Za-z-]*))?")
 # Clause boundaries for a unit-less number's keyword: punctuation, unless a number starts right after it
 # ("speed,12.3", "Speed:\n-2.5": the keyword is the number's), written (signed or not) or a placeholder, so that
 # raw text and its placeholder text agree. A `.` is never followed by a number's start (a number is not preceded by
