@@ -1327,3 +1327,23 @@ def test_a_count_joined_to_its_noun_by_a_hyphen_is_a_count(text, blank):
         "count",
         "quantity",
     ]
+
+
+@pytest.mark.parametrize(
+    ("text", "reads"),
+    [
+        ("It is 1,5 m away", [("1", "quantity", "m"), ("5", "quantity", "m")]),
+        ("It is 1 200 m away", [("1", "quantity", ""), ("200", "quantity", "m")]),
+        ("It is 1\u2009200 m away", [("1", "quantity", ""), ("200", "quantity", "m")]),
+        ("It is 3/4 mile away", [("3", "quantity", ""), ("4", "quantity", "mile")]),
+        ("a 50-meter gap", [("50", "quantity", "")]),
+        ("a 30-km/h zone", [("30", "quantity", "")]),
+        ("Heading 15º", [("15", "identifier", "")]),
+        ("Heading 15 º", [("15", "quantity", "")]),
+    ],
+)
+def test_the_documented_limits_of_notation(text, reads):
+    """docs/processor.md, Known limits: a decimal comma, a blank thousands separator, a fraction and a unit after a
+    hyphen are read as the numbers their digits spell; `º` (the ordinal indicator) is no degree sign."""
+    assert [(sp.text, sp.reason, sp.unit) for sp in NumberScanner().scan(text)] == reads
+    _round_trips(NumberScanner(), text)
