@@ -618,3 +618,46 @@ def test_a_state_space_base_is_refused_before_the_tokenizer_or_model_changes():
         assert plain.get_input_embeddings().num_embeddings == size
         with pytest.raises(ValueError, match="DriveCodeForCausalLM: " + message):
             DriveCodeForCausalLM(DriveCodeConfig(text_config=config.to_dict(), number_token_id=size - 1))
+
+
+def _gemma3_composite_config(vocab_size: int):
+    from transformers import Gemma3Config
+
+    text = dict(vocab_size=vocab_size, hidden_size=32, intermediate_size=64, num_hidden_layers=2, num_attention_heads=4,
+                num_key_value_heads=2, head_dim=8, pad_token_id=0)  # fmt: skip
+    vision = dict(hidden_size=32, intermediate_size=64, num_hidden_layers=1, num_attention_heads=4, image_size=16,
+                  patch_size=4)  # fmt: skip
+    return Gemma3Config(text_config=text, vision_config=vision, mm_tokens_per_image=4)
+
+
+def test_a_multimodal_model_loaded_as_a_causal_lm_is_refused_before_the_tokenizer_or_model_changes(tmp_path):
+    # AutoModelForCausalLM loads a Gemma-3 / Gemma-4 checkpoint whole (`*ForConditionalGeneration`, the decoder's config
+    # under `text_config`): the wrap added `<number_token>` and resized the embeddings, then raised AttributeError
+    # "'Gemma3Config' object has no attribute 'hidden_size'" (Gemma-4's per-layer embeddings went unnoticed too);
+    # `drivecode train --base` loaded the whole model first.
+    from transformers import Gemma4Config, Qwen3_5Config
+
+    from drivecode_hf.pretrained_base import base_kind
+
+    tokenizer = tiny_tokenizer()
+    gemma4 = Gemma4Config(text_config=_per_layer_embedding_configs(len(tokenizer))["gemma4_text"].to_dict())
+    for config, decoder in (
+        (_gemma3_composite_config(len(tokenizer)), "gemma3_text"),
+        (gemma4, "gemma4_text"),
+    ):
+        plain = AutoModelForCausalLM.from_config(config)
+        message = rf"is a multimodal model, its decoder \('{decoder}'\) under"
+        with pytest.raises(
+            ValueError, match=rf"wrap_pretrained_lm: .*\(model_type='{config.model_type}'\) {message}"
+        ):
+            wrap_pretrained_lm(plain, tokenizer)
+        assert NUMBER_TOKEN not in tokenizer.get_vocab()
+        assert plain.get_input_embeddings().num_embeddings == len(tokenizer)
+        config.save_pretrained(tmp_path / config.model_type)
+        with pytest.raises(ValueError, match=rf"model_type='{config.model_type}' {message}"):
+            base_kind(tmp_path / config.model_type)
+    # A multimodal config whose causal LM is its decoder alone (Qwen3.5) is a text base like any other.
+    text = dict(vocab_size=len(tokenizer), hidden_size=32, intermediate_size=64, num_hidden_layers=2,
+                num_attention_heads=4, num_key_value_heads=2, head_dim=8)  # fmt: skip
+    Qwen3_5Config(text_config=text).save_pretrained(tmp_path / "qwen3_5")
+    assert base_kind(tmp_path / "qwen3_5") == "lm"

@@ -30,6 +30,20 @@ def parse_dtype(name: str | None) -> torch.dtype | None:
     return DTYPES[name]
 
 
+def _causal_lm_takes_text_config(config: Any) -> bool:
+    """Whether `AutoModelForCausalLM` builds a multimodal `config`'s decoder alone, from its `text_config` (Qwen3.5's
+    `Qwen3_5ForCausalLM`), rather than the whole model (Gemma-3's `Gemma3ForConditionalGeneration`): transformers
+    5.27.1 takes the text config when the class's `config_class` is that sub-config's."""
+    from transformers.models.auto.modeling_auto import MODEL_FOR_CAUSAL_LM_MAPPING
+
+    try:
+        model_class = MODEL_FOR_CAUSAL_LM_MAPPING[type(config)]
+    except KeyError:
+        return True  # (not a causal LM at all: AutoModelForCausalLM says so itself)
+    text_config_class = config.sub_configs.get("text_config")
+    return text_config_class is not None and getattr(model_class, "config_class", None) is text_config_class
+
+
 def base_kind(base: str | os.PathLike) -> str:
     """`"vlm"` or `"lm"` for a folder / Hub id, from its config (a clear error for VLM families that cannot work)."""
     try:
@@ -47,6 +61,14 @@ def base_kind(base: str | os.PathLike) -> str:
     if getattr(config, "is_encoder_decoder", False):
         raise ValueError(
             f"--base {base}: {model_type!r} is an encoder-decoder; DriveCode wraps decoder-only LMs"
+        )
+    text_config = config.get_text_config()
+    if text_config is not config and not _causal_lm_takes_text_config(config):
+        # (AutoModelForCausalLM would load the whole model, gigabytes perhaps, for `wrap_pretrained_lm` to refuse)
+        raise ValueError(
+            f"--base {base}: model_type={model_type!r} is a multimodal model, its decoder ({text_config.model_type!r}) "
+            "under text_config; DriveCode wraps a decoder-only causal LM, or an image-text-to-text model of the "
+            f"families {sorted(SUPPORTED_VLM_FAMILIES)}"
         )
     return "lm"
 

@@ -15,6 +15,7 @@ import torch
 from transformers import AutoModelForCausalLM, AutoTokenizer, PreTrainedModel, PreTrainedTokenizerBase
 
 from .models.drivecode.configuration_drivecode import NUMBER_MODES, DriveCodeConfig
+from .models.drivecode.configuration_vlm_drivecode import SUPPORTED_VLM_FAMILIES
 from .models.drivecode.modeling_drivecode import DriveCodeForCausalLM, check_supported_base
 from .models.drivecode.number_text_drivecode import NUMBER_TOKEN, add_special_token
 
@@ -239,6 +240,17 @@ def wrap_pretrained_lm(
         raise ValueError(
             f"wrap_pretrained_lm: {type(language_model).__name__} is not a causal LM with an LM head (it cannot "
             "generate); load it with AutoModelForCausalLM."
+        )
+    text_config = language_model.config.get_text_config()
+    if text_config is not language_model.config:
+        # (Gemma-3, Gemma-3n, Gemma-4, Mllama, ...: AutoModelForCausalLM loads them whole, their decoder's config
+        # under `text_config`; the wrap changed the tokenizer and embeddings, then raised AttributeError on
+        # `hidden_size`)
+        raise ValueError(
+            f"wrap_pretrained_lm: {type(language_model).__name__} (model_type="
+            f"{language_model.config.model_type!r}) is a multimodal model, its decoder ({text_config.model_type!r}) "
+            "under config.text_config; DriveCode wraps a decoder-only causal LM, or with wrap_pretrained_vlm an "
+            f"image-text-to-text model of the families {sorted(SUPPORTED_VLM_FAMILIES)}."
         )
     check_supported_base(language_model.config, "wrap_pretrained_lm")
 
