@@ -10,6 +10,7 @@ import pytest
 import torch
 from tokenizers import Tokenizer, models, pre_tokenizers
 from transformers import (
+    AutoConfig,
     AutoModelForCausalLM,
     AutoTokenizer,
     LlamaConfig,
@@ -526,7 +527,6 @@ def test_a_gemma_number_embedding_starts_at_its_scaled_word_embeddings_scale(mod
     # a row, is not multiplied, and its init (a word embedding's scale, `initializer_range`) missed the factor: a fresh
     # number embedding started sqrt(d) times smaller than the words around it (hidden 256: 0.08 of their RMS, against
     # 1.4 on Llama; 48 times smaller on a 2304-wide Gemma-2). Now the init takes the layer's scale in.
-    from transformers import AutoConfig
 
     tokenizer = tiny_tokenizer()
     ratios = {}
@@ -661,3 +661,68 @@ def test_a_multimodal_model_loaded_as_a_causal_lm_is_refused_before_the_tokenize
                 num_attention_heads=4, num_key_value_heads=2, head_dim=8)  # fmt: skip
     Qwen3_5Config(text_config=text).save_pretrained(tmp_path / "qwen3_5")
     assert base_kind(tmp_path / "qwen3_5") == "lm"
+
+
+@pytest.mark.parametrize("model_type", ["rwkv", "openai-gpt"])
+def test_an_lm_without_an_attention_cache_is_refused_before_the_tokenizer_or_model_changes(model_type):
+    # RWKV keeps a recurrent `state`, OpenAI GPT no cache at all: the wrap went through and every forward raised
+    # AttributeError "'RwkvCausalLMOutput' / 'CausalLMOutput' object has no attribute 'cache'".
+    from drivecode_hf import DriveCodeConfig
+
+    tokenizer = tiny_tokenizer()
+    size = len(tokenizer)
+    shape = {"rwkv": dict(hidden_size=32, num_hidden_layers=2, attention_hidden_size=32, intermediate_size=64),
+             "openai-gpt": dict(n_embd=32, n_layer=1, n_head=4, n_positions=32)}[model_type]  # fmt: skip
+    config = AutoConfig.for_model(model_type, vocab_size=size, **shape)
+    plain = AutoModelForCausalLM.from_config(config)
+    kind = {"rwkv": "a recurrent model", "openai-gpt": "an LM without a cache"}[model_type]
+    message = rf"a {model_type} base \({kind}\) is not supported"
+    with pytest.raises(ValueError, match="wrap_pretrained_lm: " + message):
+        wrap_pretrained_lm(plain, tokenizer)
+    assert NUMBER_TOKEN not in tokenizer.get_vocab()
+    assert plain.get_input_embeddings().num_embeddings == size
+    with pytest.raises(ValueError, match="DriveCodeForCausalLM: " + message):
+        DriveCodeForCausalLM(DriveCodeConfig(text_config=config.to_dict(), number_token_id=size - 1))
+
+
+def _scaled_embedding_decoder(model_type: str, vocab_size: int):
+    torch.manual_seed(0)
+    config = AutoConfig.for_model(model_type, vocab_size=vocab_size, d_model=32, decoder_layers=2, encoder_layers=2,
+                                  decoder_attention_heads=4, encoder_attention_heads=4, decoder_ffn_dim=64,
+                                  encoder_ffn_dim=64, max_position_embeddings=32, scale_embedding=True, pad_token_id=0,
+                                  bos_token_id=1, eos_token_id=2, decoder_start_token_id=1)  # fmt: skip
+    return AutoModelForCausalLM.from_config(config).eval()
+
+
+@pytest.mark.parametrize("model_type", ["pegasus", "marian", "blenderbot-small"])
+def test_a_decoder_that_scales_its_embeddings_computes_the_pretrained_lm_on_text(model_type):
+    # These decoders scale (or, BlenderbotSmall's, do not scale) inputs_embeds as they do the rows of input_ids, so the
+    # word embeddings DriveCode looks up and feeds as inputs_embeds give the stock logits.
+    model, tokenizer = wrap_pretrained_lm(
+        _scaled_embedding_decoder(model_type, len(tiny_tokenizer())), tiny_tokenizer()
+    )
+    input_ids = tokenizer(["w1 w2 w3 w4 w5"], return_tensors="pt").input_ids
+    with torch.no_grad():
+        stock = model.language_model(input_ids=input_ids).logits
+        ours = model.eval()(input_ids=input_ids).logits
+    torch.testing.assert_close(ours, stock, rtol=0, atol=1e-5)
+
+
+def test_an_mvp_base_that_scales_its_embeddings_is_refused_before_the_tokenizer_or_model_changes():
+    # MvpDecoder multiplies by sqrt(d_model) only the rows it looks up from input_ids: fed inputs_embeds, the wrapped
+    # model computed another function on text alone (logits 0.3 off the stock model's on a tiny random one).
+    from drivecode_hf import DriveCodeConfig
+
+    tokenizer = tiny_tokenizer()
+    plain = _scaled_embedding_decoder("mvp", len(tokenizer))
+    message = r"an mvp base with scale_embedding=True is not supported"
+    with pytest.raises(ValueError, match="wrap_pretrained_lm: " + message):
+        wrap_pretrained_lm(plain, tokenizer)
+    assert NUMBER_TOKEN not in tokenizer.get_vocab()
+    assert plain.get_input_embeddings().num_embeddings == len(tokenizer)
+    with pytest.raises(ValueError, match="DriveCodeForCausalLM: " + message):
+        DriveCodeForCausalLM(
+            DriveCodeConfig(text_config=plain.config.to_dict(), number_token_id=len(tokenizer) - 1)
+        )
+    plain.config.scale_embedding = False  # (the released Mvp checkpoints' setting) wraps
+    wrap_pretrained_lm(plain, tokenizer)

@@ -65,8 +65,15 @@ def _embedding_scale(embeddings: nn.Module) -> float:
     return float(scale) if isinstance(scale, (int, float)) and not isinstance(scale, bool) else 1.0
 
 
-# The causal LMs of transformers 5.27.1 that keep a state-space cache (`cache_params`) and no attention cache.
-_STATE_SPACE_MODEL_TYPES = ("mamba", "mamba2", "falcon_mamba")
+# The causal LMs of transformers 5.27.1 that keep no attention cache (a state-space `cache_params`, RWKV's `state`, or
+# none at all), with what they are.
+_NO_ATTENTION_CACHE_MODEL_TYPES = {
+    "mamba": "a state-space model",
+    "mamba2": "a state-space model",
+    "falcon_mamba": "a state-space model",
+    "rwkv": "a recurrent model",
+    "openai-gpt": "an LM without a cache",
+}
 
 
 def check_supported_base(text_config, where: str) -> None:
@@ -82,11 +89,21 @@ def check_supported_base(text_config, where: str) -> None:
             "(numbers in place), so the multiplier would be lost. Use another base."
         )
     model_type = getattr(text_config, "model_type", None)
-    if model_type in _STATE_SPACE_MODEL_TYPES:
-        # (their outputs carry `cache_params`, neither `cache` nor `attentions`: the forward raised AttributeError)
+    if model_type in _NO_ATTENTION_CACHE_MODEL_TYPES:
+        # (their outputs carry `cache_params`, `state` or nothing, neither `cache` nor `attentions`: the forward
+        # raised AttributeError)
         raise ValueError(
-            f"{where}: a {model_type} base (a state-space model) is not supported: DriveCode's forward and its "
-            "number-feeding generation use the LM's attention cache, which it has none of. Use an attention LM."
+            f"{where}: a {model_type} base ({_NO_ATTENTION_CACHE_MODEL_TYPES[model_type]}) is not supported: "
+            "DriveCode's forward and its number-feeding generation use the LM's attention cache, which it has none "
+            "of. Use an attention LM."
+        )
+    if model_type == "mvp" and getattr(text_config, "scale_embedding", False):
+        # transformers 5.27.1's MvpDecoder multiplies by sqrt(d_model) only the embeddings it looks up from input_ids
+        # (Pegasus and Marian scale inputs_embeds too; BlenderbotSmall's decoder scales neither).
+        raise ValueError(
+            f"{where}: an mvp base with scale_embedding=True is not supported: its decoder scales by sqrt(d_model) "
+            "only the embeddings of input_ids, and DriveCode feeds the LM inputs_embeds (numbers in place), so every "
+            "word embedding would lose that factor. Use another base."
         )
     per_layer = getattr(text_config, "hidden_size_per_layer_input", None)
     if per_layer:
