@@ -726,3 +726,44 @@ def test_an_mvp_base_that_scales_its_embeddings_is_refused_before_the_tokenizer_
         )
     plain.config.scale_embedding = False  # (the released Mvp checkpoints' setting) wraps
     wrap_pretrained_lm(plain, tokenizer)
+
+
+def test_a_base_with_hash_routed_experts_is_refused_before_the_tokenizer_or_model_changes():
+    # DeepSeek-V4's hash router looks each token's experts up by its id: fed inputs_embeds (input_ids None), the wrapped
+    # model raised AttributeError "'NoneType' object has no attribute 'reshape'" at every forward.
+    from drivecode_hf import DriveCodeConfig
+
+    tokenizer = tiny_tokenizer()
+    config = AutoConfig.for_model("deepseek_v4", vocab_size=len(tokenizer), hidden_size=32, intermediate_size=64,
+                                  num_hidden_layers=2, num_attention_heads=4, num_key_value_heads=2, head_dim=8,
+                                  max_position_embeddings=64, pad_token_id=0, n_routed_experts=4,
+                                  mlp_layer_types=["hash_moe", "moe"])  # fmt: skip
+    plain = AutoModelForCausalLM.from_config(config)
+    message = r"a deepseek_v4 base with hash-routed MoE layers \(mlp_layer_types 'hash_moe' at layers \[0\]\)"
+    with pytest.raises(ValueError, match="wrap_pretrained_lm: " + message):
+        wrap_pretrained_lm(plain, tokenizer)
+    assert NUMBER_TOKEN not in tokenizer.get_vocab()
+    assert plain.get_input_embeddings().num_embeddings == len(tokenizer)
+    with pytest.raises(ValueError, match="DriveCodeForCausalLM: " + message):
+        DriveCodeForCausalLM(
+            DriveCodeConfig(text_config=config.to_dict(), number_token_id=len(tokenizer) - 1)
+        )
+
+
+def test_a_base_whose_embeddings_and_hidden_states_differ_in_width_is_refused_before_the_tokenizer_or_model_changes():
+    # ELECTRA projects `embedding_size`-wide embeddings up to `hidden_size` and never back: the number projector (hidden
+    # wide) could not take a word embedding's place, and the first number raised "The size of tensor a (32) must
+    # match the size of tensor b (16)".
+    from transformers import ElectraConfig, ElectraForCausalLM
+
+    tokenizer = tiny_tokenizer()
+    config = ElectraConfig(vocab_size=len(tokenizer), embedding_size=16, hidden_size=32, num_hidden_layers=1,
+                           num_attention_heads=4, intermediate_size=64, is_decoder=True)  # fmt: skip
+    plain = ElectraForCausalLM(config)
+    with pytest.raises(
+        ValueError,
+        match=r"wrap_pretrained_lm: ElectraForCausalLM .* has 16-wide input embeddings and 32-wide",
+    ):
+        wrap_pretrained_lm(plain, tokenizer)
+    assert NUMBER_TOKEN not in tokenizer.get_vocab()
+    assert plain.get_input_embeddings().num_embeddings == len(tokenizer)

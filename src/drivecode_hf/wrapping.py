@@ -14,7 +14,7 @@ from typing import Any
 import torch
 from transformers import AutoModelForCausalLM, AutoTokenizer, PreTrainedModel, PreTrainedTokenizerBase
 
-from .models.drivecode.configuration_drivecode import NUMBER_MODES, DriveCodeConfig
+from .models.drivecode.configuration_drivecode import NUMBER_MODES, DriveCodeConfig, text_embedding_size
 from .models.drivecode.configuration_vlm_drivecode import SUPPORTED_VLM_FAMILIES
 from .models.drivecode.modeling_drivecode import DriveCodeForCausalLM, check_supported_base
 from .models.drivecode.number_text_drivecode import NUMBER_TOKEN, add_special_token
@@ -253,6 +253,17 @@ def wrap_pretrained_lm(
             f"image-text-to-text model of the families {sorted(SUPPORTED_VLM_FAMILIES)}."
         )
     check_supported_base(language_model.config, "wrap_pretrained_lm")
+    width = getattr(language_model.get_input_embeddings(), "embedding_dim", None)
+    if width is not None and width != text_embedding_size(language_model.config):
+        # (ELECTRA's embeddings are `embedding_size` wide and projected to `hidden_size` inside the model, with no
+        # projection back: the number projector writes, and the head reads, one width; the first number raised a
+        # size mismatch)
+        raise ValueError(
+            f"wrap_pretrained_lm: {type(language_model).__name__} (model_type={language_model.config.model_type!r}) "
+            f"has {width}-wide input embeddings and {text_embedding_size(language_model.config)}-wide last hidden "
+            "states; DriveCode's number projector writes, and its number head reads, one width (OPT's "
+            "word_embed_proj_dim, projected in and out, is that case). Use another base."
+        )
 
     tokenizer_size = len(tokenizer)
     number_token_id = add_number_token(tokenizer)

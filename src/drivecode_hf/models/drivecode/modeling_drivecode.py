@@ -97,6 +97,17 @@ def check_supported_base(text_config, where: str) -> None:
             "DriveCode's forward and its number-feeding generation use the LM's attention cache, which it has none "
             "of. Use an attention LM."
         )
+    hash_layers = [
+        i for i, kind in enumerate(getattr(text_config, "mlp_layer_types", None) or ()) if kind == "hash_moe"
+    ]
+    if hash_layers:
+        # (DeepSeek-V4's hash router indexes a token -> experts table with input_ids, None from inputs_embeds:
+        # the forward raised AttributeError "'NoneType' object has no attribute 'reshape'")
+        raise ValueError(
+            f"{where}: a {model_type} base with hash-routed MoE layers (mlp_layer_types 'hash_moe' at layers "
+            f"{hash_layers}) is not supported: they choose their experts from input_ids, and DriveCode feeds the LM "
+            "inputs_embeds (numbers in place), where a number has no token id. Use another base."
+        )
     if model_type == "mvp" and getattr(text_config, "scale_embedding", False):
         # transformers 5.27.1's MvpDecoder multiplies by sqrt(d_model) only the embeddings it looks up from input_ids
         # (Pegasus and Marian scale inputs_embeds too; BlenderbotSmall's decoder scales neither).
