@@ -767,3 +767,40 @@ def test_a_base_whose_embeddings_and_hidden_states_differ_in_width_is_refused_be
         wrap_pretrained_lm(plain, tokenizer)
     assert NUMBER_TOKEN not in tokenizer.get_vocab()
     assert plain.get_input_embeddings().num_embeddings == len(tokenizer)
+
+
+def _tokenizer_without_pad() -> PreTrainedTokenizerFast:
+    backend = Tokenizer(models.WordLevel({word: i for i, word in enumerate(WORDS)}, unk_token="<unk>"))
+    backend.pre_tokenizer = pre_tokenizers.WhitespaceSplit()
+    return PreTrainedTokenizerFast(
+        tokenizer_object=backend, bos_token="<s>", eos_token="</s>", unk_token="<unk>"
+    )
+
+
+def test_a_missing_pad_token_is_refused_with_the_fix_named(tmp_path):
+    # A tokenizer without a pad token (GPT-2's): `drivecode train --base` loaded the whole model, then the collator said
+    # only "give the tokenizer a pad token first"; the processor's padding error named no fix either.
+    from drivecode_hf import DriveCodeProcessor
+    from drivecode_hf.models.drivecode.collator_drivecode import DriveCodeDataCollator
+    from drivecode_hf.pretrained_base import load_training_base
+
+    tokenizer = _tokenizer_without_pad()
+    tiny_llama(len(tokenizer), tied=False).save_pretrained(tmp_path)
+    tokenizer.save_pretrained(tmp_path)
+    samples = [{"conversations": [{"from": "human", "value": "w1 w2"}, {"from": "gpt", "value": "w3"}]}]
+    with pytest.raises(
+        ValueError, match=r"its tokenizer has no pad token.*tokenizer\.pad_token = tokenizer\.eos_token"
+    ):
+        load_training_base(tmp_path, "drivecode", samples)
+    processor = DriveCodeProcessor(tokenizer=_tokenizer_without_pad())
+    fix = r"processor\.tokenizer\.pad_token = processor\.tokenizer\.eos_token"
+    with pytest.raises(
+        ValueError, match=r"padding needs tokenizer\.pad_token \(it is None\); set one first, e\.g\. `" + fix
+    ):
+        processor(text=["w1 w2 w3", "w1"], padding=True)
+    with pytest.raises(
+        ValueError, match=r"give the tokenizer a pad token first \(e\.g\. `tokenizer\.pad_token = tokenizer"
+    ):
+        DriveCodeDataCollator(pad_token_id=None)
+    processor.tokenizer.pad_token = processor.tokenizer.eos_token  # the fix named
+    assert processor(text=["w1 w2 w3", "w1"], padding=True)["attention_mask"][1] == [1, 0, 0]

@@ -95,6 +95,14 @@ def load_training_base(
         from .wrapping import wrap_pretrained_lm
 
         tokenizer = AutoTokenizer.from_pretrained(base)
+        if tokenizer.pad_token is None:
+            # (GPT-2's and many Llama checkpoints' tokenizers: training's collator refused it once the model had loaded)
+            raise ValueError(
+                f"--base {base}: its tokenizer has no pad token, which training pads batches with; give it one in the "
+                "model's folder (a local copy, for a Hub id): `tokenizer = AutoTokenizer.from_pretrained(FOLDER); "
+                "tokenizer.pad_token = tokenizer.eos_token; tokenizer.save_pretrained(FOLDER)`, then --base FOLDER "
+                "(padded positions get attention mask 0 and label -100 whatever the token)"
+            )
         language_model = AutoModelForCausalLM.from_pretrained(base, dtype=dtype)
         # Wrapped before the processor adds `<number_token>`: the wrapper initialises only a token new to the
         # tokenizer (a spare row of a padded vocabulary is set to the mean of the tokenizer's rows).

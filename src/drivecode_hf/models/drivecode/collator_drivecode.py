@@ -59,7 +59,7 @@ class DriveCodeDataCollator:
         except TypeError:
             raise ValueError(
                 f"DriveCodeDataCollator: pad_token_id must be an int (the tokenizer's pad_token_id), got "
-                f"{self.pad_token_id!r}; give the tokenizer a pad token first."
+                f"{self.pad_token_id!r}; give the tokenizer a pad token first (e.g. `tokenizer.pad_token = tokenizer.eos_token`)."
             ) from None
         multiple = self.pad_to_multiple_of
         if multiple is not None and (

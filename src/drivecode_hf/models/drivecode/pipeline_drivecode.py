@@ -278,7 +278,10 @@ class DriveCodePipeline(Pipeline):
     def _collate(self, items: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
         pad_token_id = self.tokenizer.pad_token_id if self.tokenizer is not None else None
         if pad_token_id is None:
-            raise ValueError("DriveCodePipeline: batching needs tokenizer.pad_token_id (set a pad token).")
+            raise ValueError(
+                "DriveCodePipeline: batching needs tokenizer.pad_token_id (it is None); set a pad token first, e.g. "
+                "`pipe.tokenizer.pad_token = pipe.tokenizer.eos_token`, or pass batch_size=1."
+            )
         width = max(item["input_ids"].shape[1] for item in items)
         input_ids = torch.full((len(items), width), pad_token_id, dtype=torch.long)
         attention_mask = torch.zeros((len(items), width), dtype=torch.long)

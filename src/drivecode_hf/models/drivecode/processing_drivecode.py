@@ -1324,7 +1324,11 @@ class DriveCodeProcessor(ProcessorMixin):
         side = padding_side or getattr(self.tokenizer, "padding_side", "right")
         pad_id = self.tokenizer.pad_token_id
         if target is not None and pad_id is None and any(len(ids) < target for ids in all_ids):
-            raise ValueError("DriveCodeProcessor: padding needs tokenizer.pad_token (it is None).")
+            raise ValueError(
+                "DriveCodeProcessor: padding needs tokenizer.pad_token (it is None); set one first, e.g. "
+                "`processor.tokenizer.pad_token = processor.tokenizer.eos_token` (padded positions get attention "
+                "mask 0 and label -100 whatever the token)."
+            )
 
         def pad(row: list, fill: Any, n: int) -> list:
             return [fill] * n + row if side == "left" else row + [fill] * n
