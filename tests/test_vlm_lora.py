@@ -257,3 +257,24 @@ def test_the_printed_trainable_share_counts_only_parameters_that_get_a_gradient(
         trainable == with_gradient
         and f"trainable params {trainable:,} of {total:,}" in capsys.readouterr().out
     )
+
+
+def test_lora_on_an_opt_base_targets_its_blocks_not_its_embedding_projections():
+    # OPT-350m projects its 512-wide embeddings into 1024-wide layers and back (`project_in` / `project_out`, the
+    # decoder's own children): the recipe put adapters on both, though it adapts only the blocks' attention and MLP
+    # (the embeddings and the heads that `project_out` feeds stay frozen).
+    import copy
+
+    from _helpers_processor import driving_tokenizer
+    from transformers import OPTConfig, OPTForCausalLM
+
+    from drivecode_hf import wrap_pretrained_lm
+
+    tokenizer = copy.deepcopy(driving_tokenizer())
+    config = OPTConfig(vocab_size=len(tokenizer), hidden_size=32, word_embed_proj_dim=16, ffn_dim=64,
+                       num_hidden_layers=1, num_attention_heads=4, max_position_embeddings=32, pad_token_id=0)  # fmt: skip
+    model, _ = wrap_pretrained_lm(OPTForCausalLM(config), tokenizer)
+    targets = lora_config(model, r=2).target_modules
+    block = "language_model.model.decoder.layers.0."
+    names = ["self_attn.k_proj", "self_attn.v_proj", "self_attn.q_proj", "self_attn.out_proj", "fc1", "fc2"]
+    assert sorted(targets) == sorted(block + name for name in names)

@@ -45,13 +45,17 @@ def _module_name(model: nn.Module, module: nn.Module) -> str:
 
 
 def decoder_linear_names(model: nn.Module) -> list[str]:
-    """Full names of the linear layers (`nn.Linear`, GPT-2's `Conv1D`) inside the decoder's blocks."""
+    """Full names of the linear layers (`nn.Linear`, GPT-2's `Conv1D`) inside the decoder's blocks.
+
+    A linear layer that is the decoder's own child is no block's: OPT-350m's `project_in` / `project_out` (between
+    its 512-wide embeddings and 1024-wide layers; `project_out` feeds the LM head and the number head) stay frozen, as
+    the embeddings and the head do."""
     decoder = model.get_decoder()
     prefix = _module_name(model, decoder)
     return [
         f"{prefix}.{name}"
         for name, module in decoder.named_modules()
-        if isinstance(module, (nn.Linear, Conv1D)) and name
+        if isinstance(module, (nn.Linear, Conv1D)) and "." in name
     ]
 
 
