@@ -663,19 +663,20 @@ def test_a_multimodal_model_loaded_as_a_causal_lm_is_refused_before_the_tokenize
     assert base_kind(tmp_path / "qwen3_5") == "lm"
 
 
-@pytest.mark.parametrize("model_type", ["rwkv", "openai-gpt"])
+@pytest.mark.parametrize("model_type", ["rwkv", "openai-gpt", "xlm"])
 def test_an_lm_without_an_attention_cache_is_refused_before_the_tokenizer_or_model_changes(model_type):
-    # RWKV keeps a recurrent `state`, OpenAI GPT no cache at all: the wrap went through and every forward raised
-    # AttributeError "'RwkvCausalLMOutput' / 'CausalLMOutput' object has no attribute 'cache'".
+    # RWKV keeps a recurrent `state`, OpenAI GPT and XLM no cache at all: the wrap went through and every forward raised
+    # AttributeError "'RwkvCausalLMOutput' / 'CausalLMOutput' / 'MaskedLMOutput' object has no attribute 'cache'".
     from drivecode_hf import DriveCodeConfig
 
     tokenizer = tiny_tokenizer()
     size = len(tokenizer)
     shape = {"rwkv": dict(hidden_size=32, num_hidden_layers=2, attention_hidden_size=32, intermediate_size=64),
-             "openai-gpt": dict(n_embd=32, n_layer=1, n_head=4, n_positions=32)}[model_type]  # fmt: skip
+             "openai-gpt": dict(n_embd=32, n_layer=1, n_head=4, n_positions=32),
+             "xlm": dict(emb_dim=32, n_layers=1, n_heads=4, max_position_embeddings=32, is_decoder=True)}[model_type]  # fmt: skip
     config = AutoConfig.for_model(model_type, vocab_size=size, **shape)
     plain = AutoModelForCausalLM.from_config(config)
-    kind = {"rwkv": "a recurrent model", "openai-gpt": "an LM without a cache"}[model_type]
+    kind = "a recurrent model" if model_type == "rwkv" else "an LM without a cache"
     message = rf"a {model_type} base \({kind}\) is not supported"
     with pytest.raises(ValueError, match="wrap_pretrained_lm: " + message):
         wrap_pretrained_lm(plain, tokenizer)

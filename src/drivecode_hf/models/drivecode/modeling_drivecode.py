@@ -73,6 +73,7 @@ _NO_ATTENTION_CACHE_MODEL_TYPES = {
     "falcon_mamba": "a state-space model",
     "rwkv": "a recurrent model",
     "openai-gpt": "an LM without a cache",
+    "xlm": "an LM without a cache",
 }
 
 
