@@ -268,6 +268,31 @@ def test_resume_refuses_an_arm_run_made_by_other_code(tmp_path, capsys):
         _arm_runs(redrive, replace(tiny, arms=("xval",), closed_loop_steps=3), [("xval", 0)], resume=True)
 
 
+def test_resume_refuses_other_code_before_it_generates_the_data_again(tmp_path, monkeypatch):
+    # Before, `demo --resume` generated the data, the probe and the tokenizer again (a minute of the full demo's,
+    # rewriting work/data) and only then refused the saved runs made by other code.
+    import drivecode_hf.data
+    from drivecode_hf.code_version import code_fingerprint
+    from drivecode_hf.demo import DemoSettings, run_demo
+
+    older = {**code_fingerprint(), "transformers": "5.23.0"}
+    _saved_run(tmp_path / "work", "drivecode", code=older)
+    before = {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()}
+
+    def generate(*args, **kwargs):
+        raise AssertionError("the data was generated before the refusal")
+
+    monkeypatch.setattr(drivecode_hf.data, "generate_dataset", generate)
+    tiny = replace(DemoSettings.tiny(), arms=("drivecode",))
+    with pytest.raises(ValueError, match=r"1 saved arm run\(s\) .* were made by other code"):
+        run_demo(tmp_path, tiny, progress=False, resume=True)
+    assert {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()} == before
+    # Opted in (--reuse-other-code), or without --resume, it goes on to generate the data.
+    for kwargs in ({"resume": True, "reuse_other_code": True}, {}):
+        with pytest.raises(AssertionError, match="generated before"):
+            run_demo(tmp_path, tiny, progress=False, **kwargs)
+
+
 def test_the_code_digest_covers_every_source_file_in_a_stable_order(tmp_path):
     from drivecode_hf.code_version import code_differences, code_fingerprint, source_digest
 

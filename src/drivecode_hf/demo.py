@@ -751,6 +751,60 @@ def _other_code_message(other: dict[str, list[str]]) -> str:
     return "; ".join(f"{', '.join(names)} ({'; '.join(changed)})" for changed, names in groups.items())
 
 
+def _saved_arm_runs(
+    work: Path, settings: DemoSettings, tasks: list[tuple[str, int]], data_files: dict, code: dict
+) -> tuple[dict, list, dict[str, list[str]]]:
+    """The saved runs `--resume` would take for `tasks` with these data files' digests: those to reuse
+    (task -> result), those to drive again (trained alike, other closed-loop settings) and, of both, those made by
+    other code than `code` (name -> `code_differences`)."""
+    from .code_version import code_differences
+
+    runs: dict[tuple[str, int], dict] = {}
+    redrive: list[tuple[str, int]] = []
+    other_code: dict[str, list[str]] = {}
+    for task in tasks:
+        fingerprint = arm_run_fingerprint(settings, data_files, *task)
+        saved = _saved_arm_run(
+            work, *task, fingerprint, arm_run_fingerprint(settings, data_files, *task, closed_loop=False)
+        )
+        if saved is None:
+            continue
+        changed = code_differences(saved.get("code"), code)
+        if changed:
+            other_code[arm_dir_name(*task)] = changed
+        if saved.get("fingerprint") == fingerprint:
+            runs[task] = saved
+        else:  # trained with these settings, driven with other closed-loop settings
+            redrive.append(task)
+    return runs, redrive, other_code
+
+
+def _other_code_error(work: Path, other_code: dict[str, list[str]]) -> ValueError:
+    return ValueError(
+        f"demo --resume: {len(other_code)} saved arm run(s) in {work / 'arms'} were made by other code than "
+        f"this call's: {_other_code_message(other_code)}. Reusing them would put figures of different code "
+        "into one table. Run again without --resume to train them again (replacing them), or add "
+        "--reuse-other-code (run_demo(..., reuse_other_code=True)) to reuse them anyway; results.json and "
+        "results.md then name them"
+    )
+
+
+def _refuse_other_code_first(
+    work: Path, settings: DemoSettings, tasks: list[tuple[str, int]], code: dict
+) -> None:
+    """`--resume` over saved arm runs made by other code is refused before the data is generated again (a minute
+    of the full demo's, which then rewrote `work/data`, the probe and the tokenizer, to refuse all the same): the
+    runs checked are those that match the data already in `work/data` (whose digests they were trained on).
+    `_arm_runs` checks again on the data generated now."""
+    try:
+        data_files = json.loads((work / "data" / "meta.json").read_text(encoding="utf-8"))["files"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return  # no earlier data: no saved run can match it
+    other_code = _saved_arm_runs(work, settings, tasks, data_files, code)[2]
+    if other_code:
+        raise _other_code_error(work, other_code)
+
+
 def _arm_runs(
     work: Path,
     settings: DemoSettings,
@@ -765,7 +819,7 @@ def _arm_runs(
     transformers, highway-env), or by a version that did not record its code, is not reused: `ValueError` naming
     the runs and what changed, before anything is trained; `reuse_other_code=True` reuses it all the same, said on
     stderr (`run_demo` names such runs in results.json and results.md)."""
-    from .code_version import code_differences, code_fingerprint
+    from .code_version import code_fingerprint
 
     code = code_fingerprint()
     data_files = json.loads((work / "data" / "meta.json").read_text())["files"]
@@ -776,26 +830,9 @@ def _arm_runs(
     runs: dict[tuple[str, int], dict] = {}
     redrive: list[tuple[str, int]] = []
     if resume:
-        other_code: dict[str, list[str]] = {}
-        for task in tasks:
-            saved = _saved_arm_run(work, *task, fingerprints[task], train_fingerprints[task])
-            if saved is None:
-                continue
-            changed = code_differences(saved.get("code"), code)
-            if changed:
-                other_code[arm_dir_name(*task)] = changed
-            if saved.get("fingerprint") == fingerprints[task]:
-                runs[task] = saved
-            else:  # trained with these settings, driven with other closed-loop settings
-                redrive.append(task)
+        runs, redrive, other_code = _saved_arm_runs(work, settings, tasks, data_files, code)
         if other_code and not reuse_other_code:
-            raise ValueError(
-                f"demo --resume: {len(other_code)} saved arm run(s) in {work / 'arms'} were made by other code than "
-                f"this call's: {_other_code_message(other_code)}. Reusing them would put figures of different code "
-                "into one table. Run again without --resume to train them again (replacing them), or add "
-                "--reuse-other-code (run_demo(..., reuse_other_code=True)) to reuse them anyway; results.json and "
-                "results.md then name them"
-            )
+            raise _other_code_error(work, other_code)
         if other_code:
             print(
                 f"demo --resume: reusing {len(other_code)} arm run(s) made by other code than this call's "
@@ -955,6 +992,10 @@ def run_demo(
     out = Path(output_dir)
     work = out / "work"
     (work / "arms").mkdir(parents=True, exist_ok=True)
+    seeds = list(range(settings.train_seeds))
+    tasks = [(arm, k) for k in seeds for arm in settings.arms]
+    if resume and not reuse_other_code:
+        _refuse_other_code_first(work, settings, tasks, code)
     t0 = time.perf_counter()
 
     print(
@@ -997,8 +1038,6 @@ def run_demo(
     tokenizer.save_pretrained(work / "tokenizer")
     data_seconds = time.perf_counter() - t0
 
-    seeds = list(range(settings.train_seeds))
-    tasks = [(arm, k) for k in seeds for arm in settings.arms]
     runs = _arm_runs(work, settings, tasks, resume, reuse_other_code)
     other_code = {
         arm_dir_name(*task): changed
