@@ -198,6 +198,48 @@ def test_data_writes_interventions_into_the_dataset_and_its_meta(tmp_path):
     assert origins.get("pushed copy", 0) > 0 and origins.get("recovery", 0) > 0, origins
 
 
+def test_data_says_what_split_it_made_where_it_is_not_the_fraction_asked(tmp_path, capsys):
+    # Before, 4 episodes and --test-fraction 0.2 gave half of them to test (one per scenario), without a word.
+    pytest.importorskip("highway_env")
+    argv = [
+        "data",
+        "--output",
+        str(tmp_path / "d"),
+        "--episodes",
+        "4",
+        "--steps",
+        "2",
+        "--test-fraction",
+        "0.2",
+    ]
+    assert main(argv) == 0
+    out, err = capsys.readouterr()
+    assert "(2 train / 2 test episodes)" in out
+    assert (
+        "drivecode data: note: --test-fraction 0.2 gave 2 of 4 episodes (50%) to test (highway 1 of 2, merge 1 "
+        "of 2)"
+        in err
+        and "a scenario of two or more episodes gets at least one (highway, merge)" in err
+    )
+    meta = json.loads((tmp_path / "d" / "meta.json").read_text())["counts"]
+    assert len(meta["test_episodes"]) == 2 and len(meta["train_episodes"]) == 2  # (the rule itself unchanged)
+    # A split as asked says nothing more.
+    argv = [
+        "data",
+        "--output",
+        str(tmp_path / "e"),
+        "--episodes",
+        "10",
+        "--steps",
+        "1",
+        "--scenarios",
+        "highway",
+    ]
+    assert main(argv) == 0
+    out, err = capsys.readouterr()
+    assert "(8 train / 2 test episodes)" in out and "note:" not in err
+
+
 def test_eval_on_an_empty_split_fails_clearly(data_dir, tmp_path, capsys):
     (tmp_path / "model").mkdir()
     (tmp_path / "model" / "config.json").write_text("{}")

@@ -146,7 +146,7 @@ def _param_digest(model) -> str:
 # Commands
 def _cmd_data(args: argparse.Namespace) -> int:
     from .data import generate_dataset
-    from .data.highway import Interventions
+    from .data.highway import Interventions, episode_splits
 
     # generate_dataset checks the output folder (foreign files, writability) before the simulation starts.
     samples = generate_dataset(
@@ -165,8 +165,42 @@ def _cmd_data(args: argparse.Namespace) -> int:
         ),
     )
     n_test = sum(1 for s in samples if s["split"] == "test")
-    print(f"wrote {len(samples) - n_test} train / {n_test} test samples to {args.output}")
+    split = episode_splits(args.episodes, tuple(args.scenarios), args.seed, args.test_fraction)
+    test_eps = sum(1 for v in split.values() if v == "test")
+    print(
+        f"wrote {len(samples) - n_test} train / {n_test} test samples to {args.output} "
+        f"({len(split) - test_eps} train / {test_eps} test episodes)"
+    )
+    note = _split_note(split, tuple(args.scenarios), args.test_fraction)
+    if note:
+        print(f"drivecode data: note: {note}", file=sys.stderr)
     return 0
+
+
+def _split_note(split: dict[int, str], scenarios: tuple[str, ...], fraction: float) -> str | None:
+    """Why the test split is not `--test-fraction` of the episodes, where it is not nearly (4 episodes and 0.2 had
+    given half of them to test without a word), else None. None for an empty test split too (`generate_dataset`
+    warns of that)."""
+    per: dict[str, list[int]] = {}  # scenario -> [episodes, test episodes]
+    for e, where in split.items():
+        counts = per.setdefault(scenarios[e % len(scenarios)], [0, 0])
+        counts[0] += 1
+        counts[1] += where == "test"
+    tests = sum(k for _, k in per.values())
+    raised = [name for name, (n, k) in per.items() if k > round(fraction * n)]
+    capped = [name for name, (n, k) in per.items() if k < round(fraction * n)]
+    if tests == 0 or (not raised and not capped and abs(tests / len(split) - fraction) <= 0.05):
+        return None
+    why = "whole episodes go to test, per scenario, rounded"
+    if raised:
+        why += f"; a scenario of two or more episodes gets at least one ({', '.join(raised)})"
+    if capped:
+        why += f"; a scenario keeps at least one train episode ({', '.join(capped)})"
+    return (
+        f"--test-fraction {fraction} gave {tests} of {len(split)} episodes ({tests / len(split):.0%}) to test "
+        f"({', '.join(f'{name} {k} of {n}' for name, (n, k) in per.items())}): {why}; more --episodes bring "
+        "the split nearer the fraction"
+    )
 
 
 def _is_train_output(folder: Path) -> bool:

@@ -691,6 +691,31 @@ def push_ego(env: Any, offset: float, heading_deg: float) -> None:
     ego.heading = float(lane.heading_at(s) + math.radians(heading_deg))
 
 
+def episode_splits(
+    n_episodes: int, scenarios: Sequence[str], seed: int, test_fraction: float
+) -> dict[int, str]:
+    """The split (`"train"` or `"test"`) of each episode `generate_dataset` drives with these arguments: per
+    scenario (episodes round-robin), a seeded shuffle puts `round(test_fraction * n)` of its `n` episodes in
+    `test`, at least one when `n >= 2` and `test_fraction > 0`, and never all of them."""
+    import numpy as np
+
+    episode_scenario = [scenarios[e % len(scenarios)] for e in range(n_episodes)]
+    split_of: dict[int, str] = {}
+    rng = np.random.default_rng(seed)
+    for name in dict.fromkeys(scenarios):
+        eps = [e for e, s in enumerate(episode_scenario) if s == name]
+        n_test = round(test_fraction * len(eps))
+        if test_fraction > 0 and len(eps) >= 2:
+            n_test = max(1, n_test)
+        # Every scenario keeps a train episode (a lone one went to test with test_fraction > 0.5: a scenario
+        # tested but never trained on, or, with one episode in all, a folder without train rows).
+        n_test = min(n_test, max(len(eps) - 1, 0))
+        test_eps = set(rng.permutation(eps)[:n_test].tolist()) if eps else set()
+        for e in eps:
+            split_of[e] = "test" if e in test_eps else "train"
+    return split_of
+
+
 def generate_dataset(
     out_dir: str | Path | None,
     *,
@@ -761,19 +786,7 @@ def generate_dataset(
     from .dataset_io import abandon_dataset_write, finish_dataset_write, start_dataset_write
 
     episode_scenario = [scenarios[e % len(scenarios)] for e in range(n_episodes)]
-    split_of: dict[int, str] = {}
-    rng = np.random.default_rng(seed)
-    for name in dict.fromkeys(scenarios):
-        eps = [e for e, s in enumerate(episode_scenario) if s == name]
-        n_test = round(test_fraction * len(eps))
-        if test_fraction > 0 and len(eps) >= 2:
-            n_test = max(1, n_test)
-        # Every scenario keeps a train episode (a lone one went to test with test_fraction > 0.5: a scenario
-        # tested but never trained on, or, with one episode in all, a folder without train rows).
-        n_test = min(n_test, max(len(eps) - 1, 0))
-        test_eps = set(rng.permutation(eps)[:n_test].tolist()) if eps else set()
-        for e in eps:
-            split_of[e] = "test" if e in test_eps else "train"
+    split_of = episode_splits(n_episodes, scenarios, seed, test_fraction)
     if test_fraction > 0 and "test" not in split_of.values():
         import warnings
 
