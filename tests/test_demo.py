@@ -385,6 +385,46 @@ def test_the_demo_puts_its_plots_in_place_only_after_results_json(tmp_path, monk
     assert not [p.name for p in tmp_path.iterdir() if p.name.endswith(".tmp.png")]
 
 
+def test_an_interrupted_demo_leaves_no_checkpoint_beside_results_it_does_not_describe(tmp_path, monkeypatch):
+    # Before, checkpoint/ (and its model card) was replaced in place before results.json was written: a Ctrl-C in
+    # between left the earlier run's results.json, results.md and plots beside this run's checkpoint.
+    import drivecode_hf.demo as demo
+
+    def write_checkpoint(arm_dir, folder, results):  # a checkpoint whose card names its run
+        folder.mkdir()
+        (folder / "config.json").write_text("{}")
+        (folder / "README.md").write_text(f"n_bootstrap {results['settings']['n_bootstrap']}")
+
+    monkeypatch.setattr(demo, "_arm_runs", _fake_arm_runs)
+    monkeypatch.setattr(demo, "_write_checkpoint", write_checkpoint)
+    tiny = replace(demo.DemoSettings.tiny(), arms=("drivecode",), probe_scenes=0, closed_loop_episodes=0,
+                   n_bootstrap=10)  # fmt: skip
+    demo.run_demo(tmp_path, tiny, progress=False)
+    (tmp_path / "checkpoint" / "notes.txt").write_text("mine")
+    results = (tmp_path / "results.json").read_text()
+
+    real = demo.write_text_atomic
+
+    def interrupted(path, text):
+        if Path(path).name == "results.json":
+            raise KeyboardInterrupt
+        real(path, text)
+
+    monkeypatch.setattr(demo, "write_text_atomic", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        demo.run_demo(tmp_path, replace(tiny, n_bootstrap=11), progress=False)
+    assert (tmp_path / "results.json").read_text() == results
+    assert (tmp_path / "checkpoint" / "README.md").read_text() == "n_bootstrap 10"  # the results' checkpoint
+    assert not [p.name for p in tmp_path.iterdir() if p.name.startswith(".checkpoint")]  # none staged left
+    monkeypatch.setattr(demo, "write_text_atomic", real)
+    demo.run_demo(tmp_path, replace(tiny, n_bootstrap=11), progress=False)
+    assert (tmp_path / "checkpoint" / "README.md").read_text() == "n_bootstrap 11"
+    assert (
+        tmp_path / "checkpoint" / "notes.txt"
+    ).read_text() == "mine"  # kept, as save_drivecode_folder keeps it
+    assert not [p.name for p in tmp_path.iterdir() if p.name.startswith(".checkpoint")]
+
+
 def test_results_name_the_arm_runs_reused_from_other_code(tmp_path, monkeypatch):
     import drivecode_hf.demo as demo
 

@@ -962,9 +962,10 @@ def run_demo(
     naming it and what changed, unless `reuse_other_code=True`: then it is reused, and results.json
     (`reused_other_code`) and results.md name it.
 
-    `results.json` is written before the plots are put in place (drawn into hidden temporary files first; one that
-    fails to draw is a `RuntimeWarning`, not the loss of the results), then `results.md`: an interruption leaves no
-    plot beside results that it does not show.
+    `results.json` is written before the checkpoint and the plots are put in place (written into a hidden folder and
+    drawn into hidden temporary files first; a plot that fails to draw is a `RuntimeWarning`, not the loss of the
+    results), then `results.md`: an interruption leaves no checkpoint or plot beside results that do not describe
+    it. With `resume=True`, saved runs made by other code are refused before the data is generated again.
     """
     from .cli import _is_demo_output
     from .data.dataset_io import check_output_dir
@@ -1137,7 +1138,7 @@ def run_demo(
         out,
         results,
         plots,
-        lambda: _write_checkpoint(work / "arms" / reference, out / "checkpoint", results),
+        lambda staged: _write_checkpoint(work / "arms" / reference, staged, results),
         t0,
     )
     print_tables(results)
@@ -1154,21 +1155,33 @@ DEMO_PLOTS = ("trajectories.png", "episodes.png")
 
 
 def _write_results(out: Path, results: dict, plots: list, write_checkpoint, t0: float) -> list[str]:
-    """The plots (`(name, draw(path) -> path or None)`) drawn into hidden temporary files, then the checkpoint,
-    `results.json`, the plots put in place, an earlier run's plot not drawn now removed, and `results.md` (as
-    `driving.closed_loop.write_results` does): an interruption leaves no plot beside results it does not show, and
-    a plot that fails to draw is a `RuntimeWarning`, the results are written. Returns the plots' names drawn."""
-    from .atomic_file import draw_staged
+    """The plots (`(name, draw(path) -> path or None)`) drawn into hidden temporary files and the checkpoint
+    (`write_checkpoint(folder)`, its model card too) into a hidden folder, then `results.json`, the checkpoint and
+    the plots put in place, an earlier run's plot not drawn now removed, and `results.md` (as
+    `driving.closed_loop.write_results` does): an interruption leaves no checkpoint or plot beside results that do
+    not describe it (the checkpoint had been replaced in place before results.json: an interruption between left
+    the earlier run's results.json, results.md and plots beside this run's checkpoint and model card), and a plot
+    that fails to draw is a `RuntimeWarning`, the results are written. Returns the plots' names drawn."""
+    import secrets
+    import shutil
+
+    from .atomic_file import draw_staged, remove_stale, writer_tag
 
     staged: dict[str, Path] = {}  # final name -> the temporary file it was drawn into
+    # (through a symlink: staged beside the folder it names, so that the rename stays on its file system)
+    checkpoint = Path(os.path.realpath(out / "checkpoint"))
+    remove_stale(checkpoint.parent, f".{checkpoint.name}.", ".tmp")  # what a killed call staged
+    staged_checkpoint = checkpoint.with_name(f".{checkpoint.name}.{writer_tag()}.{secrets.token_hex(4)}.tmp")
     try:
         for name, draw in plots:
             tmp = draw_staged(out, name, draw, "demo")
             if tmp is not None:
                 staged[name] = tmp
-        write_checkpoint()
+        write_checkpoint(staged_checkpoint)
         results["timing"]["total_seconds"] = time.perf_counter() - t0
         write_text_atomic(out / "results.json", json.dumps(json_safe(results), indent=2, allow_nan=False))
+        if staged_checkpoint.is_dir():
+            _put_in_place(staged_checkpoint, checkpoint)
         for name, tmp in staged.items():
             os.replace(tmp, out / name)
         drawn = list(staged)
@@ -1176,11 +1189,33 @@ def _write_results(out: Path, results: dict, plots: list, write_checkpoint, t0: 
     finally:
         for tmp in staged.values():
             tmp.unlink(missing_ok=True)
+        shutil.rmtree(staged_checkpoint, ignore_errors=True)
     for name in DEMO_PLOTS:
         if name not in drawn:  # an earlier run's plot in this folder would pass for this run's
             (out / name).unlink(missing_ok=True)
     write_text_atomic(out / "results.md", results_markdown(results))
     return drawn
+
+
+def _put_in_place(staged: Path, target: Path) -> None:
+    """The folder `staged` renamed to `target`; the entries of a replaced `target` that are no part of a checkpoint
+    and that `staged` lacks (a user's notes) are moved into it, as `save_drivecode_folder` does (killed between the
+    two renames, `target` is missing and the replaced folder sits beside it as `.<name>.old-*`)."""
+    import secrets
+    import shutil
+
+    from .models.drivecode.pipeline_drivecode import _is_checkpoint_part
+
+    if not target.is_dir():
+        os.replace(staged, target)
+        return
+    backup = target.with_name(f".{target.name}.old-{secrets.token_hex(4)}")
+    os.replace(target, backup)
+    os.replace(staged, target)
+    for entry in sorted(backup.iterdir()):
+        if not _is_checkpoint_part(entry.name) and not (target / entry.name).exists():
+            os.replace(entry, target / entry.name)
+    shutil.rmtree(backup)
 
 
 def _write_checkpoint(arm_dir: Path, checkpoint: Path, results: dict) -> None:
