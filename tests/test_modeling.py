@@ -157,6 +157,37 @@ def test_number_loss_exactly_zero_without_number_targets():
     assert all(p.grad is not None for p in model.number_head.parameters())
 
 
+def _aten_ops(fn) -> int:
+    """Aten ops `fn()` runs, those that others call inside them included (`torch.profiler`'s events; deterministic,
+    unlike time): a cast or a copy inside an op counts too."""
+    from torch.profiler import profile
+
+    with profile() as prof:
+        fn()
+    return sum(event.name.startswith("aten::") for event in prof.events())
+
+
+@pytest.mark.parametrize("pairs", [False, True])
+def test_a_train_step_issues_only_the_number_paths_ops_beyond_stock(pairs):
+    # Forward with labels and backward, against the wrapped LM's own (its loss, the same labels): the extra ops are
+    # the number path's (projector, head, the joint loss and its eager value checks), not casts or copies around
+    # it. (The loss's values: test_loss_matches_hand_computation; its graph: test_compile.py.)
+    model = tiny_model("llama").train()
+    ids, values = number_batch(batch=2, seq=16, positions=((3, 5, 9), (2, 7, 8)))
+    pair_ids = None
+    if pairs:  # each row: one (x, y) pair and a scalar
+        pair_ids = torch.where(ids == NUMBER_TOKEN_ID, 0, -1)
+        pair_ids[0, 9] = pair_ids[1, 2] = -1
+    batch = dict(input_ids=ids, number_values=values, number_pair_ids=pair_ids, labels=ids)
+    ours = _aten_ops(lambda: model(**batch).loss.backward())
+    stock = _aten_ops(lambda: model.language_model(input_ids=ids, labels=ids).loss.backward())
+    # Measured 294 (scalars) and 420 (pairs) on transformers 5.27.1 / torch 2.13; 332 and 478 when each mean divided
+    # by a long count (a cast in the division and one in its backward), the counts were `sum`s of bool masks (a
+    # cast to long inside), the weights of 1 multiplied (a cast and a backward node), the shifted labels were copied
+    # to a contiguous tensor and the head read an alias of the last hidden state.
+    assert ours - stock <= (294 if not pairs else 420), ours - stock
+
+
 def test_exact_waypoint_hit_has_finite_gradient():
     model = tiny_model("llama").train()
     ids, _ = number_batch(batch=1, positions=((4, 6),))

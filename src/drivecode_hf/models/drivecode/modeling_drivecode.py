@@ -328,6 +328,18 @@ def count_loss_items(
     return counts
 
 
+def _mean(total: torch.Tensor, count: torch.Tensor) -> torch.Tensor:
+    """`total / max(count, 1)` for a loss's sum and its count. An integer count is cast to `total`'s dtype first, as
+    the division would cast it (the same value), so that the division's backward has no cast of its own."""
+    count = count.clamp(min=1)
+    return total / (count if count.is_floating_point() else count.to(total.dtype))
+
+
+def _weighted(weight: float, term: torch.Tensor) -> torch.Tensor:
+    """`weight * term`; `term` itself at weight 1 (the same values and gradient, without the op and its backward)."""
+    return term if weight == 1 else weight * term
+
+
 def _pair_slots(
     is_pair: torch.BoolTensor, pair_ids: torch.LongTensor
 ) -> tuple[torch.LongTensor, torch.LongTensor]:
@@ -855,16 +867,19 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
             return predictions.sum() * 0.0
         values = number_values[:, 1:].to(device)  # (batch, seq-1)
         pair_ids = None if number_pair_ids is None else number_pair_ids[:, 1:].to(device)
+        zero = predictions.new_zeros(())
+        # NaN (non-number positions) never reaches the errors' values nor, through `where`, a gradient.
+        values = torch.where(target_mask, values, zero)  # 0 where the target is not a number
         if checks:
             self._check_number_targets(target_mask, values, pair_ids)
-        # NaN (non-number positions) never reaches the errors' values nor, through `where`, a gradient.
-        errors = predictions - torch.where(target_mask, values, 0.0).float()  # (batch, seq-1)
+        errors = predictions - values.float()  # (batch, seq-1)
         is_scalar = target_mask if pair_ids is None else target_mask & (pair_ids < 0)
-        zero = errors.new_zeros(())
         # L1 over the scalars (eq. 7); 0 / 1 without any.
         denominators = loss_denominators or {}
-        n_scalars = denominators.get("scalars", is_scalar.sum())
-        loss = torch.where(is_scalar, errors.abs(), zero).sum() / n_scalars.clamp(min=1)
+        n_scalars = denominators.get("scalars")
+        if n_scalars is None:
+            n_scalars = torch.count_nonzero(is_scalar)
+        loss = _mean(torch.where(is_scalar, errors.abs(), zero).sum(), n_scalars)
         if pair_ids is None:
             return loss
         # Non-squared L2 over the (x, y) pairs (eq. 8): squared errors summed per pair, in slot row * width +
@@ -877,15 +892,18 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
         # sqrt with a zero gradient at an exact hit (and at an unused slot) instead of inf.
         positive = squared > 0
         distance = torch.where(positive, squared, torch.ones_like(squared)).sqrt() * positive
-        n_pairs = denominators.get("pairs", (members > 0).sum())
-        return loss + self.config.waypoint_loss_weight * (distance.sum() / n_pairs.clamp(min=1))
+        n_pairs = denominators.get("pairs")
+        if n_pairs is None:
+            n_pairs = torch.count_nonzero(members)  # the used slots
+        return loss + _weighted(self.config.waypoint_loss_weight, _mean(distance.sum(), n_pairs))
 
     def _check_number_targets(
         self, target_mask: torch.BoolTensor, values: torch.Tensor, pair_ids: torch.LongTensor | None
     ) -> None:
         """Eager-mode check of the number targets (`values`, `pair_ids` already shifted to `target_mask`'s
-        `(batch, seq-1)`): every target finite and bounded, every pair index below the row's width; one host read."""
-        bad_value = target_mask & ~(values.abs() <= MAX_NUMBER_VALUE)  # also NaN and inf
+        `(batch, seq-1)`, `values` 0 outside the targets): every target finite and bounded, every pair index below
+        the row's width; one host read."""
+        bad_value = ~(values.abs() <= MAX_NUMBER_VALUE)  # also NaN and inf (at a target: 0 elsewhere)
         bad_pair = None if pair_ids is None else target_mask & (pair_ids >= pair_ids.shape[1])
         bad = bad_value if bad_pair is None else bad_value | bad_pair
         if not bad.any():
@@ -1013,27 +1031,33 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
 
         number_predictions = None
         if self.config.uses_number_head and output_number_predictions:
-            number_predictions = self.predict_numbers(last_hidden[:, slice_indices])  # (batch, kept), fp32
+            # (`logits_to_keep=0` keeps every position: the state itself, not an alias of it)
+            keep_all = isinstance(logits_to_keep, int) and logits_to_keep == 0
+            kept = last_hidden if keep_all else last_hidden[:, slice_indices]
+            number_predictions = self.predict_numbers(kept)  # (batch, kept), fp32
 
         loss = lm_loss = number_loss = None
         if labels is not None:
             # Shift the labels, not the logits: slicing `logits[:, :-1]` copies the largest tensor of the step
             # (and its gradient), ~10% of a small model's train step. The last position gets IGNORE_INDEX;
-            # `.float()` is a no-op in fp32 and the one upcast copy in half precision.
-            shift_labels = F.pad(labels, (0, 1), value=IGNORE_INDEX)[:, 1:].to(logits.device)  # (batch, seq)
+            # `.float()` is a no-op in fp32 and the one upcast copy in half precision. (Padded after the slice: a
+            # contiguous tensor, which `reshape` then views instead of copying.)
+            shift_labels = F.pad(labels[:, 1:], (0, 1), value=IGNORE_INDEX).to(logits.device)  # (batch, seq)
             token_losses = F.cross_entropy(
                 logits.float().reshape(-1, logits.shape[-1]),  # (batch * seq, vocab), a view
                 shift_labels.reshape(-1),
                 ignore_index=IGNORE_INDEX,
                 reduction="sum",
             )
-            n_tokens = (loss_denominators or {}).get("tokens", (shift_labels != IGNORE_INDEX).sum())
-            lm_loss = token_losses / n_tokens.clamp(min=1)
+            n_tokens = (loss_denominators or {}).get("tokens")
+            if n_tokens is None:
+                n_tokens = torch.count_nonzero(shift_labels != IGNORE_INDEX)
+            lm_loss = _mean(token_losses, n_tokens)
             if number_predictions is not None:
                 number_loss = self.compute_number_loss(
                     number_predictions, labels, number_values, number_pair_ids, loss_denominators
                 )
-                loss = lm_loss + self.config.number_loss_weight * number_loss
+                loss = lm_loss + _weighted(self.config.number_loss_weight, number_loss)
             else:
                 number_loss = torch.zeros((), device=lm_loss.device)
                 loss = lm_loss
