@@ -181,11 +181,12 @@ def test_a_train_step_issues_only_the_number_paths_ops_beyond_stock(pairs):
     batch = dict(input_ids=ids, number_values=values, number_pair_ids=pair_ids, labels=ids)
     ours = _aten_ops(lambda: model(**batch).loss.backward())
     stock = _aten_ops(lambda: model.language_model(input_ids=ids, labels=ids).loss.backward())
-    # Measured 294 (scalars) and 420 (pairs) on transformers 5.27.1 / torch 2.13; 332 and 478 when each mean divided
-    # by a long count (a cast in the division and one in its backward), the counts were `sum`s of bool masks (a
-    # cast to long inside), the weights of 1 multiplied (a cast and a backward node), the shifted labels were copied
-    # to a contiguous tensor and the head read an alias of the last hidden state.
-    assert ours - stock <= (294 if not pairs else 420), ours - stock
+    # Measured 278 (scalars) and 404 (pairs) on transformers 5.27.1 / torch 2.13; 294 and 420 when the projector's
+    # and the head's linears each viewed their input to rows and back (a backward node each); 332 and 478 when also
+    # each mean divided by a long count (a cast in the division and one in its backward), the counts were `sum`s of
+    # bool masks (a cast to long inside), the weights of 1 multiplied (a cast and a backward node), the shifted
+    # labels were copied to a contiguous tensor and the head read an alias of the last hidden state.
+    assert ours - stock <= (278 if not pairs else 404), ours - stock
 
 
 def test_exact_waypoint_hit_has_finite_gradient():

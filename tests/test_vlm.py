@@ -985,13 +985,14 @@ def test_bench_vlm_op_diff_names_the_number_paths_ops(monkeypatch):
     by_key = {(row["op"], row["input_shapes"]): row for row in rows}
     ours_only = {
         ("aten::addmm", str([[hidden], [batch * seq, 1], [1, hidden], [], []])): 1,  # projector linear_1
-        ("aten::gelu", str([[batch, seq, hidden], []])): 1,  # projector
-        ("aten::gelu", str([[batch, seq, hidden // 2], []])): 1,  # head
+        # (the projector and the head run on the positions as rows, `(batch * seq, d)`)
+        ("aten::gelu", str([[batch * seq, hidden], []])): 1,  # projector
+        ("aten::gelu", str([[batch * seq, hidden // 2], []])): 1,  # head
         (
             "aten::native_layer_norm",
-            str([[batch, seq, hidden // 2], [], [hidden // 2], [hidden // 2], []]),
+            str([[batch * seq, hidden // 2], [], [hidden // 2], [hidden // 2], []]),
         ): 1,
-        ("aten::gelu_backward", str([[batch, seq, hidden], [batch, seq, hidden], []])): 1,
+        ("aten::gelu_backward", str([[batch * seq, hidden], [batch * seq, hidden], []])): 1,
     }
     for key, calls in ours_only.items():
         assert key in by_key, (key, sorted(by_key)[:20])

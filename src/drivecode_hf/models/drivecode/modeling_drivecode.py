@@ -186,6 +186,13 @@ def gelu_native(x: torch.Tensor) -> torch.Tensor:
     return F.gelu(x.view(2, -1).mT).mT.reshape(x.shape)
 
 
+def _flattens(x: torch.Tensor) -> bool:
+    """Whether `F.linear` runs on `x` as one `addmm` over its flattened rows (a contiguous 3-D input, in torch 2.13's
+    `linear`): the number path's modules then flatten once, the same kernel on the same rows, instead of a view in
+    and out around each linear (and a backward node each)."""
+    return x.dim() == 3 and x.is_contiguous()
+
+
 class DriveCodeNumberProjector(nn.Module):
     """`g_phi`: R -> R^d, Linear(1, d) -> GELU -> Linear(d, d) (paper eq. 3).
 
@@ -203,8 +210,11 @@ class DriveCodeNumberProjector(nn.Module):
 
     def forward(self, values: torch.Tensor) -> torch.Tensor:
         # values: (...,) -> (..., 1) -> (..., d)
-        hidden = self.linear_1(values.unsqueeze(-1).to(self.linear_1.weight.dtype))
-        return self.linear_2(self.act(hidden))
+        hidden = values.unsqueeze(-1).to(self.linear_1.weight.dtype)
+        if _flattens(hidden):
+            rows = self.linear_2(self.act(self.linear_1(hidden.view(-1, 1))))
+            return rows.view(*hidden.shape[:-1], -1)
+        return self.linear_2(self.act(self.linear_1(hidden)))
 
     def as_function(self) -> Callable[[torch.Tensor], torch.Tensor]:
         """`forward` as one function of this module's weights, bound now: the same ops without the four module calls
@@ -235,8 +245,11 @@ class DriveCodeNumberHead(nn.Module):
 
     def forward(self, hidden_states: torch.Tensor) -> torch.Tensor:
         # hidden_states: (..., d) -> (..., 1) -> (...,)
-        hidden = self.linear_1(hidden_states.to(self.linear_1.weight.dtype))
-        return self.linear_2(self.act(self.norm(hidden))).squeeze(-1)
+        hidden = hidden_states.to(self.linear_1.weight.dtype)
+        if _flattens(hidden):
+            rows = self.linear_2(self.act(self.norm(self.linear_1(hidden.view(-1, hidden.shape[-1])))))
+            return rows.view(hidden.shape[:-1])
+        return self.linear_2(self.act(self.norm(self.linear_1(hidden)))).squeeze(-1)
 
     def as_function(self) -> Callable[[torch.Tensor], torch.Tensor]:
         """`forward` as one function of this module's weights, bound now (see `DriveCodeNumberProjector.as_function`)."""
