@@ -769,6 +769,56 @@ def test_results_md_says_when_the_normalised_l2_is_over_other_sample_counts():
     assert "‖e‖₂/N is over" not in results_markdown(results)
 
 
+def test_results_md_says_when_a_headline_is_over_fewer_seeds_than_were_trained():
+    # Three seeds, speed parsed in one: results.md had shown that seed's RMSE with its bootstrap CI over test
+    # samples, under "Brackets: 95 % t-interval over 3 training seeds (values are means over seeds)".
+    import numpy as np
+
+    from drivecode_hf.demo import results_markdown
+    from drivecode_hf.evaluation.comparison import aggregate_seeds
+
+    rng = np.random.default_rng(0)
+    per_seed, errors = [], []
+    for k in range(3):
+        e = {"speed": np.abs(rng.normal(0, 1, 40)), "steer": np.abs(rng.normal(0, 2, 40)),
+             "waypoint": np.abs(rng.normal(1, 0.3, 40))}  # fmt: skip
+        if k:
+            e["speed"][:] = np.nan  # seeds 1 and 2 parsed no speed
+        if k == 2:
+            e["waypoint"][:] = np.nan  # seed 2 no waypoints either
+        per_seed.append(
+            {
+                "n": 40,
+                "parse_failures": 40 * (k > 0),
+                "speed_rmse": float(np.sqrt(np.mean(e["speed"] ** 2))),
+                "steer_rmse": float(np.sqrt(np.mean(e["steer"] ** 2))),
+                "waypoint_l2": float(np.mean(e["waypoint"])),
+                "heading_error": 1.0 + k,
+            }  # fmt: skip
+        )
+        errors.append(e)
+    pooled = {name: np.stack([e[name] for e in errors]) for name in ("speed", "steer", "waypoint")}
+    arm = aggregate_seeds(per_seed, pooled, 50, 0)
+    results = {
+        "arms": {"drivecode": arm},
+        "data": {"n_train": 10, "n_test": 40, "n_eval": 40, "scenarios": ["highway"]},
+        "parameters": 1000,
+        "settings": {"train": {"max_steps": 1, "batch_size": 1}, "train_seeds": 3},
+        "paired": {},
+    }
+    rows = [line for line in results_markdown(results).splitlines() if line.startswith("| drivecode |")]
+    speed = f"{per_seed[0]['speed_rmse']:.3f} (1 of 3 seeds)"  # one seed: no interval (none over seeds)
+    assert rows[0].startswith(f"| drivecode | {speed} |"), rows[0]
+    low, high = arm["steer_rmse_seed_ci"]
+    assert f"| {arm['steer_rmse']:.3f} [{low:.3f}, {high:.3f}] |" in rows[0]  # every seed: as before
+    low, high = arm["waypoint_l2_seed_ci"]
+    assert rows[1].startswith(
+        f"| drivecode | {arm['waypoint_l2']:.3f} [{low:.3f}, {high:.3f}] (2 of 3 seeds) |"
+    )
+    low, high = arm["heading_error_seed_ci"]
+    assert f"| 2.000 [{low:.3f}, {high:.3f}] |" in rows[1]
+
+
 def test_the_checkpoints_card_is_the_saved_arms(tmp_path):
     # The checkpoint is the reference arm, `drivecode` or, in a run without it (`DemoSettings(arms=...)`), the first;
     # its card always said `drivecode`, with that arm's (absent) figures: no metrics, another arm's number path.

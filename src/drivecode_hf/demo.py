@@ -47,7 +47,7 @@ from .evaluation.comparison import (
     rmse_cis,
     seed_interval,
 )
-from .evaluation.report import fmt, json_safe, metric_with_ci
+from .evaluation.report import finite_number, fmt, json_safe, metric_with_ci
 from .training.experiment import DEFAULT_NORMALIZATION_TRANSFORMS, ModelSize, TrainSettings
 
 ARMS_DEFAULT = ("drivecode", "text", "xval")
@@ -352,6 +352,21 @@ def _accuracies(metrics: dict, prefix: str) -> str:
     return " | ".join(fmt(metrics.get(f"{prefix}_acc_{d}"), 1) for d in ("0.1", "0.5", "1", "5"))
 
 
+def _headline(metrics: dict, key: str) -> str:
+    """`metric_with_ci` of a headline metric, and with several training seeds of which fewer than all have it (a
+    seed whose answers gave no such field), how many do: the value is the mean over those, its t-interval over
+    those too, and with one of them no interval (the bootstrap CI over test samples, which `metric_with_ci`
+    falls back to, had stood in the brackets that results.md says are t-intervals over the seeds)."""
+    seeds = metrics.get(f"{key}_seeds")
+    if not seeds or len(seeds) < 2:
+        return metric_with_ci(metrics, key)
+    finite = sum(finite_number(v) is not None for v in seeds)
+    if finite == len(seeds):
+        return metric_with_ci(metrics, key)
+    cell = metric_with_ci(metrics, key) if finite > 1 else fmt(metrics.get(key))
+    return f"{cell} ({finite} of {len(seeds)} seeds)"
+
+
 def results_markdown(results: dict) -> str:
     arms = results["arms"]
     lines = ["# DriveCode demo results", ""]
@@ -386,7 +401,7 @@ def results_markdown(results: dict) -> str:
     ]
     for arm, m in arms.items():
         lines.append(
-            f"| {arm} | {metric_with_ci(m, 'speed_rmse')} | {_accuracies(m, 'speed')} | {metric_with_ci(m, 'steer_rmse')} | "
+            f"| {arm} | {_headline(m, 'speed_rmse')} | {_accuracies(m, 'speed')} | {_headline(m, 'steer_rmse')} | "
             f"{_accuracies(m, 'steer')} |"
         )
     lines += [
@@ -398,7 +413,7 @@ def results_markdown(results: dict) -> str:
     ]
     for arm, m in arms.items():
         lines.append(
-            f"| {arm} | {metric_with_ci(m, 'waypoint_l2')} | {metric_with_ci(m, 'heading_error')} | {fmt(m.get('accel_rmse'))} | "
+            f"| {arm} | {_headline(m, 'waypoint_l2')} | {_headline(m, 'heading_error')} | {fmt(m.get('accel_rmse'))} | "
             f"{fmt(m.get('speed_norm_l2'), 4)} | {fmt(m.get('waypoint_norm_l2'), 4)} | {_count(m.get('parse_failures'))} / {m.get('n')} |"
         )
     # ||e||_2 / N is over each arm's parsed samples: the same errors give a larger value at a smaller N (1 / sqrt(N)),
