@@ -299,3 +299,49 @@ def test_the_card_describes_the_arms_own_number_path(arm, says, does_not_say):
         assert text in card.text, text
     for text in does_not_say:
         assert text not in card.text, text
+
+
+def test_the_demo_cards_figures_are_its_checkpoints_own_seed_with_several_seeds():
+    # `drivecode demo --train-seeds 3` saves training seed 0's drivecode arm as checkpoint/, but its card had given
+    # the means over the three seeds as that model's `model-index` values and table, saying nothing of seeds.
+    from huggingface_hub import ModelCard
+
+    from drivecode_hf.model_card import render_model_card
+
+    def metrics(speed):
+        return {"n": 10, "speed_rmse": speed, "speed_rmse_ci": [speed - 0.1, speed + 0.1], "steer_rmse": 2.0,
+                "waypoint_l2": 1.0, "parse_failures": 0}  # fmt: skip
+
+    per_seed = {"drivecode": [metrics(0.3), metrics(0.6), metrics(0.9)], "text": [metrics(2.0)] * 3}
+    results = {
+        "arms": {"drivecode": metrics(0.6), "text": metrics(2.0)},  # the means over seeds
+        "per_seed": per_seed,
+        "settings": {
+            "train_seeds": 3,
+            "size": {"hidden_size": 64, "num_hidden_layers": 2},
+            "train": {
+                "learning_rate": 1e-3,
+                "warmup_ratio": 0.1,
+                "max_steps": 10,
+                "batch_size": 4,
+                "seed": 0,
+            },
+        },  # fmt: skip
+        "data": {"n_eval": 10, "n_train": 20, "scenarios": ["highway"]},
+        "parameters": 1000,
+    }
+    card = render_model_card(results)
+    values = {m.metric_name: m.metric_value for m in ModelCard(card).data.eval_results}
+    assert values["speed RMSE (m/s)"] == 0.3  # seed 0's, the checkpoint's own
+    assert "| drivecode | 0.300 [0.200, 0.400] | 2.000 | 1.000 | 0 |" in card
+    assert (
+        "training seed 0 of 3, this checkpoint's, where `results.md` gives the means over the seeds" in card
+    )
+    # One seed (`per_seed` None): the arms' figures, as before.
+    one = render_model_card(
+        {**results, "per_seed": None, "settings": {**results["settings"], "train_seeds": 1}}
+    )
+    assert {m.metric_name: m.metric_value for m in ModelCard(one).data.eval_results}[
+        "speed RMSE (m/s)"
+    ] == 0.6
+    assert "training seed" not in one

@@ -363,8 +363,14 @@ def build_model_card(
 
 
 def render_model_card(results: dict, number_mode: str = "drivecode", base_model: str | None = None) -> str:
-    """The card of `drivecode demo`'s checkpoint, from the dict it writes to results.json."""
-    m = results["arms"].get(number_mode, {})
+    """The card of `drivecode demo`'s checkpoint, from the dict it writes to results.json.
+
+    The checkpoint is training seed 0's run: with several seeds (`per_seed`), the card's figures (`model-index`
+    and the table of every arm) are seed 0's, as measured on this very model; `results["arms"]` holds the means
+    over the seeds, which the card had given as this model's."""
+    per_seed = results.get("per_seed")
+    arms = {arm: runs[0] for arm, runs in per_seed.items()} if per_seed else results["arms"]
+    m = arms.get(number_mode, {})
     train = results["settings"]["train"]
     size = results["settings"]["size"]
     training = (
@@ -373,9 +379,15 @@ def render_model_card(results: dict, number_mode: str = "drivecode", base_model:
         f"warmup {train['warmup_ratio']:.0%}, {train['max_steps']} steps of batch {train['batch_size']}, seed "
         f"{train['seed']}. Every arm of the comparison used the same data, initialisation and optimiser."
     )
+    seeds = (
+        f"; training seed 0 of {len(next(iter(per_seed.values())))}, this checkpoint's, where `results.md` gives "
+        "the means over the seeds"
+        if per_seed
+        else ""
+    )
     section = (
         f"Measured by `drivecode demo` (bootstrap 95 % CIs in brackets; {results['data']['n_eval']} test samples; "
-        "n/a: no answer parsed):\n\n" + results_table(results["arms"])
+        f"n/a: no answer parsed{seeds}):\n\n" + results_table(arms)
     )
     card = build_model_card(
         number_mode=number_mode,
