@@ -1,7 +1,7 @@
 """The main job over several training seeds: is drivecode better than text and xVal, beyond seed-to-seed noise?
 
 Runs `drivecode demo` with `--train-seeds N` (default 3: every arm trained three times, seeds 0-2, same data and
-same closed-loop episodes) and prints one table of ratios and differences, drivecode against each other arm:
+same closed-loop episodes) and prints tables of ratios and differences, drivecode against each other arm:
 each ratio with the per-seed ratios and a 95 % t-interval over the seeds of their mean, the closed loop's
 driving-score differences with their bootstrap CIs over episodes (each resampled with all its training seeds):
 
@@ -66,17 +66,23 @@ def ratio_table(results: dict) -> str:
                 f"{_fmt(_ratio(arms['drivecode'].get(key), arms[other].get(key)))} | "
                 f"{', '.join(_fmt(r) for r in ratios)} | {_interval(ratios)} |"
             )
+    # The probe in a table of its own: its rows had stood under the ratio table's header, the arm's name in the
+    # "drivecode" column and its response / the expert's in "ratio (drivecode / other)".
     probe = results.get("probe") or {}
-    for family in ("gap", "offset_left", "offset_right", "heading"):
-        for arm, families in probe.items():
-            if family not in (families or {}):
-                continue
-            r = families[family]
-            ratios = r.get("ratio_seeds") or []
-            lines.append(
-                f"| {family} response / expert's | {arm} | | | {_fmt(r.get('ratio'), 2)} | "
-                f"{', '.join(_fmt(x, 2) for x in ratios)} | {_interval(ratios, 2)} |"
-            )
+    rows = [
+        f"| {family} | {arm} | {', '.join(_fmt(x, 2) for x in ratios)} | {_interval(ratios, 2)} |"
+        for family in ("gap", "offset_left", "offset_right", "heading")
+        for arm, families in probe.items()
+        if family in (families or {})
+        for ratios in [families[family].get("ratio_seeds") or [families[family].get("ratio")]]
+    ]
+    if rows:
+        lines += [
+            "",
+            "| probe | arm | per-seed ratios (arm's response / expert's) | mean [95 % t-interval over seeds] |",
+            "|---|---|---|---|",
+            *rows,
+        ]
     closed = results.get("closed_loop") or {}
     lines += ["", "| closed loop | split | driving score difference (drivecode - other) | 95 % CI | pairs |"]
     lines += ["|---|---|---|---|---|"]

@@ -251,3 +251,25 @@ def test_bench_generate_warm_up_runs_the_number_path_in_every_arm(bench):
         scores = force(torch.zeros(1, 10 + step, dtype=torch.long), torch.zeros(1, 4))
         forced.append(bool(scores[0, 0] == -math.inf))
     assert any(forced[:-1]), forced  # a number chosen, and one more step to feed it back
+
+
+def test_bench_seeds_gives_the_probe_its_own_table_and_header(bench):
+    # The probe's rows had stood under the ratio table's header: the arm's name in the "drivecode" column, its
+    # response / the expert's in "ratio (drivecode / other)".
+    arm = {"speed_rmse": 1.0, "waypoint_l2": 2.0, "steer_rmse": 3.0}
+    results = {
+        "arms": {"drivecode": arm, "text": {**arm, "speed_rmse": 2.0}},
+        "per_seed": None,
+        "probe": {
+            "drivecode": {"gap": {"ratio": 0.5, "ratio_seeds": [0.4, 0.6]}},
+            "text": {"gap": {"ratio": -0.25}},  # (no per-seed ratios: the one ratio)
+        },
+    }
+    lines = bench("bench_seeds").ratio_table(results).splitlines()
+    assert lines[2].startswith("| speed_rmse | 1.000 | 2.000 | text | 0.500 |")
+    probe = lines.index(
+        "| probe | arm | per-seed ratios (arm's response / expert's) | mean [95 % t-interval over seeds] |"
+    )
+    assert lines[probe - 1] == "" and not any("response / expert's | drivecode" in line for line in lines)
+    assert lines[probe + 2].startswith("| gap | drivecode | 0.40, 0.60 | 0.50 [")
+    assert lines[probe + 3] == "| gap | text | -0.25 | -0.25 [n/a, n/a] |"

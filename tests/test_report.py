@@ -247,7 +247,7 @@ def test_bench_seeds_from_results_reads_null_metrics_as_missing(monkeypatch, tmp
     bench.main()
     out = capsys.readouterr().out
     assert "| speed_rmse | n/a | 1.000 | text | n/a | n/a, 0.500 | 0.500 [n/a, n/a] |" in out
-    assert "| gap response / expert's | drivecode | | | n/a | n/a, 0.80 | 0.80 [n/a, n/a] |" in out
+    assert "| gap | drivecode | n/a, 0.80 | 0.80 [n/a, n/a] |" in out  # (the probe's own table)
     assert "| drivecode_vs_text | in_distribution | n/a | [n/a, n/a] | 0 |" in out
 
 
