@@ -112,7 +112,8 @@ def test_two_process_ddp_replicas_stay_in_sync(tmp_path: Path):
 
 
 _EVAL_WORKER = """
-import json, sys
+import json, sys, warnings
+import datasets
 import torch
 from transformers import TrainingArguments
 from drivecode_hf import DriveCodeForCausalLM
@@ -122,12 +123,33 @@ from drivecode_hf.training.trainer import DriveCodeTrainer
 folder, pad_token_id = sys.argv[1], int(sys.argv[2])
 torch.set_num_threads(1)
 features = json.loads(open(f"{folder}/features.json").read())
+width = max(len(f["input_ids"]) for f in features)
 args = TrainingArguments(output_dir=f"{folder}/out", per_device_eval_batch_size=2, report_to="none", use_cpu=True,
                          remove_unused_columns=False, disable_tqdm=True, save_strategy="no")
 trainer = DriveCodeTrainer(model=DriveCodeForCausalLM.from_pretrained(f"{folder}/model"), args=args,
                            data_collator=DriveCodeDataCollator(pad_token_id=pad_token_id))
 assert trainer.args.world_size == 2
 metrics = {n: trainer.evaluate(features[:n]) for n in (5, 6)}
+
+
+def rows(n):
+    yield from features[:n]
+
+
+# (name, eval set, collator's pad_to_multiple_of: a stream is dispatched by process 0, in batches of one width)
+sets = [("dataset 6", datasets.Dataset.from_list(features[:6]), None),
+        ("dataset 5", datasets.Dataset.from_list(features[:5]), None),
+        ("dataset 5 again", datasets.Dataset.from_list(features[:5]), None),
+        ("stream 6", datasets.IterableDataset.from_generator(rows, gen_kwargs={"n": 6}), width),
+        ("stream 5", datasets.IterableDataset.from_generator(rows, gen_kwargs={"n": 5}), width)]
+for name, data, multiple in sets:
+    trainer.data_collator = DriveCodeDataCollator(pad_token_id=pad_token_id, pad_to_multiple_of=multiple)
+    if name != "dataset 5 again":  # (it warns once per trainer: here once per set, but for the repeat)
+        trainer._warned_eval_weighting = False
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        metrics[name] = trainer.evaluate(data)
+    metrics[name]["warned"] = [str(w.message) for w in caught if "not what one process gives" in str(w.message)]
 with open(f"{folder}/metrics_rank{trainer.args.process_index}.json", "w") as f:
     json.dump(metrics, f)
 torch.distributed.barrier()  # (leaving with gloo's threads running may abort: "terminate called ...")
@@ -143,6 +165,9 @@ def test_two_process_eval_loss_parts_add_up_with_a_padded_last_batch(tmp_path: P
     batches and must give its numbers. 5 samples: rank 0's last batch is [4, 0] (sample 0 repeated inside it) and
     counts once, rank 1's [1, 2] not at all: the parent's `eval_loss` is then not the single process's either, and
     the parts are checked against that weighting, computed here batch by batch.
+
+    And where the 2-process eval loss is not one process's on the same rows (that padded batch; a stream's last rows
+    dispatched in smaller batches, which left row 5 out), a warning says so, once, naming the remedy.
     """
     import torch
     from _helpers_subprocess import CROSS_PROCESS_TOLERANCE
@@ -184,6 +209,28 @@ def test_two_process_eval_loss_parts_add_up_with_a_padded_last_batch(tmp_path: P
     expected = (2 * batch_means([0, 1]) + 2 * batch_means([2, 3]) + batch_means([4, 0])) / 5
     got = torch.tensor([ranks[0]["5"][k] for k in keys], dtype=torch.float64)
     torch.testing.assert_close(got, expected, **CROSS_PROCESS_TOLERANCE)
+
+    # Where the 2-process eval loss is one process's on the same rows, and where it is not: a warning says so (on
+    # process 0), naming the batches and the remedy. 6 rows of a datasets.Dataset: one process's batches. 5: its
+    # last batch [4, 0]. A stream of 6, padded to one width and dispatched by process 0: its last 2 rows go out as
+    # batches of 1 row, each counted twice and row 5's copies dropped (it gave the loss without row 5, silently).
+    # A stream of 5: its last row alone, counted once, as one process counts it.
+    tolerance = dict(rel=1e-5, abs=1e-6)
+    for name, n, exact in (("dataset 6", 6, True), ("dataset 5", 5, False), ("stream 6", 6, False),
+                           ("stream 5", 5, True)):  # fmt: skip
+        reference = DriveCodeTrainer(model=model, args=args, data_collator=collator).evaluate(features[:n])
+        metrics = ranks[0][name]
+        same = all(metrics[k] == pytest.approx(reference[k], **tolerance) for k in keys)
+        assert same == exact, (name, metrics, reference)
+        assert bool(metrics["warned"]) == (not exact), (name, metrics["warned"])
+        assert ranks[1][name]["warned"] == [], name  # (process 0 warns)
+    warned = ranks[0]["stream 6"]["warned"][0]
+    assert (
+        "batches of [1] rows (1 of its rows left out)" in warned and "map-style datasets.Dataset" in warned
+    ), warned
+    warned = ranks[0]["dataset 5"]["warned"][0]
+    assert "batches of [2] rows (1 repeated rows (padding) counted)" in warned, warned
+    assert ranks[0]["dataset 5 again"]["warned"] == []  # (once)
 
 
 _GRAD_WORKER = """

@@ -25,9 +25,12 @@ Building models, processors and settings lives in `experiment.py`; metric defini
   predictions `compute_metrics` gets, which are `(logits, number_predictions)` as for any causal LM). The parent's
   `eval_loss` is a mean of batch-mean losses, each batch weighted by `eval_batch_size`, with the copies that stand
   for a distributed sampler's repeated samples in the last batch dropped (`gather_for_metrics`); the parts are
-  gathered the same way (`_gather_eval_parts`). (A process's padded last batch still has its repeats inside its
-  batch mean, in `eval_loss` as in the parts: when the remainder of the eval set over `world_size * batch` is not a
-  multiple of the batch, `eval_loss` and the parts differ slightly from a single process's.)
+  gathered the same way (`_gather_eval_parts`). Under DDP they are a single process's on the same rows only when
+  the kept batches are its batches: a map-style eval set whose length is a multiple of the batch. Otherwise a
+  warning says so, once, at the evaluation that differs (`_check_eval_weighting`): a padded last batch has its
+  repeated rows inside its batch mean, and a stream's last rows, dispatched by process 0 in batches of fewer rows,
+  are each counted `eval_batch_size` times with the copies past the rows read dropped (6 rows, 2 processes, batch 2:
+  row 5 left out of `eval_loss`). The batch means carry no per-row sums to weight them as one process does.
 * A resumed run logs, evaluates and saves at the intervals of its own `TrainingArguments`
   (`StepsFromArguments`), not at those the checkpoint's `trainer_state.json` holds, which the Trainer restores.
 * A resumed run, and `load_best_model_at_end`, read the checkpoint's weights back with `from_pretrained`
@@ -57,6 +60,7 @@ from __future__ import annotations
 
 import math
 import os
+import warnings
 from collections import defaultdict
 from collections.abc import Sequence
 from typing import Any
@@ -64,6 +68,7 @@ from typing import Any
 import torch
 from accelerate.data_loader import DataLoaderDispatcher
 from transformers import Trainer, TrainerCallback
+from transformers.trainer_pt_utils import find_batch_size
 
 from ..models.drivecode.collator_drivecode import DriveCodeDataCollator
 from ..models.drivecode.modeling_drivecode import count_loss_items
@@ -284,6 +289,7 @@ class DriveCodeTrainer(Trainer):
         self._train_parts: dict[str, list[torch.Tensor]] = defaultdict(list)
         self._train_windows = 0
         self._eval_rows: list[torch.Tensor] | None = None
+        self._warned_eval_weighting = False  # (`_check_eval_weighting`: once per trainer)
         self._window_denominators: dict[str, torch.Tensor] | None = None
         self._train_dispatched = False  # (set by `get_train_dataloader`)
         self._generate_in_loop = (
@@ -436,7 +442,7 @@ class DriveCodeTrainer(Trainer):
             else:
                 eval_parts[key] = value
         if eval_parts and self._eval_rows is not None and loss is not None:
-            self._eval_rows.append(self._gather_eval_parts(loss, eval_parts))
+            self._eval_rows.append(self._gather_eval_parts(loss, eval_parts, find_batch_size(inputs)))
         return (loss, outputs) if return_outputs else loss
 
     def prediction_step(self, model, inputs, prediction_loss_only, ignore_keys=None):
@@ -451,9 +457,12 @@ class DriveCodeTrainer(Trainer):
             model, inputs, prediction_loss_only, ignore_keys=[*ignore_keys, *LOSS_PARTS]
         )
 
-    def _gather_eval_parts(self, loss: torch.Tensor, parts: dict[str, torch.Tensor]) -> torch.Tensor:
-        """This batch's `(loss, *LOSS_PARTS)` (NaN for a part the model did not return), repeated and gathered over
-        every process exactly as the parent's `evaluation_loop` gathers the batch's loss for `eval_loss`.
+    def _gather_eval_parts(
+        self, loss: torch.Tensor, parts: dict[str, torch.Tensor], batch_rows: int
+    ) -> torch.Tensor:
+        """This batch's `(loss, *LOSS_PARTS, batch_rows)` (NaN for a part the model did not return), repeated and
+        gathered over every process exactly as the parent's `evaluation_loop` gathers the batch's loss for
+        `eval_loss`.
 
         A collective, called (from `compute_loss`, inside `evaluation_loop` only) on every process at each batch,
         just before the parent's own gather of the same batch, so that `gather_for_metrics` sees the same
@@ -465,11 +474,58 @@ class DriveCodeTrainer(Trainer):
         (`logging_nan_inf_filter`, in `evaluation_loop` below). Should the parent change how it weights or gathers
         its losses, change it here.
         """
+        # (its last column, for `_check_eval_weighting`)
+        rows = torch.tensor(float(batch_rows), device=loss.device)
         row = torch.stack(
             [loss.detach().float().mean()]
             + [parts.get(key, torch.tensor(math.nan, device=loss.device)) for key in LOSS_PARTS]
+            + [rows]
         )
         return self.accelerator.gather_for_metrics(row.unsqueeze(0).repeat(self.args.eval_batch_size, 1))
+
+    def _check_eval_weighting(self, steps: list[torch.Tensor], prefix: str) -> None:
+        """Warns (once, on process 0) when the DDP evaluation's `eval_loss` is not the single process's on the same
+        rows. One process weights each batch's mean loss by its rows (the last, short batch's copies cut to its
+        rows by `gather_for_metrics`); under DDP a batch's copies stand for the rows it holds only when every kept
+        batch holds as many rows as copies of it are kept (copy `j` of a step is batch `j // eval_batch_size`'s).
+        Otherwise the last batches are weighted unlike one process's: a map-style eval set whose length is not a
+        multiple of the batch (its last batch padded with repeated rows, inside its mean), or a stream whose last
+        rows process 0 dispatches as batches of fewer rows (each counted `eval_batch_size` times, and the copies
+        past the rows read dropped: later rows left out). The batch means carry no per-row sums to re-weight, so
+        the value stays the parent's; the warning names it."""
+        if self.args.world_size <= 1 or self._warned_eval_weighting:
+            return
+        batch = self.args.eval_batch_size
+        for step, rows in enumerate(steps):
+            kept = torch.arange(rows.shape[0]) // batch * batch  # each copy's batch's first copy
+            if bool((rows[:, -1] == (rows.shape[0] - kept).clamp(max=batch)).all()):
+                continue
+            self._warned_eval_weighting = True
+            if self.is_world_process_zero():
+                sizes = rows[::batch, -1].long().tolist()  # (the kept batches')
+                # (copies: the rows the step read; those past them were dropped)
+                held, copies = sum(sizes), rows.shape[0]
+                what = (
+                    f"{copies - held} of its rows left out"
+                    if held < copies
+                    else f"{held - copies} repeated rows (padding) counted"
+                    if held > copies
+                    else "its batches weighted unlike one process's"
+                )
+                warnings.warn(
+                    f"DriveCodeTrainer: {prefix}_loss (and {prefix}_lm_loss / {prefix}_number_loss) on "
+                    f"{self.args.world_size} processes is not what one process gives on the same rows: at evaluation "
+                    f"step {step} (per_device_eval_batch_size={batch}), the {copies} copies of batch mean losses "
+                    f"kept stand for batches of {sizes} rows ({what}). The parent averages batch means, each counted "
+                    "per_device_eval_batch_size times, with the copies past the eval set's rows dropped: a last batch "
+                    "padded with repeated rows (a dataset whose length is not a multiple of the batch) counts them in "
+                    "its mean, and a stream's last rows, dispatched by process 0 in smaller batches, are weighted "
+                    "unlike one process's or left out. For the single process's value, evaluate a map-style "
+                    "datasets.Dataset whose length is a multiple of per_device_eval_batch_size (its batches are one "
+                    "process's), or evaluate on one process.",
+                    stacklevel=2,
+                )
+            return
 
     def _sum_over_processes(self, values: torch.Tensor) -> torch.Tensor:
         """`values` summed over every process (each holds its share of the global means); itself on one process.
@@ -502,11 +558,13 @@ class DriveCodeTrainer(Trainer):
             self._eval_rows = None
         if rows:
             # The mean of the kept copies, as `eval_loss` (see `_gather_eval_parts`); every process holds them all.
-            rows = torch.cat(rows).cpu().double()  # (on the CPU: an Apple GPU has no float64)
+            rows = [step.cpu().double() for step in rows]  # (on the CPU: an Apple GPU has no float64)
+            self._check_eval_weighting(rows, metric_key_prefix)
+            rows = torch.cat(rows)
             finite = rows[:, 0].isfinite()
             if self.args.logging_nan_inf_filter and finite.any():
                 rows = rows[finite]
-            for key, value in zip(LOSS_PARTS, rows[:, 1:].nanmean(0).tolist()):
+            for key, value in zip(LOSS_PARTS, rows[:, 1:-1].nanmean(0).tolist()):
                 if not math.isnan(value):  # (NaN: a part no batch returned)
                     output.metrics[f"{metric_key_prefix}_{key}"] = value
         if self.generation_samples and description == "Evaluation" and self._generate_in_loop:
