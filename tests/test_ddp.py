@@ -152,8 +152,15 @@ for name, data, multiple in sets:
     metrics[name]["warned"] = [str(w.message) for w in caught if "not what one process gives" in str(w.message)]
 with open(f"{folder}/metrics_rank{trainer.args.process_index}.json", "w") as f:
     json.dump(metrics, f)
-torch.distributed.barrier()  # (leaving with gloo's threads running may abort: "terminate called ...")
-torch.distributed.destroy_process_group()
+torch.distributed.barrier()
+# Last (it stops process 0, and process 1 with it): a stream padded batch by batch, which process 0 cannot join.
+trainer.data_collator = DriveCodeDataCollator(pad_token_id=pad_token_id)
+try:
+    trainer.evaluate(datasets.IterableDataset.from_generator(rows, gen_kwargs={"n": 6}))
+except ValueError as err:
+    with open(f"{folder}/error_rank{trainer.args.process_index}.txt", "w") as f:
+        f.write(str(err))
+    raise
 """
 
 
@@ -167,7 +174,8 @@ def test_two_process_eval_loss_parts_add_up_with_a_padded_last_batch(tmp_path: P
     the parts are checked against that weighting, computed here batch by batch.
 
     And where the 2-process eval loss is not one process's on the same rows (that padded batch; a stream's last rows
-    dispatched in smaller batches, which left row 5 out), a warning says so, once, naming the remedy.
+    dispatched in smaller batches, which left row 5 out), a warning says so, once, naming the remedy; a stream that
+    process 0 cannot dispatch (batches of unlike widths) stops with the remedies, as in training.
     """
     import torch
     from _helpers_subprocess import CROSS_PROCESS_TOLERANCE
@@ -178,7 +186,12 @@ def test_two_process_eval_loss_parts_add_up_with_a_padded_last_batch(tmp_path: P
     from drivecode_hf.training.trainer import DriveCodeTrainer
 
     # unlike lengths; sample 3 has no number targets
-    features, pad_token_id = _tiny_run(tmp_path, _EVAL_WORKER, no_numbers=(3,))
+    features, pad_token_id = _tiny_run(tmp_path, _EVAL_WORKER, no_numbers=(3,), must_succeed=False)
+    # A stream of batches padded each to its own width stops process 0 with the remedies (it raised accelerate's
+    # error, which names dispatch_batches=False and split_batches=True, not the padding).
+    error = (tmp_path / "error_rank0.txt").read_text()
+    assert error.startswith("DriveCodeTrainer: evaluating, the eval batches that process 0 reads"), error
+    assert "pad_to_multiple_of=N" in error and "or evaluate a datasets.Dataset" in error, error
     keys = ("eval_loss", "eval_lm_loss", "eval_number_loss")
     ranks = [json.loads((tmp_path / f"metrics_rank{r}.json").read_text()) for r in (0, 1)]
     for n in ("5", "6"):  # every process holds the same gathered means

@@ -360,17 +360,22 @@ class DriveCodeTrainer(Trainer):
         self._train_windows += bool(batch_samples)
         return batch_samples, num_items_in_batch
 
-    def _dispatch_width_error(self, err: RuntimeError) -> ValueError | None:
+    def _dispatch_width_error(self, err: RuntimeError, evaluating: bool = False) -> ValueError | None:
         """The error naming the remedies when `err` is a dispatcher's failure to join batches of unlike widths, else
-        `None`. accelerate's `DataLoaderDispatcher` (its default for an `IterableDataset` under DDP,
-        `dispatch_batches` unset) concatenates `world_size` batches on process 0 (accelerate 1.16.0: a RuntimeError
+        `None` (`evaluating`: the eval batches', in `evaluation_loop`). accelerate's `DataLoaderDispatcher` (its
+        default for an `IterableDataset` under DDP, `dispatch_batches` unset) concatenates `world_size` batches on process 0 (accelerate 1.16.0: a RuntimeError
         naming `dispatch_batches`, on process 0 alone, from the first window on), and at the end of the data a short
         last batch with rows of the first batch (torch's "Sizes of tensors must match", on every process)."""
         cause = err.__cause__ if isinstance(err.__cause__, RuntimeError) else err
         if "dispatch_batches" not in str(err) and "Sizes of tensors must match" not in str(cause):
             return None
+        where = (
+            "evaluating, the eval batches"
+            if evaluating
+            else f"at optimiser step {self.state.global_step}, the training batches"
+        )
         return ValueError(
-            f"DriveCodeTrainer: at optimiser step {self.state.global_step}, the training batches that process 0 "
+            f"DriveCodeTrainer: {where} that process 0 "
             f"reads for the {self.args.world_size} processes could not be joined ({str(cause).splitlines()[0]}). With "
             "streamed data (an IterableDataset) under DDP, accelerate's default (dispatch_batches=True) has process "
             "0 read one batch per process and concatenate them, which needs every batch padded to one width; the "
@@ -379,7 +384,8 @@ class DriveCodeTrainer(Trainer):
             "row: the padding is masked, the loss and gradients are the same), or let each process read its own "
             "share (TrainingArguments(accelerator_config={'dispatch_batches': False}), every process given the same "
             "number of rows: e.g. a datasets.IterableDataset of equal shards, as many as the processes or a "
-            "multiple), or train on a datasets.Dataset (it has a length: a distributed sampler, no dispatch)."
+            f"multiple), or {'evaluate' if evaluating else 'train on'} a datasets.Dataset (it has a length: a "
+            "distributed sampler, no dispatch)."
         )
 
     def _gather_window_counts(
@@ -554,6 +560,14 @@ class DriveCodeTrainer(Trainer):
                 dataloader, description, prediction_loss_only, ignore_keys, metric_key_prefix
             )
             rows = self._eval_rows
+        except RuntimeError as err:
+            # A stream's eval batches under DDP are dispatched by process 0 as the training batches are: the same
+            # width error, which accelerate's own message does not remedy (it names no padding).
+            dispatched = isinstance(dataloader, DataLoaderDispatcher) and self.args.world_size > 1
+            error = self._dispatch_width_error(err, evaluating=True) if dispatched else None
+            if error is None:
+                raise
+            raise error from err
         finally:
             self._eval_rows = None
         if rows:
