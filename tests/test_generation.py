@@ -332,6 +332,120 @@ def test_a_decode_step_issues_only_the_number_paths_ops_beyond_stock(every):
     assert extra <= (-1 if every is None else 4), extra
 
 
+def _recorded_aten_ops_per_decode_step(generate_fn, new: int) -> float:
+    """Aten ops the profiler records per decode step of `generate_fn(n)`: every call into the dispatcher, nested
+    ones and those a dispatch mode does not see (a `to` that returns its input, a composite op's own entry)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    totals = []
+    for n in (1, new):
+        with profile(activities=[ProfilerActivity.CPU]) as prof:
+            generate_fn(n)
+        totals.append(sum(event.name.startswith("aten::") for event in prof.events()))
+    return (totals[1] - totals[0]) / (new - 1)
+
+
+def test_a_number_issues_no_cast_that_returns_its_input():
+    # The profiler's count (every dispatcher entry) of a number forced every 4th step, beyond the same steps with
+    # words only: the head on the step that chose it and the projector on the next. Measured 65 a number on
+    # transformers 5.27.1 / torch 2.13, 69 when the functional number path and the loop cast the head's input,
+    # its value, the projector's input and its output to the dtype each already had (4 `to`s a number, ~1.4 us
+    # each on this CPU, which `_aten_ops_per_decode_step`'s dispatch mode does not see).
+    model = tiny_model("llama")
+    (ids, vals), *_ = prompts()
+    ids, vals = ids[None], vals[None]
+    new = 17
+
+    def ours(every):
+        numbers = set(range(every - 1, new, every)) if every else set()
+        words = set(range(new)) - numbers
+
+        def run(n):
+            processors = LogitsProcessorList(
+                [ForceTokenAt(numbers, ids.shape[1]), ForceTokenAt(words, ids.shape[1], token_id=5)]
+            )
+            model.generate(input_ids=ids, number_values=vals, max_new_tokens=n, min_new_tokens=n,
+                           do_sample=False, logits_processor=processors, eos_token_id=None)  # fmt: skip
+
+        return run
+
+    with torch.no_grad():
+        per_number = 4 * (
+            _recorded_aten_ops_per_decode_step(ours(4), new)
+            - _recorded_aten_ops_per_decode_step(ours(None), new)
+        )
+    assert per_number <= 65, per_number
+
+
+def test_a_decode_step_embeds_its_word_without_the_module_call_unless_hooked():
+    # A plain `nn.Embedding` (no hook, replaced `forward` or `max_norm`) embeds a decode step's word by
+    # `torch.embedding` on its weight (`_word_embedding_function`): the prefill alone calls the module (in
+    # `embed_inputs`). With a hook on it, every step calls the module, and the hook runs; the same tokens and values.
+    import sys
+
+    model = tiny_model("llama")
+    embeddings = model.get_input_embeddings()
+    input_ids, number_values, attention_mask = left_pad(prompts())
+    module_forward = torch.nn.Embedding.forward.__code__
+
+    def embedding_forwards(**kwargs):
+        calls = []
+
+        def profiler(frame, event, arg):
+            if event == "call" and frame.f_code is module_forward:
+                calls.append(1)
+
+        sys.setprofile(profiler)
+        try:
+            out = generate(model, input_ids, number_values, attention_mask=attention_mask, eos_token_id=None)
+        finally:
+            sys.setprofile(None)
+        return out, len(calls)
+
+    fast, calls = embedding_forwards()
+    assert calls == 1, calls  # the prefill's
+    hooked = []
+    hook = embeddings.register_forward_hook(lambda *args: hooked.append(1))
+    try:
+        slow, calls = embedding_forwards()
+    finally:
+        hook.remove()
+    # The prefill and the two decode steps that feed a word (`generate` forces numbers at steps 1, 3 and 4 in every
+    # row; a step that feeds them takes the projector's embedding alone).
+    assert calls == len(hooked) == 3, (calls, hooked)
+    assert torch.equal(fast.sequences, slow.sequences)
+    assert torch.equal(fast.number_values.isnan(), slow.number_values.isnan())
+    torch.testing.assert_close(fast.number_values, slow.number_values, equal_nan=True, rtol=0, atol=0)
+
+
+def test_word_embedding_function_keeps_the_module_unless_it_runs_as_built():
+    from torch.nn.modules.module import register_module_forward_hook
+
+    from drivecode_hf.models.drivecode.generation_drivecode import _word_embedding_function
+
+    class Scaled(torch.nn.Embedding):  # as Gemma's scaled word embeddings
+        def forward(self, input_ids):
+            return super().forward(input_ids) * 2.0
+
+    ids = torch.tensor([[0, 3, 5]])
+    plain = torch.nn.Embedding(8, 4, padding_idx=0)
+    embed = _word_embedding_function(plain)
+    assert embed is not plain and torch.equal(embed(ids), plain(ids))
+    assert _word_embedding_function(Scaled(8, 4)).__class__ is Scaled
+    assert isinstance(_word_embedding_function(torch.nn.Embedding(8, 4, max_norm=1.0)), torch.nn.Embedding)
+    edits = {
+        "a forward hook": lambda: plain.register_forward_hook(lambda *args: None).remove,
+        "a pre-hook": lambda: plain.register_forward_pre_hook(lambda *args: None).remove,
+        "a global hook": lambda: register_module_forward_hook(lambda *args: None).remove,
+    }
+    for what, edit in edits.items():
+        undo = edit()
+        assert _word_embedding_function(plain) is plain, what
+        undo()
+    plain.forward = lambda input_ids: input_ids  # as accelerate's device hooks replace `forward`
+    assert _word_embedding_function(plain) is plain
+
+
 def test_every_forward_carries_its_precomputed_signature():
     # `prepare_inputs_for_generation` reads `inspect.signature(self.forward)` at every decode step; the
     # precomputed one must be there on each class with its own forward, and equal the parsed one.

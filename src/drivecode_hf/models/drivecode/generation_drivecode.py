@@ -35,6 +35,7 @@ This file travels with every saved checkpoint (remote code): it imports only tor
 from __future__ import annotations
 
 import contextvars
+import functools
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -174,6 +175,34 @@ def drop_foreign_compiled_call(module: nn.Module) -> None:
         and getattr(getattr(compiled, "__wrapped__", None), "__self__", module) is not module
     ):
         del module._compiled_call
+
+
+def _word_embedding_function(embeddings: nn.Module):
+    """`embeddings` (the input embeddings), or, where it is a plain `nn.Embedding` that runs as built (no hook,
+    replaced `forward` or `max_norm`, no global module hook), its `forward` as `torch.embedding` on its weight bound
+    now: the same op and values (`F.embedding` calls it so), without the module call (~5 us a step on a small CPU).
+    A decode step embeds its token with it; a subclass (scaled embeddings), PEFT's wrapper or accelerate's hooks
+    keep the module."""
+    from torch.nn.modules import module as torch_module
+
+    if (
+        type(embeddings) is not nn.Embedding
+        or embeddings.max_norm is not None  # (renormalises the weight in place)
+        or embeddings._forward_hooks
+        or embeddings._forward_pre_hooks
+        or "forward" in vars(embeddings)
+        or torch_module._global_forward_hooks
+        or torch_module._global_forward_pre_hooks
+    ):
+        return embeddings
+    padding_idx = -1 if embeddings.padding_idx is None else embeddings.padding_idx
+    return functools.partial(
+        torch.embedding,
+        embeddings.weight,
+        padding_idx=padding_idx,
+        scale_grad_by_freq=embeddings.scale_grad_by_freq,
+        sparse=embeddings.sparse,
+    )
 
 
 def number_values_need_checks() -> bool:
@@ -469,6 +498,8 @@ class DriveCodeGenerationMixin(GenerationMixin):
             # Whether a step whose every row feeds a number may embed with the projector alone (in the word
             # embeddings' dtype, which an `nn.Embedding`'s weight gives); xVal scales the word's embedding instead.
             projector_mode = config.number_embedding == "projector" and hasattr(word_embeddings, "weight")
+            embeddings_dtype = word_embeddings.weight.dtype if projector_mode else None
+            embed_words = _word_embedding_function(word_embeddings)
             lm_prepare_inputs = self.language_model.prepare_inputs_for_generation
             # For steps with an input only the wrapper reads (`output_number_predictions=True` given to generate).
             model_forward = self.__call__
@@ -522,7 +553,8 @@ class DriveCodeGenerationMixin(GenerationMixin):
                             step_only_numbers and projector_mode,
                             ask_hidden_states,
                             lm_forward,
-                            word_embeddings,
+                            embed_words,
+                            embeddings_dtype,
                             project_numbers,
                         )
                         if decoder_hook is not None and ask_hidden_states:  # the first direct step
@@ -615,7 +647,8 @@ class DriveCodeGenerationMixin(GenerationMixin):
                         predicted = predict_numbers(last_hidden[:, -1])  # (batch,)
                     else:
                         predicted = outputs.number_predictions[:, -1]
-                    predicted = predicted.to(device=device, dtype=torch.float32)
+                    if predicted.dtype != torch.float32 or predicted.device != device:  # (fp32 as a rule)
+                        predicted = predicted.to(device=device, dtype=torch.float32)
                     if step_only_numbers:
                         next_values = predicted  # (batch,)
                     else:
@@ -665,27 +698,28 @@ class DriveCodeGenerationMixin(GenerationMixin):
         projector_alone: bool,
         output_hidden_states: bool,
         lm_forward,
-        word_embeddings: nn.Module,
+        embed_words,
+        embeddings_dtype: torch.dtype | None,
         project_numbers,
     ):
         """A cached decode step on the wrapped LM itself (`lm_forward`: its call, or its compiled call), on the inputs
         its own `prepare_inputs_for_generation` made: what `forward` computes with `output_number_predictions=False`,
         returned as the LM's own output, with the last hidden state when `output_hidden_states`. `number_column`
         `(batch,)`: the values the step feeds (NaN in word rows). A step that feeds no number (`None`) needs only the
-        word embedding, and one whose every row feeds a number in projector mode (`projector_alone`: the projector's
-        output in the word embeddings' dtype) only the projector's, run on the column itself (2-D, so the linears
-        need no reshapes); any other step embeds the words and places the numbers as `embed_inputs` does
-        (`_place_numbers`). The projector is `project_numbers` (see `_decode_number_path`): what `embed_inputs` would
+        word embedding (`embed_words`: the input embeddings, or `_word_embedding_function`'s), and one whose every
+        row feeds a number in projector mode (`projector_alone`: the projector's output in `embeddings_dtype`, the
+        word embeddings') only the projector's, run on the column itself (2-D, so the linears need no reshapes);
+        any other step embeds the words and places the numbers as `embed_inputs` does (`_place_numbers`). The projector is `project_numbers` (see `_decode_number_path`): what `embed_inputs` would
         return, up to the last bit."""
         input_ids = model_inputs.pop("input_ids")
         if number_column is None:
-            inputs_embeds = word_embeddings(input_ids)  # (batch, 1, d)
+            inputs_embeds = embed_words(input_ids)  # (batch, 1, d)
         elif projector_alone:
-            number_embeds = project_numbers(number_column, word_embeddings.weight.dtype)  # (batch, d)
+            number_embeds = project_numbers(number_column, embeddings_dtype)  # (batch, d)
             inputs_embeds = number_embeds.unsqueeze(1)  # (batch, 1, d)
         else:
             inputs_embeds = self._place_numbers(
-                word_embeddings(input_ids),
+                embed_words(input_ids),
                 self.get_number_mask(input_ids),
                 number_column[:, None],
                 project_numbers,

@@ -224,10 +224,14 @@ class DriveCodeNumberProjector(nn.Module):
         weight_1, bias_1 = self.linear_1.weight, self.linear_1.bias
         weight_2, bias_2 = self.linear_2.weight, self.linear_2.bias
         act = _activation_function(self.act)
+        dtype = weight_1.dtype
 
         def projector(values: torch.Tensor) -> torch.Tensor:
-            hidden = F.linear(values.unsqueeze(-1).to(weight_1.dtype), weight_1, bias_1)
-            return F.linear(act(hidden), weight_2, bias_2)
+            hidden = values.unsqueeze(-1)
+            # (`to` only where it casts: in the same dtype it returns `hidden` itself, one call and op later)
+            if hidden.dtype != dtype:
+                hidden = hidden.to(dtype)
+            return F.linear(act(F.linear(hidden, weight_1, bias_1)), weight_2, bias_2)
 
         return projector
 
@@ -262,9 +266,12 @@ class DriveCodeNumberHead(nn.Module):
         )
         weight_2, bias_2 = self.linear_2.weight, self.linear_2.bias
         act = _activation_function(self.act)
+        dtype = weight_1.dtype
 
         def head(hidden_states: torch.Tensor) -> torch.Tensor:
-            hidden = F.linear(hidden_states.to(weight_1.dtype), weight_1, bias_1)
+            if hidden_states.dtype != dtype:  # (a half-precision LM's state; see the projector's)
+                hidden_states = hidden_states.to(dtype)
+            hidden = F.linear(hidden_states, weight_1, bias_1)
             hidden = torch.layer_norm(hidden, norm_shape, norm_weight, norm_bias, norm_eps)
             return F.linear(act(hidden), weight_2, bias_2).squeeze(-1)
 
@@ -1104,7 +1111,8 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
         projector_function = projector.as_function()
 
         def project_numbers(values: torch.Tensor, dtype: torch.dtype) -> torch.FloatTensor:
-            return projector_function(values).to(dtype)
+            embeds = projector_function(values)  # fp32: `to` casts only a half-precision LM's
+            return embeds if embeds.dtype == dtype else embeds.to(dtype)
 
         return head.as_function(), project_numbers
 
