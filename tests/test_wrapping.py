@@ -805,3 +805,111 @@ def test_a_missing_pad_token_is_refused_with_the_fix_named(tmp_path):
         DriveCodeDataCollator(pad_token_id=None)
     processor.tokenizer.pad_token = processor.tokenizer.eos_token  # the fix named
     assert processor(text=["w1 w2 w3", "w1"], padding=True)["attention_mask"][1] == [1, 0, 0]
+
+
+def _family_lm(model_type: str, vocab_size: int):
+    shape = dict(hidden_size=64, intermediate_size=64, num_attention_heads=4, num_key_value_heads=2, head_dim=16,
+                 max_position_embeddings=64, pad_token_id=0, bos_token_id=1, eos_token_id=2)  # fmt: skip
+    shape = {
+        # linear attention with its own cache (MiniMaxCache)
+        "minimax": dict(shape, num_hidden_layers=2, layer_types=["linear_attention", "full_attention"],
+                        num_local_experts=2, num_experts_per_tok=1, block_size=4),
+        # recurrent layers keeping their state on the modules, an output without `cache`
+        "recurrent_gemma": dict(shape, num_hidden_layers=3, lru_width=64, attention_window_size=16,
+                                block_types=["recurrent", "recurrent", "attention"]),
+        # its own cache (xLSTMCache), an output without `attentions`
+        "xlstm": dict(hidden_size=64, embedding_dim=64, num_heads=4, num_blocks=2, num_hidden_layers=2,
+                      qk_dim_factor=1.0, chunk_size=4, pad_token_id=0, bos_token_id=1, eos_token_id=2),
+        # looped recurrent layers (6 layer calls, 4 layers)
+        "dory": dict(shape, num_hidden_layers=4, n_input_layers=1, n_recurrent_layers=2, n_output_layers=1),
+    }[model_type]  # fmt: skip
+    torch.manual_seed(0)
+    return AutoModelForCausalLM.from_config(
+        AutoConfig.for_model(model_type, vocab_size=vocab_size, **shape)
+    ).eval()
+
+
+@pytest.mark.parametrize("model_type", ["minimax", "recurrent_gemma", "xlstm", "dory"])
+def test_number_aware_generate_on_a_base_with_its_own_cache_or_loops(model_type):
+    # MiniMax refuses any cache but its own, and DriveCode's generate built a DynamicCache ("MiniMax uses cache of its
+    # own"); RecurrentGemma's output has no `cache`, xLSTM's no `attentions` (AttributeError in every forward); Dory
+    # runs its recurrent layers twice, and output_hidden_states=[-1] left the last state None (TypeError). Now: with
+    # the number token banned, generate gives the stock LM's greedy tokens; with numbers, cached == uncached.
+    import math
+
+    from transformers import LogitsProcessor, LogitsProcessorList
+
+    tokenizer = tiny_tokenizer()
+    plain = _family_lm(model_type, len(tokenizer) + 1)  # (a row free for <number_token>)
+    model, tokenizer = wrap_pretrained_lm(plain, tokenizer)
+    model.eval()
+    number_id = model.config.number_token_id
+    ids = torch.tensor([[5, 9, 10, 11, 12, 13, 14]])
+    kwargs = dict(max_new_tokens=5, do_sample=False, bad_words_ids=[[number_id]])
+    assert torch.equal(
+        model.generate(input_ids=ids, **kwargs), model.language_model.generate(input_ids=ids, **kwargs)
+    )
+
+    class ForceNumbers(LogitsProcessor):  # <number_token> at decode steps 1 and 3
+        def __call__(self, input_ids, scores):
+            if input_ids.shape[1] - 5 in (1, 3):
+                scores = torch.full_like(scores, -math.inf)
+                scores[:, number_id] = 0.0
+            return scores
+
+    ids = torch.tensor([[5, 9, number_id, 11, 12]])
+    values = torch.tensor([[math.nan, math.nan, 1.5, math.nan, math.nan]])
+    runs = [
+        model.generate(input_ids=ids, number_values=values, max_new_tokens=5, do_sample=False, use_cache=use_cache,
+                       logits_processor=LogitsProcessorList([ForceNumbers()]), return_dict_in_generate=True)
+        for use_cache in (True, False)
+    ]  # fmt: skip
+    assert torch.equal(runs[0].sequences, runs[1].sequences)
+    assert (runs[0].sequences[0, 5:][[1, 3]] == number_id).all()
+    assert runs[0].number_values[0, [6, 8]].isfinite().all()
+    torch.testing.assert_close(runs[0].number_values, runs[1].number_values, equal_nan=True)
+    # The number head reads the decoder's output (after its final norm).
+    seen = {}
+    hook = model.get_decoder().register_forward_hook(
+        lambda module, args, output: seen.update(state=output[0])
+    )
+    with torch.no_grad():
+        predictions = model(input_ids=ids, number_values=values).number_predictions
+    hook.remove()
+    torch.testing.assert_close(predictions, model.predict_numbers(seen["state"]))
+
+
+def test_a_cpmant_base_is_refused_before_the_tokenizer_or_model_changes():
+    # CPM-Ant's forward takes no inputs_embeds: the wrap went through and every forward raised AttributeError.
+    from drivecode_hf import DriveCodeConfig
+
+    tokenizer = tiny_tokenizer()
+    size = len(tokenizer)
+    config = AutoConfig.for_model("cpmant", vocab_size=size, hidden_size=32, num_attention_heads=4, dim_head=8,
+                                  dim_ff=64, num_hidden_layers=1)  # fmt: skip
+    plain = AutoModelForCausalLM.from_config(config)
+    embeddings = plain.get_input_embeddings().num_embeddings
+    message = r"a cpmant base is not supported: its forward takes input_ids only"
+    with pytest.raises(ValueError, match="wrap_pretrained_lm: " + message):
+        wrap_pretrained_lm(plain, tokenizer)
+    assert NUMBER_TOKEN not in tokenizer.get_vocab()
+    assert plain.get_input_embeddings().num_embeddings == embeddings
+    with pytest.raises(ValueError, match="DriveCodeForCausalLM: " + message):
+        DriveCodeForCausalLM(DriveCodeConfig(text_config=config.to_dict(), number_token_id=size - 1))
+
+
+def test_a_base_whose_head_has_no_row_for_the_new_token_is_refused_before_the_tokenizer_or_model_changes():
+    # Moshi's input embeddings hold one row more than its LM head (its initial token): <number_token> took that id,
+    # the wrap set its embedding row and raised IndexError on the head's, the token already added to the tokenizer.
+    tokenizer = tiny_tokenizer()
+    size = len(tokenizer)
+    config = AutoConfig.for_model("moshi", vocab_size=size, hidden_size=32, intermediate_size=64, num_hidden_layers=1,
+                                  num_attention_heads=4, num_key_value_heads=2, head_dim=8, max_position_embeddings=32,
+                                  pad_token_id=0)  # fmt: skip
+    plain = AutoModelForCausalLM.from_config(config)
+    before = plain.get_input_embeddings().weight.clone()
+    message = rf"\(model_type='moshi'\) has {size + 1} input-embedding rows but an LM head of {size}; <number_token>"
+    with pytest.raises(ValueError, match="wrap_pretrained_lm: MoshiForCausalLM " + message):
+        wrap_pretrained_lm(plain, tokenizer)
+    assert NUMBER_TOKEN not in tokenizer.get_vocab()
+    assert torch.equal(plain.get_input_embeddings().weight, before)

@@ -195,6 +195,23 @@ def build_around(
     return model
 
 
+def check_head_rows(function: str, model: PreTrainedModel, token_id: int) -> None:
+    """Refuses, before the tokenizer or the model is changed, an LM whose head has no row for `token_id` although its
+    input embeddings have one (so no resize would add it): Moshi's embeddings hold one row more than its head (its
+    initial token), Inkling-2's head is `unpadded_vocab_size` wide. The new token's row was set in the embeddings, then
+    the head's raised IndexError, with the token already added to the tokenizer."""
+    embeddings = model.get_input_embeddings()
+    head = model.get_output_embeddings()
+    rows = getattr(embeddings, "num_embeddings", None)
+    head_rows = getattr(head, "out_features", None)
+    if rows is not None and head_rows is not None and head_rows <= token_id < rows:
+        raise ValueError(
+            f"{function}: {type(model).__name__} (model_type={model.config.model_type!r}) has {rows} input-embedding "
+            f"rows but an LM head of {head_rows}; <number_token> would take id {token_id}, which the head has no row "
+            "for (it could never be generated), and resizing would not add one. Use another base."
+        )
+
+
 def wrap_pretrained_lm(
     language_model: str | os.PathLike | PreTrainedModel,
     tokenizer: str | os.PathLike | PreTrainedTokenizerBase | None = None,
@@ -264,6 +281,10 @@ def wrap_pretrained_lm(
             "states; DriveCode's number projector writes, and its number head reads, one width (OPT's "
             "word_embed_proj_dim, projected in and out, is that case). Use another base."
         )
+
+    check_head_rows(
+        "wrap_pretrained_lm", language_model, tokenizer.get_vocab().get(NUMBER_TOKEN, len(tokenizer))
+    )
 
     tokenizer_size = len(tokenizer)
     number_token_id = add_number_token(tokenizer)

@@ -54,6 +54,7 @@ __all__ = [
     "DriveCodeGenerationMixin",
     "DriveCodeTextStreamer",
     "drop_foreign_compiled_call",
+    "last_hidden_state_request",
     "number_values_need_checks",
     "step_number_values",
 ]
@@ -80,6 +81,20 @@ def _warn_token_identity_penalties(generation_config) -> None:
 # `output_hidden_states` as an index list (transformers' output capturing keeps only those layers): the number head
 # reads the wrapped LM's last hidden state, after its final norm.
 LAST_HIDDEN_STATE = [-1]
+
+
+def last_hidden_state_request(text_config) -> bool | list[int]:
+    """What to ask the wrapped LM (`output_hidden_states`) for its last hidden state: `LAST_HIDDEN_STATE`, or all of
+    them (`True`) for an LM whose output capture resolves -1 against fewer layer calls than it makes. transformers
+    5.27.1's Dory runs its recurrent layers `n_recurrent_loops` times and counts `num_hidden_layers`: `[-1]` kept a
+    middle layer's state and left the last None (the number path raised TypeError). With `True` the last is the
+    decoder's output, as for every LM."""
+    if (
+        getattr(text_config, "model_type", None) == "dory"
+        and getattr(text_config, "n_recurrent_loops", 1) != 1
+    ):
+        return True
+    return LAST_HIDDEN_STATE
 
 
 @dataclass
@@ -250,6 +265,12 @@ class DriveCodeGenerationMixin(GenerationMixin):
     def _has_number_loop(self) -> bool:
         # `text` embeds `<number_token>` as a word and has no number head: nothing to carry, stock behaviour.
         return self.config.uses_number_path
+
+    def _supports_default_dynamic_cache(self) -> bool:
+        # Asked by the stock `generate` (5.27.1: by class name) before it builds a `DynamicCache`: the wrapped LM's
+        # answer, since it runs on that cache. MiniMax's linear attention builds its own cache in its forward and
+        # refuses any other; asked of this wrapper's name, `generate` raised "MiniMax uses cache of its own".
+        return self.language_model._supports_default_dynamic_cache()
 
     # ----------------------------------------------------------------------------------------------------------
     # transformers 5.27.1 internals: `generate` dispatches greedy/sampling to `_sample`, beam search to
@@ -506,7 +527,10 @@ class DriveCodeGenerationMixin(GenerationMixin):
         else:
             model_forward = self.get_compiled_call(compile_config) if is_compiled else self.__call__
         step_kwargs_extra = (
-            {"output_number_predictions": False, "output_hidden_states": LAST_HIDDEN_STATE}
+            {
+                "output_number_predictions": False,
+                "output_hidden_states": last_hidden_state_request(config.text_config),
+            }
             if defer_head
             else {}
         )
@@ -726,7 +750,8 @@ class DriveCodeGenerationMixin(GenerationMixin):
             )
         model_inputs["inputs_embeds"] = inputs_embeds
         if output_hidden_states:
-            model_inputs["output_hidden_states"] = LAST_HIDDEN_STATE  # the head's input, and no other layer's
+            # the head's input, and no other layer's
+            model_inputs["output_hidden_states"] = last_hidden_state_request(self.config.text_config)
         return lm_forward(**model_inputs, return_dict=True)
 
     def _generation_number_values(

@@ -37,6 +37,7 @@ from .generation_drivecode import (
     LAST_HIDDEN_STATE,
     DriveCodeGenerationMixin,
     drop_foreign_compiled_call,
+    last_hidden_state_request,
     number_values_need_checks,
     step_number_values,
 )
@@ -98,6 +99,13 @@ def check_supported_base(text_config, where: str) -> None:
             "DriveCode's forward and its number-feeding generation use the LM's attention cache, which it has none "
             "of. Use an attention LM."
         )
+    if model_type == "cpmant":
+        # (its forward takes no inputs_embeds, and slices the cached prefix off the full input_ids itself: the wrap
+        # went through and every forward raised AttributeError "'NoneType' object has no attribute 'dtype'")
+        raise ValueError(
+            f"{where}: a cpmant base is not supported: its forward takes input_ids only (no inputs_embeds), and "
+            "DriveCode feeds the LM inputs_embeds (numbers in place). Use another base."
+        )
     hash_layers = [
         i for i, kind in enumerate(getattr(text_config, "mlp_layer_types", None) or ()) if kind == "hash_moe"
     ]
@@ -137,17 +145,20 @@ def _fp32_number_path(device_type: str) -> contextlib.AbstractContextManager:
     return contextlib.nullcontext()
 
 
-def _hidden_states_request(requested: bool | list[int] | None) -> bool | list[int]:
-    """What to ask the wrapped LM for: what the caller asked for, plus the last hidden state.
+def _hidden_states_request(
+    requested: bool | list[int] | None, last: bool | list[int] = LAST_HIDDEN_STATE
+) -> bool | list[int]:
+    """What to ask the wrapped LM for: what the caller asked for, plus the last hidden state (`last`: how this LM is
+    asked for it, `last_hidden_state_request`).
 
     An index list selects layers in transformers' output capturing: the other layers' states are not kept, so a
     forward that returns no hidden states holds no layer's activations beyond the last (at a long prefill, one
     `(batch, seq, d)` tensor per layer). An LM with its own `output_hidden_states` handling reads a non-empty
     list as True and returns all of them, from which `_select_hidden_states` keeps the requested ones.
     """
-    if requested is True:
+    if requested is True or last is True:
         return True
-    return sorted(set(requested or ()) | set(LAST_HIDDEN_STATE))
+    return sorted(set(requested or ()) | set(last))
 
 
 def _select_hidden_states(hidden_states: tuple, requested: bool | list[int] | None) -> tuple | None:
@@ -1040,13 +1051,24 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
             position_ids=position_ids,
             cache=cache,
             use_cache=use_cache,
-            output_hidden_states=_hidden_states_request(output_hidden_states),
+            output_hidden_states=_hidden_states_request(
+                output_hidden_states, last_hidden_state_request(self.config.text_config)
+            ),
             logits_to_keep=logits_to_keep,
             return_dict=True,
             **kwargs,
         )
         logits = outputs.logits
         last_hidden = outputs.hidden_states[-1]  # (batch, seq, d), after the LM's final norm
+        if last_hidden is None:
+            # (an LM whose output capture counts other layer calls than it makes, as Dory's looped layers do; see
+            # `last_hidden_state_request`: a TypeError in the number head before)
+            raise ValueError(
+                f"{type(self).__name__}: the wrapped {type(self.language_model).__name__} (model_type="
+                f"{self.config.text_config.model_type!r}) returned no last hidden state for output_hidden_states="
+                f"{LAST_HIDDEN_STATE} (its output capture counts other layers than it runs); the number head reads "
+                "that state, so this base is not supported."
+            )
         slice_indices = slice(-logits_to_keep, None) if isinstance(logits_to_keep, int) else logits_to_keep
 
         number_predictions = None
@@ -1088,9 +1110,11 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
             number_loss=number_loss,
             logits=logits,
             number_predictions=number_predictions,
-            cache=outputs.cache,
+            # (RecurrentGemma returns none: its attention layers fill the cache passed in, its recurrent layers
+            # keep their state on the modules; an AttributeError before)
+            cache=outputs.get("cache"),
             hidden_states=_select_hidden_states(outputs.hidden_states, output_hidden_states),
-            attentions=outputs.attentions,
+            attentions=outputs.get("attentions"),
         )
         return output if return_dict else output.to_tuple()
 
