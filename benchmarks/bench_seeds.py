@@ -129,7 +129,7 @@ def main(argv: list[str] | None = None) -> None:
                 f'--from-results {args.from_results}: not a `drivecode demo` results.json (no "arms")'
             )
     else:
-        from drivecode_hf.cli import _is_demo_output
+        from drivecode_hf.cli import _is_demo_output, check_demo_rerun
         from drivecode_hf.data.dataset_io import check_output_dir
         from drivecode_hf.demo import DemoSettings, run_demo
 
@@ -141,6 +141,7 @@ def main(argv: list[str] | None = None) -> None:
                 what="--output",
                 flag="--overwrite",
             )
+            check_demo_rerun(args.output, resume=args.resume, overwrite=args.overwrite)
         except FileExistsError as err:
             parser.error(str(err))
         settings = DemoSettings.tiny() if args.tiny else DemoSettings()

@@ -92,6 +92,12 @@ def main() -> None:
     )
     parser.add_argument("--resume", action="store_true")
     parser.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="write into --output even if it holds other files; without --resume: train the arm runs an earlier "
+        "call finished there again (replacing them)",
+    )
+    parser.add_argument(
         "--reuse-other-code",
         action="store_true",
         help="with --resume: reuse arm runs that other code made (as `drivecode demo --reuse-other-code`)",
@@ -121,7 +127,13 @@ def main() -> None:
             )
         overrides["normalization_transforms"] = {group: transform for group, _, transform in pairs}
     settings = with_overrides(DemoSettings(), **overrides)
-    run_demo(args.output, settings, resume=args.resume, reuse_other_code=args.reuse_other_code)
+    run_demo(
+        args.output,
+        settings,
+        resume=args.resume,
+        overwrite=args.overwrite,
+        reuse_other_code=args.reuse_other_code,
+    )
     print("\nEpisodes that did not finish cleanly (screening seeds):")
     print("\n".join(failures(Path(args.output))) or "  none")
 

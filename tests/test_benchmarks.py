@@ -163,6 +163,29 @@ def test_bench_seeds_into_a_folder_of_other_files_is_an_argparse_error(bench, ca
     assert (tmp_path / "notes.txt").read_text() == "mine"
 
 
+def test_bench_seeds_over_finished_arm_runs_takes_resume_or_overwrite(bench, capsys, monkeypatch, tmp_path):
+    # Before, a rerun without --resume trained every arm again over the runs an earlier call finished.
+    import drivecode_hf.demo as demo
+
+    seen = {}
+
+    def fake_run_demo(output, settings, **kwargs):
+        seen.update(kwargs)
+        raise SystemExit(0)
+
+    monkeypatch.setattr(demo, "run_demo", fake_run_demo)
+    (tmp_path / "work" / "arms" / "drivecode").mkdir(parents=True)
+    (tmp_path / "work" / "arms" / "drivecode.json").write_text("{}")
+    with pytest.raises(SystemExit) as exit_info:
+        bench("bench_seeds").main(["--tiny", "--output", str(tmp_path)])
+    assert exit_info.value.code == 2 and not seen
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and "holds 1 arm run(s)" in err and "pass --resume" in err, err
+    with pytest.raises(SystemExit):
+        bench("bench_seeds").main(["--tiny", "--overwrite", "--output", str(tmp_path)])
+    assert seen["overwrite"] is True and seen["resume"] is False
+
+
 def test_bench_vision_treats_every_cuda_device_as_cuda(bench):
     # It compared `device == "cuda"`: on "cuda:1" the timings were not synchronised and ran in fp32.
     bench_vision = bench("bench_vision")

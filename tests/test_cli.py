@@ -1353,11 +1353,57 @@ def test_demo_help_states_the_closed_loop_episodes_each_job_drives(capsys):
     assert f"default: {main_job}, {tiny} with --tiny)" in entry, entry
 
 
-def test_demo_with_too_few_episodes_for_a_test_split_is_one_line(tmp_path, capsys):
-    # Before: a RuntimeError traceback, exit 1, once the data was generated ("use more episodes").
+def test_demo_with_too_few_episodes_for_a_test_split_is_one_line(tmp_path, capsys, monkeypatch):
+    # Before: a RuntimeError traceback, exit 1, once the data was generated ("use more episodes"); then a line,
+    # still after the data was generated (work/data written). Now refused from highway.episode_splits first.
+    import drivecode_hf.data
+
+    def generate(*args, **kwargs):
+        raise AssertionError("the data was generated before the refusal")
+
+    monkeypatch.setattr(drivecode_hf.data, "generate_dataset", generate)
     assert main(["demo", "--tiny", "--episodes", "2", "--output", str(tmp_path / "demo")]) == 2
     line = _error_line(capsys)
-    assert "demo: 2 episodes (--episodes) over 2 scenarios gave" in line and "0 test samples" in line
+    assert "demo: 2 episodes (--episodes) over 2 scenarios give 2 train and 0 test episodes" in line
+    assert not (tmp_path / "demo" / "work").exists()
+
+
+def test_demo_refuses_to_train_again_over_finished_arm_runs_without_resume_or_overwrite(
+    monkeypatch, tmp_path, capsys
+):
+    # Before, `drivecode demo --output DIR` without --resume on an earlier output trained every arm again and
+    # replaced its saved runs without a word (hours of the main job's), while `train` asks --overwrite.
+    import drivecode_hf.demo as demo
+    from drivecode_hf.cli import build_parser, precheck
+
+    ran = []
+    monkeypatch.setattr(demo, "run_demo", lambda out, settings, **kwargs: ran.append(kwargs))
+    out = tmp_path / "out"
+    (out / "work" / "arms" / "text").mkdir(parents=True)
+    (out / "work" / "arms" / "drivecode").mkdir()
+    (out / "work" / "arms" / "drivecode.json").write_text("{}")  # a finished run: its result and its weights
+    (out / "work" / "arms" / "text.json").write_text("{}")
+    (out / "results.json").write_text('{"settings": {}, "arms": {}}')
+    argv = ["demo", "--tiny", "--output", str(out)]
+    assert main(argv) == 2
+    line = _error_line(capsys)
+    assert f"demo: {out} holds 2 arm run(s) an earlier call finished" in line and "drivecode, text" in line
+    assert "pass --resume to reuse" in line and "or --overwrite to train them all again" in line
+    assert precheck(build_parser().parse_args(argv), argv) == 2  # the launcher's check, before torch
+    assert "holds 2 arm run(s)" in _error_line(capsys)
+    assert not ran
+    for extra in (["--resume"], ["--overwrite"]):
+        assert precheck(build_parser().parse_args(argv + extra), argv + extra) is None
+        assert main(argv + extra) == 0
+    assert [(k["resume"], k["overwrite"]) for k in ran] == [(True, False), (False, True)]
+    # Runs without weights (a crash between) are no finished runs; nor does the vision demo read work/arms.
+    import drivecode_hf.vision_demo as vision_demo
+
+    monkeypatch.setattr(vision_demo, "run_vision_demo", lambda out, **kwargs: ran.append(out))
+    assert main(["demo", "--tiny", "--vision", "--output", str(out)]) == 0
+    for name in ("drivecode", "text"):
+        (out / "work" / "arms" / name).rmdir()
+    assert main(argv) == 0 and len(ran) == 4
 
 
 def test_demo_refuses_a_folder_of_other_files(monkeypatch, tmp_path, capsys):

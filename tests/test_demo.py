@@ -248,7 +248,7 @@ def test_resume_refuses_an_arm_run_made_by_other_code(tmp_path, capsys):
     assert f"1 saved arm run(s) in {other / 'arms'} were made by other code" in message
     assert "drivecode (drivecode_hf source 000000000000 -> " in message
     assert f"transformers 5.23.0 -> {now['transformers']}" in message
-    assert "without --resume" in message and "--reuse-other-code" in message
+    assert "with --overwrite instead of --resume" in message and "--reuse-other-code" in message
     assert (other / "arms" / "drivecode.json").is_file()  # refused before anything is replaced
     # Opted in, it is reused, and stderr says so.
     capsys.readouterr()
@@ -287,8 +287,14 @@ def test_resume_refuses_other_code_before_it_generates_the_data_again(tmp_path, 
     with pytest.raises(ValueError, match=r"1 saved arm run\(s\) .* were made by other code"):
         run_demo(tmp_path, tiny, progress=False, resume=True)
     assert {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()} == before
-    # Opted in (--reuse-other-code), or without --resume, it goes on to generate the data.
-    for kwargs in ({"resume": True, "reuse_other_code": True}, {}):
+    # Without --resume, the finished run is not trained again over without --overwrite (refused first too).
+    with pytest.raises(
+        FileExistsError, match=r"holds 1 arm run\(s\) an earlier call finished .* resume=True"
+    ):
+        run_demo(tmp_path, tiny, progress=False)
+    assert {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()} == before
+    # Opted in (--reuse-other-code), or with --overwrite, it goes on to generate the data.
+    for kwargs in ({"resume": True, "reuse_other_code": True}, {"overwrite": True}):
         with pytest.raises(AssertionError, match="generated before"):
             run_demo(tmp_path, tiny, progress=False, **kwargs)
 
@@ -516,7 +522,7 @@ def test_a_rerun_without_the_closed_loop_removes_the_earlier_runs_episode_plot(t
     tiny = replace(DemoSettings.tiny(), arms=("drivecode",), closed_loop_episodes=1, closed_loop_steps=4)
     run_demo(tmp_path, tiny, progress=False)
     assert (tmp_path / "episodes.png").is_file()
-    run_demo(tmp_path, replace(tiny, closed_loop_episodes=0), progress=False)
+    run_demo(tmp_path, replace(tiny, closed_loop_episodes=0), progress=False, overwrite=True)
     assert not (tmp_path / "episodes.png").exists() and (tmp_path / "trajectories.png").is_file()
 
 

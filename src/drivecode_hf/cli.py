@@ -1244,6 +1244,38 @@ def _is_demo_output(folder: Path) -> bool:
     )
 
 
+def saved_arm_runs(folder: str | os.PathLike) -> list[str]:
+    """The arm runs an earlier `drivecode demo` saved in `folder/work/arms/` (a `NAME.json` result beside its
+    `NAME/` weights, as `demo._run_arm` leaves a finished one): what `--resume` may reuse."""
+    arms = Path(folder) / "work" / "arms"
+    try:
+        return sorted(p.stem for p in arms.glob("*.json") if (arms / p.stem).is_dir())
+    except OSError:
+        return []
+
+
+def check_demo_rerun(
+    folder: str | os.PathLike,
+    resume: bool,
+    overwrite: bool,
+    flags: tuple[str, str] = ("--resume", "--overwrite"),
+) -> None:
+    """A demo output holding arm runs an earlier call finished is trained into again only with `--resume` (reuse
+    those that match) or `--overwrite` (train them all again, replacing them): without either, a call that forgot
+    `--resume` replaced hours of trained arms without a word (as `train` asks `--overwrite` for a finished run).
+    `flags`: the names of the two options in the message (`run_demo`'s parameters for a Python caller)."""
+    if resume or overwrite:
+        return
+    runs = saved_arm_runs(folder)
+    if runs:
+        shown = ", ".join(runs[:6]) + (", ..." if len(runs) > 6 else "")
+        raise FileExistsError(
+            f"demo: {folder} holds {len(runs)} arm run(s) an earlier call finished ({Path(folder) / 'work' / 'arms'}:"
+            f" {shown}); pass {flags[0]} to reuse those made with this call's settings, data and code (and train "
+            f"the rest), or {flags[1]} to train them all again (replacing them)"
+        )
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     if args.vision and args.extra_data:
         raise CLIError("--extra-data adds rows to the text demo's data; the --vision demo does not take it")
@@ -1263,6 +1295,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from .data.dataset_io import check_output_dir
 
     check_output_dir(_demo_output(args), overwrite=args.overwrite, owned=_is_demo_output, what="--output")
+    if not args.vision:
+        check_demo_rerun(args.output, resume=args.resume, overwrite=args.overwrite)
     if args.vision:
         from .vision_demo import run_vision_demo
 
@@ -1495,7 +1529,10 @@ def build_parser(suppress_defaults: dict[str, list[str]] | None = None) -> argpa
         help="new or empty folder, or an earlier demo's output (default for --vision: vision_demo_output)",
     )
     p.add_argument(
-        "--overwrite", action="store_true", help="write into --output even if it holds other files"
+        "--overwrite",
+        action="store_true",
+        help="write into --output even if it holds other files; without --resume: train the arm runs an earlier "
+        "call finished there again, replacing them (a folder holding such runs takes --resume or --overwrite)",
     )
     p.add_argument(
         "--jobs",
@@ -1594,6 +1631,8 @@ def precheck(args: argparse.Namespace, argv: list[str] | None = None) -> int | N
             check_output_dir(output, overwrite=args.overwrite, owned=owned, what=what)
             if args.command == "train":
                 _check_finished_run(args)
+            if args.command == "demo" and not args.vision:
+                check_demo_rerun(output, resume=args.resume, overwrite=args.overwrite)
     except (CLIError, OSError, ValueError) as err:
         return _user_error(args, err)
     return None

@@ -798,7 +798,8 @@ def _other_code_error(work: Path, other_code: dict[str, list[str]]) -> ValueErro
     return ValueError(
         f"demo --resume: {len(other_code)} saved arm run(s) in {work / 'arms'} were made by other code than "
         f"this call's: {_other_code_message(other_code)}. Reusing them would put figures of different code "
-        "into one table. Run again without --resume to train them again (replacing them), or add "
+        "into one table. Run again with --overwrite instead of --resume (run_demo(..., overwrite=True)) to train "
+        "them again (replacing them), or add "
         "--reuse-other-code (run_demo(..., reuse_other_code=True)) to reuse them anyway; results.json and "
         "results.md then name them"
     )
@@ -982,13 +983,24 @@ def run_demo(
     results), then `results.md`: an interruption leaves no checkpoint or plot beside results that do not describe
     it. With `resume=True`, saved runs made by other code are refused before the data is generated again.
     """
-    from .cli import _is_demo_output
+    from .cli import _is_demo_output, check_demo_rerun
     from .data.dataset_io import check_output_dir
+    from .data.highway import episode_splits
 
+    settings = settings or DemoSettings()
+    # Refused before anything is written or generated (it had been refused once the data was generated).
+    splits = episode_splits(settings.n_episodes, settings.scenarios, settings.seed, settings.test_fraction)
+    if not {"train", "test"} <= set(splits.values()):
+        raise ValueError(
+            f"demo: {settings.n_episodes} episodes (--episodes) over {len(settings.scenarios)} scenarios give "
+            f"{list(splits.values()).count('train')} train and {list(splits.values()).count('test')} test "
+            "episodes; use more episodes (every scenario needs two or more for a test split)"
+        )
     # (the CLI checked already; the benchmarks that call this did not)
     check_output_dir(
         output_dir, overwrite=overwrite, owned=_is_demo_output, what="output_dir", flag="overwrite=True"
     )
+    check_demo_rerun(output_dir, resume=resume, overwrite=overwrite, flags=("resume=True", "overwrite=True"))
     from .code_version import code_differences, code_fingerprint
     from .data import generate_dataset
     from .data.highway import sensitivity_probe_scenes, situation_counts
@@ -997,7 +1009,6 @@ def run_demo(
     from .evaluation.probe import probe_responses
     from .training.experiment import build_tokenizer
 
-    settings = settings or DemoSettings()
     if settings.train_seeds < 1:
         raise ValueError(f"demo: train_seeds must be >= 1, got {settings.train_seeds}")
     if reuse_other_code and not resume:
