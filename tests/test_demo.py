@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import subprocess
 import sys
@@ -125,6 +126,10 @@ def test_resume_reuses_the_finished_arm_runs_and_gives_the_same_tables(demo_dir:
     for arm in ("drivecode", "text", "xval"):
         for key in ("speed_rmse", "steer_rmse", "waypoint_l2", "parse_failures"):
             assert after["arms"][arm][key] == before["arms"][arm][key], (arm, key)
+        # (each run records the probe its answers are to: the probe generated again is the same)
+        saved = json.loads((demo_dir / "work" / "arms" / f"{arm}.json").read_text())
+        probe = hashlib.sha256((demo_dir / "work" / "probe.json").read_bytes()).hexdigest()
+        assert saved["probe_sha256"] == probe, arm
     assert (
         after["closed_loop"]["drivecode"]["driving_score"]
         == before["closed_loop"]["drivecode"]["driving_score"]
@@ -266,6 +271,28 @@ def test_resume_refuses_an_arm_run_made_by_other_code(tmp_path, capsys):
     _saved_run(redrive, "xval", code=older)
     with pytest.raises(ValueError, match="made by other code"):
         _arm_runs(redrive, replace(tiny, arms=("xval",), closed_loop_steps=3), [("xval", 0)], resume=True)
+
+
+def test_resume_does_not_pair_saved_probe_answers_with_other_probe_rows(tmp_path, monkeypatch):
+    # Before, the fingerprint did not cover probe.json: with --reuse-other-code, a run saved with other code's
+    # probe scenes was reused and its probe answers paired with this call's probe rows (caught only when the counts
+    # differed). Now a run records its probe's digest; one to another probe is trained again.
+    import drivecode_hf.demo as demo
+    from drivecode_hf.code_version import code_fingerprint
+
+    older = {**code_fingerprint(), "source_sha256": "0" * 64}
+    probe = json.dumps([{"prompt": "gap 8 m", "x": 8.0}])
+    digest = hashlib.sha256(probe.encode()).hexdigest()
+    tiny = replace(demo.DemoSettings.tiny(), arms=("drivecode", "text", "xval"), jobs=1)
+    tasks = [("drivecode", 0), ("text", 0), ("xval", 0)]
+    work = tmp_path / "work"
+    _saved_run(work, "drivecode", code=older, probe_sha256=digest)
+    _saved_run(work, "text", code=older, probe_sha256=hashlib.sha256(b"[]").hexdigest())
+    _saved_run(work, "xval", code=older)  # saved before runs recorded their probe: reused as before
+    (work / "probe.json").write_text(probe)
+    monkeypatch.setattr(demo, "_run_arm", lambda arm, *args: {"arm": arm, "trained": True})
+    runs = demo._arm_runs(work, tiny, tasks, resume=True, reuse_other_code=True)
+    assert [bool(runs[task].get("trained")) for task in tasks] == [False, True, False]
 
 
 def test_resume_refuses_other_code_before_it_generates_the_data_again(tmp_path, monkeypatch):

@@ -19,6 +19,7 @@ these 2-core machines). Owns orchestration and reporting only: data, models, met
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -293,7 +294,8 @@ def _run_arm(
         "progress": False,
     }
     result = generate_answers(model, processor, test, **gen)
-    probe_rows = json.loads((work / "probe.json").read_text())
+    probe_json = (work / "probe.json").read_bytes()
+    probe_rows = json.loads(probe_json)
     probe = generate_answers(model, processor, probe_samples(probe_rows), **gen) if probe_rows else None
     closed_loop = _drive_arm(model, processor, arm, settings)
     out = {
@@ -311,6 +313,8 @@ def _run_arm(
         "mean_tokens_per_sample": float(np.mean([len(f["input_ids"]) for f in features])),
         "fingerprint": fingerprint,
         "train_fingerprint": train_fingerprint,
+        # the probe its probe_texts answer: `--resume` does not pair them with other probe rows
+        "probe_sha256": hashlib.sha256(probe_json).hexdigest(),
         "code": code,  # what made it: `--resume` reuses it only with the same code
     }
     _write_arm_result(work, name, out)  # last
@@ -767,11 +771,18 @@ def _other_code_message(other: dict[str, list[str]]) -> str:
 
 
 def _saved_arm_runs(
-    work: Path, settings: DemoSettings, tasks: list[tuple[str, int]], data_files: dict, code: dict
+    work: Path,
+    settings: DemoSettings,
+    tasks: list[tuple[str, int]],
+    data_files: dict,
+    code: dict,
+    probe_sha256: str | None = None,
 ) -> tuple[dict, list, dict[str, list[str]]]:
     """The saved runs `--resume` would take for `tasks` with these data files' digests: those to reuse
     (task -> result), those to drive again (trained alike, other closed-loop settings) and, of both, those made by
-    other code than `code` (name -> `code_differences`)."""
+    other code than `code` (name -> `code_differences`). Given `probe_sha256` (of `work/probe.json`), a run whose
+    probe answers are to another probe (other code's probe scenes, recorded since runs record it) is none of
+    them: trained again, as a run on other data is (its answers had been paired with these probe rows)."""
     from .code_version import code_differences
 
     runs: dict[tuple[str, int], dict] = {}
@@ -783,6 +794,8 @@ def _saved_arm_runs(
             work, *task, fingerprint, arm_run_fingerprint(settings, data_files, *task, closed_loop=False)
         )
         if saved is None:
+            continue
+        if probe_sha256 is not None and saved.get("probe_sha256") not in (None, probe_sha256):
             continue
         changed = code_differences(saved.get("code"), code)
         if changed:
@@ -846,7 +859,11 @@ def _arm_runs(
     runs: dict[tuple[str, int], dict] = {}
     redrive: list[tuple[str, int]] = []
     if resume:
-        runs, redrive, other_code = _saved_arm_runs(work, settings, tasks, data_files, code)
+        try:
+            probe = hashlib.sha256((work / "probe.json").read_bytes()).hexdigest()
+        except FileNotFoundError:
+            probe = None
+        runs, redrive, other_code = _saved_arm_runs(work, settings, tasks, data_files, code, probe)
         if other_code and not reuse_other_code:
             raise _other_code_error(work, other_code)
         if other_code:
