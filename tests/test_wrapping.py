@@ -562,13 +562,28 @@ def _per_layer_embedding_configs(vocab_size: int) -> dict:
     }
 
 
+def _assert_refused_unchanged(plain, tokenizer, message: str, config) -> None:
+    """`wrap_pretrained_lm(plain, tokenizer)` raises `message` before the tokenizer or the model changes, and so does
+    `DriveCodeForCausalLM` built on the decoder `config`."""
+    from drivecode_hf import DriveCodeConfig
+
+    rows = plain.get_input_embeddings().num_embeddings
+    with pytest.raises(ValueError, match="wrap_pretrained_lm: " + message):
+        wrap_pretrained_lm(plain, tokenizer)
+    assert NUMBER_TOKEN not in tokenizer.get_vocab()
+    assert plain.get_input_embeddings().num_embeddings == rows
+    with pytest.raises(ValueError, match="DriveCodeForCausalLM: " + message):
+        DriveCodeForCausalLM(
+            DriveCodeConfig(text_config=config.to_dict(), number_token_id=len(tokenizer) - 1)
+        )
+
+
 @pytest.mark.parametrize("model_type", ["gemma3n_text", "gemma4_text"])
 def test_a_base_with_per_layer_embeddings_is_refused_before_the_tokenizer_or_model_changes(model_type):
     # Gemma-3n and Gemma-4 look their per-layer embeddings up from input_ids; DriveCode feeds inputs_embeds, which they
     # match back to tokens by comparing every position with the whole vocabulary. The wrap went through, text ran
     # (at batch x seq x vocab x d memory), and the first number raised deep inside transformers (Gemma-4: "It seems like
     # you tried to call `forward` from `inputs_embeds` without providing `input_ids`"; Gemma-3n: a size mismatch).
-    from drivecode_hf import DriveCodeConfig
 
     tokenizer = tiny_tokenizer()
     config = _per_layer_embedding_configs(len(tokenizer))[model_type]
@@ -576,22 +591,13 @@ def test_a_base_with_per_layer_embeddings_is_refused_before_the_tokenizer_or_mod
     message = (
         rf"a {model_type} base with per-layer embeddings \(hidden_size_per_layer_input=8\) is not supported"
     )
-    with pytest.raises(ValueError, match="wrap_pretrained_lm: " + message):
-        wrap_pretrained_lm(plain, tokenizer)
-    assert NUMBER_TOKEN not in tokenizer.get_vocab()
-    assert plain.get_input_embeddings().num_embeddings == len(tokenizer)
-    with pytest.raises(ValueError, match="DriveCodeForCausalLM: " + message):
-        DriveCodeForCausalLM(
-            DriveCodeConfig(text_config=config.to_dict(), number_token_id=len(tokenizer) - 1)
-        )
+    _assert_refused_unchanged(plain, tokenizer, message, config)
 
 
 def test_a_state_space_base_is_refused_before_the_tokenizer_or_model_changes():
     # Mamba, Mamba-2 and Falcon-Mamba keep `cache_params` and return no `cache` / `attentions`: the wrap went through
     # and every forward raised AttributeError "'MambaCausalLMOutput' object has no attribute 'attentions'".
     from transformers import FalconMambaConfig, Mamba2Config, MambaConfig
-
-    from drivecode_hf import DriveCodeConfig
 
     tokenizer = tiny_tokenizer()
     size = len(tokenizer)
@@ -612,12 +618,7 @@ def test_a_state_space_base_is_refused_before_the_tokenizer_or_model_changes():
     ):
         plain = AutoModelForCausalLM.from_config(config)
         message = rf"a {config.model_type} base \(a state-space model\) is not supported"
-        with pytest.raises(ValueError, match="wrap_pretrained_lm: " + message):
-            wrap_pretrained_lm(plain, tokenizer)
-        assert NUMBER_TOKEN not in tokenizer.get_vocab()
-        assert plain.get_input_embeddings().num_embeddings == size
-        with pytest.raises(ValueError, match="DriveCodeForCausalLM: " + message):
-            DriveCodeForCausalLM(DriveCodeConfig(text_config=config.to_dict(), number_token_id=size - 1))
+        _assert_refused_unchanged(plain, tokenizer, message, config)
 
 
 def _gemma3_composite_config(vocab_size: int):
@@ -667,7 +668,6 @@ def test_a_multimodal_model_loaded_as_a_causal_lm_is_refused_before_the_tokenize
 def test_an_lm_without_an_attention_cache_is_refused_before_the_tokenizer_or_model_changes(model_type):
     # RWKV keeps a recurrent `state`, OpenAI GPT and XLM no cache at all: the wrap went through and every forward raised
     # AttributeError "'RwkvCausalLMOutput' / 'CausalLMOutput' / 'MaskedLMOutput' object has no attribute 'cache'".
-    from drivecode_hf import DriveCodeConfig
 
     tokenizer = tiny_tokenizer()
     size = len(tokenizer)
@@ -678,12 +678,7 @@ def test_an_lm_without_an_attention_cache_is_refused_before_the_tokenizer_or_mod
     plain = AutoModelForCausalLM.from_config(config)
     kind = "a recurrent model" if model_type == "rwkv" else "an LM without a cache"
     message = rf"a {model_type} base \({kind}\) is not supported"
-    with pytest.raises(ValueError, match="wrap_pretrained_lm: " + message):
-        wrap_pretrained_lm(plain, tokenizer)
-    assert NUMBER_TOKEN not in tokenizer.get_vocab()
-    assert plain.get_input_embeddings().num_embeddings == size
-    with pytest.raises(ValueError, match="DriveCodeForCausalLM: " + message):
-        DriveCodeForCausalLM(DriveCodeConfig(text_config=config.to_dict(), number_token_id=size - 1))
+    _assert_refused_unchanged(plain, tokenizer, message, config)
 
 
 def _scaled_embedding_decoder(model_type: str, vocab_size: int):
@@ -712,19 +707,11 @@ def test_a_decoder_that_scales_its_embeddings_computes_the_pretrained_lm_on_text
 def test_an_mvp_base_that_scales_its_embeddings_is_refused_before_the_tokenizer_or_model_changes():
     # MvpDecoder multiplies by sqrt(d_model) only the rows it looks up from input_ids: fed inputs_embeds, the wrapped
     # model computed another function on text alone (logits 0.3 off the stock model's on a tiny random one).
-    from drivecode_hf import DriveCodeConfig
 
     tokenizer = tiny_tokenizer()
     plain = _scaled_embedding_decoder("mvp", len(tokenizer))
     message = r"an mvp base with scale_embedding=True is not supported"
-    with pytest.raises(ValueError, match="wrap_pretrained_lm: " + message):
-        wrap_pretrained_lm(plain, tokenizer)
-    assert NUMBER_TOKEN not in tokenizer.get_vocab()
-    assert plain.get_input_embeddings().num_embeddings == len(tokenizer)
-    with pytest.raises(ValueError, match="DriveCodeForCausalLM: " + message):
-        DriveCodeForCausalLM(
-            DriveCodeConfig(text_config=plain.config.to_dict(), number_token_id=len(tokenizer) - 1)
-        )
+    _assert_refused_unchanged(plain, tokenizer, message, plain.config)
     plain.config.scale_embedding = False  # (the released Mvp checkpoints' setting) wraps
     wrap_pretrained_lm(plain, tokenizer)
 
@@ -732,7 +719,6 @@ def test_an_mvp_base_that_scales_its_embeddings_is_refused_before_the_tokenizer_
 def test_a_base_with_hash_routed_experts_is_refused_before_the_tokenizer_or_model_changes():
     # DeepSeek-V4's hash router looks each token's experts up by its id: fed inputs_embeds (input_ids None), the wrapped
     # model raised AttributeError "'NoneType' object has no attribute 'reshape'" at every forward.
-    from drivecode_hf import DriveCodeConfig
 
     tokenizer = tiny_tokenizer()
     config = AutoConfig.for_model("deepseek_v4", vocab_size=len(tokenizer), hidden_size=32, intermediate_size=64,
@@ -741,14 +727,7 @@ def test_a_base_with_hash_routed_experts_is_refused_before_the_tokenizer_or_mode
                                   mlp_layer_types=["hash_moe", "moe"])  # fmt: skip
     plain = AutoModelForCausalLM.from_config(config)
     message = r"a deepseek_v4 base with hash-routed MoE layers \(mlp_layer_types 'hash_moe' at layers \[0\]\)"
-    with pytest.raises(ValueError, match="wrap_pretrained_lm: " + message):
-        wrap_pretrained_lm(plain, tokenizer)
-    assert NUMBER_TOKEN not in tokenizer.get_vocab()
-    assert plain.get_input_embeddings().num_embeddings == len(tokenizer)
-    with pytest.raises(ValueError, match="DriveCodeForCausalLM: " + message):
-        DriveCodeForCausalLM(
-            DriveCodeConfig(text_config=config.to_dict(), number_token_id=len(tokenizer) - 1)
-        )
+    _assert_refused_unchanged(plain, tokenizer, message, config)
 
 
 def test_a_base_whose_embeddings_and_hidden_states_differ_in_width_is_refused_before_the_tokenizer_or_model_changes():
@@ -881,21 +860,14 @@ def test_number_aware_generate_on_a_base_with_its_own_cache_or_loops(model_type)
 
 def test_a_cpmant_base_is_refused_before_the_tokenizer_or_model_changes():
     # CPM-Ant's forward takes no inputs_embeds: the wrap went through and every forward raised AttributeError.
-    from drivecode_hf import DriveCodeConfig
 
     tokenizer = tiny_tokenizer()
     size = len(tokenizer)
     config = AutoConfig.for_model("cpmant", vocab_size=size, hidden_size=32, num_attention_heads=4, dim_head=8,
                                   dim_ff=64, num_hidden_layers=1)  # fmt: skip
     plain = AutoModelForCausalLM.from_config(config)
-    embeddings = plain.get_input_embeddings().num_embeddings
     message = r"a cpmant base is not supported: its forward takes input_ids only"
-    with pytest.raises(ValueError, match="wrap_pretrained_lm: " + message):
-        wrap_pretrained_lm(plain, tokenizer)
-    assert NUMBER_TOKEN not in tokenizer.get_vocab()
-    assert plain.get_input_embeddings().num_embeddings == embeddings
-    with pytest.raises(ValueError, match="DriveCodeForCausalLM: " + message):
-        DriveCodeForCausalLM(DriveCodeConfig(text_config=config.to_dict(), number_token_id=size - 1))
+    _assert_refused_unchanged(plain, tokenizer, message, config)
 
 
 def test_a_base_whose_head_has_no_row_for_the_new_token_is_refused_before_the_tokenizer_or_model_changes():
