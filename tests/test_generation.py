@@ -141,7 +141,8 @@ def test_cached_decode_steps_skip_the_wrapper_forward(base, mode):
             hook.remove()
     assert out.sequences.shape[1] == ids.shape[0] + 6
     # Cached: the wrapper's forward at the prefill only, the LM at every step; uncached: the forward at every step.
-    assert len(wrapper_calls) == 1 + 6 and len(lm_calls) == 6 + 6
+    # (Plus, once, the first forward's one-token call of the LM that checks the hook on its decoder.)
+    assert len(wrapper_calls) == 1 + 6 and len(lm_calls) == 1 + 6 + 6
     assert torch.equal(out.sequences, uncached.sequences)
 
 
@@ -161,26 +162,26 @@ def test_the_wrapped_lm_keeps_only_the_hidden_states_asked_for(base):
     hook = model.language_model.register_forward_hook(record, with_kwargs=True)
     try:
         with torch.no_grad():
-            plain = model(input_ids=ids[None], number_values=vals[None])
+            plain = model(input_ids=ids[None], number_values=vals[None])  # (after the decoder hook's check)
             first = model(input_ids=ids[None], number_values=vals[None], output_hidden_states=[0])
             every = model(input_ids=ids[None], number_values=vals[None], output_hidden_states=True)
         out = generate(model, ids[None], vals[None], steps=(3,), new=5, eos_token_id=None)
     finally:
         hook.remove()
     layers = model.config.text_config.num_hidden_layers
-    only_last = [False] * layers + [True]
-    assert kept[0] == ([-1], only_last) and plain.hidden_states is None
-    assert kept[1] == ([-1, 0], [True] + [False] * (layers - 1) + [True])
+    # The first forward checks, with a one-token call of the LM (kept[0]), that a forward hook on the LM's decoder
+    # catches the tensor its output head reads; from then on a forward that returns no hidden states asks the LM
+    # for none (the head's input comes from that hook), and transformers installs no capture hook on its layers.
+    assert kept[0] == (None, None) and kept[1] == (False, None) and plain.hidden_states is None
+    assert kept[2] == ([-1, 0], [True] + [False] * (layers - 1) + [True])
     assert [h is not None for h in first.hidden_states] == [True] + [False] * layers  # as asked: layer 0 only
-    assert kept[2] == (True, [True] * (layers + 1)) and len(every.hidden_states) == layers + 1
+    assert kept[3] == (True, [True] * (layers + 1)) and len(every.hidden_states) == layers + 1
     torch.testing.assert_close(first.logits, plain.logits)
     torch.testing.assert_close(every.logits, plain.logits)
-    # generate: the prefill (the forward) keeps the last layer only, and so does the first cached decode step (the
-    # LM itself), which checks that a forward hook on the LM's decoder catches that very tensor; the later steps
-    # ask for no hidden state (their head input comes from that hook), and the hook is gone afterwards.
-    assert kept[3:] == [([-1], only_last)] * 2 + [(None, None)] * 3
+    # generate: neither the prefill (the forward) nor the cached decode steps (the LM itself) ask for hidden states.
+    assert kept[4:] == [(False, None)] + [(None, None)] * 4
     decoder = model.language_model.get_decoder()
-    assert decoder is not model.language_model and not decoder._forward_hooks
+    assert decoder is not model.language_model and len(decoder._forward_hooks) == 1
     # ... and the head's values come out as with the hidden states asked for at every step (the forced number at
     # step 3, produced from the hook's tensor).
     asked = generate(
@@ -193,12 +194,14 @@ def test_the_wrapped_lm_keeps_only_the_hidden_states_asked_for(base):
 
 def test_decode_steps_ask_for_the_last_hidden_state_when_the_decoder_hook_cannot_give_it():
     # An LM whose `get_decoder()` is not the module that produces its last hidden state (here: a module it never
-    # calls): the first direct step sees that the hook caught nothing, drops it, and every step asks the LM for
-    # `hidden_states[-1]` as before. Same values either way.
-    model = tiny_model("llama")
+    # calls): the first forward's check (a one-token call, asked[0]) sees that the hook caught nothing and drops it,
+    # and every step asks the LM for `hidden_states[-1]` as before. Same values either way.
     items = prompts()
     input_ids, number_values, attention_mask = left_pad(items)
-    reference = generate(model, input_ids, number_values, attention_mask=attention_mask, eos_token_id=None)
+    reference = generate(
+        tiny_model("llama"), input_ids, number_values, attention_mask=attention_mask, eos_token_id=None
+    )
+    model = tiny_model("llama")
     stray = torch.nn.Identity()
     model.language_model.get_decoder = lambda: stray
     asked = []
@@ -210,7 +213,7 @@ def test_decode_steps_ask_for_the_last_hidden_state_when_the_decoder_hook_cannot
         out = generate(model, input_ids, number_values, attention_mask=attention_mask, eos_token_id=None)
     finally:
         hook.remove()
-    assert asked == [[-1]] * 6 and not stray._forward_hooks
+    assert asked == [None] + [[-1]] * 6 and not stray._forward_hooks
     assert torch.equal(out.sequences, reference.sequences)
     torch.testing.assert_close(out.number_values, reference.number_values, equal_nan=True)
 
@@ -464,6 +467,9 @@ def test_every_forward_carries_its_precomputed_signature():
 def test_fed_back_value_is_the_head_prediction(base):
     model = tiny_model(base)
     (ids, vals), *_ = prompts()
+    model(
+        input_ids=ids[None], number_values=vals[None]
+    )  # (the first forward's check of the decoder hook, done)
     head_out, projector_in, lm_embeds = [], [], []
     hooks = [
         # The prefill's head output is (batch, seq); a deferred decode step's is (batch,): keep the last position.

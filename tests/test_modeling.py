@@ -179,6 +179,7 @@ def test_a_train_step_issues_only_the_number_paths_ops_beyond_stock(pairs):
         pair_ids = torch.where(ids == NUMBER_TOKEN_ID, 0, -1)
         pair_ids[0, 9] = pair_ids[1, 2] = -1
     batch = dict(input_ids=ids, number_values=values, number_pair_ids=pair_ids, labels=ids)
+    model(**batch)  # (the first forward's one-token check of the hook on the LM's decoder, once per model)
     ours = _aten_ops(lambda: model(**batch).loss.backward())
     stock = _aten_ops(lambda: model.language_model(input_ids=ids, labels=ids).loss.backward())
     # Measured 278 (scalars) and 404 (pairs) on transformers 5.27.1 / torch 2.13; 294 and 420 when the projector's
@@ -187,6 +188,36 @@ def test_a_train_step_issues_only_the_number_paths_ops_beyond_stock(pairs):
     # bool masks (a cast to long inside), the weights of 1 multiplied (a cast and a backward node), the shifted
     # labels were copied to a contiguous tensor and the head read an alias of the last hidden state.
     assert ours - stock <= (278 if not pairs else 404), ours - stock
+
+
+def test_the_forward_takes_the_last_hidden_state_from_a_hook_on_the_decoder(base):
+    # transformers 5.27.1 captures `output_hidden_states` with a forward hook on every decoder layer and attention
+    # module, installed for good at the first request, which every later call of the LM runs (the stock LM, never
+    # asked, has none). The forward asked for `[-1]` at every call; it now reads the decoder's `last_hidden_state`
+    # from one hook on the decoder, checked once by a one-token call that leaves the random state as it was.
+    model = tiny_model(
+        base
+    ).train()  # (GPT-2's dropout on: the same masks below only if the check kept the state)
+    ids, values = number_batch()
+    batch = dict(input_ids=ids, number_values=values, labels=ids)
+    torch.manual_seed(0)
+    first = model(**batch)
+    torch.manual_seed(0)
+    again = model(**batch)
+    assert torch.equal(first.loss, again.loss) and torch.equal(
+        first.number_predictions, again.number_predictions
+    )
+    hooked = [module for module in model.language_model.modules() if module._forward_hooks]
+    assert hooked == [model.get_decoder()]
+    model.eval()
+    with torch.no_grad():
+        plain = model(**batch)
+        asked = model(**batch, output_hidden_states=[-1])
+    assert plain.hidden_states is None
+    assert torch.equal(plain.number_predictions, model.predict_numbers(asked.hidden_states[-1]))
+    assert torch.equal(plain.number_predictions, asked.number_predictions) and torch.equal(
+        plain.loss, asked.loss
+    )
 
 
 def test_exact_waypoint_hit_has_finite_gradient():

@@ -146,17 +146,38 @@ _DECODE_VALUES_TRUSTED: contextvars.ContextVar[bool] = contextvars.ContextVar(
 )
 
 
-# Where the loop running in this context wants the wrapped LM's last hidden state: `[tensor]` while an eager
-# DriveCode loop runs (see `_keep_last_hidden_state`), None elsewhere, so that concurrent loops on one model keep
-# their own.
-_LAST_HIDDEN_STATE_SINK: contextvars.ContextVar[list | None] = contextvars.ContextVar(
-    "drivecode_last_hidden_state", default=None
-)
+class _LastHiddenStateSink:
+    """Where the forward or loop running in this context wants the wrapped LM's last hidden state (`[tensor]`, filled
+    by `_keep_last_hidden_state`), None elsewhere: a context variable, so that concurrent calls on one model keep
+    their own, and, while compiling or exporting (which cannot trace a context variable), an attribute set within the
+    graph (as transformers' own output capture does; a value set outside a graph reads as None inside it)."""
+
+    def __init__(self) -> None:
+        self._context = contextvars.ContextVar("drivecode_last_hidden_state", default=None)
+        self._in_graph = None
+
+    def get(self) -> list | None:
+        return self._in_graph if torch.compiler.is_compiling() else self._context.get()
+
+    def set(self, sink: list | None):
+        if torch.compiler.is_compiling():
+            self._in_graph = sink
+            return None
+        return self._context.set(sink)
+
+    def reset(self, token) -> None:
+        if token is None:
+            self._in_graph = None
+        else:
+            self._context.reset(token)
+
+
+_LAST_HIDDEN_STATE_SINK = _LastHiddenStateSink()
 
 
 def _keep_last_hidden_state(module: nn.Module, args: tuple, output: Any) -> None:
-    """Forward hook on the wrapped LM's decoder: keeps its output's `last_hidden_state` for the loop running in
-    this context (a no-op in any other call)."""
+    """Forward hook on the wrapped LM's decoder: keeps its output's `last_hidden_state` for the forward or loop
+    running in this context (a no-op in any other call)."""
     sink = _LAST_HIDDEN_STATE_SINK.get()
     if sink is not None:
         sink[0] = getattr(output, "last_hidden_state", None)
@@ -481,11 +502,19 @@ class DriveCodeGenerationMixin(GenerationMixin):
         # `CompileConfig._compile_all_devices` elsewhere. The prefill stays eager, as in the stock loop.
         is_compiled = self._valid_auto_compile_criteria(model_kwargs, generation_config)
 
+        # A compiled loop's decode steps ask the LM for its last hidden state, and so does its (eager) prefill, so
+        # that transformers installs its capture hooks outside the graph (an eager forward takes that state from a
+        # hook on the decoder and installs none; see `_hooked_decoder`).
+        ask_at_prefill = is_compiled and model_kwargs.get("output_hidden_states") is None
+        if ask_at_prefill:
+            model_kwargs["output_hidden_states"] = last_hidden_state_request(self.config.text_config)
         # transformers 5.27.1: `_prefill` slices the prompt when restarting from a cache; `prepare_inputs_for_
         # generation` slices `number_values` to the same positions. The prefill checks the prompt's values.
         outputs = self._prefill(
             input_ids, generation_config, model_kwargs, is_first_iteration=not generation_config.is_assistant
         )
+        if ask_at_prefill:
+            del model_kwargs["output_hidden_states"]
         prefill_consumed = False
         # From here on the loop holds the values itself and gives each step its own; `number_pair_ids` (a training
         # input the processor returns) served the prefill only. The values each step chooses, one `(batch,)` column
@@ -526,14 +555,8 @@ class DriveCodeGenerationMixin(GenerationMixin):
             model_forward = self.__call__
         else:
             model_forward = self.get_compiled_call(compile_config) if is_compiled else self.__call__
-        step_kwargs_extra = (
-            {
-                "output_number_predictions": False,
-                "output_hidden_states": last_hidden_state_request(config.text_config),
-            }
-            if defer_head
-            else {}
-        )
+        # (The forward leaves the head's input, the LM's last hidden state, in the loop's sink.)
+        step_kwargs_extra = {"output_number_predictions": False} if defer_head else {}
         # A compiled forward keeps one signature (values always given), so that it compiles once.
         skip_word_values = may_skip_values and (direct_steps or not is_compiled)
         step_has_number = True
@@ -542,16 +565,11 @@ class DriveCodeGenerationMixin(GenerationMixin):
         # the word and picking with `where` (with the projector on a 2-D column: 14 aten ops a number instead of 26;
         # the same values, up to `project_numbers`' last bit).
         step_only_numbers = False
-        # An eager direct step reads the head's input from a forward hook on the LM's decoder instead of asking for
-        # `output_hidden_states`, whose capture runs a hook on every layer (~1.5% of a tiny model's step in
-        # instructions). The first direct step asks for both and keeps the hook only if it caught the very tensor
-        # `hidden_states[-1]` is (transformers' output capture puts the decoder's `last_hidden_state` there);
-        # otherwise every step keeps asking. A compiled step keeps asking: in its graph that costs nothing.
-        sink, decoder_hook = [None], None
-        if defer_head and not is_compiled:
-            decoder = self.language_model.get_decoder()
-            if decoder is not self.language_model:
-                decoder_hook = decoder.register_forward_hook(_keep_last_hidden_state)
+        # An eager direct step reads the head's input from the forward hook on the LM's decoder that the eager
+        # prefill (the forward) checked (`_hooked_decoder`) instead of asking for `output_hidden_states`, whose
+        # capture runs a hook on every layer (~1.5% of a tiny model's step in instructions); without that hook every
+        # step asks. A compiled step asks: in its graph that costs nothing.
+        sink = [None]
         ask_hidden_states, first_decode_step = defer_head, True
         sink_token = _LAST_HIDDEN_STATE_SINK.set(sink)
         step_hidden = None
@@ -570,6 +588,10 @@ class DriveCodeGenerationMixin(GenerationMixin):
                                 model_inputs.get(name) is not None for name in _WRAPPER_ONLY_INPUTS
                             )
                             first_decode_step = False
+                            if (
+                                ask_hidden_states and not is_compiled
+                            ):  # (the prefill has set it up, if it can be)
+                                ask_hidden_states = self._hooked_decoder() is None
                     if direct_steps:
                         outputs = self._direct_decode_step(
                             model_inputs,
@@ -581,11 +603,6 @@ class DriveCodeGenerationMixin(GenerationMixin):
                             embeddings_dtype,
                             project_numbers,
                         )
-                        if decoder_hook is not None and ask_hidden_states:  # the first direct step
-                            ask_hidden_states = outputs.hidden_states[-1] is not sink[0]
-                            if ask_hidden_states:
-                                decoder_hook.remove()
-                                decoder_hook = None
                         # Taken now: a logits processor or stopping criterion that calls the model (classifier-free
                         # guidance does) would run the hook again before the head reads it.
                         step_hidden = sink[0]
@@ -605,6 +622,7 @@ class DriveCodeGenerationMixin(GenerationMixin):
                             outputs = model_forward(**{**model_inputs, **step_kwargs_extra}, return_dict=True)
                         finally:
                             _DECODE_VALUES_TRUSTED.reset(trusted)
+                        step_hidden = sink[0]
                 prefill_consumed = True
                 model_kwargs = self._update_model_kwargs_for_generation(
                     outputs, model_kwargs, is_encoder_decoder=False
@@ -690,8 +708,6 @@ class DriveCodeGenerationMixin(GenerationMixin):
                 sink[0] = step_hidden = None
         finally:
             _LAST_HIDDEN_STATE_SINK.reset(sink_token)
-            if decoder_hook is not None:
-                decoder_hook.remove()
 
         if streamer is not None:
             streamer.end()

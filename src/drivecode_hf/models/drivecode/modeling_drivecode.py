@@ -34,8 +34,10 @@ from transformers.utils.deprecation import deprecate_kwarg
 
 from .configuration_drivecode import DriveCodeConfig, text_embedding_size
 from .generation_drivecode import (
+    _LAST_HIDDEN_STATE_SINK,
     LAST_HIDDEN_STATE,
     DriveCodeGenerationMixin,
+    _keep_last_hidden_state,
     drop_foreign_compiled_call,
     last_hidden_state_request,
     number_values_need_checks,
@@ -172,6 +174,14 @@ def _select_hidden_states(hidden_states: tuple, requested: bool | list[int] | No
         return hidden_states
     kept = {index % len(hidden_states) for index in requested}
     return tuple(state if index in kept else None for index, state in enumerate(hidden_states))
+
+
+def _random_state_kept(device: torch.device) -> contextlib.AbstractContextManager:
+    """The random state of the CPU and of every device of `device`'s type restored on exit."""
+    if device.type == "cpu":
+        return torch.random.fork_rng(devices=[])
+    count = getattr(torch, device.type).device_count()
+    return torch.random.fork_rng(devices=list(range(count)), device_type=device.type)
 
 
 def gelu_native(x: torch.Tensor) -> torch.Tensor:
@@ -1045,30 +1055,62 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
 
         if output_attentions:
             kwargs["output_attentions"] = True
-        outputs = self.language_model(
-            inputs_embeds=inputs_embeds,
-            attention_mask=attention_mask,
-            position_ids=position_ids,
-            cache=cache,
-            use_cache=use_cache,
-            output_hidden_states=_hidden_states_request(
-                output_hidden_states, last_hidden_state_request(self.config.text_config)
-            ),
-            logits_to_keep=logits_to_keep,
-            return_dict=True,
-            **kwargs,
+        # The number head's input, the LM's last hidden state: from the hook on its decoder when it has one (eager
+        # calls that return no hidden states), else asked for (`_hooked_decoder`). The DriveCode loop's prefill
+        # takes it from the loop's sink.
+        compiling = torch.compiler.is_compiling()
+        hooked = (
+            not output_hidden_states
+            and self._hooked_decoder(None if compiling else inputs_embeds) is not None
         )
-        logits = outputs.logits
-        last_hidden = outputs.hidden_states[-1]  # (batch, seq, d), after the LM's final norm
-        if last_hidden is None:
-            # (an LM whose output capture counts other layer calls than it makes, as Dory's looped layers do; see
-            # `last_hidden_state_request`: a TypeError in the number head before)
-            raise ValueError(
-                f"{type(self).__name__}: the wrapped {type(self.language_model).__name__} (model_type="
-                f"{self.config.text_config.model_type!r}) returned no last hidden state for output_hidden_states="
-                f"{LAST_HIDDEN_STATE} (its output capture counts other layers than it runs); the number head reads "
-                "that state, so this base is not supported."
+        if hooked:
+            outer_sink = _LAST_HIDDEN_STATE_SINK.get()
+            sink = [None]
+            sink_token = _LAST_HIDDEN_STATE_SINK.set(sink)
+        try:
+            outputs = self.language_model(
+                inputs_embeds=inputs_embeds,
+                attention_mask=attention_mask,
+                position_ids=position_ids,
+                cache=cache,
+                use_cache=use_cache,
+                output_hidden_states=False
+                if hooked
+                else _hidden_states_request(
+                    output_hidden_states, last_hidden_state_request(self.config.text_config)
+                ),
+                logits_to_keep=logits_to_keep,
+                return_dict=True,
+                **kwargs,
             )
+        finally:
+            if hooked:
+                _LAST_HIDDEN_STATE_SINK.reset(sink_token)
+        logits = outputs.logits
+        if hooked:
+            last_hidden = sink[0]  # (batch, seq, d), after the LM's final norm
+            if last_hidden is None:  # (its decoder replaced since: checked again at the next call)
+                self.__dict__.pop("_decoder_hook", None)
+                raise RuntimeError(
+                    f"{type(self).__name__}: the hook on the wrapped LM's decoder caught no last_hidden_state for the "
+                    "number head; was the decoder replaced after the first forward? The next call checks the LM's "
+                    "decoder again."
+                )
+            if outer_sink is not None:
+                outer_sink[0] = last_hidden
+        else:
+            last_hidden = outputs.hidden_states[-1]  # (batch, seq, d), after the LM's final norm
+            if last_hidden is None:
+                # (an LM whose output capture counts other layer calls than it makes, as Dory's looped layers do; see
+                # `last_hidden_state_request`: a TypeError in the number head before)
+                raise ValueError(
+                    f"{type(self).__name__}: the wrapped {type(self.language_model).__name__} (model_type="
+                    f"{self.config.text_config.model_type!r}) returned no last hidden state for output_hidden_states="
+                    f"{LAST_HIDDEN_STATE} (its output capture counts other layers than it runs); the number head reads "
+                    "that state, so this base is not supported."
+                )
+            if (outer_sink := _LAST_HIDDEN_STATE_SINK.get()) is not None:
+                outer_sink[0] = last_hidden
         slice_indices = slice(-logits_to_keep, None) if isinstance(logits_to_keep, int) else logits_to_keep
 
         number_predictions = None
@@ -1117,6 +1159,57 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
             attentions=outputs.get("attentions"),
         )
         return output if return_dict else output.to_tuple()
+
+    def _hooked_decoder(self, probe_like: torch.Tensor | None = None) -> nn.Module | None:
+        """The wrapped LM's decoder when a forward hook on it gives the number head its input (the decoder's
+        `last_hidden_state`: the LM's last hidden state, after its final norm, which transformers' output capture
+        returns as `hidden_states[-1]`), else None, and the forward asks the LM for `output_hidden_states`. In
+        transformers 5.27.1 the first such request installs a capture hook on every layer and attention module of
+        the LM for good, which every later call of the LM runs (train steps, decode steps; the stock LM has none).
+
+        Set up once per wrapped LM, at its first eager forward (`probe_like`: that forward's `inputs_embeds`): the
+        hook is registered, and a one-token call of the LM (no gradient, no cache, the random state restored)
+        checks that it catches the very tensor the LM's output head reads; if not, the hook is removed.
+        """
+        language_model = self.language_model
+        known = self.__dict__.get("_decoder_hook")  # (a plain attribute: a module here would be a submodule)
+        if known is not None and known[0] is language_model:
+            return known[1]
+        if probe_like is None:
+            return None
+        decoder, head = language_model.get_decoder(), language_model.get_output_embeddings()
+        checked = None
+        if isinstance(decoder, nn.Module) and decoder is not language_model and head is not None:
+            hook = decoder.register_forward_hook(_keep_last_hidden_state)
+            read, sink = [], [None]
+            head_hook = head.register_forward_pre_hook(
+                lambda module, args: read.append(args[0] if args else None)
+            )
+            sink_token = _LAST_HIDDEN_STATE_SINK.set(sink)
+            try:
+                with torch.no_grad(), _random_state_kept(probe_like.device):
+                    language_model(
+                        inputs_embeds=probe_like[:1, :1].detach(), use_cache=False, return_dict=True
+                    )
+            except Exception:  # (an LM that cannot run the probe is asked instead, as before)
+                sink[0] = None
+            finally:
+                _LAST_HIDDEN_STATE_SINK.reset(sink_token)
+                head_hook.remove()
+            caught = sink[0]
+            same = (
+                len(read) == 1
+                and isinstance(read[0], torch.Tensor)
+                and isinstance(caught, torch.Tensor)
+                and caught.shape[:2] == (1, 1)
+                and read[0].untyped_storage().data_ptr() == caught.untyped_storage().data_ptr()
+            )
+            if same:
+                checked = decoder
+            else:
+                hook.remove()
+        self.__dict__["_decoder_hook"] = (language_model, checked)
+        return checked
 
     def predict_numbers(self, hidden_states: torch.Tensor) -> torch.Tensor:
         """The number head's value at each position of `hidden_states` `(..., d)` (the LM's last layer, after its
