@@ -25,6 +25,43 @@ def _torchrun(*args: str) -> list[str]:
             "--master_addr=127.0.0.1", "--no-python", sys.executable, *args]  # fmt: skip
 
 
+# What every worker below starts with (`_worker_script`): its imports, the run's folder and pad token id (its
+# arguments), one thread, and the features the test wrote.
+_WORKER_PREAMBLE = """
+import json, sys, warnings
+import datasets
+import torch
+from transformers import TrainerCallback, TrainingArguments
+from drivecode_hf import DriveCodeForCausalLM
+from drivecode_hf.models.drivecode.collator_drivecode import DriveCodeDataCollator
+from drivecode_hf.training.trainer import DriveCodeTrainer
+
+folder, pad_token_id = sys.argv[1], int(sys.argv[2])
+torch.set_num_threads(1)
+features = json.loads(open(f"{folder}/features.json").read())
+"""
+
+
+def _worker_script(folder: Path, worker_source: str) -> Path:
+    """`worker_source` after `_WORKER_PREAMBLE`, written to `folder / "worker.py"`."""
+    worker = folder / "worker.py"
+    worker.write_text(textwrap.dedent(_WORKER_PREAMBLE) + textwrap.dedent(worker_source))
+    return worker
+
+
+def _assert_same_gradients(got: list, expected: list, what) -> None:
+    """A worker's gradients (flat lists, None for a parameter the loss does not use) equal `expected`'s."""
+    import torch
+    from _helpers_subprocess import CROSS_PROCESS_TOLERANCE
+
+    assert [g is None for g in got] == [e is None for e in expected], what
+    for k, (g, e) in enumerate(zip(got, expected)):
+        if e is not None:
+            torch.testing.assert_close(
+                torch.tensor(g), e.flatten(), **CROSS_PROCESS_TOLERANCE, msg=f"{what}: {k}"
+            )
+
+
 def _tiny_run(
     tmp_path: Path,
     worker_source: str,
@@ -57,8 +94,7 @@ def _tiny_run(
     build_model(processor, "drivecode", size, seed=0).save_pretrained(tmp_path / "model")
     features = encode_samples(processor, samples)
     (tmp_path / "features.json").write_text(json.dumps(features))
-    worker = tmp_path / "worker.py"
-    worker.write_text(textwrap.dedent(worker_source))
+    worker = _worker_script(tmp_path, worker_source)
     env = dict(os.environ, OMP_NUM_THREADS="1", HF_HUB_OFFLINE="1", HF_DATASETS_OFFLINE="1")
     if import_tests:
         env["PYTHONPATH"] = os.pathsep.join([str(Path(__file__).parent), env.get("PYTHONPATH", "")])
@@ -112,17 +148,6 @@ def test_two_process_ddp_replicas_stay_in_sync(tmp_path: Path):
 
 
 _EVAL_WORKER = """
-import json, sys, warnings
-import datasets
-import torch
-from transformers import TrainingArguments
-from drivecode_hf import DriveCodeForCausalLM
-from drivecode_hf.models.drivecode.collator_drivecode import DriveCodeDataCollator
-from drivecode_hf.training.trainer import DriveCodeTrainer
-
-folder, pad_token_id = sys.argv[1], int(sys.argv[2])
-torch.set_num_threads(1)
-features = json.loads(open(f"{folder}/features.json").read())
 width = max(len(f["input_ids"]) for f in features)
 args = TrainingArguments(output_dir=f"{folder}/out", per_device_eval_batch_size=2, report_to="none", use_cpu=True,
                          remove_unused_columns=False, disable_tqdm=True, save_strategy="no")
@@ -247,17 +272,8 @@ def test_two_process_eval_loss_parts_add_up_with_a_padded_last_batch(tmp_path: P
 
 
 _GRAD_WORKER = """
-import json, sys
-import torch
-from transformers import TrainerCallback, TrainingArguments
-from drivecode_hf import DriveCodeForCausalLM
-from drivecode_hf.models.drivecode.collator_drivecode import DriveCodeDataCollator
-from drivecode_hf.training.trainer import DriveCodeTrainer
 from test_ddp import lm_loss_func
 
-folder, pad_token_id = sys.argv[1], int(sys.argv[2])
-torch.set_num_threads(1)
-features = json.loads(open(f"{folder}/features.json").read())
 grads = {}
 
 
@@ -302,8 +318,6 @@ def test_two_process_gradients_equal_one_process_on_the_global_batch(tmp_path: P
     """One step of 2 processes gives the gradient of one process on the whole global batch: the joint loss with
     accumulation 2 and a window in which rank 1 has no number targets (rows 3 and 5), and a user's
     `compute_loss_func`, which the parent scales by the world size (it was scaled twice: 2x the gradient)."""
-    import torch
-    from _helpers_subprocess import CROSS_PROCESS_TOLERANCE
 
     from drivecode_hf import DriveCodeForCausalLM
     from drivecode_hf.models.drivecode.collator_drivecode import DriveCodeDataCollator
@@ -323,29 +337,11 @@ def test_two_process_gradients_equal_one_process_on_the_global_batch(tmp_path: P
             loss = lm_loss_func(model(**batch), labels, (labels[:, 1:] != -100).sum())
         loss.backward()
         expected = [p.grad for p in model.parameters()]
-        assert [g is None for g in got[run]] == [e is None for e in expected], (
-            run
-        )  # (unused by the loss: None)
+        _assert_same_gradients(got[run], expected, run)
         assert any(g is not None for g in got[run]), run
-        for k, (g, e) in enumerate(zip(got[run], expected)):
-            if e is not None:
-                torch.testing.assert_close(
-                    torch.tensor(g), e.flatten(), **CROSS_PROCESS_TOLERANCE, msg=f"{run}: {k}"
-                )
 
 
 _DISPATCH_WORKER = """
-import json, sys
-import datasets
-import torch
-from transformers import TrainerCallback, TrainingArguments
-from drivecode_hf import DriveCodeForCausalLM
-from drivecode_hf.models.drivecode.collator_drivecode import DriveCodeDataCollator
-from drivecode_hf.training.trainer import DriveCodeTrainer
-
-folder, pad_token_id = sys.argv[1], int(sys.argv[2])
-torch.set_num_threads(1)
-features = json.loads(open(f"{folder}/features.json").read())
 width = max(len(f["input_ids"]) for f in features)
 grads = {}
 
@@ -399,8 +395,6 @@ def test_two_process_streamed_data_dispatched_by_process_0(tmp_path: Path):
     `dispatch_batches=False` and `split_batches=True`, neither the padding). And with each process reading its own
     shard, a window of 3 micro-batches on one process and 2 on the other (the streams' last) trains as one batch of
     the 5, at every epoch (accumulation 3, 2 steps)."""
-    import torch
-    from _helpers_subprocess import CROSS_PROCESS_TOLERANCE
 
     from drivecode_hf import DriveCodeForCausalLM
     from drivecode_hf.models.drivecode.collator_drivecode import DriveCodeDataCollator
@@ -419,26 +413,10 @@ def test_two_process_streamed_data_dispatched_by_process_0(tmp_path: Path):
         model(**collator([features[i] for i in rows])).loss.backward()  # the whole global batch at once
         expected = [p.grad for p in model.parameters()]
         for step, grads in enumerate(got[run]):
-            assert [g is None for g in grads] == [e is None for e in expected], (run, step)
-            for k, (g, e) in enumerate(zip(grads, expected)):
-                if e is not None:
-                    torch.testing.assert_close(
-                        torch.tensor(g), e.flatten(), **CROSS_PROCESS_TOLERANCE, msg=f"{run} {step}: {k}"
-                    )
+            _assert_same_gradients(grads, expected, f"{run} {step}")
 
 
 _STREAM_WORKER = """
-import json, sys
-import datasets
-import torch
-from transformers import TrainingArguments
-from drivecode_hf import DriveCodeForCausalLM
-from drivecode_hf.models.drivecode.collator_drivecode import DriveCodeDataCollator
-from drivecode_hf.training.trainer import DriveCodeTrainer
-
-folder, pad_token_id = sys.argv[1], int(sys.argv[2])
-torch.set_num_threads(1)
-features = json.loads(open(f"{folder}/features.json").read())
 
 
 def rows(shards):
@@ -489,8 +467,7 @@ def test_two_process_streams_of_unequal_lengths_are_refused_at_the_first_uneven_
     size = ModelSize(hidden_size=32, num_hidden_layers=1, num_attention_heads=2, intermediate_size=64)
     build_model(processor, "drivecode", size, seed=0).save_pretrained(tmp_path / "model")
     (tmp_path / "features.json").write_text(json.dumps(encode_samples(processor, samples)))
-    worker = tmp_path / "worker.py"
-    worker.write_text(textwrap.dedent(_STREAM_WORKER))
+    worker = _worker_script(tmp_path, _STREAM_WORKER)
     env = dict(os.environ, OMP_NUM_THREADS="1", HF_HUB_OFFLINE="1", HF_DATASETS_OFFLINE="1")
     proc = subprocess.run(
         _torchrun(str(worker), str(tmp_path), str(processor.tokenizer.pad_token_id)),
