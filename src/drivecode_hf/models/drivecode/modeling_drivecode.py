@@ -1063,8 +1063,8 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
             not output_hidden_states
             and self._hooked_decoder(None if compiling else inputs_embeds) is not None
         )
+        outer_sink = _LAST_HIDDEN_STATE_SINK.get()  # (a DriveCode loop's, if one runs this call)
         if hooked:
-            outer_sink = _LAST_HIDDEN_STATE_SINK.get()
             sink = [None]
             sink_token = _LAST_HIDDEN_STATE_SINK.set(sink)
         try:
@@ -1096,8 +1096,6 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
                     "number head; was the decoder replaced after the first forward? The next call checks the LM's "
                     "decoder again."
                 )
-            if outer_sink is not None:
-                outer_sink[0] = last_hidden
         else:
             last_hidden = outputs.hidden_states[-1]  # (batch, seq, d), after the LM's final norm
             if last_hidden is None:
@@ -1109,8 +1107,8 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
                     f"{LAST_HIDDEN_STATE} (its output capture counts other layers than it runs); the number head reads "
                     "that state, so this base is not supported."
                 )
-            if (outer_sink := _LAST_HIDDEN_STATE_SINK.get()) is not None:
-                outer_sink[0] = last_hidden
+        if outer_sink is not None:
+            outer_sink[0] = last_hidden
         slice_indices = slice(-logits_to_keep, None) if isinstance(logits_to_keep, int) else logits_to_keep
 
         number_predictions = None
