@@ -120,6 +120,43 @@ def test_forward_compiles_fullgraph_with_numbers(dynamo_counters):
     torch.testing.assert_close(out.number_predictions, ref.number_predictions)
 
 
+@pytest.mark.parametrize("built_by", ["config", "from_pretrained", "wrap_pretrained_lm"])
+def test_forward_compiles_fullgraph_as_a_fresh_models_first_call(built_by, tmp_path, dynamo_counters):
+    """`torch.compile(model, fullgraph=True)` as the very first call of a model just built, loaded or wrapped: the
+    hook that gives the number head its input is set up with the model, not at its first (here: compiled) forward,
+    where the set-up would ask the LM for its hidden states and transformers 5.27.1 installs its capture hooks
+    under a lock (Dynamo: "Unsupported context manager")."""
+    from transformers import LlamaForCausalLM
+
+    from drivecode_hf import DriveCodeForCausalLM
+
+    model = tiny_model("llama")
+    if built_by == "from_pretrained":
+        model.save_pretrained(tmp_path)
+        model = DriveCodeForCausalLM.from_pretrained(tmp_path).eval()
+    elif built_by == "wrap_pretrained_lm":
+        from _helpers_processor import driving_tokenizer
+
+        from drivecode_hf import wrap_pretrained_lm
+
+        tokenizer = copy.deepcopy(driving_tokenizer())
+        base = LlamaForCausalLM(model.config.text_config.__class__(**model.config.text_config.to_dict()))
+        base.resize_token_embeddings(len(tokenizer))
+        model, tokenizer = wrap_pretrained_lm(base.eval(), tokenizer)
+    config = model.config
+    input_ids, number_values = number_batch()
+    input_ids = torch.where(input_ids == NUMBER_TOKEN_ID, config.number_token_id, input_ids)
+    reference = copy.deepcopy(model)  # (never called before the compiled model)
+    with torch.no_grad():
+        out = torch.compile(model, fullgraph=True, backend="aot_eager")(
+            input_ids=input_ids, number_values=number_values, use_cache=False
+        )
+        ref = reference(input_ids=input_ids, number_values=number_values, use_cache=False)
+    assert not dynamo_counters["graph_break"]
+    torch.testing.assert_close(out.logits, ref.logits)
+    torch.testing.assert_close(out.number_predictions, ref.number_predictions)
+
+
 def test_train_forward_compiles_fullgraph_with_the_number_loss(dynamo_counters):
     """The joint loss (L1 scalars, pairs) has no data-dependent branch or host read: a training forward with labels
     and pair ids compiles whole, and its loss and gradients equal eager mode's."""

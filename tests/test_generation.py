@@ -141,8 +141,8 @@ def test_cached_decode_steps_skip_the_wrapper_forward(base, mode):
             hook.remove()
     assert out.sequences.shape[1] == ids.shape[0] + 6
     # Cached: the wrapper's forward at the prefill only, the LM at every step; uncached: the forward at every step.
-    # (Plus, once, the first forward's one-token call of the LM that checks the hook on its decoder.)
-    assert len(wrapper_calls) == 1 + 6 and len(lm_calls) == 1 + 6 + 6
+    # (The one-token call of the LM that checks the hook on its decoder ran once, when the model was built.)
+    assert len(wrapper_calls) == 1 + 6 and len(lm_calls) == 6 + 6
     assert torch.equal(out.sequences, uncached.sequences)
 
 
@@ -162,24 +162,24 @@ def test_the_wrapped_lm_keeps_only_the_hidden_states_asked_for(base):
     hook = model.language_model.register_forward_hook(record, with_kwargs=True)
     try:
         with torch.no_grad():
-            plain = model(input_ids=ids[None], number_values=vals[None])  # (after the decoder hook's check)
+            plain = model(input_ids=ids[None], number_values=vals[None])
             first = model(input_ids=ids[None], number_values=vals[None], output_hidden_states=[0])
             every = model(input_ids=ids[None], number_values=vals[None], output_hidden_states=True)
         out = generate(model, ids[None], vals[None], steps=(3,), new=5, eos_token_id=None)
     finally:
         hook.remove()
     layers = model.config.text_config.num_hidden_layers
-    # The first forward checks, with a one-token call of the LM (kept[0]), that a forward hook on the LM's decoder
-    # catches the tensor its output head reads; from then on a forward that returns no hidden states asks the LM
-    # for none (the head's input comes from that hook), and transformers installs no capture hook on its layers.
-    assert kept[0] == (None, None) and kept[1] == (False, None) and plain.hidden_states is None
-    assert kept[2] == ([-1, 0], [True] + [False] * (layers - 1) + [True])
+    # When the model was built, a one-token call of the LM checked that a forward hook on the LM's decoder catches
+    # the tensor its output head reads; so a forward that returns no hidden states asks the LM for none (the head's
+    # input comes from that hook), and transformers installs no capture hook on its layers.
+    assert kept[0] == (False, None) and plain.hidden_states is None
+    assert kept[1] == ([-1, 0], [True] + [False] * (layers - 1) + [True])
     assert [h is not None for h in first.hidden_states] == [True] + [False] * layers  # as asked: layer 0 only
-    assert kept[3] == (True, [True] * (layers + 1)) and len(every.hidden_states) == layers + 1
+    assert kept[2] == (True, [True] * (layers + 1)) and len(every.hidden_states) == layers + 1
     torch.testing.assert_close(first.logits, plain.logits)
     torch.testing.assert_close(every.logits, plain.logits)
     # generate: neither the prefill (the forward) nor the cached decode steps (the LM itself) ask for hidden states.
-    assert kept[4:] == [(False, None)] + [(None, None)] * 4
+    assert kept[3:] == [(False, None)] + [(None, None)] * 4
     decoder = model.language_model.get_decoder()
     assert decoder is not model.language_model and len(decoder._forward_hooks) == 1
     # ... and the head's values come out as with the hidden states asked for at every step (the forced number at
@@ -192,18 +192,20 @@ def test_the_wrapped_lm_keeps_only_the_hidden_states_asked_for(base):
     torch.testing.assert_close(out.number_values, asked.number_values, equal_nan=True)
 
 
-def test_decode_steps_ask_for_the_last_hidden_state_when_the_decoder_hook_cannot_give_it():
+def test_decode_steps_ask_for_the_last_hidden_state_when_the_decoder_hook_cannot_give_it(monkeypatch):
     # An LM whose `get_decoder()` is not the module that produces its last hidden state (here: a module it never
-    # calls): the first forward's check (a one-token call, asked[0]) sees that the hook caught nothing and drops it,
-    # and every step asks the LM for `hidden_states[-1]` as before. Same values either way.
+    # calls): the check when the model is built (a one-token call of the LM) sees that the hook caught nothing and
+    # drops it, and every step asks the LM for `hidden_states[-1]` as before. Same values either way.
+    from transformers import LlamaForCausalLM
+
     items = prompts()
     input_ids, number_values, attention_mask = left_pad(items)
     reference = generate(
         tiny_model("llama"), input_ids, number_values, attention_mask=attention_mask, eos_token_id=None
     )
-    model = tiny_model("llama")
     stray = torch.nn.Identity()
-    model.language_model.get_decoder = lambda: stray
+    monkeypatch.setattr(LlamaForCausalLM, "get_decoder", lambda self: stray)
+    model = tiny_model("llama")
     asked = []
     hook = model.language_model.register_forward_hook(
         lambda module, args, kwargs, output: asked.append(kwargs.get("output_hidden_states")),
@@ -213,7 +215,7 @@ def test_decode_steps_ask_for_the_last_hidden_state_when_the_decoder_hook_cannot
         out = generate(model, input_ids, number_values, attention_mask=attention_mask, eos_token_id=None)
     finally:
         hook.remove()
-    assert asked == [None] + [[-1]] * 6 and not stray._forward_hooks
+    assert asked == [[-1]] * 6 and not stray._forward_hooks
     assert torch.equal(out.sequences, reference.sequences)
     torch.testing.assert_close(out.number_values, reference.number_values, equal_nan=True)
 

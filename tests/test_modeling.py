@@ -179,7 +179,7 @@ def test_a_train_step_issues_only_the_number_paths_ops_beyond_stock(pairs):
         pair_ids = torch.where(ids == NUMBER_TOKEN_ID, 0, -1)
         pair_ids[0, 9] = pair_ids[1, 2] = -1
     batch = dict(input_ids=ids, number_values=values, number_pair_ids=pair_ids, labels=ids)
-    model(**batch)  # (the first forward's one-token check of the hook on the LM's decoder, once per model)
+    model(**batch)  # (a warm-up: what a first call sets up is not counted)
     ours = _aten_ops(lambda: model(**batch).loss.backward())
     stock = _aten_ops(lambda: model.language_model(input_ids=ids, labels=ids).loss.backward())
     # Measured 278 (scalars) and 404 (pairs) on transformers 5.27.1 / torch 2.13; 294 and 420 when the projector's

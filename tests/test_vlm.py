@@ -761,10 +761,10 @@ def test_generate_with_images_returns_the_numbers_and_batches_equal_one_by_one(w
         hook.remove()
         lm_hook.remove()
     # The image enters at the prefill, DriveCode's forward; the cached decode steps run the VLM itself. Neither
-    # asks it for hidden states: the number head's input comes from a hook on the VLM's text decoder, which the
-    # model's first forward checked with a one-token call of the VLM (here, if this model had not run before).
+    # asks it for hidden states: the number head's input comes from a hook on the VLM's text decoder, which a
+    # one-token call of the VLM checked when the model was built.
     assert len(forward_calls) == 1
-    assert asked[-5:] == [False, None, None, None, None] and asked[:-5] in ([], [None])
+    assert asked == [False, None, None, None, None]
     is_number = ids == processor.number_token_id
     assert is_number[:, [1, 3]].all() and torch.isfinite(values[is_number]).all()
     assert values[~is_number].isnan().all()

@@ -192,6 +192,7 @@ def build_around(
             model._init_weights(submodule)
     if pretrained.generation_config is not None:
         model.generation_config = pretrained.generation_config
+    model._set_up_decoder_hook()  # (built on the meta device: not done by `post_init`)
     return model
 
 

@@ -473,6 +473,8 @@ class DriveCodePreTrainedModel(PreTrainedModel):
             getattr(getattr(self, "language_model", None), "_can_compile_fullgraph", False)
             and (vision is None or getattr(vision.vision_tower, "_can_compile_fullgraph", False))
         )
+        if hasattr(self, "_hooked_decoder"):
+            self._set_up_decoder_hook()
 
     def _init_weights(self, module: nn.Module) -> None:
         super()._init_weights(module)
@@ -646,6 +648,7 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
         wants_info = kwargs.pop("output_loading_info", False)
         model, info = super().from_pretrained(*args, output_loading_info=True, **kwargs)
         model.check_number_path_finite()
+        model._set_up_decoder_hook()  # (built on the meta device: not done by `post_init`)
         missing = missing_number_path(info.get("missing_keys", ()))
         if missing:
             logger.warning(
@@ -1158,6 +1161,20 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
         )
         return output if return_dict else output.to_tuple()
 
+    def _set_up_decoder_hook(self) -> None:
+        """Sets up the hook on the wrapped LM's decoder that gives the number head its input (`_hooked_decoder`) now,
+        where the weights are real, instead of at the first eager forward: at the end of `__init__` (not on the meta
+        device), of `from_pretrained` and of the wrapping functions. A first call under `torch.compile(fullgraph=True)`
+        cannot run the set-up's check (the forward would ask the LM for its hidden states instead, and transformers
+        5.27.1 installs its capture hooks under a lock that Dynamo cannot trace), so it must find the hook set up."""
+        embeddings = self.get_input_embeddings()
+        weight = getattr(embeddings, "weight", None)
+        if not isinstance(weight, torch.Tensor) or weight.is_meta or weight.ndim != 2 or weight.numel() == 0:
+            return  # (meta, or parameters partitioned away as by DeepSpeed ZeRO-3: set up at the first forward)
+        with torch.no_grad():
+            probe_like = embeddings(torch.zeros(1, 1, dtype=torch.long, device=weight.device))
+        self._hooked_decoder(probe_like)
+
     def _hooked_decoder(self, probe_like: torch.Tensor | None = None) -> nn.Module | None:
         """The wrapped LM's decoder when a forward hook on it gives the number head its input (the decoder's
         `last_hidden_state`: the LM's last hidden state, after its final norm, which transformers' output capture
@@ -1165,7 +1182,8 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
         transformers 5.27.1 the first such request installs a capture hook on every layer and attention module of
         the LM for good, which every later call of the LM runs (train steps, decode steps; the stock LM has none).
 
-        Set up once per wrapped LM, at its first eager forward (`probe_like`: that forward's `inputs_embeds`): the
+        Set up once per wrapped LM, when the model is built (`_set_up_decoder_hook`), else at its first eager forward
+        (`probe_like`: the embedding of a token, or that forward's `inputs_embeds`): the
         hook is registered, and a one-token call of the LM (no gradient, no cache, the random state restored)
         checks that it catches the very tensor the LM's output head reads; if not, the hook is removed.
         """
