@@ -593,6 +593,24 @@ def test_restart_from_returned_cache(base):
     torch.testing.assert_close(second.number_values, whole.number_values, atol=1e-5, rtol=0, equal_nan=True)
 
 
+@pytest.mark.parametrize("base", ["gpt2", "llama"])
+def test_the_default_length_stops_at_the_wrapped_lms_position_limit_as_its_stock_generate_does(base):
+    # With neither max_new_tokens nor max_length set, stock `generate` adds 20 new tokens and caps the length at
+    # `model.config.max_position_embeddings`, which DriveCode's composite config does not hold: a GPT-2 base refused
+    # a prompt near its position table that its stock generate continues to the table's end ("lower max_new_tokens",
+    # never given), and a rotary base ran 20 tokens past max_position_embeddings, where its stock generate stops.
+    model = tiny_model(base)
+    limit = model.language_model.config.max_position_embeddings
+    input_ids = torch.randint(3, NUMBER_TOKEN_ID, (1, limit - 6), generator=torch.Generator().manual_seed(0))
+    kwargs = dict(input_ids=input_ids, eos_token_id=None, suppress_tokens=[NUMBER_TOKEN_ID])
+    stock = model.language_model.generate(**kwargs)
+    out = model.generate(**kwargs)
+    assert stock.shape == (1, limit) and torch.equal(out, stock)
+    # Set lengths are the caller's, as in stock (the GPT-2 table is then checked against them).
+    if base == "llama":
+        assert model.generate(**kwargs, max_new_tokens=10).shape == (1, limit + 4)
+
+
 def test_outputs_plain_tensor_and_dict_fields():
     model = tiny_model("llama")
     model.set_attn_implementation("eager")  # sdpa returns no attention weights
