@@ -202,6 +202,34 @@ def test_several_gpus_in_one_process_are_refused(setup, tmp_path):
         DriveCodeTrainer(model=model, args=args, train_dataset=features)
 
 
+def test_a_collators_own_size_error_is_not_taken_for_the_dispatchers_width_error(setup, tmp_path):
+    """Under DDP, process 0 joins a stream's batches (accelerate's `concatenate`): a width error raised there names
+    the padding remedies (`_dispatch_width_error`). The same torch message from a user's collator, which joins rows
+    of unlike lengths itself (it fails on one process too), was reported as the dispatcher's (could not be joined,
+    pad_to_multiple_of=N): now it is left as the collator raised it."""
+    from accelerate.utils.operations import concatenate
+
+    processor, model, features = setup
+    trainer = DriveCodeTrainer(model=model, args=_args(tmp_path), train_dataset=features)
+
+    def own_collator(rows):  # (forgot to pad)
+        return {"input_ids": torch.cat([torch.tensor(row["input_ids"])[None] for row in rows])}
+
+    loader = torch.utils.data.DataLoader(features, batch_size=2, collate_fn=own_collator)
+    with pytest.raises(RuntimeError, match="Sizes of tensors must match") as own:
+        next(iter(loader))
+    assert trainer._dispatch_width_error(own.value) is None
+
+    collator = DriveCodeDataCollator(pad_token_id=processor.tokenizer.pad_token_id)
+    with pytest.raises(RuntimeError, match="Sizes of tensors must match") as joined:
+        concatenate([collator(features[:1]), collator(features[1:2])])  # (batches of unlike widths)
+    for err in (joined.value, RuntimeError("... `dispatch_batches=True` ...")):
+        if err is not joined.value:
+            err.__cause__ = joined.value  # (accelerate's message, raised from the join's)
+        error = trainer._dispatch_width_error(err)
+        assert error is not None and "pad_to_multiple_of=N" in str(error), err
+
+
 def test_metrics_of_answers_that_did_not_parse_are_nan_not_missing(setup, tmp_path):
     """`metric_for_best_model="speed_rmse"` must find its key before the model writes parseable answers."""
     processor, model, features = setup

@@ -67,6 +67,7 @@ from typing import Any
 
 import torch
 from accelerate.data_loader import DataLoaderDispatcher
+from accelerate.utils.operations import concatenate
 from transformers import Trainer, TrainerCallback
 from transformers.trainer_pt_utils import find_batch_size
 
@@ -138,6 +139,14 @@ def encode_dataset(
         remove_columns=dataset.column_names,
         desc="encode",
     )
+
+
+def _raised_in(err: BaseException, function: Any) -> bool:
+    """Whether the innermost Python frame of `err`'s traceback runs `function` (torch's C errors have none)."""
+    tb = err.__traceback__
+    while tb is not None and tb.tb_next is not None:
+        tb = tb.tb_next
+    return tb is not None and tb.tb_frame.f_code is function.__code__
 
 
 def _scalar_metrics(metrics: dict, prefix: str) -> dict[str, float]:
@@ -365,9 +374,11 @@ class DriveCodeTrainer(Trainer):
         `None` (`evaluating`: the eval batches', in `evaluation_loop`). accelerate's `DataLoaderDispatcher` (its
         default for an `IterableDataset` under DDP, `dispatch_batches` unset) concatenates `world_size` batches on process 0 (accelerate 1.16.0: a RuntimeError
         naming `dispatch_batches`, on process 0 alone, from the first window on), and at the end of the data a short
-        last batch with rows of the first batch (torch's "Sizes of tensors must match", on every process)."""
+        last batch with rows of the first batch (torch's "Sizes of tensors must match", on every process). Only an
+        error raised in that join is: the same torch message from inside the data loader (a user's collator that
+        joins rows of unlike lengths, which fails on one process too) is the collator's own, left as it is."""
         cause = err.__cause__ if isinstance(err.__cause__, RuntimeError) else err
-        if "dispatch_batches" not in str(err) and "Sizes of tensors must match" not in str(cause):
+        if not _raised_in(cause, concatenate):
             return None
         where = (
             "evaluating, the eval batches"
