@@ -357,14 +357,19 @@ def rows(shards):
         yield from (features[i] for i in shard)
 
 
-# (name, shards, accumulation, max_steps, accelerator_config, pad_to_multiple_of). One shard: process 0 reads the
-# batches and dispatches them (accelerate's default for an IterableDataset); "unpadded" stops process 0, last.
-runs = [("dispatched", [[0, 3, 2, 5]], 2, 1, {}, width),
-        ("uneven", [[0, 1, 2], [3, 4]], 3, 2, {"accelerator_config": {"dispatch_batches": False}}, None),
-        ("unpadded", [[0, 3, 2, 5]], 2, 1, {}, None)]
-for run, shards, accumulation, steps, config, multiple in runs:
+# (name, shards, per-device batch, accumulation, max_steps, accelerator_config, pad_to_multiple_of). One shard:
+# process 0 reads the batches and dispatches them (accelerate's default for an IterableDataset); with split_batches
+# it splits each batch of 2 rows between the processes, and joins a last batch of 1 row with rows of the first
+# ("split short": of unlike widths, which stops every process there). "unpadded" stops process 0, last.
+split = {"accelerator_config": {"split_batches": True}}
+runs = [("dispatched", [[0, 3, 2, 5]], 1, 2, 1, {}, width),
+        ("uneven", [[0, 1, 2], [3, 4]], 1, 3, 2, {"accelerator_config": {"dispatch_batches": False}}, None),
+        ("split", [[0, 3, 2, 5]], 2, 2, 1, split, None),
+        ("split short", [[0, 3, 2, 5, 4]], 2, 3, 1, split, None),
+        ("unpadded", [[0, 3, 2, 5]], 1, 2, 1, {}, None)]
+for run, shards, batch, accumulation, steps, config, multiple in runs:
     stream = datasets.IterableDataset.from_generator(rows, gen_kwargs={"shards": shards})
-    args = TrainingArguments(output_dir=f"{folder}/out", per_device_train_batch_size=1,
+    args = TrainingArguments(output_dir=f"{folder}/out", per_device_train_batch_size=batch,
                              gradient_accumulation_steps=accumulation, max_steps=steps, learning_rate=0.0,
                              max_grad_norm=0.0, report_to="none", use_cpu=True, remove_unused_columns=False,
                              disable_tqdm=True, save_strategy="no", **config)
@@ -382,6 +387,13 @@ for run, shards, accumulation, steps, config, multiple in runs:
             with open(f"{folder}/error_rank{trainer.args.process_index}.txt", "w") as f:
                 f.write(str(err))
             raise
+    if run == "split short":
+        try:
+            trainer.train()
+        except ValueError as err:  # (on every process: each joins the last batch with the first batch's rows)
+            with open(f"{folder}/error_split_rank{trainer.args.process_index}.txt", "w") as f:
+                f.write(str(err))
+        continue
     trainer.train()
     assert trainer.state.global_step == steps
 """
@@ -394,7 +406,10 @@ def test_two_process_streamed_data_dispatched_by_process_0(tmp_path: Path):
     cannot concatenate, stop it with an error naming the remedies (it raised accelerate's, which names
     `dispatch_batches=False` and `split_batches=True`, neither the padding). And with each process reading its own
     shard, a window of 3 micro-batches on one process and 2 on the other (the streams' last) trains as one batch of
-    the 5, at every epoch (accumulation 3, 2 steps)."""
+    the 5, at every epoch (accumulation 3, 2 steps). With `split_batches=True` (process 0 splits each batch of 2
+    rows) batches of unlike widths train to one process's gradient; a last batch of 1 row, joined with the first
+    batch's rows, stops every process with the remedies for that split (they described the dispatch of one batch per
+    process)."""
 
     from drivecode_hf import DriveCodeForCausalLM
     from drivecode_hf.models.drivecode.collator_drivecode import DriveCodeDataCollator
@@ -404,11 +419,23 @@ def test_two_process_streamed_data_dispatched_by_process_0(tmp_path: Path):
     error = (tmp_path / "error_rank0.txt").read_text()
     assert "optimiser step 0" in error and "Sizes of tensors must match" in error, error
     assert "pad_to_multiple_of=N" in error and "'dispatch_batches': False" in error, error
+    # With split_batches only a last batch the processes cannot share is joined (with the first batch's rows): the
+    # error said that process 0 concatenates one batch per process, which it does not there.
+    for rank in (0, 1):
+        error = (tmp_path / f"error_split_rank{rank}.txt").read_text()
+        assert "optimiser step 0" in error and "split_batches=True, process 0 reads each batch" in error, (
+            error
+        )
+        assert (
+            "pad_to_multiple_of=N" in error and "'split_batches': True, 'dispatch_batches': False" in error
+        ), error
     got = json.loads((tmp_path / "grads.json").read_text())
-    assert [len(got[run]) for run in ("dispatched", "uneven")] == [1, 2], {k: len(v) for k, v in got.items()}
+    assert [len(got[run]) for run in ("dispatched", "uneven", "split")] == [1, 2, 1], {
+        k: len(v) for k, v in got.items()
+    }
 
     collator = DriveCodeDataCollator(pad_token_id=pad_token_id)
-    for run, rows in (("dispatched", [0, 3, 2, 5]), ("uneven", [0, 1, 2, 3, 4])):
+    for run, rows in (("dispatched", [0, 3, 2, 5]), ("uneven", [0, 1, 2, 3, 4]), ("split", [0, 3, 2, 5])):
         model = DriveCodeForCausalLM.from_pretrained(tmp_path / "model").train()
         model(**collator([features[i] for i in rows])).loss.backward()  # the whole global batch at once
         expected = [p.grad for p in model.parameters()]

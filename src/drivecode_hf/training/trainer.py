@@ -18,6 +18,10 @@ Building models, processors and settings lives in `experiment.py`; metric defini
   reads `world_size` batches and concatenates them, which needs one padded width; batches of unlike widths stop
   at once with an error naming the remedies (`DriveCodeDataCollator(pad_to_multiple_of=...)` at least the longest
   row, which trains as the undispatched run does; `dispatch_batches=False` with equal shares; a `datasets.Dataset`).
+  With `split_batches=True` process 0 splits each batch of `per_device_train_batch_size` rows between the processes
+  (one process's gradient on that global batch, of any widths) and joins only a last batch the processes cannot
+  share with rows of the first batch: of unlike widths, every process stops there with that split's remedies. A
+  collator's own error (torch's same "Sizes of tensors must match", from joining unpadded rows) is left as it is.
 * `lm_loss` and `number_loss` (the model output's parts of `loss`) are averaged over the optimiser steps since the
   last log and logged beside `loss` (train, summed over processes), and as `eval_lm_loss` / `eval_number_loss`
   (evaluation: averaged exactly as the parent averages `eval_loss`, so that
@@ -385,18 +389,34 @@ class DriveCodeTrainer(Trainer):
             if evaluating
             else f"at optimiser step {self.state.global_step}, the training batches"
         )
+        if self.accelerator.split_batches:
+            # (process 0 splits each batch it reads: only a short last batch is joined, with the first batch's rows)
+            how = (
+                "With streamed data (an IterableDataset) under DDP and split_batches=True, process 0 reads each batch "
+                "and splits it between the processes, but completes a last batch that the processes cannot share "
+                "equally with rows of the first batch, which needs the two padded to one width"
+            )
+            own_share = (
+                "accelerator_config={'split_batches': True, 'dispatch_batches': False}: each process reads the "
+                "stream and collates its own part of each batch"
+            )
+        else:
+            how = (
+                "With streamed data (an IterableDataset) under DDP, accelerate's default (dispatch_batches=True) has "
+                "process 0 read one batch per process and concatenate them, which needs every batch padded to one width"
+            )
+            own_share = (
+                "accelerator_config={'dispatch_batches': False}, every process given the same number of rows: e.g. a "
+                "datasets.IterableDataset of equal shards, as many as the processes or a multiple"
+            )
         return ValueError(
             f"DriveCodeTrainer: {where} that process 0 "
-            f"reads for the {self.args.world_size} processes could not be joined ({str(cause).splitlines()[0]}). With "
-            "streamed data (an IterableDataset) under DDP, accelerate's default (dispatch_batches=True) has process "
-            "0 read one batch per process and concatenate them, which needs every batch padded to one width; the "
-            "collator pads each batch to its own longest row. Pad every batch to one width "
+            f"reads for the {self.args.world_size} processes could not be joined ({str(cause).splitlines()[0]}). "
+            f"{how}; the collator pads each batch to its own longest row. Pad every batch to one width "
             "(data_collator=DriveCodeDataCollator(pad_token_id=..., pad_to_multiple_of=N), N at least the longest "
             "row: the padding is masked, the loss and gradients are the same), or let each process read its own "
-            "share (TrainingArguments(accelerator_config={'dispatch_batches': False}), every process given the same "
-            "number of rows: e.g. a datasets.IterableDataset of equal shards, as many as the processes or a "
-            f"multiple), or {'evaluate' if evaluating else 'train on'} a datasets.Dataset (it has a length: a "
-            "distributed sampler, no dispatch)."
+            f"share (TrainingArguments({own_share}), or {'evaluate' if evaluating else 'train on'} a datasets.Dataset "
+            "(it has a length: a distributed sampler, no dispatch)."
         )
 
     def _gather_window_counts(
