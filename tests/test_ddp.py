@@ -175,6 +175,16 @@ for name, data, multiple in sets:
         warnings.simplefilter("always")
         metrics[name] = trainer.evaluate(data)
     metrics[name]["warned"] = [str(w.message) for w in caught if "not what one process gives" in str(w.message)]
+# split_batches: each process evaluates its half of each batch of 2 rows (its mean counted twice, no row left out)
+split = TrainingArguments(output_dir=f"{folder}/out", per_device_eval_batch_size=2, report_to="none", use_cpu=True,
+                          remove_unused_columns=False, disable_tqdm=True, save_strategy="no",
+                          accelerator_config={"split_batches": True})
+with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter("always")
+    metrics["split 6"] = DriveCodeTrainer(model=trainer.model, args=split,
+                                          data_collator=DriveCodeDataCollator(pad_token_id=pad_token_id)).evaluate(
+        datasets.Dataset.from_list(features[:6]))
+metrics["split 6"]["warned"] = [str(w.message) for w in caught if "not what one process gives" in str(w.message)]
 with open(f"{folder}/metrics_rank{trainer.args.process_index}.json", "w") as f:
     json.dump(metrics, f)
 torch.distributed.barrier()
@@ -200,7 +210,9 @@ def test_two_process_eval_loss_parts_add_up_with_a_padded_last_batch(tmp_path: P
 
     And where the 2-process eval loss is not one process's on the same rows (that padded batch; a stream's last rows
     dispatched in smaller batches, which left row 5 out), a warning says so, once, naming the remedy; a stream that
-    process 0 cannot dispatch (batches of unlike widths) stops with the remedies, as in training.
+    process 0 cannot dispatch (batches of unlike widths) stops with the remedies, as in training. With
+    `split_batches=True` (each process evaluates its half of each batch) the warning says so, not that rows were
+    left out.
     """
     import torch
     from _helpers_subprocess import CROSS_PROCESS_TOLERANCE
@@ -269,6 +281,12 @@ def test_two_process_eval_loss_parts_add_up_with_a_padded_last_batch(tmp_path: P
     warned = ranks[0]["dataset 5"]["warned"][0]
     assert "batches of [2] rows (1 repeated rows (padding) counted)" in warned, warned
     assert ranks[0]["dataset 5 again"]["warned"] == []  # (once)
+    # split_batches=True: batches of 1 row per process, each counted twice; the warning said "2 of its rows left out".
+    warned = ranks[0]["split 6"]["warned"]
+    assert len(warned) == 1 and "batches of [1, 1] rows (split_batches=True: each batch split" in warned[0], (
+        warned
+    )
+    assert "left out" not in warned[0].split(". The parent")[0], warned
 
 
 _GRAD_WORKER = """

@@ -528,8 +528,9 @@ class DriveCodeTrainer(Trainer):
         Otherwise the last batches are weighted unlike one process's: a map-style eval set whose length is not a
         multiple of the batch (its last batch padded with repeated rows, inside its mean), or a stream whose last
         rows process 0 dispatches as batches of fewer rows (each counted `eval_batch_size` times, and the copies
-        past the rows read dropped: later rows left out). The batch means carry no per-row sums to re-weight, so
-        the value stays the parent's; the warning names it."""
+        past the rows read dropped: later rows left out). With `split_batches=True` each process's part of a batch
+        counts as a whole batch (no row left out, as the warning said before). The batch means carry no per-row sums
+        to re-weight, so the value stays the parent's; the warning names it."""
         if self.args.world_size <= 1 or self._warned_eval_weighting:
             return
         batch = self.args.eval_batch_size
@@ -543,7 +544,11 @@ class DriveCodeTrainer(Trainer):
                 # (copies: the rows the step read; those past them were dropped)
                 held, copies = sum(sizes), rows.shape[0]
                 what = (
-                    f"{copies - held} of its rows left out"
+                    # (each process's part of a split batch, its mean counted as a whole batch: no row left out)
+                    f"split_batches=True: each batch split between the processes, each part's mean counted {batch} "
+                    "times"
+                    if self.accelerator.split_batches
+                    else f"{copies - held} of its rows left out"
                     if held < copies
                     else f"{held - copies} repeated rows (padding) counted"
                     if held > copies
@@ -559,7 +564,7 @@ class DriveCodeTrainer(Trainer):
                     "its mean, and a stream's last rows, dispatched by process 0 in smaller batches, are weighted "
                     "unlike one process's or left out. For the single process's value, evaluate a map-style "
                     "datasets.Dataset whose length is a multiple of per_device_eval_batch_size (its batches are one "
-                    "process's), or evaluate on one process.",
+                    "process's) without split_batches, or evaluate on one process.",
                     stacklevel=2,
                 )
             return
