@@ -541,6 +541,29 @@ def test_a_loaded_checkpoint_saved_again_with_save_pretrained_still_runs_its_pip
     assert not (tmp_path / "bare" / "pipeline_drivecode.py").exists()
 
 
+def test_save_pretrained_over_an_older_save_rewrites_its_pipeline_code(processor, tmp_path, monkeypatch):
+    """A re-save into a folder holding an older save's pipeline_drivecode.py writes today's, as transformers rewrites
+    the modeling code there: before, an existing file was kept, so the folder paired an older package's pipeline
+    with today's model code."""
+    from drivecode_hf.models.drivecode import modeling_drivecode
+
+    folder = tmp_path / "run"
+    save_drivecode_folder(make_model(processor), processor, folder)
+    current = (folder / "pipeline_drivecode.py").read_text()
+    for name in ("pipeline_drivecode.py", "modeling_drivecode.py"):
+        with open(folder / name, "a", encoding="utf-8") as handle:
+            handle.write("\nOLDER_PACKAGE = True\n")
+    loaded = DriveCodeForCausalLM.from_pretrained(folder)
+    loaded.save_pretrained(folder)
+    assert "OLDER_PACKAGE" not in (folder / "modeling_drivecode.py").read_text()
+    assert (folder / "pipeline_drivecode.py").read_text() == current
+    # Remote code without the package, saved into the folder it was loaded from: that folder's file is the source.
+    monkeypatch.setattr(modeling_drivecode, "_CODE_DIR", str(tmp_path / "elsewhere"))
+    loaded.save_pretrained(folder)
+    assert (folder / "pipeline_drivecode.py").read_text() == current
+    assert "custom_pipelines" in json.loads((folder / "config.json").read_text())
+
+
 def test_save_pretrained_with_push_to_hub_uploads_the_pipeline_code(processor, tmp_path, monkeypatch):
     """`save_pretrained(push_to_hub=True)` uploads from inside the stock save: the pipeline code config.json names
     must be among the files it uploads (the Hub calls are replaced; transformers 5.27.1 internals)."""

@@ -605,9 +605,9 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
 
     def _save_pipeline_code(self, save_directory: str) -> None:
         """A loaded checkpoint keeps config.json's `custom_pipelines`: write the pipeline code it names beside the
-        weights (it sits next to this file in the package), or, where it is not here (remote code without the
-        package), drop the entry, so that a folder never names a file it lacks (`save_drivecode_folder` writes
-        both)."""
+        weights (it sits next to this file in the package; an older save's file there is replaced), or, where it is
+        not here (remote code without the package), drop the entry, so that a folder never names a file it lacks
+        (`save_drivecode_folder` writes both)."""
         # The code beside this file, else the folder the model was loaded from (remote code's module cache holds
         # only the model's own imports, not the pipeline's).
         loaded_from = str(getattr(self.config, "_name_or_path", "") or "")
@@ -615,14 +615,16 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
         missing = []
         for entry in (getattr(self.config, "custom_pipelines", None) or {}).values():
             module = str(entry.get("impl", "")).split(".")[0] if isinstance(entry, dict) else ""
-            target = os.path.join(save_directory, f"{module}.py")
-            if not module or os.path.exists(target):
+            if not module:
                 continue
+            target = os.path.join(save_directory, f"{module}.py")
             sources = [os.path.join(folder, f"{module}.py") for folder in here]
             source = next((path for path in sources if os.path.isfile(path)), None)
             if source is not None:
-                shutil.copyfile(source, target)
-            else:
+                # (rewritten as transformers rewrites the model's code: an older save's file there is replaced)
+                if not (os.path.exists(target) and os.path.samefile(source, target)):
+                    shutil.copyfile(source, target)
+            elif not os.path.exists(target):
                 missing.append(f"{module}.py")
         if missing:
             path = os.path.join(save_directory, "config.json")
