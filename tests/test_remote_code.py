@@ -104,3 +104,29 @@ def test_plain_lm_checkpoint_loads_into_language_model(tmp_path):
     loaded = DriveCodeForCausalLM.from_pretrained(tmp_path / "lm", config=model.config)
     torch.testing.assert_close(loaded.language_model.model.embed_tokens.weight,
                                model.language_model.model.embed_tokens.weight)  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    "first, second", [({}, {"max_shard_size": "50KB"}), ({"max_shard_size": "50KB"}, {})]
+)
+def test_a_save_over_an_earlier_one_of_the_other_layout_loads_as_saved(tmp_path, first, second):
+    """Sharded over single-file and back: the earlier save's weights file goes. transformers 5.27.1 removes an earlier
+    save's shards only, so a sharded save left model.safetensors beside its shards and from_pretrained loaded that
+    file (the earlier weights, silently); a single-file save left an index naming removed shards."""
+    from drivecode_hf import DriveCodeForCausalLM
+
+    earlier, model = tiny_model("llama", seed=0), tiny_model("llama", seed=1)
+    earlier.save_pretrained(tmp_path, **first)
+    model.save_pretrained(tmp_path, **second)
+    names = {p.name for p in tmp_path.iterdir() if "safetensors" in p.name}
+    if second:  # sharded: every number-path weight in the index
+        index = json.loads((tmp_path / "model.safetensors.index.json").read_text())["weight_map"]
+        assert names == {"model.safetensors.index.json", *index.values()} and len(set(index.values())) > 1
+        assert {k for k in index if k.startswith("number_")} == {
+            k for k in model.state_dict() if k.startswith("number_")
+        }
+    else:
+        assert names == {"model.safetensors"}
+    loaded = DriveCodeForCausalLM.from_pretrained(tmp_path)
+    for key, value in model.state_dict().items():
+        torch.testing.assert_close(loaded.state_dict()[key], value, rtol=0, atol=0, msg=key)

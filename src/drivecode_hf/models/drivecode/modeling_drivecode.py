@@ -55,6 +55,31 @@ IGNORE_INDEX = -100
 MAX_NUMBER_VALUE = 1e12
 
 
+def _drop_stale_weights(folder: str, variant: str | None) -> None:
+    """After a save into `folder`: remove the weights file of an earlier save that this one did not write. transformers
+    5.27.1 removes an earlier save's shards only, so a sharded save over a single-file one left `model.safetensors`
+    beside the new shards, and `from_pretrained` loads that file first: the earlier weights. A single-file save over a
+    sharded one leaves the index of shards that it removed."""
+    suffix = "" if variant is None else f".{variant}"
+    single = os.path.join(folder, f"model{suffix}.safetensors")
+    index = os.path.join(folder, f"model.safetensors.index{suffix}.json")
+    if not (os.path.isfile(single) and os.path.isfile(index)):
+        return
+    try:
+        with open(index, encoding="utf-8") as handle:
+            shards = set(json.load(handle)["weight_map"].values())
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return  # (not an index this save wrote: it writes a readable one)
+    if (
+        shards
+        and os.path.basename(single) not in shards
+        and all(os.path.isfile(os.path.join(folder, shard)) for shard in shards)
+    ):
+        os.remove(single)  # this save is sharded (it writes its index; an earlier index's shards it removes)
+    elif not all(os.path.isfile(os.path.join(folder, shard)) for shard in shards):
+        os.remove(index)  # this save wrote the single file and removed the earlier save's shards
+
+
 def _text_hidden_size(config: DriveCodeConfig) -> int:
     return text_embedding_size(config.text_config)
 
@@ -594,6 +619,8 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
                 auto_map.setdefault("AutoModelForImageTextToText", auto_map["AutoModel"])
             self.config.auto_map = auto_map
         result = super().save_pretrained(save_directory, *args, **kwargs)
+        if kwargs.get("is_main_process", True) and not getattr(self, "_hf_peft_config_loaded", False):
+            _drop_stale_weights(os.fspath(save_directory), kwargs.get("variant"))
         self._save_pipeline_code(os.fspath(save_directory))
         return result
 
