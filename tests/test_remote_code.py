@@ -130,3 +130,18 @@ def test_a_save_over_an_earlier_one_of_the_other_layout_loads_as_saved(tmp_path,
     loaded = DriveCodeForCausalLM.from_pretrained(tmp_path)
     for key, value in model.state_dict().items():
         torch.testing.assert_close(loaded.state_dict()[key], value, rtol=0, atol=0, msg=key)
+
+
+def test_the_top_level_tie_flag_follows_the_wrapped_lm_through_load_overrides(tmp_path):
+    """`tie_word_embeddings` is the wrapped LM's: before, `from_pretrained(folder, tie_word_embeddings=False)` left
+    the head tied and the config saying untied (as PEFT reads it), and `text_config={"tie_word_embeddings": False}`
+    untied the head with the top level still saying tied."""
+    from drivecode_hf import DriveCodeForCausalLM
+
+    tiny_model("llama", text_overrides={"tie_word_embeddings": True}).save_pretrained(tmp_path)
+    with pytest.raises(ValueError, match=r"tie_word_embeddings=False is not an input.*text_config=\{"):
+        DriveCodeForCausalLM.from_pretrained(tmp_path, tie_word_embeddings=False)
+    assert DriveCodeForCausalLM.from_pretrained(tmp_path, tie_word_embeddings=True).config.tie_word_embeddings
+    untied = DriveCodeForCausalLM.from_pretrained(tmp_path, text_config={"tie_word_embeddings": False})
+    embeddings, head = untied.get_input_embeddings().weight, untied.get_output_embeddings().weight
+    assert embeddings.data_ptr() != head.data_ptr() and untied.config.tie_word_embeddings is False

@@ -178,6 +178,18 @@ class DriveCodeConfig(PreTrainedConfig):
         sets one by one after `__init__` (`from_pretrained(folder, number_mode="xVal")` would pass unchecked)."""
         loaded = super().from_dict(config_dict, **kwargs)
         config = loaded[0] if isinstance(loaded, tuple) else loaded
+        # The tie is the wrapped model's, also after an override (`text_config={"tie_word_embeddings": False}`)
+        wrapped = getattr(config, "vlm_config", None) or config.text_config
+        tied = bool(getattr(wrapped, "tie_word_embeddings", False))
+        if "tie_word_embeddings" in kwargs and bool(kwargs["tie_word_embeddings"]) != tied:
+            # (set on the top level only, it left the wrapped model tied as before and the config saying otherwise)
+            sub = "vlm_config" if getattr(config, "vlm_config", None) is not None else "text_config"
+            raise ValueError(
+                f"{cls.__name__}: tie_word_embeddings={kwargs['tie_word_embeddings']!r} is not an input: the tie is "
+                f"the wrapped model's ({sub}.tie_word_embeddings={tied}); pass "
+                f'{sub}={{"tie_word_embeddings": {bool(kwargs["tie_word_embeddings"])}}} to change it.'
+            )
+        config.tie_word_embeddings = tied
         config.validate_number_path()
         config.validate_vision_path()
         return loaded
