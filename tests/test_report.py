@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -146,6 +147,37 @@ def test_the_card_declares_the_base_models_license_and_hub_id_where_they_can_be_
                   n_train=1, scenarios=["highway"], base_model="meta-llama/Llama-2-7b-hf")  # fmt: skip
     assert ModelCard(str(build_model_card(**kwargs, license=None))).data.license is None
     assert ModelCard(str(build_model_card(**kwargs, license="llama2"))).data.license == "llama2"
+
+
+@pytest.mark.parametrize(
+    ("folder", "name_or_path", "hub_id"),
+    [
+        ("out/checkpoint-1000", "checkpoint-500", None),  # a Trainer checkpoint, as transformers 4.x saved it
+        ("out/final", "out/checkpoint-500", None),
+        ("runs/base", "tmp_trainer", None),  # the Trainer's default output folder
+        ("out/checkpoint-1000", "out", None),  # a folder that holds the base: its training's output
+        ("runs/exp1/final", "runs/exp1", None),
+        ("runs/exp1/final", "./runs/exp1", None),
+        ("models/meta-llama/Llama-2-7b-hf", "meta-llama/Llama-2-7b-hf", "meta-llama/Llama-2-7b-hf"),  # a copy
+        ("models/gpt2", "gpt2", "gpt2"),
+        ("out/final", "Qwen/Qwen2-0.5B", "Qwen/Qwen2-0.5B"),
+    ],
+)
+def test_a_base_folders_relative_name_or_path_is_no_hub_id(
+    tmp_path, monkeypatch, folder, name_or_path, hub_id
+):
+    """A checkpoint saved by transformers 4.x holds the path it was loaded from as `_name_or_path`, a relative one as
+    given: the card declared "checkpoint-500", "out" or "runs/exp1" as its `base_model` (a Hub id or nothing)."""
+    from drivecode_hf.model_card import hub_base_model
+
+    base = tmp_path / "work" / folder
+    base.mkdir(parents=True)
+    (base / "config.json").write_text(json.dumps({"_name_or_path": name_or_path, "model_type": "llama"}))
+    monkeypatch.chdir(tmp_path)  # (not where the path was relative to)
+    assert hub_base_model(str(base)) == hub_id
+    assert (
+        hub_base_model("alice/checkpoint-500") == "alice/checkpoint-500"
+    )  # a Hub id given as `--base` stands
 
 
 @pytest.mark.parametrize("scenarios", [["bddx"], ["omnidrive"], ["unknown"], ["bddx", "highway"]])

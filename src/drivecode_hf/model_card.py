@@ -117,7 +117,8 @@ def hub_base_model(base: str | None) -> str | None:
     """The Hub repo id to declare as `base_model`, or None (trained from scratch, or a local folder with no id).
 
     Accepts what `drivecode train --base` takes: `scratch`, `smollm2`, a Hub id, or a local model folder (whose
-    `config.json` `_name_or_path` is used when it is a valid repo id).
+    `config.json` `_name_or_path` is used when it is a valid repo id and names no local folder, see
+    `_names_a_local_folder`).
     """
     from huggingface_hub.utils import HFValidationError, validate_repo_id
 
@@ -126,14 +127,16 @@ def hub_base_model(base: str | None) -> str | None:
     if base == "smollm2":
         return SMOLLM2_REPO_ID
     candidate: Any = base
-    config = Path(base).expanduser() / "config.json"
-    snapshot = _hub_cache_repo_id(Path(base).expanduser())
+    folder = Path(base).expanduser()
+    snapshot = _hub_cache_repo_id(folder)
     if snapshot is not None:
         candidate = snapshot
-    elif Path(base).expanduser().exists():
+    elif folder.exists():
         try:
-            candidate = json.loads(config.read_text()).get("_name_or_path")
+            candidate = json.loads((folder / "config.json").read_text()).get("_name_or_path")
         except (OSError, ValueError):
+            return None
+        if isinstance(candidate, str) and _names_a_local_folder(candidate, folder):
             return None
     if not isinstance(candidate, str) or not candidate or Path(candidate).expanduser().exists():
         return None
@@ -142,6 +145,23 @@ def hub_base_model(base: str | None) -> str | None:
     except HFValidationError:
         return None
     return candidate
+
+
+# The folders `transformers.Trainer` writes: a checkpoint (`checkpoint-<step>`) and its default output folder.
+_TRAINER_FOLDER_RE = re.compile(r"checkpoint-\d+|tmp_trainer")
+
+
+def _names_a_local_folder(name_or_path: str, folder: Path) -> bool:
+    """Whether the `_name_or_path` of the local model folder `folder` names a local folder, not a Hub repo id that
+    `validate_repo_id` would pass. transformers 4.x saved the path `from_pretrained` was given, a relative one as
+    given: a Trainer folder ("checkpoint-500", "out/checkpoint-500", "tmp_trainer"), or a folder that holds `folder`
+    ("out" or "runs/exp1" for `.../runs/exp1/checkpoint-500`). The card had declared them as `base_model`. A folder
+    named as its own `_name_or_path` ("models/meta-llama/Llama-2-7b-hf") is a copy of that repo: its id stands."""
+    parts = [part for part in re.split(r"[\\/]", name_or_path) if part not in ("", ".")]
+    if any(_TRAINER_FOLDER_RE.fullmatch(part) for part in parts):
+        return True
+    ancestors = folder.resolve().parents
+    return bool(parts) and any(tuple(parts) == ancestor.parts[-len(parts) :] for ancestor in ancestors)
 
 
 def _hub_cache_repo_id(folder: Path) -> str | None:
