@@ -927,6 +927,10 @@ def test_min_mi_and_m_stay_apart():
         # (and with a typeset minus, read as "-" everywhere else: it had been the sign, and " +/− " no connector)
         ("Speed 30+/\u22125 km/h", "speed", "km/h", [30 / 3.6, 5 / 3.6]),
         ("Speed 30 +/\u2212 5 km/h", "speed", "km/h", [30 / 3.6, 5 / 3.6]),
+        # "+-", as ASCII text writes "±" (its "-" had been the sign, and " +- " no connector)
+        ("Speed 30+-5 km/h", "speed", "km/h", [30 / 3.6, 5 / 3.6]),
+        ("Speed 30 +- 5 km/h", "speed", "km/h", [30 / 3.6, 5 / 3.6]),
+        ("Gap 1.5+\u22120.2 km", "distance", "km", [1500.0, 200.0]),
     ],
 )
 def test_a_range_shares_its_unit(text, kind, unit, canonical):
@@ -1021,6 +1025,16 @@ def test_plus_minus_is_no_sign():
         "Speed <number_token>+/-<number_token> km/h, offset <number_token> m",
         [30, 5, -0.5],
     )
+    assert sc.fill(placeholder, values) == text
+    # "+-" too, as ASCII text writes "±" (version 7: "30+-5 km/h" had been a unit-less 30 and -5 km/h)
+    assert [(sp.value, sp.unit) for sp in sc.scan("tolerance +-0.2 m")] == [(0.2, "m")]
+    text = "Speed 30+-5 km/h, offset -0.5 m, heading +-3 deg"
+    placeholder, values, spans = sc.replace(text)
+    assert (placeholder, values) == (
+        "Speed <number_token>+-<number_token> km/h, offset <number_token> m, heading +-<number_token> deg",
+        [30, 5, -0.5, 3],
+    )
+    assert [sp.kind for sp in spans] == [sp.kind for sp in sc.placeholder_spans(placeholder)]
     assert sc.fill(placeholder, values) == text
 
 

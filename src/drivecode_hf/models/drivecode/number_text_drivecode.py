@@ -50,8 +50,9 @@ NUMBER_TOKEN = "<number_token>"
 # ("0.005 m" is "0 m", float64 had given "0.01 m"); 6, a power of ten is a pair member ("(10^3, 2)" had been two
 # scalars, its placeholder text a pair), and a compound unit's slash may have blanks around it ("5 m / s" had been
 # 5 m, a distance; "36 km / h" 36 km), and an integer joined to a count noun by a hyphen is a count ("a 4-lane road"
-# had been a scalar 4, "a 4 lane road" a count).
-NUMBER_SCANNER_VERSION = 6
+# had been a scalar 4, "a 4 lane road" a count); 7, the "-" of a "+-" (or "+−") glued to the next number is no sign,
+# as that of a "+/-" ("30+-5 km/h" had been a unit-less 30 and -5 km/h, "+-0.2 m" -0.2 m).
+NUMBER_SCANNER_VERSION = 7
 
 
 def add_special_token(tokenizer: Any, token: str) -> int:
@@ -778,9 +779,9 @@ _NEXT_WORDS_RE = re.compile(r"(?:[ \t]+|-(?=[A-Za-z]))([A-Za-z][A-Za-z-]*)(?:[ \
 _BOUNDARY_RE = re.compile(
     rf"[;!?,\n](?![+\-{_MINUS}]?\.?\d|{re.escape(NUMBER_TOKEN)})|\.(?!\d|{re.escape(NUMBER_TOKEN)})"
 )
-# What joins the two endpoints of a range ("30-50 km/h", "30 – 50 km/h", "30±5 km/h", "3 to 5 m"): the first
+# What joins the two endpoints of a range ("30-50 km/h", "30 – 50 km/h", "30±5 km/h", "30+-5 km/h", "3 to 5 m"): the first
 # endpoint takes the second's unit (`NumberScanner._share_range_units`).
-_RANGE_GAP_RE = re.compile(r"[ \t]*(?:-|\u2212|\u2013|\u2014|\u00b1|\+/[-\u2212])[ \t]*|[ \t]+to[ \t]+")
+_RANGE_GAP_RE = re.compile(r"[ \t]*(?:-|\u2212|\u2013|\u2014|\u00b1|\+/?[-\u2212])[ \t]*|[ \t]+to[ \t]+")
 # What joins the items of a list ("72, 75, 78 km/h", "72 and 78 km/h", "1, 2, or 3 km"): the unit-less items take the
 # last item's unit when they are of its kind or of none (`NumberScanner._share_range_units`).
 _LIST_GAP_RE = re.compile(r"[ \t]*,[ \t]*(?:(?:and|or)[ \t]+)?|[ \t]+(?:and|or)[ \t]+")
@@ -995,8 +996,13 @@ class NumberScanner:
                 and spans[-1].unit_end == s
             ):
                 s, num = s + 1, num[1:]  # a range: "50%-60%", "30 km/h-50 km/h" (the hyphen is text)
-            elif num is not None and num[0] in "-" + _MINUS and text[s - 2 : s] == "+/":
-                # the "-" of "+/-" (or "+/−"), no sign: "30+/-5 km/h" is 30 and 5 km/h, as "30±5 km/h" is
+            elif (
+                num is not None
+                and num[0] in "-" + _MINUS
+                and (text[s - 2 : s] == "+/" or text[s - 1 : s] == "+")
+            ):
+                # the "-" of "+/-" or "+-" (or with "−"), no sign: "30+/-5 km/h" and "30+-5 km/h" are 30 and 5 km/h, as
+                # "30±5 km/h" is
                 s, num = s + 1, num[1:]
             if num is None:
                 span = NumberSpan(s, e, NUMBER_TOKEN, math.nan, True, "placeholder")
