@@ -238,6 +238,34 @@ def test_wrap_refuses_unknown_config_fields_and_a_drivecode_model():
         wrap_pretrained_vlm(model, drivecode_processor)
 
 
+def test_wrap_refuses_a_head_without_the_new_tokens_row_and_a_foreign_image_token_before_changing_anything():
+    # A padded embedding (a row for <number_token>) over an LM head of the tokenizer's size (Inkling-2's
+    # `unpadded_vocab_size`) raised IndexError with <number_token> already added to the tokenizer, and a processor of
+    # another image token id was refused after that too; wrap_pretrained_lm refuses the first before any change.
+    from torch import nn
+
+    vlm, processor = tiny_llava_next(tokenizer=word_level_tokenizer())
+    size = len(processor.tokenizer)
+    vlm.resize_token_embeddings(size + 8, mean_resizing=False)
+    vlm.lm_head = nn.Linear(vlm.lm_head.in_features, size, bias=False)
+    vlm.config.tie_word_embeddings = vlm.config.get_text_config().tie_word_embeddings = False
+    before = vlm.get_input_embeddings().weight.clone()
+    message = (rf"wrap_pretrained_vlm: LlavaNextForConditionalGeneration \(model_type='llava_next'\) has {size + 8} "
+               rf"input-embedding rows but an LM head of {size}; <number_token> would take id {size}")  # fmt: skip
+    with pytest.raises(ValueError, match=message):
+        wrap_pretrained_vlm(vlm, processor)
+    assert len(processor.tokenizer) == size and torch.equal(vlm.get_input_embeddings().weight, before)
+
+    vlm, processor = tiny_llava_next(tokenizer=word_level_tokenizer())
+    image_id = vlm.config.image_token_id
+    vlm.config.image_token_id = image_id + 1
+    with pytest.raises(
+        ValueError, match=rf"image token id {image_id} is not the model's config.image_token_id="
+    ):
+        wrap_pretrained_vlm(vlm, processor)
+    assert len(processor.tokenizer) == size
+
+
 # -- processor --------------------------------------------------------------------------------------------------
 
 

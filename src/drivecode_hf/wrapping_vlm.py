@@ -19,8 +19,15 @@ from .models.drivecode.configuration_vlm_drivecode import (
     DriveCodeVLMConfig,
 )
 from .models.drivecode.modeling_vlm_drivecode import DriveCodeVLMForConditionalGeneration
+from .models.drivecode.number_text_drivecode import NUMBER_TOKEN
 from .models.drivecode.processing_vlm_drivecode import DriveCodeVLMProcessor, vlm_processor_settings
-from .wrapping import build_around, check_wrap_arguments, init_new_token_row, kernel_implementations
+from .wrapping import (
+    build_around,
+    check_head_rows,
+    check_wrap_arguments,
+    init_new_token_row,
+    kernel_implementations,
+)
 
 
 def _check_family(vlm: PreTrainedModel) -> None:
@@ -101,6 +108,16 @@ def wrap_pretrained_vlm(
             f"wrap_pretrained_vlm: {type(processor).__name__} has sub-processors {extra} that DriveCodeVLMProcessor "
             f"does not carry (only image_processor and tokenizer)."
         )
+
+    # (before the tokenizer gets `<number_token>`: each raised after it had, the second with IndexError)
+    image_token_id = getattr(processor, "image_token_id", None)
+    if image_token_id is not None and image_token_id != vlm.config.image_token_id:
+        raise ValueError(
+            f"wrap_pretrained_vlm: the processor's image token id {image_token_id} is not the model's "
+            f"config.image_token_id={vlm.config.image_token_id}; pass the model's own processor."
+        )
+    tokenizer = processor.tokenizer
+    check_head_rows("wrap_pretrained_vlm", vlm, tokenizer.get_vocab().get(NUMBER_TOKEN, len(tokenizer)))
 
     tokenizer_size = len(processor.tokenizer)
     drivecode_processor = DriveCodeVLMProcessor(
