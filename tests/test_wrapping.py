@@ -749,6 +749,28 @@ def test_a_base_whose_embeddings_and_hidden_states_differ_in_width_is_refused_be
     assert plain.get_input_embeddings().num_embeddings == len(tokenizer)
 
 
+@pytest.mark.parametrize("model_type", ["bert", "roberta"])
+def test_an_encoder_loaded_as_a_causal_lm_without_is_decoder_is_refused_and_wraps_as_a_decoder(model_type):
+    # AutoModelForCausalLM loads a BERT checkpoint with its is_decoder=False (BertLMHeadModel only warns "add
+    # `is_decoder=True`"), and its layers then attend to the later positions too: the wrap went through and every
+    # position's logits depended on the tokens it is trained to predict.
+    tokenizer = tiny_tokenizer()
+    shape = dict(vocab_size=len(tokenizer), hidden_size=32, num_hidden_layers=1, num_attention_heads=4,
+                 intermediate_size=64)  # fmt: skip
+    config = AutoConfig.for_model(model_type, **shape)
+    plain = AutoModelForCausalLM.from_config(config)
+    message = rf"a {model_type} base with is_decoder=False is not supported: its layers then attend to every position"
+    _assert_refused_unchanged(plain, tokenizer, message, config)
+
+    torch.manual_seed(0)
+    decoder = AutoModelForCausalLM.from_config(AutoConfig.for_model(model_type, is_decoder=True, **shape))
+    model, tokenizer = wrap_pretrained_lm(decoder, tokenizer)
+    with torch.no_grad():
+        first = model.eval()(input_ids=torch.tensor([[3, 4, 5, 6]])).logits
+        second = model(input_ids=torch.tensor([[3, 4, 5, 7]])).logits
+    assert torch.equal(first[0, :3], second[0, :3])
+
+
 def _tokenizer_without_pad() -> PreTrainedTokenizerFast:
     backend = Tokenizer(models.WordLevel({word: i for i, word in enumerate(WORDS)}, unk_token="<unk>"))
     backend.pre_tokenizer = pre_tokenizers.WhitespaceSplit()

@@ -105,6 +105,15 @@ _NO_ATTENTION_CACHE_MODEL_TYPES = {
 }
 
 
+# The encoders of transformers 5.27.1 whose causal-LM class (`BertLMHeadModel`, `RobertaForCausalLM`, ...) attends
+# causally only with `config.is_decoder=True`: without it, it only warns "add `is_decoder=True`" and attends to every
+# position, the later ones too.
+_CAUSAL_ONLY_AS_DECODER_MODEL_TYPES = frozenset(
+    ("bert", "bert-generation", "big_bird", "camembert", "data2vec-text", "electra", "ernie", "megatron-bert",
+     "rembert", "roberta", "roberta-prelayernorm", "roc_bert", "roformer", "xlm-roberta", "xlm-roberta-xl", "xmod")
+)  # fmt: skip
+
+
 def check_supported_base(text_config, where: str) -> None:
     """Refuses a base LM that computes another function from `inputs_embeds` than from `input_ids` (DriveCode feeds
     it `inputs_embeds`, numbers in place); `where` names the caller in the message."""
@@ -118,6 +127,14 @@ def check_supported_base(text_config, where: str) -> None:
             "(numbers in place), so the multiplier would be lost. Use another base."
         )
     model_type = getattr(text_config, "model_type", None)
+    if model_type in _CAUSAL_ONLY_AS_DECODER_MODEL_TYPES and not getattr(text_config, "is_decoder", True):
+        # (AutoModelForCausalLM loads a BERT checkpoint as it was trained, is_decoder=False: the wrap went through and
+        # every position saw the tokens after it, the very targets the LM loss trains it to predict)
+        raise ValueError(
+            f"{where}: a {model_type} base with is_decoder=False is not supported: its layers then attend to every "
+            "position, the later ones too, so a causal LM would see the tokens it is trained to predict. Load it as a "
+            "decoder, AutoModelForCausalLM.from_pretrained(path, is_decoder=True), as transformers recommends."
+        )
     if model_type in _NO_ATTENTION_CACHE_MODEL_TYPES:
         # (their outputs carry `cache_params`, `state` or nothing, neither `cache` nor `attentions`: the forward
         # raised AttributeError)
