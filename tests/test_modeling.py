@@ -220,6 +220,29 @@ def test_the_forward_takes_the_last_hidden_state_from_a_hook_on_the_decoder(base
     )
 
 
+def test_a_decoder_replaced_after_the_first_forward_is_hooked_in_its_place(base):
+    # The hook was checked once per wrapped LM: a decoder put in the old one's place made the next forward raise
+    # RuntimeError ("the hook on the wrapped LM's decoder caught no last_hidden_state"), and the old decoder kept the
+    # hook. Now the forward sees the new decoder, hooks and checks it, and takes the hook off the old one.
+    from transformers import AutoModel
+
+    model = tiny_model(base)
+    ids, values = number_batch()
+    with torch.no_grad():
+        model(input_ids=ids, number_values=values)
+    old = model.get_decoder()
+    name = next(name for name, module in model.language_model.named_children() if module is old)
+    torch.manual_seed(1)
+    new = AutoModel.from_config(model.config.text_config).eval()
+    setattr(model.language_model, name, new)
+    with torch.no_grad():
+        plain = model(input_ids=ids, number_values=values)
+        assert not old._forward_hooks
+        assert [module for module in model.language_model.modules() if module._forward_hooks] == [new]
+        asked = model(input_ids=ids, number_values=values, output_hidden_states=[-1])
+    assert torch.equal(plain.number_predictions, model.predict_numbers(asked.hidden_states[-1]))
+
+
 def test_exact_waypoint_hit_has_finite_gradient():
     model = tiny_model("llama").train()
     ids, _ = number_batch(batch=1, positions=((4, 6),))

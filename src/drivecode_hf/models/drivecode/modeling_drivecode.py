@@ -181,6 +181,16 @@ def check_supported_base(text_config, where: str) -> None:
         )
 
 
+def _submodule(module: nn.Module, names: tuple[str, ...]) -> nn.Module | None:
+    """The submodule of `module` at the attribute path `names` (`("model", "language_model")`), None where there is
+    none."""
+    for name in names:
+        module = module._modules.get(name)
+        if module is None:
+            return None
+    return module
+
+
 def _fp32_number_path(device_type: str) -> contextlib.AbstractContextManager:
     """Autocast off around the number path (kept in fp32), entered only when autocast is on: an idle
     `torch.autocast` context costs about as much as one of the path's small ops at every decode step."""
@@ -1138,12 +1148,13 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
         logits = outputs.logits
         if hooked:
             last_hidden = sink[0]  # (batch, seq, d), after the LM's final norm
-            if last_hidden is None:  # (its decoder replaced since: checked again at the next call)
-                self.__dict__.pop("_decoder_hook", None)
+            if last_hidden is None:  # (its decoder's hook removed since: checked again at the next call)
+                _, decoder, _, handle = self.__dict__.pop("_decoder_hook")
+                handle.remove()
                 raise RuntimeError(
-                    f"{type(self).__name__}: the hook on the wrapped LM's decoder caught no last_hidden_state for the "
-                    "number head; was the decoder replaced after the first forward? The next call checks the LM's "
-                    "decoder again."
+                    f"{type(self).__name__}: the hook on the wrapped LM's decoder ({type(decoder).__name__}) caught no "
+                    "last_hidden_state for the number head (was its hook removed, or does the LM no longer run it?). "
+                    "The next call checks the LM's decoder again."
                 )
         else:
             last_hidden = outputs.hidden_states[-1]  # (batch, seq, d), after the LM's final norm
@@ -1153,8 +1164,8 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
                 raise ValueError(
                     f"{type(self).__name__}: the wrapped {type(self.language_model).__name__} (model_type="
                     f"{self.config.text_config.model_type!r}) returned no last hidden state for output_hidden_states="
-                    f"{LAST_HIDDEN_STATE} (its output capture counts other layers than it runs); the number head reads "
-                    "that state, so this base is not supported."
+                    f"{last_hidden_state_request(self.config.text_config)} (its output capture counts other layers "
+                    "than it runs); the number head reads that state, so this base is not supported."
                 )
         if outer_sink is not None:
             outer_sink[0] = last_hidden
@@ -1231,16 +1242,28 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
         Set up once per wrapped LM, when the model is built (`_set_up_decoder_hook`), else at its first eager forward
         (`probe_like`: the embedding of a token, or that forward's `inputs_embeds`): the
         hook is registered, and a one-token call of the LM (no gradient, no cache, the random state restored)
-        checks that it catches the very tensor the LM's output head reads; if not, the hook is removed.
+        checks that it catches the very tensor the LM's output head reads; if not, the hook is removed. A decoder
+        (or LM) replaced since is set up again at the next eager forward, the old one's hook removed.
         """
         language_model = self.language_model
         known = self.__dict__.get("_decoder_hook")  # (a plain attribute: a module here would be a submodule)
-        if known is not None and known[0] is language_model:
-            return known[1]
+        if known is not None:
+            held, checked, names, handle = known
+            # (`names` None: a decoder that is no submodule of the LM, which the LM cannot have replaced)
+            if held is language_model and (
+                checked is None or names is None or _submodule(language_model, names) is checked
+            ):
+                return checked
+            if probe_like is None:
+                return None
+            # (replaced: before, the next forward raised RuntimeError, and the old decoder kept its hook)
+            if handle is not None:
+                handle.remove()
+            del self.__dict__["_decoder_hook"]
         if probe_like is None:
             return None
         decoder, head = language_model.get_decoder(), language_model.get_output_embeddings()
-        checked = None
+        checked = names = hook = None
         if isinstance(decoder, nn.Module) and decoder is not language_model and head is not None:
             hook = decoder.register_forward_hook(_keep_last_hidden_state)
             read, sink = [], [None]
@@ -1268,9 +1291,19 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
             )
             if same:
                 checked = decoder
+                # (where it sits in the LM, to see at each call that it is still there)
+                names = next(
+                    (
+                        tuple(name.split("."))
+                        for name, module in language_model.named_modules()
+                        if module is decoder
+                    ),
+                    None,
+                )
             else:
                 hook.remove()
-        self.__dict__["_decoder_hook"] = (language_model, checked)
+                hook = None
+        self.__dict__["_decoder_hook"] = (language_model, checked, names, hook)
         return checked
 
     def predict_numbers(self, hidden_states: torch.Tensor) -> torch.Tensor:
