@@ -728,6 +728,35 @@ def test_wrap_pretrained_vision_lm_takes_a_clip_towers_own_image_statistics(tmp_
     assert len(tokenizer) == size
 
 
+def test_wrap_pretrained_vision_lm_refuses_bad_vision_fields_before_the_tokenizer_or_lm_changes():
+    # A bad strategy, pinpoint or feature layer was refused by the config built after wrap_pretrained_lm had added
+    # <number_token> and <image> to the tokenizer and resized the LM's embeddings.
+    import copy
+
+    from _helpers_processor import driving_tokenizer
+    from transformers import LlamaConfig, LlamaForCausalLM, SiglipVisionConfig, SiglipVisionModel
+
+    from drivecode_hf.wrapping_vision import wrap_pretrained_vision_lm
+
+    tokenizer = copy.deepcopy(driving_tokenizer())
+    lm_config = dict(TINY_TEXT_CONFIGS["llama"], vocab_size=len(tokenizer))
+    lm_config.pop("model_type")
+    lm = LlamaForCausalLM(LlamaConfig(**lm_config))
+    tower = SiglipVisionModel(SiglipVisionConfig(image_size=16, patch_size=4, hidden_size=32, intermediate_size=64,
+                                                 num_hidden_layers=2, num_attention_heads=4))  # fmt: skip
+    size, rows = len(tokenizer), lm.get_input_embeddings().num_embeddings
+    for bad, message in (
+        (dict(vision_feature_select_strategy="cls"), "vision_feature_select_strategy='cls'"),
+        (dict(image_grid_pinpoints=[[30, 64]]), r"image_grid_pinpoints \[\[30, 64\]\] are not positive"),
+        (dict(vision_feature_layer=7), "vision_feature_layer=7 must be an int"),
+    ):
+        with pytest.raises(ValueError, match=message):
+            wrap_pretrained_vision_lm(lm, tower, tokenizer, **bad)
+        assert len(tokenizer) == size and lm.get_input_embeddings().num_embeddings == rows
+    model, _ = wrap_pretrained_vision_lm(lm, tower, tokenizer, image_grid_pinpoints=[[16, 32]])
+    assert model.config.image_grid_pinpoints == [[16, 32]]
+
+
 # -- processor: <image> expansion -----------------------------------------------------------------------------
 
 

@@ -9,11 +9,13 @@ pretrained vision tower, a fresh 2-layer projector and newline, and a matching `
 from __future__ import annotations
 
 import os
+from types import SimpleNamespace
 
 from transformers import AutoConfig, AutoModel, PreTrainedModel, PreTrainedTokenizerBase
 from transformers.image_processing_utils import ImageProcessingMixin
 from transformers.utils import logging
 
+from .models.drivecode.configuration_drivecode import DriveCodeConfig
 from .models.drivecode.image_processing_drivecode import IMAGE_TOKEN, DriveCodeImageProcessor, add_image_token
 from .models.drivecode.modeling_drivecode import DriveCodeForCausalLM
 from .models.drivecode.processing_drivecode import DriveCodeProcessor
@@ -119,6 +121,19 @@ def wrap_pretrained_vision_lm(
     tower = load_vision_tower(vision_model)
     # (before the tokenizer is changed: it may refuse the tower)
     statistics = _image_statistics(vision_model, tower)
+    # The vision fields too, as the config checks them below (a bad one was refused only after the tokenizer and the
+    # LM had taken <number_token> and <image>)
+    DriveCodeConfig.validate_vision_path(
+        SimpleNamespace(
+            vision_config=tower.config,
+            image_grid_pinpoints=image_grid_pinpoints,
+            vision_feature_layer=vision_feature_layer,
+            vision_feature_select_strategy=vision_feature_select_strategy,
+            text_config=None,
+            image_token_id=None,
+            number_token_id=None,
+        )
+    )
     model, tokenizer = wrap_pretrained_lm(language_model, tokenizer, number_mode=number_mode, **config_kwargs)
     vision_config = tower.config
 
