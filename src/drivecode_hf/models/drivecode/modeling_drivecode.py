@@ -133,7 +133,8 @@ def check_supported_base(text_config, where: str) -> None:
         raise ValueError(
             f"{where}: a {model_type} base with is_decoder=False is not supported: its layers then attend to every "
             "position, the later ones too, so a causal LM would see the tokens it is trained to predict. Load it as a "
-            "decoder, AutoModelForCausalLM.from_pretrained(path, is_decoder=True), as transformers recommends."
+            "decoder, AutoModelForCausalLM.from_pretrained(path, is_decoder=True), as transformers recommends (for "
+            '`drivecode train --base FOLDER`: "is_decoder": true in its config.json).'
         )
     if model_type in _NO_ATTENTION_CACHE_MODEL_TYPES:
         # (their outputs carry `cache_params`, `state` or nothing, neither `cache` nor `attentions`: the forward
