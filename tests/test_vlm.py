@@ -266,6 +266,27 @@ def test_wrap_refuses_a_head_without_the_new_tokens_row_and_a_foreign_image_toke
     assert len(processor.tokenizer) == size
 
 
+def test_a_vlm_whose_decoder_the_text_wrap_refuses_is_refused_before_the_tokenizer_changes():
+    # The VLM's decoder is fed inputs_embeds as a text LM is, but wrap_pretrained_vlm (and the model's own __init__)
+    # never ran check_supported_base on it: a LLaVA-NeXT over a RoBERTa loaded with is_decoder=False (attending to the
+    # later tokens) was wrapped, <number_token> added to the tokenizer.
+    from transformers import LlavaNextConfig, LlavaNextForConditionalGeneration
+
+    vlm, processor = tiny_llava_next(tokenizer=word_level_tokenizer())
+    size = len(processor.tokenizer)
+    text = dict(model_type="roberta", vocab_size=size, hidden_size=32, num_hidden_layers=1, num_attention_heads=4,
+                intermediate_size=64)  # fmt: skip
+    config = LlavaNextConfig(**{**vlm.config.to_dict(), "text_config": text})
+    message = "a roberta base with is_decoder=False is not supported"
+    with pytest.raises(ValueError, match="wrap_pretrained_vlm: " + message):
+        wrap_pretrained_vlm(LlavaNextForConditionalGeneration(config), processor)
+    assert len(processor.tokenizer) == size
+    with pytest.raises(ValueError, match="DriveCodeVLMForConditionalGeneration: " + message):
+        DriveCodeVLMForConditionalGeneration(
+            DriveCodeVLMConfig(vlm_config=config.to_dict(), number_token_id=size - 1)
+        )
+
+
 # -- processor --------------------------------------------------------------------------------------------------
 
 

@@ -18,6 +18,7 @@ from .models.drivecode.configuration_vlm_drivecode import (
     UNSUPPORTED_VLM_FAMILIES,
     DriveCodeVLMConfig,
 )
+from .models.drivecode.modeling_drivecode import check_supported_base
 from .models.drivecode.modeling_vlm_drivecode import DriveCodeVLMForConditionalGeneration
 from .models.drivecode.number_text_drivecode import NUMBER_TOKEN
 from .models.drivecode.processing_vlm_drivecode import DriveCodeVLMProcessor, vlm_processor_settings
@@ -102,6 +103,7 @@ def wrap_pretrained_vlm(
                 "tie_word_embeddings": "from the VLM"}  # fmt: skip
     check_wrap_arguments("wrap_pretrained_vlm", vlm, number_mode, config_kwargs, DriveCodeVLMConfig, set_here)
     _check_family(vlm)
+    check_supported_base(vlm.config.get_text_config(), "wrap_pretrained_vlm")
     extra = sorted(set(processor.get_attributes()) - {"image_processor", "tokenizer"})
     if extra:
         raise ValueError(

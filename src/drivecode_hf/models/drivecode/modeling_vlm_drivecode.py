@@ -28,6 +28,7 @@ from .modeling_drivecode import (
     DriveCodeNumberHead,
     DriveCodeNumberProjector,
     DriveCodePreTrainedModel,
+    check_supported_base,
 )
 from .vision_drivecode import scatter_image_features
 
@@ -52,6 +53,8 @@ class DriveCodeVLMForConditionalGeneration(DriveCodeForCausalLM):
                 "DriveCodeVLMForConditionalGeneration: config.vlm_config is None; build the model with "
                 "`drivecode_hf.wrap_pretrained_vlm` (or give the config of the image-text-to-text model)."
             )
+        # (the VLM's decoder is fed inputs_embeds too: before, a base the text model refuses was built and wrapped)
+        check_supported_base(config.vlm_config.get_text_config(), type(self).__name__)
         # Not `super().__init__`: that would also allocate a second, text-only LM from `text_config`.
         DriveCodePreTrainedModel.__init__(self, config)
         self.language_model = AutoModelForImageTextToText.from_config(config.vlm_config)
