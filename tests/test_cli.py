@@ -1396,14 +1396,84 @@ def test_demo_refuses_to_train_again_over_finished_arm_runs_without_resume_or_ov
         assert precheck(build_parser().parse_args(argv + extra), argv + extra) is None
         assert main(argv + extra) == 0
     assert [(k["resume"], k["overwrite"]) for k in ran] == [(True, False), (False, True)]
-    # Runs without weights (a crash between) are no finished runs; nor does the vision demo read work/arms.
+    # Nor does the vision demo write its results.json and checkpoint/ over them unasked (it did).
     import drivecode_hf.vision_demo as vision_demo
 
     monkeypatch.setattr(vision_demo, "run_vision_demo", lambda out, **kwargs: ran.append(out))
-    assert main(["demo", "--tiny", "--vision", "--output", str(out)]) == 0
+    assert main(["demo", "--tiny", "--vision", "--output", str(out)]) == 2
+    assert "holds the results of an earlier `drivecode demo`" in _error_line(capsys)
+    assert main(["demo", "--tiny", "--vision", "--output", str(out), "--overwrite"]) == 0
+    # Runs without weights (a crash between) are no finished runs.
     for name in ("drivecode", "text"):
         (out / "work" / "arms" / name).rmdir()
     assert main(argv) == 0 and len(ran) == 4
+
+
+def test_demo_refuses_to_replace_the_results_of_an_earlier_vision_or_text_demo_without_overwrite(
+    monkeypatch, tmp_path, capsys
+):
+    # Before, `drivecode demo --vision` over a finished --vision output (the default vision_demo_output too) trained
+    # again and wrote its results.json and checkpoint/ over the earlier run's without a word, and either demo wrote
+    # over the other's results; `run_vision_demo` did not check its folder at all.
+    import drivecode_hf.demo as demo
+    import drivecode_hf.vision_demo as vision_demo
+    from drivecode_hf.cli import build_parser, precheck
+
+    ran = []
+    monkeypatch.setattr(demo, "run_demo", lambda out, settings, **kwargs: ran.append(("text", kwargs)))
+    monkeypatch.setattr(vision_demo, "run_vision_demo", lambda out, **kwargs: ran.append(("vision", kwargs)))
+    vision = tmp_path / "vision"
+    (vision / "checkpoint").mkdir(parents=True)
+    finished = '{"settings": {"max_steps": 400}, "test_loss": {"right_frames": 0.84}}'
+    (vision / "results.json").write_text(finished)
+    monkeypatch.chdir(tmp_path)
+    for argv, message in [
+        (["demo", "--vision", "--output", str(vision)], "demo --vision: "),
+        (
+            ["demo", "--vision", "--output", "demo_output"],
+            "demo --vision: vision_demo_output ",
+        ),  # the default
+        (["demo", "--tiny", "--output", str(vision)], "demo: "),
+        (["demo", "--tiny", "--output", str(vision), "--resume"], "demo: "),  # (it reuses no vision run)
+    ]:
+        if "vision_demo_output" in message:
+            (tmp_path / "vision_demo_output").mkdir(exist_ok=True)
+            (tmp_path / "vision_demo_output" / "results.json").write_text(finished)
+        assert precheck(build_parser().parse_args(argv), argv) == 2  # the launcher's check, before torch
+        assert message in _error_line(capsys)
+        assert main(argv) == 2
+        line = _error_line(capsys)
+        assert (
+            line.startswith(f"drivecode demo: error: {message}")
+            and "an earlier `drivecode demo --vision`" in line
+        )
+        assert "(results.json, checkpoint/); pass --overwrite to " in line
+        assert main([*argv, "--overwrite"]) == 0
+    assert (vision / "results.json").read_text() == finished
+    assert [kind for kind, _ in ran] == ["vision", "vision", "text", "text"]
+    assert ran[0][1]["overwrite"] is True
+    (vision / "results.json").unlink()
+    (vision / "checkpoint").rmdir()
+    assert main(["demo", "--vision", "--output", str(vision)]) == 0  # an empty folder, as before
+    assert ran[-1][1]["overwrite"] is False
+
+
+def test_run_vision_demo_refuses_a_finished_output_before_it_renders_anything(tmp_path, monkeypatch):
+    import drivecode_hf.vision_demo as vision_demo
+
+    def render(*args, **kwargs):
+        raise AssertionError("rendered before the refusal")
+
+    monkeypatch.setattr(vision_demo, "_render_clips", render)
+    (tmp_path / "results.json").write_text('{"settings": {}, "test_loss": {}}')
+    with pytest.raises(FileExistsError, match=r"demo --vision: .* pass overwrite=True to train it again"):
+        vision_demo.run_vision_demo(tmp_path, tiny=True)
+    (tmp_path / "results.json").unlink()
+    (tmp_path / "mine.txt").write_text("a user's file")
+    with pytest.raises(FileExistsError, match=r"already holds files .*mine.txt.* pass overwrite=True"):
+        vision_demo.run_vision_demo(tmp_path, tiny=True)
+    with pytest.raises(AssertionError, match="rendered before the refusal"):
+        vision_demo.run_vision_demo(tmp_path, tiny=True, overwrite=True)
 
 
 def test_demo_refuses_a_folder_of_other_files(monkeypatch, tmp_path, capsys):
@@ -1434,10 +1504,14 @@ def test_demo_refuses_a_folder_of_other_files(monkeypatch, tmp_path, capsys):
     (tmp_path / "project" / "work").mkdir(parents=True)  # a user's own work/ is no demo output
     assert main(["demo", "--tiny", "--output", str(tmp_path / "project")]) == 2
     assert "already holds files this command did not write (work)" in _error_line(capsys)
-    earlier = tmp_path / "earlier"  # an earlier demo's output is its own to replace
+    earlier = (
+        tmp_path / "earlier"
+    )  # an earlier demo's output is no folder of other files (--overwrite: replaced)
     earlier.mkdir()
     (earlier / "results.json").write_text('{"settings": {}, "arms": {}}')
-    assert main(["demo", "--tiny", "--vision", "--output", str(earlier)]) == 0
+    assert main(["demo", "--tiny", "--vision", "--output", str(earlier)]) == 2
+    assert "already holds files" not in _error_line(capsys)
+    assert main(["demo", "--tiny", "--vision", "--output", str(earlier), "--overwrite"]) == 0
     assert ran == [str(mine), str(earlier)]
     # Any other results.json (a `drivecode drive` output, a user's) is no demo output; nor may --resume write
     # into a folder of other files. Before, both were replaced.

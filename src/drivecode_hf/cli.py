@@ -1227,21 +1227,23 @@ def _demo_output(args: argparse.Namespace) -> str:
     return "vision_demo_output" if args.vision and args.output == "demo_output" else args.output
 
 
-def _is_demo_output(folder: Path) -> bool:
-    """An earlier `drivecode demo` (or `--vision`) output: its results (a `results.json` with the demo's
-    `settings`, not any file of that name: `drivecode drive` writes one too), or the work a crashed one left."""
-    if (folder / "work" / "arms").is_dir():
-        return True
+def _demo_results_kind(folder: Path) -> str | None:
+    """Which demo's results lie in `folder`: "text" (`drivecode demo`'s `results.json`: the demo's `settings` and
+    its "arms"), "vision" (`--vision`'s: "test_loss"), None for none (not any `results.json`: `drivecode drive`
+    writes one too)."""
     try:
         results = json.loads((folder / "results.json").read_text(encoding="utf-8"))
     except (OSError, ValueError):
-        return False
-    # ("arms": the text demo's; "test_loss": the vision demo's)
-    return (
-        isinstance(results, dict)
-        and isinstance(results.get("settings"), dict)
-        and ("arms" in results or "test_loss" in results)
-    )
+        return None
+    if not isinstance(results, dict) or not isinstance(results.get("settings"), dict):
+        return None
+    return "text" if "arms" in results else "vision" if "test_loss" in results else None
+
+
+def _is_demo_output(folder: Path) -> bool:
+    """An earlier `drivecode demo` (or `--vision`) output: its results (`_demo_results_kind`), or the work a
+    crashed one left."""
+    return (folder / "work" / "arms").is_dir() or _demo_results_kind(folder) is not None
 
 
 def saved_arm_runs(folder: str | os.PathLike) -> list[str]:
@@ -1259,12 +1261,26 @@ def check_demo_rerun(
     resume: bool,
     overwrite: bool,
     flags: tuple[str, str] = ("--resume", "--overwrite"),
+    vision: bool = False,
 ) -> None:
     """A demo output holding arm runs an earlier call finished is trained into again only with `--resume` (reuse
     those that match) or `--overwrite` (train them all again, replacing them): without either, a call that forgot
     `--resume` replaced hours of trained arms without a word (as `train` asks `--overwrite` for a finished run).
+    The results of the other kind of demo (`vision`: this call is `--vision`'s), and for `--vision` (which has no
+    `--resume`) those of an earlier `--vision` call, are replaced only with `--overwrite`: each writes its own
+    `results.json` and `checkpoint/` over them.
     `flags`: the names of the two options in the message (`run_demo`'s parameters for a Python caller)."""
-    if resume or overwrite:
+    if overwrite:
+        return
+    kind = _demo_results_kind(Path(folder))
+    if kind == "vision" or (vision and kind == "text"):
+        earlier = "`drivecode demo --vision`" if kind == "vision" else "`drivecode demo`"
+        again = "train it again (replacing them)" if vision and kind == "vision" else "replace them"
+        raise FileExistsError(
+            f"demo{' --vision' if vision else ''}: {folder} holds the results of an earlier {earlier} "
+            f"(results.json, checkpoint/); pass {flags[1]} to {again}, or give another output folder"
+        )
+    if resume or vision:
         return
     runs = saved_arm_runs(folder)
     if runs:
@@ -1295,13 +1311,17 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from .data.dataset_io import check_output_dir
 
     check_output_dir(_demo_output(args), overwrite=args.overwrite, owned=_is_demo_output, what="--output")
-    if not args.vision:
-        check_demo_rerun(args.output, resume=args.resume, overwrite=args.overwrite)
+    check_demo_rerun(_demo_output(args), resume=args.resume, overwrite=args.overwrite, vision=args.vision)
     if args.vision:
         from .vision_demo import run_vision_demo
 
         run_vision_demo(
-            _demo_output(args), tiny=args.tiny, max_steps=args.steps, n_episodes=args.episodes, seed=args.seed
+            _demo_output(args),
+            tiny=args.tiny,
+            overwrite=args.overwrite,
+            max_steps=args.steps,
+            n_episodes=args.episodes,
+            seed=args.seed,
         )
         return 0
     from .demo import DemoSettings, run_demo, with_overrides
@@ -1532,7 +1552,8 @@ def build_parser(suppress_defaults: dict[str, list[str]] | None = None) -> argpa
         "--overwrite",
         action="store_true",
         help="write into --output even if it holds other files; without --resume: train the arm runs an earlier "
-        "call finished there again, replacing them (a folder holding such runs takes --resume or --overwrite)",
+        "call finished there again, replacing them (a folder holding such runs takes --resume or --overwrite); "
+        "the results of an earlier --vision call (for --vision: of any earlier demo) are replaced only with it",
     )
     p.add_argument(
         "--jobs",
@@ -1631,8 +1652,8 @@ def precheck(args: argparse.Namespace, argv: list[str] | None = None) -> int | N
             check_output_dir(output, overwrite=args.overwrite, owned=owned, what=what)
             if args.command == "train":
                 _check_finished_run(args)
-            if args.command == "demo" and not args.vision:
-                check_demo_rerun(output, resume=args.resume, overwrite=args.overwrite)
+            if args.command == "demo":
+                check_demo_rerun(output, resume=args.resume, overwrite=args.overwrite, vision=args.vision)
     except (CLIError, OSError, ValueError) as err:
         return _user_error(args, err)
     return None

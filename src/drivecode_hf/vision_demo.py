@@ -301,6 +301,7 @@ def run_vision_demo(
     tiny: bool = True,
     settings: VisionDemoSettings | None = None,
     progress: bool = False,
+    overwrite: bool = False,
     **overrides: Any,
 ) -> dict:
     r"""
@@ -311,6 +312,9 @@ def run_vision_demo(
         tiny (`bool`, *optional*, defaults to `True`): the smoke-run settings ([`VisionDemoSettings.tiny`]).
         settings (`VisionDemoSettings`, *optional*): overrides `tiny`.
         progress (`bool`, *optional*, defaults to `False`): progress bars while generating data.
+        overwrite (`bool`, *optional*, defaults to `False`): write into `output_dir` even if it holds other files
+            or the results of an earlier demo (replacing them); without it, such a folder is refused
+            (`FileExistsError`) before anything is written, as `drivecode demo --vision` refuses it.
         overrides: `VisionDemoSettings` fields to replace (`max_steps`, `n_episodes`, `seed`, ...; `None` ignored),
             e.g. from the CLI's `--steps` / `--episodes` / `--seed`.
 
@@ -319,6 +323,8 @@ def run_vision_demo(
     """
     import torch
 
+    from .cli import _is_demo_output, check_demo_rerun
+    from .data.dataset_io import check_output_dir
     from .evaluation.answers import parse_answers
     from .evaluation.metrics import evaluate_predictions
     from .models.drivecode.collator_drivecode import DriveCodeDataCollator
@@ -327,6 +333,11 @@ def run_vision_demo(
     torch.set_num_threads(1)
     settings = settings or (VisionDemoSettings.tiny() if tiny else VisionDemoSettings())
     settings = replace(settings, **{k: v for k, v in overrides.items() if v is not None})
+    # (the CLI checked already; a Python caller had replaced an earlier run's results and checkpoint unasked)
+    check_output_dir(
+        output_dir, overwrite=overwrite, owned=_is_demo_output, what="output_dir", flag="overwrite=True"
+    )
+    check_demo_rerun(output_dir, resume=False, overwrite=overwrite, flags=("", "overwrite=True"), vision=True)
     out = Path(output_dir)
     data_dir = out / "work" / "data"
     data_dir.mkdir(parents=True, exist_ok=True)
