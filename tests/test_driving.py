@@ -993,6 +993,24 @@ def test_drive_output_must_be_new_empty_or_its_own(tmp_path, capsys):
     assert (out / "episode.png").is_file()
     assert main([*argv, str(out), "--no-plots"]) == 0
     assert sorted(p.name for p in out.iterdir()) == ["results.json", "results.md"]
+    # Not any results.json and results.md: a demo's kept aside (or a user's) were taken for drive's and replaced.
+    kept = tmp_path / "kept"
+    kept.mkdir()
+    for name, text in (
+        ("results.json", '{"settings": {}, "arms": {"drivecode": {}}}'),
+        ("results.md", "# mine"),
+    ):
+        (kept / name).write_text(text)
+    for results in ('{"settings": {}, "arms": {"drivecode": {}}}', "not json", "[]"):
+        (kept / "results.json").write_text(results)
+        assert main([*argv, str(kept)]) == 2
+        assert (
+            "already holds files `drivecode drive` did not write (results.json, results.md)"
+            in capsys.readouterr().err
+        )
+        assert (kept / "results.json").read_text() == results and (
+            kept / "results.md"
+        ).read_text() == "# mine"
 
 
 def test_a_drive_killed_while_writing_does_not_block_the_next_one(tmp_path, capsys):
@@ -1001,7 +1019,7 @@ def test_a_drive_killed_while_writing_does_not_block_the_next_one(tmp_path, caps
     from drivecode_hf.atomic_file import _host, writer_tag
     from drivecode_hf.driving.cli import check_drive_output
 
-    (tmp_path / "results.json").write_text("{}")
+    (tmp_path / "results.json").write_text('{"policies": {}}')
     (tmp_path / "results.md").write_text("")
     dead = f"4000000@{_host()}"  # above Linux's largest pid: no such process runs
     left = [f".results.json.{dead}.abcd1234.tmp", f".episode.png.{dead}.0123abcd.tmp.png"]

@@ -100,9 +100,17 @@ def collect_arms(checkpoints: list[str], models: list[str]) -> dict[str, Path]:
 
 
 def is_drive_output(folder: str | Path) -> bool:
-    """True when `folder` holds only what `drivecode drive` writes (`DRIVE_OUTPUTS`), with its results.json."""
+    """True when `folder` holds only what `drivecode drive` writes (`DRIVE_OUTPUTS`), with its results.json: one
+    with drive's "policies" (not any file of that name: a demo's results.json and results.md kept aside, or a
+    user's, had been taken for drive's and replaced)."""
     folder = Path(folder)
-    return (folder / "results.json").is_file() and all(e.name in DRIVE_OUTPUTS for e in folder.iterdir())
+    if not all(e.name in DRIVE_OUTPUTS for e in folder.iterdir()):
+        return False
+    try:
+        results = json.loads((folder / "results.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return False
+    return isinstance(results, dict) and isinstance(results.get("policies"), dict)
 
 
 def check_drive_output(path: str | Path) -> Path:
