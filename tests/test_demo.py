@@ -291,7 +291,12 @@ def test_resume_does_not_pair_saved_probe_answers_with_other_probe_rows(tmp_path
     _saved_run(work, "xval", code=older)  # saved before runs recorded their probe: reused as before
     (work / "probe.json").write_text(probe)
     monkeypatch.setattr(demo, "_run_arm", lambda arm, *args: {"arm": arm, "trained": True})
-    runs = demo._arm_runs(work, tiny, tasks, resume=True, reuse_other_code=True)
+    # (a finished run trained again replaces it: only with --overwrite, as a run of other settings)
+    with pytest.raises(
+        ValueError, match=r"text \(its probe answers are to other probe scenes .* add --overwrite"
+    ):
+        demo._arm_runs(work, tiny, tasks, resume=True, reuse_other_code=True)
+    runs = demo._arm_runs(work, tiny, tasks, resume=True, reuse_other_code=True, overwrite=True)
     assert [bool(runs[task].get("trained")) for task in tasks] == [False, True, False]
 
 
@@ -326,6 +331,75 @@ def test_resume_refuses_other_code_before_it_generates_the_data_again(tmp_path, 
             run_demo(tmp_path, tiny, progress=False, **kwargs)
 
 
+def test_resume_refuses_to_replace_a_finished_arm_run_made_with_other_settings(tmp_path, monkeypatch, capsys):
+    # Before, `demo --resume --steps 400` over runs of 320 steps (or any other setting, or other data) trained every
+    # such run again, deleting the finished one first, without a word: the only line was "[2/5] training ... 3 arm
+    # runs". Now --resume refuses, naming each run and what differs (old -> new), before the data is generated
+    # again; with --overwrite each is named as it is replaced. An unchanged --resume reuses it silently as before.
+    import drivecode_hf.data
+    import drivecode_hf.demo as demo
+    from drivecode_hf.code_version import code_fingerprint
+    from drivecode_hf.evaluation.report import json_safe
+
+    tiny = replace(demo.DemoSettings.tiny(), arms=("drivecode",), jobs=1)
+    longer = replace(tiny, train=replace(tiny.train, max_steps=400, learning_rate=1e-3))
+    files = {"train.json": {"sha256": "a"}}
+    work = tmp_path / "work"
+    recorded = dict(
+        code=code_fingerprint(), settings=demo._fingerprint_settings(tiny.to_dict()), data_files=files
+    )
+    saved = _saved_run(work, "drivecode", **recorded)
+    trained = []
+    monkeypatch.setattr(demo, "_run_arm", lambda arm, *args: trained.append(arm) or {"arm": arm, "new": True})
+    tasks = [("drivecode", 0)]
+    assert demo._arm_runs(work, tiny, tasks, resume=True) == {("drivecode", 0): saved}  # unchanged: reused
+    assert "replacing" not in capsys.readouterr().out
+    differs = r"drivecode \(train.learning_rate 0.004 -> 0.001; --steps 320 -> 400\)"
+    with pytest.raises(ValueError, match=r"1 finished arm run\(s\) .* other settings or data .*: " + differs):
+        demo._arm_runs(work, longer, tasks, resume=True)
+    assert not trained and (work / "arms" / "drivecode.json").is_file()
+    # Refused before the data is generated again (run_demo), as the other code's runs are.
+    before = {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()}
+
+    def generate(*args, **kwargs):
+        raise AssertionError("the data was generated before the refusal")
+
+    monkeypatch.setattr(drivecode_hf.data, "generate_dataset", generate)
+    with pytest.raises(
+        ValueError, match=r"add --overwrite \(run_demo\(..., overwrite=True\)\) to train them"
+    ):
+        demo.run_demo(tmp_path, longer, progress=False, resume=True)
+    assert {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()} == before
+    with pytest.raises(AssertionError, match="generated before"):  # --resume --overwrite goes on
+        demo.run_demo(tmp_path, longer, progress=False, resume=True, overwrite=True)
+    # Other data (the same settings): named too.
+    other_data = {"train.json": {"sha256": "b"}, "test.json": {"sha256": "c"}}
+    (work / "data" / "meta.json").write_text(json.dumps({"files": other_data}))
+    with pytest.raises(ValueError, match=r"drivecode \(the data \(test.json, train.json in work/data\)\)"):
+        demo._arm_runs(work, tiny, tasks, resume=True)
+    (work / "data" / "meta.json").write_text(json.dumps({"files": files}))
+    # A run saved before runs recorded their settings: named from results.json's where they reproduce its
+    # fingerprint, else said so.
+    unrecorded = {k: v for k, v in saved.items() if k not in ("settings", "data_files")}
+    (work / "arms" / "drivecode.json").write_text(json.dumps(unrecorded))
+    with pytest.raises(
+        ValueError, match=r"drivecode \(other settings or data \(which, the run does not record"
+    ):
+        demo._arm_runs(work, longer, tasks, resume=True)
+    (tmp_path / "results.json").write_text(json.dumps({"settings": json_safe(tiny.to_dict()), "arms": {}}))
+    with pytest.raises(ValueError, match=differs):
+        demo._arm_runs(work, longer, tasks, resume=True)
+    capsys.readouterr()
+    assert demo._arm_runs(work, longer, tasks, resume=True, overwrite=True) == {
+        ("drivecode", 0): {"arm": "drivecode", "new": True}
+    }
+    out = capsys.readouterr().out
+    assert (
+        "replacing the finished arm run drivecode (--overwrite): train.learning_rate 0.004 -> 0.001; --steps 320 -> 400"
+        in out
+    )
+
+
 def test_the_code_digest_covers_every_source_file_in_a_stable_order(tmp_path):
     from drivecode_hf.code_version import code_differences, code_fingerprint, source_digest
 
@@ -358,7 +432,7 @@ def test_reuse_other_code_needs_resume(tmp_path, capsys):
     assert not (tmp_path / "out").exists()
 
 
-def _fake_arm_runs(work, settings, tasks, resume, reuse_other_code=False):
+def _fake_arm_runs(work, settings, tasks, resume, reuse_other_code=False, overwrite=False):
     """`demo._arm_runs` without training: every arm answers the reference answers, drives no episode."""
     from drivecode_hf.code_version import code_fingerprint
 

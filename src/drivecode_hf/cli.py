@@ -1598,7 +1598,8 @@ def build_parser(suppress_defaults: dict[str, list[str]] | None = None) -> argpa
         "(OUTPUT/work/arms/*.json), train the rest; a run that differs only in the closed-loop settings "
         "(--drive-episodes) keeps its weights and is driven again. Only runs made by the same code (this "
         "package's version and source, torch, transformers, highway-env): one made by other code is refused, "
-        "naming what changed",
+        "naming what changed; so is a finished run that it would train again (other settings or data), naming "
+        "each setting old -> new (with --overwrite too: those are trained again, replacing them)",
     )
     p.add_argument(
         "--reuse-other-code",

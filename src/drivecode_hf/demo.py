@@ -156,15 +156,26 @@ def arm_run_fingerprint(
     run is reused by `--resume` only when this matches. Parallelism, the number of seeds and the bootstrap
     size do not enter it. `closed_loop=False`: what its weights, answers and probe depend on (without the
     `CLOSED_LOOP_SETTINGS`): a saved run that matches only this one is driven again, not trained again."""
-    import hashlib
+    return _fingerprint_of(settings.to_dict(), data_files, arm, train_seed, closed_loop)
 
+
+def _fingerprint_settings(settings: dict, closed_loop: bool = True) -> dict:
+    """The part of `settings` (`DemoSettings.to_dict()`, or a results.json's "settings") an arm run's fingerprint
+    holds (`arm_run_fingerprint`)."""
     left_out = ("jobs", "train_seeds", "arms", "n_bootstrap", *(() if closed_loop else CLOSED_LOOP_SETTINGS))
-    relevant = {k: v for k, v in settings.to_dict().items() if k not in left_out}
-    if not relevant["normalization_transforms"]:  # runs saved before the field existed keep their fingerprint
-        del relevant["normalization_transforms"]
+    relevant = {k: v for k, v in settings.items() if k not in left_out}
+    # (runs saved before the field existed keep their fingerprint)
+    if not relevant.get("normalization_transforms"):
+        relevant.pop("normalization_transforms", None)
+    return json_safe(relevant)
+
+
+def _fingerprint_of(
+    settings: dict, data_files: dict, arm: str, train_seed: int, closed_loop: bool = True
+) -> str:
+    relevant = _fingerprint_settings(settings, closed_loop)
     blob = json.dumps(
-        {"settings": json_safe(relevant), "data": data_files, "arm": arm, "train_seed": train_seed},
-        sort_keys=True,
+        {"settings": relevant, "data": data_files, "arm": arm, "train_seed": train_seed}, sort_keys=True
     )
     return hashlib.sha256(blob.encode()).hexdigest()
 
@@ -221,6 +232,7 @@ def _redrive_arm(
     start = time.perf_counter()
     out["closed_loop_episodes"] = _drive_arm(model, processor, arm, settings)
     out["fingerprint"], out["train_fingerprint"] = fingerprint, train_fingerprint
+    out["settings"] = _fingerprint_settings(settings.to_dict())
     # (an interruption before this leaves the earlier result, which still describes these weights; "code" stays
     # the code that trained it: driven again by other code (--reuse-other-code), the run is still not all this
     # code's, and the next --resume says so again)
@@ -313,6 +325,9 @@ def _run_arm(
         "mean_tokens_per_sample": float(np.mean([len(f["input_ids"]) for f in features])),
         "fingerprint": fingerprint,
         "train_fingerprint": train_fingerprint,
+        # what the fingerprints hold: `--resume` names what differs before it would train this run again
+        "settings": _fingerprint_settings(settings.to_dict()),
+        "data_files": json.loads((work / "data" / "meta.json").read_text(encoding="utf-8"))["files"],
         # the probe its probe_texts answer: `--resume` does not pair them with other probe rows
         "probe_sha256": hashlib.sha256(probe_json).hexdigest(),
         "code": code,  # what made it: `--resume` reuses it only with the same code
@@ -818,20 +833,124 @@ def _other_code_error(work: Path, other_code: dict[str, list[str]]) -> ValueErro
     )
 
 
+# The settings the `drivecode demo` command line sets, by their options' names in `--resume`'s messages.
+_SETTING_OPTIONS = {
+    "train.max_steps": "--steps",
+    "n_episodes": "--episodes",
+    "seed": "--seed",
+    "extra_train_data": "--extra-data",
+}
+
+
+def _flat_settings(settings: dict, prefix: str = "") -> dict:
+    flat = {}
+    for key, value in settings.items():
+        if isinstance(value, dict) and value:
+            flat.update(_flat_settings(value, f"{prefix}{key}."))
+        else:
+            flat[f"{prefix}{key}"] = value
+    return flat
+
+
+def _setting_differences(before: dict, now: dict) -> list[str]:
+    """`option old -> new` for each training setting (not the closed loop's) that differs."""
+    old = _flat_settings(_fingerprint_settings(before, closed_loop=False))
+    new = _flat_settings(_fingerprint_settings(now, closed_loop=False))
+    return [
+        f"{_SETTING_OPTIONS.get(key, key)} {old.get(key, '(none)')} -> {new.get(key, '(none)')}"
+        for key in sorted(set(old) | set(new))
+        if old.get(key, "(none)") != new.get(key, "(none)")
+    ]
+
+
+def _replaced_arm_runs(
+    work: Path,
+    settings: DemoSettings,
+    tasks: list[tuple[str, int]],
+    data_files: dict,
+    probe_sha256: str | None = None,
+    results_settings: dict | None = None,
+) -> dict[str, list[str]]:
+    """The finished saved runs of `tasks` that `--resume` would not reuse (nor drive again) and so would train
+    again, replacing them: name -> what differs (each setting `old -> new`, the data files, the probe), read from
+    what the run records, else from `results_settings` (the output's results.json's) where they reproduce its
+    fingerprint (runs saved before runs recorded their settings)."""
+    now = settings.to_dict()
+    replaced: dict[str, list[str]] = {}
+    for task in tasks:
+        name = arm_dir_name(*task)
+        path = work / "arms" / f"{name}.json"
+        try:
+            saved = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            continue
+        if not isinstance(saved, dict) or not (work / "arms" / name).is_dir():
+            continue  # no finished run (a crash between its weights and its result): nothing to lose
+        train = arm_run_fingerprint(settings, data_files, *task, closed_loop=False)
+        if saved.get("fingerprint") == arm_run_fingerprint(settings, data_files, *task) or (
+            saved.get("train_fingerprint") == train
+        ):
+            if probe_sha256 is None or saved.get("probe_sha256") in (None, probe_sha256):
+                continue  # reused, or driven again
+            replaced[name] = ["its probe answers are to other probe scenes than work/probe.json"]
+            continue
+        why: list[str] = []
+        if isinstance(saved.get("settings"), dict):
+            why += _setting_differences(saved["settings"], now)
+            if isinstance(saved.get("data_files"), dict) and saved["data_files"] != data_files:
+                files = sorted(set(saved["data_files"]) | set(data_files))
+                changed = [f for f in files if saved["data_files"].get(f) != data_files.get(f)]
+                why.append(f"the data ({', '.join(changed)} in work/data)")
+        elif results_settings is not None and saved.get("train_fingerprint") == _fingerprint_of(
+            results_settings, data_files, *task, closed_loop=False
+        ):
+            why += _setting_differences(results_settings, now)
+        replaced[name] = why or ["other settings or data (which, the run does not record)"]
+    return replaced
+
+
+def _replaced_error(work: Path, replaced: dict[str, list[str]]) -> ValueError:
+    return ValueError(
+        f"demo --resume: {len(replaced)} finished arm run(s) in {work / 'arms'} were made with other settings or "
+        f"data than this call's, so resuming would train them again and replace them: "
+        f"{_other_code_message(replaced)}. Run with the settings they were made with to reuse them, or add "
+        "--overwrite (run_demo(..., overwrite=True)) to train them again, replacing them (the runs that match "
+        "are reused all the same)"
+    )
+
+
+def _results_settings(work: Path) -> dict | None:
+    """The "settings" of the demo results.json beside `work` (the output's last finished call), else None."""
+    try:
+        settings = json.loads((work.parent / "results.json").read_text(encoding="utf-8"))["settings"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return settings if isinstance(settings, dict) else None
+
+
 def _refuse_other_code_first(
-    work: Path, settings: DemoSettings, tasks: list[tuple[str, int]], code: dict
+    work: Path,
+    settings: DemoSettings,
+    tasks: list[tuple[str, int]],
+    code: dict,
+    reuse_other_code: bool = False,
+    overwrite: bool = False,
 ) -> None:
-    """`--resume` over saved arm runs made by other code is refused before the data is generated again (a minute
-    of the full demo's, which then rewrote `work/data`, the probe and the tokenizer, to refuse all the same): the
-    runs checked are those that match the data already in `work/data` (whose digests they were trained on).
-    `_arm_runs` checks again on the data generated now."""
+    """`--resume` over saved arm runs made by other code (unless `reuse_other_code`), or over finished ones that
+    it would train again with other settings (unless `overwrite`), is refused before the data is generated again
+    (a minute of the full demo's, which then rewrote `work/data`, the probe and the tokenizer, to refuse all the
+    same): the runs checked are those that match the data already in `work/data` (whose digests they were trained
+    on). `_arm_runs` checks again on the data generated now."""
     try:
         data_files = json.loads((work / "data" / "meta.json").read_text(encoding="utf-8"))["files"]
     except (OSError, ValueError, KeyError, TypeError):
         return  # no earlier data: no saved run can match it
     other_code = _saved_arm_runs(work, settings, tasks, data_files, code)[2]
-    if other_code:
+    if other_code and not reuse_other_code:
         raise _other_code_error(work, other_code)
+    replaced = _replaced_arm_runs(work, settings, tasks, data_files, results_settings=_results_settings(work))
+    if replaced and not overwrite:
+        raise _replaced_error(work, replaced)
 
 
 def _arm_runs(
@@ -840,9 +959,12 @@ def _arm_runs(
     tasks: list[tuple[str, int]],
     resume: bool,
     reuse_other_code: bool = False,
+    overwrite: bool = False,
 ) -> dict:
     """Every `(arm, training seed)` run, in `tasks` order: reused from `work/arms/` with `resume` when an earlier
     call finished it with the same fingerprint, else trained, evaluated, probed and driven in worker processes.
+    With `resume`, a finished saved run that would be trained again (other settings, data or probe) is refused
+    (`ValueError` naming each run and what differs), unless `overwrite`: then each is named as it is replaced.
 
     A saved run made by other code (`code_version.code_fingerprint`: this package's version and source, torch,
     transformers, highway-env), or by a version that did not record its code, is not reused: `ValueError` naming
@@ -866,6 +988,11 @@ def _arm_runs(
         runs, redrive, other_code = _saved_arm_runs(work, settings, tasks, data_files, code, probe)
         if other_code and not reuse_other_code:
             raise _other_code_error(work, other_code)
+        replaced = _replaced_arm_runs(work, settings, tasks, data_files, probe, _results_settings(work))
+        if replaced and not overwrite:
+            raise _replaced_error(work, replaced)
+        for name, why in replaced.items():
+            print(f"      replacing the finished arm run {name} (--overwrite): {'; '.join(why)}", flush=True)
         if other_code:
             print(
                 f"demo --resume: reusing {len(other_code)} arm run(s) made by other code than this call's "
@@ -993,7 +1120,9 @@ def run_demo(
     A saved run made by other code (results.json's `code`: this package's version and source digest, torch,
     transformers, highway-env) or that does not say (saved before runs recorded it) is refused with a `ValueError`
     naming it and what changed, unless `reuse_other_code=True`: then it is reused, and results.json
-    (`reused_other_code`) and results.md name it.
+    (`reused_other_code`) and results.md name it. A finished saved run that `resume=True` would train again (other
+    settings, data or probe) is refused too, naming each setting that differs, unless `overwrite=True` (then it is
+    trained again and named as it is replaced; the runs that match are reused all the same).
 
     `results.json` is written before the checkpoint and the plots are put in place (written into a hidden folder and
     drawn into hidden temporary files first; a plot that fails to draw is a `RuntimeWarning`, not the loss of the
@@ -1038,8 +1167,8 @@ def run_demo(
     (work / "arms").mkdir(parents=True, exist_ok=True)
     seeds = list(range(settings.train_seeds))
     tasks = [(arm, k) for k in seeds for arm in settings.arms]
-    if resume and not reuse_other_code:
-        _refuse_other_code_first(work, settings, tasks, code)
+    if resume:
+        _refuse_other_code_first(work, settings, tasks, code, reuse_other_code, overwrite)
     t0 = time.perf_counter()
 
     print(
@@ -1082,7 +1211,7 @@ def run_demo(
     tokenizer.save_pretrained(work / "tokenizer")
     data_seconds = time.perf_counter() - t0
 
-    runs = _arm_runs(work, settings, tasks, resume, reuse_other_code)
+    runs = _arm_runs(work, settings, tasks, resume, reuse_other_code, overwrite)
     other_code = {
         arm_dir_name(*task): changed
         for task, res in runs.items()
