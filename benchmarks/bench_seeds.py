@@ -2,7 +2,8 @@
 
 Runs `drivecode demo` with `--train-seeds N` (default 3: every arm trained three times, seeds 0-2, same data and
 same closed-loop episodes) and prints tables of ratios and differences, drivecode against each other arm:
-each ratio with the per-seed ratios and a 95 % t-interval over the seeds of their mean, the closed loop's
+each ratio with the per-seed ratios and a 95 % t-interval over the seeds of their mean (cut at 0: a ratio of
+errors cannot be negative; `seed_interval`), the closed loop's
 driving-score differences with their bootstrap CIs over episodes (each resampled with all its training seeds):
 
     python benchmarks/bench_seeds.py --output bench_seeds_out            # ~40 min on 2 idle CPU cores
@@ -29,7 +30,7 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 
 from _args import positive_int  # noqa: E402  (benchmarks/_args.py)
 
-from drivecode_hf.evaluation.comparison import finite_mean, seed_interval  # noqa: E402
+from drivecode_hf.evaluation.comparison import NON_NEGATIVE, finite_mean, seed_interval  # noqa: E402
 from drivecode_hf.evaluation.report import finite_number, fmt  # noqa: E402
 
 
@@ -43,10 +44,11 @@ def _ratio(a, b) -> float:
     return a / b if a is not None and b else math.nan
 
 
-def _interval(values, digits=3) -> str:
-    """The mean of the finite `values` and its 95 % t-interval over seeds, `mean [low, high]`."""
+def _interval(values, digits=3, bounds=None) -> str:
+    """The mean of the finite `values` and its 95 % t-interval over seeds, `mean [low, high]`, cut at `bounds`
+    (`seed_interval`)."""
     values = [finite_number(v) for v in values]
-    low, high = seed_interval(values)
+    low, high = seed_interval(values, bounds)
     mean = finite_mean(values)
     return f"{_fmt(mean, digits)} [{_fmt(low, digits)}, {_fmt(high, digits)}]"
 
@@ -55,7 +57,7 @@ def ratio_table(results: dict) -> str:
     arms, per_seed = results["arms"], results.get("per_seed") or {a: [m] for a, m in results["arms"].items()}
     lines = [
         "| metric | drivecode | other | other arm | ratio (drivecode / other) | per-seed ratios "
-        "| mean of per-seed ratios [95 % t-interval over seeds] |",
+        "| mean of per-seed ratios [95 % t-interval over seeds, cut at 0] |",
         "|---|---|---|---|---|---|---|",
     ]
     for other in (a for a in arms if a != "drivecode"):
@@ -64,7 +66,7 @@ def ratio_table(results: dict) -> str:
             lines.append(
                 f"| {key} | {_fmt(arms['drivecode'].get(key))} | {_fmt(arms[other].get(key))} | {other} | "
                 f"{_fmt(_ratio(arms['drivecode'].get(key), arms[other].get(key)))} | "
-                f"{', '.join(_fmt(r) for r in ratios)} | {_interval(ratios)} |"
+                f"{', '.join(_fmt(r) for r in ratios)} | {_interval(ratios, bounds=NON_NEGATIVE)} |"
             )
     # The probe in a table of its own: its rows had stood under the ratio table's header, the arm's name in the
     # "drivecode" column and its response / the expert's in "ratio (drivecode / other)".

@@ -296,3 +296,22 @@ def test_bench_seeds_gives_the_probe_its_own_table_and_header(bench):
     assert lines[probe - 1] == "" and not any("response / expert's | drivecode" in line for line in lines)
     assert lines[probe + 2].startswith("| gap | drivecode | 0.40, 0.60 | 0.50 [")
     assert lines[probe + 3] == "| gap | text | -0.25 | -0.25 [n/a, n/a] |"
+
+
+def test_bench_seeds_ratio_interval_is_cut_at_zero_and_says_so(bench):
+    # The README's drivecode / xVal speed ratios 0.51, 0.80, 0.25: their t-interval over 3 seeds (t = 4.30) had
+    # reached -0.16, a ratio of two errors below 0; cut at 0 (`seed_interval`'s bounds), the mean unchanged.
+    def arm(speed):
+        return {"speed_rmse": speed, "waypoint_l2": 1.0, "steer_rmse": 1.0}
+
+    results = {
+        "arms": {"drivecode": arm(0.52), "xval": arm(1.0)},
+        "per_seed": {"drivecode": [arm(0.51), arm(0.80), arm(0.25)], "xval": [arm(1.0)] * 3},
+    }
+    lines = bench("bench_seeds").ratio_table(results).splitlines()
+    assert lines[0].endswith("| mean of per-seed ratios [95 % t-interval over seeds, cut at 0] |")
+    assert (
+        lines[2]
+        == "| speed_rmse | 0.520 | 1.000 | xval | 0.520 | 0.510, 0.800, 0.250 | 0.520 [0.000, 1.203] |"
+    )
+    assert lines[3].endswith("| 1.000, 1.000, 1.000 | 1.000 [1.000, 1.000] |")  # no spread: no cut either

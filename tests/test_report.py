@@ -228,7 +228,7 @@ def _bench_seeds(monkeypatch):
 def test_bench_seeds_ratio_table_prints_a_t_interval_of_the_per_seed_ratios(monkeypatch):
     """The docstring promised t-intervals over seeds that the ratio rows did not print; a per-seed error of 0.0
     read as missing (a truthiness test) instead of a ratio of 0."""
-    from drivecode_hf.evaluation.comparison import seed_interval
+    from drivecode_hf.evaluation.comparison import NON_NEGATIVE, seed_interval
 
     bench = _bench_seeds(monkeypatch)
 
@@ -239,7 +239,8 @@ def test_bench_seeds_ratio_table_prints_a_t_interval_of_the_per_seed_ratios(monk
     results = {"arms": {"drivecode": metrics(0.5), "text": metrics(1.0)}, "per_seed": per_seed}
     rows = bench.ratio_table(results).splitlines()
     assert "t-interval over seeds" in rows[0] and rows[1].count("|") == rows[0].count("|")
-    low, high = seed_interval([0.0, 1.0, 0.5])
+    low, high = seed_interval([0.0, 1.0, 0.5], NON_NEGATIVE)
+    assert low == 0.0  # (cut: a ratio of errors is not negative)
     assert (
         rows[2]
         == f"| speed_rmse | 0.500 | 1.000 | text | 0.500 | 0.000, 1.000, 0.500 | 0.500 [{low:.3f}, {high:.3f}] |"
