@@ -232,6 +232,21 @@ def test_field_counts_over_seeds_are_per_seed_like_n_and_parse_failures():
     assert out["field_failures"] == {"speed": 3.0} and out["field_evaluated"] == {"speed": 7.0}
 
 
+def test_a_number_seed_0_lacks_is_still_the_mean_of_the_seeds_that_have_it():
+    # Seed 0's value alone had decided whether a key was averaged: None there (a NaN read back from results.json)
+    # or no such key dropped the other seeds' values, and the headline cell read "n/a" beside its seed interval.
+    per_seed = [
+        {"n": 3, "speed_rmse": None, "final_train_loss": None},
+        {"n": 3, "speed_rmse": 2.0, "final_train_loss": 0.5, "train_seconds": 7},
+        {"n": 3, "speed_rmse": 4.0, "final_train_loss": 0.7, "train_seconds": 9},
+    ]
+    pooled = {m: np.ones((3, 3)) for m in ("speed", "steer", "waypoint")}
+    out = aggregate_seeds(per_seed, pooled, 20, 0)
+    assert out["speed_rmse"] == 3.0 and out["speed_rmse_seeds"] == [None, 2.0, 4.0]
+    assert out["final_train_loss"] == pytest.approx(0.6) and out["train_seconds"] == 8.0
+    assert list(out)[:4] == ["n_seeds", "n", "speed_rmse", "final_train_loss"]  # seed 0's order first
+
+
 def test_per_sample_errors_skip_fields_a_target_does_not_have():
     # An OmniDrive target has no speed, a BDD-X one no waypoints: these had raised TypeError / "shapes differ".
     from drivecode_hf.evaluation.answers import ParsedAnswer

@@ -316,7 +316,7 @@ def finite_mean(values: Sequence) -> float:
 def aggregate_seeds(
     per_seed: Sequence[dict], pooled: dict[str, np.ndarray], n_bootstrap: int, seed: int
 ) -> dict:
-    """One arm's metrics over training seeds: the mean of every number (the counts `parse_failures`,
+    """One arm's metrics over training seeds: the mean of every number (of the seeds that have it; the counts `parse_failures`,
     `field_failures` and `field_evaluated` too: per seed, beside `n`), `*_seeds` and `*_seed_ci` (t-interval over
     seeds, cut at 0: see `seed_interval`) for the headline metrics, and `*_ci` recomputed from all seeds' errors (`pooled`: `(S, N)` per metric),
     resampling test samples with all their seeds (`seeds_bootstrap_ci`: the CI of the same mean of per-seed values
@@ -324,9 +324,18 @@ def aggregate_seeds(
     if len(per_seed) == 1:
         return dict(per_seed[0])
     out: dict = {"n_seeds": len(per_seed)}
-    for key, first in per_seed[0].items():
-        if isinstance(first, (int, float, np.floating)) and not isinstance(first, bool):
-            out[key] = finite_mean([m.get(key) for m in per_seed])
+
+    def number(value) -> bool:
+        return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(
+            value, (bool, np.bool_)
+        )
+
+    # Every seed's keys, a number in any seed: seed 0's value alone had decided, and a key it had as None (a NaN
+    # through results.json) or not at all was dropped with the other seeds' values (the headline cell "n/a").
+    for key in dict.fromkeys(key for m in per_seed for key in m):
+        values = [m.get(key) for m in per_seed]
+        if any(number(v) for v in values):
+            out[key] = finite_mean([v if number(v) else None for v in values])
     for key in (*HEADLINE_METRICS, "mean_decode_steps", "ms_per_answer"):  # errors, counts, times: all >= 0
         out[f"{key}_seeds"] = [m.get(key) for m in per_seed]
         out[f"{key}_seed_ci"] = seed_interval(out[f"{key}_seeds"], NON_NEGATIVE)
