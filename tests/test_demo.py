@@ -926,6 +926,28 @@ def test_results_md_says_when_a_headline_is_over_fewer_seeds_than_were_trained()
     assert f"| 2.000 [{low:.3f}, {high:.3f}] |" in rows[1]
 
 
+def test_results_md_by_origin_says_when_a_cell_is_over_fewer_seeds():
+    # Seed 1 parsed no speed in the "lead" group: its cell had shown seed 0's RMSE alone as the mean over seeds.
+    import numpy as np
+
+    from drivecode_hf.demo import _by_origin_markdown
+    from drivecode_hf.evaluation.comparison import errors_by_group
+
+    groups = ["expert", "lead", "expert", "lead"]
+    seed0 = {"speed": np.array([1.0, 2.0, 3.0, 4.0]), "steer": np.ones(4), "waypoint": np.ones(4)}
+    seed1 = {"speed": np.array([2.0, np.nan, 2.0, np.nan]), "steer": np.ones(4), "waypoint": np.ones(4)}
+    several = errors_by_group([seed0, seed1], groups)
+    assert several["lead"]["speed_rmse_seeds"][0] == pytest.approx(np.sqrt(10.0))
+    assert np.isnan(several["lead"]["speed_rmse_seeds"][1])
+    rows = [line for line in _by_origin_markdown({"drivecode": several}) if line.startswith("| drivecode |")]
+    assert rows[0] == f"| drivecode | expert | 2 | {(np.sqrt(5) + 2) / 2:.3f} | 1.000 | 1.000 |"  # every seed
+    assert rows[1] == f"| drivecode | lead | 2 | {np.sqrt(10):.3f} (1 of 2 seeds) | 1.000 | 1.000 |"
+    one = errors_by_group([seed1], groups)  # one seed: no per-seed values, no count, as before
+    assert one["lead"] == {"n": 2, "speed_rmse": pytest.approx(np.nan, nan_ok=True), "steer_rmse": 1.0,
+                           "waypoint_l2": 1.0}  # fmt: skip
+    assert "| drivecode | lead | 2 | n/a | 1.000 | 1.000 |" in _by_origin_markdown({"drivecode": one}, False)
+
+
 def test_the_checkpoints_card_is_the_saved_arms(tmp_path):
     # The checkpoint is the reference arm, `drivecode` or, in a run without it (`DemoSettings(arms=...)`), the first;
     # its card always said `drivecode`, with that arm's (absent) figures: no metrics, another arm's number path.

@@ -534,10 +534,20 @@ def _by_origin_markdown(by_origin: dict | None, several_seeds: bool = True) -> l
     for arm, groups in by_origin.items():
         for origin, m in groups.items():
             lines.append(
-                f"| {arm} | {origin} | {m['n']} | {fmt(m['speed_rmse'])} | {fmt(m['steer_rmse'])} | "
-                f"{fmt(m['waypoint_l2'])} |"
+                f"| {arm} | {origin} | {m['n']} | {_by_origin_cell(m, 'speed_rmse')} | "
+                f"{_by_origin_cell(m, 'steer_rmse')} | {_by_origin_cell(m, 'waypoint_l2')} |"
             )
     return lines
+
+
+def _by_origin_cell(m: dict, key: str) -> str:
+    """A group's mean over seeds, and, where fewer seeds than all have it (one parsed no such field in the group),
+    how many, as the headline tables say (it had read as the mean over every seed)."""
+    seeds = m.get(f"{key}_seeds")
+    finite = sum(finite_number(v) is not None for v in seeds or [])
+    if not seeds or len(seeds) < 2 or finite == len(seeds):
+        return fmt(m[key])
+    return f"{fmt(m[key])} ({finite} of {len(seeds)} seeds)"
 
 
 def _probe_markdown(probe: dict | None) -> list[str]:

@@ -101,7 +101,8 @@ def errors_by_group(errors: Sequence[dict[str, np.ndarray]], groups: Sequence[st
 
     `errors` holds `per_sample_errors` of each training seed on the same samples, `groups` each sample's group.
     Each value is the mean over seeds of the seed's statistic on the group's samples whose field parsed (a seed
-    where none did is left out; NaN when no seed has one); `n` is the group's sample count. Groups sorted by name.
+    where none did is left out; NaN when no seed has one); `n` is the group's sample count. With several seeds,
+    `{key}_seeds` holds each seed's statistic (NaN where it is left out). Groups sorted by name.
     """
     labels = np.asarray(groups)
     if any(len(e[name]) != len(labels) for e in errors for name in PAIRED_METRICS):
@@ -120,7 +121,11 @@ def errors_by_group(errors: Sequence[dict[str, np.ndarray]], groups: Sequence[st
         mask = labels == group
         out[group] = {"n": int(mask.sum())}
         for name, key in (("speed", "speed_rmse"), ("steer", "steer_rmse"), ("waypoint", "waypoint_l2")):
-            out[group][key] = finite_mean([stat(e[name][mask], name) for e in errors])
+            seeds = [stat(e[name][mask], name) for e in errors]
+            out[group][key] = finite_mean(seeds)
+            # (how many seeds a mean is over: a seed may parse no such field in the group)
+            if len(errors) > 1:
+                out[group][f"{key}_seeds"] = seeds
     return out
 
 
