@@ -3,7 +3,9 @@ loss parts must add up to `eval_loss` however the distributed sampler pads the l
 
 from __future__ import annotations
 
+import contextlib
 import json
+import math
 import os
 import socket
 import subprocess
@@ -68,11 +70,12 @@ def _tiny_run(
     no_numbers: tuple[int, ...],
     import_tests: bool = False,
     must_succeed: bool = True,
+    save_processor: bool = False,
 ) -> tuple[list, int]:
     """Six samples of unlike lengths (those in `no_numbers` without number targets), a tiny drivecode model saved to
-    `tmp_path / "model"` and their features in `features.json`; `worker_source` run there by 2 processes
-    (`import_tests`: with this folder on its path), which must exit with 0 (unless `must_succeed` is False).
-    Returns `(features, pad_token_id)`."""
+    `tmp_path / "model"` (`save_processor`: with its processor) and their features in `features.json`;
+    `worker_source` run there by 2 processes (`import_tests`: with this folder on its path), which must exit with 0
+    (unless `must_succeed` is False). Returns `(features, pad_token_id)`."""
     from drivecode_hf.training.experiment import (
         ModelSize,
         build_model,
@@ -92,6 +95,8 @@ def _tiny_run(
     processor = build_processor(build_tokenizer(samples, vocab_size=300), "drivecode", samples)
     size = ModelSize(hidden_size=32, num_hidden_layers=1, num_attention_heads=2, intermediate_size=64)
     build_model(processor, "drivecode", size, seed=0).save_pretrained(tmp_path / "model")
+    if save_processor:
+        processor.save_pretrained(tmp_path / "model")
     features = encode_samples(processor, samples)
     (tmp_path / "features.json").write_text(json.dumps(features))
     worker = _worker_script(tmp_path, worker_source)
@@ -287,6 +292,115 @@ def test_two_process_eval_loss_parts_add_up_with_a_padded_last_batch(tmp_path: P
         warned
     )
     assert "left out" not in warned[0].split(". The parent")[0], warned
+
+
+_GENERATION_WORKER = """
+from drivecode_hf.models.drivecode.processing_drivecode import DriveCodeProcessor
+from drivecode_hf.training import experiment
+from test_ddp import answering_from_references
+
+samples = json.loads(open(f"{folder}/samples.json").read())
+answered = []  # (this process's samples answered, at each evaluation)
+real = experiment.answer_samples
+experiment.answer_samples = lambda m, p, s, **k: answered.append(len(s)) or real(m, p, s, **k)
+processor = DriveCodeProcessor.from_pretrained(f"{folder}/model")
+args = TrainingArguments(output_dir=f"{folder}/out", per_device_eval_batch_size=2, report_to="none", use_cpu=True,
+                         remove_unused_columns=False, disable_tqdm=True, save_strategy="no")
+results = {}
+for batch in (2, 8):  # 3 generation batches of 5 samples: 1 on process 0, 2 on process 1; 1 batch: process 1's
+    trainer = DriveCodeTrainer(model=DriveCodeForCausalLM.from_pretrained(f"{folder}/model"), args=args,
+                               data_collator=DriveCodeDataCollator(pad_token_id=pad_token_id), processor=processor,
+                               generation_samples=samples, generation_kwargs={"batch_size": batch, "max_new_tokens": 8})
+    assert trainer.args.world_size == 2
+    results[f"generated {batch}"] = trainer.evaluate(features[:4])
+    with answering_from_references(samples):  # (answers that parse: scored against the targets, in order)
+        results[f"references {batch}"] = trainer.evaluate(features[:4])
+results["answered"] = answered
+with open(f"{folder}/generation_rank{trainer.args.process_index}.json", "w") as f:
+    json.dump(results, f)
+torch.distributed.barrier()
+torch.distributed.destroy_process_group()
+"""
+
+
+def answering_from_references(samples: list):
+    """`generate_answers` patched to answer each question with its sample's reference answer (numbers that parse,
+    a metric that depends on which target each answer is scored against)."""
+    from unittest import mock
+
+    from drivecode_hf.training import experiment
+
+    answers = {s["conversations"][0]["value"]: s["conversations"][1]["value"] for s in samples}
+
+    def generate(model, processor, questions, **kwargs):
+        texts = [answers[q["conversations"][-1]["value"]] for q in questions]
+        return experiment.GenerationResult(
+            texts, [len(t) for t in texts], 0.0, len(texts), [True] * len(texts)
+        )
+
+    return mock.patch.object(experiment, "generate_answers", generate)
+
+
+def test_two_process_generation_metrics_are_one_process_s_on_every_process(tmp_path: Path):
+    """The paper's metrics at each evaluation (`generation_samples`) under DDP: each process answered every sample
+    (twice the work) and scored its own answers, never synchronised, so processes whose kernels answer differently
+    (a GPU's non-deterministic ones) returned other metrics, and `metric_for_best_model` could load different best
+    checkpoints. Now each process answers its share of whole generation batches, and every process scores the
+    answers gathered in the samples' order: one process's metrics, on every process. With one generation batch,
+    process 1 answers all and process 0 none."""
+    from _helpers_subprocess import CROSS_PROCESS_TOLERANCE
+    from transformers import TrainingArguments
+
+    from drivecode_hf import DriveCodeForCausalLM
+    from drivecode_hf.models.drivecode.processing_drivecode import DriveCodeProcessor
+    from drivecode_hf.training.trainer import DriveCodeTrainer
+
+    def sample(i: int) -> dict:
+        speed = 20.0 + i
+        return {
+            "conversations": [
+                {"from": "human", "value": f"Speed history: {speed:.2f}, {speed + 0.1:.2f} m/s. Predict."},
+                {
+                    "from": "gpt",
+                    "value": f"Speed: {speed + 0.2 * i:.2f} m/s. Steering: {0.3 * i:.2f} degrees.",
+                },
+            ],
+            "targets": {"speed": speed + 0.5, "steer": 0.3 * i - 0.5 * i * i, "waypoints": [[1.0, 0.0]] * 6},
+        }
+
+    samples = [sample(i) for i in range(5)]
+    (tmp_path / "samples.json").write_text(json.dumps(samples))
+    _tiny_run(tmp_path, _GENERATION_WORKER, no_numbers=(), import_tests=True, save_processor=True)
+    ranks = [json.loads((tmp_path / f"generation_rank{r}.json").read_text()) for r in (0, 1)]
+    # Each process answered its share only (before: all 5, at each of the 4 evaluations).
+    assert ranks[0]["answered"] == [2, 2, 0, 0] and ranks[1]["answered"] == [3, 3, 5, 5], ranks
+
+    model = DriveCodeForCausalLM.from_pretrained(tmp_path / "model")
+    processor = DriveCodeProcessor.from_pretrained(tmp_path / "model")
+    args = TrainingArguments(output_dir=str(tmp_path / "single"), report_to="none", use_cpu=True, disable_tqdm=True,
+                             save_strategy="no")  # fmt: skip
+    for batch in (2, 8):
+        single = DriveCodeTrainer(model=model, args=args, processor=processor, generation_samples=samples,
+                                  generation_kwargs={"batch_size": batch, "max_new_tokens": 8})  # fmt: skip
+        for name, answering in (
+            ("generated", contextlib.nullcontext),
+            ("references", answering_from_references),
+        ):
+            with answering(samples):
+                expected = single.generation_metrics()
+            if name == "references":
+                assert math.isfinite(expected["eval_speed_rmse"]), expected
+            for rank in ranks:
+                got = rank[f"{name} {batch}"]
+                assert got.keys() >= expected.keys(), (name, batch)
+                for key, value in expected.items():  # (NaN: a field no answer gave)
+                    assert (math.isnan(got[key]) and math.isnan(value)) or got[key] == pytest.approx(
+                        value, rel=CROSS_PROCESS_TOLERANCE["rtol"], abs=CROSS_PROCESS_TOLERANCE["atol"]
+                    ), (name, batch, key)
+            # every process returns the same metrics (all of them: eval_loss too, but the timings)
+            same = [{k: v for k, v in r[f"{name} {batch}"].items() if not k.endswith(("_runtime", "_second",
+                     "_time"))} for r in ranks]  # fmt: skip
+            assert json.dumps(same[0], sort_keys=True) == json.dumps(same[1], sort_keys=True), (name, batch)
 
 
 _GRAD_WORKER = """

@@ -58,6 +58,10 @@ Building models, processors and settings lives in `experiment.py`; metric defini
   paper's metrics are on generated answers, which `compute_metrics` (teacher forced logits) cannot give. With
   several named eval sets (a dict `eval_dataset`) they are generated once per evaluation, in an entry of their own
   under the plain prefix (`eval_speed_rmse`): they come from `generation_samples`, not from any of the sets.
+  Under DDP each process answers its share of the samples (whole generation batches), and every process scores
+  the answers gathered in the samples' order: the same metrics on every process (before, each answered all the
+  samples, world_size times the work, and scored its own answers, which non-deterministic GPU kernels can make
+  differ: `metric_for_best_model` could then pick different checkpoints on different processes).
 """
 
 from __future__ import annotations
@@ -638,19 +642,57 @@ class DriveCodeTrainer(Trainer):
         self.control = self.callback_handler.on_evaluate(self.args, self.state, self.control, generated)
         return {**metrics, **generated}
 
+    def _answers_all(self) -> bool:
+        """Whether every process answers all `generation_samples`: one process, or DeepSpeed / FSDP, whose `generate`
+        runs collectives at every step (`synced_gpus`), which processes with unlike shares would hang."""
+        return self.accelerator.num_processes <= 1 or self.is_deepspeed_enabled or self.is_fsdp_enabled
+
+    def _generation_share(self) -> tuple[int, int]:
+        """The `generation_samples[start:end]` this process answers: under DDP a contiguous run of whole batches of
+        `generation_kwargs["batch_size"]` samples (the batches one process forms; fewer batches than processes leave
+        some with none), all of them where every process answers all (`_answers_all`)."""
+        n, world = len(self.generation_samples), self.accelerator.num_processes
+        if self._answers_all():
+            return 0, n
+        batch = max(int(self.generation_kwargs.get("batch_size", 32)), 1)
+        batches, rank = -(-n // batch), self.accelerator.process_index
+        return min(n, rank * batches // world * batch), min(n, (rank + 1) * batches // world * batch)
+
     def generation_metrics(self, prefix: str = "eval") -> dict[str, float]:
-        """Greedy answers to `generation_samples`, scored like `drivecode eval` (finite scalar metrics)."""
+        """Greedy answers to `generation_samples`, scored like `drivecode eval` (finite scalar metrics).
+
+        Under DDP each process answers its share (`_generation_share`); the answers are gathered, in the samples'
+        order, and every process scores the same full list: the same metrics on every process (for
+        `metric_for_best_model`, which picks the checkpoint `load_best_model_at_end` loads on each). Where every
+        process answers all (DeepSpeed, FSDP), process 0's answers are the ones scored. A collective: called on every
+        process together, as `evaluation_loop` is."""
+        from accelerate.utils import gather_object
+
         from ..evaluation.metrics import evaluate_predictions
         from .experiment import answer_samples
 
         model = self.accelerator.unwrap_model(self.model)
         was_training = model.training
+        start, end = self._generation_share()
         answers = answer_samples(
-            model, self.processor, self.generation_samples, progress=False, **self.generation_kwargs
+            model,
+            self.processor,
+            self.generation_samples[start:end],
+            progress=False,
+            **self.generation_kwargs,
         )
         model.train(was_training)
-        metrics = evaluate_predictions(answers.parsed, [s.get("targets") for s in self.generation_samples])
-        metrics["mean_decode_steps"] = answers.result.summary()["mean_decode_steps"]
+        parsed, steps = answers.parsed, answers.result.decode_steps
+        if self.accelerator.num_processes > 1:
+            shares = gather_object(
+                [(parsed, steps)]
+            )  # (one per process, in process order: the samples' order)
+            if self._answers_all():  # (each answered all: process 0's)
+                shares = shares[:1]
+            parsed = [answer for share, _ in shares for answer in share]
+            steps = [step for _, share in shares for step in share]
+        metrics = evaluate_predictions(parsed, [s.get("targets") for s in self.generation_samples])
+        metrics["mean_decode_steps"] = sum(steps) / max(len(steps), 1)  # (`GenerationResult.summary`'s)
         return _scalar_metrics(metrics, prefix)
 
 
