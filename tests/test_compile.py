@@ -120,7 +120,9 @@ def test_forward_compiles_fullgraph_with_numbers(dynamo_counters):
     torch.testing.assert_close(out.number_predictions, ref.number_predictions)
 
 
-@pytest.mark.parametrize("built_by", ["config", "from_pretrained", "wrap_pretrained_lm"])
+@pytest.mark.parametrize(
+    "built_by", ["config", "from_pretrained", "wrap_pretrained_lm", "wrap_pretrained_vlm"]
+)
 def test_forward_compiles_fullgraph_as_a_fresh_models_first_call(built_by, tmp_path, dynamo_counters):
     """`torch.compile(model, fullgraph=True)` as the very first call of a model just built, loaded or wrapped: the
     hook that gives the number head its input is set up with the model, not at its first (here: compiled) forward,
@@ -143,9 +145,19 @@ def test_forward_compiles_fullgraph_as_a_fresh_models_first_call(built_by, tmp_p
         base = LlamaForCausalLM(model.config.text_config.__class__(**model.config.text_config.to_dict()))
         base.resize_token_embeddings(len(tokenizer))
         model, tokenizer = wrap_pretrained_lm(base.eval(), tokenizer)
-    config = model.config
+    elif built_by == "wrap_pretrained_vlm":
+        from _helpers_vlm import tiny_llava_next
+
+        from drivecode_hf import wrap_pretrained_vlm
+
+        model, _ = wrap_pretrained_vlm(*tiny_llava_next())
+        model.eval()
+    number_token_id = model.config.number_token_id
     input_ids, number_values = number_batch()
-    input_ids = torch.where(input_ids == NUMBER_TOKEN_ID, config.number_token_id, input_ids)
+    # (no stray <number_token> or <image> where the batch has no value or image; then the batch's numbers)
+    image_token_id = getattr(getattr(model.config, "vlm_config", None), "image_token_id", -1)
+    stray = (input_ids == number_token_id) | (input_ids == image_token_id)
+    input_ids = torch.where(number_values.isnan(), torch.where(stray, 3, input_ids), number_token_id)
     reference = copy.deepcopy(model)  # (never called before the compiled model)
     with torch.no_grad():
         out = torch.compile(model, fullgraph=True, backend="aot_eager")(
