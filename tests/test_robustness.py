@@ -303,6 +303,26 @@ def test_incomplete_folders_are_named(processor, tmp_path):
         DriveCodeProcessor.from_pretrained(other)
 
 
+def test_a_sharded_folder_missing_a_shard_is_named(processor, tmp_path):
+    # Before, any model*.safetensors passed: a sharded folder missing one of its index's shards was complete to
+    # check_drivecode_folder (and to save_drivecode_folder's check), and failed on load (FileNotFoundError).
+    folder = tmp_path / "ckpt"
+    save_drivecode_folder(_model(processor), processor, folder, max_shard_size="20KB")
+    shards = sorted(path.name for path in folder.glob("model-*.safetensors"))
+    assert len(shards) > 1 and (folder / "model.safetensors.index.json").is_file()
+    assert check_drivecode_folder(folder) == []
+    (folder / shards[-1]).unlink()
+    assert check_drivecode_folder(folder) == [
+        f"{shards[-1]} (weight shard missing; model.safetensors.index.json names it)"
+    ]
+    with pytest.raises(OSError, match=shards[-1]):
+        DriveCodeForCausalLM.from_pretrained(folder)
+    (folder / "model.safetensors.index.json").unlink()  # shards without their index do not load either
+    assert check_drivecode_folder(folder) == [
+        "model.safetensors.index.json (file missing; the shards cannot load without it)"
+    ]
+
+
 # ---------------------------------------------------------------------------------------------------------
 # Text that fakes structure
 # ---------------------------------------------------------------------------------------------------------

@@ -461,8 +461,9 @@ def check_drivecode_parts(model, processor) -> None:
 def check_drivecode_folder(folder: str | os.PathLike) -> list[str]:
     """What a folder lacks to load with `pipeline(model=folder, trust_remote_code=True)`; `[]` when complete.
 
-    Looks for `config.json` with `auto_map` and `custom_pipelines`, the weights (safetensors), the tokenizer
-    (`tokenizer.json`), `processor_config.json` with its `auto_map`, and the remote-code files they name.
+    Looks for `config.json` with `auto_map` and `custom_pipelines`, the weights (safetensors; a sharded save's
+    index and every shard it names), the tokenizer (`tokenizer.json`), `processor_config.json` with its
+    `auto_map`, and the remote-code files they name.
     """
     folder = os.fspath(folder)
     missing: list[str] = []
@@ -494,8 +495,24 @@ def check_drivecode_folder(folder: str | os.PathLike) -> list[str]:
             if isinstance(entry, dict) and isinstance(entry.get("impl"), str):
                 code_files.add(entry["impl"].split(".")[0])
     names = set(os.listdir(folder))
-    if not any(fnmatch.fnmatchcase(name, "model*.safetensors") for name in names):
+    weights = [name for name in names if fnmatch.fnmatchcase(name, "model*.safetensors")]
+    indexes = sorted(name for name in names if re.fullmatch(r"model\.safetensors\.index(.*)\.json", name))
+    if not weights:
         missing.append("model.safetensors (weights missing)")
+    elif not indexes and all(re.search(r"-\d+-of-\d+\.safetensors$", name) for name in weights):
+        missing.append("model.safetensors.index.json (file missing; the shards cannot load without it)")
+    for index in indexes:  # a sharded save loads only if every shard its index names is there
+        if re.sub(r"\.safetensors\.index(.*)\.json", r"\1.safetensors", index) in names:
+            continue  # (transformers loads the single file first: model.safetensors, model.<variant>.safetensors)
+        index_json = read_json(index)
+        weight_map = index_json.get("weight_map") if isinstance(index_json, dict) else None
+        if index_json is not None and not isinstance(weight_map, dict):
+            missing.append(f"{index}['weight_map'] (missing or not a mapping)")
+        elif weight_map is not None:
+            shards = {shard for shard in weight_map.values() if isinstance(shard, str)}
+            missing += [
+                f"{shard} (weight shard missing; {index} names it)" for shard in sorted(shards - names)
+            ]
     if not names & {"tokenizer.json", "tokenizer.model", "vocab.json"}:  # (the last two: slow tokenizers)
         missing.append("tokenizer.json (file missing)")
     processor_config = read_json("processor_config.json")
