@@ -287,6 +287,26 @@ def test_a_vlm_whose_decoder_the_text_wrap_refuses_is_refused_before_the_tokeniz
         )
 
 
+def test_a_vlm_whose_embeddings_are_narrower_than_its_decoder_is_refused_before_the_tokenizer_changes():
+    # wrap_pretrained_lm refuses an ELECTRA-like decoder (16-wide embeddings projected to 32-wide layers, with no
+    # projection back); wrap_pretrained_vlm wrapped a LLaVA-NeXT over one, <number_token> added, and the first number
+    # raised "The size of tensor a (32) must match the size of tensor b (16)".
+    from transformers import LlavaNextConfig, LlavaNextForConditionalGeneration
+
+    vlm, processor = tiny_llava_next(tokenizer=word_level_tokenizer())
+    size = len(processor.tokenizer)
+    text = dict(model_type="electra", vocab_size=size, hidden_size=32, embedding_size=16, num_hidden_layers=1,
+                num_attention_heads=4, intermediate_size=64, is_decoder=True)  # fmt: skip
+    config = LlavaNextConfig(**{**vlm.config.to_dict(), "text_config": text})
+    with pytest.raises(
+        ValueError,
+        match=r"wrap_pretrained_vlm: LlavaNextForConditionalGeneration \(text model_type='electra'\) has 16-wide "
+        r"input embeddings and 32-wide last hidden states",
+    ):
+        wrap_pretrained_vlm(LlavaNextForConditionalGeneration(config), processor)
+    assert len(processor.tokenizer) == size
+
+
 # -- processor --------------------------------------------------------------------------------------------------
 
 

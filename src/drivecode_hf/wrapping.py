@@ -196,6 +196,21 @@ def build_around(
     return model
 
 
+def check_embedding_width(function: str, model: PreTrainedModel, text_config) -> None:
+    """Refuses a model whose input embeddings are not as wide as its text decoder's last hidden states."""
+    width = getattr(model.get_input_embeddings(), "embedding_dim", None)
+    if width is not None and width != text_embedding_size(text_config):
+        # (ELECTRA's embeddings are `embedding_size` wide and projected to `hidden_size` inside the model, with no
+        # projection back: the number projector writes, and the head reads, one width; the first number raised a
+        # size mismatch)
+        raise ValueError(
+            f"{function}: {type(model).__name__} (text model_type={text_config.model_type!r}) has {width}-wide "
+            f"input embeddings and {text_embedding_size(text_config)}-wide last hidden states; DriveCode's number "
+            "projector writes, and its number head reads, one width (OPT's word_embed_proj_dim, projected in and "
+            "out, is that case). Use another base."
+        )
+
+
 def check_head_rows(function: str, model: PreTrainedModel, token_id: int) -> None:
     """Refuses, before the tokenizer or the model is changed, an LM whose head has no row for `token_id` although its
     input embeddings have one (so no resize would add it): Moshi's embeddings hold one row more than its head (its
@@ -271,17 +286,7 @@ def wrap_pretrained_lm(
             f"image-text-to-text model of the families {sorted(SUPPORTED_VLM_FAMILIES)}."
         )
     check_supported_base(language_model.config, "wrap_pretrained_lm")
-    width = getattr(language_model.get_input_embeddings(), "embedding_dim", None)
-    if width is not None and width != text_embedding_size(language_model.config):
-        # (ELECTRA's embeddings are `embedding_size` wide and projected to `hidden_size` inside the model, with no
-        # projection back: the number projector writes, and the head reads, one width; the first number raised a
-        # size mismatch)
-        raise ValueError(
-            f"wrap_pretrained_lm: {type(language_model).__name__} (model_type={language_model.config.model_type!r}) "
-            f"has {width}-wide input embeddings and {text_embedding_size(language_model.config)}-wide last hidden "
-            "states; DriveCode's number projector writes, and its number head reads, one width (OPT's "
-            "word_embed_proj_dim, projected in and out, is that case). Use another base."
-        )
+    check_embedding_width("wrap_pretrained_lm", language_model, language_model.config)
 
     check_head_rows(
         "wrap_pretrained_lm", language_model, tokenizer.get_vocab().get(NUMBER_TOKEN, len(tokenizer))

@@ -24,6 +24,7 @@ from .models.drivecode.number_text_drivecode import NUMBER_TOKEN
 from .models.drivecode.processing_vlm_drivecode import DriveCodeVLMProcessor, vlm_processor_settings
 from .wrapping import (
     build_around,
+    check_embedding_width,
     check_head_rows,
     check_wrap_arguments,
     init_new_token_row,
@@ -104,6 +105,7 @@ def wrap_pretrained_vlm(
     check_wrap_arguments("wrap_pretrained_vlm", vlm, number_mode, config_kwargs, DriveCodeVLMConfig, set_here)
     _check_family(vlm)
     check_supported_base(vlm.config.get_text_config(), "wrap_pretrained_vlm")
+    check_embedding_width("wrap_pretrained_vlm", vlm, vlm.config.get_text_config())
     extra = sorted(set(processor.get_attributes()) - {"image_processor", "tokenizer"})
     if extra:
         raise ValueError(
