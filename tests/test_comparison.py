@@ -309,3 +309,20 @@ def test_aggregate_probe_takes_the_expert_and_scenes_over_every_seed():
     assert rows[-2].endswith("| 2-3 (by seed) |") and rows[-1].endswith("| 3 |")
     nan = aggregate_probe([seed(0.3, math.nan, 0), seed(0.5, math.nan, 0)])["gap"]
     assert math.isnan(nan["expert"]) and nan["expert_ci"] == [1.0, 2.0] and "n_scenes_seeds" not in nan
+
+
+def test_aggregate_probe_counts_none_as_missing():
+    # A probe read back from JSON holds its NaN as None (json_safe): math.isnan(None) had raised TypeError beside a
+    # seed whose expert was NaN or a number, as aggregate_seeds now counts None as missing.
+    from drivecode_hf.evaluation.comparison import aggregate_probe
+
+    def seed(model, expert, n):
+        return {"gap": {"model": model, "model_ci": [None, None], "expert": expert, "expert_ci": [None, None],
+                        "ratio": None if None in (model, expert) else model / expert, "n_scenes": n, "unit": "m/s"}}  # fmt: skip
+
+    none = aggregate_probe([seed(None, math.nan, 0), seed(None, None, 0)])["gap"]
+    assert math.isnan(none["expert"]) and none["n_scenes"] == 0 and "n_scenes_seeds" not in none
+    assert math.isnan(none["model"]) and math.isnan(none["ratio"]) and none["ratio_seeds"] == [None, None]
+    one = aggregate_probe([seed(0.4, 0.2, 3), seed(0.5, None, 3)])["gap"]
+    assert one["expert"] == 0.2 and one["model"] == pytest.approx(0.45) and one["ratio"] == 2.0
+    assert one["n_scenes_seeds"] == [3, 3]

@@ -393,22 +393,28 @@ def paired_over_seeds(
     return out
 
 
+def _missing(value) -> bool:
+    return value is None or math.isnan(value)
+
+
 def aggregate_probe(per_seed: Sequence[dict]) -> dict:
     """Probe responses over seeds: the model's mean response and ratio to the expert, with t-intervals.
 
     Each seed's expert is measured on the scenes that seed's model could be (`probe_responses`). Where every seed
     has the same scenes, the expert is the same for all (with its bootstrap CI over scenes); where they differ (a
     seed whose answers did not parse in a scene), the expert is the mean over seeds as the model's response is,
-    with its t-interval, `n_scenes` the fewest any seed was measured on and `n_scenes_seeds` each seed's."""
+    with its t-interval, `n_scenes` the fewest any seed was measured on and `n_scenes_seeds` each seed's. A value
+    None (a NaN read back from JSON) counts as missing, as NaN does."""
     out = {}
     for family, first in per_seed[0].items():
         models = [p[family]["model"] for p in per_seed]
         ratios = [p[family]["ratio"] for p in per_seed]
         experts = [p[family]["expert"] for p in per_seed]
         scenes = [p[family]["n_scenes"] for p in per_seed]
-        # (seed 0's expert and scene count had been reported beside the other seeds' responses and ratios)
+        # (seed 0's expert and scene count had been reported beside the other seeds' responses and ratios; None is a
+        # NaN read back from JSON, and math.isnan(None) had raised TypeError)
         same = len(set(scenes)) == 1 and all(
-            x == experts[0] or (math.isnan(x) and math.isnan(experts[0])) for x in experts
+            x == experts[0] or (_missing(x) and _missing(experts[0])) for x in experts
         )
         out[family] = {
             "model": finite_mean(models),
