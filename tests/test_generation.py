@@ -611,6 +611,27 @@ def test_the_default_length_stops_at_the_wrapped_lms_position_limit_as_its_stock
         assert model.generate(**kwargs, max_new_tokens=10).shape == (1, limit + 4)
 
 
+@pytest.mark.parametrize("mode", ["drivecode", "text"])
+def test_running_past_the_position_limit_warns_as_stock_generate_does(mode, caplog):
+    # Stock MaxLengthCriteria warns once ("friendly reminder") past `model.config.max_position_embeddings`, which
+    # DriveCode's composite config does not hold: a rotary base ran past its table without a word.
+    from transformers.generation import stopping_criteria
+
+    model = tiny_model("llama", number_mode=mode)
+    limit = model.language_model.config.max_position_embeddings
+    input_ids = torch.randint(3, NUMBER_TOKEN_ID, (1, limit - 6), generator=torch.Generator().manual_seed(0))
+    kwargs = dict(input_ids=input_ids, eos_token_id=None, suppress_tokens=[NUMBER_TOKEN_ID])
+    for generate, new, warns in ((model.generate, 6, False), (model.generate, 10, True),
+                                 (model.language_model.generate, 10, True)):  # fmt: skip
+        stopping_criteria.logger.warning_once.cache_clear()
+        caplog.clear()
+        generate(**kwargs, max_new_tokens=new)
+        assert ("exceeded the model's predefined maximum length (256)" in caplog.text) is warns, (
+            generate,
+            new,
+        )
+
+
 def test_outputs_plain_tensor_and_dict_fields():
     model = tiny_model("llama")
     model.set_attn_implementation("eager")  # sdpa returns no attention weights

@@ -43,7 +43,7 @@ from typing import Any
 import torch
 from torch import nn
 from transformers import GenerationMixin
-from transformers.generation import GenerateDecoderOnlyOutput, GenerationMode
+from transformers.generation import GenerateDecoderOnlyOutput, GenerationMode, MaxLengthCriteria
 from transformers.generation.streamers import BaseStreamer
 from transformers.utils import has_file, logging
 
@@ -306,6 +306,16 @@ class DriveCodeGenerationMixin(GenerationMixin):
             generation_config.max_length = min(generation_config.max_length, limit)
         return generation_config
 
+    def _get_stopping_criteria(self, *args: Any, **kwargs: Any):
+        # Stock `MaxLengthCriteria` warns once when a generation runs past `self.config.max_position_embeddings`
+        # ("friendly reminder"), which this wrapper's config does not hold: it is given the wrapped model's, as above.
+        criteria = super()._get_stopping_criteria(*args, **kwargs)
+        limit = getattr(self.language_model.config, "max_position_embeddings", None)
+        for criterion in criteria:
+            if isinstance(criterion, MaxLengthCriteria) and criterion.max_position_embeddings is None:
+                criterion.max_position_embeddings = limit
+        return criteria
+
     # ----------------------------------------------------------------------------------------------------------
     # transformers 5.27.1 internals: `generate` dispatches greedy/sampling to `_sample`, beam search to
     # `_beam_search`, assisted decoding to `_assisted_decoding`, continuous batching (`generate_batch`,
@@ -314,7 +324,7 @@ class DriveCodeGenerationMixin(GenerationMixin):
     # `_prefill`, `_update_model_kwargs_for_generation`, `_has_unfinished_sequences` (and the public
     # `get_compiled_call`, whose cache `_compiled_call` `drop_foreign_compiled_call` reads) and reads
     # `generation_config._pad_token_tensor` as the stock `_sample` does; `generate` asks `_prepare_generated_length`
-    # (above) for the lengths. These are the only places this module depends on transformers' private names.
+    # (above) for the lengths and `_get_stopping_criteria` (above) for the criteria. These are the only places this module depends on transformers' private names.
     def _beam_search(self, *args: Any, **kwargs: Any):
         if self._has_number_loop():
             raise _number_loop_error(self.config, "beam search (num_beams > 1)")
