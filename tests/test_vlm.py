@@ -342,6 +342,28 @@ def test_processor_vlm_format_and_llava_format_agree_and_label_the_answer_only(w
     )
 
 
+def test_apply_chat_template_renders_llava_style_messages_as_their_typed_parts(wrapped):
+    # `tokenize=False` on the LLaVA-style rows `__call__` takes: ProcessorMixin renders a string content as no parts,
+    # so the prompt came back empty ('\n\n' for from/value rows) instead of the text `__call__` encodes.
+    *_, processor = wrapped
+    typed = [
+        {"role": "user", "content": [{"type": "image"}, {"type": "text", "text": "Speed 3 m/s."}]},
+        {"role": "assistant", "content": [{"type": "text", "text": "Speed 4 m/s."}]},
+    ]
+    llava = [{"from": "human", "value": "<image>\nSpeed 3 m/s."}, {"from": "gpt", "value": "Speed 4 m/s."}]
+    strings = [
+        {"role": "user", "content": "<image>\nSpeed 3 m/s."},
+        {"role": "assistant", "content": "Speed 4 m/s."},
+    ]
+    want = processor.apply_chat_template(typed, tokenize=False)
+    assert "Speed 3 m/s." in want and "Speed 4 m/s." in want
+    assert processor.apply_chat_template(llava, tokenize=False) == want
+    assert processor.apply_chat_template(strings, tokenize=False) == want
+    assert processor.apply_chat_template([llava, typed], tokenize=False) == [want, want]
+    prompt = processor.apply_chat_template(llava[:1], tokenize=False, add_generation_prompt=True)
+    assert prompt == processor.apply_chat_template(typed[:1], tokenize=False, add_generation_prompt=True)
+
+
 def test_processor_continues_a_final_assistant_message(wrapped):
     _, stock_processor, _, processor = wrapped
     chat = [

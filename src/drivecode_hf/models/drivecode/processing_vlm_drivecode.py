@@ -660,11 +660,12 @@ class DriveCodeVLMProcessor(ProcessorMixin):
         arguments (`padding`, `number_values`, ...) go to `__call__`; the result is the `BatchFeature` with
         `return_dict=True`, else its `input_ids`. `tools`, `documents`, `return_assistant_tokens_mask`,
         `load_audio_from_video` and a `chat_template` other than the processor's are not supported then (a
-        `ValueError` names the one given). `tokenize=False` renders the text as `ProcessorMixin` does.
+        `ValueError` names the one given). `tokenize=False` renders the text as `ProcessorMixin` does, LLaVA-style
+        messages (`from` / `value`, or a string `content`) first written as the typed parts `__call__` renders.
         """
         if not tokenize:
             return super().apply_chat_template(
-                conversation,
+                self._typed_parts(conversation),
                 chat_template=chat_template,
                 tools=tools,
                 documents=documents,
@@ -707,6 +708,30 @@ class DriveCodeVLMProcessor(ProcessorMixin):
             **call_kwargs,
         )
         return out if return_dict else out["input_ids"]
+
+    def _typed_parts(self, conversation: Any, sample: int = 0) -> Any:
+        """`conversation` (or a batch of them) with its LLaVA-style messages (`from` / `value`, or a string
+        `content`) in the VLM's message format, as `__call__` reads them (`ProcessorMixin` renders a string content
+        as no parts); other messages as given."""
+        if (
+            isinstance(conversation, (list, tuple))
+            and conversation
+            and isinstance(conversation[0], (list, tuple))
+        ):
+            return [self._typed_parts(conv, i) for i, conv in enumerate(conversation)]
+        if not isinstance(conversation, (list, tuple)):
+            return conversation
+        messages = []
+        for turn, message in enumerate(conversation):
+            if isinstance(message, dict) and ("from" in message or isinstance(message.get("content"), str)):
+                role, content = role_and_content(
+                    message, "DriveCodeVLMProcessor.apply_chat_template", sample, turn
+                )
+                if isinstance(content, str):
+                    rest = {k: v for k, v in message.items() if k not in ("from", "value", "role", "content")}
+                    message = {**rest, "role": role, "content": self._split_llava_text(content)}
+            messages.append(message)
+        return messages
 
     @staticmethod
     def _load_image_parts(conversation: Sequence[dict]) -> list:
