@@ -965,6 +965,30 @@ def test_apply_chat_template_tokenize_gives_the_values_of_processor_conversation
         processor.apply_chat_template(conv, tokenize=True, tools=[{"name": "x"}])
 
 
+def test_processor_loads_image_parts_given_by_path_as_apply_chat_template_does(wrapped, tmp_path):
+    # `processor(conversation)` read only `{"type": "image", "image": ...}`: a part in the VLM's message format given by
+    # `path` / `url` (which apply_chat_template(tokenize=True) loads) left the image out, and the call failed with the
+    # VLM processor's "no images were passed".
+    from PIL import Image
+
+    *_, processor = wrapped
+    path = tmp_path / "frame.png"
+    Image.fromarray(random_image()).save(path)
+    loaded = np.asarray(Image.open(path).convert("RGB"))
+    expected = processor(text=[driving_conversation(), driving_conversation("3")], images=[loaded, loaded])
+    batch = []
+    for speed, key in (("12.5", "path"), ("3", "url")):
+        conversation = driving_conversation(speed)
+        conversation[0]["content"][0] = {"type": "image", key: str(path)}
+        batch.append(conversation)
+    got = processor(text=batch)
+    assert got.keys() == expected.keys()
+    for key in expected:
+        torch.testing.assert_close(got[key], expected[key], rtol=0, atol=0, equal_nan=True)
+    with pytest.raises(ValueError, match="both inline in the messages and as images="):
+        processor(text=batch, images=[loaded, loaded])
+
+
 def test_the_stock_image_text_to_text_pipeline_runs(wrapped):
     # Before, `ProcessorMixin.apply_chat_template` (behind this pipeline) passed `videos=None, audio=None`, which the
     # processor refused as unexpected arguments.

@@ -476,7 +476,8 @@ class DriveCodeVLMProcessor(ProcessorMixin):
         Args:
             text: a prompt (`str`, the VLM's image token written in it), a conversation, or a list of either.
             images (*optional*): the images in placeholder order over the batch (a flat list), one list per
-                sample, or `None` when the conversations carry them inline (`{"type": "image", "image": img}`).
+                sample, or `None` when the conversations carry them inline (`{"type": "image", "image": img}`,
+                or `url` / `path` / `base64`, loaded as `ProcessorMixin.apply_chat_template` loads them).
             number_values (`list[list[float]]`, *optional*): explicit values for text that already holds
                 `<number_token>` (one list per sample).
             number_mode (`str`, *optional*): overrides the processor's arm for this call.
@@ -569,7 +570,7 @@ class DriveCodeVLMProcessor(ProcessorMixin):
                 s, imgs = [], []
             else:
                 t, v, p, s, imgs = self._prepare_conversation(
-                    sample,
+                    self._load_image_parts(sample),
                     explicit,
                     mode,
                     add_generation_prompt,
@@ -697,7 +698,6 @@ class DriveCodeVLMProcessor(ProcessorMixin):
         batch, single = DriveCodeProcessor._as_batch(
             conversation, "DriveCodeVLMProcessor.apply_chat_template"
         )
-        batch = [self._load_image_parts(sample) for sample in batch]
         call_kwargs = {**(processor_kwargs or {}), **kwargs}
         if return_tensors != "auto":
             call_kwargs["return_tensors"] = return_tensors
@@ -736,7 +736,7 @@ class DriveCodeVLMProcessor(ProcessorMixin):
     @staticmethod
     def _load_image_parts(conversation: Sequence[dict]) -> list:
         """A copy of `conversation` whose image parts given by `url` / `path` / `base64` hold the loaded image
-        (as `ProcessorMixin.apply_chat_template` loads them), for `__call__`, which reads `image`."""
+        (as `ProcessorMixin.apply_chat_template` loads them), for `_prepare_conversation`, which reads `image`."""
         from transformers.image_utils import load_image
 
         messages = []
