@@ -622,6 +622,14 @@ def test_processor_errors_name_the_problem(wrapped):
         processor(text="speed 3 m/s", return_tensors="np")
     with pytest.raises(TypeError, match="truncation"):
         processor(text="speed 3 m/s", truncation=True)
+    # return_tensors=None (text-only lists) with an image given inline: a bare IndexError before (each row's mask
+    # applied to pixel_values).
+    inline = driving_conversation()
+    inline[0]["content"][0]["image"] = random_image()
+    with pytest.raises(ValueError, match="return_tensors=None is for text-only samples.*pixel_values"):
+        processor(text=[inline], return_tensors=None)
+    with pytest.raises(ValueError, match="return_tensors=None is for text-only samples"):
+        processor(text=[driving_conversation()], images=[random_image()], return_tensors=None)
 
 
 def test_processor_encodes_each_sample_of_a_batch_mixing_prompts_and_conversations_as_alone(

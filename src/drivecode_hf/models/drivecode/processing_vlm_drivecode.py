@@ -792,6 +792,12 @@ class DriveCodeVLMProcessor(ProcessorMixin):
                        add_generation_prompt=add_generation_prompt, add_special_tokens=add_special_tokens,
                        allow_special_tokens=allow_special_tokens, continue_final_message=continue_final_message,
                        padding=True, return_tensors="pt")  # fmt: skip
+        image_inputs = sorted(set(encoded) & set(self.image_processor.model_input_names))
+        if image_inputs:
+            raise ValueError(
+                f"DriveCodeVLMProcessor: return_tensors=None is for text-only samples, but the messages hold images "
+                f"(inline image parts, giving {image_inputs}); pass return_tensors='pt'."
+            )
         kept = encoded["attention_mask"].bool()  # (batch, seq): each row without its padding
         data = {key: [row[mask].tolist() for row, mask in zip(value, kept)] for key, value in encoded.items()}
         _, single = DriveCodeProcessor._as_batch(text, "DriveCodeVLMProcessor")
