@@ -602,6 +602,24 @@ def test_processor_labels_an_opening_answer_that_spells_part_of_its_closing_toke
     assert processor.tokenizer.decode(labels[labels != -100]) == f"{eos.strip('<|>')}{eos}\nGo.{eos}\n"
 
 
+def test_a_template_writing_a_numbered_text_twice_is_refused_naming_the_message(wrapped):
+    # The helper's vicuna-like template, as LLaVA-NeXT's vicuna one, writes a system message's text twice: its number
+    # became two <number_token> for one value, refused only after the VLM processor, asking whether the text held a
+    # literal <number_token>. Now the message that was written twice is named; without numbers there it still works.
+    *_, processor = wrapped
+    system = {"role": "system", "content": [{"type": "text", "text": "The speed limit is 30 m/s."}]}
+    with pytest.raises(
+        ValueError, match=r"writes 4 <number_token> for the 3 numbers.*turn 0 \(system\) written 2"
+    ):
+        processor(
+            text=[[system, *driving_conversation()[:1]]], images=[random_image()], add_generation_prompt=True
+        )
+    system["content"][0]["text"] = "Drive safely."
+    batch = processor(text=[[system, *driving_conversation()]], images=[random_image()])
+    values = batch["number_values"][0]
+    assert values[~values.isnan()].tolist() == pytest.approx([12.5, 2.0, 13.1])
+
+
 def test_processor_left_pads_numbers_with_their_tokens(wrapped):
     *_, processor = wrapped
     batch = processor(text=_prompts(), images=_images(), add_generation_prompt=True, padding_side="left")

@@ -331,6 +331,7 @@ class DriveCodeVLMProcessor(ProcessorMixin):
         else:
             full = self._render(messages, add_generation_prompt)
             head, final = messages, None
+        self._check_numbers_written(full, messages, len(values), i)
         # The text processor's rules (an assistant turn holds text parts only, written one after the other).
         spans = assistant_turn_spans(
             head,
@@ -347,6 +348,29 @@ class DriveCodeVLMProcessor(ProcessorMixin):
             start = final_message_span(full, texts[0], i, "DriveCodeVLMProcessor")[0] if texts else end
             spans.append((start, end))
         return full, values, pairs, spans, images
+
+    def _check_numbers_written(self, rendered: str, messages: list[dict], n_values: int, i: int) -> None:
+        """Refuses a rendering that does not write each `<number_token>` of the messages once: the values follow the
+        text parts, so a template writing a part twice (LLaVA-NeXT's vicuna template writes a system message's text
+        twice) or leaving one out gives no place for them."""
+        written = rendered.count(self.number_token)
+        if written == n_values:
+            return
+        odd = [
+            f"turn {turn} ({message['role']}) written {rendered.count(part['text'])} times"
+            for turn, message in enumerate(messages)
+            for part in message["content"]
+            if part["type"] == "text"
+            and self.number_token in part["text"]
+            and rendered.count(part["text"]) != 1
+        ]
+        raise ValueError(
+            f"DriveCodeVLMProcessor: sample {i}: the chat template writes {written} {self.number_token} for the "
+            f"{n_values} numbers of the messages: it writes a text part holding numbers other than once"
+            + (f": {', '.join(odd)}" if odd else "")
+            + ", so the numbers cannot be placed; keep numbers out of that message or pass a chat_template that "
+            "writes each text part once (LLaVA-NeXT's vicuna template writes a system message's text twice)."
+        )
 
     def _label_row(
         self, text: str, spans: list[tuple[int, int]], ids: list[int], add_special_tokens: bool
