@@ -225,6 +225,26 @@ def test_unsupported_families_are_clear_errors():
         wrap_pretrained_vlm(llama)
 
 
+def test_wrap_with_a_drivecode_processor_keeps_its_number_rules():
+    # A DriveCodeVLMProcessor passed as `processor` gave only its VLM processor: its number rules (a fitted z-score)
+    # were dropped, and the new processor encoded the same conversation to other values.
+    vlm, stock = tiny_llava_next()
+    _, first = wrap_pretrained_vlm(vlm, stock, number_mode="xval", number_config={"normalization": "zscore"})
+    first.fit_normalization(
+        [driving_conversation(with_image=False), driving_conversation("20", "21", with_image=False)]
+    )
+    _, second = wrap_pretrained_vlm(tiny_llava_next()[0], first, number_mode="xval")
+    assert second.number_config == first.number_config
+    conversation = [driving_conversation(with_image=False)]
+    a, b = first(text=conversation), second(text=conversation)
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], rtol=0, atol=0, equal_nan=True)
+    _, raw = wrap_pretrained_vlm(tiny_llava_next()[0], first, number_mode="xval", number_config={})
+    assert raw.number_config["normalization"] == "raw"  # the rules given win
+    with pytest.raises(ValueError, match="number_mode='xval' but number_mode='drivecode'"):
+        wrap_pretrained_vlm(tiny_llava_next()[0], first)
+
+
 def test_wrap_refuses_unknown_config_fields_and_a_drivecode_model():
     # Before, a misspelt field (`number_loss_wieght`) was kept as a stray config attribute and the default used;
     # a DriveCode VLM given again was "not supported: no DriveCode image path for this family".

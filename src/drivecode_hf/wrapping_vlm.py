@@ -73,7 +73,8 @@ def wrap_pretrained_vlm(
             model (`LlavaNextForConditionalGeneration`, ...).
         processor (`str`, `os.PathLike` or `ProcessorMixin`, *optional*):
             The VLM's processor (or its folder); defaults to the one in `model_or_folder`. Its tokenizer gets
-            `<number_token>`.
+            `<number_token>`. A [`DriveCodeVLMProcessor`] gives its VLM processor and, without `number_config`,
+            its number rules (its `number_mode` must be `number_mode`).
         number_mode (`str`, *optional*, defaults to `"drivecode"`):
             One of the arms in `DriveCodeConfig.number_mode`.
         number_config (`dict`, *optional*):
@@ -95,7 +96,8 @@ def wrap_pretrained_vlm(
         processor = model_or_folder
     if isinstance(processor, (str, os.PathLike)):
         processor = AutoProcessor.from_pretrained(processor)
-    if isinstance(processor, DriveCodeVLMProcessor):
+    drivecode_given = processor if isinstance(processor, DriveCodeVLMProcessor) else None
+    if drivecode_given is not None:
         processor = processor.vlm_processor
     vlm = model_or_folder
     if isinstance(vlm, (str, os.PathLike)):
@@ -106,6 +108,16 @@ def wrap_pretrained_vlm(
     _check_family(vlm)
     check_supported_base(vlm.config.get_text_config(), "wrap_pretrained_vlm")
     check_embedding_width("wrap_pretrained_vlm", vlm, vlm.config.get_text_config())
+    if drivecode_given is not None:
+        # Its VLM processor is wrapped again, with its number rules (a fitted normalization) unless others are given.
+        if drivecode_given.number_mode != number_mode:
+            raise ValueError(
+                f"wrap_pretrained_vlm: the DriveCodeVLMProcessor passed has number_mode="
+                f"{drivecode_given.number_mode!r} but number_mode={number_mode!r}; pass number_mode="
+                f"{drivecode_given.number_mode!r} (or its VLM processor, processor.vlm_processor, for another arm)."
+            )
+        if number_config is None:
+            number_config = drivecode_given.number_config
     extra = sorted(set(processor.get_attributes()) - {"image_processor", "tokenizer"})
     if extra:
         raise ValueError(
