@@ -278,3 +278,48 @@ def test_lora_on_an_opt_base_targets_its_blocks_not_its_embedding_projections():
     block = "language_model.model.decoder.layers.0."
     names = ["self_attn.k_proj", "self_attn.v_proj", "self_attn.q_proj", "self_attn.out_proj", "fc1", "fc2"]
     assert sorted(targets) == sorted(block + name for name in names)
+
+
+def test_lora_on_drivecodes_own_vision_path_trains_its_new_image_projector(tmp_path):
+    # `wrap_pretrained_vision_lm` builds the image projector new (random): with LoRA it was frozen, so every image
+    # reached the LM through a random projection that never trained. It is now trained in full (`modules_to_save`),
+    # as the number path is; the tower stays frozen. Saved adapters carry it: a reload gives the same logits.
+    from _helpers_model import TINY_TEXT_CONFIGS
+    from _helpers_processor import driving_tokenizer
+    from test_vision import _save_tiny_siglip, random_images
+    from transformers import LlamaConfig, LlamaForCausalLM
+
+    from drivecode_hf.wrapping_vision import wrap_pretrained_vision_lm
+
+    tokenizer = driving_tokenizer()
+    torch.manual_seed(0)
+    lm_config = {k: v for k, v in TINY_TEXT_CONFIGS["llama"].items() if k != "model_type"}
+    lm_config["vocab_size"] = len(tokenizer)
+    LlamaForCausalLM(LlamaConfig(**lm_config)).save_pretrained(tmp_path / "lm")
+    tokenizer.save_pretrained(tmp_path / "lm")
+    _save_tiny_siglip(tmp_path / "siglip")
+
+    def wrapped():  # (the same base each time: its image_newline, which no adapter holds, is random)
+        torch.manual_seed(1)
+        return wrap_pretrained_vision_lm(tmp_path / "lm", tmp_path / "siglip")
+
+    model, processor = wrapped()
+    projector_before = {
+        n: p.detach().clone() for n, p in model.vision.multi_modal_projector.named_parameters()
+    }
+    peft_model = apply_lora(model, r=2, verbose=False)
+    trainable = {name for name, p in peft_model.named_parameters() if p.requires_grad}
+    assert any(".vision.multi_modal_projector.modules_to_save." in name for name in trainable)
+    assert not any(".vision_tower." in name for name in trainable)
+    pixels = processor.image_processor(random_images([(40, 80)]), return_tensors="pt")
+    ids = torch.tensor([[20] + [model.config.image_token_id] * 52 + [21, 22, 23]])
+    batch = dict(input_ids=ids, labels=ids, **pixels)
+    losses = _fine_tune(peft_model, batch, steps=3)
+    assert losses[-1] < losses[0]
+    trained = peft_model.base_model.model.vision.multi_modal_projector.modules_to_save["default"]
+    assert any(not torch.equal(p, projector_before[n]) for n, p in trained.named_parameters())
+    save_lora(peft_model, processor, tmp_path / "adapters")
+    with torch.no_grad():
+        expected = peft_model(**batch).logits
+        reloaded = load_lora(wrapped()[0], tmp_path / "adapters").eval()
+        torch.testing.assert_close(reloaded(**batch).logits, expected)

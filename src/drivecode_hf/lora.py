@@ -3,11 +3,15 @@
 Not part of the remote-code set (needs the `lora` extra, `pip install drivecode_hf[lora]`). Works on any DriveCode
 model (`wrap_pretrained_lm`, `wrap_pretrained_vlm`, a loaded folder):
 
-  * LoRA on the decoder's linear layers only (attention and MLP; the VLM's vision tower, multimodal projector
-    and the LM head stay frozen), rank `r`;
+  * LoRA on the decoder's linear layers only (attention and MLP; a wrapped VLM's vision tower, multimodal
+    projector and the LM head stay frozen), rank `r`;
   * `number_projector` and `number_head` fully trained (`modules_to_save`): they are new, there is nothing
     pretrained for a low-rank update to adapt (an arm that never runs one, `idle_number_modules`, leaves it as it is,
     and the printed trainable share does not count it);
+  * on DriveCode's own vision path (`wrap_pretrained_vision_lm`: a vision tower beside a decoder), its image
+    projector `vision.multi_modal_projector` fully trained too, as LLaVA's LoRA recipe trains its projector: the
+    wrapper builds it new (random), and frozen, every image would reach the LM through a random projection. Its
+    `image_newline` (a bare parameter, which `modules_to_save` cannot name) and the tower stay as they are;
   * the embedding and LM-head rows of the tokens DriveCode added (`<number_token>`, and `<image>` when the
     wrapper added it) trained through PEFT's `trainable_token_indices`. With a tied head (GPT-2, SmolLM2) the
     rows are trained once and shared by both, as PEFT does for a plain tied model: `apply_lora` and `load_lora`
@@ -31,6 +35,8 @@ except ImportError:  # pragma: no cover - the `lora` extra
     LoraConfig = PeftModel = get_peft_model = None
 
 NUMBER_PATH_MODULES = ["number_projector", "number_head"]
+# DriveCode's own vision path's image projector (`wrap_pretrained_vision_lm` builds it new): trained in full too.
+VISION_PROJECTOR_MODULE = "vision.multi_modal_projector"
 
 
 def _require_peft() -> None:
@@ -151,7 +157,8 @@ def lora_config(
         lora_dropout=lora_dropout,
         target_modules=targets,
         fan_in_fan_out=conv1d,
-        modules_to_save=list(NUMBER_PATH_MODULES),
+        modules_to_save=list(NUMBER_PATH_MODULES)
+        + ([VISION_PROJECTOR_MODULE] if getattr(model, "vision", None) is not None else []),
         trainable_token_indices=trainable_tokens,
         task_type="CAUSAL_LM",
     )
