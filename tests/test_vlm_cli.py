@@ -95,6 +95,19 @@ def test_train_base_llava_next_folder_with_lora_then_eval(data_dir, tmp_path, ca
     assert (
         f"--base {folder}`" in card.text and str(Path(tiny_llava_next_folder()).parent) not in card.text
     )  # no path
+    # Trained on image-less data (`load_driving_dataset` gives each row an empty `images` list): the text features
+    # and a record of text prompts, which `drivecode drive` gives it without a word (before: the VLM collator,
+    # `prompt_frames` "other", and a warning that it was trained on frames of other data, its text prompts perhaps
+    # never seen).
+    import warnings
+
+    from drivecode_hf.cli import TRAIN_RECORD
+    from drivecode_hf.driving.policies import load_model_policy
+
+    assert json.loads((tmp_path / "run" / TRAIN_RECORD).read_text())["prompt_frames"] is None
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        assert load_model_policy(tmp_path / "run").frames is False
 
 
 def test_train_base_llava_next_on_rendered_frames_keeps_the_images(

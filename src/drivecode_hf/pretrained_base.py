@@ -301,6 +301,21 @@ def image_training_data(processor: Any, dataset: Any, require_answers: bool = Tr
 
     if not isinstance(processor, DriveCodeVLMProcessor) or "images" not in dataset.column_names:
         return None
+    # `load_driving_dataset` gives every row an `images` list, empty on image-less data: no frame, no image rows
+    # (counted in Arrow, without decoding a frame)
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    try:
+        most_frames = pc.max(pc.list_value_length(dataset.with_format("arrow")["images"])).as_py()
+    except (
+        pa.ArrowInvalid,
+        pa.ArrowNotImplementedError,
+        TypeError,
+    ):  # (not a list column: left to the collator)
+        most_frames = 1
+    if not most_frames:
+        return None
     owner = "image_training_data"
     for i, conversation in enumerate(dataset["conversations"]) if require_answers else ():
         roles = [role_and_content(message, owner, i, k)[0] for k, message in enumerate(conversation)]
