@@ -54,6 +54,27 @@ def test_the_check_catches_an_elision_inside_a_call():
         ast.parse(block)
 
 
+def test_the_names_the_python_blocks_import_exist():
+    # A block copied as it stands fails at its first line when a name it imports from this package or
+    # transformers was renamed or moved (parsing alone does not see it).
+    import importlib
+
+    checked, missing = 0, []
+    for page in PAGES:
+        for block in python_blocks(page.read_text()):
+            for node in ast.walk(ast.parse(block)):
+                if not (isinstance(node, ast.ImportFrom) and node.module):
+                    continue
+                if node.module.split(".")[0] not in ("drivecode_hf", "transformers"):
+                    continue
+                module = importlib.import_module(node.module)
+                for alias in node.names:
+                    checked += 1
+                    if not hasattr(module, alias.name):
+                        missing.append(f"{page.name}: from {node.module} import {alias.name}")
+    assert checked >= 30 and not missing, missing
+
+
 def test_the_quickstart_script_runs_and_its_pipeline_answers_as_generate_does():
     # examples/quickstart.py is the README's quickstart as a script; --tiny trains a random Llama (~15 s).
     import subprocess
