@@ -508,6 +508,33 @@ def test_a_field_of_two_kinds_names_its_file_and_rows(tmp_path, field, values, m
     assert load_driving_dataset(path)["weight"] == [1.0, 2.5, None]
 
 
+@pytest.mark.parametrize(
+    "field, value, name",
+    [
+        ("targets", {"speed": 10**30}, r"'targets\.speed' is the integer 100000000000\.\.\. \(31 digits\)"),
+        (
+            "targets",
+            {"waypoints": [[2**63, 1.0]]},
+            r"'targets\.waypoints\[\]\[\]' is the integer 9223372036854775808,",
+        ),
+        ("episode", -(2**63) - 1, r"'episode' is the integer -9223372036854775809,"),
+        ("step", 2**64, r"'step' is the integer 18446744073709551616,"),
+    ],
+)
+def test_an_integer_beyond_64_bits_names_its_field_and_row(tmp_path, field, value, name):
+    # Arrow failed with "Python int too large to convert to C long" (or "PyLong is too large to fit int64"),
+    # naming neither the file nor the row; the validation had passed (10**30 is a finite number).
+    path = tmp_path / "train.jsonl"
+    path.write_text("\n".join(json.dumps({**_row(i), field: v}) for i, v in enumerate([None, value])) + "\n")
+    with pytest.raises(ValueError, match=r"train\.jsonl: line 2 \(id='s1'\): field " + name):
+        load_driving_dataset(path)
+    # The 64-bit bounds themselves load, as integers.
+    path.write_text(
+        "\n".join(json.dumps({**_row(i), "step": v}) for i, v in enumerate([2**63 - 1, -(2**63)]))
+    )
+    assert load_driving_dataset(path)["step"] == [2**63 - 1, -(2**63)]
+
+
 def test_a_folder_whose_splits_share_ids_is_warned_about(tmp_path):
     # Before, train copied into test trained and evaluated on the same rows without a word.
     _write(tmp_path / "train.json", [_row(0), _row(1)])

@@ -377,15 +377,28 @@ def _kind(value: Any) -> str | None:
     return type(value).__name__
 
 
+# The integers an Arrow column holds (int64).
+_INT64 = (-(2**63), 2**63 - 1)
+
+
 def _check_column_kinds(rows: list[dict], source: Path, lines: Sequence[int] | None) -> None:
-    """A field (at any depth) that holds values of two kinds is named with the row, before Arrow refuses it
-    with a message that names neither (`Expected bytes, got a 'int' object`)."""
+    """A field (at any depth) that holds values of two kinds, or an integer beyond 64 bits, is named with the row,
+    before Arrow refuses it with a message that names neither (`Expected bytes, got a 'int' object`)."""
     first: dict[str, tuple[str, int]] = {}
 
     def walk(value: Any, name: str, index: int) -> None:
         kind = _kind(value)
         if kind is None:
             return
+        if kind == "a number" and isinstance(value, int) and not _INT64[0] <= value <= _INT64[1]:
+            # (pyarrow failed with "Python int too large to convert to C long" or "PyLong is too large to fit
+            # int64", naming neither the file nor the row)
+            digits = str(value)
+            shown = digits if len(digits) <= 24 else f"{digits[:12]}... ({len(digits.lstrip('-'))} digits)"
+            raise ValueError(
+                f"{_where(source, index, rows[index], lines)}: field {name!r} is the integer {shown}, beyond the "
+                "64-bit integers a dataset column holds; write it as a float (e.g. 1e30) if that value is meant"
+            )
         seen = first.setdefault(name, (kind, index))
         if seen[0] != kind:
             raise ValueError(
