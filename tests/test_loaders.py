@@ -209,6 +209,37 @@ def test_drivegpt4_number_variant_fills_placeholders(tmp_path):
         load_drivegpt4_bddx(_write(tmp_path / "BDD_X_training_label.json", [row]))
 
 
+def test_a_number_list_no_placeholder_takes_is_warned_about(tmp_path):
+    # A file whose rows spell the placeholder otherwise loaded with its values dropped and its targets None,
+    # without a word.
+    row = json.loads(json.dumps(BDDX_ROW))
+    row["conversations"][5]["value"] = "Speed: <num>, Turning angle: <num>"
+    row["numbers"] = [5.31, -2.5]
+    path = _write(tmp_path / "BDD_X_training_label.json", [row, {**row, "numbers": []}])
+    with pytest.warns(
+        UserWarning,
+        match=r"BDD_X_training_label\.json: 1 of 2 rows hold a number list but no <number_token> placeholder, so "
+        r"their values are not loaded \(the first: row 0 \(id='1_3'\), 'numbers' holds 2 values\)",
+    ):
+        load_drivegpt4_bddx(path)
+    omni = tmp_path / "path_data" / "number" / "test.jsonl"
+    omni.parent.mkdir(parents=True)
+    text = {"from": "gpt", "value": "[PT, (1.50, 0.25)]"}
+    omni.write_text(
+        json.dumps({"id": "o", "values": [1.5], "conversations": [row["conversations"][0], text]})
+    )
+    with pytest.warns(
+        UserWarning, match=r"test\.jsonl: 1 of 1 rows .* \(the first: line 1 \(id='o'\), 'values'"
+    ):
+        load_driving_dataset(omni)
+    # Rows whose list their placeholders take, or with an empty list, load without a warning.
+    row["conversations"][5]["value"] = "Speed: <number_token>, Turning angle: <number_token>"
+    _write(path, [row, {**row, "numbers": [], "conversations": BDDX_ROW["conversations"]}])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        load_drivegpt4_bddx(path)
+
+
 OMNI_ROW = {
     "id": "a3f9e1",
     "image": [f"nuscenes/samples/{cam}/x.jpg" for cam in ("CAM_FRONT", "CAM_BACK")],

@@ -30,6 +30,7 @@ import json
 import math
 import re
 import sys
+import warnings
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any
@@ -492,6 +493,30 @@ def _fill_number_tokens(row: dict, where: str) -> list[dict]:
     return out
 
 
+def _warn_unused_number_lists(rows: Sequence[dict], path: Path, lines: Sequence[int] | None) -> None:
+    """Warn of the rows (validated) whose number list holds values that no `<number_token>` takes: those values
+    are not loaded (a file whose placeholder is spelled otherwise, `<num>`, loaded with its numbers dropped and its
+    targets `None`, without a word). A warning, not an error: a text-variant row may carry its list as well."""
+    unused = []
+    for i, row in enumerate(rows):
+        key = next((k for k in NUMBER_LIST_KEYS if k in row), None)
+        values = row.get(key) if key else None
+        if (
+            isinstance(values, list)
+            and values
+            and not any(NUMBER_TOKEN in t["value"] for t in row["conversations"])
+        ):
+            unused.append((i, row, key, len(values)))
+    if unused:
+        i, row, key, n = unused[0]
+        warnings.warn(
+            f"{path}: {len(unused)} of {len(rows)} rows hold a number list but no {NUMBER_TOKEN} placeholder, so "
+            f"their values are not loaded (the first: {_place(i, row, lines)}, {key!r} holds {n} values); if the "
+            "file's rows spell the placeholder otherwise, write it as <number_token>",
+            stacklevel=3,
+        )
+
+
 def _one_placeholder_per_frame(conv: list[dict], n_frames: int) -> list[dict]:
     """The turns with a row's single `<video>` / `<image>` placeholder written as one `<image>` per frame, as a
     VLM reads a clip or a camera rig (one image each; LLaVA's own convention); a row whose placeholders already
@@ -555,6 +580,7 @@ def _bddx_samples(path: Path, image_suffix: str = ".png") -> tuple[list[dict], l
     """`load_drivegpt4_bddx`'s samples and, for JSON Lines, each one's line (for the errors raised after it)."""
     rows, lines = _read_rows(path)
     validate_rows(rows, source=path, lines=lines)
+    _warn_unused_number_lists(rows, path, lines)
     split = _split_from_name(path)
     samples = []
     for i, row in enumerate(rows):
@@ -646,6 +672,7 @@ def _omnidrive_samples(path: Path) -> tuple[list[dict], list[int] | None]:
     """`load_omnidrive_path_data`'s samples of one file and, for JSON Lines, each one's line."""
     rows, lines = _read_rows(path)
     validate_rows(rows, source=path, lines=lines)
+    _warn_unused_number_lists(rows, path, lines)
     split = _split_from_name(path)
     samples = []
     for i, row in enumerate(rows):
