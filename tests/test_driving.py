@@ -530,6 +530,33 @@ def test_dagger_command_writes_a_data_folder_with_the_source_rows(tiny_checkpoin
     assert "env seeds 10003..10003 include `drivecode drive`'s default evaluation seeds (10000..10004)" in (
         capsys.readouterr().err
     )
+    # A round on a folder that already holds DAgger rows of its episodes is refused before the model drives
+    # (it was refused only after every episode had been driven and labelled).
+    again = [*argv[:3], "--data", str(out), "--output", str(tmp_path / "again"), *argv[7:], "--seed", "40100"]
+    assert main(again) == 2  # (`out` holds the --seed 40100 round above)
+    captured = capsys.readouterr()
+    assert (
+        "already holds DAgger rows of these episodes (highway-s40100-e00000-t0000-dagger, ...)"
+        in captured.err
+    )
+    assert "DAgger round:" not in captured.out and not (tmp_path / "again").exists()
+    # A folder `drivecode data` did not write is named as such: without a meta.json it failed as "No such file
+    # or directory: .../meta.json"; with one of its own it drove every episode, then a row without an id failed
+    # with a KeyError.
+    plain = tmp_path / "plain"
+    plain.mkdir()
+    for split in ("train", "test"):
+        rows = json.loads((source / f"{split}.json").read_text())
+        (plain / f"{split}.json").write_text(
+            json.dumps([{k: v for k, v in r.items() if k != "id"} for r in rows])
+        )
+    for meta, why in ((None, "no meta.json"), ({"generator": "mine"}, "its meta.json was not written by")):
+        if meta is not None:
+            (plain / "meta.json").write_text(json.dumps(meta))
+        assert main([*argv[:3], "--data", str(plain), "--output", str(tmp_path / "p"), *argv[7:]]) == 2
+        captured = capsys.readouterr()
+        assert f"--data {plain} is not a `drivecode data` folder ({why}" in captured.err
+        assert "DAgger round:" not in captured.out
 
 
 def test_resolve_checkpoints_model_folder_and_demo_layout(tmp_path):

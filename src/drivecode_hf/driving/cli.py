@@ -408,6 +408,8 @@ def run_dagger(args: argparse.Namespace) -> int:
     import torch
 
     from ..data.dataset_io import (
+        GENERATOR,
+        _read_meta,
         abandon_dataset_write,
         finish_dataset_write,
         is_dagger_dataset,
@@ -420,7 +422,19 @@ def run_dagger(args: argparse.Namespace) -> int:
 
     source = Path(args.data).expanduser()
     rows = {split: read_dataset_rows(source, split) for split in ("train", "test")}  # checked, validated
-    meta = json.loads((source / "meta.json").read_text(encoding="utf-8"))
+    meta = _read_meta(source)
+    if meta is None or meta.get("generator") != GENERATOR:
+        # (a plain LLaVA folder failed as "No such file or directory: .../meta.json"; one with a meta.json of its
+        # own drove every episode and then failed with a KeyError on a row without an id)
+        why = (
+            "its meta.json was not written by `drivecode data`"
+            if (source / "meta.json").exists()
+            else "no meta.json"
+        )
+        raise ValueError(
+            f"--data {source} is not a `drivecode data` folder ({why}): a DAgger round adds rows to one, keeping "
+            "its settings and splits"
+        )
     if (meta.get("settings") or {}).get("render"):
         raise ValueError(
             f"--data {source} holds rendered frames; DAgger rows have none (use a text-only data folder)"
@@ -440,6 +454,16 @@ def run_dagger(args: argparse.Namespace) -> int:
         )
     scenarios = args.scenarios or (meta.get("settings") or {}).get("scenarios") or ["highway", "merge"]
     seed = DAGGER_SEED if args.seed is None else args.seed
+    # Refused before the model loads and drives (the id clash below was found only after every episode): the
+    # source holds DAgger rows of an episode this round would drive (ids as `collect_dagger_samples` makes them).
+    planned = tuple(f"{scenarios[e % len(scenarios)]}-s{seed}-e{e:05d}-t" for e in range(args.episodes))
+    held = sorted(
+        str(r.get("id")) for r in rows["train"] + rows["test"]
+        if str(r.get("id")).endswith("-dagger") and str(r.get("id")).startswith(planned)
+    )  # fmt: skip
+    if held:
+        raise ValueError(f"--data {source} already holds DAgger rows of these episodes ({held[0]}, ...); "
+                         "pick another --seed")  # fmt: skip
     drive_seeds = range(DRIVE_SEED, DRIVE_SEED + DRIVE_EPISODES)
     if seed < drive_seeds.stop and drive_seeds.start < seed + args.episodes:
         print(f"drivecode dagger: warning: env seeds {seed}..{seed + args.episodes - 1} include `drivecode drive`'s "
