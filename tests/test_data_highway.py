@@ -108,6 +108,22 @@ def test_bad_episode_or_step_counts_are_named_before_anything_is_written(tmp_pat
     assert list(tmp_path.iterdir()) == []
 
 
+def test_numpy_counts_seed_and_fraction_write_the_same_dataset_as_python_numbers(tmp_path):
+    # They pass the checks (NumPy integers are integers), but a NumPy seed failed in highway-env's reset ("Seed
+    # must be a python integer"), and a NumPy count or fraction only after the whole simulation, writing
+    # meta.json ("Object of type int64 is not JSON serializable"): the samples were lost.
+    import numpy as np
+
+    kwargs = {"scenarios": ("highway",), "progress": False}
+    H.generate_dataset(
+        tmp_path / "py", n_episodes=2, steps_per_episode=2, seed=1, test_fraction=0.5, **kwargs
+    )
+    H.generate_dataset(tmp_path / "np", n_episodes=np.int64(2), steps_per_episode=np.int32(2), seed=np.int64(1),
+                       test_fraction=np.float64(0.5), **kwargs)  # fmt: skip
+    for name in ("train.json", "test.json", "meta.json", "README.md"):
+        assert (tmp_path / "np" / name).read_bytes() == (tmp_path / "py" / name).read_bytes(), name
+
+
 @pytest.mark.parametrize(
     ("scenarios", "message"),
     [

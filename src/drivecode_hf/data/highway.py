@@ -783,6 +783,12 @@ def generate_dataset(
         raise ValueError("render=True needs an out_dir to write the frames to")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
+    # NumPy numbers as Python ones (the same values): a NumPy seed failed in highway-env's reset ("Seed must be a
+    # python integer") and a NumPy count or fraction in writing meta.json, after the whole simulation
+    # ("Object of type int64 is not JSON serializable"), the samples lost.
+    n_episodes, steps_per_episode, seed = int(n_episodes), int(steps_per_episode), int(seed)
+    if isinstance(test_fraction, np.floating):
+        test_fraction = float(test_fraction)
     from .dataset_io import abandon_dataset_write, finish_dataset_write, start_dataset_write
 
     episode_scenario = [scenarios[e % len(scenarios)] for e in range(n_episodes)]
