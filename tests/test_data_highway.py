@@ -108,7 +108,7 @@ def test_bad_episode_or_step_counts_are_named_before_anything_is_written(tmp_pat
     assert list(tmp_path.iterdir()) == []
 
 
-def test_numpy_counts_seed_and_fraction_write_the_same_dataset_as_python_numbers(tmp_path):
+def test_numpy_counts_seed_fraction_and_interventions_write_the_same_dataset_as_python_numbers(tmp_path):
     # They pass the checks (NumPy integers are integers), but a NumPy seed failed in highway-env's reset ("Seed
     # must be a python integer"), and a NumPy count or fraction only after the whole simulation, writing
     # meta.json ("Object of type int64 is not JSON serializable"): the samples were lost.
@@ -120,6 +120,14 @@ def test_numpy_counts_seed_and_fraction_write_the_same_dataset_as_python_numbers
     )
     H.generate_dataset(tmp_path / "np", n_episodes=np.int64(2), steps_per_episode=np.int32(2), seed=np.int64(1),
                        test_fraction=np.float64(0.5), **kwargs)  # fmt: skip
+    for name in ("train.json", "test.json", "meta.json", "README.md"):
+        assert (tmp_path / "np" / name).read_bytes() == (tmp_path / "py" / name).read_bytes(), name
+    # Interventions' settings go into meta.json too ("Object of type float32 is not JSON serializable").
+    py = H.Interventions(lead_fraction=0.5, segment_steps=8, gap_range=(6.0, 60.0))
+    same = H.Interventions(lead_fraction=np.float32(0.5), segment_steps=np.int64(8),
+                           gap_range=(np.float32(6.0), np.float32(60.0)))  # fmt: skip
+    H.generate_dataset(tmp_path / "py", n_episodes=1, steps_per_episode=2, interventions=py, **kwargs)
+    H.generate_dataset(tmp_path / "np", n_episodes=1, steps_per_episode=2, interventions=same, **kwargs)
     for name in ("train.json", "test.json", "meta.json", "README.md"):
         assert (tmp_path / "np" / name).read_bytes() == (tmp_path / "py" / name).read_bytes(), name
 

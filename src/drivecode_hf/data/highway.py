@@ -25,7 +25,7 @@ import math
 import os
 from collections import deque
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -620,6 +620,16 @@ class Interventions:
     copy_fraction: float = 0.0
 
     def __post_init__(self) -> None:
+        # NumPy numbers as the Python ones they equal: `generate_dataset` writes these settings into meta.json,
+        # which failed after the whole simulation ("Object of type float32 is not JSON serializable").
+        for field in fields(self):
+            value = getattr(self, field.name)
+            if isinstance(value, np.generic):
+                setattr(self, field.name, value.item())
+            elif isinstance(value, (tuple, list)):
+                setattr(
+                    self, field.name, type(value)(v.item() if isinstance(v, np.generic) else v for v in value)
+                )
         for name in ("lead_fraction", "perturb_fraction", "copy_fraction"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"Interventions: {name} must be in [0, 1], got {getattr(self, name)}")
