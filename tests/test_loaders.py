@@ -88,6 +88,11 @@ def test_jsonl(tmp_path):
     path.write_text(json.dumps(_row(0)) + "\n{not json\n")
     with pytest.raises(ValueError, match=r"rows\.jsonl: line 2"):
         load_llava_json(path)
+    # The suffix in capitals is JSON Lines too (it was read as one JSON document: "Extra data" at line 2).
+    upper = tmp_path / "rows.JSONL"
+    upper.write_text("\n".join(json.dumps(_row(i)) for i in range(2)) + "\n")
+    assert [r["id"] for r in load_llava_json(upper)] == ["s0", "s1"]
+    assert load_driving_dataset(upper)["id"] == ["s0", "s1"]
 
 
 @pytest.mark.parametrize(

@@ -116,7 +116,9 @@ def _read_rows(path: Path) -> tuple[list[Any], list[int] | None]:
     # A byte-order mark, as Windows editors and PowerShell write UTF-8, is no text of the first row (`json` refuses
     # it: "Unexpected UTF-8 BOM").
     text = text.removeprefix("\ufeff")
-    if path.suffix == ".jsonl":
+    if (
+        path.suffix.lower() == ".jsonl"
+    ):  # (`train.JSONL` was read as one JSON document: "Extra data" at line 2)
         rows, lines = [], []
         # Only "\n" ends a record: str.splitlines() also splits at U+2028, U+0085, ... that JSON strings may hold.
         for lineno, line in enumerate(text.split("\n"), start=1):
