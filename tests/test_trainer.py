@@ -181,6 +181,32 @@ def test_ddp_searches_unused_parameters_for_an_arm_that_never_runs_a_number_modu
     assert trainer.accelerator.ddp_handler.find_unused_parameters is False
 
 
+def test_a_run_resumed_with_more_steps_trains_its_first_step_at_its_own_schedules_rate(setup, tmp_path):
+    """The checkpoint's optimiser holds the rate of the schedule it was saved with, and a `LambdaLR`'s state holds no
+    function: resumed with a larger max_steps (`drivecode train --resume --max-steps`), the first step trained at the
+    old schedule's rate. From a finished 2-step cosine run that is 0: step 3 left the weights as they were."""
+    processor, model, features = setup
+    collator = DriveCodeDataCollator(pad_token_id=processor.tokenizer.pad_token_id)
+
+    def run(max_steps, resume=None):
+        args = _args(tmp_path, max_steps=max_steps, per_device_train_batch_size=2, learning_rate=1e-2,
+                     lr_scheduler_type="cosine", save_strategy="steps", save_steps=2)  # fmt: skip
+        trainer = DriveCodeTrainer(
+            model=copy.deepcopy(model), args=args, train_dataset=features, data_collator=collator
+        )
+        trainer.remove_callback(PrinterCallback)
+        trainer.train(resume_from_checkpoint=resume)
+        return trainer
+
+    before = {k: v.clone() for k, v in run(2).model.state_dict().items()}
+    resumed = run(3, resume=str(tmp_path / "checkpoint-2"))
+    rates = {e["step"]: e["learning_rate"] for e in resumed.state.log_history if "learning_rate" in e}
+    assert rates[3] == pytest.approx(
+        1e-2 * 0.5 * (1 + math.cos(math.pi * 2 / 3))
+    )  # (the 3-step cosine's, 1/4)
+    assert any(not torch.equal(v, before[k]) for k, v in resumed.model.state_dict().items())
+
+
 def test_label_smoothing_is_refused(setup, tmp_path):
     processor, model, features = setup
     with pytest.raises(ValueError, match=r"label_smoothing_factor=0.1 would replace the joint loss"):

@@ -35,6 +35,8 @@ Building models, processors and settings lives in `experiment.py`; metric defini
   repeated rows inside its batch mean, and a stream's last rows, dispatched by process 0 in batches of fewer rows,
   are each counted `eval_batch_size` times with the copies past the rows read dropped (6 rows, 2 processes, batch 2:
   row 5 left out of `eval_loss`). The batch means carry no per-row sums to weight them as one process does.
+* A resumed run trains at its own schedule's learning rate from the checkpoint's step on, its first step too (the
+  optimiser restored from the checkpoint holds the rate of the schedule it was saved with: another `max_steps`).
 * A resumed run logs, evaluates and saves at the intervals of its own `TrainingArguments`
   (`StepsFromArguments`), not at those the checkpoint's `trainer_state.json` holds, which the Trainer restores.
 * A resumed run, and `load_best_model_at_end`, read the checkpoint's weights back with `from_pretrained`
@@ -325,6 +327,30 @@ class DriveCodeTrainer(Trainer):
         if model is not None or self.is_fsdp_enabled or is_peft_model(self.model):
             return super()._load_from_checkpoint(resume_from_checkpoint, model)
         load_full_checkpoint(self.model, resume_from_checkpoint)
+
+    def _load_optimizer_and_scheduler(self, checkpoint: str | None) -> None:
+        """The parent's, then each optimiser group's learning rate set to this run's schedule at the checkpoint's step.
+
+        Overrides a Trainer internal (checked on transformers 5.27.1: `train` calls it after building this run's
+        optimiser and schedule). The checkpoint's optimiser holds the rate its own schedule gave for the next step,
+        and loading a `LambdaLR`'s state restores its step and base rates, not its function: a run resumed with a
+        larger `max_steps` (`drivecode train --resume --max-steps`) trained its first step at the old schedule's
+        rate, then followed the new one. Going on from a finished 4-step cosine run, step 5 trained at rate 0 (the
+        weights did not move) where the 5-step schedule gives 0.15 of the peak. With the run's own schedule the rate
+        is the one restored, bit for bit (the same `base_lr * lr_lambda(step)` the scheduler computed)."""
+        super()._load_optimizer_and_scheduler(checkpoint)
+        scheduler = getattr(self.lr_scheduler, "scheduler", self.lr_scheduler)  # (accelerate's wrapper's)
+        if checkpoint is None or not isinstance(scheduler, torch.optim.lr_scheduler.LambdaLR):
+            return
+        rates = [
+            base * rate(scheduler.last_epoch) for base, rate in zip(scheduler.base_lrs, scheduler.lr_lambdas)
+        ]
+        for group, lr in zip(scheduler.optimizer.param_groups, rates):
+            if isinstance(group["lr"], torch.Tensor):
+                group["lr"].fill_(lr)
+            else:
+                group["lr"] = lr
+        scheduler._last_lr = [group["lr"] for group in scheduler.optimizer.param_groups]  # (the rate logged)
 
     def _load_best_model(self) -> None:
         """The best checkpoint's weights (`load_best_model_at_end`), read back as `save_pretrained` wrote them.
