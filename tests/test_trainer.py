@@ -207,6 +207,37 @@ def test_a_run_resumed_with_more_steps_trains_its_first_step_at_its_own_schedule
     assert any(not torch.equal(v, before[k]) for k, v in resumed.model.state_dict().items())
 
 
+def test_a_resumed_runs_first_log_averages_the_steps_the_run_not_interrupted_averages(setup, tmp_path):
+    """Logging every 2 steps, resumed from checkpoint-3: the Trainer started its log window at the checkpoint, and the
+    entry at step 4 held step 4's loss (and parts) alone, where the run not interrupted logs the mean of steps 3-4.
+    The checkpoint now keeps the steps since the last log (`LOG_WINDOW_NAME`)."""
+    from transformers import TrainerCallback
+
+    processor, model, features = setup
+    collator = DriveCodeDataCollator(pad_token_id=processor.tokenizer.pad_token_id)
+
+    class KilledAfterSave(TrainerCallback):
+        def on_save(self, args, state, control, **kwargs):
+            raise KeyboardInterrupt
+
+    def run(out, callbacks=None, resume=None):
+        args = _args(out, max_steps=4, per_device_train_batch_size=1, gradient_accumulation_steps=2,
+                     learning_rate=1e-2, logging_steps=2, save_strategy="steps", save_steps=3)  # fmt: skip
+        trainer = DriveCodeTrainer(model=copy.deepcopy(model), args=args, train_dataset=features,
+                                   data_collator=collator, callbacks=callbacks)  # fmt: skip
+        trainer.remove_callback(PrinterCallback)
+        try:
+            trainer.train(resume_from_checkpoint=resume)
+        except KeyboardInterrupt:
+            pass
+        return [{k: e[k] for k in ("step", "loss", "lm_loss", "number_loss")} for e in trainer.state.log_history
+                if "loss" in e]  # fmt: skip
+
+    whole = run(tmp_path / "whole")
+    run(tmp_path / "cut", callbacks=[KilledAfterSave()])
+    assert run(tmp_path / "cut", resume=str(tmp_path / "cut" / "checkpoint-3")) == whole
+
+
 def test_label_smoothing_is_refused(setup, tmp_path):
     processor, model, features = setup
     with pytest.raises(ValueError, match=r"label_smoothing_factor=0.1 would replace the joint loss"):

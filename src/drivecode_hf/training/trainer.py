@@ -35,6 +35,10 @@ Building models, processors and settings lives in `experiment.py`; metric defini
   repeated rows inside its batch mean, and a stream's last rows, dispatched by process 0 in batches of fewer rows,
   are each counted `eval_batch_size` times with the copies past the rows read dropped (6 rows, 2 processes, batch 2:
   row 5 left out of `eval_loss`). The batch means carry no per-row sums to weight them as one process does.
+* A resumed run's first log is the mean over the steps since the checkpoint's last log, as the run not interrupted
+  logs it: the checkpoint keeps them (`LOG_WINDOW_NAME`, the loss and parts gathered over the processes), where the
+  Trainer alone starts its log window at the checkpoint's step (logging every 2 steps, resumed from checkpoint-9:
+  step 10's loss alone at step 10).
 * A resumed run trains at its own schedule's learning rate from the checkpoint's step on, its first step too (the
   optimiser restored from the checkpoint holds the rate of the schedule it was saved with: another `max_steps`).
 * A resumed run logs, evaluates and saves at the intervals of its own `TrainingArguments`
@@ -68,6 +72,7 @@ Building models, processors and settings lives in `experiment.py`; metric defini
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import warnings
@@ -88,6 +93,8 @@ from ..models.drivecode.processing_drivecode import DriveCodeProcessor
 FEATURE_KEYS = ("input_ids", "attention_mask", "number_values", "number_pair_ids", "labels")
 LOSS_PARTS = ("lm_loss", "number_loss")
 IGNORE_INDEX = -100
+# In a checkpoint folder (beside the optimiser's state): the losses of the steps since the last log.
+LOG_WINDOW_NAME = "drivecode_log_window.json"
 
 
 def check_labelled(labels: Sequence[Sequence[int]], conversations: Sequence[Any], name: Any) -> None:
@@ -234,6 +241,17 @@ class StepsFromArguments(TrainerCallback):
         state.compute_steps(args, state.max_steps)
 
 
+class _RestoreLogWindow(TrainerCallback):
+    """Hands the checkpoint's log window back to its trainer when training begins (`_restore_log_window`): after the
+    Trainer has set its loss accumulator and last logged step to the checkpoint's step."""
+
+    def __init__(self, trainer: DriveCodeTrainer) -> None:
+        self.trainer = trainer
+
+    def on_train_begin(self, args, state, control, **kwargs):
+        self.trainer._restore_log_window()
+
+
 class DriveCodeTrainer(Trainer):
     """`Trainer` that logs `lm_loss` / `number_loss` and scores generated answers at each evaluation.
 
@@ -273,6 +291,7 @@ class DriveCodeTrainer(Trainer):
             training_args.ddp_find_unused_parameters = True
         super().__init__(*args, **kwargs)
         self.add_callback(StepsFromArguments())
+        self.add_callback(_RestoreLogWindow(self))
         if self.args.label_smoothing_factor:
             raise ValueError(
                 f"DriveCodeTrainer: label_smoothing_factor={self.args.label_smoothing_factor} would replace the joint "
@@ -311,6 +330,9 @@ class DriveCodeTrainer(Trainer):
         self._warned_eval_weighting = False  # (`_check_eval_weighting`: once per trainer)
         self._window_denominators: dict[str, torch.Tensor] | None = None
         self._train_dispatched = False  # (set by `get_train_dataloader`)
+        # The steps since the last log as a checkpoint saves them (`_save_checkpoint`) and a resumed run reads them.
+        self._saved_log_window: dict | None = None
+        self._restored_log_window: dict | None = None
         self._generate_in_loop = (
             True  # (False while `evaluate` runs a dict of eval sets: it generates once itself)
         )
@@ -339,6 +361,10 @@ class DriveCodeTrainer(Trainer):
         weights did not move) where the 5-step schedule gives 0.15 of the peak. With the run's own schedule the rate
         is the one restored, bit for bit (the same `base_lr * lr_lambda(step)` the scheduler computed)."""
         super()._load_optimizer_and_scheduler(checkpoint)
+        window = None if checkpoint is None else os.path.join(checkpoint, LOG_WINDOW_NAME)
+        if window is not None and os.path.isfile(window):  # (checkpoints saved before it have none)
+            with open(window, encoding="utf-8") as handle:
+                self._restored_log_window = json.load(handle)
         scheduler = getattr(self.lr_scheduler, "scheduler", self.lr_scheduler)  # (accelerate's wrapper's)
         if checkpoint is None or not isinstance(scheduler, torch.optim.lr_scheduler.LambdaLR):
             return
@@ -351,6 +377,64 @@ class DriveCodeTrainer(Trainer):
             else:
                 group["lr"] = lr
         scheduler._last_lr = [group["lr"] for group in scheduler.optimizer.param_groups]  # (the rate logged)
+
+    def _save_checkpoint(self, model: Any, trial: Any) -> None:
+        """The parent's, with the losses of the steps since the last log saved beside the optimiser's state
+        (`LOG_WINDOW_NAME`), for the resumed run's first log (`_restore_log_window`).
+
+        The Trainer logs the mean loss of the steps since its last log, but a resumed run starts its window at the
+        checkpoint's step: resumed from checkpoint-9 and logging every 2 steps, the entry at step 10 was step 10's
+        loss alone (and `lm_loss`, `number_loss` with it), where the run not interrupted logs the mean of steps 9
+        and 10. Overrides a Trainer internal (checked on transformers 5.27.1; the loss accumulator `_tr_loss`, the
+        step last logged `_globalstep_last_logged`, gathered over the processes as `_maybe_log_save_evaluate` does:
+        a collective, run on every process at each save as the parent's barrier is)."""
+        from transformers.trainer_pt_utils import nested_gather
+
+        steps = self.state.global_step - self._globalstep_last_logged
+        loss = nested_gather(self._tr_loss.detach(), self.args.parallel_mode).mean().item()
+        keys = [key for key in LOSS_PARTS if self._train_parts.get(key)]
+        if (
+            self.args.world_size <= 1
+        ):  # each micro-batch's: summed at the log as the run not interrupted sums them
+            parts = {key: torch.stack(self._train_parts[key]).tolist() for key in keys}
+        else:  # summed over the processes, as `log` sums them (the same keys on every process: a collective)
+            sums = torch.stack([torch.stack(self._train_parts[key]).sum() for key in keys]) if keys else None
+            totals = [] if sums is None else self._sum_over_processes(sums).tolist()
+            parts = {key: [total] for key, total in zip(keys, totals)}
+        self._saved_log_window = {
+            "steps": steps,
+            "loss": loss,
+            "windows": self._train_windows,
+            "parts": parts,
+        }
+        try:
+            super()._save_checkpoint(model, trial)
+        finally:
+            self._saved_log_window = None
+
+    def _save_optimizer_and_scheduler(self, output_dir: str) -> None:
+        """The parent's, and the log window `_save_checkpoint` took (before the Trainer's state, which it writes
+        last: a checkpoint without that is cut short)."""
+        super()._save_optimizer_and_scheduler(output_dir)
+        if self._saved_log_window is not None and self.args.should_save:
+            with open(os.path.join(output_dir, LOG_WINDOW_NAME), "w", encoding="utf-8") as handle:
+                json.dump(self._saved_log_window, handle)
+
+    def _restore_log_window(self) -> None:
+        """The checkpoint's steps since its last log, back in the Trainer's loss accumulator and in the loss parts, so
+        that the resumed run's first log is the mean over the same steps as the run not interrupted logs (the
+        Trainer's `train_loss`, the mean over this call's steps, left as it is)."""
+        window, self._restored_log_window = self._restored_log_window, None
+        if not window or not 0 < int(window.get("steps", 0)) <= self.state.global_step:
+            return
+        self._tr_loss.fill_(float(window["loss"]))  # (in place: the training loop holds this tensor)
+        self._total_loss_scalar -= float(window["loss"])  # (`train_loss`: this call's steps only, as before)
+        self._globalstep_last_logged = self.state.global_step - int(window["steps"])
+        self._train_windows += int(window.get("windows", 0))
+        for key, values in (window.get("parts") or {}).items():
+            # (each process's shares are summed at the log: the saved sums once, on process 0)
+            scale = 1.0 if self.args.process_index == 0 else 0.0
+            self._train_parts[key] += [torch.tensor(v * scale, device=self.args.device) for v in values]
 
     def _load_best_model(self) -> None:
         """The best checkpoint's weights (`load_best_model_at_end`), read back as `save_pretrained` wrote them.
