@@ -512,6 +512,30 @@ def test_resume_refuses_a_finished_run_it_would_not_take_further(trained, data_d
     assert [e["step"] for e in record["log_history"] if "loss" in e] == [1, 2, 3, 4, 5]
 
 
+def test_a_run_extended_by_resume_records_the_schedule_each_span_of_steps_followed(
+    trained, data_dir, tmp_path
+):
+    # Steps 1-4 decayed on the 4-step cosine, steps 5-6 on the 6-step one; the record and card said only "6 steps".
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(trained, run)
+    assert main(["train", "--data", str(data_dir), "--output", str(run), "--resume", "--max-steps", "6"]) == 0
+    record = json.loads((run / "drivecode_train.json").read_text())
+    spans = [{"from_step": 0, "max_steps": 4}, {"from_step": 4, "max_steps": 6}]
+    assert record["schedules"] == spans
+    assert (
+        "6 steps (steps 1-4 on the schedule of 4, 5-6 on that of 6: resumed with another --max-steps) of batch"
+        in ((run / "README.md").read_text())
+    )
+    assert "schedules" not in json.loads((trained / "drivecode_train.json").read_text())  # (one schedule)
+    # Killed after its checkpoint-6 and resumed again with the same --max-steps: the same spans.
+    record.update(status="running")
+    (run / "drivecode_train.json").write_text(json.dumps(record))
+    assert main(["train", "--data", str(data_dir), "--output", str(run), "--resume"]) == 0
+    assert json.loads((run / "drivecode_train.json").read_text())["schedules"] == spans
+
+
 def test_eval_metrics_in_a_run_folder_are_moved_aside_by_the_run_that_replaces_its_model(trained, data_dir,
                                                                                           tmp_path, capsys):  # fmt: skip
     # Before, `drivecode eval --output RUN/metrics.json` followed by `drivecode train --output RUN --resume

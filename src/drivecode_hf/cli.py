@@ -514,6 +514,30 @@ def _check_train_record(out: Path, args: argparse.Namespace, digests: dict) -> t
     return resumed
 
 
+def _resumed_schedules(out: Path, max_steps: int, step: int) -> list[dict] | None:
+    """The --max-steps whose cosine schedule (and warmup) each span of a run's steps followed, as its record keeps them
+    (`schedules`: `{"from_step", "max_steps"}` each), once a `--resume` from the checkpoint at `step` with another
+    --max-steps has made them more than one; None while one. Steps up to `step` followed the run's, the later ones
+    this call's: the record's --max-steps alone said an extended run followed one schedule of that many steps."""
+    record = json.loads((out / TRAIN_RECORD).read_text(encoding="utf-8"))  # (read by `_check_resume` before)
+    started = (record.get("args") or {}).get("max_steps")
+    spans = record.get("schedules") or (
+        [{"from_step": 0, "max_steps": started}] if isinstance(started, int) else []
+    )
+    spans = [span for span in spans if span["from_step"] < step] or [{"from_step": 0, "max_steps": max_steps}]
+    if spans[-1]["max_steps"] != max_steps and step < max_steps:  # (at --max-steps: no step trained on it)
+        spans.append({"from_step": step, "max_steps": max_steps})
+    return spans if len(spans) > 1 or spans[0]["max_steps"] != max_steps else None
+
+
+def _schedules_text(spans: list[dict], total: int) -> str:
+    """` (steps 1-4 on the schedule of 4, 5-6 on that of 6: resumed with another --max-steps)`."""
+    ends = [span["from_step"] for span in spans[1:]] + [total]
+    parts = [f"{span['from_step'] + 1}-{end} on {'the schedule' if k == 0 else 'that'} of {span['max_steps']}"
+             for k, (span, end) in enumerate(zip(spans, ends))]  # fmt: skip
+    return f" (steps {', '.join(parts)}: resumed with another --max-steps)"
+
+
 def _remove_cut_short(cut_short: list[Path], checkpoint: Path) -> None:
     """Delete the checkpoints newer than `checkpoint` that were cut short while saving. Left there, the Trainer's
     rotation (`--save-total-limit`, by step number) would keep them as the most recent and delete the complete ones,
@@ -919,6 +943,8 @@ def _cmd_train(args: argparse.Namespace, given: set[str] | None = None) -> int:
                              logging_steps=max(1, args.max_steps // 10), report_to=args.report_to,
                              save_steps=args.save_steps, save_total_limit=args.save_total_limit,
                              eval_steps=eval_steps, extra_args=extra)  # fmt: skip
+    spans = _resumed_schedules(out, args.max_steps, _checkpoint_step(checkpoint)) if checkpoint else None
+    schedules = {"schedules": spans} if spans else {}  # (in the record: the steps before followed the run's)
     if rank == 0:
         if not args.resume and (out / "trainer").is_dir() and _is_train_output(out):
             import shutil
@@ -932,7 +958,7 @@ def _cmd_train(args: argparse.Namespace, given: set[str] | None = None) -> int:
                     path.unlink()
         if cut_short:
             _remove_cut_short(cut_short, checkpoint)
-        _train_record(out, args, "running", **digests, prompt_frames=prompt_frames)
+        _train_record(out, args, "running", **digests, prompt_frames=prompt_frames, **schedules)
     initial_digest = _param_digest(model) if args.write_param_digest else None
     if checkpoint is not None and _checkpoint_step(checkpoint) == args.max_steps and rank == 0:
         # (Killed after its last checkpoint, in its final save: `train_arm` loads that checkpoint's model.)
@@ -971,8 +997,9 @@ def _cmd_train(args: argparse.Namespace, given: set[str] | None = None) -> int:
         )
         training = (
             f"`drivecode train --arm {args.arm} --base {_shown_base(args.base)}`: AdamW, lr {args.lr}, cosine schedule, warmup "
-            f"{args.warmup_ratio:.0%}, {args.max_steps} steps of batch {args.batch_size} per device on {world} "
-            f"process(es), seed {args.seed}."
+            f"{args.warmup_ratio:.0%}, {args.max_steps} steps"
+            f"{_schedules_text(spans, args.max_steps) if spans else ''} of batch {args.batch_size} per device on "
+            f"{world} process(es), seed {args.seed}."
         )
         scenarios = sorted(set(train_ds["scenario"])) if "scenario" in train_ds.column_names else ["unknown"]
         card = build_model_card(number_mode=args.arm, metrics=final, results_section=section, training=training,
@@ -988,7 +1015,7 @@ def _cmd_train(args: argparse.Namespace, given: set[str] | None = None) -> int:
             print(f"note: the model card declares no license: the weights carry {args.base}'s; add its `license` "
                   f"to {out / 'README.md'} before pushing to the Hub")  # fmt: skip
         _train_record(out, args, "complete", **digests, prompt_frames=prompt_frames, final_eval=final,
-                      log_history=log)  # fmt: skip
+                      log_history=log, **schedules)  # fmt: skip
         print(f"saved the {args.arm} arm to {out} (model card: {out / 'README.md'})")
         if in_it:  # (the process's own current folder is the deleted one now)
             print(
