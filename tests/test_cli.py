@@ -936,7 +936,13 @@ def test_resume_takes_the_runs_own_arguments_and_refuses_others(trained, data_di
         in _error_line(capsys)
     )
     # --seed too: resumed with another seed, the weights were those of neither seed's run (seen: unlike the run's).
-    for option, value, recorded in (("--seed", "7", "0"), ("--batch-size", "3", "4")):
+    # --warmup-ratio too: the steps after the checkpoint followed the new ratio's schedule (from checkpoint-6 of an
+    # 8-step run, --warmup-ratio 0.75 took steps 7-8 back up to the peak rate), the record naming it for all of them.
+    for option, value, recorded in (
+        ("--seed", "7", "0"),
+        ("--batch-size", "3", "4"),
+        ("--warmup-ratio", "0.5", "0.03"),
+    ):
         assert main([*argv, option, value]) == 2
         assert f"--resume: {option} {value} differs from the run in {run} ({recorded}," in _error_line(capsys)
     assert main([*argv, "--threads", "1"]) == 0

@@ -230,6 +230,8 @@ RESUME_KEPT_BY_CHECKPOINT = {
     "the run's seed, the steps after it with the one given",
     "batch_size": "would make it neither run: the Trainer skips the batches of the steps done, counted in the "
     "batches of the size given",
+    "warmup_ratio": "would make it neither run: the steps before its checkpoint followed the run's warmup, the steps "
+    "after it the schedule of the ratio given",
 }
 
 
