@@ -323,3 +323,23 @@ def test_lora_on_drivecodes_own_vision_path_trains_its_new_image_projector(tmp_p
         expected = peft_model(**batch).logits
         reloaded = load_lora(wrapped()[0], tmp_path / "adapters").eval()
         torch.testing.assert_close(reloaded(**batch).logits, expected)
+
+
+def test_save_lora_card_declares_no_base_model_that_is_no_hub_id(tmp_path):
+    """PEFT's README.md declared the base's `_name_or_path` as `base_model`: `''` for a model built here (wrapped,
+    or from a config), with the tag `base_model:adapter:`; the Hub refuses a README whose `base_model` is empty.
+    Now such a base (or a local folder's path) is left out; a Hub id stays, with its tag."""
+    from types import SimpleNamespace
+
+    from huggingface_hub import ModelCard
+
+    processor = SimpleNamespace(save_pretrained=lambda folder: None)  # (the card is the adapters' save's)
+    for name, declared in (("", None), (str(tmp_path), None), ("user/drivecode-base", "user/drivecode-base")):
+        model = tiny_model("llama")
+        model.config._name_or_path = name
+        folder = tmp_path / f"adapter-{len(name)}"
+        save_lora(apply_lora(model, r=2, verbose=False), processor, folder)
+        data = ModelCard.load(folder / "README.md").data
+        assert data.get("base_model") == declared, (name, data.to_dict())
+        tags = data.get("tags") or []
+        assert ("lora" in tags) and all(t != "base_model:adapter:" for t in tags), tags

@@ -25,6 +25,7 @@ from __future__ import annotations
 import contextlib
 import os
 from collections.abc import Iterator
+from pathlib import Path
 
 from torch import nn
 from transformers.pytorch_utils import Conv1D
@@ -202,9 +203,51 @@ def apply_lora(model: nn.Module, r: int = 8, verbose: bool = True, **config_kwar
 
 
 def save_lora(peft_model: PeftModel, processor, save_directory: str | os.PathLike) -> None:
-    """The adapters (safetensors) and the processor in one folder, for `load_lora`."""
+    """The adapters (safetensors) and the processor in one folder, for `load_lora`, with PEFT's model card
+    (README.md) made valid Hub metadata (`_drop_unnamed_base_model`)."""
     peft_model.save_pretrained(save_directory)
     processor.save_pretrained(save_directory)
+    _drop_unnamed_base_model(Path(save_directory) / "README.md")
+
+
+def _drop_unnamed_base_model(readme: Path) -> None:
+    """PEFT's card declares the base's `_name_or_path` as `base_model` and tags `base_model:adapter:<it>`: `''` for
+    a model built here (wrapped, or from a config), or a local folder's path, neither a Hub id; the Hub refuses a
+    README whose `base_model` is empty ("base_model" is not allowed to be empty). Such a base is left out of both;
+    a Hub id stays."""
+    from huggingface_hub import ModelCard
+
+    if not readme.is_file():
+        return
+    card = ModelCard.load(readme)
+    base = card.data.get("base_model")
+    tags = card.data.get("tags") or []
+    kept = [
+        t
+        for t in tags
+        if not (isinstance(t, str) and t.startswith(_ADAPTER_TAG) and not _is_hub_id(t[len(_ADAPTER_TAG) :]))
+    ]
+    drop_base = isinstance(base, str) and not _is_hub_id(base)  # (a list is not PEFT's)
+    if not drop_base and kept == tags:
+        return
+    if drop_base:
+        card.data.pop("base_model")
+    card.data.tags = kept or None
+    card.save(readme)
+
+
+_ADAPTER_TAG = "base_model:adapter:"
+
+
+def _is_hub_id(name: str) -> bool:
+    """Whether `name` is a valid Hub repo id that names no local path."""
+    from huggingface_hub.utils import HFValidationError, validate_repo_id
+
+    try:
+        validate_repo_id(name)
+    except HFValidationError:
+        return False
+    return not Path(name).expanduser().exists()
 
 
 def load_lora(
