@@ -93,7 +93,8 @@ def test_train_base_llava_next_folder_with_lora_then_eval(data_dir, tmp_path, ca
     assert "a vision-language model (its vision tower, projector and LM)" in card.text
     assert "trained from scratch" not in card.text
     assert (
-        f"--base {folder}`" in card.text and str(Path(tiny_llava_next_folder()).parent) not in card.text
+        f"--base {folder} --lora 2`" in card.text
+        and str(Path(tiny_llava_next_folder()).parent) not in card.text
     )  # no path
     # Trained on image-less data (`load_driving_dataset` gives each row an empty `images` list): the text features
     # and a record of text prompts, which `drivecode drive` gives it without a word (before: the VLM collator,
@@ -180,6 +181,12 @@ def test_train_base_causal_lm_folder_with_lora_then_eval(data_dir, tmp_path, cap
         "base: a local `LlamaForCausalLM` checkpoint (folder `llama`;" in card.text
         and "a decoder LM" in card.text
     )
+    # It says the weights are a LoRA fine-tune's, merged (before: "`drivecode train --arm drivecode --base llama`:
+    # AdamW, ...", as for a full fine-tune), and the adapters' own card (PEFT's) declares no `base_model`: it was
+    # `''`, which the Hub refuses, with the tag `base_model:adapter:`.
+    assert "--base llama --lora 2`: LoRA adapters of rank 2 (PEFT), merged into these weights" in card.text
+    adapter_card = ModelCard.load(tmp_path / "run" / "lora_adapter" / "README.md").data
+    assert "base_model" not in adapter_card.to_dict() and "base_model:adapter:" not in adapter_card.tags
     # Trained again into the same folder without --lora: the earlier run's adapters go (they stayed, beside the
     # new model, and an upload would have published them).
     argv = ["train", "--data", str(data_dir), "--output", str(tmp_path / "run"), "--base", str(tmp_path / "llama"),

@@ -998,7 +998,14 @@ def _cmd_train(args: argparse.Namespace, given: set[str] | None = None) -> int:
             else "Not evaluated during training: run `drivecode eval --checkpoint THIS_FOLDER --data DATA`."
         )
         training = (
-            f"`drivecode train --arm {args.arm} --base {_shown_base(args.base)}`: AdamW, lr {args.lr}, cosine schedule, warmup "
+            f"`drivecode train --arm {args.arm} --base {_shown_base(args.base)}"
+            + (
+                f" --lora {args.lora}`: LoRA adapters of rank {args.lora} (PEFT), merged into these weights (the "
+                "adapters alone: `lora_adapter/`); "
+                if args.lora
+                else "`: "
+            )
+            + f"AdamW, lr {args.lr}, cosine schedule, warmup "
             f"{args.warmup_ratio:.0%}, {args.max_steps} steps"
             f"{_schedules_text(spans, args.max_steps) if spans else ''} of batch {args.batch_size} per device on "
             f"{world} process(es), seed {args.seed}."
