@@ -431,3 +431,32 @@ def test_mean_absolute_errors_do_not_overflow_near_the_float_maximum():
     idx = np.random.default_rng(0).integers(0, small.size, size=(200, small.size))
     low, high = np.quantile(small[idx].mean(axis=1), [0.025, 0.975])
     assert bootstrap_ci(small, n=200) == (float(low), float(high))
+
+
+@pytest.mark.parametrize(
+    "targets, message",
+    [
+        ({"speed": math.nan}, r"targets\['speed'\] = nan is not finite"),
+        ({"steer": -math.inf}, r"targets\['steer'\] = -inf is not finite"),
+        ({"waypoints": [[1.0, math.nan]] + [[1.0, 0.0]] * 5}, r"targets\['waypoints'\] = .* is not finite"),
+        (
+            {"waypoints": [1, 2, 3, 4, 5, 6]},
+            r"targets\['waypoints'\] = \[1, 2, .* not a list of \(x, y\) pairs",
+        ),
+        ([1.0, 2.0], r"targets is a list, not a dict"),
+    ],
+)
+def test_check_scoring_targets_refuses_what_evaluate_predictions_would_refuse_after_the_answers(
+    targets, message
+):
+    """check_scoring_targets runs before any answer is generated (the CLI; DriveCodeTrainer's generation_samples,
+    before training): a NaN or inf target passed it, and evaluate_predictions refused it only at the first
+    evaluation, after the answers (hours into training); waypoints of numbers and targets that are no dict had
+    raised a bare TypeError / AttributeError."""
+    from drivecode_hf.evaluation.metrics import check_scoring_targets
+
+    with pytest.raises(ValueError, match=r"^src: sample 1 \(id='b'\): " + message):
+        check_scoring_targets(
+            [{"id": "a", "targets": {"speed": 1.0}}, {"id": "b", "targets": targets}], "src"
+        )
+    check_scoring_targets([{"targets": None}, {"targets": {"speed": 1.0, "waypoints": None}}], "src")  # fine

@@ -364,17 +364,38 @@ def _target(t: Any, key: str) -> Any:
 
 def check_scoring_targets(samples: Sequence[Mapping[str, Any]], source: str) -> None:
     """Refuse, before any answer is generated, samples whose `targets` `evaluate_predictions` could not score:
+    targets that are not a dict, a scored field that is not finite (NaN, inf: `evaluate_predictions` refuses it),
     waypoints that are not `N_WAYPOINTS` `(x, y)` pairs (the answers' count), named by `source`, index and id.
     (Loaders accept any count; rows without targets, or `"targets": null`, are scored on no field.)"""
     from .answers import N_WAYPOINTS
 
     for i, sample in enumerate(samples):
-        waypoints = (sample.get("targets") or {}).get("waypoints")
-        if waypoints is not None and (len(waypoints) != N_WAYPOINTS or any(len(p) != 2 for p in waypoints)):
+        where = f"{source}: sample {i} (id={sample.get('id')!r})"
+        targets = sample.get("targets") or {}
+        if not isinstance(targets, Mapping):
+            raise ValueError(f"{where}: targets is a {type(targets).__name__}, not a dict of fields")
+        waypoints = targets.get("waypoints")
+        if waypoints is not None and (
+            isinstance(waypoints, (str, bytes))
+            or not hasattr(waypoints, "__len__")
+            or any(isinstance(p, (str, bytes)) or not hasattr(p, "__len__") or len(p) != 2 for p in waypoints)
+        ):
             raise ValueError(
-                f"{source}: sample {i} (id={sample.get('id')!r}): targets['waypoints'] holds {len(waypoints)} "
+                f"{where}: targets['waypoints'] = {waypoints!r:.60} is not a list of (x, y) pairs, so it cannot "
+                "be scored"
+            )
+        if waypoints is not None and len(waypoints) != N_WAYPOINTS:
+            raise ValueError(
+                f"{where}: targets['waypoints'] holds {len(waypoints)} "
                 f"points; answers give {N_WAYPOINTS} (x, y) pairs, so it cannot be scored"
             )
+        for key in SCORED_FIELDS:  # (before the answers: evaluate_predictions would refuse it after them all)
+            value = targets.get(key)
+            if value is not None and _non_finite(value):
+                raise ValueError(
+                    f"{where}: targets[{key!r}] = {value!r:.60} is not finite, so it cannot be scored (a "
+                    "sample without the field holds None)"
+                )
 
 
 SCORED_FIELDS = ("speed", "steer", "accel", "waypoints")
