@@ -276,3 +276,17 @@ def test_format_answer_refuses_what_parse_answer_could_not_read_back():
         from drivecode_hf.evaluation.answers import parse_answers
 
         parse_answers("Speed: 3 m/s.")
+
+
+def test_a_number_that_ends_a_text_that_may_be_cut_off_is_named_so():
+    """`failure_reasons` said "no number ('72')" for "Speed: 72" (a number that ends an answer without
+    end-of-sequence: "72.5" may have been cut off), where "Speed: 72 " said "cut off after its number"."""
+    for text, name, shown in [
+        ("Speed: 72", "speed", "'72'"),
+        ("Speed: 5.31, Turning angle: -2.5", "steer", "'-2.5'"),
+    ]:
+        parsed = parse_answer(text)
+        assert getattr(parsed, name) is None and name in parsed.failed_fields
+        assert f"{name}: cut off after its number ({shown})" in parsed.error, parsed.error
+    assert "speed: no number ('fast')" in parse_answer("Speed: fast").error  # no number at all: as before
+    assert parse_answer("Speed: 72", complete=True).speed == 72.0

@@ -234,11 +234,12 @@ def _parse_fields(text: str, n_waypoints: int, complete: bool) -> tuple[ParsedAn
         field_text = None if span is None else text[span[0] : span[1]]
         match = None if field_text is None else scalar.match(field_text)
         if match is None:
-            errors[name] = (
-                f"{name}: missing"
-                if field_text is None
-                else f"{name}: no number ({field_text.strip()[:30]!r})"
-            )
+            if field_text is None:
+                errors[name] = f"{name}: missing"
+            elif SCALAR_WHOLE_RE.match(field_text):  # a number that ends the text ("Speed: 72" of "72.5 m/s")
+                errors[name] = f"{name}: cut off after its number ({field_text.strip()[:30]!r})"
+            else:
+                errors[name] = f"{name}: no number ({field_text.strip()[:30]!r})"
             continue
         if RUNS_ON_RE.match(field_text, match.end()):  # "2x5", "1_000", "5-6 km/h", "2.3×10^1"
             errors[name] = f"{name}: unreadable number ({field_text.strip()[:30]!r})"
