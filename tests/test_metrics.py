@@ -460,3 +460,15 @@ def test_check_scoring_targets_refuses_what_evaluate_predictions_would_refuse_af
             [{"id": "a", "targets": {"speed": 1.0}}, {"id": "b", "targets": targets}], "src"
         )
     check_scoring_targets([{"targets": None}, {"targets": {"speed": 1.0, "waypoints": None}}], "src")  # fine
+
+
+def test_tokenize_keeps_words_of_any_script_whole_as_the_ptb_tokeniser_does():
+    """The regex tokeniser took ASCII letters only: "fährt" was scored as the words "f" and "hrt", and a reference
+    in Chinese held no word (text_metrics refused it, and `drivecode eval` left it out of the text metrics even
+    where PTB, which keeps it whole, scores them). ASCII text tokenises as before."""
+    assert tokenize("Der Wagen fährt geradeaus, naïve Café!") == "der wagen fährt geradeaus naïve café"
+    assert tokenize("前方道路畅通。") == "前方道路畅通"
+    assert tokenize("lane_keep: It's 3.5 m/s, OK?") == "lane keep it's 3.5 m s ok"
+    out = text_metrics(["Der Wagen fährt geradeaus"], ["Der Wagen fährt geradeaus"], tokenizer="regex")
+    assert out["bleu4"] > 0.9
+    text_metrics(["前方道路畅通"], ["前方道路畅通"], tokenizer="regex")  # a reference with a word: scored

@@ -542,12 +542,15 @@ def evaluate_predictions(
 # Text metrics
 # ------------------------------------------------------------------------------------------------------------
 
-_TOKEN_RE = re.compile(r"[a-z0-9]+(?:['.][a-z0-9]+)*")
+# A word of letters and digits of any script (`[^\W_]`; ASCII letters only had split "fährt" into "f hrt" and
+# read "前方道路畅通" as no word at all, which the PTB tokeniser keeps whole), "it's" and "3.5" whole.
+_TOKEN_RE = re.compile(r"[^\W_]+(?:['.][^\W_]+)*")
 
 
 def tokenize(text: str) -> str:
     """Lower-case, keep word/number tokens, drop punctuation (an approximation of the COCO PTB tokeniser,
-    which needs Java); returns the tokens joined by spaces, as pycocoevalcap's scorers expect."""
+    which needs Java); returns the tokens joined by spaces, as pycocoevalcap's scorers expect. An ASCII text's
+    tokens are its runs of `[a-z0-9]` (joined by ' or .); other scripts' letters are word letters too."""
     return " ".join(_TOKEN_RE.findall(str(text).lower()))
 
 
