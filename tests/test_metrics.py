@@ -472,3 +472,21 @@ def test_tokenize_keeps_words_of_any_script_whole_as_the_ptb_tokeniser_does():
     out = text_metrics(["Der Wagen fährt geradeaus"], ["Der Wagen fährt geradeaus"], tokenizer="regex")
     assert out["bleu4"] > 0.9
     text_metrics(["前方道路畅通"], ["前方道路畅通"], tokenizer="regex")  # a reference with a word: scored
+
+
+@pytest.mark.parametrize("newline", ["\r\n", "\r", "\u2028", "\x0c"])
+def test_a_text_with_a_line_break_does_not_shift_the_ptb_texts(newline):
+    """pycocoevalcap sends the texts to the Java PTB tokeniser one a line, replacing only "\\n" in them: a reference
+    with "\\r\\n" (a Windows file) became two lines, and every later text was scored against the one before it
+    (BLEU-4 3e-5 for three answers equal to their references)."""
+    import shutil
+
+    if shutil.which("java") is None:
+        pytest.skip("no java on PATH: the PTB tokeniser cannot run")
+    refs = ["the road ahead is clear", "a car merges from the right", "the leader brakes hard now"]
+    broken = [refs[0].replace(" is ", f" is{newline}"), *refs[1:]]
+    out = text_metrics(refs, broken, tokenizer="ptb")
+    assert out["bleu4"] > 0.99 and out["cider"] == pytest.approx(
+        text_metrics(refs, refs, tokenizer="ptb")["cider"]
+    )
+    assert text_metrics([broken[0], *refs[1:]], refs, tokenizer="ptb")["bleu4"] > 0.99  # in an answer too

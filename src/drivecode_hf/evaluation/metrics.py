@@ -601,10 +601,17 @@ def text_metrics(
     if use_ptb:  # the COCO reference tokenisation (Java)
         from pycocoevalcap.tokenizer.ptbtokenizer import PTBTokenizer
 
+        # One line per text, its whitespace runs as single spaces: pycocoevalcap writes the texts one a line and
+        # reads the Java tokeniser's lines back in order, replacing only "\n" in them, so a text holding "\r\n",
+        # "\u2028" or "\x0c" (a line break to Java) had become two lines and every later text had been scored
+        # against the reference of the one before it. (The tokeniser splits on whitespace: the same tokens.)
+        def one_line(text: Any) -> str:
+            return " ".join(str(text).split())
+
         ptb = PTBTokenizer()
-        res = ptb.tokenize({i: [{"caption": str(p)}] for i, p in enumerate(preds)})
+        res = ptb.tokenize({i: [{"caption": one_line(p)}] for i, p in enumerate(preds)})
         res = {i: [t or "<empty>" for t in v] for i, v in res.items()}
-        gts = ptb.tokenize({i: [{"caption": str(r)} for r in v] for i, v in ref_lists.items()})
+        gts = ptb.tokenize({i: [{"caption": one_line(r)} for r in v] for i, v in ref_lists.items()})
     else:
         res = {i: [tokenize(p) or "<empty>"] for i, p in enumerate(preds)}
         gts = {i: [tokenize(r) for r in v] for i, v in ref_lists.items()}
