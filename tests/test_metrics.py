@@ -490,3 +490,20 @@ def test_a_text_with_a_line_break_does_not_shift_the_ptb_texts(newline):
         text_metrics(refs, refs, tokenizer="ptb")["cider"]
     )
     assert text_metrics([broken[0], *refs[1:]], refs, tokenizer="ptb")["bleu4"] > 0.99  # in an answer too
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [({"n": 0}, r"n \(resamples\) must be an int >= 1, got 0"), ({"n": 2.5}, "got 2.5"),
+     ({"alpha": 1.5}, r"alpha must lie in \(0, 1\)"), ({"alpha": 0.0}, "alpha")],
+)  # fmt: skip
+def test_bootstraps_refuse_no_resamples_and_an_alpha_outside_0_1(kwargs, message):
+    """n = 0 failed inside np.quantile ('index -1 is out of bounds for axis 0 with size 0'), and alpha = 1.5 gave
+    the "interval" (2.0, 1.5), its low above its high."""
+    with pytest.raises(ValueError, match=r"^bootstrap_ci: .*" + message):
+        bootstrap_ci([1.0, 2.0], **kwargs)
+    with pytest.raises(ValueError, match=r"^paired_bootstrap: .*" + message):
+        paired_bootstrap([1.0, 2.0], [2.0, 3.0], **kwargs)
+    assert bootstrap_ci([1.0, 2.0], n=np.int64(50)) == bootstrap_ci(
+        [1.0, 2.0], n=50
+    )  # (a numpy int is an int)

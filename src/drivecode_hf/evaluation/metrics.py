@@ -164,6 +164,15 @@ def normalised_l2(errors: Any) -> float:
     return float(m * np.linalg.norm(e / m) / e.size)
 
 
+def _check_bootstrap(n: Any, alpha: Any, name: str) -> None:
+    """`n` resamples (an int >= 1) and `alpha` in (0, 1): n = 0 had failed inside `np.quantile` with 'index -1 is
+    out of bounds', and alpha = 1.5 had given the interval (2.0, 1.5), its low above its high."""
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+        raise ValueError(f"{name}: n (resamples) must be an int >= 1, got {n!r}")
+    if not 0.0 < alpha < 1.0:
+        raise ValueError(f"{name}: alpha must lie in (0, 1) (0.05 for a 95 % interval), got {alpha!r}")
+
+
 def bootstrap_ci(
     values: Any,
     stat: Callable[[np.ndarray], float] = np.mean,
@@ -184,6 +193,7 @@ def bootstrap_ci(
         `(low, high)`; `(nan, nan)` for fewer than two values (one value resamples to itself: a zero-width
         interval would pass for certainty).
     """
+    _check_bootstrap(n, alpha, "bootstrap_ci")
     v = _arr(values).ravel()
     if v.size < 2:
         return (math.nan, math.nan)
@@ -213,6 +223,7 @@ def paired_bootstrap(
         pair gives its difference, and NaN for the interval and the p-values: every resample of one pair is that
         pair, so a bootstrap would report a zero-width interval and p = 0 ("significant") for any difference.
     """
+    _check_bootstrap(n, alpha, "paired_bootstrap")
     a, b = _arr(err_a).ravel(), _arr(err_b).ravel()
     if a.shape != b.shape:
         raise ValueError(f"paired_bootstrap needs the same samples in both arms, got {a.size} and {b.size}")
