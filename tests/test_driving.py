@@ -6,6 +6,7 @@ import json
 import math
 import re
 
+import numpy as np
 import pytest
 
 pytest.importorskip("highway_env")
@@ -94,6 +95,26 @@ def test_controller_uses_answer_and_falls_back_on_bad_numbers():
 def test_controller_config_rejects_unknown_steer_source():
     with pytest.raises(ValueError, match="steer_source"):
         ControllerConfig(steer_source="magic")
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"route_speed": math.nan}, "route_speed must be a finite number > 0, got nan"),
+        ({"route_speed": math.inf}, "route_speed must be a finite number > 0, got inf"),
+        ({"route_speed": 0.0}, "route_speed must be a finite number > 0, got 0.0"),
+        ({"n_steps": math.nan}, "n_steps must be a whole number >= 1, got nan"),
+        ({"n_steps": 2.5}, "n_steps must be a whole number >= 1, got 2.5"),
+        ({"n_steps": 0}, "n_steps must be a whole number >= 1, got 0"),
+    ],
+)
+def test_episode_settings_refuse_values_that_measure_nothing(kwargs, message):
+    # A NaN route speed passed `<= 0` and gave a 1 m route: every episode "completed" it at its first step (DS 1).
+    with pytest.raises(ValueError, match=re.escape(message)):
+        EpisodeSettings(**kwargs)
+    assert (
+        EpisodeSettings(n_steps=np.int64(8), route_speed=np.float32(15.0)).n_steps == 8
+    )  # numpy numbers pass
 
 
 # --------------------------------------------------------------------------------------------------------------

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import json
 import math
+import numbers
 import os
 import time
 from collections.abc import Mapping, Sequence
@@ -119,10 +120,18 @@ class EpisodeSettings:
     route_speed: float = 15.0
 
     def __post_init__(self) -> None:
-        if self.n_steps < 1:
-            raise ValueError(f"EpisodeSettings.n_steps must be >= 1, got {self.n_steps}")
-        if self.route_speed <= 0:
-            raise ValueError(f"EpisodeSettings.route_speed must be > 0, got {self.route_speed}")
+        # (NaN passed `< 1` / `<= 0`: a NaN route speed gave every episode a 1 m route, "completed" at step 1 with
+        # driving score 1; a NaN step count never ended an episode by time)
+        if isinstance(self.n_steps, bool) or not (
+            isinstance(self.n_steps, numbers.Real) and float(self.n_steps).is_integer() and self.n_steps >= 1
+        ):
+            raise ValueError(f"EpisodeSettings.n_steps must be a whole number >= 1, got {self.n_steps!r}")
+        if isinstance(self.route_speed, bool) or not (
+            isinstance(self.route_speed, numbers.Real) and 0 < self.route_speed < math.inf
+        ):
+            raise ValueError(
+                f"EpisodeSettings.route_speed must be a finite number > 0, got {self.route_speed!r}"
+            )
 
 
 @dataclass
