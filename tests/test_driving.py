@@ -100,6 +100,27 @@ def test_controller_config_rejects_unknown_steer_source():
 @pytest.mark.parametrize(
     "kwargs, message",
     [
+        ({"dt": math.nan}, "dt must be a finite number > 0, got nan"),
+        ({"max_speed": math.nan}, "max_speed must be a finite number > 0, got nan"),
+        ({"max_steer_deg": math.nan}, "max_steer_deg must be a finite number > 0, got nan"),
+        ({"min_lookahead_m": math.nan}, "min_lookahead_m must be a finite number > 0, got nan"),
+        ({"kp": math.nan}, "kp must be a finite number >= 0, got nan"),
+        ({"fallback_decel": -1.0}, "fallback_decel must be a finite number >= 0, got -1.0"),
+        ({"accel_limits": (5.0, -5.0)}, "accel_limits must be finite (low, high) with low <= 0 <= high"),
+        ({"accel_limits": (-5.0, math.inf)}, "accel_limits must be finite (low, high) with low <= 0 <= high"),
+    ],
+)
+def test_controller_config_refuses_values_that_give_silently_wrong_commands(kwargs, message):
+    # Before, only `dt <= 0` was checked (NaN passed it): a NaN max_speed made every command full braking, a NaN
+    # max_steer_deg a NaN steering command, a NaN gain full throttle.
+    with pytest.raises(ValueError, match=re.escape(message)):
+        ControllerConfig(**kwargs)
+    ControllerConfig(kd=0.0, ki=0.0, lookahead_time_s=0.0, accel_limits=[-6.0, 3.0])  # edge values still pass
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
         ({"route_speed": math.nan}, "route_speed must be a finite number > 0, got nan"),
         ({"route_speed": math.inf}, "route_speed must be a finite number > 0, got inf"),
         ({"route_speed": 0.0}, "route_speed must be a finite number > 0, got 0.0"),

@@ -85,8 +85,24 @@ class ControllerConfig:
             raise ValueError(
                 f"ControllerConfig.steer_source must be 'waypoints', 'steer' or 'blend', got {self.steer_source!r}"
             )
-        if self.dt <= 0:
-            raise ValueError(f"ControllerConfig.dt must be > 0, got {self.dt}")
+        # (NaN passed `dt <= 0`, and nothing else was checked: a NaN gain, limit or length gave full throttle, full
+        # braking or a NaN steering command without a word; reversed `accel_limits` always gave their low end)
+        for name in ("dt", "max_speed", "min_lookahead_m", "vehicle_length", "max_steer_deg"):
+            if not _finite(getattr(self, name)) or float(getattr(self, name)) <= 0:
+                raise ValueError(
+                    f"ControllerConfig.{name} must be a finite number > 0, got {getattr(self, name)!r}"
+                )
+        for name in ("kp", "ki", "kd", "integral_limit", "lookahead_time_s", "fallback_decel"):
+            if not _finite(getattr(self, name)) or float(getattr(self, name)) < 0:
+                raise ValueError(
+                    f"ControllerConfig.{name} must be a finite number >= 0, got {getattr(self, name)!r}"
+                )
+        limits = tuple(self.accel_limits)
+        if len(limits) != 2 or not all(_finite(v) for v in limits) or not limits[0] <= 0 <= limits[1]:
+            raise ValueError(
+                f"ControllerConfig.accel_limits must be finite (low, high) with low <= 0 <= high, got "
+                f"{self.accel_limits!r}"
+            )
 
     def to_dict(self) -> dict:
         return asdict(self)
