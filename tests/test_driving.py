@@ -815,6 +815,25 @@ def test_early_stop_criterion_on_tokens_keeps_speed_steer_and_waypoints(tiny_che
     assert DrivingController().usable(got) == (True, None)
 
 
+def test_episode_plot_draws_the_lanes_wherever_the_episode_drove(tmp_path, monkeypatch):
+    # highway-env's highway lanes are 10 km long; they had been drawn up to x = 2000 m only, so a long episode
+    # (e.g. --steps 160 --route-speed 30) was drawn over an empty road past that point.
+    pytest.importorskip("matplotlib")
+    import matplotlib.pyplot as plt
+
+    figures, close = [], plt.close
+    monkeypatch.setattr(plt, "close", figures.append)  # keep the figure to look at it
+    from drivecode_hf.driving.closed_loop import plot_episodes
+
+    far = _episode(seed=10_000, trajectory=[[1900.0, 0.0], [2100.0, 0.5], [2400.0, 4.0]])
+    assert plot_episodes(tmp_path / "episode.png", [far]) is not None
+    (ax,) = figures[0].axes
+    lanes = [line.get_xdata() for line in ax.lines if line.get_color() == "0.75"]
+    assert lanes and max(float(np.max(x)) for x in lanes) >= 2400.0
+    assert min(float(np.min(x)) for x in lanes) <= 1900.0
+    close(figures[0])
+
+
 def test_drive_arms_helper_and_episode_plot(tiny_checkpoint, tmp_path):
     from drivecode_hf.driving.closed_loop import drive_arms, plot_episodes
 

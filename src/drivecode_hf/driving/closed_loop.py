@@ -898,7 +898,9 @@ def _lane_polylines(u: Any) -> list[np.ndarray]:
     for tos in u.road.network.graph.values():
         for lanes in tos.values():
             for lane in lanes:
-                length = min(float(lane.length), 2000.0)
+                # The whole lane, every ~5 m (a 10 km highway lane had been cut at 2 km: an episode driven past
+                # x = 2000 m was drawn over no lanes); `plot_episodes` keeps the part it shows.
+                length = float(lane.length)
                 s = np.linspace(0.0, length, max(2, int(length // 5)))
                 for side in (-0.5, 0.5):
                     pts = np.array([lane.position(x, side * lane.width_at(x)) for x in s])
