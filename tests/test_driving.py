@@ -877,6 +877,26 @@ def test_model_policy_generation_errors_fall_back_per_prompt(tiny_checkpoint):
     )
 
 
+@pytest.mark.parametrize(
+    "in_distribution, message",
+    [
+        ("merge3", "got the string 'merge3'; write ['merge3'] for one scenario"),
+        (("highwya",), "in_distribution: unknown scenarios ['highwya']"),
+    ],
+)
+def test_run_comparison_refuses_in_distribution_names_it_would_misread(in_distribution, message):
+    # A bare "merge3" was read as a substring test ("merge" in "merge3"): merge was reported in distribution; a
+    # misspelt name made every scenario out of distribution, silently. Both are refused before any episode.
+    from drivecode_hf.driving.closed_loop import run_comparison
+
+    with pytest.raises(ValueError, match=re.escape(message)):
+        run_comparison([ConstantSpeedPolicy()], ["merge", "merge3"], 1, in_distribution=in_distribution)
+    results, _ = run_comparison([ConstantSpeedPolicy()], ["merge", "merge3"], 1, settings=EpisodeSettings(n_steps=1),
+                                in_distribution=["merge"], n_bootstrap=10, progress=False)  # fmt: skip
+    assert results["settings"]["in_distribution"] == ["merge"]
+    assert results["settings"]["out_of_distribution"] == ["merge3"]
+
+
 def test_combine_comparisons_equals_one_run():
     from drivecode_hf.driving.closed_loop import combine_comparisons, run_comparison
 

@@ -620,6 +620,16 @@ def run_comparison(
         per-episode results (`drive_episodes`).
     """
     settings = settings or EpisodeSettings()
+    # (a bare string was read as a substring test, so in_distribution="merge3" put "merge" in distribution too; a
+    # misspelt name made every scenario out of distribution without a word. `drivecode drive` checks its names.)
+    if isinstance(in_distribution, (str, bytes)):
+        raise ValueError(
+            f"run_comparison: in_distribution must be a sequence of scenario names, got the string "
+            f"{in_distribution!r}; write [{in_distribution!r}] for one scenario"
+        )
+    in_distribution = tuple(in_distribution)
+    if in_distribution:  # (none: every scenario out of distribution)
+        check_scenarios(in_distribution, "run_comparison: in_distribution")
     names = [p.name for p in policies]
     start = time.perf_counter()
     episodes = drive_episodes(policies, scenarios, n_episodes, seed, settings, progress, batch_episodes)
