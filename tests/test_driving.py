@@ -878,6 +878,27 @@ def test_model_policy_generation_errors_fall_back_per_prompt(tiny_checkpoint):
 
 
 @pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (
+            {"anchors": "expert"},
+            "anchors must be True, False or a sequence of names, got the string 'expert'",
+        ),
+        ({"anchors": ["expret"]}, "unknown anchors ['expret']; expected names from"),
+        ({"anchors": ["expert", "expert"]}, "anchors ['expert'] given more than once"),
+        ({"in_distribution": "merge3"}, "drive_arms: in_distribution must be a sequence of scenario names"),
+    ],
+)
+def test_drive_arms_refuses_bad_anchors_before_loading_any_arm(kwargs, message, tmp_path):
+    # A bare "expert" was read letter by letter ("unknown anchor 'e'"), and every anchor error came only after all
+    # the arms had loaded: here the arm's folder does not exist, so the anchors' error must come first.
+    from drivecode_hf.driving.closed_loop import drive_arms
+
+    with pytest.raises(ValueError, match=re.escape(message)):
+        drive_arms({"arm": tmp_path / "missing"}, ["highway"], 1, progress=False, **kwargs)
+
+
+@pytest.mark.parametrize(
     "in_distribution, message",
     [
         ("merge3", "got the string 'merge3'; write ['merge3'] for one scenario"),

@@ -595,6 +595,23 @@ def drive_episodes(
     return [by_key[(s, p.name, seed + e)] for s in scenarios for p in policies for e in range(n_episodes)]
 
 
+def _check_in_distribution(in_distribution: Sequence[str], where: str) -> tuple[str, ...]:
+    """`in_distribution` as a tuple of scenario names (empty: every scenario out of distribution), or a ValueError.
+
+    (A bare string was read as a substring test, so `in_distribution="merge3"` put `merge` in distribution too; a
+    misspelt name made every scenario out of distribution without a word. `drivecode drive` checks its names.)
+    """
+    if isinstance(in_distribution, (str, bytes)):
+        raise ValueError(
+            f"{where}: in_distribution must be a sequence of scenario names, got the string "
+            f"{in_distribution!r}; write [{in_distribution!r}] for one scenario"
+        )
+    in_distribution = tuple(in_distribution)
+    if in_distribution:
+        check_scenarios(in_distribution, f"{where}: in_distribution")
+    return in_distribution
+
+
 def run_comparison(
     policies: Sequence[Policy],
     scenarios: Sequence[str],
@@ -620,16 +637,7 @@ def run_comparison(
         per-episode results (`drive_episodes`).
     """
     settings = settings or EpisodeSettings()
-    # (a bare string was read as a substring test, so in_distribution="merge3" put "merge" in distribution too; a
-    # misspelt name made every scenario out of distribution without a word. `drivecode drive` checks its names.)
-    if isinstance(in_distribution, (str, bytes)):
-        raise ValueError(
-            f"run_comparison: in_distribution must be a sequence of scenario names, got the string "
-            f"{in_distribution!r}; write [{in_distribution!r}] for one scenario"
-        )
-    in_distribution = tuple(in_distribution)
-    if in_distribution:  # (none: every scenario out of distribution)
-        check_scenarios(in_distribution, "run_comparison: in_distribution")
+    in_distribution = _check_in_distribution(in_distribution, "run_comparison")
     names = [p.name for p in policies]
     start = time.perf_counter()
     episodes = drive_episodes(policies, scenarios, n_episodes, seed, settings, progress, batch_episodes)
@@ -733,7 +741,21 @@ def drive_arms(
 
     controller = controller or ControllerConfig()
     scenarios = check_scenarios(scenarios, "drive_arms")
+    if isinstance(
+        anchors, (str, bytes)
+    ):  # (read letter by letter: "unknown anchor 'e'", after the arms loaded)
+        raise ValueError(
+            f"drive_arms: anchors must be True, False or a sequence of names, got the string {anchors!r}; "
+            f"write [{anchors!r}] for one anchor"
+        )
     names = ("expert", "constant") if anchors is True else () if anchors is False else tuple(anchors)
+    unknown = [name for name in names if name not in ANCHORS]
+    repeated = sorted({name for name in names if names.count(name) > 1})
+    if unknown:  # before any arm loads
+        raise ValueError(f"drive_arms: unknown anchors {unknown}; expected names from {list(ANCHORS)}")
+    if repeated:
+        raise ValueError(f"drive_arms: anchors {repeated} given more than once")
+    in_distribution = _check_in_distribution(in_distribution, "drive_arms")  # before any arm loads
     clash = sorted(set(names) & set(arm_dirs))
     if clash:
         raise ValueError(f"drive_arms: arm names {clash} clash with the anchors {list(names)}")
