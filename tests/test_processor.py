@@ -762,28 +762,21 @@ def test_decode_with_byte_level_bpe_is_the_tokenizers_text_around_each_number(pr
         assert proc.decode(enc["input_ids"], enc["number_values"], skip_special_tokens=skip) == written
 
 
-def test_decode_skipping_special_tokens_decodes_each_run_without_one_once(proc, tok, monkeypatch):
-    """`decode(skip_special_tokens=True)` reads the kinds from the text with the special tokens kept: it had decoded
-    every run of ids between numbers twice, once each way (a quarter of each decode of a streamer or a pipeline), and
-    without values it had also scanned the text for kinds it never used. A run without a special token decodes the
-    same either way: only the last run here, which holds the eos token, is decoded with it kept."""
+def test_decode_without_values_does_not_scan_the_text_for_kinds(proc, tok, monkeypatch):
+    """Without values `decode` only writes `<number_token>` back: it had also scanned the text for the numbers'
+    kinds, which only values need (a scan a decode, a streamer's at every step)."""
     from drivecode_hf.models.drivecode.number_text_drivecode import NumberScanner
 
     text = f"Speed: 5 m/s, gap 12.5 m, heading -3 degrees{tok.eos_token}"
     enc = proc(text, allow_special_tokens=True, add_special_tokens=False)
     ids, values = enc["input_ids"], enc["number_values"]
-    proc.decode(ids, values, skip_special_tokens=True)  # (fills the caches: sentinel, special ids)
-    placeholders = tok.decode(ids).replace(tok.eos_token, "")
-    decoded, scans = [], []
-    tokenizer_decode, scan = tok.decode, NumberScanner.scan
-    monkeypatch.setattr(tok, "decode", lambda *a, **k: decoded.append(1) or tokenizer_decode(*a, **k))
+    scans, scan = [], NumberScanner.scan
     monkeypatch.setattr(NumberScanner, "scan", lambda self, t: scans.append(1) or scan(self, t))
     assert proc.decode(ids, values, skip_special_tokens=True) == text.replace(tok.eos_token, "")
-    # 4 runs and the sentinel's text with the eos skipped, the last run and the sentinel's text with it kept
-    assert (len(decoded), len(scans)) == (4 + 1 + 2, 1)
-    decoded.clear(), scans.clear()
-    assert proc.decode(ids, skip_special_tokens=True) == placeholders
-    assert (len(decoded), len(scans)) == (4 + 1, 0)
+    assert len(scans) == 1
+    scans.clear()
+    assert proc.decode(ids, skip_special_tokens=True) == tok.decode(ids).replace(tok.eos_token, "")
+    assert not scans
 
 
 def test_apply_chat_template_uses_the_template_of_call_and_routes_tokenize_through_call(proc, tok):

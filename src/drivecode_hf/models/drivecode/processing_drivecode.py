@@ -23,11 +23,10 @@ import numbers
 import operator
 import os
 import re
-import weakref
 from collections.abc import Callable, Iterable, Sequence
 from typing import Any
 
-from transformers import BatchFeature, PreTrainedTokenizerBase, PreTrainedTokenizerFast
+from transformers import BatchFeature
 from transformers.processing_utils import ProcessorMixin
 from transformers.utils import logging
 
@@ -1403,8 +1402,7 @@ class DriveCodeProcessor(ProcessorMixin):
         `skip_special_tokens`: a special token the model wrote between a keyword and a number ("Speed:<|eos|>
         <number_token> m/s") separates them as in `postprocess_numbers`, so that the text and the values agree.
         """
-        pieces = self._run_texts(ids, skip_special_tokens, **kwargs)
-        text, starts = _joined(pieces)
+        text, starts = self._join_runs(ids, skip_special_tokens, **kwargs)
         if not starts:
             return text, []
         # The kinds and labels are read with each special token's text as a line break of the same length: at
@@ -1412,9 +1410,7 @@ class DriveCodeProcessor(ProcessorMixin):
         # "<s>Speed:" (or left padding) must label the number "speed", not "bos speed" (a group never fitted,
         # which de-normalised it with its kind's statistics instead of speed@speed's).
         kept, kept_starts = (
-            _joined(self._run_texts(ids, False, reuse=pieces, **kwargs))
-            if skip_special_tokens
-            else (text, starts)
+            (text, starts) if not skip_special_tokens else self._join_runs(ids, False, **kwargs)
         )
         scan_text = self._mask_template_headers(self._mask_special_tokens(kept))
         n = len(context)
@@ -1437,64 +1433,26 @@ class DriveCodeProcessor(ProcessorMixin):
 
     def _join_runs(self, ids: list[int], skip_special_tokens: bool, **kwargs) -> tuple[str, set[int]]:
         """The text of `ids` with each number-token id written `<number_token>`, and where those start."""
-        return _joined(self._run_texts(ids, skip_special_tokens, **kwargs))
-
-    def _run_texts(
-        self, ids: list[int], skip_special_tokens: bool, reuse: list[str] | None = None, **kwargs
-    ) -> list[str]:
-        """The text of each run of `ids` between number-token ids (`_decode_run`), in order. `reuse`: the runs' texts
-        decoded with the other `skip_special_tokens`, kept for each run that holds no id it drops (`_skipped_ids`),
-        which decodes the same either way (`decode(skip_special_tokens=True)` reads the kinds from the text with the
-        special tokens: decoding every run twice had cost a streamer or a pipeline a quarter of each `decode`)."""
         nid = self.number_token_id
         kwargs.setdefault("clean_up_tokenization_spaces", False)
-        runs: list[list[int]] = [[]]
-        for t in ids:
-            if t == nid:
-                runs.append([])
-            else:
-                runs[-1].append(t)
-        skipped = self._skipped_ids() if reuse is not None else None
         decode = functools.partial(self.tokenizer.decode, skip_special_tokens=skip_special_tokens, **kwargs)
         # A run after a number is decoded behind a sentinel token, whose text `prefix` is cut off (`_decode_run`).
-        sentinel = self._decode_sentinel() if len(runs) > 1 else None
-        prefix = None
-        pieces = []
-        for k, run in enumerate(runs):
-            if skipped is not None and skipped.isdisjoint(run):
-                pieces.append(reuse[k])
-                continue
-            if prefix is None:
-                prefix = decode([sentinel]) if sentinel is not None else ""
-            pieces.append(self._decode_run(decode, run, sentinel if k else None, prefix))
-        return pieces
-
-    def _skipped_ids(self) -> frozenset[int] | None:
-        """The ids that `skip_special_tokens=True` drops from a decode, where nothing else in the decode depends on it:
-        a Rust-backed tokenizer (`PreTrainedTokenizerFast`) that keeps transformers' `decode` (it drops its special
-        added tokens, and `all_special_ids` are among them); None for any other (cached per tokenizer and vocabulary
-        size)."""
-        tokenizer = self.tokenizer
-        cached = self.__dict__.get("_skipped_ids_cache")
-        if cached is not None and cached[0]() is tokenizer and cached[1] == len(tokenizer):
-            return cached[2]
-        skipped = None
-        cls = type(tokenizer)
-        if (
-            isinstance(tokenizer, PreTrainedTokenizerFast)
-            and cls.decode is PreTrainedTokenizerBase.decode
-            and cls._decode is PreTrainedTokenizerFast._decode
-        ):
-            # (the Rust decoder drops a token by its text: an id of the model's vocabulary spelling a special token too)
-            special = [
-                (i, token.content) for i, token in tokenizer.added_tokens_decoder.items() if token.special
-            ]
-            model = tokenizer.backend_tokenizer.model
-            spelled = {model.token_to_id(content) for _, content in special} - {None}
-            skipped = frozenset({i for i, _ in special} | spelled | set(tokenizer.all_special_ids))
-        # (a weak reference: `ProcessorMixin.to_dict` deep-copies the processor's attributes, not the tokenizer)
-        self._skipped_ids_cache = (weakref.ref(tokenizer), len(tokenizer), skipped)
-        return skipped
+        sentinel = self._decode_sentinel() if nid in ids else None
+        prefix = decode([sentinel]) if sentinel is not None else ""
+        pieces, run, starts, length = [], [], set(), 0
+        for t in ids:
+            if t == nid:
+                piece = self._decode_run(decode, run, sentinel if starts else None, prefix)
+                pieces.append(piece)
+                length += len(piece)
+                starts.add(length)
+                pieces.append(NUMBER_TOKEN)
+                length += len(NUMBER_TOKEN)
+                run = []
+            else:
+                run.append(t)
+        pieces.append(self._decode_run(decode, run, sentinel if starts else None, prefix))
+        return "".join(pieces), starts
 
     def _template_headers(self) -> tuple[str, ...]:
         """The plain text the chat template writes on a message's own line (role headers such as `USER:`,
@@ -1657,16 +1615,6 @@ class DriveCodeProcessor(ProcessorMixin):
         _, spans = self._decode_with_placeholders(ids, skip_special_tokens=False, context=context)
         values = self._split_values(ids, number_values)
         return [self.scanner.read_value(v, sp, canonical=to_canonical) for v, sp in zip(values, spans)]
-
-
-def _joined(pieces: list[str]) -> tuple[str, set[int]]:
-    """The runs' texts (`DriveCodeProcessor._run_texts`) joined by `<number_token>`, and where each of those starts."""
-    starts, length = set(), 0
-    for piece in pieces[:-1]:
-        length += len(piece)
-        starts.add(length)
-        length += len(NUMBER_TOKEN)
-    return NUMBER_TOKEN.join(pieces), starts
 
 
 def register_processor() -> None:
