@@ -526,8 +526,6 @@ class DriveCodePreTrainedModel(PreTrainedModel):
             getattr(getattr(self, "language_model", None), "_can_compile_fullgraph", False)
             and (vision is None or getattr(vision.vision_tower, "_can_compile_fullgraph", False))
         )
-        if hasattr(self, "_hooked_decoder"):
-            self._set_up_decoder_hook()
 
     def _init_weights(self, module: nn.Module) -> None:
         super()._init_weights(module)
@@ -581,6 +579,10 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
             tower_no_split = getattr(self.vision.vision_tower, "_no_split_modules", None) or []
             self._no_split_modules = list(self._no_split_modules or []) + list(tower_no_split)
         self.post_init()
+
+    def post_init(self) -> None:
+        super().post_init()
+        self._set_up_decoder_hook()
 
     # ----------------------------------------------------------------------------------------------------------
     # Embedding plumbing: everything is the wrapped LM's.
