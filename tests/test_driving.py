@@ -547,6 +547,19 @@ def test_dagger_command_writes_a_data_folder_with_the_source_rows(tiny_checkpoin
     assert meta["counts"]["per_scenario"] == {s: scenarios.count(s) for s in dict.fromkeys(scenarios)}
     assert sum(meta["counts"]["per_scenario"].values()) == meta["counts"]["train"] + meta["counts"]["test"]
     assert "## DAgger round" in (out / "README.md").read_text()
+    assert meta["dagger_rounds"] == [meta["dagger"]]
+    # A second round over the first one's folder keeps the first round's record (it replaced it) next to its own.
+    again = tmp_path / "data_dagger2"
+    argv2 = [*argv[:5], "--output", str(again), "--episodes", "1", "--steps", "2", "--seed", "40100"]
+    argv2[4] = str(out)
+    assert main(argv2) == 0
+    meta2 = json.loads((again / "meta.json").read_text())
+    assert meta2["dagger"]["seed"] == 40100 and meta2["dagger"]["source"] == str(out)
+    assert meta2["dagger_rounds"] == [meta["dagger"], meta2["dagger"]]
+    card = (again / "README.md").read_text()
+    assert "## DAgger rounds" in card and "in 2 rounds" in card and f"those of `{source}`" in card
+    rows2 = load_driving_dataset(again)["train"]
+    assert sum(r["origin"] == "dagger" for r in rows2) == len(added) + meta2["dagger"]["rows"]
     # A misspelt scenario is named before the model loads (it was named after, by the episode loop).
     capsys.readouterr()
     assert main([*argv, "--scenario", "hiway"]) == 2

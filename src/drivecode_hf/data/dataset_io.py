@@ -243,15 +243,34 @@ def abandon_dataset_write(staging: str | Path | None) -> None:
         shutil.rmtree(staging, ignore_errors=True)
 
 
-def _dagger_lines(dagger: dict | None) -> list[str]:
-    if not dagger:
+def _dagger_lines(meta: dict) -> list[str]:
+    rounds = meta.get("dagger_rounds") or ([meta["dagger"]] if meta.get("dagger") else [])
+    if not rounds:
         return []
+    if len(rounds) == 1:
+        (dagger,) = rounds
+        return [
+            "## DAgger round",
+            "",
+            f"{dagger['rows']} of the train samples (origin `dagger`) are states visited by the model `{dagger['checkpoint']}`",
+            f"in {dagger['episodes']} closed-loop episodes (env seeds {dagger['seed']}+), labelled by the expert",
+            f"(`drivecode dagger`); the other rows are those of `{dagger['source']}`.",
+            "",
+        ]
+    total = sum(r["rows"] for r in rounds)
     return [
-        "## DAgger round",
+        "## DAgger rounds",
         "",
-        f"{dagger['rows']} of the train samples (origin `dagger`) are states visited by the model `{dagger['checkpoint']}`",
-        f"in {dagger['episodes']} closed-loop episodes (env seeds {dagger['seed']}+), labelled by the expert",
-        f"(`drivecode dagger`); the other rows are those of `{dagger['source']}`.",
+        f"{total} of the train samples (origin `dagger`) are states visited by a model in closed-loop episodes,",
+        f"labelled by the expert (`drivecode dagger`), in {len(rounds)} rounds, oldest first; the other rows are",
+        f"those of `{rounds[0]['source']}`.",
+        "",
+        "| round | model | episodes | env seeds | rows |",
+        "|---|---|---|---|---|",
+        *(
+            f"| {i} | `{r['checkpoint']}` | {r['episodes']} | {r['seed']}+ | {r['rows']} |"
+            for i, r in enumerate(rounds, 1)
+        ),
         "",
     ]
 
@@ -298,7 +317,7 @@ def _dataset_card(meta: dict) -> str:
         "",
         f"Samples: {counts.get('train', 0)} train, {counts.get('test', 0)} test.",
         "",
-        *_dagger_lines(meta.get("dagger")),
+        *_dagger_lines(meta),
         "## Generator settings",
         "",
         "| setting | value |",

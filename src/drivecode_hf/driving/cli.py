@@ -490,17 +490,22 @@ def run_dagger(args: argparse.Namespace) -> int:
             *((meta.get("counts") or {}).get("per_scenario") or {}),
             *(r["scenario"] for r in written),
         ]
+        this_round = {
+            "source": str(source),
+            "checkpoint": str(folder),
+            "episodes": args.episodes,
+            "steps": args.steps,
+            "scenarios": list(scenarios),
+            "seed": seed,
+            "rows": len(new),
+        }
+        # `dagger` is this round; `dagger_rounds` every round whose rows the folder holds, oldest first (a round
+        # over an earlier round's folder replaced its record, and the earlier rows were left unaccounted for).
+        earlier = meta.get("dagger_rounds") or ([meta["dagger"]] if meta.get("dagger") else [])
         out_meta = {
             **meta,
-            "dagger": {
-                "source": str(source),
-                "checkpoint": str(folder),
-                "episodes": args.episodes,
-                "steps": args.steps,
-                "scenarios": list(scenarios),
-                "seed": seed,
-                "rows": len(new),
-            },
+            "dagger": this_round,
+            "dagger_rounds": [*earlier, this_round],
             "counts": {
                 **(meta.get("counts") or {}),
                 "train": len(train),
