@@ -419,6 +419,52 @@ def test_config_round_trip_and_validation():
             DriveCodeConfig(text_config=TINY_TEXT_CONFIGS["llama"], number_loss_weight=bad)
 
 
+@pytest.mark.parametrize("base", ["llama", "gpt2"])
+def test_config_max_position_embeddings_is_the_wrapped_lms_and_is_never_saved_at_the_top(base, tmp_path):
+    # Stock generate caps its default length and MaxLengthCriteria warns at the top-level
+    # `config.max_position_embeddings`: the wrapper's is the wrapped LM's (GPT-2's through its `n_positions` alias),
+    # read and set there, as on the LM's own config, and never stored (so never saved) on the wrapper's config.
+    import json
+
+    model = tiny_model(base)
+    config = model.config
+    assert config.max_position_embeddings == model.language_model.config.max_position_embeddings == 256
+    assert "max_position_embeddings" not in config.to_dict()
+    assert "max_position_embeddings" not in json.loads(config.to_json_string(use_diff=False))
+    config.save_pretrained(tmp_path)
+    assert "max_position_embeddings" not in json.loads((tmp_path / "config.json").read_text())
+    again = DriveCodeConfig.from_pretrained(tmp_path)
+    assert again.max_position_embeddings == 256 and again.to_diff_dict() == config.to_diff_dict()
+    assert DriveCodeConfig.from_dict(config.to_dict()).max_position_embeddings == 256
+    overridden = DriveCodeConfig.from_pretrained(tmp_path, max_position_embeddings=128)
+    built = DriveCodeConfig(text_config=TINY_TEXT_CONFIGS[base], max_position_embeddings=128)
+    for changed in (overridden, built):
+        assert changed.text_config.max_position_embeddings == 128 and "max_position_embeddings" not in vars(
+            changed
+        )
+    config.max_position_embeddings = 200
+    assert (
+        model.language_model.config.max_position_embeddings == 200
+        and "max_position_embeddings" not in vars(config)
+    )
+    if (
+        base == "llama"
+    ):  # (a load-time override was a TypeError of the model's __init__; a stock Llama takes it)
+        model.config.max_position_embeddings = 256
+        model.save_pretrained(tmp_path / "model")
+        loaded = DriveCodeForCausalLM.from_pretrained(tmp_path / "model", max_position_embeddings=128)
+        assert loaded.language_model.config.max_position_embeddings == 128
+    # A wrapped LM without the field: none here either, as on its own config.
+    mamba = DriveCodeConfig(
+        text_config=dict(
+            model_type="mamba", vocab_size=100, hidden_size=16, state_size=4, num_hidden_layers=1
+        )
+    )
+    assert not hasattr(mamba.text_config, "max_position_embeddings") and not hasattr(
+        mamba, "max_position_embeddings"
+    )
+
+
 def test_config_checks_hold_for_overrides_assignments_and_saves(tmp_path):
     # As transformers' own (`@strict`) configs: a value set after `__init__` is checked too, so that a folder
     # never saves with a config that cannot load, and a load-time override never reaches the forward unchecked.

@@ -208,6 +208,23 @@ def test_the_vlms_flat_attention_dict_reaches_its_parts(tmp_path):
             DriveCodeVLMForConditionalGeneration.from_pretrained(tmp_path, attn_implementation=bad)
 
 
+def test_the_vlm_configs_max_position_embeddings_is_the_vlms_none_as_on_its_own(wrapped, tmp_path):
+    # Stock generate reads its default length cap from the top-level `config.max_position_embeddings`, which
+    # LLaVA-NeXT and Idefics3 do not have (only their text configs do): nor does the wrapper's, and one set on it is
+    # the VLM's, as on the VLM's own config, and saved under `vlm_config`.
+    stock, _, model, _ = wrapped
+    assert not hasattr(stock.config, "max_position_embeddings")
+    assert not hasattr(model.config, "max_position_embeddings")
+    config = copy.deepcopy(model.config)
+    config.max_position_embeddings = 7
+    assert config.vlm_config.max_position_embeddings == 7 and "max_position_embeddings" not in vars(config)
+    assert config.text_config.max_position_embeddings != 7
+    config.save_pretrained(tmp_path)
+    saved = json.loads((tmp_path / "config.json").read_text())
+    assert "max_position_embeddings" not in saved and saved["vlm_config"]["max_position_embeddings"] == 7
+    assert type(config).from_pretrained(tmp_path).max_position_embeddings == 7
+
+
 def test_unsupported_families_are_clear_errors():
     llama = LlamaForCausalLM(
         LlamaConfig(

@@ -125,6 +125,9 @@ class DriveCodeConfig(PreTrainedConfig):
             Activation of the 2-layer multimodal projector.
         multimodal_projector_bias (`bool`, *optional*, defaults to `True`):
             Whether the projector's linear layers have biases.
+        max_position_embeddings (`int`, *optional*):
+            Not a field of its own: the wrapped model's (`text_config.max_position_embeddings`, or `vlm_config`'s),
+            read and set through this name, where stock `generate` looks for it.
         tie_word_embeddings (`bool`, *optional*):
             Not an input: always the wrapped LM's (or VLM's) own `tie_word_embeddings`, which decides the tie.
     """
@@ -199,6 +202,20 @@ class DriveCodeConfig(PreTrainedConfig):
         stock one drops only the top level's, so a model wrapped from a local folder wrote that folder's path
         (`text_config` / `vlm_config._name_or_path = "/home/..."`) into config.json, and onto the Hub with it."""
         return _without_name_or_path(super().to_diff_dict())
+
+    # Stock `generate` (5.27.1) caps its default length (20 new tokens) at the top-level
+    # `config.max_position_embeddings` and its `MaxLengthCriteria` warns past it. The wrapper has no positions of
+    # its own: the field is the wrapped model's top-level one (the LM's; the VLM's, which LLaVA-NeXT and Idefics3
+    # do not have), read and set there, so generate stops and warns where the wrapped model's own does. It is never
+    # stored on this config, so never saved at its top level.
+    @property
+    def max_position_embeddings(self):
+        """The wrapped model's `max_position_embeddings` (an `AttributeError` where it has none, as on its own)."""
+        return (getattr(self, "vlm_config", None) or self.text_config).max_position_embeddings
+
+    @max_position_embeddings.setter
+    def max_position_embeddings(self, value):
+        (getattr(self, "vlm_config", None) or self.text_config).max_position_embeddings = value
 
     @property
     def number_embedding(self) -> str:

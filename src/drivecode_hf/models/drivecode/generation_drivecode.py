@@ -43,7 +43,7 @@ from typing import Any
 import torch
 from torch import nn
 from transformers import GenerationMixin
-from transformers.generation import GenerateDecoderOnlyOutput, GenerationMode, MaxLengthCriteria
+from transformers.generation import GenerateDecoderOnlyOutput, GenerationMode
 from transformers.generation.streamers import BaseStreamer
 from transformers.utils import has_file, logging
 
@@ -293,29 +293,6 @@ class DriveCodeGenerationMixin(GenerationMixin):
         # refuses any other; asked of this wrapper's name, `generate` raised "MiniMax uses cache of its own".
         return self.language_model._supports_default_dynamic_cache()
 
-    def _prepare_generated_length(self, generation_config, has_default_max_length, *args: Any, **kwargs: Any):
-        # With neither `max_new_tokens` nor `max_length` set, stock `generate` (5.27.1) adds 20 new tokens and caps the
-        # length at `self.config.max_position_embeddings`, which this wrapper's config does not hold: the cap is read
-        # where the wrapped model's own `generate` reads it. Without it a GPT-2 base refused a prompt near its
-        # position table that its stock `generate` continues to the table's end, and a rotary base ran past it.
-        generation_config = super()._prepare_generated_length(
-            generation_config, has_default_max_length, *args, **kwargs
-        )
-        limit = getattr(self.language_model.config, "max_position_embeddings", None)
-        if has_default_max_length and generation_config.max_new_tokens is None and limit is not None:
-            generation_config.max_length = min(generation_config.max_length, limit)
-        return generation_config
-
-    def _get_stopping_criteria(self, *args: Any, **kwargs: Any):
-        # Stock `MaxLengthCriteria` warns once when a generation runs past `self.config.max_position_embeddings`
-        # ("friendly reminder"), which this wrapper's config does not hold: it is given the wrapped model's, as above.
-        criteria = super()._get_stopping_criteria(*args, **kwargs)
-        limit = getattr(self.language_model.config, "max_position_embeddings", None)
-        for criterion in criteria:
-            if isinstance(criterion, MaxLengthCriteria) and criterion.max_position_embeddings is None:
-                criterion.max_position_embeddings = limit
-        return criteria
-
     # ----------------------------------------------------------------------------------------------------------
     # transformers 5.27.1 internals: `generate` dispatches greedy/sampling to `_sample`, beam search to
     # `_beam_search`, assisted decoding to `_assisted_decoding`, continuous batching (`generate_batch`,
@@ -323,8 +300,9 @@ class DriveCodeGenerationMixin(GenerationMixin):
     # `_get_deprecated_gen_repo` and `load_custom_generate`; the loop below calls `_valid_auto_compile_criteria`,
     # `_prefill`, `_update_model_kwargs_for_generation`, `_has_unfinished_sequences` (and the public
     # `get_compiled_call`, whose cache `_compiled_call` `drop_foreign_compiled_call` reads) and reads
-    # `generation_config._pad_token_tensor` as the stock `_sample` does; `generate` asks `_prepare_generated_length`
-    # (above) for the lengths and `_get_stopping_criteria` (above) for the criteria. These are the only places this module depends on transformers' private names.
+    # `generation_config._pad_token_tensor` as the stock `_sample` does. These are the only places this module
+    # depends on transformers' private names. (The default length's cap and `MaxLengthCriteria`'s warning read
+    # `config.max_position_embeddings`, which the config forwards to the wrapped model's.)
     def _beam_search(self, *args: Any, **kwargs: Any):
         if self._has_number_loop():
             raise _number_loop_error(self.config, "beam search (num_beams > 1)")
