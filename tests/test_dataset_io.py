@@ -165,7 +165,7 @@ def test_an_empty_or_non_image_frame_is_named_at_load_and_missing_frames_warn(tm
     rows = [_sample(0, "train", ["images/a.png"]), _sample(1, "train", ["images/b.png"]),
             _sample(2, "test", ["images/a.png"])]  # fmt: skip
     finish_dataset_write(staging, out, rows, META)
-    with pytest.raises(ValueError, match=r"row 1 \(id=.*\): frame images/b.png is empty"):
+    with pytest.raises(ValueError, match=r"line \d+ \(row 1, id=.*\): frame images/b.png is empty"):
         load_driving_dataset(out)
     (out / "images" / "b.png").write_bytes((out / "images" / "c.png").read_bytes())
     with pytest.raises(
@@ -181,7 +181,9 @@ def test_an_empty_or_non_image_frame_is_named_at_load_and_missing_frames_warn(tm
         assert len(load_driving_dataset(out, split="train")) == 2, name
         whole = (out / "images" / name).read_bytes()
         (out / "images" / name).write_bytes(whole[: len(whole) * 2 // 3])
-        with pytest.raises(ValueError, match=rf"row 1 \(id=.*\): frame images/{name} is cut short: "):
+        with pytest.raises(
+            ValueError, match=rf"line \d+ \(row 1, id=.*\): frame images/{name} is cut short: "
+        ):
             load_driving_dataset(out, split="train")
         # Padding or data appended after the end marker (sector padding, a motion-photo JPEG) is no cut.
         (out / "images" / name).write_bytes(whole + b"\0" * 128)
@@ -491,7 +493,7 @@ def test_a_generated_folder_with_a_literal_number_token_is_refused_by_every_read
     bad = json.loads(json.dumps(SAMPLES))
     bad[1]["conversations"][0]["value"] = "Speed history: <number_token> m/s. Predict the speed."
     out = _write(tmp_path / "data", bad)
-    message = r"train\.json: row 1 \(id='highway-s0-e00001-t0000'\): turn 0 holds a literal <number_token>"
+    message = r"train\.json: line \d+ \(row 1, id='highway-s0-e00001-t0000'\): turn 0 holds a literal <number_token>"
     with pytest.raises(ValueError, match=message):
         load_driving_dataset(out)
     with pytest.raises(ValueError, match=message):

@@ -134,11 +134,12 @@ def test_jsonl(tmp_path):
     ],
 )
 def test_malformed_rows_name_file_and_row(tmp_path, bad, message):
-    path = _write(tmp_path / "broken.json", [_row(0), _row(1), bad])
+    path = tmp_path / "broken.json"  # a row a line, after the "[" line: row 2 starts on line 4
+    path.write_text("[\n" + ",\n".join(json.dumps(r) for r in [_row(0), _row(1), bad]) + "\n]\n")
     with pytest.raises(ValueError, match=message) as info:
         load_llava_json(path)
-    assert "broken.json: row 2" in str(info.value)
-    with pytest.raises(ValueError, match="row 2"):
+    assert "broken.json: line 4 (row 2" in str(info.value)
+    with pytest.raises(ValueError, match=r"line 4 \(row 2"):
         load_driving_dataset(path)
 
 
@@ -148,7 +149,9 @@ def test_a_key_given_twice_is_refused_with_its_row_or_line(tmp_path):
     first = text.index('"speed"', text.index('"s1"'))
     path = tmp_path / "twice.json"
     path.write_text(text[:first] + '"speed": 99.0, ' + text[first:])
-    with pytest.raises(ValueError, match=r"twice\.json: row 1: an object gives the key 'speed' twice"):
+    with pytest.raises(
+        ValueError, match=r"twice\.json: line 1 \(row 1\): an object gives the key 'speed' twice"
+    ):
         load_driving_dataset(path)
     lines = [json.dumps(_row(i)) for i in range(2)] + ['{"id": "a", "id": "b", "conversations": []}']
     (tmp_path / "twice.jsonl").write_text("\n".join(lines))
@@ -156,10 +159,97 @@ def test_a_key_given_twice_is_refused_with_its_row_or_line(tmp_path):
         load_llava_json(tmp_path / "twice.jsonl")
 
 
+def _indented(path, rows, wrap=None):
+    """`rows` written as `json.dumps(..., indent=2)` does (in `{"data": rows}` with `wrap`), and the line each
+    row's `{` is on."""
+    text = json.dumps(rows if wrap is None else {**wrap, "data": rows}, indent=2)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(text, encoding="utf-8")
+    brace = "  {" if wrap is None else "    {"
+    return path, [k + 1 for k, line in enumerate(text.split("\n")) if line == brace]
+
+
+@pytest.mark.parametrize("wrap", [None, {"version": "1.0"}])
+def test_json_list_errors_name_the_line_the_row_starts_on(tmp_path, wrap):
+    # Before, a `.json` list named the row's index only ("bad.json: row 3 (id='s3')"), a count to make in an
+    # editor; JSON Lines named the line. Now the line the row's object starts on, and the index.
+    bad = _row(3)
+    bad["targets"] = {**TARGETS, "speed": "fast"}
+    path, lines = _indented(tmp_path / "bad.json", [_row(0), _row(1), _row(2), bad], wrap)
+    assert len(lines) == 4 and lines[3] > 40
+    for load in (load_llava_json, load_driving_dataset):
+        with pytest.raises(
+            ValueError, match=rf"bad\.json: line {lines[3]} \(row 3, id='s3'\): targets\['speed'\]"
+        ):
+            load(path)
+    nan = _row(1)
+    nan["targets"] = {**TARGETS, "steer": math.nan}
+    path, lines = _indented(tmp_path / "nan.json", [_row(0), nan], wrap)
+    with pytest.raises(
+        ValueError, match=rf"nan\.json: line {lines[1]} \(row 1, id='s1'\): targets\['steer'\]"
+    ):
+        load_llava_json(path)
+    # a key given twice, deep in the row: the row's line (the hook names no place)
+    path, lines = _indented(tmp_path / "twice.json", [_row(0), _row(1), _row(2)], wrap)
+    text = path.read_text()
+    at = text.index('"speed"', text.index('"s2"'))
+    path.write_text(text[:at] + '"speed": 99.0, ' + text[at:])
+    with pytest.raises(
+        ValueError, match=rf"twice\.json: line {lines[2]} \(row 2\): an object gives the key 'speed'"
+    ):
+        load_driving_dataset(path)
+    # an integer beyond 64 bits, and a field of two kinds (load_driving_dataset's column checks)
+    path, lines = _indented(tmp_path / "wide.json", [_row(0), {**_row(1), "step": 2**70}], wrap)
+    with pytest.raises(
+        ValueError, match=rf"wide\.json: line {lines[1]} \(row 1, id='s1'\): field 'step' is the"
+    ):
+        load_driving_dataset(path)
+    path, lines = _indented(tmp_path / "kinds.json", [_row(0), {**_row(1), "step": "7"}], wrap)
+    match = rf"kinds\.json: line {lines[1]} \(row 1, id='s1'\): field 'step' is a string, .* line {lines[0]} \(row 0,"
+    with pytest.raises(ValueError, match=match):
+        load_driving_dataset(path)
+    # OmniDrive's number variant: placeholders against the row's number list
+    row = json.loads(json.dumps(OMNI_ROW))
+    row["conversations"][1]["value"] = "Trajectory [PT, (<number_token>, <number_token>)]"
+    row["number_list"] = [1.5]
+    path, lines = _indented(tmp_path / "path_data" / "number" / "test.json", [OMNI_ROW, OMNI_ROW, row], wrap)
+    with pytest.raises(
+        ValueError, match=rf"test\.json: line {lines[2]} \(row 2, id='a3f9e1'\): 2 <number_token>"
+    ):
+        load_omnidrive_path_data(path)
+    # the rows read are the rows `json.loads` reads
+    rows = [_row(0), {**_row(1), "n": [1, 2.5, None, "x"]}, _row(2)]
+    path, _ = _indented(tmp_path / "good.json", rows, wrap)
+    assert load_llava_json(path) == rows
+
+
+def test_json_list_files_not_read_as_rows_keep_jsons_errors(tmp_path):
+    for text, message in [
+        (
+            '[{"id": 1},\n {"id": 2} {"id": 3}]',
+            r"not valid JSON \(line 2, column 12\): Expecting ',' delimiter",
+        ),
+        ('[{"id": 1}] x', r"not valid JSON \(line 1, column 13\): Extra data"),
+        ('[{"id": 1},]', r"not valid JSON \(line 1, column 12\)"),
+        ('{"data": [], "data": []}', r"an object gives the key 'data' twice"),
+        ('{"rows": []}', r"expected a JSON list of rows, got dict"),
+        ("7", r"expected a JSON list of rows, got int"),
+        ("[]", None),
+        (" \n [ ] \n", None),
+    ]:
+        path = tmp_path / "f.json"
+        path.write_text(text)
+        if message is None:
+            assert load_llava_json(path) == []
+            continue
+        with pytest.raises(ValueError, match=message):
+            load_llava_json(path)
+
+
 def test_bad_targets_and_bad_json(tmp_path):
     row = _row(0)
     row["targets"] = {**TARGETS, "speed": "fast"}
-    with pytest.raises(ValueError, match=r"bad\.json: row 0 \(id='s0'\): targets\['speed'\]"):
+    with pytest.raises(ValueError, match=r"bad\.json: line \d+ \(row 0, id='s0'\): targets\['speed'\]"):
         load_llava_json(_write(tmp_path / "bad.json", [row]))
     (tmp_path / "trunc.json").write_text('[{"id": 1,')
     with pytest.raises(ValueError, match=r"trunc\.json: not valid JSON \(line 1"):
@@ -209,7 +299,7 @@ def test_drivegpt4_number_variant_fills_placeholders(tmp_path):
     assert s["split"] == "train" and (s["targets"]["speed"], s["targets"]["steer"]) == (5.31, -2.5)
     row["numbers"] = [5.31]
     with pytest.raises(
-        ValueError, match=r"row 0 \(id='1_3'\): 2 <number_token> placeholders but 'numbers' holds 1"
+        ValueError, match=r"line \d+ \(row 0, id='1_3'\): 2 <number_token> placeholders but 'numbers' holds 1"
     ):
         load_drivegpt4_bddx(_write(tmp_path / "BDD_X_training_label.json", [row]))
 
@@ -224,7 +314,7 @@ def test_a_number_list_no_placeholder_takes_is_warned_about(tmp_path):
     with pytest.warns(
         UserWarning,
         match=r"BDD_X_training_label\.json: 1 of 2 rows hold a number list but no <number_token> placeholder, so "
-        r"their values are not loaded \(the first: row 0 \(id='1_3'\), 'numbers' holds 2 values\)",
+        r"their values are not loaded \(the first: line \d+ \(row 0, id='1_3'\), 'numbers' holds 2 values\)",
     ):
         load_drivegpt4_bddx(path)
     omni = tmp_path / "path_data" / "number" / "test.jsonl"
@@ -281,7 +371,7 @@ def test_omnidrive_number_variant_and_errors(tmp_path):
     (s,) = load_omnidrive_path_data(_write(tmp_path / "test.json", [row]))
     assert s["targets"]["waypoints"] == [[1.5, 0.1], [3.0, 0.25]]
     del row["number_list"]
-    with pytest.raises(ValueError, match=r"test\.json: row 1 .*no number list"):
+    with pytest.raises(ValueError, match=r"test\.json: line 1 \(row 1, .*no number list"):
         load_omnidrive_path_data(_write(tmp_path / "test.json", [OMNI_ROW, row]))
 
 
@@ -324,7 +414,7 @@ def test_a_literal_number_token_in_a_llava_file_is_refused_naming_file_line_and_
     )
     (tmp_path / "train.jsonl").unlink()
     with pytest.raises(
-        ValueError, match=r"test\.json: row 0 \(id='a3f9e1'\): turn 1 .*number list \('nums'\)"
+        ValueError, match=r"test\.json: line \d+ \(row 0, id='a3f9e1'\): turn 1 .*number list \('nums'\)"
     ):
         load_driving_dataset(tmp_path)
     # The same file as a number variant loads, its values written back.
@@ -392,7 +482,9 @@ def test_public_jsonl_files_name_the_line_in_load_driving_dataset_errors(tmp_pat
     with pytest.raises(ValueError, match=message):
         load_driving_dataset(path)
     path.unlink()  # a JSON list: its row indices, as before
-    with pytest.raises(ValueError, match=r"label\.json: row 1 \(id='b'\): .* number in row 0 \(id='a'\)"):
+    with pytest.raises(
+        ValueError, match=r"label\.json: line \d+ \(row 1, id='b'\): .* number in line \d+ \(row 0, id='a'\)"
+    ):
         load_driving_dataset(_write(tmp_path / "BDD_X_testing_label.json", rows))
     # OmniDrive's too (its loader keeps a turn's other keys: here one of two kinds).
     omni = tmp_path / "path_data" / "val.jsonl"
@@ -430,7 +522,7 @@ def test_public_jsonl_files_name_the_line_in_load_driving_dataset_errors(tmp_pat
 )
 def test_image_fields_of_the_wrong_type_name_file_row_and_value(tmp_path, load, row, message):
     path = _write(tmp_path / "data.json", [_row(0), {**_row(1), **row}])
-    with pytest.raises(ValueError, match=r"data\.json: row 1 \(id='s1'\): " + message):
+    with pytest.raises(ValueError, match=r"data\.json: line \d+ \(row 1, id='s1'\): " + message):
         load(path)
 
 
@@ -441,7 +533,7 @@ def test_action_and_justification_must_be_strings(tmp_path, key, value):
     path = _write(tmp_path / "mixed.json", [_row(0), bad])
     got = re.escape(repr(value))
     with pytest.raises(
-        ValueError, match=rf"mixed\.json: row 1 \(id='s1'\): targets\['{key}'\] must .*got {got}"
+        ValueError, match=rf"mixed\.json: line \d+ \(row 1, id='s1'\): targets\['{key}'\] must .*got {got}"
     ):
         load_driving_dataset(path)
 
@@ -464,7 +556,7 @@ def test_unknown_target_keys_are_refused_not_dropped(tmp_path):
     path = _write(tmp_path / "extra.json", [_row(0), row])
     with pytest.raises(
         ValueError,
-        match=r"extra\.json: row 1 \(id='s1'\): unknown target key 'yaw_rate' \(the targets are \['speed', ",
+        match=r"extra\.json: line \d+ \(row 1, id='s1'\): unknown target key 'yaw_rate' \(the targets are \['speed', ",
     ):
         load_driving_dataset(path)
     assert load_llava_json(path)[1]["targets"]["yaw_rate"] == 0.3  # rows as stored: nothing dropped there

@@ -399,10 +399,10 @@ def test_truncated_trajectory_names_file_and_row(tmp_path):
     row = json.loads(json.dumps(_OMNI))
     row["conversations"][1]["value"] = "[PT, (+2.51, -0.02), (+5.03, -0.05), (+7.5"
     path = _write(tmp_path / "val.json", [_OMNI, row])
-    with pytest.raises(ValueError, match=r"val\.json: row 1 \(id='a'\): truncated trajectory"):
+    with pytest.raises(ValueError, match=r"val\.json: line \d+ \(row 1, id='a'\): truncated trajectory"):
         load_omnidrive_path_data(path)
     row["conversations"][1]["value"] = "[PT, (+2.51, -0.02), (+5.03, ), (1, 2)]"
-    with pytest.raises(ValueError, match=r"row 1 .*malformed trajectory: '\(\+5.03, \)'"):
+    with pytest.raises(ValueError, match=r"\(row 1, .*malformed trajectory: '\(\+5.03, \)'"):
         load_omnidrive_path_data(_write(path, [_OMNI, row]))
     assert len(load_omnidrive_path_data(_write(path, [_OMNI]))[0]["targets"]["waypoints"]) == 3
 
@@ -437,7 +437,7 @@ def test_huge_number_list_value_names_file_and_row(tmp_path):
     path = tmp_path / "test.json"
     path.write_text(json.dumps([row]))
     with pytest.raises(
-        ValueError, match=r"test\.json: row 0 \(id='a'\): 'numbers' holds 1000.*not a finite number"
+        ValueError, match=r"test\.json: line \d+ \(row 0, id='a'\): 'numbers' holds 1000.*not a finite number"
     ):
         load_omnidrive_path_data(path)
 
@@ -584,10 +584,10 @@ def test_numbers_over_pythons_digit_limit_name_file_and_line(tmp_path, name):
     text = f"[\n{row},\n{big}\n]" if name == "rows.json" else f"{row}\n{big}\n"
     path = tmp_path / name
     path.write_text(text)
-    line = 3 if name == "rows.json" else 2
+    place = r"line 3 \(row 1\)" if name == "rows.json" else "line 2"
     with pytest.raises(
         ValueError,
-        match=rf"{name.replace('.', '[.]')}: line {line}: the number 999999999999\.\.\. has 5000 digits",
+        match=rf"{name.replace('.', '[.]')}: {place}: the number 999999999999\.\.\. has 5000 digits",
     ):
         load_llava_json(path)
 

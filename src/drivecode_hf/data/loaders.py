@@ -2,8 +2,8 @@
 
 Every loader returns rows in the sample schema of docs/data.md (`id`, `conversations`, `targets`, optional
 `images`, `scenario`, `episode`, `step`, `split`) and validates each row once, here at the boundary: a malformed
-row raises `ValueError` naming the file and the row index (the line number in JSON Lines). This module does not
-generate data (`drivecode_hf.data.highway`) and does not tokenise (`DriveCodeProcessor`).
+row raises `ValueError` naming the file and the line the row starts on (and, in a JSON list, its index). This module
+does not generate data (`drivecode_hf.data.highway`) and does not tokenise (`DriveCodeProcessor`).
 
 Assumed public layouts (docs/data.md gives the details and why):
 
@@ -59,14 +59,15 @@ _SPEED_LABEL_RE = re.compile(rf"\bspeed\s*:\s*({NUM})", re.IGNORECASE)
 
 
 def read_json_rows(path: str | Path) -> list[Any]:
-    """Read a JSON list (`.json`) or JSON Lines (`.jsonl`) file; errors name the file and line."""
+    """Read a JSON list (`.json`) or JSON Lines (`.jsonl`) file; errors name the file and line (and row)."""
     return _read_rows(Path(path))[0]
 
 
-def _unreadable_number(text: str, err: ValueError) -> tuple[int | None, str]:
-    """The line and a short form of the integer `json` could not read (Python's int/str digit limit)."""
+def _unreadable_number(text: str, err: ValueError, start: int = 0) -> tuple[int | None, str]:
+    """The line and a short form of the integer `json` could not read (Python's int/str digit limit), the first
+    from `text[start]` on."""
     limit = getattr(sys, "get_int_max_str_digits", lambda: 0)()
-    match = re.search(rf"\d{{{limit + 1},}}", text) if limit else None
+    match = re.compile(rf"\d{{{limit + 1},}}").search(text, start) if limit else None
     if match is None:
         return None, str(err)
     digits = match.group()
@@ -101,7 +102,8 @@ def _no_repeated_keys() -> Callable[[list[tuple[str, Any]]], dict]:
 
 
 def _read_rows(path: Path) -> tuple[list[Any], list[int] | None]:
-    """The rows of a JSON list / JSON Lines file and, for JSON Lines, the line number of each row."""
+    """The rows of a JSON list / JSON Lines file and the line of each row (for a JSON list of rows, `_RowLines`:
+    the line each starts on; `None` for a file `json.loads` read whole)."""
     if not path.is_file():
         raise FileNotFoundError(f"no such data file: {path}")
     raw = path.read_bytes()
@@ -136,6 +138,10 @@ def _read_rows(path: Path) -> tuple[list[Any], list[int] | None]:
             lines.append(lineno)
         return rows, lines
     try:
+        return _json_list_rows(text, path)
+    except _NotARowList:
+        pass  # (not a list of rows, or not valid JSON: `json.loads` reads it again for its own error message)
+    try:
         data = json.loads(text, object_pairs_hook=_no_repeated_keys())
     except json.JSONDecodeError as err:
         raise ValueError(
@@ -151,6 +157,106 @@ def _read_rows(path: Path) -> tuple[list[Any], list[int] | None]:
     if not isinstance(data, list):
         raise ValueError(f"{path}: expected a JSON list of rows, got {type(data).__name__}")
     return data, None
+
+
+class _NotARowList(Exception):
+    pass
+
+
+class _RowError(ValueError):
+    pass
+
+
+class _RowLines(list):
+    """The line each row of a JSON list (`.json`) starts on: a place there names the line and the row's index."""
+
+
+_JSON_SPACE = re.compile(r"[ \t\n\r]*")
+
+
+def _json_list_rows(text: str, path: Path) -> tuple[list[Any], _RowLines]:
+    """The rows of a `.json` file holding a list of rows (or `{"data": [rows], ...}`) and the line each row starts
+    on (a row's index alone was a count to make in an editor): each row decoded on its own from its offset, in one
+    pass. Raises `_NotARowList` for any other document, and for invalid JSON but a row's repeated key or
+    unreadable integer (named here), which `_read_rows` then reads with `json.loads` for its error message."""
+    decoder = json.JSONDecoder(object_pairs_hook=_no_repeated_keys())
+    starts: list[int] = []
+    at = _JSON_SPACE.match(text).end()
+    try:
+        if text.startswith("[", at):
+            rows, at = _json_row_list(text, at, decoder, starts, path)
+        elif text.startswith("{", at):  # `{"data": [rows], ...}`: the other members are decoded whole
+            pairs: list[tuple[Any, Any]] = []
+            at += 1
+            while True:
+                at = _JSON_SPACE.match(text, at).end()
+                key, at = decoder.raw_decode(text, at)
+                at = _JSON_SPACE.match(text, at).end()
+                if not isinstance(key, str) or not text.startswith(":", at):
+                    raise _NotARowList
+                at = _JSON_SPACE.match(text, at + 1).end()
+                if key == "data" and text.startswith("[", at) and not starts:
+                    value, at = _json_row_list(text, at, decoder, starts, path)
+                else:
+                    value, at = decoder.raw_decode(text, at)
+                pairs.append((key, value))
+                at = _JSON_SPACE.match(text, at).end()
+                if not text.startswith(",", at):
+                    break
+                at += 1
+            if not text.startswith("}", at):
+                raise _NotARowList
+            at += 1
+            data = dict(pairs)
+            if len(data) != len(pairs) or not isinstance(data.get("data"), list):
+                raise _NotARowList
+            rows = data["data"]
+        else:
+            raise _NotARowList
+    except _RowError as err:
+        raise ValueError(str(err)) from None
+    except (_RepeatedKey, ValueError):  # (outside a row, or invalid JSON: as `json.loads` names it)
+        raise _NotARowList from None
+    if _JSON_SPACE.match(text, at).end() != len(text):
+        raise _NotARowList  # ("Extra data")
+    lines, line, last = _RowLines(), 1, 0
+    for start in starts:
+        line += text.count("\n", last, start)
+        lines.append(line)
+        last = start
+    return rows, lines
+
+
+def _json_row_list(
+    text: str, at: int, decoder: json.JSONDecoder, starts: list[int], path: Path
+) -> tuple[list[Any], int]:
+    """The list starting at `text[at]` (`[`) and the offset after it, each item's offset appended to `starts`; a
+    repeated key or an unreadable integer in an item is a `_RowError` naming the item's line and index."""
+    rows: list[Any] = []
+    at = _JSON_SPACE.match(text, at + 1).end()
+    if text.startswith("]", at):
+        return rows, at + 1
+    while True:
+        starts.append(at)
+        try:
+            row, at = decoder.raw_decode(text, at)
+        except json.JSONDecodeError:
+            raise
+        except _RepeatedKey as err:
+            line = text.count("\n", 0, starts[-1]) + 1
+            raise _RowError(f"{path}: line {line} (row {len(rows)}): {str(err).split(': ', 1)[1]}") from None
+        except ValueError as err:  # (an integer of more digits than Python reads)
+            line, what = _unreadable_number(text, err, starts[-1])
+            raise _RowError(
+                f"{path}: " + (f"line {line} " if line else "") + f"(row {len(rows)}): {what}"
+            ) from None
+        rows.append(row)
+        at = _JSON_SPACE.match(text, at).end()
+        if text.startswith("]", at):
+            return rows, at + 1
+        if not text.startswith(",", at):
+            raise _NotARowList
+        at = _JSON_SPACE.match(text, at + 1).end()
 
 
 def _finite_number(value: Any) -> bool:
@@ -169,15 +275,19 @@ def _number_text(value: int | float) -> str:
 
 
 def _where(source: str | Path, index: int, row: Any, lines: Sequence[int] | None = None) -> str:
-    """`<file>: row <index>`, or `<file>: line <n>` for a JSON Lines row, with the row's id when it has one."""
+    """`<file>: <_place(...)>`: the row's place within its file, with the row's id when it has one."""
     return f"{source}: {_place(index, row, lines)}"
 
 
 def _place(index: int, row: Any, lines: Sequence[int] | None = None) -> str:
-    """`row <index>` or `line <n>`, with the row's id when it has one: a row's place within its file."""
+    """`row <index>`, `line <n>` (JSON Lines) or `line <n> (row <index>)` (a JSON list, `_RowLines`: the line the
+    row starts on), with the row's id when it has one: a row's place within its file."""
     rid = row.get("id") if isinstance(row, dict) else None
+    ident = f"id={rid!r}" if rid is not None else ""
+    if isinstance(lines, _RowLines):
+        return f"line {lines[index]} (row {index}" + (f", {ident})" if ident else ")")
     place = f"line {lines[index]}" if lines is not None else f"row {index}"
-    return place + (f" (id={rid!r})" if rid is not None else "")
+    return place + (f" ({ident})" if ident else "")
 
 
 def validate_rows(
@@ -189,7 +299,8 @@ def validate_rows(
     turns, alternating and starting with `human`; `id`, when present, a string or an int; `image`, when
     present, a path string or a list of them; `images`, when present, a list of strings; `targets`, when
     present, a dict whose numbers are finite and whose `action` / `justification` are strings (or null).
-    `lines` (the line number of each row, for JSON Lines) makes the errors name the line instead of the index.
+    `lines` (the line number of each row, for JSON Lines) makes the errors name the line instead of the index
+    (`_read_rows`' lines of a JSON list name both).
     """
     for i, row in enumerate(rows):
         where = _where(source, i, row, lines)
