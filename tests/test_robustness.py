@@ -407,6 +407,22 @@ def test_truncated_trajectory_names_file_and_row(tmp_path):
     assert len(load_omnidrive_path_data(_write(path, [_OMNI]))[0]["targets"]["waypoints"]) == 3
 
 
+@pytest.mark.parametrize("blank", ["\r\n", "\u00a0", "\u2009", "\u3000", "\x0c", " ,\r\n  "])
+def test_any_blank_between_trajectory_pairs_is_read(tmp_path, blank):
+    # Before, only " ", "\t" and "\n" passed between the pairs: a "\r\n" line end (a file written on Windows) or a
+    # no-break or thin space failed the row ("malformed trajectory: '\\r' inside '[PT, ...]'"), though the pairs
+    # themselves read any blank (`\s`).
+    row = json.loads(json.dumps(_OMNI))
+    row["conversations"][1]["value"] = (
+        f"[PT,{blank}(+2.51, -0.02),{blank}(+5.03, -0.05) ,{blank}(+7.55, -0.09){blank}]"
+    )
+    (s,) = load_omnidrive_path_data(_write(tmp_path / "val.json", [row]))
+    assert s["targets"]["waypoints"] == [[2.51, -0.02], [5.03, -0.05], [7.55, -0.09]]
+    row["conversations"][1]["value"] = f"[PT, (+2.51, -0.02),{blank}x,{blank}(+5.03, -0.05)]"  # still refused
+    with pytest.raises(ValueError, match=r"malformed trajectory: 'x' inside"):
+        load_omnidrive_path_data(_write(tmp_path / "val.json", [row]))
+
+
 def test_latin1_file_names_file_and_line(tmp_path):
     path = tmp_path / "train.json"
     text = json.dumps([_OMNI], indent=1).replace("Plan the", "Plan the caf\u00e9")

@@ -54,6 +54,7 @@ NUMBER_LIST_KEYS = ("numbers", "number_list", "num_list", "nums", "values")
 _ROLES = ("human", "gpt")
 _TARGET_KEYS = ("speed", "steer", "accel", "waypoints", "action", "justification")
 _PT_START_RE = re.compile(r"\[\s*PT\s*,")
+_PAIR_SEPARATORS_RE = re.compile(r"^[\s,]+|[\s,]+$")
 # "Speed: 5.31, Turning angle: -2.5": a speed stated as a labelled value, not a speed named in free text.
 _SPEED_LABEL_RE = re.compile(rf"\bspeed\s*:\s*({NUM})", re.IGNORECASE)
 
@@ -745,7 +746,9 @@ def _parse_trajectory(text: str, where: str) -> list[list[float]] | None:
         raise ValueError(f"{where}: truncated trajectory: '[PT, ...' has no closing ']' ({text[-60:]!r})")
     region = match.group(1) if match else text
     if match is not None:
-        rest = PAIR_RE.sub("", region).strip(" ,\t\n")
+        # Between the pairs, commas and any blank the pairs themselves may hold (`\s`: a "\r\n" line end, a
+        # no-break or thin space; only " ", "\t" and "\n" had passed, the others failed the row as malformed).
+        rest = _PAIR_SEPARATORS_RE.sub("", PAIR_RE.sub("", region))
         if rest:
             raise ValueError(
                 f"{where}: malformed trajectory: {rest[:40]!r} inside '[PT, ...]' is not an (x, y) pair"
