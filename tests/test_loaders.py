@@ -231,7 +231,9 @@ def test_json_list_files_not_read_as_rows_keep_jsons_errors(tmp_path):
         ),
         ('[{"id": 1}] x', r"not valid JSON \(line 1, column 13\): Extra data"),
         ('[{"id": 1},]', r"not valid JSON \(line 1, column 12\)"),
-        ('{"data": [], "data": []}', r"an object gives the key 'data' twice"),
+        # a key given twice in the wrapper object (before: "row 0: an object gives the key 'data' twice")
+        ('{"data": [], "data": [{"id": 1}]}', r"f\.json: the top-level object gives the key 'data' twice"),
+        ('{"v": 1, "data": [], "v": 2}', r"f\.json: the top-level object gives the key 'v' twice"),
         ('{"rows": []}', r"expected a JSON list of rows, got dict"),
         ("7", r"expected a JSON list of rows, got int"),
         ("[]", None),

@@ -209,7 +209,11 @@ def _json_list_rows(text: str, path: Path) -> tuple[list[Any], _RowLines]:
                 raise _NotARowList
             at += 1
             data = dict(pairs)
-            if len(data) != len(pairs) or not isinstance(data.get("data"), list):
+            if len(data) != len(pairs):  # (`json.loads`' hook had named it "row <the rows' count>")
+                seen: set[str] = set()
+                key = next(k for k, _ in pairs if k in seen or seen.add(k))
+                raise _RowError(f"{path}: the top-level object gives the key {key!r} twice")
+            if not isinstance(data.get("data"), list):
                 raise _NotARowList
             rows = data["data"]
         else:
