@@ -1304,6 +1304,87 @@ def test_a_template_that_ends_only_the_whole_chat_with_its_end_of_text_labels_ev
         assert tok.decode(prompt["input_ids"][0]) == rendered
 
 
+# The system message written after the first user message (as templates that fold it into a user turn do), and
+# the messages written last first.
+SYSTEM_SECOND = (
+    "{% for m in messages if m['role'] != 'system' %}{{ m['role'] }}: {{ m['content'] }}\n"
+    "{% if loop.first and messages[0]['role'] == 'system' %}system: {{ messages[0]['content'] }}\n{% endif %}"
+    "{% endfor %}{% if add_generation_prompt %}assistant:{% endif %}"
+)
+REVERSED = "{% for m in messages | reverse %}{{ m['role'] }}: {{ m['content'] }}\n{% endfor %}"
+SYSTEM_CHAT = [
+    {"role": "system", "content": "Limit 30 m/s."},
+    {"role": "user", "content": "Speed 7 m/s, gap 12.5 m."},
+    {"role": "assistant", "content": "Waypoints: (1.5, -0.25). Target 8 m/s."},
+    {"role": "user", "content": "Now 9 m/s?"},
+]
+
+
+def test_a_template_that_writes_the_messages_in_another_order_gets_each_value_under_its_number(tok):
+    """The values followed the messages' order and were placed on the `<number_token>`s in the rendered order: a
+    template writing the system message after the user's ("Speed 30 m/s, gap 7 m" ... "Limit 12.5 m/s") or the
+    messages reversed gave each number another's value, silently. Now they follow the rendering, also with a
+    generation prompt, a prefill, explicit values, and in a batch of chats of different lengths."""
+    proc = DriveCodeProcessor(tokenizer=tok, chat_template=SYSTEM_SECOND)
+
+    def written(enc, row=0):
+        ids, values = enc["input_ids"][row], enc["number_values"][row]
+        return proc.decode(ids, number_values=values, skip_special_tokens=True).replace("\n", " | ")
+
+    enc = proc([SYSTEM_CHAT[:1] + SYSTEM_CHAT[3:], SYSTEM_CHAT], return_tensors="pt", padding=True)
+    assert written(enc, 1) == (
+        "user: Speed 7 m/s, gap 12.5 m. | system: Limit 30 m/s. | assistant: Waypoints: (1.5, -0.25). Target 8 m/s. "
+        "| user: Now 9 m/s? | "
+    )
+    assert written(enc, 0) == "user: Now 9 m/s? | system: Limit 30 m/s. | "
+    pairs = enc["number_pair_ids"][1][enc["input_ids"][1] == proc.number_token_id].tolist()
+    assert pairs == [-1, -1, -1, 0, 0, -1, -1]  # the waypoint's pair moves with its values
+    prompt = proc([SYSTEM_CHAT[:2]], add_generation_prompt=True)
+    assert written(prompt) == "user: Speed 7 m/s, gap 12.5 m. | system: Limit 30 m/s. | assistant:"
+    prefill = proc(
+        [[*SYSTEM_CHAT[:2], {"role": "assistant", "content": "Target 8"}]], continue_final_message=True
+    )
+    assert written(prefill) == "user: Speed 7 m/s, gap 12.5 m. | system: Limit 30 m/s. | assistant: Target 8"
+    explicit = [
+        {"role": m["role"], "content": re.sub(r"\d+(\.\d+)?", NUMBER_TOKEN, m["content"])}
+        for m in SYSTEM_CHAT
+    ]
+    again = proc([explicit[:2]], number_values=[[30.0, 7.0, 12.5]], add_generation_prompt=True)
+    assert written(again) == written(prompt)
+    ids = proc.apply_chat_template(
+        [SYSTEM_CHAT[:2]], tokenize=True, return_dict=True, add_generation_prompt=True
+    )
+    assert ids["number_values"] == prompt["number_values"]
+    reversed_ = proc([SYSTEM_CHAT], chat_template=REVERSED, return_labels=False)
+    assert written(reversed_) == (
+        "user: Now 9 m/s? | assistant: Waypoints: (1.5, -0.25). Target 8 m/s. | user: Speed 7 m/s, gap 12.5 m. | "
+        "system: Limit 30 m/s. | "
+    )
+
+
+@pytest.mark.parametrize(
+    "template, written",
+    [
+        ("{% for m in messages if m['role'] != 'system' %}{{ m['content'] }}\n{% endfor %}", "0 times"),
+        ("{% for m in messages %}{{ m['content'] }}\n{% endfor %}{{ messages[0]['content'] }}", "2 times"),
+    ],
+)
+def test_a_template_that_leaves_out_or_repeats_a_numbered_message_is_refused_naming_it(
+    tok, template, written
+):
+    """A template dropping the system message, or writing it twice, was refused only after tokenisation, asking
+    whether the text held a literal <number_token>. Now the message is named; without numbers there it works."""
+    proc = DriveCodeProcessor(tokenizer=tok, chat_template=template)
+    with pytest.raises(ValueError, match=rf"sample 0: .*turn 0 \(system\) written {written}"):
+        proc(SYSTEM_CHAT[:2], add_generation_prompt=True)
+    enc = proc(
+        [{"role": "system", "content": "Drive safely."}, SYSTEM_CHAT[1]],
+        add_generation_prompt=True,
+        return_tensors="pt",
+    )
+    assert enc["number_values"][enc["input_ids"] == proc.number_token_id].tolist() == [7.0, 12.5]
+
+
 @pytest.mark.parametrize("config", [{}, {"convert_units": True}])
 @pytest.mark.parametrize(
     "text", ["Gap 0.005 m.", "Speed 1.115 m/s.", "Speed 2.675 km/h.", "Throttle 0.45 %.", "Gap 12.5 m."]

@@ -657,6 +657,63 @@ def test_a_template_writing_a_numbered_text_twice_is_refused_naming_the_message(
     assert values[~values.isnan()].tolist() == pytest.approx([12.5, 2.0, 13.1])
 
 
+_PARTS = "{% for p in m['content'] %}{% if p['type'] == 'image' %}<image>{% else %}{{ p['text'] }}{% endif %}{% endfor %}"
+
+
+@pytest.mark.parametrize(
+    "template, want",
+    [
+        (  # the system message last
+            "{% for m in messages if m['role'] != 'system' %}{{ m['role'] }}: " + _PARTS + "\n{% endfor %}"
+            "{% for m in messages if m['role'] == 'system' %}system: " + _PARTS + "\n{% endfor %}",
+            [5.0, 12.5, 6.0, 30.0],
+        ),
+        (  # the content parts reversed
+            "{% for m in messages %}{{ m['role'] }}: "
+            + _PARTS.replace("m['content']", "m['content'] | reverse")
+            + "\n{% endfor %}{% if add_generation_prompt %}assistant:{% endif %}",
+            [30.0, 12.5, 5.0, 6.0],
+        ),
+    ],
+)
+def test_a_template_that_writes_the_numbers_in_another_order_gets_each_value_under_its_number(
+    wrapped, template, want
+):
+    """The values followed the messages' text parts and were placed on the `<number_token>`s in the rendered order:
+    a template writing the system message last or a message's parts reversed gave each number another's value
+    ([30, 5, 12.5, 6] in both), silently. Now they follow the rendering; one that leaves a numbered part out is
+    refused naming it."""
+    *_, processor = wrapped
+    chat = [
+        {"role": "system", "content": [{"type": "text", "text": "Limit 30 m/s."}]},
+        {
+            "role": "user",
+            "content": [
+                {"type": "image"},
+                {"type": "text", "text": "Speed 5 m/s."},
+                {"type": "text", "text": "Gap 12.5 m."},
+            ],
+        },
+        {"role": "assistant", "content": [{"type": "text", "text": "Target 6 m/s."}]},
+    ]
+    processor.chat_template, stock = template, processor.chat_template
+    try:
+        batch = processor(text=[copy.deepcopy(chat)], images=[random_image()], return_labels=False)
+        values = batch["number_values"][0]
+        assert values[batch["input_ids"][0] == processor.number_token_id].tolist() == pytest.approx(want)
+        if "reverse" in template:
+            prompt = processor(text=[chat[:2]], images=[random_image()], add_generation_prompt=True)
+            values = prompt["number_values"][0]
+            assert values[~values.isnan()].tolist() == pytest.approx(want[:3])
+        processor.chat_template = (
+            "{% for m in messages if m['role'] != 'assistant' %}" + _PARTS + "{% endfor %}"
+        )
+        with pytest.raises(ValueError, match=r"sample 0: .*turn 2 \(assistant\) written 0 times"):
+            processor(text=[copy.deepcopy(chat)], images=[random_image()], return_labels=False)
+    finally:
+        processor.chat_template = stock
+
+
 def test_processor_left_pads_numbers_with_their_tokens(wrapped):
     *_, processor = wrapped
     batch = processor(text=_prompts(), images=_images(), add_generation_prompt=True, padding_side="left")

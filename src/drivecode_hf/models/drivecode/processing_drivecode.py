@@ -285,6 +285,46 @@ def _content_start(
     return upto.rfind(content)
 
 
+_NUMBER_MARK = re.compile("\ue004([0-9]+)\ue005")  # (private-use characters, as `_CONTENT_MARK`)
+
+
+def mark_numbers(texts: Sequence[str]) -> list[str]:
+    """`texts` with their `<number_token>`s written as marks of their numbers, 0, 1, ... across the texts."""
+    marked, first = [], 0
+    for text in texts:
+        pieces = text.split(NUMBER_TOKEN)
+        marked.append(
+            "".join(f"{piece}\ue004{first + k}\ue005" for k, piece in enumerate(pieces[:-1])) + pieces[-1]
+        )
+        first += len(pieces) - 1
+    return marked
+
+
+def rendered_number_order(
+    marked: str, full: str, places: Sequence[str], sample: int, owner: str
+) -> list[int] | None:
+    """The numbers of a chat (0, 1, ... in message order; `places[k]` names number k's message) in the order that
+    `full`, the rendered chat, writes their `<number_token>`s, from `marked`, the chat rendered with the numbers
+    marked (`mark_numbers`); the values follow the messages, so a template that writes them in another order (a
+    system message last, content parts reversed) would give each `<number_token>` another's value. None when the
+    order is the messages', or when the template reads the text (`marked`, marks as `<number_token>`, is not
+    `full`). A number written other than once (a message left out or written twice) is a `ValueError` naming it."""
+    order = [int(k) for k in _NUMBER_MARK.findall(marked)]
+    if order == list(range(len(places))) or _NUMBER_MARK.sub(NUMBER_TOKEN, marked) != full:
+        return None
+    if sorted(order) == list(range(len(places))):
+        return order
+    odd = dict.fromkeys(
+        f"{place} written {order.count(k)} times" for k, place in enumerate(places) if order.count(k) != 1
+    )
+    raise ValueError(
+        f"{owner}: sample {sample}: the chat template writes {len(order)} {NUMBER_TOKEN} for the {len(places)} "
+        f"numbers of the messages: it writes a text part holding numbers other than once: {', '.join(odd)}, so "
+        f"the numbers cannot be placed; keep numbers out of that message or pass a chat_template that writes each "
+        f"text part once."
+    )
+
+
 def _without_chat_end(upto: str, full: str, specials: Sequence[str]) -> str:
     """`upto` (the chat rendered up to a turn) without the special tokens that the template writes only after a
     whole chat (Phi-3's `<|endoftext|>` after the last `<|end|>\n`), dropped from its end while `full` does not
@@ -787,6 +827,17 @@ class DriveCodeProcessor(ProcessorMixin):
             )
         return template
 
+    def _render_whole(
+        self, messages: list[dict], add_generation_prompt: bool, continue_final_message: bool, template: str
+    ) -> str:
+        return self.tokenizer.apply_chat_template(
+            messages,
+            tokenize=False,
+            add_generation_prompt=add_generation_prompt,
+            continue_final_message=continue_final_message,
+            chat_template=template,
+        )
+
     def _render_conversation(
         self,
         messages: list[dict],
@@ -804,9 +855,7 @@ class DriveCodeProcessor(ProcessorMixin):
 
         if continue_final_message:
             # The final message left open (a prefill), rendered by the template as transformers renders it.
-            full = self.tokenizer.apply_chat_template(
-                messages, tokenize=False, continue_final_message=True, chat_template=template
-            )
+            full = self._render_whole(messages, False, True, template)
             head, final = messages[:-1], messages[-1]
             spans = self._render_conversation(head, True, sample, chat_template)[1] if head else []
             if final["role"] == "assistant":
@@ -858,6 +907,20 @@ class DriveCodeProcessor(ProcessorMixin):
         text, spans = self._render_conversation(
             out_messages, add_generation_prompt, sample, chat_template, continue_final_message
         )
+        if values:  # (placed in the order the template writes them)
+            contents = mark_numbers([m["content"] for m in out_messages])
+            marked = [{**m, "content": c} for m, c in zip(out_messages, contents)]
+            places = [
+                f"turn {turn} ({m['role']})"
+                for turn, m in enumerate(out_messages)
+                for _ in range(m["content"].count(NUMBER_TOKEN))
+            ]
+            rendered = self._render_whole(
+                marked, add_generation_prompt, continue_final_message, self._chat_template(chat_template)
+            )
+            order = rendered_number_order(rendered, text, places, sample, "DriveCodeProcessor")
+            if order is not None:
+                values, pairs = [values[k] for k in order], [pairs[k] for k in order]
         return text, values, pairs, spans
 
     @keeps_backend_state

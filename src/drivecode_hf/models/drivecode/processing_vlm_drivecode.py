@@ -36,7 +36,9 @@ from .processing_drivecode import (
     final_message_span,
     in_spans,
     keeps_backend_state,
+    mark_numbers,
     refuse_chat_template_inputs,
+    rendered_number_order,
     require_processor_config,
     role_and_content,
 )
@@ -83,6 +85,11 @@ def _open_stored_image(image: Any) -> Any:
 
 def _text_of_message(message: dict) -> str:
     return "".join(part["text"] for part in message["content"] if part["type"] == "text")
+
+
+def _marked(part: dict, marked: Any) -> dict:
+    """A content part, a text part with the next of the `marked` texts (`mark_numbers`)."""
+    return {**part, "text": next(marked)} if part["type"] == "text" else part
 
 
 @functools.cache
@@ -321,16 +328,36 @@ class DriveCodeVLMProcessor(ProcessorMixin):
                 values += vals
                 prs, pair_offset = _shift_pairs(prs, pair_offset)
                 pairs += prs
-        if continue_final_message:
+
+        def whole(msgs: list[dict]) -> str:
+            if not continue_final_message:
+                return self._render(msgs, add_generation_prompt)
             # The final message left open (a prefill), rendered by the VLM's processor as transformers renders it;
             # the assistant turns before it located as below.
-            full = self.vlm_processor.apply_chat_template(
-                messages, tokenize=False, continue_final_message=True, chat_template=self.chat_template
+            return self.vlm_processor.apply_chat_template(
+                msgs, tokenize=False, continue_final_message=True, chat_template=self.chat_template
             )
-            head, final = messages[:-1], messages[-1]
-        else:
-            full = self._render(messages, add_generation_prompt)
-            head, final = messages, None
+
+        full = whole(messages)
+        head, final = (messages[:-1], messages[-1]) if continue_final_message else (messages, None)
+        if values:  # (placed in the order the template writes them)
+            marked = iter(
+                mark_numbers([p["text"] for m in messages for p in m["content"] if p["type"] == "text"])
+            )
+            order = rendered_number_order(
+                whole([{**m, "content": [_marked(p, marked) for p in m["content"]]} for m in messages]),
+                full,
+                [
+                    f"turn {turn} ({m['role']})" + (f" part {k}" if len(m["content"]) > 1 else "")
+                    for turn, m in enumerate(messages)
+                    for k, p in enumerate(m["content"])
+                    for _ in range(p["text"].count(self.number_token) if p["type"] == "text" else 0)
+                ],
+                i,
+                "DriveCodeVLMProcessor",
+            )
+            if order is not None:
+                values, pairs = [values[k] for k in order], [pairs[k] for k in order]
         self._check_numbers_written(full, messages, len(values), i)
         # The text processor's rules (an assistant turn holds text parts only, written one after the other).
         spans = assistant_turn_spans(
