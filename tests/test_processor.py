@@ -1362,6 +1362,24 @@ def test_a_template_that_writes_the_messages_in_another_order_gets_each_value_un
     )
 
 
+def test_a_prompt_renders_with_a_template_whose_earlier_answers_cannot_be_located(tok):
+    """The assistant turns were located in every rendering, labels asked for or not: a prompt for inference (with a
+    generation prompt, or return_labels=False) whose template writes the system message last was refused, "cannot
+    locate the assistant turn", though no labels were to be made. Now only labels need them."""
+    last = "{% for m in messages if m['role'] != 'system' %}{{ m['role'] }}: {{ m['content'] }}\n{% endfor %}"
+    last += "system: {{ messages[0]['content'] }}\n{% if add_generation_prompt %}assistant:{% endif %}"
+    proc = DriveCodeProcessor(tokenizer=tok, chat_template=last)
+    chat = [*SYSTEM_CHAT, {"role": "assistant", "content": "Go."}, {"role": "user", "content": "And now?"}]
+    for options in ({"add_generation_prompt": True}, {"return_labels": False}):
+        enc = proc([chat], **options)
+        assert proc.decode(enc["input_ids"][0], number_values=enc["number_values"][0]).endswith(
+            "And now?\nsystem: Limit 30 m/s.\n"
+            + ("assistant:" if options.get("add_generation_prompt") else "")
+        )
+    with pytest.raises(ValueError, match="turn 2: cannot locate the assistant turn"):
+        proc([chat])
+
+
 @pytest.mark.parametrize(
     "template, written",
     [

@@ -714,6 +714,32 @@ def test_a_template_that_writes_the_numbers_in_another_order_gets_each_value_und
         processor.chat_template = stock
 
 
+def test_a_prompt_renders_with_a_template_whose_earlier_answers_cannot_be_located(wrapped):
+    """As for `DriveCodeProcessor`: a prompt for inference with an earlier answer, rendered by a template that writes
+    the system message last, was refused ("cannot locate the assistant turn") though no labels were to be made."""
+    *_, processor = wrapped
+    texts = "{% for p in m['content'] %}{{ p['text'] }}{% endfor %}"
+    last = "{% for m in messages if m['role'] != 'system' %}{{ m['role'] }}: " + texts + "\n{% endfor %}"
+    last += (
+        "system: {{ messages[0]['content'][0]['text'] }}\n{% if add_generation_prompt %}assistant:{% endif %}"
+    )
+    chat = [
+        {"role": "system", "content": "Limit 30 m/s."},
+        {"role": "user", "content": "Speed 5 m/s?"},
+        {"role": "assistant", "content": "Go."},
+        {"role": "user", "content": "Now?"},
+    ]
+    processor.chat_template, stock = last, processor.chat_template
+    try:
+        batch = processor(text=[chat], add_generation_prompt=True)
+        values = batch["number_values"][0]
+        assert values[~values.isnan()].tolist() == [5.0, 30.0]
+        with pytest.raises(ValueError, match="turn 2: cannot locate the assistant turn"):
+            processor(text=[chat])
+    finally:
+        processor.chat_template = stock
+
+
 def test_processor_left_pads_numbers_with_their_tokens(wrapped):
     *_, processor = wrapped
     batch = processor(text=_prompts(), images=_images(), add_generation_prompt=True, padding_side="left")

@@ -845,7 +845,10 @@ class DriveCodeProcessor(ProcessorMixin):
         sample: int,
         chat_template: str | None = None,
         continue_final_message: bool = False,
+        labels: bool = True,
     ) -> tuple[str, list[tuple[int, int]]]:
+        """-> (the rendered chat, the character spans of its assistant turns: only with `labels`, which need them; a
+        prompt for inference renders with a template whose earlier answers cannot be located)."""
         template = self._chat_template(chat_template)
 
         def render(msgs: list[dict], gen: bool) -> str:
@@ -856,12 +859,16 @@ class DriveCodeProcessor(ProcessorMixin):
         if continue_final_message:
             # The final message left open (a prefill), rendered by the template as transformers renders it.
             full = self._render_whole(messages, False, True, template)
+            if not labels:
+                return full, []
             head, final = messages[:-1], messages[-1]
             spans = self._render_conversation(head, True, sample, chat_template)[1] if head else []
             if final["role"] == "assistant":
                 spans.append(final_message_span(full, final["content"], sample, "DriveCodeProcessor"))
             return full, spans
         full = render(messages, add_generation_prompt)
+        if not labels:
+            return full, []
         return full, assistant_turn_spans(
             messages, full, render, sample, "DriveCodeProcessor", specials=self._special_token_strings()
         )
@@ -876,6 +883,7 @@ class DriveCodeProcessor(ProcessorMixin):
         check_text: bool = True,
         chat_template: str | None = None,
         continue_final_message: bool = False,
+        labels: bool = True,
     ) -> tuple[str, list[float], list[int], list[tuple[int, int]] | None]:
         prompt_ph, answer_ph = NUMBER_MODES[mode].numbers_in, NUMBER_MODES[mode].numbers_out
         if isinstance(sample_input, str):
@@ -905,7 +913,7 @@ class DriveCodeProcessor(ProcessorMixin):
             pairs += prs
             out_messages.append({"role": message["role"], "content": text})
         text, spans = self._render_conversation(
-            out_messages, add_generation_prompt, sample, chat_template, continue_final_message
+            out_messages, add_generation_prompt, sample, chat_template, continue_final_message, labels
         )
         if values:  # (placed in the order the template writes them)
             contents = mark_numbers([m["content"] for m in out_messages])
@@ -1034,6 +1042,7 @@ class DriveCodeProcessor(ProcessorMixin):
             not allow_special_tokens,
             chat_template,
             continue_final_message,
+            return_labels,
         )
         if add_special_tokens is None:
             # Per sample: a plain text gets the tokenizer's special tokens, a conversation not (its template
@@ -1215,6 +1224,7 @@ class DriveCodeProcessor(ProcessorMixin):
         check_text: bool,
         chat_template: str | None = None,
         continue_final_message: bool = False,
+        labels: bool = True,
     ) -> tuple[list[str], list[list[float]], list[list[int]], list]:
         """[`_prepare`] on each sample -> (texts, values, pair ids, assistant spans), values checked for float32."""
         texts, values, pairs, spans = [], [], [], []
@@ -1229,6 +1239,7 @@ class DriveCodeProcessor(ProcessorMixin):
                 check_text,
                 chat_template,
                 continue_final_message,
+                labels,
             )
             for j, value in enumerate(v):
                 if not abs(value) <= FLOAT32_MAX:  # e.g. z-score with a tiny std

@@ -304,8 +304,10 @@ class DriveCodeVLMProcessor(ProcessorMixin):
         i: int,
         check_text: bool,
         continue_final_message: bool = False,
+        labels: bool = True,
     ) -> tuple[str, list[float], list[int], list[tuple[int, int]], list]:
-        """-> (rendered text, values, pair ids, assistant character spans, inline images)."""
+        """-> (rendered text, values, pair ids, assistant character spans (only with `labels`, which need them),
+        inline images)."""
         prompt_ph, answer_ph = NUMBER_MODES[mode].numbers_in, NUMBER_MODES[mode].numbers_out
         messages = self._to_messages(conversation, i, check_text)
         texts = [p for m in messages for p in m["content"] if p["type"] == "text"]
@@ -359,6 +361,8 @@ class DriveCodeVLMProcessor(ProcessorMixin):
             if order is not None:
                 values, pairs = [values[k] for k in order], [pairs[k] for k in order]
         self._check_numbers_written(full, messages, len(values), i)
+        if not labels:
+            return full, values, pairs, [], images
         # The text processor's rules (an assistant turn holds text parts only, written one after the other).
         spans = assistant_turn_spans(
             head,
@@ -628,6 +632,7 @@ class DriveCodeVLMProcessor(ProcessorMixin):
                     i,
                     check_text=not allow_special_tokens,
                     continue_final_message=continue_final_message,
+                    labels=return_labels,
                 )
             rendered.append(t)
             values.append(v)
