@@ -115,6 +115,19 @@ def test_a_number_or_pair_that_cannot_be_read_fails_its_field_instead_of_reading
     assert field in parsed.failed_fields and getattr(parsed, field) is None, parsed
 
 
+@pytest.mark.parametrize("blank", ["\r\n", "\u00a0", "\u2009", "\u3000", "\x0b", "\x0c"])
+def test_any_blank_between_waypoint_pairs_is_read(blank):
+    # Only " ", "\t" and "\n" passed between the pairs ("unreadable text between the pairs ('\\r')"), though the
+    # pairs themselves read any blank; other text there still fails the field.
+    text = format_answer(TARGETS)
+    assert "), (" in text
+    parsed = parse_answer(text.replace("), (", f"),{blank}("))
+    assert parsed.waypoints == parse_answer(text).waypoints and "waypoints" not in parsed.failed_fields, (
+        parsed
+    )
+    assert "waypoints" in parse_answer(text.replace("), (", "), x (", 1)).failed_fields
+
+
 def test_units_convert_and_labels_are_words():
     parsed = parse_answer(
         format_answer(TARGETS).replace("23.41 m/s", "72 km/h").replace("-0.52 degrees", "0.02 rad")

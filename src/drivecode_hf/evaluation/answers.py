@@ -63,6 +63,7 @@ _LABELS = {
     "justification": r"justification",
 }
 _LABEL_RE = {name: re.compile(rf"\b(?:{label})\s*:", re.IGNORECASE) for name, label in _LABELS.items()}
+_SEPARATORS_AT_ENDS = re.compile(r"^[\s,.;]+|[\s,.;]+$")
 _ANY_LABEL_RE = re.compile(rf"\b(?:{'|'.join(_LABELS.values())})\s*:", re.IGNORECASE)
 # A scalar field's number and unit (`SCALAR_RE`; `SCALAR_WHOLE_RE` where the text is known to be whole), and what
 # may not follow it (`RUNS_ON_RE`: "5-6 km/h" had read 5 m/s), are the loaders' too (`answer_text`). Its unit is
@@ -263,7 +264,8 @@ def _parse_fields(text: str, n_waypoints: int, complete: bool) -> tuple[ParsedAn
         errors["waypoints"] = "waypoints: missing"
     else:
         pairs = [(float(x), float(y)) for x, y in PAIR_RE.findall(field_text)]
-        rest = PAIR_RE.sub("", field_text).strip(" \t\n,.;")
+        # (any blank between the pairs, as within them: a "\r\n" line end or a no-break space failed the field)
+        rest = _SEPARATORS_AT_ENDS.sub("", PAIR_RE.sub("", field_text))
         if rest:  # a pair that is not one, e.g. "(15.0 0.2)" or "(nan, 0.2)": the points after it would shift
             errors["waypoints"] = f"waypoints: unreadable text between the pairs ({rest[:30]!r})"
         elif len(pairs) != n_waypoints:
