@@ -529,3 +529,110 @@ def test_vlm_collator_refuses_a_training_row_with_nothing_to_train_on(tmp_path):
     # Questions only, for an evaluation scored on generated answers (as `drivecode train`'s held-out rows):
     batch = DriveCodeVLMCollator(processor, require_answers=False)(rows[1:])
     assert (batch["labels"] == -100).all()
+
+
+def _spoil_state(checkpoint):
+    (checkpoint / "trainer_state.json").unlink()
+
+
+def _spoil_weights(checkpoint):
+    (checkpoint / "model.safetensors").unlink()
+
+
+def _halve(name):
+    def spoil(checkpoint):
+        data = (checkpoint / name).read_bytes()
+        (checkpoint / name).write_bytes(data[: len(data) // 2])
+
+    return spoil
+
+
+def _train_arm_run(setup, out, max_steps, **kwargs):
+    from drivecode_hf.training.experiment import TrainSettings, train_arm
+
+    processor, model, features = setup
+    model = copy.deepcopy(model)
+    settings = TrainSettings(max_steps=max_steps, batch_size=2, logging_steps=1, save_steps=kwargs.pop("save_steps", 2),
+                             save_total_limit=kwargs.pop("save_total_limit", None))  # fmt: skip
+    train_arm(model, processor, features, settings, out, progress=False, **kwargs)
+    return model
+
+
+@pytest.mark.parametrize(
+    "spoil, why",
+    [
+        (_spoil_state, "no readable trainer_state.json"),
+        (_spoil_weights, "no model weights"),
+        (_halve("model.safetensors"), "model.safetensors is cut short"),
+        (_halve("optimizer.pt"), "optimizer.pt is cut short"),
+    ],
+)
+def test_resume_from_the_last_checkpoint_skips_one_cut_short_while_saving(setup, tmp_path, spoil, why):
+    """Before, `train_arm(resume_from_checkpoint=True)` took the highest checkpoint-N, whole or not (the Trainer's
+    `get_last_checkpoint`): a save cut short stopped the resume with a FileNotFoundError on its trainer_state.json,
+    a safetensors or torch.load error. Now it goes on from the newest complete one, with a warning naming the folder
+    skipped and why, and leaves that folder there: as far as the run not interrupted, to the same weights."""
+    whole = _train_arm_run(setup, tmp_path / "whole", 4).state_dict()
+    _train_arm_run(setup, tmp_path / "cut", 4)
+    cut = tmp_path / "cut" / "checkpoint-4"
+    spoil(cut)
+    with pytest.warns(UserWarning, match="cut short while saving") as caught:
+        resumed = _train_arm_run(setup, tmp_path / "cut", 4, resume_from_checkpoint=True)
+    message = str(caught[0].message)
+    assert f"skipping {cut}" in message and why in message and str(cut.parent / "checkpoint-2") in message
+    assert all(torch.equal(value, resumed.state_dict()[key]) for key, value in whole.items())
+    assert cut.is_dir()
+
+
+def test_resume_from_a_checkpoint_cut_short_names_what_it_lacks_and_the_one_to_resume_from(setup, tmp_path):
+    from drivecode_hf.training.experiment import TrainSettings, train_arm
+
+    _train_arm_run(setup, tmp_path, 4)
+    _spoil_state(tmp_path / "checkpoint-4")
+    older = str(tmp_path / "checkpoint-2")
+    with pytest.raises(ValueError) as raised:
+        _train_arm_run(setup, tmp_path, 4, resume_from_checkpoint=str(tmp_path / "checkpoint-4"))
+    message = str(raised.value)
+    assert f"{tmp_path / 'checkpoint-4'} cannot be resumed from: no readable trainer_state.json" in message
+    assert f"resume_from_checkpoint={older!r}" in message
+    assert (tmp_path / "checkpoint-4").is_dir()
+    processor, model, features = setup
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(
+        ValueError, match="no checkpoint-N folder: checkpoints are saved every TrainSettings.save_steps"
+    ):
+        train_arm(copy.deepcopy(model), processor, features, TrainSettings(max_steps=1), empty, progress=False,
+                  resume_from_checkpoint=True)  # fmt: skip
+
+
+def test_the_rotation_keeps_a_complete_checkpoint_beside_one_cut_short(setup, tmp_path, monkeypatch):
+    """Resumed from checkpoint-2 beside a cut-short checkpoint-8 with `save_total_limit=1`: the Trainer's rotation,
+    ordering by step number (where the folders' mtimes lie within a second: fast saves, a file system with coarse or
+    fake mtimes), kept checkpoint-8 as the newest and deleted checkpoint-2 and each checkpoint it saved: killed
+    then, nothing was left to resume from. Now cut-short folders are neither counted nor deleted."""
+    import shutil
+
+    import transformers.trainer_utils
+    from transformers import TrainerCallback
+
+    _train_arm_run(setup, tmp_path, 2)
+    shutil.copytree(tmp_path / "checkpoint-2", tmp_path / "checkpoint-8")
+    _spoil_state(tmp_path / "checkpoint-8")
+    order = transformers.trainer_utils.sort_checkpoints
+
+    def by_step(output_dir, checkpoint_prefix="checkpoint", use_mtime=False, best_model_checkpoint=None):
+        return order(output_dir, checkpoint_prefix, False, best_model_checkpoint)
+
+    monkeypatch.setattr(transformers.trainer_utils, "sort_checkpoints", by_step)
+
+    class KilledAfterSave(TrainerCallback):
+        def on_save(self, args, state, control, **kwargs):
+            if state.global_step == 4:
+                raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        _train_arm_run(setup, tmp_path, 8, save_steps=1, save_total_limit=1, callbacks=[KilledAfterSave()],
+                       resume_from_checkpoint=str(tmp_path / "checkpoint-2"))  # fmt: skip
+    assert sorted(p.name for p in tmp_path.glob("checkpoint-*")) == ["checkpoint-4", "checkpoint-8"]
+    assert (tmp_path / "checkpoint-4" / "trainer_state.json").is_file()

@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import math
 import time
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,7 +21,6 @@ import torch
 from tqdm.auto import tqdm
 from transformers import LlamaConfig, PreTrainedTokenizerBase, TrainerCallback, TrainingArguments
 from transformers.trainer_callback import PrinterCallback
-from transformers.trainer_utils import get_last_checkpoint
 
 from ..evaluation.answers import ParsedAnswer, combine_turn_answers, scored_turns
 from ..models.drivecode.collator_drivecode import DriveCodeDataCollator
@@ -28,7 +28,14 @@ from ..models.drivecode.configuration_drivecode import NUMBER_MODES, DriveCodeCo
 from ..models.drivecode.modeling_drivecode import DriveCodeForCausalLM
 from ..models.drivecode.processing_drivecode import DriveCodeProcessor
 from .tokenizer import train_driving_tokenizer
-from .trainer import DriveCodeTrainer, check_labelled, is_peft_model, load_full_checkpoint
+from .trainer import (
+    DriveCodeTrainer,
+    check_labelled,
+    checkpoint_problem,
+    is_peft_model,
+    last_complete_checkpoint,
+    load_full_checkpoint,
+)
 
 # Arms whose `<number_token>` carries a value (in or out) see normalised values: the paper's Table A1, and a small
 # CPU prototype where raw 0-48 m/s values made the farthest waypoint worse than text. The `text` arm writes digits.
@@ -286,7 +293,8 @@ def train_arm(
     `features` / `eval_features`: lists of feature dicts (`encode_samples`) or `datasets.Dataset`s
     (`training.trainer.encode_dataset`). With `settings.eval_steps > 0`, `eval_features` give `eval_loss` and
     `generation_samples` the paper's metrics on generated answers at each evaluation. `resume_from_checkpoint`
-    (a checkpoint folder, or True for the last one under `output_dir`) continues an interrupted run; from a
+    (a checkpoint folder, or True for the newest complete one under `output_dir`, skipping with a warning, and
+    leaving there, any newer one cut short while saving: `_resume_checkpoint`) continues an interrupted run; from a
     checkpoint that has reached `settings.max_steps` it trains nothing and loads that checkpoint's model
     (`load_finished_checkpoint`).
     `data_collator` replaces the default `DriveCodeDataCollator` (e.g. `DriveCodeVLMCollator` on raw image rows).
@@ -309,8 +317,10 @@ def train_arm(
     )
     if not progress:  # without a progress bar, Trainer prints raw log dicts; the callbacks report instead
         trainer.remove_callback(PrinterCallback)
-    checkpoint = (
-        get_last_checkpoint(str(output_dir)) if resume_from_checkpoint is True else resume_from_checkpoint
+    checkpoint = _resume_checkpoint(
+        resume_from_checkpoint,
+        output_dir,
+        weights=not (trainer.is_deepspeed_enabled or trainer.is_fsdp_enabled),
     )
     reached = _checkpoint_step(checkpoint) if checkpoint else 0
     if reached > settings.max_steps:
@@ -326,9 +336,54 @@ def train_arm(
                 "loaded from the checkpoint without training (its weights may be sharded or 16-bit)"
             )
         return load_finished_checkpoint(model, checkpoint)
-    trainer.train(resume_from_checkpoint=resume_from_checkpoint)
+    trainer.train(resume_from_checkpoint=checkpoint)
     model.eval()
     return trainer.state.log_history
+
+
+def _resume_checkpoint(resume: str | Path | bool | None, output_dir: str | Path, weights: bool) -> str | None:
+    """The checkpoint `train_arm` resumes from (None: none). `True`: the newest complete one under `output_dir`,
+    with a warning naming each newer one cut short while saving (`checkpoint_problem`), left as it is: the run
+    goes on as it would have from there. A folder named: it, or a ValueError naming what it lacks and the newest
+    complete checkpoint beside it. (The Trainer's `get_last_checkpoint` takes the highest step number, whole or not:
+    a save cut short stopped the resume with a bare FileNotFoundError on its trainer_state.json, or an error of
+    safetensors or torch.load.)"""
+    if resume is None or resume is False:
+        return None
+    if resume is True:
+        found, skipped = (
+            last_complete_checkpoint(output_dir, weights) if Path(output_dir).is_dir() else (None, [])
+        )
+        cut = "; ".join(f"{path} ({why})" for path, why in skipped)
+        if found is None:
+            raise ValueError(
+                f"train_arm: resume_from_checkpoint=True, but no complete checkpoint under {output_dir}"
+                + (f": cut short while saving: {cut}" if skipped else " (no checkpoint-N folder: checkpoints are "
+                   "saved every TrainSettings.save_steps steps, none with save_steps=0)")
+                + "; start without resume_from_checkpoint"
+            )  # fmt: skip
+        for path, why in skipped:
+            warnings.warn(
+                f"train_arm: skipping {path}, cut short while saving ({why}); resuming from {found}, the newest "
+                "complete checkpoint (the steps since are trained again; the folder is left as it is, but for a "
+                "save of this run at its step, which replaces it)",
+                stacklevel=3,
+            )
+        return found
+    path = str(resume)
+    if not Path(path).is_dir():
+        raise ValueError(
+            f"train_arm: resume_from_checkpoint={path!r} is not a folder (a checkpoint-N folder)"
+        )
+    problem = checkpoint_problem(path, weights)
+    if problem is not None:
+        parent = Path(path).resolve().parent
+        older, _ = last_complete_checkpoint(parent, weights)
+        then = (f"resume from {older!r}, the newest complete checkpoint beside it "
+                f"(train_arm(..., resume_from_checkpoint={older!r}), or resume_from_checkpoint=True to take it)"
+                if older else "there is no complete checkpoint beside it: start without resume_from_checkpoint")  # fmt: skip
+        raise ValueError(f"train_arm: {path} cannot be resumed from: {problem} (a save cut short); {then}")
+    return path
 
 
 def _checkpoint_step(checkpoint: str | Path) -> int:

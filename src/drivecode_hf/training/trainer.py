@@ -47,6 +47,9 @@ Building models, processors and settings lives in `experiment.py`; metric defini
   (`load_full_checkpoint`), as `save_pretrained` wrote them: the Trainer's own loading matched the file's keys to
   the modules' as they are, and loaded none of a LLaVA-NeXT VLM's (saved under other names). A PEFT model's
   adapters are the Trainer's to load.
+* `save_total_limit` rotates the complete checkpoints only (`checkpoint_problem`): one cut short while saving is
+  neither counted nor deleted (the Trainer's, ordering by step number where the mtimes lie within a second, kept a
+  cut-short checkpoint as the newest and deleted the complete ones, each new one right after its save).
 * An arm that never runs its number projector or head (`unused_number_modules`: `text`, `xval`, `variant`,
   `variant2`) trains under DDP with `ddp_find_unused_parameters=True` unless the arguments say otherwise (the
   Trainer turns the search off with activation checkpointing, and DDP then fails at the second step).
@@ -75,9 +78,13 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
+import shutil
 import warnings
+import zipfile
 from collections import defaultdict
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -210,6 +217,86 @@ def load_full_checkpoint(model: torch.nn.Module, checkpoint: str | os.PathLike) 
     out), which a plain `load_state_dict` of the file would not match."""
     saved = type(model).from_pretrained(checkpoint)
     model.load_state_dict(saved.state_dict())
+
+
+# The files a Trainer checkpoint's model may be in (a PEFT model's adapters; `model.safetensors` or its shards).
+_WEIGHT_FILES = ("model.safetensors", "model.safetensors.index.json", "pytorch_model.bin", "pytorch_model.bin.index.json",
+                 "adapter_model.safetensors", "adapter_model.bin")  # fmt: skip
+# The `torch.save` files a checkpoint may hold beside its model (zip archives: a cut-short one has no end record).
+_STATE_FILES = ("optimizer.pt", "scheduler.pt", "scaler.pt", "rng_state.pth")
+
+
+def _safetensors_problem(path: str) -> str | None:
+    """Why a `.safetensors` file is not whole (its header unreadable, or the file shorter or longer than the tensors
+    its header lists), or None."""
+    try:
+        size = os.path.getsize(path)
+        with open(path, "rb") as handle:
+            head = handle.read(8)
+            length = int.from_bytes(head, "little") if len(head) == 8 else -1
+            if not 0 < length <= size - 8:
+                return f"{os.path.basename(path)} is cut short ({size} bytes, no whole header)"
+            header = json.loads(handle.read(length))
+        end = max((t["data_offsets"][1] for k, t in header.items() if k != "__metadata__"), default=0)
+    except (OSError, ValueError, TypeError, KeyError, IndexError) as err:
+        return f"{os.path.basename(path)} cannot be read ({err})"
+    if size != 8 + length + end:
+        return (
+            f"{os.path.basename(path)} is cut short ({size} bytes of the {8 + length + end} its header lists)"
+        )
+    return None
+
+
+def checkpoint_problem(checkpoint: str | os.PathLike, weights: bool = True) -> str | None:
+    """Why a Trainer checkpoint folder cannot be resumed from, or None: a save cut short (killed, a full disk, a lost
+    machine) leaves no readable trainer_state.json (the Trainer writes it last), a safetensors file or an optimiser,
+    scheduler or RNG state shorter than it should be, or (with `weights`) no model or adapter weights; checked from
+    the files' headers, in milliseconds. `weights=False` for DeepSpeed or FSDP checkpoints, whose model may be in
+    their own folders only."""
+    folder = os.fspath(checkpoint)
+    try:
+        with open(os.path.join(folder, "trainer_state.json"), encoding="utf-8") as handle:
+            state = json.load(handle)
+        if not isinstance(state, dict):
+            raise ValueError("not a JSON object")
+    except (OSError, ValueError) as err:
+        return "no readable trainer_state.json" + ("" if isinstance(err, FileNotFoundError) else f" ({err})")
+    names = set(os.listdir(folder))
+    subfolders = [os.path.join(folder, n) for n in sorted(names) if os.path.isdir(os.path.join(folder, n))]
+    if weights and not names & set(_WEIGHT_FILES):
+        # (several PEFT adapters are saved each in a folder of its own)
+        if not any(os.path.isfile(os.path.join(sub, n)) for sub in subfolders for n in _WEIGHT_FILES):
+            return f"no model weights ({' / '.join(_WEIGHT_FILES[:2])})"
+    for name in sorted(names):
+        path = os.path.join(folder, name)
+        if name.endswith(".safetensors") and os.path.isfile(path):
+            problem = _safetensors_problem(path)
+            if problem:
+                return problem
+        if (name in _STATE_FILES or (name.startswith("rng_state_") and name.endswith(".pth"))) and not (
+            zipfile.is_zipfile(path)
+        ):
+            return f"{name} is cut short (not a whole torch.save archive)"
+    return None
+
+
+def last_complete_checkpoint(
+    folder: str | os.PathLike, weights: bool = True
+) -> tuple[str | None, list[tuple[str, str]]]:
+    """The newest `checkpoint-N` under `folder` that `checkpoint_problem` finds whole (None: none), and the newer
+    ones it skipped, newest first, each with why (a save cut short)."""
+    folder = os.fspath(folder)
+    numbered = [n for n in os.listdir(folder) if re.fullmatch(r"checkpoint-[0-9]+", n)]
+    skipped = []
+    for name in sorted(numbered, key=lambda n: int(n.split("-")[1]), reverse=True):
+        path = os.path.join(folder, name)
+        if not os.path.isdir(path):
+            continue
+        problem = checkpoint_problem(path, weights=weights)
+        if problem is None:
+            return path, skipped
+        skipped.append((path, problem))
+    return None, skipped
 
 
 def unused_number_modules(model: Any) -> list[str]:
@@ -407,10 +494,48 @@ class DriveCodeTrainer(Trainer):
             "windows": self._train_windows,
             "parts": parts,
         }
+        limit = self.args.save_total_limit
+        self.args.save_total_limit = None  # (the parent's rotation off: `_rotate_checkpoints` instead)
         try:
             super()._save_checkpoint(model, trial)
         finally:
             self._saved_log_window = None
+            self.args.save_total_limit = limit
+        if self.args.should_save:
+            self._rotate_checkpoints(self._get_output_dir(trial=trial))
+
+    def _rotate_checkpoints(self, run_dir: str) -> None:
+        """The Trainer's rotation (`save_total_limit`: transformers' `rotate_checkpoints`, the newest and the best
+        kept), over the complete checkpoints only: one cut short while saving (`checkpoint_problem`) is neither
+        counted nor deleted. The Trainer counted it and, ordering by step number (where the folders' mtimes lie
+        within a second: fast saves, a file system with coarse or fake mtimes), kept a cut-short checkpoint-8 as the
+        newest: a run resumed from checkpoint-2 with `save_total_limit=1` deleted checkpoint-2 and each checkpoint it
+        saved, and left nothing to resume from."""
+        from transformers.trainer_utils import sort_checkpoints
+
+        limit = self.args.save_total_limit
+        if limit is None or limit <= 0:
+            return
+        weights = not (self.is_deepspeed_enabled or self.is_fsdp_enabled)
+        # (The one this save wrote counts as whole: under DDP the other processes may still be writing their RNG
+        # states into it.)
+        saved = str(Path(run_dir) / f"checkpoint-{self.state.global_step}")
+        ordered = sort_checkpoints(run_dir, use_mtime=True)
+        complete = [
+            path for path in ordered if path == saved or checkpoint_problem(path, weights=weights) is None
+        ]
+        if len(complete) <= limit:
+            return
+        protected = {complete[-1], saved}
+        if self.state.best_model_checkpoint is not None:
+            protected.add(str(Path(self.state.best_model_checkpoint)))
+        remaining = len(complete)
+        for path in complete:
+            if remaining <= max(limit, len(protected)):
+                break
+            if path not in protected:
+                shutil.rmtree(path, ignore_errors=True)
+                remaining -= 1
 
     def _save_optimizer_and_scheduler(self, output_dir: str) -> None:
         """The parent's, and the log window `_save_checkpoint` took (before the Trainer's state, which it writes
