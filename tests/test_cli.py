@@ -305,7 +305,7 @@ def test_resume_skips_a_checkpoint_cut_short_and_refuses_another_run(trained, da
     assert "is not the data the run in" in line and "train.json differs" in line
     assert main(argv) == 0
     assert (
-        "checkpoint-4 was cut short (no readable trainer_state.json): deleted it, going on from checkpoint-2"
+        "checkpoint-4 was cut short (no readable trainer_state.json): left it as it is, going on from checkpoint-2"
         in capsys.readouterr().out
     )
     resumed = load_file(run / "model.safetensors")
@@ -568,12 +568,13 @@ def test_eval_metrics_in_a_run_folder_are_moved_aside_by_the_run_that_replaces_i
     assert (run / "metrics.old-model.json").read_bytes() == measured
 
 
-def test_resume_deletes_a_checkpoint_cut_short_that_the_rotation_would_keep(trained, data_dir, tmp_path,
-                                                                            monkeypatch, capsys):  # fmt: skip
+def test_resume_keeps_a_checkpoint_cut_short_and_the_rotation_keeps_a_complete_one(trained, data_dir, tmp_path,
+                                                                                  monkeypatch, capsys):  # fmt: skip
     # A run extended to 8 steps was killed while saving step 8; it goes on from checkpoint-4, keeping one
     # checkpoint, and is killed again right after its next save (step 6). Before, the cut-short checkpoint-8 was
     # left there: the Trainer's rotation (by step number) kept it as the most recent and deleted the complete
-    # checkpoint-4 and checkpoint-6, so that nothing was left to resume from.
+    # checkpoint-4 and checkpoint-6, so that nothing was left to resume from. Then it was deleted (with any whole
+    # weights in it); now it is left as it is, and the rotation counts the complete checkpoints only.
     import shutil
 
     import transformers.trainer
@@ -609,9 +610,11 @@ def test_resume_deletes_a_checkpoint_cut_short_that_the_rotation_would_keep(trai
     argv = ["train", "--data", str(data_dir), "--output", str(run), "--resume", "--max-steps", "8",
             "--save-total-limit", "1"]  # fmt: skip
     assert main(argv) == 130
-    assert _last_complete_checkpoint(run / "trainer") == (run / "trainer" / "checkpoint-6", [])
+    cut = (run / "trainer" / "checkpoint-8", "no readable trainer_state.json")
+    assert _last_complete_checkpoint(run / "trainer") == (run / "trainer" / "checkpoint-6", [cut])
+    assert not (run / "trainer" / "checkpoint-4").exists()  # (rotated: one complete checkpoint kept)
     assert (
-        "checkpoint-8 was cut short (no readable trainer_state.json): deleted it, going on from checkpoint-4"
+        "checkpoint-8 was cut short (no readable trainer_state.json): left it as it is, going on from checkpoint-4"
         in capsys.readouterr().out
     )
 

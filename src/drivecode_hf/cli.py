@@ -342,21 +342,18 @@ def _folder_digests(args: argparse.Namespace) -> dict[str, dict[str, str]]:
     }
 
 
-def _last_complete_checkpoint(trainer_dir: Path) -> tuple[Path | None, list[Path]]:
-    """The newest `checkpoint-N` whose trainer_state.json (the Trainer writes it last) reads, and the newer ones
-    cut short (an interrupt while saving), newest first."""
-    numbered = [p for p in trainer_dir.glob("checkpoint-*") if p.is_dir() and p.name[11:].isdigit()]
-    cut_short = []
-    for path in sorted(numbered, key=lambda p: int(p.name[11:]), reverse=True):
-        try:
-            json.loads((path / "trainer_state.json").read_text())
-            return path, cut_short
-        except (OSError, ValueError):
-            cut_short.append(path)
-    return None, cut_short
+def _last_complete_checkpoint(trainer_dir: Path) -> tuple[Path | None, list[tuple[Path, str]]]:
+    """The newest complete `checkpoint-N` (`training.trainer.checkpoint_problem`: a readable trainer_state.json,
+    which the Trainer writes last, and no file shorter than it should be), and the newer ones cut short (an
+    interrupt while saving), newest first, each with what it lacks. (Model weights are not asked for: a DeepSpeed or
+    FSDP checkpoint may keep them in folders of its own.)"""
+    from .training.trainer import last_complete_checkpoint
+
+    found, skipped = last_complete_checkpoint(trainer_dir, weights=False)
+    return (Path(found) if found else None), [(Path(path), why) for path, why in skipped]
 
 
-def _check_resume(out: Path, args: argparse.Namespace, digests: dict) -> tuple[Path, list[Path]]:
+def _check_resume(out: Path, args: argparse.Namespace, digests: dict) -> tuple[Path, list[tuple[Path, str]]]:
     """The checkpoint `--resume` continues from and the newer ones cut short, after checking that this run is the
     one that was interrupted (`digests`: this run's `data_sha256` and `folder_sha256`)."""
     record = _read_train_record(out, "--resume needs the arguments and data digest it records")
@@ -404,7 +401,7 @@ def _check_resume(out: Path, args: argparse.Namespace, digests: dict) -> tuple[P
     trainer_dir = out / "trainer"
     checkpoint, cut_short = _last_complete_checkpoint(trainer_dir) if trainer_dir.is_dir() else (None, [])
     if checkpoint is None:
-        shortened = f"; {', '.join(p.name for p in cut_short)} cut short (no readable trainer_state.json)"
+        shortened = "; cut short: " + ", ".join(f"{path.name} ({why})" for path, why in cut_short)
         raise CLIError(
             f"--resume: no complete checkpoint under {trainer_dir} (checkpoints are saved every --save-steps "
             f"steps{shortened if cut_short else ''})"
@@ -507,7 +504,9 @@ def _runs_left_aside(out: Path) -> list[Path]:
     )
 
 
-def _check_train_record(out: Path, args: argparse.Namespace, digests: dict) -> tuple[Path | None, list[Path]]:
+def _check_train_record(
+    out: Path, args: argparse.Namespace, digests: dict
+) -> tuple[Path | None, list[tuple[Path, str]]]:
     """The checkpoint to resume from (None: a new run) and the newer ones cut short, once the record of the run in
     `out` allows this one. Called with the lock held: a run that finished since this one started is then refused,
     not replaced."""
@@ -540,18 +539,15 @@ def _schedules_text(spans: list[dict], total: int) -> str:
     return f" (steps {', '.join(parts)}: resumed with another --max-steps)"
 
 
-def _remove_cut_short(cut_short: list[Path], checkpoint: Path) -> None:
-    """Delete the checkpoints newer than `checkpoint` that were cut short while saving. Left there, the Trainer's
-    rotation (`--save-total-limit`, by step number) would keep them as the most recent and delete the complete ones,
-    each new one right after its save: killed again, the run would have nothing to resume from. Not renamed out of
-    the way: with no trainer_state.json (written last) nothing in them can be trusted, the resumed run saves those
-    steps again, and a renamed copy would be outside the rotation, piling up with every interruption."""
-    import shutil
-
-    for path in cut_short:
-        shutil.rmtree(path)
-        print(f"--resume: {path.name} was cut short (no readable trainer_state.json): deleted it, going on from "
-              f"{checkpoint.name}")  # fmt: skip
+def _report_cut_short(cut_short: list[tuple[Path, str]], checkpoint: Path) -> None:
+    """Say which checkpoints newer than `checkpoint` were cut short while saving, and that they are left as they
+    are (the steps since `checkpoint` are trained again; a save at one's step replaces it). Before, they were
+    deleted, with any whole weights in them, so that the Trainer's rotation would not keep them as the newest: the
+    rotation now counts complete checkpoints only (`DriveCodeTrainer._rotate_checkpoints`)."""
+    for path, why in cut_short:
+        print(
+            f"--resume: {path.name} was cut short ({why}): left it as it is, going on from {checkpoint.name}"
+        )
 
 
 def _read_train_record(out: Path, why: str) -> dict:
@@ -959,7 +955,7 @@ def _cmd_train(args: argparse.Namespace, given: set[str] | None = None) -> int:
                 else:
                     path.unlink()
         if cut_short:
-            _remove_cut_short(cut_short, checkpoint)
+            _report_cut_short(cut_short, checkpoint)
         _train_record(out, args, "running", **digests, prompt_frames=prompt_frames, **schedules)
     initial_digest = _param_digest(model) if args.write_param_digest else None
     if checkpoint is not None and _checkpoint_step(checkpoint) == args.max_steps and rank == 0:
