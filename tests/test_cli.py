@@ -312,6 +312,32 @@ def test_resume_skips_a_checkpoint_cut_short_and_refuses_another_run(trained, da
     assert all((full[k] == resumed[k]).all() for k in full)  # resumed from checkpoint-2, as far as before
 
 
+def test_resume_goes_on_from_before_a_checkpoint_whose_weights_were_cut_short(
+    trained, data_dir, tmp_path, capsys
+):
+    # Before, only a missing trainer_state.json counted as cut short: a checkpoint-4 whose model.safetensors lost its
+    # second half (written back after its trainer_state.json: a machine lost before the disk had it all) stopped
+    # --resume with safetensors' "incomplete metadata, file not fully covered".
+    import shutil
+
+    from safetensors.torch import load_file
+
+    full = load_file(trained / "model.safetensors")
+    run = tmp_path / "run"
+    shutil.copytree(trained, run)
+    weights = _as_killed(run, after=4) / "trainer" / "checkpoint-4" / "model.safetensors"
+    data = weights.read_bytes()
+    weights.write_bytes(data[: len(data) // 2])
+    argv = ["train", "--data", str(data_dir), "--output", str(run), "--resume"]
+    assert main(argv) == 0
+    assert (
+        f"checkpoint-4 was cut short (model.safetensors is cut short ({len(data) // 2} bytes of the {len(data)} its "
+        "header lists)): left it as it is, going on from checkpoint-2" in capsys.readouterr().out
+    )
+    resumed = load_file(run / "model.safetensors")
+    assert all((full[k] == resumed[k]).all() for k in full)
+
+
 def test_resume_reads_only_the_split_files_of_the_data_folder(trained, data_dir, tmp_path, capsys):
     # Before, every top-level JSON file of --data was hashed into the record: a user's notes.json put beside the
     # split files afterwards (which training never reads) refused the resume as "its split files differ".
