@@ -636,3 +636,30 @@ def test_the_rotation_keeps_a_complete_checkpoint_beside_one_cut_short(setup, tm
                        resume_from_checkpoint=str(tmp_path / "checkpoint-2"))  # fmt: skip
     assert sorted(p.name for p in tmp_path.glob("checkpoint-*")) == ["checkpoint-4", "checkpoint-8"]
     assert (tmp_path / "checkpoint-4" / "trainer_state.json").is_file()
+
+
+def test_the_trainers_own_resume_from_the_last_checkpoint_skips_one_cut_short(setup, tmp_path):
+    """`DriveCodeTrainer.train(resume_from_checkpoint=True)` took the parent's `get_last_checkpoint` (the highest
+    checkpoint-N, whole or not): a FileNotFoundError on the cut-short folder's trainer_state.json."""
+    processor, model, features = setup
+    collator = DriveCodeDataCollator(pad_token_id=processor.tokenizer.pad_token_id)
+
+    def run(out, resume=None):
+        args = _args(out, max_steps=4, per_device_train_batch_size=2, learning_rate=1e-2, save_strategy="steps",
+                     save_steps=2)  # fmt: skip
+        trainer = DriveCodeTrainer(
+            model=copy.deepcopy(model), args=args, train_dataset=features, data_collator=collator
+        )
+        trainer.remove_callback(PrinterCallback)
+        trainer.train(resume_from_checkpoint=resume)
+        return trainer.model.state_dict()
+
+    whole = run(tmp_path / "whole")
+    run(tmp_path / "cut")
+    _spoil_state(tmp_path / "cut" / "checkpoint-4")
+    with pytest.warns(
+        UserWarning, match=r"DriveCodeTrainer.train: skipping .*checkpoint-4, cut short while saving"
+    ):
+        resumed = run(tmp_path / "cut", resume=True)
+    assert all(torch.equal(value, resumed[key]) for key, value in whole.items())
+    assert (tmp_path / "cut" / "checkpoint-4").is_dir()

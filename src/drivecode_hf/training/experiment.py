@@ -11,7 +11,6 @@ from __future__ import annotations
 import json
 import math
 import time
-import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,10 +30,9 @@ from .tokenizer import train_driving_tokenizer
 from .trainer import (
     DriveCodeTrainer,
     check_labelled,
-    checkpoint_problem,
     is_peft_model,
-    last_complete_checkpoint,
     load_full_checkpoint,
+    resume_checkpoint,
 )
 
 # Arms whose `<number_token>` carries a value (in or out) see normalised values: the paper's Table A1, and a small
@@ -342,48 +340,9 @@ def train_arm(
 
 
 def _resume_checkpoint(resume: str | Path | bool | None, output_dir: str | Path, weights: bool) -> str | None:
-    """The checkpoint `train_arm` resumes from (None: none). `True`: the newest complete one under `output_dir`,
-    with a warning naming each newer one cut short while saving (`checkpoint_problem`), left as it is: the run
-    goes on as it would have from there. A folder named: it, or a ValueError naming what it lacks and the newest
-    complete checkpoint beside it. (The Trainer's `get_last_checkpoint` takes the highest step number, whole or not:
-    a save cut short stopped the resume with a bare FileNotFoundError on its trainer_state.json, or an error of
-    safetensors or torch.load.)"""
-    if resume is None or resume is False:
-        return None
-    if resume is True:
-        found, skipped = (
-            last_complete_checkpoint(output_dir, weights) if Path(output_dir).is_dir() else (None, [])
-        )
-        cut = "; ".join(f"{path} ({why})" for path, why in skipped)
-        if found is None:
-            raise ValueError(
-                f"train_arm: resume_from_checkpoint=True, but no complete checkpoint under {output_dir}"
-                + (f": cut short while saving: {cut}" if skipped else " (no checkpoint-N folder: checkpoints are "
-                   "saved every TrainSettings.save_steps steps, none with save_steps=0)")
-                + "; start without resume_from_checkpoint"
-            )  # fmt: skip
-        for path, why in skipped:
-            warnings.warn(
-                f"train_arm: skipping {path}, cut short while saving ({why}); resuming from {found}, the newest "
-                "complete checkpoint (the steps since are trained again; the folder is left as it is, but for a "
-                "save of this run at its step, which replaces it)",
-                stacklevel=3,
-            )
-        return found
-    path = str(resume)
-    if not Path(path).is_dir():
-        raise ValueError(
-            f"train_arm: resume_from_checkpoint={path!r} is not a folder (a checkpoint-N folder)"
-        )
-    problem = checkpoint_problem(path, weights)
-    if problem is not None:
-        parent = Path(path).resolve().parent
-        older, _ = last_complete_checkpoint(parent, weights)
-        then = (f"resume from {older!r}, the newest complete checkpoint beside it "
-                f"(train_arm(..., resume_from_checkpoint={older!r}), or resume_from_checkpoint=True to take it)"
-                if older else "there is no complete checkpoint beside it: start without resume_from_checkpoint")  # fmt: skip
-        raise ValueError(f"train_arm: {path} cannot be resumed from: {problem} (a save cut short); {then}")
-    return path
+    """The checkpoint `train_arm` resumes from (None: none): `resume_checkpoint`'s."""
+    hint = "every TrainSettings.save_steps steps, none with save_steps=0"
+    return resume_checkpoint(resume, output_dir, weights, where="train_arm", save_hint=hint, stacklevel=4)
 
 
 def _checkpoint_step(checkpoint: str | Path) -> int:

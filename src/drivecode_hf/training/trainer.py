@@ -299,6 +299,56 @@ def last_complete_checkpoint(
     return None, skipped
 
 
+def resume_checkpoint(
+    resume: str | os.PathLike | bool | None,
+    output_dir: str | os.PathLike,
+    weights: bool = True,
+    where: str = "DriveCodeTrainer.train",
+    save_hint: str = "at the TrainingArguments' save_strategy / save_steps",
+    stacklevel: int = 3,
+) -> str | None:
+    """The checkpoint a run resumes from (None: none) for a `resume_from_checkpoint` (`where` names the caller).
+    `True`: the newest complete one under `output_dir`, with a warning naming each newer one cut short while saving
+    (`checkpoint_problem`), left as it is: the run goes on as it would have from there. A folder named: it, or a ValueError naming what it lacks and the newest
+    complete checkpoint beside it. (The Trainer's `get_last_checkpoint` takes the highest step number, whole or not:
+    a save cut short stopped the resume with a bare FileNotFoundError on its trainer_state.json, or an error of
+    safetensors or torch.load.)"""
+    if resume is None or resume is False:
+        return None
+    if resume is True:
+        found, skipped = (
+            last_complete_checkpoint(output_dir, weights) if Path(output_dir).is_dir() else (None, [])
+        )
+        cut = "; ".join(f"{path} ({why})" for path, why in skipped)
+        if found is None:
+            raise ValueError(
+                f"{where}: resume_from_checkpoint=True, but no complete checkpoint under {output_dir}"
+                + (f": cut short while saving: {cut}" if skipped else f" (no checkpoint-N folder: checkpoints are "
+                   f"saved {save_hint})")
+                + "; start without resume_from_checkpoint"
+            )  # fmt: skip
+        for path, why in skipped:
+            warnings.warn(
+                f"{where}: skipping {path}, cut short while saving ({why}); resuming from {found}, the newest "
+                "complete checkpoint (the steps since are trained again; the folder is left as it is, but for a "
+                "save of this run at its step, which replaces it)",
+                stacklevel=stacklevel,
+            )
+        return found
+    path = str(resume)
+    if not Path(path).is_dir():
+        raise ValueError(f"{where}: resume_from_checkpoint={path!r} is not a folder (a checkpoint-N folder)")
+    problem = checkpoint_problem(path, weights)
+    if problem is not None:
+        parent = Path(path).resolve().parent
+        older, _ = last_complete_checkpoint(parent, weights)
+        then = (f"resume from {older!r}, the newest complete checkpoint beside it "
+                f"(resume_from_checkpoint={older!r}, or resume_from_checkpoint=True to take it)"
+                if older else "there is no complete checkpoint beside it: start without resume_from_checkpoint")  # fmt: skip
+        raise ValueError(f"{where}: {path} cannot be resumed from: {problem} (a save cut short); {then}")
+    return path
+
+
 def unused_number_modules(model: Any) -> list[str]:
     """The number-path modules that `model`'s mode never runs but that would be trained (`requires_grad`): the
     projector of the `text` / `xval` / `variant` arms, the head of `text` / `variant2`."""
@@ -573,9 +623,20 @@ class DriveCodeTrainer(Trainer):
         load_full_checkpoint(self.model, self.state.best_model_checkpoint)
 
     def train(self, *args: Any, **kwargs: Any):
+        """The parent's, resuming (`resume_from_checkpoint=True`) from the newest complete checkpoint, with a warning
+        naming each newer one cut short while saving (`resume_checkpoint`; the parent's `get_last_checkpoint` took the
+        highest step number, whole or not, and stopped at its missing trainer_state.json or weights)."""
         # The parts of the windows an earlier `train` did not log (after its last logging step) are not this run's.
         self._train_parts.clear()
         self._train_windows = 0
+        resume = kwargs.get("resume_from_checkpoint", args[0] if args else None)
+        if resume is not None and resume is not False:
+            weights = not (self.is_deepspeed_enabled or self.is_fsdp_enabled)
+            resume = resume_checkpoint(resume, self.args.output_dir, weights)
+            if args:
+                args = (resume, *args[1:])
+            else:
+                kwargs["resume_from_checkpoint"] = resume
         return super().train(*args, **kwargs)
 
     def get_train_dataloader(self):
