@@ -596,3 +596,30 @@ def test_config_use_cache_is_honoured_as_transformers_composite_models_honour_it
     without = model.generate(**prompt)
     model.config.use_cache = True
     assert torch.equal(without, model.generate(**prompt))  # (generate passes its own `use_cache`)
+
+
+def test_set_decoder_replaces_the_decoder_and_keeps_the_lm_head(base):
+    # The stock `set_decoder` set `language_model`, the whole wrapped LM, to the bare decoder: the head was lost and
+    # the next forward raised AttributeError ('BaseModelOutputWithPast' object has no attribute 'logits'). Now the
+    # decoder takes the old one's place in the LM (transformers' own `set_decoder` is a no-op for Llama and GPT-2).
+    import copy
+
+    model = tiny_model(base)
+    ids, values = number_batch()
+    head, kind = model.get_output_embeddings(), type(model.language_model)
+    new = copy.deepcopy(model.get_decoder())
+    with torch.no_grad():
+        for layer in new.modules():
+            if isinstance(layer, torch.nn.Linear):
+                layer.weight.mul_(2)
+    model.set_decoder(new)
+    assert type(model.language_model) is kind and model.get_output_embeddings() is head
+    assert model.get_decoder() is new
+    with torch.no_grad():
+        out = model(input_ids=ids, number_values=values)
+        asked = model(input_ids=ids, number_values=values, output_hidden_states=[-1])
+    assert out.logits.shape == (*ids.shape, model.config.text_config.vocab_size)
+    assert torch.equal(out.number_predictions, model.predict_numbers(asked.hidden_states[-1]))
+    assert torch.equal(
+        asked.hidden_states[-1], new(inputs_embeds=model.embed_inputs(ids, values)).last_hidden_state
+    )

@@ -601,6 +601,23 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
     def get_decoder(self) -> nn.Module:
         return self.language_model.get_decoder()
 
+    def set_decoder(self, decoder: nn.Module) -> None:
+        """Puts `decoder` in the place of the wrapped LM's decoder (`get_decoder`), its LM head kept. (The stock
+        `set_decoder` replaced `language_model`, the whole LM with its head, by the bare decoder: the next forward
+        raised AttributeError on `logits`.) The wrapped LM's own `set_decoder` is asked first; where that leaves the
+        old decoder (transformers 5.27.1's is a no-op for `LlamaForCausalLM` and the like), the new one takes its
+        attribute in the LM."""
+        language_model = self.language_model
+        old = language_model.get_decoder()
+        language_model.set_decoder(decoder)
+        if language_model.get_decoder() is decoder or old is language_model:
+            return
+        for name, module in language_model.named_modules():
+            if module is old and name:
+                parent, _, attribute = name.rpartition(".")
+                setattr(language_model.get_submodule(parent), attribute, decoder)
+                return
+
     def resize_token_embeddings(self, new_num_tokens=None, pad_to_multiple_of=None, mean_resizing=True):
         """Stock `resize_token_embeddings`, refused before anything changes when the new size would cut the row of
         `<number_token>` or `<image>` (their ids must stay below the vocabulary size, or the model cannot be saved)."""
