@@ -6,7 +6,7 @@ import math
 
 import pytest
 import torch
-from _helpers_model import NUMBER_TOKEN_ID, TINY_TEXT_CONFIGS, number_batch, tiny_model
+from _helpers_model import NUMBER_TOKEN_ID, TINY_TEXT_CONFIGS, VOCAB, number_batch, tiny_model
 from torch.nn import functional as F
 
 from drivecode_hf import DriveCodeConfig, DriveCodeForCausalLM
@@ -330,6 +330,30 @@ def test_gradient_checkpointing_matches_plain_backward(base):
         model(input_ids=ids, number_values=values, labels=ids).loss.backward()
         grads.append(torch.cat([p.grad.flatten() for p in model.parameters() if p.grad is not None]))
     torch.testing.assert_close(grads[0], grads[1])
+
+
+def test_gradient_checkpointing_is_refused_where_the_wrapped_lm_refuses_it():
+    # DriveCode said supports_gradient_checkpointing=True whatever it wrapped: JetMoe's LM says False (and refuses,
+    # `JetMoeForCausalLM does not support activation checkpointing`), yet wrapped, its layers were checkpointed
+    # without a word. Now the flag is the wrapped LM's and the call names it.
+    from transformers import AutoConfig
+
+    text_config = AutoConfig.for_model(
+        "jetmoe", vocab_size=VOCAB, hidden_size=32, num_hidden_layers=2, num_key_value_heads=2, kv_channels=8,
+        intermediate_size=64, num_local_experts=2, num_experts_per_tok=1,
+    )  # fmt: skip
+    model = DriveCodeForCausalLM(
+        DriveCodeConfig(text_config=text_config.to_dict(), number_token_id=NUMBER_TOKEN_ID)
+    )
+    assert model.supports_gradient_checkpointing is False
+    with pytest.raises(ValueError, match="not supported by the wrapped JetMoeForCausalLM"):
+        model.activation_checkpointing_enable()
+    with pytest.raises(ValueError, match="not supported by the wrapped JetMoeForCausalLM"):
+        with pytest.warns(FutureWarning, match="gradient_checkpointing_enable` is deprecated"):
+            model.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
+    assert not model.is_activation_checkpointing
+    assert not any(getattr(module, "gradient_checkpointing", False) for module in model.modules())
+    assert tiny_model("llama").supports_gradient_checkpointing is True
 
 
 def test_bf16_autocast_keeps_number_path_fp32():

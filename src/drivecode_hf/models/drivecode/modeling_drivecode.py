@@ -520,12 +520,28 @@ class DriveCodePreTrainedModel(PreTrainedModel):
         super().__init__(config, *args, **kwargs)
 
     def post_init(self) -> None:
+        # What the wrapped model (and vision tower) can do, as their own flags say: checkpointing before the stock
+        # post_init, which may enable it (a config's legacy `gradient_checkpointing`).
+        self.supports_gradient_checkpointing = not self._parts_without("supports_gradient_checkpointing")
         super().post_init()
+        self._can_compile_fullgraph = not self._parts_without("_can_compile_fullgraph")
+
+    def _parts_without(self, flag: str) -> list[nn.Module]:
+        """The wrapped model and the vision tower (where there is one) whose `flag` is not true."""
         vision = getattr(self, "vision", None)
-        self._can_compile_fullgraph = bool(
-            getattr(getattr(self, "language_model", None), "_can_compile_fullgraph", False)
-            and (vision is None or getattr(vision.vision_tower, "_can_compile_fullgraph", False))
-        )
+        parts = [getattr(self, "language_model", None), *([] if vision is None else [vision.vision_tower])]
+        return [part for part in parts if not getattr(part, flag, False)]
+
+    def activation_checkpointing_enable(self, *args, **kwargs):
+        # (JetMoe's LM refuses checkpointing; wrapped, the flag was True and its layers were checkpointed anyway)
+        unsupported = self._parts_without("supports_gradient_checkpointing")
+        if unsupported:
+            raise ValueError(
+                f"{type(self).__name__}: activation (gradient) checkpointing is not supported by the wrapped "
+                f"{', '.join(type(part).__name__ for part in unsupported)} (its supports_gradient_checkpointing is "
+                "False); train without it."
+            )
+        return super().activation_checkpointing_enable(*args, **kwargs)
 
     def _init_weights(self, module: nn.Module) -> None:
         super()._init_weights(module)
