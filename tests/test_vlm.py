@@ -122,6 +122,17 @@ def test_resize_that_would_cut_the_image_token_is_refused():
     assert model.get_input_embeddings().num_embeddings == rows
 
 
+def test_set_decoder_replaces_the_vlm_text_decoder_only():
+    # The stock `set_decoder` set `language_model`, the whole VLM (vision tower, projector, head), to the bare text
+    # decoder; the next forward raised AttributeError. Now the VLM's own `set_decoder` places it.
+    model, processor = wrap_pretrained_vlm(*tiny_llava_next())
+    vlm, new = model.language_model, copy.deepcopy(model.get_decoder())
+    model.set_decoder(new)
+    assert model.language_model is vlm and model.get_decoder() is new is vlm.model.language_model
+    batch = processor(text=[driving_conversation()], images=[random_image()])
+    assert torch.isfinite(model(**batch).loss)
+
+
 def test_wrap_gives_the_number_token_a_mean_row_in_a_padded_vocabulary():
     """llava-hf checkpoints pad their vocabulary (llava-v1.6-mistral: 32064 rows): the spare row the new token takes
     starts at the mean of the tokenizer's rows, in the embedding and the LM head; nothing else changes."""
