@@ -784,6 +784,34 @@ def test_saved_folder_generates_the_same_in_a_fresh_process(processor, tmp_path,
         assert g["numbers"] == pytest.approx(w["numbers"], abs=1e-4) and len(w["numbers"]) == 2
 
 
+def test_a_model_loaded_from_the_hub_by_remote_code_saves_its_pipeline_code_again(processor, tmp_path):
+    """A Python without drivecode_hf loads a pushed folder by repo id with `AutoModelForCausalLM` and saves it (a
+    fine-tune's usual round): the new folder keeps its `drivecode` pipeline, the code taken from the repo at the
+    loaded commit. Before, the pipeline code was looked for beside the remote code (transformers fetches only the
+    files the model imports) and in `_name_or_path` as a folder (a repo id is none), so the entry was dropped with a
+    warning, and `pipeline(model=new_folder)` could not load the folder."""
+    folder = tmp_path / "drivecode_tiny"
+    save_drivecode_folder(make_model(processor), processor, folder)
+    commit, repo = "0123456789abcdef" * 2 + "01234567", tmp_path / "hub" / "models--me--drivecode-tiny"
+    shutil.copytree(folder, repo / "snapshots" / commit)  # (as in the Hub cache once its files were fetched)
+    (repo / "refs").mkdir()
+    (repo / "refs" / "main").write_text(commit)
+    again = tmp_path / "again"
+    code = f"""
+        import json, os
+        from transformers import AutoModelForCausalLM
+        model = AutoModelForCausalLM.from_pretrained("me/drivecode-tiny", trust_remote_code=True)
+        model.save_pretrained({str(again)!r})
+        print("RESULT" + json.dumps(json.load(open(os.path.join({str(again)!r}, "config.json"))).get("custom_pipelines")))
+    """
+    result = run_without_drivecode(code, env={"HF_HUB_CACHE": str(tmp_path / "hub")})
+    assert (
+        json.loads(result.stdout.split("RESULT", 1)[1])
+        == json.loads((folder / "config.json").read_text())["custom_pipelines"]
+    )
+    assert (again / "pipeline_drivecode.py").read_text() == (folder / "pipeline_drivecode.py").read_text()
+
+
 @pytest.mark.slow
 def test_fresh_process_helper_really_blocks_the_package():
     out = run_without_drivecode(

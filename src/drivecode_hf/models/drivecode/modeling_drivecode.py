@@ -18,6 +18,7 @@ import contextlib
 import inspect
 import json
 import os
+import re
 import shutil
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -47,6 +48,24 @@ from .vision_drivecode import DriveCodeVisionModule, scatter_image_features
 
 logger = logging.get_logger(__name__)
 _CODE_DIR = os.path.dirname(os.path.abspath(__file__))  # the package's (or a remote-code cache's) code files
+
+
+def _hub_code_file(repo_id: str, filename: str) -> str | None:
+    """`filename` of the Hub repo `repo_id` (from the Hub cache, else downloaded), at the commit this remote code was
+    loaded from, or None. transformers loads a repo's remote code into a module-cache folder named by that commit
+    and fetches only the files the model imports, so the pipeline code of a model loaded by repo id
+    (`AutoModelForCausalLM.from_pretrained("user/name", trust_remote_code=True)`) is in neither place."""
+    revision = os.path.basename(_CODE_DIR)
+    if not re.fullmatch(r"[0-9a-f]{40}", revision):
+        return None  # not remote code from the Hub (the package, or a local folder's code)
+    try:
+        from huggingface_hub import hf_hub_download
+
+        return hf_hub_download(repo_id, filename, revision=revision)
+    # (not in that repo, offline and not cached, no access: the caller drops the entry, with a warning)
+    except Exception:
+        return None
+
 
 IGNORE_INDEX = -100
 # Largest |value| the number path takes (model space). Far above any driving quantity (the processor keeps
@@ -697,7 +716,8 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
         """A loaded checkpoint keeps config.json's `custom_pipelines`: write the pipeline code it names beside the
         weights (it sits next to this file in the package; an older save's file there is replaced), or, where it is
         not here (remote code without the package), drop the entry, so that a folder never names a file it lacks
-        (`save_drivecode_folder` writes both)."""
+        (`save_drivecode_folder` writes both). Remote code from a Hub repo takes the file from that repo, at the
+        revision it was loaded from (`_hub_code_file`)."""
         # The code beside this file, else the folder the model was loaded from (remote code's module cache holds
         # only the model's own imports, not the pipeline's).
         loaded_from = str(getattr(self.config, "_name_or_path", "") or "")
@@ -710,6 +730,8 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
             target = os.path.join(save_directory, f"{module}.py")
             sources = [os.path.join(folder, f"{module}.py") for folder in here]
             source = next((path for path in sources if os.path.isfile(path)), None)
+            if source is None and loaded_from and not os.path.isdir(loaded_from):
+                source = _hub_code_file(loaded_from, f"{module}.py")
             if source is not None:
                 # (rewritten as transformers rewrites the model's code: an older save's file there is replaced)
                 if not (os.path.exists(target) and os.path.samefile(source, target)):
