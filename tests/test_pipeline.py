@@ -541,6 +541,21 @@ def test_a_loaded_checkpoint_saved_again_with_save_pretrained_still_runs_its_pip
     assert not (tmp_path / "bare" / "pipeline_drivecode.py").exists()
 
 
+def test_the_pipelines_own_save_pretrained_writes_a_folder_that_loads(processor, tmp_path):
+    """`pipe.save_pretrained(folder)` saves the processor too: the stock save wrote the model and the tokenizer only,
+    so `pipeline(model=folder, trust_remote_code=True)` failed (here: no processor_config.json; without the package:
+    no processing_drivecode.py, which the tokenizer's config names)."""
+    from drivecode_hf.models.drivecode.pipeline_drivecode import check_drivecode_folder
+
+    pipe = pipeline("drivecode", model=make_model(processor), processor=processor)
+    pipe.save_pretrained(tmp_path)
+    assert check_drivecode_folder(tmp_path) == []
+    again = pipeline(model=str(tmp_path), trust_remote_code=True)
+    assert again(PROMPT, max_new_tokens=4, logits_processor=forced(processor)) == pipe(
+        PROMPT, max_new_tokens=4, logits_processor=forced(processor)
+    )
+
+
 def test_save_pretrained_over_an_older_save_rewrites_its_pipeline_code(processor, tmp_path, monkeypatch):
     """A re-save into a folder holding an older save's pipeline_drivecode.py writes today's, as transformers rewrites
     the modeling code there: before, an existing file was kept, so the folder paired an older package's pipeline

@@ -84,6 +84,17 @@ class DriveCodePipeline(Pipeline):
         if self.processor is not None:
             check_drivecode_parts(self.model, self.processor)  # where a model and a processor meet
 
+    def save_pretrained(self, save_directory: str | os.PathLike, **kwargs: Any) -> None:
+        """Stock `Pipeline.save_pretrained` (the model, its tokenizer, this code), then the processor, which it leaves
+        out: without `processor_config.json` (number mode, statistics) and the processing code that the tokenizer's
+        config names, `pipeline(model=save_directory, trust_remote_code=True)` could not load the folder.
+        (`save_drivecode_folder` is the atomic, checked save.)"""
+        super().save_pretrained(save_directory, **kwargs)
+        if self.processor is not None:
+            if getattr(type(self.processor), "_auto_class", None) is None:
+                type(self.processor).register_for_auto_class("AutoProcessor")
+            self.processor.save_pretrained(save_directory, **kwargs)
+
     def __call__(self, inputs: Any = None, **kwargs: Any):
         if isinstance(inputs, (list, tuple)) and not inputs:
             raise ValueError(
