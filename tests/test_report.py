@@ -118,6 +118,33 @@ def test_a_vlm_cards_example_passes_one_image_per_placeholder_of_its_prompt():
         assert "Image" not in snippet and 'out = driver([{"role": "user", "content": prompt}])' in snippet
 
 
+def test_a_base_under_license_other_gives_the_card_its_license_name_and_link(tmp_path):
+    """A base whose README says `license: other` names its license in `license_name` / `license_link` (Qwen2.5-3B's
+    research license, say): the card declares them beside `other`; before, it declared `license: other` alone, which
+    names no license. A relative link becomes the base repo's file on the Hub, or goes where the base has no Hub id."""
+    from huggingface_hub import ModelCard
+
+    from drivecode_hf.model_card import base_license_terms, build_model_card
+
+    base = tmp_path / "qwen"
+    base.mkdir()
+    (base / "config.json").write_text(json.dumps({"_name_or_path": "Qwen/Qwen2.5-3B"}))
+    (base / "README.md").write_text(
+        "---\nlicense: other\nlicense_name: qwen-research\nlicense_link: LICENSE\n---\n"
+    )
+    terms = base_license_terms(str(base))
+    assert terms == {"license_name": "qwen-research",
+                     "license_link": "https://huggingface.co/Qwen/Qwen2.5-3B/blob/main/LICENSE"}  # fmt: skip
+    card = build_model_card(number_mode="drivecode", metrics=None, results_section="-", training="-", parameters=1,
+                            n_train=1, scenarios=["highway"], license="other", license_terms=terms)  # fmt: skip
+    data = ModelCard(str(card)).data
+    assert (data.license, data.license_name, data.license_link) == ("other", *terms.values())
+    (base / "config.json").write_text("{}")  # no Hub id: the relative link would name a file the folder lacks
+    assert base_license_terms(str(base)) == {"license_name": "qwen-research"}
+    (base / "README.md").write_text("---\nlicense: mit\nlicense_name: x\n---\n")
+    assert base_license_terms(str(base)) == {} == base_license_terms("scratch")
+
+
 def test_the_card_declares_the_base_models_license_and_hub_id_where_they_can_be_read(tmp_path):
     from huggingface_hub import ModelCard
 

@@ -834,6 +834,7 @@ def _cmd_train(args: argparse.Namespace, given: set[str] | None = None) -> int:
     from .data import load_driving_dataset
     from .model_card import (
         base_license,
+        base_license_terms,
         build_model_card,
         hub_base_model,
         local_base_description,
@@ -1013,6 +1014,7 @@ def _cmd_train(args: argparse.Namespace, given: set[str] | None = None) -> int:
                                 base_description=None if hub_id else local_base_description(args.base),
                                 vision=hasattr(processor, "vlm_processor"),
                                 license=(license_ := base_license(args.base)),
+                                license_terms=base_license_terms(args.base),
                                 example_prompt=_example_prompt(test if test is not None else data["train"],
                                                                images=collator is not None))  # fmt: skip
         write_text_atomic(out / "README.md", str(card))  # (what `card.save` writes, whole or not at all)

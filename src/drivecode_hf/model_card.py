@@ -210,6 +210,28 @@ def base_license(base: str | None) -> str | None:
     return license_ if isinstance(license_, str) and license_ else None
 
 
+def base_license_terms(base: str | None) -> dict[str, str]:
+    """`license_name` and `license_link` for the card of a model trained from a `base` whose license is `other`: the
+    base's README names its license there (as the Hub asks for `other`); `{}` for any other license or none. A
+    relative link (a file of the base's repo, e.g. `LICENSE`) becomes that file's Hub URL when the base has a Hub id
+    (`hub_base_model`), else it is left out: the checkpoint has no such file."""
+    if base_license(base) != "other":
+        return {}
+    from huggingface_hub import ModelCard
+
+    data = ModelCard.load(Path(base).expanduser() / "README.md").data.to_dict()
+    terms = {}
+    if isinstance(data.get("license_name"), str) and data["license_name"]:
+        terms["license_name"] = data["license_name"]
+    link = data.get("license_link")
+    if isinstance(link, str) and link:
+        if re.match(r"https?://", link):
+            terms["license_link"] = link
+        elif (hub_id := hub_base_model(base)) is not None:
+            terms["license_link"] = f"https://huggingface.co/{hub_id}/blob/main/{link.removeprefix('./')}"
+    return terms
+
+
 # A prompt of the highway data, written by its own `state_prompt`, for a card built without one of the model's.
 EXAMPLE_PROMPT = state_prompt(
     {
@@ -282,6 +304,7 @@ def build_model_card(
     model_name: str | None = None,
     example_prompt: str | None = None,
     license: str | None = "apache-2.0",
+    license_terms: Mapping[str, str] | None = None,
     base_description: str | None = None,
     vision: bool = False,
 ):
@@ -306,6 +329,8 @@ def build_model_card(
             image per placeholder.
         license (`str`, *optional*, defaults to `"apache-2.0"`): the card's `license`; a fine-tune carries its
             base model's (see `base_license`); None declares none.
+        license_terms (`Mapping`, *optional*): `license_name` / `license_link` beside a `license` of `other` (see
+            `base_license_terms`).
         base_description (`str`, *optional*): the base when it has no Hub id (`local_base_description`); without
             it and `base_model`, the card says the model was trained from scratch.
         vision (`bool`, *optional*, defaults to `False`): a vision-language model (a wrapped VLM): the card's
@@ -347,6 +372,7 @@ def build_model_card(
         library_name="transformers",
         pipeline_tag="image-text-to-text" if vision else "text-generation",
         license=license,
+        **dict(license_terms or {}),
         language="en",
         base_model=base_model,
         datasets=[dataset_id] if dataset_id else None,
@@ -438,6 +464,7 @@ __all__ = [
     "TRANSFORMERS_FLOOR",
     "arm_description",
     "base_license",
+    "base_license_terms",
     "build_model_card",
     "hub_base_model",
     "render_model_card",
