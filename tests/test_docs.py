@@ -141,6 +141,36 @@ def test_every_documented_drivecode_command_parses(page: str, command: str, tmp_
         pytest.fail(f"{page}: `{command}` does not parse (exit {error.code})")
 
 
+def inline_command_flags(text: str) -> list[tuple[str, str, str]]:
+    """`(command, flag, span)` for each `--flag` of an inline code span that names a `drivecode` command in the
+    prose (`drivecode eval --probe 16`, `demo --extra-data FOLDER`); the shell blocks are parsed whole above."""
+    found = []
+    for match in re.finditer(r"`(?:drivecode\s+)?(data|train|eval|demo|drive|dagger)\s+(--[^`]*)`", text):
+        for flag in re.findall(r"(?<![\w-])--[a-z][a-z0-9-]*", match.group(2)):
+            found.append((match.group(1), flag, match.group(0)))
+    return found
+
+
+def test_every_flag_the_prose_gives_a_command_is_one_of_its_flags():
+    # The prose names flags in inline spans too (`drivecode train --dataset-id ...`, `eval --output`), which the
+    # command check above does not see: each must be a flag of that very subcommand.
+    import argparse
+
+    from drivecode_hf.cli import build_parser
+
+    (subparsers,) = [a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction)]
+    flags = {name: set(p._option_string_actions) for name, p in subparsers.choices.items()}
+    found = [(page.name, *item) for page in PAGES for item in inline_command_flags(page.read_text())]
+    assert len(found) >= 25
+    assert not [f for f in found if f[2] not in flags[f[1]]], [f for f in found if f[2] not in flags[f[1]]]
+    # The scan finds a flag of another command, written across a line break too.
+    assert inline_command_flags("`drivecode eval --steps 3\n--probe 2`, `drive --frames`") == [
+        ("eval", "--steps", "`drivecode eval --steps 3\n--probe 2`"),
+        ("eval", "--probe", "`drivecode eval --steps 3\n--probe 2`"),
+        ("drive", "--frames", "`drive --frames`"),
+    ]
+
+
 def test_a_documented_dagger_round_extends_the_data_of_the_demo_it_feeds():
     # `demo --extra-data` adds the rows its generated data lacks: a DAgger folder made from another data folder
     # (the README had `dagger --data data/`) brings that folder's rows too, not only the DAgger round's.
