@@ -748,7 +748,9 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
                 json.dump(config, handle, indent=2, sort_keys=True)
             logger.warning(
                 f"{type(self).__name__}.save_pretrained: {', '.join(missing)} is not available here, so the folder "
-                "does not declare the `drivecode` pipeline; save with `save_drivecode_folder` for it."
+                "does not declare the `drivecode` pipeline; for it, save with `drivecode_hf`'s `save_drivecode_folder`, "
+                "or copy that file from the folder or Hub repo the model came from beside the weights and add its "
+                "`custom_pipelines` entry back to config.json."
             )
 
     # ----------------------------------------------------------------------------------------------------------
