@@ -75,6 +75,10 @@ def test_lora_fine_tune_save_reload_merge_equal(tmp_path, build):
         expected = peft_model(**batch)
     save_lora(peft_model, processor, tmp_path / "adapter")
     assert (tmp_path / "adapter" / "adapter_model.safetensors").is_file()
+    from huggingface_hub import ModelCard
+
+    # (PEFT's card said text-generation for a VLM's adapters)
+    assert ModelCard.load(tmp_path / "adapter" / "README.md").data.pipeline_tag == "image-text-to-text"
     processor_again = DriveCodeVLMProcessor.from_pretrained(tmp_path / "adapter")
     assert torch.equal(
         processor_again(**_text_and_images())["input_ids"], processor(**_text_and_images())["input_ids"]
@@ -343,3 +347,4 @@ def test_save_lora_card_declares_no_base_model_that_is_no_hub_id(tmp_path):
         assert data.get("base_model") == declared, (name, data.to_dict())
         tags = data.get("tags") or []
         assert ("lora" in tags) and all(t != "base_model:adapter:" for t in tags), tags
+        assert data.get("pipeline_tag") == "text-generation"  # (a text model's adapters: PEFT's, kept)

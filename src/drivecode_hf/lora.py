@@ -207,14 +207,22 @@ def save_lora(peft_model: PeftModel, processor, save_directory: str | os.PathLik
     (README.md) made valid Hub metadata (`_drop_unnamed_base_model`)."""
     peft_model.save_pretrained(save_directory)
     processor.save_pretrained(save_directory)
-    _drop_unnamed_base_model(Path(save_directory) / "README.md")
+    config = peft_model.get_base_model().config
+    vision = (
+        getattr(config, "vlm_config", None) is not None or getattr(config, "vision_config", None) is not None
+    )
+    _mend_adapter_card(Path(save_directory) / "README.md", vision)
 
 
-def _drop_unnamed_base_model(readme: Path) -> None:
-    """PEFT's card declares the base's `_name_or_path` as `base_model` and tags `base_model:adapter:<it>`: `''` for
-    a model built here (wrapped, or from a config), or a local folder's path, neither a Hub id; the Hub refuses a
-    README whose `base_model` is empty ("base_model" is not allowed to be empty). Such a base is left out of both;
-    a Hub id stays."""
+def _mend_adapter_card(readme: Path, vision: bool) -> None:
+    """PEFT's card made valid Hub metadata for these adapters.
+
+    PEFT declares the base's `_name_or_path` as `base_model` and tags `base_model:adapter:<it>`: `''` for a model
+    built here (wrapped, or from a config), or a local folder's path, neither a Hub id; the Hub refuses a README
+    whose `base_model` is empty ("base_model" is not allowed to be empty). Such a base is left out of both; a Hub
+    id stays. And it says `pipeline_tag: text-generation` for a causal LM's adapters, a VLM's (`vision`) too,
+    which the Hub then lists and serves as a text model: a VLM's card says `image-text-to-text`, as the merged
+    model's does."""
     from huggingface_hub import ModelCard
 
     if not readme.is_file():
@@ -228,10 +236,13 @@ def _drop_unnamed_base_model(readme: Path) -> None:
         if not (isinstance(t, str) and t.startswith(_ADAPTER_TAG) and not _is_hub_id(t[len(_ADAPTER_TAG) :]))
     ]
     drop_base = isinstance(base, str) and not _is_hub_id(base)  # (a list is not PEFT's)
-    if not drop_base and kept == tags:
+    retag = vision and card.data.get("pipeline_tag") == "text-generation"
+    if not drop_base and kept == tags and not retag:
         return
     if drop_base:
         card.data.pop("base_model")
+    if retag:
+        card.data.pipeline_tag = "image-text-to-text"
     card.data.tags = kept or None
     card.save(readme)
 
