@@ -151,7 +151,9 @@ def test_the_card_declares_the_base_models_license_and_hub_id_where_they_can_be_
     from drivecode_hf.model_card import base_license, build_model_card, hub_base_model, local_base_description
 
     assert base_license("scratch") == base_license("smollm2") == "apache-2.0"
-    assert base_license("meta-llama/Llama-2-7b-hf") is None  # a Hub id: its card is not here to read
+    assert (
+        base_license("meta-llama/Llama-2-7b-hf") is None
+    )  # a Hub id whose card is not here to read (offline)
     local = tmp_path / "llama"
     local.mkdir()
     assert base_license(str(local)) is None
@@ -405,3 +407,28 @@ def test_the_demo_cards_figures_are_its_checkpoints_own_seed_with_several_seeds(
         "speed RMSE (m/s)"
     ] == 0.6
     assert "training seed" not in one
+
+
+def test_a_hub_id_bases_license_is_read_from_its_repos_card(tmp_path, monkeypatch):
+    """`drivecode train --base user/name`: `from_pretrained` fetches the model's files, not its README.md, so the
+    card declared no license for a Hub id's base (only a local folder's README was read). Now the repo's README is
+    taken from the Hub cache (downloaded where the Hub is reachable; offline here)."""
+    from huggingface_hub import constants
+
+    from drivecode_hf.model_card import base_license, base_license_terms
+
+    commit = "0123456789abcdef" * 2 + "01234567"
+    repo = tmp_path / "hub" / "models--Qwen--Qwen2.5-3B"
+    (repo / "snapshots" / commit).mkdir(parents=True)
+    (repo / "refs").mkdir()
+    (repo / "refs" / "main").write_text(commit)
+    (repo / "snapshots" / commit / "README.md").write_text(
+        "---\nlicense: other\nlicense_name: qwen-research\nlicense_link: LICENSE\n---\n# Qwen2.5-3B\n"
+    )
+    monkeypatch.setattr(constants, "HF_HUB_CACHE", str(tmp_path / "hub"))
+    assert base_license("Qwen/Qwen2.5-3B") == "other"
+    assert base_license_terms("Qwen/Qwen2.5-3B") == {
+        "license_name": "qwen-research",
+        "license_link": "https://huggingface.co/Qwen/Qwen2.5-3B/blob/main/LICENSE",
+    }
+    assert base_license("Qwen/Qwen2.5-7B") is None  # not in the cache, and offline

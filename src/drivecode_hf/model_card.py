@@ -192,22 +192,52 @@ def local_base_description(base: str | None) -> str | None:
 def base_license(base: str | None) -> str | None:
     """The license to declare for a model trained from `base` (as `drivecode train --base` takes it).
 
-    `apache-2.0` for a from-scratch model (this project's) and SmolLM2 (its own); a local folder's (or Hub cache
-    snapshot's) README.md front matter `license` when it has one; else None, and the card declares none: the
-    weights carry the base model's license, which cannot be read here (no Hub), so the user must state it.
+    `apache-2.0` for a from-scratch model (this project's) and SmolLM2 (its own); the README.md front matter
+    `license` of a local folder (or Hub cache snapshot), or of a Hub id's repo (`_base_readme`), when it has one;
+    else None, and the card declares none: the weights carry the base model's license, which could not be read, so
+    the user must state it.
     """
     if base in (None, "", "scratch", "smollm2"):
         return "apache-2.0"
-    readme = Path(base).expanduser() / "README.md"
-    if not readme.is_file():
+    license_ = _base_card_data(base).get("license")
+    return license_ if isinstance(license_, str) and license_ else None
+
+
+def _base_readme(base: str) -> Path | None:
+    """The README.md of `base`: a local folder's, or, for a Hub id that names no local folder, the repo's from the Hub
+    cache (downloaded where it is not cached and the Hub is reachable; `from_pretrained` fetches only the model's
+    files). None where there is none."""
+    folder = Path(base).expanduser()
+    if folder.exists():
+        readme = folder / "README.md"
+        return readme if readme.is_file() else None
+    from huggingface_hub import hf_hub_download
+    from huggingface_hub.utils import HFValidationError, validate_repo_id
+
+    try:
+        validate_repo_id(base)
+    except HFValidationError:
         return None
+    try:
+        return Path(hf_hub_download(base, "README.md"))
+    except (
+        Exception
+    ):  # (offline and not cached, no such file, no access: no license read, as without a README)
+        return None
+
+
+def _base_card_data(base: str) -> dict:
+    """The front matter of `base`'s README.md (`_base_readme`), `{}` where there is none or it cannot be read."""
+    readme = _base_readme(base)
+    if readme is None:
+        return {}
     try:
         from huggingface_hub import ModelCard
 
-        license_ = ModelCard.load(readme).data.to_dict().get("license")
+        data = ModelCard.load(readme).data.to_dict()
     except Exception:  # an unreadable card is no license, not a failed training run
-        return None
-    return license_ if isinstance(license_, str) and license_ else None
+        return {}
+    return data if isinstance(data, dict) else {}
 
 
 def base_license_terms(base: str | None) -> dict[str, str]:
@@ -217,9 +247,7 @@ def base_license_terms(base: str | None) -> dict[str, str]:
     (`hub_base_model`), else it is left out: the checkpoint has no such file."""
     if base_license(base) != "other":
         return {}
-    from huggingface_hub import ModelCard
-
-    data = ModelCard.load(Path(base).expanduser() / "README.md").data.to_dict()
+    data = _base_card_data(base)
     terms = {}
     if isinstance(data.get("license_name"), str) and data["license_name"]:
         terms["license_name"] = data["license_name"]
