@@ -670,7 +670,7 @@ def _text_only(dataset, drop_placeholders: bool = True):
     if drop_placeholders and any("<image>" in t["value"] for conv in dataset["conversations"] for t in conv):
         dataset = dataset.map(
             lambda row: {"conversations": _without_image_placeholders(row["conversations"])},
-            desc="dropping <image> from the text-only prompts",
+            desc="a text-only copy of the rows (<image> dropped)",  # (a VLM base still trains on the frames)
         )
     return dataset
 
