@@ -152,7 +152,7 @@ def test_truncation_keeps_the_tokenizers_special_tokens_as_the_tokenizer_does(pr
     text = "The car in lane 3 keeps its lane on route_07 in Town05 with 6 cameras."
     old_side = tok.truncation_side
     try:
-        for limit in (2, 5, 10):
+        for limit in (1, 2, 5, 10):  # (1: the row is `<|bos|>` alone, as for the tokenizer)
             tok.truncation_side = side
             expected = tok(text, truncation=True, max_length=limit)["input_ids"]
             tok.truncation_side = old_side
@@ -182,12 +182,15 @@ def test_truncation_keeps_the_tokenizers_special_tokens_as_the_tokenizer_does(pr
         single=f"{both.bos_token} $A {both.eos_token}",
         special_tokens=[(both.bos_token, both.bos_token_id), (both.eos_token, both.eos_token_id)],
     )
-    both.truncation_side = side
-    expected = both(text, truncation=True, max_length=7)["input_ids"]
-    both.truncation_side = "right"
-    got = DriveCodeProcessor(tokenizer=both)(text, truncation=True, max_length=7, truncation_side=side)
-    assert got["input_ids"] == expected
-    assert expected[0] == both.bos_token_id and expected[-1] == both.eos_token_id
+    for limit in (2, 7):  # (2: `<|bos|> <|eos|>` alone)
+        both.truncation_side = side
+        expected = both(text, truncation=True, max_length=limit)["input_ids"]
+        both.truncation_side = "right"
+        got = DriveCodeProcessor(tokenizer=both)(
+            text, truncation=True, max_length=limit, truncation_side=side
+        )
+        assert got["input_ids"] == expected
+        assert expected[0] == both.bos_token_id and expected[-1] == both.eos_token_id
 
 
 def test_conversation_labels_mask_all_but_assistant(proc, tok):
@@ -965,12 +968,30 @@ def test_a_quantity_beyond_float32_once_converted_names_the_conversion(mode, nor
         ({"truncation": True, "max_length": -2}, "max_length must be a positive int or None, got -2"),
         ({"truncation": True, "max_length": 0}, "max_length must be a positive int or None, got 0"),
         ({"padding": "max_length", "max_length": 8.5}, "max_length must be a positive int or None, got 8.5"),
+        ({"truncation": "longest", "max_length": 3}, "truncation must be True, False, .* got 'longest'"),
+        (
+            {"truncation": "only_second", "max_length": 3},
+            r"\(each sample is one sequence\), got 'only_second'",
+        ),
     ],
 )
 def test_sides_and_max_length_are_checked(proc, kwargs, match):
-    """A typo had been read as 'right', and max_length=-2 had cut the rows as a Python slice does."""
+    """A typo had been read as 'right', and max_length=-2 had cut the rows as a Python slice does; any truthy
+    `truncation` (a typo, 'only_second', which the tokenizer refuses for single sequences) had truncated."""
     with pytest.raises(ValueError, match=match):
         proc(["speed 5 m/s", "a"], **kwargs)
+
+
+def test_truncation_strategies_are_the_tokenizers(proc, tok):
+    """The strategy names the tokenizer takes for one sequence per sample mean what they mean there."""
+    from transformers.tokenization_utils_base import TruncationStrategy
+
+    text = "speed 1.25 m/s then (2.5, 3.5) and gap 4.75 m"
+    cut, whole = proc(text, truncation=True, max_length=6), proc(text)
+    for strategy in ("longest_first", "only_first", TruncationStrategy.LONGEST_FIRST):
+        assert proc(text, truncation=strategy, max_length=6) == cut
+        assert len(tok(text, truncation=strategy, max_length=6)["input_ids"]) == 6
+    assert proc(text, truncation="do_not_truncate", max_length=6) == whole
 
 
 def test_fit_normalization_refuses_placeholder_text_without_values(tok):

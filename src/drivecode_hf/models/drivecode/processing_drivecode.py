@@ -1006,6 +1006,11 @@ class DriveCodeProcessor(ProcessorMixin):
             raise TypeError(f"DriveCodeProcessor.__call__ got unexpected arguments {sorted(kwargs)}.")
         _check_side(padding_side, "padding_side")
         _check_side(truncation_side, "truncation_side")
+        if truncation not in (None, True, False, "longest_first", "only_first", "do_not_truncate"):
+            raise ValueError(
+                f"DriveCodeProcessor: truncation must be True, False, 'longest_first', 'only_first' or "
+                f"'do_not_truncate' (each sample is one sequence), got {truncation!r}."
+            )
         if max_length is not None and (
             isinstance(max_length, bool) or not isinstance(max_length, numbers.Integral) or max_length < 1
         ):
@@ -1349,7 +1354,7 @@ class DriveCodeProcessor(ProcessorMixin):
             head, tail = added
             if (
                 flags[i]
-                and len(head) + len(tail) < limit
+                and len(head) + len(tail) <= limit
                 and ids[: len(head)] == head
                 and ids[len(ids) - len(tail) :] == tail
             ):
