@@ -1184,6 +1184,32 @@ def test_labels_do_not_depend_on_trimmed_offsets(tok):
         assert got["labels"] == want["labels"], template
 
 
+@pytest.mark.parametrize("side", ["left", "right"])
+def test_truncation_that_cuts_every_answer_token_is_warned_about(proc, side, caplog):
+    """A row whose assistant turns all lay beyond max_length came back with labels all -100, without a word: it
+    trains on nothing. A row that keeps some answer tokens, and one without labels before, are not warned about."""
+    human = {
+        "from": "human",
+        "value": "Speed 5 m/s, 3 cars ahead, gap 12.5 m. Predict the next waypoints. " * 3,
+    }
+    answer = {"from": "gpt", "value": "Go."}
+    conversations = [[human, answer], [answer, human], [answer, human, answer]]
+    full = proc(conversations)
+    keep = 12
+    with caplog.at_level("WARNING"):
+        out = proc(conversations, truncation=True, max_length=keep, truncation_side=side)
+    emptied = [i for i, row in enumerate(out["labels"]) if all(label == -100 for label in row)]
+    assert emptied == ([1] if side == "left" else [0])
+    assert all(any(label != -100 for label in row) for row in full["labels"])
+    assert f"samples {emptied}: their labels are all -100" in caplog.text
+    assert f"max_length={keep} on the {side}" in caplog.text
+    caplog.clear()
+    with caplog.at_level("WARNING"):
+        proc(conversations, truncation=True, max_length=1000, truncation_side=side)
+        proc([[human]], truncation=True, max_length=keep, return_labels=True)  # (no label to lose)
+    assert "labels are all -100" not in caplog.text
+
+
 def test_max_length_alone_truncates_as_the_tokenizer_does(proc, tok):
     """`max_length` without `truncation` or `padding` truncates, as tokenizers do (transformers' rule): the rows had
     come back at full length, longer than asked for."""

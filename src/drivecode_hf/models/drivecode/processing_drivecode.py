@@ -1339,8 +1339,10 @@ class DriveCodeProcessor(ProcessorMixin):
         and a pair cut in half loses its pair id.
 
         The special tokens the tokenizer added to a row (`add_special_tokens`, one flag or one per row) are kept,
-        as the tokenizer's own truncation keeps them: a left-truncated row still starts with `<|bos|>`."""
+        as the tokenizer's own truncation keeps them: a left-truncated row still starts with `<|bos|>`. A row whose
+        every label is cut (the answers lie beyond `limit`) is warned about: it would train on nothing."""
         nid = self.number_token_id
+        unlabelled = []
         flags = (
             add_special_tokens
             if isinstance(add_special_tokens, list)
@@ -1368,7 +1370,16 @@ class DriveCodeProcessor(ProcessorMixin):
             values[i] = values[i][:before] + values[i][before + cut :]
             pairs[i] = _renumber_pairs(pairs[i][:before] + pairs[i][before + cut :])
             if labels is not None:
+                had_labels = any(label != IGNORE_INDEX for label in labels[i])
                 labels[i] = labels[i][:a] + labels[i][b:]
+                if had_labels and all(label == IGNORE_INDEX for label in labels[i]):
+                    unlabelled.append(i)
+        if unlabelled:
+            logger.warning(
+                f"DriveCodeProcessor: truncation to max_length={limit} on the {side} cut every assistant token of "
+                f"samples {unlabelled}: their labels are all -100 (they train on nothing); raise max_length or "
+                f"truncate on the other side."
+            )
 
     @staticmethod
     def _padding_target(
