@@ -93,3 +93,26 @@ def test_number_values_read_back_from_json_have_none_for_nan():
     assert torch.isnan(batch["number_values"][0, [0, 2]]).all() and batch["number_values"][0, 1] == 2.5
     with pytest.raises(ValueError, match=r"feature 1 has labels that is not a row of numbers"):
         DriveCodeDataCollator(pad_token_id=0)([FEATURES[0], dict(FEATURES[1], labels=[7, None, 99, 8, 9])])
+
+
+def test_image_features_of_the_wrong_shape_are_named():
+    """Row 0 of a one-sample batch taken for every key (as for the ids) leaves pixel_values (tiles, C, H, W) and
+    image_sizes (2,): the batch came back as (sum of tiles, C, H, W) with image_sizes [h0, w0, h1, w1], and a
+    feature without image_sizes raised a bare KeyError."""
+    row = {
+        "input_ids": [5, 6],
+        "pixel_values": torch.zeros(1, 3, 3, 4, 4),
+        "image_sizes": torch.tensor([[4, 8]]),
+    }
+    collator = DriveCodeDataCollator(pad_token_id=0)
+    assert collator([row, row])["pixel_values"].shape == (2, 3, 3, 4, 4)
+    bad = {**row, "pixel_values": row["pixel_values"][0], "image_sizes": row["image_sizes"][0]}
+    match = r"feature 1 has pixel_values of shape \(3, 3, 4, 4\) and image_sizes of shape \(2,\); .*not row 0"
+    with pytest.raises(ValueError, match=match):
+        collator([row, bad])
+    no_sizes = {key: value for key, value in row.items() if key != "image_sizes"}
+    with pytest.raises(
+        ValueError,
+        match=r"feature 0 has pixel_values of shape \(1, 3, 3, 4, 4\) and image_sizes of shape None",
+    ):
+        collator([no_sizes, row])

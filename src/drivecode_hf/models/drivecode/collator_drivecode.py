@@ -128,22 +128,31 @@ class DriveCodeDataCollator:
                 else:
                     out[row, width - len(values) :] = values
             batch[key] = out
-        with_images = [feature for feature in features if feature.get("pixel_values") is not None]
+        with_images = [(i, f) for i, f in enumerate(features) if f.get("pixel_values") is not None]
         if with_images:
             # Images (frames) of the whole batch in sample order, `(sum of frames, max_tiles, C, H, W)`; each
             # feature's `pixel_values` is `(frames, tiles, C, H, W)`, zero-padded here along the tile axis.
             # Tensors, or nested lists (the processor without return_tensors, a `datasets.map` column).
-            pixels = [
-                f["pixel_values"]
-                if torch.is_tensor(f["pixel_values"])
-                else torch.from_numpy(np.asarray(f["pixel_values"], dtype=np.float32))
-                for f in with_images
-            ]
+            pixels, sizes = [], []
+            for index, f in with_images:
+                p = f["pixel_values"]
+                p = p if torch.is_tensor(p) else torch.from_numpy(np.asarray(p, dtype=np.float32))
+                size = None if f.get("image_sizes") is None else torch.as_tensor(f["image_sizes"])
+                if p.dim() != 5 or size is None or tuple(size.shape) != (p.shape[0], 2):
+                    # (row 0 of a one-sample batch's pixel_values is one image's tiles: cat mixed up the axes)
+                    raise ValueError(
+                        f"DriveCodeDataCollator: feature {index} has pixel_values of shape {tuple(p.shape)} and "
+                        f"image_sizes of shape {None if size is None else tuple(size.shape)}; a feature's images "
+                        f"are (images, tiles, channels, height, width) with image_sizes (images, 2), as the "
+                        f"processor returns them for one sample: keep both whole (not row 0)."
+                    )
+                pixels.append(p)
+                sizes.append(size)
             tiles = max(p.shape[1] for p in pixels)
             batch["pixel_values"] = torch.cat(
                 [torch.nn.functional.pad(p, (0, 0, 0, 0, 0, 0, 0, tiles - p.shape[1])) for p in pixels]
             )
-            batch["image_sizes"] = torch.cat([torch.as_tensor(f["image_sizes"]) for f in with_images])
+            batch["image_sizes"] = torch.cat(sizes)
         if "attention_mask" not in batch:
             batch["attention_mask"] = torch.zeros((len(features), width), dtype=torch.long)
             for row, length in enumerate(lengths):
