@@ -970,6 +970,22 @@ def test_a_quantity_beyond_float32_once_converted_names_the_conversion(mode, nor
         ({"padding": "max_length", "max_length": 8.5}, "max_length must be a positive int or None, got 8.5"),
         ({"truncation": "longest", "max_length": 3}, "truncation must be True, False, .* got 'longest'"),
         (
+            {"padding": True, "pad_to_multiple_of": -8},
+            "pad_to_multiple_of must be a positive int or None, got -8",
+        ),
+        (
+            {"padding": True, "pad_to_multiple_of": 8.0},
+            "pad_to_multiple_of must be a positive int or None, got 8.0",
+        ),
+        (
+            {"padding": True, "pad_to_multiple_of": "8"},
+            "pad_to_multiple_of must be a positive int or None, got '8'",
+        ),
+        (
+            {"padding": True, "truncation": True, "max_length": 9, "pad_to_multiple_of": 8},
+            r"truncation to max_length=9 and padding to a multiple of pad_to_multiple_of=8 would give rows longer",
+        ),
+        (
             {"truncation": "only_second", "max_length": 3},
             r"\(each sample is one sequence\), got 'only_second'",
         ),
@@ -977,7 +993,10 @@ def test_a_quantity_beyond_float32_once_converted_names_the_conversion(mode, nor
 )
 def test_sides_and_max_length_are_checked(proc, kwargs, match):
     """A typo had been read as 'right', and max_length=-2 had cut the rows as a Python slice does; any truthy
-    `truncation` (a typo, 'only_second', which the tokenizer refuses for single sequences) had truncated."""
+    `truncation` (a typo, 'only_second', which the tokenizer refuses for single sequences) had truncated. A
+    pad_to_multiple_of of -8 had left the rows unpadded (then "use padding=True", given), 8.0 and '8' had raised
+    bare TypeErrors; truncation to 9 padded to a multiple of 8 had given rows of 16, longer than max_length,
+    where the tokenizer refuses the call."""
     with pytest.raises(ValueError, match=match):
         proc(["speed 5 m/s", "a"], **kwargs)
 
@@ -992,6 +1011,14 @@ def test_truncation_strategies_are_the_tokenizers(proc, tok):
         assert proc(text, truncation=strategy, max_length=6) == cut
         assert len(tok(text, truncation=strategy, max_length=6)["input_ids"]) == 6
     assert proc(text, truncation="do_not_truncate", max_length=6) == whole
+    # A max_length that is a multiple of pad_to_multiple_of pads within it, as for the tokenizer.
+    batch = ["speed 5 m/s and the gap is 12.5 m now", "go"]
+    padded = proc(batch, padding=True, truncation=True, max_length=8, pad_to_multiple_of=4)
+    assert [len(row) for row in padded["input_ids"]] == [8, 8]
+    assert [
+        len(row)
+        for row in tok(batch, padding=True, truncation=True, max_length=8, pad_to_multiple_of=4)["input_ids"]
+    ] == [8, 8]
 
 
 def test_fit_normalization_refuses_placeholder_text_without_values(tok):

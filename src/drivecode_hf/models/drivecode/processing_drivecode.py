@@ -1017,6 +1017,25 @@ class DriveCodeProcessor(ProcessorMixin):
             raise ValueError(
                 f"DriveCodeProcessor: max_length must be a positive int or None, got {max_length!r}."
             )
+        multiple = pad_to_multiple_of
+        if multiple is not None and (
+            isinstance(multiple, bool) or not isinstance(multiple, numbers.Integral) or multiple < 1
+        ):
+            raise ValueError(
+                f"DriveCodeProcessor: pad_to_multiple_of must be a positive int or None, got {multiple!r}."
+            )
+        if (
+            multiple
+            and truncation not in (None, False, "do_not_truncate")
+            and padding not in (False, None, "do_not_pad")
+            and self._truncation_limit(max_length) % multiple
+        ):
+            # (the tokenizer's rule: the padded rows would be longer than max_length)
+            raise ValueError(
+                f"DriveCodeProcessor: truncation to max_length={self._truncation_limit(max_length)} and padding to "
+                f"a multiple of pad_to_multiple_of={multiple} would give rows longer than max_length; make "
+                f"max_length a multiple of pad_to_multiple_of."
+            )
         mode = number_mode or self.number_mode
         _check_number_mode(mode, "DriveCodeProcessor")
         batch, single = self._as_batch(text)
