@@ -86,3 +86,17 @@ def test_the_heading_probe_tells_a_model_that_drives_where_it_points_from_one_th
     assert deaf["heading"]["ratio"] == pytest.approx(0.0, abs=1e-9)
     assert full["heading"]["unit"] == "m of 3 s lateral position per degree of heading"
     assert math.isnan(full["offset"]["ratio"])  # heading rows are no offset rows
+
+
+def test_the_closing_slope_is_per_m_s_of_the_leaders_relative_speed_not_of_a_closing_speed():
+    """The `closing` rows' x is the leader's speed minus the ego's (`place_leader`; the prompt's "relative speed"):
+    an expert that slows for a leader 4 m/s slower has a positive slope. Its unit had said "per m/s of closing
+    speed", whose sign is the opposite: +0.16 read as speeding up when the leader closes in."""
+    rows = [
+        {"scene": 0, "family": "closing", "x": rel, "targets": {"speed": 17.0 + 0.25 * rel}}
+        for rel in (-4.0, -2.0, 0.0, 2.0)
+    ]
+    out = probe_responses(rows, [ParsedAnswer(speed=r["targets"]["speed"]) for r in rows], n_bootstrap=20)
+    assert out["closing"]["expert"] == pytest.approx(0.25)
+    assert out["closing"]["unit"] == "m/s per m/s of the leader's relative speed"
+    assert "closing speed" not in out["closing"]["unit"]

@@ -6,7 +6,8 @@ copy. Per scene the response is the least-squares slope of the answer against th
 reports its mean over scenes (with a bootstrap CI) for a model and for the expert on the same scenes:
 
 * `gap`: next speed per 10 m of leader gap (m/s per 10 m). An IDM driver slows for a near leader.
-* `closing`: next speed per m/s of the leader's relative speed (a leader pulling away lets one speed up).
+* `closing`: next speed per m/s of the leader's relative speed, its speed minus the ego's as the prompt states it
+  (positive: pulling away, which lets one speed up; the opposite sign of a closing speed).
 * `offset`: lateral position at 3 s per m of ego offset (about -1 for a driver that returns to its lane);
   `offset_left` / `offset_right`: the same from the pushes to one side only (a model may return from one side
   and not from the other, which the two-sided slope averages away).
@@ -32,7 +33,7 @@ __all__ = ["PROBE_UNITS", "probe_responses", "probe_samples"]
 
 PROBE_UNITS = {
     "gap": ("speed", 10.0, "m/s per 10 m of gap"),
-    "closing": ("speed", 1.0, "m/s per m/s of closing speed"),
+    "closing": ("speed", 1.0, "m/s per m/s of the leader's relative speed"),
     "offset": ("lateral", 1.0, "m of 3 s lateral position per m of offset"),
     "offset_left": ("lateral", 1.0, "the same, pushes to the left only"),
     "offset_right": ("lateral", 1.0, "the same, pushes to the right only"),
