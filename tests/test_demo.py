@@ -876,6 +876,33 @@ def test_results_md_says_when_the_normalised_l2_is_over_other_sample_counts():
     assert "‖e‖₂/N is over" not in results_markdown(results)
 
 
+def test_results_md_says_when_the_control_rmses_are_over_other_sample_counts():
+    # The demo's drivecode arm did not parse the steering of a 25-degree lane change that text and xVal answered
+    # 26 and 34 degrees off: its steer RMSE 3.23 stood below text's 3.45 and xVal's 3.47 with nothing saying so (on
+    # the 333 samples all three parsed: 3.23, 3.14, 2.93).
+    from drivecode_hf.demo import results_markdown
+
+    def arm(steer):
+        return {
+            "n": 335,
+            "steer_rmse": 3.0,
+            "field_evaluated": {"speed": 335, "steer": steer, "waypoints": 335},
+        }
+
+    results = {
+        "arms": {"drivecode": arm(333), "text": arm(335)},
+        "data": {"n_train": 10, "n_test": 335, "n_eval": 335, "scenarios": ["highway"]},
+        "parameters": 1000,
+        "settings": {"train": {"max_steps": 1, "batch_size": 1}, "train_seeds": 1},
+        "paired": {},
+    }
+    note = "RMSE and A_δ are over each arm's parsed samples (N for speed / steer: drivecode 335 / 333, text 335 / 335)"
+    md = results_markdown(results)
+    assert note in md and md.index(note) < md.index("## Trajectory")
+    results["arms"]["drivecode"] = arm(335)
+    assert "RMSE and A_δ are over" not in results_markdown(results)
+
+
 def test_results_md_says_when_a_headline_is_over_fewer_seeds_than_were_trained():
     # Three seeds, speed parsed in one: results.md had shown that seed's RMSE with its bootstrap CI over test
     # samples, under "Brackets: 95 % t-interval over 3 training seeds (values are means over seeds)".

@@ -423,6 +423,20 @@ def results_markdown(results: dict) -> str:
             f"| {arm} | {_headline(m, 'speed_rmse')} | {_accuracies(m, 'speed')} | {_headline(m, 'steer_rmse')} | "
             f"{_accuracies(m, 'steer')} |"
         )
+    # Each arm's RMSE and A_delta leave out the samples it did not answer (as the paper's N per arm do): an arm that
+    # failed on a hard sample (a lane change's 25 degrees) looks better for it, so say where the counts differ.
+    control_n = {
+        arm: tuple((m.get("field_evaluated") or {}).get(k) for k in ("speed", "steer"))
+        for arm, m in arms.items()
+    }
+    if len(set(control_n.values())) > 1:
+        lines += [
+            "",
+            "RMSE and A_δ are over each arm's parsed samples (N for speed / steer: "
+            + ", ".join(f"{arm} {_count(s)} / {_count(t)}" for arm, (s, t) in control_n.items())
+            + "): a sample an arm did not answer is left out of its figures, so the arms are compared on the same "
+            "samples only in the paired bootstrap below.",
+        ]
     lines += [
         "",
         "## Trajectory (paper Table II L2; ‖e‖₂/N as in Tables III, A6 and A1's DriveGPT4-V2 rows)",
