@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from drivecode_hf.evaluation.answers import format_answer, parse_answer
+from drivecode_hf.evaluation.answers import ParsedAnswer, format_answer, parse_answer
 from drivecode_hf.evaluation.metrics import (
     accuracy_within,
     bootstrap_ci,
@@ -114,6 +114,22 @@ def test_bucket_by_magnitude_edges_and_rmses():
     assert sum(b["n"] for b in zeros) == 100 and all(b["n"] > 0 for b in zeros)
     # q(1/3) = q(2/3) = 0 collapse onto the lower edge: [0, 25.05) and [25.05, inf), like the paper's angle rows.
     assert [b["n"] for b in zeros] == [95, 5] and zeros[0]["range"] == [0.0, pytest.approx(25.05)]
+
+
+def test_magnitude_bucket_edges_are_the_test_sets_not_the_parsed_samples():
+    """|gt| = 1..10, errors gt / 10; arm B fails to parse the gt-10 sample. The edges come from every target (the
+    paper's "GT Value Range" is one column for every method): B's top bucket [9.55, inf) is empty. They had been
+    B's own quantiles, [8.6, inf) holding the gt-9 sample with error 0.9 in place of the one B could not answer."""
+    speeds = np.arange(1, 11.0)
+    targets = [{"speed": float(v)} for v in speeds]
+    arm_a = [ParsedAnswer(speed=1.1 * v, ok=True) for v in speeds]
+    arm_b = [*arm_a[:-1], ParsedAnswer(failed_fields=["speed"], error="speed: missing")]
+    top_a = evaluate_predictions(arm_a, targets, n_boot=10)["buckets"]["magnitude"]["speed"]
+    top_b = evaluate_predictions(arm_b, targets, n_boot=10)["buckets"]["magnitude"]["speed"]
+    assert [b["range"] for b in top_a] == [b["range"] for b in top_b]
+    assert top_a[-1]["range"][0] == pytest.approx(9.55) and top_a[-1]["n"] == 1 and top_a[-1]["rmse"] == 1.0
+    assert top_b[-1]["range"][0] == pytest.approx(9.55) and top_b[-1]["n"] == 0
+    assert sum(b["n"] for b in top_b) == 9
 
 
 def test_bucket_by_sign():

@@ -301,6 +301,7 @@ def bucket_by_magnitude(
     quantiles: Sequence[float] = MAGNITUDE_QUANTILES,
     n_boot: int = 1000,
     seed: int = 0,
+    edges_from: Any = None,
 ) -> list[dict]:
     """Group samples by |ground truth| at the given quantiles and summarise each group's errors (Table A3).
 
@@ -313,6 +314,10 @@ def bucket_by_magnitude(
         quantiles (`Sequence[float]`, *optional*, defaults to `(1/3, 2/3, 0.95)`).
         n_boot (`int`, *optional*, defaults to 1000): bootstrap resamples per bucket.
         seed (`int`, *optional*, defaults to 0).
+        edges_from (`array-like`, *optional*): the ground truths whose |value| quantiles set the edges (default:
+            `gt`). `evaluate_predictions` passes every target of the field, parsed or not, so that arms on the
+            same test set share the edges, as the paper's table shares its "GT Value Range" column (per-arm
+            quantiles of the parsed samples had moved with each arm's parse failures).
 
     Returns:
         `list[dict]`: per bucket `range` ([lo, hi]), `n`, `rmse`, `ci` (its 95 % interval, [low, high]) and
@@ -324,13 +329,17 @@ def bucket_by_magnitude(
     _check_finite_gt(mag, "bucket_by_magnitude")
     if mag.size == 0:
         return []
-    inner = [float(q) for q in np.quantile(mag, list(quantiles))]
+    ref = mag if edges_from is None else np.abs(_arr(edges_from).ravel())
+    _check_finite_gt(ref, "bucket_by_magnitude (edges_from)")
+    inner = [float(q) for q in np.quantile(ref if ref.size else mag, list(quantiles))]
     edges = sorted(set([0.0, *inner]))
     edges.append(math.inf)
     out = []
     for k, (lo, hi) in enumerate(zip(edges[:-1], edges[1:])):
         mask = (mag >= lo) & (mag < hi)
-        if mask.any():
+        if (
+            mask.any() or ((ref >= lo) & (ref < hi)).any()
+        ):  # (an arm's empty share of a test-set bucket: n = 0)
             out.append(_bucket_summary(err, mask, lo, hi, n_boot, seed + k))
     return out
 
@@ -523,7 +532,10 @@ def evaluate_predictions(
         for d in ACCURACY_DELTAS:
             out[f"{name}_acc_{d:g}"] = accuracy_within(err, d)
         out[f"{name}_norm_l2"] = normalised_l2(err)
-        buckets["magnitude"][name] = bucket_by_magnitude(gt, np.abs(err), n_boot=n_boot, seed=seed)
+        every_gt = [v for t in targets if (v := _target(t, key)) is not None]  # (parsed or not: shared edges)
+        buckets["magnitude"][name] = bucket_by_magnitude(
+            gt, np.abs(err), n_boot=n_boot, seed=seed, edges_from=every_gt
+        )
         buckets["sign"][name] = bucket_by_sign(gt, np.abs(err), n_boot=n_boot, seed=seed)
 
     l2s, heads = [], []
