@@ -1237,6 +1237,9 @@ def test_a_number_with_a_huge_exponent_is_read():
         ("Speed 1,200km/h", []),
         ("Distance 12,500.5m", []),
         ("Gap 1,2000m", ["1", "2000"]),  # (no thousands: four digits)
+        # before a comma that ends a clause (they had been the numbers 1 and 50, "Gap 1,50, then" in the text arm)
+        ("Gap 1,050, then 3 m", ["3"]),
+        ("Gaps 1,050, 2,000.5, and 3 m", ["3"]),
     ],
 )
 def test_thousands_separators_stay_text(text, quantities):

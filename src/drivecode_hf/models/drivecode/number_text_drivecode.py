@@ -51,8 +51,9 @@ NUMBER_TOKEN = "<number_token>"
 # scalars, its placeholder text a pair), and a compound unit's slash may have blanks around it ("5 m / s" had been
 # 5 m, a distance; "36 km / h" 36 km), and an integer joined to a count noun by a hyphen is a count ("a 4-lane road"
 # had been a scalar 4, "a 4 lane road" a count); 7, the "-" of a "+-" (or "+−") glued to the next number is no sign,
-# as that of a "+/-" ("30+-5 km/h" had been a unit-less 30 and -5 km/h, "+-0.2 m" -0.2 m).
-NUMBER_SCANNER_VERSION = 7
+# as that of a "+/-" ("30+-5 km/h" had been a unit-less 30 and -5 km/h, "+-0.2 m" -0.2 m); 8, a number with thousands
+# separators before a comma that ends a clause stays text ("Gap 1,050, then" had been 1 and 50).
+NUMBER_SCANNER_VERSION = 8
 
 
 def add_special_token(tokenizer: Any, token: str) -> int:
@@ -766,8 +767,9 @@ _DATE_RE = re.compile(
     rf"|\d{{1,2}}/\d{{1,2}}/\d{{2,4}}|\d{{4}}/\d{{1,2}}/\d{{1,2}})(?!\w|\.\d)|{_CLOCK}(?![\d_]|\.\d))"
 )
 # A number with thousands separators ("1,050", "12,500.5"), which the scanner would read as 1 and 50; also glued to a
-# unit or a word ("1,200m": it had been the distances 1 m and 200 m), not to a digit, `_` or `,`.
-_THOUSANDS_RE = re.compile(r"(?<![\w.,])\d{1,3}(?:,\d{3})+(?:\.\d+)?(?![\d_,]|\.\d)")
+# unit or a word ("1,200m": it had been the distances 1 m and 200 m), not to a digit, `_` or a comma and a digit
+# (before a comma that ends a clause, "Gap 1,050, then", it is one: it had been read as the numbers 1 and 50).
+_THOUSANDS_RE = re.compile(r"(?<![\w.,])\d{1,3}(?:,\d{3})+(?:\.\d+)?(?![\d_]|[,.]\d)")
 _PREV_WORD_RE = re.compile(r"([A-Za-z]+)[ \t]*([#:]?)[ \t]*$")
 _INDEX_OF_RE = re.compile(r"([A-Za-z_]+)\s+\d+\s+of\s+$")
 # The words after a count: after blanks, or a hyphen as a compound adjective writes it ("a 4-lane road", "a 3-car queue").
