@@ -622,3 +622,18 @@ def test_a_rounding_tie_is_not_inexact(processor):
     # The same for explicit values, checked at the largest precision (2 decimals).
     out = processor(text="steering <number_token> deg", number_values=[[0.005]])
     assert out["number_values"][out["input_ids"].index(processor.number_token_id)] == pytest.approx(0.005)
+
+
+def test_a_tie_of_float32_itself_is_not_inexact(processor):
+    """float32 holds 542488.62 as 542488.625, exactly half a unit of the last decimal away: a tie, held. The float64
+    difference (0.0050000000047, float64's 542488.62 being 542488.6199999999953) had made it inexact (text), so
+    the text arm wrote 542488.6, a quantity, as 542488.62, which read back as text."""
+    assert [s.reason for s in processor.extract_numbers("gap 542488.62 m, x 804640.62, y -804640.62")] == [
+        "quantity"
+    ] * 3
+    assert processor.scanner.replace("gap 542488.6 m", to_placeholder=False)[0] == "gap 542488.62 m"
+    # Off a tie, float32 still loses the digits: 542488.61 is 542488.625 too, 0.015 off.
+    assert [s.reason for s in processor.extract_numbers("gap 542488.61 m, gap 16777217 m")] == ["inexact"] * 2
+    # Explicit values are checked alike (they had been refused: "digits lost").
+    out = processor(text="gap <number_token> m", number_values=[[542488.62]])
+    assert out["number_values"][out["input_ids"].index(processor.number_token_id)] == pytest.approx(542488.62)

@@ -22,6 +22,7 @@ import statistics
 import struct
 from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass, field, fields
+from fractions import Fraction
 from typing import Any
 
 NUMBER_TOKEN = "<number_token>"
@@ -52,7 +53,8 @@ NUMBER_TOKEN = "<number_token>"
 # 5 m, a distance; "36 km / h" 36 km), and an integer joined to a count noun by a hyphen is a count ("a 4-lane road"
 # had been a scalar 4, "a 4 lane road" a count); 7, the "-" of a "+-" (or "+−") glued to the next number is no sign,
 # as that of a "+/-" ("30+-5 km/h" had been a unit-less 30 and -5 km/h, "+-0.2 m" -0.2 m); 8, a number with thousands
-# separators before a comma that ends a clause stays text ("Gap 1,050, then" had been 1 and 50).
+# separators before a comma that ends a clause stays text ("Gap 1,050, then" had been 1 and 50), and float32 holds a
+# number at a rounding tie of its last decimal ("542488.62", float32 542488.625, had been inexact, text).
 NUMBER_SCANNER_VERSION = 8
 
 
@@ -589,6 +591,9 @@ def float32_holds(value: float, decimals: int) -> bool:
     "Holds" means the float32 value lies within half a unit of the last decimal (it rounds back to the same
     digits): a rounding tie does not count against it (float32 `0.005` is `0.0049999999`, which a string
     comparison at 2 decimals wrote as "0.00" against float64's "0.01", so 0.005 and 12.355 had been inexact).
+    A tie is decided on the decimal `value` stands for (its shortest repr), not on its float64: float32 holds
+    `542488.62` as `542488.625`, half a unit away, which the float64 difference (0.0050000000047) had made inexact,
+    so a number that the text arm wrote as `542488.62` read back as text.
     """
     if not math.isfinite(value) or abs(value) > FLOAT32_MAX:
         return False
@@ -596,7 +601,10 @@ def float32_holds(value: float, decimals: int) -> bool:
         rounded = _FLOAT32.unpack(_FLOAT32.pack(value))[0]
     except OverflowError:  # rounds up past FLOAT32_MAX
         return False
-    return abs(rounded - value) <= 0.5 * 10.0 ** -min(decimals, 400)
+    half, gap = 0.5 * 10.0 ** -min(decimals, 400), abs(rounded - value)
+    if gap <= half or gap > half + 4 * math.ulp(value) or decimals > 400:
+        return gap <= half
+    return abs(Fraction(rounded) - Fraction(repr(value))) <= Fraction(1, 2 * 10**decimals)  # (at a tie)
 
 
 def written_decimals(num: str) -> int:
