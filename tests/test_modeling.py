@@ -220,6 +220,28 @@ def test_the_forward_takes_the_last_hidden_state_from_a_hook_on_the_decoder(base
     )
 
 
+def test_output_flags_follow_either_config_and_an_explicit_false():
+    # A stock composite model (LLaVA-NeXT) returns what its decoder's `text_config` asks for; this model also reads
+    # its own config. The decoder's config gave the attentions but not the hidden states (asked as False), and an
+    # explicit `output_attentions=False` still returned them. Now both flags: the argument, else either config.
+    model = tiny_model("llama")
+    model.set_attn_implementation("eager")
+    ids, values = number_batch()
+    layers = model.config.text_config.num_hidden_layers
+    with torch.no_grad():
+        for where in (model.config.text_config, model.config):
+            where.output_hidden_states = where.output_attentions = True
+            out = model(input_ids=ids, number_values=values)
+            assert len(out.hidden_states) == layers + 1 and len(out.attentions) == layers, where.model_type
+            off = model(
+                input_ids=ids, number_values=values, output_hidden_states=False, output_attentions=False
+            )
+            assert off.hidden_states is None and off.attentions is None, where.model_type
+            assert torch.equal(off.number_predictions, out.number_predictions)
+            assert torch.equal(out.number_predictions, model.predict_numbers(out.hidden_states[-1]))
+            where.output_hidden_states = where.output_attentions = False
+
+
 def test_a_decoder_replaced_after_the_first_forward_is_hooked_in_its_place(base):
     # The hook was checked once per wrapped LM: a decoder put in the old one's place made the next forward raise
     # RuntimeError ("the hook on the wrapped LM's decoder caught no last_hidden_state"), and the old decoder kept the

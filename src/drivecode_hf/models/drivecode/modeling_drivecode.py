@@ -1147,12 +1147,14 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
                 "loss; keep output_number_predictions=True when passing labels."
             )
         return_dict = return_dict if return_dict is not None else self.config.return_dict
-        output_hidden_states = (
-            output_hidden_states if output_hidden_states is not None else self.config.output_hidden_states
-        )
-        output_attentions = (
-            output_attentions if output_attentions is not None else self.config.output_attentions
-        )
+        # Unset, either config asks: this model's (`from_pretrained(..., output_hidden_states=True)`) or the wrapped
+        # decoder's `text_config`, which decides in a stock composite model (LLaVA-NeXT's decoder reads its own
+        # config). Before, the decoder's config gave the attentions but not the hidden states (asked as False).
+        text_config = self.config.text_config
+        if output_hidden_states is None:
+            output_hidden_states = self.config.output_hidden_states or text_config.output_hidden_states
+        if output_attentions is None:
+            output_attentions = self.config.output_attentions or text_config.output_attentions
         # The top-level `config.use_cache` (`Trainer` sets it from `TrainingArguments.use_cache`), as transformers'
         # composite models read it (`merge_with_config_defaults`); unset, the wrapped LM's own config decides.
         if use_cache is None:
@@ -1172,8 +1174,9 @@ class DriveCodeForCausalLM(DriveCodePreTrainedModel, DriveCodeGenerationMixin):
         else:
             self._require_number_token_id(number_values)  # (the targets of a mode that embeds no value)
 
-        if output_attentions:
-            kwargs["output_attentions"] = True
+        # (An explicit False is passed too where the decoder's config would ask; else nothing, as before.)
+        if output_attentions or text_config.output_attentions:
+            kwargs["output_attentions"] = bool(output_attentions)
         # The number head's input, the LM's last hidden state: from the hook on its decoder when it has one (eager
         # calls that return no hidden states), else asked for (`_hooked_decoder`). The DriveCode loop's prefill
         # takes it from the loop's sink.
