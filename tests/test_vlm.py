@@ -236,6 +236,23 @@ def test_the_vlm_configs_max_position_embeddings_is_the_vlms_none_as_on_its_own(
     assert type(config).from_pretrained(tmp_path).max_position_embeddings == 7
 
 
+def test_the_vlm_decoders_config_asks_for_hidden_states_as_for_attentions():
+    # The stock LLaVA-NeXT returns what its decoder's text_config asks for: the wrapper gave the attentions but not
+    # the hidden states (asked as False), and returned the attentions for an explicit output_attentions=False.
+    vlm, processor = tiny_llava_next()
+    vlm.set_attn_implementation("eager")
+    vlm.config.text_config.output_hidden_states = vlm.config.text_config.output_attentions = True
+    ids = torch.tensor([[3, 4, 5]])
+    with torch.no_grad():
+        stock = vlm(input_ids=ids)
+        model, _ = wrap_pretrained_vlm(vlm, processor)
+        out = model.eval()(input_ids=ids)
+        off = model(input_ids=ids, output_hidden_states=False, output_attentions=False)
+    assert len(out.hidden_states) == len(stock.hidden_states) and len(out.attentions) == len(stock.attentions)
+    assert torch.equal(out.hidden_states[-1], stock.hidden_states[-1])
+    assert off.hidden_states is None and off.attentions is None
+
+
 def test_unsupported_families_are_clear_errors():
     llama = LlamaForCausalLM(
         LlamaConfig(
