@@ -116,3 +116,49 @@ def test_image_features_of_the_wrong_shape_are_named():
         match=r"feature 0 has pixel_values of shape \(1, 3, 3, 4, 4\) and image_sizes of shape None",
     ):
         collator([no_sizes, row])
+
+
+def test_a_feature_without_input_ids_is_named_with_its_keys():
+    """Feature 0 without input_ids raised a bare KeyError 'input_ids'."""
+    features = [
+        {"attention_mask": [1, 1], "number_values": [math.nan, 1.0]},
+        {"input_ids": [3], "attention_mask": [1]},
+    ]
+    with pytest.raises(
+        ValueError, match=r"feature 0 has no 'input_ids' \(it has \['attention_mask', 'number_values'\]\)"
+    ):
+        DriveCodeDataCollator(pad_token_id=0)(features)
+
+
+@pytest.mark.parametrize("side", ["right", "left"])
+def test_token_type_ids_are_padded_as_the_stock_collator_pads_them(side):
+    """token_type_ids were dropped from the batch without a word; DataCollatorWithPadding pads them with the
+    tokenizer's pad_token_type_id (0) on the padding side, and so does this collator now."""
+    features = [
+        dict(FEATURES[0], token_type_ids=[1, 1, 1]),
+        dict(FEATURES[1], token_type_ids=[0, 1, 1, 1, 1]),
+    ]
+    batch = DriveCodeDataCollator(pad_token_id=0, padding_side=side)(features)
+    row0 = [1, 1, 1, 0, 0] if side == "right" else [0, 0, 1, 1, 1]
+    assert batch["token_type_ids"].tolist() == [row0, [0, 1, 1, 1, 1]]
+    assert batch["token_type_ids"].dtype == torch.long
+    with pytest.raises(
+        ValueError, match=r"feature 1 has token_type_ids of length 2 but input_ids of length 5"
+    ):
+        DriveCodeDataCollator(pad_token_id=0)([features[0], dict(features[1], token_type_ids=[0, 1])])
+
+
+def test_keys_the_collator_does_not_batch_are_refused_by_name():
+    """Any other key (position_ids, an `id` column, a VLM's pixel_attention_mask) and image_sizes without
+    pixel_values were dropped from the batch without a word."""
+    collator = DriveCodeDataCollator(pad_token_id=0)
+    for key, value in (("position_ids", [0, 1, 2, 3, 4]), ("id", "ep0_t3"), ("pixel_attention_mask", [[1]])):
+        with pytest.raises(
+            ValueError, match=rf"feature 1 has '{key}', a key this collator does not pad; .*Remove"
+        ):
+            collator([FEATURES[0], dict(FEATURES[1], **{key: value})])
+    with pytest.raises(ValueError, match=r"feature 0 has image_sizes but no pixel_values"):
+        collator([dict(FEATURES[0], image_sizes=[[4, 8]]), FEATURES[1]])
+    # (text-only rows of an image dataset, a `datasets` column of None, batch as before)
+    batch = collator([dict(FEATURES[0], pixel_values=None, image_sizes=None), FEATURES[1]])
+    assert "pixel_values" not in batch and batch["input_ids"].shape == (2, 5)

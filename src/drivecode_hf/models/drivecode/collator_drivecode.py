@@ -10,14 +10,18 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-# key -> padding value; `input_ids` is padded with the tokenizer's pad id.
+# key -> padding value; `input_ids` is padded with the tokenizer's pad id. `token_type_ids` (which DriveCode's processor
+# does not return) are padded as the stock `DataCollatorWithPadding` pads them: with the tokenizer's pad_token_type_id, 0.
 PAD_VALUES: dict[str, float | int] = {
     "attention_mask": 0,
     "labels": -100,
     "number_values": math.nan,
     "number_pair_ids": -1,
+    "token_type_ids": 0,
 }
 FLOAT_KEYS = {"number_values"}
+IMAGE_KEYS = ("pixel_values", "image_sizes")
+KNOWN_KEYS = ("input_ids", *PAD_VALUES, *IMAGE_KEYS)
 
 
 def _shape(value) -> tuple[int, ...]:
@@ -38,6 +42,10 @@ def _shape(value) -> tuple[int, ...]:
 class DriveCodeDataCollator:
     r"""
     Pads a list of features (each a dict of equal-length lists or 1-D tensors) into a batch of tensors.
+
+    Keys: `input_ids`, `attention_mask`, `labels`, `number_values`, `number_pair_ids`, `token_type_ids` (padded with 0,
+    as `DataCollatorWithPadding` pads them), and `pixel_values` with `image_sizes`; any other key is refused by name
+    (it would leave the batch without a word).
 
     Args:
         pad_token_id (`int`):
@@ -76,6 +84,24 @@ class DriveCodeDataCollator:
     def __call__(self, features: Sequence[dict]) -> dict[str, torch.Tensor]:
         if not features:
             raise ValueError("DriveCodeDataCollator: got an empty list of features.")
+        if "input_ids" not in features[0]:
+            raise ValueError(
+                f"DriveCodeDataCollator: feature 0 has no 'input_ids' (it has {sorted(features[0])}); each feature "
+                f"is one processor output row: input_ids with number_values and the other keys beside them."
+            )
+        for index, feature in enumerate(features):
+            unknown = [key for key in feature if key not in KNOWN_KEYS]
+            if unknown:  # (it would be dropped from the batch without a word)
+                raise ValueError(
+                    f"DriveCodeDataCollator: feature {index} has {unknown[0]!r}, a key this collator does not pad; "
+                    f"it batches {', '.join(KNOWN_KEYS)}. Remove the others from the features (a VLM's own image "
+                    f"inputs: batch raw rows with drivecode_hf.pretrained_base.DriveCodeVLMCollator)."
+                )
+            if feature.get("image_sizes") is not None and feature.get("pixel_values") is None:
+                raise ValueError(
+                    f"DriveCodeDataCollator: feature {index} has image_sizes but no pixel_values; give both (as "
+                    f"the processor returns them for one sample) or neither."
+                )
         keys = [key for key in features[0] if key == "input_ids" or key in PAD_VALUES]
         for index, feature in enumerate(features):
             extra = [key for key in feature if key in PAD_VALUES and key not in keys]
