@@ -303,3 +303,19 @@ def test_a_number_that_ends_a_text_that_may_be_cut_off_is_named_so():
         assert f"{name}: cut off after its number ({shown})" in parsed.error, parsed.error
     assert "speed: no number ('fast')" in parse_answer("Speed: fast").error  # no number at all: as before
     assert parse_answer("Speed: 72", complete=True).speed == 72.0
+
+
+@pytest.mark.parametrize("unit", ["ms-1", "ms^-1", "ms⁻¹", "m·s⁻¹", "m s⁻¹", "m s^-1"])
+def test_the_processors_spellings_of_metres_per_second_are_read(unit):
+    """The unit pattern read "ms" of "ms-1" / "ms^-1" and then a number: parse_answer called "Speed: 8 ms-1"
+    unreadable; it read "ms⁻¹" as "ms" and "m·s⁻¹" as "m", no speed units (8 m/s by luck in a labelled field, but
+    milliseconds and metres in free text, None there), though the processor's unit table has all of them."""
+    parsed = parse_answer(f"Speed: 8 {unit}. Steering: 1.5 degrees. Acceleration: 0.3 m/s^2.")
+    assert "speed" not in parsed.failed_fields and parsed.speed == 8.0
+    assert loose_field(f"The speed is 8 {unit}.", "speed") == 8.0
+    accel = unit.replace("1", "2").replace("¹", "²")  # the acceleration's spelling, "ms-2", "m·s⁻²"
+    parsed = parse_answer(f"Speed: 8 m/s. Acceleration: -0.5 {accel}. Waypoints: (1.0, 2.0).")
+    assert "accel" not in parsed.failed_fields and parsed.accel == -0.5
+    # (a number glued on after the unit still runs on: "ms-10" is no "ms-1" and a 0)
+    if unit in ("ms-1", "ms^-1"):
+        assert "speed" in parse_answer(f"Speed: 8 {unit}0. Steering: 1.5 degrees.").failed_fields

@@ -54,15 +54,22 @@ FIELD_UNITS = {
 }
 # Every unit of the table -> its kind (a free-text number in another kind's unit is another quantity).
 _UNIT_KINDS = {_KEY.sub("", unit.lower()): kind for unit, (kind, _) in UNITS.items()}
-# The units of several words ("miles per hour"), tried before a one-word unit.
-_WORDED_UNITS = "|".join(
+# A unit the one-word pattern reads whole: letters, "/", "^", "°" and a square ("km / h", "m/s^2", "m/s²", "m/s2").
+_ONE_WORD_UNIT = r"[a-z°/^²]+(?:\s*/\s*[a-z]+)?(?:\s*(?:\^\s*2|²)|(?<=[s^])2)?"
+# The units of several words ("miles per hour") and those the one-word pattern would cut short ("ms-1", "ms^-1",
+# "ms⁻¹", "m·s⁻¹": it read "ms" and then a number, or milliseconds), tried before it, longest first.
+_WHOLE_UNITS = "|".join(
     sorted(
-        (re.escape(u) for u, (k, _) in UNITS.items() if " " in u and k in _FIELD_KINDS.values()),
+        (
+            re.escape(u)
+            for u, (k, _) in UNITS.items()
+            if k in _FIELD_KINDS.values() and (" " in u or not re.fullmatch(_ONE_WORD_UNIT, u, re.IGNORECASE))
+        ),
         key=len,
         reverse=True,
     )
 )
-_UNIT = rf"((?:{_WORDED_UNITS})\b|[a-z°/^²]+(?:\s*/\s*[a-z]+)?(?:\s*(?:\^\s*2|²)|(?<=[s^])2)?)?"
+_UNIT = rf"((?:{_WHOLE_UNITS})\b|{_ONE_WORD_UNIT})?"
 # A number and the word after it (its unit, if the table lists it).
 SCALAR_RE = re.compile(rf"\s*({NUM}){_END}\s*{_UNIT}", re.IGNORECASE)
 # The same where the text is known to be whole (a reference answer, or one that ended with end-of-sequence): a
