@@ -856,6 +856,17 @@ def test_the_trajectory_plot_draws_every_arm_in_its_own_style():
     assert list(styles) == arms and len(set(styles.values())) == len(arms)
 
 
+def _one_seed_results(arms: dict, n_test: int) -> dict:
+    """A one-seed results.json with only `arms` filled in, for `results_markdown`."""
+    return {
+        "arms": arms,
+        "data": {"n_train": 10, "n_test": n_test, "n_eval": n_test, "scenarios": ["highway"]},
+        "parameters": 1000,
+        "settings": {"train": {"max_steps": 1, "batch_size": 1}, "train_seeds": 1},
+        "paired": {},
+    }
+
+
 def test_results_md_says_when_the_normalised_l2_is_over_other_sample_counts():
     # ||e||_2 / N of an arm that parsed half the samples is sqrt(2) larger for the same errors; nothing had said so.
     from drivecode_hf.demo import results_markdown
@@ -863,13 +874,7 @@ def test_results_md_says_when_the_normalised_l2_is_over_other_sample_counts():
     def arm(parsed):
         return {"n": 100, "speed_norm_l2": 0.1, "field_evaluated": {"speed": parsed, "waypoints": parsed}}
 
-    results = {
-        "arms": {"drivecode": arm(100), "text": arm(50)},
-        "data": {"n_train": 10, "n_test": 100, "n_eval": 100, "scenarios": ["highway"]},
-        "parameters": 1000,
-        "settings": {"train": {"max_steps": 1, "batch_size": 1}, "train_seeds": 1},
-        "paired": {},
-    }
+    results = _one_seed_results({"drivecode": arm(100), "text": arm(50)}, n_test=100)
     note = "‖e‖₂/N is over each arm's parsed samples (N for speed / waypoints: drivecode 100 / 100, text 50 / 50)"
     assert note in results_markdown(results)
     results["arms"]["text"] = arm(100)
@@ -889,13 +894,7 @@ def test_results_md_says_when_the_control_rmses_are_over_other_sample_counts():
             "field_evaluated": {"speed": 335, "steer": steer, "waypoints": 335},
         }
 
-    results = {
-        "arms": {"drivecode": arm(333), "text": arm(335)},
-        "data": {"n_train": 10, "n_test": 335, "n_eval": 335, "scenarios": ["highway"]},
-        "parameters": 1000,
-        "settings": {"train": {"max_steps": 1, "batch_size": 1}, "train_seeds": 1},
-        "paired": {},
-    }
+    results = _one_seed_results({"drivecode": arm(333), "text": arm(335)}, n_test=335)
     note = "RMSE and A_δ are over each arm's parsed samples (N for speed / steer: drivecode 335 / 333, text 335 / 335)"
     md = results_markdown(results)
     assert note in md and md.index(note) < md.index("## Trajectory")

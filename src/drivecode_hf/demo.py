@@ -386,6 +386,16 @@ def _headline(metrics: dict, key: str) -> str:
     return f"{cell} ({finite} of {len(seeds)} seeds)"
 
 
+def _parsed_counts_note(arms: dict, fields: tuple[str, str], figures: str, why: str) -> list[str]:
+    """results.md's note that `figures` ("... is" / "... are") are over each arm's parsed samples of `fields`, with the counts, where the
+    arms' counts differ (`[]` where they are equal)."""
+    counts = {arm: tuple((m.get("field_evaluated") or {}).get(k) for k in fields) for arm, m in arms.items()}
+    if len(set(counts.values())) <= 1:
+        return []
+    listed = ", ".join(f"{arm} {_count(a)} / {_count(b)}" for arm, (a, b) in counts.items())
+    return ["", f"{figures} over each arm's parsed samples (N for {' / '.join(fields)}: {listed}): {why}"]
+
+
 def results_markdown(results: dict) -> str:
     arms = results["arms"]
     lines = ["# DriveCode demo results", ""]
@@ -425,18 +435,13 @@ def results_markdown(results: dict) -> str:
         )
     # Each arm's RMSE and A_delta leave out the samples it did not answer (as the paper's N per arm do): an arm that
     # failed on a hard sample (a lane change's 25 degrees) looks better for it, so say where the counts differ.
-    control_n = {
-        arm: tuple((m.get("field_evaluated") or {}).get(k) for k in ("speed", "steer"))
-        for arm, m in arms.items()
-    }
-    if len(set(control_n.values())) > 1:
-        lines += [
-            "",
-            "RMSE and A_δ are over each arm's parsed samples (N for speed / steer: "
-            + ", ".join(f"{arm} {_count(s)} / {_count(t)}" for arm, (s, t) in control_n.items())
-            + "): a sample an arm did not answer is left out of its figures, so the arms are compared on the same "
-            "samples only in the paired bootstrap below.",
-        ]
+    lines += _parsed_counts_note(
+        arms,
+        ("speed", "steer"),
+        "RMSE and A_δ are",
+        "a sample an arm did not answer is left out of its figures, so the arms are compared on the same samples "
+        "only in the paired bootstrap below.",
+    )
     lines += [
         "",
         "## Trajectory (paper Table II L2; ‖e‖₂/N as in Tables III, A6 and A1's DriveGPT4-V2 rows)",
@@ -451,17 +456,12 @@ def results_markdown(results: dict) -> str:
         )
     # ||e||_2 / N is over each arm's parsed samples: the same errors give a larger value at a smaller N (1 / sqrt(N)),
     # so an arm that parsed fewer samples would look worse on it for that reason alone.
-    parsed_n = {
-        arm: tuple((m.get("field_evaluated") or {}).get(k) for k in ("speed", "waypoints"))
-        for arm, m in arms.items()
-    }
-    if len(set(parsed_n.values())) > 1:
-        lines += [
-            "",
-            "‖e‖₂/N is over each arm's parsed samples (N for speed / waypoints: "
-            + ", ".join(f"{arm} {_count(s)} / {_count(w)}" for arm, (s, w) in parsed_n.items())
-            + "): for the same errors it is larger at a smaller N, so it compares arms only at equal N.",
-        ]
+    lines += _parsed_counts_note(
+        arms,
+        ("speed", "waypoints"),
+        "‖e‖₂/N is",
+        "for the same errors it is larger at a smaller N, so it compares arms only at equal N.",
+    )
     several = results["settings"].get("train_seeds", 1) > 1
     over = (
         "over test samples, each with all its seeds; n: samples x seeds" if several else "over test samples"
